@@ -16,21 +16,15 @@ written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a ha
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from eval.protocol import Protocol
-from pointuv.io import atomic_path
+from pointuv.io import atomic_path, content_hash
 from pointuv.render.camera import Camera
 from pointuv.render.gbuffer import cameras_key
-
-
-def _sha1_json(payload) -> str:
-    return hashlib.sha1(json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 class EvalCache:
@@ -53,13 +47,13 @@ class EvalCache:
     @staticmethod
     def feature_key(protocol: Protocol, weights_sha1: str, mesh_sha1: str, texture_sha1: str,
                     cameras: Sequence[Camera]) -> str:
-        return _sha1_json({"protocol": protocol.feature_checksum, "weights": weights_sha1, "mesh": mesh_sha1,
-                           "texture": texture_sha1, "cameras": cameras_key(cameras)})
+        return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1, "mesh": mesh_sha1,
+                             "texture": texture_sha1, "cameras": cameras_key(cameras)}, None)
 
     @staticmethod
     def image_key(protocol: Protocol, weights_sha1: str, image_sha1: str) -> str:
         """Key of one image's (1, D) features in folder mode (image_sha1 of its uint8 pixels)."""
-        return _sha1_json({"protocol": protocol.feature_checksum, "weights": weights_sha1, "image": image_sha1})
+        return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1, "image": image_sha1}, None)
 
     def _feature_file(self, key: str) -> Path:
         return self.root / "features" / key[:2] / f"{key}.npy"
@@ -84,8 +78,8 @@ class EvalCache:
     @staticmethod
     def real_set_key(protocol: Protocol, weights_sha1: str, entries: Sequence[tuple[str, str, str]]) -> str:
         """entries: (shape id, mesh sha1, GT texture sha1) of every real mesh (order-free)."""
-        return _sha1_json({"protocol": protocol.feature_checksum, "weights": weights_sha1,
-                           "shapes": sorted(map(list, entries))})
+        return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1,
+                             "shapes": sorted(map(list, entries))}, None)
 
     def _real_file(self, key: str) -> Path:
         return self.root / "real" / f"{key}.npz"

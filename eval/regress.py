@@ -218,7 +218,9 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
         RegressError: other protocol, dataset or test shapes than the baseline; the method
             missing from the baseline.
     """
-    from eval.bench import Bench, BenchOptions, CategoryDataset, SampleSet, dataset_checksum
+    from eval.bench import Bench, BenchOptions
+    from eval.dataset_view import BenchData, CategoryDataset, dataset_checksum
+    from eval.plan import SampleSet
     from eval.protocol import protocol_from_config
 
     entry = method_entry(baseline, method, where)
@@ -227,15 +229,13 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
     if cfg.seed != baseline.seeds.run or cfg.eval.bootstrap_seed != baseline.seeds.bootstrap:
         raise RegressError(f"{where}: measured with seed {baseline.seeds.run} / bootstrap seed {baseline.seeds.bootstrap}, "
                            f"the config gives {cfg.seed} / {cfg.eval.bootstrap_seed}")
-    bench = Bench(cfg, BenchOptions(out=work, data=data, progress=progress, quiet=not progress))
+    opts = BenchOptions(out=work, data=data, progress=progress, quiet=not progress)
     category = None if cfg.category in ("", "all") else cfg.category
     root = Path(data) if data is not None else Path(baseline.dataset.root)
     if (root / "manifest.json").is_file():
-        bench.dataset = CategoryDataset(root, category)
-        bench.data_kind = baseline.dataset.kind
+        bench = Bench(cfg, opts, BenchData(CategoryDataset(root, category), baseline.dataset.kind))
     elif data is None and baseline.dataset.kind == "toy":
-        bench.opts.data = None
-        bench.prepare_data()          # the toy set is deterministic: rebuild it under --work
+        bench = Bench.prepare(cfg, opts)          # the toy set is deterministic: rebuild it under --work
     else:
         raise RegressError(f"{where}: the baseline's dataset {root} is not a prepared dataset here; pass --data")
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]

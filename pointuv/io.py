@@ -1,5 +1,9 @@
 """Atomic file writes, content hashes and image I/O shared by every stage.
 
+Content hashes: `content_hash` (a JSON-serialisable value), `sha1_file` (a file's bytes) and
+`sha1_array` (an array's dtype, shape and bytes) are the project's only ways to fingerprint
+inputs, so a marker, a cache key and a manifest agree on what "the same input" means.
+
 Every file the project writes goes through `atomic_write*`: the data lands in a temporary
 file in the same folder and is renamed over the target, so a killed run never leaves a
 half-written file and never destroys what was there before.
@@ -69,8 +73,17 @@ def atomic_save_npz(path: str | Path, **arrays: np.ndarray) -> Path:
     return Path(path)
 
 
-def sha1_bytes(data: bytes) -> str:
-    return hashlib.sha1(data).hexdigest()
+def content_hash(obj: Any, length: int | None = 16) -> str:
+    """sha1 of the canonical JSON of `obj` (sorted keys, no spaces; non-JSON values as `str`).
+
+    Args:
+        obj: any JSON-serialisable value (dicts, lists, numbers, strings; Paths and other
+            objects are hashed through `str`).
+        length: hex digits kept (16 for markers and fingerprints; None = all 40).
+    """
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
+    digest = hashlib.sha1(blob).hexdigest()
+    return digest if length is None else digest[:length]
 
 
 def sha1_file(path: str | Path, chunk: int = 1 << 20) -> str:

@@ -13,20 +13,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from eval.bench import (
-    BenchError,
-    BenchOptions,
-    Bench,
-    StageRunner,
-    _round_robin,
-    content_hash,
-    fresh_folder,
-    plan_sample_sets,
-)
+from eval.bench import Bench, BenchOptions
+from eval.plan import plan_sample_sets, round_robin
+from eval.stages import BenchError, StageRunner, fresh_folder
 from eval.protocol import INCEPTION_SHA1, protocol_from_config
 from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
 from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.config import load_config
+from pointuv.io import content_hash
 from pointuv.methods.registry import get_method
 
 
@@ -88,22 +82,22 @@ def test_plan_rejects_bad_sweep_method():
 def test_bench_rejects_bad_config(tmp_path):
     cfg = load_config(MICRO, ["bench.methods=[pointuv,nope]"])
     with pytest.raises(BenchError, match=r"unknown method\(s\) nope"):
-        Bench(cfg, BenchOptions(out=tmp_path / "r"))
+        Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
     cfg = load_config(MICRO, ["eval.lpips_trunk=alexnet", "eval.lpips_weights=/nonexistent/alexnet.pth"])
     with pytest.raises(BenchError, match="eval.lpips_trunk=random"):
-        Bench(cfg, BenchOptions(out=tmp_path / "r"))
+        Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
     cfg = load_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match="paired_cameras=false"):
-        Bench(cfg, BenchOptions(out=tmp_path / "r"))
-    bench = Bench(load_config(MICRO), BenchOptions(out=tmp_path / "r", data=tmp_path / "missing"))
+        Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
+    assert not (tmp_path / "r" / "toyset").exists()       # refused before any data is made
     with pytest.raises(FileNotFoundError, match="--data folder not found"):
-        bench.prepare_data()
+        Bench.prepare(load_config(MICRO), BenchOptions(out=tmp_path / "r", data=tmp_path / "missing"))
 
 
 def test_round_robin_takes_every_category():
     ids = {"chair": ["c0", "c1", "c2"], "table": ["t0"]}
-    assert _round_robin(ids, 3) == ["c0", "t0", "c1"]
-    assert _round_robin(ids, 10) == ["c0", "t0", "c1", "c2"]
+    assert round_robin(ids, 3) == ["c0", "t0", "c1"]
+    assert round_robin(ids, 10) == ["c0", "t0", "c1", "c2"]
 
 
 def test_dry_run(capsys):
@@ -241,16 +235,16 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
 def test_data_option_selects_the_config_category(micro_run, tmp_path):
     """--data with a prepared dataset: cfg.category picks the train and test shapes."""
     cfg = load_config(MICRO, ["category=chair"])
-    bench = Bench(cfg, BenchOptions(out=tmp_path / "r", data=micro_run / "data"))
-    ds = bench.prepare_data()
-    assert bench.data_kind == "meshes"            # not ShapeNet: reports say "not comparable"
+    bench = Bench.prepare(cfg, BenchOptions(out=tmp_path / "r", data=micro_run / "data"))
+    ds = bench.dataset
+    assert bench.data.kind == "meshes" and bench.data.skipped == []  # not ShapeNet: reports say "not comparable"
     assert ds.ids("train") and all(i.startswith("chair/") for i in ds.ids("train") + ds.ids("test"))
     assert bench.test_ids() == {"chair": ds.ids("test")}
     assert not (tmp_path / "r" / "data").exists()   # a prepared --data is used in place
 
 
 def test_is_shapenet_reads_the_manifest_sources(tmp_path):
-    from eval.bench import is_shapenet
+    from eval.dataset_view import is_shapenet
     from pointuv.data.shape import PreparedDataset
 
     def dataset(sources):
@@ -264,7 +258,7 @@ def test_is_shapenet_reads_the_manifest_sources(tmp_path):
 
 
 def test_sample_textures_read_on_access(micro_run, tmp_path):
-    from eval.bench import SampleTextures
+    from pointuv.data.samples import SampleFolderError, SampleTextures
     from pointuv.io import load_rgb
 
     ids = [i for v in load_metrics(micro_run).dataset.test_ids.values() for i in v]
@@ -275,5 +269,5 @@ def test_sample_textures_read_on_access(micro_run, tmp_path):
     assert t.dtype == torch.float32 and t.shape == (3, *rgb.shape[:2])
     assert torch.equal(t, torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0)
     assert tex.per_shape()[ids[0]].shape == (2, *t.shape)
-    with pytest.raises(BenchError, match=r"1.png: texture missing; rerun `pointuv bench` \(stage sample:empty\)"):
-        SampleTextures(tmp_path / "empty", ids, 2)[(ids[0], 1)]
+    with pytest.raises(SampleFolderError, match=r"1.png: texture missing; rerun `pointuv bench` \(stage sample:empty\)"):
+        SampleTextures(tmp_path / "empty", ids, 2, "rerun `pointuv bench` (stage sample:empty)")[(ids[0], 1)]

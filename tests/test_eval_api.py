@@ -14,10 +14,11 @@ import trimesh
 import xatlas
 from PIL import Image
 
-import eval.api as api
+import eval.extraction as extraction
 from eval.api import (
     EvalInputError,
     FeatureSet,
+    SampleFolderError,
     compute_metrics,
     evaluate_textures,
     fake_features,
@@ -75,7 +76,7 @@ class StubFeatures:
 
 @pytest.fixture
 def stub(monkeypatch):
-    monkeypatch.setattr(api, "InceptionFeatures", StubFeatures)
+    monkeypatch.setattr(extraction, "InceptionFeatures", StubFeatures)
     StubFeatures.calls = 0
     return StubFeatures
 
@@ -260,19 +261,19 @@ def test_texture_folder_layouts_and_errors(shapes, tmp_path):
     tex, notes = load_texture_folder(tmp_path, [s0, s1])
     assert sorted(tex) == [(s0.shape_id, 0), (s1.shape_id, 0), (s1.shape_id, 1)] and notes == []
     np.testing.assert_allclose(tex[(s0.shape_id, 0)].numpy(), s0.texture_tensor().numpy(), atol=0.5 / 255 + 1e-6)
-    with pytest.raises(EvalInputError, match=r"no texture for shape 'cat/s2': expected .*cat/s2\.png or .*cat/s2/<sample>\.png"):
+    with pytest.raises(SampleFolderError, match=r"no texture for shape 'cat/s2': expected .*cat/s2\.png or .*cat/s2/<sample>\.png"):
         load_texture_folder(tmp_path, shapes)
     save_png(tmp_path / f"{s1.shape_id}.png", s0.texture)
-    with pytest.raises(EvalInputError, match="both layouts for shape 'cat/s1'"):
+    with pytest.raises(SampleFolderError, match="both layouts for shape 'cat/s1'"):
         load_texture_folder(tmp_path, [s1])
     (tmp_path / f"{s1.shape_id}.png").unlink()
     save_png(tmp_path / s1.shape_id / "best.png", s0.texture)
-    with pytest.raises(EvalInputError, match=r"best\.png: sample textures must be named <sample index>\.png"):
+    with pytest.raises(SampleFolderError, match=r"best\.png: sample textures must be named <sample index>\.png"):
         load_texture_folder(tmp_path, [s1])
     save_png(tmp_path / f"{s0.shape_id}.png", np.zeros((8, 8, 3)))
-    with pytest.raises(EvalInputError, match=r"s0\.png: texture is 8x8, the atlas of shape 'cat/s0' is 16x16"):
+    with pytest.raises(SampleFolderError, match=r"s0\.png: texture is 8x8, the atlas of shape 'cat/s0' is 16x16"):
         load_texture_folder(tmp_path, [s0])
-    with pytest.raises(EvalInputError, match="textures folder not found"):
+    with pytest.raises(SampleFolderError, match="textures folder not found"):
         load_texture_folder(tmp_path / "nope", [s0])
 
 

@@ -54,7 +54,8 @@ from pointuv.data.shape import (
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
-from pointuv.io import atomic_save_npz, atomic_write_json, atomic_write_text, save_png, sha1_file
+from pointuv.data.textured_mesh import write_textured_mesh
+from pointuv.io import atomic_save_npz, atomic_write_json, sha1_file
 
 PIPELINE_VERSION = 1
 SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
@@ -300,26 +301,11 @@ def compute_shape(source: SourceMesh, data: DataConfig) -> tuple[dict[str, np.nd
     return arrays, info
 
 
-def obj_text(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, mtl_name: str = "model.mtl") -> str:
-    """Wavefront OBJ of a mesh whose vertices carry their own UVs (atlas vertex order)."""
-    head = f"# pointuv prepared shape\nmtllib {mtl_name}\no shape\nusemtl material0\n"
-    v = "".join("v %.7f %.7f %.7f\n" % tuple(r) for r in np.asarray(vertices, np.float64))
-    vt = "".join("vt %.7f %.7f\n" % tuple(r) for r in np.asarray(uv, np.float64))
-    f1 = np.asarray(faces, np.int64) + 1
-    f = "".join("f %d/%d %d/%d %d/%d\n" % (a, a, b, b, c, c) for a, b, c in f1)
-    return head + v + vt + "s off\n" + f
-
-
-MTL_TEXT = "newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
-
-
 def _write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     atomic_save_npz(d / MAPS_FILE, coord=arrays["coord"], normal=arrays["normal"], mask=arrays["mask"], texture=arrays["texture"])
     atomic_save_npz(d / POINTS_FILE, xyz=arrays["xyz"], normal=arrays["point_normal"], color=arrays["color"], texel=arrays["texel"])
     atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
-    atomic_write_text(d / "model.obj", obj_text(arrays["vertices"], arrays["uv"], arrays["faces"]))
-    atomic_write_text(d / "model.mtl", MTL_TEXT)
-    save_png(d / "texture.png", arrays["texture"])
+    write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
     atomic_write_json(d / META_FILE, meta)                      # last: its presence marks the folder complete
 
 

@@ -293,7 +293,7 @@ def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels:
 
 def write_toy(toy: ToyShape, out: Path, texture_resolution: int) -> list[Path]:
     """Write OUT/<category>/<name>.obj/.mtl/.png (atomically); returns the paths."""
-    from pointuv.data.prepare import obj_text
+    from pointuv.data.textured_mesh import obj_text
 
     atlas, texture = bake_texture(toy, texture_resolution)
     d = Path(out) / toy.category

@@ -6,13 +6,8 @@
     pointuv sample --config C --data PREPARED --method NAME --checkpoint RUN_DIR --out DIR [--split test] [--samples S]
     pointuv info   [--config C] [--json OUT]
 
-Sample layout (what `pointuv evaluate --textures DIR` reads)::
-
-    DIR/samples.json                    method, checkpoints, knobs, seed, one entry per texture
-    DIR/<shape_id>/<k>.png              texture k of the shape, R x R in its atlas
-    DIR/<shape_id>/<k>/coarse.png ...   the method's intermediate maps (Point-UV: coarse.png, smooth.png,
-                                        point_colors.npz with the coarse stage's (K, 3) colours)
-    DIR/<shape_id>/<k>/model.obj|.mtl|texture.png, model.glb    the textured mesh, for viewers
+`pointuv sample --out DIR` writes a sample folder (what `pointuv evaluate --textures DIR` reads):
+textures, intermediate maps, textured meshes and `samples.json`, as `pointuv.data.samples` documents.
 
 Texture k of shape s is seeded from (--seed, s, k) only, so it does not depend on the batch,
 the order of ids, or which other ids are sampled.
@@ -21,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import io
-import json
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -30,9 +23,6 @@ from typing import Any, Sequence
 import yaml
 
 from pointuv.cli import CLIError
-
-SAMPLES_FILE = "samples.json"
-
 
 # --------------------------------------------------------------------------- helpers
 
@@ -149,60 +139,14 @@ def run_train(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- sample
 
 
-def write_textured_mesh(folder: Path, shape, texture) -> list[Path]:
-    """The shape's atlas mesh with `texture` as OBJ + MTL + PNG and as a GLB, atomically.
-
-    Args:
-        shape: a `PreparedShape` (vertices, faces, uv in its atlas).
-        texture: (3, R, R) float tensor or (R, R, 3) array in [0, 1]; row 0 = top (v = 1).
-    """
-    import numpy as np
-    import trimesh
-    from PIL import Image
-
-    from pointuv.io import atomic_write_bytes, atomic_write_text
-
-    arr = texture.permute(1, 2, 0).numpy() if hasattr(texture, "permute") else np.asarray(texture)
-    image = Image.fromarray(np.clip(np.rint(arr * 255.0), 0, 255).astype(np.uint8))
-    visual = trimesh.visual.TextureVisuals(uv=shape.uv, material=trimesh.visual.material.SimpleMaterial(image=image))
-    mesh = trimesh.Trimesh(shape.vertices, shape.faces, visual=visual, process=False)
-    obj, files = trimesh.exchange.obj.export_obj(mesh, include_normals=False, return_texture=True, mtl_name="model.mtl")
-    written = [atomic_write_text(folder / "model.obj", obj)]
-    for name, data in files.items():
-        if name.endswith(".mtl"):
-            # trimesh names the image after the material; point the MTL at texture.png instead
-            text = data.decode()
-            for other in files:
-                if not other.endswith(".mtl"):
-                    text = text.replace(other, "texture.png")
-            written.append(atomic_write_bytes(folder / "model.mtl", text.encode()))
-    buf = io.BytesIO()
-    image.save(buf, format="PNG")
-    written.append(atomic_write_bytes(folder / "texture.png", buf.getvalue()))
-    written.append(atomic_write_bytes(folder / "model.glb", mesh.export(file_type="glb")))
-    return written
-
-
-def _to_hwc(t):
-    return t.detach().cpu().permute(1, 2, 0).numpy()
-
-
-def _save_intermediate(folder: Path, name: str, value, resolution: int) -> Path:
-    """An atlas map (3, R, R) in [0, 1] as `<name>.png`; anything else (e.g. point colours) as `<name>.npz`."""
-    from pointuv.io import atomic_save_npz, save_png
-
-    if tuple(value.shape) == (3, resolution, resolution):
-        return save_png(folder / f"{name}.png", _to_hwc(value))
-    return atomic_save_npz(folder / f"{name}.npz", **{name: value.detach().cpu().numpy()})
-
-
 def run_sample(args: argparse.Namespace) -> int:
     import torch
     from tqdm.auto import tqdm
 
     from pointuv.config import config_hash, to_dict
+    from pointuv.data import samples as sample_folder
     from pointuv.data.shape import PreparedDataset
-    from pointuv.io import atomic_write_json, save_png
+    from pointuv.data.textured_mesh import write_textured_mesh
     from pointuv.train import distributed
     from pointuv.train.checkpoint import load_models
     from pointuv.train.seeds import texture_seed
@@ -225,22 +169,18 @@ def run_sample(args: argparse.Namespace) -> int:
         "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
         "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),
     }
-    manifest_path = out / SAMPLES_FILE
     entries: dict[str, dict] = {}
-    if manifest_path.is_file() and not args.overwrite:
-        old = json.loads(manifest_path.read_text())
+    old = None if args.overwrite else sample_folder.read_manifest(out)
+    if old is not None:
         if old.get("fingerprint") != fingerprint:
-            raise CLIError(f"{manifest_path}: holds samples of another method, checkpoint, seed or knobs; "
-                           "use another --out or --overwrite")
-        entries = {f"{e['shape_id']}/{e['sample']}": e for e in old.get("textures", [])}
+            raise CLIError(f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
+                           "or knobs; use another --out or --overwrite")
+        entries = {f"{e['shape_id']}/{e['sample']}": e for e in old["textures"]}
     todo = [(sid, k) for sid in ids for k in range(args.samples)
-            if not (f"{sid}/{k}" in entries and (out / sid / f"{k}.png").is_file())]
+            if not (f"{sid}/{k}" in entries and sample_folder.texture_path(out, sid, k).is_file())]
 
     def save_manifest() -> None:
-        atomic_write_json(manifest_path, {
-            "fingerprint": fingerprint, "checkpoint": list(args.checkpoint), "data": str(dataset.root),
-            "textures": sorted(entries.values(), key=lambda e: (e["shape_id"], e["sample"])),
-        })
+        sample_folder.write_manifest(out, fingerprint, entries.values(), checkpoint=args.checkpoint, data=dataset.root)
 
     bar = tqdm(total=len(todo), desc=f"sample {method.variant}", disable=args.quiet)
     for start in range(0, len(todo), args.batch_size):
@@ -251,14 +191,13 @@ def run_sample(args: argparse.Namespace) -> int:
             textures = method.sample(models, shapes, seeds, progress=False, **knobs)
         extras = method.sample_intermediates()
         for j, ((sid, k), shape, tex, seed) in enumerate(zip(chunk, shapes, textures, seeds)):
-            save_png(out / sid / f"{k}.png", _to_hwc(tex))
-            folder = out / sid / str(k)
+            sample_folder.write_texture(out, sid, k, tex)
+            folder = sample_folder.extras_dir(out, sid, k)
             for name, values in extras.items():
-                _save_intermediate(folder, name, values[j], shape.resolution)
+                sample_folder.write_intermediate(folder, name, values[j], shape.resolution)
             if not args.no_mesh:
-                write_textured_mesh(folder, shape, tex.detach().cpu())
-            entries[f"{sid}/{k}"] = {"shape_id": sid, "sample": k, "seed": seed, "texture": f"{sid}/{k}.png",
-                                     "intermediates": sorted(extras)}
+                write_textured_mesh(folder, shape.vertices, shape.faces, shape.uv, tex)
+            entries[f"{sid}/{k}"] = sample_folder.manifest_entry(sid, k, seed, extras)
         save_manifest()
         bar.update(len(chunk))
     bar.close()

@@ -1,0 +1,100 @@
+"""The bench's view of its data: one category of a prepared dataset, and how it came to be.
+
+`prepare_bench_data` makes the dataset a run evaluates (the toy set + preparation, a folder of
+meshes or ShapeNetCore v2 to prepare, or an already prepared `--data`) and returns it as a
+`BenchData` value: the `CategoryDataset`, its kind ("toy", "meshes", "shapenet") and the
+shapes preparation skipped. `dataset_checksum` is what a metrics file records of the data.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from eval.schema import Skip
+from eval.stages import StageRunner
+from pointuv.config import Config, to_dict
+from pointuv.data.shape import PreparedDataset
+from pointuv.io import content_hash
+
+
+class CategoryDataset(PreparedDataset):
+    """A prepared dataset seen through one category (None = every category)."""
+
+    def __init__(self, root: str | Path, category: str | None = None):
+        super().__init__(root)
+        self.category = None if category in (None, "", "all") else category
+
+    def category_of(self, shape_id: str) -> str:
+        return str(self.manifest.get(shape_id, {}).get("category") or shape_id.split("/")[0])
+
+    def ids(self, split: str | None = None) -> list[str]:
+        ids = super().ids(split)
+        return ids if self.category is None else [i for i in ids if self.category_of(i) == self.category]
+
+
+def dataset_checksum(ds: CategoryDataset, ids: Sequence[str]) -> str:
+    """Hash of the prepared inputs of `ids`: source and data-config hashes, split, category."""
+    rows = [[i, ds.manifest[i].get("source_hash"), ds.manifest[i].get("config_hash"), ds.manifest[i].get("split"),
+             ds.category_of(i)] for i in sorted(ids)]
+    return content_hash(rows)
+
+
+def is_shapenet(ds: PreparedDataset) -> bool:
+    """Prepared from ShapeNetCore v2 (`<synset>/<model>/models/model_normalized.obj` sources)."""
+    sources = [str(v.get("source", "")) for v in ds.manifest.values()]
+    return bool(sources) and all(s.replace("\\", "/").endswith("models/model_normalized.obj") for s in sources)
+
+
+@dataclass
+class BenchData:
+    """The dataset a bench run evaluates.
+
+    Attributes:
+        dataset: the prepared dataset seen through `cfg.category`.
+        kind: "toy" (generated toy set), "meshes" (a folder of meshes) or "shapenet".
+        skipped: shapes preparation failed on or skipped, for the metrics file.
+    """
+
+    dataset: CategoryDataset
+    kind: str
+    skipped: list[Skip] = field(default_factory=list)
+
+
+def prepare_bench_data(cfg: Config, runner: StageRunner, out: Path, data: Path | None = None, source: str = "auto",
+                       progress: bool = False) -> BenchData:
+    """Toy set + preparation (data None), preparation of a mesh / ShapeNet folder into OUT/data,
+    or a prepared `data` used in place; stages `toyset` and `prepare` are resumable."""
+    from pointuv.data.prepare import prepare
+
+    category = None if cfg.category in ("", "all") else cfg.category
+    if data is not None and (Path(data) / "manifest.json").is_file():
+        kind = "shapenet" if is_shapenet(PreparedDataset(data)) else "meshes"
+        return BenchData(CategoryDataset(data, category), kind)
+    if data is None:
+        from pointuv.data.toyset import TOYSET_VERSION, generate_toyset
+
+        kind, src, layout = "toy", out / "toyset", "meshes"
+        runner.run("toyset", "toyset", {"toyset": to_dict(cfg.toyset), "version": TOYSET_VERSION},
+                   lambda: len(generate_toyset(cfg.toyset, src, progress=progress)["shapes"]))
+    else:
+        src = Path(data)
+        if not src.is_dir():
+            raise FileNotFoundError(f"{src}: --data folder not found")
+        layout = source if source != "auto" else ("shapenet" if any(src.glob("0*/*/models/model_normalized.obj")) else "meshes")
+        kind = "shapenet" if layout == "shapenet" else "meshes"
+    data_dir = out / "data"
+
+    def run_prepare():
+        summary = prepare(cfg, layout, src, data_dir, category=cfg.category or "all", progress=progress)
+        return {"prepared": summary.num_prepared, "failed": summary.failed, "skipped": summary.skipped}
+
+    # a toy source is named by what made it (the run folder may have moved), others by path
+    src_id = "toyset" if kind == "toy" else str(Path(src).resolve())
+    result = runner.run("prepare", "prepare", {"data": to_dict(cfg.data), "source": src_id, "kind": layout,
+                                               "category": cfg.category,
+                                               "upstream": (runner.read("toyset") or {}).get("input_hash")},
+                        run_prepare) or {}
+    skipped = [Skip("prepare", sid, why) for sid, why in result.get("failed", {}).items()]
+    skipped += [Skip("prepare", path, why) for path, why in result.get("skipped", {}).items()]
+    return BenchData(CategoryDataset(data_dir, category), kind, skipped)

@@ -1,0 +1,104 @@
+"""The sample-set plan of a bench run: which textures are made, with which sampling knobs.
+
+A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd-tex`, ...,
+and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
+set itself). Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
+FID / KID use the first `bench.samples_per_shape`.
+"""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from eval.stages import BenchError
+from pointuv.config import Config
+
+SAMPLE_RULE = "pointuv.train.seeds.texture_seed(cfg.seed, shape id, sample index)"
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """One method at one knob setting; `samples` textures per test shape."""
+
+    name: str
+    method: str
+    knobs: tuple[tuple[str, Any], ...]
+    samples: int
+
+    @property
+    def knob_dict(self) -> dict[str, Any]:
+        return dict(self.knobs)
+
+
+def _accepts(method, knob: str) -> bool:
+    params = inspect.signature(method.sample).parameters
+    return knob in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
+def effective_knobs(method, knobs: dict[str, Any]) -> dict[str, Any]:
+    """The knobs a set samples with, defaults made explicit where the method has them."""
+    out = dict(knobs)
+    if _accepts(method, "t_c") and "t_c" not in out and hasattr(method.cfg, "fine"):
+        out["t_c"] = float(method.cfg.fine.t_c)
+    return out
+
+
+def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[list[SampleSet], list[tuple[float, str]]]:
+    """Sample sets of a bench run and the t_c sweep as [(t_c, set name)]."""
+    b = cfg.bench
+    lpips_n = cfg.eval.lpips_samples
+    sets: dict[str, SampleSet] = {}
+    for name in b.methods:
+        n = max(b.samples_per_shape, lpips_n if name in b.lpips_methods else 0)
+        sets[name] = SampleSet(name, name, (), n)
+    sweep: list[tuple[float, str]] = []
+    if b.sweep_method and cfg.eval.t_c_sweep:
+        if b.sweep_method not in sets:
+            raise BenchError(f"bench.sweep_method {b.sweep_method!r} is not in bench.methods ({', '.join(b.methods)})")
+        m = get_method(b.sweep_method)
+        if not _accepts(m, "t_c"):
+            raise BenchError(f"bench.sweep_method {b.sweep_method!r} has no t_c sampling knob")
+        default = effective_knobs(m, {})["t_c"]
+        for t in sorted({round(float(t), 6) for t in cfg.eval.t_c_sweep}):
+            if abs(t - default) < 1e-9:
+                sweep.append((t, b.sweep_method))
+                continue
+            name = f"{b.sweep_method}@t_c={t:g}"
+            sets[name] = SampleSet(name, b.sweep_method, (("t_c", t),), b.samples_per_shape)
+            sweep.append((t, name))
+    return list(sets.values()), sweep
+
+
+def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
+    """Stage key -> the first bench method that trains it (a stage shared by variants trains once)."""
+    keys: dict[str, str] = {}
+    for name in cfg.bench.methods:
+        m = get_method(name)
+        for st in m.stages():
+            keys.setdefault(m.stage_key(st), name)
+    return keys
+
+
+def describe_plan(cfg: Config, get_method: Callable[[str], Any]) -> list[str]:
+    """The `--dry-run` lines: stages to train, sample sets, t_c sweep."""
+    keys = stage_plan(cfg, get_method)
+    sets, sweep = plan_sample_sets(cfg, get_method)
+    return [f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
+            f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
+            f"# t_c sweep: {[t for t, _ in sweep]}"]
+
+
+def round_robin(test_ids: dict[str, list[str]], n: int) -> list[str]:
+    """Up to n ids taking one per category in turn (so every category shows up)."""
+    out, i = [], 0
+    pools = [list(v) for _, v in sorted(test_ids.items())]
+    while len(out) < n and any(i < len(p) for p in pools):
+        out += [p[i] for p in pools if i < len(p)][: n - len(out)]
+        i += 1
+    return out
+
+
+def flat_ids(test_ids: dict[str, Sequence[str]]) -> list[str]:
+    """Every test id, category by category (the order of `test_ids`)."""
+    return [i for ids in test_ids.values() for i in ids]

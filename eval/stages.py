@@ -1,0 +1,224 @@
+"""The bench's stage runner: run each named stage once per input hash, resumably.
+
+A run folder holds, per stage::
+
+    .stages/<stage>.json     the marker: {stage, kind, input_hash, seconds, finished, result[, wall]}
+    bench.log                one line per stage event, UTC timestamps
+
+`input_hash` is `pointuv.io.content_hash` of the stage's inputs (config section, upstream
+hashes, checkpoint checksums). A stage whose marker has the same hash is skipped and its
+recorded result returned; one with another hash runs again (after its `on_stale` clean-up).
+`StageRunner.record` is the only writer of markers. Folders a stage fills item by item are
+guarded by `fresh_folder`: a folder of the same fingerprint left by a killed run keeps its
+(atomically written) items, so the stage continues with the missing ones.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import shutil
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+from tqdm.auto import tqdm
+
+from pointuv.io import atomic_write_json, atomic_write_text, content_hash
+
+STAGES_DIR = ".stages"
+
+
+class BenchError(ValueError):
+    """The benchmark cannot run or continue (names the stage and the file)."""
+
+
+def utc_now() -> str:
+    """Now as ISO 8601 UTC to the second, e.g. 2026-01-31T12:00:00Z."""
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+
+
+def safe_name(name: str) -> str:
+    """A stage or sample-set name as a file name (`pointuv@t_c=0.2` -> `pointuv_at_t_c-0.2`)."""
+    return name.replace("/", "_").replace("@", "_at_").replace("=", "-")
+
+
+@dataclass
+class StageTime:
+    name: str
+    kind: str                         # toyset, prepare, train, sample, render, features, ...
+    seconds: float
+    status: str                       # "ran" | "cached"
+    wall: float | None = None         # share of the wall clock (stages run in parallel share it)
+
+    @property
+    def wall_share(self) -> float:
+        return self.seconds if self.wall is None else self.wall
+
+
+@dataclass
+class StageJob:
+    """A stage for `StageRunner.run_all`: `fn()` computes its JSON-ready result.
+
+    With several worker processes `fn` must be picklable: a module-level function, or a
+    `functools.partial` of one over a frozen job (`eval.tasks`).
+    """
+
+    name: str
+    kind: str
+    inputs: Any
+    fn: Callable[[], Any]
+    on_stale: Callable[[], None] | None = None
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    return fn(), time.perf_counter() - t0
+
+
+def _init_worker(threads: int) -> None:
+    torch.set_num_threads(threads)
+
+
+class StageRunner:
+    """Runs named stages once per input hash; records markers, times and a text log."""
+
+    def __init__(self, root: Path, quiet: bool = False, progress: bool = False):
+        self.root = Path(root)
+        self.times: list[StageTime] = []
+        self.quiet = quiet
+        self.progress = progress
+        self._log: list[str] = []
+        log = self.root / "bench.log"
+        if log.is_file():
+            self._log = log.read_text().splitlines()
+
+    def marker(self, name: str) -> Path:
+        return self.root / STAGES_DIR / f"{safe_name(name)}.json"
+
+    def read(self, name: str) -> dict | None:
+        """The stage's marker, or None when absent or unreadable (then the stage runs again)."""
+        p = self.marker(name)
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except ValueError:
+            return None
+
+    def log(self, line: str) -> None:
+        self._log.append(f"{utc_now()} {line}")
+        atomic_write_text(self.root / "bench.log", "\n".join(self._log) + "\n")
+        if not self.quiet:
+            tqdm.write(f"bench: {line}", file=sys.stderr)
+
+    def run(self, name: str, kind: str, inputs: Any, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None) -> Any:
+        """Run `fn()` in this process unless a marker with the same input hash exists; return its result.
+
+        `on_stale` runs first when a marker exists with another input hash (e.g. to remove
+        the outputs of an earlier configuration).
+        """
+        return self.run_all([StageJob(name, kind, inputs, fn, on_stale)])[name]
+
+    def run_all(self, jobs: Sequence[StageJob], workers: int = 1) -> dict[str, Any]:
+        """Run independent stages, in `workers` processes when > 1 (each with its share of the
+        CPU threads); markers are written here as each finishes. Returns name -> result."""
+        results: dict[str, Any] = {}
+        todo = []
+        for j in jobs:
+            old = self.read(j.name)
+            if old is not None and old.get("input_hash") == content_hash(j.inputs):
+                self.times.append(StageTime(j.name, j.kind, float(old.get("seconds", 0.0)), "cached", old.get("wall")))
+                results[j.name] = old.get("result")
+                continue
+            if old is not None and j.on_stale is not None:
+                self.log(f"{j.name}: inputs changed since the last run; redoing it")
+                j.on_stale()
+            todo.append(j)
+        if workers <= 1 or len(todo) <= 1:
+            for j in todo:
+                self.log(f"{j.name}: start")
+                results[j.name] = self.record(j, *_timed(j.fn))
+            return results
+        self._run_parallel(todo, workers, results)
+        return results
+
+    def _run_parallel(self, todo: Sequence[StageJob], workers: int, results: dict[str, Any]) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+        import os
+
+        t_wall = time.perf_counter()
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        bar = tqdm(total=len(todo), desc=f"{todo[0].kind} ({workers} processes)", unit="stage",
+                   disable=not self.progress, dynamic_ncols=True, leave=False)
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                    initargs=(threads,)) as pool:
+            futures = {}
+            for j in todo:
+                self.log(f"{j.name}: queued for a worker process")
+                futures[pool.submit(_timed, j.fn)] = j
+            for f in cf.as_completed(futures):
+                results[futures[f].name] = self.record(futures[f], *f.result())
+                bar.update(1)
+        bar.close()
+        # split the batch's wall clock over its stages in proportion to their own times
+        wall = time.perf_counter() - t_wall
+        ran = self.times[-len(todo):]
+        total = sum(t.seconds for t in ran) or 1.0
+        for t in ran:
+            t.wall = round(wall * t.seconds / total, 3)
+            marker = json.loads(self.marker(t.name).read_text())
+            atomic_write_json(self.marker(t.name), {**marker, "wall": round(t.wall, 3)})
+
+    def record(self, j: StageJob, result: Any, seconds: float) -> Any:
+        """Write the stage's marker (the one place markers are written) and its time; return `result`."""
+        atomic_write_json(self.marker(j.name), {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
+                                                "seconds": round(seconds, 3), "finished": utc_now(), "result": result})
+        self.times.append(StageTime(j.name, j.kind, round(seconds, 3), "ran"))
+        self.log(f"{j.name}: done in {seconds:.1f} s")
+        return result
+
+    def summary(self) -> str:
+        """Time per stage (and per kind), as printed at the end of a run."""
+        lines = [f"{'stage':<44} {'seconds':>9}  status"]
+        lines += [f"{t.name:<44} {t.seconds:>9.1f}  {t.status}" for t in self.times]
+        lines.append("-" * 62)
+        lines.append(f"{'kind':<30} {'stage seconds':>13} {'wall':>9}")
+        seconds: dict[str, float] = OrderedDict()
+        for t in self.times:
+            seconds[t.kind] = seconds.get(t.kind, 0.0) + t.seconds
+        wall = self.by_kind()
+        lines += [f"{k:<30} {v:>13.1f} {wall[k]:>9.1f}" for k, v in seconds.items()]
+        lines.append(f"{'total (as originally measured)':<30} {sum(seconds.values()):>13.1f} {sum(wall.values()):>9.1f}")
+        return "\n".join(lines)
+
+    def by_kind(self) -> dict[str, float]:
+        """Wall-clock seconds per stage kind, as measured when each stage ran (stages run in
+        parallel worker processes count their share of the wall clock)."""
+        out: dict[str, float] = OrderedDict()
+        for t in self.times:
+            out[t.kind] = out.get(t.kind, 0.0) + t.wall_share
+        return {k: round(v, 3) for k, v in out.items()}
+
+
+def fresh_folder(folder: Path, fingerprint: dict) -> None:
+    """Make `folder` hold outputs of `fingerprint`: keep it if it already does, else empty it.
+
+    Items inside are written atomically, so a folder of the same fingerprint left by a killed
+    run holds only complete items and the stage continues with the missing ones.
+    """
+    fp = folder / ".fingerprint.json"
+    if folder.is_dir():
+        try:
+            same = json.loads(fp.read_text()) == json.loads(json.dumps(fingerprint, default=str))
+        except (OSError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not fp.is_file():
+        atomic_write_text(fp, json.dumps(fingerprint, sort_keys=True, default=str))

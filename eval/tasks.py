@@ -1,0 +1,113 @@
+"""Worker tasks of the bench: train one stage, sample one set. Each takes one frozen job.
+
+A job holds plain values only (the config, names, paths), so a task runs the same in the
+bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from eval.dataset_view import CategoryDataset
+from eval.stages import fresh_folder
+from pointuv.config import Config
+from pointuv.data import samples as sample_folder
+from pointuv.io import sha1_file
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """Train stage `stage` of `method` on the dataset at `data_root` (seen through `category`)
+    into OUT/train/<stage_key>/, resuming its checkpoint."""
+
+    cfg: Config
+    method: str
+    stage: str
+    data_root: str
+    category: str | None
+    out: str
+    progress: bool = False
+
+
+@dataclass(frozen=True)
+class SampleJob:
+    """Write `samples` textures per shape of `ids` into the sample folder `folder`.
+
+    Attributes:
+        knobs: sampling knobs as (name, value) pairs; checkpoints: (stage, file) pairs.
+        fingerprint: what made the textures (`pointuv.data.samples` manifest field).
+        strict: refuse a checkpoint trained under another config (False for external ones).
+    """
+
+    cfg: Config
+    method: str
+    knobs: tuple[tuple[str, Any], ...]
+    ids: tuple[str, ...]
+    samples: int
+    data_root: str
+    category: str | None
+    folder: str
+    checkpoints: tuple[tuple[str, str], ...]
+    fingerprint: dict
+    device: str = "auto"
+    strict: bool = True
+    progress: bool = False
+
+
+def train_stage_task(job: TrainJob) -> dict:
+    """Train one stage; returns {checkpoint (relative to OUT), sha1, trained_by}."""
+    from pointuv.methods.registry import get_method
+    from pointuv.train.loop import train_stage
+
+    m = get_method(job.method, job.cfg)
+    path = train_stage(m, job.stage, CategoryDataset(job.data_root, job.category), Path(job.out) / "train",
+                       progress=job.progress)
+    return {"checkpoint": str(path.relative_to(job.out)), "sha1": sha1_file(path), "trained_by": job.method}
+
+
+def sample_task(job: SampleJob) -> dict:
+    """Write FOLDER/<shape_id>/<k>.png for k < samples (those not there yet) and samples.json.
+
+    Texture k of shape s is seeded by (cfg.seed, s, k) only, so what a killed run left is reused
+    and the result does not depend on batching or on which other textures are made.
+    Returns {seconds_per_texture (None when nothing was made), textures}.
+    """
+    from pointuv.methods.registry import get_method
+    from pointuv.train.checkpoint import load_models
+    from pointuv.train.distributed import resolve_device
+    from pointuv.train.seeds import texture_seed
+
+    cfg, folder = job.cfg, Path(job.folder)
+    fresh_folder(folder, job.fingerprint)
+    todo = [(sid, k) for sid in job.ids for k in range(job.samples)
+            if not sample_folder.texture_path(folder, sid, k).is_file()]
+    seconds = None
+    if todo:
+        ds = CategoryDataset(job.data_root, job.category)
+        m = get_method(job.method, cfg)
+        checkpoints = {st: Path(p) for st, p in job.checkpoints}
+        models = (load_models(m, checkpoints, device=resolve_device(job.device), strict_config=job.strict)
+                  if checkpoints else {})
+        bar = tqdm(total=len(todo), desc=f"sample {folder.name}", disable=not job.progress, dynamic_ncols=True, leave=False)
+        t0 = time.perf_counter()
+        bs = max(1, cfg.bench.sample_batch_size)
+        for start in range(0, len(todo), bs):
+            chunk = todo[start:start + bs]
+            shapes = [ds[sid] for sid, _ in chunk]
+            seeds = [texture_seed(cfg.seed, sid, k) for sid, k in chunk]
+            with torch.no_grad():
+                textures = m.sample(models, shapes, seeds, progress=False, **dict(job.knobs))
+            for (sid, k), tex in zip(chunk, textures):
+                sample_folder.write_texture(folder, sid, k, tex)
+            bar.update(len(chunk))
+        bar.close()
+        seconds = (time.perf_counter() - t0) / len(todo)
+    entries = [sample_folder.manifest_entry(sid, k, texture_seed(cfg.seed, sid, k))
+               for sid in job.ids for k in range(job.samples)]
+    sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
+    return {"seconds_per_texture": seconds, "textures": len(entries)}
