@@ -75,8 +75,9 @@ def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list
         return out
 
     result = bench.runner.run("artifacts", "artifacts",
-                             {"data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
-                              "protocol": bench.protocol.checksum, "bench": [b.variety_shapes, b.cluster_examples]}, run)
+                              {"data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
+                               "protocol": bench.protocol.checksum, "bench": [b.variety_shapes, b.cluster_examples]},
+                              run)
     art.varieties = result["varieties"]
     art.style_clusters = result["style_clusters"]
     art.style_cluster_sizes = result["style_cluster_sizes"]

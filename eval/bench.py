@@ -52,31 +52,15 @@ from typing import Any, Sequence
 
 from eval.dataset_view import BenchData, dataset_checksum, prepare_bench_data
 from eval.plan import SAMPLE_RULE, SampleSet, describe_plan, effective_knobs, flat_ids, plan_sample_sets
-from eval.schema import (
-    LPIPS_RANDOM_NOTE,
-    METRICS_FILE,
-    SCHEMA_VERSION,
-    Artifacts,
-    Dataset,
-    Estimate,
-    FidKid,
-    Lpips,
-    MethodResult,
-    MetricsFile,
-    Seeds,
-    StageRecord,
-    Sweep,
-    SweepPoint,
-    Weights,
-    code_version,
-    save_metrics,
-)
+from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FidKid, Lpips,
+                         MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
+                         save_metrics)
 from eval.schema import Protocol as ProtocolRecord
 from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
 from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
-from pointuv.io import save_png, sha1_file
+from pointuv.io import content_hash, save_png, sha1_file
 
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
 
@@ -270,7 +254,7 @@ class Bench:
         return [base / f"s{k}_view{v}.png" for v in range(self.protocol.views)]
 
     def _camera_sample(self, k: int) -> int:
-        # LPIPS-only samples are seen with sample 0's views (eval.api.lpips_diversity does the same)
+        # LPIPS-only samples are seen with sample 0's views (`eval.extraction.lpips_diversity` does the same)
         return k if k < self.cfg.bench.samples_per_shape else 0
 
     def render_set(self, set_name: str, ids: list[str], samples: int, upstream: str) -> str:
@@ -353,6 +337,7 @@ class Bench:
     def lpips(self, set_name: str, ids: list[str], samples: int) -> Lpips:
         """LPIPS diversity among the `samples` textures of each mesh (`eval.extraction.lpips_diversity`)."""
         from eval.extraction import lpips_diversity
+        from eval.feature_sets import estimate
 
         per_shape = self.textures(set_name, ids, samples).per_shape()
         res = lpips_diversity([self.dataset[i] for i in ids], per_shape, self.protocol, trunk=self.cfg.eval.lpips_trunk,
@@ -360,20 +345,9 @@ class Bench:
                               bootstrap=self.cfg.eval.bootstrap, bootstrap_seed=self.cfg.eval.bootstrap_seed,
                               progress=self.opts.progress)
         self.lpips_trunk = (res.trunk, res.calibrated, res.trunk_sha256)
-        iv = res.interval
-        mean = Estimate(float(res.mean), iv.low if iv else None, iv.high if iv else None, iv.n_boot if iv else 0)
-        return Lpips(mean, dict(res.per_mesh), res.samples, res.views, res.n_meshes)
-
-    # ------------------------------------------------------------------ artifacts (figures)
-
-    def artifacts(self, test_ids: dict[str, list[str]], sets: list[SampleSet]) -> Artifacts:
-        """Images the figures are drawn from (`eval.artifacts.collect_artifacts`)."""
-        from eval.artifacts import collect_artifacts
-
-        return collect_artifacts(self, test_ids, sets)
+        return Lpips(estimate(float(res.mean), res.interval), dict(res.per_mesh), res.samples, res.views, res.n_meshes)
 
     # ------------------------------------------------------------------ assemble
-
 
     def method_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
                       checkpoints: dict[str, Path] | None = None, lpips: bool | None = None) -> MethodResult:
@@ -437,6 +411,7 @@ class Bench:
 
     def run(self) -> MetricsFile:
         """Train, sample, render, extract, measure and report (the data is prepared already)."""
+        from eval.artifacts import collect_artifacts
         from eval.schema import load_metrics
 
         cfg = self.cfg
@@ -450,7 +425,7 @@ class Bench:
         for s in sets:
             up = self.render_set(s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
             fakes[s.name], hashes[s.name] = self.features(s.name, all_ids, s.samples, up)
-        art = self.artifacts(test_ids, sets)
+        art = collect_artifacts(self, test_ids, sets)      # the images the figures are drawn from
 
         def metrics():
             methods = {s.name: self.method_result(s, test_ids, real, fakes[s.name]) for s in sets if s.name == s.method}

@@ -2,11 +2,13 @@
 
 A `FeatureSet` is what every extraction path returns (`eval.extraction` for meshes,
 `eval.image_folders` for folders of images); `compute_metrics` turns two of them into an
-`EvalResult` with bootstrap intervals over groups (meshes), whose `estimates()` are the
-metrics file's `eval.schema.Estimate`s.
+`EvalResult` with bootstrap intervals over groups (meshes). Its numbers leave this module as
+the metrics file's result types (`eval.schema.Estimate`, via `estimate`), the one set of
+result types the bench, the regression gate and the CLI share.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -16,8 +18,15 @@ import numpy as np
 from eval.bootstrap import Interval, bootstrap_fid_kid
 from eval.metrics import KIDResult, fid_from_features, kid_from_features
 from eval.protocol import Protocol
+from eval.schema import Estimate
 
 MIN_FID_IMAGES = 2048    # below this FID is noticeably biased (Heusel et al.; clean-fid warns too)
+
+
+def estimate(value: float, interval: Interval | None, scale: float = 1.0) -> Estimate:
+    """A metric and its bootstrap interval as the metrics file's `eval.schema.Estimate`, times `scale`."""
+    return Estimate(value * scale, interval.low * scale if interval else None,
+                    interval.high * scale if interval else None, interval.n_boot if interval else 0)
 
 
 
@@ -101,24 +110,18 @@ class EvalResult:
     def samples_per_mesh(self) -> float:
         return self.fake.n_images / max(1, self.fake.n_groups * self.protocol.views)
 
-    def _estimate(self, value: float, iv: Interval | None, scale: float = 1.0) -> dict:
-        return {"value": value * scale, "ci_low": iv.low * scale if iv else None,
-                "ci_high": iv.high * scale if iv else None, "bootstrap": iv.n_boot if iv else 0}
-
-    def estimates(self):
-        """(fid, kid) as `eval.schema.Estimate` (KID unscaled) for metrics files."""
-        from eval.schema import Estimate
-
-        return Estimate(**self._estimate(self.fid, self.fid_interval)), Estimate(**self._estimate(self.kid.mean, self.kid_interval))
+    def estimates(self) -> tuple[Estimate, Estimate]:
+        """(fid, kid) as the metrics file's `eval.schema.Estimate` (KID unscaled)."""
+        return estimate(self.fid, self.fid_interval), estimate(self.kid.mean, self.kid_interval)
 
     def to_json(self) -> dict:
         """JSON-ready summary (no features): protocol name + checksum, weights, N, seeds, intervals."""
         return {
             "protocol": self.protocol.to_json(),
             "weights": {"inception_sha1": self.weights_sha1},
-            "fid": self._estimate(self.fid, self.fid_interval),
-            "kid": self._estimate(self.kid.mean, self.kid_interval),
-            "kid_x100": self._estimate(self.kid.mean, self.kid_interval, 100.0),
+            "fid": dataclasses.asdict(estimate(self.fid, self.fid_interval)),
+            "kid": dataclasses.asdict(estimate(self.kid.mean, self.kid_interval)),
+            "kid_x100": dataclasses.asdict(estimate(self.kid.mean, self.kid_interval, 100.0)),
             "kid_subsets": {"subsets": self.kid.subsets, "subset_size": self.kid.subset_size, "std": self.kid.std},
             "bootstrap": {"fid": self.fid_interval.to_json() if self.fid_interval else None,
                           "kid": self.kid_interval.to_json() if self.kid_interval else None},
