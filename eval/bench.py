@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from eval.dataset_view import BenchData, dataset_checksum, prepare_bench_data
-from eval.plan import SAMPLE_RULE, SampleSet, describe_plan, effective_knobs, flat_ids, plan_sample_sets
+from eval.plan import SAMPLE_RULE, SampleSet, check_config, describe_plan, effective_knobs, flat_ids, plan_sample_sets
 from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FidKid, Lpips,
                          MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
                          save_metrics)
@@ -74,35 +74,6 @@ class BenchOptions:
     device: str = "auto"
     progress: bool = True
     quiet: bool = False
-
-
-def check_config(cfg: Config, protocol) -> None:
-    """Refuse a run that cannot finish, before hours of training: unknown methods, missing
-    Inception or LPIPS weights, unpaired cameras with LPIPS.
-
-    Raises:
-        BenchError: naming the setting and the fix.
-        eval.features.WeightsError: Inception weights missing or with the wrong checksum.
-    """
-    from eval.features import resolve_inception_weights
-    from pointuv.methods.registry import METHODS
-
-    unknown = [m for m in cfg.bench.methods if m not in METHODS]
-    if unknown:
-        raise BenchError(f"bench.methods: unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
-    if not cfg.bench.methods:
-        raise BenchError("bench.methods is empty: nothing to benchmark")
-    resolve_inception_weights(cfg.eval.inception_weights or None, protocol.weights_sha1)
-    if cfg.bench.lpips_methods and cfg.eval.lpips_trunk == "alexnet":
-        from eval.lpips_diversity import LPIPSWeightsError, alexnet_trunk_path
-
-        try:
-            alexnet_trunk_path(cfg.eval.lpips_weights or None)
-        except LPIPSWeightsError as e:
-            raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
-    if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:
-        raise BenchError("eval.paired_cameras=false with bench.samples_per_shape > 1: LPIPS needs every sample "
-                         "of a mesh rendered with the same views; use samples_per_shape=1 or paired cameras")
 
 
 class Bench:

@@ -3,7 +3,8 @@
 A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd-tex`, ...,
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
 set itself). Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
-FID / KID use the first `bench.samples_per_shape`.
+FID / KID use the first `bench.samples_per_shape`. `check_config` refuses a plan that cannot
+finish before any of it runs.
 """
 from __future__ import annotations
 
@@ -68,6 +69,35 @@ def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[lis
             sets[name] = SampleSet(name, b.sweep_method, (("t_c", t),), b.samples_per_shape)
             sweep.append((t, name))
     return list(sets.values()), sweep
+
+
+def check_config(cfg: Config, protocol) -> None:
+    """Refuse a run that cannot finish, before hours of training: unknown methods, missing
+    Inception or LPIPS weights, unpaired cameras with LPIPS.
+
+    Raises:
+        BenchError: naming the setting and the fix.
+        eval.features.WeightsError: Inception weights missing or with the wrong checksum.
+    """
+    from eval.features import resolve_inception_weights
+    from pointuv.methods.registry import METHODS
+
+    unknown = [m for m in cfg.bench.methods if m not in METHODS]
+    if unknown:
+        raise BenchError(f"bench.methods: unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    if not cfg.bench.methods:
+        raise BenchError("bench.methods is empty: nothing to benchmark")
+    resolve_inception_weights(cfg.eval.inception_weights or None, protocol.weights_sha1)
+    if cfg.bench.lpips_methods and cfg.eval.lpips_trunk == "alexnet":
+        from eval.lpips_diversity import LPIPSWeightsError, alexnet_trunk_path
+
+        try:
+            alexnet_trunk_path(cfg.eval.lpips_weights or None)
+        except LPIPSWeightsError as e:
+            raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
+    if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:
+        raise BenchError("eval.paired_cameras=false with bench.samples_per_shape > 1: LPIPS needs every sample "
+                         "of a mesh rendered with the same views; use samples_per_shape=1 or paired cameras")
 
 
 def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
