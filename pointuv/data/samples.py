@@ -31,6 +31,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from pointuv.data.textured_mesh import texture_hwc
 from pointuv.io import atomic_save_npz, atomic_write_json, load_rgb, save_png
 
 SAMPLES_FILE = "samples.json"
@@ -55,8 +56,7 @@ def extras_dir(folder: str | Path, shape_id: str, sample: int) -> Path:
 
 def write_texture(folder: str | Path, shape_id: str, sample: int, texture: torch.Tensor) -> Path:
     """Write a (3, R, R) float texture in [0, 1] as DIR/<shape_id>/<k>.png (atomically)."""
-    hwc = texture.detach().float().cpu().clamp(0, 1).permute(1, 2, 0).numpy()
-    return save_png(texture_path(folder, shape_id, sample), hwc)
+    return save_png(texture_path(folder, shape_id, sample), np.clip(texture_hwc(texture), 0.0, 1.0))
 
 
 def read_texture(path: str | Path) -> tuple[torch.Tensor, bool]:
@@ -68,7 +68,7 @@ def read_texture(path: str | Path) -> tuple[torch.Tensor, bool]:
 def write_intermediate(folder: Path, name: str, value: torch.Tensor, resolution: int) -> Path:
     """An atlas map (3, R, R) in [0, 1] as `<name>.png`; anything else (e.g. point colours) as `<name>.npz`."""
     if tuple(value.shape) == (3, resolution, resolution):
-        return save_png(folder / f"{name}.png", value.detach().cpu().permute(1, 2, 0).numpy())
+        return save_png(folder / f"{name}.png", texture_hwc(value))
     return atomic_save_npz(folder / f"{name}.npz", **{name: value.detach().cpu().numpy()})
 
 
