@@ -14,7 +14,9 @@ labels fitted on the training split (`style.json`, `style_model.npz`), the resol
 
 Sources: `--source shapenet` reads ShapeNetCore v2 (`ROOT/<synset>/<model_id>/models/
 model_normalized.obj`; id = model id); `--source meshes` reads every .obj / .glb / .gltf / .ply
-under ROOT (id = path relative to ROOT without extension; category = its top-level folder).
+under ROOT (id = path relative to ROOT without extension; category = its top-level folder);
+`--source authors` reads the authors' preprocessed release (`pointuv.data.authors`: their atlas,
+maps, points, splits and style labels, in the source frame).
 
 Resumable and atomic: a shape folder is assembled in `OUT/.staging/` and swapped in whole, its
 meta.json records the source content hash and the data-config hash, and the manifest records
@@ -50,7 +52,8 @@ from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points
 from pointuv.data.fps import farthest_point_sample_np
 from pointuv.data.mesh import MESH_EXTENSIONS, MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
 from pointuv.data.shape import (
-    ATLAS_FILE, MANIFEST_FILE, MAPS_FILE, META_FILE, POINTS_FILE, SPLITS_FILE, STYLE_FILE, STYLE_MODEL_FILE,
+    ATLAS_FILE, MANIFEST_FILE, MAPS_FILE, META_FILE, NORMALISATION_UNIT_CUBE, POINTS_FILE, SPLITS_FILE, STYLE_FILE,
+    STYLE_MODEL_FILE,
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
@@ -81,6 +84,7 @@ class SourceItem:
     shape_id: str
     path: Path
     category: str
+    files: tuple[Path, ...] = ()      # further source files, hashed with `path` and its companions
 
 
 def discover_shapenet(root: Path, category: str | None) -> tuple[list[SourceItem], dict[str, str]]:
@@ -223,9 +227,9 @@ def data_config_hash(data: DataConfig) -> str:
     return config_hash(shape_config(data))
 
 
-def _source_stat(path: Path) -> list:
+def _source_stat(path: Path, extra: tuple[Path, ...] = ()) -> list:
     out = []
-    for f in source_files(path):
+    for f in dict.fromkeys([*source_files(path), *extra]):
         try:
             st = f.stat()
             out.append([f.name, st.st_size, st.st_mtime_ns])
@@ -234,11 +238,11 @@ def _source_stat(path: Path) -> list:
     return out
 
 
-def source_hash(path: str | Path) -> str:
-    """sha1 over the mesh file and every companion it references (missing ones included)."""
+def source_hash(path: str | Path, extra: tuple[Path, ...] = ()) -> str:
+    """sha1 over the mesh file, every companion it references and `extra` (missing ones included)."""
     path = Path(path)
     h = hashlib.sha1()
-    for f in source_files(path):
+    for f in dict.fromkeys([*source_files(path), *extra]):
         try:
             rel = os.path.relpath(f, path.parent)
         except ValueError:
@@ -342,7 +346,8 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
     nothing is written for them.
     """
     out = Path(out)
-    entry = {"source": str(item.path), "category": item.category, "source_hash": src_hash, "config_hash": data_config_hash(data)}
+    entry = {"source": str(item.path), "category": item.category, "source_hash": src_hash, "config_hash": data_config_hash(data),
+             "frame": {"normalisation": NORMALISATION_UNIT_CUBE}}
     t_start = time.perf_counter()
     try:
         if entry["source_hash"] is None:
@@ -389,8 +394,8 @@ def shape_folder_complete(d: Path, src_hash: str, cfg_hash: str) -> bool:
 
 
 def _work(task: tuple) -> tuple[str, dict]:
-    item, data_dict, out, src_hash = task
-    return item.shape_id, prepare_shape(item, DataConfig(**data_dict), Path(out), src_hash)
+    prepare_fn, item, data_dict, out, src_hash = task
+    return item.shape_id, prepare_fn(item, DataConfig(**data_dict), Path(out), src_hash)
 
 
 def _init_worker() -> None:
@@ -463,11 +468,12 @@ def prepare(
 
     Args:
         cfg: resolved config; `cfg.data` drives everything (workers, resolution, gt_method, ...).
-        source: "shapenet" or "meshes".
+        source: "shapenet", "meshes" or "authors" (the authors' release, `pointuv.data.authors`).
         root: source root folder.
         out: dataset root to write (created; reused shapes are kept).
         category: ShapeNet category / top-level mesh folder to take, or "all"; None = cfg.category.
-        split_file: optional split file; otherwise a seeded split (data.test_fraction, data.split_seed).
+        split_file: optional split file; otherwise a seeded split (data.test_fraction, data.split_seed);
+            "authors" takes its splits from the release and refuses one.
         retry_failed: recompute shapes that failed before with unchanged inputs.
         progress: tqdm bar (None: only on a terminal).
 
@@ -486,20 +492,28 @@ def prepare(
     category = cfg.category if category is None else category
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: source root not found")
+    release, prepare_fn, cfg_hash, write_style = None, prepare_shape, data_config_hash(data), _write_style
     if source == "shapenet":
         items, skipped = discover_shapenet(root, category)
     elif source == "meshes":
         items, skipped = discover_meshes(root, category, exclude=out)
+    elif source == "authors":
+        release = _authors_release(root, category, split_file)
+        items, skipped = release.items, release.skipped
+        from pointuv.data import authors
+        prepare_fn, cfg_hash, write_style = authors.prepare_shape, authors.config_hash(data), authors.write_style
     else:
-        raise PrepareError(f"--source must be 'shapenet' or 'meshes', got {source!r}")
-    summary = PrepareSummary(out=out, skipped=dict(skipped))
+        raise PrepareError(f"--source must be 'shapenet', 'meshes' or 'authors', got {source!r}")
+    summary = PrepareSummary(out=out, skipped=dict(skipped), notes=list(release.notes) if release else [])
     if not items:
         hint = ""
         if category not in (None, "", "all"):
             hint = f" for category {category!r}" + (" (mesh categories are top-level folders under the root; --category all takes every mesh)" if source == "meshes" else "")
         raise PrepareError(f"{root}: no {source} meshes found{hint}")
 
-    if split_file is not None:
+    if release is not None:
+        splits = release.splits
+    elif split_file is not None:
         listed = read_split_file(split_file)
         kept = [it for it in items if it.shape_id in listed]
         for it in items:
@@ -517,21 +531,20 @@ def prepare(
     for tmp in (out / ".staging", out / ".trash"):
         shutil.rmtree(tmp, ignore_errors=True)              # leftovers of a killed run
     old = _read_manifest(out)
-    cfg_hash = data_config_hash(data)
     manifest: dict[str, dict] = {}
     todo = []
     for it in items:
         prev = old.get(it.shape_id, {})
-        stat = _source_stat(it.path)
+        stat = _source_stat(it.path, it.files)
         h = prev.get("source_hash") if prev.get("source_stat") == stat and prev.get("source") == str(it.path) else None
         if h is None:
-            h = source_hash(it.path)
+            h = source_hash(it.path, it.files)
         same = prev.get("source_hash") == h and prev.get("config_hash") == cfg_hash
         if shape_folder_complete(out / it.shape_id, h, cfg_hash):
             # made from exactly these inputs: reuse it (adopt it if a killed run never indexed it)
             entry = dict(prev) if same and prev.get("status") == "prepared" else {
                 "source": str(it.path), "category": it.category, "source_hash": h, "config_hash": cfg_hash,
-                "status": "prepared", "reason": "", "warnings": _meta_warnings(out / it.shape_id),
+                "status": "prepared", "reason": "", **_meta_entry(out / it.shape_id),
             }
             manifest[it.shape_id] = {**entry, "source_stat": stat, "split": splits[it.shape_id]}
             summary.up_to_date.append(it.shape_id)
@@ -546,7 +559,7 @@ def prepare(
 
     writer = _ManifestWriter(out, manifest)
     data_dict = dataclasses.asdict(data)
-    tasks = [(it, data_dict, str(out), h) for it, h, _ in todo]
+    tasks = [(prepare_fn, it, data_dict, str(out), h) for it, h, _ in todo]
     stats = {it.shape_id: (stat, it) for it, _, stat in todo}
     bar = tqdm(total=len(tasks), desc="prepare", unit="shape", disable=(not sys.stderr.isatty()) if progress is None else not progress)
     try:
@@ -573,8 +586,10 @@ def prepare(
     for sid, split in sorted(splits.items()):
         if sid in manifest:
             split_lists.setdefault(split, []).append(sid)
+    for name, ids in (release.extra_splits if release else {}).items():
+        split_lists[name] = sorted(set(ids) & set(manifest))
     atomic_write_json(out / SPLITS_FILE, split_lists)
-    summary.notes.extend(_write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
+    summary.notes.extend(write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
     save_config(cfg, out / "config.yaml")
     for tmp in (out / ".staging", out / ".trash"):
         shutil.rmtree(tmp, ignore_errors=True)
@@ -582,11 +597,24 @@ def prepare(
     return summary
 
 
-def _meta_warnings(d: Path) -> list[str]:
+def _meta_entry(d: Path) -> dict:
+    """The manifest fields a complete shape folder's meta.json holds (adopting it after a kill)."""
     try:
-        return list(json.loads((d / META_FILE).read_text()).get("warnings", []))
+        meta = json.loads((d / META_FILE).read_text())
     except (OSError, ValueError):
-        return []
+        return {"warnings": []}
+    return {"warnings": list(meta.get("warnings", [])), "frame": meta.get("frame", {"normalisation": NORMALISATION_UNIT_CUBE})}
+
+
+def _authors_release(root: Path, category: str | None, split_file):
+    from pointuv.data import authors            # imports this module: import on use
+
+    if split_file is not None:
+        raise PrepareError(f"--split-file {split_file}: --source authors takes its splits from the release's {authors.SPLIT_DIR}/")
+    try:
+        return authors.discover(root, category)
+    except authors.AuthorsError as e:
+        raise PrepareError(str(e)) from None
 
 
 def _read_manifest(out: Path) -> dict[str, dict]:
@@ -656,7 +684,7 @@ def register(subparsers) -> None:
         description="Prepare source meshes into the prepared-shape layout of pointuv.data.shape: atlas, shape maps, GT texture, K FPS points, style labels. Resumable; failed shapes are listed and give exit code 1.",
     )
     p.add_argument("--config", default=None, help="YAML config (None: built-in paper-scale defaults)")
-    p.add_argument("--source", choices=("shapenet", "meshes"), default="meshes", help="source layout")
+    p.add_argument("--source", choices=("shapenet", "meshes", "authors"), default="meshes", help="source layout (authors: the authors' preprocessed release)")
     p.add_argument("--root", required=True, help="source root folder")
     p.add_argument("--category", default=None, help="chair|table|car|bench|all, or a top-level mesh folder (None: the config's category)")
     p.add_argument("--out", required=True, help="prepared dataset root")
@@ -690,7 +718,11 @@ def run(args) -> int:
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: source root not found")
         cat = cfg.category if args.category is None else args.category
-        items, skipped = discover_shapenet(root, cat) if args.source == "shapenet" else discover_meshes(root, cat, Path(args.out))
+        if args.source == "authors":
+            release = _authors_release(root, cat, args.split_file)
+            items, skipped = release.items, release.skipped
+        else:
+            items, skipped = discover_shapenet(root, cat) if args.source == "shapenet" else discover_meshes(root, cat, Path(args.out))
         print(f"{len(items)} shapes found, {len(skipped)} files skipped under {root}")
         return 0
     summary = prepare(cfg, args.source, args.root, args.out, args.category, args.split_file, retry_failed=args.retry_failed)

@@ -3,7 +3,8 @@
 On disk, one folder per shape id under a dataset root::
 
     ROOT/
-      manifest.json          per shape: source, source_hash, config_hash, status, reason, split
+      manifest.json          per shape: source, source_hash, config_hash, status, reason, split,
+                             frame {"normalisation": "unit-cube" | "none", bbox (none only), ...}
       splits.json            {"train": [ids], "test": [ids]}
       style.json             {"labels": {id: int}, "k": int, ...}   (style labels, all splits)
       style_model.npz        PCA + k-means parameters used to label new shapes
@@ -16,6 +17,17 @@ On disk, one folder per shape id under a dataset root::
         atlas.npz            vertices (V,3) f32 normalised, faces (F,3) int64, uv (V,2) f32
         model.obj/.mtl, texture.png   the normalised mesh in the new atlas, for viewers
         meta.json            shape_id, category, source, num_faces, resolution, ...
+        optional, `--source authors` only (`pointuv.data.authors`):
+        texture_hom.png      (R,R,3) uint8, their GT texture dilated outside the charts
+                             (`uv_texture_hom_512.png`; the real texture of their evaluation)
+        clip_text.npy        (M,768) float32 CLIP ViT-L/14 text embeddings (M captions)
+        clip_image.npy       (M,768) float32 CLIP ViT-L/14 image embeddings
+
+Frames: `--source meshes` / `shapenet` normalise every mesh into [-0.5, 0.5]^3 (bounding box
+centred, longest side 1; manifest frame normalisation "unit-cube"); `--source authors` keeps
+the release's own frame (normalisation "none", bounding box recorded), because that frame is
+the one their published numbers were rendered in. `coord`, `points` and `vertices` share the
+shape's frame. `PreparedDataset.normalisation` says which a dataset used.
 
 Texture-space convention (used everywhere): an R x R image array is indexed [row, col] with
 row 0 at the top of the PNG; texel (row i, col j) has its centre at u = (j + 0.5) / R,
@@ -40,6 +52,11 @@ MANIFEST_FILE = "manifest.json"
 SPLITS_FILE = "splits.json"
 STYLE_FILE = "style.json"
 STYLE_MODEL_FILE = "style_model.npz"
+TEXTURE_HOM_FILE = "texture_hom.png"
+CLIP_DIM = 768
+CLIP_FILES = {"text": "clip_text.npy", "image": "clip_image.npy"}
+NORMALISATION_UNIT_CUBE = "unit-cube"    # centred bounding box, longest side 1 (pointuv.data.mesh)
+NORMALISATION_NONE = "none"              # the source file's own frame (the authors' release)
 
 
 class DatasetError(ValueError):
@@ -140,6 +157,46 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
     )
 
 
+def load_texture_hom(shape_dir: str | Path) -> np.ndarray:
+    """The dilated GT texture of a shape prepared from the authors' release.
+
+    Returns:
+        (R, R, 3) float32 in [0, 1].
+
+    Raises:
+        DatasetError: naming the folder when the shape has none (only `--source authors` writes it).
+    """
+    from pointuv.io import load_rgb
+
+    p = Path(shape_dir) / TEXTURE_HOM_FILE
+    if not p.is_file():
+        raise DatasetError(f"{p}: missing; only shapes prepared with `pointuv prepare --source authors` have the dilated GT texture")
+    return load_rgb(p)[0].astype(np.float32) / 255.0
+
+
+def load_clip(shape_dir: str | Path, kind: str) -> np.ndarray:
+    """CLIP embeddings of a prepared shape (`kind` "text" or "image").
+
+    Returns:
+        (M, 768) float32, one row per caption / render.
+
+    Raises:
+        DatasetError: naming the file when it is missing, unreadable or not (M, 768) float32.
+    """
+    if kind not in CLIP_FILES:
+        raise DatasetError(f"CLIP embedding kind must be one of {', '.join(CLIP_FILES)}, got {kind!r}")
+    p = Path(shape_dir) / CLIP_FILES[kind]
+    if not p.is_file():
+        raise DatasetError(f"{p}: missing; CLIP {kind} embeddings come from the authors' release (chair and table only)")
+    try:
+        a = np.load(p, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{p}: unreadable CLIP embeddings ({e})") from None
+    if a.ndim != 2 or a.shape[1] != CLIP_DIM or a.shape[0] < 1 or a.dtype != np.float32:
+        raise DatasetError(f"{p}: CLIP {kind} embeddings are {a.dtype} {a.shape}, expected float32 (M, {CLIP_DIM})")
+    return a
+
+
 class PreparedDataset:
     """A prepared dataset root: ids by split, style labels, lazy shape loading.
 
@@ -169,6 +226,13 @@ class PreparedDataset:
             raise DatasetError(f"{self.root}: no split {split!r} (have {sorted(self.splits)})")
         ok = set(self.prepared_ids)
         return sorted(i for i in self.splits[split] if i in ok)
+
+    @property
+    def normalisation(self) -> str:
+        """The frame of the prepared shapes: "unit-cube", "none" (source frame), or both joined by ","."""
+        kinds = {(v.get("frame") or {}).get("normalisation", NORMALISATION_UNIT_CUBE)
+                 for k, v in self.manifest.items() if v.get("status") == "prepared"}
+        return ",".join(sorted(kinds))
 
     @property
     def num_styles(self) -> int:
