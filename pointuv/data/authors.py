@@ -300,7 +300,7 @@ def read_atlas(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Their OBJ as an atlas mesh: vertices split where a corner's UV differs.
 
     Returns:
-        vertices (V, 3) float32 in the file's frame, faces (F, 3) int64, uv (V, 2) float32 (v up).
+        vertices (V, 3) float64 in the file's frame, faces (F, 3) int64, uv (V, 2) float32 (v up).
     """
     import trimesh
 
@@ -315,7 +315,7 @@ def read_atlas(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise AuthorsError(f"{path}: no triangles")
     if uv is None or len(uv) != len(mesh.vertices):
         raise AuthorsError(f"{path}: no per-corner UVs (expected 'f v/vt' faces)")
-    v, uv = np.asarray(mesh.vertices, np.float32), np.asarray(uv, np.float32)
+    v, uv = np.asarray(mesh.vertices, np.float64), np.asarray(uv, np.float32)
     if not (np.isfinite(v).all() and np.isfinite(uv).all()):
         raise AuthorsError(f"{path}: non-finite vertex positions or UVs")
     return v, np.asarray(mesh.faces, np.int64), uv
@@ -376,7 +376,7 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     arrays = dict(
         coord=coord, normal=normal, mask=mask, texture=tex.astype(np.float32) / 255.0,
         xyz=xyz, point_normal=pn, color=pc, texel=valid[idx].astype(np.int64),
-        vertices=vertices, faces=faces, uv=uv,
+        vertices=vertices.astype(np.float32), faces=faces, uv=uv,
     )
     info = dict(
         resolution=r, num_points=k, split=item.split, valid_texels=int(mask.sum()), coverage=float(mask.mean()),

@@ -69,15 +69,17 @@ class PreparedShape:
 
     Attributes:
         shape_id: the id (mesh path relative to the source root, no extension).
-        coord: (R, R, 3) float32, surface position per texel in [-0.5, 0.5]; 0 outside mask.
+        coord: (R, R, 3) float32, surface position per texel in the shape's frame ([-0.5, 0.5]
+            when normalised, see the module docstring); 0 outside mask.
         normal: (R, R, 3) float32, unit surface normal per texel; 0 outside mask.
         mask: (R, R) bool, texel covered by a chart.
-        texture: (R, R, 3) float32 in [0, 1], ground-truth texture (dilated outside mask).
+        texture: (R, R, 3) float32 in [0, 1], ground-truth texture (dilated outside mask; the
+            release's training target unchanged for `--source authors`).
         points: (K, 3) float32, farthest-point samples on the surface.
         point_normals: (K, 3) float32 unit normals at the points.
         point_colors: (K, 3) float32 in [0, 1], GT colour at the points.
         point_texels: (K, 2) int64 (row, col) texel each point was taken from.
-        vertices: (V, 3) float32, normalised mesh vertices in atlas order.
+        vertices: (V, 3) float32, mesh vertices in atlas order, in the shape's frame.
         faces: (F, 3) int64 triangle indices into `vertices`.
         uv: (V, 2) float32 atlas coordinates in [0, 1] (v up).
         category: category name ("chair", ...), "" if unknown.
