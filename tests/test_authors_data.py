@@ -136,12 +136,38 @@ def test_rerun_recomputes_nothing_and_a_changed_file_only_its_shape(release, tmp
     (root / "coarse_model" / CHAIR / "pca_json" / "3c4d.json").write_text(json.dumps({"label": 9, "weight": 0.1}))
     third = prepare(_cfg(), "authors", root, out, "chair", progress=False)
     assert third.prepared == ["3c4d"] and PreparedDataset(out).style_label("3c4d") == 9
+    # a run killed before the manifest was written: complete folders are adopted, frame included
+    man = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").unlink()
+    fourth = prepare(_cfg(), "authors", root, out, "chair", progress=False)
+    assert fourth.prepared == [] and sorted(fourth.up_to_date) == ["1a2b", "3c4d", "5e6f"]
+    assert {k: v["frame"] for k, v in json.loads((out / "manifest.json").read_text()).items()} == {k: v["frame"] for k, v in man.items()}
+
+
+def test_non_finite_masked_positions_leave_the_mask_with_a_warning(tmp_path):
+    root = tmp_path / "release"
+    w = write_release(root, R)
+    p = root / "uv_model_512" / CHAIR / "5e6f" / "uv_position_512.npz"
+    z = dict(np.load(p))
+    row, col = np.argwhere(w["5e6f"]["mask"])[5]
+    z["points"][(R - 1 - row) * R + col] = np.nan                   # their rows are bottom-up
+    np.savez(p, **z)
+    s = prepare(_cfg(), "authors", root, tmp_path / "out", "chair", progress=False)
+    sh = PreparedDataset(tmp_path / "out")["5e6f"]
+    assert s.ok and not sh.mask[row, col] and sh.mask.sum() == w["5e6f"]["mask"].sum() - 1
+    assert sh.meta["warnings"] == [f"{p}: 1 masked texels have non-finite positions; dropped from the mask"]
+
+
+def test_shapes_from_meshes_record_the_unit_cube_frame(toy_prepared):
+    ds, _ = toy_prepared
+    assert ds.normalisation == "unit-cube" and all(ds.manifest[i]["frame"] == {"normalisation": "unit-cube"} for i in ds.ids())
 
 
 def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     root = tmp_path / "release"
     write_release(root, R)
-    for sid, off in (("miss", 0.1), ("size", 0.3), ("junk", 0.4), ("clip", 0.5), ("nolab", 0.6)):
+    for sid, off in (("miss", 0.1), ("size", 0.3), ("junk", 0.4), ("clip", 0.5), ("nolab", 0.6), ("trunc", 0.7),
+                     ("lab99", 0.8)):
         write_shape(root, sid, off, R, 48, 5, label=1)
     d = root / "uv_model_512" / CHAIR
     (d / "miss" / "uv_mask_512.png").unlink()
@@ -150,17 +176,24 @@ def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     (d / "junk" / "uv_texture_hom_512.png").write_bytes(b"not a png")
     torch.save(torch.zeros(2, 512), root / "clip_text_data" / CHAIR / "clip.pt")
     (root / "coarse_model" / CHAIR / "pca_json" / "nolab.json").unlink()
-    write_splits(root, {"train": ["1a2b", "3c4d", "miss", "size", "junk", "clip", "nolab", "gone"], "test": ["5e6f"]})
+    (root / "coarse_model" / CHAIR / "pca_json" / "lab99.json").write_text('{"label": 99, "weight": 1.0}')
+    torch.save(torch.zeros(1, 768), root / "clip_image_data" / CHAIR / "trunc.pt")
+    blob = (root / "clip_image_data" / CHAIR / "trunc.pt").read_bytes()
+    (root / "clip_image_data" / CHAIR / "trunc.pt").write_bytes(blob[: len(blob) // 2])
+    bad = ["miss", "size", "junk", "clip", "nolab", "gone", "trunc", "lab99"]
+    write_splits(root, {"train": ["1a2b", "3c4d", *bad], "test": ["5e6f"]})
     (d / "stray").mkdir()
     s = prepare(_cfg(), "authors", root, tmp_path / "out", "chair", progress=False)
     assert sorted(s.prepared) == ["1a2b", "3c4d", "5e6f"]
-    assert sorted(s.failed) == ["clip", "gone", "junk", "miss", "nolab", "size"]
+    assert sorted(s.failed) == sorted(bad)
     assert s.failed["miss"] == f"{d / 'miss' / 'uv_mask_512.png'}: missing"
     assert s.failed["size"] == f"{d / 'size' / 'uv_position_512.npz'}: points has shape ({R * R - R}, 3), expected ({R * R}, 3)"
     assert s.failed["junk"].startswith(f"{d / 'junk' / 'uv_texture_hom_512.png'}: unreadable dilated GT texture")
     assert s.failed["clip"].startswith(f"{root / 'clip_text_data' / CHAIR / 'clip.pt'}: CLIP embeddings have shape (2, 512)")
     assert s.failed["nolab"] == f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'nolab.json'}: missing"
     assert s.failed["gone"] == f"{d / 'gone' / 'uv_texture_512.png'}: missing"
+    assert s.failed["trunc"].startswith(f"{root / 'clip_image_data' / CHAIR / 'trunc.pt'}: unreadable CLIP embedding file")
+    assert s.failed["lab99"].startswith(f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'lab99.json'}: expected {{\"label\": int in [0, 40)}}")
     assert "not listed in" in s.skipped[str(d / "stray")]
     man = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert man["size"]["status"] == "failed" and not (tmp_path / "out" / "size").exists()

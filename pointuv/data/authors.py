@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.config import DataConfig, config_hash as _hash
+from pointuv.data.prepare import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.prepare import PrepareError, SourceItem, _swap_in, _write_shape_dir, source_hash
 from pointuv.data.shape import (
     CLIP_DIM, CLIP_FILES, META_FILE, NORMALISATION_NONE, STYLE_FILE, TEXTURE_HOM_FILE,
@@ -53,7 +54,6 @@ from pointuv.io import atomic_path, atomic_write_json, load_rgb, save_png
 
 READER_VERSION = 1
 MASK_THRESHOLD = 128                          # their masks are 0 / 255; anything resampled is cut at half
-SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
 MODEL_DIR, COARSE_DIR, SPLIT_DIR = "uv_model_512", "coarse_model", "final_split_files"
 OBJ, TEXTURE, TEXTURE_HOM, MASK, POSITION = (
     "uv_texture_512.obj", "uv_texture_512.png", "uv_texture_hom_512.png", "uv_mask_512.png", "uv_position_512.npz",
