@@ -12,8 +12,9 @@ Conventions:
       and the number of resamples; `bootstrap = 0` means no interval was computed.
     * Paths inside the file are relative to the folder holding the file's run (`run_dir`).
 
-The dataclasses below are the schema: `parse_metrics` builds them from JSON, rejecting
-unknown keys and wrong types with the key path, and `to_json` writes them back.
+The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
+converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
+wrong types and values outside a `Literal[...]` with the key path; `to_json` writes them back.
 """
 from __future__ import annotations
 
@@ -21,11 +22,11 @@ import dataclasses
 import json
 import math
 import subprocess
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from pointuv.typed import build
 
 SCHEMA_VERSION = 1
 METRICS_FILE = "metrics.json"
@@ -138,7 +139,7 @@ class Protocol:
 @dataclass
 class Weights:
     inception_sha1: str
-    lpips_trunk: str                 # "alexnet" | "random"
+    lpips_trunk: Literal["alexnet", "random"]
     lpips_calibrated: bool
     lpips_sha1: str | None = None
 
@@ -147,7 +148,7 @@ class Weights:
 class Dataset:
     """The prepared test set the numbers were measured on."""
 
-    kind: str                        # "toy" | "shapenet" | "meshes"
+    kind: Literal["toy", "shapenet", "meshes"]
     root: str
     checksum: str                    # over the test shapes' prepared files
     categories: list[str]
@@ -237,61 +238,6 @@ class MetricsFile:
 # --------------------------------------------------------------------------- parsing
 
 
-def _parse(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise SchemaError(f"{where}: expected an object, got {type(value).__name__}")
-        hints = typing.get_type_hints(tp)
-        fields = {f.name: f for f in dataclasses.fields(tp)}
-        unknown = sorted(set(value) - set(fields))
-        if unknown:
-            raise SchemaError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}")
-        missing = [n for n, f in fields.items() if n not in value
-                   and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-        if missing:
-            raise SchemaError(f"{where}: missing key(s) {', '.join(map(repr, missing))}")
-        return tp(**{k: _parse(hints[k], v, f"{where}.{k}") for k, v in value.items()})
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None:
-            if type(None) in args:
-                return None
-            raise SchemaError(f"{where}: must not be null")
-        inner = [a for a in args if a is not type(None)]
-        return _parse(inner[0], value, where)
-    if origin is list:
-        if not isinstance(value, list):
-            raise SchemaError(f"{where}: expected a list, got {type(value).__name__}")
-        (item,) = typing.get_args(tp)
-        return [_parse(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise SchemaError(f"{where}: expected an object, got {type(value).__name__}")
-        _, item = typing.get_args(tp)
-        return {str(k): _parse(item, v, f"{where}.{k}") for k, v in value.items()}
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise SchemaError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SchemaError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        # JSON has no NaN; a metric that could not be computed is written as null upstream
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SchemaError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise SchemaError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise TypeError(f"schema type {tp!r} at {where} is not supported")
-
-
 def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFile:
     """Validate a decoded metrics mapping and build the typed `MetricsFile`.
 
@@ -307,7 +253,7 @@ def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFil
             f"{where}: metrics schema version {version!r}, this pointuv reads version {SCHEMA_VERSION}; "
             "rerun `pointuv bench` with this version to regenerate it"
         )
-    m = _parse(MetricsFile, data, where)
+    m = build(MetricsFile, data, where, SchemaError)
     for name, res in m.methods.items():
         for cat, fk in res.categories.items():
             for metric in ("fid", "kid"):

@@ -14,13 +14,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Sequence
 
 import yaml
+
+from pointuv.typed import build, merge
 
 
 class ConfigError(ValueError):
@@ -32,11 +32,11 @@ class ConfigError(ValueError):
 
 @dataclass
 class DataConfig:
-    """Mesh preparation (DESIGN.md section 2; paper supplement "UV Map Process")."""
+    """Mesh preparation (docs/data.md; paper supplement "UV Map Process")."""
 
     resolution: int = 512            # atlas side R (texels)
     num_points: int = 4096           # K farthest-point samples on the surface
-    gt_method: str = "direct"        # "direct" (closest-point transfer) | "backproject" (paper)
+    gt_method: Literal["direct", "backproject"] = "direct"  # "direct" (closest-point transfer) | "backproject" (paper)
     backproject_views: int = 50      # views rendered for the back-projection path
     backproject_resolution: int = 512
     gutter: int = 2                  # texels of padding between xatlas charts
@@ -45,9 +45,9 @@ class DataConfig:
     style_clusters: int = 40         # k-means k for style labels
     style_pca: int = 5               # PCA components before k-means
     style_seed: int = 0              # k-means seed
-    normals: str = "face"            # normal map: "face" (flat) | "smooth" (crease-angle interpolated)
+    normals: Literal["face", "smooth"] = "face"  # normal map: "face" (flat) | "smooth" (crease-angle interpolated)
     crease_angle: float = 30.0       # degrees; "smooth" normals never average across sharper edges
-    on_missing_texture: str = "fallback"  # "fallback" (material colour + recorded warning) | "fail"
+    on_missing_texture: Literal["fallback", "fail"] = "fallback"  # "fallback" (material colour + recorded warning) | "fail"
     test_fraction: float = 0.2       # seeded split when no split file is given
     split_seed: int = 0
     workers: int = 2                 # preparation worker processes
@@ -55,7 +55,7 @@ class DataConfig:
 
 @dataclass
 class ToysetConfig:
-    """Procedural toy set (DESIGN.md section 6)."""
+    """Procedural toy set (docs/data.md, "Toy set")."""
 
     categories: list[str] = field(default_factory=lambda: ["chair", "table"])
     shapes_per_category: int = 24
@@ -68,14 +68,14 @@ class DiffusionConfig:
     """Shared diffusion settings (paper: 1024 steps, cosine schedule, x0 prediction)."""
 
     steps: int = 1024
-    schedule: str = "cosine"         # "cosine" | "linear"
+    schedule: Literal["cosine", "linear"] = "cosine"  # "cosine" | "linear"
     beta_start: float = 1e-4         # linear schedule only
     beta_end: float = 0.02
     max_beta: float = 0.999          # cosine schedule cap
-    parameterization: str = "x0"     # "x0" | "eps"
-    variance: str = "beta"           # "beta" (sigma^2 = beta_t) | "beta_tilde" | "learned_range"
+    parameterization: Literal["x0", "eps"] = "x0"  # "x0" | "eps"
+    variance: Literal["beta", "beta_tilde", "learned_range"] = "beta"  # "beta" (sigma^2 = beta_t) | "beta_tilde" | "learned_range"
     sample_steps: int = 1024         # reverse steps at sampling time (< steps: respaced)
-    sampler: str = "ancestral"       # "ancestral" | "ddim"
+    sampler: Literal["ancestral", "ddim"] = "ancestral"  # "ancestral" | "ddim"
     ddim_eta: float = 0.0
 
 
@@ -153,21 +153,21 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    """Evaluation protocol knobs (DESIGN.md section 3). Defaults are the paper's protocol."""
+    """Evaluation protocol knobs (docs/protocol.md). Defaults are the paper's protocol."""
 
     protocol: str = "pointuv-v1"
     views: int = 4
     resolution: int = 512
     paired_cameras: bool = True      # False = the authors' independent (unpaired) draws
-    resize: str = "clean"            # "clean" (clean-fid PIL bicubic) | "legacy" (TF1 bilinear)
+    resize: Literal["clean", "legacy"] = "clean"  # "clean" (clean-fid PIL bicubic) | "legacy" (TF1 bilinear)
     kid_subsets: int = 100
     kid_subset_size: int = 1000
     lpips_samples: int = 5           # textures per mesh for LPIPS diversity
-    lpips_trunk: str = "alexnet"     # "alexnet" | "random" (uncalibrated, says so everywhere)
+    lpips_trunk: Literal["alexnet", "random"] = "alexnet"  # "alexnet" | "random" (uncalibrated, says so everywhere)
     bootstrap: int = 200             # bootstrap resamples over meshes for error bars
     batch_size: int = 16
     t_c_sweep: list[float] = field(default_factory=lambda: [round(0.1 * i, 1) for i in range(11)])
-    gbuffer_backend: str = "raycast"  # "raycast" (trimesh + embreex) | "pyrender"
+    gbuffer_backend: Literal["raycast", "pyrender"] = "raycast"  # "raycast" (trimesh + embreex) | "pyrender"
     camera_seed: int = 0             # cameras are drawn from (camera_seed, mesh id, view index)
     kid_seed: int = 0                # KID subset draws
     bootstrap_seed: int = 0          # mesh resampling for the error bars
@@ -221,69 +221,14 @@ class Config:
 # --------------------------------------------------------------------------- loading
 
 
-def _convert(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
-        return from_dict(tp, value, where)
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        (item,) = typing.get_args(tp)[:1] or (Any,)
-        return [_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
-        return dict(value)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _convert(inner[0], value, where)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
-
-
 def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
-    """Build dataclass `cls` from a mapping, rejecting unknown keys.
+    """Build dataclass `cls` from a mapping, rejecting unknown keys and values outside a field's
+    type (a `Literal[...]` field lists its choices); see `pointuv.typed.build`.
 
     Raises:
-        ConfigError: naming the offending key path and the valid keys.
+        ConfigError: naming the offending key path and the valid keys or choices.
     """
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(sorted(names))}"
-        )
-    defaults = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for k, v in data.items():
-        f = defaults[k]
-        if dataclasses.is_dataclass(hints[k]) and isinstance(v, dict) and f.default_factory is not dataclasses.MISSING:
-            # A partial section overrides the field's own default (e.g. the coarse stage's
-            # learned-range DiffusionConfig), not the section class's plain defaults.
-            v = merge(to_dict(f.default_factory()), v)
-        kwargs[k] = _convert(hints[k], v, f"{where}.{k}")
-    return cls(**kwargs)
+    return build(cls, data, where, ConfigError)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -291,30 +236,36 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
-    """Recursive dict merge; `override` wins."""
-    out = dict(base)
-    for k, v in override.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
 def parse_override(text: str) -> dict[str, Any]:
-    """`a.b.c=value` (value parsed as YAML) -> nested mapping."""
+    """`a.b.c=value` (value parsed as YAML) -> nested mapping {"a": {"b": {"c": value}}}."""
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY.PATH=VALUE")
     key, raw = text.split("=", 1)
-    value = yaml.safe_load(raw)
+    return _dotted(key.strip(), yaml.safe_load(raw))
+
+
+def _dotted(key: str, value: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     node = out
-    parts = key.strip().split(".")
+    parts = key.split(".")
     for p in parts[:-1]:
         node = node.setdefault(p, {})
     node[parts[-1]] = value
     return out
+
+
+def merge_overrides(raw: dict[str, Any], overrides: dict[str, Any] | Sequence[str] | None) -> dict[str, Any]:
+    """`raw` with dotted overrides merged in, in order: {"fine.p_hybrid": 1.0} or the command
+    line's ["fine.p_hybrid=1.0"] (values parsed as YAML). The one way `--set` applies."""
+    items = overrides.items() if isinstance(overrides, dict) else [(None, o) for o in overrides or []]
+    for key, value in items:
+        raw = merge(raw, parse_override(value) if key is None else _dotted(key, value))
+    return raw
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, Any] | Sequence[str]) -> Config:
+    """A copy of `cfg` with dotted overrides applied (see `merge_overrides`), validated again."""
+    return from_dict(Config, merge_overrides(to_dict(cfg), overrides))
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
@@ -323,11 +274,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     A file may name `base: other.yaml` (relative to itself); the base is loaded first and the
     file's keys override it.
     """
-    raw: dict[str, Any] = {}
-    if path is not None:
-        raw = _read_yaml_with_base(Path(path))
-    for ov in overrides or []:
-        raw = merge(raw, parse_override(ov))
+    raw = _read_yaml_with_base(Path(path)) if path is not None else {}
+    raw = merge_overrides(raw, overrides)
     return from_dict(Config, raw, where=str(path) if path else "config")
 
 

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from pointuv.config import Config, ConfigError, config_hash, from_dict, load_config, save_config, to_dict
+from pointuv.config import Config, ConfigError, apply_overrides, config_hash, from_dict, load_config, save_config, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,3 +67,23 @@ def test_partial_nested_section_keeps_the_fields_own_defaults():
     assert cfg.coarse.diffusion.variance == "learned_range"
     assert cfg.coarse.diffusion.sample_steps == 50
     assert cfg.fine.diffusion.variance == "beta"
+
+
+def test_literal_choices_are_checked_on_load():
+    with pytest.raises(ConfigError, match=r"config\.fine\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'dpm'"):
+        load_config(None, ["fine.diffusion.sampler=dpm"])
+    with pytest.raises(ConfigError, match=r"config\.data\.normals: expected one of 'face', 'smooth', got 'vertex'"):
+        from_dict(Config, {"data": {"normals": "vertex"}})
+    assert load_config(None, ["eval.resize=legacy"]).eval.resize == "legacy"
+
+
+def test_overrides_one_path_for_mappings_and_command_line():
+    cfg = Config()
+    a = apply_overrides(cfg, {"fine.p_hybrid": 1.0, "methods.pointuv-no-fine.fine_stage": False})
+    b = apply_overrides(cfg, ["fine.p_hybrid=1.0", "methods.pointuv-no-fine.fine_stage=false"])
+    c = load_config(None, ["fine.p_hybrid=1.0", "methods.pointuv-no-fine.fine_stage=false"])
+    assert a == b == c
+    assert a.fine.p_hybrid == 1.0 and a.methods == {"pointuv-no-fine": {"fine_stage": False}}
+    # later overrides win, earlier unrelated keys stay
+    d = apply_overrides(cfg, ["fine.t_c=0.2", "fine.t_c=0.6", "coarse.dropout=0.0"])
+    assert (d.fine.t_c, d.coarse.dropout) == (0.6, 0.0)

@@ -202,7 +202,7 @@ def test_schema_round_trip(tmp_path):
     (lambda d: d["methods"]["pointuv"]["categories"]["chair"]["fid"].update(value="9.9"),
      r"methods\.pointuv\.categories\.chair\.fid\.value: expected a number"),
     (lambda d: d["protocol"].pop("checksum"), r"protocol: missing key\(s\) 'checksum'"),
-    (lambda d: d["dataset"].update(test_ids=["a"]), r"dataset\.test_ids: expected an object"),
+    (lambda d: d["dataset"].update(test_ids=["a"]), r"dataset\.test_ids: expected a mapping"),
 ])
 def test_schema_rejects(edit, match):
     data = json.loads(FIXTURE.read_text())

@@ -10,20 +10,28 @@ element, seeded from (train.seed, step, the element's index in the global batch)
 loss is a mean over elements. So a step is reproducible, resumption is exact, and N
 data-parallel processes give the update of one process on the whole global batch.
 
+Sampling knobs are declared, not discovered: `SAMPLING_KNOBS` names the keyword arguments a
+method's `sample` accepts beyond (models, shapes, seeds, progress), and `sampling_knobs(knobs)`
+validates a request against it (and fills the method's defaults on request). The base class
+also owns the per-method plumbing every method needs: the stage check, the network lookup of a
+`models` mapping and an eval-mode context for sampling.
+
 Adding a method touches its own file, its config section (`methods.<name>` in YAML, validated
-against the method's `Config` dataclass) and one line in `pointuv.methods.registry`.
+against the method's `Config` dataclass) and one line in `pointuv.methods.registry`
+(docs/extending.md).
 """
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
 from pathlib import Path
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar, Iterator, Sequence
 
 import torch
 from torch import nn
 
-from pointuv.config import Config, config_hash, from_dict, merge, parse_override, to_dict
+from pointuv.config import Config, apply_overrides, config_hash, from_dict, to_dict
 from pointuv.data.shape import PreparedShape
 
 
@@ -32,8 +40,12 @@ class NoOptions:
     """Methods with no options of their own."""
 
 
+class UnknownKnobError(TypeError):
+    """A sampling knob the method does not declare in `SAMPLING_KNOBS`."""
+
+
 class Method(abc.ABC):
-    """Base class. Subclasses set `name`, `description`, optionally `Config`.
+    """Base class. Subclasses set `name`, `description`, `SAMPLING_KNOBS`, optionally `Config`.
 
     Attributes:
         cfg: the whole run config (with the variant's overrides applied).
@@ -43,6 +55,8 @@ class Method(abc.ABC):
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
     Config: ClassVar[type] = NoOptions
+    # Keyword knobs `sample` accepts besides models / shapes / seeds / progress (e.g. "t_c").
+    SAMPLING_KNOBS: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, cfg: Config, name: str | None = None):
         self.cfg = cfg
@@ -83,6 +97,29 @@ class Method(abc.ABC):
             that is already the mean over the batch. Every term is logged; the same names every
             step.
         """
+
+    def check_stage(self, stage: str) -> None:
+        """Raise ValueError unless `stage` is one of `stages()`."""
+        if stage not in self.stages():
+            raise ValueError(f"method {self.variant!r} has no stage {stage!r} (stages: {', '.join(self.stages())})")
+
+    def network(self, models: dict[str, nn.Module], stage: str, expected: type | None = None) -> nn.Module:
+        """The trained network of `stage` in `models`, unwrapped from DDP.
+
+        Raises:
+            ValueError: `stage` is not one of `stages()`.
+            KeyError: `models` has no `stage` entry (names the stages it has).
+            TypeError: the network is not an `expected` instance.
+        """
+        from pointuv.train.distributed import unwrap
+
+        self.check_stage(stage)
+        if stage not in models:
+            raise KeyError(f"{self.variant}: no trained {stage!r} network given (got stages {sorted(models)})")
+        net = unwrap(models[stage])
+        if expected is not None and not isinstance(net, expected):
+            raise TypeError(f"{self.variant}: stage {stage!r} expects a {expected.__name__}, got {type(net).__name__}")
+        return net
 
     def setup_training(self, stage: str, stage_dir: Path) -> None:
         """Called by the loop once before `stage` trains, with its checkpoint folder (e.g. for
@@ -130,6 +167,47 @@ class Method(abc.ABC):
         """Maps produced by the last `sample` call worth saving (e.g. coarse/smooth maps)."""
         return {}
 
+    def knob_defaults(self) -> dict[str, Any]:
+        """The value each declared knob takes when a request leaves it out, where the method has
+        one worth recording (e.g. {"t_c": fine.t_c}). Default: none."""
+        return {}
+
+    def sampling_knobs(self, knobs: dict[str, Any], with_defaults: bool = False) -> dict[str, Any]:
+        """Validate a knob request against `SAMPLING_KNOBS`.
+
+        Args:
+            knobs: knob name -> value; None values mean "not given" and are dropped.
+            with_defaults: add `knob_defaults()` for every knob not given, so a record of the
+                sampling run names every value it used.
+
+        Returns:
+            The knobs to pass to `sample(**knobs)`.
+
+        Raises:
+            UnknownKnobError: a knob the method does not declare (names the accepted ones).
+        """
+        given = {k: v for k, v in knobs.items() if v is not None}
+        unknown = [k for k in given if k not in self.SAMPLING_KNOBS]
+        if unknown:
+            raise UnknownKnobError(f"method {self.variant!r} has no sampling knob {', '.join(unknown)}; "
+                                   f"it accepts: {', '.join(self.SAMPLING_KNOBS) or 'none'}")
+        return {**self.knob_defaults(), **given} if with_defaults else given
+
+    @staticmethod
+    @contextlib.contextmanager
+    def eval_mode(*nets: nn.Module) -> Iterator[None]:
+        """Networks in eval mode (dropout off) and no autograd inside; each net's train / eval
+        flag is restored on exit, so sampling between training steps leaves training as it was."""
+        flags = [n.training for n in nets]
+        try:
+            for n in nets:
+                n.eval()
+            with torch.no_grad():
+                yield
+        finally:
+            for n, f in zip(nets, flags):
+                n.train(f)
+
 
 # TrainConfig fields that say how a run executes, not what it learns.
 EXECUTION_FIELDS = ("steps", "checkpoint_every", "log_every", "device", "loader_workers", "shape_cache", "find_unused_parameters")
@@ -140,19 +218,4 @@ def train_recipe(train: Any) -> dict[str, Any]:
     return {k: v for k, v in to_dict(train).items() if k not in EXECUTION_FIELDS}
 
 
-def apply_overrides(cfg: Config, overrides: dict[str, Any] | Sequence[str]) -> Config:
-    """A copy of `cfg` with dotted overrides ({"fine.p_hybrid": 1.0} or ["fine.p_hybrid=1.0"])."""
-    raw = to_dict(cfg)
-    items = overrides.items() if isinstance(overrides, dict) else [next(iter(parse_override(o).items())) for o in overrides]
-    for key, value in items:
-        if isinstance(overrides, dict):
-            node: dict[str, Any] = {}
-            cur = node
-            parts = key.split(".")
-            for p in parts[:-1]:
-                cur = cur.setdefault(p, {})
-            cur[parts[-1]] = value
-            raw = merge(raw, node)
-        else:
-            raw = merge(raw, {key: value})
-    return from_dict(Config, raw)
+__all__ = ["Method", "NoOptions", "UnknownKnobError", "apply_overrides", "train_recipe", "EXECUTION_FIELDS"]
