@@ -87,8 +87,6 @@ class PvdTexConfig:
         where = "methods.pvd-tex"
         if self.train_points < 0 or self.structure_cache < 0:
             raise ConfigError(f"{where}: train_points and structure_cache must be >= 0")
-        if self.diffusion.sampler not in SAMPLERS:
-            raise ConfigError(f"{where}.diffusion.sampler={self.diffusion.sampler!r}: expected one of {', '.join(SAMPLERS)}")
         Schedule.from_config(self.diffusion)  # validates schedule and betas early
 
 
@@ -181,6 +179,7 @@ class PvdTex(Method):
     name = "pvd-tex"
     description = "PVD-Tex: PVCNN2 point diffusion of the colours of every valid texel (PVD's linear-beta eps diffusion)"
     Config = PvdTexConfig
+    SAMPLING_KNOBS = ("sample_steps", "sampler")
 
     def __init__(self, cfg: Config, name: str | None = None):
         super().__init__(cfg, name)
@@ -191,7 +190,7 @@ class PvdTex(Method):
         return [STAGE]
 
     def build_model(self, stage: str) -> nn.Module:
-        self._check_stage(stage)
+        self.check_stage(stage)
         return PvdTexNet(self.options)
 
     def stage_config(self, stage: str) -> dict[str, Any]:
@@ -242,7 +241,7 @@ class PvdTex(Method):
         Sample i draws, from generators[i] alone: its texel subset (if `train_points`), its
         timestep, its noise.
         """
-        self._check_stage(stage)
+        self.check_stage(stage)
         if len(generators) != len(batch):
             raise ValueError(f"{self.variant}: {len(generators)} generators for {len(batch)} shapes")
         device = next(model.parameters()).device
@@ -331,10 +330,8 @@ class PvdTex(Method):
             raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
         schedule = self._sampling_schedule(sample_steps)
         device = next(net.parameters()).device
-        was_training = net.training
-        net.eval()
         out = []
-        try:
+        with self.eval_mode(net):
             for shape, seed in zip(shapes, seeds):
                 cloud = TexelCloud.of(shape)
                 xyz = torch.from_numpy(cloud.xyz)[None].to(device)
@@ -352,8 +349,6 @@ class PvdTex(Method):
                     x = sample_ancestral(fn, shape_, schedule, **common)
                 rgb = ((x[0].T.float().cpu() + 1.0) / 2.0).clamp(0.0, 1.0).numpy()
                 out.append(texels_to_atlas(rgb, cloud.texels, shape.mask, self.cfg.data.dilate))
-        finally:
-            net.train(was_training)
         return out
 
     def _sampling_schedule(self, sample_steps: int | None) -> Schedule:
@@ -363,14 +358,5 @@ class PvdTex(Method):
         return self.schedule if n == self.schedule.num_steps else respace(self.schedule, n)
 
     def _model(self, models: dict[str, nn.Module]) -> PvdTexNet:
-        if STAGE not in models:
-            raise KeyError(f"{self.variant}: no trained {STAGE!r} network given (got stages {sorted(models)})")
-        net = unwrap(models[STAGE])
-        if not isinstance(net, PvdTexNet):
-            raise TypeError(f"{self.variant}: stage {STAGE!r} expects a PvdTexNet, got {type(net).__name__}")
-        return net
-
-    def _check_stage(self, stage: str) -> None:
-        if stage != STAGE:
-            raise ValueError(f"{self.variant}: unknown stage {stage!r}; stages: {STAGE}")
+        return self.network(models, STAGE, PvdTexNet)
 

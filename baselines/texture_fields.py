@@ -51,7 +51,6 @@ from torch import nn
 from pointuv.config import ConfigError
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import Method
-from pointuv.train.distributed import unwrap
 
 from baselines.texels import texels_to_atlas, valid_texels
 
@@ -230,12 +229,13 @@ class TextureFields(Method):
     name = "texture-fields"
     description = "Texture Fields VAE (Oechsle et al. 2019): PointNet shape code + latent z -> pointwise field on xyz"
     Config = TextureFieldsConfig
+    SAMPLING_KNOBS = ()
 
     def stages(self) -> list[str]:
         return [STAGE]
 
     def build_model(self, stage: str) -> nn.Module:
-        self._check_stage(stage)
+        self.check_stage(stage)
         return TextureFieldsNet(self.options)
 
     def training_loss(
@@ -245,7 +245,7 @@ class TextureFields(Method):
 
         Sample i's query texels and reparameterisation noise come from generators[i] alone.
         """
-        self._check_stage(stage)
+        self.check_stage(stage)
         device = next(model.parameters()).device
         opt = self.options
         query, target = zip(*(self._queries(s, g) for s, g in zip(batch, generators)))
@@ -286,11 +286,9 @@ class TextureFields(Method):
         net = self._model(models)
         if len(shapes) != len(seeds):
             raise ValueError(f"texture-fields: {len(shapes)} shapes but {len(seeds)} seeds")
-        was_training = net.training
-        net.eval()
         device = next(net.parameters()).device
         out = []
-        try:
+        with self.eval_mode(net):
             for shape, seed in _progress(zip(shapes, seeds), len(shapes), progress, self.name):
                 valid = valid_texels(shape)
                 z = torch.randn(1, net.z_dim, generator=torch.Generator().manual_seed(int(seed))).to(device)
@@ -299,21 +297,10 @@ class TextureFields(Method):
                 chunks = [coord[None, i : i + QUERY_CHUNK].to(device) for i in range(0, len(coord), QUERY_CHUNK)]
                 rgb = torch.cat([net(q, points, normals, z=z)[0][0].cpu() for q in chunks])
                 out.append(texels_to_atlas(rgb, valid, shape.mask, self.cfg.data.dilate))
-        finally:
-            net.train(was_training)
         return out
 
     def _model(self, models: dict[str, nn.Module]) -> TextureFieldsNet:
-        if STAGE not in models:
-            raise KeyError(f"{self.variant}: no trained {STAGE!r} network given (got stages {sorted(models)})")
-        net = unwrap(models[STAGE])
-        if not isinstance(net, TextureFieldsNet):
-            raise TypeError(f"{self.variant}: stage {STAGE!r} expects a TextureFieldsNet, got {type(net).__name__}")
-        return net
-
-    def _check_stage(self, stage: str) -> None:
-        if stage != STAGE:
-            raise ValueError(f"{self.variant}: unknown stage {stage!r}; stages: {STAGE}")
+        return self.network(models, STAGE, TextureFieldsNet)
 
 
 # --------------------------------------------------------------------------- helpers

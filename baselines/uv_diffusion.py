@@ -17,7 +17,8 @@ from torch import nn
 
 from pointuv.config import Config
 from pointuv.data.shape import PreparedShape
-from pointuv.methods.base import NoOptions, apply_overrides
+from pointuv.config import apply_overrides
+from pointuv.methods.base import NoOptions
 from pointuv.methods.pointuv import PointUV
 
 STAGE = "fine"
@@ -28,16 +29,13 @@ class UVDiffusion(PointUV):
     name = "uv-diffusion"
     description = "2D UV diffusion: the fine-stage U-Net on the shape map alone (paper's 2D diffusion / w/o coarse stage)"
     Config = NoOptions
+    SAMPLING_KNOBS = ("sample_steps", "sampler")
 
     def __init__(self, cfg: Config, name: str | None = None):
         super().__init__(apply_overrides(cfg, WITHOUT_COARSE), name)
 
     def stages(self) -> list[str]:
         return [STAGE]
-
-    def _check_stage(self, stage: str) -> None:
-        if stage != STAGE:
-            raise ValueError(f"method {self.variant!r} has no stage {stage!r} (stages: {STAGE})")
 
     @torch.no_grad()
     def sample(
@@ -62,11 +60,8 @@ class UVDiffusion(PointUV):
         """
         from pointuv.models.unet import FineUNet
         from pointuv.stages.fine import sample_fine
-        from pointuv.train.distributed import unwrap
 
-        if STAGE not in models:
-            raise KeyError(f"{self.variant}: no trained {STAGE!r} network given (got stages {sorted(models)})")
-        net = unwrap(models[STAGE])
+        net = self.network(models, STAGE)
         if not isinstance(net, FineUNet) or net.use_coarse or net.use_smooth:
             raise TypeError(f"{self.variant}: stage {STAGE!r} expects a FineUNet without coarse / smooth inputs, got {_describe(net)}")
         return sample_fine(net, shapes, None, None, seeds, self.cfg.fine,

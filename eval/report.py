@@ -8,6 +8,10 @@ protocol name + checksum and N; on ShapeNet with a paper category the paper's pu
 numbers (`configs/paper/published.yaml`) sit beside the measured ones, otherwise every
 output says the numbers are not comparable. Nothing is recomputed here.
 
+Which table a method sits in and its row label come from the method registry (its role and
+label, `pointuv.methods.registry`); the paper's row orders, categories and KID scale from
+`eval.paper`. A method this code has never heard of still lands in the right table.
+
 CLI: `pointuv report RUN_DIR [--out DIR]`.
 """
 from __future__ import annotations
@@ -25,44 +29,16 @@ import pandas as pd
 import yaml
 
 from eval import report_figures as rf
+from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
+                        TABLE3_ORDER, load_published, ordered, paper_category)
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from pointuv.io import atomic_write_text
-
-KID_SCALE = 100.0
-PUBLISHED_FILE = Path(__file__).resolve().parent.parent / "configs" / "paper" / "published.yaml"
-NOT_MEASURABLE = "not measurable (user study)"
-
-METHOD_LABELS = {
-    "texture-fields": "Texture Fields",
-    "texturify": "Texturify",
-    "pvd-tex": "PVD-Tex",
-    "uv-diffusion": "UV diffusion",
-    "pointuv": "Point-UV (ours)",
-    "pointuv-no-fine": "w/o fine stage",
-    "pointuv-coarse-cond": "coarse condition",
-    "pointuv-phybrid1": "p_hybrid = 1.0",
-    "pointuv-no-style": "w/o style guidance",
-}
-# Table 1 (paper order; Texturify is a reference row: no implementation here)
-TABLE1_ORDER = ["texture-fields", "texturify", "pvd-tex", "uv-diffusion", "pointuv"]
-REFERENCE_ONLY = {"texturify"}
-# Table 2 (paper order); uv-diffusion is the paper's "w/o coarse stage"
-TABLE2_ORDER = ["pointuv-no-fine", "uv-diffusion", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style", "pointuv"]
-TABLE2_LABELS = {**METHOD_LABELS, "uv-diffusion": "w/o coarse stage", "pointuv": "ours"}
-TABLE3_ORDER = ["pointuv", "texturify", "pvd-tex", "texture-fields", "uv-diffusion"]
-METHOD_ORDER = TABLE1_ORDER + [k for k in TABLE2_ORDER if k not in TABLE1_ORDER]
+from pointuv.methods.registry import REFERENCES, in_ablation_table, label_of, role_of
 
 
-def load_published(path: str | Path | None = None) -> dict[str, Any]:
-    """The paper's numbers (`configs/paper/published.yaml`), KID x 10^2 as printed."""
-    p = Path(path) if path else PUBLISHED_FILE
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: published-numbers file missing")
-    data = yaml.safe_load(p.read_text())
-    for key in ("table1", "table2", "table3"):
-        if not isinstance(data.get(key), dict):
-            raise ValueError(f"{p}: missing mapping {key!r}")
-    return data
+
+def _reference_rows() -> list[str]:
+    return list(REFERENCES)
 
 
 # --------------------------------------------------------------------------- formatting
@@ -93,11 +69,7 @@ def categories_of(m: MetricsFile) -> list[str]:
 
 
 def paper_comparable(m: MetricsFile, category: str) -> bool:
-    return m.dataset.paper_comparable and category in {"chair", "car", "table", "bench"}
-
-
-def _ordered(methods: list[str], order: list[str]) -> list[str]:
-    return [k for k in order if k in methods] + [k for k in methods if k not in order]
+    return m.dataset.paper_comparable and paper_category(category)
 
 
 # --------------------------------------------------------------------------- tables
@@ -114,17 +86,17 @@ class Table:
     notes: list[str] = field(default_factory=list)
 
 
-def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str], labels: dict[str, str],
+def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str], table: str,
                    paper_key: str, name: str, title: str) -> Table:
     cats = categories_of(m)
     wide_rows, long_rows = [], []
     for k in methods:
         res = m.methods.get(k)
-        row: dict[str, str] = {"method": labels.get(k, k)}
+        row: dict[str, str] = {"method": label_of(k, table)}
         for c in cats:
             fk = res.categories.get(c) if res else None
             paper = published[paper_key].get(c, {}).get(k) if paper_comparable(m, c) else None
-            row[f"{c} FID"] = fmt(fk.fid) if fk else ("not implemented" if k in REFERENCE_ONLY else "-")
+            row[f"{c} FID"] = fmt(fk.fid) if fk else ("not implemented" if role_of(k) == "reference" else "-")
             row[f"{c} KID x1e2"] = fmt(fk.kid, KID_SCALE) if fk else "-"
             if paper_comparable(m, c):
                 row[f"{c} FID (paper)"] = _num(paper["fid"]) if paper else "-"
@@ -150,39 +122,42 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
              f"N = test meshes / generated images ({views} protocol views each).",
              "Resampling meshes with replacement repeats some, which raises FID and KID, so at small N the "
              "percentile interval can sit above the point estimate."]
-    if any(k in REFERENCE_ONLY for k in methods):
-        notes.append("Texturify has no implementation here: a reference row with the paper's numbers only.")
+    refs = [label_of(k) for k in methods if role_of(k) == "reference"]
+    if refs:
+        notes.append(f"{', '.join(refs)} {'has' if len(refs) == 1 else 'have'} no implementation here: "
+                     "a reference row with the paper's numbers only.")
     return Table(name, title, pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 
 def table1(m: MetricsFile, published: dict[str, Any]) -> Table:
-    """Paper Table 1: FID / KID x 10^2 per category per method (+ Texturify reference row)."""
-    ablations = set(TABLE2_ORDER) - {"uv-diffusion", "pointuv"}
-    measured = [k for k in m.methods if k not in ablations and not (k.startswith("pointuv-") and k not in TABLE1_ORDER)]
-    methods = _ordered(measured + ["texturify"], TABLE1_ORDER)
-    return _fid_kid_table(m, published, methods, METHOD_LABELS, "table1", "table1",
+    """Paper Table 1: FID / KID x 10^2 per category of every comparison method (registry role),
+    plus the reference rows (paper numbers only)."""
+    measured = [k for k in m.methods if role_of(k) == "comparison"]
+    methods = ordered(measured + _reference_rows(), TABLE1_ORDER)
+    return _fid_kid_table(m, published, methods, "comparison", "table1", "table1",
                           "Table 1: comparison with existing works")
 
 
 def table2(m: MetricsFile, published: dict[str, Any]) -> Table:
-    """Paper Table 2: ablations (w/o fine, w/o coarse = uv-diffusion, coarse condition, p_hybrid = 1, ours)."""
-    measured = [k for k in m.methods if k in TABLE2_ORDER or k.startswith("pointuv-")]
-    methods = _ordered(measured, TABLE2_ORDER)
-    return _fid_kid_table(m, published, methods, TABLE2_LABELS, "table2", "table2", "Table 2: ablation studies")
+    """Paper Table 2: every ablation (registry role) and the comparison methods that are one of
+    the paper's ablation rows (an `ablation_label`: w/o coarse stage = uv-diffusion, ours)."""
+    measured = [k for k in m.methods if in_ablation_table(k)]
+    methods = ordered(measured, TABLE2_ORDER)
+    return _fid_kid_table(m, published, methods, "ablation", "table2", "table2", "Table 2: ablation studies")
 
 
 def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     """Paper Table 3: LPIPS diversity per method; the user-study column cannot be measured."""
     with_lpips = [k for k, r in m.methods.items() if r.lpips is not None]
-    methods = _ordered(with_lpips + ["texturify"], TABLE3_ORDER)
+    methods = ordered(with_lpips + _reference_rows(), TABLE3_ORDER)
     cat = m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
     comparable = paper_comparable(m, cat)
     wide_rows, long_rows = [], []
     for k in methods:
         lp = m.methods[k].lpips if k in m.methods else None
         paper = published["table3"].get(cat, {}).get(k) if comparable else None
-        row = {"method": METHOD_LABELS.get(k, k),
-               "LPIPS": fmt(lp.mean, digits=3) if lp else ("not implemented" if k in REFERENCE_ONLY else "-"),
+        row = {"method": label_of(k),
+               "LPIPS": fmt(lp.mean, digits=3) if lp else ("not implemented" if role_of(k) == "reference" else "-"),
                "preference": NOT_MEASURABLE}
         if comparable:
             row["LPIPS (paper)"] = _num(paper["lpips"], 3) if paper else "-"
@@ -218,8 +193,8 @@ def sweep_table(m: MetricsFile) -> Table | None:
                           "kid_x1e2_ci_high": None if p.kid.ci_high is None else p.kid.ci_high * KID_SCALE,
                           "n_meshes": p.n_meshes, "n_fake": p.n_fake} for p in pts])
     best = min(pts, key=lambda p: p.fid.value)
-    notes = [f"{METHOD_LABELS.get(sw.method, sw.method)} on {sw.category}; lowest FID at t_c = {best.t_c:.2f} "
-             "(the paper picks t_c = 0.4)."]
+    notes = [f"{label_of(sw.method)} on {sw.category}; lowest FID at t_c = {best.t_c:.2f} "
+             f"(the paper picks t_c = {PAPER_T_C})."]
     return Table("tc_sweep", "Condition-truncation sweep (Fig. 7)", wide, long, notes)
 
 
@@ -228,7 +203,7 @@ def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
     if not rows:
         return None
     claim = published.get("speed", {})
-    wide = pd.DataFrame([{"method": METHOD_LABELS.get(k, k), "s / mesh (sampling, this machine)": f"{s:.2f}"} for k, s in rows])
+    wide = pd.DataFrame([{"method": label_of(k), "s / mesh (sampling, this machine)": f"{s:.2f}"} for k, s in rows])
     long = pd.DataFrame([{"method": k, "sample_seconds_per_mesh": s} for k, s in rows])
     notes = [f"Paper claim: {claim.get('pointuv_seconds_per_mesh', '?')} s per textured mesh (conditional, GPU, "
              f"full scale) vs Text2Mesh ~{claim.get('text2mesh_seconds_per_mesh', '?')} s; measured here at this "

@@ -18,9 +18,12 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
+from pointuv.methods.registry import ablation_pairs, label_of  # noqa: E402
 
-KID_SCALE = 100.0
+# The component whose ablation Fig. 8 and the style-samples figure compare against (registry `ablates`).
+STYLE_GUIDANCE = "style guidance"
 THUMB = 160          # pixels per image cell in image grids
 
 
@@ -29,9 +32,15 @@ class MissingArtifact(FileNotFoundError):
 
 
 def method_label(name: str) -> str:
-    from eval.report import METHOD_LABELS
+    """A method's row label from the registry (the name itself for an unregistered method)."""
+    return label_of(name)
 
-    return METHOD_LABELS.get(name, name)
+
+def style_pair(m: MetricsFile) -> tuple[str, str] | None:
+    """(method, its variant without style guidance), the first registered pair both measured in
+    `m`'s methods or style samples; None when the run has no such pair."""
+    present = set(m.methods) | set(m.artifacts.style_samples)
+    return next(((a, b) for a, b in ablation_pairs(STYLE_GUIDANCE) if a in present and b in present), None)
 
 
 def _footer(fig: Figure, m: MetricsFile, extra: str = "") -> None:
@@ -74,8 +83,11 @@ def tc_sweep_figure(m: MetricsFile) -> Figure | None:
     return fig
 
 
-def lpips_style_figure(m: MetricsFile, with_style: str = "pointuv", without_style: str = "pointuv-no-style") -> Figure | None:
-    """Paper Fig. 8: per-shape LPIPS diversity with vs without style guidance."""
+def lpips_style_figure(m: MetricsFile, with_style: str | None = None, without_style: str | None = None) -> Figure | None:
+    """Paper Fig. 8: per-shape LPIPS diversity with vs without style guidance (default: the
+    registry's style-guidance ablation pair, `style_pair`)."""
+    if with_style is None or without_style is None:
+        with_style, without_style = style_pair(m) or (None, None)
     a, b = m.methods.get(with_style), m.methods.get(without_style)
     if a is None or b is None or a.lpips is None or b.lpips is None:
         return None
@@ -141,10 +153,7 @@ def image_grid(run_dir: Path, rows: Sequence[tuple[str, Sequence[str | None]]], 
 
 def gallery_figure(m: MetricsFile, run_dir: Path, max_shapes: int = 6, view: int = 0) -> Figure | None:
     """Rows = test shapes, columns = GT + every method (sample 0, one protocol view)."""
-    from eval.report import METHOD_ORDER
-
-    methods = [k for k in METHOD_ORDER if k in m.artifacts.gallery]
-    methods += [k for k in m.artifacts.gallery if k not in methods]
+    methods = figure_order(list(m.artifacts.gallery))
     if not m.artifacts.real or not methods:
         return None
     shapes = sorted(m.artifacts.real)[:max_shapes]
@@ -184,7 +193,8 @@ def style_clusters_figure(m: MetricsFile, run_dir: Path, per_cluster: int = 5) -
 def style_samples_figure(m: MetricsFile, run_dir: Path, max_shapes: int = 2) -> Figure | None:
     """Efficacy of style guidance: several samples per shape without (top) and with it."""
     ss = m.artifacts.style_samples
-    order = [k for k in ("pointuv-no-style", "pointuv") if k in ss] + [k for k in ss if k not in ("pointuv", "pointuv-no-style")]
+    pair = [k for k in reversed(style_pair(m) or ()) if k in ss]    # without style guidance first
+    order = pair + [k for k in ss if k not in pair]
     if not order:
         return None
     shapes = sorted(set.intersection(*(set(ss[k]) for k in order)))[:max_shapes]

@@ -76,7 +76,7 @@ def test_options_validated():
         PvdTexConfig(train_points=-1)
     with pytest.raises(ConfigError, match="unknown key.*'points'"):
         get_method("pvd-tex", Config(methods={"pvd-tex": {"points": 3}}))
-    with pytest.raises(ConfigError, match="sampler='euler'"):
+    with pytest.raises(ConfigError, match=r"methods\.pvd-tex\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'euler'"):
         get_method("pvd-tex", Config(methods={"pvd-tex": {"diffusion": {"sampler": "euler"}}}))
 
 

@@ -133,7 +133,7 @@ def test_loss_terms_per_sample_and_reproducible(shapes):
     assert torch.allclose(alone["loss"], a["loss"][1:], rtol=1e-5)
     a["loss"].mean().backward()
     assert all(p.grad is not None for p in net.parameters())
-    with pytest.raises(ValueError, match="unknown stage 'coarse'"):
+    with pytest.raises(ValueError, match=r"method 'texture-fields' has no stage 'coarse' \(stages: field\)"):
         m.training_loss("coarse", net, shapes[:1], gens(1))
 
 

@@ -30,13 +30,10 @@ from torch import nn
 from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import Method, train_recipe
-from pointuv.train.seeds import derive_seed
+from pointuv.train.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
 
 # Config fields that only affect sampling: not part of a stage's checkpoint key.
 SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "fine": ("t_c",)}
-
-# Sub-streams of a texture's seed, so coarse noise, fine noise and the style draw are independent.
-_COARSE, _FINE, _STYLE = 0, 1, 2
 
 
 @dataclasses.dataclass
@@ -56,6 +53,7 @@ class PointUV(Method):
     name = "pointuv"
     description = "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. ICCV 2023)"
     Config = PointUVOptions
+    SAMPLING_KNOBS = ("t_c", "sample_steps", "style")
 
     def __init__(self, cfg, name: str | None = None):
         super().__init__(cfg, name)
@@ -73,12 +71,8 @@ class PointUV(Method):
     def num_styles(self) -> int:
         return int(self.cfg.data.style_clusters)
 
-    def _check_stage(self, stage: str) -> None:
-        if stage not in ("coarse", "fine") or (stage == "fine" and not self.options.fine_stage):
-            raise ValueError(f"method {self.variant!r} has no stage {stage!r} (stages: {', '.join(self.stages())})")
-
     def build_model(self, stage: str) -> nn.Module:
-        self._check_stage(stage)
+        self.check_stage(stage)
         if stage == "coarse":
             from pointuv.models.coarse import CoarseNet
 
@@ -90,7 +84,7 @@ class PointUV(Method):
     def stage_config(self, stage: str) -> dict[str, Any]:
         """coarse: the coarse section (+ number of styles); fine: the fine section. Both without
         sampling-only fields, plus the training recipe."""
-        self._check_stage(stage)
+        self.check_stage(stage)
         if stage == "coarse":
             from pointuv.models.coarse import coarse_variance
 
@@ -119,7 +113,7 @@ class PointUV(Method):
             self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed, cache_dir=Path(stage_dir) / "render_bank")
 
     def training_loss(self, stage: str, model: nn.Module, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> dict[str, torch.Tensor]:
-        self._check_stage(stage)
+        self.check_stage(stage)
         if stage == "coarse":
             from pointuv.stages.coarse import coarse_training_loss
 
@@ -146,7 +140,7 @@ class PointUV(Method):
                 raise ValueError(f"style={style} outside [0, {self.num_styles}) (data.style_clusters)")
             return [int(style)] * len(seeds)
         return [
-            int(torch.randint(self.num_styles, (), generator=torch.Generator().manual_seed(derive_seed(int(s), _STYLE))))
+            int(torch.randint(self.num_styles, (), generator=torch.Generator().manual_seed(derive_seed(int(s), STYLE_DRAW))))
             for s in seeds
         ]
 
@@ -181,8 +175,8 @@ class PointUV(Method):
 
         if len(seeds) != len(shapes):
             raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
-        coarse_seeds = [derive_seed(int(s), _COARSE) for s in seeds]
-        point_colors = sample_coarse(models["coarse"], shapes, coarse_seeds, self.cfg.coarse,
+        coarse_seeds = [derive_seed(int(s), COARSE_NOISE) for s in seeds]
+        point_colors = sample_coarse(self.network(models, "coarse"), shapes, coarse_seeds, self.cfg.coarse,
                                      style_labels=self.style_labels(seeds, style), sample_steps=sample_steps, progress=progress)
         maps = [coarse_stage_maps(s, pc) for s, pc in zip(shapes, point_colors)]
         coarse_maps = [_chw(c, s.resolution) for (c, _), s in zip(maps, shapes)]
@@ -195,12 +189,17 @@ class PointUV(Method):
 
         fine_cfg = self.cfg.fine
         return sample_fine(
-            models["fine"], shapes,
+            self.network(models, "fine"), shapes,
             coarse_maps if fine_cfg.use_coarse else None,
             smooth_maps if fine_cfg.use_smooth else None,
-            [derive_seed(int(s), _FINE) for s in seeds], fine_cfg,
+            [derive_seed(int(s), FINE_NOISE) for s in seeds], fine_cfg,
             t_c=t_c, sample_steps=sample_steps, progress=progress,
         )
+
+    def knob_defaults(self) -> dict[str, Any]:
+        """t_c is recorded with every sampling run (the t_c sweep varies it); the other knobs
+        default to the stages' own diffusion settings."""
+        return {"t_c": float(self.cfg.fine.t_c)} if "t_c" in self.SAMPLING_KNOBS else {}
 
     def sample_intermediates(self) -> dict[str, list[torch.Tensor]]:
         """Of the last `sample` call: "coarse" and "smooth" maps, (3, R, R) float32 in [0, 1],

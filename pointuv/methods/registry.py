@@ -1,35 +1,66 @@
-"""Method registry: name -> (class, config overrides).
+"""Method registry: every method's name, class, config overrides, report label and role.
 
 Variants (the paper's ablations) are the same class under config overrides, not copies.
-Adding a method: write its file, add its config section, add one line here.
+The report, its figures and the t_c sweep read a method's label and role here, so adding a
+method is its file, its config section and one line in `METHODS` (docs/extending.md):
+
+    role "comparison": a method of the paper's Table 1 (comparison with existing works);
+    role "ablation":   a variant of the paper's Table 2 (ablation studies);
+    role "reference":  a row with the paper's numbers only, no implementation (`REFERENCES`).
+
+A comparison method that is also one of the paper's ablation rows (Point-UV itself as "ours",
+plain UV diffusion as "w/o coarse stage") names its Table 2 label in `ablation_label`. An
+ablation that removes one component of another method names both (`ablation_of`, `ablates`),
+which is how the style-guidance figures find their pair.
 """
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-from pointuv.config import Config
-from pointuv.methods.base import Method, apply_overrides
+from pointuv.config import Config, apply_overrides
+from pointuv.methods.base import Method
+
+Role = Literal["comparison", "ablation", "reference"]
+ROLES: tuple[Role, ...] = ("comparison", "ablation", "reference")
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    target: str                      # "module:Class"
+    target: str | None               # "module:Class"; None for a reference row
     description: str
+    label: str                       # row label in tables and figures
+    role: Role = "comparison"
     overrides: dict[str, Any] = field(default_factory=dict)
+    ablation_label: str | None = None  # a comparison method's row label in the ablation table
+    ablation_of: str | None = None   # the method this ablation removes a component of
+    ablates: str | None = None       # that component, e.g. "style guidance"
 
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ValueError(f"method role {self.role!r}: expected one of {', '.join(ROLES)}")
+        if (self.target is None) != (self.role == "reference"):
+            raise ValueError("a reference row has no target and every other method has one")
+
+
+_PUV = "pointuv.methods.pointuv:PointUV"
 
 # One line per method.
 METHODS: dict[str, MethodSpec] = {
-    "pointuv": MethodSpec("pointuv.methods.pointuv:PointUV", "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. 2023)"),
-    "pointuv-no-fine": MethodSpec("pointuv.methods.pointuv:PointUV", "ablation w/o fine stage: the coarse map is the texture", {"methods.pointuv-no-fine.fine_stage": False}),
-    "pointuv-coarse-cond": MethodSpec("pointuv.methods.pointuv:PointUV", "ablation: fine stage trained and sampled with the coarse map only", {"fine.use_smooth": False, "fine.p_hybrid": 1.0, "fine.t_c": 1.0}),
-    "pointuv-phybrid1": MethodSpec("pointuv.methods.pointuv:PointUV", "ablation: hybrid condition with p_hybrid = 1.0", {"fine.p_hybrid": 1.0}),
-    "pointuv-no-style": MethodSpec("pointuv.methods.pointuv:PointUV", "ablation: coarse stage without style guidance", {"coarse.style_guidance": False}),
-    "pvd-tex": MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour"),
-    "texture-fields": MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)"),
-    "uv-diffusion": MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)"),
+    "pointuv": MethodSpec(_PUV, "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. 2023)", "Point-UV (ours)", ablation_label="ours"),
+    "pointuv-no-fine": MethodSpec(_PUV, "ablation w/o fine stage: the coarse map is the texture", "w/o fine stage", "ablation", {"methods.pointuv-no-fine.fine_stage": False}, ablation_of="pointuv", ablates="fine stage"),
+    "pointuv-coarse-cond": MethodSpec(_PUV, "ablation: fine stage trained and sampled with the coarse map only", "coarse condition", "ablation", {"fine.use_smooth": False, "fine.p_hybrid": 1.0, "fine.t_c": 1.0}, ablation_of="pointuv", ablates="hybrid condition"),
+    "pointuv-phybrid1": MethodSpec(_PUV, "ablation: hybrid condition with p_hybrid = 1.0", "p_hybrid = 1.0", "ablation", {"fine.p_hybrid": 1.0}, ablation_of="pointuv", ablates="p_hybrid < 1"),
+    "pointuv-no-style": MethodSpec(_PUV, "ablation: coarse stage without style guidance", "w/o style guidance", "ablation", {"coarse.style_guidance": False}, ablation_of="pointuv", ablates="style guidance"),
+    "pvd-tex": MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour", "PVD-Tex"),
+    "texture-fields": MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)", "Texture Fields"),
+    "uv-diffusion": MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)", "UV diffusion", ablation_label="w/o coarse stage"),
+}
+
+# Rows of the paper's tables that have no implementation here: the paper's numbers only.
+REFERENCES: dict[str, MethodSpec] = {
+    "texturify": MethodSpec(None, "Texturify (Siddiqui et al. 2022): GAN on the mesh surface; not implemented", "Texturify", "reference"),
 }
 
 
@@ -40,6 +71,37 @@ class UnknownMethodError(KeyError):
 
 def method_names() -> list[str]:
     return list(METHODS)
+
+
+def spec_of(name: str) -> MethodSpec | None:
+    """The registry line of a method or reference row; None for a name the registry lacks."""
+    return METHODS.get(name) or REFERENCES.get(name)
+
+
+def label_of(name: str, table: Literal["comparison", "ablation"] = "comparison") -> str:
+    """A method's row label (its ablation-table label with table="ablation"); unknown names as is."""
+    spec = spec_of(name)
+    if spec is None:
+        return name
+    return (spec.ablation_label or spec.label) if table == "ablation" else spec.label
+
+
+def role_of(name: str) -> Role:
+    """A method's role; a name the registry lacks (e.g. from an older run) counts as a comparison."""
+    spec = spec_of(name)
+    return spec.role if spec else "comparison"
+
+
+def in_ablation_table(name: str) -> bool:
+    """Whether a method is a row of the ablation table: an ablation, or a comparison method that
+    is also one of the paper's ablation rows (`ablation_label`)."""
+    spec = spec_of(name)
+    return spec is not None and (spec.role == "ablation" or spec.ablation_label is not None)
+
+
+def ablation_pairs(component: str) -> list[tuple[str, str]]:
+    """(method, its variant without `component`) for every registered ablation of `component`."""
+    return [(s.ablation_of, n) for n, s in METHODS.items() if s.ablates == component and s.ablation_of]
 
 
 def get_method(name: str, cfg: Config) -> Method:

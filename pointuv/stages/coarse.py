@@ -28,10 +28,9 @@ from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
 from pointuv.train.distributed import unwrap
-from pointuv.train.seeds import derive_seed
+from pointuv.train.seeds import COARSE_STYLE_DRAW, derive_seed
 
 SAMPLERS = ("ancestral", "ddim")
-_STYLE_STREAM = 0x57F1E  # separates the style-label draw from the noise stream of the same seed
 
 
 def _device(model: torch.nn.Module) -> torch.device:
@@ -157,7 +156,7 @@ def coarse_training_loss(
 def draw_style_labels(seeds: Sequence[int], num_styles: int) -> list[int]:
     """A uniform style label per seed, from a stream independent of that seed's noise."""
     return [
-        int(torch.randint(num_styles, (1,), generator=torch.Generator().manual_seed(derive_seed(int(s), _STYLE_STREAM))))
+        int(torch.randint(num_styles, (1,), generator=torch.Generator().manual_seed(derive_seed(int(s), COARSE_STYLE_DRAW))))
         for s in seeds
     ]
 

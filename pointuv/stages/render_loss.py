@@ -38,6 +38,7 @@ from pointuv.data.shape import PreparedShape
 from pointuv.io import atomic_save_npz, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer, render_texture
+from pointuv.train.seeds import RENDER_BANK
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -152,7 +153,7 @@ def _qualified_name(fn: Callable) -> str:
 
 def shape_seed(shape_id: str, seed: int) -> int:
     """Seed of a shape's view bank: from (seed, shape id) only, never from iteration order."""
-    return int.from_bytes(hashlib.sha1(f"render-bank:{seed}:{shape_id}".encode()).digest()[:8], "little") >> 1
+    return int.from_bytes(hashlib.sha1(f"{RENDER_BANK}:{seed}:{shape_id}".encode()).digest()[:8], "little") >> 1
 
 
 class RenderBank:
