@@ -100,11 +100,6 @@ def _load_torchscript(path: str) -> torch.jit.ScriptModule:
     return model.eval()
 
 
-def load_inception(path: str | Path | None = None, sha1: str = INCEPTION_SHA1) -> torch.jit.ScriptModule:
-    """The checked TorchScript Inception (CPU, eval mode; loaded once per process)."""
-    return _load_torchscript(str(resolve_inception_weights(path, sha1)))
-
-
 def inception_pool3(model: torch.nn.Module, resized: torch.Tensor, batch_size: int = 16) -> torch.Tensor:
     """Pool3 features of images already resized to 299 x 299.
 

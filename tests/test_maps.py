@@ -1,11 +1,9 @@
-"""Coarse and smooth maps (DESIGN.md section 2): k-NN spreading, 4-connected region means."""
+"""Coarse and smooth maps (docs/data.md): k-NN spreading, 4-connected region means."""
 import numpy as np
 import pytest
 import torch
 
-from pointuv.data.maps import (
-    coarse_map, coarse_map_torch, knn_interpolate_np, region_labels, simulate_coarse_map, smooth_map, smooth_map_torch,
-)
+from pointuv.data.maps import coarse_map, knn_interpolate_np, region_labels, simulate_coarse_map, smooth_map
 from pointuv.data.shape import PreparedShape
 from pointuv.ops.sampling import knn_interpolate
 
@@ -64,18 +62,15 @@ def test_smooth_map_is_the_region_mean_with_4_connectivity():
     assert (sm[~mask] == 0).all()
 
 
-def test_torch_versions_match_numpy():
+def test_coarse_map_is_the_torch_knn_op_on_the_valid_texels():
+    """The k-d tree path gives the weights of `pointuv.ops.sampling.knn_interpolate` (reference)."""
     coord, mask = _maps()
     rng = np.random.default_rng(5)
     pts, cols = rng.uniform(-0.5, 0.5, (50, 3)).astype(np.float32), rng.random((50, 3)).astype(np.float32)
     cm = coarse_map(pts, cols, coord, mask)
-    cmt = coarse_map_torch(torch.from_numpy(pts), torch.from_numpy(cols), torch.from_numpy(coord).permute(2, 0, 1), torch.from_numpy(mask))
-    np.testing.assert_allclose(cmt.permute(1, 2, 0).numpy(), cm, rtol=1e-4, atol=1e-5)
-    lab = torch.from_numpy(region_labels(mask))
-    smt = smooth_map_torch(torch.from_numpy(cm).permute(2, 0, 1), lab)
-    np.testing.assert_allclose(smt.permute(1, 2, 0).numpy(), smooth_map(cm, mask), rtol=1e-5, atol=1e-6)
-    batch = torch.stack([torch.from_numpy(cm).permute(2, 0, 1)] * 2)
-    np.testing.assert_allclose(smooth_map_torch(batch, lab)[1].numpy(), smt.numpy(), atol=1e-6)
+    want = knn_interpolate(torch.from_numpy(cols), torch.from_numpy(pts), torch.from_numpy(coord[mask]), 3).numpy()
+    np.testing.assert_allclose(cm[mask], want, rtol=1e-4, atol=1e-5)
+    assert (cm[~mask] == 0).all()
 
 
 def _shape(coord, mask, k=20):

@@ -1,4 +1,4 @@
-"""Coarse and smooth maps: point colours spread into the atlas (DESIGN.md section 2, paper sec. 3.2).
+"""Coarse and smooth maps: point colours spread into the atlas (docs/data.md, paper sec. 3.2).
 
 - coarse map: every valid texel takes the 1/d^2-weighted mean colour of its k = 3 nearest
   points in 3D (the authors used PyG `knn_interpolate`); zero outside the mask.
@@ -7,8 +7,7 @@
 
 NumPy versions use a k-d tree (`scipy.spatial.cKDTree`), so a 512 x 512 atlas against 4096
 points costs a fraction of a second; their weights are those of
-`pointuv.ops.sampling.knn_interpolate` (1 / clamp(d^2, 1e-16), normalised), which the torch
-versions call directly for batched / GPU use in the fine stage.
+`pointuv.ops.sampling.knn_interpolate` (1 / clamp(d^2, 1e-16), normalised).
 
 `simulate_coarse_map` is the fine stage's training-time coarse map: FPS on the GT texture's
 valid texels followed by interpolation (paper: "we employ FPS on the ground-truth texture
@@ -21,11 +20,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 from skimage.measure import label
-
-from pointuv.ops.sampling import knn_interpolate
 
 if TYPE_CHECKING:
     from pointuv.data.shape import PreparedShape
@@ -117,53 +113,3 @@ def simulate_coarse_map(shape: "PreparedShape", k_points: int | None = None, k: 
     if not 1 <= n <= len(shape.points):
         raise ValueError(f"simulate_coarse_map: k_points={n} must be in [1, {len(shape.points)}] (prepared K)")
     return coarse_map(shape.points[:n], shape.point_colors[:n], shape.coord, shape.mask, k)
-
-
-# --------------------------------------------------------------------------- torch versions
-
-
-def coarse_map_torch(
-    point_xyz: torch.Tensor, point_colors: torch.Tensor, coord: torch.Tensor, mask: torch.Tensor, k: int = 3
-) -> torch.Tensor:
-    """Torch coarse map (any device), channel-first for networks.
-
-    Args:
-        point_xyz: (K, 3) float; point_colors: (K, C) float.
-        coord: (3, R, R) float coordinate map (channel-first, as in `PreparedShape.shape_map()[4:]`).
-        mask: (R, R) bool or {0, 1} float.
-
-    Returns:
-        (C, R, R) tensor of `point_colors`' dtype, zero outside the mask.
-    """
-    m = mask.bool()
-    q = coord.permute(1, 2, 0)[m].to(point_xyz.dtype)
-    vals = knn_interpolate(point_colors, point_xyz, q, k)
-    out = point_colors.new_zeros((m.shape[0], m.shape[1], point_colors.shape[1]))
-    out[m] = vals.to(out.dtype)
-    return out.permute(2, 0, 1)
-
-
-def smooth_map_torch(x: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Torch smooth map from precomputed `region_labels` (they depend on the mask only).
-
-    Args:
-        x: (C, R, R) or (B, C, R, R) float.
-        labels: (R, R) or (B, R, R) int64 from `region_labels` (0 = outside the mask).
-
-    Returns:
-        same shape as `x`, constant per region, zero outside the mask.
-    """
-    batched = x.dim() == 4
-    xb = x if batched else x[None]
-    lb = labels if labels.dim() == 3 else labels[None].expand(xb.shape[0], -1, -1)
-    b, c = xb.shape[:2]
-    n = int(lb.max()) + 1
-    idx = (lb + torch.arange(b, device=lb.device)[:, None, None] * n).reshape(-1).to(xb.device)
-    vals = xb.permute(0, 2, 3, 1).reshape(-1, c)
-    sums = vals.new_zeros(b * n, c).index_add_(0, idx, vals)
-    counts = vals.new_zeros(b * n).index_add_(0, idx, torch.ones_like(vals[:, 0]))
-    means = sums / counts.clamp_min(1.0)[:, None]
-    means = means.reshape(b, n, c)
-    means[:, 0] = 0.0
-    out = means.reshape(b * n, c)[idx].reshape(b, xb.shape[2], xb.shape[3], c).permute(0, 3, 1, 2)
-    return out if batched else out[0]
