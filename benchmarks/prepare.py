@@ -4,7 +4,7 @@ Two kinds of mesh at ~5k and ~20k faces, each a textured OBJ (own UVs, 512 x 512
 an organic one (noise-displaced icosphere, like car bodies) and a CAD-like one (a toy chair
 subdivided, large flat charts). Every stage of the real per-shape path is timed (load,
 xatlas, rasterisation + maps, GT transfer, FPS, writing), printed side by side with the
-xatlas share and DESIGN.md section 7's reference xatlas timings (0.4 s / 4.7 s).
+xatlas share and the reference xatlas timings of docs/data.md (0.4 s / 4.7 s).
 
     python benchmarks/prepare.py [--repeats 1] [--backproject]
 """
@@ -31,7 +31,7 @@ from pointuv.data.prepare import SourceItem, obj_text, prepare_shape  # noqa: E4
 from pointuv.data.toyset import generate_toy, value_noise  # noqa: E402
 from pointuv.io import atomic_write_text, save_png  # noqa: E402
 
-DESIGN_XATLAS = {5000: 0.4, 20000: 4.7}
+REFERENCE_XATLAS = {5000: 0.4, 20000: 4.7}
 
 
 def organic(subdivisions: int) -> trimesh.Trimesh:
@@ -98,12 +98,12 @@ def main() -> int:
 
     stages = ["load", "xatlas", "rasterize", "transfer", "fps", "write+hash"]
     head = f"{'mesh':8s} {'faces':>6s} {'gt':>11s} {'total s':>8s} " + " ".join(f"{s:>10s}" for s in stages)
-    head += f" {'xatlas %':>9s} {'DESIGN xatlas s':>16s} {'charts':>7s} {'coverage':>8s}"
+    head += f" {'xatlas %':>9s} {'ref xatlas s':>16s} {'charts':>7s} {'coverage':>8s}"
     print(f"pointuv prepare, R={args.resolution}, K={args.points}, one process, torch threads 1")
     print(head)
     for kind, faces, target, method, total, sec, meta in rows:
         line = f"{kind:8s} {faces:6d} {method:>11s} {total:8.2f} " + " ".join(f"{sec.get(s, 0.0):10.3f}" for s in stages)
-        line += f" {100 * sec['xatlas'] / total:8.1f}% {DESIGN_XATLAS[target]:16.1f} {meta['chart_count']:7d} {meta['coverage']:8.3f}"
+        line += f" {100 * sec['xatlas'] / total:8.1f}% {REFERENCE_XATLAS[target]:16.1f} {meta['chart_count']:7d} {meta['coverage']:8.3f}"
         print(line)
     return 0
 

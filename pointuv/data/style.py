@@ -1,4 +1,4 @@
-"""Style labels for the coarse stage's style guidance (DESIGN.md section 4).
+"""Style labels for the coarse stage's style guidance (docs/data.md, "Prepared shape").
 
 Each shape's K point colours (FPS order) are flattened into one K*3 vector, standardised
 (sklearn `StandardScaler`), reduced by PCA to `data.style_pca` components and clustered by

@@ -1,4 +1,4 @@
-"""The procedural toy set (DESIGN.md section 6): the embedded default dataset.
+"""The procedural toy set (docs/data.md, "Toy set"): the embedded default dataset.
 
 Chairs, tables and benches assembled from boxes and cylinders (`trimesh.creation`) with
 proportions drawn per shape. Appearance is a 3D solid texture, so it is continuous across the

@@ -1,4 +1,4 @@
-"""Ground-truth texture in the new atlas (DESIGN.md section 2, paper supplement "UV Map Process").
+"""Ground-truth texture in the new atlas (docs/data.md, paper supplement "UV Map Process").
 
 Two ways to colour every valid texel:
 
