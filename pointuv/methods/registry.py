@@ -30,7 +30,7 @@ ROLES: tuple[Role, ...] = ("comparison", "ablation", "reference")
 class MethodSpec:
     target: str | None               # "module:Class"; None for a reference row
     description: str
-    label: str                       # row label in tables and figures
+    label: str = ""                  # row label in tables and figures ("" = the registry name)
     role: Role = "comparison"
     overrides: dict[str, Any] = field(default_factory=dict)
     ablation_label: str | None = None  # a comparison method's row label in the ablation table
@@ -83,7 +83,8 @@ def label_of(name: str, table: Literal["comparison", "ablation"] = "comparison")
     spec = spec_of(name)
     if spec is None:
         return name
-    return (spec.ablation_label or spec.label) if table == "ablation" else spec.label
+    label = spec.label or name
+    return (spec.ablation_label or label) if table == "ablation" else label
 
 
 def role_of(name: str) -> Role:
