@@ -1,8 +1,10 @@
 """Typed run configuration: YAML in, dataclasses out, unknown keys rejected.
 
 A config file is a nested mapping whose sections mirror the dataclasses below. Loading
-validates every key against its dataclass (a typo is an error naming the key and the
-valid choices), fills defaults, and produces a `Config`. The resolved config is saved
+validates every key against its dataclass with the typed converter shared with the metrics
+file (`pointuv.typed`: a typo is an error naming the key and the valid keys, a `Literal[...]`
+field lists its choices), fills defaults, and produces a `Config`. `--set KEY.PATH=VALUE`
+overrides and a method variant's overrides go through one function, `merge_overrides`. The resolved config is saved
 beside every output (`save_config`) and identified by `config_hash`.
 
 Method-specific sections live under `methods:` as raw mappings; each method validates
@@ -36,7 +38,7 @@ class DataConfig:
 
     resolution: int = 512            # atlas side R (texels)
     num_points: int = 4096           # K farthest-point samples on the surface
-    gt_method: Literal["direct", "backproject"] = "direct"  # "direct" (closest-point transfer) | "backproject" (paper)
+    gt_method: Literal["direct", "backproject"] = "direct"  # closest-point transfer | the paper's back-projection
     backproject_views: int = 50      # views rendered for the back-projection path
     backproject_resolution: int = 512
     gutter: int = 2                  # texels of padding between xatlas charts
@@ -45,9 +47,9 @@ class DataConfig:
     style_clusters: int = 40         # k-means k for style labels
     style_pca: int = 5               # PCA components before k-means
     style_seed: int = 0              # k-means seed
-    normals: Literal["face", "smooth"] = "face"  # normal map: "face" (flat) | "smooth" (crease-angle interpolated)
+    normals: Literal["face", "smooth"] = "face"  # normal map: flat | crease-angle interpolated
     crease_angle: float = 30.0       # degrees; "smooth" normals never average across sharper edges
-    on_missing_texture: Literal["fallback", "fail"] = "fallback"  # "fallback" (material colour + recorded warning) | "fail"
+    on_missing_texture: Literal["fallback", "fail"] = "fallback"  # fallback: material colour + recorded warning
     test_fraction: float = 0.2       # seeded split when no split file is given
     split_seed: int = 0
     workers: int = 2                 # preparation worker processes
@@ -68,14 +70,14 @@ class DiffusionConfig:
     """Shared diffusion settings (paper: 1024 steps, cosine schedule, x0 prediction)."""
 
     steps: int = 1024
-    schedule: Literal["cosine", "linear"] = "cosine"  # "cosine" | "linear"
+    schedule: Literal["cosine", "linear"] = "cosine"
     beta_start: float = 1e-4         # linear schedule only
     beta_end: float = 0.02
     max_beta: float = 0.999          # cosine schedule cap
-    parameterization: Literal["x0", "eps"] = "x0"  # "x0" | "eps"
-    variance: Literal["beta", "beta_tilde", "learned_range"] = "beta"  # "beta" (sigma^2 = beta_t) | "beta_tilde" | "learned_range"
+    parameterization: Literal["x0", "eps"] = "x0"  # what the network predicts
+    variance: Literal["beta", "beta_tilde", "learned_range"] = "beta"  # "beta": sigma^2 = beta_t (the paper)
     sample_steps: int = 1024         # reverse steps at sampling time (< steps: respaced)
-    sampler: Literal["ancestral", "ddim"] = "ancestral"  # "ancestral" | "ddim"
+    sampler: Literal["ancestral", "ddim"] = "ancestral"
     ddim_eta: float = 0.0
 
 
@@ -159,15 +161,15 @@ class EvalConfig:
     views: int = 4
     resolution: int = 512
     paired_cameras: bool = True      # False = the authors' independent (unpaired) draws
-    resize: Literal["clean", "legacy"] = "clean"  # "clean" (clean-fid PIL bicubic) | "legacy" (TF1 bilinear)
+    resize: Literal["clean", "legacy"] = "clean"  # clean-fid PIL bicubic | TF1 bilinear
     kid_subsets: int = 100
     kid_subset_size: int = 1000
     lpips_samples: int = 5           # textures per mesh for LPIPS diversity
-    lpips_trunk: Literal["alexnet", "random"] = "alexnet"  # "alexnet" | "random" (uncalibrated, says so everywhere)
+    lpips_trunk: Literal["alexnet", "random"] = "alexnet"  # random: uncalibrated, says so everywhere
     bootstrap: int = 200             # bootstrap resamples over meshes for error bars
     batch_size: int = 16
     t_c_sweep: list[float] = field(default_factory=lambda: [round(0.1 * i, 1) for i in range(11)])
-    gbuffer_backend: Literal["raycast", "pyrender"] = "raycast"  # "raycast" (trimesh + embreex) | "pyrender"
+    gbuffer_backend: Literal["raycast", "pyrender"] = "raycast"  # trimesh + embreex | GL rasteriser
     camera_seed: int = 0             # cameras are drawn from (camera_seed, mesh id, view index)
     kid_seed: int = 0                # KID subset draws
     bootstrap_seed: int = 0          # mesh resampling for the error bars
