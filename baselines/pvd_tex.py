@@ -42,7 +42,7 @@ from pointuv.config import Config, ConfigError, DiffusionConfig, to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import q_sample, split_learned_range, vb_terms_bpd
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
-from pointuv.diffusion.schedule import Schedule, respace
+from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.io import sha1_array
 from pointuv.methods.base import Method, train_recipe
 from pointuv.models.pvcnn import PVCNN2, PointStructure
@@ -329,7 +329,7 @@ class PvdTex(Method):
         sampler = sampler or d.sampler
         if sampler not in SAMPLERS:
             raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
-        schedule = self._sampling_schedule(sample_steps)
+        schedule = sampling_schedule(self.options.diffusion, sample_steps, full=self.schedule)
         device = next(net.parameters()).device
         was_training = net.training
         net.eval()
@@ -355,12 +355,6 @@ class PvdTex(Method):
         finally:
             net.train(was_training)
         return out
-
-    def _sampling_schedule(self, sample_steps: int | None) -> Schedule:
-        n = self.options.diffusion.sample_steps if sample_steps is None else int(sample_steps)
-        if not 1 <= n <= self.schedule.num_steps:
-            raise ValueError(f"sample_steps={n} must be in [1, {self.schedule.num_steps}]")
-        return self.schedule if n == self.schedule.num_steps else respace(self.schedule, n)
 
     def _model(self, models: dict[str, nn.Module]) -> PvdTexNet:
         if STAGE not in models:

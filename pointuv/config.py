@@ -18,7 +18,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 
@@ -79,6 +79,31 @@ class DiffusionConfig:
     ddim_eta: float = 0.0
 
 
+# Sampler semantics (docs/samplers.md): a preset names a whole row of the semantics table;
+# a knob left at None takes the preset's value, a knob that is set overrides it.
+SamplerPreset = Literal["pointuv", "authors"]
+
+
+@dataclass
+class CoarseSamplerConfig:
+    """How the coarse stage's reverse process is run (docs/samplers.md)."""
+
+    preset: SamplerPreset = "pointuv"  # "pointuv" (ours) | "authors" (their released code)
+    clip_x0: bool | None = None        # clamp x0_hat to [-1, 1] each step (pointuv: yes; authors: no)
+
+
+@dataclass
+class FineSamplerConfig:
+    """How the fine stage's reverse process is run (docs/samplers.md)."""
+
+    preset: SamplerPreset = "pointuv"  # "pointuv" (ours) | "authors" (their released code)
+    variance: Literal["beta", "beta_tilde"] | None = None   # pointuv: fine.diffusion.variance; authors: beta_tilde
+    clip_x0: bool | None = None        # pointuv: clamp x0_hat to [-1, 1]; authors: no clamp
+    renormalise: Literal["input", "state"] | None = None    # pointuv: network input only; authors: chain state
+    coarse_outside: Literal["zero", "minus_one"] | None = None  # coarse condition outside the mask
+    output: Literal["raw", "mask_dilate"] | None = None     # pointuv: raw; authors: x mask, one 3x3 dilation
+
+
 @dataclass
 class CoarseConfig:
     """Coarse stage: PVCNN2 point diffusion on K surface points (paper section 3.1)."""
@@ -96,6 +121,7 @@ class CoarseConfig:
                                      # diffusion.variance); false: diffusion.variance ("beta" = the paper)
     cond_dim: int = 0                # optional external conditioning embedding (0 = off)
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(variance="learned_range"))
+    sampler: CoarseSamplerConfig = field(default_factory=CoarseSamplerConfig)
 
 
 @dataclass
@@ -125,6 +151,7 @@ class FineConfig:
     loss_mask: bool = False          # MSE over chart texels only (paper and authors: every texel)
     cond_dim: int = 0
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    sampler: FineSamplerConfig = field(default_factory=FineSamplerConfig)
 
 
 @dataclass
@@ -158,7 +185,7 @@ class EvalConfig:
     protocol: str = "pointuv-v1"
     views: int = 4
     resolution: int = 512
-    paired_cameras: bool = True      # False = the authors' independent (unpaired) draws
+    paired_cameras: bool | None = None  # None = the protocol's (pointuv-v1: paired; authors-v1: independent draws)
     resize: str = "clean"            # "clean" (clean-fid PIL bicubic) | "legacy" (TF1 bilinear)
     kid_subsets: int = 100
     kid_subset_size: int = 1000
@@ -223,6 +250,11 @@ class Config:
 
 def _convert(tp: Any, value: Any, where: str) -> Any:
     origin = typing.get_origin(tp)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if not any(type(value) is type(c) and value == c for c in choices):
+            raise ConfigError(f"{where}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+        return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")

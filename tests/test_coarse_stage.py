@@ -9,7 +9,7 @@ from pointuv.config import CoarseConfig, DiffusionConfig
 from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.samplers import make_generators
-from pointuv.diffusion.schedule import Schedule
+from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.models.coarse import CoarseNet
 from pointuv.stages.coarse import (
     StructureCache,
@@ -18,7 +18,6 @@ from pointuv.stages.coarse import (
     coarse_training_loss,
     draw_style_labels,
     sample_coarse,
-    sampling_schedule,
 )
 
 
@@ -199,7 +198,7 @@ def test_cond_hook_and_errors():
     # learn_variance wins over a diffusion section that left variance at its default.
     assert CoarseNet(tiny_cfg(diffusion=DiffusionConfig(variance="beta")), 4).out_channels == 6
     with pytest.raises(ValueError, match="sample_steps=0"):
-        sampling_schedule(cfg, 0)
+        sampling_schedule(cfg.diffusion, 0)
     with pytest.raises(ValueError, match="2 shapes but 1 seeds"):
         sample_coarse(model, [shape, shape], [0], cfg, cond=torch.zeros(2, 8))
     nostyle = CoarseNet(tiny_cfg(style_guidance=False), num_styles=0)

@@ -6,7 +6,7 @@ import torch
 from fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
 
 from pointuv.config import DiffusionConfig, FineConfig
-from pointuv.diffusion.schedule import Schedule, respace
+from pointuv.diffusion.schedule import Schedule, respace, sampling_schedule
 from pointuv.models.unet import build_fine_unet
 from pointuv.stages.fine import (
     ConditionCache,
@@ -14,7 +14,6 @@ from pointuv.stages.fine import (
     fine_training_loss,
     hybrid_keep,
     sample_fine,
-    sampling_schedule,
     scale_input,
 )
 from pointuv.stages.render_loss import RenderBank
@@ -301,8 +300,8 @@ def test_sampling_with_ddim_and_channel_last_maps():
 
 
 def test_sampling_schedule_and_callback():
-    assert sampling_schedule(TINY).num_steps == 20
-    assert sampling_schedule(TINY, 5).timesteps.tolist() == respace(Schedule.from_config(TINY.diffusion), 5).timesteps.tolist()
+    assert sampling_schedule(TINY.diffusion).num_steps == 20
+    assert sampling_schedule(TINY.diffusion, 5).timesteps.tolist() == respace(Schedule.from_config(TINY.diffusion), 5).timesteps.tolist()
     seen = []
     coarse, smooth = maps_of([plane_shape()])
     sample_fine(RecordingModel(), [plane_shape()], coarse, smooth, [0], TINY, t_c=0.5, callback=seen.append)

@@ -52,6 +52,17 @@ def mean_flat(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor
     return (x * m).sum(dim=dims) / m.sum(dim=dims).clamp_min(1.0)
 
 
+def unit_std(x: torch.Tensor) -> torch.Tensor:
+    """x / std(x) per sample: (B, ...) with unit (unbiased) standard deviation over each
+    sample's non-batch elements, as `x.std(axis=(1, 2, 3))` in the authors' code.
+
+    The fine stage's noise scaling (Chen 2023) as the authors apply it: to the network input in
+    training, and to the network input (ours) or the chain state itself (theirs) in sampling
+    (docs/samplers.md, "renormalise").
+    """
+    return x / x.std(dim=tuple(range(1, x.dim())), keepdim=True)
+
+
 # --------------------------------------------------------------------------- forward process
 
 

@@ -15,7 +15,13 @@ sample b is drawn from generators[b] with that sample's own shape, so a sample d
 on its seed, never on the batch it is drawn in.
 
 A full schedule gives DDPM's 1024-step ancestral sampling (the paper's); `respace(schedule, n)`
-gives the same sampler over n evenly spaced steps (improved DDPM section 4).
+gives the same sampler over n evenly spaced steps (improved DDPM section 4); which of the two a
+stage runs is `pointuv.diffusion.schedule.sampling_schedule`.
+
+Two ways of running a chain with Chen 2023's input scaling (docs/samplers.md, "renormalise"):
+`scale=s` runs the chain on s * x0 and leaves normalising the network input to `model_fn`
+(ours); `normalize_state=True` replaces the chain state itself by x_t / std(x_t) before every
+step, and the posterior then uses the unscaled x0_hat (`scale=1`, the authors' fine sampler).
 """
 from __future__ import annotations
 
@@ -24,7 +30,7 @@ from typing import Any, Callable, Sequence
 import torch
 from tqdm.auto import tqdm
 
-from pointuv.diffusion.gaussian import ModelFn, interpret_output, predict_eps_from_x0, extract
+from pointuv.diffusion.gaussian import ModelFn, extract, interpret_output, predict_eps_from_x0, unit_std
 from pointuv.diffusion.schedule import Schedule
 
 Callback = Callable[[dict[str, Any]], None]
@@ -76,6 +82,7 @@ def sample_ancestral(
     variance: str = "beta",
     clip_x0: bool = True,
     scale: float = 1.0,
+    normalize_state: bool = False,
     callback: Callback | None = None,
     progress: bool = False,
     x_T: torch.Tensor | None = None,
@@ -93,6 +100,8 @@ def sample_ancestral(
         variance: "beta" (sigma^2 = beta_t, the paper) | "beta_tilde" | "learned_range".
         clip_x0: clamp x0_hat to [-1, 1] at every step.
         scale: Chen 2023 input scale of the chain; the result is returned unscaled.
+        normalize_state: replace the state x_t by `unit_std(x_t)` before every step (the
+            authors' fine sampler; use with scale=1). model_fn then sees the normalised state.
         callback: called after every step with {"i": steps remaining index (n-1 .. 0), "n": n,
             "t": (B,) original timesteps, "x": x_{t-1}, "pred_x0": x0_hat (data space)}.
         x_T: optional starting noise (B, C, ...) instead of drawing it from the generators.
@@ -103,6 +112,8 @@ def sample_ancestral(
     x = _initial_noise(shape, generators, x_T, device, dtype)
     n = schedule.num_steps
     for i in _steps(n, progress, "ancestral"):
+        if normalize_state:
+            x = unit_std(x)
         t = torch.full((shape[0],), i, dtype=torch.long, device=device)
         ts = schedule.timesteps.to(device)[t]
         pred = interpret_output(model_fn(x, ts), x, t, schedule, parameterization, variance, clip_x0, scale)
@@ -128,6 +139,7 @@ def sample_ddim(
     variance: str = "beta",
     clip_x0: bool = True,
     scale: float = 1.0,
+    normalize_state: bool = False,
     callback: Callback | None = None,
     progress: bool = False,
     x_T: torch.Tensor | None = None,
@@ -143,6 +155,8 @@ def sample_ddim(
     x = _initial_noise(shape, generators, x_T, device, dtype)
     n = schedule.num_steps
     for i in _steps(n, progress, "ddim"):
+        if normalize_state:
+            x = unit_std(x)
         t = torch.full((shape[0],), i, dtype=torch.long, device=device)
         ts = schedule.timesteps.to(device)[t]
         pred = interpret_output(model_fn(x, ts), x, t, schedule, parameterization, variance, clip_x0, scale)

@@ -1,4 +1,5 @@
-"""Noise schedules: beta sequences, the derived DDPM quantities, and timestep respacing.
+"""Noise schedules: beta sequences, the derived DDPM quantities, timestep respacing, and the
+rule that picks the chain a sampler runs (`sampling_schedule`).
 
 A `Schedule` holds every per-step constant the forward process, the posteriors and the
 samplers need, as float64 tensors indexed by *schedule index* i = 0..n-1. For the training
@@ -192,3 +193,25 @@ def respace(schedule: Schedule, n_steps: int | Sequence[int]) -> Schedule:
         timesteps=schedule.timesteps[kept],
         num_train_timesteps=schedule.num_train_timesteps,
     )
+
+
+def sampling_schedule(cfg: DiffusionConfig, sample_steps: int | None = None, full: Schedule | None = None) -> Schedule:
+    """The chain a sampler runs: the training schedule of `cfg`, respaced to `sample_steps`.
+
+    The one rule every sampler of the suite uses (coarse, fine, the baselines): `sample_steps`
+    (default `cfg.sample_steps`) equal to the training T gives the full chain itself (the
+    paper's 1024 ancestral steps), fewer gives `respace(full, sample_steps)`.
+
+    Args:
+        cfg: the stage's diffusion settings.
+        sample_steps: reverse steps; None = `cfg.sample_steps`.
+        full: the training schedule of `cfg` if the caller already built it (saves rebuilding).
+
+    Raises:
+        ValueError: sample_steps outside [1, T], naming both.
+    """
+    full = Schedule.from_config(cfg) if full is None else full
+    n = cfg.sample_steps if sample_steps is None else int(sample_steps)
+    if not 1 <= n <= full.num_steps:
+        raise ValueError(f"sample_steps={n} must be in [1, {full.num_steps}] (diffusion.steps)")
+    return full if n == full.num_steps else respace(full, n)

@@ -33,7 +33,7 @@ from pointuv.methods.base import Method, train_recipe
 from pointuv.train.seeds import derive_seed
 
 # Config fields that only affect sampling: not part of a stage's checkpoint key.
-SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "fine": ("t_c",)}
+SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "coarse": ("sampler",), "fine": ("t_c", "sampler")}
 
 # Sub-streams of a texture's seed, so coarse noise, fine noise and the style draw are independent.
 _COARSE, _FINE, _STYLE = 0, 1, 2
@@ -94,7 +94,7 @@ class PointUV(Method):
         if stage == "coarse":
             from pointuv.models.coarse import coarse_variance
 
-            coarse = _without_sampling(to_dict(self.cfg.coarse), ())
+            coarse = _without_sampling(to_dict(self.cfg.coarse), SAMPLING_FIELDS["coarse"])
             # the variance the network is built for (learn_variance decides), not the raw field
             coarse["diffusion"]["variance"] = coarse_variance(self.cfg.coarse)
             section = {"coarse": coarse, "num_styles": self.num_styles}

@@ -5,7 +5,8 @@ z_t = sqrt(abar) z_0 + sqrt(1 - abar) eps, loss = ||z_0 - G^1(z_t, t, x_shape, z
 plus the variational term when the variance is learned (the authors' code; improved DDPM hybrid).
 
 Sampling: ancestral over all T steps (the authors') or a respaced / DDIM chain, one seeded
-noise stream per sample; the style label is the shape's own at training time and drawn
+noise stream per sample, with the semantics of `CoarseConfig.sampler` (the "pointuv" preset
+clamps x0_hat to [-1, 1] at every step, the "authors" preset does not; docs/samplers.md); the style label is the shape's own at training time and drawn
 uniformly at test time (paper: "we uniformly sample style labels"). The sampled point
 colours become the coarse map (k-NN into every valid texel) and the smooth map (mean per
 4-connected chart region), the fine stage's conditions.
@@ -23,10 +24,11 @@ from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import training_loss
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
-from pointuv.diffusion.schedule import Schedule, respace
+from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
+from pointuv.stages.sampling import coarse_sampling
 from pointuv.train.distributed import unwrap
 from pointuv.train.seeds import derive_seed
 
@@ -162,15 +164,6 @@ def draw_style_labels(seeds: Sequence[int], num_styles: int) -> list[int]:
     ]
 
 
-def sampling_schedule(cfg: CoarseConfig, sample_steps: int | None = None) -> Schedule:
-    """The chain sampled: the full schedule, or `respace` to `sample_steps` (default cfg.diffusion.sample_steps)."""
-    full = Schedule.from_config(cfg.diffusion)
-    n = cfg.diffusion.sample_steps if sample_steps is None else int(sample_steps)
-    if not 1 <= n <= full.num_steps:
-        raise ValueError(f"coarse stage: sample_steps={n} must be in [1, {full.num_steps}] (diffusion.steps)")
-    return full if n == full.num_steps else respace(full, n)
-
-
 @torch.no_grad()
 def sample_coarse(
     model: CoarseNet,
@@ -190,7 +183,8 @@ def sample_coarse(
         model: trained coarse network (EMA weights); put in eval mode for the call.
         shapes: B prepared shapes with equal K.
         seeds: B integer seeds; sample i depends only on (shapes[i], seeds[i]) (and its style label).
-        cfg: the coarse config (schedule, parameterization, `coarse_variance`, sampler, ddim_eta).
+        cfg: the coarse config (schedule, parameterization, `coarse_variance`, sampler, ddim_eta,
+            and the sampler semantics `cfg.sampler`).
         style_labels: B labels; default drawn uniformly per seed (`draw_style_labels`).
             Must be None when the model has no style guidance.
         sample_steps: reverse steps (default cfg.diffusion.sample_steps; T = the authors' full chain).
@@ -216,14 +210,14 @@ def sample_coarse(
     model.eval()
     try:
         inputs = coarse_inputs(model, shapes, style_labels, cond, cache_shape_code=True, structures=structures)
-        schedule = sampling_schedule(cfg, sample_steps)
+        schedule = sampling_schedule(cfg.diffusion, sample_steps)
         dev = _device(model)
         shape = (len(shapes), 3, len(shapes[0].points))
         kw = dict(
             generators=make_generators(seeds),
             parameterization=cfg.diffusion.parameterization,
             variance=coarse_variance(cfg),
-            clip_x0=True,
+            clip_x0=coarse_sampling(cfg).clip_x0,
             progress=progress,
             device=dev,
         )

@@ -22,12 +22,15 @@ supplement's Algorithm 3 writes the test as t / T > t_c; the authors' code and t
 Fig. 7 axis, "percentage of time points when the coarse texture image is conditioned", use
 the convention here.)
 
-The chain of the sampler runs on the scaled data 0.7 * x0 (`scale=cfg.noise_scale` in
-`pointuv.diffusion.samplers`), so the per-sample-normalised network input has the same
-distribution as in training. Two differences from the authors' sampler, both deliberate:
-it divides the chain's state itself by its std before each step and then takes the posterior
-step with the unscaled x0_hat (the network input is the same, the path differs); and it does
-not clamp x0_hat, which is clamped to [-1, 1] here (guided diffusion's default).
+How a reverse step treats the noise scaling, the variance, the x0 clamp, the coarse map off the
+charts and the finished texture is the stage's sampler semantics (`FineConfig.sampler`, resolved
+by `pointuv.stages.sampling.fine_sampling`; the table is docs/samplers.md). The "pointuv" preset
+runs the chain on the scaled data 0.7 * x0 (`scale=cfg.noise_scale`), shows the network
+x_t / std(x_t) (the same distribution as in training), uses sigma^2 = beta_t (the paper's text)
+and clamps x0_hat; the "authors" preset reproduces their released sampler: the chain state
+itself is divided by its std before every step, the posterior takes the unscaled x0_hat,
+sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, and the sampled texture
+is masked and dilated once (`pointuv.stages.sampling.mask_and_dilate`).
 
 All colours handed in and out are in [0, 1]; the network works in [-1, 1].
 """
@@ -42,10 +45,11 @@ from torch import nn
 
 from pointuv.config import FineConfig
 from pointuv.data.shape import PreparedShape
-from pointuv.diffusion.gaussian import training_loss
+from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
-from pointuv.diffusion.schedule import Schedule, respace
+from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.stages.render_loss import RenderBank, rendering_loss
+from pointuv.stages.sampling import coarse_condition, fine_sampling, mask_and_dilate
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -75,10 +79,10 @@ def scale_input(x_t: torch.Tensor) -> torch.Tensor:
         x_t: (B, C, H, W) float.
 
     Returns:
-        (B, C, H, W) with unit (unbiased) standard deviation over each sample's C*H*W values,
-        as `x_t.std(axis=(1, 2, 3))` in the authors' code.
+        (B, C, H, W) with unit (unbiased) standard deviation over each sample's C*H*W values
+        (`pointuv.diffusion.gaussian.unit_std`).
     """
-    return x_t / x_t.std(dim=tuple(range(1, x_t.dim())), keepdim=True)
+    return unit_std(x_t)
 
 
 def hybrid_keep(p_hybrid: float, generator: torch.Generator) -> bool:
@@ -240,15 +244,6 @@ def fine_training_loss(
 # --------------------------------------------------------------------------- sampling
 
 
-def sampling_schedule(cfg: FineConfig, sample_steps: int | None = None) -> Schedule:
-    """The training schedule, respaced to `sample_steps` (default cfg.diffusion.sample_steps)."""
-    full = Schedule.from_config(cfg.diffusion)
-    n = cfg.diffusion.sample_steps if sample_steps is None else int(sample_steps)
-    if not 1 <= n <= full.num_steps:
-        raise ValueError(f"sample_steps={n} must be in [1, {full.num_steps}]")
-    return full if n == full.num_steps else respace(full, n)
-
-
 @torch.no_grad()
 def sample_fine(
     model: nn.Module,
@@ -287,9 +282,10 @@ def sample_fine(
         cond: optional (B, cfg.cond_dim) external embedding.
 
     Returns:
-        B tensors (3, R_i, R_i) float32 in [0, 1] on the CPU. Texels outside the charts keep
-        the network's prediction (it learns the dilated GT there), so bilinear lookups at chart
-        borders stay seamless.
+        B tensors (3, R_i, R_i) float32 in [0, 1] on the CPU. With `output="raw"` (the pointuv
+        preset) texels outside the charts keep the network's prediction (it learns the dilated
+        GT there), so bilinear lookups at chart borders stay seamless; with "mask_dilate" (the
+        authors') they are 0 but for one ring of dilation (`mask_and_dilate`).
     """
     _check_diffusion(cfg)
     t_c = cfg.t_c if t_c is None else float(t_c)
@@ -305,7 +301,7 @@ def sample_fine(
         raise ValueError("sample_fine: cfg.use_smooth needs smooth maps, or coarse maps to compute them from")
     if smooth_maps is not None and len(smooth_maps) != n:
         raise ValueError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
-    schedule = sampling_schedule(cfg, sample_steps)
+    schedule = sampling_schedule(cfg.diffusion, sample_steps)
     coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
 
     groups: OrderedDict[int, list[int]] = OrderedDict()
@@ -343,8 +339,11 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
                 for k, s in enumerate(shapes)
             ])
         smooth = to_signed(smooth01.to(device), mask)
+    sem = fine_sampling(cfg)
     if cfg.use_coarse:
-        coarse = to_signed(coarse01.to(device), mask)
+        coarse = coarse_condition(coarse01.to(device), mask, sem.coarse_outside)
+    # "state": the sampler hands over the renormalised chain state, the network input as is
+    net_input = (lambda x: x) if sem.renormalise == "state" else scale_input
     if cond is not None:
         cond = cond.to(device)
     T = schedule.num_train_timesteps
@@ -354,20 +353,25 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
         c = None
         if coarse is not None:
             state["on"] = coarse_active(ts, T, t_c).to(device)
-            c = coarse * state["on"][:, None, None, None]
-        return model(scale_input(x_t), ts, shape_map, c, smooth, cond)
+            c = coarse * state["on"][:, None, None, None]   # truncation zeroes every texel
+        return model(net_input(x_t), ts, shape_map, c, smooth, cond)
 
     def step_callback(info: dict[str, Any]) -> None:
         if callback is not None:
             callback({**info, "group": list(idx), "coarse_on": state.get("on", torch.zeros(len(idx), dtype=torch.bool))})
 
+    renormalise_state = sem.renormalise == "state"
     common = dict(
-        generators=make_generators(seeds), parameterization="x0", variance=cfg.diffusion.variance,
-        clip_x0=True, scale=cfg.noise_scale, callback=step_callback, progress=progress, device=device,
+        generators=make_generators(seeds), parameterization="x0", variance=sem.variance, clip_x0=sem.clip_x0,
+        scale=1.0 if renormalise_state else cfg.noise_scale, normalize_state=renormalise_state,
+        callback=step_callback, progress=progress, device=device,
     )
     shape = (len(shapes), 3, r, r)
     if sampler == "ddim":
         x = sample_ddim(model_fn, shape, schedule, eta=cfg.diffusion.ddim_eta, **common)
     else:
         x = sample_ancestral(model_fn, shape, schedule, **common)
-    return [((xi + 1.0) / 2.0).clamp(0.0, 1.0).float().cpu() for xi in x]
+    x = ((x + 1.0) / 2.0).clamp(0.0, 1.0)
+    if sem.output == "mask_dilate":
+        x = mask_and_dilate(x, mask)
+    return [xi.float().cpu() for xi in x]

@@ -1,0 +1,123 @@
+"""Sampler semantics of the two Point-UV stages: the named presets, their resolution from a
+stage config, and the pure functions that differ between them (docs/samplers.md).
+
+The paper leaves several details of sampling open, and the authors' released code settles
+them differently from our first reading. Each detail is one knob; a preset fixes all of them:
+
+    knob              stage   pointuv (ours)                 authors (their code)
+    variance          fine    fine.diffusion.variance (beta)  beta_tilde (posterior variance)
+    clip_x0           both    clamp x0_hat to [-1, 1]         no clamp
+    renormalise       fine    network input x_t / std(x_t)    chain state x_t <- x_t / std(x_t)
+    coarse_outside    fine    coarse condition 0 off-chart    -1 off-chart (black PNG texel)
+    output            fine    raw prediction everywhere       x mask, then one 3 x 3 dilation
+
+(The coarse stage's variance is learned in both: `pointuv.models.coarse.coarse_variance`.)
+A config names a preset (`coarse.sampler.preset`, `fine.sampler.preset`) and may override any
+knob; `coarse_sampling` / `fine_sampling` resolve the two into concrete values.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from pointuv.config import CoarseConfig, FineConfig
+from pointuv.stages.render_loss import dilate_outside_mask
+
+# Each preset's row of the semantics table; None = defer to the stage's own config
+# (the pointuv preset keeps `fine.diffusion.variance`, beta = the paper's sigma_t^2 = beta_t).
+PRESETS: dict[str, dict[str, dict[str, object]]] = {
+    "pointuv": {
+        "coarse": {"clip_x0": True},
+        "fine": {"variance": None, "clip_x0": True, "renormalise": "input", "coarse_outside": "zero", "output": "raw"},
+    },
+    "authors": {
+        "coarse": {"clip_x0": False},
+        "fine": {"variance": "beta_tilde", "clip_x0": False, "renormalise": "state", "coarse_outside": "minus_one",
+                 "output": "mask_dilate"},
+    },
+}
+
+
+@dataclass(frozen=True)
+class CoarseSampling:
+    """Resolved coarse-stage semantics. clip_x0: clamp x0_hat to [-1, 1] at every step."""
+
+    clip_x0: bool
+
+
+@dataclass(frozen=True)
+class FineSampling:
+    """Resolved fine-stage semantics (one row of docs/samplers.md's table).
+
+    Attributes:
+        variance: "beta" (sigma_t^2 = beta_t) | "beta_tilde" (the posterior variance).
+        clip_x0: clamp x0_hat to [-1, 1] before the posterior.
+        renormalise: "input" (the chain runs on noise_scale * x0, the network sees
+            x_t / std(x_t)) | "state" (the chain state is replaced by x_t / std(x_t) before
+            every step and the posterior uses the unscaled x0_hat).
+        coarse_outside: "zero" | "minus_one": the coarse condition's value off the charts.
+        output: "raw" | "mask_dilate" (`mask_and_dilate` applied to the sampled texture).
+    """
+
+    variance: str
+    clip_x0: bool
+    renormalise: str
+    coarse_outside: str
+    output: str
+
+
+def _resolve(preset: str, stage: str, section: object) -> dict[str, object]:
+    row = PRESETS[preset][stage]
+    return {k: (row[k] if getattr(section, k) is None else getattr(section, k)) for k in row}
+
+
+def coarse_sampling(cfg: CoarseConfig) -> CoarseSampling:
+    """The coarse stage's semantics: `cfg.sampler.preset`'s row, overridden by the knobs set."""
+    return CoarseSampling(**_resolve(cfg.sampler.preset, "coarse", cfg.sampler))
+
+
+def fine_sampling(cfg: FineConfig) -> FineSampling:
+    """The fine stage's semantics: `cfg.sampler.preset`'s row, overridden by the knobs set."""
+    values = _resolve(cfg.sampler.preset, "fine", cfg.sampler)
+    if values["variance"] is None:
+        values["variance"] = cfg.diffusion.variance
+    return FineSampling(**values)
+
+
+def coarse_condition(coarse01: torch.Tensor, mask: torch.Tensor, outside: str) -> torch.Tensor:
+    """The coarse map as the fine network's condition, in [-1, 1].
+
+    Args:
+        coarse01: (B, 3, R, R) float coarse map in [0, 1] (its off-chart texels are ignored).
+        mask: (B, 1, R, R) float 0/1 chart mask.
+        outside: "zero" (2c - 1 on the charts, 0 off them) | "minus_one" (the authors read the
+            coarse map from a PNG that is black off the charts, so -1 there).
+
+    Returns:
+        (B, 3, R, R) float.
+    """
+    if outside == "zero":
+        return (coarse01 * 2.0 - 1.0) * mask
+    if outside == "minus_one":
+        return coarse01 * mask * 2.0 - 1.0
+    raise ValueError(f"coarse_outside={outside!r}: expected 'zero' or 'minus_one'")
+
+
+def mask_and_dilate(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The authors' finishing of a generated texture: texture x mask, then one 3 x 3 max
+    dilation written outside the mask (cv2.dilate with a 3 x 3 ones kernel, one iteration).
+
+    Off-chart texels next to a chart take the per-channel maximum of their on-chart
+    neighbours; the others are 0. Idempotent, and commutes with any monotone per-texel
+    quantisation (so dilating before or after writing 8-bit PNG levels agrees).
+
+    Args:
+        texture: (B, 3, R, R) float in [0, 1].
+        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
+
+    Returns:
+        (B, 3, R, R): `texture` inside the mask.
+    """
+    m = mask.to(texture.dtype)
+    return dilate_outside_mask(texture * m, m)
