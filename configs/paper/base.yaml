@@ -12,6 +12,7 @@ coarse:
   width_multiplier: 1.0
   diffusion:
     sample_steps: 1024
+  sampler: {preset: authors}   # their released sampler (docs/samplers.md); "pointuv" = ours
 fine:
   channels: [32, 64, 128, 192, 384]
   encoder_blocks: [1, 2, 2, 2, 4]
@@ -22,6 +23,7 @@ fine:
   render_crop: 224
   diffusion:
     sample_steps: 1024
+  sampler: {preset: authors}   # beta_tilde, state renormalised, no clamp, coarse -1 off-chart, mask + dilate
 train:
   batch_size: 8
   ema_decay: 0.9995
