@@ -1,4 +1,4 @@
-"""The pointuv-v1 protocol: paper values, a pinned checksum, variants, seeded cameras on the sphere."""
+"""The pointuv-v1 and authors-v1 protocols: paper values, pinned checksums, variants, seeded cameras, texture rules."""
 import math
 
 import numpy as np
@@ -100,3 +100,43 @@ def test_cameras_follow_the_protocol_geometry():
     az, el = np.array(az), np.array(el)
     assert az.min() >= 0 and az.max() < 360 and el.min() >= 0 and el.max() < 30
     assert abs(az.mean() - 180) < 25 and abs(el.mean() - 15) < 2.5           # uniform draws (240 views)
+
+
+def test_authors_v1_is_their_texture_handling_with_independent_cameras():
+    p = get_protocol("authors-v1")
+    assert (p.paired_cameras, p.real_texture, p.fake_texture) == (False, "gt_dilated", "mask_dilate")
+    assert p.label == "authors-v1" and p.checksum == "54b170585ab1" and p.feature_checksum == "2a463fadc6b4"
+    ours = get_protocol()
+    # everything else is pointuv-v1's
+    same = {k: v for k, v in p.spec().items() if k not in ("name", "paired_cameras", "real_texture", "fake_texture")}
+    assert same == {k: v for k, v in ours.spec().items() if k not in ("name", "paired_cameras")}
+    assert "real_texture" not in ours.spec() and "fake_texture" not in ours.spec()   # pointuv-v1's checksum kept
+    assert p.cameras("m", "real")[0] != p.cameras("m", "fake", 0)[0]
+    assert protocol_from_config(EvalConfig(protocol="authors-v1")) is p
+    assert protocol_from_config(EvalConfig(protocol="authors-v1", paired_cameras=True)).label == "authors-v1+paired_cameras=true"
+    mixed = get_protocol(fake_texture="mask_dilate")
+    assert mixed.label == "pointuv-v1+fake_texture=mask_dilate" and mixed.checksum not in (ours.checksum, p.checksum)
+    with pytest.raises(ProtocolError, match="fake_texture must be one of"):
+        get_protocol(fake_texture="dilate")
+    with pytest.raises(ProtocolError, match="real_texture must be one of"):
+        get_protocol(real_texture="hom")
+
+
+def test_texture_rules_of_the_two_protocols():
+    import torch
+
+    from pointuv.stages.sampling import mask_and_dilate
+
+    g = torch.Generator().manual_seed(0)
+    tex, gt, twin = (torch.rand(3, 9, 9, generator=g) for _ in range(3))
+    mask = torch.zeros(1, 9, 9, dtype=torch.bool)
+    mask[:, 2:6, 3:7] = True
+    ours, theirs = get_protocol(), get_protocol("authors-v1")
+    assert ours.prepare_fake(tex, mask) is tex and ours.prepare_real(gt, twin) is gt
+    assert theirs.prepare_real(gt, twin) is twin and theirs.prepare_real(gt, None) is gt
+    fake = theirs.prepare_fake(tex, mask)
+    assert torch.equal(fake, mask_and_dilate(tex[None], mask[None])[0])
+    assert torch.equal(fake[:, mask[0]], tex[:, mask[0]])
+    ring = torch.nn.functional.max_pool2d(mask[None].float(), 3, 1, 1)[0].bool() & ~mask
+    assert torch.all(fake[:, ~(mask | ring)[0]] == 0) and torch.all(fake[:, ring[0]] > 0)
+    assert torch.equal(theirs.prepare_fake(tex[None], mask[None])[0], fake)
