@@ -7,7 +7,7 @@ Its `label` and `checksum` appear in every table and metrics file, so two number
 comparable exactly when their checksums agree.
 
 `pointuv-v1` is the paper's protocol as the authors' released evaluation code implements it
-(DESIGN.md section 3), with two repairs: cameras are seeded per (mesh id, view index) and shared
+(docs/protocol.md), with two repairs: cameras are seeded per (mesh id, view index) and shared
 by a mesh's real and generated renders (`paired_cameras=False` restores independent draws,
 still seeded), and nothing is skipped silently. Any field changed from a named protocol is
 listed in the label (`pointuv-v1+resize=legacy`) and changes the checksum.
