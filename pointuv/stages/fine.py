@@ -275,7 +275,7 @@ def sample_fine(
         t_c: condition truncation (default cfg.t_c): fraction of the reverse process, from the
             noisiest step, during which the coarse map is shown.
         sample_steps: reverse steps (default cfg.diffusion.sample_steps; < T respaces).
-        sampler: "ancestral" (the paper, sigma^2 = beta_t) or "ddim" (eta = cfg.diffusion.ddim_eta);
+        sampler: "ancestral" (the paper; sigma^2 per cfg.sampler) or "ddim" (eta = cfg.diffusion.ddim_eta);
             default cfg.diffusion.sampler.
         callback: called after every step with the sampler's dict plus "group" (indices of
             the samples in this batch) and "coarse_on" ((B,) bool).
