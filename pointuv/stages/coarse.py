@@ -6,10 +6,11 @@ plus the variational term when the variance is learned (the authors' code; impro
 
 Sampling: ancestral over all T steps (the authors') or a respaced / DDIM chain, one seeded
 noise stream per sample, with the semantics of `CoarseConfig.sampler` (the "pointuv" preset
-clamps x0_hat to [-1, 1] at every step, the "authors" preset does not; docs/samplers.md); the style label is the shape's own at training time and drawn
-uniformly at test time (paper: "we uniformly sample style labels"). The sampled point
-colours become the coarse map (k-NN into every valid texel) and the smooth map (mean per
-4-connected chart region), the fine stage's conditions.
+clamps x0_hat to [-1, 1] at every step, the "authors" preset does not; docs/samplers.md).
+The style label is the shape's own at training time and drawn uniformly at test time
+(paper: "we uniformly sample style labels"). The sampled point colours become the coarse map
+(k-NN into every valid texel) and the smooth map (mean per 4-connected chart region), the
+fine stage's conditions.
 """
 from __future__ import annotations
 
