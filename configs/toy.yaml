@@ -1,6 +1,6 @@
 # The embedded default: the procedural toy set, sized so `pointuv bench` runs on 2 CPU cores
-# in minutes. Same code as the paper configs; only sizes differ. Evaluation uses the paper's
-# protocol unchanged (4 views, 512 x 512, TF-Inception).
+# in minutes. Same code and network wiring as the paper configs (the authors' networks); only
+# sizes differ. Evaluation uses the paper's protocol unchanged (4 views, 512 x 512, TF-Inception).
 name: toy
 seed: 0
 category: all
@@ -28,7 +28,7 @@ fine:
   channels: [16, 32, 48, 64, 96]
   encoder_blocks: [1, 1, 1, 1, 2]
   decoder_blocks: [2, 2, 2, 2, 3]
-  norm_groups: 8
+  norm_groups: 8                # 2 channels per group at level 0, as the paper's 32 channels / 16 groups
   shape_encoding_dim: 16
   render_resolution: 128
   render_crop: 64

@@ -90,7 +90,13 @@ class CoarseConfig:
     shape_code_dim: int = 64         # global shape code f_g
     style_guidance: bool = True      # add the style-label embedding (paper "style guidance");
                                      # the number of styles is data.style_clusters
-    dropout: float = 0.1
+    style_projection: bool = False   # a Linear(embed_dim, embed_dim) after the style embedding (not in
+                                     # the authors' network: their style guidance is the embedding alone)
+    level0_skip: str = "xyz"         # level-0 FP skip: "xyz" = [xyz, normal, f_g] (authors) |
+                                     # "z_t" = [normal, z_t, f_g] (the noisy colour reaches the head directly)
+    shape_encoder_activation: str = "relu"  # E_phi: "relu" = ReLU, ReLU, none (authors) | "silu" = SiLU after each layer
+    cond_hidden: int = 256           # hidden width of the conditioning MLP cond_dim -> cond_hidden -> embed_dim
+    dropout: float = 0.2             # in every PVConv and the classifier (authors' coarse config: 0.2)
     attention: bool = True
     learn_variance: bool = True      # authors' code: learned-range variance, hybrid MSE + VB (overrides
                                      # diffusion.variance); false: diffusion.variance ("beta" = the paper)
@@ -109,7 +115,7 @@ class FineConfig:
     dropout_levels: list[int] = field(default_factory=lambda: [4])
     dropout: float = 0.2
     num_heads: int = 1               # attention heads (authors' code: guided diffusion's default 1)
-    norm_groups: int = 32            # GroupNorm groups (clamped to divide the channels)
+    norm_groups: int = 16            # GroupNorm groups (clamped to divide the channels; authors: 16)
     shape_encoding_dim: int = 32     # per-texel encoding of the 7-channel shape map (0 = raw)
     use_coarse: bool = True          # coarse map as a condition
     use_smooth: bool = True          # smooth map as a condition

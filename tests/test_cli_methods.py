@@ -127,7 +127,7 @@ def test_info_counts_parameters(tiny_registered, tmp_path, capsys):
     rows = json.loads(out.read_text())["networks"]
     # Linear(10, 8) + Linear(8, 8) + Linear(8, 3)
     assert rows == [{"method": "tiny", "stage": "main", "stage_key": rows[0]["stage_key"], "parameters": 88 + 72 + 27}]
-    assert "0.00 M" in capsys.readouterr().out
+    assert "         187  " in capsys.readouterr().out  # exact counts, thousands separated
 
 
 def test_pointuv_train_and_sample_through_the_cli(toy_prepared, tmp_path):

@@ -29,11 +29,57 @@ def test_pvd_parameter_count_and_layout():
 
 def test_coarse_net_parameter_count_at_paper_config():
     net = CoarseNet(CoarseConfig(), num_styles=40)  # on the CPU: meta-device nn.Embedding init is slow
-    assert count_parameters(net) == 27_803_462  # paper: ~27.80 M
+    assert count_parameters(net) == 27_799_302  # the authors' label_shape_cond_pvcnn_generation.Net
     assert count_parameters(net.shape_encoder) == 74_688
-    assert count_parameters(net.style_embed) == 40 * 64 + 64 * 64 + 64
+    assert count_parameters(net.style_embed) == 40 * 64  # the embedding alone
     assert net.backbone.in_channels == 3 + 3 + 3 + 64
+    assert net.backbone.level0_skip_channels == 3 + 3 + 64
     assert net.out_channels == 6
+    acts = [type(m).__name__ for m in net.shape_encoder.texel_mlp]
+    assert acts == ["Conv2d", "ReLU", "Conv2d", "ReLU", "Conv2d"]  # ReLU, ReLU, no activation
+    assert {m.p for m in net.modules() if isinstance(m, torch.nn.Dropout)} == {0.2}
+
+
+def test_coarse_net_named_options_of_the_earlier_wiring():
+    cfg = CoarseConfig(style_projection=True, shape_encoder_activation="silu", level0_skip="z_t")
+    net = CoarseNet(cfg, num_styles=40)
+    assert count_parameters(net) == 27_799_302 + 64 * 64 + 64
+    assert [type(m).__name__ for m in net.shape_encoder.texel_mlp][1::2] == ["SiLU"] * 3
+    clip = CoarseNet(CoarseConfig(style_guidance=False, cond_dim=768), num_styles=40)
+    assert count_parameters(clip) == 28_010_054  # the authors' text_shape_cond_pvcnn_generation.Condition_Net
+    assert [tuple(m.weight.shape) for m in clip.cond_mlp if isinstance(m, torch.nn.Linear)] == [(256, 768), (64, 256)]
+    with pytest.raises(ValueError, match="coarse.level0_skip='noisy': expected one of xyz, z_t"):
+        CoarseNet(CoarseConfig(level0_skip="noisy"), num_styles=4)
+    with pytest.raises(ValueError, match="coarse.shape_encoder_activation='gelu'"):
+        ShapeEncoder(64, activation="gelu")
+
+
+def _level0_skip_seen(net: CoarseNet, z_t, t, inputs) -> torch.Tensor:
+    """The input of the last FP group's MLP, captured by a hook."""
+    seen = []
+    hook = net.backbone.fp_mlps[-1].register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    net(z_t, t, inputs)
+    hook.remove()
+    return seen[0]
+
+
+@pytest.mark.parametrize("skip", ["xyz", "z_t"])
+def test_level0_skip_carries_the_configured_features(skip):
+    torch.manual_seed(0)
+    cfg = CoarseConfig(width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=0.05, level0_skip=skip)
+    net = CoarseNet(cfg, num_styles=3).eval()
+    g = torch.Generator().manual_seed(1)
+    xyz, normals = torch.rand(2, 60, 3, generator=g) - 0.5, torch.randn(2, 60, 3, generator=g)
+    z_t = torch.randn(2, 3, 60, generator=g)
+    inputs = net.prepare(xyz, normals, [torch.randn(7, 8, 8, generator=g) for _ in range(2)], style_label=torch.tensor([0, 2]),
+                         cache_shape_code=True)
+    with torch.no_grad():
+        x = _level0_skip_seen(net, z_t, torch.tensor([5, 900]), inputs)
+    tail = x[:, -70:]  # [interpolated features, time embedding, skip]
+    code = inputs.shape_code[:, :, None].expand(-1, -1, 60)
+    first = xyz.transpose(1, 2) if skip == "xyz" else normals.transpose(1, 2)
+    second = normals.transpose(1, 2) if skip == "xyz" else z_t
+    assert torch.equal(tail, torch.cat([first, second, code], dim=1))
 
 
 def test_scaled_width_and_embedding():

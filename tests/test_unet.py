@@ -67,8 +67,8 @@ def test_paper_config_layout(paper_model):
     assert drops == {0.0}
     low = [m.p for s in enc + list(unet.middle) + dec if s.res.in_layers[-1].out_channels == 384 for m in s.modules() if isinstance(m, nn.Dropout)]
     assert low == [0.2] * (4 + 2 + 5)
-    # GroupNorm(32) everywhere (every width is a multiple of 32).
-    assert {m.num_groups for m in paper_model.modules() if isinstance(m, nn.GroupNorm)} == {32}
+    # GroupNorm(16) everywhere, as the authors' nn.py (with 32 their weights compute another function).
+    assert {m.num_groups for m in paper_model.modules() if isinstance(m, nn.GroupNorm)} == {16}
 
 
 @pytest.mark.parametrize(

@@ -8,12 +8,17 @@ data:
   num_points: 4096
   style_clusters: 40
   style_pca: 5
-coarse:
+coarse:                      # the authors' released network (27,799,302 parameters; docs/authors.md)
   width_multiplier: 1.0
+  dropout: 0.2
+  level0_skip: xyz           # level-0 FP skip [xyz, normal, f_g]
+  shape_encoder_activation: relu   # ReLU, ReLU, no activation
+  style_projection: false    # style guidance is the embedding alone
   diffusion:
     sample_steps: 1024
-fine:
+fine:                        # the authors' released U-Net (53,254,435 parameters)
   channels: [32, 64, 128, 192, 384]
+  norm_groups: 16
   encoder_blocks: [1, 2, 2, 2, 4]
   decoder_blocks: [2, 3, 3, 3, 5]
   p_hybrid: 0.3

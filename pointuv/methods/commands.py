@@ -297,7 +297,7 @@ def run_info(args: argparse.Namespace) -> int:
     width = max((len(r["method"]) for r in rows), default=6)
     print(f"{'method':<{width}}  {'stage':<8} {'parameters':>12}  stage key")
     for r in rows:
-        print(f"{r['method']:<{width}}  {r['stage']:<8} {r['parameters'] / 1e6:>10.2f} M  {r['stage_key']}")
+        print(f"{r['method']:<{width}}  {r['stage']:<8} {r['parameters']:>12,}  {r['stage_key']}")
     if args.json:
         atomic_write_json(args.json, {"config": str(args.config) if args.config else "defaults (paper)", "networks": rows})
     return 0

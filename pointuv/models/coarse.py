@@ -3,12 +3,19 @@
     f_g   = E_phi(x_shape)                                  global shape code (64-d)
     z0hat = G^1([z_coord, z_t, f_g, t, z_style])            per-point colours
 
-E_phi runs per-texel 1x1 convolutions 7 -> 64 -> 128 -> 256 over the shape map, max- and
-average-pools over the texels and projects the pooled 512 values to 64. The denoiser is PVD's
-PVCNN2 whose per-point input is [xyz | normal, z_t, f_g broadcast] (3 + 3 + 3 + 64 channels;
-xyz also places the points). The style label goes through nn.Embedding and a linear layer
-and is added to the time embedding (style guidance); an optional external embedding (CLIP
-text / image, paper section 5.3) goes through an MLP and is added there too.
+E_phi runs per-texel 1x1 convolutions 7 -> 64 (ReLU) -> 128 (ReLU) -> 256 (no activation) over
+the shape map, max- and average-pools over the texels and projects the pooled 512 values to 64.
+The denoiser is PVD's PVCNN2 whose per-point input is [xyz | normal, z_t, f_g broadcast]
+(3 + 3 + 3 + 64 channels; xyz also places the points) and whose level-0 feature-propagation
+skip is [xyz, normal, f_g]. The style label goes through nn.Embedding and is added to the time
+embedding (style guidance); an optional external embedding (CLIP text / image, paper section
+5.3) goes through an MLP cond_dim -> 256 -> 64 (SiLU) and is added there too.
+
+That is the authors' released network, weight for weight (docs/authors.md lists the mapping).
+Three earlier choices stay available as named options for training from scratch:
+`coarse.shape_encoder_activation: silu` (SiLU after every encoder layer),
+`coarse.level0_skip: z_t` (the skip carries [normal, z_t, f_g], so the noisy colour reaches the
+output head directly) and `coarse.style_projection: true` (a Linear after the style embedding).
 """
 from __future__ import annotations
 
@@ -41,15 +48,30 @@ def coarse_variance(cfg: CoarseConfig) -> str:
     return cfg.diffusion.variance
 
 
-class ShapeEncoder(nn.Module):
-    """E_phi: per-texel MLP over the shape map, global max + average pooling, linear to `out_dim`."""
+ENCODER_ACTIVATIONS = ("relu", "silu")
+LEVEL0_SKIPS = ("xyz", "z_t")
 
-    def __init__(self, out_dim: int = 64, widths: Sequence[int] = (64, 128, 256), in_channels: int = SHAPE_MAP_CHANNELS):
+
+class ShapeEncoder(nn.Module):
+    """E_phi: per-texel MLP over the shape map, global max + average pooling, linear to `out_dim`.
+
+    activation "relu": ReLU after every layer but the last, which has none (the authors');
+    "silu": SiLU after every layer.
+    """
+
+    def __init__(self, out_dim: int = 64, widths: Sequence[int] = (64, 128, 256), in_channels: int = SHAPE_MAP_CHANNELS,
+                 activation: str = "relu"):
         super().__init__()
+        if activation not in ENCODER_ACTIVATIONS:
+            raise ValueError(f"coarse.shape_encoder_activation={activation!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
         layers: list[nn.Module] = []
         c = in_channels
-        for w in widths:
-            layers += [nn.Conv2d(c, w, 1), nn.SiLU()]
+        for i, w in enumerate(widths):
+            layers.append(nn.Conv2d(c, w, 1))
+            if activation == "silu":
+                layers.append(nn.SiLU())
+            elif i < len(widths) - 1:
+                layers.append(nn.ReLU())
             c = w
         self.texel_mlp = nn.Sequential(*layers)
         self.proj = nn.Linear(2 * c, out_dim)
@@ -102,13 +124,16 @@ class CoarseNet(nn.Module):
         learned = coarse_variance(cfg) == "learned_range"
         if cfg.style_guidance and num_styles < 1:
             raise ValueError(f"coarse.style_guidance needs at least one style label, got num_styles={num_styles} (data.style_clusters)")
+        if cfg.level0_skip not in LEVEL0_SKIPS:
+            raise ValueError(f"coarse.level0_skip={cfg.level0_skip!r}: expected one of {', '.join(LEVEL0_SKIPS)}")
         self.cfg = cfg
         self.num_styles = num_styles if cfg.style_guidance else 0
         self.out_channels = 6 if learned else 3
         e = cfg.embed_dim
-        self.shape_encoder = ShapeEncoder(cfg.shape_code_dim)
+        self.shape_encoder = ShapeEncoder(cfg.shape_code_dim, activation=cfg.shape_encoder_activation)
         self.backbone = PVCNN2(
             extra_feature_channels=3 + 3 + cfg.shape_code_dim,
+            level0_skip_channels=3 + 3 + cfg.shape_code_dim,  # [xyz, normal, f_g] or [normal, z_t, f_g]
             out_channels=self.out_channels,
             embed_dim=e,
             use_attention=cfg.attention,
@@ -117,8 +142,10 @@ class CoarseNet(nn.Module):
             voxel_resolution_multiplier=cfg.voxel_resolution_multiplier,
             center_multiplier=cfg.center_multiplier,
         )
-        self.style_embed = nn.Sequential(nn.Embedding(num_styles, e), nn.Linear(e, e)) if cfg.style_guidance else None
-        self.cond_mlp = nn.Sequential(nn.Linear(cfg.cond_dim, e), nn.SiLU(), nn.Linear(e, e)) if cfg.cond_dim > 0 else None
+        projection = [nn.Linear(e, e)] if cfg.style_projection else []
+        self.style_embed = nn.Sequential(nn.Embedding(num_styles, e), *projection) if cfg.style_guidance else None
+        h = cfg.cond_hidden
+        self.cond_mlp = nn.Sequential(nn.Linear(cfg.cond_dim, h), nn.SiLU(), nn.Linear(h, e)) if cfg.cond_dim > 0 else None
 
     # ------------------------------------------------------------------ conditioning
 
@@ -193,5 +220,10 @@ class CoarseNet(nn.Module):
         """
         f_g = inputs.shape_code if inputs.shape_code is not None else self.encode_shapes(inputs.shape_maps)
         k = z_t.shape[-1]
-        feats = torch.cat([inputs.normals.transpose(1, 2).to(z_t.dtype), z_t, f_g[:, :, None].expand(-1, -1, k)], dim=1)
-        return self.backbone(inputs.xyz, feats, t, emb=self.condition_embedding(inputs), structure=inputs.structure)
+        normals = inputs.normals.transpose(1, 2).to(z_t.dtype)
+        code = f_g[:, :, None].expand(-1, -1, k)
+        feats = torch.cat([normals, z_t, code], dim=1)
+        # The authors' skip leaves the noisy colour out (their input is [z_t, xyz, normal, f_g] and
+        # PVD's skip drops its first three channels); "z_t" is PVD's skip of our input order.
+        skip = torch.cat([inputs.xyz.transpose(1, 2).to(z_t.dtype), normals, code], dim=1) if self.cfg.level0_skip == "xyz" else feats
+        return self.backbone(inputs.xyz, feats, t, emb=self.condition_embedding(inputs), structure=inputs.structure, level0_skip=skip)

@@ -267,6 +267,9 @@ class PVCNN2(nn.Module):
         center_multiplier: scales every SA level's number of FPS centres (PVD: 1.0), for point
             clouds much smaller than PVD's; a level never takes more centres than its points.
         sa_blocks, fp_blocks: the layer table (default PVD's).
+        level0_skip_channels: channels of the feature-propagation skip at level 0; None = PVD's
+            skip, the input features without xyz (`extra_feature_channels`). A network that passes
+            its own skip to `forward` (Point-UV's [xyz, normal, f_g]) gives its width here.
     """
 
     def __init__(
@@ -281,6 +284,7 @@ class PVCNN2(nn.Module):
         center_multiplier: float = 1.0,
         sa_blocks=PVD_SA_BLOCKS,
         fp_blocks=PVD_FP_BLOCKS,
+        level0_skip_channels: int | None = None,
     ):
         super().__init__()
         if extra_feature_channels < 0:
@@ -339,8 +343,10 @@ class PVCNN2(nn.Module):
             channels = sa.out_channels
         self.global_attention = Attention(channels, 8, dim=1) if use_attention else None
 
-        # FP groups: the skip at level 0 is the input without xyz (PVD: sa_in_channels[0] = extra).
-        skip_channels[0] = extra_feature_channels
+        # FP groups: the skip at level 0 is the input without xyz (PVD: sa_in_channels[0] = extra)
+        # unless the caller supplies its own.
+        self.level0_skip_channels = extra_feature_channels if level0_skip_channels is None else level0_skip_channels
+        skip_channels[0] = self.level0_skip_channels
         self.fp_mlps = nn.ModuleList()
         self.fp_convs = nn.ModuleList()
         for j, lvl in enumerate(self.fp_levels):
@@ -412,6 +418,7 @@ class PVCNN2(nn.Module):
         t: torch.Tensor,
         emb: torch.Tensor | None = None,
         structure: PointStructure | None = None,
+        level0_skip: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Denoise per-point features.
 
@@ -421,6 +428,8 @@ class PVCNN2(nn.Module):
             t: (B,) int64 original diffusion timesteps.
             emb: optional (B, embed_dim) added to the time embedding (style, external conditions).
             structure: `self.structure(xyz)`, computed here if not given.
+            level0_skip: (B, level0_skip_channels, N) float skip of the last FP group; None =
+                `features` (PVD).
         Returns:
             (B, out_channels, N) float.
         """
@@ -445,7 +454,11 @@ class PVCNN2(nn.Module):
             for conv in convs:
                 x = conv(x, structure.grids[(i, conv.resolution)])
             x = sa(x, structure.offsets[i], structure.neighbors[i])
-        skips[0] = features
+        if level0_skip is None:
+            level0_skip = features
+        if level0_skip.shape[1] != self.level0_skip_channels or level0_skip.shape[2] != n:
+            raise ValueError(f"PVCNN2: level-0 skip must be (B, {self.level0_skip_channels}, {n}), got {tuple(level0_skip.shape)}")
+        skips[0] = level0_skip
         if self.global_attention is not None:
             x = self.global_attention(x)
         for j, (mlp, convs) in enumerate(zip(self.fp_mlps, self.fp_convs)):

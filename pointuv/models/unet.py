@@ -169,7 +169,7 @@ class UNet(nn.Module):
         dropout_levels: levels whose ResBlocks use `dropout` (paper: [4]); elsewhere 0.
         dropout: dropout probability inside ResBlocks of `dropout_levels` (paper: 0.2).
         num_heads: attention heads.
-        norm_groups: GroupNorm groups, clamped per layer to divide the channels.
+        norm_groups: GroupNorm groups, clamped per layer to divide the channels (authors: 16).
         cond_dim: width of an optional external embedding (e.g. CLIP), passed through an MLP and
             added to the time embedding; 0 = no such input.
 
@@ -187,7 +187,7 @@ class UNet(nn.Module):
         dropout_levels: Sequence[int] = (),
         dropout: float = 0.0,
         num_heads: int = 1,
-        norm_groups: int = 32,
+        norm_groups: int = 16,
         cond_dim: int = 0,
     ):
         super().__init__()
