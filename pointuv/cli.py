@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "pointuv.data.prepare",
     "pointuv.data.toyset",
     "pointuv.methods.commands",
+    "pointuv.interop.commands",
     "eval.bench",
     "eval.commands",
     "eval.report",

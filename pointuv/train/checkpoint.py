@@ -26,6 +26,9 @@ agree share it::
                     (seed, step, sample index), so the step counter is the generator state
     dataset         {"root", "split", "num_shapes", "ids_sha1"} of the training data
     world_size, num_parameters, torch_version
+    imported        only in checkpoints converted from another release (`pointuv import-checkpoint`):
+                    {"format", "source", "source_sha1", "source_key", "network", "stripped_prefix"};
+                    then step is 0, optimizer / lr_scheduler are empty and model == ema
 """
 from __future__ import annotations
 
@@ -60,6 +63,23 @@ def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
     return path
 
 
+def read_torch_file(path: str | Path) -> Any:
+    """`torch.load(path, weights_only=True)` on the CPU, for any checkpoint (ours or imported).
+
+    Raises:
+        FileNotFoundError: no file at `path`.
+        CheckpointError: truncated, not a torch file, or holding objects other than plain
+            containers and tensors (refused by weights_only), with torch's reason.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as e:
+        raise CheckpointError(f"{path}: not a loadable checkpoint ({_load_reason(e)})") from None
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint on the CPU with ``weights_only=True``.
 
@@ -70,12 +90,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as e:
-        raise CheckpointError(f"{path}: not a loadable checkpoint ({_load_reason(e)})") from None
+    state = read_torch_file(path)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path}: not a pointuv checkpoint (format {found!r}, expected {FORMAT!r})")
