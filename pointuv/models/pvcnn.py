@@ -1,7 +1,7 @@
 """PVCNN2, the point-voxel diffusion backbone of PVD (Zhou et al. 2021), in pure PyTorch.
 
-The layer table and the way PVD's builder reads it are reproduced exactly (DESIGN.md
-section 4): 4 set-abstraction (SA) groups and 4 feature-propagation (FP) groups, 14 PVConvs
+The layer table and the way PVD's builder reads it are reproduced exactly (parameter counts
+in docs/authors.md): 4 set-abstraction (SA) groups and 4 feature-propagation (FP) groups, 14 PVConvs
 (SA group 0 two, SA groups 1 and 2 one each, FP groups 3 + 3 + 2 + 2), voxel attention only
 in the PVConv of SA group 1, global attention over the 16 deepest points, GroupNorm(8) +
 Swish everywhere, squeeze-excitation in every PVConv, a sinusoidal time embedding through
