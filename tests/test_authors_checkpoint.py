@@ -72,8 +72,10 @@ def test_every_key_maps_strictly_and_back_bit_identically(network, tmp_path):
     stage = network.split("_")[0]
     cfg = CONFIG[network.split("_")[1]]
     run = tmp_path / "run"
-    assert main(["import-checkpoint", str(src), "--format", "authors", "--stage", stage, "--config", str(cfg), "--out", str(run)]) == 0
-    method = get_method("pointuv", load_config(cfg))
+    name = "pointuv-text" if network.endswith("_clip") else "pointuv"  # their conditional ones are our pointuv-text
+    assert main(["import-checkpoint", str(src), "--format", "authors", "--stage", stage, "--config", str(cfg), "--out", str(run),
+                 "--method", name]) == 0
+    method = get_method(name, load_config(cfg))
     ckpt = run / method.stage_key(stage) / "checkpoint.pt"
     saved = load_checkpoint(ckpt)
     assert saved["imported"]["network"] == network and saved["num_parameters"] == authors_parameter_count(network)

@@ -79,8 +79,7 @@ def test_paper_config_parameter_counts():
 
     m = get_method("pointuv", Config())
     coarse, fine = count_stage_parameters(m, "coarse"), count_stage_parameters(m, "fine")
-    assert coarse == pytest.approx(27.80e6, rel=0.01), coarse     # DESIGN.md section 4: ~27.80 M
-    assert fine == pytest.approx(53e6, rel=0.02), fine            # DESIGN.md section 4: ~53 M
+    assert (coarse, fine) == (27_799_302, 53_254_435)  # the authors' networks (docs/authors.md)
 
 
 def test_unknown_stage_is_refused(tiny_cfg):

@@ -16,6 +16,9 @@ On disk, one folder per shape id under a dataset root::
         atlas.npz            vertices (V,3) f32 normalised, faces (F,3) int64, uv (V,2) f32
         model.obj/.mtl, texture.png   the normalised mesh in the new atlas, for viewers
         meta.json            shape_id, category, source, num_faces, resolution, ...
+        clip_text.npy        optional: float32 (M, 768) or (768,) OpenAI CLIP ViT-L/14 text embeddings
+        clip_image.npy       optional: the same for images (read by pointuv-text / pointuv-image,
+                             pointuv.methods.conditional)
 
 Texture-space convention (used everywhere): an R x R image array is indexed [row, col] with
 row 0 at the top of the PNG; texel (row i, col j) has its centre at u = (j + 0.5) / R,

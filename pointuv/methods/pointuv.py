@@ -123,7 +123,8 @@ class PointUV(Method):
         if stage == "coarse":
             from pointuv.stages.coarse import coarse_training_loss
 
-            return coarse_training_loss(model, batch, self._schedule("coarse"), self.cfg.coarse, generators)
+            return coarse_training_loss(model, batch, self._schedule("coarse"), self.cfg.coarse, generators,
+                                        cond=self.training_condition(batch, generators))
         from pointuv.stages.fine import ConditionCache, fine_training_loss
         from pointuv.stages.render_loss import RenderBank
 
@@ -132,7 +133,18 @@ class PointUV(Method):
         if self._render_bank is None and self.cfg.fine.render_loss_weight > 0:
             self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed)
         return fine_training_loss(model, batch, self._schedule("fine"), self.cfg.fine, generators,
+                                  cond=self.training_condition(batch, generators),
                                   gbuffers=self._render_bank, conditions=self._conditions)
+
+    # -- external conditions (none here; pointuv.methods.conditional adds CLIP embeddings) --
+
+    def training_condition(self, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> torch.Tensor | None:
+        """(B, cond_dim) embedding each training sample is conditioned on, or None."""
+        return None
+
+    def sampling_condition(self, shapes: Sequence[PreparedShape], seeds: Sequence[int]) -> torch.Tensor | None:
+        """(B, cond_dim) embedding each texture is conditioned on (a function of its shape and seed), or None."""
+        return None
 
     # -- sampling -----------------------------------------------------------------
 
@@ -182,7 +194,8 @@ class PointUV(Method):
         if len(seeds) != len(shapes):
             raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
         coarse_seeds = [derive_seed(int(s), _COARSE) for s in seeds]
-        point_colors = sample_coarse(models["coarse"], shapes, coarse_seeds, self.cfg.coarse,
+        cond = self.sampling_condition(shapes, seeds)
+        point_colors = sample_coarse(models["coarse"], shapes, coarse_seeds, self.cfg.coarse, cond=cond,
                                      style_labels=self.style_labels(seeds, style), sample_steps=sample_steps, progress=progress)
         maps = [coarse_stage_maps(s, pc) for s, pc in zip(shapes, point_colors)]
         coarse_maps = [_chw(c, s.resolution) for (c, _), s in zip(maps, shapes)]
@@ -199,7 +212,7 @@ class PointUV(Method):
             coarse_maps if fine_cfg.use_coarse else None,
             smooth_maps if fine_cfg.use_smooth else None,
             [derive_seed(int(s), _FINE) for s in seeds], fine_cfg,
-            t_c=t_c, sample_steps=sample_steps, progress=progress,
+            t_c=t_c, sample_steps=sample_steps, progress=progress, cond=cond,
         )
 
     def sample_intermediates(self) -> dict[str, list[torch.Tensor]]:

@@ -30,6 +30,8 @@ METHODS: dict[str, MethodSpec] = {
     "pvd-tex": MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour"),
     "texture-fields": MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)"),
     "uv-diffusion": MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)"),
+    "pointuv-text": MethodSpec("pointuv.methods.conditional:ConditionalPointUV", "Point-UV conditioned on CLIP text embeddings (clip_text.npy; paper section 5.3)", {"methods.pointuv-text.embedding": "text", "coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim": 768}),
+    "pointuv-image": MethodSpec("pointuv.methods.conditional:ConditionalPointUV", "Point-UV conditioned on CLIP image embeddings (clip_image.npy; paper section 5.3)", {"methods.pointuv-image.embedding": "image", "coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim": 768}),
 }
 
 
