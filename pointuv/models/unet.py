@@ -21,7 +21,8 @@ Layer table at the paper config (levels 0..4, 512 x 512 input):
       3      192          2               3            0.0       no         64
       4      384          4               5            0.2       yes        32
 
-plus guided diffusion's middle block (ResBlock, attention, ResBlock) at level 4. Every decoder
+plus guided diffusion's middle block (ResBlock, attention, ResBlock) at level 4, GroupNorm with
+16 groups everywhere (the authors' released network, 53,254,435 parameters). Every decoder
 level has one block more than its encoder level, because it also consumes the skip from the
 level's downsampling layer (or, at level 0, from the input convolution).
 """
