@@ -20,8 +20,9 @@ On disk, one folder per shape id under a dataset root::
         optional, `--source authors` only (`pointuv.data.authors`):
         texture_hom.png      (R,R,3) uint8, their GT texture dilated outside the charts
                              (`uv_texture_hom_512.png`; the real texture of their evaluation)
-        clip_text.npy        (M,768) float32 CLIP ViT-L/14 text embeddings (M captions)
-        clip_image.npy       (M,768) float32 CLIP ViT-L/14 image embeddings
+        clip_text.npy        (M,768) or (768,) float32 OpenAI CLIP ViT-L/14 text embeddings
+        clip_image.npy       the same for images (read by pointuv-text / pointuv-image,
+                             pointuv.methods.conditional)
 
 Frames: `--source meshes` / `shapenet` normalise every mesh into [-0.5, 0.5]^3 (bounding box
 centred, longest side 1; manifest frame normalisation "unit-cube"); `--source authors` keeps

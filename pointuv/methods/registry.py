@@ -45,6 +45,9 @@ class MethodSpec:
 
 
 _PUV = "pointuv.methods.pointuv:PointUV"
+_COND = "pointuv.methods.conditional:ConditionalPointUV"
+# Conditional generation (paper section 5.3): the 768-d CLIP embedding replaces style guidance.
+_CLIP = {"coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim": 768}
 
 # One line per method.
 METHODS: dict[str, MethodSpec] = {
@@ -56,6 +59,8 @@ METHODS: dict[str, MethodSpec] = {
     "pvd-tex": MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour", "PVD-Tex"),
     "texture-fields": MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)", "Texture Fields"),
     "uv-diffusion": MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)", "UV diffusion", ablation_label="w/o coarse stage"),
+    "pointuv-text": MethodSpec(_COND, "Point-UV conditioned on CLIP text embeddings (clip_text.npy; paper section 5.3)", "Point-UV (text)", "comparison", {"methods.pointuv-text.embedding": "text", **_CLIP}),
+    "pointuv-image": MethodSpec(_COND, "Point-UV conditioned on CLIP image embeddings (clip_image.npy; paper section 5.3)", "Point-UV (image)", "comparison", {"methods.pointuv-image.embedding": "image", **_CLIP}),
 }
 
 # Rows of the paper's tables that have no implementation here: the paper's numbers only.

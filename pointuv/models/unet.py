@@ -21,7 +21,8 @@ Layer table at the paper config (levels 0..4, 512 x 512 input):
       3      192          2               3            0.0       no         64
       4      384          4               5            0.2       yes        32
 
-plus guided diffusion's middle block (ResBlock, attention, ResBlock) at level 4. Every decoder
+plus guided diffusion's middle block (ResBlock, attention, ResBlock) at level 4, GroupNorm with
+16 groups everywhere (the authors' released network, 53,254,435 parameters). Every decoder
 level has one block more than its encoder level, because it also consumes the skip from the
 level's downsampling layer (or, at level 0, from the input convolution).
 """
@@ -169,7 +170,7 @@ class UNet(nn.Module):
         dropout_levels: levels whose ResBlocks use `dropout` (paper: [4]); elsewhere 0.
         dropout: dropout probability inside ResBlocks of `dropout_levels` (paper: 0.2).
         num_heads: attention heads.
-        norm_groups: GroupNorm groups, clamped per layer to divide the channels.
+        norm_groups: GroupNorm groups, clamped per layer to divide the channels (authors: 16).
         cond_dim: width of an optional external embedding (e.g. CLIP), passed through an MLP and
             added to the time embedding; 0 = no such input.
 
@@ -187,7 +188,7 @@ class UNet(nn.Module):
         dropout_levels: Sequence[int] = (),
         dropout: float = 0.0,
         num_heads: int = 1,
-        norm_groups: int = 32,
+        norm_groups: int = 16,
         cond_dim: int = 0,
     ):
         super().__init__()
