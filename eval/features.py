@@ -27,6 +27,7 @@ from torch_fidelity.feature_extractor_base import FeatureExtractorBase
 
 from eval.protocol import INCEPTION_SHA1, Protocol
 from eval.resize import resize_for_features
+from pointuv.errors import PointUVError
 from pointuv.io import sha1_file
 
 WEIGHTS_ENV = "POINTUV_INCEPTION_WEIGHTS"
@@ -36,7 +37,7 @@ FEATURE_LAYER = "2048"
 TORCH_FIDELITY_NAMES = {"clean": "pointuv-inception-clean", "legacy": "pointuv-inception-legacy"}
 
 
-class WeightsError(ValueError):
+class WeightsError(PointUVError, ValueError):
     """Feature-extractor weights that are missing or do not match the protocol's checksum."""
 
 

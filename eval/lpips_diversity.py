@@ -28,6 +28,7 @@ import torch
 
 from eval.bootstrap import Interval
 from eval.schema import LPIPS_RANDOM_NOTE
+from pointuv.errors import PointUVError
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"     # torchvision names its files by sha256 prefix
@@ -35,7 +36,7 @@ TRUNK_ENV = "POINTUV_LPIPS_TRUNK"
 TRUNKS = ("alexnet", "random")
 
 
-class LPIPSWeightsError(ValueError):
+class LPIPSWeightsError(PointUVError, ValueError):
     """The AlexNet trunk file is missing or is not torchvision's file."""
 
 

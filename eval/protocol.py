@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from eval.resize import RESIZE_MODES
+from pointuv.errors import PointUVError
 from pointuv.render.camera import PAPER_FOVY_DEG, Camera
 from pointuv.render.gbuffer import BACKENDS as GBUFFER_BACKENDS
 
@@ -39,7 +40,7 @@ _NOT_FEATURE_FIELDS = ("kid_subsets", "kid_subset_size", "kid_degree", "kid_coef
 ROLES = ("real", "fake")
 
 
-class ProtocolError(ValueError):
+class ProtocolError(PointUVError, ValueError):
     """An unknown protocol name or an invalid protocol field."""
 
 

@@ -27,13 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pointuv.errors import PointUVError
+
 SCHEMA_VERSION = 1
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
 
 
-class SchemaError(ValueError):
+class SchemaError(PointUVError, ValueError):
     """A metrics file that is unreadable, of another schema version, or malformed."""
 
 

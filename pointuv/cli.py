@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
+
+from pointuv.errors import PointUVError, is_user_os_error, os_error_line
 
 # module paths whose `register(subparsers)` adds subcommands, in `--help` order
 COMMAND_MODULES = [
@@ -22,7 +26,7 @@ COMMAND_MODULES = [
 ]
 
 
-class CLIError(Exception):
+class CLIError(PointUVError):
     """An expected failure: printed as one line, exit code 2."""
 
 
@@ -46,13 +50,43 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except CLIError as e:
-        print(f"pointuv {args.command}: error: {e}", file=sys.stderr)
+    except Exception as e:  # noqa: BLE001 - sorted below: expected failures print one line, bugs re-raise
+        line = expected_failure(e)
+        if line is None:
+            raise
+        print(f"pointuv {args.command}: error: {line}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        # Library errors (ConfigError, DatasetError, ...) carry a message naming the file.
-        print(f"pointuv {args.command}: error: {e}", file=sys.stderr)
-        return 2
+
+
+_PROJECT_ROOTS = tuple(str(Path(__file__).resolve().parent.parent / d) + os.sep for d in ("pointuv", "eval", "baselines"))
+
+
+def expected_failure(e: BaseException) -> str | None:
+    """The one line to print for an expected failure, or None for a bug (shown as a traceback).
+
+    Expected: the project's own errors (`PointUVError`, and error classes defined in the
+    project that do not derive from it yet), OS errors of the user's environment (no space,
+    permission, a file where a folder should be, a symlink loop, ...: one line naming the
+    path), and a plain `ValueError` / `FileNotFoundError` our own code raised on purpose. A
+    `KeyError`, or a `ValueError` raised inside a library, is a bug and is not swallowed.
+    """
+    if isinstance(e, PointUVError):
+        return str(e)
+    if isinstance(e, OSError) and e.errno is not None and is_user_os_error(e):
+        return os_error_line(e)
+    if isinstance(e, (ValueError, FileNotFoundError)):
+        if type(e).__module__.split(".")[0] in ("pointuv", "eval", "baselines") or _raised_by_project(e):
+            return str(e)
+    return None
+
+
+def _raised_by_project(e: BaseException) -> bool:
+    tb = e.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return os.path.abspath(tb.tb_frame.f_code.co_filename).startswith(_PROJECT_ROOTS)
 
 
 if __name__ == "__main__":

@@ -22,8 +22,10 @@ from typing import Any
 
 import yaml
 
+from pointuv.errors import PointUVError
 
-class ConfigError(ValueError):
+
+class ConfigError(PointUVError, ValueError):
     """A config file or mapping that does not match the schema."""
 
 

@@ -11,11 +11,14 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
+
+from pointuv.errors import PointUVError, path_problem
 
 
 @contextlib.contextmanager
@@ -98,17 +101,86 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     return Path(path)
 
 
+class ImageReadError(PointUVError, ValueError):
+    """A file that cannot be read as an image (missing, not an image, truncated, too large);
+    the message names the file and the reason."""
+
+
+# An image larger than this many pixels is refused before it is decoded: PIL's own bomb check
+# only warns below twice its limit, and a 2 KB PNG can claim 10^10 pixels.
+MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+_ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")
+
+
+def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray, bool]:
+    """A decoded PIL image of any mode -> ((H, W, 3) `dtype` in [0, 1], had_alpha).
+
+    Alpha is composited onto white. 16-bit samples ("I;16*", and "I", which PIL uses for
+    16-bit PNG grayscale) are divided by 65535, not clipped at 255 (PIL's `convert("RGB")`
+    saturates them); "I" values beyond 16 bits are 32-bit and divided by 2^32 - 1; "F"
+    (float) is taken as [0, 1] and clipped.
+
+    Raises:
+        ValueError: a mode PIL cannot turn into RGB (the caller names the file).
+    """
+    mode = im.mode
+    if mode in _ALPHA_MODES or (mode == "P" and "transparency" in im.info):
+        rgba = np.asarray(im.convert("RGBA"), dtype) / 255.0
+        return rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]), True
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        a = np.asarray(im).astype(np.float64)
+        if a.ndim == 3:
+            a = a[..., 0]
+        if mode == "F":
+            g = np.clip(np.nan_to_num(a, nan=0.0), 0.0, 1.0)
+        else:
+            g = np.clip(a, 0, None) / (65535.0 if a.max(initial=0) <= 65535 else 4294967295.0)
+        return np.repeat(g.astype(dtype)[..., None], 3, axis=2), False
+    return np.asarray(im.convert("RGB"), dtype) / 255.0, False
+
+
+def read_image(path: str | Path, max_pixels: int = MAX_IMAGE_PIXELS, dtype: type = np.float32) -> tuple[np.ndarray, bool]:
+    """The one image reader of the project: a file -> ((H, W, 3) `dtype` in [0, 1], had_alpha).
+
+    Every PIL mode is accepted (see `image_to_rgb`: 16-bit scaled, alpha composited onto white).
+
+    Raises:
+        ImageReadError: naming the file: missing (or a symlink loop), not an image, truncated or
+            corrupt, more than `max_pixels` pixels (decompression bomb), or an unconvertible mode.
+    """
+    path = Path(path)
+    problem = path_problem(path)
+    if problem is not None:
+        raise ImageReadError(f"{path}: {problem}")
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            if w * h > max_pixels:
+                raise ImageReadError(f"{path}: image claims {w} x {h} = {w * h} pixels, more than the "
+                                     f"{max_pixels} allowed (a decompression bomb?); refused")
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", Image.DecompressionBombWarning)
+                im.load()
+            return image_to_rgb(im, dtype)
+    except ImageReadError:
+        raise
+    except UnidentifiedImageError:
+        raise ImageReadError(f"{path}: not an image file (PIL cannot identify it)") from None
+    except MemoryError:
+        raise
+    except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError, zlib.error ... on bad bytes
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ImageReadError(f"{path}: unreadable image ({type(e).__name__}{': ' + msg if msg else ''})") from None
+
+
 def load_rgb(path: str | Path) -> tuple[np.ndarray, bool]:
-    """Read an image as H x W x 3 uint8, compositing any alpha onto white.
+    """Read an image as H x W x 3 uint8 (`read_image`, quantised), compositing any alpha onto white.
 
     Returns:
-        (image, had_alpha). PIL's `convert("RGB")` would drop alpha without compositing.
+        (image, had_alpha).
+
+    Raises:
+        ImageReadError: see `read_image`.
     """
-    with Image.open(path) as im:
-        im.load()
-        had_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
-        if had_alpha:
-            rgba = np.asarray(im.convert("RGBA"), np.float64) / 255.0
-            rgb = rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:])
-            return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8), True
-        return np.asarray(im.convert("RGB"), np.uint8).copy(), False
+    rgb, had_alpha = read_image(path, dtype=np.float64)
+    return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8), had_alpha

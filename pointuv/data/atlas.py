@@ -23,9 +23,10 @@ import numpy as np
 import xatlas
 
 from pointuv.data.mesh import corner_normals, face_normals
+from pointuv.errors import PointUVError
 
 
-class AtlasError(ValueError):
+class AtlasError(PointUVError, ValueError):
     """xatlas could not produce a usable single-atlas parameterisation."""
 
 

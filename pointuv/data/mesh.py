@@ -16,15 +16,21 @@ Appearance precedence per face (what `pointuv.data.transfer` samples):
 Texture alpha is composited onto white (as `pointuv.io.load_rgb` does); vertex-colour alpha
 is ignored.
 
-Missing texture images (a material names a file that does not exist) follow
+Missing or unreadable texture images (a material names a file that does not exist, is not an
+image, is truncated, or claims more than `pointuv.io.MAX_IMAGE_PIXELS` pixels) follow
 `data.on_missing_texture`: "fallback" (default) uses the material colour and records a
-warning that ends up in the manifest and meta.json; "fail" refuses the mesh.
+warning that ends up in the manifest, meta.json and the prepare summary; "fail" refuses the
+mesh. Companion files (MTL libraries, textures, glTF buffers) are only read from inside the
+mesh's texture root (`texture_root`: the mesh's folder, or the shape folder of ShapeNet's
+`<id>/models/model_normalized.obj` layout, whose textures sit in `<id>/images/`); a reference
+outside it (`map_Kd ../../etc/passwd`) is refused and never opened.
 
 Rejected files raise `MeshError` (a ValueError) naming the file and the problem; files with
 an extension we do not read raise `UnsupportedMeshError` and are reported as skipped.
 """
 from __future__ import annotations
 
+import io
 import json
 import logging
 import re
@@ -33,6 +39,10 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from PIL import Image
+
+from pointuv.errors import PointUVError, path_problem
+from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply")
 DEFAULT_COLOR = (0.8, 0.8, 0.8)
@@ -40,7 +50,7 @@ DEGENERATE_AREA = 1e-12      # triangle area (normalised units, longest side 1) 
 WELD_DIGITS = 9              # vertices equal to 1e-9 of the longest side are welded
 
 
-class MeshError(ValueError):
+class MeshError(PointUVError, ValueError):
     """A mesh file that cannot be used (message names the file and the problem)."""
 
 
@@ -57,12 +67,14 @@ class Material:
         color: (3,) float32 in [0, 1], diffuse / base colour used when there is no image.
         image: (H, W, 3) float32 in [0, 1] texture, row 0 = top (v = 1), or None.
         image_factor: (3,) float32 multiplier applied to image samples (glTF baseColorFactor; 1 for OBJ).
+        image_problem: why a declared texture image could not be decoded ("" if none).
     """
 
     name: str
     color: np.ndarray
     image: np.ndarray | None = None
     image_factor: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
+    image_problem: str = ""          # why a texture the file declares could not be decoded ("" = none)
 
 
 @dataclass
@@ -159,18 +171,44 @@ def _gltf_uris(path: Path) -> list[Path]:
     return [path.parent / u for u in uris if isinstance(u, str) and not u.startswith("data:")]
 
 
-def source_files(path: str | Path) -> list[Path]:
-    """The mesh file and every companion it references (MTL libraries, texture images,
-    glTF buffers), existing or not, so a content hash changes when any of them does."""
+def texture_root(path: str | Path) -> Path:
+    """The folder a mesh's companion files must lie in: the mesh's folder, or the shape folder
+    for ShapeNet's `<id>/models/model_normalized.obj` layout (textures in `<id>/images/`)."""
     path = Path(path)
-    files = [path]
+    return path.parent.parent if path.parent.name == "models" else path.parent
+
+
+def _inside(p: Path, root: Path) -> bool:
+    try:
+        return Path(p).resolve().is_relative_to(Path(root).resolve())
+    except (OSError, RuntimeError):          # a symlink loop: not provably inside
+        return False
+
+
+def _companions(path: Path, root: Path) -> tuple[list[Path], list[str]]:
+    """(companion files inside `root`, existing or not; references outside it, never opened)."""
+    files, outside = [], []
     suffix = path.suffix.lower()
     if suffix == ".obj":
         for lib in _obj_material_libraries(path):
+            if not _inside(lib, root):
+                outside.append(f"material library {lib}")
+                continue
             files.append(lib)
-            files.extend(p for _, p in _mtl_textures(lib).values())
+            for ref, tex in _mtl_textures(lib).values():
+                (files.append(tex) if _inside(tex, root) else outside.append(f"texture image {ref} (-> {tex})"))
     elif suffix == ".gltf":
-        files.extend(_gltf_uris(path))
+        for u in _gltf_uris(path):
+            (files.append(u) if _inside(u, root) else outside.append(f"buffer / image {u}"))
+    return files, outside
+
+
+def source_files(path: str | Path, root: str | Path | None = None) -> list[Path]:
+    """The mesh file and every companion it references inside its texture root (MTL libraries,
+    texture images, glTF buffers), existing or not, so a content hash changes when any of them
+    does. References outside the root are left out: they are refused, never opened."""
+    path = Path(path)
+    files = [path] + _companions(path, Path(root) if root is not None else texture_root(path))[0]
     seen, out = set(), []
     for f in files:
         if f not in seen:
@@ -179,20 +217,57 @@ def source_files(path: str | Path) -> list[Path]:
     return out
 
 
+class _RootedResolver(trimesh.resolvers.FilePathResolver):
+    """trimesh's file resolver, serving companions from inside `root` only (not just the mesh's
+    own folder, so ShapeNet's `../images/` textures load), and noting why an image was refused."""
+
+    def __init__(self, mesh_path: Path, root: Path):
+        super().__init__(str(mesh_path))
+        self.root = Path(root).resolve()
+        self.problems: dict[str, str] = {}          # reference as written -> reason
+
+    def absolute(self, name: str) -> Path:
+        path = (Path(self.parent).resolve() / name.strip()).resolve()
+        if not path.is_relative_to(self.root):
+            raise ValueError(f"{name!r} lies outside the texture root {self.root}")
+        return path
+
+    def get(self, name: str):
+        data = super().get(name)
+        if Path(name.strip()).suffix.lower() not in (".mtl", ".bin"):
+            try:
+                with Image.open(io.BytesIO(data)) as im:
+                    w, h = im.size
+            except Exception:  # noqa: BLE001 - whatever PIL raises, it is not an image we can use
+                self.problems[name.strip()] = "is not an image file"
+                raise
+            if w * h > MAX_IMAGE_PIXELS:
+                self.problems[name.strip()] = f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
+                raise ValueError(self.problems[name.strip()])
+        return data
+
+
 # --------------------------------------------------------------------------- appearance
 
 
 def pil_to_rgb(image) -> np.ndarray:
-    """PIL image -> (H, W, 3) float32 in [0, 1], alpha composited onto white."""
-    mode = image.mode
-    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in image.info):
-        rgba = np.asarray(image.convert("RGBA"), np.float32) / 255.0
-        return rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:])
-    if mode.startswith("I;16") or mode == "I":
-        arr = np.asarray(image, np.float32)
-        arr = arr / (65535.0 if arr.max() > 255 else 255.0)
-        return np.repeat(arr[..., None], 3, axis=2)
-    return np.asarray(image.convert("RGB"), np.float32) / 255.0
+    """PIL image -> (H, W, 3) float32 in [0, 1], alpha composited onto white, 16-bit scaled
+    (`pointuv.io.image_to_rgb`, the project's one image conversion)."""
+    return image_to_rgb(image)[0]
+
+
+def _decoded(img, mname: str) -> tuple[np.ndarray | None, str]:
+    """A texture trimesh handed over (lazily opened), decoded; (None, reason) if it cannot be."""
+    if img is None:
+        return None, ""
+    try:
+        w, h = img.size
+        if w * h > MAX_IMAGE_PIXELS:
+            return None, f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
+        return pil_to_rgb(img), ""
+    except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, zlib.error ... on bad bytes
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        return None, f"cannot be decoded ({type(e).__name__}{': ' + msg if msg else ''})"
 
 
 def _rgb01(color, default=DEFAULT_COLOR) -> np.ndarray:
@@ -213,12 +288,12 @@ def _material_of(visual, name: str) -> Material:
     mname = getattr(mat, "name", None) or name
     if isinstance(mat, trimesh.visual.material.PBRMaterial):
         factor = _rgb01(mat.baseColorFactor, default=(1.0, 1.0, 1.0))
-        img = mat.baseColorTexture
-        return Material(mname, factor, None if img is None else pil_to_rgb(img), factor)
-    img = getattr(mat, "image", None)
+        image, problem = _decoded(mat.baseColorTexture, mname)
+        return Material(mname, factor, image, factor, problem)
+    image, problem = _decoded(getattr(mat, "image", None), mname)
     kd = (getattr(mat, "kwargs", None) or {}).get("kd")      # the MTL's float Kd; `diffuse` is 8-bit
     color = _rgb01(kd, default=(1.0, 1.0, 1.0)) if kd is not None else _rgb01(getattr(mat, "diffuse", None))
-    return Material(mname, color, None if img is None else pil_to_rgb(img))
+    return Material(mname, color, image, image_problem=problem)
 
 
 def _geometry_appearance(geom: trimesh.Trimesh, name: str):
@@ -257,13 +332,13 @@ def _rgb01_rows(colors) -> np.ndarray:
 # --------------------------------------------------------------------------- loading
 
 
-def _read_scene(path: Path) -> trimesh.Scene:
+def _read_scene(path: Path, resolver: _RootedResolver) -> trimesh.Scene:
     # trimesh logs (rather than raises) on missing textures and libraries; we report those ourselves
     log = logging.getLogger("trimesh")
     level = log.level
     log.setLevel(logging.CRITICAL)
     try:
-        loaded = trimesh.load(str(path), force="scene", process=False)
+        loaded = trimesh.load(str(path), force="scene", process=False, resolver=resolver)
     except Exception as e:  # trimesh raises anything from struct.error to KeyError on bad bytes
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise MeshError(f"{path}: unreadable mesh file ({type(e).__name__}{': ' + msg if msg else ''})") from None
@@ -289,32 +364,42 @@ def _geometries(scene: trimesh.Scene) -> list[tuple[str, trimesh.Trimesh]]:
     return out
 
 
-def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback") -> SourceMesh:
+def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback",
+              root: str | Path | None = None) -> SourceMesh:
     """Read, validate, weld and normalise one mesh file.
 
     Args:
         path: an .obj / .glb / .gltf / .ply file (OBJ: MTL and textures beside it, as referenced).
         max_faces: meshes with more triangles are refused (`data.max_faces`).
-        on_missing_texture: "fallback" (material colour + warning) or "fail".
+        on_missing_texture: "fallback" (material colour + warning) or "fail", for missing and
+            unreadable texture images alike.
+        root: companion files must lie inside it; None = `texture_root(path)`.
 
     Raises:
         UnsupportedMeshError: the extension is not one of `MESH_EXTENSIONS`.
         MeshError: empty / unreadable file, no faces, NaN or inf vertices, out-of-range face
-            indices, too many faces, every face degenerate, or a missing texture with "fail".
+            indices, too many faces, every face degenerate, a companion file outside the
+            root, or a missing / unreadable texture with "fail".
     """
     path = Path(path)
     if path.suffix.lower() not in MESH_EXTENSIONS:
         raise UnsupportedMeshError(f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})")
     if on_missing_texture not in ("fallback", "fail"):
         raise ValueError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
-    if not path.is_file():
-        raise MeshError(f"{path}: file not found")
+    problem = path_problem(path)
+    if problem is not None:
+        raise MeshError(f"{path}: {problem}")
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: empty file")
+    root = Path(root) if root is not None else texture_root(path)
+    outside = _companions(path, root)[1]
+    if outside:
+        raise MeshError(f"{path}: {outside[0]} lies outside the texture root {root}; refused, not opened")
 
     warnings: list[str] = []
-    missing = _missing_textures(path, warnings)
-    geoms = _geometries(_read_scene(path))
+    missing, declared = _missing_textures(path, warnings)
+    resolver = _RootedResolver(path, root)
+    geoms = _geometries(_read_scene(path, resolver))
     num_input = int(sum(len(g.faces) for _, g in geoms))
     if num_input == 0:
         raise MeshError(f"{path}: no faces (not a triangle mesh, or nothing could be parsed)")
@@ -336,6 +421,13 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
             if on_missing_texture == "fail":
                 raise MeshError(f"{path}: texture image {ref} of material {material.name!r} is missing")
             warnings.append(f"texture image {ref} of material {material.name!r} is missing; used its colour")
+        elif material.image is None and (material.image_problem or material.name in declared):
+            ref = declared.get(material.name, "")
+            why = material.image_problem or resolver.problems.get(ref) or "could not be read"
+            what = f"texture image {ref} of material {material.name!r}" if ref else f"the texture of material {material.name!r}"
+            if on_missing_texture == "fail":
+                raise MeshError(f"{path}: {what} {why}")
+            warnings.append(f"{what} {why}; used its colour")
         materials.append(material)
         n = len(f)
         verts.append(v)
@@ -383,19 +475,19 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     )
 
 
-def _missing_textures(path: Path, warnings: list[str]) -> dict[str, str]:
-    """OBJ only: material name -> declared texture that does not exist; notes missing MTL files."""
+def _missing_textures(path: Path, warnings: list[str]) -> tuple[dict[str, str], dict[str, str]]:
+    """OBJ only: (material -> declared texture that does not exist, material -> declared texture
+    that exists); notes missing MTL files. Call after the root check (it reads the MTL files)."""
     if path.suffix.lower() != ".obj":
-        return {}
-    missing = {}
+        return {}, {}
+    missing, present = {}, {}
     for lib in _obj_material_libraries(path):
         if not lib.is_file():
             warnings.append(f"material library {lib.name} is missing; used the default colour")
             continue
         for mat, (ref, resolved) in _mtl_textures(lib).items():
-            if not resolved.is_file():
-                missing[mat] = ref
-    return missing
+            (present if resolved.is_file() else missing)[mat] = ref
+    return missing, present
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

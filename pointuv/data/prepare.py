@@ -54,6 +54,7 @@ from pointuv.data.shape import (
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_save_npz, atomic_write_json, atomic_write_text, save_png, sha1_file
 
 PIPELINE_VERSION = 1
@@ -69,7 +70,7 @@ COMPANION_EXTENSIONS = {
 }
 
 
-class PrepareError(ValueError):
+class PrepareError(PointUVError, ValueError):
     """A shape that cannot be prepared with these settings, or a bad prepare invocation."""
 
 

@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pointuv.errors import PointUVError
+
 MAPS_FILE = "maps.npz"
 POINTS_FILE = "points.npz"
 ATLAS_FILE = "atlas.npz"
@@ -42,7 +44,7 @@ STYLE_FILE = "style.json"
 STYLE_MODEL_FILE = "style_model.npz"
 
 
-class DatasetError(ValueError):
+class DatasetError(PointUVError, ValueError):
     """A prepared dataset or shape that is missing or malformed."""
 
 

@@ -28,12 +28,13 @@ from scipy import ndimage
 from pointuv.data.atlas import Raster
 from pointuv.data.maps import knn_interpolate_np
 from pointuv.data.mesh import SourceMesh
+from pointuv.errors import PointUVError
 from pointuv.render.camera import PAPER_FOVY_DEG, Camera
 
 GT_METHODS = ("direct", "backproject")
 
 
-class TransferError(ValueError):
+class TransferError(PointUVError, ValueError):
     """The GT texture could not be computed (e.g. back-projection saw nothing)."""
 
 

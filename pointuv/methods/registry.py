@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pointuv.config import Config
+from pointuv.errors import PointUVError
 from pointuv.methods.base import Method, apply_overrides
 
 
@@ -33,7 +34,7 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
-class UnknownMethodError(KeyError):
+class UnknownMethodError(PointUVError, KeyError):
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable
         return str(self.args[0])
 

@@ -37,6 +37,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_path
 
 FORMAT = "pointuv-checkpoint/1"
@@ -45,7 +46,7 @@ STAGE_CONFIG_FILE = "stage_config.json"
 RNG_SCHEME = "derive_seed(train.seed, step, index): per-sample generators, batch order and dropout"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(PointUVError, ValueError):
     """A checkpoint that is missing, unreadable, or does not fit the method, stage or config."""
 
 

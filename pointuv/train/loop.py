@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from pointuv.config import save_config, to_dict
 from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text
 from pointuv.train import distributed
 from pointuv.train.checkpoint import (
@@ -52,7 +53,7 @@ from pointuv.train.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 LOG_FILE = "log.jsonl"
 
 
-class TrainingError(RuntimeError):
+class TrainingError(PointUVError, RuntimeError):
     """Training cannot go on (non-finite loss, malformed loss terms, empty split)."""
 
 
