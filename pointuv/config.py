@@ -22,7 +22,7 @@ from typing import Any
 
 import yaml
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, path_problem
 
 
 class ConfigError(PointUVError, ValueError):
@@ -309,7 +309,7 @@ def parse_override(text: str) -> dict[str, Any]:
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY.PATH=VALUE")
     key, raw = text.split("=", 1)
-    value = yaml.safe_load(raw)
+    value = safe_load_bounded(raw, f"override {text[:80]!r}")
     out: dict[str, Any] = {}
     node = out
     parts = key.strip().split(".")
@@ -330,24 +330,142 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raw = _read_yaml_with_base(Path(path))
     for ov in overrides or []:
         raw = merge(raw, parse_override(ov))
-    return from_dict(Config, raw, where=str(path) if path else "config")
+    where = str(path) if path else "config"
+    cfg = from_dict(Config, raw, where=where)
+    validate_config(cfg, where)
+    return cfg
 
 
 def _read_yaml_with_base(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
+    problem = path_problem(path)
+    if problem is not None:
+        raise ConfigError(f"{path}: config {problem}")
     if path.resolve() in seen:
         raise ConfigError(f"{path}: circular 'base:' chain")
+    if path.stat().st_size > MAX_YAML_BYTES:
+        raise ConfigError(f"{path}: {path.stat().st_size} bytes, more than the {MAX_YAML_BYTES} a config may have")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    data = safe_load_bounded(text, str(path)) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping")
     base = data.pop("base", None)
     if base is not None:
+        if not isinstance(base, str) or not base.strip():
+            raise ConfigError(f"{path}: 'base:' must be one file name (a string, relative to this file), got {base!r}")
         data = merge(_read_yaml_with_base(path.parent / base, seen + (path.resolve(),)), data)
     return data
+
+
+# A config is a few hundred values; these bounds refuse YAML alias bombs ("billion laughs":
+# a few hundred bytes whose anchors expand to billions of nodes) before anything walks them.
+MAX_YAML_BYTES = 1 << 20
+MAX_YAML_NODES = 100_000
+
+
+def safe_load_bounded(text: str, where: str) -> Any:
+    """`yaml.safe_load` that refuses more than `MAX_YAML_BYTES` of text, or a document whose
+    aliases expand to more than `MAX_YAML_NODES` nodes (or refer to themselves).
+
+    Raises:
+        ConfigError: naming `where`.
+    """
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError(f"{where}: {len(text)} characters, more than the {MAX_YAML_BYTES} a config may have")
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        size = _expanded_size(node, {}, set())
+        if size > MAX_YAML_NODES:
+            raise ConfigError(f"{where}: YAML expands to more than {MAX_YAML_NODES} values (anchors and aliases "
+                              "repeated: an alias bomb?); refused")
+        return loader.construct_document(node)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{where}: not valid YAML ({e})") from None
+    except RecursionError:
+        raise ConfigError(f"{where}: YAML nested too deeply") from None
+    finally:
+        loader.dispose()
+
+
+def _expanded_size(node: yaml.Node, memo: dict[int, int], active: set[int]) -> int:
+    """Nodes after alias expansion; shared nodes are counted once per use, computed once."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    if key in active:
+        raise ConfigError(f"line {node.start_mark.line + 1}: a YAML alias refers to itself; refused")
+    active.add(key)
+    if isinstance(node, yaml.MappingNode):
+        size = 1 + sum(_expanded_size(k, memo, active) + _expanded_size(v, memo, active) for k, v in node.value)
+    elif isinstance(node, yaml.SequenceNode):
+        size = 1 + sum(_expanded_size(v, memo, active) for v in node.value)
+    else:
+        size = 1
+    active.discard(key)
+    memo[key] = min(size, MAX_YAML_NODES + 1)
+    return memo[key]
+
+
+# --------------------------------------------------------------------------- validation
+
+# (section, key, minimum): sizes and counts a run cannot use below these values. Keys whose 0
+# means "off" (grad_clip, warmup_steps, cond_dim, max_test_shapes, ...) are not listed.
+SIZE_MINIMA: tuple[tuple[str, str, int], ...] = (
+    ("data", "resolution", 8), ("data", "num_points", 1), ("data", "backproject_views", 1),
+    ("data", "backproject_resolution", 1), ("data", "gutter", 0), ("data", "dilate", 0), ("data", "max_faces", 1),
+    ("data", "style_clusters", 1), ("data", "style_pca", 1), ("data", "workers", 1),
+    ("toyset", "shapes_per_category", 1), ("toyset", "texture_resolution", 1),
+    ("coarse.diffusion", "steps", 1), ("coarse.diffusion", "sample_steps", 1),
+    ("fine.diffusion", "steps", 1), ("fine.diffusion", "sample_steps", 1),
+    ("fine", "num_heads", 1), ("fine", "norm_groups", 1), ("fine", "render_views", 1),
+    ("fine", "render_resolution", 1), ("fine", "render_crop", 1), ("fine", "render_bank_views", 0),
+    ("fine", "render_bank_crops", 1),
+    ("train", "batch_size", 1), ("train", "steps", 1), ("train", "cosine_cycle_steps", 1),
+    ("train", "checkpoint_every", 1), ("train", "log_every", 1), ("train", "shape_cache", 0),
+    ("train", "loader_workers", -1), ("train", "warmup_steps", 0),
+    ("eval", "views", 1), ("eval", "resolution", 1), ("eval", "kid_subsets", 1), ("eval", "kid_subset_size", 1),
+    ("eval", "lpips_samples", 1), ("eval", "bootstrap", 0), ("eval", "batch_size", 1),
+    ("bench", "samples_per_shape", 1), ("bench", "max_test_shapes", 0), ("bench", "sample_batch_size", 1),
+    ("bench", "workers", 1), ("bench", "gallery_shapes", 0), ("bench", "variety_shapes", 0),
+    ("bench", "cluster_examples", 0),
+)
+
+
+def validate_config(cfg: Config, where: str = "config") -> None:
+    """Refuse sizes a run cannot use (negative or zero steps, batch sizes, resolutions, ...) and
+    `methods:` sections that name no registered method, at load time (so `--dry-run` says so too).
+
+    Raises:
+        ConfigError: naming every offending key, its value and the minimum.
+    """
+    bad = []
+    for section, key, lo in SIZE_MINIMA:
+        node: Any = cfg
+        for part in section.split("."):
+            node = getattr(node, part)
+        value = getattr(node, key)
+        if value < lo:
+            bad.append(f"{section}.{key}: {value} (must be >= {lo})")
+    for section in ("channels", "encoder_blocks", "decoder_blocks"):
+        values = getattr(cfg.fine, section)
+        if not values or min(values) < (1 if section == "channels" else 0):
+            bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {1 if section == 'channels' else 0})")
+    if bad:
+        raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
+    from pointuv.methods.registry import METHODS
+
+    unknown = sorted(set(cfg.methods) - set(METHODS))
+    if unknown:
+        raise ConfigError(f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
+                          f"registered methods: {', '.join(METHODS)}")
+    for name, section in cfg.methods.items():
+        if not isinstance(section, dict):
+            raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")
 
 
 def config_hash(cfg: Any) -> str:

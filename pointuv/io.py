@@ -26,18 +26,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` if the block succeeds.
 
     The temporary name keeps the target's suffix so libraries that dispatch on the
-    extension (numpy, PIL, trimesh) write the right format.
+    extension (numpy, PIL, trimesh) write the right format. An OSError while creating,
+    writing or renaming (no space, read-only folder, `path` is a folder, ...) is re-raised
+    naming `path`, not the temporary file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as e:
+        if e.errno is None or e.filename not in (None, str(tmp_path), str(path.parent), str(path)):
+            raise                          # an error about another file: not ours to rename
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     finally:
-        if tmp_path.exists():
+        if tmp_path is not None and tmp_path.exists():
             tmp_path.unlink()
 
 

@@ -115,6 +115,8 @@ def run_train(args: argparse.Namespace) -> int:
     method = _method(args.method, cfg)
     stages = _stages(method, args.stage)
     steps = method.cfg.train.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise CLIError(f"--steps {steps}: must be >= 1")
     out = Path(args.out)
     plan = {s: out / method.stage_key(s) for s in stages}
     if args.dry_run:
@@ -122,7 +124,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"# method {method.variant}: {steps} steps per stage, global batch {method.cfg.train.batch_size}")
         for s, d in plan.items():
             ckpt = d / CHECKPOINT_FILE
-            state = f"at step {load_checkpoint(ckpt)['step']}" if ckpt.is_file() else "new"
+            state = f"at step {load_checkpoint(ckpt).get('step', '?')}" if ckpt.is_file() else "new"
             print(f"# stage {s}: {d} ({state})")
         return 0
 

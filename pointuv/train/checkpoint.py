@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 from torch import nn
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, path_problem
 from pointuv.io import atomic_path
 
 FORMAT = "pointuv-checkpoint/1"
@@ -57,7 +58,10 @@ def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> Path:
     """Write `state` (plain containers and tensors only) atomically."""
     path = Path(path)
     with atomic_path(path) as tmp:
-        torch.save(dict(state), tmp)
+        # through a Python file object: a full disk then raises OSError(ENOSPC) naming the file,
+        # where torch's own writer reports an opaque "unexpected pos"
+        with open(tmp, "wb") as f:
+            torch.save(dict(state), f)
     return path
 
 
@@ -66,13 +70,17 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: no file at `path`.
-        CheckpointError: not loadable safely, or not a pointuv checkpoint.
+        CheckpointError: not loadable safely (a file that contains code is refused, never
+            loaded), truncated, a symlink loop, or not a pointuv checkpoint.
     """
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_FILE
-    if not path.is_file():
+    problem = path_problem(path)
+    if problem == "file not found":
         raise FileNotFoundError(f"{path}: checkpoint not found")
+    if problem is not None:
+        raise CheckpointError(f"{path}: checkpoint {problem}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as e:
@@ -85,10 +93,28 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def _load_reason(e: BaseException) -> str:
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    for ln in lines:
-        if "WeightsUnpickler error" in ln:  # torch's weights_only refusal: the useful line
-            return ln.split(". Please use")[0] + " (refused by weights_only=True)"
+    if isinstance(e, pickle.UnpicklingError) and any("weights only" in ln.lower() or "weightsunpickler" in ln.lower()
+                                                     for ln in lines):
+        # torch's weights_only refusal. Keep the line that says what the file tried to run;
+        # drop torch's advice to retry with weights_only=False, which would run it.
+        why = [ln for ln in lines if "GLOBAL" in ln]
+        detail = "it references objects beyond plain tensors and containers"
+        if why:
+            detail = why[0].split("WeightsUnpickler error: ")[-1]
+            detail = re.split(r" was not an allowed global| whose module .* is blocked|\. Please use", detail)[0]
+            detail = detail.replace("Unsupported global: ", "unsupported ").replace("Trying to load ", "")
+        return f"the file contains code and is refused by weights_only=True, never run: {detail}"
     return lines[0] if lines else type(e).__name__
+
+
+def stage_weights(state: Mapping[str, Any], key: str, where: str | Path) -> Mapping[str, torch.Tensor]:
+    """`state[key]` ("model" or "ema"), or a CheckpointError saying which entry is missing."""
+    weights = state.get(key)
+    if not isinstance(weights, Mapping):
+        have = ", ".join(sorted(map(str, state))) or "nothing"
+        what = "the EMA weights sampling uses" if key == "ema" else "the network weights"
+        raise CheckpointError(f"{where}: checkpoint has no {key!r} entry ({what}); it holds: {have}")
+    return weights
 
 
 # --------------------------------------------------------------------------- compatibility
@@ -216,7 +242,7 @@ def load_stage_model(
     state = load_checkpoint(path)
     check_stage(state, method, stage, path, strict_config=strict_config)
     model = method.build_model(stage)
-    load_weights(model, state["ema" if ema else "model"], path)
+    load_weights(model, stage_weights(state, "ema" if ema else "model", path), path)
     return model.to(device).eval()
 
 

@@ -1,0 +1,260 @@
+"""Output folders we may write into, exclusive locks on them, and workers that die with their run.
+
+Three rules every command that writes a folder follows (`docs/outputs.md`):
+
+1. **Ours or nothing.** `claim_output_dir(path, kind)` accepts a folder that is absent (it is
+   created), empty, or carries our ownership marker `.pointuv-output`, and writes the marker.
+   Any other non-empty folder, or a file, is refused with an `OutputDirError` naming it, so a
+   user's files are never replaced or deleted. `legacy` recognises folders an earlier version
+   wrote before the marker existed (e.g. a prepared dataset's `manifest.json`); they are adopted.
+2. **One writer at a time.** `output_lock(path, command)` holds an exclusive lock on the folder
+   for the duration of a run. A second run on the same folder fails at once with
+   `OutputLockedError` naming the holder's pid and command. The lock is an `flock` on
+   `.pointuv-lock`, so the kernel releases it when the holder dies however it dies (`kill -9`
+   included); a lock file left by a dead process is taken over, and the run says so.
+3. **Workers die with their run.** `die_with_parent(pid)` is a pool initialiser: on Linux the
+   kernel sends the worker SIGKILL when its parent dies (`prctl(PR_SET_PDEATHSIG)`), and on any
+   platform a watchdog thread ends the worker once the run's main process is gone, so no
+   orphan keeps writing into the output folder or races a rerun.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+from pointuv.errors import PointUVError
+
+try:
+    import fcntl
+except ImportError:                 # Windows: the pid-file fallback below
+    fcntl = None  # type: ignore[assignment]
+
+MARKER_FILE = ".pointuv-output"
+LOCK_FILE = ".pointuv-lock"
+PR_SET_PDEATHSIG = 1                # <linux/prctl.h>
+WATCHDOG_INTERVAL_S = 0.5
+
+
+class OutputDirError(PointUVError, ValueError):
+    """An output path we must not write into (not ours, or a file); the message names it."""
+
+
+class OutputLockedError(OutputDirError):
+    """The output folder is locked by another live run (its pid and command are in the message)."""
+
+
+# --------------------------------------------------------------------------- ownership
+
+
+def is_ours(path: str | Path) -> bool:
+    """True if `path` is a folder carrying our ownership marker."""
+    return (Path(path) / MARKER_FILE).is_file()
+
+
+def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool] | None = None) -> Path:
+    """Make `path` an output folder of ours (creating it), or refuse.
+
+    Args:
+        path: the output folder a command was given.
+        kind: what is written there ("dataset", "samples", "train", "render", "report", ...),
+            recorded in the marker.
+        legacy: optional test for a folder an earlier version wrote before markers existed.
+
+    Returns:
+        `path`, now holding `.pointuv-output`.
+
+    Raises:
+        OutputDirError: `path` is a file, or a non-empty folder without our marker (nothing in
+            it is touched).
+    """
+    from pointuv.io import atomic_write_json
+
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise OutputDirError(f"{path}: output path is a dangling symbolic link")
+    kinds: list[str] = []
+    if path.exists():
+        if not path.is_dir():
+            raise OutputDirError(f"{path}: exists and is not a folder; give a new or empty folder for the output")
+        marker = path / MARKER_FILE
+        if marker.is_file():
+            kinds = _marker_kinds(marker)
+            if kind in kinds:
+                return path
+        elif any(path.iterdir()) and not (legacy is not None and legacy(path)):
+            raise OutputDirError(
+                f"{path}: folder is not empty and was not written by pointuv (no {MARKER_FILE}); refusing to "
+                "write into it so none of its files is replaced or deleted; give a new or empty folder")
+    else:
+        path.mkdir(parents=True)
+    atomic_write_json(path / MARKER_FILE, {"owner": "pointuv", "kinds": sorted(set(kinds) | {kind}),
+                                           "note": "written by pointuv; pointuv may replace what it wrote here"})
+    return path
+
+
+def _marker_kinds(marker: Path) -> list[str]:
+    try:
+        doc = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return []
+    kinds = doc.get("kinds", []) if isinstance(doc, dict) else []
+    return [k for k in kinds if isinstance(k, str)]
+
+
+# --------------------------------------------------------------------------- lock
+
+_held: dict[str, int] = {}          # lock files this process holds -> nesting depth
+_held_guard = threading.Lock()
+
+
+@contextlib.contextmanager
+def output_lock(path: str | Path, command: str) -> Iterator[dict]:
+    """Hold an exclusive lock on output folder `path` (created if absent) for the block.
+
+    Re-entrant within one process. Yields the lock record ({"pid", "command", "host",
+    "started", "took_over"}), where "took_over" names a dead holder whose lock file was left.
+
+    Raises:
+        OutputLockedError: another live process holds the lock (its pid and command named).
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    lock = path / LOCK_FILE
+    key = str(lock.resolve())
+    with _held_guard:
+        if key in _held:
+            _held[key] += 1
+            nested = True
+        else:
+            nested = False
+    if nested:
+        try:
+            yield _read_lock(lock)
+        finally:
+            with _held_guard:
+                _held[key] -= 1
+        return
+    fd = _acquire(lock, path)
+    try:
+        prev = _read_lock(lock)
+        record = {"pid": os.getpid(), "command": command, "host": socket.gethostname(),
+                  "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "took_over": None}
+        if prev.get("pid") not in (None, os.getpid()):
+            record["took_over"] = f"pid {prev.get('pid')} ({prev.get('command', '?')}), no longer running"
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+        with _held_guard:
+            _held[key] = 1
+        yield record
+    finally:
+        with _held_guard:
+            _held.pop(key, None)
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)           # an empty lock file: released cleanly
+        _release(fd, lock)
+
+
+def _acquire(lock: Path, folder: Path) -> int:
+    if fcntl is not None:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise OutputLockedError(_locked_message(folder, _read_lock(lock))) from None
+        return fd
+    # no flock: a pid file created exclusively; a file whose pid is dead is stale and replaced
+    for _ in range(2):
+        try:
+            return os.open(lock, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            holder = _read_lock(lock)
+            if holder.get("pid") is not None and process_alive(int(holder["pid"])):
+                raise OutputLockedError(_locked_message(folder, holder)) from None
+            stale = lock.with_name(f"{LOCK_FILE}.stale.{os.getpid()}")
+            os.replace(lock, stale)
+            stale.unlink()
+    raise OutputLockedError(_locked_message(folder, _read_lock(lock)))
+
+
+def _release(fd: int, lock: Path) -> None:
+    if fcntl is not None:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+    else:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            lock.unlink()
+
+
+def _read_lock(lock: Path) -> dict:
+    try:
+        doc = json.loads(lock.read_text() or "{}")
+    except (OSError, ValueError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def _locked_message(folder: Path, holder: dict) -> str:
+    who = f"pid {holder.get('pid', '?')}" + (f" on {holder['host']}" if holder.get("host") else "")
+    return (f"{folder}: in use by another pointuv run ({who}, `{holder.get('command', '?')}`, since "
+            f"{holder.get('started', '?')}); wait for it to finish or give another output folder")
+
+
+# --------------------------------------------------------------------------- workers
+
+
+def process_alive(pid: int) -> bool:
+    """True if process `pid` exists and is not a zombie (a killed parent not yet reaped)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True                      # no /proc: existence is all we can tell
+    return stat.rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
+
+
+def die_with_parent(parent_pid: int | None = None, interval: float = WATCHDOG_INTERVAL_S) -> None:
+    """Worker initialiser: end this process as soon as its run's main process dies.
+
+    Args:
+        parent_pid: the run's main process (pass `os.getpid()` from it through `initargs`; with
+            forkserver / spawn pools the worker's own parent is a helper process). None = the
+            worker's parent.
+        interval: seconds between watchdog checks.
+
+    Two mechanisms, so that a `kill -9` of the main process never leaves workers behind: on
+    Linux, `prctl(PR_SET_PDEATHSIG, SIGKILL)` (the kernel kills the worker when its parent, the
+    main process or the forkserver that exits with it, dies); everywhere, a daemon thread that
+    exits the worker once its parent changed or `parent_pid` is gone.
+    """
+    ppid = os.getppid()
+    watched = parent_pid if parent_pid is not None else ppid
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if not process_alive(watched):
+        os._exit(1)                       # the run died before the signal was armed
+
+    def watch() -> None:
+        while True:
+            time.sleep(interval)
+            if os.getppid() != ppid or not process_alive(watched):
+                os._exit(1)
+
+    threading.Thread(target=watch, name="pointuv-parent-watchdog", daemon=True).start()
