@@ -141,6 +141,7 @@ def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, samp
 def run_render(args) -> int:
     from eval.resize import quantize
     from pointuv.io import atomic_write_json, save_png
+    from pointuv.outdir import claim_output_dir
 
     _, protocol = _protocol(args)
     src = Path(args.source)
@@ -157,7 +158,7 @@ def run_render(args) -> int:
         sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id)
     else:
         raise FileNotFoundError(f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_SUFFIXES)})")
-    out = Path(args.out)
+    out = claim_output_dir(args.out, "render", legacy=lambda d: (d / "cameras.json").is_file())
     names = []
     for i, img in enumerate(quantize(images)):
         names.append(f"view_{i:02d}.png")

@@ -205,7 +205,7 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
         p = p / CHECKPOINT_FILE if p.is_dir() else p
         if not p.is_file():
             raise FileNotFoundError(f"{p}: checkpoint for stage {st!r} not found")
-        out[st] = p
+        out[st] = p.resolve()          # absolute: the bench resolves relative paths against --work
     return out
 
 

@@ -27,6 +27,7 @@ import yaml
 from eval import report_figures as rf
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from pointuv.io import atomic_write_text
+from pointuv.outdir import claim_output_dir
 
 KID_SCALE = 100.0
 PUBLISHED_FILE = Path(__file__).resolve().parent.parent / "configs" / "paper" / "published.yaml"
@@ -300,7 +301,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
     m = load_metrics(src)
     metrics_path = src / METRICS_FILE if src.is_dir() else src
     run = metrics_path.parent
-    out = Path(out_dir) if out_dir else run / "report"
+    out = claim_output_dir(Path(out_dir) if out_dir else run / "report", "report",
+                           legacy=lambda d: (d / "report.md").is_file() or (d / "index.html").is_file())
     pub = load_published(published)
     files: list[Path] = []
     tables = all_tables(m, pub)

@@ -56,6 +56,7 @@ from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_save_npz, atomic_write_json, atomic_write_text, save_png, sha1_file
+from pointuv.outdir import claim_output_dir, die_with_parent
 
 PIPELINE_VERSION = 1
 SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
@@ -327,6 +328,8 @@ def _write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None
 def _swap_in(staging: Path, final: Path, out: Path) -> None:
     final.parent.mkdir(parents=True, exist_ok=True)
     trash = None
+    if final.exists() and not _is_shape_folder(final):
+        raise PrepareError(f"{final}: exists and is not a prepared shape folder; not replaced (move it away)")
     if final.exists():
         trash = out / ".trash" / uuid.uuid4().hex
         trash.parent.mkdir(parents=True, exist_ok=True)
@@ -334,6 +337,11 @@ def _swap_in(staging: Path, final: Path, out: Path) -> None:
     os.replace(staging, final)
     if trash is not None:
         shutil.rmtree(trash, ignore_errors=True)
+
+
+def _is_shape_folder(d: Path) -> bool:
+    """Only what we wrote is ever replaced: a folder holding nothing but prepared-shape files."""
+    return d.is_dir() and all(p.name in SHAPE_FILES or (p.name.startswith(".") and ".tmp" in p.name) for p in d.iterdir())
 
 
 def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str | None = None) -> dict:
@@ -394,7 +402,8 @@ def _work(task: tuple) -> tuple[str, dict]:
     return item.shape_id, prepare_shape(item, DataConfig(**data_dict), Path(out), src_hash)
 
 
-def _init_worker() -> None:
+def _init_worker(parent_pid: int | None = None) -> None:
+    die_with_parent(parent_pid)           # a killed prepare leaves no worker writing into --out
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     import torch
 
@@ -412,6 +421,7 @@ class PrepareSummary:
     prepared: list[str] = field(default_factory=list)       # computed in this run
     up_to_date: list[str] = field(default_factory=list)     # reused from an earlier run
     failed: dict[str, str] = field(default_factory=dict)    # id -> reason
+    warnings: dict[str, list[str]] = field(default_factory=dict)  # id -> what was repaired or assumed
     skipped: dict[str, str] = field(default_factory=dict)   # path or id -> reason
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
@@ -427,10 +437,12 @@ class PrepareSummary:
     def format(self) -> str:
         lines = [
             f"prepared {self.num_prepared} ({len(self.prepared)} computed, {len(self.up_to_date)} up to date), "
-            f"failed {len(self.failed)}, skipped {len(self.skipped)} in {self.seconds:.1f} s -> {self.out}"
+            f"failed {len(self.failed)}, skipped {len(self.skipped)}, "
+            f"warnings {sum(map(len, self.warnings.values()))} in {self.seconds:.1f} s -> {self.out}"
         ]
         lines += [f"  failed  {sid}: {r}" for sid, r in sorted(self.failed.items())]
         lines += [f"  skipped {p}: {r}" for p, r in sorted(self.skipped.items())]
+        lines += [f"  warning {sid}: {w}" for sid, ws in sorted(self.warnings.items()) for w in ws]
         lines += [f"  note    {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -514,7 +526,7 @@ def prepare(
     else:
         splits = seeded_split(items, data.test_fraction, data.split_seed)
 
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output_dir(out, "dataset", legacy=_is_prepared_dataset)
     for tmp in (out / ".staging", out / ".trash"):
         shutil.rmtree(tmp, ignore_errors=True)              # leftovers of a killed run
     old = _read_manifest(out)
@@ -536,6 +548,8 @@ def prepare(
             }
             manifest[it.shape_id] = {**entry, "source_stat": stat, "split": splits[it.shape_id]}
             summary.up_to_date.append(it.shape_id)
+            if entry.get("warnings"):
+                summary.warnings[it.shape_id] = list(entry["warnings"])
         elif same and prev.get("status") == "failed" and not retry_failed:
             manifest[it.shape_id] = {**prev, "source_stat": stat, "split": splits[it.shape_id]}
             summary.failed[it.shape_id] = prev.get("reason", "failed") + " (unchanged since the last run; --retry-failed retries)"
@@ -557,6 +571,8 @@ def prepare(
             if entry["status"] == "prepared":
                 summary.prepared.append(sid)
                 manifest[sid] = entry
+                if entry.get("warnings"):
+                    summary.warnings[sid] = list(entry["warnings"])
             elif entry["status"] == "skipped":
                 summary.skipped[str(it.path)] = entry["reason"]
             else:
@@ -581,6 +597,11 @@ def prepare(
         shutil.rmtree(tmp, ignore_errors=True)
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _is_prepared_dataset(out: Path) -> bool:
+    """A dataset an earlier version prepared (before the ownership marker): our manifest and config."""
+    return (out / "config.yaml").is_file() and bool(_read_manifest(out))
 
 
 def _meta_warnings(d: Path) -> list[str]:
@@ -626,7 +647,7 @@ def _run_tasks(tasks: list[tuple], workers: int):
     # inherit neither this process's threads nor a GL context, and start in milliseconds
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["pointuv.data.prepare"])
-    with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker) as pool:
+    with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(os.getpid(),)) as pool:
         yield from pool.imap_unordered(_work, tasks, chunksize=1)
 
 

@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import yaml
 
 from pointuv.cli import CLIError
+from pointuv.outdir import claim_output_dir
 
 SAMPLES_FILE = "samples.json"
 
@@ -132,6 +133,7 @@ def run_train(args: argparse.Namespace) -> int:
     info = distributed.init_distributed()
     try:
         if info.is_main:
+            claim_output_dir(out, "train", legacy=lambda d: (d / "methods").is_dir())
             save_config(method.cfg, out / "methods" / f"{method.variant}.yaml")
             atomic_write_json(out / "methods" / f"{method.variant}.json", {
                 "method": method.variant, "stages": {s: method.stage_key(s) for s in method.stages()},
@@ -222,7 +224,7 @@ def run_sample(args: argparse.Namespace) -> int:
     device = distributed.resolve_device(args.device)
     models = load_models(method, parse_checkpoints(args.checkpoint), device=device)
 
-    out = Path(args.out)
+    out = claim_output_dir(args.out, "samples", legacy=lambda d: (d / SAMPLES_FILE).is_file())
     fingerprint = {
         "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
         "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),
@@ -251,6 +253,11 @@ def run_sample(args: argparse.Namespace) -> int:
         seeds = [texture_seed(args.seed, sid, k) for sid, k in chunk]
         with torch.no_grad():
             textures = method.sample(models, shapes, seeds, progress=False, **knobs)
+        bad = [sid for (sid, _), tex in zip(chunk, textures) if not bool(torch.isfinite(tex).all())]
+        if bad:
+            raise CLIError(f"{' '.join(args.checkpoint)}: sampling gave NaN or infinite texels for "
+                           f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
+                           "numerically broken (nothing was written for these shapes)")
         extras = method.sample_intermediates()
         for j, ((sid, k), shape, tex, seed) in enumerate(zip(chunk, shapes, textures, seeds)):
             save_png(out / sid / f"{k}.png", _to_hwc(tex))

@@ -108,12 +108,18 @@ def _load_reason(e: BaseException) -> str:
 
 
 def stage_weights(state: Mapping[str, Any], key: str, where: str | Path) -> Mapping[str, torch.Tensor]:
-    """`state[key]` ("model" or "ema"), or a CheckpointError saying which entry is missing."""
+    """`state[key]` ("model" or "ema"), checked: a CheckpointError if it is missing or any
+    floating-point tensor in it is NaN or infinite."""
     weights = state.get(key)
     if not isinstance(weights, Mapping):
         have = ", ".join(sorted(map(str, state))) or "nothing"
         what = "the EMA weights sampling uses" if key == "ema" else "the network weights"
         raise CheckpointError(f"{where}: checkpoint has no {key!r} entry ({what}); it holds: {have}")
+    bad = [k for k, v in weights.items() if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        shown = ", ".join(bad[:4]) + (f", ... ({len(bad)} in all)" if len(bad) > 4 else "")
+        raise CheckpointError(f"{where}: {key!r} weights hold NaN or infinite values ({shown}); the training "
+                              "diverged or the file is damaged, so it would sample garbage")
     return weights
 
 
