@@ -379,7 +379,7 @@ def safe_load_bounded(text: str, where: str) -> Any:
         node = loader.get_single_node()
         if node is None:
             return None
-        size = _expanded_size(node, {}, set())
+        size = _expanded_size(node, {}, set(), where)
         if size > MAX_YAML_NODES:
             raise ConfigError(f"{where}: YAML expands to more than {MAX_YAML_NODES} values (anchors and aliases "
                               "repeated: an alias bomb?); refused")
@@ -392,18 +392,18 @@ def safe_load_bounded(text: str, where: str) -> Any:
         loader.dispose()
 
 
-def _expanded_size(node: yaml.Node, memo: dict[int, int], active: set[int]) -> int:
+def _expanded_size(node: yaml.Node, memo: dict[int, int], active: set[int], where: str) -> int:
     """Nodes after alias expansion; shared nodes are counted once per use, computed once."""
     key = id(node)
     if key in memo:
         return memo[key]
     if key in active:
-        raise ConfigError(f"line {node.start_mark.line + 1}: a YAML alias refers to itself; refused")
+        raise ConfigError(f"{where}: line {node.start_mark.line + 1}: a YAML alias refers to itself; refused")
     active.add(key)
     if isinstance(node, yaml.MappingNode):
-        size = 1 + sum(_expanded_size(k, memo, active) + _expanded_size(v, memo, active) for k, v in node.value)
+        size = 1 + sum(_expanded_size(k, memo, active, where) + _expanded_size(v, memo, active, where) for k, v in node.value)
     elif isinstance(node, yaml.SequenceNode):
-        size = 1 + sum(_expanded_size(v, memo, active) for v in node.value)
+        size = 1 + sum(_expanded_size(v, memo, active, where) for v in node.value)
     else:
         size = 1
     active.discard(key)

@@ -40,12 +40,20 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp_path
         os.replace(tmp_path, path)
     except OSError as e:
-        if e.errno is None or e.filename not in (None, str(tmp_path), str(path.parent), str(path)):
+        if e.errno is None or not _about(e.filename, path):
             raise                          # an error about another file: not ours to rename
         raise type(e)(e.errno, e.strerror, str(path)) from None
     finally:
         if tmp_path is not None and tmp_path.exists():
             tmp_path.unlink()
+
+
+def _about(filename: Any, path: Path) -> bool:
+    """True if an OSError's filename is `path`, its folder, or a temporary file of `path`."""
+    if filename is None:
+        return True
+    f = Path(os.fsdecode(filename))
+    return f in (path, path.parent) or (f.parent == path.parent and f.name.startswith(f".{path.stem}."))
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -117,6 +125,8 @@ class ImageReadError(PointUVError, ValueError):
 # only warns below twice its limit, and a 2 KB PNG can claim 10^10 pixels.
 MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
 _ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")
+# PIL "converts" these to RGB by copying channels, which is not a colour conversion
+_REFUSED_MODES = {"LAB": "CIE L*a*b*"}
 
 
 def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray, bool]:
@@ -131,8 +141,11 @@ def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray,
         ValueError: a mode PIL cannot turn into RGB (the caller names the file).
     """
     mode = im.mode
+    if mode in _REFUSED_MODES:
+        raise ValueError(f"image mode {mode} ({_REFUSED_MODES[mode]}) is not supported; convert it to RGB")
     if mode in _ALPHA_MODES or (mode == "P" and "transparency" in im.info):
-        rgba = np.asarray(im.convert("RGBA"), dtype) / 255.0
+        # PIL converts premultiplied "La" only to "LA"; every other alpha mode straight to RGBA
+        rgba = np.asarray((im.convert("LA") if mode == "La" else im).convert("RGBA"), dtype) / 255.0
         return rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]), True
     if mode.startswith("I;16") or mode in ("I", "F"):
         a = np.asarray(im).astype(np.float64)

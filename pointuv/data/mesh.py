@@ -235,16 +235,29 @@ class _RootedResolver(trimesh.resolvers.FilePathResolver):
     def get(self, name: str):
         data = super().get(name)
         if Path(name.strip()).suffix.lower() not in (".mtl", ".bin"):
-            try:
-                with Image.open(io.BytesIO(data)) as im:
-                    w, h = im.size
-            except Exception:  # noqa: BLE001 - whatever PIL raises, it is not an image we can use
-                self.problems[name.strip()] = "is not an image file"
-                raise
-            if w * h > MAX_IMAGE_PIXELS:
-                self.problems[name.strip()] = f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
-                raise ValueError(self.problems[name.strip()])
+            self.problems[name.strip()] = _image_bytes_problem(data)
+            if self.problems[name.strip()]:
+                raise ValueError(self.problems[name.strip()])  # trimesh then leaves the image out
         return data
+
+
+def _image_bytes_problem(data: bytes) -> str:
+    """Why `data` is not a texture we can use ("" if it is): checked here because trimesh
+    drops (or, on copy, crashes on) what it cannot decode without saying so."""
+    try:
+        im = Image.open(io.BytesIO(data))
+    except Exception:  # noqa: BLE001 - whatever PIL raises, it is not an image
+        return "is not an image file"
+    with im:
+        w, h = im.size
+        if w * h > MAX_IMAGE_PIXELS:
+            return f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
+        try:
+            im.load()
+        except Exception as e:  # noqa: BLE001 - truncated or corrupt data
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            return f"cannot be decoded ({type(e).__name__}{': ' + msg if msg else ''})"
+    return ""
 
 
 # --------------------------------------------------------------------------- appearance
