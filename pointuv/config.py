@@ -271,7 +271,7 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
     """
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(map(str, set(data) - names))   # keys may be any YAML scalar, not just strings
     if unknown:
         raise ConfigError(
             f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(sorted(names))}"
@@ -355,7 +355,10 @@ def _read_yaml_with_base(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
     if base is not None:
         if not isinstance(base, str) or not base.strip():
             raise ConfigError(f"{path}: 'base:' must be one file name (a string, relative to this file), got {base!r}")
-        data = merge(_read_yaml_with_base(path.parent / base, seen + (path.resolve(),)), data)
+        base_path = path.parent / base
+        if path_problem(base_path) is not None:
+            raise ConfigError(f"{path}: base config {base!r}: {base_path}: {path_problem(base_path)}")
+        data = merge(_read_yaml_with_base(base_path, seen + (path.resolve(),)), data)
     return data
 
 
@@ -385,11 +388,19 @@ def safe_load_bounded(text: str, where: str) -> Any:
                               "repeated: an alias bomb?); refused")
         return loader.construct_document(node)
     except yaml.YAMLError as e:
-        raise ConfigError(f"{where}: not valid YAML ({e})") from None
+        raise ConfigError(f"{where}: not valid YAML ({_yaml_reason(e)})") from None
     except RecursionError:
         raise ConfigError(f"{where}: YAML nested too deeply") from None
     finally:
         loader.dispose()
+
+
+def _yaml_reason(e: yaml.YAMLError) -> str:
+    """PyYAML's multi-line report as one line: "line 3, column 7: could not find expected ':'"."""
+    mark = getattr(e, "problem_mark", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    what = " ".join(str(x) for x in (getattr(e, "context", None), getattr(e, "problem", None)) if x)
+    return where + (what or str(e).splitlines()[0])
 
 
 def _expanded_size(node: yaml.Node, memo: dict[int, int], active: set[int], where: str) -> int:

@@ -315,23 +315,28 @@ def _geometry_appearance(geom: trimesh.Trimesh, name: str):
     faces = geom.faces
     if isinstance(visual, trimesh.visual.TextureVisuals):
         material = _material_of(visual, name)
-        uv = visual.uv
+        uv = None if visual.uv is None else np.asarray(visual.uv)
         corner_uv = None
-        if uv is not None and len(uv) == len(geom.vertices):
-            corner_uv = np.asarray(uv, np.float32)[faces]
+        if _per_vertex(uv, len(geom.vertices), 2):        # a damaged file can carry 1-D or short UVs
+            corner_uv = np.asarray(uv[:, :2], np.float32)[faces]
         vc = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
         corner_color = None
-        if vc is not None and len(vc) == len(geom.vertices):
+        if vc is not None and _per_vertex(np.asarray(vc), len(geom.vertices), 3):
             corner_color = _rgb01_rows(vc)[faces]
         return material, corner_uv, corner_color
     material = Material(name=name, color=np.asarray(DEFAULT_COLOR, np.float32))
     kind = getattr(visual, "kind", None)
-    if kind == "vertex":
+    if kind == "vertex" and _per_vertex(np.asarray(visual.vertex_colors), len(geom.vertices), 3):
         return material, None, _rgb01_rows(visual.vertex_colors)[faces]
-    if kind == "face":
+    if kind == "face" and _per_vertex(np.asarray(visual.face_colors), len(faces), 3):
         fc = _rgb01_rows(visual.face_colors)
         return material, None, np.repeat(fc[:, None, :], 3, axis=1)
     return material, None, None
+
+
+def _per_vertex(a: np.ndarray | None, n: int, columns: int) -> bool:
+    """True if `a` is an (n, >= columns) numeric array (one row per vertex or face)."""
+    return a is not None and a.ndim == 2 and len(a) == n and a.shape[1] >= columns and a.dtype.kind in "biuf"
 
 
 def _rgb01_rows(colors) -> np.ndarray:
@@ -362,7 +367,9 @@ def _read_scene(path: Path, resolver: _RootedResolver) -> trimesh.Scene:
     return loaded
 
 
-def _geometries(scene: trimesh.Scene) -> list[tuple[str, trimesh.Trimesh]]:
+def _geometries(scene: trimesh.Scene, path: Path) -> list[tuple[str, trimesh.Trimesh]]:
+    """Every non-empty triangle geometry at its instance position; malformed ones (vertices that
+    are not 3-D, faces that are not triangles or index past the vertices) are refused."""
     out = []
     graph = scene.graph
     for node in sorted(graph.nodes_geometry):
@@ -370,10 +377,22 @@ def _geometries(scene: trimesh.Scene) -> list[tuple[str, trimesh.Trimesh]]:
         geom = scene.geometry.get(geom_name)
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
-        g = geom.copy()
-        if not np.allclose(transform, np.eye(4)):
-            g.apply_transform(transform)
-        out.append((str(geom_name), g))
+        name = str(geom_name)
+        v, f = np.asarray(geom.vertices), np.asarray(geom.faces)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise MeshError(f"{path}: geometry {name!r} has vertices of shape {v.shape}, not (V, 3)")
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise MeshError(f"{path}: geometry {name!r} is not triangulated (faces {f.shape})")
+        if f.min() < 0 or f.max() >= len(v):
+            raise MeshError(f"{path}: geometry {name!r} has face indices outside its {len(v)} vertices")
+        try:
+            g = geom.copy()
+            if not np.allclose(transform, np.eye(4)):
+                g.apply_transform(transform)
+        except Exception as e:  # noqa: BLE001 - trimesh fails on inconsistent attributes (colours, UVs) in many ways
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise MeshError(f"{path}: geometry {name!r} is malformed ({type(e).__name__}{': ' + msg if msg else ''})") from None
+        out.append((name, g))
     return out
 
 
@@ -412,7 +431,7 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     warnings: list[str] = []
     missing, declared = _missing_textures(path, warnings)
     resolver = _RootedResolver(path, root)
-    geoms = _geometries(_read_scene(path, resolver))
+    geoms = _geometries(_read_scene(path, resolver), path)
     num_input = int(sum(len(g.faces) for _, g in geoms))
     if num_input == 0:
         raise MeshError(f"{path}: no faces (not a triangle mesh, or nothing could be parsed)")
@@ -424,10 +443,6 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     for name, g in geoms:
         v = np.asarray(g.vertices, np.float64)
         f = np.asarray(g.faces, np.int64)
-        if f.ndim != 2 or f.shape[1] != 3:
-            raise MeshError(f"{path}: geometry {name!r} is not triangulated (faces {f.shape})")
-        if f.size and (f.min() < 0 or f.max() >= len(v)):
-            raise MeshError(f"{path}: geometry {name!r} has face indices outside its {len(v)} vertices")
         material, uv, col = _geometry_appearance(g, name)
         if material.image is None and material.name in missing:
             ref = missing[material.name]

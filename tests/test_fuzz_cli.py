@@ -1,0 +1,131 @@
+"""Fuzz the command line's file inputs: random and mutated meshes, images, YAML and checkpoints.
+
+Each case runs `pointuv.cli.main([...])` in-process and must end in one of two ways: accepted
+(exit 0: a mutation that is still a valid input) or refused with a non-zero exit code and one
+message that names the input file. Never a traceback (an exception escaping `main`), and no
+file outside the case's output folder is created, changed or deleted.
+"""
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mesh_fixtures import textured_box, vertex_color_box
+from pointuv.cli import main
+from pointuv.train.checkpoint import FORMAT
+
+ROOT = Path(__file__).resolve().parent.parent
+CASES_PER_KIND = 60
+RENDER = ["--set", "eval.resolution=16", "--set", "eval.views=1"]
+
+
+def _mutations(valid: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
+    """Random bytes, truncations, byte flips, splices and repeats of `valid`, deterministic in `rng`."""
+    out = []
+    for i in range(n):
+        kind = i % 5
+        if kind == 0:
+            out.append(rng.integers(0, 256, int(rng.integers(0, 2048)), dtype=np.uint8).tobytes())
+        elif kind == 1:
+            out.append(valid[: int(rng.integers(0, len(valid)))])
+        elif kind == 2:
+            b = bytearray(valid)
+            for j in rng.integers(0, len(b), int(rng.integers(1, 16))):
+                b[j] = int(rng.integers(0, 256))
+            out.append(bytes(b))
+        elif kind == 3:
+            a, c = sorted(rng.integers(0, len(valid), 2))
+            out.append(valid[:a] + rng.integers(0, 256, 64, dtype=np.uint8).tobytes() + valid[c:])
+        else:
+            a = int(rng.integers(0, len(valid)))
+            out.append(valid[:a] + valid[a:a + 256] * int(rng.integers(2, 50)) + valid[a:])
+    return out
+
+
+def _snapshot(root: Path, skip: Path) -> dict[str, tuple[int, int]]:
+    snap = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        if Path(dirpath) == skip or skip in Path(dirpath).parents:
+            dirnames[:] = []
+            continue
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            if p == skip:
+                continue
+            st = p.lstat()
+            snap[str(p)] = (st.st_size, st.st_mtime_ns)
+    return snap
+
+
+@pytest.fixture(scope="module")
+def valid_inputs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("valid")
+    obj = textured_box(d / "box", "box")
+    ply = vertex_color_box(d / "box.ply")
+    glb = d / "box.glb"
+    import trimesh
+
+    glb.write_bytes(trimesh.load(str(ply), process=False).export(file_type="glb"))
+    png = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)).save(png, format="PNG")
+    ckpt = io.BytesIO()
+    torch.save({"format": FORMAT, "stage": "field", "method_class": "TextureFields", "variant": "texture-fields",
+                "stage_key": "x", "step": 1, "ema": {"w": torch.zeros(4)}, "model": {"w": torch.zeros(4)}}, ckpt)
+    return {"obj": obj.read_bytes(), "ply": ply.read_bytes(), "glb": glb.read_bytes(), "png": png.getvalue(),
+            "yaml": (ROOT / "configs" / "micro.yaml").read_bytes(), "pt": ckpt.getvalue()}
+
+
+def _command(kind: str, src: Path, out: Path, shape_dir: Path, data: Path) -> list[str]:
+    if kind in ("obj", "ply", "glb"):
+        return ["render", str(src), "--out", str(out), *RENDER]
+    if kind == "png":
+        return ["render", str(shape_dir), "--texture", str(src), "--out", str(out), *RENDER]
+    if kind == "yaml":
+        return ["train", "--config", str(src), "--data", str(data), "--method", "texture-fields",
+                "--out", str(out), "--dry-run"]
+    return ["sample", "--config", str(ROOT / "configs" / "micro.yaml"), "--data", str(data), "--method",
+            "texture-fields", "--checkpoint", str(src), "--out", str(out), "--quiet", "--no-mesh", "--device", "cpu"]
+
+
+@pytest.mark.parametrize("kind", ["obj", "ply", "glb", "png", "yaml", "pt"])
+def test_cli_survives_hostile_input_files(kind, valid_inputs, toy_prepared, tmp_path, monkeypatch, capsys):
+    dataset, _ = toy_prepared
+    shape_dir = dataset.root / dataset.ids("test")[0]
+    rng = np.random.default_rng(list(valid_inputs).index(kind))
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)                       # a stray relative write would land here
+    before = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out")
+    refused = accepted = 0
+    for i, data in enumerate(_mutations(valid_inputs[kind], rng, CASES_PER_KIND)):
+        src = tmp_path / "in" / f"case{i:03d}.{kind}"
+        src.parent.mkdir(exist_ok=True)
+        src.write_bytes(data)
+        out = tmp_path / "out" / f"case{i:03d}"
+        argv = _command(kind, src, out, shape_dir, dataset.root)
+        try:
+            rc = main(argv)
+        except SystemExit as e:                   # argparse only; no case should get here
+            rc = e.code
+        except Exception as e:  # noqa: BLE001 - the finding: a traceback where one line is promised
+            pytest.fail(f"case {i} ({len(data)} bytes, {kind}): {type(e).__name__}: {e}")
+        err = capsys.readouterr().err
+        assert "Traceback" not in err, f"case {i}: {err}"
+        if rc == 0:
+            accepted += 1
+        else:
+            refused += 1
+            assert rc == 2, f"case {i}: rc {rc}: {err}"
+            assert src.name in err, f"case {i}: the message does not name {src.name}: {err}"
+            assert err.count("\n") == 1, f"case {i}: more than one line: {err}"
+        src.unlink()
+    after = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out")
+    changed = sorted(set(before) ^ set(after) | {k for k in before if k in after and before[k] != after[k]})
+    # the inputs folder itself (created, emptied) is ours
+    changed = [c for c in changed if Path(c) != tmp_path / "in"]
+    assert changed == [], f"files outside the output folders touched: {changed[:5]}"
+    assert refused >= CASES_PER_KIND // 3, (accepted, refused)
