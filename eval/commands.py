@@ -201,13 +201,12 @@ def run_metrics(args) -> int:
 
 
 def _first_size(folder) -> tuple[int, int]:
-    from PIL import Image
-
     from eval.api import IMAGE_EXTENSIONS
+    from pointuv.io import read_image
 
     first = min(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
-    with Image.open(first) as im:
-        return im.size
+    h, w = read_image(first)[0].shape[:2]
+    return w, h
 
 
 def _weights_sha1(cfg, protocol) -> str:

@@ -1,8 +1,9 @@
 """`pointuv` command line: one subcommand per job.
 
 Each subcommand lives in the module that owns its job and exposes `register(subparsers)`,
-which adds a parser whose `func(args) -> int` runs it. Expected failures (bad input, missing
-files) print one clear line and return a non-zero exit code; they never print a traceback.
+which adds a parser whose `func(args) -> int` runs it. Expected failures (the project's own
+errors, OS errors of the user's environment: see `expected_failure` and docs/outputs.md) print
+one line naming the file and return exit code 2; a bug keeps its traceback.
 """
 from __future__ import annotations
 

@@ -30,19 +30,19 @@ an extension we do not read raise `UnsupportedMeshError` and are reported as ski
 """
 from __future__ import annotations
 
-import io
-import json
 import logging
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
-from PIL import Image
 
+from pointuv.data.companions import RootedResolver, companions, declared_textures, source_files, texture_root
 from pointuv.errors import PointUVError, path_problem
 from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
+
+__all__ = ["MESH_EXTENSIONS", "MeshError", "UnsupportedMeshError", "Material", "SourceMesh", "load_mesh",
+           "source_files", "texture_root", "pil_to_rgb", "face_normals", "corner_normals"]
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply")
 DEFAULT_COLOR = (0.8, 0.8, 0.8)
@@ -112,152 +112,6 @@ class SourceMesh:
     @property
     def num_faces(self) -> int:
         return int(self.faces.shape[0])
-
-
-# --------------------------------------------------------------------------- companions
-
-
-def _obj_material_libraries(obj_path: Path) -> list[Path]:
-    libs = []
-    try:
-        with open(obj_path, "rb") as f:
-            for raw in f:
-                if raw.startswith(b"mtllib"):
-                    name = raw[6:].decode("utf-8", "replace").strip()
-                    if name:
-                        libs.append(obj_path.parent / name)
-    except OSError:
-        pass
-    return libs
-
-
-def _mtl_textures(mtl_path: Path) -> dict[str, tuple[str, Path]]:
-    """material name -> (declared map_Kd reference, resolved path) for one MTL file."""
-    out: dict[str, tuple[str, Path]] = {}
-    try:
-        text = mtl_path.read_text(errors="replace")
-    except OSError:
-        return out
-    current = None
-    for line in text.splitlines():
-        parts = line.strip().split(None, 1)
-        if len(parts) < 2:
-            continue
-        key, rest = parts[0].lower(), parts[1].strip()
-        if key == "newmtl":
-            current = rest
-        elif key == "map_kd" and current is not None:
-            # options (-s 1 1 1, -o ...) precede the file name; a name may contain spaces
-            ref = rest if (mtl_path.parent / rest).exists() else rest.split()[-1]
-            out[current] = (ref, _resolve_texture(mtl_path.parent, ref))
-    return out
-
-
-def _resolve_texture(folder: Path, ref: str) -> Path:
-    ref = ref.replace("\\", "/")
-    p = folder / ref
-    if p.exists():
-        return p
-    alt = folder / Path(ref).name          # trimesh also looks beside the MTL by base name
-    return alt if alt.exists() else p
-
-
-def _gltf_uris(path: Path) -> list[Path]:
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return []
-    uris = [b.get("uri") for b in doc.get("buffers", [])] + [i.get("uri") for i in doc.get("images", [])]
-    return [path.parent / u for u in uris if isinstance(u, str) and not u.startswith("data:")]
-
-
-def texture_root(path: str | Path) -> Path:
-    """The folder a mesh's companion files must lie in: the mesh's folder, or the shape folder
-    for ShapeNet's `<id>/models/model_normalized.obj` layout (textures in `<id>/images/`)."""
-    path = Path(path)
-    return path.parent.parent if path.parent.name == "models" else path.parent
-
-
-def _inside(p: Path, root: Path) -> bool:
-    try:
-        return Path(p).resolve().is_relative_to(Path(root).resolve())
-    except (OSError, RuntimeError):          # a symlink loop: not provably inside
-        return False
-
-
-def _companions(path: Path, root: Path) -> tuple[list[Path], list[str]]:
-    """(companion files inside `root`, existing or not; references outside it, never opened)."""
-    files, outside = [], []
-    suffix = path.suffix.lower()
-    if suffix == ".obj":
-        for lib in _obj_material_libraries(path):
-            if not _inside(lib, root):
-                outside.append(f"material library {lib}")
-                continue
-            files.append(lib)
-            for ref, tex in _mtl_textures(lib).values():
-                (files.append(tex) if _inside(tex, root) else outside.append(f"texture image {ref} (-> {tex})"))
-    elif suffix == ".gltf":
-        for u in _gltf_uris(path):
-            (files.append(u) if _inside(u, root) else outside.append(f"buffer / image {u}"))
-    return files, outside
-
-
-def source_files(path: str | Path, root: str | Path | None = None) -> list[Path]:
-    """The mesh file and every companion it references inside its texture root (MTL libraries,
-    texture images, glTF buffers), existing or not, so a content hash changes when any of them
-    does. References outside the root are left out: they are refused, never opened."""
-    path = Path(path)
-    files = [path] + _companions(path, Path(root) if root is not None else texture_root(path))[0]
-    seen, out = set(), []
-    for f in files:
-        if f not in seen:
-            seen.add(f)
-            out.append(f)
-    return out
-
-
-class _RootedResolver(trimesh.resolvers.FilePathResolver):
-    """trimesh's file resolver, serving companions from inside `root` only (not just the mesh's
-    own folder, so ShapeNet's `../images/` textures load), and noting why an image was refused."""
-
-    def __init__(self, mesh_path: Path, root: Path):
-        super().__init__(str(mesh_path))
-        self.root = Path(root).resolve()
-        self.problems: dict[str, str] = {}          # reference as written -> reason
-
-    def absolute(self, name: str) -> Path:
-        path = (Path(self.parent).resolve() / name.strip()).resolve()
-        if not path.is_relative_to(self.root):
-            raise ValueError(f"{name!r} lies outside the texture root {self.root}")
-        return path
-
-    def get(self, name: str):
-        data = super().get(name)
-        if Path(name.strip()).suffix.lower() not in (".mtl", ".bin"):
-            self.problems[name.strip()] = _image_bytes_problem(data)
-            if self.problems[name.strip()]:
-                raise ValueError(self.problems[name.strip()])  # trimesh then leaves the image out
-        return data
-
-
-def _image_bytes_problem(data: bytes) -> str:
-    """Why `data` is not a texture we can use ("" if it is): checked here because trimesh
-    drops (or, on copy, crashes on) what it cannot decode without saying so."""
-    try:
-        im = Image.open(io.BytesIO(data))
-    except Exception:  # noqa: BLE001 - whatever PIL raises, it is not an image
-        return "is not an image file"
-    with im:
-        w, h = im.size
-        if w * h > MAX_IMAGE_PIXELS:
-            return f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
-        try:
-            im.load()
-        except Exception as e:  # noqa: BLE001 - truncated or corrupt data
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            return f"cannot be decoded ({type(e).__name__}{': ' + msg if msg else ''})"
-    return ""
 
 
 # --------------------------------------------------------------------------- appearance
@@ -350,7 +204,7 @@ def _rgb01_rows(colors) -> np.ndarray:
 # --------------------------------------------------------------------------- loading
 
 
-def _read_scene(path: Path, resolver: _RootedResolver) -> trimesh.Scene:
+def _read_scene(path: Path, resolver: RootedResolver) -> trimesh.Scene:
     # trimesh logs (rather than raises) on missing textures and libraries; we report those ourselves
     log = logging.getLogger("trimesh")
     level = log.level
@@ -424,13 +278,13 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: empty file")
     root = Path(root) if root is not None else texture_root(path)
-    outside = _companions(path, root)[1]
+    outside = companions(path, root)[1]
     if outside:
         raise MeshError(f"{path}: {outside[0]} lies outside the texture root {root}; refused, not opened")
 
     warnings: list[str] = []
-    missing, declared = _missing_textures(path, warnings)
-    resolver = _RootedResolver(path, root)
+    missing, declared = declared_textures(path, warnings)
+    resolver = RootedResolver(path, root)
     geoms = _geometries(_read_scene(path, resolver), path)
     num_input = int(sum(len(g.faces) for _, g in geoms))
     if num_input == 0:
@@ -501,21 +355,6 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
         num_degenerate=num_degenerate,
         warnings=warnings,
     )
-
-
-def _missing_textures(path: Path, warnings: list[str]) -> tuple[dict[str, str], dict[str, str]]:
-    """OBJ only: (material -> declared texture that does not exist, material -> declared texture
-    that exists); notes missing MTL files. Call after the root check (it reads the MTL files)."""
-    if path.suffix.lower() != ".obj":
-        return {}, {}
-    missing, present = {}, {}
-    for lib in _obj_material_libraries(path):
-        if not lib.is_file():
-            warnings.append(f"material library {lib.name} is missing; used the default colour")
-            continue
-        for mat, (ref, resolved) in _mtl_textures(lib).items():
-            (present if resolved.is_file() else missing)[mat] = ref
-    return missing, present
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
