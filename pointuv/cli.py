@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-_PROJECT_ROOTS = tuple(str(Path(__file__).resolve().parent.parent / d) + os.sep for d in ("pointuv", "eval", "baselines"))
+_PROJECT_ROOTS = tuple(str(Path(__file__).resolve().parent.parent / d) + os.sep
+                       for d in ("pointuv", "eval", "baselines"))
 
 
 def expected_failure(e: BaseException) -> str | None:

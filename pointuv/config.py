@@ -412,7 +412,8 @@ def _expanded_size(node: yaml.Node, memo: dict[int, int], active: set[int], wher
         raise ConfigError(f"{where}: line {node.start_mark.line + 1}: a YAML alias refers to itself; refused")
     active.add(key)
     if isinstance(node, yaml.MappingNode):
-        size = 1 + sum(_expanded_size(k, memo, active, where) + _expanded_size(v, memo, active, where) for k, v in node.value)
+        size = 1 + sum(_expanded_size(k, memo, active, where) + _expanded_size(v, memo, active, where)
+                       for k, v in node.value)
     elif isinstance(node, yaml.SequenceNode):
         size = 1 + sum(_expanded_size(v, memo, active, where) for v in node.value)
     else:
@@ -462,10 +463,10 @@ def validate_config(cfg: Config, where: str = "config") -> None:
         value = getattr(node, key)
         if value < lo:
             bad.append(f"{section}.{key}: {value} (must be >= {lo})")
-    for section in ("channels", "encoder_blocks", "decoder_blocks"):
+    for section, lo in (("channels", 1), ("encoder_blocks", 0), ("decoder_blocks", 0)):
         values = getattr(cfg.fine, section)
-        if not values or min(values) < (1 if section == "channels" else 0):
-            bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {1 if section == 'channels' else 0})")
+        if not values or min(values) < lo:
+            bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {lo})")
     if bad:
         raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
     from pointuv.methods.registry import METHODS

@@ -21,6 +21,13 @@ class PointUVError(Exception):
     """Base of every expected failure the project raises; its message names the file and the problem."""
 
 
+def exception_summary(e: BaseException) -> str:
+    """"TypeName: first line of the message" (or just the type name), for one-line reports of
+    what a library raised on bad bytes."""
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
 def os_error_line(e: OSError) -> str:
     """One line for an OSError: "PATH: No space left on device (ENOSPC)"."""
     code = errno.errorcode.get(e.errno or 0, "")

@@ -18,7 +18,7 @@ from typing import Any, Iterator
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from pointuv.errors import PointUVError, path_problem
+from pointuv.errors import PointUVError, exception_summary, path_problem
 
 
 @contextlib.contextmanager
@@ -159,7 +159,8 @@ def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray,
     return np.asarray(im.convert("RGB"), dtype) / 255.0, False
 
 
-def read_image(path: str | Path, max_pixels: int = MAX_IMAGE_PIXELS, dtype: type = np.float32) -> tuple[np.ndarray, bool]:
+def read_image(path: str | Path, max_pixels: int = MAX_IMAGE_PIXELS,
+               dtype: type = np.float32) -> tuple[np.ndarray, bool]:
     """The one image reader of the project: a file -> ((H, W, 3) `dtype` in [0, 1], had_alpha).
 
     Every PIL mode is accepted (see `image_to_rgb`: 16-bit scaled, alpha composited onto white).
@@ -189,8 +190,7 @@ def read_image(path: str | Path, max_pixels: int = MAX_IMAGE_PIXELS, dtype: type
     except MemoryError:
         raise
     except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError, zlib.error ... on bad bytes
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise ImageReadError(f"{path}: unreadable image ({type(e).__name__}{': ' + msg if msg else ''})") from None
+        raise ImageReadError(f"{path}: unreadable image ({exception_summary(e)})") from None
 
 
 def load_rgb(path: str | Path) -> tuple[np.ndarray, bool]:

@@ -15,6 +15,7 @@ from pathlib import Path
 import trimesh
 from PIL import Image
 
+from pointuv.errors import exception_summary
 from pointuv.io import MAX_IMAGE_PIXELS
 
 
@@ -156,8 +157,7 @@ def _image_bytes_problem(data: bytes) -> str:
         try:
             im.load()
         except Exception as e:  # noqa: BLE001 - truncated or corrupt data
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            return f"cannot be decoded ({type(e).__name__}{': ' + msg if msg else ''})"
+            return f"cannot be decoded ({exception_summary(e)})"
     return ""
 
 

@@ -38,7 +38,7 @@ import numpy as np
 import trimesh
 
 from pointuv.data.companions import RootedResolver, companions, declared_textures, source_files, texture_root
-from pointuv.errors import PointUVError, path_problem
+from pointuv.errors import PointUVError, exception_summary, path_problem
 from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
 
 __all__ = ["MESH_EXTENSIONS", "MeshError", "UnsupportedMeshError", "Material", "SourceMesh", "load_mesh",
@@ -133,8 +133,7 @@ def _decoded(img, mname: str) -> tuple[np.ndarray | None, str]:
             return None, f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
         return pil_to_rgb(img), ""
     except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, zlib.error ... on bad bytes
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        return None, f"cannot be decoded ({type(e).__name__}{': ' + msg if msg else ''})"
+        return None, f"cannot be decoded ({exception_summary(e)})"
 
 
 def _rgb01(color, default=DEFAULT_COLOR) -> np.ndarray:
@@ -212,8 +211,7 @@ def _read_scene(path: Path, resolver: RootedResolver) -> trimesh.Scene:
     try:
         loaded = trimesh.load(str(path), force="scene", process=False, resolver=resolver)
     except Exception as e:  # trimesh raises anything from struct.error to KeyError on bad bytes
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise MeshError(f"{path}: unreadable mesh file ({type(e).__name__}{': ' + msg if msg else ''})") from None
+        raise MeshError(f"{path}: unreadable mesh file ({exception_summary(e)})") from None
     finally:
         log.setLevel(level)
     if not isinstance(loaded, trimesh.Scene):
@@ -244,8 +242,7 @@ def _geometries(scene: trimesh.Scene, path: Path) -> list[tuple[str, trimesh.Tri
             if not np.allclose(transform, np.eye(4)):
                 g.apply_transform(transform)
         except Exception as e:  # noqa: BLE001 - trimesh fails on inconsistent attributes (colours, UVs) in many ways
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-            raise MeshError(f"{path}: geometry {name!r} is malformed ({type(e).__name__}{': ' + msg if msg else ''})") from None
+            raise MeshError(f"{path}: geometry {name!r} is malformed ({exception_summary(e)})") from None
         out.append((name, g))
     return out
 

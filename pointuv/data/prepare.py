@@ -341,7 +341,8 @@ def _swap_in(staging: Path, final: Path, out: Path) -> None:
 
 def _is_shape_folder(d: Path) -> bool:
     """Only what we wrote is ever replaced: a folder holding nothing but prepared-shape files."""
-    return d.is_dir() and all(p.name in SHAPE_FILES or (p.name.startswith(".") and ".tmp" in p.name) for p in d.iterdir())
+    return d.is_dir() and all(p.name in SHAPE_FILES or (p.name.startswith(".") and ".tmp" in p.name)
+                              for p in d.iterdir())
 
 
 def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str | None = None) -> dict:

@@ -117,7 +117,8 @@ def stage_weights(state: Mapping[str, Any], key: str, where: str | Path) -> Mapp
         have = ", ".join(sorted(map(str, state))) or "nothing"
         what = "the EMA weights sampling uses" if key == "ema" else "the network weights"
         raise CheckpointError(f"{where}: checkpoint has no {key!r} entry ({what}); it holds: {have}")
-    bad = [k for k, v in weights.items() if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    bad = [k for k, v in weights.items()
+           if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
         shown = ", ".join(bad[:4]) + (f", ... ({len(bad)} in all)" if len(bad) > 4 else "")
         raise CheckpointError(f"{where}: {key!r} weights hold NaN or infinite values ({shown}); the training "
