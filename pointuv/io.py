@@ -12,6 +12,8 @@ import json
 import os
 import tempfile
 import warnings
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -85,6 +87,36 @@ def atomic_save_npz(path: str | Path, **arrays: np.ndarray) -> Path:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **arrays)
     return Path(path)
+
+
+def load_npz_or_none(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
+    """Every array of an `.npz` cache file, or None if it is absent, truncated or corrupt, or
+    lacks one of `keys`: the caller recomputes and rewrites it (a cache never fails a run).
+
+    Arrays are read eagerly (the file is closed on return); pickled objects are refused.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error):
+        return None
+    return arrays if all(k in arrays for k in keys) else None
+
+
+def file_record(path: str | Path) -> dict[str, Any]:
+    """{"size": bytes, "sha1": hex} of a file: what a stage marker vouches for."""
+    return {"size": Path(path).stat().st_size, "sha1": sha1_file(path)}
+
+
+def file_matches(path: str | Path, record: dict[str, Any]) -> bool:
+    """True if `path` still is the file `record` (from `file_record`) describes: the size is
+    checked first (cheap, catches truncation), then the checksum."""
+    try:
+        if Path(path).stat().st_size != record.get("size"):
+            return False
+        return sha1_file(path) == record.get("sha1")
+    except OSError:
+        return False
 
 
 def sha1_bytes(data: bytes) -> str:

@@ -90,15 +90,20 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
             kinds = _marker_kinds(marker)
             if kind in kinds:
                 return path
-        elif any(path.iterdir()) and not (legacy is not None and legacy(path)):
+        elif _has_foreign_entries(path) and not (legacy is not None and legacy(path)):
             raise OutputDirError(
                 f"{path}: folder is not empty and was not written by pointuv (no {MARKER_FILE}); refusing to "
                 "write into it so none of its files is replaced or deleted; give a new or empty folder")
     else:
-        path.mkdir(parents=True)
+        path.mkdir(parents=True, exist_ok=True)      # exist_ok: data-parallel ranks claim together
     atomic_write_json(path / MARKER_FILE, {"owner": "pointuv", "kinds": sorted(set(kinds) | {kind}),
                                            "note": "written by pointuv; pointuv may replace what it wrote here"})
     return path
+
+
+def _has_foreign_entries(path: Path) -> bool:
+    """Anything but a marker being written by a concurrent claim (its temporary file)."""
+    return any(not p.name.startswith(f".{MARKER_FILE}.") for p in path.iterdir())
 
 
 def _marker_kinds(marker: Path) -> list[str]:

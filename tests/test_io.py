@@ -38,3 +38,34 @@ def test_array_hash_sees_dtype_and_shape():
     assert sha1_array(a) != sha1_array(a.reshape(3, 2))
     assert sha1_array(a) != sha1_array(a.astype(np.float64))
     assert sha1_array(a) == sha1_array(a.copy())
+
+
+def test_damaged_npz_caches_read_as_absent(tmp_path):
+    """Issue 13 item 7: a truncated cache gave a BadZipFile traceback; it reads as None (recompute)."""
+    from pointuv.io import atomic_save_npz, load_npz_or_none
+
+    good = atomic_save_npz(tmp_path / "f.npz", features=np.arange(4000, dtype=np.float32).reshape(2, -1))
+    assert np.array_equal(load_npz_or_none(good, ("features",))["features"][1, :3], [2000, 2001, 2002])
+    data = good.read_bytes()
+    for n in (0, 10, len(data) // 2, len(data) - 1):
+        (tmp_path / "t.npz").write_bytes(data[:n])
+        assert load_npz_or_none(tmp_path / "t.npz") is None
+    (tmp_path / "flip.npz").write_bytes(data[:200] + bytes(b ^ 0xFF for b in data[200:400]) + data[400:])
+    assert load_npz_or_none(tmp_path / "flip.npz") is None
+    assert load_npz_or_none(good, ("features", "groups")) is None
+    assert load_npz_or_none(tmp_path / "absent.npz") is None
+
+
+def test_file_records_catch_truncation_and_changes(tmp_path):
+    """Issue 13 item 8: what a marker vouches for (size and checksum) is verifiable."""
+    from pointuv.io import file_matches, file_record
+
+    p = tmp_path / "checkpoint.pt"
+    p.write_bytes(b"x" * 1000)
+    rec = file_record(p)
+    assert rec["size"] == 1000 and file_matches(p, rec)
+    p.write_bytes(b"x" * 999)
+    assert not file_matches(p, rec)
+    p.write_bytes(b"y" + b"x" * 999)               # same size, other content
+    assert not file_matches(p, rec)
+    assert not file_matches(tmp_path / "gone.pt", rec)

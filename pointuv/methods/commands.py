@@ -130,10 +130,11 @@ def run_train(args: argparse.Namespace) -> int:
         return 0
 
     dataset = PreparedDataset(args.data)
+    # every rank claims (same answer on each, so a refusal stops them all, not only rank 0)
+    claim_output_dir(out, "train", legacy=lambda d: (d / "methods").is_dir())
     info = distributed.init_distributed()
     try:
         if info.is_main:
-            claim_output_dir(out, "train", legacy=lambda d: (d / "methods").is_dir())
             save_config(method.cfg, out / "methods" / f"{method.variant}.yaml")
             atomic_write_json(out / "methods" / f"{method.variant}.json", {
                 "method": method.variant, "stages": {s: method.stage_key(s) for s in method.stages()},
