@@ -156,7 +156,8 @@ def output_lock(path: str | Path, command: str) -> Iterator[dict]:
         if prev.get("pid") not in (None, os.getpid()):
             record["took_over"] = f"pid {prev.get('pid')} ({prev.get('command', '?')}), no longer running"
         os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(record).encode(), 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, json.dumps(record).encode())
         with _held_guard:
             _held[key] = 1
         yield record
