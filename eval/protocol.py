@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from eval.resize import RESIZE_MODES
+from pointuv.errors import PointUVError
 from pointuv.render.camera import PAPER_FOVY_DEG, Camera
 from pointuv.render.gbuffer import BACKENDS as GBUFFER_BACKENDS
 from pointuv.stages.sampling import mask_and_dilate
@@ -53,7 +54,7 @@ FAKE_TEXTURES = ("raw", "mask_dilate")
 _ADDED_FIELDS = {"real_texture": "gt", "fake_texture": "raw"}
 
 
-class ProtocolError(ValueError):
+class ProtocolError(PointUVError, ValueError):
     """An unknown protocol name or an invalid protocol field."""
 
 

@@ -26,13 +26,14 @@ from typing import Iterable
 import pandas as pd
 
 from eval.schema import Estimate, MethodResult, MetricsFile
+from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
 DIRECTION = {"fid": +1, "kid": +1, "lpips": -1}
 KID_SCALE = 100.0
 
 
-class RegressError(ValueError):
+class RegressError(PointUVError, ValueError):
     """The candidate cannot be compared with the baseline (exit code 2)."""
 
 
@@ -204,7 +205,7 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
         p = p / CHECKPOINT_FILE if p.is_dir() else p
         if not p.is_file():
             raise FileNotFoundError(f"{p}: checkpoint for stage {st!r} not found")
-        out[st] = p
+        out[st] = p.resolve()          # absolute: the bench resolves relative paths against --work
     return out
 
 

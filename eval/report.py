@@ -34,6 +34,7 @@ from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TA
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from pointuv.io import atomic_write_text
 from pointuv.methods.registry import REFERENCES, in_ablation_table, label_of, role_of
+from pointuv.outdir import claim_output_dir
 
 
 
@@ -275,7 +276,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
     m = load_metrics(src)
     metrics_path = src / METRICS_FILE if src.is_dir() else src
     run = metrics_path.parent
-    out = Path(out_dir) if out_dir else run / "report"
+    out = claim_output_dir(Path(out_dir) if out_dir else run / "report", "report",
+                           legacy=lambda d: (d / "report.md").is_file() or (d / "index.html").is_file())
     pub = load_published(published)
     files: list[Path] = []
     tables = all_tables(m, pub)

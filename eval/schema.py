@@ -28,13 +28,15 @@ from typing import Any, Literal
 
 from pointuv.typed import build
 
+from pointuv.errors import PointUVError
+
 SCHEMA_VERSION = 1
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
 
 
-class SchemaError(ValueError):
+class SchemaError(PointUVError, ValueError):
     """A metrics file that is unreadable, of another schema version, or malformed."""
 
 

@@ -15,11 +15,16 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
+
+from pointuv.errors import PointUVError, exception_summary, path_problem
 
 
 @contextlib.contextmanager
@@ -27,19 +32,34 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` if the block succeeds.
 
     The temporary name keeps the target's suffix so libraries that dispatch on the
-    extension (numpy, PIL, trimesh) write the right format.
+    extension (numpy, PIL, trimesh) write the right format. An OSError while creating,
+    writing or renaming (no space, read-only folder, `path` is a folder, ...) is re-raised
+    naming `path`, not the temporary file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as e:
+        if e.errno is None or not _about(e.filename, path):
+            raise                          # an error about another file: not ours to rename
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     finally:
-        if tmp_path.exists():
+        if tmp_path is not None and tmp_path.exists():
             tmp_path.unlink()
+
+
+def _about(filename: Any, path: Path) -> bool:
+    """True if an OSError's filename is `path`, its folder, or a temporary file of `path`."""
+    if filename is None:
+        return True
+    f = Path(os.fsdecode(filename))
+    return f in (path, path.parent) or (f.parent == path.parent and f.name.startswith(f".{path.stem}."))
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -86,6 +106,37 @@ def content_hash(obj: Any, length: int | None = 16) -> str:
     return digest if length is None else digest[:length]
 
 
+def load_npz_or_none(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
+    """Every array of an `.npz` cache file, or None if it is absent, truncated or corrupt, or
+    lacks one of `keys`: the caller recomputes and rewrites it (a cache never fails a run).
+
+    Arrays are read eagerly (the file is closed on return); pickled objects are refused.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error):
+        return None
+    return arrays if all(k in arrays for k in keys) else None
+
+
+def file_record(path: str | Path) -> dict[str, Any]:
+    """{"size": bytes, "sha1": hex} of a file: what a stage marker vouches for."""
+    return {"size": Path(path).stat().st_size, "sha1": sha1_file(path)}
+
+
+def file_matches(path: str | Path, record: dict[str, Any]) -> bool:
+    """True if `path` still is the file `record` (from `file_record`) describes: the size is
+    checked first (cheap, catches truncation), then the checksum."""
+    try:
+        if Path(path).stat().st_size != record.get("size"):
+            return False
+        return sha1_file(path) == record.get("sha1")
+    except OSError:
+        return False
+
+
+
 def sha1_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha1()
     with open(path, "rb") as f:
@@ -111,17 +162,91 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
     return Path(path)
 
 
+class ImageReadError(PointUVError, ValueError):
+    """A file that cannot be read as an image (missing, not an image, truncated, too large);
+    the message names the file and the reason."""
+
+
+# An image larger than this many pixels is refused before it is decoded: PIL's own bomb check
+# only warns below twice its limit, and a 2 KB PNG can claim 10^10 pixels.
+MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+_ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")
+# PIL "converts" these to RGB by copying channels, which is not a colour conversion
+_REFUSED_MODES = {"LAB": "CIE L*a*b*"}
+
+
+def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray, bool]:
+    """A decoded PIL image of any mode -> ((H, W, 3) `dtype` in [0, 1], had_alpha).
+
+    Alpha is composited onto white. 16-bit samples ("I;16*", and "I", which PIL uses for
+    16-bit PNG grayscale) are divided by 65535, not clipped at 255 (PIL's `convert("RGB")`
+    saturates them); "I" values beyond 16 bits are 32-bit and divided by 2^32 - 1; "F"
+    (float) is taken as [0, 1] and clipped.
+
+    Raises:
+        ValueError: a mode PIL cannot turn into RGB (the caller names the file).
+    """
+    mode = im.mode
+    if mode in _REFUSED_MODES:
+        raise ValueError(f"image mode {mode} ({_REFUSED_MODES[mode]}) is not supported; convert it to RGB")
+    if mode in _ALPHA_MODES or (mode == "P" and "transparency" in im.info):
+        # PIL converts premultiplied "La" only to "LA"; every other alpha mode straight to RGBA
+        rgba = np.asarray((im.convert("LA") if mode == "La" else im).convert("RGBA"), dtype) / 255.0
+        return rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]), True
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        a = np.asarray(im).astype(np.float64)
+        if a.ndim == 3:
+            a = a[..., 0]
+        if mode == "F":
+            g = np.clip(np.nan_to_num(a, nan=0.0), 0.0, 1.0)
+        else:
+            g = np.clip(a, 0, None) / (65535.0 if a.max(initial=0) <= 65535 else 4294967295.0)
+        return np.repeat(g.astype(dtype)[..., None], 3, axis=2), False
+    return np.asarray(im.convert("RGB"), dtype) / 255.0, False
+
+
+def read_image(path: str | Path, max_pixels: int = MAX_IMAGE_PIXELS,
+               dtype: type = np.float32) -> tuple[np.ndarray, bool]:
+    """The one image reader of the project: a file -> ((H, W, 3) `dtype` in [0, 1], had_alpha).
+
+    Every PIL mode is accepted (see `image_to_rgb`: 16-bit scaled, alpha composited onto white).
+
+    Raises:
+        ImageReadError: naming the file: missing (or a symlink loop), not an image, truncated or
+            corrupt, more than `max_pixels` pixels (decompression bomb), or an unconvertible mode.
+    """
+    path = Path(path)
+    problem = path_problem(path)
+    if problem is not None:
+        raise ImageReadError(f"{path}: {problem}")
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            if w * h > max_pixels:
+                raise ImageReadError(f"{path}: image claims {w} x {h} = {w * h} pixels, more than the "
+                                     f"{max_pixels} allowed (a decompression bomb?); refused")
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", Image.DecompressionBombWarning)
+                im.load()
+            return image_to_rgb(im, dtype)
+    except ImageReadError:
+        raise
+    except UnidentifiedImageError:
+        raise ImageReadError(f"{path}: not an image file (PIL cannot identify it)") from None
+    except MemoryError:
+        raise
+    except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, ValueError, zlib.error ... on bad bytes
+        raise ImageReadError(f"{path}: unreadable image ({exception_summary(e)})") from None
+
+
 def load_rgb(path: str | Path) -> tuple[np.ndarray, bool]:
-    """Read an image as H x W x 3 uint8, compositing any alpha onto white.
+    """Read an image as H x W x 3 uint8 (`read_image`, quantised), compositing any alpha onto white.
 
     Returns:
-        (image, had_alpha). PIL's `convert("RGB")` would drop alpha without compositing.
+        (image, had_alpha).
+
+    Raises:
+        ImageReadError: see `read_image`.
     """
-    with Image.open(path) as im:
-        im.load()
-        had_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
-        if had_alpha:
-            rgba = np.asarray(im.convert("RGBA"), np.float64) / 255.0
-            rgb = rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:])
-            return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8), True
-        return np.asarray(im.convert("RGB"), np.uint8).copy(), False
+    rgb, had_alpha = read_image(path, dtype=np.float64)
+    return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8), had_alpha

@@ -35,7 +35,7 @@ def build(cls: type, data: Any, where: str, error: type[Exception] = ValueError)
         raise error(f"{where}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(map(str, set(data) - set(fields)))  # YAML keys may be any scalar
     if unknown:
         raise error(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(sorted(fields))}")
     missing = [n for n, f in fields.items()

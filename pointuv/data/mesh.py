@@ -16,23 +16,33 @@ Appearance precedence per face (what `pointuv.data.transfer` samples):
 Texture alpha is composited onto white (as `pointuv.io.load_rgb` does); vertex-colour alpha
 is ignored.
 
-Missing texture images (a material names a file that does not exist) follow
+Missing or unreadable texture images (a material names a file that does not exist, is not an
+image, is truncated, or claims more than `pointuv.io.MAX_IMAGE_PIXELS` pixels) follow
 `data.on_missing_texture`: "fallback" (default) uses the material colour and records a
-warning that ends up in the manifest and meta.json; "fail" refuses the mesh.
+warning that ends up in the manifest, meta.json and the prepare summary; "fail" refuses the
+mesh. Companion files (MTL libraries, textures, glTF buffers) are only read from inside the
+mesh's texture root (`texture_root`: the mesh's folder, or the shape folder of ShapeNet's
+`<id>/models/model_normalized.obj` layout, whose textures sit in `<id>/images/`); a reference
+outside it (`map_Kd ../../etc/passwd`) is refused and never opened.
 
 Rejected files raise `MeshError` (a ValueError) naming the file and the problem; files with
 an extension we do not read raise `UnsupportedMeshError` and are reported as skipped.
 """
 from __future__ import annotations
 
-import json
 import logging
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from pointuv.data.companions import RootedResolver, companions, declared_textures, source_files, texture_root
+from pointuv.errors import PointUVError, exception_summary, path_problem
+from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
+
+__all__ = ["MESH_EXTENSIONS", "MeshError", "UnsupportedMeshError", "Material", "SourceMesh", "load_mesh",
+           "source_files", "texture_root", "pil_to_rgb", "face_normals", "corner_normals"]
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply")
 DEFAULT_COLOR = (0.8, 0.8, 0.8)
@@ -40,7 +50,7 @@ DEGENERATE_AREA = 1e-12      # triangle area (normalised units, longest side 1) 
 WELD_DIGITS = 9              # vertices equal to 1e-9 of the longest side are welded
 
 
-class MeshError(ValueError):
+class MeshError(PointUVError, ValueError):
     """A mesh file that cannot be used (message names the file and the problem)."""
 
 
@@ -57,12 +67,14 @@ class Material:
         color: (3,) float32 in [0, 1], diffuse / base colour used when there is no image.
         image: (H, W, 3) float32 in [0, 1] texture, row 0 = top (v = 1), or None.
         image_factor: (3,) float32 multiplier applied to image samples (glTF baseColorFactor; 1 for OBJ).
+        image_problem: why a declared texture image could not be decoded ("" if none).
     """
 
     name: str
     color: np.ndarray
     image: np.ndarray | None = None
     image_factor: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
+    image_problem: str = ""          # why a texture the file declares could not be decoded ("" = none)
 
 
 @dataclass
@@ -102,97 +114,26 @@ class SourceMesh:
         return int(self.faces.shape[0])
 
 
-# --------------------------------------------------------------------------- companions
-
-
-def _obj_material_libraries(obj_path: Path) -> list[Path]:
-    libs = []
-    try:
-        with open(obj_path, "rb") as f:
-            for raw in f:
-                if raw.startswith(b"mtllib"):
-                    name = raw[6:].decode("utf-8", "replace").strip()
-                    if name:
-                        libs.append(obj_path.parent / name)
-    except OSError:
-        pass
-    return libs
-
-
-def _mtl_textures(mtl_path: Path) -> dict[str, tuple[str, Path]]:
-    """material name -> (declared map_Kd reference, resolved path) for one MTL file."""
-    out: dict[str, tuple[str, Path]] = {}
-    try:
-        text = mtl_path.read_text(errors="replace")
-    except OSError:
-        return out
-    current = None
-    for line in text.splitlines():
-        parts = line.strip().split(None, 1)
-        if len(parts) < 2:
-            continue
-        key, rest = parts[0].lower(), parts[1].strip()
-        if key == "newmtl":
-            current = rest
-        elif key == "map_kd" and current is not None:
-            # options (-s 1 1 1, -o ...) precede the file name; a name may contain spaces
-            ref = rest if (mtl_path.parent / rest).exists() else rest.split()[-1]
-            out[current] = (ref, _resolve_texture(mtl_path.parent, ref))
-    return out
-
-
-def _resolve_texture(folder: Path, ref: str) -> Path:
-    ref = ref.replace("\\", "/")
-    p = folder / ref
-    if p.exists():
-        return p
-    alt = folder / Path(ref).name          # trimesh also looks beside the MTL by base name
-    return alt if alt.exists() else p
-
-
-def _gltf_uris(path: Path) -> list[Path]:
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return []
-    uris = [b.get("uri") for b in doc.get("buffers", [])] + [i.get("uri") for i in doc.get("images", [])]
-    return [path.parent / u for u in uris if isinstance(u, str) and not u.startswith("data:")]
-
-
-def source_files(path: str | Path) -> list[Path]:
-    """The mesh file and every companion it references (MTL libraries, texture images,
-    glTF buffers), existing or not, so a content hash changes when any of them does."""
-    path = Path(path)
-    files = [path]
-    suffix = path.suffix.lower()
-    if suffix == ".obj":
-        for lib in _obj_material_libraries(path):
-            files.append(lib)
-            files.extend(p for _, p in _mtl_textures(lib).values())
-    elif suffix == ".gltf":
-        files.extend(_gltf_uris(path))
-    seen, out = set(), []
-    for f in files:
-        if f not in seen:
-            seen.add(f)
-            out.append(f)
-    return out
-
-
 # --------------------------------------------------------------------------- appearance
 
 
 def pil_to_rgb(image) -> np.ndarray:
-    """PIL image -> (H, W, 3) float32 in [0, 1], alpha composited onto white."""
-    mode = image.mode
-    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in image.info):
-        rgba = np.asarray(image.convert("RGBA"), np.float32) / 255.0
-        return rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:])
-    if mode.startswith("I;16") or mode == "I":
-        arr = np.asarray(image, np.float32)
-        arr = arr / (65535.0 if arr.max() > 255 else 255.0)
-        return np.repeat(arr[..., None], 3, axis=2)
-    return np.asarray(image.convert("RGB"), np.float32) / 255.0
+    """PIL image -> (H, W, 3) float32 in [0, 1], alpha composited onto white, 16-bit scaled
+    (`pointuv.io.image_to_rgb`, the project's one image conversion)."""
+    return image_to_rgb(image)[0]
+
+
+def _decoded(img, mname: str) -> tuple[np.ndarray | None, str]:
+    """A texture trimesh handed over (lazily opened), decoded; (None, reason) if it cannot be."""
+    if img is None:
+        return None, ""
+    try:
+        w, h = img.size
+        if w * h > MAX_IMAGE_PIXELS:
+            return None, f"claims {w} x {h} pixels, more than {MAX_IMAGE_PIXELS} (a decompression bomb?)"
+        return pil_to_rgb(img), ""
+    except Exception as e:  # noqa: BLE001 - PIL raises OSError, SyntaxError, zlib.error ... on bad bytes
+        return None, f"cannot be decoded ({exception_summary(e)})"
 
 
 def _rgb01(color, default=DEFAULT_COLOR) -> np.ndarray:
@@ -213,12 +154,12 @@ def _material_of(visual, name: str) -> Material:
     mname = getattr(mat, "name", None) or name
     if isinstance(mat, trimesh.visual.material.PBRMaterial):
         factor = _rgb01(mat.baseColorFactor, default=(1.0, 1.0, 1.0))
-        img = mat.baseColorTexture
-        return Material(mname, factor, None if img is None else pil_to_rgb(img), factor)
-    img = getattr(mat, "image", None)
+        image, problem = _decoded(mat.baseColorTexture, mname)
+        return Material(mname, factor, image, factor, problem)
+    image, problem = _decoded(getattr(mat, "image", None), mname)
     kd = (getattr(mat, "kwargs", None) or {}).get("kd")      # the MTL's float Kd; `diffuse` is 8-bit
     color = _rgb01(kd, default=(1.0, 1.0, 1.0)) if kd is not None else _rgb01(getattr(mat, "diffuse", None))
-    return Material(mname, color, None if img is None else pil_to_rgb(img))
+    return Material(mname, color, image, image_problem=problem)
 
 
 def _geometry_appearance(geom: trimesh.Trimesh, name: str):
@@ -227,23 +168,28 @@ def _geometry_appearance(geom: trimesh.Trimesh, name: str):
     faces = geom.faces
     if isinstance(visual, trimesh.visual.TextureVisuals):
         material = _material_of(visual, name)
-        uv = visual.uv
+        uv = None if visual.uv is None else np.asarray(visual.uv)
         corner_uv = None
-        if uv is not None and len(uv) == len(geom.vertices):
-            corner_uv = np.asarray(uv, np.float32)[faces]
+        if _per_vertex(uv, len(geom.vertices), 2):        # a damaged file can carry 1-D or short UVs
+            corner_uv = np.asarray(uv[:, :2], np.float32)[faces]
         vc = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
         corner_color = None
-        if vc is not None and len(vc) == len(geom.vertices):
+        if vc is not None and _per_vertex(np.asarray(vc), len(geom.vertices), 3):
             corner_color = _rgb01_rows(vc)[faces]
         return material, corner_uv, corner_color
     material = Material(name=name, color=np.asarray(DEFAULT_COLOR, np.float32))
     kind = getattr(visual, "kind", None)
-    if kind == "vertex":
+    if kind == "vertex" and _per_vertex(np.asarray(visual.vertex_colors), len(geom.vertices), 3):
         return material, None, _rgb01_rows(visual.vertex_colors)[faces]
-    if kind == "face":
+    if kind == "face" and _per_vertex(np.asarray(visual.face_colors), len(faces), 3):
         fc = _rgb01_rows(visual.face_colors)
         return material, None, np.repeat(fc[:, None, :], 3, axis=1)
     return material, None, None
+
+
+def _per_vertex(a: np.ndarray | None, n: int, columns: int) -> bool:
+    """True if `a` is an (n, >= columns) numeric array (one row per vertex or face)."""
+    return a is not None and a.ndim == 2 and len(a) == n and a.shape[1] >= columns and a.dtype.kind in "biuf"
 
 
 def _rgb01_rows(colors) -> np.ndarray:
@@ -257,16 +203,15 @@ def _rgb01_rows(colors) -> np.ndarray:
 # --------------------------------------------------------------------------- loading
 
 
-def _read_scene(path: Path) -> trimesh.Scene:
+def _read_scene(path: Path, resolver: RootedResolver) -> trimesh.Scene:
     # trimesh logs (rather than raises) on missing textures and libraries; we report those ourselves
     log = logging.getLogger("trimesh")
     level = log.level
     log.setLevel(logging.CRITICAL)
     try:
-        loaded = trimesh.load(str(path), force="scene", process=False)
+        loaded = trimesh.load(str(path), force="scene", process=False, resolver=resolver)
     except Exception as e:  # trimesh raises anything from struct.error to KeyError on bad bytes
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise MeshError(f"{path}: unreadable mesh file ({type(e).__name__}{': ' + msg if msg else ''})") from None
+        raise MeshError(f"{path}: unreadable mesh file ({exception_summary(e)})") from None
     finally:
         log.setLevel(level)
     if not isinstance(loaded, trimesh.Scene):
@@ -274,7 +219,9 @@ def _read_scene(path: Path) -> trimesh.Scene:
     return loaded
 
 
-def _geometries(scene: trimesh.Scene) -> list[tuple[str, trimesh.Trimesh]]:
+def _geometries(scene: trimesh.Scene, path: Path) -> list[tuple[str, trimesh.Trimesh]]:
+    """Every non-empty triangle geometry at its instance position; malformed ones (vertices that
+    are not 3-D, faces that are not triangles or index past the vertices) are refused."""
     out = []
     graph = scene.graph
     for node in sorted(graph.nodes_geometry):
@@ -282,39 +229,60 @@ def _geometries(scene: trimesh.Scene) -> list[tuple[str, trimesh.Trimesh]]:
         geom = scene.geometry.get(geom_name)
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
-        g = geom.copy()
-        if not np.allclose(transform, np.eye(4)):
-            g.apply_transform(transform)
-        out.append((str(geom_name), g))
+        name = str(geom_name)
+        v, f = np.asarray(geom.vertices), np.asarray(geom.faces)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise MeshError(f"{path}: geometry {name!r} has vertices of shape {v.shape}, not (V, 3)")
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise MeshError(f"{path}: geometry {name!r} is not triangulated (faces {f.shape})")
+        if f.min() < 0 or f.max() >= len(v):
+            raise MeshError(f"{path}: geometry {name!r} has face indices outside its {len(v)} vertices")
+        try:
+            g = geom.copy()
+            if not np.allclose(transform, np.eye(4)):
+                g.apply_transform(transform)
+        except Exception as e:  # noqa: BLE001 - trimesh fails on inconsistent attributes (colours, UVs) in many ways
+            raise MeshError(f"{path}: geometry {name!r} is malformed ({exception_summary(e)})") from None
+        out.append((name, g))
     return out
 
 
-def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback") -> SourceMesh:
+def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback",
+              root: str | Path | None = None) -> SourceMesh:
     """Read, validate, weld and normalise one mesh file.
 
     Args:
         path: an .obj / .glb / .gltf / .ply file (OBJ: MTL and textures beside it, as referenced).
         max_faces: meshes with more triangles are refused (`data.max_faces`).
-        on_missing_texture: "fallback" (material colour + warning) or "fail".
+        on_missing_texture: "fallback" (material colour + warning) or "fail", for missing and
+            unreadable texture images alike.
+        root: companion files must lie inside it; None = `texture_root(path)`.
 
     Raises:
         UnsupportedMeshError: the extension is not one of `MESH_EXTENSIONS`.
         MeshError: empty / unreadable file, no faces, NaN or inf vertices, out-of-range face
-            indices, too many faces, every face degenerate, or a missing texture with "fail".
+            indices, too many faces, every face degenerate, a companion file outside the
+            root, or a missing / unreadable texture with "fail".
     """
     path = Path(path)
     if path.suffix.lower() not in MESH_EXTENSIONS:
         raise UnsupportedMeshError(f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})")
     if on_missing_texture not in ("fallback", "fail"):
         raise ValueError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
-    if not path.is_file():
-        raise MeshError(f"{path}: file not found")
+    problem = path_problem(path)
+    if problem is not None:
+        raise MeshError(f"{path}: {problem}")
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: empty file")
+    root = Path(root) if root is not None else texture_root(path)
+    outside = companions(path, root)[1]
+    if outside:
+        raise MeshError(f"{path}: {outside[0]} lies outside the texture root {root}; refused, not opened")
 
     warnings: list[str] = []
-    missing = _missing_textures(path, warnings)
-    geoms = _geometries(_read_scene(path))
+    missing, declared = declared_textures(path, warnings)
+    resolver = RootedResolver(path, root)
+    geoms = _geometries(_read_scene(path, resolver), path)
     num_input = int(sum(len(g.faces) for _, g in geoms))
     if num_input == 0:
         raise MeshError(f"{path}: no faces (not a triangle mesh, or nothing could be parsed)")
@@ -326,16 +294,19 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     for name, g in geoms:
         v = np.asarray(g.vertices, np.float64)
         f = np.asarray(g.faces, np.int64)
-        if f.ndim != 2 or f.shape[1] != 3:
-            raise MeshError(f"{path}: geometry {name!r} is not triangulated (faces {f.shape})")
-        if f.size and (f.min() < 0 or f.max() >= len(v)):
-            raise MeshError(f"{path}: geometry {name!r} has face indices outside its {len(v)} vertices")
         material, uv, col = _geometry_appearance(g, name)
         if material.image is None and material.name in missing:
             ref = missing[material.name]
             if on_missing_texture == "fail":
                 raise MeshError(f"{path}: texture image {ref} of material {material.name!r} is missing")
             warnings.append(f"texture image {ref} of material {material.name!r} is missing; used its colour")
+        elif material.image is None and (material.image_problem or material.name in declared):
+            ref = declared.get(material.name, "")
+            why = material.image_problem or resolver.problems.get(ref) or "could not be read"
+            what = f"texture image {ref} of material {material.name!r}" if ref else f"the texture of material {material.name!r}"
+            if on_missing_texture == "fail":
+                raise MeshError(f"{path}: {what} {why}")
+            warnings.append(f"{what} {why}; used its colour")
         materials.append(material)
         n = len(f)
         verts.append(v)
@@ -381,21 +352,6 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
         num_degenerate=num_degenerate,
         warnings=warnings,
     )
-
-
-def _missing_textures(path: Path, warnings: list[str]) -> dict[str, str]:
-    """OBJ only: material name -> declared texture that does not exist; notes missing MTL files."""
-    if path.suffix.lower() != ".obj":
-        return {}
-    missing = {}
-    for lib in _obj_material_libraries(path):
-        if not lib.is_file():
-            warnings.append(f"material library {lib.name} is missing; used the default colour")
-            continue
-        for mat, (ref, resolved) in _mtl_textures(lib).items():
-            if not resolved.is_file():
-                missing[mat] = ref
-    return missing
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -45,6 +45,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pointuv.errors import PointUVError
+
 MAPS_FILE = "maps.npz"
 POINTS_FILE = "points.npz"
 ATLAS_FILE = "atlas.npz"
@@ -60,7 +62,7 @@ NORMALISATION_UNIT_CUBE = "unit-cube"    # centred bounding box, longest side 1 
 NORMALISATION_NONE = "none"              # the source file's own frame (the authors' release)
 
 
-class DatasetError(ValueError):
+class DatasetError(PointUVError, ValueError):
     """A prepared dataset or shape that is missing or malformed."""
 
 

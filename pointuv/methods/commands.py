@@ -23,6 +23,7 @@ from typing import Any, Sequence
 import yaml
 
 from pointuv.cli import CLIError
+from pointuv.outdir import claim_output_dir
 
 # --------------------------------------------------------------------------- helpers
 
@@ -105,6 +106,8 @@ def run_train(args: argparse.Namespace) -> int:
     method = _method(args.method, cfg)
     stages = _stages(method, args.stage)
     steps = method.cfg.train.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise CLIError(f"--steps {steps}: must be >= 1")
     out = Path(args.out)
     plan = {s: out / method.stage_key(s) for s in stages}
     if args.dry_run:
@@ -112,11 +115,13 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"# method {method.variant}: {steps} steps per stage, global batch {method.cfg.train.batch_size}")
         for s, d in plan.items():
             ckpt = d / CHECKPOINT_FILE
-            state = f"at step {load_checkpoint(ckpt)['step']}" if ckpt.is_file() else "new"
+            state = f"at step {load_checkpoint(ckpt).get('step', '?')}" if ckpt.is_file() else "new"
             print(f"# stage {s}: {d} ({state})")
         return 0
 
     dataset = PreparedDataset(args.data)
+    # every rank claims (same answer on each, so a refusal stops them all, not only rank 0)
+    claim_output_dir(out, "train", legacy=lambda d: (d / "methods").is_dir())
     info = distributed.init_distributed()
     try:
         if info.is_main:
@@ -164,7 +169,7 @@ def run_sample(args: argparse.Namespace) -> int:
     device = distributed.resolve_device(args.device)
     models = load_models(method, parse_checkpoints(args.checkpoint), device=device)
 
-    out = Path(args.out)
+    out = claim_output_dir(args.out, "samples", legacy=lambda d: (d / SAMPLES_FILE).is_file())
     fingerprint = {
         "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
         "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),
@@ -189,6 +194,11 @@ def run_sample(args: argparse.Namespace) -> int:
         seeds = [texture_seed(args.seed, sid, k) for sid, k in chunk]
         with torch.no_grad():
             textures = method.sample(models, shapes, seeds, progress=False, **knobs)
+        bad = [sid for (sid, _), tex in zip(chunk, textures) if not bool(torch.isfinite(tex).all())]
+        if bad:
+            raise CLIError(f"{' '.join(args.checkpoint)}: sampling gave NaN or infinite texels for "
+                           f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
+                           "numerically broken (nothing was written for these shapes)")
         extras = method.sample_intermediates()
         for j, ((sid, k), shape, tex, seed) in enumerate(zip(chunk, shapes, textures, seeds)):
             sample_folder.write_texture(out, sid, k, tex)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from pointuv.config import Config, apply_overrides
+from pointuv.errors import PointUVError
 from pointuv.methods.base import Method
 
 Role = Literal["comparison", "ablation", "reference"]
@@ -69,7 +70,7 @@ REFERENCES: dict[str, MethodSpec] = {
 }
 
 
-class UnknownMethodError(KeyError):
+class UnknownMethodError(PointUVError, KeyError):
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable
         return str(self.args[0])
 
