@@ -50,7 +50,8 @@ def test_paper_sizes_and_separate_stage_keys():
     with pytest.raises(ValueError, match="method 'pointuv-text' needs coarse.cond_dim = 768 .*got 512"):
         ConditionalPointUV(load_config(None, ["coarse.cond_dim=512", "fine.cond_dim=768"]), name="pointuv-text")
     with pytest.raises(ValueError, match="embedding='audio': expected one of text, image"):
-        ConditionalPointUV(load_config(None, ["coarse.cond_dim=768", "fine.cond_dim=768", "methods.x.embedding=audio"]), name="x")
+        ConditionalPointUV(load_config(None, ["coarse.cond_dim=768", "fine.cond_dim=768", "methods.pointuv-text.embedding=audio"]),
+                           name="pointuv-text")
 
 
 def test_trains_and_samples_through_the_method_interface(clip_data, trained_text):

@@ -53,7 +53,7 @@ from pointuv.data.fps import farthest_point_sample_np
 from pointuv.data.mesh import MESH_EXTENSIONS, MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
 from pointuv.data.shape import (
     ATLAS_FILE, MANIFEST_FILE, MAPS_FILE, META_FILE, NORMALISATION_UNIT_CUBE, POINTS_FILE, SPLITS_FILE, STYLE_FILE,
-    STYLE_MODEL_FILE,
+    STYLE_MODEL_FILE, TEXTURE_HOM_FILE, CLIP_FILES,
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
@@ -66,6 +66,8 @@ PIPELINE_VERSION = 1
 SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
 SHAPENET_MESH = Path("models") / "model_normalized.obj"
 SHAPE_FILES = (MAPS_FILE, POINTS_FILE, ATLAS_FILE, "model.obj", "model.mtl", "texture.png", META_FILE)
+# what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings)
+OPTIONAL_SHAPE_FILES = (TEXTURE_HOM_FILE, *CLIP_FILES.values())
 # data settings that do not change a prepared shape (so changing them recomputes nothing)
 _DATASET_LEVEL_KEYS = ("workers", "style_clusters", "style_pca", "style_seed", "test_fraction", "split_seed")
 # files that live beside meshes and are not meshes themselves
@@ -331,8 +333,8 @@ def _swap_in(staging: Path, final: Path, out: Path) -> None:
 
 def _is_shape_folder(d: Path) -> bool:
     """Only what we wrote is ever replaced: a folder holding nothing but prepared-shape files."""
-    return d.is_dir() and all(p.name in SHAPE_FILES or (p.name.startswith(".") and ".tmp" in p.name)
-                              for p in d.iterdir())
+    ours = set(SHAPE_FILES) | set(OPTIONAL_SHAPE_FILES)
+    return d.is_dir() and all(p.name in ours or (p.name.startswith(".") and ".tmp" in p.name) for p in d.iterdir())
 
 
 def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str | None = None) -> dict:
