@@ -13,6 +13,15 @@ pairing survives; otherwise each set is resampled on its own.
     whole set), without the subset Monte Carlo noise, and costs O(N^2) per replicate.
 
 The interval is the percentile interval at `level` (95 %: 2.5th and 97.5th percentiles).
+
+Paired differences (`paired_delta_fid_kid`, `paired_delta_mean`): two methods A and B evaluated on
+the same meshes under the same cameras are paired. A replicate draws one multiset of meshes and
+gives every mesh's real rows, A rows and B rows that mesh's count, then takes
+Delta = metric(real, A) - metric(real, B). Most of the sampling noise of the real set and of the
+mesh mix is common to both terms and cancels, so the interval of Delta is much narrower than the
+two methods' own intervals combined. Replicate b draws `rng.integers(0, M, M)` from
+`default_rng(seed)` over the M sorted mesh ids, so the FID / KID and the LPIPS deltas of one
+comparison resample the very same meshes.
 """
 from __future__ import annotations
 
@@ -20,7 +29,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from eval.metrics import as_float64, fid_weighted, kid_kernels, kid_weighted
+from eval.metrics import as_float64, fid_weighted, kid_kernels, kid_weighted, polynomial_kernel
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,127 @@ def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_grou
         fids[b] = fid_weighted(fr, wr, ff, wf)
         kids[b] = kid_weighted(k11, wr, k22, wf, k12)
     return percentile_interval(fids, level, seed), percentile_interval(kids, level, seed)
+
+
+@dataclass(frozen=True)
+class Delta:
+    """A paired difference A - B with its bootstrap distribution (unscaled).
+
+    Attributes:
+        value: A - B on the full sets.
+        interval: two-sided percentile interval of the replicates at `interval.level`.
+        lower, upper: one-sided bounds at the same level (the (1 - level) and level percentiles):
+            with 95 %, the true A - B is below `upper` with 95 % confidence.
+    """
+
+    value: float
+    interval: Interval
+    lower: float
+    upper: float
+
+    @classmethod
+    def of(cls, value: float, replicates: np.ndarray, level: float, seed: int) -> "Delta":
+        lo, hi = np.percentile(replicates, [100.0 * (1.0 - level), 100.0 * level])
+        return cls(float(value), percentile_interval(replicates, level, seed), float(lo), float(hi))
+
+    def scaled(self, factor: float) -> "Delta":
+        lo, hi = sorted((self.lower * factor, self.upper * factor))
+        return Delta(self.value * factor, self.interval.scaled(factor), lo, hi)
+
+    def to_json(self) -> dict:
+        return {"value": self.value, "lower": self.lower, "upper": self.upper, **{
+            f"ci_{k}": v for k, v in (("low", self.interval.low), ("high", self.interval.high))},
+            "bootstrap": self.interval.n_boot, "level": self.interval.level, "seed": self.interval.seed}
+
+
+def _mesh_index(groups, ids: np.ndarray, what: str) -> np.ndarray:
+    """Row -> position of its mesh in `ids`; every row's mesh must be in `ids` and vice versa."""
+    g = np.asarray(groups).astype(str)
+    own = np.unique(g)
+    if not np.array_equal(own, ids):
+        extra, missing = sorted(set(own) - set(ids)), sorted(set(ids) - set(own))
+        raise ValueError(f"{what} are not paired with the real set: "
+                         + (f"meshes not in the real set: {', '.join(extra[:3])}; " if extra else "")
+                         + (f"real meshes missing: {', '.join(missing[:3])}" if missing else ""))
+    return np.searchsorted(ids, g)
+
+
+def mesh_counts(rng: np.random.Generator, n_meshes: int) -> np.ndarray:
+    """One bootstrap draw: (M,) int64 count of each mesh in a resample of M meshes with replacement."""
+    return np.bincount(rng.integers(0, n_meshes, n_meshes), minlength=n_meshes)
+
+
+def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
+                         n_boot: int = 1000, seed: int = 0, level: float = 0.95, kid_degree: int = 3,
+                         kid_coef0: float = 1.0) -> tuple[Delta, Delta]:
+    """Paired bootstrap of FID(real, A) - FID(real, B) and of KID(real, A) - KID(real, B).
+
+    Args:
+        real: (Nr, D) real features; fake_a: (Na, D), fake_b: (Nb, D) generated features of
+            methods A and B (any float dtype; float64 used).
+        real_groups, a_groups, b_groups: mesh id of each row; the three sets must hold the same
+            meshes (a mesh may have several rows: views, samples).
+        n_boot: replicates (>= 1); seed: resampling seed; level: interval coverage and the
+            one-sided bounds' confidence.
+        kid_degree, kid_coef0: KID polynomial kernel.
+
+    Returns:
+        (fid_delta, kid_delta). The KID values are the unbiased MMD^2 of the whole sets
+        (`kid_weighted`), which equals the protocol's subset KID when N <= the subset size.
+
+    Raises:
+        ValueError: fewer than 2 meshes, n_boot < 1, or sets that do not hold the same meshes.
+    """
+    if n_boot < 1:
+        raise ValueError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
+    fr = as_float64(real, "real features")
+    fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
+    ids = np.unique(np.asarray(real_groups).astype(str))
+    if len(ids) < 2:
+        raise ValueError(f"a paired bootstrap over meshes needs at least 2 meshes, got {len(ids)}")
+    inv = [_mesh_index(g, ids, what) for g, what in ((real_groups, "real rows"), (a_groups, "rows of A"),
+                                                     (b_groups, "rows of B"))]
+    if [len(i) for i in inv] != [len(fr), len(fa), len(fb)]:
+        raise ValueError("one group label per feature row is required")
+    k_rr, k_aa, k_ra = kid_kernels(fr, fa, kid_degree, kid_coef0)
+    k_bb = polynomial_kernel(fb, fb, kid_degree, kid_coef0)
+    k_rb = polynomial_kernel(fr, fb, kid_degree, kid_coef0)
+
+    def deltas(counts: np.ndarray) -> tuple[float, float]:
+        wr, wa, wb = (counts[i] for i in inv)
+        fid = fid_weighted(fr, wr, fa, wa) - fid_weighted(fr, wr, fb, wb)
+        kid = kid_weighted(k_rr, wr, k_aa, wa, k_ra) - kid_weighted(k_rr, wr, k_bb, wb, k_rb)
+        return fid, kid
+
+    value = deltas(np.ones(len(ids), np.int64))
+    rng = np.random.default_rng(seed)
+    reps = np.array([deltas(mesh_counts(rng, len(ids))) for _ in range(n_boot)])
+    return Delta.of(value[0], reps[:, 0], level, seed), Delta.of(value[1], reps[:, 1], level, seed)
+
+
+def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_boot: int = 1000, seed: int = 0,
+                      level: float = 0.95) -> Delta:
+    """Paired bootstrap of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).
+
+    Args:
+        values_a, values_b: mesh id -> score, over the same meshes.
+        n_boot, seed, level: as `paired_delta_fid_kid` (same meshes and seed: same resamples).
+
+    Raises:
+        ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_boot < 1.
+    """
+    if set(values_a) != set(values_b):
+        diff = sorted(set(values_a) ^ set(values_b))
+        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+    if n_boot < 1:
+        raise ValueError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
+    ids = np.array(sorted(values_a))
+    if len(ids) < 2:
+        raise ValueError(f"a paired bootstrap over meshes needs at least 2 meshes, got {len(ids)}")
+    d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
+    rng = np.random.default_rng(seed)
+    reps = np.array([mesh_counts(rng, len(ids)) @ d / len(ids) for _ in range(n_boot)])
+    return Delta.of(float(d.mean()), reps, level, seed)
 
 
 def bootstrap_mean(values: np.ndarray, n_boot: int, seed: int = 0, level: float = 0.95) -> Interval | None:

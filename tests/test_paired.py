@@ -1,0 +1,123 @@
+"""Paired bootstrap of A - B (FID, KID, mean per-mesh scores) against an explicit resample loop."""
+import numpy as np
+import pytest
+import scipy.linalg
+
+from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
+
+
+def _fid_sqrtm(f1, f2):
+    """Reference FID (scipy's sqrtm), float64."""
+    s1, s2 = np.cov(f1, rowvar=False), np.cov(f2, rowvar=False)
+    covmean = np.real(scipy.linalg.sqrtm(s1 @ s2))
+    return float(((f1.mean(0) - f2.mean(0)) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
+
+
+def _mmd2_brute(x, y):
+    """Unbiased MMD^2 by explicit loops over pairs of rows (cubic kernel, gamma = 1 / d)."""
+    d = x.shape[1]
+    k = lambda a, b: (a @ b / d + 1.0) ** 3  # noqa: E731
+    m, n = len(x), len(y)
+    kxx = sum(k(x[i], x[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    kyy = sum(k(y[i], y[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
+    return kxx + kyy - 2 * sum(k(x[i], y[j]) for i in range(m) for j in range(n)) / (m * n)
+
+
+def _paired_sets(meshes=7, views=3, samples=2, d=5, seed=0):
+    """Real rows (views per mesh) and two methods' rows (samples x views per mesh), shuffled."""
+    rng = np.random.default_rng(seed)
+    ids = np.array([f"m{i:02d}" for i in range(meshes)])
+    centre = rng.normal(size=(meshes, d))              # a per-mesh effect shared by all sets: the pairing
+    real_g = np.repeat(ids, views)
+    fake_g = np.repeat(ids, views * samples)
+    real = centre[np.searchsorted(ids, real_g)] + rng.normal(size=(len(real_g), d))
+    a = centre[np.searchsorted(ids, fake_g)] + rng.normal(size=(len(fake_g), d)) + 0.3
+    b = centre[np.searchsorted(ids, fake_g)] * 0.8 + rng.normal(size=(len(fake_g), d)) + 0.6
+    pr, pf = rng.permutation(len(real_g)), rng.permutation(len(fake_g))
+    pb = rng.permutation(len(fake_g))
+    return real[pr], real_g[pr], a[pf], fake_g[pf], b[pb], fake_g[pb]
+
+
+def test_paired_delta_matches_an_explicit_resample_loop():
+    real, rg, a, ag, b, bg = _paired_sets()
+    n_boot, seed = 25, 4
+    fid_d, kid_d = paired_delta_fid_kid(real, rg, a, ag, b, bg, n_boot=n_boot, seed=seed, level=0.9)
+
+    ids = np.unique(rg)
+    rows = lambda g, picked: np.concatenate([np.flatnonzero(g == ids[m]) for m in picked])  # noqa: E731
+    rng = np.random.default_rng(seed)
+    ref_fid, ref_kid = [], []
+    for _ in range(n_boot):
+        picked = rng.integers(0, len(ids), len(ids))    # the same meshes for real, A and B
+        r, x, y = real[rows(rg, picked)], a[rows(ag, picked)], b[rows(bg, picked)]
+        ref_fid.append(_fid_sqrtm(r, x) - _fid_sqrtm(r, y))
+        ref_kid.append(_mmd2_brute(r, x) - _mmd2_brute(r, y))
+    for got, ref in ((fid_d, ref_fid), (kid_d, ref_kid)):
+        ref = np.array(ref)
+        lo, hi = np.percentile(ref, [5, 95])
+        assert got.interval.low == pytest.approx(lo, rel=1e-7, abs=1e-9)
+        assert got.interval.high == pytest.approx(hi, rel=1e-7, abs=1e-9)
+        assert got.interval.mean == pytest.approx(ref.mean(), rel=1e-7, abs=1e-9)
+        assert got.lower == pytest.approx(np.percentile(ref, 10), rel=1e-7, abs=1e-9)
+        assert got.upper == pytest.approx(np.percentile(ref, 90), rel=1e-7, abs=1e-9)
+        assert got.interval.n_boot == n_boot and got.interval.seed == seed
+    assert fid_d.value == pytest.approx(_fid_sqrtm(real, a) - _fid_sqrtm(real, b), rel=1e-8)
+    assert kid_d.value == pytest.approx(_mmd2_brute(real, a) - _mmd2_brute(real, b), rel=1e-8)
+
+
+def test_paired_delta_of_a_method_with_itself_is_exactly_zero_and_order_free():
+    real, rg, a, ag, b, bg = _paired_sets(seed=1)
+    fid_d, kid_d = paired_delta_fid_kid(real, rg, a, ag, a, ag, n_boot=20, seed=0)
+    for d in (fid_d, kid_d):
+        assert d.value == 0.0 and d.lower == 0.0 and d.upper == 0.0 and d.interval.std == 0.0
+    one = paired_delta_fid_kid(real, rg, a, ag, b, bg, n_boot=20, seed=3)
+    p = np.random.default_rng(9).permutation(len(a))
+    other = paired_delta_fid_kid(real[::-1], rg[::-1], a[p], ag[p], b, bg, n_boot=20, seed=3)
+    for x, y in zip(one, other):
+        assert x.value == pytest.approx(y.value, rel=1e-9)
+        assert x.upper == pytest.approx(y.upper, rel=1e-9) and x.lower == pytest.approx(y.lower, rel=1e-9)
+    swapped = paired_delta_fid_kid(real, rg, b, bg, a, ag, n_boot=20, seed=3)
+    assert swapped[0].value == pytest.approx(-one[0].value) and swapped[0].upper == pytest.approx(-one[0].lower)
+
+
+def test_pairing_narrows_the_interval():
+    """A shared per-mesh effect cancels in A - B: the paired interval is narrower than the
+    difference of the two methods' own bootstrap spreads would suggest."""
+    from eval.bootstrap import bootstrap_fid_kid
+
+    real, rg, a, ag, b, bg = _paired_sets(meshes=12, seed=2)
+    fid_d, _ = paired_delta_fid_kid(real, rg, a, ag, b, bg, n_boot=200, seed=0)
+    fa, _ = bootstrap_fid_kid(real, rg, a, ag, n_boot=200, seed=0)
+    fb, _ = bootstrap_fid_kid(real, rg, b, bg, n_boot=200, seed=0)
+    assert fid_d.interval.std < np.hypot(fa.std, fb.std)
+
+
+def test_paired_mean_delta_matches_a_loop_and_uses_the_same_meshes():
+    rng = np.random.default_rng(0)
+    ids = [f"s{i}" for i in range(9)]
+    va = {i: float(rng.uniform()) for i in ids}
+    vb = {i: float(rng.uniform()) for i in reversed(ids)}
+    d = paired_delta_mean(va, vb, n_boot=40, seed=5)
+    r = np.random.default_rng(5)
+    ref = []
+    for _ in range(40):
+        picked = r.integers(0, len(ids), len(ids))
+        ref.append(np.mean([va[sorted(ids)[m]] for m in picked]) - np.mean([vb[sorted(ids)[m]] for m in picked]))
+    assert d.value == pytest.approx(np.mean(list(va.values())) - np.mean(list(vb.values())))
+    assert d.interval.low == pytest.approx(np.percentile(ref, 2.5)) and d.upper == pytest.approx(np.percentile(ref, 95))
+
+
+def test_paired_bootstrap_refuses_unpaired_sets():
+    real, rg, a, ag, b, bg = _paired_sets(seed=3)
+    with pytest.raises(ValueError, match="rows of B are not paired with the real set: meshes not in the real set: zz"):
+        paired_delta_fid_kid(real, rg, a, ag, b, np.where(bg == "m00", "zz", bg), n_boot=5)
+    with pytest.raises(ValueError, match="rows of A are not paired.*real meshes missing: m03"):
+        keep = ag != "m03"
+        paired_delta_fid_kid(real, rg, a[keep], ag[keep], b, bg, n_boot=5)
+    with pytest.raises(ValueError, match="at least 2 meshes"):
+        one = rg == "m00"
+        paired_delta_fid_kid(real[one], rg[one], a[ag == "m00"], ag[ag == "m00"], b[bg == "m00"], bg[bg == "m00"])
+    with pytest.raises(ValueError, match="n_boot >= 1"):
+        paired_delta_fid_kid(real, rg, a, ag, b, bg, n_boot=0)
+    with pytest.raises(ValueError, match=r"not paired: 1 mesh\(es\) in only one set \(e.g. x\)"):
+        paired_delta_mean({"x": 1.0, "y": 2.0}, {"y": 1.0}, n_boot=5)
