@@ -1,18 +1,27 @@
 """Regression gate: is a new checkpoint worse than a baseline `metrics.json`?
 
-`pointuv regress --baseline reports/toy/metrics.json --method NAME --checkpoint CKPT` evaluates
-the checkpoint under the baseline's protocol, test shapes, seeds and sampling knobs, prints the
-two side by side and exits
+`pointuv regress --baseline RUN/metrics.json --method NAME --checkpoint CKPT` evaluates the
+checkpoint under the baseline's protocol, test shapes, seeds and sampling knobs, prints the two
+side by side with their paired difference, and exits
 
-    0  no metric is worse than the baseline by more than its tolerance,
+    0  no metric is worse than the baseline beyond its practical margin,
     1  at least one is,
     2  it could not be evaluated (other protocol or schema version, the method missing from
        the baseline, a missing checkpoint or dataset, ...), with the reason.
 
-Tolerance (per metric, category): `tolerance_sigma` bootstrap half-widths of the baseline's
-interval plus an absolute slack (`bench.tolerance_abs_fid`, `_kid`, `_lpips`). FID and KID are
-worse when higher, LPIPS diversity when lower. The gate compares point estimates; the
-interval only sets how much noise a difference may be.
+The decision is paired (docs/regression-gate.md): the candidate's renders use the baseline's
+cameras on the baseline's meshes, so Delta = candidate - baseline is bootstrapped over meshes with
+the same resampled meshes for the real set, the baseline and the candidate
+(`eval.bootstrap.paired_delta_fid_kid`). A metric is worse when the one-sided `bench.gate_level`
+(95 %) bound of Delta in the worse direction exceeds its practical margin
+(`bench.tolerance_abs_fid`, `_kid` unscaled, `_lpips`): the data then rule out, at that
+confidence, that the candidate is at most a margin worse. FID and KID are worse when higher,
+LPIPS diversity when lower. An identical checkpoint gives Delta = 0 in every replicate and passes.
+
+Without paired rows the gate falls back to point estimates, and says so in its table: a category
+with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
+report's copy of metrics.json rather than the run folder): worse when the point difference
+exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 """
 from __future__ import annotations
 
@@ -25,6 +34,7 @@ from typing import Iterable
 
 import pandas as pd
 
+from eval.bootstrap import Delta
 from eval.schema import Estimate, MethodResult, MetricsFile
 
 # +1: higher is worse; -1: lower is worse
@@ -38,49 +48,90 @@ class RegressError(ValueError):
 
 @dataclass(frozen=True)
 class Tolerance:
-    """Allowed excess of a candidate metric over the baseline, in the worse direction."""
+    """Practical margins: how much worse than the baseline a candidate may truly be.
 
-    sigma: float = 1.0               # bootstrap half-widths of the baseline's interval
-    abs_fid: float = 0.0
-    abs_kid: float = 0.0             # unscaled KID
-    abs_lpips: float = 0.0
+    Attributes:
+        abs_fid, abs_kid (unscaled), abs_lpips: the margins, in the metric's units.
+        level: confidence of the one-sided bound of the paired Delta.
+        n_boot, seed: paired resamples over meshes and their seed.
+        sigma: unpaired fallback only: baseline half-widths added to the margin.
+    """
 
-    def allowed(self, metric: str, baseline: Estimate) -> float:
-        return self.sigma * baseline.half_width + getattr(self, f"abs_{metric}")
+    abs_fid: float = 1.0
+    abs_kid: float = 0.0005
+    abs_lpips: float = 0.005
+    level: float = 0.95
+    n_boot: int = 1000
+    seed: int = 0
+    sigma: float = 1.0
+
+    def margin(self, metric: str) -> float:
+        return getattr(self, f"abs_{metric}")
+
+    def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
+        """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
+        return self.margin(metric) + (0.0 if paired else self.sigma * baseline.half_width)
 
     @classmethod
-    def from_config(cls, bench_cfg, sigma: float | None = None) -> "Tolerance":
-        return cls(
-            sigma=bench_cfg.tolerance_sigma if sigma is None else sigma,
-            abs_fid=bench_cfg.tolerance_abs_fid,
-            abs_kid=getattr(bench_cfg, "tolerance_abs_kid", 0.0),
-            abs_lpips=getattr(bench_cfg, "tolerance_abs_lpips", 0.0),
-        )
+    def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
+        return cls(abs_fid=bench_cfg.tolerance_abs_fid, abs_kid=bench_cfg.tolerance_abs_kid,
+                   abs_lpips=bench_cfg.tolerance_abs_lpips, level=bench_cfg.gate_level,
+                   n_boot=bench_cfg.gate_bootstrap, seed=int(seed),
+                   sigma=bench_cfg.tolerance_sigma if sigma is None else sigma)
 
 
 @dataclass(frozen=True)
 class GateRow:
+    """One (category, metric) decision.
+
+    Attributes:
+        delta: paired candidate - baseline with its bootstrap (None: unpaired fallback).
+        allowed: the margin (paired) or margin + sigma half-widths (unpaired), metric units.
+        level: confidence of the paired bound.
+    """
+
     category: str                    # category name, "all", or "-" for LPIPS
     metric: str                      # "fid" | "kid" | "lpips"
     baseline: Estimate
     candidate: Estimate | None       # None: the candidate did not produce it
-    allowed: float                   # tolerance in the metric's units
+    allowed: float
+    delta: Delta | None = None
+    level: float = 0.95
+
+    @property
+    def paired(self) -> bool:
+        return self.delta is not None
 
     @property
     def excess(self) -> float:
-        """How much worse than the baseline (in the metric's units; <= 0 = not worse)."""
+        """Point estimate of how much worse than the baseline (metric units; <= 0 = not worse)."""
         if self.candidate is None or not math.isfinite(self.candidate.value):
             return math.inf
+        if self.delta is not None:
+            return DIRECTION[self.metric] * self.delta.value
         return DIRECTION[self.metric] * (self.candidate.value - self.baseline.value)
 
     @property
+    def bound(self) -> float:
+        """How much worse the candidate may be at `level` confidence: the one-sided bound of
+        Delta in the worse direction (paired), else the point excess."""
+        if self.delta is None or not math.isfinite(self.excess):
+            return self.excess
+        return self.delta.upper if DIRECTION[self.metric] > 0 else -self.delta.lower
+
+    @property
     def worse(self) -> bool:
-        return self.excess > self.allowed
+        return self.bound > self.allowed
 
 
 def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
-            metrics: Iterable[str] = ("fid", "kid", "lpips")) -> list[GateRow]:
+            metrics: Iterable[str] = ("fid", "kid", "lpips"),
+            deltas: dict[tuple[str, str], Delta | None] | None = None) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
+
+    Args:
+        deltas: paired candidate - baseline per (category, metric) (`eval.compare.paired_deltas`);
+            a missing or None entry makes that row unpaired.
 
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
@@ -88,33 +139,39 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
+    deltas = deltas or {}
+
+    def row(cat: str, metric: str, b: Estimate, c: Estimate | None) -> GateRow:
+        d = deltas.get((cat, metric)) if c is not None else None
+        return GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level)
+
     rows: list[GateRow] = []
     for cat, fk in baseline.categories.items():
         cand = candidate.categories.get(cat)
         for metric in ("fid", "kid"):
             if metric in metrics:
-                b = getattr(fk, metric)
-                rows.append(GateRow(cat, metric, b, getattr(cand, metric) if cand else None, tol.allowed(metric, b)))
+                rows.append(row(cat, metric, getattr(fk, metric), getattr(cand, metric) if cand else None))
     if "lpips" in metrics and baseline.lpips is not None:
-        b = baseline.lpips.mean
         c = candidate.lpips.mean if candidate.lpips is not None else None
-        rows.append(GateRow("-", "lpips", b, c, tol.allowed("lpips", b)))
+        rows.append(row("-", "lpips", baseline.lpips.mean, c))
     return rows
 
 
 def gate_table(rows: list[GateRow]) -> pd.DataFrame:
     """Side-by-side table (KID x 10^2 as in the paper)."""
+    from eval.compare import fmt_delta
     from eval.report import fmt
 
     out = []
     for r in rows:
         scale, label, digits = (KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else (1.0, r.metric.upper(), 3)
-        excess = r.excess
+        bound = r.bound
         out.append({
             "category": r.category, "metric": label,
             "baseline": fmt(r.baseline, scale, digits),
             "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
-            "worse by": "inf" if math.isinf(excess) else f"{excess * scale:+.{digits}f}",
+            "cand - base [95% CI]": fmt_delta(r.delta, scale, digits) if r.paired else "unpaired",
+            "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
             "allowed": f"{r.allowed * scale:.{digits}f}",
             "verdict": "WORSE" if r.worse else "ok",
         })
@@ -162,9 +219,15 @@ class Verdict:
 
     def render(self) -> str:
         worse = [r for r in self.rows if r.worse]
+        t = self.tolerance
+        unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired]
         head = [f"regress {self.method} against {self.baseline}",
-                f"protocol {self.protocol}; tolerance {self.tolerance.sigma:g} x bootstrap half-width + "
-                f"(FID {self.tolerance.abs_fid:g}, KID {self.tolerance.abs_kid:g}, LPIPS {self.tolerance.abs_lpips:g})"]
+                f"protocol {self.protocol}; worse when the one-sided {t.level:.0%} bound of candidate - baseline "
+                f"(paired bootstrap over meshes, {t.n_boot} resamples, seed {t.seed}) exceeds the margin "
+                f"(FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
+        if unpaired:
+            head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
+                        + ", ".join(unpaired))
         table = gate_table(self.rows).to_string(index=False)
         tail = (f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
                 f"({', '.join(f'{r.category} {r.metric}' for r in worse)})" if worse
@@ -210,9 +273,12 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
 
 def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[str], cfg, work: Path,
                         data: Path | None = None, metrics: Iterable[str] = ("fid", "kid", "lpips"),
-                        progress: bool = True, where: str = "baseline") -> MethodResult:
+                        progress: bool = True, where: str = "baseline"):
     """Sample, render and measure `method` with the given checkpoints exactly as the baseline was
     measured: same protocol, test shapes, seeds, sampling knobs and bootstrap.
+
+    Returns:
+        (MethodResult, real FeatureSet, generated FeatureSet): the rows feed the paired gate.
 
     Raises:
         RegressError: other protocol, dataset or test shapes than the baseline; the method
@@ -256,7 +322,7 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
     real, _ = bench.features("real", ids, 1, checksum)
     fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
     test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
-    return bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
+    return bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips), real, fake
 
 
 # --------------------------------------------------------------------------- CLI
@@ -321,10 +387,11 @@ def regress(args: argparse.Namespace) -> Verdict:
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    candidate = evaluate_checkpoint(baseline, args.method, args.checkpoint, cfg, Path(args.work), args.data, metrics,
-                                    progress=not args.quiet, where=where)
-    tol = Tolerance.from_config(cfg.bench, args.sigma)
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics)
+    candidate, real, fake = evaluate_checkpoint(baseline, args.method, args.checkpoint, cfg, Path(args.work), args.data,
+                                                metrics, progress=not args.quiet, where=where)
+    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
+    deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas)
     if args.out is not None:
         from pointuv.io import atomic_write_json
         import dataclasses
@@ -332,3 +399,32 @@ def regress(args: argparse.Namespace) -> Verdict:
         atomic_write_json(args.out, {"method": args.method, "baseline": where, "candidate": dataclasses.asdict(candidate),
                                      "worse": [f"{r.category} {r.metric}" for r in rows if r.worse]})
     return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol)
+
+
+def baseline_deltas(path: Path, baseline: MetricsFile, method: str, candidate: MethodResult, real, fake,
+                    tol: Tolerance) -> dict[tuple[str, str], Delta | None]:
+    """Paired candidate - baseline per (category, metric) from the baseline run's feature rows.
+
+    LPIPS pairs through the per-mesh values metrics.json records; FID / KID need the baseline
+    run's rows (`eval.compare.run_rows`): without them those rows are unpaired.
+
+    Raises:
+        CompareError (a ValueError): the baseline's kept rows are not the baseline's, or its real
+            renders are not the candidate's.
+    """
+    from eval.bootstrap import paired_delta_mean
+    from eval.compare import check_same_real, kept_rows, paired_deltas
+
+    entry = baseline.methods[method]
+    lp_b = entry.lpips.per_shape if entry.lpips else None
+    lp_c = candidate.lpips.per_shape if candidate.lpips else None
+    rows = kept_rows(path, baseline, method)
+    if rows is None:
+        if lp_b and lp_c and len(lp_b) >= 2:
+            return {("-", "lpips"): paired_delta_mean(lp_c, lp_b, tol.n_boot, tol.seed, tol.level)}
+        return {}
+    base_real, base_fake = rows
+    check_same_real(real, base_real, "the candidate", str(path))
+    spec = baseline.protocol.spec
+    return paired_deltas(real, fake, base_fake, baseline.dataset.test_ids, lp_c, lp_b, tol.n_boot, tol.seed, tol.level,
+                         spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))

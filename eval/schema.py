@@ -99,6 +99,15 @@ class StageRecord:
 
 
 @dataclass
+class FeatureFile:
+    """A render set's per-mesh Inception feature rows (`eval.api.FeatureSet` .npz), kept for
+    paired comparisons (`pointuv compare`, `pointuv regress`)."""
+
+    file: str                        # path relative to the run folder
+    sha1: str                        # of the file
+
+
+@dataclass
 class MethodResult:
     """Everything measured for one method or ablation variant."""
 
@@ -108,6 +117,7 @@ class MethodResult:
     categories: dict[str, FidKid]    # category name (or "all") -> FID / KID
     lpips: Lpips | None = None
     sample_seconds_per_mesh: float | None = None
+    features: FeatureFile | None = None   # the generated set's feature rows
 
 
 @dataclass
@@ -210,6 +220,7 @@ class MetricsFile:
     timings: dict[str, float] = field(default_factory=dict)   # stage -> seconds
     skipped: list[Skip] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    real_features: FeatureFile | None = None   # the real set's feature rows
 
     @property
     def lpips_uncalibrated(self) -> bool:

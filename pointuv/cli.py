@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "eval.commands",
     "eval.report",
     "eval.regress",
+    "eval.compare",
 ]
 
 

@@ -195,10 +195,14 @@ class BenchConfig:
     gallery_shapes: int = 6          # rows of the gallery figure
     variety_shapes: int = 3          # rows of the texture-varieties figure (Fig. 6)
     cluster_examples: int = 5        # training shapes shown per style cluster (Fig. 5)
-    tolerance_sigma: float = 1.0     # regression gate: allowed excess in bootstrap half-widths
-    tolerance_abs_fid: float = 0.0   # plus an absolute FID slack
-    tolerance_abs_kid: float = 0.0   # plus an absolute (unscaled) KID slack
-    tolerance_abs_lpips: float = 0.0  # plus an absolute LPIPS slack (LPIPS is worse when lower)
+    # regression gate (eval.regress, docs/regression-gate.md): a metric is worse when the one-sided
+    # `gate_level` bound of the paired difference candidate - baseline exceeds its practical margin
+    tolerance_abs_fid: float = 1.0   # practical margin on FID (a fifth of the paper's smallest gap)
+    tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
+    tolerance_abs_lpips: float = 0.005  # on LPIPS diversity (worse when lower)
+    gate_level: float = 0.95         # confidence of the one-sided bound
+    gate_bootstrap: int = 1000       # paired resamples over meshes (seed: eval.bootstrap_seed)
+    tolerance_sigma: float = 1.0     # only without the baseline's feature rows: + sigma baseline half-widths
 
 
 @dataclass

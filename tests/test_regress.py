@@ -35,12 +35,13 @@ def test_identical_candidate_passes(baseline):
     assert all(r.excess == 0.0 and not r.worse for r in rows)
 
 
-def test_tolerance_is_sigma_half_widths_plus_absolute(baseline):
+def test_unpaired_fallback_tolerance_is_sigma_half_widths_plus_margin(baseline):
     b = baseline.methods["pointuv"]
     est = b.categories["chair"].fid
     hw = 0.5 * (est.ci_high - est.ci_low)
     tol = Tolerance(sigma=1.5, abs_fid=0.25)
-    assert tol.allowed("fid", est) == pytest.approx(1.5 * hw + 0.25)
+    assert tol.allowed("fid", est, paired=False) == pytest.approx(1.5 * hw + 0.25)
+    assert tol.allowed("fid", est) == 0.25                    # paired: the margin alone
     # just inside, just outside
     inside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.24), tol)
     outside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.26), tol)
@@ -84,7 +85,8 @@ def test_gate_table_scales_kid(baseline):
     rows = compare(b, _shift(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
     t = gate_table(rows)
     row = t[t.category == "all"].iloc[0]
-    assert row.metric == "KID x1e2" and row["worse by"] == "+1.000" and row.verdict == "WORSE"
+    assert row.metric == "KID x1e2" and row["worse by (bound)"] == "+1.000" and row.verdict == "WORSE"
+    assert row["cand - base [95% CI]"] == "unpaired"
 
 
 def test_refusals(baseline):
@@ -102,10 +104,44 @@ def test_refusals(baseline):
 def test_tolerance_from_config():
     from pointuv.config import BenchConfig
 
-    cfg = BenchConfig(tolerance_sigma=2.0, tolerance_abs_fid=0.5)
-    tol = Tolerance.from_config(cfg)
-    assert (tol.sigma, tol.abs_fid) == (2.0, 0.5)
+    cfg = BenchConfig(tolerance_sigma=2.0, tolerance_abs_fid=0.5, gate_level=0.9, gate_bootstrap=50)
+    tol = Tolerance.from_config(cfg, seed=7)
+    assert (tol.sigma, tol.abs_fid, tol.abs_kid, tol.level, tol.n_boot, tol.seed) == (2.0, 0.5, 0.0005, 0.9, 50, 7)
     assert Tolerance.from_config(cfg, sigma=3.0).sigma == 3.0
+
+
+# --------------------------------------------------------------------------- paired decisions
+
+
+def _delta(value, lower, upper):
+    from eval.bootstrap import Delta, Interval
+
+    return Delta(value, Interval(lower, upper, value, 1.0, 100, 0.95, 0), lower, upper)
+
+
+def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(baseline):
+    b = baseline.methods["pointuv"]
+    c = _shift(b, "fid", "chair", 0.5)
+    tol = Tolerance(abs_fid=1.0, sigma=100.0)          # sigma is ignored by paired rows
+    pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
+    # point difference 0.5 < margin, but the data allow up to 1.2 worse: WORSE
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(0.5, -0.1, 1.2)}))
+    assert row.paired and row.excess == 0.5 and row.bound == 1.2 and row.allowed == 1.0 and row.worse
+    # same point difference, a tight paired interval: ok, however wide the baseline's own interval
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(0.5, 0.3, 0.9)}))
+    assert not row.worse
+    # unpaired, the same candidate passes on the baseline's (wide) interval
+    assert not pick(compare(b, c, tol)).worse and not pick(compare(b, c, tol)).paired
+
+
+def test_paired_lpips_bound_is_the_lower_one():
+    from eval.regress import GateRow
+
+    est = Estimate(0.08, 0.07, 0.09, 100)
+    worse = GateRow("-", "lpips", est, Estimate(0.075), 0.005, _delta(-0.005, -0.012, 0.001))
+    assert worse.bound == pytest.approx(0.012) and worse.worse
+    ok = GateRow("-", "lpips", est, Estimate(0.079), 0.005, _delta(-0.001, -0.004, 0.002))
+    assert ok.bound == pytest.approx(0.004) and not ok.worse
 
 
 # --------------------------------------------------------------------------- end to end (micro run)

@@ -1,0 +1,293 @@
+"""`pointuv compare RUN_A RUN_B`: paired differences A - B of FID, KID and LPIPS between two runs.
+
+Two runs measured under the same protocol (name + checksum), Inception weights and test meshes
+(dataset checksum and test ids) render every mesh's real and generated images from the same
+cameras, so their numbers are paired: `eval.bootstrap.paired_delta_fid_kid` resamples the meshes
+once per replicate for the real set, A and B together. Runs that differ in any of these are
+refused with the reason.
+
+The per-mesh feature rows come from each run folder: the `features` record of a method (and
+`real_features`) in `metrics.json` when the bench wrote one (its sha1 is checked), else the
+bench's own layout `features/<set>.npz` beside `metrics.json`. Either way the rows must reproduce
+the FID recorded in `metrics.json` for that method, so a stale or foreign file is refused
+instead of compared. LPIPS deltas use the per-mesh values recorded in `metrics.json`.
+
+KID deltas are differences of the whole-set unbiased MMD^2 (the value the protocol's subset
+estimator averages to; equal to it when N <= the subset size). KID is printed x 10^2.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from eval.bootstrap import Delta, paired_delta_fid_kid, paired_delta_mean
+from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
+
+KID_SCALE = 100.0
+FEATURES_DIR = "features"
+REAL_SET = "real"
+
+
+class CompareError(ValueError):
+    """Two runs (or a run and a candidate) that cannot be compared pairwise, with the reason."""
+
+
+def set_file_name(name: str) -> str:
+    """The file stem `pointuv bench` gives a render set's features (`features/<stem>.npz`)."""
+    return name.replace("/", "_").replace("@", "_at_").replace("=", "-")
+
+
+def _metrics_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p / METRICS_FILE if p.is_dir() else p
+
+
+# --------------------------------------------------------------------------- feature rows
+
+
+def load_rows(metrics_path: str | Path, record: FeatureFile | None, set_name: str):
+    """The `eval.api.FeatureSet` of one render set of a run, or None when the run kept none.
+
+    Args:
+        metrics_path: the run's metrics.json (relative paths resolve against its folder).
+        record: the `features` record of metrics.json (None: the bench layout is tried).
+        set_name: "real" or a method / sample-set name.
+
+    Raises:
+        CompareError: a recorded file whose sha1 differs from the record.
+    """
+    from eval.api import FeatureSet
+    from pointuv.io import sha1_file
+
+    folder = Path(metrics_path).parent
+    path = folder / (record.file if record else f"{FEATURES_DIR}/{set_file_name(set_name)}.npz")
+    if not path.is_file():
+        return None
+    if record is not None and sha1_file(path) != record.sha1:
+        raise CompareError(f"{path}: sha1 {sha1_file(path)[:12]} is not the {record.sha1[:12]} "
+                           f"{metrics_path} records for {set_name!r}")
+    return FeatureSet.load(path)
+
+
+def subset(fs, ids: Sequence[str]):
+    """The rows of meshes `ids` of a FeatureSet."""
+    keep = np.isin(fs.groups.astype(str), np.asarray(list(ids), dtype=str))
+    return type(fs)(fs.features[keep], fs.groups[keep], fs.views[keep], fs.samples[keep])
+
+
+def check_rows(mf: MetricsFile, where: str, method: str, real, fake) -> None:
+    """Refuse feature rows that do not reproduce the FID `where` records for `method`.
+
+    Raises:
+        CompareError: naming the file, the category, the recorded and the recomputed FID.
+    """
+    from eval.metrics import fid_from_features
+
+    cats = mf.methods[method].categories
+    cat = "all" if "all" in cats else next(iter(cats))
+    ids = [i for c, v in mf.dataset.test_ids.items() for i in v if cat == "all" or c == cat]
+    r, f = subset(real, ids), subset(fake, ids)
+    recorded = cats[cat].fid.value
+    got = fid_from_features(r.features, f.features) if min(r.n_images, f.n_images) >= 2 else math.nan
+    if not math.isclose(got, recorded, rel_tol=1e-5, abs_tol=1e-6):
+        raise CompareError(f"{where}: the feature rows kept for {method!r} give FID {got:.6g} on {cat!r}, "
+                           f"metrics.json records {recorded:.6g}; they are not this run's rows (rerun `pointuv bench`)")
+
+
+def kept_rows(path: str | Path, mf: MetricsFile, method: str):
+    """(real rows, method rows) of a run checked against its metrics.json, or None when the run
+    keeps none (e.g. a report's copy of metrics.json).
+
+    Raises:
+        CompareError: no such method, or kept rows that do not match the run.
+    """
+    where = str(_metrics_path(path))
+    if method not in mf.methods:
+        raise CompareError(f"{where}: no method {method!r} (it has: {', '.join(mf.methods) or 'none'})")
+    real = load_rows(where, mf.real_features, REAL_SET)
+    fake = load_rows(where, mf.methods[method].features, method)
+    if real is None or fake is None:
+        return None
+    check_rows(mf, where, method, real, fake)
+    return real, fake
+
+
+def run_rows(path: str | Path, mf: MetricsFile, method: str):
+    """As `kept_rows`, but a run without rows is an error (CompareError)."""
+    rows = kept_rows(path, mf, method)
+    if rows is None:
+        raise CompareError(f"{_metrics_path(path)}: keeps no per-mesh feature rows for {method!r} or the real set "
+                           f"(expected beside it under {FEATURES_DIR}/); compare the run folder, not a report copy")
+    return rows
+
+
+# --------------------------------------------------------------------------- pairing
+
+
+def check_paired(a: MetricsFile, b: MetricsFile, where_a: str, where_b: str) -> None:
+    """Refuse two runs whose renders are not paired.
+
+    Raises:
+        CompareError: other protocol, Inception weights, test meshes or prepared test files.
+    """
+    reasons = []
+    if (a.protocol.name, a.protocol.checksum) != (b.protocol.name, b.protocol.checksum):
+        reasons.append(f"protocols differ: {a.protocol.name} (checksum {a.protocol.checksum}) vs "
+                       f"{b.protocol.name} (checksum {b.protocol.checksum})")
+    if a.weights.inception_sha1 != b.weights.inception_sha1:
+        reasons.append(f"Inception weights differ: sha1 {a.weights.inception_sha1[:12]} vs {b.weights.inception_sha1[:12]}")
+    ids_a = {c: sorted(v) for c, v in a.dataset.test_ids.items()}
+    ids_b = {c: sorted(v) for c, v in b.dataset.test_ids.items()}
+    if ids_a != ids_b:
+        only = sorted(set(i for v in ids_a.values() for i in v) ^ set(i for v in ids_b.values() for i in v))
+        reasons.append("test meshes differ" + (f" ({len(only)} in only one run, e.g. {only[0]})" if only
+                                               else " (same meshes, other categories)"))
+    elif a.dataset.checksum != b.dataset.checksum:
+        reasons.append(f"the test meshes were prepared differently (dataset checksum {a.dataset.checksum} vs {b.dataset.checksum})")
+    if reasons:
+        raise CompareError(f"{where_a} and {where_b} are not paired: " + "; ".join(reasons))
+
+
+def check_same_real(real_a, real_b, where_a: str, where_b: str) -> None:
+    """Paired runs render the same real images; their real features must agree (to float noise)."""
+    oa = np.lexsort((real_a.views, real_a.groups.astype(str)))
+    ob = np.lexsort((real_b.views, real_b.groups.astype(str)))
+    same = (len(oa) == len(ob) and np.array_equal(real_a.groups[oa].astype(str), real_b.groups[ob].astype(str))
+            and np.allclose(real_a.features[oa], real_b.features[ob], rtol=1e-3, atol=1e-3))
+    if not same:
+        raise CompareError(f"{where_a} and {where_b} are not paired: their real renders' features differ")
+
+
+def paired_deltas(real, fake_a, fake_b, test_ids: dict[str, list[str]], lpips_a: dict[str, float] | None,
+                  lpips_b: dict[str, float] | None, n_boot: int, seed: int, level: float = 0.95,
+                  kid_degree: int = 3, kid_coef0: float = 1.0) -> dict[tuple[str, str], Delta | None]:
+    """Paired A - B per (category, metric): FID and KID per category (+ "all" for several),
+    LPIPS over all test meshes as ("-", "lpips") when both per-mesh maps are given.
+
+    A category with fewer than 2 meshes has no interval: its entry is None.
+    """
+    cats = dict(test_ids)
+    if len(cats) > 1:
+        cats["all"] = [i for v in test_ids.values() for i in v]
+    out: dict[tuple[str, str], Delta | None] = {}
+    for cat, ids in cats.items():
+        if len(set(ids)) < 2:
+            out[(cat, "fid")] = out[(cat, "kid")] = None
+            continue
+        r, a, b = subset(real, ids), subset(fake_a, ids), subset(fake_b, ids)
+        out[(cat, "fid")], out[(cat, "kid")] = paired_delta_fid_kid(
+            r.features, r.groups, a.features, a.groups, b.features, b.groups, n_boot, seed, level, kid_degree, kid_coef0)
+    if lpips_a is not None and lpips_b is not None:
+        out[("-", "lpips")] = paired_delta_mean(lpips_a, lpips_b, n_boot, seed, level) if len(lpips_a) >= 2 else None
+    return out
+
+
+def fmt_delta(d: Delta | None, scale: float = 1.0, digits: int = 3) -> str:
+    """'+1.234 [-0.5, +2.9]' (A - B and its two-sided interval); '-' without one."""
+    if d is None:
+        return "-"
+    d = d.scaled(scale)
+    return f"{d.value:+.{digits}f} [{d.interval.low:+.{digits}f}, {d.interval.high:+.{digits}f}]"
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+@dataclass
+class Comparison:
+    """Paired A - B of every method pair compared."""
+
+    a: str
+    b: str
+    protocol: str
+    rows: list[dict]
+
+    def table(self) -> pd.DataFrame:
+        return pd.DataFrame(self.rows)
+
+
+def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | None = None,
+                 n_boot: int | None = None, seed: int | None = None, level: float = 0.95) -> Comparison:
+    """Paired A - B of FID, KID (x 10^2) and LPIPS for each (method in A, method in B).
+
+    Args:
+        pairs: (method of A, method of B); None = every method both runs have, each with itself.
+        n_boot, seed: resamples and seed (None: run A's `eval.bootstrap` / `eval.bootstrap_seed`).
+
+    Raises:
+        CompareError: unpaired runs, a missing method, or missing / mismatched feature rows.
+    """
+    wa, wb = str(_metrics_path(path_a)), str(_metrics_path(path_b))
+    a, b = load_metrics(path_a), load_metrics(path_b)
+    check_paired(a, b, wa, wb)
+    if pairs is None:
+        pairs = [(m, m) for m in a.methods if m in b.methods]
+        if not pairs:
+            raise CompareError(f"{wa} and {wb} have no method in common; name them with --methods A_NAME,B_NAME")
+    n_boot = a.config.get("eval", {}).get("bootstrap", 1000) if n_boot is None else n_boot
+    seed = a.seeds.bootstrap if seed is None else seed
+    spec = a.protocol.spec
+    rows = []
+    for ma, mb in pairs:
+        real_a, fa = run_rows(wa, a, ma)
+        real_b, fb = run_rows(wb, b, mb)
+        check_same_real(real_a, real_b, wa, wb)
+        la, lb = a.methods[ma].lpips, b.methods[mb].lpips
+        deltas = paired_deltas(real_a, fa, fb, a.dataset.test_ids, la.per_shape if la else None,
+                               lb.per_shape if lb else None, max(int(n_boot), 1), int(seed), level,
+                               spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+        for (cat, metric), d in deltas.items():
+            scale = KID_SCALE if metric == "kid" else 1.0
+            rows.append({"A": ma, "B": mb, "category": cat, "metric": "KID x1e2" if metric == "kid" else metric.upper(),
+                         "A - B [95% CI]": fmt_delta(d, scale),
+                         f"one-sided {level:.0%} bounds": "-" if d is None else f"[{d.lower * scale:+.3f}, {d.upper * scale:+.3f}]",
+                         "n_boot": 0 if d is None else d.interval.n_boot})
+    return Comparison(wa, wb, f"{a.protocol.name} (checksum {a.protocol.checksum})", rows)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "compare", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        help="paired A - B of FID / KID / LPIPS between two runs on the same protocol and meshes",
+        description=__doc__.split("\n\n")[0])
+    p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
+    p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
+    p.add_argument("--methods", action="append", default=[], metavar="A_NAME,B_NAME",
+                   help="compare method A_NAME of run A with B_NAME of run B (repeatable; "
+                        "default: every method both runs have, with itself)")
+    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples (default: run A's eval.bootstrap)")
+    p.add_argument("--seed", type=int, default=None, help="resampling seed (default: run A's bootstrap seed)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here (CSV)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the table; exit 2 with the reason when the runs cannot be compared."""
+    pairs = None
+    if args.methods:
+        pairs = []
+        for item in args.methods:
+            parts = [s.strip() for s in item.split(",")]
+            if len(parts) != 2 or not all(parts):
+                print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
+                return 2
+            pairs.append((parts[0], parts[1]))
+    try:
+        res = compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
+    except (CompareError, FileNotFoundError, ValueError) as e:
+        print(f"pointuv compare: error: {e}", file=sys.stderr)
+        return 2
+    print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
+    print(res.table().to_string(index=False))
+    if args.out is not None:
+        from pointuv.io import atomic_write_text
+
+        atomic_write_text(args.out, res.table().to_csv(index=False))
+    return 0
