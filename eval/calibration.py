@@ -93,6 +93,22 @@ def transfer_texture(target: PreparedShape, source: PreparedShape, dilate_texels
     return dilate(out, target.mask, dilate_texels)
 
 
+def blend_towards(texture: torch.Tensor, colour: np.ndarray, fraction: float) -> torch.Tensor:
+    """A controlled degradation: (1 - fraction) * texture + fraction * colour at every texel.
+
+    Args:
+        texture: (3, R, R) float in [0, 1]; colour: (3,) in [0, 1] (e.g. `mean_texel_colour`);
+        fraction: in [0, 1] (0 = unchanged, 1 = the flat colour).
+
+    Returns:
+        (3, R, R) float32 in [0, 1].
+    """
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"blend fraction must be in [0, 1], got {fraction}")
+    c = torch.as_tensor(np.asarray(colour, np.float32)).view(3, 1, 1)
+    return ((1.0 - fraction) * texture.float() + fraction * c).clamp(0.0, 1.0)
+
+
 class CalibrationTextures:
     """The reference rows' textures for test shapes, from one training set.
 

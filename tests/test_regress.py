@@ -236,3 +236,53 @@ def test_gate_against_the_committed_micro_baseline(micro_run, work, capsys):
     rc = _regress(COMMITTED_BASELINE, "pointuv", micro_run, work)
     out = capsys.readouterr()
     assert rc == 0, out.out + out.err
+
+
+# --------------------------------------------------------------------------- paired gate on real features
+
+
+@pytest.fixture(scope="module")
+def gate_features(toy_prepared):
+    """Real and generated Inception features of the 6 toy shapes (3 chairs, 3 tables; 2 views,
+    128 px): the baseline generator is the retrieval row (seed 0), and the same textures blended
+    10 % and 30 % towards the mean texel colour are the damaged checkpoints."""
+    from eval.api import fake_features, real_features
+    from eval.calibration import CalibrationTextures, blend_towards
+    from eval.protocol import get_protocol
+
+    ds, cfg = toy_prepared
+    shapes = ds.shapes()
+    protocol = get_protocol(resolution=128, views=2)
+    cal = CalibrationTextures(shapes, seed=0, dilate_texels=cfg.data.dilate)   # never a shape's own GT
+    base = cal.textures("retrieval", shapes)
+    sets = {f: fake_features(shapes, {k: blend_towards(t, cal.mean_colour, f) for k, t in base.items()}, protocol,
+                             progress=False) for f in (0.1, 0.3)}
+    sets[0.0] = fake_features(shapes, base, protocol, progress=False)
+    test_ids = {}
+    for sh in shapes:
+        test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
+    return real_features(shapes, protocol, progress=False), sets, test_ids
+
+
+def _paired_gate(gate_features, fraction: float):
+    from eval.compare import paired_deltas
+
+    real, sets, test_ids = gate_features
+    tol = Tolerance(n_boot=200, seed=0)                 # the bench defaults' margins
+    deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.n_boot, tol.seed, tol.level)
+    return [GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
+            for (cat, metric), d in deltas.items()]
+
+
+def test_paired_gate_passes_an_identical_checkpoint(gate_features):
+    rows = _paired_gate(gate_features, 0.0)
+    assert {r.category for r in rows} == {"chair", "table", "all"}
+    assert all(r.paired and r.delta.value == 0.0 and r.bound == 0.0 and not r.worse for r in rows)
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.3])
+def test_paired_gate_catches_textures_blended_towards_the_mean_colour(gate_features, fraction):
+    rows = _paired_gate(gate_features, fraction)
+    fid_all = next(r for r in rows if (r.category, r.metric) == ("all", "fid"))
+    assert fid_all.delta.value > 0 and fid_all.delta.lower > 0      # worse beyond doubt ...
+    assert fid_all.worse                                            # ... and beyond the margin

@@ -1,0 +1,165 @@
+"""Power and false-alarm rate of the paired regression gate (`eval.regress`), on cached features.
+
+A toy set is generated and prepared (small atlas), and its test meshes are "generated" by a
+realistic random generator that needs no training: the retrieval reference row
+(`eval.calibration`: each test mesh textured with the GT of a random training shape, chosen by
+(seed, shape id)). Every (test mesh, training source) texture is rendered under the protocol and
+its Inception features computed once (also at the degraded blend levels), so a trial is only a
+choice of rows and a paired bootstrap. Trial t compares:
+
+    baseline              retrieval, seed 2t
+    identical checkpoint  the baseline's own rows (Delta = 0 exactly)
+    reseeded identical    retrieval, seed 2t + 1           -> false-alarm rate
+    worse 10 % / 30 %     retrieval, seed 2t + 1, textures blended 10 % / 30 % towards the
+                          training set's mean texel colour -> power
+
+with the gate's rule (one row per category and "all", for FID and KID; the checkpoint fails
+when any row's one-sided bound of Delta exceeds its margin). Margins and bootstrap are the
+`bench` config defaults unless given.
+
+    .venv/bin/python benchmarks/gate_power.py                         # 20 trials
+    .venv/bin/python benchmarks/gate_power.py --shapes-per-category 8 --trials 50
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
+from eval.calibration import CalibrationTextures, blend_towards  # noqa: E402
+from eval.compare import paired_deltas  # noqa: E402
+from eval.protocol import get_protocol  # noqa: E402
+from eval.regress import GateRow, Tolerance  # noqa: E402
+from eval.schema import Estimate  # noqa: E402
+from pointuv.config import BenchConfig, load_config  # noqa: E402
+
+CASES = ("identical checkpoint", "reseeded identical", "worse 10 %", "worse 30 %")
+
+
+def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_fraction: float):
+    """The prepared toy set under work/ (generated and prepared on first use)."""
+    from pointuv.data.prepare import prepare
+    from pointuv.data.shape import PreparedDataset
+    from pointuv.data.toyset import generate_toyset
+
+    cfg = load_config(None, [
+        "category=all", f"toyset.shapes_per_category={shapes_per_category}", "toyset.texture_resolution=64",
+        f"data.resolution={resolution}", "data.gutter=1", "data.num_points=64", "data.style_clusters=2",
+        "data.workers=1", f"data.test_fraction={test_fraction}",
+    ])
+    root = work / f"toy-{shapes_per_category}-r{resolution}-t{test_fraction:g}"
+    if not (root / "prepared" / "manifest.json").is_file():
+        generate_toyset(cfg.toyset, root / "src", progress=False)
+        summary = prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)
+        if summary.failed:
+            raise SystemExit(f"toy set preparation failed: {summary.failed}")
+    return PreparedDataset(root / "prepared"), cfg
+
+
+def pool_features(test, cal: CalibrationTextures, fraction: float, protocol, cache: Path) -> FeatureSet:
+    """Features of every (test mesh, training source k) retrieval texture blended by `fraction`;
+    the row's sample index is k (paired cameras: the views do not depend on it)."""
+    textures = {}
+    for sh in test:
+        for k, src in enumerate(cal.train):
+            t = cal.retrieval(sh, src)
+            textures[(sh.shape_id, k)] = blend_towards(t, cal.mean_colour, fraction) if fraction else t
+    return fake_features(test, textures, protocol, cache_dir=cache, progress=False)
+
+
+def pick(pool: FeatureSet, cal: CalibrationTextures, seed: int, ids) -> FeatureSet:
+    """The rows of the retrieval generator at `seed`: one training source per mesh."""
+    index = {s.shape_id: k for k, s in enumerate(cal.train)}
+    gen = CalibrationTextures(cal.train, seed=seed)
+    keep = np.zeros(pool.n_images, bool)
+    for sid in ids:
+        k = index[gen.retrieval_source(sid).shape_id]
+        keep |= (pool.groups.astype(str) == sid) & (pool.samples == k)
+    return FeatureSet(pool.features[keep], pool.groups[keep], pool.views[keep], pool.samples[keep])
+
+
+def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: Tolerance) -> list[GateRow]:
+    """The gate's paired FID / KID rows, candidate against baseline (per category and 'all').
+
+    The rows carry the values relative to the baseline (baseline 0, candidate Delta): a paired
+    row decides on Delta's bound alone."""
+    deltas = paired_deltas(real, cand, base, test_ids, None, None, tol.n_boot, tol.seed, tol.level)
+    rows = []
+    for (cat, metric), d in deltas.items():
+        if d is None:
+            raise SystemExit(f"category {cat!r} has fewer than 2 test meshes: use more --shapes-per-category")
+        rows.append(GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("runs/gate_power"), help="toy set and feature cache")
+    ap.add_argument("--shapes-per-category", type=int, default=6)
+    ap.add_argument("--test-fraction", type=float, default=0.5)
+    ap.add_argument("--resolution", type=int, default=32, help="atlas side R")
+    ap.add_argument("--render", type=int, default=128, help="protocol render side (pixels)")
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap)
+    ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
+    ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
+    ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    ds, cfg = prepared_toyset(args.work, args.shapes_per_category, args.resolution, args.test_fraction)
+    train, test = ds.shapes("train"), ds.shapes("test")
+    test_ids: dict[str, list[str]] = {}
+    for sh in test:
+        test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
+    protocol = get_protocol(resolution=args.render, views=args.views)
+    cache = args.work / "cache"
+    cal = CalibrationTextures(train, seed=0, dilate_texels=cfg.data.dilate)
+    real = real_features(test, protocol, cache_dir=cache, progress=False)
+    pools = {f: pool_features(test, cal, f, protocol, cache) for f in (0.0, 0.1, 0.3)}
+    t_features = time.perf_counter() - t0
+    tol = Tolerance(abs_fid=args.margin_fid, abs_kid=args.margin_kid, level=args.level, n_boot=args.bootstrap)
+
+    ids = [sh.shape_id for sh in test]
+    flagged = {c: [] for c in CASES}
+    by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
+    delta_fid = {c: [] for c in CASES}
+    t1 = time.perf_counter()
+    for t in range(args.trials):
+        base = pick(pools[0.0], cal, 2 * t, ids)
+        cands = {"identical checkpoint": base, "reseeded identical": pick(pools[0.0], cal, 2 * t + 1, ids),
+                 "worse 10 %": pick(pools[0.1], cal, 2 * t + 1, ids), "worse 30 %": pick(pools[0.3], cal, 2 * t + 1, ids)}
+        for case, cand in cands.items():
+            rows = gate(real, base, cand, test_ids, tol)
+            flagged[case].append(any(r.worse for r in rows))
+            for m in ("fid", "kid"):
+                by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
+            delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
+    t_trials = time.perf_counter() - t1
+
+    print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
+          f"{len(train)} retrieval sources, protocol {protocol.label} ({args.views} views, {args.render} px)")
+    print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled); one-sided {tol.level:.0%} bound; "
+          f"{tol.n_boot} paired resamples; {args.trials} trials; rows per trial: FID and KID per category and 'all'")
+    print(f"{'case':<22} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
+    for case in CASES:
+        n = len(flagged[case])
+        print(f"{case:<22} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
+              f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
+    print(f"false-alarm rate (reseeded identical): {np.mean(flagged['reseeded identical']):.2f}; "
+          f"power: 10 % blend {np.mean(flagged['worse 10 %']):.2f}, 30 % blend {np.mean(flagged['worse 30 %']):.2f}")
+    print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
