@@ -1,24 +1,25 @@
 """Power and false-alarm rate of the paired regression gate (`eval.regress`), on cached features.
 
-A toy set is generated and prepared (small atlas), and its test meshes are "generated" by a
-realistic random generator that needs no training: the retrieval reference row
-(`eval.calibration`: each test mesh textured with the GT of a random training shape, chosen by
-(seed, shape id)). Every (test mesh, training source) texture is rendered under the protocol and
-its Inception features computed once (also at the degraded blend levels), so a trial is only a
-choice of rows and a paired bootstrap. Trial t compares:
+A toy set is generated and prepared (small atlas). Its test meshes are "generated" by a
+generator that needs no training and has real sampling randomness: the oracle reference row
+(`eval.calibration`: the GT texture, rendered from an independent camera draw; sample k draws
+the cameras of stream "fake:k"). A generator seed picks, per mesh, one of K camera draws
+(seeded by (seed, shape id)). Every (mesh, draw, blend level) is rendered and its Inception
+features computed once (cached under --work), so a trial is only a choice of rows and a paired
+bootstrap. Trial t compares, against the baseline (seed 2t):
 
-    baseline              retrieval, seed 2t
-    identical checkpoint  the baseline's own rows (Delta = 0 exactly)
-    reseeded identical    retrieval, seed 2t + 1           -> false-alarm rate
-    worse 10 % / 30 %     retrieval, seed 2t + 1, textures blended 10 % / 30 % towards the
-                          training set's mean texel colour -> power
+    identical checkpoint      the baseline's own rows (Delta = 0 exactly)
+    reseeded identical        seed 2t + 1                             -> false-alarm rate
+    worse p % (same seeds)    the baseline's renders, textures blended p % towards the
+                              training set's mean texel colour        -> power
+    worse p % (reseeded)      the same at seed 2t + 1                 -> power with sampling noise
 
-with the gate's rule (one row per category and "all", for FID and KID; the checkpoint fails
-when any row's one-sided bound of Delta exceeds its margin). Margins and bootstrap are the
-`bench` config defaults unless given.
+(p = 10, 30) with the gate's rule: one row per category and "all", for FID and KID; a checkpoint
+fails when any row shows, at the one-sided level, a worsening beyond its margin. Margins and
+bootstrap are the `bench` config defaults unless given.
 
-    .venv/bin/python benchmarks/gate_power.py                         # 20 trials
-    .venv/bin/python benchmarks/gate_power.py --shapes-per-category 8 --trials 50
+    .venv/bin/python benchmarks/gate_power.py                          # 8 test meshes, 20 trials
+    .venv/bin/python benchmarks/gate_power.py --shapes-per-category 16 --trials 50
 """
 from __future__ import annotations
 
@@ -34,14 +35,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
-from eval.calibration import CalibrationTextures, blend_towards  # noqa: E402
+from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from eval.compare import paired_deltas  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.regress import GateRow, Tolerance  # noqa: E402
 from eval.schema import Estimate  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
+from pointuv.train.seeds import derive_seed, string_key  # noqa: E402
 
-CASES = ("identical checkpoint", "reseeded identical", "worse 10 %", "worse 30 %")
+GENERATOR = 103          # seed domain of the benchmark's camera-draw choice
+
+CASES = ("identical checkpoint", "reseeded identical", "worse 10 % (same seeds)", "worse 10 % (reseeded)",
+         "worse 30 % (same seeds)", "worse 30 % (reseeded)")
 
 
 def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_fraction: float):
@@ -64,25 +69,21 @@ def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_
     return PreparedDataset(root / "prepared"), cfg
 
 
-def pool_features(test, cal: CalibrationTextures, fraction: float, protocol, cache: Path) -> FeatureSet:
-    """Features of every (test mesh, training source k) retrieval texture blended by `fraction`;
-    the row's sample index is k (paired cameras: the views do not depend on it)."""
-    textures = {}
-    for sh in test:
-        for k, src in enumerate(cal.train):
-            t = cal.retrieval(sh, src)
-            textures[(sh.shape_id, k)] = blend_towards(t, cal.mean_colour, fraction) if fraction else t
-    return fake_features(test, textures, protocol, cache_dir=cache, progress=False)
+def pool_features(test, colour: np.ndarray, fraction: float, draws: int, protocol, cache: Path) -> FeatureSet:
+    """Features of every (test mesh, camera draw k) oracle render of the GT blended by `fraction`
+    (row sample index = k)."""
+    textures = {(sh.shape_id, k): blend_towards(sh.texture_tensor(), colour, fraction)
+                for sh in test for k in range(draws)}
+    return fake_features(test, textures, oracle_protocol(protocol), cache_dir=cache, progress=False)
 
 
-def pick(pool: FeatureSet, cal: CalibrationTextures, seed: int, ids) -> FeatureSet:
-    """The rows of the retrieval generator at `seed`: one training source per mesh."""
-    index = {s.shape_id: k for k, s in enumerate(cal.train)}
-    gen = CalibrationTextures(cal.train, seed=seed)
+def pick(pool: FeatureSet, seed: int, draws: int, ids) -> FeatureSet:
+    """The generator's rows at `seed`: camera draw k ~ U{0..draws-1} per mesh, seeded by (seed, id)."""
     keep = np.zeros(pool.n_images, bool)
+    groups = pool.groups.astype(str)
     for sid in ids:
-        k = index[gen.retrieval_source(sid).shape_id]
-        keep |= (pool.groups.astype(str) == sid) & (pool.samples == k)
+        k = int(np.random.default_rng(derive_seed(GENERATOR, seed, string_key(sid))).integers(draws))
+        keep |= (groups == sid) & (pool.samples == k)
     return FeatureSet(pool.features[keep], pool.groups[keep], pool.views[keep], pool.samples[keep])
 
 
@@ -104,11 +105,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("runs/gate_power"), help="toy set and feature cache")
-    ap.add_argument("--shapes-per-category", type=int, default=6)
+    ap.add_argument("--shapes-per-category", type=int, default=8)
     ap.add_argument("--test-fraction", type=float, default=0.5)
-    ap.add_argument("--resolution", type=int, default=32, help="atlas side R")
+    ap.add_argument("--resolution", type=int, default=64, help="atlas side R (the toy config's)")
     ap.add_argument("--render", type=int, default=128, help="protocol render side (pixels)")
     ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--draws", type=int, default=4, help="camera draws per mesh the generator chooses from")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap)
     ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
@@ -117,16 +119,16 @@ def main() -> None:
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    ds, cfg = prepared_toyset(args.work, args.shapes_per_category, args.resolution, args.test_fraction)
+    ds, _ = prepared_toyset(args.work, args.shapes_per_category, args.resolution, args.test_fraction)
     train, test = ds.shapes("train"), ds.shapes("test")
     test_ids: dict[str, list[str]] = {}
     for sh in test:
         test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
     protocol = get_protocol(resolution=args.render, views=args.views)
     cache = args.work / "cache"
-    cal = CalibrationTextures(train, seed=0, dilate_texels=cfg.data.dilate)
+    colour = mean_texel_colour(train)
     real = real_features(test, protocol, cache_dir=cache, progress=False)
-    pools = {f: pool_features(test, cal, f, protocol, cache) for f in (0.0, 0.1, 0.3)}
+    pools = {f: pool_features(test, colour, f, args.draws, protocol, cache) for f in (0.0, 0.1, 0.3)}
     t_features = time.perf_counter() - t0
     tol = Tolerance(abs_fid=args.margin_fid, abs_kid=args.margin_kid, level=args.level, n_boot=args.bootstrap)
 
@@ -136,9 +138,11 @@ def main() -> None:
     delta_fid = {c: [] for c in CASES}
     t1 = time.perf_counter()
     for t in range(args.trials):
-        base = pick(pools[0.0], cal, 2 * t, ids)
-        cands = {"identical checkpoint": base, "reseeded identical": pick(pools[0.0], cal, 2 * t + 1, ids),
-                 "worse 10 %": pick(pools[0.1], cal, 2 * t + 1, ids), "worse 30 %": pick(pools[0.3], cal, 2 * t + 1, ids)}
+        base = pick(pools[0.0], 2 * t, args.draws, ids)
+        cands = {"identical checkpoint": base, "reseeded identical": pick(pools[0.0], 2 * t + 1, args.draws, ids)}
+        for p, f in ((10, 0.1), (30, 0.3)):
+            cands[f"worse {p} % (same seeds)"] = pick(pools[f], 2 * t, args.draws, ids)
+            cands[f"worse {p} % (reseeded)"] = pick(pools[f], 2 * t + 1, args.draws, ids)
         for case, cand in cands.items():
             rows = gate(real, base, cand, test_ids, tol)
             flagged[case].append(any(r.worse for r in rows))
@@ -148,16 +152,16 @@ def main() -> None:
     t_trials = time.perf_counter() - t1
 
     print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
-          f"{len(train)} retrieval sources, protocol {protocol.label} ({args.views} views, {args.render} px)")
+          f"oracle generator choosing 1 of {args.draws} camera draws per mesh, protocol {protocol.label} ({args.views} views, {args.render} px)")
     print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled); one-sided {tol.level:.0%} bound; "
           f"{tol.n_boot} paired resamples; {args.trials} trials; rows per trial: FID and KID per category and 'all'")
-    print(f"{'case':<22} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
+    print(f"{'case':<26} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
     for case in CASES:
         n = len(flagged[case])
-        print(f"{case:<22} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
+        print(f"{case:<26} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
               f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
-    print(f"false-alarm rate (reseeded identical): {np.mean(flagged['reseeded identical']):.2f}; "
-          f"power: 10 % blend {np.mean(flagged['worse 10 %']):.2f}, 30 % blend {np.mean(flagged['worse 30 %']):.2f}")
+    print(f"false-alarm rate (reseeded identical): {np.mean(flagged['reseeded identical']):.2f}; power: "
+          + ", ".join(f"{c} {np.mean(flagged[c]):.2f}" for c in CASES if c.startswith("worse")))
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 

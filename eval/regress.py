@@ -13,10 +13,12 @@ The decision is paired (docs/regression-gate.md): the candidate's renders use th
 cameras on the baseline's meshes, so Delta = candidate - baseline is bootstrapped over meshes with
 the same resampled meshes for the real set, the baseline and the candidate
 (`eval.bootstrap.paired_delta_fid_kid`). A metric is worse when the one-sided `bench.gate_level`
-(95 %) bound of Delta in the worse direction exceeds its practical margin
-(`bench.tolerance_abs_fid`, `_kid` unscaled, `_lpips`): the data then rule out, at that
-confidence, that the candidate is at most a margin worse. FID and KID are worse when higher,
-LPIPS diversity when lower. An identical checkpoint gives Delta = 0 in every replicate and passes.
+(95 %) bound of the worsening exceeds its practical margin (`bench.tolerance_abs_fid`, `_kid`
+unscaled, `_lpips`): the data then show, at that confidence, that the candidate is worse by more
+than the margin (a one-sided test whose false-alarm rate is at most 1 - level per metric when
+the candidate is truly no worse than the margin). FID and KID are worse when higher (Delta's
+lower bound counts), LPIPS diversity when lower (its upper bound). An identical checkpoint gives
+Delta = 0 in every replicate and passes.
 
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
@@ -113,11 +115,12 @@ class GateRow:
 
     @property
     def bound(self) -> float:
-        """How much worse the candidate may be at `level` confidence: the one-sided bound of
-        Delta in the worse direction (paired), else the point excess."""
+        """How much worse the candidate is at least, at `level` confidence: the one-sided bound
+        of the worsening (paired: Delta's lower bound for FID / KID, minus its upper bound for
+        LPIPS), else the point excess."""
         if self.delta is None or not math.isfinite(self.excess):
             return self.excess
-        return self.delta.upper if DIRECTION[self.metric] > 0 else -self.delta.lower
+        return self.delta.lower if DIRECTION[self.metric] > 0 else -self.delta.upper
 
     @property
     def worse(self) -> bool:
@@ -346,7 +349,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)")
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default="fid,kid,lpips", help="comma-separated metrics to gate on")
-    p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma")
+    p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
     p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -397,6 +400,7 @@ def regress(args: argparse.Namespace) -> Verdict:
         import dataclasses
 
         atomic_write_json(args.out, {"method": args.method, "baseline": where, "candidate": dataclasses.asdict(candidate),
+                                     "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
                                      "worse": [f"{r.category} {r.metric}" for r in rows if r.worse]})
     return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol)
 

@@ -195,8 +195,8 @@ class BenchConfig:
     gallery_shapes: int = 6          # rows of the gallery figure
     variety_shapes: int = 3          # rows of the texture-varieties figure (Fig. 6)
     cluster_examples: int = 5        # training shapes shown per style cluster (Fig. 5)
-    # regression gate (eval.regress, docs/regression-gate.md): a metric is worse when the one-sided
-    # `gate_level` bound of the paired difference candidate - baseline exceeds its practical margin
+    # regression gate (eval.regress, docs/regression-gate.md): a metric is worse when the paired
+    # difference candidate - baseline shows, at `gate_level` confidence, a worsening beyond its margin
     tolerance_abs_fid: float = 1.0   # practical margin on FID (a fifth of the paper's smallest gap)
     tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
     tolerance_abs_lpips: float = 0.005  # on LPIPS diversity (worse when lower)
