@@ -1,26 +1,9 @@
 """Paired bootstrap of A - B (FID, KID, mean per-mesh scores) against an explicit resample loop."""
 import numpy as np
 import pytest
-import scipy.linalg
 
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
-
-
-def _fid_sqrtm(f1, f2):
-    """Reference FID (scipy's sqrtm), float64."""
-    s1, s2 = np.cov(f1, rowvar=False), np.cov(f2, rowvar=False)
-    covmean = np.real(scipy.linalg.sqrtm(s1 @ s2))
-    return float(((f1.mean(0) - f2.mean(0)) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
-
-
-def _mmd2_brute(x, y):
-    """Unbiased MMD^2 by explicit loops over pairs of rows (cubic kernel, gamma = 1 / d)."""
-    d = x.shape[1]
-    k = lambda a, b: (a @ b / d + 1.0) ** 3  # noqa: E731
-    m, n = len(x), len(y)
-    kxx = sum(k(x[i], x[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
-    kyy = sum(k(y[i], y[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
-    return kxx + kyy - 2 * sum(k(x[i], y[j]) for i in range(m) for j in range(n)) / (m * n)
+from test_metrics import _fid_sqrtm, _mmd2_brute   # the independent references (scipy sqrtm, pair loops)
 
 
 def _paired_sets(meshes=7, views=3, samples=2, d=5, seed=0):
