@@ -260,10 +260,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
     p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
     p.add_argument("--methods", action="append", default=[], metavar="A_NAME,B_NAME",
-                   help="compare method A_NAME of run A with B_NAME of run B (repeatable; "
-                        "default: every method both runs have, with itself)")
-    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples (default: run A's eval.bootstrap)")
-    p.add_argument("--seed", type=int, default=None, help="resampling seed (default: run A's bootstrap seed)")
+                   help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
+                        "none = every method both runs have, with itself")
+    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
+    p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
     p.add_argument("--out", type=Path, default=None, help="also write the table here (CSV)")
     p.set_defaults(func=run)
 
