@@ -125,3 +125,16 @@ def test_compare_refuses_missing_stale_or_altered_rows(runs, tmp_path):
     _rows(["chair/chair_000", "table/table_000"], 7).save(b / "features" / "pointuv.npz")
     with pytest.raises(CompareError, match=r"pointuv.npz: sha1 \w+ is not the \w+ .* records for 'pointuv'"):
         compare_runs(b, b)
+
+
+def test_a_single_mesh_category_has_no_paired_interval():
+    from eval.compare import paired_deltas
+
+    ids = {"chair": ["c0"], "table": ["t0", "t1", "t2"]}
+    every = [i for v in ids.values() for i in v]
+    real, a, b = _rows(every, 0), _rows(every, 1), _rows(every, 2, shift=0.2)
+    d = paired_deltas(real, a, b, ids, {i: 0.1 for i in every}, {i: 0.2 for i in every}, n_boot=10, seed=0)
+    assert d[("chair", "fid")] is None and d[("chair", "kid")] is None
+    assert {k for k, v in d.items() if v is not None} == {("table", "fid"), ("table", "kid"), ("all", "fid"),
+                                                         ("all", "kid"), ("-", "lpips")}
+    assert d[("-", "lpips")].value == pytest.approx(-0.1) and d[("-", "lpips")].upper == pytest.approx(-0.1)
