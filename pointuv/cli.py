@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "eval.commands",
     "eval.report",
     "eval.regress",
+    "eval.compare",
 ]
 
 

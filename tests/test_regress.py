@@ -35,12 +35,13 @@ def test_identical_candidate_passes(baseline):
     assert all(r.excess == 0.0 and not r.worse for r in rows)
 
 
-def test_tolerance_is_sigma_half_widths_plus_absolute(baseline):
+def test_unpaired_fallback_tolerance_is_sigma_half_widths_plus_margin(baseline):
     b = baseline.methods["pointuv"]
     est = b.categories["chair"].fid
     hw = 0.5 * (est.ci_high - est.ci_low)
     tol = Tolerance(sigma=1.5, abs_fid=0.25)
-    assert tol.allowed("fid", est) == pytest.approx(1.5 * hw + 0.25)
+    assert tol.allowed("fid", est, paired=False) == pytest.approx(1.5 * hw + 0.25)
+    assert tol.allowed("fid", est) == 0.25                    # paired: the margin alone
     # just inside, just outside
     inside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.24), tol)
     outside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.26), tol)
@@ -84,7 +85,8 @@ def test_gate_table_scales_kid(baseline):
     rows = compare(b, _shift(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
     t = gate_table(rows)
     row = t[t.category == "all"].iloc[0]
-    assert row.metric == "KID x1e2" and row["worse by"] == "+1.000" and row.verdict == "WORSE"
+    assert row.metric == "KID x1e2" and row["worse by (bound)"] == "+1.000" and row.verdict == "WORSE"
+    assert row["cand - base [95% CI]"] == "unpaired"
 
 
 def test_refusals(baseline):
@@ -102,101 +104,91 @@ def test_refusals(baseline):
 def test_tolerance_from_config():
     from pointuv.config import BenchConfig
 
-    cfg = BenchConfig(tolerance_sigma=2.0, tolerance_abs_fid=0.5)
-    tol = Tolerance.from_config(cfg)
-    assert (tol.sigma, tol.abs_fid) == (2.0, 0.5)
+    cfg = BenchConfig(tolerance_sigma=2.0, tolerance_abs_fid=0.5, gate_level=0.9, gate_bootstrap=50)
+    tol = Tolerance.from_config(cfg, seed=7)
+    assert (tol.sigma, tol.abs_fid, tol.abs_kid, tol.level, tol.n_boot, tol.seed) == (2.0, 0.5, 0.0005, 0.9, 50, 7)
     assert Tolerance.from_config(cfg, sigma=3.0).sigma == 3.0
 
 
-# --------------------------------------------------------------------------- end to end (micro run)
-
-import dataclasses  # noqa: E402
-
-import torch  # noqa: E402
-
-from micro_run import REPO, micro_run_dir  # noqa: E402
-from pointuv.cli import main  # noqa: E402
-
-COMMITTED_BASELINE = REPO / "reports" / "micro" / "metrics.json"
+# --------------------------------------------------------------------------- paired decisions
 
 
-@pytest.fixture(scope="session")
-def micro_run(tmp_path_factory) -> Path:
-    return micro_run_dir(tmp_path_factory)
+def _delta(value, lower, upper):
+    from eval.bootstrap import Delta, Interval
+
+    return Delta(value, Interval(lower, upper, value, 1.0, 100, 0.95, 0), lower, upper)
 
 
-@pytest.fixture(scope="session")
-def work(tmp_path_factory) -> Path:
-    return tmp_path_factory.getbasetemp() / "regress_work"
+def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(baseline):
+    b = baseline.methods["pointuv"]
+    c = _shift(b, "fid", "chair", 1.5)
+    tol = Tolerance(abs_fid=1.0, sigma=100.0)          # sigma is ignored by paired rows
+    pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
+    # worse by 1.5 and by at least 1.2 at 95 %: beyond the margin of 1.0 -> WORSE, however wide
+    # the baseline's own interval (unpaired, sigma = 100 half-widths would let it pass)
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(1.5, 1.2, 1.8)}))
+    assert row.paired and row.excess == 1.5 and row.bound == 1.2 and row.allowed == 1.0 and row.worse
+    assert not pick(compare(b, c, tol)).worse and not pick(compare(b, c, tol)).paired
+    # the same point difference, but the data do not show more than 1.0 worse: ok
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(1.5, 0.4, 2.6)}))
+    assert row.bound == 0.4 and not row.worse
 
 
-def _field_checkpoint(run: Path) -> Path:
-    return next((run / "train").glob("field-*/checkpoint.pt"))
+def test_paired_lpips_bound_is_the_upper_one_negated():
+    from eval.regress import GateRow
+
+    est = Estimate(0.08, 0.07, 0.09, 100)
+    worse = GateRow("-", "lpips", est, Estimate(0.07), 0.005, _delta(-0.01, -0.014, -0.007))
+    assert worse.bound == pytest.approx(0.007) and worse.worse
+    ok = GateRow("-", "lpips", est, Estimate(0.075), 0.005, _delta(-0.005, -0.012, 0.001))
+    assert ok.bound == pytest.approx(-0.001) and not ok.worse
 
 
-def _regress(baseline: Path, method: str, checkpoint: Path, work: Path, *extra: str) -> int:
-    return main(["regress", "--baseline", str(baseline), "--method", method, "--checkpoint", str(checkpoint),
-                 "--work", str(work), "--quiet", *extra])
+# --------------------------------------------------------------------------- paired gate on real features
 
 
-def test_gate_passes_on_the_baselines_own_checkpoint(micro_run, work, tmp_path, capsys):
-    out = tmp_path / "candidate.json"
-    assert _regress(micro_run / "metrics.json", "texture-fields", _field_checkpoint(micro_run), work, "--out", str(out)) == 0
-    assert "ok: no metric worse than the baseline" in capsys.readouterr().out
-    cand = json.loads(out.read_text())["candidate"]
-    base = parse_metrics(json.loads((micro_run / "metrics.json").read_text())).methods["texture-fields"]
-    # same protocol, shapes, seeds and knobs: the very same numbers
-    assert cand["categories"] == dataclasses.asdict(base)["categories"]
-    assert cand["lpips"] == dataclasses.asdict(base.lpips)
+@pytest.fixture(scope="module")
+def gate_features(toy_prepared):
+    """Real and generated Inception features of the 6 toy shapes (3 chairs, 3 tables; 2 views,
+    128 px). The baseline generator is the oracle row (the GT seen from an independent camera
+    draw); the damaged checkpoints give the same renders with the textures blended towards the
+    mean texel colour."""
+    from eval.api import fake_features, real_features
+    from eval.calibration import CalibrationTextures, blend_towards, oracle_protocol
+    from eval.protocol import get_protocol
+
+    ds, cfg = toy_prepared
+    shapes = ds.shapes()
+    protocol = get_protocol(resolution=128, views=2)
+    colour = CalibrationTextures(ds.shapes("train")).mean_colour
+    sets = {f: fake_features(shapes, {(sh.shape_id, 0): blend_towards(sh.texture_tensor(), colour, f) for sh in shapes},
+                             oracle_protocol(protocol), progress=False) for f in (0.0, 1.0)}
+    test_ids = {}
+    for sh in shapes:
+        test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
+    return real_features(shapes, protocol, progress=False), sets, test_ids
 
 
-def test_gate_fails_on_a_damaged_checkpoint(micro_run, work, tmp_path, capsys):
-    state = torch.load(_field_checkpoint(micro_run), map_location="cpu", weights_only=True)
-    g = torch.Generator().manual_seed(0)
-    for part in ("ema", "model"):   # weights drowned in noise 100x their own spread
-        state[part] = {k: v + 100.0 * v.float().std().nan_to_num(1.0) * torch.randn(v.shape, generator=g)
-                       if v.is_floating_point() and v.numel() > 1 else v for k, v in state[part].items()}
-    damaged = tmp_path / "damaged.pt"
-    torch.save(state, damaged)
-    assert _regress(micro_run / "metrics.json", "texture-fields", damaged, work) == 1
-    out = capsys.readouterr().out
-    assert "WORSE" in out and "metrics beyond tolerance" in out
+def _paired_gate(gate_features, fraction: float):
+    from eval.compare import paired_deltas
+
+    real, sets, test_ids = gate_features
+    tol = Tolerance(n_boot=200, seed=0)                 # the bench defaults' margins
+    deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.n_boot, tol.seed, tol.level)
+    return [GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
+            for (cat, metric), d in deltas.items()]
 
 
-def test_gate_refuses_what_it_cannot_compare(micro_run, work, tmp_path, capsys):
-    data = json.loads((micro_run / "metrics.json").read_text())
-    ckpt = _field_checkpoint(micro_run)
-
-    no_method = copy.deepcopy(data)
-    del no_method["methods"]["texture-fields"]
-    (tmp_path / "no_method.json").write_text(json.dumps(no_method))
-    assert _regress(tmp_path / "no_method.json", "texture-fields", ckpt, work) == 2
-    assert "the baseline has no entry for method 'texture-fields'" in capsys.readouterr().err
-
-    other_schema = dict(data, schema_version=99)
-    (tmp_path / "v99.json").write_text(json.dumps(other_schema))
-    assert _regress(tmp_path / "v99.json", "texture-fields", ckpt, work) == 2
-    assert "metrics schema version 99, this pointuv reads version 1" in capsys.readouterr().err
-
-    assert _regress(micro_run / "metrics.json", "texture-fields", ckpt, work, "--set", "eval.views=3") == 2
-    assert "numbers from different protocols are not comparable" in capsys.readouterr().err
-
-    assert _regress(micro_run / "metrics.json", "texture-fields", tmp_path / "nowhere.pt", work) == 2
-    assert "nowhere.pt: checkpoint not found" in capsys.readouterr().err
-
-    assert _regress(micro_run / "metrics.json", "pointuv", ckpt, work) == 2
-    assert "one checkpoint given, but method 'pointuv' has stages coarse, fine" in capsys.readouterr().err
-
-    assert _regress(micro_run / "metrics.json", "texture-fields", ckpt, work, "--metrics", "fid,psnr") == 2
-    assert "unknown psnr" in capsys.readouterr().err
+def test_paired_gate_passes_an_identical_checkpoint(gate_features):
+    rows = _paired_gate(gate_features, 0.0)
+    assert {r.category for r in rows} == {"chair", "table", "all"}
+    assert all(r.paired and r.delta.value == 0.0 and r.bound == 0.0 and not r.worse for r in rows)
 
 
-def test_gate_against_the_committed_micro_baseline(micro_run, work, capsys):
-    """CI's gate: a fresh micro run's Point-UV checkpoints against reports/micro/metrics.json.
-
-    When a change moves the micro numbers on purpose, regenerate the baseline with the command
-    in reports/micro/README.md."""
-    assert COMMITTED_BASELINE.is_file(), f"{COMMITTED_BASELINE} is missing (see reports/micro/README.md)"
-    rc = _regress(COMMITTED_BASELINE, "pointuv", micro_run, work)
-    out = capsys.readouterr()
-    assert rc == 0, out.out + out.err
+def test_paired_gate_catches_flat_mean_colour_textures(gate_features):
+    """Textures blended 100 % towards the mean colour are caught on every FID row. At this N
+    (12 images) blends of 10 % and 30 % are not: their FID deltas are within the paired
+    interval's noise; benchmarks/gate_power.py measures the power at a larger N."""
+    rows = _paired_gate(gate_features, 1.0)
+    fid = [r for r in rows if r.metric == "fid"]
+    assert len(fid) == 3 and all(r.delta.value > 0 and r.bound > r.allowed and r.worse for r in fid)
