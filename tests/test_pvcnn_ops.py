@@ -166,3 +166,39 @@ def test_three_nn_with_fewer_than_three_centres():
 def test_voxel_grid_rejects_bad_resolution():
     with pytest.raises(ValueError, match="resolution=0"):
         VoxelGrid.build(_cloud(), 0)
+
+
+@pytest.mark.parametrize("b,cin,cout,r,k", [(1, 5, 8, 6, 3), (3, 8, 4, 4, 3), (2, 3, 6, 5, 1)])
+def test_voxel_conv3d_matches_autograd_conv3d(b, cin, cout, r, k):
+    """Forward and all three gradients of the oneDNN-built backward equal torch's conv3d."""
+    from pointuv.ops.conv import fast_path_available, voxel_conv3d
+
+    g = torch.Generator().manual_seed(b * 100 + r)
+    x = torch.randn(b, cin, r, r, r, generator=g, dtype=torch.float64)
+    w = torch.randn(cout, cin, k, k, k, generator=g, dtype=torch.float64)
+    bias = torch.randn(cout, generator=g, dtype=torch.float64)
+    dy = torch.randn(b, cout, r, r, r, generator=g, dtype=torch.float64)
+    ref = [t.clone().requires_grad_() for t in (x, w, bias)]
+    torch.nn.functional.conv3d(*ref, padding=k // 2).backward(dy)
+    fast = [t.float().requires_grad_() for t in (x, w, bias)]
+    assert fast_path_available(fast[0], fast[1], (1, 1, 1), (1, 1, 1), 1, (k // 2,) * 3)
+    y = voxel_conv3d(*fast)
+    y.backward(dy.float())
+    assert torch.allclose(y.double(), torch.nn.functional.conv3d(x, w, bias, padding=k // 2), atol=1e-4)
+    for f, rf in zip(fast, ref):
+        scale = rf.grad.abs().max()
+        assert torch.allclose(f.grad.double(), rf.grad, atol=1e-5 * scale, rtol=0), (f.grad.double() - rf.grad).abs().max() / scale
+    # deterministic: the same inputs give the same bits
+    again = [t.float().requires_grad_() for t in (x, w, bias)]
+    voxel_conv3d(*again).backward(dy.float())
+    assert all(torch.equal(a.grad, f.grad) for a, f in zip(again, fast))
+
+
+def test_voxel_conv3d_fast_path_conditions():
+    from pointuv.ops.conv import fast_path_available
+
+    x, w = torch.zeros(1, 2, 4, 4, 4), torch.zeros(3, 2, 3, 3, 3)
+    assert fast_path_available(x, w, (1, 1, 1), (1, 1, 1), 1, (1, 1, 1))
+    assert not fast_path_available(x, w, (2, 2, 2), (1, 1, 1), 1, (1, 1, 1))   # strided
+    assert not fast_path_available(x, w, (1, 1, 1), (1, 1, 1), 1, (0, 0, 0))   # not 'same'
+    assert not fast_path_available(x.double(), w.double(), (1, 1, 1), (1, 1, 1), 1, (1, 1, 1))

@@ -26,6 +26,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from pointuv.ops.conv import fast_path_available, voxel_conv3d
 from pointuv.ops.grouping import ball_query, gather_points, grouping, three_interpolate, three_nn, three_nn_weights
 from pointuv.ops.sampling import farthest_point_sample
 from pointuv.ops.voxel import VoxelGrid
@@ -121,16 +122,17 @@ class SE3d(nn.Module):
 
 
 class VoxelConv3d(nn.Conv3d):
-    """nn.Conv3d that always takes oneDNN on CPU float32.
+    """nn.Conv3d that always takes oneDNN on CPU float32, forward and backward.
 
     PyTorch's dispatch sends a batch-1 3x3x3 convolution over a small grid (N*C*D*H <= 20480)
-    to its native im2col kernel, 3-8x slower than oneDNN here (one shape per sampling call at
-    the toy sizes); the result is the same convolution up to float rounding.
+    to its native im2col kernel, 3-8x slower than oneDNN here, and its backward of small-batch
+    3D convolutions is 5-15x slower than the forward; `pointuv.ops.conv.voxel_conv3d` computes
+    both gradients with oneDNN forward convolutions (same result up to float rounding).
     """
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-        if x.device.type == "cpu" and x.dtype == torch.float32 and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled:
-            return torch.mkldnn_convolution(x, weight, bias, self.padding, self.stride, self.dilation, self.groups)
+        if self.padding_mode == "zeros" and fast_path_available(x, weight, self.stride, self.dilation, self.groups, self.padding):
+            return voxel_conv3d(x, weight, bias)
         return super()._conv_forward(x, weight, bias)
 
 
