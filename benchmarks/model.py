@@ -6,6 +6,7 @@ ratios between them (paper / toy config, full / respaced sampling).
 
     .venv/bin/python benchmarks/model.py                 # every stage, CPU, batch 1
     .venv/bin/python benchmarks/model.py --stages fine --device cuda
+    .venv/bin/python benchmarks/model.py --configs toy --against HEAD~3   # before / after, one run
 
 Paper-config sampling with all 1024 steps is far too slow on a CPU: unless --full-paper is
 given, its time is the measured per-step time x 1024 and the row says "extrapolated".
@@ -14,10 +15,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
+import json
 import os
 import resource
 import struct
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +32,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# The implementation measured: this checkout, or the tree `--against` materialised from git
+# (the parent process passes it to the child that measures it).
+TREE = Path(os.environ.get("POINTUV_BENCH_TREE") or Path(__file__).resolve().parents[1]).resolve()
+sys.path.insert(0, str(TREE))
 
 from pointuv.config import CoarseConfig, FineConfig, load_config  # noqa: E402
 from pointuv.data.shape import PreparedShape  # noqa: E402
@@ -38,7 +47,19 @@ from pointuv.stages.coarse import StructureCache, coarse_training_loss, sample_c
 from pointuv.stages.fine import ConditionCache, fine_training_loss, sample_fine, training_conditions  # noqa: E402
 from pointuv.stages.render_loss import RenderBank  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = TREE                    # configs are read from the measured tree: each measures its own toy / paper config
+
+try:                           # the training loop's optimiser where the tree has one (fused AdamW)
+    from pointuv.train.loop import make_optimizer as _make_optimizer  # noqa: E402
+except ImportError:            # older trees built torch.optim.AdamW(params, lr, betas, weight_decay) inline
+    _make_optimizer = None
+
+
+def make_optimizer(model: torch.nn.Module) -> torch.optim.Optimizer:
+    """The optimiser `pointuv.train.loop` of the measured tree builds, at lr 2e-4."""
+    if _make_optimizer is None:
+        return torch.optim.AdamW(model.parameters(), lr=2e-4, betas=(0.9, 0.999), weight_decay=0.0)
+    return _make_optimizer(model, 2e-4, (0.9, 0.999), 0.0)
 
 
 @dataclass
@@ -183,7 +204,7 @@ def bench_fine(args) -> list[Row]:
         t0 = time.perf_counter()
         conditions(shape)
         cond_s = time.perf_counter() - t0
-        opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
+        opt = make_optimizer(model)
 
         def step(i: int) -> None:
             loss = fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank, conditions)
@@ -234,6 +255,8 @@ def bench_fine(args) -> list[Row]:
         del model, opt, bank
     if len(step_s) == 2:
         rows.append(Row("fine", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
+    if "paper" not in args.configs:
+        return rows
     sphere_s, faces = _sphere_gbuffer_seconds(load_config(ROOT / "configs/paper/base.yaml").fine.render_resolution)
     rows.append(Row("fine", "paper", "G-buffer cast, one 1024 view", sphere_s, "s",
                     f"{faces}-face sphere, ray cast; x {FineConfig().render_bank_views} views per shape per bank"))
@@ -259,6 +282,8 @@ def bench_coarse(args) -> list[Row]:
     rows: list[Row] = []
     step_s: dict[str, float] = {}
     for name, (cfg, res, k, styles) in _coarse_configs().items():
+        if name not in args.configs:
+            continue
         torch.manual_seed(0)
         model = CoarseNet(cfg, styles).to(device)
         shape = dataclasses.replace(plane_shape(res, k, shape_id=f"bench-plane-{name}"), style_label=0)
@@ -268,7 +293,7 @@ def bench_coarse(args) -> list[Row]:
         cache.batch(model, [shape], torch.from_numpy(shape.points[None]).to(device))
         _sync(device)
         structure_s = time.perf_counter() - t0
-        opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
+        opt = make_optimizer(model)
 
         def step(i: int) -> None:
             loss = coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], structures=cache)
@@ -309,7 +334,8 @@ def bench_coarse(args) -> list[Row]:
         rows.append(Row("coarse", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
                         f"{cfg.diffusion.steps} vs {few} steps"))
         del model, opt
-    rows.append(Row("coarse", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
+    if len(step_s) == 2:
+        rows.append(Row("coarse", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
     return rows
 
 
@@ -326,6 +352,53 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
 
 
+def materialise(ref: str, dest: Path) -> str:
+    """Extract the tracked files of git `ref` of this repository into `dest`; returns the commit."""
+    repo = Path(__file__).resolve().parents[1]
+    commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", f"{ref}^{{commit}}"],
+                            check=True, capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run(["git", "-C", str(repo), "archive", commit], check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(dest, filter="data")
+    return commit
+
+
+def measure_tree(tree: Path, argv: list[str]) -> list[Row]:
+    """Run this script on `tree`'s implementation in a fresh process; its rows."""
+    with tempfile.TemporaryDirectory(prefix="pointuv-bench-rows-") as tmp:
+        out = Path(tmp) / "rows.json"
+        env = {**os.environ, "POINTUV_BENCH_TREE": str(tree), "PYTHONPATH": str(tree)}
+        subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv, "--json", str(out)], check=True, env=env)
+        return [Row(**r) for r in json.loads(out.read_text())]
+
+
+def compare_table(previous: list[list[Row]], current: list[list[Row]], ref: str) -> str:
+    """Side-by-side table: per measure the fastest (smallest) value over rounds of each tree and
+    previous / current (> 1: the current tree is faster or smaller)."""
+    def best(rounds: list[list[Row]]) -> dict[tuple[str, str, str], Row]:
+        out: dict[tuple[str, str, str], Row] = {}
+        for rows in rounds:
+            for r in rows:
+                key = (r.stage, r.config, r.measure)
+                if key not in out or r.value < out[key].value:
+                    out[key] = r
+        return out
+
+    prev, cur = best(previous), best(current)
+    head = ("stage", "config", "measure", ref, "current", "unit", f"{ref} / current")
+    body = []
+    for key, c in cur.items():
+        p = prev.get(key)
+        if p is None:
+            body.append((*key, "-", f"{c.value:.4g}", c.unit, "-"))
+            continue
+        ratio = "-" if c.unit in ("x", "M") or c.value == 0 else f"{p.value / c.value:.2f}x"
+        body.append((*key, f"{p.value:.4g}", f"{c.value:.4g}", c.unit, ratio))
+    widths = [max(len(x[i]) for x in [head, *body]) for i in range(len(head))]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
@@ -335,13 +408,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=2, help="timed training steps per config")
     p.add_argument("--sample-steps", type=int, default=10, help="steps of the respaced sampling run")
     p.add_argument("--full-paper", action="store_true", help="really run 1024-step sampling at the paper config")
+    p.add_argument("--against", metavar="GIT_REF", default=None,
+                   help="also measure the implementation at this git ref (extracted to a temp folder, run in a "
+                        "subprocess, rounds alternating with the current tree) and print both with their ratio")
+    p.add_argument("--rounds", type=int, default=2, help="with --against: alternating rounds per tree; the fastest is kept")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
     device_name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"cpu, {args.threads} threads"
+    if args.against is not None:
+        child = [a for a in (argv if argv is not None else sys.argv[1:])]
+        child = _strip_options(child, {"--against": 1, "--rounds": 1, "--json": 1})
+        with tempfile.TemporaryDirectory(prefix="pointuv-bench-tree-") as tmp:
+            commit = materialise(args.against, Path(tmp))
+            here = Path(__file__).resolve().parents[1]
+            previous, current = [], []
+            for _ in range(max(1, args.rounds)):       # alternate, so load on a shared machine hits both alike
+                previous.append(measure_tree(Path(tmp), child))
+                current.append(measure_tree(here, child))
+        print(f"device: {device_name}; torch {torch.__version__}; {args.against} = {commit[:12]} vs the working tree "
+              f"{here}; fastest of {max(1, args.rounds)} alternating rounds each")
+        print(compare_table(previous, current, args.against))
+        return 0
+    torch.set_num_threads(args.threads)
     rows = [row for stage in args.stages for row in STAGES[stage](args)]
-    print(f"device: {device_name}; torch {torch.__version__}")
+    if args.json is not None:
+        args.json.write_text(json.dumps([dataclasses.asdict(r) for r in rows]))
+    print(f"device: {device_name}; torch {torch.__version__}; implementation {TREE}")
     print(format_table(rows))
     return 0
+
+
+def _strip_options(argv: list[str], options: dict[str, int]) -> list[str]:
+    """argv without the given options (and their `n` values, or their `--opt=value` form)."""
+    out, skip = [], 0
+    for a in argv:
+        if skip:
+            skip -= 1
+            continue
+        name = a.split("=", 1)[0]
+        if name in options:
+            skip = 0 if "=" in a else options[name]
+            continue
+        out.append(a)
+    return out
 
 
 if __name__ == "__main__":
