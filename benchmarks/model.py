@@ -233,6 +233,9 @@ def bench_fine(args) -> list[Row]:
                 f"{cfg.render_bank_views} views x {cfg.render_bank_crops} crops at {cfg.render_resolution}, 2-face plane"),
         ]
 
+        if args.no_sampling:
+            del model, opt, bank
+            continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
         coarse, smooth = training_conditions(shape)
@@ -318,6 +321,9 @@ def bench_coarse(args) -> list[Row]:
             Row("coarse", name, "PVCNN2 structure (once per shape)", structure_s, "s", "FPS, ball queries, voxel and 3-NN weights"),
         ]
 
+        if args.no_sampling:
+            del model, opt
+            continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
         timings = {}
@@ -368,7 +374,8 @@ def measure_tree(tree: Path, argv: list[str]) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="pointuv-bench-rows-") as tmp:
         out = Path(tmp) / "rows.json"
         env = {**os.environ, "POINTUV_BENCH_TREE": str(tree), "PYTHONPATH": str(tree)}
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv, "--json", str(out)], check=True, env=env)
+        subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv, "--json", str(out)], check=True, env=env,
+                       stdout=subprocess.DEVNULL)        # its table is merged into ours; progress stays on stderr
         return [Row(**r) for r in json.loads(out.read_text())]
 
 
@@ -408,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=2, help="timed training steps per config")
     p.add_argument("--sample-steps", type=int, default=10, help="steps of the respaced sampling run")
     p.add_argument("--full-paper", action="store_true", help="really run 1024-step sampling at the paper config")
+    p.add_argument("--no-sampling", action="store_true", help="training steps and per-shape set-up only (no sampling runs)")
     p.add_argument("--against", metavar="GIT_REF", default=None,
                    help="also measure the implementation at this git ref (extracted to a temp folder, run in a "
                         "subprocess, rounds alternating with the current tree) and print both with their ratio")
