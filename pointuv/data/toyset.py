@@ -1,18 +1,29 @@
-"""The procedural toy set (DESIGN.md section 6): the embedded default dataset.
+"""The procedural toy set: the embedded default dataset (families and frequencies: docs/toyset.md).
 
 Chairs, tables and benches assembled from boxes and cylinders (`trimesh.creation`) with
-proportions drawn per shape. Appearance is a 3D solid texture, so it is continuous across the
-surface and only cut by UV seams: each part group (frame, surfaces) gets a base colour from a
-deliberately biased palette (mostly white, wood and magenta, as the paper observes for ShapeNet
-chairs) and a high-frequency pattern (wood grain, stripes, checker, value noise) so that a fine
-stage has detail to add over a coarse one.
+proportions drawn per shape. The textures carry the three things that separate the paper's
+methods:
 
-Each toy mesh is written as a textured OBJ (`OUT/<category>/<name>.obj` + .mtl + .png) with
-its own source UVs (xatlas at `toyset.texture_resolution`) and the solid texture baked into the
-PNG, then ingested by `pointuv prepare --source meshes` exactly like any other mesh folder.
-Everything is a function of (toyset.seed, category, index): the same seed gives the same
-files whatever the order or number of categories generated. `OUT/toyset.json` records what was
-generated (parts, colours, patterns, file hashes).
+- Part-consistent colour across UV charts. Every part (seat, leg, back, ...) is cut into
+  several charts, and its colour is one base colour on all of them: a method that denoises
+  charts independently (plain UV diffusion) gets seams wrong. How parts share colours is the
+  shape's scheme (SCHEMES): uniform 30 %, two-tone surfaces / frame 45 %, per part kind 25 %.
+- Fine detail. Each appearance adds a zero-mean solid pattern (PATTERNS: wood grain, stripes,
+  checker, value noise; plain 10 %) at periods of a few texels of the toy atlas, so a coarse
+  stage on 256 points, or a smooth colour field (Texture Fields), blurs it away.
+- A biased colour distribution with rare styles. The style (the surfaces' colour family) is
+  drawn from PALETTE: white 32 %, wood 26 %, magenta 16 % (74 % together, as ShapeNet chairs
+  are biased), black 8 %, grey 6 %, and the rare red, blue and green at 4 % each, which
+  style guidance is meant to recover. Other part groups take other families.
+
+Appearance is a 3D solid texture, continuous across the surface and only cut by UV seams;
+`bake_texture(..., detail=False)` gives the base layer alone. Each toy mesh is written as a
+textured OBJ (`OUT/<category>/<name>.obj` + .mtl + .png) with its own source UVs (xatlas at
+`toyset.texture_resolution`) and the solid texture baked into the PNG, then ingested by
+`pointuv prepare --source meshes` exactly like any other mesh folder. Everything is a function
+of (toyset.seed, category, index): the same seed gives the same files whatever the order or
+number of categories generated. `OUT/toyset.json` records what was generated (style, scheme,
+parts, appearances, file hashes).
 """
 from __future__ import annotations
 
@@ -31,20 +42,36 @@ from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.transfer import dilate
 from pointuv.io import atomic_write_json, atomic_write_text, save_png, sha1_file
 
-TOYSET_VERSION = 1
+TOYSET_VERSION = 2
 TOYSET_MANIFEST = "toyset.json"
 CATEGORY_CODES = {"chair": 0, "table": 1, "bench": 2}   # seeds must not depend on the order in the config
-# (rgb, weight): mostly white, wood, magenta
+
+# Colour families, (rgb, probability): the shape's style colour and every other part's colour
+# are drawn from it. Biased as ShapeNet chairs are (paper, style guidance): three common
+# families cover 74 %, three rare ones 4 % each.
 PALETTE = {
-    "white": ((0.93, 0.92, 0.89), 0.36),
-    "wood": ((0.60, 0.40, 0.22), 0.28),
+    "white": ((0.93, 0.92, 0.89), 0.32),
+    "wood": ((0.60, 0.40, 0.22), 0.26),
     "magenta": ((0.78, 0.12, 0.58), 0.16),
-    "black": ((0.10, 0.10, 0.11), 0.07),
-    "grey": ((0.52, 0.53, 0.55), 0.05),
+    "black": ((0.10, 0.10, 0.11), 0.08),
+    "grey": ((0.52, 0.53, 0.55), 0.06),
     "red": ((0.72, 0.14, 0.12), 0.04),
     "blue": ((0.16, 0.27, 0.66), 0.04),
+    "green": ((0.18, 0.55, 0.25), 0.04),
 }
+RARE_COLORS = ("red", "blue", "green")
+# How parts share appearances, per shape: one for all parts; one for the surfaces (seat, top,
+# back) and another for the frame; one per part kind (the four legs share one).
+SCHEMES = {"uniform": 0.30, "two_tone": 0.45, "per_part": 0.25}
+# Fine detail of an appearance, probability per appearance (wood takes wood grain 70 % of the
+# time before this draw); "plain" has none.
 PATTERNS = {"wood_grain": 0.3, "stripes": 0.2, "checker": 0.2, "noise": 0.2, "plain": 0.1}
+# Detail frequency (cycles per mesh unit) before a x0.7-1.6 jitter: periods of 3-14 cm, a few
+# texels at the toy atlas resolution, so a 256-point coarse stage cannot carry them.
+PATTERN_FREQUENCY = {"wood_grain": 18.0, "stripes": 10.0, "checker": 8.0, "noise": 10.0, "plain": 1.0}
+# Mean of each pattern's raw value t in [0, 1] over a large area, subtracted so that the detail
+# is zero-mean and a part's large-scale colour is its base colour on every chart.
+PATTERN_MEAN = {"wood_grain": 0.25, "stripes": 0.5, "checker": 0.5, "noise": 0.5, "plain": 0.0}
 
 
 # --------------------------------------------------------------------------- appearance
@@ -52,7 +79,7 @@ PATTERNS = {"wood_grain": 0.3, "stripes": 0.2, "checker": 0.2, "noise": 0.2, "pl
 
 @dataclass(frozen=True)
 class Appearance:
-    """A solid texture: base colour, pattern and its parameters (all JSON-serialisable)."""
+    """A solid texture: base colour plus a zero-mean pattern (all JSON-serialisable)."""
 
     color_name: str
     color: tuple[float, float, float]
@@ -64,14 +91,15 @@ class Appearance:
     noise_seed: int
 
 
-def _pick(rng: np.random.Generator, table: dict) -> str:
-    names = list(table)
+def _pick(rng: np.random.Generator, table: dict, exclude: tuple[str, ...] = ()) -> str:
+    names = [n for n in table if n not in exclude]
     w = np.array([table[n][1] if isinstance(table[n], tuple) else table[n] for n in names], np.float64)
     return names[int(rng.choice(len(names), p=w / w.sum()))]
 
 
-def random_appearance(rng: np.random.Generator) -> Appearance:
-    name = _pick(rng, PALETTE)
+def random_appearance(rng: np.random.Generator, color_name: str | None = None) -> Appearance:
+    """An appearance of colour family `color_name` (drawn from PALETTE when None)."""
+    name = _pick(rng, PALETTE) if color_name is None else color_name
     base = np.clip(np.array(PALETTE[name][0]) + rng.normal(0, 0.03, 3), 0, 1)
     pattern = "wood_grain" if name == "wood" and rng.random() < 0.7 else _pick(rng, PATTERNS)
     axis = rng.normal(size=3)
@@ -81,10 +109,9 @@ def random_appearance(rng: np.random.Generator) -> Appearance:
     else:
         other = PALETTE[_pick(rng, PALETTE)][0]
         secondary = 0.5 * base + 0.5 * np.array(other) if rng.random() < 0.5 else base * 0.55
-    freq = {"wood_grain": 18.0, "stripes": 10.0, "checker": 8.0, "noise": 10.0, "plain": 1.0}[pattern]
     return Appearance(
         color_name=name, color=tuple(float(c) for c in base), pattern=pattern,
-        frequency=float(freq * rng.uniform(0.7, 1.6)), axis=tuple(float(a) for a in axis),
+        frequency=float(PATTERN_FREQUENCY[pattern] * rng.uniform(0.7, 1.6)), axis=tuple(float(a) for a in axis),
         amplitude=float(rng.uniform(0.5, 0.9)), secondary=tuple(float(c) for c in np.clip(secondary, 0, 1)),
         noise_seed=int(rng.integers(0, 2**31 - 1)),
     )
@@ -113,7 +140,7 @@ def value_noise(p: np.ndarray, seed: int, frequency: float, octaves: int = 3) ->
 
 
 def solid_color(p: np.ndarray, a: Appearance) -> np.ndarray:
-    """(M, 3) float32 colour of the solid texture `a` at points `p` (M, 3)."""
+    """(M, 3) float32 colour in [0, 1] of the solid texture `a` at points `p` (M, 3)."""
     base = np.asarray(a.color)
     sec = np.asarray(a.secondary)
     axis = np.asarray(a.axis)
@@ -133,8 +160,9 @@ def solid_color(p: np.ndarray, a: Appearance) -> np.ndarray:
         t = rings**3
     else:
         raise ValueError(f"unknown pattern {a.pattern!r}")
-    t = a.amplitude * t[:, None]
-    return np.clip(base * (1 - t) + sec * t, 0.0, 1.0).astype(np.float32)
+    # zero-mean detail around the base colour: base + amplitude (t - E[t]) (secondary - base)
+    t = a.amplitude * (t - PATTERN_MEAN[a.pattern])[:, None]
+    return np.clip(base + t * (sec - base), 0.0, 1.0).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -244,7 +272,10 @@ BUILDERS = {"chair": make_chair, "table": make_table, "bench": make_bench}
 
 @dataclass
 class ToyShape:
-    """One generated toy: mesh with per-face appearance index, and what it is made of."""
+    """One generated toy: mesh with per-face appearance index, and what it is made of.
+
+    `style` is the colour family of the surfaces (seat, top, back), the shape's dominant
+    colour; `scheme` says how the parts share appearances (SCHEMES)."""
 
     name: str
     category: str
@@ -252,30 +283,57 @@ class ToyShape:
     face_appearance: np.ndarray       # (F,) int64 into `appearances`
     appearances: list[Appearance]
     parts: list[dict]
+    style: str = ""
+    scheme: str = ""
+    face_part: np.ndarray | None = None   # (F,) int64 index into `parts`
 
 
 def generate_toy(category: str, index: int, seed: int) -> ToyShape:
-    """Toy shape `index` of `category`, a pure function of (seed, category, index)."""
+    """Toy shape `index` of `category`, a pure function of (seed, category, index).
+
+    Draws: the geometry (BUILDERS), the style colour family (PALETTE), the part scheme
+    (SCHEMES), then one appearance per group of parts sharing a colour: the surfaces get the
+    style colour, every other group a different colour family.
+    """
     if category not in BUILDERS:
         raise ValueError(f"toyset: unknown category {category!r} (have {', '.join(BUILDERS)})")
     rng = np.random.default_rng([int(seed), CATEGORY_CODES[category], int(index)])
     parts = BUILDERS[category](rng)
-    frame = random_appearance(rng)
-    surface = frame if rng.random() < 0.45 else random_appearance(rng)
-    appearances = [frame, surface]
-    meshes, face_app, info = [], [], []
-    for name, m, group in parts:
-        a = 0 if group == "frame" else 1
+    style = _pick(rng, PALETTE)
+    scheme = _pick(rng, SCHEMES)
+    if scheme == "uniform":
+        keys = ["all" for _ in parts]
+    elif scheme == "two_tone":
+        keys = [group for _, _, group in parts]
+    else:
+        keys = [name for name, _, _ in parts]         # parts of one kind (4 legs, 2 arms) share
+    order = list(dict.fromkeys(keys))                 # first-appearance order: deterministic
+    surface_keys = {k for k, (_, _, group) in zip(keys, parts) if group == "surface"}
+    appearances, used = [], [style]
+    for k in order:
+        if k in surface_keys and (scheme != "per_part" or k == keys[0]):
+            appearances.append(random_appearance(rng, style))
+        else:                                          # another family than the style's
+            name = _pick(rng, PALETTE, exclude=tuple(used))
+            used.append(name)
+            appearances.append(random_appearance(rng, name))
+    meshes, face_app, face_part, info = [], [], [], []
+    for p, ((name, m, group), k) in enumerate(zip(parts, keys)):
         meshes.append(m)
-        face_app.append(np.full(len(m.faces), a, np.int64))
-        info.append({"name": name, "group": group, "faces": int(len(m.faces))})
+        face_app.append(np.full(len(m.faces), order.index(k), np.int64))
+        face_part.append(np.full(len(m.faces), p, np.int64))
+        info.append({"name": name, "group": group, "faces": int(len(m.faces)), "appearance": order.index(k)})
     mesh = trimesh.util.concatenate(meshes)
-    return ToyShape(f"{category}_{index:03d}", category, mesh, np.concatenate(face_app), appearances, info)
+    return ToyShape(f"{category}_{index:03d}", category, mesh, np.concatenate(face_app), appearances, info,
+                    style, scheme, np.concatenate(face_part))
 
 
-def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels: int = 8):
+def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels: int = 8, detail: bool = True):
     """Source UVs (xatlas) and the solid texture baked into them.
 
+    Args:
+        detail: False bakes each part's base colour only (the large-scale layer the detail
+            modulates; for tests and figures).
     Returns:
         (atlas, texture (R, R, 3) float32 in [0, 1], dilated beyond the charts).
     """
@@ -287,7 +345,7 @@ def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels:
     for i, a in enumerate(toy.appearances):
         sel = app == i
         if sel.any():
-            colors[sel] = solid_color(pts[sel], a)
+            colors[sel] = solid_color(pts[sel], a) if detail else np.float32(a.color)
     return atlas, dilate(raster.scatter(colors), raster.mask, dilate_texels)
 
 
@@ -329,6 +387,7 @@ def generate_toyset(cfg: ToysetConfig, out: str | Path, progress: bool | None = 
         files = write_toy(toy, out, cfg.texture_resolution)
         shapes[f"{c}/{toy.name}"] = {
             "category": c, "seed": [cfg.seed, CATEGORY_CODES[c], i], "num_faces": int(len(toy.mesh.faces)),
+            "style": toy.style, "scheme": toy.scheme,
             "parts": toy.parts, "appearances": [dataclasses.asdict(a) for a in toy.appearances],
             "files": {p.name: sha1_file(p) for p in files},
         }
