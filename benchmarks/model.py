@@ -62,6 +62,10 @@ def make_optimizer(model: torch.nn.Module) -> torch.optim.Optimizer:
     return _make_optimizer(model, 2e-4, (0.9, 0.999), 0.0)
 
 
+_CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter    # set by --clock
+
+
 @dataclass
 class Row:
     stage: str
@@ -167,9 +171,9 @@ def _sphere_gbuffer_seconds(resolution: int) -> tuple[float, int]:
     mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.45)
     v = mesh.vertices
     uv = np.stack([np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi) + 0.5, v[:, 1] / 0.9 + 0.5], 1)
-    start = time.perf_counter()
+    start = clock()
     compute_gbuffer(v, mesh.faces, uv, [Camera(30.0, 15.0)], resolution)
-    return time.perf_counter() - start, len(mesh.faces)
+    return clock() - start, len(mesh.faces)
 
 
 # --------------------------------------------------------------------------- fine stage
@@ -197,13 +201,13 @@ def bench_fine(args) -> list[Row]:
         shape = plane_shape(res, k)
         sched = Schedule.from_config(cfg.diffusion)
         bank = RenderBank.from_config(cfg)
-        t0 = time.perf_counter()
+        t0 = clock()
         bank.patches(shape)
-        bank_s = time.perf_counter() - t0
+        bank_s = clock() - t0
         conditions = ConditionCache()
-        t0 = time.perf_counter()
+        t0 = clock()
         conditions(shape)
-        cond_s = time.perf_counter() - t0
+        cond_s = clock() - t0
         opt = make_optimizer(model)
 
         def step(i: int) -> None:
@@ -215,11 +219,11 @@ def bench_fine(args) -> list[Row]:
         step(0)                                    # warm-up (allocations, optimiser state)
         _sync(device)
         with PeakMemory(device) as mem:
-            t0 = time.perf_counter()
+            t0 = clock()
             for i in range(args.repeats):
                 step(i + 1)
             _sync(device)
-            step_s[name] = (time.perf_counter() - t0) / args.repeats
+            step_s[name] = (clock() - t0) / args.repeats
         peak_mib = mem.mib if device.type == "cuda" else peak_rss_mib(lambda: step(args.repeats + 1))
         _progress(f"fine {name}: train step {step_s[name]:.3g} s, peak +{peak_mib:.0f} MiB")
         params = count_parameters(model) / 1e6
@@ -246,10 +250,10 @@ def bench_fine(args) -> list[Row]:
                 rows.append(Row("fine", name, f"sample {n} steps", timings[label], "s/shape",
                                 f"extrapolated from {few} steps"))
                 continue
-            t0 = time.perf_counter()
+            t0 = clock()
             sample_fine(model, [shape], [coarse], [smooth], [0], cfg, sample_steps=n)
             _sync(device)
-            timings[label] = time.perf_counter() - t0
+            timings[label] = clock() - t0
             _progress(f"fine {name}: sample {n} steps {timings[label]:.3g} s")
             rows.append(Row("fine", name, f"sample {n} steps", timings[label], "s/shape", "ancestral, B=1"))
         if not (name == "paper" and not args.full_paper and device.type == "cpu"):
@@ -292,10 +296,10 @@ def bench_coarse(args) -> list[Row]:
         shape = dataclasses.replace(plane_shape(res, k, shape_id=f"bench-plane-{name}"), style_label=0)
         sched = Schedule.from_config(cfg.diffusion)
         cache = StructureCache()
-        t0 = time.perf_counter()
+        t0 = clock()
         cache.batch(model, [shape], torch.from_numpy(shape.points[None]).to(device))
         _sync(device)
-        structure_s = time.perf_counter() - t0
+        structure_s = clock() - t0
         opt = make_optimizer(model)
 
         def step(i: int) -> None:
@@ -307,11 +311,11 @@ def bench_coarse(args) -> list[Row]:
         step(0)                                    # warm-up (allocations, optimiser state)
         _sync(device)
         with PeakMemory(device) as mem:
-            t0 = time.perf_counter()
+            t0 = clock()
             for i in range(args.repeats):
                 step(i + 1)
             _sync(device)
-            step_s[name] = (time.perf_counter() - t0) / args.repeats
+            step_s[name] = (clock() - t0) / args.repeats
         rows += [
             Row("coarse", name, "parameters", count_parameters(model) / 1e6, "M",
                 f"width x{cfg.width_multiplier}, voxels x{cfg.voxel_resolution_multiplier}, K={k}, R={res}"),
@@ -332,10 +336,10 @@ def bench_coarse(args) -> list[Row]:
                 timings[label] = timings["respaced"] / few * n
                 rows.append(Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"extrapolated from {few} steps"))
                 continue
-            t0 = time.perf_counter()
+            t0 = clock()
             sample_coarse(model, [shape], [0], cfg, sample_steps=n, structures=cache)
             _sync(device)
-            timings[label] = time.perf_counter() - t0
+            timings[label] = clock() - t0
             rows.append(Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"{cfg.diffusion.sampler}, B=1"))
         rows.append(Row("coarse", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
                         f"{cfg.diffusion.steps} vs {few} steps"))
@@ -345,9 +349,52 @@ def bench_coarse(args) -> list[Row]:
     return rows
 
 
+# --------------------------------------------------------------------------- whole training stages
+
+
+def bench_train(args) -> list[Row]:
+    """Every training stage `pointuv bench` runs at the toy config (its batch size, one thread
+    as in a bench worker), through the real loop on a small prepared toy set: seconds per
+    optimiser step after `--train-warmup` steps, data loading, logging and EMA included."""
+    from pointuv.data.prepare import prepare
+    from pointuv.data.shape import PreparedDataset
+    from pointuv.data.toyset import generate_toyset
+    from pointuv.methods.registry import get_method
+    from pointuv.train.loop import train_stage
+
+    cfg = load_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}", "data.workers=1",
+                                                   "data.test_fraction=0.25"])
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="pointuv-bench-train-") as tmp:
+        generate_toyset(cfg.toyset, Path(tmp) / "meshes", progress=False)
+        summary = prepare(cfg, "meshes", Path(tmp) / "meshes", Path(tmp) / "data", category="all")
+        if not summary.ok:
+            raise RuntimeError(f"bench_train: preparing the toy set failed:\n{summary.format()}")
+        dataset = PreparedDataset(Path(tmp) / "data")
+        done: set[str] = set()
+        for name in cfg.bench.methods:
+            method = get_method(name, cfg)
+            for stage in method.stages():
+                key = method.stage_key(stage)
+                if key in done:
+                    continue
+                done.add(key)
+                out = Path(tmp) / "run"
+                train_stage(method, stage, dataset, out, steps=args.train_warmup, progress=False)
+                t0 = clock()
+                train_stage(method, stage, dataset, out, steps=args.train_warmup + args.train_steps, progress=False)
+                step = (clock() - t0) / args.train_steps
+                _progress(f"train {name}:{stage}: {step:.3g} s/step")
+                rows.append(Row("train", f"{name}:{stage}", f"train step (B={cfg.train.batch_size})", step, "s",
+                                f"train_stage, mean of {args.train_steps} after {args.train_warmup} (resumed)"))
+    rows.append(Row("train", "toy", "all stages, one step each", sum(r.value for r in rows), "s",
+                    "x train.steps = the bench's training CPU time"))
+    return rows
+
+
 # --------------------------------------------------------------------------- driver
 
-STAGES: dict[str, Callable[[argparse.Namespace], list[Row]]] = {"coarse": bench_coarse, "fine": bench_fine}
+STAGES: dict[str, Callable[[argparse.Namespace], list[Row]]] = {"coarse": bench_coarse, "fine": bench_fine, "train": bench_train}
 
 
 def format_table(rows: list[Row]) -> str:
@@ -408,7 +455,11 @@ def compare_table(previous: list[list[Row]], current: list[list[Row]], ref: str)
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
+    p.add_argument("--stages", nargs="+", default=["coarse", "fine"], choices=list(STAGES),
+                   help="train: every bench training stage at the toy config through the training loop")
+    p.add_argument("--train-shapes", type=int, default=4, help="train stage: toy shapes per category")
+    p.add_argument("--train-warmup", type=int, default=2, help="train stage: steps before timing")
+    p.add_argument("--train-steps", type=int, default=6, help="train stage: timed steps")
     p.add_argument("--configs", nargs="+", default=["toy", "paper"], choices=["toy", "paper"])
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (more than the free cores oversubscribes badly)")
@@ -421,7 +472,12 @@ def main(argv: list[str] | None = None) -> int:
                         "subprocess, rounds alternating with the current tree) and print both with their ratio")
     p.add_argument("--rounds", type=int, default=2, help="with --against: alternating rounds per tree; the fastest is kept")
     p.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
+    p.add_argument("--clock", choices=list(_CLOCKS), default="wall",
+                   help="wall: elapsed seconds; cpu: this process's CPU seconds (with --threads 1 the compute "
+                        "alone, little disturbed by other load on a shared machine)")
     args = p.parse_args(argv)
+    global clock
+    clock = _CLOCKS[args.clock]
     device_name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"cpu, {args.threads} threads"
     if args.against is not None:
         child = [a for a in (argv if argv is not None else sys.argv[1:])]
@@ -433,15 +489,15 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(max(1, args.rounds)):       # alternate, so load on a shared machine hits both alike
                 previous.append(measure_tree(Path(tmp), child))
                 current.append(measure_tree(here, child))
-        print(f"device: {device_name}; torch {torch.__version__}; {args.against} = {commit[:12]} vs the working tree "
-              f"{here}; fastest of {max(1, args.rounds)} alternating rounds each")
+        print(f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; {args.against} = {commit[:12]} vs "
+              f"the working tree {here}; fastest of {max(1, args.rounds)} alternating rounds each")
         print(compare_table(previous, current, args.against))
         return 0
     torch.set_num_threads(args.threads)
     rows = [row for stage in args.stages for row in STAGES[stage](args)]
     if args.json is not None:
         args.json.write_text(json.dumps([dataclasses.asdict(r) for r in rows]))
-    print(f"device: {device_name}; torch {torch.__version__}; implementation {TREE}")
+    print(f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; implementation {TREE}")
     print(format_table(rows))
     return 0
 
