@@ -36,10 +36,10 @@ fine:
     sample_steps: 50
 train:
   batch_size: 4
-  steps: 200                # sized so the whole `make demo` (8 methods, 11-point t_c sweep) fits
-  cosine_cycle_steps: 200  # about 15 minutes on 2 CPU cores (times per stage in reports/toy)
+  steps: 260                # sized so the whole `make demo` (8 methods, 11-point t_c sweep) fits
+  cosine_cycle_steps: 260  # in 15 minutes on 2 CPU cores: ~12.6 min estimated (docs/toy-timing.md)
   ema_decay: 0.99
-  checkpoint_every: 100
+  checkpoint_every: 130
   log_every: 25
 eval:
   bootstrap: 100
