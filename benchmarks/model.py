@@ -4,9 +4,17 @@ Each stage contributes one function `bench_<stage>(args) -> list[Row]`, register
 `STAGES`; `main` runs the requested stages and prints one table with measured numbers and the
 ratios between them (paper / toy config, full / respaced sampling).
 
-    .venv/bin/python benchmarks/model.py                 # every stage, CPU, batch 1
+    .venv/bin/python benchmarks/model.py                 # coarse and fine, CPU, batch 1
     .venv/bin/python benchmarks/model.py --stages fine --device cuda
-    .venv/bin/python benchmarks/model.py --configs toy --against HEAD~3   # before / after, one run
+    .venv/bin/python benchmarks/model.py --stages coarse fine train --configs toy --no-sampling \
+        --clock cpu --against HEAD~3                     # before / after in one run, with ratios
+
+`--stages train` runs every training stage of `pointuv bench` through the real training loop
+at the toy config (batch 4, one thread, as a bench worker does) on a small generated toy set.
+`--against REF` extracts the tracked files of git REF into a temporary folder (`git archive`)
+and measures both implementations in subprocesses, alternating rounds (the fastest of each is
+kept, so load from other processes hits both alike); each tree reads its own configs.
+On a shared machine `--clock cpu` measures the process's CPU seconds instead of wall time.
 
 Paper-config sampling with all 1024 steps is far too slow on a CPU: unless --full-paper is
 given, its time is the measured per-step time x 1024 and the row says "extrapolated".
