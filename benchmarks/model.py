@@ -23,17 +23,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import json
 import os
 import resource
 import struct
-import subprocess
 import sys
-import tarfile
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -55,6 +51,9 @@ from pointuv.stages.coarse import StructureCache, coarse_training_loss, sample_c
 from pointuv.stages.fine import ConditionCache, fine_training_loss, sample_fine, training_conditions  # noqa: E402
 from pointuv.stages.render_loss import RenderBank  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # benchmarks/against.py beside this script, whatever TREE is
+from against import Row, compare_table, materialise, measure_tree, strip_options  # noqa: E402
+
 ROOT = TREE                    # configs are read from the measured tree: each measures its own toy / paper config
 
 try:                           # the training loop's optimiser where the tree has one (fused AdamW)
@@ -72,16 +71,6 @@ def make_optimizer(model: torch.nn.Module) -> torch.optim.Optimizer:
 
 _CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 clock = time.perf_counter    # set by --clock
-
-
-@dataclass
-class Row:
-    stage: str
-    config: str
-    measure: str
-    value: float
-    unit: str
-    note: str = ""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -413,54 +402,6 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
 
 
-def materialise(ref: str, dest: Path) -> str:
-    """Extract the tracked files of git `ref` of this repository into `dest`; returns the commit."""
-    repo = Path(__file__).resolve().parents[1]
-    commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", f"{ref}^{{commit}}"],
-                            check=True, capture_output=True, text=True).stdout.strip()
-    archive = subprocess.run(["git", "-C", str(repo), "archive", commit], check=True, capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(dest, filter="data")
-    return commit
-
-
-def measure_tree(tree: Path, argv: list[str]) -> list[Row]:
-    """Run this script on `tree`'s implementation in a fresh process; its rows."""
-    with tempfile.TemporaryDirectory(prefix="pointuv-bench-rows-") as tmp:
-        out = Path(tmp) / "rows.json"
-        env = {**os.environ, "POINTUV_BENCH_TREE": str(tree), "PYTHONPATH": str(tree)}
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv, "--json", str(out)], check=True, env=env,
-                       stdout=subprocess.DEVNULL)        # its table is merged into ours; progress stays on stderr
-        return [Row(**r) for r in json.loads(out.read_text())]
-
-
-def compare_table(previous: list[list[Row]], current: list[list[Row]], ref: str) -> str:
-    """Side-by-side table: per measure the fastest (smallest) value over rounds of each tree and
-    previous / current (> 1: the current tree is faster or smaller)."""
-    def best(rounds: list[list[Row]]) -> dict[tuple[str, str, str], Row]:
-        out: dict[tuple[str, str, str], Row] = {}
-        for rows in rounds:
-            for r in rows:
-                key = (r.stage, r.config, r.measure)
-                if key not in out or r.value < out[key].value:
-                    out[key] = r
-        return out
-
-    prev, cur = best(previous), best(current)
-    head = ("stage", "config", "measure", ref, "current", "unit", f"{ref} / current")
-    body = []
-    for key, c in cur.items():
-        p = prev.get(key)
-        if p is None:
-            body.append((*key, "-", f"{c.value:.4g}", c.unit, "-"))
-            continue
-        ratio = "-" if c.unit in ("x", "M") or c.value == 0 else f"{p.value / c.value:.2f}x"
-        body.append((*key, f"{p.value:.4g}", f"{c.value:.4g}", c.unit, ratio))
-    widths = [max(len(x[i]) for x in [head, *body]) for i in range(len(head))]
-    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
-    return "\n".join([line(head), line(["-" * w for w in widths]), *map(line, body)])
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--stages", nargs="+", default=["coarse", "fine"], choices=list(STAGES),
@@ -489,14 +430,14 @@ def main(argv: list[str] | None = None) -> int:
     device_name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"cpu, {args.threads} threads"
     if args.against is not None:
         child = [a for a in (argv if argv is not None else sys.argv[1:])]
-        child = _strip_options(child, {"--against": 1, "--rounds": 1, "--json": 1})
+        child = strip_options(child, {"--against": 1, "--rounds": 1, "--json": 1})
         with tempfile.TemporaryDirectory(prefix="pointuv-bench-tree-") as tmp:
-            commit = materialise(args.against, Path(tmp))
+            commit = materialise(Path(__file__).resolve().parents[1], args.against, Path(tmp))
             here = Path(__file__).resolve().parents[1]
             previous, current = [], []
             for _ in range(max(1, args.rounds)):       # alternate, so load on a shared machine hits both alike
-                previous.append(measure_tree(Path(tmp), child))
-                current.append(measure_tree(here, child))
+                previous.append(measure_tree(Path(__file__).resolve(), Path(tmp), child))
+                current.append(measure_tree(Path(__file__).resolve(), here, child))
         print(f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; {args.against} = {commit[:12]} vs "
               f"the working tree {here}; fastest of {max(1, args.rounds)} alternating rounds each")
         print(compare_table(previous, current, args.against))
@@ -508,21 +449,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; implementation {TREE}")
     print(format_table(rows))
     return 0
-
-
-def _strip_options(argv: list[str], options: dict[str, int]) -> list[str]:
-    """argv without the given options (and their `n` values, or their `--opt=value` form)."""
-    out, skip = [], 0
-    for a in argv:
-        if skip:
-            skip -= 1
-            continue
-        name = a.split("=", 1)[0]
-        if name in options:
-            skip = 0 if "=" in a else options[name]
-            continue
-        out.append(a)
-    return out
 
 
 if __name__ == "__main__":
