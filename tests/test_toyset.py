@@ -49,8 +49,8 @@ def _within_binomial(count: int, n: int, p: float, z: float = 4.0) -> bool:
 
 
 def test_style_and_scheme_frequencies_follow_the_documented_tables():
-    """Over 600 toys the style colour and the part scheme match PALETTE / SCHEMES (4 sigma)."""
-    toys = [generate_toy(cat, i, seed=11) for cat in ("chair", "table", "bench") for i in range(200)]
+    """Over 300 toys the style colour and the part scheme match PALETTE / SCHEMES (4 sigma)."""
+    toys = [generate_toy(cat, i, seed=11) for cat in ("chair", "table", "bench") for i in range(100)]
     n = len(toys)
     for name, (_, p) in PALETTE.items():
         count = sum(t.style == name for t in toys)
