@@ -5,11 +5,14 @@ For a prepared test shape, the textures of four reference "methods" that need no
   * **oracle**: the shape's own GT texture. Rendered with `oracle_protocol(protocol)`, i.e. with
     cameras drawn independently of the real set's, it is what a perfect generator reaches at
     this N and these views: the floor of the table (not 0 at small N).
-  * **retrieval**: the GT of a random training shape, transferred through the 3D surface: every
+  * **retrieval**: the GT of a random training shape of the same category (any training shape
+    when the category has no other), transferred through the 3D surface: every
     valid texel of the test shape takes the colour of the nearest valid texel, in 3D surface
     position, of the training shape (`scipy.spatial.cKDTree` on the prepared coord maps), then
     the texture is dilated beyond the mask as the preparation does. Realistic textures that
-    ignore the shape.
+    ignore the shape. Same category, because the paper's tables are per category: a table's
+    texture on a chair is not a realistic chair texture (on the suite's toy set, cross-category
+    retrieval scored no better than noise).
   * **mean colour**: the training set's mean texel colour (pooled over every valid texel of
     every training shape), everywhere.
   * **noise**: i.i.d. uniform [0, 1) colour per texel.
@@ -133,9 +136,11 @@ class CalibrationTextures:
             self._mean = mean_texel_colour(self.train)
         return self._mean
 
-    def retrieval_source(self, shape_id: str) -> PreparedShape:
-        """The training shape whose GT textures `shape_id` (uniform, seeded by (seed, id); never itself)."""
+    def retrieval_source(self, shape_id: str, category: str = "") -> PreparedShape:
+        """The training shape whose GT textures `shape_id`: uniform over the other training shapes of
+        `category` (all other training shapes if it has none, or if it is ""), seeded by (seed, id)."""
         pool = [s for s in self.train if s.shape_id != shape_id]
+        pool = [s for s in pool if category and s.category == category] or pool
         if not pool:
             raise ValueError(f"retrieval for {shape_id!r}: no other training shape to take a texture from")
         rng = np.random.default_rng(derive_seed(RETRIEVAL, self.seed, string_key(shape_id)))
@@ -143,7 +148,7 @@ class CalibrationTextures:
 
     def retrieval(self, shape: PreparedShape, source: PreparedShape | None = None) -> torch.Tensor:
         """(3, R, R) float32: `source`'s GT (default: `retrieval_source`) transferred onto `shape`."""
-        source = source or self.retrieval_source(shape.shape_id)
+        source = source or self.retrieval_source(shape.shape_id, shape.category)
         if source.shape_id not in self._trees:
             self._trees[source.shape_id] = cKDTree(source.coord[source.mask].astype(np.float64))
         # the tree indexes the source's valid texels in row-major order, as transfer_texture expects

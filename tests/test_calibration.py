@@ -47,8 +47,9 @@ def test_retrieval_takes_the_nearest_surface_point_of_another_training_shape(toy
     train, test, cfg = toy
     cal = CalibrationTextures(train, seed=0, dilate_texels=cfg.data.dilate)
     sh = test[0]
-    src = cal.retrieval_source(sh.shape_id)
+    src = cal.retrieval_source(sh.shape_id, sh.category)
     assert src.shape_id in {s.shape_id for s in train} and src.shape_id != sh.shape_id
+    assert src.category == sh.category                          # the toy training split has both categories
     t = cal.texture("retrieval", sh).permute(1, 2, 0).numpy()
     # brute force: one texel's nearest valid source texel by exhaustive distance
     ys, xs = np.nonzero(sh.mask)
@@ -88,8 +89,7 @@ def test_oracle_cameras_are_an_independent_draw():
 
 def test_fid_order_oracle_below_retrieval_below_noise(toy):
     """On the suite's toy set (2 test meshes x 4 views, real Inception): the order the rows are
-    meant to give. Mean colour is not asserted: on 8 images its place relative to retrieval
-    depends on the palette."""
+    meant to give. Mean colour is not asserted: on 8 images it lands below retrieval."""
     from eval.api import fake_features, real_features
     from eval.metrics import fid_from_features
 
