@@ -22,6 +22,11 @@ Stages and the run folder (`--out`)::
 A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
 `pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`.
 
+`--checkpoint [METHOD:]STAGE=PATH` (repeatable) gives a stage a checkpoint instead of training
+it, e.g. the authors' released networks through `pointuv import-checkpoint`; the rules are
+`eval.plan.given_checkpoints`. The file's path and sha1 are the stage record in metrics.json,
+and the sample stage's fingerprint holds the sha1, so a different file resamples and re-measures.
+
 Every stage records a marker with the hash of its inputs (`eval.stages`); a rerun skips a
 stage whose marker matches, and a stage killed midway continues from what it had written (items
 are written atomically and seeded by (shape id, sample index), training resumes exactly), so a
@@ -51,7 +56,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from eval.dataset_view import BenchData, dataset_checksum, prepare_bench_data
-from eval.plan import SAMPLE_RULE, SampleSet, check_config, describe_plan, effective_knobs, flat_ids, plan_sample_sets
+from eval.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, check_config, describe_plan, effective_knobs, flat_ids,
+                       given_checkpoints, plan_sample_sets, sampling_config)
 from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FidKid, Lpips,
                          MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
                          save_metrics)
@@ -74,6 +80,7 @@ class BenchOptions:
     device: str = "auto"
     progress: bool = True
     quiet: bool = False
+    checkpoints: tuple[str, ...] = ()  # "[METHOD:]STAGE=PATH": stages not trained (`eval.plan.given_checkpoints`)
 
 
 class Bench:
@@ -101,6 +108,7 @@ class Bench:
         self._get_method = get_method
         self._methods: dict[str, Any] = {}
         self._weights_sha1: str | None = None
+        self._given: dict[str, GivenCheckpoint] | None = None
         # what the metrics file records of the run's measurements, filled as they are made
         self.lpips_trunk: tuple[str, bool, str | None] | None = None
         self.eval_warnings: set[str] = set()
@@ -154,9 +162,18 @@ class Bench:
 
     # ------------------------------------------------------------------ train
 
+    @property
+    def given(self) -> dict[str, GivenCheckpoint]:
+        """Stage key -> the checkpoint given for it with --checkpoint (those stages are not trained)."""
+        if self._given is None:
+            self._given = given_checkpoints(self.cfg, self.method, self.opts.checkpoints)
+            for key, g in self._given.items():
+                self.runner.log(f"stage {key}: given checkpoint {g.path} (sha1 {g.sha1[:12]}) for {', '.join(g.methods)}")
+        return self._given
+
     def train_all(self) -> dict[str, str]:
         """Train every stage of every bench method once per stage key (in `bench.workers`
-        processes); returns key -> checkpoint sha1."""
+        processes), except those given a checkpoint; returns key -> checkpoint sha1."""
         ds = self.dataset
         data_hash = dataset_checksum(ds, ds.ids("train"))
         jobs: dict[str, StageJob] = {}
@@ -164,13 +181,14 @@ class Bench:
             m = self.method(name)
             for stage in m.stages():
                 key = m.stage_key(stage)
-                if f"train:{key}" not in jobs:
+                if key not in self.given and f"train:{key}" not in jobs:
                     task = TrainJob(self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress)
                     jobs[f"train:{key}"] = StageJob(
                         f"train:{key}", "train", {"stage_key": key, "data": data_hash}, partial(train_stage_task, task),
                         on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True))
         results = self.runner.run_all(list(jobs.values()), self.cfg.bench.workers)
-        return {name.split(":", 1)[1]: r["sha1"] for name, r in results.items()}
+        return {**{name.split(":", 1)[1]: r["sha1"] for name, r in results.items()},
+                **{key: g.sha1 for key, g in self.given.items()}}
 
     def stage_records(self, method_name: str, checkpoints: dict[str, Path] | None = None) -> dict[str, StageRecord]:
         m = self.method(method_name)
@@ -181,6 +199,8 @@ class Bench:
                 p = Path(checkpoints[stage])
                 p = p / "checkpoint.pt" if p.is_dir() else p
                 out[stage] = StageRecord(key, str(p), sha1_file(p))
+            elif key in self.given:
+                out[stage] = StageRecord(key, str(self.given[key].path), self.given[key].sha1)
             else:
                 marker = self.runner.read(f"train:{key}")
                 if marker is None:
@@ -194,8 +214,10 @@ class Bench:
     def sample_job(self, s: SampleSet, ids: list[str], checkpoints: dict[str, Path] | None = None) -> StageJob:
         """The stage writing `s.samples` textures per shape of `ids` into samples/<set>/."""
         records = self.stage_records(s.method, checkpoints)
+        # the checkpoints (by sha1) and the sampling-only config: a new checkpoint or sampler
+        # preset resamples, and everything downstream follows the sample stage's input hash
         fingerprint = {"method": s.method, "knobs": s.knob_dict, "stages": {k: dataclasses.asdict(v) for k, v in records.items()},
-                       "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE}
+                       "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE, "sampling": sampling_config(self.method(s.method))}
         paths = tuple((st, str(Path(r.checkpoint) if Path(r.checkpoint).is_absolute() else self.out / r.checkpoint))
                       for st, r in records.items())
         task = SampleJob(self.cfg, s.method, s.knobs, tuple(ids), s.samples, str(self.dataset.root), self.dataset.category,
@@ -233,7 +255,7 @@ class Bench:
 
         Returns the stage's input hash (what downstream stages depend on).
         """
-        from eval.renders import render_views
+        from eval.renders import fake_texture, real_texture, render_views
         from eval.resize import quantize
 
         real = set_name == "real"
@@ -251,7 +273,7 @@ class Bench:
                     outs = self.render_paths(set_name, sid, k)
                     if all(p.is_file() for p in outs):
                         continue
-                    t = shape.texture_tensor() if real else tex[(sid, k)]
+                    t = real_texture(shape, self.protocol) if real else fake_texture(shape, tex[(sid, k)], self.protocol)
                     imgs = render_views(shape, t[None], self.protocol, "real" if real else "fake",
                                         samples=[0 if real else self._camera_sample(k)], cache_dir=self.cache.gbuffer_dir)
                     for p, img in zip(outs, quantize(imgs[0])):
@@ -347,7 +369,8 @@ class Bench:
         comparable = self.data.kind == "shapenet" and len(cats) == 1 and cats[0] in PAPER_CATEGORIES
         return Dataset(kind=self.data.kind, root=str(Path(self.dataset.root).resolve()),
                        checksum=dataset_checksum(self.dataset, all_ids), categories=cats, test_ids=test_ids,
-                       num_train=len(self.dataset.ids("train")), paper_comparable=comparable)
+                       num_train=len(self.dataset.ids("train")), paper_comparable=comparable,
+                       normalisation=self.dataset.normalisation)
 
     @property
     def weights_sha1(self) -> str:
@@ -451,6 +474,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, default=None,
                    help="prepared dataset, or a ShapeNet / mesh folder to prepare; None = generate the toy set")
     p.add_argument("--source", choices=("auto", "shapenet", "meshes"), default="auto", help="layout of an unprepared --data")
+    p.add_argument("--checkpoint", dest="checkpoints", action="append", default=[], metavar="[METHOD:]STAGE=PATH",
+                   help="use this checkpoint for a stage instead of training it, repeatable: coarse=PATH applies to "
+                        "every bench method whose coarse stage it fits, pointuv:fine=PATH to one method (checked "
+                        "against its stage and config); e.g. from `pointuv import-checkpoint`")
     p.add_argument("--report", type=Path, default=None, help="also write the report here (e.g. reports/toy)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:i]")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and the plan, run nothing")
@@ -464,12 +491,13 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     out = args.out or Path("runs") / cfg.name
     opts = BenchOptions(out=out, data=args.data, source=args.source, report=args.report, device=args.device,
-                        progress=not args.quiet, quiet=args.quiet)
+                        progress=not args.quiet, quiet=args.quiet, checkpoints=tuple(args.checkpoints))
     if args.dry_run:
         from pointuv.methods.registry import get_method
 
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
-        lines = describe_plan(cfg, lambda n: get_method(n, cfg))
+        get = lambda n: get_method(n, cfg)  # noqa: E731
+        lines = describe_plan(cfg, get, given_checkpoints(cfg, get, opts.checkpoints))
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
     bench = Bench.prepare(cfg, opts)

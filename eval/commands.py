@@ -89,11 +89,12 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
     import torch
 
     from eval.api import render_views
+    from eval.renders import fake_texture, real_texture
     from pointuv.data.shape import load_shape
 
     shape = load_shape(src, shape_id)
     if texture is None:
-        tex = shape.texture_tensor()
+        tex = real_texture(shape, protocol)
     else:
         from pointuv.io import load_rgb
 
@@ -102,6 +103,8 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
             raise ValueError(f"{texture}: texture is {img.shape[1]}x{img.shape[0]}, the atlas of {src} is "
                              f"{shape.resolution}x{shape.resolution}")
         tex = torch.from_numpy(img.transpose(2, 0, 1).astype(np.float32) / 255.0)
+        if role == "fake":
+            tex = fake_texture(shape, tex, protocol)
     cams = protocol.cameras(shape.shape_id, role, sample)
     images = render_views(shape, tex[None], protocol, role, samples=[sample])[0]
     return shape.shape_id, cams, images

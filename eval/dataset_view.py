@@ -3,7 +3,10 @@
 `prepare_bench_data` makes the dataset a run evaluates (the toy set + preparation, a folder of
 meshes or ShapeNetCore v2 to prepare, or an already prepared `--data`) and returns it as a
 `BenchData` value: the `CategoryDataset`, its kind ("toy", "meshes", "shapenet") and the
-shapes preparation skipped. `dataset_checksum` is what a metrics file records of the data.
+shapes preparation skipped. `dataset_checksum` is what a metrics file records of the data;
+it covers the frame the shapes were prepared in (`PreparedDataset.normalisation`) where that
+is not the default unit cube, since cameras at the protocol's radius frame another frame
+differently.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ from typing import Sequence
 from eval.schema import Skip
 from eval.stages import StageRunner
 from pointuv.config import Config, to_dict
-from pointuv.data.shape import PreparedDataset
+from pointuv.data.shape import NORMALISATION_UNIT_CUBE, PreparedDataset
 from pointuv.io import content_hash
 
 
@@ -37,13 +40,20 @@ def dataset_checksum(ds: CategoryDataset, ids: Sequence[str]) -> str:
     """Hash of the prepared inputs of `ids`: source and data-config hashes, split, category."""
     rows = [[i, ds.manifest[i].get("source_hash"), ds.manifest[i].get("config_hash"), ds.manifest[i].get("split"),
              ds.category_of(i)] for i in sorted(ids)]
-    return content_hash(rows)
+    frame = ds.normalisation
+    # the unit cube is what every earlier checksum implied: it stays out, so they keep meaning
+    return content_hash(rows) if frame in (NORMALISATION_UNIT_CUBE, "") else content_hash({"rows": rows, "normalisation": frame})
+
+
+SHAPENET_SOURCES = ("models/model_normalized.obj",   # ShapeNetCore v2
+                    "/uv_texture_512.obj")          # the authors' preprocessed ShapeNet (`--source authors`)
 
 
 def is_shapenet(ds: PreparedDataset) -> bool:
-    """Prepared from ShapeNetCore v2 (`<synset>/<model>/models/model_normalized.obj` sources)."""
-    sources = [str(v.get("source", "")) for v in ds.manifest.values()]
-    return bool(sources) and all(s.replace("\\", "/").endswith("models/model_normalized.obj") for s in sources)
+    """Prepared from ShapeNetCore v2 (`<synset>/<model>/models/model_normalized.obj` sources) or
+    from the authors' preprocessed ShapeNet (`uv_model_512/<synset>/<id>/uv_texture_512.obj`)."""
+    sources = [str(v.get("source", "")).replace("\\", "/") for v in ds.manifest.values()]
+    return bool(sources) and all(s.endswith(SHAPENET_SOURCES) for s in sources)
 
 
 @dataclass

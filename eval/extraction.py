@@ -5,6 +5,8 @@
     evaluate_textures  both in one pass (real and generated renders share G-buffers) -> `EvalResult`
     lpips_diversity    S textures per mesh -> `eval.lpips_diversity.LPIPSResult`
 
+Real and generated textures pass through the protocol's texture rules first
+(`eval.renders.real_texture` / `fake_texture`); cache keys hash the textures as rendered.
 Cameras come from the protocol and (shape id, view index[, sample index]), never from
 iteration order, so features do not depend on batch size, listing order or which other shapes
 are evaluated. Per-render features are cached by content (`eval.cache`).
@@ -27,7 +29,7 @@ from eval.feature_sets import EvalResult, FeatureSet, compute_metrics
 from eval.features import InceptionFeatures, file_sha1, resolve_inception_weights
 from eval.metrics import fid_statistics
 from eval.protocol import Protocol, get_protocol
-from eval.renders import EvalInputError, ViewLookup, check_texture, render_views
+from eval.renders import EvalInputError, ViewLookup, check_texture, fake_texture, real_texture, render_views
 from eval.resize import quantize
 from pointuv.data.shape import PreparedShape
 from pointuv.io import sha1_array
@@ -86,8 +88,11 @@ def _feature_set(shape_ids: list[str], jobs: list[_Job], feats: list[np.ndarray]
     )
 
 
-def _real_entries(shapes: Sequence[PreparedShape]) -> list[tuple[str, str, str]]:
-    return [(s.shape_id, mesh_hash(s.vertices, s.faces, s.uv), sha1_array(s.texture_tensor().numpy())) for s in shapes]
+def _real_entries(shapes: Sequence[PreparedShape], protocol: Protocol) -> list[tuple[str, str, str]]:
+    # keyed by the texture the real render uses (the protocol's rule), so the GT and its
+    # dilated twin never share a cache entry
+    return [(s.shape_id, mesh_hash(s.vertices, s.faces, s.uv), sha1_array(real_texture(s, protocol).numpy()))
+            for s in shapes]
 
 
 def _check_unique(shapes: Sequence[PreparedShape], at_least: int = 1) -> None:
@@ -114,13 +119,13 @@ def real_features(shapes: Sequence[PreparedShape], protocol: Protocol | None = N
 
 
 def _real_set(shapes, protocol, cache, extract, progress, computed: dict[str, np.ndarray]) -> FeatureSet:
-    key = cache.real_set_key(protocol, extract.sha1, _real_entries(shapes))
+    key = cache.real_set_key(protocol, extract.sha1, _real_entries(shapes, protocol))
     hit = cache.load_real(key)
     if hit is not None:
         return FeatureSet(hit["features"], hit["groups"], hit["views"], np.zeros(len(hit["views"]), np.int64))
     feats, jobs = [], []
     for s in tqdm(shapes, desc="real renders", disable=not progress):
-        job = _Job("real", 0, s.texture_tensor())
+        job = _Job("real", 0, real_texture(s, protocol))
         feats.append(computed[s.shape_id] if s.shape_id in computed else _shape_features(s, [job], protocol, cache, extract)[0])
         jobs.append(job)
     fs = _feature_set([s.shape_id for s in shapes], jobs, feats)
@@ -161,13 +166,14 @@ def fake_features(shapes: Sequence[PreparedShape], textures: Mapping[tuple[str, 
 
 def _evaluate_pass(shapes, textures, protocol, cache, extract, progress, with_real: bool):
     grouped = _grouped_textures(shapes, textures)
-    real_cached = with_real and cache.has_real(cache.real_set_key(protocol, extract.sha1, _real_entries(shapes)))
+    real_cached = with_real and cache.has_real(cache.real_set_key(protocol, extract.sha1, _real_entries(shapes, protocol)))
     real_feats: dict[str, np.ndarray] = {}
     ids, jobs, feats = [], [], []
     for s in tqdm(shapes, desc="renders + features", disable=not progress):
-        js = [_Job("fake", k, check_texture(s, textures[(s.shape_id, k)], f"shape {s.shape_id!r} sample {k}"))
+        js = [_Job("fake", k, fake_texture(s, check_texture(s, textures[(s.shape_id, k)], f"shape {s.shape_id!r} sample {k}"),
+                                           protocol))
               for k in grouped[s.shape_id]]
-        todo = js + ([_Job("real", 0, s.texture_tensor())] if with_real and not real_cached else [])
+        todo = js + ([_Job("real", 0, real_texture(s, protocol))] if with_real and not real_cached else [])
         out = _shape_features(s, todo, protocol, cache, extract)
         if len(todo) > len(js):
             real_feats[s.shape_id] = out[-1]
@@ -238,6 +244,8 @@ def lpips_diversity(shapes: Sequence[PreparedShape], textures_per_shape: Mapping
         if len(tex) < 2:
             raise EvalInputError(f"shape {s.shape_id!r}: LPIPS diversity needs at least 2 textures, got {len(tex)}")
         counts.add(len(tex))
+        tex = torch.stack([fake_texture(s, check_texture(s, t, f"shape {s.shape_id!r} LPIPS texture {i}"), protocol)
+                           for i, t in enumerate(tex)])
         renders = render_views(s, tex, protocol, "fake", samples=[0] * len(tex), cache_dir=cache_dir)
         per_mesh[s.shape_id] = mesh_diversity(model, quantize(renders))
     values = np.array([per_mesh[s.shape_id] for s in shapes])

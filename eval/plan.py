@@ -4,12 +4,21 @@ A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
 set itself). Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
 FID / KID use the first `bench.samples_per_shape`. `check_config` refuses a plan that cannot
-finish before any of it runs.
+finish before any of it runs. `sampling_config` is what a set's textures depend on beyond its
+checkpoints and knobs (the samplers' semantics and step counts).
+
+Given checkpoints (`pointuv bench --checkpoint [METHOD:]STAGE=PATH`, `given_checkpoints`):
+a stage with one is not trained. `STAGE=PATH` applies to every bench method whose STAGE has the
+checkpoint's stage key (the stage config it was trained or imported under) and is an error when
+none has; `METHOD:STAGE=PATH` is checked against that method's stage and config and refused
+with the differences. Either way the checkpoint stands for its stage key, so variants that
+share the stage (equal `Method.stage_key`) share it, as they share a trained stage.
 """
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from eval.stages import BenchError
@@ -96,8 +105,100 @@ def check_config(cfg: Config, protocol) -> None:
         except LPIPSWeightsError as e:
             raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
     if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:
+        if cfg.eval.paired_cameras is None:   # the named protocol's own choice, not a setting
+            raise BenchError(f"protocol {protocol.name} draws real and generated cameras independently, with "
+                             "bench.samples_per_shape > 1: LPIPS needs every sample of a mesh rendered with the "
+                             "same views; use bench.samples_per_shape=1 (their evaluation renders one sample per "
+                             "mesh) or empty bench.lpips_methods")
         raise BenchError("eval.paired_cameras=false with bench.samples_per_shape > 1: LPIPS needs every sample "
                          "of a mesh rendered with the same views; use samples_per_shape=1 or paired cameras")
+
+
+def sampling_config(method) -> dict[str, Any]:
+    """The sampling-only config a method's textures depend on (not in its stage keys): the coarse
+    and fine samplers' semantics (`pointuv.stages.sampling.coarse_sampling` / `fine_sampling`) and
+    both stages' `diffusion.sample_steps`, at the method's own (variant) config."""
+    from pointuv.stages.sampling import coarse_sampling, fine_sampling
+
+    c, f = method.cfg.coarse, method.cfg.fine
+    return {"coarse": {**asdict(coarse_sampling(c)), "sample_steps": int(c.diffusion.sample_steps)},
+            "fine": {**asdict(fine_sampling(f)), "sample_steps": int(f.diffusion.sample_steps)}}
+
+
+@dataclass(frozen=True)
+class GivenCheckpoint:
+    """A checkpoint given for a stage key instead of training it.
+
+    Attributes:
+        path: the checkpoint file (absolute); sha1: its sha1; option: the --checkpoint value.
+        methods: the bench methods it is used for.
+    """
+
+    path: Path
+    sha1: str
+    option: str
+    methods: tuple[str, ...]
+
+
+def parse_checkpoint_option(value: str) -> tuple[str | None, str, Path]:
+    """"[METHOD:]STAGE=PATH" -> (method or None, stage, path)."""
+    head, sep, path = value.partition("=")
+    method, colon, stage = head.rpartition(":")
+    if not sep or not path or not stage:
+        raise BenchError(f"--checkpoint {value!r}: expected [METHOD:]STAGE=PATH, e.g. coarse=ckpt.pt or pointuv:fine=ckpt.pt")
+    return (method if colon else None), stage, Path(path)
+
+
+def given_checkpoints(cfg: Config, get_method: Callable[[str], Any], values: Sequence[str]) -> dict[str, GivenCheckpoint]:
+    """--checkpoint values -> {stage key: GivenCheckpoint} (rules in the module docstring).
+
+    Raises:
+        BenchError: a malformed value, a method not in bench.methods, a stage it lacks, a
+            checkpoint no bench method's stage fits, two files for one stage key.
+        pointuv.train.checkpoint.CheckpointError: an unreadable file, or one of another method,
+            stage or config (listing the differences).
+        FileNotFoundError: no file at PATH.
+    """
+    from pointuv.io import sha1_file
+    from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
+
+    out: dict[str, GivenCheckpoint] = {}
+    for value in values:
+        method, stage, path = parse_checkpoint_option(value)
+        path = (path / CHECKPOINT_FILE if path.is_dir() else path).resolve()
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: checkpoint file not found (--checkpoint {value})")
+        state = load_checkpoint(path)
+        if method is not None:
+            if method not in cfg.bench.methods:
+                raise BenchError(f"--checkpoint {value}: method {method!r} is not in bench.methods ({', '.join(cfg.bench.methods)})")
+            m = get_method(method)
+            if stage not in m.stages():
+                raise BenchError(f"--checkpoint {value}: method {method!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
+            check_stage(state, m, stage, path, strict_config=True)
+            key = m.stage_key(stage)
+        else:
+            key = str(state.get("stage_key"))
+            reasons = []
+            for name in cfg.bench.methods:
+                m = get_method(name)
+                if stage in m.stages():
+                    try:
+                        check_stage(state, m, stage, path, strict_config=True)
+                        break                          # fits at least one bench method
+                    except CheckpointError as e:
+                        reasons.append(f"{name}: {str(e).split(': ', 1)[-1]}")
+            else:
+                raise BenchError(f"--checkpoint {value}: fits the stage {stage!r} of none of bench.methods "
+                                 f"({', '.join(cfg.bench.methods)}); " + (" | ".join(reasons) or f"none has a stage {stage!r}"))
+        users = tuple(n for n in cfg.bench.methods
+                      if any(get_method(n).stage_key(st) == key for st in get_method(n).stages()))
+        sha1 = sha1_file(path)
+        if key in out and out[key].sha1 != sha1:
+            raise BenchError(f"--checkpoint {value} and --checkpoint {out[key].option}: two different checkpoints "
+                             f"for stage {key} (used by {', '.join(users)})")
+        out[key] = GivenCheckpoint(path, sha1, value, users)
+    return out
 
 
 def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
@@ -110,11 +211,14 @@ def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
     return keys
 
 
-def describe_plan(cfg: Config, get_method: Callable[[str], Any]) -> list[str]:
-    """The `--dry-run` lines: stages to train, sample sets, t_c sweep."""
-    keys = stage_plan(cfg, get_method)
+def describe_plan(cfg: Config, get_method: Callable[[str], Any],
+                  given: dict[str, GivenCheckpoint] | None = None) -> list[str]:
+    """The `--dry-run` lines: stages to train (and those given a checkpoint), sample sets, t_c sweep."""
+    given = given or {}
+    keys = {k: v for k, v in stage_plan(cfg, get_method).items() if k not in given}
     sets, sweep = plan_sample_sets(cfg, get_method)
     return [f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
+            *([f"# {len(given)} stages given: " + ", ".join(f"{k} = {g.path}" for k, g in given.items())] if given else []),
             f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
             f"# t_c sweep: {[t for t, _ in sweep]}"]
 

@@ -2,7 +2,11 @@
 
 `render_views` gives float renders (B, V, 3, H, W) through cached dense G-buffers;
 `ViewLookup` gives the same images as 8 bits from the covered pixels only (what the feature
-extractor sees). `EvalInputError` is the evaluation's input error, raised by every stage.
+extractor sees). `real_texture` and `fake_texture` apply the protocol's texture rules
+(`Protocol.prepare_real` / `prepare_fake`) to a shape's GT and to a generated texture: every
+render path (bench render sets, features, LPIPS, `pointuv evaluate`) goes through them, so
+`authors-v1` is evaluated their way everywhere. `EvalInputError` is the evaluation's input
+error, raised by every stage.
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ import torch.nn.functional as F
 from eval.cache import EvalCache
 from eval.protocol import Protocol, get_protocol
 from eval.resize import quantize
-from pointuv.data.shape import PreparedShape
+from pointuv.data.shape import TEXTURE_HOM_FILE, PreparedShape, load_texture_hom
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import render_texture, uv_to_grid
 from pointuv.render.gbuffer import SparseView, compute_gbuffer, sparse_gbuffer
@@ -82,6 +86,29 @@ def check_texture(shape: PreparedShape, texture: torch.Tensor, what: str) -> tor
     if not torch.isfinite(texture).all():
         raise EvalInputError(f"{what}: texture has NaN or infinite values")
     return texture.detach().to(torch.float32).cpu()
+
+
+def real_texture(shape: PreparedShape, protocol: Protocol) -> torch.Tensor:
+    """The texture a shape's real render uses: (3, R, R) float32 in [0, 1].
+
+    The prepared GT, or its dilated twin (`texture_hom.png`, `pointuv.data.shape.load_texture_hom`)
+    where the protocol asks for it and the shape has one (`Protocol.prepare_real`). The twin is
+    read only then, so pointuv-v1 never touches it.
+    """
+    gt = shape.texture_tensor()
+    if protocol.real_texture != "gt_dilated" or shape.root is None or not (Path(shape.root) / TEXTURE_HOM_FILE).is_file():
+        return protocol.prepare_real(gt)
+    hom = torch.from_numpy(np.ascontiguousarray(load_texture_hom(shape.root).transpose(2, 0, 1)))
+    if tuple(hom.shape) != tuple(gt.shape):
+        raise EvalInputError(f"{Path(shape.root) / TEXTURE_HOM_FILE}: dilated GT is {tuple(hom.shape)}, the atlas "
+                             f"texture of shape {shape.shape_id!r} is {tuple(gt.shape)}")
+    return protocol.prepare_real(gt, hom)
+
+
+def fake_texture(shape: PreparedShape, texture: torch.Tensor, protocol: Protocol) -> torch.Tensor:
+    """A generated (3, R, R) texture as the protocol renders it (`Protocol.prepare_fake` with
+    the shape's chart mask): unchanged under "raw", masked + dilated once under "mask_dilate"."""
+    return protocol.prepare_fake(texture, shape.mask_tensor())
 
 
 def render_views(shape: PreparedShape, textures: torch.Tensor, protocol: Protocol | None = None, role: str = "fake",

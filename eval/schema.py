@@ -155,6 +155,7 @@ class Dataset:
     test_ids: dict[str, list[str]]   # category -> sorted shape ids
     num_train: int
     paper_comparable: bool           # ShapeNet and a paper category
+    normalisation: str = "unit-cube"  # frame of the prepared shapes (`PreparedDataset.normalisation`)
 
 
 @dataclass

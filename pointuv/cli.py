@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "eval.bench",
     "eval.commands",
     "eval.report",
+    "eval.compare",
     "eval.regress",
 ]
 

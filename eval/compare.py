@@ -1,0 +1,113 @@
+"""`pointuv compare`: Table 1 of several runs side by side, one column pair per protocol.
+
+    pointuv compare RUN_A RUN_B [...] [--out table.md] [--csv table.csv]
+
+Each RUN is a bench run folder or its metrics.json. The typical use puts the same checkpoints
+measured under the authors' evaluation (`eval.protocol=authors-v1`) and under ours
+(`pointuv-v1`) beside each other and beside the paper's numbers (README, "Regenerate Table 1
+from the authors' release"). The runs must have measured the same test shapes (equal test ids
+and dataset checksum): numbers over other shapes are refused, not shown together. A column is
+headed by its run's protocol label; the protocol checksums are listed under the table.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Sequence
+
+import pandas as pd
+
+from eval.paper import KID_SCALE, TABLE1_ORDER, load_published, ordered
+from eval.schema import MetricsFile, load_metrics
+
+
+class CompareError(ValueError):
+    """Runs that cannot share a table (the message names them and what differs)."""
+
+
+def _category(m: MetricsFile) -> str:
+    return m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
+
+
+def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
+    """Table 1 rows (comparison methods) with FID and KID x 10^2 of every run.
+
+    Args:
+        runs: metrics files of the same test shapes; names: what each came from (for errors).
+
+    Returns:
+        (the table: "method", then "FID <label>", "KID x 10^2 <label>" per run, then the paper's
+        "FID (paper)", "KID x 10^2 (paper)" when the data is the paper's; the notes under it).
+
+    Raises:
+        CompareError: fewer than two runs, other test shapes, two runs under one protocol label.
+    """
+    from eval.report import fmt, paper_comparable
+    from pointuv.methods.registry import label_of, role_of
+
+    if len(runs) < 2:
+        raise CompareError("compare needs at least two runs (e.g. one under authors-v1, one under pointuv-v1)")
+    first = runs[0]
+    for m, name in zip(runs[1:], names[1:]):
+        if m.dataset.test_ids != first.dataset.test_ids or m.dataset.checksum != first.dataset.checksum:
+            raise CompareError(f"{name}: measured other test shapes than {names[0]} (dataset checksum "
+                               f"{m.dataset.checksum} vs {first.dataset.checksum}); their numbers cannot share a table")
+    labels = [m.protocol.name for m in runs]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise CompareError(f"runs {', '.join(n for n, x in zip(names, labels) if x in dup)} share protocol {dup[0]}; "
+                           "compare runs under different protocols")
+    cat = _category(first)
+    published = load_published()["table1"].get(cat, {}) if paper_comparable(first, cat) else None
+    measured = {k for m in runs for k in m.methods if role_of(k) == "comparison"}
+    rows = []
+    for k in ordered(sorted(measured), TABLE1_ORDER):
+        row = {"method": label_of(k)}
+        for m, label in zip(runs, labels):
+            fk = m.methods[k].categories.get(cat) if k in m.methods else None
+            row[f"FID {label}"] = fmt(fk.fid) if fk else "-"
+            row[f"KID x 10^2 {label}"] = fmt(fk.kid, KID_SCALE) if fk else "-"
+        if published is not None:
+            p = published.get(k)
+            row["FID (paper)"] = f"{p['fid']:.2f}" if p else "-"
+            row["KID x 10^2 (paper)"] = f"{p['kid']:.2f}" if p else "-"
+        rows.append(row)
+    n = sum(len(v) for v in first.dataset.test_ids.values())
+    notes = [f"category {cat}, {n} test meshes (dataset checksum {first.dataset.checksum}); FID and KID x 10^2 "
+             "with 95 % bootstrap intervals over meshes; lower is better."]
+    notes += [f"{label}: protocol checksum {m.protocol.checksum}, from {name}" for m, label, name in zip(runs, labels, names)]
+    if published is None:
+        notes.append("Not the paper's data (or not one paper category): no published column.")
+    return pd.DataFrame(rows), notes
+
+
+def to_markdown(table: pd.DataFrame, notes: Sequence[str]) -> str:
+    cols = list(table.columns)
+    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(["Table 1: comparison with existing works, side by side per protocol", "", *lines, "",
+                      *[f"- {n}" for n in notes]]) + "\n"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("compare", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                              help="Table 1 of several runs (e.g. authors-v1 and pointuv-v1) side by side",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path, help="bench run folders or their metrics.json")
+    p.add_argument("--out", type=Path, default=None, help="also write the table as Markdown here")
+    p.add_argument("--csv", type=Path, default=None, help="also write the table as CSV here")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pointuv.io import atomic_write_text
+
+    runs = [load_metrics(p) for p in args.runs]
+    table, notes = compare_table1(runs, [str(p) for p in args.runs])
+    text = to_markdown(table, notes)
+    print(text, end="")
+    if args.out:
+        atomic_write_text(args.out, text)
+    if args.csv:
+        atomic_write_text(args.csv, table.to_csv(index=False))
+    return 0
