@@ -12,6 +12,10 @@
         FID / KID (and LPIPS diversity with --lpips) of generated textures on a prepared
         dataset's meshes. Textures: DIR/<shape id>.png (sample 0) or DIR/<shape id>/<k>.png
         (samples k = 0, 1, ...), each R x R RGB in the shape's atlas.
+    pointuv evaluate --data PREPARED_DIR --meshes DIR [--tolerance 0.02] [--json OUT]
+        FID / KID of textured meshes from any method (own UVs + images, vertex or face colours;
+        OBJ+MTL+PNG, GLB, PLY), matched to the test shapes by id and checked against their
+        geometry (`eval.meshes`: the matching rule, the tolerance, what is skipped).
 
 Every output names the protocol (label + checksum) and N; `--config` / `--set eval.KEY=VALUE`
 select the protocol's knobs (`EvalConfig`).
@@ -57,7 +61,11 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("evaluate", help="FID / KID (+ LPIPS) of generated textures on a prepared dataset",
                               formatter_class=fmt, description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="prepared dataset root")
-    p.add_argument("--textures", required=True, help="folder: <shape id>.png or <shape id>/<sample>.png per test shape")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--textures", help="folder: <shape id>.png or <shape id>/<sample>.png per test shape")
+    what.add_argument("--meshes", help="folder of textured meshes (**/<shape id>.obj or **/<shape id>/*.obj, .glb, .ply)")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="--meshes: largest relative Chamfer distance to the test shape (default eval.meshes.DEFAULT_TOLERANCE)")
     p.add_argument("--split", default="test", help="dataset split to evaluate")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--cache", default=None, help="feature / G-buffer cache folder (default: DATA/.cache/eval)")
@@ -112,11 +120,9 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
 
 def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, sample: int, shape_id: str | None):
     import numpy as np
-    import torch
 
+    from eval.meshes import render_mesh
     from pointuv.data.mesh import load_mesh
-    from pointuv.data.transfer import bilinear_sample, sample_source
-    from pointuv.render.gbuffer import pixel_hits
 
     mesh = load_mesh(src)
     sid = shape_id or src.stem
@@ -128,17 +134,7 @@ def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, samp
         if not np.isfinite(mesh.corner_uv).all():
             raise ValueError(f"{src}: --texture needs UVs on every face; this mesh has faces without UVs")
         tex_img = load_rgb(texture)[0].astype(np.float32) / 255.0
-    r = protocol.resolution
-    images = torch.full((len(cams), 3, r, r), float(protocol.background))
-    for v, hits in enumerate(pixel_hits(mesh.vertices, mesh.faces, cams, r, protocol.gbuffer_backend)):
-        if tex_img is None:
-            rgb = sample_source(mesh, hits.face, hits.bary)
-        else:
-            uv = np.einsum("nk,nkc->nc", hits.bary, mesh.corner_uv[hits.face].astype(np.float64))
-            rgb = bilinear_sample(tex_img, uv)
-        flat = images[v].reshape(3, -1)
-        flat[:, torch.from_numpy(hits.pix)] = torch.from_numpy(np.ascontiguousarray(rgb.T, dtype=np.float32))
-    return sid, cams, images
+    return sid, cams, render_mesh(mesh, mesh.vertices, cams, protocol, tex_img)
 
 
 def run_render(args) -> int:
@@ -232,6 +228,10 @@ def run_evaluate(args) -> int:
     if not shapes:
         raise ValueError(f"{args.data}: split {args.split!r} has no prepared shapes")
     cache = None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval")
+    if args.meshes:
+        return _evaluate_meshes(args, cfg, protocol, dataset, shapes, cache)
+    if args.tolerance is not None:
+        raise ValueError("--tolerance applies to --meshes only")
     textures, notes = load_texture_folder(args.textures, shapes)
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     res = evaluate_textures(shapes, textures, protocol, cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed,
@@ -253,4 +253,27 @@ def run_evaluate(args) -> int:
         out["lpips"] = lp.to_json()
     if args.json:
         atomic_write_json(args.json, out)
+    return 0
+
+
+def _evaluate_meshes(args, cfg, protocol, dataset, shapes, cache) -> int:
+    from eval.meshes import DEFAULT_TOLERANCE, MATCH_RULE, evaluate_meshes
+    from pointuv.io import atomic_write_json
+
+    if args.lpips:
+        raise ValueError("--lpips needs several textures per shape; --meshes scores one mesh per shape")
+    tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
+    boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
+    score = evaluate_meshes(shapes, args.meshes, protocol, dataset.normalisation, tolerance=tol, cache_dir=cache,
+                            bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed, weights_path=cfg.inception_weights or None,
+                            batch_size=cfg.batch_size)
+    print(f"matching: {MATCH_RULE}")
+    for path, why in score.skipped.items():
+        print(f"skipped {path}: {why}")
+    if score.missing:
+        print(f"no mesh for {len(score.missing)} test shape(s): {', '.join(score.missing)}")
+    print(score.result.summary())
+    if args.json:
+        atomic_write_json(args.json, {**score.to_json(), "data": str(args.data), "split": args.split,
+                                      "meshes_folder": str(args.meshes), "tolerance": tol})
     return 0

@@ -1,0 +1,215 @@
+"""Scoring textured meshes from any method (`pointuv evaluate --data PREPARED --meshes DIR`).
+
+A method that does not write textures in our atlases (Texturify, the authors' released result
+folders, anything exported as a mesh) is scored from its meshes: each mesh renders its own
+appearance (its own UVs and texture images, vertex colours or face colours; OBJ+MTL+PNG, GLB,
+PLY, read by `pointuv.data.mesh.load_mesh`) from the protocol's generated-texture cameras of
+the test shape it belongs to, and the real set is the test shapes' GT renders, exactly as in
+`pointuv evaluate --textures` and bench. The protocol's fake-texture rule (`mask_dilate`)
+concerns atlas textures and does not apply; the real-texture rule does.
+
+Matching (`MATCH_RULE`): a file belongs to test shape ID when its path relative to DIR,
+without the extension, ends with ID (`DIR/**/ID.obj`), or when its folder's path does
+(`DIR/**/ID/<any name>.obj`, how the authors' result folders are laid out). A file that matches
+two ids, and an id that two files match, are refused (no guessing). Files that match no test
+shape are reported as skipped; test shapes without a mesh are listed as missing.
+
+Geometry check (`GEOMETRY_RULE`): after the normalisation the dataset was prepared with (the
+unit cube of `load_mesh`, or none for the authors' frame), `SURFACE_POINTS` seeded surface
+samples of each mesh are compared (scipy cKDTree) with the test shape's atlas mesh: the
+symmetric Chamfer distance (mean of both directions' mean nearest-neighbour distances) over the
+test shape's longest bounding-box side must not exceed `--tolerance` (default
+`DEFAULT_TOLERANCE`, a few times what identical geometry measures from the sampling alone); the
+Hausdorff distance is reported beside it. A mesh beyond it is
+skipped with both numbers: the cameras would not frame it as they frame the test shape.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from eval.commands import MESH_SUFFIXES
+from eval.renders import EvalInputError
+from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
+
+MATCH_RULE = ("a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
+              "with ID, or its parent folder's path does; a file matching two ids or an id matched by two files is refused")
+SURFACE_POINTS = 50_000
+# measured at 20,000 samples on a toy table: identical geometry 0.0047 (the samples' spacing,
+# falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/test_eval_meshes.py)
+DEFAULT_TOLERANCE = 0.01
+GEOMETRY_RULE = (f"symmetric Chamfer distance between {SURFACE_POINTS} seeded surface samples of the mesh and of the "
+                 "test shape, over the test shape's longest bounding-box side, after the dataset's normalisation")
+
+
+@dataclass
+class MeshMatch:
+    """Mesh files matched to test shapes: id -> file; unmatched files; test ids without a file."""
+
+    files: dict[str, Path]
+    unmatched: list[Path] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+
+
+def _ends_with(parts: tuple[str, ...], sid: tuple[str, ...]) -> bool:
+    return len(parts) >= len(sid) and parts[len(parts) - len(sid):] == sid
+
+
+def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
+    """Every mesh file under `folder` (recursively) matched to `test_ids` by `MATCH_RULE`.
+
+    Raises:
+        EvalInputError: no mesh files, a file matching two ids, an id matched by two files
+            (naming them all).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: --meshes folder not found")
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise EvalInputError(f"{folder}: no mesh files ({', '.join(MESH_SUFFIXES)}) found")
+    ids = {sid: tuple(sid.split("/")) for sid in test_ids}
+    by_id: dict[str, list[Path]] = {}
+    unmatched, problems = [], []
+    for f in files:
+        parts = f.relative_to(folder).with_suffix("").parts
+        hits = sorted({sid for sid, p in ids.items() if _ends_with(parts, p) or _ends_with(parts[:-1], p)})
+        if not hits:
+            unmatched.append(f)
+        elif len(hits) > 1:
+            problems.append(f"{f} matches test shapes {', '.join(hits)}")
+        else:
+            by_id.setdefault(hits[0], []).append(f)
+    problems += [f"test shape {sid} is matched by {len(fs)} files: {', '.join(map(str, fs))}"
+                 for sid, fs in sorted(by_id.items()) if len(fs) > 1]
+    if problems:
+        raise EvalInputError(f"{folder}: ambiguous mesh files ({MATCH_RULE}): " + "; ".join(problems))
+    return MeshMatch({sid: fs[0] for sid, fs in sorted(by_id.items())}, unmatched,
+                     sorted(set(test_ids) - set(by_id)))
+
+
+def mesh_vertices(mesh, normalisation: str) -> np.ndarray:
+    """(V, 3) float64 vertices of a loaded mesh in the dataset's frame: `load_mesh` normalises
+    into the unit cube; the authors' frame ("none") keeps the file's own coordinates."""
+    if normalisation == NORMALISATION_NONE:
+        return mesh.vertices / mesh.scale + mesh.center
+    return np.asarray(mesh.vertices, np.float64)
+
+
+def _surface_points(vertices: np.ndarray, faces: np.ndarray, seed: int) -> np.ndarray:
+    import trimesh
+
+    tm = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64), faces=np.asarray(faces, np.int64), process=False)
+    return np.asarray(trimesh.sample.sample_surface(tm, SURFACE_POINTS, seed=seed)[0])
+
+
+def geometry_difference(vertices: np.ndarray, faces: np.ndarray, shape: PreparedShape, seed: int = 0) -> tuple[float, float]:
+    """(symmetric Chamfer, Hausdorff) distance between a mesh and a test shape's atlas mesh,
+    both over the test shape's longest bounding-box side (`GEOMETRY_RULE`)."""
+    from scipy.spatial import cKDTree
+
+    a = _surface_points(vertices, faces, seed)
+    b = _surface_points(shape.vertices, shape.faces, seed + 1)
+    d_ab = cKDTree(b).query(a)[0]
+    d_ba = cKDTree(a).query(b)[0]
+    extent = float((shape.vertices.max(0) - shape.vertices.min(0)).max())
+    return 0.5 * (d_ab.mean() + d_ba.mean()) / extent, max(d_ab.max(), d_ba.max()) / extent
+
+
+def render_mesh(mesh, vertices: np.ndarray, cameras, protocol, texture: np.ndarray | None = None) -> torch.Tensor:
+    """Protocol views of a loaded mesh's own appearance (or `texture`, (H, W, 3) float in [0, 1],
+    through its UVs): (V, 3, R, R) float32 in [0, 1], background elsewhere, unquantised."""
+    from pointuv.data.transfer import bilinear_sample, sample_source
+    from pointuv.render.gbuffer import pixel_hits
+
+    r = protocol.resolution
+    images = torch.full((len(cameras), 3, r, r), float(protocol.background))
+    for v, hits in enumerate(pixel_hits(vertices, mesh.faces, cameras, r, protocol.gbuffer_backend)):
+        if texture is None:
+            rgb = sample_source(mesh, hits.face, hits.bary)
+        else:
+            uv = np.einsum("nk,nkc->nc", hits.bary, mesh.corner_uv[hits.face].astype(np.float64))
+            rgb = bilinear_sample(texture, uv)
+        flat = images[v].reshape(3, -1)
+        flat[:, torch.from_numpy(hits.pix)] = torch.from_numpy(np.ascontiguousarray(rgb.T, dtype=np.float32))
+    return images
+
+
+@dataclass
+class MeshScore:
+    """What `evaluate_meshes` measured: the metrics, the files used (id -> path and geometry
+    difference), and every file or id left out with the reason."""
+
+    result: object                                    # eval.feature_sets.EvalResult
+    used: dict[str, dict] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {**self.result.to_json(), "mode": "meshes", "match_rule": MATCH_RULE, "geometry_rule": GEOMETRY_RULE,
+                "meshes": self.used, "skipped": self.skipped, "missing": self.missing}
+
+
+def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protocol, normalisation: str,
+                    tolerance: float = DEFAULT_TOLERANCE, cache_dir: str | Path | None = None, bootstrap: int = 200,
+                    bootstrap_seed: int = 0, weights_path: str | Path | None = None, batch_size: int = 16,
+                    max_faces: int = 500_000, progress: bool = False) -> MeshScore:
+    """FID / KID of the meshes under `folder` against the GT of the test shapes they match.
+
+    Args:
+        shapes: the test shapes; normalisation: the dataset's frame (`PreparedDataset.normalisation`).
+        tolerance: the largest accepted relative Chamfer distance (`GEOMETRY_RULE`).
+
+    Raises:
+        EvalInputError: ambiguous files, or fewer than 2 usable meshes (listing every skip).
+    """
+    from tqdm import tqdm
+
+    from eval.extraction import Extractor, real_features
+    from eval.feature_sets import FeatureSet, compute_metrics
+    from eval.resize import quantize
+    from pointuv.data.mesh import load_mesh
+
+    by_id = {s.shape_id: s for s in shapes}
+    match = match_meshes(folder, list(by_id))
+    skipped = {str(f): "matches no test shape id" for f in match.unmatched}
+    used: dict[str, dict] = {}
+    feats: list[np.ndarray] = []
+    extract = Extractor(protocol, weights_path, batch_size)
+    for sid, path in tqdm(match.files.items(), desc="mesh renders", disable=not progress):
+        try:
+            mesh = load_mesh(path, max_faces=max_faces)
+        except (ValueError, OSError) as e:
+            skipped[str(path)] = f"unreadable: {e}"
+            continue
+        verts = mesh_vertices(mesh, normalisation)
+        chamfer, hausdorff = geometry_difference(verts, mesh.faces, by_id[sid])
+        if not chamfer <= tolerance:
+            skipped[str(path)] = (f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
+                                  f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})")
+            continue
+        images = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
+        feats.append(np.asarray(extract(quantize(images)), np.float32))
+        used[sid] = {"file": str(path), "chamfer": round(float(chamfer), 6), "hausdorff": round(float(hausdorff), 6)}
+    if len(used) < 2:
+        raise EvalInputError(f"{folder}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
+                             + ("; ".join(f"{k}: {v}" for k, v in skipped.items()) or "none")
+                             + (f"; test shapes without a mesh: {', '.join(match.missing)}" if match.missing else ""))
+    ids = list(used)
+    v = protocol.views
+    fake = FeatureSet(np.concatenate(feats), np.repeat(np.asarray(ids, dtype=str), v), np.tile(np.arange(v), len(ids)),
+                      np.zeros(len(ids) * v, np.int64))
+    real = real_features([by_id[i] for i in ids], protocol, cache_dir=cache_dir, progress=progress,
+                         weights_path=weights_path, batch_size=batch_size)
+    res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
+    missing = match.missing + []
+    if missing:
+        res.warnings.append(f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
+                            + (" ..." if len(missing) > 20 else ""))
+    if skipped:
+        res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
+    return MeshScore(res, used, skipped, missing)
