@@ -174,6 +174,9 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
     from eval.resize import quantize
     from pointuv.data.mesh import load_mesh
 
+    if "," in normalisation:
+        raise EvalInputError(f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "
+                             "checked and framed against one only: evaluate each source's shapes separately")
     by_id = {s.shape_id: s for s in shapes}
     match = match_meshes(folder, list(by_id))
     skipped = {str(f): "matches no test shape id" for f in match.unmatched}
@@ -206,7 +209,7 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
     real = real_features([by_id[i] for i in ids], protocol, cache_dir=cache_dir, progress=progress,
                          weights_path=weights_path, batch_size=batch_size)
     res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
-    missing = match.missing + []
+    missing = list(match.missing)
     if missing:
         res.warnings.append(f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
                             + (" ..." if len(missing) > 20 else ""))
