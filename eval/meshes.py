@@ -39,7 +39,7 @@ from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
 MATCH_RULE = ("a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
               "with ID, or its parent folder's path does; a file matching two ids or an id matched by two files is refused")
 SURFACE_POINTS = 50_000
-# measured at 20,000 samples on a toy table: identical geometry 0.0047 (the samples' spacing,
+# measured at 20,000 samples on a toy chair: identical geometry 0.0047 (the samples' spacing,
 # falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/test_eval_meshes.py)
 DEFAULT_TOLERANCE = 0.01
 GEOMETRY_RULE = (f"symmetric Chamfer distance between {SURFACE_POINTS} seeded surface samples of the mesh and of the "
