@@ -495,9 +495,10 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         from pointuv.methods.registry import get_method
 
-        print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
         get = lambda n: get_method(n, cfg)  # noqa: E731
-        lines = describe_plan(cfg, get, given_checkpoints(cfg, get, opts.checkpoints))
+        given = given_checkpoints(cfg, get, opts.checkpoints)   # a bad --checkpoint fails before any output
+        print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
+        lines = describe_plan(cfg, get, given)
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
     bench = Bench.prepare(cfg, opts)
