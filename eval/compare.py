@@ -4,7 +4,9 @@ Two runs measured under the same protocol (name + checksum), Inception weights a
 (dataset checksum and test ids) render every mesh's real and generated images from the same
 cameras, so their numbers are paired: `eval.bootstrap.paired_delta_fid_kid` resamples the meshes
 once per replicate for the real set, A and B together. Runs that differ in any of these are
-refused with the reason.
+refused with the reason, except runs under two different protocols (e.g. `authors-v1` and
+`pointuv-v1` on the same checkpoints): those are not paired, and the command prints their
+Table 1 side by side instead (`eval.side_by_side`).
 
 The per-mesh feature rows come from each run folder: the `features` record of a method (and
 `real_features`) in `metrics.json` when the bench wrote one (its sha1 is checked), else the
@@ -264,7 +266,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "none = every method both runs have, with itself")
     p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
     p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument("--out", type=Path, default=None, help="also write the table here (CSV)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else CSV)")
     p.set_defaults(func=run)
 
 
@@ -279,6 +281,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
                 return 2
             pairs.append((parts[0], parts[1]))
+    if _protocols_differ(args.run_a, args.run_b):
+        return _side_by_side(args)
     try:
         res = compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
     except (CompareError, FileNotFoundError, ValueError) as e:
@@ -287,7 +291,40 @@ def run(args: argparse.Namespace) -> int:
     print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
     print(res.table().to_string(index=False))
     if args.out is not None:
-        from pointuv.io import atomic_write_text
-
-        atomic_write_text(args.out, res.table().to_csv(index=False))
+        _write_table(args.out, res.table(), [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
+                     "Paired comparison")
     return 0
+
+
+def _protocols_differ(path_a: Path, path_b: Path) -> bool:
+    """True when both files load and their protocols differ: such runs are not paired (their
+    cameras or texture rules differ) and are shown side by side instead. A file that does not
+    load is left to the paired path, which names the problem."""
+    try:
+        a, b = load_metrics(_metrics_path(path_a)), load_metrics(_metrics_path(path_b))
+    except (OSError, ValueError):
+        return False
+    return a.protocol.checksum != b.protocol.checksum
+
+
+def _side_by_side(args: argparse.Namespace) -> int:
+    from eval.side_by_side import compare_table1, to_markdown
+
+    try:
+        runs = [load_metrics(_metrics_path(p)) for p in (args.run_a, args.run_b)]
+        table, notes = compare_table1(runs, [str(args.run_a), str(args.run_b)])
+    except (CompareError, ValueError) as e:
+        print(f"pointuv compare: error: {e}", file=sys.stderr)
+        return 2
+    print(to_markdown(table, notes), end="")
+    if args.out is not None:
+        _write_table(args.out, table, notes, "Table 1: comparison with existing works, side by side per protocol")
+    return 0
+
+
+def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:
+    from eval.side_by_side import to_markdown
+    from pointuv.io import atomic_write_text
+
+    text = to_markdown(table, notes, title) if Path(path).suffix == ".md" else table.to_csv(index=False)
+    atomic_write_text(path, text)

@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "eval.bench",
     "eval.commands",
     "eval.report",
+    "eval.compare",
     "eval.regress",
     "eval.compare",
 ]
