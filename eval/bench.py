@@ -56,8 +56,9 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
                          MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
                          save_metrics)
 from eval.schema import Protocol as ProtocolRecord
-from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
-from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
+from eval.shards import gather_features, stage_runner
+from eval.stages import BenchError, ShardedWork, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
+from eval.tasks import SampleJob, TrainJob, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
@@ -95,7 +96,7 @@ class Bench:
         self.out.mkdir(parents=True, exist_ok=True)
         self.protocol = protocol_from_config(cfg.eval)
         check_config(cfg, self.protocol)
-        self.runner = runner or StageRunner(self.out, quiet=opts.quiet, progress=opts.progress)
+        self.runner = runner or stage_runner(self.out, quiet=opts.quiet, progress=opts.progress)
         self.cache = EvalCache(self.out / "cache")
         self.data = data
         self._get_method = get_method
@@ -114,8 +115,9 @@ class Bench:
         check_config(cfg, protocol)
         out = Path(opts.out)
         out.mkdir(parents=True, exist_ok=True)
-        runner = StageRunner(out, quiet=opts.quiet, progress=opts.progress)
-        save_config(cfg, out / "config.yaml")
+        runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
+        if runner.is_main:
+            save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
         data = prepare_bench_data(cfg, runner, out, opts.data, opts.source, opts.progress)
         return cls(cfg, opts, data, runner)
@@ -127,8 +129,8 @@ class Bench:
 
     @property
     def _worker_progress(self) -> bool:
-        # a worker process's bar would interleave with the others'
-        return self.opts.progress and self.cfg.bench.workers <= 1
+        # a worker process's (or another rank's) bar would interleave with the others'
+        return self.opts.progress and self.cfg.bench.workers <= 1 and self.runner.is_main
 
     def method(self, name: str):
         if name not in self._methods:
@@ -201,8 +203,9 @@ class Bench:
         task = SampleJob(self.cfg, s.method, s.knobs, tuple(ids), s.samples, str(self.dataset.root), self.dataset.category,
                          str(self.sample_folder(s.name)), paths, fingerprint, self.opts.device, checkpoints is None,
                          self._worker_progress)
+        work = sample_work(task)
         return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        partial(sample_task, task))
+                        work.run, shard=work)
 
     def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
@@ -240,11 +243,10 @@ class Bench:
         fingerprint = {"protocol": self.protocol.checksum, "upstream": upstream, "ids": ids, "samples": samples}
         folder = self.out / "renders" / safe_name(set_name)
 
-        def run():
-            fresh_folder(folder, fingerprint)
-            tex = None if real else self.textures(set_name, ids, samples)
-            bar = self._bar(len(ids), f"render {set_name}")
-            for sid in ids:
+        def render(sub: list[str]) -> None:
+            tex = None if real else self.textures(set_name, sub, samples)
+            bar = self._bar(len(sub), f"render {set_name}")
+            for sid in sub:
                 shape = self.dataset[sid]
                 ks = [None] if real else list(range(samples))
                 for k in ks:
@@ -258,10 +260,11 @@ class Bench:
                         save_png(p, img.permute(1, 2, 0).numpy())
                 bar.update(1)
             bar.close()
-            return {"images": len(ids) * (1 if real else samples) * self.protocol.views}
 
+        work = ShardedWork(tuple(ids), render, lambda _: {"images": len(ids) * (1 if real else samples) * self.protocol.views},
+                           partial(fresh_folder, folder, fingerprint))
         inputs = {"fingerprint": fingerprint}
-        self.runner.run(f"render:{set_name}", "render", inputs, run)
+        self.runner.run(f"render:{set_name}", "render", inputs, work.run, shard=work)
         return content_hash(inputs)
 
     # ------------------------------------------------------------------ features
@@ -275,22 +278,27 @@ class Bench:
         from eval.feature_sets import FeatureSet
 
         path = self.out / "features" / f"{safe_name(set_name)}.npz"
-        shapes = [self.dataset[i] for i in ids]
         n = min(samples, self.cfg.bench.samples_per_shape)
-        kw = dict(protocol=self.protocol, cache_dir=self.out / "cache", progress=self.opts.progress,
+        kw = dict(protocol=self.protocol, cache_dir=self.out / "cache", progress=self.opts.progress and self.runner.is_main,
                   weights_path=self.cfg.eval.inception_weights or None, batch_size=self.cfg.eval.batch_size)
 
-        def run():
+        def extract(sub: list[str]):      # a shard: any subset of ids (under torchrun, one rank's)
+            if not sub:
+                return None
+            shapes = [self.dataset[i] for i in sub]
             if set_name == "real":
-                fs = real_features(shapes, **kw)
-            else:
-                fs = fake_features(shapes, self.textures(set_name, ids, n), **kw)
+                return real_features(shapes, **kw)
+            return fake_features(shapes, self.textures(set_name, sub, n), **kw)
+
+        def save(parts) -> dict:
+            fs = gather_features(parts, ids)
             fs.save(path)
             return {"file": str(path.relative_to(self.out)), "images": fs.n_images}
 
         inputs = {"upstream": upstream, "protocol": self.protocol.checksum, "ids": ids, "samples": n,
                   "weights": self.protocol.weights_sha1}
-        self.runner.run(f"features:{set_name}", "features", inputs, run)
+        work = ShardedWork(tuple(ids), extract, save)
+        self.runner.run(f"features:{set_name}", "features", inputs, work.run, shard=work)
         return FeatureSet.load(path), content_hash(inputs)
 
     # ------------------------------------------------------------------ metrics
@@ -418,6 +426,8 @@ class Bench:
         # originally measured seconds of cached stages)
         mf = load_metrics(self.out)
         mf.timings = self.runner.by_kind()
+        if not self.runner.is_main:       # under torchrun rank 0 alone writes the run's files
+            return mf
         save_metrics(mf, self.out / METRICS_FILE)
         if self.opts.report is not None:
             from eval.report import build_report
@@ -472,9 +482,17 @@ def run(args: argparse.Namespace) -> int:
         lines = describe_plan(cfg, lambda n: get_method(n, cfg))
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
-    bench = Bench.prepare(cfg, opts)
-    t0 = time.perf_counter()
-    mf = bench.run()
+    from pointuv.train import distributed
+
+    distributed.init_distributed()      # a no-op outside torchrun (`eval.shards`)
+    try:
+        bench = Bench.prepare(cfg, opts)
+        t0 = time.perf_counter()
+        mf = bench.run()
+    finally:
+        distributed.shutdown()
+    if not bench.runner.is_main:
+        return 0
     print(bench.runner.summary())
     print(f"bench {cfg.name}: {len(mf.methods)} methods, protocol {mf.protocol.name} ({mf.protocol.checksum}), "
           f"{sum(len(v) for v in mf.dataset.test_ids.values())} test meshes; {time.perf_counter() - t0:.1f} s this "

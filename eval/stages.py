@@ -11,6 +11,9 @@ recorded result returned; one with another hash runs again (after its `on_stale`
 `StageRunner.record` is the only writer of markers. Folders a stage fills item by item are
 guarded by `fresh_folder`: a folder of the same fingerprint left by a killed run keeps its
 (atomically written) items, so the stage continues with the missing ones.
+
+A stage whose work splits by shape id carries a `ShardedWork`: run whole here, or spread over
+torchrun ranks by `eval.shards.ShardedRunner`.
 """
 from __future__ import annotations
 
@@ -60,6 +63,27 @@ class StageTime:
 
 
 @dataclass
+class ShardedWork:
+    """A stage's work split by shape id: `prepare()` once, `shard(ids)` on any subset of
+    `ids` (each id's output independent of the others), `combine(parts)` of the shards'
+    results (in any order) into the stage's JSON-ready result.
+
+    `run()` is the whole stage in one process. Callables must be picklable for worker
+    processes (`functools.partial` of module-level functions over frozen jobs).
+    """
+
+    ids: tuple[str, ...]
+    shard: Callable[[list[str]], Any]
+    combine: Callable[[list[Any]], Any]
+    prepare: Callable[[], None] | None = None
+
+    def run(self) -> Any:
+        if self.prepare is not None:
+            self.prepare()
+        return self.combine([self.shard(list(self.ids))])
+
+
+@dataclass
 class StageJob:
     """A stage for `StageRunner.run_all`: `fn()` computes its JSON-ready result.
 
@@ -72,6 +96,7 @@ class StageJob:
     inputs: Any
     fn: Callable[[], Any]
     on_stale: Callable[[], None] | None = None
+    shard: ShardedWork | None = None      # set when the work splits by shape id (fn = shard.run)
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -96,6 +121,11 @@ class StageRunner:
         if log.is_file():
             self._log = log.read_text().splitlines()
 
+    @property
+    def is_main(self) -> bool:
+        """Whether this process writes the run's shared files (always, outside torchrun)."""
+        return True
+
     def marker(self, name: str) -> Path:
         return self.root / STAGES_DIR / f"{safe_name(name)}.json"
 
@@ -115,13 +145,15 @@ class StageRunner:
         if not self.quiet:
             tqdm.write(f"bench: {line}", file=sys.stderr)
 
-    def run(self, name: str, kind: str, inputs: Any, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None) -> Any:
+    def run(self, name: str, kind: str, inputs: Any, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None,
+            shard: ShardedWork | None = None) -> Any:
         """Run `fn()` in this process unless a marker with the same input hash exists; return its result.
 
         `on_stale` runs first when a marker exists with another input hash (e.g. to remove
-        the outputs of an earlier configuration).
+        the outputs of an earlier configuration). `shard`: the same work split by shape id
+        (`fn` is then `shard.run`).
         """
-        return self.run_all([StageJob(name, kind, inputs, fn, on_stale)])[name]
+        return self.run_all([StageJob(name, kind, inputs, fn, on_stale, shard)])[name]
 
     def run_all(self, jobs: Sequence[StageJob], workers: int = 1) -> dict[str, Any]:
         """Run independent stages, in `workers` processes when > 1 (each with its share of the

@@ -1,12 +1,15 @@
 """Worker tasks of the bench: train one stage, sample one set. Each takes one frozen job.
 
 A job holds plain values only (the config, names, paths), so a task runs the same in the
-bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`).
+bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`). Sampling
+splits by shape id (`sample_work`): any subset of the shapes is sampled alone (`sample_shard`,
+one torchrun rank's share) and the folder's manifest is written once (`finish_samples`).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from eval.dataset_view import CategoryDataset
-from eval.stages import fresh_folder
+from eval.stages import ShardedWork, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
@@ -77,6 +80,19 @@ def sample_task(job: SampleJob) -> dict:
     and the result does not depend on batching or on which other textures are made.
     Returns {seconds_per_texture (None when nothing was made), textures}.
     """
+    return sample_work(job).run()
+
+
+def sample_work(job: SampleJob) -> ShardedWork:
+    """The sample stage split by shape id (`eval.stages.ShardedWork`)."""
+    return ShardedWork(job.ids, partial(sample_shard, job), partial(finish_samples, job),
+                       partial(fresh_folder, Path(job.folder), job.fingerprint))
+
+
+def sample_shard(job: SampleJob, ids: list[str]) -> dict:
+    """Write the missing textures of the shapes `ids` (a subset of `job.ids`), in batches of
+    `cfg.bench.sample_batch_size` shapes per denoiser call. Returns {seconds, made}: the
+    sampling seconds (after loading the models) and the number of textures written."""
     from pointuv.methods.registry import get_method
     from pointuv.train.checkpoint import load_models
     from pointuv.train.distributed import resolve_device
@@ -84,30 +100,39 @@ def sample_task(job: SampleJob) -> dict:
 
     cfg, folder = job.cfg, Path(job.folder)
     fresh_folder(folder, job.fingerprint)
-    todo = [(sid, k) for sid in job.ids for k in range(job.samples)
+    todo = [(sid, k) for sid in ids for k in range(job.samples)
             if not sample_folder.texture_path(folder, sid, k).is_file()]
-    seconds = None
-    if todo:
-        ds = CategoryDataset(job.data_root, job.category)
-        m = get_method(job.method, cfg)
-        checkpoints = {st: Path(p) for st, p in job.checkpoints}
-        models = (load_models(m, checkpoints, device=resolve_device(job.device), strict_config=job.strict)
-                  if checkpoints else {})
-        bar = tqdm(total=len(todo), desc=f"sample {folder.name}", disable=not job.progress, dynamic_ncols=True, leave=False)
-        t0 = time.perf_counter()
-        bs = max(1, cfg.bench.sample_batch_size)
-        for start in range(0, len(todo), bs):
-            chunk = todo[start:start + bs]
-            shapes = [ds[sid] for sid, _ in chunk]
-            seeds = [texture_seed(cfg.seed, sid, k) for sid, k in chunk]
-            with torch.no_grad():
-                textures = m.sample(models, shapes, seeds, progress=False, **dict(job.knobs))
-            for (sid, k), tex in zip(chunk, textures):
-                sample_folder.write_texture(folder, sid, k, tex)
-            bar.update(len(chunk))
-        bar.close()
-        seconds = (time.perf_counter() - t0) / len(todo)
-    entries = [sample_folder.manifest_entry(sid, k, texture_seed(cfg.seed, sid, k))
+    if not todo:
+        return {"seconds": 0.0, "made": 0}
+    ds = CategoryDataset(job.data_root, job.category)
+    m = get_method(job.method, cfg)
+    checkpoints = {st: Path(p) for st, p in job.checkpoints}
+    models = (load_models(m, checkpoints, device=resolve_device(job.device), strict_config=job.strict)
+              if checkpoints else {})
+    bar = tqdm(total=len(todo), desc=f"sample {folder.name}", disable=not job.progress, dynamic_ncols=True, leave=False)
+    t0 = time.perf_counter()
+    bs = max(1, cfg.bench.sample_batch_size)
+    for start in range(0, len(todo), bs):
+        chunk = todo[start:start + bs]
+        shapes = [ds[sid] for sid, _ in chunk]
+        seeds = [texture_seed(cfg.seed, sid, k) for sid, k in chunk]
+        with torch.no_grad():
+            textures = m.sample(models, shapes, seeds, progress=False, **dict(job.knobs))
+        for (sid, k), tex in zip(chunk, textures):
+            sample_folder.write_texture(folder, sid, k, tex)
+        bar.update(len(chunk))
+    bar.close()
+    return {"seconds": time.perf_counter() - t0, "made": len(todo)}
+
+
+def finish_samples(job: SampleJob, parts: list[dict]) -> dict:
+    """Write samples.json for every texture of the set once its shards are done.
+    Returns {seconds_per_texture (None when nothing was made), textures}."""
+    from pointuv.train.seeds import texture_seed
+
+    folder = Path(job.folder)
+    made = sum(p["made"] for p in parts)
+    entries = [sample_folder.manifest_entry(sid, k, texture_seed(job.cfg.seed, sid, k))
                for sid in job.ids for k in range(job.samples)]
     sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
-    return {"seconds_per_texture": seconds, "textures": len(entries)}
+    return {"seconds_per_texture": sum(p["seconds"] for p in parts) / made if made else None, "textures": len(entries)}

@@ -4,11 +4,18 @@
 `init_distributed()` reads them and joins the group (nccl on CUDA, gloo on CPU). Without those
 variables everything runs in one process and the helpers here are no-ops. The training loop
 only asks `current()` where it stands, so it runs the same inside and outside torchrun.
+
+The evaluation side (`eval.shards`) also runs whole jobs on one rank of a group (a training
+stage, one shard of a sample set): inside `local_process()` `current()` answers "one process",
+so such a job does no collectives and writes its files as rank 0 would. `gather_to_main` and
+`broadcast_from_main` move picklable results between ranks.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
+from typing import Any, Iterator
 
 import torch
 import torch.distributed as dist
@@ -64,11 +71,60 @@ def init_distributed(backend: str | None = None) -> DistInfo:
     return current()
 
 
+_LOCAL_DEPTH = 0     # > 0 inside `local_process()`
+
+
 def current() -> DistInfo:
-    """This process's rank and world size (1 process when no group is initialised)."""
+    """This process's rank and world size (1 process when no group is initialised, or inside
+    `local_process()`)."""
+    if _LOCAL_DEPTH:
+        return DistInfo(0, 1, _env_int("LOCAL_RANK", 0))
     if dist.is_available() and dist.is_initialized():
         return DistInfo(dist.get_rank(), dist.get_world_size(), _env_int("LOCAL_RANK", dist.get_rank()))
     return DistInfo()
+
+
+def group_info() -> DistInfo:
+    """The process group's rank and size, even inside `local_process()`."""
+    if dist.is_available() and dist.is_initialized():
+        return DistInfo(dist.get_rank(), dist.get_world_size(), _env_int("LOCAL_RANK", dist.get_rank()))
+    return DistInfo()
+
+
+@contextlib.contextmanager
+def local_process() -> Iterator[None]:
+    """Run a block as if this were the only process (rank 0 of 1), keeping LOCAL_RANK's device.
+
+    For work one rank does alone while the others do other work: a training stage trained
+    here takes the one-process code path (no DDP, no barriers), so its checkpoint is the one a
+    single process writes.
+    """
+    global _LOCAL_DEPTH
+    _LOCAL_DEPTH += 1
+    try:
+        yield
+    finally:
+        _LOCAL_DEPTH -= 1
+
+
+def gather_to_main(obj: Any) -> list[Any] | None:
+    """Every rank's picklable `obj`, in rank order, on rank 0 (None on the others); [obj]
+    outside a group."""
+    info = group_info()
+    if not info.distributed:
+        return [obj]
+    out = [None] * info.world_size if info.is_main else None
+    dist.gather_object(obj, out, dst=0)
+    return out
+
+
+def broadcast_from_main(obj: Any) -> Any:
+    """Rank 0's picklable `obj` on every rank (`obj` itself outside a group)."""
+    if not group_info().distributed:
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
 
 
 def shutdown() -> None:
@@ -120,4 +176,10 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
 
 def barrier() -> None:
     if current().distributed:
+        dist.barrier()
+
+
+def group_barrier() -> None:
+    """A barrier over the whole group, also inside `local_process()`."""
+    if group_info().distributed:
         dist.barrier()

@@ -1,0 +1,164 @@
+"""`pointuv bench` under torchrun (`eval.shards`): shard assignment, feature gathering, and the
+micro bench on 2 and 3 CPU processes (gloo) giving the one-process run's metrics and texture
+bytes, including a rerun after one rank is killed midway."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.feature_sets import FeatureSet
+from eval.schema import load_metrics
+from eval.shards import gather_features, in_id_order, shard_of
+from eval.stages import BenchError, ShardedWork
+from micro_run import MICRO, REPO, bench_env, micro_run_dir
+from test_bench import _comparable
+
+
+@pytest.fixture(scope="session")
+def micro_run(tmp_path_factory) -> Path:
+    return micro_run_dir(tmp_path_factory)
+
+
+# --------------------------------------------------------------------------- units
+
+
+def test_shards_partition_sorted_ids_whatever_the_order():
+    ids = [f"chair/{i:03d}" for i in range(10)] + ["table/a", "table/b"]
+    rng = np.random.default_rng(0)
+    for world in (1, 2, 3, 5, 13):
+        shards = [shard_of(ids, r, world) for r in range(world)]
+        assert sorted(i for s in shards for i in s) == sorted(ids)             # a partition
+        shuffled = list(rng.permutation(ids))
+        assert [shard_of(shuffled, r, world) for r in range(world)] == shards  # listing order does not matter
+        assert max(map(len, shards)) - min(map(len, shards)) <= 1              # balanced
+    assert shard_of(ids, 1, 3) == sorted(ids)[1::3]
+    assert shard_of(["b", "a"], 2, 3) == []
+    with pytest.raises(ValueError, match="rank 3 outside a group of 3"):
+        shard_of(ids, 3, 3)
+
+
+def _features(ids, samples=1, views=2, seed=0):
+    rng = np.random.default_rng(seed)
+    n = len(ids) * samples * views
+    return FeatureSet(rng.standard_normal((n, 5)).astype(np.float32), np.repeat(np.asarray(ids, str), samples * views),
+                      np.tile(np.arange(views), len(ids) * samples), np.tile(np.repeat(np.arange(samples), views), len(ids)))
+
+
+def test_gathered_features_equal_the_whole_set():
+    ids = ["c", "a", "d", "b", "e"]
+    whole = _features(ids, samples=2)
+    parts = [whole.subset(shard_of(ids, r, 3)) for r in range(3)]
+    for order in ([0, 1, 2], [2, 0, 1]):
+        got = gather_features([parts[i] for i in order] + [None], ids)
+        for k in ("features", "groups", "views", "samples"):
+            assert np.array_equal(getattr(got, k), getattr(whole, k)), k
+    assert np.array_equal(in_id_order(whole, ids).features, whole.features)
+    with pytest.raises(BenchError, match="outside the stage: x"):
+        in_id_order(_features(["x"]), ids)
+    with pytest.raises(BenchError, match="no features were gathered"):
+        gather_features([None, None], ids)
+
+
+def test_sharded_work_run_is_prepare_then_every_id():
+    calls = []
+    work = ShardedWork(("b", "a"), lambda sub: calls.append(("shard", sub)) or len(sub),
+                       lambda parts: {"n": sum(parts)}, lambda: calls.append("prepare"))
+    assert work.run() == {"n": 2} and calls == ["prepare", ("shard", ["b", "a"])]
+
+
+# --------------------------------------------------------------------------- torchrun end to end
+
+REDO = ("sample:", "render:", "features:", "metrics", "artifacts")
+
+
+def _run_without_sampling(micro_run: Path, dst: Path) -> Path:
+    """A copy of the one-process run keeping data and trained stages, G-buffers included;
+    samples, renders, features (and their caches), artifacts, metrics are redone."""
+    shutil.copytree(micro_run, dst, ignore=shutil.ignore_patterns("samples", "renders", "features", "real", "artifacts",
+                                                                    "report", "metrics.json"))
+    for m in (dst / ".stages").glob("*.json"):
+        if m.stem.startswith(REDO):
+            m.unlink()
+    return dst
+
+
+def _torchrun(run: Path, n: int) -> list[str]:
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n),
+            "-m", "pointuv.cli", "bench", "--config", str(MICRO), "--out", str(run), "--quiet"]
+
+
+def _assert_same_as_one_process(run: Path, micro_run: Path) -> None:
+    assert _comparable(load_metrics(run)) == _comparable(load_metrics(micro_run))
+    pngs = sorted(p.relative_to(micro_run) for p in (micro_run / "samples").rglob("*.png"))
+    assert pngs and pngs == sorted(p.relative_to(run) for p in (run / "samples").rglob("*.png"))
+    for p in pngs:
+        assert (run / p).read_bytes() == (micro_run / p).read_bytes(), p
+    for f in (micro_run / "features").glob("*.npz"):
+        a, b = FeatureSet.load(f), FeatureSet.load(run / "features" / f.name)
+        assert np.array_equal(a.features, b.features) and np.array_equal(a.groups, b.groups), f.name
+    for name in {p.parts[1] for p in pngs}:
+        a, b = (json.loads((r / "samples" / name / "samples.json").read_text()) for r in (run, micro_run))
+        assert a.pop("data") == str(run / "data") and b.pop("data") == str(micro_run / "data")    # the copy's root
+        assert a == b, name
+
+
+def _ranks(pid: int) -> dict[int, int]:
+    """rank -> pid of the worker processes torchrun `pid` started (from /proc)."""
+    out = {}
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            env = dict(kv.split("=", 1) for kv in Path(f"/proc/{child}/environ").read_bytes().decode().split("\0") if "=" in kv)
+        except OSError:
+            continue
+        if "RANK" in env:
+            out[int(env["RANK"])] = int(child)
+    return out
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_match_one(micro_run, tmp_path):
+    run = _run_without_sampling(micro_run, tmp_path / "two")
+    proc = subprocess.run(_torchrun(run, 2), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    _assert_same_as_one_process(run, micro_run)
+    log = (run / "bench.log").read_text()
+    assert "sample:pointuv: start (2 shapes over 2 ranks)" in log and "metrics: done" in log
+
+
+@pytest.mark.slow
+def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
+    """Kill rank 1 of 2 once a sample set has textures, rerun with 3 processes: textures
+    written before the kill are kept as they were, and the result is the one-process run's."""
+    run = _run_without_sampling(micro_run, tmp_path / "killed")
+    proc = subprocess.Popen(_torchrun(run, 2), cwd=REPO, env=bench_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    first = run / "samples"
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None and not any(first.rglob("*.png")):
+        time.sleep(0.01)
+    ranks = _ranks(proc.pid) if proc.poll() is None else {}
+    assert 1 in ranks, "the run finished or failed before a rank could be killed"
+    os.kill(ranks[1], signal.SIGKILL)
+    try:
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode != 0
+    assert not (run / "metrics.json").exists()
+    kept = {p: p.stat().st_mtime_ns for p in (run / "samples").rglob("*.png")}
+    assert kept
+
+    done = subprocess.run(_torchrun(run, 3), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
+    assert done.returncode == 0, done.stderr[-5000:]
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())      # finished textures not made again
+    _assert_same_as_one_process(run, micro_run)
