@@ -62,6 +62,7 @@ from eval.tasks import SampleJob, TrainJob, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.precision import check_precision, non_default
 
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
 
@@ -96,6 +97,7 @@ class Bench:
         self.out.mkdir(parents=True, exist_ok=True)
         self.protocol = protocol_from_config(cfg.eval)
         check_config(cfg, self.protocol)
+        check_precision(cfg.bench.precision, cfg.bench.tf32)
         self.runner = runner or stage_runner(self.out, quiet=opts.quiet, progress=opts.progress)
         self.cache = EvalCache(self.out / "cache")
         self.data = data
@@ -113,6 +115,7 @@ class Bench:
 
         protocol = protocol_from_config(cfg.eval)
         check_config(cfg, protocol)
+        check_precision(cfg.bench.precision, cfg.bench.tf32)
         out = Path(opts.out)
         out.mkdir(parents=True, exist_ok=True)
         runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
@@ -197,7 +200,8 @@ class Bench:
         """The stage writing `s.samples` textures per shape of `ids` into samples/<set>/."""
         records = self.stage_records(s.method, checkpoints)
         fingerprint = {"method": s.method, "knobs": s.knob_dict, "stages": {k: dataclasses.asdict(v) for k, v in records.items()},
-                       "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE}
+                       "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE,
+                       **non_default(self.cfg.bench.precision, self.cfg.bench.tf32)}
         paths = tuple((st, str(Path(r.checkpoint) if Path(r.checkpoint).is_absolute() else self.out / r.checkpoint))
                       for st, r in records.items())
         task = SampleJob(self.cfg, s.method, s.knobs, tuple(ids), s.samples, str(self.dataset.root), self.dataset.category,

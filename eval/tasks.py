@@ -91,9 +91,11 @@ def sample_work(job: SampleJob) -> ShardedWork:
 
 def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     """Write the missing textures of the shapes `ids` (a subset of `job.ids`), in batches of
-    `cfg.bench.sample_batch_size` shapes per denoiser call. Returns {seconds, made}: the
+    `cfg.bench.sample_batch_size` shapes per denoiser call, in the arithmetic of
+    `cfg.bench.precision` / `cfg.bench.tf32` (`pointuv.precision`). Returns {seconds, made}: the
     sampling seconds (after loading the models) and the number of textures written."""
     from pointuv.methods.registry import get_method
+    from pointuv.precision import numerics
     from pointuv.train.checkpoint import load_models
     from pointuv.train.distributed import resolve_device
     from pointuv.train.seeds import texture_seed
@@ -107,8 +109,8 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     ds = CategoryDataset(job.data_root, job.category)
     m = get_method(job.method, cfg)
     checkpoints = {st: Path(p) for st, p in job.checkpoints}
-    models = (load_models(m, checkpoints, device=resolve_device(job.device), strict_config=job.strict)
-              if checkpoints else {})
+    device = resolve_device(job.device)
+    models = load_models(m, checkpoints, device=device, strict_config=job.strict) if checkpoints else {}
     bar = tqdm(total=len(todo), desc=f"sample {folder.name}", disable=not job.progress, dynamic_ncols=True, leave=False)
     t0 = time.perf_counter()
     bs = max(1, cfg.bench.sample_batch_size)
@@ -116,10 +118,10 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
         chunk = todo[start:start + bs]
         shapes = [ds[sid] for sid, _ in chunk]
         seeds = [texture_seed(cfg.seed, sid, k) for sid, k in chunk]
-        with torch.no_grad():
+        with torch.no_grad(), numerics(device, cfg.bench.precision, cfg.bench.tf32):
             textures = m.sample(models, shapes, seeds, progress=False, **dict(job.knobs))
         for (sid, k), tex in zip(chunk, textures):
-            sample_folder.write_texture(folder, sid, k, tex)
+            sample_folder.write_texture(folder, sid, k, tex.float())
         bar.update(len(chunk))
     bar.close()
     return {"seconds": time.perf_counter() - t0, "made": len(todo)}

@@ -190,6 +190,8 @@ class BenchConfig:
     ])                               # methods sampled eval.lpips_samples times per shape
     sweep_method: str = "pointuv"    # method whose t_c is swept over eval.t_c_sweep ("" = no sweep)
     sample_batch_size: int = 4       # shapes sampled together (results do not depend on it)
+    precision: str = "fp32"          # sampling denoiser arithmetic: "fp32" | "bf16" (autocast); pointuv.precision
+    tf32: bool = False               # allow TF32 matmuls / convolutions when sampling on CUDA (no effect on a CPU)
     workers: int = 1                 # processes training stages / sampling sets in parallel
                                      # (each gets cpu_count // workers torch threads)
     gallery_shapes: int = 6          # rows of the gallery figure
