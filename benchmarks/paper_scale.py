@@ -8,13 +8,15 @@ device torch finds (`--device` overrides), measured side by side in one run:
 - sampling: seconds per mesh of the Point-UV cascade (coarse then fine, each `n` steps), full
   1024 + 1024 and respaced 50 + 50. Runs of two step counts give the per-step and the fixed
   cost (structures, coarse / smooth maps); on a CPU the full and respaced times are that
-  per-step cost extrapolated, and say so. Side by side: float32, bf16 autocast and (on CUDA)
-  TF32 (`pointuv.precision`); the fine denoiser with a batch of meshes per call against one
-  mesh per call; the fine denoiser under `torch.compile` against eager;
+  per-step cost extrapolated, and say so. On CUDA side by side: float32, bf16 autocast and
+  TF32 (`pointuv.precision`); a CPU samples in float32 (bf16 there is emulated: `--cpu-bf16`
+  times one denoiser call). The fine denoiser with a batch of meshes per call against one mesh
+  per call, and under `torch.compile` against eager (on CUDA; `--compile` on a CPU, where
+  compiling takes minutes);
 - evaluation: protocol images (4 views at 512) per second through `eval.api.fake_features`
   with G-buffers cached, and its ratio to the Inception forward alone on the same images.
 
-    .venv/bin/python benchmarks/paper_scale.py                  # ~5 minutes on one CPU thread
+    .venv/bin/python benchmarks/paper_scale.py                  # under 5 minutes on one CPU thread
     .venv/bin/python benchmarks/paper_scale.py --device cuda    # the same script on a GPU
 
 Paper reference: about 30 s per mesh for the full cascade on a GPU (section 4).
@@ -77,6 +79,20 @@ def _shapes(cfg, n: int):
 # --------------------------------------------------------------------------- training
 
 
+def _forked_step(fn: Callable[[], None]) -> tuple[float, float]:
+    """(seconds, peak MiB above its start) of one call of fn, run in a forked child
+    (`benchmarks/model.peak_rss_mib`); the child hands its time back through a file."""
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("r") as f:
+        def timed() -> None:
+            t = _timed(fn, torch.device("cpu"))
+            with open(f.name, "w") as out:
+                out.write(repr(t))
+        peak = MODEL.peak_rss_mib(timed)
+        return float(open(f.name).read()), peak
+
+
 def bench_training(cfg, method, device, batch: int, repeats: int) -> list[Row]:
     """One optimiser step (forward, backward, AdamW) per stage at `batch`, and its peak memory."""
     rows = []
@@ -87,13 +103,17 @@ def bench_training(cfg, method, device, batch: int, repeats: int) -> list[Row]:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
         if stage == "coarse":
             sched, cache = Schedule.from_config(cfg.coarse.diffusion), StructureCache()
+            cache.batch(model, shapes, torch.stack([torch.from_numpy(s.points) for s in shapes]).to(device))
             loss_fn = lambda g: coarse_training_loss(model, shapes, sched, cfg.coarse, g, structures=cache)  # noqa: E731
-            note = f"K={cfg.data.num_points}, structures cached"
+            note = f"K={cfg.data.num_points}, PVCNN2 structures built before timing"
         else:
             sched, bank, conds = Schedule.from_config(cfg.fine.diffusion), RenderBank.from_config(cfg.fine), ConditionCache()
+            for sh in shapes:              # built once per shape in training too
+                bank.patches(sh)
+                conds(sh)
             loss_fn = lambda g: fine_training_loss(model, shapes, sched, cfg.fine, g, bank, conds)  # noqa: E731
             note = (f"R={cfg.data.resolution}, render loss weight {cfg.fine.render_loss_weight} at "
-                    f"{cfg.fine.render_resolution} (bank built before timing)")
+                    f"{cfg.fine.render_resolution} (patch bank built before timing)")
 
         def step(i: int) -> None:
             loss = loss_fn([torch.Generator().manual_seed(i * batch + b) for b in range(batch)])
@@ -101,10 +121,13 @@ def bench_training(cfg, method, device, batch: int, repeats: int) -> list[Row]:
             loss["loss"].mean().backward()
             opt.step()
 
-        step(0)                                        # warm-up: allocations, optimiser state, caches
-        with MODEL.PeakMemory(device) as mem:
-            t = min(_timed(lambda i=i: step(i + 1), device) for i in range(repeats))
-        peak = mem.mib if device.type == "cuda" else MODEL.peak_rss_mib(lambda: step(repeats + 1))
+        if device.type == "cuda":
+            step(0)                                    # warm-up: allocations, optimiser state, cuDNN plans
+            with MODEL.PeakMemory(device) as mem:
+                t = min(_timed(lambda i=i: step(i + 1), device) for i in range(repeats))
+            peak = mem.mib
+        else:                                          # a CPU step is long: one step, timed and measured in a fork
+            t, peak = _forked_step(lambda: step(0))
         MODEL._progress(f"train {stage}: {t:.3g} s/step at batch {batch}, peak +{peak:.0f} MiB")
         rows += [Row("train", stage, f"step, batch {batch}", t, "s", note),
                  Row("train", stage, f"steps per second, batch {batch}", 1.0 / t, "1/s"),
@@ -123,15 +146,16 @@ def _cascade(method, models, shapes, steps: int, device, precision: str = "fp32"
 
 
 def bench_sampling(cfg, method, device, measured: tuple[int, int], full: bool) -> list[Row]:
-    """Seconds per mesh of the cascade, full and respaced, per arithmetic."""
+    """Seconds per mesh of the cascade, full and respaced; on CUDA also in bf16 and TF32 (on a
+    CPU bf16 is emulated and far slower: its cost is measured on one denoiser call instead)."""
     T, few = cfg.fine.diffusion.steps, 50
     torch.manual_seed(0)
     models = {st: method.build_model(st).to(device).eval() for st in method.stages()}
     shape = _shapes(cfg, 1)
-    _cascade(method, models, shape, 1, device)                      # warm-up
+    if device.type == "cuda":
+        _cascade(method, models, shape, 1, device)                  # warm-up
     rows, per_step = [], {}
-    modes = [("fp32", "fp32", False), ("bf16", "bf16", False)] + ([("tf32", "fp32", True)] if device.type == "cuda" else [])
-    for label, precision, tf32 in modes:
+    for label, precision, tf32 in MODES if device.type == "cuda" else MODES[:1]:
         a, b = measured
         ta, tb = (_cascade(method, models, shape, n, device, precision, tf32) for n in (a, b))
         step = (tb - ta) / (b - a)                                  # one coarse + one fine step
@@ -151,31 +175,40 @@ def bench_sampling(cfg, method, device, measured: tuple[int, int], full: bool) -
     return rows
 
 
-def bench_denoiser(cfg, method, device, batch: int, repeats: int, compile_: bool) -> list[Row]:
-    """The fine U-Net's denoiser call: a batch of meshes against one mesh per call, and
-    torch.compile against eager (after its compilation, timed apart)."""
+MODES = (("fp32", "fp32", False), ("bf16", "bf16", False), ("tf32", "fp32", True))   # label, bench.precision, bench.tf32
+
+
+def bench_denoiser(cfg, method, device, batch: int, repeats: int, compile_: bool, cpu_bf16: bool) -> list[Row]:
+    """The fine U-Net's denoiser call: a batch of meshes against one mesh per call, bf16 (and
+    TF32 on CUDA) against float32, torch.compile against eager (its compilation timed apart)."""
     torch.manual_seed(0)
     net = method.build_model("fine").to(device).eval()
     r, g = cfg.data.resolution, torch.Generator().manual_seed(0)
 
-    def per_mesh(fn, n: int) -> float:
-        """Fastest call over `repeats` (after one untimed call) divided by the n meshes it denoises."""
+    def per_mesh(fn, n: int, precision: str = "fp32", tf32: bool = False, warm: bool = device.type == "cuda") -> float:
+        """Fastest call over `repeats` (after one untimed call when `warm`) divided by the n meshes it denoises."""
         maps = lambda c: (torch.rand(n, c, r, r, generator=g) * 2 - 1).to(device)  # noqa: E731
         args = (maps(3), torch.full((n,), 500, dtype=torch.long, device=device), maps(7),
                 maps(3) if net.use_coarse else None, maps(3) if net.use_smooth else None)
-        with torch.no_grad():
-            fn(*args)
+        with torch.no_grad(), numerics(device, precision, tf32):
+            if warm:
+                fn(*args)
             return min(_timed(lambda: fn(*args), device) for _ in range(repeats)) / n
 
     rows = []
     one, many = per_mesh(net, 1), per_mesh(net, batch)
     rows += [Row("denoiser", "fine", "one mesh per call, s/mesh", one, "s"),
              Row("denoiser", "fine", f"{batch} meshes per call, s/mesh", many, "s"),
-             Row("denoiser", "fine", f"batched / single per mesh", many / one, "x")]
+             Row("denoiser", "fine", "batched / single per mesh", many / one, "x")]
+    for label, precision, tf32 in MODES[1:] if device.type == "cuda" else MODES[1:2] * cpu_bf16:
+        t = per_mesh(net, 1, precision, tf32)
+        MODEL._progress(f"denoiser {label}: {t:.3g} s vs fp32 {one:.3g} s per call")
+        rows.append(Row("denoiser", "fine", f"{label} / fp32 per call", t / one, "x",
+                        "" if device.type == "cuda" else "CPU: bf16 matmuls without native support"))
     if compile_:
         compiled = torch.compile(net)
         t0 = time.perf_counter()
-        c = per_mesh(compiled, 1)            # its untimed first call compiles
+        c = per_mesh(compiled, 1, warm=True)   # its untimed first call compiles
         t_compile = time.perf_counter() - t0 - c * (repeats + 1)
         MODEL._progress(f"torch.compile: {t_compile:.1f} s to compile, {c:.3g} vs eager {one:.3g} s per call")
         rows += [Row("denoiser", "fine", "torch.compile first call", t_compile, "s", "compilation"),
@@ -225,11 +258,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sample-batch", type=int, default=None,
                    help="meshes per denoiser call in the batching row (default bench.sample_batch_size on CUDA, 2 on a CPU)")
     p.add_argument("--measured-steps", type=int, nargs=2, default=None, metavar=("A", "B"),
-                   help="cascade step counts actually run (default 1 3 on a CPU, 10 50 on CUDA)")
+                   help="cascade step counts actually run (default 1 2 on a CPU, 10 50 on CUDA)")
     p.add_argument("--full", action="store_true", default=None, help="run the 1024-step cascade (default on CUDA only)")
     p.add_argument("--repeats", type=int, default=None, help="timed repeats, fastest counts (default 1 on a CPU, 3 on CUDA)")
     p.add_argument("--eval-meshes", type=int, default=2)
-    p.add_argument("--no-compile", action="store_true", help="skip the torch.compile measurement")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="measure torch.compile (default on CUDA only: on a CPU compiling takes minutes)")
+    p.add_argument("--cpu-bf16", action="store_true",
+                   help="also time a bf16 denoiser call on a CPU (without native bf16 it is emulated: tens of times slower)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -239,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     method = get_method("pointuv", cfg)
     batch = args.batch or (cfg.train.batch_size if cuda else 1)
     sample_batch = args.sample_batch or (cfg.bench.sample_batch_size if cuda else 2)
-    measured = tuple(args.measured_steps or ((10, 50) if cuda else (1, 3)))
+    measured = tuple(args.measured_steps or ((10, 50) if cuda else (1, 2)))
     full = cuda if args.full is None else args.full
     repeats = args.repeats or (3 if cuda else 1)
     name = torch.cuda.get_device_name(device) if cuda else f"cpu, {torch.get_num_threads()} threads"
@@ -249,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     rows = bench_training(cfg, method, device, batch, repeats)
     rows += bench_sampling(cfg, method, device, measured, full)
-    rows += bench_denoiser(cfg, method, device, sample_batch, repeats, not args.no_compile)
+    rows += bench_denoiser(cfg, method, device, sample_batch, repeats, cuda if args.compile is None else args.compile,
+                           args.cpu_bf16)
     rows += bench_evaluation(device, args.eval_meshes, repeats)
     print(MODEL.format_table(rows))
     print(f"{time.perf_counter() - t0:.0f} s in all")

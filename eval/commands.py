@@ -219,24 +219,48 @@ def _weights_sha1(cfg, protocol) -> str:
 
 
 def run_evaluate(args) -> int:
+    """FID / KID (and LPIPS) of a texture folder; under torchrun each rank extracts the features
+    of its shard of the shapes and rank 0 computes and writes the result (`eval.shards`)."""
+    from pointuv.train import distributed
+
+    info = distributed.init_distributed()
+    try:
+        return _evaluate(args, info)
+    finally:
+        distributed.shutdown()
+
+
+def _evaluate(args, info) -> int:
     from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
+    from eval.shards import evaluate_sharded
     from pointuv.data.shape import PreparedDataset
     from pointuv.io import atomic_write_json
 
     cfg, protocol = _protocol(args)
     dataset = PreparedDataset(args.data)
-    shapes = dataset.shapes(args.split)
-    if not shapes:
+    ids = dataset.ids(args.split)
+    if not ids:
         raise ValueError(f"{args.data}: split {args.split!r} has no prepared shapes")
     cache = None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval")
-    textures, notes = load_texture_folder(args.textures, shapes)
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    res = evaluate_textures(shapes, textures, protocol, cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed,
-                            weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size)
-    res.warnings.extend(notes)
+    shapes = textures = None
+    if info.distributed:
+        res = evaluate_sharded(dataset, ids, args.textures, protocol, cache, boot, cfg.bootstrap_seed,
+                               cfg.inception_weights or None, cfg.batch_size)
+        if not info.is_main:
+            return 0
+    else:
+        shapes = dataset.shapes(args.split)
+        textures, notes = load_texture_folder(args.textures, shapes)
+        res = evaluate_textures(shapes, textures, protocol, cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed,
+                                weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size)
+        res.warnings.extend(notes)
     print(res.summary())
     out = {**res.to_json(), "mode": "textures", "data": str(args.data), "split": args.split, "textures": str(args.textures)}
-    if args.lpips:
+    if args.lpips:                       # on rank 0 alone under torchrun
+        if shapes is None:
+            shapes = dataset.shapes(args.split)
+            textures, _ = load_texture_folder(args.textures, shapes)
         per_shape = {}
         for s in shapes:
             ks = sorted(k for sid, k in textures if sid == s.shape_id)

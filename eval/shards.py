@@ -35,20 +35,14 @@ import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
+__all__ = ["ShardedRunner", "evaluate_sharded", "gather_features", "in_id_order", "shard_of", "stage_runner"]
+
 import numpy as np
 
 from eval.stages import BenchError, StageJob, StageRunner, StageTime
 from pointuv.io import atomic_write_json, content_hash
 from pointuv.train import distributed
-from pointuv.train.distributed import DistInfo
-
-
-def shard_of(ids: Sequence[str], rank: int, world_size: int) -> list[str]:
-    """The ids rank `rank` of `world_size` works on: every world_size-th of the sorted ids,
-    starting at `rank` (returned sorted). The shards partition `ids` whatever its order."""
-    if not 0 <= rank < world_size:
-        raise ValueError(f"rank {rank} outside a group of {world_size} processes")
-    return sorted(set(ids))[rank::world_size]
+from pointuv.train.distributed import DistInfo, shard_of
 
 
 def in_id_order(fs, ids: Sequence[str]):
@@ -199,6 +193,49 @@ class ShardedRunner(StageRunner):
                 # stage seconds: the compute of every rank (what one process would spend)
                 outcome = (result, sum(s for _, s, _ in gathered) + t_combine, err, 0)
         self._finish({j.name: outcome}, time.perf_counter() - t_wall, results, [j])
+
+
+def evaluate_sharded(dataset, ids: Sequence[str], textures_folder: Path, protocol, cache_dir: Path | None,
+                     bootstrap: int, bootstrap_seed: int, weights_path: str | None, batch_size: int):
+    """`pointuv evaluate` under torchrun: each rank loads, renders and extracts the real and
+    generated features of its shard of `ids`; rank 0 gathers them and computes FID / KID.
+
+    Returns the `eval.feature_sets.EvalResult` on rank 0 (what `eval.api.evaluate_textures`
+    gives for the same shapes, rows in the order of `ids`), None on the other ranks.
+    """
+    from eval.extraction import fake_features, real_features
+    from eval.feature_sets import compute_metrics
+    from eval.features import file_sha1, resolve_inception_weights
+    from eval.renders import EvalInputError
+    from pointuv.data.samples import load_texture_folder
+
+    info = distributed.group_info()
+    if len(set(ids)) < 2:
+        raise EvalInputError(f"evaluation needs at least 2 meshes, got {len(set(ids))}")
+    kw = dict(protocol=protocol, cache_dir=cache_dir, progress=False, weights_path=weights_path, batch_size=batch_size)
+
+    def extract(mine: list[str]):
+        shapes = [dataset[i] for i in mine]
+        if not shapes:
+            return None, None, []
+        textures, notes = load_texture_folder(textures_folder, shapes)
+        return real_features(shapes, **kw), fake_features(shapes, textures, **kw), notes
+
+    part, _, error = _attempt(extract, shard_of(ids, info.rank, info.world_size))
+    gathered = distributed.gather_to_main((part, error))
+    failed = distributed.broadcast_from_main(
+        [f"rank {r}: {e}" for r, (_, e) in enumerate(gathered) if e is not None] if info.is_main else None)
+    if failed:
+        raise EvalInputError("; ".join(failed))
+    if not info.is_main:
+        return None
+    parts = [p for p, _ in gathered]
+    real = gather_features([p[0] for p in parts], ids)
+    fake = gather_features([p[1] for p in parts], ids)
+    sha1 = file_sha1(resolve_inception_weights(weights_path, protocol.weights_sha1))
+    res = compute_metrics(real, fake, protocol, sha1, bootstrap, bootstrap_seed)
+    res.warnings.extend(n for p in parts for n in p[2])
+    return res
 
 
 def stage_runner(root: Path, quiet: bool = False, progress: bool = False) -> StageRunner:

@@ -140,6 +140,18 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_sample(args: argparse.Namespace) -> int:
+    """`pointuv sample`; under torchrun each rank samples its shard of the shapes
+    (`pointuv.train.distributed.shard_of`) and rank 0 writes the manifest with every rank's entries."""
+    from pointuv.train import distributed
+
+    info = distributed.init_distributed()
+    try:
+        return _sample(args, info)
+    finally:
+        distributed.shutdown()
+
+
+def _sample(args: argparse.Namespace, info) -> int:
     import torch
     from tqdm.auto import tqdm
 
@@ -147,6 +159,7 @@ def run_sample(args: argparse.Namespace) -> int:
     from pointuv.data import samples as sample_folder
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.textured_mesh import write_textured_mesh
+    from pointuv.precision import numerics
     from pointuv.train import distributed
     from pointuv.train.checkpoint import load_models
     from pointuv.train.seeds import texture_seed
@@ -176,19 +189,24 @@ def run_sample(args: argparse.Namespace) -> int:
             raise CLIError(f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
                            "or knobs; use another --out or --overwrite")
         entries = {f"{e['shape_id']}/{e['sample']}": e for e in old["textures"]}
-    todo = [(sid, k) for sid in ids for k in range(args.samples)
+    distributed.group_barrier()          # every rank has read the old manifest before rank 0 rewrites it
+    mine = distributed.shard_of(ids, info.rank, info.world_size)
+    todo = [(sid, k) for sid in mine for k in range(args.samples)
             if not (f"{sid}/{k}" in entries and sample_folder.texture_path(out, sid, k).is_file())]
+    made: dict[str, dict] = {}
 
     def save_manifest() -> None:
-        sample_folder.write_manifest(out, fingerprint, entries.values(), checkpoint=args.checkpoint, data=dataset.root)
+        if info.is_main:
+            sample_folder.write_manifest(out, fingerprint, entries.values(), checkpoint=args.checkpoint, data=dataset.root)
 
-    bar = tqdm(total=len(todo), desc=f"sample {method.variant}", disable=args.quiet)
+    bar = tqdm(total=len(todo), desc=f"sample {method.variant}", disable=args.quiet or not info.is_main)
     for start in range(0, len(todo), args.batch_size):
         chunk = todo[start:start + args.batch_size]
         shapes = [dataset[sid] for sid, _ in chunk]
         seeds = [texture_seed(args.seed, sid, k) for sid, k in chunk]
-        with torch.no_grad():
+        with torch.no_grad(), numerics(device, cfg.bench.precision, cfg.bench.tf32):
             textures = method.sample(models, shapes, seeds, progress=False, **knobs)
+        textures = [t.float() for t in textures]
         extras = method.sample_intermediates()
         for j, ((sid, k), shape, tex, seed) in enumerate(zip(chunk, shapes, textures, seeds)):
             sample_folder.write_texture(out, sid, k, tex)
@@ -197,12 +215,19 @@ def run_sample(args: argparse.Namespace) -> int:
                 sample_folder.write_intermediate(folder, name, values[j], shape.resolution)
             if not args.no_mesh:
                 write_textured_mesh(folder, shape.vertices, shape.faces, shape.uv, tex)
-            entries[f"{sid}/{k}"] = sample_folder.manifest_entry(sid, k, seed, extras)
+            entries[f"{sid}/{k}"] = made[f"{sid}/{k}"] = sample_folder.manifest_entry(sid, k, seed, extras)
         save_manifest()
         bar.update(len(chunk))
     bar.close()
+    gathered = distributed.gather_to_main(made)
+    if not info.is_main:
+        return 0
+    for part in gathered:
+        entries.update(part)
     save_manifest()
-    print(f"{len(todo)} textures written, {len(ids) * args.samples - len(todo)} already there: {out}")
+    n_made = sum(map(len, gathered))
+    print(f"{n_made} textures written, {len(ids) * args.samples - n_made} already there: {out}"
+          + (f" ({info.world_size} processes)" if info.distributed else ""))
     return 0
 
 

@@ -8,14 +8,15 @@ only asks `current()` where it stands, so it runs the same inside and outside to
 The evaluation side (`eval.shards`) also runs whole jobs on one rank of a group (a training
 stage, one shard of a sample set): inside `local_process()` `current()` answers "one process",
 so such a job does no collectives and writes its files as rank 0 would. `gather_to_main` and
-`broadcast_from_main` move picklable results between ranks.
+`broadcast_from_main` move picklable results between ranks; `shard_of` is which shape ids a
+rank works on.
 """
 from __future__ import annotations
 
 import contextlib
 import os
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import torch
 import torch.distributed as dist
@@ -105,6 +106,14 @@ def local_process() -> Iterator[None]:
         yield
     finally:
         _LOCAL_DEPTH -= 1
+
+
+def shard_of(ids: Sequence[str], rank: int, world_size: int) -> list[str]:
+    """The ids rank `rank` of `world_size` works on: every world_size-th of the sorted ids,
+    starting at `rank` (returned sorted). The shards partition `ids` whatever its order."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} outside a group of {world_size} processes")
+    return sorted(set(ids))[rank::world_size]
 
 
 def gather_to_main(obj: Any) -> list[Any] | None:
