@@ -30,7 +30,8 @@ resumed run gives the same numbers.
 Where each part lives: the stage runner and markers `eval.stages`; the data and its category
 view `eval.dataset_view`; the sample-set plan `eval.plan`; the worker tasks (train a stage,
 sample a set) `eval.tasks`; the sample folders `pointuv.data.samples`; the figures' images
-`eval.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`. This module
+`eval.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
+the split of the per-shape stages over ranks `eval.shards`. This module
 wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest).
 
 Categories: a toy run trains one model per method on all toy categories (the toy set is
