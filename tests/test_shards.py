@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,61 @@ def test_sharded_work_run_is_prepare_then_every_id():
     work = ShardedWork(("b", "a"), lambda sub: calls.append(("shard", sub)) or len(sub),
                        lambda parts: {"n": sum(parts)}, lambda: calls.append("prepare"))
     assert work.run() == {"n": 2} and calls == ["prepare", ("shard", ["b", "a"])]
+
+
+def _whole_job(name: str) -> dict:
+    from pointuv.train import distributed
+
+    if name == "bad":
+        raise RuntimeError("no such texture")
+    # inside the job the rank sees one process; the group still knows who it is
+    return {"job": name, "rank": distributed.group_info().rank, "alone": not distributed.current().distributed}
+
+
+def _rank_main(rank: int, world: int, rdzv: str, root: str) -> None:
+    import torch.distributed as dist
+
+    from eval.shards import ShardedRunner
+    from eval.stages import StageJob
+    from pointuv.train import distributed
+
+    dist.init_process_group("gloo", init_method=rdzv, rank=rank, world_size=world)
+    try:
+        runner = ShardedRunner(Path(root), distributed.current(), quiet=True)
+        out = {"whole": runner.run_all([StageJob(f"train:{i}", "train", {"i": i}, partial(_whole_job, str(i)))
+                                        for i in range(3)])}
+        seen = []
+        work = ShardedWork(("d", "a", "c", "b", "e"), lambda sub: seen.append(sub) or {r: rank for r in sub},
+                           lambda parts: dict(sorted(kv for p in parts for kv in p.items())))
+        out["sharded"] = runner.run("sample:x", "sample", {"x": 1}, work.run, shard=work)
+        out["mine"] = seen
+        out["again"] = runner.run("sample:x", "sample", {"x": 1}, work.run, shard=work)    # cached: runs nothing
+        try:
+            runner.run_all([StageJob("a", "k", 1, partial(_whole_job, "ok")), StageJob("b", "k", 2, partial(_whole_job, "bad"))])
+        except BenchError as e:
+            out["error"] = str(e)
+        (Path(root) / f"rank{rank}.json").write_text(json.dumps(out))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_sharded_runner_spreads_shards_gathers_and_names_a_failing_rank(tmp_path):
+    """Two gloo processes (file rendezvous): whole stages on alternating ranks, a sharded stage
+    split by sorted id, one marker per stage written by rank 0, a failure named on every rank."""
+    import torch.multiprocessing as mp
+
+    mp.spawn(_rank_main, args=(2, f"file://{tmp_path / 'rdzv'}", str(tmp_path)), nprocs=2)
+    outs = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
+    for out in outs:
+        assert {k: (v["rank"], v["alone"]) for k, v in out["whole"].items()} == {
+            "train:0": (0, True), "train:1": (1, True), "train:2": (0, True)}
+        assert out["sharded"] == {"a": 0, "b": 1, "c": 0, "d": 1, "e": 0} == out["again"]
+        assert out["error"].endswith("stage b failed on rank 1: RuntimeError: no such texture "
+                                     "(rerun to continue from what was written)")
+    assert outs[0]["mine"] == [["a", "c", "e"]] and outs[1]["mine"] == [["b", "d"]]
+    markers = sorted(p.name for p in (tmp_path / ".stages").iterdir())
+    assert markers == ["a.json", "sample:x.json", "train:0.json", "train:1.json", "train:2.json"]
+    assert "b failed" not in (tmp_path / "bench.log").read_text() and "a: done" in (tmp_path / "bench.log").read_text()
 
 
 # --------------------------------------------------------------------------- torchrun end to end
