@@ -62,12 +62,19 @@ EVAL = _sibling("eval")          # make_meshes
 Row = MODEL.Row
 
 
+def _clock(device: torch.device) -> Callable[[], float]:
+    """Wall clock on CUDA; on a CPU this process's CPU time, which a machine shared with other
+    work does not inflate (the runs are single-threaded: `--threads 1`)."""
+    return time.perf_counter if device.type == "cuda" else time.process_time
+
+
 def _timed(fn: Callable[[], object], device: torch.device) -> float:
+    clock = _clock(device)
     MODEL._sync(device)
-    t0 = time.perf_counter()
+    t0 = clock()
     fn()
     MODEL._sync(device)
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def _shapes(cfg, n: int):
@@ -207,9 +214,9 @@ def bench_denoiser(cfg, method, device, batch: int, repeats: int, compile_: bool
                         "" if device.type == "cuda" else "CPU: bf16 matmuls without native support"))
     if compile_:
         compiled = torch.compile(net)
-        t0 = time.perf_counter()
+        t0 = _clock(device)()
         c = per_mesh(compiled, 1, warm=True)   # its untimed first call compiles
-        t_compile = time.perf_counter() - t0 - c * (repeats + 1)
+        t_compile = _clock(device)() - t0 - c * (repeats + 1)
         MODEL._progress(f"torch.compile: {t_compile:.1f} s to compile, {c:.3g} vs eager {one:.3g} s per call")
         rows += [Row("denoiser", "fine", "torch.compile first call", t_compile, "s", "compilation"),
                  Row("denoiser", "fine", "torch.compile / eager per call", c / one, "x", "< 1 = compile helps")]
@@ -282,14 +289,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device: {name}; torch {torch.__version__}; config {args.config.name}; training batch {batch}"
           + ("" if batch == cfg.train.batch_size else f" (the paper's is {cfg.train.batch_size}; smaller on a CPU)")
           + f"; load average {os.getloadavg()[0]:.1f}", flush=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rows = bench_training(cfg, method, device, batch, repeats)
     rows += bench_sampling(cfg, method, device, measured, full)
     rows += bench_denoiser(cfg, method, device, sample_batch, repeats, cuda if args.compile is None else args.compile,
                            args.cpu_bf16)
     rows += bench_evaluation(device, args.eval_meshes, repeats)
     print(MODEL.format_table(rows))
-    print(f"{time.perf_counter() - t0:.0f} s in all")
+    print(f"{time.perf_counter() - t0:.0f} s in all (wall), {time.process_time() - c0:.0f} s CPU time of this process; "
+          + ("times are wall clock" if cuda else "times are CPU seconds of this process (1 thread)")
+          + f"; load average {os.getloadavg()[0]:.1f}")
     return 0
 
 

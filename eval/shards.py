@@ -162,9 +162,10 @@ class ShardedRunner(StageRunner):
         t_wall = time.perf_counter()
         mine = {}
         for i, j in enumerate(jobs):
-            if i % self.info.world_size == self.info.rank:
-                self.log(f"{j.name}: start" + (f" (rank {self.info.rank})" if len(jobs) > 1 else ""))
-                mine[j.name] = (*_attempt(j.fn), self.info.rank)
+            rank = i % self.info.world_size
+            self.log(f"{j.name}: start" + (f" (rank {rank})" if len(jobs) > 1 else ""))     # rank 0 logs every rank's
+            if rank == self.info.rank:
+                mine[j.name] = (*_attempt(j.fn), rank)
         gathered = distributed.gather_to_main(mine)
         outcomes = {k: v for part in (gathered or []) for k, v in part.items()}
         self._finish(outcomes, time.perf_counter() - t_wall, results, jobs)
