@@ -18,6 +18,12 @@ Stages and the run folder (`--out`)::
     artifacts/                   texture varieties, style-cluster renders (figures)
     cache/                       content-addressed G-buffers and per-render features
     metrics.json                 everything measured (`eval.schema`)
+    .pointuv-output, .pointuv-lock   ownership marker and the run's exclusive lock (docs/outputs.md)
+
+`--out` must be new, empty, or a run folder of ours (`pointuv.outdir.claim_output_dir`; a run
+folder from before ownership markers is recognised by its `.stages/`), and one run at a time
+holds it (`bench_folder`): a second `bench` or `regress --work` on it fails at once, naming the
+holder's pid and command.
 
 A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
 `pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`.
@@ -42,8 +48,10 @@ the paper's numbers beside the measured ones for ShapeNet.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -61,8 +69,38 @@ from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.outdir import claim_output_dir, output_lock
 
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
+
+
+def claim_run_folder(out: Path) -> Path:
+    """`out` as a bench run folder of ours (created if absent), or an `OutputDirError`: a
+    non-empty folder pointuv did not write is refused untouched. A run folder an earlier version
+    wrote (it has `.stages/` but no ownership marker) is adopted."""
+    return claim_output_dir(out, "bench", legacy=lambda d: (d / ".stages").is_dir())
+
+
+@contextlib.contextmanager
+def bench_folder(out: Path, command: str | None = None, log=None):
+    """Claim `out` and hold its exclusive lock for the block (`pointuv.outdir.output_lock`).
+
+    `command` is what a second run is told holds the folder (default: this process's argv);
+    `log(line)` hears of a stale lock from a dead run that was taken over.
+
+    Raises:
+        OutputDirError: `out` is not ours; OutputLockedError: another live run holds it.
+    """
+    claim_run_folder(out)
+    with output_lock(out, command or " ".join(sys.argv)) as held:
+        if held.get("took_over") and log is not None:
+            log(f"took over the lock of {held['took_over']}")
+        yield held
+
+
+def _files_under(folder: Path) -> list[Path]:
+    """Every file a folder-filling stage wrote (what its marker vouches for)."""
+    return sorted(p for p in Path(folder).rglob("*") if p.is_file())
 
 
 @dataclass
@@ -91,8 +129,7 @@ class Bench:
 
         self.cfg = cfg
         self.opts = opts
-        self.out = Path(opts.out)
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.out = claim_run_folder(Path(opts.out))
         self.protocol = protocol_from_config(cfg.eval)
         check_config(cfg, self.protocol)
         self.runner = runner or StageRunner(self.out, quiet=opts.quiet, progress=opts.progress)
@@ -112,8 +149,7 @@ class Bench:
 
         protocol = protocol_from_config(cfg.eval)
         check_config(cfg, protocol)
-        out = Path(opts.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = claim_run_folder(Path(opts.out))
         runner = StageRunner(out, quiet=opts.quiet, progress=opts.progress)
         save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
@@ -168,7 +204,8 @@ class Bench:
                     task = TrainJob(self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress)
                     jobs[f"train:{key}"] = StageJob(
                         f"train:{key}", "train", {"stage_key": key, "data": data_hash}, partial(train_stage_task, task),
-                        on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True))
+                        on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True),
+                        outputs=lambda r: [self.out / r["checkpoint"]])
         results = self.runner.run_all(list(jobs.values()), self.cfg.bench.workers)
         return {name.split(":", 1)[1]: r["sha1"] for name, r in results.items()}
 
@@ -202,7 +239,7 @@ class Bench:
                          str(self.sample_folder(s.name)), paths, fingerprint, self.opts.device, checkpoints is None,
                          self._worker_progress)
         return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        partial(sample_task, task))
+                        partial(sample_task, task), outputs=lambda r, d=self.sample_folder(s.name): _files_under(d))
 
     def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
@@ -261,7 +298,8 @@ class Bench:
             return {"images": len(ids) * (1 if real else samples) * self.protocol.views}
 
         inputs = {"fingerprint": fingerprint}
-        self.runner.run(f"render:{set_name}", "render", inputs, run)
+        self.runner.run_all([StageJob(f"render:{set_name}", "render", inputs, run,
+                                      outputs=lambda r: _files_under(folder))])
         return content_hash(inputs)
 
     # ------------------------------------------------------------------ features
@@ -290,7 +328,7 @@ class Bench:
 
         inputs = {"upstream": upstream, "protocol": self.protocol.checksum, "ids": ids, "samples": n,
                   "weights": self.protocol.weights_sha1}
-        self.runner.run(f"features:{set_name}", "features", inputs, run)
+        self.runner.run_all([StageJob(f"features:{set_name}", "features", inputs, run, outputs=lambda r: [path])])
         return FeatureSet.load(path), content_hash(inputs)
 
     # ------------------------------------------------------------------ metrics
@@ -412,8 +450,18 @@ class Bench:
             save_metrics(self.metrics_file(methods, test_ids, sw, art), self.out / METRICS_FILE)
             return {"methods": sorted(methods)}
 
-        self.runner.run("metrics", "metrics", {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench),
-                                               "config": config_hash(cfg), "artifacts": dataclasses.asdict(art)}, metrics)
+        def metrics_readable() -> bool:
+            # metrics.json is rewritten after this stage (timings), so the marker cannot vouch for
+            # its checksum: it must still parse
+            try:
+                load_metrics(self.out)
+            except (OSError, ValueError):
+                return False
+            return True
+
+        inputs = {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench), "config": config_hash(cfg),
+                  "artifacts": dataclasses.asdict(art)}
+        self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
         # originally measured seconds of cached stages)
         mf = load_metrics(self.out)
@@ -472,9 +520,10 @@ def run(args: argparse.Namespace) -> int:
         lines = describe_plan(cfg, lambda n: get_method(n, cfg))
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
-    bench = Bench.prepare(cfg, opts)
-    t0 = time.perf_counter()
-    mf = bench.run()
+    with bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)):
+        bench = Bench.prepare(cfg, opts)
+        t0 = time.perf_counter()
+        mf = bench.run()
     print(bench.runner.summary())
     print(f"bench {cfg.name}: {len(mf.methods)} methods, protocol {mf.protocol.name} ({mf.protocol.checksum}), "
           f"{sum(len(v) for v in mf.dataset.test_ids.values())} test meshes; {time.perf_counter() - t0:.1f} s this "

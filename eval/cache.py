@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from eval.protocol import Protocol
-from pointuv.io import atomic_path, content_hash
+from pointuv.io import atomic_path, content_hash, load_npz_or_none
 from pointuv.render.camera import Camera
 from pointuv.render.gbuffer import cameras_key
 
@@ -91,11 +91,9 @@ class EvalCache:
         """{"features", "groups", "views", "mu", "sigma"} or None."""
         if not self.enabled or not self._real_file(key).is_file():
             return None
-        try:
-            with np.load(self._real_file(key), allow_pickle=False) as z:
-                return {k: z[k] for k in ("features", "groups", "views", "mu", "sigma")}
-        except (OSError, ValueError, KeyError, EOFError):
-            return None
+        keys = ("features", "groups", "views", "mu", "sigma")
+        arrays = load_npz_or_none(self._real_file(key), keys)    # truncated / corrupt: None, recomputed
+        return None if arrays is None else {k: arrays[k] for k in keys}
 
     def save_real(self, key: str, features: np.ndarray, groups: np.ndarray, views: np.ndarray,
                   mu: np.ndarray, sigma: np.ndarray) -> Path | None:

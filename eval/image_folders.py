@@ -32,7 +32,7 @@ def load_image_folder(folder: str | Path) -> tuple[list[str], np.ndarray, list[s
         EvalInputError: missing folder, fewer than 2 images, a non-RGB image (grayscale, CMYK,
             16-bit, ...), or an image whose size differs from the first one (naming the file).
     """
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -43,15 +43,14 @@ def load_image_folder(folder: str | Path) -> tuple[list[str], np.ndarray, list[s
                              "FID / KID need at least 2 per side")
     names, images, notices, alpha = [], [], [], []
     for p in files:
-        try:
-            with Image.open(p) as im:
-                mode = im.mode
-        except (UnidentifiedImageError, OSError) as e:
-            raise EvalInputError(f"{p}: not a readable image ({e})") from None
+        # the one image reader first: a missing, non-image, truncated or oversized file is an
+        # error naming it; only then is the (now known good) header asked for its mode
+        img, had_alpha = load_rgb(p)
+        with Image.open(p) as im:
+            mode = im.mode
         if mode not in ("RGB", "RGBA", "P"):
             raise EvalInputError(f"{p}: image mode {mode} is not RGB (grayscale, CMYK and 16-bit images are not "
                                  "protocol renders); convert it to 8-bit RGB")
-        img, had_alpha = load_rgb(p)
         if images and img.shape != images[0].shape:
             raise EvalInputError(f"{p}: size {img.shape[1]}x{img.shape[0]} differs from {files[0].name} "
                                  f"({images[0].shape[1]}x{images[0].shape[0]}); a folder must hold one image size")

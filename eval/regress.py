@@ -360,9 +360,13 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
     import traceback
 
+    from eval.bench import bench_folder
+
     try:
-        verdict = regress(args)
-    except (RegressError, FileNotFoundError, ValueError, KeyError) as e:
+        # --work is a bench run folder: ours or refused, and one run at a time
+        with bench_folder(Path(args.work), log=lambda line: print(f"pointuv regress: {line}", file=sys.stderr)):
+            verdict = regress(args)
+    except (RegressError, PointUVError, FileNotFoundError, ValueError) as e:
         print(f"pointuv regress: error: {e}", file=sys.stderr)
         return 2
     except Exception:                 # an unexpected failure must not read as "worse" (exit 1)

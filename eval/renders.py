@@ -18,12 +18,13 @@ from eval.cache import EvalCache
 from eval.protocol import Protocol, get_protocol
 from eval.resize import quantize
 from pointuv.data.shape import PreparedShape
+from pointuv.errors import PointUVError
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import render_texture, uv_to_grid
 from pointuv.render.gbuffer import SparseView, compute_gbuffer, sparse_gbuffer
 
 
-class EvalInputError(ValueError):
+class EvalInputError(PointUVError, ValueError):
     """Textures or images that cannot be evaluated (the message names the item and the fix)."""
 
 

@@ -20,6 +20,7 @@ from PIL import Image  # noqa: E402
 
 from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
+from pointuv.io import load_rgb  # noqa: E402
 from pointuv.methods.registry import ablation_pairs, label_of  # noqa: E402
 
 # The component whose ablation Fig. 8 and the style-samples figure compare against (registry `ablates`).
@@ -118,10 +119,10 @@ def _load_thumb(run_dir: Path, rel: str, size: int = THUMB) -> np.ndarray:
     p = Path(rel) if Path(rel).is_absolute() else run_dir / rel
     if not p.is_file():
         raise MissingArtifact(f"{p}: image missing; rerun the `pointuv bench` stage that writes it")
-    with Image.open(p) as im:
-        im = im.convert("RGB")
-        im.thumbnail((size, size), Image.Resampling.LANCZOS)
-        return np.asarray(im)
+    rgb, _ = load_rgb(p)                 # pointuv.io.read_image: every mode, bad files named
+    im = Image.fromarray(rgb)
+    im.thumbnail((size, size), Image.Resampling.LANCZOS)
+    return np.asarray(im)
 
 
 def image_grid(run_dir: Path, rows: Sequence[tuple[str, Sequence[str | None]]], columns: Sequence[str],

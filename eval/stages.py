@@ -8,9 +8,16 @@ A run folder holds, per stage::
 `input_hash` is `pointuv.io.content_hash` of the stage's inputs (config section, upstream
 hashes, checkpoint checksums). A stage whose marker has the same hash is skipped and its
 recorded result returned; one with another hash runs again (after its `on_stale` clean-up).
-`StageRunner.record` is the only writer of markers. Folders a stage fills item by item are
-guarded by `fresh_folder`: a folder of the same fingerprint left by a killed run keeps its
-(atomically written) items, so the stage continues with the missing ones.
+`StageRunner.record` is the only writer of markers.
+
+A marker also vouches for the files the stage wrote (`StageJob.outputs`): it records
+`pointuv.io.file_record` (size, sha1) of each under `files`, and a resumed run checks them
+(`pointuv.io.file_matches`) before it trusts the marker. A stage whose files changed (a
+truncated checkpoint, a damaged sample PNG) or whose `valid` check fails (a `metrics.json` that
+does not parse) is redone, after the files that no longer match are removed (they are listed
+in our marker, so they are ours). Folders a stage fills item by item are guarded by
+`fresh_folder`: a folder of the same fingerprint left by a killed run keeps its (atomically
+written) items, so the stage continues with the missing ones.
 """
 from __future__ import annotations
 
@@ -27,12 +34,14 @@ from typing import Any, Callable, Sequence
 import torch
 from tqdm.auto import tqdm
 
-from pointuv.io import atomic_write_json, atomic_write_text, content_hash
+from pointuv.errors import PointUVError
+from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record
 
 STAGES_DIR = ".stages"
+FINGERPRINT_FILE = ".fingerprint.json"
 
 
-class BenchError(ValueError):
+class BenchError(PointUVError, ValueError):
     """The benchmark cannot run or continue (names the stage and the file)."""
 
 
@@ -65,6 +74,12 @@ class StageJob:
 
     With several worker processes `fn` must be picklable: a module-level function, or a
     `functools.partial` of one over a frozen job (`eval.tasks`).
+
+    Attributes:
+        outputs: result -> the files the stage wrote (under the run folder) that its marker
+            vouches for; they are checked on resume (called in this process, never pickled).
+        valid: an extra check on resume (e.g. a file the run rewrites later still parses);
+            False redoes the stage.
     """
 
     name: str
@@ -72,6 +87,8 @@ class StageJob:
     inputs: Any
     fn: Callable[[], Any]
     on_stale: Callable[[], None] | None = None
+    outputs: Callable[[Any], Sequence[Path]] | None = None
+    valid: Callable[[], bool] | None = None
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -79,7 +96,11 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
     return fn(), time.perf_counter() - t0
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent_pid: int) -> None:
+    # a worker outliving a `kill -9` of the run would keep writing into --out and race a rerun
+    from pointuv.outdir import die_with_parent
+
+    die_with_parent(parent_pid)
     torch.set_num_threads(threads)
 
 
@@ -130,7 +151,7 @@ class StageRunner:
         todo = []
         for j in jobs:
             old = self.read(j.name)
-            if old is not None and old.get("input_hash") == content_hash(j.inputs):
+            if old is not None and old.get("input_hash") == content_hash(j.inputs) and self._intact(j, old):
                 self.times.append(StageTime(j.name, j.kind, float(old.get("seconds", 0.0)), "cached", old.get("wall")))
                 results[j.name] = old.get("result")
                 continue
@@ -146,6 +167,23 @@ class StageRunner:
         self._run_parallel(todo, workers, results)
         return results
 
+    def _intact(self, j: StageJob, marker: dict) -> bool:
+        """True if the files `marker` vouches for are unchanged and `j.valid` holds; otherwise
+        the files that no longer match are removed (ours: our marker lists them), so the stage
+        redoes them, and False is returned."""
+        files = marker.get("files") or {}
+        bad = [rel for rel, rec in sorted(files.items())
+               if not (isinstance(rec, dict) and file_matches(self.root / rel, rec))]
+        invalid = j.valid is not None and not j.valid()
+        if not bad and not invalid:
+            return True
+        why = (f"{len(bad)} file(s) it wrote changed or are missing ({', '.join(bad[:3])}"
+               f"{', ...' if len(bad) > 3 else ''})" if bad else "its output does not read back")
+        self.log(f"{j.name}: {why}; redoing it")
+        for rel in bad:
+            (self.root / rel).unlink(missing_ok=True)
+        return False
+
     def _run_parallel(self, todo: Sequence[StageJob], workers: int, results: dict[str, Any]) -> None:
         import concurrent.futures as cf
         import multiprocessing as mp
@@ -156,7 +194,7 @@ class StageRunner:
         bar = tqdm(total=len(todo), desc=f"{todo[0].kind} ({workers} processes)", unit="stage",
                    disable=not self.progress, dynamic_ncols=True, leave=False)
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(threads,)) as pool:
+                                    initargs=(threads, os.getpid())) as pool:
             futures = {}
             for j in todo:
                 self.log(f"{j.name}: queued for a worker process")
@@ -176,11 +214,21 @@ class StageRunner:
 
     def record(self, j: StageJob, result: Any, seconds: float) -> Any:
         """Write the stage's marker (the one place markers are written) and its time; return `result`."""
-        atomic_write_json(self.marker(j.name), {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
-                                                "seconds": round(seconds, 3), "finished": utc_now(), "result": result})
+        marker = {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
+                  "seconds": round(seconds, 3), "finished": utc_now(), "result": result}
+        if j.outputs is not None:
+            marker["files"] = {self._relative(p): file_record(p) for p in j.outputs(result)}
+        atomic_write_json(self.marker(j.name), marker)
         self.times.append(StageTime(j.name, j.kind, round(seconds, 3), "ran"))
         self.log(f"{j.name}: done in {seconds:.1f} s")
         return result
+
+    def _relative(self, p: Path) -> str:
+        p = Path(p)
+        try:
+            return str((p if p.is_absolute() else self.root / p).resolve().relative_to(self.root.resolve()))
+        except ValueError:
+            raise BenchError(f"{p}: a stage output outside the run folder {self.root}") from None
 
     def summary(self) -> str:
         """Time per stage (and per kind), as printed at the end of a run."""
@@ -209,15 +257,25 @@ def fresh_folder(folder: Path, fingerprint: dict) -> None:
     """Make `folder` hold outputs of `fingerprint`: keep it if it already does, else empty it.
 
     Items inside are written atomically, so a folder of the same fingerprint left by a killed
-    run holds only complete items and the stage continues with the missing ones.
+    run holds only complete items and the stage continues with the missing ones. Only a folder
+    we wrote (its `.fingerprint.json`, written atomically, parses) is emptied.
+
+    Raises:
+        BenchError: `folder` is a file, or a non-empty folder without a readable fingerprint
+            (not ours: nothing in it is touched).
     """
-    fp = folder / ".fingerprint.json"
+    fp = folder / FINGERPRINT_FILE
+    if folder.exists() and not folder.is_dir():
+        raise BenchError(f"{folder}: exists and is not a folder; remove it or give another --out")
     if folder.is_dir():
         try:
-            same = json.loads(fp.read_text()) == json.loads(json.dumps(fingerprint, default=str))
+            old = json.loads(fp.read_text())
         except (OSError, ValueError):
-            same = False
-        if not same:
+            if any(folder.iterdir()):
+                raise BenchError(f"{folder}: folder holds files pointuv did not write (no readable {FINGERPRINT_FILE}); "
+                                 "refusing to delete them; move them away or give another --out") from None
+            old = None
+        if old is not None and old != json.loads(json.dumps(fingerprint, default=str)):
             shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if not fp.is_file():

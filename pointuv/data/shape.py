@@ -133,15 +133,14 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
         DatasetError: naming the folder and the missing or malformed file.
     """
     d = Path(shape_dir)
+    maps = _read_npz(d, MAPS_FILE, ("coord", "normal", "mask", "texture"))
+    pts = _read_npz(d, POINTS_FILE, ("xyz", "normal", "color", "texel"))
+    atlas = _read_npz(d, ATLAS_FILE, ("vertices", "faces", "uv"))
     try:
-        maps = np.load(d / MAPS_FILE)
-        pts = np.load(d / POINTS_FILE)
-        atlas = np.load(d / ATLAS_FILE)
         meta = json.loads((d / META_FILE).read_text()) if (d / META_FILE).exists() else {}
-    except FileNotFoundError as e:
-        raise DatasetError(f"{d}: prepared shape is incomplete, missing {Path(e.filename).name}; rerun `pointuv prepare`") from None
     except (OSError, ValueError) as e:
-        raise DatasetError(f"{d}: prepared shape is unreadable ({e}); rerun `pointuv prepare`") from None
+        raise DatasetError(f"{d / META_FILE}: prepared shape is unreadable ({e}); re-prepare the dataset "
+                           "(`pointuv prepare`)") from None
     return PreparedShape(
         shape_id=shape_id if shape_id is not None else meta.get("shape_id", d.name),
         coord=maps["coord"].astype(np.float32),
@@ -160,6 +159,24 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
         root=d,
         meta=meta,
     )
+
+
+def _read_npz(d: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays of one of a prepared shape's `.npz` files. It is source data, not a cache:
+    a missing, truncated or corrupt file is an error naming it (never a `BadZipFile`)."""
+    from pointuv.errors import path_problem
+    from pointuv.io import load_npz_or_none
+
+    p = d / name
+    problem = path_problem(p)
+    if problem is not None:
+        raise DatasetError(f"{d}: prepared shape is incomplete, {name}: {problem}; re-prepare the dataset "
+                           "(`pointuv prepare`)")
+    arrays = load_npz_or_none(p, keys)
+    if arrays is None:
+        raise DatasetError(f"{p}: truncated, corrupt or lacking one of {', '.join(keys)}; re-prepare the dataset "
+                           "(`pointuv prepare`)")
+    return arrays
 
 
 def load_texture_hom(shape_dir: str | Path) -> np.ndarray:

@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pointuv.io import atomic_path, sha1_array
+from pointuv.io import atomic_path, load_npz_or_none, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
 
@@ -247,11 +247,11 @@ def _save_views(path: Path, views: Sequence[SparseView]) -> None:
 
 
 def _load_views(path: Path) -> list[SparseView] | None:
-    try:
-        with np.load(path) as z:
-            counts, pix, face, uv, depth = (z[k] for k in ("counts", "pix", "face", "uv", "depth"))
-    except (OSError, ValueError, KeyError, EOFError):
-        return None   # unreadable entry: recompute and overwrite
+    keys = ("counts", "pix", "face", "uv", "depth")
+    arrays = load_npz_or_none(path, keys)
+    if arrays is None:
+        return None   # absent, truncated or corrupt entry: recompute and overwrite
+    counts, pix, face, uv, depth = (arrays[k] for k in keys)
     bounds = np.concatenate([[0], np.cumsum(counts)])
     return [SparseView(pix[a:b].astype(np.int64), face[a:b].astype(np.int64), uv[a:b], depth[a:b])
             for a, b in zip(bounds[:-1], bounds[1:])]

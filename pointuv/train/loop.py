@@ -45,6 +45,7 @@ from pointuv.train.checkpoint import (
     load_checkpoint,
     load_weights,
     save_checkpoint,
+    stage_weights,
 )
 from pointuv.train.ema import EMA
 from pointuv.train.lr import CyclicCosineLR
@@ -301,8 +302,9 @@ def train_stage(
         state = load_checkpoint(ckpt_path)
         check_stage(state, method, stage, ckpt_path)
         _check_same_shapes(state, ckpt_path, dataset, split, ids)
-        load_weights(model, state["model"], ckpt_path)
-        ema.load_state_dict(state["ema"])
+        # stage_weights: a checkpoint with NaN / infinite weights is an error naming it, not a resume
+        load_weights(model, stage_weights(state, "model", ckpt_path), ckpt_path)
+        ema.load_state_dict(stage_weights(state, "ema", ckpt_path))
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["lr_scheduler"])
         start = int(state["step"])
