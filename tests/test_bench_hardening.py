@@ -1,0 +1,216 @@
+"""The bench's run folder is ours, one run holds it, its workers die with it, its markers vouch
+for their files, and no `.npz` reader raises `BadZipFile` (issue 13 items 1, 5-8)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from eval.stages import BenchError, StageJob, StageRunner, fresh_folder
+from micro_run import MICRO, REPO, bench_command, bench_env, micro_run_dir, run_bench
+from pointuv.errors import PointUVError
+from pointuv.outdir import LOCK_FILE, MARKER_FILE, process_alive
+
+
+def _truncate(p: Path, keep: float = 0.5) -> None:
+    data = p.read_bytes()
+    p.write_bytes(data[:int(len(data) * keep)])
+
+
+# --------------------------------------------------------------------------- fresh_folder (item 1)
+
+
+def test_fresh_folder_refuses_a_folder_it_did_not_write(tmp_path):
+    d = tmp_path / "samples" / "pointuv"
+    d.mkdir(parents=True)
+    (d / "thesis.txt").write_text("not ours")
+    with pytest.raises(BenchError, match=r"pointuv: folder holds files pointuv did not write"):
+        fresh_folder(d, {"a": 1})
+    assert (d / "thesis.txt").read_text() == "not ours"
+    (d / ".fingerprint.json").write_text("{trunc")          # we write it atomically: a torn one is not ours
+    with pytest.raises(BenchError, match="did not write"):
+        fresh_folder(d, {"a": 1})
+    assert (d / "thesis.txt").is_file()
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(BenchError, match=r"file: exists and is not a folder"):
+        fresh_folder(f, {"a": 1})
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    fresh_folder(empty, {"a": 1})                           # empty (e.g. killed before the fingerprint): adopted
+    assert json.loads((empty / ".fingerprint.json").read_text()) == {"a": 1}
+
+
+# --------------------------------------------------------------------------- markers (item 8)
+
+
+def _writer(path: Path, payload: bytes, calls: list):
+    def fn():
+        calls.append(1)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(payload)
+        return {"file": path.name}
+    return fn
+
+
+def test_marker_vouches_for_its_files_and_a_changed_one_is_redone(tmp_path):
+    out = tmp_path / "o" / "ckpt.pt"
+    calls: list = []
+    job = lambda: StageJob("train:x", "train", {"k": 1}, _writer(out, b"weights" * 100, calls),  # noqa: E731
+                           outputs=lambda r: [out])
+    StageRunner(tmp_path, quiet=True).run_all([job()])
+    rec = json.loads(StageRunner(tmp_path).marker("train:x").read_text())["files"]
+    assert rec == {"o/ckpt.pt": {"size": 700, "sha1": __import__("hashlib").sha1(b"weights" * 100).hexdigest()}}
+    r = StageRunner(tmp_path, quiet=True)
+    r.run_all([job()])
+    assert calls == [1] and r.times[-1].status == "cached"
+    _truncate(out)                                          # a truncated checkpoint behind a valid marker
+    r = StageRunner(tmp_path, quiet=True)
+    r.run_all([job()])
+    assert calls == [1, 1] and r.times[-1].status == "ran" and out.read_bytes() == b"weights" * 100
+    assert "train:x: 1 file(s) it wrote changed or are missing (o/ckpt.pt); redoing it" in (tmp_path / "bench.log").read_text()
+    out.write_bytes(b"w" * 700)                             # same size, other bytes: the checksum catches it
+    StageRunner(tmp_path, quiet=True).run_all([job()])
+    assert calls == [1, 1, 1]
+    out.unlink()
+    StageRunner(tmp_path, quiet=True).run_all([job()])
+    assert calls == [1, 1, 1, 1]
+
+
+def test_marker_valid_check_redoes_a_stage_whose_output_does_not_read_back(tmp_path):
+    calls: list = []
+    metrics = tmp_path / "metrics.json"
+
+    def fn():
+        calls.append(1)
+        metrics.write_text('{"ok": 1}')
+        return {}
+
+    def readable():
+        try:
+            json.loads(metrics.read_text())
+            return True
+        except (OSError, ValueError):
+            return False
+
+    StageRunner(tmp_path, quiet=True).run_all([StageJob("metrics", "metrics", {}, fn, valid=readable)])
+    StageRunner(tmp_path, quiet=True).run_all([StageJob("metrics", "metrics", {}, fn, valid=readable)])
+    assert calls == [1]
+    metrics.write_text('{"ok"')
+    StageRunner(tmp_path, quiet=True).run_all([StageJob("metrics", "metrics", {}, fn, valid=readable)])
+    assert calls == [1, 1] and json.loads(metrics.read_text()) == {"ok": 1}
+
+
+def test_marker_refuses_an_output_outside_the_run_folder(tmp_path):
+    outside = tmp_path / "elsewhere.bin"
+    job = StageJob("s", "k", {}, _writer(outside, b"x", []), outputs=lambda r: [outside])
+    with pytest.raises(BenchError, match=r"elsewhere\.bin: a stage output outside the run folder"):
+        StageRunner(tmp_path / "run", quiet=True).run_all([job])
+
+
+# --------------------------------------------------------------------------- workers (item 6)
+
+DRIVER = textwrap.dedent("""
+    import functools, os, sys, time
+    from pathlib import Path
+    from eval.stages import StageJob, StageRunner
+
+    def work(out, i):
+        out = Path(out)
+        (out / f"started-{i}-{os.getpid()}").write_text("")
+        time.sleep(30)
+        (out / f"orphan-{i}").write_text("written after the run died")
+        return {}
+
+    if __name__ == "__main__":
+        out = Path(sys.argv[1])
+        jobs = [StageJob(f"s{i}", "train", {"i": i}, functools.partial(work, str(out), i)) for i in range(2)]
+        StageRunner(out, quiet=True).run_all(jobs, workers=2)
+""")
+
+
+def test_workers_die_with_the_killed_main_process(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER)
+    main = subprocess.Popen([sys.executable, str(script), str(out)], cwd=REPO, env=bench_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and len(list(out.glob("started-*"))) < 2 and main.poll() is None:
+            time.sleep(0.05)
+        started = list(out.glob("started-*"))
+        assert len(started) == 2, "the workers never started their stages"
+        workers = [int(p.name.rsplit("-", 1)[1]) for p in started]
+        assert all(process_alive(pid) for pid in workers)
+    finally:
+        main.send_signal(signal.SIGKILL)
+        main.wait()
+    deadline = time.time() + 5
+    while time.time() < deadline and any(process_alive(pid) for pid in workers):
+        time.sleep(0.05)
+    alive = [pid for pid in workers if process_alive(pid)]
+    for pid in alive:                                       # do not leave them to the suite
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived their killed run"
+    assert not list(out.glob("orphan-*"))
+
+
+# --------------------------------------------------------------------------- npz readers (item 7)
+
+
+def test_truncated_shape_npz_names_the_file_and_says_re_prepare(toy_prepared, tmp_path):
+    from pointuv.data.shape import DatasetError, load_shape
+
+    ds, _ = toy_prepared
+    sid = ds.ids("test")[0]
+    d = tmp_path / "shape"
+    shutil.copytree(ds.root / sid, d)
+    assert load_shape(d).texture.shape[-1] == 3
+    for name in ("maps.npz", "points.npz", "atlas.npz"):
+        keep = (d / name).read_bytes()
+        _truncate(d / name)
+        with pytest.raises(DatasetError, match=rf"{name}: truncated, corrupt .*re-prepare the dataset"):
+            load_shape(d)
+        (d / name).write_bytes(keep)
+    (d / "maps.npz").unlink()
+    with pytest.raises(DatasetError, match=r"incomplete, maps\.npz: file not found; re-prepare"):
+        load_shape(d)
+
+
+def test_truncated_cache_npz_is_a_miss_and_recomputed(toy_prepared, tmp_path):
+    from eval.cache import EvalCache
+    from pointuv.render.camera import Camera
+    from pointuv.render.gbuffer import sparse_gbuffer
+
+    ds, _ = toy_prepared
+    shape = ds[ds.ids("test")[0]]
+    cache = EvalCache(tmp_path)
+    arrays = dict(features=np.ones((2, 4), np.float32), groups=np.array(["a", "b"]), views=np.arange(2),
+                  mu=np.zeros(4), sigma=np.eye(4))
+    path = cache.save_real("k" * 40, **arrays)
+    assert np.array_equal(cache.load_real("k" * 40)["sigma"], np.eye(4))
+    _truncate(path)
+    assert cache.load_real("k" * 40) is None                # a miss, not BadZipFile: the caller recomputes
+
+    cams = [Camera(0.0, 0.0), Camera(90.0, 20.0)]
+    first = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cams, 32, cache_dir=tmp_path)
+    files = list((tmp_path / "gbuffer").rglob("*.npz"))
+    assert len(files) == 1 and sum(len(v.pix) for v in first) > 0
+    size = files[0].stat().st_size
+    _truncate(files[0])
+    again = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cams, 32, cache_dir=tmp_path)
+    for a, b in zip(first, again):
+        assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("pix", "face", "uv", "depth"))
+    assert files[0].stat().st_size == size                  # recomputed and rewritten whole
