@@ -214,3 +214,103 @@ def test_truncated_cache_npz_is_a_miss_and_recomputed(toy_prepared, tmp_path):
     for a, b in zip(first, again):
         assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("pix", "face", "uv", "depth"))
     assert files[0].stat().st_size == size                  # recomputed and rewritten whole
+
+
+# --------------------------------------------------------------------------- bench --out (items 1, 5, 8)
+
+HOLDER = textwrap.dedent("""
+    import sys, time
+    from pointuv.outdir import claim_output_dir, output_lock
+    claim_output_dir(sys.argv[1], "bench")
+    with output_lock(sys.argv[1], "pointuv bench --config seed1.yaml"):
+        print("held", flush=True)
+        time.sleep(120)
+""")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pointuv.cli", *args], cwd=REPO, env=bench_env(), capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_bench_refuses_a_foreign_out_folder_untouched(tmp_path):
+    victim = tmp_path / "victim"
+    (victim / "chair" / "m").mkdir(parents=True)
+    (victim / "chair" / "m" / "thesis.txt").write_text("years of work")
+    (victim / "config.yaml").write_text("mine: 1\n")
+    before = sorted(p.relative_to(victim) for p in victim.rglob("*"))
+    proc = subprocess.run(bench_command(victim), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert "victim: folder is not empty and was not written by pointuv" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert sorted(p.relative_to(victim) for p in victim.rglob("*")) == before
+    assert (victim / "config.yaml").read_text() == "mine: 1\n"
+
+
+def test_second_run_on_a_locked_out_is_refused_naming_the_holder(tmp_path):
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(out)], cwd=REPO, env=bench_env(),
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        bench = subprocess.run(bench_command(out), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=300)
+        regress = _cli("regress", "--baseline", str(tmp_path / "m.json"), "--method", "pointuv", "--checkpoint", "x",
+                       "--work", str(out))
+    finally:
+        holder.kill()
+        holder.wait()
+    for proc in (bench, regress):
+        assert proc.returncode == 2, proc.stderr
+        assert f"in use by another pointuv run (pid {holder.pid}" in proc.stderr
+        assert "`pointuv bench --config seed1.yaml`" in proc.stderr and "Traceback" not in proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, MARKER_FILE]     # nothing else was written
+
+
+@pytest.fixture(scope="module")
+def micro_run(tmp_path_factory) -> Path:
+    return micro_run_dir(tmp_path_factory)
+
+
+def _comparable(m) -> dict:
+    from eval.schema import to_json
+
+    d = to_json(m)
+    for k in ("created", "timings", "code"):
+        d.pop(k)
+    d["dataset"].pop("root")                     # the copy lives elsewhere
+    for res in d["methods"].values():
+        res.pop("sample_seconds_per_mesh")       # a redone set samples only what was missing
+        for st in res["stages"].values():
+            st.pop("sha1")                       # checkpoints record their data folder
+    return d
+
+
+def test_damaged_outputs_behind_valid_markers_are_redone(micro_run, tmp_path):
+    """A truncated checkpoint, sample PNG, feature set and metrics.json behind valid markers,
+    in a run folder from before ownership markers with a stale lock of a dead run: the rerun
+    adopts the folder, takes the lock over, redoes exactly the damaged stages, and its metrics
+    equal the untouched run's."""
+    from eval.schema import load_metrics
+
+    run = tmp_path / "damaged"
+    shutil.copytree(micro_run, run)
+    original = load_metrics(micro_run)
+    (run / MARKER_FILE).unlink()                                  # legacy: adopted through its .stages/
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (run / LOCK_FILE).write_text(json.dumps({"pid": int(dead.stdout), "command": "pointuv bench (killed)"}))
+    ckpt_key = original.methods["texture-fields"].stages["field"].key
+    _truncate(run / "train" / ckpt_key / "checkpoint.pt")
+    png = sorted((run / "samples" / "uv-diffusion").rglob("*.png"))[0]
+    _truncate(png)
+    _truncate(run / "features" / "pointuv-no-fine.npz")
+    _truncate(run / "metrics.json")
+
+    proc = run_bench(run)
+    log = (run / "bench.log").read_text()
+    for stage in (f"train:{ckpt_key}", "sample:uv-diffusion", "features:pointuv-no-fine"):
+        assert f"{stage}: 1 file(s) it wrote changed or are missing" in log, stage
+    assert "metrics: its output does not read back; redoing it" in log
+    assert "took over the lock of pid" in proc.stderr and "pointuv bench (killed)" in proc.stderr
+    assert png.read_bytes() == (micro_run / png.relative_to(run)).read_bytes()
+    assert _comparable(load_metrics(run)) == _comparable(original)
+    assert (run / MARKER_FILE).is_file()
