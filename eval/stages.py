@@ -151,11 +151,12 @@ class StageRunner:
         todo = []
         for j in jobs:
             old = self.read(j.name)
-            if old is not None and old.get("input_hash") == content_hash(j.inputs) and self._intact(j, old):
+            same = old is not None and old.get("input_hash") == content_hash(j.inputs)
+            if same and self._intact(j, old):
                 self.times.append(StageTime(j.name, j.kind, float(old.get("seconds", 0.0)), "cached", old.get("wall")))
                 results[j.name] = old.get("result")
                 continue
-            if old is not None and j.on_stale is not None:
+            if old is not None and not same and j.on_stale is not None:
                 self.log(f"{j.name}: inputs changed since the last run; redoing it")
                 j.on_stale()
             todo.append(j)

@@ -298,8 +298,6 @@ def test_damaged_outputs_behind_valid_markers_are_redone(micro_run, tmp_path):
     (run / MARKER_FILE).unlink()                                  # legacy: adopted through its .stages/
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (run / LOCK_FILE).write_text(json.dumps({"pid": int(dead.stdout), "command": "pointuv bench (killed)"}))
-    ckpt_key = original.methods["texture-fields"].stages["field"].key
-    _truncate(run / "train" / ckpt_key / "checkpoint.pt")
     png = sorted((run / "samples" / "uv-diffusion").rglob("*.png"))[0]
     _truncate(png)
     _truncate(run / "features" / "pointuv-no-fine.npz")
@@ -307,10 +305,19 @@ def test_damaged_outputs_behind_valid_markers_are_redone(micro_run, tmp_path):
 
     proc = run_bench(run)
     log = (run / "bench.log").read_text()
-    for stage in (f"train:{ckpt_key}", "sample:uv-diffusion", "features:pointuv-no-fine"):
+    for stage in ("sample:uv-diffusion", "features:pointuv-no-fine"):
         assert f"{stage}: 1 file(s) it wrote changed or are missing" in log, stage
     assert "metrics: its output does not read back; redoing it" in log
     assert "took over the lock of pid" in proc.stderr and "pointuv bench (killed)" in proc.stderr
     assert png.read_bytes() == (micro_run / png.relative_to(run)).read_bytes()
     assert _comparable(load_metrics(run)) == _comparable(original)
     assert (run / MARKER_FILE).is_file()
+
+    # a truncated checkpoint: retrained (the cheapest stage), and everything downstream follows
+    key = original.methods["texture-fields"].stages["field"].key
+    _truncate(run / "train" / key / "checkpoint.pt")
+    run_bench(run)
+    log = (run / "bench.log").read_text()
+    assert f"train:{key}: 1 file(s) it wrote changed or are missing (train/{key}/checkpoint.pt); redoing it" in log
+    assert log.count(f"train:{key}: start") == 1
+    assert _comparable(load_metrics(run)) == _comparable(original)
