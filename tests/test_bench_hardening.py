@@ -321,3 +321,71 @@ def test_damaged_outputs_behind_valid_markers_are_redone(micro_run, tmp_path):
     assert f"train:{key}: 1 file(s) it wrote changed or are missing (train/{key}/checkpoint.pt); redoing it" in log
     assert log.count(f"train:{key}: start") == 1
     assert _comparable(load_metrics(run)) == _comparable(original)
+
+
+# --------------------------------------------------------------------------- leftovers
+
+
+def test_bench_and_eval_errors_are_project_errors():
+    from eval.renders import EvalInputError
+
+    assert issubclass(BenchError, PointUVError) and issubclass(BenchError, ValueError)
+    assert issubclass(EvalInputError, PointUVError) and issubclass(EvalInputError, ValueError)
+
+
+def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    from eval import regress
+
+    def buggy(args):
+        raise KeyError("a bug in our code")
+
+    monkeypatch.setattr(regress, "regress", buggy)
+    args = argparse.Namespace(work=tmp_path / "work")
+    assert regress.run(args) == 2                            # never "worse" (1), and never one tidy line:
+    err = capsys.readouterr().err                           # a bug shows its traceback
+    assert "Traceback" in err and "KeyError: 'a bug in our code'" in err
+    assert "pointuv regress: error: evaluation failed (traceback above)" in err
+    assert "error: 'a bug in our code'" not in err
+
+
+def test_resume_from_a_checkpoint_with_nan_weights_names_it(tmp_path_factory, tmp_path):
+    import torch
+    from method_checks import tiny_method, write_synthetic_dataset
+
+    from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from pointuv.train.loop import train_stage
+
+    synth = write_synthetic_dataset(tmp_path_factory.mktemp("synth_nan"), num_shapes=3, num_test=1)
+    m = tiny_method()
+    path = train_stage(m, "main", synth, tmp_path, steps=2, progress=False)
+    state = load_checkpoint(path)
+    name = next(k for k, v in state["ema"].items() if v.is_floating_point())
+    state["ema"][name] = torch.full_like(state["ema"][name], float("nan"))
+    save_checkpoint(path, state)
+    with pytest.raises(CheckpointError, match=rf"checkpoint\.pt: 'ema' weights hold NaN or infinite values \({name}"):
+        train_stage(m, "main", synth, tmp_path, steps=4, progress=False)
+
+
+def test_report_thumbnails_scale_16_bit_images(tmp_path):
+    from eval.report_figures import _load_thumb
+
+    gray = np.full((8, 8), 32768, np.uint16)                # half intensity in 16 bits
+    Image.fromarray(gray).save(tmp_path / "g16.png")
+    thumb = _load_thumb(tmp_path, "g16.png", size=4)
+    assert thumb.shape == (4, 4, 3) and thumb.dtype == np.uint8
+    assert np.all(thumb == 128)                             # PIL's convert("RGB") saturates it to 255
+    (tmp_path / "text.png").write_text("not an image")
+    with pytest.raises(PointUVError, match=r"text\.png: not an image file"):
+        _load_thumb(tmp_path, "text.png")
+
+
+def test_metrics_folder_names_an_unreadable_png(tmp_path):
+    from eval.image_folders import load_image_folder
+
+    for i in range(2):
+        Image.fromarray(np.full((8, 8, 3), 40 * i, np.uint8)).save(tmp_path / f"{i:03d}.png")
+    _truncate(tmp_path / "001.png", 0.6)
+    with pytest.raises(PointUVError, match=r"001\.png: unreadable image \(OSError: image file is truncated\)"):
+        load_image_folder(tmp_path)
