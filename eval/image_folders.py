@@ -16,7 +16,7 @@ from eval.extraction import Extractor
 from eval.feature_sets import FeatureSet
 from eval.protocol import Protocol, get_protocol
 from eval.renders import EvalInputError
-from pointuv.io import load_rgb, sha1_array
+from pointuv.io import ImageReadError, load_rgb, sha1_array
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 LOSSY_EXTENSIONS = (".jpg", ".jpeg", ".webp")
@@ -45,7 +45,10 @@ def load_image_folder(folder: str | Path) -> tuple[list[str], np.ndarray, list[s
     for p in files:
         # the one image reader first: a missing, non-image, truncated or oversized file is an
         # error naming it; only then is the (now known good) header asked for its mode
-        img, had_alpha = load_rgb(p)
+        try:
+            img, had_alpha = load_rgb(p)
+        except ImageReadError as e:               # the reader's message names the file and the problem
+            raise EvalInputError(str(e)) from None
         with Image.open(p) as im:
             mode = im.mode
         if mode not in ("RGB", "RGBA", "P"):

@@ -304,7 +304,7 @@ def test_image_folder_checks(tmp_path):
     (tmp_path / "broken").mkdir()
     _write_images(tmp_path / "broken", 2)
     (tmp_path / "broken" / "009.png").write_bytes(b"garbage")
-    with pytest.raises(EvalInputError, match=r"009\.png: not a readable image"):
+    with pytest.raises(EvalInputError, match=r"009\.png: not an image file \(PIL cannot identify it\)"):
         load_image_folder(tmp_path / "broken")
     with pytest.raises(EvalInputError, match="not a folder"):
         load_image_folder(tmp_path / "absent")
