@@ -20,10 +20,8 @@ Stages and the run folder (`--out`)::
     metrics.json                 everything measured (`eval.schema`)
     .pointuv-output, .pointuv-lock   ownership marker and the run's exclusive lock (docs/outputs.md)
 
-`--out` must be new, empty, or a run folder of ours (`pointuv.outdir.claim_output_dir`; a run
-folder from before ownership markers is recognised by its `.stages/`), and one run at a time
-holds it (`bench_folder`): a second `bench` or `regress --work` on it fails at once, naming the
-holder's pid and command.
+`--out` must be new, empty or a run folder of ours, and one run at a time holds it
+(`eval.stages.bench_folder`, docs/outputs.md).
 
 A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
 `pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`.
@@ -48,7 +46,6 @@ the paper's numbers beside the measured ones for ShapeNet.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import shutil
 import sys
@@ -64,43 +61,14 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
                          MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
                          save_metrics)
 from eval.schema import Protocol as ProtocolRecord
-from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
+from eval.stages import (BenchError, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder, files_under,
+                          fresh_folder, safe_name, utc_now)
 from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
-from pointuv.outdir import claim_output_dir, output_lock
 
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
-
-
-def claim_run_folder(out: Path) -> Path:
-    """`out` as a bench run folder of ours (created if absent), or an `OutputDirError`: a
-    non-empty folder pointuv did not write is refused untouched. A run folder an earlier version
-    wrote (it has `.stages/` but no ownership marker) is adopted."""
-    return claim_output_dir(out, "bench", legacy=lambda d: (d / ".stages").is_dir())
-
-
-@contextlib.contextmanager
-def bench_folder(out: Path, command: str | None = None, log=None):
-    """Claim `out` and hold its exclusive lock for the block (`pointuv.outdir.output_lock`).
-
-    `command` is what a second run is told holds the folder (default: this process's argv);
-    `log(line)` hears of a stale lock from a dead run that was taken over.
-
-    Raises:
-        OutputDirError: `out` is not ours; OutputLockedError: another live run holds it.
-    """
-    claim_run_folder(out)
-    with output_lock(out, command or " ".join(sys.argv)) as held:
-        if held.get("took_over") and log is not None:
-            log(f"took over the lock of {held['took_over']}")
-        yield held
-
-
-def _files_under(folder: Path) -> list[Path]:
-    """Every file a folder-filling stage wrote (what its marker vouches for)."""
-    return sorted(p for p in Path(folder).rglob("*") if p.is_file())
 
 
 @dataclass
@@ -239,7 +207,7 @@ class Bench:
                          str(self.sample_folder(s.name)), paths, fingerprint, self.opts.device, checkpoints is None,
                          self._worker_progress)
         return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        partial(sample_task, task), outputs=lambda r, d=self.sample_folder(s.name): _files_under(d))
+                        partial(sample_task, task), outputs=lambda r, d=self.sample_folder(s.name): files_under(d))
 
     def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
@@ -299,7 +267,7 @@ class Bench:
 
         inputs = {"fingerprint": fingerprint}
         self.runner.run_all([StageJob(f"render:{set_name}", "render", inputs, run,
-                                      outputs=lambda r: _files_under(folder))])
+                                      outputs=lambda r: files_under(folder))])
         return content_hash(inputs)
 
     # ------------------------------------------------------------------ features

@@ -360,7 +360,7 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
     import traceback
 
-    from eval.bench import bench_folder
+    from eval.stages import bench_folder
 
     try:
         # --work is a bench run folder: ours or refused, and one run at a time

@@ -18,9 +18,14 @@ does not parse) is redone, after the files that no longer match are removed (the
 in our marker, so they are ours). Folders a stage fills item by item are guarded by
 `fresh_folder`: a folder of the same fingerprint left by a killed run keeps its (atomically
 written) items, so the stage continues with the missing ones.
+
+The run folder itself is claimed and locked by `bench_folder` (`pointuv.outdir`): it must be
+new, empty or ours (a folder from before ownership markers is recognised by its `.stages/`),
+and a second run on it fails at once naming the holder (docs/outputs.md).
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import shutil
@@ -36,6 +41,7 @@ from tqdm.auto import tqdm
 
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record
+from pointuv.outdir import claim_output_dir, output_lock
 
 STAGES_DIR = ".stages"
 FINGERPRINT_FILE = ".fingerprint.json"
@@ -281,3 +287,35 @@ def fresh_folder(folder: Path, fingerprint: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     if not fp.is_file():
         atomic_write_text(fp, json.dumps(fingerprint, sort_keys=True, default=str))
+
+
+# --------------------------------------------------------------------------- the run folder
+
+
+def claim_run_folder(out: Path) -> Path:
+    """`out` as a bench run folder of ours (created if absent), or an `OutputDirError`: a
+    non-empty folder pointuv did not write is refused untouched. A run folder an earlier version
+    wrote (it has `.stages/` but no ownership marker) is adopted."""
+    return claim_output_dir(out, "bench", legacy=lambda d: (d / ".stages").is_dir())
+
+
+@contextlib.contextmanager
+def bench_folder(out: Path, command: str | None = None, log=None):
+    """Claim `out` and hold its exclusive lock for the block (`pointuv.outdir.output_lock`).
+
+    `command` is what a second run is told holds the folder (default: this process's argv);
+    `log(line)` hears of a stale lock from a dead run that was taken over.
+
+    Raises:
+        OutputDirError: `out` is not ours; OutputLockedError: another live run holds it.
+    """
+    claim_run_folder(out)
+    with output_lock(out, command or " ".join(sys.argv)) as held:
+        if held.get("took_over") and log is not None:
+            log(f"took over the lock of {held['took_over']}")
+        yield held
+
+
+def files_under(folder: Path) -> list[Path]:
+    """Every file a folder-filling stage wrote (what its marker vouches for)."""
+    return sorted(p for p in Path(folder).rglob("*") if p.is_file())
