@@ -187,8 +187,11 @@ class StageRunner:
         why = (f"{len(bad)} file(s) it wrote changed or are missing ({', '.join(bad[:3])}"
                f"{', ...' if len(bad) > 3 else ''})" if bad else "its output does not read back")
         self.log(f"{j.name}: {why}; redoing it")
+        root = self.root.resolve()
         for rel in bad:
-            (self.root / rel).unlink(missing_ok=True)
+            p = (self.root / rel).resolve()
+            if p.is_relative_to(root) and p != root:        # a marker never makes us delete outside the run
+                p.unlink(missing_ok=True)
         return False
 
     def _run_parallel(self, todo: Sequence[StageJob], workers: int, results: dict[str, Any]) -> None:

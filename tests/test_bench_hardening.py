@@ -111,6 +111,20 @@ def test_marker_valid_check_redoes_a_stage_whose_output_does_not_read_back(tmp_p
     assert calls == [1, 1] and json.loads(metrics.read_text()) == {"ok": 1}
 
 
+def test_a_forged_marker_never_deletes_outside_the_run_folder(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    run = tmp_path / "run"
+    r = StageRunner(run, quiet=True)
+    r.run_all([StageJob("s", "k", {}, lambda: {})])
+    marker = json.loads(r.marker("s").read_text())
+    atomic = {**marker, "files": {"../victim.txt": {"size": 1, "sha1": "0" * 40}}}
+    r.marker("s").write_text(json.dumps(atomic))
+    calls: list = []
+    StageRunner(run, quiet=True).run_all([StageJob("s", "k", {}, lambda: calls.append(1) or {})])
+    assert calls == [1] and victim.read_text() == "precious"
+
+
 def test_marker_refuses_an_output_outside_the_run_folder(tmp_path):
     outside = tmp_path / "elsewhere.bin"
     job = StageJob("s", "k", {}, _writer(outside, b"x", []), outputs=lambda r: [outside])
