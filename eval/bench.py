@@ -18,6 +18,10 @@ Stages and the run folder (`--out`)::
     artifacts/                   texture varieties, style-cluster renders (figures)
     cache/                       content-addressed G-buffers and per-render features
     metrics.json                 everything measured (`eval.schema`)
+    .pointuv-output, .pointuv-lock   ownership marker and the run's exclusive lock (docs/outputs.md)
+
+`--out` must be new, empty or a run folder of ours, and one run at a time holds it
+(`eval.stages.bench_folder`, docs/outputs.md).
 
 A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
 `pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`.
@@ -49,7 +53,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from contextlib import nullcontext
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -64,7 +70,8 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
                          save_metrics)
 from eval.schema import Protocol as ProtocolRecord
 from eval.shards import gather_features, stage_runner
-from eval.stages import BenchError, ShardedWork, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
+from eval.stages import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
+                          files_under, fresh_folder, safe_name, utc_now)
 from eval.tasks import SampleJob, TrainJob, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
@@ -101,12 +108,12 @@ class Bench:
 
         self.cfg = cfg
         self.opts = opts
-        self.out = Path(opts.out)
-        self.out.mkdir(parents=True, exist_ok=True)
         self.protocol = protocol_from_config(cfg.eval)
         check_config(cfg, self.protocol)
         check_precision(cfg.bench.precision, cfg.bench.tf32)
-        self.runner = runner or stage_runner(self.out, quiet=opts.quiet, progress=opts.progress)
+        self.runner = runner or stage_runner(Path(opts.out), quiet=opts.quiet, progress=opts.progress)
+        # rank 0 claims the folder (under torchrun the others work inside it)
+        self.out = claim_run_folder(Path(opts.out)) if self.runner.is_main else Path(opts.out)
         self.cache = EvalCache(self.out / "cache")
         self.data = data
         self._get_method = get_method
@@ -126,9 +133,9 @@ class Bench:
         check_config(cfg, protocol)
         check_precision(cfg.bench.precision, cfg.bench.tf32)
         out = Path(opts.out)
-        out.mkdir(parents=True, exist_ok=True)
         runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
-        if runner.is_main:
+        if runner.is_main:                # under torchrun rank 0 alone owns the folder's shared files
+            out = claim_run_folder(out)
             save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
         data = prepare_bench_data(cfg, runner, out, opts.data, opts.source, opts.progress)
@@ -191,7 +198,8 @@ class Bench:
                     task = TrainJob(self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress)
                     jobs[f"train:{key}"] = StageJob(
                         f"train:{key}", "train", {"stage_key": key, "data": data_hash}, partial(train_stage_task, task),
-                        on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True))
+                        on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True),
+                        outputs=lambda r: [self.out / r["checkpoint"]])
         results = self.runner.run_all(list(jobs.values()), self.cfg.bench.workers)
         return {**{name.split(":", 1)[1]: r["sha1"] for name, r in results.items()},
                 **{key: g.sha1 for key, g in self.given.items()}}
@@ -232,7 +240,7 @@ class Bench:
                          self._worker_progress)
         work = sample_work(task)
         return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        work.run, shard=work)
+                        work.run, shard=work, outputs=lambda r, d=self.sample_folder(s.name): files_under(d))
 
     def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
@@ -291,7 +299,7 @@ class Bench:
         work = ShardedWork(tuple(ids), render, lambda _: {"images": len(ids) * (1 if real else samples) * self.protocol.views},
                            partial(fresh_folder, folder, fingerprint))
         inputs = {"fingerprint": fingerprint}
-        self.runner.run(f"render:{set_name}", "render", inputs, work.run, shard=work)
+        self.runner.run(f"render:{set_name}", "render", inputs, work.run, shard=work, outputs=lambda r: files_under(folder))
         return content_hash(inputs)
 
     # ------------------------------------------------------------------ features
@@ -325,7 +333,7 @@ class Bench:
         inputs = {"upstream": upstream, "protocol": self.protocol.checksum, "ids": ids, "samples": n,
                   "weights": self.protocol.weights_sha1}
         work = ShardedWork(tuple(ids), extract, save)
-        self.runner.run(f"features:{set_name}", "features", inputs, work.run, shard=work)
+        self.runner.run(f"features:{set_name}", "features", inputs, work.run, shard=work, outputs=lambda r: [path])
         return FeatureSet.load(path), content_hash(inputs)
 
     # ------------------------------------------------------------------ metrics
@@ -448,8 +456,18 @@ class Bench:
             save_metrics(self.metrics_file(methods, test_ids, sw, art), self.out / METRICS_FILE)
             return {"methods": sorted(methods)}
 
-        self.runner.run("metrics", "metrics", {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench),
-                                               "config": config_hash(cfg), "artifacts": dataclasses.asdict(art)}, metrics)
+        def metrics_readable() -> bool:
+            # metrics.json is rewritten after this stage (timings), so the marker cannot vouch for
+            # its checksum: it must still parse
+            try:
+                load_metrics(self.out)
+            except (OSError, ValueError):
+                return False
+            return True
+
+        inputs = {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench), "config": config_hash(cfg),
+                  "artifacts": dataclasses.asdict(art)}
+        self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
         # originally measured seconds of cached stages)
         mf = load_metrics(self.out)
@@ -518,11 +536,14 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from pointuv.train import distributed
 
-    distributed.init_distributed()      # a no-op outside torchrun (`eval.shards`)
+    info = distributed.init_distributed()      # a no-op outside torchrun (`eval.shards`)
+    # rank 0 claims and locks the run folder; the other ranks work inside it under that lock
+    held = bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)) if info.is_main else nullcontext()
     try:
-        bench = Bench.prepare(cfg, opts)
-        t0 = time.perf_counter()
-        mf = bench.run()
+        with held:
+            bench = Bench.prepare(cfg, opts)
+            t0 = time.perf_counter()
+            mf = bench.run()
     finally:
         distributed.shutdown()
     if not bench.runner.is_main:

@@ -104,7 +104,7 @@ class ShardedRunner(StageRunner):
             plan = []
             for j in jobs:
                 old = self.read(j.name)
-                if old is not None and old.get("input_hash") == content_hash(j.inputs):
+                if old is not None and old.get("input_hash") == content_hash(j.inputs) and self._intact(j, old):
                     plan.append(old)
                     continue
                 if old is not None and j.on_stale is not None:

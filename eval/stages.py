@@ -8,15 +8,27 @@ A run folder holds, per stage::
 `input_hash` is `pointuv.io.content_hash` of the stage's inputs (config section, upstream
 hashes, checkpoint checksums). A stage whose marker has the same hash is skipped and its
 recorded result returned; one with another hash runs again (after its `on_stale` clean-up).
-`StageRunner.record` is the only writer of markers. Folders a stage fills item by item are
-guarded by `fresh_folder`: a folder of the same fingerprint left by a killed run keeps its
-(atomically written) items, so the stage continues with the missing ones.
+`StageRunner.record` is the only writer of markers.
+
+A marker also vouches for the files the stage wrote (`StageJob.outputs`): it records
+`pointuv.io.file_record` (size, sha1) of each under `files`, and a resumed run checks them
+(`pointuv.io.file_matches`) before it trusts the marker. A stage whose files changed (a
+truncated checkpoint, a damaged sample PNG) or whose `valid` check fails (a `metrics.json` that
+does not parse) is redone, after the files that no longer match are removed (they are listed
+in our marker, so they are ours). Folders a stage fills item by item are guarded by
+`fresh_folder`: a folder of the same fingerprint left by a killed run keeps its (atomically
+written) items, so the stage continues with the missing ones.
+
+The run folder itself is claimed and locked by `bench_folder` (`pointuv.outdir`): it must be
+new, empty or ours (a folder from before ownership markers is recognised by its `.stages/`),
+and a second run on it fails at once naming the holder (docs/outputs.md).
 
 A stage whose work splits by shape id carries a `ShardedWork`: run whole here, or spread over
 torchrun ranks by `eval.shards.ShardedRunner`.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import shutil
@@ -30,12 +42,15 @@ from typing import Any, Callable, Sequence
 import torch
 from tqdm.auto import tqdm
 
-from pointuv.io import atomic_write_json, atomic_write_text, content_hash
+from pointuv.errors import PointUVError
+from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record
+from pointuv.outdir import claim_output_dir, output_lock
 
 STAGES_DIR = ".stages"
+FINGERPRINT_FILE = ".fingerprint.json"
 
 
-class BenchError(ValueError):
+class BenchError(PointUVError, ValueError):
     """The benchmark cannot run or continue (names the stage and the file)."""
 
 
@@ -89,6 +104,12 @@ class StageJob:
 
     With several worker processes `fn` must be picklable: a module-level function, or a
     `functools.partial` of one over a frozen job (`eval.tasks`).
+
+    Attributes:
+        outputs: result -> the files the stage wrote (under the run folder) that its marker
+            vouches for; they are checked on resume (called in this process, never pickled).
+        valid: an extra check on resume (e.g. a file the run rewrites later still parses);
+            False redoes the stage.
     """
 
     name: str
@@ -97,6 +118,8 @@ class StageJob:
     fn: Callable[[], Any]
     on_stale: Callable[[], None] | None = None
     shard: ShardedWork | None = None      # set when the work splits by shape id (fn = shard.run)
+    outputs: Callable[[Any], Sequence[Path]] | None = None
+    valid: Callable[[], bool] | None = None
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -104,7 +127,11 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
     return fn(), time.perf_counter() - t0
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent_pid: int) -> None:
+    # a worker outliving a `kill -9` of the run would keep writing into --out and race a rerun
+    from pointuv.outdir import die_with_parent
+
+    die_with_parent(parent_pid)
     torch.set_num_threads(threads)
 
 
@@ -146,14 +173,16 @@ class StageRunner:
             tqdm.write(f"bench: {line}", file=sys.stderr)
 
     def run(self, name: str, kind: str, inputs: Any, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None,
-            shard: ShardedWork | None = None) -> Any:
-        """Run `fn()` in this process unless a marker with the same input hash exists; return its result.
+            shard: ShardedWork | None = None, outputs: Callable[[Any], Sequence[Path]] | None = None,
+            valid: Callable[[], bool] | None = None) -> Any:
+        """Run `fn()` in this process unless a marker with the same input hash exists (and the
+        files it vouches for are intact); return its result.
 
         `on_stale` runs first when a marker exists with another input hash (e.g. to remove
         the outputs of an earlier configuration). `shard`: the same work split by shape id
-        (`fn` is then `shard.run`).
+        (`fn` is then `shard.run`). `outputs`, `valid`: see `StageJob`.
         """
-        return self.run_all([StageJob(name, kind, inputs, fn, on_stale, shard)])[name]
+        return self.run_all([StageJob(name, kind, inputs, fn, on_stale, shard, outputs, valid)])[name]
 
     def run_all(self, jobs: Sequence[StageJob], workers: int = 1) -> dict[str, Any]:
         """Run independent stages, in `workers` processes when > 1 (each with its share of the
@@ -162,11 +191,12 @@ class StageRunner:
         todo = []
         for j in jobs:
             old = self.read(j.name)
-            if old is not None and old.get("input_hash") == content_hash(j.inputs):
+            same = old is not None and old.get("input_hash") == content_hash(j.inputs)
+            if same and self._intact(j, old):
                 self.times.append(StageTime(j.name, j.kind, float(old.get("seconds", 0.0)), "cached", old.get("wall")))
                 results[j.name] = old.get("result")
                 continue
-            if old is not None and j.on_stale is not None:
+            if old is not None and not same and j.on_stale is not None:
                 self.log(f"{j.name}: inputs changed since the last run; redoing it")
                 j.on_stale()
             todo.append(j)
@@ -178,6 +208,26 @@ class StageRunner:
         self._run_parallel(todo, workers, results)
         return results
 
+    def _intact(self, j: StageJob, marker: dict) -> bool:
+        """True if the files `marker` vouches for are unchanged and `j.valid` holds; otherwise
+        the files that no longer match are removed (ours: our marker lists them), so the stage
+        redoes them, and False is returned."""
+        files = marker.get("files") or {}
+        bad = [rel for rel, rec in sorted(files.items())
+               if not (isinstance(rec, dict) and file_matches(self.root / rel, rec))]
+        invalid = j.valid is not None and not j.valid()
+        if not bad and not invalid:
+            return True
+        why = (f"{len(bad)} file(s) it wrote changed or are missing ({', '.join(bad[:3])}"
+               f"{', ...' if len(bad) > 3 else ''})" if bad else "its output does not read back")
+        self.log(f"{j.name}: {why}; redoing it")
+        root = self.root.resolve()
+        for rel in bad:
+            p = (self.root / rel).resolve()
+            if p.is_relative_to(root) and p != root:        # a marker never makes us delete outside the run
+                p.unlink(missing_ok=True)
+        return False
+
     def _run_parallel(self, todo: Sequence[StageJob], workers: int, results: dict[str, Any]) -> None:
         import concurrent.futures as cf
         import multiprocessing as mp
@@ -188,7 +238,7 @@ class StageRunner:
         bar = tqdm(total=len(todo), desc=f"{todo[0].kind} ({workers} processes)", unit="stage",
                    disable=not self.progress, dynamic_ncols=True, leave=False)
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(threads,)) as pool:
+                                    initargs=(threads, os.getpid())) as pool:
             futures = {}
             for j in todo:
                 self.log(f"{j.name}: queued for a worker process")
@@ -208,11 +258,21 @@ class StageRunner:
 
     def record(self, j: StageJob, result: Any, seconds: float) -> Any:
         """Write the stage's marker (the one place markers are written) and its time; return `result`."""
-        atomic_write_json(self.marker(j.name), {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
-                                                "seconds": round(seconds, 3), "finished": utc_now(), "result": result})
+        marker = {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
+                  "seconds": round(seconds, 3), "finished": utc_now(), "result": result}
+        if j.outputs is not None:
+            marker["files"] = {self._relative(p): file_record(p) for p in j.outputs(result)}
+        atomic_write_json(self.marker(j.name), marker)
         self.times.append(StageTime(j.name, j.kind, round(seconds, 3), "ran"))
         self.log(f"{j.name}: done in {seconds:.1f} s")
         return result
+
+    def _relative(self, p: Path) -> str:
+        p = Path(p)
+        try:
+            return str((p if p.is_absolute() else self.root / p).resolve().relative_to(self.root.resolve()))
+        except ValueError:
+            raise BenchError(f"{p}: a stage output outside the run folder {self.root}") from None
 
     def summary(self) -> str:
         """Time per stage (and per kind), as printed at the end of a run."""
@@ -241,16 +301,58 @@ def fresh_folder(folder: Path, fingerprint: dict) -> None:
     """Make `folder` hold outputs of `fingerprint`: keep it if it already does, else empty it.
 
     Items inside are written atomically, so a folder of the same fingerprint left by a killed
-    run holds only complete items and the stage continues with the missing ones.
+    run holds only complete items and the stage continues with the missing ones. Only a folder
+    we wrote (its `.fingerprint.json`, written atomically, parses) is emptied.
+
+    Raises:
+        BenchError: `folder` is a file, or a non-empty folder without a readable fingerprint
+            (not ours: nothing in it is touched).
     """
-    fp = folder / ".fingerprint.json"
+    fp = folder / FINGERPRINT_FILE
+    if folder.exists() and not folder.is_dir():
+        raise BenchError(f"{folder}: exists and is not a folder; remove it or give another --out")
     if folder.is_dir():
         try:
-            same = json.loads(fp.read_text()) == json.loads(json.dumps(fingerprint, default=str))
+            old = json.loads(fp.read_text())
         except (OSError, ValueError):
-            same = False
-        if not same:
+            if any(folder.iterdir()):
+                raise BenchError(f"{folder}: folder holds files pointuv did not write (no readable {FINGERPRINT_FILE}); "
+                                 "refusing to delete them; move them away or give another --out") from None
+            old = None
+        if old is not None and old != json.loads(json.dumps(fingerprint, default=str)):
             shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if not fp.is_file():
         atomic_write_text(fp, json.dumps(fingerprint, sort_keys=True, default=str))
+
+
+# --------------------------------------------------------------------------- the run folder
+
+
+def claim_run_folder(out: Path) -> Path:
+    """`out` as a bench run folder of ours (created if absent), or an `OutputDirError`: a
+    non-empty folder pointuv did not write is refused untouched. A run folder an earlier version
+    wrote (it has `.stages/` but no ownership marker) is adopted."""
+    return claim_output_dir(out, "bench", legacy=lambda d: (d / ".stages").is_dir())
+
+
+@contextlib.contextmanager
+def bench_folder(out: Path, command: str | None = None, log=None):
+    """Claim `out` and hold its exclusive lock for the block (`pointuv.outdir.output_lock`).
+
+    `command` is what a second run is told holds the folder (default: this process's argv);
+    `log(line)` hears of a stale lock from a dead run that was taken over.
+
+    Raises:
+        OutputDirError: `out` is not ours; OutputLockedError: another live run holds it.
+    """
+    claim_run_folder(out)
+    with output_lock(out, command or " ".join(sys.argv)) as held:
+        if held.get("took_over") and log is not None:
+            log(f"took over the lock of {held['took_over']}")
+        yield held
+
+
+def files_under(folder: Path) -> list[Path]:
+    """Every file a folder-filling stage wrote (what its marker vouches for)."""
+    return sorted(p for p in Path(folder).rglob("*") if p.is_file())
