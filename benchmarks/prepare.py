@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pointuv.config import DataConfig  # noqa: E402
 from pointuv.data.atlas import unwrap  # noqa: E402
-from pointuv.data.prepare import SourceItem, prepare_shape  # noqa: E402
+from pointuv.data.prepare import prepare_shape  # noqa: E402
+from pointuv.data.sources import SourceItem  # noqa: E402
 from pointuv.data.textured_mesh import obj_text  # noqa: E402
 from pointuv.data.toyset import generate_toy, value_noise  # noqa: E402
 from pointuv.io import atomic_write_text, save_png  # noqa: E402

@@ -26,7 +26,6 @@ COMMAND_MODULES = [
     "eval.report",
     "eval.compare",
     "eval.regress",
-    "eval.compare",
 ]
 
 

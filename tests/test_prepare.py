@@ -10,9 +10,8 @@ import trimesh
 from mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_color_box, write_mtl, write_obj
 from pointuv.cli import main
 from pointuv.config import load_config
-from pointuv.data.prepare import (
-    PrepareError, SourceItem, data_config_hash, prepare, read_split_file, seeded_split,
-)
+from pointuv.data.prepare import data_config_hash, prepare
+from pointuv.data.sources import PrepareError, SourceItem, read_split_file, seeded_split
 from pointuv.data.shape import PreparedDataset
 from pointuv.ops.sampling import farthest_point_sample
 

@@ -45,8 +45,10 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.config import DataConfig, config_hash as _hash
-from pointuv.data.prepare import SHAPENET_SYNSETS as SYNSETS
-from pointuv.data.prepare import PrepareError, SourceItem, _swap_in, _write_shape_dir, source_hash
+from pointuv.data.prepare import source_hash
+from pointuv.data.shape_folder import swap_in, write_shape_dir
+from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
+from pointuv.data.sources import PrepareError, SourceItem
 from pointuv.data.shape import (
     CLIP_DIM, CLIP_FILES, META_FILE, NORMALISATION_NONE, STYLE_FILE, TEXTURE_HOM_FILE,
 )
@@ -423,8 +425,8 @@ def prepare_shape(item: ReleaseItem, data: DataConfig, out: Path, src_hash: str 
         }
         staging = out / ".staging" / uuid.uuid4().hex
         _write_extras(staging, extras)                    # before meta.json, which marks the folder complete
-        _write_shape_dir(staging, arrays, meta)
-        _swap_in(staging, out / item.shape_id, out)
+        write_shape_dir(staging, arrays, meta)
+        swap_in(staging, out / item.shape_id, out)
         entry.update(status="prepared", reason="", warnings=info["warnings"], frame=info["frame"])
     except (AuthorsError, PrepareError) as e:
         entry.update(status="failed", reason=str(e))

@@ -12,11 +12,10 @@ Then, for the whole dataset: `splits.json` (from a split file, or a seeded split
 labels fitted on the training split (`style.json`, `style_model.npz`), the resolved
 `config.yaml`, and `manifest.json`.
 
-Sources: `--source shapenet` reads ShapeNetCore v2 (`ROOT/<synset>/<model_id>/models/
-model_normalized.obj`; id = model id); `--source meshes` reads every .obj / .glb / .gltf / .ply
-under ROOT (id = path relative to ROOT without extension; category = its top-level folder);
-`--source authors` reads the authors' preprocessed release (`pointuv.data.authors`: their atlas,
-maps, points, splits and style labels, in the source frame).
+Sources (`pointuv.data.sources`): `--source shapenet` (ShapeNetCore v2), `--source meshes` (any
+folder of meshes), `--source authors` (the authors' preprocessed release, `pointuv.data.authors`:
+their atlas, maps, points, splits and style labels, in the source frame). Shape folders are
+written and swapped in by `pointuv.data.shape_folder`.
 
 Resumable and atomic: a shape folder is assembled in `OUT/.staging/` and swapped in whole, its
 meta.json records the source content hash and the data-config hash, and the manifest records
@@ -25,9 +24,7 @@ data settings changed (a shape whose folder is complete but missing from the man
 after a kill, is adopted; a half-written one never is). Failed shapes are not retried unless
 their inputs change or `--retry-failed` is given.
 
-Split file formats: JSON `{"train": [ids], "test": [ids], ...}`; text lines `<id> <split>`
-(`#` comments); or ShapeNet's CSV (`id,synsetId,subSynsetId,modelId,split`). Shapes the file
-does not list are skipped; listed ids with no source mesh are reported.
+Split files and the seeded split: `pointuv.data.sources`.
 """
 from __future__ import annotations
 
@@ -50,170 +47,26 @@ import numpy as np
 from pointuv.config import Config, DataConfig, config_hash, load_config, save_config
 from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points, unwrap
 from pointuv.data.fps import farthest_point_sample_np
-from pointuv.data.mesh import MESH_EXTENSIONS, MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
+from pointuv.data.mesh import MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
+from pointuv.data.shape_folder import shape_folder_complete, swap_in, write_shape_dir
+from pointuv.data.sources import (
+    PrepareError, SourceItem, discover_meshes, discover_shapenet, read_split_file, seeded_split,
+)
 from pointuv.data.shape import (
-    ATLAS_FILE, MANIFEST_FILE, MAPS_FILE, META_FILE, NORMALISATION_UNIT_CUBE, POINTS_FILE, SPLITS_FILE, STYLE_FILE,
-    STYLE_MODEL_FILE, TEXTURE_HOM_FILE, CLIP_FILES,
+    MANIFEST_FILE, META_FILE, NORMALISATION_UNIT_CUBE, POINTS_FILE, SPLITS_FILE, STYLE_FILE,
+    STYLE_MODEL_FILE,
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
-from pointuv.data.textured_mesh import write_textured_mesh
 from pointuv.errors import PointUVError
-from pointuv.io import atomic_save_npz, atomic_write_json, sha1_file
+from pointuv.io import atomic_write_json, sha1_file
 from pointuv.outdir import claim_output_dir, die_with_parent
 
 PIPELINE_VERSION = 1
-SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
-SHAPENET_MESH = Path("models") / "model_normalized.obj"
-SHAPE_FILES = (MAPS_FILE, POINTS_FILE, ATLAS_FILE, "model.obj", "model.mtl", "texture.png", META_FILE)
-# what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings)
-OPTIONAL_SHAPE_FILES = (TEXTURE_HOM_FILE, *CLIP_FILES.values())
 # data settings that do not change a prepared shape (so changing them recomputes nothing)
 _DATASET_LEVEL_KEYS = ("workers", "style_clusters", "style_pca", "style_seed", "test_fraction", "split_seed")
-# files that live beside meshes and are not meshes themselves
-COMPANION_EXTENSIONS = {
-    ".mtl", ".png", ".jpg", ".jpeg", ".bmp", ".tga", ".tif", ".tiff", ".gif", ".webp", ".exr", ".hdr",
-    ".bin", ".json", ".txt", ".md", ".csv", ".yaml", ".yml", ".npz", ".npy", ".log",
-}
 
 
-class PrepareError(PointUVError, ValueError):
-    """A shape that cannot be prepared with these settings, or a bad prepare invocation."""
-
-
-# --------------------------------------------------------------------------- discovery
-
-
-@dataclass(frozen=True)
-class SourceItem:
-    shape_id: str
-    path: Path
-    category: str
-    files: tuple[Path, ...] = ()      # further source files, hashed with `path` and its companions
-
-
-def discover_shapenet(root: Path, category: str | None) -> tuple[list[SourceItem], dict[str, str]]:
-    """ShapeNetCore v2 models of one category ("all": the four paper categories present)."""
-    if category in (None, "", "all"):
-        cats = {c: s for c, s in SHAPENET_SYNSETS.items() if (root / s).is_dir()}
-    elif category in SHAPENET_SYNSETS:
-        cats = {category: SHAPENET_SYNSETS[category]}
-    else:
-        raise PrepareError(f"--category {category!r}: ShapeNet categories are {', '.join(SHAPENET_SYNSETS)} or all")
-    items, skipped, seen = [], {}, {}
-    for cat, synset in cats.items():
-        d = root / synset
-        if not d.is_dir():
-            raise PrepareError(f"{d}: no ShapeNet synset folder for {cat} ({synset}) under {root}")
-        for model in sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")):
-            mesh = model / SHAPENET_MESH
-            if not mesh.is_file():
-                skipped[str(model)] = f"no {SHAPENET_MESH} in the model folder"
-                continue
-            if model.name in seen:
-                skipped[str(mesh)] = f"duplicate model id {model.name} (also in {seen[model.name]})"
-                continue
-            seen[model.name] = str(mesh)
-            items.append(SourceItem(model.name, mesh, cat))
-    return items, skipped
-
-
-def discover_meshes(root: Path, category: str | None, exclude: Path | None = None) -> tuple[list[SourceItem], dict[str, str]]:
-    """Every mesh file under `root`; category = top-level folder; non-mesh companions ignored."""
-    items, skipped, seen = [], {}, {}
-    exclude = exclude.resolve() if exclude is not None else None
-    for dirpath, dirnames, filenames in os.walk(root):
-        d = Path(dirpath)
-        dirnames[:] = sorted(n for n in dirnames if not n.startswith(".") and (exclude is None or (d / n).resolve() != exclude))
-        for name in sorted(filenames):
-            if name.startswith("."):
-                continue
-            p = d / name
-            ext = p.suffix.lower()
-            rel = p.relative_to(root)
-            if ext not in MESH_EXTENSIONS:
-                if ext not in COMPANION_EXTENSIONS:
-                    skipped[str(p)] = f"unsupported extension {ext or '(none)'!r} (reads {', '.join(MESH_EXTENSIONS)})"
-                continue
-            sid = rel.with_suffix("").as_posix()
-            cat = rel.parts[0] if len(rel.parts) > 1 else ""
-            if category not in (None, "", "all") and cat != category:
-                continue
-            if sid in seen:
-                skipped[str(p)] = f"duplicate shape id {sid!r} (also {seen[sid]})"
-                continue
-            seen[sid] = str(p)
-            items.append(SourceItem(sid, p, cat))
-    return items, skipped
-
-
-# --------------------------------------------------------------------------- splits
-
-
-def read_split_file(path: str | Path) -> dict[str, str]:
-    """id -> split name from a JSON, text or ShapeNet CSV split file.
-
-    Raises:
-        PrepareError: naming the file (and line) that does not parse.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise PrepareError(f"{path}: split file not found")
-    text = path.read_text()
-    out: dict[str, str] = {}
-    if path.suffix.lower() == ".json":
-        try:
-            doc = json.loads(text)
-        except ValueError as e:
-            raise PrepareError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(doc, dict) or not all(isinstance(v, list) for v in doc.values()):
-            raise PrepareError(f'{path}: expected {{"train": [ids], "test": [ids]}}')
-        for split, ids in doc.items():
-            for i in ids:
-                _assign(out, str(i), str(split), path)
-        return out
-    if path.suffix.lower() == ".csv":
-        import pandas as pd
-
-        df = pd.read_csv(path, dtype=str)
-        if not {"modelId", "split"} <= set(df.columns):
-            raise PrepareError(f"{path}: CSV split file needs columns modelId and split (has {list(df.columns)})")
-        for mid, split in zip(df["modelId"], df["split"]):
-            _assign(out, mid, split, path)
-        return out
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = line.split()
-        if len(parts) != 2:
-            raise PrepareError(f"{path}:{n}: expected '<id> <split>', got {line!r}")
-        _assign(out, parts[0], parts[1], path)
-    return out
-
-
-def _assign(out: dict[str, str], sid: str, split: str, path: Path) -> None:
-    if out.get(sid, split) != split:
-        raise PrepareError(f"{path}: id {sid!r} is in both {out[sid]!r} and {split!r}")
-    out[sid] = split
-
-
-def seeded_split(items: list[SourceItem], test_fraction: float, seed: int) -> dict[str, str]:
-    """Deterministic train/test split, stratified by category, independent of listing order.
-
-    Within each category, ids are ordered by sha1(seed:id) and the first round(fraction * n)
-    go to test.
-    """
-    by_cat: dict[str, list[str]] = {}
-    for it in items:
-        by_cat.setdefault(it.category, []).append(it.shape_id)
-    out = {}
-    for ids in by_cat.values():
-        ranked = sorted(ids, key=lambda i: hashlib.sha1(f"{seed}:{i}".encode()).hexdigest())
-        n_test = int(round(test_fraction * len(ranked)))
-        for r, sid in enumerate(ranked):
-            out[sid] = "test" if r < n_test else "train"
-    return out
 
 
 # --------------------------------------------------------------------------- hashing
@@ -309,34 +162,6 @@ def compute_shape(source: SourceMesh, data: DataConfig) -> tuple[dict[str, np.nd
     return arrays, info
 
 
-def _write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
-    atomic_save_npz(d / MAPS_FILE, coord=arrays["coord"], normal=arrays["normal"], mask=arrays["mask"], texture=arrays["texture"])
-    atomic_save_npz(d / POINTS_FILE, xyz=arrays["xyz"], normal=arrays["point_normal"], color=arrays["color"], texel=arrays["texel"])
-    atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
-    write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
-    atomic_write_json(d / META_FILE, meta)                      # last: its presence marks the folder complete
-
-
-def _swap_in(staging: Path, final: Path, out: Path) -> None:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    trash = None
-    if final.exists() and not _is_shape_folder(final):
-        raise PrepareError(f"{final}: exists and is not a prepared shape folder; not replaced (move it away)")
-    if final.exists():
-        trash = out / ".trash" / uuid.uuid4().hex
-        trash.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(final, trash)
-    os.replace(staging, final)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
-
-
-def _is_shape_folder(d: Path) -> bool:
-    """Only what we wrote is ever replaced: a folder holding nothing but prepared-shape files."""
-    ours = set(SHAPE_FILES) | set(OPTIONAL_SHAPE_FILES)
-    return d.is_dir() and all(p.name in ours or (p.name.startswith(".") and ".tmp" in p.name) for p in d.iterdir())
-
-
 def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str | None = None) -> dict:
     """Prepare one shape into `out/<shape_id>/` and return its manifest entry.
 
@@ -366,8 +191,8 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
             "warnings": list(source.warnings), **info,
         }
         staging = out / ".staging" / uuid.uuid4().hex
-        _write_shape_dir(staging, arrays, meta)
-        _swap_in(staging, out / item.shape_id, out)
+        write_shape_dir(staging, arrays, meta)
+        swap_in(staging, out / item.shape_id, out)
         entry.update(status="prepared", reason="", warnings=list(source.warnings))
     except UnsupportedMeshError as e:
         entry.update(status="skipped", reason=str(e))
@@ -378,17 +203,6 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
         entry.update(status="failed", reason=f"{item.path}: unexpected {type(e).__name__}: {e}", traceback=traceback.format_exc())
     entry["seconds"] = round(time.perf_counter() - t_start, 3)
     return entry
-
-
-def shape_folder_complete(d: Path, src_hash: str, cfg_hash: str) -> bool:
-    """True if `d` holds every file of a prepared shape made from these inputs."""
-    if not all((d / f).is_file() for f in SHAPE_FILES):
-        return False
-    try:
-        meta = json.loads((d / META_FILE).read_text())
-    except (OSError, ValueError):
-        return False
-    return meta.get("source_hash") == src_hash and meta.get("config_hash") == cfg_hash
 
 
 def _work(task: tuple) -> tuple[str, dict]:
