@@ -60,9 +60,8 @@ from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_fold
 from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
+from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
-
-PAPER_CATEGORIES = ("chair", "car", "table", "bench")
 
 
 @dataclass

@@ -28,9 +28,9 @@ import numpy as np
 import pandas as pd
 
 from eval.bootstrap import Delta, paired_delta_fid_kid, paired_delta_mean
+from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
 
-KID_SCALE = 100.0
 FEATURES_DIR = "features"
 REAL_SET = "real"
 

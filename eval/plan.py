@@ -8,7 +8,6 @@ finish before any of it runs.
 """
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -32,17 +31,13 @@ class SampleSet:
         return dict(self.knobs)
 
 
-def _accepts(method, knob: str) -> bool:
-    params = inspect.signature(method.sample).parameters
-    return knob in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-
-
 def effective_knobs(method, knobs: dict[str, Any]) -> dict[str, Any]:
-    """The knobs a set samples with, defaults made explicit where the method has them."""
-    out = dict(knobs)
-    if _accepts(method, "t_c") and "t_c" not in out and hasattr(method.cfg, "fine"):
-        out["t_c"] = float(method.cfg.fine.t_c)
-    return out
+    """The knobs a set samples with, the method's defaults made explicit (`Method.sampling_knobs`).
+
+    Raises:
+        pointuv.methods.base.UnknownKnobError: a knob the method does not declare.
+    """
+    return method.sampling_knobs(knobs, with_defaults=True)
 
 
 def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[list[SampleSet], list[tuple[float, str]]]:
@@ -58,7 +53,7 @@ def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[lis
         if b.sweep_method not in sets:
             raise BenchError(f"bench.sweep_method {b.sweep_method!r} is not in bench.methods ({', '.join(b.methods)})")
         m = get_method(b.sweep_method)
-        if not _accepts(m, "t_c"):
+        if "t_c" not in m.SAMPLING_KNOBS:
             raise BenchError(f"bench.sweep_method {b.sweep_method!r} has no t_c sampling knob")
         default = effective_knobs(m, {})["t_c"]
         for t in sorted({round(float(t), 6) for t in cfg.eval.t_c_sweep}):

@@ -37,12 +37,12 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta
+from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
 DIRECTION = {"fid": +1, "kid": +1, "lpips": -1}
-KID_SCALE = 100.0
 
 
 class RegressError(PointUVError, ValueError):

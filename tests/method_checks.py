@@ -111,6 +111,7 @@ class TinyMethod(Method):
 
     name = "tiny"
     description = "tiny per-point denoiser (tests only)"
+    SAMPLING_KNOBS = ("steps",)
     Config = TinyOptions
 
     def stages(self) -> list[str]:

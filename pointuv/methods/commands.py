@@ -15,7 +15,6 @@ the order of ids, or which other ids are sampled.
 from __future__ import annotations
 
 import argparse
-import inspect
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -63,17 +62,16 @@ def parse_checkpoints(values: Sequence[str]) -> str | dict[str, str]:
 
 
 def _sample_knobs(method, knobs: dict[str, Any]) -> dict[str, Any]:
-    """Only the knobs given; each must be a parameter of the method's `sample`."""
-    given = {k: v for k, v in knobs.items() if v is not None}
-    params = inspect.signature(method.sample).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return given
-    accepted = [n for n in params if n not in ("models", "shapes", "seeds", "progress")]
-    for k in given:
-        if k not in params:
-            flag = "--" + k.replace("_", "-")
-            raise CLIError(f"method {method.variant!r} has no sampling knob {flag}; it accepts: {', '.join(accepted) or 'none'}")
-    return given
+    """Only the knobs given; each must be one the method declares (`Method.sampling_knobs`)."""
+    from pointuv.methods.base import UnknownKnobError
+
+    try:
+        return method.sampling_knobs(knobs)
+    except UnknownKnobError:
+        given = [k for k, v in knobs.items() if v is not None and k not in method.SAMPLING_KNOBS]
+        accepted = ", ".join(method.SAMPLING_KNOBS) or "none"
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise CLIError(f"method {method.variant!r} has no sampling knob {flags}; it accepts: {accepted}") from None
 
 
 # --------------------------------------------------------------------------- methods
