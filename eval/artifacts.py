@@ -35,7 +35,11 @@ def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list
     for s in sets:
         if s.name == s.method:
             art.gallery[s.name] = {sid: [rel(p) for p in bench.render_paths(s.name, sid, 0)] for sid in gallery_ids}
-    for name in ("pointuv", "pointuv-no-style"):
+    from eval.report_figures import STYLE_GUIDANCE
+    from pointuv.methods.registry import ablation_pairs
+
+    style_sets = [n for pair in ablation_pairs(STYLE_GUIDANCE) for n in pair]
+    for name in dict.fromkeys(style_sets):
         s = next((x for x in sets if x.name == name), None)
         if s is not None and s.samples > 1:
             art.style_samples[name] = {sid: [rel(bench.render_paths(name, sid, k)[0]) for k in range(s.samples)]

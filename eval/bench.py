@@ -51,13 +51,14 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from eval.dataset_view import BenchData, dataset_checksum, prepare_bench_data
-from eval.plan import SAMPLE_RULE, SampleSet, check_config, describe_plan, effective_knobs, flat_ids, plan_sample_sets
-from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FidKid, Lpips,
-                         MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights, code_version,
-                         save_metrics)
+from eval.plan import (SAMPLE_RULE, SampleSet, calibration_sets, check_config, describe_plan, effective_knobs,
+                       flat_ids, plan_sample_sets)
+from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, FidKid,
+                         Lpips, MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights,
+                         code_version, save_metrics)
 from eval.schema import Protocol as ProtocolRecord
 from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
-from eval.tasks import SampleJob, TrainJob, sample_task, train_stage_task
+from eval.tasks import CalibrationJob, SampleJob, TrainJob, calibration_task, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
@@ -206,6 +207,23 @@ class Bench:
     def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
 
+    def calibration_job(self, s: SampleSet, ids: list[str]) -> StageJob:
+        """The stage writing reference row `s.name`'s textures into samples/<row>/ (`eval.calibration`)."""
+        ds = self.dataset
+        fingerprint = {"reference_row": s.name, "seed": self.cfg.seed, "dilate": self.cfg.data.dilate,
+                       "train": dataset_checksum(ds, ds.ids("train"))}
+        task = CalibrationJob(s.name, tuple(ids), s.samples, str(ds.root), ds.category, str(self.sample_folder(s.name)),
+                              fingerprint, self.cfg.seed, self.cfg.data.dilate)
+        return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
+                        partial(calibration_task, task))
+
+    def set_protocol(self, set_name: str):
+        """The protocol a set is rendered with: the run's, except the oracle row's independent
+        camera draw (`eval.calibration.oracle_protocol`)."""
+        from eval.calibration import oracle_protocol
+
+        return oracle_protocol(self.protocol) if set_name == "oracle" else self.protocol
+
     # ------------------------------------------------------------------ render
 
     def sample_folder(self, set_name: str) -> Path:
@@ -236,7 +254,8 @@ class Bench:
         from eval.resize import quantize
 
         real = set_name == "real"
-        fingerprint = {"protocol": self.protocol.checksum, "upstream": upstream, "ids": ids, "samples": samples}
+        protocol = self.set_protocol(set_name)
+        fingerprint = {"protocol": protocol.checksum, "upstream": upstream, "ids": ids, "samples": samples}
         folder = self.out / "renders" / safe_name(set_name)
 
         def run():
@@ -251,7 +270,7 @@ class Bench:
                     if all(p.is_file() for p in outs):
                         continue
                     t = shape.texture_tensor() if real else tex[(sid, k)]
-                    imgs = render_views(shape, t[None], self.protocol, "real" if real else "fake",
+                    imgs = render_views(shape, t[None], protocol, "real" if real else "fake",
                                         samples=[0 if real else self._camera_sample(k)], cache_dir=self.cache.gbuffer_dir)
                     for p, img in zip(outs, quantize(imgs[0])):
                         save_png(p, img.permute(1, 2, 0).numpy())
@@ -273,10 +292,11 @@ class Bench:
         from eval.extraction import fake_features, real_features
         from eval.feature_sets import FeatureSet
 
-        path = self.out / "features" / f"{safe_name(set_name)}.npz"
+        path = self.feature_path(set_name)
         shapes = [self.dataset[i] for i in ids]
         n = min(samples, self.cfg.bench.samples_per_shape)
-        kw = dict(protocol=self.protocol, cache_dir=self.out / "cache", progress=self.opts.progress,
+        protocol = self.set_protocol(set_name)
+        kw = dict(protocol=protocol, cache_dir=self.out / "cache", progress=self.opts.progress,
                   weights_path=self.cfg.eval.inception_weights or None, batch_size=self.cfg.eval.batch_size)
 
         def run():
@@ -287,10 +307,19 @@ class Bench:
             fs.save(path)
             return {"file": str(path.relative_to(self.out)), "images": fs.n_images}
 
-        inputs = {"upstream": upstream, "protocol": self.protocol.checksum, "ids": ids, "samples": n,
+        inputs = {"upstream": upstream, "protocol": protocol.checksum, "ids": ids, "samples": n,
                   "weights": self.protocol.weights_sha1}
         self.runner.run(f"features:{set_name}", "features", inputs, run)
         return FeatureSet.load(path), content_hash(inputs)
+
+    def feature_path(self, set_name: str) -> Path:
+        """features/<set>.npz of a render set."""
+        return self.out / "features" / f"{safe_name(set_name)}.npz"
+
+    def feature_record(self, set_name: str) -> FeatureFile:
+        """The metrics file's record of a set's feature rows (path relative to the run, sha1)."""
+        path = self.feature_path(set_name)
+        return FeatureFile(str(path.relative_to(self.out)), sha1_file(path))
 
     # ------------------------------------------------------------------ metrics
 
@@ -324,12 +353,8 @@ class Bench:
         """FID / KID per category (+ "all"), LPIPS diversity, sampling time of one sample set."""
         from pointuv.methods.registry import METHODS
 
-        all_ids = flat_ids(test_ids)
-        cats = {c: self.fid_kid(real, fake, ids) for c, ids in test_ids.items()}
-        if len(test_ids) > 1:
-            cats["all"] = self.fid_kid(real, fake, all_ids)
         want_lpips = (s.method in self.cfg.bench.lpips_methods) if lpips is None else lpips
-        lp = self.lpips(s.name, all_ids, s.samples) if want_lpips and s.samples >= 2 else None
+        cats, lp = self._measure(s, test_ids, real, fake, want_lpips)
         timing = ((self.runner.read(f"sample:{s.name}") or {}).get("result") or {})
         return MethodResult(
             description=METHODS[s.method].description,
@@ -339,6 +364,24 @@ class Bench:
             lpips=lp,
             sample_seconds_per_mesh=timing.get("seconds_per_texture"),
         )
+
+    def calibration_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake) -> MethodResult:
+        """A reference row (role "reference", never ranked): FID / KID per category, and LPIPS
+        when the run measures it for methods; its description is the row's footnote."""
+        from eval.calibration import FOOTNOTES
+
+        cats, lp = self._measure(s, test_ids, real, fake, bool(self.cfg.bench.lpips_methods))
+        return MethodResult(description=FOOTNOTES[s.name], stages={}, knobs={}, categories=cats, lpips=lp,
+                            features=self.feature_record(s.name), role="reference")
+
+    def _measure(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
+                 want_lpips: bool) -> tuple[dict[str, FidKid], Lpips | None]:
+        all_ids = flat_ids(test_ids)
+        cats = {c: self.fid_kid(real, fake, ids) for c, ids in test_ids.items()}
+        if len(test_ids) > 1:
+            cats["all"] = self.fid_kid(real, fake, all_ids)
+        lp = self.lpips(s.name, all_ids, s.samples) if want_lpips and s.samples >= 2 else None
+        return cats, lp
 
     def dataset_record(self, test_ids: dict[str, list[str]]) -> Dataset:
         all_ids = flat_ids(test_ids)
@@ -375,7 +418,7 @@ class Bench:
             protocol=ProtocolRecord(**self.protocol.to_json()), weights=weights,
             dataset=self.dataset_record(test_ids), seeds=self.seeds_record(), config=to_dict(cfg),
             config_hash=config_hash(cfg), methods=methods, t_c_sweep=sweep, artifacts=art,
-            timings={}, skipped=list(self.data.skipped), notes=notes)
+            timings={}, skipped=list(self.data.skipped), notes=notes, real_features=self.feature_record("real"))
 
     # ------------------------------------------------------------------ run
 
@@ -389,16 +432,21 @@ class Bench:
         all_ids = flat_ids(test_ids)
         self.train_all()
         sets, sweep = plan_sample_sets(cfg, self.method)
+        calib = calibration_sets(cfg)
         self.sample_sets(sets, all_ids)
+        self.runner.run_all([self.calibration_job(s, all_ids) for s in calib], cfg.bench.workers)
         real, real_hash = self.features("real", all_ids, 1, self.render_set("real", all_ids, 1, dataset_checksum(self.dataset, all_ids)))
         fakes, hashes = {}, {"real": real_hash}
-        for s in sets:
+        for s in sets + calib:
             up = self.render_set(s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
             fakes[s.name], hashes[s.name] = self.features(s.name, all_ids, s.samples, up)
         art = collect_artifacts(self, test_ids, sets)      # the images the figures are drawn from
 
         def metrics():
             methods = {s.name: self.method_result(s, test_ids, real, fakes[s.name]) for s in sets if s.name == s.method}
+            for name, res in methods.items():
+                res.features = self.feature_record(name)
+            methods.update({s.name: self.calibration_result(s, test_ids, real, fakes[s.name]) for s in calib})
             sw = None
             if sweep:
                 cat = "all" if len(test_ids) > 1 else next(iter(test_ids))

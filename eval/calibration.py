@@ -14,8 +14,8 @@ For a prepared test shape, the textures of four reference "methods" that need no
     every training shape), everywhere.
   * **noise**: i.i.d. uniform [0, 1) colour per texel.
 
-Random choices are seeded by (seed, shape id) only (`pointuv.train.seeds.derive_seed`), never by
-iteration order, so a row does not depend on which shapes are evaluated with it or in what order.
+Random choices are seeded by (seed, shape id, sample index) only (`pointuv.train.seeds.derive_seed`;
+sample 0 by (seed, shape id)), never by iteration order, so a row does not depend on which shapes are evaluated with it or in what order.
 All textures are (3, R, R) float32 tensors in [0, 1] in the test shape's atlas (the layout
 `eval.api.fake_features` takes).
 """
@@ -34,6 +34,16 @@ from pointuv.data.transfer import dilate
 from pointuv.train.seeds import derive_seed, string_key
 
 REFERENCE_ROWS = ("oracle", "retrieval", "mean-colour", "noise")
+# What each reference row means: the footnote every table and figure showing it carries.
+FOOTNOTES = {
+    "oracle": "the test meshes' GT textures rendered from an independent camera draw: the floor a perfect "
+              "generator reaches at this N (not 0 at small N)",
+    "retrieval": "each test mesh textured with the GT of a random training shape, transferred through the 3D "
+                 "surface (nearest surface point): realistic textures that ignore the shape",
+    "mean-colour": "the training set's mean texel colour everywhere: a method worse than this has learned "
+                   "less than the average colour",
+    "noise": "uniform noise per texel: the ceiling of the scale",
+}
 # seed domain tags, apart from pointuv.train.seeds' training / sampling tags (1-5)
 RETRIEVAL = 101
 NOISE = 102
@@ -133,43 +143,49 @@ class CalibrationTextures:
             self._mean = mean_texel_colour(self.train)
         return self._mean
 
-    def retrieval_source(self, shape_id: str) -> PreparedShape:
-        """The training shape whose GT textures `shape_id` (uniform, seeded by (seed, id); never itself)."""
+    def _rng(self, domain: int, shape_id: str, sample: int) -> np.random.Generator:
+        keys = (string_key(shape_id),) if sample == 0 else (string_key(shape_id), int(sample))
+        return np.random.default_rng(derive_seed(domain, self.seed, *keys))
+
+    def retrieval_source(self, shape_id: str, sample: int = 0) -> PreparedShape:
+        """The training shape whose GT textures sample `sample` of `shape_id` (uniform, seeded by
+        (seed, id, sample); never the shape itself)."""
         pool = [s for s in self.train if s.shape_id != shape_id]
         if not pool:
             raise ValueError(f"retrieval for {shape_id!r}: no other training shape to take a texture from")
-        rng = np.random.default_rng(derive_seed(RETRIEVAL, self.seed, string_key(shape_id)))
+        rng = self._rng(RETRIEVAL, shape_id, sample)
         return pool[int(rng.integers(len(pool)))]
 
-    def retrieval(self, shape: PreparedShape, source: PreparedShape | None = None) -> torch.Tensor:
-        """(3, R, R) float32: `source`'s GT (default: `retrieval_source`) transferred onto `shape`."""
-        source = source or self.retrieval_source(shape.shape_id)
+    def retrieval(self, shape: PreparedShape, source: PreparedShape | None = None, sample: int = 0) -> torch.Tensor:
+        """(3, R, R) float32: `source`'s GT (default: `retrieval_source(id, sample)`) transferred onto `shape`."""
+        source = source or self.retrieval_source(shape.shape_id, sample)
         if source.shape_id not in self._trees:
             self._trees[source.shape_id] = cKDTree(source.coord[source.mask].astype(np.float64))
         # the tree indexes the source's valid texels in row-major order, as transfer_texture expects
         return _to_tensor(transfer_texture(shape, source, self.dilate_texels, self._trees[source.shape_id]))
 
-    def oracle(self, shape: PreparedShape) -> torch.Tensor:
+    def oracle(self, shape: PreparedShape, sample: int = 0) -> torch.Tensor:
         """(3, R, R) float32: the GT texture (render it with `oracle_protocol`)."""
         return shape.texture_tensor()
 
-    def mean(self, shape: PreparedShape) -> torch.Tensor:
+    def mean(self, shape: PreparedShape, sample: int = 0) -> torch.Tensor:
         """(3, R, R) float32: the training mean colour at every texel."""
         r = shape.resolution
         return torch.from_numpy(self.mean_colour.astype(np.float32)).view(3, 1, 1).expand(3, r, r).contiguous()
 
-    def noise(self, shape: PreparedShape) -> torch.Tensor:
-        """(3, R, R) float32 uniform [0, 1) noise, seeded by (seed, shape id)."""
-        rng = np.random.default_rng(derive_seed(NOISE, self.seed, string_key(shape.shape_id)))
+    def noise(self, shape: PreparedShape, sample: int = 0) -> torch.Tensor:
+        """(3, R, R) float32 uniform [0, 1) noise, seeded by (seed, shape id, sample)."""
+        rng = self._rng(NOISE, shape.shape_id, sample)
         r = shape.resolution
         return torch.from_numpy(rng.random((3, r, r), dtype=np.float32))
 
-    def texture(self, row: str, shape: PreparedShape) -> torch.Tensor:
-        """The texture of reference row `row` (one of `REFERENCE_ROWS`) for `shape`."""
+    def texture(self, row: str, shape: PreparedShape, sample: int = 0) -> torch.Tensor:
+        """Sample `sample` of reference row `row` (one of `REFERENCE_ROWS`) for `shape` (the
+        oracle and the mean colour are the same texture for every sample)."""
         if row not in REFERENCE_ROWS:
             raise ValueError(f"unknown reference row {row!r}; choose from {', '.join(REFERENCE_ROWS)}")
         return {"oracle": self.oracle, "retrieval": self.retrieval, "mean-colour": self.mean,
-                "noise": self.noise}[row](shape)
+                "noise": self.noise}[row](shape, sample=sample)
 
     def textures(self, row: str, shapes: Sequence[PreparedShape]) -> dict[tuple[str, int], torch.Tensor]:
         """{(shape id, 0): texture} for every shape: the mapping `eval.api.fake_features` takes."""

@@ -189,6 +189,35 @@ def paired_deltas(real, fake_a, fake_b, test_ids: dict[str, list[str]], lpips_a:
     return out
 
 
+def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
+              level: float = 0.95) -> dict[str, dict[tuple[str, str], Delta | None]] | None:
+    """Paired `method - reference` of every other method of one run (the tables' "vs Point-UV"
+    column), with the run's own `eval.bootstrap` resamples and bootstrap seed.
+
+    Returns:
+        method -> `paired_deltas` entries (FID, KID per category); None when the run keeps no
+        feature rows for the reference or the real set. A method without kept rows is left out.
+
+    Raises:
+        CompareError: kept rows that do not reproduce the run's recorded FID.
+    """
+    if reference not in mf.methods:
+        return None
+    ref = kept_rows(path, mf, reference)
+    if ref is None:
+        return None
+    real, fb = ref
+    n_boot = max(int(mf.config.get("eval", {}).get("bootstrap", 1000)), 1)
+    spec = mf.protocol.spec
+    out = {}
+    for name in mf.methods:
+        rows = None if name == reference else kept_rows(path, mf, name)
+        if rows is not None:
+            out[name] = paired_deltas(real, rows[1], fb, mf.dataset.test_ids, None, None, n_boot, mf.seeds.bootstrap,
+                                      level, spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+    return out
+
+
 def fmt_delta(d: Delta | None, scale: float = 1.0, digits: int = 3) -> str:
     """'+1.234 [-0.5, +2.9]' (A - B and its two-sided interval); '-' without one."""
     if d is None:

@@ -2,7 +2,8 @@
 
 A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd-tex`, ...,
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
-set itself). Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
+set itself); the reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise)
+are sample sets too, made without a network. Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
 FID / KID use the first `bench.samples_per_shape`. `check_config` refuses a plan that cannot
 finish before any of it runs.
 """
@@ -66,6 +67,17 @@ def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[lis
     return list(sets.values()), sweep
 
 
+def calibration_sets(cfg: Config) -> list[SampleSet]:
+    """The reference rows' sample sets (`eval.calibration.REFERENCE_ROWS`): as many textures per
+    test shape as a method gets (LPIPS samples too when the run measures LPIPS), so each row is
+    measured at the methods' N and views."""
+    from eval.calibration import REFERENCE_ROWS
+
+    b = cfg.bench
+    n = max(b.samples_per_shape, cfg.eval.lpips_samples if b.lpips_methods else 0)
+    return [SampleSet(row, row, (), n) for row in REFERENCE_ROWS]
+
+
 def check_config(cfg: Config, protocol) -> None:
     """Refuse a run that cannot finish, before hours of training: unknown methods, missing
     Inception or LPIPS weights, unpaired cameras with LPIPS.
@@ -106,11 +118,13 @@ def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
 
 
 def describe_plan(cfg: Config, get_method: Callable[[str], Any]) -> list[str]:
-    """The `--dry-run` lines: stages to train, sample sets, t_c sweep."""
+    """The `--dry-run` lines: stages to train, sample sets, reference rows, t_c sweep."""
     keys = stage_plan(cfg, get_method)
     sets, sweep = plan_sample_sets(cfg, get_method)
+    calib = calibration_sets(cfg)
     return [f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
             f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
+            f"# {len(calib)} reference rows: " + ", ".join(f"{s.name} x{s.samples}" for s in calib),
             f"# t_c sweep: {[t for t, _ in sweep]}"]
 
 

@@ -6,7 +6,15 @@ Markdown / CSV / LaTeX files (pandas); the figures as PNG (`eval.report_figures`
 and a copy of `metrics.json` (the regression gate's baseline). Every table states the
 protocol name + checksum and N; on ShapeNet with a paper category the paper's published
 numbers (`configs/paper/published.yaml`) sit beside the measured ones, otherwise every
-output says the numbers are not comparable. Nothing is recomputed here.
+output says the numbers are not comparable. Nothing is recomputed here except the paired
+"vs Point-UV" differences of Tables 1 and 2 (`eval.compare.deltas_vs`, from the per-mesh feature
+rows the run keeps; the report copies those files beside its copy of `metrics.json`, so a
+report folder can be compared and gated like the run).
+
+Reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise; role "reference" in
+`metrics.json`) close Tables 1-3, each with a footnote saying what it means, and are drawn as
+horizontal lines in the t_c figure; they are never ranked with the methods. A method with a
+higher FID than the mean-colour row is flagged.
 
 Which table a method sits in and its row label come from the method registry (its role and
 label, `pointuv.methods.registry`); the paper's row orders, categories and KID scale from
@@ -29,6 +37,8 @@ import pandas as pd
 import yaml
 
 from eval import report_figures as rf
+from eval.calibration import FOOTNOTES, REFERENCE_ROWS
+from eval.compare import CompareError, deltas_vs, fmt_delta
 from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
                         TABLE3_ORDER, load_published, ordered, paper_category)
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
@@ -38,8 +48,41 @@ from pointuv.outdir import claim_output_dir
 
 
 
+# The method every other is paired with in the "vs Point-UV" column.
+VS_METHOD = "pointuv"
+MEAN_COLOUR = "mean-colour"
+
+
 def _reference_rows() -> list[str]:
     return list(REFERENCES)
+
+
+def row_role(m: MetricsFile, name: str) -> str:
+    """A row's role: the one `metrics.json` records (reference rows), else the registry's."""
+    res = m.methods.get(name)
+    return (res.role if res is not None and res.role else None) or role_of(name)
+
+
+def calibration_rows(m: MetricsFile) -> list[str]:
+    """The measured reference rows of `m`, in `eval.calibration.REFERENCE_ROWS` order."""
+    measured = [k for k in m.methods if row_role(m, k) == "reference"]
+    return ordered(measured, REFERENCE_ROWS)
+
+
+def row_label(m: MetricsFile, name: str, table: str = "comparison") -> str:
+    return f"{name} (reference)" if name in m.methods and row_role(m, name) == "reference" else label_of(name, table)
+
+
+def _calibration_notes(m: MetricsFile, rows: list[str]) -> list[str]:
+    return [f"{row_label(m, k)}: {FOOTNOTES.get(k, m.methods[k].description)}." for k in rows]
+
+
+def worse_than_mean_colour(m: MetricsFile, name: str) -> list[str]:
+    """Categories where method `name` has a higher FID than the mean-colour reference row."""
+    ref, res = m.methods.get(MEAN_COLOUR), m.methods.get(name)
+    if ref is None or res is None or row_role(m, name) == "reference":
+        return []
+    return [c for c, fk in res.categories.items() if c in ref.categories and fk.fid.value > ref.categories[c].fid.value]
 
 
 # --------------------------------------------------------------------------- formatting
@@ -88,12 +131,15 @@ class Table:
 
 
 def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str], table: str,
-                   paper_key: str, name: str, title: str) -> Table:
+                   paper_key: str, name: str, title: str, deltas: dict | None = None) -> Table:
     cats = categories_of(m)
+    main_cat = cats[-1] if cats else "all"          # "all", or the one category
+    calib = calibration_rows(m)
+    methods = [k for k in methods if k not in calib] + calib
     wide_rows, long_rows = [], []
     for k in methods:
         res = m.methods.get(k)
-        row: dict[str, str] = {"method": label_of(k, table)}
+        row: dict[str, str] = {"method": row_label(m, k, table)}
         for c in cats:
             fk = res.categories.get(c) if res else None
             paper = published[paper_key].get(c, {}).get(k) if paper_comparable(m, c) else None
@@ -117,48 +163,89 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
                     "n_fake": fk.n_fake if fk else None,
                     "paper": paper[metric] if paper else None,
                 })
+        if deltas is not None:
+            d = deltas.get(k, {})
+            row[f"vs Point-UV: {main_cat} Δ FID [95% CI]"] = "(itself)" if k == VS_METHOD else fmt_delta(d.get((main_cat, "fid")), digits=2)
+            long_rows += _delta_rows(k, d, fk_of=lambda c, r=res: r.categories.get(c) if r else None)
+        if calib:
+            worse = worse_than_mean_colour(m, k)
+            row["flag"] = f"worse than mean colour ({', '.join(worse)})" if worse else ""
         wide_rows.append(row)
     views = m.protocol.spec.get("views", "?")
     notes = ["FID and KID x 10^2 with 95 % bootstrap intervals over meshes; lower is better.",
              f"N = test meshes / generated images ({views} protocol views each).",
              "Resampling meshes with replacement repeats some, which raises FID and KID, so at small N the "
              "percentile interval can sit above the point estimate."]
-    refs = [label_of(k) for k in methods if role_of(k) == "reference"]
+    refs = [label_of(k) for k in methods if row_role(m, k) == "reference" and k not in calib]
     if refs:
         notes.append(f"{', '.join(refs)} {'has' if len(refs) == 1 else 'have'} no implementation here: "
                      "a reference row with the paper's numbers only.")
+    if deltas is not None:
+        notes.append(f"vs Point-UV: paired difference method - Point-UV on {main_cat} (same meshes, cameras and "
+                     "resampled meshes for both; `pointuv compare`), with its 95 % paired bootstrap interval; "
+                     "negative = better than Point-UV. The CSV has Δ FID and Δ KID x 10^2 per category.")
+    elif VS_METHOD in m.methods:
+        notes.append("vs Point-UV: not shown, the run keeps no per-mesh feature rows (features/).")
+    flagged = [row_label(m, k, table) for k in methods if worse_than_mean_colour(m, k)]
+    if flagged:
+        notes.append(f"FLAG: {', '.join(flagged)} {'is' if len(flagged) == 1 else 'are'} worse (higher FID) than "
+                     "the mean-colour reference row in the categories the flag column names.")
+    if calib:
+        notes.append("Reference rows calibrate the scale and are never ranked with the methods:")
+        notes += _calibration_notes(m, calib)
     return Table(name, title, pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 
-def table1(m: MetricsFile, published: dict[str, Any]) -> Table:
+def _delta_rows(method: str, deltas: dict, fk_of) -> list[dict]:
+    """CSV rows of the paired Δ vs Point-UV of one method (FID and KID x 10^2 per category)."""
+    out = []
+    for (cat, metric), d in deltas.items():
+        if metric not in ("fid", "kid"):
+            continue
+        scale = KID_SCALE if metric == "kid" else 1.0
+        d = d.scaled(scale) if d is not None else None
+        fk = fk_of(cat)
+        out.append({"method": method, "category": cat,
+                    "metric": f"delta_{'fid' if metric == 'fid' else 'kid_x1e2'}_vs_{VS_METHOD}",
+                    "value": d.value if d else None, "ci_low": d.interval.low if d else None,
+                    "ci_high": d.interval.high if d else None, "bootstrap": d.interval.n_boot if d else None,
+                    "n_meshes": fk.n_meshes if fk else None, "n_real": fk.n_real if fk else None,
+                    "n_fake": fk.n_fake if fk else None, "paper": None})
+    return out
+
+
+def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> Table:
     """Paper Table 1: FID / KID x 10^2 per category of every comparison method (registry role),
-    plus the reference rows (paper numbers only)."""
-    measured = [k for k in m.methods if role_of(k) == "comparison"]
+    the paper-only reference rows, then the measured reference rows; "vs Point-UV" Δ when
+    `deltas` (`eval.compare.deltas_vs`) is given."""
+    measured = [k for k in m.methods if row_role(m, k) == "comparison"]
     methods = ordered(measured + _reference_rows(), TABLE1_ORDER)
     return _fid_kid_table(m, published, methods, "comparison", "table1", "table1",
-                          "Table 1: comparison with existing works")
+                          "Table 1: comparison with existing works", deltas)
 
 
-def table2(m: MetricsFile, published: dict[str, Any]) -> Table:
+def table2(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> Table:
     """Paper Table 2: every ablation (registry role) and the comparison methods that are one of
-    the paper's ablation rows (an `ablation_label`: w/o coarse stage = uv-diffusion, ours)."""
-    measured = [k for k in m.methods if in_ablation_table(k)]
+    the paper's ablation rows (an `ablation_label`: w/o coarse stage = uv-diffusion, ours), then
+    the measured reference rows."""
+    measured = [k for k in m.methods if row_role(m, k) != "reference" and in_ablation_table(k)]
     methods = ordered(measured, TABLE2_ORDER)
-    return _fid_kid_table(m, published, methods, "ablation", "table2", "table2", "Table 2: ablation studies")
+    return _fid_kid_table(m, published, methods, "ablation", "table2", "table2", "Table 2: ablation studies", deltas)
 
 
 def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     """Paper Table 3: LPIPS diversity per method; the user-study column cannot be measured."""
-    with_lpips = [k for k, r in m.methods.items() if r.lpips is not None]
-    methods = ordered(with_lpips + _reference_rows(), TABLE3_ORDER)
+    calib = [k for k in calibration_rows(m) if m.methods[k].lpips is not None]
+    with_lpips = [k for k, r in m.methods.items() if r.lpips is not None and k not in calib]
+    methods = ordered(with_lpips + _reference_rows(), TABLE3_ORDER) + calib
     cat = m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
     comparable = paper_comparable(m, cat)
     wide_rows, long_rows = [], []
     for k in methods:
         lp = m.methods[k].lpips if k in m.methods else None
         paper = published["table3"].get(cat, {}).get(k) if comparable else None
-        row = {"method": label_of(k),
-               "LPIPS": fmt(lp.mean, digits=3) if lp else ("not implemented" if role_of(k) == "reference" else "-"),
+        row = {"method": row_label(m, k),
+               "LPIPS": fmt(lp.mean, digits=3) if lp else ("not implemented" if row_role(m, k) == "reference" else "-"),
                "preference": NOT_MEASURABLE}
         if comparable:
             row["LPIPS (paper)"] = _num(paper["lpips"], 3) if paper else "-"
@@ -176,6 +263,8 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
             })
     notes = ["LPIPS diversity: mean pairwise LPIPS among the samples of each mesh, same views; higher = more diverse.",
              "The user-study preference column of the paper cannot be measured by a program."]
+    if calib:
+        notes += ["Reference rows (never ranked with the methods):"] + _calibration_notes(m, calib)
     return Table("table3", f"Table 3: LPIPS diversity ({cat})", pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 
@@ -196,11 +285,16 @@ def sweep_table(m: MetricsFile) -> Table | None:
     best = min(pts, key=lambda p: p.fid.value)
     notes = [f"{label_of(sw.method)} on {sw.category}; lowest FID at t_c = {best.t_c:.2f} "
              f"(the paper picks t_c = {PAPER_T_C})."]
+    refs = [(k, m.methods[k].categories[sw.category]) for k in calibration_rows(m) if sw.category in m.methods[k].categories]
+    if refs:
+        notes.append("Reference rows on the same meshes (the figure's horizontal lines): "
+                     + "; ".join(f"{k} FID {fmt(fk.fid)}" for k, fk in refs) + ".")
     return Table("tc_sweep", "Condition-truncation sweep (Fig. 7)", wide, long, notes)
 
 
 def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
-    rows = [(k, r.sample_seconds_per_mesh) for k, r in m.methods.items() if r.sample_seconds_per_mesh is not None]
+    rows = [(k, r.sample_seconds_per_mesh) for k, r in m.methods.items()
+            if r.sample_seconds_per_mesh is not None and row_role(m, k) != "reference"]
     if not rows:
         return None
     claim = published.get("speed", {})
@@ -212,8 +306,8 @@ def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
     return Table("speed", "Sampling time", wide, long, notes)
 
 
-def all_tables(m: MetricsFile, published: dict[str, Any]) -> list[Table]:
-    tables = [table1(m, published), table2(m, published), table3(m, published)]
+def all_tables(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> list[Table]:
+    tables = [table1(m, published, deltas), table2(m, published, deltas), table3(m, published)]
     return tables + [t for t in (sweep_table(m), speed_table(m, published)) if t is not None]
 
 
@@ -280,7 +374,11 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
                            legacy=lambda d: (d / "report.md").is_file() or (d / "index.html").is_file())
     pub = load_published(published)
     files: list[Path] = []
-    tables = all_tables(m, pub)
+    try:
+        deltas = deltas_vs(metrics_path, m, VS_METHOD)
+    except CompareError as e:
+        raise CompareError(f"report of {metrics_path}: {e}") from None
+    tables = all_tables(m, pub, deltas)
     for t in tables:
         files += write_table(t, m, out)
     figures: dict[str, Path] = {}
@@ -304,7 +402,28 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
         with atomic_path(out / METRICS_FILE) as tmp:
             shutil.copyfile(metrics_path, tmp)
         files.append(out / METRICS_FILE)
+        files += copy_feature_files(m, run, out)
     return Report(out, tables, figures, missing, files)
+
+
+def copy_feature_files(m: MetricsFile, run: Path, out: Path) -> list[Path]:
+    """Copy the feature files `m` records (real set and every row) from `run` to the same relative
+    paths under `out`, so the report's copy of metrics.json keeps its paired rows (`pointuv
+    compare`, `pointuv regress`). A recorded file missing from the run is skipped (the copy then
+    keeps no rows for it, as `eval.compare.kept_rows` reports)."""
+    from pointuv.io import atomic_path
+
+    records = [m.real_features] + [r.features for r in m.methods.values()]
+    written = []
+    for rec in dict.fromkeys(r.file for r in records if r is not None):
+        src, dst = run / rec, out / rec
+        if not src.is_file() or src.resolve() == dst.resolve():
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
+        written.append(dst)
+    return written
 
 
 def _timings_md(m: MetricsFile) -> str:

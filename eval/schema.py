@@ -121,6 +121,7 @@ class MethodResult:
     lpips: Lpips | None = None
     sample_seconds_per_mesh: float | None = None
     features: FeatureFile | None = None   # the generated set's feature rows
+    role: Literal["comparison", "ablation", "reference"] | None = None   # None: the registry's role
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Worker tasks of the bench: train one stage, sample one set. Each takes one frozen job.
+"""Worker tasks of the bench: train one stage, sample one set, write one calibration set. Each
+takes one frozen job.
 
 A job holds plain values only (the config, names, paths), so a task runs the same in the
 bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`).
@@ -59,6 +60,23 @@ class SampleJob:
     progress: bool = False
 
 
+@dataclass(frozen=True)
+class CalibrationJob:
+    """Write `samples` textures per shape of `ids` of reference row `row` (`eval.calibration`)
+    into the sample folder `folder`; the training split of `data_root` gives retrieval sources
+    and the mean colour."""
+
+    row: str
+    ids: tuple[str, ...]
+    samples: int
+    data_root: str
+    category: str | None
+    folder: str
+    fingerprint: dict
+    seed: int
+    dilate_texels: int
+
+
 def train_stage_task(job: TrainJob) -> dict:
     """Train one stage; returns {checkpoint (relative to OUT), sha1, trained_by}."""
     from pointuv.methods.registry import get_method
@@ -109,5 +127,31 @@ def sample_task(job: SampleJob) -> dict:
         seconds = (time.perf_counter() - t0) / len(todo)
     entries = [sample_folder.manifest_entry(sid, k, texture_seed(cfg.seed, sid, k))
                for sid in job.ids for k in range(job.samples)]
+    sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
+    return {"seconds_per_texture": seconds, "textures": len(entries)}
+
+
+def calibration_task(job: CalibrationJob) -> dict:
+    """Write FOLDER/<shape_id>/<k>.png of a reference row (those not there yet) and samples.json.
+
+    Texture k of shape s depends on (seed, s, k) and the training split only (`eval.calibration`),
+    so the row does not depend on which shapes are evaluated or in what order.
+    Returns {seconds_per_texture (None when nothing was made), textures}.
+    """
+    from eval.calibration import CalibrationTextures
+
+    folder = Path(job.folder)
+    fresh_folder(folder, job.fingerprint)
+    todo = [(sid, k) for sid in job.ids for k in range(job.samples)
+            if not sample_folder.texture_path(folder, sid, k).is_file()]
+    seconds = None
+    if todo:
+        ds = CategoryDataset(job.data_root, job.category)
+        calib = CalibrationTextures([ds[i] for i in ds.ids("train")], job.seed, job.dilate_texels)
+        t0 = time.perf_counter()
+        for sid, k in todo:
+            sample_folder.write_texture(folder, sid, k, calib.texture(job.row, ds[sid], sample=k))
+        seconds = (time.perf_counter() - t0) / len(todo)
+    entries = [sample_folder.manifest_entry(sid, k, job.seed) for sid in job.ids for k in range(job.samples)]
     sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
     return {"seconds_per_texture": seconds, "textures": len(entries)}
