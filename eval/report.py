@@ -346,6 +346,7 @@ FIGURES = {
     "varieties": ("Varieties of texture images (Fig. 6)", rf.varieties_figure),
     "style_clusters": ("Samples across style clusters (Fig. 5)", rf.style_clusters_figure),
     "style_samples": ("Efficacy of style guidance", rf.style_samples_figure),
+    "training_curves": ("Training curves (loss per stage vs step)", rf.training_curves_figure),
 }
 
 

@@ -1,9 +1,11 @@
-"""The report's figures (matplotlib, Agg): t_c sweep, LPIPS with / without style guidance,
-gallery, texture varieties, style clusters, style-guidance samples.
+"""The report's figures (matplotlib, Agg): t_c sweep (with the reference rows as horizontal
+lines), LPIPS with / without style guidance, gallery, texture varieties, style clusters,
+style-guidance samples, training curves.
 
 Each function takes the parsed `MetricsFile` (plus the run folder for image artifacts) and
 returns a `Figure` or None when the run holds nothing to draw (the caller reports why). The
-numbers plotted come from the metrics file only; images come from the artifact paths it lists.
+numbers plotted come from the metrics file only; images come from the artifact paths it lists,
+training curves from the run's training logs (`train/<stage_key>/log.jsonl`, `pointuv.train.loop`).
 """
 from __future__ import annotations
 
@@ -71,6 +73,12 @@ def tc_sweep_figure(m: MetricsFile) -> Figure | None:
         ax2.fill_between(t, [p.kid.ci_low * KID_SCALE for p in pts], [p.kid.ci_high * KID_SCALE for p in pts],
                          color="tab:red", alpha=0.10)
     ax2.set_ylabel("KID x 10^2", color="tab:red")
+    refs = [(k, r.categories[sw.category].fid.value) for k, r in m.methods.items()
+            if r.role == "reference" and sw.category in r.categories]
+    for i, (name, fid_ref) in enumerate(sorted(refs, key=lambda x: x[1])):
+        # reference rows give the sweep its scale: where a perfect generator and a trivial one sit
+        ax.axhline(fid_ref, color=f"C{(i + 2) % 10}", ls="-.", lw=1)
+        ax.text(t[-1], fid_ref, f" {name} ({fid_ref:.1f})", fontsize=7, va="bottom", ha="right", color=f"C{(i + 2) % 10}")
     t_default = m.config.get("fine", {}).get("t_c")
     if t_default is not None:
         ax.axvline(float(t_default), color="0.5", ls=":", lw=1)
@@ -223,3 +231,39 @@ def save_figure(fig: Figure, path: Path) -> Path:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return path
+
+
+def training_curves_figure(m: MetricsFile, run_dir: Path) -> Figure | None:
+    """Training loss against step, one panel per stage name (coarse, fine, ...), one line per
+    trained stage key, labelled with the methods that use it; read from the run's training logs.
+
+    Raises:
+        MissingArtifact: a stage the metrics file records has no training log in `run_dir`.
+    """
+    from pointuv.train.loop import LOG_FILE, read_log
+
+    users: dict[tuple[str, str], list[str]] = {}
+    for name, res in m.methods.items():
+        for stage, rec in res.stages.items():
+            users.setdefault((stage, rec.key), []).append(method_label(name))
+    if not users:
+        return None
+    stages = sorted({st for st, _ in users})
+    fig, axes = plt.subplots(1, len(stages), figsize=(4.2 * len(stages), 3.4), dpi=120, squeeze=False)
+    for ax, stage in zip(axes[0], stages):
+        for (st, key), labels in sorted(users.items()):
+            if st != stage:
+                continue
+            log = Path(run_dir) / "train" / key / LOG_FILE
+            if not log.is_file():
+                raise MissingArtifact(f"{log}: no training log (the run folder's train/ is needed)")
+            entries = [e for e in read_log(log.parent) if "loss" in e]
+            ax.plot([e["step"] for e in entries], [e["loss"] for e in entries], lw=1,
+                    label=f"{key}: {', '.join(labels)}"[:70])
+        ax.set_title(f"{stage} stage", fontsize=9)
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss (window mean)")
+        ax.legend(fontsize=6)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    _footer(fig, m)
+    return fig
