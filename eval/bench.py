@@ -58,7 +58,7 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
                          code_version, save_metrics)
 from eval.schema import Protocol as ProtocolRecord
 from eval.stages import BenchError, StageJob, StageRunner, StageTime, fresh_folder, safe_name, utc_now
-from eval.tasks import CalibrationJob, SampleJob, TrainJob, calibration_task, sample_task, train_stage_task
+from eval.tasks import SampleJob, TrainJob, calibration_stage, sample_task, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
@@ -209,13 +209,7 @@ class Bench:
 
     def calibration_job(self, s: SampleSet, ids: list[str]) -> StageJob:
         """The stage writing reference row `s.name`'s textures into samples/<row>/ (`eval.calibration`)."""
-        ds = self.dataset
-        fingerprint = {"reference_row": s.name, "seed": self.cfg.seed, "dilate": self.cfg.data.dilate,
-                       "train": dataset_checksum(ds, ds.ids("train"))}
-        task = CalibrationJob(s.name, tuple(ids), s.samples, str(ds.root), ds.category, str(self.sample_folder(s.name)),
-                              fingerprint, self.cfg.seed, self.cfg.data.dilate)
-        return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        partial(calibration_task, task))
+        return calibration_stage(self.cfg, self.dataset, s.name, ids, s.samples, self.sample_folder(s.name))
 
     def set_protocol(self, set_name: str):
         """The protocol a set is rendered with: the run's, except the oracle row's independent

@@ -37,52 +37,16 @@ import pandas as pd
 import yaml
 
 from eval import report_figures as rf
-from eval.calibration import FOOTNOTES, REFERENCE_ROWS
 from eval.compare import CompareError, deltas_vs, fmt_delta
+from eval.report_rows import (VS_METHOD, calibration_notes, calibration_rows, delta_rows, paper_only_rows, row_label,
+                              row_role, worse_than_mean_colour)
 from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
                         TABLE3_ORDER, load_published, ordered, paper_category)
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from pointuv.io import atomic_write_text
-from pointuv.methods.registry import REFERENCES, in_ablation_table, label_of, role_of
+from pointuv.methods.registry import in_ablation_table, label_of
 from pointuv.outdir import claim_output_dir
 
-
-
-# The method every other is paired with in the "vs Point-UV" column.
-VS_METHOD = "pointuv"
-MEAN_COLOUR = "mean-colour"
-
-
-def _reference_rows() -> list[str]:
-    return list(REFERENCES)
-
-
-def row_role(m: MetricsFile, name: str) -> str:
-    """A row's role: the one `metrics.json` records (reference rows), else the registry's."""
-    res = m.methods.get(name)
-    return (res.role if res is not None and res.role else None) or role_of(name)
-
-
-def calibration_rows(m: MetricsFile) -> list[str]:
-    """The measured reference rows of `m`, in `eval.calibration.REFERENCE_ROWS` order."""
-    measured = [k for k in m.methods if row_role(m, k) == "reference"]
-    return ordered(measured, REFERENCE_ROWS)
-
-
-def row_label(m: MetricsFile, name: str, table: str = "comparison") -> str:
-    return f"{name} (reference)" if name in m.methods and row_role(m, name) == "reference" else label_of(name, table)
-
-
-def _calibration_notes(m: MetricsFile, rows: list[str]) -> list[str]:
-    return [f"{row_label(m, k)}: {FOOTNOTES.get(k, m.methods[k].description)}." for k in rows]
-
-
-def worse_than_mean_colour(m: MetricsFile, name: str) -> list[str]:
-    """Categories where method `name` has a higher FID than the mean-colour reference row."""
-    ref, res = m.methods.get(MEAN_COLOUR), m.methods.get(name)
-    if ref is None or res is None or row_role(m, name) == "reference":
-        return []
-    return [c for c, fk in res.categories.items() if c in ref.categories and fk.fid.value > ref.categories[c].fid.value]
 
 
 # --------------------------------------------------------------------------- formatting
@@ -143,7 +107,7 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
         for c in cats:
             fk = res.categories.get(c) if res else None
             paper = published[paper_key].get(c, {}).get(k) if paper_comparable(m, c) else None
-            row[f"{c} FID"] = fmt(fk.fid) if fk else ("not implemented" if role_of(k) == "reference" else "-")
+            row[f"{c} FID"] = fmt(fk.fid) if fk else ("not implemented" if row_role(m, k) == "reference" else "-")
             row[f"{c} KID x1e2"] = fmt(fk.kid, KID_SCALE) if fk else "-"
             if paper_comparable(m, c):
                 row[f"{c} FID (paper)"] = _num(paper["fid"]) if paper else "-"
@@ -166,7 +130,7 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
         if deltas is not None:
             d = deltas.get(k, {})
             row[f"vs Point-UV: {main_cat} Δ FID [95% CI]"] = "(itself)" if k == VS_METHOD else fmt_delta(d.get((main_cat, "fid")), digits=2)
-            long_rows += _delta_rows(k, d, fk_of=lambda c, r=res: r.categories.get(c) if r else None)
+            long_rows += delta_rows(k, d, fk_of=lambda c, r=res: r.categories.get(c) if r else None)
         if calib:
             worse = worse_than_mean_colour(m, k)
             row["flag"] = f"worse than mean colour ({', '.join(worse)})" if worse else ""
@@ -192,26 +156,8 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
                      "the mean-colour reference row in the categories the flag column names.")
     if calib:
         notes.append("Reference rows calibrate the scale and are never ranked with the methods:")
-        notes += _calibration_notes(m, calib)
+        notes += calibration_notes(m, calib)
     return Table(name, title, pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
-
-
-def _delta_rows(method: str, deltas: dict, fk_of) -> list[dict]:
-    """CSV rows of the paired Δ vs Point-UV of one method (FID and KID x 10^2 per category)."""
-    out = []
-    for (cat, metric), d in deltas.items():
-        if metric not in ("fid", "kid"):
-            continue
-        scale = KID_SCALE if metric == "kid" else 1.0
-        d = d.scaled(scale) if d is not None else None
-        fk = fk_of(cat)
-        out.append({"method": method, "category": cat,
-                    "metric": f"delta_{'fid' if metric == 'fid' else 'kid_x1e2'}_vs_{VS_METHOD}",
-                    "value": d.value if d else None, "ci_low": d.interval.low if d else None,
-                    "ci_high": d.interval.high if d else None, "bootstrap": d.interval.n_boot if d else None,
-                    "n_meshes": fk.n_meshes if fk else None, "n_real": fk.n_real if fk else None,
-                    "n_fake": fk.n_fake if fk else None, "paper": None})
-    return out
 
 
 def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> Table:
@@ -219,7 +165,7 @@ def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None
     the paper-only reference rows, then the measured reference rows; "vs Point-UV" Δ when
     `deltas` (`eval.compare.deltas_vs`) is given."""
     measured = [k for k in m.methods if row_role(m, k) == "comparison"]
-    methods = ordered(measured + _reference_rows(), TABLE1_ORDER)
+    methods = ordered(measured + paper_only_rows(), TABLE1_ORDER)
     return _fid_kid_table(m, published, methods, "comparison", "table1", "table1",
                           "Table 1: comparison with existing works", deltas)
 
@@ -237,7 +183,7 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     """Paper Table 3: LPIPS diversity per method; the user-study column cannot be measured."""
     calib = [k for k in calibration_rows(m) if m.methods[k].lpips is not None]
     with_lpips = [k for k, r in m.methods.items() if r.lpips is not None and k not in calib]
-    methods = ordered(with_lpips + _reference_rows(), TABLE3_ORDER) + calib
+    methods = ordered(with_lpips + paper_only_rows(), TABLE3_ORDER) + calib
     cat = m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
     comparable = paper_comparable(m, cat)
     wide_rows, long_rows = [], []
@@ -264,7 +210,7 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     notes = ["LPIPS diversity: mean pairwise LPIPS among the samples of each mesh, same views; higher = more diverse.",
              "The user-study preference column of the paper cannot be measured by a program."]
     if calib:
-        notes += ["Reference rows (never ranked with the methods):"] + _calibration_notes(m, calib)
+        notes += ["Reference rows (never ranked with the methods):"] + calibration_notes(m, calib)
     return Table("table3", f"Table 3: LPIPS diversity ({cat})", pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 

@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
 from tqdm.auto import tqdm
 
-from eval.dataset_view import CategoryDataset
-from eval.stages import fresh_folder
+from eval.dataset_view import CategoryDataset, dataset_checksum
+from eval.stages import StageJob, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
@@ -155,3 +156,15 @@ def calibration_task(job: CalibrationJob) -> dict:
     entries = [sample_folder.manifest_entry(sid, k, job.seed) for sid in job.ids for k in range(job.samples)]
     sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
     return {"seconds_per_texture": seconds, "textures": len(entries)}
+
+
+def calibration_stage(cfg: Config, dataset: CategoryDataset, row: str, ids: list[str], samples: int,
+                      folder: Path) -> StageJob:
+    """The bench stage `sample:<row>` of a reference row: its marker depends on the row, the seed,
+    the dilation, the training split's prepared files and the test ids."""
+    fingerprint = {"reference_row": row, "seed": cfg.seed, "dilate": cfg.data.dilate,
+                   "train": dataset_checksum(dataset, dataset.ids("train"))}
+    task = CalibrationJob(row, tuple(ids), samples, str(dataset.root), dataset.category, str(folder), fingerprint,
+                          cfg.seed, cfg.data.dilate)
+    return StageJob(f"sample:{row}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": samples},
+                    partial(calibration_task, task))
