@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from eval.bench import Bench, BenchOptions
+from eval.calibration import REFERENCE_ROWS
 from eval.plan import plan_sample_sets, round_robin
 from eval.stages import BenchError, StageRunner, fresh_folder
 from eval.protocol import INCEPTION_SHA1, protocol_from_config
@@ -120,8 +121,9 @@ def test_micro_end_to_end(micro_run):
     assert LPIPS_RANDOM_NOTE in m.notes and any("toy run" in n for n in m.notes)
     assert m.dataset.kind == "toy" and not m.dataset.paper_comparable and m.dataset.categories == ["chair", "table"]
     assert {c: len(v) for c, v in m.dataset.test_ids.items()} == {"chair": 1, "table": 1}
-    assert list(m.methods) == cfg.bench.methods
-    for name, res in m.methods.items():
+    # the bench's methods, then the reference rows (tests/test_calibration_rows.py checks those)
+    assert list(m.methods) == cfg.bench.methods + list(REFERENCE_ROWS)
+    for name, res in ((k, m.methods[k]) for k in cfg.bench.methods):
         assert set(res.categories) == {"chair", "table", "all"}, name
         for cat, fk in res.categories.items():
             n = 2 if cat == "all" else 1

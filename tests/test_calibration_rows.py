@@ -1,0 +1,148 @@
+"""The reference rows and the paired columns wired into the bench and its report, checked on the
+session's micro run (tests/micro_run.py): calibration rows in metrics.json with role reference,
+in Tables 1-3 with footnotes; feature files recorded and copied; the "vs Point-UV" column equal
+to `pointuv compare`; the training-curves figure."""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from eval.calibration import FOOTNOTES, REFERENCE_ROWS
+from eval.compare import compare_runs, deltas_vs
+from eval.feature_sets import FeatureSet
+from eval.plan import calibration_sets
+from eval.report_figures import MissingArtifact, training_curves_figure
+from eval.schema import load_metrics
+from micro_run import MICRO, micro_run_dir
+from pointuv.config import load_config
+from pointuv.data.samples import read_texture
+from pointuv.io import sha1_file
+
+
+@pytest.fixture(scope="session")
+def micro_run(tmp_path_factory) -> Path:
+    return micro_run_dir(tmp_path_factory)
+
+
+def _csv(path: Path) -> pd.DataFrame:
+    return pd.read_csv(io.StringIO("".join(ln for ln in path.read_text().splitlines(True) if not ln.startswith("#"))))
+
+
+def test_calibration_sets_follow_the_methods_n():
+    cfg = load_config(MICRO)
+    sets = calibration_sets(cfg)
+    assert [s.name for s in sets] == list(REFERENCE_ROWS)
+    # LPIPS is measured in this run, so every row gets the LPIPS sample count
+    assert all(s.samples == cfg.eval.lpips_samples and s.knobs == () for s in sets)
+    cfg = load_config(MICRO, ["bench.lpips_methods=[]"])
+    assert all(s.samples == cfg.bench.samples_per_shape for s in calibration_sets(cfg))
+
+
+def test_reference_rows_in_metrics(micro_run):
+    cfg = load_config(MICRO)
+    m = load_metrics(micro_run)
+    for row in REFERENCE_ROWS:
+        res = m.methods[row]
+        assert res.role == "reference" and res.description == FOOTNOTES[row] and res.stages == {}
+        assert set(res.categories) == {"chair", "table", "all"}
+        for cat, fk in res.categories.items():
+            ref = m.methods["pointuv"].categories[cat]    # same N and views as the methods
+            assert (fk.n_meshes, fk.n_real, fk.n_fake) == (ref.n_meshes, ref.n_real, ref.n_fake), (row, cat)
+        assert res.lpips is not None and res.lpips.samples == cfg.eval.lpips_samples
+        assert res.features is not None and sha1_file(micro_run / res.features.file) == res.features.sha1
+        for stage in ("sample", "render", "features"):             # cached and marked like the methods' sets
+            assert (micro_run / ".stages" / f"{stage}:{row}.json").is_file(), (row, stage)
+    for name in cfg.bench.methods:
+        assert m.methods[name].role is None          # the registry's role
+    # the oracle's GT renders come from an independent camera draw, not the real set's cameras
+    real = FeatureSet.load(micro_run / m.real_features.file)
+    oracle = FeatureSet.load(micro_run / m.methods["oracle"].features.file)
+    first = oracle.samples == 0
+    assert np.array_equal(oracle.groups[first], real.groups) and not np.allclose(oracle.features[first], real.features)
+    all_fid = {r: m.methods[r].categories["all"].fid.value for r in REFERENCE_ROWS}
+    assert all_fid["oracle"] < all_fid["noise"]
+    # GT and the flat colour are the same texture for every sample: no diversity at all
+    assert m.methods["oracle"].lpips.mean.value == pytest.approx(0.0, abs=1e-6)
+    assert m.methods["mean-colour"].lpips.mean.value == pytest.approx(0.0, abs=1e-6)
+    assert m.methods["noise"].lpips.mean.value > 0.0
+
+
+def test_mean_colour_texture_is_constant_and_noise_varies_by_sample(micro_run):
+    m = load_metrics(micro_run)
+    sid = m.dataset.test_ids["chair"][0]
+    flat, _ = read_texture(micro_run / "samples" / "mean-colour" / sid / "0.png")
+    assert np.all(flat.numpy() == flat.numpy()[:, :1, :1])
+    n0, _ = read_texture(micro_run / "samples" / "noise" / sid / "0.png")
+    n1, _ = read_texture(micro_run / "samples" / "noise" / sid / "1.png")
+    assert not np.array_equal(n0.numpy(), n1.numpy())
+
+
+def test_real_and_method_feature_files_recorded(micro_run):
+    m = load_metrics(micro_run)
+    assert m.real_features.file == "features/real.npz"
+    assert sha1_file(micro_run / m.real_features.file) == m.real_features.sha1
+    for name in load_config(MICRO).bench.methods:
+        rec = m.methods[name].features
+        assert rec is not None and sha1_file(micro_run / rec.file) == rec.sha1, name
+
+
+def test_tables_show_reference_rows_with_footnotes_and_flags(micro_run):
+    m = load_metrics(micro_run)
+    rep = micro_run / "report"
+    for name in ("table1", "table2", "table3"):
+        text = (rep / f"{name}.md").read_text()
+        for row in REFERENCE_ROWS:
+            assert f"| {row} (reference) |" in text, (name, row)
+            assert f"{row} (reference): {FOOTNOTES[row]}." in text, (name, row)
+    mean_fid = m.methods["mean-colour"].categories["all"].fid.value
+    lines = (rep / "table1.md").read_text().splitlines()
+    header = [c.strip() for c in lines[[i for i, ln in enumerate(lines) if ln.startswith("| method")][0]].split("|")]
+    flag_col = header.index("flag")
+    for ln in lines:
+        cells = [c.strip() for c in ln.split("|")]
+        if ln.startswith("| Point-UV (ours)") or ln.startswith("| PVD-Tex"):
+            key = "pointuv" if "Point-UV" in ln else "pvd-tex"
+            worse = m.methods[key].categories["all"].fid.value > mean_fid
+            assert ("all" in cells[flag_col] and "worse than mean colour" in cells[flag_col]) == worse, ln
+
+
+def test_vs_pointuv_column_equals_compare(micro_run):
+    m = load_metrics(micro_run)
+    table = _csv(micro_run / "report" / "table1.csv")
+    for name in ("pvd-tex", "texture-fields", "noise"):
+        cmp = compare_runs(micro_run, micro_run, [(name, "pointuv")]).table()
+        for metric, col in (("FID", "delta_fid_vs_pointuv"), ("KID x1e2", "delta_kid_x1e2_vs_pointuv")):
+            want = cmp[(cmp.category == "all") & (cmp.metric == metric)]["A - B [95% CI]"].item()
+            got = table[(table.method == name) & (table.category == "all") & (table.metric == col)].iloc[0]
+            assert f"{got.value:+.3f} [{got.ci_low:+.3f}, {got.ci_high:+.3f}]" == want, (name, metric)
+    # the wide column shows the "all" entry of the same deltas
+    d = deltas_vs(micro_run, m, "pointuv")["pvd-tex"][("all", "fid")]
+    assert f"{d.value:+.2f} [{d.interval.low:+.2f}, {d.interval.high:+.2f}]" in (micro_run / "report" / "table1.md").read_text()
+
+
+def test_report_copies_feature_files_so_its_copy_stays_paired(micro_run):
+    rep = micro_run / "report"
+    m = load_metrics(rep)
+    for rec in [m.real_features] + [r.features for r in m.methods.values()]:
+        assert sha1_file(rep / rec.file) == rec.sha1
+    # the report folder compares with the run it came from: identical rows, zero difference
+    cmp = compare_runs(rep, micro_run, [("pointuv", "pointuv")]).table()
+    assert set(cmp["A - B [95% CI]"][cmp.metric == "FID"]) <= {"+0.000 [+0.000, +0.000]", "-"}
+
+
+def test_training_curves_figure(micro_run, tmp_path):
+    rep = micro_run / "report"
+    assert (rep / "figures" / "training_curves.png").is_file()
+    assert "Training curves" in (rep / "report.md").read_text()
+    m = load_metrics(micro_run)
+    fig = training_curves_figure(m, micro_run)
+    n_stages = len({st for r in m.methods.values() for st in r.stages})
+    assert len(fig.axes) == n_stages
+    keys = {rec.key for r in m.methods.values() for rec in r.stages.values()}
+    assert sum(len(ax.lines) for ax in fig.axes) == len(keys)
+    with pytest.raises(MissingArtifact, match="no training log"):
+        training_curves_figure(m, tmp_path)
