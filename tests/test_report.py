@@ -27,7 +27,7 @@ from pointuv.io import save_png
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 TABLES = ["table1", "table2", "table3", "tc_sweep", "speed"]
-FIGURES = ["tc_sweep", "lpips_style", "gallery", "varieties", "style_clusters", "style_samples"]
+FIGURES = ["tc_sweep", "lpips_style", "gallery", "varieties", "style_clusters", "style_samples", "training_curves"]
 
 
 def _artifact_paths(m) -> list[str]:
@@ -50,6 +50,11 @@ def make_run(tmp: Path, data: dict | None = None, images: bool = True) -> Path:
         for i, rel in enumerate(_artifact_paths(m)):
             colour = np.array([(i * 37) % 256, (i * 91) % 256, (i * 53) % 256], np.uint8)
             save_png(run / rel, np.broadcast_to(colour, (24, 24, 3)))
+        # a training log per stage key (pointuv.train.loop's JSONL): the training-curves figure
+        for key in {rec.key for r in m.methods.values() for rec in r.stages.values()}:
+            (run / "train" / key).mkdir(parents=True, exist_ok=True)
+            (run / "train" / key / "log.jsonl").write_text("".join(
+                json.dumps({"step": s, "loss": 1.0 / s, "lr": 1e-4}) + "\n" for s in (10, 20, 30)))
     return run
 
 

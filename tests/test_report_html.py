@@ -53,7 +53,7 @@ def test_html_report_renders_in_chromium(tmp_path):
     # self-contained: every image is embedded, nothing references a file or the network
     assert not re.search(r'(src|href)="(?!data:)', text)
     result = render_check(page, tmp_path)
-    assert len(result["imgs"]) == len(rep.figures) == 6
+    assert len(result["imgs"]) == len(rep.figures) == 7
     bad = [i for i in result["imgs"] if not i["ok"]]
     assert not bad, f"images that did not decode: {bad}"
     # decoded sizes are those of the PNGs written beside the page
