@@ -199,6 +199,74 @@ def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_gr
     return Delta.of(value[0], reps[:, 0], level, seed), Delta.of(value[1], reps[:, 1], level, seed)
 
 
+@dataclass(frozen=True)
+class SignFlip:
+    """A sign-flip permutation test of a paired difference A - B over meshes.
+
+    Under the null that A's and B's rows of every mesh are exchangeable, swapping them for any
+    subset of meshes leaves the distribution of Delta unchanged; `null` holds Delta for every
+    swap pattern (exact, all 2^M) or for `len(null)` random ones (each mesh swapped with
+    probability 1/2). `value` is Delta on the observed sets (unscaled).
+    """
+
+    value: float
+    null: np.ndarray
+    exact: bool
+
+    def p_worse(self, margin: float = 0.0) -> float:
+        """One-sided p-value of "A - B exceeds `margin`": the share of swap patterns with
+        Delta >= value - margin (random patterns: (1 + count) / (1 + n), still valid)."""
+        hits = int(np.count_nonzero(self.null >= self.value - margin - 1e-12 * max(1.0, abs(self.value))))
+        n = len(self.null)
+        return hits / n if self.exact else (1 + hits) / (1 + n)
+
+
+def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
+                      n_perm: int = 1000, seed: int = 0, kid_degree: int = 3,
+                      kid_coef0: float = 1.0) -> tuple[SignFlip, SignFlip]:
+    """Sign-flip permutation tests of FID(real, A) - FID(real, B) and of the KID difference.
+
+    The real set is kept; each pattern gives every mesh's A rows to B and B's to A where the
+    mesh is swapped. With 2^M <= n_perm (M meshes) every pattern is enumerated (an exact test),
+    else `n_perm` patterns are drawn from `default_rng(seed)`. No mesh is ever repeated, so the
+    bias of FID on resamples with repeated rows (the bootstrap's) does not enter.
+
+    Args: as `paired_delta_fid_kid` (n_perm instead of n_boot).
+
+    Raises:
+        ValueError: fewer than 2 meshes, n_perm < 1, or sets that do not hold the same meshes.
+    """
+    if n_perm < 1:
+        raise ValueError(f"a permutation test needs n_perm >= 1, got {n_perm}")
+    fr = as_float64(real, "real features")
+    fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
+    ids = np.unique(np.asarray(real_groups).astype(str))
+    if len(ids) < 2:
+        raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {len(ids)}")
+    ia, ib = _mesh_index(a_groups, ids, "rows of A"), _mesh_index(b_groups, ids, "rows of B")
+    fab = np.concatenate([fa, fb])
+    k_rr, k_ff, k_rf = kid_kernels(fr, fab, kid_degree, kid_coef0)
+    wr = np.ones(len(fr))
+
+    def delta(flip: np.ndarray) -> tuple[float, float]:
+        # A* = A's rows of unswapped meshes + B's rows of swapped ones; B* the rest
+        w_a = np.concatenate([1 - flip[ia], flip[ib]]).astype(np.float64)
+        w_b = 1.0 - w_a
+        fid = fid_weighted(fr, wr, fab, w_a) - fid_weighted(fr, wr, fab, w_b)
+        kid = kid_weighted(k_rr, wr, k_ff, w_a, k_rf) - kid_weighted(k_rr, wr, k_ff, w_b, k_rf)
+        return fid, kid
+
+    m = len(ids)
+    exact = m < 63 and 2 ** m <= n_perm
+    if exact:
+        patterns = (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1
+    else:
+        patterns = np.random.default_rng(seed).integers(0, 2, (n_perm, m))
+    value = delta(np.zeros(m, np.int64))
+    null = np.array([delta(p) for p in patterns])
+    return SignFlip(value[0], null[:, 0], exact), SignFlip(value[1], null[:, 1], exact)
+
+
 def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_boot: int = 1000, seed: int = 0,
                       level: float = 0.95) -> Delta:
     """Paired bootstrap of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).

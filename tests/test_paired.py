@@ -104,3 +104,46 @@ def test_paired_bootstrap_refuses_unpaired_sets():
         paired_delta_fid_kid(real, rg, a, ag, b, bg, n_boot=0)
     with pytest.raises(ValueError, match=r"not paired: 1 mesh\(es\) in only one set \(e.g. x\)"):
         paired_delta_mean({"x": 1.0, "y": 2.0}, {"y": 1.0}, n_boot=5)
+
+
+# --------------------------------------------------------------------------- sign-flip permutation test
+
+
+def _brute_sign_flip(real, fa, fb, ga, gb, ids):
+    """Every swap pattern by hand: rows physically exchanged, FID recomputed from scratch."""
+    import itertools
+
+    from eval.metrics import fid_from_features
+
+    out = []
+    for flip in itertools.product((0, 1), repeat=len(ids)):
+        sw = dict(zip(ids, flip))
+        a = np.concatenate([fb[gb == i] if sw[i] else fa[ga == i] for i in ids])
+        b = np.concatenate([fa[ga == i] if sw[i] else fb[gb == i] for i in ids])
+        out.append(fid_from_features(real, a) - fid_from_features(real, b))
+    return np.array(out)
+
+
+def test_sign_flip_matches_brute_force_and_is_exact():
+    from eval.bootstrap import sign_flip_fid_kid
+
+    rng = np.random.default_rng(5)
+    ids = [f"m{i}" for i in range(4)]
+    g = np.repeat(ids, 3)
+    real, fa, fb = rng.normal(size=(12, 6)), rng.normal(size=(12, 6)) + 0.3, rng.normal(size=(12, 6))
+    fid, kid = sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=64)
+    assert fid.exact and len(fid.null) == 16
+    np.testing.assert_allclose(np.sort(fid.null), np.sort(_brute_sign_flip(real, fa, fb, g, g, ids)), rtol=1e-9, atol=1e-9)
+    assert fid.null[0] == pytest.approx(fid.value, abs=1e-12)        # the identity pattern
+    # swapping every mesh negates Delta, so the null is symmetric about 0
+    np.testing.assert_allclose(np.sort(fid.null), np.sort(-fid.null), atol=1e-9)
+    # identical sets: every pattern gives 0, p = 1 at margin 0; an unreachable margin gives p = 1, a negative one 0
+    same, _ = sign_flip_fid_kid(real, g, fa, g, fa, g, n_perm=64)
+    assert np.all(np.abs(same.null) < 1e-9) and same.p_worse(0.0) == 1.0
+    assert fid.p_worse(0.0) >= 1 / 16 and fid.p_worse(1e9) == 1.0 and fid.p_worse(-1e9) == 0.0
+    # random patterns when 2^M > n_perm: (1 + hits) / (1 + n), seeded
+    r1, _ = sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=8, seed=3)
+    r2, _ = sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=8, seed=3)
+    assert not r1.exact and np.array_equal(r1.null, r2.null) and r1.p_worse(-1e9) == pytest.approx(1 / 9)
+    with pytest.raises(ValueError, match="n_perm >= 1"):
+        sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=0)
