@@ -14,9 +14,15 @@ bootstrap. Trial t compares, against the baseline (seed 2t):
                               training set's mean texel colour        -> power
     worse p % (reseeded)      the same at seed 2t + 1                 -> power with sampling noise
 
-(p = 10, 30) with the gate's rule: one row per category and "all", for FID and KID; a checkpoint
-fails when any row shows, at the one-sided level, a worsening beyond its margin. Margins and
-bootstrap are the `bench` config defaults unless given.
+(p = 10, 30) under two decision rules, each with one row per category and "all", for FID and
+KID; a checkpoint fails when any row shows, at the one-sided level, a worsening beyond its margin:
+
+    bootstrap   the gate's rule: the paired bootstrap's one-sided lower bound of Delta > margin
+    sign-flip   a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_fid_kid`:
+                swap A / B per mesh, exact under exchangeability): p(Delta - margin) < 1 - level
+
+Margins and resamples (bootstrap replicates = permutation patterns) are the `bench` config
+defaults unless given.
 
     .venv/bin/python benchmarks/gate_power.py                          # 8 test meshes, 20 trials
     .venv/bin/python benchmarks/gate_power.py --shapes-per-category 16 --trials 50
@@ -35,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
+from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
+from eval.compare import subset  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from eval.compare import paired_deltas  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
@@ -101,6 +109,21 @@ def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: To
     return rows
 
 
+def gate_sign_flip(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: Tolerance) -> dict[tuple[str, str], bool]:
+    """(category, metric) -> worse under the sign-flip rule: p-value of "candidate - baseline
+    exceeds the margin" below 1 - level."""
+    cats = dict(test_ids)
+    if len(cats) > 1:
+        cats["all"] = [i for v in test_ids.values() for i in v]
+    out = {}
+    for cat, ids in cats.items():
+        r, a, b = subset(real, ids), subset(cand, ids), subset(base, ids)
+        tests = sign_flip_fid_kid(r.features, r.groups, a.features, a.groups, b.features, b.groups, tol.n_boot, tol.seed)
+        for metric, test in zip(("fid", "kid"), tests):
+            out[(cat, metric)] = test.p_worse(tol.margin(metric)) < 1.0 - tol.level
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -134,6 +157,8 @@ def main() -> None:
 
     ids = [sh.shape_id for sh in test]
     flagged = {c: [] for c in CASES}
+    flip_flagged = {c: [] for c in CASES}
+    flip_by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
     by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
     delta_fid = {c: [] for c in CASES}
     t1 = time.perf_counter()
@@ -149,19 +174,25 @@ def main() -> None:
             for m in ("fid", "kid"):
                 by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
             delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
+            flips = gate_sign_flip(real, base, cand, test_ids, tol)
+            flip_flagged[case].append(any(flips.values()))
+            for m in ("fid", "kid"):
+                flip_by_metric[(case, m)].append(any(w for (_, mm), w in flips.items() if mm == m))
     t_trials = time.perf_counter() - t1
 
     print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
           f"oracle generator choosing 1 of {args.draws} camera draws per mesh, protocol {protocol.label} ({args.views} views, {args.render} px)")
     print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled); one-sided {tol.level:.0%} bound; "
           f"{tol.n_boot} paired resamples; {args.trials} trials; rows per trial: FID and KID per category and 'all'")
-    print(f"{'case':<26} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
-    for case in CASES:
-        n = len(flagged[case])
-        print(f"{case:<26} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
-              f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
-    print(f"false-alarm rate (reseeded identical): {np.mean(flagged['reseeded identical']):.2f}; power: "
-          + ", ".join(f"{c} {np.mean(flagged[c]):.2f}" for c in CASES if c.startswith("worse")))
+    for rule, fl, bm in (("bootstrap", flagged, by_metric), ("sign-flip", flip_flagged, flip_by_metric)):
+        print(f"rule {rule}:")
+        print(f"{'case':<26} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
+        for case in CASES:
+            n = len(fl[case])
+            print(f"{case:<26} {sum(fl[case]):>6} / {n:<5} {np.mean(bm[(case, 'fid')]):>8.2f} "
+                  f"{np.mean(bm[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
+        print(f"{rule}: false-alarm rate (reseeded identical): {np.mean(fl['reseeded identical']):.2f}; power: "
+              + ", ".join(f"{c} {np.mean(fl[c]):.2f}" for c in CASES if c.startswith("worse")))
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 
