@@ -18,11 +18,14 @@ unscaled, `_lpips`): the data then show, at that confidence, that the candidate 
 than the margin (a one-sided test whose false-alarm rate is at most 1 - level per metric when
 the candidate is truly no worse than the margin). FID and KID are worse when higher (Delta's
 lower bound counts), LPIPS diversity when lower (its upper bound). An identical checkpoint gives
-Delta = 0 in every replicate and passes.
+Delta = 0 in every replicate and passes. `--rule sign-flip` decides the paired FID / KID rows
+instead with a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_fid_kid`: worse
+when p < 1 - level that Delta exceeds the margin), which never repeats a mesh and so avoids the
+bootstrap's small-N bias; `benchmarks/gate_power.py` measures both rules.
 
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
-report's copy of metrics.json rather than the run folder): worse when the point difference
+metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 """
 from __future__ import annotations
@@ -43,6 +46,7 @@ from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
 DIRECTION = {"fid": +1, "kid": +1, "lpips": -1}
+RULES = ("bootstrap", "sign-flip")
 
 
 class RegressError(PointUVError, ValueError):
@@ -100,6 +104,7 @@ class GateRow:
     allowed: float
     delta: Delta | None = None
     level: float = 0.95
+    p_value: float | None = None     # sign-flip rule: p of "worse beyond `allowed`" (None: bootstrap rule)
 
     @property
     def paired(self) -> bool:
@@ -125,17 +130,22 @@ class GateRow:
 
     @property
     def worse(self) -> bool:
+        if self.p_value is not None and math.isfinite(self.excess):
+            return self.p_value < 1.0 - self.level
         return self.bound > self.allowed
 
 
 def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
             metrics: Iterable[str] = ("fid", "kid", "lpips"),
-            deltas: dict[tuple[str, str], Delta | None] | None = None) -> list[GateRow]:
+            deltas: dict[tuple[str, str], Delta | None] | None = None,
+            p_values: dict[tuple[str, str], float] | None = None) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
 
     Args:
         deltas: paired candidate - baseline per (category, metric) (`eval.compare.paired_deltas`);
             a missing or None entry makes that row unpaired.
+        p_values: the sign-flip rule's p-values (`sign_flip_p_values`) for the paired rows they
+            cover; those rows decide on p < 1 - level instead of the bootstrap bound.
 
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
@@ -143,11 +153,12 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    deltas = deltas or {}
+    deltas, p_values = deltas or {}, p_values or {}
 
     def row(cat: str, metric: str, b: Estimate, c: Estimate | None) -> GateRow:
         d = deltas.get((cat, metric)) if c is not None else None
-        return GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level)
+        p = p_values.get((cat, metric)) if d is not None else None
+        return GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level, p)
 
     rows: list[GateRow] = []
     for cat, fk in baseline.categories.items():
@@ -177,6 +188,8 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
             "cand - base [95% CI]": fmt_delta(r.delta, scale, digits) if r.paired else "unpaired",
             "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
             "allowed": f"{r.allowed * scale:.{digits}f}",
+            **({"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
+               if any(x.p_value is not None for x in rows) else {}),
             "verdict": "WORSE" if r.worse else "ok",
         })
     return pd.DataFrame(out)
@@ -225,10 +238,13 @@ class Verdict:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
         unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired]
+        rule = (f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
+                f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
+                if any(r.p_value is not None for r in self.rows) else
+                f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
+                f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin")
         head = [f"regress {self.method} against {self.baseline}",
-                f"protocol {self.protocol}; worse when the one-sided {t.level:.0%} bound of candidate - baseline "
-                f"(paired bootstrap over meshes, {t.n_boot} resamples, seed {t.seed}) exceeds the margin "
-                f"(FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
+                f"protocol {self.protocol}; worse when {rule} (FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
         if unpaired:
             head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
                         + ", ".join(unpaired))
@@ -351,6 +367,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default="fid,kid,lpips", help="comma-separated metrics to gate on")
     p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
+    p.add_argument("--rule", choices=RULES, default="bootstrap",
+                   help="decision of paired FID / KID rows: the paired bootstrap's one-sided bound, or a sign-flip "
+                        "permutation test over meshes (docs/regression-gate.md)")
     p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -395,7 +414,13 @@ def regress(args: argparse.Namespace) -> Verdict:
                                                 metrics, progress=not args.quiet, where=where)
     tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas)
+    p_values = None
+    if getattr(args, "rule", "bootstrap") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
+        from eval.compare import kept_rows
+
+        p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
+                                      baseline.dataset.test_ids, tol, baseline.protocol.spec)
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
     if args.out is not None:
         from pointuv.io import atomic_write_json
         import dataclasses
@@ -404,6 +429,30 @@ def regress(args: argparse.Namespace) -> Verdict:
                                      "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
                                      "worse": [f"{r.category} {r.metric}" for r in rows if r.worse]})
     return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol)
+
+
+def sign_flip_p_values(real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance,
+                       spec: dict | None = None) -> dict[tuple[str, str], float]:
+    """(category, metric) -> p-value of "candidate - baseline exceeds the margin" under the
+    sign-flip permutation test (`eval.bootstrap.sign_flip_fid_kid`), per category and "all";
+    categories with fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
+    from eval.bootstrap import sign_flip_fid_kid
+    from eval.compare import subset
+
+    spec = spec or {}
+    cats = dict(test_ids)
+    if len(cats) > 1:
+        cats["all"] = [i for v in test_ids.values() for i in v]
+    out = {}
+    for cat, ids in cats.items():
+        if len(set(ids)) < 2:
+            continue
+        r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
+        tests = sign_flip_fid_kid(r.features, r.groups, c.features, c.groups, b.features, b.groups, tol.n_boot, tol.seed,
+                                  spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+        for metric, test in zip(("fid", "kid"), tests):
+            out[(cat, metric)] = test.p_worse(tol.margin(metric))
+    return out
 
 
 def baseline_deltas(path: Path, baseline: MetricsFile, method: str, candidate: MethodResult, real, fake,

@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from eval.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
@@ -192,3 +193,33 @@ def test_paired_gate_catches_flat_mean_colour_textures(gate_features):
     rows = _paired_gate(gate_features, 1.0)
     fid = [r for r in rows if r.metric == "fid"]
     assert len(fid) == 3 and all(r.delta.value > 0 and r.bound > r.allowed and r.worse for r in fid)
+
+
+def test_sign_flip_rule_decides_on_the_p_value(baseline):
+    from eval.regress import sign_flip_p_values
+
+    b = baseline.methods["pointuv"]
+    c = _shift(b, "fid", "chair", 1.5)
+    tol = Tolerance(abs_fid=1.0, sigma=100.0)
+    pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
+    d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}       # the bootstrap bound alone says WORSE
+    assert pick(compare(b, c, tol, deltas=d)).worse
+    row = pick(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.2}))
+    assert row.p_value == 0.2 and not row.worse
+    assert pick(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.01})).worse
+    # a p-value without a paired delta is ignored (unpaired rows keep their fallback)
+    assert pick(compare(b, c, tol, p_values={("chair", "fid"): 0.01})).p_value is None
+    assert "p (sign-flip)" in gate_table(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.01})).columns
+    # identical candidate rows: every swap pattern gives Delta = 0, p = 1 at any margin >= 0
+    from eval.feature_sets import FeatureSet
+
+    rng = np.random.default_rng(0)
+    ids = {"chair": ["a", "b", "c"], "table": ["d", "e"]}
+    g = np.repeat([i for v in ids.values() for i in v], 2)
+    fs = lambda x: FeatureSet(x, g, np.tile([0, 1], 5), np.zeros(10, np.int64))  # noqa: E731
+    real, base = fs(rng.normal(size=(10, 4))), fs(rng.normal(size=(10, 4)))
+    p = sign_flip_p_values(real, base, base, ids, Tolerance(n_boot=64))
+    assert set(p) == {(c, m) for c in ("chair", "table", "all") for m in ("fid", "kid")} and all(v == 1.0 for v in p.values())
+    # flat (mean-colour-like) candidate rows far from the real set: caught on "all" at 5 meshes (32 patterns)
+    worse = fs(np.full((10, 4), 5.0) + rng.normal(scale=0.01, size=(10, 4)))
+    assert sign_flip_p_values(real, worse, base, ids, Tolerance(n_boot=64))[("all", "fid")] <= 1 / 32
