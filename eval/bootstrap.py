@@ -151,6 +151,18 @@ def mesh_counts(rng: np.random.Generator, n_meshes: int) -> np.ndarray:
     return np.bincount(rng.integers(0, n_meshes, n_meshes), minlength=n_meshes)
 
 
+def _paired_sets(real, real_groups, fake_a, fake_b, n: int, what: str, n_name: str):
+    """float64 (real, A, B) features and the sorted mesh ids of a paired comparison, checked."""
+    if n < 1:
+        raise ValueError(f"{what} needs {n_name} >= 1, got {n}")
+    fr = as_float64(real, "real features")
+    fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
+    ids = np.unique(np.asarray(real_groups).astype(str))
+    if len(ids) < 2:
+        raise ValueError(f"{what} over meshes needs at least 2 meshes, got {len(ids)}")
+    return fr, fa, fb, ids
+
+
 def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
                          n_boot: int = 1000, seed: int = 0, level: float = 0.95, kid_degree: int = 3,
                          kid_coef0: float = 1.0) -> tuple[Delta, Delta]:
@@ -172,13 +184,7 @@ def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_gr
     Raises:
         ValueError: fewer than 2 meshes, n_boot < 1, or sets that do not hold the same meshes.
     """
-    if n_boot < 1:
-        raise ValueError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
-    fr = as_float64(real, "real features")
-    fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
-    ids = np.unique(np.asarray(real_groups).astype(str))
-    if len(ids) < 2:
-        raise ValueError(f"a paired bootstrap over meshes needs at least 2 meshes, got {len(ids)}")
+    fr, fa, fb, ids = _paired_sets(real, real_groups, fake_a, fake_b, n_boot, "a paired bootstrap", "n_boot")
     inv = [_mesh_index(g, ids, what) for g, what in ((real_groups, "real rows"), (a_groups, "rows of A"),
                                                      (b_groups, "rows of B"))]
     if [len(i) for i in inv] != [len(fr), len(fa), len(fb)]:
@@ -236,13 +242,7 @@ def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_group
     Raises:
         ValueError: fewer than 2 meshes, n_perm < 1, or sets that do not hold the same meshes.
     """
-    if n_perm < 1:
-        raise ValueError(f"a permutation test needs n_perm >= 1, got {n_perm}")
-    fr = as_float64(real, "real features")
-    fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
-    ids = np.unique(np.asarray(real_groups).astype(str))
-    if len(ids) < 2:
-        raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {len(ids)}")
+    fr, fa, fb, ids = _paired_sets(real, real_groups, fake_a, fake_b, n_perm, "a permutation test", "n_perm")
     ia, ib = _mesh_index(a_groups, ids, "rows of A"), _mesh_index(b_groups, ids, "rows of B")
     fab = np.concatenate([fa, fb])
     k_rr, k_ff, k_rf = kid_kernels(fr, fab, kid_degree, kid_coef0)
