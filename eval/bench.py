@@ -20,7 +20,10 @@ Stages and the run folder (`--out`)::
     metrics.json                 everything measured (`eval.schema`)
 
 A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
-`pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`.
+`pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`; the reference rows `oracle`,
+`retrieval`, `mean-colour`, `noise` (`eval.calibration`, docs/calibration.md) are sample sets
+made without a network, recorded in metrics.json with role "reference". metrics.json records
+every method's and the real set's feature file (path and sha1) for paired comparisons.
 
 Every stage records a marker with the hash of its inputs (`eval.stages`); a rerun skips a
 stage whose marker matches, and a stage killed midway continues from what it had written (items
