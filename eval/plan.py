@@ -2,7 +2,8 @@
 
 A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd-tex`, ...,
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
-set itself). Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
+set itself); the reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise)
+are sample sets too, made without a network. Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
 FID / KID use the first `bench.samples_per_shape`. `check_config` refuses a plan that cannot
 finish before any of it runs. `sampling_config` is what a set's textures depend on beyond its
 checkpoints and knobs (the samplers' semantics and step counts).
@@ -16,7 +17,6 @@ share the stage (equal `Method.stage_key`) share it, as they share a trained sta
 """
 from __future__ import annotations
 
-import inspect
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -41,17 +41,13 @@ class SampleSet:
         return dict(self.knobs)
 
 
-def _accepts(method, knob: str) -> bool:
-    params = inspect.signature(method.sample).parameters
-    return knob in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-
-
 def effective_knobs(method, knobs: dict[str, Any]) -> dict[str, Any]:
-    """The knobs a set samples with, defaults made explicit where the method has them."""
-    out = dict(knobs)
-    if _accepts(method, "t_c") and "t_c" not in out and hasattr(method.cfg, "fine"):
-        out["t_c"] = float(method.cfg.fine.t_c)
-    return out
+    """The knobs a set samples with, the method's defaults made explicit (`Method.sampling_knobs`).
+
+    Raises:
+        pointuv.methods.base.UnknownKnobError: a knob the method does not declare.
+    """
+    return method.sampling_knobs(knobs, with_defaults=True)
 
 
 def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[list[SampleSet], list[tuple[float, str]]]:
@@ -67,7 +63,7 @@ def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[lis
         if b.sweep_method not in sets:
             raise BenchError(f"bench.sweep_method {b.sweep_method!r} is not in bench.methods ({', '.join(b.methods)})")
         m = get_method(b.sweep_method)
-        if not _accepts(m, "t_c"):
+        if "t_c" not in m.SAMPLING_KNOBS:
             raise BenchError(f"bench.sweep_method {b.sweep_method!r} has no t_c sampling knob")
         default = effective_knobs(m, {})["t_c"]
         for t in sorted({round(float(t), 6) for t in cfg.eval.t_c_sweep}):
@@ -78,6 +74,17 @@ def plan_sample_sets(cfg: Config, get_method: Callable[[str], Any]) -> tuple[lis
             sets[name] = SampleSet(name, b.sweep_method, (("t_c", t),), b.samples_per_shape)
             sweep.append((t, name))
     return list(sets.values()), sweep
+
+
+def calibration_sets(cfg: Config) -> list[SampleSet]:
+    """The reference rows' sample sets (`eval.calibration.REFERENCE_ROWS`): as many textures per
+    test shape as a method gets (LPIPS samples too when the run measures LPIPS), so each row is
+    measured at the methods' N and views."""
+    from eval.calibration import REFERENCE_ROWS
+
+    b = cfg.bench
+    n = max(b.samples_per_shape, cfg.eval.lpips_samples if b.lpips_methods else 0)
+    return [SampleSet(row, row, (), n) for row in REFERENCE_ROWS]
 
 
 def check_config(cfg: Config, protocol) -> None:
@@ -213,13 +220,16 @@ def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
 
 def describe_plan(cfg: Config, get_method: Callable[[str], Any],
                   given: dict[str, GivenCheckpoint] | None = None) -> list[str]:
-    """The `--dry-run` lines: stages to train (and those given a checkpoint), sample sets, t_c sweep."""
+    """The `--dry-run` lines: stages to train (and those given a checkpoint), sample sets, reference
+    rows, t_c sweep."""
     given = given or {}
     keys = {k: v for k, v in stage_plan(cfg, get_method).items() if k not in given}
     sets, sweep = plan_sample_sets(cfg, get_method)
+    calib = calibration_sets(cfg)
     return [f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
             *([f"# {len(given)} stages given: " + ", ".join(f"{k} = {g.path}" for k, g in given.items())] if given else []),
             f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
+            f"# {len(calib)} reference rows: " + ", ".join(f"{s.name} x{s.samples}" for s in calib),
             f"# t_c sweep: {[t for t, _ in sweep]}"]
 
 

@@ -1,4 +1,5 @@
-"""Worker tasks of the bench: train one stage, sample one set. Each takes one frozen job.
+"""Worker tasks of the bench: train one stage, sample one set, write one calibration set. Each
+takes one frozen job.
 
 A job holds plain values only (the config, names, paths), so a task runs the same in the
 bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`). Sampling
@@ -16,8 +17,8 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from eval.dataset_view import CategoryDataset
-from eval.stages import ShardedWork, fresh_folder
+from eval.dataset_view import CategoryDataset, dataset_checksum
+from eval.stages import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
@@ -60,6 +61,23 @@ class SampleJob:
     device: str = "auto"
     strict: bool = True
     progress: bool = False
+
+
+@dataclass(frozen=True)
+class CalibrationJob:
+    """Write `samples` textures per shape of `ids` of reference row `row` (`eval.calibration`)
+    into the sample folder `folder`; the training split of `data_root` gives retrieval sources
+    and the mean colour."""
+
+    row: str
+    ids: tuple[str, ...]
+    samples: int
+    data_root: str
+    category: str | None
+    folder: str
+    fingerprint: dict
+    seed: int
+    dilate_texels: int
 
 
 def train_stage_task(job: TrainJob) -> dict:
@@ -138,3 +156,41 @@ def finish_samples(job: SampleJob, parts: list[dict]) -> dict:
                for sid in job.ids for k in range(job.samples)]
     sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
     return {"seconds_per_texture": sum(p["seconds"] for p in parts) / made if made else None, "textures": len(entries)}
+
+
+def calibration_task(job: CalibrationJob) -> dict:
+    """Write FOLDER/<shape_id>/<k>.png of a reference row (those not there yet) and samples.json.
+
+    Texture k of shape s depends on (seed, s, k) and the training split only (`eval.calibration`),
+    so the row does not depend on which shapes are evaluated or in what order.
+    Returns {seconds_per_texture (None when nothing was made), textures}.
+    """
+    from eval.calibration import CalibrationTextures
+
+    folder = Path(job.folder)
+    fresh_folder(folder, job.fingerprint)
+    todo = [(sid, k) for sid in job.ids for k in range(job.samples)
+            if not sample_folder.texture_path(folder, sid, k).is_file()]
+    seconds = None
+    if todo:
+        ds = CategoryDataset(job.data_root, job.category)
+        calib = CalibrationTextures([ds[i] for i in ds.ids("train")], job.seed, job.dilate_texels)
+        t0 = time.perf_counter()
+        for sid, k in todo:
+            sample_folder.write_texture(folder, sid, k, calib.texture(job.row, ds[sid], sample=k))
+        seconds = (time.perf_counter() - t0) / len(todo)
+    entries = [sample_folder.manifest_entry(sid, k, job.seed) for sid in job.ids for k in range(job.samples)]
+    sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
+    return {"seconds_per_texture": seconds, "textures": len(entries)}
+
+
+def calibration_stage(cfg: Config, dataset: CategoryDataset, row: str, ids: list[str], samples: int,
+                      folder: Path) -> StageJob:
+    """The bench stage `sample:<row>` of a reference row: its marker depends on the row, the seed,
+    the dilation, the training split's prepared files and the test ids."""
+    fingerprint = {"reference_row": row, "seed": cfg.seed, "dilate": cfg.data.dilate,
+                   "train": dataset_checksum(dataset, dataset.ids("train"))}
+    task = CalibrationJob(row, tuple(ids), samples, str(dataset.root), dataset.category, str(folder), fingerprint,
+                          cfg.seed, cfg.data.dilate)
+    return StageJob(f"sample:{row}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": samples},
+                    partial(calibration_task, task), outputs=lambda r: files_under(folder))

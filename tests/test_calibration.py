@@ -47,7 +47,7 @@ def test_retrieval_takes_the_nearest_surface_point_of_another_training_shape(toy
     train, test, cfg = toy
     cal = CalibrationTextures(train, seed=0, dilate_texels=cfg.data.dilate)
     sh = test[0]
-    src = cal.retrieval_source(sh.shape_id, sh.category)
+    src = cal.retrieval_source(sh.shape_id, category=sh.category)
     assert src.shape_id in {s.shape_id for s in train} and src.shape_id != sh.shape_id
     assert src.category == sh.category                          # the toy training split has both categories
     t = cal.texture("retrieval", sh).permute(1, 2, 0).numpy()
