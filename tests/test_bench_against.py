@@ -3,10 +3,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+import importlib.util
 
-from against import Row, compare_table, materialise, strip_options  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+# loaded by path: putting benchmarks/ on sys.path would shadow the `eval` package with
+# benchmarks/eval.py in every process spawned later in the session
+_spec = importlib.util.spec_from_file_location("bench_against", ROOT / "benchmarks" / "against.py")
+_against = importlib.util.module_from_spec(_spec)
+sys.modules["bench_against"] = _against          # dataclasses resolve their module by name
+_spec.loader.exec_module(_against)
+Row, compare_table, materialise, strip_options = _against.Row, _against.compare_table, _against.materialise, _against.strip_options
 
 
 def test_strip_options_removes_options_and_their_values():
