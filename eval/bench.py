@@ -44,7 +44,9 @@ view `eval.dataset_view`; the sample-set plan `eval.plan`; the worker tasks (tra
 sample a set) `eval.tasks`; the sample folders `pointuv.data.samples`; the figures' images
 `eval.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
 the split of the per-shape stages over ranks `eval.shards`. This module
-wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest).
+wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest). It is
+longer than the project's other modules because it is the one place the stages meet (each
+method here is one stage's inputs, call and record); every stage's work lives elsewhere.
 
 Categories: a toy run trains one model per method on all toy categories (the toy set is
 small; per-category training would split 26 training shapes further) and reports FID / KID per

@@ -24,7 +24,9 @@ data settings changed (a shape whose folder is complete but missing from the man
 after a kill, is adopted; a half-written one never is). Failed shapes are not retried unless
 their inputs change or `--retry-failed` is given.
 
-Split files and the seeded split: `pointuv.data.sources`.
+Split files and the seeded split: `pointuv.data.sources`. This module is the pipeline of one
+shape and of the dataset (manifest, resumption, pool, styles, CLI) and stays whole so the
+resumption rules read in one place.
 """
 from __future__ import annotations
 
