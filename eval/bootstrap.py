@@ -222,8 +222,24 @@ class SignFlip:
     def p_worse(self, margin: float = 0.0) -> float:
         """One-sided p-value of "A - B exceeds `margin`": the share of swap patterns with
         Delta >= value - margin (random patterns: (1 + count) / (1 + n), still valid)."""
-        hits = int(np.count_nonzero(self.null >= self.value - margin - 1e-12 * max(1.0, abs(self.value))))
-        n = len(self.null)
+        return self._p(self.null >= self.value - margin - self._tol)
+
+    def p_better(self) -> float:
+        """One-sided p-value of "A is better than B" (Delta < 0 for a lower-is-better metric):
+        the share of swap patterns with Delta <= value."""
+        return self._p(self.null <= self.value + self._tol)
+
+    def p_two_sided(self) -> float:
+        """Two-sided p-value of "A and B differ": the share of swap patterns with |Delta| >= |value|
+        (the null is symmetric: swapping every mesh negates Delta)."""
+        return self._p(np.abs(self.null) >= abs(self.value) - self._tol)
+
+    @property
+    def _tol(self) -> float:
+        return 1e-12 * max(1.0, abs(self.value))
+
+    def _p(self, hit: np.ndarray) -> float:
+        hits, n = int(np.count_nonzero(hit)), len(self.null)
         return hits / n if self.exact else (1 + hits) / (1 + n)
 
 

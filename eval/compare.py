@@ -3,7 +3,9 @@
 Two runs measured under the same protocol (name + checksum), Inception weights and test meshes
 (dataset checksum and test ids) render every mesh's real and generated images from the same
 cameras, so their numbers are paired: `eval.bootstrap.paired_delta_fid_kid` resamples the meshes
-once per replicate for the real set, A and B together. Runs that differ in any of these are
+once per replicate for the real set, A and B together, and `eval.bootstrap.sign_flip_fid_kid`
+gives each difference a permutation p-value (swap A's and B's rows per mesh; exact under the
+null that the two are exchangeable, with no repeated meshes). Runs that differ in any of these are
 refused with the reason, except runs under two different protocols (e.g. `authors-v1` and
 `pointuv-v1` on the same checkpoints): those are not paired, and the command prints their
 Table 1 side by side instead (`eval.side_by_side`).
@@ -24,12 +26,12 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
 
-from eval.bootstrap import Delta, paired_delta_fid_kid, paired_delta_mean
+from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_mean, sign_flip_fid_kid
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
 
@@ -191,6 +193,22 @@ def paired_deltas(real, fake_a, fake_b, test_ids: dict[str, list[str]], lpips_a:
     return out
 
 
+def sign_flips(real, fake_a, fake_b, test_ids: dict[str, list[str]], n_perm: int, seed: int, kid_degree: int = 3,
+               kid_coef0: float = 1.0) -> dict[tuple[str, str], SignFlip]:
+    """Sign-flip tests of A - B per (category, metric) for FID and KID, over the same categories
+    as `paired_deltas` (+ "all" for several); a category with fewer than 2 meshes has none."""
+    cats = dict(test_ids)
+    if len(cats) > 1:
+        cats["all"] = [i for v in test_ids.values() for i in v]
+    out: dict[tuple[str, str], SignFlip] = {}
+    for cat, ids in cats.items():
+        if len(set(ids)) >= 2:
+            r, a, b = subset(real, ids), subset(fake_a, ids), subset(fake_b, ids)
+            out[(cat, "fid")], out[(cat, "kid")] = sign_flip_fid_kid(
+                r.features, r.groups, a.features, a.groups, b.features, b.groups, n_perm, seed, kid_degree, kid_coef0)
+    return out
+
+
 def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
               level: float = 0.95) -> dict[str, dict[tuple[str, str], Delta | None]] | None:
     """Paired `method - reference` of every other method of one run (the tables' "vs Point-UV"
@@ -218,6 +236,63 @@ def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
             out[name] = paired_deltas(real, rows[1], fb, mf.dataset.test_ids, None, None, n_boot, mf.seeds.bootstrap,
                                       level, spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
     return out
+
+
+def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], category: str,
+                  extra_sets: Sequence[str] = ()) -> dict[str, dict[str, SignFlip]]:
+    """Sign-flip permutation tests of FID(method) - FID(reference) on one category, for every
+    method of one run against each reference that keeps feature rows (the tables' p-values).
+
+    Args:
+        references: sets to test against (e.g. "pointuv", "noise", "mean-colour"); one without
+            kept rows is left out.
+        category: a category of the run, or "all" (every test mesh).
+        extra_sets: further sample sets with rows in the bench layout (the t_c sweep's
+            "pointuv_at_t_c-0.2", ...), tested too.
+
+    Returns:
+        reference -> method -> `SignFlip` of the FID difference; the permutation count is the
+        run's `eval.bootstrap` (exact when 2^meshes <= it), the seed its bootstrap seed.
+
+    Raises:
+        CompareError: kept rows that do not reproduce the run's recorded FID.
+    """
+    ids = [i for c, v in mf.dataset.test_ids.items() for i in v if category in ("all", c)]
+    if len(set(ids)) < 2:
+        return {}
+    where = str(_metrics_path(path))
+    rows: dict[str, Any] = {}
+    for name in mf.methods:
+        kept = kept_rows(path, mf, name)
+        if kept is not None:
+            rows[name] = kept
+    if not rows:
+        return {}
+    real = subset(next(iter(rows.values()))[0], ids)
+    fakes = {name: subset(fake, ids) for name, (_, fake) in rows.items()}
+    for name in extra_sets:
+        fs = load_rows(where, None, name)
+        if fs is not None:
+            fakes[name] = subset(fs, ids)
+    n_perm = max(int(mf.config.get("eval", {}).get("bootstrap", 1000)), 1)
+    spec = mf.protocol.spec
+    out: dict[str, dict[str, SignFlip]] = {}
+    for ref in references:
+        if ref not in fakes:
+            continue
+        b = fakes[ref]
+        out[ref] = {}
+        for name, a in fakes.items():
+            if name != ref:
+                out[ref][name] = sign_flip_fid_kid(real.features, real.groups, a.features, a.groups, b.features,
+                                                   b.groups, n_perm, mf.seeds.bootstrap, spec.get("kid_degree", 3),
+                                                   spec.get("kid_coef0", 1.0))[0]
+    return out
+
+
+def fmt_p(p: float | None) -> str:
+    """A p-value with 3 decimals ('p 0.016'); '-' without one."""
+    return "-" if p is None else f"p {p:.3f}"
 
 
 def fmt_delta(d: Delta | None, scale: float = 1.0, digits: int = 3) -> str:
@@ -274,12 +349,16 @@ def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | 
         deltas = paired_deltas(real_a, fa, fb, a.dataset.test_ids, la.per_shape if la else None,
                                lb.per_shape if lb else None, max(int(n_boot), 1), int(seed), level,
                                spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+        tests = sign_flips(real_a, fa, fb, a.dataset.test_ids, max(int(n_boot), 1), int(seed),
+                           spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
         for (cat, metric), d in deltas.items():
             scale = KID_SCALE if metric == "kid" else 1.0
+            test = tests.get((cat, metric))
             rows.append({"A": ma, "B": mb, "category": cat, "metric": "KID x1e2" if metric == "kid" else metric.upper(),
                          "A - B [95% CI]": fmt_delta(d, scale),
                          f"one-sided {level:.0%} bounds": "-" if d is None else f"[{d.lower * scale:+.3f}, {d.upper * scale:+.3f}]",
-                         "n_boot": 0 if d is None else d.interval.n_boot})
+                         "n_boot": 0 if d is None else d.interval.n_boot,
+                         "sign-flip p (two-sided)": "-" if test is None else f"{test.p_two_sided():.4f}"})
     return Comparison(wa, wb, f"{a.protocol.name} (checksum {a.protocol.checksum})", rows)
 
 

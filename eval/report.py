@@ -37,9 +37,10 @@ import pandas as pd
 import yaml
 
 from eval import report_figures as rf
-from eval.compare import CompareError, deltas_vs, fmt_delta
-from eval.report_rows import (VS_METHOD, calibration_notes, calibration_rows, delta_rows, paper_only_rows, row_label,
-                              row_role, worse_than_mean_colour)
+from eval.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
+from eval.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
+                              calibration_rows, delta_rows, paper_only_rows, row_label, row_role,
+                              worse_than_mean_colour)
 from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
                         TABLE3_ORDER, load_published, ordered, paper_category)
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
@@ -95,10 +96,13 @@ class Table:
 
 
 def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str], table: str,
-                   paper_key: str, name: str, title: str, deltas: dict | None = None) -> Table:
+                   paper_key: str, name: str, title: str, deltas: dict | None = None,
+                   flips: dict | None = None) -> Table:
     cats = categories_of(m)
     main_cat = cats[-1] if cats else "all"          # "all", or the one category
     calib = calibration_rows(m)
+    flips = flips or {}
+    separation = [ref for ref in (NOISE, MEAN_COLOUR) if ref in flips]
     methods = [k for k in methods if k not in calib] + calib
     wide_rows, long_rows = [], []
     for k in methods:
@@ -129,11 +133,23 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
                 })
         if deltas is not None:
             d = deltas.get(k, {})
-            row[f"vs Point-UV: {main_cat} Δ FID [95% CI]"] = "(itself)" if k == VS_METHOD else fmt_delta(d.get((main_cat, "fid")), digits=2)
+            cell = "(itself)" if k == VS_METHOD else fmt_delta(d.get((main_cat, "fid")), digits=2)
+            test = flips.get(VS_METHOD, {}).get(k)
+            row[f"vs Point-UV: {main_cat} Δ FID [95% CI], p"] = cell if test is None else f"{cell}, {fmt_p(test.p_two_sided())}"
             long_rows += delta_rows(k, d, fk_of=lambda c, r=res: r.categories.get(c) if r else None)
+        if separation:
+            ps = [flips[ref].get(k) for ref in separation]
+            row[f"better than {' / '.join(SEPARATION_LABEL[r] for r in separation)}: p"] = " / ".join(
+                "-" if t is None else f"{t.p_better():.3f}" for t in ps)
+            long_rows += [{"method": k, "category": main_cat, "metric": f"p_better_than_{ref}", "value": t.p_better(),
+                           "permutations": len(t.null), "exact": t.exact} for ref, t in zip(separation, ps) if t is not None]
         if calib:
             worse = worse_than_mean_colour(m, k)
-            row["flag"] = f"worse than mean colour ({', '.join(worse)})" if worse else ""
+            flag = [f"worse than mean colour ({', '.join(worse)})"] if worse else []
+            noise = flips.get(NOISE, {}).get(k)
+            if noise is not None and row_role(m, k) != "reference" and noise.p_better() > ALPHA:
+                flag.append(f"not clearly better than noise (p {noise.p_better():.3f})")
+            row["flag"] = "; ".join(flag)
         wide_rows.append(row)
     views = m.protocol.spec.get("views", "?")
     notes = ["FID and KID x 10^2 with 95 % bootstrap intervals over meshes; lower is better.",
@@ -148,35 +164,49 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
         notes.append(f"vs Point-UV: paired difference method - Point-UV on {main_cat} (same meshes, cameras and "
                      "resampled meshes for both; `pointuv compare`), with its 95 % paired bootstrap interval; "
                      "negative = better than Point-UV. The CSV has Δ FID and Δ KID x 10^2 per category.")
+        if VS_METHOD in flips:
+            notes.append(f"p: two-sided p-value of a sign-flip permutation test over meshes (`eval.bootstrap."
+                         f"sign_flip_fid_kid`: each mesh's two render sets swapped or not; {_patterns(flips)}) of the "
+                         "FID difference; exact under the null that the two methods are exchangeable per mesh.")
     elif VS_METHOD in m.methods:
         notes.append("vs Point-UV: not shown, the run keeps no per-mesh feature rows (features/).")
+    if separation:
+        notes.append(f"better than {' / '.join(SEPARATION_LABEL[r] for r in separation)}: one-sided sign-flip p-value "
+                     f"of \"FID on {main_cat} is lower than the reference row's\" (same test as above); at most "
+                     f"{ALPHA:g} = clearly better. The smallest possible p is {_p_floor(flips)}.")
     flagged = [row_label(m, k, table) for k in methods if worse_than_mean_colour(m, k)]
     if flagged:
         notes.append(f"FLAG: {', '.join(flagged)} {'is' if len(flagged) == 1 else 'are'} worse (higher FID) than "
                      "the mean-colour reference row in the categories the flag column names.")
+    unclear = [row_label(m, k, table) for k in methods if row_role(m, k) != "reference"
+               and flips.get(NOISE, {}).get(k) is not None and flips[NOISE][k].p_better() > ALPHA]
+    if unclear:
+        notes.append(f"FLAG: {', '.join(unclear)} {'is' if len(unclear) == 1 else 'are'} not clearly better than "
+                     f"the noise row (sign-flip p > {ALPHA:g}).")
     if calib:
         notes.append("Reference rows calibrate the scale and are never ranked with the methods:")
         notes += calibration_notes(m, calib)
     return Table(name, title, pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 
-def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> Table:
+def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None, flips: dict | None = None) -> Table:
     """Paper Table 1: FID / KID x 10^2 per category of every comparison method (registry role),
     the paper-only reference rows, then the measured reference rows; "vs Point-UV" Δ when
     `deltas` (`eval.compare.deltas_vs`) is given."""
     measured = [k for k in m.methods if row_role(m, k) == "comparison"]
     methods = ordered(measured + paper_only_rows(), TABLE1_ORDER)
     return _fid_kid_table(m, published, methods, "comparison", "table1", "table1",
-                          "Table 1: comparison with existing works", deltas)
+                          "Table 1: comparison with existing works", deltas, flips)
 
 
-def table2(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> Table:
+def table2(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None, flips: dict | None = None) -> Table:
     """Paper Table 2: every ablation (registry role) and the comparison methods that are one of
     the paper's ablation rows (an `ablation_label`: w/o coarse stage = uv-diffusion, ours), then
     the measured reference rows."""
     measured = [k for k in m.methods if row_role(m, k) != "reference" and in_ablation_table(k)]
     methods = ordered(measured, TABLE2_ORDER)
-    return _fid_kid_table(m, published, methods, "ablation", "table2", "table2", "Table 2: ablation studies", deltas)
+    return _fid_kid_table(m, published, methods, "ablation", "table2", "table2", "Table 2: ablation studies", deltas,
+                          flips)
 
 
 def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
@@ -214,14 +244,32 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     return Table("table3", f"Table 3: LPIPS diversity ({cat})", pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
 
 
-def sweep_table(m: MetricsFile) -> Table | None:
-    """Paper Fig. 7 as numbers: FID and KID x 10^2 per t_c."""
+def sweep_set(method: str, t_c: float) -> str:
+    """The sample-set name of a t_c sweep point (`eval.plan`; the configured t_c's point is the
+    method's own set, which a caller finds by this name having no rows)."""
+    return f"{method}@t_c={t_c:g}"
+
+
+def sweep_table(m: MetricsFile, flips: dict | None = None) -> Table | None:
+    """Paper Fig. 7 as numbers: FID and KID x 10^2 per t_c; with `flips` (sample-set name ->
+    `SignFlip` against the paper's t_c point) the paired FID difference and its p-value."""
     sw = m.t_c_sweep
     if sw is None:
         return None
     pts = sorted(sw.points, key=lambda p: p.t_c)
-    wide = pd.DataFrame([{"t_c": f"{p.t_c:.2f}", "FID": fmt(p.fid), "KID x1e2": fmt(p.kid, KID_SCALE),
-                          "N": f"{p.n_meshes} meshes / {p.n_fake} img"} for p in pts])
+    flips = flips or {}
+    test_of = lambda p: flips.get(sweep_set(sw.method, p.t_c), flips.get(sw.method))  # noqa: E731
+    paper_point = next((p for p in pts if abs(p.t_c - PAPER_T_C) < 1e-9), None)
+    column = f"vs t_c = {PAPER_T_C:g}: Δ FID, p"
+    rows = []
+    for p in pts:
+        row = {"t_c": f"{p.t_c:.2f}", "FID": fmt(p.fid), "KID x1e2": fmt(p.kid, KID_SCALE),
+               "N": f"{p.n_meshes} meshes / {p.n_fake} img"}
+        if flips and paper_point is not None:
+            t = None if p is paper_point else test_of(p)
+            row[column] = "(itself)" if p is paper_point else ("-" if t is None else f"{t.value:+.2f}, {fmt_p(t.p_two_sided())}")
+        rows.append(row)
+    wide = pd.DataFrame(rows)
     long = pd.DataFrame([{"method": sw.method, "category": sw.category, "t_c": p.t_c,
                           "fid": p.fid.value, "fid_ci_low": p.fid.ci_low, "fid_ci_high": p.fid.ci_high,
                           "kid_x1e2": p.kid.value * KID_SCALE,
@@ -231,6 +279,9 @@ def sweep_table(m: MetricsFile) -> Table | None:
     best = min(pts, key=lambda p: p.fid.value)
     notes = [f"{label_of(sw.method)} on {sw.category}; lowest FID at t_c = {best.t_c:.2f} "
              f"(the paper picks t_c = {PAPER_T_C})."]
+    if flips and paper_point is not None:
+        notes.append(f"vs t_c = {PAPER_T_C:g}: FID(point) - FID(t_c = {PAPER_T_C:g}) on the same meshes and cameras, "
+                     f"and the two-sided p-value of a sign-flip permutation test over meshes ({_patterns({0: flips})}).")
     refs = [(k, m.methods[k].categories[sw.category]) for k in calibration_rows(m) if sw.category in m.methods[k].categories]
     if refs:
         notes.append("Reference rows on the same meshes (the figure's horizontal lines): "
@@ -252,9 +303,12 @@ def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
     return Table("speed", "Sampling time", wide, long, notes)
 
 
-def all_tables(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None) -> list[Table]:
-    tables = [table1(m, published, deltas), table2(m, published, deltas), table3(m, published)]
-    return tables + [t for t in (sweep_table(m), speed_table(m, published)) if t is not None]
+def all_tables(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None,
+               flips: dict | None = None, sweep_flips: dict | None = None) -> list[Table]:
+    """Every table; `flips` (`paired_tests`) adds the sign-flip p-values to Tables 1 and 2,
+    `sweep_flips` (method -> SignFlip vs the configured t_c) to the sweep table."""
+    tables = [table1(m, published, deltas, flips), table2(m, published, deltas, flips), table3(m, published)]
+    return tables + [t for t in (sweep_table(m, sweep_flips), speed_table(m, published)) if t is not None]
 
 
 # --------------------------------------------------------------------------- writers
@@ -296,6 +350,41 @@ FIGURES = {
 }
 
 
+def paired_tests(metrics_path: Path, m: MetricsFile) -> tuple[dict, dict]:
+    """The sign-flip tests the tables show (`eval.compare.sign_flips_vs`), from the kept rows.
+
+    Returns:
+        (flips, sweep_flips): flips = reference (Point-UV, noise, mean colour) -> method ->
+        SignFlip on the tables' main category; sweep_flips = sweep sample set -> SignFlip
+        against the point at the paper's t_c, on the sweep's category.
+    """
+    cats = categories_of(m)
+    flips = sign_flips_vs(metrics_path, m, [VS_METHOD, NOISE, MEAN_COLOUR], cats[-1] if cats else "all")
+    sw = m.t_c_sweep
+    if sw is None:
+        return flips, {}
+    sets = [sweep_set(sw.method, p.t_c) for p in sw.points]
+    ref = sweep_set(sw.method, PAPER_T_C)
+    found = sign_flips_vs(metrics_path, m, [ref, sw.method], sw.category, extra_sets=sets)
+    ref = ref if ref in found else sw.method
+    return flips, found.get(ref, {})
+
+
+def _patterns(flips: dict) -> str:
+    """'all 64 swap patterns' or '100 random swap patterns' of the tests in `flips`."""
+    t = next((t for d in flips.values() for t in d.values()), None)
+    if t is None:
+        return "no tests"
+    return f"all {len(t.null)} swap patterns" if t.exact else f"{len(t.null)} random swap patterns"
+
+
+def _p_floor(flips: dict) -> str:
+    t = next((t for d in flips.values() for t in d.values()), None)
+    if t is None:
+        return "-"
+    return f"{1 / len(t.null):.3f}" if t.exact else f"{1 / (1 + len(t.null)):.3f}"
+
+
 @dataclass
 class Report:
     out_dir: Path
@@ -323,9 +412,10 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
     files: list[Path] = []
     try:
         deltas = deltas_vs(metrics_path, m, VS_METHOD)
+        flips, sweep_flips = paired_tests(metrics_path, m) if deltas is not None else ({}, {})
     except CompareError as e:
         raise CompareError(f"report of {metrics_path}: {e}") from None
-    tables = all_tables(m, pub, deltas)
+    tables = all_tables(m, pub, deltas, flips, sweep_flips)
     for t in tables:
         files += write_table(t, m, out)
     figures: dict[str, Path] = {}

@@ -14,6 +14,11 @@ from pointuv.methods.registry import REFERENCES, label_of, role_of
 # The method every other is paired with in the "vs Point-UV" column.
 VS_METHOD = "pointuv"
 MEAN_COLOUR = "mean-colour"
+NOISE = "noise"
+# The reference rows every method is tested against ("better than noise / mean colour: p").
+SEPARATION_LABEL = {NOISE: "noise", MEAN_COLOUR: "mean colour"}
+# A method whose one-sided sign-flip p against the noise row exceeds this is flagged.
+ALPHA = 0.05
 
 
 def paper_only_rows() -> list[str]:

@@ -146,3 +146,55 @@ def test_training_curves_figure(micro_run, tmp_path):
     assert sum(len(ax.lines) for ax in fig.axes) == len(keys)
     with pytest.raises(MissingArtifact, match="no training log"):
         training_curves_figure(m, tmp_path)
+
+
+def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
+    """The tables' p-values are `sign_flip_fid_kid` on the kept rows, and the noise flag follows them."""
+    from eval.bootstrap import sign_flip_fid_kid
+    from eval.compare import subset
+
+    m = load_metrics(micro_run)
+    n_perm = int(m.config["eval"]["bootstrap"])
+    real = FeatureSet.load(micro_run / m.real_features.file)
+    rows = {k: FeatureSet.load(micro_run / m.methods[k].features.file) for k in ("pvd-tex", "pointuv", "noise")}
+    ids = [i for v in m.dataset.test_ids.values() for i in v]
+    r = subset(real, ids)
+
+    def test(a, b):
+        fa, fb = subset(rows[a], ids), subset(rows[b], ids)
+        return sign_flip_fid_kid(r.features, r.groups, fa.features, fa.groups, fb.features, fb.groups,
+                                 n_perm, m.seeds.bootstrap)[0]
+
+    table = _csv(micro_run / "report" / "table1.csv")
+    got = table[(table.method == "pvd-tex") & (table.metric == "p_better_than_noise")].iloc[0]
+    t = test("pvd-tex", "noise")
+    assert got.value == pytest.approx(t.p_better(), abs=1e-12) and got.permutations == len(t.null)
+    assert t.exact and t.p_better() == np.count_nonzero(t.null <= t.value + 1e-9) / len(t.null)
+    text = (micro_run / "report" / "table1.md").read_text()
+    two = test("pvd-tex", "pointuv").p_two_sided()
+    assert f"p {two:.3f}" in next(ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
+    flagged = "not clearly better than noise" in next(ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
+    assert flagged == (t.p_better() > 0.05)
+    # pointuv compare prints the same two-sided p
+    cmp = compare_runs(micro_run, micro_run, [("pvd-tex", "pointuv")]).table()
+    assert cmp[(cmp.category == "all") & (cmp.metric == "FID")]["sign-flip p (two-sided)"].item() == f"{two:.4f}"
+
+
+def test_sweep_table_tests_each_point_against_the_papers_t_c(micro_run):
+    from eval.bootstrap import sign_flip_fid_kid
+    from eval.compare import subset
+
+    m = load_metrics(micro_run)
+    sw = m.t_c_sweep
+    text = (micro_run / "report" / "tc_sweep.md").read_text()
+    assert "vs t_c = 0.4: Δ FID, p" in text
+    ids = [i for c, v in m.dataset.test_ids.items() for i in v if sw.category in ("all", c)]
+    real = subset(FeatureSet.load(micro_run / m.real_features.file), ids)
+    ref = subset(FeatureSet.load(micro_run / m.methods[sw.method].features.file), ids)
+    other = next(p for p in sw.points if abs(p.t_c - 0.4) > 1e-9)
+    pt = subset(FeatureSet.load(micro_run / "features" / f"{sw.method}_at_t_c-{other.t_c:g}.npz"), ids)
+    t = sign_flip_fid_kid(real.features, real.groups, pt.features, pt.groups, ref.features, ref.groups,
+                          int(m.config["eval"]["bootstrap"]), m.seeds.bootstrap)[0]
+    paper = next(p for p in sw.points if abs(p.t_c - 0.4) < 1e-9)
+    assert t.value == pytest.approx(other.fid.value - paper.fid.value, rel=1e-6, abs=1e-6)
+    assert f"| {other.t_c:.2f} |" in text and f"{t.value:+.2f}, p {t.p_two_sided():.3f}" in text

@@ -147,3 +147,24 @@ def test_sign_flip_matches_brute_force_and_is_exact():
     assert not r1.exact and np.array_equal(r1.null, r2.null) and r1.p_worse(-1e9) == pytest.approx(1 / 9)
     with pytest.raises(ValueError, match="n_perm >= 1"):
         sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=0)
+
+
+def test_sign_flip_p_better_and_two_sided_count_the_brute_force_null():
+    from eval.bootstrap import sign_flip_fid_kid
+
+    rng = np.random.default_rng(11)
+    ids = [f"m{i}" for i in range(5)]
+    g = np.repeat(ids, 2)
+    real = rng.normal(size=(10, 4))
+    good, bad = real + 0.05 * rng.normal(size=(10, 4)), rng.normal(size=(10, 4)) + 1.5
+    fid, _ = sign_flip_fid_kid(real, g, good, g, bad, g, n_perm=32)
+    brute = _brute_sign_flip(real, good, bad, g, g, ids)
+    assert fid.value < 0
+    assert fid.p_better() == pytest.approx(np.mean(brute <= fid.value + 1e-9))
+    assert fid.p_two_sided() == pytest.approx(np.mean(np.abs(brute) >= abs(fid.value) - 1e-9))
+    # a clear separation reaches the smallest p the 2^5 patterns allow: one-sided 1/32, two-sided 2/32
+    assert fid.p_better() == pytest.approx(1 / 32) and fid.p_two_sided() == pytest.approx(2 / 32)
+    rev, _ = sign_flip_fid_kid(real, g, bad, g, good, g, n_perm=32)      # B better than A: p(A better) = 1
+    assert rev.p_better() == 1.0 and rev.p_two_sided() == fid.p_two_sided()
+    same, _ = sign_flip_fid_kid(real, g, good, g, good, g, n_perm=32)
+    assert same.p_better() == 1.0 and same.p_two_sided() == 1.0
