@@ -17,9 +17,10 @@ bootstrap. Trial t compares, against the baseline (seed 2t):
 (p = 10, 30) under two decision rules, each with one row per category and "all", for FID and
 KID; a checkpoint fails when any row shows, at the one-sided level, a worsening beyond its margin:
 
-    bootstrap   the gate's rule: the paired bootstrap's one-sided lower bound of Delta > margin
-    sign-flip   a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_fid_kid`:
-                swap A / B per mesh, exact under exchangeability): p(Delta - margin) < 1 - level
+    sign-flip   the gate's default: a sign-flip permutation test over meshes
+                (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exact under
+                exchangeability): p(Delta - margin) < 1 - level
+    bootstrap   `--rule bootstrap`: the paired bootstrap's one-sided lower bound of Delta > margin
 
 Margins and resamples (bootstrap replicates = permutation patterns) are the `bench` config
 defaults unless given.

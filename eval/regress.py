@@ -10,18 +10,19 @@ side by side with their paired difference, and exits
        the baseline, a missing checkpoint or dataset, ...), with the reason.
 
 The decision is paired (docs/regression-gate.md): the candidate's renders use the baseline's
-cameras on the baseline's meshes, so Delta = candidate - baseline is bootstrapped over meshes with
-the same resampled meshes for the real set, the baseline and the candidate
-(`eval.bootstrap.paired_delta_fid_kid`). A metric is worse when the one-sided `bench.gate_level`
-(95 %) bound of the worsening exceeds its practical margin (`bench.tolerance_abs_fid`, `_kid`
-unscaled, `_lpips`): the data then show, at that confidence, that the candidate is worse by more
-than the margin (a one-sided test whose false-alarm rate is at most 1 - level per metric when
-the candidate is truly no worse than the margin). FID and KID are worse when higher (Delta's
-lower bound counts), LPIPS diversity when lower (its upper bound). An identical checkpoint gives
-Delta = 0 in every replicate and passes. `--rule sign-flip` decides the paired FID / KID rows
-instead with a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_fid_kid`: worse
-when p < 1 - level that Delta exceeds the margin), which never repeats a mesh and so avoids the
-bootstrap's small-N bias; `benchmarks/gate_power.py` measures both rules.
+cameras on the baseline's meshes, so Delta = candidate - baseline is paired per mesh. By default
+(`--rule sign-flip`) a paired FID / KID row is worse when a sign-flip permutation test over
+meshes (`eval.bootstrap.sign_flip_fid_kid`: swap the candidate's and the baseline's rows per
+mesh) gives p < 1 - `bench.gate_level` (95 %) that Delta exceeds the row's practical margin
+(`bench.tolerance_abs_fid`, `_kid` unscaled). The test never repeats a mesh and is exact under
+the null that the two are exchangeable, so its false-alarm rate is controlled at any N; the
+gate says which rows have too few meshes to ever be flagged. `--rule bootstrap` decides them
+instead on the one-sided bound of the paired bootstrap over meshes (the same resampled meshes
+for the real set, the baseline and the candidate, `eval.bootstrap.paired_delta_fid_kid`), which
+at toy N raised false alarms on a quarter of reseeded identical runs
+(`benchmarks/gate_power.py`). LPIPS diversity (worse when lower) is always decided on its paired
+bootstrap bound: minus the upper bound of Delta against the margin `bench.tolerance_abs_lpips`.
+An identical checkpoint gives Delta = 0 in every pattern and replicate and passes.
 
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
@@ -234,6 +235,10 @@ class Verdict:
     def failed(self) -> bool:
         return any(r.worse for r in self.rows)
 
+    def _meshes(self, category: str) -> int | None:
+        fk = self.candidate.categories.get(category)
+        return fk.n_meshes if fk is not None else None
+
     def render(self) -> str:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
@@ -248,6 +253,12 @@ class Verdict:
         if unpaired:
             head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
                         + ", ".join(unpaired))
+        blind = [f"{r.category} {r.metric} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})" for r in self.rows
+                 if r.p_value is not None and (n := self._meshes(r.category)) is not None
+                 and sign_flip_floor(n, t.n_boot) >= 1.0 - t.level]
+        if blind:
+            head.append("cannot be flagged at this N (the smallest p the swap patterns allow is not below "
+                        f"{1 - t.level:.2g}): " + ", ".join(blind))
         table = gate_table(self.rows).to_string(index=False)
         tail = (f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
                 f"({', '.join(f'{r.category} {r.metric}' for r in worse)})" if worse
@@ -367,9 +378,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default="fid,kid,lpips", help="comma-separated metrics to gate on")
     p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
-    p.add_argument("--rule", choices=RULES, default="bootstrap",
-                   help="decision of paired FID / KID rows: the paired bootstrap's one-sided bound, or a sign-flip "
-                        "permutation test over meshes (docs/regression-gate.md)")
+    p.add_argument("--rule", choices=RULES, default="sign-flip",
+                   help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
+                        "control), or the paired bootstrap's one-sided bound (docs/regression-gate.md)")
     p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -419,7 +430,7 @@ def regress(args: argparse.Namespace) -> Verdict:
     tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
     p_values = None
-    if getattr(args, "rule", "bootstrap") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
+    if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
         from eval.compare import kept_rows
 
         p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
@@ -433,6 +444,12 @@ def regress(args: argparse.Namespace) -> Verdict:
                                      "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
                                      "worse": [f"{r.category} {r.metric}" for r in rows if r.worse]})
     return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol)
+
+
+def sign_flip_floor(n_meshes: int, n_perm: int) -> float:
+    """The smallest p-value a sign-flip test over `n_meshes` meshes can give: 1 / 2^M when all
+    patterns are enumerated (2^M <= n_perm), else 1 / (1 + n_perm)."""
+    return 1.0 / 2 ** n_meshes if n_meshes < 63 and 2 ** n_meshes <= n_perm else 1.0 / (1 + n_perm)
 
 
 def sign_flip_p_values(real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance,

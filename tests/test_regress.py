@@ -1,5 +1,6 @@
-"""Regression gate: tolerance arithmetic, verdicts, refusals; end to end on the micro run
-(passes on the baseline's own checkpoint, fails on a damaged one)."""
+"""Regression gate: tolerance arithmetic, verdicts, refusals; both decision rules on real
+features (an identical checkpoint passes, flat mean-colour textures are caught); end to end on
+the micro run (its own checkpoints pass, and the rows 2 meshes cannot flag are named)."""
 from __future__ import annotations
 
 import copy
@@ -223,3 +224,35 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     # flat (mean-colour-like) candidate rows far from the real set: caught on "all" at 5 meshes (32 patterns)
     worse = fs(np.full((10, 4), 5.0) + rng.normal(scale=0.01, size=(10, 4)))
     assert sign_flip_p_values(real, worse, base, ids, Tolerance(n_boot=64))[("all", "fid")] <= 1 / 32
+
+
+def test_default_rule_is_the_sign_flip_test():
+    import argparse
+
+    from eval import regress
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    regress.register(sub)
+    args = sub.choices["regress"].parse_args(["--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
+    assert args.rule == "sign-flip"
+    assert regress.sign_flip_floor(2, 1000) == 0.25 and regress.sign_flip_floor(5, 1000) == 1 / 32
+    assert regress.sign_flip_floor(12, 1000) == 1 / 1001          # 4096 patterns > 1000: random ones
+
+
+def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factory, capsys):
+    """`pointuv regress` on the micro run with that run's checkpoints: the same seeds and cameras
+    give Delta = 0 on every row (exit 0), and the gate says which rows 2 meshes cannot flag."""
+    from micro_run import micro_run_dir
+    from pointuv.cli import main
+
+    run = micro_run_dir(tmp_path_factory)
+    work = tmp_path_factory.mktemp("regress-work") / "work"
+    out = work.parent / "candidate.json"
+    code = main(["regress", "--baseline", str(run), "--method", "pointuv", "--checkpoint", str(run),
+                 "--work", str(work), "--out", str(out), "--quiet"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "sign-flip permutation test" in text and "ok: no metric worse" in text
+    assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.25)" in text
+    deltas = json.loads(out.read_text())["deltas"]
+    assert deltas and all(d["value"] == 0.0 for d in deltas.values())
