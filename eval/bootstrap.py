@@ -308,6 +308,36 @@ def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_
     return Delta.of(float(d.mean()), reps, level, seed)
 
 
+def sign_flip_mean(values_a: dict[str, float], values_b: dict[str, float], n_perm: int = 1000,
+                   seed: int = 0) -> SignFlip:
+    """Sign-flip permutation test of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).
+
+    Swapping A and B on a mesh negates its difference d_i, so each pattern gives
+    mean(s_i * d_i) with s_i = +-1: all 2^M patterns when 2^M <= n_perm (exact), else `n_perm`
+    patterns from `default_rng(seed)`, as `sign_flip_fid_kid`.
+
+    Raises:
+        ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_perm < 1.
+    """
+    if set(values_a) != set(values_b):
+        diff = sorted(set(values_a) ^ set(values_b))
+        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+    if n_perm < 1:
+        raise ValueError(f"a permutation test needs n_perm >= 1, got {n_perm}")
+    ids = sorted(values_a)
+    m = len(ids)
+    if m < 2:
+        raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
+    d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
+    exact = m < 63 and 2 ** m <= n_perm
+    if exact:
+        patterns = (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1
+    else:
+        patterns = np.random.default_rng(seed).integers(0, 2, (n_perm, m))
+    null = ((1 - 2 * patterns) * d[None, :]).mean(axis=1)
+    return SignFlip(float(d.mean()), null, exact)
+
+
 def bootstrap_mean(values: np.ndarray, n_boot: int, seed: int = 0, level: float = 0.95) -> Interval | None:
     """Percentile interval of a mean over groups (e.g. per-mesh LPIPS), resampling the values."""
     values = np.asarray(values, np.float64)

@@ -37,6 +37,7 @@ import pandas as pd
 import yaml
 
 from eval import report_figures as rf
+from eval.bootstrap import paired_delta_mean, sign_flip_mean
 from eval.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
 from eval.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
                               calibration_rows, delta_rows, paper_only_rows, row_label, row_role,
@@ -210,12 +211,15 @@ def table2(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None
 
 
 def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
-    """Paper Table 3: LPIPS diversity per method; the user-study column cannot be measured."""
+    """Paper Table 3: LPIPS diversity per method, with the paired difference to Point-UV (per-mesh
+    bootstrap interval and sign-flip p); the user-study column cannot be measured."""
     calib = [k for k in calibration_rows(m) if m.methods[k].lpips is not None]
     with_lpips = [k for k, r in m.methods.items() if r.lpips is not None and k not in calib]
     methods = ordered(with_lpips + paper_only_rows(), TABLE3_ORDER) + calib
     cat = m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
     comparable = paper_comparable(m, cat)
+    ref = m.methods.get(VS_METHOD)
+    ref_lp = ref.lpips if ref is not None and ref.lpips is not None and len(ref.lpips.per_shape) >= 2 else None
     wide_rows, long_rows = [], []
     for k in methods:
         lp = m.methods[k].lpips if k in m.methods else None
@@ -227,6 +231,14 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
             row["LPIPS (paper)"] = _num(paper["lpips"], 3) if paper else "-"
             row["preference (paper)"] = f"{paper['preference']:.1f} %" if paper else "-"
         row["N"] = f"{lp.n_meshes} meshes x {lp.samples} samples x {lp.views} views" if lp else "-"
+        if ref_lp is not None:
+            d, t = lpips_vs(m, lp, ref_lp) if lp is not None and k != VS_METHOD else (None, None)
+            row["vs Point-UV: Δ LPIPS [95% CI], p"] = ("(itself)" if k == VS_METHOD else "-" if d is None
+                                                      else f"{fmt_delta(d)}, {fmt_p(t.p_two_sided())}")
+            if d is not None:
+                long_rows.append({"method": k, "category": cat, "metric": "delta_lpips_vs_pointuv", "value": d.value,
+                                  "ci_low": d.interval.low, "ci_high": d.interval.high, "n_meshes": lp.n_meshes,
+                                  "p_two_sided": t.p_two_sided(), "permutations": len(t.null), "exact": t.exact})
         wide_rows.append(row)
         if lp or paper:
             long_rows.append({
@@ -239,9 +251,23 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
             })
     notes = ["LPIPS diversity: mean pairwise LPIPS among the samples of each mesh, same views; higher = more diverse.",
              "The user-study preference column of the paper cannot be measured by a program."]
+    if ref_lp is not None:
+        notes.append("vs Point-UV: paired difference of the per-mesh LPIPS (method - Point-UV, same meshes and views) "
+                     "with its 95 % bootstrap interval over meshes and the two-sided p of a sign-flip permutation "
+                     "test over meshes (`eval.bootstrap.sign_flip_mean`); negative = less diverse than Point-UV.")
     if calib:
         notes += ["Reference rows (never ranked with the methods):"] + calibration_notes(m, calib)
     return Table("table3", f"Table 3: LPIPS diversity ({cat})", pd.DataFrame(wide_rows), pd.DataFrame(long_rows), notes)
+
+
+def lpips_vs(m: MetricsFile, lp, ref_lp):
+    """(paired bootstrap Delta, SignFlip) of per-mesh LPIPS `lp` - `ref_lp`, with the run's
+    bootstrap count and seed; (None, None) when the two do not cover the same meshes."""
+    if set(lp.per_shape) != set(ref_lp.per_shape) or len(lp.per_shape) < 2:
+        return None, None
+    n = max(int(m.config.get("eval", {}).get("bootstrap", 1000)), 1)
+    return (paired_delta_mean(lp.per_shape, ref_lp.per_shape, n, m.seeds.bootstrap),
+            sign_flip_mean(lp.per_shape, ref_lp.per_shape, n, m.seeds.bootstrap))
 
 
 def sweep_set(method: str, t_c: float) -> str:

@@ -198,3 +198,23 @@ def test_sweep_table_tests_each_point_against_the_papers_t_c(micro_run):
     paper = next(p for p in sw.points if abs(p.t_c - 0.4) < 1e-9)
     assert t.value == pytest.approx(other.fid.value - paper.fid.value, rel=1e-6, abs=1e-6)
     assert f"| {other.t_c:.2f} |" in text and f"{t.value:+.2f}, p {t.p_two_sided():.3f}" in text
+
+
+def test_table3_pairs_lpips_with_point_uv(micro_run):
+    from eval.bootstrap import paired_delta_mean, sign_flip_mean
+
+    m = load_metrics(micro_run)
+    n = int(m.config["eval"]["bootstrap"])
+    ref = m.methods["pointuv"].lpips.per_shape
+    table = _csv(micro_run / "report" / "table3.csv")
+    checked = 0
+    for name, res in m.methods.items():
+        if name == "pointuv" or res.lpips is None:
+            continue
+        got = table[(table.method == name) & (table.metric == "delta_lpips_vs_pointuv")].iloc[0]
+        d = paired_delta_mean(res.lpips.per_shape, ref, n, m.seeds.bootstrap)
+        t = sign_flip_mean(res.lpips.per_shape, ref, n, m.seeds.bootstrap)
+        assert (got.value, got.ci_low, got.ci_high) == pytest.approx((d.value, d.interval.low, d.interval.high))
+        assert got.p_two_sided == pytest.approx(t.p_two_sided())
+        checked += 1
+    assert checked >= 2

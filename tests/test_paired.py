@@ -168,3 +168,24 @@ def test_sign_flip_p_better_and_two_sided_count_the_brute_force_null():
     assert rev.p_better() == 1.0 and rev.p_two_sided() == fid.p_two_sided()
     same, _ = sign_flip_fid_kid(real, g, good, g, good, g, n_perm=32)
     assert same.p_better() == 1.0 and same.p_two_sided() == 1.0
+
+
+def test_sign_flip_mean_matches_brute_force():
+    import itertools
+
+    from eval.bootstrap import sign_flip_mean
+
+    rng = np.random.default_rng(2)
+    ids = [f"m{i}" for i in range(6)]
+    a = {i: float(v) for i, v in zip(ids, rng.normal(0.3, 0.1, 6))}
+    b = {i: float(v) for i, v in zip(ids, rng.normal(0.0, 0.1, 6))}
+    t = sign_flip_mean(a, b, n_perm=64)
+    d = np.array([a[i] - b[i] for i in sorted(ids)])
+    brute = np.array([np.mean(np.array(s) * d) for s in itertools.product((1, -1), repeat=6)])
+    assert t.exact and t.value == pytest.approx(d.mean())
+    np.testing.assert_allclose(np.sort(t.null), np.sort(brute), atol=1e-15)
+    assert t.p_two_sided() == pytest.approx(np.mean(np.abs(brute) >= abs(d.mean()) - 1e-12))
+    r = sign_flip_mean(a, b, n_perm=10, seed=1)
+    assert not r.exact and len(r.null) == 10 and np.array_equal(r.null, sign_flip_mean(a, b, n_perm=10, seed=1).null)
+    with pytest.raises(ValueError, match="not paired"):
+        sign_flip_mean(a, {"x": 0.0}, n_perm=8)
