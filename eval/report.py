@@ -137,6 +137,9 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
             cell = "(itself)" if k == VS_METHOD else fmt_delta(d.get((main_cat, "fid")), digits=2)
             test = flips.get(VS_METHOD, {}).get(k)
             row[f"vs Point-UV: {main_cat} Δ FID [95% CI], p"] = cell if test is None else f"{cell}, {fmt_p(test.p_two_sided())}"
+            if test is not None:
+                long_rows.append({"method": k, "category": main_cat, "metric": f"p_fid_vs_{VS_METHOD}",
+                                  "value": test.p_two_sided(), "permutations": len(test.null), "exact": test.exact})
             long_rows += delta_rows(k, d, fk_of=lambda c, r=res: r.categories.get(c) if r else None)
         if separation:
             ps = [flips[ref].get(k) for ref in separation]

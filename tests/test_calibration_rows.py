@@ -218,3 +218,12 @@ def test_table3_pairs_lpips_with_point_uv(micro_run):
         assert got.p_two_sided == pytest.approx(t.p_two_sided())
         checked += 1
     assert checked >= 2
+
+
+def test_csv_keeps_the_two_sided_p_of_every_vs_point_uv_cell(micro_run):
+    table = _csv(micro_run / "report" / "table1.csv")
+    text = (micro_run / "report" / "table1.md").read_text()
+    rows = table[table.metric == "p_fid_vs_pointuv"]
+    assert set(rows.method) >= {"pvd-tex", "texture-fields", "noise"} and "pointuv" not in set(rows.method)
+    for r in rows.itertuples():
+        assert 0.0 < r.value <= 1.0 and f"p {r.value:.3f}" in text
