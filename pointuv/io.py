@@ -14,6 +14,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import tempfile
 import warnings
 import zipfile
@@ -34,7 +35,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     The temporary name keeps the target's suffix so libraries that dispatch on the
     extension (numpy, PIL, trimesh) write the right format. An OSError while creating,
     writing or renaming (no space, read-only folder, `path` is a folder, ...) is re-raised
-    naming `path`, not the temporary file.
+    naming `path`, not the temporary file. Once the rename succeeded, the temporary files of
+    earlier writes of the same `path` that a killed process left behind (`stale_temporaries`)
+    are removed: the folder then holds what a run that was never interrupted would hold.
     """
     path = Path(path)
     tmp_path = None
@@ -45,6 +48,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         tmp_path = Path(tmp)
         yield tmp_path
         os.replace(tmp_path, path)
+        for stale in stale_temporaries(path):
+            stale.unlink(missing_ok=True)
     except OSError as e:
         if e.errno is None or not _about(e.filename, path):
             raise                          # an error about another file: not ours to rename
@@ -52,6 +57,16 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp_path is not None and tmp_path.exists():
             tmp_path.unlink()
+
+
+def stale_temporaries(path: str | Path) -> list[Path]:
+    """Temporary files `atomic_path` made for `path` that are still there: exactly the names
+    `tempfile.mkstemp` gives (".<stem>.<8 random characters>.tmp<suffix>") beside `path`."""
+    path = Path(path)
+    name = re.compile(rf"\.{re.escape(path.stem)}\.[a-z0-9_]{{8}}\.tmp{re.escape(path.suffix)}")
+    if not path.parent.is_dir():
+        return []
+    return sorted(p for p in path.parent.iterdir() if name.fullmatch(p.name) and p.is_file())
 
 
 def _about(filename: Any, path: Path) -> bool:

@@ -1,4 +1,7 @@
 """Atomic writes never leave partial files; alpha is composited onto white."""
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -69,3 +72,23 @@ def test_file_records_catch_truncation_and_changes(tmp_path):
     p.write_bytes(b"y" + b"x" * 999)               # same size, other content
     assert not file_matches(p, rec)
     assert not file_matches(tmp_path / "gone.pt", rec)
+
+
+def test_a_write_removes_the_temporaries_a_killed_write_of_the_same_file_left(tmp_path):
+    """A process killed between creating its temporary file and the rename leaves
+    ".0.<random>.tmp.png"; the next successful write of 0.png removes it, and nothing else."""
+    import tempfile
+
+    from pointuv.io import atomic_write_bytes, stale_temporaries
+
+    fd, left = tempfile.mkstemp(prefix=".0.", suffix=".tmp.png", dir=tmp_path)      # what a killed write leaves
+    os.close(fd)
+    others = [tmp_path / ".0.not-ours.tmp.png", tmp_path / ".1.abcd1234.tmp.png", tmp_path / ".0.abcd1234.tmp.npz",
+              tmp_path / "0.png.bak", tmp_path / ".00.abcd1234.tmp.png"]
+    for p in others:
+        p.write_bytes(b"not ours to delete")
+    assert stale_temporaries(tmp_path / "0.png") == [Path(left)]
+    atomic_write_bytes(tmp_path / "0.png", b"png")
+    assert (tmp_path / "0.png").read_bytes() == b"png" and not Path(left).exists()
+    assert all(p.read_bytes() == b"not ours to delete" for p in others)
+    assert stale_temporaries(tmp_path / "0.png") == []
