@@ -5,9 +5,9 @@
 #
 #   pointuv bench --config configs/toy-full.yaml --out runs/toy-full --report reports/toy-full
 #
-# Estimate (not a measured run; see docs/toy-timing.md): ~80 minutes = training 1800 steps x
-# 8 stages (~55 min in 2 workers) + sampling / renders / features / metrics for 32 test meshes
-# (~23 min, the toy run's per-mesh times x 32 / 6) + render banks of 96 training shapes.
+# Measured (reports/toy-full/README.md): 136.5 minutes, over the 90-minute target: training
+# 78 min, sampling 22, Inception features 19, metrics (mostly LPIPS) 11, renders 4.5. What a
+# 90-minute version needs is in docs/toy-timing.md; the committed report is this config's.
 base: toy.yaml
 name: toy-full
 toyset:
