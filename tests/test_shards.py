@@ -212,12 +212,14 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0
     assert not (run / "metrics.json").exists()
-    kept = {p: p.stat().st_mtime_ns for p in (run / "samples").rglob("*.png")}
+    # finished textures; a ".<k>.<random>.tmp.png" is a write the kill interrupted
+    kept = {p: p.stat().st_mtime_ns for p in (run / "samples").rglob("*.png") if ".tmp." not in p.name}
     assert kept
 
     done = subprocess.run(_torchrun(run, 3), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-5000:]
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())      # finished textures not made again
+    assert not [p for p in (run / "samples").rglob("*") if ".tmp." in p.name]   # no interrupted write left
     _assert_same_as_one_process(run, micro_run)
 
 
