@@ -243,6 +243,20 @@ class SignFlip:
         return hits / n if self.exact else (1 + hits) / (1 + n)
 
 
+def swap_patterns(m: int, n_perm: int, seed: int) -> tuple[np.ndarray, bool]:
+    """(P, M) int64 0/1 swap patterns over M meshes and whether they are all 2^M of them:
+    every pattern when 2^M <= n_perm (exact), else `n_perm` from `default_rng(seed)`."""
+    if m < 63 and 2 ** m <= n_perm:
+        return (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1, True
+    return np.random.default_rng(seed).integers(0, 2, (n_perm, m)), False
+
+
+def _check_same_meshes(values_a: dict, values_b: dict) -> None:
+    if set(values_a) != set(values_b):
+        diff = sorted(set(values_a) ^ set(values_b))
+        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+
+
 def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
                       n_perm: int = 1000, seed: int = 0, kid_degree: int = 3,
                       kid_coef0: float = 1.0) -> tuple[SignFlip, SignFlip]:
@@ -273,11 +287,7 @@ def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_group
         return fid, kid
 
     m = len(ids)
-    exact = m < 63 and 2 ** m <= n_perm
-    if exact:
-        patterns = (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1
-    else:
-        patterns = np.random.default_rng(seed).integers(0, 2, (n_perm, m))
+    patterns, exact = swap_patterns(m, n_perm, seed)
     value = delta(np.zeros(m, np.int64))
     null = np.array([delta(p) for p in patterns])
     return SignFlip(value[0], null[:, 0], exact), SignFlip(value[1], null[:, 1], exact)
@@ -294,9 +304,7 @@ def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_
     Raises:
         ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_boot < 1.
     """
-    if set(values_a) != set(values_b):
-        diff = sorted(set(values_a) ^ set(values_b))
-        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+    _check_same_meshes(values_a, values_b)
     if n_boot < 1:
         raise ValueError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
     ids = np.array(sorted(values_a))
@@ -319,9 +327,7 @@ def sign_flip_mean(values_a: dict[str, float], values_b: dict[str, float], n_per
     Raises:
         ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_perm < 1.
     """
-    if set(values_a) != set(values_b):
-        diff = sorted(set(values_a) ^ set(values_b))
-        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+    _check_same_meshes(values_a, values_b)
     if n_perm < 1:
         raise ValueError(f"a permutation test needs n_perm >= 1, got {n_perm}")
     ids = sorted(values_a)
@@ -329,11 +335,7 @@ def sign_flip_mean(values_a: dict[str, float], values_b: dict[str, float], n_per
     if m < 2:
         raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
     d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
-    exact = m < 63 and 2 ** m <= n_perm
-    if exact:
-        patterns = (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1
-    else:
-        patterns = np.random.default_rng(seed).integers(0, 2, (n_perm, m))
+    patterns, exact = swap_patterns(m, n_perm, seed)
     null = ((1 - 2 * patterns) * d[None, :]).mean(axis=1)
     return SignFlip(float(d.mean()), null, exact)
 
