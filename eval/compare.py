@@ -239,7 +239,7 @@ def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
 
 
 def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], category: str,
-                  extra_sets: Sequence[str] = ()) -> dict[str, dict[str, SignFlip]]:
+                  extra_sets: Sequence[str] = (), tested: Sequence[str] | None = None) -> dict[str, dict[str, SignFlip]]:
     """Sign-flip permutation tests of FID(method) - FID(reference) on one category, for every
     method of one run against each reference that keeps feature rows (the tables' p-values).
 
@@ -249,6 +249,7 @@ def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], 
         category: a category of the run, or "all" (every test mesh).
         extra_sets: further sample sets with rows in the bench layout (the t_c sweep's
             "pointuv_at_t_c-0.2", ...), tested too.
+        tested: the sets to test against each reference; None = every method and extra set.
 
     Returns:
         reference -> method -> `SignFlip` of the FID difference; the permutation count is the
@@ -283,7 +284,7 @@ def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], 
         b = fakes[ref]
         out[ref] = {}
         for name, a in fakes.items():
-            if name != ref:
+            if name != ref and (tested is None or name in tested):
                 out[ref][name] = sign_flip_fid_kid(real.features, real.groups, a.features, a.groups, b.features,
                                                    b.groups, n_perm, mf.seeds.bootstrap, spec.get("kid_degree", 3),
                                                    spec.get("kid_coef0", 1.0))[0]

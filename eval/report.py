@@ -394,7 +394,7 @@ def paired_tests(metrics_path: Path, m: MetricsFile) -> tuple[dict, dict]:
         return flips, {}
     sets = [sweep_set(sw.method, p.t_c) for p in sw.points]
     ref = sweep_set(sw.method, PAPER_T_C)
-    found = sign_flips_vs(metrics_path, m, [ref, sw.method], sw.category, extra_sets=sets)
+    found = sign_flips_vs(metrics_path, m, [ref, sw.method], sw.category, extra_sets=sets, tested=sets)
     ref = ref if ref in found else sw.method
     return flips, found.get(ref, {})
 
