@@ -28,6 +28,9 @@ Without paired rows the gate falls back to point estimates, and says so in its t
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
 metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
+
+One concept, the gate's decision and its CLI; it is slightly over 500 lines because both
+decision rules and the unpaired fallback are stated here, row by row.
 """
 from __future__ import annotations
 

@@ -21,6 +21,10 @@ label, `pointuv.methods.registry`); the paper's row orders, categories and KID s
 `eval.paper`. A method this code has never heard of still lands in the right table.
 
 CLI: `pointuv report RUN_DIR [--out DIR]`.
+
+The module is one concept (tables from one metrics.json, and their writers) and is longer than
+the others because every table's paired columns (Δ and sign-flip p) are assembled here, next to
+the cells they fill; the statistics themselves live in `eval.bootstrap` / `eval.compare`.
 """
 from __future__ import annotations
 
