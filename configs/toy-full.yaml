@@ -5,9 +5,8 @@
 #
 #   pointuv bench --config configs/toy-full.yaml --out runs/toy-full --report reports/toy-full
 #
-# Measured (reports/toy-full/README.md): 136.5 minutes, over the 90-minute target: training
-# 78 min, sampling 22, Inception features 19, metrics (mostly LPIPS) 11, renders 4.5. What a
-# 90-minute version needs is in docs/toy-timing.md; the committed report is this config's.
+# The measured wall time per stage and how the size was chosen: docs/toy-timing.md; the
+# committed report (reports/toy-full/) is this config's.
 base: toy.yaml
 name: toy-full
 toyset:
@@ -15,7 +14,7 @@ toyset:
 data:
   test_fraction: 0.25
 train:
-  steps: 1800               # 75 epochs of the 96 training shapes at batch 4
-  cosine_cycle_steps: 1800  # one cosine cycle: the lr has decayed when training stops
+  steps: 1200               # 50 epochs of the 96 training shapes at batch 4
+  cosine_cycle_steps: 1200  # one cosine cycle: the lr has decayed when training stops
   checkpoint_every: 300
   log_every: 25

@@ -36,16 +36,17 @@ fine:
     sample_steps: 50
 train:
   batch_size: 4
-  steps: 260                # sized so the whole `make demo` (8 methods, 11-point t_c sweep) fits
-  cosine_cycle_steps: 260  # in 15 minutes on 2 CPU cores: ~12.6 min estimated (docs/toy-timing.md)
+  steps: 220                # sized so the whole `make demo` (8 methods, 6-point t_c sweep) fits
+  cosine_cycle_steps: 220  # in 15 minutes on 2 CPU cores (measured: docs/toy-timing.md)
   ema_decay: 0.99
-  checkpoint_every: 130
+  checkpoint_every: 110
   log_every: 25
 eval:
   bootstrap: 100
   lpips_trunk: random      # no AlexNet ImageNet weights offline: LPIPS is marked uncalibrated everywhere
   lpips_samples: 3
   batch_size: 16
+  t_c_sweep: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]   # every 0.2 (the paper's configs: every 0.1)
 bench:
   samples_per_shape: 1
   workers: 2               # train stages / sample sets in 2 single-threaded processes

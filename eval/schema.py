@@ -184,6 +184,9 @@ class Code:
     version: str                     # pointuv.__version__
     git_commit: str | None = None
     git_dirty: bool | None = None
+    torch: str | None = None         # torch.__version__
+    threads: int | None = None       # torch threads of the evaluating process: features and LPIPS
+                                     # differ in float32 rounding with it (docs/outputs.md, "Determinism")
 
 
 @dataclass
@@ -325,4 +328,7 @@ def code_version() -> Code:
 
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no") if commit else None
-    return Code(version=pointuv.__version__, git_commit=commit, git_dirty=None if status is None else bool(status))
+    import torch
+
+    return Code(version=pointuv.__version__, git_commit=commit, git_dirty=None if status is None else bool(status),
+                torch=torch.__version__, threads=torch.get_num_threads())

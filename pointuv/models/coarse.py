@@ -27,6 +27,7 @@ from torch import nn
 
 from pointuv.config import CoarseConfig
 from pointuv.models.pvcnn import PVCNN2, PointStructure
+from pointuv.models.texel_pool import max_of_linear, mean_of_linear
 
 SHAPE_MAP_CHANNELS = 7  # [normal (3), mask (1), coord (3)]
 
@@ -77,9 +78,19 @@ class ShapeEncoder(nn.Module):
         self.proj = nn.Linear(2 * c, out_dim)
 
     def forward(self, shape_map: torch.Tensor) -> torch.Tensor:
-        """(B, 7, R, R) float shape maps -> (B, out_dim) shape codes f_g."""
-        h = self.texel_mlp(shape_map).flatten(2)
-        return self.proj(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=1))
+        """(B, 7, R, R) float shape maps -> (B, out_dim) shape codes f_g.
+
+        With "relu" the last layer is linear and only pooled: both pools are taken from its
+        input (`models.texel_pool`), the same values and gradients without its (B, 256, R, R) map.
+        """
+        last = self.texel_mlp[-1]
+        if isinstance(last, nn.Conv2d):
+            h = self.texel_mlp[:-1](shape_map).flatten(2)
+            pooled = [max_of_linear(h, last.weight, last.bias), mean_of_linear(h, last.weight, last.bias)]
+        else:
+            h = self.texel_mlp(shape_map).flatten(2)
+            pooled = [h.amax(dim=2), h.mean(dim=2)]
+        return self.proj(torch.cat(pooled, dim=1))
 
 
 @dataclass

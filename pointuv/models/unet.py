@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pointuv.config import FineConfig
+from pointuv.models.texel_pool import max_of_linear
 
 SHAPE_MAP_CHANNELS = 7      # [normal (3), mask (1), coord (3)]
 TEXTURE_CHANNELS = 3
@@ -303,10 +304,18 @@ class ShapeEncoder(nn.Module):
         self.head = nn.Conv2d(128 + 256, out_channels, 1)
 
     def forward(self, shape_map: torch.Tensor) -> torch.Tensor:
-        """(B, 7, R, R) shape map -> (B, out_channels, R, R) per-texel features."""
+        """(B, 7, R, R) shape map -> (B, out_channels, R, R) per-texel features.
+
+        Computed as head([local, code]) = W_local * local + (W_code code + b), with `glob`'s map
+        only max-pooled (`models.texel_pool`): the same function and parameters as the direct
+        form, without materialising the (B, 384, R, R) concatenation or the (B, 256, R, R) map.
+        """
         local = self.local(shape_map)
-        code = self.glob(local).amax(dim=(2, 3), keepdim=True)
-        return self.head(torch.cat([local, code.expand(-1, -1, *local.shape[2:])], dim=1))
+        c = local.shape[1]
+        code = max_of_linear(local.flatten(2), self.glob.weight, self.glob.bias)          # (B, 256)
+        w = self.head.weight.flatten(1)                                                    # (out, 128 + 256)
+        per_texel = F.conv2d(local, w[:, :c, None, None], self.head.bias)
+        return per_texel + F.linear(code, w[:, c:])[:, :, None, None]
 
 
 class FineUNet(nn.Module):
@@ -330,6 +339,11 @@ class FineUNet(nn.Module):
         shape = shape_encoding_dim if shape_encoding_dim > 0 else SHAPE_MAP_CHANNELS
         return TEXTURE_CHANNELS + shape + TEXTURE_CHANNELS * (int(use_coarse) + int(use_smooth))
 
+    def encode_shape(self, shape_map: torch.Tensor) -> torch.Tensor:
+        """(B, 7, R, R) shape map -> the U-Net's shape channels: (B, shape_encoding_dim, R, R), or
+        the map itself when the network has no shape encoder."""
+        return self.shape_encoder(shape_map) if self.shape_encoder is not None else shape_map
+
     def forward(
         self,
         x_t: torch.Tensor,
@@ -338,6 +352,7 @@ class FineUNet(nn.Module):
         coarse_map: torch.Tensor | None = None,
         smooth_map: torch.Tensor | None = None,
         cond: torch.Tensor | None = None,
+        shape_features: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Predict x0 from a noisy texture and its conditions.
 
@@ -348,11 +363,13 @@ class FineUNet(nn.Module):
             coarse_map: (B, 3, R, R) float32 in [-1, 1], zeros where dropped; required iff use_coarse.
             smooth_map: (B, 3, R, R) float32 in [-1, 1]; required iff use_smooth.
             cond: (B, cond_dim) external embedding, iff the U-Net was built with cond_dim > 0.
+            shape_features: `encode_shape(shape_map)` computed beforehand (a sampler reuses it
+                over every step: it does not depend on x_t or t), or None to compute it here.
 
         Returns:
             (B, 3, R, R) float32, x0_hat (colours in [-1, 1], unclamped).
         """
-        shape_feat = self.shape_encoder(shape_map) if self.shape_encoder is not None else shape_map
+        shape_feat = shape_features if shape_features is not None else self.encode_shape(shape_map)
         parts = [x_t, shape_feat]
         for name, use, m in (("coarse_map", self.use_coarse, coarse_map), ("smooth_map", self.use_smooth, smooth_map)):
             if use and m is None:

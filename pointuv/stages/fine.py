@@ -348,13 +348,17 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
         cond = cond.to(device)
     T = schedule.num_train_timesteps
     state: dict[str, torch.Tensor] = {}
+    reuse: dict[str, torch.Tensor] = {}
+    if hasattr(model, "encode_shape"):                     # a FineUNet: its shape encoding is the same at every step
+        with torch.no_grad():
+            reuse["shape_features"] = model.encode_shape(shape_map)
 
     def model_fn(x_t: torch.Tensor, ts: torch.Tensor) -> torch.Tensor:
         c = None
         if coarse is not None:
             state["on"] = coarse_active(ts, T, t_c).to(device)
             c = coarse * state["on"][:, None, None, None]   # truncation zeroes every texel
-        return model(net_input(x_t), ts, shape_map, c, smooth, cond)
+        return model(net_input(x_t), ts, shape_map, c, smooth, cond, **reuse)
 
     def step_callback(info: dict[str, Any]) -> None:
         if callback is not None:
