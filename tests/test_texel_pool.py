@@ -101,3 +101,15 @@ def test_fine_unet_reuses_given_shape_features():
         direct = net(x, t, maps, coarse, smooth)
         reused = net(x, t, maps, coarse, smooth, shape_features=feats)
     assert torch.equal(direct, reused)
+
+
+def test_shape_codes_do_not_depend_on_the_batch():
+    """A shape sampled alone or with others gets the same encoding, bit for bit."""
+    torch.manual_seed(0)
+    maps = _shape_maps(b=5, r=32, seed=7)
+    for enc in (unet_models.ShapeEncoder(16), coarse_models.ShapeEncoder(64),
+                coarse_models.ShapeEncoder(64, activation="silu")):
+        with torch.no_grad():
+            batched = enc(maps)
+            for i in range(len(maps)):
+                assert torch.equal(batched[i:i + 1], enc(maps[i:i + 1])), (type(enc).__module__, i)

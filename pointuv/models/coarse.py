@@ -27,7 +27,7 @@ from torch import nn
 
 from pointuv.config import CoarseConfig
 from pointuv.models.pvcnn import PVCNN2, PointStructure
-from pointuv.models.texel_pool import max_of_linear, mean_of_linear
+from pointuv.models.texel_pool import linear_per_sample, max_of_linear, mean_of_linear
 
 SHAPE_MAP_CHANNELS = 7  # [normal (3), mask (1), coord (3)]
 
@@ -82,6 +82,7 @@ class ShapeEncoder(nn.Module):
 
         With "relu" the last layer is linear and only pooled: both pools are taken from its
         input (`models.texel_pool`), the same values and gradients without its (B, 256, R, R) map.
+        A shape's code does not depend on the other shapes in the batch.
         """
         last = self.texel_mlp[-1]
         if isinstance(last, nn.Conv2d):
@@ -90,7 +91,7 @@ class ShapeEncoder(nn.Module):
         else:
             h = self.texel_mlp(shape_map).flatten(2)
             pooled = [h.amax(dim=2), h.mean(dim=2)]
-        return self.proj(torch.cat(pooled, dim=1))
+        return linear_per_sample(torch.cat(pooled, dim=1), self.proj.weight, self.proj.bias)   # = self.proj, per sample
 
 
 @dataclass

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pointuv.config import FineConfig
-from pointuv.models.texel_pool import max_of_linear
+from pointuv.models.texel_pool import linear_per_sample, max_of_linear
 
 SHAPE_MAP_CHANNELS = 7      # [normal (3), mask (1), coord (3)]
 TEXTURE_CHANNELS = 3
@@ -315,7 +315,7 @@ class ShapeEncoder(nn.Module):
         code = max_of_linear(local.flatten(2), self.glob.weight, self.glob.bias)          # (B, 256)
         w = self.head.weight.flatten(1)                                                    # (out, 128 + 256)
         per_texel = F.conv2d(local, w[:, :c, None, None], self.head.bias)
-        return per_texel + F.linear(code, w[:, c:])[:, :, None, None]
+        return per_texel + linear_per_sample(code, w[:, c:])[:, :, None, None]
 
 
 class FineUNet(nn.Module):
