@@ -35,6 +35,8 @@ eval:
   t_c_sweep: [0.0, 0.4, 1.0]
 bench:
   workers: 2                      # train / sample in 2 single-threaded processes
+  sample_batch_size: 1            # each shape sampled alone: a torchrun shard then sees the same batches
+                                  # (batched networks round differently, docs/scale.md)
   gallery_shapes: 2
   variety_shapes: 1
   cluster_examples: 2
