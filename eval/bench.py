@@ -53,6 +53,10 @@ small; per-category training would split 26 training shapes further) and reports
 category over that category's test shapes, plus "all". With `--data` and a paper config,
 `cfg.category` selects the shapes (train and test) and the tables show that category, with
 the paper's numbers beside the measured ones for ShapeNet.
+
+One concept, the pipeline's orchestration (`Bench`, its stages in order, and the CLI); it is
+over 500 lines because every stage's inputs hash and resume rule sit beside the stage. The work
+of each stage lives elsewhere: `eval.tasks` (picklable jobs), `eval.plan`, `eval.metrics`.
 """
 from __future__ import annotations
 
