@@ -1,4 +1,4 @@
-"""Power and false-alarm rate of the paired regression gate (`eval.regress`), on cached features.
+"""Power and false-alarm rate of the paired regression gate (`harness.regress`), on cached features.
 
 A toy set is generated and prepared (small atlas). Its test meshes are "generated" by a
 generator that needs no training and has real sampling randomness: the oracle reference row
@@ -43,11 +43,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
 from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
-from eval.compare import subset  # noqa: E402
+from harness.compare import subset  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
-from eval.compare import paired_deltas  # noqa: E402
+from harness.compare import paired_deltas  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
-from eval.regress import GateRow, Tolerance  # noqa: E402
+from harness.regress import GateRow, Tolerance  # noqa: E402
 from eval.schema import Estimate  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.train.seeds import derive_seed, string_key  # noqa: E402

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from eval.commands import MESH_SUFFIXES
+from pointuv.data.mesh import MESH_EXTENSIONS
 from eval.renders import EvalInputError
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
 
@@ -69,9 +69,9 @@ def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: --meshes folder not found")
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
     if not files:
-        raise EvalInputError(f"{folder}: no mesh files ({', '.join(MESH_SUFFIXES)}) found")
+        raise EvalInputError(f"{folder}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found")
     ids = {sid: tuple(sid.split("/")) for sid in test_ids}
     by_id: dict[str, list[Path]] = {}
     unmatched, problems = [], []

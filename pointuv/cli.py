@@ -21,11 +21,11 @@ COMMAND_MODULES = [
     "pointuv.data.toyset",
     "pointuv.methods.commands",
     "pointuv.interop.commands",
-    "eval.bench",
-    "eval.commands",
-    "eval.report",
-    "eval.compare",
-    "eval.regress",
+    "harness.bench",
+    "harness.commands",
+    "harness.report",
+    "harness.compare",
+    "harness.regress",
 ]
 
 
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 _PROJECT_ROOTS = tuple(str(Path(__file__).resolve().parent.parent / d) + os.sep
-                       for d in ("pointuv", "eval", "baselines"))
+                       for d in ("pointuv", "eval", "harness", "baselines"))
 
 
 def expected_failure(e: BaseException) -> str | None:
@@ -79,7 +79,7 @@ def expected_failure(e: BaseException) -> str | None:
     if isinstance(e, OSError) and e.errno is not None and is_user_os_error(e):
         return os_error_line(e)
     if isinstance(e, (ValueError, FileNotFoundError)):
-        if type(e).__module__.split(".")[0] in ("pointuv", "eval", "baselines") or _raised_by_project(e):
+        if type(e).__module__.split(".")[0] in ("pointuv", "eval", "harness", "baselines") or _raised_by_project(e):
             return str(e)
     return None
 

@@ -234,7 +234,7 @@ class BenchConfig:
     gallery_shapes: int = 6          # rows of the gallery figure
     variety_shapes: int = 3          # rows of the texture-varieties figure (Fig. 6)
     cluster_examples: int = 5        # training shapes shown per style cluster (Fig. 5)
-    # regression gate (eval.regress, docs/regression-gate.md): a metric is worse when the paired
+    # regression gate (harness.regress, docs/regression-gate.md): a metric is worse when the paired
     # difference candidate - baseline shows, at `gate_level` confidence, a worsening beyond its margin
     tolerance_abs_fid: float = 1.0   # practical margin on FID (a fifth of the paper's smallest gap)
     tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from eval.bench import Bench, BenchOptions
+from harness.bench import Bench, BenchOptions
 from eval.calibration import REFERENCE_ROWS
-from eval.plan import plan_sample_sets, round_robin
-from eval.stages import BenchError, StageRunner, fresh_folder
+from harness.plan import plan_sample_sets, round_robin
+from harness.runner import BenchError, StageRunner, fresh_folder
 from eval.protocol import INCEPTION_SHA1, protocol_from_config
 from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
 from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
@@ -246,7 +246,7 @@ def test_data_option_selects_the_config_category(micro_run, tmp_path):
 
 
 def test_is_shapenet_reads_the_manifest_sources(tmp_path):
-    from eval.dataset_view import is_shapenet
+    from harness.dataset_view import is_shapenet
     from pointuv.data.shape import PreparedDataset
 
     def dataset(sources):

@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from eval.bench import Bench, BenchOptions
-from eval.compare import CompareError
-from eval.side_by_side import compare_table1
-from eval.dataset_view import BenchData, CategoryDataset, dataset_checksum
-from eval.plan import SampleSet, check_config, given_checkpoints
+from harness.bench import Bench, BenchOptions
+from harness.compare import CompareError
+from harness.side_by_side import compare_table1
+from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+from harness.plan import SampleSet, check_config, given_checkpoints
 from eval.protocol import get_protocol, protocol_from_config
 from eval.renders import real_texture
 from eval.schema import load_metrics
-from eval.stages import BenchError
+from harness.runner import BenchError
 from micro_run import MICRO, micro_run_dir, run_bench
 from pointuv.config import load_config
 from pointuv.data.shape import TEXTURE_HOM_FILE, load_shape

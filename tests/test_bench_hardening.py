@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from eval.stages import BenchError, StageJob, StageRunner, fresh_folder
+from harness.runner import BenchError, StageJob, StageRunner, fresh_folder
 from micro_run import MICRO, REPO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.errors import PointUVError
 from pointuv.outdir import LOCK_FILE, MARKER_FILE, process_alive
@@ -137,7 +137,7 @@ def test_marker_refuses_an_output_outside_the_run_folder(tmp_path):
 DRIVER = textwrap.dedent("""
     import functools, os, sys, time
     from pathlib import Path
-    from eval.stages import StageJob, StageRunner
+    from harness.runner import StageJob, StageRunner
 
     def work(out, i):
         out = Path(out)
@@ -350,7 +350,7 @@ def test_bench_and_eval_errors_are_project_errors():
 def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsys):
     import argparse
 
-    from eval import regress
+    from harness import regress
 
     def buggy(args):
         raise KeyError("a bug in our code")
@@ -383,7 +383,7 @@ def test_resume_from_a_checkpoint_with_nan_weights_names_it(tmp_path_factory, tm
 
 
 def test_report_thumbnails_scale_16_bit_images(tmp_path):
-    from eval.report_figures import _load_thumb
+    from harness.report_figures import _load_thumb
 
     gray = np.full((8, 8), 32768, np.uint16)                # half intensity in 16 bits
     Image.fromarray(gray).save(tmp_path / "g16.png")

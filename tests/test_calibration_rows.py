@@ -12,10 +12,10 @@ import pandas as pd
 import pytest
 
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
-from eval.compare import compare_runs, deltas_vs
+from harness.compare import compare_runs, deltas_vs
 from eval.feature_sets import FeatureSet
-from eval.plan import calibration_sets
-from eval.report_figures import MissingArtifact, training_curves_figure
+from harness.plan import calibration_sets
+from harness.report_figures import MissingArtifact, training_curves_figure
 from eval.schema import load_metrics
 from micro_run import MICRO, micro_run_dir
 from pointuv.config import load_config
@@ -151,7 +151,7 @@ def test_training_curves_figure(micro_run, tmp_path):
 def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
     """The tables' p-values are `sign_flip_fid_kid` on the kept rows, and the noise flag follows them."""
     from eval.bootstrap import sign_flip_fid_kid
-    from eval.compare import subset
+    from harness.compare import subset
 
     m = load_metrics(micro_run)
     n_perm = int(m.config["eval"]["bootstrap"])
@@ -182,7 +182,7 @@ def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
 
 def test_sweep_table_tests_each_point_against_the_papers_t_c(micro_run):
     from eval.bootstrap import sign_flip_fid_kid
-    from eval.compare import subset
+    from harness.compare import subset
 
     m = load_metrics(micro_run)
     sw = m.t_c_sweep

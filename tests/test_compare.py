@@ -8,7 +8,7 @@ import pytest
 
 from eval.api import FeatureSet
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
-from eval.compare import CompareError, compare_runs
+from harness.compare import CompareError, compare_runs
 from eval.metrics import fid_from_features
 from pointuv.cli import main
 from pointuv.io import sha1_file
@@ -128,7 +128,7 @@ def test_compare_refuses_missing_stale_or_altered_rows(runs, tmp_path):
 
 
 def test_a_single_mesh_category_has_no_paired_interval():
-    from eval.compare import paired_deltas
+    from harness.compare import paired_deltas
 
     ids = {"chair": ["c0"], "table": ["t0", "t1", "t2"]}
     every = [i for v in ids.values() for i in v]

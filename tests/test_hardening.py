@@ -98,7 +98,7 @@ def test_1_every_output_folder_is_claimed_the_same_way(tmp_path, kind):
 def test_1_report_and_render_refuse_a_users_folder(tmp_path, capsys):
     from pathlib import Path
 
-    from eval.report import build_report
+    from harness.report import build_report
 
     other = tmp_path / "other"
     other.mkdir()
@@ -249,7 +249,7 @@ def test_4_non_finite_weights_are_an_error_naming_the_checkpoint(tiny_run, tmp_p
 def test_9_regress_checkpoint_paths_are_absolute(tiny_run, tmp_path, monkeypatch):
     """Before: a relative --checkpoint came back relative and the bench joined it to --work
     (always "not found"). After: resolved against the working directory."""
-    from eval.regress import resolve_checkpoints
+    from harness.regress import resolve_checkpoints
 
     _, ckpt = tiny_run
     monkeypatch.chdir(ckpt.parent.parent)

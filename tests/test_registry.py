@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from eval import report as rp
-from eval import report_figures as rf
+from harness import report as rp
+from harness import report_figures as rf
 from eval.paper import load_published
 from eval.schema import parse_metrics
 from pointuv.config import Config

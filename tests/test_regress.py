@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
+from harness.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
 from eval.schema import Estimate, parse_metrics
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
@@ -137,7 +137,7 @@ def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(base
 
 
 def test_paired_lpips_bound_is_the_upper_one_negated():
-    from eval.regress import GateRow
+    from harness.regress import GateRow
 
     est = Estimate(0.08, 0.07, 0.09, 100)
     worse = GateRow("-", "lpips", est, Estimate(0.07), 0.005, _delta(-0.01, -0.014, -0.007))
@@ -172,7 +172,7 @@ def gate_features(toy_prepared):
 
 
 def _paired_gate(gate_features, fraction: float):
-    from eval.compare import paired_deltas
+    from harness.compare import paired_deltas
 
     real, sets, test_ids = gate_features
     tol = Tolerance(n_boot=200, seed=0)                 # the bench defaults' margins
@@ -197,7 +197,7 @@ def test_paired_gate_catches_flat_mean_colour_textures(gate_features):
 
 
 def test_sign_flip_rule_decides_on_the_p_value(baseline):
-    from eval.regress import sign_flip_p_values
+    from harness.regress import sign_flip_p_values
 
     b = baseline.methods["pointuv"]
     c = _shift(b, "fid", "chair", 1.5)
@@ -229,7 +229,7 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
 def test_default_rule_is_the_sign_flip_test():
     import argparse
 
-    from eval import regress
+    from harness import regress
 
     sub = argparse.ArgumentParser().add_subparsers()
     regress.register(sub)

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from eval import report as rp
+from harness import report as rp
 from eval.schema import (
     LPIPS_RANDOM_NOTE,
     SCHEMA_VERSION,

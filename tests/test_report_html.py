@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from eval import report as rp
+from harness import report as rp
 from test_report import make_run
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -12,7 +12,7 @@ import torch
 import trimesh
 
 from eval.feature_sets import FeatureSet, estimate
-from eval.stages import StageJob, StageRunner
+from harness.runner import StageJob, StageRunner
 from pointuv.data import samples as sf
 from pointuv.data.textured_mesh import MTL_TEXT, obj_text, write_textured_mesh
 from pointuv.io import content_hash, load_rgb
@@ -86,7 +86,7 @@ def test_worker_jobs_are_frozen_and_picklable():
     import dataclasses
     from functools import partial
 
-    from eval.tasks import SampleJob, sample_task
+    from harness.tasks import SampleJob, sample_task
     from pointuv.config import Config
 
     job = SampleJob(Config(), "pointuv", (("t_c", 0.2),), ("a", "b"), 2, "/data", None, "/out", (("fine", "/c.pt"),), {"m": 1})

@@ -1,4 +1,4 @@
-"""`pointuv bench` under torchrun (`eval.shards`): shard assignment, feature gathering, and the
+"""`pointuv bench` under torchrun (`harness.shards`): shard assignment, feature gathering, and the
 micro bench on 2 and 3 CPU processes (gloo) giving the one-process run's metrics and texture
 bytes, including a rerun after one rank is killed midway."""
 from __future__ import annotations
@@ -18,8 +18,8 @@ import pytest
 
 from eval.feature_sets import FeatureSet
 from eval.schema import load_metrics
-from eval.shards import gather_features, in_id_order, shard_of
-from eval.stages import BenchError, ShardedWork
+from harness.shards import gather_features, in_id_order, shard_of
+from harness.runner import BenchError, ShardedWork
 from pointuv.config import load_config
 from micro_run import MICRO, REPO, bench_env, micro_run_dir
 from test_bench import _comparable
@@ -89,8 +89,8 @@ def _whole_job(name: str) -> dict:
 def _rank_main(rank: int, world: int, rdzv: str, root: str) -> None:
     import torch.distributed as dist
 
-    from eval.shards import ShardedRunner
-    from eval.stages import StageJob
+    from harness.shards import ShardedRunner
+    from harness.runner import StageJob
     from pointuv.train import distributed
 
     dist.init_process_group("gloo", init_method=rdzv, rank=rank, world_size=world)

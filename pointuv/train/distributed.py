@@ -5,7 +5,7 @@
 variables everything runs in one process and the helpers here are no-ops. The training loop
 only asks `current()` where it stands, so it runs the same inside and outside torchrun.
 
-The evaluation side (`eval.shards`) also runs whole jobs on one rank of a group (a training
+The evaluation side (`harness.shards`) also runs whole jobs on one rank of a group (a training
 stage, one shard of a sample set): inside `local_process()` `current()` answers "one process",
 so such a job does no collectives and writes its files as rank 0 would. `gather_to_main` and
 `broadcast_from_main` move picklable results between ranks; `shard_of` is which shape ids a

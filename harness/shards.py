@@ -7,7 +7,7 @@ nccl on CUDA) and walks the same pipeline. `stage_runner` gives them a `ShardedR
 - Rank 0 alone decides which stages are cached (its reading of the markers is broadcast), so
   every rank takes the same path; it alone writes markers, bench.log, config.yaml,
   metrics.json and reports.
-- A stage with a `eval.stages.ShardedWork` (sample sets, protocol renders, Inception features)
+- A stage with a `harness.runner.ShardedWork` (sample sets, protocol renders, Inception features)
   runs `prepare()` on rank 0, then `shard(ids)` on every rank for its share of the shape ids
   (`shard_of`: position in the *sorted* ids modulo N, so independent of listing order), then
   rank 0 gathers the parts and runs `combine(parts)` (feature rows are put back in the stage's
@@ -39,7 +39,7 @@ __all__ = ["ShardedRunner", "evaluate_sharded", "gather_features", "in_id_order"
 
 import numpy as np
 
-from eval.stages import BenchError, StageJob, StageRunner, StageTime
+from harness.runner import BenchError, StageJob, StageRunner, StageTime
 from pointuv.io import atomic_write_json, content_hash
 from pointuv.train import distributed
 from pointuv.train.distributed import DistInfo, shard_of
@@ -82,7 +82,7 @@ def _attempt(fn, *args) -> tuple[Any, float, str | None]:
 
 
 class ShardedRunner(StageRunner):
-    """`eval.stages.StageRunner` for one rank of a torchrun group (see the module docstring)."""
+    """`harness.runner.StageRunner` for one rank of a torchrun group (see the module docstring)."""
 
     def __init__(self, root: Path, info: DistInfo, quiet: bool = False, progress: bool = False):
         super().__init__(root, quiet=quiet or not info.is_main, progress=progress and info.is_main)
@@ -241,7 +241,7 @@ def evaluate_sharded(dataset, ids: Sequence[str], textures_folder: Path, protoco
 
 def stage_runner(root: Path, quiet: bool = False, progress: bool = False) -> StageRunner:
     """The bench's stage runner: a `ShardedRunner` under torchrun (a joined group of > 1
-    processes), else the one-process `eval.stages.StageRunner`."""
+    processes), else the one-process `harness.runner.StageRunner`."""
     info = distributed.current()
     if info.distributed:
         return ShardedRunner(root, info, quiet=quiet, progress=progress)

@@ -1,13 +1,13 @@
 """Reports: the paper's tables and figures, rebuilt from a run's `metrics.json` alone.
 
 `build_report(run_dir, out_dir)` writes, for Tables 1-3, the t_c sweep and sampling speed,
-Markdown / CSV / LaTeX files (pandas); the figures as PNG (`eval.report_figures`); a
+Markdown / CSV / LaTeX files (pandas); the figures as PNG (`harness.report_figures`); a
 `report.md` and one self-contained `index.html` (images embedded as base64) with all of them;
 and a copy of `metrics.json` (the regression gate's baseline). Every table states the
 protocol name + checksum and N; on ShapeNet with a paper category the paper's published
 numbers (`configs/paper/published.yaml`) sit beside the measured ones, otherwise every
 output says the numbers are not comparable. Nothing is recomputed here except the paired
-"vs Point-UV" differences of Tables 1 and 2 (`eval.compare.deltas_vs`, from the per-mesh feature
+"vs Point-UV" differences of Tables 1 and 2 (`harness.compare.deltas_vs`, from the per-mesh feature
 rows the run keeps; the report copies those files beside its copy of `metrics.json`, so a
 report folder can be compared and gated like the run).
 
@@ -24,7 +24,7 @@ CLI: `pointuv report RUN_DIR [--out DIR]`.
 
 The module is one concept (tables from one metrics.json, and their writers) and is longer than
 the others because every table's paired columns (Δ and sign-flip p) are assembled here, next to
-the cells they fill; the statistics themselves live in `eval.bootstrap` / `eval.compare`.
+the cells they fill; the statistics themselves live in `eval.bootstrap` / `harness.compare`.
 """
 from __future__ import annotations
 
@@ -40,10 +40,10 @@ from typing import Any
 import pandas as pd
 import yaml
 
-from eval import report_figures as rf
+from harness import report_figures as rf
 from eval.bootstrap import paired_delta_mean, sign_flip_mean
-from eval.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
-from eval.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
+from harness.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
+from harness.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
                               calibration_rows, delta_rows, paper_only_rows, row_label, row_role,
                               worse_than_mean_colour)
 from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
@@ -200,7 +200,7 @@ def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str]
 def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None, flips: dict | None = None) -> Table:
     """Paper Table 1: FID / KID x 10^2 per category of every comparison method (registry role),
     the paper-only reference rows, then the measured reference rows; "vs Point-UV" Δ when
-    `deltas` (`eval.compare.deltas_vs`) is given."""
+    `deltas` (`harness.compare.deltas_vs`) is given."""
     measured = [k for k in m.methods if row_role(m, k) == "comparison"]
     methods = ordered(measured + paper_only_rows(), TABLE1_ORDER)
     return _fid_kid_table(m, published, methods, "comparison", "table1", "table1",
@@ -278,7 +278,7 @@ def lpips_vs(m: MetricsFile, lp, ref_lp):
 
 
 def sweep_set(method: str, t_c: float) -> str:
-    """The sample-set name of a t_c sweep point (`eval.plan`; the configured t_c's point is the
+    """The sample-set name of a t_c sweep point (`harness.plan`; the configured t_c's point is the
     method's own set, which a caller finds by this name having no rows)."""
     return f"{method}@t_c={t_c:g}"
 
@@ -384,7 +384,7 @@ FIGURES = {
 
 
 def paired_tests(metrics_path: Path, m: MetricsFile) -> tuple[dict, dict]:
-    """The sign-flip tests the tables show (`eval.compare.sign_flips_vs`), from the kept rows.
+    """The sign-flip tests the tables show (`harness.compare.sign_flips_vs`), from the kept rows.
 
     Returns:
         (flips, sweep_flips): flips = reference (Point-UV, noise, mean colour) -> method ->
@@ -480,7 +480,7 @@ def copy_feature_files(m: MetricsFile, run: Path, out: Path) -> list[Path]:
     """Copy the feature files `m` records (real set and every row) from `run` to the same relative
     paths under `out`, so the report's copy of metrics.json keeps its paired rows (`pointuv
     compare`, `pointuv regress`). A recorded file missing from the run is skipped (the copy then
-    keeps no rows for it, as `eval.compare.kept_rows` reports)."""
+    keeps no rows for it, as `harness.compare.kept_rows` reports)."""
     from pointuv.io import atomic_path
 
     records = [m.real_features] + [r.features for r in m.methods.values()]

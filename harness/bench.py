@@ -21,9 +21,9 @@ Stages and the run folder (`--out`)::
     .pointuv-output, .pointuv-lock   ownership marker and the run's exclusive lock (docs/outputs.md)
 
 `--out` must be new, empty or a run folder of ours, and one run at a time holds it
-(`eval.stages.bench_folder`, docs/outputs.md).
+(`harness.runner.bench_folder`, docs/outputs.md).
 
-A sample set is one method at one setting of its sampling knobs (`eval.plan`): `pointuv`,
+A sample set is one method at one setting of its sampling knobs (`harness.plan`): `pointuv`,
 `pvd-tex`, ..., and the t_c sweep's `pointuv@t_c=0.2`; the reference rows `oracle`,
 `retrieval`, `mean-colour`, `noise` (`eval.calibration`, docs/calibration.md) are sample sets
 made without a network, recorded in metrics.json with role "reference". metrics.json records
@@ -31,19 +31,19 @@ every method's and the real set's feature file (path and sha1) for paired compar
 
 `--checkpoint [METHOD:]STAGE=PATH` (repeatable) gives a stage a checkpoint instead of training
 it, e.g. the authors' released networks through `pointuv import-checkpoint`; the rules are
-`eval.plan.given_checkpoints`. The file's path and sha1 are the stage record in metrics.json,
+`harness.plan.given_checkpoints`. The file's path and sha1 are the stage record in metrics.json,
 and the sample stage's fingerprint holds the sha1, so a different file resamples and re-measures.
 
-Every stage records a marker with the hash of its inputs (`eval.stages`); a rerun skips a
+Every stage records a marker with the hash of its inputs (`harness.runner`); a rerun skips a
 stage whose marker matches, and a stage killed midway continues from what it had written (items
 are written atomically and seeded by (shape id, sample index), training resumes exactly), so a
 resumed run gives the same numbers.
 
-Where each part lives: the stage runner and markers `eval.stages`; the data and its category
-view `eval.dataset_view`; the sample-set plan `eval.plan`; the worker tasks (train a stage,
-sample a set) `eval.tasks`; the sample folders `pointuv.data.samples`; the figures' images
-`eval.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
-the split of the per-shape stages over ranks `eval.shards`. This module
+Where each part lives: the stage runner and markers `harness.runner`; the data and its category
+view `harness.dataset_view`; the sample-set plan `harness.plan`; the worker tasks (train a stage,
+sample a set) `harness.tasks`; the sample folders `pointuv.data.samples`; the figures' images
+`harness.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
+the split of the per-shape stages over ranks `harness.shards`. This module
 wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest). It is
 longer than the project's other modules because it is the one place the stages meet (each
 method here is one stage's inputs, call and record); every stage's work lives elsewhere.
@@ -56,7 +56,7 @@ the paper's numbers beside the measured ones for ShapeNet.
 
 One concept, the pipeline's orchestration (`Bench`, its stages in order, and the CLI); it is
 over 500 lines because every stage's inputs hash and resume rule sit beside the stage. The work
-of each stage lives elsewhere: `eval.tasks` (picklable jobs), `eval.plan`, `eval.metrics`.
+of each stage lives elsewhere: `harness.tasks` (picklable jobs), `harness.plan`, `eval.metrics`.
 """
 from __future__ import annotations
 
@@ -71,17 +71,17 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
-from eval.dataset_view import BenchData, dataset_checksum, prepare_bench_data
-from eval.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
+from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
+from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
 from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, FidKid,
                          Lpips, MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights,
                          code_version, save_metrics)
 from eval.schema import Protocol as ProtocolRecord
-from eval.shards import gather_features, stage_runner
-from eval.stages import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
+from harness.shards import gather_features, stage_runner
+from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
                           files_under, fresh_folder, safe_name, utc_now)
-from eval.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
+from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
@@ -98,7 +98,7 @@ class BenchOptions:
     device: str = "auto"
     progress: bool = True
     quiet: bool = False
-    checkpoints: tuple[str, ...] = ()  # "[METHOD:]STAGE=PATH": stages not trained (`eval.plan.given_checkpoints`)
+    checkpoints: tuple[str, ...] = ()  # "[METHOD:]STAGE=PATH": stages not trained (`harness.plan.given_checkpoints`)
 
 
 class Bench:
@@ -151,7 +151,7 @@ class Bench:
 
     @property
     def dataset(self):
-        """The `eval.dataset_view.CategoryDataset` evaluated."""
+        """The `harness.dataset_view.CategoryDataset` evaluated."""
         return self.data.dataset
 
     @property
@@ -470,7 +470,7 @@ class Bench:
 
     def run(self) -> MetricsFile:
         """Train, sample, render, extract, measure and report (the data is prepared already)."""
-        from eval.artifacts import collect_artifacts
+        from harness.artifacts import collect_artifacts
         from eval.schema import load_metrics
 
         cfg = self.cfg
@@ -525,7 +525,7 @@ class Bench:
             return mf
         save_metrics(mf, self.out / METRICS_FILE)
         if self.opts.report is not None:
-            from eval.report import build_report
+            from harness.report import build_report
 
             t0 = time.perf_counter()
             rep = build_report(self.out, self.opts.report)
@@ -585,7 +585,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from pointuv.train import distributed
 
-    info = distributed.init_distributed()      # a no-op outside torchrun (`eval.shards`)
+    info = distributed.init_distributed()      # a no-op outside torchrun (`harness.shards`)
     # rank 0 claims and locks the run folder; the other ranks work inside it under that lock
     held = bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)) if info.is_main else nullcontext()
     try:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply")
+from pointuv.data.mesh import MESH_EXTENSIONS
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -153,10 +153,10 @@ def run_render(args) -> int:
             raise FileNotFoundError(f"{src}: not a prepared shape folder (no atlas.npz); give a shape folder of a "
                                     "prepared dataset or a mesh file")
         sid, cams, images = _render_prepared(src, texture, protocol, role, args.sample, args.shape_id)
-    elif src.is_file() and src.suffix.lower() in MESH_SUFFIXES:
+    elif src.is_file() and src.suffix.lower() in MESH_EXTENSIONS:
         sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id)
     else:
-        raise FileNotFoundError(f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_SUFFIXES)})")
+        raise FileNotFoundError(f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_EXTENSIONS)})")
     out = claim_output_dir(args.out, "render", legacy=lambda d: (d / "cameras.json").is_file())
     names = []
     for i, img in enumerate(quantize(images)):
@@ -219,7 +219,7 @@ def _weights_sha1(cfg, protocol) -> str:
 
 def run_evaluate(args) -> int:
     """FID / KID (and LPIPS) of a texture folder; under torchrun each rank extracts the features
-    of its shard of the shapes and rank 0 computes and writes the result (`eval.shards`)."""
+    of its shard of the shapes and rank 0 computes and writes the result (`harness.shards`)."""
     from pointuv.train import distributed
 
     info = distributed.init_distributed()
@@ -231,7 +231,7 @@ def run_evaluate(args) -> int:
 
 def _evaluate(args, info) -> int:
     from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
-    from eval.shards import evaluate_sharded
+    from harness.shards import evaluate_sharded
     from pointuv.data.shape import PreparedDataset
     from pointuv.io import atomic_write_json
 

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from eval.stages import BenchError
+from harness.runner import BenchError
 from pointuv.config import Config
 
 SAMPLE_RULE = "pointuv.train.seeds.texture_seed(cfg.seed, shape id, sample index)"

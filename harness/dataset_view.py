@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Sequence
 
 from eval.schema import Skip
-from eval.stages import StageRunner
+from harness.runner import StageRunner
 from pointuv.config import Config, to_dict
 from pointuv.data.shape import NORMALISATION_UNIT_CUBE, PreparedDataset
 from pointuv.io import content_hash

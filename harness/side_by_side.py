@@ -1,5 +1,5 @@
 """Table 1 of several runs side by side, one column pair per protocol (`pointuv compare` on runs
-under different protocols; runs under one protocol get the paired comparison of `eval.compare`).
+under different protocols; runs under one protocol get the paired comparison of `harness.compare`).
 
 Each run is a bench run folder or its metrics.json. The typical use puts the same checkpoints
 measured under the authors' evaluation (`eval.protocol=authors-v1`) and under ours
@@ -20,7 +20,7 @@ from eval.paper import KID_SCALE, TABLE1_ORDER, load_published, ordered
 from eval.schema import MetricsFile
 
 
-from eval.compare import CompareError
+from harness.compare import CompareError
 
 
 def _category(m: MetricsFile) -> str:
@@ -40,7 +40,7 @@ def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[p
     Raises:
         CompareError: fewer than two runs, other test shapes, two runs under one protocol label.
     """
-    from eval.report import fmt, paper_comparable
+    from harness.report import fmt, paper_comparable
     from pointuv.methods.registry import label_of, role_of
 
     if len(runs) < 2:

@@ -24,7 +24,7 @@ new, empty or ours (a folder from before ownership markers is recognised by its 
 and a second run on it fails at once naming the holder (docs/outputs.md).
 
 A stage whose work splits by shape id carries a `ShardedWork`: run whole here, or spread over
-torchrun ranks by `eval.shards.ShardedRunner`.
+torchrun ranks by `harness.shards.ShardedRunner`.
 """
 from __future__ import annotations
 
@@ -103,7 +103,7 @@ class StageJob:
     """A stage for `StageRunner.run_all`: `fn()` computes its JSON-ready result.
 
     With several worker processes `fn` must be picklable: a module-level function, or a
-    `functools.partial` of one over a frozen job (`eval.tasks`).
+    `functools.partial` of one over a frozen job (`harness.tasks`).
 
     Attributes:
         outputs: result -> the files the stage wrote (under the run folder) that its marker

@@ -2,7 +2,7 @@
 takes one frozen job.
 
 A job holds plain values only (the config, names, paths), so a task runs the same in the
-bench's process or in a spawned worker process (`eval.stages.StageRunner.run_all`). Sampling
+bench's process or in a spawned worker process (`harness.runner.StageRunner.run_all`). Sampling
 splits by shape id (`sample_work`): any subset of the shapes is sampled alone (`sample_shard`,
 one torchrun rank's share) and the folder's manifest is written once (`finish_samples`).
 """
@@ -17,8 +17,8 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from eval.dataset_view import CategoryDataset, dataset_checksum
-from eval.stages import ShardedWork, StageJob, files_under, fresh_folder
+from harness.dataset_view import CategoryDataset, dataset_checksum
+from harness.runner import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
@@ -102,7 +102,7 @@ def sample_task(job: SampleJob) -> dict:
 
 
 def sample_work(job: SampleJob) -> ShardedWork:
-    """The sample stage split by shape id (`eval.stages.ShardedWork`)."""
+    """The sample stage split by shape id (`harness.runner.ShardedWork`)."""
     return ShardedWork(job.ids, partial(sample_shard, job), partial(finish_samples, job),
                        partial(fresh_folder, Path(job.folder), job.fingerprint))
 

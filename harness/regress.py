@@ -146,7 +146,7 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     """One gate row per (category, metric) that the baseline has.
 
     Args:
-        deltas: paired candidate - baseline per (category, metric) (`eval.compare.paired_deltas`);
+        deltas: paired candidate - baseline per (category, metric) (`harness.compare.paired_deltas`);
             a missing or None entry makes that row unpaired.
         p_values: the sign-flip rule's p-values (`sign_flip_p_values`) for the paired rows they
             cover; those rows decide on p < 1 - level instead of the bootstrap bound.
@@ -178,8 +178,8 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
 
 def gate_table(rows: list[GateRow]) -> pd.DataFrame:
     """Side-by-side table (KID x 10^2 as in the paper)."""
-    from eval.compare import fmt_delta
-    from eval.report import fmt
+    from harness.compare import fmt_delta
+    from harness.report import fmt
 
     out = []
     for r in rows:
@@ -318,9 +318,9 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
         RegressError: other protocol, dataset or test shapes than the baseline; the method
             missing from the baseline.
     """
-    from eval.bench import Bench, BenchOptions
-    from eval.dataset_view import BenchData, CategoryDataset, dataset_checksum
-    from eval.plan import SampleSet
+    from harness.bench import Bench, BenchOptions
+    from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+    from harness.plan import SampleSet
     from eval.protocol import protocol_from_config
 
     entry = method_entry(baseline, method, where)
@@ -393,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
     import traceback
 
-    from eval.stages import bench_folder
+    from harness.runner import bench_folder
 
     try:
         # --work is a bench run folder: ours or refused, and one run at a time
@@ -434,7 +434,7 @@ def regress(args: argparse.Namespace) -> Verdict:
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
     p_values = None
     if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
-        from eval.compare import kept_rows
+        from harness.compare import kept_rows
 
         p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
                                       baseline.dataset.test_ids, tol, baseline.protocol.spec)
@@ -461,7 +461,7 @@ def sign_flip_p_values(real, fake, base_fake, test_ids: dict[str, list[str]], to
     sign-flip permutation test (`eval.bootstrap.sign_flip_fid_kid`), per category and "all";
     categories with fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
     from eval.bootstrap import sign_flip_fid_kid
-    from eval.compare import subset
+    from harness.compare import subset
 
     spec = spec or {}
     cats = dict(test_ids)
@@ -484,14 +484,14 @@ def baseline_deltas(path: Path, baseline: MetricsFile, method: str, candidate: M
     """Paired candidate - baseline per (category, metric) from the baseline run's feature rows.
 
     LPIPS pairs through the per-mesh values metrics.json records; FID / KID need the baseline
-    run's rows (`eval.compare.run_rows`): without them those rows are unpaired.
+    run's rows (`harness.compare.run_rows`): without them those rows are unpaired.
 
     Raises:
         CompareError (a ValueError): the baseline's kept rows are not the baseline's, or its real
             renders are not the candidate's.
     """
     from eval.bootstrap import paired_delta_mean
-    from eval.compare import check_same_real, kept_rows, paired_deltas
+    from harness.compare import check_same_real, kept_rows, paired_deltas
 
     entry = baseline.methods[method]
     lp_b = entry.lpips.per_shape if entry.lpips else None

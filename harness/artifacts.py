@@ -13,13 +13,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from eval.dataset_view import dataset_checksum
-from eval.plan import SampleSet, flat_ids, round_robin
+from harness.dataset_view import dataset_checksum
+from harness.plan import SampleSet, flat_ids, round_robin
 from eval.schema import Artifacts
 from pointuv.io import save_png
 
 if TYPE_CHECKING:
-    from eval.bench import Bench
+    from harness.bench import Bench
 
 
 def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list[SampleSet]) -> Artifacts:
@@ -35,7 +35,7 @@ def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list
     for s in sets:
         if s.name == s.method:
             art.gallery[s.name] = {sid: [rel(p) for p in bench.render_paths(s.name, sid, 0)] for sid in gallery_ids}
-    from eval.report_figures import STYLE_GUIDANCE
+    from harness.report_figures import STYLE_GUIDANCE
     from pointuv.methods.registry import ablation_pairs
 
     style_sets = [n for pair in ablation_pairs(STYLE_GUIDANCE) for n in pair]

@@ -8,7 +8,7 @@ gives each difference a permutation p-value (swap A's and B's rows per mesh; exa
 null that the two are exchangeable, with no repeated meshes). Runs that differ in any of these are
 refused with the reason, except runs under two different protocols (e.g. `authors-v1` and
 `pointuv-v1` on the same checkpoints): those are not paired, and the command prints their
-Table 1 side by side instead (`eval.side_by_side`).
+Table 1 side by side instead (`harness.side_by_side`).
 
 The per-mesh feature rows come from each run folder: the `features` record of a method (and
 `real_features`) in `metrics.json` when the bench wrote one (its sha1 is checked), else the
@@ -417,7 +417,7 @@ def _protocols_differ(path_a: Path, path_b: Path) -> bool:
 
 
 def _side_by_side(args: argparse.Namespace) -> int:
-    from eval.side_by_side import compare_table1, to_markdown
+    from harness.side_by_side import compare_table1, to_markdown
 
     try:
         runs = [load_metrics(_metrics_path(p)) for p in (args.run_a, args.run_b)]
@@ -432,7 +432,7 @@ def _side_by_side(args: argparse.Namespace) -> int:
 
 
 def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:
-    from eval.side_by_side import to_markdown
+    from harness.side_by_side import to_markdown
     from pointuv.io import atomic_write_text
 
     text = to_markdown(table, notes, title) if Path(path).suffix == ".md" else table.to_csv(index=False)
