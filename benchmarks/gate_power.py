@@ -50,7 +50,7 @@ from eval.protocol import get_protocol  # noqa: E402
 from harness.regress import GateRow, Tolerance  # noqa: E402
 from eval.schema import Estimate  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
-from pointuv.train.seeds import derive_seed, string_key  # noqa: E402
+from pointuv.seeds import derive_seed, string_key  # noqa: E402
 
 GENERATOR = 103          # seed domain of the benchmark's camera-draw choice
 

@@ -17,7 +17,7 @@ For a prepared test shape, the textures of four reference "methods" that need no
     every training shape), everywhere.
   * **noise**: i.i.d. uniform [0, 1) colour per texel.
 
-Random choices are seeded by (seed, shape id, sample index) only (`pointuv.train.seeds.derive_seed`;
+Random choices are seeded by (seed, shape id, sample index) only (`pointuv.seeds.derive_seed`;
 sample 0 by (seed, shape id)), never by iteration order, so a row does not depend on which shapes are evaluated with it or in what order.
 All textures are (3, R, R) float32 tensors in [0, 1] in the test shape's atlas (the layout
 `eval.api.fake_features` takes).
@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from eval.protocol import Protocol
 from pointuv.data.shape import PreparedShape
 from pointuv.data.transfer import dilate
-from pointuv.train.seeds import derive_seed, string_key
+from pointuv.seeds import derive_seed, string_key
 
 REFERENCE_ROWS = ("oracle", "retrieval", "mean-colour", "noise")
 # What each reference row means: the footnote every table and figure showing it carries.
@@ -47,7 +47,7 @@ FOOTNOTES = {
                    "less than the average colour",
     "noise": "uniform noise per texel: the ceiling of the scale",
 }
-# seed domain tags, apart from pointuv.train.seeds' training / sampling tags (1-5)
+# seed domain tags, apart from pointuv.seeds' training / sampling tags (1-5)
 RETRIEVAL = 101
 NOISE = 102
 

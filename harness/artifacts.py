@@ -9,24 +9,38 @@ taken one per category in turn, and the samples of the style ablation.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
-from harness.dataset_view import dataset_checksum
-from harness.plan import SampleSet, flat_ids, round_robin
+from eval.renders import render_views
 from eval.schema import Artifacts
+from harness.dataset_view import CategoryDataset, dataset_checksum
+from harness.plan import SampleSet, flat_ids, round_robin
+from harness.runner import StageRunner
+from pointuv.config import Config
+from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.io import save_png
-
-if TYPE_CHECKING:
-    from harness.bench import Bench
+from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs
 
 
-def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list[SampleSet]) -> Artifacts:
+class ArtifactSource(Protocol):
+    """What the artifacts read of a bench run (`harness.bench.Bench` is one)."""
+
+    cfg: Config
+    out: Path
+    protocol: Any                 # eval.protocol.Protocol
+    cache: Any                    # eval.cache.EvalCache (its gbuffer_dir)
+    runner: StageRunner
+
+    @property
+    def dataset(self) -> CategoryDataset: ...
+
+    def render_paths(self, set_name: str, sid: str, k: int | None = None) -> list[Path]: ...
+
+
+def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], sets: list[SampleSet]) -> Artifacts:
     """Images the figures are drawn from: gallery, varieties (Fig. 6), style clusters (Fig. 5)."""
-    from eval.renders import render_views
-    from pointuv.data.maps import coarse_map, smooth_map
-
     rel = lambda p: str(Path(p).relative_to(bench.out))  # noqa: E731
     b = bench.cfg.bench
     gallery_ids = round_robin(test_ids, b.gallery_shapes)
@@ -35,9 +49,6 @@ def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list
     for s in sets:
         if s.name == s.method:
             art.gallery[s.name] = {sid: [rel(p) for p in bench.render_paths(s.name, sid, 0)] for sid in gallery_ids}
-    from harness.report_figures import STYLE_GUIDANCE
-    from pointuv.methods.registry import ablation_pairs
-
     style_sets = [n for pair in ablation_pairs(STYLE_GUIDANCE) for n in pair]
     for name in dict.fromkeys(style_sets):
         s = next((x for x in sets if x.name == name), None)

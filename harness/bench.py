@@ -82,10 +82,11 @@ from harness.shards import gather_features, stage_runner
 from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
                           files_under, fresh_folder, safe_name, utc_now)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
-from pointuv.config import Config, config_hash, load_config, save_config, to_dict
+from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.methods.registry import METHODS, get_method, load_run_config
 from pointuv.precision import check_precision, non_default
 
 
@@ -112,7 +113,6 @@ class Bench:
     def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None):
         from eval.cache import EvalCache
         from eval.protocol import protocol_from_config
-        from pointuv.methods.registry import get_method
 
         self.cfg = cfg
         self.opts = opts
@@ -396,8 +396,6 @@ class Bench:
     def method_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
                       checkpoints: dict[str, Path] | None = None, lpips: bool | None = None) -> MethodResult:
         """FID / KID per category (+ "all"), LPIPS diversity, sampling time of one sample set."""
-        from pointuv.methods.registry import METHODS
-
         want_lpips = (s.method in self.cfg.bench.lpips_methods) if lpips is None else lpips
         cats, lp = self._measure(s, test_ids, real, fake, want_lpips)
         timing = ((self.runner.read(f"sample:{s.name}") or {}).get("result") or {})
@@ -570,13 +568,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import yaml
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_run_config(args.config, args.overrides)
     out = args.out or Path("runs") / cfg.name
     opts = BenchOptions(out=out, data=args.data, source=args.source, report=args.report, device=args.device,
                         progress=not args.quiet, quiet=args.quiet, checkpoints=tuple(args.checkpoints))
     if args.dry_run:
-        from pointuv.methods.registry import get_method
-
         get = lambda n: get_method(n, cfg)  # noqa: E731
         given = given_checkpoints(cfg, get, opts.checkpoints)   # a bad --checkpoint fails before any output
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")

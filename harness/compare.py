@@ -18,12 +18,14 @@ instead of compared. LPIPS deltas use the per-mesh values recorded in `metrics.j
 
 KID deltas are differences of the whole-set unbiased MMD^2 (the value the protocol's subset
 estimator averages to; equal to it when N <= the subset size). KID is printed x 10^2.
+
+The command line (`register`, `run`) sits in `harness.side_by_side`, above both kinds of
+comparison, since it picks one of them; this module is the paired statistics the report and
+the regression gate use.
 """
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -48,7 +50,7 @@ def set_file_name(name: str) -> str:
     return name.replace("/", "_").replace("@", "_at_").replace("=", "-")
 
 
-def _metrics_path(path: str | Path) -> Path:
+def metrics_path(path: str | Path) -> Path:
     p = Path(path)
     return p / METRICS_FILE if p.is_dir() else p
 
@@ -112,7 +114,7 @@ def kept_rows(path: str | Path, mf: MetricsFile, method: str):
     Raises:
         CompareError: no such method, or kept rows that do not match the run.
     """
-    where = str(_metrics_path(path))
+    where = str(metrics_path(path))
     if method not in mf.methods:
         raise CompareError(f"{where}: no method {method!r} (it has: {', '.join(mf.methods) or 'none'})")
     real = load_rows(where, mf.real_features, REAL_SET)
@@ -127,7 +129,7 @@ def run_rows(path: str | Path, mf: MetricsFile, method: str):
     """As `kept_rows`, but a run without rows is an error (CompareError)."""
     rows = kept_rows(path, mf, method)
     if rows is None:
-        raise CompareError(f"{_metrics_path(path)}: keeps no per-mesh feature rows for {method!r} or the real set "
+        raise CompareError(f"{metrics_path(path)}: keeps no per-mesh feature rows for {method!r} or the real set "
                            f"(expected beside it under {FEATURES_DIR}/); compare the run folder, not a report copy")
     return rows
 
@@ -261,7 +263,7 @@ def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], 
     ids = [i for c, v in mf.dataset.test_ids.items() for i in v if category in ("all", c)]
     if len(set(ids)) < 2:
         return {}
-    where = str(_metrics_path(path))
+    where = str(metrics_path(path))
     rows: dict[str, Any] = {}
     for name in mf.methods:
         kept = kept_rows(path, mf, name)
@@ -304,7 +306,7 @@ def fmt_delta(d: Delta | None, scale: float = 1.0, digits: int = 3) -> str:
     return f"{d.value:+.{digits}f} [{d.interval.low:+.{digits}f}, {d.interval.high:+.{digits}f}]"
 
 
-# --------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- two runs
 
 
 @dataclass
@@ -331,7 +333,7 @@ def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | 
     Raises:
         CompareError: unpaired runs, a missing method, or missing / mismatched feature rows.
     """
-    wa, wb = str(_metrics_path(path_a)), str(_metrics_path(path_b))
+    wa, wb = str(metrics_path(path_a)), str(metrics_path(path_b))
     a, b = load_metrics(path_a), load_metrics(path_b)
     check_paired(a, b, wa, wb)
     if pairs is None:
@@ -361,79 +363,3 @@ def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | 
                          "n_boot": 0 if d is None else d.interval.n_boot,
                          "sign-flip p (two-sided)": "-" if test is None else f"{test.p_two_sided():.4f}"})
     return Comparison(wa, wb, f"{a.protocol.name} (checksum {a.protocol.checksum})", rows)
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "compare", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="paired A - B of FID / KID / LPIPS between two runs on the same protocol and meshes",
-        description=__doc__.split("\n\n")[0])
-    p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
-    p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
-    p.add_argument("--methods", action="append", default=[], metavar="A_NAME,B_NAME",
-                   help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
-                        "none = every method both runs have, with itself")
-    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
-    p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else CSV)")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Print the table; exit 2 with the reason when the runs cannot be compared."""
-    pairs = None
-    if args.methods:
-        pairs = []
-        for item in args.methods:
-            parts = [s.strip() for s in item.split(",")]
-            if len(parts) != 2 or not all(parts):
-                print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
-                return 2
-            pairs.append((parts[0], parts[1]))
-    if _protocols_differ(args.run_a, args.run_b):
-        return _side_by_side(args)
-    try:
-        res = compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
-    except (CompareError, FileNotFoundError, ValueError) as e:
-        print(f"pointuv compare: error: {e}", file=sys.stderr)
-        return 2
-    print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
-    print(res.table().to_string(index=False))
-    if args.out is not None:
-        _write_table(args.out, res.table(), [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
-                     "Paired comparison")
-    return 0
-
-
-def _protocols_differ(path_a: Path, path_b: Path) -> bool:
-    """True when both files load and their protocols differ: such runs are not paired (their
-    cameras or texture rules differ) and are shown side by side instead. A file that does not
-    load is left to the paired path, which names the problem."""
-    try:
-        a, b = load_metrics(_metrics_path(path_a)), load_metrics(_metrics_path(path_b))
-    except (OSError, ValueError):
-        return False
-    return a.protocol.checksum != b.protocol.checksum
-
-
-def _side_by_side(args: argparse.Namespace) -> int:
-    from harness.side_by_side import compare_table1, to_markdown
-
-    try:
-        runs = [load_metrics(_metrics_path(p)) for p in (args.run_a, args.run_b)]
-        table, notes = compare_table1(runs, [str(args.run_a), str(args.run_b)])
-    except (CompareError, ValueError) as e:
-        print(f"pointuv compare: error: {e}", file=sys.stderr)
-        return 2
-    print(to_markdown(table, notes), end="")
-    if args.out is not None:
-        _write_table(args.out, table, notes, "Table 1: comparison with existing works, side by side per protocol")
-    return 0
-
-
-def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:
-    from harness.side_by_side import to_markdown
-    from pointuv.io import atomic_write_text
-
-    text = to_markdown(table, notes, title) if Path(path).suffix == ".md" else table.to_csv(index=False)
-    atomic_write_text(path, text)

@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 from harness.runner import BenchError
 from pointuv.config import Config
 
-SAMPLE_RULE = "pointuv.train.seeds.texture_seed(cfg.seed, shape id, sample index)"
+SAMPLE_RULE = "pointuv.seeds.texture_seed(cfg.seed, shape id, sample index)"
 
 
 @dataclass(frozen=True)

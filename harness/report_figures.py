@@ -23,10 +23,8 @@ from PIL import Image  # noqa: E402
 from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
 from pointuv.io import load_rgb  # noqa: E402
-from pointuv.methods.registry import ablation_pairs, label_of  # noqa: E402
+from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
 
-# The component whose ablation Fig. 8 and the style-samples figure compare against (registry `ablates`).
-STYLE_GUIDANCE = "style guidance"
 THUMB = 160          # pixels per image cell in image grids
 
 

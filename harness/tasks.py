@@ -116,7 +116,7 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     from pointuv.precision import numerics
     from pointuv.train.checkpoint import load_models
     from pointuv.train.distributed import resolve_device
-    from pointuv.train.seeds import texture_seed
+    from pointuv.seeds import texture_seed
 
     cfg, folder = job.cfg, Path(job.folder)
     fresh_folder(folder, job.fingerprint)
@@ -148,7 +148,7 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
 def finish_samples(job: SampleJob, parts: list[dict]) -> dict:
     """Write samples.json for every texture of the set once its shards are done.
     Returns {seconds_per_texture (None when nothing was made), textures}."""
-    from pointuv.train.seeds import texture_seed
+    from pointuv.seeds import texture_seed
 
     folder = Path(job.folder)
     made = sum(p["made"] for p in parts)

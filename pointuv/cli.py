@@ -24,7 +24,7 @@ COMMAND_MODULES = [
     "harness.bench",
     "harness.commands",
     "harness.report",
-    "harness.compare",
+    "harness.side_by_side",     # pointuv compare
     "harness.regress",
 ]
 

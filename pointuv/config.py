@@ -439,7 +439,9 @@ SIZE_MINIMA: tuple[tuple[str, str, int], ...] = (
 
 def validate_config(cfg: Config, where: str = "config") -> None:
     """Refuse sizes a run cannot use (negative or zero steps, batch sizes, resolutions, ...) and
-    `methods:` sections that name no registered method, at load time (so `--dry-run` says so too).
+    `methods:` sections that are not mappings, at load time (so `--dry-run` says so too). Whether
+    a section names a registered method is the registry's check
+    (`pointuv.methods.registry.load_run_config`): this module knows no method.
 
     Raises:
         ConfigError: naming every offending key, its value and the minimum.
@@ -458,12 +460,6 @@ def validate_config(cfg: Config, where: str = "config") -> None:
             bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {lo})")
     if bad:
         raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
-    from pointuv.methods.registry import METHODS
-
-    unknown = sorted(set(cfg.methods) - set(METHODS))
-    if unknown:
-        raise ConfigError(f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
-                          f"registered methods: {', '.join(METHODS)}")
     for name, section in cfg.methods.items():
         if not isinstance(section, dict):
             raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")

@@ -195,7 +195,7 @@ def check_overfits(method: Method, stage: str, dataset: PreparedDataset, out_dir
     """Train `stage` on one shape for `steps` steps; loss term `term` on a fixed set of
     `eval_samples` draws (timesteps, noise, ...: generators seeded 1000, 1001, ...), in eval mode
     with the raw weights, must fall by `factor`. Returns (before, after)."""
-    from pointuv.train.seeds import INIT, derive_seed
+    from pointuv.seeds import INIT, derive_seed
 
     sid = shape_id or dataset.ids("train")[0]
     shape = dataset[sid]

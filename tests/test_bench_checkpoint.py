@@ -24,7 +24,7 @@ from pointuv.config import load_config
 from pointuv.data.shape import TEXTURE_HOM_FILE, load_shape
 from pointuv.io import content_hash, save_png
 from pointuv.methods.registry import get_method
-from pointuv.stages.sampling import mask_and_dilate
+from pointuv.render.deferred import mask_and_dilate
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 

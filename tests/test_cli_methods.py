@@ -11,7 +11,7 @@ from pointuv.cli import main
 from pointuv.io import load_rgb
 from pointuv.methods.registry import METHODS, MethodSpec
 from pointuv.train.checkpoint import load_checkpoint
-from pointuv.train.seeds import texture_seed
+from pointuv.seeds import texture_seed
 
 TINY = ["--set", "train.batch_size=2", "--set", "train.log_every=1", "--set", "train.checkpoint_every=2",
         "--set", "train.cosine_cycle_steps=4", "--set", "methods.tiny.hidden=8"]

@@ -21,6 +21,7 @@ from pointuv.config import ConfigError, load_config
 from pointuv.data.mesh import MeshError, load_mesh, source_files
 from pointuv.data.prepare import prepare
 from pointuv.io import ImageReadError, atomic_path, image_to_rgb, load_rgb, read_image
+from pointuv.methods.registry import load_run_config
 from pointuv.outdir import MARKER_FILE, OutputDirError, claim_output_dir
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model, save_checkpoint
 from pointuv.train.loop import train_stage
@@ -285,7 +286,7 @@ def test_11_unknown_method_sections_are_rejected(tmp_path):
     """Before: `methods: {pointuvv: ...}` (a typo) was silently ignored."""
     (tmp_path / "c.yaml").write_text("methods:\n  pointuvv:\n    x: 1\n")
     with pytest.raises(ConfigError, match=r"c\.yaml: methods: unknown method section\(s\) 'pointuvv'; registered methods: pointuv,"):
-        load_config(tmp_path / "c.yaml")
+        load_run_config(tmp_path / "c.yaml")
 
 
 def test_11_yaml_alias_bomb_and_huge_files_are_refused_fast(tmp_path):

@@ -125,7 +125,7 @@ def test_authors_v1_is_their_texture_handling_with_independent_cameras():
 def test_texture_rules_of_the_two_protocols():
     import torch
 
-    from pointuv.stages.sampling import mask_and_dilate
+    from pointuv.render.deferred import mask_and_dilate
 
     g = torch.Generator().manual_seed(0)
     tex, gt, twin = (torch.rand(3, 9, 9, generator=g) for _ in range(3))

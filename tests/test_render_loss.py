@@ -4,10 +4,10 @@ import torch
 from fine_fixtures import fake_gbuffer, plane_shape
 
 from pointuv.render.camera import Camera
+from pointuv.render.deferred import dilate_outside_mask
 from pointuv.stages.render_loss import (
     RenderBank,
     crop_origins,
-    dilate_outside_mask,
     random_cameras,
     rendering_loss,
     shape_seed,

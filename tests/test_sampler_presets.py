@@ -25,6 +25,7 @@ from pointuv.config import (
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, cosine_betas, respace, sampling_schedule
 from pointuv.models.unet import build_fine_unet
+from pointuv.render.deferred import mask_and_dilate
 from pointuv.stages.fine import sample_fine
 from pointuv.stages.sampling import (
     CoarseSampling,
@@ -32,7 +33,6 @@ from pointuv.stages.sampling import (
     coarse_condition,
     coarse_sampling,
     fine_sampling,
-    mask_and_dilate,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

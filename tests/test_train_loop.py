@@ -11,7 +11,7 @@ from pointuv.train.checkpoint import load_checkpoint
 from pointuv.train.ema import EMA
 from pointuv.train.loop import BatchPlan, TrainingError, read_log, sample_generators, train_stage
 from pointuv.train.lr import CyclicCosineLR, cyclic_cosine_lr
-from pointuv.train.seeds import derive_seed, texture_seed
+from pointuv.seeds import derive_seed, texture_seed
 
 
 @pytest.fixture(scope="module")

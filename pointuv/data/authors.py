@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.config import DataConfig, config_hash as _hash
-from pointuv.data.prepare import source_hash
+from pointuv.data.companions import source_hash
 from pointuv.data.shape_folder import swap_in, write_shape_dir
 from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.sources import PrepareError, SourceItem

@@ -4,19 +4,22 @@ them inside the mesh's texture root, and checking texture bytes before trimesh d
 The texture root is the mesh's folder, or the shape folder of ShapeNet's
 `<id>/models/model_normalized.obj` layout (its textures sit in `<id>/images/`). A reference
 outside it (`map_Kd ../../etc/passwd`) is never opened: not to read it, not to hash it. See
-docs/outputs.md.
+docs/outputs.md. `source_hash` names a source by the bytes of the mesh and every companion it
+references, so preparation redoes a shape whose mesh, material or texture changed.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import os
 from pathlib import Path
 
 import trimesh
 from PIL import Image
 
 from pointuv.errors import exception_summary
-from pointuv.io import MAX_IMAGE_PIXELS
+from pointuv.io import MAX_IMAGE_PIXELS, sha1_file
 
 
 def _obj_material_libraries(obj_path: Path) -> list[Path]:
@@ -174,3 +177,17 @@ def declared_textures(path: Path, warnings: list[str]) -> tuple[dict[str, str], 
         for mat, (ref, resolved) in _mtl_textures(lib).items():
             (present if resolved.is_file() else missing)[mat] = ref
     return missing, present
+
+
+def source_hash(path: str | Path, extra: tuple[Path, ...] = ()) -> str:
+    """sha1 over the mesh file, every companion it references and `extra` (missing ones included)."""
+    path = Path(path)
+    h = hashlib.sha1()
+    for f in dict.fromkeys([*source_files(path), *extra]):
+        try:
+            rel = os.path.relpath(f, path.parent)
+        except ValueError:
+            rel = str(f)
+        h.update(rel.encode() + b"\0")
+        h.update((sha1_file(f) if f.is_file() else "missing").encode() + b"\n")
+    return h.hexdigest()

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -47,7 +46,9 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.config import Config, DataConfig, config_hash, load_config, save_config
+from pointuv.data import authors
 from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points, unwrap
+from pointuv.data.companions import source_hash
 from pointuv.data.fps import farthest_point_sample_np
 from pointuv.data.mesh import MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
 from pointuv.data.shape_folder import shape_folder_complete, swap_in, write_shape_dir
@@ -61,7 +62,7 @@ from pointuv.data.shape import (
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
 from pointuv.errors import PointUVError
-from pointuv.io import atomic_write_json, sha1_file
+from pointuv.io import atomic_write_json
 from pointuv.outdir import claim_output_dir, die_with_parent
 
 PIPELINE_VERSION = 1
@@ -96,20 +97,6 @@ def _source_stat(path: Path, extra: tuple[Path, ...] = ()) -> list:
         except OSError:
             out.append([f.name, None, None])
     return out
-
-
-def source_hash(path: str | Path, extra: tuple[Path, ...] = ()) -> str:
-    """sha1 over the mesh file, every companion it references and `extra` (missing ones included)."""
-    path = Path(path)
-    h = hashlib.sha1()
-    for f in dict.fromkeys([*source_files(path), *extra]):
-        try:
-            rel = os.path.relpath(f, path.parent)
-        except ValueError:
-            rel = str(f)
-        h.update(rel.encode() + b"\0")
-        h.update((sha1_file(f) if f.is_file() else "missing").encode() + b"\n")
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------- one shape
@@ -318,7 +305,6 @@ def prepare(
     elif source == "authors":
         release = _authors_release(root, category, split_file)
         items, skipped = release.items, release.skipped
-        from pointuv.data import authors
         prepare_fn, cfg_hash, write_style = authors.prepare_shape, authors.config_hash(data), authors.write_style
     else:
         raise PrepareError(f"--source must be 'shapenet', 'meshes' or 'authors', got {source!r}")
@@ -434,7 +420,6 @@ def _meta_entry(d: Path) -> dict:
 
 
 def _authors_release(root: Path, category: str | None, split_file):
-    from pointuv.data import authors            # imports this module: import on use
 
     if split_file is not None:
         raise PrepareError(f"--split-file {split_file}: --source authors takes its splits from the release's {authors.SPLIT_DIR}/")

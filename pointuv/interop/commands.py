@@ -15,10 +15,10 @@ FORMATS = ("authors",)
 
 
 def run_import(args: argparse.Namespace) -> int:
-    from pointuv.config import load_config
     from pointuv.interop.checkpoints import import_authors_checkpoint
+    from pointuv.methods.registry import load_run_config
 
-    cfg = load_config(args.config, list(args.overrides))
+    cfg = load_run_config(args.config, list(args.overrides))
     path = import_authors_checkpoint(args.src, stage=args.stage, cfg=cfg, out=args.out, method=args.method,
                                      overwrite=args.overwrite)
     print(f"{args.src} -> {path} ({args.method}:{args.stage})")

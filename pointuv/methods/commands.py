@@ -28,9 +28,9 @@ from pointuv.outdir import claim_output_dir
 
 
 def _config(path: Path | None, overrides: Sequence[str]):
-    from pointuv.config import load_config
+    from pointuv.methods.registry import load_run_config
 
-    return load_config(path, list(overrides))
+    return load_run_config(path, list(overrides))
 
 
 def _method(name: str, cfg):
@@ -165,7 +165,7 @@ def _sample(args: argparse.Namespace, info) -> int:
     from pointuv.precision import numerics
     from pointuv.train import distributed
     from pointuv.train.checkpoint import load_models
-    from pointuv.train.seeds import texture_seed
+    from pointuv.seeds import texture_seed
 
     cfg = _config(args.config, args.overrides)
     method = _method(args.method, cfg)

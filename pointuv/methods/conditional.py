@@ -25,7 +25,7 @@ import torch
 
 from pointuv.data.shape import DatasetError, PreparedShape
 from pointuv.methods.pointuv import PointUV, PointUVOptions
-from pointuv.train.seeds import derive_seed
+from pointuv.seeds import derive_seed
 
 CLIP_DIM = 768
 EMBEDDINGS = ("text", "image")

@@ -30,7 +30,7 @@ from torch import nn
 from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import Method, train_recipe
-from pointuv.train.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
+from pointuv.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
 
 # Config fields that only affect sampling: not part of a stage's checkpoint key.
 SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "coarse": ("sampler",), "fine": ("t_c", "sampler")}

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
-from pointuv.config import Config, apply_overrides
+from pointuv.config import Config, ConfigError, apply_overrides, load_config
 from pointuv.errors import PointUVError
 from pointuv.methods.base import Method
 
@@ -47,6 +48,8 @@ class MethodSpec:
 
 _PUV = "pointuv.methods.pointuv:PointUV"
 _COND = "pointuv.methods.conditional:ConditionalPointUV"
+# The component whose ablation Fig. 8 and the style-samples figure compare against (`ablates`).
+STYLE_GUIDANCE = "style guidance"
 # Conditional generation (paper section 5.3): the 768-d CLIP embedding replaces style guidance.
 _CLIP = {"coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim": 768}
 
@@ -56,7 +59,7 @@ METHODS: dict[str, MethodSpec] = {
     "pointuv-no-fine": MethodSpec(_PUV, "ablation w/o fine stage: the coarse map is the texture", "w/o fine stage", "ablation", {"methods.pointuv-no-fine.fine_stage": False}, ablation_of="pointuv", ablates="fine stage"),
     "pointuv-coarse-cond": MethodSpec(_PUV, "ablation: fine stage trained and sampled with the coarse map only", "coarse condition", "ablation", {"fine.use_smooth": False, "fine.p_hybrid": 1.0, "fine.t_c": 1.0}, ablation_of="pointuv", ablates="hybrid condition"),
     "pointuv-phybrid1": MethodSpec(_PUV, "ablation: hybrid condition with p_hybrid = 1.0", "p_hybrid = 1.0", "ablation", {"fine.p_hybrid": 1.0}, ablation_of="pointuv", ablates="p_hybrid < 1"),
-    "pointuv-no-style": MethodSpec(_PUV, "ablation: coarse stage without style guidance", "w/o style guidance", "ablation", {"coarse.style_guidance": False}, ablation_of="pointuv", ablates="style guidance"),
+    "pointuv-no-style": MethodSpec(_PUV, "ablation: coarse stage without style guidance", "w/o style guidance", "ablation", {"coarse.style_guidance": False}, ablation_of="pointuv", ablates=STYLE_GUIDANCE),
     "pvd-tex": MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour", "PVD-Tex"),
     "texture-fields": MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)", "Texture Fields"),
     "uv-diffusion": MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)", "UV diffusion", ablation_label="w/o coarse stage"),
@@ -119,3 +122,23 @@ def get_method(name: str, cfg: Config) -> Method:
     module, cls_name = spec.target.split(":")
     cls = getattr(importlib.import_module(module), cls_name)
     return cls(apply_overrides(cfg, spec.overrides) if spec.overrides else cfg, name=name)
+
+
+def check_method_sections(cfg: Config, where: str = "config") -> None:
+    """Refuse `methods:` sections that name no registered method (a typo would be ignored).
+
+    Raises:
+        ConfigError: naming `where`, the unknown sections and the registered methods.
+    """
+    unknown = sorted(set(cfg.methods) - set(METHODS))
+    if unknown:
+        raise ConfigError(f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
+                          f"registered methods: {', '.join(METHODS)}")
+
+
+def load_run_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """`pointuv.config.load_config`, then `check_method_sections`: how every command that runs
+    methods (train, sample, bench, import-checkpoint) reads its config."""
+    cfg = load_config(path, overrides)
+    check_method_sections(cfg, str(path) if path else "config")
+    return cfg

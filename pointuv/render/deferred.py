@@ -5,6 +5,12 @@ the many textures a sweep renders, so rasterisation happens once per (mesh, view
 `GBuffer` (see `pointuv.render.gbuffer`) and rendering a texture is a bilinear lookup.
 The lookup is differentiable in the texture, which is what the fine stage's rendering
 loss needs.
+
+Bilinear lookups at chart borders blend in texels just outside the chart mask, so the
+textures a lookup reads are finished the same way everywhere they are compared: a 3 x 3
+dilation outside the mask (`dilate_outside_mask`, the rendering loss) or the authors'
+mask-then-dilate (`mask_and_dilate`, the fine sampler's "mask_dilate" output and the
+evaluation protocol's fake textures).
 """
 from __future__ import annotations
 
@@ -73,3 +79,39 @@ def render_texture(texture: torch.Tensor, gbuffer: GBuffer, background: float = 
     img = img.reshape(b, 3, v, h, w).permute(0, 2, 1, 3, 4)
     mask = gbuffer.mask.to(texture.device)[None, :, None]
     return torch.where(mask, img, torch.full_like(img, background))
+
+
+def dilate_outside_mask(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """3 x 3 max-pool dilation applied only outside the chart mask (the authors' choice).
+
+    Bilinear lookups at chart borders blend in texels just outside the mask; dilating both
+    textures the same way keeps those pixels comparable.
+
+    Args:
+        texture: (B, 3, R, R) float in [0, 1].
+        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
+
+    Returns:
+        (B, 3, R, R), equal to `texture` inside the mask; differentiable.
+    """
+    m = mask.to(torch.bool)
+    return torch.where(m, texture, F.max_pool2d(texture, kernel_size=3, stride=1, padding=1))
+
+
+def mask_and_dilate(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The authors' finishing of a generated texture: texture x mask, then one 3 x 3 max
+    dilation written outside the mask (cv2.dilate with a 3 x 3 ones kernel, one iteration).
+
+    Off-chart texels next to a chart take the per-channel maximum of their on-chart
+    neighbours; the others are 0. Idempotent, and commutes with any monotone per-texel
+    quantisation (so dilating before or after writing 8-bit PNG levels agrees).
+
+    Args:
+        texture: (B, 3, R, R) float in [0, 1].
+        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
+
+    Returns:
+        (B, 3, R, R): `texture` inside the mask.
+    """
+    m = mask.to(texture.dtype)
+    return dilate_outside_mask(texture * m, m)

@@ -31,7 +31,7 @@ from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
 from pointuv.stages.sampling import coarse_sampling
 from pointuv.train.distributed import unwrap
-from pointuv.train.seeds import COARSE_STYLE_DRAW, derive_seed
+from pointuv.seeds import COARSE_STYLE_DRAW, derive_seed
 
 SAMPLERS = ("ancestral", "ddim")
 

@@ -30,7 +30,7 @@ x_t / std(x_t) (the same distribution as in training), uses sigma^2 = beta_t (th
 and clamps x0_hat; the "authors" preset reproduces their released sampler: the chain state
 itself is divided by its std before every step, the posterior takes the unscaled x0_hat,
 sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, and the sampled texture
-is masked and dilated once (`pointuv.stages.sampling.mask_and_dilate`).
+is masked and dilated once (`pointuv.render.deferred.mask_and_dilate`).
 
 All colours handed in and out are in [0, 1]; the network works in [-1, 1].
 """
@@ -49,7 +49,8 @@ from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.stages.render_loss import RenderBank, rendering_loss
-from pointuv.stages.sampling import coarse_condition, fine_sampling, mask_and_dilate
+from pointuv.render.deferred import mask_and_dilate
+from pointuv.stages.sampling import coarse_condition, fine_sampling
 
 SAMPLERS = ("ancestral", "ddim")
 

@@ -31,14 +31,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from pointuv.config import FineConfig
 from pointuv.data.shape import PreparedShape
 from pointuv.io import atomic_save_npz, sha1_array
 from pointuv.render.camera import Camera
-from pointuv.render.deferred import GBuffer, render_texture
-from pointuv.train.seeds import RENDER_BANK
+from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
+from pointuv.seeds import RENDER_BANK
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -52,23 +51,6 @@ def raycast_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cam
     from pointuv.render.gbuffer import compute_gbuffer
 
     return compute_gbuffer(vertices, faces, uv, cameras, resolution, backend="raycast")
-
-
-def dilate_outside_mask(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """3 x 3 max-pool dilation applied only outside the chart mask (the authors' choice).
-
-    Bilinear lookups at chart borders blend in texels just outside the mask; dilating both
-    textures the same way keeps those pixels comparable.
-
-    Args:
-        texture: (B, 3, R, R) float in [0, 1].
-        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
-
-    Returns:
-        (B, 3, R, R), equal to `texture` inside the mask; differentiable.
-    """
-    m = mask.to(torch.bool)
-    return torch.where(m, texture, F.max_pool2d(texture, kernel_size=3, stride=1, padding=1))
 
 
 def random_cameras(n: int, generator: torch.Generator) -> list[Camera]:

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import torch
 
 from pointuv.config import CoarseConfig, FineConfig
-from pointuv.stages.render_loss import dilate_outside_mask
 
 # Each preset's row of the semantics table; None = defer to the stage's own config
 # (the pointuv preset keeps `fine.diffusion.variance`, beta = the paper's sigma_t^2 = beta_t).
@@ -102,22 +101,3 @@ def coarse_condition(coarse01: torch.Tensor, mask: torch.Tensor, outside: str) -
     if outside == "minus_one":
         return coarse01 * mask * 2.0 - 1.0
     raise ValueError(f"coarse_outside={outside!r}: expected 'zero' or 'minus_one'")
-
-
-def mask_and_dilate(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The authors' finishing of a generated texture: texture x mask, then one 3 x 3 max
-    dilation written outside the mask (cv2.dilate with a 3 x 3 ones kernel, one iteration).
-
-    Off-chart texels next to a chart take the per-channel maximum of their on-chart
-    neighbours; the others are 0. Idempotent, and commutes with any monotone per-texel
-    quantisation (so dilating before or after writing 8-bit PNG levels agrees).
-
-    Args:
-        texture: (B, 3, R, R) float in [0, 1].
-        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
-
-    Returns:
-        (B, 3, R, R): `texture` inside the mask.
-    """
-    m = mask.to(texture.dtype)
-    return dilate_outside_mask(texture * m, m)

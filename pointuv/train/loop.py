@@ -49,7 +49,7 @@ from pointuv.train.checkpoint import (
 )
 from pointuv.train.ema import EMA
 from pointuv.train.lr import CyclicCosineLR
-from pointuv.train.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
+from pointuv.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 
 LOG_FILE = "log.jsonl"
 
