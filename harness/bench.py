@@ -42,7 +42,8 @@ resumed run gives the same numbers.
 Where each part lives: the stage runner and markers `harness.runner`; the data and its category
 view `harness.dataset_view`; the sample-set plan `harness.plan`; the worker tasks (train a stage,
 sample a set) `harness.tasks`; the sample folders `pointuv.data.samples`; the figures' images
-`harness.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
+`harness.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; the records of
+metrics.json that describe the run (dataset, protocol, weights, seeds) `harness.records`; under torchrun,
 the split of the per-shape stages over ranks `harness.shards`. This module
 wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest). It is
 longer than the project's other modules because it is the one place the stages meet (each
@@ -74,17 +75,16 @@ from typing import Any, Sequence
 from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
 from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
-from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, FidKid,
-                         Lpips, MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights,
-                         code_version, save_metrics)
-from eval.schema import Protocol as ProtocolRecord
+from eval.schema import (METRICS_FILE, Artifacts, FeatureFile, FidKid, Lpips, MethodResult, MetricsFile, StageRecord,
+                         Sweep, SweepPoint, load_metrics, save_metrics)
+from harness import records as run_records
+from harness.artifacts import collect_artifacts
 from harness.shards import gather_features, stage_runner
 from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
-                          files_under, fresh_folder, safe_name, utc_now)
+                          files_under, fresh_folder, safe_name)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.samples import SampleTextures
-from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
 from pointuv.methods.registry import METHODS, get_method, load_run_config
 from pointuv.precision import check_precision, non_default
@@ -426,15 +426,6 @@ class Bench:
         lp = self.lpips(s.name, all_ids, s.samples) if want_lpips and s.samples >= 2 else None
         return cats, lp
 
-    def dataset_record(self, test_ids: dict[str, list[str]]) -> Dataset:
-        all_ids = flat_ids(test_ids)
-        cats = sorted(test_ids)
-        comparable = self.data.kind == "shapenet" and len(cats) == 1 and cats[0] in PAPER_CATEGORIES
-        return Dataset(kind=self.data.kind, root=str(Path(self.dataset.root).resolve()),
-                       checksum=dataset_checksum(self.dataset, all_ids), categories=cats, test_ids=test_ids,
-                       num_train=len(self.dataset.ids("train")), paper_comparable=comparable,
-                       normalisation=self.dataset.normalisation)
-
     @property
     def weights_sha1(self) -> str:
         if self._weights_sha1 is None:
@@ -444,33 +435,17 @@ class Bench:
             self._weights_sha1 = file_sha1(path)
         return self._weights_sha1
 
-    def weights_record(self) -> Weights:
-        trunk, calibrated, sha = self.lpips_trunk or (self.cfg.eval.lpips_trunk, self.cfg.eval.lpips_trunk == "alexnet", None)
-        return Weights(inception_sha1=self.weights_sha1, lpips_trunk=trunk, lpips_calibrated=calibrated, lpips_sha1=sha)
-
-    def seeds_record(self) -> Seeds:
-        return Seeds(run=self.cfg.seed, bootstrap=self.cfg.eval.bootstrap_seed, sample_rule=SAMPLE_RULE,
-                     camera_rule=self.protocol.camera_rule)
-
     def metrics_file(self, methods: dict[str, MethodResult], test_ids: dict[str, list[str]], sweep: Sweep | None,
                      art: Artifacts) -> MetricsFile:
-        cfg = self.cfg
-        weights = self.weights_record()
-        notes = self.notes() + ([LPIPS_RANDOM_NOTE] if not weights.lpips_calibrated else []) + sorted(self.eval_warnings)
-        return MetricsFile(
-            schema_version=SCHEMA_VERSION, run_name=cfg.name, created=utc_now(), code=code_version(),
-            protocol=ProtocolRecord(**self.protocol.to_json()), weights=weights,
-            dataset=self.dataset_record(test_ids), seeds=self.seeds_record(), config=to_dict(cfg),
-            config_hash=config_hash(cfg), methods=methods, t_c_sweep=sweep, artifacts=art,
-            timings={}, skipped=list(self.data.skipped), notes=notes, real_features=self.feature_record("real"))
+        """The run's metrics file (`harness.records.metrics_file`) around the measured rows."""
+        weights = run_records.weights_record(self.cfg, self.weights_sha1, self.lpips_trunk)
+        return run_records.metrics_file(self.cfg, self.protocol, self.data, methods, test_ids, sweep, art, weights,
+                                        self.feature_record("real"), self.eval_warnings)
 
     # ------------------------------------------------------------------ run
 
     def run(self) -> MetricsFile:
         """Train, sample, render, extract, measure and report (the data is prepared already)."""
-        from harness.artifacts import collect_artifacts
-        from eval.schema import load_metrics
-
         cfg = self.cfg
         test_ids = self.test_ids()
         all_ids = flat_ids(test_ids)
@@ -530,13 +505,6 @@ class Bench:
             self.runner.times.append(StageTime("report", "report", time.perf_counter() - t0, "ran"))
             self.runner.log(f"report: {len(rep.tables)} tables, {len(rep.figures)} figures -> {rep.out_dir}")
         return mf
-
-    def notes(self) -> list[str]:
-        notes = []
-        if self.data.kind == "toy":
-            notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
-                         "that category's test shapes, and over all test shapes ('all')")
-        return notes
 
 
 # --------------------------------------------------------------------------- CLI
