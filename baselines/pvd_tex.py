@@ -176,8 +176,6 @@ class TexelCloud:
 
 
 class PvdTex(Method):
-    name = "pvd-tex"
-    description = "PVD-Tex: PVCNN2 point diffusion of the colours of every valid texel (PVD's linear-beta eps diffusion)"
     Config = PvdTexConfig
     SAMPLING_KNOBS = ("sample_steps", "sampler")
 

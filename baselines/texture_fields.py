@@ -226,8 +226,6 @@ def _points(shapes: Sequence[PreparedShape], device: torch.device) -> tuple[torc
 
 
 class TextureFields(Method):
-    name = "texture-fields"
-    description = "Texture Fields VAE (Oechsle et al. 2019): PointNet shape code + latent z -> pointwise field on xyz"
     Config = TextureFieldsConfig
     SAMPLING_KNOBS = ()
 
@@ -289,7 +287,7 @@ class TextureFields(Method):
         device = next(net.parameters()).device
         out = []
         with self.eval_mode(net):
-            for shape, seed in _progress(zip(shapes, seeds), len(shapes), progress, self.name):
+            for shape, seed in _progress(zip(shapes, seeds), len(shapes), progress, self.variant):
                 valid = valid_texels(shape)
                 z = torch.randn(1, net.z_dim, generator=torch.Generator().manual_seed(int(seed))).to(device)
                 points, normals, _ = _points([shape], device)

@@ -26,8 +26,6 @@ WITHOUT_COARSE = {"fine.use_coarse": False, "fine.use_smooth": False}
 
 
 class UVDiffusion(PointUV):
-    name = "uv-diffusion"
-    description = "2D UV diffusion: the fine-stage U-Net on the shape map alone (paper's 2D diffusion / w/o coarse stage)"
     Config = NoOptions
     SAMPLING_KNOBS = ("sample_steps", "sampler")
 

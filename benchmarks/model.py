@@ -356,10 +356,10 @@ def bench_train(args) -> list[Row]:
     from pointuv.data.prepare import prepare
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
-    from pointuv.methods.registry import get_method
+    from pointuv.methods.registry import get_method, load_run_config
     from pointuv.train.loop import train_stage
 
-    cfg = load_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}", "data.workers=1",
+    cfg = load_run_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}", "data.workers=1",
                                                    "data.test_fraction=0.25"])
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="pointuv-bench-train-") as tmp:

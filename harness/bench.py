@@ -86,7 +86,7 @@ from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, t
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
-from pointuv.methods.registry import METHODS, get_method, load_run_config
+from pointuv.methods.registry import METHODS, get_method, load_run_config, resolve_bench
 from pointuv.precision import check_precision, non_default
 
 
@@ -114,6 +114,7 @@ class Bench:
         from eval.cache import EvalCache
         from eval.protocol import protocol_from_config
 
+        cfg = resolve_bench(cfg)          # bench.methods / lpips_methods not set: the registry's
         self.cfg = cfg
         self.opts = opts
         self.protocol = protocol_from_config(cfg.eval)
@@ -137,6 +138,7 @@ class Bench:
         """Check the config, then make the run's dataset (stages toyset, prepare) and the bench."""
         from eval.protocol import protocol_from_config
 
+        cfg = resolve_bench(cfg)          # so the config saved beside the run lists its methods
         protocol = protocol_from_config(cfg.eval)
         check_config(cfg, protocol)
         check_precision(cfg.bench.precision, cfg.bench.tf32)

@@ -4,7 +4,8 @@ A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
 set itself); the reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise)
 are sample sets too, made without a network. Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
-FID / KID use the first `bench.samples_per_shape`. `check_config` refuses a plan that cannot
+FID / KID use the first `bench.samples_per_shape`. The config is resolved (`pointuv.methods.registry.resolve_bench`:
+both lists set). `check_config` refuses a plan that cannot
 finish before any of it runs. `sampling_config` is what a set's textures depend on beyond its
 checkpoints and knobs (the samplers' semantics and step counts).
 
@@ -23,6 +24,7 @@ from typing import Any, Callable, Sequence
 
 from harness.runner import BenchError
 from pointuv.config import Config
+from pointuv.methods.registry import METHODS
 
 SAMPLE_RULE = "pointuv.seeds.texture_seed(cfg.seed, shape id, sample index)"
 
@@ -96,7 +98,6 @@ def check_config(cfg: Config, protocol) -> None:
         eval.features.WeightsError: Inception weights missing or with the wrong checksum.
     """
     from eval.features import resolve_inception_weights
-    from pointuv.methods.registry import METHODS
 
     unknown = [m for m in cfg.bench.methods if m not in METHODS]
     if unknown:

@@ -216,15 +216,13 @@ class EvalConfig:
 class BenchConfig:
     """What `pointuv bench` runs."""
 
-    methods: list[str] = field(default_factory=lambda: [
-        "pointuv", "pvd-tex", "texture-fields", "uv-diffusion",
-        "pointuv-no-fine", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style",
-    ])
+    # None = the registry's (`pointuv.methods.registry.resolve_bench`, applied when a command that
+    # runs methods loads the config, so the config saved beside a run lists them)
+    methods: list[str] | None = None  # methods benchmarked (registry: the `bench` lines)
     samples_per_shape: int = 1       # generated textures per test shape in the FID / KID sets
     max_test_shapes: int = 0         # 0 = all test shapes (else the first N ids of each category)
-    lpips_methods: list[str] = field(default_factory=lambda: [
-        "pointuv", "pointuv-no-style", "pvd-tex", "texture-fields",     # Table 3 + Fig. 8
-    ])                               # methods sampled eval.lpips_samples times per shape
+    lpips_methods: list[str] | None = None  # sampled eval.lpips_samples times per shape for LPIPS
+                                     # diversity, Table 3 and Fig. 8 (registry: the `table3` lines)
     sweep_method: str = "pointuv"    # method whose t_c is swept over eval.t_c_sweep ("" = no sweep)
     sample_batch_size: int = 4       # shapes sampled together (results do not depend on it)
     precision: str = "fp32"          # sampling denoiser arithmetic: "fp32" | "bf16" (autocast); pointuv.precision

@@ -20,9 +20,8 @@ from harness.runner import BenchError, StageRunner, fresh_folder
 from eval.protocol import INCEPTION_SHA1, protocol_from_config
 from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
 from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
-from pointuv.config import load_config
 from pointuv.io import content_hash
-from pointuv.methods.registry import get_method
+from pointuv.methods.registry import get_method, load_run_config
 
 
 @pytest.fixture(scope="session")
@@ -59,7 +58,7 @@ def test_fresh_folder_keeps_same_fingerprint_and_clears_other(tmp_path):
 
 
 def test_plan_sample_sets_sweep_and_lpips_counts():
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     sets, sweep = plan_sample_sets(cfg, lambda n: get_method(n, cfg))
     by = {s.name: s for s in sets}
     # every method once, plus one set per swept t_c other than the configured 0.4
@@ -72,27 +71,27 @@ def test_plan_sample_sets_sweep_and_lpips_counts():
 
 
 def test_plan_rejects_bad_sweep_method():
-    cfg = load_config(MICRO, ["bench.sweep_method=pointuv-phybrid1", "bench.methods=[pointuv]"])
+    cfg = load_run_config(MICRO, ["bench.sweep_method=pointuv-phybrid1", "bench.methods=[pointuv]"])
     with pytest.raises(BenchError, match="bench.sweep_method 'pointuv-phybrid1' is not in bench.methods"):
         plan_sample_sets(cfg, lambda n: get_method(n, cfg))
-    cfg = load_config(MICRO, ["bench.sweep_method=texture-fields"])
+    cfg = load_run_config(MICRO, ["bench.sweep_method=texture-fields"])
     with pytest.raises(BenchError, match="'texture-fields' has no t_c sampling knob"):
         plan_sample_sets(cfg, lambda n: get_method(n, cfg))
 
 
 def test_bench_rejects_bad_config(tmp_path):
-    cfg = load_config(MICRO, ["bench.methods=[pointuv,nope]"])
+    cfg = load_run_config(MICRO, ["bench.methods=[pointuv,nope]"])
     with pytest.raises(BenchError, match=r"unknown method\(s\) nope"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
-    cfg = load_config(MICRO, ["eval.lpips_trunk=alexnet", "eval.lpips_weights=/nonexistent/alexnet.pth"])
+    cfg = load_run_config(MICRO, ["eval.lpips_trunk=alexnet", "eval.lpips_weights=/nonexistent/alexnet.pth"])
     with pytest.raises(BenchError, match="eval.lpips_trunk=random"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
-    cfg = load_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
+    cfg = load_run_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match="paired_cameras=false"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
     assert not (tmp_path / "r" / "toyset").exists()       # refused before any data is made
     with pytest.raises(FileNotFoundError, match="--data folder not found"):
-        Bench.prepare(load_config(MICRO), BenchOptions(out=tmp_path / "r", data=tmp_path / "missing"))
+        Bench.prepare(load_run_config(MICRO), BenchOptions(out=tmp_path / "r", data=tmp_path / "missing"))
 
 
 def test_round_robin_takes_every_category():
@@ -101,19 +100,24 @@ def test_round_robin_takes_every_category():
     assert round_robin(ids, 10) == ["c0", "t0", "c1", "c2"]
 
 
+def _stage_keys(cfg) -> set[str]:
+    """The distinct stages the bench methods train (variants with equal stage configs share one)."""
+    return {m.stage_key(st) for m in (get_method(n, cfg) for n in cfg.bench.methods) for st in m.stages()}
+
+
 def test_dry_run(capsys):
     from pointuv.cli import main
 
     assert main(["bench", "--config", str(MICRO), "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "# 8 stages to train" in out and "pointuv@t_c=1 x1" in out and "t_c sweep: [0.0, 0.4, 1.0]" in out
+    assert f"# {len(_stage_keys(load_run_config(MICRO)))} stages to train" in out and "pointuv@t_c=1 x1" in out and "t_c sweep: [0.0, 0.4, 1.0]" in out
 
 
 # --------------------------------------------------------------------------- end to end
 
 
 def test_micro_end_to_end(micro_run):
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     m = load_metrics(micro_run)
     protocol = protocol_from_config(cfg.eval)
     assert (m.protocol.name, m.protocol.checksum) == (protocol.label, protocol.checksum)
@@ -135,10 +139,12 @@ def test_micro_end_to_end(micro_run):
                 i for v in m.dataset.test_ids.values() for i in v}
         for st in res.stages.values():
             assert (micro_run / st.checkpoint).is_file()
-    # shared stages trained once: pointuv-no-fine has pointuv's coarse stage; 8 distinct stage keys
+    # shared stages trained once: pointuv-no-fine has pointuv's coarse stage; one checkpoint per stage key
     assert m.methods["pointuv-no-fine"].stages["coarse"] == m.methods["pointuv"].stages["coarse"]
     assert m.methods["pointuv-no-style"].stages["fine"] == m.methods["pointuv"].stages["fine"]
-    assert len(list((micro_run / "train").glob("*/checkpoint.pt"))) == 8
+    keys = _stage_keys(cfg)
+    assert {p.parent.name for p in (micro_run / "train").glob("*/checkpoint.pt")} == keys
+    assert len(keys) < sum(len(get_method(n, cfg).stages()) for n in cfg.bench.methods)
     # the sweep's configured point is the pointuv set itself
     sw = m.t_c_sweep
     assert [p.t_c for p in sw.points] == [0.0, 0.4, 1.0] and sw.category == "all"
@@ -215,7 +221,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not marker.exists(), "the training stage finished before it could be interrupted"
-    total = load_config(MICRO).train.steps
+    total = load_run_config(MICRO).train.steps
     assert 0 < torch.load(ckpt, map_location="cpu", weights_only=True)["step"] < total   # killed mid-training
     log = run / "bench.log"
     assert log.read_text().count(f"train:{key}: start") == 1
@@ -236,7 +242,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
 
 def test_data_option_selects_the_config_category(micro_run, tmp_path):
     """--data with a prepared dataset: cfg.category picks the train and test shapes."""
-    cfg = load_config(MICRO, ["category=chair"])
+    cfg = load_run_config(MICRO, ["category=chair"])
     bench = Bench.prepare(cfg, BenchOptions(out=tmp_path / "r", data=micro_run / "data"))
     ds = bench.dataset
     assert bench.data.kind == "meshes" and bench.data.skipped == []  # not ShapeNet: reports say "not comparable"

@@ -20,10 +20,9 @@ from eval.renders import real_texture
 from eval.schema import load_metrics
 from harness.runner import BenchError
 from micro_run import MICRO, micro_run_dir, run_bench
-from pointuv.config import load_config
 from pointuv.data.shape import TEXTURE_HOM_FILE, load_shape
 from pointuv.io import content_hash, save_png
-from pointuv.methods.registry import get_method
+from pointuv.methods.registry import get_method, load_run_config
 from pointuv.render.deferred import mask_and_dilate
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
@@ -34,7 +33,7 @@ def micro(tmp_path_factory) -> Path:
 
 
 def _stage_file(run: Path, method: str, stage: str) -> Path:
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     key = get_method(method, cfg).stage_key(stage)
     return run / "train" / key / "checkpoint.pt"
 
@@ -48,7 +47,7 @@ def _altered_copy(src: Path, dest: Path) -> Path:
 
 
 def test_given_checkpoint_rules(micro, tmp_path):
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     get = lambda n: get_method(n, cfg)  # noqa: E731
     coarse = _stage_file(micro, "pointuv", "coarse")
     g = given_checkpoints(cfg, get, [f"coarse={coarse}"])
@@ -73,7 +72,7 @@ def test_given_checkpoint_rules(micro, tmp_path):
 
 
 def _bench(micro: Path, out: Path, *overrides: str, checkpoints: tuple[str, ...] = ()) -> Bench:
-    cfg = load_config(MICRO, list(overrides))
+    cfg = load_run_config(MICRO, list(overrides))
     opts = BenchOptions(out=out, progress=False, quiet=True, checkpoints=checkpoints)
     return Bench(cfg, opts, BenchData(CategoryDataset(micro / "data"), "toy"))
 
@@ -146,10 +145,10 @@ def test_authors_protocol_texture_rules_reach_every_render(micro, tmp_path):
 
 
 def test_unpaired_lpips_check_names_the_protocol():
-    cfg = load_config(MICRO, ["eval.protocol=authors-v1", "bench.samples_per_shape=2"])
+    cfg = load_run_config(MICRO, ["eval.protocol=authors-v1", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match=r"protocol authors-v1 draws real and generated cameras independently"):
         check_config(cfg, protocol_from_config(cfg.eval))
-    cfg = load_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
+    cfg = load_run_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match=r"^eval.paired_cameras=false with bench.samples_per_shape > 1"):
         check_config(cfg, protocol_from_config(cfg.eval))
 

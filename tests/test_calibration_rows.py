@@ -18,9 +18,9 @@ from harness.plan import calibration_sets
 from harness.report_figures import MissingArtifact, training_curves_figure
 from eval.schema import load_metrics
 from micro_run import MICRO, micro_run_dir
-from pointuv.config import load_config
 from pointuv.data.samples import read_texture
 from pointuv.io import sha1_file
+from pointuv.methods.registry import load_run_config
 
 
 @pytest.fixture(scope="session")
@@ -33,17 +33,17 @@ def _csv(path: Path) -> pd.DataFrame:
 
 
 def test_calibration_sets_follow_the_methods_n():
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     sets = calibration_sets(cfg)
     assert [s.name for s in sets] == list(REFERENCE_ROWS)
     # LPIPS is measured in this run, so every row gets the LPIPS sample count
     assert all(s.samples == cfg.eval.lpips_samples and s.knobs == () for s in sets)
-    cfg = load_config(MICRO, ["bench.lpips_methods=[]"])
+    cfg = load_run_config(MICRO, ["bench.lpips_methods=[]"])
     assert all(s.samples == cfg.bench.samples_per_shape for s in calibration_sets(cfg))
 
 
 def test_reference_rows_in_metrics(micro_run):
-    cfg = load_config(MICRO)
+    cfg = load_run_config(MICRO)
     m = load_metrics(micro_run)
     for row in REFERENCE_ROWS:
         res = m.methods[row]
@@ -85,7 +85,7 @@ def test_real_and_method_feature_files_recorded(micro_run):
     m = load_metrics(micro_run)
     assert m.real_features.file == "features/real.npz"
     assert sha1_file(micro_run / m.real_features.file) == m.real_features.sha1
-    for name in load_config(MICRO).bench.methods:
+    for name in load_run_config(MICRO).bench.methods:
         rec = m.methods[name].features
         assert rec is not None and sha1_file(micro_run / rec.file) == rec.sha1, name
 

@@ -1,5 +1,6 @@
 """Method metadata lives in the registry: a new method's label and role put it in the right
-table with no report edit; the registry's lines are consistent with their classes."""
+table with no report edit; the registry's lines are consistent with their classes; a benchmarked
+method is one registry line away from the bench plan, the tables and Table 3."""
 from __future__ import annotations
 
 import copy
@@ -8,14 +9,20 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from harness import report as rp
 from harness import report_figures as rf
 from eval.paper import load_published
 from eval.schema import parse_metrics
-from pointuv.config import Config
+from harness.plan import calibration_sets, check_config, describe_plan, plan_sample_sets
+from micro_run import MICRO
+from eval.protocol import protocol_from_config
+from pointuv.config import Config, load_config
 from pointuv.methods import registry
-from pointuv.methods.registry import METHODS, MethodSpec, ablation_pairs, get_method, label_of, role_of
+from pointuv.methods.base import Method
+from pointuv.methods.registry import (METHODS, MethodSpec, RegistryError, ablation_pairs, get_method, label_of,
+                                      load_run_config, register, resolve_bench, role_of)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
@@ -94,3 +101,94 @@ def test_declared_sampling_knobs_match_sample_signature(name):
     params = inspect.signature(method.sample).parameters
     accepted = tuple(n for n in params if n not in ("self", "models", "shapes", "seeds", "progress"))
     assert tuple(sorted(method.SAMPLING_KNOBS)) == tuple(sorted(accepted))
+
+
+# --------------------------------------------------------------------------- a new benchmarked method
+
+
+class DummyMethod(Method):
+    """A method with no stage to train: every texture mid-grey (the whole of a method file)."""
+
+    SAMPLING_KNOBS = ()
+
+    def stages(self):
+        return []
+
+    def build_model(self, stage):
+        self.check_stage(stage)
+
+    def training_loss(self, stage, model, batch, generators):
+        self.check_stage(stage)
+
+    def sample(self, models, shapes, seeds, progress=False):
+        return [torch.full((3, s.resolution, s.resolution), 0.5) for s in shapes]
+
+
+@pytest.fixture
+def dummy():
+    """The registry line of the new method, removed again after the test."""
+    register("dummy", MethodSpec("test_registry:DummyMethod", "a dummy benchmarked method", "Dummy", bench=True,
+                                 table3=True))
+    yield "dummy"
+    del METHODS["dummy"]
+
+
+def test_a_benchmarked_method_is_its_file_one_registry_line_and_its_config(dummy):
+    """Nothing else is edited: no list in pointuv/config.py, the report or the tests names it."""
+    cfg = load_run_config(MICRO, ["methods.dummy={}"])      # its config section (no options here)
+    assert cfg.bench.methods[-1] == dummy and dummy in cfg.bench.lpips_methods
+    m = get_method(dummy, cfg)
+    assert isinstance(m, DummyMethod) and m.variant == dummy and m.stages() == []
+    # the bench plan: checked, sampled eval.lpips_samples times per shape (LPIPS: Table 3), described
+    check_config(cfg, protocol_from_config(cfg.eval))
+    sets, _ = plan_sample_sets(cfg, lambda n: get_method(n, cfg))
+    mine = [s for s in sets if s.method == dummy]
+    assert [(s.name, s.samples) for s in mine] == [(dummy, cfg.eval.lpips_samples)]
+    assert all(s.samples == mine[0].samples for s in calibration_sets(cfg))
+    plan = describe_plan(cfg, lambda n: get_method(n, cfg), {})
+    assert f", {dummy} x{cfg.eval.lpips_samples}," in next(line for line in plan if "sample sets" in line)
+    # the tables: a comparison row of Table 1 (after the paper's rows) and a row of Table 3
+    m = _metrics_with({dummy: "pointuv"})
+    pub = load_published()
+    assert _rows(rp.table1(m, pub))[-1] == "Dummy" and "Dummy" not in _rows(rp.table2(m, pub))
+    t3 = rp.table3(m, pub)
+    row = t3.wide[t3.wide["method"] == "Dummy"].iloc[0]
+    assert row["LPIPS"] == t3.wide[t3.wide["method"] == label_of("pointuv")].iloc[0]["LPIPS"]
+    # a config that lists the methods itself keeps its lists
+    own = load_run_config(MICRO, ["bench.methods=[pointuv]", "bench.lpips_methods=[]"])
+    assert (own.bench.methods, own.bench.lpips_methods) == (["pointuv"], [])
+
+
+def test_default_lists_are_the_registry_lines():
+    raw = load_config(MICRO)
+    assert raw.bench.methods is None and raw.bench.lpips_methods is None      # config.py names no method
+    cfg = resolve_bench(raw)
+    assert cfg.bench.methods == [n for n, s in METHODS.items() if s.bench]
+    assert cfg.bench.lpips_methods == sorted(n for n, s in METHODS.items() if s.table3)
+    assert resolve_bench(cfg) is cfg
+    assert set(cfg.bench.lpips_methods) <= set(cfg.bench.methods)
+
+
+def test_the_registry_refuses_bad_lines(monkeypatch):
+    monkeypatch.setitem(METHODS, "not-a-method", MethodSpec("pathlib:Path", "a class that is no Method"))
+    with pytest.raises(RegistryError, match="'not-a-method': target 'pathlib:Path' is not a pointuv.methods.base.Method"):
+        get_method("not-a-method", Config())
+    monkeypatch.setitem(METHODS, "gone", MethodSpec("pointuv.methods.nowhere:Gone", "a module that is not there"))
+    with pytest.raises(RegistryError, match="'gone': target 'pointuv.methods.nowhere:Gone' does not import"):
+        get_method("gone", Config())
+    with pytest.raises(RegistryError, match="registered already"):
+        register("pointuv", MethodSpec("pointuv.methods.pointuv:PointUV", "again"))
+    with pytest.raises(RegistryError, match="lower-case words joined by '-'"):
+        register("Point UV", MethodSpec("pointuv.methods.pointuv:PointUV", "bad name"))
+    with pytest.raises(RegistryError, match="ablation_of 'nope' is not a registered method"):
+        register("nope-ablation", MethodSpec("pointuv.methods.pointuv:PointUV", "d", role="ablation",
+                                             ablation_of="nope", ablates="x"))
+    with pytest.raises(RegistryError, match="expected 'package.module:Class'"):
+        MethodSpec("pointuv.methods.pointuv.PointUV", "no colon")
+    with pytest.raises(RegistryError, match="needs a one-line description"):
+        MethodSpec("a:B", " ")
+    with pytest.raises(RegistryError, match="table3 without bench"):
+        MethodSpec("a:B", "d", table3=True)
+    with pytest.raises(RegistryError, match="no implementation to benchmark"):
+        MethodSpec(None, "d", role="reference", bench=True)
+    assert "nope-ablation" not in METHODS and "Point UV" not in METHODS

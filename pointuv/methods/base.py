@@ -45,15 +45,18 @@ class UnknownKnobError(TypeError):
 
 
 class Method(abc.ABC):
-    """Base class. Subclasses set `name`, `description`, `SAMPLING_KNOBS`, optionally `Config`.
+    """Base class. Subclasses set `SAMPLING_KNOBS` and optionally `Config`; what a method is
+    called, its description, label and role are its registry line (`pointuv.methods.registry`),
+    which names the instance (`get_method(name, cfg)` passes `name`).
 
     Attributes:
         cfg: the whole run config (with the variant's overrides applied).
-        options: this method's own options, a `Config` instance built from `cfg.methods[name]`.
+        variant: the registry name this instance runs as.
+        options: this method's own options, a `Config` instance built from `cfg.methods[variant]`.
     """
 
+    # the name an unregistered subclass (a test's) runs as when constructed without one
     name: ClassVar[str] = ""
-    description: ClassVar[str] = ""
     Config: ClassVar[type] = NoOptions
     # Keyword knobs `sample` accepts besides models / shapes / seeds / progress (e.g. "t_c").
     SAMPLING_KNOBS: ClassVar[tuple[str, ...]] = ()
@@ -61,6 +64,9 @@ class Method(abc.ABC):
     def __init__(self, cfg: Config, name: str | None = None):
         self.cfg = cfg
         self.variant = name or self.name
+        if not self.variant:
+            raise ValueError(f"{type(self).__name__}: construct it through pointuv.methods.registry.get_method "
+                             "(or give it its registry name)")
         self.options = from_dict(self.Config, dict(cfg.methods.get(self.variant, {})), where=f"methods.{self.variant}")
 
     # -- training ---------------------------------------------------------------------

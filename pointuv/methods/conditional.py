@@ -77,8 +77,6 @@ class ConditionalOptions(PointUVOptions):
 
 
 class ConditionalPointUV(PointUV):
-    name = "pointuv-text"
-    description = "Point-UV conditioned on CLIP embeddings (paper section 5.3)"
     Config = ConditionalOptions
 
     def __init__(self, cfg, name: str | None = None):

@@ -50,8 +50,6 @@ def _without_sampling(section: dict[str, Any], drop: Sequence[str]) -> dict[str,
 
 
 class PointUV(Method):
-    name = "pointuv"
-    description = "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. ICCV 2023)"
     Config = PointUVOptions
     SAMPLING_KNOBS = ("t_c", "sample_steps", "style")
 
