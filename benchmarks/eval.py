@@ -33,13 +33,13 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import trimesh  # noqa: E402
 import xatlas  # noqa: E402
-from PIL import Image  # noqa: E402
 
 from eval.api import ViewLookup, fake_features  # noqa: E402
 from eval.features import InceptionFeatures  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
 from pointuv.data.shape import PreparedShape  # noqa: E402
+from pointuv.data.textured_mesh import write_textured_mesh  # noqa: E402
 from pointuv.io import load_rgb, save_png  # noqa: E402
 from pointuv.render import pyrender_backend  # noqa: E402
 from pointuv.render.gbuffer import compute_gbuffer, sparse_gbuffer  # noqa: E402
@@ -70,13 +70,9 @@ def make_meshes(n: int, subdivisions: int, tex_res: int, seed: int = 0) -> list[
 
 
 def write_obj(shape: PreparedShape, folder: Path) -> Path:
-    mesh = trimesh.Trimesh(shape.vertices, shape.faces, process=False,
-                           visual=trimesh.visual.TextureVisuals(uv=shape.uv, image=Image.fromarray(
-                               np.round(shape.texture * 255).astype(np.uint8))))
-    path = folder / shape.shape_id.replace("/", "_") / "model.obj"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(path)
-    return path
+    """The shape as the OBJ + MTL + PNG a method would hand in (`pointuv.data.textured_mesh`)."""
+    return write_textured_mesh(folder / shape.shape_id.replace("/", "_"), shape.vertices, shape.faces, shape.uv,
+                               shape.texture, glb=False)[0]
 
 
 class Clock:

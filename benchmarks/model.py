@@ -139,6 +139,31 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def timed_training_steps(loss_of: Callable[[int], dict[str, torch.Tensor]], opt: torch.optim.Optimizer,
+                         repeats: int, device: torch.device) -> tuple[Callable[[int], None], float, PeakMemory]:
+    """One optimiser step (`loss_of(i)["loss"]` averaged, backward, step) timed: a warm-up step
+    (allocations, optimiser state), then the mean seconds of `repeats` steps and their peak memory.
+
+    Returns:
+        (the step, for further use; seconds per step; the `PeakMemory` of the timed steps).
+    """
+    def step(i: int) -> None:
+        loss = loss_of(i)
+        opt.zero_grad(set_to_none=True)
+        loss["loss"].mean().backward()
+        opt.step()
+
+    step(0)
+    _sync(device)
+    with PeakMemory(device) as mem:
+        t0 = clock()
+        for i in range(repeats):
+            step(i + 1)
+        _sync(device)
+        seconds = (clock() - t0) / repeats
+    return step, seconds, mem
+
+
 def plane_shape(resolution: int, num_points: int, shape_id: str = "bench-plane") -> PreparedShape:
     """A square chart on a plane with a striped texture: the fine stage's cost depends on R only."""
     r = resolution
@@ -206,21 +231,9 @@ def bench_fine(args) -> list[Row]:
         conditions(shape)
         cond_s = clock() - t0
         opt = make_optimizer(model)
-
-        def step(i: int) -> None:
-            loss = fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank, conditions)
-            opt.zero_grad(set_to_none=True)
-            loss["loss"].mean().backward()
-            opt.step()
-
-        step(0)                                    # warm-up (allocations, optimiser state)
-        _sync(device)
-        with PeakMemory(device) as mem:
-            t0 = clock()
-            for i in range(args.repeats):
-                step(i + 1)
-            _sync(device)
-            step_s[name] = (clock() - t0) / args.repeats
+        step, step_s[name], mem = timed_training_steps(
+            lambda i: fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank, conditions),
+            opt, args.repeats, device)
         peak_mib = mem.mib if device.type == "cuda" else peak_rss_mib(lambda: step(args.repeats + 1))
         _progress(f"fine {name}: train step {step_s[name]:.3g} s, peak +{peak_mib:.0f} MiB")
         params = count_parameters(model) / 1e6
@@ -298,21 +311,9 @@ def bench_coarse(args) -> list[Row]:
         _sync(device)
         structure_s = clock() - t0
         opt = make_optimizer(model)
-
-        def step(i: int) -> None:
-            loss = coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], structures=cache)
-            opt.zero_grad(set_to_none=True)
-            loss["loss"].mean().backward()
-            opt.step()
-
-        step(0)                                    # warm-up (allocations, optimiser state)
-        _sync(device)
-        with PeakMemory(device) as mem:
-            t0 = clock()
-            for i in range(args.repeats):
-                step(i + 1)
-            _sync(device)
-            step_s[name] = (clock() - t0) / args.repeats
+        _, step_s[name], mem = timed_training_steps(
+            lambda i: coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], structures=cache),
+            opt, args.repeats, device)
         rows += [
             Row("coarse", name, "parameters", count_parameters(model) / 1e6, "M",
                 f"width x{cfg.width_multiplier}, voxels x{cfg.voxel_resolution_multiplier}, K={k}, R={res}"),

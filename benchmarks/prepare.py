@@ -29,9 +29,9 @@ from pointuv.config import DataConfig  # noqa: E402
 from pointuv.data.atlas import unwrap  # noqa: E402
 from pointuv.data.prepare import prepare_shape  # noqa: E402
 from pointuv.data.sources import SourceItem  # noqa: E402
-from pointuv.data.textured_mesh import obj_text  # noqa: E402
+from pointuv.data.textured_mesh import write_obj_mtl  # noqa: E402
 from pointuv.data.toyset import generate_toy, value_noise  # noqa: E402
-from pointuv.io import atomic_write_text, save_png  # noqa: E402
+from pointuv.io import save_png  # noqa: E402
 
 REFERENCE_XATLAS = {5000: 0.4, 20000: 4.7}
 
@@ -55,8 +55,7 @@ def write_textured(mesh: trimesh.Trimesh, folder: Path, name: str) -> Path:
     atlas = unwrap(np.asarray(mesh.vertices), np.asarray(mesh.faces, np.int64), 512, 2)
     rng = np.random.default_rng(0)
     save_png(folder / f"{name}.png", rng.random((512, 512, 3)))
-    atomic_write_text(folder / f"{name}.mtl", f"newmtl material0\nKd 1 1 1\nmap_Kd {name}.png\n")
-    return atomic_write_text(folder / f"{name}.obj", obj_text(atlas.vertices, atlas.uv, atlas.faces, f"{name}.mtl"))
+    return write_obj_mtl(folder / f"{name}.obj", atlas.vertices, atlas.uv, atlas.faces, f"{name}.png")[0]
 
 
 def main() -> int:

@@ -93,6 +93,16 @@ def resolve_inception_weights(path: str | Path | None = None, sha1: str = INCEPT
     return candidate
 
 
+def inception_weights_sha1(path: str | Path | None = None, sha1: str = INCEPTION_SHA1) -> str:
+    """sha1 of the Inception weights file `resolve_inception_weights(path, sha1)` finds (what a
+    metrics file records as `weights.inception_sha1`).
+
+    Raises:
+        WeightsError: as `resolve_inception_weights`.
+    """
+    return file_sha1(resolve_inception_weights(path, sha1))
+
+
 @lru_cache(maxsize=2)
 def _load_torchscript(path: str) -> torch.jit.ScriptModule:
     with warnings.catch_warnings():

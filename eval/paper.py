@@ -23,6 +23,8 @@ TABLE2_ORDER = ("pointuv-no-fine", "uv-diffusion", "pointuv-coarse-cond", "point
 TABLE3_ORDER = ("pointuv", "texturify", "pvd-tex", "texture-fields", "uv-diffusion")
 # The paper's chosen condition truncation (section 3.2, Fig. 7).
 PAPER_T_C = 0.4
+# The paper's own method: every other is paired with it in the tables' "vs Point-UV" columns.
+VS_METHOD = "pointuv"
 NOT_MEASURABLE = "not measurable (user study)"
 
 

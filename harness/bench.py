@@ -75,6 +75,9 @@ from typing import Any, Sequence
 from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
 from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
+from eval.cache import EvalCache
+from eval.features import inception_weights_sha1
+from eval.protocol import protocol_from_config
 from eval.schema import (METRICS_FILE, Artifacts, FeatureFile, FidKid, Lpips, MethodResult, MetricsFile, StageRecord,
                          Sweep, SweepPoint, load_metrics, save_metrics)
 from harness import records as run_records
@@ -110,16 +113,11 @@ class Bench:
     gate) constructs `Bench(cfg, opts, BenchData(...))` directly.
     """
 
-    def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None):
-        from eval.cache import EvalCache
-        from eval.protocol import protocol_from_config
-
-        cfg = resolve_bench(cfg)          # bench.methods / lpips_methods not set: the registry's
-        self.cfg = cfg
+    def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None,
+                 _checked: tuple[Config, Any] | None = None):
+        # `prepare` passes the config and protocol it checked already: the checks run once per bench
+        self.cfg, self.protocol = _checked or _checked_run(cfg)
         self.opts = opts
-        self.protocol = protocol_from_config(cfg.eval)
-        check_config(cfg, self.protocol)
-        check_precision(cfg.bench.precision, cfg.bench.tf32)
         self.runner = runner or stage_runner(Path(opts.out), quiet=opts.quiet, progress=opts.progress)
         # rank 0 claims the folder (under torchrun the others work inside it)
         self.out = claim_run_folder(Path(opts.out)) if self.runner.is_main else Path(opts.out)
@@ -136,12 +134,7 @@ class Bench:
     @classmethod
     def prepare(cls, cfg: Config, opts: BenchOptions) -> "Bench":
         """Check the config, then make the run's dataset (stages toyset, prepare) and the bench."""
-        from eval.protocol import protocol_from_config
-
-        cfg = resolve_bench(cfg)          # so the config saved beside the run lists its methods
-        protocol = protocol_from_config(cfg.eval)
-        check_config(cfg, protocol)
-        check_precision(cfg.bench.precision, cfg.bench.tf32)
+        cfg, protocol = _checked_run(cfg)
         out = Path(opts.out)
         runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
         if runner.is_main:                # under torchrun rank 0 alone owns the folder's shared files
@@ -149,7 +142,7 @@ class Bench:
             save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
         data = prepare_bench_data(cfg, runner, out, opts.data, opts.source, opts.progress)
-        return cls(cfg, opts, data, runner)
+        return cls(cfg, opts, data, runner, _checked=(cfg, protocol))
 
     @property
     def dataset(self):
@@ -431,10 +424,8 @@ class Bench:
     @property
     def weights_sha1(self) -> str:
         if self._weights_sha1 is None:
-            from eval.features import file_sha1, resolve_inception_weights
-
-            path = resolve_inception_weights(self.cfg.eval.inception_weights or None, self.protocol.weights_sha1)
-            self._weights_sha1 = file_sha1(path)
+            self._weights_sha1 = inception_weights_sha1(self.cfg.eval.inception_weights or None,
+                                                        self.protocol.weights_sha1)
         return self._weights_sha1
 
     def metrics_file(self, methods: dict[str, MethodResult], test_ids: dict[str, list[str]], sweep: Sweep | None,
@@ -507,6 +498,17 @@ class Bench:
             self.runner.times.append(StageTime("report", "report", time.perf_counter() - t0, "ran"))
             self.runner.log(f"report: {len(rep.tables)} tables, {len(rep.figures)} figures -> {rep.out_dir}")
         return mf
+
+
+def _checked_run(cfg: Config) -> tuple[Config, Any]:
+    """The run's config with the registry's method lists where it sets none (so the config saved
+    beside the run lists its methods), and its protocol, both checked (`harness.plan.check_config`,
+    `pointuv.precision.check_precision`) before anything runs."""
+    cfg = resolve_bench(cfg)
+    protocol = protocol_from_config(cfg.eval)
+    check_config(cfg, protocol)
+    check_precision(cfg.bench.precision, cfg.bench.tf32)
+    return cfg, protocol
 
 
 # --------------------------------------------------------------------------- CLI

@@ -178,6 +178,7 @@ def run_render(args) -> int:
 
 def run_metrics(args) -> int:
     from eval.api import compute_metrics, folder_features
+    from eval.features import inception_weights_sha1
     from pointuv.io import atomic_write_json
 
     cfg, protocol = _protocol(args)
@@ -191,7 +192,8 @@ def run_metrics(args) -> int:
         notes.append(f"real images are {shape_r[0]}x{shape_r[1]}, generated {shape_f[0]}x{shape_f[1]}; both are resized to "
                      f"{protocol.feature_size}")
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    res = compute_metrics(real, fake, protocol, _weights_sha1(cfg, protocol), boot, cfg.bootstrap_seed, notes,
+    res = compute_metrics(real, fake, protocol, inception_weights_sha1(cfg.inception_weights or None,
+                                                                       protocol.weights_sha1), boot, cfg.bootstrap_seed, notes,
                           group_unit="images")
     print(res.summary())
     if args.json:
@@ -206,12 +208,6 @@ def _first_size(folder) -> tuple[int, int]:
     first = min(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
     h, w = read_image(first)[0].shape[:2]
     return w, h
-
-
-def _weights_sha1(cfg, protocol) -> str:
-    from eval.features import file_sha1, resolve_inception_weights
-
-    return file_sha1(resolve_inception_weights(cfg.inception_weights or None, protocol.weights_sha1))
 
 
 # --------------------------------------------------------------------------- evaluate

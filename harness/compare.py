@@ -36,12 +36,13 @@ import pandas as pd
 from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_mean, sign_flip_fid_kid
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
+from pointuv.errors import PointUVError
 
 FEATURES_DIR = "features"
 REAL_SET = "real"
 
 
-class CompareError(ValueError):
+class CompareError(PointUVError, ValueError):
     """Two runs (or a run and a candidate) that cannot be compared pairwise, with the reason."""
 
 

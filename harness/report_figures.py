@@ -22,13 +22,14 @@ from PIL import Image  # noqa: E402
 
 from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
+from pointuv.errors import PointUVError  # noqa: E402
 from pointuv.io import load_rgb  # noqa: E402
 from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
 
 THUMB = 160          # pixels per image cell in image grids
 
 
-class MissingArtifact(FileNotFoundError):
+class MissingArtifact(PointUVError, FileNotFoundError):
     """An image a figure needs is not in the run folder."""
 
 

@@ -7,12 +7,10 @@ else the method registry's (`pointuv.methods.registry`).
 from __future__ import annotations
 
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
-from eval.paper import KID_SCALE, ordered
+from eval.paper import KID_SCALE, VS_METHOD, ordered
 from eval.schema import MetricsFile
 from pointuv.methods.registry import REFERENCES, label_of, role_of
 
-# The method every other is paired with in the "vs Point-UV" column.
-VS_METHOD = "pointuv"
 MEAN_COLOUR = "mean-colour"
 NOISE = "noise"
 # The reference rows every method is tested against ("better than noise / mean colour: p").

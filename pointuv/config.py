@@ -14,8 +14,6 @@ a method never touches this file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -23,6 +21,7 @@ from typing import Any, Literal, Sequence
 import yaml
 
 from pointuv.errors import PointUVError, path_problem
+from pointuv.io import atomic_write_text, content_hash
 from pointuv.typed import build, merge
 
 
@@ -464,14 +463,11 @@ def validate_config(cfg: Config, where: str = "config") -> None:
 
 
 def config_hash(cfg: Any) -> str:
-    """Short, stable content hash of a config (or any dataclass / mapping)."""
-    payload = to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg
-    blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha1(blob).hexdigest()[:16]
+    """Short, stable content hash of a config (or any dataclass / mapping): `pointuv.io.content_hash`
+    of its mapping (16 hex digits)."""
+    return content_hash(to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg)
 
 
 def save_config(cfg: Config, path: str | Path) -> Path:
     """Write the resolved config as YAML, atomically."""
-    from pointuv.io import atomic_write_text
-
     return atomic_write_text(Path(path), yaml.safe_dump(to_dict(cfg), sort_keys=False))

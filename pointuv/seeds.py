@@ -28,7 +28,7 @@ STYLE_DRAW = 2      # Point-UV: the uniform style label of a texture (pointuv.me
 COARSE_STYLE_DRAW = 0x57F1E  # the coarse stage's own style draw when called without labels (pointuv.stages.coarse)
 
 # String tags of streams keyed by text (hashed together with the run seed and a shape id).
-RENDER_BANK = "render-bank"  # the rendering loss's fixed views per shape (pointuv.stages.render_loss)
+RENDER_BANK = "render-bank"  # the rendering loss's fixed views per shape (`render_bank_seed`)
 # Camera streams of the evaluation protocol (eval.protocol.Protocol.camera_stream): one shared
 # stream when cameras are paired, else one for the real render and one per generated sample.
 CAMERA_SHARED = "shared"
@@ -53,3 +53,16 @@ def string_key(text: str) -> int:
 def texture_seed(seed: int, shape_id: str, sample_index: int) -> int:
     """Seed of generated texture `sample_index` of shape `shape_id` under run seed `seed`."""
     return derive_seed(TEXTURE, seed, string_key(shape_id), sample_index)
+
+
+def render_bank_seed(shape_id: str, seed: int) -> int:
+    """Seed of a shape's view bank in the rendering loss (pointuv.stages.render_loss): from
+    (seed, shape id) only: sha1("render-bank:<seed>:<shape id>")[:8] little-endian, >> 1."""
+    return int.from_bytes(hashlib.sha1(f"{RENDER_BANK}:{seed}:{shape_id}".encode()).digest()[:8], "little") >> 1
+
+
+def view_seed(protocol: str, camera_seed: int, stream: str, shape_id: str, view: int) -> int:
+    """64-bit seed of one protocol view (eval.protocol.Protocol.cameras):
+    sha256("<protocol>|<camera_seed>|<stream>|<shape id>|<view>")[:8] little-endian."""
+    key = f"{protocol}|{camera_seed}|{stream}|{shape_id}|{int(view)}".encode()
+    return int.from_bytes(hashlib.sha256(key).digest()[:8], "little")

@@ -5,12 +5,12 @@ from fine_fixtures import fake_gbuffer, plane_shape
 
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import dilate_outside_mask
+from pointuv.seeds import render_bank_seed
 from pointuv.stages.render_loss import (
     RenderBank,
     crop_origins,
     random_cameras,
     rendering_loss,
-    shape_seed,
 )
 
 
@@ -75,7 +75,7 @@ def test_bank_patches_lie_in_the_object_box_and_are_seeded_per_shape():
         assert torch.equal(getattr(other.patches(shape), k), getattr(p, k))
     moved = RenderBank(views=3, crops=2, resolution=40, crop=12, seed=7, gbuffer_fn=CountingRenderer())
     assert not torch.equal(moved.patches(plane_shape(shape_id="zzz")).uv, p.uv)
-    assert shape_seed("plane", 7) != shape_seed("plane", 8)
+    assert render_bank_seed("plane", 7) != render_bank_seed("plane", 8)
 
 
 def test_bank_draw_distinct_patches_and_errors():

@@ -52,6 +52,7 @@ from pointuv.data.sources import PrepareError, SourceItem
 from pointuv.data.shape import (
     CLIP_DIM, CLIP_FILES, META_FILE, NORMALISATION_NONE, STYLE_FILE, TEXTURE_HOM_FILE,
 )
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_path, atomic_write_json, load_rgb, save_png
 
 READER_VERSION = 1
@@ -65,7 +66,7 @@ SPLITS, EXTRA_SPLITS = ("train", "test"), ("train_text", "test_text")
 CLIP_DIRS = {"text": "clip_text_data", "image": "clip_image_data"}
 
 
-class AuthorsError(ValueError):
+class AuthorsError(PointUVError, ValueError):
     """A file of the authors' release that is missing, unreadable or malformed (message names it)."""
 
 

@@ -32,12 +32,13 @@ import numpy as np
 import torch
 
 from pointuv.data.textured_mesh import texture_hwc
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_save_npz, atomic_write_json, load_rgb, save_png
 
 SAMPLES_FILE = "samples.json"
 
 
-class SampleFolderError(ValueError):
+class SampleFolderError(PointUVError, ValueError):
     """A sample folder, texture or manifest that is missing or malformed (names the file)."""
 
 

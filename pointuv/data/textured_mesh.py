@@ -20,7 +20,15 @@ import numpy as np
 
 from pointuv.io import atomic_write_bytes, atomic_write_text, save_png
 
-MTL_TEXT = "newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
+
+
+def mtl_text(texture_name: str = "texture.png") -> str:
+    """The one material of every OBJ the project writes: white, diffuse map `texture_name`
+    (a file beside the MTL)."""
+    return f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {texture_name}\n"
+
+
+MTL_TEXT = mtl_text()
 
 
 def obj_text(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, mtl_name: str = "model.mtl") -> str:
@@ -35,6 +43,15 @@ def obj_text(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, mtl_name: 
     f1 = np.asarray(faces, np.int64) + 1
     f = "".join("f %d/%d %d/%d %d/%d\n" % (a, a, b, b, c, c) for a, b, c in f1)
     return head + v + vt + "s off\n" + f
+
+
+def write_obj_mtl(obj: str | Path, vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray,
+                  texture_name: str) -> list[Path]:
+    """`obj` (see `obj_text`) and the MTL of the same stem beside it (`mtl_text(texture_name)`),
+    each atomically; returns [obj, mtl]."""
+    obj = Path(obj)
+    mtl = obj.with_suffix(".mtl")
+    return [atomic_write_text(obj, obj_text(vertices, uv, faces, mtl.name)), atomic_write_text(mtl, mtl_text(texture_name))]
 
 
 def texture_hwc(texture) -> np.ndarray:
@@ -58,8 +75,7 @@ def write_textured_mesh(folder: str | Path, vertices: np.ndarray, faces: np.ndar
     """
     folder = Path(folder)
     image = texture_hwc(texture)
-    written = [atomic_write_text(folder / "model.obj", obj_text(vertices, uv, faces)),
-               atomic_write_text(folder / "model.mtl", MTL_TEXT),
+    written = [*write_obj_mtl(folder / "model.obj", vertices, uv, faces, "texture.png"),
                save_png(folder / "texture.png", image)]
     if glb:
         import trimesh

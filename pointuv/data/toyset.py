@@ -39,8 +39,9 @@ import trimesh
 
 from pointuv.config import ToysetConfig, load_config
 from pointuv.data.atlas import rasterize, texel_points, unwrap
+from pointuv.data.textured_mesh import write_obj_mtl
 from pointuv.data.transfer import dilate
-from pointuv.io import atomic_write_json, atomic_write_text, save_png, sha1_file
+from pointuv.io import atomic_write_json, save_png, sha1_file
 
 TOYSET_VERSION = 2
 TOYSET_MANIFEST = "toyset.json"
@@ -351,14 +352,11 @@ def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels:
 
 def write_toy(toy: ToyShape, out: Path, texture_resolution: int) -> list[Path]:
     """Write OUT/<category>/<name>.obj/.mtl/.png (atomically); returns the paths."""
-    from pointuv.data.textured_mesh import obj_text
-
     atlas, texture = bake_texture(toy, texture_resolution)
     d = Path(out) / toy.category
     obj, mtl, png = d / f"{toy.name}.obj", d / f"{toy.name}.mtl", d / f"{toy.name}.png"
     save_png(png, texture)
-    atomic_write_text(mtl, f"newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {png.name}\n")
-    atomic_write_text(obj, obj_text(atlas.vertices, atlas.uv, atlas.faces, mtl.name))
+    write_obj_mtl(obj, atlas.vertices, atlas.uv, atlas.faces, png.name)
     return [obj, mtl, png]
 
 

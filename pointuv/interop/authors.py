@@ -54,12 +54,14 @@ from typing import Callable, Mapping
 
 import torch
 
+from pointuv.errors import PointUVError
+
 KEYS_FILE = Path(__file__).with_name("authors_keys.json")
 NETWORKS = ("coarse_unconditional", "coarse_clip", "fine_unconditional", "fine_clip")
 PREFIX = "module."  # DataParallel / DDP wrappers (their EMA copies have none; tolerated)
 
 
-class AuthorsMappingError(ValueError):
+class AuthorsMappingError(PointUVError, ValueError):
     """A state dict that does not map onto the other side's network; the message lists the keys."""
 
 

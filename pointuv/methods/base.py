@@ -33,6 +33,7 @@ from torch import nn
 
 from pointuv.config import Config, apply_overrides, config_hash, from_dict, to_dict
 from pointuv.data.shape import PreparedShape
+from pointuv.errors import PointUVError
 
 
 @dataclasses.dataclass
@@ -40,7 +41,7 @@ class NoOptions:
     """Methods with no options of their own."""
 
 
-class UnknownKnobError(TypeError):
+class UnknownKnobError(PointUVError, TypeError):
     """A sampling knob the method does not declare in `SAMPLING_KNOBS`."""
 
 

@@ -17,8 +17,6 @@ the face ids.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -26,7 +24,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pointuv.io import atomic_path, load_npz_or_none, sha1_array
+from pointuv.io import atomic_path, content_hash, load_npz_or_none, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
 
@@ -37,10 +35,8 @@ GBUFFER_FORMAT = 1   # bump when the meaning or layout of cached G-buffers chang
 def mesh_hash(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> str:
     """sha1 of the geometry and atlas as float64 / int64 (so float32 and float64 copies of the
     same values hash alike)."""
-    h = hashlib.sha1()
-    for a, dt in ((vertices, np.float64), (faces, np.int64), (uv, np.float64)):
-        h.update(sha1_array(np.asarray(a, dt)).encode())
-    return h.hexdigest()
+    return content_hash([sha1_array(np.asarray(a, dt)) for a, dt in ((vertices, np.float64), (faces, np.int64),
+                                                                       (uv, np.float64))], None)
 
 
 def cameras_key(cameras: Sequence[Camera]) -> list[list[float]]:
@@ -51,7 +47,7 @@ def cameras_key(cameras: Sequence[Camera]) -> list[list[float]]:
 def gbuffer_key(mesh_sha1: str, cameras: Sequence[Camera], resolution: int, backend: str) -> str:
     payload = {"format": GBUFFER_FORMAT, "mesh": mesh_sha1, "cameras": cameras_key(cameras),
                "resolution": int(resolution), "backend": backend}
-    return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+    return content_hash(payload, None)
 
 
 # --------------------------------------------------------------------------- visibility

@@ -23,8 +23,6 @@ mesh and every bank parameter.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Sequence
@@ -34,10 +32,10 @@ import torch
 
 from pointuv.config import FineConfig
 from pointuv.data.shape import PreparedShape
-from pointuv.io import atomic_save_npz, sha1_array
+from pointuv.io import atomic_save_npz, content_hash, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
-from pointuv.seeds import RENDER_BANK
+from pointuv.seeds import render_bank_seed
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -133,11 +131,6 @@ def _qualified_name(fn: Callable) -> str:
     return f"{obj.__module__}.{obj.__qualname__}"
 
 
-def shape_seed(shape_id: str, seed: int) -> int:
-    """Seed of a shape's view bank: from (seed, shape id) only, never from iteration order."""
-    return int.from_bytes(hashlib.sha1(f"{RENDER_BANK}:{seed}:{shape_id}".encode()).digest()[:8], "little") >> 1
-
-
 class RenderBank:
     """Per-shape patches of the rendering loss (see the module docstring).
 
@@ -195,7 +188,7 @@ class RenderBank:
             return self._banks[key]
         bank = self._load(shape) if self.cache_dir is not None else None
         if bank is None:
-            g = torch.Generator().manual_seed(shape_seed(shape.shape_id, self.seed))
+            g = torch.Generator().manual_seed(render_bank_seed(shape.shape_id, self.seed))
             bank = random_patches(shape, random_cameras(self.views, g), self.crops, self.resolution, self.crop, g, self.gbuffer_fn)
             if self.cache_dir is not None:
                 self._save(shape, bank)
@@ -230,7 +223,7 @@ class RenderBank:
             "resolution": self.resolution, "crop": self.crop, "seed": self.seed,
             "renderer": _qualified_name(self.gbuffer_fn),
         }
-        key = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
+        key = content_hash(spec, 20)
         return self.cache_dir / f"{key}.npz"
 
     def _load(self, shape: PreparedShape) -> GBuffer | None:
