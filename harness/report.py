@@ -20,6 +20,9 @@ Which table a method sits in and its row label come from the method registry (it
 label, `pointuv.methods.registry`); the paper's row orders, categories and KID scale from
 `eval.paper`. A method this code has never heard of still lands in the right table.
 
+The page is walked once (`report_sections`: tables, figures, notes, skipped items, times); the
+Markdown (`report.md`) and HTML (`index.html`) writers each render that one list.
+
 CLI: `pointuv report RUN_DIR [--out DIR]`.
 
 The module is one concept (tables from one metrics.json, and their writers) and is longer than
@@ -464,8 +467,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
             continue
         figures[name] = rf.save_figure(fig, out / "figures" / f"{name}.png")
         files.append(figures[name])
-    files.append(atomic_write_text(out / "report.md", _report_md(m, tables, figures, missing, out)))
-    files.append(atomic_write_text(out / "index.html", _report_html(m, tables, figures, missing)))
+    sections = report_sections(m, tables, figures, missing)
+    files.append(atomic_write_text(out / "report.md", _report_md(m, sections, out)))
+    files.append(atomic_write_text(out / "index.html", _report_html(m, sections)))
     if metrics_path.resolve() != (out / METRICS_FILE).resolve():
         from pointuv.io import atomic_path
 
@@ -496,30 +500,63 @@ def copy_feature_files(m: MetricsFile, run: Path, out: Path) -> list[Path]:
     return written
 
 
-def _timings_md(m: MetricsFile) -> str:
-    if not m.timings:
-        return ""
-    df = pd.DataFrame([{"stage": k, "seconds": f"{v:.1f}"} for k, v in m.timings.items()]
-                      + [{"stage": "total", "seconds": f"{sum(m.timings.values()):.1f}"}])
-    return "### Time per stage\n\n" + to_markdown(df) + "\n"
+@dataclass
+class Section:
+    """One section of the report page, as both writers show it.
+
+    kind "table": `frame` is the table's wide frame (`stem` its files); "heading": a title
+    only; "figure": `image` is the PNG or None (`missing` says why); "list": `items` are its
+    bullet lines; "timings": `frame` is the seconds per stage.
+    """
+
+    kind: str
+    title: str
+    anchor: str = ""
+    notes: list[str] = field(default_factory=list)
+    frame: pd.DataFrame | None = None
+    stem: str = ""
+    image: Path | None = None
+    missing: str = ""
+    items: list[str] = field(default_factory=list)
 
 
-def _report_md(m: MetricsFile, tables: list[Table], figures: dict[str, Path], missing: dict[str, str], out: Path) -> str:
-    parts = [f"# pointuv report: {m.run_name}\n", *(f"- {h}" for h in m.header_lines()), ""]
-    for t in tables:
-        parts += [f"## {t.title}\n", *(f"_{n}_  " for n in t.notes), "", to_markdown(t.wide), "",
-                  f"Files: `{t.name}.md`, `{t.name}.csv`, `{t.name}.tex`\n"]
-    parts.append("## Figures\n")
-    for name, (title, _) in FIGURES.items():
-        if name in figures:
-            parts.append(f"### {title}\n\n![{title}]({figures[name].relative_to(out).as_posix()})\n")
-        else:
-            parts.append(f"### {title}\n\n_not drawn: {missing.get(name, '')}_\n")
+def report_sections(m: MetricsFile, tables: list[Table], figures: dict[str, Path],
+                    missing: dict[str, str]) -> list[Section]:
+    """The report's sections in page order: tables, figures, notes, skipped items, time per stage."""
+    out = [Section("table", t.title, t.name, list(t.notes), t.wide, t.name) for t in tables]
+    out.append(Section("heading", "Figures"))
+    out += [Section("figure", title, f"fig-{name}", image=figures.get(name), missing=missing.get(name, ""))
+            for name, (title, _) in FIGURES.items()]
     if m.notes:
-        parts.append("## Notes\n\n" + "\n".join(f"- {n}" for n in m.notes) + "\n")
+        out.append(Section("list", "Notes", items=list(m.notes)))
     if m.skipped:
-        parts.append("## Skipped items\n\n" + "\n".join(f"- {s.stage}: {s.item}: {s.reason}" for s in m.skipped) + "\n")
-    parts.append(_timings_md(m))
+        out.append(Section("list", "Skipped items", items=[f"{s.stage}: {s.item}: {s.reason}" for s in m.skipped]))
+    if m.timings:
+        out.append(Section("timings", "Time per stage",
+                           frame=pd.DataFrame([{"stage": k, "seconds": f"{v:.1f}"} for k, v in m.timings.items()])))
+    return out
+
+
+def _report_md(m: MetricsFile, sections: list[Section], out: Path) -> str:
+    parts = [f"# pointuv report: {m.run_name}\n", *(f"- {h}" for h in m.header_lines()), ""]
+    for sec in sections:
+        if sec.kind == "heading":
+            parts.append(f"## {sec.title}\n")
+        elif sec.kind == "table":
+            parts += [f"## {sec.title}\n", *(f"_{n}_  " for n in sec.notes), "", to_markdown(sec.frame), "",
+                      f"Files: `{sec.stem}.md`, `{sec.stem}.csv`, `{sec.stem}.tex`\n"]
+        elif sec.kind == "figure":
+            body = (f"![{sec.title}]({sec.image.relative_to(out).as_posix()})" if sec.image is not None
+                    else f"_not drawn: {sec.missing}_")
+            parts.append(f"### {sec.title}\n\n{body}\n")
+        elif sec.kind == "list":
+            parts.append(f"## {sec.title}\n\n" + "\n".join(f"- {x}" for x in sec.items) + "\n")
+    timings = next((sec for sec in sections if sec.kind == "timings"), None)
+    if timings is not None:
+        total = pd.DataFrame([{"stage": "total", "seconds": f"{sum(m.timings.values()):.1f}"}])
+        parts.append(f"### {timings.title}\n\n" + to_markdown(pd.concat([timings.frame, total], ignore_index=True)) + "\n")
+    else:
+        parts.append("")
     return "\n".join(parts) + "\n"
 
 
@@ -538,32 +575,30 @@ def _png_data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
-def _report_html(m: MetricsFile, tables: list[Table], figures: dict[str, Path], missing: dict[str, str]) -> str:
+def _report_html(m: MetricsFile, sections: list[Section]) -> str:
     e = html.escape
     warn = [h for h in m.header_lines() if "uncalibrated" in h or "comparable" in h]
     body = io.StringIO()
     body.write(f"<h1>pointuv report: {e(m.run_name)}</h1>\n")
     body.write("".join(f'<div class="warn">{e(w)}</div>\n' for w in warn))
     body.write("<ul>" + "".join(f"<li>{e(h)}</li>" for h in m.header_lines() if h not in warn) + "</ul>\n")
-    for t in tables:
-        body.write(f'<h2 id="{t.name}">{e(t.title)}</h2>\n')
-        body.write("".join(f'<p class="note">{e(n)}</p>\n' for n in t.notes))
-        body.write(t.wide.to_html(index=False, classes="metrics", border=0, escape=True) + "\n")
-    body.write("<h2>Figures</h2>\n")
-    for name, (title, _) in FIGURES.items():
-        body.write(f'<h3 id="fig-{name}">{e(title)}</h3>\n')
-        if name in figures:
-            body.write(f'<img class="figure" alt="{e(title)}" src="{_png_data_uri(figures[name])}">\n')
-        else:
-            body.write(f'<p class="note">not drawn: {e(missing.get(name, ""))}</p>\n')
-    if m.notes:
-        body.write("<h2>Notes</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in m.notes) + "</ul>\n")
-    if m.skipped:
-        body.write("<h2>Skipped items</h2><ul>" + "".join(
-            f"<li>{e(s.stage)}: {e(s.item)}: {e(s.reason)}</li>" for s in m.skipped) + "</ul>\n")
-    if m.timings:
-        df = pd.DataFrame([{"stage": k, "seconds": f"{v:.1f}"} for k, v in m.timings.items()])
-        body.write("<h2>Time per stage</h2>\n" + df.to_html(index=False, classes="metrics", border=0) + "\n")
+    for sec in sections:
+        if sec.kind == "heading":
+            body.write(f"<h2>{e(sec.title)}</h2>\n")
+        elif sec.kind == "table":
+            body.write(f'<h2 id="{sec.anchor}">{e(sec.title)}</h2>\n')
+            body.write("".join(f'<p class="note">{e(n)}</p>\n' for n in sec.notes))
+            body.write(sec.frame.to_html(index=False, classes="metrics", border=0, escape=True) + "\n")
+        elif sec.kind == "figure":
+            body.write(f'<h3 id="{sec.anchor}">{e(sec.title)}</h3>\n')
+            if sec.image is not None:
+                body.write(f'<img class="figure" alt="{e(sec.title)}" src="{_png_data_uri(sec.image)}">\n')
+            else:
+                body.write(f'<p class="note">not drawn: {e(sec.missing)}</p>\n')
+        elif sec.kind == "list":
+            body.write(f"<h2>{e(sec.title)}</h2><ul>" + "".join(f"<li>{e(x)}</li>" for x in sec.items) + "</ul>\n")
+        elif sec.kind == "timings":
+            body.write(f"<h2>{sec.title}</h2>\n" + sec.frame.to_html(index=False, classes="metrics", border=0) + "\n")
     return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>pointuv report: {e(m.run_name)}</title><style>{_CSS}</style></head>\n"
             f"<body>\n{body.getvalue()}</body></html>\n")
