@@ -232,8 +232,8 @@ def bench_fine(args) -> list[Row]:
         cond_s = clock() - t0
         opt = make_optimizer(model)
         step, step_s[name], mem = timed_training_steps(
-            lambda i: fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank, conditions),
-            opt, args.repeats, device)
+            lambda i: fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank,
+                                         conditions), opt, args.repeats, device)
         peak_mib = mem.mib if device.type == "cuda" else peak_rss_mib(lambda: step(args.repeats + 1))
         _progress(f"fine {name}: train step {step_s[name]:.3g} s, peak +{peak_mib:.0f} MiB")
         params = count_parameters(model) / 1e6
@@ -248,7 +248,7 @@ def bench_fine(args) -> list[Row]:
         ]
 
         if args.no_sampling:
-            del model, opt, bank
+            model = opt = bank = None     # free them before the next config's
             continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
@@ -269,7 +269,7 @@ def bench_fine(args) -> list[Row]:
         if not (name == "paper" and not args.full_paper and device.type == "cpu"):
             rows.append(Row("fine", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
                             f"{cfg.diffusion.steps} vs {few} steps"))
-        del model, opt, bank
+        model = opt = bank = None     # free them before the next config's
     if len(step_s) == 2:
         rows.append(Row("fine", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
     if "paper" not in args.configs:
@@ -312,8 +312,8 @@ def bench_coarse(args) -> list[Row]:
         structure_s = clock() - t0
         opt = make_optimizer(model)
         _, step_s[name], mem = timed_training_steps(
-            lambda i: coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], structures=cache),
-            opt, args.repeats, device)
+            lambda i: coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)],
+                                           structures=cache), opt, args.repeats, device)
         rows += [
             Row("coarse", name, "parameters", count_parameters(model) / 1e6, "M",
                 f"width x{cfg.width_multiplier}, voxels x{cfg.voxel_resolution_multiplier}, K={k}, R={res}"),
@@ -324,7 +324,7 @@ def bench_coarse(args) -> list[Row]:
         ]
 
         if args.no_sampling:
-            del model, opt
+            model = opt = None            # free them before the next config's
             continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
@@ -341,7 +341,7 @@ def bench_coarse(args) -> list[Row]:
             rows.append(Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"{cfg.diffusion.sampler}, B=1"))
         rows.append(Row("coarse", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
                         f"{cfg.diffusion.steps} vs {few} steps"))
-        del model, opt
+        model = opt = None            # free them before the next config's
     if len(step_s) == 2:
         rows.append(Row("coarse", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
     return rows
@@ -360,8 +360,8 @@ def bench_train(args) -> list[Row]:
     from pointuv.methods.registry import get_method, load_run_config
     from pointuv.train.loop import train_stage
 
-    cfg = load_run_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}", "data.workers=1",
-                                                   "data.test_fraction=0.25"])
+    cfg = load_run_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}",
+                                                      "data.workers=1", "data.test_fraction=0.25"])
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="pointuv-bench-train-") as tmp:
         generate_toyset(cfg.toyset, Path(tmp) / "meshes", progress=False)

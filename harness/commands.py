@@ -192,9 +192,8 @@ def run_metrics(args) -> int:
         notes.append(f"real images are {shape_r[0]}x{shape_r[1]}, generated {shape_f[0]}x{shape_f[1]}; both are resized to "
                      f"{protocol.feature_size}")
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    res = compute_metrics(real, fake, protocol, inception_weights_sha1(cfg.inception_weights or None,
-                                                                       protocol.weights_sha1), boot, cfg.bootstrap_seed, notes,
-                          group_unit="images")
+    weights_sha1 = inception_weights_sha1(cfg.inception_weights or None, protocol.weights_sha1)
+    res = compute_metrics(real, fake, protocol, weights_sha1, boot, cfg.bootstrap_seed, notes, group_unit="images")
     print(res.summary())
     if args.json:
         atomic_write_json(args.json, {**res.to_json(), "mode": "folders", "real": str(args.real), "fake": str(args.fake)})

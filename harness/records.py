@@ -12,8 +12,19 @@ from __future__ import annotations
 from pathlib import Path
 
 from eval.paper import PAPER_CATEGORIES
-from eval.schema import (LPIPS_RANDOM_NOTE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, MethodResult,
-                         MetricsFile, Seeds, Sweep, Weights, code_version)
+from eval.schema import (
+    LPIPS_RANDOM_NOTE,
+    SCHEMA_VERSION,
+    Artifacts,
+    Dataset,
+    FeatureFile,
+    MethodResult,
+    MetricsFile,
+    Seeds,
+    Sweep,
+    Weights,
+    code_version,
+)
 from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import BenchData, dataset_checksum
 from harness.plan import SAMPLE_RULE, flat_ids

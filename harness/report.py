@@ -554,7 +554,8 @@ def _report_md(m: MetricsFile, sections: list[Section], out: Path) -> str:
     timings = next((sec for sec in sections if sec.kind == "timings"), None)
     if timings is not None:
         total = pd.DataFrame([{"stage": "total", "seconds": f"{sum(m.timings.values()):.1f}"}])
-        parts.append(f"### {timings.title}\n\n" + to_markdown(pd.concat([timings.frame, total], ignore_index=True)) + "\n")
+        frame = pd.concat([timings.frame, total], ignore_index=True)
+        parts.append(f"### {timings.title}\n\n" + to_markdown(frame) + "\n")
     else:
         parts.append("")
     return "\n".join(parts) + "\n"

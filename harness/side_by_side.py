@@ -106,7 +106,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "none = every method both runs have, with itself")
     p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
     p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else CSV)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="also write the table here (Markdown if it ends in .md, else CSV)")
     p.set_defaults(func=run)
 
 

@@ -110,7 +110,8 @@ def test_dry_run(capsys):
 
     assert main(["bench", "--config", str(MICRO), "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert f"# {len(_stage_keys(load_run_config(MICRO)))} stages to train" in out and "pointuv@t_c=1 x1" in out and "t_c sweep: [0.0, 0.4, 1.0]" in out
+    assert f"# {len(_stage_keys(load_run_config(MICRO)))} stages to train" in out
+    assert "pointuv@t_c=1 x1" in out and "t_c sweep: [0.0, 0.4, 1.0]" in out
 
 
 # --------------------------------------------------------------------------- end to end

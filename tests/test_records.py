@@ -1,11 +1,10 @@
 """The descriptive records of metrics.json (`harness.records`): what each says of a run."""
-from method_checks import write_synthetic_dataset
-
 from eval.protocol import get_protocol
 from eval.schema import LPIPS_RANDOM_NOTE, Artifacts, FeatureFile
 from harness import records
 from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
 from harness.plan import SAMPLE_RULE
+from method_checks import write_synthetic_dataset
 from pointuv.config import Config, apply_overrides, config_hash
 
 

@@ -11,18 +11,28 @@ from pathlib import Path
 import pytest
 import torch
 
+from eval.paper import load_published
+from eval.protocol import protocol_from_config
+from eval.schema import parse_metrics
 from harness import report as rp
 from harness import report_figures as rf
-from eval.paper import load_published
-from eval.schema import parse_metrics
 from harness.plan import calibration_sets, check_config, describe_plan, plan_sample_sets
 from micro_run import MICRO
-from eval.protocol import protocol_from_config
 from pointuv.config import Config, load_config
 from pointuv.methods import registry
 from pointuv.methods.base import Method
-from pointuv.methods.registry import (METHODS, MethodSpec, RegistryError, ablation_pairs, get_method, label_of,
-                                      load_run_config, register, resolve_bench, role_of)
+from pointuv.methods.registry import (
+    METHODS,
+    MethodSpec,
+    RegistryError,
+    ablation_pairs,
+    get_method,
+    label_of,
+    load_run_config,
+    register,
+    resolve_bench,
+    role_of,
+)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
@@ -171,7 +181,7 @@ def test_default_lists_are_the_registry_lines():
 
 def test_the_registry_refuses_bad_lines(monkeypatch):
     monkeypatch.setitem(METHODS, "not-a-method", MethodSpec("pathlib:Path", "a class that is no Method"))
-    with pytest.raises(RegistryError, match="'not-a-method': target 'pathlib:Path' is not a pointuv.methods.base.Method"):
+    with pytest.raises(RegistryError, match="'not-a-method': target 'pathlib:Path' is not a pointuv.methods.base"):
         get_method("not-a-method", Config())
     monkeypatch.setitem(METHODS, "gone", MethodSpec("pointuv.methods.nowhere:Gone", "a module that is not there"))
     with pytest.raises(RegistryError, match="'gone': target 'pointuv.methods.nowhere:Gone' does not import"):

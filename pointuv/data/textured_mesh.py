@@ -51,7 +51,8 @@ def write_obj_mtl(obj: str | Path, vertices: np.ndarray, uv: np.ndarray, faces: 
     each atomically; returns [obj, mtl]."""
     obj = Path(obj)
     mtl = obj.with_suffix(".mtl")
-    return [atomic_write_text(obj, obj_text(vertices, uv, faces, mtl.name)), atomic_write_text(mtl, mtl_text(texture_name))]
+    return [atomic_write_text(obj, obj_text(vertices, uv, faces, mtl.name)),
+            atomic_write_text(mtl, mtl_text(texture_name))]
 
 
 def texture_hwc(texture) -> np.ndarray:

@@ -180,7 +180,7 @@ def _sample(args: argparse.Namespace, info) -> int:
     device = distributed.resolve_device(args.device)
     models = load_models(method, parse_checkpoints(args.checkpoint), device=device)
 
-    out = claim_output_dir(args.out, "samples", legacy=lambda d: (d / SAMPLES_FILE).is_file())
+    out = claim_output_dir(args.out, "samples", legacy=lambda d: (d / sample_folder.SAMPLES_FILE).is_file())
     fingerprint = {
         "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
         "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),

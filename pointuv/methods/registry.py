@@ -81,7 +81,8 @@ class MethodSpec:
         if self.table3 and not self.bench:
             raise RegistryError("table3 without bench: the bench measures LPIPS only of methods it runs")
         if (self.ablation_of is None) != (self.ablates is None):
-            raise RegistryError("an ablation names both the method it ablates (ablation_of) and the component (ablates)")
+            raise RegistryError("an ablation names both the method it ablates (ablation_of) and the component "
+                                "(ablates)")
 
 
 METHODS: dict[str, MethodSpec] = {}
