@@ -22,6 +22,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import nn
+from tolerances import assert_float_close, layer_stats
 
 from pointuv.config import Config
 from pointuv.data.shape import PreparedDataset, PreparedShape
@@ -247,9 +248,14 @@ def check_checkpoint_roundtrip(method: Method, stage: str, dataset: PreparedData
 
 
 def check_sample_valid_and_deterministic(method: Method, models: dict[str, nn.Module], shapes: Sequence[PreparedShape],
-                                         seeds: Sequence[int], atol: float = 1e-5, **knobs) -> list[torch.Tensor]:
+                                         seeds: Sequence[int], steps: int | None = None, **knobs) -> list[torch.Tensor]:
     """Textures are (3, R_i, R_i) float32, finite, in [0, 1]; equal seeds give equal textures;
-    each texture is the same sampled alone as in the batch (up to `atol`); different seeds differ."""
+    each texture is the same sampled alone as in the batch; different seeds differ.
+
+    steps: network calls per model in one sample where the batch is stacked into one call, so that
+    alone and batched are different computations (`tests/tolerances.py`, the depth being every
+    model's layers times `steps`); None where each shape runs by itself and alone must equal
+    batched bit for bit."""
     assert len(shapes) == len(seeds) >= 2, "give at least two (shape, seed) pairs"
     a = method.sample(models, shapes, seeds, **knobs)
     b = method.sample(models, shapes, seeds, **knobs)
@@ -260,7 +266,12 @@ def check_sample_valid_and_deterministic(method: Method, models: dict[str, nn.Mo
         assert torch.isfinite(tex).all() and tex.min() >= 0 and tex.max() <= 1
         assert torch.equal(tex, again), "same seed, different texture"
     alone = method.sample(models, shapes[-1:], seeds[-1:], **knobs)[0]
-    assert torch.allclose(alone, a[-1], atol=atol), f"batch dependence: max |diff| {float((alone - a[-1]).abs().max()):.3g}"
+    if steps is None:
+        assert torch.equal(alone, a[-1]), f"batch dependence: max |diff| {float((alone - a[-1]).abs().max()):.3g}"
+    else:
+        stats = [layer_stats(m) for m in models.values()]
+        fan_in, layers = max(f for f, _ in stats), sum(n for _, n in stats)
+        assert_float_close(alone, a[-1], terms=max(fan_in, alone[0].numel()), depth=layers * steps, what="batch dependence")
     other = method.sample(models, shapes[:1], [seeds[0] + 1], **knobs)[0]
     assert not torch.equal(other, a[0]), "different seeds gave identical textures"
     return a

@@ -11,6 +11,8 @@ from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.samplers import make_generators
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.models.coarse import CoarseNet
+from tolerances import assert_float_close, layer_stats
+
 from pointuv.stages.coarse import (
     StructureCache,
     coarse_inputs,
@@ -58,6 +60,7 @@ def tiny_cfg(**kw):
     return CoarseConfig(**base)
 
 
+@pytest.mark.numeric
 def test_training_loss_terms_and_determinism():
     torch.manual_seed(0)
     cfg = tiny_cfg()
@@ -72,7 +75,8 @@ def test_training_loss_terms_and_determinism():
     assert torch.allclose(a["loss"], a["mse"] + a["vb"])
     # Sample i depends only on generators[i] (dropout is 0 here).
     alone = coarse_training_loss(model, shapes[1:], sched, cfg, make_generators([6]))
-    assert torch.allclose(alone["loss"], a["loss"][1:], rtol=1e-4)
+    fan_in, layers = layer_stats(model)       # one network call, then a mean over the points
+    assert_float_close(alone["loss"], a["loss"][1:], terms=max(fan_in, 128), depth=layers + 1, what="loss")
     with pytest.raises(ValueError, match="1 generators for 2 shapes"):
         coarse_training_loss(model, shapes, sched, cfg, make_generators([5]))
     a["loss"].mean().backward()
@@ -104,6 +108,7 @@ def test_coarse_stage_overfits_one_shape():
     assert err < 0.1, err
 
 
+@pytest.mark.numeric
 def test_sample_coarse_contract():
     torch.manual_seed(0)
     cfg = tiny_cfg()
@@ -115,9 +120,10 @@ def test_sample_coarse_contract():
     again = sample_coarse(model, shapes, [3, 4], cfg)
     assert all(torch.equal(x, y) for x, y in zip(outs, again))
     alone = sample_coarse(model, shapes[1:], [4], cfg)[0]
-    # Batch-size independent up to float rounding of batched convolutions (~3e-6 per network
-    # call, grown to ~1e-4 over the chain); the noise itself is per-sample.
-    assert torch.allclose(alone, outs[1], atol=1e-3)
+    # Batch-size independent up to float rounding of batched convolutions, once per network call
+    # of the chain; the noise itself is per-sample.
+    fan_in, layers = layer_stats(model)
+    assert_float_close(alone, outs[1], terms=max(fan_in, 128), depth=layers * cfg.diffusion.sample_steps, what="chain")
     assert model.training  # the call restores the mode
 
 
@@ -218,6 +224,7 @@ def test_fixed_variance_x0_config_samples():
     assert set(loss) == {"loss", "mse"}
 
 
+@pytest.mark.numeric
 def test_coarse_stage_maps():
     shape = toy_sphere_shape()
     coarse, smooth = coarse_stage_maps(shape, torch.from_numpy(shape.point_colors))
@@ -231,6 +238,7 @@ def test_coarse_stage_maps():
     gt = torch.from_numpy(shape.texture.transpose(2, 0, 1))
     assert (coarse - gt)[:, m].abs().mean() < 0.05
     # One chart region: the smooth map is a single colour, the mean of the coarse map.
-    assert torch.allclose(smooth[:, m], coarse[:, m].mean(1, keepdim=True).expand(-1, int(m.sum())), atol=1e-5)
+    region_mean = coarse[:, m].mean(1, keepdim=True).expand(-1, int(m.sum()))
+    assert_float_close(smooth[:, m], region_mean, terms=int(m.sum()), what="region mean")
     with pytest.raises(ValueError, match="sphere: point colours \\(5, 3\\) do not match its 128 points"):
         coarse_stage_maps(shape, np.zeros((5, 3)))

@@ -54,12 +54,13 @@ def test_paper_sizes_and_separate_stage_keys():
                            name="pointuv-text")
 
 
+@pytest.mark.numeric
 def test_trains_and_samples_through_the_method_interface(clip_data, trained_text):
     data, _ = clip_data
     run, m = trained_text
     models = load_models(m, run)
     shapes = data.shapes("test")
-    check_sample_valid_and_deterministic(m, models, shapes, seeds=[3, 4])
+    check_sample_valid_and_deterministic(m, models, shapes, seeds=[3, 4], steps=2 * 3)   # guided: 2 calls a step
     # the embedding drives the coarse stage: another row of the same file gives other colours
     fixed = [get_method("pointuv-text", apply_overrides(m.cfg, {"methods.pointuv-text.embedding_row": r})) for r in (0, 1)]
     colors = []

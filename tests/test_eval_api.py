@@ -35,6 +35,7 @@ from eval.resize import quantize, resize_for_features
 from pointuv.cli import main as cli_main
 from pointuv.data.shape import PreparedShape, load_shape
 from pointuv.io import save_png
+from tolerances import assert_float_close, layer_stats
 
 R = 16
 PROTO = get_protocol(resolution=48, views=2)
@@ -189,6 +190,7 @@ def test_feature_sets_round_trip(tmp_path):
     assert FeatureSet.concat([fs, back]).n_images == 8 and fs.n_groups == 2
 
 
+@pytest.mark.numeric
 def test_real_inception_end_to_end_on_two_images(shapes):
     proto = get_protocol(resolution=32, views=1)
     tex = _fake(shapes[:2])
@@ -196,7 +198,8 @@ def test_real_inception_end_to_end_on_two_images(shapes):
     net = InceptionFeatures(proto)
     s = shapes[1]
     direct = net(quantize(render_views(s, tex[(s.shape_id, 0)][None], proto)[0])).numpy()
-    np.testing.assert_allclose(res.fake.features[res.fake.groups == s.shape_id], direct, atol=1e-5)
+    fan_in, layers = layer_stats(net.model)   # one mesh's views alone against the batch of both meshes'
+    assert_float_close(res.fake.features[res.fake.groups == s.shape_id], direct, terms=fan_in, depth=layers, what="features")
     assert np.isfinite(res.fid) and res.fid > 0 and res.real.features.shape == (2, 2048)
 
 

@@ -14,6 +14,7 @@ from eval.metrics import fid_from_features, kid_from_features
 from eval.protocol import INCEPTION_SHA1, get_protocol
 from eval.resize import quantize, resize_clean, resize_for_features, resize_legacy
 from pointuv.io import load_rgb, save_png
+from tolerances import assert_float_close, layer_stats
 
 
 def _images():
@@ -79,10 +80,14 @@ def test_golden_features(feats):
     assert (feats >= 0).all()                                # pool of ReLU activations
 
 
+@pytest.mark.numeric
 def test_features_do_not_depend_on_batch_size_or_call(extractor, feats):
+    # one image a forward against four: oneDNN may block the convolutions otherwise
     one = InceptionFeatures(get_protocol(), batch_size=1)(_images()[:2]).numpy()
-    np.testing.assert_allclose(one, feats[:2], atol=1e-6)
-    np.testing.assert_array_equal(extractor(_images()[:2]).numpy(), feats[:2])
+    fan_in, layers = layer_stats(extractor.model)
+    assert_float_close(one, feats[:2], terms=fan_in, depth=layers, what="batch 1 vs 4")
+    assert_float_close(extractor(_images()[:2]).numpy(), feats[:2], terms=fan_in, depth=layers, what="2 vs 4 images")
+    np.testing.assert_array_equal(extractor(_images()).numpy(), feats)         # the same call again: same bits
 
 
 def test_legacy_resize_changes_features_but_not_much():

@@ -4,6 +4,7 @@ import dataclasses
 import pytest
 import torch
 from fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
+from tolerances import assert_float_close, layer_stats
 
 from pointuv.config import DiffusionConfig, FineConfig
 from pointuv.diffusion.schedule import Schedule, respace, sampling_schedule
@@ -41,6 +42,7 @@ def maps_of(shapes):
 # --------------------------------------------------------------------------- training
 
 
+@pytest.mark.numeric
 def test_noise_scaling_network_input_in_training():
     shapes = [plane_shape(phase=p, shape_id=f"s{p}") for p in (0.0, 1.0, 2.0)]
     model = RecordingModel()
@@ -54,7 +56,8 @@ def test_noise_scaling_network_input_in_training():
         eps = torch.randn(3, 16, 16, generator=g)
         abar = float(sched.alphas_cumprod[t])
         x_t = abar**0.5 * 0.7 * (s.texture_tensor() * 2 - 1) + (1 - abar) ** 0.5 * eps
-        torch.testing.assert_close(x_in[b], x_t / x_t.std(), atol=1e-5, rtol=1e-5)
+        # a std over the map's 3 x 16 x 16 values, then a division
+        assert_float_close(x_in[b], x_t / x_t.std(), terms=x_t.numel(), depth=2, what="x_t / std")
         assert int(model.calls[0]["t"][b]) == t
 
 
@@ -115,6 +118,7 @@ def test_hybrid_condition_in_the_loss_coarse_kept_or_zeroed_smooth_always():
     assert [bool(torch.count_nonzero(c)) for c in seen["coarse"]] == keep
 
 
+@pytest.mark.numeric
 def test_training_loss_is_deterministic_and_per_sample():
     shapes = [plane_shape(phase=p, shape_id=f"s{p}") for p in (0.0, 1.0)]
     torch.manual_seed(0)
@@ -127,7 +131,8 @@ def test_training_loss_is_deterministic_and_per_sample():
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     single = fine_training_loss(model, shapes[1:], sched, TINY, gens([6]), rb, cache)
-    torch.testing.assert_close(single["loss"], a["loss"][1:], atol=1e-6, rtol=1e-5)
+    fan_in, layers = layer_stats(model)       # one network call, then means over the texels
+    assert_float_close(single["loss"], a["loss"][1:], terms=max(fan_in, 3 * 16 * 16), depth=layers + 1, what="loss")
     c = fine_training_loss(model, shapes, sched, TINY, gens([7, 8]), rb, cache)
     assert not torch.equal(c["loss"], a["loss"])
     torch.testing.assert_close(a["loss"], a["mse"] + TINY.render_loss_weight * a["render"])
@@ -269,6 +274,7 @@ def test_noise_scaling_network_input_in_sampling():
         torch.testing.assert_close(c["x"].std(dim=(1, 2, 3)), torch.ones(1))
 
 
+@pytest.mark.numeric
 def test_sampling_deterministic_and_batch_independent():
     shapes = [plane_shape(), plane_shape(phase=1.0, shape_id="b"), plane_shape(32, shape_id="big")]
     coarse, smooth = maps_of(shapes)
@@ -284,7 +290,8 @@ def test_sampling_deterministic_and_batch_independent():
     for a, b in zip(out, again):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     alone = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12], TINY, sample_steps=6)
-    torch.testing.assert_close(alone[0], out[1], atol=1e-5, rtol=0)
+    fan_in, layers = layer_stats(model)       # six network calls of rounding
+    assert_float_close(alone[0], out[1], terms=max(fan_in, 3 * 16 * 16), depth=6 * layers, what="chain")
     other = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [99], TINY, sample_steps=6)
     assert (other[0] - out[1]).abs().max() > 1e-3
     assert model.training                                   # mode restored
@@ -327,6 +334,7 @@ def test_sampling_errors():
         sample_fine(model, [shape], [torch.zeros(3, 8, 8)], smooth, [0], TINY)
 
 
+@pytest.mark.numeric
 def test_training_conditions_from_the_prepared_points():
     from pointuv.stages.fine import training_conditions
 
@@ -336,7 +344,8 @@ def test_training_conditions_from_the_prepared_points():
     assert coarse.shape == smooth.shape == (3, 32, 32)
     assert torch.count_nonzero(coarse[:, ~mask]) == 0 and torch.count_nonzero(smooth[:, ~mask]) == 0
     rows, cols = torch.from_numpy(shape.point_texels).T
-    torch.testing.assert_close(coarse[:, rows, cols].T, torch.from_numpy(shape.point_colors), atol=1e-5, rtol=0)
+    # inverse-distance weights of the 3 nearest points, one of them the point itself
+    assert_float_close(coarse[:, rows, cols].T, torch.from_numpy(shape.point_colors), terms=3, depth=2, what="at points")
     # One 4-connected chart: the smooth map is its mean coarse colour everywhere on it.
     torch.testing.assert_close(smooth[:, mask], coarse[:, mask].mean(1, keepdim=True).expand(-1, int(mask.sum())))
 

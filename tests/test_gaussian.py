@@ -17,6 +17,7 @@ from pointuv.diffusion.gaussian import (
     vb_terms_bpd,
 )
 from pointuv.diffusion.schedule import Schedule, respace
+from tolerances import assert_float_close
 
 
 @pytest.fixture(scope="module")
@@ -102,13 +103,15 @@ def test_interpret_output_clips_and_validates(sched):
         interpret_output(torch.zeros(1, 4, 2), xt, t, sched, "x0", "beta")
 
 
+@pytest.mark.numeric
 def test_normal_kl_matches_torch_distributions():
     g = torch.Generator().manual_seed(2)
     m1, m2 = torch.randn(10, generator=g), torch.randn(10, generator=g)
     lv1, lv2 = torch.randn(10, generator=g), torch.randn(10, generator=g)
     ref = torch.distributions.kl_divergence(
         torch.distributions.Normal(m1, (0.5 * lv1).exp()), torch.distributions.Normal(m2, (0.5 * lv2).exp()))
-    assert torch.allclose(normal_kl(m1, lv1, m2, lv2), ref, atol=1e-5)
+    # elementwise, another formula: a handful of roundings, exp(lv) up to e^2 against terms of 1
+    assert_float_close(normal_kl(m1, lv1, m2, lv2), ref, terms=8, depth=4, what="KL")
 
 
 def test_discretized_likelihood_is_a_distribution():

@@ -7,6 +7,7 @@ import torch
 from eval import lpips_diversity as ld
 from eval.lpips_diversity import LPIPSWeightsError, alexnet_trunk_path, build_lpips, load_trunk, mesh_diversity
 from eval.schema import LPIPS_RANDOM_NOTE
+from tolerances import assert_float_close, layer_stats
 
 
 def _trunk_present() -> bool:
@@ -70,6 +71,7 @@ def test_load_trunk_maps_torchvision_alexnet_weights():
         load_trunk(m.net.net, {"classifier.1.weight": torch.zeros(1)})
 
 
+@pytest.mark.numeric
 def test_identity_zero_symmetry_and_agreement_with_lpips_forward(model):
     imgs = _images(3, 0)
     d = model.pairwise(imgs)
@@ -81,7 +83,8 @@ def test_identity_zero_symmetry_and_agreement_with_lpips_forward(model):
     x = imgs.float() / 255 * 2 - 1
     with torch.inference_mode():
         ref = model.net(x[0:1], x[2:3]).item()
-    assert d[0, 2] == pytest.approx(ref, rel=1e-5)
+    fan_in, layers = layer_stats(model.net)   # three images a forward against two; then a spatial mean
+    assert_float_close(np.float32(d[0, 2]), np.float32(ref), terms=fan_in, depth=layers + 1, what="pairwise")
 
 
 def test_mesh_diversity_is_the_mean_over_pairs_and_views(model):

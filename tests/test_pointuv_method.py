@@ -6,6 +6,7 @@ import torch
 from method_checks import POINTUV_TINY as TINY
 from method_checks import check_checkpoint_roundtrip, check_overfits, check_resume_exact, check_sample_valid_and_deterministic
 from pointuv.config import Config, from_dict
+from tolerances import assert_float_close
 from pointuv.data.maps import region_labels
 from pointuv.methods.base import apply_overrides
 from pointuv.methods.registry import get_method
@@ -142,14 +143,16 @@ def test_variant_reuses_the_shared_coarse_checkpoint(toy_prepared, tiny_cfg, tra
 # --------------------------------------------------------------------------- sampling
 
 
+@pytest.mark.numeric
 def test_cascade_samples_valid_deterministic_batch_independent(toy_prepared, trained):
     data, _ = toy_prepared
     run, m = trained
     models = load_models(m, run)
     shapes = data.shapes("test")
-    check_sample_valid_and_deterministic(m, models, shapes, [11, 12], t_c=0.4)
+    check_sample_valid_and_deterministic(m, models, shapes, [11, 12], steps=3, t_c=0.4)   # 3 steps a stage
 
 
+@pytest.mark.numeric
 def test_intermediates_are_the_coarse_and_smooth_maps(toy_prepared, tiny_cfg, trained):
     data, _ = toy_prepared
     run, _ = trained
@@ -168,7 +171,8 @@ def test_intermediates_are_the_coarse_and_smooth_maps(toy_prepared, tiny_cfg, tr
         for r in np.unique(labels[labels > 0])[:5]:
             region = smooth[:, torch.from_numpy(labels == r)]
             assert torch.allclose(region, region[:, :1].expand_as(region), atol=1e-6)
-            assert torch.allclose(region[:, 0], coarse[:, torch.from_numpy(labels == r)].mean(dim=1), atol=1e-5)
+            inside = coarse[:, torch.from_numpy(labels == r)]
+            assert_float_close(region[:, 0], inside.mean(dim=1), terms=inside.shape[1], what="region mean")
     # the full cascade starts from the same coarse stage for the same seeds
     full = get_method("pointuv", tiny_cfg)
     full.sample(load_models(full, run), shapes, [5, 6])

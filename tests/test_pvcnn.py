@@ -6,6 +6,8 @@ import torch
 
 from pointuv.config import CoarseConfig
 from pointuv.models.coarse import CoarseNet, ShapeEncoder
+from tolerances import assert_float_close, layer_stats
+
 from pointuv.models.pvcnn import PVCNN2, Attention, PVConv, count_parameters, scaled_width, timestep_embedding
 
 
@@ -93,6 +95,7 @@ def test_scaled_width_and_embedding():
     assert timestep_embedding(torch.tensor([3]), 7).shape == (1, 7)
 
 
+@pytest.mark.numeric
 def test_quarter_width_forward_backward_and_structure():
     torch.manual_seed(0)
     net = PVCNN2(extra_feature_channels=5, out_channels=6, width_multiplier=0.25, voxel_resolution_multiplier=0.5,
@@ -114,7 +117,8 @@ def test_quarter_width_forward_backward_and_structure():
     with torch.no_grad():
         assert torch.equal(net(xyz, feats, t, structure=s), net(xyz, feats, t))  # cache == recompute
         one = net(xyz[1:], feats[1:], t[1:])
-        assert torch.allclose(one, net(xyz, feats, t, structure=s)[1:], atol=1e-5)  # per-sample
+        fan_in, layers = layer_stats(net)
+        assert_float_close(one, net(xyz, feats, t, structure=s)[1:], terms=max(fan_in, 1024), depth=layers, what="per-sample")
 
 
 def test_small_clouds_keep_all_points_as_centres():
@@ -138,6 +142,7 @@ def test_forward_errors():
         net.structure(torch.zeros(200, 3))
 
 
+@pytest.mark.numeric
 def test_shape_encoder_pools_over_texels():
     torch.manual_seed(0)
     enc = ShapeEncoder(64)
@@ -146,8 +151,9 @@ def test_shape_encoder_pools_over_texels():
     assert f.shape == (2, 64)
     perm = torch.randperm(64)
     shuffled = x.flatten(2)[:, :, perm].view(2, 7, 8, 8)
-    assert torch.allclose(enc(shuffled), f, atol=1e-5)  # a per-texel MLP + global pools: order-free
-    assert torch.allclose(enc(x[1:]), f[1:], atol=1e-6)
+    fan_in, layers = layer_stats(enc)       # a per-texel MLP + global pools over 64 texels: order-free
+    assert_float_close(enc(shuffled), f, terms=max(fan_in, 64), depth=layers, what="texel order")
+    assert_float_close(enc(x[1:]), f[1:], terms=max(fan_in, 64), depth=layers, what="alone")
 
 
 def test_identical_initialisation_under_seed():

@@ -5,6 +5,8 @@ import math
 import pytest
 import torch
 
+from tolerances import EPS32, assert_float_close
+
 from pointuv.ops.grouping import ball_query, gather_points, grouping, three_interpolate, three_nn, three_nn_weights
 from pointuv.ops.voxel import VoxelGrid, avg_voxelize, normalize_voxel_coords, trilinear_corners, trilinear_devoxelize, voxel_indices
 
@@ -14,6 +16,7 @@ def _cloud(b=2, n=60, seed=0):
     return torch.rand(b, n, 3, generator=g) - 0.5
 
 
+@pytest.mark.numeric
 def test_normalization_matches_definition():
     xyz = _cloud()
     r = 8
@@ -21,10 +24,12 @@ def test_normalization_matches_definition():
     for b in range(2):
         c = xyz[b] - xyz[b].mean(0)
         ref = (c / (2 * c.norm(dim=1).max()) + 0.5) * r
-        assert torch.allclose(nc[b], ref.clamp(0, r - 1), atol=1e-6)
+        # a mean over the 60 points, a max of norms, a division and a scaling
+        assert_float_close(nc[b], ref.clamp(0, r - 1), terms=60, depth=3, what="normalised coords")
     assert nc.min() >= 0 and nc.max() <= r - 1
 
 
+@pytest.mark.numeric
 def test_avg_voxelize_matches_loop():
     xyz = _cloud()
     r = 4
@@ -40,10 +45,11 @@ def test_avg_voxelize_matches_loop():
             ref[b, :, x, y, z] += feats[b, :, p]
             cnt[b, x, y, z] += 1
     ref = ref / cnt.clamp_min(1)[:, None]
-    assert torch.allclose(grid, ref, atol=1e-6)
+    assert_float_close(grid, ref, terms=int(cnt.max()), what="voxel means")      # scatter-add order
     assert (cnt > 0).sum() > 5  # the test exercises several voxels
 
 
+@pytest.mark.numeric
 def test_trilinear_devoxelize_matches_loop():
     r = 5
     g = torch.Generator().manual_seed(2)
@@ -53,6 +59,7 @@ def test_trilinear_devoxelize_matches_loop():
     nc[0, 1] = torch.tensor([2.0, 0.0, 3.5])               # integer coordinates
     ci, cw = trilinear_corners(nc, r)
     out = trilinear_devoxelize(grid, ci, cw)
+    ref = torch.zeros_like(out)
     for b in range(2):
         for p in range(40):
             x, y, z = nc[b, p].tolist()
@@ -62,7 +69,10 @@ def test_trilinear_devoxelize_matches_loop():
                 xi, yi, zi = min(x0 + dx, r - 1), min(y0 + dy, r - 1), min(z0 + dz, r - 1)
                 w = (x - x0 if dx else 1 - (x - x0)) * (y - y0 if dy else 1 - (y - y0)) * (z - z0 if dz else 1 - (z - z0))
                 acc += w * grid[b, :, xi, yi, zi]
-            assert torch.allclose(out[b, :, p], acc, atol=1e-5)
+            ref[b, :, p] = acc
+    # 8 corners, each weight a product of 3 fractions; a fraction x - floor(x) keeps the rounding of
+    # a coordinate up to r - 1, so its error is up to (r - 1) times its own eps: (r - 1)**2 terms
+    assert_float_close(out, ref, terms=8 * (r - 1) ** 2, depth=3, scale=float(grid.abs().max()), what="trilinear")
     assert torch.allclose(out[0, :, 0], grid[0, :, -1, -1, -1])
     assert torch.allclose(cw.sum(1), torch.ones(2, 40))
 
@@ -127,6 +137,7 @@ def test_grouping_and_gather():
     assert torch.equal(gather_points(xyz, sel)[1, 0], xyz[1, 2])
 
 
+@pytest.mark.numeric
 def test_three_nn_and_interpolation_match_loop():
     pts = _cloud(n=50, seed=6)
     centers = _cloud(n=12, seed=7)
@@ -135,6 +146,7 @@ def test_three_nn_and_interpolation_match_loop():
     w = three_nn_weights(d2)
     feats = torch.randn(2, 4, 12, generator=torch.Generator().manual_seed(8))
     out = three_interpolate(feats, idx, w)
+    want = torch.zeros_like(out)
     for b in range(2):
         for p in range(50):
             best = [(1e40, 0)] * 3
@@ -149,11 +161,13 @@ def test_three_nn_and_interpolation_match_loop():
                     best = [best[0], best[1], (dd, m)]
             assert idx[b, p].tolist() == [m for _, m in best]
             ws = [1 / min(max(dd, 1e-10), 1e10) for dd, _ in best]
-            ref = sum(wi * feats[b, :, m] for wi, (_, m) in zip(ws, best)) / sum(ws)
-            assert torch.allclose(out[b, :, p], ref, atol=1e-5)
-    # A point sitting on a centre takes that centre's feature.
+            want[b, :, p] = sum(wi * feats[b, :, m] for wi, (_, m) in zip(ws, best)) / sum(ws)
+    # 3 weighted neighbours, each weight an inverse distance normalised by their sum; on the
+    # scale of the features summed, not of one point's result
+    assert_float_close(out, want, terms=3, depth=3, scale=float(feats.abs().max()), what="three_interpolate")
+    # A point sitting on a centre takes that centre's feature (its weight 1e10, the others' <= 1e4).
     d2, idx = three_nn(centers, centers)
-    assert torch.allclose(three_interpolate(feats, idx, three_nn_weights(d2))[1], feats[1], atol=1e-5)
+    assert_float_close(three_interpolate(feats, idx, three_nn_weights(d2))[1], feats[1], terms=3, depth=3, what="on a centre")
 
 
 def test_three_nn_with_fewer_than_three_centres():
@@ -169,6 +183,7 @@ def test_voxel_grid_rejects_bad_resolution():
 
 
 @pytest.mark.parametrize("b,cin,cout,r,k", [(1, 5, 8, 6, 3), (3, 8, 4, 4, 3), (2, 3, 6, 5, 1)])
+@pytest.mark.numeric
 def test_voxel_conv3d_matches_autograd_conv3d(b, cin, cout, r, k):
     """Forward and all three gradients of the oneDNN-built backward equal torch's conv3d."""
     from pointuv.ops.conv import fast_path_available, voxel_conv3d
@@ -184,10 +199,12 @@ def test_voxel_conv3d_matches_autograd_conv3d(b, cin, cout, r, k):
     assert fast_path_available(fast[0], fast[1], (1, 1, 1), (1, 1, 1), 1, (k // 2,) * 3)
     y = voxel_conv3d(*fast)
     y.backward(dy.float())
-    assert torch.allclose(y.double(), torch.nn.functional.conv3d(x, w, bias, padding=k // 2), atol=1e-4)
-    for f, rf in zip(fast, ref):
-        scale = rf.grad.abs().max()
-        assert torch.allclose(f.grad.double(), rf.grad, atol=1e-5 * scale, rtol=0), (f.grad.double() - rf.grad).abs().max() / scale
+    # float32 against float64: the forward sums C_in * k^3 products per output; the input gradient
+    # C_out * k^3; the weight and bias gradients sum over all B * r^3 positions
+    assert_float_close(y.double(), torch.nn.functional.conv3d(x, w, bias, padding=k // 2), terms=cin * k**3,
+                       eps=EPS32, what="forward")
+    for f, rf, n in zip(fast, ref, (cout * k**3, b * r**3, b * r**3)):
+        assert_float_close(f.grad.double(), rf.grad, terms=n, eps=EPS32, what=f"grad {tuple(f.shape)}")
     # deterministic: the same inputs give the same bits
     again = [t.float().requires_grad_() for t in (x, w, bias)]
     voxel_conv3d(*again).backward(dy.float())

@@ -16,6 +16,8 @@ from pointuv.methods.base import apply_overrides
 from pointuv.methods.registry import UnknownMethodError, get_method
 from pointuv.train.checkpoint import CheckpointError, load_stage_model
 
+from tolerances import assert_float_close, layer_stats
+
 from baselines.pvd_tex import PvdTexConfig, PvdTexNet, TexelCloud, cat_structures
 from baselines.texels import texels_to_atlas
 
@@ -102,6 +104,7 @@ def test_texel_cloud_is_every_valid_texel(dataset):
     assert len(m.training_clouds([shape], gens(1))[0].texels) == 20
 
 
+@pytest.mark.numeric
 def test_grouped_batch_equals_per_shape(dataset):
     """Equal-size clouds are stacked into one PVCNN2 call; results match one call per shape."""
     m = make_method()
@@ -113,15 +116,19 @@ def test_grouped_batch_equals_per_shape(dataset):
     assert m.structure(net, s, cloud, torch.device("cpu")) is st                    # cached
     x = torch.randn(2, 3, xyz.shape[1], generator=torch.Generator().manual_seed(0))
     t = torch.tensor([5, 700])
-    both = net.denoise(x, t, xyz.expand(2, -1, -1), None, cat_structures([st, st]))
-    one = [net.denoise(x[i : i + 1], t[i : i + 1], xyz, None, st) for i in range(2)]
-    assert torch.allclose(both, torch.cat(one), atol=1e-5)
+    one = torch.cat([net.denoise(x[i : i + 1], t[i : i + 1], xyz, None, st) for i in range(2)])
+    fan_in, layers = layer_stats(net)
+    for order in ([0, 1], [1, 0]):                                  # either batch order
+        both = net.denoise(x[order], t[order], xyz.expand(2, -1, -1), None, cat_structures([st, st]))
+        assert_float_close(both, one[order], terms=max(fan_in, xyz.shape[1]), depth=layers, what=f"stacked {order}")
     # Per-sample terms: a sample's loss does not depend on the rest of its batch.
     shapes = dataset.shapes()
     batch = m.training_loss("points", net, shapes[:2], gens(2))
     alone = m.training_loss("points", net, shapes[1:2], gens(1, base=1))
     assert set(batch) == {"loss", "mse"} and batch["loss"].shape == (2,)
-    assert torch.allclose(alone["loss"], batch["loss"][1:], rtol=1e-5)
+    # The loss is a mean over the cloud's texels of squared network errors: the network's bound
+    # again, on the loss's own scale.
+    assert_float_close(alone["loss"], batch["loss"][1:], terms=max(fan_in, xyz.shape[1]), depth=layers + 1, what="loss")
 
 
 def test_learned_variance_adds_vb_term(dataset):
@@ -156,11 +163,12 @@ def test_checkpoint_round_trip_resume_and_refusal(dataset, tmp_path):
         load_stage_model(tf, "field", path)
 
 
+@pytest.mark.numeric
 def test_samples_valid_deterministic_batch_independent(dataset):
     m = make_method()
     net = build(m, seed=3)
     shapes = dataset.shapes()
-    out = check_sample_valid_and_deterministic(m, {"points": net}, shapes, [4, 5, 6], atol=0.0)
+    out = check_sample_valid_and_deterministic(m, {"points": net}, shapes, [4, 5, 6])
     # The sampled colours live on the valid texels; the rest is the GT-style dilation.
     s, tex = shapes[0], out[0]
     valid = np.flatnonzero(s.mask.reshape(-1))

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from fine_fixtures import RecordingModel, knn_conditions, plane_shape
+from tolerances import EPS32, assert_float_close, layer_stats
 
 from pointuv.config import (
     CoarseConfig,
@@ -125,6 +126,7 @@ def test_sampler_semantics_are_not_part_of_the_stage_key():
 
 @pytest.mark.parametrize("n", [20, 6])
 @pytest.mark.parametrize("variance", ["beta_tilde", "beta"])
+@pytest.mark.numeric
 def test_state_renormalisation_matches_the_loop_written_out(n, variance):
     full = Schedule.from_betas(cosine_betas(20))
     sched = full if n == 20 else respace(full, n)
@@ -133,7 +135,8 @@ def test_state_renormalisation_matches_the_loop_written_out(n, variance):
                            clip_x0=False, normalize_state=True)
     want = brute_force_chain(smooth_denoiser, shape, sched.betas, seeds, variance=variance, normalise_state=True,
                              timesteps=sched.timesteps)
-    torch.testing.assert_close(got.double(), want, atol=2e-5, rtol=0)
+    # float32 chain against float64: per step a std over the 108 values of a sample and ~4 ops
+    assert_float_close(got.double(), want, terms=108, depth=4 * n, eps=EPS32, what="renormalised chain")
     # each rule matters: beta vs beta_tilde, renormalising the state vs not
     other = brute_force_chain(smooth_denoiser, shape, sched.betas, seeds, timesteps=sched.timesteps,
                               variance="beta" if variance == "beta_tilde" else "beta_tilde", normalise_state=True)
@@ -143,13 +146,14 @@ def test_state_renormalisation_matches_the_loop_written_out(n, variance):
     assert (plain - want).abs().max() > 1e-2
 
 
+@pytest.mark.numeric
 def test_ours_matches_the_loop_written_out_with_the_scaled_chain():
     sched = Schedule.from_betas(cosine_betas(12))
     shape, seeds = (1, 3, 5, 5), [3]
     f = lambda x, t: smooth_denoiser(x / x.std(), t)  # noqa: E731  (ours: the network sees x_t / std)
     got = sample_ancestral(f, shape, sched, generators=make_generators(seeds), variance="beta", clip_x0=True, scale=0.7)
     want = brute_force_chain(f, shape, sched.betas, seeds, variance="beta", normalise_state=False, scale=0.7, clip=True)
-    torch.testing.assert_close(got.double(), want, atol=2e-5, rtol=0)
+    assert_float_close(got.double(), want, terms=75, depth=4 * 12, eps=EPS32, what="scaled chain")
 
 
 @pytest.mark.parametrize("sampler", [sample_ancestral, sample_ddim])
@@ -246,6 +250,7 @@ def test_fine_oracle_returns_the_gt_inside_and_the_dilated_gt_outside(steps, sam
     torch.testing.assert_close(ours, gt, atol=1e-6, rtol=0)           # ours keeps the prediction off-chart
 
 
+@pytest.mark.numeric
 def test_fine_stage_runs_the_authors_chain_and_conditions():
     shape = plane_shape()
     coarse, smooth = knn_conditions(shape)
@@ -256,7 +261,7 @@ def test_fine_stage_runs_the_authors_chain_and_conditions():
     chain = brute_force_chain(f, (1, 3, 16, 16), Schedule.from_config(TINY.diffusion).betas, [7],
                               variance="beta_tilde", normalise_state=True)
     want = mask_and_dilate(((chain.float() + 1) / 2).clamp(0, 1), mask[None])[0]
-    torch.testing.assert_close(out, want, atol=2e-5, rtol=0)
+    assert_float_close(out, want, terms=3 * 16 * 16, depth=4 * len(Schedule.from_config(TINY.diffusion).betas), what="chain")
     for c in model.calls:                                             # the network sees the state itself
         torch.testing.assert_close(c["x"].std(dim=(1, 2, 3)), torch.ones(1))
         torch.testing.assert_close(c["smooth"][0], (smooth * 2 - 1) * mask)
@@ -267,6 +272,7 @@ def test_fine_stage_runs_the_authors_chain_and_conditions():
         torch.testing.assert_close(c["coarse"][0][:, shape.mask], coarse[:, shape.mask] * 2 - 1)
 
 
+@pytest.mark.numeric
 def test_authors_preset_is_deterministic_and_batch_independent():
     shapes = [plane_shape(), plane_shape(phase=1.0, shape_id="b"), plane_shape(phase=2.0, shape_id="c")]
     coarse, smooth = zip(*[knn_conditions(s) for s in shapes])
@@ -279,7 +285,8 @@ def test_authors_preset_is_deterministic_and_batch_independent():
     again = sample_fine(model, shapes, coarse, smooth, [11, 12, 13], TINY, sample_steps=6)
     assert all(torch.equal(a, b) for a, b in zip(out, again))
     alone = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12], TINY, sample_steps=6)
-    torch.testing.assert_close(alone[0], out[1], atol=1e-5, rtol=0)
+    fan_in, layers = layer_stats(model)       # six network calls of rounding
+    assert_float_close(alone[0], out[1], terms=max(fan_in, 3 * 16 * 16), depth=6 * layers, what="chain")
     ours = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12],
                        dataclasses.replace(TINY, sampler=FineSamplerConfig()), sample_steps=6)
     assert (ours[0] - out[1]).abs().max() > 1e-3

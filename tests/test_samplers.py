@@ -4,6 +4,8 @@ import math
 import pytest
 import torch
 
+from tolerances import assert_float_close
+
 from pointuv.config import DiffusionConfig
 from pointuv.diffusion.samplers import make_generators, randn_like_per_sample, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, respace
@@ -34,27 +36,33 @@ def _eps_oracle(x0, sched):
 
 
 @pytest.mark.parametrize("n", [1024, 37])
+@pytest.mark.numeric
 def test_x0_oracle_reproduces_x0(sched, n):
     x0 = _x0()
     out = sample_ancestral(lambda x, t: x0, x0.shape, respace(sched, n), generators=make_generators([1, 2, 3]))
-    assert torch.allclose(out, x0, atol=1e-5)
+    # exact in real arithmetic; ~4 elementwise roundings a step
+    assert_float_close(out, x0, terms=1, depth=4 * n, what="x0 oracle")
 
 
 @pytest.mark.parametrize("n", [1024, 50])
+@pytest.mark.numeric
 def test_eps_oracle_reproduces_x0(sched, n):
     x0 = _x0()
     out = sample_ancestral(_eps_oracle(x0, sched), x0.shape, respace(sched, n), generators=make_generators([4, 5, 6]),
                            parameterization="eps", clip_x0=False)
-    assert torch.allclose(out, x0, atol=1e-4)
+    # exact in real arithmetic; x0 = (x_t - sqrt(1 - abar) eps) / sqrt(abar) magnifies x_t's rounding
+    # at large t, but the posterior mean weighs that x0 by ~sqrt(abar): ~4 roundings a step again
+    assert_float_close(out, x0, terms=1, depth=4 * n, what="eps oracle, ancestral")
     ddim = sample_ddim(_eps_oracle(x0, sched), x0.shape, respace(sched, n), generators=make_generators([4, 5, 6]),
                        parameterization="eps", clip_x0=False)
-    assert torch.allclose(ddim, x0, atol=1e-4)
+    assert_float_close(ddim, x0, terms=1, depth=4 * n, what="eps oracle, ddim")
 
 
+@pytest.mark.numeric
 def test_scaled_chain_returns_unscaled_x0(sched):
     x0 = _x0()
     out = sample_ancestral(lambda x, t: x0, x0.shape, respace(sched, 20), generators=make_generators([0, 1, 2]), scale=0.7)
-    assert torch.allclose(out, x0, atol=1e-5)
+    assert_float_close(out, x0, terms=1, depth=4 * 20, what="scaled x0 oracle")
 
 
 def test_respaced_all_steps_equals_full(sched):
@@ -66,6 +74,7 @@ def test_respaced_all_steps_equals_full(sched):
 
 
 @pytest.mark.parametrize("sampler", ["ancestral", "ddim"])
+@pytest.mark.numeric
 def test_batch_size_independence(sched, sampler):
     shape = (3, 3, 10)
     seeds = [11, 12, 13]

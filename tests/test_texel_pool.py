@@ -1,3 +1,4 @@
+import pytest
 """Pooled linear layers (`pointuv.models.texel_pool`) against the direct computation.
 
 The direct form is what the shape encoders computed before: the full 1x1-convolution map, then
@@ -10,6 +11,7 @@ import torch.nn.functional as F
 from pointuv.models import coarse as coarse_models
 from pointuv.models import unet as unet_models
 from pointuv.models.texel_pool import max_of_linear, mean_of_linear
+from tolerances import assert_float_close, layer_stats
 
 
 def _shape_maps(b: int = 2, r: int = 16, seed: int = 0) -> torch.Tensor:
@@ -26,6 +28,7 @@ def _grads(module: torch.nn.Module, out: torch.Tensor, seed: int = 1) -> dict[st
     return {n: p.grad.clone() for n, p in module.named_parameters()}
 
 
+@pytest.mark.numeric
 def test_pools_match_direct_values_and_gradients():
     g = torch.Generator().manual_seed(3)
     h0 = torch.randn(3, 12, 50, generator=g)
@@ -37,16 +40,22 @@ def test_pools_match_direct_values_and_gradients():
         got = fast(h, weight, bias)
         want_h = h0.clone().requires_grad_(True)
         want = direct(F.conv1d(want_h, weight[:, :, None], bias))
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        # values: 12 products a texel, then a mean over 50 texels; weight and bias gradients sum
+        # over all 3 x 50 texels, input gradients over the 9 outputs (a tie group over its 20)
+        assert_float_close(got, want, terms=50, depth=2, what="values")
         up = torch.randn(got.shape, generator=g)
         gw, gb, gh = torch.autograd.grad((got * up).sum(), [weight, bias, h])
         ww, wb, wh = torch.autograd.grad((want * up).sum(), [weight, bias, want_h])
-        torch.testing.assert_close(gw, ww, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(gb, wb)
+        assert_float_close(gw, ww, terms=150, depth=2, what="weight grad")
+        assert_float_close(gb, wb, terms=150, depth=2, what="bias grad")
         # per-texel input gradients differ only in how a tie's share is split; their sum per
         # group of identical texels (what any earlier layer sees) is the same
-        torch.testing.assert_close(gh[:, :, :30], wh[:, :, :30], rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(gh[:, :, 30:].sum(2), wh[:, :, 30:].sum(2), rtol=1e-5, atol=1e-5)
+        # on the scale of the summed |up_o * W_oi| (/ 50 for the mean), which cancel in the sum
+        terms_scale = float((up.abs() @ weight.detach().abs()).max()) / (50 if fast is mean_of_linear else 1)
+        assert_float_close(gh[:, :, :30], wh[:, :, :30], terms=9, depth=2, scale=terms_scale, what="input grad")
+        group_scale = terms_scale * (20 if fast is mean_of_linear else 1)     # a mean gives each of the 20 a share
+        assert_float_close(gh[:, :, 30:].sum(2), wh[:, :, 30:].sum(2), terms=9 * 20, depth=2, scale=group_scale,
+                           what="tie-group grad")
 
 
 def _fine_direct(enc: unet_models.ShapeEncoder, shape_map: torch.Tensor) -> torch.Tensor:
@@ -60,28 +69,33 @@ def _coarse_direct(enc: coarse_models.ShapeEncoder, shape_map: torch.Tensor) -> 
     return enc.proj(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=1))
 
 
+@pytest.mark.numeric
 def test_fine_shape_encoder_matches_direct_form():
     torch.manual_seed(0)
     enc = unet_models.ShapeEncoder(16)
     maps = _shape_maps()
     got, want = enc(maps), _fine_direct(enc, maps)
     assert got.shape == (2, 16, 16, 16)
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    fan_in, layers = layer_stats(enc)         # values pool over 16 x 16 texels, gradients over both maps'
+    assert_float_close(got, want, terms=max(fan_in, 16 * 16), depth=layers, what="values")
     g_got, g_want = _grads(enc, got), _grads(enc, _fine_direct(enc, maps))
     for name in g_want:
-        torch.testing.assert_close(g_got[name], g_want[name], rtol=1e-4, atol=1e-5, msg=name)
+        assert_float_close(g_got[name], g_want[name], terms=max(fan_in, 2 * 16 * 16), depth=2 * layers, what=name)
 
 
+@pytest.mark.numeric
 def test_coarse_shape_encoder_matches_direct_form_both_activations():
     for activation in ("relu", "silu"):
         torch.manual_seed(0)
         enc = coarse_models.ShapeEncoder(64, activation=activation)
         maps = _shape_maps(seed=5)
         got, want = enc(maps), _coarse_direct(enc, maps)
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        fan_in, layers = layer_stats(enc)
+        assert_float_close(got, want, terms=max(fan_in, 16 * 16), depth=layers, what=f"{activation} values")
         g_got, g_want = _grads(enc, got), _grads(enc, _coarse_direct(enc, maps))
         for name in g_want:
-            torch.testing.assert_close(g_got[name], g_want[name], rtol=1e-4, atol=1e-5, msg=f"{activation} {name}")
+            assert_float_close(g_got[name], g_want[name], terms=max(fan_in, 2 * 16 * 16), depth=2 * layers,
+                               what=f"{activation} {name}")
 
 
 def test_fine_unet_reuses_given_shape_features():
@@ -103,6 +117,7 @@ def test_fine_unet_reuses_given_shape_features():
     assert torch.equal(direct, reused)
 
 
+@pytest.mark.numeric
 def test_shape_codes_do_not_depend_on_the_batch():
     """A shape sampled alone or with others gets the same encoding, bit for bit."""
     torch.manual_seed(0)

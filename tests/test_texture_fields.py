@@ -153,6 +153,7 @@ def test_checkpoint_round_trip_resume_and_refusal(dataset, tmp_path):
         load_stage_model(make_method(z_dim=8), "field", path)
 
 
+@pytest.mark.numeric
 def test_samples_valid_deterministic_batch_independent(shapes, dataset):
     m = make_method()
     net = build(m, seed=1)
@@ -160,8 +161,8 @@ def test_samples_valid_deterministic_batch_independent(shapes, dataset):
     with torch.no_grad():
         for p in net.parameters():
             p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
-    out = check_sample_valid_and_deterministic(m, {"field": net}, shapes, [5, 6, 7], atol=0.0)
-    check_sample_valid_and_deterministic(m, {"field": net}, dataset.shapes(), [1, 2, 3], atol=0.0)
+    out = check_sample_valid_and_deterministic(m, {"field": net}, shapes, [5, 6, 7])
+    check_sample_valid_and_deterministic(m, {"field": net}, dataset.shapes(), [1, 2, 3])
     # Batch-size independence for every element, exactly.
     single = [m.sample({"field": net}, [s], [seed])[0] for s, seed in zip(shapes, [5, 6, 7])]
     assert all(torch.equal(a, b) for a, b in zip(out, single))

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 from torch import nn
+from tolerances import assert_float_close, layer_stats
 
 from pointuv.config import FineConfig, load_config
 from pointuv.models.unet import (
@@ -111,6 +112,7 @@ def test_toy_output_depends_on_every_input_and_time():
         assert (model(*variant) - base).abs().max() > 1e-4
 
 
+@pytest.mark.numeric
 def test_batch_elements_are_independent_in_eval():
     torch.manual_seed(0)
     model = _randomise(build_fine_unet(TOY)).eval()
@@ -118,7 +120,8 @@ def test_batch_elements_are_independent_in_eval():
     t = torch.tensor([5, 300, 900])
     full = model(x, t, shape_map, coarse, smooth)
     one = model(x[1:2], t[1:2], shape_map[1:2], coarse[1:2], smooth[1:2])
-    torch.testing.assert_close(full[1:2], one, atol=1e-5, rtol=1e-4)
+    fan_in, layers = layer_stats(model)       # GroupNorm reduces over up to 32 x 32 texels a channel
+    assert_float_close(one, full[1:2], terms=max(fan_in, 32 * 32), depth=layers, what="batch element")
 
 
 def test_dropout_active_only_in_train_mode():
@@ -149,6 +152,7 @@ def test_group_norm_is_clamped_to_a_divisor():
     assert group_norm(41, 8).num_groups == 1
 
 
+@pytest.mark.numeric
 def test_attention_matches_brute_force_multi_head_attention():
     torch.manual_seed(0)
     block = _randomise(AttentionBlock(16, num_heads=4, groups=4), seed=1)
@@ -161,7 +165,8 @@ def test_attention_matches_brute_force_multi_head_attention():
         w = torch.softmax(torch.einsum("bct,bcs->bts", q[:, sl], k[:, sl]) / math.sqrt(4), dim=-1)
         heads.append(torch.einsum("bts,bcs->bct", w, v[:, sl]))
     expected = (flat + block.proj_out(torch.cat(heads, dim=1))).reshape(x.shape)
-    torch.testing.assert_close(block(x), expected, atol=1e-5, rtol=1e-5)
+    # the same norm and 1x1 convolutions; the attention sums 4 channels a head over 15 positions
+    assert_float_close(block(x), expected, terms=16, depth=4, what="attention")
 
 
 def test_resblock_scale_shift_norm():

@@ -74,12 +74,13 @@ def test_checkpoint_round_trip_and_refusals(toy_prepared, tiny_cfg, trained, tmp
         load_stage_model(get_method("uv-diffusion", apply_overrides(tiny_cfg, {"fine.dropout": 0.0})), "fine", path)
 
 
+@pytest.mark.numeric
 def test_samples_valid_deterministic_batch_independent(toy_prepared, trained):
     data, _ = toy_prepared
     run, m = trained
     models = load_models(m, run)
     shapes = data.shapes("test")
-    out = check_sample_valid_and_deterministic(m, models, shapes, [21, 22])
+    out = check_sample_valid_and_deterministic(m, models, shapes, [21, 22], steps=3)
     ddim = m.sample(models, shapes[:1], [21], sample_steps=2, sampler="ddim")[0]
     assert ddim.shape == out[0].shape and not torch.equal(ddim, out[0])
 
