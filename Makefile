@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test test-numeric venv clean bench
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -20,6 +20,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
+
+# The tests that compare two float computations (pytest marker `numeric`), under every
+# ATEN_CPU_CAPABILITY this CPU supports and 1 and 2 threads; fails on a margin below 10x.
+test-numeric: $(STAMP)
+	$(BIN)/python tests/numeric_margins.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/prepare.py
