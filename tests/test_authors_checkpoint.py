@@ -20,6 +20,7 @@ from pointuv.interop.authors import (
 from pointuv.interop.checkpoints import check_wiring, export_authors_checkpoint, import_authors_checkpoint
 from pointuv.methods.registry import get_method
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model
+from tolerances import assert_float_close, layer_stats
 
 PAPER = Path(__file__).resolve().parents[1] / "configs" / "paper"
 CONFIG = {"unconditional": PAPER / "chair.yaml", "clip": PAPER / "chair-text.yaml"}
@@ -149,14 +150,22 @@ def test_clip_coarse_input_is_their_mlp(tmp_path):
         assert close(net.cond_mlp(c), want)
 
 
-def test_fine_shape_encoder_reads_their_channel_order():
-    theirs = synthetic_state("fine_unconditional", seed=3)
+@pytest.fixture(scope="module")
+def fine_import():
+    """(their synthetic fine state, our paper-config fine network loaded from its mapping); weights
+    scaled to 0.05 so that 50 blocks of random layers keep finite activations."""
+    theirs = {k: 0.05 * v for k, v in synthetic_state("fine_unconditional", seed=3).items()}
     method = get_method("pointuv", config_of("fine_unconditional"))
     with torch.device("meta"):
         expected = method.build_model("fine").state_dict()
-    mapped = authors_to_pointuv(theirs, "fine_unconditional", expected, "synthetic")
-    enc = method.build_model("fine").shape_encoder
-    enc.load_state_dict({k.removeprefix("shape_encoder."): v for k, v in mapped.items() if k.startswith("shape_encoder.")})
+    net = method.build_model("fine").eval()
+    net.load_state_dict(authors_to_pointuv(theirs, "fine_unconditional", expected, "synthetic"))
+    return theirs, net
+
+
+def test_fine_shape_encoder_reads_their_channel_order(fine_import):
+    theirs, net = fine_import
+    enc = net.shape_encoder
     g = torch.Generator().manual_seed(2)
     position, normal, mask = torch.randn(1, 3, 4, 4, generator=g), torch.randn(1, 3, 4, 4, generator=g), torch.rand(1, 1, 4, 4, generator=g)
     x = torch.cat([position, normal, mask], 1).flatten(2)
@@ -278,3 +287,97 @@ def test_export_refuses_networks_their_layout_cannot_hold(coarse_file, tmp_path)
         export_authors_checkpoint(odd, tmp_path / "odd.pth")
     assert detect_network(torch.load(export_authors_checkpoint(path, tmp_path / "c.pth"), weights_only=True)["model_ema"]) \
         == "coarse_unconditional"
+
+
+# --------------------------------------------------------------------------- the fine U-Net, block by block
+
+
+def _their_resblock(p: str, s: dict, x: torch.Tensor, emb: torch.Tensor, groups: int) -> torch.Tensor:
+    """guided diffusion's ResBlock (use_scale_shift_norm=True) read from their key names."""
+    h = F.conv2d(F.silu(F.group_norm(x, groups, s[f"{p}in_layers.0.weight"], s[f"{p}in_layers.0.bias"])),
+                 s[f"{p}in_layers.2.weight"], s[f"{p}in_layers.2.bias"], padding=1)
+    scale, shift = F.linear(F.silu(emb), s[f"{p}emb_layers.1.weight"], s[f"{p}emb_layers.1.bias"])[..., None, None].chunk(2, 1)
+    h = F.group_norm(h, groups, s[f"{p}out_layers.0.weight"], s[f"{p}out_layers.0.bias"]) * (1 + scale) + shift
+    h = F.conv2d(F.silu(h), s[f"{p}out_layers.3.weight"], s[f"{p}out_layers.3.bias"], padding=1)
+    skip = F.conv2d(x, s[f"{p}skip_connection.weight"], s[f"{p}skip_connection.bias"]) if f"{p}skip_connection.weight" in s else x
+    return skip + h
+
+
+def _their_attention(p: str, s: dict, x: torch.Tensor, groups: int) -> torch.Tensor:
+    """Their AttentionBlock with one head (where the legacy and the new qkv order agree)."""
+    b, c, hh, ww = x.shape
+    flat = x.reshape(b, c, hh * ww)
+    q, k, v = F.conv1d(F.group_norm(flat, groups, s[f"{p}norm.weight"], s[f"{p}norm.bias"]),
+                       s[f"{p}qkv.weight"], s[f"{p}qkv.bias"]).chunk(3, 1)
+    w = torch.softmax(torch.einsum("bct,bcs->bts", q, k) / c**0.5, dim=-1)
+    out = F.conv1d(torch.einsum("bts,bcs->bct", w, v), s[f"{p}proj_out.weight"], s[f"{p}proj_out.bias"])
+    return (flat + out).reshape(x.shape)
+
+
+def _their_block(p: str, s: dict, h: torch.Tensor, emb: torch.Tensor, groups: int) -> torch.Tensor:
+    """One TimestepEmbedSequential: its layers in index order, each known by its keys."""
+    layers = sorted({int(k[len(p):].split(".")[0]) for k in s if k.startswith(p)})
+    for j in layers:
+        q = f"{p}{j}."
+        if f"{q}op.weight" in s:                                          # Downsample
+            h = F.conv2d(h, s[f"{q}op.weight"], s[f"{q}op.bias"], stride=2, padding=1)
+        elif f"{q}conv.weight" in s:                                      # Upsample
+            h = F.conv2d(F.interpolate(h, scale_factor=2, mode="nearest"), s[f"{q}conv.weight"], s[f"{q}conv.bias"], padding=1)
+        elif f"{q}qkv.weight" in s:
+            h = _their_attention(q, s, h, groups)
+        else:
+            h = _their_resblock(q, s, h, emb, groups)
+    return h
+
+
+@pytest.mark.numeric
+def test_fine_unet_computes_their_network_block_by_block(fine_import):
+    """Their U-Net evaluated from their tensors by their key names, each block's output against our
+    imported network's: every mapped block (a relabelling of two same-shaped blocks shows here,
+    where an import-export round trip cannot see it)."""
+    from pointuv.models.unet import timestep_embedding
+
+    theirs, net = fine_import
+    cfg = config_of("fine_unconditional")
+    assert cfg.fine.num_heads == 1 and cfg.fine.norm_groups == 16
+    unet, groups = net.unet, 16
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(1, theirs["input_blocks.0.0.weight"].shape[1], 16, 16, generator=g)
+    t = torch.tensor([800])
+    fan_in, layers = layer_stats(unet)
+    ours_out: list[torch.Tensor] = []
+    hooks = [m.register_forward_hook(lambda _m, _i, out: ours_out.append(out))
+             for m in [unet.input_conv, *unet.encoder, *unet.middle, *unet.decoder, unet.out]]
+    with torch.no_grad():
+        got = unet(x, t)
+        for hk in hooks:
+            hk.remove()
+        emb = F.linear(F.silu(F.linear(timestep_embedding(t, theirs["time_embed.0.weight"].shape[1]),
+                                       theirs["time_embed.0.weight"], theirs["time_embed.0.bias"])),
+                       theirs["time_embed.2.weight"], theirs["time_embed.2.bias"])
+        n_in = 1 + max(int(k.split(".")[1]) for k in theirs if k.startswith("input_blocks."))
+        n_out = 1 + max(int(k.split(".")[1]) for k in theirs if k.startswith("output_blocks."))
+        h = F.conv2d(x, theirs["input_blocks.0.0.weight"], theirs["input_blocks.0.0.bias"], padding=1)
+        want, skips = [h], [h]
+        for i in range(1, n_in):
+            h = _their_block(f"input_blocks.{i}.", theirs, h, emb, groups)
+            want.append(h)
+            skips.append(h)
+        # their middle block is one sequence [ResBlock, attention, ResBlock]; ours two stages
+        h = _their_block("middle_block.", {k: v for k, v in theirs.items() if k.startswith("middle_block.0.")
+                                           or k.startswith("middle_block.1.")}, h, emb, groups)
+        want.append(h)
+        h = _their_resblock("middle_block.2.", theirs, h, emb, groups)
+        want.append(h)
+        for i in range(n_out):
+            h = _their_block(f"output_blocks.{i}.", theirs, torch.cat([h, skips.pop()], 1), emb, groups)
+            want.append(h)
+        want.append(F.conv2d(F.silu(F.group_norm(h, groups, theirs["out.0.weight"], theirs["out.0.bias"])),
+                             theirs["out.2.weight"], theirs["out.2.bias"], padding=1))
+    assert len(ours_out) == len(want) == n_in + 2 + n_out + 1
+    names = (["input_blocks.0"] + [f"input_blocks.{i}" for i in range(1, n_in)] + ["middle_block.0-1", "middle_block.2"]
+             + [f"output_blocks.{i}" for i in range(n_out)] + ["out"])
+    for k, (name, a, b) in enumerate(zip(names, ours_out, want)):
+        # block k of the chain: the rounding of the k blocks before it
+        assert_float_close(a, b, terms=fan_in, depth=max(1, layers * (k + 1) // len(want)), what=name)
+    assert_float_close(got, want[-1], terms=fan_in, depth=layers, what="output")
