@@ -44,9 +44,12 @@ def coarse_file(tmp_path_factory):
     return path, state
 
 
-def close(got: torch.Tensor, want: torch.Tensor) -> bool:
-    """Equal up to float32 rounding (random weights make large activations)."""
-    return bool((got - want).abs().max() <= 1e-5 * want.abs().max().clamp(min=1.0))
+def close(got: torch.Tensor, want: torch.Tensor, theirs_weights: list[torch.Tensor]) -> bool:
+    """Equal up to float32 rounding (tests/tolerances.py): the widest fan-in of the weights used,
+    one reduction stage per weight."""
+    fan_in = max(w[0].numel() for w in theirs_weights)
+    assert_float_close(got, want, terms=fan_in, depth=len(theirs_weights), what=f"fan-in {fan_in}")
+    return True
 
 
 def _bytes(t: torch.Tensor) -> bytes:
@@ -94,6 +97,7 @@ def test_every_key_maps_strictly_and_back_bit_identically(network, tmp_path):
                for k in state)
 
 
+@pytest.mark.numeric
 def test_imported_checkpoint_loads_strictly_and_computes_their_layers(coarse_file, tmp_path):
     """Layer by layer against an independent reading of their tensors: the input-column
     permutations and the Conv1d -> Conv2d / Linear reshapes."""
@@ -114,7 +118,7 @@ def test_imported_checkpoint_loads_strictly_and_computes_their_layers(coarse_fil
     want = F.conv1d(pooled, theirs["shape_encoder.fc_final.weight"], theirs["shape_encoder.fc_final.bias"])[:, :, 0]
     with torch.no_grad():
         got = net.shape_encoder(torch.cat([normal, mask, position], 1))
-    assert close(got, want)
+    assert close(got, want, [theirs[f"shape_encoder.{n}.weight"] for n in ("fc1", "fc2", "fc3", "fc_final")])
 
     # first PVConv: their per-point input is [z_t, xyz, normal, f_g], ours [xyz, normal, z_t, f_g]
     z_t, xyz, nrm, f_g = (torch.randn(2, c, 10, generator=g) for c in (3, 3, 3, 64))
@@ -123,11 +127,11 @@ def test_imported_checkpoint_loads_strictly_and_computes_their_layers(coarse_fil
         got = conv.point_features[0](torch.cat([xyz, nrm, z_t, f_g], 1))
         want = F.conv1d(torch.cat([z_t, xyz, nrm, f_g], 1), theirs["sa_layers.0.0.point_features.layers.0.weight"],
                         theirs["sa_layers.0.0.point_features.layers.0.bias"])
-        assert close(got, want)
+        assert close(got, want, [theirs["sa_layers.0.0.point_features.layers.0.weight"]])
         vox = [torch.randn(1, c, 4, 4, 4, generator=g) for c in (3, 3, 3, 64)]
         got = conv.voxel_layers[0](torch.cat([vox[1], vox[2], vox[0], vox[3]], 1))
         want = F.conv3d(torch.cat(vox, 1), theirs["sa_layers.0.0.voxel_layers.0.weight"], theirs["sa_layers.0.0.voxel_layers.0.bias"], padding=1)
-        assert close(got, want)
+        assert close(got, want, [theirs["sa_layers.0.0.voxel_layers.0.weight"]])
         # the level-0 FP skip [xyz, normal, f_g] is in their order already: copied as is
         assert torch.equal(net.backbone.fp_mlps[3][0].weight, theirs["fp_layers.3.0.mlp.layers.0.weight"])
         # style guidance is their embedding alone
@@ -136,6 +140,7 @@ def test_imported_checkpoint_loads_strictly_and_computes_their_layers(coarse_fil
         assert torch.equal(net.condition_embedding(inputs), theirs["label_emb.weight"][[3, 39]])
 
 
+@pytest.mark.numeric
 def test_clip_coarse_input_is_their_mlp(tmp_path):
     theirs = synthetic_state("coarse_clip", seed=7)
     cfg = config_of("coarse_clip")
@@ -147,7 +152,7 @@ def test_clip_coarse_input_is_their_mlp(tmp_path):
     c = torch.randn(2, 768)
     want = F.linear(F.silu(F.linear(c, theirs["fc1.weight"], theirs["fc1.bias"])), theirs["fc2.weight"], theirs["fc2.bias"])
     with torch.no_grad():
-        assert close(net.cond_mlp(c), want)
+        assert close(net.cond_mlp(c), want, [theirs["fc1.weight"], theirs["fc2.weight"]])
 
 
 @pytest.fixture(scope="module")
@@ -163,6 +168,7 @@ def fine_import():
     return theirs, net
 
 
+@pytest.mark.numeric
 def test_fine_shape_encoder_reads_their_channel_order(fine_import):
     theirs, net = fine_import
     enc = net.shape_encoder
@@ -176,7 +182,7 @@ def test_fine_shape_encoder_reads_their_channel_order(fine_import):
                     theirs["shape_encoder.fc_final.bias"])
     with torch.no_grad():
         got = enc(torch.cat([normal, mask, position], 1)).flatten(2)
-    assert close(got, want)
+    assert close(got, want, [theirs[f"shape_encoder.{n}.weight"] for n in ("fc1", "fc2", "fc3", "fc_final")])
     assert map_key("fine_unconditional", "output_blocks.4.2.conv.weight").ours == "unet.decoder.4.resample.conv.weight"
     assert map_key("fine_unconditional", "input_blocks.12.1.qkv.weight").ours == "unet.encoder.11.attn.qkv.weight"
 
