@@ -4,6 +4,7 @@ in Tables 1-3 with footnotes; feature files recorded and copied; the "vs Point-U
 to `pointuv compare`; the training-curves figure."""
 from __future__ import annotations
 
+import dataclasses
 import io
 from pathlib import Path
 
@@ -16,10 +17,15 @@ from harness.compare import compare_runs, deltas_vs
 from eval.feature_sets import FeatureSet
 from harness.plan import calibration_sets
 from harness.report_figures import MissingArtifact, training_curves_figure
+from eval.protocol import protocol_from_config
+from eval.renders import fake_texture, render_views
+from eval.resize import quantize
 from eval.schema import load_metrics
 from micro_run import MICRO, micro_run_dir
 from pointuv.config import load_config
 from pointuv.data.samples import read_texture
+from pointuv.data.shape import PreparedDataset
+from pointuv.io import load_rgb
 from pointuv.io import sha1_file
 
 
@@ -227,3 +233,25 @@ def test_csv_keeps_the_two_sided_p_of_every_vs_point_uv_cell(micro_run):
     assert set(rows.method) >= {"pvd-tex", "texture-fields", "noise"} and "pointuv" not in set(rows.method)
     for r in rows.itertuples():
         assert 0.0 < r.value <= 1.0 and f"p {r.value:.3f}" in text
+
+
+def test_oracle_renders_are_the_gt_seen_from_its_own_cameras(micro_run):
+    """The oracle row's renders are its GT textures rendered from the unpaired "fake:<sample>"
+    camera stream, whatever cameras the real set used (here the run's paired "shared" stream)."""
+    cfg = load_config(MICRO)
+    m = load_metrics(micro_run)
+    run_protocol = protocol_from_config(cfg.eval)
+    assert run_protocol.paired_cameras                      # the real set: one shared draw per (mesh, view)
+    dataset = PreparedDataset(Path(m.dataset.root))
+    sid = m.dataset.test_ids["chair"][0]
+    shape = dataset[sid]
+    own = dataclasses.replace(run_protocol, paired_cameras=False)
+    cams = own.cameras(sid, "fake", 0)
+    real_cams = run_protocol.cameras(sid, "real")
+    assert all((a.azimuth, a.elevation) != (b.azimuth, b.elevation) for a, b in zip(cams, real_cams))
+    gt, _ = read_texture(micro_run / "samples" / "oracle" / sid / "0.png")
+    for protocol, same in ((own, True), (run_protocol, False)):
+        imgs = quantize(render_views(shape, fake_texture(shape, gt, protocol)[None], protocol, "fake", samples=[0])[0])
+        for v, img in enumerate(imgs):
+            saved, _ = load_rgb(micro_run / "renders" / "oracle" / sid / f"s0_view{v}.png")
+            assert np.array_equal(saved, img.permute(1, 2, 0).numpy()) is same, (protocol.paired_cameras, v)

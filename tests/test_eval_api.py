@@ -162,6 +162,22 @@ def test_cache_reuses_renders_and_features(shapes, stub, tmp_path):
     assert stub.calls == n_images and np.array_equal(real.features, first.real.features)
 
 
+def test_unpaired_samples_of_one_texture_see_their_own_views(shapes, stub, tmp_path):
+    """Unpaired cameras, two samples of one texture: sample k's features are those of its own
+    stream's views ("fake:k"), so the two rows differ although the textures are the same."""
+    unpaired = get_protocol(resolution=48, views=2, paired_cameras=False)
+    s = shapes[0]
+    t = torch.rand(3, R, R, generator=torch.Generator().manual_seed(9))
+    got = fake_features([s], {(s.shape_id, 0): t, (s.shape_id, 1): t.clone()}, unpaired, cache_dir=tmp_path, progress=False)
+    net = StubFeatures(unpaired)
+    rows = []
+    for k in (0, 1):
+        direct = net(quantize(render_views(s, t[None], unpaired, "fake", samples=[k])[0])).numpy()
+        rows.append(got.features[got.samples == k])
+        np.testing.assert_array_equal(rows[-1], direct)
+    assert not np.allclose(rows[0], rows[1])
+
+
 def test_several_samples_per_mesh_and_json(shapes, stub):
     tex = _fake(shapes, samples=(0, 1))
     res = evaluate_textures(shapes, tex, PROTO, bootstrap=20, bootstrap_seed=4, progress=False)

@@ -222,6 +222,34 @@ def test_bootstrap_replicate_is_the_metric_of_the_resampled_meshes():
     assert iv.mean == pytest.approx(fid_from_features(real[rows], fake[rows]), rel=1e-8)
 
 
+def test_bootstrap_resamples_jointly_only_sets_of_the_same_groups(monkeypatch):
+    """Real and generated sets are resampled with one draw only when they hold the same group ids;
+    two sets with as many groups but other ids are drawn independently. Seen through the weights
+    each replicate's FID is computed with (whatever interval is made of the replicates)."""
+    from eval import bootstrap
+
+    calls = []
+    fid_weighted = bootstrap.fid_weighted
+
+    def spy(fr, wr, ff, wf):
+        calls.append((np.asarray(wr).copy(), np.asarray(wf).copy()))
+        return fid_weighted(fr, wr, ff, wf)
+
+    monkeypatch.setattr(bootstrap, "fid_weighted", spy)
+    real, fake, groups = _paired_sets(meshes=5, views=2, d=6)
+    renamed = np.char.replace(groups.astype(str), "m", "n")             # 5 groups, other ids, same row layout
+    for fake_groups, joint in ((groups, True), (renamed, False)):
+        calls.clear()
+        bootstrap_fid_kid(real, groups, fake, fake_groups, n_boot=40, seed=2)
+        # rows are laid out alike in both sets: equal weights mean the i-th group of each drawn as often
+        same = [np.array_equal(wr, wf) for wr, wf in calls]
+        assert len(calls) >= 40
+        if joint:
+            assert all(same)
+        else:
+            assert sum(same) < len(same) / 2, f"{sum(same)} of {len(same)} replicates drew both sets alike"
+
+
 def test_bootstrap_off_and_errors():
     real, fake, groups = _paired_sets()
     assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=0) is None

@@ -74,6 +74,23 @@ def test_cameras_are_seeded_per_mesh_and_view_golden():
     assert p.cameras("chair/abc", "real") == cams == p.cameras("chair/abc", "fake", sample=3)
 
 
+def test_cameras_of_every_view_golden():
+    """All four views of one mesh, paired and in two unpaired streams: (azimuth, elevation)."""
+    golden = {
+        ("fake", 0, True): [(152.02462199771304, 11.444334891634016), (315.54906920817405, 10.238804149887788),
+                            (86.21510608968414, 3.4484726040363123), (357.8426818171571, 12.958113291502132)],
+        ("real", 0, False): [(85.92179102864168, 17.350999271120823), (224.7038388955714, 2.2805702312984657),
+                             (48.8227027483399, 19.64193234159356), (77.45258343887986, 26.127239426442593)],
+        ("fake", 1, False): [(119.7786820411572, 15.726619858991276), (204.6977070387663, 16.039975911630748),
+                             (342.1260955163061, 8.643844268361288), (305.6887463414233, 3.7358433696698023)],
+    }
+    for (role, sample, paired), want in golden.items():
+        cams = get_protocol(paired_cameras=paired).cameras("chair/abc", role, sample)
+        assert len(cams) == 4
+        for c, (az, el) in zip(cams, want):
+            assert c.azimuth == pytest.approx(az, abs=1e-12) and c.elevation == pytest.approx(el, abs=1e-12)
+
+
 def test_unpaired_cameras_are_independent_but_still_seeded():
     p = get_protocol(paired_cameras=False)
     real, fake0, fake1 = p.cameras("m", "real"), p.cameras("m", "fake", 0), p.cameras("m", "fake", 1)
