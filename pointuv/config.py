@@ -13,6 +13,7 @@ a method never touches this file.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -29,6 +30,14 @@ from pointuv.typed import build, merge
 
 class ConfigError(PointUVError, ValueError):
     """A config file or mapping that does not match the schema."""
+
+
+LATER = "pointuv.later"
+
+
+def later_field(default: Any) -> Any:
+    """A dataclass field that `to_dict` omits while it equals `default` (a scalar)."""
+    return field(default=default, metadata={LATER: True})
 
 
 # --------------------------------------------------------------------------- sections
@@ -94,6 +103,8 @@ class CoarseSamplerConfig:
 
     preset: SamplerPreset = "pointuv"  # "pointuv" (ours) | "authors" (their released code)
     clip_x0: bool | None = None        # clamp x0_hat to [-1, 1] each step (pointuv: yes; authors: no)
+    clamp_points: bool | None = later_field(None)  # pointuv: clamp point colours, then spread them;
+                                       # authors: spread the unclipped colours, clamp the coarse map
 
 
 @dataclass
@@ -106,6 +117,10 @@ class FineSamplerConfig:
     renormalise: Literal["input", "state"] | None = None    # pointuv: network input only; authors: chain state
     coarse_outside: Literal["zero", "minus_one"] | None = None  # coarse condition outside the mask
     output: Literal["raw", "mask_dilate"] | None = None     # pointuv: raw; authors: x mask, one 3x3 dilation
+    coarse_png: bool | None = later_field(None)  # authors: the coarse map as their 8-bit PNG (floor levels),
+                                       # smooth map from it; pointuv: float maps
+    levels: Literal["round", "floor"] | None = later_field(None)  # the texture's 8-bit levels (pointuv: nearest)
+    schedule_dtype: Literal["float64", "float32"] | None = later_field(None)  # the chain's constants
 
 
 @dataclass
@@ -130,6 +145,9 @@ class CoarseConfig:
     learn_variance: bool = True      # authors' code: learned-range variance, hybrid MSE + VB (overrides
                                      # diffusion.variance); false: diffusion.variance ("beta" = the paper)
     cond_dim: int = 0                # optional external conditioning embedding (0 = off)
+    vb_terms: Literal["rescaled", "authors"] = later_field("rescaled")  # learned variance's VB term:
+                                     # "rescaled" x T/1000 with the t = 0 decoder NLL (improved DDPM);
+                                     # "authors": unscaled, 0 at t = 0 (their loss; docs/authors.md)
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(variance="learned_range"))
     sampler: CoarseSamplerConfig = field(default_factory=CoarseSamplerConfig)
 
@@ -150,6 +168,8 @@ class FineConfig:
     use_coarse: bool = True          # coarse map as a condition
     use_smooth: bool = True          # smooth map as a condition
     p_hybrid: float = 0.3            # probability the coarse map is kept in training
+    hybrid_drop: Literal["sample", "batch"] = later_field("sample")  # keep/drop the coarse map per
+                                     # sample, or once per batch (the authors; docs/authors.md)
     t_c: float = 0.4                 # condition truncation: coarse map for the first t_c of steps
     noise_scale: float = 0.7         # Chen 2023 input scaling
     render_loss_weight: float = 1.0
@@ -275,8 +295,25 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
-    """Plain, YAML/JSON-serialisable mapping of a config dataclass."""
-    return dataclasses.asdict(cfg)
+    """Plain, YAML/JSON-serialisable mapping of a config dataclass (as `dataclasses.asdict`).
+
+    A field declared with `later_field(...)` is left out while it holds its default: fields
+    added after configs were hashed into stage keys, sample fingerprints and metrics files
+    leave those hashes (and the runs they name) as they were until a config sets them.
+    """
+    return _plain(cfg)
+
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)
+                if not (f.metadata.get(LATER) and getattr(value, f.name) == f.default)}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v) for v in value)
+    if isinstance(value, dict):
+        return {_plain(k): _plain(v) for k, v in value.items()}
+    return copy.deepcopy(value)
 
 
 def parse_override(text: str) -> dict[str, Any]:

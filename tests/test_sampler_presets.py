@@ -37,7 +37,7 @@ from pointuv.stages.sampling import (
 
 ROOT = Path(__file__).resolve().parents[1]
 AUTHORS = FineSampling(variance="beta_tilde", clip_x0=False, renormalise="state", coarse_outside="minus_one",
-                       output="mask_dilate")
+                       output="mask_dilate", coarse_png=True, levels="floor", schedule_dtype="float32")
 OURS = FineSampling(variance="beta", clip_x0=True, renormalise="input", coarse_outside="zero", output="raw")
 TINY = FineConfig(
     channels=[8, 16], encoder_blocks=[1, 1], decoder_blocks=[2, 2], attention_levels=[1], dropout_levels=[1],
@@ -84,7 +84,7 @@ def test_presets_resolve_to_the_semantics_table():
     assert fine_sampling(FineConfig()) == OURS
     assert fine_sampling(FineConfig(sampler=FineSamplerConfig(preset="authors"))) == AUTHORS
     assert coarse_sampling(CoarseConfig()) == CoarseSampling(clip_x0=True)
-    assert coarse_sampling(CoarseConfig(sampler=CoarseSamplerConfig(preset="authors"))) == CoarseSampling(clip_x0=False)
+    assert coarse_sampling(CoarseConfig(sampler=CoarseSamplerConfig(preset="authors"))) == CoarseSampling(False, False)
     # a knob that is set overrides its preset; the pointuv preset keeps fine.diffusion.variance
     mixed = FineConfig(sampler=FineSamplerConfig(preset="authors", clip_x0=True, output="raw"))
     assert fine_sampling(mixed) == dataclasses.replace(AUTHORS, clip_x0=True, output="raw")
@@ -94,7 +94,7 @@ def test_presets_resolve_to_the_semantics_table():
 def test_paper_configs_use_the_authors_preset_toy_and_micro_keep_ours():
     for cat in ("chair", "table", "car", "bench"):
         cfg = load_config(ROOT / "configs" / "paper" / f"{cat}.yaml")
-        assert fine_sampling(cfg.fine) == AUTHORS and coarse_sampling(cfg.coarse) == CoarseSampling(False)
+        assert fine_sampling(cfg.fine) == AUTHORS and coarse_sampling(cfg.coarse) == CoarseSampling(False, False)
     for name in ("toy", "micro"):
         cfg = load_config(ROOT / "configs" / f"{name}.yaml")
         assert fine_sampling(cfg.fine) == OURS and coarse_sampling(cfg.coarse) == CoarseSampling(True)
@@ -238,9 +238,16 @@ def test_fine_oracle_returns_the_gt_inside_and_the_dilated_gt_outside(steps, sam
     coarse, smooth = zip(*[knn_conditions(s) for s in shapes])
     gt = torch.stack([s.texture_tensor() for s in shapes])
     mask = torch.stack([s.mask_tensor() for s in shapes])
-    out = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], TINY,
+    unfloored = dataclasses.replace(TINY, sampler=FineSamplerConfig(preset="authors", levels="round"))
+    out = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], unfloored,
                                   sample_steps=steps, sampler=sampler))
     torch.testing.assert_close(out, mask_and_dilate(gt, mask), atol=1e-6, rtol=0)
+    # the authors' preset floors to 8-bit levels: every value k / 255, at most one level below
+    floored = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], TINY,
+                                      sample_steps=steps, sampler=sampler))
+    levels = floored * 255
+    assert torch.equal(levels, levels.round()) and bool((levels <= out * 255 + 1e-3).all())
+    assert bool((levels > out * 255 - 1 - 1e-3).all())
     ours = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1],
                                    dataclasses.replace(TINY, sampler=FineSamplerConfig()), sample_steps=steps, sampler=sampler))
     torch.testing.assert_close(ours, gt, atol=1e-6, rtol=0)           # ours keeps the prediction off-chart
@@ -250,7 +257,8 @@ def test_fine_stage_runs_the_authors_chain_and_conditions():
     shape = plane_shape()
     coarse, smooth = knn_conditions(shape)
     model = RecordingModel()
-    out = sample_fine(model, [shape], [coarse], [smooth], [7], TINY, t_c=0.4)[0]
+    unfloored = dataclasses.replace(TINY, sampler=FineSamplerConfig(preset="authors", levels="round"))
+    out = sample_fine(model, [shape], [coarse], [smooth], [7], unfloored, t_c=0.4)[0]
     mask = shape.mask_tensor()
     f = lambda x, t: 0.1 * x                                          # noqa: E731  (RecordingModel, bias 0)
     chain = brute_force_chain(f, (1, 3, 16, 16), Schedule.from_config(TINY.diffusion).betas, [7],
@@ -331,5 +339,7 @@ def test_coarse_authors_preset_does_not_clamp():
     for preset, clip in (("authors", False), ("pointuv", True)):
         z = sample_ancestral(fn, (1, 3, 128), sched, generators=make_generators([4]), variance="learned_range",
                              clip_x0=clip)
-        torch.testing.assert_close(out[preset], ((z[0].T + 1) / 2).clamp(0, 1), atol=1e-6, rtol=0)
+        colors = (z[0].T + 1) / 2                                      # the authors' colours are not clamped
+        torch.testing.assert_close(out[preset], colors.clamp(0, 1) if clip else colors, atol=1e-6, rtol=0)
     assert (out["authors"] - out["pointuv"]).abs().max() > 1e-3
+    assert out["authors"].min() < 0 or out["authors"].max() > 1

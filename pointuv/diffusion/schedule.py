@@ -12,6 +12,7 @@ for the cosine schedule and section 4 / `space_timesteps` for respacing.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -56,7 +57,7 @@ def linear_betas(T: int = 1000, start: float = 1e-4, end: float = 0.02) -> torch
 
 @dataclass(frozen=True, eq=False)  # tensor fields: compare explicitly, hash by identity
 class Schedule:
-    """Per-step DDPM constants, all (n,) float64 on the CPU, indexed by schedule index i.
+    """Per-step DDPM constants, all (n,) float64 on the CPU (`to_dtype` rounds them), indexed by schedule index i.
 
     Attributes:
         betas: beta_i of this (possibly respaced) chain.
@@ -90,6 +91,21 @@ class Schedule:
 
     def __len__(self) -> int:
         return self.num_steps
+
+    def to_dtype(self, dtype: torch.dtype) -> "Schedule":
+        """The same chain with every float constant held in `dtype` (rounded once).
+
+        `Schedule.to_dtype(torch.float32)` is the authors' fine schedule: their constants are
+        computed in float64 and stored as float32 buffers. (A sampler casts each constant to
+        the state's dtype when it uses it, so this changes a float32 chain only where a
+        constant is combined in float64 before that cast.)
+        """
+        if dtype == torch.float64:
+            return self
+        return dataclasses.replace(self, **{
+            f.name: getattr(self, f.name).to(dtype) for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor) and getattr(self, f.name).is_floating_point()
+        })
 
     @staticmethod
     def from_betas(

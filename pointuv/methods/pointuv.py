@@ -181,9 +181,14 @@ class PointUV(Method):
 
         Returns:
             B tensors (3, R_i, R_i) float32 in [0, 1]. `sample_intermediates()` then holds the
-            coarse maps, smooth maps and coarse point colours of this call.
+            coarse maps, smooth maps and coarse point colours of this call. The hand-off
+            between the stages follows the samplers' knobs (docs/samplers.md): with the
+            authors' (`clamp_points` off, `coarse_png` on) the unclipped point colours are
+            spread, the coarse map is clamped and floored to 8 bits as their `<id>_ori.png`,
+            and the smooth map is built from that quantised map.
         """
         from pointuv.stages.coarse import coarse_stage_maps, sample_coarse
+        from pointuv.stages.sampling import fine_sampling, texture_levels
 
         if len(seeds) != len(shapes):
             raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
@@ -191,13 +196,14 @@ class PointUV(Method):
         cond = self.sampling_condition(shapes, seeds)
         point_colors = sample_coarse(self.network(models, "coarse"), shapes, coarse_seeds, self.cfg.coarse, cond=cond,
                                      style_labels=self.style_labels(seeds, style), sample_steps=sample_steps, progress=progress)
-        maps = [coarse_stage_maps(s, pc) for s, pc in zip(shapes, point_colors)]
+        handoff = fine_sampling(self.cfg.fine)             # the authors': through their 8-bit PNG
+        maps = [coarse_stage_maps(s, pc, png=handoff.coarse_png) for s, pc in zip(shapes, point_colors)]
         coarse_maps = [_chw(c, s.resolution) for (c, _), s in zip(maps, shapes)]
         smooth_maps = [_chw(m, s.resolution) for (_, m), s in zip(maps, shapes)]
         self._intermediates = {"coarse": coarse_maps, "smooth": smooth_maps,
                                "point_colors": [torch.as_tensor(pc).float().cpu() for pc in point_colors]}
         if not self.options.fine_stage:
-            return [c.clone() for c in coarse_maps]
+            return [texture_levels(c.clone(), handoff.levels) for c in coarse_maps]
         from pointuv.stages.fine import sample_fine
 
         fine_cfg = self.cfg.fine

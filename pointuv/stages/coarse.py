@@ -29,7 +29,7 @@ from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
-from pointuv.stages.sampling import coarse_sampling
+from pointuv.stages.sampling import coarse_sampling, floor_levels
 from pointuv.train.distributed import unwrap
 from pointuv.train.seeds import COARSE_STYLE_DRAW, derive_seed
 
@@ -192,7 +192,9 @@ def sample_coarse(
         structures: optional per-shape cache of PVCNN2 structures.
 
     Returns:
-        B tensors (K, 3) float32 in [0, 1] on the CPU, in each shape's point order.
+        B tensors (K, 3) float32 on the CPU, in each shape's point order: clamped to [0, 1],
+        or, with `cfg.sampler`'s `clamp_points` off (the authors'), unclipped (x0 + 1) / 2, which
+        `coarse_stage_maps` spreads before it clamps.
     """
     if len(seeds) != len(shapes):
         raise ValueError(f"sample_coarse: {len(shapes)} shapes but {len(seeds)} seeds")
@@ -228,17 +230,25 @@ def sample_coarse(
             z0 = sample_ancestral(fn, shape, schedule, **kw)
     finally:
         model.train(was_training)
-    colors = ((z0.float().cpu() + 1.0) / 2.0).clamp(0.0, 1.0)
+    colors = (z0.float().cpu() + 1.0) / 2.0
+    if coarse_sampling(cfg).clamp_points:
+        colors = colors.clamp(0.0, 1.0)
     return [c.transpose(0, 1).contiguous() for c in colors]
 
 
-def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3,
+                      png: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """x_coarse and x_smooth of a shape from its (sampled or GT) point colours.
+
+    The colours are spread to the texels as given and the coarse map is clamped to [0, 1]
+    afterwards (for colours already in [0, 1] the clamp changes nothing).
 
     Args:
         shape: the prepared shape whose points the colours belong to.
-        point_colors: (K, 3) float in [0, 1].
+        point_colors: (K, 3) float, in [0, 1] or (the authors' order) unclipped.
         k: neighbours of the k-NN spread (paper: 3).
+        png: the authors' hand-off: the coarse map goes through their 8-bit PNG (clamped, then
+            `floor_levels`) and the smooth map is built from that quantised map.
 
     Returns:
         (coarse (3, R, R), smooth (3, R, R)) float32 tensors in [0, 1], zero outside the mask.
@@ -247,6 +257,10 @@ def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndar
     if colors.shape != (len(shape.points), 3):
         raise ValueError(f"coarse_stage_maps: {shape.shape_id}: point colours {colors.shape} do not match its {len(shape.points)} points")
     coarse = coarse_map(shape.points, colors, shape.coord, shape.mask, k)
-    smooth = smooth_map(coarse, shape.mask)
     to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float().clamp(0.0, 1.0)  # noqa: E731
+    if png:
+        coarse_t = floor_levels(to_t(coarse))
+        smooth = smooth_map(coarse_t.permute(1, 2, 0).numpy(), shape.mask)
+        return coarse_t, to_t(smooth)
+    smooth = smooth_map(coarse, shape.mask)
     return to_t(coarse), to_t(smooth)

@@ -29,8 +29,9 @@ runs the chain on the scaled data 0.7 * x0 (`scale=cfg.noise_scale`), shows the 
 x_t / std(x_t) (the same distribution as in training), uses sigma^2 = beta_t (the paper's text)
 and clamps x0_hat; the "authors" preset reproduces their released sampler: the chain state
 itself is divided by its std before every step, the posterior takes the unscaled x0_hat,
-sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, and the sampled texture
-is masked and dilated once (`pointuv.stages.sampling.mask_and_dilate`).
+sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, the sampled texture
+is masked and dilated once (`pointuv.stages.sampling.mask_and_dilate`) and floored to its
+8-bit levels, and the chain's constants are float32.
 
 All colours handed in and out are in [0, 1]; the network works in [-1, 1].
 """
@@ -49,7 +50,7 @@ from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.stages.render_loss import RenderBank, rendering_loss
-from pointuv.stages.sampling import coarse_condition, fine_sampling, mask_and_dilate
+from pointuv.stages.sampling import coarse_condition, fine_sampling, mask_and_dilate, texture_levels
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -285,7 +286,9 @@ def sample_fine(
         B tensors (3, R_i, R_i) float32 in [0, 1] on the CPU. With `output="raw"` (the pointuv
         preset) texels outside the charts keep the network's prediction (it learns the dilated
         GT there), so bilinear lookups at chart borders stay seamless; with "mask_dilate" (the
-        authors') they are 0 but for one ring of dilation (`mask_and_dilate`).
+        authors') they are 0 but for one ring of dilation (`mask_and_dilate`). With
+        `levels="floor"` (the authors') every value is already an 8-bit level k / 255, the one
+        their evaluator writes (`pointuv.stages.sampling.floor_levels`).
     """
     _check_diffusion(cfg)
     t_c = cfg.t_c if t_c is None else float(t_c)
@@ -302,6 +305,8 @@ def sample_fine(
     if smooth_maps is not None and len(smooth_maps) != n:
         raise ValueError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
     schedule = sampling_schedule(cfg.diffusion, sample_steps)
+    if fine_sampling(cfg).schedule_dtype == "float32":
+        schedule = schedule.to_dtype(torch.float32)         # the authors' float32 buffers
     coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
 
     groups: OrderedDict[int, list[int]] = OrderedDict()
@@ -378,4 +383,5 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
     x = ((x + 1.0) / 2.0).clamp(0.0, 1.0)
     if sem.output == "mask_dilate":
         x = mask_and_dilate(x, mask)
+    x = texture_levels(x, sem.levels)
     return [xi.float().cpu() for xi in x]

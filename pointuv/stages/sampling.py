@@ -10,6 +10,11 @@ them differently from our first reading. Each detail is one knob; a preset fixes
     renormalise       fine    network input x_t / std(x_t)    chain state x_t <- x_t / std(x_t)
     coarse_outside    fine    coarse condition 0 off-chart    -1 off-chart (black PNG texel)
     output            fine    raw prediction everywhere       x mask, then one 3 x 3 dilation
+    clamp_points      coarse  clamp colours, then spread      spread unclipped colours, clamp map
+    coarse_png        fine    float coarse / smooth maps      coarse map as 8-bit PNG (floor levels),
+                                                              smooth map from the quantised map
+    levels            fine    texture to nearest 8-bit level  floor (img * 255 -> uint8)
+    schedule_dtype    fine    float64 constants               float32 constants
 
 (The coarse stage's variance is learned in both: `pointuv.models.coarse.coarse_variance`.)
 A config names a preset (`coarse.sampler.preset`, `fine.sampler.preset`) and may override any
@@ -28,22 +33,30 @@ from pointuv.stages.render_loss import dilate_outside_mask
 # (the pointuv preset keeps `fine.diffusion.variance`, beta = the paper's sigma_t^2 = beta_t).
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "pointuv": {
-        "coarse": {"clip_x0": True},
-        "fine": {"variance": None, "clip_x0": True, "renormalise": "input", "coarse_outside": "zero", "output": "raw"},
+        "coarse": {"clip_x0": True, "clamp_points": True},
+        "fine": {"variance": None, "clip_x0": True, "renormalise": "input", "coarse_outside": "zero", "output": "raw",
+                 "coarse_png": False, "levels": "round", "schedule_dtype": "float64"},
     },
     "authors": {
-        "coarse": {"clip_x0": False},
+        "coarse": {"clip_x0": False, "clamp_points": False},
         "fine": {"variance": "beta_tilde", "clip_x0": False, "renormalise": "state", "coarse_outside": "minus_one",
-                 "output": "mask_dilate"},
+                 "output": "mask_dilate", "coarse_png": True, "levels": "floor", "schedule_dtype": "float32"},
     },
 }
 
 
 @dataclass(frozen=True)
 class CoarseSampling:
-    """Resolved coarse-stage semantics. clip_x0: clamp x0_hat to [-1, 1] at every step."""
+    """Resolved coarse-stage semantics.
+
+    Attributes:
+        clip_x0: clamp x0_hat to [-1, 1] at every step.
+        clamp_points: clamp the sampled point colours to [0, 1] before they are spread to the
+            texels (False: spread the unclipped colours and clamp the coarse map; their order).
+    """
 
     clip_x0: bool
+    clamp_points: bool = True
 
 
 @dataclass(frozen=True)
@@ -58,6 +71,12 @@ class FineSampling:
             every step and the posterior uses the unscaled x0_hat).
         coarse_outside: "zero" | "minus_one": the coarse condition's value off the charts.
         output: "raw" | "mask_dilate" (`mask_and_dilate` applied to the sampled texture).
+        coarse_png: hand the coarse map over as the authors do, through an 8-bit PNG
+            (`floor_levels`), and build the smooth map from the quantised map.
+        levels: "round" | "floor": the 8-bit levels the finished texture is written at
+            (`texture_levels`).
+        schedule_dtype: "float64" | "float32": the precision the chain's constants are held in
+            (`pointuv.diffusion.schedule.Schedule.to_dtype`).
     """
 
     variance: str
@@ -65,6 +84,9 @@ class FineSampling:
     renormalise: str
     coarse_outside: str
     output: str
+    coarse_png: bool = False
+    levels: str = "round"
+    schedule_dtype: str = "float64"
 
 
 def _resolve(preset: str, stage: str, section: object) -> dict[str, object]:
@@ -102,6 +124,33 @@ def coarse_condition(coarse01: torch.Tensor, mask: torch.Tensor, outside: str) -
     if outside == "minus_one":
         return coarse01 * mask * 2.0 - 1.0
     raise ValueError(f"coarse_outside={outside!r}: expected 'zero' or 'minus_one'")
+
+
+def floor_levels(image01: torch.Tensor) -> torch.Tensor:
+    """The authors' 8-bit write, `(img * 255).astype(uint8)`, as values: floor(255 x) / 255.
+
+    Args:
+        image01: float in [0, 1] (clamp first; the product is taken in float32, as their
+            float32 images are).
+
+    Returns:
+        float32 of the same shape, each value k / 255 for an integer k in 0..255, so writing it
+        with `pointuv.io.save_png` (nearest level) gives exactly their bytes.
+    """
+    return torch.floor(image01.float() * 255.0).clamp(0.0, 255.0) / 255.0
+
+
+def texture_levels(texture01: torch.Tensor, levels: str) -> torch.Tensor:
+    """A finished texture in [0, 1] at the 8-bit levels it is written at.
+
+    "round": unchanged (`pointuv.io.save_png` writes the nearest level); "floor": `floor_levels`
+    (the authors' evaluator floors when it writes its PNGs).
+    """
+    if levels == "round":
+        return texture01
+    if levels == "floor":
+        return floor_levels(texture01)
+    raise ValueError(f"levels={levels!r}: expected 'round' or 'floor'")
 
 
 def mask_and_dilate(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
