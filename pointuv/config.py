@@ -145,6 +145,8 @@ class CoarseConfig:
     learn_variance: bool = True      # authors' code: learned-range variance, hybrid MSE + VB (overrides
                                      # diffusion.variance); false: diffusion.variance ("beta" = the paper)
     cond_dim: int = 0                # optional external conditioning embedding (0 = off)
+    shape_map: Literal["masked", "release"] = later_field("masked")  # coord / normal off the charts:
+                                     # 0 | as the source release has them (the authors' networks see them)
     vb_terms: Literal["rescaled", "authors"] = later_field("rescaled")  # learned variance's VB term:
                                      # "rescaled" x T/1000 with the t = 0 decoder NLL (improved DDPM);
                                      # "authors": unscaled, 0 at t = 0 (their loss; docs/authors.md)
@@ -170,6 +172,9 @@ class FineConfig:
     p_hybrid: float = 0.3            # probability the coarse map is kept in training
     hybrid_drop: Literal["sample", "batch"] = later_field("sample")  # keep/drop the coarse map per
                                      # sample, or once per batch (the authors; docs/authors.md)
+    coarse_source: Literal["simulated", "release"] = later_field("simulated")  # training coarse maps:
+                                     # simulated from the GT points | the release's own where a shape has one
+    shape_map: Literal["masked", "release"] = later_field("masked")  # as coarse.shape_map
     t_c: float = 0.4                 # condition truncation: coarse map for the first t_c of steps
     noise_scale: float = 0.7         # Chen 2023 input scaling
     render_loss_weight: float = 1.0

@@ -180,19 +180,23 @@ def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     torch.save(torch.zeros(1, 768), root / "clip_image_data" / CHAIR / "trunc.pt")
     blob = (root / "clip_image_data" / CHAIR / "trunc.pt").read_bytes()
     (root / "clip_image_data" / CHAIR / "trunc.pt").write_bytes(blob[: len(blob) // 2])
-    bad = ["miss", "size", "junk", "clip", "nolab", "gone", "trunc", "lab99"]
-    write_splits(root, {"train": ["1a2b", "3c4d", *bad], "test": ["5e6f"]})
+    bad = ["miss", "size", "junk", "nolab", "gone", "lab99"]
+    write_splits(root, {"train": ["1a2b", "3c4d", *bad, "clip", "trunc"], "test": ["5e6f"]})
     (d / "stray").mkdir()
     s = prepare(_cfg(), "authors", root, tmp_path / "out", "chair", progress=False)
-    assert sorted(s.prepared) == ["1a2b", "3c4d", "5e6f"]
+    # an unreadable optional CLIP file is a warning: the shape prepares without it
+    assert sorted(s.prepared) == ["1a2b", "3c4d", "5e6f", "clip", "trunc"]
     assert sorted(s.failed) == sorted(bad)
     assert s.failed["miss"] == f"{d / 'miss' / 'uv_mask_512.png'}: missing"
     assert s.failed["size"] == f"{d / 'size' / 'uv_position_512.npz'}: points has shape ({R * R - R}, 3), expected ({R * R}, 3)"
     assert s.failed["junk"].startswith(f"{d / 'junk' / 'uv_texture_hom_512.png'}: unreadable dilated GT texture")
-    assert s.failed["clip"].startswith(f"{root / 'clip_text_data' / CHAIR / 'clip.pt'}: CLIP embeddings have shape (2, 512)")
+    [w] = s.warnings["clip"]
+    assert w.startswith(f"{root / 'clip_text_data' / CHAIR / 'clip.pt'}: CLIP embeddings have shape (2, 512)")
+    assert w.endswith("the shape prepares without clip_text.npy (pointuv-text names it if it needs it)")
+    assert not (tmp_path / "out" / "clip" / "clip_text.npy").exists()
     assert s.failed["nolab"] == f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'nolab.json'}: missing"
     assert s.failed["gone"] == f"{d / 'gone' / 'uv_texture_512.png'}: missing"
-    assert s.failed["trunc"].startswith(f"{root / 'clip_image_data' / CHAIR / 'trunc.pt'}: unreadable CLIP embedding file")
+    assert s.warnings["trunc"][0].startswith(f"{root / 'clip_image_data' / CHAIR / 'trunc.pt'}: unreadable CLIP embedding file")
     assert s.failed["lab99"].startswith(f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'lab99.json'}: expected {{\"label\": int in [0, 40)}}")
     assert "not listed in" in s.skipped[str(d / "stray")]
     man = json.loads((tmp_path / "out" / "manifest.json").read_text())

@@ -14,6 +14,8 @@ coarse:                      # the authors' released network (27,799,302 paramet
   level0_skip: xyz           # level-0 FP skip [xyz, normal, f_g]
   shape_encoder_activation: relu   # ReLU, ReLU, no activation
   style_projection: false    # style guidance is the embedding alone
+  shape_map: release         # coord / normal off the charts as their release has them (docs/authors.md)
+  vb_terms: authors          # their coarse loss: VB term unscaled, no t = 0 term
   diffusion:
     sample_steps: 1024
   sampler: {preset: authors}   # their released sampler (docs/samplers.md); "pointuv" = ours
@@ -23,6 +25,9 @@ fine:                        # the authors' released U-Net (53,254,435 parameter
   encoder_blocks: [1, 2, 2, 2, 4]
   decoder_blocks: [2, 3, 3, 3, 5]
   p_hybrid: 0.3
+  hybrid_drop: batch         # their coarse map is kept or dropped once per batch
+  coarse_source: release     # trained on their released coarse maps where a shape has one
+  shape_map: release
   t_c: 0.4
   render_resolution: 1024
   render_crop: 224

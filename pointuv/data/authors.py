@@ -11,12 +11,13 @@ converted to our contract (`pointuv.data.shape`). What their release holds, per 
 | `uv_model_512/SYN/ID/uv_texture_512.png`      | GT texture, RGB uint8, row 0 = v = 1         | `maps.npz` `texture` = value / 255, unchanged |
 | `uv_model_512/SYN/ID/uv_texture_hom_512.png`  | the GT texture dilated outside the charts    | `texture_hom.png`, byte-identical pixels (their evaluation's real texture) |
 | `uv_model_512/SYN/ID/uv_mask_512.png`         | chart mask, uint8 0 / 255                    | `maps.npz` `mask` = value >= 128 |
-| `uv_model_512/SYN/ID/uv_position_512.npz`     | `points`, `normals`: (R*R, 3), rows stored bottom-up | `coord`, `normal`: reshaped to (R, R, 3), rows flipped to the PNG's top-down order, NaN normals -> 0, 0 outside the mask |
-| `coarse_model/SYN/save_4096/ID.npz`           | `points`, `normal`, `color` (K, 3), colour in [0, 1] | `points.npz`; each point's `texel` is the valid texel whose coordinate is nearest to it in 3D |
-| `coarse_model/SYN/pca_json/ID.json`           | `{"label": int, "weight": float}`, training shapes only | `style.json` labels (training shapes; test shapes have none) |
+| `uv_model_512/SYN/ID/uv_position_512.npz`     | `points`, `normals`: (R*R, 3), rows stored bottom-up | `coord`, `normal`: reshaped to (R, R, 3), rows flipped to the PNG's top-down order, NaN normals -> 0, 0 outside the mask; the same maps with their off-chart values kept as `shape_release.npz` (what their networks see) |
+| `coarse_model/SYN/save_4096/ID.npz`           | `points`, `normal`, `color` (K, 3), colour in [0, 1] | `points.npz`; each point's `texel` is the valid texel whose coordinate is nearest to it in 3D; a NaN normal -> 0 (their loader's rule, a warning) |
+| `coarse_model/SYN/save_fpsuv_4096/ID.png`     | optional: RGB uint8 coarse map, the fine stage's training condition | `coarse_release.png`, byte-identical pixels |
+| `coarse_model/SYN/pca_json/ID.json`           | `{"label": int, "weight": float}`, training shapes only | `style.json` labels (training shapes; test shapes have none); a float label is cast as their `astype(int)` does (a warning) |
 | `final_split_files/SYN/{train,test}.lst`      | one model id per line                        | `splits.json` `train` / `test` and each manifest entry's `split` |
 | `final_split_files/SYN/{train,test}_text.lst` | optional, the ids with text captions         | extra `splits.json` lists of the same names |
-| `clip_{text,image}_data/SYN/ID.pt`            | optional (chair, table): a (M, 1, 768) or (M, 768) float tensor | `clip_text.npy` / `clip_image.npy`, float32 (M, 768) |
+| `clip_{text,image}_data/SYN/ID.pt`            | optional (chair, table): a (M, 1, 768), (M, 768) or (768,) float tensor | `clip_text.npy` / `clip_image.npy`, float32 (M, 768) |
 
 The `_512` and `_4096` in those names are fixed parts of the release's file names, not
 settings: the resolution R is read from the texture PNG (every other map must match it) and K
@@ -30,7 +31,12 @@ gutter, gt_method, ...) do not apply; the hash a shape is keyed on covers only w
 uses (`config_hash`).
 
 Bad input: a missing, unreadable or wrongly sized file fails its shape with a reason naming the
-file; a split file that does not parse stops the run naming the file and line. The batch
+file; a split file that does not parse stops the run naming the file and line. What their
+loader accepts is accepted, each deviation from a clean file as a warning of its shape (counted
+in the prepare summary): a (768,) CLIP tensor, a NaN coarse-point normal, a float style label.
+The CLIP files are optional inputs of the conditional methods only: one that cannot be read is
+a warning and the shape prepares without it, as does a shape listed in `*_text.lst` without its
+text embeddings; `pointuv-text` / `pointuv-image` name such a shape when they need it. The batch
 machinery (manifest, resume, worker pool, atomic staging) is `pointuv.data.prepare`'s.
 """
 from __future__ import annotations
@@ -50,17 +56,18 @@ from pointuv.data.shape_folder import swap_in, write_shape_dir
 from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.sources import PrepareError, SourceItem
 from pointuv.data.shape import (
-    CLIP_DIM, CLIP_FILES, META_FILE, NORMALISATION_NONE, STYLE_FILE, TEXTURE_HOM_FILE,
+    CLIP_DIM, CLIP_FILES, COARSE_RELEASE_FILE, META_FILE, NORMALISATION_NONE, SHAPE_RELEASE_FILE, STYLE_FILE,
+    TEXTURE_HOM_FILE,
 )
-from pointuv.io import atomic_path, atomic_write_json, load_rgb, save_png
+from pointuv.io import atomic_path, atomic_save_npz, atomic_write_json, load_rgb, save_png
 
-READER_VERSION = 1
+READER_VERSION = 2                            # 2: shape_release.npz, coarse_release.png, their loader's tolerance
 MASK_THRESHOLD = 128                          # their masks are 0 / 255; anything resampled is cut at half
 MODEL_DIR, COARSE_DIR, SPLIT_DIR = "uv_model_512", "coarse_model", "final_split_files"
 OBJ, TEXTURE, TEXTURE_HOM, MASK, POSITION = (
     "uv_texture_512.obj", "uv_texture_512.png", "uv_texture_hom_512.png", "uv_mask_512.png", "uv_position_512.npz",
 )
-POINTS_DIR, STYLE_DIR = "save_4096", "pca_json"
+POINTS_DIR, STYLE_DIR, COARSE_PNG_DIR = "save_4096", "pca_json", "save_fpsuv_4096"
 SPLITS, EXTRA_SPLITS = ("train", "test"), ("train_text", "test_text")
 CLIP_DIRS = {"text": "clip_text_data", "image": "clip_image_data"}
 
@@ -84,9 +91,11 @@ class ReleaseFiles:
     points: Path
     style: Path | None                         # training shapes only
     clip: dict = field(default_factory=dict)   # kind -> Path
+    coarse_png: Path | None = None             # their released coarse map (optional)
 
     def all(self) -> tuple[Path, ...]:
         rest = [self.style] if self.style is not None else []
+        rest += [self.coarse_png] if self.coarse_png is not None else []
         return (self.obj, self.texture, self.texture_hom, self.mask, self.position, self.points, *rest,
                 *(self.clip[k] for k in sorted(self.clip)))
 
@@ -97,6 +106,7 @@ class ReleaseItem(SourceItem):
 
     split: str = ""
     release: ReleaseFiles | None = None
+    listed_in: tuple = ()                      # the `*_text.lst` lists that name the shape
 
 
 def release_files(root: Path, synset: str, model_id: str, split: str) -> ReleaseFiles:
@@ -107,6 +117,7 @@ def release_files(root: Path, synset: str, model_id: str, split: str) -> Release
         points=c / POINTS_DIR / f"{model_id}.npz",
         style=c / STYLE_DIR / f"{model_id}.json" if split == "train" else None,
         clip={k: root / sub / synset / f"{model_id}.pt" for k, sub in CLIP_DIRS.items()},
+        coarse_png=c / COARSE_PNG_DIR / f"{model_id}.png",
     )
 
 
@@ -196,7 +207,8 @@ def discover(root: str | Path, category: str | None) -> Release:
                 rel.skipped[str(models / sid)] = f"duplicate model id {sid} (also in another category)"
                 continue
             files = release_files(root, synset, sid, listed[sid])
-            rel.items.append(ReleaseItem(sid, files.obj, cat, files.all(), listed[sid], files))
+            text_lists = tuple(sorted(k for k, ids in rel.extra_splits.items() if sid in ids))
+            rel.items.append(ReleaseItem(sid, files.obj, cat, files.all(), listed[sid], files, text_lists))
             rel.splits[sid] = listed[sid]
     return rel
 
@@ -263,8 +275,12 @@ def read_position(path: Path, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(pos), np.ascontiguousarray(nrm)
 
 
-def read_clip(path: Path) -> np.ndarray:
-    """(M, 768) float32 CLIP embeddings from one `.pt` file ((M, 1, 768) is squeezed on dim 1)."""
+def read_clip(path: Path, warnings: list[str] | None = None) -> np.ndarray:
+    """(M, 768) float32 CLIP embeddings from one `.pt` file ((M, 1, 768) is squeezed on dim 1).
+
+    A (768,) tensor is one embedding, as their loader batches it: it becomes (1, 768) and a
+    warning is appended to `warnings`.
+    """
     import torch
 
     try:
@@ -277,6 +293,10 @@ def read_clip(path: Path) -> np.ndarray:
         raise AuthorsError(f"{path}: expected a tensor of CLIP embeddings, got {type(t).__name__}")
     if t.ndim == 3 and t.shape[1] == 1:
         t = t.squeeze(1)
+    elif t.ndim == 1 and t.shape[0] == CLIP_DIM:
+        t = t[None]
+        if warnings is not None:
+            warnings.append(f"{path}: a ({CLIP_DIM},) tensor, read as one embedding (1, {CLIP_DIM}) as their loader batches it")
     if t.ndim != 2 or t.shape[1] != CLIP_DIM or t.shape[0] < 1 or not t.is_floating_point():
         raise AuthorsError(f"{path}: CLIP embeddings have shape {tuple(t.shape)} ({t.dtype}), expected float (M, {CLIP_DIM}) or (M, 1, {CLIP_DIM})")
     out = t.to(torch.float32).numpy()
@@ -285,7 +305,9 @@ def read_clip(path: Path) -> np.ndarray:
     return out
 
 
-def read_style_label(path: Path, num_styles: int) -> int:
+def read_style_label(path: Path, num_styles: int, warnings: list[str] | None = None) -> int:
+    """The `label` of a `pca_json` file. A float label is cast as their loader's `astype(int)`
+    does (towards zero), with a warning appended to `warnings`."""
     try:
         doc = json.loads(_need(path).read_text())
     except AuthorsError:
@@ -293,6 +315,10 @@ def read_style_label(path: Path, num_styles: int) -> int:
     except (OSError, ValueError) as e:
         raise AuthorsError(f"{path}: unreadable style label ({e})") from None
     label = doc.get("label") if isinstance(doc, dict) else None
+    if isinstance(label, float) and np.isfinite(label) and 0 <= int(label) < num_styles:
+        if warnings is not None:
+            warnings.append(f"{path}: style label {label!r} is a float; cast to {int(label)} as their loader's astype(int) does")
+        label = int(label)
     if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < num_styles:
         raise AuthorsError(f"{path}: expected {{\"label\": int in [0, {num_styles})}} (data.style_clusters), got {doc!r}")
     return label
@@ -347,6 +373,13 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     mask_img = _image(f.mask, r, "mask")
     mask = mask_img.max(axis=-1) >= MASK_THRESHOLD
     coord, normal = read_position(f.position, r)
+    # what their networks see: the maps unmasked (off-chart values kept), NaN normals -> 0
+    raw_coord, raw_normal = coord.copy(), normal.copy()
+    raw_normal[~np.isfinite(raw_normal)] = 0.0
+    off = ~mask & ~np.isfinite(raw_coord).all(axis=-1)
+    if off.any():
+        warnings.append(f"{f.position}: {int(off.sum())} texels outside the mask have non-finite positions; 0 in the unmasked maps")
+        raw_coord[~np.isfinite(raw_coord)] = 0.0
     bad = mask & ~np.isfinite(coord).all(axis=-1)
     if bad.any():
         warnings.append(f"{f.position}: {int(bad.sum())} masked texels have non-finite positions; dropped from the mask")
@@ -361,20 +394,36 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     xyz = _rows(z["points"], None, f.points, "points")
     k = len(xyz)
     pn, pc = (_rows(z[key], k, f.points, key) for key in ("normal", "color"))
-    if not all(np.isfinite(a).all() for a in (xyz, pn, pc)):
-        raise AuthorsError(f"{f.points}: non-finite values")
+    if not (np.isfinite(xyz).all() and np.isfinite(pc).all()):
+        raise AuthorsError(f"{f.points}: non-finite points or colours")
+    bad_normal = ~np.isfinite(pn).all(axis=-1)
+    if bad_normal.any():                                   # their loader sets a NaN normal to 0
+        warnings.append(f"{f.points}: {int(bad_normal.sum())} points have a non-finite normal; set to 0 as their loader does")
+        pn[~np.isfinite(pn)] = 0.0
     if pc.min() < 0.0 or pc.max() > 1.0:
         raise AuthorsError(f"{f.points}: color outside [0, 1] (range {pc.min():.3g}..{pc.max():.3g})")
     valid = np.argwhere(mask)                              # row-major, as the texels of the xatlas path
     dist, idx = cKDTree(coord[mask].astype(np.float64)).query(xyz.astype(np.float64), k=1)
 
     vertices, faces, uv = read_atlas(f.obj)
-    extras = {"texture_hom": hom}
+    extras = {"texture_hom": hom, "shape_release": {"coord": raw_coord, "normal": raw_normal}}
+    if f.coarse_png is not None and f.coarse_png.is_file():
+        try:
+            extras["coarse_release"] = _image(f.coarse_png, r, "released coarse map")
+        except AuthorsError as e:
+            warnings.append(f"{e}; the shape prepares without it (the fine stage simulates its coarse map)")
     clip_counts = {}
     for kind in sorted(f.clip):
         if f.clip[kind].is_file():
-            extras[f"clip_{kind}"] = read_clip(f.clip[kind])
-            clip_counts[kind] = int(len(extras[f"clip_{kind}"]))
+            # optional, read by the conditional methods only: a bad file does not fail the shape
+            try:
+                extras[f"clip_{kind}"] = read_clip(f.clip[kind], warnings)
+                clip_counts[kind] = int(len(extras[f"clip_{kind}"]))
+            except AuthorsError as e:
+                warnings.append(f"{e}; the shape prepares without {CLIP_FILES[kind]} (pointuv-{kind} names it if it needs it)")
+        elif f"{item.split}_text" in item.listed_in and kind == "text":
+            warnings.append(f"{f.clip[kind]}: missing, but the shape is listed in {item.split}_text.lst; "
+                            f"it prepares without {CLIP_FILES[kind]} (pointuv-text names it if it needs it)")
     arrays = dict(
         coord=coord, normal=normal, mask=mask, texture=tex.astype(np.float32) / 255.0,
         xyz=xyz, point_normal=pn, color=pc, texel=valid[idx].astype(np.int64),
@@ -382,7 +431,7 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     )
     info = dict(
         resolution=r, num_points=k, split=item.split, valid_texels=int(mask.sum()), coverage=float(mask.mean()),
-        style_label=read_style_label(f.style, data.style_clusters) if f.style is not None else None,
+        style_label=read_style_label(f.style, data.style_clusters, warnings) if f.style is not None else None,
         point_texel_distance_max=float(dist.max()),
         frame=frame_record(vertices), clip=clip_counts, warnings=warnings,
     )
@@ -398,6 +447,9 @@ def frame_record(vertices: np.ndarray) -> dict:
 
 def _write_extras(d: Path, extras: dict) -> None:
     save_png(d / TEXTURE_HOM_FILE, extras["texture_hom"])
+    atomic_save_npz(d / SHAPE_RELEASE_FILE, **extras["shape_release"])
+    if "coarse_release" in extras:
+        save_png(d / COARSE_RELEASE_FILE, extras["coarse_release"])
     for kind, name in CLIP_FILES.items():
         if f"clip_{kind}" in extras:
             with atomic_path(d / name) as tmp:
@@ -453,4 +505,10 @@ def write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids:
         "labels": labels, "k": data.style_clusters, "fitted_on": "authors' pca_json (training shapes only)",
         "num_fit": len(labels), "warnings": [],
     })
-    return [] if labels else ["no prepared training shapes: no style labels"]
+    notes = [] if labels else ["no prepared training shapes: no style labels"]
+    without = sorted(sid for sid in labels if not (out / sid / COARSE_RELEASE_FILE).is_file())
+    if without:
+        notes.append(f"{len(without)} of {len(labels)} prepared training shapes have no released coarse map "
+                     f"({COARSE_DIR}/<synset>/{COARSE_PNG_DIR}/<id>.png, e.g. {without[0]}): with "
+                     "`fine.coarse_source: release` the fine stage simulates theirs")
+    return notes

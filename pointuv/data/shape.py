@@ -23,6 +23,10 @@ On disk, one folder per shape id under a dataset root::
         clip_text.npy        (M,768) or (768,) float32 OpenAI CLIP ViT-L/14 text embeddings
         clip_image.npy       the same for images (read by pointuv-text / pointuv-image,
                              pointuv.methods.conditional)
+        shape_release.npz    coord, normal (R,R,3) f32 as their release has them, off the charts
+                             too (NaN normals 0): the shape map their networks see
+        coarse_release.png   (R,R,3) uint8, their released coarse map (`save_fpsuv_4096`), when
+                             the release has one: their fine stage's training condition
 
 Frames: `--source meshes` / `shapenet` normalise every mesh into [-0.5, 0.5]^3 (bounding box
 centred, longest side 1; manifest frame normalisation "unit-cube"); `--source authors` keeps
@@ -56,6 +60,9 @@ SPLITS_FILE = "splits.json"
 STYLE_FILE = "style.json"
 STYLE_MODEL_FILE = "style_model.npz"
 TEXTURE_HOM_FILE = "texture_hom.png"
+SHAPE_RELEASE_FILE = "shape_release.npz"
+SHAPE_MAP_SOURCES = ("masked", "release")
+COARSE_RELEASE_FILE = "coarse_release.png"
 CLIP_DIM = 768
 CLIP_FILES = {"text": "clip_text.npy", "image": "clip_image.npy"}
 NORMALISATION_UNIT_CUBE = "unit-cube"    # centred bounding box, longest side 1 (pointuv.data.mesh)
@@ -111,10 +118,22 @@ class PreparedShape:
     def resolution(self) -> int:
         return int(self.mask.shape[0])
 
-    def shape_map(self) -> torch.Tensor:
-        """x_shape = [normal, mask, coord]: (7, R, R) float32 tensor (paper eq. 1)."""
+    def shape_map(self, source: str = "masked") -> torch.Tensor:
+        """x_shape = [normal, mask, coord]: (7, R, R) float32 tensor (paper eq. 1).
+
+        source: "masked" (normal and coord 0 off the charts, the prepared maps) | "release"
+        (normal and coord as the source release has them off the charts too, the maps the
+        authors' networks see: `shape_release.npz`, written by `--source authors`; a shape
+        without one has no other values than its prepared maps, which are used).
+        """
+        if source not in SHAPE_MAP_SOURCES:
+            raise ValueError(f"shape_map source {source!r}: expected one of {', '.join(SHAPE_MAP_SOURCES)}")
+        normal, coord = self.normal, self.coord
+        if source == "release" and self.root is not None and (self.root / SHAPE_RELEASE_FILE).is_file():
+            raw = _read_npz(self.root, SHAPE_RELEASE_FILE, ("coord", "normal"))
+            normal, coord = raw["normal"].astype(np.float32), raw["coord"].astype(np.float32)
         m = self.mask[..., None].astype(np.float32)
-        x = np.concatenate([self.normal, m, self.coord], axis=-1)
+        x = np.concatenate([normal, m, coord], axis=-1)
         return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1))).float()
 
     def texture_tensor(self) -> torch.Tensor:
@@ -177,6 +196,18 @@ def _read_npz(d: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray
         raise DatasetError(f"{p}: truncated, corrupt or lacking one of {', '.join(keys)}; re-prepare the dataset "
                            "(`pointuv prepare`)")
     return arrays
+
+
+def load_coarse_release(shape_dir: str | Path) -> np.ndarray | None:
+    """The authors' released coarse map of a shape (`coarse_release.png`), or None without one.
+
+    Returns:
+        (R, R, 3) float32 in [0, 1] (their 8-bit levels / 255), or None.
+    """
+    from pointuv.io import load_rgb
+
+    p = Path(shape_dir) / COARSE_RELEASE_FILE
+    return load_rgb(p)[0].astype(np.float32) / 255.0 if p.is_file() else None
 
 
 def load_texture_hom(shape_dir: str | Path) -> np.ndarray:

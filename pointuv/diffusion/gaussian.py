@@ -236,11 +236,13 @@ def vb_terms_bpd(
     variance: str,
     scale: float = 1.0,
     mask: torch.Tensor | None = None,
+    t0_term: bool = True,
 ) -> torch.Tensor:
     """Per-sample variational-bound term in bits per dimension (improved-diffusion _vb_terms_bpd).
 
     L_{t-1} = KL(q(x_{t-1} | x_t, x_0) || p(x_{t-1} | x_t)) for t > 0, and the decoder NLL
-    -log p(x_0 | x_1) at t = 0. No clipping of x0 (as in training there).
+    -log p(x_0 | x_1) at t = 0 (0 there when not `t0_term`, the authors' coarse loss). No
+    clipping of x0 (as in training there).
 
     Returns:
         (B,) float.
@@ -250,7 +252,7 @@ def vb_terms_bpd(
     kl = mean_flat(normal_kl(true_mean, true_log_var, pred.mean, pred.log_var), mask) / math.log(2.0)
     # The decoder sees the chain's y_0 = scale * x0; with scale = 1 this is DDPM's L_0.
     nll = -mean_flat(discretized_gaussian_log_likelihood(scale * x0, pred.mean, 0.5 * pred.log_var), mask) / math.log(2.0)
-    return torch.where(t.to(kl.device) == 0, nll, kl)
+    return torch.where(t.to(kl.device) == 0, nll if t0_term else torch.zeros_like(nll), kl)
 
 
 # --------------------------------------------------------------------------- training
@@ -267,13 +269,16 @@ def training_loss(
     *,
     scale: float = 1.0,
     mask: torch.Tensor | None = None,
+    vb_terms: str = "rescaled",
 ) -> dict[str, torch.Tensor]:
     """Denoising loss for one batch (paper supplement eq. 7; improved DDPM hybrid loss).
 
     mse = ||target - prediction||^2 averaged per sample, target = x0 (unscaled) or eps.
     With variance "learned_range", adds vb = L_vlb term with the mean's gradient stopped
-    (only the variance channels learn from it), scaled by T / 1000 as improved-diffusion's
-    RESCALED_MSE does; loss = mse + vb.
+    (only the variance channels learn from it); loss = mse + vb. `vb_terms` "rescaled": vb
+    scaled by T / 1000 as improved-diffusion's RESCALED_MSE does, with the t = 0 decoder NLL;
+    "authors": their coarse loss (improved-diffusion's MSE loss type with the t = 0 term
+    zeroed): vb unscaled, 0 at t = 0.
 
     Args:
         model_fn: (x_t (B, C, ...), timesteps (B,) int64 ORIGINAL timesteps) -> output
@@ -288,6 +293,8 @@ def training_loss(
         dict of (B,) tensors: "loss", "mse", and "vb" when the variance is learned.
     """
     _check(parameterization, variance)
+    if vb_terms not in ("rescaled", "authors"):
+        raise ValueError(f"vb_terms={vb_terms!r}: expected 'rescaled' or 'authors'")
     x_t = q_sample(x0, t, eps, schedule, scale)
     output = model_fn(x_t, schedule.timesteps.to(t.device)[t])
     if variance == "learned_range":
@@ -300,8 +307,9 @@ def training_loss(
     terms = {"mse": mean_flat((target - pred) ** 2, mask)}
     if v is not None:
         frozen = torch.cat([pred.detach(), v], dim=1)
-        vb = vb_terms_bpd(frozen, x0, x_t, t, schedule, parameterization, variance, scale, mask)
-        terms["vb"] = vb * (schedule.num_steps / 1000.0)
+        rescaled = vb_terms == "rescaled"
+        vb = vb_terms_bpd(frozen, x0, x_t, t, schedule, parameterization, variance, scale, mask, t0_term=rescaled)
+        terms["vb"] = vb * (schedule.num_steps / 1000.0) if rescaled else vb
         terms["loss"] = terms["mse"] + terms["vb"]
     else:
         terms["loss"] = terms["mse"]

@@ -119,11 +119,11 @@ class PointUV(Method):
 
             return coarse_training_loss(model, batch, self._schedule("coarse"), self.cfg.coarse, generators,
                                         cond=self.training_condition(batch, generators))
-        from pointuv.stages.fine import ConditionCache, fine_training_loss
+        from pointuv.stages.fine import CONDITION_SOURCES, ConditionCache, fine_training_loss
         from pointuv.stages.render_loss import RenderBank
 
         if self._conditions is None:
-            self._conditions = ConditionCache()
+            self._conditions = ConditionCache(fn=CONDITION_SOURCES[self.cfg.fine.coarse_source])
         if self._render_bank is None and self.cfg.fine.render_loss_weight > 0:
             self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed)
         return fine_training_loss(model, batch, self._schedule("fine"), self.cfg.fine, generators,

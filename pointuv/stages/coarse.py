@@ -2,7 +2,9 @@
 
 Training (supplement Algorithm 1): z_0 = GT point colours in [-1, 1], t ~ U{0..T-1},
 z_t = sqrt(abar) z_0 + sqrt(1 - abar) eps, loss = ||z_0 - G^1(z_t, t, x_shape, z_coord, z_style)||^2,
-plus the variational term when the variance is learned (the authors' code; improved DDPM hybrid).
+plus the variational term when the variance is learned (the authors' code; improved DDPM hybrid;
+`CoarseConfig.vb_terms` chooses improved DDPM's T/1000-rescaled term or the authors' unscaled
+one without the t = 0 term).
 
 Sampling: ancestral over all T steps (the authors') or a respaced / DDIM chain, one seeded
 noise stream per sample, with the semantics of `CoarseConfig.sampler` (the "pointuv" preset
@@ -105,7 +107,7 @@ def coarse_inputs(
         style_labels = [int(s.style_label) for s in shapes]
     xyz = torch.from_numpy(np.stack([s.points for s in shapes])).float().to(dev)
     normals = torch.from_numpy(np.stack([s.point_normals for s in shapes])).float().to(dev)
-    maps = [s.shape_map().to(dev) for s in shapes]
+    maps = [s.shape_map(net.cfg.shape_map).to(dev) for s in shapes]
     labels = None if style_labels is None else torch.tensor(list(style_labels), dtype=torch.long, device=dev)
     structure = None if structures is None else structures.batch(net, shapes, xyz)
     return net.prepare(xyz, normals, maps, labels, None if cond is None else cond.to(dev),
@@ -151,7 +153,8 @@ def coarse_training_loss(
     eps = torch.stack([torch.randn(x0.shape[1:], generator=g) for g in generators]).to(dev)
     inputs = coarse_inputs(model, shapes, cond=cond, structures=structures)
     terms = training_loss(
-        lambda x, ts: model(x, ts, inputs), x0, t, eps, schedule, cfg.diffusion.parameterization, coarse_variance(cfg)
+        lambda x, ts: model(x, ts, inputs), x0, t, eps, schedule, cfg.diffusion.parameterization, coarse_variance(cfg),
+        vb_terms=cfg.vb_terms,
     )
     return {k: (v if k == "loss" else v.detach()) for k, v in terms.items()}
 

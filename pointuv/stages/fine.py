@@ -6,9 +6,11 @@ Training (`fine_training_loss`, supplement Algorithm 2):
       sqrt(1 - abar) * eps, and the network sees x_t divided by its per-sample standard
       deviation; it still predicts the unscaled x0;
     - hybrid condition: the smooth map is always given, the coarse map is kept with
-      probability p_hybrid (0.3) per sample and zeroed otherwise. Training coarse maps are
-      simulated from the GT (the shape's K FPS points with their GT colours, KNN-interpolated
-      to every texel) and cached per shape, with their smooth maps;
+      probability p_hybrid (0.3) per sample (`hybrid_drop: batch`, the authors': one draw for
+      the whole batch) and zeroed otherwise. Training coarse maps are simulated from the GT
+      (the shape's K FPS points with their GT colours, KNN-interpolated to every texel), or,
+      with `coarse_source: release` (the authors'), their released coarse maps where a shape
+      has one; cached per shape, with their smooth maps;
     - loss = MSE(x0_hat, x0) over every texel (unmasked, as in the paper and the authors'
       code, whose GT textures are dilated outside the charts; `FineConfig.loss_mask` restricts
       it to the charts) + render_loss_weight * L_render (`pointuv.stages.render_loss`).
@@ -93,6 +95,22 @@ def hybrid_keep(p_hybrid: float, generator: torch.Generator) -> bool:
     return bool(torch.rand((), generator=generator) < p_hybrid)
 
 
+def hybrid_keeps(cfg: FineConfig, generators: Sequence[torch.Generator]) -> torch.Tensor:
+    """(B,) bool: which samples of a training batch keep their coarse map.
+
+    `cfg.hybrid_drop` "sample": one draw per sample from its own generator; "batch" (the
+    authors'): one draw, from the first sample's generator, kept or dropped for the whole batch
+    (every generator still draws once, so the later draws of each sample do not depend on the
+    choice). On several processes "batch" is a draw per process's part of the global batch.
+    """
+    draws = [hybrid_keep(cfg.p_hybrid, g) for g in generators]
+    if cfg.hybrid_drop == "batch":
+        draws = [draws[0]] * len(draws)
+    elif cfg.hybrid_drop != "sample":
+        raise ValueError(f"fine.hybrid_drop={cfg.hybrid_drop!r}: expected 'sample' or 'batch'")
+    return torch.tensor(draws, dtype=torch.bool)
+
+
 def coarse_active(timesteps: torch.Tensor, num_train_timesteps: int, t_c: float) -> torch.Tensor:
     """Condition truncation: (B,) bool, True where the coarse map conditions original timestep t.
 
@@ -137,6 +155,29 @@ def training_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tenso
     return coarse, smooth
 
 
+def release_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tensor]:
+    """The authors' training conditions: their released coarse map of the shape
+    (`coarse_release.png`, their `save_fpsuv_4096/<id>.png`) and its smooth map; a shape
+    without one falls back to `training_conditions` (the prepare summary counts those).
+
+    Returns:
+        (coarse_map, smooth_map): (3, R, R) float32 in [0, 1].
+    """
+    from pointuv.data.maps import smooth_map
+    from pointuv.data.shape import load_coarse_release
+
+    released = None if shape.root is None else load_coarse_release(shape.root)
+    if released is None:
+        return training_conditions(shape)
+    r = shape.resolution
+    coarse = as_chw(released, r, f"{shape.shape_id}: released coarse map")
+    smooth = as_chw(smooth_map(released, shape.mask), r, f"{shape.shape_id}: smooth map")
+    return coarse, smooth
+
+
+CONDITION_SOURCES = {"simulated": training_conditions, "release": release_conditions}
+
+
 class ConditionCache:
     """Training coarse and smooth maps per shape, computed once (they never change).
 
@@ -159,12 +200,13 @@ class ConditionCache:
         return self._maps[key]
 
 
-def _stack_shapes(shapes: Sequence[PreparedShape]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(shape_map (B, 7, R, R), mask (B, 1, R, R)); every shape must share R."""
+def _stack_shapes(shapes: Sequence[PreparedShape], source: str = "masked") -> tuple[torch.Tensor, torch.Tensor]:
+    """(shape_map (B, 7, R, R), mask (B, 1, R, R)); every shape must share R. `source`:
+    `FineConfig.shape_map` (`PreparedShape.shape_map`)."""
     res = {s.resolution for s in shapes}
     if len(res) != 1:
         raise ValueError(f"fine stage: a batch needs one atlas resolution, got {sorted(res)}")
-    return torch.stack([s.shape_map() for s in shapes]), torch.stack([s.mask_tensor() for s in shapes])
+    return torch.stack([s.shape_map(source) for s in shapes]), torch.stack([s.mask_tensor() for s in shapes])
 
 
 # --------------------------------------------------------------------------- training
@@ -207,15 +249,15 @@ def fine_training_loss(
     if len(generators) != b:
         raise ValueError(f"fine_training_loss: {len(generators)} generators for {b} shapes")
     device = next(model.parameters()).device
-    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes))
+    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes, cfg.shape_map))
     x0 = torch.stack([s.texture_tensor() for s in shapes]).to(device) * 2.0 - 1.0
 
     t = torch.cat([torch.randint(0, schedule.num_steps, (1,), generator=g) for g in generators]).to(device)
     eps = torch.stack([torch.randn(x0.shape[1:], generator=g) for g in generators]).to(device)
-    keep = torch.tensor([hybrid_keep(cfg.p_hybrid, g) for g in generators], device=device)
+    keep = hybrid_keeps(cfg, generators).to(device)
     coarse = smooth = None
     if cfg.use_coarse or cfg.use_smooth:
-        cache = conditions if conditions is not None else ConditionCache()
+        cache = conditions if conditions is not None else ConditionCache(fn=CONDITION_SOURCES[cfg.coarse_source])
         maps = [cache(s) for s in shapes]
         if cfg.use_coarse:
             coarse = to_signed(torch.stack([m[0] for m in maps]).to(device), mask) * keep[:, None, None, None]
@@ -329,7 +371,7 @@ def sample_fine(
 def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, schedule, t_c, sampler, progress, callback, cond):
     device = next(model.parameters()).device
     r = shapes[0].resolution
-    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes))
+    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes, cfg.shape_map))
     coarse = smooth = None
     if coarse_maps is not None:
         coarse01 = torch.stack([as_chw(coarse_maps[i], r, f"{shapes[k].shape_id}: coarse map") for k, i in enumerate(idx)])
