@@ -137,3 +137,46 @@ def write_release(root: Path, r: int = 32, k: int = 48) -> dict:
     write_splits(root, {"train": ["1a2b", "3c4d"], "test": ["5e6f"], "train_text": ["1a2b"]})
     out["clip"] = {sid: {kind: t.reshape(-1, 768).numpy() for kind, t in kinds.items()} for sid, kinds in clip.items()}
     return out
+
+
+def write_coarse_png(root: Path, sid: str, mask: np.ndarray, seed: int) -> np.ndarray:
+    """Their released coarse map `save_fpsuv_4096/<id>.png`: RGB uint8, black off the charts."""
+    rng = np.random.default_rng(seed)
+    img = np.where(mask[..., None], rng.integers(0, 256, mask.shape + (3,)), 0).astype(np.uint8)
+    d = root / "coarse_model" / CHAIR / "save_fpsuv_4096"
+    d.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).save(d / f"{sid}.png")
+    return img
+
+
+def write_variant_release(root: Path, r: int = 32, k: int = 48) -> dict:
+    """A release with the four file variants their loader accepts (RELEASE facts, their reads):
+
+    - "a768":  a CLIP text file holding one (768,) tensor (theirs batches and squeezes it);
+    - "nanpt": a coarse point file with a NaN normal (their loader sets it to 0);
+    - "lab7f": a style label written as 7.0 (their `astype(int)`);
+    - "notxt": listed in test_text.lst, without a CLIP text file (their text loader would fail);
+    plus released coarse maps `save_fpsuv_4096/<id>.png` for the training shapes but "lab7f".
+
+    Returns:
+        id -> what `write_shape` returned, plus "clip_a768" (768,) and "coarse_png" {id: uint8 map}.
+    """
+    g = torch.Generator().manual_seed(1)
+    clip768 = torch.randn(768, generator=g)
+    out = {
+        "a768": write_shape(root, "a768", 0.0, r, k, 11, label=2, clip={"text": clip768}),
+        "nanpt": write_shape(root, "nanpt", 0.15, r, k, 12, label=5),
+        "lab7f": write_shape(root, "lab7f", 0.3, r, k, 13, label=1),
+        "notxt": write_shape(root, "notxt", -0.2, r, k, 14),
+        "clean": write_shape(root, "clean", -0.3, r, k, 15, clip={"text": torch.randn(1, 768, generator=g)}),
+    }
+    pts = root / "coarse_model" / CHAIR / "save_4096" / "nanpt.npz"
+    z = dict(np.load(pts))
+    z["normal"][[3, 17]] = np.nan
+    np.savez(pts, **z)
+    (root / "coarse_model" / CHAIR / "pca_json" / "lab7f.json").write_text('{"label": 7.0, "weight": 0.25}')
+    write_splits(root, {"train": ["a768", "nanpt", "lab7f"], "test": ["notxt", "clean"],
+                        "train_text": ["a768"], "test_text": ["notxt", "clean"]})
+    out["clip_a768"] = clip768.numpy()
+    out["coarse_png"] = {sid: write_coarse_png(root, sid, out[sid]["mask"], 20 + i) for i, sid in enumerate(("a768", "nanpt"))}
+    return out
