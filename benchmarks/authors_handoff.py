@@ -13,6 +13,7 @@ It reuses a bench run's prepared shapes and Point-UV checkpoints (the micro benc
 
     pointuv bench --config configs/micro.yaml --out /tmp/micro
     .venv/bin/python benchmarks/authors_handoff.py --run /tmp/micro --samples 4
+    .venv/bin/python benchmarks/authors_handoff.py --run /tmp/micro --samples 4 --method pointuv-no-fine
 
 Every prepared shape of the run (training and test) is sampled `--samples` times: with the micro
 run's 10 shapes that is 40 textures, 80 renders per set, too few for FID to mean much in
@@ -53,9 +54,9 @@ VARIANTS = [
 ]
 
 
-def sample_set(cfg, run: Path, shapes, samples: int) -> dict[tuple[str, int], torch.Tensor]:
+def sample_set(cfg, run: Path, shapes, samples: int, method_name: str) -> dict[tuple[str, int], torch.Tensor]:
     """(shape id, k) -> texture (3, R, R) in [0, 1], at the 8-bit levels it would be written at."""
-    method = get_method("pointuv", cfg)
+    method = get_method(method_name, cfg)
     models = load_models(method, run / "train")
     out = {}
     for shape in shapes:
@@ -69,31 +70,33 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", type=Path, required=True, help="a `pointuv bench` output folder (config.yaml, data/, train/)")
     p.add_argument("--samples", type=int, default=4, help="textures per shape")
+    p.add_argument("--method", default="pointuv", help="pointuv, or pointuv-no-fine (the coarse map is the texture)")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="extra config overrides")
     args = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     ds = PreparedDataset(args.run / "data")
     shapes = [ds[i] for i in ds.ids()]
-    rows = []
+    n = len(shapes) * args.samples
+    print(f"{args.method}: {len(shapes)} shapes x {args.samples} samples = {n} textures per set, run {args.run}", flush=True)
+    print("| variant | FID | dFID | KID x 1e3 | dKID x 1e3 | texels moved | s |")
+    print("|---|---|---|---|---|---|---|", flush=True)
     base = None
     for label, extra in VARIANTS:
         cfg = load_config(args.run / "config.yaml", [*AUTHORS, *extra, *args.overrides])
         t0 = time.perf_counter()
-        textures = sample_set(cfg, args.run, shapes, args.samples)
-        res = evaluate_textures(shapes, textures, protocol_from_config(cfg.eval), cache_dir=args.run / "cache",
-                                progress=False, bootstrap=0, weights_path=cfg.eval.inception_weights or None)
+        textures = sample_set(cfg, args.run, shapes, args.samples, args.method)
+        if base is not None and all(torch.equal(textures[key], base[0][key]) for key in textures):
+            fid, kid = base[1], base[2]                       # the same bytes: the same numbers, not recomputed
+        else:
+            res = evaluate_textures(shapes, textures, protocol_from_config(cfg.eval), cache_dir=args.run / "cache",
+                                    progress=False, bootstrap=0, weights_path=cfg.eval.inception_weights or None)
+            fid, kid = res.fid, res.kid.mean
         if base is None:
-            base = (textures, res)
+            base = (textures, fid, kid)
         moved = np.mean([float((textures[key] != base[0][key]).any(0).float().mean()) for key in textures])
-        rows.append((label, res.fid, res.kid.mean, moved, time.perf_counter() - t0))
-    n = len(shapes) * args.samples
-    print(f"{len(shapes)} shapes x {args.samples} samples = {n} textures per set, {len(res.fake.features)} fake / "
-          f"{len(res.real.features)} real renders, protocol {res.protocol.name}, run {args.run}")
-    print("| variant | FID | dFID | KID x 1e3 | dKID x 1e3 | texels moved | s |")
-    print("|---|---|---|---|---|---|---|")
-    f0, k0 = rows[0][1], rows[0][2]
-    for label, fid, kid, moved, sec in rows:
-        print(f"| {label} | {fid:.3f} | {fid - f0:+.3f} | {kid * 1e3:.3f} | {(kid - k0) * 1e3:+.3f} | {moved:.2%} | {sec:.0f} |")
+        print(f"| {label} | {fid:.3f} | {fid - base[1]:+.3f} | {kid * 1e3:.3f} | {(kid - base[2]) * 1e3:+.3f} | "
+              f"{moved:.2%} | {time.perf_counter() - t0:.0f} |", flush=True)
+    print(f"{len(res.fake.features)} fake / {len(res.real.features)} real renders per set, protocol {res.protocol.name}")
     return 0
 
 

@@ -9,7 +9,8 @@ beside every output (`save_config`) and identified by `config_hash`.
 
 Method-specific sections live under `methods:` as raw mappings; each method validates
 its own section against its own dataclass (`from_dict(MyMethod.Config, raw)`), so adding
-a method never touches this file.
+a method never touches this file. (Over 500 lines because the sections' fields, with their
+comments, are the schema's one reference; splitting them would scatter it.)
 """
 from __future__ import annotations
 

@@ -38,6 +38,8 @@ The CLIP files are optional inputs of the conditional methods only: one that can
 a warning and the shape prepares without it, as does a shape listed in `*_text.lst` without its
 text embeddings; `pointuv-text` / `pointuv-image` name such a shape when they need it. The batch
 machinery (manifest, resume, worker pool, atomic staging) is `pointuv.data.prepare`'s.
+(Over 500 lines: every reader of the release is here, beside the table of what it reads, so
+their loader's rules live in one place.)
 """
 from __future__ import annotations
 
