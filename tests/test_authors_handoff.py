@@ -164,3 +164,17 @@ def test_the_authors_fine_schedule_is_their_float32_buffers():
     np.testing.assert_allclose(ours.posterior_log_variance_clipped[1:].numpy(),
                                np.log(want["posterior_variance"][1:]).astype(np.float32), rtol=2.0 ** -22)
     assert Schedule.from_config(cfg.diffusion).betas.dtype == torch.float64   # the pointuv preset's
+
+
+def test_floor_levels_is_their_uint8_write_and_keeps_levels():
+    from pointuv.stages.sampling import floor_levels, texture_levels
+
+    x = torch.rand(4, 3, 32, 32, generator=torch.Generator().manual_seed(3))
+    x[0, 0, 0, :4] = torch.tensor([0.0, 1.0, 128 / 255, np.nextafter(np.float32(0.5), np.float32(0))])
+    got = floor_levels(x)
+    np.testing.assert_array_equal(np.rint(got.numpy() * 255).astype(np.uint8), _to_uint8(x.numpy()))
+    levels = torch.arange(256, dtype=torch.float32) / 255
+    assert torch.equal(floor_levels(levels), levels) and torch.equal(floor_levels(got), got)   # idempotent
+    assert texture_levels(x, "round") is x
+    with pytest.raises(ValueError, match="levels='up'"):
+        texture_levels(x, "up")
