@@ -1,5 +1,5 @@
 """The coarse -> fine hand-off under the authors' sampler knobs, byte for byte against a
-re-statement of their pipeline written out here (docs/samplers.md, "The hand-off").
+re-statement of their pipeline written out here (docs/samplers.md, the semantics table).
 
 Their order, as their evaluator runs it: the coarse chain's point colours are spread to the
 texels *unclipped* (k-NN), the map is clipped only when `<id>_ori.png` is written with
