@@ -2,7 +2,9 @@
 
 Training (supplement Algorithm 1): z_0 = GT point colours in [-1, 1], t ~ U{0..T-1},
 z_t = sqrt(abar) z_0 + sqrt(1 - abar) eps, loss = ||z_0 - G^1(z_t, t, x_shape, z_coord, z_style)||^2,
-plus the variational term when the variance is learned (the authors' code; improved DDPM hybrid).
+plus the variational term when the variance is learned (the authors' code; improved DDPM hybrid;
+`CoarseConfig.vb_terms` chooses improved DDPM's T/1000-rescaled term or the authors' unscaled
+one without the t = 0 term).
 
 Sampling: ancestral over all T steps (the authors') or a respaced / DDIM chain, one seeded
 noise stream per sample, with the semantics of `CoarseConfig.sampler` (the "pointuv" preset
@@ -29,7 +31,7 @@ from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
-from pointuv.stages.sampling import coarse_sampling
+from pointuv.stages.sampling import coarse_sampling, floor_levels
 from pointuv.train.distributed import unwrap
 from pointuv.seeds import COARSE_STYLE_DRAW, derive_seed
 
@@ -105,7 +107,7 @@ def coarse_inputs(
         style_labels = [int(s.style_label) for s in shapes]
     xyz = torch.from_numpy(np.stack([s.points for s in shapes])).float().to(dev)
     normals = torch.from_numpy(np.stack([s.point_normals for s in shapes])).float().to(dev)
-    maps = [s.shape_map().to(dev) for s in shapes]
+    maps = [s.shape_map(net.cfg.shape_map).to(dev) for s in shapes]
     labels = None if style_labels is None else torch.tensor(list(style_labels), dtype=torch.long, device=dev)
     structure = None if structures is None else structures.batch(net, shapes, xyz)
     return net.prepare(xyz, normals, maps, labels, None if cond is None else cond.to(dev),
@@ -151,7 +153,8 @@ def coarse_training_loss(
     eps = torch.stack([torch.randn(x0.shape[1:], generator=g) for g in generators]).to(dev)
     inputs = coarse_inputs(model, shapes, cond=cond, structures=structures)
     terms = training_loss(
-        lambda x, ts: model(x, ts, inputs), x0, t, eps, schedule, cfg.diffusion.parameterization, coarse_variance(cfg)
+        lambda x, ts: model(x, ts, inputs), x0, t, eps, schedule, cfg.diffusion.parameterization, coarse_variance(cfg),
+        vb_terms=cfg.vb_terms,
     )
     return {k: (v if k == "loss" else v.detach()) for k, v in terms.items()}
 
@@ -192,7 +195,9 @@ def sample_coarse(
         structures: optional per-shape cache of PVCNN2 structures.
 
     Returns:
-        B tensors (K, 3) float32 in [0, 1] on the CPU, in each shape's point order.
+        B tensors (K, 3) float32 on the CPU, in each shape's point order: clamped to [0, 1],
+        or, with `cfg.sampler`'s `clamp_points` off (the authors'), unclipped (x0 + 1) / 2, which
+        `coarse_stage_maps` spreads before it clamps.
     """
     if len(seeds) != len(shapes):
         raise ValueError(f"sample_coarse: {len(shapes)} shapes but {len(seeds)} seeds")
@@ -228,17 +233,25 @@ def sample_coarse(
             z0 = sample_ancestral(fn, shape, schedule, **kw)
     finally:
         model.train(was_training)
-    colors = ((z0.float().cpu() + 1.0) / 2.0).clamp(0.0, 1.0)
+    colors = (z0.float().cpu() + 1.0) / 2.0
+    if coarse_sampling(cfg).clamp_points:
+        colors = colors.clamp(0.0, 1.0)
     return [c.transpose(0, 1).contiguous() for c in colors]
 
 
-def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3,
+                      png: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """x_coarse and x_smooth of a shape from its (sampled or GT) point colours.
+
+    The colours are spread to the texels as given and the coarse map is clamped to [0, 1]
+    afterwards (for colours already in [0, 1] the clamp changes nothing).
 
     Args:
         shape: the prepared shape whose points the colours belong to.
-        point_colors: (K, 3) float in [0, 1].
+        point_colors: (K, 3) float, in [0, 1] or (the authors' order) unclipped.
         k: neighbours of the k-NN spread (paper: 3).
+        png: the authors' hand-off: the coarse map goes through their 8-bit PNG (clamped, then
+            `floor_levels`) and the smooth map is built from that quantised map.
 
     Returns:
         (coarse (3, R, R), smooth (3, R, R)) float32 tensors in [0, 1], zero outside the mask.
@@ -247,6 +260,10 @@ def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndar
     if colors.shape != (len(shape.points), 3):
         raise ValueError(f"coarse_stage_maps: {shape.shape_id}: point colours {colors.shape} do not match its {len(shape.points)} points")
     coarse = coarse_map(shape.points, colors, shape.coord, shape.mask, k)
-    smooth = smooth_map(coarse, shape.mask)
     to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float().clamp(0.0, 1.0)  # noqa: E731
+    if png:
+        coarse_t = floor_levels(to_t(coarse))
+        smooth = smooth_map(coarse_t.permute(1, 2, 0).numpy(), shape.mask)
+        return coarse_t, to_t(smooth)
+    smooth = smooth_map(coarse, shape.mask)
     return to_t(coarse), to_t(smooth)

@@ -6,9 +6,11 @@ Training (`fine_training_loss`, supplement Algorithm 2):
       sqrt(1 - abar) * eps, and the network sees x_t divided by its per-sample standard
       deviation; it still predicts the unscaled x0;
     - hybrid condition: the smooth map is always given, the coarse map is kept with
-      probability p_hybrid (0.3) per sample and zeroed otherwise. Training coarse maps are
-      simulated from the GT (the shape's K FPS points with their GT colours, KNN-interpolated
-      to every texel) and cached per shape, with their smooth maps;
+      probability p_hybrid (0.3) per sample (`hybrid_drop: batch`, the authors': one draw for
+      the whole batch) and zeroed otherwise. Training coarse maps are simulated from the GT
+      (the shape's K FPS points with their GT colours, KNN-interpolated to every texel), or,
+      with `coarse_source: release` (the authors'), their released coarse maps where a shape
+      has one; cached per shape, with their smooth maps;
     - loss = MSE(x0_hat, x0) over every texel (unmasked, as in the paper and the authors'
       code, whose GT textures are dilated outside the charts; `FineConfig.loss_mask` restricts
       it to the charts) + render_loss_weight * L_render (`pointuv.stages.render_loss`).
@@ -29,8 +31,9 @@ runs the chain on the scaled data 0.7 * x0 (`scale=cfg.noise_scale`), shows the 
 x_t / std(x_t) (the same distribution as in training), uses sigma^2 = beta_t (the paper's text)
 and clamps x0_hat; the "authors" preset reproduces their released sampler: the chain state
 itself is divided by its std before every step, the posterior takes the unscaled x0_hat,
-sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, and the sampled texture
-is masked and dilated once (`pointuv.render.deferred.mask_and_dilate`).
+sigma^2 = beta_tilde, no clamp, the coarse map is -1 off the charts, the sampled texture
+is masked and dilated once (`pointuv.render.deferred.mask_and_dilate`) and floored to its
+8-bit levels, and the chain's constants are float32.
 
 All colours handed in and out are in [0, 1]; the network works in [-1, 1].
 """
@@ -50,7 +53,7 @@ from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.stages.render_loss import RenderBank, rendering_loss
 from pointuv.render.deferred import mask_and_dilate
-from pointuv.stages.sampling import coarse_condition, fine_sampling
+from pointuv.stages.sampling import coarse_condition, fine_sampling, texture_levels
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -91,6 +94,22 @@ def hybrid_keep(p_hybrid: float, generator: torch.Generator) -> bool:
     if not 0.0 <= p_hybrid <= 1.0:
         raise ValueError(f"p_hybrid={p_hybrid} must be in [0, 1]")
     return bool(torch.rand((), generator=generator) < p_hybrid)
+
+
+def hybrid_keeps(cfg: FineConfig, generators: Sequence[torch.Generator]) -> torch.Tensor:
+    """(B,) bool: which samples of a training batch keep their coarse map.
+
+    `cfg.hybrid_drop` "sample": one draw per sample from its own generator; "batch" (the
+    authors'): one draw, from the first sample's generator, kept or dropped for the whole batch
+    (every generator still draws once, so the later draws of each sample do not depend on the
+    choice). On several processes "batch" is a draw per process's part of the global batch.
+    """
+    draws = [hybrid_keep(cfg.p_hybrid, g) for g in generators]
+    if cfg.hybrid_drop == "batch":
+        draws = [draws[0]] * len(draws)
+    elif cfg.hybrid_drop != "sample":
+        raise ValueError(f"fine.hybrid_drop={cfg.hybrid_drop!r}: expected 'sample' or 'batch'")
+    return torch.tensor(draws, dtype=torch.bool)
 
 
 def coarse_active(timesteps: torch.Tensor, num_train_timesteps: int, t_c: float) -> torch.Tensor:
@@ -137,6 +156,29 @@ def training_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tenso
     return coarse, smooth
 
 
+def release_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tensor]:
+    """The authors' training conditions: their released coarse map of the shape
+    (`coarse_release.png`, their `save_fpsuv_4096/<id>.png`) and its smooth map; a shape
+    without one falls back to `training_conditions` (the prepare summary counts those).
+
+    Returns:
+        (coarse_map, smooth_map): (3, R, R) float32 in [0, 1].
+    """
+    from pointuv.data.maps import smooth_map
+    from pointuv.data.shape import load_coarse_release
+
+    released = None if shape.root is None else load_coarse_release(shape.root)
+    if released is None:
+        return training_conditions(shape)
+    r = shape.resolution
+    coarse = as_chw(released, r, f"{shape.shape_id}: released coarse map")
+    smooth = as_chw(smooth_map(released, shape.mask), r, f"{shape.shape_id}: smooth map")
+    return coarse, smooth
+
+
+CONDITION_SOURCES = {"simulated": training_conditions, "release": release_conditions}
+
+
 class ConditionCache:
     """Training coarse and smooth maps per shape, computed once (they never change).
 
@@ -159,12 +201,13 @@ class ConditionCache:
         return self._maps[key]
 
 
-def _stack_shapes(shapes: Sequence[PreparedShape]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(shape_map (B, 7, R, R), mask (B, 1, R, R)); every shape must share R."""
+def _stack_shapes(shapes: Sequence[PreparedShape], source: str = "masked") -> tuple[torch.Tensor, torch.Tensor]:
+    """(shape_map (B, 7, R, R), mask (B, 1, R, R)); every shape must share R. `source`:
+    `FineConfig.shape_map` (`PreparedShape.shape_map`)."""
     res = {s.resolution for s in shapes}
     if len(res) != 1:
         raise ValueError(f"fine stage: a batch needs one atlas resolution, got {sorted(res)}")
-    return torch.stack([s.shape_map() for s in shapes]), torch.stack([s.mask_tensor() for s in shapes])
+    return torch.stack([s.shape_map(source) for s in shapes]), torch.stack([s.mask_tensor() for s in shapes])
 
 
 # --------------------------------------------------------------------------- training
@@ -207,15 +250,15 @@ def fine_training_loss(
     if len(generators) != b:
         raise ValueError(f"fine_training_loss: {len(generators)} generators for {b} shapes")
     device = next(model.parameters()).device
-    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes))
+    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes, cfg.shape_map))
     x0 = torch.stack([s.texture_tensor() for s in shapes]).to(device) * 2.0 - 1.0
 
     t = torch.cat([torch.randint(0, schedule.num_steps, (1,), generator=g) for g in generators]).to(device)
     eps = torch.stack([torch.randn(x0.shape[1:], generator=g) for g in generators]).to(device)
-    keep = torch.tensor([hybrid_keep(cfg.p_hybrid, g) for g in generators], device=device)
+    keep = hybrid_keeps(cfg, generators).to(device)
     coarse = smooth = None
     if cfg.use_coarse or cfg.use_smooth:
-        cache = conditions if conditions is not None else ConditionCache()
+        cache = conditions if conditions is not None else ConditionCache(fn=CONDITION_SOURCES[cfg.coarse_source])
         maps = [cache(s) for s in shapes]
         if cfg.use_coarse:
             coarse = to_signed(torch.stack([m[0] for m in maps]).to(device), mask) * keep[:, None, None, None]
@@ -286,7 +329,9 @@ def sample_fine(
         B tensors (3, R_i, R_i) float32 in [0, 1] on the CPU. With `output="raw"` (the pointuv
         preset) texels outside the charts keep the network's prediction (it learns the dilated
         GT there), so bilinear lookups at chart borders stay seamless; with "mask_dilate" (the
-        authors') they are 0 but for one ring of dilation (`mask_and_dilate`).
+        authors') they are 0 but for one ring of dilation (`mask_and_dilate`). With
+        `levels="floor"` (the authors') every value is already an 8-bit level k / 255, the one
+        their evaluator writes (`pointuv.stages.sampling.floor_levels`).
     """
     _check_diffusion(cfg)
     t_c = cfg.t_c if t_c is None else float(t_c)
@@ -303,6 +348,8 @@ def sample_fine(
     if smooth_maps is not None and len(smooth_maps) != n:
         raise ValueError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
     schedule = sampling_schedule(cfg.diffusion, sample_steps)
+    if fine_sampling(cfg).schedule_dtype == "float32":
+        schedule = schedule.to_dtype(torch.float32)         # the authors' float32 buffers
     coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
 
     groups: OrderedDict[int, list[int]] = OrderedDict()
@@ -325,7 +372,7 @@ def sample_fine(
 def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, schedule, t_c, sampler, progress, callback, cond):
     device = next(model.parameters()).device
     r = shapes[0].resolution
-    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes))
+    shape_map, mask = (x.to(device) for x in _stack_shapes(shapes, cfg.shape_map))
     coarse = smooth = None
     if coarse_maps is not None:
         coarse01 = torch.stack([as_chw(coarse_maps[i], r, f"{shapes[k].shape_id}: coarse map") for k, i in enumerate(idx)])
@@ -379,4 +426,5 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
     x = ((x + 1.0) / 2.0).clamp(0.0, 1.0)
     if sem.output == "mask_dilate":
         x = mask_and_dilate(x, mask)
+    x = texture_levels(x, sem.levels)
     return [xi.float().cpu() for xi in x]
