@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from pointuv.io import atomic_path, load_npz_or_none, sha1_array
+from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
 
@@ -72,36 +74,76 @@ def pixel_rays(camera: Camera, resolution: int, pix: np.ndarray | None = None) -
     return d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
 
 
-def _raycast_face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int) -> np.ndarray:
+def _ray_caster(vertices: np.ndarray, faces: np.ndarray):
+    # deferred: trimesh's embree scene is only needed when some ray must be cast
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
-    caster = RayMeshIntersector(mesh)
-    out = np.empty((len(cameras), resolution * resolution), np.int64)
-    for i, cam in enumerate(cameras):
-        d = pixel_rays(cam, resolution)
-        out[i] = caster.intersects_first(np.broadcast_to(cam.position, d.shape), d)
-    return out
+    return RayMeshIntersector(trimesh.Trimesh(vertices, faces, process=False, validate=False))
+
+
+def _cast(caster, camera: Camera, resolution: int, pix: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int64 first triangle hit by the ray through each pixel centre of `pix`, -1 = none."""
+    d = pixel_rays(camera, resolution, pix)
+    if not len(d):
+        return np.empty(0, np.int64)
+    return np.asarray(caster.intersects_first(np.broadcast_to(camera.position, d.shape), d), np.int64)
 
 
 def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-             backend: str = "raycast") -> np.ndarray:
-    """(len(cameras), H*W) int64 index of the triangle each pixel centre sees, -1 for none."""
-    if backend == "raycast":
-        return _raycast_face_ids(vertices, faces, cameras, resolution)
+             backend: str = "raycast", rasterize: bool = True) -> np.ndarray:
+    """(len(cameras), H*W) int64 index of the triangle each pixel centre sees, -1 for none.
+
+    "raycast" gives the first triangle on each pixel's ray (embree); with `rasterize` (and GL
+    available) the rasteriser finds it and only the pixels it cannot decide are ray-cast, which
+    gives the same ids. "pyrender" is the rasteriser alone.
+    """
     if backend == "pyrender":
         from pointuv.render import pyrender_backend
 
         return pyrender_backend.face_ids(vertices, faces, cameras, resolution)
-    raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    if backend != "raycast":
+        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    out = np.full((len(cameras), resolution * resolution), -1, np.int64)
+    for i, h in enumerate(pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)):
+        out[i, h.pix] = h.face
+    return out
+
+
+_gl_warned = False
+
+
+def _rasterized(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], geoms: list["ViewGeometry"],
+                resolution: int) -> list:
+    """`gl_visibility.ViewVisibility` per camera (None for a camera some vertex is not in front
+    of); all None, with one warning per process, where no GL context opens."""
+    global _gl_warned
+    depth = [(vertices - c.position) @ -c.cam_to_world()[:3, 2] for c in cameras]
+    front = [i for i, z in enumerate(depth) if len(z) and z.min() > 1e-6]
+    out: list = [None] * len(cameras)
+    if not front:
+        return out
+    try:
+        views = gl_visibility.render_views(
+            vertices, faces, [np.linalg.inv(cameras[i].cam_to_world()) for i in front], [geoms[i].planes() for i in front],
+            [resolution / (2.0 * np.tan(np.radians(cameras[i].fovy) / 2.0)) for i in front], resolution)
+    except gl_visibility.GLUnavailable as e:
+        if not _gl_warned:
+            warnings.warn(f"G-buffer: {e}; ray-casting every pixel instead (same result, slower)",
+                          RuntimeWarning, stacklevel=3)
+            _gl_warned = True
+        return out
+    for i, v in zip(front, views):
+        out[i] = v
+    return out
 
 
 # --------------------------------------------------------------------------- resolution
 
 
 def ray_triangle(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact intersection of rays with given triangles (Moller-Trumbore, float64).
+    """Exact intersection of rays with given triangles (Moller-Trumbore, float64): the reference
+    `ViewGeometry.resolve` is tested against.
 
     Args:
         origin: (3,) ray origin; dirs: (N, 3) unit directions; tri: (N, 3, 3) triangle corners.
@@ -132,10 +174,85 @@ def ray_triangle(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> tuple
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # np.cross is several times slower on (N, 3) rows
     out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
+
+
+class ViewGeometry:
+    """A mesh in one camera's frame, to intersect pixel rays with given triangles (float64).
+
+    Moller-Trumbore with the camera at the origin: for the ray d' = (x, y, -1) through a pixel
+    centre (x, y on the z = -1 image plane) and a triangle v0 + b1 e1 + b2 e2, the quantities
+    det = d'.(e2 x e1), b1 det = d'.(e2 x s) and b2 det = d'.(s x e1) with s = -v0 are one
+    3 x 3 product per pixel once the triangle's three vectors are known, and the hit's
+    camera-space depth is e2.(s x e1) / det. The same intersection as `ray_triangle`, to float64
+    rounding. b_i |det| |d'| times a per-edge constant is the pixel centre's distance in pixels
+    from the image of the edge opposite corner i.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, camera: Camera, resolution: int):
+        c2w = camera.cam_to_world()
+        cam = (np.asarray(vertices, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]       # (V, 3) camera space
+        v0, v1, v2 = cam[faces[:, 0]], cam[faces[:, 1]], cam[faces[:, 2]]
+        e1, e2, s = v1 - v0, v2 - v0, -v0
+        # (3, F, 3): per image-plane coordinate of d', the factors of det, b1 det and b2 det
+        self.mt = np.ascontiguousarray(np.stack([_cross(e2, e1), _cross(e2, s), _cross(s, e1)], axis=2).transpose(1, 0, 2))
+        self.hit = np.einsum("ij,ij->i", e2, _cross(s, e1))                        # (F,) depth x det
+        self.centroid = (v0 + v1 + v2) / 3.0
+        self.resolution = resolution
+        self.tan = np.tan(np.radians(camera.fovy) / 2.0)
+        # the plane through the camera and the edge opposite corner i has normal v_j x v_k; a
+        # pixel centre's distance from the edge's image is |d'.(v_j x v_k)| / |its (x, y)| in
+        # image-plane units, and d'.(v_j x v_k) = b_i |det| up to sign
+        hyp = np.stack([np.hypot(*_cross(a, b)[:, :2].T) for a, b in ((v1, v2), (v2, v0), (v0, v1))], axis=1)
+        focal = resolution / (2.0 * self.tan)                                      # pixels per image-plane unit
+        self.px_per_w = np.divide(focal, hyp, out=np.full_like(hyp, np.inf), where=hyp > 0)
+
+    def planes(self) -> np.ndarray:
+        """(F, 4) float64 each triangle's plane in camera space: unit normal n and n.x of its
+        points (zeros for a degenerate triangle)."""
+        n = self.mt[:, :, 0].T                                                     # e2 x e1
+        norm = np.sqrt(np.einsum("ij,ij->i", n, n))
+        inv = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
+        return np.concatenate([n * inv[:, None], (self.hit * inv)[:, None]], axis=1)
+
+    def resolve(self, pix: np.ndarray, face: np.ndarray, edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Intersect the rays through pixel centres `pix` (N,) with triangles `face` (N,).
+
+        Returns:
+            bary (N, 3) float64 corner weights, clipped to the triangle (as `ray_triangle`);
+            depth (N,) float64 camera-space depth of the ray's hit on the triangle's plane;
+            inside (N,) float64 signed distance in pixels of the pixel centre from the nearest
+            edge of the triangle's image, positive inside (-inf for a ray grazing its plane);
+            None unless `edges`.
+        """
+        row, col = np.divmod(pix, self.resolution)
+        x = ((col + 0.5) / self.resolution * 2.0 - 1.0) * self.tan
+        y = (1.0 - (row + 0.5) / self.resolution * 2.0) * self.tan
+        # np.take: several times faster than fancy indexing on rows
+        r = (np.take(self.mt[0], face, axis=0) * x[:, None] + np.take(self.mt[1], face, axis=0) * y[:, None]
+             - np.take(self.mt[2], face, axis=0))                                 # (N, 3): det, b1 det, b2 det
+        det = r[:, 0]
+        norm2 = x * x + y * y + 1.0
+        ok = np.abs(det) > 1e-14 * np.sqrt(norm2)          # the threshold of `ray_triangle` on unit rays
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        b1, b2 = r[:, 1] * inv, r[:, 2] * inv
+        bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+        depth = np.take(self.hit, face) * inv
+        inside = (bary * np.take(self.px_per_w, face, axis=0)).min(axis=1) * np.abs(det) if edges else None
+        if not ok.all():
+            # a ray grazing its triangle edge-on: the centroid, at its distance along the ray
+            bad = ~ok
+            c = self.centroid[face[bad]]
+            bary[bad] = 1.0 / 3.0
+            depth[bad] = (c[:, 0] * x[bad] + c[:, 1] * y[bad] - c[:, 2]) / norm2[bad]
+            if edges:
+                inside[bad] = -np.inf
+        bary = np.clip(bary, 0.0, None)
+        bary /= bary.sum(axis=1, keepdims=True)
+        return bary, depth, inside
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -155,35 +272,71 @@ class PixelHits:
         face: (N,) int64 triangle index.
         bary: (N, 3) float64 barycentric weights of the triangle's corners.
         depth: (N,) float64 camera-space distance along the view axis.
+        cast: how many of the view's pixel rays were ray-cast (all of them without the
+            rasteriser, the undecided ones with it, none for "pyrender").
     """
 
     pix: np.ndarray
     face: np.ndarray
     bary: np.ndarray
     depth: np.ndarray
+    cast: int = 0
 
 
 def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-               backend: str = "raycast") -> list[PixelHits]:
+               backend: str = "raycast", rasterize: bool = True) -> list[PixelHits]:
     """Visibility by `backend`, then the exact ray-triangle intersection per covered pixel.
 
     Args:
         vertices: (V, 3) float; faces: (F, 3) int; cameras: the views; resolution: H = W.
+        backend: "raycast" (exact) or "pyrender" (GL rasteriser alone).
+        rasterize: for "raycast", let the GL rasteriser decide the pixels it can (the same
+            result; `gl_visibility`); False casts every pixel's ray.
 
     Returns:
         one `PixelHits` per camera.
     """
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
-    ids = face_ids(vertices, faces, cameras, resolution, backend)
+    n = resolution * resolution
+    geoms = [ViewGeometry(vertices, faces, cam, resolution) for cam in cameras]
+    if backend == "pyrender":
+        views = [(fid, None) for fid in face_ids(vertices, faces, cameras, resolution, "pyrender")]
+    elif backend == "raycast":
+        views = [(None, v) for v in (_rasterized(vertices, faces, cameras, geoms, resolution) if rasterize
+                                     else [None] * len(cameras))]
+    else:
+        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    caster = None
     out = []
-    for cam, fid in zip(cameras, ids):
-        pix = np.flatnonzero(fid >= 0)
-        f = fid[pix]
-        d = pixel_rays(cam, resolution, pix)
-        bary, t = ray_triangle(cam.position, d, vertices[faces[f]])
-        forward = -cam.cam_to_world()[:3, 2]
-        out.append(PixelHits(pix=pix, face=f, bary=bary, depth=t * (d @ forward)))
+    for cam, geom, (fid, gl) in zip(cameras, geoms, views):
+        cast = 0
+        if backend == "raycast" and gl is None:            # every pixel's ray
+            caster = caster or _ray_caster(vertices, faces)
+            fid, cast = _cast(caster, cam, resolution), n
+        if gl is None:
+            pix = np.flatnonzero(fid >= 0)
+            f = fid[pix]
+            bary, depth, _ = geom.resolve(pix, f)
+        else:
+            pix = np.flatnonzero(gl.face >= 0)
+            f = gl.face[pix]
+            bary, depth, inside = geom.resolve(pix, f, edges=True)
+            undecided = (inside < gl_visibility.margin_px()) | (gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN))
+            redo = np.concatenate([pix[undecided], np.flatnonzero((gl.face < 0) & (gl.rival_depth < gl_visibility.NO_RIVAL))])
+            caster = caster or _ray_caster(vertices, faces)
+            fr = _cast(caster, cam, resolution, redo)
+            cast = len(redo)
+            hit = fr >= 0
+            b2, d2, _ = geom.resolve(redo[hit], fr[hit])
+            keep = ~undecided
+            pix = np.concatenate([pix[keep], redo[hit]])
+            order = np.argsort(pix, kind="stable")
+            pix = pix[order]
+            f = np.concatenate([f[keep], fr[hit]])[order]
+            bary = np.concatenate([bary[keep], b2])[order]
+            depth = np.concatenate([depth[keep], d2])[order]
+        out.append(PixelHits(pix=pix, face=f, bary=bary, depth=depth, cast=cast))
     return out
 
 
@@ -278,7 +431,8 @@ def _checked(vertices, faces, uv, cameras, backend):
 
 
 def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                   resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None) -> list[SparseView]:
+                   resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
+                   rasterize: bool = True) -> list[SparseView]:
     """The G-buffer's covered pixels per view (what `compute_gbuffer` densifies and caches).
 
     Same arguments as `compute_gbuffer`; returns one `SparseView` per camera.
@@ -290,16 +444,23 @@ def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, came
         views = _load_views(path) if path.is_file() else None
         if views is not None and len(views) == len(cameras):
             return views
-    views = [SparseView(h.pix, h.face, np.einsum("nk,nkc->nc", h.bary, uv[faces[h.face]]).astype(np.float32),
+    corner_uv = [uv[faces[:, k]] for k in range(3)]                    # 3 x (F, 2)
+    views = [SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face).astype(np.float32),
                         h.depth.astype(np.float32))
-             for h in pixel_hits(vertices, faces, cameras, resolution, backend)]
+             for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)]
     if path is not None:
         _save_views(path, views)
     return views
 
 
+def _interpolate(bary: np.ndarray, corner: list[np.ndarray], face: np.ndarray) -> np.ndarray:
+    """(N, C) sum over corners k of bary[:, k] * corner[k][face] (bary (N, 3), corner 3 x (F, C))."""
+    return sum(bary[:, k:k + 1] * np.take(corner[k], face, axis=0) for k in range(3))
+
+
 def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                    resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None) -> GBuffer:
+                    resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
+                    rasterize: bool = True) -> GBuffer:
     """G-buffer of a mesh from each camera, through pixel centres.
 
     Args:
@@ -308,13 +469,17 @@ def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cam
         uv: (V, 2) float atlas coordinates in [0, 1], v up.
         cameras: the views (`Camera`, OpenGL conventions).
         resolution: image side H = W in pixels.
-        backend: "raycast" (embree; the reference) or "pyrender" (GL rasteriser, faster).
+        backend: "raycast" (the first triangle on each pixel-centre ray, exact) or "pyrender"
+            (the GL rasteriser's triangle; differs on some edge pixels).
         cache_dir: folder for content-addressed cached G-buffers (None = no cache).
+        rasterize: "raycast" lets the GL rasteriser decide every pixel it can and ray-casts only
+            the rest (`pointuv.render.gl_visibility`); the result is the same as casting every
+            pixel (False, or no GL context: one warning, then every pixel is cast).
 
     Returns:
         `GBuffer` on the CPU: uv (V, H, W, 2) float32, mask (V, H, W) bool, depth (V, H, W)
         float32 (camera-space distance along the view axis), normal (V, H, W, 3) float32
         (world-space geometric face normal), face_id (V, H, W) int64 (-1 = background).
     """
-    views = sparse_gbuffer(vertices, faces, uv, cameras, resolution, backend, cache_dir)
+    views = sparse_gbuffer(vertices, faces, uv, cameras, resolution, backend, cache_dir, rasterize)
     return assemble(views, face_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)), resolution)
