@@ -4,9 +4,11 @@ Ours (G-buffer + deferred lookup, in memory) against the naive path (pyrender dr
 textured OBJ, the renders go to PNG and are read back), both ending in the same clean resize
 and the same Inception forward, measured side by side in one run on generated meshes
 (deformed icospheres sharing one xatlas atlas; nothing from the project's data). Reported:
-the split into G-buffer / lookup / resize / Inception, the whole against the Inception forward
-alone on the same images, and the whole `eval.api.fake_features` call with G-buffers cached
-(what evaluating another method's textures costs once the real set has been evaluated).
+the split into G-buffer / lookup / resize / Inception (the default G-buffer, rasterised with only
+the undecided pixels ray-cast, beside casting every pixel's ray and the rasteriser alone), the
+whole against the Inception forward alone on the same images, and the whole
+`eval.api.fake_features` call with G-buffers cached (what evaluating another method's textures
+costs once the real set has been evaluated).
 
     .venv/bin/python benchmarks/eval.py                       # 3 meshes, 20k faces, 512 px, 4 views
     .venv/bin/python benchmarks/eval.py --meshes 2 --subdivisions 4
@@ -41,8 +43,8 @@ from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
 from pointuv.data.shape import PreparedShape  # noqa: E402
 from pointuv.io import load_rgb, save_png  # noqa: E402
-from pointuv.render import pyrender_backend  # noqa: E402
-from pointuv.render.gbuffer import compute_gbuffer, sparse_gbuffer  # noqa: E402
+from pointuv.render import gl_visibility, pyrender_backend  # noqa: E402
+from pointuv.render.gbuffer import compute_gbuffer, pixel_hits, sparse_gbuffer  # noqa: E402
 
 
 def make_meshes(n: int, subdivisions: int, tex_res: int, seed: int = 0) -> list[PreparedShape]:
@@ -93,6 +95,10 @@ class Clock:
         self.t.setdefault(name, {}).setdefault(self.mesh, []).append(time.perf_counter() - t0)
         return out
 
+    def count(self, name: str, value: float) -> None:
+        """Record a number (not a time) for the current mesh."""
+        self.t.setdefault(name, {}).setdefault(self.mesh, []).append(value)
+
     def med(self, name: str) -> float:
         if name not in self.t:
             return float("nan")
@@ -109,6 +115,8 @@ def ours(shape, protocol, net, clock: Clock, cache_dir: Path):
     views = clock("ours.gbuffer_cached", sparse_gbuffer, *args, protocol.gbuffer_backend, cache_dir=cache_dir)
     other = "pyrender" if protocol.gbuffer_backend == "raycast" else "raycast"
     clock(f"gbuffer_cold.{other}", sparse_gbuffer, *args, other)
+    clock("gbuffer_cold.cast_all", sparse_gbuffer, *args, "raycast", rasterize=False)   # every pixel's ray
+    clock.count("cast", sum(h.cast for h in pixel_hits(*args[:2], cams, protocol.resolution, "raycast")))
     lookup = clock("ours.grid", ViewLookup, views, protocol.resolution)
     img = clock("ours.lookup", lookup.render_uint8, shape.texture_tensor(), protocol.background)
     resized = clock("ours.resize", resize_clean, img)
@@ -155,6 +163,12 @@ def main(argv=None) -> int:
           f"load average {os.getloadavg()[0]:.1f}")
     net = InceptionFeatures(protocol, batch_size=args.views)
     net.from_resized(torch.full((1, 3, 299, 299), 128.0))      # warm-up: TorchScript profiles its first calls
+    t0 = time.perf_counter()
+    try:
+        gl_visibility.context()                                # once per process: EGL context + shaders
+        print(f"GL context and shaders (once per process): {time.perf_counter() - t0:.3f} s")
+    except gl_visibility.GLUnavailable as e:
+        print(f"no GL context ({e}): the default G-buffer casts every pixel")
     clock = Clock()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -186,6 +200,9 @@ def main(argv=None) -> int:
         for _ in range(args.repeats):
             loss_gb = {b: clock(f"gbuffer1024.{b}", compute_gbuffer, s.vertices, s.faces, s.uv, cams, 1024, b)
                        for b in ("raycast", "pyrender")}
+            clock("gbuffer1024.cast_all", compute_gbuffer, s.vertices, s.faces, s.uv, cams, 1024, rasterize=False)
+            clock("gl1024", pyrender_backend.render_textured, s.vertices, s.faces, s.uv,
+                  np.round(s.texture * 255).astype(np.uint8), cams, 1024)
 
     m = clock.med
     inc = m("inception")            # the same forward on the same images in all three paths: fastest call
@@ -194,6 +211,7 @@ def main(argv=None) -> int:
     rows = [
         (f"G-buffer cold ({protocol.gbuffer_backend}) / GL render", m("ours.gbuffer_cold"), m("naive.gl_render")),
         (f"G-buffer cold ({other})", m(f"gbuffer_cold.{other}"), nan),
+        ("G-buffer cold (raycast, every pixel cast)", m("gbuffer_cold.cast_all"), nan),
         ("G-buffer cached (read)", m("ours.gbuffer_cached"), nan),
         ("load OBJ + texture", nan, m("naive.load_obj")),
         ("lookup grid (once per mesh + views)", m("ours.grid"), nan),
@@ -203,6 +221,8 @@ def main(argv=None) -> int:
         ("Inception", inc, inc),
     ]
     cold = m("ours.gbuffer_cold") + m("ours.grid") + m("ours.lookup") + m("ours.resize") + inc
+    rest = m("ours.grid") + m("ours.lookup") + m("ours.resize") + inc
+    cast_all = m("gbuffer_cold.cast_all") + rest
     warm = m("ours.gbuffer_cached") + m("ours.grid") + m("ours.lookup") + m("ours.resize") + inc
     nv = sum(m(k) for k in ("naive.load_obj", "naive.gl_render", "naive.png_write_read", "naive.resize")) + inc
     f = lambda x: "-" if np.isnan(x) else f"{x:8.3f}"  # noqa: E731
@@ -213,14 +233,19 @@ def main(argv=None) -> int:
         print(f"{name:40s} {f(a):>10s} {f(b):>10s}")
     print(f"{'total (cold G-buffer)':40s} {f(cold):>10s} {f(nv):>10s}")
     print(f"{'total (cached G-buffer)':40s} {f(warm):>10s}")
-    print(f"\nwhole / Inception alone (stage sums): ours cold {cold / inc:.3f}x, ours cached {warm / inc:.3f}x, "
-          f"naive {nv / inc:.3f}x")
+    print(f"\nwhole / Inception alone (stage sums): ours cold {cold / inc:.3f}x (target: within 1.2x), "
+          f"ours cached {warm / inc:.3f}x, naive {nv / inc:.3f}x; ours cold casting every pixel {cast_all / inc:.3f}x")
+    gl = m("naive.gl_render")
+    print(f"G-buffer cold / GL render of the same views: {protocol.gbuffer_backend} {m('ours.gbuffer_cold') / gl:.2f}x, "
+          f"{other} {m(f'gbuffer_cold.{other}') / gl:.2f}x, every pixel cast {m('gbuffer_cold.cast_all') / gl:.2f}x; "
+          f"pixels ray-cast by the default: {m('cast'):.0f} of {args.views * args.resolution ** 2} per mesh")
     print(f"eval.api.fake_features per mesh, G-buffers cached: {api_s:.3f} s = {api_s / inc:.3f}x Inception alone "
           "(target: within 1.1x)")
-    ra, py = m("gbuffer1024.raycast"), m("gbuffer1024.pyrender")
+    ra, py, ca, gl = (m(k) for k in ("gbuffer1024.raycast", "gbuffer1024.pyrender", "gbuffer1024.cast_all", "gl1024"))
     agree = (loss_gb["raycast"].face_id == loss_gb["pyrender"].face_id).float().mean().item()
-    print(f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, pyrender {py:.3f} s "
-          f"(ratio {ra / py:.2f}x; same triangle on {100 * agree:.3f}% of pixels)")
+    print(f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, every pixel cast {ca:.3f} s, "
+          f"pyrender {py:.3f} s, GL render {gl:.3f} s (raycast / every pixel cast {ra / ca:.2f}x, / GL render "
+          f"{ra / gl:.2f}x; pyrender on the same triangle on {100 * agree:.3f}% of pixels)")
     return 0
 
 

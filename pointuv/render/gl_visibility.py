@@ -105,6 +105,11 @@ void main() {
 }
 """
 
+_EARLY_TESTS = """#version 410 core
+#extension GL_ARB_shader_image_load_store : require
+layout(early_fragment_tests) in;
+"""
+
 _RIVALS_FS = """
 #version 410 core
 uniform usampler2D visible;
@@ -172,7 +177,10 @@ class _Context:
 
             self.gl = GL
             self.visibility = self._program(_VISIBILITY_VS, _VISIBILITY_FS)
-            self.rivals = self._program(_RIVALS_VS, _RIVALS_FS)
+            try:   # depth-test the rivals before shading them (the shader discards, which may defer it)
+                self.rivals = self._program(_RIVALS_VS, _RIVALS_FS.replace("#version 410 core\n", _EARLY_TESTS, 1))
+            except GLUnavailable:
+                self.rivals = self._program(_RIVALS_VS, _RIVALS_FS)
             self.subpixel_bits = int(GL.glGetIntegerv(GL.GL_SUBPIXEL_BITS))
         except GLUnavailable:
             raise
