@@ -1,11 +1,14 @@
 """G-buffers: per-pixel surface attributes of a mesh seen from protocol cameras.
 
 A G-buffer is computed in two steps:
-  1. visibility: which triangle each pixel centre sees, by embree ray casting ("raycast",
-     trimesh + embreex) or GL rasterisation ("pyrender", `pointuv.render.pyrender_backend`);
+  1. visibility: which triangle each pixel centre sees. "raycast" is the first triangle embree
+     (trimesh + embreex) finds on the pixel-centre ray: the GL rasteriser decides every pixel it
+     can and only the rest are ray-cast (`pointuv.render.gl_visibility`; the same ids as casting
+     every pixel, which is what happens without a GL context). "pyrender" is GL rasterisation
+     alone (`pointuv.render.pyrender_backend`);
   2. resolution: the exact intersection of the pixel-centre ray (`Camera.rays`) with that
-     triangle, in float64 (Moller-Trumbore), giving barycentrics, the atlas uv, the depth and the
-     face normal.
+     triangle, in float64 (Moller-Trumbore in the camera's frame, `ViewGeometry`), giving
+     barycentrics, the atlas uv, the depth and the face normal.
 Step 2 is shared, so the backends agree exactly wherever they pick the same triangle; they differ
 only on pixels whose centre lies on a triangle edge (within float32 rounding), where the two
 triangles meet at the same 3D point anyway.
@@ -302,42 +305,51 @@ def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera
     geoms = [ViewGeometry(vertices, faces, cam, resolution) for cam in cameras]
     if backend == "pyrender":
         views = [(fid, None) for fid in face_ids(vertices, faces, cameras, resolution, "pyrender")]
-    elif backend == "raycast":
-        views = [(None, v) for v in (_rasterized(vertices, faces, cameras, geoms, resolution) if rasterize
-                                     else [None] * len(cameras))]
+    elif backend == "raycast":       # the rasteriser's view, None where it cannot be used
+        gl = _rasterized(vertices, faces, cameras, geoms, resolution) if rasterize else [None] * len(cameras)
+        views = [(None, v) for v in gl]
     else:
         raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
-    caster = None
+    casters: list = []                                      # embree's scene, built on the first cast
+
+    def cast(cam: Camera, pix: np.ndarray | None = None) -> np.ndarray:
+        if not casters:
+            casters.append(_ray_caster(vertices, faces))
+        return _cast(casters[0], cam, resolution, pix)
+
     out = []
     for cam, geom, (fid, gl) in zip(cameras, geoms, views):
-        cast = 0
-        if backend == "raycast" and gl is None:            # every pixel's ray
-            caster = caster or _ray_caster(vertices, faces)
-            fid, cast = _cast(caster, cam, resolution), n
-        if gl is None:
-            pix = np.flatnonzero(fid >= 0)
-            f = fid[pix]
-            bary, depth, _ = geom.resolve(pix, f)
-        else:
-            pix = np.flatnonzero(gl.face >= 0)
-            f = gl.face[pix]
-            bary, depth, inside = geom.resolve(pix, f, edges=True)
-            undecided = (inside < gl_visibility.margin_px()) | (gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN))
-            redo = np.concatenate([pix[undecided], np.flatnonzero((gl.face < 0) & (gl.rival_depth < gl_visibility.NO_RIVAL))])
-            caster = caster or _ray_caster(vertices, faces)
-            fr = _cast(caster, cam, resolution, redo)
-            cast = len(redo)
-            hit = fr >= 0
-            b2, d2, _ = geom.resolve(redo[hit], fr[hit])
-            keep = ~undecided
-            pix = np.concatenate([pix[keep], redo[hit]])
-            order = np.argsort(pix, kind="stable")
-            pix = pix[order]
-            f = np.concatenate([f[keep], fr[hit]])[order]
-            bary = np.concatenate([bary[keep], b2])[order]
-            depth = np.concatenate([depth[keep], d2])[order]
-        out.append(PixelHits(pix=pix, face=f, bary=bary, depth=depth, cast=cast))
+        if gl is not None:
+            out.append(_decided_hits(geom, gl, lambda pix: cast(cam, pix)))
+            continue
+        n_cast = 0
+        if fid is None:                                     # "raycast" without the rasteriser
+            fid, n_cast = cast(cam), n
+        pix = np.flatnonzero(fid >= 0)
+        bary, depth, _ = geom.resolve(pix, fid[pix])
+        out.append(PixelHits(pix=pix, face=fid[pix], bary=bary, depth=depth, cast=n_cast))
     return out
+
+
+def _decided_hits(geom: ViewGeometry, gl, cast) -> PixelHits:
+    """One view's hits from the rasteriser's `gl_visibility.ViewVisibility`, with the pixels it
+    cannot decide ray-cast by `cast(pix) -> face ids`: a covered pixel whose centre lies within
+    the margin of its triangle's edge, or that another triangle may reach at a depth not behind
+    its surface point; an empty pixel that any triangle comes near."""
+    pix = np.flatnonzero(gl.face >= 0)
+    f = gl.face[pix]
+    bary, depth, inside = geom.resolve(pix, f, edges=True)
+    undecided = (inside < gl_visibility.margin_px()) | (gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN))
+    redo = np.concatenate([pix[undecided], np.flatnonzero((gl.face < 0) & (gl.rival_depth < gl_visibility.NO_RIVAL))])
+    fr = cast(redo)
+    hit = fr >= 0
+    b2, d2, _ = geom.resolve(redo[hit], fr[hit])
+    keep = ~undecided
+    pix = np.concatenate([pix[keep], redo[hit]])
+    order = np.argsort(pix, kind="stable")
+    return PixelHits(pix=pix[order], face=np.concatenate([f[keep], fr[hit]])[order],
+                     bary=np.concatenate([bary[keep], b2])[order], depth=np.concatenate([depth[keep], d2])[order],
+                     cast=len(redo))
 
 
 @dataclass
