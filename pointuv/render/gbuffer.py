@@ -124,7 +124,7 @@ def _rasterized(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camer
     depth = [(vertices - c.position) @ -c.cam_to_world()[:3, 2] for c in cameras]
     front = [i for i, z in enumerate(depth) if len(z) and z.min() > 1e-6]
     out: list = [None] * len(cameras)
-    if not front:
+    if not front or not len(faces):
         return out
     try:
         views = gl_visibility.render_views(
@@ -183,6 +183,9 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+_CHUNK = 8192     # pixels per step of `ViewGeometry.resolve`: 64 KB temporaries
+
+
 class ViewGeometry:
     """A mesh in one camera's frame, to intersect pixel rays with given triangles (float64).
 
@@ -200,8 +203,9 @@ class ViewGeometry:
         cam = (np.asarray(vertices, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]       # (V, 3) camera space
         v0, v1, v2 = cam[faces[:, 0]], cam[faces[:, 1]], cam[faces[:, 2]]
         e1, e2, s = v1 - v0, v2 - v0, -v0
-        # (3, F, 3): per image-plane coordinate of d', the factors of det, b1 det and b2 det
-        self.mt = np.ascontiguousarray(np.stack([_cross(e2, e1), _cross(e2, s), _cross(s, e1)], axis=2).transpose(1, 0, 2))
+        # (3, 3, F): for det, b1 det and b2 det, the factors of the three coordinates of d'
+        # (one 1-D array per factor: numpy's per-pixel arithmetic is fastest on flat arrays)
+        self.mt = np.ascontiguousarray(np.stack([_cross(e2, e1), _cross(e2, s), _cross(s, e1)]).transpose(0, 2, 1))
         self.hit = np.einsum("ij,ij->i", e2, _cross(s, e1))                        # (F,) depth x det
         self.centroid = (v0 + v1 + v2) / 3.0
         self.resolution = resolution
@@ -211,12 +215,12 @@ class ViewGeometry:
         # image-plane units, and d'.(v_j x v_k) = b_i |det| up to sign
         hyp = np.stack([np.hypot(*_cross(a, b)[:, :2].T) for a, b in ((v1, v2), (v2, v0), (v0, v1))], axis=1)
         focal = resolution / (2.0 * self.tan)                                      # pixels per image-plane unit
-        self.px_per_w = np.divide(focal, hyp, out=np.full_like(hyp, np.inf), where=hyp > 0)
+        self.px_per_w = np.ascontiguousarray(np.divide(focal, hyp, out=np.full_like(hyp, np.inf), where=hyp > 0).T)
 
     def planes(self) -> np.ndarray:
         """(F, 4) float64 each triangle's plane in camera space: unit normal n and n.x of its
         points (zeros for a degenerate triangle)."""
-        n = self.mt[:, :, 0].T                                                     # e2 x e1
+        n = self.mt[0].T                                                           # e2 x e1
         norm = np.sqrt(np.einsum("ij,ij->i", n, n))
         inv = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
         return np.concatenate([n * inv[:, None], (self.hit * inv)[:, None]], axis=1)
@@ -231,31 +235,43 @@ class ViewGeometry:
             edge of the triangle's image, positive inside (-inf for a ray grazing its plane);
             None unless `edges`.
         """
+        n = len(pix)
+        bary, depth = np.empty((n, 3)), np.empty(n)
+        inside = np.empty(n) if edges else None
+        # in chunks: small temporaries are reused from the heap, large ones fault in fresh pages
+        for a in range(0, n, _CHUNK):
+            part = slice(a, min(n, a + _CHUNK))
+            self._resolve(pix[part], face[part], bary[part], depth[part], None if inside is None else inside[part])
+        return bary, depth, inside
+
+    def _resolve(self, pix, face, bary, depth, inside) -> None:
         row, col = np.divmod(pix, self.resolution)
         x = ((col + 0.5) / self.resolution * 2.0 - 1.0) * self.tan
         y = (1.0 - (row + 0.5) / self.resolution * 2.0) * self.tan
-        # np.take: several times faster than fancy indexing on rows
-        r = (np.take(self.mt[0], face, axis=0) * x[:, None] + np.take(self.mt[1], face, axis=0) * y[:, None]
-             - np.take(self.mt[2], face, axis=0))                                 # (N, 3): det, b1 det, b2 det
-        det = r[:, 0]
+        # np.take on flat arrays: several times faster than fancy indexing or (N, 3) rows
+        det, b1, b2 = (np.take(self.mt[k, 0], face) * x + np.take(self.mt[k, 1], face) * y - np.take(self.mt[k, 2], face)
+                       for k in range(3))
         norm2 = x * x + y * y + 1.0
         ok = np.abs(det) > 1e-14 * np.sqrt(norm2)          # the threshold of `ray_triangle` on unit rays
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        b1, b2 = r[:, 1] * inv, r[:, 2] * inv
-        bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
-        depth = np.take(self.hit, face) * inv
-        inside = (bary * np.take(self.px_per_w, face, axis=0)).min(axis=1) * np.abs(det) if edges else None
+        b1 *= inv
+        b2 *= inv
+        b0 = 1.0 - b1 - b2
+        depth[:] = np.take(self.hit, face) * inv
+        if inside is not None:
+            inside[:] = np.minimum(np.minimum(b0 * np.take(self.px_per_w[0], face), b1 * np.take(self.px_per_w[1], face)),
+                                   b2 * np.take(self.px_per_w[2], face)) * np.abs(det)
         if not ok.all():
             # a ray grazing its triangle edge-on: the centroid, at its distance along the ray
             bad = ~ok
             c = self.centroid[face[bad]]
-            bary[bad] = 1.0 / 3.0
+            b0[bad] = b1[bad] = b2[bad] = 1.0 / 3.0
             depth[bad] = (c[:, 0] * x[bad] + c[:, 1] * y[bad] - c[:, 2]) / norm2[bad]
-            if edges:
+            if inside is not None:
                 inside[bad] = -np.inf
-        bary = np.clip(bary, 0.0, None)
-        bary /= bary.sum(axis=1, keepdims=True)
-        return bary, depth, inside
+        b0, b1, b2 = (np.maximum(b, 0.0) for b in (b0, b1, b2))     # clipped to the triangle
+        total = b0 + b1 + b2
+        bary[:, 0], bary[:, 1], bary[:, 2] = b0 / total, b1 / total, b2 / total
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -456,8 +472,8 @@ def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, came
         views = _load_views(path) if path.is_file() else None
         if views is not None and len(views) == len(cameras):
             return views
-    corner_uv = [uv[faces[:, k]] for k in range(3)]                    # 3 x (F, 2)
-    views = [SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face).astype(np.float32),
+    corner_uv = np.ascontiguousarray(uv[faces].transpose(1, 2, 0))     # (3 corners, 2, F)
+    views = [SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face),
                         h.depth.astype(np.float32))
              for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)]
     if path is not None:
@@ -465,9 +481,16 @@ def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, came
     return views
 
 
-def _interpolate(bary: np.ndarray, corner: list[np.ndarray], face: np.ndarray) -> np.ndarray:
-    """(N, C) sum over corners k of bary[:, k] * corner[k][face] (bary (N, 3), corner 3 x (F, C))."""
-    return sum(bary[:, k:k + 1] * np.take(corner[k], face, axis=0) for k in range(3))
+def _interpolate(bary: np.ndarray, corner: np.ndarray, face: np.ndarray) -> np.ndarray:
+    """(N, C) float32 of sum over corners k of bary[:, k] * corner[k, :, face] (bary (N, 3) float64,
+    corner (3, C, F) float64), in float64, in chunks of flat arrays (see `ViewGeometry.resolve`)."""
+    out = np.empty((len(face), corner.shape[1]), np.float32)
+    for a in range(0, len(face), _CHUNK):
+        f, b = face[a:a + _CHUNK], bary[a:a + _CHUNK]
+        for c in range(corner.shape[1]):
+            out[a:a + _CHUNK, c] = b[:, 0] * np.take(corner[0, c], f) + b[:, 1] * np.take(corner[1, c], f) \
+                + b[:, 2] * np.take(corner[2, c], f)
+    return out
 
 
 def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
