@@ -22,18 +22,18 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
+import warnings
 
 import numpy as np
 import torch
 
 from pointuv.io import atomic_path, load_npz_or_none, sha1_array
-from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
+from pointuv.render import gl_visibility
 
 BACKENDS = ("raycast", "pyrender")
 GBUFFER_FORMAT = 1   # bump when the meaning or layout of cached G-buffers changes
