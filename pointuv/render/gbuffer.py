@@ -1,11 +1,14 @@
 """G-buffers: per-pixel surface attributes of a mesh seen from protocol cameras.
 
 A G-buffer is computed in two steps:
-  1. visibility: which triangle each pixel centre sees, by embree ray casting ("raycast",
-     trimesh + embreex) or GL rasterisation ("pyrender", `pointuv.render.pyrender_backend`);
+  1. visibility: which triangle each pixel centre sees. "raycast" is the first triangle embree
+     (trimesh + embreex) finds on the pixel-centre ray: the GL rasteriser decides every pixel it
+     can and only the rest are ray-cast (`pointuv.render.gl_visibility`; the same ids as casting
+     every pixel, which is what happens without a GL context). "pyrender" is GL rasterisation
+     alone (`pointuv.render.pyrender_backend`);
   2. resolution: the exact intersection of the pixel-centre ray (`Camera.rays`) with that
-     triangle, in float64 (Moller-Trumbore), giving barycentrics, the atlas uv, the depth and the
-     face normal.
+     triangle, in float64 (Moller-Trumbore in the camera's frame, `ViewGeometry`), giving
+     barycentrics, the atlas uv, the depth and the face normal.
 Step 2 is shared, so the backends agree exactly wherever they pick the same triangle; they differ
 only on pixels whose centre lies on a triangle edge (within float32 rounding), where the two
 triangles meet at the same 3D point anyway.
@@ -20,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
+import warnings
 
 import numpy as np
 import torch
@@ -27,6 +31,7 @@ import torch
 from pointuv.io import atomic_path, content_hash, load_npz_or_none, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
+from pointuv.render import gl_visibility
 
 BACKENDS = ("raycast", "pyrender")
 GBUFFER_FORMAT = 1   # bump when the meaning or layout of cached G-buffers changes
@@ -68,36 +73,76 @@ def pixel_rays(camera: Camera, resolution: int, pix: np.ndarray | None = None) -
     return d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
 
 
-def _raycast_face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int) -> np.ndarray:
+def _ray_caster(vertices: np.ndarray, faces: np.ndarray):
+    # deferred: trimesh's embree scene is only needed when some ray must be cast
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
-    caster = RayMeshIntersector(mesh)
-    out = np.empty((len(cameras), resolution * resolution), np.int64)
-    for i, cam in enumerate(cameras):
-        d = pixel_rays(cam, resolution)
-        out[i] = caster.intersects_first(np.broadcast_to(cam.position, d.shape), d)
-    return out
+    return RayMeshIntersector(trimesh.Trimesh(vertices, faces, process=False, validate=False))
+
+
+def _cast(caster, camera: Camera, resolution: int, pix: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int64 first triangle hit by the ray through each pixel centre of `pix`, -1 = none."""
+    d = pixel_rays(camera, resolution, pix)
+    if not len(d):
+        return np.empty(0, np.int64)
+    return np.asarray(caster.intersects_first(np.broadcast_to(camera.position, d.shape), d), np.int64)
 
 
 def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-             backend: str = "raycast") -> np.ndarray:
-    """(len(cameras), H*W) int64 index of the triangle each pixel centre sees, -1 for none."""
-    if backend == "raycast":
-        return _raycast_face_ids(vertices, faces, cameras, resolution)
+             backend: str = "raycast", rasterize: bool = True) -> np.ndarray:
+    """(len(cameras), H*W) int64 index of the triangle each pixel centre sees, -1 for none.
+
+    "raycast" gives the first triangle on each pixel's ray (embree); with `rasterize` (and GL
+    available) the rasteriser finds it and only the pixels it cannot decide are ray-cast, which
+    gives the same ids. "pyrender" is the rasteriser alone.
+    """
     if backend == "pyrender":
         from pointuv.render import pyrender_backend
 
         return pyrender_backend.face_ids(vertices, faces, cameras, resolution)
-    raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    if backend != "raycast":
+        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    out = np.full((len(cameras), resolution * resolution), -1, np.int64)
+    for i, h in enumerate(pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)):
+        out[i, h.pix] = h.face
+    return out
+
+
+_gl_warned = False
+
+
+def _rasterized(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], geoms: list["ViewGeometry"],
+                resolution: int) -> list:
+    """`gl_visibility.ViewVisibility` per camera (None for a camera some vertex is not in front
+    of); all None, with one warning per process, where no GL context opens."""
+    global _gl_warned
+    depth = [(vertices - c.position) @ -c.cam_to_world()[:3, 2] for c in cameras]
+    front = [i for i, z in enumerate(depth) if len(z) and z.min() > 1e-6]
+    out: list = [None] * len(cameras)
+    if not front or not len(faces):
+        return out
+    try:
+        views = gl_visibility.render_views(
+            vertices, faces, [np.linalg.inv(cameras[i].cam_to_world()) for i in front], [geoms[i].planes() for i in front],
+            [resolution / (2.0 * np.tan(np.radians(cameras[i].fovy) / 2.0)) for i in front], resolution)
+    except gl_visibility.GLUnavailable as e:
+        if not _gl_warned:
+            warnings.warn(f"G-buffer: {e}; ray-casting every pixel instead (same result, slower)",
+                          RuntimeWarning, stacklevel=3)
+            _gl_warned = True
+        return out
+    for i, v in zip(front, views):
+        out[i] = v
+    return out
 
 
 # --------------------------------------------------------------------------- resolution
 
 
 def ray_triangle(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact intersection of rays with given triangles (Moller-Trumbore, float64).
+    """Exact intersection of rays with given triangles (Moller-Trumbore, float64): the reference
+    `ViewGeometry.resolve` is tested against.
 
     Args:
         origin: (3,) ray origin; dirs: (N, 3) unit directions; tri: (N, 3, 3) triangle corners.
@@ -128,10 +173,101 @@ def ray_triangle(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> tuple
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # np.cross is several times slower on (N, 3) rows
     out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
+
+
+_CHUNK = 8192     # pixels per step of `ViewGeometry.resolve`: 64 KB temporaries
+
+
+class ViewGeometry:
+    """A mesh in one camera's frame, to intersect pixel rays with given triangles (float64).
+
+    Moller-Trumbore with the camera at the origin: for the ray d' = (x, y, -1) through a pixel
+    centre (x, y on the z = -1 image plane) and a triangle v0 + b1 e1 + b2 e2, the quantities
+    det = d'.(e2 x e1), b1 det = d'.(e2 x s) and b2 det = d'.(s x e1) with s = -v0 are one
+    3 x 3 product per pixel once the triangle's three vectors are known, and the hit's
+    camera-space depth is e2.(s x e1) / det. The same intersection as `ray_triangle`, to float64
+    rounding. b_i |det| |d'| times a per-edge constant is the pixel centre's distance in pixels
+    from the image of the edge opposite corner i.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, camera: Camera, resolution: int):
+        c2w = camera.cam_to_world()
+        cam = (np.asarray(vertices, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]       # (V, 3) camera space
+        v0, v1, v2 = cam[faces[:, 0]], cam[faces[:, 1]], cam[faces[:, 2]]
+        e1, e2, s = v1 - v0, v2 - v0, -v0
+        # (3, 3, F): for det, b1 det and b2 det, the factors of the three coordinates of d'
+        # (one 1-D array per factor: numpy's per-pixel arithmetic is fastest on flat arrays)
+        self.mt = np.ascontiguousarray(np.stack([_cross(e2, e1), _cross(e2, s), _cross(s, e1)]).transpose(0, 2, 1))
+        self.hit = np.einsum("ij,ij->i", e2, _cross(s, e1))                        # (F,) depth x det
+        self.centroid = (v0 + v1 + v2) / 3.0
+        self.resolution = resolution
+        self.tan = np.tan(np.radians(camera.fovy) / 2.0)
+        # the plane through the camera and the edge opposite corner i has normal v_j x v_k; a
+        # pixel centre's distance from the edge's image is |d'.(v_j x v_k)| / |its (x, y)| in
+        # image-plane units, and d'.(v_j x v_k) = b_i |det| up to sign
+        hyp = np.stack([np.hypot(*_cross(a, b)[:, :2].T) for a, b in ((v1, v2), (v2, v0), (v0, v1))], axis=1)
+        focal = resolution / (2.0 * self.tan)                                      # pixels per image-plane unit
+        self.px_per_w = np.ascontiguousarray(np.divide(focal, hyp, out=np.full_like(hyp, np.inf), where=hyp > 0).T)
+
+    def planes(self) -> np.ndarray:
+        """(F, 4) float64 each triangle's plane in camera space: unit normal n and n.x of its
+        points (zeros for a degenerate triangle)."""
+        n = self.mt[0].T                                                           # e2 x e1
+        norm = np.sqrt(np.einsum("ij,ij->i", n, n))
+        inv = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
+        return np.concatenate([n * inv[:, None], (self.hit * inv)[:, None]], axis=1)
+
+    def resolve(self, pix: np.ndarray, face: np.ndarray, edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Intersect the rays through pixel centres `pix` (N,) with triangles `face` (N,).
+
+        Returns:
+            bary (N, 3) float64 corner weights, clipped to the triangle (as `ray_triangle`);
+            depth (N,) float64 camera-space depth of the ray's hit on the triangle's plane;
+            inside (N,) float64 signed distance in pixels of the pixel centre from the nearest
+            edge of the triangle's image, positive inside (-inf for a ray grazing its plane);
+            None unless `edges`.
+        """
+        n = len(pix)
+        bary, depth = np.empty((n, 3)), np.empty(n)
+        inside = np.empty(n) if edges else None
+        # in chunks: small temporaries are reused from the heap, large ones fault in fresh pages
+        for a in range(0, n, _CHUNK):
+            part = slice(a, min(n, a + _CHUNK))
+            self._resolve(pix[part], face[part], bary[part], depth[part], None if inside is None else inside[part])
+        return bary, depth, inside
+
+    def _resolve(self, pix, face, bary, depth, inside) -> None:
+        row, col = np.divmod(pix, self.resolution)
+        x = ((col + 0.5) / self.resolution * 2.0 - 1.0) * self.tan
+        y = (1.0 - (row + 0.5) / self.resolution * 2.0) * self.tan
+        # np.take on flat arrays: several times faster than fancy indexing or (N, 3) rows
+        det, b1, b2 = (np.take(self.mt[k, 0], face) * x + np.take(self.mt[k, 1], face) * y - np.take(self.mt[k, 2], face)
+                       for k in range(3))
+        norm2 = x * x + y * y + 1.0
+        ok = np.abs(det) > 1e-14 * np.sqrt(norm2)          # the threshold of `ray_triangle` on unit rays
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        b1 *= inv
+        b2 *= inv
+        b0 = 1.0 - b1 - b2
+        depth[:] = np.take(self.hit, face) * inv
+        if inside is not None:
+            inside[:] = np.minimum(np.minimum(b0 * np.take(self.px_per_w[0], face), b1 * np.take(self.px_per_w[1], face)),
+                                   b2 * np.take(self.px_per_w[2], face)) * np.abs(det)
+        if not ok.all():
+            # a ray grazing its triangle edge-on: the centroid, at its distance along the ray
+            bad = ~ok
+            c = self.centroid[face[bad]]
+            b0[bad] = b1[bad] = b2[bad] = 1.0 / 3.0
+            depth[bad] = (c[:, 0] * x[bad] + c[:, 1] * y[bad] - c[:, 2]) / norm2[bad]
+            if inside is not None:
+                inside[bad] = -np.inf
+        b0, b1, b2 = (np.maximum(b, 0.0) for b in (b0, b1, b2))     # clipped to the triangle
+        total = b0 + b1 + b2
+        bary[:, 0], bary[:, 1], bary[:, 2] = b0 / total, b1 / total, b2 / total
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -151,36 +287,81 @@ class PixelHits:
         face: (N,) int64 triangle index.
         bary: (N, 3) float64 barycentric weights of the triangle's corners.
         depth: (N,) float64 camera-space distance along the view axis.
+        cast: how many of the view's pixel rays were ray-cast (all of them without the
+            rasteriser, the undecided ones with it, none for "pyrender").
     """
 
     pix: np.ndarray
     face: np.ndarray
     bary: np.ndarray
     depth: np.ndarray
+    cast: int = 0
 
 
 def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-               backend: str = "raycast") -> list[PixelHits]:
+               backend: str = "raycast", rasterize: bool = True) -> list[PixelHits]:
     """Visibility by `backend`, then the exact ray-triangle intersection per covered pixel.
 
     Args:
         vertices: (V, 3) float; faces: (F, 3) int; cameras: the views; resolution: H = W.
+        backend: "raycast" (exact) or "pyrender" (GL rasteriser alone).
+        rasterize: for "raycast", let the GL rasteriser decide the pixels it can (the same
+            result; `gl_visibility`); False casts every pixel's ray.
 
     Returns:
         one `PixelHits` per camera.
     """
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
-    ids = face_ids(vertices, faces, cameras, resolution, backend)
+    n = resolution * resolution
+    geoms = [ViewGeometry(vertices, faces, cam, resolution) for cam in cameras]
+    if backend == "pyrender":
+        views = [(fid, None) for fid in face_ids(vertices, faces, cameras, resolution, "pyrender")]
+    elif backend == "raycast":       # the rasteriser's view, None where it cannot be used
+        gl = _rasterized(vertices, faces, cameras, geoms, resolution) if rasterize else [None] * len(cameras)
+        views = [(None, v) for v in gl]
+    else:
+        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+    casters: list = []                                      # embree's scene, built on the first cast
+
+    def cast(cam: Camera, pix: np.ndarray | None = None) -> np.ndarray:
+        if not casters:
+            casters.append(_ray_caster(vertices, faces))
+        return _cast(casters[0], cam, resolution, pix)
+
     out = []
-    for cam, fid in zip(cameras, ids):
+    for cam, geom, (fid, gl) in zip(cameras, geoms, views):
+        if gl is not None:
+            out.append(_decided_hits(geom, gl, lambda pix: cast(cam, pix)))
+            continue
+        n_cast = 0
+        if fid is None:                                     # "raycast" without the rasteriser
+            fid, n_cast = cast(cam), n
         pix = np.flatnonzero(fid >= 0)
-        f = fid[pix]
-        d = pixel_rays(cam, resolution, pix)
-        bary, t = ray_triangle(cam.position, d, vertices[faces[f]])
-        forward = -cam.cam_to_world()[:3, 2]
-        out.append(PixelHits(pix=pix, face=f, bary=bary, depth=t * (d @ forward)))
+        bary, depth, _ = geom.resolve(pix, fid[pix])
+        out.append(PixelHits(pix=pix, face=fid[pix], bary=bary, depth=depth, cast=n_cast))
     return out
+
+
+def _decided_hits(geom: ViewGeometry, gl, cast) -> PixelHits:
+    """One view's hits from the rasteriser's `gl_visibility.ViewVisibility`, with the pixels it
+    cannot decide ray-cast by `cast(pix) -> face ids`: a covered pixel whose centre lies within
+    the margin of its triangle's edge, or that another triangle may reach at a depth not behind
+    its surface point; an empty pixel that any triangle comes near."""
+    pix = np.flatnonzero(gl.face >= 0)
+    f = gl.face[pix]
+    bary, depth, inside = geom.resolve(pix, f, edges=True)
+    undecided = (inside < gl_visibility.margin_px()) | (gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN))
+    redo = np.concatenate([pix[undecided], np.flatnonzero((gl.face < 0) & (gl.rival_depth < gl_visibility.NO_RIVAL))])
+    fr = cast(redo)
+    hit = fr >= 0
+    b2, d2, _ = geom.resolve(redo[hit], fr[hit])
+    keep = ~undecided
+    pix = np.concatenate([pix[keep], redo[hit]])
+    order = np.argsort(pix, kind="stable")
+    return PixelHits(pix=pix[order], face=np.concatenate([f[keep], fr[hit]])[order],
+                     bary=np.concatenate([bary[keep], b2])[order], depth=np.concatenate([depth[keep], d2])[order],
+                     cast=len(redo))
 
 
 @dataclass
@@ -274,7 +455,8 @@ def _checked(vertices, faces, uv, cameras, backend):
 
 
 def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                   resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None) -> list[SparseView]:
+                   resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
+                   rasterize: bool = True) -> list[SparseView]:
     """The G-buffer's covered pixels per view (what `compute_gbuffer` densifies and caches).
 
     Same arguments as `compute_gbuffer`; returns one `SparseView` per camera.
@@ -286,16 +468,30 @@ def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, came
         views = _load_views(path) if path.is_file() else None
         if views is not None and len(views) == len(cameras):
             return views
-    views = [SparseView(h.pix, h.face, np.einsum("nk,nkc->nc", h.bary, uv[faces[h.face]]).astype(np.float32),
+    corner_uv = np.ascontiguousarray(uv[faces].transpose(1, 2, 0))     # (3 corners, 2, F)
+    views = [SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face),
                         h.depth.astype(np.float32))
-             for h in pixel_hits(vertices, faces, cameras, resolution, backend)]
+             for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)]
     if path is not None:
         _save_views(path, views)
     return views
 
 
+def _interpolate(bary: np.ndarray, corner: np.ndarray, face: np.ndarray) -> np.ndarray:
+    """(N, C) float32 of sum over corners k of bary[:, k] * corner[k, :, face] (bary (N, 3) float64,
+    corner (3, C, F) float64), in float64, in chunks of flat arrays (see `ViewGeometry.resolve`)."""
+    out = np.empty((len(face), corner.shape[1]), np.float32)
+    for a in range(0, len(face), _CHUNK):
+        f, b = face[a:a + _CHUNK], bary[a:a + _CHUNK]
+        for c in range(corner.shape[1]):
+            out[a:a + _CHUNK, c] = b[:, 0] * np.take(corner[0, c], f) + b[:, 1] * np.take(corner[1, c], f) \
+                + b[:, 2] * np.take(corner[2, c], f)
+    return out
+
+
 def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                    resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None) -> GBuffer:
+                    resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
+                    rasterize: bool = True) -> GBuffer:
     """G-buffer of a mesh from each camera, through pixel centres.
 
     Args:
@@ -304,13 +500,17 @@ def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cam
         uv: (V, 2) float atlas coordinates in [0, 1], v up.
         cameras: the views (`Camera`, OpenGL conventions).
         resolution: image side H = W in pixels.
-        backend: "raycast" (embree; the reference) or "pyrender" (GL rasteriser, faster).
+        backend: "raycast" (the first triangle on each pixel-centre ray, exact) or "pyrender"
+            (the GL rasteriser's triangle; differs on some edge pixels).
         cache_dir: folder for content-addressed cached G-buffers (None = no cache).
+        rasterize: "raycast" lets the GL rasteriser decide every pixel it can and ray-casts only
+            the rest (`pointuv.render.gl_visibility`); the result is the same as casting every
+            pixel (False, or no GL context: one warning, then every pixel is cast).
 
     Returns:
         `GBuffer` on the CPU: uv (V, H, W, 2) float32, mask (V, H, W) bool, depth (V, H, W)
         float32 (camera-space distance along the view axis), normal (V, H, W, 3) float32
         (world-space geometric face normal), face_id (V, H, W) int64 (-1 = background).
     """
-    views = sparse_gbuffer(vertices, faces, uv, cameras, resolution, backend, cache_dir)
+    views = sparse_gbuffer(vertices, faces, uv, cameras, resolution, backend, cache_dir, rasterize)
     return assemble(views, face_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)), resolution)
