@@ -1,0 +1,377 @@
+"""Sliced Wasserstein distance between Laplacian-pyramid patch distributions (ProGAN's SWD).
+
+Karras et al. 2018 ("Progressive Growing of GANs", section 5 and appendix D) compare the local
+image structure of two image sets at several scales: each image becomes a Laplacian pyramid
+(5 x 5 binomial filter [1, 4, 6, 4, 1]^2 / 256, as `cv2.pyrDown` / `cv2.pyrUp`), 7 x 7 patches
+(neighbourhoods) are drawn at random positions of every level, each patch is a 3 x 7 x 7 = 147-d
+descriptor standardised per colour channel, and the sliced Wasserstein distance (Wasserstein-1
+of the two sets' 1-d projections on random unit directions, averaged over the directions) is
+taken per level. This module owns that computation, for protocol renders of meshes:
+
+    descs = {sid: patch_descriptors(renders[sid], sid, covered=masks[sid]) for sid in ids}
+    result = swd(real_descs, fake_descs, projections=512, seed=0)   # SWDResult(per_level, mean)
+    test = sign_flip_swd(real_descs, a_descs, b_descs, n_perm=1000)   # eval.bootstrap.SignFlip
+
+Choices, and why:
+
+  * Patches are drawn per (mesh id, view index, level) from
+    `default_rng(derive_seed(SWD_PATCHES, string_key(mesh id), view, level))`, so they depend on
+    neither the order meshes are listed in nor which other meshes are evaluated; with paired
+    cameras a mesh's real and generated views get patches at the same positions.
+  * Only positions whose 7 x 7 window sees the surface are drawn (`covered`: the G-buffer's
+    coverage mask, `pointuv.render.gbuffer.GBuffer.mask`; by default every pixel that is not
+    exactly the background value in some channel). Renders have a white background over most
+    of each view; background-only patches are the same constant descriptor in both sets, so
+    they only dilute the distance and spend the patch budget on nothing.
+  * Descriptors are standardised per level and colour channel with the mean and standard
+    deviation of the pooled descriptors of the sets compared (ProGAN standardises each set by
+    its own statistics, which hides a global colour shift; pooled statistics keep it, and they
+    do not change when whole meshes are swapped between the two generated sets of a paired
+    test).
+  * Directions: `projections` unit vectors from `default_rng(seed)` (normal, normalised), the
+    same for every level; a fixed seed gives the same bytes. ProGAN uses 4 x 128 = 512.
+  * Wasserstein-1 of two empirical distributions of any sizes n, m is computed exactly from
+    their quantile functions on the common grid of breakpoints {i / n} U {j / m}
+    (`wasserstein_1d`); for n = m it is mean |sorted(a) - sorted(b)|, ProGAN's formula.
+  * Numbers are unscaled; ProGAN prints SWD x 10^3.
+
+Descriptors are kept per mesh (`Mapping[mesh id, list of (n, 147) arrays per level]`) so the
+permutation test can swap whole meshes between two generated sets.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+from scipy.ndimage import convolve1d
+
+from eval.bootstrap import SignFlip, swap_patterns
+from pointuv.errors import PointUVError
+from pointuv.train.seeds import derive_seed, string_key
+
+# seed domain of the patch positions (apart from pointuv.train.seeds' tags 1-5 and
+# eval.calibration's 101-102; benchmarks/gate_power.py uses 103)
+SWD_PATCHES = 104
+PATCH = 7                  # ProGAN's neighbourhood side
+MIN_LEVEL_SIZE = 16        # ProGAN's coarsest level: 16 x 16
+PATCHES_PER_VIEW = 128     # ProGAN's neighbourhoods per image and level
+PROJECTIONS = 512          # ProGAN: 4 repeats x 128 directions
+_BINOMIAL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+
+
+class SWDInputError(PointUVError, ValueError):
+    """Renders or descriptors the SWD cannot use (the message names the mesh and the problem)."""
+
+
+# --------------------------------------------------------------------------- pyramid
+
+
+def pyr_down(images: np.ndarray) -> np.ndarray:
+    """(..., H, W) float64 -> (..., H/2, W/2): binomial 5 x 5 blur (mirror border), every 2nd pixel."""
+    out = convolve1d(convolve1d(images, _BINOMIAL, axis=-1, mode="mirror"), _BINOMIAL, axis=-2, mode="mirror")
+    return out[..., ::2, ::2]
+
+
+def pyr_up(images: np.ndarray) -> np.ndarray:
+    """(..., h, w) float64 -> (..., 2h, 2w): zeros between pixels, binomial blur x 4 (mirror border)."""
+    up = np.zeros(images.shape[:-2] + (2 * images.shape[-2], 2 * images.shape[-1]), np.float64)
+    up[..., ::2, ::2] = images
+    k = 2.0 * _BINOMIAL
+    return convolve1d(convolve1d(up, k, axis=-1, mode="mirror"), k, axis=-2, mode="mirror")
+
+
+def default_levels(size: int) -> int:
+    """ProGAN's level count: from `size` down to 16 x 16 (512 -> 6, 128 -> 4), at least 1."""
+    return max(1, int(np.floor(np.log2(max(size, 1) / MIN_LEVEL_SIZE))) + 1)
+
+
+def laplacian_pyramid(images: np.ndarray, levels: int) -> list[np.ndarray]:
+    """(..., H, W) images -> `levels` float64 arrays: band-pass levels (image - pyr_up(pyr_down(image)))
+    from full resolution down, the last level the low-pass residual (the coarsest Gaussian level)."""
+    pyramid = [np.asarray(images, np.float64)]
+    for _ in range(1, levels):
+        pyramid.append(pyr_down(pyramid[-1]))
+        pyramid[-2] = pyramid[-2] - pyr_up(pyramid[-1])
+    return pyramid
+
+
+# --------------------------------------------------------------------------- patches
+
+
+def _level_masks(covered: np.ndarray, levels: int) -> list[np.ndarray]:
+    """(V, H, W) bool -> per level: a level pixel is covered when any pixel of its footprint is."""
+    masks = [covered]
+    for _ in range(1, levels):
+        m = masks[-1]
+        masks.append(m[:, 0::2, 0::2] | m[:, 1::2, 0::2] | m[:, 0::2, 1::2] | m[:, 1::2, 1::2])
+    return masks
+
+
+def _window_candidates(mask: np.ndarray) -> np.ndarray:
+    """(h, w) bool -> (K,) flat indices (y * (w - 6) + x) of top-left corners whose 7 x 7 window
+    holds a covered pixel, in raster order."""
+    s = np.pad(np.cumsum(np.cumsum(mask.astype(np.int64), 0), 1), ((1, 0), (1, 0)))
+    win = s[PATCH:, PATCH:] - s[:-PATCH, PATCH:] - s[PATCH:, :-PATCH] + s[:-PATCH, :-PATCH]
+    return np.flatnonzero(win > 0)
+
+
+def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2) int64 (y, x) top-left corners of 7 x 7 windows on one level of one view, drawn
+    uniformly with replacement among the windows that see the surface, from
+    `default_rng(derive_seed(SWD_PATCHES, string_key(shape_id), view, level))`.
+
+    Args:
+        mask: (h, w) bool coverage of the level; n: patches to draw.
+
+    Raises:
+        SWDInputError: the level is smaller than 7 x 7, or no window sees the surface.
+    """
+    h, w = mask.shape
+    if h < PATCH or w < PATCH:
+        raise SWDInputError(f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
+                            f"the {PATCH} x {PATCH} patch; use fewer levels")
+    cand = _window_candidates(mask)
+    if len(cand) == 0:
+        raise SWDInputError(f"mesh {shape_id!r} view {view}: no covered pixel (the view does not see the mesh)")
+    rng = np.random.default_rng(derive_seed(SWD_PATCHES, string_key(shape_id), int(view), int(level)))
+    flat = cand[rng.integers(0, len(cand), n)]
+    return np.stack([flat // (w - PATCH + 1), flat % (w - PATCH + 1)], axis=1)
+
+
+def _as_numpy(x, what: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def patch_descriptors(renders: np.ndarray | torch.Tensor, shape_id: str, *, covered: np.ndarray | torch.Tensor | None = None,
+                      levels: int | None = None, patches_per_level: int = PATCHES_PER_VIEW,
+                      background: float = 1.0) -> list[np.ndarray]:
+    """Raw (unstandardised) 7 x 7 Laplacian-pyramid patch descriptors of one mesh's renders.
+
+    Args:
+        renders: (V, 3, H, W) float in [0, 1], the mesh's protocol renders (`eval.renders.render_views`
+            of one texture; several textures of a mesh: concatenate their views, since positions
+            depend on (mesh id, view index) only, use distinct view indices per texture only
+            when the cameras differ).
+        shape_id: the mesh id (seeds the patch positions).
+        covered: (V, H, W) bool, pixels that see the surface (the G-buffer's mask); None = pixels
+            that differ from `background` in some channel.
+        levels: pyramid levels (None = `default_levels(H)`); H and W must be divisible by
+            2^(levels - 1).
+        patches_per_level: patches per view and level (ProGAN: 128).
+        background: the protocol's background value (only used when `covered` is None).
+
+    Returns:
+        `levels` float32 arrays (V * patches_per_level, 147), view-major, channel-major within a
+        descriptor (3 x 7 x 7); level 0 is the finest band.
+
+    Raises:
+        SWDInputError: wrong shapes, non-finite values, sizes the pyramid cannot halve, a view
+            that does not see the mesh.
+    """
+    img = _as_numpy(renders, "renders").astype(np.float64)
+    if img.ndim != 4 or img.shape[1] != 3:
+        raise SWDInputError(f"mesh {shape_id!r}: renders must be (V, 3, H, W), got {img.shape}")
+    if not np.isfinite(img).all():
+        raise SWDInputError(f"mesh {shape_id!r}: renders have NaN or infinite values")
+    v, _, h, w = img.shape
+    levels = default_levels(min(h, w)) if levels is None else int(levels)
+    if levels < 1 or h % 2 ** (levels - 1) or w % 2 ** (levels - 1):
+        raise SWDInputError(f"mesh {shape_id!r}: {h} x {w} renders cannot be halved {levels - 1} times")
+    if patches_per_level < 1:
+        raise SWDInputError(f"patches_per_level must be >= 1, got {patches_per_level}")
+    if min(h, w) // 2 ** (levels - 1) < PATCH:
+        raise SWDInputError(f"mesh {shape_id!r}: the coarsest of {levels} pyramid levels of {h} x {w} renders is "
+                            f"smaller than the {PATCH} x {PATCH} patch; use fewer levels")
+    if covered is None:
+        cov = (img != background).any(axis=1)
+    else:
+        cov = _as_numpy(covered, "covered").astype(bool)
+        if cov.shape != (v, h, w):
+            raise SWDInputError(f"mesh {shape_id!r}: coverage mask must be {(v, h, w)}, got {cov.shape}")
+    pyramid = laplacian_pyramid(img, levels)
+    masks = _level_masks(cov, levels)
+    out = []
+    for lev, (band, mask) in enumerate(zip(pyramid, masks)):
+        windows = np.lib.stride_tricks.sliding_window_view(band, (PATCH, PATCH), axis=(2, 3))  # (V, 3, h', w', 7, 7)
+        descs = []
+        for view in range(v):
+            pos = patch_positions(shape_id, view, lev, mask[view], patches_per_level)
+            descs.append(windows[view][:, pos[:, 0], pos[:, 1]].transpose(1, 0, 2, 3).reshape(len(pos), -1))
+        out.append(np.concatenate(descs).astype(np.float32))
+    return out
+
+
+# --------------------------------------------------------------------------- distances
+
+
+def wasserstein_1d(a_sorted: np.ndarray, b_sorted: np.ndarray) -> np.ndarray:
+    """Exact Wasserstein-1 between empirical 1-d distributions, many at once.
+
+    Args:
+        a_sorted: (P, n), b_sorted: (P, m) float, each row sorted ascending (P projections).
+
+    Returns:
+        (P,) float64: integral over t in (0, 1] of |F_a^-1(t) - F_b^-1(t)|, on the breakpoints
+        {i / n} U {j / m} (integers on the grid 1 .. lcm(n, m), so no rounding of t).
+    """
+    n, m = a_sorted.shape[1], b_sorted.shape[1]
+    if n == m:
+        return np.abs(a_sorted.astype(np.float64) - b_sorted).mean(axis=1)
+    lcm = np.lcm(n, m)
+    u = np.union1d(np.arange(1, n + 1, dtype=np.int64) * (lcm // n), np.arange(1, m + 1, dtype=np.int64) * (lcm // m))
+    width = np.diff(u, prepend=0) / lcm
+    ia = (u * n + lcm - 1) // lcm - 1           # quantile index of t = u / lcm: ceil(t n) - 1
+    ib = (u * m + lcm - 1) // lcm - 1
+    return (np.abs(a_sorted[:, ia].astype(np.float64) - b_sorted[:, ib]) * width).sum(axis=1)
+
+
+def random_directions(dim: int, projections: int, seed: int) -> np.ndarray:
+    """(dim, P) float64 unit columns from `default_rng(seed)` (normal draws, normalised)."""
+    d = np.random.default_rng(seed).standard_normal((dim, projections))
+    return d / np.linalg.norm(d, axis=0, keepdims=True)
+
+
+@dataclass(frozen=True)
+class SWDResult:
+    """SWD of two patch sets (unscaled; ProGAN prints x 10^3).
+
+    Attributes:
+        per_level: (L,) distance per pyramid level, finest first.
+        mean: their mean over levels.
+        n_real, n_fake: descriptors per level in each set.
+    """
+
+    per_level: tuple[float, ...]
+    mean: float
+    n_real: int
+    n_fake: int
+
+    def to_json(self) -> dict:
+        return {"per_level": list(self.per_level), "mean": self.mean, "n_real": self.n_real, "n_fake": self.n_fake}
+
+
+Descriptors = Mapping[str, Sequence[np.ndarray]]
+
+
+def _levels_of(sets: Sequence[Descriptors]) -> int:
+    counts = {len(d) for s in sets for d in s.values()}
+    if not counts:
+        raise SWDInputError("SWD needs at least one mesh per set")
+    if len(counts) != 1:
+        raise SWDInputError(f"meshes have different numbers of pyramid levels: {sorted(counts)}")
+    return counts.pop()
+
+
+class SlicedProjector:
+    """Standardisation and directions shared by every SWD of one comparison.
+
+    Built from the pooled descriptors of the sets compared (per level and channel mean and
+    std, computed over the meshes in sorted id order, so the listing order does not matter);
+    `project` gives each mesh's sorted projections, which `distance` merges for any choice of
+    meshes. Precompute once, then evaluate many mesh selections (permutation tests).
+
+    Args:
+        pooled: descriptor mappings whose union sets the statistics (e.g. real, A and B).
+        projections: directions P; seed: their seed.
+    """
+
+    def __init__(self, pooled: Sequence[Descriptors], projections: int = PROJECTIONS, seed: int = 0):
+        if projections < 1:
+            raise SWDInputError(f"projections must be >= 1, got {projections}")
+        self.levels = _levels_of(pooled)
+        dims = {np.shape(d[lev])[1] for s in pooled for d in s.values() for lev in range(self.levels)}
+        if len(dims) != 1 or (dims.pop() % 3):
+            raise SWDInputError("descriptors must all have the same length, a multiple of 3 (channels)")
+        self.mean, self.std = [], []
+        for lev in range(self.levels):
+            x = np.concatenate([np.asarray(s[k][lev], np.float64) for s in pooled for k in sorted(s)])
+            x = x.reshape(len(x), 3, -1)
+            mu, sd = x.mean(axis=(0, 2)), x.std(axis=(0, 2))
+            self.mean.append(mu)
+            self.std.append(np.where(sd > 0, sd, 1.0))   # a constant channel: centred, not scaled
+        self.dim = x.shape[1] * x.shape[2]
+        self.directions = random_directions(self.dim, int(projections), int(seed))
+        self.projections, self.seed = int(projections), int(seed)
+
+    def project(self, descs: Descriptors) -> dict[str, list[np.ndarray]]:
+        """mesh id -> per level (P, n_i) float64 projections, each row sorted."""
+        out = {}
+        for k in sorted(descs):
+            if len(descs[k]) != self.levels:
+                raise SWDInputError(f"mesh {k!r}: {len(descs[k])} pyramid levels, expected {self.levels}")
+            per = []
+            for lev, d in enumerate(descs[k]):
+                x = np.asarray(d, np.float64).reshape(len(d), 3, -1)
+                x = ((x - self.mean[lev][None, :, None]) / self.std[lev][None, :, None]).reshape(len(d), -1)
+                per.append(np.sort((x @ self.directions).T, axis=1))
+            out[k] = per
+        return out
+
+    def merged(self, projected: Mapping[str, list[np.ndarray]], ids: Sequence[str]) -> list[np.ndarray]:
+        """Per level (P, sum n_i) sorted projections of the meshes `ids` pooled."""
+        if not ids:
+            raise SWDInputError("SWD needs at least one mesh per set")
+        # each mesh's rows are already sorted: a stable sort of the concatenated runs is a merge
+        return [np.sort(np.concatenate([projected[i][lev] for i in ids], axis=1), axis=1, kind="stable")
+                for lev in range(self.levels)]
+
+    def distance(self, real_sorted: list[np.ndarray], fake_sorted: list[np.ndarray]) -> SWDResult:
+        """SWD from merged sorted projections (`merged`)."""
+        per = tuple(float(wasserstein_1d(r, f).mean()) for r, f in zip(real_sorted, fake_sorted))
+        return SWDResult(per, float(np.mean(per)), int(real_sorted[0].shape[1]), int(fake_sorted[0].shape[1]))
+
+
+def swd(real: Descriptors, fake: Descriptors, *, projections: int = PROJECTIONS, seed: int = 0) -> SWDResult:
+    """Multi-scale sliced Wasserstein distance between two sets of meshes' patch descriptors.
+
+    Args:
+        real, fake: mesh id -> per level (n_i, 147) descriptors (`patch_descriptors`); the two
+            sets may hold different meshes and different counts.
+        projections: random directions per level; seed: their seed (same seed, same bytes).
+
+    Returns:
+        `SWDResult` (unscaled). Standardisation uses the pooled real and fake descriptors.
+    """
+    proj = SlicedProjector([real, fake], projections, seed)
+    pr, pf = proj.project(real), proj.project(fake)
+    return proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pf, sorted(pf)))
+
+
+def sign_flip_swd(real: Descriptors, fake_a: Descriptors, fake_b: Descriptors, *, n_perm: int = 1000, seed: int = 0,
+                  projections: int = PROJECTIONS, projection_seed: int = 0) -> SignFlip:
+    """Sign-flip permutation test of SWD(real, A) - SWD(real, B) (mean over levels) over meshes.
+
+    Each pattern gives a swapped mesh's A descriptors to B and B's to A, and recomputes both
+    distances with the same standardisation (pooled real, A and B: unchanged by swaps) and
+    directions. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M when 2^M <= n_perm,
+    else `n_perm` from `default_rng(seed)`).
+
+    Raises:
+        SWDInputError: A and B do not hold the same meshes, or fewer than 2 meshes.
+    """
+    if set(fake_a) != set(fake_b):
+        diff = sorted(set(fake_a) ^ set(fake_b))
+        raise SWDInputError(f"SWD sets are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+    ids = sorted(fake_a)
+    if len(ids) < 2:
+        raise SWDInputError(f"a permutation test over meshes needs at least 2 meshes, got {len(ids)}")
+    if n_perm < 1:
+        raise SWDInputError(f"a permutation test needs n_perm >= 1, got {n_perm}")
+    proj = SlicedProjector([real, fake_a, fake_b], projections, projection_seed)
+    pr = proj.project(real)
+    real_sorted = proj.merged(pr, sorted(pr))
+    both = {("a", k): v for k, v in proj.project(fake_a).items()} | {("b", k): v for k, v in proj.project(fake_b).items()}
+
+    def delta(flip: np.ndarray) -> float:
+        a = [("b" if s else "a", k) for k, s in zip(ids, flip)]
+        b = [("a" if s else "b", k) for k, s in zip(ids, flip)]
+        return (proj.distance(real_sorted, proj.merged(both, a)).mean
+                - proj.distance(real_sorted, proj.merged(both, b)).mean)
+
+    patterns, exact = swap_patterns(len(ids), n_perm, seed)
+    value = delta(np.zeros(len(ids), np.int64))
+    return SignFlip(value, np.array([delta(p) for p in patterns]), exact)

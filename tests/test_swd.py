@@ -1,0 +1,226 @@
+"""eval.swd: Laplacian pyramid, patches and sliced Wasserstein against direct NumPy / SciPy references."""
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+from scipy.stats import wasserstein_distance
+
+from eval.swd import (PATCH, SlicedProjector, SWDInputError, default_levels, laplacian_pyramid, patch_descriptors,
+                      patch_positions, random_directions, sign_flip_swd, swd, wasserstein_1d)
+
+
+def _renders(seed: int, views: int = 2, size: int = 64, shift=(0.0, 0.0, 0.0)):
+    """(V, 3, S, S) float32 renders in [0, 1]: a disc of striped, noisy colour on a white background,
+    and the disc as the coverage mask."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size] / size
+    out = np.ones((views, 3, size, size), np.float32)
+    cov = np.zeros((views, size, size), bool)
+    for v in range(views):
+        cx, cy, r = 0.5 + 0.1 * rng.uniform(-1, 1), 0.5 + 0.1 * rng.uniform(-1, 1), 0.3
+        disc = (xx - cx) ** 2 + (yy - cy) ** 2 < r * r
+        freq = rng.uniform(6, 12)
+        base = rng.uniform(0.25, 0.55, 3)
+        stripes = 0.2 * (np.sin(2 * np.pi * freq * (xx + 0.3 * yy)) > 0)
+        noise = 0.05 * rng.standard_normal((3, size, size))
+        tex = np.clip(base[:, None, None] + stripes[None] + noise + np.asarray(shift)[:, None, None], 0, 1)
+        out[v][:, disc] = tex[:, disc]
+        cov[v] = disc
+    return out, cov
+
+
+def _set(seeds, **kw):
+    descs = {}
+    for s in seeds:
+        img, cov = _renders(s, **kw.get("render", {}))
+        if "blur" in kw:
+            img = np.where(cov[:, None], gaussian_filter(img, (0, 0, kw["blur"], kw["blur"])), img)
+        descs[f"mesh{s:02d}"] = patch_descriptors(img, f"mesh{s:02d}", covered=cov, patches_per_level=64)
+    return descs
+
+
+# ----------------------------------------------------------------------------- references
+
+
+def _conv_reflect(x, k2d):
+    """Plain NumPy 2-d convolution (symmetric kernel) with reflect ('mirror') padding."""
+    r = k2d.shape[0] // 2
+    p = np.pad(x, [(0, 0)] * (x.ndim - 2) + [(r, r), (r, r)], mode="reflect")
+    out = np.zeros_like(x, dtype=np.float64)
+    h, w = x.shape[-2:]
+    for dy in range(k2d.shape[0]):
+        for dx in range(k2d.shape[1]):
+            out += k2d[dy, dx] * p[..., dy:dy + h, dx:dx + w]
+    return out
+
+
+_K = np.outer([1, 4, 6, 4, 1], [1, 4, 6, 4, 1]) / 256.0
+
+
+def _pyramid_reference(img, levels):
+    g = [np.asarray(img, np.float64)]
+    for _ in range(1, levels):
+        g.append(_conv_reflect(g[-1], _K)[..., ::2, ::2])
+    lap = []
+    for i in range(levels - 1):
+        up = np.zeros_like(g[i])
+        up[..., ::2, ::2] = g[i + 1]
+        lap.append(g[i] - _conv_reflect(up, 4 * _K))
+    return lap + [g[-1]]
+
+
+def _swd_reference(real, fake, projections, seed):
+    """Direct SWD: pool, standardise per channel, project, scipy's 1-d Wasserstein per direction."""
+    levels = len(next(iter(real.values())))
+    dirs = np.random.default_rng(seed).standard_normal((3 * PATCH * PATCH, projections))
+    dirs /= np.sqrt((dirs ** 2).sum(axis=0))
+    out = []
+    for lev in range(levels):
+        r = np.concatenate([real[k][lev] for k in real]).astype(np.float64)
+        f = np.concatenate([fake[k][lev] for k in fake]).astype(np.float64)
+        both = np.concatenate([r, f]).reshape(-1, 3, PATCH * PATCH)
+        mu = both.mean(axis=(0, 2))[None, :, None]
+        sd = both.std(axis=(0, 2))[None, :, None]
+        pr = ((r.reshape(-1, 3, PATCH * PATCH) - mu) / sd).reshape(len(r), -1) @ dirs
+        pf = ((f.reshape(-1, 3, PATCH * PATCH) - mu) / sd).reshape(len(f), -1) @ dirs
+        out.append(np.mean([wasserstein_distance(pr[:, j], pf[:, j]) for j in range(projections)]))
+    return np.array(out)
+
+
+# ----------------------------------------------------------------------------- pyramid and patches
+
+
+def test_laplacian_pyramid_matches_a_direct_convolution():
+    img = np.random.default_rng(0).random((2, 3, 32, 32))
+    ours, ref = laplacian_pyramid(img, 3), _pyramid_reference(img, 3)
+    assert [a.shape for a in ours] == [(2, 3, 32, 32), (2, 3, 16, 16), (2, 3, 8, 8)]
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)   # float64, values O(1)
+    # a constant image has empty band-pass levels and itself as the residual
+    flat = laplacian_pyramid(np.full((1, 1, 16, 16), 0.3), 2)
+    assert np.abs(flat[0]).max() < 1e-15 and np.allclose(flat[1], 0.3)
+
+
+def test_default_levels_follow_progan():
+    assert [default_levels(s) for s in (16, 64, 128, 512, 1024)] == [1, 3, 4, 6, 7]
+
+
+def test_patch_descriptors_are_the_pyramid_windows_at_seeded_positions():
+    img, cov = _renders(3)
+    descs = patch_descriptors(img, "chair/3", covered=cov, levels=3, patches_per_level=20)
+    ref = _pyramid_reference(img, 3)
+    masks = [cov, None, None]
+    masks[1] = cov.reshape(2, 32, 2, 32, 2).any(axis=(2, 4))
+    masks[2] = masks[1].reshape(2, 16, 2, 16, 2).any(axis=(2, 4))
+    assert [d.shape for d in descs] == [(40, 147)] * 3 and all(d.dtype == np.float32 for d in descs)
+    for lev in range(3):
+        for v in range(2):
+            pos = patch_positions("chair/3", v, lev, masks[lev][v], 20)
+            for j, (y, x) in enumerate(pos):
+                assert masks[lev][v][y:y + PATCH, x:x + PATCH].any()      # never a background-only window
+                want = ref[lev][v, :, y:y + PATCH, x:x + PATCH].reshape(-1)
+                np.testing.assert_allclose(descs[lev][v * 20 + j], want, rtol=0, atol=1e-6)  # float32 storage
+
+
+def test_patch_positions_are_seeded_by_mesh_view_level():
+    mask = np.ones((32, 32), bool)
+    a = patch_positions("m", 0, 1, mask, 50)
+    assert np.array_equal(a, patch_positions("m", 0, 1, mask, 50))
+    assert not np.array_equal(a, patch_positions("m", 1, 1, mask, 50))
+    assert not np.array_equal(a, patch_positions("n", 0, 1, mask, 50))
+    assert a.min() >= 0 and a.max() <= 32 - PATCH
+
+
+def test_default_coverage_is_the_non_background_pixels():
+    img, cov = _renders(5)
+    a = patch_descriptors(img, "m", covered=cov, levels=2, patches_per_level=16)
+    b = patch_descriptors(img, "m", levels=2, patches_per_level=16)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+
+
+def test_patch_descriptor_errors():
+    img, cov = _renders(1)
+    with pytest.raises(SWDInputError, match="must be .V, 3, H, W."):
+        patch_descriptors(img[:, :2], "m")
+    with pytest.raises(SWDInputError, match="cannot be halved"):
+        patch_descriptors(img[..., :62, :62], "m", levels=3)
+    with pytest.raises(SWDInputError, match="smaller than the 7 x 7"):
+        patch_descriptors(img, "m", levels=5)
+    with pytest.raises(SWDInputError, match="view 1: no covered pixel"):
+        cov2 = cov.copy()
+        cov2[1] = False
+        patch_descriptors(img, "m", covered=cov2, levels=2)
+    with pytest.raises(SWDInputError, match="NaN"):
+        patch_descriptors(np.full_like(img, np.nan), "m")
+
+
+# ----------------------------------------------------------------------------- distances
+
+
+def test_wasserstein_1d_matches_scipy_for_any_sizes():
+    rng = np.random.default_rng(1)
+    for n, m in ((7, 7), (5, 12), (30, 18), (1, 4)):
+        a, b = np.sort(rng.normal(size=(3, n)), axis=1), np.sort(rng.normal(0.5, 2, size=(3, m)), axis=1)
+        want = [wasserstein_distance(a[j], b[j]) for j in range(3)]
+        np.testing.assert_allclose(wasserstein_1d(a, b), want, rtol=1e-12, atol=1e-14)
+
+
+def test_random_directions_are_unit_and_seeded():
+    d = random_directions(147, 16, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=0), 1.0, rtol=1e-14)
+    assert np.array_equal(d, random_directions(147, 16, 3)) and not np.array_equal(d, random_directions(147, 16, 4))
+
+
+def test_swd_matches_a_direct_numpy_implementation():
+    real, fake = _set([1, 2, 3]), _set([4, 5], blur=1.0)
+    got = swd(real, fake, projections=24, seed=7)
+    want = _swd_reference(real, fake, 24, 7)
+    # two float64 computations of the same sums (different orders): relative error ~ 1e-14
+    np.testing.assert_allclose(got.per_level, want, rtol=1e-10)
+    assert got.mean == pytest.approx(want.mean(), rel=1e-10)
+    assert (got.n_real, got.n_fake) == (3 * 2 * 64, 2 * 2 * 64)
+
+
+def test_swd_properties():
+    real = _set([1, 2, 3, 4])
+    same = swd(real, real, projections=32)
+    assert same.mean == 0.0 and all(v == 0.0 for v in same.per_level)
+    other = swd(real, _set([5, 6, 7, 8]), projections=32)          # an independent draw of the same family
+    blur = [swd(real, _set([1, 2, 3, 4], blur=b), projections=32) for b in (0.7, 1.5)]
+    shift = [swd(real, _set([1, 2, 3, 4], render={"shift": (c, -c, 0.0)}), projections=32) for c in (0.1, 0.2)]
+    assert 0 < blur[0].mean < blur[1].mean and 0 < shift[0].mean < shift[1].mean
+    assert blur[1].per_level[0] > 3 * other.per_level[0]      # blur shows in the finest band
+    assert shift[1].per_level[-1] > other.per_level[-1]       # a colour shift in the low-pass residual
+    assert shift[1].per_level[0] < 0.2 * shift[1].per_level[-1]
+    # determinism and independence of listing order
+    a = swd(real, _set([5, 6]), projections=32, seed=3)
+    b = swd(dict(reversed(list(real.items()))), dict(reversed(list(_set([5, 6]).items()))), projections=32, seed=3)
+    assert a == b
+    assert swd(real, _set([5, 6]), projections=32, seed=4) != a
+    # a mesh's descriptors do not depend on which other meshes are evaluated
+    assert all(np.array_equal(x, y) for x, y in zip(_set([5, 6])["mesh05"], _set([5])["mesh05"]))
+
+
+def test_projector_merge_equals_a_fresh_computation():
+    real, a = _set([1, 2]), _set([3, 4, 5])
+    proj = SlicedProjector([real, a], 16, 0)
+    pr, pa = proj.project(real), proj.project(a)
+    got = proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pa, sorted(pa)))
+    assert got == swd(real, a, projections=16, seed=0)
+
+
+def test_sign_flip_swd():
+    real = _set([1, 2, 3, 4])
+    good, bad = _set([5, 6, 7, 8]), _set([5, 6, 7, 8], blur=1.5)
+    good = {k: v for k, v in good.items()}
+    t = sign_flip_swd(real, bad, good, n_perm=64, projections=16)
+    assert t.exact and len(t.null) == 16
+    assert t.null[0] == t.value and t.null[-1] == pytest.approx(-t.value, abs=1e-12)   # all swapped: negated
+    assert t.value > 0 and t.p_worse() == pytest.approx(1 / 16)
+    same = sign_flip_swd(real, good, good, n_perm=64, projections=16)
+    assert same.value == 0.0 and np.all(same.null == 0.0)
+    with pytest.raises(SWDInputError, match="not paired"):
+        sign_flip_swd(real, good, {k: v for k, v in list(good.items())[:3]})
+    with pytest.raises(SWDInputError, match="at least 2 meshes"):
+        one = dict(list(good.items())[:1])
+        sign_flip_swd(real, one, one)
