@@ -31,6 +31,8 @@ import numpy as np
 
 from eval.metrics import as_float64, fid_weighted, kid_kernels, kid_weighted, polynomial_kernel
 
+INTERVAL_METHODS = ("half-sample", "percentile")
+
 
 @dataclass(frozen=True)
 class Interval:
@@ -66,10 +68,44 @@ def percentile_interval(values: np.ndarray, level: float, seed: int) -> Interval
                     int(len(values)), float(level), int(seed))
 
 
+def half_sample(rng: np.random.Generator, n_groups: int) -> np.ndarray:
+    """One half-sample: (G,) int64 0/1 weights with floor(G / 2) ones, drawn without replacement
+    (`rng.permutation`)."""
+    w = np.zeros(n_groups, np.int64)
+    w[rng.permutation(n_groups)[: n_groups // 2]] = 1
+    return w
+
+
+def half_sample_scale(n_groups: int) -> float:
+    """sqrt(m / (G - m)) for m = floor(G / 2): the delete-d jackknife factor (d = G - m) that turns
+    the spread of half-sample estimates into the spread of the full-sample estimate (1 for even G)."""
+    m = n_groups // 2
+    return float(np.sqrt(m / (n_groups - m)))
+
+
+def half_sample_interval(estimate: float, replicates: np.ndarray, scale: float, level: float, seed: int) -> Interval:
+    """Interval around the full-set `estimate` from half-sample replicates.
+
+    The replicates are centred on their own mean and scaled by `scale` (`half_sample_scale`):
+    z_b = estimate + scale * (theta_b - mean(theta)); the interval is z's percentiles at
+    (1 -+ level) / 2, and `mean`, `std` are z's (so `std` is the standard error of the
+    estimate). Centring removes the difference between the metric at G / 2 and at G groups
+    (FID and KID on fewer rows sit higher), which is not sampling noise.
+    """
+    z = estimate + scale * (replicates - replicates.mean())
+    iv = percentile_interval(z, level, seed)
+    return Interval(iv.low, iv.high, float(estimate), iv.std, iv.n_boot, iv.level, iv.seed)
+
+
+def _smallest_half(inv: np.ndarray, n_groups: int) -> int:
+    """Rows of the smallest possible half-sample (the floor(G / 2) smallest groups)."""
+    return int(np.sort(np.bincount(inv, minlength=n_groups))[: n_groups // 2].sum())
+
+
 def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_groups, n_boot: int = 200,
                       seed: int = 0, level: float = 0.95, kid_degree: int = 3,
-                      kid_coef0: float = 1.0) -> tuple[Interval, Interval] | None:
-    """Bootstrap intervals of FID and KID, resampling groups (meshes) with replacement.
+                      kid_coef0: float = 1.0, method: str = "half-sample") -> tuple[Interval, Interval] | None:
+    """Intervals of FID and KID over groups (meshes), around the full-set values.
 
     Args:
         real: (Nr, D) and fake: (Nf, D) features (float64 used).
@@ -77,30 +113,49 @@ def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_grou
         n_boot: replicates (0 = no interval, returns None).
         seed: resampling seed; level: interval coverage.
         kid_degree, kid_coef0: KID polynomial kernel.
+        method: "half-sample" (the default: half of the groups without replacement,
+            `half_sample_interval`; coverage measured in docs/calibration.md) or "percentile"
+            (the percentile bootstrap with replacement, kept for comparison: repeated rows
+            raise FID, so it can exclude its own estimate).
 
     Returns:
-        (fid_interval, kid_interval), KID unscaled; or None when n_boot == 0.
+        (fid_interval, kid_interval), KID unscaled (the unbiased MMD^2 of the whole sets,
+        `kid_weighted`, per replicate); or None when n_boot == 0 or when a half-sample could
+        hold fewer than 2 rows of a set (2 groups of 1 row each).
     """
     if n_boot <= 0:
         return None
+    if method not in INTERVAL_METHODS:
+        raise ValueError(f"unknown interval method {method!r}; choose from {', '.join(INTERVAL_METHODS)}")
     fr, ff = as_float64(real, "real features"), as_float64(fake, "fake features")
     ids_r, inv_r = np.unique(np.asarray(real_groups).astype(str), return_inverse=True)
     ids_f, inv_f = np.unique(np.asarray(fake_groups).astype(str), return_inverse=True)
     if len(inv_r) != len(fr) or len(inv_f) != len(ff):
         raise ValueError("one group label per feature row is required")
     if len(ids_r) < 2 or len(ids_f) < 2:
-        raise ValueError(f"bootstrap over groups needs at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
+        raise ValueError(f"intervals over groups need at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
     joint = np.array_equal(ids_r, ids_f)
+    if method == "half-sample" and min(_smallest_half(inv_r, len(ids_r)), _smallest_half(inv_f, len(ids_f))) < 2:
+        return None     # a half-sample could hold a single row: FID needs 2
     k11, k22, k12 = kid_kernels(fr, ff, kid_degree, kid_coef0)
     rng = np.random.default_rng(seed)
+    draw = mesh_counts if method == "percentile" else half_sample
     fids, kids = np.empty(n_boot), np.empty(n_boot)
     for b in range(n_boot):
-        cr = np.bincount(rng.integers(0, len(ids_r), len(ids_r)), minlength=len(ids_r))
-        cf = cr if joint else np.bincount(rng.integers(0, len(ids_f), len(ids_f)), minlength=len(ids_f))
+        cr = draw(rng, len(ids_r))
+        cf = cr if joint else draw(rng, len(ids_f))
         wr, wf = cr[inv_r], cf[inv_f]
         fids[b] = fid_weighted(fr, wr, ff, wf)
         kids[b] = kid_weighted(k11, wr, k22, wf, k12)
-    return percentile_interval(fids, level, seed), percentile_interval(kids, level, seed)
+    if method == "percentile":
+        return percentile_interval(fids, level, seed), percentile_interval(kids, level, seed)
+    # unpaired sets are half-sampled each on its own; their factors differ only for odd counts
+    scale = half_sample_scale(len(ids_r)) if joint else float(np.sqrt(
+        0.5 * (half_sample_scale(len(ids_r)) ** 2 + half_sample_scale(len(ids_f)) ** 2)))
+    ones_r, ones_f = np.ones(len(fr)), np.ones(len(ff))
+    fid = fid_weighted(fr, ones_r, ff, ones_f)
+    kid = kid_weighted(k11, ones_r, k22, ones_f, k12)
+    return half_sample_interval(fid, fids, scale, level, seed), half_sample_interval(kid, kids, scale, level, seed)
 
 
 @dataclass(frozen=True)

@@ -213,13 +213,51 @@ def test_bootstrap_resamples_meshes_with_their_views_and_ignores_row_order():
     assert a[0].low == pytest.approx(b[0].low, rel=1e-9) and a[1].high == pytest.approx(b[1].high, rel=1e-9)
 
 
-def test_bootstrap_replicate_is_the_metric_of_the_resampled_meshes():
+def test_percentile_replicate_is_the_metric_of_the_resampled_meshes():
     real, fake, groups = _paired_sets(meshes=5, views=2, d=8)
-    iv, _ = bootstrap_fid_kid(real, groups, fake, groups, n_boot=1, seed=11)
+    iv, _ = bootstrap_fid_kid(real, groups, fake, groups, n_boot=1, seed=11, method="percentile")
     ids = np.unique(groups)
     pick = ids[np.random.default_rng(11).integers(0, len(ids), len(ids))]
     rows = np.concatenate([np.flatnonzero(groups == g) for g in pick])
     assert iv.mean == pytest.approx(fid_from_features(real[rows], fake[rows]), rel=1e-8)
+
+
+def test_half_sample_interval_is_the_scaled_spread_of_half_sets_around_the_estimate():
+    real, fake, groups = _paired_sets(meshes=7, views=2, d=8)
+    fid_iv, kid_iv = bootstrap_fid_kid(real, groups, fake, groups, n_boot=30, seed=2)
+    ids, rng = np.unique(groups), np.random.default_rng(2)
+    reps = []
+    for _ in range(30):
+        pick = ids[rng.permutation(len(ids))[:3]]                 # floor(7 / 2) meshes, no repeats
+        rows = np.isin(groups, pick)
+        reps.append(fid_from_features(real[rows], fake[rows]))
+    reps, est = np.array(reps), fid_from_features(real, fake)
+    z = est + np.sqrt(3 / 4) * (reps - reps.mean())             # delete-d jackknife factor, d = 4
+    # the same FIDs through the weighted low-rank path and the direct one (~1e-12 relative)
+    assert (fid_iv.low, fid_iv.high) == pytest.approx(tuple(np.percentile(z, [2.5, 97.5])), rel=1e-9)
+    assert fid_iv.mean == est and fid_iv.std == pytest.approx(z.std(ddof=1), rel=1e-9)
+    assert kid_iv.low <= kid_from_features(real, fake, subset_size=1000).mean <= kid_iv.high
+
+
+def test_half_sample_interval_holds_its_estimate_where_the_percentile_bootstrap_does_not():
+    # two draws of one distribution at N << D: FID on resamples with repeated rows sits far
+    # above the estimate, so the percentile interval excludes it; the half-sample one is
+    # centred on it
+    real, fake = _features(48, 64, 30), _features(48, 64, 31)
+    groups = np.repeat([f"m{i:02d}" for i in range(12)], 4)
+    est = fid_from_features(real, fake)
+    pct, _ = bootstrap_fid_kid(real, groups, fake, groups, n_boot=100, seed=0, method="percentile")
+    half, _ = bootstrap_fid_kid(real, groups, fake, groups, n_boot=100, seed=0)
+    assert pct.low > est
+    assert half.low < est < half.high and half.mean == est
+
+
+def test_half_sample_needs_two_rows_per_half():
+    real, fake, groups = _paired_sets(meshes=3, views=1, d=8)
+    assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=5) is None     # a half is 1 mesh of 1 view
+    assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=5, method="percentile") is not None
+    with pytest.raises(ValueError, match="unknown interval method 'bca'"):
+        bootstrap_fid_kid(real, groups, fake, groups, n_boot=5, method="bca")
 
 
 def test_bootstrap_off_and_errors():
