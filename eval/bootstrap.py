@@ -1,18 +1,26 @@
-"""Bootstrap error bars over meshes: resample meshes with their views, recompute FID and KID.
+"""Intervals over meshes: recompute FID and KID on subsets of the meshes (with their views).
 
-A replicate draws as many groups (meshes; images in folder mode) as there are, with replacement,
-from a seeded `numpy.random.default_rng(seed)`, and recomputes the metrics on the resampled
-features, which are never re-extracted. When the real and generated sets have the same groups
-(paired evaluation), a replicate resamples each mesh's real and generated rows together, so the
-pairing survives; otherwise each set is resampled on its own.
+`bootstrap_fid_kid` gives each metric's interval over groups (meshes; images in folder mode),
+recomputed on the same features, never re-extracted. When the real and generated sets have the
+same groups (paired evaluation), a replicate keeps or drops each mesh's real and generated rows
+together, so the pairing survives; otherwise each set is subsampled on its own.
 
-  * FID replicate: `fid_weighted` on the multiset (exact FID of the repeated rows).
-  * KID replicate: the unbiased MMD^2 of the whole resampled multiset (`kid_weighted`, from
-    kernel matrices computed once). This is the value the protocol's subset estimator averages
-    to (exactly equal when n <= subset_size, since every subset is then a permutation of the
-    whole set), without the subset Monte Carlo noise, and costs O(N^2) per replicate.
+  * Default, "half-sample": replicate b keeps floor(G / 2) of the G groups, drawn without
+    replacement (`half_sample`), and recomputes the metric. No row is ever repeated, so the
+    upward bias of FID on resamples with repeated rows never enters. The replicates' spread
+    around their own mean, scaled by sqrt(m / (G - m)) (the delete-d jackknife factor, d = G - m;
+    1 for even G), is the spread of the full-set estimate; the interval is that spread's
+    percentiles placed on the full-set value (`half_sample_interval`), so it always holds the
+    estimate. Its coverage, measured on the oracle row over independent camera draws
+    (benchmarks/interval_coverage.py), is in docs/calibration.md.
+  * "percentile": the percentile bootstrap with replacement (kept for comparison). FID and
+    KID on a resample with repeated meshes sit above the full-set value, so this interval can
+    exclude its own estimate.
 
-The interval is the percentile interval at `level` (95 %: 2.5th and 97.5th percentiles).
+  * FID replicate: `fid_weighted` on the kept (or repeated) rows (exact FID of that multiset).
+  * KID replicate: the unbiased MMD^2 of the whole subset (`kid_weighted`, from kernel
+    matrices computed once). This is the value the protocol's subset estimator averages to
+    (exactly equal when n <= subset_size), without the subset Monte Carlo noise.
 
 Paired differences (`paired_delta_fid_kid`, `paired_delta_mean`): two methods A and B evaluated on
 the same meshes under the same cameras are paired. A replicate draws one multiset of meshes and
@@ -21,7 +29,9 @@ Delta = metric(real, A) - metric(real, B). Most of the sampling noise of the rea
 mesh mix is common to both terms and cancels, so the interval of Delta is much narrower than the
 two methods' own intervals combined. Replicate b draws `rng.integers(0, M, M)` from
 `default_rng(seed)` over the M sorted mesh ids, so the FID / KID and the LPIPS deltas of one
-comparison resample the very same meshes.
+comparison resample the very same meshes. These deltas keep percentile intervals of the paired
+bootstrap (their coverage is not measured); the gate's default rule is the sign-flip test below,
+which never repeats a mesh.
 """
 from __future__ import annotations
 
@@ -36,11 +46,13 @@ INTERVAL_METHODS = ("half-sample", "percentile")
 
 @dataclass(frozen=True)
 class Interval:
-    """Bootstrap distribution of one metric (unscaled).
+    """An interval over meshes of one metric, and its replicates' summary (unscaled).
 
     Attributes:
-        low, high: percentile interval at `level`.
-        mean, std: of the replicates.
+        low, high: the interval at `level`.
+        mean, std: of the replicates as the interval uses them (half-sample: recentred on the
+            estimate and scaled, so `mean` is the estimate and `std` its standard error;
+            percentile bootstrap: the raw replicates).
         n_boot: replicates; level: e.g. 0.95; seed: of the resampling.
     """
 

@@ -8,8 +8,9 @@ two files are comparable exactly when those agree. Readers refuse a file from an
 
 Conventions:
     * KID is stored unscaled (the paper prints KID x 10^2; tables multiply on output).
-    * Every estimate carries its bootstrap interval over meshes (95 % percentile interval)
-      and the number of resamples; `bootstrap = 0` means no interval was computed.
+    * Every estimate carries its interval over meshes (95 %, half-sampling without
+      replacement around the estimate, `eval.bootstrap`; docs/calibration.md) and the number
+      of resamples; `bootstrap = 0` means no interval was computed.
     * Paths inside the file are relative to the folder holding the file's run (`run_dir`).
 
 The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
@@ -49,8 +50,8 @@ class Estimate:
 
     Attributes:
         value: the metric on the full set (KID unscaled).
-        ci_low, ci_high: 95 % bootstrap percentile interval; None without bootstrap.
-        bootstrap: number of bootstrap resamples (0 = none).
+        ci_low, ci_high: 95 % interval over meshes (`eval.bootstrap`); None without one.
+        bootstrap: number of resamples (0 = none).
     """
 
     value: float
