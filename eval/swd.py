@@ -307,7 +307,9 @@ class SlicedProjector:
             for lev, d in enumerate(descs[k]):
                 x = np.asarray(d, np.float64).reshape(len(d), 3, -1)
                 x = ((x - self.mean[lev][None, :, None]) / self.std[lev][None, :, None]).reshape(len(d), -1)
-                per.append(np.sort((x @ self.directions).T, axis=1))
+                p = self.directions.T @ x.T            # (P, n), rows contiguous for the in-place sort
+                p.sort(axis=1)
+                per.append(p)
             out[k] = per
         return out
 
@@ -315,9 +317,12 @@ class SlicedProjector:
         """Per level (P, sum n_i) sorted projections of the meshes `ids` pooled."""
         if not ids:
             raise SWDInputError("SWD needs at least one mesh per set")
-        # each mesh's rows are already sorted: a stable sort of the concatenated runs is a merge
-        return [np.sort(np.concatenate([projected[i][lev] for i in ids], axis=1), axis=1, kind="stable")
-                for lev in range(self.levels)]
+        out = []
+        for lev in range(self.levels):
+            m = np.concatenate([projected[i][lev] for i in ids], axis=1)
+            m.sort(axis=1, kind="stable")   # each mesh's run is sorted already: timsort merges the runs
+            out.append(m)
+        return out
 
     def distance(self, real_sorted: list[np.ndarray], fake_sorted: list[np.ndarray]) -> SWDResult:
         """SWD from merged sorted projections (`merged`)."""
