@@ -185,7 +185,7 @@ def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weig
                                       bootstrap_seed, kid_degree=protocol.kid_degree, kid_coef0=protocol.kid_coef0)
     warnings = _size_warnings(protocol, real.n_images, fake.n_images) + list(notes)
     if bootstrap > 0 and intervals is None:
-        warnings.append(f"no bootstrap interval: fewer than 2 {group_unit} per set")
+        warnings.append(f"no interval: fewer than 2 {group_unit} per set, or half of them hold fewer than 2 images")
     fid_iv, kid_iv = intervals if intervals else (None, None)
     return EvalResult(protocol=protocol, weights_sha1=weights_sha1, fid=fid, kid=kid, fid_interval=fid_iv,
                       kid_interval=kid_iv, real=real, fake=fake, bootstrap_seed=bootstrap_seed, warnings=warnings,
