@@ -40,8 +40,8 @@ permutation test can swap whole meshes between two generated sets.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import numpy as np
 import torch

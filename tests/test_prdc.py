@@ -4,7 +4,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from torch_fidelity.metric_prc import calculate_precision_recall_full, prc_features_to_metric
+from torch_fidelity.metric_prc import (
+    calculate_precision_recall_full,
+    prc_features_to_metric,
+)
 
 from eval.prdc import PRDCInputError, PRDCTable, prdc, sign_flip_prdc
 

@@ -4,8 +4,19 @@ import pytest
 from scipy.ndimage import gaussian_filter
 from scipy.stats import wasserstein_distance
 
-from eval.swd import (PATCH, SlicedProjector, SWDInputError, default_levels, laplacian_pyramid, patch_descriptors,
-                      patch_positions, random_directions, sign_flip_swd, swd, wasserstein_1d)
+from eval.swd import (
+    PATCH,
+    SlicedProjector,
+    SWDInputError,
+    default_levels,
+    laplacian_pyramid,
+    patch_descriptors,
+    patch_positions,
+    random_directions,
+    sign_flip_swd,
+    swd,
+    wasserstein_1d,
+)
 
 
 def _renders(seed: int, views: int = 2, size: int = 64, shift=(0.0, 0.0, 0.0)):
