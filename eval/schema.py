@@ -11,6 +11,11 @@ Conventions:
     * Every estimate carries its bootstrap interval over meshes (95 % percentile interval)
       and the number of resamples; `bootstrap = 0` means no interval was computed.
     * Paths inside the file are relative to the folder holding the file's run (`run_dir`).
+    * Diagnostics (`MethodResult.diagnostics`, `MethodResult.style`; docs/diagnostics.md) sit
+      beside FID / KID / LPIPS, per mesh; a value that is not defined is null, never NaN.
+
+Versions: 2 added the diagnostics. A version-1 file reads as one without them (every other
+key is unchanged); any other version is refused.
 
 The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
 converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
@@ -30,7 +35,8 @@ from pointuv.typed import build
 
 from pointuv.errors import PointUVError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)           # 1: no diagnostics (the fields default to none)
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
@@ -111,6 +117,38 @@ class FeatureFile:
 
 
 @dataclass
+class Diagnostic:
+    """A per-mesh diagnostic (`eval.diagnostics.DIAGNOSTICS`, docs/diagnostics.md).
+
+    Attributes:
+        value: mean over the meshes that define it; None when none does ("not defined").
+        per_shape: mesh id -> the mesh's value (mean over its samples), None where not defined.
+        better: "lower" or "higher": which direction is better (the gate flags the other).
+        n_meshes: meshes that define it.
+        samples: textures per mesh it was measured on.
+    """
+
+    value: float | None
+    per_shape: dict[str, float | None]
+    better: Literal["lower", "higher"]
+    n_meshes: int
+    samples: int
+
+
+@dataclass
+class StyleRecord:
+    """Style coverage of a set (`eval.toy_diagnostics.style_coverage`): the main surface's colour
+    family of every texture against the training shapes' styles."""
+
+    families: dict[str, list[str]]   # mesh id -> family of each sample
+    histogram: dict[str, float]      # family -> share of the set's textures
+    training: dict[str, float]       # family -> share of the training shapes
+    tv: float                        # total variation distance of the two
+    rare_recall: float | None        # rare families' share over the training share (None: no rare training shape)
+    n: int                           # textures
+
+
+@dataclass
 class MethodResult:
     """Everything measured for one method or ablation variant."""
 
@@ -122,6 +160,8 @@ class MethodResult:
     sample_seconds_per_mesh: float | None = None
     features: FeatureFile | None = None   # the generated set's feature rows
     role: Literal["comparison", "ablation", "reference"] | None = None   # None: the registry's role
+    diagnostics: dict[str, Diagnostic] = field(default_factory=dict)   # name -> per-mesh diagnostic (schema 2)
+    style: StyleRecord | None = None  # style coverage (toy shapes; schema 2)
 
 
 @dataclass
@@ -266,10 +306,10 @@ def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFil
     if not isinstance(data, dict):
         raise SchemaError(f"{where}: top level must be an object")
     version = data.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_VERSIONS:
         raise SchemaError(
-            f"{where}: metrics schema version {version!r}, this pointuv reads version {SCHEMA_VERSION}; "
-            "rerun `pointuv bench` with this version to regenerate it"
+            f"{where}: metrics schema version {version!r}, this pointuv reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}; rerun `pointuv bench` with this version to regenerate it"
         )
     m = build(MetricsFile, data, where, SchemaError)
     for name, res in m.methods.items():
@@ -277,6 +317,9 @@ def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFil
             for metric in ("fid", "kid"):
                 if not math.isfinite(getattr(fk, metric).value):
                     raise SchemaError(f"{where}.methods.{name}.categories.{cat}.{metric}: value is not finite")
+        for key, d in res.diagnostics.items():
+            if not all(v is None or math.isfinite(v) for v in [d.value, *d.per_shape.values()]):
+                raise SchemaError(f"{where}.methods.{name}.diagnostics.{key}: a value is not finite (not defined is null)")
     return m
 
 

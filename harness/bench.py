@@ -15,6 +15,7 @@ Stages and the run folder (`--out`)::
     renders/real/<shape_id>/view<v>.png              GT renders
     renders/<set>/<shape_id>/s<k>_view<v>.png        renders of the generated textures
     features/<set>.npz           Inception pool3 features of a render set
+    diagnostics/<set>.json       per-mesh diagnostics of a sample set (`eval.diagnostics`)
     artifacts/                   texture varieties, style-cluster renders (figures)
     cache/                       content-addressed G-buffers and per-render features
     metrics.json                 everything measured (`eval.schema`)
@@ -87,6 +88,8 @@ from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
+
+DIAGNOSTICS_VERSION = 1              # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
 @dataclass
@@ -366,6 +369,69 @@ class Bench:
         path = self.feature_path(set_name)
         return FeatureFile(str(path.relative_to(self.out)), sha1_file(path))
 
+    # ------------------------------------------------------------------ diagnostics
+
+    def diagnostics(self, set_name: str, ids: list[str], samples: int, upstream: str) -> tuple[dict, str]:
+        """diagnostics/<set>.json: per-mesh diagnostics of a sample set's first
+        `bench.samples_per_shape` textures (`eval.diagnostics.mesh_diagnostics`); returns
+        ({mesh id: {"values": ..., "families": ...}}, the stage's input hash)."""
+        import json
+
+        from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics
+        from pointuv.io import atomic_write_json
+
+        path = self.out / "diagnostics" / f"{safe_name(set_name)}.json"
+        n = min(samples, self.cfg.bench.samples_per_shape)
+        protocol = self.set_protocol(set_name)
+
+        def measure(sub: list[str]) -> dict:       # a shard: each mesh's values depend on it alone
+            tex = self.textures(set_name, sub, n)
+            out = {}
+            for sid in sub:
+                d = mesh_diagnostics(self.dataset[sid], [tex[(sid, k)] for k in range(n)])
+                out[sid] = {"values": d.values, "families": d.families}
+            return out
+
+        def save(parts) -> dict:
+            merged = {sid: v for p in parts if p for sid, v in p.items()}
+            atomic_write_json(path, {"diagnostics": sorted(DIAGNOSTICS), "samples": n,
+                                     "meshes": {sid: merged[sid] for sid in ids}})
+            return {"file": str(path.relative_to(self.out)), "meshes": len(ids)}
+
+        inputs = {"upstream": upstream, "protocol": protocol.checksum, "ids": ids, "samples": n,
+                  "version": DIAGNOSTICS_VERSION}
+        work = ShardedWork(tuple(ids), measure, save)
+        self.runner.run(f"diagnostics:{set_name}", "diagnostics", inputs, work.run, shard=work, outputs=lambda r: [path])
+        return json.loads(path.read_text())["meshes"], content_hash(inputs)
+
+    def diagnostic_records(self, per_mesh: dict, ids: list[str]):
+        """(name -> `eval.schema.Diagnostic` over `ids`, `eval.schema.StyleRecord` or None) of one set."""
+        from eval.diagnostics import DIAGNOSTICS, mean_defined
+        from eval.schema import Diagnostic, StyleRecord
+        from eval.toy_diagnostics import style_coverage
+
+        n = max((len(per_mesh[i]["families"]) for i in ids), default=0)
+        out = {}
+        for name, better in DIAGNOSTICS.items():
+            per_shape = {sid: per_mesh[sid]["values"].get(name) for sid in ids}
+            value, defined = mean_defined(per_shape)
+            if defined:
+                out[name] = Diagnostic(value, per_shape, better, defined, self.cfg.bench.samples_per_shape)
+        families = {sid: list(per_mesh[sid]["families"]) for sid in ids if per_mesh[sid]["families"]}
+        cov = style_coverage([f for sid in sorted(families) for f in families[sid]], self.training_styles()) if n else None
+        style = (StyleRecord(families, cov.histogram, cov.training, cov.tv, cov.rare_recall, cov.n)
+                 if cov is not None else None)
+        return out, style
+
+    def training_styles(self) -> list[str]:
+        """The style family of every training shape that has a `toy.json` (toy shapes)."""
+        from pointuv.data.toy_parts import load_toy_parts
+
+        if not hasattr(self, "_training_styles"):
+            parts = [load_toy_parts(Path(self.dataset.root) / sid) for sid in self.dataset.ids("train")]
+            self._training_styles = [p.style for p in parts if p is not None]
+        return self._training_styles
+
     # ------------------------------------------------------------------ metrics
 
     def fid_kid(self, real, fake, ids: list[str]) -> FidKid:
@@ -486,6 +552,11 @@ class Bench:
         for s in sets + calib:
             up = self.render_set(s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
             fakes[s.name], hashes[s.name] = self.features(s.name, all_ids, s.samples, up)
+        diags = {}
+        for s in sets + calib:
+            if s.name == s.method or s in calib:           # the table rows (not the t_c sweep's points)
+                diags[s.name], hashes[f"diagnostics:{s.name}"] = self.diagnostics(
+                    s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
         art = collect_artifacts(self, test_ids, sets)      # the images the figures are drawn from
 
         def metrics():
@@ -493,6 +564,8 @@ class Bench:
             for name, res in methods.items():
                 res.features = self.feature_record(name)
             methods.update({s.name: self.calibration_result(s, test_ids, real, fakes[s.name]) for s in calib})
+            for name, res in methods.items():
+                res.diagnostics, res.style = self.diagnostic_records(diags[name], all_ids)
             sw = None
             if sweep:
                 cat = "all" if len(test_ids) > 1 else next(iter(test_ids))

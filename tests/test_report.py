@@ -201,7 +201,7 @@ def test_schema_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("edit, match", [
-    (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 2, this pointuv reads version 1"),
+    (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 3, this pointuv reads versions 1, 2"),
     (lambda d: d.pop("schema_version"), r"schema version None"),
     (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
     (lambda d: d["methods"]["pointuv"]["categories"]["chair"]["fid"].update(value="9.9"),

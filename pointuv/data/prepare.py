@@ -404,6 +404,12 @@ def prepare(
         writer.flush()
 
     prepared_ids = sorted(k for k, v in manifest.items() if v.get("status") == "prepared")
+    if source == "meshes":        # a folder `pointuv toyset` wrote: keep what its generator knows
+        from pointuv.data.toy_parts import add_toy_parts
+
+        _, unmatched = add_toy_parts(root, out, prepared_ids)
+        for sid, reason in unmatched.items():
+            summary.notes.append(f"{sid}: no toy parts file ({reason}); its toy diagnostics are not defined")
     split_lists: dict[str, list[str]] = {"train": [], "test": []}
     for sid, split in sorted(splits.items()):
         if sid in manifest:

@@ -18,11 +18,13 @@ import numpy as np
 from pointuv.data.shape import ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE
 from pointuv.data.sources import PrepareError
 from pointuv.data.textured_mesh import write_textured_mesh
+from pointuv.data.toy_parts import TOY_PARTS_FILE
 from pointuv.io import atomic_save_npz, atomic_write_json
 
 SHAPE_FILES = (MAPS_FILE, POINTS_FILE, ATLAS_FILE, "model.obj", "model.mtl", "texture.png", META_FILE)
-# what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings)
-OPTIONAL_SHAPE_FILES = (TEXTURE_HOM_FILE, *CLIP_FILES.values())
+# what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings;
+# the toy set: its parts, `pointuv.data.toy_parts`)
+OPTIONAL_SHAPE_FILES = (TEXTURE_HOM_FILE, *CLIP_FILES.values(), TOY_PARTS_FILE)
 
 
 def write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:

@@ -1,0 +1,90 @@
+"""Per-mesh diagnostics of a texture set, beside FID / KID / LPIPS (docs/diagnostics.md).
+
+One mesh's diagnostics are a function of its prepared shape and its textures only, so a set is
+measured shard by shard (any process count gives the same values) and the paired tests over
+meshes (`eval.bootstrap.sign_flip_mean`) apply to each unchanged:
+
+    seam_jump       colour jump across UV seams (`eval.seams`); any mesh; lower is better
+    part_colour     per-chart spread of each part's colour (`eval.toy_diagnostics`); toy; lower
+    detail_energy   high-frequency energy over the GT's on the patterned parts; toy; higher
+                    (a regression lowers it)
+    style_match     share of samples whose main surface is in the GT's colour family; toy; higher
+
+A mesh's value is the mean over its samples; None ("not defined": a mesh without seams, a toy
+diagnostic on a shape without `toy.json`, no part with two charts, a GT without detail) is kept
+as None and never averaged in. The main surface's colour family of every sample is kept too,
+for the set's style coverage (`eval.toy_diagnostics.style_coverage`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from eval.seams import atlas_seam_jump, seam_texels
+from eval.toy_diagnostics import (ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
+                                  part_colour_spread)
+from pointuv.data.shape import PreparedShape
+from pointuv.data.toy_parts import load_toy_parts
+
+# name -> which direction is better; the gate flags the other one
+DIAGNOSTICS = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
+TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
+LABELS = {"seam_jump": "seam jump", "part_colour": "part colour", "detail_energy": "detail energy",
+          "style_match": "style match"}
+EXPLAIN = {
+    "seam_jump": "mean RGB distance between the two sides of every UV seam at the same surface point (GT ~0; lower is better)",
+    "part_colour": "mean distance of each part's per-chart mean colour from the part's mean, toy set (GT ~0; lower is better)",
+    "detail_energy": "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)",
+    "style_match": "share of samples whose main surface is in the GT's colour family, toy set (GT 1; higher is better)",
+}
+
+
+@dataclass
+class MeshDiagnostics:
+    """One mesh's diagnostics: name -> mean over its samples (None: not defined), and the main
+    surface's colour family of each sample (toy shapes; empty otherwise)."""
+
+    values: dict[str, float | None]
+    families: list[str] = field(default_factory=list)
+
+
+def _hwc(texture) -> np.ndarray:
+    t = texture.detach().cpu().numpy() if isinstance(texture, torch.Tensor) else np.asarray(texture)
+    return np.ascontiguousarray(np.transpose(t, (1, 2, 0)), dtype=np.float32)
+
+
+def mesh_diagnostics(shape: PreparedShape, textures: Sequence) -> MeshDiagnostics:
+    """Diagnostics of the (3, R, R) float textures in [0, 1] of one shape (its samples); only
+    texels covered by a chart are read.
+
+    Raises:
+        ValueError: the shape's `toy.json` is unreadable or does not fit its atlas.
+    """
+    r = shape.resolution
+    seams = seam_texels(shape.vertices, shape.faces, shape.uv, r)
+    parts = load_toy_parts(shape.root, len(shape.faces))
+    layout = ToyLayout.of(shape.uv, shape.faces, r, parts) if parts is not None else None
+    gt_energy = detail_energy(layout, shape.texture) if layout is not None else 0.0
+    per: dict[str, list] = {k: [] for k in DIAGNOSTICS}
+    families = []
+    for tex in textures:
+        img = _hwc(tex)
+        per["seam_jump"].append(atlas_seam_jump(seams, img))
+        if layout is None:
+            continue
+        per["part_colour"].append(part_colour_spread(layout, img))
+        per["detail_energy"].append(detail_energy_ratio(layout, img, gt_energy))
+        fam = main_surface_family(layout, img)
+        families.append(fam)
+        per["style_match"].append(1.0 if fam == parts.style else 0.0)
+    values = {k: (None if not v or any(x is None for x in v) else float(np.mean(v))) for k, v in per.items()}
+    return MeshDiagnostics(values, families)
+
+
+def mean_defined(per_shape: dict[str, float | None]) -> tuple[float | None, int]:
+    """(mean over the meshes that define it, how many do); (None, 0) when none does."""
+    vals = [v for _, v in sorted(per_shape.items()) if v is not None]
+    return (float(np.mean(vals)) if vals else None), len(vals)

@@ -1,0 +1,187 @@
+"""The toy set's own diagnostics: what its generator put in, measured per texture (docs/diagnostics.md).
+
+The toy set (docs/toyset.md) carries three failure modes; its prepared shapes keep which face
+belongs to which part and each part's colour and pattern family (`toy.json`,
+`pointuv.data.toy_parts`). Per generated texture (3, R, R) in a toy shape's atlas:
+
+- **part colour** (`part_colour_spread`, lower is better, GT ~0): every part's mean colour on
+  each of its charts against its mean over the part, ||m_chart - m_part||_2 (RGB in [0, 1]),
+  averaged over the part's texels, then over the parts with at least two charts (texel
+  weighted). The generator gives a part one base colour on every chart and zero-mean detail,
+  so the GT's spread is what detail leaves in small charts; a method that colours charts
+  independently (plain UV diffusion) spreads them.
+- **detail energy** (`detail_energy_ratio`, lower is worse, GT = 1): the high-frequency energy
+  of the texture on the parts whose pattern family has detail (not "plain"), relative to the
+  GT's on the same parts: sum_p E_p(texture) / sum_p E_p(GT), E_p the summed squared discrete
+  Laplacian (texel minus the mean of its 4 neighbours, RGB) over texels of part p whose 4
+  neighbours lie in the same chart. Blur (a coarse stage alone, a smooth colour field) drives
+  it towards 0; added noise above 1.
+- **style** (`main_surface_family`): the colour family (`pointuv.data.toyset.PALETTE`, nearest
+  in RGB) of the per-channel median colour of the main surface (the parts in the style's
+  appearance: seat, table top, back). Per mesh `style match` is the share of its samples in
+  the GT's family; over a set, the family histogram against the training shapes' (total
+  variation distance) and the rare styles' recall (`style_coverage`).
+
+Shapes without `toy.json` (not from the toy generator) have none of these: None.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from pointuv.data.atlas import rasterize
+from pointuv.data.toy_parts import ToyParts
+from pointuv.data.toyset import PALETTE, RARE_COLORS
+
+FAMILIES = tuple(PALETTE)
+FAMILY_RGB = np.array([PALETTE[f][0] for f in FAMILIES], np.float64)
+
+
+def face_charts(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(F,) int64 chart id of every atlas face: faces sharing a vertex index are one chart (the
+    atlas splits vertices at its seams)."""
+    faces = np.asarray(faces, np.int64)
+    f = len(faces)
+    rows = np.repeat(np.arange(f), 3)
+    g = coo_matrix((np.ones(3 * f), (rows, faces.reshape(-1))), shape=(f, num_vertices)).tocsr()
+    _, labels = connected_components(g @ g.T, directed=False)
+    return labels.astype(np.int64)
+
+
+@dataclass(frozen=True)
+class ToyLayout:
+    """Which texel of a toy shape's atlas belongs to which part and chart.
+
+    Attributes:
+        texel: (M, 2) int64 (row, col) of the covered texels (`pointuv.data.atlas.Raster`).
+        part, chart: (M,) int64 part index (`ToyParts.parts`) and chart id of each texel.
+        interior: (M,) bool texels whose 4 neighbours are covered and in the same chart.
+        neighbours: (M, 4, 2) int64 (row, col) of the 4 neighbours.
+        style_part: (P,) bool parts in the style's appearance (the main surface).
+        patterned: (P,) bool parts whose pattern family has detail.
+    """
+
+    parts: ToyParts
+    texel: np.ndarray
+    part: np.ndarray
+    chart: np.ndarray
+    interior: np.ndarray
+    neighbours: np.ndarray
+    style_part: np.ndarray
+    patterned: np.ndarray
+
+    @classmethod
+    def of(cls, uv: np.ndarray, faces: np.ndarray, resolution: int, parts: ToyParts) -> "ToyLayout":
+        r = int(resolution)
+        raster = rasterize(uv, faces, r)
+        chart_of_face = face_charts(faces, len(uv))
+        part = parts.face_part[raster.face]
+        chart = chart_of_face[raster.face]
+        chart_img = np.full((r, r), -1, np.int64)
+        chart_img[raster.texel[:, 0], raster.texel[:, 1]] = chart
+        offs = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
+        nb = raster.texel[:, None, :] + offs[None]
+        inside = np.all((nb >= 0) & (nb < r), axis=2)
+        nbc = np.where(inside, chart_img[np.clip(nb[..., 0], 0, r - 1), np.clip(nb[..., 1], 0, r - 1)], -1)
+        interior = np.all(nbc == chart[:, None], axis=1)
+        style_app = next((p["appearance"] for p in parts.parts if p["group"] == "surface"), parts.parts[0]["appearance"])
+        style_part = np.array([p["appearance"] == style_app for p in parts.parts])
+        patterned = np.array([p["pattern"] != "plain" for p in parts.parts])
+        return cls(parts, raster.texel, part, chart, interior, np.clip(nb, 0, r - 1), style_part, patterned)
+
+    def colours(self, texture: np.ndarray) -> np.ndarray:
+        """(M, 3) float64 colours of the covered texels of an (R, R, 3) texture."""
+        return np.asarray(texture, np.float64)[self.texel[:, 0], self.texel[:, 1]]
+
+
+def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
+    """Texel-weighted mean over parts with >= 2 charts of the per-chart mean colour's distance to
+    the part's mean colour; None when no part has two charts."""
+    c = layout.colours(texture)
+    total, weight = 0.0, 0
+    for p in np.unique(layout.part):
+        sel = layout.part == p
+        charts, inv, n = np.unique(layout.chart[sel], return_inverse=True, return_counts=True)
+        if len(charts) < 2:
+            continue
+        means = np.zeros((len(charts), 3))
+        np.add.at(means, inv, c[sel])
+        means /= n[:, None]
+        part_mean = (n[:, None] * means).sum(0) / n.sum()
+        total += float((n * np.linalg.norm(means - part_mean, axis=1)).sum())
+        weight += int(n.sum())
+    return total / weight if weight else None
+
+
+def detail_energy(layout: ToyLayout, texture: np.ndarray) -> float:
+    """Summed squared discrete Laplacian (RGB) over the interior texels of patterned parts."""
+    img = np.asarray(texture, np.float64)
+    sel = layout.interior & layout.patterned[layout.part]
+    t, nb = layout.texel[sel], layout.neighbours[sel]
+    lap = img[t[:, 0], t[:, 1]] - img[nb[..., 0], nb[..., 1]].mean(axis=1)
+    return float((lap**2).sum())
+
+
+def detail_energy_ratio(layout: ToyLayout, texture: np.ndarray, gt_energy: float) -> float | None:
+    """`detail_energy` of `texture` over the GT's (`gt_energy`); None when the GT has none
+    (every part plain, or no interior texel)."""
+    if not gt_energy > 0:
+        return None
+    return detail_energy(layout, texture) / gt_energy
+
+
+def nearest_family(rgb: np.ndarray) -> str:
+    """The `PALETTE` family nearest (RGB distance) to a colour."""
+    return FAMILIES[int(np.argmin(np.linalg.norm(FAMILY_RGB - np.asarray(rgb, np.float64), axis=1)))]
+
+
+def main_surface_mask(layout: ToyLayout) -> np.ndarray:
+    """(M,) bool covered texels of the main surface (the style's appearance)."""
+    return layout.style_part[layout.part]
+
+
+def main_surface_family(layout: ToyLayout, texture: np.ndarray) -> str:
+    """Colour family of the per-channel median colour of the main surface."""
+    return nearest_family(np.median(layout.colours(texture)[main_surface_mask(layout)], axis=0))
+
+
+@dataclass(frozen=True)
+class StyleCoverage:
+    """Colour families of a set's textures against the training distribution.
+
+    Attributes:
+        histogram: family -> share of the set's textures (sums to 1).
+        training: family -> share of the training shapes.
+        tv: total variation distance 0.5 * sum |histogram - training| (0: same distribution).
+        rare_recall: share of textures in a rare family (`RARE_COLORS`) over the training share
+            (1: rare styles as frequent as in training, 0: never); None without rare training shapes.
+        n: textures.
+    """
+
+    histogram: dict[str, float]
+    training: dict[str, float]
+    tv: float
+    rare_recall: float | None
+    n: int
+
+
+def family_shares(families) -> dict[str, float]:
+    """family -> share (every `FAMILIES` entry, in that order)."""
+    families = list(families)
+    n = max(len(families), 1)
+    return {f: families.count(f) / n for f in FAMILIES}
+
+
+def style_coverage(families, training_families) -> StyleCoverage | None:
+    """`StyleCoverage` of a set's main-surface families; None for an empty set or training set."""
+    families, training_families = list(families), list(training_families)
+    if not families or not training_families:
+        return None
+    h, t = family_shares(families), family_shares(training_families)
+    tv = 0.5 * sum(abs(h[f] - t[f]) for f in FAMILIES)
+    rare_t = sum(t[f] for f in RARE_COLORS)
+    rare = sum(h[f] for f in RARE_COLORS) / rare_t if rare_t > 0 else None
+    return StyleCoverage(h, t, float(tv), rare, len(families))
