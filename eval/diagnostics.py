@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from eval.seams import atlas_seam_jump, seam_texels
+from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
 from eval.toy_diagnostics import (ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
                                   part_colour_spread)
 from pointuv.data.shape import PreparedShape
@@ -56,30 +56,53 @@ def _hwc(texture) -> np.ndarray:
     return np.ascontiguousarray(np.transpose(t, (1, 2, 0)), dtype=np.float32)
 
 
-def mesh_diagnostics(shape: PreparedShape, textures: Sequence) -> MeshDiagnostics:
-    """Diagnostics of the (3, R, R) float textures in [0, 1] of one shape (its samples); only
-    texels covered by a chart are read.
+@dataclass(frozen=True)
+class MeshGeometry:
+    """What a shape's diagnostics read of its atlas, computed once for all its textures and sets:
+    the seam texels, the toy layout (None: not a toy shape) and the GT's detail energy."""
+
+    seams: SeamTexels
+    layout: ToyLayout | None
+    gt_energy: float
+
+
+def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
+    """`MeshGeometry` of a prepared shape.
 
     Raises:
         ValueError: the shape's `toy.json` is unreadable or does not fit its atlas.
     """
     r = shape.resolution
-    seams = seam_texels(shape.vertices, shape.faces, shape.uv, r)
     parts = load_toy_parts(shape.root, len(shape.faces))
     layout = ToyLayout.of(shape.uv, shape.faces, r, parts) if parts is not None else None
-    gt_energy = detail_energy(layout, shape.texture) if layout is not None else 0.0
+    return MeshGeometry(seam_texels(shape.vertices, shape.faces, shape.uv, r), layout,
+                        detail_energy(layout, shape.texture) if layout is not None else 0.0)
+
+
+def mesh_diagnostics(shape: PreparedShape, textures: Sequence, geometry: MeshGeometry | None = None) -> MeshDiagnostics:
+    """Diagnostics of the (3, R, R) float textures in [0, 1] of one shape (its samples); only
+    texels covered by a chart are read.
+
+    Args:
+        geometry: `mesh_geometry(shape)` when the caller keeps it (None: computed here).
+
+    Raises:
+        ValueError: the shape's `toy.json` is unreadable or does not fit its atlas.
+    """
+    g = geometry if geometry is not None else mesh_geometry(shape)
+    layout = g.layout
     per: dict[str, list] = {k: [] for k in DIAGNOSTICS}
     families = []
     for tex in textures:
         img = _hwc(tex)
-        per["seam_jump"].append(atlas_seam_jump(seams, img))
+        per["seam_jump"].append(atlas_seam_jump(g.seams, img))
         if layout is None:
             continue
         per["part_colour"].append(part_colour_spread(layout, img))
-        per["detail_energy"].append(detail_energy_ratio(layout, img, gt_energy))
+        per["detail_energy"].append(detail_energy_ratio(layout, img, g.gt_energy))
         fam = main_surface_family(layout, img)
         families.append(fam)
-        per["style_match"].append(1.0 if fam == parts.style else 0.0)
+        per["style_match"].append(1.0 if fam == layout.parts.style else 0.0)
     values = {k: (None if not v or any(x is None for x in v) else float(np.mean(v))) for k, v in per.items()}
     return MeshDiagnostics(values, families)
 

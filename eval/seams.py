@@ -24,6 +24,7 @@ import numpy as np
 from pointuv.data.transfer import bilinear_sample
 
 SAMPLES_PER_TEXEL = 1.0
+CHART_SPACING = 10.0
 EDGES = ((0, 1), (1, 2), (2, 0))
 
 
@@ -157,16 +158,17 @@ def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolut
     texel_chart = chart_of_face[raster.face]
     centres = np.stack([(raster.texel[:, 1] + 0.5) / r, 1.0 - (raster.texel[:, 0] + 0.5) / r], 1)
     corner = np.asarray(uv, np.float64)[faces]
+    # one tree over (u, v, CHART_SPACING * chart): a texel of another chart is never nearer
+    # than one of the sample's own chart (UV distances are below sqrt(2))
+    tree = cKDTree(np.concatenate([centres, CHART_SPACING * texel_chart[:, None]], 1))
+    present = np.zeros(int(chart_of_face.max()) + 1, bool)
+    present[texel_chart] = True
     out = []
     for face, bary in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b)):
         p = np.einsum("sk,skc->sc", bary, corner[face])
         want = chart_of_face[face]
-        pick = np.full(len(p), -1, np.int64)
-        for chart in np.unique(want):            # nearest covered texel of the sample's own chart
-            sel, own = want == chart, np.flatnonzero(texel_chart == chart)
-            if len(own):
-                pick[sel] = own[cKDTree(centres[own]).query(p[sel])[1]]
-        out.append(pick)
+        pick = tree.query(np.concatenate([p, CHART_SPACING * want[:, None]], 1))[1]
+        out.append(np.where(present[want], pick, -1))
     ok = (out[0] >= 0) & (out[1] >= 0)           # a chart too small to cover a texel centre has no texel
     return SeamTexels(raster.texel[out[0][ok]], raster.texel[out[1][ok]])
 

@@ -134,6 +134,7 @@ class Bench:
         # what the metrics file records of the run's measurements, filled as they are made
         self.lpips_trunk: tuple[str, bool, str | None] | None = None
         self.eval_warnings: set[str] = set()
+        self._geometry: dict[str, Any] = {}   # shape id -> `eval.diagnostics.MeshGeometry`
 
     @classmethod
     def prepare(cls, cfg: Config, opts: BenchOptions) -> "Bench":
@@ -377,7 +378,7 @@ class Bench:
         ({mesh id: {"values": ..., "families": ...}}, the stage's input hash)."""
         import json
 
-        from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics
+        from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry
         from pointuv.io import atomic_write_json
 
         path = self.out / "diagnostics" / f"{safe_name(set_name)}.json"
@@ -388,7 +389,10 @@ class Bench:
             tex = self.textures(set_name, sub, n)
             out = {}
             for sid in sub:
-                d = mesh_diagnostics(self.dataset[sid], [tex[(sid, k)] for k in range(n)])
+                shape = self.dataset[sid]
+                if sid not in self._geometry:         # shared by every set of the run
+                    self._geometry[sid] = mesh_geometry(shape)
+                d = mesh_diagnostics(shape, [tex[(sid, k)] for k in range(n)], self._geometry[sid])
                 out[sid] = {"values": d.values, "families": d.families}
             return out
 
