@@ -5,8 +5,12 @@ textured OBJ, the renders go to PNG and are read back), both ending in the same 
 and the same Inception forward, measured side by side in one run on generated meshes
 (deformed icospheres sharing one xatlas atlas; nothing from the project's data). Reported:
 the split into G-buffer / lookup / resize / Inception, the whole against the Inception forward
-alone on the same images, and the whole `eval.api.fake_features` call with G-buffers cached
-(what evaluating another method's textures costs once the real set has been evaluated).
+alone on the same images, the whole `eval.api.fake_features` call with G-buffers cached
+(what evaluating another method's textures costs once the real set has been evaluated), and
+the diagnostics of the same texture (`eval.diagnostics`: seam jump, part colour, detail energy,
+style; docs/diagnostics.md) against the Inception forward on its renders (limit: 20 %). The
+meshes get a `toy.json` that cuts them into four parts by octant of x and z, so the toy
+diagnostics run as on a toy shape.
 
     .venv/bin/python benchmarks/eval.py                       # 3 meshes, 20k faces, 512 px, 4 views
     .venv/bin/python benchmarks/eval.py --meshes 2 --subdivisions 4
@@ -36,6 +40,7 @@ import xatlas  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from eval.api import ViewLookup, fake_features  # noqa: E402
+from eval.diagnostics import mesh_diagnostics, mesh_geometry  # noqa: E402
 from eval.features import InceptionFeatures  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
@@ -136,6 +141,28 @@ def naive(shape, obj: Path, protocol, net, clock: Clock, folder: Path):
     clock("inception", net.from_resized, resized)
 
 
+def with_toy_parts(shape: PreparedShape, folder: Path) -> PreparedShape:
+    """`shape` with a `toy.json` in `folder`: four patterned parts by the sign of x and z."""
+    import dataclasses
+
+    from pointuv.data.toy_parts import TOY_PARTS_FILE, ToyParts
+    from pointuv.io import atomic_write_json
+
+    c = shape.vertices[shape.faces].mean(1)
+    face_part = (c[:, 0] > 0).astype(np.int64) + 2 * (c[:, 2] > 0)
+    parts = [{"name": f"part{i}", "group": "surface" if i == 0 else "frame", "appearance": i, "color": "white",
+              "pattern": "noise"} for i in range(4)]
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(folder / TOY_PARTS_FILE, ToyParts("white", "per_part", parts, face_part).to_json())
+    return dataclasses.replace(shape, root=folder)
+
+
+def diagnostics(shape, clock: Clock) -> None:
+    """A mesh's diagnostics: its atlas geometry (once per mesh, shared by every set), then one texture."""
+    g = clock("diagnostics.geometry", mesh_geometry, shape)
+    clock("diagnostics.texture", mesh_diagnostics, shape, [shape.texture_tensor()], g)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--meshes", type=int, default=3)
@@ -159,6 +186,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         objs = [write_obj(s, tmp / "objs") for s in shapes]
+        shapes = [with_toy_parts(s, tmp / "toy" / str(i)) for i, s in enumerate(shapes)]
         (tmp / "cache").mkdir()
         for _ in range(args.repeats):                          # repeats outermost: load drifts hit every stage
             for i, (s, obj) in enumerate(zip(shapes, objs)):
@@ -166,6 +194,7 @@ def main(argv=None) -> int:
                 resized = ours(s, protocol, net, clock, tmp / "cache")
                 naive(s, obj, protocol, net, clock, tmp / "png")
                 clock("inception", net.from_resized, resized)
+                diagnostics(s, clock)
 
         # the API end to end with G-buffers cached and new textures (features are not cached)
         api_cache = tmp / "api"
@@ -217,6 +246,10 @@ def main(argv=None) -> int:
           f"naive {nv / inc:.3f}x")
     print(f"eval.api.fake_features per mesh, G-buffers cached: {api_s:.3f} s = {api_s / inc:.3f}x Inception alone "
           "(target: within 1.1x)")
+    dg, dt = m("diagnostics.geometry"), m("diagnostics.texture")
+    print(f"diagnostics per mesh (same texture, same run): atlas geometry {dg:.4f} s (once per mesh), per texture "
+          f"{dt:.4f} s; first set {(dg + dt) / inc:.3f}x Inception on its {args.views} views, each further texture "
+          f"{dt / inc:.3f}x (limit 0.2x)")
     ra, py = m("gbuffer1024.raycast"), m("gbuffer1024.pyrender")
     agree = (loss_gb["raycast"].face_id == loss_gb["pyrender"].face_id).float().mean().item()
     print(f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, pyrender {py:.3f} s "

@@ -1,32 +1,46 @@
 """Power and false-alarm rate of the paired regression gate (`harness.regress`), on cached features.
 
 A toy set is generated and prepared (small atlas). Its test meshes are "generated" by a
-generator that needs no training and has real sampling randomness: the oracle reference row
-(`eval.calibration`: the GT texture, rendered from an independent camera draw; sample k draws
-the cameras of stream "fake:k"). A generator seed picks, per mesh, one of K camera draws
-(seeded by (seed, shape id)). Every (mesh, draw, blend level) is rendered and its Inception
-features computed once (cached under --work), so a trial is only a choice of rows and a paired
-bootstrap. Trial t compares, against the baseline (seed 2t):
+generator that needs no training and has real sampling randomness in its cameras: the oracle
+reference row (`eval.calibration`: the GT texture, rendered from an independent camera draw;
+sample k draws the cameras of stream "fake:k"). A generator seed picks, per mesh, one of K
+camera draws (seeded by (seed, shape id)). Every (mesh, draw, damage) is rendered and its
+Inception features computed once (cached under --work), and every (mesh, damage) texture's
+diagnostics (`eval.diagnostics`) once, so a trial is only a choice of rows and the paired
+tests. Trial t compares, against the baseline (seed 2t):
 
     identical checkpoint      the baseline's own rows (Delta = 0 exactly)
     reseeded identical        seed 2t + 1                             -> false-alarm rate
-    worse p % (same seeds)    the baseline's renders, textures blended p % towards the
-                              training set's mean texel colour        -> power
-    worse p % (reseeded)      the same at seed 2t + 1                 -> power with sampling noise
+    <damage> (same seeds)     the baseline's cameras, damaged textures -> power
+    <damage> (reseeded)       the same at seed 2t + 1                 -> power with sampling noise
 
-(p = 10, 30) under two decision rules, each with one row per category and "all", for FID and
-KID; a checkpoint fails when any row shows, at the one-sided level, a worsening beyond its margin:
+with the damages (`DAMAGES`, the toy set's failure modes, docs/toyset.md):
 
-    sign-flip   the gate's default: a sign-flip permutation test over meshes
-                (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exact under
-                exchangeability): p(Delta - margin) < 1 - level
-    bootstrap   `--rule bootstrap`: the paired bootstrap's one-sided lower bound of Delta > margin
+    blend 10 % / 30 %         textures blended towards the training set's mean texel colour
+    blur 1 / 2 texels         Gaussian blur of the atlas image (sigma in texels)
+    chart shifts              every chart's texels shifted by its own colour offset, N(0, 0.05^2)
+                              per channel, seeded by (shape id, chart): seams
+    style collapse            the main surface recoloured to the commonest training family
+                              (its median moved onto that family's palette colour, the pattern kept)
+
+A checkpoint fails when any row of the gate shows, at the one-sided level, a worsening beyond
+its margin. The gate (sign-flip rule, the default of `pointuv regress`) has FID and KID rows per
+category and "all" (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exact under
+exchangeability: p(Delta - margin) < 1 - level) and one row per diagnostic (seam jump, part
+colour, detail energy, style match; `harness.regress.diagnostic_tests`, Bonferroni over them).
+The bootstrap rule (`--rule bootstrap`: the paired bootstrap's lower bound of the FID / KID
+Delta > margin) is measured beside it on FID / KID.
+
+The oracle generator's textures do not depend on its seed (only its cameras do), so the
+texture-space diagnostics of a reseeded identical checkpoint equal the baseline's exactly and
+cannot raise false alarms here; their false-alarm rate under a generator with texture noise is
+the sign-flip test's level (exact under exchangeability), not measured by this benchmark.
 
 Margins and resamples (bootstrap replicates = permutation patterns) are the `bench` config
 defaults unless given.
 
     .venv/bin/python benchmarks/gate_power.py                          # 8 test meshes, 20 trials
-    .venv/bin/python benchmarks/gate_power.py --shapes-per-category 16 --trials 50
+    .venv/bin/python benchmarks/gate_power.py --shapes-per-category 16 --trials 20
 """
 from __future__ import annotations
 
@@ -37,26 +51,35 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from scipy.ndimage import gaussian_filter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
+from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry  # noqa: E402
+from eval.toy_diagnostics import main_surface_mask  # noqa: E402
+from pointuv.data.toy_parts import load_toy_parts  # noqa: E402
+from pointuv.data.toyset import PALETTE  # noqa: E402
 from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
 from harness.compare import subset  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from harness.compare import paired_deltas  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
-from harness.regress import GateRow, Tolerance  # noqa: E402
-from eval.schema import Estimate  # noqa: E402
+from harness.regress import GateRow, Tolerance, compare, diagnostic_tests  # noqa: E402
+from eval.schema import Diagnostic, Estimate, MethodResult  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.train.seeds import derive_seed, string_key  # noqa: E402
 
 GENERATOR = 103          # seed domain of the benchmark's camera-draw choice
+CHART_SHIFT = 104        # seed domain of the chart-shift damage
+CHART_SHIFT_SIGMA = 0.05
 
-CASES = ("identical checkpoint", "reseeded identical", "worse 10 % (same seeds)", "worse 10 % (reseeded)",
-         "worse 30 % (same seeds)", "worse 30 % (reseeded)")
-
+DAMAGES = ("blend 10 %", "blend 30 %", "blur 1 texel", "blur 2 texels", "chart shifts", "style collapse")
+CASES = ("identical checkpoint", "reseeded identical") + tuple(
+    f"{d} ({how})" for d in DAMAGES for how in ("same seeds", "reseeded"))
+GATE_METRICS = ("fid", "kid", *DIAGNOSTICS)
 
 def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_fraction: float):
     """The prepared toy set under work/ (generated and prepared on first use)."""
@@ -78,12 +101,47 @@ def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_
     return PreparedDataset(root / "prepared"), cfg
 
 
-def pool_features(test, colour: np.ndarray, fraction: float, draws: int, protocol, cache: Path) -> FeatureSet:
-    """Features of every (test mesh, camera draw k) oracle render of the GT blended by `fraction`
+def damaged(sh, geometry, damage: str, colour: np.ndarray, family: str) -> torch.Tensor:
+    """(3, R, R) float32 GT texture of `sh` with one of `DAMAGES` applied (in [0, 1])."""
+    tex = sh.texture_tensor()
+    if damage == "none":
+        return tex
+    if damage.startswith("blend"):
+        return blend_towards(tex, colour, int(damage.split()[1]) / 100)
+    img = sh.texture.astype(np.float64)
+    if damage.startswith("blur"):
+        img = gaussian_filter(img, (float(damage.split()[1]), float(damage.split()[1]), 0))
+    elif damage == "chart shifts":
+        lay = geometry.layout
+        rng = np.random.default_rng(derive_seed(CHART_SHIFT, string_key(sh.shape_id)))
+        offset = rng.normal(0.0, CHART_SHIFT_SIGMA, (int(lay.chart.max()) + 1, 3))
+        img[lay.texel[:, 0], lay.texel[:, 1]] += offset[lay.chart]
+    elif damage == "style collapse":
+        t = geometry.layout.texel[main_surface_mask(geometry.layout)]
+        surface = img[t[:, 0], t[:, 1]]
+        img[t[:, 0], t[:, 1]] = surface - np.median(surface, 0) + np.asarray(PALETTE[family][0])
+    else:
+        raise ValueError(f"unknown damage {damage!r}")
+    return torch.from_numpy(np.ascontiguousarray(np.clip(img, 0, 1).transpose(2, 0, 1))).float()
+
+
+def pool_features(test, textures: dict, draws: int, protocol, cache: Path) -> FeatureSet:
+    """Features of every (test mesh, camera draw k) oracle render of its (damaged) texture
     (row sample index = k)."""
-    textures = {(sh.shape_id, k): blend_towards(sh.texture_tensor(), colour, fraction)
-                for sh in test for k in range(draws)}
-    return fake_features(test, textures, oracle_protocol(protocol), cache_dir=cache, progress=False)
+    return fake_features(test, {(sh.shape_id, k): textures[sh.shape_id] for sh in test for k in range(draws)},
+                         oracle_protocol(protocol), cache_dir=cache, progress=False)
+
+
+def diagnostics_of(test, textures: dict, geometry: dict) -> MethodResult:
+    """A `MethodResult` holding only the per-mesh diagnostics of one texture per mesh."""
+    per = {sh.shape_id: mesh_diagnostics(sh, [textures[sh.shape_id]], geometry[sh.shape_id]).values for sh in test}
+    out = {}
+    for name, better in DIAGNOSTICS.items():
+        vals = {sid: v[name] for sid, v in per.items()}
+        defined = [v for v in vals.values() if v is not None]
+        if defined:
+            out[name] = Diagnostic(float(np.mean(defined)), vals, better, len(defined), 1)
+    return MethodResult("", {}, {}, {}, diagnostics=out)
 
 
 def pick(pool: FeatureSet, seed: int, draws: int, ids) -> FeatureSet:
@@ -151,49 +209,70 @@ def main() -> None:
     protocol = get_protocol(resolution=args.render, views=args.views)
     cache = args.work / "cache"
     colour = mean_texel_colour(train)
+    geometry = {sh.shape_id: mesh_geometry(sh) for sh in test}
+    if any(g.layout is None for g in geometry.values()):
+        raise SystemExit(f"{ds.root}: test shapes without toy.json (prepared before the toy parts were kept): "
+                         "use a new --work")
+    styles = [load_toy_parts(sh.root).style for sh in train]
+    family = max(sorted(set(styles)), key=styles.count)            # the commonest training family
     real = real_features(test, protocol, cache_dir=cache, progress=False)
-    pools = {f: pool_features(test, colour, f, args.draws, protocol, cache) for f in (0.0, 0.1, 0.3)}
+    textures = {d: {sh.shape_id: damaged(sh, geometry[sh.shape_id], d, colour, family) for sh in test}
+                for d in ("none", *DAMAGES)}
+    pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
+    diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
     t_features = time.perf_counter() - t0
     tol = Tolerance(abs_fid=args.margin_fid, abs_kid=args.margin_kid, level=args.level, n_boot=args.bootstrap)
 
     ids = [sh.shape_id for sh in test]
     flagged = {c: [] for c in CASES}
     flip_flagged = {c: [] for c in CASES}
-    flip_by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
+    flip_by_metric = {(c, m): [] for c in CASES for m in GATE_METRICS}
     by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
     delta_fid = {c: [] for c in CASES}
     t1 = time.perf_counter()
     for t in range(args.trials):
-        base = pick(pools[0.0], 2 * t, args.draws, ids)
-        cands = {"identical checkpoint": base, "reseeded identical": pick(pools[0.0], 2 * t + 1, args.draws, ids)}
-        for p, f in ((10, 0.1), (30, 0.3)):
-            cands[f"worse {p} % (same seeds)"] = pick(pools[f], 2 * t, args.draws, ids)
-            cands[f"worse {p} % (reseeded)"] = pick(pools[f], 2 * t + 1, args.draws, ids)
-        for case, cand in cands.items():
+        base = pick(pools["none"], 2 * t, args.draws, ids)
+        cands = {"identical checkpoint": (base, "none"), "reseeded identical": (pick(pools["none"], 2 * t + 1, args.draws, ids), "none")}
+        for d in DAMAGES:
+            cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d)
+            cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d)
+        for case, (cand, d) in cands.items():
             rows = gate(real, base, cand, test_ids, tol)
             flagged[case].append(any(r.worse for r in rows))
             for m in ("fid", "kid"):
                 by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
             delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
             flips = gate_sign_flip(real, base, cand, test_ids, tol)
+            diag_rows = compare(diags["none"], diags[d], tol, DIAGNOSTICS, diagnostics=diagnostic_tests(diags["none"], diags[d], tol))
+            for r in diag_rows:
+                flips[("-", r.metric)] = r.worse
             flip_flagged[case].append(any(flips.values()))
-            for m in ("fid", "kid"):
+            for m in GATE_METRICS:
                 flip_by_metric[(case, m)].append(any(w for (_, mm), w in flips.items() if mm == m))
     t_trials = time.perf_counter() - t1
 
     print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
           f"oracle generator choosing 1 of {args.draws} camera draws per mesh, protocol {protocol.label} ({args.views} views, {args.render} px)")
-    print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled); one-sided {tol.level:.0%} bound; "
-          f"{tol.n_boot} paired resamples; {args.trials} trials; rows per trial: FID and KID per category and 'all'")
-    for rule, fl, bm in (("bootstrap", flagged, by_metric), ("sign-flip", flip_flagged, flip_by_metric)):
-        print(f"rule {rule}:")
-        print(f"{'case':<26} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
-        for case in CASES:
-            n = len(fl[case])
-            print(f"{case:<26} {sum(fl[case]):>6} / {n:<5} {np.mean(bm[(case, 'fid')]):>8.2f} "
-                  f"{np.mean(bm[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
-        print(f"{rule}: false-alarm rate (reseeded identical): {np.mean(fl['reseeded identical']):.2f}; power: "
-              + ", ".join(f"{c} {np.mean(fl[c]):.2f}" for c in CASES if c.startswith("worse")))
+    print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), " + ", ".join(
+          f"{m} {tol.margin(m):g}" for m in DIAGNOSTICS) + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
+          f"swap patterns; {args.trials} trials; style collapse to {family!r}")
+    print("rule bootstrap (FID / KID rows only):")
+    print(f"{'case':<34} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
+    for case in CASES:
+        n = len(flagged[case])
+        print(f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
+              f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
+    print("rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics):")
+    print(f"{'case':<34} {'flagged WORSE':>14} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
+    for case in CASES:
+        n = len(flip_flagged[case])
+        print(f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
+              + " ".join(f"{sum(flip_by_metric[(case, m)]):>11}" for m in GATE_METRICS))
+    print(f"sign-flip: false-alarm rate (reseeded identical): {np.mean(flip_flagged['reseeded identical']):.2f}; "
+          f"bootstrap: {np.mean(flagged['reseeded identical']):.2f}")
+    print("diagnostic means (baseline -> damaged): " + "; ".join(
+        f"{d}: " + ", ".join(f"{m} {diags['none'].diagnostics[m].value:.4f}->{diags[d].diagnostics[m].value:.4f}"
+                             for m in DIAGNOSTICS if m in diags[d].diagnostics) for d in DAMAGES))
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 

@@ -24,6 +24,15 @@ at toy N raised false alarms on a quarter of reseeded identical runs
 bootstrap bound: minus the upper bound of Delta against the margin `bench.tolerance_abs_lpips`.
 An identical checkpoint gives Delta = 0 in every pattern and replicate and passes.
 
+The diagnostics (`eval.diagnostics.DIAGNOSTICS`: seam jump, part colour, detail energy, style
+match; docs/diagnostics.md) are per-mesh means like LPIPS and are decided by the sign-flip test
+of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
+(`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): p of "the mean
+worsening exceeds the margin". Together they
+spend the gate's 1 - `bench.gate_level`: each of the k diagnostic rows is worse at
+p < (1 - level) / k (Bonferroni), so adding them keeps the family's false-alarm rate at most
+that of one row. A baseline without diagnostics (schema version 1) has no such rows.
+
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
 metrics.json copied without its features/ folder): worse when the point difference
@@ -44,12 +53,14 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta
+from eval.diagnostics import DIAGNOSTICS, LABELS
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
-DIRECTION = {"fid": +1, "kid": +1, "lpips": -1}
+DIRECTION = {"fid": +1, "kid": +1, "lpips": -1, **{k: (+1 if b == "lower" else -1) for k, b in DIAGNOSTICS.items()}}
+DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *DIAGNOSTICS])
 RULES = ("bootstrap", "sign-flip")
 
 
@@ -71,6 +82,10 @@ class Tolerance:
     abs_fid: float = 1.0
     abs_kid: float = 0.0005
     abs_lpips: float = 0.005
+    abs_seam_jump: float = 0.005
+    abs_part_colour: float = 0.005
+    abs_detail_energy: float = 0.05
+    abs_style_match: float = 0.1
     level: float = 0.95
     n_boot: int = 1000
     seed: int = 0
@@ -86,7 +101,10 @@ class Tolerance:
     @classmethod
     def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
         return cls(abs_fid=bench_cfg.tolerance_abs_fid, abs_kid=bench_cfg.tolerance_abs_kid,
-                   abs_lpips=bench_cfg.tolerance_abs_lpips, level=bench_cfg.gate_level,
+                   abs_lpips=bench_cfg.tolerance_abs_lpips, abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
+                   abs_part_colour=bench_cfg.tolerance_abs_part_colour,
+                   abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
+                   abs_style_match=bench_cfg.tolerance_abs_style_match, level=bench_cfg.gate_level,
                    n_boot=bench_cfg.gate_bootstrap, seed=int(seed),
                    sigma=bench_cfg.tolerance_sigma if sigma is None else sigma)
 
@@ -101,8 +119,8 @@ class GateRow:
         level: confidence of the paired bound.
     """
 
-    category: str                    # category name, "all", or "-" for LPIPS
-    metric: str                      # "fid" | "kid" | "lpips"
+    category: str                    # category name, "all", or "-" for LPIPS and the diagnostics
+    metric: str                      # "fid" | "kid" | "lpips" | a diagnostic (`eval.diagnostics.DIAGNOSTICS`)
     baseline: Estimate
     candidate: Estimate | None       # None: the candidate did not produce it
     allowed: float
@@ -133,6 +151,10 @@ class GateRow:
         return self.delta.lower if DIRECTION[self.metric] > 0 else -self.delta.upper
 
     @property
+    def diagnostic(self) -> bool:
+        return self.metric in DIAGNOSTICS
+
+    @property
     def worse(self) -> bool:
         if self.p_value is not None and math.isfinite(self.excess):
             return self.p_value < 1.0 - self.level
@@ -142,7 +164,8 @@ class GateRow:
 def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
             metrics: Iterable[str] = ("fid", "kid", "lpips"),
             deltas: dict[tuple[str, str], Delta | None] | None = None,
-            p_values: dict[tuple[str, str], float] | None = None) -> list[GateRow]:
+            p_values: dict[tuple[str, str], float] | None = None,
+            diagnostics: dict[str, tuple[Delta | None, float | None]] | None = None) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
 
     Args:
@@ -150,6 +173,8 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
             a missing or None entry makes that row unpaired.
         p_values: the sign-flip rule's p-values (`sign_flip_p_values`) for the paired rows they
             cover; those rows decide on p < 1 - level instead of the bootstrap bound.
+        diagnostics: name -> (paired Delta, sign-flip p) of each diagnostic (`diagnostic_tests`);
+            a diagnostic the baseline has but this lacks is decided on the point difference.
 
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
@@ -173,7 +198,44 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     if "lpips" in metrics and baseline.lpips is not None:
         c = candidate.lpips.mean if candidate.lpips is not None else None
         rows.append(row("-", "lpips", baseline.lpips.mean, c))
+    names = [k for k in DIAGNOSTICS if k in metrics and k in baseline.diagnostics
+             and baseline.diagnostics[k].value is not None]
+    # the diagnostic rows share 1 - level (Bonferroni)
+    level = 1.0 - (1.0 - tol.level) / max(len(names), 1)
+    for k in names:
+        b = Estimate(baseline.diagnostics[k].value)
+        cd = candidate.diagnostics.get(k)
+        c = Estimate(cd.value) if cd is not None and cd.value is not None else None
+        d, p = (diagnostics or {}).get(k, (None, None)) if c is not None else (None, None)
+        rows.append(GateRow("-", k, b, c, tol.margin(k), d, level, p if d is not None else None))
     return rows
+
+
+def diagnostic_tests(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
+                     names: Iterable[str] = tuple(DIAGNOSTICS)) -> dict[str, tuple[Delta | None, float | None]]:
+    """name -> (paired candidate - baseline Delta, sign-flip p of "worse beyond the margin") of
+    each diagnostic both define on at least 2 common meshes (meshes where either value is not
+    defined are left out); (None, None) otherwise."""
+    from eval.bootstrap import paired_delta_mean, sign_flip_mean
+
+    out = {}
+    for k in names:
+        b, c = baseline.diagnostics.get(k), candidate.diagnostics.get(k)
+        if b is None or c is None:
+            continue
+        ids = sorted(i for i in set(b.per_shape) & set(c.per_shape)
+                     if b.per_shape[i] is not None and c.per_shape[i] is not None)
+        if len(ids) < 2:
+            out[k] = (None, None)
+            continue
+        vb, vc = {i: b.per_shape[i] for i in ids}, {i: c.per_shape[i] for i in ids}
+        d = paired_delta_mean(vc, vb, tol.n_boot, tol.seed, tol.level)
+        # the worsening per mesh minus the margin, sign-flipped: exact for "mean worsening <= margin"
+        # when the per-mesh worsenings are symmetric about the margin
+        sign, m = DIRECTION[k], tol.margin(k)
+        excess = {i: sign * (vc[i] - vb[i]) - m for i in ids}
+        out[k] = (d, sign_flip_mean(excess, {i: 0.0 for i in ids}, tol.n_boot, tol.seed).p_worse())
+    return out
 
 
 def gate_table(rows: list[GateRow]) -> pd.DataFrame:
@@ -183,7 +245,8 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
 
     out = []
     for r in rows:
-        scale, label, digits = (KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else (1.0, r.metric.upper(), 3)
+        scale, label, digits = ((KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else
+                                (1.0, f"{LABELS[r.metric]} (diagnostic)", 4) if r.diagnostic else (1.0, r.metric.upper(), 3))
         bound = r.bound
         out.append({
             "category": r.category, "metric": label,
@@ -253,6 +316,11 @@ class Verdict:
                 f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin")
         head = [f"regress {self.method} against {self.baseline}",
                 f"protocol {self.protocol}; worse when {rule} (FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
+        diag = [r for r in self.rows if r.diagnostic]
+        if diag:
+            head.append(f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
+                        f"p < {1 - diag[0].level:.3g} (1 - level shared by the {len(diag)} rows) that they are worse beyond "
+                        "the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")")
         if unpaired:
             head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
                         + ", ".join(unpaired))
@@ -356,7 +424,11 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
     real, _ = bench.features("real", ids, 1, checksum)
     fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
     test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
-    return bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips), real, fake
+    res = bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
+    if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
+        per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
+        res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
+    return res, real, fake
 
 
 # --------------------------------------------------------------------------- CLI
@@ -379,7 +451,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, default=None,
                    help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)")
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
-    p.add_argument("--metrics", default="fid,kid,lpips", help="comma-separated metrics to gate on")
+    p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
     p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
     p.add_argument("--rule", choices=RULES, default="sign-flip",
                    help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
@@ -438,7 +510,8 @@ def regress(args: argparse.Namespace) -> Verdict:
 
         p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
                                       baseline.dataset.test_ids, tol, baseline.protocol.spec)
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
+    diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     if args.out is not None:
         from pointuv.io import atomic_write_json
         import dataclasses

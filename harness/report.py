@@ -340,8 +340,12 @@ def all_tables(m: MetricsFile, published: dict[str, Any], deltas: dict | None = 
                flips: dict | None = None, sweep_flips: dict | None = None) -> list[Table]:
     """Every table; `flips` (`paired_tests`) adds the sign-flip p-values to Tables 1 and 2,
     `sweep_flips` (method -> SignFlip vs the configured t_c) to the sweep table."""
-    tables = [table1(m, published, deltas, flips), table2(m, published, deltas, flips), table3(m, published)]
-    return tables + [t for t in (sweep_table(m, sweep_flips), speed_table(m, published)) if t is not None]
+    from harness.report_diagnostics import diagnostics_table
+
+    tables = [table1(m, published, deltas, flips), table2(m, published, deltas, flips), diagnostics_table(m),
+              table3(m, published)]
+    return [t for t in tables if t is not None] + [
+        t for t in (sweep_table(m, sweep_flips), speed_table(m, published)) if t is not None]
 
 
 # --------------------------------------------------------------------------- writers

@@ -1,0 +1,94 @@
+"""Table 1b: the diagnostics (docs/diagnostics.md) of every row, with paired p-values vs Point-UV.
+
+One column per diagnostic the run measured (mean over the meshes that define it, and the
+two-sided sign-flip p of the per-mesh difference to Point-UV over the meshes both define,
+`eval.bootstrap.sign_flip_mean`), and the style coverage of the set (total variation distance
+of the main-surface colour families to the training shapes', rare-style recall). A value that
+is not defined prints as "not defined"; a p-value needs two common meshes.
+"""
+from __future__ import annotations
+
+import pandas as pd
+
+from eval.bootstrap import sign_flip_mean
+from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS
+from eval.paper import ordered
+from eval.schema import MetricsFile
+from harness.report_rows import VS_METHOD, calibration_rows, row_label, row_role
+
+NOT_DEFINED = "not defined"
+ROLE_ORDER = ("comparison", "ablation")
+
+
+def diagnostic_vs(m: MetricsFile, name: str, method: str):
+    """Two-sided `SignFlip` of method - Point-UV on diagnostic `name` over the meshes both
+    define; None without two such meshes (or without a Point-UV row)."""
+    ref, res = m.methods.get(VS_METHOD), m.methods.get(method)
+    if ref is None or res is None or name not in ref.diagnostics or name not in res.diagnostics:
+        return None
+    a, b = res.diagnostics[name].per_shape, ref.diagnostics[name].per_shape
+    ids = sorted(i for i in set(a) & set(b) if a[i] is not None and b[i] is not None)
+    if len(ids) < 2:
+        return None
+    n = max(int(m.config.get("eval", {}).get("bootstrap", 1000)), 1)
+    return sign_flip_mean({i: a[i] for i in ids}, {i: b[i] for i in ids}, n, m.seeds.bootstrap)
+
+
+def _p(t) -> str:
+    from harness.compare import fmt_p
+
+    return fmt_p(t.p_two_sided())
+
+
+def diagnostics_table(m: MetricsFile):
+    """Table 1b, or None when no row of the run has diagnostics (e.g. a schema-1 file)."""
+    from harness.report import Table
+
+    names = [k for k in DIAGNOSTICS if any(k in r.diagnostics for r in m.methods.values())]
+    has_style = any(r.style is not None for r in m.methods.values())
+    if not names and not has_style:
+        return None
+    calib = calibration_rows(m)
+    rows_of = [k for k in m.methods if k not in calib]
+    methods = ordered([k for k in rows_of if row_role(m, k) in ROLE_ORDER], [VS_METHOD]) + calib
+    wide_rows, long_rows = [], []
+    for k in methods:
+        res = m.methods[k]
+        row = {"method": row_label(m, k)}
+        for name in names:
+            d = res.diagnostics.get(name)
+            row[LABELS[name]] = NOT_DEFINED if d is None or d.value is None else f"{d.value:.4f} ({d.n_meshes})"
+            if VS_METHOD in m.methods and name in m.methods[VS_METHOD].diagnostics:
+                t = None if k == VS_METHOD else diagnostic_vs(m, name, k)
+                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = ("(itself)" if k == VS_METHOD else "-" if t is None
+                                                            else f"{t.value:+.4f}, {_p(t)}")
+            if d is not None:
+                t = diagnostic_vs(m, name, k) if k != VS_METHOD else None
+                long_rows.append({"method": k, "metric": name, "value": d.value, "n_meshes": d.n_meshes,
+                                  "samples": d.samples, "better": d.better,
+                                  "delta_vs_pointuv": t.value if t is not None else None,
+                                  "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None})
+        if has_style:
+            st = res.style
+            row["style TV"] = NOT_DEFINED if st is None else f"{st.tv:.3f}"
+            row["rare-style recall"] = (NOT_DEFINED if st is None or st.rare_recall is None else f"{st.rare_recall:.2f}")
+            if st is not None:
+                long_rows.append({"method": k, "metric": "style_tv", "value": st.tv, "n_meshes": len(st.families),
+                                  "samples": st.n})
+                long_rows.append({"method": k, "metric": "rare_style_recall", "value": st.rare_recall,
+                                  "n_meshes": len(st.families), "samples": st.n})
+        wide_rows.append(row)
+    notes = ["Diagnostics beside FID / KID (docs/diagnostics.md): per-mesh means, (N) = meshes that define the value; "
+             "they are not the paper's metrics."]
+    notes += [f"{LABELS[k]}: {EXPLAIN[k]}." for k in names]
+    if has_style:
+        notes += ["style TV: total variation distance between the colour families of the set's main surfaces and the "
+                  "training shapes' styles (0 = same distribution); rare-style recall: the share of textures in the rare "
+                  "families (red, blue, green) over their training share (1 = as often as in training, 0 = never)."]
+    if VS_METHOD in m.methods:
+        notes.append("vs Point-UV: method - Point-UV of the per-mesh values on the meshes both define, with the two-sided "
+                     "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`).")
+    if calib:
+        notes.append("The oracle reference row has the GT textures: its values are the GT's.")
+    return Table("table1b", "Table 1b: diagnostics (seams, part colour, detail, style)", pd.DataFrame(wide_rows),
+                 pd.DataFrame(long_rows), notes)

@@ -1,0 +1,119 @@
+"""The diagnostics in metrics.json, the gate and Table 1b: schema round trip and version-1
+reading, per-diagnostic gate rows (direction, margin, Bonferroni level, exact sign-flip p),
+"not defined" in the table."""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from eval.diagnostics import DIAGNOSTICS
+from eval.schema import Diagnostic, MethodResult, SchemaError, StyleRecord, parse_metrics, to_json
+from harness.regress import Tolerance, compare, diagnostic_tests, gate_table
+
+FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
+IDS = [f"chair/chair_{i:03d}" for i in range(8)]
+BASE = {"seam_jump": 0.03, "part_colour": 0.01, "detail_energy": 0.9, "style_match": 0.5}
+
+
+def _result(shift: dict[str, float] | None = None, drop: tuple[str, ...] = ()) -> MethodResult:
+    shift = shift or {}
+    diags = {}
+    for k, better in DIAGNOSTICS.items():
+        if k in drop:
+            continue
+        per = {sid: BASE[k] + 0.001 * i + shift.get(k, 0.0) for i, sid in enumerate(IDS)}
+        diags[k] = Diagnostic(sum(per.values()) / len(per), per, better, len(per), 1)
+    return MethodResult("x", {}, {}, {}, diagnostics=diags)
+
+
+def _rows(base, cand, tol=Tolerance(n_boot=1000)):
+    rows = compare(base, cand, tol, DIAGNOSTICS, diagnostics=diagnostic_tests(base, cand, tol))
+    return {r.metric: r for r in rows}
+
+
+def test_identical_diagnostics_pass_with_p_one():
+    rows = _rows(_result(), _result())
+    assert set(rows) == set(DIAGNOSTICS)
+    assert all(r.p_value == 1.0 and not r.worse for r in rows.values())
+
+
+def test_each_diagnostic_is_flagged_in_its_worse_direction_only():
+    # 8 meshes: 256 swap patterns, all enumerated; a shift on every mesh gives p = 1/256
+    worse = {"seam_jump": +0.02, "part_colour": +0.02, "detail_energy": -0.2, "style_match": -0.25}
+    for k, d in worse.items():
+        rows = _rows(_result(), _result({k: d}))
+        assert rows[k].worse and rows[k].p_value == pytest.approx(1 / 256), k
+        assert not any(r.worse for m, r in rows.items() if m != k)
+        better = _rows(_result(), _result({k: -d}))[k]
+        assert not better.worse and better.p_value == 1.0
+
+
+def test_diagnostic_margin_and_bonferroni_level():
+    tol = Tolerance(n_boot=1000)
+    rows = _rows(_result(), _result({"seam_jump": 0.9 * tol.abs_seam_jump}))
+    assert not rows["seam_jump"].worse                   # within its margin on every mesh
+    assert all(r.level == pytest.approx(1 - 0.05 / 4) for r in rows.values())
+    # 4 meshes: the smallest p is 1/16 > 0.05 / 4: the gate cannot flag a diagnostic there
+    short = [MethodResult("x", {}, {}, {}, diagnostics={k: Diagnostic(v.value, dict(list(v.per_shape.items())[:4]), v.better, 4, 1)
+                                                       for k, v in r.diagnostics.items()})
+             for r in (_result(), _result({"seam_jump": 0.05}))]
+    assert not _rows(*short)["seam_jump"].worse
+
+
+def test_missing_or_undefined_diagnostics():
+    rows = _rows(_result(), _result(drop=("part_colour",)))
+    assert rows["part_colour"].worse and rows["part_colour"].candidate is None      # missing counts as worse
+    cand = _result({"seam_jump": 0.02})
+    cand.diagnostics["seam_jump"].per_shape[IDS[0]] = None                           # not defined on one mesh
+    base, c = _result(), cand
+    d, p = diagnostic_tests(base, c, Tolerance())["seam_jump"]
+    assert p == pytest.approx(1 / 128)                                               # 7 common meshes
+    table = gate_table(list(_rows(base, c).values()))
+    assert "seam jump (diagnostic)" in set(table["metric"]) and "WORSE" in set(table["verdict"])
+
+
+def _with_diagnostics():
+    m = parse_metrics(json.loads(FIXTURE.read_text()))
+    ids = [i for v in m.dataset.test_ids.values() for i in v]
+    for j, (name, res) in enumerate(m.methods.items()):
+        per = {sid: 0.02 + 0.01 * j + 0.001 * i for i, sid in enumerate(ids)}
+        res.diagnostics = {"seam_jump": Diagnostic(sum(per.values()) / len(per), per, "lower", len(per), 1),
+                           "part_colour": Diagnostic(None, {sid: None for sid in ids}, "lower", 0, 1)}
+        res.style = StyleRecord({ids[0]: ["white"]}, {"white": 1.0}, {"white": 0.5, "red": 0.5}, 0.5, 0.0, 1)
+    return m
+
+
+def test_schema_round_trip_and_version_one_reads_without_diagnostics():
+    m = _with_diagnostics()
+    back = parse_metrics(json.loads(json.dumps(to_json(m))))
+    assert back.methods["pointuv"].diagnostics["seam_jump"].per_shape == m.methods["pointuv"].diagnostics["seam_jump"].per_shape
+    assert back.methods["pointuv"].diagnostics["part_colour"].value is None
+    old = json.loads(FIXTURE.read_text())
+    old["schema_version"] = 1
+    assert parse_metrics(old).methods["pointuv"].diagnostics == {}
+    bad = to_json(m)
+    bad["methods"]["pointuv"]["diagnostics"]["seam_jump"]["per_shape"]["chair/chair_000"] = float("nan")
+    with pytest.raises(SchemaError, match="diagnostics.seam_jump: a value is not finite"):
+        parse_metrics(bad)
+
+
+def test_table_1b_prints_not_defined_and_paired_p():
+    from harness.report_diagnostics import diagnostics_table
+
+    m = _with_diagnostics()
+    t = diagnostics_table(m)
+    text = t.wide.to_string()
+    assert "nan" not in text.lower()
+    row = t.wide[t.wide["method"] == t.wide["method"].iloc[1]].iloc[0]
+    assert row["part colour"] == "not defined"
+    # every mesh is 0.01 above Point-UV (or below): the sign-flip p is the exact floor 2 / 2^6
+    assert row["seam jump vs Point-UV: Δ, p"].startswith(("+0.0100", "-0.0100"))
+    assert "0.031" in row["seam jump vs Point-UV: Δ, p"]
+    assert any("seam jump:" in n for n in t.notes) and any("rare-style recall" in n for n in t.notes)
+    m1 = copy.deepcopy(m)
+    for r in m1.methods.values():
+        r.diagnostics, r.style = {}, None
+    assert diagnostics_table(m1) is None
