@@ -22,6 +22,10 @@ test shape's longest bounding-box side must not exceed `--tolerance` (default
 `DEFAULT_TOLERANCE`, a few times what identical geometry measures from the sampling alone); the
 Hausdorff distance is reported beside it. A mesh beyond it is
 skipped with both numbers: the cameras would not frame it as they frame the test shape.
+
+Each used mesh's seam jump (`eval.seams.mesh_seam_jump`, docs/diagnostics.md: the colour jump
+across its own UV seams and material boundaries; null for a mesh without seams) is recorded
+beside its geometry numbers.
 """
 from __future__ import annotations
 
@@ -34,6 +38,7 @@ import torch
 
 from pointuv.data.mesh import MESH_EXTENSIONS
 from eval.renders import EvalInputError
+from eval.seams import mesh_seam_jump
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
 
 MATCH_RULE = ("a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
@@ -197,7 +202,9 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
             continue
         images = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
         feats.append(np.asarray(extract(quantize(images)), np.float32))
-        used[sid] = {"file": str(path), "chamfer": round(float(chamfer), 6), "hausdorff": round(float(hausdorff), 6)}
+        seam = mesh_seam_jump(mesh)                  # a diagnostic (docs/diagnostics.md); None: no seams
+        used[sid] = {"file": str(path), "chamfer": round(float(chamfer), 6), "hausdorff": round(float(hausdorff), 6),
+                     "seam_jump": seam}
     if len(used) < 2:
         raise EvalInputError(f"{folder}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
                              + ("; ".join(f"{k}: {v}" for k, v in skipped.items()) or "none")

@@ -7,7 +7,8 @@ colours charts independently does not. For every seam edge, `SAMPLES_PER_TEXEL` 
 texel of its longer UV side are taken on the edge (the same 3D points seen from both faces) and
 the texture is read on each side: in an atlas at the covered texel of that side's chart nearest the
 point (`seam_texels`), on a mesh with its own UVs as `pointuv.data.transfer.sample_source`
-reads its material there. The seam jump of a texture is the mean over those
+reads its material one texel inside each face (`inward`: a bilinear read on the seam itself
+would mix in the gutter). The seam jump of a texture is the mean over those
 points of the RGB distance ||c_a - c_b||_2 (colours in [0, 1]; 0 = seamless, at most sqrt(3)).
 Longer seams count in proportion to their length in texels.
 
@@ -210,4 +211,16 @@ def mesh_seam_jump(source, resolution: int | None = None) -> float | None:
     seams = find_seams(source.vertices, source.faces, uv, resolution, face_key=source.face_material)
     if seams.n == 0:
         return None
-    return seam_jump_of(sample_source(source, seams.face_a, seams.bary_a), sample_source(source, seams.face_b, seams.bary_b))
+    corner = uv[np.asarray(source.faces, np.int64)] if uv.ndim == 2 else uv
+    sides = [sample_source(source, f, inward(b, corner[f], resolution))
+             for f, b in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b))]
+    return seam_jump_of(*sides)
+
+
+def inward(bary: np.ndarray, corner_uv: np.ndarray, resolution: int, texels: float = 1.0) -> np.ndarray:
+    """Barycentric weights moved towards the face's centroid by `texels` texels in UV (at most half
+    way), so that a bilinear read stays on the face's side of the seam (not in the gutter)."""
+    p = np.einsum("sk,skc->sc", bary, corner_uv)
+    dist = np.linalg.norm(corner_uv.mean(1) - p, axis=1) * resolution
+    eps = np.minimum(0.5, texels / np.maximum(dist, 1e-12))[:, None]
+    return (1.0 - eps) * bary + eps / 3.0
