@@ -27,7 +27,8 @@ A checkpoint fails when any row of the gate shows, at the one-sided level, a wor
 its margin. The gate (sign-flip rule, the default of `pointuv regress`) has FID and KID rows per
 category and "all" (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exact under
 exchangeability: p(Delta - margin) < 1 - level) and one row per diagnostic (seam jump, part
-colour, detail energy, style match; `harness.regress.diagnostic_tests`, Bonferroni over them).
+colour, detail energy, style match, `harness.regress.diagnostic_tests`; precision, recall,
+density, coverage, `harness.regress.set_metric_tests`; Bonferroni over these rows).
 The bootstrap rule (`--rule bootstrap`: the paired bootstrap's lower bound of the FID / KID
 Delta > margin) is measured beside it on FID / KID.
 
@@ -45,6 +46,7 @@ defaults unless given.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import time
@@ -67,7 +69,8 @@ from harness.compare import subset  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from harness.compare import paired_deltas  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
-from harness.regress import GateRow, Tolerance, compare, diagnostic_tests  # noqa: E402
+from harness.bench import set_metrics  # noqa: E402
+from harness.regress import GATED_DIAGNOSTICS, GateRow, Tolerance, compare, diagnostic_tests, set_metric_tests  # noqa: E402
 from eval.schema import Diagnostic, Estimate, MethodResult  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.train.seeds import derive_seed, string_key  # noqa: E402
@@ -79,7 +82,7 @@ CHART_SHIFT_SIGMA = 0.05
 DAMAGES = ("blend 10 %", "blend 30 %", "blur 1 texel", "blur 2 texels", "chart shifts", "style collapse")
 CASES = ("identical checkpoint", "reseeded identical") + tuple(
     f"{d} ({how})" for d in DAMAGES for how in ("same seeds", "reseeded"))
-GATE_METRICS = ("fid", "kid", *DIAGNOSTICS)
+GATE_METRICS = ("fid", "kid", *GATED_DIAGNOSTICS)
 
 def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_fraction: float):
     """The prepared toy set under work/ (generated and prepared on first use)."""
@@ -198,6 +201,8 @@ def main() -> None:
     ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
     ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
     ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
+    ap.add_argument("--no-bootstrap-rule", action="store_true",
+                    help="measure the gate (sign-flip rule) only, not the paired-bootstrap rule beside it")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -237,13 +242,17 @@ def main() -> None:
             cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d)
             cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d)
         for case, (cand, d) in cands.items():
-            rows = gate(real, base, cand, test_ids, tol)
-            flagged[case].append(any(r.worse for r in rows))
-            for m in ("fid", "kid"):
-                by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
-            delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
+            if not args.no_bootstrap_rule:
+                rows = gate(real, base, cand, test_ids, tol)
+                flagged[case].append(any(r.worse for r in rows))
+                for m in ("fid", "kid"):
+                    by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
+                delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
             flips = gate_sign_flip(real, base, cand, test_ids, tol)
-            diag_rows = compare(diags["none"], diags[d], tol, DIAGNOSTICS, diagnostics=diagnostic_tests(diags["none"], diags[d], tol))
+            b_res, c_res = copy.copy(diags["none"]), copy.copy(diags[d])
+            b_res.set_metrics, c_res.set_metrics = set_metrics(real, base, ids), set_metrics(real, cand, ids)
+            tests = {**diagnostic_tests(b_res, c_res, tol), **set_metric_tests(real, cand, base, ids, tol)}
+            diag_rows = compare(b_res, c_res, tol, GATED_DIAGNOSTICS, diagnostics=tests)
             for r in diag_rows:
                 flips[("-", r.metric)] = r.worse
             flip_flagged[case].append(any(flips.values()))
@@ -254,22 +263,23 @@ def main() -> None:
     print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
           f"oracle generator choosing 1 of {args.draws} camera draws per mesh, protocol {protocol.label} ({args.views} views, {args.render} px)")
     print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), " + ", ".join(
-          f"{m} {tol.margin(m):g}" for m in DIAGNOSTICS) + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
+          f"{m} {tol.margin(m):g}" for m in GATED_DIAGNOSTICS) + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
           f"swap patterns; {args.trials} trials; style collapse to {family!r}")
-    print("rule bootstrap (FID / KID rows only):")
-    print(f"{'case':<34} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
-    for case in CASES:
-        n = len(flagged[case])
-        print(f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
-              f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
+    if not args.no_bootstrap_rule:
+        print("rule bootstrap (FID / KID rows only):")
+        print(f"{'case':<34} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
+        for case in CASES:
+            n = len(flagged[case])
+            print(f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
+                  f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
     print("rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics):")
     print(f"{'case':<34} {'flagged WORSE':>14} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
     for case in CASES:
         n = len(flip_flagged[case])
         print(f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
               + " ".join(f"{sum(flip_by_metric[(case, m)]):>11}" for m in GATE_METRICS))
-    print(f"sign-flip: false-alarm rate (reseeded identical): {np.mean(flip_flagged['reseeded identical']):.2f}; "
-          f"bootstrap: {np.mean(flagged['reseeded identical']):.2f}")
+    print(f"sign-flip: false-alarm rate (reseeded identical): {np.mean(flip_flagged['reseeded identical']):.2f}"
+          + ("" if args.no_bootstrap_rule else f"; bootstrap: {np.mean(flagged['reseeded identical']):.2f}"))
     print("diagnostic means (baseline -> damaged): " + "; ".join(
         f"{d}: " + ", ".join(f"{m} {diags['none'].diagnostics[m].value:.4f}->{diags[d].diagnostics[m].value:.4f}"
                              for m in DIAGNOSTICS if m in diags[d].diagnostics) for d in DAMAGES))

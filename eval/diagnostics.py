@@ -32,13 +32,22 @@ from pointuv.data.toy_parts import load_toy_parts
 # name -> which direction is better; the gate flags the other one
 DIAGNOSTICS = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
 TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
+# set-level diagnostics of the Inception features (`eval.prdc`): all higher-is-better
+SET_METRICS = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
 LABELS = {"seam_jump": "seam jump", "part_colour": "part colour", "detail_energy": "detail energy",
-          "style_match": "style match"}
+          "style_match": "style match", "precision": "precision", "recall": "recall", "density": "density",
+          "coverage": "coverage"}
 EXPLAIN = {
     "seam_jump": "mean RGB distance between the two sides of every UV seam at the same surface point (GT ~0; lower is better)",
     "part_colour": "mean distance of each part's per-chart mean colour from the part's mean, toy set (GT ~0; lower is better)",
     "detail_energy": "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)",
     "style_match": "share of samples whose main surface is in the GT's colour family, toy set (GT 1; higher is better)",
+    "precision": "share of generated renders inside the k = 3 nearest-neighbour ball of some real render, Inception "
+                 "features (Kynkaanniemi et al. 2019; low = bad samples)",
+    "recall": "share of real renders inside the k = 3 ball of some generated render (low = collapsed)",
+    "density": "real k = 5 balls holding a generated render, on average, over k (Naeem et al. 2020; 1 for the same "
+               "distribution)",
+    "coverage": "share of real renders whose k = 5 ball holds a generated render (Naeem et al. 2020; low = collapsed)",
 }
 
 

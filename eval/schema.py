@@ -149,6 +149,24 @@ class StyleRecord:
 
 
 @dataclass
+class SetMetric:
+    """A diagnostic of a whole generated set against the real set: precision, recall, density,
+    coverage of the Inception features (`eval.prdc`, `eval.diagnostics.SET_METRICS`).
+
+    Attributes:
+        value: the metric; None when the sets are too small for its k-NN radii ("not defined").
+        better: which direction is better.
+        n_meshes, n_real, n_fake: meshes and feature rows it was measured on.
+    """
+
+    value: float | None
+    better: Literal["lower", "higher"]
+    n_meshes: int
+    n_real: int
+    n_fake: int
+
+
+@dataclass
 class MethodResult:
     """Everything measured for one method or ablation variant."""
 
@@ -162,6 +180,7 @@ class MethodResult:
     role: Literal["comparison", "ablation", "reference"] | None = None   # None: the registry's role
     diagnostics: dict[str, Diagnostic] = field(default_factory=dict)   # name -> per-mesh diagnostic (schema 2)
     style: StyleRecord | None = None  # style coverage (toy shapes; schema 2)
+    set_metrics: dict[str, SetMetric] = field(default_factory=dict)   # precision / recall / density / coverage (schema 2)
 
 
 @dataclass

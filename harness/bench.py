@@ -570,6 +570,7 @@ class Bench:
             methods.update({s.name: self.calibration_result(s, test_ids, real, fakes[s.name]) for s in calib})
             for name, res in methods.items():
                 res.diagnostics, res.style = self.diagnostic_records(diags[name], all_ids)
+                res.set_metrics = set_metrics(real, fakes[name], all_ids)
             sw = None
             if sweep:
                 cat = "all" if len(test_ids) > 1 else next(iter(test_ids))
@@ -616,6 +617,17 @@ class Bench:
             notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
                          "that category's test shapes, and over all test shapes ('all')")
         return notes
+
+
+def set_metrics(real, fake, ids: list[str]) -> dict:
+    """Precision / recall / density / coverage (`eval.prdc`) of a set's feature rows on `ids`."""
+    from eval.diagnostics import SET_METRICS
+    from eval.prdc import prdc
+    from eval.schema import SetMetric
+
+    r, f = real.subset(ids), fake.subset(ids)
+    res = prdc(r.features, f.features)
+    return {k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in SET_METRICS.items()}
 
 
 # --------------------------------------------------------------------------- CLI

@@ -29,7 +29,10 @@ match; docs/diagnostics.md) are per-mesh means like LPIPS and are decided by the
 of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
 (`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): p of "the mean
 worsening exceeds the margin". Together they
-spend the gate's 1 - `bench.gate_level`: each of the k diagnostic rows is worse at
+spend the gate's 1 - `bench.gate_level` with the set-level diagnostics precision, recall, density
+and coverage of the Inception features (`eval.prdc`; decided by their sign-flip test over meshes,
+`eval.bootstrap`-style swaps of the candidate's and the baseline's rows, margin
+`bench.tolerance_abs_prdc`): each of the k diagnostic rows is worse at
 p < (1 - level) / k (Bonferroni), so adding them keeps the family's false-alarm rate at most
 that of one row. A baseline without diagnostics (schema version 1) has no such rows.
 
@@ -53,14 +56,16 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta
-from eval.diagnostics import DIAGNOSTICS, LABELS
+from eval.diagnostics import DIAGNOSTICS, LABELS, SET_METRICS
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
-DIRECTION = {"fid": +1, "kid": +1, "lpips": -1, **{k: (+1 if b == "lower" else -1) for k, b in DIAGNOSTICS.items()}}
-DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *DIAGNOSTICS])
+DIRECTION = {"fid": +1, "kid": +1, "lpips": -1,
+             **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()}}
+GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
+DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *GATED_DIAGNOSTICS])
 RULES = ("bootstrap", "sign-flip")
 
 
@@ -86,13 +91,14 @@ class Tolerance:
     abs_part_colour: float = 0.005
     abs_detail_energy: float = 0.05
     abs_style_match: float = 0.1
+    abs_prdc: float = 0.05
     level: float = 0.95
     n_boot: int = 1000
     seed: int = 0
     sigma: float = 1.0
 
     def margin(self, metric: str) -> float:
-        return getattr(self, f"abs_{metric}")
+        return self.abs_prdc if metric in SET_METRICS else getattr(self, f"abs_{metric}")
 
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
@@ -104,7 +110,8 @@ class Tolerance:
                    abs_lpips=bench_cfg.tolerance_abs_lpips, abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
                    abs_part_colour=bench_cfg.tolerance_abs_part_colour,
                    abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
-                   abs_style_match=bench_cfg.tolerance_abs_style_match, level=bench_cfg.gate_level,
+                   abs_style_match=bench_cfg.tolerance_abs_style_match, abs_prdc=bench_cfg.tolerance_abs_prdc,
+                   level=bench_cfg.gate_level,
                    n_boot=bench_cfg.gate_bootstrap, seed=int(seed),
                    sigma=bench_cfg.tolerance_sigma if sigma is None else sigma)
 
@@ -152,7 +159,7 @@ class GateRow:
 
     @property
     def diagnostic(self) -> bool:
-        return self.metric in DIAGNOSTICS
+        return self.metric in GATED_DIAGNOSTICS
 
     @property
     def worse(self) -> bool:
@@ -198,17 +205,34 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     if "lpips" in metrics and baseline.lpips is not None:
         c = candidate.lpips.mean if candidate.lpips is not None else None
         rows.append(row("-", "lpips", baseline.lpips.mean, c))
-    names = [k for k in DIAGNOSTICS if k in metrics and k in baseline.diagnostics
-             and baseline.diagnostics[k].value is not None]
+    def of(res: MethodResult, k: str):
+        rec = res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
+        return rec.value if rec is not None else None
+
+    names = [k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None]
     # the diagnostic rows share 1 - level (Bonferroni)
     level = 1.0 - (1.0 - tol.level) / max(len(names), 1)
     for k in names:
-        b = Estimate(baseline.diagnostics[k].value)
-        cd = candidate.diagnostics.get(k)
-        c = Estimate(cd.value) if cd is not None and cd.value is not None else None
+        c = of(candidate, k)
         d, p = (diagnostics or {}).get(k, (None, None)) if c is not None else (None, None)
-        rows.append(GateRow("-", k, b, c, tol.margin(k), d, level, p if d is not None else None))
+        rows.append(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k),
+                            d, level, p))
     return rows
+
+
+def set_metric_tests(real, fake, base_fake, ids: list[str], tol: Tolerance) -> dict[str, tuple[None, float | None]]:
+    """name -> (None, sign-flip p of "the candidate is worse beyond the margin") of precision,
+    recall, density and coverage (`eval.prdc.sign_flip_prdc`: swap the candidate's and the
+    baseline's rows per mesh, the real set fixed) on the meshes `ids`; p None where a metric is
+    not defined (too few rows)."""
+    from eval.prdc import sign_flip_prdc
+    from harness.compare import subset
+
+    r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
+    # A = baseline, B = candidate: Delta = baseline - candidate, positive when the candidate is worse
+    tests = sign_flip_prdc(r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot,
+                           seed=tol.seed)
+    return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in SET_METRICS}
 
 
 def diagnostic_tests(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
@@ -252,7 +276,9 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
             "category": r.category, "metric": label,
             "baseline": fmt(r.baseline, scale, digits),
             "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
-            "cand - base [95% CI]": fmt_delta(r.delta, scale, digits) if r.paired else "unpaired",
+            "cand - base [95% CI]": (fmt_delta(r.delta, scale, digits) if r.paired else
+                                     f"{r.candidate.value - r.baseline.value:+.{digits}f} (permutation)"
+                                     if r.p_value is not None and r.candidate is not None else "unpaired"),
             "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
             "allowed": f"{r.allowed * scale:.{digits}f}",
             **({"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
@@ -308,7 +334,7 @@ class Verdict:
     def render(self) -> str:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
-        unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired]
+        unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
         rule = (f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
                 f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
                 if any(r.p_value is not None for r in self.rows) else
@@ -425,6 +451,10 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
     fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
     test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
     res = bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
+    if any(m in SET_METRICS for m in metrics) and entry.set_metrics:
+        from harness.bench import set_metrics
+
+        res.set_metrics = set_metrics(real, fake, ids)
     if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
         per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
         res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
@@ -511,6 +541,13 @@ def regress(args: argparse.Namespace) -> Verdict:
         p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
                                       baseline.dataset.test_ids, tol, baseline.protocol.spec)
     diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
+    if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
+        from harness.compare import kept_rows
+
+        kept = kept_rows(args.baseline, baseline, args.method)
+        if kept is not None:
+            ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+            diag.update(set_metric_tests(real, fake, kept[1], ids, tol))
     rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     if args.out is not None:
         from pointuv.io import atomic_write_json

@@ -337,12 +337,12 @@ def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
 
 
 def all_tables(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None,
-               flips: dict | None = None, sweep_flips: dict | None = None) -> list[Table]:
+               flips: dict | None = None, sweep_flips: dict | None = None, set_flips: dict | None = None) -> list[Table]:
     """Every table; `flips` (`paired_tests`) adds the sign-flip p-values to Tables 1 and 2,
     `sweep_flips` (method -> SignFlip vs the configured t_c) to the sweep table."""
     from harness.report_diagnostics import diagnostics_table
 
-    tables = [table1(m, published, deltas, flips), table2(m, published, deltas, flips), diagnostics_table(m),
+    tables = [table1(m, published, deltas, flips), table2(m, published, deltas, flips), diagnostics_table(m, set_flips),
               table3(m, published)]
     return [t for t in tables if t is not None] + [
         t for t in (sweep_table(m, sweep_flips), speed_table(m, published)) if t is not None]
@@ -452,7 +452,9 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
         flips, sweep_flips = paired_tests(metrics_path, m) if deltas is not None else ({}, {})
     except CompareError as e:
         raise CompareError(f"report of {metrics_path}: {e}") from None
-    tables = all_tables(m, pub, deltas, flips, sweep_flips)
+    from harness.report_diagnostics import set_metric_flips
+
+    tables = all_tables(m, pub, deltas, flips, sweep_flips, set_metric_flips(metrics_path, m) if deltas is not None else None)
     for t in tables:
         files += write_table(t, m, out)
     figures: dict[str, Path] = {}

@@ -2,7 +2,8 @@
 
 One column per diagnostic the run measured (mean over the meshes that define it, and the
 two-sided sign-flip p of the per-mesh difference to Point-UV over the meshes both define,
-`eval.bootstrap.sign_flip_mean`), and the style coverage of the set (total variation distance
+`eval.bootstrap.sign_flip_mean`), precision / recall / density / coverage of the Inception
+features (`eval.prdc`, p from swapping whole meshes' rows), and the style coverage of the set (total variation distance
 of the main-surface colour families to the training shapes', rare-style recall). A value that
 is not defined prints as "not defined"; a p-value needs two common meshes.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import pandas as pd
 
 from eval.bootstrap import sign_flip_mean
-from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS
+from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS, SET_METRICS
 from eval.paper import ordered
 from eval.schema import MetricsFile
 from harness.report_rows import VS_METHOD, calibration_rows, row_label, row_role
@@ -34,20 +35,52 @@ def diagnostic_vs(m: MetricsFile, name: str, method: str):
     return sign_flip_mean({i: a[i] for i in ids}, {i: b[i] for i in ids}, n, m.seeds.bootstrap)
 
 
+def set_metric_flips(metrics_path, m: MetricsFile) -> dict:
+    """method -> {set metric: `SignFlip` of method - Point-UV} (`eval.prdc.sign_flip_prdc` on the
+    run's kept feature rows, all test meshes); {} without Point-UV or kept rows."""
+    from eval.prdc import sign_flip_prdc
+    from harness.compare import kept_rows, subset
+
+    if VS_METHOD not in m.methods or not m.methods[VS_METHOD].set_metrics:
+        return {}
+    ref = kept_rows(metrics_path, m, VS_METHOD)
+    if ref is None:
+        return {}
+    ids = [i for v in m.dataset.test_ids.values() for i in v]
+    if len(ids) < 2:
+        return {}
+    real, base = subset(ref[0], ids), subset(ref[1], ids)
+    n = max(int(m.config.get("eval", {}).get("bootstrap", 1000)), 1)
+    out = {}
+    for k, res in m.methods.items():
+        if k == VS_METHOD or not res.set_metrics or res.features is None:
+            continue
+        rows = kept_rows(metrics_path, m, k)
+        if rows is None:
+            continue
+        f = subset(rows[1], ids)
+        out[k] = sign_flip_prdc(real.features, real.groups, f.features, f.groups, base.features, base.groups, n_perm=n,
+                                seed=m.seeds.bootstrap)
+    return out
+
+
 def _p(t) -> str:
     from harness.compare import fmt_p
 
     return fmt_p(t.p_two_sided())
 
 
-def diagnostics_table(m: MetricsFile):
-    """Table 1b, or None when no row of the run has diagnostics (e.g. a schema-1 file)."""
+def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
+    """Table 1b, or None when no row of the run has diagnostics (e.g. a schema-1 file);
+    `set_flips` (`set_metric_flips`) adds the p-values of the set-level metrics."""
     from harness.report import Table
 
     names = [k for k in DIAGNOSTICS if any(k in r.diagnostics for r in m.methods.values())]
+    set_names = [k for k in SET_METRICS if any(k in r.set_metrics for r in m.methods.values())]
     has_style = any(r.style is not None for r in m.methods.values())
-    if not names and not has_style:
+    if not names and not has_style and not set_names:
         return None
+    set_flips = set_flips or {}
     calib = calibration_rows(m)
     rows_of = [k for k in m.methods if k not in calib]
     methods = ordered([k for k in rows_of if row_role(m, k) in ROLE_ORDER], [VS_METHOD]) + calib
@@ -68,6 +101,19 @@ def diagnostics_table(m: MetricsFile):
                                   "samples": d.samples, "better": d.better,
                                   "delta_vs_pointuv": t.value if t is not None else None,
                                   "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None})
+        for name in set_names:
+            sm = res.set_metrics.get(name)
+            row[LABELS[name]] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.3f}"
+            if set_flips:
+                t = (set_flips.get(k) or {}).get(name)
+                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = ("(itself)" if k == VS_METHOD else "-" if t is None
+                                                            else f"{t.value:+.3f}, {_p(t)}")
+            if sm is not None:
+                t = (set_flips.get(k) or {}).get(name)
+                long_rows.append({"method": k, "metric": name, "value": sm.value, "n_meshes": sm.n_meshes,
+                                  "n_real": sm.n_real, "n_fake": sm.n_fake, "better": sm.better,
+                                  "delta_vs_pointuv": t.value if t is not None else None,
+                                  "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None})
         if has_style:
             st = res.style
             row["style TV"] = NOT_DEFINED if st is None else f"{st.tv:.3f}"
@@ -80,14 +126,15 @@ def diagnostics_table(m: MetricsFile):
         wide_rows.append(row)
     notes = ["Diagnostics beside FID / KID (docs/diagnostics.md): per-mesh means, (N) = meshes that define the value; "
              "they are not the paper's metrics."]
-    notes += [f"{LABELS[k]}: {EXPLAIN[k]}." for k in names]
+    notes += [f"{LABELS[k]}: {EXPLAIN[k]}." for k in names + set_names]
     if has_style:
         notes += ["style TV: total variation distance between the colour families of the set's main surfaces and the "
                   "training shapes' styles (0 = same distribution); rare-style recall: the share of textures in the rare "
                   "families (red, blue, green) over their training share (1 = as often as in training, 0 = never)."]
     if VS_METHOD in m.methods:
         notes.append("vs Point-UV: method - Point-UV of the per-mesh values on the meshes both define, with the two-sided "
-                     "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`).")
+                     "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`); for precision, "
+                     "recall, density and coverage the test swaps whole meshes' feature rows (`eval.prdc.sign_flip_prdc`).")
     if calib:
         notes.append("The oracle reference row has the GT textures: its values are the GT's.")
     return Table("table1b", "Table 1b: diagnostics (seams, part colour, detail, style)", pd.DataFrame(wide_rows),
