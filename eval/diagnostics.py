@@ -26,6 +26,7 @@ import torch
 from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
 from eval.toy_diagnostics import (ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
                                   part_colour_spread)
+from pointuv.data.atlas import rasterize
 from pointuv.data.shape import PreparedShape
 from pointuv.data.toy_parts import load_toy_parts
 
@@ -83,8 +84,9 @@ def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
     """
     r = shape.resolution
     parts = load_toy_parts(shape.root, len(shape.faces))
-    layout = ToyLayout.of(shape.uv, shape.faces, r, parts) if parts is not None else None
-    return MeshGeometry(seam_texels(shape.vertices, shape.faces, shape.uv, r), layout,
+    raster = rasterize(shape.uv, shape.faces, r)              # one rasterisation for both
+    layout = ToyLayout.of(shape.uv, shape.faces, r, parts, raster) if parts is not None else None
+    return MeshGeometry(seam_texels(shape.vertices, shape.faces, shape.uv, r, raster), layout,
                         detail_energy(layout, shape.texture) if layout is not None else 0.0)
 
 

@@ -137,10 +137,11 @@ class SeamTexels:
         return int(len(self.a))
 
 
-def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolution: int) -> SeamTexels:
+def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolution: int, raster=None) -> SeamTexels:
     """For every seam sample of a prepared atlas (`seams_of_atlas`), the covered texel of each
     side's chart whose centre is nearest the sample's UV there (texels are assigned to faces by
-    `pointuv.data.atlas.rasterize`, charts are the faces connected through shared vertices).
+    `pointuv.data.atlas.rasterize`, charts are the faces connected through shared vertices;
+    `raster`: the atlas's rasterisation when the caller has it).
 
     Reading covered texels (not a bilinear mix with the gutter) keeps what lies outside the
     charts, which a method may fill with anything, out of the measure."""
@@ -154,7 +155,7 @@ def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolut
     if seams.n == 0:
         return SeamTexels(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64))
     r = int(resolution)
-    raster = rasterize(uv, faces, r)
+    raster = rasterize(uv, faces, r) if raster is None else raster
     chart_of_face = face_charts(faces, len(uv))
     texel_chart = chart_of_face[raster.face]
     centres = np.stack([(raster.texel[:, 1] + 0.5) / r, 1.0 - (raster.texel[:, 0] + 0.5) / r], 1)

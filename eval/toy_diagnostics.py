@@ -74,9 +74,10 @@ class ToyLayout:
     patterned: np.ndarray
 
     @classmethod
-    def of(cls, uv: np.ndarray, faces: np.ndarray, resolution: int, parts: ToyParts) -> "ToyLayout":
+    def of(cls, uv: np.ndarray, faces: np.ndarray, resolution: int, parts: ToyParts, raster=None) -> "ToyLayout":
+        """The layout of an atlas (`raster`: its `pointuv.data.atlas.rasterize`, when the caller has it)."""
         r = int(resolution)
-        raster = rasterize(uv, faces, r)
+        raster = rasterize(uv, faces, r) if raster is None else raster
         chart_of_face = face_charts(faces, len(uv))
         part = parts.face_part[raster.face]
         chart = chart_of_face[raster.face]
@@ -120,8 +121,11 @@ def detail_energy(layout: ToyLayout, texture: np.ndarray) -> float:
     """Summed squared discrete Laplacian (RGB) over the interior texels of patterned parts."""
     img = np.asarray(texture, np.float64)
     sel = layout.interior & layout.patterned[layout.part]
-    t, nb = layout.texel[sel], layout.neighbours[sel]
-    lap = img[t[:, 0], t[:, 1]] - img[nb[..., 0], nb[..., 1]].mean(axis=1)
+    t = layout.texel[sel]
+    # the 4-neighbour mean over the whole image (interior texels have all 4 neighbours inside it)
+    pad = np.pad(img, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    mean4 = 0.25 * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
+    lap = img[t[:, 0], t[:, 1]] - mean4[t[:, 0], t[:, 1]]
     return float((lap**2).sum())
 
 
