@@ -258,6 +258,8 @@ def main() -> None:
             flip_flagged[case].append(any(flips.values()))
             for m in GATE_METRICS:
                 flip_by_metric[(case, m)].append(any(w for (_, mm), w in flips.items() if mm == m))
+        print(f"trial {t}: flagged " + ", ".join(f"{c} [{' '.join(m for m in GATE_METRICS if flip_by_metric[(c, m)][-1])}]"
+                                                   for c in CASES if flip_flagged[c][-1]), file=sys.stderr, flush=True)
     t_trials = time.perf_counter() - t1
 
     print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
