@@ -41,6 +41,7 @@ from PIL import Image  # noqa: E402
 
 from eval.api import ViewLookup, fake_features  # noqa: E402
 from eval.diagnostics import mesh_diagnostics, mesh_geometry  # noqa: E402
+from eval.prdc import prdc  # noqa: E402
 from eval.features import InceptionFeatures  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
@@ -188,14 +189,21 @@ def main(argv=None) -> int:
         objs = [write_obj(s, tmp / "objs") for s in shapes]
         shapes = [with_toy_parts(s, tmp / "toy" / str(i)) for i, s in enumerate(shapes)]
         (tmp / "cache").mkdir()
+        feats: dict[int, np.ndarray] = {}
         for _ in range(args.repeats):                          # repeats outermost: load drifts hit every stage
             for i, (s, obj) in enumerate(zip(shapes, objs)):
                 clock.mesh = i
                 resized = ours(s, protocol, net, clock, tmp / "cache")
                 naive(s, obj, protocol, net, clock, tmp / "png")
-                clock("inception", net.from_resized, resized)
+                feats[i] = np.asarray(clock("inception", net.from_resized, resized), np.float64)
                 diagnostics(s, clock)
 
+        # precision / recall / density / coverage of the meshes' rows against themselves plus noise
+        rows = np.concatenate([feats[i] for i in sorted(feats)])
+        other = rows + np.random.default_rng(0).normal(0, rows.std(), rows.shape)
+        clock.mesh = 0
+        for _ in range(args.repeats):
+            clock("prdc", prdc, rows, other)
         # the API end to end with G-buffers cached and new textures (features are not cached)
         api_cache = tmp / "api"
         g = torch.Generator().manual_seed(1)
@@ -246,10 +254,10 @@ def main(argv=None) -> int:
           f"naive {nv / inc:.3f}x")
     print(f"eval.api.fake_features per mesh, G-buffers cached: {api_s:.3f} s = {api_s / inc:.3f}x Inception alone "
           "(target: within 1.1x)")
-    dg, dt = m("diagnostics.geometry"), m("diagnostics.texture")
+    dg, dt, pr = m("diagnostics.geometry"), m("diagnostics.texture"), m("prdc") / len(shapes)
     print(f"diagnostics per mesh (same texture, same run): atlas geometry {dg:.4f} s (once per mesh), per texture "
-          f"{dt:.4f} s; first set {(dg + dt) / inc:.3f}x Inception on its {args.views} views, each further texture "
-          f"{dt / inc:.3f}x (limit 0.2x)")
+          f"{dt:.4f} s, precision / recall / density / coverage {pr:.4f} s; one set {(dg + dt + pr) / inc:.3f}x Inception "
+          f"on its {args.views} views, each further set {(dt + pr) / inc:.3f}x (limit 0.2x)")
     ra, py = m("gbuffer1024.raycast"), m("gbuffer1024.pyrender")
     agree = (loss_gb["raycast"].face_id == loss_gb["pyrender"].face_id).float().mean().item()
     print(f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, pyrender {py:.3f} s "
