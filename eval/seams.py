@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from pointuv.data.transfer import bilinear_sample
 
@@ -124,6 +126,17 @@ def seam_jump_of(colour_a: np.ndarray, colour_b: np.ndarray) -> float | None:
     return float(np.linalg.norm(np.asarray(colour_a, np.float64) - np.asarray(colour_b, np.float64), axis=1).mean())
 
 
+def face_charts(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(F,) int64 chart id of every atlas face: faces sharing a vertex index are one chart (the
+    atlas splits vertices at its seams)."""
+    faces = np.asarray(faces, np.int64)
+    f = len(faces)
+    rows = np.repeat(np.arange(f), 3)
+    g = coo_matrix((np.ones(3 * f), (rows, faces.reshape(-1))), shape=(f, num_vertices)).tocsr()
+    _, labels = connected_components(g @ g.T, directed=False)
+    return labels.astype(np.int64)
+
+
 @dataclass(frozen=True)
 class SeamTexels:
     """The covered texels on the two sides of an atlas's seams: (S, 2) int64 (row, col) each,
@@ -148,7 +161,6 @@ def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolut
     from scipy.spatial import cKDTree
 
     from pointuv.data.atlas import rasterize
-    from eval.toy_diagnostics import face_charts
 
     faces = np.asarray(faces, np.int64)
     seams = seams_of_atlas(vertices, faces, uv, resolution)

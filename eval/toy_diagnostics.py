@@ -29,26 +29,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-
+from eval.seams import face_charts
 from pointuv.data.atlas import rasterize
 from pointuv.data.toy_parts import ToyParts
 from pointuv.data.toyset import PALETTE, RARE_COLORS
 
 FAMILIES = tuple(PALETTE)
 FAMILY_RGB = np.array([PALETTE[f][0] for f in FAMILIES], np.float64)
-
-
-def face_charts(faces: np.ndarray, num_vertices: int) -> np.ndarray:
-    """(F,) int64 chart id of every atlas face: faces sharing a vertex index are one chart (the
-    atlas splits vertices at its seams)."""
-    faces = np.asarray(faces, np.int64)
-    f = len(faces)
-    rows = np.repeat(np.arange(f), 3)
-    g = coo_matrix((np.ones(3 * f), (rows, faces.reshape(-1))), shape=(f, num_vertices)).tocsr()
-    _, labels = connected_components(g @ g.T, directed=False)
-    return labels.astype(np.int64)
 
 
 @dataclass(frozen=True)

@@ -135,6 +135,7 @@ class Bench:
         self.lpips_trunk: tuple[str, bool, str | None] | None = None
         self.eval_warnings: set[str] = set()
         self._geometry: dict[str, Any] = {}   # shape id -> `eval.diagnostics.MeshGeometry`
+        self._training_styles: list[str] | None = None
 
     @classmethod
     def prepare(cls, cfg: Config, opts: BenchOptions) -> "Bench":
@@ -431,7 +432,7 @@ class Bench:
         """The style family of every training shape that has a `toy.json` (toy shapes)."""
         from pointuv.data.toy_parts import load_toy_parts
 
-        if not hasattr(self, "_training_styles"):
+        if self._training_styles is None:
             parts = [load_toy_parts(Path(self.dataset.root) / sid) for sid in self.dataset.ids("train")]
             self._training_styles = [p.style for p in parts if p is not None]
         return self._training_styles

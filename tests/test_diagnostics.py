@@ -231,7 +231,7 @@ def test_mean_defined_of_one_mesh_and_of_none():
 def test_recoloured_chart_raises_the_seam_jump(toy):
     """On a real atlas: a texture painted per chart (each chart its own colour) jumps at every
     seam between charts; the GT barely does."""
-    from eval.toy_diagnostics import face_charts
+    from eval.seams import face_charts
 
     _, shapes, _ = toy
     s = shapes[0]
