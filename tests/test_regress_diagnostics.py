@@ -117,3 +117,32 @@ def test_table_1b_prints_not_defined_and_paired_p():
     for r in m1.methods.values():
         r.diagnostics, r.style = {}, None
     assert diagnostics_table(m1) is None
+
+
+def test_set_metric_rows_flag_a_candidate_off_the_real_distribution():
+    """Precision / recall / density / coverage rows: features far from the real ones lose all
+    four (p at the exact floor 1/256 over 8 meshes); the baseline's own rows pass."""
+    import numpy as np
+
+    from eval.feature_sets import FeatureSet
+    from eval.schema import SetMetric
+    from harness.regress import set_metric_tests
+
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.array(IDS), 4)
+    views = np.tile(np.arange(4), len(IDS))
+
+    def fs(x):
+        return FeatureSet(x, groups, views, np.zeros(len(x), np.int64))
+
+    real, base = fs(rng.normal(size=(32, 8))), fs(rng.normal(size=(32, 8)))
+    far = fs(rng.normal(size=(32, 8)) + 6.0)
+    tol = Tolerance(n_boot=1000)
+    same = set_metric_tests(real, base, base, IDS, tol)
+    assert all(p == 1.0 for _, p in same.values())
+    worse = set_metric_tests(real, far, base, IDS, tol)
+    assert all(p == pytest.approx(1 / 256) for _, p in worse.values())
+    b = MethodResult("x", {}, {}, {}, set_metrics={k: SetMetric(0.9, "higher", 8, 32, 32) for k in worse})
+    c = MethodResult("x", {}, {}, {}, set_metrics={k: SetMetric(0.0, "higher", 8, 32, 32) for k in worse})
+    rows = compare(b, c, tol, list(worse), diagnostics=worse)
+    assert len(rows) == 4 and all(r.worse for r in rows)
