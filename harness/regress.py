@@ -327,6 +327,10 @@ class Verdict:
     def failed(self) -> bool:
         return any(r.worse for r in self.rows)
 
+    def _diagnostic_meshes(self, metric: str) -> int | None:
+        rec = self.candidate.diagnostics.get(metric) or self.candidate.set_metrics.get(metric)
+        return rec.n_meshes if rec is not None else None
+
     def _meshes(self, category: str) -> int | None:
         fk = self.candidate.categories.get(category)
         return fk.n_meshes if fk is not None else None
@@ -356,6 +360,12 @@ class Verdict:
         if blind:
             head.append("cannot be flagged at this N (the smallest p the swap patterns allow is not below "
                         f"{1 - t.level:.2g}): " + ", ".join(blind))
+        blind_diag = [f"{LABELS[r.metric]} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})" for r in diag
+                      if r.p_value is not None and (n := self._diagnostic_meshes(r.metric)) is not None
+                      and sign_flip_floor(n, t.n_boot) >= 1.0 - r.level]
+        if blind_diag:
+            head.append(f"diagnostics that cannot be flagged at this N (p never below {1 - diag[0].level:.3g}): "
+                        + ", ".join(blind_diag))
         table = gate_table(self.rows).to_string(index=False)
         tail = (f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
                 f"({', '.join(f'{r.category} {r.metric}' for r in worse)})" if worse
