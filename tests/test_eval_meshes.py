@@ -120,8 +120,9 @@ def test_evaluate_meshes_command(prepared, tmp_path):
     assert float(why.split("Chamfer ")[1].split(",")[0]) > DEFAULT_TOLERANCE
     assert res["skipped"][str(meshes / "notes" / "unrelated.obj")] == "matches no test shape id"
     assert np.isfinite(res["fid"]["value"]) and res["fid"]["value"] >= 0
-    # seam jump: the own-UV mesh carries the GT (small jump); vertex colours have no seams
-    assert 0 <= res["meshes"][a]["seam_jump"] < 0.2 and res["meshes"][b]["seam_jump"] is None
+    # seam jump (its values: tests/test_diagnostics.py): a number for the own-UV mesh, "not
+    # defined" (null) for vertex colours, which have no seams
+    assert 0 <= res["meshes"][a]["seam_jump"] <= 3 ** 0.5 and res["meshes"][b]["seam_jump"] is None
 
 
 def test_too_few_usable_meshes_lists_the_skips(prepared, tmp_path):
