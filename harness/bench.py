@@ -56,7 +56,8 @@ category over that category's test shapes, plus "all". With `--data` and a paper
 the paper's numbers beside the measured ones for ShapeNet.
 
 One concept, the pipeline's orchestration (`Bench`, its stages in order, and the CLI); it is
-over 500 lines because every stage's inputs hash and resume rule sit beside the stage. The work
+over 500 lines because every stage's inputs hash and resume rule sit beside the stage (the
+diagnostics stage included). The work
 of each stage lives elsewhere: `harness.tasks` (picklable jobs), `harness.plan`, `eval.metrics`.
 """
 from __future__ import annotations

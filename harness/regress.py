@@ -41,8 +41,9 @@ with a single test mesh (no resampling possible), or a baseline that keeps no fe
 metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 
-One concept, the gate's decision and its CLI; it is slightly over 500 lines because both
-decision rules and the unpaired fallback are stated here, row by row.
+One concept, the gate's decision and its CLI; it is over 500 lines because both decision
+rules, the unpaired fallback and the diagnostics' rows (with their shared level) are stated
+here, row by row.
 """
 from __future__ import annotations
 
