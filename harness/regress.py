@@ -24,13 +24,26 @@ at toy N raised false alarms on a quarter of reseeded identical runs
 bootstrap bound: minus the upper bound of Delta against the margin `bench.tolerance_abs_lpips`.
 An identical checkpoint gives Delta = 0 in every pattern and replicate and passes.
 
+The diagnostics (`eval.diagnostics.DIAGNOSTICS`: seam jump, part colour, detail energy, style
+match; docs/diagnostics.md) are per-mesh means like LPIPS and are decided by the sign-flip test
+of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
+(`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): p of "the mean
+worsening exceeds the margin". Together they
+spend the gate's 1 - `bench.gate_level` with the set-level diagnostics precision, recall, density
+and coverage of the Inception features (`eval.prdc`; decided by their sign-flip test over meshes,
+`eval.bootstrap`-style swaps of the candidate's and the baseline's rows, margin
+`bench.tolerance_abs_prdc`): each of the k diagnostic rows is worse at
+p < (1 - level) / k (Bonferroni), so adding them keeps the family's false-alarm rate at most
+that of one row. A baseline without diagnostics (schema version 1) has no such rows.
+
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
 metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 
-One concept, the gate's decision and its CLI; it is slightly over 500 lines because both
-decision rules and the unpaired fallback are stated here, row by row.
+One concept, the gate's decision and its CLI; it is over 500 lines because both decision
+rules, the unpaired fallback and the diagnostics' rows (with their shared level) are stated
+here, row by row.
 """
 from __future__ import annotations
 
@@ -44,12 +57,16 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta
+from eval.diagnostics import DIAGNOSTICS, LABELS, SET_METRICS
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
-DIRECTION = {"fid": +1, "kid": +1, "lpips": -1}
+DIRECTION = {"fid": +1, "kid": +1, "lpips": -1,
+             **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()}}
+GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
+DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *GATED_DIAGNOSTICS])
 RULES = ("bootstrap", "sign-flip")
 
 
@@ -71,13 +88,18 @@ class Tolerance:
     abs_fid: float = 1.0
     abs_kid: float = 0.0005
     abs_lpips: float = 0.005
+    abs_seam_jump: float = 0.005
+    abs_part_colour: float = 0.005
+    abs_detail_energy: float = 0.05
+    abs_style_match: float = 0.1
+    abs_prdc: float = 0.05
     level: float = 0.95
     n_boot: int = 1000
     seed: int = 0
     sigma: float = 1.0
 
     def margin(self, metric: str) -> float:
-        return getattr(self, f"abs_{metric}")
+        return self.abs_prdc if metric in SET_METRICS else getattr(self, f"abs_{metric}")
 
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
@@ -86,7 +108,11 @@ class Tolerance:
     @classmethod
     def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
         return cls(abs_fid=bench_cfg.tolerance_abs_fid, abs_kid=bench_cfg.tolerance_abs_kid,
-                   abs_lpips=bench_cfg.tolerance_abs_lpips, level=bench_cfg.gate_level,
+                   abs_lpips=bench_cfg.tolerance_abs_lpips, abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
+                   abs_part_colour=bench_cfg.tolerance_abs_part_colour,
+                   abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
+                   abs_style_match=bench_cfg.tolerance_abs_style_match, abs_prdc=bench_cfg.tolerance_abs_prdc,
+                   level=bench_cfg.gate_level,
                    n_boot=bench_cfg.gate_bootstrap, seed=int(seed),
                    sigma=bench_cfg.tolerance_sigma if sigma is None else sigma)
 
@@ -101,8 +127,8 @@ class GateRow:
         level: confidence of the paired bound.
     """
 
-    category: str                    # category name, "all", or "-" for LPIPS
-    metric: str                      # "fid" | "kid" | "lpips"
+    category: str                    # category name, "all", or "-" for LPIPS and the diagnostics
+    metric: str                      # "fid" | "kid" | "lpips" | a diagnostic (`eval.diagnostics.DIAGNOSTICS`)
     baseline: Estimate
     candidate: Estimate | None       # None: the candidate did not produce it
     allowed: float
@@ -133,6 +159,10 @@ class GateRow:
         return self.delta.lower if DIRECTION[self.metric] > 0 else -self.delta.upper
 
     @property
+    def diagnostic(self) -> bool:
+        return self.metric in GATED_DIAGNOSTICS
+
+    @property
     def worse(self) -> bool:
         if self.p_value is not None and math.isfinite(self.excess):
             return self.p_value < 1.0 - self.level
@@ -142,7 +172,8 @@ class GateRow:
 def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
             metrics: Iterable[str] = ("fid", "kid", "lpips"),
             deltas: dict[tuple[str, str], Delta | None] | None = None,
-            p_values: dict[tuple[str, str], float] | None = None) -> list[GateRow]:
+            p_values: dict[tuple[str, str], float] | None = None,
+            diagnostics: dict[str, tuple[Delta | None, float | None]] | None = None) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
 
     Args:
@@ -150,6 +181,8 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
             a missing or None entry makes that row unpaired.
         p_values: the sign-flip rule's p-values (`sign_flip_p_values`) for the paired rows they
             cover; those rows decide on p < 1 - level instead of the bootstrap bound.
+        diagnostics: name -> (paired Delta, sign-flip p) of each diagnostic (`diagnostic_tests`);
+            a diagnostic the baseline has but this lacks is decided on the point difference.
 
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
@@ -173,7 +206,61 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     if "lpips" in metrics and baseline.lpips is not None:
         c = candidate.lpips.mean if candidate.lpips is not None else None
         rows.append(row("-", "lpips", baseline.lpips.mean, c))
+    def of(res: MethodResult, k: str):
+        rec = res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
+        return rec.value if rec is not None else None
+
+    names = [k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None]
+    # the diagnostic rows share 1 - level (Bonferroni)
+    level = 1.0 - (1.0 - tol.level) / max(len(names), 1)
+    for k in names:
+        c = of(candidate, k)
+        d, p = (diagnostics or {}).get(k, (None, None)) if c is not None else (None, None)
+        rows.append(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k),
+                            d, level, p))
     return rows
+
+
+def set_metric_tests(real, fake, base_fake, ids: list[str], tol: Tolerance) -> dict[str, tuple[None, float | None]]:
+    """name -> (None, sign-flip p of "the candidate is worse beyond the margin") of precision,
+    recall, density and coverage (`eval.prdc.sign_flip_prdc`: swap the candidate's and the
+    baseline's rows per mesh, the real set fixed) on the meshes `ids`; p None where a metric is
+    not defined (too few rows)."""
+    from eval.prdc import sign_flip_prdc
+    from harness.compare import subset
+
+    r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
+    # A = baseline, B = candidate: Delta = baseline - candidate, positive when the candidate is worse
+    tests = sign_flip_prdc(r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot,
+                           seed=tol.seed)
+    return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in SET_METRICS}
+
+
+def diagnostic_tests(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
+                     names: Iterable[str] = tuple(DIAGNOSTICS)) -> dict[str, tuple[Delta | None, float | None]]:
+    """name -> (paired candidate - baseline Delta, sign-flip p of "worse beyond the margin") of
+    each diagnostic both define on at least 2 common meshes (meshes where either value is not
+    defined are left out); (None, None) otherwise."""
+    from eval.bootstrap import paired_delta_mean, sign_flip_mean
+
+    out = {}
+    for k in names:
+        b, c = baseline.diagnostics.get(k), candidate.diagnostics.get(k)
+        if b is None or c is None:
+            continue
+        ids = sorted(i for i in set(b.per_shape) & set(c.per_shape)
+                     if b.per_shape[i] is not None and c.per_shape[i] is not None)
+        if len(ids) < 2:
+            out[k] = (None, None)
+            continue
+        vb, vc = {i: b.per_shape[i] for i in ids}, {i: c.per_shape[i] for i in ids}
+        d = paired_delta_mean(vc, vb, tol.n_boot, tol.seed, tol.level)
+        # the worsening per mesh minus the margin, sign-flipped: exact for "mean worsening <= margin"
+        # when the per-mesh worsenings are symmetric about the margin
+        sign, m = DIRECTION[k], tol.margin(k)
+        excess = {i: sign * (vc[i] - vb[i]) - m for i in ids}
+        out[k] = (d, sign_flip_mean(excess, {i: 0.0 for i in ids}, tol.n_boot, tol.seed).p_worse())
+    return out
 
 
 def gate_table(rows: list[GateRow]) -> pd.DataFrame:
@@ -183,13 +270,16 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
 
     out = []
     for r in rows:
-        scale, label, digits = (KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else (1.0, r.metric.upper(), 3)
+        scale, label, digits = ((KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else
+                                (1.0, f"{LABELS[r.metric]} (diagnostic)", 4) if r.diagnostic else (1.0, r.metric.upper(), 3))
         bound = r.bound
         out.append({
             "category": r.category, "metric": label,
             "baseline": fmt(r.baseline, scale, digits),
             "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
-            "cand - base [95% CI]": fmt_delta(r.delta, scale, digits) if r.paired else "unpaired",
+            "cand - base [95% CI]": (fmt_delta(r.delta, scale, digits) if r.paired else
+                                     f"{r.candidate.value - r.baseline.value:+.{digits}f} (permutation)"
+                                     if r.p_value is not None and r.candidate is not None else "unpaired"),
             "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
             "allowed": f"{r.allowed * scale:.{digits}f}",
             **({"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
@@ -238,6 +328,10 @@ class Verdict:
     def failed(self) -> bool:
         return any(r.worse for r in self.rows)
 
+    def _diagnostic_meshes(self, metric: str) -> int | None:
+        rec = self.candidate.diagnostics.get(metric) or self.candidate.set_metrics.get(metric)
+        return rec.n_meshes if rec is not None else None
+
     def _meshes(self, category: str) -> int | None:
         fk = self.candidate.categories.get(category)
         return fk.n_meshes if fk is not None else None
@@ -245,7 +339,7 @@ class Verdict:
     def render(self) -> str:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
-        unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired]
+        unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
         rule = (f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
                 f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
                 if any(r.p_value is not None for r in self.rows) else
@@ -253,6 +347,11 @@ class Verdict:
                 f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin")
         head = [f"regress {self.method} against {self.baseline}",
                 f"protocol {self.protocol}; worse when {rule} (FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
+        diag = [r for r in self.rows if r.diagnostic]
+        if diag:
+            head.append(f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
+                        f"p < {1 - diag[0].level:.3g} (1 - level shared by the {len(diag)} rows) that they are worse beyond "
+                        "the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")")
         if unpaired:
             head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
                         + ", ".join(unpaired))
@@ -262,6 +361,12 @@ class Verdict:
         if blind:
             head.append("cannot be flagged at this N (the smallest p the swap patterns allow is not below "
                         f"{1 - t.level:.2g}): " + ", ".join(blind))
+        blind_diag = [f"{LABELS[r.metric]} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})" for r in diag
+                      if r.p_value is not None and (n := self._diagnostic_meshes(r.metric)) is not None
+                      and sign_flip_floor(n, t.n_boot) >= 1.0 - r.level]
+        if blind_diag:
+            head.append(f"diagnostics that cannot be flagged at this N (p never below {1 - diag[0].level:.3g}): "
+                        + ", ".join(blind_diag))
         table = gate_table(self.rows).to_string(index=False)
         tail = (f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
                 f"({', '.join(f'{r.category} {r.metric}' for r in worse)})" if worse
@@ -356,7 +461,15 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
     real, _ = bench.features("real", ids, 1, checksum)
     fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
     test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
-    return bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips), real, fake
+    res = bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
+    if any(m in SET_METRICS for m in metrics) and entry.set_metrics:
+        from harness.bench import set_metrics
+
+        res.set_metrics = set_metrics(real, fake, ids)
+    if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
+        per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
+        res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
+    return res, real, fake
 
 
 # --------------------------------------------------------------------------- CLI
@@ -379,7 +492,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, default=None,
                    help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)")
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
-    p.add_argument("--metrics", default="fid,kid,lpips", help="comma-separated metrics to gate on")
+    p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
     p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
     p.add_argument("--rule", choices=RULES, default="sign-flip",
                    help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
@@ -438,7 +551,15 @@ def regress(args: argparse.Namespace) -> Verdict:
 
         p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
                                       baseline.dataset.test_ids, tol, baseline.protocol.spec)
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
+    diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
+    if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
+        from harness.compare import kept_rows
+
+        kept = kept_rows(args.baseline, baseline, args.method)
+        if kept is not None:
+            ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+            diag.update(set_metric_tests(real, fake, kept[1], ids, tol))
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     if args.out is not None:
         from pointuv.io import atomic_write_json
         import dataclasses
