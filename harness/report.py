@@ -46,7 +46,7 @@ import yaml
 from harness import report_figures as rf
 from eval.bootstrap import paired_delta_mean, sign_flip_mean
 from harness.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
-from harness.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
+from harness.report_rows import (ALPHA, Table, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
                               calibration_rows, delta_rows, paper_only_rows, row_label, row_role,
                               worse_than_mean_colour)
 from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TABLE1_ORDER, TABLE2_ORDER,
@@ -90,17 +90,6 @@ def paper_comparable(m: MetricsFile, category: str) -> bool:
 
 
 # --------------------------------------------------------------------------- tables
-
-
-@dataclass
-class Table:
-    """One report table: a formatted wide frame for reading, a numeric long frame for CSV."""
-
-    name: str                 # file stem: table1, table2, ...
-    title: str
-    wide: pd.DataFrame
-    long: pd.DataFrame
-    notes: list[str] = field(default_factory=list)
 
 
 def _fid_kid_table(m: MetricsFile, published: dict[str, Any], methods: list[str], table: str,

@@ -15,7 +15,7 @@ from eval.bootstrap import sign_flip_mean
 from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS, SET_METRICS
 from eval.paper import ordered
 from eval.schema import MetricsFile
-from harness.report_rows import VS_METHOD, calibration_rows, row_label, row_role
+from harness.report_rows import VS_METHOD, Table, calibration_rows, row_label, row_role
 
 NOT_DEFINED = "not defined"
 ROLE_ORDER = ("comparison", "ablation")
@@ -73,7 +73,6 @@ def _p(t) -> str:
 def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
     """Table 1b, or None when no row of the run has diagnostics (e.g. a schema-1 file);
     `set_flips` (`set_metric_flips`) adds the p-values of the set-level metrics."""
-    from harness.report import Table
 
     names = [k for k in DIAGNOSTICS if any(k in r.diagnostics for r in m.methods.values())]
     set_names = [k for k in SET_METRICS if any(k in r.set_metrics for r in m.methods.values())]

@@ -6,10 +6,25 @@ else the method registry's (`pointuv.methods.registry`).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+import pandas as pd
+
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
 from eval.paper import KID_SCALE, VS_METHOD, ordered
 from eval.schema import MetricsFile
 from pointuv.methods.registry import REFERENCES, label_of, role_of
+
+
+@dataclass
+class Table:
+    """One report table: a formatted wide frame for reading, a numeric long frame for CSV."""
+
+    name: str                 # file stem: table1, table2, ...
+    title: str
+    wide: pd.DataFrame
+    long: pd.DataFrame
+    notes: list[str] = field(default_factory=list)
 
 MEAN_COLOUR = "mean-colour"
 NOISE = "noise"

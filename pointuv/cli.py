@@ -18,7 +18,7 @@ from pointuv.errors import PointUVError, is_user_os_error, os_error_line
 # module paths whose `register(subparsers)` adds subcommands, in `--help` order
 COMMAND_MODULES = [
     "pointuv.data.prepare",
-    "pointuv.data.toyset",
+    "pointuv.data.toyset_command",  # pointuv toyset
     "pointuv.methods.commands",
     "pointuv.interop.commands",
     "harness.bench",

@@ -27,7 +27,6 @@ parts, appearances, file hashes).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import time
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pointuv.config import ToysetConfig, load_config
+from pointuv.config import ToysetConfig
 from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.textured_mesh import write_obj_mtl
 from pointuv.data.transfer import dilate
@@ -395,33 +394,3 @@ def generate_toyset(cfg: ToysetConfig, out: str | Path, progress: bool | None = 
     }
     atomic_write_json(out / TOYSET_MANIFEST, manifest)
     return manifest
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "toyset", help="generate the procedural toy set as textured OBJ files (and optionally prepare it)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter, description=__doc__.split("\n\n")[0],
-    )
-    p.add_argument("--config", default=None, help="YAML config; its toyset and data sections are used (None: built-in defaults)")
-    p.add_argument("--out", required=True, help="folder for the generated meshes")
-    p.add_argument("--prepare-out", default=None, help="also prepare the meshes into this dataset root (None: only generate)")
-    p.add_argument("--workers", type=int, default=None, help="prepare worker processes (None: the config's data.workers)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE", help="config override, repeatable")
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    overrides = list(args.overrides) + ([f"data.workers={args.workers}"] if args.workers is not None else [])
-    cfg = load_config(args.config, overrides)
-    manifest = generate_toyset(cfg.toyset, args.out)
-    print(f"toyset: {len(manifest['shapes'])} meshes ({', '.join(cfg.toyset.categories)}) in {manifest['seconds']:.1f} s -> {args.out}")
-    if args.prepare_out is None:
-        return 0
-    from pointuv.data.prepare import prepare
-
-    summary = prepare(cfg, "meshes", args.out, args.prepare_out, category="all")
-    print(summary.format())
-    return 0 if summary.ok else 1
