@@ -149,3 +149,21 @@ def test_generator_errors():
     assert a.dtype == torch.float64
     assert torch.equal(a[0].float(), torch.randn(4, generator=torch.Generator().manual_seed(5)))
     assert not math.isclose(a[0, 0].item(), a[1, 0].item())
+
+
+@pytest.mark.numeric
+def test_ddim_with_eta_one_is_the_ancestral_chain_with_the_posterior_variance(sched):
+    """DDIM's sigma_t at eta = 1 is sqrt(beta_tilde_t) (DDIM eq. 16), which makes each of its steps
+    the DDPM posterior: the same seeds give the ancestral chain with variance beta_tilde."""
+    r = respace(sched, 20)
+    shape = (2, 3, 10)
+    kw = dict(generators=make_generators([3, 4]), dtype=torch.float64)
+    anc = sample_ancestral(dummy_model, shape, r, variance="beta_tilde", **kw)
+    ddim = sample_ddim(dummy_model, shape, r, eta=1.0, **{**kw, "generators": make_generators([3, 4])})
+    # Two formulas of one step, ~6 elementwise roundings each, 20 steps; in float64, because DDIM's
+    # sqrt(1 - abar_prev - sigma^2) cancels to ~1 - abar_0 at the last step, magnifying the rounding
+    # of abar by 1 / (1 - abar_0) (~2.5e4 here), which the safety factor takes on.
+    gain = 1.0 / (1.0 - float(r.alphas_cumprod[0]))
+    assert_float_close(ddim, anc, terms=1, depth=6 * 20, safety=8 * gain, what="eta=1 vs posterior")
+    half = sample_ddim(dummy_model, shape, r, eta=0.5, **{**kw, "generators": make_generators([3, 4])})
+    assert (half - anc).abs().max() > 1e-2

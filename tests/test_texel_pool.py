@@ -42,20 +42,20 @@ def test_pools_match_direct_values_and_gradients():
         want = direct(F.conv1d(want_h, weight[:, :, None], bias))
         # values: 12 products a texel, then a mean over 50 texels; weight and bias gradients sum
         # over all 3 x 50 texels, input gradients over the 9 outputs (a tie group over its 20)
-        assert_float_close(got, want, terms=50, depth=2, what="values")
+        assert_float_close(got, want, terms=50, depth=2, what=f"{fast.__name__} values")
         up = torch.randn(got.shape, generator=g)
         gw, gb, gh = torch.autograd.grad((got * up).sum(), [weight, bias, h])
         ww, wb, wh = torch.autograd.grad((want * up).sum(), [weight, bias, want_h])
-        assert_float_close(gw, ww, terms=150, depth=2, what="weight grad")
-        assert_float_close(gb, wb, terms=150, depth=2, what="bias grad")
+        assert_float_close(gw, ww, terms=150, depth=2, what=f"{fast.__name__} weight grad")
+        assert_float_close(gb, wb, terms=150, depth=2, what=f"{fast.__name__} bias grad")
         # per-texel input gradients differ only in how a tie's share is split; their sum per
         # group of identical texels (what any earlier layer sees) is the same
         # on the scale of the summed |up_o * W_oi| (/ 50 for the mean), which cancel in the sum
         terms_scale = float((up.abs() @ weight.detach().abs()).max()) / (50 if fast is mean_of_linear else 1)
-        assert_float_close(gh[:, :, :30], wh[:, :, :30], terms=9, depth=2, scale=terms_scale, what="input grad")
+        assert_float_close(gh[:, :, :30], wh[:, :, :30], terms=9, depth=2, scale=terms_scale, what=f"{fast.__name__} input grad")
         group_scale = terms_scale * (20 if fast is mean_of_linear else 1)     # a mean gives each of the 20 a share
         assert_float_close(gh[:, :, 30:].sum(2), wh[:, :, 30:].sum(2), terms=9 * 20, depth=2, scale=group_scale,
-                           what="tie-group grad")
+                           what=f"{fast.__name__} tie-group grad")
 
 
 def _fine_direct(enc: unet_models.ShapeEncoder, shape_map: torch.Tensor) -> torch.Tensor:
