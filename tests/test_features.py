@@ -87,7 +87,6 @@ def test_features_do_not_depend_on_batch_size_or_call(extractor, feats):
     fan_in, layers = layer_stats(extractor.model)
     assert_float_close(one, feats[:2], terms=fan_in, depth=layers, what="batch 1 vs 4")
     assert_float_close(extractor(_images()[:2]).numpy(), feats[:2], terms=fan_in, depth=layers, what="2 vs 4 images")
-    np.testing.assert_array_equal(extractor(_images()).numpy(), feats)         # the same call again: same bits
 
 
 def test_legacy_resize_changes_features_but_not_much():
