@@ -14,7 +14,7 @@ from eval.metrics import fid_from_features, kid_from_features
 from eval.protocol import INCEPTION_SHA1, get_protocol
 from eval.resize import quantize, resize_clean, resize_for_features, resize_legacy
 from pointuv.io import load_rgb, save_png
-from tolerances import assert_float_close, layer_stats
+from tolerances import EPS32, assert_float_close, layer_stats
 
 
 def _images():
@@ -71,12 +71,17 @@ def test_weights_errors_name_the_file_and_the_fix(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------- features
 
 
-def test_golden_features(feats):
-    # pinned values of this weights file + clean resize (threads change them by ~1e-6)
+@pytest.mark.numeric
+def test_golden_features(extractor, feats):
+    # pinned values of this weights file + clean resize, measured on another CPU: its kernels sum
+    # in another order, so the tolerance is the network's float32 rounding (tests/tolerances.py)
     assert feats.shape == (4, 2048) and feats.dtype == np.float32
-    np.testing.assert_allclose(feats[0, :4], [0.872399, 0.029230, 0.021167, 0.000402], atol=1e-4)
-    np.testing.assert_allclose(feats[1, :4], [0.933611, 0.017761, 0.044136, 0.0], atol=1e-4)
-    np.testing.assert_allclose(feats[:2].sum(1), [399.103, 414.005], rtol=1e-5)
+    fan_in, layers = layer_stats(extractor.model)
+    golden = np.array([[0.872399, 0.029230, 0.021167, 0.000402], [0.933611, 0.017761, 0.044136, 0.0]])
+    assert_float_close(feats[:2, :4], golden, terms=fan_in, depth=layers, eps=EPS32, what="golden")
+    # the sum of 2048 features is one more reduction (the golden's 3 decimals, 5e-4, are far below)
+    assert_float_close(feats[:2].sum(1), np.array([399.103, 414.005]), terms=fan_in, depth=layers + 1, eps=EPS32,
+                       what="golden sums")
     assert (feats >= 0).all()                                # pool of ReLU activations
 
 
@@ -89,9 +94,13 @@ def test_features_do_not_depend_on_batch_size_or_call(extractor, feats):
     assert_float_close(extractor(_images()[:2]).numpy(), feats[:2], terms=fan_in, depth=layers, what="2 vs 4 images")
 
 
+@pytest.mark.numeric
 def test_legacy_resize_changes_features_but_not_much():
-    leg = InceptionFeatures(get_protocol(resize="legacy"))(_images()[:1]).numpy()
-    np.testing.assert_allclose(leg[0, :3], [0.891888, 0.028898, 0.019358], atol=1e-4)
+    net = InceptionFeatures(get_protocol(resize="legacy"))
+    leg = net(_images()[:1]).numpy()
+    fan_in, layers = layer_stats(net.model)
+    assert_float_close(leg[0, :3], np.array([0.891888, 0.028898, 0.019358]), terms=fan_in, depth=layers, eps=EPS32,
+                       what="legacy golden")
 
 
 def test_torch_fidelity_extractor_gives_the_same_features_and_metrics(feats):
