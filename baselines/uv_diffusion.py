@@ -20,6 +20,8 @@ from pointuv.data.shape import PreparedShape
 from pointuv.config import apply_overrides
 from pointuv.methods.base import NoOptions
 from pointuv.methods.pointuv import PointUV
+from pointuv.models.unet import FineUNet
+from pointuv.stages.fine import sample_fine
 
 STAGE = "fine"
 WITHOUT_COARSE = {"fine.use_coarse": False, "fine.use_smooth": False}
@@ -56,9 +58,6 @@ class UVDiffusion(PointUV):
         Returns:
             B tensors (3, R_i, R_i) float32 in [0, 1].
         """
-        from pointuv.models.unet import FineUNet
-        from pointuv.stages.fine import sample_fine
-
         net = self.network(models, STAGE)
         if not isinstance(net, FineUNet) or net.use_coarse or net.use_smooth:
             raise TypeError(f"{self.variant}: stage {STAGE!r} expects a FineUNet without coarse / smooth inputs, got {_describe(net)}")

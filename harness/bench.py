@@ -72,12 +72,20 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
+import yaml
+from tqdm.auto import tqdm
+
 from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
 from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
 from eval.cache import EvalCache
+from eval.calibration import FOOTNOTES, oracle_protocol
+from eval.extraction import fake_features, lpips_diversity, real_features
+from eval.feature_sets import FeatureSet, compute_metrics, estimate
 from eval.features import inception_weights_sha1
 from eval.protocol import protocol_from_config
+from eval.renders import fake_texture, real_texture, render_views
+from eval.resize import quantize
 from eval.schema import (METRICS_FILE, Artifacts, FeatureFile, FidKid, Lpips, MethodResult, MetricsFile, StageRecord,
                          Sweep, SweepPoint, load_metrics, save_metrics)
 from harness import records as run_records
@@ -91,6 +99,7 @@ from pointuv.data.samples import SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
 from pointuv.methods.registry import METHODS, get_method, load_run_config, resolve_bench
 from pointuv.precision import check_precision, non_default
+from pointuv.train import distributed
 
 
 @dataclass
@@ -160,8 +169,6 @@ class Bench:
         return self._methods[name]
 
     def _bar(self, total: int, desc: str):
-        from tqdm.auto import tqdm
-
         return tqdm(total=total, desc=desc, disable=not self.opts.progress, dynamic_ncols=True, leave=False)
 
     def test_ids(self) -> dict[str, list[str]]:
@@ -255,8 +262,6 @@ class Bench:
     def set_protocol(self, set_name: str):
         """The protocol a set is rendered with: the run's, except the oracle row's independent
         camera draw (`eval.calibration.oracle_protocol`)."""
-        from eval.calibration import oracle_protocol
-
         return oracle_protocol(self.protocol) if set_name == "oracle" else self.protocol
 
     # ------------------------------------------------------------------ render
@@ -285,9 +290,6 @@ class Bench:
 
         Returns the stage's input hash (what downstream stages depend on).
         """
-        from eval.renders import fake_texture, real_texture, render_views
-        from eval.resize import quantize
-
         real = set_name == "real"
         protocol = self.set_protocol(set_name)
         fingerprint = {"protocol": protocol.checksum, "upstream": upstream, "ids": ids, "samples": samples}
@@ -324,9 +326,6 @@ class Bench:
 
         The generated set holds the first `bench.samples_per_shape` samples of each shape.
         """
-        from eval.extraction import fake_features, real_features
-        from eval.feature_sets import FeatureSet
-
         path = self.feature_path(set_name)
         n = min(samples, self.cfg.bench.samples_per_shape)
         protocol = self.set_protocol(set_name)
@@ -365,8 +364,6 @@ class Bench:
 
     def fid_kid(self, real, fake, ids: list[str]) -> FidKid:
         """FID / KID with bootstrap intervals over the meshes `ids` (`eval.feature_sets.compute_metrics`)."""
-        from eval.feature_sets import compute_metrics
-
         r, f = real.subset(ids), fake.subset(ids)
         res = compute_metrics(r, f, self.protocol, self.weights_sha1, self.cfg.eval.bootstrap, self.cfg.eval.bootstrap_seed)
         fid, kid = res.estimates()
@@ -375,9 +372,6 @@ class Bench:
 
     def lpips(self, set_name: str, ids: list[str], samples: int) -> Lpips:
         """LPIPS diversity among the `samples` textures of each mesh (`eval.extraction.lpips_diversity`)."""
-        from eval.extraction import lpips_diversity
-        from eval.feature_sets import estimate
-
         per_shape = self.textures(set_name, ids, samples).per_shape()
         res = lpips_diversity([self.dataset[i] for i in ids], per_shape, self.protocol, trunk=self.cfg.eval.lpips_trunk,
                               weights_path=self.cfg.eval.lpips_weights or None, cache_dir=self.cache.gbuffer_dir,
@@ -406,8 +400,6 @@ class Bench:
     def calibration_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake) -> MethodResult:
         """A reference row (role "reference", never ranked): FID / KID per category, and LPIPS
         when the run measures it for methods; its description is the row's footnote."""
-        from eval.calibration import FOOTNOTES
-
         cats, lp = self._measure(s, test_ids, real, fake, bool(self.cfg.bench.lpips_methods))
         return MethodResult(description=FOOTNOTES[s.name], stages={}, knobs={}, categories=cats, lpips=lp,
                             features=self.feature_record(s.name), role="reference")
@@ -491,7 +483,7 @@ class Bench:
             return mf
         save_metrics(mf, self.out / METRICS_FILE)
         if self.opts.report is not None:
-            from harness.report import build_report
+            from harness.report import build_report    # deferred: matplotlib, only when a report is asked for
 
             t0 = time.perf_counter()
             rep = build_report(self.out, self.opts.report)
@@ -538,8 +530,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import yaml
-
     cfg = load_run_config(args.config, args.overrides)
     out = args.out or Path("runs") / cfg.name
     opts = BenchOptions(out=out, data=args.data, source=args.source, report=args.report, device=args.device,
@@ -551,7 +541,6 @@ def run(args: argparse.Namespace) -> int:
         lines = describe_plan(cfg, get, given)
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
-    from pointuv.train import distributed
 
     info = distributed.init_distributed()      # a no-op outside torchrun (`harness.shards`)
     # rank 0 claims and locks the run folder; the other ranks work inside it under that lock

@@ -37,6 +37,9 @@ from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_m
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
 from pointuv.errors import PointUVError
+from eval.api import FeatureSet
+from eval.metrics import fid_from_features
+from pointuv.io import sha1_file
 
 FEATURES_DIR = "features"
 REAL_SET = "real"
@@ -70,9 +73,6 @@ def load_rows(metrics_path: str | Path, record: FeatureFile | None, set_name: st
     Raises:
         CompareError: a recorded file whose sha1 differs from the record.
     """
-    from eval.api import FeatureSet
-    from pointuv.io import sha1_file
-
     folder = Path(metrics_path).parent
     path = folder / (record.file if record else f"{FEATURES_DIR}/{set_file_name(set_name)}.npz")
     if not path.is_file():
@@ -95,8 +95,6 @@ def check_rows(mf: MetricsFile, where: str, method: str, real, fake) -> None:
     Raises:
         CompareError: naming the file, the category, the recorded and the recomputed FID.
     """
-    from eval.metrics import fid_from_features
-
     cats = mf.methods[method].categories
     cat = "all" if "all" in cats else next(iter(cats))
     ids = [i for c, v in mf.dataset.test_ids.items() for i in v if cat == "all" or c == cat]

@@ -25,6 +25,11 @@ from typing import Any, Callable, Sequence
 from harness.runner import BenchError
 from pointuv.config import Config
 from pointuv.methods.registry import METHODS
+from eval.calibration import REFERENCE_ROWS
+from eval.features import resolve_inception_weights
+from pointuv.io import sha1_file
+from pointuv.stages.sampling import coarse_sampling, fine_sampling
+from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
 
 SAMPLE_RULE = "pointuv.seeds.texture_seed(cfg.seed, shape id, sample index)"
 
@@ -82,8 +87,6 @@ def calibration_sets(cfg: Config) -> list[SampleSet]:
     """The reference rows' sample sets (`eval.calibration.REFERENCE_ROWS`): as many textures per
     test shape as a method gets (LPIPS samples too when the run measures LPIPS), so each row is
     measured at the methods' N and views."""
-    from eval.calibration import REFERENCE_ROWS
-
     b = cfg.bench
     n = max(b.samples_per_shape, cfg.eval.lpips_samples if b.lpips_methods else 0)
     return [SampleSet(row, row, (), n) for row in REFERENCE_ROWS]
@@ -97,8 +100,6 @@ def check_config(cfg: Config, protocol) -> None:
         BenchError: naming the setting and the fix.
         eval.features.WeightsError: Inception weights missing or with the wrong checksum.
     """
-    from eval.features import resolve_inception_weights
-
     unknown = [m for m in cfg.bench.methods if m not in METHODS]
     if unknown:
         raise BenchError(f"bench.methods: unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
@@ -126,8 +127,6 @@ def sampling_config(method) -> dict[str, Any]:
     """The sampling-only config a method's textures depend on (not in its stage keys): the coarse
     and fine samplers' semantics (`pointuv.stages.sampling.coarse_sampling` / `fine_sampling`) and
     both stages' `diffusion.sample_steps`, at the method's own (variant) config."""
-    from pointuv.stages.sampling import coarse_sampling, fine_sampling
-
     c, f = method.cfg.coarse, method.cfg.fine
     return {"coarse": {**asdict(coarse_sampling(c)), "sample_steps": int(c.diffusion.sample_steps)},
             "fine": {**asdict(fine_sampling(f)), "sample_steps": int(f.diffusion.sample_steps)}}
@@ -167,9 +166,6 @@ def given_checkpoints(cfg: Config, get_method: Callable[[str], Any], values: Seq
             stage or config (listing the differences).
         FileNotFoundError: no file at PATH.
     """
-    from pointuv.io import sha1_file
-    from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
-
     out: dict[str, GivenCheckpoint] = {}
     for value in values:
         method, stage, path = parse_checkpoint_option(value)

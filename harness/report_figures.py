@@ -25,6 +25,8 @@ from eval.schema import MetricsFile  # noqa: E402
 from pointuv.errors import PointUVError  # noqa: E402
 from pointuv.io import load_rgb  # noqa: E402
 from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
+from pointuv.io import atomic_path
+from pointuv.train.loop import LOG_FILE, read_log
 
 THUMB = 160          # pixels per image cell in image grids
 
@@ -225,8 +227,6 @@ def _pick(paths: Sequence[str] | None, view: int) -> str | None:
 
 def save_figure(fig: Figure, path: Path) -> Path:
     """PNG, written atomically; closes the figure."""
-    from pointuv.io import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
@@ -240,8 +240,6 @@ def training_curves_figure(m: MetricsFile, run_dir: Path) -> Figure | None:
     Raises:
         MissingArtifact: a stage the metrics file records has no training log in `run_dir`.
     """
-    from pointuv.train.loop import LOG_FILE, read_log
-
     users: dict[tuple[str, str], list[str]] = {}
     for name, res in m.methods.items():
         for stage, rec in res.stages.items():

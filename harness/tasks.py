@@ -22,6 +22,13 @@ from harness.runner import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
+from eval.calibration import CalibrationTextures
+from pointuv.methods.registry import get_method
+from pointuv.precision import numerics
+from pointuv.seeds import texture_seed
+from pointuv.train.checkpoint import load_models
+from pointuv.train.distributed import resolve_device
+from pointuv.train.loop import train_stage
 
 
 @dataclass(frozen=True)
@@ -82,9 +89,6 @@ class CalibrationJob:
 
 def train_stage_task(job: TrainJob) -> dict:
     """Train one stage; returns {checkpoint (relative to OUT), sha1, trained_by}."""
-    from pointuv.methods.registry import get_method
-    from pointuv.train.loop import train_stage
-
     m = get_method(job.method, job.cfg)
     path = train_stage(m, job.stage, CategoryDataset(job.data_root, job.category), Path(job.out) / "train",
                        progress=job.progress)
@@ -112,12 +116,6 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     `cfg.bench.sample_batch_size` shapes per denoiser call, in the arithmetic of
     `cfg.bench.precision` / `cfg.bench.tf32` (`pointuv.precision`). Returns {seconds, made}: the
     sampling seconds (after loading the models) and the number of textures written."""
-    from pointuv.methods.registry import get_method
-    from pointuv.precision import numerics
-    from pointuv.train.checkpoint import load_models
-    from pointuv.train.distributed import resolve_device
-    from pointuv.seeds import texture_seed
-
     cfg, folder = job.cfg, Path(job.folder)
     fresh_folder(folder, job.fingerprint)
     todo = [(sid, k) for sid in ids for k in range(job.samples)
@@ -148,8 +146,6 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
 def finish_samples(job: SampleJob, parts: list[dict]) -> dict:
     """Write samples.json for every texture of the set once its shards are done.
     Returns {seconds_per_texture (None when nothing was made), textures}."""
-    from pointuv.seeds import texture_seed
-
     folder = Path(job.folder)
     made = sum(p["made"] for p in parts)
     entries = [sample_folder.manifest_entry(sid, k, texture_seed(job.cfg.seed, sid, k))
@@ -165,8 +161,6 @@ def calibration_task(job: CalibrationJob) -> dict:
     so the row does not depend on which shapes are evaluated or in what order.
     Returns {seconds_per_texture (None when nothing was made), textures}.
     """
-    from eval.calibration import CalibrationTextures
-
     folder = Path(job.folder)
     fresh_folder(folder, job.fingerprint)
     todo = [(sid, k) for sid in job.ids for k in range(job.samples)

@@ -34,6 +34,7 @@ from torch import nn
 from pointuv.config import Config, apply_overrides, config_hash, from_dict, to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.errors import PointUVError
+from pointuv.train.distributed import unwrap
 
 
 @dataclasses.dataclass
@@ -118,8 +119,6 @@ class Method(abc.ABC):
             KeyError: `models` has no `stage` entry (names the stages it has).
             TypeError: the network is not an `expected` instance.
         """
-        from pointuv.train.distributed import unwrap
-
         self.check_stage(stage)
         if stage not in models:
             raise KeyError(f"{self.variant}: no trained {stage!r} network given (got stages {sorted(models)})")

@@ -31,6 +31,12 @@ from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import Method, train_recipe
 from pointuv.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
+from pointuv.diffusion.schedule import Schedule
+from pointuv.models.coarse import CoarseNet, coarse_variance
+from pointuv.models.unet import build_fine_unet
+from pointuv.stages.coarse import coarse_stage_maps, coarse_training_loss, sample_coarse
+from pointuv.stages.fine import ConditionCache, fine_training_loss, sample_fine
+from pointuv.stages.render_loss import RenderBank
 
 # Config fields that only affect sampling: not part of a stage's checkpoint key.
 SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "coarse": ("sampler",), "fine": ("t_c", "sampler")}
@@ -72,10 +78,7 @@ class PointUV(Method):
     def build_model(self, stage: str) -> nn.Module:
         self.check_stage(stage)
         if stage == "coarse":
-            from pointuv.models.coarse import CoarseNet
-
             return CoarseNet(self.cfg.coarse, self.num_styles)
-        from pointuv.models.unet import build_fine_unet
 
         return build_fine_unet(self.cfg.fine)
 
@@ -84,8 +87,6 @@ class PointUV(Method):
         sampling-only fields, plus the training recipe."""
         self.check_stage(stage)
         if stage == "coarse":
-            from pointuv.models.coarse import coarse_variance
-
             coarse = _without_sampling(to_dict(self.cfg.coarse), SAMPLING_FIELDS["coarse"])
             # the variance the network is built for (learn_variance decides), not the raw field
             coarse["diffusion"]["variance"] = coarse_variance(self.cfg.coarse)
@@ -98,27 +99,19 @@ class PointUV(Method):
 
     def _schedule(self, stage: str):
         if stage not in self._schedules:
-            from pointuv.diffusion.schedule import Schedule
-
             self._schedules[stage] = Schedule.from_config(getattr(self.cfg, stage).diffusion)
         return self._schedules[stage]
 
     def setup_training(self, stage: str, stage_dir: Path) -> None:
         if stage == "fine" and self.cfg.fine.render_loss_weight > 0:
-            from pointuv.stages.render_loss import RenderBank
-
             # G-buffers of the rendering loss never change: cache them beside the checkpoint
             self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed, cache_dir=Path(stage_dir) / "render_bank")
 
     def training_loss(self, stage: str, model: nn.Module, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> dict[str, torch.Tensor]:
         self.check_stage(stage)
         if stage == "coarse":
-            from pointuv.stages.coarse import coarse_training_loss
-
             return coarse_training_loss(model, batch, self._schedule("coarse"), self.cfg.coarse, generators,
                                         cond=self.training_condition(batch, generators))
-        from pointuv.stages.fine import ConditionCache, fine_training_loss
-        from pointuv.stages.render_loss import RenderBank
 
         if self._conditions is None:
             self._conditions = ConditionCache()
@@ -181,8 +174,6 @@ class PointUV(Method):
             B tensors (3, R_i, R_i) float32 in [0, 1]. `sample_intermediates()` then holds the
             coarse maps, smooth maps and coarse point colours of this call.
         """
-        from pointuv.stages.coarse import coarse_stage_maps, sample_coarse
-
         if len(seeds) != len(shapes):
             raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
         coarse_seeds = [derive_seed(int(s), COARSE_NOISE) for s in seeds]
@@ -196,7 +187,6 @@ class PointUV(Method):
                                "point_colors": [torch.as_tensor(pc).float().cpu() for pc in point_colors]}
         if not self.options.fine_stage:
             return [c.clone() for c in coarse_maps]
-        from pointuv.stages.fine import sample_fine
 
         fine_cfg = self.cfg.fine
         return sample_fine(

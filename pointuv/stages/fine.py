@@ -51,6 +51,7 @@ from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.stages.render_loss import RenderBank, rendering_loss
 from pointuv.render.deferred import mask_and_dilate
 from pointuv.stages.sampling import coarse_condition, fine_sampling
+from pointuv.data.maps import simulate_coarse_map, smooth_map
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -129,8 +130,6 @@ def training_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tenso
     Returns:
         (coarse_map, smooth_map): (3, R, R) float32 in [0, 1].
     """
-    from pointuv.data.maps import simulate_coarse_map, smooth_map
-
     r = shape.resolution
     coarse = as_chw(simulate_coarse_map(shape, int(shape.points.shape[0])), r, f"{shape.shape_id}: coarse map")
     smooth = as_chw(smooth_map(coarse.permute(1, 2, 0).numpy(), shape.mask), r, f"{shape.shape_id}: smooth map")
@@ -333,8 +332,6 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
         if smooth_maps is not None:
             smooth01 = torch.stack([as_chw(smooth_maps[i], r, f"{shapes[k].shape_id}: smooth map") for k, i in enumerate(idx)])
         else:
-            from pointuv.data.maps import smooth_map
-
             smooth01 = torch.stack([
                 as_chw(smooth_map(coarse01[k].permute(1, 2, 0).numpy(), s.mask), r, f"{s.shape_id}: smooth map")
                 for k, s in enumerate(shapes)

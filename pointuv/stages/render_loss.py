@@ -36,6 +36,7 @@ from pointuv.io import atomic_save_npz, content_hash, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
 from pointuv.seeds import render_bank_seed
+from pointuv.render.gbuffer import compute_gbuffer
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -46,8 +47,6 @@ GBufferFn = Callable[[np.ndarray, np.ndarray, np.ndarray, list[Camera], int], GB
 
 def raycast_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: list[Camera], resolution: int) -> GBuffer:
     """The evaluation G-buffer (`pointuv.render.gbuffer.compute_gbuffer`, ray-cast backend)."""
-    from pointuv.render.gbuffer import compute_gbuffer
-
     return compute_gbuffer(vertices, faces, uv, cameras, resolution, backend="raycast")
 
 
