@@ -12,10 +12,12 @@ written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a ha
                               weights sha1, sorted (shape id, mesh sha1, texture sha1))
       gbuffer/ab/<key>.npz    G-buffers (`pointuv.render.gbuffer`)
 
-`EvalCache(None)` is a cache that stores nothing (every lookup misses).
+`EvalCache(None)` is a cache that stores nothing (every lookup misses). `cache_size` and
+`clean_cache` measure and empty a cache root, touching only the entries above (`pointuv cache`).
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Sequence
 
@@ -107,3 +109,70 @@ class EvalCache:
                          views=np.asarray(views, np.int64), mu=np.asarray(mu, np.float64),
                          sigma=np.asarray(sigma, np.float64))
         return path
+
+
+# --------------------------------------------------------------------------- size and cleaning
+
+CACHE_SUBFOLDERS = ("features", "real", "gbuffer")
+# what this module and `pointuv.render.gbuffer` write: <hex key>.npy / .npz, and the temporary
+# files `pointuv.io.atomic_path` leaves when a run is killed (.<hex key>.<random>.tmp.npy / .npz)
+_ENTRY = re.compile(r"^(?:[0-9a-f]{16,40}|\.[0-9a-f]{16,40}\.[^/]*\.tmp)\.(?:npy|npz)$")
+
+
+def cache_entries(root: str | Path) -> tuple[list[Path], list[Path]]:
+    """(entries this cache wrote, other files) under a cache root's `CACHE_SUBFOLDERS`; files
+    elsewhere under the root are neither listed nor touched."""
+    ours, other = [], []
+    for sub in CACHE_SUBFOLDERS:
+        folder = Path(root) / sub
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.rglob("*")):
+            if p.is_file() or p.is_symlink():
+                (ours if p.is_file() and not p.is_symlink() and _ENTRY.match(p.name) else other).append(p)
+    return ours, other
+
+
+def cache_size(root: str | Path | None) -> int:
+    """Bytes held by the cache's own entries (0 for a disabled or absent cache)."""
+    if not root or not Path(root).is_dir():
+        return 0
+    return sum(p.stat().st_size for p in cache_entries(root)[0])
+
+
+def clean_cache(root: str | Path) -> tuple[int, int, list[Path]]:
+    """Delete the cache's own entries under `root` and the folders they leave empty.
+
+    Returns:
+        (files deleted, bytes freed, files kept because this cache did not write them).
+
+    Raises:
+        FileNotFoundError: `root` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: cache folder not found")
+    ours, other = cache_entries(root)
+    freed = 0
+    for p in ours:
+        freed += p.stat().st_size
+        p.unlink()
+    for sub in CACHE_SUBFOLDERS:          # deepest first; a folder still holding anything stays
+        folder = root / sub
+        if folder.is_dir():
+            for d in sorted((d for d in folder.rglob("*") if d.is_dir()), key=lambda d: -len(d.parts)) + [folder]:
+                if not any(d.iterdir()):
+                    d.rmdir()
+    return len(ours), freed, other
+
+
+def format_bytes(n: int) -> str:
+    """'142.3 MB' (decimal units, as `du -h --si`)."""
+    if n < 1000:
+        return f"{n} B"
+    x, unit = float(n), "B"
+    for unit in ("kB", "MB", "GB", "TB"):
+        x /= 1000
+        if x < 1000:
+            break
+    return f"{x:.1f} {unit}"

@@ -21,6 +21,8 @@ from eval.protocol import Protocol
 from eval.schema import Estimate
 
 MIN_FID_IMAGES = 2048    # below this FID is noticeably biased (Heusel et al.; clean-fid warns too)
+NEGATIVE_KID_NOTE = ("KID is the unbiased estimate of MMD^2 (Binkowski et al. 2018), which is >= 0; the estimate "
+                     "falls below 0 when the two sets are closer than its sampling noise at this N: read it as 0")
 
 
 def estimate(value: float, interval: Interval | None, scale: float = 1.0) -> Estimate:
@@ -148,6 +150,8 @@ class EvalResult:
             + (f"   (95% bootstrap over {self.group_unit}, {self.fid_interval.n_boot} resamples, seed {self.bootstrap_seed})"
                if self.fid_interval else ""),
         ]
+        if self.kid.mean < 0 or (self.kid_interval is not None and self.kid_interval.low < 0):
+            lines.append(f"note: {NEGATIVE_KID_NOTE}")
         return "\n".join(lines + [f"warning: {w}" for w in self.warnings])
 
 
@@ -162,7 +166,7 @@ def _size_warnings(protocol: Protocol, n_real: int, n_fake: int) -> list[str]:
     return out
 
 
-def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weights_sha1: str,
+def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weights_sha1: str | None = None,
                     bootstrap: int = 200, bootstrap_seed: int = 0, notes: Iterable[str] = (),
                     group_unit: str = "meshes") -> EvalResult:
     """FID, KID and bootstrap intervals of two feature sets (float64 throughout).
@@ -170,11 +174,13 @@ def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weig
     Args:
         real, fake: features with their groups (meshes, or files).
         protocol: gives the KID settings and is recorded in the result.
-        weights_sha1: of the Inception weights the features came from.
+        weights_sha1: of the Inception weights the features came from; None = the protocol's
+            `weights_sha1`, which every extraction path checks its weights file against.
         bootstrap: resamples over groups (0 = no intervals); bootstrap_seed: their seed.
         notes: extra warnings to carry (e.g. from image loading).
         group_unit: what a group is ("meshes", or "images" in folder mode), for reports.
     """
+    weights_sha1 = protocol.weights_sha1 if weights_sha1 is None else weights_sha1
     fid = fid_from_features(real.features, fake.features)
     kid = kid_from_features(real.features, fake.features, subsets=protocol.kid_subsets,
                             subset_size=protocol.kid_subset_size, seed=protocol.kid_seed,

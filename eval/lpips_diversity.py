@@ -65,7 +65,8 @@ def alexnet_trunk_path(path: str | Path | None = None) -> Path:
         raise LPIPSWeightsError(
             f"LPIPS AlexNet trunk not found at {candidate} ({where}); copy torchvision's {ALEXNET_FILE} "
             f"(AlexNet_Weights.IMAGENET1K_V1) there or point {TRUNK_ENV} / eval.lpips_weights at it, "
-            "or use lpips_trunk='random' for an uncalibrated diversity score")
+            "or choose the random trunk for an uncalibrated diversity score (command line: --set eval.lpips_trunk=random; "
+            "Python: trunk=\"random\")")
     digest = _sha256(candidate)
     if not digest.startswith(ALEXNET_SHA256_PREFIX):
         raise LPIPSWeightsError(f"{candidate}: sha256 {digest[:16]}... is not torchvision's {ALEXNET_FILE} "

@@ -22,6 +22,11 @@ test shape's longest bounding-box side must not exceed `--tolerance` (default
 `DEFAULT_TOLERANCE`, a few times what identical geometry measures from the sampling alone); the
 Hausdorff distance is reported beside it. A mesh beyond it is
 skipped with both numbers: the cameras would not frame it as they frame the test shape.
+
+Floor (`FLOOR_NAME`, `source_mesh_files`): the test shapes' own source meshes, read from the
+paths the dataset's manifest records, scored through the same path on the same shapes. Their
+FID is what a perfect method's meshes score under this evaluation, the floor every other row
+sits above (docs/meshes.md says why it is not 0).
 """
 from __future__ import annotations
 
@@ -142,16 +147,49 @@ def render_mesh(mesh, vertices: np.ndarray, cameras, protocol, texture: np.ndarr
 @dataclass
 class MeshScore:
     """What `evaluate_meshes` measured: the metrics, the files used (id -> path and geometry
-    difference), and every file or id left out with the reason."""
+    difference), every file or id left out with the reason, and how many test shapes there were."""
 
     result: object                                    # eval.feature_sets.EvalResult
     used: dict[str, dict] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
+    total: int = 0                                    # test shapes asked for
+
+    @property
+    def scored_line(self) -> str:
+        """'scored 8 of 10 test shapes (1 without a mesh, 1 refused or unreadable)'."""
+        refused = sum(1 for why in self.skipped.values() if not why.startswith(UNMATCHED))
+        return (f"scored {len(self.used)} of {self.total} test shapes"
+                + (f" ({len(self.missing)} without a mesh, {refused} refused or unreadable)"
+                   if len(self.used) < self.total else ""))
 
     def to_json(self) -> dict:
         return {**self.result.to_json(), "mode": "meshes", "match_rule": MATCH_RULE, "geometry_rule": GEOMETRY_RULE,
-                "meshes": self.used, "skipped": self.skipped, "missing": self.missing}
+                "meshes": self.used, "skipped": self.skipped, "missing": self.missing, "scored": len(self.used),
+                "test_shapes": self.total}
+
+
+UNMATCHED = "matches no test shape id"
+# the oracle ("floor") row of a mesh evaluation: the test set's own source meshes
+FLOOR_NAME = "source-meshes"
+FLOOR_NOTE = ("the test shapes' own source meshes (manifest.json 'source') scored through the same path: the floor "
+              "of this evaluation, what a perfect method's meshes would score; above 0 by the difference between "
+              "the source's own textures and their resampling into the prepared atlas (the real set), docs/meshes.md")
+
+
+def source_mesh_files(shapes: Sequence[PreparedShape], manifest: dict) -> tuple[dict[str, Path], dict[str, str]]:
+    """(id -> source mesh file, id -> why not) of the test shapes, from the prepared dataset's
+    manifest (`source`, the path preparation read)."""
+    files, missing = {}, {}
+    for s in shapes:
+        src = (manifest.get(s.shape_id) or {}).get("source")
+        if not src:
+            missing[s.shape_id] = "the manifest records no source file"
+        elif not Path(src).is_file():
+            missing[s.shape_id] = f"source file {src} not found"
+        else:
+            files[s.shape_id] = Path(src)
+    return files, missing
 
 
 def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protocol, normalisation: str,
@@ -167,6 +205,21 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
     Raises:
         EvalInputError: ambiguous files, or fewer than 2 usable meshes (listing every skip).
     """
+    by_id = {s.shape_id: s for s in shapes}
+    match = match_meshes(folder, list(by_id))
+    return evaluate_mesh_files(shapes, match.files, protocol, normalisation, tolerance, cache_dir, bootstrap,
+                               bootstrap_seed, weights_path, batch_size, max_faces, progress,
+                               skipped={str(f): UNMATCHED for f in match.unmatched}, missing=match.missing,
+                               where=str(folder))
+
+
+def evaluate_mesh_files(shapes: Sequence[PreparedShape], files: dict[str, Path], protocol, normalisation: str,
+                        tolerance: float = DEFAULT_TOLERANCE, cache_dir: str | Path | None = None, bootstrap: int = 200,
+                        bootstrap_seed: int = 0, weights_path: str | Path | None = None, batch_size: int = 16,
+                        max_faces: int = 500_000, progress: bool = False, skipped: dict[str, str] | None = None,
+                        missing: Sequence[str] = (), where: str = "meshes") -> MeshScore:
+    """FID / KID of mesh files already matched to test shapes (`files`: id -> file), each
+    checked against its test shape's geometry (`GEOMETRY_RULE`); see `evaluate_meshes`."""
     from tqdm import tqdm
 
     from eval.extraction import Extractor, real_features
@@ -178,12 +231,11 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
         raise EvalInputError(f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "
                              "checked and framed against one only: evaluate each source's shapes separately")
     by_id = {s.shape_id: s for s in shapes}
-    match = match_meshes(folder, list(by_id))
-    skipped = {str(f): "matches no test shape id" for f in match.unmatched}
+    skipped = dict(skipped or {})
     used: dict[str, dict] = {}
     feats: list[np.ndarray] = []
     extract = Extractor(protocol, weights_path, batch_size)
-    for sid, path in tqdm(match.files.items(), desc="mesh renders", disable=not progress):
+    for sid, path in tqdm(files.items(), desc=f"mesh renders ({Path(where).name})", disable=not progress):
         try:
             mesh = load_mesh(path, max_faces=max_faces)
         except (ValueError, OSError) as e:
@@ -198,10 +250,11 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
         images = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
         feats.append(np.asarray(extract(quantize(images)), np.float32))
         used[sid] = {"file": str(path), "chamfer": round(float(chamfer), 6), "hausdorff": round(float(hausdorff), 6)}
+    missing = list(missing)
     if len(used) < 2:
-        raise EvalInputError(f"{folder}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
+        raise EvalInputError(f"{where}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
                              + ("; ".join(f"{k}: {v}" for k, v in skipped.items()) or "none")
-                             + (f"; test shapes without a mesh: {', '.join(match.missing)}" if match.missing else ""))
+                             + (f"; test shapes without a mesh: {', '.join(missing)}" if missing else ""))
     ids = list(used)
     v = protocol.views
     fake = FeatureSet(np.concatenate(feats), np.repeat(np.asarray(ids, dtype=str), v), np.tile(np.arange(v), len(ids)),
@@ -209,10 +262,9 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
     real = real_features([by_id[i] for i in ids], protocol, cache_dir=cache_dir, progress=progress,
                          weights_path=weights_path, batch_size=batch_size)
     res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
-    missing = list(match.missing)
     if missing:
         res.warnings.append(f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
                             + (" ..." if len(missing) > 20 else ""))
     if skipped:
         res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
-    return MeshScore(res, used, skipped, missing)
+    return MeshScore(res, used, skipped, missing, total=len(shapes))

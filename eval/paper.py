@@ -12,10 +12,12 @@ from typing import Any
 
 import yaml
 
+from eval.schema import KID_TABLE_SCALE
+
 # ShapeNetCore v2 categories the paper reports (Table 1); other data are never "comparable".
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
-# The paper prints KID x 10^2; metrics files store KID unscaled.
-KID_SCALE = 100.0
+# The paper prints KID x 10^2; metrics files store KID unscaled and say so (`eval.schema.Conventions`).
+KID_SCALE = KID_TABLE_SCALE
 PUBLISHED_FILE = Path(__file__).resolve().parent.parent / "configs" / "paper" / "published.yaml"
 # Row orders of the paper's tables (registry names).
 TABLE1_ORDER = ("texture-fields", "texturify", "pvd-tex", "uv-diffusion", "pointuv")

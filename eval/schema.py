@@ -6,8 +6,11 @@ a checksum of their prepared files), the seeds, the resolved config and the code
 two files are comparable exactly when those agree. Readers refuse a file from another
 `schema_version` instead of guessing.
 
-Conventions:
-    * KID is stored unscaled (the paper prints KID x 10^2; tables multiply on output).
+Conventions (also stored in every file, `MetricsFile.conventions`, so a reader of the JSON alone
+knows them):
+    * KID is stored unscaled (the paper prints KID x 10^2; tables multiply on output by
+      `Conventions.kid_table_scale`).
+    * FID and KID are better when lower, LPIPS diversity when higher (`Conventions.better`).
     * Every estimate carries its bootstrap interval over meshes (95 % percentile interval)
       and the number of resamples; `bootstrap = 0` means no interval was computed.
     * Paths inside the file are relative to the folder holding the file's run (`run_dir`).
@@ -208,6 +211,28 @@ class Skip:
     reason: str
 
 
+BETTER = {"fid": "lower", "kid": "lower", "lpips": "higher"}
+KID_TABLE_SCALE = 100.0
+
+
+@dataclass
+class Conventions:
+    """How to read the numbers of the file (the same in every file of this schema version).
+
+    Attributes:
+        better: metric -> "lower" or "higher", the direction in which a value is better.
+        kid_stored: "unscaled": every stored KID (value, interval, deltas) is MMD^2 itself.
+        kid_table_scale: what tables multiply stored KID by (the paper's "KID x 10^2").
+        kid_estimator: KID is the unbiased MMD^2 estimate; it can fall below 0 when two sets
+            are closer than its noise (the true value is >= 0).
+    """
+
+    better: dict[str, Literal["lower", "higher"]] = field(default_factory=lambda: dict(BETTER))
+    kid_stored: Literal["unscaled"] = "unscaled"
+    kid_table_scale: float = KID_TABLE_SCALE
+    kid_estimator: str = "unbiased MMD^2 with a cubic polynomial kernel; may be < 0 (read as 0)"
+
+
 @dataclass
 class MetricsFile:
     """The whole `metrics.json`."""
@@ -229,6 +254,10 @@ class MetricsFile:
     skipped: list[Skip] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     real_features: FeatureFile | None = None   # the real set's feature rows
+    conventions: Conventions = field(default_factory=Conventions)
+    # `pointuv evaluate` files only: what was scored (mode, input folders, per-mesh files and
+    # geometry distances, skipped files, missing ids, "scored" of "test_shapes")
+    evaluation: dict[str, Any] | None = None
 
     @property
     def lpips_uncalibrated(self) -> bool:

@@ -67,13 +67,28 @@ def register(subparsers) -> None:
     p.add_argument("--tolerance", type=float, default=None,
                    help="--meshes: largest relative Chamfer distance to the test shape (default eval.meshes.DEFAULT_TOLERANCE)")
     p.add_argument("--split", default="test", help="dataset split to evaluate")
-    p.add_argument("--json", default=None, help="write the result here")
+    p.add_argument("--json", default=None,
+                   help="write the result here as a metrics file (`pointuv compare` / `regress --candidate` read it); - = stdout")
     p.add_argument("--cache", default=None, help="feature / G-buffer cache folder (default: DATA/.cache/eval)")
     p.add_argument("--no-cache", action="store_true", help="keep nothing on disk")
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples over meshes (default: eval.bootstrap)")
     p.add_argument("--lpips", action="store_true", help="also LPIPS diversity over each shape's samples (needs >= 2 per shape)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when any test shape is not scored (no mesh, refused or unreadable) or --textures has "
+                        "entries for no test shape")
+    p.add_argument("--name", default=None, help="the scored set's name in the --json file (default: meshes / textures)")
+    p.add_argument("--no-floor", action="store_true",
+                   help="--meshes: skip the floor row (the test shapes' own source meshes through the same path)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=run_evaluate)
+
+    p = subparsers.add_parser("cache", help="size of an evaluation cache, or empty it", formatter_class=fmt,
+                              description="Size of an evaluation cache (default DATA/.cache/eval) and, with --clean, "
+                                          "delete the entries pointuv wrote there (nothing else).")
+    p.add_argument("folder", help="the cache folder (e.g. DATA/.cache/eval)")
+    p.add_argument("--clean", action="store_true", help="delete the cache's own entries")
+    p.set_defaults(func=run_cache)
 
 
 def _eval_config(args):
@@ -229,77 +244,204 @@ def run_evaluate(args) -> int:
         distributed.shutdown()
 
 
+def _say(args):
+    """print for the human-readable lines: stderr when --json - keeps stdout for the JSON."""
+    import sys
+
+    stream = sys.stderr if args.json == "-" else sys.stdout
+    return lambda *a: print(*a, file=stream)
+
+
+def _check_weights(args, cfg, protocol) -> None:
+    """Every weights file the evaluation will need, resolved and checked before the first
+    forward pass, so a missing one fails before minutes of work rather than after."""
+    from eval.features import resolve_inception_weights
+
+    resolve_inception_weights(cfg.inception_weights or None, protocol.weights_sha1)
+    if args.lpips and cfg.lpips_trunk == "alexnet":
+        from eval.lpips_diversity import alexnet_trunk_path
+
+        alexnet_trunk_path(cfg.lpips_weights or None)
+
+
 def _evaluate(args, info) -> int:
-    from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
+    from eval.api import evaluate_textures, load_texture_folder
+    from harness.dataset_view import CategoryDataset
     from harness.shards import evaluate_sharded
-    from pointuv.data.shape import PreparedDataset
-    from pointuv.io import atomic_write_json
+    from pointuv.data.samples import extra_texture_entries
 
     cfg, protocol = _protocol(args)
-    dataset = PreparedDataset(args.data)
+    full_cfg = _full_config(args)
+    dataset = CategoryDataset(args.data)
     ids = dataset.ids(args.split)
     if not ids:
         raise ValueError(f"{args.data}: split {args.split!r} has no prepared shapes")
+    _check_weights(args, cfg, protocol)
     cache = None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval")
+    say = _say(args)
     if args.meshes:                      # one process: the meshes are scored on rank 0 alone
         if not info.is_main:
             return 0
-        return _evaluate_meshes(args, cfg, protocol, dataset, dataset.shapes(args.split), cache)
+        return _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, dataset.shapes(args.split), cache, say)
     if args.tolerance is not None:
         raise ValueError("--tolerance applies to --meshes only")
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     shapes = textures = None
+    if args.lpips:                       # every shape's sample count, checked before any forward pass
+        shapes = dataset.shapes(args.split)
+        textures, _ = load_texture_folder(args.textures, shapes)
+        per_shape = _lpips_inputs(args, shapes, textures)
+    extra = extra_texture_entries(args.textures, ids)
     if info.distributed:
         res = evaluate_sharded(dataset, ids, args.textures, protocol, cache, boot, cfg.bootstrap_seed,
                                cfg.inception_weights or None, cfg.batch_size)
         if not info.is_main:
             return 0
     else:
-        shapes = dataset.shapes(args.split)
-        textures, notes = load_texture_folder(args.textures, shapes)
+        if shapes is None:
+            shapes = dataset.shapes(args.split)
+            textures, notes = load_texture_folder(args.textures, shapes)
+        else:
+            notes = load_texture_folder(args.textures, shapes)[1]
         res = evaluate_textures(shapes, textures, protocol, cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed,
-                                weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size)
+                                weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size,
+                                progress=not args.quiet)
         res.warnings.extend(notes)
-    print(res.summary())
-    out = {**res.to_json(), "mode": "textures", "data": str(args.data), "split": args.split, "textures": str(args.textures)}
+    if extra:
+        res.warnings.append(f"{len(extra)} entries of {args.textures} belong to no {args.split} shape and are not scored: "
+                            + ", ".join(extra[:20]) + (" ..." if len(extra) > 20 else ""))
+    say(res.summary())
+    say(f"scored {len(ids)} of {len(ids)} {args.split} shapes" + (f"; {len(extra)} extra entries ignored" if extra else ""))
+    lp = None
     if args.lpips:                       # on rank 0 alone under torchrun
+        from eval.api import lpips_diversity
+
         if shapes is None:
             shapes = dataset.shapes(args.split)
             textures, _ = load_texture_folder(args.textures, shapes)
-        per_shape = {}
-        for s in shapes:
-            ks = sorted(k for sid, k in textures if sid == s.shape_id)
-            if len(ks) < 2:
-                raise ValueError(f"{args.textures}: --lpips needs at least 2 samples per shape; shape {s.shape_id!r} "
-                                 f"has {len(ks)} (write {s.shape_id}/0.png, {s.shape_id}/1.png, ...)")
-            per_shape[s.shape_id] = [textures[(s.shape_id, k)] for k in ks]
+            per_shape = _lpips_inputs(args, shapes, textures)
         lp = lpips_diversity(shapes, per_shape, protocol, trunk=cfg.lpips_trunk, weights_path=cfg.lpips_weights or None,
-                             cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed)
-        print(lp.summary())
-        out["lpips"] = lp.to_json()
-    if args.json:
-        atomic_write_json(args.json, out)
-    return 0
+                             cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed, progress=not args.quiet)
+        say(lp.summary())
+    evaluation = {"mode": "textures", "data": str(args.data), "split": args.split, "textures": str(args.textures),
+                  "scored": len(ids), "test_shapes": len(ids), "extra_entries": extra}
+    _write_result(args, full_cfg, protocol, dataset, {args.name or "textures": _scored(res, f"textures of {args.textures}", lpips=lp)},
+                  evaluation, cache, say)
+    return 1 if args.strict and extra else 0
 
 
-def _evaluate_meshes(args, cfg, protocol, dataset, shapes, cache) -> int:
-    from eval.meshes import DEFAULT_TOLERANCE, MATCH_RULE, evaluate_meshes
-    from pointuv.io import atomic_write_json
+def _lpips_inputs(args, shapes, textures) -> dict:
+    per_shape = {}
+    for s in shapes:
+        ks = sorted(k for sid, k in textures if sid == s.shape_id)
+        if len(ks) < 2:
+            raise ValueError(f"{args.textures}: --lpips needs at least 2 samples per shape; shape {s.shape_id!r} "
+                             f"has {len(ks)} (write {s.shape_id}/0.png, {s.shape_id}/1.png, ...)")
+        per_shape[s.shape_id] = [textures[(s.shape_id, k)] for k in ks]
+    return per_shape
+
+
+def _scored(result, description: str, role: str = "comparison", lpips=None):
+    from harness.evaluate_record import ScoredSet
+
+    return ScoredSet(result, description, role, lpips)
+
+
+def _full_config(args):
+    from pointuv.config import load_config
+
+    return load_config(args.config, args.overrides)
+
+
+def _write_result(args, cfg, protocol, dataset, sets: dict, evaluation: dict, cache, say) -> None:
+    """The metrics file (`harness.evaluate_record`) to --json (stdout for '-'), and the cache's size."""
+    import json
+    import sys
+
+    from eval.cache import cache_size, format_bytes
+    from eval.schema import to_json
+    from harness.evaluate_record import evaluation_file, write_evaluation
+
+    if cache is not None:
+        say(f"cache {cache}: {format_bytes(cache_size(cache))} (empty it with `pointuv cache {cache} --clean`)")
+    if not args.json:
+        return
+    if args.json == "-":
+        m = evaluation_file(cfg, protocol, dataset, sets, evaluation, None)
+        sys.stdout.write(json.dumps(to_json(m), indent=2) + "\n")
+        return
+    path = Path(args.json)
+    m = evaluation_file(cfg, protocol, dataset, sets, evaluation, path)
+    write_evaluation(m, path)
+    say(f"wrote {path} (feature rows in {path.stem}.features/; `pointuv compare` and `pointuv regress --candidate` read it)")
+
+
+def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say) -> int:
+    from eval.meshes import (DEFAULT_TOLERANCE, FLOOR_NAME, FLOOR_NOTE, MATCH_RULE, evaluate_mesh_files,
+                             evaluate_meshes, source_mesh_files)
 
     if args.lpips:
         raise ValueError("--lpips needs several textures per shape; --meshes scores one mesh per shape")
     tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    score = evaluate_meshes(shapes, args.meshes, protocol, dataset.normalisation, tolerance=tol, cache_dir=cache,
-                            bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed, weights_path=cfg.inception_weights or None,
-                            batch_size=cfg.batch_size)
-    print(f"matching: {MATCH_RULE}")
+    kw = dict(tolerance=tol, cache_dir=cache, bootstrap=boot, bootstrap_seed=cfg.bootstrap_seed,
+              weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size, progress=not args.quiet)
+    score = evaluate_meshes(shapes, args.meshes, protocol, dataset.normalisation, **kw)
+    say(f"matching: {MATCH_RULE}")
     for path, why in score.skipped.items():
-        print(f"skipped {path}: {why}")
+        say(f"skipped {path}: {why}")
     if score.missing:
-        print(f"no mesh for {len(score.missing)} test shape(s): {', '.join(score.missing)}")
-    print(score.result.summary())
-    if args.json:
-        atomic_write_json(args.json, {**score.to_json(), "data": str(args.data), "split": args.split,
-                                      "meshes_folder": str(args.meshes), "tolerance": tol})
+        say(f"no mesh for {len(score.missing)} test shape(s): {', '.join(score.missing)}")
+    say(score.result.summary())
+    say(score.scored_line)
+    name = args.name or "meshes"
+    sets = {name: _scored(score.result, f"meshes of {args.meshes}")}
+    floor = None
+    if not args.no_floor:
+        used = [s for s in shapes if s.shape_id in score.used]
+        files, why_not = source_mesh_files(used, dataset.manifest)
+        if why_not:
+            say(f"floor not measured: {len(why_not)} source mesh(es) unavailable ("
+                + "; ".join(f"{k}: {v}" for k, v in list(why_not.items())[:5]) + ")")
+        else:
+            floor = evaluate_mesh_files(used, files, protocol, dataset.normalisation, where="source meshes", **kw)
+            fid, kid = floor.result.fid, floor.result.kid.mean
+            say(f"floor ({FLOOR_NAME}, the test shapes' own source meshes through the same path): "
+                f"FID {fid:.2f}   KID x 10^2 {100 * kid:.2f}   on the same {len(floor.used)} shapes "
+                f"(docs/meshes.md#the-floor)")
+            if len(floor.used) == len(used):
+                sets[FLOOR_NAME] = _scored(floor.result, FLOOR_NOTE, role="reference")
+            else:
+                say(f"floor row not kept: {len(used) - len(floor.used)} source mesh(es) refused")
+    evaluation = {"mode": "meshes", "data": str(args.data), "split": args.split, "meshes_folder": str(args.meshes),
+                  "tolerance": tol, "match_rule": MATCH_RULE, "meshes": score.used, "skipped": score.skipped,
+                  "missing": score.missing, "scored": len(score.used), "test_shapes": score.total,
+                  "floor": None if floor is None else {"name": FLOOR_NAME, "fid": floor.result.fid,
+                                                       "kid": floor.result.kid.mean, "meshes": floor.used,
+                                                       "skipped": floor.skipped}}
+    _write_result(args, full_cfg, protocol, dataset, sets, evaluation, cache, say)
+    if args.strict and len(score.used) < score.total:
+        say(f"--strict: {score.total - len(score.used)} test shape(s) not scored")
+        return 1
+    return 0
+
+
+# --------------------------------------------------------------------------- cache
+
+
+def run_cache(args) -> int:
+    from eval.cache import cache_entries, clean_cache, format_bytes
+
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: cache folder not found")
+    ours, other = cache_entries(folder)
+    size = sum(p.stat().st_size for p in ours)
+    if not args.clean:
+        print(f"cache {folder}: {len(ours)} entries, {format_bytes(size)}"
+              + (f"; {len(other)} other files (not pointuv's, never deleted)" if other else ""))
+        return 0
+    n, freed, kept = clean_cache(folder)
+    print(f"cache {folder}: deleted {n} entries, freed {format_bytes(freed)}"
+          + (f"; kept {len(kept)} files pointuv did not write: {', '.join(map(str, kept[:5]))}" if kept else ""))
     return 0

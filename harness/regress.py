@@ -1,8 +1,10 @@
 """Regression gate: is a new checkpoint worse than a baseline `metrics.json`?
 
 `pointuv regress --baseline RUN/metrics.json --method NAME --checkpoint CKPT` evaluates the
-checkpoint under the baseline's protocol, test shapes, seeds and sampling knobs, prints the two
-side by side with their paired difference, and exits
+checkpoint under the baseline's protocol, test shapes, seeds and sampling knobs (or takes an
+already measured `--candidate FILE`, e.g. `pointuv evaluate --json` of a method's meshes), prints
+the two side by side with their paired difference (`--junit FILE`: also as JUnit XML,
+`harness.regress_junit`), and exits
 
     0  no metric is worse than the baseline beyond its practical margin,
     1  at least one is,
@@ -369,9 +371,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", type=Path, required=True, help="baseline metrics.json (or its folder)")
     p.add_argument("--method", required=True, help="registry name of the method the checkpoint belongs to")
-    p.add_argument("--checkpoint", nargs="+", required=True, metavar="CKPT",
-                   help="a run folder (stages found by key), a checkpoint file (single-stage methods), "
-                        "or STAGE=PATH for each stage")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--checkpoint", nargs="+", metavar="CKPT",
+                      help="a run folder (stages found by key), a checkpoint file (single-stage methods), "
+                           "or STAGE=PATH for each stage")
+    what.add_argument("--candidate", type=Path, default=None,
+                      help="an already measured candidate instead: a metrics file of `pointuv evaluate --json` or a "
+                           "bench run, gated paired against the baseline (same protocol and test shapes)")
     p.add_argument("--config", type=Path, default=None,
                    help="config the checkpoint was trained with; None = the baseline's resolved config")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -385,6 +391,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
                         "control), or the paired bootstrap's one-sided bound (docs/regression-gate.md)")
     p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
+    p.add_argument("--junit", type=Path, default=None,
+                   help="also write the decision as JUnit XML (one test case per category and metric; an error "
+                        "that stops the gate is one erroring case), for CI systems to show per metric")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -395,19 +404,69 @@ def run(args: argparse.Namespace) -> int:
 
     from harness.runner import bench_folder
 
+    from harness.regress_junit import write_junit, write_junit_error
+
+    junit = getattr(args, "junit", None)
     try:
-        # --work is a bench run folder: ours or refused, and one run at a time
-        with bench_folder(Path(args.work), log=lambda line: print(f"pointuv regress: {line}", file=sys.stderr)):
-            verdict = regress(args)
+        if getattr(args, "candidate", None) is not None:
+            verdict = regress_candidate(args)
+        else:
+            # --work is a bench run folder: ours or refused, and one run at a time
+            with bench_folder(Path(args.work), log=lambda line: print(f"pointuv regress: {line}", file=sys.stderr)):
+                verdict = regress(args)
     except (RegressError, PointUVError, FileNotFoundError, ValueError) as e:
         print(f"pointuv regress: error: {e}", file=sys.stderr)
+        if junit is not None:
+            write_junit_error(junit, args.method, str(e))
         return 2
-    except Exception:                 # an unexpected failure must not read as "worse" (exit 1)
+    except Exception as e:            # an unexpected failure must not read as "worse" (exit 1)
         traceback.print_exc()
         print("pointuv regress: error: evaluation failed (traceback above)", file=sys.stderr)
+        if junit is not None:
+            write_junit_error(junit, args.method, f"evaluation failed: {type(e).__name__}: {e}")
         return 2
     print(verdict.render())
+    if junit is not None:
+        write_junit(junit, verdict)
+        print(f"JUnit report: {junit}")
     return 1 if verdict.failed else 0
+
+
+def regress_candidate(args: argparse.Namespace) -> Verdict:
+    """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
+    paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
+    `harness.compare.check_paired`); its kept feature rows give the paired Delta and the
+    sign-flip p-values exactly as for a checkpoint the gate samples itself."""
+    from pointuv.config import Config, from_dict, merge, parse_override
+    from eval.schema import load_metrics
+    from harness.compare import check_paired, kept_rows
+
+    where, cwhere = str(args.baseline), str(args.candidate)
+    baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
+    method_entry(baseline, args.method, where)
+    method_entry(cand, args.method, cwhere)
+    check_paired(baseline, cand, where, cwhere)
+    raw = dict(baseline.config)
+    for ov in args.overrides:
+        raw = merge(raw, parse_override(ov))
+    cfg = from_dict(Config, raw, where=f"{where} (config)")
+    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
+    unknown = sorted(set(metrics) - set(DIRECTION))
+    if unknown:
+        raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
+    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
+    candidate = cand.methods[args.method]
+    rows_c = kept_rows(args.candidate, cand, args.method)
+    deltas, p_values = {}, None
+    if rows_c is not None:
+        real, fake = rows_c
+        deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
+        base_rows = kept_rows(args.baseline, baseline, args.method)
+        if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
+            p_values = sign_flip_p_values(real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec)
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
+    return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows,
+                   candidate, tol)
 
 
 def regress(args: argparse.Namespace) -> Verdict:

@@ -32,6 +32,7 @@ from eval.api import (
 from eval.features import InceptionFeatures, WeightsError
 from eval.protocol import get_protocol
 from eval.resize import quantize, resize_for_features
+from eval.schema import load_metrics
 from pointuv.cli import main as cli_main
 from pointuv.data.shape import PreparedShape, load_shape
 from pointuv.io import save_png
@@ -359,10 +360,12 @@ def test_cli_metrics_and_evaluate(shapes, stub, tmp_path, capsys):
     args = ["evaluate", "--data", str(data), "--textures", str(texdir), "--json", str(out), "--bootstrap", "5",
             "--set", "eval.resolution=48", "--set", "eval.views=2", "--set", "eval.lpips_trunk=random", "--lpips"]
     assert cli_main(args) == 0
-    j = json.loads(out.read_text())
-    assert j["protocol"]["name"] == "pointuv-v1+resolution=48,views=2" and (j["n_real"], j["n_fake"]) == (6, 12)
-    assert j["lpips"]["notes"] == ["LPIPS uncalibrated (random trunk)",
-                                   "textures per mesh [2] differ from the protocol's lpips_samples=5"]
+    j = load_metrics(out)
+    fk = j.methods["textures"].categories
+    top = fk["all"] if "all" in fk else next(iter(fk.values()))
+    assert j.protocol.name == "pointuv-v1+resolution=48,views=2" and (top.n_real, top.n_fake) == (6, 12)
+    assert {"LPIPS uncalibrated (random trunk)", "textures per mesh [2] differ from the protocol's lpips_samples=5"} <= set(j.notes)
+    assert j.methods["textures"].lpips.samples == 2 and not j.weights.lpips_calibrated
     assert (data / ".cache" / "eval" / "real").is_dir()
     save_png(texdir / shapes[0].shape_id / "0.png", np.zeros((4, 4, 3)))
     assert cli_main(args) == 2

@@ -10,9 +10,11 @@ import pytest
 import torch
 import trimesh
 
-from eval.meshes import DEFAULT_TOLERANCE, evaluate_meshes, geometry_difference, match_meshes, mesh_vertices, render_mesh
+from eval.meshes import DEFAULT_TOLERANCE, FLOOR_NAME, evaluate_meshes, geometry_difference, match_meshes, mesh_vertices, render_mesh
 from eval.protocol import get_protocol
 from eval.renders import EvalInputError, real_texture, render_views
+from eval.schema import load_metrics
+from harness.compare import kept_rows
 from pointuv.cli import main
 from pointuv.data.mesh import load_mesh
 from pointuv.data.transfer import bilinear_sample
@@ -110,16 +112,31 @@ def test_evaluate_meshes_command(prepared, tmp_path):
     shutil.copy(prepared.root / a / "model.obj", meshes / "notes" / "unrelated.obj")
     out = tmp_path / "result.json"
     sets = sum((["--set", f"eval.{k}={v}"] for k, v in PROTOCOL.items()), [])
-    assert main(["evaluate", "--data", str(prepared.root), "--meshes", str(meshes), "--json", str(out),
-                 "--no-cache", "--bootstrap", "0", *sets]) == 0
-    res = json.loads(out.read_text())
+    args = ["evaluate", "--data", str(prepared.root), "--meshes", str(meshes), "--no-cache", "--bootstrap", "0",
+            "--quiet", *sets]
+    assert main([*args, "--json", str(out)]) == 0
+    m = load_metrics(out)                           # the metrics file compare / regress read
+    res = m.evaluation
     assert sorted(res["meshes"]) == [a, b] and res["missing"] == [d]
-    assert res["n_real"] == res["n_fake"] == 4 and res["protocol"]["name"].startswith("pointuv-v1")
+    assert (res["scored"], res["test_shapes"]) == (2, 4)
+    fk = m.methods["meshes"].categories
+    assert sum(c.n_meshes for k, c in fk.items() if k != "all") == 2 and m.protocol.name.startswith("pointuv-v1")
     why = res["skipped"][str(meshes / f"{c}.ply")]
     assert why.startswith(f"geometry differs from test shape {c}: Chamfer") and f"tolerance {DEFAULT_TOLERANCE:g}" in why
     assert float(why.split("Chamfer ")[1].split(",")[0]) > DEFAULT_TOLERANCE
     assert res["skipped"][str(meshes / "notes" / "unrelated.obj")] == "matches no test shape id"
-    assert np.isfinite(res["fid"]["value"]) and res["fid"]["value"] >= 0
+    top = "all" if "all" in fk else next(iter(fk))
+    assert np.isfinite(fk[top].fid.value) and fk[top].fid.value >= 0
+    # the floor: the test shapes' own source meshes (the toy OBJs the manifest names) on the same shapes
+    floor = m.methods[FLOOR_NAME]
+    assert floor.role == "reference" and res["floor"]["meshes"].keys() == res["meshes"].keys()
+    assert {k: v["file"] for k, v in res["floor"]["meshes"].items()} == {i: prepared.manifest[i]["source"] for i in (a, b)}
+    # the kept rows reproduce the recorded numbers (compare's check), for both sets
+    for name in ("meshes", FLOOR_NAME):
+        assert kept_rows(out, m, name) is not None
+    # --strict: 2 of 4 test shapes scored is a failure for CI
+    assert main([*args, "--strict", "--no-floor", "--json", str(tmp_path / "strict.json")]) == 1
+    assert FLOOR_NAME not in load_metrics(tmp_path / "strict.json").methods
 
 
 def test_too_few_usable_meshes_lists_the_skips(prepared, tmp_path):

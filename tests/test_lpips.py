@@ -32,7 +32,7 @@ def test_alexnet_trunk_is_required_unless_random_is_asked_for(tmp_path, monkeypa
         m = build_lpips("alexnet")
         assert m.calibrated and m.note is None and m.trunk_sha256.startswith(ld.ALEXNET_SHA256_PREFIX)
     else:
-        with pytest.raises(LPIPSWeightsError, match=r"alexnet-owt-7be5be79\.pth.*lpips_trunk='random'"):
+        with pytest.raises(LPIPSWeightsError, match=r"alexnet-owt-7be5be79\.pth.*--set eval\.lpips_trunk=random"):
             build_lpips("alexnet")
     wrong = tmp_path / ld.ALEXNET_FILE
     wrong.write_bytes(b"not alexnet")

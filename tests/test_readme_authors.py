@@ -69,5 +69,5 @@ def test_readme_sequence_runs_on_a_synthetic_release(tmp_path, capsys):
     assert a.methods["pointuv"].categories["chair"].fid.value != b.methods["pointuv"].categories["chair"].fid.value
     table = (work / "table1-side-by-side.md").read_text()
     assert "FID authors-v1" in table and "FID pointuv-v1" in table and "FID (paper)" in table
-    res = json.loads((work / "released-meshes-authors-v1.json").read_text())
-    assert sorted(res["meshes"]) == ["5e6f", "7a8b"] and res["protocol"]["name"].startswith("authors-v1")
+    res = load_metrics(work / "released-meshes-authors-v1.json")
+    assert sorted(res.evaluation["meshes"]) == ["5e6f", "7a8b"] and res.protocol.name.startswith("authors-v1")

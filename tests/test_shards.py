@@ -253,6 +253,9 @@ def test_sample_and_evaluate_under_torchrun_match_one_process(micro_run, tmp_pat
         assert (one / "tex" / p).read_bytes() == (two / "tex" / p).read_bytes(), p
     m1, m2 = (json.loads((o / "tex" / "samples.json").read_text()) for o in (one, two))
     assert m1 == m2 and len(m1["textures"]) == 2 * n_ids
-    e1, e2 = (json.loads((o / "eval.json").read_text()) for o in (one, two))
-    assert e1.pop("textures") == str(one / "tex") and e2.pop("textures") == str(two / "tex")
-    assert e1 == e2 and e1["n_fake"] == len(m1["textures"]) * load_config(MICRO).eval.views
+    e1, e2 = (load_metrics(o / "eval.json") for o in (one, two))
+    assert e1.evaluation.pop("textures") == str(one / "tex") and e2.evaluation.pop("textures") == str(two / "tex")
+    assert e1.evaluation == e2.evaluation and e1.methods["textures"].categories == e2.methods["textures"].categories
+    assert e1.methods["textures"].categories["all"].n_fake == len(m1["textures"]) * load_config(MICRO).eval.views
+    for rows in ("real.npz", "textures.npz"):
+        assert (one / "eval.features" / rows).read_bytes() == (two / "eval.features" / rows).read_bytes()

@@ -327,7 +327,7 @@ def prepare(
         hint = ""
         if category not in (None, "", "all"):
             hint = f" for category {category!r}" + (" (mesh categories are top-level folders under the root; --category all takes every mesh)" if source == "meshes" else "")
-        raise PrepareError(f"{root}: no {source} meshes found{hint}")
+        raise PrepareError(f"{root}: no {'mesh files' if source == 'meshes' else source + ' meshes'} found{hint}")
 
     if release is not None:
         splits = release.splits
@@ -513,7 +513,9 @@ def register(subparsers) -> None:
     p.add_argument("--config", default=None, help="YAML config (None: built-in paper-scale defaults)")
     p.add_argument("--source", choices=("shapenet", "meshes", "authors"), default="meshes", help="source layout (authors: the authors' preprocessed release)")
     p.add_argument("--root", required=True, help="source root folder")
-    p.add_argument("--category", default=None, help="chair|table|car|bench|all, or a top-level mesh folder (None: the config's category)")
+    p.add_argument("--category", default=None,
+                   help="chair|table|car|bench|all, or a top-level mesh folder (None: every mesh of a --source meshes "
+                        "folder; the config's category for shapenet / authors)")
     p.add_argument("--out", required=True, help="prepared dataset root")
     p.add_argument("--split-file", default=None, help="JSON / text / ShapeNet CSV split file (None: seeded split from data.test_fraction, data.split_seed)")
     p.add_argument("--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)")
@@ -533,18 +535,26 @@ def _resolve(args) -> Config:
     return load_config(args.config, overrides)
 
 
+def resolved_category(args, cfg: Config) -> str:
+    """The category `prepare` takes: `--category`, else every mesh of a plain mesh folder (whose
+    categories are its top-level folders, not ShapeNet's), else the config's category."""
+    if args.category is not None:
+        return args.category
+    return "all" if args.source == "meshes" else cfg.category
+
+
 def run(args) -> int:
     cfg = _resolve(args)
+    cat = resolved_category(args, cfg)
     if args.dry_run:
         import yaml
 
         from pointuv.config import to_dict
 
-        print(yaml.safe_dump({"data": to_dict(cfg.data), "category": cfg.category}, sort_keys=False), end="")
+        print(yaml.safe_dump({"data": to_dict(cfg.data), "category": cat}, sort_keys=False), end="")
         root = Path(args.root)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: source root not found")
-        cat = cfg.category if args.category is None else args.category
         if args.source == "authors":
             release = _authors_release(root, cat, args.split_file)
             items, skipped = release.items, release.skipped
@@ -552,6 +562,6 @@ def run(args) -> int:
             items, skipped = discover_shapenet(root, cat) if args.source == "shapenet" else discover_meshes(root, cat, Path(args.out))
         print(f"{len(items)} shapes found, {len(skipped)} files skipped under {root}")
         return 0
-    summary = prepare(cfg, args.source, args.root, args.out, args.category, args.split_file, retry_failed=args.retry_failed)
+    summary = prepare(cfg, args.source, args.root, args.out, cat, args.split_file, retry_failed=args.retry_failed)
     print(summary.format())
     return 0 if summary.ok else 1

@@ -214,3 +214,22 @@ def load_texture_folder(folder: str | Path, shapes: Sequence[Any]) -> tuple[dict
     notices = [f"{folder}: {len(alpha)} texture(s) with alpha composited onto white: " + ", ".join(alpha[:5])
                + (" ..." if len(alpha) > 5 else "")] if alpha else []
     return out, notices
+
+
+def extra_texture_entries(folder: str | Path, ids: Sequence[str]) -> list[str]:
+    """Entries of a texture folder that belong to none of `ids` (a train shape, an unknown id):
+    `<x>.png` files and `<x>/` folders of `<k>.png`, named by their path relative to `folder`
+    without the extension, sorted. Shape ids may contain '/' (`chair/chair_000`)."""
+    folder = Path(folder)
+    wanted = set(ids)
+    extra = set()
+    for p in folder.rglob("*.png"):
+        rel = p.relative_to(folder).with_suffix("")
+        single = rel.as_posix()
+        owner = rel.parent.as_posix() if p.stem.isdigit() and rel.parent != Path(".") else None
+        if single in wanted or owner in wanted:
+            continue
+        if any(single.startswith(i + "/") for i in wanted):
+            continue                              # a file inside a wanted shape's folder (checked on loading)
+        extra.add(owner if owner is not None and not (folder / f"{owner}.png").is_file() else single)
+    return sorted(extra)

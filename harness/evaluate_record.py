@@ -1,0 +1,133 @@
+"""What `pointuv evaluate --json FILE` writes: a schema-v1 metrics file (`eval.schema`).
+
+The file is the one `pointuv compare`, `pointuv regress --candidate` and `pointuv report`
+read, so two scored mesh or texture folders (a method before and after a change) compare
+paired like two bench runs. Each scored set is a method entry (`meshes` / `textures`, or
+`--name`), the floor of a mesh evaluation (`eval.meshes.FLOOR_NAME`) a reference entry beside
+it; what was scored (folders, per-mesh files, skips, "scored N of M") is the file's
+`evaluation` record. The per-mesh feature rows are kept beside the file, in `<FILE stem>.features/`
+(`real.npz`, `<name>.npz`), recorded with their sha1 so a stale copy is refused.
+
+Test ids are grouped by the category the manifest records (shapes without one form "all"); with
+several categories each gets its FID / KID and "all" covers every shape, as in the bench.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from eval.feature_sets import NEGATIVE_KID_NOTE, FeatureSet, compute_metrics, estimate
+from eval.paper import PAPER_CATEGORIES
+from eval.schema import (LPIPS_RANDOM_NOTE, SCHEMA_VERSION, Dataset, FeatureFile, FidKid, Lpips, MethodResult,
+                         MetricsFile, Seeds, Weights, code_version, save_metrics)
+from eval.schema import Protocol as ProtocolRecord
+from harness.dataset_view import CategoryDataset, dataset_checksum, is_shapenet
+from harness.runner import utc_now
+from pointuv.config import config_hash, to_dict
+from pointuv.io import sha1_file
+
+GIVEN_SAMPLES = "given: pointuv evaluate scores the files it is pointed at"
+
+
+@dataclass
+class ScoredSet:
+    """One scored set of an evaluation.
+
+    Attributes:
+        result: its `eval.feature_sets.EvalResult` (real and generated rows included).
+        description: what the set is (the table's footnote).
+        role: "comparison" for what the user scored, "reference" for the floor.
+        lpips: its `eval.lpips_diversity.LPIPSResult`, when measured.
+    """
+
+    result: Any
+    description: str
+    role: str = "comparison"
+    lpips: Any = None
+
+
+def test_ids_by_category(dataset: CategoryDataset, ids: list[str]) -> dict[str, list[str]]:
+    """Category (manifest's, else "all") -> sorted ids."""
+    out: dict[str, list[str]] = {}
+    for i in ids:
+        out.setdefault(str(dataset.manifest.get(i, {}).get("category") or "all"), []).append(i)
+    return {c: sorted(v) for c, v in sorted(out.items())}
+
+
+def _fid_kid(res, ids: list[str], protocol, bootstrap: int, seed: int) -> FidKid:
+    if sorted(set(res.fake.groups.astype(str))) == sorted(ids):
+        fid, kid = res.estimates()
+        return FidKid(fid, kid, n_meshes=len(ids), n_real=res.real.n_images, n_fake=res.fake.n_images)
+    r, f = res.real.subset(ids), res.fake.subset(ids)
+    sub = compute_metrics(r, f, protocol, res.weights_sha1, bootstrap, seed)
+    fid, kid = sub.estimates()
+    return FidKid(fid, kid, n_meshes=len(ids), n_real=r.n_images, n_fake=f.n_images)
+
+
+def features_folder(json_path: Path) -> Path:
+    """Where the rows of `FILE.json` are kept: `FILE.features/` beside it."""
+    return json_path.with_name(json_path.stem + ".features")
+
+
+def _keep(fs: FeatureSet, json_path: Path, name: str) -> FeatureFile:
+    path = features_folder(json_path) / f"{name.replace('/', '_')}.npz"
+    fs.save(path)
+    return FeatureFile(str(path.relative_to(json_path.parent)), sha1_file(path))
+
+
+def evaluation_file(cfg, protocol, dataset: CategoryDataset, sets: dict[str, ScoredSet], evaluation: dict[str, Any],
+                    json_path: Path | None) -> MetricsFile:
+    """The metrics file of an evaluation; with `json_path`, the feature rows are written beside it.
+
+    Args:
+        cfg: the resolved `pointuv.config.Config`; protocol: the `eval.protocol.Protocol` used.
+        sets: name -> `ScoredSet`; the first is the scored set, the real rows come from it.
+        evaluation: the file's `evaluation` record.
+    """
+    first = next(iter(sets.values())).result
+    scored = sorted(set(first.fake.groups.astype(str)))
+    test_ids = test_ids_by_category(dataset, scored)
+    boot, seed = cfg.eval.bootstrap, cfg.eval.bootstrap_seed
+    methods: dict[str, MethodResult] = {}
+    lpips_rec = None
+    notes: list[str] = []
+    for name, s in sets.items():
+        cats = {c: _fid_kid(s.result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
+        if len(test_ids) > 1:
+            cats["all"] = _fid_kid(s.result, scored, protocol, boot, seed)
+        lp = None
+        if s.lpips is not None:
+            lp = Lpips(estimate(float(s.lpips.mean), s.lpips.interval), dict(s.lpips.per_mesh), s.lpips.samples,
+                       s.lpips.views, len(s.lpips.per_mesh))
+            lpips_rec = s.lpips
+            notes += [n for n in s.lpips.notes if n not in notes]
+        methods[name] = MethodResult(description=s.description, stages={}, knobs={}, categories=cats, lpips=lp,
+                                     features=_keep(s.result.fake, json_path, name) if json_path else None,
+                                     role=s.role)
+        notes += [w for w in s.result.warnings if w not in notes]
+        if any(fk.kid.value < 0 for fk in cats.values()) and NEGATIVE_KID_NOTE not in notes:
+            notes.append(NEGATIVE_KID_NOTE)
+    cats_sorted = sorted(test_ids)
+    kind = "shapenet" if is_shapenet(dataset) else "meshes"
+    trunk = lpips_rec.trunk if lpips_rec else cfg.eval.lpips_trunk
+    calibrated = lpips_rec.calibrated if lpips_rec else trunk == "alexnet"
+    if lpips_rec is not None and not calibrated and LPIPS_RANDOM_NOTE not in notes:
+        notes.append(LPIPS_RANDOM_NOTE)
+    return MetricsFile(
+        schema_version=SCHEMA_VERSION, run_name=f"evaluate {evaluation.get('mode', '')}".strip(), created=utc_now(),
+        code=code_version(), protocol=ProtocolRecord(**protocol.to_json()),
+        weights=Weights(inception_sha1=first.weights_sha1, lpips_trunk=trunk, lpips_calibrated=calibrated,
+                        lpips_sha1=lpips_rec.trunk_sha256 if lpips_rec else None),
+        dataset=Dataset(kind=kind, root=str(Path(dataset.root).resolve()), checksum=dataset_checksum(dataset, scored),
+                        categories=cats_sorted, test_ids=test_ids, num_train=len(dataset.ids("train")),
+                        paper_comparable=kind == "shapenet" and len(cats_sorted) == 1 and cats_sorted[0] in PAPER_CATEGORIES,
+                        normalisation=dataset.normalisation),
+        seeds=Seeds(run=cfg.seed, bootstrap=seed, sample_rule=GIVEN_SAMPLES, camera_rule=protocol.camera_rule),
+        config=to_dict(cfg), config_hash=config_hash(cfg), methods=methods, notes=notes,
+        real_features=_keep(first.real, json_path, "real") if json_path else None, evaluation=evaluation)
+
+
+def write_evaluation(m: MetricsFile, json_path: Path) -> Path:
+    """Validate and write atomically (the feature rows are already beside it)."""
+    return save_metrics(m, json_path)
