@@ -402,3 +402,29 @@ def test_cli_render_prepared_shape_and_mesh_file(shapes, tmp_path):
     assert covered.mean() > 0.05 and np.abs(img[covered].astype(int) - [200, 30, 30]).max() <= 1
     assert json.loads((out2 / "cameras.json").read_text())["shape_id"] == "box"
     assert cli_main(["render", str(tmp_path / "nothing.txt"), "--out", str(out2)]) == 2
+
+
+def test_one_call_api_matches_the_stages(shapes, tmp_path):
+    """`compute_fid_kid(dir1, dir2)` is folder_features + compute_metrics; `evaluate_dataset`
+    is load_texture_folder + evaluate_textures; neither needs a weights checksum."""
+    from eval.api import compute_fid_kid, evaluate_dataset
+
+    _write_images(tmp_path / "real", 3, seed=1)
+    _write_images(tmp_path / "fake", 3, seed=2)
+    res = compute_fid_kid(tmp_path / "real", tmp_path / "fake")
+    real, _ = folder_features(tmp_path / "real", progress=False)
+    fake, _ = folder_features(tmp_path / "fake", progress=False)
+    ref = compute_metrics(real, fake, get_protocol(), bootstrap=0, group_unit="images")
+    assert res.fid == ref.fid and res.kid.mean == ref.kid.mean and res.fid > 0
+    assert res.weights_sha1 == get_protocol().weights_sha1 and res.protocol.label == "pointuv-v1"
+
+    data = tmp_path / "data"
+    _write_prepared(data, shapes)
+    for s in shapes:
+        save_png(tmp_path / "tex" / f"{s.shape_id}.png", np.random.default_rng(3).random((R, R, 3)))
+    got = evaluate_dataset(data, textures=tmp_path / "tex", protocol=PROTO)
+    tex, _ = load_texture_folder(tmp_path / "tex", shapes)
+    want = evaluate_textures(shapes, tex, PROTO, progress=False, bootstrap=0)
+    assert got.fid == want.fid and got.kid.mean == want.kid.mean
+    with pytest.raises(ValueError, match="exactly one of textures= or meshes="):
+        evaluate_dataset(data)

@@ -232,3 +232,20 @@ def test_bootstrap_off_and_errors():
     assert bootstrap_mean(np.array([1.0]), 10) is None
     iv = bootstrap_mean(np.array([0.1, 0.2, 0.3, 0.4]), 100, seed=1)
     assert 0.1 <= iv.low <= 0.25 <= iv.high <= 0.4
+
+
+def test_negative_kid_is_explained_where_it_is_printed():
+    """The unbiased MMD^2 of a set against itself is below 0 (the diagonal k(x, x) terms are in
+    the cross term only): the summary says why and how to read it; a positive KID has no note."""
+    from eval.feature_sets import NEGATIVE_KID_NOTE, FeatureSet, compute_metrics
+    from eval.protocol import get_protocol
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 16)).astype(np.float32)
+    fs = lambda a, tag: FeatureSet(a, np.asarray([f"{tag}{i}" for i in range(len(a))]),  # noqa: E731
+                                   np.zeros(len(a), np.int64), np.zeros(len(a), np.int64))
+    same = compute_metrics(fs(x, "r"), fs(x, "f"), get_protocol(), bootstrap=0)
+    assert same.kid.mean < 0 and f"note: {NEGATIVE_KID_NOTE}" in same.summary()
+    far = compute_metrics(fs(x, "r"), fs(x + 3.0, "f"), get_protocol(), bootstrap=0)
+    assert far.kid.mean > 0 and NEGATIVE_KID_NOTE not in far.summary()
+    assert same.weights_sha1 == get_protocol().weights_sha1      # the default: the protocol's checksum

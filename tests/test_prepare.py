@@ -234,3 +234,22 @@ def test_shapenet_layout(tmp_path):
     assert sorted(s.prepared) == ["abc123", "def456", "tab789"]
     with pytest.raises(PrepareError, match="ShapeNet categories are chair, table, car, bench"):
         prepare(_cfg(), "shapenet", root, tmp_path / "o3", "sofa")
+
+
+def test_plain_mesh_folder_takes_every_mesh_and_dry_run_says_so(tmp_path, capsys):
+    """No --category on a folder of meshes: every mesh (ShapeNet's default category would find
+    none); --dry-run prints the category it resolved, and a category that finds nothing says why."""
+    src = tmp_path / "flat"
+    textured_box(src, "duck")
+    vertex_color_box(src / "ball.ply")
+    out = tmp_path / "o"
+    assert main(["prepare", "--root", str(src), "--out", str(out), "--dry-run"]) == 0
+    cap = capsys.readouterr().out
+    assert "category: all" in cap and "2 shapes found" in cap
+    assert main(["prepare", "--root", str(src), "--out", str(out), "--dry-run", "--category", "chair"]) == 0
+    assert "category: chair" in capsys.readouterr().out
+    assert main(["prepare", "--root", str(src), "--out", str(out), "--category", "chair"]) == 2
+    err = capsys.readouterr().err
+    assert "no mesh files found for category 'chair'" in err and "--category all" in err
+    assert main(["prepare", "--root", str(src), "--out", str(out), *sum((["--set", s] for s in SMALL), [])]) == 0
+    assert sorted(PreparedDataset(out).ids()) == ["ball", "duck"]
