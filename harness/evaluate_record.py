@@ -93,9 +93,17 @@ def evaluation_file(cfg, protocol, dataset: CategoryDataset, sets: dict[str, Sco
     lpips_rec = None
     notes: list[str] = []
     for name, s in sets.items():
-        cats = {c: _fid_kid(s.result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
+        cats = {}
         if len(test_ids) > 1:
+            for c, ids in test_ids.items():
+                if s.result.fake.subset(ids).n_images < 2 or s.result.real.subset(ids).n_images < 2:
+                    note = f"category {c}: {len(ids)} mesh(es) x {protocol.views} view(s), too few images for FID / KID"
+                    notes += [note] if note not in notes else []
+                    continue
+                cats[c] = _fid_kid(s.result, ids, protocol, boot, seed)
             cats["all"] = _fid_kid(s.result, scored, protocol, boot, seed)
+        else:
+            cats = {c: _fid_kid(s.result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
         lp = None
         if s.lpips is not None:
             lp = Lpips(estimate(float(s.lpips.mean), s.lpips.interval), dict(s.lpips.per_mesh), s.lpips.samples,
