@@ -1,4 +1,4 @@
-"""`pointuv render`, `pointuv metrics`, `pointuv evaluate`: the evaluation from the command line.
+"""`pointuv render`, `pointuv metrics`, `pointuv evaluate`, `pointuv cache`: the evaluation from the command line.
 
     pointuv render SHAPE_DIR_OR_MESH [--texture PNG] --out DIR
         protocol views as PNG + cameras.json (per view: azimuth, elevation, radius, fovy and the
@@ -15,7 +15,13 @@
     pointuv evaluate --data PREPARED_DIR --meshes DIR [--tolerance 0.02] [--json OUT]
         FID / KID of textured meshes from any method (own UVs + images, vertex or face colours;
         OBJ+MTL+PNG, GLB, PLY), matched to the test shapes by id and checked against their
-        geometry (`eval.meshes`: the matching rule, the tolerance, what is skipped).
+        geometry (`eval.meshes`: the matching rule, the tolerance, what is skipped), beside the
+        floor row: the test shapes' own source meshes through the same path (docs/meshes.md).
+        --json OUT writes a metrics file (`harness.evaluate_record`; `-` = stdout) that
+        `pointuv compare` and `pointuv regress --candidate` read; --strict makes any unscored
+        test shape (or extra texture entry) exit code 1.
+    pointuv cache DIR [--clean]
+        size of an evaluation cache; --clean deletes the entries pointuv wrote (`eval.cache`).
 
 Every output names the protocol (label + checksum) and N; `--config` / `--set eval.KEY=VALUE`
 select the protocol's knobs (`EvalConfig`).

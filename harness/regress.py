@@ -31,8 +31,9 @@ with a single test mesh (no resampling possible), or a baseline that keeps no fe
 metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 
-One concept, the gate's decision and its CLI; it is slightly over 500 lines because both
-decision rules and the unpaired fallback are stated here, row by row.
+One concept, the gate's decision and its CLI; it is over 500 lines because both decision rules,
+the unpaired fallback and both candidate sources (a checkpoint, a measured file) are stated here,
+row by row; the JUnit writer lives apart (`harness.regress_junit`).
 """
 from __future__ import annotations
 
