@@ -58,7 +58,7 @@ def register(subparsers) -> None:
                               description="FID / KID (clean-fid folder mode) between two folders of images, sorted by name.")
     p.add_argument("--real", required=True, help="folder of real images")
     p.add_argument("--fake", required=True, help="folder of generated images")
-    p.add_argument("--json", default=None, help="write the result here")
+    p.add_argument("--json", default=None, help="write the result here (- = stdout)")
     p.add_argument("--cache", default=None, help="feature cache folder (default: none)")
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples over images (default: eval.bootstrap)")
     _add_config_args(p)
@@ -214,9 +214,15 @@ def run_metrics(args) -> int:
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     res = compute_metrics(real, fake, protocol, _weights_sha1(cfg, protocol), boot, cfg.bootstrap_seed, notes,
                           group_unit="images")
-    print(res.summary())
-    if args.json:
-        atomic_write_json(args.json, {**res.to_json(), "mode": "folders", "real": str(args.real), "fake": str(args.fake)})
+    _say(args)(res.summary())
+    payload = {**res.to_json(), "mode": "folders", "real": str(args.real), "fake": str(args.fake)}
+    if args.json == "-":
+        import json
+        import sys
+
+        sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+    elif args.json:
+        atomic_write_json(args.json, payload)
     return 0
 
 

@@ -41,6 +41,7 @@ import pandas as pd
 import yaml
 
 from harness import report_figures as rf
+from harness import report_layout as lay
 from eval.bootstrap import paired_delta_mean, sign_flip_mean
 from harness.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
 from harness.report_rows import (ALPHA, MEAN_COLOUR, NOISE, SEPARATION_LABEL, VS_METHOD, calibration_notes,
@@ -309,9 +310,8 @@ def sweep_table(m: MetricsFile, flips: dict | None = None) -> Table | None:
                           "kid_x1e2_ci_low": None if p.kid.ci_low is None else p.kid.ci_low * KID_SCALE,
                           "kid_x1e2_ci_high": None if p.kid.ci_high is None else p.kid.ci_high * KID_SCALE,
                           "n_meshes": p.n_meshes, "n_fake": p.n_fake} for p in pts])
-    best = min(pts, key=lambda p: p.fid.value)
-    notes = [f"{label_of(sw.method)} on {sw.category}; lowest FID at t_c = {best.t_c:.2f} "
-             f"(the paper picks t_c = {PAPER_T_C})."]
+    notes = [f"{label_of(sw.method)} on {sw.category} (the paper picks t_c = {PAPER_T_C:g}); "
+             + sweep_claim(pts, paper_point, test_of if flips else None)]
     if flips and paper_point is not None:
         notes.append(f"vs t_c = {PAPER_T_C:g}: FID(point) - FID(t_c = {PAPER_T_C:g}) on the same meshes and cameras, "
                      f"and the two-sided p-value of a sign-flip permutation test over meshes ({_patterns({0: flips})}).")
@@ -320,6 +320,31 @@ def sweep_table(m: MetricsFile, flips: dict | None = None) -> Table | None:
         notes.append("Reference rows on the same meshes (the figure's horizontal lines): "
                      + "; ".join(f"{k} FID {fmt(fk.fid)}" for k, fk in refs) + ".")
     return Table("tc_sweep", "Condition-truncation sweep (Fig. 7)", wide, long, notes)
+
+
+def sweep_claim(pts, paper_point, test_of) -> str:
+    """The t_c sweep's finding, worded from its p-values: which t_c differ in FID from the
+    paper's point at p < ALPHA (two-sided sign-flip test), or that none does; the lowest point
+    estimate is named only as such. Without tests (no kept rows) nothing is claimed to differ."""
+    best = min(pts, key=lambda p: p.fid.value)
+    if test_of is None or paper_point is None:
+        return (f"lowest FID point estimate at t_c = {best.t_c:.2f}; no paired test (the run keeps no per-mesh "
+                "feature rows), so no t_c is shown to differ.")
+    tests = [(p, test_of(p)) for p in pts if p is not paper_point]
+    tests = [(p, t) for p, t in tests if t is not None]
+    if not tests:
+        return f"lowest FID point estimate at t_c = {best.t_c:.2f}; no paired test of the other points."
+    differ = [(p, t) for p, t in tests if t.p_two_sided() < ALPHA]
+    if not differ:
+        p_min, t_min = min(tests, key=lambda x: x[1].p_two_sided())
+        return (f"no t_c differs in FID from t_c = {PAPER_T_C:g} at p < {ALPHA:g} (smallest p {t_min.p_two_sided():.3f}, "
+                f"t_c = {p_min.t_c:.2f}, Δ FID {t_min.value:+.2f}); the lowest point estimate (t_c = {best.t_c:.2f}) "
+                "is within the noise.")
+    listed = ", ".join(f"t_c = {p.t_c:.2f} (Δ FID {t.value:+.2f}, p {t.p_two_sided():.3f})" for p, t in differ)
+    lower = [p for p, t in differ if t.value < 0]
+    return (f"FID differs from t_c = {PAPER_T_C:g} at p < {ALPHA:g} for {listed}"
+            + (f"; lower than at t_c = {PAPER_T_C:g} for t_c = {', '.join(f'{p.t_c:.2f}' for p in lower)}." if lower
+               else f"; none is lower than at t_c = {PAPER_T_C:g}."))
 
 
 def speed_table(m: MetricsFile, published: dict[str, Any]) -> Table | None:
@@ -363,16 +388,20 @@ def _header(m: MetricsFile, t: Table) -> list[str]:
 def write_table(t: Table, m: MetricsFile, out_dir: Path) -> list[Path]:
     """`<name>.md`, `<name>.csv` (numeric, long form, '#' comment header), `<name>.tex`."""
     head = _header(m, t)
-    md = f"### {t.title}\n\n" + "".join(f"_{h}_  \n" for h in head) + "\n" + to_markdown(t.wide) + "\n"
+    compact, details = lay.split_columns(t.wide)
+    md = (f"### {t.title}\n\n" + to_markdown(compact) + "\n\n"
+          + (f"Details:\n\n{to_markdown(details)}\n\n" if details is not None else "")
+          + "".join(f"_{h}_  \n" for h in head))
     csv = "".join(f"# {h}\n" for h in head) + t.long.to_csv(index=False)
     caption = f"{t.title}. " + " ".join(head)
-    tex = "".join(f"% {h}\n" for h in head) + t.wide.to_latex(index=False, caption=caption, label=f"tab:{t.name}",
-                                                              escape=True)
+    tex = "".join(f"% {h}\n" for h in head) + compact.to_latex(index=False, caption=caption, label=f"tab:{t.name}",
+                                                               escape=True)
     return [atomic_write_text(out_dir / f"{t.name}.md", md), atomic_write_text(out_dir / f"{t.name}.csv", csv),
             atomic_write_text(out_dir / f"{t.name}.tex", tex)]
 
 
 FIGURES = {
+    "methods": ("FID / KID / LPIPS per method, with intervals", lambda m, d: rf.methods_figure(m)),
     "tc_sweep": ("Condition truncation (Fig. 7)", lambda m, d: rf.tc_sweep_figure(m)),
     "lpips_style": ("LPIPS with vs without style guidance (Fig. 8)", lambda m, d: rf.lpips_style_figure(m)),
     "gallery": ("Gallery", rf.gallery_figure),
@@ -448,7 +477,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
         flips, sweep_flips = paired_tests(metrics_path, m) if deltas is not None else ({}, {})
     except CompareError as e:
         raise CompareError(f"report of {metrics_path}: {e}") from None
-    tables = all_tables(m, pub, deltas, flips, sweep_flips)
+    tables = ranked_tables(metrics_path, m, all_tables(m, pub, deltas, flips, sweep_flips), deltas is not None)
     for t in tables:
         files += write_table(t, m, out)
     figures: dict[str, Path] = {}
@@ -474,6 +503,22 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
         files.append(out / METRICS_FILE)
         files += copy_feature_files(m, run, out)
     return Report(out, tables, figures, missing, files)
+
+
+def ranked_tables(metrics_path: Path, m: MetricsFile, tables: list[Table], paired: bool) -> list[Table]:
+    """Tables 1-2 with their best method (and ties under the paired test, when the run keeps
+    feature rows) marked on the main category, Table 3 with its highest LPIPS (`harness.report_layout`)."""
+    cats = categories_of(m)
+    main = cats[-1] if cats else "all"
+    out = []
+    for t in tables:
+        if t.name in ("table1", "table2"):
+            best = lay.best_key(m, t.long, main)
+            t = lay.mark_best(t, m, main, lay.best_tests(metrics_path, m, best, main) if paired else None)
+        elif t.name == "table3":
+            t = lay.mark_best(t, m, main, None, metric="lpips", higher=True)
+        out.append(t)
+    return out
 
 
 def copy_feature_files(m: MetricsFile, run: Path, out: Path) -> list[Path]:
@@ -507,8 +552,10 @@ def _timings_md(m: MetricsFile) -> str:
 def _report_md(m: MetricsFile, tables: list[Table], figures: dict[str, Path], missing: dict[str, str], out: Path) -> str:
     parts = [f"# pointuv report: {m.run_name}\n", *(f"- {h}" for h in m.header_lines()), ""]
     for t in tables:
-        parts += [f"## {t.title}\n", *(f"_{n}_  " for n in t.notes), "", to_markdown(t.wide), "",
-                  f"Files: `{t.name}.md`, `{t.name}.csv`, `{t.name}.tex`\n"]
+        compact, details = lay.split_columns(t.wide)
+        parts += [f"## {t.title}\n", to_markdown(compact), ""]
+        parts += ["Details:", "", to_markdown(details), ""] if details is not None else []
+        parts += [*(f"_{n}_  " for n in t.notes), "", f"Files: `{t.name}.md`, `{t.name}.csv`, `{t.name}.tex`\n"]
     parts.append("## Figures\n")
     for name, (title, _) in FIGURES.items():
         if name in figures:
@@ -531,6 +578,8 @@ table.metrics th{background:#f3f3f3}
 .note{color:#555;font-size:12px;margin:0}
 .warn{background:#fff3cd;border:1px solid #e0c36a;padding:6px 10px;margin:0.5em 0}
 img.figure{max-width:100%;border:1px solid #ddd;margin:0.5em 0 1.5em}
+nav.toc{border:1px solid #ddd;padding:4px 12px;margin:1em 0;font-size:13px}
+details{margin:0 0 1em}
 """
 
 
@@ -545,10 +594,11 @@ def _report_html(m: MetricsFile, tables: list[Table], figures: dict[str, Path], 
     body.write(f"<h1>pointuv report: {e(m.run_name)}</h1>\n")
     body.write("".join(f'<div class="warn">{e(w)}</div>\n' for w in warn))
     body.write("<ul>" + "".join(f"<li>{e(h)}</li>" for h in m.header_lines() if h not in warn) + "</ul>\n")
+    body.write(lay.html_toc([(t.name, t.title) for t in tables]
+                            + [(f"fig-{name}", title) for name, (title, _) in FIGURES.items() if name in figures]))
     for t in tables:
         body.write(f'<h2 id="{t.name}">{e(t.title)}</h2>\n')
-        body.write("".join(f'<p class="note">{e(n)}</p>\n' for n in t.notes))
-        body.write(t.wide.to_html(index=False, classes="metrics", border=0, escape=True) + "\n")
+        body.write(lay.html_table(t, lambda df: df.to_html(index=False, classes="metrics", border=0, escape=True) + "\n"))
     body.write("<h2>Figures</h2>\n")
     for name, (title, _) in FIGURES.items():
         body.write(f'<h3 id="fig-{name}">{e(title)}</h3>\n')

@@ -1,5 +1,5 @@
-"""The report's figures (matplotlib, Agg): t_c sweep (with the reference rows as horizontal
-lines), LPIPS with / without style guidance, gallery, texture varieties, style clusters,
+"""The report's figures (matplotlib, Agg): t_c sweep (one panel per metric, the reference rows
+as bands), every method's FID / KID / LPIPS with intervals, LPIPS with / without style guidance, gallery, texture varieties, style clusters,
 style-guidance samples, training curves.
 
 Each function takes the parsed `MetricsFile` (plus the run folder for image artifacts) and
@@ -53,40 +53,100 @@ def _footer(fig: Figure, m: MetricsFile, extra: str = "") -> None:
     fig.text(0.01, 0.005, text, fontsize=6, color="0.35", ha="left", va="bottom", wrap=True)
 
 
+def _references(m: MetricsFile, category: str) -> list[tuple[str, object]]:
+    """(name, FidKid) of the measured reference rows on `category`, lowest FID first."""
+    refs = [(k, r.categories[category]) for k, r in m.methods.items() if r.role == "reference" and category in r.categories]
+    return sorted(refs, key=lambda x: x[1].fid.value)
+
+
+def _band(ax, est, scale: float, colour: str, label: str) -> None:
+    """A reference row across a panel: its bootstrap interval as a band (a line without one)."""
+    v = est.value * scale
+    if est.ci_low is not None and est.ci_high is not None:
+        ax.axhspan(est.ci_low * scale, est.ci_high * scale, color=colour, alpha=0.15, lw=0)
+    ax.axhline(v, color=colour, ls="-.", lw=1)
+    ax.text(1.0, v, f" {label} ({v:.2f})", transform=ax.get_yaxis_transform(), fontsize=7, va="bottom", ha="right",
+            color=colour)
+
+
+METRIC_PANELS = (("fid", "FID", 1.0), ("kid", "KID x 10^2", KID_SCALE))
+
+
 def tc_sweep_figure(m: MetricsFile) -> Figure | None:
-    """Paper Fig. 7: FID (left axis) and KID x 10^2 (right axis) against t_c, with intervals."""
+    """Paper Fig. 7: FID and KID x 10^2 against t_c, one panel per metric, each with its
+    bootstrap band and the reference rows in that metric's own units."""
     sw = m.t_c_sweep
     if sw is None or not sw.points:
         return None
     pts = sorted(sw.points, key=lambda p: p.t_c)
     t = np.array([p.t_c for p in pts])
-    fig, ax = plt.subplots(figsize=(6.0, 3.8), dpi=120)
-    fid = np.array([p.fid.value for p in pts])
-    kid = np.array([p.kid.value for p in pts]) * KID_SCALE
-    l1 = ax.plot(t, fid, "o-", color="tab:blue", label="FID")
-    if all(p.fid.ci_low is not None for p in pts):
-        ax.fill_between(t, [p.fid.ci_low for p in pts], [p.fid.ci_high for p in pts], color="tab:blue", alpha=0.15)
-    ax.set_xlabel("t_c (fraction of reverse steps conditioned on the coarse map)")
-    ax.set_ylabel("FID", color="tab:blue")
-    ax2 = ax.twinx()
-    l2 = ax2.plot(t, kid, "s--", color="tab:red", label="KID x 10^2")
-    if all(p.kid.ci_low is not None for p in pts):
-        ax2.fill_between(t, [p.kid.ci_low * KID_SCALE for p in pts], [p.kid.ci_high * KID_SCALE for p in pts],
-                         color="tab:red", alpha=0.10)
-    ax2.set_ylabel("KID x 10^2", color="tab:red")
-    refs = [(k, r.categories[sw.category].fid.value) for k, r in m.methods.items()
-            if r.role == "reference" and sw.category in r.categories]
-    for i, (name, fid_ref) in enumerate(sorted(refs, key=lambda x: x[1])):
-        # reference rows give the sweep its scale: where a perfect generator and a trivial one sit
-        ax.axhline(fid_ref, color=f"C{(i + 2) % 10}", ls="-.", lw=1)
-        ax.text(t[-1], fid_ref, f" {name} ({fid_ref:.1f})", fontsize=7, va="bottom", ha="right", color=f"C{(i + 2) % 10}")
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.8), dpi=120)
+    refs = _references(m, sw.category)
     t_default = m.config.get("fine", {}).get("t_c")
-    if t_default is not None:
-        ax.axvline(float(t_default), color="0.5", ls=":", lw=1)
-    n = pts[0].n_meshes
-    ax.set_title(f"{method_label(sw.method)}: condition truncation ({sw.category}, N = {n} meshes, "
-                 f"{pts[0].n_fake} images)", fontsize=9)
-    ax.legend(l1 + l2, [l.get_label() for l in l1 + l2], loc="upper center", fontsize=8)
+    for ax, (metric, name, scale), colour in zip(axes, METRIC_PANELS, ("tab:blue", "tab:red")):
+        est = [getattr(p, metric) for p in pts]
+        ax.plot(t, [e.value * scale for e in est], "o-", color=colour, label=name)
+        if all(e.ci_low is not None for e in est):
+            ax.fill_between(t, [e.ci_low * scale for e in est], [e.ci_high * scale for e in est], color=colour, alpha=0.15)
+        for i, (ref, fk) in enumerate(refs):
+            # reference rows give the sweep its scale: where a perfect generator and a trivial one sit
+            _band(ax, getattr(fk, metric), scale, f"C{(i + 2) % 10}", ref)
+        if t_default is not None:
+            ax.axvline(float(t_default), color="0.5", ls=":", lw=1)
+        ax.set_xlabel("t_c (fraction of reverse steps conditioned on the coarse map)", fontsize=8)
+        ax.set_ylabel(name)
+        ax.set_title(name, fontsize=9)
+    fig.suptitle(f"{method_label(sw.method)}: condition truncation ({sw.category}, N = {pts[0].n_meshes} meshes, "
+                 f"{pts[0].n_fake} images; bands: 95 % bootstrap intervals)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    _footer(fig, m)
+    return fig
+
+
+def main_category(m: MetricsFile) -> str | None:
+    """The category the figures show: "all" when measured over several, else the one."""
+    seen = {c for r in m.methods.values() for c in r.categories}
+    if "all" in seen:
+        return "all"
+    return next((c for c in m.dataset.categories if c in seen), next(iter(sorted(seen)), None))
+
+
+def methods_figure(m: MetricsFile) -> Figure | None:
+    """FID, KID x 10^2 and (where measured) LPIPS diversity of every method with its 95 %
+    bootstrap interval, one panel per metric, on the main category; the reference rows
+    (`eval.calibration`) are horizontal bands (their interval) across each panel, never points."""
+    cat = main_category(m)
+    if cat is None:
+        return None
+    names = figure_order([k for k, r in m.methods.items() if r.role != "reference" and cat in r.categories])
+    if not names:
+        return None
+    panels = list(METRIC_PANELS) + ([("lpips", "LPIPS diversity", 1.0)] if any(m.methods[k].lpips for k in names) else [])
+    refs = _references(m, cat)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.9), dpi=120, squeeze=False)
+    x = np.arange(len(names))
+    for ax, (metric, name, scale) in zip(axes[0], panels):
+        for i, k in enumerate(names):
+            r = m.methods[k]
+            if metric == "lpips" and r.lpips is None:
+                continue
+            est = r.lpips.mean if metric == "lpips" else getattr(r.categories[cat], metric)
+            err = None
+            if est.ci_low is not None and est.ci_high is not None:
+                err = [[(est.value - est.ci_low) * scale], [(est.ci_high - est.value) * scale]]
+            ax.errorbar([i], [est.value * scale], yerr=err, fmt="o", color="tab:blue", capsize=3)
+        for j, (ref, fk) in enumerate(refs):
+            r = m.methods[ref]
+            if metric == "lpips":
+                if r.lpips is not None:
+                    _band(ax, r.lpips.mean, 1.0, f"C{(j + 2) % 10}", ref)
+            else:
+                _band(ax, getattr(fk, metric), scale, f"C{(j + 2) % 10}", ref)
+        better = "higher is better" if metric == "lpips" else "lower is better"
+        ax.set_title(f"{name} ({better})", fontsize=9)
+        ax.set_xticks(x, [method_label(k) for k in names], rotation=45, ha="right", fontsize=7)
+        ax.set_xlim(-0.6, len(names) - 0.4)
+    fig.suptitle(f"Methods on {cat}: points with 95 % bootstrap intervals over meshes; bands: reference rows", fontsize=9)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     _footer(fig, m)
     return fig

@@ -27,7 +27,7 @@ from pointuv.io import save_png
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 TABLES = ["table1", "table2", "table3", "tc_sweep", "speed"]
-FIGURES = ["tc_sweep", "lpips_style", "gallery", "varieties", "style_clusters", "style_samples", "training_curves"]
+FIGURES = ["methods", "tc_sweep", "lpips_style", "gallery", "varieties", "style_clusters", "style_samples", "training_curves"]
 
 
 def _artifact_paths(m) -> list[str]:
@@ -123,7 +123,7 @@ def test_sweep_and_lpips_tables(toy_report):
     sw = pd.read_csv(rep.out_dir / "tc_sweep.csv", comment="#")
     assert list(sw.t_c) == pytest.approx([0.1 * i for i in range(11)])
     assert list(sw.fid) == pytest.approx([p.fid.value for p in m.t_c_sweep.points])
-    assert "lowest FID at t_c = 0.40" in (rep.out_dir / "tc_sweep.md").read_text()
+    assert "lowest FID point estimate at t_c = 0.40" in (rep.out_dir / "tc_sweep.md").read_text()
     t3 = pd.read_csv(rep.out_dir / "table3.csv", comment="#")
     got = dict(zip(t3.method, t3.value))
     assert got["pointuv"] == pytest.approx(m.methods["pointuv"].lpips.mean.value)
@@ -193,6 +193,8 @@ def test_cli_report(tmp_path, capsys):
 def test_schema_round_trip(tmp_path):
     data = json.loads(FIXTURE.read_text())
     m = parse_metrics(data)
+    # a file written before the conventions / evaluation records reads with their defaults
+    data.update(conventions=to_json(m)["conventions"], evaluation=None)
     assert to_json(m) == data
     save_metrics(m, tmp_path / "m.json")
     assert json.loads((tmp_path / "m.json").read_text()) == data

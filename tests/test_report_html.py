@@ -20,6 +20,7 @@ pytestmark = pytest.mark.skipif(
 # Runs after load (images included); writes what it found into the DOM for --dump-dom.
 CHECK = """<script>
 window.addEventListener('load', () => {
+  document.querySelectorAll('details').forEach(d => { d.open = true; });
   const imgs = [...document.images].map(i => ({alt: i.alt, ok: i.complete && i.naturalWidth > 0,
                                               w: i.naturalWidth, h: i.naturalHeight}));
   const tables = [...document.querySelectorAll('table')].map(t => ({rows: t.rows.length,
@@ -51,9 +52,9 @@ def test_html_report_renders_in_chromium(tmp_path):
     page = rep.out_dir / "index.html"
     text = page.read_text()
     # self-contained: every image is embedded, nothing references a file or the network
-    assert not re.search(r'(src|href)="(?!data:)', text)
+    assert not re.search(r'(src|href)="(?!data:|#)', text)
     result = render_check(page, tmp_path)
-    assert len(result["imgs"]) == len(rep.figures) == 7
+    assert len(result["imgs"]) == len(rep.figures) == 8
     bad = [i for i in result["imgs"] if not i["ok"]]
     assert not bad, f"images that did not decode: {bad}"
     # decoded sizes are those of the PNGs written beside the page
@@ -61,8 +62,9 @@ def test_html_report_renders_in_chromium(tmp_path):
 
     sizes = sorted((Image.open(p).size) for p in rep.figures.values())
     assert sorted((i["w"], i["h"]) for i in result["imgs"]) == sizes
-    # the report's tables (5) + the time-per-stage table, each with a header and body rows
-    assert len(result["tables"]) == len(rep.tables) + 1
+    # the report's tables (5, each a compact table and most a details table) + the time-per-stage
+    # table, each with a header and body rows
+    assert len(result["tables"]) == text.count("<table") > len(rep.tables) + 1
     for t in result["tables"]:
         assert t["rows"] >= 2 and t["cols"] >= 2 and t["height"] > 0, t
 
