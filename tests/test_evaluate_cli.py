@@ -121,3 +121,13 @@ def test_cache_size_is_shown_and_clean_deletes_only_its_entries(prepared, tmp_pa
     assert cache_size(cache) == 0 and all(f.read_text() == "mine" for f in foreign)
     assert not (cache / "real").exists()               # emptied folders go, the one holding a foreign file stays
     assert main(["cache", str(tmp_path / "absent"), "--clean"]) == 2
+
+
+def test_progress_bars_unless_quiet(prepared, capsys):
+    root, _ = prepared
+    args = ["evaluate", "--data", str(root / "data"), "--textures", str(root / "a"), "--cache", str(root / "cache"),
+            "--set", "eval.resolution=48", "--set", "eval.views=2", "--bootstrap", "0"]
+    assert main(args) == 0
+    assert "renders + features" in capsys.readouterr().err
+    assert main([*args, "--quiet"]) == 0
+    assert "renders + features" not in capsys.readouterr().err
