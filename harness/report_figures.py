@@ -131,10 +131,11 @@ def methods_figure(m: MetricsFile) -> Figure | None:
             if metric == "lpips" and r.lpips is None:
                 continue
             est = r.lpips.mean if metric == "lpips" else getattr(r.categories[cat], metric)
-            err = None
             if est.ci_low is not None and est.ci_high is not None:
-                err = [[(est.value - est.ci_low) * scale], [(est.ci_high - est.value) * scale]]
-            ax.errorbar([i], [est.value * scale], yerr=err, fmt="o", color="tab:blue", capsize=3)
+                # the interval as drawn, not as +- around the point: at small N a resampled
+                # interval can sit above the point estimate (the tables' notes say so)
+                ax.vlines([i], [est.ci_low * scale], [est.ci_high * scale], color="tab:blue", lw=2)
+            ax.plot([i], [est.value * scale], "o", color="tab:blue")
         for j, (ref, fk) in enumerate(refs):
             r = m.methods[ref]
             if metric == "lpips":
