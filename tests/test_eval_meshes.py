@@ -2,7 +2,6 @@
 appearance, and the command's report of every skip (meshes written by the tests)."""
 from __future__ import annotations
 
-import json
 import shutil
 
 import numpy as np

@@ -3,7 +3,6 @@ synthetic release (tests/authors_fixtures.py) at a tiny size: random weights in 
 checkpoint layout, 32 x 32 atlases, 2 reverse steps, 1 view at 64 x 64, no bootstrap."""
 from __future__ import annotations
 
-import json
 import re
 import shlex
 import shutil
