@@ -42,7 +42,8 @@ resumed run gives the same numbers.
 Where each part lives: the stage runner and markers `harness.runner`; the data and its category
 view `harness.dataset_view`; the sample-set plan `harness.plan`; the worker tasks (train a stage,
 sample a set) `harness.tasks`; the sample folders `pointuv.data.samples`; the figures' images
-`harness.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; under torchrun,
+`harness.artifacts`; the measurements `eval.extraction` and `eval.feature_sets`; the records of
+metrics.json that describe the run (dataset, protocol, weights, seeds) `harness.records`; under torchrun,
 the split of the per-shape stages over ranks `harness.shards`. This module
 wires them in the order above: `Bench.prepare` (data) then `Bench.run` (the rest). It is
 longer than the project's other modules because it is the one place the stages meet (each
@@ -74,18 +75,21 @@ from typing import Any, Sequence
 from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
 from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
-from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, FidKid,
-                         Lpips, MethodResult, MetricsFile, Seeds, StageRecord, Sweep, SweepPoint, Weights,
-                         code_version, save_metrics)
-from eval.schema import Protocol as ProtocolRecord
+from eval.cache import EvalCache
+from eval.features import inception_weights_sha1
+from eval.protocol import protocol_from_config
+from eval.schema import (METRICS_FILE, Artifacts, FeatureFile, FidKid, Lpips, MethodResult, MetricsFile, StageRecord,
+                         Sweep, SweepPoint, load_metrics, save_metrics)
+from harness import records as run_records
+from harness.artifacts import collect_artifacts
 from harness.shards import gather_features, stage_runner
 from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
-                          files_under, fresh_folder, safe_name, utc_now)
+                          files_under, fresh_folder, safe_name)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
-from pointuv.config import Config, config_hash, load_config, save_config, to_dict
+from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.samples import SampleTextures
-from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.methods.registry import METHODS, get_method, load_run_config, resolve_bench
 from pointuv.precision import check_precision, non_default
 
 
@@ -109,16 +113,11 @@ class Bench:
     gate) constructs `Bench(cfg, opts, BenchData(...))` directly.
     """
 
-    def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None):
-        from eval.cache import EvalCache
-        from eval.protocol import protocol_from_config
-        from pointuv.methods.registry import get_method
-
-        self.cfg = cfg
+    def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None,
+                 _checked: tuple[Config, Any] | None = None):
+        # `prepare` passes the config and protocol it checked already: the checks run once per bench
+        self.cfg, self.protocol = _checked or _checked_run(cfg)
         self.opts = opts
-        self.protocol = protocol_from_config(cfg.eval)
-        check_config(cfg, self.protocol)
-        check_precision(cfg.bench.precision, cfg.bench.tf32)
         self.runner = runner or stage_runner(Path(opts.out), quiet=opts.quiet, progress=opts.progress)
         # rank 0 claims the folder (under torchrun the others work inside it)
         self.out = claim_run_folder(Path(opts.out)) if self.runner.is_main else Path(opts.out)
@@ -135,11 +134,7 @@ class Bench:
     @classmethod
     def prepare(cls, cfg: Config, opts: BenchOptions) -> "Bench":
         """Check the config, then make the run's dataset (stages toyset, prepare) and the bench."""
-        from eval.protocol import protocol_from_config
-
-        protocol = protocol_from_config(cfg.eval)
-        check_config(cfg, protocol)
-        check_precision(cfg.bench.precision, cfg.bench.tf32)
+        cfg, protocol = _checked_run(cfg)
         out = Path(opts.out)
         runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
         if runner.is_main:                # under torchrun rank 0 alone owns the folder's shared files
@@ -147,7 +142,7 @@ class Bench:
             save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
         data = prepare_bench_data(cfg, runner, out, opts.data, opts.source, opts.progress)
-        return cls(cfg, opts, data, runner)
+        return cls(cfg, opts, data, runner, _checked=(cfg, protocol))
 
     @property
     def dataset(self):
@@ -396,8 +391,6 @@ class Bench:
     def method_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
                       checkpoints: dict[str, Path] | None = None, lpips: bool | None = None) -> MethodResult:
         """FID / KID per category (+ "all"), LPIPS diversity, sampling time of one sample set."""
-        from pointuv.methods.registry import METHODS
-
         want_lpips = (s.method in self.cfg.bench.lpips_methods) if lpips is None else lpips
         cats, lp = self._measure(s, test_ids, real, fake, want_lpips)
         timing = ((self.runner.read(f"sample:{s.name}") or {}).get("result") or {})
@@ -428,51 +421,24 @@ class Bench:
         lp = self.lpips(s.name, all_ids, s.samples) if want_lpips and s.samples >= 2 else None
         return cats, lp
 
-    def dataset_record(self, test_ids: dict[str, list[str]]) -> Dataset:
-        all_ids = flat_ids(test_ids)
-        cats = sorted(test_ids)
-        comparable = self.data.kind == "shapenet" and len(cats) == 1 and cats[0] in PAPER_CATEGORIES
-        return Dataset(kind=self.data.kind, root=str(Path(self.dataset.root).resolve()),
-                       checksum=dataset_checksum(self.dataset, all_ids), categories=cats, test_ids=test_ids,
-                       num_train=len(self.dataset.ids("train")), paper_comparable=comparable,
-                       normalisation=self.dataset.normalisation)
-
     @property
     def weights_sha1(self) -> str:
         if self._weights_sha1 is None:
-            from eval.features import file_sha1, resolve_inception_weights
-
-            path = resolve_inception_weights(self.cfg.eval.inception_weights or None, self.protocol.weights_sha1)
-            self._weights_sha1 = file_sha1(path)
+            self._weights_sha1 = inception_weights_sha1(self.cfg.eval.inception_weights or None,
+                                                        self.protocol.weights_sha1)
         return self._weights_sha1
-
-    def weights_record(self) -> Weights:
-        trunk, calibrated, sha = self.lpips_trunk or (self.cfg.eval.lpips_trunk, self.cfg.eval.lpips_trunk == "alexnet", None)
-        return Weights(inception_sha1=self.weights_sha1, lpips_trunk=trunk, lpips_calibrated=calibrated, lpips_sha1=sha)
-
-    def seeds_record(self) -> Seeds:
-        return Seeds(run=self.cfg.seed, bootstrap=self.cfg.eval.bootstrap_seed, sample_rule=SAMPLE_RULE,
-                     camera_rule=self.protocol.camera_rule)
 
     def metrics_file(self, methods: dict[str, MethodResult], test_ids: dict[str, list[str]], sweep: Sweep | None,
                      art: Artifacts) -> MetricsFile:
-        cfg = self.cfg
-        weights = self.weights_record()
-        notes = self.notes() + ([LPIPS_RANDOM_NOTE] if not weights.lpips_calibrated else []) + sorted(self.eval_warnings)
-        return MetricsFile(
-            schema_version=SCHEMA_VERSION, run_name=cfg.name, created=utc_now(), code=code_version(),
-            protocol=ProtocolRecord(**self.protocol.to_json()), weights=weights,
-            dataset=self.dataset_record(test_ids), seeds=self.seeds_record(), config=to_dict(cfg),
-            config_hash=config_hash(cfg), methods=methods, t_c_sweep=sweep, artifacts=art,
-            timings={}, skipped=list(self.data.skipped), notes=notes, real_features=self.feature_record("real"))
+        """The run's metrics file (`harness.records.metrics_file`) around the measured rows."""
+        weights = run_records.weights_record(self.cfg, self.weights_sha1, self.lpips_trunk)
+        return run_records.metrics_file(self.cfg, self.protocol, self.data, methods, test_ids, sweep, art, weights,
+                                        self.feature_record("real"), self.eval_warnings)
 
     # ------------------------------------------------------------------ run
 
     def run(self) -> MetricsFile:
         """Train, sample, render, extract, measure and report (the data is prepared already)."""
-        from harness.artifacts import collect_artifacts
-        from eval.schema import load_metrics
-
         cfg = self.cfg
         test_ids = self.test_ids()
         all_ids = flat_ids(test_ids)
@@ -533,12 +499,16 @@ class Bench:
             self.runner.log(f"report: {len(rep.tables)} tables, {len(rep.figures)} figures -> {rep.out_dir}")
         return mf
 
-    def notes(self) -> list[str]:
-        notes = []
-        if self.data.kind == "toy":
-            notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
-                         "that category's test shapes, and over all test shapes ('all')")
-        return notes
+
+def _checked_run(cfg: Config) -> tuple[Config, Any]:
+    """The run's config with the registry's method lists where it sets none (so the config saved
+    beside the run lists its methods), and its protocol, both checked (`harness.plan.check_config`,
+    `pointuv.precision.check_precision`) before anything runs."""
+    cfg = resolve_bench(cfg)
+    protocol = protocol_from_config(cfg.eval)
+    check_config(cfg, protocol)
+    check_precision(cfg.bench.precision, cfg.bench.tf32)
+    return cfg, protocol
 
 
 # --------------------------------------------------------------------------- CLI
@@ -570,13 +540,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import yaml
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_run_config(args.config, args.overrides)
     out = args.out or Path("runs") / cfg.name
     opts = BenchOptions(out=out, data=args.data, source=args.source, report=args.report, device=args.device,
                         progress=not args.quiet, quiet=args.quiet, checkpoints=tuple(args.checkpoints))
     if args.dry_run:
-        from pointuv.methods.registry import get_method
-
         get = lambda n: get_method(n, cfg)  # noqa: E731
         given = given_checkpoints(cfg, get, opts.checkpoints)   # a bad --checkpoint fails before any output
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")

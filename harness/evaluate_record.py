@@ -19,8 +19,20 @@ from typing import Any
 
 from eval.feature_sets import NEGATIVE_KID_NOTE, FeatureSet, compute_metrics, estimate
 from eval.paper import PAPER_CATEGORIES
-from eval.schema import (LPIPS_RANDOM_NOTE, SCHEMA_VERSION, Dataset, FeatureFile, FidKid, Lpips, MethodResult,
-                         MetricsFile, Seeds, Weights, code_version, save_metrics)
+from eval.schema import (
+    LPIPS_RANDOM_NOTE,
+    SCHEMA_VERSION,
+    Dataset,
+    FeatureFile,
+    FidKid,
+    Lpips,
+    MethodResult,
+    MetricsFile,
+    Seeds,
+    Weights,
+    code_version,
+    save_metrics,
+)
 from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import CategoryDataset, dataset_checksum, is_shapenet
 from harness.runner import utc_now

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from harness.report_rows import ALPHA, row_label, row_role
 from eval.schema import MetricsFile
+from harness.report_rows import ALPHA, row_label, row_role
 
 # the paper's columns (Tables 1-3, the sweep, the speed table); everything else is a detail
 PAPER_COLUMN = re.compile(r"^(method|best|t_c|FID|KID x1e2|LPIPS|preference|.+ FID|.+ KID x1e2|.+ \(paper\)|s / mesh.*)$")
@@ -113,15 +113,15 @@ def html_toc(entries: list[tuple[str, str]]) -> str:
             + "".join(f'<li><a href="#{e(a)}">{e(title)}</a></li>' for a, title in entries) + "</ul></nav>\n")
 
 
-def html_table(t, to_html) -> str:
+def html_table(frame: pd.DataFrame, notes: list[str], to_html) -> str:
     """A table's compact frame, then its details table and notes as expandable sections."""
     e = html.escape
-    compact, details = split_columns(t.wide)
+    compact, details = split_columns(frame)
     out = [to_html(compact)]
     if details is not None:
         out.append(f"<details><summary>Details ({len(details.columns) - 1} more columns)</summary>\n"
                    + to_html(details) + "</details>\n")
-    if t.notes:
-        out.append(f"<details><summary>Notes ({len(t.notes)})</summary>\n"
-                   + "".join(f'<p class="note">{e(n)}</p>\n' for n in t.notes) + "</details>\n")
+    if notes:
+        out.append(f"<details><summary>Notes ({len(notes)})</summary>\n"
+                   + "".join(f'<p class="note">{e(n)}</p>\n' for n in notes) + "</details>\n")
     return "".join(out)

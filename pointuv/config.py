@@ -14,8 +14,6 @@ a method never touches this file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -23,6 +21,7 @@ from typing import Any, Literal, Sequence
 import yaml
 
 from pointuv.errors import PointUVError, path_problem
+from pointuv.io import atomic_write_text, content_hash
 from pointuv.typed import build, merge
 
 
@@ -216,15 +215,13 @@ class EvalConfig:
 class BenchConfig:
     """What `pointuv bench` runs."""
 
-    methods: list[str] = field(default_factory=lambda: [
-        "pointuv", "pvd-tex", "texture-fields", "uv-diffusion",
-        "pointuv-no-fine", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style",
-    ])
+    # None = the registry's (`pointuv.methods.registry.resolve_bench`, applied when a command that
+    # runs methods loads the config, so the config saved beside a run lists them)
+    methods: list[str] | None = None  # methods benchmarked (registry: the `bench` lines)
     samples_per_shape: int = 1       # generated textures per test shape in the FID / KID sets
     max_test_shapes: int = 0         # 0 = all test shapes (else the first N ids of each category)
-    lpips_methods: list[str] = field(default_factory=lambda: [
-        "pointuv", "pointuv-no-style", "pvd-tex", "texture-fields",     # Table 3 + Fig. 8
-    ])                               # methods sampled eval.lpips_samples times per shape
+    lpips_methods: list[str] | None = None  # sampled eval.lpips_samples times per shape for LPIPS
+                                     # diversity, Table 3 and Fig. 8 (registry: the `table3` lines)
     sweep_method: str = "pointuv"    # method whose t_c is swept over eval.t_c_sweep ("" = no sweep)
     sample_batch_size: int = 4       # shapes sampled together (results do not depend on it)
     precision: str = "fp32"          # sampling denoiser arithmetic: "fp32" | "bf16" (autocast); pointuv.precision
@@ -439,7 +436,9 @@ SIZE_MINIMA: tuple[tuple[str, str, int], ...] = (
 
 def validate_config(cfg: Config, where: str = "config") -> None:
     """Refuse sizes a run cannot use (negative or zero steps, batch sizes, resolutions, ...) and
-    `methods:` sections that name no registered method, at load time (so `--dry-run` says so too).
+    `methods:` sections that are not mappings, at load time (so `--dry-run` says so too). Whether
+    a section names a registered method is the registry's check
+    (`pointuv.methods.registry.load_run_config`): this module knows no method.
 
     Raises:
         ConfigError: naming every offending key, its value and the minimum.
@@ -458,26 +457,17 @@ def validate_config(cfg: Config, where: str = "config") -> None:
             bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {lo})")
     if bad:
         raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
-    from pointuv.methods.registry import METHODS
-
-    unknown = sorted(set(cfg.methods) - set(METHODS))
-    if unknown:
-        raise ConfigError(f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
-                          f"registered methods: {', '.join(METHODS)}")
     for name, section in cfg.methods.items():
         if not isinstance(section, dict):
             raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")
 
 
 def config_hash(cfg: Any) -> str:
-    """Short, stable content hash of a config (or any dataclass / mapping)."""
-    payload = to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg
-    blob = json.dumps(payload, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha1(blob).hexdigest()[:16]
+    """Short, stable content hash of a config (or any dataclass / mapping): `pointuv.io.content_hash`
+    of its mapping (16 hex digits)."""
+    return content_hash(to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg)
 
 
 def save_config(cfg: Config, path: str | Path) -> Path:
     """Write the resolved config as YAML, atomically."""
-    from pointuv.io import atomic_write_text
-
     return atomic_write_text(Path(path), yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -36,6 +36,7 @@ from eval.schema import load_metrics
 from pointuv.cli import main as cli_main
 from pointuv.data.shape import PreparedShape, load_shape
 from pointuv.io import save_png
+from tolerances import assert_float_close, layer_stats
 
 R = 16
 PROTO = get_protocol(resolution=48, views=2)
@@ -162,6 +163,22 @@ def test_cache_reuses_renders_and_features(shapes, stub, tmp_path):
     assert stub.calls == n_images and np.array_equal(real.features, first.real.features)
 
 
+def test_unpaired_samples_of_one_texture_see_their_own_views(shapes, stub, tmp_path):
+    """Unpaired cameras, two samples of one texture: sample k's features are those of its own
+    stream's views ("fake:k"), so the two rows differ although the textures are the same."""
+    unpaired = get_protocol(resolution=48, views=2, paired_cameras=False)
+    s = shapes[0]
+    t = torch.rand(3, R, R, generator=torch.Generator().manual_seed(9))
+    got = fake_features([s], {(s.shape_id, 0): t, (s.shape_id, 1): t.clone()}, unpaired, cache_dir=tmp_path, progress=False)
+    net = StubFeatures(unpaired)
+    rows = []
+    for k in (0, 1):
+        direct = net(quantize(render_views(s, t[None], unpaired, "fake", samples=[k])[0])).numpy()
+        rows.append(got.features[got.samples == k])
+        np.testing.assert_array_equal(rows[-1], direct)
+    assert not np.allclose(rows[0], rows[1])
+
+
 def test_several_samples_per_mesh_and_json(shapes, stub):
     tex = _fake(shapes, samples=(0, 1))
     res = evaluate_textures(shapes, tex, PROTO, bootstrap=20, bootstrap_seed=4, progress=False)
@@ -190,6 +207,7 @@ def test_feature_sets_round_trip(tmp_path):
     assert FeatureSet.concat([fs, back]).n_images == 8 and fs.n_groups == 2
 
 
+@pytest.mark.numeric
 def test_real_inception_end_to_end_on_two_images(shapes):
     proto = get_protocol(resolution=32, views=1)
     tex = _fake(shapes[:2])
@@ -197,7 +215,8 @@ def test_real_inception_end_to_end_on_two_images(shapes):
     net = InceptionFeatures(proto)
     s = shapes[1]
     direct = net(quantize(render_views(s, tex[(s.shape_id, 0)][None], proto)[0])).numpy()
-    np.testing.assert_allclose(res.fake.features[res.fake.groups == s.shape_id], direct, atol=1e-5)
+    fan_in, layers = layer_stats(net.model)   # one mesh's views alone against the batch of both meshes'
+    assert_float_close(res.fake.features[res.fake.groups == s.shape_id], direct, terms=fan_in, depth=layers, what="features")
     assert np.isfinite(res.fid) and res.fid > 0 and res.real.features.shape == (2, 2048)
 
 

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from eval.cache import cache_entries, cache_size
-from eval.schema import BETTER, KID_TABLE_SCALE, parse_metrics
-from eval.schema import load_metrics
+from eval.schema import BETTER, KID_TABLE_SCALE, load_metrics, parse_metrics
 from pointuv.cli import main
 from pointuv.io import save_png
 from test_eval_api import R, _shape, _write_prepared

@@ -45,13 +45,14 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.config import DataConfig, config_hash as _hash
-from pointuv.data.prepare import source_hash
+from pointuv.data.companions import source_hash
 from pointuv.data.shape_folder import swap_in, write_shape_dir
 from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.sources import PrepareError, SourceItem
 from pointuv.data.shape import (
     CLIP_DIM, CLIP_FILES, META_FILE, NORMALISATION_NONE, STYLE_FILE, TEXTURE_HOM_FILE,
 )
+from pointuv.errors import PointUVError
 from pointuv.io import atomic_path, atomic_write_json, load_rgb, save_png
 
 READER_VERSION = 1
@@ -65,7 +66,7 @@ SPLITS, EXTRA_SPLITS = ("train", "test"), ("train_text", "test_text")
 CLIP_DIRS = {"text": "clip_text_data", "image": "clip_image_data"}
 
 
-class AuthorsError(ValueError):
+class AuthorsError(PointUVError, ValueError):
     """A file of the authors' release that is missing, unreadable or malformed (message names it)."""
 
 

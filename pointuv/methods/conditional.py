@@ -25,7 +25,7 @@ import torch
 
 from pointuv.data.shape import DatasetError, PreparedShape
 from pointuv.methods.pointuv import PointUV, PointUVOptions
-from pointuv.train.seeds import derive_seed
+from pointuv.seeds import derive_seed
 
 CLIP_DIM = 768
 EMBEDDINGS = ("text", "image")
@@ -77,8 +77,6 @@ class ConditionalOptions(PointUVOptions):
 
 
 class ConditionalPointUV(PointUV):
-    name = "pointuv-text"
-    description = "Point-UV conditioned on CLIP embeddings (paper section 5.3)"
     Config = ConditionalOptions
 
     def __init__(self, cfg, name: str | None = None):

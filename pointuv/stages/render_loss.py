@@ -23,22 +23,19 @@ mesh and every bank parameter.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from pointuv.config import FineConfig
 from pointuv.data.shape import PreparedShape
-from pointuv.io import atomic_save_npz, sha1_array
+from pointuv.io import atomic_save_npz, content_hash, sha1_array
 from pointuv.render.camera import Camera
-from pointuv.render.deferred import GBuffer, render_texture
-from pointuv.train.seeds import RENDER_BANK
+from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
+from pointuv.seeds import render_bank_seed
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -52,23 +49,6 @@ def raycast_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cam
     from pointuv.render.gbuffer import compute_gbuffer
 
     return compute_gbuffer(vertices, faces, uv, cameras, resolution, backend="raycast")
-
-
-def dilate_outside_mask(texture: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """3 x 3 max-pool dilation applied only outside the chart mask (the authors' choice).
-
-    Bilinear lookups at chart borders blend in texels just outside the mask; dilating both
-    textures the same way keeps those pixels comparable.
-
-    Args:
-        texture: (B, 3, R, R) float in [0, 1].
-        mask: (B, 1, R, R) float or bool, 1 = inside a chart.
-
-    Returns:
-        (B, 3, R, R), equal to `texture` inside the mask; differentiable.
-    """
-    m = mask.to(torch.bool)
-    return torch.where(m, texture, F.max_pool2d(texture, kernel_size=3, stride=1, padding=1))
 
 
 def random_cameras(n: int, generator: torch.Generator) -> list[Camera]:
@@ -151,11 +131,6 @@ def _qualified_name(fn: Callable) -> str:
     return f"{obj.__module__}.{obj.__qualname__}"
 
 
-def shape_seed(shape_id: str, seed: int) -> int:
-    """Seed of a shape's view bank: from (seed, shape id) only, never from iteration order."""
-    return int.from_bytes(hashlib.sha1(f"{RENDER_BANK}:{seed}:{shape_id}".encode()).digest()[:8], "little") >> 1
-
-
 class RenderBank:
     """Per-shape patches of the rendering loss (see the module docstring).
 
@@ -213,7 +188,7 @@ class RenderBank:
             return self._banks[key]
         bank = self._load(shape) if self.cache_dir is not None else None
         if bank is None:
-            g = torch.Generator().manual_seed(shape_seed(shape.shape_id, self.seed))
+            g = torch.Generator().manual_seed(render_bank_seed(shape.shape_id, self.seed))
             bank = random_patches(shape, random_cameras(self.views, g), self.crops, self.resolution, self.crop, g, self.gbuffer_fn)
             if self.cache_dir is not None:
                 self._save(shape, bank)
@@ -248,7 +223,7 @@ class RenderBank:
             "resolution": self.resolution, "crop": self.crop, "seed": self.seed,
             "renderer": _qualified_name(self.gbuffer_fn),
         }
-        key = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
+        key = content_hash(spec, 20)
         return self.cache_dir / f"{key}.npz"
 
     def _load(self, shape: PreparedShape) -> GBuffer | None:
