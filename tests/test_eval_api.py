@@ -32,6 +32,7 @@ from eval.api import (
 from eval.features import InceptionFeatures, WeightsError
 from eval.protocol import get_protocol
 from eval.resize import quantize, resize_for_features
+from eval.schema import load_metrics
 from pointuv.cli import main as cli_main
 from pointuv.data.shape import PreparedShape, load_shape
 from pointuv.io import save_png
@@ -378,10 +379,12 @@ def test_cli_metrics_and_evaluate(shapes, stub, tmp_path, capsys):
     args = ["evaluate", "--data", str(data), "--textures", str(texdir), "--json", str(out), "--bootstrap", "5",
             "--set", "eval.resolution=48", "--set", "eval.views=2", "--set", "eval.lpips_trunk=random", "--lpips"]
     assert cli_main(args) == 0
-    j = json.loads(out.read_text())
-    assert j["protocol"]["name"] == "pointuv-v1+resolution=48,views=2" and (j["n_real"], j["n_fake"]) == (6, 12)
-    assert j["lpips"]["notes"] == ["LPIPS uncalibrated (random trunk)",
-                                   "textures per mesh [2] differ from the protocol's lpips_samples=5"]
+    j = load_metrics(out)
+    fk = j.methods["textures"].categories
+    top = fk["all"] if "all" in fk else next(iter(fk.values()))
+    assert j.protocol.name == "pointuv-v1+resolution=48,views=2" and (top.n_real, top.n_fake) == (6, 12)
+    assert {"LPIPS uncalibrated (random trunk)", "textures per mesh [2] differ from the protocol's lpips_samples=5"} <= set(j.notes)
+    assert j.methods["textures"].lpips.samples == 2 and not j.weights.lpips_calibrated
     assert (data / ".cache" / "eval" / "real").is_dir()
     save_png(texdir / shapes[0].shape_id / "0.png", np.zeros((4, 4, 3)))
     assert cli_main(args) == 2
@@ -418,3 +421,29 @@ def test_cli_render_prepared_shape_and_mesh_file(shapes, tmp_path):
     assert covered.mean() > 0.05 and np.abs(img[covered].astype(int) - [200, 30, 30]).max() <= 1
     assert json.loads((out2 / "cameras.json").read_text())["shape_id"] == "box"
     assert cli_main(["render", str(tmp_path / "nothing.txt"), "--out", str(out2)]) == 2
+
+
+def test_one_call_api_matches_the_stages(shapes, tmp_path):
+    """`compute_fid_kid(dir1, dir2)` is folder_features + compute_metrics; `evaluate_dataset`
+    is load_texture_folder + evaluate_textures; neither needs a weights checksum."""
+    from eval.api import compute_fid_kid, evaluate_dataset
+
+    _write_images(tmp_path / "real", 3, seed=1)
+    _write_images(tmp_path / "fake", 3, seed=2)
+    res = compute_fid_kid(tmp_path / "real", tmp_path / "fake")
+    real, _ = folder_features(tmp_path / "real", progress=False)
+    fake, _ = folder_features(tmp_path / "fake", progress=False)
+    ref = compute_metrics(real, fake, get_protocol(), bootstrap=0, group_unit="images")
+    assert res.fid == ref.fid and res.kid.mean == ref.kid.mean and res.fid > 0
+    assert res.weights_sha1 == get_protocol().weights_sha1 and res.protocol.label == "pointuv-v1"
+
+    data = tmp_path / "data"
+    _write_prepared(data, shapes)
+    for s in shapes:
+        save_png(tmp_path / "tex" / f"{s.shape_id}.png", np.random.default_rng(3).random((R, R, 3)))
+    got = evaluate_dataset(data, textures=tmp_path / "tex", protocol=PROTO)
+    tex, _ = load_texture_folder(tmp_path / "tex", shapes)
+    want = evaluate_textures(shapes, tex, PROTO, progress=False, bootstrap=0)
+    assert got.fid == want.fid and got.kid.mean == want.kid.mean
+    with pytest.raises(ValueError, match="exactly one of textures= or meshes="):
+        evaluate_dataset(data)
