@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from eval.schema import DIAGNOSTIC_BETTER, SET_METRIC_BETTER
 from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
 from eval.toy_diagnostics import (ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
                                   part_colour_spread)
@@ -30,11 +31,11 @@ from pointuv.data.atlas import rasterize
 from pointuv.data.shape import PreparedShape
 from pointuv.data.toy_parts import load_toy_parts
 
-# name -> which direction is better; the gate flags the other one
-DIAGNOSTICS = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
+# name -> which direction is better (defined with the schema, eval.schema.BETTER); the gate flags the other one
+DIAGNOSTICS = DIAGNOSTIC_BETTER
 TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
 # set-level diagnostics of the Inception features (`eval.prdc`): all higher-is-better
-SET_METRICS = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
+SET_METRICS = SET_METRIC_BETTER
 LABELS = {"seam_jump": "seam jump", "part_colour": "part colour", "detail_energy": "detail energy",
           "style_match": "style match", "precision": "precision", "recall": "recall", "density": "density",
           "coverage": "coverage"}

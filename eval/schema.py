@@ -271,7 +271,10 @@ class Skip:
     reason: str
 
 
-BETTER = {"fid": "lower", "kid": "lower", "lpips": "higher"}
+# which direction is better, for every metric a file can hold (the diagnostics: docs/diagnostics.md)
+DIAGNOSTIC_BETTER = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
+SET_METRIC_BETTER = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
+BETTER = {"fid": "lower", "kid": "lower", "lpips": "higher", **DIAGNOSTIC_BETTER, **SET_METRIC_BETTER}
 KID_TABLE_SCALE = 100.0
 
 

@@ -19,7 +19,8 @@ def test_every_file_says_which_direction_is_better_and_the_kid_scale():
     assert "conventions" not in raw                     # a file written before the field: defaults apply
     m = parse_metrics(raw)
     c = to_json(m)["conventions"]
-    assert c["better"] == {"fid": "lower", "kid": "lower", "lpips": "higher"} and c["kid_stored"] == "unscaled"
+    assert {k: c["better"][k] for k in ("fid", "kid", "lpips")} == {"fid": "lower", "kid": "lower", "lpips": "higher"}
+    assert c["better"] == BETTER and c["kid_stored"] == "unscaled"      # the diagnostics' directions too
     assert c["kid_table_scale"] == KID_TABLE_SCALE == KID_SCALE == 100.0
     # the gate's direction is the schema's
     assert {k: ("lower" if v > 0 else "higher") for k, v in DIRECTION.items()} == BETTER
