@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from harness.dataset_view import dataset_checksum
+from harness.dataset_view import content_key, dataset_checksum
 from harness.plan import SampleSet, flat_ids, round_robin
 from eval.schema import Artifacts
 from pointuv.io import save_png
@@ -80,6 +80,7 @@ def collect_artifacts(bench: "Bench", test_ids: dict[str, list[str]], sets: list
 
     result = bench.runner.run("artifacts", "artifacts",
                               {"data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
+                               "content": content_key(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
                                "protocol": bench.protocol.checksum, "bench": [b.variety_shapes, b.cluster_examples]},
                               run)
     art.varieties = result["varieties"]

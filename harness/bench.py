@@ -35,7 +35,12 @@ it, e.g. the authors' released networks through `pointuv import-checkpoint`; the
 and the sample stage's fingerprint holds the sha1, so a different file resamples and re-measures.
 
 Every stage records a marker with the hash of its inputs (`harness.runner`); a rerun skips a
-stage whose marker matches, and a stage killed midway continues from what it had written (items
+stage whose marker matches. The inputs are contents, not names: the prepared files a stage
+reads (`harness.dataset_view.content_key`: test geometry for sampling, geometry and ground
+truth for the real renders and the oracle row, the training split for training), the files
+the stage before it wrote (a render set follows its sample folder's checksums, as the sample
+marker records them), and the metrics stage the dataset's resolved root it records. So an
+edited prepared file or sample folder redoes exactly the stages that read it, and a stage killed midway continues from what it had written (items
 are written atomically and seeded by (shape id, sample index), training resumes exactly), so a
 resumed run gives the same numbers.
 
@@ -63,7 +68,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from contextlib import nullcontext
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -71,7 +75,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
-from harness.dataset_view import BenchData, dataset_checksum, prepare_bench_data
+from harness.dataset_view import BenchData, content_key, dataset_checksum, prepare_bench_data
 from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
                        effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
 from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifacts, Dataset, FeatureFile, FidKid,
@@ -80,9 +84,10 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
 from eval.schema import Protocol as ProtocolRecord
 from harness.shards import gather_features, stage_runner
 from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
-                          files_under, fresh_folder, safe_name, utc_now)
+                          files_under, fresh_folder, remove_tree, safe_name, utc_now)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
+from pointuv.data.content import ContentIndex
 from pointuv.data.samples import SampleTextures
 from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
@@ -124,6 +129,8 @@ class Bench:
         self.out = claim_run_folder(Path(opts.out)) if self.runner.is_main else Path(opts.out)
         self.cache = EvalCache(self.out / "cache")
         self.data = data
+        # content of the prepared files, remembered per file identity (`pointuv.data.content`)
+        data.dataset.content_index = ContentIndex(self.out / "cache" / "prepared_content.json")
         self._get_method = get_method
         self._methods: dict[str, Any] = {}
         self._weights_sha1: str | None = None
@@ -196,7 +203,7 @@ class Bench:
         """Train every stage of every bench method once per stage key (in `bench.workers`
         processes), except those given a checkpoint; returns key -> checkpoint sha1."""
         ds = self.dataset
-        data_hash = dataset_checksum(ds, ds.ids("train"))
+        data_hash = {"manifest": dataset_checksum(ds, ds.ids("train")), "content": content_key(ds, ds.ids("train"))}
         jobs: dict[str, StageJob] = {}
         for name in self.cfg.bench.methods:
             m = self.method(name)
@@ -206,7 +213,7 @@ class Bench:
                     task = TrainJob(self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress)
                     jobs[f"train:{key}"] = StageJob(
                         f"train:{key}", "train", {"stage_key": key, "data": data_hash}, partial(train_stage_task, task),
-                        on_stale=lambda d=self.out / "train" / key: shutil.rmtree(d, ignore_errors=True),
+                        on_stale=lambda d=self.out / "train" / key: remove_tree(d, self.out),
                         outputs=lambda r: [self.out / r["checkpoint"]])
         results = self.runner.run_all(list(jobs.values()), self.cfg.bench.workers)
         return {**{name.split(":", 1)[1]: r["sha1"] for name, r in results.items()},
@@ -239,7 +246,7 @@ class Bench:
         # the checkpoints (by sha1) and the sampling-only config: a new checkpoint or sampler
         # preset resamples, and everything downstream follows the sample stage's input hash
         fingerprint = {"method": s.method, "knobs": s.knob_dict, "stages": {k: dataclasses.asdict(v) for k, v in records.items()},
-                       "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE, "sampling": sampling_config(self.method(s.method)),
+                       "data": content_key(self.dataset, ids, ("geometry",)), "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE, "sampling": sampling_config(self.method(s.method)),
                        **non_default(self.cfg.bench.precision, self.cfg.bench.tf32)}
         paths = tuple((st, str(Path(r.checkpoint) if Path(r.checkpoint).is_absolute() else self.out / r.checkpoint))
                       for st, r in records.items())
@@ -256,6 +263,14 @@ class Bench:
     def calibration_job(self, s: SampleSet, ids: list[str]) -> StageJob:
         """The stage writing reference row `s.name`'s textures into samples/<row>/ (`eval.calibration`)."""
         return calibration_stage(self.cfg, self.dataset, s.name, ids, s.samples, self.sample_folder(s.name))
+
+    def sample_upstream(self, set_name: str, ids: list[str]) -> str:
+        """What a render set of generated textures depends on: the sample stage's input hash, the
+        checksums of the files its marker vouches for (checked when the stage was resumed) and
+        the geometry of the test shapes the textures are rendered on."""
+        marker = self.runner.read(f"sample:{set_name}") or {}
+        return content_hash({"sample": marker.get("input_hash"), "files": marker.get("files"),
+                             "geometry": content_key(self.dataset, ids, ("geometry",))})
 
     def set_protocol(self, set_name: str):
         """The protocol a set is rendered with: the run's, except the oracle row's independent
@@ -481,10 +496,11 @@ class Bench:
         calib = calibration_sets(cfg)
         self.sample_sets(sets, all_ids)
         self.runner.run_all([self.calibration_job(s, all_ids) for s in calib], cfg.bench.workers)
-        real, real_hash = self.features("real", all_ids, 1, self.render_set("real", all_ids, 1, dataset_checksum(self.dataset, all_ids)))
+        real_data = content_hash([dataset_checksum(self.dataset, all_ids), content_key(self.dataset, all_ids)])
+        real, real_hash = self.features("real", all_ids, 1, self.render_set("real", all_ids, 1, real_data))
         fakes, hashes = {}, {"real": real_hash}
         for s in sets + calib:
-            up = self.render_set(s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
+            up = self.render_set(s.name, all_ids, s.samples, self.sample_upstream(s.name, all_ids))
             fakes[s.name], hashes[s.name] = self.features(s.name, all_ids, s.samples, up)
         art = collect_artifacts(self, test_ids, sets)      # the images the figures are drawn from
 
@@ -515,7 +531,7 @@ class Bench:
             return True
 
         inputs = {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench), "config": config_hash(cfg),
-                  "artifacts": dataclasses.asdict(art)}
+                  "artifacts": dataclasses.asdict(art), "data_root": str(Path(self.dataset.root).resolve())}
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
         # originally measured seconds of cached stages)

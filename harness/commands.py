@@ -140,7 +140,7 @@ def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, samp
 def run_render(args) -> int:
     from eval.resize import quantize
     from pointuv.io import atomic_write_json, save_png
-    from pointuv.outdir import claim_output_dir
+    from pointuv.outdir import claim_output_dir, json_has_fields
 
     _, protocol = _protocol(args)
     src = Path(args.source)
@@ -157,7 +157,9 @@ def run_render(args) -> int:
         sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id)
     else:
         raise FileNotFoundError(f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_EXTENSIONS)})")
-    out = claim_output_dir(args.out, "render", legacy=lambda d: (d / "cameras.json").is_file())
+    # a folder of an earlier version: our cameras.json (its protocol, views and convention fields)
+    out = claim_output_dir(args.out, "render",
+                           legacy=lambda d: json_has_fields(d / "cameras.json", ("protocol", "views", "convention")))
     names = []
     for i, img in enumerate(quantize(images)):
         names.append(f"view_{i:02d}.png")

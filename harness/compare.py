@@ -375,7 +375,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "none = every method both runs have, with itself")
     p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
     p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else CSV)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else "
+                   "CSV); an existing file is not replaced without --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=run)
 
 
@@ -390,6 +392,10 @@ def run(args: argparse.Namespace) -> int:
                 print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
                 return 2
             pairs.append((parts[0], parts[1]))
+    problem = _out_problem(args.out, getattr(args, "overwrite", False))
+    if problem:
+        print(f"pointuv compare: error: {problem}", file=sys.stderr)
+        return 2
     if _protocols_differ(args.run_a, args.run_b):
         return _side_by_side(args)
     try:
@@ -429,6 +435,18 @@ def _side_by_side(args: argparse.Namespace) -> int:
     if args.out is not None:
         _write_table(args.out, table, notes, "Table 1: comparison with existing works, side by side per protocol")
     return 0
+
+
+def _out_problem(path: Path | None, overwrite: bool) -> str:
+    """Why the table cannot be written to `path` ("" if it can): a user's file is never replaced
+    unless --overwrite says so, and a folder or a link never."""
+    if path is None or not (path.exists() or path.is_symlink()):
+        return ""
+    if path.is_symlink() or not path.is_file():
+        return f"--out {path}: exists and is not a regular file; give a new file name"
+    if not overwrite:
+        return f"--out {path}: file exists; not replaced (give a new file name, or --overwrite to replace it)"
+    return ""
 
 
 def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:

@@ -51,7 +51,7 @@ from eval.paper import (KID_SCALE, NOT_MEASURABLE, PAPER_T_C, PUBLISHED_FILE, TA
 from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from pointuv.io import atomic_write_text
 from pointuv.methods.registry import in_ablation_table, label_of
-from pointuv.outdir import claim_output_dir
+from pointuv.outdir import claim_output_dir, head_holds
 
 
 
@@ -427,6 +427,12 @@ class Report:
     files: list[Path]
 
 
+def _is_legacy_report(d: Path) -> bool:
+    """A report an earlier version wrote before the ownership marker: its own title inside
+    report.md or index.html (`write_markdown`, `write_html`), not merely files of those names."""
+    return head_holds(d / "report.md", "# pointuv report: ") or head_holds(d / "index.html", "<title>pointuv report: ")
+
+
 def build_report(run_dir: str | Path, out_dir: str | Path | None = None, published: str | Path | None = None) -> Report:
     """Write every table and figure of a run (see module docstring). Returns what was written.
 
@@ -440,7 +446,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None, publish
     metrics_path = src / METRICS_FILE if src.is_dir() else src
     run = metrics_path.parent
     out = claim_output_dir(Path(out_dir) if out_dir else run / "report", "report",
-                           legacy=lambda d: (d / "report.md").is_file() or (d / "index.html").is_file())
+                           legacy=_is_legacy_report)
     pub = load_published(published)
     files: list[Path] = []
     try:

@@ -44,9 +44,12 @@ from tqdm.auto import tqdm
 
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record
-from pointuv.outdir import claim_output_dir, output_lock
+from pointuv.outdir import claim_output_dir, json_has_fields, output_lock
 
 STAGES_DIR = ".stages"
+# the folders a run writes (`harness.bench`): each must be a real folder of the run, not a link
+# (cache/ may be a link: it is content-addressed and only ever added to)
+RUN_FOLDERS = (STAGES_DIR, "toyset", "data", "train", "samples", "renders", "features", "artifacts", "report")
 FINGERPRINT_FILE = ".fingerprint.json"
 
 
@@ -127,6 +130,25 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
     return fn(), time.perf_counter() - t0
 
 
+def worker_threads(workers: int) -> int:
+    """Torch threads of each of `workers` stage processes: an equal share of the CPU cores."""
+    import os
+
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Run the block with `n` torch threads (None: as they are), restoring the count after."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _init_worker(threads: int, parent_pid: int) -> None:
     # a worker outliving a `kill -9` of the run would keep writing into --out and race a rerun
     from pointuv.outdir import die_with_parent
@@ -201,9 +223,12 @@ class StageRunner:
                 j.on_stale()
             todo.append(j)
         if workers <= 1 or len(todo) <= 1:
-            for j in todo:
-                self.log(f"{j.name}: start")
-                results[j.name] = self.record(j, *_timed(j.fn))
+            # a stage redone alone runs here with the threads a worker would have had: CPU
+            # reductions depend on the thread count, and a redone seeded stage gives the same bytes
+            with _torch_threads(worker_threads(workers) if workers > 1 else None):
+                for j in todo:
+                    self.log(f"{j.name}: start")
+                    results[j.name] = self.record(j, *_timed(j.fn))
             return results
         self._run_parallel(todo, workers, results)
         return results
@@ -234,7 +259,7 @@ class StageRunner:
         import os
 
         t_wall = time.perf_counter()
-        threads = max(1, (os.cpu_count() or 1) // workers)
+        threads = worker_threads(workers)
         bar = tqdm(total=len(todo), desc=f"{todo[0].kind} ({workers} processes)", unit="stage",
                    disable=not self.progress, dynamic_ncols=True, leave=False)
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
@@ -297,17 +322,54 @@ class StageRunner:
         return {k: round(v, 3) for k, v in out.items()}
 
 
-def fresh_folder(folder: Path, fingerprint: dict) -> None:
+def inside_run(path: Path, root: Path) -> Path:
+    """`path` resolved, when it lies inside the run folder `root` with no symbolic link on the
+    way from `root` to it: what may be written or deleted. Nothing is touched.
+
+    Raises:
+        BenchError: `path` is not under `root`, or a link on the way would lead elsewhere.
+    """
+    path, root = Path(path), Path(root)
+    try:
+        rel = path.absolute().relative_to(root.absolute())
+    except ValueError:
+        raise BenchError(f"{path}: outside the run folder {root}; not touched") from None
+    cur = root.resolve()
+    for i, part in enumerate(rel.parts):
+        cur = cur / part
+        if cur.is_symlink():
+            raise BenchError(f"{root.joinpath(*rel.parts[:i + 1])}: is a symbolic link; pointuv never writes or deletes "
+                             "through a link in its run folder; remove the link or give another --out")
+    return cur
+
+
+def remove_tree(path: Path, root: Path) -> None:
+    """Delete the folder `path` of the run folder `root` (absent: nothing to do), after
+    `inside_run` proved it is inside `root` and reached without a link (never followed out)."""
+    target = inside_run(path, root)
+    if target == root.resolve():
+        raise BenchError(f"{path}: is the run folder itself; not deleted")
+    if target.is_dir():
+        shutil.rmtree(target)
+    elif target.exists():
+        target.unlink()
+
+
+def fresh_folder(folder: Path, fingerprint: dict, root: Path | None = None) -> None:
     """Make `folder` hold outputs of `fingerprint`: keep it if it already does, else empty it.
 
     Items inside are written atomically, so a folder of the same fingerprint left by a killed
     run holds only complete items and the stage continues with the missing ones. Only a folder
-    we wrote (its `.fingerprint.json`, written atomically, parses) is emptied.
+    we wrote (its `.fingerprint.json`, written atomically, parses) is emptied, and only when it
+    is reached from the run folder `root` without a symbolic link (`inside_run`; default the
+    folder's grandparent, as for RUN/samples/<set> and RUN/renders/<set>).
 
     Raises:
-        BenchError: `folder` is a file, or a non-empty folder without a readable fingerprint
-            (not ours: nothing in it is touched).
+        BenchError: `folder` is a file, a link or behind one, or a non-empty folder without a
+            readable fingerprint (not ours: nothing in it is touched).
     """
+    folder = Path(folder)
+    inside_run(folder, folder.parent.parent if root is None else root)
     fp = folder / FINGERPRINT_FILE
     if folder.exists() and not folder.is_dir():
         raise BenchError(f"{folder}: exists and is not a folder; remove it or give another --out")
@@ -320,7 +382,7 @@ def fresh_folder(folder: Path, fingerprint: dict) -> None:
                                  "refusing to delete them; move them away or give another --out") from None
             old = None
         if old is not None and old != json.loads(json.dumps(fingerprint, default=str)):
-            shutil.rmtree(folder)
+            remove_tree(folder, folder.parent.parent if root is None else root)
     folder.mkdir(parents=True, exist_ok=True)
     if not fp.is_file():
         atomic_write_text(fp, json.dumps(fingerprint, sort_keys=True, default=str))
@@ -332,8 +394,20 @@ def fresh_folder(folder: Path, fingerprint: dict) -> None:
 def claim_run_folder(out: Path) -> Path:
     """`out` as a bench run folder of ours (created if absent), or an `OutputDirError`: a
     non-empty folder pointuv did not write is refused untouched. A run folder an earlier version
-    wrote (it has `.stages/` but no ownership marker) is adopted."""
-    return claim_output_dir(out, "bench", legacy=lambda d: (d / ".stages").is_dir())
+    wrote (no ownership marker) is adopted when its `.stages/` holds one of our stage markers
+    (their stage, kind and input_hash fields), not for a folder of that name alone."""
+    out = claim_output_dir(out, "bench", legacy=_is_legacy_run)
+    for name in RUN_FOLDERS:
+        if (out / name).is_symlink():
+            raise BenchError(f"{out / name}: is a symbolic link; pointuv writes and deletes its stage outputs only "
+                             "inside the run folder, never through a link; remove the link or give another --out")
+    return out
+
+
+def _is_legacy_run(d: Path) -> bool:
+    stages = d / STAGES_DIR
+    return stages.is_dir() and not stages.is_symlink() and \
+        any(json_has_fields(p, ("stage", "kind", "input_hash")) for p in sorted(stages.glob("*.json"))[:50])
 
 
 @contextlib.contextmanager

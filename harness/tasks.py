@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from harness.dataset_view import CategoryDataset, dataset_checksum
+from harness.dataset_view import CategoryDataset, content_key, dataset_checksum
 from harness.runner import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
@@ -184,12 +184,20 @@ def calibration_task(job: CalibrationJob) -> dict:
     return {"seconds_per_texture": seconds, "textures": len(entries)}
 
 
+# what a reference row reads of the test shapes: the oracle copies their ground truth; the others
+# write into their atlases (`eval.calibration`)
+CALIBRATION_TEST_PARTS = {"oracle": ("geometry", "texture")}
+
+
 def calibration_stage(cfg: Config, dataset: CategoryDataset, row: str, ids: list[str], samples: int,
                       folder: Path) -> StageJob:
     """The bench stage `sample:<row>` of a reference row: its marker depends on the row, the seed,
-    the dilation, the training split's prepared files and the test ids."""
+    the dilation, the training split's prepared files and the test shapes' content it reads
+    (`CALIBRATION_TEST_PARTS`: the oracle's GT, every row's atlases)."""
+    train = dataset.ids("train")
     fingerprint = {"reference_row": row, "seed": cfg.seed, "dilate": cfg.data.dilate,
-                   "train": dataset_checksum(dataset, dataset.ids("train"))}
+                   "train": dataset_checksum(dataset, train), "train_content": content_key(dataset, train),
+                   "test": content_key(dataset, ids, CALIBRATION_TEST_PARTS.get(row, ("geometry",)))}
     task = CalibrationJob(row, tuple(ids), samples, str(dataset.root), dataset.category, str(folder), fingerprint,
                           cfg.seed, cfg.data.dilate)
     return StageJob(f"sample:{row}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": samples},

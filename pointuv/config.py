@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -345,6 +346,10 @@ def _read_yaml_with_base(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
         if not isinstance(base, str) or not base.strip():
             raise ConfigError(f"{path}: 'base:' must be one file name (a string, relative to this file), got {base!r}")
         base_path = path.parent / base
+        folder = path.parent.resolve()
+        if not base_path.resolve().is_relative_to(folder) or Path(base).suffix.lower() not in (".yaml", ".yml"):
+            raise ConfigError(f"{path}: 'base: {base}' must name a YAML file (.yaml / .yml) in this config's folder "
+                              f"{folder}; refused, not opened")
         if path_problem(base_path) is not None:
             raise ConfigError(f"{path}: base config {base!r}: {base_path}: {path_problem(base_path)}")
         data = merge(_read_yaml_with_base(base_path, seen + (path.resolve(),)), data)
@@ -452,12 +457,17 @@ def validate_config(cfg: Config, where: str = "config") -> None:
         value = getattr(node, key)
         if value < lo:
             bad.append(f"{section}.{key}: {value} (must be >= {lo})")
+    bad += [f"{key}: {value} (must be a finite number)" for key, value in _floats(to_dict(cfg)) if not math.isfinite(value)]
+    for section, key, lo, hi in OPEN_RANGES:
+        value = getattr(getattr(cfg, section), key)
+        if math.isfinite(value) and not lo <= value < hi:
+            bad.append(f"{section}.{key}: {value} (must be in [{lo}, {hi}))")
     for section, lo in (("channels", 1), ("encoder_blocks", 0), ("decoder_blocks", 0)):
         values = getattr(cfg.fine, section)
         if not values or min(values) < lo:
             bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {lo})")
     if bad:
-        raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
+        raise ConfigError(f"{where}: invalid value(s): " + "; ".join(bad))
     from pointuv.methods.registry import METHODS
 
     unknown = sorted(set(cfg.methods) - set(METHODS))
@@ -467,6 +477,19 @@ def validate_config(cfg: Config, where: str = "config") -> None:
     for name, section in cfg.methods.items():
         if not isinstance(section, dict):
             raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")
+
+
+# (section, key, lo, hi): values that must lie in [lo, hi)
+OPEN_RANGES = (("train", "ema_decay", 0.0, 1.0),)
+
+
+def _floats(node: Any, prefix: str = "") -> list[tuple[str, float]]:
+    """(dotted key, value) of every float in a config dict (YAML's .nan / .inf are floats)."""
+    if isinstance(node, dict):
+        return [kv for k, v in node.items() for kv in _floats(v, f"{prefix}{k}.")]
+    if isinstance(node, (list, tuple)):
+        return [kv for i, v in enumerate(node) for kv in _floats(v, f"{prefix}{i}.")]
+    return [(prefix.rstrip("."), node)] if isinstance(node, float) else []
 
 
 def config_hash(cfg: Any) -> str:

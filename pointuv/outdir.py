@@ -6,7 +6,9 @@ Three rules every command that writes a folder follows (`docs/outputs.md`):
    created), empty, or carries our ownership marker `.pointuv-output`, and writes the marker.
    Any other non-empty folder, or a file, is refused with an `OutputDirError` naming it, so a
    user's files are never replaced or deleted. `legacy` recognises folders an earlier version
-   wrote before the marker existed (e.g. a prepared dataset's `manifest.json`); they are adopted.
+   wrote before the marker existed; they are adopted. It must prove the folder ours by what its
+   files hold (our schema's fields inside a JSON file, `json_has_fields`; a report's own title),
+   never by a common file name: a user's `index.html` or `manifest.json` is not ours.
 2. **One writer at a time.** `output_lock(path, command)` holds an exclusive lock on the folder
    for the duration of a run. A second run on the same folder fails at once with
    `OutputLockedError` naming the holder's pid and command. The lock is an `flock` on
@@ -99,6 +101,25 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
     atomic_write_json(path / MARKER_FILE, {"owner": "pointuv", "kinds": sorted(set(kinds) | {kind}),
                                            "note": "written by pointuv; pointuv may replace what it wrote here"})
     return path
+
+
+def json_has_fields(path: str | Path, fields: tuple[str, ...]) -> bool:
+    """True if `path` is a JSON object holding every key of `fields` (a legacy folder's proof)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(doc, dict) and all(f in doc for f in fields)
+
+
+def head_holds(path: str | Path, text: str, limit: int = 4096) -> bool:
+    """True if the file `path` holds `text` within its first `limit` bytes (a report's title)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(limit)
+    except OSError:
+        return False
+    return text.encode() in head
 
 
 def _has_foreign_entries(path: Path) -> bool:

@@ -20,7 +20,9 @@ Missing or unreadable texture images (a material names a file that does not exis
 image, is truncated, or claims more than `pointuv.io.MAX_IMAGE_PIXELS` pixels) follow
 `data.on_missing_texture`: "fallback" (default) uses the material colour and records a
 warning that ends up in the manifest, meta.json and the prepare summary; "fail" refuses the
-mesh. Companion files (MTL libraries, textures, glTF buffers) are only read from inside the
+mesh. The same holds for a texture the mesh's UVs cannot apply (`usable_uv`): faces without
+texture coordinates (an OBJ with `map_Kd` but no `vt`), with NaN / infinite ones, or with
+ones too large for float32 to address a texel. Companion files (MTL libraries, textures, glTF buffers) are only read from inside the
 mesh's texture root (`texture_root`: the mesh's folder, or the shape folder of ShapeNet's
 `<id>/models/model_normalized.obj` layout, whose textures sit in `<id>/images/`); a reference
 outside it (`map_Kd ../../etc/passwd`) is refused and never opened.
@@ -187,6 +189,41 @@ def _geometry_appearance(geom: trimesh.Trimesh, name: str):
     return material, None, None
 
 
+# a float32 UV of magnitude >= 2^23 / (texture size) is spaced more than one texel apart: it no
+# longer addresses the texture (and 1e30 would overflow the texel index)
+UV_TEXEL_LIMIT = float(2 ** 23)
+
+
+def usable_uv(corner_uv: np.ndarray | None, image_hw: tuple[int, int], num_faces: int) -> tuple[np.ndarray | None, str]:
+    """The faces' UVs with those that cannot address a texture of `image_hw` texels set to NaN
+    (such faces take the material colour), and what was wrong ("" if nothing).
+
+    Args:
+        corner_uv: (F, 3, 2) float32 UVs per face corner, or None (the file has none).
+        image_hw: (H, W) of the material's texture image.
+
+    Returns:
+        (corner_uv or None, problem): problem names how many of the F faces lost the texture
+        and why (no texture coordinates, NaN / infinite ones, or ones too large to address a
+        texel, `UV_TEXEL_LIMIT`).
+    """
+    if num_faces == 0:
+        return corner_uv, ""
+    if corner_uv is None:
+        return None, f"any of its {num_faces} faces: the mesh has no texture coordinates (no vt / TEXCOORD_0)"
+    finite = np.isfinite(corner_uv).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        small = (np.abs(corner_uv) * float(max(image_hw)) < UV_TEXEL_LIMIT).all(axis=(1, 2))
+    nonfinite, huge = int((~finite).sum()), int((finite & ~small).sum())
+    if not nonfinite and not huge:
+        return corner_uv, ""
+    why = [f"{nonfinite} with NaN or infinite texture coordinates"] * bool(nonfinite) + \
+          [f"{huge} with texture coordinates too large to address a texel (|uv| x {max(image_hw)} >= 2^23)"] * bool(huge)
+    out = corner_uv.copy()
+    out[~(finite & small)] = np.nan
+    return out, f"{nonfinite + huge} of its {num_faces} faces ({'; '.join(why)})"
+
+
 def _per_vertex(a: np.ndarray | None, n: int, columns: int) -> bool:
     """True if `a` is an (n, >= columns) numeric array (one row per vertex or face)."""
     return a is not None and a.ndim == 2 and len(a) == n and a.shape[1] >= columns and a.dtype.kind in "biuf"
@@ -307,6 +344,13 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
             if on_missing_texture == "fail":
                 raise MeshError(f"{path}: {what} {why}")
             warnings.append(f"{what} {why}; used its colour")
+        if material.image is not None:
+            uv, problem = usable_uv(uv, material.image.shape[:2], len(f))
+            if problem:
+                what = f"the texture of material {material.name!r} cannot be applied to {problem}"
+                if on_missing_texture == "fail":
+                    raise MeshError(f"{path}: {what}")
+                warnings.append(f"{what}; used its colour there")
         materials.append(material)
         n = len(f)
         verts.append(v)

@@ -323,6 +323,9 @@ def prepare(
     else:
         raise PrepareError(f"--source must be 'shapenet', 'meshes' or 'authors', got {source!r}")
     summary = PrepareSummary(out=out, skipped=dict(skipped), notes=list(release.notes) if release else [])
+    # items whose name cannot be an id fail alone, named, and never reach the manifest
+    summary.failed.update({it.shape_id: it.problem for it in items if it.problem})
+    items = [it for it in items if not it.problem]
     if not items:
         hint = ""
         if category not in (None, "", "all"):
@@ -420,8 +423,11 @@ def prepare(
 
 
 def _is_prepared_dataset(out: Path) -> bool:
-    """A dataset an earlier version prepared (before the ownership marker): our manifest and config."""
-    return (out / "config.yaml").is_file() and bool(_read_manifest(out))
+    """A dataset an earlier version prepared (before the ownership marker): a config.yaml beside a
+    manifest.json of ours, every entry holding our fields (source_hash, config_hash, status)."""
+    manifest = _read_manifest(out)
+    return (out / "config.yaml").is_file() and bool(manifest) and all(
+        isinstance(e, dict) and {"source_hash", "config_hash", "status"} <= set(e) for e in manifest.values())
 
 
 def _meta_entry(d: Path) -> dict:

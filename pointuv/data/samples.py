@@ -31,6 +31,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from pointuv.data.shape import check_shape_id, shape_path
 from pointuv.data.textured_mesh import texture_hwc
 from pointuv.io import atomic_save_npz, atomic_write_json, load_rgb, save_png
 
@@ -45,13 +46,13 @@ class SampleFolderError(ValueError):
 
 
 def texture_path(folder: str | Path, shape_id: str, sample: int) -> Path:
-    """DIR/<shape_id>/<k>.png."""
-    return Path(folder) / shape_id / f"{int(sample)}.png"
+    """DIR/<shape_id>/<k>.png (the id checked: the path stays inside DIR)."""
+    return shape_path(folder, shape_id, Path(folder) / SAMPLES_FILE) / f"{int(sample)}.png"
 
 
 def extras_dir(folder: str | Path, shape_id: str, sample: int) -> Path:
     """DIR/<shape_id>/<k>/: intermediates and the textured mesh of texture k."""
-    return Path(folder) / shape_id / str(int(sample))
+    return shape_path(folder, shape_id, Path(folder) / SAMPLES_FILE) / str(int(sample))
 
 
 def write_texture(folder: str | Path, shape_id: str, sample: int, texture: torch.Tensor) -> Path:
@@ -106,6 +107,8 @@ def read_manifest(folder: str | Path) -> dict | None:
         raise SampleFolderError(f"{path}: not valid JSON ({e}); remove it or use another output folder") from None
     if not isinstance(manifest, dict) or "fingerprint" not in manifest or not isinstance(manifest.get("textures"), list):
         raise SampleFolderError(f"{path}: not a samples manifest (needs 'fingerprint' and a 'textures' list)")
+    for row in manifest["textures"]:
+        check_shape_id(row.get("shape_id") if isinstance(row, dict) else None, path)
     return manifest
 
 

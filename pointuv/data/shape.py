@@ -33,14 +33,19 @@ shape's frame. `PreparedDataset.normalisation` says which a dataset used.
 Texture-space convention (used everywhere): an R x R image array is indexed [row, col] with
 row 0 at the top of the PNG; texel (row i, col j) has its centre at u = (j + 0.5) / R,
 v = 1 - (i + 0.5) / R (OBJ convention, v up). Shape ids may contain "/" (a path relative to
-the source root); they are used verbatim as sub-folders.
+the source root); they are used verbatim as sub-folders, so every id read from a file
+(manifest.json, splits.json, style.json, a sample folder's samples.json) is checked against
+`SHAPE_ID` by `check_shape_id`: segments joined by "/", none empty, "." or "..", no backslash
+or control character, and no leading "/", so a path built from an id stays inside its root.
 """
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -64,6 +69,29 @@ NORMALISATION_NONE = "none"              # the source file's own frame (the auth
 
 class DatasetError(PointUVError, ValueError):
     """A prepared dataset or shape that is missing or malformed."""
+
+
+# one id segment: not "." or "..", no "/", backslash (a Windows separator) or control character
+_SEGMENT = r"(?!\.\.?(?:/|$))[^/\\\x00-\x1f\x7f]+"
+SHAPE_ID = re.compile(rf"{_SEGMENT}(?:/{_SEGMENT})*")
+
+
+class ShapeIdError(DatasetError):
+    """A shape id that would name a path outside its root (or no path at all)."""
+
+
+def check_shape_id(shape_id: object, where: str | Path) -> str:
+    """`shape_id` if it is a valid id (`SHAPE_ID`), else a `ShapeIdError` naming `where` (the
+    file it was read from) and the id: `ROOT / shape_id` then stays inside ROOT."""
+    if not isinstance(shape_id, str) or SHAPE_ID.fullmatch(shape_id) is None:
+        raise ShapeIdError(f"{where}: invalid shape id {shape_id!r}: an id is a relative path of non-empty segments "
+                           "joined by '/', none of them '.' or '..' (no backslash or control character)")
+    return shape_id
+
+
+def shape_path(root: str | Path, shape_id: str, where: str | Path) -> Path:
+    """ROOT/<shape_id>, the id checked (`check_shape_id`)."""
+    return Path(root) / check_shape_id(shape_id, where)
 
 
 @dataclass(frozen=True)
@@ -229,12 +257,27 @@ class PreparedDataset:
         self.root = Path(root)
         if not (self.root / MANIFEST_FILE).is_file():
             raise DatasetError(f"{self.root}: not a prepared dataset (no {MANIFEST_FILE}); run `pointuv prepare` first")
-        self.manifest: dict[str, dict] = json.loads((self.root / MANIFEST_FILE).read_text())
+        self.manifest: dict[str, dict] = _read_json(self.root / MANIFEST_FILE, dict)
         splits_path = self.root / SPLITS_FILE
-        self.splits: dict[str, list[str]] = json.loads(splits_path.read_text()) if splits_path.exists() else {}
+        self.splits: dict[str, list[str]] = _read_json(splits_path, dict) if splits_path.exists() else {}
         style_path = self.root / STYLE_FILE
-        self.style: dict = json.loads(style_path.read_text()) if style_path.exists() else {}
+        self.style: dict = _read_json(style_path, dict) if style_path.exists() else {}
+        for sid, entry in self.manifest.items():
+            check_shape_id(sid, self.root / MANIFEST_FILE)
+            if not isinstance(entry, dict):
+                raise DatasetError(f"{self.root / MANIFEST_FILE}: entry of {sid!r} is not an object")
+        for split, ids in self.splits.items():
+            if not isinstance(ids, list):
+                raise DatasetError(f"{splits_path}: split {split!r} is not a list of ids")
+            for sid in ids:
+                check_shape_id(sid, splits_path)
+        for sid in (self.style.get("labels") or {}):
+            check_shape_id(sid, style_path)
         self._cache: dict[str, PreparedShape] = {}
+
+    def shape_dir(self, shape_id: str) -> Path:
+        """ROOT/<shape_id>: the prepared folder of a shape (the id checked, `check_shape_id`)."""
+        return shape_path(self.root, shape_id, self.root / MANIFEST_FILE)
 
     @cached_property
     def prepared_ids(self) -> list[str]:
@@ -271,8 +314,19 @@ class PreparedDataset:
         if shape_id not in self._cache:
             if shape_id not in self:
                 raise DatasetError(f"{self.root}: no prepared shape {shape_id!r}")
-            self._cache[shape_id] = load_shape(self.root / shape_id, shape_id, self.style_label(shape_id))
+            self._cache[shape_id] = load_shape(self.shape_dir(shape_id), shape_id, self.style_label(shape_id))
         return self._cache[shape_id]
 
     def shapes(self, split: str | None = None) -> list[PreparedShape]:
         return [self[i] for i in self.ids(split)]
+
+
+def _read_json(path: Path, kind: type) -> Any:
+    """A dataset index file as `kind`, or a `DatasetError` naming it."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: unreadable ({e}); re-prepare the dataset (`pointuv prepare`)") from None
+    if not isinstance(doc, kind):
+        raise DatasetError(f"{path}: expected a JSON {kind.__name__}, got {type(doc).__name__}")
+    return doc

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pointuv.data.mesh import MESH_EXTENSIONS
+from pointuv.data.shape import ShapeIdError, check_shape_id
 from pointuv.errors import PointUVError
 
 SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343", "bench": "02828884"}
@@ -42,6 +43,24 @@ class SourceItem:
     path: Path
     category: str
     files: tuple[Path, ...] = ()      # further source files, hashed with `path` and its companions
+    problem: str = ""                 # why it cannot be prepared at all (a failed item, never opened)
+
+
+def named_item(path: Path, rel: Path, category: str) -> SourceItem:
+    """The item of a source file at `rel` under the root, or a failed one (`problem` set) when
+    its name cannot be a shape id: a name that is not valid UTF-8 (the id is then its bytes'
+    repr, so the report names it), or an id `pointuv.data.shape.check_shape_id` refuses."""
+    sid = rel.with_suffix("").as_posix()
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return SourceItem(repr(os.fsencode(path)), path, "",
+                          problem="file name is not valid UTF-8; rename it (shape ids are UTF-8 text)")
+    try:
+        check_shape_id(sid, path)
+    except ShapeIdError as e:
+        return SourceItem(sid, path, "", problem=str(e))
+    return SourceItem(sid, path, category)
 
 
 def discover_shapenet(root: Path, category: str | None) -> tuple[list[SourceItem], dict[str, str]]:
@@ -66,7 +85,7 @@ def discover_shapenet(root: Path, category: str | None) -> tuple[list[SourceItem
                 skipped[str(mesh)] = f"duplicate model id {model.name} (also in {seen[model.name]})"
                 continue
             seen[model.name] = str(mesh)
-            items.append(SourceItem(model.name, mesh, cat))
+            items.append(named_item(mesh, Path(model.name), cat))
     return items, skipped
 
 
@@ -85,18 +104,27 @@ def discover_meshes(root: Path, category: str | None, exclude: Path | None = Non
             rel = p.relative_to(root)
             if ext not in MESH_EXTENSIONS:
                 if ext not in COMPANION_EXTENSIONS:
-                    skipped[str(p)] = f"unsupported extension {ext or '(none)'!r} (reads {', '.join(MESH_EXTENSIONS)})"
+                    skipped[_printable(p)] = f"unsupported extension {ext or '(none)'!r} (reads {', '.join(MESH_EXTENSIONS)})"
                 continue
-            sid = rel.with_suffix("").as_posix()
             cat = rel.parts[0] if len(rel.parts) > 1 else ""
             if category not in (None, "", "all") and cat != category:
                 continue
-            if sid in seen:
-                skipped[str(p)] = f"duplicate shape id {sid!r} (also {seen[sid]})"
+            item = named_item(p, rel, cat)
+            if item.shape_id in seen:
+                skipped[_printable(p)] = f"duplicate shape id {item.shape_id!r} (also {seen[item.shape_id]})"
                 continue
-            seen[sid] = str(p)
-            items.append(SourceItem(sid, p, cat))
+            seen[item.shape_id] = _printable(p)
+            items.append(item)
     return items, skipped
+
+
+def _printable(p: Path) -> str:
+    """A path as text that JSON and a terminal can hold: its bytes' repr if it is not UTF-8."""
+    try:
+        str(p).encode("utf-8")
+    except UnicodeEncodeError:
+        return repr(os.fsencode(p))
+    return str(p)
 
 
 # --------------------------------------------------------------------------- splits

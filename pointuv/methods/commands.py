@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import yaml
 
 from pointuv.cli import CLIError
-from pointuv.outdir import claim_output_dir
+from pointuv.outdir import claim_output_dir, json_has_fields
 
 # --------------------------------------------------------------------------- helpers
 
@@ -119,7 +119,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     dataset = PreparedDataset(args.data)
     # every rank claims (same answer on each, so a refusal stops them all, not only rank 0)
-    claim_output_dir(out, "train", legacy=lambda d: (d / "methods").is_dir())
+    claim_output_dir(out, "train", legacy=_is_legacy_train)
     info = distributed.init_distributed()
     try:
         if info.is_main:
@@ -140,6 +140,26 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- sample
+
+
+def _is_legacy_train(d: Path) -> bool:
+    """A training folder of an earlier version (no ownership marker): a `methods/<variant>.json`
+    of ours (its method, stages and data fields) beside the variant's config."""
+    methods = d / "methods"
+    return methods.is_dir() and not methods.is_symlink() and any(
+        json_has_fields(p, ("method", "stages", "data")) and p.with_suffix(".yaml").is_file()
+        for p in sorted(methods.glob("*.json"))[:50])
+
+
+def _is_legacy_samples(d: Path) -> bool:
+    """A sample folder of an earlier version (no ownership marker): a samples.json that reads as
+    our manifest (`pointuv.data.samples.read_manifest`: fingerprint and textures)."""
+    from pointuv.data import samples as sample_folder
+
+    try:
+        return sample_folder.read_manifest(d) is not None
+    except (ValueError, OSError):
+        return False
 
 
 def run_sample(args: argparse.Namespace) -> int:
@@ -180,7 +200,7 @@ def _sample(args: argparse.Namespace, info) -> int:
     device = distributed.resolve_device(args.device)
     models = load_models(method, parse_checkpoints(args.checkpoint), device=device)
 
-    out = claim_output_dir(args.out, "samples", legacy=lambda d: (d / SAMPLES_FILE).is_file())
+    out = claim_output_dir(args.out, "samples", legacy=_is_legacy_samples)
     fingerprint = {
         "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
         "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),

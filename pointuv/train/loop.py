@@ -31,7 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from pointuv.config import save_config, to_dict
-from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape
+from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape, shape_path
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text
 from pointuv.train import distributed
@@ -113,7 +113,7 @@ class _ShapeSource(torch.utils.data.Dataset):
             self._cache.move_to_end(index)
             return self._cache[index]
         sid = self.ids[index]
-        shape = load_shape(self.root / sid, sid, self.labels[sid])
+        shape = load_shape(shape_path(self.root, sid, self.root), sid, self.labels[sid])
         if self.cache_size > 0:
             self._cache[index] = shape
             while len(self._cache) > self.cache_size:
