@@ -118,13 +118,18 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
     return shape.shape_id, cams, images
 
 
-def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, sample: int, shape_id: str | None):
+def _render_mesh_file(src: Path, texture: Path | None, protocol, role: str, sample: int, shape_id: str | None,
+                      on_missing_texture: str = "fallback"):
+    import sys
+
     import numpy as np
 
     from eval.meshes import render_mesh
     from pointuv.data.mesh import load_mesh
 
-    mesh = load_mesh(src)
+    mesh = load_mesh(src, on_missing_texture=on_missing_texture)
+    for w in mesh.warnings:               # what was assumed (e.g. a texture its UVs cannot apply): said, counted
+        print(f"pointuv render: warning: {src}: {w}", file=sys.stderr)
     sid = shape_id or src.stem
     cams = protocol.cameras(sid, role, sample)
     tex_img = None
@@ -154,7 +159,10 @@ def run_render(args) -> int:
                                     "prepared dataset or a mesh file")
         sid, cams, images = _render_prepared(src, texture, protocol, role, args.sample, args.shape_id)
     elif src.is_file() and src.suffix.lower() in MESH_EXTENSIONS:
-        sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id)
+        from pointuv.config import load_config
+
+        on_missing = load_config(args.config, args.overrides).data.on_missing_texture
+        sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id, on_missing)
     else:
         raise FileNotFoundError(f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_EXTENSIONS)})")
     # a folder of an earlier version: our cameras.json (its protocol, views and convention fields)

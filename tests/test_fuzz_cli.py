@@ -129,3 +129,92 @@ def test_cli_survives_hostile_input_files(kind, valid_inputs, toy_prepared, tmp_
     changed = [c for c in changed if Path(c) != tmp_path / "in"]
     assert changed == [], f"files outside the output folders touched: {changed[:5]}"
     assert refused >= CASES_PER_KIND // 3, (accepted, refused)
+
+
+def _hostile_box(folder: Path, vt: str | None) -> Path:
+    """A cube OBJ whose MTL has a map_Kd, with one `vt` line for every corner (None: no vt)."""
+    import trimesh
+
+    folder.mkdir(parents=True)
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (8, 8, 3), dtype=np.uint8)).save(folder / "t.png")
+    (folder / "box.mtl").write_text("newmtl m\nKd 0.2 0.4 0.6\nmap_Kd t.png\n")
+    m = trimesh.creation.box()
+    lines = ["mtllib box.mtl"] + [f"v {x} {y} {z}" for x, y, z in m.vertices]
+    if vt is None:
+        lines += ["usemtl m"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in m.faces]
+    else:
+        lines += [f"vt {vt}"] * len(m.vertices) + ["usemtl m"]
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in m.faces]
+    (folder / "box.obj").write_text("\n".join(lines) + "\n")
+    return folder / "box.obj"
+
+
+def _escaping_dataset(src: Path, dst: Path, where: str) -> Path:
+    """A copy of a prepared dataset naming a test id that climbs out of it (`chair/../../x`)."""
+    import json
+    import shutil
+
+    shutil.copytree(src, dst)
+    bad = "chair/../../elsewhere/x"
+    doc = json.loads((dst / where).read_text())
+    if where == "manifest.json":
+        doc[bad] = dict(next(iter(doc.values())), split="test")
+    else:
+        doc["test"].append(bad)
+    (dst / where).write_text(json.dumps(doc))
+    return dst / where
+
+
+def _foreign_site(folder: Path, name: str) -> Path:
+    folder.mkdir(parents=True)
+    (folder / name).write_text("<title>my page</title>" if name.endswith(".html") else "# my notes\n")
+    return folder
+
+
+HOSTILE_CASES = ["no vt", "vt nan nan", "vt 1e30 -1e30", "no vt (fail)", "vt nan nan (fail)", "vt 1e30 -1e30 (fail)",
+                 "../ id in manifest.json", "../ id in splits.json", "foreign index.html", "foreign report.md"]
+
+
+@pytest.mark.parametrize("case", HOSTILE_CASES)
+def test_cli_ends_cleanly_on_hostile_inputs_of_the_second_round(case, toy_prepared, tmp_path, monkeypatch, capsys):
+    """Unusable UVs (a counted warning; a one-line failure under data.on_missing_texture=fail),
+    ids that climb out of --data, and --out folders holding a user's index.html / report.md: rc 0
+    with the warning said, or rc 2 with one line naming the file; nothing outside --out touched."""
+    dataset, _ = toy_prepared
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    out = tmp_path / "out"
+    strict = case.endswith("(fail)")
+    if "vt" in case:
+        vt = None if case.startswith("no vt") else case.split(" (")[0][3:]
+        src = _hostile_box(tmp_path / "in", vt)
+        argv = ["render", str(src), "--out", str(out), *RENDER] + \
+            (["--set", "data.on_missing_texture=fail"] if strict else [])
+        named = src.name
+    elif case.startswith("../"):
+        where = case.rsplit(" ", 1)[-1]
+        named = str(_escaping_dataset(dataset.root, tmp_path / "data", where))
+        argv = ["sample", "--config", str(ROOT / "configs" / "micro.yaml"), "--data", str(tmp_path / "data"),
+                "--method", "texture-fields", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out),
+                "--quiet", "--no-mesh", "--device", "cpu"]
+    else:
+        out = _foreign_site(tmp_path / "out", case.split()[-1])
+        named = str(out)
+        argv = ["report", str(ROOT / "reports" / "micro" / "metrics.json"), "--out", str(out)]
+    before = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out") | \
+        ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() else {})
+    try:
+        rc = main(argv)
+    except Exception as e:  # noqa: BLE001 - the finding: a traceback where one line is promised
+        pytest.fail(f"{case}: {type(e).__name__}: {e}")
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    if "vt" in case and not strict:
+        assert rc == 0 and "cannot be applied" in err and named in err, err
+    else:
+        assert rc == 2 and named in err and err.count("\n") == 1, (rc, err)
+    after = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out") | \
+        ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() and case.startswith("foreign") else {})
+    assert {k: v for k, v in after.items() if k in before} == before and set(after) == set(before)
+    assert not (tmp_path.parent / "elsewhere").exists()
