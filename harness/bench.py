@@ -554,6 +554,13 @@ class Bench:
         if self.data.kind == "toy":
             notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
                          "that category's test shapes, and over all test shapes ('all')")
+        edited = sorted(self.dataset.content_index.edited)
+        if edited:
+            root = Path(self.dataset.root).resolve()
+            names = [str(Path(d).relative_to(root)) if Path(d).is_relative_to(root) else d for d in edited]
+            notes.append(f"{len(edited)} prepared shape(s) changed after preparation (their files differ from the "
+                         f"content their meta.json records), measured as they are now: {', '.join(names[:5])}"
+                         + (", ..." if len(names) > 5 else ""))
         return notes
 
 

@@ -458,10 +458,8 @@ def validate_config(cfg: Config, where: str = "config") -> None:
         if value < lo:
             bad.append(f"{section}.{key}: {value} (must be >= {lo})")
     bad += [f"{key}: {value} (must be a finite number)" for key, value in _floats(to_dict(cfg)) if not math.isfinite(value)]
-    for section, key, lo, hi in OPEN_RANGES:
-        value = getattr(getattr(cfg, section), key)
-        if math.isfinite(value) and not lo <= value < hi:
-            bad.append(f"{section}.{key}: {value} (must be in [{lo}, {hi}))")
+    if math.isfinite(cfg.train.ema_decay) and not 0.0 <= cfg.train.ema_decay < 1.0:
+        bad.append(f"train.ema_decay: {cfg.train.ema_decay} (must be in [0, 1))")
     for section, lo in (("channels", 1), ("encoder_blocks", 0), ("decoder_blocks", 0)):
         values = getattr(cfg.fine, section)
         if not values or min(values) < lo:
@@ -479,17 +477,12 @@ def validate_config(cfg: Config, where: str = "config") -> None:
             raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")
 
 
-# (section, key, lo, hi): values that must lie in [lo, hi)
-OPEN_RANGES = (("train", "ema_decay", 0.0, 1.0),)
-
-
-def _floats(node: Any, prefix: str = "") -> list[tuple[str, float]]:
+def _floats(node: Any, key: str = "") -> list[tuple[str, float]]:
     """(dotted key, value) of every float in a config dict (YAML's .nan / .inf are floats)."""
-    if isinstance(node, dict):
-        return [kv for k, v in node.items() for kv in _floats(v, f"{prefix}{k}.")]
-    if isinstance(node, (list, tuple)):
-        return [kv for i, v in enumerate(node) for kv in _floats(v, f"{prefix}{i}.")]
-    return [(prefix.rstrip("."), node)] if isinstance(node, float) else []
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, (list, tuple)) else None
+    if items is None:
+        return [(key, node)] if isinstance(node, float) else []
+    return [kv for k, v in items for kv in _floats(v, f"{key}.{k}" if key else str(k))]
 
 
 def config_hash(cfg: Any) -> str:

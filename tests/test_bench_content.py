@@ -80,6 +80,35 @@ def _test_ids(m) -> list[str]:
     return [i for ids in m.dataset.test_ids.values() for i in ids]
 
 
+def test_content_parts_and_edits_after_preparation(tmp_path):
+    """Geometry and ground truth hash apart; an edit after preparation is told from what meta.json
+    recorded; the index reads a folder again once its files changed."""
+    from pointuv.data.content import ContentIndex, recorded_content, shape_content
+    from pointuv.data.shape_folder import write_shape_dir
+
+    r, k = 4, 5
+    rng = np.random.default_rng(0)
+    arrays = dict(coord=rng.random((r, r, 3), np.float32), normal=rng.random((r, r, 3), np.float32),
+                  mask=np.ones((r, r), bool), texture=rng.random((r, r, 3), np.float32),
+                  xyz=rng.random((k, 3), np.float32), point_normal=rng.random((k, 3), np.float32),
+                  color=rng.random((k, 3), np.float32), texel=np.zeros((k, 2), np.int64),
+                  vertices=np.eye(3, dtype=np.float32), faces=np.array([[0, 1, 2]]), uv=np.eye(3, 2, dtype=np.float32))
+    d = tmp_path / "shape"
+    write_shape_dir(d, arrays, {"shape_id": "chair/a", "category": "chair"})
+    first = shape_content(d)
+    assert recorded_content(d) == first
+    index = ContentIndex(tmp_path / "index.json")
+    assert index.content(d) == first and not index.edited
+    maps = dict(np.load(d / "maps.npz"))
+    np.savez_compressed(d / "maps.npz", **{**maps, "texture": 1.0 - maps["texture"]})
+    again = ContentIndex(tmp_path / "index.json")
+    now = again.content(d)
+    assert now["geometry"] == first["geometry"] and now["texture"] != first["texture"]
+    assert again.edited == {str(d.resolve())}
+    np.savez_compressed(d / "maps.npz", **{**maps, "normal": -maps["normal"]})
+    assert ContentIndex(tmp_path / "index.json").content(d)["geometry"] != first["geometry"]
+
+
 def test_changed_ground_truth_in_a_copied_dataset(micro, tmp_path):
     """Invert one test shape's GT (maps.npz only, manifest untouched) in a copy of the prepared
     data, rerun with --data on the copy: the GT readers rerun, nothing else; the numbers equal a
@@ -97,6 +126,7 @@ def test_changed_ground_truth_in_a_copied_dataset(micro, tmp_path):
     assert _ran(run_bench(run, "--data", str(data))) == GT_READERS
     m = load_metrics(run)
     assert m.dataset.root == str(data.resolve())
+    assert [n for n in m.notes if "changed after preparation" in n and sid in n], m.notes
     fid, real = _fresh_oracle(data, _test_ids(m))
     # the same computation; only the order of the float64 feature sums may differ (rel. 1e-13)
     assert _all_fid(m, "oracle") == pytest.approx(fid, rel=1e-9)

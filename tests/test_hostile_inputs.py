@@ -311,7 +311,7 @@ def test_config_base_outside_its_folder_and_non_finite_values_are_refused(tmp_pa
     cfg.write_text("base: common.yaml\n")
     assert load_config(cfg).name == "common"
     for value, why in ((".nan", "must be a finite number"), (".inf", "must be a finite number"),
-                       ("1.0", r"must be in \[0.0, 1.0\)"), ("-0.1", r"must be in \[0.0, 1.0\)")):
+                       ("1.0", r"must be in \[0, 1\)"), ("-0.1", r"must be in \[0, 1\)")):
         cfg.write_text(f"train:\n  ema_decay: {value}\n")
         with pytest.raises(ConfigError, match=rf"train.ema_decay: .*{why}"):
             load_config(cfg)

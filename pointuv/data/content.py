@@ -17,12 +17,15 @@ preparations of the same source give different bytes and the same arrays.
 Reading every array of a large dataset on each run would take minutes, so `ContentIndex`
 remembers the hashes per shape folder under the files' `os.stat` identity (inode, size,
 modification and change times: `ctime` is set by the kernel on every write and no copy
-preserves it), in a JSON file of the run (`cache/prepared_content.json`).
+preserves it), in a JSON file of the run (`cache/prepared_content.json`); a folder whose files
+changed in the last two seconds is not remembered, since a second write within the clock's
+granularity could keep the identity.
 """
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -42,10 +45,12 @@ NPZ_PARTS: dict[str, dict[str, tuple[str, ...]]] = {
 # optional files hashed whole, by part
 FILE_PARTS: dict[str, str] = {**{f: "geometry" for f in CLIP_FILES.values()}, TEXTURE_HOM_FILE: "texture"}
 CONTENT_VERSION = 1
+RACY_NS = 2_000_000_000          # files changed this recently (ns) are read again next time
 
 
-def shape_content(shape_dir: str | Path) -> dict[str, str]:
-    """{"geometry": hash, "texture": hash} of a prepared shape folder, read from its files.
+def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[str, str]:
+    """{"geometry": hash, "texture": hash} of a prepared shape folder, read from its files
+    (`category` None: meta.json's).
 
     Raises:
         DatasetError: a required file is missing or unreadable (naming it).
@@ -63,7 +68,7 @@ def shape_content(shape_dir: str | Path) -> dict[str, str]:
     for name, part in FILE_PARTS.items():
         if (d / name).is_file():
             parts[part].append([name, sha1_file(d / name)])
-    parts["geometry"].append(["category", _meta(d).get("category", "")])
+    parts["geometry"].append(["category", _meta(d).get("category", "") if category is None else category])
     return {p: content_hash(v, None) for p, v in parts.items()}
 
 
@@ -88,14 +93,26 @@ def _identity(d: Path) -> list:
     return out
 
 
+def recorded_content(shape_dir: str | Path) -> dict[str, str] | None:
+    """The content meta.json recorded when the shape was prepared (`pointuv.data.shape_folder`),
+    or None for a shape prepared before it was recorded."""
+    rec = _meta(Path(shape_dir)).get("content")
+    if isinstance(rec, dict) and rec.get("version") == CONTENT_VERSION and all(isinstance(rec.get(p), str) for p in PARTS):
+        return {p: rec[p] for p in PARTS}
+    return None
+
+
 class ContentIndex:
-    """`shape_content` remembered per shape folder under its files' stat identity.
+    """`shape_content` remembered per shape folder under its files' stat identity, checked
+    against what preparation recorded: `edited` lists the shape folders whose files no longer
+    hold the content meta.json records (changed after `pointuv prepare` wrote them).
 
     `path` None keeps nothing between runs (every shape is read once per index).
     """
 
     def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path is not None else None
+        self.edited: set[str] = set()
         self._entries: dict[str, dict] = {}
         self._dirty = False
         if self.path is not None and self.path.is_file():
@@ -113,10 +130,19 @@ class ContentIndex:
         hit = self._entries.get(str(d))
         if isinstance(hit, dict) and hit.get("stat") == json.loads(json.dumps(ident)) and \
                 isinstance(hit.get("content"), dict) and set(hit["content"]) == set(PARTS):
-            return dict(hit["content"])
-        content = shape_content(d)
-        self._entries[str(d)] = {"stat": ident, "content": content}
-        self._dirty = True
+            content, edited = dict(hit["content"]), bool(hit.get("edited"))
+        else:
+            content = shape_content(d)
+            recorded = recorded_content(d)
+            edited = recorded is not None and recorded != content
+            # a file changed within the clock's granularity of this read could change again
+            # unseen under the same stat identity (git's "racy" entries): not remembered
+            recent = time.time_ns() - RACY_NS
+            if all(s is None or s[3] < recent for s in ident):
+                self._entries[str(d)] = {"stat": ident, "content": content, "edited": edited}
+                self._dirty = True
+        if edited:
+            self.edited.add(str(d))
         return content
 
     def save(self) -> None:

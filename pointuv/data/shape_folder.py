@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pointuv.data.content import CONTENT_VERSION, shape_content
 from pointuv.data.shape import ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE
 from pointuv.data.sources import PrepareError
 from pointuv.data.textured_mesh import write_textured_mesh
@@ -35,7 +36,9 @@ def write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     atomic_save_npz(d / POINTS_FILE, xyz=arrays["xyz"], normal=arrays["point_normal"], color=arrays["color"], texel=arrays["texel"])
     atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
     write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
-    atomic_write_json(d / META_FILE, meta)                      # last: its presence marks the folder complete
+    # the content stages read, recorded so a later edit of the files is told apart (`pointuv.data.content`)
+    content = {"version": CONTENT_VERSION, **shape_content(d, str(meta.get("category", "")))}
+    atomic_write_json(d / META_FILE, {**meta, "content": content})   # last: its presence marks the folder complete
 
 
 def swap_in(staging: Path, final: Path, out: Path) -> None:
