@@ -530,8 +530,11 @@ class Bench:
                 return False
             return True
 
+        # the dataset root metrics.json records: relative when it lies in the run (a moved run stays cached)
+        root, out = Path(self.dataset.root).resolve(), self.out.resolve()
         inputs = {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench), "config": config_hash(cfg),
-                  "artifacts": dataclasses.asdict(art), "data_root": str(Path(self.dataset.root).resolve())}
+                  "artifacts": dataclasses.asdict(art),
+                  "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root)}
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
         # originally measured seconds of cached stages)
