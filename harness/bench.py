@@ -83,12 +83,12 @@ from eval.schema import (LPIPS_RANDOM_NOTE, METRICS_FILE, SCHEMA_VERSION, Artifa
                          code_version, save_metrics)
 from eval.schema import Protocol as ProtocolRecord
 from harness.shards import gather_features, stage_runner
-from harness.runner import (BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
+from harness.runner import (FINGERPRINT_FILE, BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder, claim_run_folder,
                           files_under, fresh_folder, remove_tree, safe_name, utc_now)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, load_config, save_config, to_dict
 from pointuv.data.content import ContentIndex
-from pointuv.data.samples import SampleTextures
+from pointuv.data.samples import SAMPLES_FILE, SampleTextures
 from eval.paper import PAPER_CATEGORIES
 from pointuv.io import content_hash, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
@@ -269,7 +269,10 @@ class Bench:
         checksums of the files its marker vouches for (checked when the stage was resumed) and
         the geometry of the test shapes the textures are rendered on."""
         marker = self.runner.read(f"sample:{set_name}") or {}
-        return content_hash({"sample": marker.get("input_hash"), "files": marker.get("files"),
+        # the textures only: samples.json and the folder's fingerprint name paths, not pixels
+        textures = {rel: rec for rel, rec in (marker.get("files") or {}).items()
+                    if Path(rel).name not in (SAMPLES_FILE, FINGERPRINT_FILE)}
+        return content_hash({"sample": marker.get("input_hash"), "files": textures,
                              "geometry": content_key(self.dataset, ids, ("geometry",))})
 
     def set_protocol(self, set_name: str):
