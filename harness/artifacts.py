@@ -15,7 +15,7 @@ import numpy as np
 
 from eval.renders import render_views
 from eval.schema import Artifacts
-from harness.dataset_view import CategoryDataset, dataset_checksum
+from harness.dataset_view import CategoryDataset, content_key, dataset_checksum
 from harness.plan import SampleSet, flat_ids, round_robin
 from harness.runner import StageRunner
 from pointuv.config import Config
@@ -91,6 +91,7 @@ def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], set
 
     result = bench.runner.run("artifacts", "artifacts",
                               {"data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
+                               "content": content_key(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
                                "protocol": bench.protocol.checksum, "bench": [b.variety_shapes, b.cluster_examples]},
                               run)
     art.varieties = result["varieties"]

@@ -65,11 +65,19 @@ def seeds_record(cfg: Config, protocol) -> Seeds:
 
 
 def run_notes(data: BenchData) -> list[str]:
-    """What a reader must know to read the run's numbers (a toy run's training on all categories)."""
+    """What a reader must know to read the run's numbers (a toy run's training on all categories, prepared
+    shapes changed since preparation)."""
     notes = []
     if data.kind == "toy":
         notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
                      "that category's test shapes, and over all test shapes ('all')")
+    edited = sorted(data.dataset.content_index.edited)
+    if edited:
+        root = Path(data.dataset.root).resolve()
+        names = [str(Path(d).relative_to(root)) if Path(d).is_relative_to(root) else d for d in edited]
+        notes.append(f"{len(edited)} prepared shape(s) changed after preparation (their files differ from the "
+                     f"content their meta.json records), measured as they are now: {', '.join(names[:5])}"
+                     + (", ..." if len(names) > 5 else ""))
     return notes
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -391,6 +392,10 @@ def _read_yaml_with_base(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
         if not isinstance(base, str) or not base.strip():
             raise ConfigError(f"{path}: 'base:' must be one file name (a string, relative to this file), got {base!r}")
         base_path = path.parent / base
+        folder = path.parent.resolve()
+        if not base_path.resolve().is_relative_to(folder) or Path(base).suffix.lower() not in (".yaml", ".yml"):
+            raise ConfigError(f"{path}: 'base: {base}' must name a YAML file (.yaml / .yml) in this config's folder "
+                              f"{folder}; refused, not opened")
         if path_problem(base_path) is not None:
             raise ConfigError(f"{path}: base config {base!r}: {base_path}: {path_problem(base_path)}")
         data = merge(_read_yaml_with_base(base_path, seen + (path.resolve(),)), data)
@@ -500,15 +505,26 @@ def validate_config(cfg: Config, where: str = "config") -> None:
         value = getattr(node, key)
         if value < lo:
             bad.append(f"{section}.{key}: {value} (must be >= {lo})")
+    bad += [f"{key}: {value} (must be a finite number)" for key, value in _floats(to_dict(cfg)) if not math.isfinite(value)]
+    if math.isfinite(cfg.train.ema_decay) and not 0.0 <= cfg.train.ema_decay < 1.0:
+        bad.append(f"train.ema_decay: {cfg.train.ema_decay} (must be in [0, 1))")
     for section, lo in (("channels", 1), ("encoder_blocks", 0), ("decoder_blocks", 0)):
         values = getattr(cfg.fine, section)
         if not values or min(values) < lo:
             bad.append(f"fine.{section}: {values} (need at least one level, every entry >= {lo})")
     if bad:
-        raise ConfigError(f"{where}: invalid size(s): " + "; ".join(bad))
+        raise ConfigError(f"{where}: invalid value(s): " + "; ".join(bad))
     for name, section in cfg.methods.items():
         if not isinstance(section, dict):
             raise ConfigError(f"{where}: methods.{name}: expected a mapping of the method's options, got {section!r}")
+
+
+def _floats(node: Any, key: str = "") -> list[tuple[str, float]]:
+    """(dotted key, value) of every float in a config dict (YAML's .nan / .inf are floats)."""
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, (list, tuple)) else None
+    if items is None:
+        return [(key, node)] if isinstance(node, float) else []
+    return [kv for k, v in items for kv in _floats(v, f"{key}.{k}" if key else str(k))]
 
 
 def config_hash(cfg: Any) -> str:
