@@ -28,6 +28,7 @@ random subset of the valid texels per step (a memory knob; sampling always uses 
 `clip_x0` (default on) clamps the predicted colours to [-1, 1] in every reverse step, which
 PVD disables because point coordinates are unbounded, while colours are not.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,6 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from baselines.texels import texels_to_atlas, valid_texels
 from pointuv.config import Config, ConfigError, DiffusionConfig, to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import q_sample, split_learned_range, vb_terms_bpd
@@ -49,8 +51,6 @@ from pointuv.models.pvcnn import PVCNN2, PointStructure
 from pointuv.ops.voxel import VoxelGrid
 from pointuv.train.distributed import unwrap
 
-from baselines.texels import texels_to_atlas, valid_texels
-
 STAGE = "points"
 SAMPLERS = ("ancestral", "ddim")
 
@@ -58,8 +58,14 @@ SAMPLERS = ("ancestral", "ddim")
 def pvd_diffusion() -> DiffusionConfig:
     """PVD's diffusion: linear betas 1e-4 .. 0.02, T = 1000, eps prediction, fixed-small variance."""
     return DiffusionConfig(
-        steps=1000, schedule="linear", beta_start=1e-4, beta_end=0.02,
-        parameterization="eps", variance="beta_tilde", sample_steps=1000, sampler="ancestral",
+        steps=1000,
+        schedule="linear",
+        beta_start=1e-4,
+        beta_end=0.02,
+        parameterization="eps",
+        variance="beta_tilde",
+        sample_steps=1000,
+        sampler="ancestral",
     )
 
 
@@ -71,16 +77,16 @@ class PvdTexConfig:
     field's default), not from `DiffusionConfig`'s defaults (Point-UV's cosine schedule).
     """
 
-    width_multiplier: float = 1.0            # PVCNN2 channel widths (1.0 = PVD's table)
+    width_multiplier: float = 1.0  # PVCNN2 channel widths (1.0 = PVD's table)
     voxel_resolution_multiplier: float = 1.0
-    center_multiplier: float = 1.0           # FPS centres per SA level (1.0 = 1024/256/64/16)
+    center_multiplier: float = 1.0  # FPS centres per SA level (1.0 = 1024/256/64/16)
     embed_dim: int = 64
     dropout: float = 0.1
     attention: bool = True
-    use_normals: bool = False                # add per-point normals to the input (PVD: no)
-    train_points: int = 0                    # texels per shape per training step; 0 = every valid texel
-    clip_x0: bool = True                     # clamp predicted colours to [-1, 1] while sampling
-    structure_cache: int = 64                # point structures kept (LRU); execution only
+    use_normals: bool = False  # add per-point normals to the input (PVD: no)
+    train_points: int = 0  # texels per shape per training step; 0 = every valid texel
+    clip_x0: bool = True  # clamp predicted colours to [-1, 1] while sampling
+    structure_cache: int = 64  # point structures kept (LRU); execution only
     diffusion: DiffusionConfig = dataclasses.field(default_factory=pvd_diffusion)
 
     def __post_init__(self) -> None:
@@ -120,7 +126,12 @@ class PvdTexNet(nn.Module):
         )
 
     def denoise(
-        self, x_t: torch.Tensor, t: torch.Tensor, xyz: torch.Tensor, normals: torch.Tensor | None, structure: PointStructure
+        self,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        xyz: torch.Tensor,
+        normals: torch.Tensor | None,
+        structure: PointStructure,
     ) -> torch.Tensor:
         """x_t: (B, 3, N) noisy colours in the chain's space; t: (B,) int64 original timesteps;
         xyz, normals: (B, N, 3); structure: of xyz. Returns (B, 3, N), or (B, 6, N) with a
@@ -140,8 +151,13 @@ def cat_structures(structures: Sequence[PointStructure]) -> PointStructure:
     cat = lambda xs: torch.cat(list(xs), dim=0)  # noqa: E731
     first = structures[0]
     grids = {
-        k: VoxelGrid(g.resolution, *(cat(getattr(s.grids[k], f) for s in structures)
-                                      for f in ("norm_coords", "voxel_idx", "corner_idx", "corner_weights")))
+        k: VoxelGrid(
+            g.resolution,
+            *(
+                cat(getattr(s.grids[k], f) for s in structures)
+                for f in ("norm_coords", "voxel_idx", "corner_idx", "corner_weights")
+            ),
+        )
         for k, g in first.grids.items()
     }
     fields = ("xyz", "neighbors", "offsets", "interp_idx", "interp_weights")
@@ -201,7 +217,9 @@ class PvdTex(Method):
 
     # ------------------------------------------------------------------ point structures
 
-    def structure(self, net: PvdTexNet, shape: PreparedShape, cloud: TexelCloud, device: torch.device) -> PointStructure:
+    def structure(
+        self, net: PvdTexNet, shape: PreparedShape, cloud: TexelCloud, device: torch.device
+    ) -> PointStructure:
         """PVCNN2's `PointStructure` of a shape's cloud on `device`, cached (LRU) by
         (shape id, exact positions, device): a mesh's structure serves every step."""
         key = (shape.shape_id, len(cloud.texels), sha1_array(cloud.xyz), str(device))
@@ -217,7 +235,9 @@ class PvdTex(Method):
 
     # ------------------------------------------------------------------ training
 
-    def training_clouds(self, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> list[TexelCloud]:
+    def training_clouds(
+        self, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]
+    ) -> list[TexelCloud]:
         """The texels each sample trains on: all valid ones, or `train_points` drawn from its generator."""
         k = self.options.train_points
         clouds = []
@@ -260,8 +280,10 @@ class PvdTex(Method):
                 # As improved DDPM: the VB term trains only the variance, rescaled by T / 1000.
                 frozen = torch.cat([pred.detach(), v], dim=1)
                 ti = t[i : i + 1]
-                vb.append(vb_terms_bpd(frozen, x0[i], x_t[i], ti, self.schedule, d.parameterization, d.variance)[0]
-                          * (self.schedule.num_steps / 1000.0))
+                vb.append(
+                    vb_terms_bpd(frozen, x0[i], x_t[i], ti, self.schedule, d.parameterization, d.variance)[0]
+                    * (self.schedule.num_steps / 1000.0)
+                )
         terms = {"loss": torch.stack(mse), "mse": torch.stack(mse).detach()}
         if vb:
             terms["vb"] = torch.stack(vb).detach()
@@ -269,8 +291,12 @@ class PvdTex(Method):
         return terms
 
     def _predict(
-        self, model: nn.Module, batch: Sequence[PreparedShape], clouds: Sequence[TexelCloud],
-        x_t: Sequence[torch.Tensor], ts: torch.Tensor,
+        self,
+        model: nn.Module,
+        batch: Sequence[PreparedShape],
+        clouds: Sequence[TexelCloud],
+        x_t: Sequence[torch.Tensor],
+        ts: torch.Tensor,
     ) -> list[torch.Tensor]:
         """One network call for the whole batch; clouds of equal size are stacked into a group.
 
@@ -285,7 +311,11 @@ class PvdTex(Method):
         packed = []
         for idx in groups.values():
             xyz = torch.cat([torch.from_numpy(clouds[i].xyz)[None] for i in idx]).to(device)
-            normals = torch.cat([torch.from_numpy(clouds[i].normal)[None] for i in idx]).to(device) if net.use_normals else None
+            normals = (
+                torch.cat([torch.from_numpy(clouds[i].normal)[None] for i in idx]).to(device)
+                if net.use_normals
+                else None
+            )
             if self.options.train_points == 0:
                 structure = cat_structures([self.structure(net, batch[i], clouds[i], device) for i in idx])
             else:
@@ -337,8 +367,12 @@ class PvdTex(Method):
                 structure = self.structure(net, shape, cloud, device)
                 fn = lambda x, ts: net.denoise(x, ts, xyz, normals, structure)  # noqa: E731
                 common = dict(
-                    generators=make_generators([seed]), parameterization=d.parameterization, variance=d.variance,
-                    clip_x0=self.options.clip_x0, progress=progress, device=device,
+                    generators=make_generators([seed]),
+                    parameterization=d.parameterization,
+                    variance=d.variance,
+                    clip_x0=self.options.clip_x0,
+                    progress=progress,
+                    device=device,
                 )
                 shape_ = (1, 3, len(cloud.texels))
                 if sampler == "ddim":
@@ -351,4 +385,3 @@ class PvdTex(Method):
 
     def _model(self, models: dict[str, nn.Module]) -> PvdTexNet:
         return self.network(models, STAGE, PvdTexNet)
-

@@ -5,6 +5,7 @@ finished the way the GT texture is (`pointuv.data.transfer.dilate`, `data.dilate
 beyond the charts), so the renderer's bilinear lookups at chart borders treat generated and
 GT textures alike.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +27,9 @@ def valid_texels(shape: PreparedShape) -> np.ndarray:
     return idx
 
 
-def texels_to_atlas(rgb: np.ndarray | torch.Tensor, texels: np.ndarray, mask: np.ndarray, dilate_texels: int) -> torch.Tensor:
+def texels_to_atlas(
+    rgb: np.ndarray | torch.Tensor, texels: np.ndarray, mask: np.ndarray, dilate_texels: int
+) -> torch.Tensor:
     """Write per-texel colours into the atlas, then dilate beyond the mask like the GT.
 
     Args:

@@ -38,6 +38,7 @@ Optimiser: Texture Fields trains with RMSprop at lr 1e-4 and no EMA; here the ge
 (`pointuv.train.loop`) trains every method alike, with AdamW at `train.lr`, the cyclic cosine
 schedule and EMA weights for sampling.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -48,11 +49,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from baselines.texels import texels_to_atlas, valid_texels
 from pointuv.config import ConfigError
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import Method
-
-from baselines.texels import texels_to_atlas, valid_texels
 
 STAGE = "field"
 QUERY_CHUNK = 65536  # texels per field evaluation at sampling time (bounds memory at R = 512)
@@ -62,13 +62,13 @@ QUERY_CHUNK = 65536  # texels per field evaluation at sampling time (bounds memo
 class TextureFieldsConfig:
     """Options of `texture-fields` (YAML `methods: {texture-fields: {...}}`); defaults = Texture Fields' VAE."""
 
-    c_dim: int = 512                 # shape code (Texture Fields `c_dim`)
-    z_dim: int = 512                 # latent (Texture Fields VAE `z_dim`)
-    hidden_size: int = 128           # width of the field's ResNet blocks
-    num_blocks: int = 5              # ResNet blocks in the field, [c, z] injected before each
-    encoder_hidden: int = 128        # PointNet width (shape and VAE encoders)
-    query_points: int = 16384        # texels supervised per shape per step (= one 128 x 128 view)
-    loss_weight: float = 10.0        # Texture Fields `weight_vaeloss`
+    c_dim: int = 512  # shape code (Texture Fields `c_dim`)
+    z_dim: int = 512  # latent (Texture Fields VAE `z_dim`)
+    hidden_size: int = 128  # width of the field's ResNet blocks
+    num_blocks: int = 5  # ResNet blocks in the field, [c, z] injected before each
+    encoder_hidden: int = 128  # PointNet width (shape and VAE encoders)
+    query_points: int = 16384  # texels supervised per shape per step (= one 128 x 128 view)
+    loss_weight: float = 10.0  # Texture Fields `weight_vaeloss`
     kl_weight: float = 1.0 / (3 * 128 * 128)  # KL normaliser: values of one 128 x 128 RGB view
 
     def __post_init__(self) -> None:
@@ -266,7 +266,9 @@ class TextureFields(Method):
         m = valid.numel()
         pick = torch.randperm(m, generator=generator)[:q] if m >= q else torch.randint(m, (q,), generator=generator)
         flat = valid[pick]
-        return torch.from_numpy(shape.coord.reshape(-1, 3))[flat].float(), torch.from_numpy(shape.texture.reshape(-1, 3))[flat].float()
+        return torch.from_numpy(shape.coord.reshape(-1, 3))[flat].float(), torch.from_numpy(
+            shape.texture.reshape(-1, 3)
+        )[flat].float()
 
     @torch.no_grad()
     def sample(

@@ -8,6 +8,7 @@ cosine schedule, Chen 2023 input scaling, rendering loss) with `fine.use_coarse 
 condition flags are forced here, not left to the config, so the method is what its name says
 whatever the YAML's `fine` section holds (every other `fine.*` field applies as for Point-UV).
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -15,9 +16,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from pointuv.config import Config
+from pointuv.config import Config, apply_overrides
 from pointuv.data.shape import PreparedShape
-from pointuv.config import apply_overrides
 from pointuv.methods.base import NoOptions
 from pointuv.methods.pointuv import PointUV
 from pointuv.models.unet import FineUNet
@@ -60,9 +60,13 @@ class UVDiffusion(PointUV):
         """
         net = self.network(models, STAGE)
         if not isinstance(net, FineUNet) or net.use_coarse or net.use_smooth:
-            raise TypeError(f"{self.variant}: stage {STAGE!r} expects a FineUNet without coarse / smooth inputs, got {_describe(net)}")
-        return sample_fine(net, shapes, None, None, seeds, self.cfg.fine,
-                           sample_steps=sample_steps, sampler=sampler, progress=progress)
+            raise TypeError(
+                f"{self.variant}: stage {STAGE!r} expects a FineUNet without coarse / smooth inputs, "
+                f"got {_describe(net)}"
+            )
+        return sample_fine(
+            net, shapes, None, None, seeds, self.cfg.fine, sample_steps=sample_steps, sampler=sampler, progress=progress
+        )
 
 
 def _describe(net: nn.Module) -> str:

@@ -4,6 +4,7 @@ the same benchmark script in a subprocess, then both printed side by side with t
 The benchmark script must accept `--json PATH` (write its rows) and read the implementation
 to import from the environment variable POINTUV_BENCH_TREE (see benchmarks/model.py).
 """
+
 from __future__ import annotations
 
 import io
@@ -31,8 +32,12 @@ class Row:
 
 def materialise(repo: Path, ref: str, dest: Path) -> str:
     """Extract the tracked files of git `ref` of `repo` into `dest`; returns the commit."""
-    commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", f"{ref}^{{commit}}"],
-                            check=True, capture_output=True, text=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "-C", str(repo), "rev-parse", "--verify", f"{ref}^{{commit}}"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     archive = subprocess.run(["git", "-C", str(repo), "archive", commit], check=True, capture_output=True).stdout
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(dest, filter="data")
@@ -44,14 +49,16 @@ def measure_tree(script: Path, tree: Path, argv: list[str]) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="pointuv-bench-rows-") as tmp:
         out = Path(tmp) / "rows.json"
         env = {**os.environ, "POINTUV_BENCH_TREE": str(tree), "PYTHONPATH": str(tree)}
-        subprocess.run([sys.executable, str(script), *argv, "--json", str(out)], check=True, env=env,
-                       stdout=subprocess.DEVNULL)        # its table is merged into ours; progress stays on stderr
+        subprocess.run(
+            [sys.executable, str(script), *argv, "--json", str(out)], check=True, env=env, stdout=subprocess.DEVNULL
+        )  # its table is merged into ours; progress stays on stderr
         return [Row(**r) for r in json.loads(out.read_text())]
 
 
 def compare_table(previous: list[list[Row]], current: list[list[Row]], ref: str) -> str:
     """Side-by-side table: per measure the fastest (smallest) value over rounds of each tree and
     previous / current (> 1: the current tree is faster or smaller)."""
+
     def best(rounds: list[list[Row]]) -> dict[tuple[str, str, str], Row]:
         out: dict[tuple[str, str, str], Row] = {}
         for rows in rounds:

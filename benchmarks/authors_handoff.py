@@ -21,6 +21,7 @@ absolute terms, but the sets are paired (same shapes, seeds and cameras), so a d
 a knob makes shows. Also printed per set: the share of texels whose written 8-bit level differs
 from the first set's.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,8 @@ from eval.protocol import protocol_from_config  # noqa: E402
 from pointuv.config import load_config  # noqa: E402
 from pointuv.data.shape import PreparedDataset  # noqa: E402
 from pointuv.methods.registry import get_method  # noqa: E402
-from pointuv.train.checkpoint import load_models  # noqa: E402
 from pointuv.seeds import texture_seed  # noqa: E402
+from pointuv.train.checkpoint import load_models  # noqa: E402
 
 AUTHORS = ["coarse.sampler.preset=authors", "fine.sampler.preset=authors", "eval.protocol=authors-v1"]
 # (label, overrides on top of AUTHORS): each hand-off knob switched back to the pointuv choice
@@ -49,8 +50,15 @@ VARIANTS = [
     ("coarse_png: float hand-off", ["fine.sampler.coarse_png=false"]),
     ("levels: nearest", ["fine.sampler.levels=round"]),
     ("schedule_dtype: float64", ["fine.sampler.schedule_dtype=float64"]),
-    ("all four ours", ["coarse.sampler.clamp_points=true", "fine.sampler.coarse_png=false",
-                       "fine.sampler.levels=round", "fine.sampler.schedule_dtype=float64"]),
+    (
+        "all four ours",
+        [
+            "coarse.sampler.clamp_points=true",
+            "fine.sampler.coarse_png=false",
+            "fine.sampler.levels=round",
+            "fine.sampler.schedule_dtype=float64",
+        ],
+    ),
 ]
 
 
@@ -62,13 +70,15 @@ def sample_set(cfg, run: Path, shapes, samples: int, method_name: str) -> dict[t
     for shape in shapes:
         for k in range(samples):
             tex = method.sample(models, [shape], [texture_seed(cfg.seed, shape.shape_id, k)])[0]
-            out[(shape.shape_id, k)] = torch.round(tex.clamp(0, 1) * 255) / 255   # as save_png writes it
+            out[(shape.shape_id, k)] = torch.round(tex.clamp(0, 1) * 255) / 255  # as save_png writes it
     return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--run", type=Path, required=True, help="a `pointuv bench` output folder (config.yaml, data/, train/)")
+    p.add_argument(
+        "--run", type=Path, required=True, help="a `pointuv bench` output folder (config.yaml, data/, train/)"
+    )
     p.add_argument("--samples", type=int, default=4, help="textures per shape")
     p.add_argument("--method", default="pointuv", help="pointuv, or pointuv-no-fine (the coarse map is the texture)")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="extra config overrides")
@@ -77,7 +87,10 @@ def main(argv=None) -> int:
     ds = PreparedDataset(args.run / "data")
     shapes = [ds[i] for i in ds.ids()]
     n = len(shapes) * args.samples
-    print(f"{args.method}: {len(shapes)} shapes x {args.samples} samples = {n} textures per set, run {args.run}", flush=True)
+    print(
+        f"{args.method}: {len(shapes)} shapes x {args.samples} samples = {n} textures per set, run {args.run}",
+        flush=True,
+    )
     print("| variant | FID | dFID | KID x 1e3 | dKID x 1e3 | texels moved | s |")
     print("|---|---|---|---|---|---|---|", flush=True)
     base = None
@@ -86,17 +99,29 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         textures = sample_set(cfg, args.run, shapes, args.samples, args.method)
         if base is not None and all(torch.equal(textures[key], base[0][key]) for key in textures):
-            fid, kid = base[1], base[2]                       # the same bytes: the same numbers, not recomputed
+            fid, kid = base[1], base[2]  # the same bytes: the same numbers, not recomputed
         else:
-            res = evaluate_textures(shapes, textures, protocol_from_config(cfg.eval), cache_dir=args.run / "cache",
-                                    progress=False, bootstrap=0, weights_path=cfg.eval.inception_weights or None)
+            res = evaluate_textures(
+                shapes,
+                textures,
+                protocol_from_config(cfg.eval),
+                cache_dir=args.run / "cache",
+                progress=False,
+                bootstrap=0,
+                weights_path=cfg.eval.inception_weights or None,
+            )
             fid, kid = res.fid, res.kid.mean
         if base is None:
             base = (textures, fid, kid)
         moved = np.mean([float((textures[key] != base[0][key]).any(0).float().mean()) for key in textures])
-        print(f"| {label} | {fid:.3f} | {fid - base[1]:+.3f} | {kid * 1e3:.3f} | {(kid - base[2]) * 1e3:+.3f} | "
-              f"{moved:.2%} | {time.perf_counter() - t0:.0f} |", flush=True)
-    print(f"{len(res.fake.features)} fake / {len(res.real.features)} real renders per set, protocol {res.protocol.name}")
+        print(
+            f"| {label} | {fid:.3f} | {fid - base[1]:+.3f} | {kid * 1e3:.3f} | {(kid - base[2]) * 1e3:+.3f} | "
+            f"{moved:.2%} | {time.perf_counter() - t0:.0f} |",
+            flush=True,
+        )
+    print(
+        f"{len(res.fake.features)} fake / {len(res.real.features)} real renders per set, protocol {res.protocol.name}"
+    )
     return 0
 
 

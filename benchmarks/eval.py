@@ -21,6 +21,7 @@ Inception forward alone" and a path's whole is the sum of its stages (each the f
 `--repeats` runs, interleaved so that load drifts hit every stage). Timings are wall-clock
 medians over meshes; on a shared machine they move with its load, the ratios much less.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,8 +42,8 @@ import xatlas  # noqa: E402
 
 from eval.api import ViewLookup, fake_features  # noqa: E402
 from eval.diagnostics import mesh_diagnostics, mesh_geometry  # noqa: E402
-from eval.prdc import prdc  # noqa: E402
 from eval.features import InceptionFeatures  # noqa: E402
+from eval.prdc import prdc  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
 from pointuv.data.shape import PreparedShape  # noqa: E402
@@ -65,21 +66,35 @@ def make_meshes(n: int, subdivisions: int, tex_res: int, seed: int = 0) -> list[
         bump = 1.0 + 0.08 * np.sin(rng.uniform(3, 9) * v0[:, :1] + rng.uniform(0, 6)) * np.cos(4 * v0[:, 1:2])
         v = (v0 * bump * scale).astype(np.float32)
         f = rng.uniform(4, 40, 3)
-        tex = np.stack([0.5 + 0.5 * np.sin(f[0] * xx + i), 0.5 + 0.5 * np.cos(f[1] * yy),
-                        0.5 + 0.5 * np.sin(f[2] * (xx + yy))], -1).astype(np.float32)
-        tex = np.round(tex * 255) / 255                    # a PNG texture's values
+        tex = np.stack(
+            [0.5 + 0.5 * np.sin(f[0] * xx + i), 0.5 + 0.5 * np.cos(f[1] * yy), 0.5 + 0.5 * np.sin(f[2] * (xx + yy))], -1
+        ).astype(np.float32)
+        tex = np.round(tex * 255) / 255  # a PNG texture's values
         z = np.zeros((4, 3), np.float32)
-        out.append(PreparedShape(
-            shape_id=f"bench/{i}", coord=np.zeros((1, 1, 3), np.float32), normal=np.zeros((1, 1, 3), np.float32),
-            mask=np.ones((tex_res, tex_res), bool), texture=tex, points=z, point_normals=z, point_colors=z,
-            point_texels=np.zeros((4, 2), np.int64), vertices=v, faces=faces.astype(np.int64), uv=uv.astype(np.float32)))
+        out.append(
+            PreparedShape(
+                shape_id=f"bench/{i}",
+                coord=np.zeros((1, 1, 3), np.float32),
+                normal=np.zeros((1, 1, 3), np.float32),
+                mask=np.ones((tex_res, tex_res), bool),
+                texture=tex,
+                points=z,
+                point_normals=z,
+                point_colors=z,
+                point_texels=np.zeros((4, 2), np.int64),
+                vertices=v,
+                faces=faces.astype(np.int64),
+                uv=uv.astype(np.float32),
+            )
+        )
     return out
 
 
 def write_obj(shape: PreparedShape, folder: Path) -> Path:
     """The shape as the OBJ + MTL + PNG a method would hand in (`pointuv.data.textured_mesh`)."""
-    return write_textured_mesh(folder / shape.shape_id.replace("/", "_"), shape.vertices, shape.faces, shape.uv,
-                               shape.texture, glb=False)[0]
+    return write_textured_mesh(
+        folder / shape.shape_id.replace("/", "_"), shape.vertices, shape.faces, shape.uv, shape.texture, glb=False
+    )[0]
 
 
 class Clock:
@@ -111,12 +126,12 @@ def ours(shape, protocol, net, clock: Clock, cache_dir: Path):
     cams = protocol.cameras(shape.shape_id, "fake")
     args = (shape.vertices, shape.faces, shape.uv, cams, protocol.resolution)
     for p in cache_dir.rglob("*.npz"):
-        p.unlink()                                             # cold G-buffer every run
+        p.unlink()  # cold G-buffer every run
     clock("ours.gbuffer_cold", sparse_gbuffer, *args, protocol.gbuffer_backend, cache_dir=cache_dir)
     views = clock("ours.gbuffer_cached", sparse_gbuffer, *args, protocol.gbuffer_backend, cache_dir=cache_dir)
     other = "pyrender" if protocol.gbuffer_backend == "raycast" else "raycast"
     clock(f"gbuffer_cold.{other}", sparse_gbuffer, *args, other)
-    clock("gbuffer_cold.cast_all", sparse_gbuffer, *args, "raycast", rasterize=False)   # every pixel's ray
+    clock("gbuffer_cold.cast_all", sparse_gbuffer, *args, "raycast", rasterize=False)  # every pixel's ray
     clock.count("cast", sum(h.cast for h in pixel_hits(*args[:2], cams, protocol.resolution, "raycast")))
     lookup = clock("ours.grid", ViewLookup, views, protocol.resolution)
     img = clock("ours.lookup", lookup.render_uint8, shape.texture_tensor(), protocol.background)
@@ -133,8 +148,16 @@ def naive(shape, obj: Path, protocol, net, clock: Clock, folder: Path):
         return m, np.asarray(m.visual.material.image.convert("RGB"))
 
     m, tex = clock("naive.load_obj", load)
-    imgs = clock("naive.gl_render", pyrender_backend.render_textured, m.vertices, m.faces, m.visual.uv, tex, cams,
-                 protocol.resolution)
+    imgs = clock(
+        "naive.gl_render",
+        pyrender_backend.render_textured,
+        m.vertices,
+        m.faces,
+        m.visual.uv,
+        tex,
+        cams,
+        protocol.resolution,
+    )
 
     def png_round_trip():
         paths = [save_png(folder / f"{shape.shape_id.replace('/', '_')}_{v}.png", im) for v, im in enumerate(imgs)]
@@ -154,8 +177,16 @@ def with_toy_parts(shape: PreparedShape, folder: Path) -> PreparedShape:
 
     c = shape.vertices[shape.faces].mean(1)
     face_part = (c[:, 0] > 0).astype(np.int64) + 2 * (c[:, 2] > 0)
-    parts = [{"name": f"part{i}", "group": "surface" if i == 0 else "frame", "appearance": i, "color": "white",
-              "pattern": "noise"} for i in range(4)]
+    parts = [
+        {
+            "name": f"part{i}",
+            "group": "surface" if i == 0 else "frame",
+            "appearance": i,
+            "color": "white",
+            "pattern": "noise",
+        }
+        for i in range(4)
+    ]
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_json(folder / TOY_PARTS_FILE, ToyParts("white", "per_part", parts, face_part).to_json())
     return dataclasses.replace(shape, root=folder)
@@ -168,7 +199,9 @@ def diagnostics(shape, clock: Clock) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--meshes", type=int, default=3)
     ap.add_argument("--subdivisions", type=int, default=5, help="icosphere subdivisions (5 = 20480 faces)")
     ap.add_argument("--texture", type=int, default=512, help="atlas resolution")
@@ -181,14 +214,16 @@ def main(argv=None) -> int:
     protocol = get_protocol(resolution=args.resolution, views=args.views, gbuffer_backend=args.backend)
     t0 = time.perf_counter()
     shapes = make_meshes(args.meshes, args.subdivisions, args.texture)
-    print(f"{len(shapes)} meshes of {len(shapes[0].faces)} faces, atlas {args.texture}^2 "
-          f"(xatlas {time.perf_counter() - t0:.1f} s); protocol {protocol}; torch threads {torch.get_num_threads()}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"{len(shapes)} meshes of {len(shapes[0].faces)} faces, atlas {args.texture}^2 "
+        f"(xatlas {time.perf_counter() - t0:.1f} s); protocol {protocol}; torch threads {torch.get_num_threads()}, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
     net = InceptionFeatures(protocol, batch_size=args.views)
-    net.from_resized(torch.full((1, 3, 299, 299), 128.0))      # warm-up: TorchScript profiles its first calls
+    net.from_resized(torch.full((1, 3, 299, 299), 128.0))  # warm-up: TorchScript profiles its first calls
     t0 = time.perf_counter()
     try:
-        gl_visibility.context()                                # once per process: EGL context + shaders
+        gl_visibility.context()  # once per process: EGL context + shaders
         print(f"GL context and shaders (once per process): {time.perf_counter() - t0:.3f} s")
     except gl_visibility.GLUnavailable as e:
         print(f"no GL context ({e}): the default G-buffer casts every pixel")
@@ -199,7 +234,7 @@ def main(argv=None) -> int:
         shapes = [with_toy_parts(s, tmp / "toy" / str(i)) for i, s in enumerate(shapes)]
         (tmp / "cache").mkdir()
         feats: dict[int, np.ndarray] = {}
-        for _ in range(args.repeats):                          # repeats outermost: load drifts hit every stage
+        for _ in range(args.repeats):  # repeats outermost: load drifts hit every stage
             for i, (s, obj) in enumerate(zip(shapes, objs)):
                 clock.mesh = i
                 resized = ours(s, protocol, net, clock, tmp / "cache")
@@ -230,14 +265,24 @@ def main(argv=None) -> int:
         cams = get_protocol(views=4).cameras(s.shape_id)
         clock.mesh = 0
         for _ in range(args.repeats):
-            loss_gb = {b: clock(f"gbuffer1024.{b}", compute_gbuffer, s.vertices, s.faces, s.uv, cams, 1024, b)
-                       for b in ("raycast", "pyrender")}
+            loss_gb = {
+                b: clock(f"gbuffer1024.{b}", compute_gbuffer, s.vertices, s.faces, s.uv, cams, 1024, b)
+                for b in ("raycast", "pyrender")
+            }
             clock("gbuffer1024.cast_all", compute_gbuffer, s.vertices, s.faces, s.uv, cams, 1024, rasterize=False)
-            clock("gl1024", pyrender_backend.render_textured, s.vertices, s.faces, s.uv,
-                  np.round(s.texture * 255).astype(np.uint8), cams, 1024)
+            clock(
+                "gl1024",
+                pyrender_backend.render_textured,
+                s.vertices,
+                s.faces,
+                s.uv,
+                np.round(s.texture * 255).astype(np.uint8),
+                cams,
+                1024,
+            )
 
     m = clock.med
-    inc = m("inception")            # the same forward on the same images in all three paths: fastest call
+    inc = m("inception")  # the same forward on the same images in all three paths: fastest call
     other = "pyrender" if protocol.gbuffer_backend == "raycast" else "raycast"
     nan = float("nan")
     rows = [
@@ -258,30 +303,43 @@ def main(argv=None) -> int:
     warm = m("ours.gbuffer_cached") + m("ours.grid") + m("ours.lookup") + m("ours.resize") + inc
     nv = sum(m(k) for k in ("naive.load_obj", "naive.gl_render", "naive.png_write_read", "naive.resize")) + inc
     f = lambda x: "-" if np.isnan(x) else f"{x:8.3f}"  # noqa: E731
-    print(f"\nseconds per mesh ({args.views} views at {args.resolution}^2): fastest of {args.repeats} runs, "
-          f"median over {len(shapes)} meshes")
+    print(
+        f"\nseconds per mesh ({args.views} views at {args.resolution}^2): fastest of {args.repeats} runs, "
+        f"median over {len(shapes)} meshes"
+    )
     print(f"{'stage':40s} {'ours':>10s} {'naive':>10s}")
     for name, a, b in rows:
         print(f"{name:40s} {f(a):>10s} {f(b):>10s}")
     print(f"{'total (cold G-buffer)':40s} {f(cold):>10s} {f(nv):>10s}")
     print(f"{'total (cached G-buffer)':40s} {f(warm):>10s}")
-    print(f"\nwhole / Inception alone (stage sums): ours cold {cold / inc:.3f}x (target: within 1.2x), "
-          f"ours cached {warm / inc:.3f}x, naive {nv / inc:.3f}x; ours cold casting every pixel {cast_all / inc:.3f}x")
+    print(
+        f"\nwhole / Inception alone (stage sums): ours cold {cold / inc:.3f}x (target: within 1.2x), "
+        f"ours cached {warm / inc:.3f}x, naive {nv / inc:.3f}x; ours cold casting every pixel {cast_all / inc:.3f}x"
+    )
     gl = m("naive.gl_render")
-    print(f"G-buffer cold / GL render of the same views: {protocol.gbuffer_backend} {m('ours.gbuffer_cold') / gl:.2f}x, "
-          f"{other} {m(f'gbuffer_cold.{other}') / gl:.2f}x, every pixel cast {m('gbuffer_cold.cast_all') / gl:.2f}x; "
-          f"pixels ray-cast by the default: {m('cast'):.0f} of {args.views * args.resolution ** 2} per mesh")
-    print(f"eval.api.fake_features per mesh, G-buffers cached: {api_s:.3f} s = {api_s / inc:.3f}x Inception alone "
-          "(target: within 1.1x)")
+    print(
+        f"G-buffer cold / GL render of the same views: {protocol.gbuffer_backend} {m('ours.gbuffer_cold') / gl:.2f}x, "
+        f"{other} {m(f'gbuffer_cold.{other}') / gl:.2f}x, every pixel cast {m('gbuffer_cold.cast_all') / gl:.2f}x; "
+        f"pixels ray-cast by the default: {m('cast'):.0f} of {args.views * args.resolution**2} per mesh"
+    )
+    print(
+        f"eval.api.fake_features per mesh, G-buffers cached: {api_s:.3f} s = {api_s / inc:.3f}x Inception alone "
+        "(target: within 1.1x)"
+    )
     dg, dt, pr = m("diagnostics.geometry"), m("diagnostics.texture"), m("prdc") / len(shapes)
-    print(f"diagnostics per mesh (same texture, same run): atlas geometry {dg:.4f} s (once per mesh), per texture "
-          f"{dt:.4f} s, precision / recall / density / coverage {pr:.4f} s; one set {(dg + dt + pr) / inc:.3f}x Inception "
-          f"on its {args.views} views, each further set {(dt + pr) / inc:.3f}x (limit 0.2x)")
+    print(
+        f"diagnostics per mesh (same texture, same run): atlas geometry {dg:.4f} s (once per mesh), per texture "
+        f"{dt:.4f} s, precision / recall / density / coverage {pr:.4f} s; "
+        f"one set {(dg + dt + pr) / inc:.3f}x Inception "
+        f"on its {args.views} views, each further set {(dt + pr) / inc:.3f}x (limit 0.2x)"
+    )
     ra, py, ca, gl = (m(k) for k in ("gbuffer1024.raycast", "gbuffer1024.pyrender", "gbuffer1024.cast_all", "gl1024"))
     agree = (loss_gb["raycast"].face_id == loss_gb["pyrender"].face_id).float().mean().item()
-    print(f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, every pixel cast {ca:.3f} s, "
-          f"pyrender {py:.3f} s, GL render {gl:.3f} s (raycast / every pixel cast {ra / ca:.2f}x, / GL render "
-          f"{ra / gl:.2f}x; pyrender on the same triangle on {100 * agree:.3f}% of pixels)")
+    print(
+        f"G-buffer at 1024^2, 4 views (rendering-loss size): raycast {ra:.3f} s, every pixel cast {ca:.3f} s, "
+        f"pyrender {py:.3f} s, GL render {gl:.3f} s (raycast / every pixel cast {ra / ca:.2f}x, / GL render "
+        f"{ra / gl:.2f}x; pyrender on the same triangle on {100 * agree:.3f}% of pixels)"
+    )
     return 0
 
 

@@ -43,6 +43,7 @@ defaults unless given.
     .venv/bin/python benchmarks/gate_power.py                          # 8 test meshes, 20 trials
     .venv/bin/python benchmarks/gate_power.py --shapes-per-category 16 --trials 20
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,29 +61,33 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
+from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
+from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry  # noqa: E402
+from eval.protocol import get_protocol  # noqa: E402
+from eval.schema import Diagnostic, Estimate, MethodResult  # noqa: E402
 from eval.toy_diagnostics import main_surface_mask  # noqa: E402
+from harness.bench import set_metrics  # noqa: E402
+from harness.compare import (
+    paired_deltas,  # noqa: E402
+    subset,  # noqa: E402
+)
+from harness.regress import GATED_DIAGNOSTICS, GateRow, Tolerance, compare, diagnostic_tests, set_metric_tests  # noqa: E402
+from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.data.toy_parts import load_toy_parts  # noqa: E402
 from pointuv.data.toyset import PALETTE  # noqa: E402
-from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
-from harness.compare import subset  # noqa: E402
-from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
-from harness.compare import paired_deltas  # noqa: E402
-from eval.protocol import get_protocol  # noqa: E402
-from harness.bench import set_metrics  # noqa: E402
-from harness.regress import GATED_DIAGNOSTICS, GateRow, Tolerance, compare, diagnostic_tests, set_metric_tests  # noqa: E402
-from eval.schema import Diagnostic, Estimate, MethodResult  # noqa: E402
-from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.seeds import derive_seed, string_key  # noqa: E402
 
-GENERATOR = 103          # seed domain of the benchmark's camera-draw choice
-CHART_SHIFT = 104        # seed domain of the chart-shift damage
+GENERATOR = 103  # seed domain of the benchmark's camera-draw choice
+CHART_SHIFT = 104  # seed domain of the chart-shift damage
 CHART_SHIFT_SIGMA = 0.05
 
 DAMAGES = ("blend 10 %", "blend 30 %", "blur 1 texel", "blur 2 texels", "chart shifts", "style collapse")
 CASES = ("identical checkpoint", "reseeded identical") + tuple(
-    f"{d} ({how})" for d in DAMAGES for how in ("same seeds", "reseeded"))
+    f"{d} ({how})" for d in DAMAGES for how in ("same seeds", "reseeded")
+)
 GATE_METRICS = ("fid", "kid", *GATED_DIAGNOSTICS)
+
 
 def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_fraction: float):
     """The prepared toy set under work/ (generated and prepared on first use)."""
@@ -90,11 +95,20 @@ def prepared_toyset(work: Path, shapes_per_category: int, resolution: int, test_
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
 
-    cfg = load_config(None, [
-        "category=all", f"toyset.shapes_per_category={shapes_per_category}", "toyset.texture_resolution=64",
-        f"data.resolution={resolution}", "data.gutter=1", "data.num_points=64", "data.style_clusters=2",
-        "data.workers=1", f"data.test_fraction={test_fraction}",
-    ])
+    cfg = load_config(
+        None,
+        [
+            "category=all",
+            f"toyset.shapes_per_category={shapes_per_category}",
+            "toyset.texture_resolution=64",
+            f"data.resolution={resolution}",
+            "data.gutter=1",
+            "data.num_points=64",
+            "data.style_clusters=2",
+            "data.workers=1",
+            f"data.test_fraction={test_fraction}",
+        ],
+    )
     root = work / f"toy-{shapes_per_category}-r{resolution}-t{test_fraction:g}"
     if not (root / "prepared" / "manifest.json").is_file():
         generate_toyset(cfg.toyset, root / "src", progress=False)
@@ -131,8 +145,13 @@ def damaged(sh, geometry, damage: str, colour: np.ndarray, family: str) -> torch
 def pool_features(test, textures: dict, draws: int, protocol, cache: Path) -> FeatureSet:
     """Features of every (test mesh, camera draw k) oracle render of its (damaged) texture
     (row sample index = k)."""
-    return fake_features(test, {(sh.shape_id, k): textures[sh.shape_id] for sh in test for k in range(draws)},
-                         oracle_protocol(protocol), cache_dir=cache, progress=False)
+    return fake_features(
+        test,
+        {(sh.shape_id, k): textures[sh.shape_id] for sh in test for k in range(draws)},
+        oracle_protocol(protocol),
+        cache_dir=cache,
+        progress=False,
+    )
 
 
 def diagnostics_of(test, textures: dict, geometry: dict) -> MethodResult:
@@ -171,7 +190,9 @@ def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: To
     return rows
 
 
-def gate_sign_flip(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: Tolerance) -> dict[tuple[str, str], bool]:
+def gate_sign_flip(
+    real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: Tolerance
+) -> dict[tuple[str, str], bool]:
     """(category, metric) -> worse under the sign-flip rule: p-value of "candidate - baseline
     exceeds the margin" below 1 - level."""
     cats = dict(test_ids)
@@ -180,15 +201,18 @@ def gate_sign_flip(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_id
     out = {}
     for cat, ids in cats.items():
         r, a, b = subset(real, ids), subset(cand, ids), subset(base, ids)
-        tests = sign_flip_fid_kid(r.features, r.groups, a.features, a.groups, b.features, b.groups, tol.n_boot, tol.seed)
+        tests = sign_flip_fid_kid(
+            r.features, r.groups, a.features, a.groups, b.features, b.groups, tol.n_boot, tol.seed
+        )
         for metric, test in zip(("fid", "kid"), tests):
             out[(cat, metric)] = test.p_worse(tol.margin(metric)) < 1.0 - tol.level
     return out
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--work", type=Path, default=Path("runs/gate_power"), help="toy set and feature cache")
     ap.add_argument("--shapes-per-category", type=int, default=8)
     ap.add_argument("--test-fraction", type=float, default=0.5)
@@ -201,8 +225,11 @@ def main() -> None:
     ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
     ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
     ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
-    ap.add_argument("--no-bootstrap-rule", action="store_true",
-                    help="measure the gate (sign-flip rule) only, not the paired-bootstrap rule beside it")
+    ap.add_argument(
+        "--no-bootstrap-rule",
+        action="store_true",
+        help="measure the gate (sign-flip rule) only, not the paired-bootstrap rule beside it",
+    )
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -216,13 +243,16 @@ def main() -> None:
     colour = mean_texel_colour(train)
     geometry = {sh.shape_id: mesh_geometry(sh) for sh in test}
     if any(g.layout is None for g in geometry.values()):
-        raise SystemExit(f"{ds.root}: test shapes without toy.json (prepared before the toy parts were kept): "
-                         "use a new --work")
+        raise SystemExit(
+            f"{ds.root}: test shapes without toy.json (prepared before the toy parts were kept): use a new --work"
+        )
     styles = [load_toy_parts(sh.root).style for sh in train]
-    family = max(sorted(set(styles)), key=styles.count)            # the commonest training family
+    family = max(sorted(set(styles)), key=styles.count)  # the commonest training family
     real = real_features(test, protocol, cache_dir=cache, progress=False)
-    textures = {d: {sh.shape_id: damaged(sh, geometry[sh.shape_id], d, colour, family) for sh in test}
-                for d in ("none", *DAMAGES)}
+    textures = {
+        d: {sh.shape_id: damaged(sh, geometry[sh.shape_id], d, colour, family) for sh in test}
+        for d in ("none", *DAMAGES)
+    }
     pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
     diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
     t_features = time.perf_counter() - t0
@@ -237,7 +267,10 @@ def main() -> None:
     t1 = time.perf_counter()
     for t in range(args.trials):
         base = pick(pools["none"], 2 * t, args.draws, ids)
-        cands = {"identical checkpoint": (base, "none"), "reseeded identical": (pick(pools["none"], 2 * t + 1, args.draws, ids), "none")}
+        cands = {
+            "identical checkpoint": (base, "none"),
+            "reseeded identical": (pick(pools["none"], 2 * t + 1, args.draws, ids), "none"),
+        }
         for d in DAMAGES:
             cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d)
             cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d)
@@ -258,33 +291,63 @@ def main() -> None:
             flip_flagged[case].append(any(flips.values()))
             for m in GATE_METRICS:
                 flip_by_metric[(case, m)].append(any(w for (_, mm), w in flips.items() if mm == m))
-        print(f"trial {t}: flagged " + ", ".join(f"{c} [{' '.join(m for m in GATE_METRICS if flip_by_metric[(c, m)][-1])}]"
-                                                   for c in CASES if flip_flagged[c][-1]), file=sys.stderr, flush=True)
+        print(
+            f"trial {t}: flagged "
+            + ", ".join(
+                f"{c} [{' '.join(m for m in GATE_METRICS if flip_by_metric[(c, m)][-1])}]"
+                for c in CASES
+                if flip_flagged[c][-1]
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
     t_trials = time.perf_counter() - t1
 
-    print(f"paired regression gate on the toy set: {len(test)} test meshes ({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
-          f"oracle generator choosing 1 of {args.draws} camera draws per mesh, protocol {protocol.label} ({args.views} views, {args.render} px)")
-    print(f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), " + ", ".join(
-          f"{m} {tol.margin(m):g}" for m in GATED_DIAGNOSTICS) + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
-          f"swap patterns; {args.trials} trials; style collapse to {family!r}")
+    print(
+        f"paired regression gate on the toy set: {len(test)} test meshes "
+        f"({', '.join(f'{c}: {len(v)}' for c, v in test_ids.items())}), "
+        f"oracle generator choosing 1 of {args.draws} camera draws per mesh, "
+        f"protocol {protocol.label} ({args.views} views, {args.render} px)"
+    )
+    print(
+        f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), "
+        + ", ".join(f"{m} {tol.margin(m):g}" for m in GATED_DIAGNOSTICS)
+        + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
+        f"swap patterns; {args.trials} trials; style collapse to {family!r}"
+    )
     if not args.no_bootstrap_rule:
         print("rule bootstrap (FID / KID rows only):")
         print(f"{'case':<34} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
         for case in CASES:
             n = len(flagged[case])
-            print(f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
-                  f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}")
+            print(
+                f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
+                f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}"
+            )
     print("rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics):")
     print(f"{'case':<34} {'flagged WORSE':>14} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
     for case in CASES:
         n = len(flip_flagged[case])
-        print(f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
-              + " ".join(f"{sum(flip_by_metric[(case, m)]):>11}" for m in GATE_METRICS))
-    print(f"sign-flip: false-alarm rate (reseeded identical): {np.mean(flip_flagged['reseeded identical']):.2f}"
-          + ("" if args.no_bootstrap_rule else f"; bootstrap: {np.mean(flagged['reseeded identical']):.2f}"))
-    print("diagnostic means (baseline -> damaged): " + "; ".join(
-        f"{d}: " + ", ".join(f"{m} {diags['none'].diagnostics[m].value:.4f}->{diags[d].diagnostics[m].value:.4f}"
-                             for m in DIAGNOSTICS if m in diags[d].diagnostics) for d in DAMAGES))
+        print(
+            f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
+            + " ".join(f"{sum(flip_by_metric[(case, m)]):>11}" for m in GATE_METRICS)
+        )
+    print(
+        f"sign-flip: false-alarm rate (reseeded identical): {np.mean(flip_flagged['reseeded identical']):.2f}"
+        + ("" if args.no_bootstrap_rule else f"; bootstrap: {np.mean(flagged['reseeded identical']):.2f}")
+    )
+    print(
+        "diagnostic means (baseline -> damaged): "
+        + "; ".join(
+            f"{d}: "
+            + ", ".join(
+                f"{m} {diags['none'].diagnostics[m].value:.4f}->{diags[d].diagnostics[m].value:.4f}"
+                for m in DIAGNOSTICS
+                if m in diags[d].diagnostics
+            )
+            for d in DAMAGES
+        )
+    )
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 

@@ -36,6 +36,7 @@ half-sample and percentile intervals of trial 0 are checked against `bootstrap_f
     .venv/bin/python benchmarks/interval_coverage.py                  # 16 and 8 meshes, 400 trials
     .venv/bin/python benchmarks/interval_coverage.py --meshes 16 --trials 1000
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,9 +59,9 @@ from eval.protocol import get_protocol  # noqa: E402
 from pointuv.config import load_config  # noqa: E402
 from pointuv.seeds import derive_seed, string_key  # noqa: E402
 
-COVERAGE = 105       # seed domain of the trials' view choice
+COVERAGE = 105  # seed domain of the trials' view choice
 METHODS = ("half-sample", "percentile", "basic", "jackknife-t")
-UNITS = ("meshes", "views")      # what a replicate keeps or drops: whole meshes, or (mesh, view slot) pairs
+UNITS = ("meshes", "views")  # what a replicate keeps or drops: whole meshes, or (mesh, view slot) pairs
 
 
 def prepared_toyset(work: Path, shapes_per_category: int, resolution: int):
@@ -70,11 +71,20 @@ def prepared_toyset(work: Path, shapes_per_category: int, resolution: int):
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
 
-    cfg = load_config(None, [
-        "category=all", f"toyset.shapes_per_category={shapes_per_category}", "toyset.texture_resolution=64",
-        f"data.resolution={resolution}", "data.gutter=1", "data.num_points=64", "data.style_clusters=2",
-        "data.workers=1", "data.test_fraction=0.5",
-    ])
+    cfg = load_config(
+        None,
+        [
+            "category=all",
+            f"toyset.shapes_per_category={shapes_per_category}",
+            "toyset.texture_resolution=64",
+            f"data.resolution={resolution}",
+            "data.gutter=1",
+            "data.num_points=64",
+            "data.style_clusters=2",
+            "data.workers=1",
+            "data.test_fraction=0.5",
+        ],
+    )
     root = work / f"toy-{shapes_per_category}-r{resolution}-t0.5"
     if not (root / "prepared" / "manifest.json").is_file():
         generate_toyset(cfg.toyset, root / "src", progress=False)
@@ -94,7 +104,9 @@ def view_pool(shapes, draws: int, protocol, cache: Path) -> dict[str, np.ndarray
 
 def view_units(groups: np.ndarray, views: int) -> np.ndarray:
     """Row -> "mesh id#view slot": the real and the oracle row of one slot of one mesh form a unit."""
-    return np.char.add(np.char.add(groups.astype(str), "#"), np.tile(np.arange(views), len(groups) // views).astype(str))
+    return np.char.add(
+        np.char.add(groups.astype(str), "#"), np.tile(np.arange(views), len(groups) // views).astype(str)
+    )
 
 
 def trial_rows(pool: dict[str, np.ndarray], ids, views: int, trial: int):
@@ -103,7 +115,7 @@ def trial_rows(pool: dict[str, np.ndarray], ids, views: int, trial: int):
     for sid in ids:
         pick = np.random.default_rng(derive_seed(COVERAGE, trial, string_key(sid))).permutation(len(pool[sid]))
         real.append(pool[sid][pick[:views]])
-        fake.append(pool[sid][pick[views:2 * views]])
+        fake.append(pool[sid][pick[views : 2 * views]])
         groups += [sid] * views
     return np.concatenate(real), np.concatenate(fake), np.asarray(groups)
 
@@ -155,9 +167,12 @@ def intervals(tm: TrialMetrics, n_boot: int, seed: int, level: float) -> tuple[n
     se = np.sqrt((m - 1) / m * ((jack - jack.mean(axis=0)) ** 2).sum(axis=0))
     tq = student_t.ppf(0.5 + level / 2.0, m - 1)
     pct = np.percentile(boot, q, axis=0).T
-    return est, {"half-sample": np.percentile(z, q, axis=0).T, "percentile": pct,
-                 "basic": np.stack([2 * est - pct[:, 1], 2 * est - pct[:, 0]], axis=1),
-                 "jackknife-t": np.stack([est - tq * se, est + tq * se], axis=1)}
+    return est, {
+        "half-sample": np.percentile(z, q, axis=0).T,
+        "percentile": pct,
+        "basic": np.stack([2 * est - pct[:, 1], 2 * est - pct[:, 0]], axis=1),
+        "jackknife-t": np.stack([est - tq * se, est + tq * se], axis=1),
+    }
 
 
 def check_against_library(real, fake, groups, n_boot: int, seed: int, level: float) -> None:
@@ -172,8 +187,9 @@ def check_against_library(real, fake, groups, n_boot: int, seed: int, level: flo
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--work", type=Path, default=Path("runs/interval_coverage"), help="toy set and feature cache")
     ap.add_argument("--shapes-per-category", type=int, default=8, help="toy shapes per category (all are used)")
     ap.add_argument("--resolution", type=int, default=64, help="atlas side R (the toy config's)")
@@ -195,10 +211,13 @@ def main() -> None:
     n_pool = len(next(iter(pool.values())))
     if 2 * args.views > n_pool:
         raise SystemExit(f"a trial needs {2 * args.views} views per mesh, the pool has {n_pool}: raise --draws")
-    print(f"interval coverage on the oracle row: toy set of {len(shapes)} meshes, pool of {n_pool} camera views per mesh "
-          f"({args.draws} draws x {args.views} views, protocol {protocol.label}); per trial {args.views} real + "
-          f"{args.views} oracle views per mesh; {args.bootstrap} replicates per interval; nominal level {args.level:.0%}; "
-          f"features {time.perf_counter() - t0:.0f} s")
+    print(
+        f"interval coverage on the oracle row: toy set of {len(shapes)} meshes, pool of {n_pool} camera views per mesh "
+        f"({args.draws} draws x {args.views} views, protocol {protocol.label}); per trial {args.views} real + "
+        f"{args.views} oracle views per mesh; {args.bootstrap} replicates per interval; "
+        f"nominal level {args.level:.0%}; "
+        f"features {time.perf_counter() - t0:.0f} s"
+    )
     for m in args.meshes:
         if m > len(shapes):
             raise SystemExit(f"--meshes {m}: the toy set has {len(shapes)} meshes")
@@ -208,8 +227,9 @@ def main() -> None:
         check_against_library(*rows0, args.bootstrap, 0, args.level)
         check_against_library(rows0[0], rows0[1], view_units(rows0[2], args.views), args.bootstrap, 0, args.level)
         ones = np.ones(len(ids))
-        truth = np.array([TrialMetrics(*trial_rows(pool, ids, args.views, args.trials + t))(ones)
-                          for t in range(args.truth_trials)])
+        truth = np.array(
+            [TrialMetrics(*trial_rows(pool, ids, args.views, args.trials + t))(ones) for t in range(args.truth_trials)]
+        )
         theta, theta_se = truth.mean(axis=0), truth.std(axis=0, ddof=1) / np.sqrt(len(truth))
         keys = [(unit, meth, j) for unit in UNITS for meth in METHODS for j in range(2)]
         hits, widths, excl = ({k: [] for k in keys} for _ in range(3))
@@ -217,7 +237,10 @@ def main() -> None:
         for t in range(args.trials):
             real, fake, groups = trial_rows(pool, ids, args.views, t)
             by_mesh = TrialMetrics(real, fake, groups)
-            for unit, tm in (("meshes", by_mesh), ("views", TrialMetrics(real, fake, view_units(groups, args.views), by_mesh))):
+            for unit, tm in (
+                ("meshes", by_mesh),
+                ("views", TrialMetrics(real, fake, view_units(groups, args.views), by_mesh)),
+            ):
                 est, ivs = intervals(tm, args.bootstrap, t, args.level)
                 for meth, iv in ivs.items():
                     for j, (lo, hi) in enumerate(iv):
@@ -226,21 +249,32 @@ def main() -> None:
                         excl[(unit, meth, j)].append(not lo <= est[j] <= hi)
             est_all.append(est)
         est_all = np.array(est_all)
-        print(f"\n{m} meshes x {args.views} views ({m * args.views} images per set), {args.trials} trials, "
-              f"{time.perf_counter() - t1:.0f} s", flush=True)
-        print(f"  theta = E[estimate]: FID {theta[0]:.3f} (+- {theta_se[0]:.3f} MC), KID x 10^2 {100 * theta[1]:.4f} "
-              f"(+- {100 * theta_se[1]:.4f}); sd of the estimate over trials: FID {est_all[:, 0].std(ddof=1):.3f}, "
-              f"KID x 10^2 {100 * est_all[:, 1].std(ddof=1):.4f}", flush=True)
-        print(f"  {'unit':<7} {'method':<13} {'FID coverage %':>16} {'mean width':>11} {'excl. est.':>10}   "
-              f"{'KID coverage %':>16} {'width x1e2':>11} {'excl. est.':>10}", flush=True)
+        print(
+            f"\n{m} meshes x {args.views} views ({m * args.views} images per set), {args.trials} trials, "
+            f"{time.perf_counter() - t1:.0f} s",
+            flush=True,
+        )
+        print(
+            f"  theta = E[estimate]: FID {theta[0]:.3f} (+- {theta_se[0]:.3f} MC), KID x 10^2 {100 * theta[1]:.4f} "
+            f"(+- {100 * theta_se[1]:.4f}); sd of the estimate over trials: FID {est_all[:, 0].std(ddof=1):.3f}, "
+            f"KID x 10^2 {100 * est_all[:, 1].std(ddof=1):.4f}",
+            flush=True,
+        )
+        print(
+            f"  {'unit':<7} {'method':<13} {'FID coverage %':>16} {'mean width':>11} {'excl. est.':>10}   "
+            f"{'KID coverage %':>16} {'width x1e2':>11} {'excl. est.':>10}",
+            flush=True,
+        )
         for unit in UNITS:
             for meth in METHODS:
                 cells = []
                 for j, scale in ((0, 1.0), (1, 100.0)):
                     c = np.mean(hits[(unit, meth, j)])
                     se = np.sqrt(c * (1 - c) / args.trials)
-                    cells.append(f"{100 * c:>9.1f} +- {100 * se:>3.1f} {scale * np.mean(widths[(unit, meth, j)]):>11.3f} "
-                                 f"{np.mean(excl[(unit, meth, j)]):>10.2f}")
+                    cells.append(
+                        f"{100 * c:>9.1f} +- {100 * se:>3.1f} {scale * np.mean(widths[(unit, meth, j)]):>11.3f} "
+                        f"{np.mean(excl[(unit, meth, j)]):>10.2f}"
+                    )
                 print(f"  {unit:<7} {meth:<13} {cells[0]}   {cells[1]}", flush=True)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s", flush=True)
 

@@ -16,6 +16,7 @@ divided by their number. The minimum is the estimate least disturbed by other lo
 shared machine; the median step time is in the note.
 Without `--data`, a small toy set is generated and prepared at the config's data settings.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,9 +45,9 @@ REFERENCE = "pointuv"
 @dataclass
 class Row:
     method: str
-    stage: str                       # a stage name, or "sample" for the sampling row
-    params: int | None               # trainable parameters of the stage
-    seconds: float                   # per training step, or per sampled shape
+    stage: str  # a stage name, or "sample" for the sampling row
+    params: int | None  # trainable parameters of the stage
+    seconds: float  # per training step, or per sampled shape
     note: str = ""
 
 
@@ -55,7 +56,9 @@ def prepared_toyset(cfg: Config, out: Path, per_category: int) -> PreparedDatase
     from pointuv.data.prepare import prepare
     from pointuv.data.toyset import generate_toyset
 
-    cfg = apply_overrides(cfg, {"toyset.shapes_per_category": per_category, "category": "all", "data.test_fraction": 0.5})
+    cfg = apply_overrides(
+        cfg, {"toyset.shapes_per_category": per_category, "category": "all", "data.test_fraction": 0.5}
+    )
     generate_toyset(cfg.toyset, out / "src", progress=False)
     summary = prepare(cfg, "meshes", out / "src", out / "prepared", category="all", progress=False)
     if summary.failed:
@@ -75,8 +78,15 @@ def bench_method(name: str, cfg: Config, data: PreparedDataset, run: Path, args)
         timed = [e["sec_per_step"] for e in log if e["step"] > args.warmup]
         state = torch.load(path, map_location="cpu", weights_only=True)
         first = log[0]["sec_per_step"] if log else float("nan")
-        rows.append(Row(name, stage, int(state["num_parameters"]), min(timed),
-                        f"median {statistics.median(timed):.3f} s, first step {first:.2f} s; {steps} steps in {wall:.1f} s"))
+        rows.append(
+            Row(
+                name,
+                stage,
+                int(state["num_parameters"]),
+                min(timed),
+                f"median {statistics.median(timed):.3f} s, first step {first:.2f} s; {steps} steps in {wall:.1f} s",
+            )
+        )
         _progress(f"{name}:{stage}: {rows[-1].seconds:.3f} s/step")
     models = load_models(method, run, device=cfg.train.device if cfg.train.device != "auto" else "cpu")
     shapes = data.shapes("test")[: args.sample_shapes]
@@ -88,8 +98,16 @@ def bench_method(name: str, cfg: Config, data: PreparedDataset, run: Path, args)
         times.append((time.perf_counter() - start) / len(shapes))
         assert all(torch.isfinite(t).all() and 0 <= t.min() and t.max() <= 1 for t in textures)
     per_shape = min(times)
-    rows.append(Row(name, "sample", None, per_shape, f"{len(shapes)} shapes at R = {shapes[0].resolution}, {_steps(method)}; "
-                                                     f"{args.repeats} calls, slowest {max(times):.3f} s/shape"))
+    rows.append(
+        Row(
+            name,
+            "sample",
+            None,
+            per_shape,
+            f"{len(shapes)} shapes at R = {shapes[0].resolution}, {_steps(method)}; "
+            f"{args.repeats} calls, slowest {max(times):.3f} s/shape",
+        )
+    )
     _progress(f"{name}: {per_shape:.3f} s/shape sampling")
     return rows
 
@@ -118,8 +136,14 @@ def format_table(rows: list[Row]) -> str:
         sample = r.stage == "sample"
         ratio = r.seconds / (ref_sample if sample else ref_train)
         params = f"{r.params / 1e6:.2f}M" if r.params is not None else ""
-        lines.append(f"{r.method:<22} {r.stage:<7} {params:>8} {r.seconds:>9.3f} {'s/shape' if sample else 's/step':<8} {ratio:>9.2f}  {r.note}")
-    lines.append(f"(x {REFERENCE}: training rows relative to one step of each {REFERENCE} stage together, sampling rows to its sampling)")
+        lines.append(
+            f"{r.method:<22} {r.stage:<7} {params:>8} {r.seconds:>9.3f} "
+            f"{'s/shape' if sample else 's/step':<8} {ratio:>9.2f}  {r.note}"
+        )
+    lines.append(
+        f"(x {REFERENCE}: training rows relative to one step of each {REFERENCE} stage together, "
+        "sampling rows to its sampling)"
+    )
     return "\n".join(lines)
 
 
@@ -128,7 +152,9 @@ def _progress(message: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--config", default=str(ROOT / "configs/toy.yaml"))
     p.add_argument("--methods", nargs="+", default=None, help="registry names (default: every registered method)")
     p.add_argument("--data", default=None, help="prepared dataset root (default: generate a small toy set)")
@@ -145,17 +171,26 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in method_names()]
     if unknown:
         p.error(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(method_names())}")
-    cfg = apply_overrides(load_config(args.config), {"train.device": args.device, "train.log_every": 1,
-                                                       "train.checkpoint_every": 10**9, "train.loader_workers": 0})
+    cfg = apply_overrides(
+        load_config(args.config),
+        {"train.device": args.device, "train.log_every": 1, "train.checkpoint_every": 10**9, "train.loader_workers": 0},
+    )
     rows: list[Row] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = PreparedDataset(args.data) if args.data else prepared_toyset(cfg, tmp / "data", args.per_category)
         for name in names:
             rows += bench_method(name, cfg, data, tmp / "run", args)
-    device = torch.cuda.get_device_name() if args.device.startswith("cuda") and torch.cuda.is_available() else f"cpu ({args.threads} threads)"
-    print(f"config: {args.config}; device: {device}; torch {torch.__version__}; batch {cfg.train.batch_size}; "
-          f"R = {cfg.data.resolution}; fastest of {args.steps} steps after {args.warmup} warm-up steps, of {args.repeats} sampling calls")
+    device = (
+        torch.cuda.get_device_name()
+        if args.device.startswith("cuda") and torch.cuda.is_available()
+        else f"cpu ({args.threads} threads)"
+    )
+    print(
+        f"config: {args.config}; device: {device}; torch {torch.__version__}; batch {cfg.train.batch_size}; "
+        f"R = {cfg.data.resolution}; fastest of {args.steps} steps after {args.warmup} warm-up steps, "
+        f"of {args.repeats} sampling calls"
+    )
     print(format_table(rows))
     return 0
 

@@ -19,6 +19,7 @@ On a shared machine `--clock cpu` measures the process's CPU seconds instead of 
 Paper-config sampling with all 1024 steps is far too slow on a CPU: unless --full-paper is
 given, its time is the measured per-step time x 1024 and the row says "extrapolated".
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,14 +52,14 @@ from pointuv.stages.coarse import StructureCache, coarse_training_loss, sample_c
 from pointuv.stages.fine import ConditionCache, fine_training_loss, sample_fine, training_conditions  # noqa: E402
 from pointuv.stages.render_loss import RenderBank  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))   # benchmarks/against.py beside this script, whatever TREE is
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/against.py beside this script, whatever TREE is
 from against import Row, compare_table, materialise, measure_tree, strip_options  # noqa: E402
 
-ROOT = TREE                    # configs are read from the measured tree: each measures its own toy / paper config
+ROOT = TREE  # configs are read from the measured tree: each measures its own toy / paper config
 
-try:                           # the training loop's optimiser where the tree has one (fused AdamW)
+try:  # the training loop's optimiser where the tree has one (fused AdamW)
     from pointuv.train.loop import make_optimizer as _make_optimizer  # noqa: E402
-except ImportError:            # older trees built torch.optim.AdamW(params, lr, betas, weight_decay) inline
+except ImportError:  # older trees built torch.optim.AdamW(params, lr, betas, weight_decay) inline
     _make_optimizer = None
 
 
@@ -70,7 +71,7 @@ def make_optimizer(model: torch.nn.Module) -> torch.optim.Optimizer:
 
 
 _CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
-clock = time.perf_counter    # set by --clock
+clock = time.perf_counter  # set by --clock
 
 
 # --------------------------------------------------------------------------- helpers
@@ -113,7 +114,7 @@ def peak_rss_mib(fn: Callable[[], None]) -> float:
     """
     r, w = os.pipe()
     pid = os.fork()
-    if pid == 0:                                   # child
+    if pid == 0:  # child
         os.close(r)
         base, mib = _current_rss(), float("nan")
         try:
@@ -139,14 +140,16 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed_training_steps(loss_of: Callable[[int], dict[str, torch.Tensor]], opt: torch.optim.Optimizer,
-                         repeats: int, device: torch.device) -> tuple[Callable[[int], None], float, PeakMemory]:
+def timed_training_steps(
+    loss_of: Callable[[int], dict[str, torch.Tensor]], opt: torch.optim.Optimizer, repeats: int, device: torch.device
+) -> tuple[Callable[[int], None], float, PeakMemory]:
     """One optimiser step (`loss_of(i)["loss"]` averaged, backward, step) timed: a warm-up step
     (allocations, optimiser state), then the mean seconds of `repeats` steps and their peak memory.
 
     Returns:
         (the step, for further use; seconds per step; the `PeakMemory` of the timed steps).
     """
+
     def step(i: int) -> None:
         loss = loss_of(i)
         opt.zero_grad(set_to_none=True)
@@ -177,10 +180,18 @@ def plane_shape(resolution: int, num_points: int, shape_id: str = "bench-plane")
     sel = np.sort(np.random.default_rng(0).choice(np.flatnonzero(mask.ravel()), num_points, replace=False))
     corners = np.array([[-0.45, -0.45, 0], [0.45, -0.45, 0], [0.45, 0.45, 0], [-0.45, 0.45, 0]], np.float32)
     return PreparedShape(
-        shape_id=shape_id, coord=coord, normal=normal, mask=mask, texture=texture,
-        points=coord.reshape(-1, 3)[sel], point_normals=normal.reshape(-1, 3)[sel],
-        point_colors=texture.reshape(-1, 3)[sel], point_texels=np.stack([sel // r, sel % r], -1).astype(np.int64),
-        vertices=corners, faces=np.array([[0, 1, 2], [0, 2, 3]], np.int64), uv=(corners[:, :2] + 0.5).astype(np.float32),
+        shape_id=shape_id,
+        coord=coord,
+        normal=normal,
+        mask=mask,
+        texture=texture,
+        points=coord.reshape(-1, 3)[sel],
+        point_normals=normal.reshape(-1, 3)[sel],
+        point_colors=texture.reshape(-1, 3)[sel],
+        point_texels=np.stack([sel // r, sel % r], -1).astype(np.int64),
+        vertices=corners,
+        faces=np.array([[0, 1, 2], [0, 2, 3]], np.int64),
+        uv=(corners[:, :2] + 0.5).astype(np.float32),
     )
 
 
@@ -205,8 +216,10 @@ def _fine_configs() -> dict[str, tuple[FineConfig, int, int]]:
     """name -> (fine config, atlas resolution, K points) of the toy and paper configs."""
     toy = load_config(ROOT / "configs/toy.yaml")
     paper = load_config(ROOT / "configs/paper/base.yaml")
-    return {"toy": (toy.fine, toy.data.resolution, toy.data.num_points),
-            "paper": (paper.fine, paper.data.resolution, paper.data.num_points)}
+    return {
+        "toy": (toy.fine, toy.data.resolution, toy.data.num_points),
+        "paper": (paper.fine, paper.data.resolution, paper.data.num_points),
+    }
 
 
 def bench_fine(args) -> list[Row]:
@@ -232,23 +245,41 @@ def bench_fine(args) -> list[Row]:
         cond_s = clock() - t0
         opt = make_optimizer(model)
         step, step_s[name], mem = timed_training_steps(
-            lambda i: fine_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank,
-                                         conditions), opt, args.repeats, device)
+            lambda i: fine_training_loss(
+                model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], bank, conditions
+            ),
+            opt,
+            args.repeats,
+            device,
+        )
         peak_mib = mem.mib if device.type == "cuda" else peak_rss_mib(lambda: step(args.repeats + 1))
         _progress(f"fine {name}: train step {step_s[name]:.3g} s, peak +{peak_mib:.0f} MiB")
         params = count_parameters(model) / 1e6
         rows += [
             Row("fine", name, "parameters", params, "M", f"R={res}, input {model.unet.input_conv.in_channels} ch"),
             Row("fine", name, "train step (B=1)", step_s[name], "s", f"fwd+bwd+AdamW, mean of {args.repeats}"),
-            Row("fine", name, "train step peak memory", peak_mib, "MiB",
-                "CUDA allocator peak" if device.type == "cuda" else "RSS above the step's start (forked step)"),
+            Row(
+                "fine",
+                name,
+                "train step peak memory",
+                peak_mib,
+                "MiB",
+                "CUDA allocator peak" if device.type == "cuda" else "RSS above the step's start (forked step)",
+            ),
             Row("fine", name, "coarse+smooth maps (once per shape)", cond_s, "s", f"K={k}"),
-            Row("fine", name, "render bank build (once per shape)", bank_s, "s",
-                f"{cfg.render_bank_views} views x {cfg.render_bank_crops} crops at {cfg.render_resolution}, 2-face plane"),
+            Row(
+                "fine",
+                name,
+                "render bank build (once per shape)",
+                bank_s,
+                "s",
+                f"{cfg.render_bank_views} views x {cfg.render_bank_crops} crops at {cfg.render_resolution}, "
+                "2-face plane",
+            ),
         ]
 
         if args.no_sampling:
-            model = opt = bank = None     # free them before the next config's
+            model = opt = bank = None  # free them before the next config's
             continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
@@ -257,8 +288,9 @@ def bench_fine(args) -> list[Row]:
         for label, n in (("respaced", few), ("full", cfg.diffusion.steps)):
             if label == "full" and name == "paper" and not args.full_paper and device.type == "cpu":
                 timings[label] = timings["respaced"] / few * n
-                rows.append(Row("fine", name, f"sample {n} steps", timings[label], "s/shape",
-                                f"extrapolated from {few} steps"))
+                rows.append(
+                    Row("fine", name, f"sample {n} steps", timings[label], "s/shape", f"extrapolated from {few} steps")
+                )
                 continue
             t0 = clock()
             sample_fine(model, [shape], [coarse], [smooth], [0], cfg, sample_steps=n)
@@ -267,16 +299,32 @@ def bench_fine(args) -> list[Row]:
             _progress(f"fine {name}: sample {n} steps {timings[label]:.3g} s")
             rows.append(Row("fine", name, f"sample {n} steps", timings[label], "s/shape", "ancestral, B=1"))
         if not (name == "paper" and not args.full_paper and device.type == "cpu"):
-            rows.append(Row("fine", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
-                            f"{cfg.diffusion.steps} vs {few} steps"))
-        model = opt = bank = None     # free them before the next config's
+            rows.append(
+                Row(
+                    "fine",
+                    name,
+                    "full / respaced sampling",
+                    timings["full"] / timings["respaced"],
+                    "x",
+                    f"{cfg.diffusion.steps} vs {few} steps",
+                )
+            )
+        model = opt = bank = None  # free them before the next config's
     if len(step_s) == 2:
         rows.append(Row("fine", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
     if "paper" not in args.configs:
         return rows
     sphere_s, faces = _sphere_gbuffer_seconds(load_config(ROOT / "configs/paper/base.yaml").fine.render_resolution)
-    rows.append(Row("fine", "paper", "G-buffer cast, one 1024 view", sphere_s, "s",
-                    f"{faces}-face sphere, ray cast; x {FineConfig().render_bank_views} views per shape per bank"))
+    rows.append(
+        Row(
+            "fine",
+            "paper",
+            "G-buffer cast, one 1024 view",
+            sphere_s,
+            "s",
+            f"{faces}-face sphere, ray cast; x {FineConfig().render_bank_views} views per shape per bank",
+        )
+    )
     return rows
 
 
@@ -312,19 +360,43 @@ def bench_coarse(args) -> list[Row]:
         structure_s = clock() - t0
         opt = make_optimizer(model)
         _, step_s[name], mem = timed_training_steps(
-            lambda i: coarse_training_loss(model, [shape], sched, cfg, [torch.Generator().manual_seed(i)],
-                                           structures=cache), opt, args.repeats, device)
+            lambda i: coarse_training_loss(
+                model, [shape], sched, cfg, [torch.Generator().manual_seed(i)], structures=cache
+            ),
+            opt,
+            args.repeats,
+            device,
+        )
         rows += [
-            Row("coarse", name, "parameters", count_parameters(model) / 1e6, "M",
-                f"width x{cfg.width_multiplier}, voxels x{cfg.voxel_resolution_multiplier}, K={k}, R={res}"),
-            Row("coarse", name, "train step (B=1)", step_s[name], "s",
-                f"fwd+bwd+AdamW, variance {coarse_variance(cfg)}, mean of {args.repeats}"),
+            Row(
+                "coarse",
+                name,
+                "parameters",
+                count_parameters(model) / 1e6,
+                "M",
+                f"width x{cfg.width_multiplier}, voxels x{cfg.voxel_resolution_multiplier}, K={k}, R={res}",
+            ),
+            Row(
+                "coarse",
+                name,
+                "train step (B=1)",
+                step_s[name],
+                "s",
+                f"fwd+bwd+AdamW, variance {coarse_variance(cfg)}, mean of {args.repeats}",
+            ),
             Row("coarse", name, "train step peak memory", mem.mib, "MiB", "above the pre-step peak"),
-            Row("coarse", name, "PVCNN2 structure (once per shape)", structure_s, "s", "FPS, ball queries, voxel and 3-NN weights"),
+            Row(
+                "coarse",
+                name,
+                "PVCNN2 structure (once per shape)",
+                structure_s,
+                "s",
+                "FPS, ball queries, voxel and 3-NN weights",
+            ),
         ]
 
         if args.no_sampling:
-            model = opt = None            # free them before the next config's
+            model = opt = None  # free them before the next config's
             continue
         model.eval()
         few = min(args.sample_steps, cfg.diffusion.steps)
@@ -332,16 +404,30 @@ def bench_coarse(args) -> list[Row]:
         for label, n in (("respaced", few), ("full", cfg.diffusion.steps)):
             if label == "full" and name == "paper" and not args.full_paper and device.type == "cpu":
                 timings[label] = timings["respaced"] / few * n
-                rows.append(Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"extrapolated from {few} steps"))
+                rows.append(
+                    Row(
+                        "coarse", name, f"sample {n} steps", timings[label], "s/shape", f"extrapolated from {few} steps"
+                    )
+                )
                 continue
             t0 = clock()
             sample_coarse(model, [shape], [0], cfg, sample_steps=n, structures=cache)
             _sync(device)
             timings[label] = clock() - t0
-            rows.append(Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"{cfg.diffusion.sampler}, B=1"))
-        rows.append(Row("coarse", name, "full / respaced sampling", timings["full"] / timings["respaced"], "x",
-                        f"{cfg.diffusion.steps} vs {few} steps"))
-        model = opt = None            # free them before the next config's
+            rows.append(
+                Row("coarse", name, f"sample {n} steps", timings[label], "s/shape", f"{cfg.diffusion.sampler}, B=1")
+            )
+        rows.append(
+            Row(
+                "coarse",
+                name,
+                "full / respaced sampling",
+                timings["full"] / timings["respaced"],
+                "x",
+                f"{cfg.diffusion.steps} vs {few} steps",
+            )
+        )
+        model = opt = None  # free them before the next config's
     if len(step_s) == 2:
         rows.append(Row("coarse", "paper / toy", "train step ratio", step_s["paper"] / step_s["toy"], "x"))
     return rows
@@ -360,8 +446,10 @@ def bench_train(args) -> list[Row]:
     from pointuv.methods.registry import get_method, load_run_config
     from pointuv.train.loop import train_stage
 
-    cfg = load_run_config(ROOT / "configs/toy.yaml", [f"toyset.shapes_per_category={args.train_shapes}",
-                                                      "data.workers=1", "data.test_fraction=0.25"])
+    cfg = load_run_config(
+        ROOT / "configs/toy.yaml",
+        [f"toyset.shapes_per_category={args.train_shapes}", "data.workers=1", "data.test_fraction=0.25"],
+    )
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="pointuv-bench-train-") as tmp:
         generate_toyset(cfg.toyset, Path(tmp) / "meshes", progress=False)
@@ -383,16 +471,36 @@ def bench_train(args) -> list[Row]:
                 train_stage(method, stage, dataset, out, steps=args.train_warmup + args.train_steps, progress=False)
                 step = (clock() - t0) / args.train_steps
                 _progress(f"train {name}:{stage}: {step:.3g} s/step")
-                rows.append(Row("train", f"{name}:{stage}", f"train step (B={cfg.train.batch_size})", step, "s",
-                                f"train_stage, mean of {args.train_steps} after {args.train_warmup} (resumed)"))
-    rows.append(Row("train", "toy", "all stages, one step each", sum(r.value for r in rows), "s",
-                    "x train.steps = the bench's training CPU time"))
+                rows.append(
+                    Row(
+                        "train",
+                        f"{name}:{stage}",
+                        f"train step (B={cfg.train.batch_size})",
+                        step,
+                        "s",
+                        f"train_stage, mean of {args.train_steps} after {args.train_warmup} (resumed)",
+                    )
+                )
+    rows.append(
+        Row(
+            "train",
+            "toy",
+            "all stages, one step each",
+            sum(r.value for r in rows),
+            "s",
+            "x train.steps = the bench's training CPU time",
+        )
+    )
     return rows
 
 
 # --------------------------------------------------------------------------- driver
 
-STAGES: dict[str, Callable[[argparse.Namespace], list[Row]]] = {"coarse": bench_coarse, "fine": bench_fine, "train": bench_train}
+STAGES: dict[str, Callable[[argparse.Namespace], list[Row]]] = {
+    "coarse": bench_coarse,
+    "fine": bench_fine,
+    "train": bench_train,
+}
 
 
 def format_table(rows: list[Row]) -> str:
@@ -404,31 +512,54 @@ def format_table(rows: list[Row]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--stages", nargs="+", default=["coarse", "fine"], choices=list(STAGES),
-                   help="train: every bench training stage at the toy config through the training loop")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    p.add_argument(
+        "--stages",
+        nargs="+",
+        default=["coarse", "fine"],
+        choices=list(STAGES),
+        help="train: every bench training stage at the toy config through the training loop",
+    )
     p.add_argument("--train-shapes", type=int, default=4, help="train stage: toy shapes per category")
     p.add_argument("--train-warmup", type=int, default=2, help="train stage: steps before timing")
     p.add_argument("--train-steps", type=int, default=6, help="train stage: timed steps")
     p.add_argument("--configs", nargs="+", default=["toy", "paper"], choices=["toy", "paper"])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (more than the free cores oversubscribes badly)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (more than the free cores oversubscribes badly)"
+    )
     p.add_argument("--repeats", type=int, default=2, help="timed training steps per config")
     p.add_argument("--sample-steps", type=int, default=10, help="steps of the respaced sampling run")
     p.add_argument("--full-paper", action="store_true", help="really run 1024-step sampling at the paper config")
-    p.add_argument("--no-sampling", action="store_true", help="training steps and per-shape set-up only (no sampling runs)")
-    p.add_argument("--against", metavar="GIT_REF", default=None,
-                   help="also measure the implementation at this git ref (extracted to a temp folder, run in a "
-                        "subprocess, rounds alternating with the current tree) and print both with their ratio")
-    p.add_argument("--rounds", type=int, default=2, help="with --against: alternating rounds per tree; the fastest is kept")
+    p.add_argument(
+        "--no-sampling", action="store_true", help="training steps and per-shape set-up only (no sampling runs)"
+    )
+    p.add_argument(
+        "--against",
+        metavar="GIT_REF",
+        default=None,
+        help="also measure the implementation at this git ref (extracted to a temp folder, run in a "
+        "subprocess, rounds alternating with the current tree) and print both with their ratio",
+    )
+    p.add_argument(
+        "--rounds", type=int, default=2, help="with --against: alternating rounds per tree; the fastest is kept"
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
-    p.add_argument("--clock", choices=list(_CLOCKS), default="wall",
-                   help="wall: elapsed seconds; cpu: this process's CPU seconds (with --threads 1 the compute "
-                        "alone, little disturbed by other load on a shared machine)")
+    p.add_argument(
+        "--clock",
+        choices=list(_CLOCKS),
+        default="wall",
+        help="wall: elapsed seconds; cpu: this process's CPU seconds (with --threads 1 the compute "
+        "alone, little disturbed by other load on a shared machine)",
+    )
     args = p.parse_args(argv)
     global clock
     clock = _CLOCKS[args.clock]
-    device_name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"cpu, {args.threads} threads"
+    device_name = (
+        torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"cpu, {args.threads} threads"
+    )
     if args.against is not None:
         child = [a for a in (argv if argv is not None else sys.argv[1:])]
         child = strip_options(child, {"--against": 1, "--rounds": 1, "--json": 1})
@@ -436,11 +567,13 @@ def main(argv: list[str] | None = None) -> int:
             commit = materialise(Path(__file__).resolve().parents[1], args.against, Path(tmp))
             here = Path(__file__).resolve().parents[1]
             previous, current = [], []
-            for _ in range(max(1, args.rounds)):       # alternate, so load on a shared machine hits both alike
+            for _ in range(max(1, args.rounds)):  # alternate, so load on a shared machine hits both alike
                 previous.append(measure_tree(Path(__file__).resolve(), Path(tmp), child))
                 current.append(measure_tree(Path(__file__).resolve(), here, child))
-        print(f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; {args.against} = {commit[:12]} vs "
-              f"the working tree {here}; fastest of {max(1, args.rounds)} alternating rounds each")
+        print(
+            f"device: {device_name}; torch {torch.__version__}; {args.clock} clock; {args.against} = {commit[:12]} vs "
+            f"the working tree {here}; fastest of {max(1, args.rounds)} alternating rounds each"
+        )
         print(compare_table(previous, current, args.against))
         return 0
     torch.set_num_threads(args.threads)

@@ -8,6 +8,7 @@ xatlas share and the reference xatlas timings of docs/data.md (0.4 s / 4.7 s).
 
     python benchmarks/prepare.py [--repeats 1] [--backproject]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,7 +60,9 @@ def write_textured(mesh: trimesh.Trimesh, folder: Path, name: str) -> Path:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--repeats", type=int, default=1, help="runs per mesh (the fastest is reported)")
     ap.add_argument("--resolution", type=int, default=512)
     ap.add_argument("--points", type=int, default=4096)
@@ -72,7 +75,12 @@ def main() -> int:
     except ImportError:
         pass
 
-    meshes = [("organic", 5000, organic(4)), ("organic", 20000, organic(5)), ("cad", 5000, cad(2)), ("cad", 20000, cad(3))]
+    meshes = [
+        ("organic", 5000, organic(4)),
+        ("organic", 20000, organic(5)),
+        ("cad", 5000, cad(2)),
+        ("cad", 20000, cad(3)),
+    ]
     methods = ["direct"] + (["backproject"] if args.backproject else [])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -103,8 +111,13 @@ def main() -> int:
     print(f"pointuv prepare, R={args.resolution}, K={args.points}, one process, torch threads 1")
     print(head)
     for kind, faces, target, method, total, sec, meta in rows:
-        line = f"{kind:8s} {faces:6d} {method:>11s} {total:8.2f} " + " ".join(f"{sec.get(s, 0.0):10.3f}" for s in stages)
-        line += f" {100 * sec['xatlas'] / total:8.1f}% {REFERENCE_XATLAS[target]:16.1f} {meta['chart_count']:7d} {meta['coverage']:8.3f}"
+        line = f"{kind:8s} {faces:6d} {method:>11s} {total:8.2f} " + " ".join(
+            f"{sec.get(s, 0.0):10.3f}" for s in stages
+        )
+        line += (
+            f" {100 * sec['xatlas'] / total:8.1f}% {REFERENCE_XATLAS[target]:16.1f} "
+            f"{meta['chart_count']:7d} {meta['coverage']:8.3f}"
+        )
         print(line)
     return 0
 

@@ -21,6 +21,7 @@ Generated textures are keyed by (shape id, sample index); cameras come from the 
 batch size, listing order or which other shapes are evaluated. Renders are quantised to 8 bits
 exactly as PNG files would be before any feature is computed.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -33,10 +34,26 @@ from eval.renders import EvalInputError, ViewLookup, render_views
 from pointuv.data.samples import SampleFolderError, load_texture_folder
 
 __all__ = [
-    "compute_fid_kid", "evaluate_dataset",
-    "IMAGE_EXTENSIONS", "LOSSY_EXTENSIONS", "MIN_FID_IMAGES", "EvalInputError", "EvalResult", "FeatureSet",
-    "LPIPSResult", "SampleFolderError", "ViewLookup", "compute_metrics", "evaluate_textures", "fake_features",
-    "folder_features", "load_image_folder", "load_texture_folder", "lpips_diversity", "real_features", "render_views",
+    "compute_fid_kid",
+    "evaluate_dataset",
+    "IMAGE_EXTENSIONS",
+    "LOSSY_EXTENSIONS",
+    "MIN_FID_IMAGES",
+    "EvalInputError",
+    "EvalResult",
+    "FeatureSet",
+    "LPIPSResult",
+    "SampleFolderError",
+    "ViewLookup",
+    "compute_metrics",
+    "evaluate_textures",
+    "fake_features",
+    "folder_features",
+    "load_image_folder",
+    "load_texture_folder",
+    "lpips_diversity",
+    "real_features",
+    "render_views",
 ]
 
 
@@ -46,9 +63,18 @@ def _protocol(protocol):
     return protocol if isinstance(protocol, Protocol) else get_protocol(protocol)
 
 
-def compute_fid_kid(real_dir: str | Path, fake_dir: str | Path, protocol="pointuv-v1", *, bootstrap: int = 0,
-                    bootstrap_seed: int = 0, cache_dir: str | Path | None = None, weights_path: str | Path | None = None,
-                    batch_size: int = 16, progress: bool = False) -> EvalResult:
+def compute_fid_kid(
+    real_dir: str | Path,
+    fake_dir: str | Path,
+    protocol="pointuv-v1",
+    *,
+    bootstrap: int = 0,
+    bootstrap_seed: int = 0,
+    cache_dir: str | Path | None = None,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+    progress: bool = False,
+) -> EvalResult:
     """FID / KID between two folders of images (sorted by name; clean-fid's folder mode).
 
     Args:
@@ -63,17 +89,36 @@ def compute_fid_kid(real_dir: str | Path, fake_dir: str | Path, protocol="pointu
         `EvalResult`: `.fid`, `.kid.mean` (unscaled; the paper prints x 10^2), `.summary()`.
     """
     protocol = _protocol(protocol)
-    kw = dict(protocol=protocol, cache_dir=cache_dir, progress=progress, weights_path=weights_path, batch_size=batch_size)
+    kw = dict(
+        protocol=protocol, cache_dir=cache_dir, progress=progress, weights_path=weights_path, batch_size=batch_size
+    )
     real, notes_r = folder_features(real_dir, **kw)
     fake, notes_f = folder_features(fake_dir, **kw)
-    return compute_metrics(real, fake, protocol, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed,
-                           notes=notes_r + notes_f, group_unit="images")
+    return compute_metrics(
+        real,
+        fake,
+        protocol,
+        bootstrap=bootstrap,
+        bootstrap_seed=bootstrap_seed,
+        notes=notes_r + notes_f,
+        group_unit="images",
+    )
 
 
-def evaluate_dataset(data: str | Path, textures: str | Path | None = None, meshes: str | Path | None = None,
-                     split: str = "test", protocol="pointuv-v1", *, bootstrap: int = 0, bootstrap_seed: int = 0,
-                     cache_dir: str | Path | None = None, weights_path: str | Path | None = None, batch_size: int = 16,
-                     progress: bool = False):
+def evaluate_dataset(
+    data: str | Path,
+    textures: str | Path | None = None,
+    meshes: str | Path | None = None,
+    split: str = "test",
+    protocol="pointuv-v1",
+    *,
+    bootstrap: int = 0,
+    bootstrap_seed: int = 0,
+    cache_dir: str | Path | None = None,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+    progress: bool = False,
+):
     """FID / KID of generated textures or textured meshes on a prepared dataset's `split`.
 
     Args:
@@ -98,11 +143,29 @@ def evaluate_dataset(data: str | Path, textures: str | Path | None = None, meshe
     if meshes is not None:
         from eval.meshes import evaluate_meshes
 
-        return evaluate_meshes(shapes, meshes, protocol, ds.normalisation, cache_dir=cache_dir, bootstrap=bootstrap,
-                               bootstrap_seed=bootstrap_seed, weights_path=weights_path, batch_size=batch_size,
-                               progress=progress)
+        return evaluate_meshes(
+            shapes,
+            meshes,
+            protocol,
+            ds.normalisation,
+            cache_dir=cache_dir,
+            bootstrap=bootstrap,
+            bootstrap_seed=bootstrap_seed,
+            weights_path=weights_path,
+            batch_size=batch_size,
+            progress=progress,
+        )
     tex, notes = load_texture_folder(textures, shapes)
-    res = evaluate_textures(shapes, tex, protocol, cache_dir=cache_dir, progress=progress, bootstrap=bootstrap,
-                            bootstrap_seed=bootstrap_seed, weights_path=weights_path, batch_size=batch_size)
+    res = evaluate_textures(
+        shapes,
+        tex,
+        protocol,
+        cache_dir=cache_dir,
+        progress=progress,
+        bootstrap=bootstrap,
+        bootstrap_seed=bootstrap_seed,
+        weights_path=weights_path,
+        batch_size=batch_size,
+    )
     res.warnings.extend(notes)
     return res

@@ -33,6 +33,7 @@ comparison resample the very same meshes. These deltas keep percentile intervals
 bootstrap (their coverage is not measured); the gate's default rule is the sign-flip test below,
 which never repeats a mesh.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -65,8 +66,15 @@ class Interval:
     seed: int
 
     def scaled(self, factor: float) -> "Interval":
-        return Interval(self.low * factor, self.high * factor, self.mean * factor, self.std * factor,
-                        self.n_boot, self.level, self.seed)
+        return Interval(
+            self.low * factor,
+            self.high * factor,
+            self.mean * factor,
+            self.std * factor,
+            self.n_boot,
+            self.level,
+            self.seed,
+        )
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -76,8 +84,15 @@ def percentile_interval(values: np.ndarray, level: float, seed: int) -> Interval
     """Interval of replicate values: percentiles at (1 - level) / 2 and (1 + level) / 2."""
     q = 100.0 * (1.0 - level) / 2.0
     lo, hi = np.percentile(values, [q, 100.0 - q])
-    return Interval(float(lo), float(hi), float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0,
-                    int(len(values)), float(level), int(seed))
+    return Interval(
+        float(lo),
+        float(hi),
+        float(values.mean()),
+        float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+        int(len(values)),
+        float(level),
+        int(seed),
+    )
 
 
 def half_sample(rng: np.random.Generator, n_groups: int) -> np.ndarray:
@@ -114,9 +129,18 @@ def _smallest_half(inv: np.ndarray, n_groups: int) -> int:
     return int(np.sort(np.bincount(inv, minlength=n_groups))[: n_groups // 2].sum())
 
 
-def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_groups, n_boot: int = 200,
-                      seed: int = 0, level: float = 0.95, kid_degree: int = 3,
-                      kid_coef0: float = 1.0, method: str = "half-sample") -> tuple[Interval, Interval] | None:
+def bootstrap_fid_kid(
+    real: np.ndarray,
+    real_groups,
+    fake: np.ndarray,
+    fake_groups,
+    n_boot: int = 200,
+    seed: int = 0,
+    level: float = 0.95,
+    kid_degree: int = 3,
+    kid_coef0: float = 1.0,
+    method: str = "half-sample",
+) -> tuple[Interval, Interval] | None:
     """Intervals of FID and KID over groups (meshes), around the full-set values.
 
     Args:
@@ -148,7 +172,7 @@ def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_grou
         raise ValueError(f"intervals over groups need at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
     joint = np.array_equal(ids_r, ids_f)
     if method == "half-sample" and min(_smallest_half(inv_r, len(ids_r)), _smallest_half(inv_f, len(ids_f))) < 2:
-        return None     # a half-sample could hold a single row: FID needs 2
+        return None  # a half-sample could hold a single row: FID needs 2
     k11, k22, k12 = kid_kernels(fr, ff, kid_degree, kid_coef0)
     rng = np.random.default_rng(seed)
     draw = mesh_counts if method == "percentile" else half_sample
@@ -162,8 +186,11 @@ def bootstrap_fid_kid(real: np.ndarray, real_groups, fake: np.ndarray, fake_grou
     if method == "percentile":
         return percentile_interval(fids, level, seed), percentile_interval(kids, level, seed)
     # unpaired sets are half-sampled each on its own; their factors differ only for odd counts
-    scale = half_sample_scale(len(ids_r)) if joint else float(np.sqrt(
-        0.5 * (half_sample_scale(len(ids_r)) ** 2 + half_sample_scale(len(ids_f)) ** 2)))
+    scale = (
+        half_sample_scale(len(ids_r))
+        if joint
+        else float(np.sqrt(0.5 * (half_sample_scale(len(ids_r)) ** 2 + half_sample_scale(len(ids_f)) ** 2)))
+    )
     ones_r, ones_f = np.ones(len(fr)), np.ones(len(ff))
     fid = fid_weighted(fr, ones_r, ff, ones_f)
     kid = kid_weighted(k11, ones_r, k22, ones_f, k12)
@@ -196,9 +223,15 @@ class Delta:
         return Delta(self.value * factor, self.interval.scaled(factor), lo, hi)
 
     def to_json(self) -> dict:
-        return {"value": self.value, "lower": self.lower, "upper": self.upper, **{
-            f"ci_{k}": v for k, v in (("low", self.interval.low), ("high", self.interval.high))},
-            "bootstrap": self.interval.n_boot, "level": self.interval.level, "seed": self.interval.seed}
+        return {
+            "value": self.value,
+            "lower": self.lower,
+            "upper": self.upper,
+            **{f"ci_{k}": v for k, v in (("low", self.interval.low), ("high", self.interval.high))},
+            "bootstrap": self.interval.n_boot,
+            "level": self.interval.level,
+            "seed": self.interval.seed,
+        }
 
 
 def _mesh_index(groups, ids: np.ndarray, what: str) -> np.ndarray:
@@ -207,9 +240,11 @@ def _mesh_index(groups, ids: np.ndarray, what: str) -> np.ndarray:
     own = np.unique(g)
     if not np.array_equal(own, ids):
         extra, missing = sorted(set(own) - set(ids)), sorted(set(ids) - set(own))
-        raise ValueError(f"{what} are not paired with the real set: "
-                         + (f"meshes not in the real set: {', '.join(extra[:3])}; " if extra else "")
-                         + (f"real meshes missing: {', '.join(missing[:3])}" if missing else ""))
+        raise ValueError(
+            f"{what} are not paired with the real set: "
+            + (f"meshes not in the real set: {', '.join(extra[:3])}; " if extra else "")
+            + (f"real meshes missing: {', '.join(missing[:3])}" if missing else "")
+        )
     return np.searchsorted(ids, g)
 
 
@@ -230,9 +265,19 @@ def _paired_sets(real, real_groups, fake_a, fake_b, n: int, what: str, n_name: s
     return fr, fa, fb, ids
 
 
-def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
-                         n_boot: int = 1000, seed: int = 0, level: float = 0.95, kid_degree: int = 3,
-                         kid_coef0: float = 1.0) -> tuple[Delta, Delta]:
+def paired_delta_fid_kid(
+    real: np.ndarray,
+    real_groups,
+    fake_a: np.ndarray,
+    a_groups,
+    fake_b: np.ndarray,
+    b_groups,
+    n_boot: int = 1000,
+    seed: int = 0,
+    level: float = 0.95,
+    kid_degree: int = 3,
+    kid_coef0: float = 1.0,
+) -> tuple[Delta, Delta]:
     """Paired bootstrap of FID(real, A) - FID(real, B) and of KID(real, A) - KID(real, B).
 
     Args:
@@ -252,8 +297,10 @@ def paired_delta_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_gr
         ValueError: fewer than 2 meshes, n_boot < 1, or sets that do not hold the same meshes.
     """
     fr, fa, fb, ids = _paired_sets(real, real_groups, fake_a, fake_b, n_boot, "a paired bootstrap", "n_boot")
-    inv = [_mesh_index(g, ids, what) for g, what in ((real_groups, "real rows"), (a_groups, "rows of A"),
-                                                     (b_groups, "rows of B"))]
+    inv = [
+        _mesh_index(g, ids, what)
+        for g, what in ((real_groups, "real rows"), (a_groups, "rows of A"), (b_groups, "rows of B"))
+    ]
     if [len(i) for i in inv] != [len(fr), len(fa), len(fb)]:
         raise ValueError("one group label per feature row is required")
     k_rr, k_aa, k_ra = kid_kernels(fr, fa, kid_degree, kid_coef0)
@@ -313,8 +360,8 @@ class SignFlip:
 def swap_patterns(m: int, n_perm: int, seed: int) -> tuple[np.ndarray, bool]:
     """(P, M) int64 0/1 swap patterns over M meshes and whether they are all 2^M of them:
     every pattern when 2^M <= n_perm (exact), else `n_perm` from `default_rng(seed)`."""
-    if m < 63 and 2 ** m <= n_perm:
-        return (np.arange(2 ** m)[:, None] >> np.arange(m)[None, :]) & 1, True
+    if m < 63 and 2**m <= n_perm:
+        return (np.arange(2**m)[:, None] >> np.arange(m)[None, :]) & 1, True
     return np.random.default_rng(seed).integers(0, 2, (n_perm, m)), False
 
 
@@ -324,9 +371,18 @@ def _check_same_meshes(values_a: dict, values_b: dict) -> None:
         raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
 
 
-def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_groups, fake_b: np.ndarray, b_groups,
-                      n_perm: int = 1000, seed: int = 0, kid_degree: int = 3,
-                      kid_coef0: float = 1.0) -> tuple[SignFlip, SignFlip]:
+def sign_flip_fid_kid(
+    real: np.ndarray,
+    real_groups,
+    fake_a: np.ndarray,
+    a_groups,
+    fake_b: np.ndarray,
+    b_groups,
+    n_perm: int = 1000,
+    seed: int = 0,
+    kid_degree: int = 3,
+    kid_coef0: float = 1.0,
+) -> tuple[SignFlip, SignFlip]:
     """Sign-flip permutation tests of FID(real, A) - FID(real, B) and of the KID difference.
 
     The real set is kept; each pattern gives every mesh's A rows to B and B's to A where the
@@ -360,8 +416,9 @@ def sign_flip_fid_kid(real: np.ndarray, real_groups, fake_a: np.ndarray, a_group
     return SignFlip(value[0], null[:, 0], exact), SignFlip(value[1], null[:, 1], exact)
 
 
-def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_boot: int = 1000, seed: int = 0,
-                      level: float = 0.95) -> Delta:
+def paired_delta_mean(
+    values_a: dict[str, float], values_b: dict[str, float], n_boot: int = 1000, seed: int = 0, level: float = 0.95
+) -> Delta:
     """Paired bootstrap of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).
 
     Args:
@@ -383,8 +440,9 @@ def paired_delta_mean(values_a: dict[str, float], values_b: dict[str, float], n_
     return Delta.of(float(d.mean()), reps, level, seed)
 
 
-def sign_flip_mean(values_a: dict[str, float], values_b: dict[str, float], n_perm: int = 1000,
-                   seed: int = 0) -> SignFlip:
+def sign_flip_mean(
+    values_a: dict[str, float], values_b: dict[str, float], n_perm: int = 1000, seed: int = 0
+) -> SignFlip:
     """Sign-flip permutation test of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).
 
     Swapping A and B on a mesh negates its difference d_i, so each pattern gives

@@ -15,6 +15,7 @@ written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a ha
 `EvalCache(None)` is a cache that stores nothing (every lookup misses). `cache_size` and
 `clean_cache` measure and empty a cache root, touching only the entries above (`pointuv cache`).
 """
+
 from __future__ import annotations
 
 import re
@@ -47,10 +48,19 @@ class EvalCache:
     # ------------------------------------------------------------------ per render set
 
     @staticmethod
-    def feature_key(protocol: Protocol, weights_sha1: str, mesh_sha1: str, texture_sha1: str,
-                    cameras: Sequence[Camera]) -> str:
-        return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1, "mesh": mesh_sha1,
-                             "texture": texture_sha1, "cameras": cameras_key(cameras)}, None)
+    def feature_key(
+        protocol: Protocol, weights_sha1: str, mesh_sha1: str, texture_sha1: str, cameras: Sequence[Camera]
+    ) -> str:
+        return content_hash(
+            {
+                "protocol": protocol.feature_checksum,
+                "weights": weights_sha1,
+                "mesh": mesh_sha1,
+                "texture": texture_sha1,
+                "cameras": cameras_key(cameras),
+            },
+            None,
+        )
 
     @staticmethod
     def image_key(protocol: Protocol, weights_sha1: str, image_sha1: str) -> str:
@@ -80,8 +90,9 @@ class EvalCache:
     @staticmethod
     def real_set_key(protocol: Protocol, weights_sha1: str, entries: Sequence[tuple[str, str, str]]) -> str:
         """entries: (shape id, mesh sha1, GT texture sha1) of every real mesh (order-free)."""
-        return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1,
-                             "shapes": sorted(map(list, entries))}, None)
+        return content_hash(
+            {"protocol": protocol.feature_checksum, "weights": weights_sha1, "shapes": sorted(map(list, entries))}, None
+        )
 
     def _real_file(self, key: str) -> Path:
         return self.root / "real" / f"{key}.npz"
@@ -94,20 +105,26 @@ class EvalCache:
         if not self.enabled or not self._real_file(key).is_file():
             return None
         keys = ("features", "groups", "views", "mu", "sigma")
-        arrays = load_npz_or_none(self._real_file(key), keys)    # truncated / corrupt: None, recomputed
+        arrays = load_npz_or_none(self._real_file(key), keys)  # truncated / corrupt: None, recomputed
         return None if arrays is None else {k: arrays[k] for k in keys}
 
-    def save_real(self, key: str, features: np.ndarray, groups: np.ndarray, views: np.ndarray,
-                  mu: np.ndarray, sigma: np.ndarray) -> Path | None:
+    def save_real(
+        self, key: str, features: np.ndarray, groups: np.ndarray, views: np.ndarray, mu: np.ndarray, sigma: np.ndarray
+    ) -> Path | None:
         if not self.enabled:
             return None
         path = self._real_file(key)
         # uncompressed: a 2048 x 2048 float64 covariance does not compress, and deflating it costs seconds
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, features=np.asarray(features, np.float32), groups=np.asarray(groups).astype(str),
-                         views=np.asarray(views, np.int64), mu=np.asarray(mu, np.float64),
-                         sigma=np.asarray(sigma, np.float64))
+                np.savez(
+                    fh,
+                    features=np.asarray(features, np.float32),
+                    groups=np.asarray(groups).astype(str),
+                    views=np.asarray(views, np.int64),
+                    mu=np.asarray(mu, np.float64),
+                    sigma=np.asarray(sigma, np.float64),
+                )
         return path
 
 
@@ -157,7 +174,7 @@ def clean_cache(root: str | Path) -> tuple[int, int, list[Path]]:
     for p in ours:
         freed += p.stat().st_size
         p.unlink()
-    for sub in CACHE_SUBFOLDERS:          # deepest first; a folder still holding anything stays
+    for sub in CACHE_SUBFOLDERS:  # deepest first; a folder still holding anything stays
         folder = root / sub
         if folder.is_dir():
             for d in sorted((d for d in folder.rglob("*") if d.is_dir()), key=lambda d: -len(d.parts)) + [folder]:

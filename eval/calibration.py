@@ -18,10 +18,12 @@ For a prepared test shape, the textures of four reference "methods" that need no
   * **noise**: i.i.d. uniform [0, 1) colour per texel.
 
 Random choices are seeded by (seed, shape id, sample index) only (`pointuv.seeds.derive_seed`;
-sample 0 by (seed, shape id)), never by iteration order, so a row does not depend on which shapes are evaluated with it or in what order.
+sample 0 by (seed, shape id)), never by iteration order, so a row does not depend on which shapes
+are evaluated with it or in what order.
 All textures are (3, R, R) float32 tensors in [0, 1] in the test shape's atlas (the layout
 `eval.api.fake_features` takes).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,11 +42,11 @@ REFERENCE_ROWS = ("oracle", "retrieval", "mean-colour", "noise")
 # What each reference row means: the footnote every table and figure showing it carries.
 FOOTNOTES = {
     "oracle": "the test meshes' GT textures rendered from an independent camera draw: the floor a perfect "
-              "generator reaches at this N (not 0 at small N)",
+    "generator reaches at this N (not 0 at small N)",
     "retrieval": "each test mesh textured with the GT of a random training shape, transferred through the 3D "
-                 "surface (nearest surface point): realistic textures that ignore the shape",
+    "surface (nearest surface point): realistic textures that ignore the shape",
     "mean-colour": "the training set's mean texel colour everywhere: a method worse than this has learned "
-                   "less than the average colour",
+    "less than the average colour",
     "noise": "uniform noise per texel: the ceiling of the scale",
 }
 # seed domain tags, apart from pointuv.seeds' training / sampling tags (1-5)
@@ -83,8 +85,9 @@ def _to_tensor(texture_hwc: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.asarray(texture_hwc, np.float32).transpose(2, 0, 1)))
 
 
-def transfer_texture(target: PreparedShape, source: PreparedShape, dilate_texels: int = 4,
-                     tree: cKDTree | None = None) -> np.ndarray:
+def transfer_texture(
+    target: PreparedShape, source: PreparedShape, dilate_texels: int = 4, tree: cKDTree | None = None
+) -> np.ndarray:
     """Colour the target's valid texels with the source GT at the nearest source surface point.
 
     Args:
@@ -162,7 +165,8 @@ class CalibrationTextures:
         return pool[int(rng.integers(len(pool)))]
 
     def retrieval(self, shape: PreparedShape, source: PreparedShape | None = None, sample: int = 0) -> torch.Tensor:
-        """(3, R, R) float32: `source`'s GT (default: `retrieval_source(id, sample, category)`) transferred onto `shape`."""
+        """(3, R, R) float32: `source`'s GT (default: `retrieval_source(id, sample, category)`)
+        transferred onto `shape`."""
         source = source or self.retrieval_source(shape.shape_id, sample, shape.category)
         if source.shape_id not in self._trees:
             self._trees[source.shape_id] = cKDTree(source.coord[source.mask].astype(np.float64))
@@ -189,8 +193,9 @@ class CalibrationTextures:
         oracle and the mean colour are the same texture for every sample)."""
         if row not in REFERENCE_ROWS:
             raise ValueError(f"unknown reference row {row!r}; choose from {', '.join(REFERENCE_ROWS)}")
-        return {"oracle": self.oracle, "retrieval": self.retrieval, "mean-colour": self.mean,
-                "noise": self.noise}[row](shape, sample=sample)
+        return {"oracle": self.oracle, "retrieval": self.retrieval, "mean-colour": self.mean, "noise": self.noise}[row](
+            shape, sample=sample
+        )
 
     def textures(self, row: str, shapes: Sequence[PreparedShape]) -> dict[tuple[str, int], torch.Tensor]:
         """{(shape id, 0): texture} for every shape: the mapping `eval.api.fake_features` takes."""

@@ -15,6 +15,7 @@ diagnostic on a shape without `toy.json`, no part with two charts, a GT without 
 as None and never averaged in. The main surface's colour family of every sample is kept too,
 for the set's style coverage (`eval.toy_diagnostics.style_coverage`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -25,8 +26,7 @@ import torch
 
 from eval.schema import DIAGNOSTIC_BETTER, SET_METRIC_BETTER
 from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
-from eval.toy_diagnostics import (ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
-                                  part_colour_spread)
+from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
 from pointuv.data.atlas import rasterize
 from pointuv.data.shape import PreparedShape
 from pointuv.data.toy_parts import load_toy_parts
@@ -36,19 +36,32 @@ DIAGNOSTICS = DIAGNOSTIC_BETTER
 TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
 # set-level diagnostics of the Inception features (`eval.prdc`): all higher-is-better
 SET_METRICS = SET_METRIC_BETTER
-LABELS = {"seam_jump": "seam jump", "part_colour": "part colour", "detail_energy": "detail energy",
-          "style_match": "style match", "precision": "precision", "recall": "recall", "density": "density",
-          "coverage": "coverage"}
+LABELS = {
+    "seam_jump": "seam jump",
+    "part_colour": "part colour",
+    "detail_energy": "detail energy",
+    "style_match": "style match",
+    "precision": "precision",
+    "recall": "recall",
+    "density": "density",
+    "coverage": "coverage",
+}
 EXPLAIN = {
-    "seam_jump": "mean RGB distance between the two sides of every UV seam at the same surface point (GT ~0; lower is better)",
-    "part_colour": "mean distance of each part's per-chart mean colour from the part's mean, toy set (GT ~0; lower is better)",
-    "detail_energy": "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)",
+    "seam_jump": (
+        "mean RGB distance between the two sides of every UV seam at the same surface point (GT ~0; lower is better)"
+    ),
+    "part_colour": (
+        "mean distance of each part's per-chart mean colour from the part's mean, toy set (GT ~0; lower is better)"
+    ),
+    "detail_energy": (
+        "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)"
+    ),
     "style_match": "share of samples whose main surface is in the GT's colour family, toy set (GT 1; higher is better)",
     "precision": "share of generated renders inside the k = 3 nearest-neighbour ball of some real render, Inception "
-                 "features (Kynkaanniemi et al. 2019; low = bad samples)",
+    "features (Kynkaanniemi et al. 2019; low = bad samples)",
     "recall": "share of real renders inside the k = 3 ball of some generated render (low = collapsed)",
     "density": "real k = 5 balls holding a generated render, on average, over k (Naeem et al. 2020; 1 for the same "
-               "distribution)",
+    "distribution)",
     "coverage": "share of real renders whose k = 5 ball holds a generated render (Naeem et al. 2020; low = collapsed)",
 }
 
@@ -85,10 +98,13 @@ def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
     """
     r = shape.resolution
     parts = load_toy_parts(shape.root, len(shape.faces))
-    raster = rasterize(shape.uv, shape.faces, r)              # one rasterisation for both
+    raster = rasterize(shape.uv, shape.faces, r)  # one rasterisation for both
     layout = ToyLayout.of(shape.uv, shape.faces, r, parts, raster) if parts is not None else None
-    return MeshGeometry(seam_texels(shape.vertices, shape.faces, shape.uv, r, raster), layout,
-                        detail_energy(layout, shape.texture) if layout is not None else 0.0)
+    return MeshGeometry(
+        seam_texels(shape.vertices, shape.faces, shape.uv, r, raster),
+        layout,
+        detail_energy(layout, shape.texture) if layout is not None else 0.0,
+    )
 
 
 def mesh_diagnostics(shape: PreparedShape, textures: Sequence, geometry: MeshGeometry | None = None) -> MeshDiagnostics:

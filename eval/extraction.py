@@ -11,6 +11,7 @@ Cameras come from the protocol and (shape id, view index[, sample index]), never
 iteration order, so features do not depend on batch size, listing order or which other shapes
 are evaluated. Per-render features are cached by content (`eval.cache`).
 """
+
 from __future__ import annotations
 
 import math
@@ -58,8 +59,9 @@ class Extractor:
         return self._net(images_uint8).numpy()
 
 
-def _shape_features(shape: PreparedShape, jobs: Sequence[_Job], protocol: Protocol, cache: EvalCache,
-                    extract: Extractor) -> list[np.ndarray]:
+def _shape_features(
+    shape: PreparedShape, jobs: Sequence[_Job], protocol: Protocol, cache: EvalCache, extract: Extractor
+) -> list[np.ndarray]:
     """(V, D) features of each job on one mesh; views looked up once per camera set, on a miss."""
     m_sha = mesh_hash(shape.vertices, shape.faces, shape.uv)
     lookups: dict[str, ViewLookup] = {}
@@ -91,8 +93,10 @@ def _feature_set(shape_ids: list[str], jobs: list[_Job], feats: list[np.ndarray]
 def _real_entries(shapes: Sequence[PreparedShape], protocol: Protocol) -> list[tuple[str, str, str]]:
     # keyed by the texture the real render uses (the protocol's rule), so the GT and its
     # dilated twin never share a cache entry
-    return [(s.shape_id, mesh_hash(s.vertices, s.faces, s.uv), sha1_array(real_texture(s, protocol).numpy()))
-            for s in shapes]
+    return [
+        (s.shape_id, mesh_hash(s.vertices, s.faces, s.uv), sha1_array(real_texture(s, protocol).numpy()))
+        for s in shapes
+    ]
 
 
 def _check_unique(shapes: Sequence[PreparedShape], at_least: int = 1) -> None:
@@ -101,12 +105,20 @@ def _check_unique(shapes: Sequence[PreparedShape], at_least: int = 1) -> None:
     if dup:
         raise EvalInputError(f"shape ids listed more than once: {', '.join(dup)}")
     if len(ids) < at_least:
-        raise EvalInputError(f"{'evaluation' if at_least > 1 else 'feature extraction'} needs at least "
-                             f"{at_least} mesh{'es' if at_least > 1 else ''}, got {len(ids)}")
+        raise EvalInputError(
+            f"{'evaluation' if at_least > 1 else 'feature extraction'} needs at least "
+            f"{at_least} mesh{'es' if at_least > 1 else ''}, got {len(ids)}"
+        )
 
 
-def real_features(shapes: Sequence[PreparedShape], protocol: Protocol | None = None, cache_dir: str | Path | None = None,
-                  progress: bool = True, weights_path: str | Path | None = None, batch_size: int = 16) -> FeatureSet:
+def real_features(
+    shapes: Sequence[PreparedShape],
+    protocol: Protocol | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+) -> FeatureSet:
     """Features of the GT-textured meshes' protocol renders (the real set).
 
     Cached as a whole per (protocol features checksum, weights, shape ids + mesh + GT texture
@@ -126,7 +138,9 @@ def _real_set(shapes, protocol, cache, extract, progress, computed: dict[str, np
     feats, jobs = [], []
     for s in tqdm(shapes, desc="real renders", disable=not progress):
         job = _Job("real", 0, real_texture(s, protocol))
-        feats.append(computed[s.shape_id] if s.shape_id in computed else _shape_features(s, [job], protocol, cache, extract)[0])
+        feats.append(
+            computed[s.shape_id] if s.shape_id in computed else _shape_features(s, [job], protocol, cache, extract)[0]
+        )
         jobs.append(job)
     fs = _feature_set([s.shape_id for s in shapes], jobs, feats)
     st = fid_statistics(fs.features)
@@ -138,21 +152,32 @@ def _grouped_textures(shapes: Sequence[PreparedShape], textures: Mapping[tuple[s
     by_id = {s.shape_id: s for s in shapes}
     unknown = sorted({sid for sid, _ in textures} - set(by_id))
     if unknown:
-        raise EvalInputError(f"textures given for shape ids that are not being evaluated: {', '.join(unknown[:10])}"
-                             + (" ..." if len(unknown) > 10 else ""))
+        raise EvalInputError(
+            f"textures given for shape ids that are not being evaluated: {', '.join(unknown[:10])}"
+            + (" ..." if len(unknown) > 10 else "")
+        )
     grouped: dict[str, list[int]] = defaultdict(list)
     for sid, k in textures:
         grouped[sid].append(int(k))
     missing = sorted(set(by_id) - set(grouped))
     if missing:
-        raise EvalInputError(f"no generated texture for shape id(s) {', '.join(missing[:10])}"
-                             + (" ..." if len(missing) > 10 else "") + "; every evaluated shape needs at least one")
+        raise EvalInputError(
+            f"no generated texture for shape id(s) {', '.join(missing[:10])}"
+            + (" ..." if len(missing) > 10 else "")
+            + "; every evaluated shape needs at least one"
+        )
     return {sid: sorted(ks) for sid, ks in grouped.items()}
 
 
-def fake_features(shapes: Sequence[PreparedShape], textures: Mapping[tuple[str, int], torch.Tensor],
-                  protocol: Protocol | None = None, cache_dir: str | Path | None = None, progress: bool = True,
-                  weights_path: str | Path | None = None, batch_size: int = 16) -> FeatureSet:
+def fake_features(
+    shapes: Sequence[PreparedShape],
+    textures: Mapping[tuple[str, int], torch.Tensor],
+    protocol: Protocol | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+) -> FeatureSet:
     """Features of generated textures' protocol renders.
 
     Args:
@@ -166,29 +191,45 @@ def fake_features(shapes: Sequence[PreparedShape], textures: Mapping[tuple[str, 
 
 def _evaluate_pass(shapes, textures, protocol, cache, extract, progress, with_real: bool):
     grouped = _grouped_textures(shapes, textures)
-    real_cached = with_real and cache.has_real(cache.real_set_key(protocol, extract.sha1, _real_entries(shapes, protocol)))
+    real_cached = with_real and cache.has_real(
+        cache.real_set_key(protocol, extract.sha1, _real_entries(shapes, protocol))
+    )
     real_feats: dict[str, np.ndarray] = {}
     ids, jobs, feats = [], [], []
     for s in tqdm(shapes, desc="renders + features", disable=not progress):
-        js = [_Job("fake", k, fake_texture(s, check_texture(s, textures[(s.shape_id, k)], f"shape {s.shape_id!r} sample {k}"),
-                                           protocol))
-              for k in grouped[s.shape_id]]
+        js = [
+            _Job(
+                "fake",
+                k,
+                fake_texture(
+                    s, check_texture(s, textures[(s.shape_id, k)], f"shape {s.shape_id!r} sample {k}"), protocol
+                ),
+            )
+            for k in grouped[s.shape_id]
+        ]
         todo = js + ([_Job("real", 0, real_texture(s, protocol))] if with_real and not real_cached else [])
         out = _shape_features(s, todo, protocol, cache, extract)
         if len(todo) > len(js):
             real_feats[s.shape_id] = out[-1]
         ids += [s.shape_id] * len(js)
         jobs += js
-        feats += out[:len(js)]
+        feats += out[: len(js)]
     fake = _feature_set(ids, jobs, feats)
     real = _real_set(shapes, protocol, cache, extract, False, real_feats) if with_real else None
     return real, fake
 
 
-def evaluate_textures(shapes: Sequence[PreparedShape], textures: Mapping[tuple[str, int], torch.Tensor],
-                      protocol: Protocol | None = None, cache_dir: str | Path | None = None, progress: bool = True,
-                      bootstrap: int = 200, bootstrap_seed: int = 0, weights_path: str | Path | None = None,
-                      batch_size: int = 16) -> EvalResult:
+def evaluate_textures(
+    shapes: Sequence[PreparedShape],
+    textures: Mapping[tuple[str, int], torch.Tensor],
+    protocol: Protocol | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    bootstrap: int = 200,
+    bootstrap_seed: int = 0,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+) -> EvalResult:
     """FID / KID of generated textures against the GT textures of the same meshes.
 
     Args:
@@ -214,10 +255,17 @@ def evaluate_textures(shapes: Sequence[PreparedShape], textures: Mapping[tuple[s
     return compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
 
 
-def lpips_diversity(shapes: Sequence[PreparedShape], textures_per_shape: Mapping[str, torch.Tensor | Sequence[torch.Tensor]],
-                    protocol: Protocol | None = None, trunk: str = "alexnet", weights_path: str | Path | None = None,
-                    cache_dir: str | Path | None = None, bootstrap: int = 200, bootstrap_seed: int = 0,
-                    progress: bool = True):
+def lpips_diversity(
+    shapes: Sequence[PreparedShape],
+    textures_per_shape: Mapping[str, torch.Tensor | Sequence[torch.Tensor]],
+    protocol: Protocol | None = None,
+    trunk: str = "alexnet",
+    weights_path: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    bootstrap: int = 200,
+    bootstrap_seed: int = 0,
+    progress: bool = True,
+):
     """LPIPS diversity: per mesh, mean pairwise LPIPS of its S textures over the same views.
 
     Args:
@@ -244,16 +292,29 @@ def lpips_diversity(shapes: Sequence[PreparedShape], textures_per_shape: Mapping
         if len(tex) < 2:
             raise EvalInputError(f"shape {s.shape_id!r}: LPIPS diversity needs at least 2 textures, got {len(tex)}")
         counts.add(len(tex))
-        tex = torch.stack([fake_texture(s, check_texture(s, t, f"shape {s.shape_id!r} LPIPS texture {i}"), protocol)
-                           for i, t in enumerate(tex)])
+        tex = torch.stack(
+            [
+                fake_texture(s, check_texture(s, t, f"shape {s.shape_id!r} LPIPS texture {i}"), protocol)
+                for i, t in enumerate(tex)
+            ]
+        )
         renders = render_views(s, tex, protocol, "fake", samples=[0] * len(tex), cache_dir=cache_dir)
         per_mesh[s.shape_id] = mesh_diversity(model, quantize(renders))
     values = np.array([per_mesh[s.shape_id] for s in shapes])
     notes = [model.note] if model.note else []
     if counts != {protocol.lpips_samples}:
-        notes.append(f"textures per mesh {sorted(counts)} differ from the protocol's lpips_samples={protocol.lpips_samples}")
-    return LPIPSResult(mean=float(values.mean()) if len(values) else math.nan, per_mesh=per_mesh,
-                       samples=max(counts) if counts else 0, views=protocol.views, trunk=model.trunk,
-                       calibrated=model.calibrated, trunk_sha256=model.trunk_sha256,
-                       interval=bootstrap_mean(values, bootstrap, bootstrap_seed), protocol=protocol.to_json(),
-                       notes=notes)
+        notes.append(
+            f"textures per mesh {sorted(counts)} differ from the protocol's lpips_samples={protocol.lpips_samples}"
+        )
+    return LPIPSResult(
+        mean=float(values.mean()) if len(values) else math.nan,
+        per_mesh=per_mesh,
+        samples=max(counts) if counts else 0,
+        views=protocol.views,
+        trunk=model.trunk,
+        calibrated=model.calibrated,
+        trunk_sha256=model.trunk_sha256,
+        interval=bootstrap_mean(values, bootstrap, bootstrap_seed),
+        protocol=protocol.to_json(),
+        notes=notes,
+    )

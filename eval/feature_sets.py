@@ -6,6 +6,7 @@ A `FeatureSet` is what every extraction path returns (`eval.extraction` for mesh
 the metrics file's result types (`eval.schema.Estimate`, via `estimate`), the one set of
 result types the bench, the regression gate and the CLI share.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -20,16 +21,21 @@ from eval.metrics import KIDResult, fid_from_features, kid_from_features
 from eval.protocol import Protocol
 from eval.schema import Estimate
 
-MIN_FID_IMAGES = 2048    # below this FID is noticeably biased (Heusel et al.; clean-fid warns too)
-NEGATIVE_KID_NOTE = ("KID is the unbiased estimate of MMD^2 (Binkowski et al. 2018), which is >= 0; the estimate "
-                     "falls below 0 when the two sets are closer than its sampling noise at this N: read it as 0")
+MIN_FID_IMAGES = 2048  # below this FID is noticeably biased (Heusel et al.; clean-fid warns too)
+NEGATIVE_KID_NOTE = (
+    "KID is the unbiased estimate of MMD^2 (Binkowski et al. 2018), which is >= 0; the estimate "
+    "falls below 0 when the two sets are closer than its sampling noise at this N: read it as 0"
+)
 
 
 def estimate(value: float, interval: Interval | None, scale: float = 1.0) -> Estimate:
     """A metric and its bootstrap interval as the metrics file's `eval.schema.Estimate`, times `scale`."""
-    return Estimate(value * scale, interval.low * scale if interval else None,
-                    interval.high * scale if interval else None, interval.n_boot if interval else 0)
-
+    return Estimate(
+        value * scale,
+        interval.low * scale if interval else None,
+        interval.high * scale if interval else None,
+        interval.n_boot if interval else 0,
+    )
 
 
 @dataclass
@@ -59,8 +65,9 @@ class FeatureSet:
     def save(self, path: str | Path) -> Path:
         from pointuv.io import atomic_save_npz
 
-        return atomic_save_npz(path, features=self.features, groups=self.groups.astype(str),
-                               views=self.views, samples=self.samples)
+        return atomic_save_npz(
+            path, features=self.features, groups=self.groups.astype(str), views=self.views, samples=self.samples
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> "FeatureSet":
@@ -69,7 +76,9 @@ class FeatureSet:
 
     @classmethod
     def concat(cls, parts: Sequence["FeatureSet"]) -> "FeatureSet":
-        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("features", "groups", "views", "samples")))
+        return cls(
+            *(np.concatenate([getattr(p, k) for p in parts]) for k in ("features", "groups", "views", "samples"))
+        )
 
     def subset(self, groups: Sequence[str]) -> "FeatureSet":
         """The rows whose group (mesh id) is in `groups`, in their original order."""
@@ -125,30 +134,45 @@ class EvalResult:
             "kid": dataclasses.asdict(estimate(self.kid.mean, self.kid_interval)),
             "kid_x100": dataclasses.asdict(estimate(self.kid.mean, self.kid_interval, 100.0)),
             "kid_subsets": {"subsets": self.kid.subsets, "subset_size": self.kid.subset_size, "std": self.kid.std},
-            "bootstrap": {"fid": self.fid_interval.to_json() if self.fid_interval else None,
-                          "kid": self.kid_interval.to_json() if self.kid_interval else None},
+            "bootstrap": {
+                "fid": self.fid_interval.to_json() if self.fid_interval else None,
+                "kid": self.kid_interval.to_json() if self.kid_interval else None,
+            },
             "n_meshes": self.n_meshes if self.group_unit == "meshes" else None,
             "bootstrap_unit": self.group_unit,
             "n_real": self.real.n_images,
             "n_fake": self.fake.n_images,
             "samples_per_mesh": self.samples_per_mesh,
-            "seeds": {"camera_seed": self.protocol.camera_seed, "kid_seed": self.kid.seed,
-                      "bootstrap_seed": self.bootstrap_seed, "camera_rule": self.protocol.camera_rule},
+            "seeds": {
+                "camera_seed": self.protocol.camera_seed,
+                "kid_seed": self.kid.seed,
+                "bootstrap_seed": self.bootstrap_seed,
+                "camera_rule": self.protocol.camera_rule,
+            },
             "warnings": list(self.warnings),
         }
 
     def summary(self) -> str:
         """A few lines for a terminal: protocol, N, FID and KID x 10^2 with intervals, warnings."""
+
         def iv(x: Interval | None, scale: float = 1.0) -> str:
             return f" [{x.low * scale:.2f}, {x.high * scale:.2f}]" if x else ""
 
         lines = [
-            f"protocol {self.protocol.label} (checksum {self.protocol.checksum}); Inception sha1 {self.weights_sha1[:12]}",
+            f"protocol {self.protocol.label} (checksum {self.protocol.checksum}); "
+            f"Inception sha1 {self.weights_sha1[:12]}",
             (f"N: {self.n_meshes} meshes, " if self.group_unit == "meshes" else "N: ")
             + f"{self.real.n_images} real images, {self.fake.n_images} generated images",
-            f"FID {self.fid:.2f}{iv(self.fid_interval)}   KID x 10^2 {100 * self.kid.mean:.2f}{iv(self.kid_interval, 100)}"
-            + (f"   (95% bootstrap over {self.group_unit}, {self.fid_interval.n_boot} resamples, seed {self.bootstrap_seed})"
-               if self.fid_interval else ""),
+            (
+                f"FID {self.fid:.2f}{iv(self.fid_interval)}   "
+                f"KID x 10^2 {100 * self.kid.mean:.2f}{iv(self.kid_interval, 100)}"
+            )
+            + (
+                f"   (95% bootstrap over {self.group_unit}, {self.fid_interval.n_boot} resamples, "
+                f"seed {self.bootstrap_seed})"
+                if self.fid_interval
+                else ""
+            ),
         ]
         if self.kid.mean < 0 or (self.kid_interval is not None and self.kid_interval.low < 0):
             lines.append(f"note: {NEGATIVE_KID_NOTE}")
@@ -158,17 +182,26 @@ class EvalResult:
 def _size_warnings(protocol: Protocol, n_real: int, n_fake: int) -> list[str]:
     out = []
     if min(n_real, n_fake) < MIN_FID_IMAGES:
-        out.append(f"FID from {n_real} real / {n_fake} generated images (< {MIN_FID_IMAGES}) is biased upward; "
-                   "compare only at equal N")
+        out.append(
+            f"FID from {n_real} real / {n_fake} generated images (< {MIN_FID_IMAGES}) is biased upward; "
+            "compare only at equal N"
+        )
     m = protocol.kid_subset_size_for(n_real, n_fake)
     if m < protocol.kid_subset_size:
         out.append(f"KID subsets of {m} images (fewer than the protocol's {protocol.kid_subset_size})")
     return out
 
 
-def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weights_sha1: str | None = None,
-                    bootstrap: int = 200, bootstrap_seed: int = 0, notes: Iterable[str] = (),
-                    group_unit: str = "meshes") -> EvalResult:
+def compute_metrics(
+    real: FeatureSet,
+    fake: FeatureSet,
+    protocol: Protocol,
+    weights_sha1: str | None = None,
+    bootstrap: int = 200,
+    bootstrap_seed: int = 0,
+    notes: Iterable[str] = (),
+    group_unit: str = "meshes",
+) -> EvalResult:
     """FID, KID and bootstrap intervals of two feature sets (float64 throughout).
 
     Args:
@@ -182,17 +215,41 @@ def compute_metrics(real: FeatureSet, fake: FeatureSet, protocol: Protocol, weig
     """
     weights_sha1 = protocol.weights_sha1 if weights_sha1 is None else weights_sha1
     fid = fid_from_features(real.features, fake.features)
-    kid = kid_from_features(real.features, fake.features, subsets=protocol.kid_subsets,
-                            subset_size=protocol.kid_subset_size, seed=protocol.kid_seed,
-                            degree=protocol.kid_degree, coef0=protocol.kid_coef0)
+    kid = kid_from_features(
+        real.features,
+        fake.features,
+        subsets=protocol.kid_subsets,
+        subset_size=protocol.kid_subset_size,
+        seed=protocol.kid_seed,
+        degree=protocol.kid_degree,
+        coef0=protocol.kid_coef0,
+    )
     intervals = None
     if bootstrap > 0 and min(real.n_groups, fake.n_groups) >= 2:
-        intervals = bootstrap_fid_kid(real.features, real.groups, fake.features, fake.groups, bootstrap,
-                                      bootstrap_seed, kid_degree=protocol.kid_degree, kid_coef0=protocol.kid_coef0)
+        intervals = bootstrap_fid_kid(
+            real.features,
+            real.groups,
+            fake.features,
+            fake.groups,
+            bootstrap,
+            bootstrap_seed,
+            kid_degree=protocol.kid_degree,
+            kid_coef0=protocol.kid_coef0,
+        )
     warnings = _size_warnings(protocol, real.n_images, fake.n_images) + list(notes)
     if bootstrap > 0 and intervals is None:
         warnings.append(f"no interval: fewer than 2 {group_unit} per set, or half of them hold fewer than 2 images")
     fid_iv, kid_iv = intervals if intervals else (None, None)
-    return EvalResult(protocol=protocol, weights_sha1=weights_sha1, fid=fid, kid=kid, fid_interval=fid_iv,
-                      kid_interval=kid_iv, real=real, fake=fake, bootstrap_seed=bootstrap_seed, warnings=warnings,
-                      group_unit=group_unit)
+    return EvalResult(
+        protocol=protocol,
+        weights_sha1=weights_sha1,
+        fid=fid,
+        kid=kid,
+        fid_interval=fid_iv,
+        kid_interval=kid_iv,
+        real=real,
+        fake=fake,
+        bootstrap_seed=bootstrap_seed,
+        warnings=warnings,
+        group_unit=group_unit,
+    )

@@ -13,6 +13,7 @@ a seeded random trunk, and every output made with it says "LPIPS uncalibrated (r
 The network is built with a random trunk (which never triggers a download) and the trunk
 weights, when used, are loaded from the file with `weights_only=True`.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -31,7 +32,7 @@ from eval.schema import LPIPS_RANDOM_NOTE
 from pointuv.errors import PointUVError
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
-ALEXNET_SHA256_PREFIX = "7be5be79"     # torchvision names its files by sha256 prefix
+ALEXNET_SHA256_PREFIX = "7be5be79"  # torchvision names its files by sha256 prefix
 TRUNK_ENV = "POINTUV_LPIPS_TRUNK"
 TRUNKS = ("alexnet", "random")
 
@@ -65,12 +66,16 @@ def alexnet_trunk_path(path: str | Path | None = None) -> Path:
         raise LPIPSWeightsError(
             f"LPIPS AlexNet trunk not found at {candidate} ({where}); copy torchvision's {ALEXNET_FILE} "
             f"(AlexNet_Weights.IMAGENET1K_V1) there or point {TRUNK_ENV} / eval.lpips_weights at it, "
-            "or choose the random trunk for an uncalibrated diversity score (command line: --set eval.lpips_trunk=random; "
-            "Python: trunk=\"random\")")
+            "or choose the random trunk for an uncalibrated diversity score "
+            "(command line: --set eval.lpips_trunk=random; "
+            'Python: trunk="random")'
+        )
     digest = _sha256(candidate)
     if not digest.startswith(ALEXNET_SHA256_PREFIX):
-        raise LPIPSWeightsError(f"{candidate}: sha256 {digest[:16]}... is not torchvision's {ALEXNET_FILE} "
-                                f"(sha256 prefix {ALEXNET_SHA256_PREFIX})")
+        raise LPIPSWeightsError(
+            f"{candidate}: sha256 {digest[:16]}... is not torchvision's {ALEXNET_FILE} "
+            f"(sha256 prefix {ALEXNET_SHA256_PREFIX})"
+        )
     return candidate
 
 
@@ -129,7 +134,7 @@ class LPIPSModel:
         s = len(images)
         out = np.zeros((s, s))
         for i, j in combinations(range(s), 2):
-            d = float(self.distance([f[i:i + 1] for f in feats], [f[j:j + 1] for f in feats])[0])
+            d = float(self.distance([f[i : i + 1] for f in feats], [f[j : j + 1] for f in feats])[0])
             out[i, j] = out[j, i] = d
         return out
 
@@ -151,7 +156,7 @@ def build_lpips(trunk: str = "alexnet", weights_path: str | Path | None = None, 
     path = alexnet_trunk_path(weights_path) if trunk == "alexnet" else None
     with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
         torch.manual_seed(seed)
-        warnings.simplefilter("ignore", UserWarning)   # torchvision's `pretrained=` deprecation notice
+        warnings.simplefilter("ignore", UserWarning)  # torchvision's `pretrained=` deprecation notice
         net = lpips.LPIPS(net="alex", version="0.1", pnet_rand=True, verbose=False)
     sha = None
     if path is not None:
@@ -193,18 +198,29 @@ class LPIPSResult:
         iv = self.interval
         return {
             "protocol": self.protocol,
-            "mean": {"value": self.mean, "ci_low": iv.low if iv else None, "ci_high": iv.high if iv else None,
-                     "bootstrap": iv.n_boot if iv else 0},
+            "mean": {
+                "value": self.mean,
+                "ci_low": iv.low if iv else None,
+                "ci_high": iv.high if iv else None,
+                "bootstrap": iv.n_boot if iv else 0,
+            },
             "bootstrap": iv.to_json() if iv else None,
-            "per_shape": dict(self.per_mesh), "samples": self.samples, "views": self.views,
-            "n_meshes": self.n_meshes, "trunk": self.trunk, "calibrated": self.calibrated,
-            "trunk_sha256": self.trunk_sha256, "notes": list(self.notes),
+            "per_shape": dict(self.per_mesh),
+            "samples": self.samples,
+            "views": self.views,
+            "n_meshes": self.n_meshes,
+            "trunk": self.trunk,
+            "calibrated": self.calibrated,
+            "trunk_sha256": self.trunk_sha256,
+            "notes": list(self.notes),
         }
 
     def summary(self) -> str:
         iv = f" [{self.interval.low:.4f}, {self.interval.high:.4f}]" if self.interval else ""
-        lines = [f"LPIPS diversity {self.mean:.4f}{iv} over {self.n_meshes} meshes x {self.samples} samples "
-                 f"x {self.views} views ({self.protocol.get('name', '?')}, checksum {self.protocol.get('checksum', '?')})"]
+        lines = [
+            f"LPIPS diversity {self.mean:.4f}{iv} over {self.n_meshes} meshes x {self.samples} samples "
+            f"x {self.views} views ({self.protocol.get('name', '?')}, checksum {self.protocol.get('checksum', '?')})"
+        ]
         return "\n".join(lines + self.notes)
 
 
@@ -221,4 +237,3 @@ def mesh_diversity(model: LPIPSModel, renders: torch.Tensor) -> float:
         raise ValueError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")
     iu = np.triu_indices(s, 1)
     return float(np.mean([model.pairwise(renders[:, k])[iu].mean() for k in range(v)]))
-

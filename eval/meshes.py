@@ -32,6 +32,7 @@ paths the dataset's manifest records, scored through the same path on the same s
 FID is what a perfect method's meshes score under this evaluation, the floor every other row
 sits above (docs/meshes.md says why it is not 0).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -41,19 +42,23 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pointuv.data.mesh import MESH_EXTENSIONS
 from eval.renders import EvalInputError
 from eval.seams import mesh_seam_jump
+from pointuv.data.mesh import MESH_EXTENSIONS
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
 
-MATCH_RULE = ("a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
-              "with ID, or its parent folder's path does; a file matching two ids or an id matched by two files is refused")
+MATCH_RULE = (
+    "a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
+    "with ID, or its parent folder's path does; a file matching two ids or an id matched by two files is refused"
+)
 SURFACE_POINTS = 50_000
 # measured at 20,000 samples on a toy chair: identical geometry 0.0047 (the samples' spacing,
 # falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/test_eval_meshes.py)
 DEFAULT_TOLERANCE = 0.01
-GEOMETRY_RULE = (f"symmetric Chamfer distance between {SURFACE_POINTS} seeded surface samples of the mesh and of the "
-                 "test shape, over the test shape's longest bounding-box side, after the dataset's normalisation")
+GEOMETRY_RULE = (
+    f"symmetric Chamfer distance between {SURFACE_POINTS} seeded surface samples of the mesh and of the "
+    "test shape, over the test shape's longest bounding-box side, after the dataset's normalisation"
+)
 
 
 @dataclass
@@ -66,7 +71,7 @@ class MeshMatch:
 
 
 def _ends_with(parts: tuple[str, ...], sid: tuple[str, ...]) -> bool:
-    return len(parts) >= len(sid) and parts[len(parts) - len(sid):] == sid
+    return len(parts) >= len(sid) and parts[len(parts) - len(sid) :] == sid
 
 
 def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
@@ -94,12 +99,14 @@ def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
             problems.append(f"{f} matches test shapes {', '.join(hits)}")
         else:
             by_id.setdefault(hits[0], []).append(f)
-    problems += [f"test shape {sid} is matched by {len(fs)} files: {', '.join(map(str, fs))}"
-                 for sid, fs in sorted(by_id.items()) if len(fs) > 1]
+    problems += [
+        f"test shape {sid} is matched by {len(fs)} files: {', '.join(map(str, fs))}"
+        for sid, fs in sorted(by_id.items())
+        if len(fs) > 1
+    ]
     if problems:
         raise EvalInputError(f"{folder}: ambiguous mesh files ({MATCH_RULE}): " + "; ".join(problems))
-    return MeshMatch({sid: fs[0] for sid, fs in sorted(by_id.items())}, unmatched,
-                     sorted(set(test_ids) - set(by_id)))
+    return MeshMatch({sid: fs[0] for sid, fs in sorted(by_id.items())}, unmatched, sorted(set(test_ids) - set(by_id)))
 
 
 def mesh_vertices(mesh, normalisation: str) -> np.ndarray:
@@ -117,7 +124,9 @@ def _surface_points(vertices: np.ndarray, faces: np.ndarray, seed: int) -> np.nd
     return np.asarray(trimesh.sample.sample_surface(tm, SURFACE_POINTS, seed=seed)[0])
 
 
-def geometry_difference(vertices: np.ndarray, faces: np.ndarray, shape: PreparedShape, seed: int = 0) -> tuple[float, float]:
+def geometry_difference(
+    vertices: np.ndarray, faces: np.ndarray, shape: PreparedShape, seed: int = 0
+) -> tuple[float, float]:
     """(symmetric Chamfer, Hausdorff) distance between a mesh and a test shape's atlas mesh,
     both over the test shape's longest bounding-box side (`GEOMETRY_RULE`)."""
     from scipy.spatial import cKDTree
@@ -154,32 +163,44 @@ class MeshScore:
     """What `evaluate_meshes` measured: the metrics, the files used (id -> path and geometry
     difference), every file or id left out with the reason, and how many test shapes there were."""
 
-    result: object                                    # eval.feature_sets.EvalResult
+    result: object  # eval.feature_sets.EvalResult
     used: dict[str, dict] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
-    total: int = 0                                    # test shapes asked for
+    total: int = 0  # test shapes asked for
 
     @property
     def scored_line(self) -> str:
         """'scored 8 of 10 test shapes (1 without a mesh, 1 refused or unreadable)'."""
         refused = sum(1 for why in self.skipped.values() if not why.startswith(UNMATCHED))
-        return (f"scored {len(self.used)} of {self.total} test shapes"
-                + (f" ({len(self.missing)} without a mesh, {refused} refused or unreadable)"
-                   if len(self.used) < self.total else ""))
+        return f"scored {len(self.used)} of {self.total} test shapes" + (
+            f" ({len(self.missing)} without a mesh, {refused} refused or unreadable)"
+            if len(self.used) < self.total
+            else ""
+        )
 
     def to_json(self) -> dict:
-        return {**self.result.to_json(), "mode": "meshes", "match_rule": MATCH_RULE, "geometry_rule": GEOMETRY_RULE,
-                "meshes": self.used, "skipped": self.skipped, "missing": self.missing, "scored": len(self.used),
-                "test_shapes": self.total}
+        return {
+            **self.result.to_json(),
+            "mode": "meshes",
+            "match_rule": MATCH_RULE,
+            "geometry_rule": GEOMETRY_RULE,
+            "meshes": self.used,
+            "skipped": self.skipped,
+            "missing": self.missing,
+            "scored": len(self.used),
+            "test_shapes": self.total,
+        }
 
 
 UNMATCHED = "matches no test shape id"
 # the oracle ("floor") row of a mesh evaluation: the test set's own source meshes
 FLOOR_NAME = "source-meshes"
-FLOOR_NOTE = ("the test shapes' own source meshes (manifest.json 'source') scored through the same path: the floor "
-              "of this evaluation, what a perfect method's meshes would score; above 0 by the difference between "
-              "the source's own textures and their resampling into the prepared atlas (the real set), docs/meshes.md")
+FLOOR_NOTE = (
+    "the test shapes' own source meshes (manifest.json 'source') scored through the same path: the floor "
+    "of this evaluation, what a perfect method's meshes would score; above 0 by the difference between "
+    "the source's own textures and their resampling into the prepared atlas (the real set), docs/meshes.md"
+)
 
 
 def source_mesh_files(shapes: Sequence[PreparedShape], manifest: dict) -> tuple[dict[str, Path], dict[str, str]]:
@@ -197,10 +218,20 @@ def source_mesh_files(shapes: Sequence[PreparedShape], manifest: dict) -> tuple[
     return files, missing
 
 
-def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protocol, normalisation: str,
-                    tolerance: float = DEFAULT_TOLERANCE, cache_dir: str | Path | None = None, bootstrap: int = 200,
-                    bootstrap_seed: int = 0, weights_path: str | Path | None = None, batch_size: int = 16,
-                    max_faces: int = 500_000, progress: bool = False) -> MeshScore:
+def evaluate_meshes(
+    shapes: Sequence[PreparedShape],
+    folder: str | Path,
+    protocol,
+    normalisation: str,
+    tolerance: float = DEFAULT_TOLERANCE,
+    cache_dir: str | Path | None = None,
+    bootstrap: int = 200,
+    bootstrap_seed: int = 0,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+    max_faces: int = 500_000,
+    progress: bool = False,
+) -> MeshScore:
     """FID / KID of the meshes under `folder` against the GT of the test shapes they match.
 
     Args:
@@ -212,17 +243,42 @@ def evaluate_meshes(shapes: Sequence[PreparedShape], folder: str | Path, protoco
     """
     by_id = {s.shape_id: s for s in shapes}
     match = match_meshes(folder, list(by_id))
-    return evaluate_mesh_files(shapes, match.files, protocol, normalisation, tolerance, cache_dir, bootstrap,
-                               bootstrap_seed, weights_path, batch_size, max_faces, progress,
-                               skipped={str(f): UNMATCHED for f in match.unmatched}, missing=match.missing,
-                               where=str(folder))
+    return evaluate_mesh_files(
+        shapes,
+        match.files,
+        protocol,
+        normalisation,
+        tolerance,
+        cache_dir,
+        bootstrap,
+        bootstrap_seed,
+        weights_path,
+        batch_size,
+        max_faces,
+        progress,
+        skipped={str(f): UNMATCHED for f in match.unmatched},
+        missing=match.missing,
+        where=str(folder),
+    )
 
 
-def evaluate_mesh_files(shapes: Sequence[PreparedShape], files: dict[str, Path], protocol, normalisation: str,
-                        tolerance: float = DEFAULT_TOLERANCE, cache_dir: str | Path | None = None, bootstrap: int = 200,
-                        bootstrap_seed: int = 0, weights_path: str | Path | None = None, batch_size: int = 16,
-                        max_faces: int = 500_000, progress: bool = False, skipped: dict[str, str] | None = None,
-                        missing: Sequence[str] = (), where: str = "meshes") -> MeshScore:
+def evaluate_mesh_files(
+    shapes: Sequence[PreparedShape],
+    files: dict[str, Path],
+    protocol,
+    normalisation: str,
+    tolerance: float = DEFAULT_TOLERANCE,
+    cache_dir: str | Path | None = None,
+    bootstrap: int = 200,
+    bootstrap_seed: int = 0,
+    weights_path: str | Path | None = None,
+    batch_size: int = 16,
+    max_faces: int = 500_000,
+    progress: bool = False,
+    skipped: dict[str, str] | None = None,
+    missing: Sequence[str] = (),
+    where: str = "meshes",
+) -> MeshScore:
     """FID / KID of mesh files already matched to test shapes (`files`: id -> file), each
     checked against its test shape's geometry (`GEOMETRY_RULE`); see `evaluate_meshes`."""
     from tqdm import tqdm
@@ -233,8 +289,10 @@ def evaluate_mesh_files(shapes: Sequence[PreparedShape], files: dict[str, Path],
     from pointuv.data.mesh import load_mesh
 
     if "," in normalisation:
-        raise EvalInputError(f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "
-                             "checked and framed against one only: evaluate each source's shapes separately")
+        raise EvalInputError(
+            f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "
+            "checked and framed against one only: evaluate each source's shapes separately"
+        )
     by_id = {s.shape_id: s for s in shapes}
     skipped = dict(skipped or {})
     used: dict[str, dict] = {}
@@ -249,29 +307,49 @@ def evaluate_mesh_files(shapes: Sequence[PreparedShape], files: dict[str, Path],
         verts = mesh_vertices(mesh, normalisation)
         chamfer, hausdorff = geometry_difference(verts, mesh.faces, by_id[sid])
         if not chamfer <= tolerance:
-            skipped[str(path)] = (f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
-                                  f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})")
+            skipped[str(path)] = (
+                f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
+                f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
+            )
             continue
         images = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
         feats.append(np.asarray(extract(quantize(images)), np.float32))
-        seam = mesh_seam_jump(mesh)                  # a diagnostic (docs/diagnostics.md); None: no seams
-        used[sid] = {"file": str(path), "chamfer": round(float(chamfer), 6), "hausdorff": round(float(hausdorff), 6),
-                     "seam_jump": seam}
+        seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
+        used[sid] = {
+            "file": str(path),
+            "chamfer": round(float(chamfer), 6),
+            "hausdorff": round(float(hausdorff), 6),
+            "seam_jump": seam,
+        }
     missing = list(missing)
     if len(used) < 2:
-        raise EvalInputError(f"{where}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
-                             + ("; ".join(f"{k}: {v}" for k, v in skipped.items()) or "none")
-                             + (f"; test shapes without a mesh: {', '.join(missing)}" if missing else ""))
+        raise EvalInputError(
+            f"{where}: {len(used)} usable mesh(es), FID / KID need at least 2; skipped: "
+            + ("; ".join(f"{k}: {v}" for k, v in skipped.items()) or "none")
+            + (f"; test shapes without a mesh: {', '.join(missing)}" if missing else "")
+        )
     ids = list(used)
     v = protocol.views
-    fake = FeatureSet(np.concatenate(feats), np.repeat(np.asarray(ids, dtype=str), v), np.tile(np.arange(v), len(ids)),
-                      np.zeros(len(ids) * v, np.int64))
-    real = real_features([by_id[i] for i in ids], protocol, cache_dir=cache_dir, progress=progress,
-                         weights_path=weights_path, batch_size=batch_size)
+    fake = FeatureSet(
+        np.concatenate(feats),
+        np.repeat(np.asarray(ids, dtype=str), v),
+        np.tile(np.arange(v), len(ids)),
+        np.zeros(len(ids) * v, np.int64),
+    )
+    real = real_features(
+        [by_id[i] for i in ids],
+        protocol,
+        cache_dir=cache_dir,
+        progress=progress,
+        weights_path=weights_path,
+        batch_size=batch_size,
+    )
     res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
     if missing:
-        res.warnings.append(f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
-                            + (" ..." if len(missing) > 20 else ""))
+        res.warnings.append(
+            f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
+            + (" ..." if len(missing) > 20 else "")
+        )
     if skipped:
         res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
     return MeshScore(res, used, skipped, missing, total=len(shapes))

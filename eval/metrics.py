@@ -16,6 +16,7 @@ then set 2's for each subset, exactly as torch-fidelity's `kid_features_to_metri
 agree to float rounding for the same seed. KID is never clamped: small negative values mean the
 distributions are indistinguishable at this N.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -82,7 +83,9 @@ def fid_from_statistics(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, si
     mu1, mu2 = np.asarray(mu1, np.float64), np.asarray(mu2, np.float64)
     sigma1, sigma2 = np.asarray(sigma1, np.float64), np.asarray(sigma2, np.float64)
     if mu1.shape != mu2.shape or sigma1.shape != sigma2.shape or sigma1.shape != (len(mu1), len(mu1)):
-        raise ValueError(f"statistics shapes disagree: mu {mu1.shape} / {mu2.shape}, sigma {sigma1.shape} / {sigma2.shape}")
+        raise ValueError(
+            f"statistics shapes disagree: mu {mu1.shape} / {mu2.shape}, sigma {sigma1.shape} / {sigma2.shape}"
+        )
     diff = mu1 - mu2
     return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2.0 * trace_sqrt_product(sigma1, sigma2))
 
@@ -106,7 +109,7 @@ def fid_weighted(f1: np.ndarray, w1: np.ndarray, f2: np.ndarray, w2: np.ndarray)
         if n < 2:
             raise ValueError(f"a resampled set has {int(n)} samples; FID needs at least 2")
         mu = (w @ f) / n
-        a = (f - mu) * np.sqrt(w / (n - 1.0))[:, None]     # sigma = a^T a
+        a = (f - mu) * np.sqrt(w / (n - 1.0))[:, None]  # sigma = a^T a
         parts.append((mu, a))
     (mu1, a1), (mu2, a2) = parts
     diff = mu1 - mu2
@@ -156,8 +159,9 @@ def mmd2_unbiased(k_xx: np.ndarray, k_yy: np.ndarray, k_xy: np.ndarray) -> float
     return float(within_x + within_y - 2.0 * k_xy.sum() / (m * n))
 
 
-def kid_from_kernels(k_11: np.ndarray, k_22: np.ndarray, k_12: np.ndarray, subsets: int = 100,
-                     subset_size: int = 1000, seed: int = 0) -> KIDResult:
+def kid_from_kernels(
+    k_11: np.ndarray, k_22: np.ndarray, k_12: np.ndarray, subsets: int = 100, subset_size: int = 1000, seed: int = 0
+) -> KIDResult:
     """KID from precomputed kernel matrices of the two sets (float64).
 
     Args:
@@ -175,17 +179,29 @@ def kid_from_kernels(k_11: np.ndarray, k_22: np.ndarray, k_12: np.ndarray, subse
         a = rng.choice(n1, m, replace=False)
         b = rng.choice(n2, m, replace=False)
         mmds[s] = mmd2_unbiased(k_11[np.ix_(a, a)], k_22[np.ix_(b, b)], k_12[np.ix_(a, b)])
-    return KIDResult(mean=float(mmds.mean()), std=float(mmds.std()), subsets=int(subsets), subset_size=m, seed=int(seed))
+    return KIDResult(
+        mean=float(mmds.mean()), std=float(mmds.std()), subsets=int(subsets), subset_size=m, seed=int(seed)
+    )
 
 
 def kid_kernels(f1: np.ndarray, f2: np.ndarray, degree: int = 3, coef0: float = 1.0):
     """The three kernel blocks (k_11, k_22, k_12) of two float64 feature sets."""
-    return (polynomial_kernel(f1, f1, degree, coef0), polynomial_kernel(f2, f2, degree, coef0),
-            polynomial_kernel(f1, f2, degree, coef0))
+    return (
+        polynomial_kernel(f1, f1, degree, coef0),
+        polynomial_kernel(f2, f2, degree, coef0),
+        polynomial_kernel(f1, f2, degree, coef0),
+    )
 
 
-def kid_from_features(f1: np.ndarray | torch.Tensor, f2: np.ndarray | torch.Tensor, subsets: int = 100,
-                      subset_size: int = 1000, seed: int = 0, degree: int = 3, coef0: float = 1.0) -> KIDResult:
+def kid_from_features(
+    f1: np.ndarray | torch.Tensor,
+    f2: np.ndarray | torch.Tensor,
+    subsets: int = 100,
+    subset_size: int = 1000,
+    seed: int = 0,
+    degree: int = 3,
+    coef0: float = 1.0,
+) -> KIDResult:
     """KID between two feature sets (set 1 = real by convention).
 
     Args:

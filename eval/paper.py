@@ -5,6 +5,7 @@ Which methods exist, their labels and roles live in the method registry
 method the orders below do not list (a new one) is shown after the listed ones, in the order
 the run measured it, so adding a method never edits this file.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,7 +22,14 @@ KID_SCALE = KID_TABLE_SCALE
 PUBLISHED_FILE = Path(__file__).resolve().parent.parent / "configs" / "paper" / "published.yaml"
 # Row orders of the paper's tables (registry names).
 TABLE1_ORDER = ("texture-fields", "texturify", "pvd-tex", "uv-diffusion", "pointuv")
-TABLE2_ORDER = ("pointuv-no-fine", "uv-diffusion", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style", "pointuv")
+TABLE2_ORDER = (
+    "pointuv-no-fine",
+    "uv-diffusion",
+    "pointuv-coarse-cond",
+    "pointuv-phybrid1",
+    "pointuv-no-style",
+    "pointuv",
+)
 TABLE3_ORDER = ("pointuv", "texturify", "pvd-tex", "texture-fields", "uv-diffusion")
 # The paper's chosen condition truncation (section 3.2, Fig. 7).
 PAPER_T_C = 0.4

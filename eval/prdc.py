@@ -24,6 +24,7 @@ Delta (`SignFlip.p_better` of the negated question). Distances are Euclidean in 
 (`torch.cdist`, as torch-fidelity), computed once per comparison (`PRDCTable`), so a
 permutation test only reselects rows.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -35,8 +36,8 @@ from eval.bootstrap import SignFlip, swap_patterns
 from eval.metrics import as_float64
 from pointuv.errors import PointUVError
 
-K_PRC = 3          # Kynkaanniemi et al. 2019, torch-fidelity's prc_neighborhood default
-K_DC = 5           # Naeem et al. 2020
+K_PRC = 3  # Kynkaanniemi et al. 2019, torch-fidelity's prc_neighborhood default
+K_DC = 5  # Naeem et al. 2020
 METRICS = ("precision", "recall", "density", "coverage")
 
 
@@ -86,19 +87,21 @@ class PRDCTable:
     def __init__(self, real, fake, k_prc: int = K_PRC, k_dc: int = K_DC):
         self.real, self.fake = as_float64(real, "real features"), as_float64(fake, "generated features")
         if self.real.shape[1] != self.fake.shape[1]:
-            raise PRDCInputError(f"feature dimensions differ: real {self.real.shape[1]}, generated {self.fake.shape[1]}")
+            raise PRDCInputError(
+                f"feature dimensions differ: real {self.real.shape[1]}, generated {self.fake.shape[1]}"
+            )
         if k_prc < 1 or k_dc < 1:
             raise PRDCInputError(f"neighbourhood sizes must be >= 1, got k_prc={k_prc}, k_dc={k_dc}")
         self.k_prc, self.k_dc = int(k_prc), int(k_dc)
         nr = len(self.real)
-        self.d_rf = _cdist(self.real, self.fake)                    # (Nr, Nf)
-        self.d_ff = _cdist(self.fake, self.fake)                    # (Nf, Nf): the generated radii of any subset
+        self.d_rf = _cdist(self.real, self.fake)  # (Nr, Nf)
+        self.d_ff = _cdist(self.fake, self.fake)  # (Nf, Nf): the generated radii of any subset
         d_rr = _cdist(self.real, self.real)
         self.r_prc = knn_radii(d_rr, self.k_prc) if nr > self.k_prc else None
         self.r_dc = knn_radii(d_rr, self.k_dc) if nr > self.k_dc else None
         # per generated row: inside some real ball (precision), real balls holding it (density)
         self._in_real_prc = (self.d_rf <= self.r_prc[:, None]).any(axis=0) if self.r_prc is not None else None
-        self._dc = self.d_rf < self.r_dc[:, None] if self.r_dc is not None else None   # (Nr, Nf)
+        self._dc = self.d_rf < self.r_dc[:, None] if self.r_dc is not None else None  # (Nr, Nf)
 
     def of(self, rows: np.ndarray | None = None) -> PRDC:
         """PRDC of the generated rows `rows` (int indices into `fake`; None = all)."""
@@ -137,8 +140,19 @@ def _group_index(groups, n: int, what: str) -> np.ndarray:
     return g
 
 
-def sign_flip_prdc(real, real_groups, fake_a, a_groups, fake_b, b_groups, *, n_perm: int = 1000, seed: int = 0,
-                   k_prc: int = K_PRC, k_dc: int = K_DC) -> dict[str, SignFlip | None]:
+def sign_flip_prdc(
+    real,
+    real_groups,
+    fake_a,
+    a_groups,
+    fake_b,
+    b_groups,
+    *,
+    n_perm: int = 1000,
+    seed: int = 0,
+    k_prc: int = K_PRC,
+    k_dc: int = K_DC,
+) -> dict[str, SignFlip | None]:
     """Sign-flip permutation tests of metric(A) - metric(B) over meshes, for each of `METRICS`.
 
     Each pattern swaps A's and B's rows of a subset of the meshes (all 2^M patterns when
@@ -178,8 +192,10 @@ def sign_flip_prdc(real, real_groups, fake_a, a_groups, fake_b, b_groups, *, n_p
         a = np.concatenate([rows_a[flip[ia] == 0], rows_b[flip[ib] == 1]])
         b = np.concatenate([rows_b[flip[ib] == 0], rows_a[flip[ia] == 1]])
         pa, pb = table.of(a), table.of(b)
-        return [None if getattr(pa, m) is None or getattr(pb, m) is None else getattr(pa, m) - getattr(pb, m)
-                for m in METRICS]
+        return [
+            None if getattr(pa, m) is None or getattr(pb, m) is None else getattr(pa, m) - getattr(pb, m)
+            for m in METRICS
+        ]
 
     patterns, exact = swap_patterns(len(ids), n_perm, seed)
     value = delta(np.zeros(len(ids), np.int64))

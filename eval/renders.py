@@ -8,6 +8,7 @@ render path (bench render sets, features, LPIPS, `pointuv evaluate`) goes throug
 `authors-v1` is evaluated their way everywhere. `EvalInputError` is the evaluation's input
 error, raised by every stage.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -33,8 +34,9 @@ class EvalInputError(PointUVError, ValueError):
 
 
 def _gbuffer(shape: PreparedShape, cameras: Sequence[Camera], protocol: Protocol, cache: EvalCache):
-    return compute_gbuffer(shape.vertices, shape.faces, shape.uv, cameras, protocol.resolution,
-                           protocol.gbuffer_backend, cache.gbuffer_dir)
+    return compute_gbuffer(
+        shape.vertices, shape.faces, shape.uv, cameras, protocol.resolution, protocol.gbuffer_backend, cache.gbuffer_dir
+    )
 
 
 class ViewLookup:
@@ -52,10 +54,12 @@ class ViewLookup:
         self.grid = uv_to_grid(torch.from_numpy(np.concatenate([v.uv for v in views]))).reshape(1, 1, -1, 2)
 
     @classmethod
-    def of_shape(cls, shape: PreparedShape, cameras: Sequence[Camera], protocol: Protocol,
-                 cache_dir: str | Path | None = None) -> "ViewLookup":
-        views = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cameras, protocol.resolution,
-                               protocol.gbuffer_backend, cache_dir)
+    def of_shape(
+        cls, shape: PreparedShape, cameras: Sequence[Camera], protocol: Protocol, cache_dir: str | Path | None = None
+    ) -> "ViewLookup":
+        views = sparse_gbuffer(
+            shape.vertices, shape.faces, shape.uv, cameras, protocol.resolution, protocol.gbuffer_backend, cache_dir
+        )
         return cls(views, protocol.resolution)
 
     def render_uint8(self, texture: torch.Tensor, background: float) -> torch.Tensor:
@@ -80,8 +84,10 @@ def check_texture(shape: PreparedShape, texture: torch.Tensor, what: str) -> tor
     if not isinstance(texture, torch.Tensor):
         texture = torch.as_tensor(np.asarray(texture))
     if texture.dim() != 3 or tuple(texture.shape) != (3, r, r):
-        raise EvalInputError(f"{what}: texture must be (3, {r}, {r}) to match the atlas of shape "
-                             f"{shape.shape_id!r}, got {tuple(texture.shape)}")
+        raise EvalInputError(
+            f"{what}: texture must be (3, {r}, {r}) to match the atlas of shape "
+            f"{shape.shape_id!r}, got {tuple(texture.shape)}"
+        )
     if not texture.is_floating_point():
         raise EvalInputError(f"{what}: texture must be float in [0, 1], got {texture.dtype}")
     if not torch.isfinite(texture).all():
@@ -97,12 +103,18 @@ def real_texture(shape: PreparedShape, protocol: Protocol) -> torch.Tensor:
     read only then, so pointuv-v1 never touches it.
     """
     gt = shape.texture_tensor()
-    if protocol.real_texture != "gt_dilated" or shape.root is None or not (Path(shape.root) / TEXTURE_HOM_FILE).is_file():
+    if (
+        protocol.real_texture != "gt_dilated"
+        or shape.root is None
+        or not (Path(shape.root) / TEXTURE_HOM_FILE).is_file()
+    ):
         return protocol.prepare_real(gt)
     hom = torch.from_numpy(np.ascontiguousarray(load_texture_hom(shape.root).transpose(2, 0, 1)))
     if tuple(hom.shape) != tuple(gt.shape):
-        raise EvalInputError(f"{Path(shape.root) / TEXTURE_HOM_FILE}: dilated GT is {tuple(hom.shape)}, the atlas "
-                             f"texture of shape {shape.shape_id!r} is {tuple(gt.shape)}")
+        raise EvalInputError(
+            f"{Path(shape.root) / TEXTURE_HOM_FILE}: dilated GT is {tuple(hom.shape)}, the atlas "
+            f"texture of shape {shape.shape_id!r} is {tuple(gt.shape)}"
+        )
     return protocol.prepare_real(gt, hom)
 
 
@@ -112,8 +124,14 @@ def fake_texture(shape: PreparedShape, texture: torch.Tensor, protocol: Protocol
     return protocol.prepare_fake(texture, shape.mask_tensor())
 
 
-def render_views(shape: PreparedShape, textures: torch.Tensor, protocol: Protocol | None = None, role: str = "fake",
-                 samples: Sequence[int] | None = None, cache_dir: str | Path | None = None) -> torch.Tensor:
+def render_views(
+    shape: PreparedShape,
+    textures: torch.Tensor,
+    protocol: Protocol | None = None,
+    role: str = "fake",
+    samples: Sequence[int] | None = None,
+    cache_dir: str | Path | None = None,
+) -> torch.Tensor:
     """Protocol renders of textures on one mesh.
 
     Args:
@@ -133,7 +151,9 @@ def render_views(shape: PreparedShape, textures: torch.Tensor, protocol: Protoco
     samples = list(range(len(textures))) if samples is None else list(samples)
     if len(samples) != len(textures):
         raise EvalInputError(f"{len(samples)} sample indices for {len(textures)} textures")
-    tex = torch.stack([check_texture(shape, t, f"shape {shape.shape_id!r} texture {i}") for i, t in enumerate(textures)])
+    tex = torch.stack(
+        [check_texture(shape, t, f"shape {shape.shape_id!r} texture {i}") for i, t in enumerate(textures)]
+    )
     cache = EvalCache(cache_dir)
     out = torch.empty(len(tex), protocol.views, 3, protocol.resolution, protocol.resolution)
     by_stream: dict[str, list[int]] = defaultdict(list)

@@ -11,6 +11,7 @@ Resize modes (the protocol's `resize`):
   * "legacy": the TF1 bilinear resize that torch-fidelity's Inception applies to uint8 input
     (`interpolate_bilinear_2d_like_tensorflow1x`, align_corners=False), on float32.
 """
+
 from __future__ import annotations
 
 import numpy as np

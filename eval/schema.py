@@ -25,6 +25,7 @@ The dataclasses below are the schema: `parse_metrics` builds them from JSON with
 converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
 wrong types and values outside a `Literal[...]` with the key path; `to_json` writes them back.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,12 +36,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from pointuv.errors import PointUVError
 from pointuv.typed import build
 
-from pointuv.errors import PointUVError
-
 SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)           # 1: no diagnostics (the fields default to none)
+READABLE_VERSIONS = (1, 2)  # 1: no diagnostics (the fields default to none)
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
@@ -87,8 +87,8 @@ class FidKid:
     fid: Estimate
     kid: Estimate
     n_meshes: int
-    n_real: int                      # real images (meshes x views)
-    n_fake: int                      # generated images
+    n_real: int  # real images (meshes x views)
+    n_fake: int  # generated images
 
 
 @dataclass
@@ -106,8 +106,8 @@ class Lpips:
 class StageRecord:
     """The checkpoint one method stage was evaluated with."""
 
-    key: str                         # Method.stage_key(stage)
-    checkpoint: str                  # path relative to the run folder (or absolute)
+    key: str  # Method.stage_key(stage)
+    checkpoint: str  # path relative to the run folder (or absolute)
     sha1: str
 
 
@@ -116,8 +116,8 @@ class FeatureFile:
     """A render set's per-mesh Inception feature rows (`eval.api.FeatureSet` .npz), kept for
     paired comparisons (`pointuv compare`, `pointuv regress`)."""
 
-    file: str                        # path relative to the run folder
-    sha1: str                        # of the file
+    file: str  # path relative to the run folder
+    sha1: str  # of the file
 
 
 @dataclass
@@ -144,12 +144,12 @@ class StyleRecord:
     """Style coverage of a set (`eval.toy_diagnostics.style_coverage`): the main surface's colour
     family of every texture against the training shapes' styles."""
 
-    families: dict[str, list[str]]   # mesh id -> family of each sample
-    histogram: dict[str, float]      # family -> share of the set's textures
-    training: dict[str, float]       # family -> share of the training shapes
-    tv: float                        # total variation distance of the two
-    rare_recall: float | None        # rare families' share over the training share (None: no rare training shape)
-    n: int                           # textures
+    families: dict[str, list[str]]  # mesh id -> family of each sample
+    histogram: dict[str, float]  # family -> share of the set's textures
+    training: dict[str, float]  # family -> share of the training shapes
+    tv: float  # total variation distance of the two
+    rare_recall: float | None  # rare families' share over the training share (None: no rare training shape)
+    n: int  # textures
 
 
 @dataclass
@@ -176,15 +176,17 @@ class MethodResult:
 
     description: str
     stages: dict[str, StageRecord]
-    knobs: dict[str, Any]            # sampling knobs used (e.g. {"t_c": 0.4})
-    categories: dict[str, FidKid]    # category name (or "all") -> FID / KID
+    knobs: dict[str, Any]  # sampling knobs used (e.g. {"t_c": 0.4})
+    categories: dict[str, FidKid]  # category name (or "all") -> FID / KID
     lpips: Lpips | None = None
     sample_seconds_per_mesh: float | None = None
-    features: FeatureFile | None = None   # the generated set's feature rows
-    role: Literal["comparison", "ablation", "reference"] | None = None   # None: the registry's role
-    diagnostics: dict[str, Diagnostic] = field(default_factory=dict)   # name -> per-mesh diagnostic (schema 2)
+    features: FeatureFile | None = None  # the generated set's feature rows
+    role: Literal["comparison", "ablation", "reference"] | None = None  # None: the registry's role
+    diagnostics: dict[str, Diagnostic] = field(default_factory=dict)  # name -> per-mesh diagnostic (schema 2)
     style: StyleRecord | None = None  # style coverage (toy shapes; schema 2)
-    set_metrics: dict[str, SetMetric] = field(default_factory=dict)   # precision / recall / density / coverage (schema 2)
+    set_metrics: dict[str, SetMetric] = field(
+        default_factory=dict
+    )  # precision / recall / density / coverage (schema 2)
 
 
 @dataclass
@@ -209,7 +211,7 @@ class Sweep:
 class Protocol:
     name: str
     checksum: str
-    spec: dict[str, Any]             # the protocol object's fields, for humans
+    spec: dict[str, Any]  # the protocol object's fields, for humans
 
 
 @dataclass
@@ -226,42 +228,42 @@ class Dataset:
 
     kind: Literal["toy", "shapenet", "meshes"]
     root: str
-    checksum: str                    # over the test shapes' prepared files
+    checksum: str  # over the test shapes' prepared files
     categories: list[str]
-    test_ids: dict[str, list[str]]   # category -> sorted shape ids
+    test_ids: dict[str, list[str]]  # category -> sorted shape ids
     num_train: int
-    paper_comparable: bool           # ShapeNet and a paper category
+    paper_comparable: bool  # ShapeNet and a paper category
     normalisation: str = "unit-cube"  # frame of the prepared shapes (`PreparedDataset.normalisation`)
 
 
 @dataclass
 class Seeds:
-    run: int                         # cfg.seed
+    run: int  # cfg.seed
     bootstrap: int
-    sample_rule: str                 # how per-sample seeds derive from (shape id, sample index)
+    sample_rule: str  # how per-sample seeds derive from (shape id, sample index)
     camera_rule: str
 
 
 @dataclass
 class Code:
-    version: str                     # pointuv.__version__
+    version: str  # pointuv.__version__
     git_commit: str | None = None
     git_dirty: bool | None = None
-    torch: str | None = None         # torch.__version__
-    threads: int | None = None       # torch threads of the evaluating process: features and LPIPS
-                                     # differ in float32 rounding with it (docs/outputs.md, "Determinism")
+    torch: str | None = None  # torch.__version__
+    threads: int | None = None  # torch threads of the evaluating process: features and LPIPS
+    # differ in float32 rounding with it (docs/outputs.md, "Determinism")
 
 
 @dataclass
 class Artifacts:
     """Images the figures are composed from (paths relative to the run folder)."""
 
-    real: dict[str, list[str]] = field(default_factory=dict)                       # shape -> views
-    gallery: dict[str, dict[str, list[str]]] = field(default_factory=dict)         # method -> shape -> views
-    varieties: list[dict[str, str]] = field(default_factory=list)                  # shape_id, original, coarse, smooth
-    style_clusters: dict[str, list[str]] = field(default_factory=dict)             # label -> GT renders
-    style_cluster_sizes: dict[str, int] = field(default_factory=dict)              # label -> training shapes
-    style_samples: dict[str, dict[str, list[str]]] = field(default_factory=dict)   # method -> shape -> sample renders
+    real: dict[str, list[str]] = field(default_factory=dict)  # shape -> views
+    gallery: dict[str, dict[str, list[str]]] = field(default_factory=dict)  # method -> shape -> views
+    varieties: list[dict[str, str]] = field(default_factory=list)  # shape_id, original, coarse, smooth
+    style_clusters: dict[str, list[str]] = field(default_factory=dict)  # label -> GT renders
+    style_cluster_sizes: dict[str, int] = field(default_factory=dict)  # label -> training shapes
+    style_samples: dict[str, dict[str, list[str]]] = field(default_factory=dict)  # method -> shape -> sample renders
 
 
 @dataclass
@@ -302,21 +304,21 @@ class MetricsFile:
 
     schema_version: int
     run_name: str
-    created: str                     # ISO 8601 UTC
+    created: str  # ISO 8601 UTC
     code: Code
     protocol: Protocol
     weights: Weights
     dataset: Dataset
     seeds: Seeds
-    config: dict[str, Any]           # the resolved config (pointuv.config.to_dict)
+    config: dict[str, Any]  # the resolved config (pointuv.config.to_dict)
     config_hash: str
     methods: dict[str, MethodResult]
     t_c_sweep: Sweep | None = None
     artifacts: Artifacts = field(default_factory=Artifacts)
-    timings: dict[str, float] = field(default_factory=dict)   # stage -> seconds
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     skipped: list[Skip] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
-    real_features: FeatureFile | None = None   # the real set's feature rows
+    real_features: FeatureFile | None = None  # the real set's feature rows
     conventions: Conventions = field(default_factory=Conventions)
     # `pointuv evaluate` files only: what was scored (mode, input folders, per-mesh files and
     # geometry distances, skipped files, missing ids, "scored" of "test_shapes")
@@ -333,15 +335,25 @@ class MetricsFile:
             f"dataset {self.dataset.kind} ({', '.join(self.dataset.categories)}; "
             + ", ".join(f"{c}: {len(v)} test meshes" for c, v in sorted(self.dataset.test_ids.items()))
             + ")",
-            f"Inception sha1 {self.weights.inception_sha1[:12]}; seeds: run {self.seeds.run}, bootstrap {self.seeds.bootstrap}"
-            + (f" ({self.config['eval']['bootstrap']} resamples over meshes)" if "bootstrap" in self.config.get("eval", {}) else ""),
+            (
+                f"Inception sha1 {self.weights.inception_sha1[:12]}; "
+                f"seeds: run {self.seeds.run}, bootstrap {self.seeds.bootstrap}"
+            )
+            + (
+                f" ({self.config['eval']['bootstrap']} resamples over meshes)"
+                if "bootstrap" in self.config.get("eval", {})
+                else ""
+            ),
             f"pointuv {self.code.version}" + (f" @ {self.code.git_commit[:10]}" if self.code.git_commit else ""),
         ]
         if self.lpips_uncalibrated:
             lines.append(LPIPS_RANDOM_NOTE)
         if not self.dataset.paper_comparable:
-            lines.append(TOY_NOTE if self.dataset.kind == "toy" else
-                         "Not the paper's data: numbers are not comparable to the paper's.")
+            lines.append(
+                TOY_NOTE
+                if self.dataset.kind == "toy"
+                else "Not the paper's data: numbers are not comparable to the paper's."
+            )
         return lines
 
 
@@ -371,7 +383,9 @@ def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFil
                     raise SchemaError(f"{where}.methods.{name}.categories.{cat}.{metric}: value is not finite")
         for key, d in res.diagnostics.items():
             if not all(v is None or math.isfinite(v) for v in [d.value, *d.per_shape.values()]):
-                raise SchemaError(f"{where}.methods.{name}.diagnostics.{key}: a value is not finite (not defined is null)")
+                raise SchemaError(
+                    f"{where}.methods.{name}.diagnostics.{key}: a value is not finite (not defined is null)"
+                )
     return m
 
 
@@ -425,5 +439,10 @@ def code_version() -> Code:
     status = git("status", "--porcelain", "--untracked-files=no") if commit else None
     import torch
 
-    return Code(version=pointuv.__version__, git_commit=commit, git_dirty=None if status is None else bool(status),
-                torch=torch.__version__, threads=torch.get_num_threads())
+    return Code(
+        version=pointuv.__version__,
+        git_commit=commit,
+        git_dirty=None if status is None else bool(status),
+        torch=torch.__version__,
+        threads=torch.get_num_threads(),
+    )

@@ -16,6 +16,7 @@ Works on a prepared atlas (vertices split at seams, `seams_of_atlas`) and on any
 with its own per-corner UVs and materials (`mesh_seam_jump`, for `pointuv evaluate --meshes`).
 A mesh without seams has no seam jump: `None` ("not defined"), never NaN.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,8 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-
-from pointuv.data.transfer import bilinear_sample
 
 SAMPLES_PER_TEXEL = 1.0
 CHART_SPACING = 10.0
@@ -53,8 +52,9 @@ class Seams:
         return int(len(self.face_a))
 
 
-def find_seams(vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray, resolution: int,
-               face_key: np.ndarray | None = None) -> Seams:
+def find_seams(
+    vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray, resolution: int, face_key: np.ndarray | None = None
+) -> Seams:
     """The seam edges of a mesh and sample points on them.
 
     Vertices at the same 3D position are the same surface point (a mesh split at its seams
@@ -75,33 +75,35 @@ def find_seams(vertices: np.ndarray, faces: np.ndarray, corner_uv: np.ndarray, r
     f = len(faces)
     corner_uv = np.asarray(corner_uv, np.float64).reshape(f, 3, 2)
     _, weld = np.unique(np.asarray(vertices, np.float64), axis=0, return_inverse=True)
-    pid = weld.reshape(-1)[faces]                                          # (F, 3) welded point ids
+    pid = weld.reshape(-1)[faces]  # (F, 3) welded point ids
     i0 = np.concatenate([np.full(f, a) for a, _ in EDGES])
     i1 = np.concatenate([np.full(f, b) for _, b in EDGES])
     face = np.tile(np.arange(f), len(EDGES))
     p0, p1 = pid[face, i0], pid[face, i1]
     lo_first = p0 <= p1
-    c_lo, c_hi = np.where(lo_first, i0, i1), np.where(lo_first, i1, i0)    # corner of the lower / higher point id
+    c_lo, c_hi = np.where(lo_first, i0, i1), np.where(lo_first, i1, i0)  # corner of the lower / higher point id
     key = np.stack([np.minimum(p0, p1), np.maximum(p0, p1)], 1)
     order = np.lexsort((face, key[:, 1], key[:, 0]))
     key, face, c_lo, c_hi = key[order], face[order], c_lo[order], c_hi[order]
     start = np.flatnonzero(np.r_[True, np.any(key[1:] != key[:-1], axis=1)])
     count = np.diff(np.r_[start, len(key)])
     first = np.repeat(start, count)
-    other = np.flatnonzero(np.arange(len(key)) != first)                  # every edge entry paired with its group's first
+    other = np.flatnonzero(np.arange(len(key)) != first)  # every edge entry paired with its group's first
     a, b = first[other], other
-    uv_a = np.stack([corner_uv[face[a], c_lo[a]], corner_uv[face[a], c_hi[a]]], 1)   # (E, 2, 2)
+    uv_a = np.stack([corner_uv[face[a], c_lo[a]], corner_uv[face[a], c_hi[a]]], 1)  # (E, 2, 2)
     uv_b = np.stack([corner_uv[face[b], c_lo[b]], corner_uv[face[b], c_hi[b]]], 1)
     seam = np.any(np.abs(uv_a - uv_b) > 1e-7, axis=(1, 2))
     if face_key is not None:
         fk = np.asarray(face_key)
         seam |= fk[face[a]] != fk[face[b]]
     a, b, uv_a, uv_b = a[seam], b[seam], uv_a[seam], uv_b[seam]
-    length = np.maximum(np.linalg.norm(uv_a[:, 1] - uv_a[:, 0], axis=1), np.linalg.norm(uv_b[:, 1] - uv_b[:, 0], axis=1))
+    length = np.maximum(
+        np.linalg.norm(uv_a[:, 1] - uv_a[:, 0], axis=1), np.linalg.norm(uv_b[:, 1] - uv_b[:, 0], axis=1)
+    )
     n = np.maximum(1, np.ceil(length * resolution * SAMPLES_PER_TEXEL)).astype(np.int64)
     edge = np.repeat(np.arange(len(a)), n)
     j = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-    t = (j + 0.5) / n[edge]                                                 # along lower -> higher point id
+    t = (j + 0.5) / n[edge]  # along lower -> higher point id
 
     def bary(entries: np.ndarray) -> np.ndarray:
         out = np.zeros((len(edge), 3))
@@ -183,7 +185,7 @@ def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolut
         want = chart_of_face[face]
         pick = tree.query(np.concatenate([p, CHART_SPACING * want[:, None]], 1))[1]
         out.append(np.where(present[want], pick, -1))
-    ok = (out[0] >= 0) & (out[1] >= 0)           # a chart too small to cover a texel centre has no texel
+    ok = (out[0] >= 0) & (out[1] >= 0)  # a chart too small to cover a texel centre has no texel
     return SeamTexels(raster.texel[out[0][ok]], raster.texel[out[1][ok]])
 
 
@@ -225,8 +227,10 @@ def mesh_seam_jump(source, resolution: int | None = None) -> float | None:
     if seams.n == 0:
         return None
     corner = uv[np.asarray(source.faces, np.int64)] if uv.ndim == 2 else uv
-    sides = [sample_source(source, f, inward(b, corner[f], resolution))
-             for f, b in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b))]
+    sides = [
+        sample_source(source, f, inward(b, corner[f], resolution))
+        for f, b in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b))
+    ]
     return seam_jump_of(*sides)
 
 

@@ -38,6 +38,7 @@ Choices, and why:
 Descriptors are kept per mesh (`Mapping[mesh id, list of (n, 147) arrays per level]`) so the
 permutation test can swap whole meshes between two generated sets.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -54,10 +55,10 @@ from pointuv.seeds import derive_seed, string_key
 # seed domain of the patch positions (apart from pointuv.seeds' tags 1-5 and
 # eval.calibration's 101-102; benchmarks/gate_power.py uses 103)
 SWD_PATCHES = 104
-PATCH = 7                  # ProGAN's neighbourhood side
-MIN_LEVEL_SIZE = 16        # ProGAN's coarsest level: 16 x 16
-PATCHES_PER_VIEW = 128     # ProGAN's neighbourhoods per image and level
-PROJECTIONS = 512          # ProGAN: 4 repeats x 128 directions
+PATCH = 7  # ProGAN's neighbourhood side
+MIN_LEVEL_SIZE = 16  # ProGAN's coarsest level: 16 x 16
+PATCHES_PER_VIEW = 128  # ProGAN's neighbourhoods per image and level
+PROJECTIONS = 512  # ProGAN: 4 repeats x 128 directions
 _BINOMIAL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 
 
@@ -130,8 +131,10 @@ def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: i
     """
     h, w = mask.shape
     if h < PATCH or w < PATCH:
-        raise SWDInputError(f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
-                            f"the {PATCH} x {PATCH} patch; use fewer levels")
+        raise SWDInputError(
+            f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
+            f"the {PATCH} x {PATCH} patch; use fewer levels"
+        )
     cand = _window_candidates(mask)
     if len(cand) == 0:
         raise SWDInputError(f"mesh {shape_id!r} view {view}: no covered pixel (the view does not see the mesh)")
@@ -146,9 +149,15 @@ def _as_numpy(x, what: str) -> np.ndarray:
     return np.asarray(x)
 
 
-def patch_descriptors(renders: np.ndarray | torch.Tensor, shape_id: str, *, covered: np.ndarray | torch.Tensor | None = None,
-                      levels: int | None = None, patches_per_level: int = PATCHES_PER_VIEW,
-                      background: float = 1.0) -> list[np.ndarray]:
+def patch_descriptors(
+    renders: np.ndarray | torch.Tensor,
+    shape_id: str,
+    *,
+    covered: np.ndarray | torch.Tensor | None = None,
+    levels: int | None = None,
+    patches_per_level: int = PATCHES_PER_VIEW,
+    background: float = 1.0,
+) -> list[np.ndarray]:
     """Raw (unstandardised) 7 x 7 Laplacian-pyramid patch descriptors of one mesh's renders.
 
     Args:
@@ -184,8 +193,10 @@ def patch_descriptors(renders: np.ndarray | torch.Tensor, shape_id: str, *, cove
     if patches_per_level < 1:
         raise SWDInputError(f"patches_per_level must be >= 1, got {patches_per_level}")
     if min(h, w) // 2 ** (levels - 1) < PATCH:
-        raise SWDInputError(f"mesh {shape_id!r}: the coarsest of {levels} pyramid levels of {h} x {w} renders is "
-                            f"smaller than the {PATCH} x {PATCH} patch; use fewer levels")
+        raise SWDInputError(
+            f"mesh {shape_id!r}: the coarsest of {levels} pyramid levels of {h} x {w} renders is "
+            f"smaller than the {PATCH} x {PATCH} patch; use fewer levels"
+        )
     if covered is None:
         cov = (img != background).any(axis=1)
     else:
@@ -224,7 +235,7 @@ def wasserstein_1d(a_sorted: np.ndarray, b_sorted: np.ndarray) -> np.ndarray:
     lcm = np.lcm(n, m)
     u = np.union1d(np.arange(1, n + 1, dtype=np.int64) * (lcm // n), np.arange(1, m + 1, dtype=np.int64) * (lcm // m))
     width = np.diff(u, prepend=0) / lcm
-    ia = (u * n + lcm - 1) // lcm - 1           # quantile index of t = u / lcm: ceil(t n) - 1
+    ia = (u * n + lcm - 1) // lcm - 1  # quantile index of t = u / lcm: ceil(t n) - 1
     ib = (u * m + lcm - 1) // lcm - 1
     return (np.abs(a_sorted[:, ia].astype(np.float64) - b_sorted[:, ib]) * width).sum(axis=1)
 
@@ -292,7 +303,7 @@ class SlicedProjector:
             x = x.reshape(len(x), 3, -1)
             mu, sd = x.mean(axis=(0, 2)), x.std(axis=(0, 2))
             self.mean.append(mu)
-            self.std.append(np.where(sd > 0, sd, 1.0))   # a constant channel: centred, not scaled
+            self.std.append(np.where(sd > 0, sd, 1.0))  # a constant channel: centred, not scaled
         self.dim = x.shape[1] * x.shape[2]
         self.directions = random_directions(self.dim, int(projections), int(seed))
         self.projections, self.seed = int(projections), int(seed)
@@ -307,7 +318,7 @@ class SlicedProjector:
             for lev, d in enumerate(descs[k]):
                 x = np.asarray(d, np.float64).reshape(len(d), 3, -1)
                 x = ((x - self.mean[lev][None, :, None]) / self.std[lev][None, :, None]).reshape(len(d), -1)
-                p = self.directions.T @ x.T            # (P, n), rows contiguous for the in-place sort
+                p = self.directions.T @ x.T  # (P, n), rows contiguous for the in-place sort
                 p.sort(axis=1)
                 per.append(p)
             out[k] = per
@@ -320,7 +331,7 @@ class SlicedProjector:
         out = []
         for lev in range(self.levels):
             m = np.concatenate([projected[i][lev] for i in ids], axis=1)
-            m.sort(axis=1, kind="stable")   # each mesh's run is sorted already: timsort merges the runs
+            m.sort(axis=1, kind="stable")  # each mesh's run is sorted already: timsort merges the runs
             out.append(m)
         return out
 
@@ -346,8 +357,16 @@ def swd(real: Descriptors, fake: Descriptors, *, projections: int = PROJECTIONS,
     return proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pf, sorted(pf)))
 
 
-def sign_flip_swd(real: Descriptors, fake_a: Descriptors, fake_b: Descriptors, *, n_perm: int = 1000, seed: int = 0,
-                  projections: int = PROJECTIONS, projection_seed: int = 0) -> SignFlip:
+def sign_flip_swd(
+    real: Descriptors,
+    fake_a: Descriptors,
+    fake_b: Descriptors,
+    *,
+    n_perm: int = 1000,
+    seed: int = 0,
+    projections: int = PROJECTIONS,
+    projection_seed: int = 0,
+) -> SignFlip:
     """Sign-flip permutation test of SWD(real, A) - SWD(real, B) (mean over levels) over meshes.
 
     Each pattern gives a swapped mesh's A descriptors to B and B's to A, and recomputes both
@@ -369,13 +388,17 @@ def sign_flip_swd(real: Descriptors, fake_a: Descriptors, fake_b: Descriptors, *
     proj = SlicedProjector([real, fake_a, fake_b], projections, projection_seed)
     pr = proj.project(real)
     real_sorted = proj.merged(pr, sorted(pr))
-    both = {("a", k): v for k, v in proj.project(fake_a).items()} | {("b", k): v for k, v in proj.project(fake_b).items()}
+    both = {("a", k): v for k, v in proj.project(fake_a).items()} | {
+        ("b", k): v for k, v in proj.project(fake_b).items()
+    }
 
     def delta(flip: np.ndarray) -> float:
         a = [("b" if s else "a", k) for k, s in zip(ids, flip)]
         b = [("a" if s else "b", k) for k, s in zip(ids, flip)]
-        return (proj.distance(real_sorted, proj.merged(both, a)).mean
-                - proj.distance(real_sorted, proj.merged(both, b)).mean)
+        return (
+            proj.distance(real_sorted, proj.merged(both, a)).mean
+            - proj.distance(real_sorted, proj.merged(both, b)).mean
+        )
 
     patterns, exact = swap_patterns(len(ids), n_perm, seed)
     value = delta(np.zeros(len(ids), np.int64))

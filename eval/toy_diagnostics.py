@@ -24,11 +24,13 @@ belongs to which part and each part's colour and pattern family (`toy.json`,
 
 Shapes without `toy.json` (not from the toy generator) have none of these: None.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
 from eval.seams import face_charts
 from pointuv.data.atlas import rasterize
 from pointuv.data.toy_parts import ToyParts
@@ -75,7 +77,9 @@ class ToyLayout:
         inside = np.all((nb >= 0) & (nb < r), axis=2)
         nbc = np.where(inside, chart_img[np.clip(nb[..., 0], 0, r - 1), np.clip(nb[..., 1], 0, r - 1)], -1)
         interior = np.all(nbc == chart[:, None], axis=1)
-        style_app = next((p["appearance"] for p in parts.parts if p["group"] == "surface"), parts.parts[0]["appearance"])
+        style_app = next(
+            (p["appearance"] for p in parts.parts if p["group"] == "surface"), parts.parts[0]["appearance"]
+        )
         style_part = np.array([p["appearance"] == style_app for p in parts.parts])
         patterned = np.array([p["pattern"] != "plain" for p in parts.parts])
         return cls(parts, raster.texel, part, chart, interior, np.clip(nb, 0, r - 1), style_part, patterned)

@@ -6,6 +6,7 @@
 plus, recorded by path only, the gallery renders (`renders/<set>/...`) of a few test shapes
 taken one per category in turn, and the samples of the style ablation.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -29,8 +30,8 @@ class ArtifactSource(Protocol):
 
     cfg: Config
     out: Path
-    protocol: Any                 # eval.protocol.Protocol
-    cache: Any                    # eval.cache.EvalCache (its gbuffer_dir)
+    protocol: Any  # eval.protocol.Protocol
+    cache: Any  # eval.cache.EvalCache (its gbuffer_dir)
     runner: StageRunner
 
     @property
@@ -53,8 +54,10 @@ def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], set
     for name in dict.fromkeys(style_sets):
         s = next((x for x in sets if x.name == name), None)
         if s is not None and s.samples > 1:
-            art.style_samples[name] = {sid: [rel(bench.render_paths(name, sid, k)[0]) for k in range(s.samples)]
-                                       for sid in round_robin(test_ids, 2)}
+            art.style_samples[name] = {
+                sid: [rel(bench.render_paths(name, sid, k)[0]) for k in range(s.samples)]
+                for sid in round_robin(test_ids, 2)
+            }
 
     folder = bench.out / "artifacts"
 
@@ -80,8 +83,9 @@ def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], set
             paths = []
             for sid in members[: b.cluster_examples]:
                 sh = bench.dataset[sid]
-                img = render_views(sh, sh.texture_tensor()[None], bench.protocol, "real", [0],
-                                   cache_dir=bench.cache.gbuffer_dir)[0, 0]
+                img = render_views(
+                    sh, sh.texture_tensor()[None], bench.protocol, "real", [0], cache_dir=bench.cache.gbuffer_dir
+                )[0, 0]
                 p = folder / "style_clusters" / str(lab) / f"{sid.replace('/', '_')}.png"
                 save_png(p, img.permute(1, 2, 0).numpy())
                 paths.append(rel(p))
@@ -89,11 +93,17 @@ def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], set
             out["style_cluster_sizes"][str(lab)] = len(members)
         return out
 
-    result = bench.runner.run("artifacts", "artifacts",
-                              {"data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
-                               "content": content_key(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
-                               "protocol": bench.protocol.checksum, "bench": [b.variety_shapes, b.cluster_examples]},
-                              run)
+    result = bench.runner.run(
+        "artifacts",
+        "artifacts",
+        {
+            "data": dataset_checksum(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
+            "content": content_key(bench.dataset, flat_ids(test_ids) + bench.dataset.ids("train")),
+            "protocol": bench.protocol.checksum,
+            "bench": [b.variety_shapes, b.cluster_examples],
+        },
+        run,
+    )
     art.varieties = result["varieties"]
     art.style_clusters = result["style_clusters"]
     art.style_cluster_sizes = result["style_cluster_sizes"]

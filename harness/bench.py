@@ -41,7 +41,8 @@ reads (`harness.dataset_view.content_key`: test geometry for sampling, geometry 
 truth for the real renders and the oracle row, the training split for training), the files
 the stage before it wrote (a render set follows its sample folder's checksums, as the sample
 marker records them), and the metrics stage the dataset's resolved root it records. So an
-edited prepared file or sample folder redoes exactly the stages that read it, and a stage killed midway continues from what it had written (items
+edited prepared file or sample folder redoes exactly the stages that read it, and a stage killed
+midway continues from what it had written (items
 are written atomically and seeded by (shape id, sample index), training resumes exactly), so a
 resumed run gives the same numbers.
 
@@ -66,13 +67,14 @@ over 500 lines because every stage's inputs hash and resume rule sit beside the 
 diagnostics stage included). The work
 of each stage lives elsewhere: `harness.tasks` (picklable jobs), `harness.plan`, `eval.metrics`.
 """
+
 from __future__ import annotations
 
 import argparse
 import dataclasses
-from contextlib import nullcontext
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -81,9 +83,6 @@ from typing import Any, Sequence
 import yaml
 from tqdm.auto import tqdm
 
-from harness.dataset_view import BenchData, content_key, dataset_checksum, prepare_bench_data
-from harness.plan import (SAMPLE_RULE, GivenCheckpoint, SampleSet, calibration_sets, check_config, describe_plan,
-                       effective_knobs, flat_ids, given_checkpoints, plan_sample_sets, sampling_config)
 from eval.cache import EvalCache
 from eval.calibration import FOOTNOTES, oracle_protocol
 from eval.extraction import fake_features, lpips_diversity, real_features
@@ -92,13 +91,51 @@ from eval.features import inception_weights_sha1
 from eval.protocol import protocol_from_config
 from eval.renders import fake_texture, real_texture, render_views
 from eval.resize import quantize
-from eval.schema import (METRICS_FILE, Artifacts, FeatureFile, FidKid, Lpips, MethodResult, MetricsFile, StageRecord,
-                         Sweep, SweepPoint, load_metrics, save_metrics)
+from eval.schema import (
+    METRICS_FILE,
+    Artifacts,
+    FeatureFile,
+    FidKid,
+    Lpips,
+    MethodResult,
+    MetricsFile,
+    StageRecord,
+    Sweep,
+    SweepPoint,
+    load_metrics,
+    save_metrics,
+)
 from harness import records as run_records
 from harness.artifacts import collect_artifacts
+from harness.dataset_view import BenchData, content_key, dataset_checksum, prepare_bench_data
+from harness.plan import (
+    SAMPLE_RULE,
+    GivenCheckpoint,
+    SampleSet,
+    calibration_sets,
+    check_config,
+    describe_plan,
+    effective_knobs,
+    flat_ids,
+    given_checkpoints,
+    plan_sample_sets,
+    sampling_config,
+)
+from harness.runner import (
+    FINGERPRINT_FILE,
+    BenchError,
+    ShardedWork,
+    StageJob,
+    StageRunner,
+    StageTime,
+    bench_folder,
+    claim_run_folder,
+    files_under,
+    fresh_folder,
+    remove_tree,
+    safe_name,
+)
 from harness.shards import gather_features, stage_runner
-from harness.runner import (FINGERPRINT_FILE, BenchError, ShardedWork, StageJob, StageRunner, StageTime, bench_folder,
-                            claim_run_folder, files_under, fresh_folder, remove_tree, safe_name)
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
@@ -108,14 +145,14 @@ from pointuv.methods.registry import METHODS, get_method, load_run_config, resol
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
-DIAGNOSTICS_VERSION = 1              # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
+DIAGNOSTICS_VERSION = 1  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
 @dataclass
 class BenchOptions:
     out: Path
-    data: Path | None = None          # prepared dataset, or a folder of meshes / ShapeNet to prepare
-    source: str = "auto"              # for unprepared --data: "shapenet" | "meshes" | "auto"
+    data: Path | None = None  # prepared dataset, or a folder of meshes / ShapeNet to prepare
+    source: str = "auto"  # for unprepared --data: "shapenet" | "meshes" | "auto"
     report: Path | None = None
     device: str = "auto"
     progress: bool = True
@@ -131,8 +168,14 @@ class Bench:
     gate) constructs `Bench(cfg, opts, BenchData(...))` directly.
     """
 
-    def __init__(self, cfg: Config, opts: BenchOptions, data: BenchData, runner: StageRunner | None = None,
-                 _checked: tuple[Config, Any] | None = None):
+    def __init__(
+        self,
+        cfg: Config,
+        opts: BenchOptions,
+        data: BenchData,
+        runner: StageRunner | None = None,
+        _checked: tuple[Config, Any] | None = None,
+    ):
         # `prepare` passes the config and protocol it checked already: the checks run once per bench
         self.cfg, self.protocol = _checked or _checked_run(cfg)
         self.opts = opts
@@ -150,7 +193,7 @@ class Bench:
         # what the metrics file records of the run's measurements, filled as they are made
         self.lpips_trunk: tuple[str, bool, str | None] | None = None
         self.eval_warnings: set[str] = set()
-        self._geometry: dict[str, Any] = {}   # shape id -> `eval.diagnostics.MeshGeometry`
+        self._geometry: dict[str, Any] = {}  # shape id -> `eval.diagnostics.MeshGeometry`
         self._training_styles: list[str] | None = None
 
     @classmethod
@@ -159,7 +202,7 @@ class Bench:
         cfg, protocol = _checked_run(cfg)
         out = Path(opts.out)
         runner = stage_runner(out, quiet=opts.quiet, progress=opts.progress)
-        if runner.is_main:                # under torchrun rank 0 alone owns the folder's shared files
+        if runner.is_main:  # under torchrun rank 0 alone owns the folder's shared files
             out = claim_run_folder(out)
             save_config(cfg, out / "config.yaml")
         runner.log(f"run {cfg.name}: config {config_hash(cfg)}, protocol {protocol}")
@@ -192,8 +235,10 @@ class Bench:
         n = self.cfg.bench.max_test_shapes
         out = {c: (ids[:n] if n > 0 else ids) for c, ids in sorted(by_cat.items())}
         if not out:
-            raise BenchError(f"{self.dataset.root}: no prepared test shapes" +
-                             (f" of category {self.dataset.category!r}" if self.dataset.category else ""))
+            raise BenchError(
+                f"{self.dataset.root}: no prepared test shapes"
+                + (f" of category {self.dataset.category!r}" if self.dataset.category else "")
+            )
         return out
 
     # ------------------------------------------------------------------ train
@@ -204,7 +249,9 @@ class Bench:
         if self._given is None:
             self._given = given_checkpoints(self.cfg, self.method, self.opts.checkpoints)
             for key, g in self._given.items():
-                self.runner.log(f"stage {key}: given checkpoint {g.path} (sha1 {g.sha1[:12]}) for {', '.join(g.methods)}")
+                self.runner.log(
+                    f"stage {key}: given checkpoint {g.path} (sha1 {g.sha1[:12]}) for {', '.join(g.methods)}"
+                )
         return self._given
 
     def train_all(self) -> dict[str, str]:
@@ -218,14 +265,22 @@ class Bench:
             for stage in m.stages():
                 key = m.stage_key(stage)
                 if key not in self.given and f"train:{key}" not in jobs:
-                    task = TrainJob(self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress)
+                    task = TrainJob(
+                        self.cfg, name, stage, str(ds.root), ds.category, str(self.out), self._worker_progress
+                    )
                     jobs[f"train:{key}"] = StageJob(
-                        f"train:{key}", "train", {"stage_key": key, "data": data_hash}, partial(train_stage_task, task),
+                        f"train:{key}",
+                        "train",
+                        {"stage_key": key, "data": data_hash},
+                        partial(train_stage_task, task),
                         on_stale=lambda d=self.out / "train" / key: remove_tree(d, self.out),
-                        outputs=lambda r: [self.out / r["checkpoint"]])
+                        outputs=lambda r: [self.out / r["checkpoint"]],
+                    )
         results = self.runner.run_all(list(jobs.values()), self.cfg.bench.workers)
-        return {**{name.split(":", 1)[1]: r["sha1"] for name, r in results.items()},
-                **{key: g.sha1 for key, g in self.given.items()}}
+        return {
+            **{name.split(":", 1)[1]: r["sha1"] for name, r in results.items()},
+            **{key: g.sha1 for key, g in self.given.items()},
+        }
 
     def stage_records(self, method_name: str, checkpoints: dict[str, Path] | None = None) -> dict[str, StageRecord]:
         m = self.method(method_name)
@@ -241,8 +296,10 @@ class Bench:
             else:
                 marker = self.runner.read(f"train:{key}")
                 if marker is None:
-                    raise BenchError(f"{self.out}: stage {stage!r} of {method_name!r} has not been trained; "
-                                     f"rerun `pointuv bench` (stage train:{key})")
+                    raise BenchError(
+                        f"{self.out}: stage {stage!r} of {method_name!r} has not been trained; "
+                        f"rerun `pointuv bench` (stage train:{key})"
+                    )
                 out[stage] = StageRecord(key, marker["result"]["checkpoint"], marker["result"]["sha1"])
         return out
 
@@ -253,19 +310,48 @@ class Bench:
         records = self.stage_records(s.method, checkpoints)
         # the checkpoints (by sha1) and the sampling-only config: a new checkpoint or sampler
         # preset resamples, and everything downstream follows the sample stage's input hash
-        fingerprint = {"method": s.method, "knobs": s.knob_dict, "stages": {k: dataclasses.asdict(v) for k, v in records.items()},
-                       "data": content_key(self.dataset, ids, ("geometry",)), "seed": self.cfg.seed, "sample_rule": SAMPLE_RULE, "sampling": sampling_config(self.method(s.method)),
-                       **non_default(self.cfg.bench.precision, self.cfg.bench.tf32)}
-        paths = tuple((st, str(Path(r.checkpoint) if Path(r.checkpoint).is_absolute() else self.out / r.checkpoint))
-                      for st, r in records.items())
-        task = SampleJob(self.cfg, s.method, s.knobs, tuple(ids), s.samples, str(self.dataset.root), self.dataset.category,
-                         str(self.sample_folder(s.name)), paths, fingerprint, self.opts.device, checkpoints is None,
-                         self._worker_progress)
+        fingerprint = {
+            "method": s.method,
+            "knobs": s.knob_dict,
+            "stages": {k: dataclasses.asdict(v) for k, v in records.items()},
+            "data": content_key(self.dataset, ids, ("geometry",)),
+            "seed": self.cfg.seed,
+            "sample_rule": SAMPLE_RULE,
+            "sampling": sampling_config(self.method(s.method)),
+            **non_default(self.cfg.bench.precision, self.cfg.bench.tf32),
+        }
+        paths = tuple(
+            (st, str(Path(r.checkpoint) if Path(r.checkpoint).is_absolute() else self.out / r.checkpoint))
+            for st, r in records.items()
+        )
+        task = SampleJob(
+            self.cfg,
+            s.method,
+            s.knobs,
+            tuple(ids),
+            s.samples,
+            str(self.dataset.root),
+            self.dataset.category,
+            str(self.sample_folder(s.name)),
+            paths,
+            fingerprint,
+            self.opts.device,
+            checkpoints is None,
+            self._worker_progress,
+        )
         work = sample_work(task)
-        return StageJob(f"sample:{s.name}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
-                        work.run, shard=work, outputs=lambda r, d=self.sample_folder(s.name): files_under(d))
+        return StageJob(
+            f"sample:{s.name}",
+            "sample",
+            {"fingerprint": fingerprint, "ids": ids, "samples": s.samples},
+            work.run,
+            shard=work,
+            outputs=lambda r, d=self.sample_folder(s.name): files_under(d),
+        )
 
-    def sample_sets(self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None) -> None:
+    def sample_sets(
+        self, sets: Sequence[SampleSet], ids: list[str], checkpoints: dict[str, Path] | None = None
+    ) -> None:
         self.runner.run_all([self.sample_job(s, ids, checkpoints) for s in sets], self.cfg.bench.workers)
 
     def calibration_job(self, s: SampleSet, ids: list[str]) -> StageJob:
@@ -278,10 +364,18 @@ class Bench:
         the geometry of the test shapes the textures are rendered on."""
         marker = self.runner.read(f"sample:{set_name}") or {}
         # the textures only: samples.json and the folder's fingerprint name paths, not pixels
-        textures = {rel: rec for rel, rec in (marker.get("files") or {}).items()
-                    if Path(rel).name not in (SAMPLES_FILE, FINGERPRINT_FILE)}
-        return content_hash({"sample": marker.get("input_hash"), "files": textures,
-                             "geometry": content_key(self.dataset, ids, ("geometry",))})
+        textures = {
+            rel: rec
+            for rel, rec in (marker.get("files") or {}).items()
+            if Path(rel).name not in (SAMPLES_FILE, FINGERPRINT_FILE)
+        }
+        return content_hash(
+            {
+                "sample": marker.get("input_hash"),
+                "files": textures,
+                "geometry": content_key(self.dataset, ids, ("geometry",)),
+            }
+        )
 
     def set_protocol(self, set_name: str):
         """The protocol a set is rendered with: the run's, except the oracle row's independent
@@ -296,8 +390,12 @@ class Bench:
 
     def textures(self, set_name: str, ids: list[str], samples: int) -> SampleTextures:
         """(shape id, k) -> (3, R, R) float texture of a sample set, read from its PNGs on access."""
-        return SampleTextures(self.sample_folder(set_name), ids, samples,
-                              missing_hint=f"rerun `pointuv bench` (stage sample:{safe_name(set_name)})")
+        return SampleTextures(
+            self.sample_folder(set_name),
+            ids,
+            samples,
+            missing_hint=f"rerun `pointuv bench` (stage sample:{safe_name(set_name)})",
+        )
 
     def render_paths(self, set_name: str, sid: str, k: int | None = None) -> list[Path]:
         base = self.out / "renders" / safe_name(set_name) / sid
@@ -330,17 +428,29 @@ class Bench:
                     if all(p.is_file() for p in outs):
                         continue
                     t = real_texture(shape, protocol) if real else fake_texture(shape, tex[(sid, k)], protocol)
-                    imgs = render_views(shape, t[None], protocol, "real" if real else "fake",
-                                        samples=[0 if real else self._camera_sample(k)], cache_dir=self.cache.gbuffer_dir)
+                    imgs = render_views(
+                        shape,
+                        t[None],
+                        protocol,
+                        "real" if real else "fake",
+                        samples=[0 if real else self._camera_sample(k)],
+                        cache_dir=self.cache.gbuffer_dir,
+                    )
                     for p, img in zip(outs, quantize(imgs[0])):
                         save_png(p, img.permute(1, 2, 0).numpy())
                 bar.update(1)
             bar.close()
 
-        work = ShardedWork(tuple(ids), render, lambda _: {"images": len(ids) * (1 if real else samples) * self.protocol.views},
-                           partial(fresh_folder, folder, fingerprint))
+        work = ShardedWork(
+            tuple(ids),
+            render,
+            lambda _: {"images": len(ids) * (1 if real else samples) * self.protocol.views},
+            partial(fresh_folder, folder, fingerprint),
+        )
         inputs = {"fingerprint": fingerprint}
-        self.runner.run(f"render:{set_name}", "render", inputs, work.run, shard=work, outputs=lambda r: files_under(folder))
+        self.runner.run(
+            f"render:{set_name}", "render", inputs, work.run, shard=work, outputs=lambda r: files_under(folder)
+        )
         return content_hash(inputs)
 
     # ------------------------------------------------------------------ features
@@ -353,10 +463,15 @@ class Bench:
         path = self.feature_path(set_name)
         n = min(samples, self.cfg.bench.samples_per_shape)
         protocol = self.set_protocol(set_name)
-        kw = dict(protocol=protocol, cache_dir=self.out / "cache", progress=self.opts.progress and self.runner.is_main,
-                  weights_path=self.cfg.eval.inception_weights or None, batch_size=self.cfg.eval.batch_size)
+        kw = dict(
+            protocol=protocol,
+            cache_dir=self.out / "cache",
+            progress=self.opts.progress and self.runner.is_main,
+            weights_path=self.cfg.eval.inception_weights or None,
+            batch_size=self.cfg.eval.batch_size,
+        )
 
-        def extract(sub: list[str]):      # a shard: any subset of ids (under torchrun, one rank's)
+        def extract(sub: list[str]):  # a shard: any subset of ids (under torchrun, one rank's)
             if not sub:
                 return None
             shapes = [self.dataset[i] for i in sub]
@@ -369,8 +484,13 @@ class Bench:
             fs.save(path)
             return {"file": str(path.relative_to(self.out)), "images": fs.n_images}
 
-        inputs = {"upstream": upstream, "protocol": protocol.checksum, "ids": ids, "samples": n,
-                  "weights": self.protocol.weights_sha1}
+        inputs = {
+            "upstream": upstream,
+            "protocol": protocol.checksum,
+            "ids": ids,
+            "samples": n,
+            "weights": self.protocol.weights_sha1,
+        }
         work = ShardedWork(tuple(ids), extract, save)
         self.runner.run(f"features:{set_name}", "features", inputs, work.run, shard=work, outputs=lambda r: [path])
         return FeatureSet.load(path), content_hash(inputs)
@@ -399,12 +519,12 @@ class Bench:
         n = min(samples, self.cfg.bench.samples_per_shape)
         protocol = self.set_protocol(set_name)
 
-        def measure(sub: list[str]) -> dict:       # a shard: each mesh's values depend on it alone
+        def measure(sub: list[str]) -> dict:  # a shard: each mesh's values depend on it alone
             tex = self.textures(set_name, sub, n)
             out = {}
             for sid in sub:
                 shape = self.dataset[sid]
-                if sid not in self._geometry:         # shared by every set of the run
+                if sid not in self._geometry:  # shared by every set of the run
                     self._geometry[sid] = mesh_geometry(shape)
                 d = mesh_diagnostics(shape, [tex[(sid, k)] for k in range(n)], self._geometry[sid])
                 out[sid] = {"values": d.values, "families": d.families}
@@ -412,14 +532,22 @@ class Bench:
 
         def save(parts) -> dict:
             merged = {sid: v for p in parts if p for sid, v in p.items()}
-            atomic_write_json(path, {"diagnostics": sorted(DIAGNOSTICS), "samples": n,
-                                     "meshes": {sid: merged[sid] for sid in ids}})
+            atomic_write_json(
+                path, {"diagnostics": sorted(DIAGNOSTICS), "samples": n, "meshes": {sid: merged[sid] for sid in ids}}
+            )
             return {"file": str(path.relative_to(self.out)), "meshes": len(ids)}
 
-        inputs = {"upstream": upstream, "protocol": protocol.checksum, "ids": ids, "samples": n,
-                  "version": DIAGNOSTICS_VERSION}
+        inputs = {
+            "upstream": upstream,
+            "protocol": protocol.checksum,
+            "ids": ids,
+            "samples": n,
+            "version": DIAGNOSTICS_VERSION,
+        }
         work = ShardedWork(tuple(ids), measure, save)
-        self.runner.run(f"diagnostics:{set_name}", "diagnostics", inputs, work.run, shard=work, outputs=lambda r: [path])
+        self.runner.run(
+            f"diagnostics:{set_name}", "diagnostics", inputs, work.run, shard=work, outputs=lambda r: [path]
+        )
         return json.loads(path.read_text())["meshes"], content_hash(inputs)
 
     def diagnostic_records(self, per_mesh: dict, ids: list[str]):
@@ -436,9 +564,16 @@ class Bench:
             if defined:
                 out[name] = Diagnostic(value, per_shape, better, defined, self.cfg.bench.samples_per_shape)
         families = {sid: list(per_mesh[sid]["families"]) for sid in ids if per_mesh[sid]["families"]}
-        cov = style_coverage([f for sid in sorted(families) for f in families[sid]], self.training_styles()) if n else None
-        style = (StyleRecord(families, cov.histogram, cov.training, cov.tv, cov.rare_recall, cov.n)
-                 if cov is not None else None)
+        cov = (
+            style_coverage([f for sid in sorted(families) for f in families[sid]], self.training_styles())
+            if n
+            else None
+        )
+        style = (
+            StyleRecord(families, cov.histogram, cov.training, cov.tv, cov.rare_recall, cov.n)
+            if cov is not None
+            else None
+        )
         return out, style
 
     def training_styles(self) -> list[str]:
@@ -455,7 +590,9 @@ class Bench:
     def fid_kid(self, real, fake, ids: list[str]) -> FidKid:
         """FID / KID with bootstrap intervals over the meshes `ids` (`eval.feature_sets.compute_metrics`)."""
         r, f = real.subset(ids), fake.subset(ids)
-        res = compute_metrics(r, f, self.protocol, self.weights_sha1, self.cfg.eval.bootstrap, self.cfg.eval.bootstrap_seed)
+        res = compute_metrics(
+            r, f, self.protocol, self.weights_sha1, self.cfg.eval.bootstrap, self.cfg.eval.bootstrap_seed
+        )
         fid, kid = res.estimates()
         self.eval_warnings.update(res.warnings)
         return FidKid(fid, kid, n_meshes=len(ids), n_real=r.n_images, n_fake=f.n_images)
@@ -463,21 +600,35 @@ class Bench:
     def lpips(self, set_name: str, ids: list[str], samples: int) -> Lpips:
         """LPIPS diversity among the `samples` textures of each mesh (`eval.extraction.lpips_diversity`)."""
         per_shape = self.textures(set_name, ids, samples).per_shape()
-        res = lpips_diversity([self.dataset[i] for i in ids], per_shape, self.protocol, trunk=self.cfg.eval.lpips_trunk,
-                              weights_path=self.cfg.eval.lpips_weights or None, cache_dir=self.cache.gbuffer_dir,
-                              bootstrap=self.cfg.eval.bootstrap, bootstrap_seed=self.cfg.eval.bootstrap_seed,
-                              progress=self.opts.progress)
+        res = lpips_diversity(
+            [self.dataset[i] for i in ids],
+            per_shape,
+            self.protocol,
+            trunk=self.cfg.eval.lpips_trunk,
+            weights_path=self.cfg.eval.lpips_weights or None,
+            cache_dir=self.cache.gbuffer_dir,
+            bootstrap=self.cfg.eval.bootstrap,
+            bootstrap_seed=self.cfg.eval.bootstrap_seed,
+            progress=self.opts.progress,
+        )
         self.lpips_trunk = (res.trunk, res.calibrated, res.trunk_sha256)
         return Lpips(estimate(float(res.mean), res.interval), dict(res.per_mesh), res.samples, res.views, res.n_meshes)
 
     # ------------------------------------------------------------------ assemble
 
-    def method_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
-                      checkpoints: dict[str, Path] | None = None, lpips: bool | None = None) -> MethodResult:
+    def method_result(
+        self,
+        s: SampleSet,
+        test_ids: dict[str, list[str]],
+        real,
+        fake,
+        checkpoints: dict[str, Path] | None = None,
+        lpips: bool | None = None,
+    ) -> MethodResult:
         """FID / KID per category (+ "all"), LPIPS diversity, sampling time of one sample set."""
         want_lpips = (s.method in self.cfg.bench.lpips_methods) if lpips is None else lpips
         cats, lp = self._measure(s, test_ids, real, fake, want_lpips)
-        timing = ((self.runner.read(f"sample:{s.name}") or {}).get("result") or {})
+        timing = (self.runner.read(f"sample:{s.name}") or {}).get("result") or {}
         return MethodResult(
             description=METHODS[s.method].description,
             stages=self.stage_records(s.method, checkpoints),
@@ -491,11 +642,19 @@ class Bench:
         """A reference row (role "reference", never ranked): FID / KID per category, and LPIPS
         when the run measures it for methods; its description is the row's footnote."""
         cats, lp = self._measure(s, test_ids, real, fake, bool(self.cfg.bench.lpips_methods))
-        return MethodResult(description=FOOTNOTES[s.name], stages={}, knobs={}, categories=cats, lpips=lp,
-                            features=self.feature_record(s.name), role="reference")
+        return MethodResult(
+            description=FOOTNOTES[s.name],
+            stages={},
+            knobs={},
+            categories=cats,
+            lpips=lp,
+            features=self.feature_record(s.name),
+            role="reference",
+        )
 
-    def _measure(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake,
-                 want_lpips: bool) -> tuple[dict[str, FidKid], Lpips | None]:
+    def _measure(
+        self, s: SampleSet, test_ids: dict[str, list[str]], real, fake, want_lpips: bool
+    ) -> tuple[dict[str, FidKid], Lpips | None]:
         all_ids = flat_ids(test_ids)
         cats = {c: self.fid_kid(real, fake, ids) for c, ids in test_ids.items()}
         if len(test_ids) > 1:
@@ -506,16 +665,28 @@ class Bench:
     @property
     def weights_sha1(self) -> str:
         if self._weights_sha1 is None:
-            self._weights_sha1 = inception_weights_sha1(self.cfg.eval.inception_weights or None,
-                                                        self.protocol.weights_sha1)
+            self._weights_sha1 = inception_weights_sha1(
+                self.cfg.eval.inception_weights or None, self.protocol.weights_sha1
+            )
         return self._weights_sha1
 
-    def metrics_file(self, methods: dict[str, MethodResult], test_ids: dict[str, list[str]], sweep: Sweep | None,
-                     art: Artifacts) -> MetricsFile:
+    def metrics_file(
+        self, methods: dict[str, MethodResult], test_ids: dict[str, list[str]], sweep: Sweep | None, art: Artifacts
+    ) -> MetricsFile:
         """The run's metrics file (`harness.records.metrics_file`) around the measured rows."""
         weights = run_records.weights_record(self.cfg, self.weights_sha1, self.lpips_trunk)
-        return run_records.metrics_file(self.cfg, self.protocol, self.data, methods, test_ids, sweep, art, weights,
-                                        self.feature_record("real"), self.eval_warnings)
+        return run_records.metrics_file(
+            self.cfg,
+            self.protocol,
+            self.data,
+            methods,
+            test_ids,
+            sweep,
+            art,
+            weights,
+            self.feature_record("real"),
+            self.eval_warnings,
+        )
 
     # ------------------------------------------------------------------ run
 
@@ -537,10 +708,11 @@ class Bench:
             fakes[s.name], hashes[s.name] = self.features(s.name, all_ids, s.samples, up)
         diags = {}
         for s in sets + calib:
-            if s.name == s.method or s in calib:           # the table rows (not the t_c sweep's points)
+            if s.name == s.method or s in calib:  # the table rows (not the t_c sweep's points)
                 diags[s.name], hashes[f"diagnostics:{s.name}"] = self.diagnostics(
-                    s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"])
-        art = collect_artifacts(self, test_ids, sets)      # the images the figures are drawn from
+                    s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"]
+                )
+        art = collect_artifacts(self, test_ids, sets)  # the images the figures are drawn from
 
         def metrics():
             methods = {s.name: self.method_result(s, test_ids, real, fakes[s.name]) for s in sets if s.name == s.method}
@@ -573,19 +745,24 @@ class Bench:
 
         # the dataset root metrics.json records: relative when it lies in the run (a moved run stays cached)
         root, out = Path(self.dataset.root).resolve(), self.out.resolve()
-        inputs = {"features": hashes, "eval": to_dict(cfg.eval), "bench": to_dict(cfg.bench), "config": config_hash(cfg),
-                  "artifacts": dataclasses.asdict(art),
-                  "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root)}
+        inputs = {
+            "features": hashes,
+            "eval": to_dict(cfg.eval),
+            "bench": to_dict(cfg.bench),
+            "config": config_hash(cfg),
+            "artifacts": dataclasses.asdict(art),
+            "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root),
+        }
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
         # originally measured seconds of cached stages)
         mf = load_metrics(self.out)
         mf.timings = self.runner.by_kind()
-        if not self.runner.is_main:       # under torchrun rank 0 alone writes the run's files
+        if not self.runner.is_main:  # under torchrun rank 0 alone writes the run's files
             return mf
         save_metrics(mf, self.out / METRICS_FILE)
         if self.opts.report is not None:
-            from harness.report import build_report    # deferred: matplotlib, only when a report is asked for
+            from harness.report import build_report  # deferred: matplotlib, only when a report is asked for
 
             t0 = time.perf_counter()
             rep = build_report(self.out, self.opts.report)
@@ -613,7 +790,9 @@ def set_metrics(real, fake, ids: list[str]) -> dict:
 
     r, f = real.subset(ids), fake.subset(ids)
     res = prdc(r.features, f.features)
-    return {k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in SET_METRICS.items()}
+    return {
+        k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in SET_METRICS.items()
+    }
 
 
 # --------------------------------------------------------------------------- CLI
@@ -621,20 +800,40 @@ def set_metrics(real, fake, ids: list[str]) -> dict:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "bench", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "bench",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="the whole pipeline: toy set / data -> train -> sample -> render -> metrics -> reports",
-        description=__doc__.split("\n\n")[0])
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--config", type=Path, required=True, help="run config (YAML), e.g. configs/toy.yaml")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable, e.g. --set bench.methods=[pointuv]")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, repeatable, e.g. --set bench.methods=[pointuv]",
+    )
     p.add_argument("--out", type=Path, default=None, help="run folder; None = runs/<config name>")
-    p.add_argument("--data", type=Path, default=None,
-                   help="prepared dataset, or a ShapeNet / mesh folder to prepare; None = generate the toy set")
-    p.add_argument("--source", choices=("auto", "shapenet", "meshes"), default="auto", help="layout of an unprepared --data")
-    p.add_argument("--checkpoint", dest="checkpoints", action="append", default=[], metavar="[METHOD:]STAGE=PATH",
-                   help="use this checkpoint for a stage instead of training it, repeatable: coarse=PATH applies to "
-                        "every bench method whose coarse stage it fits, pointuv:fine=PATH to one method (checked "
-                        "against its stage and config); e.g. from `pointuv import-checkpoint`")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="prepared dataset, or a ShapeNet / mesh folder to prepare; None = generate the toy set",
+    )
+    p.add_argument(
+        "--source", choices=("auto", "shapenet", "meshes"), default="auto", help="layout of an unprepared --data"
+    )
+    p.add_argument(
+        "--checkpoint",
+        dest="checkpoints",
+        action="append",
+        default=[],
+        metavar="[METHOD:]STAGE=PATH",
+        help="use this checkpoint for a stage instead of training it, repeatable: coarse=PATH applies to "
+        "every bench method whose coarse stage it fits, pointuv:fine=PATH to one method (checked "
+        "against its stage and config); e.g. from `pointuv import-checkpoint`",
+    )
     p.add_argument("--report", type=Path, default=None, help="also write the report here (e.g. reports/toy)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:i]")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and the plan, run nothing")
@@ -645,19 +844,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_run_config(args.config, args.overrides)
     out = args.out or Path("runs") / cfg.name
-    opts = BenchOptions(out=out, data=args.data, source=args.source, report=args.report, device=args.device,
-                        progress=not args.quiet, quiet=args.quiet, checkpoints=tuple(args.checkpoints))
+    opts = BenchOptions(
+        out=out,
+        data=args.data,
+        source=args.source,
+        report=args.report,
+        device=args.device,
+        progress=not args.quiet,
+        quiet=args.quiet,
+        checkpoints=tuple(args.checkpoints),
+    )
     if args.dry_run:
         get = lambda n: get_method(n, cfg)  # noqa: E731
-        given = given_checkpoints(cfg, get, opts.checkpoints)   # a bad --checkpoint fails before any output
+        given = given_checkpoints(cfg, get, opts.checkpoints)  # a bad --checkpoint fails before any output
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
         lines = describe_plan(cfg, get, given)
         print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
         return 0
 
-    info = distributed.init_distributed()      # a no-op outside torchrun (`harness.shards`)
+    info = distributed.init_distributed()  # a no-op outside torchrun (`harness.shards`)
     # rank 0 claims and locks the run folder; the other ranks work inside it under that lock
-    held = bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)) if info.is_main else nullcontext()
+    held = (
+        bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)) if info.is_main else nullcontext()
+    )
     try:
         with held:
             bench = Bench.prepare(cfg, opts)
@@ -668,7 +877,9 @@ def run(args: argparse.Namespace) -> int:
     if not bench.runner.is_main:
         return 0
     print(bench.runner.summary())
-    print(f"bench {cfg.name}: {len(mf.methods)} methods, protocol {mf.protocol.name} ({mf.protocol.checksum}), "
-          f"{sum(len(v) for v in mf.dataset.test_ids.values())} test meshes; {time.perf_counter() - t0:.1f} s this "
-          f"invocation -> {out / METRICS_FILE}" + (f", report {args.report}" if args.report else ""))
+    print(
+        f"bench {cfg.name}: {len(mf.methods)} methods, protocol {mf.protocol.name} ({mf.protocol.checksum}), "
+        f"{sum(len(v) for v in mf.dataset.test_ids.values())} test meshes; {time.perf_counter() - t0:.1f} s this "
+        f"invocation -> {out / METRICS_FILE}" + (f", report {args.report}" if args.report else "")
+    )
     return 0

@@ -23,6 +23,7 @@ The command line (`register`, `run`) sits in `harness.side_by_side`, above both 
 comparison, since it picks one of them; this module is the paired statistics the report and
 the regression gate use.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,12 +34,12 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
+from eval.api import FeatureSet
 from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_mean, sign_flip_fid_kid
+from eval.metrics import fid_from_features
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
 from pointuv.errors import PointUVError
-from eval.api import FeatureSet
-from eval.metrics import fid_from_features
 from pointuv.io import sha1_file
 
 FEATURES_DIR = "features"
@@ -78,8 +79,9 @@ def load_rows(metrics_path: str | Path, record: FeatureFile | None, set_name: st
     if not path.is_file():
         return None
     if record is not None and sha1_file(path) != record.sha1:
-        raise CompareError(f"{path}: sha1 {sha1_file(path)[:12]} is not the {record.sha1[:12]} "
-                           f"{metrics_path} records for {set_name!r}")
+        raise CompareError(
+            f"{path}: sha1 {sha1_file(path)[:12]} is not the {record.sha1[:12]} {metrics_path} records for {set_name!r}"
+        )
     return FeatureSet.load(path)
 
 
@@ -102,8 +104,10 @@ def check_rows(mf: MetricsFile, where: str, method: str, real, fake) -> None:
     recorded = cats[cat].fid.value
     got = fid_from_features(r.features, f.features) if min(r.n_images, f.n_images) >= 2 else math.nan
     if not math.isclose(got, recorded, rel_tol=1e-5, abs_tol=1e-6):
-        raise CompareError(f"{where}: the feature rows kept for {method!r} give FID {got:.6g} on {cat!r}, "
-                           f"metrics.json records {recorded:.6g}; they are not this run's rows (rerun `pointuv bench`)")
+        raise CompareError(
+            f"{where}: the feature rows kept for {method!r} give FID {got:.6g} on {cat!r}, "
+            f"metrics.json records {recorded:.6g}; they are not this run's rows (rerun `pointuv bench`)"
+        )
 
 
 def kept_rows(path: str | Path, mf: MetricsFile, method: str):
@@ -128,8 +132,10 @@ def run_rows(path: str | Path, mf: MetricsFile, method: str):
     """As `kept_rows`, but a run without rows is an error (CompareError)."""
     rows = kept_rows(path, mf, method)
     if rows is None:
-        raise CompareError(f"{metrics_path(path)}: keeps no per-mesh feature rows for {method!r} or the real set "
-                           f"(expected beside it under {FEATURES_DIR}/); compare the run folder, not a report copy")
+        raise CompareError(
+            f"{metrics_path(path)}: keeps no per-mesh feature rows for {method!r} or the real set "
+            f"(expected beside it under {FEATURES_DIR}/); compare the run folder, not a report copy"
+        )
     return rows
 
 
@@ -144,18 +150,26 @@ def check_paired(a: MetricsFile, b: MetricsFile, where_a: str, where_b: str) -> 
     """
     reasons = []
     if (a.protocol.name, a.protocol.checksum) != (b.protocol.name, b.protocol.checksum):
-        reasons.append(f"protocols differ: {a.protocol.name} (checksum {a.protocol.checksum}) vs "
-                       f"{b.protocol.name} (checksum {b.protocol.checksum})")
+        reasons.append(
+            f"protocols differ: {a.protocol.name} (checksum {a.protocol.checksum}) vs "
+            f"{b.protocol.name} (checksum {b.protocol.checksum})"
+        )
     if a.weights.inception_sha1 != b.weights.inception_sha1:
-        reasons.append(f"Inception weights differ: sha1 {a.weights.inception_sha1[:12]} vs {b.weights.inception_sha1[:12]}")
+        reasons.append(
+            f"Inception weights differ: sha1 {a.weights.inception_sha1[:12]} vs {b.weights.inception_sha1[:12]}"
+        )
     ids_a = {c: sorted(v) for c, v in a.dataset.test_ids.items()}
     ids_b = {c: sorted(v) for c, v in b.dataset.test_ids.items()}
     if ids_a != ids_b:
         only = sorted(set(i for v in ids_a.values() for i in v) ^ set(i for v in ids_b.values() for i in v))
-        reasons.append("test meshes differ" + (f" ({len(only)} in only one run, e.g. {only[0]})" if only
-                                               else " (same meshes, other categories)"))
+        reasons.append(
+            "test meshes differ"
+            + (f" ({len(only)} in only one run, e.g. {only[0]})" if only else " (same meshes, other categories)")
+        )
     elif a.dataset.checksum != b.dataset.checksum:
-        reasons.append(f"the test meshes were prepared differently (dataset checksum {a.dataset.checksum} vs {b.dataset.checksum})")
+        reasons.append(
+            f"the test meshes were prepared differently (dataset checksum {a.dataset.checksum} vs {b.dataset.checksum})"
+        )
     if reasons:
         raise CompareError(f"{where_a} and {where_b} are not paired: " + "; ".join(reasons))
 
@@ -164,15 +178,28 @@ def check_same_real(real_a, real_b, where_a: str, where_b: str) -> None:
     """Paired runs render the same real images; their real features must agree (to float noise)."""
     oa = np.lexsort((real_a.views, real_a.groups.astype(str)))
     ob = np.lexsort((real_b.views, real_b.groups.astype(str)))
-    same = (len(oa) == len(ob) and np.array_equal(real_a.groups[oa].astype(str), real_b.groups[ob].astype(str))
-            and np.allclose(real_a.features[oa], real_b.features[ob], rtol=1e-3, atol=1e-3))
+    same = (
+        len(oa) == len(ob)
+        and np.array_equal(real_a.groups[oa].astype(str), real_b.groups[ob].astype(str))
+        and np.allclose(real_a.features[oa], real_b.features[ob], rtol=1e-3, atol=1e-3)
+    )
     if not same:
         raise CompareError(f"{where_a} and {where_b} are not paired: their real renders' features differ")
 
 
-def paired_deltas(real, fake_a, fake_b, test_ids: dict[str, list[str]], lpips_a: dict[str, float] | None,
-                  lpips_b: dict[str, float] | None, n_boot: int, seed: int, level: float = 0.95,
-                  kid_degree: int = 3, kid_coef0: float = 1.0) -> dict[tuple[str, str], Delta | None]:
+def paired_deltas(
+    real,
+    fake_a,
+    fake_b,
+    test_ids: dict[str, list[str]],
+    lpips_a: dict[str, float] | None,
+    lpips_b: dict[str, float] | None,
+    n_boot: int,
+    seed: int,
+    level: float = 0.95,
+    kid_degree: int = 3,
+    kid_coef0: float = 1.0,
+) -> dict[tuple[str, str], Delta | None]:
     """Paired A - B per (category, metric): FID and KID per category (+ "all" for several),
     LPIPS over all test meshes as ("-", "lpips") when both per-mesh maps are given.
 
@@ -188,14 +215,23 @@ def paired_deltas(real, fake_a, fake_b, test_ids: dict[str, list[str]], lpips_a:
             continue
         r, a, b = subset(real, ids), subset(fake_a, ids), subset(fake_b, ids)
         out[(cat, "fid")], out[(cat, "kid")] = paired_delta_fid_kid(
-            r.features, r.groups, a.features, a.groups, b.features, b.groups, n_boot, seed, level, kid_degree, kid_coef0)
+            r.features, r.groups, a.features, a.groups, b.features, b.groups, n_boot, seed, level, kid_degree, kid_coef0
+        )
     if lpips_a is not None and lpips_b is not None:
         out[("-", "lpips")] = paired_delta_mean(lpips_a, lpips_b, n_boot, seed, level) if len(lpips_a) >= 2 else None
     return out
 
 
-def sign_flips(real, fake_a, fake_b, test_ids: dict[str, list[str]], n_perm: int, seed: int, kid_degree: int = 3,
-               kid_coef0: float = 1.0) -> dict[tuple[str, str], SignFlip]:
+def sign_flips(
+    real,
+    fake_a,
+    fake_b,
+    test_ids: dict[str, list[str]],
+    n_perm: int,
+    seed: int,
+    kid_degree: int = 3,
+    kid_coef0: float = 1.0,
+) -> dict[tuple[str, str], SignFlip]:
     """Sign-flip tests of A - B per (category, metric) for FID and KID, over the same categories
     as `paired_deltas` (+ "all" for several); a category with fewer than 2 meshes has none."""
     cats = dict(test_ids)
@@ -206,12 +242,14 @@ def sign_flips(real, fake_a, fake_b, test_ids: dict[str, list[str]], n_perm: int
         if len(set(ids)) >= 2:
             r, a, b = subset(real, ids), subset(fake_a, ids), subset(fake_b, ids)
             out[(cat, "fid")], out[(cat, "kid")] = sign_flip_fid_kid(
-                r.features, r.groups, a.features, a.groups, b.features, b.groups, n_perm, seed, kid_degree, kid_coef0)
+                r.features, r.groups, a.features, a.groups, b.features, b.groups, n_perm, seed, kid_degree, kid_coef0
+            )
     return out
 
 
-def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
-              level: float = 0.95) -> dict[str, dict[tuple[str, str], Delta | None]] | None:
+def deltas_vs(
+    path: str | Path, mf: MetricsFile, reference: str, level: float = 0.95
+) -> dict[str, dict[tuple[str, str], Delta | None]] | None:
     """Paired `method - reference` of every other method of one run (the tables' "vs Point-UV"
     column), with the run's own `eval.bootstrap` resamples and bootstrap seed.
 
@@ -234,13 +272,30 @@ def deltas_vs(path: str | Path, mf: MetricsFile, reference: str,
     for name in mf.methods:
         rows = None if name == reference else kept_rows(path, mf, name)
         if rows is not None:
-            out[name] = paired_deltas(real, rows[1], fb, mf.dataset.test_ids, None, None, n_boot, mf.seeds.bootstrap,
-                                      level, spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+            out[name] = paired_deltas(
+                real,
+                rows[1],
+                fb,
+                mf.dataset.test_ids,
+                None,
+                None,
+                n_boot,
+                mf.seeds.bootstrap,
+                level,
+                spec.get("kid_degree", 3),
+                spec.get("kid_coef0", 1.0),
+            )
     return out
 
 
-def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], category: str,
-                  extra_sets: Sequence[str] = (), tested: Sequence[str] | None = None) -> dict[str, dict[str, SignFlip]]:
+def sign_flips_vs(
+    path: str | Path,
+    mf: MetricsFile,
+    references: Sequence[str],
+    category: str,
+    extra_sets: Sequence[str] = (),
+    tested: Sequence[str] | None = None,
+) -> dict[str, dict[str, SignFlip]]:
     """Sign-flip permutation tests of FID(method) - FID(reference) on one category, for every
     method of one run against each reference that keeps feature rows (the tables' p-values).
 
@@ -286,9 +341,18 @@ def sign_flips_vs(path: str | Path, mf: MetricsFile, references: Sequence[str], 
         out[ref] = {}
         for name, a in fakes.items():
             if name != ref and (tested is None or name in tested):
-                out[ref][name] = sign_flip_fid_kid(real.features, real.groups, a.features, a.groups, b.features,
-                                                   b.groups, n_perm, mf.seeds.bootstrap, spec.get("kid_degree", 3),
-                                                   spec.get("kid_coef0", 1.0))[0]
+                out[ref][name] = sign_flip_fid_kid(
+                    real.features,
+                    real.groups,
+                    a.features,
+                    a.groups,
+                    b.features,
+                    b.groups,
+                    n_perm,
+                    mf.seeds.bootstrap,
+                    spec.get("kid_degree", 3),
+                    spec.get("kid_coef0", 1.0),
+                )[0]
     return out
 
 
@@ -321,8 +385,14 @@ class Comparison:
         return pd.DataFrame(self.rows)
 
 
-def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | None = None,
-                 n_boot: int | None = None, seed: int | None = None, level: float = 0.95) -> Comparison:
+def compare_runs(
+    path_a: Path,
+    path_b: Path,
+    pairs: Sequence[tuple[str, str]] | None = None,
+    n_boot: int | None = None,
+    seed: int | None = None,
+    level: float = 0.95,
+) -> Comparison:
     """Paired A - B of FID, KID (x 10^2) and LPIPS for each (method in A, method in B).
 
     Args:
@@ -348,17 +418,44 @@ def compare_runs(path_a: Path, path_b: Path, pairs: Sequence[tuple[str, str]] | 
         real_b, fb = run_rows(wb, b, mb)
         check_same_real(real_a, real_b, wa, wb)
         la, lb = a.methods[ma].lpips, b.methods[mb].lpips
-        deltas = paired_deltas(real_a, fa, fb, a.dataset.test_ids, la.per_shape if la else None,
-                               lb.per_shape if lb else None, max(int(n_boot), 1), int(seed), level,
-                               spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
-        tests = sign_flips(real_a, fa, fb, a.dataset.test_ids, max(int(n_boot), 1), int(seed),
-                           spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+        deltas = paired_deltas(
+            real_a,
+            fa,
+            fb,
+            a.dataset.test_ids,
+            la.per_shape if la else None,
+            lb.per_shape if lb else None,
+            max(int(n_boot), 1),
+            int(seed),
+            level,
+            spec.get("kid_degree", 3),
+            spec.get("kid_coef0", 1.0),
+        )
+        tests = sign_flips(
+            real_a,
+            fa,
+            fb,
+            a.dataset.test_ids,
+            max(int(n_boot), 1),
+            int(seed),
+            spec.get("kid_degree", 3),
+            spec.get("kid_coef0", 1.0),
+        )
         for (cat, metric), d in deltas.items():
             scale = KID_SCALE if metric == "kid" else 1.0
             test = tests.get((cat, metric))
-            rows.append({"A": ma, "B": mb, "category": cat, "metric": "KID x1e2" if metric == "kid" else metric.upper(),
-                         "A - B [95% CI]": fmt_delta(d, scale),
-                         f"one-sided {level:.0%} bounds": "-" if d is None else f"[{d.lower * scale:+.3f}, {d.upper * scale:+.3f}]",
-                         "n_boot": 0 if d is None else d.interval.n_boot,
-                         "sign-flip p (two-sided)": "-" if test is None else f"{test.p_two_sided():.4f}"})
+            rows.append(
+                {
+                    "A": ma,
+                    "B": mb,
+                    "category": cat,
+                    "metric": "KID x1e2" if metric == "kid" else metric.upper(),
+                    "A - B [95% CI]": fmt_delta(d, scale),
+                    f"one-sided {level:.0%} bounds": "-"
+                    if d is None
+                    else f"[{d.lower * scale:+.3f}, {d.upper * scale:+.3f}]",
+                    "n_boot": 0 if d is None else d.interval.n_boot,
+                    "sign-flip p (two-sided)": "-" if test is None else f"{test.p_two_sided():.4f}",
+                }
+            )
     return Comparison(wa, wb, f"{a.protocol.name} (checksum {a.protocol.checksum})", rows)

@@ -10,6 +10,7 @@ differently. `content_key` is what a stage's key takes of the data: the content 
 prepared files it reads (`pointuv.data.content`), so a shape edited after preparation, or a
 `--data` holding other files under the same manifest, redoes exactly the stages that read it.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,7 +32,7 @@ class CategoryDataset(PreparedDataset):
     def __init__(self, root: str | Path, category: str | None = None):
         super().__init__(root)
         self.category = None if category in (None, "", "all") else category
-        self.content_index = ContentIndex()     # the bench gives it its run's index file
+        self.content_index = ContentIndex()  # the bench gives it its run's index file
 
     def category_of(self, shape_id: str) -> str:
         return str(self.manifest.get(shape_id, {}).get("category") or shape_id.split("/")[0])
@@ -43,11 +44,23 @@ class CategoryDataset(PreparedDataset):
 
 def dataset_checksum(ds: CategoryDataset, ids: Sequence[str]) -> str:
     """Hash of the prepared inputs of `ids`: source and data-config hashes, split, category."""
-    rows = [[i, ds.manifest[i].get("source_hash"), ds.manifest[i].get("config_hash"), ds.manifest[i].get("split"),
-             ds.category_of(i)] for i in sorted(ids)]
+    rows = [
+        [
+            i,
+            ds.manifest[i].get("source_hash"),
+            ds.manifest[i].get("config_hash"),
+            ds.manifest[i].get("split"),
+            ds.category_of(i),
+        ]
+        for i in sorted(ids)
+    ]
     frame = ds.normalisation
     # the unit cube is what every earlier checksum implied: it stays out, so they keep meaning
-    return content_hash(rows) if frame in (NORMALISATION_UNIT_CUBE, "") else content_hash({"rows": rows, "normalisation": frame})
+    return (
+        content_hash(rows)
+        if frame in (NORMALISATION_UNIT_CUBE, "")
+        else content_hash({"rows": rows, "normalisation": frame})
+    )
 
 
 def content_key(ds: CategoryDataset, ids: Sequence[str], parts: Sequence[str] = PARTS) -> str:
@@ -60,8 +73,9 @@ def content_key(ds: CategoryDataset, ids: Sequence[str], parts: Sequence[str] = 
     rows = []
     for i in sorted(ids):
         content = ds.content_index.content(ds.shape_dir(i))
-        rows.append([i, ds.category_of(i), ds.style_label(i), ds.manifest[i].get("split"),
-                     *[content[p] for p in parts]])
+        rows.append(
+            [i, ds.category_of(i), ds.style_label(i), ds.manifest[i].get("split"), *[content[p] for p in parts]]
+        )
     ds.content_index.save()
     return content_hash({"rows": rows, "parts": list(parts), "normalisation": ds.normalisation})
 
@@ -78,13 +92,15 @@ def source_listing(root: Path, exclude: Path) -> str:
             try:
                 st = (d / name).stat()
             except OSError:
-                continue                  # a dangling link: preparation names it
+                continue  # a dangling link: preparation names it
             rows.append([os.fsencode((d / name).relative_to(root)).hex(), st.st_size, st.st_mtime_ns])
     return content_hash(rows)
 
 
-SHAPENET_SOURCES = ("models/model_normalized.obj",   # ShapeNetCore v2
-                    "/uv_texture_512.obj")          # the authors' preprocessed ShapeNet (`--source authors`)
+SHAPENET_SOURCES = (
+    "models/model_normalized.obj",  # ShapeNetCore v2
+    "/uv_texture_512.obj",
+)  # the authors' preprocessed ShapeNet (`--source authors`)
 
 
 def is_shapenet(ds: PreparedDataset) -> bool:
@@ -109,8 +125,9 @@ class BenchData:
     skipped: list[Skip] = field(default_factory=list)
 
 
-def prepare_bench_data(cfg: Config, runner: StageRunner, out: Path, data: Path | None = None, source: str = "auto",
-                       progress: bool = False) -> BenchData:
+def prepare_bench_data(
+    cfg: Config, runner: StageRunner, out: Path, data: Path | None = None, source: str = "auto", progress: bool = False
+) -> BenchData:
     """Toy set + preparation (data None), preparation of a mesh / ShapeNet folder into OUT/data,
     or a prepared `data` used in place; stages `toyset` and `prepare` are resumable."""
     from pointuv.data.prepare import prepare
@@ -123,13 +140,21 @@ def prepare_bench_data(cfg: Config, runner: StageRunner, out: Path, data: Path |
         from pointuv.data.toyset import TOYSET_VERSION, generate_toyset
 
         kind, src, layout = "toy", out / "toyset", "meshes"
-        runner.run("toyset", "toyset", {"toyset": to_dict(cfg.toyset), "version": TOYSET_VERSION},
-                   lambda: len(generate_toyset(cfg.toyset, src, progress=progress)["shapes"]))
+        runner.run(
+            "toyset",
+            "toyset",
+            {"toyset": to_dict(cfg.toyset), "version": TOYSET_VERSION},
+            lambda: len(generate_toyset(cfg.toyset, src, progress=progress)["shapes"]),
+        )
     else:
         src = Path(data)
         if not src.is_dir():
             raise FileNotFoundError(f"{src}: --data folder not found")
-        layout = source if source != "auto" else ("shapenet" if any(src.glob("0*/*/models/model_normalized.obj")) else "meshes")
+        layout = (
+            source
+            if source != "auto"
+            else ("shapenet" if any(src.glob("0*/*/models/model_normalized.obj")) else "meshes")
+        )
         kind = "shapenet" if layout == "shapenet" else "meshes"
     data_dir = out / "data"
 
@@ -140,10 +165,22 @@ def prepare_bench_data(cfg: Config, runner: StageRunner, out: Path, data: Path |
     # a toy source is named by what made it (the run folder may have moved), others by path;
     # the files' sizes and times say when one was edited (preparation itself is incremental)
     src_id = "toyset" if kind == "toy" else str(Path(src).resolve())
-    result = runner.run("prepare", "prepare", {"data": to_dict(cfg.data), "source": src_id, "kind": layout,
-                                               "category": cfg.category, "files": source_listing(Path(src), data_dir),
-                                               "upstream": (runner.read("toyset") or {}).get("input_hash")},
-                        run_prepare) or {}
+    result = (
+        runner.run(
+            "prepare",
+            "prepare",
+            {
+                "data": to_dict(cfg.data),
+                "source": src_id,
+                "kind": layout,
+                "category": cfg.category,
+                "files": source_listing(Path(src), data_dir),
+                "upstream": (runner.read("toyset") or {}).get("input_hash"),
+            },
+            run_prepare,
+        )
+        or {}
+    )
     skipped = [Skip("prepare", sid, why) for sid, why in result.get("failed", {}).items()]
     skipped += [Skip("prepare", path, why) for path, why in result.get("skipped", {}).items()]
     return BenchData(CategoryDataset(data_dir, category), kind, skipped)

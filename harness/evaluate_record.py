@@ -11,6 +11,7 @@ it; what was scored (folders, per-mesh files, skips, "scored N of M") is the fil
 Test ids are grouped by the category the manifest records (shapes without one form "all"); with
 several categories each gets its FID / KID and "all" covers every shape, as in the bench.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -88,8 +89,14 @@ def _keep(fs: FeatureSet, json_path: Path, name: str) -> FeatureFile:
     return FeatureFile(str(path.relative_to(json_path.parent)), sha1_file(path))
 
 
-def evaluation_file(cfg, protocol, dataset: CategoryDataset, sets: dict[str, ScoredSet], evaluation: dict[str, Any],
-                    json_path: Path | None) -> MetricsFile:
+def evaluation_file(
+    cfg,
+    protocol,
+    dataset: CategoryDataset,
+    sets: dict[str, ScoredSet],
+    evaluation: dict[str, Any],
+    json_path: Path | None,
+) -> MetricsFile:
     """The metrics file of an evaluation; with `json_path`, the feature rows are written beside it.
 
     Args:
@@ -118,13 +125,24 @@ def evaluation_file(cfg, protocol, dataset: CategoryDataset, sets: dict[str, Sco
             cats = {c: _fid_kid(s.result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
         lp = None
         if s.lpips is not None:
-            lp = Lpips(estimate(float(s.lpips.mean), s.lpips.interval), dict(s.lpips.per_mesh), s.lpips.samples,
-                       s.lpips.views, len(s.lpips.per_mesh))
+            lp = Lpips(
+                estimate(float(s.lpips.mean), s.lpips.interval),
+                dict(s.lpips.per_mesh),
+                s.lpips.samples,
+                s.lpips.views,
+                len(s.lpips.per_mesh),
+            )
             lpips_rec = s.lpips
             notes += [n for n in s.lpips.notes if n not in notes]
-        methods[name] = MethodResult(description=s.description, stages={}, knobs={}, categories=cats, lpips=lp,
-                                     features=_keep(s.result.fake, json_path, name) if json_path else None,
-                                     role=s.role)
+        methods[name] = MethodResult(
+            description=s.description,
+            stages={},
+            knobs={},
+            categories=cats,
+            lpips=lp,
+            features=_keep(s.result.fake, json_path, name) if json_path else None,
+            role=s.role,
+        )
         notes += [w for w in s.result.warnings if w not in notes]
         if any(fk.kid.value < 0 for fk in cats.values()) and NEGATIVE_KID_NOTE not in notes:
             notes.append(NEGATIVE_KID_NOTE)
@@ -135,17 +153,35 @@ def evaluation_file(cfg, protocol, dataset: CategoryDataset, sets: dict[str, Sco
     if lpips_rec is not None and not calibrated and LPIPS_RANDOM_NOTE not in notes:
         notes.append(LPIPS_RANDOM_NOTE)
     return MetricsFile(
-        schema_version=SCHEMA_VERSION, run_name=f"evaluate {evaluation.get('mode', '')}".strip(), created=utc_now(),
-        code=code_version(), protocol=ProtocolRecord(**protocol.to_json()),
-        weights=Weights(inception_sha1=first.weights_sha1, lpips_trunk=trunk, lpips_calibrated=calibrated,
-                        lpips_sha1=lpips_rec.trunk_sha256 if lpips_rec else None),
-        dataset=Dataset(kind=kind, root=str(Path(dataset.root).resolve()), checksum=dataset_checksum(dataset, scored),
-                        categories=cats_sorted, test_ids=test_ids, num_train=len(dataset.ids("train")),
-                        paper_comparable=kind == "shapenet" and len(cats_sorted) == 1 and cats_sorted[0] in PAPER_CATEGORIES,
-                        normalisation=dataset.normalisation),
+        schema_version=SCHEMA_VERSION,
+        run_name=f"evaluate {evaluation.get('mode', '')}".strip(),
+        created=utc_now(),
+        code=code_version(),
+        protocol=ProtocolRecord(**protocol.to_json()),
+        weights=Weights(
+            inception_sha1=first.weights_sha1,
+            lpips_trunk=trunk,
+            lpips_calibrated=calibrated,
+            lpips_sha1=lpips_rec.trunk_sha256 if lpips_rec else None,
+        ),
+        dataset=Dataset(
+            kind=kind,
+            root=str(Path(dataset.root).resolve()),
+            checksum=dataset_checksum(dataset, scored),
+            categories=cats_sorted,
+            test_ids=test_ids,
+            num_train=len(dataset.ids("train")),
+            paper_comparable=kind == "shapenet" and len(cats_sorted) == 1 and cats_sorted[0] in PAPER_CATEGORIES,
+            normalisation=dataset.normalisation,
+        ),
         seeds=Seeds(run=cfg.seed, bootstrap=seed, sample_rule=GIVEN_SAMPLES, camera_rule=protocol.camera_rule),
-        config=to_dict(cfg), config_hash=config_hash(cfg), methods=methods, notes=notes,
-        real_features=_keep(first.real, json_path, "real") if json_path else None, evaluation=evaluation)
+        config=to_dict(cfg),
+        config_hash=config_hash(cfg),
+        methods=methods,
+        notes=notes,
+        real_features=_keep(first.real, json_path, "real") if json_path else None,
+        evaluation=evaluation,
+    )
 
 
 def write_evaluation(m: MetricsFile, json_path: Path) -> Path:

@@ -3,7 +3,8 @@
 A sample set is one method at one setting of its sampling knobs: `pointuv`, `pvd-tex`, ...,
 and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is the `pointuv`
 set itself); the reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise)
-are sample sets too, made without a network. Methods in `bench.lpips_methods` get `eval.lpips_samples` textures per shape;
+are sample sets too, made without a network. Methods in `bench.lpips_methods` get
+`eval.lpips_samples` textures per shape;
 FID / KID use the first `bench.samples_per_shape`. The config is resolved (`pointuv.methods.registry.resolve_bench`:
 both lists set). `check_config` refuses a plan that cannot
 finish before any of it runs. `sampling_config` is what a set's textures depend on beyond its
@@ -16,18 +17,19 @@ none has; `METHOD:STAGE=PATH` is checked against that method's stage and config 
 with the differences. Either way the checkpoint stands for its stage key, so variants that
 share the stage (equal `Method.stage_key`) share it, as they share a trained stage.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from harness.runner import BenchError
-from pointuv.config import Config
-from pointuv.methods.registry import METHODS
 from eval.calibration import REFERENCE_ROWS
 from eval.features import resolve_inception_weights
+from harness.runner import BenchError
+from pointuv.config import Config
 from pointuv.io import sha1_file
+from pointuv.methods.registry import METHODS
 from pointuv.stages.sampling import coarse_sampling, fine_sampling
 from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
 
@@ -114,13 +116,17 @@ def check_config(cfg: Config, protocol) -> None:
         except LPIPSWeightsError as e:
             raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
     if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:
-        if cfg.eval.paired_cameras is None:   # the named protocol's own choice, not a setting
-            raise BenchError(f"protocol {protocol.name} draws real and generated cameras independently, with "
-                             "bench.samples_per_shape > 1: LPIPS needs every sample of a mesh rendered with the "
-                             "same views; use bench.samples_per_shape=1 (their evaluation renders one sample per "
-                             "mesh) or empty bench.lpips_methods")
-        raise BenchError("eval.paired_cameras=false with bench.samples_per_shape > 1: LPIPS needs every sample "
-                         "of a mesh rendered with the same views; use samples_per_shape=1 or paired cameras")
+        if cfg.eval.paired_cameras is None:  # the named protocol's own choice, not a setting
+            raise BenchError(
+                f"protocol {protocol.name} draws real and generated cameras independently, with "
+                "bench.samples_per_shape > 1: LPIPS needs every sample of a mesh rendered with the "
+                "same views; use bench.samples_per_shape=1 (their evaluation renders one sample per "
+                "mesh) or empty bench.lpips_methods"
+            )
+        raise BenchError(
+            "eval.paired_cameras=false with bench.samples_per_shape > 1: LPIPS needs every sample "
+            "of a mesh rendered with the same views; use samples_per_shape=1 or paired cameras"
+        )
 
 
 def sampling_config(method) -> dict[str, Any]:
@@ -128,8 +134,10 @@ def sampling_config(method) -> dict[str, Any]:
     and fine samplers' semantics (`pointuv.stages.sampling.coarse_sampling` / `fine_sampling`) and
     both stages' `diffusion.sample_steps`, at the method's own (variant) config."""
     c, f = method.cfg.coarse, method.cfg.fine
-    return {"coarse": {**asdict(coarse_sampling(c)), "sample_steps": int(c.diffusion.sample_steps)},
-            "fine": {**asdict(fine_sampling(f)), "sample_steps": int(f.diffusion.sample_steps)}}
+    return {
+        "coarse": {**asdict(coarse_sampling(c)), "sample_steps": int(c.diffusion.sample_steps)},
+        "fine": {**asdict(fine_sampling(f)), "sample_steps": int(f.diffusion.sample_steps)},
+    }
 
 
 @dataclass(frozen=True)
@@ -148,15 +156,19 @@ class GivenCheckpoint:
 
 
 def parse_checkpoint_option(value: str) -> tuple[str | None, str, Path]:
-    """"[METHOD:]STAGE=PATH" -> (method or None, stage, path)."""
+    """ "[METHOD:]STAGE=PATH" -> (method or None, stage, path)."""
     head, sep, path = value.partition("=")
     method, colon, stage = head.rpartition(":")
     if not sep or not path or not stage:
-        raise BenchError(f"--checkpoint {value!r}: expected [METHOD:]STAGE=PATH, e.g. coarse=ckpt.pt or pointuv:fine=ckpt.pt")
+        raise BenchError(
+            f"--checkpoint {value!r}: expected [METHOD:]STAGE=PATH, e.g. coarse=ckpt.pt or pointuv:fine=ckpt.pt"
+        )
     return (method if colon else None), stage, Path(path)
 
 
-def given_checkpoints(cfg: Config, get_method: Callable[[str], Any], values: Sequence[str]) -> dict[str, GivenCheckpoint]:
+def given_checkpoints(
+    cfg: Config, get_method: Callable[[str], Any], values: Sequence[str]
+) -> dict[str, GivenCheckpoint]:
     """--checkpoint values -> {stage key: GivenCheckpoint} (rules in the module docstring).
 
     Raises:
@@ -175,10 +187,14 @@ def given_checkpoints(cfg: Config, get_method: Callable[[str], Any], values: Seq
         state = load_checkpoint(path)
         if method is not None:
             if method not in cfg.bench.methods:
-                raise BenchError(f"--checkpoint {value}: method {method!r} is not in bench.methods ({', '.join(cfg.bench.methods)})")
+                raise BenchError(
+                    f"--checkpoint {value}: method {method!r} is not in bench.methods ({', '.join(cfg.bench.methods)})"
+                )
             m = get_method(method)
             if stage not in m.stages():
-                raise BenchError(f"--checkpoint {value}: method {method!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
+                raise BenchError(
+                    f"--checkpoint {value}: method {method!r} has no stage {stage!r} (stages: {', '.join(m.stages())})"
+                )
             check_stage(state, m, stage, path, strict_config=True)
             key = m.stage_key(stage)
         else:
@@ -189,18 +205,23 @@ def given_checkpoints(cfg: Config, get_method: Callable[[str], Any], values: Seq
                 if stage in m.stages():
                     try:
                         check_stage(state, m, stage, path, strict_config=True)
-                        break                          # fits at least one bench method
+                        break  # fits at least one bench method
                     except CheckpointError as e:
                         reasons.append(f"{name}: {str(e).split(': ', 1)[-1]}")
             else:
-                raise BenchError(f"--checkpoint {value}: fits the stage {stage!r} of none of bench.methods "
-                                 f"({', '.join(cfg.bench.methods)}); " + (" | ".join(reasons) or f"none has a stage {stage!r}"))
-        users = tuple(n for n in cfg.bench.methods
-                      if any(get_method(n).stage_key(st) == key for st in get_method(n).stages()))
+                raise BenchError(
+                    f"--checkpoint {value}: fits the stage {stage!r} of none of bench.methods "
+                    f"({', '.join(cfg.bench.methods)}); " + (" | ".join(reasons) or f"none has a stage {stage!r}")
+                )
+        users = tuple(
+            n for n in cfg.bench.methods if any(get_method(n).stage_key(st) == key for st in get_method(n).stages())
+        )
         sha1 = sha1_file(path)
         if key in out and out[key].sha1 != sha1:
-            raise BenchError(f"--checkpoint {value} and --checkpoint {out[key].option}: two different checkpoints "
-                             f"for stage {key} (used by {', '.join(users)})")
+            raise BenchError(
+                f"--checkpoint {value} and --checkpoint {out[key].option}: two different checkpoints "
+                f"for stage {key} (used by {', '.join(users)})"
+            )
         out[key] = GivenCheckpoint(path, sha1, value, users)
     return out
 
@@ -215,19 +236,22 @@ def stage_plan(cfg: Config, get_method: Callable[[str], Any]) -> dict[str, str]:
     return keys
 
 
-def describe_plan(cfg: Config, get_method: Callable[[str], Any],
-                  given: dict[str, GivenCheckpoint] | None = None) -> list[str]:
+def describe_plan(
+    cfg: Config, get_method: Callable[[str], Any], given: dict[str, GivenCheckpoint] | None = None
+) -> list[str]:
     """The `--dry-run` lines: stages to train (and those given a checkpoint), sample sets, reference
     rows, t_c sweep."""
     given = given or {}
     keys = {k: v for k, v in stage_plan(cfg, get_method).items() if k not in given}
     sets, sweep = plan_sample_sets(cfg, get_method)
     calib = calibration_sets(cfg)
-    return [f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
-            *([f"# {len(given)} stages given: " + ", ".join(f"{k} = {g.path}" for k, g in given.items())] if given else []),
-            f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
-            f"# {len(calib)} reference rows: " + ", ".join(f"{s.name} x{s.samples}" for s in calib),
-            f"# t_c sweep: {[t for t, _ in sweep]}"]
+    return [
+        f"# {len(keys)} stages to train: " + ", ".join(f"{k} ({v})" for k, v in keys.items()),
+        *([f"# {len(given)} stages given: " + ", ".join(f"{k} = {g.path}" for k, g in given.items())] if given else []),
+        f"# {len(sets)} sample sets: " + ", ".join(f"{s.name} x{s.samples}" for s in sets),
+        f"# {len(calib)} reference rows: " + ", ".join(f"{s.name} x{s.samples}" for s in calib),
+        f"# t_c sweep: {[t for t, _ in sweep]}",
+    ]
 
 
 def round_robin(test_ids: dict[str, list[str]], n: int) -> list[str]:

@@ -7,6 +7,7 @@ checksums), the seeds record (the rules seeds derive by), the run's notes, and t
 `MetricsFile` assembled from them and the measured method rows (`harness.bench.Bench` measures;
 these functions only write down).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -41,9 +42,16 @@ def dataset_record(data: BenchData, test_ids: dict[str, list[str]]) -> Dataset:
     ds = data.dataset
     cats = sorted(test_ids)
     comparable = data.kind == "shapenet" and len(cats) == 1 and cats[0] in PAPER_CATEGORIES
-    return Dataset(kind=data.kind, root=str(Path(ds.root).resolve()), checksum=dataset_checksum(ds, flat_ids(test_ids)),
-                   categories=cats, test_ids=test_ids, num_train=len(ds.ids("train")), paper_comparable=comparable,
-                   normalisation=ds.normalisation)
+    return Dataset(
+        kind=data.kind,
+        root=str(Path(ds.root).resolve()),
+        checksum=dataset_checksum(ds, flat_ids(test_ids)),
+        categories=cats,
+        test_ids=test_ids,
+        num_train=len(ds.ids("train")),
+        paper_comparable=comparable,
+        normalisation=ds.normalisation,
+    )
 
 
 def protocol_record(protocol) -> ProtocolRecord:
@@ -60,8 +68,9 @@ def weights_record(cfg: Config, inception: str, lpips_trunk: LpipsTrunk | None) 
 
 def seeds_record(cfg: Config, protocol) -> Seeds:
     """The run and bootstrap seeds and the rules per-sample and per-view seeds derive by."""
-    return Seeds(run=cfg.seed, bootstrap=cfg.eval.bootstrap_seed, sample_rule=SAMPLE_RULE,
-                 camera_rule=protocol.camera_rule)
+    return Seeds(
+        run=cfg.seed, bootstrap=cfg.eval.bootstrap_seed, sample_rule=SAMPLE_RULE, camera_rule=protocol.camera_rule
+    )
 
 
 def run_notes(data: BenchData) -> list[str]:
@@ -69,21 +78,34 @@ def run_notes(data: BenchData) -> list[str]:
     shapes changed since preparation)."""
     notes = []
     if data.kind == "toy":
-        notes.append("toy run: one model per method trained on all toy categories; FID / KID per category over "
-                     "that category's test shapes, and over all test shapes ('all')")
+        notes.append(
+            "toy run: one model per method trained on all toy categories; FID / KID per category over "
+            "that category's test shapes, and over all test shapes ('all')"
+        )
     edited = sorted(data.dataset.content_index.edited)
     if edited:
         root = Path(data.dataset.root).resolve()
         names = [str(Path(d).relative_to(root)) if Path(d).is_relative_to(root) else d for d in edited]
-        notes.append(f"{len(edited)} prepared shape(s) changed after preparation (their files differ from the "
-                     f"content their meta.json records), measured as they are now: {', '.join(names[:5])}"
-                     + (", ..." if len(names) > 5 else ""))
+        notes.append(
+            f"{len(edited)} prepared shape(s) changed after preparation (their files differ from the "
+            f"content their meta.json records), measured as they are now: {', '.join(names[:5])}"
+            + (", ..." if len(names) > 5 else "")
+        )
     return notes
 
 
-def metrics_file(cfg: Config, protocol, data: BenchData, methods: dict[str, MethodResult],
-                 test_ids: dict[str, list[str]], sweep: Sweep | None, art: Artifacts, weights: Weights,
-                 real_features: FeatureFile, eval_warnings: set[str]) -> MetricsFile:
+def metrics_file(
+    cfg: Config,
+    protocol,
+    data: BenchData,
+    methods: dict[str, MethodResult],
+    test_ids: dict[str, list[str]],
+    sweep: Sweep | None,
+    art: Artifacts,
+    weights: Weights,
+    real_features: FeatureFile,
+    eval_warnings: set[str],
+) -> MetricsFile:
     """The whole metrics file of a run (timings empty: the bench fills them after the metrics stage).
 
     Args:
@@ -93,8 +115,21 @@ def metrics_file(cfg: Config, protocol, data: BenchData, methods: dict[str, Meth
     """
     notes = run_notes(data) + ([LPIPS_RANDOM_NOTE] if not weights.lpips_calibrated else []) + sorted(eval_warnings)
     return MetricsFile(
-        schema_version=SCHEMA_VERSION, run_name=cfg.name, created=utc_now(), code=code_version(),
-        protocol=protocol_record(protocol), weights=weights, dataset=dataset_record(data, test_ids),
-        seeds=seeds_record(cfg, protocol), config=to_dict(cfg), config_hash=config_hash(cfg), methods=methods,
-        t_c_sweep=sweep, artifacts=art, timings={}, skipped=list(data.skipped), notes=notes,
-        real_features=real_features)
+        schema_version=SCHEMA_VERSION,
+        run_name=cfg.name,
+        created=utc_now(),
+        code=code_version(),
+        protocol=protocol_record(protocol),
+        weights=weights,
+        dataset=dataset_record(data, test_ids),
+        seeds=seeds_record(cfg, protocol),
+        config=to_dict(cfg),
+        config_hash=config_hash(cfg),
+        methods=methods,
+        t_c_sweep=sweep,
+        artifacts=art,
+        timings={},
+        skipped=list(data.skipped),
+        notes=notes,
+        real_features=real_features,
+    )

@@ -48,6 +48,7 @@ the unpaired fallback, the diagnostics' rows (with their shared level) and both 
 (a checkpoint, a measured file) are stated here, row by row; the JUnit writer lives apart
 (`harness.regress_junit`).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,8 +67,12 @@ from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
-DIRECTION = {"fid": +1, "kid": +1, "lpips": -1,
-             **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()}}
+DIRECTION = {
+    "fid": +1,
+    "kid": +1,
+    "lpips": -1,
+    **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()},
+}
 GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
 DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *GATED_DIAGNOSTICS])
 RULES = ("bootstrap", "sign-flip")
@@ -110,14 +115,20 @@ class Tolerance:
 
     @classmethod
     def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
-        return cls(abs_fid=bench_cfg.tolerance_abs_fid, abs_kid=bench_cfg.tolerance_abs_kid,
-                   abs_lpips=bench_cfg.tolerance_abs_lpips, abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
-                   abs_part_colour=bench_cfg.tolerance_abs_part_colour,
-                   abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
-                   abs_style_match=bench_cfg.tolerance_abs_style_match, abs_prdc=bench_cfg.tolerance_abs_prdc,
-                   level=bench_cfg.gate_level,
-                   n_boot=bench_cfg.gate_bootstrap, seed=int(seed),
-                   sigma=bench_cfg.tolerance_sigma if sigma is None else sigma)
+        return cls(
+            abs_fid=bench_cfg.tolerance_abs_fid,
+            abs_kid=bench_cfg.tolerance_abs_kid,
+            abs_lpips=bench_cfg.tolerance_abs_lpips,
+            abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
+            abs_part_colour=bench_cfg.tolerance_abs_part_colour,
+            abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
+            abs_style_match=bench_cfg.tolerance_abs_style_match,
+            abs_prdc=bench_cfg.tolerance_abs_prdc,
+            level=bench_cfg.gate_level,
+            n_boot=bench_cfg.gate_bootstrap,
+            seed=int(seed),
+            sigma=bench_cfg.tolerance_sigma if sigma is None else sigma,
+        )
 
 
 @dataclass(frozen=True)
@@ -130,14 +141,14 @@ class GateRow:
         level: confidence of the paired bound.
     """
 
-    category: str                    # category name, "all", or "-" for LPIPS and the diagnostics
-    metric: str                      # "fid" | "kid" | "lpips" | a diagnostic (`eval.diagnostics.DIAGNOSTICS`)
+    category: str  # category name, "all", or "-" for LPIPS and the diagnostics
+    metric: str  # "fid" | "kid" | "lpips" | a diagnostic (`eval.diagnostics.DIAGNOSTICS`)
     baseline: Estimate
-    candidate: Estimate | None       # None: the candidate did not produce it
+    candidate: Estimate | None  # None: the candidate did not produce it
     allowed: float
     delta: Delta | None = None
     level: float = 0.95
-    p_value: float | None = None     # sign-flip rule: p of "worse beyond `allowed`" (None: bootstrap rule)
+    p_value: float | None = None  # sign-flip rule: p of "worse beyond `allowed`" (None: bootstrap rule)
 
     @property
     def paired(self) -> bool:
@@ -172,11 +183,15 @@ class GateRow:
         return self.bound > self.allowed
 
 
-def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
-            metrics: Iterable[str] = ("fid", "kid", "lpips"),
-            deltas: dict[tuple[str, str], Delta | None] | None = None,
-            p_values: dict[tuple[str, str], float] | None = None,
-            diagnostics: dict[str, tuple[Delta | None, float | None]] | None = None) -> list[GateRow]:
+def compare(
+    baseline: MethodResult,
+    candidate: MethodResult,
+    tol: Tolerance,
+    metrics: Iterable[str] = ("fid", "kid", "lpips"),
+    deltas: dict[tuple[str, str], Delta | None] | None = None,
+    p_values: dict[tuple[str, str], float] | None = None,
+    diagnostics: dict[str, tuple[Delta | None, float | None]] | None = None,
+) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
 
     Args:
@@ -209,6 +224,7 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     if "lpips" in metrics and baseline.lpips is not None:
         c = candidate.lpips.mean if candidate.lpips is not None else None
         rows.append(row("-", "lpips", baseline.lpips.mean, c))
+
     def of(res: MethodResult, k: str):
         rec = res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
         return rec.value if rec is not None else None
@@ -219,8 +235,11 @@ def compare(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
     for k in names:
         c = of(candidate, k)
         d, p = (diagnostics or {}).get(k, (None, None)) if c is not None else (None, None)
-        rows.append(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k),
-                            d, level, p))
+        rows.append(
+            GateRow(
+                "-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k), d, level, p
+            )
+        )
     return rows
 
 
@@ -234,13 +253,15 @@ def set_metric_tests(real, fake, base_fake, ids: list[str], tol: Tolerance) -> d
 
     r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
     # A = baseline, B = candidate: Delta = baseline - candidate, positive when the candidate is worse
-    tests = sign_flip_prdc(r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot,
-                           seed=tol.seed)
+    tests = sign_flip_prdc(
+        r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot, seed=tol.seed
+    )
     return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in SET_METRICS}
 
 
-def diagnostic_tests(baseline: MethodResult, candidate: MethodResult, tol: Tolerance,
-                     names: Iterable[str] = tuple(DIAGNOSTICS)) -> dict[str, tuple[Delta | None, float | None]]:
+def diagnostic_tests(
+    baseline: MethodResult, candidate: MethodResult, tol: Tolerance, names: Iterable[str] = tuple(DIAGNOSTICS)
+) -> dict[str, tuple[Delta | None, float | None]]:
     """name -> (paired candidate - baseline Delta, sign-flip p of "worse beyond the margin") of
     each diagnostic both define on at least 2 common meshes (meshes where either value is not
     defined are left out); (None, None) otherwise."""
@@ -251,8 +272,9 @@ def diagnostic_tests(baseline: MethodResult, candidate: MethodResult, tol: Toler
         b, c = baseline.diagnostics.get(k), candidate.diagnostics.get(k)
         if b is None or c is None:
             continue
-        ids = sorted(i for i in set(b.per_shape) & set(c.per_shape)
-                     if b.per_shape[i] is not None and c.per_shape[i] is not None)
+        ids = sorted(
+            i for i in set(b.per_shape) & set(c.per_shape) if b.per_shape[i] is not None and c.per_shape[i] is not None
+        )
         if len(ids) < 2:
             out[k] = (None, None)
             continue
@@ -273,22 +295,37 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
 
     out = []
     for r in rows:
-        scale, label, digits = ((KID_SCALE, "KID x1e2", 3) if r.metric == "kid" else
-                                (1.0, f"{LABELS[r.metric]} (diagnostic)", 4) if r.diagnostic else (1.0, r.metric.upper(), 3))
+        scale, label, digits = (
+            (KID_SCALE, "KID x1e2", 3)
+            if r.metric == "kid"
+            else (1.0, f"{LABELS[r.metric]} (diagnostic)", 4)
+            if r.diagnostic
+            else (1.0, r.metric.upper(), 3)
+        )
         bound = r.bound
-        out.append({
-            "category": r.category, "metric": label,
-            "baseline": fmt(r.baseline, scale, digits),
-            "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
-            "cand - base [95% CI]": (fmt_delta(r.delta, scale, digits) if r.paired else
-                                     f"{r.candidate.value - r.baseline.value:+.{digits}f} (permutation)"
-                                     if r.p_value is not None and r.candidate is not None else "unpaired"),
-            "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
-            "allowed": f"{r.allowed * scale:.{digits}f}",
-            **({"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
-               if any(x.p_value is not None for x in rows) else {}),
-            "verdict": "WORSE" if r.worse else "ok",
-        })
+        out.append(
+            {
+                "category": r.category,
+                "metric": label,
+                "baseline": fmt(r.baseline, scale, digits),
+                "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
+                "cand - base [95% CI]": (
+                    fmt_delta(r.delta, scale, digits)
+                    if r.paired
+                    else f"{r.candidate.value - r.baseline.value:+.{digits}f} (permutation)"
+                    if r.p_value is not None and r.candidate is not None
+                    else "unpaired"
+                ),
+                "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
+                "allowed": f"{r.allowed * scale:.{digits}f}",
+                **(
+                    {"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
+                    if any(x.p_value is not None for x in rows)
+                    else {}
+                ),
+                "verdict": "WORSE" if r.worse else "ok",
+            }
+        )
     return pd.DataFrame(out)
 
 
@@ -308,8 +345,10 @@ def check_comparable(baseline: MetricsFile, protocol_name: str, protocol_checksu
 
 def method_entry(baseline: MetricsFile, method: str, where: str) -> MethodResult:
     if method not in baseline.methods:
-        raise RegressError(f"{where}: the baseline has no entry for method {method!r} "
-                           f"(it has: {', '.join(baseline.methods) or 'none'})")
+        raise RegressError(
+            f"{where}: the baseline has no entry for method {method!r} "
+            f"(it has: {', '.join(baseline.methods) or 'none'})"
+        )
     return baseline.methods[method]
 
 
@@ -321,7 +360,7 @@ class Verdict:
     """The gate's outcome for one method."""
 
     method: str
-    baseline: str                    # where the baseline came from
+    baseline: str  # where the baseline came from
     protocol: str
     rows: list[GateRow]
     candidate: MethodResult
@@ -343,37 +382,60 @@ class Verdict:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
         unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
-        rule = (f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
-                f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
-                if any(r.p_value is not None for r in self.rows) else
-                f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
-                f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin")
-        head = [f"regress {self.method} against {self.baseline}",
-                f"protocol {self.protocol}; worse when {rule} (FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})"]
+        rule = (
+            f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
+            f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
+            if any(r.p_value is not None for r in self.rows)
+            else f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
+            f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin"
+        )
+        head = [
+            f"regress {self.method} against {self.baseline}",
+            f"protocol {self.protocol}; worse when {rule} "
+            f"(FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})",
+        ]
         diag = [r for r in self.rows if r.diagnostic]
         if diag:
-            head.append(f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
-                        f"p < {1 - diag[0].level:.3g} (1 - level shared by the {len(diag)} rows) that they are worse beyond "
-                        "the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")")
+            head.append(
+                f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
+                f"p < {1 - diag[0].level:.3g} (1 - level shared by the {len(diag)} rows) that they are worse beyond "
+                "the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")"
+            )
         if unpaired:
-            head.append(f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): "
-                        + ", ".join(unpaired))
-        blind = [f"{r.category} {r.metric} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})" for r in self.rows
-                 if r.p_value is not None and (n := self._meshes(r.category)) is not None
-                 and sign_flip_floor(n, t.n_boot) >= 1.0 - t.level]
+            head.append(
+                f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): " + ", ".join(unpaired)
+            )
+        blind = [
+            f"{r.category} {r.metric} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})"
+            for r in self.rows
+            if r.p_value is not None
+            and (n := self._meshes(r.category)) is not None
+            and sign_flip_floor(n, t.n_boot) >= 1.0 - t.level
+        ]
         if blind:
-            head.append("cannot be flagged at this N (the smallest p the swap patterns allow is not below "
-                        f"{1 - t.level:.2g}): " + ", ".join(blind))
-        blind_diag = [f"{LABELS[r.metric]} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})" for r in diag
-                      if r.p_value is not None and (n := self._diagnostic_meshes(r.metric)) is not None
-                      and sign_flip_floor(n, t.n_boot) >= 1.0 - r.level]
+            head.append(
+                "cannot be flagged at this N (the smallest p the swap patterns allow is not below "
+                f"{1 - t.level:.2g}): " + ", ".join(blind)
+            )
+        blind_diag = [
+            f"{LABELS[r.metric]} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})"
+            for r in diag
+            if r.p_value is not None
+            and (n := self._diagnostic_meshes(r.metric)) is not None
+            and sign_flip_floor(n, t.n_boot) >= 1.0 - r.level
+        ]
         if blind_diag:
-            head.append(f"diagnostics that cannot be flagged at this N (p never below {1 - diag[0].level:.3g}): "
-                        + ", ".join(blind_diag))
+            head.append(
+                f"diagnostics that cannot be flagged at this N (p never below {1 - diag[0].level:.3g}): "
+                + ", ".join(blind_diag)
+            )
         table = gate_table(self.rows).to_string(index=False)
-        tail = (f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
-                f"({', '.join(f'{r.category} {r.metric}' for r in worse)})" if worse
-                else f"ok: no metric worse than the baseline beyond tolerance ({len(self.rows)} checked)")
+        tail = (
+            f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
+            f"({', '.join(f'{r.category} {r.metric}' for r in worse)})"
+            if worse
+            else f"ok: no metric worse than the baseline beyond tolerance ({len(self.rows)} checked)"
+        )
         return "\n".join(head + [table, tail])
 
 
@@ -388,16 +450,20 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
         extra = sorted(set(spec) - set(stages))
         missing = [st for st in stages if st not in spec]
         if extra or missing:
-            raise RegressError(f"method {method.variant!r} has stages {', '.join(stages)}; "
-                               + (f"unknown: {', '.join(extra)}; " if extra else "")
-                               + (f"no checkpoint given for: {', '.join(missing)}" if missing else ""))
+            raise RegressError(
+                f"method {method.variant!r} has stages {', '.join(stages)}; "
+                + (f"unknown: {', '.join(extra)}; " if extra else "")
+                + (f"no checkpoint given for: {', '.join(missing)}" if missing else "")
+            )
         paths = {st: Path(p) for st, p in spec.items()}
     else:
         root = Path(spec)
         if root.is_file() or (root / CHECKPOINT_FILE).is_file():
             if len(stages) != 1:
-                raise RegressError(f"{root}: one checkpoint given, but method {method.variant!r} has stages "
-                                   f"{', '.join(stages)}; pass the run folder or STAGE=PATH for each stage")
+                raise RegressError(
+                    f"{root}: one checkpoint given, but method {method.variant!r} has stages "
+                    f"{', '.join(stages)}; pass the run folder or STAGE=PATH for each stage"
+                )
             paths = {stages[0]: root}
         elif root.is_dir():
             train = root / "train" if (root / "train").is_dir() else root
@@ -409,13 +475,21 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
         p = p / CHECKPOINT_FILE if p.is_dir() else p
         if not p.is_file():
             raise FileNotFoundError(f"{p}: checkpoint for stage {st!r} not found")
-        out[st] = p.resolve()          # absolute: the bench resolves relative paths against --work
+        out[st] = p.resolve()  # absolute: the bench resolves relative paths against --work
     return out
 
 
-def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[str], cfg, work: Path,
-                        data: Path | None = None, metrics: Iterable[str] = ("fid", "kid", "lpips"),
-                        progress: bool = True, where: str = "baseline"):
+def evaluate_checkpoint(
+    baseline: MetricsFile,
+    method: str,
+    checkpoints: list[str],
+    cfg,
+    work: Path,
+    data: Path | None = None,
+    metrics: Iterable[str] = ("fid", "kid", "lpips"),
+    progress: bool = True,
+    where: str = "baseline",
+):
     """Sample, render and measure `method` with the given checkpoints exactly as the baseline was
     measured: same protocol, test shapes, seeds, sampling knobs and bootstrap.
 
@@ -426,35 +500,41 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
         RegressError: other protocol, dataset or test shapes than the baseline; the method
             missing from the baseline.
     """
+    from eval.protocol import protocol_from_config
     from harness.bench import Bench, BenchOptions
     from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
     from harness.plan import SampleSet
-    from eval.protocol import protocol_from_config
 
     entry = method_entry(baseline, method, where)
     protocol = protocol_from_config(cfg.eval)
     check_comparable(baseline, protocol.label, protocol.checksum, where)
     if cfg.seed != baseline.seeds.run or cfg.eval.bootstrap_seed != baseline.seeds.bootstrap:
-        raise RegressError(f"{where}: measured with seed {baseline.seeds.run} / bootstrap seed {baseline.seeds.bootstrap}, "
-                           f"the config gives {cfg.seed} / {cfg.eval.bootstrap_seed}")
+        raise RegressError(
+            f"{where}: measured with seed {baseline.seeds.run} / bootstrap seed {baseline.seeds.bootstrap}, "
+            f"the config gives {cfg.seed} / {cfg.eval.bootstrap_seed}"
+        )
     opts = BenchOptions(out=work, data=data, progress=progress, quiet=not progress)
     category = None if cfg.category in ("", "all") else cfg.category
     root = Path(data) if data is not None else Path(baseline.dataset.root)
     if (root / "manifest.json").is_file():
         bench = Bench(cfg, opts, BenchData(CategoryDataset(root, category), baseline.dataset.kind))
     elif data is None and baseline.dataset.kind == "toy":
-        bench = Bench.prepare(cfg, opts)          # the toy set is deterministic: rebuild it under --work
+        bench = Bench.prepare(cfg, opts)  # the toy set is deterministic: rebuild it under --work
     else:
         raise RegressError(f"{where}: the baseline's dataset {root} is not a prepared dataset here; pass --data")
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     missing = [i for i in ids if i not in bench.dataset]
     if missing:
-        raise RegressError(f"{bench.dataset.root}: lacks {len(missing)} of the baseline's test shapes "
-                           f"(e.g. {missing[0]}); pass the baseline's dataset with --data")
+        raise RegressError(
+            f"{bench.dataset.root}: lacks {len(missing)} of the baseline's test shapes "
+            f"(e.g. {missing[0]}); pass the baseline's dataset with --data"
+        )
     checksum = dataset_checksum(bench.dataset, ids)
     if checksum != baseline.dataset.checksum:
-        raise RegressError(f"{bench.dataset.root}: the test shapes were prepared from other sources or settings "
-                           f"(checksum {checksum}, baseline {baseline.dataset.checksum}); numbers would not be comparable")
+        raise RegressError(
+            f"{bench.dataset.root}: the test shapes were prepared from other sources or settings "
+            f"(checksum {checksum}, baseline {baseline.dataset.checksum}); numbers would not be comparable"
+        )
     m = bench.method(method)
     paths = resolve_checkpoints(m, checkpoints)
     want_lpips = "lpips" in metrics and entry.lpips is not None
@@ -480,34 +560,66 @@ def evaluate_checkpoint(baseline: MetricsFile, method: str, checkpoints: list[st
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "regress", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "regress",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="regression gate: evaluate a checkpoint under a baseline's protocol (exit 1 = worse, 2 = error)",
-        description=__doc__.split("\n\n")[0])
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--baseline", type=Path, required=True, help="baseline metrics.json (or its folder)")
     p.add_argument("--method", required=True, help="registry name of the method the checkpoint belongs to")
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--checkpoint", nargs="+", metavar="CKPT",
-                      help="a run folder (stages found by key), a checkpoint file (single-stage methods), "
-                           "or STAGE=PATH for each stage")
-    what.add_argument("--candidate", type=Path, default=None,
-                      help="an already measured candidate instead: a metrics file of `pointuv evaluate --json` or a "
-                           "bench run, gated paired against the baseline (same protocol and test shapes)")
-    p.add_argument("--config", type=Path, default=None,
-                   help="config the checkpoint was trained with; None = the baseline's resolved config")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. bench.tolerance_sigma=2")
-    p.add_argument("--data", type=Path, default=None,
-                   help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)")
+    what.add_argument(
+        "--checkpoint",
+        nargs="+",
+        metavar="CKPT",
+        help="a run folder (stages found by key), a checkpoint file (single-stage methods), "
+        "or STAGE=PATH for each stage",
+    )
+    what.add_argument(
+        "--candidate",
+        type=Path,
+        default=None,
+        help="an already measured candidate instead: a metrics file of `pointuv evaluate --json` or a "
+        "bench run, gated paired against the baseline (same protocol and test shapes)",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="config the checkpoint was trained with; None = the baseline's resolved config",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. bench.tolerance_sigma=2",
+    )
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)",
+    )
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
     p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
-    p.add_argument("--rule", choices=RULES, default="sign-flip",
-                   help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
-                        "control), or the paired bootstrap's one-sided bound (docs/regression-gate.md)")
+    p.add_argument(
+        "--rule",
+        choices=RULES,
+        default="sign-flip",
+        help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
+        "control), or the paired bootstrap's one-sided bound (docs/regression-gate.md)",
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
-    p.add_argument("--junit", type=Path, default=None,
-                   help="also write the decision as JUnit XML (one test case per category and metric; an error "
-                        "that stops the gate is one erroring case), for CI systems to show per metric")
+    p.add_argument(
+        "--junit",
+        type=Path,
+        default=None,
+        help="also write the decision as JUnit XML (one test case per category and metric; an error "
+        "that stops the gate is one erroring case), for CI systems to show per metric",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -516,9 +628,8 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
     import traceback
 
-    from harness.runner import bench_folder
-
     from harness.regress_junit import write_junit, write_junit_error
+    from harness.runner import bench_folder
 
     junit = getattr(args, "junit", None)
     try:
@@ -533,7 +644,7 @@ def run(args: argparse.Namespace) -> int:
         if junit is not None:
             write_junit_error(junit, args.method, str(e))
         return 2
-    except Exception as e:            # an unexpected failure must not read as "worse" (exit 1)
+    except Exception as e:  # an unexpected failure must not read as "worse" (exit 1)
         traceback.print_exc()
         print("pointuv regress: error: evaluation failed (traceback above)", file=sys.stderr)
         if junit is not None:
@@ -551,9 +662,9 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
     paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
     `harness.compare.check_paired`); its kept feature rows give the paired Delta and the
     sign-flip p-values exactly as for a checkpoint the gate samples itself."""
-    from pointuv.config import Config, from_dict, merge, parse_override
     from eval.schema import load_metrics
     from harness.compare import check_paired, kept_rows
+    from pointuv.config import Config, from_dict, merge, parse_override
 
     where, cwhere = str(args.baseline), str(args.candidate)
     baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
@@ -577,10 +688,13 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
         deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
         base_rows = kept_rows(args.baseline, baseline, args.method)
         if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
-            p_values = sign_flip_p_values(real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec)
+            p_values = sign_flip_p_values(
+                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec
+            )
     rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
-    return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows,
-                   candidate, tol)
+    return Verdict(
+        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
+    )
 
 
 def regress(args: argparse.Namespace) -> Verdict:
@@ -601,16 +715,31 @@ def regress(args: argparse.Namespace) -> Verdict:
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    candidate, real, fake = evaluate_checkpoint(baseline, args.method, args.checkpoint, cfg, Path(args.work), args.data,
-                                                metrics, progress=not args.quiet, where=where)
+    candidate, real, fake = evaluate_checkpoint(
+        baseline,
+        args.method,
+        args.checkpoint,
+        cfg,
+        Path(args.work),
+        args.data,
+        metrics,
+        progress=not args.quiet,
+        where=where,
+    )
     tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
     p_values = None
     if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
         from harness.compare import kept_rows
 
-        p_values = sign_flip_p_values(real, fake, kept_rows(args.baseline, baseline, args.method)[1],
-                                      baseline.dataset.test_ids, tol, baseline.protocol.spec)
+        p_values = sign_flip_p_values(
+            real,
+            fake,
+            kept_rows(args.baseline, baseline, args.method)[1],
+            baseline.dataset.test_ids,
+            tol,
+            baseline.protocol.spec,
+        )
     diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
     if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
         from harness.compare import kept_rows
@@ -621,23 +750,34 @@ def regress(args: argparse.Namespace) -> Verdict:
             diag.update(set_metric_tests(real, fake, kept[1], ids, tol))
     rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     if args.out is not None:
-        from pointuv.io import atomic_write_json
         import dataclasses
 
-        atomic_write_json(args.out, {"method": args.method, "baseline": where, "candidate": dataclasses.asdict(candidate),
-                                     "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
-                                     "worse": [f"{r.category} {r.metric}" for r in rows if r.worse]})
-    return Verdict(args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol)
+        from pointuv.io import atomic_write_json
+
+        atomic_write_json(
+            args.out,
+            {
+                "method": args.method,
+                "baseline": where,
+                "candidate": dataclasses.asdict(candidate),
+                "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
+                "worse": [f"{r.category} {r.metric}" for r in rows if r.worse],
+            },
+        )
+    return Verdict(
+        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
+    )
 
 
 def sign_flip_floor(n_meshes: int, n_perm: int) -> float:
     """The smallest p-value a sign-flip test over `n_meshes` meshes can give: 1 / 2^M when all
     patterns are enumerated (2^M <= n_perm), else 1 / (1 + n_perm)."""
-    return 1.0 / 2 ** n_meshes if n_meshes < 63 and 2 ** n_meshes <= n_perm else 1.0 / (1 + n_perm)
+    return 1.0 / 2**n_meshes if n_meshes < 63 and 2**n_meshes <= n_perm else 1.0 / (1 + n_perm)
 
 
-def sign_flip_p_values(real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance,
-                       spec: dict | None = None) -> dict[tuple[str, str], float]:
+def sign_flip_p_values(
+    real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance, spec: dict | None = None
+) -> dict[tuple[str, str], float]:
     """(category, metric) -> p-value of "candidate - baseline exceeds the margin" under the
     sign-flip permutation test (`eval.bootstrap.sign_flip_fid_kid`), per category and "all";
     categories with fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
@@ -653,15 +793,26 @@ def sign_flip_p_values(real, fake, base_fake, test_ids: dict[str, list[str]], to
         if len(set(ids)) < 2:
             continue
         r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
-        tests = sign_flip_fid_kid(r.features, r.groups, c.features, c.groups, b.features, b.groups, tol.n_boot, tol.seed,
-                                  spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+        tests = sign_flip_fid_kid(
+            r.features,
+            r.groups,
+            c.features,
+            c.groups,
+            b.features,
+            b.groups,
+            tol.n_boot,
+            tol.seed,
+            spec.get("kid_degree", 3),
+            spec.get("kid_coef0", 1.0),
+        )
         for metric, test in zip(("fid", "kid"), tests):
             out[(cat, metric)] = test.p_worse(tol.margin(metric))
     return out
 
 
-def baseline_deltas(path: Path, baseline: MetricsFile, method: str, candidate: MethodResult, real, fake,
-                    tol: Tolerance) -> dict[tuple[str, str], Delta | None]:
+def baseline_deltas(
+    path: Path, baseline: MetricsFile, method: str, candidate: MethodResult, real, fake, tol: Tolerance
+) -> dict[tuple[str, str], Delta | None]:
     """Paired candidate - baseline per (category, metric) from the baseline run's feature rows.
 
     LPIPS pairs through the per-mesh values metrics.json records; FID / KID need the baseline
@@ -685,5 +836,16 @@ def baseline_deltas(path: Path, baseline: MetricsFile, method: str, candidate: M
     base_real, base_fake = rows
     check_same_real(real, base_real, "the candidate", str(path))
     spec = baseline.protocol.spec
-    return paired_deltas(real, fake, base_fake, baseline.dataset.test_ids, lp_c, lp_b, tol.n_boot, tol.seed, tol.level,
-                         spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0))
+    return paired_deltas(
+        real,
+        fake,
+        base_fake,
+        baseline.dataset.test_ids,
+        lp_c,
+        lp_b,
+        tol.n_boot,
+        tol.seed,
+        tol.level,
+        spec.get("kid_degree", 3),
+        spec.get("kid_coef0", 1.0),
+    )

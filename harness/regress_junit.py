@@ -8,6 +8,7 @@ p-value and the margin; a row that passes carries the same numbers as `<system-o
 could not run (exit code 2) is one test case with an `<error>` naming the reason, so a broken
 setup never reads as a pass. The file is written atomically.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,18 +40,29 @@ def _row_text(r) -> str:
 def junit_xml(verdict) -> str:
     """The JUnit XML text of a `harness.regress.Verdict`."""
     rows = verdict.rows
-    suite = ET.Element("testsuite", name=f"pointuv regress {verdict.method}", tests=str(len(rows)),
-                       failures=str(sum(r.worse for r in rows)), errors="0", skipped="0")
+    suite = ET.Element(
+        "testsuite",
+        name=f"pointuv regress {verdict.method}",
+        tests=str(len(rows)),
+        failures=str(sum(r.worse for r in rows)),
+        errors="0",
+        skipped="0",
+    )
     props = ET.SubElement(suite, "properties")
     ET.SubElement(props, "property", name="baseline", value=verdict.baseline)
     ET.SubElement(props, "property", name="protocol", value=verdict.protocol)
     for r in rows:
-        case = ET.SubElement(suite, "testcase", classname=f"pointuv.regress.{verdict.method}",
-                             name=f"{r.category} {r.metric}")
+        case = ET.SubElement(
+            suite, "testcase", classname=f"pointuv.regress.{verdict.method}", name=f"{r.category} {r.metric}"
+        )
         text = _row_text(r)
         if r.worse:
-            ET.SubElement(case, "failure", message=f"{r.metric.upper()} worse than the baseline beyond tolerance",
-                          type="regression").text = text
+            ET.SubElement(
+                case,
+                "failure",
+                message=f"{r.metric.upper()} worse than the baseline beyond tolerance",
+                type="regression",
+            ).text = text
         else:
             ET.SubElement(case, "system-out").text = text
     return _serialise(suite)
@@ -60,8 +72,9 @@ def junit_error_xml(method: str, reason: str) -> str:
     """One erroring test case: the gate could not compare (exit code 2)."""
     suite = ET.Element("testsuite", name=f"pointuv regress {method}", tests="1", failures="0", errors="1", skipped="0")
     case = ET.SubElement(suite, "testcase", classname=f"pointuv.regress.{method}", name="evaluation")
-    ET.SubElement(case, "error", message="the gate could not compare the candidate with the baseline",
-                  type="error").text = reason
+    ET.SubElement(
+        case, "error", message="the gate could not compare the candidate with the baseline", type="error"
+    ).text = reason
     return _serialise(suite)
 
 

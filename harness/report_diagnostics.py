@@ -7,6 +7,7 @@ features (`eval.prdc`, p from swapping whole meshes' rows), and the style covera
 of the main-surface colour families to the training shapes', rare-style recall). A value that
 is not defined prints as "not defined"; a p-value needs two common meshes.
 """
+
 from __future__ import annotations
 
 import pandas as pd
@@ -59,8 +60,16 @@ def set_metric_flips(metrics_path, m: MetricsFile) -> dict:
         if rows is None:
             continue
         f = subset(rows[1], ids)
-        out[k] = sign_flip_prdc(real.features, real.groups, f.features, f.groups, base.features, base.groups, n_perm=n,
-                                seed=m.seeds.bootstrap)
+        out[k] = sign_flip_prdc(
+            real.features,
+            real.groups,
+            f.features,
+            f.groups,
+            base.features,
+            base.groups,
+            n_perm=n,
+            seed=m.seeds.bootstrap,
+        )
     return out
 
 
@@ -92,49 +101,87 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
             row[LABELS[name]] = NOT_DEFINED if d is None or d.value is None else f"{d.value:.4f} ({d.n_meshes})"
             if VS_METHOD in m.methods and name in m.methods[VS_METHOD].diagnostics:
                 t = None if k == VS_METHOD else diagnostic_vs(m, name, k)
-                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = ("(itself)" if k == VS_METHOD else "-" if t is None
-                                                            else f"{t.value:+.4f}, {_p(t)}")
+                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = (
+                    "(itself)" if k == VS_METHOD else "-" if t is None else f"{t.value:+.4f}, {_p(t)}"
+                )
             if d is not None:
                 t = diagnostic_vs(m, name, k) if k != VS_METHOD else None
-                long_rows.append({"method": k, "metric": name, "value": d.value, "n_meshes": d.n_meshes,
-                                  "samples": d.samples, "better": d.better,
-                                  "delta_vs_pointuv": t.value if t is not None else None,
-                                  "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None})
+                long_rows.append(
+                    {
+                        "method": k,
+                        "metric": name,
+                        "value": d.value,
+                        "n_meshes": d.n_meshes,
+                        "samples": d.samples,
+                        "better": d.better,
+                        "delta_vs_pointuv": t.value if t is not None else None,
+                        "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None,
+                    }
+                )
         for name in set_names:
             sm = res.set_metrics.get(name)
             row[LABELS[name]] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.3f}"
             if set_flips:
                 t = (set_flips.get(k) or {}).get(name)
-                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = ("(itself)" if k == VS_METHOD else "-" if t is None
-                                                            else f"{t.value:+.3f}, {_p(t)}")
+                row[f"{LABELS[name]} vs Point-UV: Δ, p"] = (
+                    "(itself)" if k == VS_METHOD else "-" if t is None else f"{t.value:+.3f}, {_p(t)}"
+                )
             if sm is not None:
                 t = (set_flips.get(k) or {}).get(name)
-                long_rows.append({"method": k, "metric": name, "value": sm.value, "n_meshes": sm.n_meshes,
-                                  "n_real": sm.n_real, "n_fake": sm.n_fake, "better": sm.better,
-                                  "delta_vs_pointuv": t.value if t is not None else None,
-                                  "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None})
+                long_rows.append(
+                    {
+                        "method": k,
+                        "metric": name,
+                        "value": sm.value,
+                        "n_meshes": sm.n_meshes,
+                        "n_real": sm.n_real,
+                        "n_fake": sm.n_fake,
+                        "better": sm.better,
+                        "delta_vs_pointuv": t.value if t is not None else None,
+                        "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None,
+                    }
+                )
         if has_style:
             st = res.style
             row["style TV"] = NOT_DEFINED if st is None else f"{st.tv:.3f}"
-            row["rare-style recall"] = (NOT_DEFINED if st is None or st.rare_recall is None else f"{st.rare_recall:.2f}")
+            row["rare-style recall"] = NOT_DEFINED if st is None or st.rare_recall is None else f"{st.rare_recall:.2f}"
             if st is not None:
-                long_rows.append({"method": k, "metric": "style_tv", "value": st.tv, "n_meshes": len(st.families),
-                                  "samples": st.n})
-                long_rows.append({"method": k, "metric": "rare_style_recall", "value": st.rare_recall,
-                                  "n_meshes": len(st.families), "samples": st.n})
+                long_rows.append(
+                    {"method": k, "metric": "style_tv", "value": st.tv, "n_meshes": len(st.families), "samples": st.n}
+                )
+                long_rows.append(
+                    {
+                        "method": k,
+                        "metric": "rare_style_recall",
+                        "value": st.rare_recall,
+                        "n_meshes": len(st.families),
+                        "samples": st.n,
+                    }
+                )
         wide_rows.append(row)
-    notes = ["Diagnostics beside FID / KID (docs/diagnostics.md): per-mesh means, (N) = meshes that define the value; "
-             "they are not the paper's metrics."]
+    notes = [
+        "Diagnostics beside FID / KID (docs/diagnostics.md): per-mesh means, (N) = meshes that define the value; "
+        "they are not the paper's metrics."
+    ]
     notes += [f"{LABELS[k]}: {EXPLAIN[k]}." for k in names + set_names]
     if has_style:
-        notes += ["style TV: total variation distance between the colour families of the set's main surfaces and the "
-                  "training shapes' styles (0 = same distribution); rare-style recall: the share of textures in the rare "
-                  "families (red, blue, green) over their training share (1 = as often as in training, 0 = never)."]
+        notes += [
+            "style TV: total variation distance between the colour families of the set's main surfaces and the "
+            "training shapes' styles (0 = same distribution); rare-style recall: the share of textures in the rare "
+            "families (red, blue, green) over their training share (1 = as often as in training, 0 = never)."
+        ]
     if VS_METHOD in m.methods:
-        notes.append("vs Point-UV: method - Point-UV of the per-mesh values on the meshes both define, with the two-sided "
-                     "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`); for precision, "
-                     "recall, density and coverage the test swaps whole meshes' feature rows (`eval.prdc.sign_flip_prdc`).")
+        notes.append(
+            "vs Point-UV: method - Point-UV of the per-mesh values on the meshes both define, with the two-sided "
+            "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`); for precision, "
+            "recall, density and coverage the test swaps whole meshes' feature rows (`eval.prdc.sign_flip_prdc`)."
+        )
     if calib:
         notes.append("The oracle reference row has the GT textures: its values are the GT's.")
-    return Table("table1b", "Table 1b: diagnostics (seams, part colour, detail, style)", pd.DataFrame(wide_rows),
-                 pd.DataFrame(long_rows), notes)
+    return Table(
+        "table1b",
+        "Table 1b: diagnostics (seams, part colour, detail, style)",
+        pd.DataFrame(wide_rows),
+        pd.DataFrame(long_rows),
+        notes,
+    )

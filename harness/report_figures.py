@@ -1,5 +1,6 @@
 """The report's figures (matplotlib, Agg): t_c sweep (one panel per metric, the reference rows
-as bands), every method's FID / KID / LPIPS with intervals, LPIPS with / without style guidance, gallery, texture varieties, style clusters,
+as bands), every method's FID / KID / LPIPS with intervals, LPIPS with / without style guidance,
+gallery, texture varieties, style clusters,
 style-guidance samples, training curves.
 
 Each function takes the parsed `MetricsFile` (plus the run folder for image artifacts) and
@@ -7,6 +8,7 @@ returns a `Figure` or None when the run holds nothing to draw (the caller report
 numbers plotted come from the metrics file only; images come from the artifact paths it lists,
 training curves from the run's training logs (`train/<stage_key>/log.jsonl`, `pointuv.train.loop`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,12 +25,14 @@ from PIL import Image  # noqa: E402
 from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
 from pointuv.errors import PointUVError  # noqa: E402
-from pointuv.io import load_rgb  # noqa: E402
+from pointuv.io import (
+    atomic_path,
+    load_rgb,  # noqa: E402
+)
 from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
-from pointuv.io import atomic_path
 from pointuv.train.loop import LOG_FILE, read_log
 
-THUMB = 160          # pixels per image cell in image grids
+THUMB = 160  # pixels per image cell in image grids
 
 
 class MissingArtifact(PointUVError, FileNotFoundError):
@@ -48,7 +52,9 @@ def style_pair(m: MetricsFile) -> tuple[str, str] | None:
 
 
 def _footer(fig: Figure, m: MetricsFile, extra: str = "") -> None:
-    text = " | ".join(m.header_lines()[:1] + [l for l in m.header_lines() if "uncalibrated" in l or "comparable" in l])
+    text = " | ".join(
+        m.header_lines()[:1] + [line for line in m.header_lines() if "uncalibrated" in line or "comparable" in line]
+    )
     if extra:
         text = f"{extra} | {text}"
     fig.text(0.01, 0.005, text, fontsize=6, color="0.35", ha="left", va="bottom", wrap=True)
@@ -56,7 +62,9 @@ def _footer(fig: Figure, m: MetricsFile, extra: str = "") -> None:
 
 def _references(m: MetricsFile, category: str) -> list[tuple[str, object]]:
     """(name, FidKid) of the measured reference rows on `category`, lowest FID first."""
-    refs = [(k, r.categories[category]) for k, r in m.methods.items() if r.role == "reference" and category in r.categories]
+    refs = [
+        (k, r.categories[category]) for k, r in m.methods.items() if r.role == "reference" and category in r.categories
+    ]
     return sorted(refs, key=lambda x: x[1].fid.value)
 
 
@@ -66,8 +74,16 @@ def _band(ax, est, scale: float, colour: str, label: str) -> None:
     if est.ci_low is not None and est.ci_high is not None:
         ax.axhspan(est.ci_low * scale, est.ci_high * scale, color=colour, alpha=0.15, lw=0)
     ax.axhline(v, color=colour, ls="-.", lw=1)
-    ax.text(1.0, v, f" {label} ({v:.2f})", transform=ax.get_yaxis_transform(), fontsize=7, va="bottom", ha="right",
-            color=colour)
+    ax.text(
+        1.0,
+        v,
+        f" {label} ({v:.2f})",
+        transform=ax.get_yaxis_transform(),
+        fontsize=7,
+        va="bottom",
+        ha="right",
+        color=colour,
+    )
 
 
 METRIC_PANELS = (("fid", "FID", 1.0), ("kid", "KID x 10^2", KID_SCALE))
@@ -88,7 +104,9 @@ def tc_sweep_figure(m: MetricsFile) -> Figure | None:
         est = [getattr(p, metric) for p in pts]
         ax.plot(t, [e.value * scale for e in est], "o-", color=colour, label=name)
         if all(e.ci_low is not None for e in est):
-            ax.fill_between(t, [e.ci_low * scale for e in est], [e.ci_high * scale for e in est], color=colour, alpha=0.15)
+            ax.fill_between(
+                t, [e.ci_low * scale for e in est], [e.ci_high * scale for e in est], color=colour, alpha=0.15
+            )
         for i, (ref, fk) in enumerate(refs):
             # reference rows give the sweep its scale: where a perfect generator and a trivial one sit
             _band(ax, getattr(fk, metric), scale, f"C{(i + 2) % 10}", ref)
@@ -97,8 +115,11 @@ def tc_sweep_figure(m: MetricsFile) -> Figure | None:
         ax.set_xlabel("t_c (fraction of reverse steps conditioned on the coarse map)", fontsize=8)
         ax.set_ylabel(name)
         ax.set_title(name, fontsize=9)
-    fig.suptitle(f"{method_label(sw.method)}: condition truncation ({sw.category}, N = {pts[0].n_meshes} meshes, "
-                 f"{pts[0].n_fake} images; bands: 95 % bootstrap intervals)", fontsize=9)
+    fig.suptitle(
+        f"{method_label(sw.method)}: condition truncation ({sw.category}, N = {pts[0].n_meshes} meshes, "
+        f"{pts[0].n_fake} images; bands: 95 % bootstrap intervals)",
+        fontsize=9,
+    )
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     _footer(fig, m)
     return fig
@@ -122,7 +143,9 @@ def methods_figure(m: MetricsFile) -> Figure | None:
     names = figure_order([k for k, r in m.methods.items() if r.role != "reference" and cat in r.categories])
     if not names:
         return None
-    panels = list(METRIC_PANELS) + ([("lpips", "LPIPS diversity", 1.0)] if any(m.methods[k].lpips for k in names) else [])
+    panels = list(METRIC_PANELS) + (
+        [("lpips", "LPIPS diversity", 1.0)] if any(m.methods[k].lpips for k in names) else []
+    )
     refs = _references(m, cat)
     fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.9), dpi=120, squeeze=False)
     x = np.arange(len(names))
@@ -148,13 +171,17 @@ def methods_figure(m: MetricsFile) -> Figure | None:
         ax.set_title(f"{name} ({better})", fontsize=9)
         ax.set_xticks(x, [method_label(k) for k in names], rotation=45, ha="right", fontsize=7)
         ax.set_xlim(-0.6, len(names) - 0.4)
-    fig.suptitle(f"Methods on {cat}: points with 95 % bootstrap intervals over meshes; bands: reference rows", fontsize=9)
+    fig.suptitle(
+        f"Methods on {cat}: points with 95 % bootstrap intervals over meshes; bands: reference rows", fontsize=9
+    )
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     _footer(fig, m)
     return fig
 
 
-def lpips_style_figure(m: MetricsFile, with_style: str | None = None, without_style: str | None = None) -> Figure | None:
+def lpips_style_figure(
+    m: MetricsFile, with_style: str | None = None, without_style: str | None = None
+) -> Figure | None:
     """Paper Fig. 8: per-shape LPIPS diversity with vs without style guidance (default: the
     registry's style-guidance ablation pair, `style_pair`)."""
     if with_style is None or without_style is None:
@@ -175,8 +202,11 @@ def lpips_style_figure(m: MetricsFile, with_style: str | None = None, without_st
     ax.set_xlabel("test shape (sorted by LPIPS with style guidance)")
     ax.set_ylabel("LPIPS diversity")
     wins = int((ya > yb).sum())
-    ax.set_title(f"LPIPS per shape: higher with style guidance on {wins}/{len(ids)} shapes "
-                 f"({a.lpips.samples} samples, {a.lpips.views} views)", fontsize=9)
+    ax.set_title(
+        f"LPIPS per shape: higher with style guidance on {wins}/{len(ids)} shapes "
+        f"({a.lpips.samples} samples, {a.lpips.views} views)",
+        fontsize=9,
+    )
     if len(ids) <= 24:
         ax.set_xticks(x, [ids[i].split("/")[-1] for i in order], rotation=60, fontsize=6)
     ax.legend(fontsize=8)
@@ -189,18 +219,26 @@ def _load_thumb(run_dir: Path, rel: str, size: int = THUMB) -> np.ndarray:
     p = Path(rel) if Path(rel).is_absolute() else run_dir / rel
     if not p.is_file():
         raise MissingArtifact(f"{p}: image missing; rerun the `pointuv bench` stage that writes it")
-    rgb, _ = load_rgb(p)                 # pointuv.io.read_image: every mode, bad files named
+    rgb, _ = load_rgb(p)  # pointuv.io.read_image: every mode, bad files named
     im = Image.fromarray(rgb)
     im.thumbnail((size, size), Image.Resampling.LANCZOS)
     return np.asarray(im)
 
 
-def image_grid(run_dir: Path, rows: Sequence[tuple[str, Sequence[str | None]]], columns: Sequence[str],
-               title: str, m: MetricsFile, size: int = THUMB) -> Figure:
+def image_grid(
+    run_dir: Path,
+    rows: Sequence[tuple[str, Sequence[str | None]]],
+    columns: Sequence[str],
+    title: str,
+    m: MetricsFile,
+    size: int = THUMB,
+) -> Figure:
     """A labelled grid of images: rows = (label, [relative path or None per column])."""
     nr, nc = len(rows), len(columns)
     cell = size / 100.0
-    fig, axes = plt.subplots(nr, nc, figsize=(max(nc * cell * 1.05, 4.0), nr * cell * 1.1 + 0.8), dpi=100, squeeze=False)
+    fig, axes = plt.subplots(
+        nr, nc, figsize=(max(nc * cell * 1.05, 4.0), nr * cell * 1.1 + 0.8), dpi=100, squeeze=False
+    )
     for r, (label, paths) in enumerate(rows):
         for c, rel in enumerate(paths):
             ax = axes[r][c]
@@ -233,18 +271,26 @@ def gallery_figure(m: MetricsFile, run_dir: Path, max_shapes: int = 6, view: int
         cells = [_pick(m.artifacts.real.get(sid), view)]
         cells += [_pick(m.artifacts.gallery[k].get(sid), view) for k in methods]
         rows.append((sid.split("/")[-1], cells))
-    return image_grid(run_dir, rows, ["ground truth"] + [method_label(k) for k in methods],
-                      f"Gallery: protocol view {view}, sample 0", m)
+    return image_grid(
+        run_dir,
+        rows,
+        ["ground truth"] + [method_label(k) for k in methods],
+        f"Gallery: protocol view {view}, sample 0",
+        m,
+    )
 
 
 def varieties_figure(m: MetricsFile, run_dir: Path) -> Figure | None:
     """Paper Fig. 6: (a) original texture, (b) coarse map, (c) smooth map, in the atlas."""
     if not m.artifacts.varieties:
         return None
-    rows = [(v["shape_id"].split("/")[-1], [v.get("original"), v.get("coarse"), v.get("smooth")])
-            for v in m.artifacts.varieties]
-    return image_grid(run_dir, rows, ["(a) original texture", "(b) coarse map", "(c) smooth map"],
-                      "Varieties of texture images", m)
+    rows = [
+        (v["shape_id"].split("/")[-1], [v.get("original"), v.get("coarse"), v.get("smooth")])
+        for v in m.artifacts.varieties
+    ]
+    return image_grid(
+        run_dir, rows, ["(a) original texture", "(b) coarse map", "(c) smooth map"], "Varieties of texture images", m
+    )
 
 
 def style_clusters_figure(m: MetricsFile, run_dir: Path, per_cluster: int = 5) -> Figure | None:
@@ -255,16 +301,27 @@ def style_clusters_figure(m: MetricsFile, run_dir: Path, per_cluster: int = 5) -
     labels = sorted(sc, key=lambda s: int(s) if s.lstrip("-").isdigit() else s)
     width = min(per_cluster, max(len(sc[k]) for k in labels))
     sizes = m.artifacts.style_cluster_sizes
-    rows = [(f"style {k}" + (f" ({sizes[k]} shapes)" if k in sizes else ""),
-             [sc[k][i] if i < len(sc[k]) else None for i in range(width)]) for k in labels]
-    return image_grid(run_dir, rows, [f"#{i + 1}" for i in range(width)],
-                      "Samples across style clusters (ground-truth textures)", m, size=120)
+    rows = [
+        (
+            f"style {k}" + (f" ({sizes[k]} shapes)" if k in sizes else ""),
+            [sc[k][i] if i < len(sc[k]) else None for i in range(width)],
+        )
+        for k in labels
+    ]
+    return image_grid(
+        run_dir,
+        rows,
+        [f"#{i + 1}" for i in range(width)],
+        "Samples across style clusters (ground-truth textures)",
+        m,
+        size=120,
+    )
 
 
 def style_samples_figure(m: MetricsFile, run_dir: Path, max_shapes: int = 2) -> Figure | None:
     """Efficacy of style guidance: several samples per shape without (top) and with it."""
     ss = m.artifacts.style_samples
-    pair = [k for k in reversed(style_pair(m) or ()) if k in ss]    # without style guidance first
+    pair = [k for k in reversed(style_pair(m) or ()) if k in ss]  # without style guidance first
     order = pair + [k for k in ss if k not in pair]
     if not order:
         return None
@@ -276,7 +333,9 @@ def style_samples_figure(m: MetricsFile, run_dir: Path, max_shapes: int = 2) -> 
     for k in order:
         for s in shapes:
             paths = ss[k][s]
-            rows.append((f"{method_label(k)}\n{s.split('/')[-1]}", [paths[i] if i < len(paths) else None for i in range(width)]))
+            rows.append(
+                (f"{method_label(k)}\n{s.split('/')[-1]}", [paths[i] if i < len(paths) else None for i in range(width)])
+            )
     return image_grid(run_dir, rows, [f"sample {i}" for i in range(width)], "Efficacy of style guidance", m, size=120)
 
 
@@ -317,8 +376,12 @@ def training_curves_figure(m: MetricsFile, run_dir: Path) -> Figure | None:
             if not log.is_file():
                 raise MissingArtifact(f"{log}: no training log (the run folder's train/ is needed)")
             entries = [e for e in read_log(log.parent) if "loss" in e]
-            ax.plot([e["step"] for e in entries], [e["loss"] for e in entries], lw=1,
-                    label=f"{key}: {', '.join(labels)}"[:70])
+            ax.plot(
+                [e["step"] for e in entries],
+                [e["loss"] for e in entries],
+                lw=1,
+                label=f"{key}: {', '.join(labels)}"[:70],
+            )
         ax.set_title(f"{stage} stage", fontsize=9)
         ax.set_xlabel("step")
         ax.set_ylabel("loss (window mean)")

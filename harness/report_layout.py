@@ -13,6 +13,7 @@ every method whose FID is not distinguishable from it: two-sided sign-flip p >= 
 the best over the same meshes (`harness.compare.sign_flips_vs`). Without kept feature rows no
 tie can be tested and the column says so.
 """
+
 from __future__ import annotations
 
 import html
@@ -26,7 +27,9 @@ from eval.schema import MetricsFile
 from harness.report_rows import ALPHA, row_label, row_role
 
 # the paper's columns (Tables 1-3, the sweep, the speed table); everything else is a detail
-PAPER_COLUMN = re.compile(r"^(method|best|t_c|FID|KID x1e2|LPIPS|preference|.+ FID|.+ KID x1e2|.+ \(paper\)|s / mesh.*)$")
+PAPER_COLUMN = re.compile(
+    r"^(method|best|t_c|FID|KID x1e2|LPIPS|preference|.+ FID|.+ KID x1e2|.+ \(paper\)|s / mesh.*)$"
+)
 TABLE_KIND = {"table1": "comparison", "table2": "ablation", "table3": "comparison"}
 BEST, TIED = "best", "tied"
 
@@ -49,7 +52,9 @@ def _keys_by_label(m: MetricsFile, long: pd.DataFrame, kind: str) -> dict[str, s
     return {row_label(m, k, kind): k for k in keys}
 
 
-def best_key(m: MetricsFile, long: pd.DataFrame, category: str, metric: str = "fid", higher: bool = False) -> str | None:
+def best_key(
+    m: MetricsFile, long: pd.DataFrame, category: str, metric: str = "fid", higher: bool = False
+) -> str | None:
     """The method (not a reference row) with the best value of `metric` on `category`."""
     if long.empty or "metric" not in long:
         return None
@@ -98,8 +103,10 @@ def mark_best(t, m: MetricsFile, category: str, tests: dict | None, metric: str 
     if tests is None or metric != "fid":
         note = f"best: the {what} among the methods (reference rows are not ranked); ties are not tested here."
     else:
-        note = (f"best: the {what} among the methods (reference rows are not ranked); tied: a method whose FID "
-                f"the paired sign-flip test cannot tell from the best's (two-sided p >= {ALPHA:g}, same meshes).")
+        note = (
+            f"best: the {what} among the methods (reference rows are not ranked); tied: a method whose FID "
+            f"the paired sign-flip test cannot tell from the best's (two-sided p >= {ALPHA:g}, same meshes)."
+        )
     return replace(t, wide=wide, notes=[note] + list(t.notes))
 
 
@@ -109,8 +116,11 @@ def mark_best(t, m: MetricsFile, category: str, tests: dict | None, metric: str 
 def html_toc(entries: list[tuple[str, str]]) -> str:
     """A table of contents: (anchor id, title) -> links to the page's sections."""
     e = html.escape
-    return ('<nav class="toc"><b>Contents</b><ul>'
-            + "".join(f'<li><a href="#{e(a)}">{e(title)}</a></li>' for a, title in entries) + "</ul></nav>\n")
+    return (
+        '<nav class="toc"><b>Contents</b><ul>'
+        + "".join(f'<li><a href="#{e(a)}">{e(title)}</a></li>' for a, title in entries)
+        + "</ul></nav>\n"
+    )
 
 
 def html_table(frame: pd.DataFrame, notes: list[str], to_html) -> str:
@@ -119,9 +129,15 @@ def html_table(frame: pd.DataFrame, notes: list[str], to_html) -> str:
     compact, details = split_columns(frame)
     out = [to_html(compact)]
     if details is not None:
-        out.append(f"<details><summary>Details ({len(details.columns) - 1} more columns)</summary>\n"
-                   + to_html(details) + "</details>\n")
+        out.append(
+            f"<details><summary>Details ({len(details.columns) - 1} more columns)</summary>\n"
+            + to_html(details)
+            + "</details>\n"
+        )
     if notes:
-        out.append(f"<details><summary>Notes ({len(notes)})</summary>\n"
-                   + "".join(f'<p class="note">{e(n)}</p>\n' for n in notes) + "</details>\n")
+        out.append(
+            f"<details><summary>Notes ({len(notes)})</summary>\n"
+            + "".join(f'<p class="note">{e(n)}</p>\n' for n in notes)
+            + "</details>\n"
+        )
     return "".join(out)

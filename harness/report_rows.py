@@ -4,6 +4,7 @@ with their footnotes, the mean-colour flag, and the CSV rows of the paired "vs P
 A row's role is the one `metrics.json` records (`MethodResult.role`, set for the reference rows),
 else the method registry's (`pointuv.methods.registry`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -20,11 +21,12 @@ from pointuv.methods.registry import REFERENCES, label_of, role_of
 class Table:
     """One report table: a formatted wide frame for reading, a numeric long frame for CSV."""
 
-    name: str                 # file stem: table1, table2, ...
+    name: str  # file stem: table1, table2, ...
     title: str
     wide: pd.DataFrame
     long: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+
 
 MEAN_COLOUR = "mean-colour"
 NOISE = "noise"
@@ -76,10 +78,19 @@ def delta_rows(method: str, deltas: dict, fk_of) -> list[dict]:
         scale = KID_SCALE if metric == "kid" else 1.0
         d = d.scaled(scale) if d is not None else None
         fk = fk_of(cat)
-        out.append({"method": method, "category": cat,
-                    "metric": f"delta_{'fid' if metric == 'fid' else 'kid_x1e2'}_vs_{VS_METHOD}",
-                    "value": d.value if d else None, "ci_low": d.interval.low if d else None,
-                    "ci_high": d.interval.high if d else None, "bootstrap": d.interval.n_boot if d else None,
-                    "n_meshes": fk.n_meshes if fk else None, "n_real": fk.n_real if fk else None,
-                    "n_fake": fk.n_fake if fk else None, "paper": None})
+        out.append(
+            {
+                "method": method,
+                "category": cat,
+                "metric": f"delta_{'fid' if metric == 'fid' else 'kid_x1e2'}_vs_{VS_METHOD}",
+                "value": d.value if d else None,
+                "ci_low": d.interval.low if d else None,
+                "ci_high": d.interval.high if d else None,
+                "bootstrap": d.interval.n_boot if d else None,
+                "n_meshes": fk.n_meshes if fk else None,
+                "n_real": fk.n_real if fk else None,
+                "n_fake": fk.n_fake if fk else None,
+                "paper": None,
+            }
+        )
     return out

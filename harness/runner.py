@@ -26,6 +26,7 @@ and a second run on it fails at once naming the holder (docs/outputs.md).
 A stage whose work splits by shape id carries a `ShardedWork`: run whole here, or spread over
 torchrun ranks by `harness.shards.ShardedRunner`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -70,10 +71,10 @@ def safe_name(name: str) -> str:
 @dataclass
 class StageTime:
     name: str
-    kind: str                         # toyset, prepare, train, sample, render, features, ...
+    kind: str  # toyset, prepare, train, sample, render, features, ...
     seconds: float
-    status: str                       # "ran" | "cached"
-    wall: float | None = None         # share of the wall clock (stages run in parallel share it)
+    status: str  # "ran" | "cached"
+    wall: float | None = None  # share of the wall clock (stages run in parallel share it)
 
     @property
     def wall_share(self) -> float:
@@ -120,7 +121,7 @@ class StageJob:
     inputs: Any
     fn: Callable[[], Any]
     on_stale: Callable[[], None] | None = None
-    shard: ShardedWork | None = None      # set when the work splits by shape id (fn = shard.run)
+    shard: ShardedWork | None = None  # set when the work splits by shape id (fn = shard.run)
     outputs: Callable[[Any], Sequence[Path]] | None = None
     valid: Callable[[], bool] | None = None
 
@@ -194,9 +195,17 @@ class StageRunner:
         if not self.quiet:
             tqdm.write(f"bench: {line}", file=sys.stderr)
 
-    def run(self, name: str, kind: str, inputs: Any, fn: Callable[[], Any], on_stale: Callable[[], None] | None = None,
-            shard: ShardedWork | None = None, outputs: Callable[[Any], Sequence[Path]] | None = None,
-            valid: Callable[[], bool] | None = None) -> Any:
+    def run(
+        self,
+        name: str,
+        kind: str,
+        inputs: Any,
+        fn: Callable[[], Any],
+        on_stale: Callable[[], None] | None = None,
+        shard: ShardedWork | None = None,
+        outputs: Callable[[Any], Sequence[Path]] | None = None,
+        valid: Callable[[], bool] | None = None,
+    ) -> Any:
         """Run `fn()` in this process unless a marker with the same input hash exists (and the
         files it vouches for are intact); return its result.
 
@@ -238,18 +247,25 @@ class StageRunner:
         the files that no longer match are removed (ours: our marker lists them), so the stage
         redoes them, and False is returned."""
         files = marker.get("files") or {}
-        bad = [rel for rel, rec in sorted(files.items())
-               if not (isinstance(rec, dict) and file_matches(self.root / rel, rec))]
+        bad = [
+            rel
+            for rel, rec in sorted(files.items())
+            if not (isinstance(rec, dict) and file_matches(self.root / rel, rec))
+        ]
         invalid = j.valid is not None and not j.valid()
         if not bad and not invalid:
             return True
-        why = (f"{len(bad)} file(s) it wrote changed or are missing ({', '.join(bad[:3])}"
-               f"{', ...' if len(bad) > 3 else ''})" if bad else "its output does not read back")
+        why = (
+            f"{len(bad)} file(s) it wrote changed or are missing ({', '.join(bad[:3])}"
+            f"{', ...' if len(bad) > 3 else ''})"
+            if bad
+            else "its output does not read back"
+        )
         self.log(f"{j.name}: {why}; redoing it")
         root = self.root.resolve()
         for rel in bad:
             p = (self.root / rel).resolve()
-            if p.is_relative_to(root) and p != root:        # a marker never makes us delete outside the run
+            if p.is_relative_to(root) and p != root:  # a marker never makes us delete outside the run
                 p.unlink(missing_ok=True)
         return False
 
@@ -260,10 +276,17 @@ class StageRunner:
 
         t_wall = time.perf_counter()
         threads = worker_threads(workers)
-        bar = tqdm(total=len(todo), desc=f"{todo[0].kind} ({workers} processes)", unit="stage",
-                   disable=not self.progress, dynamic_ncols=True, leave=False)
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(threads, os.getpid())) as pool:
+        bar = tqdm(
+            total=len(todo),
+            desc=f"{todo[0].kind} ({workers} processes)",
+            unit="stage",
+            disable=not self.progress,
+            dynamic_ncols=True,
+            leave=False,
+        )
+        with cf.ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(threads, os.getpid())
+        ) as pool:
             futures = {}
             for j in todo:
                 self.log(f"{j.name}: queued for a worker process")
@@ -274,7 +297,7 @@ class StageRunner:
         bar.close()
         # split the batch's wall clock over its stages in proportion to their own times
         wall = time.perf_counter() - t_wall
-        ran = self.times[-len(todo):]
+        ran = self.times[-len(todo) :]
         total = sum(t.seconds for t in ran) or 1.0
         for t in ran:
             t.wall = round(wall * t.seconds / total, 3)
@@ -283,8 +306,14 @@ class StageRunner:
 
     def record(self, j: StageJob, result: Any, seconds: float) -> Any:
         """Write the stage's marker (the one place markers are written) and its time; return `result`."""
-        marker = {"stage": j.name, "kind": j.kind, "input_hash": content_hash(j.inputs),
-                  "seconds": round(seconds, 3), "finished": utc_now(), "result": result}
+        marker = {
+            "stage": j.name,
+            "kind": j.kind,
+            "input_hash": content_hash(j.inputs),
+            "seconds": round(seconds, 3),
+            "finished": utc_now(),
+            "result": result,
+        }
         if j.outputs is not None:
             marker["files"] = {self._relative(p): file_record(p) for p in j.outputs(result)}
         atomic_write_json(self.marker(j.name), marker)
@@ -310,7 +339,9 @@ class StageRunner:
             seconds[t.kind] = seconds.get(t.kind, 0.0) + t.seconds
         wall = self.by_kind()
         lines += [f"{k:<30} {v:>13.1f} {wall[k]:>9.1f}" for k, v in seconds.items()]
-        lines.append(f"{'total (as originally measured)':<30} {sum(seconds.values()):>13.1f} {sum(wall.values()):>9.1f}")
+        lines.append(
+            f"{'total (as originally measured)':<30} {sum(seconds.values()):>13.1f} {sum(wall.values()):>9.1f}"
+        )
         return "\n".join(lines)
 
     def by_kind(self) -> dict[str, float]:
@@ -338,8 +369,10 @@ def inside_run(path: Path, root: Path) -> Path:
     for i, part in enumerate(rel.parts):
         cur = cur / part
         if cur.is_symlink():
-            raise BenchError(f"{root.joinpath(*rel.parts[:i + 1])}: is a symbolic link; pointuv never writes or deletes "
-                             "through a link in its run folder; remove the link or give another --out")
+            raise BenchError(
+                f"{root.joinpath(*rel.parts[: i + 1])}: is a symbolic link; pointuv never writes or deletes "
+                "through a link in its run folder; remove the link or give another --out"
+            )
     return cur
 
 
@@ -378,8 +411,10 @@ def fresh_folder(folder: Path, fingerprint: dict, root: Path | None = None) -> N
             old = json.loads(fp.read_text())
         except (OSError, ValueError):
             if any(folder.iterdir()):
-                raise BenchError(f"{folder}: folder holds files pointuv did not write (no readable {FINGERPRINT_FILE}); "
-                                 "refusing to delete them; move them away or give another --out") from None
+                raise BenchError(
+                    f"{folder}: folder holds files pointuv did not write (no readable {FINGERPRINT_FILE}); "
+                    "refusing to delete them; move them away or give another --out"
+                ) from None
             old = None
         if old is not None and old != json.loads(json.dumps(fingerprint, default=str)):
             remove_tree(folder, folder.parent.parent if root is None else root)
@@ -399,15 +434,20 @@ def claim_run_folder(out: Path) -> Path:
     out = claim_output_dir(out, "bench", legacy=_is_legacy_run)
     for name in RUN_FOLDERS:
         if (out / name).is_symlink():
-            raise BenchError(f"{out / name}: is a symbolic link; pointuv writes and deletes its stage outputs only "
-                             "inside the run folder, never through a link; remove the link or give another --out")
+            raise BenchError(
+                f"{out / name}: is a symbolic link; pointuv writes and deletes its stage outputs only "
+                "inside the run folder, never through a link; remove the link or give another --out"
+            )
     return out
 
 
 def _is_legacy_run(d: Path) -> bool:
     stages = d / STAGES_DIR
-    return stages.is_dir() and not stages.is_symlink() and \
-        any(json_has_fields(p, ("stage", "kind", "input_hash")) for p in sorted(stages.glob("*.json"))[:50])
+    return (
+        stages.is_dir()
+        and not stages.is_symlink()
+        and any(json_has_fields(p, ("stage", "kind", "input_hash")) for p in sorted(stages.glob("*.json"))[:50])
+    )
 
 
 @contextlib.contextmanager

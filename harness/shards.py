@@ -27,6 +27,7 @@ was written: textures and renders are per-item files, features are cached by con
 The run folder must be one filesystem every rank sees (a local disk with one node; a shared
 one across nodes), as for `pointuv train` under torchrun.
 """
+
 from __future__ import annotations
 
 import sys
@@ -128,8 +129,13 @@ class ShardedRunner(StageRunner):
                 self._sharded(j, results)
         return results
 
-    def _finish(self, outcomes: dict[str, tuple[Any, float, str | None, int]], wall: float,
-                results: dict[str, Any], jobs: Sequence[StageJob]) -> None:
+    def _finish(
+        self,
+        outcomes: dict[str, tuple[Any, float, str | None, int]],
+        wall: float,
+        results: dict[str, Any],
+        jobs: Sequence[StageJob],
+    ) -> None:
         """Rank 0 records the stages that succeeded; every rank gets their results and times
         and raises if any failed."""
         shared = None
@@ -154,7 +160,7 @@ class ShardedRunner(StageRunner):
             results[j.name] = result
         if failed:
             raise BenchError(f"{self.root}: " + "; ".join(failed) + " (rerun to continue from what was written)")
-        for t in self.times[-len(jobs):]:
+        for t in self.times[-len(jobs) :]:
             t.wall = round(wall / len(jobs), 3)
 
     def _spread(self, jobs: Sequence[StageJob], results: dict[str, Any]) -> None:
@@ -163,7 +169,7 @@ class ShardedRunner(StageRunner):
         mine = {}
         for i, j in enumerate(jobs):
             rank = i % self.info.world_size
-            self.log(f"{j.name}: start" + (f" (rank {rank})" if len(jobs) > 1 else ""))     # rank 0 logs every rank's
+            self.log(f"{j.name}: start" + (f" (rank {rank})" if len(jobs) > 1 else ""))  # rank 0 logs every rank's
             if rank == self.info.rank:
                 mine[j.name] = (*_attempt(j.fn), rank)
         gathered = distributed.gather_to_main(mine)
@@ -196,8 +202,17 @@ class ShardedRunner(StageRunner):
         self._finish({j.name: outcome}, time.perf_counter() - t_wall, results, [j])
 
 
-def evaluate_sharded(dataset, ids: Sequence[str], textures_folder: Path, protocol, cache_dir: Path | None,
-                     bootstrap: int, bootstrap_seed: int, weights_path: str | None, batch_size: int):
+def evaluate_sharded(
+    dataset,
+    ids: Sequence[str],
+    textures_folder: Path,
+    protocol,
+    cache_dir: Path | None,
+    bootstrap: int,
+    bootstrap_seed: int,
+    weights_path: str | None,
+    batch_size: int,
+):
     """`pointuv evaluate` under torchrun: each rank loads, renders and extracts the real and
     generated features of its shard of `ids`; rank 0 gathers them and computes FID / KID.
 
@@ -225,7 +240,8 @@ def evaluate_sharded(dataset, ids: Sequence[str], textures_folder: Path, protoco
     part, _, error = _attempt(extract, shard_of(ids, info.rank, info.world_size))
     gathered = distributed.gather_to_main((part, error))
     failed = distributed.broadcast_from_main(
-        [f"rank {r}: {e}" for r, (_, e) in enumerate(gathered) if e is not None] if info.is_main else None)
+        [f"rank {r}: {e}" for r, (_, e) in enumerate(gathered) if e is not None] if info.is_main else None
+    )
     if failed:
         raise EvalInputError("; ".join(failed))
     if not info.is_main:

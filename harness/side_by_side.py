@@ -11,6 +11,7 @@ headed by its run's protocol label; the protocol checksums are listed under the 
 It also holds the command line of `pointuv compare`, which picks between the two: runs under
 one protocol get the paired table of `harness.compare`, runs under two protocols this one.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,13 +52,17 @@ def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[p
     first = runs[0]
     for m, name in zip(runs[1:], names[1:]):
         if m.dataset.test_ids != first.dataset.test_ids or m.dataset.checksum != first.dataset.checksum:
-            raise CompareError(f"{name}: measured other test shapes than {names[0]} (dataset checksum "
-                               f"{m.dataset.checksum} vs {first.dataset.checksum}); their numbers cannot share a table")
+            raise CompareError(
+                f"{name}: measured other test shapes than {names[0]} (dataset checksum "
+                f"{m.dataset.checksum} vs {first.dataset.checksum}); their numbers cannot share a table"
+            )
     labels = [m.protocol.name for m in runs]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
-        raise CompareError(f"runs {', '.join(n for n, x in zip(names, labels) if x in dup)} share protocol {dup[0]}; "
-                           "compare runs under different protocols")
+        raise CompareError(
+            f"runs {', '.join(n for n, x in zip(names, labels) if x in dup)} share protocol {dup[0]}; "
+            "compare runs under different protocols"
+        )
     cat = _category(first)
     published = load_published()["table1"].get(cat, {}) if paper_comparable(first, cat) else None
     measured = {k for m in runs for k in m.methods if role_of(k) == "comparison"}
@@ -74,21 +79,27 @@ def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[p
             row["KID x 10^2 (paper)"] = f"{p['kid']:.2f}" if p else "-"
         rows.append(row)
     n = sum(len(v) for v in first.dataset.test_ids.values())
-    notes = [f"category {cat}, {n} test meshes (dataset checksum {first.dataset.checksum}); FID and KID x 10^2 "
-             "with 95 % bootstrap intervals over meshes; lower is better."]
-    notes += [f"{label}: protocol checksum {m.protocol.checksum}, from {name}" for m, label, name in zip(runs, labels, names)]
+    notes = [
+        f"category {cat}, {n} test meshes (dataset checksum {first.dataset.checksum}); FID and KID x 10^2 "
+        "with 95 % bootstrap intervals over meshes; lower is better."
+    ]
+    notes += [
+        f"{label}: protocol checksum {m.protocol.checksum}, from {name}" for m, label, name in zip(runs, labels, names)
+    ]
     if published is None:
         notes.append("Not the paper's data (or not one paper category): no published column.")
     return pd.DataFrame(rows), notes
 
 
-def to_markdown(table: pd.DataFrame, notes: Sequence[str],
-                title: str = "Table 1: comparison with existing works, side by side per protocol") -> str:
+def to_markdown(
+    table: pd.DataFrame,
+    notes: Sequence[str],
+    title: str = "Table 1: comparison with existing works, side by side per protocol",
+) -> str:
     cols = list(table.columns)
     lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
     lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
-    return "\n".join([title, "", *lines, "",
-                      *[f"- {n}" for n in notes]]) + "\n"
+    return "\n".join([title, "", *lines, "", *[f"- {n}" for n in notes]]) + "\n"
 
 
 # --------------------------------------------------------------------------- CLI
@@ -96,18 +107,30 @@ def to_markdown(table: pd.DataFrame, notes: Sequence[str],
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "compare", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "compare",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="paired A - B of FID / KID / LPIPS between two runs on the same protocol and meshes",
-        description=compare.__doc__.split("\n\n")[0])
+        description=compare.__doc__.split("\n\n")[0],
+    )
     p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
     p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
-    p.add_argument("--methods", action="append", default=[], metavar="A_NAME,B_NAME",
-                   help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
-                        "none = every method both runs have, with itself")
+    p.add_argument(
+        "--methods",
+        action="append",
+        default=[],
+        metavar="A_NAME,B_NAME",
+        help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
+        "none = every method both runs have, with itself",
+    )
     p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
     p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument("--out", type=Path, default=None, help="also write the table here (Markdown if it ends in .md, else "
-                   "CSV); an existing file is not replaced without --overwrite")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="also write the table here (Markdown if it ends in .md, else "
+        "CSV); an existing file is not replaced without --overwrite",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(func=run)
 
@@ -137,8 +160,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
     print(res.table().to_string(index=False))
     if args.out is not None:
-        _write_table(args.out, res.table(), [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
-                     "Paired comparison")
+        _write_table(
+            args.out,
+            res.table(),
+            [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
+            "Paired comparison",
+        )
     return 0
 
 

@@ -6,6 +6,7 @@ bench's process or in a spawned worker process (`harness.runner.StageRunner.run_
 splits by shape id (`sample_work`): any subset of the shapes is sampled alone (`sample_shard`,
 one torchrun rank's share) and the folder's manifest is written once (`finish_samples`).
 """
+
 from __future__ import annotations
 
 import time
@@ -17,12 +18,12 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from eval.calibration import CalibrationTextures
 from harness.dataset_view import CategoryDataset, content_key, dataset_checksum
 from harness.runner import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
-from eval.calibration import CalibrationTextures
 from pointuv.methods.registry import get_method
 from pointuv.precision import numerics
 from pointuv.seeds import texture_seed
@@ -90,8 +91,9 @@ class CalibrationJob:
 def train_stage_task(job: TrainJob) -> dict:
     """Train one stage; returns {checkpoint (relative to OUT), sha1, trained_by}."""
     m = get_method(job.method, job.cfg)
-    path = train_stage(m, job.stage, CategoryDataset(job.data_root, job.category), Path(job.out) / "train",
-                       progress=job.progress)
+    path = train_stage(
+        m, job.stage, CategoryDataset(job.data_root, job.category), Path(job.out) / "train", progress=job.progress
+    )
     return {"checkpoint": str(path.relative_to(job.out)), "sha1": sha1_file(path), "trained_by": job.method}
 
 
@@ -107,8 +109,12 @@ def sample_task(job: SampleJob) -> dict:
 
 def sample_work(job: SampleJob) -> ShardedWork:
     """The sample stage split by shape id (`harness.runner.ShardedWork`)."""
-    return ShardedWork(job.ids, partial(sample_shard, job), partial(finish_samples, job),
-                       partial(fresh_folder, Path(job.folder), job.fingerprint))
+    return ShardedWork(
+        job.ids,
+        partial(sample_shard, job),
+        partial(finish_samples, job),
+        partial(fresh_folder, Path(job.folder), job.fingerprint),
+    )
 
 
 def sample_shard(job: SampleJob, ids: list[str]) -> dict:
@@ -118,8 +124,9 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     sampling seconds (after loading the models) and the number of textures written."""
     cfg, folder = job.cfg, Path(job.folder)
     fresh_folder(folder, job.fingerprint)
-    todo = [(sid, k) for sid in ids for k in range(job.samples)
-            if not sample_folder.texture_path(folder, sid, k).is_file()]
+    todo = [
+        (sid, k) for sid in ids for k in range(job.samples) if not sample_folder.texture_path(folder, sid, k).is_file()
+    ]
     if not todo:
         return {"seconds": 0.0, "made": 0}
     ds = CategoryDataset(job.data_root, job.category)
@@ -131,7 +138,7 @@ def sample_shard(job: SampleJob, ids: list[str]) -> dict:
     t0 = time.perf_counter()
     bs = max(1, cfg.bench.sample_batch_size)
     for start in range(0, len(todo), bs):
-        chunk = todo[start:start + bs]
+        chunk = todo[start : start + bs]
         shapes = [ds[sid] for sid, _ in chunk]
         seeds = [texture_seed(cfg.seed, sid, k) for sid, k in chunk]
         with torch.no_grad(), numerics(device, cfg.bench.precision, cfg.bench.tf32):
@@ -148,8 +155,11 @@ def finish_samples(job: SampleJob, parts: list[dict]) -> dict:
     Returns {seconds_per_texture (None when nothing was made), textures}."""
     folder = Path(job.folder)
     made = sum(p["made"] for p in parts)
-    entries = [sample_folder.manifest_entry(sid, k, texture_seed(job.cfg.seed, sid, k))
-               for sid in job.ids for k in range(job.samples)]
+    entries = [
+        sample_folder.manifest_entry(sid, k, texture_seed(job.cfg.seed, sid, k))
+        for sid in job.ids
+        for k in range(job.samples)
+    ]
     sample_folder.write_manifest(folder, job.fingerprint, entries, data=job.data_root)
     return {"seconds_per_texture": sum(p["seconds"] for p in parts) / made if made else None, "textures": len(entries)}
 
@@ -163,8 +173,12 @@ def calibration_task(job: CalibrationJob) -> dict:
     """
     folder = Path(job.folder)
     fresh_folder(folder, job.fingerprint)
-    todo = [(sid, k) for sid in job.ids for k in range(job.samples)
-            if not sample_folder.texture_path(folder, sid, k).is_file()]
+    todo = [
+        (sid, k)
+        for sid in job.ids
+        for k in range(job.samples)
+        if not sample_folder.texture_path(folder, sid, k).is_file()
+    ]
     seconds = None
     if todo:
         ds = CategoryDataset(job.data_root, job.category)
@@ -183,16 +197,36 @@ def calibration_task(job: CalibrationJob) -> dict:
 CALIBRATION_TEST_PARTS = {"oracle": ("geometry", "texture")}
 
 
-def calibration_stage(cfg: Config, dataset: CategoryDataset, row: str, ids: list[str], samples: int,
-                      folder: Path) -> StageJob:
+def calibration_stage(
+    cfg: Config, dataset: CategoryDataset, row: str, ids: list[str], samples: int, folder: Path
+) -> StageJob:
     """The bench stage `sample:<row>` of a reference row: its marker depends on the row, the seed,
     the dilation, the training split's prepared files and the test shapes' content it reads
     (`CALIBRATION_TEST_PARTS`: the oracle's GT, every row's atlases)."""
     train = dataset.ids("train")
-    fingerprint = {"reference_row": row, "seed": cfg.seed, "dilate": cfg.data.dilate,
-                   "train": dataset_checksum(dataset, train), "train_content": content_key(dataset, train),
-                   "test": content_key(dataset, ids, CALIBRATION_TEST_PARTS.get(row, ("geometry",)))}
-    task = CalibrationJob(row, tuple(ids), samples, str(dataset.root), dataset.category, str(folder), fingerprint,
-                          cfg.seed, cfg.data.dilate)
-    return StageJob(f"sample:{row}", "sample", {"fingerprint": fingerprint, "ids": ids, "samples": samples},
-                    partial(calibration_task, task), outputs=lambda r: files_under(folder))
+    fingerprint = {
+        "reference_row": row,
+        "seed": cfg.seed,
+        "dilate": cfg.data.dilate,
+        "train": dataset_checksum(dataset, train),
+        "train_content": content_key(dataset, train),
+        "test": content_key(dataset, ids, CALIBRATION_TEST_PARTS.get(row, ("geometry",))),
+    }
+    task = CalibrationJob(
+        row,
+        tuple(ids),
+        samples,
+        str(dataset.root),
+        dataset.category,
+        str(folder),
+        fingerprint,
+        cfg.seed,
+        cfg.data.dilate,
+    )
+    return StageJob(
+        f"sample:{row}",
+        "sample",
+        {"fingerprint": fingerprint, "ids": ids, "samples": samples},
+        partial(calibration_task, task),
+        outputs=lambda r: files_under(folder),
+    )

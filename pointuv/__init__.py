@@ -11,4 +11,5 @@ Packages:
     baselines          PVD-Tex, Texture Fields, 2D UV diffusion
     eval               protocol, Inception features, FID / KID / LPIPS, evaluation entry points
 """
+
 __version__ = "0.1.0"

@@ -5,6 +5,7 @@ which adds a parser whose `func(args) -> int` runs it. Expected failures (the pr
 errors, OS errors of the user's environment: see `expected_failure` and docs/outputs.md) print
 one line naming the file and return exit code 2; a bug keeps its traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,7 +25,7 @@ COMMAND_MODULES = [
     "harness.bench",
     "harness.commands",
     "harness.report",
-    "harness.side_by_side",     # pointuv compare
+    "harness.side_by_side",  # pointuv compare
     "harness.regress",
 ]
 
@@ -61,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-_PROJECT_ROOTS = tuple(str(Path(__file__).resolve().parent.parent / d) + os.sep
-                       for d in ("pointuv", "eval", "harness", "baselines"))
+_PROJECT_ROOTS = tuple(
+    str(Path(__file__).resolve().parent.parent / d) + os.sep for d in ("pointuv", "eval", "harness", "baselines")
+)
 
 
 def expected_failure(e: BaseException) -> str | None:

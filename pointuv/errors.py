@@ -6,6 +6,7 @@ derived from (`ValueError`, `KeyError`, `RuntimeError`), so callers that catch t
 keep working while `pointuv.cli.main` catches exactly the project's own errors and lets a
 real bug (a stray `KeyError` in our code) surface as a traceback.
 """
+
 from __future__ import annotations
 
 import errno
@@ -13,8 +14,19 @@ import os
 from pathlib import Path
 
 # OS errors that are the user's environment, not our bug: printed as one line naming the path
-USER_OS_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EISDIR, errno.ENOTDIR,
-                  errno.ELOOP, errno.ENOENT, errno.EEXIST, errno.ENAMETOOLONG)
+USER_OS_ERRNOS = (
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.EISDIR,
+    errno.ENOTDIR,
+    errno.ELOOP,
+    errno.ENOENT,
+    errno.EEXIST,
+    errno.ENAMETOOLONG,
+)
 
 
 class PointUVError(Exception):
@@ -22,7 +34,7 @@ class PointUVError(Exception):
 
 
 def exception_summary(e: BaseException) -> str:
-    """"TypeName: first line of the message" (or just the type name), for one-line reports of
+    """ "TypeName: first line of the message" (or just the type name), for one-line reports of
     what a library raised on bad bytes."""
     msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__

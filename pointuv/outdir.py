@@ -19,6 +19,7 @@ Three rules every command that writes a folder follows (`docs/outputs.md`):
    platform a watchdog thread ends the worker once the run's main process is gone, so no
    orphan keeps writing into the output folder or races a rerun.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -37,12 +38,12 @@ from pointuv.errors import PointUVError
 
 try:
     import fcntl
-except ImportError:                 # Windows: the pid-file fallback below
+except ImportError:  # Windows: the pid-file fallback below
     fcntl = None  # type: ignore[assignment]
 
 MARKER_FILE = ".pointuv-output"
 LOCK_FILE = ".pointuv-lock"
-PR_SET_PDEATHSIG = 1                # <linux/prctl.h>
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 WATCHDOG_INTERVAL_S = 0.5
 
 
@@ -95,11 +96,18 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
         elif _has_foreign_entries(path) and not (legacy is not None and legacy(path)):
             raise OutputDirError(
                 f"{path}: folder is not empty and was not written by pointuv (no {MARKER_FILE}); refusing to "
-                "write into it so none of its files is replaced or deleted; give a new or empty folder")
+                "write into it so none of its files is replaced or deleted; give a new or empty folder"
+            )
     else:
-        path.mkdir(parents=True, exist_ok=True)      # exist_ok: data-parallel ranks claim together
-    atomic_write_json(path / MARKER_FILE, {"owner": "pointuv", "kinds": sorted(set(kinds) | {kind}),
-                                           "note": "written by pointuv; pointuv may replace what it wrote here"})
+        path.mkdir(parents=True, exist_ok=True)  # exist_ok: data-parallel ranks claim together
+    atomic_write_json(
+        path / MARKER_FILE,
+        {
+            "owner": "pointuv",
+            "kinds": sorted(set(kinds) | {kind}),
+            "note": "written by pointuv; pointuv may replace what it wrote here",
+        },
+    )
     return path
 
 
@@ -138,7 +146,7 @@ def _marker_kinds(marker: Path) -> list[str]:
 
 # --------------------------------------------------------------------------- lock
 
-_held: dict[str, int] = {}          # lock files this process holds -> nesting depth
+_held: dict[str, int] = {}  # lock files this process holds -> nesting depth
 _held_guard = threading.Lock()
 
 
@@ -172,8 +180,13 @@ def output_lock(path: str | Path, command: str) -> Iterator[dict]:
     fd = _acquire(lock, path)
     try:
         prev = _read_lock(lock)
-        record = {"pid": os.getpid(), "command": command, "host": socket.gethostname(),
-                  "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "took_over": None}
+        record = {
+            "pid": os.getpid(),
+            "command": command,
+            "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "took_over": None,
+        }
         if prev.get("pid") not in (None, os.getpid()):
             record["took_over"] = f"pid {prev.get('pid')} ({prev.get('command', '?')}), no longer running"
         os.ftruncate(fd, 0)
@@ -186,7 +199,7 @@ def output_lock(path: str | Path, command: str) -> Iterator[dict]:
         with _held_guard:
             _held.pop(key, None)
         with contextlib.suppress(OSError):
-            os.ftruncate(fd, 0)           # an empty lock file: released cleanly
+            os.ftruncate(fd, 0)  # an empty lock file: released cleanly
         _release(fd, lock)
 
 
@@ -234,8 +247,10 @@ def _read_lock(lock: Path) -> dict:
 
 def _locked_message(folder: Path, holder: dict) -> str:
     who = f"pid {holder.get('pid', '?')}" + (f" on {holder['host']}" if holder.get("host") else "")
-    return (f"{folder}: in use by another pointuv run ({who}, `{holder.get('command', '?')}`, since "
-            f"{holder.get('started', '?')}); wait for it to finish or give another output folder")
+    return (
+        f"{folder}: in use by another pointuv run ({who}, `{holder.get('command', '?')}`, since "
+        f"{holder.get('started', '?')}); wait for it to finish or give another output folder"
+    )
 
 
 # --------------------------------------------------------------------------- workers
@@ -252,7 +267,7 @@ def process_alive(pid: int) -> bool:
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
-        return True                      # no /proc: existence is all we can tell
+        return True  # no /proc: existence is all we can tell
     return stat.rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
 
 
@@ -276,7 +291,7 @@ def die_with_parent(parent_pid: int | None = None, interval: float = WATCHDOG_IN
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
     if not process_alive(watched):
-        os._exit(1)                       # the run died before the signal was armed
+        os._exit(1)  # the run died before the signal was armed
 
     def watch() -> None:
         while True:

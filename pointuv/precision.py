@@ -7,6 +7,7 @@ off for cuBLAS and cuDNN alike, where PyTorch's own default allows it for convol
 TF32 exists only on CUDA (Ampere and later); on a CPU `tf32` changes nothing. Their effect on
 FID / KID is measured in docs/scale.md.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -7,6 +7,7 @@ texture from (seed, shape id, sample index). Every tag that names a stream (inte
 tags, a texture's sub-streams, the string tags of text-keyed streams) is defined here, so two
 purposes can never share a stream by accident.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -14,17 +15,17 @@ import hashlib
 import numpy as np
 
 # Domain tags keep the streams of different purposes apart.
-INIT = 1            # network initialisation
-BATCH_ORDER = 2     # which shapes each step trains on
-SAMPLE = 3          # per-sample training randomness (timesteps, noise, condition dropout, views)
-DROPOUT = 4         # the global torch RNG inside a step (nn.Dropout) per rank
-TEXTURE = 5         # sampling: one texture per (shape id, sample index)
+INIT = 1  # network initialisation
+BATCH_ORDER = 2  # which shapes each step trains on
+SAMPLE = 3  # per-sample training randomness (timesteps, noise, condition dropout, views)
+DROPOUT = 4  # the global torch RNG inside a step (nn.Dropout) per rank
+TEXTURE = 5  # sampling: one texture per (shape id, sample index)
 
 # Sub-streams of one texture's seed (derive_seed(seed, tag)), so the stages of a cascade draw
 # independent noise from the same texture seed.
-COARSE_NOISE = 0    # Point-UV: the coarse stage's point-colour noise
-FINE_NOISE = 1      # Point-UV: the fine stage's UV noise
-STYLE_DRAW = 2      # Point-UV: the uniform style label of a texture (pointuv.methods.pointuv)
+COARSE_NOISE = 0  # Point-UV: the coarse stage's point-colour noise
+FINE_NOISE = 1  # Point-UV: the fine stage's UV noise
+STYLE_DRAW = 2  # Point-UV: the uniform style label of a texture (pointuv.methods.pointuv)
 COARSE_STYLE_DRAW = 0x57F1E  # the coarse stage's own style draw when called without labels (pointuv.stages.coarse)
 
 # String tags of streams keyed by text (hashed together with the run seed and a shape id).
@@ -33,7 +34,7 @@ RENDER_BANK = "render-bank"  # the rendering loss's fixed views per shape (`rend
 # stream when cameras are paired, else one for the real render and one per generated sample.
 CAMERA_SHARED = "shared"
 CAMERA_REAL = "real"
-CAMERA_FAKE = "fake"         # written "fake:<sample index>"
+CAMERA_FAKE = "fake"  # written "fake:<sample index>"
 
 
 def derive_seed(*parts: int) -> int:

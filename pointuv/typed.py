@@ -14,6 +14,7 @@ type annotations alone, so neither file hand-writes a validation:
 Errors are raised as the caller's error type (`ConfigError`, `SchemaError`), each starting
 with `where`, the dotted path of the offending value.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,11 @@ def build(cls: type, data: Any, where: str, error: type[Exception] = ValueError)
     unknown = sorted(map(str, set(data) - set(fields)))  # YAML keys may be any scalar
     if unknown:
         raise error(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(sorted(fields))}")
-    missing = [n for n, f in fields.items()
-               if n not in data and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [
+        n
+        for n, f in fields.items()
+        if n not in data and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
     if missing:
         raise error(f"{where}: missing key(s) {', '.join(map(repr, missing))}")
     kwargs = {}
@@ -84,8 +88,11 @@ def convert(tp: Any, value: Any, where: str, error: type[Exception] = ValueError
         _, item = typing.get_args(tp) or (str, Any)
         return {str(k): convert(item, v, f"{where}.{k}", error) for k, v in value.items()}
     if tp in _SCALARS:
-        ok = isinstance(value, bool) if tp is bool else (
-            not isinstance(value, bool) and isinstance(value, (int, float) if tp is float else tp))
+        ok = (
+            isinstance(value, bool)
+            if tp is bool
+            else (not isinstance(value, bool) and isinstance(value, (int, float) if tp is float else tp))
+        )
         if not ok:
             raise error(f"{where}: expected {_SCALARS[tp]}, got {value!r}")
         return float(value) if tp is float else value

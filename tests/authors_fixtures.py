@@ -6,6 +6,7 @@ transposed or renormalised read shows. Every texel inside a chart gets the exact
 and normal at its centre's UV; the GT colour is a function of the 3D position, so the test can
 check colours against the surface without reading this module's maps.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,17 +18,25 @@ from PIL import Image
 
 CHAIR = "03001627"
 # 3D corners (not centred, not unit size) and the per-corner UVs of each triangle
-CORNERS = np.array([
-    [0.10, 0.20, 0.30], [0.90, 0.25, 0.30], [0.85, 1.40, 0.35], [0.05, 1.30, 0.30],
-    [1.30, 0.30, 0.90], [1.35, 1.45, 1.00],
-])
+CORNERS = np.array(
+    [
+        [0.10, 0.20, 0.30],
+        [0.90, 0.25, 0.30],
+        [0.85, 1.40, 0.35],
+        [0.05, 1.30, 0.30],
+        [1.30, 0.30, 0.90],
+        [1.35, 1.45, 1.00],
+    ]
+)
 FACES = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
-FACE_UV = np.array([
-    [[0.05, 0.10], [0.45, 0.12], [0.43, 0.92]],
-    [[0.05, 0.10], [0.43, 0.92], [0.06, 0.88]],
-    [[0.55, 0.30], [0.95, 0.32], [0.93, 0.70]],
-    [[0.55, 0.30], [0.93, 0.70], [0.56, 0.68]],
-])
+FACE_UV = np.array(
+    [
+        [[0.05, 0.10], [0.45, 0.12], [0.43, 0.92]],
+        [[0.05, 0.10], [0.43, 0.92], [0.06, 0.88]],
+        [[0.55, 0.30], [0.95, 0.32], [0.93, 0.70]],
+        [[0.55, 0.30], [0.93, 0.70], [0.56, 0.68]],
+    ]
+)
 LO, HI = np.array([0.0, 0.0, 0.0]), np.array([1.5, 1.5, 1.1])
 
 
@@ -57,7 +66,7 @@ def _texel_surface(vertices: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray
 
 def write_obj(path: Path, vertices: np.ndarray) -> None:
     """Their OBJ style: mtllib first, v, vt, then `f v/vt` triangles with per-corner UVs."""
-    vt, vt_index = np.unique(FACE_UV.reshape(-1, 2), axis=0, return_inverse=True)   # corners of a chart share a vt
+    vt, vt_index = np.unique(FACE_UV.reshape(-1, 2), axis=0, return_inverse=True)  # corners of a chart share a vt
     lines = ["mtllib material.mtl"] + ["v %.9f %.9f %.9f" % tuple(v) for v in vertices]
     lines += ["vt %.9f %.9f" % tuple(t) for t in vt]
     lines.append("usemtl material_0")
@@ -68,8 +77,16 @@ def write_obj(path: Path, vertices: np.ndarray) -> None:
     (path.parent / "material.mtl").write_text("newmtl material_0\nKd 1 1 1\nmap_Kd uv_texture_512.png\n")
 
 
-def write_shape(root: Path, sid: str, offset: float = 0.0, r: int = 32, k: int = 48, seed: int = 0,
-                label: int | None = None, clip: dict | None = None) -> dict:
+def write_shape(
+    root: Path,
+    sid: str,
+    offset: float = 0.0,
+    r: int = 32,
+    k: int = 48,
+    seed: int = 0,
+    label: int | None = None,
+    clip: dict | None = None,
+) -> dict:
     """One shape of the release at resolution `r` with `k` coarse points.
 
     Returns:
@@ -81,7 +98,7 @@ def write_shape(root: Path, sid: str, offset: float = 0.0, r: int = 32, k: int =
     d = root / "uv_model_512" / CHAIR / sid
     write_obj(d / "uv_texture_512.obj", vertices)
     tex = np.full((r, r, 3), 0.25)
-    tex[..., 0] = np.linspace(0, 1, r)[None, :]          # off-chart content that a flip would move
+    tex[..., 0] = np.linspace(0, 1, r)[None, :]  # off-chart content that a flip would move
     tex[mask] = color_of(coord[mask])
     tex8 = np.rint(tex * 255).astype(np.uint8)
     Image.fromarray(tex8).save(d / "uv_texture_512.png")
@@ -99,8 +116,12 @@ def write_shape(root: Path, sid: str, offset: float = 0.0, r: int = 32, k: int =
     pr, pc = pick.T
     c = root / "coarse_model" / CHAIR
     (c / "save_4096").mkdir(parents=True, exist_ok=True)
-    np.savez(c / "save_4096" / f"{sid}.npz", points=coord[pr, pc].astype(np.float32),
-             normal=normal[pr, pc].astype(np.float32), color=(tex8[pr, pc] / 255.0).astype(np.float32))
+    np.savez(
+        c / "save_4096" / f"{sid}.npz",
+        points=coord[pr, pc].astype(np.float32),
+        normal=normal[pr, pc].astype(np.float32),
+        color=(tex8[pr, pc] / 255.0).astype(np.float32),
+    )
     if label is not None:
         (c / "pca_json").mkdir(parents=True, exist_ok=True)
         (c / "pca_json" / f"{sid}.json").write_text(json.dumps({"label": label, "weight": 0.5}))
@@ -175,8 +196,17 @@ def write_variant_release(root: Path, r: int = 32, k: int = 48) -> dict:
     z["normal"][[3, 17]] = np.nan
     np.savez(pts, **z)
     (root / "coarse_model" / CHAIR / "pca_json" / "lab7f.json").write_text('{"label": 7.0, "weight": 0.25}')
-    write_splits(root, {"train": ["a768", "nanpt", "lab7f"], "test": ["notxt", "clean"],
-                        "train_text": ["a768"], "test_text": ["notxt", "clean"]})
+    write_splits(
+        root,
+        {
+            "train": ["a768", "nanpt", "lab7f"],
+            "test": ["notxt", "clean"],
+            "train_text": ["a768"],
+            "test_text": ["notxt", "clean"],
+        },
+    )
     out["clip_a768"] = clip768.numpy()
-    out["coarse_png"] = {sid: write_coarse_png(root, sid, out[sid]["mask"], 20 + i) for i, sid in enumerate(("a768", "nanpt"))}
+    out["coarse_png"] = {
+        sid: write_coarse_png(root, sid, out[sid]["mask"], 20 + i) for i, sid in enumerate(("a768", "nanpt"))
+    }
     return out

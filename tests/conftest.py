@@ -1,4 +1,5 @@
 """Shared test set-up: small thread pools (the suite runs on 2 cores) and offscreen GL."""
+
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -25,11 +26,20 @@ def toy_prepared(tmp_path_factory):
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
 
-    cfg = load_config(None, [
-        "category=all", "toyset.shapes_per_category=3", "toyset.texture_resolution=64",
-        "data.resolution=32", "data.gutter=1", "data.num_points=64", "data.style_clusters=2",
-        "data.workers=1", "data.test_fraction=0.34",
-    ])
+    cfg = load_config(
+        None,
+        [
+            "category=all",
+            "toyset.shapes_per_category=3",
+            "toyset.texture_resolution=64",
+            "data.resolution=32",
+            "data.gutter=1",
+            "data.num_points=64",
+            "data.style_clusters=2",
+            "data.workers=1",
+            "data.test_fraction=0.34",
+        ],
+    )
     root = tmp_path_factory.mktemp("toy_prepared")
     generate_toyset(cfg.toyset, root / "src", progress=False)
     summary = prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)

@@ -1,4 +1,5 @@
 """Small analytic meshes written as real files, for the preparation tests."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,8 +16,9 @@ def box_soup(extents=(1.0, 1.0, 1.0), center=(0.0, 0.0, 0.0)) -> tuple[np.ndarra
     return v, np.arange(len(v)).reshape(-1, 3)
 
 
-def write_obj(path: Path, vertices, faces, uv=None, mtl: str | None = None, material: str | None = None,
-              vertex_colors=None) -> Path:
+def write_obj(
+    path: Path, vertices, faces, uv=None, mtl: str | None = None, material: str | None = None, vertex_colors=None
+) -> Path:
     """Minimal OBJ writer: optional per-vertex uv (same index as v) and vertex colours."""
     lines = []
     if mtl:
@@ -80,7 +82,9 @@ def vertex_color_box(path: Path, extents=(1.0, 0.6, 0.2)) -> Path:
     m = trimesh.creation.box(extents=extents)
     vn = m.vertices / max(extents)
     colors = np.clip(np.rint((vn + 0.5) * 255), 0, 255).astype(np.uint8)
-    tm = trimesh.Trimesh(m.vertices, m.faces, vertex_colors=np.concatenate([colors, np.full((8, 1), 255, np.uint8)], 1), process=False)
+    tm = trimesh.Trimesh(
+        m.vertices, m.faces, vertex_colors=np.concatenate([colors, np.full((8, 1), 255, np.uint8)], 1), process=False
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     tm.export(path)
     return path

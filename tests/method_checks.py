@@ -12,6 +12,7 @@ Every check trains through `pointuv.train.loop.train_stage`, so it also checks t
 fits the loop's contract (loss terms, per-sample generators, state dicts that load with
 weights_only=True).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,7 +23,6 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import nn
-from tolerances import assert_float_close, layer_stats
 
 from pointuv.config import Config
 from pointuv.data.shape import PreparedDataset, PreparedShape
@@ -30,13 +30,14 @@ from pointuv.io import atomic_save_npz, atomic_write_json
 from pointuv.methods.base import Method, apply_overrides
 from pointuv.train.checkpoint import load_checkpoint, load_stage_model
 from pointuv.train.loop import train_stage
-
+from tolerances import assert_float_close, layer_stats
 
 # --------------------------------------------------------------------------- synthetic data
 
 
-def write_synthetic_dataset(root: str | Path, num_shapes: int = 4, resolution: int = 8, num_points: int = 16,
-                            num_test: int = 1, seed: int = 0) -> PreparedDataset:
+def write_synthetic_dataset(
+    root: str | Path, num_shapes: int = 4, resolution: int = 8, num_points: int = 16, num_test: int = 1, seed: int = 0
+) -> PreparedDataset:
     """A prepared dataset of random (not mesh-derived) arrays in the on-disk contract.
 
     Shape i: a sphere-ish point set with a smooth colour field, a mask covering the inner
@@ -55,15 +56,29 @@ def write_synthetic_dataset(root: str | Path, num_shapes: int = 4, resolution: i
         texture = (0.5 + 0.5 * np.sin(3.0 * coord + i)).astype(np.float32)
         texel = np.stack([rng.integers(1, R - 1, K), rng.integers(1, R - 1, K)], axis=1).astype(np.int64)
         xyz = coord[texel[:, 0], texel[:, 1]]
-        atomic_save_npz(d / "maps.npz", coord=coord * mask[..., None], normal=normal * mask[..., None], mask=mask, texture=texture)
-        atomic_save_npz(d / "points.npz", xyz=xyz, normal=normal[texel[:, 0], texel[:, 1]],
-                        color=texture[texel[:, 0], texel[:, 1]], texel=texel)
+        atomic_save_npz(
+            d / "maps.npz", coord=coord * mask[..., None], normal=normal * mask[..., None], mask=mask, texture=texture
+        )
+        atomic_save_npz(
+            d / "points.npz",
+            xyz=xyz,
+            normal=normal[texel[:, 0], texel[:, 1]],
+            color=texture[texel[:, 0], texel[:, 1]],
+            texel=texel,
+        )
         verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32) - 0.5
-        atomic_save_npz(d / "atlas.npz", vertices=verts, faces=np.array([[0, 1, 2]], np.int64),
-                        uv=np.array([[0, 0], [1, 0], [0, 1]], np.float32))
+        atomic_save_npz(
+            d / "atlas.npz",
+            vertices=verts,
+            faces=np.array([[0, 1, 2]], np.int64),
+            uv=np.array([[0, 0], [1, 0], [0, 1]], np.float32),
+        )
         atomic_write_json(d / "meta.json", {"shape_id": sid, "category": "synthetic", "resolution": R})
-    train, test = ids[: num_shapes - num_test], ids[num_shapes - num_test:]
-    atomic_write_json(root / "manifest.json", {sid: {"status": "prepared", "split": "train" if sid in train else "test"} for sid in ids})
+    train, test = ids[: num_shapes - num_test], ids[num_shapes - num_test :]
+    atomic_write_json(
+        root / "manifest.json",
+        {sid: {"status": "prepared", "split": "train" if sid in train else "test"} for sid in ids},
+    )
     atomic_write_json(root / "splits.json", {"train": train, "test": test})
     atomic_write_json(root / "style.json", {"labels": {sid: i % 2 for i, sid in enumerate(ids)}, "k": 2})
     return PreparedDataset(root)
@@ -99,8 +114,14 @@ class TinyNet(nn.Module):
 
     def __init__(self, hidden: int, dropout: float):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(10, hidden), nn.SiLU(), nn.Dropout(dropout), nn.Linear(hidden, hidden),
-                                 nn.SiLU(), nn.Linear(hidden, 3))
+        self.net = nn.Sequential(
+            nn.Linear(10, hidden),
+            nn.SiLU(),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, 3),
+        )
 
     def forward(self, x_t: torch.Tensor, level: torch.Tensor, xyz: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
         lv = level[:, None, None].expand(-1, x_t.shape[1], 1)
@@ -143,7 +164,9 @@ class TinyMethod(Method):
         net = models["main"]
         device = next(net.parameters()).device
         xyz, nrm, _ = self._points(shapes, device)
-        x = torch.stack([torch.randn(xyz.shape[1:], generator=torch.Generator().manual_seed(int(s))) for s in seeds]).to(device)
+        x = torch.stack(
+            [torch.randn(xyz.shape[1:], generator=torch.Generator().manual_seed(int(s))) for s in seeds]
+        ).to(device)
         for k in range(steps, 0, -1):
             level = torch.full((len(shapes),), k / steps, device=device)
             x0 = net(x, level, xyz, nrm).clamp(-1, 1)
@@ -158,8 +181,15 @@ class TinyMethod(Method):
 
 def tiny_method(**train_overrides) -> TinyMethod:
     """TinyMethod at a small, fast training config (train.* overrides as keyword arguments)."""
-    base = {"train.batch_size": 4, "train.steps": 10, "train.log_every": 1, "train.checkpoint_every": 5,
-            "train.cosine_cycle_steps": 8, "train.ema_decay": 0.9, "train.lr": 1e-2}
+    base = {
+        "train.batch_size": 4,
+        "train.steps": 10,
+        "train.log_every": 1,
+        "train.checkpoint_every": 5,
+        "train.cosine_cycle_steps": 8,
+        "train.ema_decay": 0.9,
+        "train.lr": 1e-2,
+    }
     base.update({f"train.{k}": v for k, v in train_overrides.items()})
     return TinyMethod(apply_overrides(Config(), base))
 
@@ -167,13 +197,26 @@ def tiny_method(**train_overrides) -> TinyMethod:
 # A CPU-sized Point-UV (overrides on top of a config preparing R = 32, K = 64 shapes): same code as
 # the paper config, only sizes differ. Its fine part also sizes the fine-stage U-Net for other methods.
 POINTUV_TINY = {
-    "coarse.width_multiplier": 0.125, "coarse.voxel_resolution_multiplier": 0.25, "coarse.center_multiplier": 0.0625,
+    "coarse.width_multiplier": 0.125,
+    "coarse.voxel_resolution_multiplier": 0.25,
+    "coarse.center_multiplier": 0.0625,
     "coarse.diffusion.sample_steps": 3,
-    "fine.channels": [8, 16, 16, 16, 16], "fine.encoder_blocks": [1, 1, 1, 1, 1], "fine.decoder_blocks": [2, 2, 2, 2, 2],
-    "fine.norm_groups": 8, "fine.num_heads": 2, "fine.shape_encoding_dim": 8,
-    "fine.render_resolution": 32, "fine.render_crop": 16, "fine.render_views": 2,
-    "fine.render_bank_views": 2, "fine.render_bank_crops": 2, "fine.diffusion.sample_steps": 3,
-    "train.batch_size": 2, "train.log_every": 1, "train.checkpoint_every": 2, "train.cosine_cycle_steps": 10,
+    "fine.channels": [8, 16, 16, 16, 16],
+    "fine.encoder_blocks": [1, 1, 1, 1, 1],
+    "fine.decoder_blocks": [2, 2, 2, 2, 2],
+    "fine.norm_groups": 8,
+    "fine.num_heads": 2,
+    "fine.shape_encoding_dim": 8,
+    "fine.render_resolution": 32,
+    "fine.render_crop": 16,
+    "fine.render_views": 2,
+    "fine.render_bank_views": 2,
+    "fine.render_bank_crops": 2,
+    "fine.diffusion.sample_steps": 3,
+    "train.batch_size": 2,
+    "train.log_every": 1,
+    "train.checkpoint_every": 2,
+    "train.cosine_cycle_steps": 10,
     "train.ema_decay": 0.9,
 }
 
@@ -190,9 +233,18 @@ def _fixed_loss(method: Method, stage: str, model: nn.Module, shape: PreparedSha
     return float(terms[term].mean())
 
 
-def check_overfits(method: Method, stage: str, dataset: PreparedDataset, out_dir: str | Path, *, steps: int,
-                   shape_id: str | None = None, factor: float = 10.0, eval_samples: int = 8,
-                   term: str = "loss") -> tuple[float, float]:
+def check_overfits(
+    method: Method,
+    stage: str,
+    dataset: PreparedDataset,
+    out_dir: str | Path,
+    *,
+    steps: int,
+    shape_id: str | None = None,
+    factor: float = 10.0,
+    eval_samples: int = 8,
+    term: str = "loss",
+) -> tuple[float, float]:
     """Train `stage` on one shape for `steps` steps; loss term `term` on a fixed set of
     `eval_samples` draws (timesteps, noise, ...: generators seeded 1000, 1001, ...), in eval mode
     with the raw weights, must fall by `factor`. Returns (before, after)."""
@@ -207,17 +259,22 @@ def check_overfits(method: Method, stage: str, dataset: PreparedDataset, out_dir
     path = train_stage(method, stage, OneShape(dataset, sid), out_dir, steps=steps, resume=False, progress=False)
     after = _fixed_loss(method, stage, load_stage_model(method, stage, path, ema=False), shape, eval_samples, term)
     assert after <= before / factor, (
-        f"{method.variant}:{stage} did not overfit one shape in {steps} steps: {term} {before:.4g} -> {after:.4g}")
+        f"{method.variant}:{stage} did not overfit one shape in {steps} steps: {term} {before:.4g} -> {after:.4g}"
+    )
     return before, after
 
 
 def _assert_state_equal(a: dict, b: dict, what: str) -> None:
     assert a.keys() == b.keys(), f"{what}: keys differ"
     for k in a:
-        assert torch.equal(a[k], b[k]), f"{what}: {k} differs (max |diff| {float((a[k].float() - b[k].float()).abs().max()):.3g})"
+        assert torch.equal(a[k], b[k]), (
+            f"{what}: {k} differs (max |diff| {float((a[k].float() - b[k].float()).abs().max()):.3g})"
+        )
 
 
-def check_resume_exact(method: Method, stage: str, dataset: PreparedDataset, out_dir: str | Path, *, steps: int = 4) -> None:
+def check_resume_exact(
+    method: Method, stage: str, dataset: PreparedDataset, out_dir: str | Path, *, steps: int = 4
+) -> None:
     """Training `steps` in one go equals training steps // 2, stopping, and resuming: same
     weights, EMA weights and optimiser state, bit for bit."""
     out_dir = Path(out_dir)
@@ -233,7 +290,9 @@ def check_resume_exact(method: Method, stage: str, dataset: PreparedDataset, out
         _assert_state_equal(va, vb, f"optimizer state {ka}")
 
 
-def check_checkpoint_roundtrip(method: Method, stage: str, dataset: PreparedDataset, out_dir: str | Path, *, steps: int = 2) -> nn.Module:
+def check_checkpoint_roundtrip(
+    method: Method, stage: str, dataset: PreparedDataset, out_dir: str | Path, *, steps: int = 2
+) -> nn.Module:
     """A trained checkpoint loads (weights_only) into a fresh network with exactly its EMA and raw
     weights, and the loaded network's outputs match what the saved weights compute."""
     path = train_stage(method, stage, dataset, out_dir, steps=steps, resume=False, progress=False)
@@ -247,8 +306,14 @@ def check_checkpoint_roundtrip(method: Method, stage: str, dataset: PreparedData
     return ema_model
 
 
-def check_sample_valid_and_deterministic(method: Method, models: dict[str, nn.Module], shapes: Sequence[PreparedShape],
-                                         seeds: Sequence[int], steps: int | None = None, **knobs) -> list[torch.Tensor]:
+def check_sample_valid_and_deterministic(
+    method: Method,
+    models: dict[str, nn.Module],
+    shapes: Sequence[PreparedShape],
+    seeds: Sequence[int],
+    steps: int | None = None,
+    **knobs,
+) -> list[torch.Tensor]:
     """Textures are (3, R_i, R_i) float32, finite, in [0, 1]; equal seeds give equal textures;
     each texture is the same sampled alone as in the batch; different seeds differ.
 
@@ -271,13 +336,22 @@ def check_sample_valid_and_deterministic(method: Method, models: dict[str, nn.Mo
     else:
         stats = [layer_stats(m) for m in models.values()]
         fan_in, layers = max(f for f, _ in stats), sum(n for _, n in stats)
-        assert_float_close(alone, a[-1], terms=max(fan_in, alone[0].numel()), depth=layers * steps, what="batch dependence")
+        assert_float_close(
+            alone, a[-1], terms=max(fan_in, alone[0].numel()), depth=layers * steps, what="batch dependence"
+        )
     other = method.sample(models, shapes[:1], [seeds[0] + 1], **knobs)[0]
     assert not torch.equal(other, a[0]), "different seeds gave identical textures"
     return a
 
 
 __all__ = [
-    "POINTUV_TINY", "write_synthetic_dataset", "OneShape", "TinyMethod", "tiny_method", "check_overfits", "check_resume_exact",
-    "check_checkpoint_roundtrip", "check_sample_valid_and_deterministic",
+    "POINTUV_TINY",
+    "write_synthetic_dataset",
+    "OneShape",
+    "TinyMethod",
+    "tiny_method",
+    "check_overfits",
+    "check_resume_exact",
+    "check_checkpoint_roundtrip",
+    "check_sample_valid_and_deterministic",
 ]

@@ -4,6 +4,7 @@ One `pointuv bench --config configs/micro.yaml` per test session, in a subproces
 thread, as every test), into the session's base temp folder; whichever test module asks first
 runs it, the other finds it finished.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,10 +27,13 @@ def bench_env() -> dict[str, str]:
 
 
 def run_bench(out: Path, *extra: str, timeout: float = 1800) -> subprocess.CompletedProcess:
-    proc = subprocess.run(bench_command(out, *extra), cwd=REPO, env=bench_env(), capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        bench_command(out, *extra), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=timeout
+    )
     if proc.returncode != 0:
-        raise AssertionError(f"pointuv bench failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+        raise AssertionError(
+            f"pointuv bench failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+        )
     return proc
 
 

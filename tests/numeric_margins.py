@@ -10,6 +10,7 @@ computation, other batch size) are checked by those runs too: they fail the run.
 
     python tests/numeric_margins.py [--threads 1 2] [--min-margin 10] [pytest args...]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,8 +40,13 @@ def cpu_capabilities() -> list[str]:
 
 
 def run_setting(capability: str, threads: int, log: Path, extra: list[str]) -> int:
-    env = {**os.environ, "ATEN_CPU_CAPABILITY": capability, "OMP_NUM_THREADS": str(threads),
-           "MKL_NUM_THREADS": str(threads), "POINTUV_NUMERIC_LOG": str(log)}
+    env = {
+        **os.environ,
+        "ATEN_CPU_CAPABILITY": capability,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "POINTUV_NUMERIC_LOG": str(log),
+    }
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "numeric", "tests", *extra]
     print(f"== ATEN_CPU_CAPABILITY={capability} OMP_NUM_THREADS={threads}", flush=True)
     return subprocess.call(cmd, cwd=ROOT, env=env)
@@ -76,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         if margin < args.min_margin:
             low.append(f"{test} {what}: margin {margin:.1f}")
         cells = " | ".join(f"{r['err'][n]:.2g}" if n in r["err"] else "-" for n in names)
-        print(f"| {test.removeprefix('tests/')} | {what} | {cells} | {r['tol']:.2g} | "
-              f"{'exact' if worst == 0 else f'{margin:.0f}x'} |")
+        print(
+            f"| {test.removeprefix('tests/')} | {what} | {cells} | {r['tol']:.2g} | "
+            f"{'exact' if worst == 0 else f'{margin:.0f}x'} |"
+        )
     for msg in low:
         print(f"margin below {args.min_margin:g}: {msg}", file=sys.stderr)
     if failed:

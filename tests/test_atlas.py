@@ -1,4 +1,5 @@
 """Atlas and geometry maps: square packing, texel-centre convention, cube maps, coverage."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -21,7 +22,7 @@ def cube():
 def test_atlas_is_one_square_atlas_with_input_faces(cube):
     v, f, atlas, _ = cube
     assert atlas.resolution == R and atlas.chart_count == 6
-    assert np.array_equal(atlas.vmapping[atlas.faces], f)           # face order and corners preserved
+    assert np.array_equal(atlas.vmapping[atlas.faces], f)  # face order and corners preserved
     np.testing.assert_allclose(atlas.vertices, v[atlas.vmapping])
     assert atlas.uv.min() >= 0.0 and atlas.uv.max() <= 1.0
 
@@ -66,8 +67,11 @@ def _boundary_length_texels(atlas):
 
 @pytest.mark.parametrize("mesh", ["cube", "sphere", "torus"])
 def test_mask_area_matches_chart_area(mesh):
-    m = {"cube": trimesh.creation.box(), "sphere": trimesh.creation.icosphere(2),
-         "torus": trimesh.creation.torus(0.35, 0.12, major_sections=24, minor_sections=12)}[mesh]
+    m = {
+        "cube": trimesh.creation.box(),
+        "sphere": trimesh.creation.icosphere(2),
+        "torus": trimesh.creation.torus(0.35, 0.12, major_sections=24, minor_sections=12),
+    }[mesh]
     atlas = unwrap(m.vertices, np.asarray(m.faces, np.int64), R, 2)
     mask = rasterize(atlas.uv, atlas.faces, R).mask
     area, perim = atlas.uv_area_texels(), _boundary_length_texels(atlas)

@@ -1,4 +1,5 @@
 """`pointuv prepare --source authors`: the authors' release layout read into our prepared shapes."""
+
 import json
 
 import numpy as np
@@ -46,13 +47,13 @@ def _surface_at(obj_path, uv):
             vt.append([float(x) for x in p[1:3]])
         elif p and p[0] == "f":
             faces.append([[int(i) - 1 for i in c.split("/")] for c in p[1:]])
-    v, vt, faces = np.array(v), np.array(vt), np.array(faces)          # faces (F, 3, [v, vt])
+    v, vt, faces = np.array(v), np.array(vt), np.array(faces)  # faces (F, 3, [v, vt])
     tri_uv = np.concatenate([vt[faces[..., 1]], np.zeros(faces.shape[:2] + (1,))], -1)
     pts = np.concatenate([uv, np.zeros((len(uv), 1))], 1)
     best = np.full(len(uv), -np.inf)
     xyz, nrm = np.zeros((len(uv), 3)), np.zeros((len(uv), 3))
     for f in range(len(faces)):
-        b = trimesh.triangles.points_to_barycentric(np.repeat(tri_uv[f:f + 1], len(uv), 0), pts)
+        b = trimesh.triangles.points_to_barycentric(np.repeat(tri_uv[f : f + 1], len(uv), 0), pts)
         score = b.min(1)
         take = score > best
         p = v[faces[f, :, 0]]
@@ -74,7 +75,7 @@ def test_every_texel_agrees_with_the_source_mesh(release, prepared):
         rows, cols = np.nonzero(sh.mask)
         uv = np.stack([(cols + 0.5) / R, 1.0 - (rows + 0.5) / R], 1)
         xyz, nrm, inside = _surface_at(obj, uv)
-        assert (inside >= -1e-9).all()                                 # every masked texel lies on a chart
+        assert (inside >= -1e-9).all()  # every masked texel lies on a chart
         np.testing.assert_allclose(sh.coord[sh.mask], xyz, atol=1e-6)
         np.testing.assert_allclose(sh.normal[sh.mask], nrm, atol=1e-6)
         np.testing.assert_allclose(sh.texture[sh.mask], color_of(xyz), atol=0.51 / 255)
@@ -111,10 +112,13 @@ def test_style_labels_splits_and_clip(release, prepared):
     _, written = release
     ds = PreparedDataset(prepared)
     assert ds.num_styles == 40
-    assert [ds.style_label(i) for i in ds.ids()] == [3, 7, None]      # test shapes have no label
+    assert [ds.style_label(i) for i in ds.ids()] == [3, 7, None]  # test shapes have no label
     np.testing.assert_array_equal(load_clip(prepared / "1a2b", "text"), written["clip"]["1a2b"]["text"])
     np.testing.assert_array_equal(load_clip(prepared / "5e6f", "image"), written["clip"]["5e6f"]["image"])
-    assert load_clip(prepared / "1a2b", "image").shape == (1, 768) and load_clip(prepared / "1a2b", "text").dtype == np.float32
+    assert (
+        load_clip(prepared / "1a2b", "image").shape == (1, 768)
+        and load_clip(prepared / "1a2b", "text").dtype == np.float32
+    )
     with pytest.raises(DatasetError, match=r"3c4d/clip_text.npy: missing"):
         load_clip(prepared / "3c4d", "text")
     with pytest.raises(DatasetError, match="kind must be one of text, image"):
@@ -126,13 +130,17 @@ def test_rerun_recomputes_nothing_and_a_changed_file_only_its_shape(release, tmp
     write_release(root, R)
     out = tmp_path / "out"
     assert prepare(_cfg(), "authors", root, out, "chair", progress=False).ok
-    stamp = {f: f.stat().st_mtime_ns for f in out.rglob("*") if f.is_file() and f.name != "manifest.json"
-             and f.parent != out}
+    stamp = {
+        f: f.stat().st_mtime_ns for f in out.rglob("*") if f.is_file() and f.name != "manifest.json" and f.parent != out
+    }
     again = prepare(_cfg(), "authors", root, out, "chair", progress=False)
     assert again.prepared == [] and sorted(again.up_to_date) == ["1a2b", "3c4d", "5e6f"]
     assert {f: f.stat().st_mtime_ns for f in stamp} == stamp
     # settings the reader does not use (the xatlas path's) change nothing either
-    assert prepare(_cfg("data.gutter=5", "data.resolution=64"), "authors", root, out, "chair", progress=False).prepared == []
+    assert (
+        prepare(_cfg("data.gutter=5", "data.resolution=64"), "authors", root, out, "chair", progress=False).prepared
+        == []
+    )
     (root / "coarse_model" / CHAIR / "pca_json" / "3c4d.json").write_text(json.dumps({"label": 9, "weight": 0.1}))
     third = prepare(_cfg(), "authors", root, out, "chair", progress=False)
     assert third.prepared == ["3c4d"] and PreparedDataset(out).style_label("3c4d") == 9
@@ -141,7 +149,9 @@ def test_rerun_recomputes_nothing_and_a_changed_file_only_its_shape(release, tmp
     (out / "manifest.json").unlink()
     fourth = prepare(_cfg(), "authors", root, out, "chair", progress=False)
     assert fourth.prepared == [] and sorted(fourth.up_to_date) == ["1a2b", "3c4d", "5e6f"]
-    assert {k: v["frame"] for k, v in json.loads((out / "manifest.json").read_text()).items()} == {k: v["frame"] for k, v in man.items()}
+    assert {k: v["frame"] for k, v in json.loads((out / "manifest.json").read_text()).items()} == {
+        k: v["frame"] for k, v in man.items()
+    }
 
 
 def test_non_finite_masked_positions_leave_the_mask_with_a_warning(tmp_path):
@@ -150,7 +160,7 @@ def test_non_finite_masked_positions_leave_the_mask_with_a_warning(tmp_path):
     p = root / "uv_model_512" / CHAIR / "5e6f" / "uv_position_512.npz"
     z = dict(np.load(p))
     row, col = np.argwhere(w["5e6f"]["mask"])[5]
-    z["points"][(R - 1 - row) * R + col] = np.nan                   # their rows are bottom-up
+    z["points"][(R - 1 - row) * R + col] = np.nan  # their rows are bottom-up
     np.savez(p, **z)
     s = prepare(_cfg(), "authors", root, tmp_path / "out", "chair", progress=False)
     sh = PreparedDataset(tmp_path / "out")["5e6f"]
@@ -160,14 +170,23 @@ def test_non_finite_masked_positions_leave_the_mask_with_a_warning(tmp_path):
 
 def test_shapes_from_meshes_record_the_unit_cube_frame(toy_prepared):
     ds, _ = toy_prepared
-    assert ds.normalisation == "unit-cube" and all(ds.manifest[i]["frame"] == {"normalisation": "unit-cube"} for i in ds.ids())
+    assert ds.normalisation == "unit-cube" and all(
+        ds.manifest[i]["frame"] == {"normalisation": "unit-cube"} for i in ds.ids()
+    )
 
 
 def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     root = tmp_path / "release"
     write_release(root, R)
-    for sid, off in (("miss", 0.1), ("size", 0.3), ("junk", 0.4), ("clip", 0.5), ("nolab", 0.6), ("trunc", 0.7),
-                     ("lab99", 0.8)):
+    for sid, off in (
+        ("miss", 0.1),
+        ("size", 0.3),
+        ("junk", 0.4),
+        ("clip", 0.5),
+        ("nolab", 0.6),
+        ("trunc", 0.7),
+        ("lab99", 0.8),
+    ):
         write_shape(root, sid, off, R, 48, 5, label=1)
     d = root / "uv_model_512" / CHAIR
     (d / "miss" / "uv_mask_512.png").unlink()
@@ -188,7 +207,10 @@ def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     assert sorted(s.prepared) == ["1a2b", "3c4d", "5e6f", "clip", "trunc"]
     assert sorted(s.failed) == sorted(bad)
     assert s.failed["miss"] == f"{d / 'miss' / 'uv_mask_512.png'}: missing"
-    assert s.failed["size"] == f"{d / 'size' / 'uv_position_512.npz'}: points has shape ({R * R - R}, 3), expected ({R * R}, 3)"
+    assert (
+        s.failed["size"]
+        == f"{d / 'size' / 'uv_position_512.npz'}: points has shape ({R * R - R}, 3), expected ({R * R}, 3)"
+    )
     assert s.failed["junk"].startswith(f"{d / 'junk' / 'uv_texture_hom_512.png'}: unreadable dilated GT texture")
     [w] = s.warnings["clip"]
     assert w.startswith(f"{root / 'clip_text_data' / CHAIR / 'clip.pt'}: CLIP embeddings have shape (2, 512)")
@@ -196,8 +218,12 @@ def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     assert not (tmp_path / "out" / "clip" / "clip_text.npy").exists()
     assert s.failed["nolab"] == f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'nolab.json'}: missing"
     assert s.failed["gone"] == f"{d / 'gone' / 'uv_texture_512.png'}: missing"
-    assert s.warnings["trunc"][0].startswith(f"{root / 'clip_image_data' / CHAIR / 'trunc.pt'}: unreadable CLIP embedding file")
-    assert s.failed["lab99"].startswith(f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'lab99.json'}: expected {{\"label\": int in [0, 40)}}")
+    assert s.warnings["trunc"][0].startswith(
+        f"{root / 'clip_image_data' / CHAIR / 'trunc.pt'}: unreadable CLIP embedding file"
+    )
+    assert s.failed["lab99"].startswith(
+        f'{root / "coarse_model" / CHAIR / "pca_json" / "lab99.json"}: expected {{"label": int in [0, 40)}}'
+    )
     assert "not listed in" in s.skipped[str(d / "stray")]
     man = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert man["size"]["status"] == "failed" and not (tmp_path / "out" / "size").exists()
@@ -207,11 +233,14 @@ def test_bad_shapes_are_named_and_the_batch_goes_on(tmp_path):
     assert s2.failed["miss"] == f"{d / 'miss' / 'uv_mask_512.png'}: mask is 16x16, expected 32x32"
 
 
-@pytest.mark.parametrize("lines, match", [
-    (["1a2b 3c4d"], r"train.lst:1: expected one model id per line, got '1a2b 3c4d'"),
-    (["1a2b", "5e6f"], r"test.lst: id '5e6f' is also in train.lst"),
-    (None, r"test.lst: split file not found"),
-])
+@pytest.mark.parametrize(
+    "lines, match",
+    [
+        (["1a2b 3c4d"], r"train.lst:1: expected one model id per line, got '1a2b 3c4d'"),
+        (["1a2b", "5e6f"], r"test.lst: id '5e6f' is also in train.lst"),
+        (None, r"test.lst: split file not found"),
+    ],
+)
 def test_bad_split_files_stop_the_run_naming_the_file(release, tmp_path, lines, match):
     root = tmp_path / "release"
     write_release(root, R)
@@ -227,8 +256,24 @@ def test_bad_split_files_stop_the_run_naming_the_file(release, tmp_path, lines, 
 def test_cli_and_argument_errors(release, tmp_path, capsys):
     root, _ = release
     out = tmp_path / "out"
-    assert main(["prepare", "--source", "authors", "--root", str(root), "--out", str(out), "--category", "chair",
-                 "--workers", "1"]) == 0
+    assert (
+        main(
+            [
+                "prepare",
+                "--source",
+                "authors",
+                "--root",
+                str(root),
+                "--out",
+                str(out),
+                "--category",
+                "chair",
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert "prepared 3 (3 computed" in capsys.readouterr().out
     with pytest.raises(PrepareError, match="takes its splits from the release"):
         prepare(_cfg(), "authors", root, out, "chair", split_file=root / "x.lst", progress=False)

@@ -11,6 +11,7 @@ for byte. The spread and the smooth map are the project's own functions in both 
 checked against references in test_maps.py), so both sides compute the same floats and a
 byte comparison is fair: what is under test is the order, the clipping and the quantisation.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,7 +22,6 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from test_coarse_stage import toy_sphere_shape
 
 from pointuv.config import load_config
 from pointuv.data import samples as sample_folder
@@ -29,8 +29,9 @@ from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.methods.registry import get_method
 from pointuv.models.coarse import CoarseNet
-from pointuv.stages.fine import sample_fine
 from pointuv.seeds import FINE_NOISE, derive_seed
+from pointuv.stages.fine import sample_fine
+from test_coarse_stage import toy_sphere_shape
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 5
@@ -53,7 +54,7 @@ def _method(overrides):
     m = get_method("pointuv", cfg)
     torch.manual_seed(0)
     fine = m.build_model("fine").eval()
-    with torch.no_grad():                              # its output layer starts at 0: give every weight a value
+    with torch.no_grad():  # its output layer starts at 0: give every weight a value
         for p in fine.parameters():
             p.add_(0.2 * torch.randn_like(p))
     return m, {"coarse": OutOfRangeCoarse(cfg.coarse, m.num_styles).eval(), "fine": fine}
@@ -69,7 +70,11 @@ def _ours(tmp: Path, overrides) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
     extras = sample_folder.extras_dir(tmp, shape.shape_id, 0)
     sample_folder.write_intermediate(extras, "coarse", inter["coarse"][0], shape.resolution)
     read = lambda p: np.asarray(Image.open(p))  # noqa: E731
-    return read(extras / "coarse.png"), read(sample_folder.texture_path(tmp, shape.shape_id, 0)), inter["point_colors"][0]
+    return (
+        read(extras / "coarse.png"),
+        read(sample_folder.texture_path(tmp, shape.shape_id, 0)),
+        inter["point_colors"][0],
+    )
 
 
 def _to_uint8(img01: np.ndarray) -> np.ndarray:
@@ -87,8 +92,9 @@ def _theirs(tmp: Path, point_colors: torch.Tensor) -> tuple[np.ndarray, np.ndarr
     # fine: the condition is that PNG read back, the smooth map built from it
     coarse01 = np.asarray(Image.open(tmp / "ori.png")).astype(np.float32) / 255
     smooth01 = smooth_map(coarse01, shape.mask)
-    raw_cfg = load_config(ROOT / "configs" / "micro.yaml",
-                          [*SIZE, *AUTHORS, "fine.sampler.output=raw", "fine.sampler.levels=round"]).fine
+    raw_cfg = load_config(
+        ROOT / "configs" / "micro.yaml", [*SIZE, *AUTHORS, "fine.sampler.output=raw", "fine.sampler.levels=round"]
+    ).fine
     x = sample_fine(models["fine"], [shape], [coarse01], [smooth01], [derive_seed(SEED, FINE_NOISE)], raw_cfg)[0]
     # their finishing: x mask, floor to uint8, one 3 x 3 dilation written outside the mask
     img = x.permute(1, 2, 0).numpy().clip(0.0, 1.0) * shape.mask[..., None]
@@ -109,23 +115,26 @@ def theirs_and_ours(tmp_path_factory):
 def test_authors_knobs_write_their_coarse_and_fine_pngs_byte_for_byte(theirs_and_ours):
     (coarse, fine, colors), (their_coarse, their_fine) = theirs_and_ours
     off = float(((colors < 0) | (colors > 1)).float().mean())
-    assert 0.05 < off < 0.5                              # the clamp order is exercised
+    assert 0.05 < off < 0.5  # the clamp order is exercised
     assert coarse.dtype == np.uint8 and coarse.shape == (16, 16, 3) and fine.shape == (16, 16, 3)
     np.testing.assert_array_equal(coarse, their_coarse)
     np.testing.assert_array_equal(fine, their_fine)
 
 
-@pytest.mark.parametrize("knob, which", [
-    ("coarse.sampler.clamp_points=true", "coarse"),      # clamp, then spread: another coarse map
-    ("fine.sampler.coarse_png=false", "fine"),           # float hand-off: another fine texture
-    ("fine.sampler.levels=round", "fine"),               # nearest levels: another fine PNG
-])
+@pytest.mark.parametrize(
+    "knob, which",
+    [
+        ("coarse.sampler.clamp_points=true", "coarse"),  # clamp, then spread: another coarse map
+        ("fine.sampler.coarse_png=false", "fine"),  # float hand-off: another fine texture
+        ("fine.sampler.levels=round", "fine"),  # nearest levels: another fine PNG
+    ],
+)
 def test_each_hand_off_knob_changes_the_written_bytes(theirs_and_ours, tmp_path, knob, which):
     (coarse, fine, _), _ = theirs_and_ours
     c2, f2, _ = _ours(tmp_path, [*AUTHORS, knob])
     a, b = (coarse, c2) if which == "coarse" else (fine, f2)
     assert (a != b).any()
-    if knob.endswith("levels=round"):                    # rounding is never below flooring, at most one level above
+    if knob.endswith("levels=round"):  # rounding is never below flooring, at most one level above
         d = b.astype(int) - a.astype(int)
         assert d.min() >= 0 and d.max() <= 1 and (d == 1).mean() > 0.2
 
@@ -133,7 +142,7 @@ def test_each_hand_off_knob_changes_the_written_bytes(theirs_and_ours, tmp_path,
 def test_the_pointuv_preset_keeps_its_own_hand_off(theirs_and_ours, tmp_path):
     (_, fine_authors, _), _ = theirs_and_ours
     coarse, fine, colors = _ours(tmp_path, [])
-    assert float(colors.min()) >= 0 and float(colors.max()) <= 1   # clamped before the spread
+    assert float(colors.min()) >= 0 and float(colors.max()) <= 1  # clamped before the spread
     assert (fine != fine_authors).any()
 
 
@@ -150,7 +159,9 @@ def test_the_authors_fine_schedule_is_their_float32_buffers():
     abar = np.cumprod(1 - betas)
     abar_prev = np.concatenate([[1.0], abar[:-1]])
     want = {
-        "betas": betas, "alphas_cumprod": abar, "alphas_cumprod_prev": abar_prev,
+        "betas": betas,
+        "alphas_cumprod": abar,
+        "alphas_cumprod_prev": abar_prev,
         "posterior_variance": betas * (1 - abar_prev) / (1 - abar),
         "posterior_mean_coef1": betas * np.sqrt(abar_prev) / (1 - abar),
         "posterior_mean_coef2": (1 - abar_prev) * np.sqrt(1 - betas) / (1 - abar),
@@ -159,11 +170,14 @@ def test_the_authors_fine_schedule_is_their_float32_buffers():
         got = getattr(ours, name)
         assert got.dtype == torch.float32, name
         # two float64 computations of one formula, each rounded once to float32: one float32 ulp
-        np.testing.assert_allclose(got.numpy(), value.astype(np.float32), rtol=2.0 ** -23, atol=0, err_msg=name)
+        np.testing.assert_allclose(got.numpy(), value.astype(np.float32), rtol=2.0**-23, atol=0, err_msg=name)
     # entry 0 of the log-variance is theirs log(1e-20), ours borrows entry 1: no noise is added there
-    np.testing.assert_allclose(ours.posterior_log_variance_clipped[1:].numpy(),
-                               np.log(want["posterior_variance"][1:]).astype(np.float32), rtol=2.0 ** -22)
-    assert Schedule.from_config(cfg.diffusion).betas.dtype == torch.float64   # the pointuv preset's
+    np.testing.assert_allclose(
+        ours.posterior_log_variance_clipped[1:].numpy(),
+        np.log(want["posterior_variance"][1:]).astype(np.float32),
+        rtol=2.0**-22,
+    )
+    assert Schedule.from_config(cfg.diffusion).betas.dtype == torch.float64  # the pointuv preset's
 
 
 def test_floor_levels_is_their_uint8_write_and_keeps_levels():
@@ -174,7 +188,7 @@ def test_floor_levels_is_their_uint8_write_and_keeps_levels():
     got = floor_levels(x)
     np.testing.assert_array_equal(np.rint(got.numpy() * 255).astype(np.uint8), _to_uint8(x.numpy()))
     levels = torch.arange(256, dtype=torch.float32) / 255
-    assert torch.equal(floor_levels(levels), levels) and torch.equal(floor_levels(got), got)   # idempotent
+    assert torch.equal(floor_levels(levels), levels) and torch.equal(floor_levels(got), got)  # idempotent
     assert texture_levels(x, "round") is x
     with pytest.raises(ValueError, match="levels='up'"):
         texture_levels(x, "up")

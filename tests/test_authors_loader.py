@@ -1,6 +1,7 @@
 """`prepare --source authors` accepts what their loader accepts, each deviation a counted
 warning; their released coarse maps and unmasked shape maps under the authors' settings; their
 coarse VB term and per-batch hybrid drop (docs/authors.md, docs/data.md)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +16,13 @@ from pointuv.config import DiffusionConfig, FineConfig, load_config
 from pointuv.data.maps import smooth_map
 from pointuv.data.prepare import prepare
 from pointuv.data.shape import DatasetError, PreparedDataset, load_clip
-from pointuv.diffusion.gaussian import discretized_gaussian_log_likelihood, normal_kl, q_posterior, q_sample, training_loss
+from pointuv.diffusion.gaussian import (
+    discretized_gaussian_log_likelihood,
+    normal_kl,
+    q_posterior,
+    q_sample,
+    training_loss,
+)
 from pointuv.diffusion.schedule import Schedule
 from pointuv.methods.registry import get_method
 from pointuv.stages.fine import ConditionCache, hybrid_keeps, release_conditions, training_conditions
@@ -38,18 +45,28 @@ def test_every_variant_prepares_with_its_warning_counted(variants):
     assert s.ok and sorted(s.prepared) == ["a768", "clean", "lab7f", "nanpt", "notxt"] and not s.failed
     pts = root / "coarse_model" / CHAIR
     assert s.warnings == {
-        "a768": [f"{root / 'clip_text_data' / CHAIR / 'a768.pt'}: a (768,) tensor, read as one embedding (1, 768) "
-                 "as their loader batches it"],
-        "nanpt": [f"{pts / 'save_4096' / 'nanpt.npz'}: 2 points have a non-finite normal; set to 0 as their loader does"],
-        "lab7f": [f"{pts / 'pca_json' / 'lab7f.json'}: style label 7.0 is a float; cast to 7 as their loader's "
-                  "astype(int) does"],
-        "notxt": [f"{root / 'clip_text_data' / CHAIR / 'notxt.pt'}: missing, but the shape is listed in test_text.lst; "
-                  "it prepares without clip_text.npy (pointuv-text names it if it needs it)"],
+        "a768": [
+            f"{root / 'clip_text_data' / CHAIR / 'a768.pt'}: a (768,) tensor, read as one embedding (1, 768) "
+            "as their loader batches it"
+        ],
+        "nanpt": [
+            f"{pts / 'save_4096' / 'nanpt.npz'}: 2 points have a non-finite normal; set to 0 as their loader does"
+        ],
+        "lab7f": [
+            f"{pts / 'pca_json' / 'lab7f.json'}: style label 7.0 is a float; cast to 7 as their loader's "
+            "astype(int) does"
+        ],
+        "notxt": [
+            f"{root / 'clip_text_data' / CHAIR / 'notxt.pt'}: missing, but the shape is listed in test_text.lst; "
+            "it prepares without clip_text.npy (pointuv-text names it if it needs it)"
+        ],
     }
     text = s.format()
     assert "warnings 4 " in text and text.count("\n  warning ") == 4
     # a training shape without its released coarse map is a note of the summary
-    assert any(n.startswith("1 of 3 prepared training shapes have no released coarse map") and "lab7f" in n for n in s.notes)
+    assert any(
+        n.startswith("1 of 3 prepared training shapes have no released coarse map") and "lab7f" in n for n in s.notes
+    )
 
 
 def test_variants_read_as_their_loader_reads_them(variants):
@@ -72,7 +89,12 @@ def test_the_conditional_methods_name_a_shape_without_its_embeddings(variants):
     with pytest.raises(DatasetError, match=r"notxt/clip_text.npy: missing \(the CLIP text embeddings of shape 'notxt'"):
         m.sampling_condition([ds["clean"], ds["notxt"]], [0, 1])
     # the unconditional method never reads them
-    assert get_method("pointuv", load_config(ROOT / "configs" / "paper" / "chair.yaml")).sampling_condition([ds["notxt"]], [0]) is None
+    assert (
+        get_method("pointuv", load_config(ROOT / "configs" / "paper" / "chair.yaml")).sampling_condition(
+            [ds["notxt"]], [0]
+        )
+        is None
+    )
 
 
 def test_released_coarse_maps_are_the_fine_training_condition(variants):
@@ -83,7 +105,9 @@ def test_released_coarse_maps_are_the_fine_training_condition(variants):
         assert np.array_equal(np.asarray(Image.open(sh.root / "coarse_release.png")), img)
         coarse, smooth = release_conditions(sh)
         np.testing.assert_array_equal(coarse.permute(1, 2, 0).numpy(), img.astype(np.float32) / 255)
-        np.testing.assert_array_equal(smooth.permute(1, 2, 0).numpy(), smooth_map(img.astype(np.float32) / 255, sh.mask))
+        np.testing.assert_array_equal(
+            smooth.permute(1, 2, 0).numpy(), smooth_map(img.astype(np.float32) / 255, sh.mask)
+        )
         assert not torch.equal(coarse, training_conditions(sh)[0])
     # without one (lab7f): the simulated map
     for got, want in zip(release_conditions(ds["lab7f"]), training_conditions(ds["lab7f"])):
@@ -108,6 +132,7 @@ def test_shape_maps_off_the_charts_as_their_release_has_them(variants):
     assert torch.isfinite(release).all() and not release[0:3][:, ~on].any()
     # a shape without shape_release.npz (not from the authors' release) has only its prepared maps
     from test_coarse_stage import toy_sphere_shape
+
     toy = toy_sphere_shape()
     assert torch.equal(toy.shape_map("release"), toy.shape_map())
     with pytest.raises(ValueError, match="shape_map source 'raw'"):
@@ -118,7 +143,7 @@ def test_position_off_chart_values_match_the_release_file(variants):
     root, _, out, _ = variants
     sh = PreparedDataset(out)["nanpt"]
     z = np.load(root / "uv_model_512" / CHAIR / "nanpt" / "uv_position_512.npz")
-    pos = z["points"].reshape(R, R, 3)[::-1]                      # their rows are bottom-up
+    pos = z["points"].reshape(R, R, 3)[::-1]  # their rows are bottom-up
     release = sh.shape_map("release")
     np.testing.assert_array_equal(release[4:7].permute(1, 2, 0).numpy(), pos.astype(np.float32))
     nrm = np.nan_to_num(z["normals"].reshape(R, R, 3)[::-1], nan=0.0).astype(np.float32)
@@ -176,8 +201,9 @@ def test_hybrid_drop_per_batch_keeps_or_drops_the_whole_batch():
         assert all(torch.equal(g.get_state(), _after_one_draw(1000 * step + j)) for j, g in enumerate(gens))
         seen.add(bool(keep[0]))
         sample = hybrid_keeps(FineConfig(), [torch.Generator().manual_seed(1000 * step + j) for j in range(6)])
-        assert sample.tolist() == [bool(torch.rand((), generator=torch.Generator().manual_seed(1000 * step + j)) < 0.3)
-                                   for j in range(6)]
+        assert sample.tolist() == [
+            bool(torch.rand((), generator=torch.Generator().manual_seed(1000 * step + j)) < 0.3) for j in range(6)
+        ]
     assert seen == {True, False}
 
 
@@ -189,12 +215,20 @@ def _after_one_draw(seed: int) -> torch.Tensor:
 
 def test_the_paper_configs_train_as_the_authors_the_toy_configs_as_before():
     paper = load_config(ROOT / "configs" / "paper" / "chair.yaml")
-    assert (paper.coarse.vb_terms, paper.fine.hybrid_drop, paper.coarse.shape_map, paper.fine.shape_map) == \
-        ("authors", "batch", "release", "release")
+    assert (paper.coarse.vb_terms, paper.fine.hybrid_drop, paper.coarse.shape_map, paper.fine.shape_map) == (
+        "authors",
+        "batch",
+        "release",
+        "release",
+    )
     for name in ("toy", "micro"):
         cfg = load_config(ROOT / "configs" / f"{name}.yaml")
-        assert (cfg.coarse.vb_terms, cfg.fine.hybrid_drop, cfg.fine.coarse_source, cfg.coarse.shape_map) == \
-            ("rescaled", "sample", "simulated", "masked")
+        assert (cfg.coarse.vb_terms, cfg.fine.hybrid_drop, cfg.fine.coarse_source, cfg.coarse.shape_map) == (
+            "rescaled",
+            "sample",
+            "simulated",
+            "masked",
+        )
     # fields at their defaults stay out of the stage keys, so runs keyed before keep their keys
     m = get_method("pointuv", load_config(ROOT / "configs" / "micro.yaml"))
     for stage in ("coarse", "fine"):

@@ -1,5 +1,6 @@
 """`pointuv bench`: stage markers and planning (unit), the micro benchmark end to end, and
 resumption after a kill giving identical metrics."""
+
 from __future__ import annotations
 
 import json
@@ -13,12 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from harness.bench import Bench, BenchOptions
 from eval.calibration import REFERENCE_ROWS
-from harness.plan import plan_sample_sets, round_robin
-from harness.runner import BenchError, StageRunner, fresh_folder
 from eval.protocol import INCEPTION_SHA1, protocol_from_config
 from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
+from harness.bench import Bench, BenchOptions
+from harness.plan import plan_sample_sets, round_robin
+from harness.runner import BenchError, StageRunner, fresh_folder
 from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.io import content_hash
 from pointuv.methods.registry import get_method, load_run_config
@@ -89,7 +90,7 @@ def test_bench_rejects_bad_config(tmp_path):
     cfg = load_run_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match="paired_cameras=false"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
-    assert not (tmp_path / "r" / "toyset").exists()       # refused before any data is made
+    assert not (tmp_path / "r" / "toyset").exists()  # refused before any data is made
     with pytest.raises(FileNotFoundError, match="--data folder not found"):
         Bench.prepare(load_run_config(MICRO), BenchOptions(out=tmp_path / "r", data=tmp_path / "missing"))
 
@@ -137,7 +138,8 @@ def test_micro_end_to_end(micro_run):
         assert (res.lpips is not None) == (name in cfg.bench.lpips_methods), name
         if res.lpips:
             assert res.lpips.samples == cfg.eval.lpips_samples and set(res.lpips.per_shape) == {
-                i for v in m.dataset.test_ids.values() for i in v}
+                i for v in m.dataset.test_ids.values() for i in v
+            }
         for st in res.stages.values():
             assert (micro_run / st.checkpoint).is_file()
     # shared stages trained once: pointuv-no-fine has pointuv's coarse stage; one checkpoint per stage key
@@ -161,8 +163,19 @@ def test_micro_end_to_end(micro_run):
     assert {"toyset", "prepare", "train", "sample", "render", "features", "metrics"} <= set(m.timings)
     # reports
     rep = micro_run / "report"
-    for f in ("index.html", "report.md", "table1.md", "table2.csv", "table3.tex", "tc_sweep.csv", "figures/tc_sweep.png",
-              "figures/gallery.png", "figures/varieties.png", "figures/style_clusters.png", "metrics.json"):
+    for f in (
+        "index.html",
+        "report.md",
+        "table1.md",
+        "table2.csv",
+        "table3.tex",
+        "tc_sweep.csv",
+        "figures/tc_sweep.png",
+        "figures/gallery.png",
+        "figures/varieties.png",
+        "figures/style_clusters.png",
+        "metrics.json",
+    ):
         assert (rep / f).is_file(), f
     text = (rep / "table1.md").read_text()
     assert protocol.checksum in text and LPIPS_RANDOM_NOTE in text and "not comparable" in text
@@ -181,13 +194,13 @@ def test_rerun_is_all_cached_and_identical(micro_run, tmp_path):
 
 def _comparable(m) -> dict:
     d = to_json(m)
-    for k in ("created", "timings", "code"):   # code: the commit may move while the test runs
+    for k in ("created", "timings", "code"):  # code: the commit may move while the test runs
         d.pop(k)
-    d["dataset"].pop("root")                     # the copy lives elsewhere
+    d["dataset"].pop("root")  # the copy lives elsewhere
     for res in d["methods"].values():
-        res.pop("sample_seconds_per_mesh")       # a resumed set samples only what was missing
+        res.pop("sample_seconds_per_mesh")  # a resumed set samples only what was missing
         for st in res["stages"].values():
-            st.pop("sha1")                       # checkpoints record their data folder; weights compared below
+            st.pop("sha1")  # checkpoints record their data folder; weights compared below
     return d
 
 
@@ -197,7 +210,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     run = tmp_path / "resumed"
     shutil.copytree(micro_run, run)
     stages = run / ".stages"
-    key = load_metrics(micro_run).methods["pointuv"].stages["coarse"].key      # a stage that takes seconds
+    key = load_metrics(micro_run).methods["pointuv"].stages["coarse"].key  # a stage that takes seconds
     marker = stages / f"train:{key}.json"
     marker.unlink()
     shutil.rmtree(run / "train" / key)
@@ -211,8 +224,14 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     shutil.rmtree(run / "cache" / "features", ignore_errors=True)
     (run / "metrics.json").unlink()
 
-    proc = subprocess.Popen(bench_command(run), cwd=micro_run.parent, env=bench_env(), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        bench_command(run),
+        cwd=micro_run.parent,
+        env=bench_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     # kill the moment the stage writes its first intermediate checkpoint (train.checkpoint_every)
     ckpt = run / "train" / key / "checkpoint.pt"
     deadline = time.time() + 600
@@ -223,7 +242,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     proc.wait()
     assert not marker.exists(), "the training stage finished before it could be interrupted"
     total = load_run_config(MICRO).train.steps
-    assert 0 < torch.load(ckpt, map_location="cpu", weights_only=True)["step"] < total   # killed mid-training
+    assert 0 < torch.load(ckpt, map_location="cpu", weights_only=True)["step"] < total  # killed mid-training
     log = run / "bench.log"
     assert log.read_text().count(f"train:{key}: start") == 1
 
@@ -238,7 +257,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     for part in ("model", "ema"):
         for name, w in first[part].items():
             assert torch.equal(retrained[part][name], w), (part, name)
-    assert log.read_text().count(f"train:{key}: start") == 2             # killed once, then finished
+    assert log.read_text().count(f"train:{key}: start") == 2  # killed once, then finished
 
 
 def test_data_option_selects_the_config_category(micro_run, tmp_path):
@@ -249,7 +268,7 @@ def test_data_option_selects_the_config_category(micro_run, tmp_path):
     assert bench.data.kind == "meshes" and bench.data.skipped == []  # not ShapeNet: reports say "not comparable"
     assert ds.ids("train") and all(i.startswith("chair/") for i in ds.ids("train") + ds.ids("test"))
     assert bench.test_ids() == {"chair": ds.ids("test")}
-    assert not (tmp_path / "r" / "data").exists()   # a prepared --data is used in place
+    assert not (tmp_path / "r" / "data").exists()  # a prepared --data is used in place
 
 
 def test_is_shapenet_reads_the_manifest_sources(tmp_path):
@@ -259,7 +278,9 @@ def test_is_shapenet_reads_the_manifest_sources(tmp_path):
     def dataset(sources):
         d = tmp_path / str(len(list(tmp_path.iterdir())))
         d.mkdir()
-        (d / "manifest.json").write_text(json.dumps({f"s{i}": {"source": s, "status": "prepared"} for i, s in enumerate(sources)}))
+        (d / "manifest.json").write_text(
+            json.dumps({f"s{i}": {"source": s, "status": "prepared"} for i, s in enumerate(sources)})
+        )
         return PreparedDataset(d)
 
     assert is_shapenet(dataset(["/sn/03001627/abc/models/model_normalized.obj"]))
@@ -278,5 +299,7 @@ def test_sample_textures_read_on_access(micro_run, tmp_path):
     assert t.dtype == torch.float32 and t.shape == (3, *rgb.shape[:2])
     assert torch.equal(t, torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0)
     assert tex.per_shape()[ids[0]].shape == (2, *t.shape)
-    with pytest.raises(SampleFolderError, match=r"1.png: texture missing; rerun `pointuv bench` \(stage sample:empty\)"):
+    with pytest.raises(
+        SampleFolderError, match=r"1.png: texture missing; rerun `pointuv bench` \(stage sample:empty\)"
+    ):
         SampleTextures(tmp_path / "empty", ids, 2, "rerun `pointuv bench` (stage sample:empty)")[(ids[0], 1)]

@@ -1,5 +1,6 @@
 """`pointuv bench --checkpoint`, the sample fingerprint, the protocol's texture rules in the
 render paths, the dataset frame in the checksum and `pointuv compare`, on the session's micro run."""
+
 from __future__ import annotations
 
 import json
@@ -10,15 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from harness.bench import Bench, BenchOptions
-from harness.compare import CompareError
-from harness.side_by_side import compare_table1
-from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
-from harness.plan import SampleSet, check_config, given_checkpoints
 from eval.protocol import get_protocol, protocol_from_config
 from eval.renders import real_texture
 from eval.schema import load_metrics
+from harness.bench import Bench, BenchOptions
+from harness.compare import CompareError
+from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+from harness.plan import SampleSet, check_config, given_checkpoints
 from harness.runner import BenchError
+from harness.side_by_side import compare_table1
 from micro_run import MICRO, micro_run_dir, run_bench
 from pointuv.data.shape import TEXTURE_HOM_FILE, load_shape
 from pointuv.io import content_hash, save_png
@@ -101,9 +102,19 @@ def test_bench_with_given_checkpoints_trains_nothing_and_reproduces_the_run(micr
     files and their sha1, and FID / KID / LPIPS equal the micro run's bit for bit."""
     files = {st: _stage_file(micro, "pointuv", st) for st in ("coarse", "fine")}
     out = tmp_path / "given"
-    run_bench(out, "--set", "bench.methods=[pointuv]", "--set", "bench.lpips_methods=[pointuv]",
-              "--set", "eval.t_c_sweep=[]", "--checkpoint", f"coarse={files['coarse']}",
-              "--checkpoint", f"pointuv:fine={files['fine']}")
+    run_bench(
+        out,
+        "--set",
+        "bench.methods=[pointuv]",
+        "--set",
+        "bench.lpips_methods=[pointuv]",
+        "--set",
+        "eval.t_c_sweep=[]",
+        "--checkpoint",
+        f"coarse={files['coarse']}",
+        "--checkpoint",
+        f"pointuv:fine={files['fine']}",
+    )
     assert not list((out / ".stages").glob("train:*")) and not (out / "train").exists()
     got, want = load_metrics(out).methods["pointuv"], load_metrics(micro).methods["pointuv"]
     for st, f in files.items():
@@ -119,7 +130,7 @@ def test_authors_protocol_texture_rules_reach_every_render(micro, tmp_path):
     shutil.copytree(micro / "data" / sid, shape_dir)
     authors, ours = get_protocol("authors-v1"), get_protocol()
     shape = load_shape(shape_dir, sid)
-    assert torch.equal(real_texture(shape, authors), shape.texture_tensor())   # no twin: the GT itself
+    assert torch.equal(real_texture(shape, authors), shape.texture_tensor())  # no twin: the GT itself
     hom = np.random.default_rng(0).random(shape.texture.shape)
     save_png(shape_dir / TEXTURE_HOM_FILE, hom)
     shape = load_shape(shape_dir, sid)
@@ -135,10 +146,15 @@ def test_authors_protocol_texture_rules_reach_every_render(micro, tmp_path):
     finished = mask_and_dilate(t[None], shape.mask_tensor()[None])[0]
     assert not torch.equal(t, finished)
     small = dict(views=1, resolution=64)
-    for name, protocol, entries in (("authors", get_protocol("authors-v1", **small), 1),
-                                    ("raw", get_protocol("authors-v1", fake_texture="raw", **small), 2)):
+    for name, protocol, entries in (
+        ("authors", get_protocol("authors-v1", **small), 1),
+        ("raw", get_protocol("authors-v1", fake_texture="raw", **small), 2),
+    ):
         cache = tmp_path / f"cache_{name}"
-        f = [fake_features([shape], {(sid, 0): x}, protocol, cache_dir=cache, progress=False).features for x in (t, finished)]
+        f = [
+            fake_features([shape], {(sid, 0): x}, protocol, cache_dir=cache, progress=False).features
+            for x in (t, finished)
+        ]
         assert len(list((cache / "features").rglob("*.npy"))) == entries, name
         if entries == 1:
             assert np.array_equal(f[0], f[1])
@@ -156,8 +172,16 @@ def test_unpaired_lpips_check_names_the_protocol():
 def test_dataset_frame_enters_the_checksum_only_when_not_the_unit_cube(micro):
     ds = CategoryDataset(micro / "data")
     ids = ds.ids("test")
-    rows = [[i, ds.manifest[i].get("source_hash"), ds.manifest[i].get("config_hash"), ds.manifest[i].get("split"),
-             ds.category_of(i)] for i in sorted(ids)]
+    rows = [
+        [
+            i,
+            ds.manifest[i].get("source_hash"),
+            ds.manifest[i].get("config_hash"),
+            ds.manifest[i].get("split"),
+            ds.category_of(i),
+        ]
+        for i in sorted(ids)
+    ]
     assert ds.normalisation == "unit-cube" and dataset_checksum(ds, ids) == content_hash(rows)
     for v in ds.manifest.values():
         v["frame"] = {"normalisation": "none"}
@@ -174,7 +198,7 @@ def test_compare_puts_two_protocols_side_by_side(micro, tmp_path):
     fid = ours.methods["pointuv"].categories["all"].fid
     assert row[f"FID {ours.protocol.name}"].startswith(f"{fid.value:.2f}")
     assert row["FID authors-v1+views=2"].startswith(f"{fid.value + 1.0:.2f}")
-    assert "PVD-Tex" in set(table.method) and "w/o fine stage" not in set(table.method)   # Table 1 rows only
+    assert "PVD-Tex" in set(table.method) and "w/o fine stage" not in set(table.method)  # Table 1 rows only
     with pytest.raises(CompareError, match=r"share protocol"):
         compare_table1([ours, load_metrics(micro)], ["a", "b"])
     theirs.dataset.checksum = "0" * 16

@@ -1,6 +1,7 @@
 """Stage keys follow the content of what a stage reads, on copies of the session's micro run:
 one input byte changed redoes exactly the stages that read it, and the numbers then equal a
 fresh evaluation's (`harness.dataset_view.content_key`, `harness.bench.Bench.sample_upstream`)."""
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,15 @@ from pointuv.config import load_config
 from pointuv.io import file_record
 
 # what reads a test shape's ground truth: the real renders and the oracle row (and the figures)
-GT_READERS = {"sample:oracle", "render:real", "features:real", "render:oracle", "features:oracle", "artifacts", "metrics"}
+GT_READERS = {
+    "sample:oracle",
+    "render:real",
+    "features:real",
+    "render:oracle",
+    "features:oracle",
+    "artifacts",
+    "metrics",
+}
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +68,12 @@ def _fresh_oracle(data: Path, test_ids: list[str]) -> tuple[float, FeatureSet]:
     oracle = {(s.shape_id, k): _as_png(calib.texture("oracle", s, sample=k)) for s in shapes for k in range(n)}
     kw = dict(cache_dir=None, progress=False, weights_path=weights, batch_size=cfg.eval.batch_size)
     real = real_features(shapes, protocol=protocol, **kw)
-    fake = fake_features(shapes, {key: t for key, t in oracle.items() if key[1] < cfg.bench.samples_per_shape},
-                         protocol=oracle_protocol(protocol), **kw)
+    fake = fake_features(
+        shapes,
+        {key: t for key, t in oracle.items() if key[1] < cfg.bench.samples_per_shape},
+        protocol=oracle_protocol(protocol),
+        **kw,
+    )
     res = compute_metrics(real, fake, protocol, file_sha1(weights), cfg.eval.bootstrap, cfg.eval.bootstrap_seed)
     return res.estimates()[0].value, real
 
@@ -88,11 +101,19 @@ def test_content_parts_and_edits_after_preparation(tmp_path):
 
     r, k = 4, 5
     rng = np.random.default_rng(0)
-    arrays = dict(coord=rng.random((r, r, 3), np.float32), normal=rng.random((r, r, 3), np.float32),
-                  mask=np.ones((r, r), bool), texture=rng.random((r, r, 3), np.float32),
-                  xyz=rng.random((k, 3), np.float32), point_normal=rng.random((k, 3), np.float32),
-                  color=rng.random((k, 3), np.float32), texel=np.zeros((k, 2), np.int64),
-                  vertices=np.eye(3, dtype=np.float32), faces=np.array([[0, 1, 2]]), uv=np.eye(3, 2, dtype=np.float32))
+    arrays = dict(
+        coord=rng.random((r, r, 3), np.float32),
+        normal=rng.random((r, r, 3), np.float32),
+        mask=np.ones((r, r), bool),
+        texture=rng.random((r, r, 3), np.float32),
+        xyz=rng.random((k, 3), np.float32),
+        point_normal=rng.random((k, 3), np.float32),
+        color=rng.random((k, 3), np.float32),
+        texel=np.zeros((k, 2), np.int64),
+        vertices=np.eye(3, dtype=np.float32),
+        faces=np.array([[0, 1, 2]]),
+        uv=np.eye(3, 2, dtype=np.float32),
+    )
     d = tmp_path / "shape"
     write_shape_dir(d, arrays, {"shape_id": "chair/a", "category": "chair"})
     first = shape_content(d)
@@ -132,7 +153,7 @@ def test_changed_ground_truth_in_a_copied_dataset(micro, tmp_path):
     assert _all_fid(m, "oracle") == pytest.approx(fid, rel=1e-9)
     assert np.array_equal(FeatureSet.load(run / "features" / "real.npz").features, real.features)
     assert _all_fid(m, "oracle") != _all_fid(original, "oracle")
-    for name in ("pointuv", "retrieval"):                              # not reading the GT: same features
+    for name in ("pointuv", "retrieval"):  # not reading the GT: same features
         assert m.methods[name].features.sha1 == original.methods[name].features.sha1
 
 
@@ -171,12 +192,12 @@ def test_render_and_metrics_follow_the_sample_files(micro, tmp_path):
     marker = json.loads(marker_path.read_text())
     rel = str(png.relative_to(run))
     assert rel in marker["files"]
-    marker["files"][rel] = file_record(png)                          # the marker vouches for the stale file
+    marker["files"][rel] = file_record(png)  # the marker vouches for the stale file
     marker_path.write_text(json.dumps(marker))
 
     assert _ran(run_bench(run)) == {"render:oracle", "features:oracle", "metrics"}
     assert _all_fid(load_metrics(run), "oracle") != _all_fid(original, "oracle")
 
-    png.unlink()                                                     # the stale sample deleted
+    png.unlink()  # the stale sample deleted
     assert _ran(run_bench(run)) == {"sample:oracle", "render:oracle", "features:oracle", "metrics"}
     assert _comparable(load_metrics(run)) == _comparable(original)

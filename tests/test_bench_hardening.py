@@ -1,5 +1,6 @@
 """The bench's run folder is ours, one run holds it, its workers die with it, its markers vouch
 for their files, and no `.npz` reader raises `BadZipFile` (issue 13 items 1, 5-8)."""
+
 from __future__ import annotations
 
 import json
@@ -17,14 +18,14 @@ import pytest
 from PIL import Image
 
 from harness.runner import BenchError, StageJob, StageRunner, fresh_folder
-from micro_run import MICRO, REPO, bench_command, bench_env, micro_run_dir, run_bench
+from micro_run import REPO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.errors import PointUVError
 from pointuv.outdir import LOCK_FILE, MARKER_FILE, process_alive
 
 
 def _truncate(p: Path, keep: float = 0.5) -> None:
     data = p.read_bytes()
-    p.write_bytes(data[:int(len(data) * keep)])
+    p.write_bytes(data[: int(len(data) * keep)])
 
 
 # --------------------------------------------------------------------------- fresh_folder (item 1)
@@ -37,7 +38,7 @@ def test_fresh_folder_refuses_a_folder_it_did_not_write(tmp_path):
     with pytest.raises(BenchError, match=r"pointuv: folder holds files pointuv did not write"):
         fresh_folder(d, {"a": 1})
     assert (d / "thesis.txt").read_text() == "not ours"
-    (d / ".fingerprint.json").write_text("{trunc")          # we write it atomically: a torn one is not ours
+    (d / ".fingerprint.json").write_text("{trunc")  # we write it atomically: a torn one is not ours
     with pytest.raises(BenchError, match="did not write"):
         fresh_folder(d, {"a": 1})
     assert (d / "thesis.txt").is_file()
@@ -47,7 +48,7 @@ def test_fresh_folder_refuses_a_folder_it_did_not_write(tmp_path):
         fresh_folder(f, {"a": 1})
     empty = tmp_path / "empty"
     empty.mkdir()
-    fresh_folder(empty, {"a": 1})                           # empty (e.g. killed before the fingerprint): adopted
+    fresh_folder(empty, {"a": 1})  # empty (e.g. killed before the fingerprint): adopted
     assert json.loads((empty / ".fingerprint.json").read_text()) == {"a": 1}
 
 
@@ -60,26 +61,38 @@ def _writer(path: Path, payload: bytes, calls: list):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(payload)
         return {"file": path.name}
+
     return fn
 
 
 def test_marker_vouches_for_its_files_and_a_changed_one_is_redone(tmp_path):
     out = tmp_path / "o" / "ckpt.pt"
     calls: list = []
-    job = lambda: StageJob("train:x", "train", {"k": 1}, _writer(out, b"weights" * 100, calls),  # noqa: E731
-                           outputs=lambda r: [out])
+
+    def job():
+        return StageJob(
+            "train:x",
+            "train",
+            {"k": 1},
+            _writer(out, b"weights" * 100, calls),
+            outputs=lambda r: [out],
+        )
+
     StageRunner(tmp_path, quiet=True).run_all([job()])
     rec = json.loads(StageRunner(tmp_path).marker("train:x").read_text())["files"]
     assert rec == {"o/ckpt.pt": {"size": 700, "sha1": __import__("hashlib").sha1(b"weights" * 100).hexdigest()}}
     r = StageRunner(tmp_path, quiet=True)
     r.run_all([job()])
     assert calls == [1] and r.times[-1].status == "cached"
-    _truncate(out)                                          # a truncated checkpoint behind a valid marker
+    _truncate(out)  # a truncated checkpoint behind a valid marker
     r = StageRunner(tmp_path, quiet=True)
     r.run_all([job()])
     assert calls == [1, 1] and r.times[-1].status == "ran" and out.read_bytes() == b"weights" * 100
-    assert "train:x: 1 file(s) it wrote changed or are missing (o/ckpt.pt); redoing it" in (tmp_path / "bench.log").read_text()
-    out.write_bytes(b"w" * 700)                             # same size, other bytes: the checksum catches it
+    assert (
+        "train:x: 1 file(s) it wrote changed or are missing (o/ckpt.pt); redoing it"
+        in (tmp_path / "bench.log").read_text()
+    )
+    out.write_bytes(b"w" * 700)  # same size, other bytes: the checksum catches it
     StageRunner(tmp_path, quiet=True).run_all([job()])
     assert calls == [1, 1, 1]
     out.unlink()
@@ -158,8 +171,13 @@ def test_workers_die_with_the_killed_main_process(tmp_path):
     out.mkdir()
     script = tmp_path / "driver.py"
     script.write_text(DRIVER)
-    main = subprocess.Popen([sys.executable, str(script), str(out)], cwd=REPO, env=bench_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    main = subprocess.Popen(
+        [sys.executable, str(script), str(out)],
+        cwd=REPO,
+        env=bench_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.time() + 120
         while time.time() < deadline and len(list(out.glob("started-*"))) < 2 and main.poll() is None:
@@ -175,7 +193,7 @@ def test_workers_die_with_the_killed_main_process(tmp_path):
     while time.time() < deadline and any(process_alive(pid) for pid in workers):
         time.sleep(0.05)
     alive = [pid for pid in workers if process_alive(pid)]
-    for pid in alive:                                       # do not leave them to the suite
+    for pid in alive:  # do not leave them to the suite
         os.kill(pid, signal.SIGKILL)
     assert not alive, f"workers {alive} outlived their killed run"
     assert not list(out.glob("orphan-*"))
@@ -211,12 +229,17 @@ def test_truncated_cache_npz_is_a_miss_and_recomputed(toy_prepared, tmp_path):
     ds, _ = toy_prepared
     shape = ds[ds.ids("test")[0]]
     cache = EvalCache(tmp_path)
-    arrays = dict(features=np.ones((2, 4), np.float32), groups=np.array(["a", "b"]), views=np.arange(2),
-                  mu=np.zeros(4), sigma=np.eye(4))
+    arrays = dict(
+        features=np.ones((2, 4), np.float32),
+        groups=np.array(["a", "b"]),
+        views=np.arange(2),
+        mu=np.zeros(4),
+        sigma=np.eye(4),
+    )
     path = cache.save_real("k" * 40, **arrays)
     assert np.array_equal(cache.load_real("k" * 40)["sigma"], np.eye(4))
     _truncate(path)
-    assert cache.load_real("k" * 40) is None                # a miss, not BadZipFile: the caller recomputes
+    assert cache.load_real("k" * 40) is None  # a miss, not BadZipFile: the caller recomputes
 
     cams = [Camera(0.0, 0.0), Camera(90.0, 20.0)]
     first = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cams, 32, cache_dir=tmp_path)
@@ -227,7 +250,7 @@ def test_truncated_cache_npz_is_a_miss_and_recomputed(toy_prepared, tmp_path):
     again = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cams, 32, cache_dir=tmp_path)
     for a, b in zip(first, again):
         assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("pix", "face", "uv", "depth"))
-    assert files[0].stat().st_size == size                  # recomputed and rewritten whole
+    assert files[0].stat().st_size == size  # recomputed and rewritten whole
 
 
 # --------------------------------------------------------------------------- bench --out (items 1, 5, 8)
@@ -243,8 +266,14 @@ HOLDER = textwrap.dedent("""
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pointuv.cli", *args], cwd=REPO, env=bench_env(), capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "pointuv.cli", *args],
+        cwd=REPO,
+        env=bench_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_bench_refuses_a_foreign_out_folder_untouched(tmp_path):
@@ -263,13 +292,25 @@ def test_bench_refuses_a_foreign_out_folder_untouched(tmp_path):
 
 def test_second_run_on_a_locked_out_is_refused_naming_the_holder(tmp_path):
     out = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(out)], cwd=REPO, env=bench_env(),
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(out)], cwd=REPO, env=bench_env(), stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
-        bench = subprocess.run(bench_command(out), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=300)
-        regress = _cli("regress", "--baseline", str(tmp_path / "m.json"), "--method", "pointuv", "--checkpoint", "x",
-                       "--work", str(out))
+        bench = subprocess.run(
+            bench_command(out), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=300
+        )
+        regress = _cli(
+            "regress",
+            "--baseline",
+            str(tmp_path / "m.json"),
+            "--method",
+            "pointuv",
+            "--checkpoint",
+            "x",
+            "--work",
+            str(out),
+        )
     finally:
         holder.kill()
         holder.wait()
@@ -277,7 +318,7 @@ def test_second_run_on_a_locked_out_is_refused_naming_the_holder(tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert f"in use by another pointuv run (pid {holder.pid}" in proc.stderr
         assert "`pointuv bench --config seed1.yaml`" in proc.stderr and "Traceback" not in proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, MARKER_FILE]     # nothing else was written
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_FILE, MARKER_FILE]  # nothing else was written
 
 
 @pytest.fixture(scope="module")
@@ -291,11 +332,11 @@ def _comparable(m) -> dict:
     d = to_json(m)
     for k in ("created", "timings", "code"):
         d.pop(k)
-    d["dataset"].pop("root")                     # the copy lives elsewhere
+    d["dataset"].pop("root")  # the copy lives elsewhere
     for res in d["methods"].values():
-        res.pop("sample_seconds_per_mesh")       # a redone set samples only what was missing
+        res.pop("sample_seconds_per_mesh")  # a redone set samples only what was missing
         for st in res["stages"].values():
-            st.pop("sha1")                       # checkpoints record their data folder
+            st.pop("sha1")  # checkpoints record their data folder
     return d
 
 
@@ -309,7 +350,7 @@ def test_damaged_outputs_behind_valid_markers_are_redone(micro_run, tmp_path):
     run = tmp_path / "damaged"
     shutil.copytree(micro_run, run)
     original = load_metrics(micro_run)
-    (run / MARKER_FILE).unlink()                                  # legacy: adopted through its .stages/
+    (run / MARKER_FILE).unlink()  # legacy: adopted through its .stages/
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (run / LOCK_FILE).write_text(json.dumps({"pid": int(dead.stdout), "command": "pointuv bench (killed)"}))
     png = sorted((run / "samples" / "uv-diffusion").rglob("*.png"))[0]
@@ -357,8 +398,8 @@ def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsy
 
     monkeypatch.setattr(regress, "regress", buggy)
     args = argparse.Namespace(work=tmp_path / "work")
-    assert regress.run(args) == 2                            # never "worse" (1), and never one tidy line:
-    err = capsys.readouterr().err                           # a bug shows its traceback
+    assert regress.run(args) == 2  # never "worse" (1), and never one tidy line:
+    err = capsys.readouterr().err  # a bug shows its traceback
     assert "Traceback" in err and "KeyError: 'a bug in our code'" in err
     assert "pointuv regress: error: evaluation failed (traceback above)" in err
     assert "error: 'a bug in our code'" not in err
@@ -366,8 +407,8 @@ def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsy
 
 def test_resume_from_a_checkpoint_with_nan_weights_names_it(tmp_path_factory, tmp_path):
     import torch
-    from method_checks import tiny_method, write_synthetic_dataset
 
+    from method_checks import tiny_method, write_synthetic_dataset
     from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from pointuv.train.loop import train_stage
 
@@ -385,11 +426,11 @@ def test_resume_from_a_checkpoint_with_nan_weights_names_it(tmp_path_factory, tm
 def test_report_thumbnails_scale_16_bit_images(tmp_path):
     from harness.report_figures import _load_thumb
 
-    gray = np.full((8, 8), 32768, np.uint16)                # half intensity in 16 bits
+    gray = np.full((8, 8), 32768, np.uint16)  # half intensity in 16 bits
     Image.fromarray(gray).save(tmp_path / "g16.png")
     thumb = _load_thumb(tmp_path, "g16.png", size=4)
     assert thumb.shape == (4, 4, 3) and thumb.dtype == np.uint8
-    assert np.all(thumb == 128)                             # PIL's convert("RGB") saturates it to 255
+    assert np.all(thumb == 128)  # PIL's convert("RGB") saturates it to 255
     (tmp_path / "text.png").write_text("not an image")
     with pytest.raises(PointUVError, match=r"text\.png: not an image file"):
         _load_thumb(tmp_path, "text.png")

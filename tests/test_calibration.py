@@ -1,4 +1,5 @@
 """Calibration textures (oracle, retrieval, mean colour, noise): properties and their FID order."""
+
 import numpy as np
 import pytest
 import torch
@@ -40,7 +41,7 @@ def test_retrieval_of_a_shape_onto_itself_is_its_own_gt(toy):
         for k in np.flatnonzero(ambiguous):
             assert any(np.array_equal(own[sh.mask][k], gt[j]) for j in tied[k])
         if not ambiguous.any():
-            np.testing.assert_allclose(own, sh.texture, atol=1e-6)      # the dilated border too
+            np.testing.assert_allclose(own, sh.texture, atol=1e-6)  # the dilated border too
 
 
 def test_retrieval_takes_the_nearest_surface_point_of_another_training_shape(toy):
@@ -49,7 +50,7 @@ def test_retrieval_takes_the_nearest_surface_point_of_another_training_shape(toy
     sh = test[0]
     src = cal.retrieval_source(sh.shape_id, category=sh.category)
     assert src.shape_id in {s.shape_id for s in train} and src.shape_id != sh.shape_id
-    assert src.category == sh.category                          # the toy training split has both categories
+    assert src.category == sh.category  # the toy training split has both categories
     t = cal.texture("retrieval", sh).permute(1, 2, 0).numpy()
     # brute force: one texel's nearest valid source texel by exhaustive distance
     ys, xs = np.nonzero(sh.mask)
@@ -83,7 +84,7 @@ def test_oracle_cameras_are_an_independent_draw():
     oracle = o.cameras("chair/x", "fake", 0)
     assert len(real) == len(oracle) == p.views
     assert all((r.azimuth, r.elevation) != (q.azimuth, q.elevation) for r, q in zip(real, oracle))
-    assert p.cameras("chair/x", "fake", 0) == real              # paired: methods share the real cameras
+    assert p.cameras("chair/x", "fake", 0) == real  # paired: methods share the real cameras
     assert (o.views, o.resolution, o.resize) == (p.views, p.resolution, p.resize)
 
 
@@ -100,5 +101,7 @@ def test_fid_order_oracle_below_retrieval_below_noise(toy):
     fid = {}
     for row in ("oracle", "retrieval", "noise"):
         proto = oracle_protocol(p) if row == "oracle" else p
-        fid[row] = fid_from_features(real.features, fake_features(test, cal.textures(row, test), proto, progress=False).features)
+        fid[row] = fid_from_features(
+            real.features, fake_features(test, cal.textures(row, test), proto, progress=False).features
+        )
     assert fid["oracle"] < fid["retrieval"] < fid["noise"], fid

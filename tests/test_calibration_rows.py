@@ -2,6 +2,7 @@
 session's micro run (tests/micro_run.py): calibration rows in metrics.json with role reference,
 in Tables 1-3 with footnotes; feature files recorded and copied; the "vs Point-UV" column equal
 to `pointuv compare`; the training-curves figure."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -13,19 +14,19 @@ import pandas as pd
 import pytest
 
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
-from harness.compare import compare_runs, deltas_vs
 from eval.feature_sets import FeatureSet
-from harness.plan import calibration_sets
-from harness.report_figures import MissingArtifact, training_curves_figure
 from eval.protocol import protocol_from_config
 from eval.renders import fake_texture, render_views
 from eval.resize import quantize
 from eval.schema import load_metrics
+from harness.compare import compare_runs, deltas_vs
+from harness.plan import calibration_sets
+from harness.report_figures import MissingArtifact, training_curves_figure
 from micro_run import MICRO, micro_run_dir
+from pointuv.config import load_config
 from pointuv.data.samples import read_texture
 from pointuv.data.shape import PreparedDataset
-from pointuv.io import load_rgb
-from pointuv.io import sha1_file
+from pointuv.io import load_rgb, sha1_file
 from pointuv.methods.registry import load_run_config
 
 
@@ -56,14 +57,14 @@ def test_reference_rows_in_metrics(micro_run):
         assert res.role == "reference" and res.description == FOOTNOTES[row] and res.stages == {}
         assert set(res.categories) == {"chair", "table", "all"}
         for cat, fk in res.categories.items():
-            ref = m.methods["pointuv"].categories[cat]    # same N and views as the methods
+            ref = m.methods["pointuv"].categories[cat]  # same N and views as the methods
             assert (fk.n_meshes, fk.n_real, fk.n_fake) == (ref.n_meshes, ref.n_real, ref.n_fake), (row, cat)
         assert res.lpips is not None and res.lpips.samples == cfg.eval.lpips_samples
         assert res.features is not None and sha1_file(micro_run / res.features.file) == res.features.sha1
-        for stage in ("sample", "render", "features"):             # cached and marked like the methods' sets
+        for stage in ("sample", "render", "features"):  # cached and marked like the methods' sets
             assert (micro_run / ".stages" / f"{stage}:{row}.json").is_file(), (row, stage)
     for name in cfg.bench.methods:
-        assert m.methods[name].role is None          # the registry's role
+        assert m.methods[name].role is None  # the registry's role
     # the oracle's GT renders come from an independent camera draw, not the real set's cameras
     real = FeatureSet.load(micro_run / m.real_features.file)
     oracle = FeatureSet.load(micro_run / m.methods["oracle"].features.file)
@@ -127,7 +128,10 @@ def test_vs_pointuv_column_equals_compare(micro_run):
             assert f"{got.value:+.3f} [{got.ci_low:+.3f}, {got.ci_high:+.3f}]" == want, (name, metric)
     # the wide column shows the "all" entry of the same deltas
     d = deltas_vs(micro_run, m, "pointuv")["pvd-tex"][("all", "fid")]
-    assert f"{d.value:+.2f} [{d.interval.low:+.2f}, {d.interval.high:+.2f}]" in (micro_run / "report" / "table1.md").read_text()
+    assert (
+        f"{d.value:+.2f} [{d.interval.low:+.2f}, {d.interval.high:+.2f}]"
+        in (micro_run / "report" / "table1.md").read_text()
+    )
 
 
 def test_report_copies_feature_files_so_its_copy_stays_paired(micro_run):
@@ -168,8 +172,9 @@ def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
 
     def test(a, b):
         fa, fb = subset(rows[a], ids), subset(rows[b], ids)
-        return sign_flip_fid_kid(r.features, r.groups, fa.features, fa.groups, fb.features, fb.groups,
-                                 n_perm, m.seeds.bootstrap)[0]
+        return sign_flip_fid_kid(
+            r.features, r.groups, fa.features, fa.groups, fb.features, fb.groups, n_perm, m.seeds.bootstrap
+        )[0]
 
     table = _csv(micro_run / "report" / "table1.csv")
     got = table[(table.method == "pvd-tex") & (table.metric == "p_better_than_noise")].iloc[0]
@@ -199,8 +204,16 @@ def test_sweep_table_tests_each_point_against_the_papers_t_c(micro_run):
     ref = subset(FeatureSet.load(micro_run / m.methods[sw.method].features.file), ids)
     other = next(p for p in sw.points if abs(p.t_c - 0.4) > 1e-9)
     pt = subset(FeatureSet.load(micro_run / "features" / f"{sw.method}_at_t_c-{other.t_c:g}.npz"), ids)
-    t = sign_flip_fid_kid(real.features, real.groups, pt.features, pt.groups, ref.features, ref.groups,
-                          int(m.config["eval"]["bootstrap"]), m.seeds.bootstrap)[0]
+    t = sign_flip_fid_kid(
+        real.features,
+        real.groups,
+        pt.features,
+        pt.groups,
+        ref.features,
+        ref.groups,
+        int(m.config["eval"]["bootstrap"]),
+        m.seeds.bootstrap,
+    )[0]
     paper = next(p for p in sw.points if abs(p.t_c - 0.4) < 1e-9)
     assert t.value == pytest.approx(other.fid.value - paper.fid.value, rel=1e-6, abs=1e-6)
     assert f"| {other.t_c:.2f} |" in text and f"{t.value:+.2f}, p {t.p_two_sided():.3f}" in text
@@ -241,7 +254,7 @@ def test_oracle_renders_are_the_gt_seen_from_its_own_cameras(micro_run):
     cfg = load_config(MICRO)
     m = load_metrics(micro_run)
     run_protocol = protocol_from_config(cfg.eval)
-    assert run_protocol.paired_cameras                      # the real set: one shared draw per (mesh, view)
+    assert run_protocol.paired_cameras  # the real set: one shared draw per (mesh, view)
     dataset = PreparedDataset(Path(m.dataset.root))
     sid = m.dataset.test_ids["chair"][0]
     shape = dataset[sid]

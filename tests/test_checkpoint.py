@@ -1,4 +1,5 @@
 """Checkpoints: exact round trip, weights_only loading, clear refusals, run-folder lookup."""
+
 import json
 import pickle
 
@@ -45,7 +46,9 @@ def test_checkpoint_contents_are_plain(trained):
     _, path = trained
     state = torch.load(path, map_location="cpu", weights_only=True)
     assert state["format"] == "pointuv-checkpoint/1"
-    assert {"model", "ema", "optimizer", "lr_scheduler", "rng", "config", "stage_config", "step", "stage_key"} <= set(state)
+    assert {"model", "ema", "optimizer", "lr_scheduler", "rng", "config", "stage_config", "step", "stage_key"} <= set(
+        state
+    )
     assert json.loads(state["config"])["train"]["batch_size"] == 4
     assert state["method_class"] == "TinyMethod" and state["stage"] == "main"
     assert not list(path.parent.glob(".*tmp*")), "temporary files left behind"
@@ -59,8 +62,11 @@ def test_options_change_the_stage_key_and_are_named_in_the_refusal(trained):
 
 def test_architecture_mismatch_names_keys_and_shapes(trained):
     _, path = trained
-    with pytest.raises(CheckpointError, match=r"architecture does not match the config; shape mismatches: .*"
-                                              r"net\.0\.weight: checkpoint \(32, 10\) vs config \(16, 10\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"architecture does not match the config; shape mismatches: .*"
+        r"net\.0\.weight: checkpoint \(32, 10\) vs config \(16, 10\)",
+    ):
         load_stage_model(_other_hidden(16), "main", path, strict_config=False)
 
 
@@ -77,7 +83,13 @@ class _OtherMethod(TinyMethod):
 
 def test_checkpoint_of_another_method_or_stage_is_refused(trained, tmp_path):
     _, path = trained
-    with pytest.raises(CheckpointError, match=r"holds stage 'main' of method 'tiny' \(class TinyMethod\), expected stage 'main' of method 'other' \(class _OtherMethod\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=(
+            r"holds stage 'main' of method 'tiny' \(class TinyMethod\), "
+            r"expected stage 'main' of method 'other' \(class _OtherMethod\)"
+        ),
+    ):
         load_stage_model(_OtherMethod(tiny_method().cfg), "main", path)
     state = load_checkpoint(path)
     state["stage"] = "coarse"
@@ -106,7 +118,13 @@ def test_run_folder_lookup(trained):
     models = load_models(m, run)
     assert set(models) == {"main"}
     assert set(load_models(m, path)) == {"main"} and set(load_models(m, {"main": path.parent})) == {"main"}
-    with pytest.raises(FileNotFoundError, match=r"no checkpoint for stage 'main' of method 'tiny' at this config .*trained stages here: main-[0-9a-f]+ \(TinyMethod main\)"):
+    with pytest.raises(
+        FileNotFoundError,
+        match=(
+            r"no checkpoint for stage 'main' of method 'tiny' at this config "
+            r".*trained stages here: main-[0-9a-f]+ \(TinyMethod main\)"
+        ),
+    ):
         find_checkpoint(run, _other_hidden(8), "main")
     with pytest.raises(CheckpointError, match=r"no stage\(s\) fine"):
         load_models(m, {"main": path, "fine": path})

@@ -1,4 +1,5 @@
 """`pointuv methods | train | sample | info` end to end on a tiny registered method."""
+
 import json
 
 import numpy as np
@@ -10,11 +11,21 @@ from method_checks import write_synthetic_dataset
 from pointuv.cli import main
 from pointuv.io import load_rgb
 from pointuv.methods.registry import METHODS, MethodSpec
-from pointuv.train.checkpoint import load_checkpoint
 from pointuv.seeds import texture_seed
+from pointuv.train.checkpoint import load_checkpoint
 
-TINY = ["--set", "train.batch_size=2", "--set", "train.log_every=1", "--set", "train.checkpoint_every=2",
-        "--set", "train.cosine_cycle_steps=4", "--set", "methods.tiny.hidden=8"]
+TINY = [
+    "--set",
+    "train.batch_size=2",
+    "--set",
+    "train.log_every=1",
+    "--set",
+    "train.checkpoint_every=2",
+    "--set",
+    "train.cosine_cycle_steps=4",
+    "--set",
+    "methods.tiny.hidden=8",
+]
 
 
 @pytest.fixture
@@ -35,8 +46,24 @@ def config(tmp_path):
 
 
 def _train(config, data, out, *extra):
-    return main(["train", "--config", str(config), "--data", str(data.root), "--method", "tiny", "--out", str(out),
-                 "--steps", "3", "--quiet", *TINY, *extra])
+    return main(
+        [
+            "train",
+            "--config",
+            str(config),
+            "--data",
+            str(data.root),
+            "--method",
+            "tiny",
+            "--out",
+            str(out),
+            "--steps",
+            "3",
+            "--quiet",
+            *TINY,
+            *extra,
+        ]
+    )
 
 
 def test_methods_lists_names_and_descriptions(tiny_registered, capsys):
@@ -61,12 +88,29 @@ def test_train_then_sample(tiny_registered, config, data, tmp_path, capsys):
     assert saved["train"]["batch_size"] == 2
     keys = json.loads((run / "methods" / "tiny.json").read_text())["stages"]
     assert load_checkpoint(run / keys["main"] / "checkpoint.pt")["step"] == 3
-    assert _train(config, data, run, "--steps", "5") == 0           # resumes 3 -> 5
+    assert _train(config, data, run, "--steps", "5") == 0  # resumes 3 -> 5
     assert load_checkpoint(run / keys["main"] / "checkpoint.pt")["step"] == 5
 
     out = tmp_path / "samples"
-    args = ["sample", "--config", str(config), "--data", str(data.root), "--method", "tiny", "--checkpoint", str(run),
-            "--out", str(out), "--samples", "2", "--seed", "3", "--quiet", *TINY]
+    args = [
+        "sample",
+        "--config",
+        str(config),
+        "--data",
+        str(data.root),
+        "--method",
+        "tiny",
+        "--checkpoint",
+        str(run),
+        "--out",
+        str(out),
+        "--samples",
+        "2",
+        "--seed",
+        "3",
+        "--quiet",
+        *TINY,
+    ]
     assert main(args) == 0
     test_ids = data.ids("test")
     manifest = json.loads((out / "samples.json").read_text())
@@ -85,8 +129,14 @@ def test_train_then_sample(tiny_registered, config, data, tmp_path, capsys):
 
     # batch size and id selection do not change a texture
     out2 = tmp_path / "samples2"
-    assert main(args[:-len(TINY) - 1] + ["--quiet", *TINY, "--batch-size", "1", "--ids", test_ids[1]]
-                + ["--out", str(out2)]) == 0
+    assert (
+        main(
+            args[: -len(TINY) - 1]
+            + ["--quiet", *TINY, "--batch-size", "1", "--ids", test_ids[1]]
+            + ["--out", str(out2)]
+        )
+        == 0
+    )
     for k in range(2):
         a, _ = load_rgb(out / test_ids[1] / f"{k}.png")
         b, _ = load_rgb(out2 / test_ids[1] / f"{k}.png")
@@ -95,7 +145,7 @@ def test_train_then_sample(tiny_registered, config, data, tmp_path, capsys):
     # a second run skips what is there; another seed into the same folder is refused
     assert main(args) == 0
     assert "0 textures written, 4 already there" in capsys.readouterr().out
-    assert main(args[:-len(TINY) - 1] + ["--quiet", *TINY, "--seed", "4"]) == 2
+    assert main(args[: -len(TINY) - 1] + ["--quiet", *TINY, "--seed", "4"]) == 2
     assert "holds samples of another method, checkpoint, seed or knobs" in capsys.readouterr().err
 
 
@@ -132,7 +182,6 @@ def test_info_counts_parameters(tiny_registered, tmp_path, capsys):
 
 def test_pointuv_train_and_sample_through_the_cli(toy_prepared, tmp_path):
     from method_checks import POINTUV_TINY
-
     from pointuv.config import save_config
     from pointuv.methods.base import apply_overrides
 
@@ -142,10 +191,30 @@ def test_pointuv_train_and_sample_through_the_cli(toy_prepared, tmp_path):
     common = ["--config", str(config), "--data", str(data.root), "--method", "pointuv"]
     assert main(["train", *common, "--out", str(run), "--steps", "1", "--quiet"]) == 0
     sid = data.ids("test")[0]
-    assert main(["sample", *common, "--checkpoint", str(run), "--out", str(out), "--ids", sid,
-                 "--t-c", "0.5", "--sample-steps", "2", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "sample",
+                *common,
+                "--checkpoint",
+                str(run),
+                "--out",
+                str(out),
+                "--ids",
+                sid,
+                "--t-c",
+                "0.5",
+                "--sample-steps",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     folder = out / sid / "0"
-    assert {"coarse.png", "smooth.png", "point_colors.npz", "model.obj", "model.glb"} <= {p.name for p in folder.iterdir()}
+    assert {"coarse.png", "smooth.png", "point_colors.npz", "model.obj", "model.glb"} <= {
+        p.name for p in folder.iterdir()
+    }
     manifest = json.loads((out / "samples.json").read_text())
     assert manifest["fingerprint"]["knobs"] == {"t_c": 0.5, "sample_steps": 2}
     assert np.load(folder / "point_colors.npz")["point_colors"].shape == (len(data[sid].points), 3)

@@ -1,4 +1,5 @@
 """Coarse stage: training loss, overfitting a toy shape, sampling, style guidance, maps."""
+
 import math
 
 import numpy as np
@@ -11,8 +12,6 @@ from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.samplers import make_generators
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.models.coarse import CoarseNet
-from tolerances import assert_float_close, layer_stats
-
 from pointuv.stages.coarse import (
     StructureCache,
     coarse_inputs,
@@ -21,6 +20,7 @@ from pointuv.stages.coarse import (
     draw_style_labels,
     sample_coarse,
 )
+from tolerances import assert_float_close, layer_stats
 
 
 def sphere_color(xyz):
@@ -46,16 +46,31 @@ def toy_sphere_shape(k=128, r=16, style_label=1, shape_id="sphere"):
     pts = 0.5 * pn
     tex = sphere_color(coord)
     return PreparedShape(
-        shape_id=shape_id, coord=coord, normal=normal, mask=mask, texture=tex,
-        points=pts, point_normals=pn, point_colors=sphere_color(pts), point_texels=np.zeros((k, 2), np.int64),
-        vertices=np.zeros((3, 3), np.float32), faces=np.zeros((1, 3), np.int64), uv=np.zeros((3, 2), np.float32),
-        category="toy", style_label=style_label,
+        shape_id=shape_id,
+        coord=coord,
+        normal=normal,
+        mask=mask,
+        texture=tex,
+        points=pts,
+        point_normals=pn,
+        point_colors=sphere_color(pts),
+        point_texels=np.zeros((k, 2), np.int64),
+        vertices=np.zeros((3, 3), np.float32),
+        faces=np.zeros((1, 3), np.int64),
+        uv=np.zeros((3, 2), np.float32),
+        category="toy",
+        style_label=style_label,
     )
 
 
 def tiny_cfg(**kw):
-    base = dict(width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=1 / 16, dropout=0.0,
-                diffusion=DiffusionConfig(variance="learned_range", sample_steps=8))
+    base = dict(
+        width_multiplier=0.25,
+        voxel_resolution_multiplier=0.25,
+        center_multiplier=1 / 16,
+        dropout=0.0,
+        diffusion=DiffusionConfig(variance="learned_range", sample_steps=8),
+    )
     base.update(kw)
     return CoarseConfig(**base)
 
@@ -75,7 +90,7 @@ def test_training_loss_terms_and_determinism():
     assert torch.allclose(a["loss"], a["mse"] + a["vb"])
     # Sample i depends only on generators[i] (dropout is 0 here).
     alone = coarse_training_loss(model, shapes[1:], sched, cfg, make_generators([6]))
-    fan_in, layers = layer_stats(model)       # one network call, then a mean over the points
+    fan_in, layers = layer_stats(model)  # one network call, then a mean over the points
     assert_float_close(alone["loss"], a["loss"][1:], terms=max(fan_in, 128), depth=layers + 1, what="loss")
     with pytest.raises(ValueError, match="1 generators for 2 shapes"):
         coarse_training_loss(model, shapes, sched, cfg, make_generators([5]))
@@ -172,7 +187,9 @@ def test_neighbour_cache_reuse_gives_identical_outputs():
     cached = coarse_inputs(model, shapes, structures=cache)
     direct = coarse_inputs(model, shapes)
     for name in ("xyz", "neighbors", "offsets", "interp_idx", "interp_weights"):
-        assert all(torch.equal(x, y) for x, y in zip(getattr(cached.structure, name), getattr(direct.structure, name))), name
+        assert all(
+            torch.equal(x, y) for x, y in zip(getattr(cached.structure, name), getattr(direct.structure, name))
+        ), name
     for key, grid in direct.structure.grids.items():
         assert torch.equal(cached.structure.grids[key].corner_weights, grid.corner_weights)
         assert torch.equal(cached.structure.grids[key].voxel_idx, grid.voxel_idx)
@@ -220,7 +237,9 @@ def test_fixed_variance_x0_config_samples():
     assert model.out_channels == 3
     out = sample_coarse(model, [toy_sphere_shape()], [0], cfg)[0]
     assert out.shape == (128, 3)
-    loss = coarse_training_loss(model, [toy_sphere_shape()], Schedule.from_config(cfg.diffusion), cfg, make_generators([0]))
+    loss = coarse_training_loss(
+        model, [toy_sphere_shape()], Schedule.from_config(cfg.diffusion), cfg, make_generators([0])
+    )
     assert set(loss) == {"loss", "mse"}
 
 

@@ -1,5 +1,5 @@
 """`pointuv compare`: paired A - B between two runs' kept feature rows; refusals with the reason."""
-import copy
+
 import json
 from pathlib import Path
 
@@ -8,8 +8,8 @@ import pytest
 
 from eval.api import FeatureSet
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
-from harness.compare import CompareError, compare_runs
 from eval.metrics import fid_from_features
+from harness.compare import CompareError, compare_runs
 from pointuv.cli import main
 from pointuv.io import sha1_file
 
@@ -20,8 +20,12 @@ D, VIEWS = 12, 4
 def _rows(ids, seed, shift=0.0):
     rng = np.random.default_rng(seed)
     g = np.repeat(np.array(ids), VIEWS)
-    return FeatureSet(rng.normal(size=(len(g), D)).astype(np.float32) + np.float32(shift), g,
-                      np.tile(np.arange(VIEWS), len(ids)), np.zeros(len(g), np.int64))
+    return FeatureSet(
+        rng.normal(size=(len(g), D)).astype(np.float32) + np.float32(shift),
+        g,
+        np.tile(np.arange(VIEWS), len(ids)),
+        np.zeros(len(g), np.int64),
+    )
 
 
 def _write_run(folder: Path, shifts: dict[str, float], seed: int, record: bool = False) -> Path:
@@ -29,7 +33,7 @@ def _write_run(folder: Path, shifts: dict[str, float], seed: int, record: bool =
     data = json.loads(FIXTURE.read_text())
     data["methods"] = {m: data["methods"][m] for m in shifts}
     ids = [i for v in data["dataset"]["test_ids"].values() for i in v]
-    real = _rows(ids, 0)                                # the same real renders in every run
+    real = _rows(ids, 0)  # the same real renders in every run
     real.save(folder / "features" / "real.npz")
     if record:
         data["real_features"] = {"file": "features/real.npz", "sha1": sha1_file(folder / "features" / "real.npz")}
@@ -37,7 +41,10 @@ def _write_run(folder: Path, shifts: dict[str, float], seed: int, record: bool =
         fake = _rows(ids, seed + k + 1, shift)
         fake.save(folder / "features" / f"{m}.npz")
         if record:
-            data["methods"][m]["features"] = {"file": f"features/{m}.npz", "sha1": sha1_file(folder / "features" / f"{m}.npz")}
+            data["methods"][m]["features"] = {
+                "file": f"features/{m}.npz",
+                "sha1": sha1_file(folder / "features" / f"{m}.npz"),
+            }
         for cat, est in data["methods"][m]["categories"].items():
             keep = [i for c, v in data["dataset"]["test_ids"].items() for i in v if cat in ("all", c)]
             r, f = np.isin(real.groups, keep), np.isin(fake.groups, keep)
@@ -57,24 +64,47 @@ def test_compare_is_the_paired_bootstrap_of_the_kept_rows(runs):
     a, b = runs
     res = compare_runs(a, b, n_boot=50, seed=2)
     rows = {(r["A"], r["category"], r["metric"]): r for r in res.rows}
-    assert {k[0] for k in rows} == {"pointuv"}                   # the one method both runs have
+    assert {k[0] for k in rows} == {"pointuv"}  # the one method both runs have
     assert {k[1] for k in rows} == {"chair", "table", "all", "-"}
     real = FeatureSet.load(a / "features" / "real.npz")
     fa, fb = FeatureSet.load(a / "features" / "pointuv.npz"), FeatureSet.load(b / "features" / "pointuv.npz")
     fid, kid = paired_delta_fid_kid(real.features, real.groups, fa.features, fa.groups, fb.features, fb.groups, 50, 2)
-    assert rows[("pointuv", "all", "FID")]["A - B [95% CI]"] == f"{fid.value:+.3f} [{fid.interval.low:+.3f}, {fid.interval.high:+.3f}]"
+    assert (
+        rows[("pointuv", "all", "FID")]["A - B [95% CI]"]
+        == f"{fid.value:+.3f} [{fid.interval.low:+.3f}, {fid.interval.high:+.3f}]"
+    )
     k = kid.scaled(100.0)
-    assert rows[("pointuv", "all", "KID x1e2")]["A - B [95% CI]"] == f"{k.value:+.3f} [{k.interval.low:+.3f}, {k.interval.high:+.3f}]"
+    assert (
+        rows[("pointuv", "all", "KID x1e2")]["A - B [95% CI]"]
+        == f"{k.value:+.3f} [{k.interval.low:+.3f}, {k.interval.high:+.3f}]"
+    )
     per = json.loads((a / "metrics.json").read_text())["methods"]["pointuv"]["lpips"]["per_shape"]
     lp = paired_delta_mean(per, per, 50, 2)
-    assert rows[("pointuv", "-", "LPIPS")]["A - B [95% CI]"] == f"{lp.value:+.3f} [{lp.interval.low:+.3f}, {lp.interval.high:+.3f}]"
+    assert (
+        rows[("pointuv", "-", "LPIPS")]["A - B [95% CI]"]
+        == f"{lp.value:+.3f} [{lp.interval.low:+.3f}, {lp.interval.high:+.3f}]"
+    )
 
 
 def test_compare_cli_two_methods_of_one_run(runs, capsys, tmp_path):
     a, _ = runs
     out = tmp_path / "cmp.csv"
-    assert main(["compare", str(a), str(a / "metrics.json"), "--methods", "pointuv,pvd-tex", "--bootstrap", "20",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "compare",
+                str(a),
+                str(a / "metrics.json"),
+                "--methods",
+                "pointuv,pvd-tex",
+                "--bootstrap",
+                "20",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "paired A - B" in text and "pvd-tex" in text
     assert out.read_text().startswith("A,B,category,metric")
@@ -94,7 +124,13 @@ def test_compare_refuses_runs_that_are_not_paired(runs, capsys):
     original = (b / "metrics.json").read_text()
 
     _edit(b, lambda d: d["protocol"].update(checksum="ffff"))
-    with pytest.raises(CompareError, match=r"are not paired: protocols differ: pointuv-v1 \(checksum 0123456789abcdef\) vs pointuv-v1 \(checksum ffff\)"):
+    with pytest.raises(
+        CompareError,
+        match=(
+            r"are not paired: protocols differ: pointuv-v1 \(checksum 0123456789abcdef\) "
+            r"vs pointuv-v1 \(checksum ffff\)"
+        ),
+    ):
         compare_runs(a, b)
     (b / "metrics.json").write_text(original)
 
@@ -116,10 +152,10 @@ def test_compare_refuses_missing_stale_or_altered_rows(runs, tmp_path):
     a, b = runs
     report = tmp_path / "report"
     report.mkdir()
-    (report / "metrics.json").write_text((a / "metrics.json").read_text())       # a report's copy: no rows
+    (report / "metrics.json").write_text((a / "metrics.json").read_text())  # a report's copy: no rows
     with pytest.raises(CompareError, match="report/metrics.json: keeps no per-mesh feature rows for 'pointuv'"):
         compare_runs(report, b)
-    _rows([f"x{i}" for i in range(3)], 5).save(a / "features" / "pointuv.npz")   # someone else's rows
+    _rows([f"x{i}" for i in range(3)], 5).save(a / "features" / "pointuv.npz")  # someone else's rows
     with pytest.raises(CompareError, match=r"rows kept for 'pointuv' give FID .* metrics.json records"):
         compare_runs(a, b)
     _rows(["chair/chair_000", "table/table_000"], 7).save(b / "features" / "pointuv.npz")
@@ -135,6 +171,11 @@ def test_a_single_mesh_category_has_no_paired_interval():
     real, a, b = _rows(every, 0), _rows(every, 1), _rows(every, 2, shift=0.2)
     d = paired_deltas(real, a, b, ids, {i: 0.1 for i in every}, {i: 0.2 for i in every}, n_boot=10, seed=0)
     assert d[("chair", "fid")] is None and d[("chair", "kid")] is None
-    assert {k for k, v in d.items() if v is not None} == {("table", "fid"), ("table", "kid"), ("all", "fid"),
-                                                         ("all", "kid"), ("-", "lpips")}
+    assert {k for k, v in d.items() if v is not None} == {
+        ("table", "fid"),
+        ("table", "kid"),
+        ("all", "fid"),
+        ("all", "kid"),
+        ("-", "lpips"),
+    }
     assert d[("-", "lpips")].value == pytest.approx(-0.1) and d[("-", "lpips")].upper == pytest.approx(-0.1)

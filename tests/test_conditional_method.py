@@ -1,4 +1,5 @@
 """pointuv-text / pointuv-image: Point-UV conditioned on precomputed CLIP embeddings."""
+
 import shutil
 
 import numpy as np
@@ -50,8 +51,10 @@ def test_paper_sizes_and_separate_stage_keys():
     with pytest.raises(ValueError, match="method 'pointuv-text' needs coarse.cond_dim = 768 .*got 512"):
         ConditionalPointUV(load_config(None, ["coarse.cond_dim=512", "fine.cond_dim=768"]), name="pointuv-text")
     with pytest.raises(ValueError, match="embedding='audio': expected one of text, image"):
-        ConditionalPointUV(load_config(None, ["coarse.cond_dim=768", "fine.cond_dim=768", "methods.pointuv-text.embedding=audio"]),
-                           name="pointuv-text")
+        ConditionalPointUV(
+            load_config(None, ["coarse.cond_dim=768", "fine.cond_dim=768", "methods.pointuv-text.embedding=audio"]),
+            name="pointuv-text",
+        )
 
 
 @pytest.mark.numeric
@@ -60,9 +63,11 @@ def test_trains_and_samples_through_the_method_interface(clip_data, trained_text
     run, m = trained_text
     models = load_models(m, run)
     shapes = data.shapes("test")
-    check_sample_valid_and_deterministic(m, models, shapes, seeds=[3, 4], steps=2 * 3)   # guided: 2 calls a step
+    check_sample_valid_and_deterministic(m, models, shapes, seeds=[3, 4], steps=2 * 3)  # guided: 2 calls a step
     # the embedding drives the coarse stage: another row of the same file gives other colours
-    fixed = [get_method("pointuv-text", apply_overrides(m.cfg, {"methods.pointuv-text.embedding_row": r})) for r in (0, 1)]
+    fixed = [
+        get_method("pointuv-text", apply_overrides(m.cfg, {"methods.pointuv-text.embedding_row": r})) for r in (0, 1)
+    ]
     colors = []
     for f in fixed:
         f.sample(models, shapes[:1], [7])
@@ -83,7 +88,10 @@ def test_missing_or_wrong_size_embeddings_are_named(clip_data, tmp_path):
     broken = PreparedDataset(root)
     with pytest.raises(DatasetError, match=f"{sid}/clip_text.npy: missing \\(the CLIP text embeddings"):
         get_method("pointuv-text", cfg).sampling_condition([broken[sid]], [0])
-    with pytest.raises(DatasetError, match=r"clip_image.npy: CLIP image embeddings must be \(768,\) or \(M, 768\) with M >= 1, got \(2, 512\)"):
+    with pytest.raises(
+        DatasetError,
+        match=r"clip_image.npy: CLIP image embeddings must be \(768,\) or \(M, 768\) with M >= 1, got \(2, 512\)",
+    ):
         get_method("pointuv-image", cfg).sampling_condition([broken[sid]], [0])
     row = get_method("pointuv-text", apply_overrides(cfg, {"methods.pointuv-text.embedding_row": 5}))
     with pytest.raises(DatasetError, match="has 2 rows, methods.pointuv-text.embedding_row is 5"):

@@ -1,9 +1,19 @@
 """Config schema: unknown keys rejected, types checked, base inheritance, overrides, hashing."""
+
 from pathlib import Path
 
 import pytest
 
-from pointuv.config import Config, ConfigError, apply_overrides, config_hash, from_dict, load_config, save_config, to_dict
+from pointuv.config import (
+    Config,
+    ConfigError,
+    apply_overrides,
+    config_hash,
+    from_dict,
+    load_config,
+    save_config,
+    to_dict,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,7 +80,9 @@ def test_partial_nested_section_keeps_the_fields_own_defaults():
 
 
 def test_literal_choices_are_checked_on_load():
-    with pytest.raises(ConfigError, match=r"config\.fine\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'dpm'"):
+    with pytest.raises(
+        ConfigError, match=r"config\.fine\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'dpm'"
+    ):
         load_config(None, ["fine.diffusion.sampler=dpm"])
     with pytest.raises(ConfigError, match=r"config\.data\.normals: expected one of 'face', 'smooth', got 'vertex'"):
         from_dict(Config, {"data": {"normals": "vertex"}})

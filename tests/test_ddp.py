@@ -1,4 +1,5 @@
 """Data parallelism: 2 gloo processes on the CPU give the weights of 1 process on the same global batch."""
+
 import os
 import socket
 
@@ -22,21 +23,30 @@ def _free_port() -> int:
 
 
 def _worker(rank: int, world: int, port: int, data_root: str, out_dir: str) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     info = distributed.init_distributed()
     assert info.world_size == world and info.rank == rank
     try:
-        train_stage(tiny_method(batch_size=4, device="cpu"), "main", PreparedDataset(data_root), out_dir,
-                    steps=STEPS, progress=False)
+        train_stage(
+            tiny_method(batch_size=4, device="cpu"),
+            "main",
+            PreparedDataset(data_root),
+            out_dir,
+            steps=STEPS,
+            progress=False,
+        )
     finally:
         distributed.shutdown()
 
 
 def test_two_processes_equal_one(tmp_path):
     data = write_synthetic_dataset(tmp_path / "data", num_shapes=5, num_test=1)
-    single = load_checkpoint(train_stage(tiny_method(batch_size=4), "main", data, tmp_path / "one", steps=STEPS, progress=False))
+    single = load_checkpoint(
+        train_stage(tiny_method(batch_size=4), "main", data, tmp_path / "one", steps=STEPS, progress=False)
+    )
 
     mp.spawn(_worker, args=(2, _free_port(), str(data.root), str(tmp_path / "two")), nprocs=2, join=True)
     m = tiny_method()

@@ -1,4 +1,5 @@
 """Deferred lookup: texel centres map exactly, background is white, gradients reach the texture."""
+
 import torch
 
 from pointuv.render.deferred import GBuffer, render_texture
@@ -6,8 +7,9 @@ from pointuv.render.deferred import GBuffer, render_texture
 
 def _gbuffer(uv, mask):
     v, h, w = mask.shape
-    return GBuffer(uv=uv, mask=mask, depth=torch.zeros(v, h, w), normal=torch.zeros(v, h, w, 3),
-                   face_id=torch.where(mask, 0, -1))
+    return GBuffer(
+        uv=uv, mask=mask, depth=torch.zeros(v, h, w), normal=torch.zeros(v, h, w, 3), face_id=torch.where(mask, 0, -1)
+    )
 
 
 def test_texel_centres_are_exact_and_background_white():
@@ -27,7 +29,7 @@ def test_bilinear_midpoint_and_gradient():
     tex = torch.zeros(1, 3, 1, 2, requires_grad=True)
     with torch.no_grad():
         tex[0, :, 0, 1] = 1.0
-    uv = torch.tensor([[[[0.5, 0.5]]]])                     # halfway between the two texel centres
+    uv = torch.tensor([[[[0.5, 0.5]]]])  # halfway between the two texel centres
     out = render_texture(tex, _gbuffer(uv, torch.ones(1, 1, 1, dtype=torch.bool)))
     assert torch.allclose(out, torch.full_like(out, 0.5))
     out.sum().backward()

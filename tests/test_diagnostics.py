@@ -1,5 +1,6 @@
 """Diagnostics (eval.seams, eval.toy_diagnostics, eval.diagnostics) against hand-made cases with
 known values: a two-chart cube, recoloured toy textures, shifted charts, blur."""
+
 import json
 from pathlib import Path
 
@@ -10,8 +11,16 @@ from scipy.ndimage import gaussian_filter
 
 from eval.diagnostics import mean_defined, mesh_diagnostics
 from eval.seams import atlas_seam_jump, find_seams, mesh_seam_jump, seam_texels, seams_of_atlas
-from eval.toy_diagnostics import (FAMILIES, ToyLayout, detail_energy, detail_energy_ratio, main_surface_family,
-                                  main_surface_mask, part_colour_spread, style_coverage)
+from eval.toy_diagnostics import (
+    FAMILIES,
+    ToyLayout,
+    detail_energy,
+    detail_energy_ratio,
+    main_surface_family,
+    main_surface_mask,
+    part_colour_spread,
+    style_coverage,
+)
 from pointuv.data.mesh import Material, SourceMesh
 from pointuv.data.toy_parts import load_toy_parts
 from pointuv.data.toyset import PALETTE
@@ -52,14 +61,14 @@ def two_chart_cube():
 
 def test_two_chart_cube_seam_jump_is_exact():
     vertices, faces, uv = two_chart_cube()
-    assert seams_of_atlas(vertices, faces, uv, R).edges == 8   # 6 between the charts + 1 cut in each
+    assert seams_of_atlas(vertices, faces, uv, R).edges == 8  # 6 between the charts + 1 cut in each
     seams = seam_texels(vertices, faces, uv, R)
     a, b = np.array([0.9, 0.2, 0.1]), np.array([0.1, 0.3, 0.8])
     tex = np.zeros((R, R, 3), np.float32)
-    tex[:, : R // 2], tex[:, R // 2:] = a, b              # chart B recoloured
+    tex[:, : R // 2], tex[:, R // 2 :] = a, b  # chart B recoloured
     # every seam edge has the same UV length, so 6 of 8 edges' samples see |a - b|, 2 see 0
     assert atlas_seam_jump(seams, tex) == pytest.approx(0.75 * np.linalg.norm(a - b), rel=1e-6)
-    tex[:, R // 2:] = a                                   # one colour: seamless
+    tex[:, R // 2 :] = a  # one colour: seamless
     assert atlas_seam_jump(seams, tex) == pytest.approx(0.0, abs=1e-7)
 
 
@@ -69,7 +78,7 @@ def test_seam_samples_are_the_same_surface_point():
     pa = np.einsum("sk,skc->sc", s.bary_a, vertices[faces[s.face_a]])
     pb = np.einsum("sk,skc->sc", s.bary_b, vertices[faces[s.face_b]])
     np.testing.assert_allclose(pa, pb, atol=1e-12)
-    assert s.n == 8 * 6                                   # one sample per texel of a 6-texel edge
+    assert s.n == 8 * 6  # one sample per texel of a 6-texel edge
 
 
 def test_mesh_without_seams_is_not_defined():
@@ -91,11 +100,31 @@ def test_mesh_seams_at_material_boundaries():
     faces = inv.reshape(-1, 3)
     f = len(faces)
     ca, cb = np.array([1.0, 0.0, 0.0], np.float32), np.array([0.0, 0.0, 1.0], np.float32)
-    src = SourceMesh(Path("cube.obj"), vertices, faces, np.repeat([0, 1], f // 2), np.full((f, 3, 2), np.nan, np.float32),
-                     np.full((f, 3, 3), np.nan, np.float32), [Material("a", ca), Material("b", cb)], np.zeros(3), 1.0, f)
+    src = SourceMesh(
+        Path("cube.obj"),
+        vertices,
+        faces,
+        np.repeat([0, 1], f // 2),
+        np.full((f, 3, 2), np.nan, np.float32),
+        np.full((f, 3, 3), np.nan, np.float32),
+        [Material("a", ca), Material("b", cb)],
+        np.zeros(3),
+        1.0,
+        f,
+    )
     assert mesh_seam_jump(src) == pytest.approx(float(np.linalg.norm(ca - cb)), rel=1e-6)
-    one = SourceMesh(Path("cube.obj"), vertices, faces, np.zeros(f, np.int64), np.full((f, 3, 2), np.nan, np.float32),
-                     np.full((f, 3, 3), np.nan, np.float32), [Material("a", ca)], np.zeros(3), 1.0, f)
+    one = SourceMesh(
+        Path("cube.obj"),
+        vertices,
+        faces,
+        np.zeros(f, np.int64),
+        np.full((f, 3, 2), np.nan, np.float32),
+        np.full((f, 3, 3), np.nan, np.float32),
+        [Material("a", ca)],
+        np.zeros(3),
+        1.0,
+        f,
+    )
     assert mesh_seam_jump(one) is None
 
 
@@ -113,7 +142,9 @@ def test_find_seams_on_a_welded_mesh_without_split_vertices():
 def toy(toy_prepared):
     ds, _ = toy_prepared
     shapes = ds.shapes()
-    layouts = {s.shape_id: ToyLayout.of(s.uv, s.faces, s.resolution, load_toy_parts(s.root, len(s.faces))) for s in shapes}
+    layouts = {
+        s.shape_id: ToyLayout.of(s.uv, s.faces, s.resolution, load_toy_parts(s.root, len(s.faces))) for s in shapes
+    }
     return ds, shapes, layouts
 
 
@@ -172,7 +203,7 @@ def test_detail_energy_is_one_on_the_gt_and_small_after_blur(toy):
     for s in shapes:
         lay = layouts[s.shape_id]
         e = detail_energy(lay, s.texture)
-        if e == 0:                                        # every part plain: not defined
+        if e == 0:  # every part plain: not defined
             assert detail_energy_ratio(lay, s.texture, e) is None
             continue
         assert detail_energy_ratio(lay, s.texture, e) == 1.0
@@ -188,7 +219,7 @@ def test_style_of_textures_recoloured_to_known_families(toy):
     _, shapes, layouts = toy
     for s in shapes:
         lay = layouts[s.shape_id]
-        assert main_surface_family(lay, s.texture) == lay.parts.style     # the GT's own family
+        assert main_surface_family(lay, s.texture) == lay.parts.style  # the GT's own family
         for fam in FAMILIES:
             tex = np.array(s.texture, np.float64)
             t = lay.texel[main_surface_mask(lay)]
@@ -204,7 +235,7 @@ def test_style_coverage_against_hand_counts():
     # |0.5-0.2| + |0.25-0.4| + |0.25-0| + |0-0.2| + |0-0.2| = 1.1 -> 0.55
     assert cov.tv == pytest.approx(0.55)
     assert cov.rare_recall == pytest.approx(0.25 / 0.2)
-    assert style_coverage(["white"], ["white", "wood"]).rare_recall is None   # no rare training shape
+    assert style_coverage(["white"], ["white", "wood"]).rare_recall is None  # no rare training shape
     assert style_coverage([], ["white"]) is None
 
 
@@ -216,7 +247,8 @@ def test_mesh_diagnostics_of_gt_and_of_a_shape_without_toy_parts(toy, tmp_path):
     assert d.values["detail_energy"] in (1.0, None)
     assert d.values["seam_jump"] is not None and 0 <= d.values["seam_jump"] < 0.2
     import dataclasses
-    plain = dataclasses.replace(s, root=tmp_path)          # no toy.json: toy diagnostics not defined
+
+    plain = dataclasses.replace(s, root=tmp_path)  # no toy.json: toy diagnostics not defined
     d = mesh_diagnostics(plain, [s.texture_tensor()])
     assert d.values["part_colour"] is None and d.values["style_match"] is None and d.families == []
     assert d.values["seam_jump"] is not None

@@ -1,6 +1,7 @@
 """Every `pointuv SUBCOMMAND ... --flag` written in README.md and docs/ (code blocks and inline
 code) names a subcommand and flags that exist, so a documented flag cannot go stale (as a
 `--lpips-trunk` that no subcommand had once did)."""
+
 from __future__ import annotations
 
 import re
@@ -47,8 +48,11 @@ TORCHRUN = {"--nproc_per_node", "--nnodes", "--rdzv_backend", "--rdzv_endpoint"}
 
 def benchmark_flags() -> set[str]:
     """Flags the scripts under benchmarks/ define."""
-    return {f for p in (ROOT / "benchmarks").glob("*.py")
-            for f in re.findall(r"add_argument\(\s*\"(--[a-z][a-z0-9-]*)\"", p.read_text())}
+    return {
+        f
+        for p in (ROOT / "benchmarks").glob("*.py")
+        for f in re.findall(r"add_argument\(\s*\"(--[a-z][a-z0-9-]*)\"", p.read_text())
+    }
 
 
 def test_flags_quoted_alone_belong_to_some_subcommand():

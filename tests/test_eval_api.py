@@ -5,6 +5,7 @@ Most tests replace the Inception network by a cheap deterministic projection of 
 images (`StubFeatures`), so they check the plumbing in milliseconds; one test runs the real
 network on 2 images and checks the pipeline end to end.
 """
+
 import json
 
 import numpy as np
@@ -48,11 +49,20 @@ def _shape(i: int) -> PreparedShape:
     rng = np.random.default_rng(i)
     z = np.zeros((R, R, 3), np.float32)
     return PreparedShape(
-        shape_id=f"cat/s{i}", coord=z, normal=z, mask=np.ones((R, R), bool),
-        texture=rng.random((R, R, 3)).astype(np.float32), points=np.zeros((4, 3), np.float32),
-        point_normals=np.zeros((4, 3), np.float32), point_colors=np.zeros((4, 3), np.float32),
-        point_texels=np.zeros((4, 2), np.int64), vertices=m.vertices[vmap].astype(np.float32),
-        faces=f.astype(np.int64), uv=uv.astype(np.float32), category="cat")
+        shape_id=f"cat/s{i}",
+        coord=z,
+        normal=z,
+        mask=np.ones((R, R), bool),
+        texture=rng.random((R, R, 3)).astype(np.float32),
+        points=np.zeros((4, 3), np.float32),
+        point_normals=np.zeros((4, 3), np.float32),
+        point_colors=np.zeros((4, 3), np.float32),
+        point_texels=np.zeros((4, 2), np.int64),
+        vertices=m.vertices[vmap].astype(np.float32),
+        faces=f.astype(np.int64),
+        uv=uv.astype(np.float32),
+        category="cat",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +111,8 @@ def test_render_views_shapes_background_and_paired_views(shapes):
     out = render_views(s, tex, PROTO)
     assert out.shape == (2, 2, 3, 48, 48) and out.dtype == torch.float32
     real = render_views(s, s.texture_tensor()[None], PROTO, role="real")
-    assert torch.equal(real[0], out[0])                       # paired: the real render is the same image
-    bg = (out[1] == 1.0).all(dim=1)                           # black texture: white pixels = background
+    assert torch.equal(real[0], out[0])  # paired: the real render is the same image
+    bg = (out[1] == 1.0).all(dim=1)  # black texture: white pixels = background
     assert 0.2 < bg.float().mean() < 0.95
     assert torch.equal(quantize(out[0]), quantize(real[0]))
     unpaired = get_protocol(resolution=48, views=2, paired_cameras=False)
@@ -130,7 +140,7 @@ def test_gt_textures_as_generated_give_zero_fid_when_cameras_are_paired(shapes, 
     res = evaluate_textures(shapes, _gt(shapes), PROTO, bootstrap=0, progress=False)
     assert np.array_equal(res.real.features, res.fake.features)
     assert abs(res.fid) < 1e-6
-    assert res.kid.mean < 0                                    # identical sets: raw, never clamped
+    assert res.kid.mean < 0  # identical sets: raw, never clamped
     unpaired = get_protocol(resolution=48, views=2, paired_cameras=False)
     assert evaluate_textures(shapes, _gt(shapes), unpaired, bootstrap=0, progress=False).fid > 1e-3
 
@@ -142,7 +152,9 @@ def test_numbers_do_not_depend_on_order_batch_size_or_the_other_shapes(shapes, s
     b = evaluate_textures(shapes[::-1], rev, PROTO, bootstrap=10, progress=False, batch_size=1)
     assert a.fid == pytest.approx(b.fid, rel=1e-12) and a.kid.mean == pytest.approx(b.kid.mean, rel=1e-9)
     assert a.fid_interval.low == pytest.approx(b.fid_interval.low, rel=1e-9)
-    only = fake_features(shapes[:1], {k: v for k, v in tex.items() if k[0] == shapes[0].shape_id}, PROTO, progress=False)
+    only = fake_features(
+        shapes[:1], {k: v for k, v in tex.items() if k[0] == shapes[0].shape_id}, PROTO, progress=False
+    )
     rows = a.fake.groups == shapes[0].shape_id
     assert np.array_equal(only.features, a.fake.features[rows])
 
@@ -153,10 +165,10 @@ def test_cache_reuses_renders_and_features(shapes, stub, tmp_path):
     n_images = 2 * len(shapes) * PROTO.views
     assert stub.calls == n_images
     assert len(list((tmp_path / "real").glob("*.npz"))) == 1
-    assert len(list((tmp_path / "gbuffer").rglob("*.npz"))) == len(shapes)       # real and fake share views
+    assert len(list((tmp_path / "gbuffer").rglob("*.npz"))) == len(shapes)  # real and fake share views
     again = evaluate_textures(shapes, tex, PROTO, cache_dir=tmp_path, bootstrap=0, progress=False)
     assert stub.calls == n_images and again.fid == first.fid
-    other_kid = get_protocol(resolution=48, views=2, kid_subsets=7)              # KID setting: features reused
+    other_kid = get_protocol(resolution=48, views=2, kid_subsets=7)  # KID setting: features reused
     res = evaluate_textures(shapes, tex, other_kid, cache_dir=tmp_path, bootstrap=0, progress=False)
     assert stub.calls == n_images and res.kid.subsets == 7 and res.protocol.checksum != first.protocol.checksum
     real = real_features(shapes, PROTO, cache_dir=tmp_path, progress=False)
@@ -169,7 +181,9 @@ def test_unpaired_samples_of_one_texture_see_their_own_views(shapes, stub, tmp_p
     unpaired = get_protocol(resolution=48, views=2, paired_cameras=False)
     s = shapes[0]
     t = torch.rand(3, R, R, generator=torch.Generator().manual_seed(9))
-    got = fake_features([s], {(s.shape_id, 0): t, (s.shape_id, 1): t.clone()}, unpaired, cache_dir=tmp_path, progress=False)
+    got = fake_features(
+        [s], {(s.shape_id, 0): t, (s.shape_id, 1): t.clone()}, unpaired, cache_dir=tmp_path, progress=False
+    )
     net = StubFeatures(unpaired)
     rows = []
     for k in (0, 1):
@@ -200,8 +214,12 @@ def test_several_samples_per_mesh_and_json(shapes, stub):
 
 
 def test_feature_sets_round_trip(tmp_path):
-    fs = FeatureSet(np.random.rand(4, 2048).astype(np.float32), np.array(["a", "a", "b", "b"]), np.array([0, 1, 0, 1]),
-                    np.zeros(4, np.int64))
+    fs = FeatureSet(
+        np.random.rand(4, 2048).astype(np.float32),
+        np.array(["a", "a", "b", "b"]),
+        np.array([0, 1, 0, 1]),
+        np.zeros(4, np.int64),
+    )
     back = FeatureSet.load(fs.save(tmp_path / "f.npz"))
     assert np.array_equal(back.features, fs.features) and list(back.groups) == ["a", "a", "b", "b"]
     assert FeatureSet.concat([fs, back]).n_images == 8 and fs.n_groups == 2
@@ -215,8 +233,10 @@ def test_real_inception_end_to_end_on_two_images(shapes):
     net = InceptionFeatures(proto)
     s = shapes[1]
     direct = net(quantize(render_views(s, tex[(s.shape_id, 0)][None], proto)[0])).numpy()
-    fan_in, layers = layer_stats(net.model)   # one mesh's views alone against the batch of both meshes'
-    assert_float_close(res.fake.features[res.fake.groups == s.shape_id], direct, terms=fan_in, depth=layers, what="features")
+    fan_in, layers = layer_stats(net.model)  # one mesh's views alone against the batch of both meshes'
+    assert_float_close(
+        res.fake.features[res.fake.groups == s.shape_id], direct, terms=fan_in, depth=layers, what="features"
+    )
     assert np.isfinite(res.fid) and res.fid > 0 and res.real.features.shape == (2, 2048)
 
 
@@ -227,7 +247,7 @@ def test_lpips_diversity_api(shapes):
     proto = get_protocol(resolution=32, views=1, lpips_samples=3)
     g = torch.Generator().manual_seed(1)
     per = {s.shape_id: torch.rand(3, 3, R, R, generator=g) for s in shapes[:2]}
-    per[shapes[1].shape_id] = shapes[1].texture_tensor().expand(3, -1, -1, -1)    # identical samples
+    per[shapes[1].shape_id] = shapes[1].texture_tensor().expand(3, -1, -1, -1)  # identical samples
     res = lpips_diversity(shapes[:2], per, proto, trunk="random", bootstrap=10, progress=False)
     assert res.per_mesh[shapes[1].shape_id] == 0.0 and res.per_mesh[shapes[0].shape_id] > 0
     assert res.mean == pytest.approx(np.mean(list(res.per_mesh.values())))
@@ -238,8 +258,9 @@ def test_lpips_diversity_api(shapes):
     with pytest.raises(EvalInputError, match="no textures for shape id"):
         lpips_diversity(shapes[:3], per, proto, trunk="random", progress=False)
     with pytest.raises(EvalInputError, match="at least 2 textures"):
-        lpips_diversity(shapes[:1], {shapes[0].shape_id: per[shapes[0].shape_id][:1]}, proto, trunk="random",
-                        progress=False)
+        lpips_diversity(
+            shapes[:1], {shapes[0].shape_id: per[shapes[0].shape_id][:1]}, proto, trunk="random", progress=False
+        )
 
 
 # --------------------------------------------------------------------------- bad input
@@ -281,7 +302,9 @@ def test_texture_folder_layouts_and_errors(shapes, tmp_path):
     tex, notes = load_texture_folder(tmp_path, [s0, s1])
     assert sorted(tex) == [(s0.shape_id, 0), (s1.shape_id, 0), (s1.shape_id, 1)] and notes == []
     np.testing.assert_allclose(tex[(s0.shape_id, 0)].numpy(), s0.texture_tensor().numpy(), atol=0.5 / 255 + 1e-6)
-    with pytest.raises(SampleFolderError, match=r"no texture for shape 'cat/s2': expected .*cat/s2\.png or .*cat/s2/<sample>\.png"):
+    with pytest.raises(
+        SampleFolderError, match=r"no texture for shape 'cat/s2': expected .*cat/s2\.png or .*cat/s2/<sample>\.png"
+    ):
         load_texture_folder(tmp_path, shapes)
     save_png(tmp_path / f"{s1.shape_id}.png", s0.texture)
     with pytest.raises(SampleFolderError, match="both layouts for shape 'cat/s1'"):
@@ -332,7 +355,7 @@ def test_image_folder_checks(tmp_path):
 
 def test_folder_mode_resamples_images_independently(tmp_path, stub):
     _write_images(tmp_path / "a", 4, seed=1)
-    _write_images(tmp_path / "b", 4, seed=2)                  # same file names, different folders
+    _write_images(tmp_path / "b", 4, seed=2)  # same file names, different folders
     fa, _ = folder_features(tmp_path / "a", PROTO, progress=False)
     fb, _ = folder_features(tmp_path / "b", PROTO, progress=False)
     assert not set(fa.groups) & set(fb.groups)
@@ -360,8 +383,22 @@ def test_cli_metrics_and_evaluate(shapes, stub, tmp_path, capsys):
     _write_images(tmp_path / "real", 3, seed=1)
     _write_images(tmp_path / "fake", 3, seed=2)
     out = tmp_path / "m.json"
-    assert cli_main(["metrics", "--real", str(tmp_path / "real"), "--fake", str(tmp_path / "fake"), "--json", str(out),
-                     "--bootstrap", "5"]) == 0
+    assert (
+        cli_main(
+            [
+                "metrics",
+                "--real",
+                str(tmp_path / "real"),
+                "--fake",
+                str(tmp_path / "fake"),
+                "--json",
+                str(out),
+                "--bootstrap",
+                "5",
+            ]
+        )
+        == 0
+    )
     j = json.loads(out.read_text())
     assert j["protocol"]["name"] == "pointuv-v1" and j["n_real"] == 3 and j["mode"] == "folders"
     assert "pointuv-v1 (checksum" in capsys.readouterr().out
@@ -376,14 +413,33 @@ def test_cli_metrics_and_evaluate(shapes, stub, tmp_path, capsys):
         for k in (0, 1):
             save_png(texdir / s.shape_id / f"{k}.png", np.random.default_rng(k).random((R, R, 3)))
     out = tmp_path / "e.json"
-    args = ["evaluate", "--data", str(data), "--textures", str(texdir), "--json", str(out), "--bootstrap", "5",
-            "--set", "eval.resolution=48", "--set", "eval.views=2", "--set", "eval.lpips_trunk=random", "--lpips"]
+    args = [
+        "evaluate",
+        "--data",
+        str(data),
+        "--textures",
+        str(texdir),
+        "--json",
+        str(out),
+        "--bootstrap",
+        "5",
+        "--set",
+        "eval.resolution=48",
+        "--set",
+        "eval.views=2",
+        "--set",
+        "eval.lpips_trunk=random",
+        "--lpips",
+    ]
     assert cli_main(args) == 0
     j = load_metrics(out)
     fk = j.methods["textures"].categories
     top = fk["all"] if "all" in fk else next(iter(fk.values()))
     assert j.protocol.name == "pointuv-v1+resolution=48,views=2" and (top.n_real, top.n_fake) == (6, 12)
-    assert {"LPIPS uncalibrated (random trunk)", "textures per mesh [2] differ from the protocol's lpips_samples=5"} <= set(j.notes)
+    assert {
+        "LPIPS uncalibrated (random trunk)",
+        "textures per mesh [2] differ from the protocol's lpips_samples=5",
+    } <= set(j.notes)
     assert j.methods["textures"].lpips.samples == 2 and not j.weights.lpips_calibrated
     assert (data / ".cache" / "eval" / "real").is_dir()
     save_png(texdir / shapes[0].shape_id / "0.png", np.zeros((4, 4, 3)))
@@ -409,8 +465,10 @@ def test_cli_render_prepared_shape_and_mesh_file(shapes, tmp_path):
 
     # a raw textured OBJ: normalised like preparation, rendered with its own material
     m = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
-    m.visual = trimesh.visual.TextureVisuals(uv=np.random.default_rng(0).random((len(m.vertices), 2)),
-                                             image=Image.fromarray(np.full((8, 8, 3), (200, 30, 30), np.uint8)))
+    m.visual = trimesh.visual.TextureVisuals(
+        uv=np.random.default_rng(0).random((len(m.vertices), 2)),
+        image=Image.fromarray(np.full((8, 8, 3), (200, 30, 30), np.uint8)),
+    )
     obj = tmp_path / "raw" / "box.obj"
     obj.parent.mkdir()
     m.export(obj)

@@ -1,15 +1,23 @@
 """`pointuv evaluate --meshes`: matching by id, the geometry check, rendering a mesh's own
 appearance, and the command's report of every skip (meshes written by the tests)."""
+
 from __future__ import annotations
 
 import shutil
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
-from eval.meshes import DEFAULT_TOLERANCE, FLOOR_NAME, evaluate_meshes, geometry_difference, match_meshes, mesh_vertices, render_mesh
+from eval.meshes import (
+    DEFAULT_TOLERANCE,
+    FLOOR_NAME,
+    evaluate_meshes,
+    geometry_difference,
+    match_meshes,
+    mesh_vertices,
+    render_mesh,
+)
 from eval.protocol import get_protocol
 from eval.renders import EvalInputError, real_texture, render_views
 from eval.schema import load_metrics
@@ -29,9 +37,20 @@ def prepared(tmp_path_factory):
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
 
-    cfg = load_config(None, ["category=all", "toyset.shapes_per_category=3", "toyset.texture_resolution=64",
-                             "data.resolution=32", "data.gutter=1", "data.num_points=64", "data.style_clusters=2",
-                             "data.workers=1", "data.test_fraction=0.67"])
+    cfg = load_config(
+        None,
+        [
+            "category=all",
+            "toyset.shapes_per_category=3",
+            "toyset.texture_resolution=64",
+            "data.resolution=32",
+            "data.gutter=1",
+            "data.num_points=64",
+            "data.style_clusters=2",
+            "data.workers=1",
+            "data.test_fraction=0.67",
+        ],
+    )
     root = tmp_path_factory.mktemp("mesh_eval")
     generate_toyset(cfg.toyset, root / "src", progress=False)
     prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)
@@ -68,7 +87,9 @@ def test_matching_rule_stem_or_folder_and_ambiguity(tmp_path):
         (tmp_path / rel).write_text("")
     m = match_meshes(tmp_path, ids)
     assert {k: v.relative_to(tmp_path).as_posix() for k, v in m.files.items()} == {
-        "chair/a": "x/chair/a.obj", "chair/b": "chair/b/mesh.ply"}
+        "chair/a": "x/chair/a.obj",
+        "chair/b": "chair/b/mesh.ply",
+    }
     assert [p.name for p in m.unmatched] == ["other.obj"] and m.missing == ["table/c"]
     (tmp_path / "chair" / "a").mkdir()
     (tmp_path / "chair" / "a" / "again.glb").write_text("")
@@ -111,17 +132,29 @@ def test_evaluate_meshes_command(prepared, tmp_path):
     shutil.copy(prepared.root / a / "model.obj", meshes / "notes" / "unrelated.obj")
     out = tmp_path / "result.json"
     sets = sum((["--set", f"eval.{k}={v}"] for k, v in PROTOCOL.items()), [])
-    args = ["evaluate", "--data", str(prepared.root), "--meshes", str(meshes), "--no-cache", "--bootstrap", "0",
-            "--quiet", *sets]
+    args = [
+        "evaluate",
+        "--data",
+        str(prepared.root),
+        "--meshes",
+        str(meshes),
+        "--no-cache",
+        "--bootstrap",
+        "0",
+        "--quiet",
+        *sets,
+    ]
     assert main([*args, "--json", str(out)]) == 0
-    m = load_metrics(out)                           # the metrics file compare / regress read
+    m = load_metrics(out)  # the metrics file compare / regress read
     res = m.evaluation
     assert sorted(res["meshes"]) == [a, b] and res["missing"] == [d]
     assert (res["scored"], res["test_shapes"]) == (2, 4)
     fk = m.methods["meshes"].categories
     assert sum(c.n_meshes for k, c in fk.items() if k != "all") == 2 and m.protocol.name.startswith("pointuv-v1")
     why = res["skipped"][str(meshes / f"{c}.ply")]
-    assert why.startswith(f"geometry differs from test shape {c}: Chamfer") and f"tolerance {DEFAULT_TOLERANCE:g}" in why
+    assert (
+        why.startswith(f"geometry differs from test shape {c}: Chamfer") and f"tolerance {DEFAULT_TOLERANCE:g}" in why
+    )
     assert float(why.split("Chamfer ")[1].split(",")[0]) > DEFAULT_TOLERANCE
     assert res["skipped"][str(meshes / "notes" / "unrelated.obj")] == "matches no test shape id"
     top = "all" if "all" in fk else next(iter(fk))
@@ -129,7 +162,9 @@ def test_evaluate_meshes_command(prepared, tmp_path):
     # the floor: the test shapes' own source meshes (the toy OBJs the manifest names) on the same shapes
     floor = m.methods[FLOOR_NAME]
     assert floor.role == "reference" and res["floor"]["meshes"].keys() == res["meshes"].keys()
-    assert {k: v["file"] for k, v in res["floor"]["meshes"].items()} == {i: prepared.manifest[i]["source"] for i in (a, b)}
+    assert {k: v["file"] for k, v in res["floor"]["meshes"].items()} == {
+        i: prepared.manifest[i]["source"] for i in (a, b)
+    }
     # the kept rows reproduce the recorded numbers (compare's check), for both sets
     for name in ("meshes", FLOOR_NAME):
         assert kept_rows(out, m, name) is not None
@@ -138,7 +173,7 @@ def test_evaluate_meshes_command(prepared, tmp_path):
     assert FLOOR_NAME not in load_metrics(tmp_path / "strict.json").methods
     # seam jump (its values: tests/test_diagnostics.py): a number for the own-UV mesh, "not
     # defined" (null) for vertex colours, which have no seams
-    assert 0 <= res["meshes"][a]["seam_jump"] <= 3 ** 0.5 and res["meshes"][b]["seam_jump"] is None
+    assert 0 <= res["meshes"][a]["seam_jump"] <= 3**0.5 and res["meshes"][b]["seam_jump"] is None
 
 
 def test_too_few_usable_meshes_lists_the_skips(prepared, tmp_path):
@@ -146,5 +181,6 @@ def test_too_few_usable_meshes_lists_the_skips(prepared, tmp_path):
     _own_uv_mesh(prepared, a, tmp_path / a)
     _vertex_colour_ply(prepared[b], tmp_path / f"{b}.ply", displace=0.3)
     with pytest.raises(EvalInputError, match=r"1 usable mesh\(es\).*geometry differs from test shape .*without a mesh"):
-        evaluate_meshes(prepared.shapes("test"), tmp_path, get_protocol(**PROTOCOL), prepared.normalisation,
-                        bootstrap=0)
+        evaluate_meshes(
+            prepared.shapes("test"), tmp_path, get_protocol(**PROTOCOL), prepared.normalisation, bootstrap=0
+        )

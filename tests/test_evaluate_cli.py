@@ -2,6 +2,7 @@
 `pointuv regress --candidate` read (paired), --strict, extra entries named, --json - on stdout,
 weights checked before any work, the cache's size and `pointuv cache --clean`, and the
 regression gate's JUnit report. Real Inception features on 3 tiny meshes (48 px, 2 views)."""
+
 from __future__ import annotations
 
 import json
@@ -32,8 +33,21 @@ def prepared(tmp_path_factory):
 
 
 def _evaluate(root, textures, out, *extra):
-    return main(["evaluate", "--data", str(root / "data"), "--textures", str(root / textures), "--json", str(out),
-                 "--cache", str(root / "cache"), *TINY, *extra])
+    return main(
+        [
+            "evaluate",
+            "--data",
+            str(root / "data"),
+            "--textures",
+            str(root / textures),
+            "--json",
+            str(out),
+            "--cache",
+            str(root / "cache"),
+            *TINY,
+            *extra,
+        ]
+    )
 
 
 def test_evaluate_file_is_what_compare_and_regress_read(prepared, tmp_path, capsys):
@@ -42,7 +56,10 @@ def test_evaluate_file_is_what_compare_and_regress_read(prepared, tmp_path, caps
     for name, out in (("a", a), ("b", b), ("c", c)):
         assert _evaluate(root, name, out) == 0
     m = load_metrics(a)
-    assert m.methods["textures"].features.file == "a.features/textures.npz" and m.real_features.file == "a.features/real.npz"
+    assert (
+        m.methods["textures"].features.file == "a.features/textures.npz"
+        and m.real_features.file == "a.features/real.npz"
+    )
     assert m.evaluation["scored"] == m.evaluation["test_shapes"] == 3
     capsys.readouterr()
     # two scored folders compare paired: identical textures give a zero difference
@@ -59,14 +76,31 @@ def test_evaluate_file_is_what_compare_and_regress_read(prepared, tmp_path, caps
     assert all(x.find("failure") is None and "candidate - baseline +0.0000" in x.find("system-out").text for x in cases)
     # another set of textures: the JUnit failures are exactly the rows the printed table calls WORSE
     capsys.readouterr()
-    rc = main(["regress", "--baseline", str(a), "--candidate", str(c), "--method", "textures", "--rule", "bootstrap",
-               "--junit", str(junit)])
+    rc = main(
+        [
+            "regress",
+            "--baseline",
+            str(a),
+            "--candidate",
+            str(c),
+            "--method",
+            "textures",
+            "--rule",
+            "bootstrap",
+            "--junit",
+            str(junit),
+        ]
+    )
     table = capsys.readouterr().out
     suite = ET.parse(junit).getroot().find("testsuite")
     failed = [x.get("name") for x in suite.findall("testcase") if x.find("failure") is not None]
-    assert rc == (1 if failed else 0) and int(suite.get("failures")) == len(failed) == table.count("WORSE") - bool(failed)
+    assert rc == (1 if failed else 0) and int(suite.get("failures")) == len(failed) == table.count("WORSE") - bool(
+        failed
+    )
     # a gate that cannot compare is one erroring case, never a pass
-    assert main(["regress", "--baseline", str(a), "--candidate", str(c), "--method", "nope", "--junit", str(junit)]) == 2
+    assert (
+        main(["regress", "--baseline", str(a), "--candidate", str(c), "--method", "nope", "--junit", str(junit)]) == 2
+    )
     suite = ET.parse(junit).getroot().find("testsuite")
     assert suite.get("errors") == "1" and "no entry for method 'nope'" in suite.find("testcase/error").text
 
@@ -89,7 +123,7 @@ def test_json_dash_is_stdout(prepared, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert _evaluate(root, "a", "-") == 0
     cap = capsys.readouterr()
-    m = parse_metrics(json.loads(cap.out))             # stdout is the metrics file alone
+    m = parse_metrics(json.loads(cap.out))  # stdout is the metrics file alone
     assert not (tmp_path / "-").exists() and "FID" in cap.err
     assert m.conventions.better == BETTER and m.conventions.kid_table_scale == KID_TABLE_SCALE
 
@@ -105,7 +139,10 @@ def test_missing_lpips_weights_fail_before_any_work(prepared, tmp_path, capsys):
 def test_cache_size_is_shown_and_clean_deletes_only_its_entries(prepared, tmp_path, capsys):
     root, _ = prepared
     cache = tmp_path / "cache"
-    assert main(["evaluate", "--data", str(root / "data"), "--textures", str(root / "a"), "--cache", str(cache), *TINY]) == 0
+    assert (
+        main(["evaluate", "--data", str(root / "data"), "--textures", str(root / "a"), "--cache", str(cache), *TINY])
+        == 0
+    )
     size = cache_size(cache)
     assert size > 0 and f"cache {cache}: " in capsys.readouterr().out
     foreign = [cache / "features" / "notes.txt", cache / "README.md"]
@@ -118,14 +155,27 @@ def test_cache_size_is_shown_and_clean_deletes_only_its_entries(prepared, tmp_pa
     assert main(["cache", str(cache), "--clean"]) == 0
     assert f"deleted {len(ours)} entries" in capsys.readouterr().out
     assert cache_size(cache) == 0 and all(f.read_text() == "mine" for f in foreign)
-    assert not (cache / "real").exists()               # emptied folders go, the one holding a foreign file stays
+    assert not (cache / "real").exists()  # emptied folders go, the one holding a foreign file stays
     assert main(["cache", str(tmp_path / "absent"), "--clean"]) == 2
 
 
 def test_progress_bars_unless_quiet(prepared, capsys):
     root, _ = prepared
-    args = ["evaluate", "--data", str(root / "data"), "--textures", str(root / "a"), "--cache", str(root / "cache"),
-            "--set", "eval.resolution=48", "--set", "eval.views=2", "--bootstrap", "0"]
+    args = [
+        "evaluate",
+        "--data",
+        str(root / "data"),
+        "--textures",
+        str(root / "a"),
+        "--cache",
+        str(root / "cache"),
+        "--set",
+        "eval.resolution=48",
+        "--set",
+        "eval.views=2",
+        "--bootstrap",
+        "0",
+    ]
     assert main(args) == 0
     assert "renders + features" in capsys.readouterr().err
     assert main([*args, "--quiet"]) == 0

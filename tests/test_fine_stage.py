@@ -1,11 +1,11 @@
 """Fine stage: noise scaling, hybrid condition, condition truncation, loss, overfitting, sampling."""
+
 import dataclasses
 
 import pytest
 import torch
-from fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
-from tolerances import assert_float_close, layer_stats
 
+from fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
 from pointuv.config import DiffusionConfig, FineConfig
 from pointuv.diffusion.schedule import Schedule, respace, sampling_schedule
 from pointuv.models.unet import build_fine_unet
@@ -18,11 +18,23 @@ from pointuv.stages.fine import (
     scale_input,
 )
 from pointuv.stages.render_loss import RenderBank
+from tolerances import assert_float_close, layer_stats
 
 TINY = FineConfig(
-    channels=[8, 16], encoder_blocks=[1, 1], decoder_blocks=[2, 2], attention_levels=[1], dropout_levels=[1],
-    dropout=0.0, num_heads=2, norm_groups=4, shape_encoding_dim=8, render_resolution=32, render_crop=16,
-    render_bank_views=4, render_bank_crops=2, diffusion=DiffusionConfig(steps=20, sample_steps=20),
+    channels=[8, 16],
+    encoder_blocks=[1, 1],
+    decoder_blocks=[2, 2],
+    attention_levels=[1],
+    dropout_levels=[1],
+    dropout=0.0,
+    num_heads=2,
+    norm_groups=4,
+    shape_encoding_dim=8,
+    render_resolution=32,
+    render_crop=16,
+    render_bank_views=4,
+    render_bank_crops=2,
+    diffusion=DiffusionConfig(steps=20, sample_steps=20),
 )
 
 
@@ -75,8 +87,15 @@ def test_target_is_unscaled_x0():
         def forward(self, *args, **kw):
             return x0 + 0 * self.bias[None, :, None, None]
 
-    out = fine_training_loss(Oracle(), [shape], Schedule.from_config(TINY.diffusion), TINY, gens([0]), bank(),
-                             ConditionCache(fn=knn_conditions))
+    out = fine_training_loss(
+        Oracle(),
+        [shape],
+        Schedule.from_config(TINY.diffusion),
+        TINY,
+        gens([0]),
+        bank(),
+        ConditionCache(fn=knn_conditions),
+    )
     assert float(out["mse"][0]) == 0.0 and float(out["render"][0]) == 0.0
 
 
@@ -97,8 +116,14 @@ def test_hybrid_condition_in_the_loss_coarse_kept_or_zeroed_smooth_always():
     model = RecordingModel()
     n = 600
     cfg = dataclasses.replace(TINY, render_loss_weight=0.0)
-    fine_training_loss(model, [shape] * n, Schedule.from_config(cfg.diffusion), cfg, gens(range(n)),
-                       conditions=ConditionCache(fn=knn_conditions))
+    fine_training_loss(
+        model,
+        [shape] * n,
+        Schedule.from_config(cfg.diffusion),
+        cfg,
+        gens(range(n)),
+        conditions=ConditionCache(fn=knn_conditions),
+    )
     seen = model.calls[0]
     expected_coarse = (coarse * 2 - 1) * mask
     kept = 0
@@ -131,7 +156,7 @@ def test_training_loss_is_deterministic_and_per_sample():
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     single = fine_training_loss(model, shapes[1:], sched, TINY, gens([6]), rb, cache)
-    fan_in, layers = layer_stats(model)       # one network call, then means over the texels
+    fan_in, layers = layer_stats(model)  # one network call, then means over the texels
     assert_float_close(single["loss"], a["loss"][1:], terms=max(fan_in, 3 * 16 * 16), depth=layers + 1, what="loss")
     c = fine_training_loss(model, shapes, sched, TINY, gens([7, 8]), rb, cache)
     assert not torch.equal(c["loss"], a["loss"])
@@ -149,9 +174,17 @@ def test_masked_mse_option():
 
     sched = Schedule.from_config(TINY.diffusion)
     cfg = dataclasses.replace(TINY, render_loss_weight=0.0)
-    full = fine_training_loss(WrongOutside(), [shape], sched, cfg, gens([0]), conditions=ConditionCache(fn=knn_conditions))
-    masked = fine_training_loss(WrongOutside(), [shape], sched, dataclasses.replace(cfg, loss_mask=True), gens([0]),
-                                conditions=ConditionCache(fn=knn_conditions))
+    full = fine_training_loss(
+        WrongOutside(), [shape], sched, cfg, gens([0]), conditions=ConditionCache(fn=knn_conditions)
+    )
+    masked = fine_training_loss(
+        WrongOutside(),
+        [shape],
+        sched,
+        dataclasses.replace(cfg, loss_mask=True),
+        gens([0]),
+        conditions=ConditionCache(fn=knn_conditions),
+    )
     outside_fraction = 1 - shape.mask.mean()
     assert float(full["mse"][0]) == pytest.approx(outside_fraction, rel=1e-5)
     assert float(masked["mse"][0]) == 0.0
@@ -161,8 +194,14 @@ def test_uv_diffusion_variant_has_no_conditions():
     cfg = dataclasses.replace(TINY, use_coarse=False, use_smooth=False, render_loss_weight=0.0)
     model = RecordingModel()
     called = []
-    fine_training_loss(model, [plane_shape()], Schedule.from_config(cfg.diffusion), cfg, gens([0]),
-                       conditions=ConditionCache(fn=lambda s: called.append(s) or knn_conditions(s)))
+    fine_training_loss(
+        model,
+        [plane_shape()],
+        Schedule.from_config(cfg.diffusion),
+        cfg,
+        gens([0]),
+        conditions=ConditionCache(fn=lambda s: called.append(s) or knn_conditions(s)),
+    )
     assert model.calls[0]["coarse"] is None and model.calls[0]["smooth"] is None and not called
 
 
@@ -173,7 +212,7 @@ def test_condition_cache_computes_once_per_shape():
     for s in (a, b, a, b, a):
         cache(s)
     assert calls == ["a", "b"]
-    cache(c)                      # evicts b (least recently used)
+    cache(c)  # evicts b (least recently used)
     cache(a)
     cache(b)
     assert calls == ["a", "b", "c", "b"]
@@ -185,8 +224,14 @@ def test_training_errors():
     with pytest.raises(ValueError, match="2 generators for 1 shapes"):
         fine_training_loss(model, [plane_shape()], sched, TINY, gens([0, 1]))
     with pytest.raises(ValueError, match="one atlas resolution"):
-        fine_training_loss(model, [plane_shape(16), plane_shape(32)], sched, TINY, gens([0, 1]),
-                           conditions=ConditionCache(fn=knn_conditions))
+        fine_training_loss(
+            model,
+            [plane_shape(16), plane_shape(32)],
+            sched,
+            TINY,
+            gens([0, 1]),
+            conditions=ConditionCache(fn=knn_conditions),
+        )
     eps_cfg = dataclasses.replace(TINY, diffusion=DiffusionConfig(steps=20, parameterization="eps"))
     with pytest.raises(ValueError, match="predicts x0"):
         fine_training_loss(model, [plane_shape()], sched, eps_cfg, gens([0]))
@@ -201,7 +246,7 @@ def test_fine_stage_overfits_one_shape():
     torch.manual_seed(0)
     model = build_fine_unet(cfg)
     sched = Schedule.from_config(cfg.diffusion)
-    cache, rb = ConditionCache(), bank(cfg)          # the real training coarse / smooth maps
+    cache, rb = ConditionCache(), bank(cfg)  # the real training coarse / smooth maps
     eval_gens = lambda: gens(range(1000, 1008))  # noqa: E731
 
     def evaluate():
@@ -214,7 +259,9 @@ def test_fine_stage_overfits_one_shape():
     before = evaluate()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     for step in range(80):
-        loss = fine_training_loss(model, [shape] * 2, sched, cfg, gens([2 * step, 2 * step + 1]), rb, cache)["loss"].mean()
+        loss = fine_training_loss(model, [shape] * 2, sched, cfg, gens([2 * step, 2 * step + 1]), rb, cache)[
+            "loss"
+        ].mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -227,11 +274,13 @@ def test_fine_stage_overfits_one_shape():
 
 def test_coarse_active_golden():
     t = torch.arange(1024)
-    assert int(coarse_active(t, 1024, 0.4).sum()) == 409          # t >= 614.4
+    assert int(coarse_active(t, 1024, 0.4).sum()) == 409  # t >= 614.4
     assert int(coarse_active(t, 1024, 0.5).sum()) == 512
     assert int(coarse_active(t, 1024, 0.0).sum()) == 0
     assert int(coarse_active(t, 1024, 1.0).sum()) == 1024
-    assert bool(coarse_active(torch.tensor([1023]), 1024, 0.01)) and not bool(coarse_active(torch.tensor([1012]), 1024, 0.01))
+    assert bool(coarse_active(torch.tensor([1023]), 1024, 0.01)) and not bool(
+        coarse_active(torch.tensor([1012]), 1024, 0.01)
+    )
     with pytest.raises(ValueError, match="t_c"):
         coarse_active(t, 1024, 1.2)
 
@@ -244,14 +293,14 @@ def test_truncation_zeroes_coarse_exactly_after_t_c(t_c, expected_on):
     sample_fine(model, shapes, coarse, smooth, [0, 1], TINY, t_c=t_c)
     assert len(model.calls) == 20
     on = [torch.count_nonzero(c["coarse"]) > 0 for c in model.calls]
-    assert on == [True] * expected_on + [False] * (20 - expected_on)   # first (noisiest) steps only
+    assert on == [True] * expected_on + [False] * (20 - expected_on)  # first (noisiest) steps only
     assert [int(c["t"][0]) for c in model.calls] == list(range(19, -1, -1))
     mask = torch.stack([s.mask_tensor() for s in shapes])
     for c in model.calls[:expected_on]:
         torch.testing.assert_close(c["coarse"], (torch.stack(coarse) * 2 - 1) * mask)
     for c in model.calls[expected_on:]:
         assert torch.count_nonzero(c["coarse"]) == 0
-    for c in model.calls:                                   # the smooth map conditions every step
+    for c in model.calls:  # the smooth map conditions every step
         torch.testing.assert_close(c["smooth"], (torch.stack(smooth) * 2 - 1) * mask)
 
 
@@ -290,25 +339,36 @@ def test_sampling_deterministic_and_batch_independent():
     for a, b in zip(out, again):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     alone = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12], TINY, sample_steps=6)
-    fan_in, layers = layer_stats(model)       # six network calls of rounding
+    fan_in, layers = layer_stats(model)  # six network calls of rounding
     assert_float_close(alone[0], out[1], terms=max(fan_in, 3 * 16 * 16), depth=6 * layers, what="chain")
     other = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [99], TINY, sample_steps=6)
     assert (other[0] - out[1]).abs().max() > 1e-3
-    assert model.training                                   # mode restored
+    assert model.training  # mode restored
 
 
 def test_sampling_with_ddim_and_channel_last_maps():
     shape = plane_shape()
     coarse, smooth = maps_of([shape])
     model = RecordingModel()
-    out = sample_fine(model, [shape], [coarse[0].permute(1, 2, 0).numpy()], [smooth[0].permute(1, 2, 0)], [0], TINY,
-                      sampler="ddim", sample_steps=4)
+    out = sample_fine(
+        model,
+        [shape],
+        [coarse[0].permute(1, 2, 0).numpy()],
+        [smooth[0].permute(1, 2, 0)],
+        [0],
+        TINY,
+        sampler="ddim",
+        sample_steps=4,
+    )
     assert len(model.calls) == 4 and out[0].shape == (3, 16, 16)
 
 
 def test_sampling_schedule_and_callback():
     assert sampling_schedule(TINY.diffusion).num_steps == 20
-    assert sampling_schedule(TINY.diffusion, 5).timesteps.tolist() == respace(Schedule.from_config(TINY.diffusion), 5).timesteps.tolist()
+    assert (
+        sampling_schedule(TINY.diffusion, 5).timesteps.tolist()
+        == respace(Schedule.from_config(TINY.diffusion), 5).timesteps.tolist()
+    )
     seen = []
     coarse, smooth = maps_of([plane_shape()])
     sample_fine(RecordingModel(), [plane_shape()], coarse, smooth, [0], TINY, t_c=0.5, callback=seen.append)
@@ -345,7 +405,9 @@ def test_training_conditions_from_the_prepared_points():
     assert torch.count_nonzero(coarse[:, ~mask]) == 0 and torch.count_nonzero(smooth[:, ~mask]) == 0
     rows, cols = torch.from_numpy(shape.point_texels).T
     # inverse-distance weights of the 3 nearest points, one of them the point itself
-    assert_float_close(coarse[:, rows, cols].T, torch.from_numpy(shape.point_colors), terms=3, depth=2, what="at points")
+    assert_float_close(
+        coarse[:, rows, cols].T, torch.from_numpy(shape.point_colors), terms=3, depth=2, what="at points"
+    )
     # One 4-connected chart: the smooth map is its mean coarse colour everywhere on it.
     torch.testing.assert_close(smooth[:, mask], coarse[:, mask].mean(1, keepdim=True).expand(-1, int(mask.sum())))
 

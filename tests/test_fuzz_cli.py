@@ -5,6 +5,7 @@ Each case runs `pointuv.cli.main([...])` in-process and must end in one of two w
 message that names the input file. Never a traceback (an exception escaping `main`), and no
 file outside the case's output folder is created, changed or deleted.
 """
+
 import io
 import os
 from pathlib import Path
@@ -42,7 +43,7 @@ def _mutations(valid: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
             out.append(valid[:a] + rng.integers(0, 256, 64, dtype=np.uint8).tobytes() + valid[c:])
         else:
             a = int(rng.integers(0, len(valid)))
-            out.append(valid[:a] + valid[a:a + 256] * int(rng.integers(2, 50)) + valid[a:])
+            out.append(valid[:a] + valid[a : a + 256] * int(rng.integers(2, 50)) + valid[a:])
     return out
 
 
@@ -73,10 +74,27 @@ def valid_inputs(tmp_path_factory):
     png = io.BytesIO()
     Image.fromarray(np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)).save(png, format="PNG")
     ckpt = io.BytesIO()
-    torch.save({"format": FORMAT, "stage": "field", "method_class": "TextureFields", "variant": "texture-fields",
-                "stage_key": "x", "step": 1, "ema": {"w": torch.zeros(4)}, "model": {"w": torch.zeros(4)}}, ckpt)
-    return {"obj": obj.read_bytes(), "ply": ply.read_bytes(), "glb": glb.read_bytes(), "png": png.getvalue(),
-            "yaml": (ROOT / "configs" / "micro.yaml").read_bytes(), "pt": ckpt.getvalue()}
+    torch.save(
+        {
+            "format": FORMAT,
+            "stage": "field",
+            "method_class": "TextureFields",
+            "variant": "texture-fields",
+            "stage_key": "x",
+            "step": 1,
+            "ema": {"w": torch.zeros(4)},
+            "model": {"w": torch.zeros(4)},
+        },
+        ckpt,
+    )
+    return {
+        "obj": obj.read_bytes(),
+        "ply": ply.read_bytes(),
+        "glb": glb.read_bytes(),
+        "png": png.getvalue(),
+        "yaml": (ROOT / "configs" / "micro.yaml").read_bytes(),
+        "pt": ckpt.getvalue(),
+    }
 
 
 def _command(kind: str, src: Path, out: Path, shape_dir: Path, data: Path) -> list[str]:
@@ -85,10 +103,35 @@ def _command(kind: str, src: Path, out: Path, shape_dir: Path, data: Path) -> li
     if kind == "png":
         return ["render", str(shape_dir), "--texture", str(src), "--out", str(out), *RENDER]
     if kind == "yaml":
-        return ["train", "--config", str(src), "--data", str(data), "--method", "texture-fields",
-                "--out", str(out), "--dry-run"]
-    return ["sample", "--config", str(ROOT / "configs" / "micro.yaml"), "--data", str(data), "--method",
-            "texture-fields", "--checkpoint", str(src), "--out", str(out), "--quiet", "--no-mesh", "--device", "cpu"]
+        return [
+            "train",
+            "--config",
+            str(src),
+            "--data",
+            str(data),
+            "--method",
+            "texture-fields",
+            "--out",
+            str(out),
+            "--dry-run",
+        ]
+    return [
+        "sample",
+        "--config",
+        str(ROOT / "configs" / "micro.yaml"),
+        "--data",
+        str(data),
+        "--method",
+        "texture-fields",
+        "--checkpoint",
+        str(src),
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-mesh",
+        "--device",
+        "cpu",
+    ]
 
 
 @pytest.mark.parametrize("kind", ["obj", "ply", "glb", "png", "yaml", "pt"])
@@ -98,7 +141,7 @@ def test_cli_survives_hostile_input_files(kind, valid_inputs, toy_prepared, tmp_
     rng = np.random.default_rng(list(valid_inputs).index(kind))
     work = tmp_path / "work"
     work.mkdir()
-    monkeypatch.chdir(work)                       # a stray relative write would land here
+    monkeypatch.chdir(work)  # a stray relative write would land here
     before = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out")
     refused = accepted = 0
     for i, data in enumerate(_mutations(valid_inputs[kind], rng, CASES_PER_KIND)):
@@ -109,7 +152,7 @@ def test_cli_survives_hostile_input_files(kind, valid_inputs, toy_prepared, tmp_
         argv = _command(kind, src, out, shape_dir, dataset.root)
         try:
             rc = main(argv)
-        except SystemExit as e:                   # argparse only; no case should get here
+        except SystemExit as e:  # argparse only; no case should get here
             rc = e.code
         except Exception as e:  # noqa: BLE001 - the finding: a traceback where one line is promised
             pytest.fail(f"case {i} ({len(data)} bytes, {kind}): {type(e).__name__}: {e}")
@@ -171,8 +214,18 @@ def _foreign_site(folder: Path, name: str) -> Path:
     return folder
 
 
-HOSTILE_CASES = ["no vt", "vt nan nan", "vt 1e30 -1e30", "no vt (fail)", "vt nan nan (fail)", "vt 1e30 -1e30 (fail)",
-                 "../ id in manifest.json", "../ id in splits.json", "foreign index.html", "foreign report.md"]
+HOSTILE_CASES = [
+    "no vt",
+    "vt nan nan",
+    "vt 1e30 -1e30",
+    "no vt (fail)",
+    "vt nan nan (fail)",
+    "vt 1e30 -1e30 (fail)",
+    "../ id in manifest.json",
+    "../ id in splits.json",
+    "foreign index.html",
+    "foreign report.md",
+]
 
 
 @pytest.mark.parametrize("case", HOSTILE_CASES)
@@ -189,21 +242,39 @@ def test_cli_ends_cleanly_on_hostile_inputs_of_the_second_round(case, toy_prepar
     if "vt" in case:
         vt = None if case.startswith("no vt") else case.split(" (")[0][3:]
         src = _hostile_box(tmp_path / "in", vt)
-        argv = ["render", str(src), "--out", str(out), *RENDER] + \
-            (["--set", "data.on_missing_texture=fail"] if strict else [])
+        argv = ["render", str(src), "--out", str(out), *RENDER] + (
+            ["--set", "data.on_missing_texture=fail"] if strict else []
+        )
         named = src.name
     elif case.startswith("../"):
         where = case.rsplit(" ", 1)[-1]
         named = str(_escaping_dataset(dataset.root, tmp_path / "data", where))
-        argv = ["sample", "--config", str(ROOT / "configs" / "micro.yaml"), "--data", str(tmp_path / "data"),
-                "--method", "texture-fields", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out),
-                "--quiet", "--no-mesh", "--device", "cpu"]
+        argv = [
+            "sample",
+            "--config",
+            str(ROOT / "configs" / "micro.yaml"),
+            "--data",
+            str(tmp_path / "data"),
+            "--method",
+            "texture-fields",
+            "--checkpoint",
+            str(tmp_path / "none.pt"),
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-mesh",
+            "--device",
+            "cpu",
+        ]
     else:
         out = _foreign_site(tmp_path / "out", case.split()[-1])
         named = str(out)
         argv = ["report", str(ROOT / "reports" / "micro" / "metrics.json"), "--out", str(out)]
-    before = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out") | \
-        ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() else {})
+    before = (
+        _snapshot(tmp_path, tmp_path / "out")
+        | _snapshot(dataset.root, tmp_path / "out")
+        | ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() else {})
+    )
     try:
         rc = main(argv)
     except Exception as e:  # noqa: BLE001 - the finding: a traceback where one line is promised
@@ -214,7 +285,10 @@ def test_cli_ends_cleanly_on_hostile_inputs_of_the_second_round(case, toy_prepar
         assert rc == 0 and "cannot be applied" in err and named in err, err
     else:
         assert rc == 2 and named in err and err.count("\n") == 1, (rc, err)
-    after = _snapshot(tmp_path, tmp_path / "out") | _snapshot(dataset.root, tmp_path / "out") | \
-        ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() and case.startswith("foreign") else {})
+    after = (
+        _snapshot(tmp_path, tmp_path / "out")
+        | _snapshot(dataset.root, tmp_path / "out")
+        | ({str(p): p.read_bytes() for p in out.iterdir()} if out.is_dir() and case.startswith("foreign") else {})
+    )
     assert {k: v for k, v in after.items() if k in before} == before and set(after) == set(before)
     assert not (tmp_path.parent / "elsewhere").exists()

@@ -1,4 +1,5 @@
 """Forward process, posteriors, likelihood terms and the training loss, against brute force."""
+
 import math
 
 import pytest
@@ -55,12 +56,18 @@ def test_q_posterior_matches_numerical_integration(sched):
     a_prev = sched.alphas_cumprod[t_val - 1].item()
     beta = sched.betas[t_val].item()
     grid = torch.linspace(-4, 4, 400001, dtype=torch.float64)
-    logp = -((grid - math.sqrt(a_prev) * x0) ** 2) / (2 * (1 - a_prev)) - (xt - math.sqrt(1 - beta) * grid) ** 2 / (2 * beta)
+    logp = -((grid - math.sqrt(a_prev) * x0) ** 2) / (2 * (1 - a_prev)) - (xt - math.sqrt(1 - beta) * grid) ** 2 / (
+        2 * beta
+    )
     w = torch.softmax(logp, 0)
     num_mean = (w * grid).sum()
     num_var = (w * (grid - num_mean) ** 2).sum()
-    mean, var, _ = q_posterior(torch.tensor([[x0]], dtype=torch.float64), torch.tensor([[xt]], dtype=torch.float64),
-                               torch.tensor([t_val]), sched)
+    mean, var, _ = q_posterior(
+        torch.tensor([[x0]], dtype=torch.float64),
+        torch.tensor([[xt]], dtype=torch.float64),
+        torch.tensor([t_val]),
+        sched,
+    )
     assert mean.item() == pytest.approx(num_mean.item(), abs=1e-6)
     assert var.item() == pytest.approx(num_var.item(), rel=1e-4)
 
@@ -109,7 +116,8 @@ def test_normal_kl_matches_torch_distributions():
     m1, m2 = torch.randn(10, generator=g), torch.randn(10, generator=g)
     lv1, lv2 = torch.randn(10, generator=g), torch.randn(10, generator=g)
     ref = torch.distributions.kl_divergence(
-        torch.distributions.Normal(m1, (0.5 * lv1).exp()), torch.distributions.Normal(m2, (0.5 * lv2).exp()))
+        torch.distributions.Normal(m1, (0.5 * lv1).exp()), torch.distributions.Normal(m2, (0.5 * lv2).exp())
+    )
     # elementwise, another formula: a handful of roundings, exp(lv) up to e^2 against terms of 1
     assert_float_close(normal_kl(m1, lv1, m2, lv2), ref, terms=8, depth=4, what="KL")
 
@@ -117,8 +125,9 @@ def test_normal_kl_matches_torch_distributions():
 def test_discretized_likelihood_is_a_distribution():
     bins = torch.linspace(-1, 1, 256, dtype=torch.float64)
     for mean, log_scale in ((0.1, math.log(0.05)), (-0.9, math.log(0.3)), (0.0, math.log(2.0))):
-        lp = discretized_gaussian_log_likelihood(bins, torch.tensor(mean, dtype=torch.float64),
-                                                 torch.tensor(log_scale, dtype=torch.float64))
+        lp = discretized_gaussian_log_likelihood(
+            bins, torch.tensor(mean, dtype=torch.float64), torch.tensor(log_scale, dtype=torch.float64)
+        )
         assert lp.exp().sum().item() == pytest.approx(1.0, abs=1e-9)
 
 
@@ -152,7 +161,8 @@ def test_vb_term_matches_brute_force_kl(sched):
         log_var = frac * sched.betas[tb].log() + (1 - frac) * sched.posterior_variance[tb].log()
         kl = torch.distributions.kl_divergence(
             torch.distributions.Normal(true_mean, true_var.sqrt().expand_as(true_mean)),
-            torch.distributions.Normal(model_mean, (0.5 * log_var).exp()))
+            torch.distributions.Normal(model_mean, (0.5 * log_var).exp()),
+        )
         expected = kl.mean().item() / math.log(2) * 1024 / 1000
         assert terms["vb"][b].item() == pytest.approx(expected, rel=1e-8)
     assert terms["mse"][0].item() == pytest.approx(((x0[0] - 0.25) ** 2).mean().item())

@@ -1,5 +1,6 @@
 """G-buffers: golden values on a quad, both backends agree, GL's own textured render agrees with
 the deferred lookup off the silhouette, cache round trip, errors."""
+
 import math
 
 import numpy as np
@@ -40,8 +41,8 @@ def test_quad_facing_the_camera_golden(backend):
     gb = compute_gbuffer(QUAD_V, QUAD_F, QUAD_UV, [Camera(0.0, 0.0)], res, backend)
     t = math.tan(math.radians(Camera(0.0, 0.0).fovy) / 2.0)
     centres = (np.arange(res) + 0.5) / res * 2.0 - 1.0
-    x = centres[None, :] * t * 1.2                       # world x of each column's ray at z = 0
-    y = -centres[:, None] * t * 1.2                      # world y of each row (row 0 = top)
+    x = centres[None, :] * t * 1.2  # world x of each column's ray at z = 0
+    y = -centres[:, None] * t * 1.2  # world y of each row (row 0 = top)
     inside = (np.abs(x) < 0.5) & (np.abs(y) < 0.5)
     assert torch.equal(gb.mask[0], torch.from_numpy(inside))
     m = gb.mask[0].numpy()
@@ -61,7 +62,7 @@ def test_backends_agree_except_on_triangle_edges(sphere):
     a = compute_gbuffer(v, f, uv, cams, 96, "raycast")
     b = compute_gbuffer(v, f, uv, cams, 96, "pyrender")
     same = a.face_id == b.face_id
-    assert same.float().mean() > 0.999                  # edge pixels only (measured 0.9997 at 512)
+    assert same.float().mean() > 0.999  # edge pixels only (measured 0.9997 at 512)
     assert (a.mask == b.mask).float().mean() > 0.9999
     hit = same & a.mask
     assert torch.equal(a.uv[hit], b.uv[hit]) and torch.equal(a.depth[hit], b.depth[hit])
@@ -121,7 +122,7 @@ def test_pixel_hits_barycentrics_reproduce_the_surface_point(sphere):
     p = np.einsum("nk,nkc->nc", h.bary, v[f[h.face]])
     forward = -cam.cam_to_world()[:3, 2]
     np.testing.assert_allclose((p - cam.position) @ forward, h.depth, atol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 0.45, atol=0.02)   # on the (faceted) sphere
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 0.45, atol=0.02)  # on the (faceted) sphere
 
 
 def test_cache_round_trip_and_recompute_of_a_broken_entry(sphere, tmp_path):
@@ -140,8 +141,12 @@ def test_cache_round_trip_and_recompute_of_a_broken_entry(sphere, tmp_path):
     h = mesh_hash(v, f, uv)
     v32 = v.astype(np.float32)
     assert mesh_hash(v32, f, uv) == mesh_hash(v32.astype(np.float64), f.astype(np.int32), uv) != h
-    keys = {gbuffer_key(h, cams, 48, "raycast"), gbuffer_key(h, cams[:1], 48, "raycast"),
-            gbuffer_key(h, cams, 64, "raycast"), gbuffer_key(h, cams, 48, "pyrender")}
+    keys = {
+        gbuffer_key(h, cams, 48, "raycast"),
+        gbuffer_key(h, cams[:1], 48, "raycast"),
+        gbuffer_key(h, cams, 64, "raycast"),
+        gbuffer_key(h, cams, 48, "pyrender"),
+    }
     assert len(keys) == 4
 
 

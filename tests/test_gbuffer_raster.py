@@ -1,6 +1,7 @@
 """The rasterised exact G-buffer: the same triangle and surface point as casting every pixel's
 ray, on analytic, real-file and toy meshes and on surfaces built to fool a rasteriser; one
 warning and the ray cast without GL; the per-pixel intersection against Moller-Trumbore."""
+
 import warnings
 
 import numpy as np
@@ -8,8 +9,8 @@ import pytest
 import torch
 import trimesh
 import xatlas
-from mesh_fixtures import box_soup, disjoint_triangles
 
+from mesh_fixtures import box_soup, disjoint_triangles
 from pointuv.data.toyset import generate_toy
 from pointuv.render import gbuffer, gl_visibility
 from pointuv.render.camera import Camera
@@ -29,12 +30,16 @@ def _fooling_surfaces():
     a square, and a fan of needles meeting at one vertex."""
     quad = np.array([[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0]])
     qf = np.array([[0, 1, 2], [0, 2, 3]])
-    parts = [quad, quad + [0.1, 0.05, 0.0],                                          # coplanar overlap
-             quad @ trimesh.transformations.rotation_matrix(0.3, [0, 1, 0])[:3, :3].T + [0, 0, 0.02]]  # crossing
+    parts = [
+        quad,
+        quad + [0.1, 0.05, 0.0],  # coplanar overlap
+        quad @ trimesh.transformations.rotation_matrix(0.3, [0, 1, 0])[:3, :3].T + [0, 0, 0.02],
+    ]  # crossing
     sliver = np.array([[-0.4, -0.1, 0.1], [0.4, -0.1 + 1e-4, 0.1], [0.4, -0.1 + 2e-4, 0.1]])
     fan_angles = np.linspace(0, 2 * np.pi, 61)[:-1]
-    fan = np.concatenate([[[0.0, 0.2, 0.15]], np.stack([0.3 * np.cos(fan_angles), 0.2 + 0.3 * np.sin(fan_angles),
-                                                         np.full(60, 0.15)], 1)])
+    fan = np.concatenate(
+        [[[0.0, 0.2, 0.15]], np.stack([0.3 * np.cos(fan_angles), 0.2 + 0.3 * np.sin(fan_angles), np.full(60, 0.15)], 1)]
+    )
     fan_f = np.stack([np.zeros(60, int), 1 + np.arange(60), 1 + (np.arange(60) + 1) % 60], 1)
     v, f = [], []
     for p in parts:
@@ -67,7 +72,7 @@ def test_rasterised_equals_ray_cast_of_every_pixel(name, vertices, faces):
     for k in ("face_id", "mask", "uv", "depth", "normal"):
         assert torch.equal(getattr(fast, k), getattr(ref, k)), k
     casts = [h.cast for h in pixel_hits(vertices, faces, CAMS, 96)]
-    assert sum(casts) > 0 and max(casts) < 96 * 96 / 4              # the rasteriser decided most pixels
+    assert sum(casts) > 0 and max(casts) < 96 * 96 / 4  # the rasteriser decided most pixels
 
 
 def test_rasteriser_decides_nearly_every_pixel_and_is_deterministic():
@@ -84,7 +89,7 @@ def test_rasteriser_decides_nearly_every_pixel_and_is_deterministic():
 
 def test_camera_inside_the_mesh_bounds_casts_every_pixel_of_that_view():
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.45)
-    cams = [Camera(0.0, 10.0), Camera(40.0, 0.0, radius=0.2)]       # the second sits inside the sphere
+    cams = [Camera(0.0, 10.0), Camera(40.0, 0.0, radius=0.2)]  # the second sits inside the sphere
     hits = pixel_hits(m.vertices, m.faces, cams, 48)
     ref = pixel_hits(m.vertices, m.faces, cams, 48, rasterize=False)
     assert hits[0].cast < 48 * 48 and hits[1].cast == 48 * 48
@@ -133,17 +138,18 @@ def test_view_geometry_resolve_matches_moller_trumbore():
 def test_edge_distance_golden():
     """A triangle facing the camera: the distance of a pixel centre from the image of an edge,
     in pixels, is the world distance divided by the world size of a pixel at that depth."""
-    cam = Camera(0.0, 0.0)                       # at z = 1.2 looking down -z
+    cam = Camera(0.0, 0.0)  # at z = 1.2 looking down -z
     r = 64
     tri = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, 0.5, 0.0]])
     pixel_world = 2.0 * 1.2 * np.tan(np.radians(cam.fovy) / 2.0) / r
     row, col = 20, 37
     t = np.tan(np.radians(cam.fovy) / 2.0)
-    x = ((col + 0.5) / r * 2.0 - 1.0) * t * 1.2              # world (x, y) where the ray meets z = 0
+    x = ((col + 0.5) / r * 2.0 - 1.0) * t * 1.2  # world (x, y) where the ray meets z = 0
     y = (1.0 - (row + 0.5) / r * 2.0) * t * 1.2
     _, depth, inside = ViewGeometry(tri, np.array([[0, 1, 2]]), cam, r).resolve(
-        np.array([row * r + col]), np.array([0]), edges=True)
+        np.array([row * r + col]), np.array([0]), edges=True
+    )
     expected = min(y + 0.5, x + 0.5, (0.0 - x - y) / np.sqrt(2.0)) / pixel_world
-    assert abs(expected) > 1.0                                # a pixel well off every edge
+    assert abs(expected) > 1.0  # a pixel well off every edge
     assert depth[0] == pytest.approx(1.2, abs=1e-12)
     assert inside[0] == pytest.approx(expected, rel=1e-9)

@@ -3,6 +3,7 @@
 Before / after per item is in the test's docstring. Items 5 and 6 (locks, workers dying with
 their parent) are in test_outdir.py; the CLI fuzz test is in test_fuzz_cli.py.
 """
+
 import errno
 import os
 import struct
@@ -31,11 +32,14 @@ SMALL = ["data.resolution=32", "data.num_points=64", "data.workers=1", "data.sty
 
 def _png_claiming(path, width, height):
     """A valid-looking PNG header that claims width x height pixels (a decompression bomb)."""
+
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
-                     + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+    )
     return path
 
 
@@ -57,8 +61,18 @@ def test_1_prepare_refuses_a_folder_that_is_not_ours(tmp_path, capsys):
     (victim / "chair" / "m" / "thesis.txt").write_text("x")
     (victim / "config.yaml").write_text("mine: 1\n")
     textured_box(tmp_path / "flatroot" / "chair", "m")
-    rc = main(["prepare", "--root", str(tmp_path / "flatroot"), "--out", str(victim), "--category", "all",
-               *sum((["--set", s] for s in SMALL), [])])
+    rc = main(
+        [
+            "prepare",
+            "--root",
+            str(tmp_path / "flatroot"),
+            "--out",
+            str(victim),
+            "--category",
+            "all",
+            *sum((["--set", s] for s in SMALL), []),
+        ]
+    )
     assert rc == 2
     assert f"{victim}: folder is not empty and was not written by pointuv" in capsys.readouterr().err
     assert (victim / "chair" / "m" / "thesis.txt").read_text() == "x"
@@ -75,7 +89,7 @@ def test_1_ours_is_reused_and_a_users_folder_inside_a_dataset_is_never_replaced(
     # a later run on our own folder is fine (resumed), and a folder a user put where a shape
     # goes is reported as a failure, not deleted
     (out / "chair" / "a" / "notes.txt").write_text("mine")
-    (src / "chair" / "a.png").write_bytes((src / "chair" / "a.png").read_bytes() + b"\0")   # force a recompute
+    (src / "chair" / "a.png").write_bytes((src / "chair" / "a.png").read_bytes() + b"\0")  # force a recompute
     s = prepare(load_config(None, SMALL), "meshes", src, out, "all", progress=False)
     assert "not a prepared shape folder; not replaced" in s.failed["chair/a"]
     assert (out / "chair" / "a" / "notes.txt").read_text() == "mine"
@@ -115,14 +129,24 @@ def test_1_report_and_render_refuse_a_users_folder(tmp_path, capsys):
 # --------------------------------------------------------------------------- 2 16-bit images
 
 MODES = {  # mode: (fill, expected 8-bit RGB, had_alpha)
-    "1": (1, (255, 255, 255), False), "L": (128, (128, 128, 128), False), "P": (0, (200, 100, 50), False),
-    "RGB": ((200, 100, 50), (200, 100, 50), False), "RGBA": ((200, 100, 50, 0), (255, 255, 255), True),
-    "RGBX": ((200, 100, 50, 0), (200, 100, 50), False), "RGBa": ((200, 100, 50, 255), (200, 100, 50), True),
-    "LA": ((128, 0), (255, 255, 255), True), "La": ((64, 128), (191, 191, 191), True),
-    "PA": ((0, 0), (255, 255, 255), True), "CMYK": ((0, 0, 0, 0), (255, 255, 255), False),
-    "YCbCr": ((128, 128, 128), (128, 128, 128), False), "HSV": ((0, 0, 255), (255, 255, 255), False),
-    "I": (32768, (127.5,) * 3, False), "I;16": (32768, (127.5,) * 3, False), "I;16B": (32768, (127.5,) * 3, False),
-    "I;16L": (65535, (255,) * 3, False), "F": (0.25, (63.75,) * 3, False),
+    "1": (1, (255, 255, 255), False),
+    "L": (128, (128, 128, 128), False),
+    "P": (0, (200, 100, 50), False),
+    "RGB": ((200, 100, 50), (200, 100, 50), False),
+    "RGBA": ((200, 100, 50, 0), (255, 255, 255), True),
+    "RGBX": ((200, 100, 50, 0), (200, 100, 50), False),
+    "RGBa": ((200, 100, 50, 255), (200, 100, 50), True),
+    "LA": ((128, 0), (255, 255, 255), True),
+    "La": ((64, 128), (191, 191, 191), True),
+    "PA": ((0, 0), (255, 255, 255), True),
+    "CMYK": ((0, 0, 0, 0), (255, 255, 255), False),
+    "YCbCr": ((128, 128, 128), (128, 128, 128), False),
+    "HSV": ((0, 0, 255), (255, 255, 255), False),
+    "I": (32768, (127.5,) * 3, False),
+    "I;16": (32768, (127.5,) * 3, False),
+    "I;16B": (32768, (127.5,) * 3, False),
+    "I;16L": (65535, (255,) * 3, False),
+    "F": (0.25, (63.75,) * 3, False),
 }
 
 
@@ -140,7 +164,7 @@ def test_2_every_pil_mode_converts_with_16_bit_scaled(mode):
 def test_2_16_bit_png_is_scaled_not_saturated(tmp_path):
     """Before: load_rgb clipped 16-bit grey at 255 (every pixel white, FID 407 instead of 131).
     After: value / 65535, the same image as its 8-bit version."""
-    ramp = (np.arange(64, dtype=np.uint32).reshape(8, 8) * 1040).astype(np.uint16)   # 0 .. 65520
+    ramp = (np.arange(64, dtype=np.uint32).reshape(8, 8) * 1040).astype(np.uint16)  # 0 .. 65520
     Image.fromarray(ramp).save(tmp_path / "g16.png")
     Image.fromarray((ramp >> 8).astype(np.uint8)).save(tmp_path / "g8.png")
     assert Image.open(tmp_path / "g16.png").mode == "I;16"
@@ -163,9 +187,13 @@ def test_3_unreadable_images_raise_a_typed_error_naming_the_file(tmp_path):
     (tmp_path / "trunc.png").write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
     _png_claiming(tmp_path / "bomb.png", 100_000, 100_000)
     os.symlink(tmp_path / "loop.png", tmp_path / "loop.png")
-    for name, why in [("text.png", "not an image file"), ("trunc.png", "unreadable image"),
-                      ("bomb.png", "decompression bomb"), ("loop.png", "symbolic link loop"),
-                      ("absent.png", "file not found")]:
+    for name, why in [
+        ("text.png", "not an image file"),
+        ("trunc.png", "unreadable image"),
+        ("bomb.png", "decompression bomb"),
+        ("loop.png", "symbolic link loop"),
+        ("absent.png", "file not found"),
+    ]:
         with pytest.raises(ImageReadError, match=rf"{name}: .*{why}"):
             read_image(tmp_path / name)
 
@@ -181,7 +209,9 @@ def test_3_an_unreadable_texture_warns_or_fails_per_on_missing_texture(tmp_path,
     elif bad == "bomb":
         _png_claiming(folder / "t.png", 100_000, 100_000)
     else:
-        Image.fromarray(np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(folder / "full.png")
+        Image.fromarray(np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(
+            folder / "full.png"
+        )
         (folder / "t.png").write_bytes((folder / "full.png").read_bytes()[:400])
     path = _textured(folder, "t.png")
     mesh = load_mesh(path)
@@ -232,12 +262,27 @@ def test_4_non_finite_weights_are_an_error_naming_the_checkpoint(tiny_run, tmp_p
     import pointuv.methods.registry as registry
 
     monkeypatch.setattr(registry, "get_method", lambda name, cfg: TinyMethod(tiny_method().cfg))
-    args = ["sample", "--config", "configs/micro.yaml", "--data", str(synth.root), "--method", "tiny",
-            "--checkpoint", str(bad), "--out", str(tmp_path / "s"), "--quiet", "--no-mesh"]
+    args = [
+        "sample",
+        "--config",
+        "configs/micro.yaml",
+        "--data",
+        str(synth.root),
+        "--method",
+        "tiny",
+        "--checkpoint",
+        str(bad),
+        "--out",
+        str(tmp_path / "s"),
+        "--quiet",
+        "--no-mesh",
+    ]
     assert main(args) == 2
     assert "nan.pt: 'ema' weights hold NaN" in capsys.readouterr().err
     # finite weights whose outputs are not finite: refused too, nothing written for them
-    monkeypatch.setattr(TinyMethod, "sample", lambda self, m, shapes, seeds, **k: [torch.full((3, 8, 8), float("nan"))] * len(shapes))
+    monkeypatch.setattr(
+        TinyMethod, "sample", lambda self, m, shapes, seeds, **k: [torch.full((3, 8, 8), float("nan"))] * len(shapes)
+    )
     args[args.index(str(bad))] = str(ckpt)
     assert main(args) == 2
     assert "sampling gave NaN or infinite texels" in capsys.readouterr().err
@@ -259,7 +304,7 @@ def test_9_regress_checkpoint_paths_are_absolute(tiny_run, tmp_path, monkeypatch
     got = resolve_checkpoints(tiny_method(), [rel])["main"]
     assert got.is_absolute() and got == ckpt.resolve()
     monkeypatch.chdir(tmp_path)
-    assert not (tmp_path / rel).exists()     # the bench's cwd may differ: an absolute path still works
+    assert not (tmp_path / rel).exists()  # the bench's cwd may differ: an absolute path still works
     assert got.is_file()
 
 
@@ -271,8 +316,18 @@ def test_10_prepare_prints_every_warning_counted(tmp_path, capsys):
     src = tmp_path / "src" / "chair"
     _textured(src, "gone.png", name="a")
     textured_box(src, "b")
-    rc = main(["prepare", "--root", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--category", "all",
-               *sum((["--set", s] for s in SMALL), [])])
+    rc = main(
+        [
+            "prepare",
+            "--root",
+            str(tmp_path / "src"),
+            "--out",
+            str(tmp_path / "out"),
+            "--category",
+            "all",
+            *sum((["--set", s] for s in SMALL), []),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "failed 0, skipped 0, warnings 1 in" in out
@@ -285,7 +340,9 @@ def test_10_prepare_prints_every_warning_counted(tmp_path, capsys):
 def test_11_unknown_method_sections_are_rejected(tmp_path):
     """Before: `methods: {pointuvv: ...}` (a typo) was silently ignored."""
     (tmp_path / "c.yaml").write_text("methods:\n  pointuvv:\n    x: 1\n")
-    with pytest.raises(ConfigError, match=r"c\.yaml: methods: unknown method section\(s\) 'pointuvv'; registered methods: pointuv,"):
+    with pytest.raises(
+        ConfigError, match=r"c\.yaml: methods: unknown method section\(s\) 'pointuvv'; registered methods: pointuv,"
+    ):
         load_run_config(tmp_path / "c.yaml")
 
 
@@ -336,8 +393,12 @@ def test_12_os_errors_become_one_line_naming_the_path(tmp_path, capsys, monkeypa
     # --out that is a file
     (tmp_path / "f").write_text("")
     mesh = textured_box(tmp_path / "mesh", "box")
-    assert main(["render", str(mesh), "--out", str(tmp_path / "f"), "--set", "eval.resolution=16",
-                 "--set", "eval.views=1"]) == 2
+    assert (
+        main(
+            ["render", str(mesh), "--out", str(tmp_path / "f"), "--set", "eval.resolution=16", "--set", "eval.views=1"]
+        )
+        == 2
+    )
     assert f"{tmp_path / 'f'}: exists and is not a folder" in capsys.readouterr().err
     # a full disk while writing: torch.save through a file object raises ENOSPC (real /dev/full) ...
     with open("/dev/full", "wb", buffering=0) as f, pytest.raises(OSError) as e:
@@ -369,8 +430,10 @@ def test_12_a_bug_is_not_hidden_behind_one_line():
     except ValueError as e:
         assert expected_failure(e) is None
     assert expected_failure(ConfigError("c.yaml: bad")) == "c.yaml: bad"
-    assert expected_failure(FileNotFoundError(errno.ENOENT, "No such file or directory", "/x")) == \
-        "/x: No such file or directory (ENOENT)"
+    assert (
+        expected_failure(FileNotFoundError(errno.ENOENT, "No such file or directory", "/x"))
+        == "/x: No such file or directory (ENOENT)"
+    )
 
 
 def test_12_base_list_and_checkpoint_every_zero_are_one_line(tmp_path, capsys):
@@ -378,8 +441,23 @@ def test_12_base_list_and_checkpoint_every_zero_are_one_line(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"b\.yaml: 'base:' must be one file name"):
         load_config(tmp_path / "b.yaml")
     (tmp_path / "z.yaml").write_text("train:\n  checkpoint_every: 0\n")
-    assert main(["train", "--config", str(tmp_path / "z.yaml"), "--data", "x", "--method", "texture-fields",
-                 "--out", str(tmp_path / "run"), "--dry-run"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(tmp_path / "z.yaml"),
+                "--data",
+                "x",
+                "--method",
+                "texture-fields",
+                "--out",
+                str(tmp_path / "run"),
+                "--dry-run",
+            ]
+        )
+        == 2
+    )
     assert "train.checkpoint_every: 0 (must be >= 1)" in capsys.readouterr().err
 
 
@@ -388,12 +466,33 @@ def test_12_base_list_and_checkpoint_every_zero_are_one_line(tmp_path, capsys):
 
 def test_13_sizes_are_validated_at_load_time_dry_run_included(tmp_path, capsys):
     """Before: `train.steps: -1` said "checkpoint not found". After: the key and its minimum."""
-    rc = main(["train", "--config", "configs/micro.yaml", "--data", "x", "--method", "texture-fields",
-               "--out", str(tmp_path / "run"), "--dry-run", "--set", "train.steps=-1", "--set", "eval.bootstrap=-5",
-               "--set", "data.resolution=0"])
+    rc = main(
+        [
+            "train",
+            "--config",
+            "configs/micro.yaml",
+            "--data",
+            "x",
+            "--method",
+            "texture-fields",
+            "--out",
+            str(tmp_path / "run"),
+            "--dry-run",
+            "--set",
+            "train.steps=-1",
+            "--set",
+            "eval.bootstrap=-5",
+            "--set",
+            "data.resolution=0",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2
-    for part in ("train.steps: -1 (must be >= 1)", "eval.bootstrap: -5 (must be >= 0)", "data.resolution: 0 (must be >= 8)"):
+    for part in (
+        "train.steps: -1 (must be >= 1)",
+        "eval.bootstrap: -5 (must be >= 0)",
+        "data.resolution: 0 (must be >= 8)",
+    ):
         assert part in err
     assert not (tmp_path / "run").exists()
 
@@ -405,7 +504,9 @@ def test_13_checkpoint_messages_say_what_is_wrong(tiny_run, tmp_path):
     state = load_checkpoint(ckpt)
     del state["ema"]
     no_ema = save_checkpoint(tmp_path / "noema.pt", state)
-    with pytest.raises(CheckpointError, match=r"noema\.pt: checkpoint has no 'ema' entry \(the EMA weights sampling uses\)"):
+    with pytest.raises(
+        CheckpointError, match=r"noema\.pt: checkpoint has no 'ema' entry \(the EMA weights sampling uses\)"
+    ):
         load_stage_model(tiny_method(), "main", no_ema)
 
     class Evil:

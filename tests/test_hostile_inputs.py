@@ -2,6 +2,7 @@
 warning: unusable UVs, foreign folders that look like ours, links out of a run folder, ids that
 climb out of their root, 16-bit PNGs, undecodable file names, configs, and the threads of a
 stage redone alone."""
+
 from __future__ import annotations
 
 import json
@@ -61,7 +62,7 @@ def test_usable_uvs_are_untouched_and_partly_bad_ones_counted(tmp_path):
 
     def some_nan(v):
         uv = planar_uv(v).astype(np.float64)
-        uv[0] = np.nan                          # vertex 0: the faces using it lose their texture
+        uv[0] = np.nan  # vertex 0: the faces using it lose their texture
         return uv
 
     mesh = load_mesh(_box(tmp_path / "part", some_nan))
@@ -117,20 +118,42 @@ def _legacy_cases(tmp_path: Path):
 
     marker = json.dumps({"stage": "train:x", "kind": "train", "input_hash": "0" * 16})
     return [
-        ("samples", _is_legacy_samples,
-         folder("s_ours", {"samples.json": json.dumps({"fingerprint": {}, "textures": []})}),
-         folder("s_theirs", {"samples.json": json.dumps({"photos": ["a.jpg"]})})),
-        ("train", _is_legacy_train,
-         folder("t_ours", {"methods/pointuv.json": json.dumps({"method": "pointuv", "stages": {}, "data": "d"}),
-                           "methods/pointuv.yaml": "name: x\n"}),
-         folder("t_theirs", {"methods/notes.txt": "mine"})),
-        ("bench", _is_legacy_run,
-         folder("b_ours", {".stages/train_x.json": marker}),
-         folder("b_theirs", {".stages/todo.json": json.dumps({"stage": "draft"})})),
-        ("dataset", _is_prepared_dataset,
-         folder("d_ours", {"config.yaml": "name: x\n",
-                           "manifest.json": json.dumps({"a": {"source_hash": "1", "config_hash": "2", "status": "prepared"}})}),
-         folder("d_theirs", {"config.yaml": "name: x\n", "manifest.json": json.dumps({"files": ["a", "b"]})})),
+        (
+            "samples",
+            _is_legacy_samples,
+            folder("s_ours", {"samples.json": json.dumps({"fingerprint": {}, "textures": []})}),
+            folder("s_theirs", {"samples.json": json.dumps({"photos": ["a.jpg"]})}),
+        ),
+        (
+            "train",
+            _is_legacy_train,
+            folder(
+                "t_ours",
+                {
+                    "methods/pointuv.json": json.dumps({"method": "pointuv", "stages": {}, "data": "d"}),
+                    "methods/pointuv.yaml": "name: x\n",
+                },
+            ),
+            folder("t_theirs", {"methods/notes.txt": "mine"}),
+        ),
+        (
+            "bench",
+            _is_legacy_run,
+            folder("b_ours", {".stages/train_x.json": marker}),
+            folder("b_theirs", {".stages/todo.json": json.dumps({"stage": "draft"})}),
+        ),
+        (
+            "dataset",
+            _is_prepared_dataset,
+            folder(
+                "d_ours",
+                {
+                    "config.yaml": "name: x\n",
+                    "manifest.json": json.dumps({"a": {"source_hash": "1", "config_hash": "2", "status": "prepared"}}),
+                },
+            ),
+            folder("d_theirs", {"config.yaml": "name: x\n", "manifest.json": json.dumps({"files": ["a", "b"]})}),
+        ),
     ]
 
 
@@ -141,7 +164,9 @@ def test_legacy_folders_are_adopted_by_their_contents_not_their_file_names(tmp_p
         before = sorted(p.relative_to(theirs) for p in theirs.rglob("*"))
         with pytest.raises(OutputDirError, match="was not written by pointuv"):
             claim_output_dir(theirs, kind, legacy=legacy)
-        assert sorted(p.relative_to(theirs) for p in theirs.rglob("*")) == before and not (theirs / MARKER_FILE).exists()
+        assert (
+            sorted(p.relative_to(theirs) for p in theirs.rglob("*")) == before and not (theirs / MARKER_FILE).exists()
+        )
         assert claim_output_dir(ours, kind, legacy=legacy) == ours and (ours / MARKER_FILE).is_file()
 
 
@@ -152,8 +177,18 @@ def test_render_folder_with_a_users_cameras_json_is_refused(tmp_path, toy_prepar
     out = tmp_path / "views"
     out.mkdir()
     (out / "cameras.json").write_text('{"my": "rig"}')
-    rc = main(["render", str(dataset.root / dataset.ids("test")[0]), "--out", str(out),
-               "--set", "eval.resolution=16", "--set", "eval.views=1"])
+    rc = main(
+        [
+            "render",
+            str(dataset.root / dataset.ids("test")[0]),
+            "--out",
+            str(out),
+            "--set",
+            "eval.resolution=16",
+            "--set",
+            "eval.views=1",
+        ]
+    )
     assert rc == 2 and "was not written by pointuv" in capsys.readouterr().err
     assert (out / "cameras.json").read_text() == '{"my": "rig"}' and sorted(os.listdir(out)) == ["cameras.json"]
 
@@ -167,7 +202,7 @@ def test_no_deletion_through_a_link_in_the_run_folder(tmp_path):
     run, victim = tmp_path / "run", tmp_path / "victim"
     (victim / "key").mkdir(parents=True)
     (victim / "key" / "keep.txt").write_text("mine")
-    (victim / "key" / ".fingerprint.json").write_text(json.dumps({"old": 1}))   # looks like ours
+    (victim / "key" / ".fingerprint.json").write_text(json.dumps({"old": 1}))  # looks like ours
     claim_run_folder(run)
     (run / "samples").symlink_to(victim, target_is_directory=True)
     with pytest.raises(BenchError, match=rf"{run / 'samples'}: is a symbolic link"):
@@ -175,7 +210,7 @@ def test_no_deletion_through_a_link_in_the_run_folder(tmp_path):
     with pytest.raises(BenchError, match="is a symbolic link"):
         remove_tree(run / "samples" / "key", run)
     with pytest.raises(BenchError, match="is a symbolic link"):
-        claim_run_folder(run)                         # refused before any stage runs
+        claim_run_folder(run)  # refused before any stage runs
     (run / "samples").unlink()
     (run / "train").mkdir()
     (run / "train" / "key").symlink_to(victim / "key", target_is_directory=True)
@@ -267,7 +302,7 @@ def test_16_bit_png_is_read_at_16_bits(alpha, tmp_path):
     if alpha:
         want = want * (a / 65535.0) + (1.0 - a / 65535.0)
     assert had_alpha == alpha
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)     # float64 arithmetic on exact 16-bit levels
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)  # float64 arithmetic on exact 16-bit levels
 
 
 def test_undecodable_file_name_is_one_named_failed_item(tmp_path):
@@ -282,7 +317,7 @@ def test_undecodable_file_name_is_one_named_failed_item(tmp_path):
     assert by_problem[False].shape_id == "chair/box"
     failed = by_problem[True]
     assert failed.shape_id == repr(bad) and "not valid UTF-8" in failed.problem
-    json.dumps(skipped)                                            # every skipped name is printable
+    json.dumps(skipped)  # every skipped name is printable
 
 
 def test_undecodable_file_name_fails_alone_in_prepare(tmp_path):
@@ -310,8 +345,12 @@ def test_config_base_outside_its_folder_and_non_finite_values_are_refused(tmp_pa
     (cfg.parent / "common.yaml").write_text("name: common\n")
     cfg.write_text("base: common.yaml\n")
     assert load_config(cfg).name == "common"
-    for value, why in ((".nan", "must be a finite number"), (".inf", "must be a finite number"),
-                       ("1.0", r"must be in \[0, 1\)"), ("-0.1", r"must be in \[0, 1\)")):
+    for value, why in (
+        (".nan", "must be a finite number"),
+        (".inf", "must be a finite number"),
+        ("1.0", r"must be in \[0, 1\)"),
+        ("-0.1", r"must be in \[0, 1\)"),
+    ):
         cfg.write_text(f"train:\n  ema_decay: {value}\n")
         with pytest.raises(ConfigError, match=rf"train.ema_decay: .*{why}"):
             load_config(cfg)
@@ -342,7 +381,7 @@ def test_a_stage_redone_alone_runs_with_a_workers_threads(tmp_path):
         runner = StageRunner(tmp_path, quiet=True)
         got = runner.run_all([StageJob("train:a", "train", {"a": 1}, _threads)], workers=4)
         assert got["train:a"] == worker_threads(4) == max(1, (os.cpu_count() or 1) // 4)
-        assert torch.get_num_threads() == 3                                  # restored after
+        assert torch.get_num_threads() == 3  # restored after
         assert runner.run_all([StageJob("train:b", "train", {"b": 1}, _threads)], workers=1)["train:b"] == 3
     finally:
         torch.set_num_threads(before)

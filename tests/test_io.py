@@ -1,4 +1,5 @@
 """Atomic writes never leave partial files; alpha is composited onto white."""
+
 import os
 from pathlib import Path
 
@@ -31,9 +32,9 @@ def test_png_roundtrip_and_alpha_composite(tmp_path):
     Image.fromarray(rgba, "RGBA").save(tmp_path / "b.png")
     rgb, had_alpha = load_rgb(tmp_path / "b.png")
     assert had_alpha
-    assert rgb[0, 0].tolist() == [255, 255, 255]          # fully transparent -> white
+    assert rgb[0, 0].tolist() == [255, 255, 255]  # fully transparent -> white
     assert rgb[0, 1].tolist() == [255, 0, 0]
-    assert rgb[1, 0].tolist() == [255, 127, 127]          # half alpha: 0.5 red + 0.5 white
+    assert rgb[1, 0].tolist() == [255, 127, 127]  # half alpha: 0.5 red + 0.5 white
 
 
 def test_array_hash_sees_dtype_and_shape():
@@ -69,7 +70,7 @@ def test_file_records_catch_truncation_and_changes(tmp_path):
     assert rec["size"] == 1000 and file_matches(p, rec)
     p.write_bytes(b"x" * 999)
     assert not file_matches(p, rec)
-    p.write_bytes(b"y" + b"x" * 999)               # same size, other content
+    p.write_bytes(b"y" + b"x" * 999)  # same size, other content
     assert not file_matches(p, rec)
     assert not file_matches(tmp_path / "gone.pt", rec)
 
@@ -81,10 +82,15 @@ def test_a_write_removes_the_temporaries_a_killed_write_of_the_same_file_left(tm
 
     from pointuv.io import atomic_write_bytes, stale_temporaries
 
-    fd, left = tempfile.mkstemp(prefix=".0.", suffix=".tmp.png", dir=tmp_path)      # what a killed write leaves
+    fd, left = tempfile.mkstemp(prefix=".0.", suffix=".tmp.png", dir=tmp_path)  # what a killed write leaves
     os.close(fd)
-    others = [tmp_path / ".0.not-ours.tmp.png", tmp_path / ".1.abcd1234.tmp.png", tmp_path / ".0.abcd1234.tmp.npz",
-              tmp_path / "0.png.bak", tmp_path / ".00.abcd1234.tmp.png"]
+    others = [
+        tmp_path / ".0.not-ours.tmp.png",
+        tmp_path / ".1.abcd1234.tmp.png",
+        tmp_path / ".0.abcd1234.tmp.npz",
+        tmp_path / "0.png.bak",
+        tmp_path / ".00.abcd1234.tmp.png",
+    ]
     for p in others:
         p.write_bytes(b"not ours to delete")
     assert stale_temporaries(tmp_path / "0.png") == [Path(left)]

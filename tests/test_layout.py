@@ -1,6 +1,7 @@
 """The layout's rules, checked: the import contracts of pyproject.toml (`lint-imports`: the layers,
 no cycles, the metric library apart from training code), the ruff configuration (line length,
 import order, unused names), and every project error a `PointUVError`."""
+
 import importlib
 import inspect
 import os
@@ -27,9 +28,13 @@ def _modules():
 
 def test_every_project_error_is_a_pointuv_error():
     """So the CLI prints any of them as one line (exit 2) and a caller can catch them all."""
-    errors = {f"{m.__name__}.{n}": c for m in _modules() for n, c in vars(m).items()
-              if inspect.isclass(c) and issubclass(c, BaseException) and c.__module__ == m.__name__}
-    assert len(errors) > 20                                   # the walk found the project's errors
+    errors = {
+        f"{m.__name__}.{n}": c
+        for m in _modules()
+        for n, c in vars(m).items()
+        if inspect.isclass(c) and issubclass(c, BaseException) and c.__module__ == m.__name__
+    }
+    assert len(errors) > 20  # the walk found the project's errors
     assert [n for n, c in errors.items() if not issubclass(c, PointUVError)] == []
 
 
@@ -43,7 +48,7 @@ def _tool(name: str) -> str:
 
 
 def _run(*argv: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}       # this checkout's packages, not an installed copy's
+    env = {**os.environ, "PYTHONPATH": str(REPO)}  # this checkout's packages, not an installed copy's
     return subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
 
 

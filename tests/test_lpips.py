@@ -1,5 +1,6 @@
 """LPIPS diversity: offline construction, trunk loading, identity and symmetry, agreement with
 `lpips.LPIPS.forward`, per-mesh mean over pairs and views, the uncalibrated note."""
+
 import numpy as np
 import pytest
 import torch
@@ -83,21 +84,26 @@ def test_identity_zero_symmetry_and_agreement_with_lpips_forward(model):
     x = imgs.float() / 255 * 2 - 1
     with torch.inference_mode():
         ref = model.net(x[0:1], x[2:3]).item()
-    fan_in, layers = layer_stats(model.net)   # three images a forward against two; then a spatial mean
+    fan_in, layers = layer_stats(model.net)  # three images a forward against two; then a spatial mean
     assert_float_close(np.float32(d[0, 2]), np.float32(ref), terms=fan_in, depth=layers + 1, what="pairwise")
 
 
 @pytest.mark.numeric
 def test_mesh_diversity_is_the_mean_over_pairs_and_views(model):
-    renders = torch.stack([_images(2, s) for s in range(4)])        # (S=4, V=2, 3, H, W)
+    renders = torch.stack([_images(2, s) for s in range(4)])  # (S=4, V=2, 3, H, W)
     brute = []
     for v in range(2):
         for i in range(4):
             for j in range(i + 1, 4):
                 brute.append(model.pairwise(torch.stack([renders[i, v], renders[j, v]]))[0, 1])
-    fan_in, layers = layer_stats(model.net)   # all pairs a forward against one pair a forward
-    assert_float_close(np.float32(mesh_diversity(model, renders)), np.float32(np.mean(brute)), terms=fan_in,
-                       depth=layers + 1, what="mean over pairs")
+    fan_in, layers = layer_stats(model.net)  # all pairs a forward against one pair a forward
+    assert_float_close(
+        np.float32(mesh_diversity(model, renders)),
+        np.float32(np.mean(brute)),
+        terms=fan_in,
+        depth=layers + 1,
+        what="mean over pairs",
+    )
     with pytest.raises(ValueError, match="at least 2 samples"):
         mesh_diversity(model, renders[:1])
     with pytest.raises(ValueError, match="uint8"):

@@ -1,4 +1,5 @@
 """Coarse and smooth maps (docs/data.md): k-NN spreading, 4-connected region means."""
+
 import numpy as np
 import pytest
 import torch
@@ -51,7 +52,7 @@ def test_coarse_map_is_exact_at_the_sample_points():
 def test_smooth_map_is_the_region_mean_with_4_connectivity():
     mask = np.zeros((6, 6), bool)
     mask[0:2, 0:2] = True
-    mask[2:4, 2:4] = True            # touches the first block only diagonally: a separate region
+    mask[2:4, 2:4] = True  # touches the first block only diagonally: a separate region
     mask[5, :] = True
     x = np.arange(36 * 2, dtype=np.float32).reshape(6, 6, 2)
     sm = smooth_map(x, mask)
@@ -80,8 +81,18 @@ def _shape(coord, mask, k=20):
     tex[mask] = rng.random((mask.sum(), 3))
     texel = np.argwhere(mask)[idx]
     return PreparedShape(
-        "s", coord, np.zeros_like(coord), mask, tex, coord[mask][idx], np.zeros((k, 3), np.float32),
-        tex[mask][idx], texel, np.zeros((3, 3), np.float32), np.zeros((1, 3), np.int64), np.zeros((3, 2), np.float32),
+        "s",
+        coord,
+        np.zeros_like(coord),
+        mask,
+        tex,
+        coord[mask][idx],
+        np.zeros((k, 3), np.float32),
+        tex[mask][idx],
+        texel,
+        np.zeros((3, 3), np.float32),
+        np.zeros((1, 3), np.int64),
+        np.zeros((3, 2), np.float32),
     )
 
 
@@ -90,6 +101,8 @@ def test_simulate_coarse_map_uses_the_fps_prefix():
     shape = _shape(coord, mask)
     full = simulate_coarse_map(shape)
     np.testing.assert_allclose(full[shape.point_texels[:, 0], shape.point_texels[:, 1]], shape.point_colors, atol=1e-6)
-    np.testing.assert_array_equal(simulate_coarse_map(shape, 8), coarse_map(shape.points[:8], shape.point_colors[:8], coord, mask))
+    np.testing.assert_array_equal(
+        simulate_coarse_map(shape, 8), coarse_map(shape.points[:8], shape.point_colors[:8], coord, mask)
+    )
     with pytest.raises(ValueError, match=r"k_points=21 must be in \[1, 20\]"):
         simulate_coarse_map(shape, 21)

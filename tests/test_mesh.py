@@ -1,4 +1,5 @@
 """Source-mesh loading: normalisation, welding, appearance, and every refused input."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -66,7 +67,7 @@ def test_no_material_uses_default_colour(tmp_path):
 
 def test_degenerate_faces_dropped_with_warning(tmp_path):
     v, f = box_soup()
-    v = np.concatenate([v, [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]]])     # collinear -> zero area
+    v = np.concatenate([v, [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]]])  # collinear -> zero area
     f = np.concatenate([f, [[36, 37, 38], [0, 0, 1]]])
     m = load_mesh(write_obj(tmp_path / "d.obj", v, f))
     assert m.num_faces == 12 and m.num_degenerate == 2

@@ -1,5 +1,6 @@
 """FID / KID math on synthetic float64 features: properties, independent references, torch-fidelity,
 and the bootstrap over meshes."""
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -54,7 +55,7 @@ def _mmd2_brute(x, y):
 def test_fid_of_a_set_with_itself_is_zero():
     f = _features(300, 32, 0)
     assert abs(fid_from_features(f, f)) < 1e-9 * np.trace(np.cov(f, rowvar=False))
-    g = _features(20, 64, 1)                                  # low-rank path (n < d)
+    g = _features(20, 64, 1)  # low-rank path (n < d)
     assert abs(fid_from_features(g, g)) < 1e-9 * np.trace(np.cov(g, rowvar=False))
 
 
@@ -90,11 +91,13 @@ def test_fid_mean_shift_adds_squared_norm_and_is_order_free():
     dmu = f1.mean(0) - f2.mean(0)
     assert fid_from_features(f1, f2 + c) - base == pytest.approx((dmu - c) @ (dmu - c) - dmu @ dmu, rel=1e-8)
     assert fid_from_features(f1 - f1.mean(0), f2 - f2.mean(0) + c) == pytest.approx(
-        fid_from_features(f1 - f1.mean(0), f2 - f2.mean(0)) + c @ c, rel=1e-9)
+        fid_from_features(f1 - f1.mean(0), f2 - f2.mean(0)) + c @ c, rel=1e-9
+    )
     perm = np.random.default_rng(0).permutation(len(f2))
     assert fid_from_features(f1, f2[perm]) == pytest.approx(base, rel=1e-12)
     assert fid_from_features(torch.from_numpy(f1).float(), f2) == pytest.approx(
-        fid_from_features(f1.astype(np.float32), f2), rel=1e-12)
+        fid_from_features(f1.astype(np.float32), f2), rel=1e-12
+    )
 
 
 @pytest.mark.parametrize("n,d", [(30, 64), (120, 16)])
@@ -149,9 +152,18 @@ def test_kid_equals_an_independent_subset_loop():
 
 def test_kid_agrees_with_torch_fidelity_for_the_same_seed():
     f1, f2 = _features(60, 16, 14), _features(50, 16, 15, shift=0.1)
-    theirs = kid_features_to_metric(torch.from_numpy(f1), torch.from_numpy(f2), kid_subsets=20, kid_subset_size=25,
-                                    rng_seed=5, verbose=False, kid_kernel="poly", kid_kernel_poly_degree=3,
-                                    kid_kernel_poly_gamma=None, kid_kernel_poly_coef0=1)
+    theirs = kid_features_to_metric(
+        torch.from_numpy(f1),
+        torch.from_numpy(f2),
+        kid_subsets=20,
+        kid_subset_size=25,
+        rng_seed=5,
+        verbose=False,
+        kid_kernel="poly",
+        kid_kernel_poly_degree=3,
+        kid_kernel_poly_gamma=None,
+        kid_kernel_poly_coef0=1,
+    )
     ours = kid_from_features(f1, f2, subsets=20, subset_size=25, seed=5)
     assert ours.mean == pytest.approx(theirs["kernel_inception_distance_mean"], rel=1e-10)
     assert ours.std == pytest.approx(theirs["kernel_inception_distance_std"], rel=1e-8)
@@ -237,7 +249,7 @@ def test_bootstrap_resamples_jointly_only_sets_of_the_same_groups(monkeypatch):
 
     monkeypatch.setattr(bootstrap, "fid_weighted", spy)
     real, fake, groups = _paired_sets(meshes=5, views=2, d=6)
-    renamed = np.char.replace(groups.astype(str), "m", "n")             # 5 groups, other ids, same row layout
+    renamed = np.char.replace(groups.astype(str), "m", "n")  # 5 groups, other ids, same row layout
     for fake_groups, joint in ((groups, True), (renamed, False)):
         calls.clear()
         bootstrap_fid_kid(real, groups, fake, fake_groups, n_boot=40, seed=2)
@@ -256,11 +268,11 @@ def test_half_sample_interval_is_the_scaled_spread_of_half_sets_around_the_estim
     ids, rng = np.unique(groups), np.random.default_rng(2)
     reps = []
     for _ in range(30):
-        pick = ids[rng.permutation(len(ids))[:3]]                 # floor(7 / 2) meshes, no repeats
+        pick = ids[rng.permutation(len(ids))[:3]]  # floor(7 / 2) meshes, no repeats
         rows = np.isin(groups, pick)
         reps.append(fid_from_features(real[rows], fake[rows]))
     reps, est = np.array(reps), fid_from_features(real, fake)
-    z = est + np.sqrt(3 / 4) * (reps - reps.mean())             # delete-d jackknife factor, d = 4
+    z = est + np.sqrt(3 / 4) * (reps - reps.mean())  # delete-d jackknife factor, d = 4
     # the same FIDs through the weighted low-rank path and the direct one (~1e-12 relative)
     assert (fid_iv.low, fid_iv.high) == pytest.approx(tuple(np.percentile(z, [2.5, 97.5])), rel=1e-9)
     assert fid_iv.mean == est and fid_iv.std == pytest.approx(z.std(ddof=1), rel=1e-9)
@@ -282,7 +294,7 @@ def test_half_sample_interval_holds_its_estimate_where_the_percentile_bootstrap_
 
 def test_half_sample_needs_two_rows_per_half():
     real, fake, groups = _paired_sets(meshes=3, views=1, d=8)
-    assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=5) is None     # a half is 1 mesh of 1 view
+    assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=5) is None  # a half is 1 mesh of 1 view
     assert bootstrap_fid_kid(real, groups, fake, groups, n_boot=5, method="percentile") is not None
     with pytest.raises(ValueError, match="unknown interval method 'bca'"):
         bootstrap_fid_kid(real, groups, fake, groups, n_boot=5, method="bca")
@@ -308,10 +320,17 @@ def test_negative_kid_is_explained_where_it_is_printed():
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(40, 16)).astype(np.float32)
-    fs = lambda a, tag: FeatureSet(a, np.asarray([f"{tag}{i}" for i in range(len(a))]),  # noqa: E731
-                                   np.zeros(len(a), np.int64), np.zeros(len(a), np.int64))
+
+    def fs(a, tag):
+        return FeatureSet(
+            a,
+            np.asarray([f"{tag}{i}" for i in range(len(a))]),
+            np.zeros(len(a), np.int64),
+            np.zeros(len(a), np.int64),
+        )
+
     same = compute_metrics(fs(x, "r"), fs(x, "f"), get_protocol(), bootstrap=0)
     assert same.kid.mean < 0 and f"note: {NEGATIVE_KID_NOTE}" in same.summary()
     far = compute_metrics(fs(x, "r"), fs(x + 3.0, "f"), get_protocol(), bootstrap=0)
     assert far.kid.mean > 0 and NEGATIVE_KID_NOTE not in far.summary()
-    assert same.weights_sha1 == get_protocol().weights_sha1      # the default: the protocol's checksum
+    assert same.weights_sha1 == get_protocol().weights_sha1  # the default: the protocol's checksum

@@ -1,4 +1,5 @@
 """Output-folder locks between processes, stale-lock takeover, and workers dying with their parent."""
+
 import json
 import os
 import signal
@@ -45,8 +46,11 @@ def test_second_run_on_a_locked_folder_fails_naming_the_holder(tmp_path):
     """)
     try:
         assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(OutputLockedError, match=rf"{tmp_path}: in use by another pointuv run \(pid {holder.pid}\b.*"
-                                                    r"`pointuv bench --out X --seed 0`"):
+        with pytest.raises(
+            OutputLockedError,
+            match=rf"{tmp_path}: in use by another pointuv run \(pid {holder.pid}\b.*"
+            r"`pointuv bench --out X --seed 0`",
+        ):
             with output_lock(tmp_path, "pointuv bench --out X --seed 1"):
                 pass
         # a stale lock: the holder is killed -9; the kernel drops the flock, the next run takes over
@@ -56,9 +60,9 @@ def test_second_run_on_a_locked_folder_fails_naming_the_holder(tmp_path):
         with output_lock(tmp_path, "pointuv bench --out X --seed 1") as rec:
             assert rec["pid"] == os.getpid()
             assert rec["took_over"] == f"pid {holder.pid} (pointuv bench --out X --seed 0), no longer running"
-            with output_lock(tmp_path, "nested") as inner:       # re-entrant in one process
+            with output_lock(tmp_path, "nested") as inner:  # re-entrant in one process
                 assert inner["pid"] == os.getpid()
-        assert (tmp_path / LOCK_FILE).read_text() == ""          # released cleanly
+        assert (tmp_path / LOCK_FILE).read_text() == ""  # released cleanly
     finally:
         holder.kill()
         holder.wait(10)
@@ -69,7 +73,8 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
     --out. After: prepare's worker initialiser (PR_SET_PDEATHSIG + parent watchdog) ends them."""
     work_dir = tmp_path / "pids"
     work_dir.mkdir()
-    parent = _python(f"""
+    parent = _python(
+        f"""
         import multiprocessing as mp, os, time
         from pointuv.data.prepare import _init_worker
 
@@ -81,7 +86,9 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
             ctx = mp.get_context("forkserver")
             with ctx.Pool(2, initializer=_init_worker, initargs=(os.getpid(),)) as pool:
                 pool.map(work, range(2), chunksize=1)
-    """, script=tmp_path / "parent.py")
+    """,
+        script=tmp_path / "parent.py",
+    )
     try:
         assert _wait_for(lambda: len(list(work_dir.glob("worker-*"))) == 2, 60)
         pids = [int(p.name.split("-")[1]) for p in work_dir.glob("worker-*")]

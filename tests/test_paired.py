@@ -1,16 +1,17 @@
 """Paired bootstrap of A - B (FID, KID, mean per-mesh scores) against an explicit resample loop."""
+
 import numpy as np
 import pytest
 
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
-from test_metrics import _fid_sqrtm, _mmd2_brute   # the independent references (scipy sqrtm, pair loops)
+from test_metrics import _fid_sqrtm, _mmd2_brute  # the independent references (scipy sqrtm, pair loops)
 
 
 def _paired_sets(meshes=7, views=3, samples=2, d=5, seed=0):
     """Real rows (views per mesh) and two methods' rows (samples x views per mesh), shuffled."""
     rng = np.random.default_rng(seed)
     ids = np.array([f"m{i:02d}" for i in range(meshes)])
-    centre = rng.normal(size=(meshes, d))              # a per-mesh effect shared by all sets: the pairing
+    centre = rng.normal(size=(meshes, d))  # a per-mesh effect shared by all sets: the pairing
     real_g = np.repeat(ids, views)
     fake_g = np.repeat(ids, views * samples)
     real = centre[np.searchsorted(ids, real_g)] + rng.normal(size=(len(real_g), d))
@@ -31,7 +32,7 @@ def test_paired_delta_matches_an_explicit_resample_loop():
     rng = np.random.default_rng(seed)
     ref_fid, ref_kid = [], []
     for _ in range(n_boot):
-        picked = rng.integers(0, len(ids), len(ids))    # the same meshes for real, A and B
+        picked = rng.integers(0, len(ids), len(ids))  # the same meshes for real, A and B
         r, x, y = real[rows(rg, picked)], a[rows(ag, picked)], b[rows(bg, picked)]
         ref_fid.append(_fid_sqrtm(r, x) - _fid_sqrtm(r, y))
         ref_kid.append(_mmd2_brute(r, x) - _mmd2_brute(r, y))
@@ -133,8 +134,10 @@ def test_sign_flip_matches_brute_force_and_is_exact():
     real, fa, fb = rng.normal(size=(12, 6)), rng.normal(size=(12, 6)) + 0.3, rng.normal(size=(12, 6))
     fid, kid = sign_flip_fid_kid(real, g, fa, g, fb, g, n_perm=64)
     assert fid.exact and len(fid.null) == 16
-    np.testing.assert_allclose(np.sort(fid.null), np.sort(_brute_sign_flip(real, fa, fb, g, g, ids)), rtol=1e-9, atol=1e-9)
-    assert fid.null[0] == pytest.approx(fid.value, abs=1e-12)        # the identity pattern
+    np.testing.assert_allclose(
+        np.sort(fid.null), np.sort(_brute_sign_flip(real, fa, fb, g, g, ids)), rtol=1e-9, atol=1e-9
+    )
+    assert fid.null[0] == pytest.approx(fid.value, abs=1e-12)  # the identity pattern
     # swapping every mesh negates Delta, so the null is symmetric about 0
     np.testing.assert_allclose(np.sort(fid.null), np.sort(-fid.null), atol=1e-9)
     # identical sets: every pattern gives 0, p = 1 at margin 0; an unreachable margin gives p = 1, a negative one 0
@@ -164,7 +167,7 @@ def test_sign_flip_p_better_and_two_sided_count_the_brute_force_null():
     assert fid.p_two_sided() == pytest.approx(np.mean(np.abs(brute) >= abs(fid.value) - 1e-9))
     # a clear separation reaches the smallest p the 2^5 patterns allow: one-sided 1/32, two-sided 2/32
     assert fid.p_better() == pytest.approx(1 / 32) and fid.p_two_sided() == pytest.approx(2 / 32)
-    rev, _ = sign_flip_fid_kid(real, g, bad, g, good, g, n_perm=32)      # B better than A: p(A better) = 1
+    rev, _ = sign_flip_fid_kid(real, g, bad, g, good, g, n_perm=32)  # B better than A: p(A better) = 1
     assert rev.p_better() == 1.0 and rev.p_two_sided() == fid.p_two_sided()
     same, _ = sign_flip_fid_kid(real, g, good, g, good, g, n_perm=32)
     assert same.p_better() == 1.0 and same.p_two_sided() == 1.0

@@ -1,17 +1,23 @@
 """Point-UV behind the Method interface: variants, shared stage keys, training, checkpoints, cascade."""
+
 import numpy as np
 import pytest
 import torch
 
 from method_checks import POINTUV_TINY as TINY
-from method_checks import check_checkpoint_roundtrip, check_overfits, check_resume_exact, check_sample_valid_and_deterministic
+from method_checks import (
+    check_checkpoint_roundtrip,
+    check_overfits,
+    check_resume_exact,
+    check_sample_valid_and_deterministic,
+)
 from pointuv.config import Config, from_dict
-from tolerances import assert_float_close
 from pointuv.data.maps import region_labels
 from pointuv.methods.base import apply_overrides
 from pointuv.methods.registry import get_method
 from pointuv.train.checkpoint import load_models
 from pointuv.train.loop import read_log, train_stage
+from tolerances import assert_float_close
 
 VARIANTS = ["pointuv", "pointuv-no-fine", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style"]
 
@@ -60,8 +66,13 @@ def test_stage_keys_are_shared_exactly_as_designed():
 
 def test_sampling_knobs_and_run_length_do_not_change_stage_keys():
     base = get_method("pointuv", Config())
-    other = get_method("pointuv", apply_overrides(Config(), {
-        "fine.t_c": 0.7, "fine.diffusion.sample_steps": 50, "coarse.diffusion.sampler": "ddim", "train.steps": 7}))
+    other = get_method(
+        "pointuv",
+        apply_overrides(
+            Config(),
+            {"fine.t_c": 0.7, "fine.diffusion.sample_steps": 50, "coarse.diffusion.sampler": "ddim", "train.steps": 7},
+        ),
+    )
     assert all(base.stage_key(s) == other.stage_key(s) for s in ("coarse", "fine"))
     changed = get_method("pointuv", apply_overrides(Config(), {"coarse.dropout": 0.0, "fine.render_loss_weight": 0.0}))
     assert all(base.stage_key(s) != changed.stage_key(s) for s in ("coarse", "fine"))
@@ -114,8 +125,17 @@ def test_both_stages_train_and_log(trained):
 def test_overfits_one_shape(toy_prepared, tiny_cfg, tmp_path, stage, steps, term):
     # Coarse: "mse" (its learned-variance "vb" term starts near 150 bits/dim at init and would make
     # the check trivial). Measured: coarse mse 0.72 -> 0.008, fine loss 0.40 -> 0.027.
-    cfg = apply_overrides(tiny_cfg, {"train.lr": 3e-3, "train.cosine_cycle_steps": 10_000, "train.log_every": 50,
-                                     "train.checkpoint_every": 10_000, "coarse.dropout": 0.0, "fine.dropout": 0.0})
+    cfg = apply_overrides(
+        tiny_cfg,
+        {
+            "train.lr": 3e-3,
+            "train.cosine_cycle_steps": 10_000,
+            "train.log_every": 50,
+            "train.checkpoint_every": 10_000,
+            "coarse.dropout": 0.0,
+            "fine.dropout": 0.0,
+        },
+    )
     check_overfits(get_method("pointuv", cfg), stage, toy_prepared[0], tmp_path, steps=steps, term=term)
 
 
@@ -149,7 +169,7 @@ def test_cascade_samples_valid_deterministic_batch_independent(toy_prepared, tra
     run, m = trained
     models = load_models(m, run)
     shapes = data.shapes("test")
-    check_sample_valid_and_deterministic(m, models, shapes, [11, 12], steps=3, t_c=0.4)   # 3 steps a stage
+    check_sample_valid_and_deterministic(m, models, shapes, [11, 12], steps=3, t_c=0.4)  # 3 steps a stage
 
 
 @pytest.mark.numeric
@@ -162,8 +182,10 @@ def test_intermediates_are_the_coarse_and_smooth_maps(toy_prepared, tiny_cfg, tr
     textures = no_fine.sample(models, shapes, [5, 6])
     inter = no_fine.sample_intermediates()
     assert set(inter) == {"coarse", "smooth", "point_colors"}
-    for tex, coarse, smooth, colors, shape in zip(textures, inter["coarse"], inter["smooth"], inter["point_colors"], shapes):
-        assert torch.equal(tex, coarse)                       # w/o fine stage: the coarse map is the texture
+    for tex, coarse, smooth, colors, shape in zip(
+        textures, inter["coarse"], inter["smooth"], inter["point_colors"], shapes
+    ):
+        assert torch.equal(tex, coarse)  # w/o fine stage: the coarse map is the texture
         assert colors.shape == (len(shape.points), 3) and 0 <= colors.min() and colors.max() <= 1
         mask = torch.from_numpy(shape.mask)
         assert (coarse[:, ~mask] == 0).all() and (smooth[:, ~mask] == 0).all()

@@ -1,4 +1,5 @@
 """eval.prdc: precision / recall against torch-fidelity, density / coverage against a brute-force reference."""
+
 import math
 
 import numpy as np
@@ -29,8 +30,14 @@ def test_precision_recall_equal_torch_fidelity():
     real, fake = _feats(0, 40), _feats(1, 30, shift=0.4, scale=0.7)
     got = prdc(real, fake)
     p, r = calculate_precision_recall_full(torch.from_numpy(fake), torch.from_numpy(real), 3)
-    tf = prc_features_to_metric(torch.from_numpy(fake), torch.from_numpy(real), prc_neighborhood=3,
-                                prc_batch_size=10000, save_cpu_ram=False, verbose=False)
+    tf = prc_features_to_metric(
+        torch.from_numpy(fake),
+        torch.from_numpy(real),
+        prc_neighborhood=3,
+        prc_batch_size=10000,
+        save_cpu_ram=False,
+        verbose=False,
+    )
     # the same float64 distance comparisons give the same counts; torch-fidelity averages the
     # 0/1 hits in float32 (relative error <= 2^-24), we in float64
     for ours, theirs, n in ((got.precision, p, 30), (got.recall, r, 40)):
@@ -48,7 +55,7 @@ def test_precision_recall_on_inception_sized_features():
     real, fake = _feats(2, 12, d=2048), _feats(3, 9, d=2048, shift=0.05)
     got = prdc(real, fake)
     want = calculate_precision_recall_full(torch.from_numpy(fake), torch.from_numpy(real), 3)
-    assert (got.precision, got.recall) == pytest.approx(want, rel=1e-7)     # float32 mean of 0/1 hits
+    assert (got.precision, got.recall) == pytest.approx(want, rel=1e-7)  # float32 mean of 0/1 hits
 
 
 def test_density_coverage_match_brute_force():
@@ -69,21 +76,21 @@ def test_identical_sets_and_failure_modes():
     assert (same.precision, same.recall, same.coverage, same.density) == (1.0, 1.0, 1.0, 1.0)
     far = prdc(x, _feats(7, 30, shift=50.0))
     assert (far.precision, far.recall, far.density, far.coverage) == (0.0, 0.0, 0.0, 0.0)
-    collapsed = prdc(x, x[:1] + 1e-3 * _feats(8, 30))          # every sample near one real sample
+    collapsed = prdc(x, x[:1] + 1e-3 * _feats(8, 30))  # every sample near one real sample
     assert collapsed.precision == 1.0 and collapsed.coverage <= 2 / 30 and collapsed.recall < 0.2
     d0 = np.linalg.norm(x - x[0], axis=1)
     balls_with_x0 = int((d0 < np.sort(np.linalg.norm(x[:, None] - x[None], axis=-1), axis=1)[:, 5]).sum())
     assert collapsed.density == pytest.approx(balls_with_x0 / 5)
-    centre = prdc(x, 0.05 * _feats(8, 30))                    # crowded where the real balls overlap
-    assert centre.density > 1.0 and centre.recall == 0.0         # recall sees the collapse
+    centre = prdc(x, 0.05 * _feats(8, 30))  # crowded where the real balls overlap
+    assert centre.density > 1.0 and centre.recall == 0.0  # recall sees the collapse
 
 
 def test_too_few_samples_is_not_defined_not_nan():
     real, fake = _feats(9, 20), _feats(10, 20)
     few_fake = prdc(real, fake[:3])
-    assert few_fake.recall is None                            # 3 generated rows: no 3-NN radius
+    assert few_fake.recall is None  # 3 generated rows: no 3-NN radius
     assert few_fake.precision is not None and few_fake.density is not None and few_fake.coverage is not None
-    few_real = prdc(real[:5], fake)                           # 5 real rows: 3-NN radii, no 5-NN radii
+    few_real = prdc(real[:5], fake)  # 5 real rows: 3-NN radii, no 5-NN radii
     assert few_real.precision is not None and few_real.density is None and few_real.coverage is None
     tiny = prdc(real[:1], fake[:1])
     assert (tiny.precision, tiny.recall, tiny.density, tiny.coverage) == (None, None, None, None)
@@ -101,7 +108,7 @@ def test_sign_flip_prdc():
         t = tests[m]
         assert t.exact and len(t.null) == 16
         assert t.value == pytest.approx(getattr(full_bad, m) - getattr(full_good, m), abs=1e-15)
-        assert t.null[-1] == pytest.approx(-t.value, abs=1e-15)     # all meshes swapped
+        assert t.null[-1] == pytest.approx(-t.value, abs=1e-15)  # all meshes swapped
     assert tests["precision"].value < 0 and tests["precision"].p_better() == pytest.approx(1 / 16)
     same = sign_flip_prdc(real, ga, good, ga, good, ga, n_perm=64)
     assert all(s.value == 0.0 and np.all(s.null == 0.0) for s in same.values())

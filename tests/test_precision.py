@@ -1,5 +1,6 @@
 """Sampling arithmetic options (`pointuv.precision`): validation, fingerprint fields, the
 autocast context and the TF32 flags it restores."""
+
 from __future__ import annotations
 
 import pytest
@@ -33,8 +34,8 @@ def test_numerics_autocasts_matmuls_and_restores_flags():
     with numerics("cpu", "bf16"):
         out = a @ b
         assert out.dtype == torch.bfloat16
-    assert torch.allclose(out.float(), a @ b, rtol=0.05, atol=0.1)     # bf16 keeps ~3 significant digits
+    assert torch.allclose(out.float(), a @ b, rtol=0.05, atol=0.1)  # bf16 keeps ~3 significant digits
     ref = a @ b
-    with numerics("cpu", "fp32", tf32=True):                          # TF32 is CUDA-only: a CPU is unchanged
+    with numerics("cpu", "fp32", tf32=True):  # TF32 is CUDA-only: a CPU is unchanged
         assert torch.equal(a @ b, ref)
     assert (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32) == flags

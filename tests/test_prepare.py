@@ -1,6 +1,6 @@
 """`pointuv prepare`: the written contract, resumability, atomicity, splits, and bad inputs."""
+
 import json
-import os
 
 import numpy as np
 import pytest
@@ -11,8 +11,8 @@ from mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_col
 from pointuv.cli import main
 from pointuv.config import load_config
 from pointuv.data.prepare import data_config_hash, prepare
-from pointuv.data.sources import PrepareError, SourceItem, read_split_file, seeded_split
 from pointuv.data.shape import PreparedDataset
+from pointuv.data.sources import PrepareError, SourceItem, read_split_file, seeded_split
 from pointuv.ops.sampling import farthest_point_sample
 
 SMALL = ["data.resolution=32", "data.num_points=64", "data.workers=1", "data.style_clusters=2", "data.dilate=2"]
@@ -146,14 +146,20 @@ def test_bad_inputs_fail_one_by_one_and_the_batch_goes_on(tmp_path):
     assert set(s.failed) == set(BAD_REASONS)
     man = json.loads((out / "manifest.json").read_text())
     import re
+
     for sid, pattern in BAD_REASONS.items():
         assert man[sid]["status"] == "failed" and re.search(pattern, man[sid]["reason"]), man[sid]["reason"]
         assert "traceback" not in man[sid]
         assert not (out / sid).exists()
     assert any("lost.png" in w and "missing" in w for w in man["notex"]["warnings"])
     ds = PreparedDataset(out)
-    np.testing.assert_allclose(ds["notex"].texture[ds["notex"].mask], np.tile([0.2, 0.3, 0.4], (ds["notex"].mask.sum(), 1)), atol=1e-6)
-    assert list(s.skipped) == [str(src / "model.stl")] and "unsupported extension '.stl'" in s.skipped[str(src / "model.stl")]
+    np.testing.assert_allclose(
+        ds["notex"].texture[ds["notex"].mask], np.tile([0.2, 0.3, 0.4], (ds["notex"].mask.sum(), 1)), atol=1e-6
+    )
+    assert (
+        list(s.skipped) == [str(src / "model.stl")]
+        and "unsupported extension '.stl'" in s.skipped[str(src / "model.stl")]
+    )
     # failures are remembered: a rerun does not retry them, and still reports them
     s2 = prepare(cfg, "meshes", src, out, "all")
     assert set(s2.failed) == set(BAD_REASONS) and s2.prepared == []
@@ -166,8 +172,23 @@ def test_cli_exit_code_and_no_traceback(tmp_path, capsys):
     v, f = box_soup()
     write_obj(src / "ok.obj", v, f)
     (src / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
-    code = main(["prepare", "--root", str(src), "--out", str(tmp_path / "o"), "--category", "all",
-                 "--set", "data.resolution=16", "--set", "data.num_points=8", "--workers", "1"])
+    code = main(
+        [
+            "prepare",
+            "--root",
+            str(src),
+            "--out",
+            str(tmp_path / "o"),
+            "--category",
+            "all",
+            "--set",
+            "data.resolution=16",
+            "--set",
+            "data.num_points=8",
+            "--workers",
+            "1",
+        ]
+    )
     cap = capsys.readouterr()
     assert code == 1
     assert "nan.obj: 1 of 3 vertices are NaN or infinite" in cap.err and "Traceback" not in cap.err + cap.out
@@ -228,7 +249,9 @@ def test_shapenet_layout(tmp_path):
         textured_box(root / synset / mid / "models", "model_normalized")
     (root / "03001627" / "empty_model").mkdir()
     s = prepare(_cfg(), "shapenet", root, tmp_path / "o", "chair")
-    assert sorted(s.prepared) == ["abc123", "def456"] and "no models/model_normalized.obj" in " ".join(s.skipped.values())
+    assert sorted(s.prepared) == ["abc123", "def456"] and "no models/model_normalized.obj" in " ".join(
+        s.skipped.values()
+    )
     assert PreparedDataset(tmp_path / "o")["abc123"].category == "chair"
     s = prepare(_cfg(), "shapenet", root, tmp_path / "o2", "all")
     assert sorted(s.prepared) == ["abc123", "def456", "tab789"]

@@ -1,4 +1,5 @@
 """The pointuv-v1 and authors-v1 protocols: paper values, pinned checksums, variants, seeded cameras, texture rules."""
+
 import math
 
 import numpy as np
@@ -35,7 +36,7 @@ def test_variants_are_labelled_and_change_the_checksum():
     assert leg.checksum != base.checksum and leg.feature_checksum != base.feature_checksum
     kid_only = get_protocol(kid_subsets=10)
     assert kid_only.checksum != base.checksum and kid_only.feature_checksum == base.feature_checksum
-    assert get_protocol(views=4) == base                         # unchanged value: no variant
+    assert get_protocol(views=4) == base  # unchanged value: no variant
     assert str(base) == f"pointuv-v1 (checksum {base.checksum})"
 
 
@@ -77,12 +78,24 @@ def test_cameras_are_seeded_per_mesh_and_view_golden():
 def test_cameras_of_every_view_golden():
     """All four views of one mesh, paired and in two unpaired streams: (azimuth, elevation)."""
     golden = {
-        ("fake", 0, True): [(152.02462199771304, 11.444334891634016), (315.54906920817405, 10.238804149887788),
-                            (86.21510608968414, 3.4484726040363123), (357.8426818171571, 12.958113291502132)],
-        ("real", 0, False): [(85.92179102864168, 17.350999271120823), (224.7038388955714, 2.2805702312984657),
-                             (48.8227027483399, 19.64193234159356), (77.45258343887986, 26.127239426442593)],
-        ("fake", 1, False): [(119.7786820411572, 15.726619858991276), (204.6977070387663, 16.039975911630748),
-                             (342.1260955163061, 8.643844268361288), (305.6887463414233, 3.7358433696698023)],
+        ("fake", 0, True): [
+            (152.02462199771304, 11.444334891634016),
+            (315.54906920817405, 10.238804149887788),
+            (86.21510608968414, 3.4484726040363123),
+            (357.8426818171571, 12.958113291502132),
+        ],
+        ("real", 0, False): [
+            (85.92179102864168, 17.350999271120823),
+            (224.7038388955714, 2.2805702312984657),
+            (48.8227027483399, 19.64193234159356),
+            (77.45258343887986, 26.127239426442593),
+        ],
+        ("fake", 1, False): [
+            (119.7786820411572, 15.726619858991276),
+            (204.6977070387663, 16.039975911630748),
+            (342.1260955163061, 8.643844268361288),
+            (305.6887463414233, 3.7358433696698023),
+        ],
     }
     for (role, sample, paired), want in golden.items():
         cams = get_protocol(paired_cameras=paired).cameras("chair/abc", role, sample)
@@ -110,13 +123,13 @@ def test_cameras_follow_the_protocol_geometry():
             assert math.degrees(math.asin(pos[1] / 1.2)) == pytest.approx(c.elevation)
             m = c.cam_to_world()
             np.testing.assert_allclose(m[:3, 3], pos)
-            np.testing.assert_allclose(-m[:3, 2], -pos / 1.2, atol=1e-12)   # looks at the origin
-            assert m[1, 1] > 0                                               # +y up
+            np.testing.assert_allclose(-m[:3, 2], -pos / 1.2, atol=1e-12)  # looks at the origin
+            assert m[1, 1] > 0  # +y up
             np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-12)
             assert c.fovy == pytest.approx(p.fovy_deg)
     az, el = np.array(az), np.array(el)
     assert az.min() >= 0 and az.max() < 360 and el.min() >= 0 and el.max() < 30
-    assert abs(az.mean() - 180) < 25 and abs(el.mean() - 15) < 2.5           # uniform draws (240 views)
+    assert abs(az.mean() - 180) < 25 and abs(el.mean() - 15) < 2.5  # uniform draws (240 views)
 
 
 def test_authors_v1_is_their_texture_handling_with_independent_cameras():
@@ -127,10 +140,13 @@ def test_authors_v1_is_their_texture_handling_with_independent_cameras():
     # everything else is pointuv-v1's
     same = {k: v for k, v in p.spec().items() if k not in ("name", "paired_cameras", "real_texture", "fake_texture")}
     assert same == {k: v for k, v in ours.spec().items() if k not in ("name", "paired_cameras")}
-    assert "real_texture" not in ours.spec() and "fake_texture" not in ours.spec()   # pointuv-v1's checksum kept
+    assert "real_texture" not in ours.spec() and "fake_texture" not in ours.spec()  # pointuv-v1's checksum kept
     assert p.cameras("m", "real")[0] != p.cameras("m", "fake", 0)[0]
     assert protocol_from_config(EvalConfig(protocol="authors-v1")) is p
-    assert protocol_from_config(EvalConfig(protocol="authors-v1", paired_cameras=True)).label == "authors-v1+paired_cameras=true"
+    assert (
+        protocol_from_config(EvalConfig(protocol="authors-v1", paired_cameras=True)).label
+        == "authors-v1+paired_cameras=true"
+    )
     mixed = get_protocol(fake_texture="mask_dilate")
     assert mixed.label == "pointuv-v1+fake_texture=mask_dilate" and mixed.checksum not in (ours.checksum, p.checksum)
     with pytest.raises(ProtocolError, match="fake_texture must be one of"):

@@ -1,4 +1,5 @@
 """PVCNN2 (PVD's layer table) and the Point-UV coarse network: structure, sizes, forward/backward."""
+
 import math
 
 import pytest
@@ -6,9 +7,8 @@ import torch
 
 from pointuv.config import CoarseConfig
 from pointuv.models.coarse import CoarseNet, ShapeEncoder
-from tolerances import assert_float_close, layer_stats
-
 from pointuv.models.pvcnn import PVCNN2, Attention, PVConv, count_parameters, scaled_width, timestep_embedding
+from tolerances import assert_float_close, layer_stats
 
 
 def test_pvd_parameter_count_and_layout():
@@ -68,13 +68,20 @@ def _level0_skip_seen(net: CoarseNet, z_t, t, inputs) -> torch.Tensor:
 @pytest.mark.parametrize("skip", ["xyz", "z_t"])
 def test_level0_skip_carries_the_configured_features(skip):
     torch.manual_seed(0)
-    cfg = CoarseConfig(width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=0.05, level0_skip=skip)
+    cfg = CoarseConfig(
+        width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=0.05, level0_skip=skip
+    )
     net = CoarseNet(cfg, num_styles=3).eval()
     g = torch.Generator().manual_seed(1)
     xyz, normals = torch.rand(2, 60, 3, generator=g) - 0.5, torch.randn(2, 60, 3, generator=g)
     z_t = torch.randn(2, 3, 60, generator=g)
-    inputs = net.prepare(xyz, normals, [torch.randn(7, 8, 8, generator=g) for _ in range(2)], style_label=torch.tensor([0, 2]),
-                         cache_shape_code=True)
+    inputs = net.prepare(
+        xyz,
+        normals,
+        [torch.randn(7, 8, 8, generator=g) for _ in range(2)],
+        style_label=torch.tensor([0, 2]),
+        cache_shape_code=True,
+    )
     with torch.no_grad():
         x = _level0_skip_seen(net, z_t, torch.tensor([5, 900]), inputs)
     tail = x[:, -70:]  # [interpolated features, time embedding, skip]
@@ -98,8 +105,13 @@ def test_scaled_width_and_embedding():
 @pytest.mark.numeric
 def test_quarter_width_forward_backward_and_structure():
     torch.manual_seed(0)
-    net = PVCNN2(extra_feature_channels=5, out_channels=6, width_multiplier=0.25, voxel_resolution_multiplier=0.5,
-                 center_multiplier=0.5)
+    net = PVCNN2(
+        extra_feature_channels=5,
+        out_channels=6,
+        width_multiplier=0.25,
+        voxel_resolution_multiplier=0.5,
+        center_multiplier=0.5,
+    )
     g = torch.Generator().manual_seed(0)
     xyz = torch.rand(2, 1024, 3, generator=g) - 0.5
     feats = torch.randn(2, 5, 1024, generator=g, requires_grad=True)
@@ -118,7 +130,9 @@ def test_quarter_width_forward_backward_and_structure():
         assert torch.equal(net(xyz, feats, t, structure=s), net(xyz, feats, t))  # cache == recompute
         one = net(xyz[1:], feats[1:], t[1:])
         fan_in, layers = layer_stats(net)
-        assert_float_close(one, net(xyz, feats, t, structure=s)[1:], terms=max(fan_in, 1024), depth=layers, what="per-sample")
+        assert_float_close(
+            one, net(xyz, feats, t, structure=s)[1:], terms=max(fan_in, 1024), depth=layers, what="per-sample"
+        )
 
 
 def test_small_clouds_keep_all_points_as_centres():
@@ -131,7 +145,9 @@ def test_small_clouds_keep_all_points_as_centres():
 
 
 def test_forward_errors():
-    net = PVCNN2(extra_feature_channels=2, width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=0.1)
+    net = PVCNN2(
+        extra_feature_channels=2, width_multiplier=0.25, voxel_resolution_multiplier=0.25, center_multiplier=0.1
+    )
     xyz = torch.rand(1, 200, 3)
     with pytest.raises(ValueError, match="expected 2 feature channels, got 3"):
         net(xyz, torch.zeros(1, 3, 200), torch.tensor([1]))
@@ -151,7 +167,7 @@ def test_shape_encoder_pools_over_texels():
     assert f.shape == (2, 64)
     perm = torch.randperm(64)
     shuffled = x.flatten(2)[:, :, perm].view(2, 7, 8, 8)
-    fan_in, layers = layer_stats(enc)       # a per-texel MLP + global pools over 64 texels: order-free
+    fan_in, layers = layer_stats(enc)  # a per-texel MLP + global pools over 64 texels: order-free
     assert_float_close(enc(shuffled), f, terms=max(fan_in, 64), depth=layers, what="texel order")
     assert_float_close(enc(x[1:]), f[1:], terms=max(fan_in, 64), depth=layers, what="alone")
 

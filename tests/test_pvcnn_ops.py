@@ -1,14 +1,21 @@
 """PVCNN point/voxel operators against brute-force loop references (the CUDA kernels' logic)."""
+
 import itertools
 import math
 
 import pytest
 import torch
 
-from tolerances import EPS32, assert_float_close
-
 from pointuv.ops.grouping import ball_query, gather_points, grouping, three_interpolate, three_nn, three_nn_weights
-from pointuv.ops.voxel import VoxelGrid, avg_voxelize, normalize_voxel_coords, trilinear_corners, trilinear_devoxelize, voxel_indices
+from pointuv.ops.voxel import (
+    VoxelGrid,
+    avg_voxelize,
+    normalize_voxel_coords,
+    trilinear_corners,
+    trilinear_devoxelize,
+    voxel_indices,
+)
+from tolerances import EPS32, assert_float_close
 
 
 def _cloud(b=2, n=60, seed=0):
@@ -45,7 +52,7 @@ def test_avg_voxelize_matches_loop():
             ref[b, :, x, y, z] += feats[b, :, p]
             cnt[b, x, y, z] += 1
     ref = ref / cnt.clamp_min(1)[:, None]
-    assert_float_close(grid, ref, terms=int(cnt.max()), what="voxel means")      # scatter-add order
+    assert_float_close(grid, ref, terms=int(cnt.max()), what="voxel means")  # scatter-add order
     assert (cnt > 0).sum() > 5  # the test exercises several voxels
 
 
@@ -56,7 +63,7 @@ def test_trilinear_devoxelize_matches_loop():
     grid = torch.randn(2, 3, r, r, r, generator=g)
     nc = torch.rand(2, 40, 3, generator=g) * (r - 1)
     nc[0, 0] = torch.tensor([r - 1.0, r - 1.0, r - 1.0])  # upper corner of the grid
-    nc[0, 1] = torch.tensor([2.0, 0.0, 3.5])               # integer coordinates
+    nc[0, 1] = torch.tensor([2.0, 0.0, 3.5])  # integer coordinates
     ci, cw = trilinear_corners(nc, r)
     out = trilinear_devoxelize(grid, ci, cw)
     ref = torch.zeros_like(out)
@@ -67,7 +74,11 @@ def test_trilinear_devoxelize_matches_loop():
             acc = torch.zeros(3)
             for dx, dy, dz in itertools.product((0, 1), repeat=3):
                 xi, yi, zi = min(x0 + dx, r - 1), min(y0 + dy, r - 1), min(z0 + dz, r - 1)
-                w = (x - x0 if dx else 1 - (x - x0)) * (y - y0 if dy else 1 - (y - y0)) * (z - z0 if dz else 1 - (z - z0))
+                w = (
+                    (x - x0 if dx else 1 - (x - x0))
+                    * (y - y0 if dy else 1 - (y - y0))
+                    * (z - z0 if dz else 1 - (z - z0))
+                )
                 acc += w * grid[b, :, xi, yi, zi]
             ref[b, :, p] = acc
     # 8 corners, each weight a product of 3 fractions; a fraction x - floor(x) keeps the rounding of
@@ -111,6 +122,7 @@ def test_ball_query_matches_loop():
 
 def test_ball_query_chunking_is_invisible(monkeypatch):
     import pointuv.ops.grouping as grp
+
     pts = _cloud(n=300, seed=4)
     centers = pts[:, :50]
     full = ball_query(centers, pts, 0.25, 16)
@@ -167,7 +179,9 @@ def test_three_nn_and_interpolation_match_loop():
     assert_float_close(out, want, terms=3, depth=3, scale=float(feats.abs().max()), what="three_interpolate")
     # A point sitting on a centre takes that centre's feature (its weight 1e10, the others' <= 1e4).
     d2, idx = three_nn(centers, centers)
-    assert_float_close(three_interpolate(feats, idx, three_nn_weights(d2))[1], feats[1], terms=3, depth=3, what="on a centre")
+    assert_float_close(
+        three_interpolate(feats, idx, three_nn_weights(d2))[1], feats[1], terms=3, depth=3, what="on a centre"
+    )
 
 
 def test_three_nn_with_fewer_than_three_centres():
@@ -201,8 +215,9 @@ def test_voxel_conv3d_matches_autograd_conv3d(b, cin, cout, r, k):
     y.backward(dy.float())
     # float32 against float64: the forward sums C_in * k^3 products per output; the input gradient
     # C_out * k^3; the weight and bias gradients sum over all B * r^3 positions
-    assert_float_close(y.double(), torch.nn.functional.conv3d(x, w, bias, padding=k // 2), terms=cin * k**3,
-                       eps=EPS32, what="forward")
+    assert_float_close(
+        y.double(), torch.nn.functional.conv3d(x, w, bias, padding=k // 2), terms=cin * k**3, eps=EPS32, what="forward"
+    )
     for f, rf, n in zip(fast, ref, (cout * k**3, b * r**3, b * r**3)):
         assert_float_close(f.grad.double(), rf.grad, terms=n, eps=EPS32, what=f"grad {tuple(f.shape)}")
     # deterministic: the same inputs give the same bits
@@ -216,6 +231,6 @@ def test_voxel_conv3d_fast_path_conditions():
 
     x, w = torch.zeros(1, 2, 4, 4, 4), torch.zeros(3, 2, 3, 3, 3)
     assert fast_path_available(x, w, (1, 1, 1), (1, 1, 1), 1, (1, 1, 1))
-    assert not fast_path_available(x, w, (2, 2, 2), (1, 1, 1), 1, (1, 1, 1))   # strided
-    assert not fast_path_available(x, w, (1, 1, 1), (1, 1, 1), 1, (0, 0, 0))   # not 'same'
+    assert not fast_path_available(x, w, (2, 2, 2), (1, 1, 1), 1, (1, 1, 1))  # strided
+    assert not fast_path_available(x, w, (1, 1, 1), (1, 1, 1), 1, (0, 0, 0))  # not 'same'
     assert not fast_path_available(x.double(), w.double(), (1, 1, 1), (1, 1, 1), 1, (1, 1, 1))

@@ -1,8 +1,11 @@
 """PVD-Tex baseline: PVD's diffusion settings, texel clouds, grouping, overfitting, checkpoints, sampling."""
+
 import numpy as np
 import pytest
 import torch
 
+from baselines.pvd_tex import PvdTexConfig, PvdTexNet, TexelCloud, cat_structures
+from baselines.texels import texels_to_atlas
 from method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
@@ -15,16 +18,16 @@ from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import apply_overrides
 from pointuv.methods.registry import UnknownMethodError, get_method
 from pointuv.train.checkpoint import CheckpointError, load_stage_model
-
 from tolerances import assert_float_close, layer_stats
-
-from baselines.pvd_tex import PvdTexConfig, PvdTexNet, TexelCloud, cat_structures
-from baselines.texels import texels_to_atlas
 
 # PVCNN2 shrunk for the CPU: same code as the paper config, only sizes differ.
 SMALL = {
-    "width_multiplier": 0.125, "voxel_resolution_multiplier": 0.25, "center_multiplier": 0.0625,
-    "embed_dim": 8, "dropout": 0.0, "attention": False,
+    "width_multiplier": 0.125,
+    "voxel_resolution_multiplier": 0.25,
+    "center_multiplier": 0.0625,
+    "embed_dim": 8,
+    "dropout": 0.0,
+    "attention": False,
     "diffusion": {"sample_steps": 4},
 }
 
@@ -35,8 +38,14 @@ def dataset(tmp_path_factory):
 
 
 def make_method(train=None, **options):
-    overrides = {"train.batch_size": 2, "train.log_every": 1, "train.checkpoint_every": 5, "train.ema_decay": 0.9,
-                 "train.cosine_cycle_steps": 1000, **{f"train.{k}": v for k, v in (train or {}).items()}}
+    overrides = {
+        "train.batch_size": 2,
+        "train.log_every": 1,
+        "train.checkpoint_every": 5,
+        "train.ema_decay": 0.9,
+        "train.cosine_cycle_steps": 1000,
+        **{f"train.{k}": v for k, v in (train or {}).items()},
+    }
     return get_method("pvd-tex", apply_overrides(Config(methods={"pvd-tex": {**SMALL, **options}}), overrides))
 
 
@@ -58,19 +67,38 @@ def test_pvd_defaults():
     opt = PvdTexConfig()
     d = opt.diffusion
     assert (d.steps, d.schedule, d.beta_start, d.beta_end, d.parameterization, d.variance, d.sample_steps) == (
-        1000, "linear", 1e-4, 0.02, "eps", "beta_tilde", 1000)
+        1000,
+        "linear",
+        1e-4,
+        0.02,
+        "eps",
+        "beta_tilde",
+        1000,
+    )
     assert (opt.width_multiplier, opt.embed_dim, opt.dropout, opt.attention, opt.use_normals, opt.train_points) == (
-        1.0, 64, 0.1, True, False, 0)
+        1.0,
+        64,
+        0.1,
+        True,
+        False,
+        0,
+    )
     m = get_method("pvd-tex", Config())
     assert m.schedule.betas[0].item() == pytest.approx(1e-4) and m.schedule.betas[-1].item() == pytest.approx(0.02)
     net = PvdTexNet(opt).pvcnn
-    assert net.in_channels == 6 and net.classifier[-1].out_channels == 3      # [xyz, rgb] -> eps
+    assert net.in_channels == 6 and net.classifier[-1].out_channels == 3  # [xyz, rgb] -> eps
     assert make_method(use_normals=True).build_model("points").pvcnn.in_channels == 9
 
 
 def test_partial_diffusion_section_keeps_pvd_settings():
     d = get_method("pvd-tex", Config(methods={"pvd-tex": {"diffusion": {"sample_steps": 50}}})).options.diffusion
-    assert (d.steps, d.schedule, d.parameterization, d.variance, d.sample_steps) == (1000, "linear", "eps", "beta_tilde", 50)
+    assert (d.steps, d.schedule, d.parameterization, d.variance, d.sample_steps) == (
+        1000,
+        "linear",
+        "eps",
+        "beta_tilde",
+        50,
+    )
 
 
 def test_options_validated():
@@ -78,13 +106,17 @@ def test_options_validated():
         PvdTexConfig(train_points=-1)
     with pytest.raises(ConfigError, match="unknown key.*'points'"):
         get_method("pvd-tex", Config(methods={"pvd-tex": {"points": 3}}))
-    with pytest.raises(ConfigError, match=r"methods\.pvd-tex\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'euler'"):
+    with pytest.raises(
+        ConfigError, match=r"methods\.pvd-tex\.diffusion\.sampler: expected one of 'ancestral', 'ddim', got 'euler'"
+    ):
         get_method("pvd-tex", Config(methods={"pvd-tex": {"diffusion": {"sampler": "euler"}}}))
 
 
 def test_stage_key_ignores_sampling_knobs():
     a = make_method()
-    b = make_method(clip_x0=False, structure_cache=2, diffusion={**SMALL["diffusion"], "sample_steps": 9, "sampler": "ddim"})
+    b = make_method(
+        clip_x0=False, structure_cache=2, diffusion={**SMALL["diffusion"], "sample_steps": 9, "sampler": "ddim"}
+    )
     c = make_method(use_normals=True)
     assert a.stage_key("points") == b.stage_key("points") != c.stage_key("points")
 
@@ -99,7 +131,9 @@ def test_texel_cloud_is_every_valid_texel(dataset):
     np.testing.assert_array_equal(cloud.color, shape.texture[rows, cols])
     m = make_method(train_points=20)
     sub = m.training_clouds([shape, shape], gens(2))
-    assert all(len(c.texels) == 20 and np.all(np.diff(c.texels) > 0) and np.isin(c.texels, cloud.texels).all() for c in sub)
+    assert all(
+        len(c.texels) == 20 and np.all(np.diff(c.texels) > 0) and np.isin(c.texels, cloud.texels).all() for c in sub
+    )
     assert not np.array_equal(sub[0].texels, sub[1].texels)
     assert len(m.training_clouds([shape], gens(1))[0].texels) == 20
 
@@ -113,12 +147,12 @@ def test_grouped_batch_equals_per_shape(dataset):
     cloud = TexelCloud.of(s)
     xyz = torch.from_numpy(cloud.xyz)[None]
     st = m.structure(net, s, cloud, torch.device("cpu"))
-    assert m.structure(net, s, cloud, torch.device("cpu")) is st                    # cached
+    assert m.structure(net, s, cloud, torch.device("cpu")) is st  # cached
     x = torch.randn(2, 3, xyz.shape[1], generator=torch.Generator().manual_seed(0))
     t = torch.tensor([5, 700])
     one = torch.cat([net.denoise(x[i : i + 1], t[i : i + 1], xyz, None, st) for i in range(2)])
     fan_in, layers = layer_stats(net)
-    for order in ([0, 1], [1, 0]):                                  # either batch order
+    for order in ([0, 1], [1, 0]):  # either batch order
         both = net.denoise(x[order], t[order], xyz.expand(2, -1, -1), None, cat_structures([st, st]))
         assert_float_close(both, one[order], terms=max(fan_in, xyz.shape[1]), depth=layers, what=f"stacked {order}")
     # Per-sample terms: a sample's loss does not depend on the rest of its batch.
@@ -203,7 +237,9 @@ def _ddp_grads(rank: int, world: int, port: int, data_root: str, out: str) -> No
     from pointuv.data.shape import PreparedDataset
     from pointuv.train import distributed
 
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     distributed.init_distributed()
     try:

@@ -1,6 +1,7 @@
 """The README's "Regression gate in CI" lines: the workflow files under docs/ci/ run exactly
 them, keep the report and the JUnit file; the bench line is the micro run the suite shares
 (tests/micro_run.py) and the gate line runs as written on it against the committed baseline."""
+
 from __future__ import annotations
 
 import re
@@ -39,7 +40,7 @@ def test_workflow_files_run_the_readme_lines_and_keep_report_and_junit():
     upload = next(s for s in steps if s.get("uses", "").startswith("actions/upload-artifact"))
     junit = next(s for s in steps if "junit" in s.get("uses", ""))
     assert upload["with"]["path"] == "runs/ci/report" and junit["with"]["report_paths"] == "runs/ci/junit.xml"
-    assert upload["if"] == junit["if"] == "always()"          # kept when the gate fails the job
+    assert upload["if"] == junit["if"] == "always()"  # kept when the gate fails the job
     gl = yaml.safe_load((ROOT / "docs" / "ci" / "gitlab-ci.yml").read_text())["texture-gate"]
     assert [c for s in gl["script"] if (c := _pointuv(s))] == lines
     assert gl["artifacts"]["when"] == "always" and gl["artifacts"]["paths"] == ["runs/ci/report"]
@@ -51,12 +52,20 @@ def test_gate_line_runs_as_written_on_the_micro_run(tmp_path_factory, capsys):
     bench, gate = (shlex.split(x) for x in readme_lines())
     run = micro_run_dir(tmp_path_factory)
     # the bench line is the shared micro run's command (its --out and --report aside)
-    expect = [a if a != str(MICRO) else "configs/micro.yaml" for a in bench_command(Path("runs/ci"), "--report", "runs/ci/report")[3:]]
+    expect = [
+        a if a != str(MICRO) else "configs/micro.yaml"
+        for a in bench_command(Path("runs/ci"), "--report", "runs/ci/report")[3:]
+    ]
     parse = lambda argv: {k: v for k, v in vars(build_parser().parse_args(argv)).items() if k != "func"}  # noqa: E731
     assert parse(bench[1:]) == parse(expect)
     work = tmp_path_factory.mktemp("ci")
-    args = [a.replace("runs/ci-regress", str(work / "regress")).replace("runs/ci/junit.xml", str(work / "junit.xml"))
-            .replace("runs/ci", str(run)).replace("reports/micro", str(ROOT / "reports" / "micro")) for a in gate[1:]]
+    args = [
+        a.replace("runs/ci-regress", str(work / "regress"))
+        .replace("runs/ci/junit.xml", str(work / "junit.xml"))
+        .replace("runs/ci", str(run))
+        .replace("reports/micro", str(ROOT / "reports" / "micro"))
+        for a in gate[1:]
+    ]
     rc = main(args)
     out = capsys.readouterr().out
     suite = ET.parse(work / "junit.xml").getroot().find("testsuite")

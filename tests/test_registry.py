@@ -1,6 +1,7 @@
 """Method metadata lives in the registry: a new method's label and role put it in the right
 table with no report edit; the registry's lines are consistent with their classes; a benchmarked
 method is one registry line away from the bench plan, the tables and Table 3."""
+
 from __future__ import annotations
 
 import copy
@@ -51,9 +52,19 @@ def _rows(table) -> list[str]:
 
 def test_a_registered_method_appears_in_its_table_without_report_edits(monkeypatch):
     monkeypatch.setitem(METHODS, "dummy-gan", MethodSpec("baselines.pvd_tex:PvdTex", "a dummy comparison", "Dummy GAN"))
-    monkeypatch.setitem(METHODS, "pointuv-dummy", MethodSpec(
-        "pointuv.methods.pointuv:PointUV", "a dummy ablation", "w/o dummy", "ablation", {"fine.p_hybrid": 0.5},
-        ablation_of="pointuv", ablates="dummy"))
+    monkeypatch.setitem(
+        METHODS,
+        "pointuv-dummy",
+        MethodSpec(
+            "pointuv.methods.pointuv:PointUV",
+            "a dummy ablation",
+            "w/o dummy",
+            "ablation",
+            {"fine.p_hybrid": 0.5},
+            ablation_of="pointuv",
+            ablates="dummy",
+        ),
+    )
     m = _metrics_with({"dummy-gan": "pvd-tex", "pointuv-dummy": "pointuv"})
     pub = load_published()
     t1, t2 = rp.table1(m, pub), rp.table2(m, pub)
@@ -137,15 +148,16 @@ class DummyMethod(Method):
 @pytest.fixture
 def dummy():
     """The registry line of the new method, removed again after the test."""
-    register("dummy", MethodSpec("test_registry:DummyMethod", "a dummy benchmarked method", "Dummy", bench=True,
-                                 table3=True))
+    register(
+        "dummy", MethodSpec("test_registry:DummyMethod", "a dummy benchmarked method", "Dummy", bench=True, table3=True)
+    )
     yield "dummy"
     del METHODS["dummy"]
 
 
 def test_a_benchmarked_method_is_its_file_one_registry_line_and_its_config(dummy):
     """Nothing else is edited: no list in pointuv/config.py, the report or the tests names it."""
-    cfg = load_run_config(MICRO, ["methods.dummy={}"])      # its config section (no options here)
+    cfg = load_run_config(MICRO, ["methods.dummy={}"])  # its config section (no options here)
     assert cfg.bench.methods[-1] == dummy and dummy in cfg.bench.lpips_methods
     m = get_method(dummy, cfg)
     assert isinstance(m, DummyMethod) and m.variant == dummy and m.stages() == []
@@ -171,7 +183,7 @@ def test_a_benchmarked_method_is_its_file_one_registry_line_and_its_config(dummy
 
 def test_default_lists_are_the_registry_lines():
     raw = load_config(MICRO)
-    assert raw.bench.methods is None and raw.bench.lpips_methods is None      # config.py names no method
+    assert raw.bench.methods is None and raw.bench.lpips_methods is None  # config.py names no method
     cfg = resolve_bench(raw)
     assert cfg.bench.methods == [n for n, s in METHODS.items() if s.bench]
     assert cfg.bench.lpips_methods == sorted(n for n, s in METHODS.items() if s.table3)
@@ -191,8 +203,10 @@ def test_the_registry_refuses_bad_lines(monkeypatch):
     with pytest.raises(RegistryError, match="lower-case words joined by '-'"):
         register("Point UV", MethodSpec("pointuv.methods.pointuv:PointUV", "bad name"))
     with pytest.raises(RegistryError, match="ablation_of 'nope' is not a registered method"):
-        register("nope-ablation", MethodSpec("pointuv.methods.pointuv:PointUV", "d", role="ablation",
-                                             ablation_of="nope", ablates="x"))
+        register(
+            "nope-ablation",
+            MethodSpec("pointuv.methods.pointuv:PointUV", "d", role="ablation", ablation_of="nope", ablates="x"),
+        )
     with pytest.raises(RegistryError, match="expected 'package.module:Class'"):
         MethodSpec("pointuv.methods.pointuv.PointUV", "no colon")
     with pytest.raises(RegistryError, match="needs a one-line description"):

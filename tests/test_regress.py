@@ -1,6 +1,7 @@
 """Regression gate: tolerance arithmetic, verdicts, refusals; both decision rules on real
 features (an identical checkpoint passes, flat mean-colour textures are caught); end to end on
 the micro run (its own checkpoints pass, and the rows 2 meshes cannot flag are named)."""
+
 from __future__ import annotations
 
 import copy
@@ -11,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
 from eval.schema import Estimate, parse_metrics
+from harness.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
@@ -43,7 +44,7 @@ def test_unpaired_fallback_tolerance_is_sigma_half_widths_plus_margin(baseline):
     hw = 0.5 * (est.ci_high - est.ci_low)
     tol = Tolerance(sigma=1.5, abs_fid=0.25)
     assert tol.allowed("fid", est, paired=False) == pytest.approx(1.5 * hw + 0.25)
-    assert tol.allowed("fid", est) == 0.25                    # paired: the margin alone
+    assert tol.allowed("fid", est) == 0.25  # paired: the margin alone
     # just inside, just outside
     inside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.24), tol)
     outside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.26), tol)
@@ -60,7 +61,7 @@ def test_lpips_is_worse_when_lower(baseline):
     c.lpips.mean.value = b.lpips.mean.value - 10 * b.lpips.mean.half_width
     rows = compare(b, c, Tolerance(sigma=1.0), metrics=["lpips"])
     assert len(rows) == 1 and rows[0].worse and rows[0].excess == pytest.approx(10 * b.lpips.mean.half_width)
-    c.lpips.mean.value = b.lpips.mean.value + 1.0       # more diverse: fine
+    c.lpips.mean.value = b.lpips.mean.value + 1.0  # more diverse: fine
     assert not compare(b, c, Tolerance(), metrics=["lpips"])[0].worse
 
 
@@ -94,7 +95,9 @@ def test_gate_table_scales_kid(baseline):
 def test_refusals(baseline):
     with pytest.raises(RegressError, match=r"protocol pointuv-v1 \(checksum 0123456789abcdef\).*pointuv-v2"):
         check_comparable(baseline, "pointuv-v2", "ffff", "base.json")
-    with pytest.raises(RegressError, match=r"checksum 0123456789abcdef\), but this evaluation uses pointuv-v1 \(checksum beef"):
+    with pytest.raises(
+        RegressError, match=r"checksum 0123456789abcdef\), but this evaluation uses pointuv-v1 \(checksum beef"
+    ):
         check_comparable(baseline, "pointuv-v1", "beef", "base.json")
     check_comparable(baseline, "pointuv-v1", "0123456789abcdef", "base.json")
     with pytest.raises(RegressError, match=r"base.json: the baseline has no entry for method 'texturify'"):
@@ -124,7 +127,7 @@ def _delta(value, lower, upper):
 def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(baseline):
     b = baseline.methods["pointuv"]
     c = _shift(b, "fid", "chair", 1.5)
-    tol = Tolerance(abs_fid=1.0, sigma=100.0)          # sigma is ignored by paired rows
+    tol = Tolerance(abs_fid=1.0, sigma=100.0)  # sigma is ignored by paired rows
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     # worse by 1.5 and by at least 1.2 at 95 %: beyond the margin of 1.0 -> WORSE, however wide
     # the baseline's own interval (unpaired, sigma = 100 half-widths would let it pass)
@@ -163,8 +166,15 @@ def gate_features(toy_prepared):
     shapes = ds.shapes()
     protocol = get_protocol(resolution=128, views=2)
     colour = CalibrationTextures(ds.shapes("train")).mean_colour
-    sets = {f: fake_features(shapes, {(sh.shape_id, 0): blend_towards(sh.texture_tensor(), colour, f) for sh in shapes},
-                             oracle_protocol(protocol), progress=False) for f in (0.0, 1.0)}
+    sets = {
+        f: fake_features(
+            shapes,
+            {(sh.shape_id, 0): blend_towards(sh.texture_tensor(), colour, f) for sh in shapes},
+            oracle_protocol(protocol),
+            progress=False,
+        )
+        for f in (0.0, 1.0)
+    }
     test_ids = {}
     for sh in shapes:
         test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
@@ -175,10 +185,12 @@ def _paired_gate(gate_features, fraction: float):
     from harness.compare import paired_deltas
 
     real, sets, test_ids = gate_features
-    tol = Tolerance(n_boot=200, seed=0)                 # the bench defaults' margins
+    tol = Tolerance(n_boot=200, seed=0)  # the bench defaults' margins
     deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.n_boot, tol.seed, tol.level)
-    return [GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
-            for (cat, metric), d in deltas.items()]
+    return [
+        GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
+        for (cat, metric), d in deltas.items()
+    ]
 
 
 def test_paired_gate_passes_an_identical_checkpoint(gate_features):
@@ -203,7 +215,7 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     c = _shift(b, "fid", "chair", 1.5)
     tol = Tolerance(abs_fid=1.0, sigma=100.0)
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
-    d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}       # the bootstrap bound alone says WORSE
+    d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}  # the bootstrap bound alone says WORSE
     assert pick(compare(b, c, tol, deltas=d)).worse
     row = pick(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.2}))
     assert row.p_value == 0.2 and not row.worse
@@ -220,7 +232,9 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     fs = lambda x: FeatureSet(x, g, np.tile([0, 1], 5), np.zeros(10, np.int64))  # noqa: E731
     real, base = fs(rng.normal(size=(10, 4))), fs(rng.normal(size=(10, 4)))
     p = sign_flip_p_values(real, base, base, ids, Tolerance(n_boot=64))
-    assert set(p) == {(c, m) for c in ("chair", "table", "all") for m in ("fid", "kid")} and all(v == 1.0 for v in p.values())
+    assert set(p) == {(c, m) for c in ("chair", "table", "all") for m in ("fid", "kid")} and all(
+        v == 1.0 for v in p.values()
+    )
     # flat (mean-colour-like) candidate rows far from the real set: caught on "all" at 5 meshes (32 patterns)
     worse = fs(np.full((10, 4), 5.0) + rng.normal(scale=0.01, size=(10, 4)))
     assert sign_flip_p_values(real, worse, base, ids, Tolerance(n_boot=64))[("all", "fid")] <= 1 / 32
@@ -236,7 +250,7 @@ def test_default_rule_is_the_sign_flip_test():
     args = sub.choices["regress"].parse_args(["--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
     assert args.rule == "sign-flip"
     assert regress.sign_flip_floor(2, 1000) == 0.25 and regress.sign_flip_floor(5, 1000) == 1 / 32
-    assert regress.sign_flip_floor(12, 1000) == 1 / 1001          # 4096 patterns > 1000: random ones
+    assert regress.sign_flip_floor(12, 1000) == 1 / 1001  # 4096 patterns > 1000: random ones
 
 
 def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factory, capsys):
@@ -248,8 +262,22 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("regress-work") / "work"
     out = work.parent / "candidate.json"
-    code = main(["regress", "--baseline", str(run), "--method", "pointuv", "--checkpoint", str(run),
-                 "--work", str(work), "--out", str(out), "--quiet"])
+    code = main(
+        [
+            "regress",
+            "--baseline",
+            str(run),
+            "--method",
+            "pointuv",
+            "--checkpoint",
+            str(run),
+            "--work",
+            str(work),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     text = capsys.readouterr().out
     assert code == 0, text
     assert "sign-flip permutation test" in text and "ok: no metric worse" in text

@@ -1,6 +1,7 @@
 """The diagnostics in metrics.json, the gate and Table 1b: schema round trip and version-1
 reading, per-diagnostic gate rows (direction, margin, Bonferroni level, exact sign-flip p),
 "not defined" in the table."""
+
 from __future__ import annotations
 
 import copy
@@ -54,23 +55,33 @@ def test_each_diagnostic_is_flagged_in_its_worse_direction_only():
 def test_diagnostic_margin_and_bonferroni_level():
     tol = Tolerance(n_boot=1000)
     rows = _rows(_result(), _result({"seam_jump": 0.9 * tol.abs_seam_jump}))
-    assert not rows["seam_jump"].worse                   # within its margin on every mesh
+    assert not rows["seam_jump"].worse  # within its margin on every mesh
     assert all(r.level == pytest.approx(1 - 0.05 / 4) for r in rows.values())
     # 4 meshes: the smallest p is 1/16 > 0.05 / 4: the gate cannot flag a diagnostic there
-    short = [MethodResult("x", {}, {}, {}, diagnostics={k: Diagnostic(v.value, dict(list(v.per_shape.items())[:4]), v.better, 4, 1)
-                                                       for k, v in r.diagnostics.items()})
-             for r in (_result(), _result({"seam_jump": 0.05}))]
+    short = [
+        MethodResult(
+            "x",
+            {},
+            {},
+            {},
+            diagnostics={
+                k: Diagnostic(v.value, dict(list(v.per_shape.items())[:4]), v.better, 4, 1)
+                for k, v in r.diagnostics.items()
+            },
+        )
+        for r in (_result(), _result({"seam_jump": 0.05}))
+    ]
     assert not _rows(*short)["seam_jump"].worse
 
 
 def test_missing_or_undefined_diagnostics():
     rows = _rows(_result(), _result(drop=("part_colour",)))
-    assert rows["part_colour"].worse and rows["part_colour"].candidate is None      # missing counts as worse
+    assert rows["part_colour"].worse and rows["part_colour"].candidate is None  # missing counts as worse
     cand = _result({"seam_jump": 0.02})
-    cand.diagnostics["seam_jump"].per_shape[IDS[0]] = None                           # not defined on one mesh
+    cand.diagnostics["seam_jump"].per_shape[IDS[0]] = None  # not defined on one mesh
     base, c = _result(), cand
     d, p = diagnostic_tests(base, c, Tolerance())["seam_jump"]
-    assert p == pytest.approx(1 / 128)                                               # 7 common meshes
+    assert p == pytest.approx(1 / 128)  # 7 common meshes
     table = gate_table(list(_rows(base, c).values()))
     assert "seam jump (diagnostic)" in set(table["metric"]) and "WORSE" in set(table["verdict"])
 
@@ -80,8 +91,10 @@ def _with_diagnostics():
     ids = [i for v in m.dataset.test_ids.values() for i in v]
     for j, (name, res) in enumerate(m.methods.items()):
         per = {sid: 0.02 + 0.01 * j + 0.001 * i for i, sid in enumerate(ids)}
-        res.diagnostics = {"seam_jump": Diagnostic(sum(per.values()) / len(per), per, "lower", len(per), 1),
-                           "part_colour": Diagnostic(None, {sid: None for sid in ids}, "lower", 0, 1)}
+        res.diagnostics = {
+            "seam_jump": Diagnostic(sum(per.values()) / len(per), per, "lower", len(per), 1),
+            "part_colour": Diagnostic(None, {sid: None for sid in ids}, "lower", 0, 1),
+        }
         res.style = StyleRecord({ids[0]: ["white"]}, {"white": 1.0}, {"white": 0.5, "red": 0.5}, 0.5, 0.0, 1)
     return m
 
@@ -89,7 +102,10 @@ def _with_diagnostics():
 def test_schema_round_trip_and_version_one_reads_without_diagnostics():
     m = _with_diagnostics()
     back = parse_metrics(json.loads(json.dumps(to_json(m))))
-    assert back.methods["pointuv"].diagnostics["seam_jump"].per_shape == m.methods["pointuv"].diagnostics["seam_jump"].per_shape
+    assert (
+        back.methods["pointuv"].diagnostics["seam_jump"].per_shape
+        == m.methods["pointuv"].diagnostics["seam_jump"].per_shape
+    )
     assert back.methods["pointuv"].diagnostics["part_colour"].value is None
     old = json.loads(FIXTURE.read_text())
     old["schema_version"] = 1

@@ -1,8 +1,9 @@
 """The fine stage's rendering loss: dilation, crops in the object's box, the patch bank, L1."""
+
 import pytest
 import torch
-from fine_fixtures import fake_gbuffer, plane_shape
 
+from fine_fixtures import fake_gbuffer, plane_shape
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import dilate_outside_mask
 from pointuv.seeds import render_bank_seed
@@ -27,10 +28,10 @@ def test_dilate_outside_mask_golden():
     tex = torch.zeros(1, 3, 5, 5)
     tex[0, :, 2, 2] = 1.0
     mask = torch.zeros(1, 1, 5, 5)
-    mask[0, 0, 2, 1:4] = 1.0                         # a 1 x 3 chart; its middle texel is bright
+    mask[0, 0, 2, 1:4] = 1.0  # a 1 x 3 chart; its middle texel is bright
     out = dilate_outside_mask(tex, mask)
     expected = torch.zeros(1, 3, 5, 5)
-    expected[0, :, 1:4, 1:4] = 1.0                   # outside texels next to the bright one
+    expected[0, :, 1:4, 1:4] = 1.0  # outside texels next to the bright one
     expected[0, :, 2, 1] = expected[0, :, 2, 3] = 0.0  # inside the chart: unchanged
     expected[0, :, 2, 2] = 1.0
     torch.testing.assert_close(out, expected)
@@ -52,9 +53,9 @@ def _mask(h, rows, cols):
 
 
 def test_crop_origins_golden():
-    assert crop_origins(_mask(64, (10, 30), (5, 45)), 8) == ((10, 22), (5, 37))     # box >= crop: inside it
-    assert crop_origins(_mask(64, (30, 34), (10, 12)), 8) == ((26, 30), (4, 10))    # box < crop: covers it
-    assert crop_origins(_mask(64, (0, 4), (60, 64)), 8) == ((0, 0), (56, 56))       # clamped to the image
+    assert crop_origins(_mask(64, (10, 30), (5, 45)), 8) == ((10, 22), (5, 37))  # box >= crop: inside it
+    assert crop_origins(_mask(64, (30, 34), (10, 12)), 8) == ((26, 30), (4, 10))  # box < crop: covers it
+    assert crop_origins(_mask(64, (0, 4), (60, 64)), 8) == ((0, 0), (56, 56))  # clamped to the image
     assert crop_origins(torch.zeros(64, 64, dtype=torch.bool), 8) == ((0, 56), (0, 56))
     with pytest.raises(ValueError, match="exceeds the render resolution"):
         crop_origins(_mask(16, (0, 4), (0, 4)), 32)
@@ -68,9 +69,9 @@ def test_bank_patches_lie_in_the_object_box_and_are_seeded_per_shape():
     assert p.uv.shape == (6, 12, 12, 2) and p.mask.shape == (6, 12, 12) and renderer.views == 3
     # fake_gbuffer's object box is pixels [8, 32) on both axes: every 12-pixel crop lies in it.
     assert bool(p.mask.all())
-    assert bank.patches(shape) is p and renderer.views == 3          # cached
+    assert bank.patches(shape) is p and renderer.views == 3  # cached
     other = RenderBank(views=3, crops=2, resolution=40, crop=12, seed=7, gbuffer_fn=CountingRenderer())
-    other.patches(plane_shape(shape_id="zzz"))                        # query order does not matter
+    other.patches(plane_shape(shape_id="zzz"))  # query order does not matter
     for k in ("uv", "mask", "depth", "normal", "face_id"):
         assert torch.equal(getattr(other.patches(shape), k), getattr(p, k))
     moved = RenderBank(views=3, crops=2, resolution=40, crop=12, seed=7, gbuffer_fn=CountingRenderer())
@@ -119,7 +120,7 @@ def test_bank_disk_cache_and_lru(tmp_path):
     for k in ("uv", "mask", "depth", "normal", "face_id"):
         assert torch.equal(getattr(p, k), getattr(q, k))
     RenderBank(views=2, crops=2, resolution=40, crop=10, cache_dir=tmp_path, gbuffer_fn=renderer).patches(shape)
-    assert len(list(tmp_path.glob("*.npz"))) == 2 and renderer.views == 2   # another key, cast anew
+    assert len(list(tmp_path.glob("*.npz"))) == 2 and renderer.views == 2  # another key, cast anew
     lru_renderer = CountingRenderer()
     lru = RenderBank(views=1, crops=1, resolution=40, crop=12, max_shapes=1, gbuffer_fn=lru_renderer)
     for sid in ("a", "b", "a"):
@@ -142,7 +143,7 @@ def test_rendering_loss_zero_at_gt_golden_and_gradient():
     assert float(loss[0].detach()) == pytest.approx(0.5 * seen, rel=1e-6)
     loss.sum().backward()
     assert pred.grad.abs().sum() > 0
-    assert float(pred.grad[0, :, 0, 0].abs().sum()) == 0.0            # a texel no patch sees
+    assert float(pred.grad[0, :, 0, 0].abs().sum()) == 0.0  # a texel no patch sees
     two = rendering_loss(torch.cat([x0, pred.detach()]), torch.cat([x0, gt]), torch.cat([mask, mask]), patches * 2)
     torch.testing.assert_close(two, torch.stack([torch.zeros(()), loss[0].detach()]))
     with pytest.raises(ValueError, match="1 patch sets for a batch of 2"):

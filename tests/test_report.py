@@ -1,6 +1,7 @@
 """Report builder on a synthetic metrics file: every table and figure, numbers carried exactly,
 protocol / N / calibration / comparability stated everywhere, paper numbers beside measured
 ones only on ShapeNet; and the metrics schema's validation."""
+
 from __future__ import annotations
 
 import copy
@@ -12,7 +13,6 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from harness import report as rp
 from eval.schema import (
     LPIPS_RANDOM_NOTE,
     SCHEMA_VERSION,
@@ -23,11 +23,21 @@ from eval.schema import (
     save_metrics,
     to_json,
 )
+from harness import report as rp
 from pointuv.io import save_png
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 TABLES = ["table1", "table2", "table3", "tc_sweep", "speed"]
-FIGURES = ["methods", "tc_sweep", "lpips_style", "gallery", "varieties", "style_clusters", "style_samples", "training_curves"]
+FIGURES = [
+    "methods",
+    "tc_sweep",
+    "lpips_style",
+    "gallery",
+    "varieties",
+    "style_clusters",
+    "style_samples",
+    "training_curves",
+]
 
 
 def _artifact_paths(m) -> list[str]:
@@ -53,16 +63,21 @@ def make_run(tmp: Path, data: dict | None = None, images: bool = True) -> Path:
         # a training log per stage key (pointuv.train.loop's JSONL): the training-curves figure
         for key in {rec.key for r in m.methods.values() for rec in r.stages.values()}:
             (run / "train" / key).mkdir(parents=True, exist_ok=True)
-            (run / "train" / key / "log.jsonl").write_text("".join(
-                json.dumps({"step": s, "loss": 1.0 / s, "lr": 1e-4}) + "\n" for s in (10, 20, 30)))
+            (run / "train" / key / "log.jsonl").write_text(
+                "".join(json.dumps({"step": s, "loss": 1.0 / s, "lr": 1e-4}) + "\n" for s in (10, 20, 30))
+            )
     return run
 
 
 def shapenet_chair(data: dict) -> dict:
     """The synthetic file relabelled as a ShapeNet chair run with the calibrated LPIPS trunk."""
     d = copy.deepcopy(data)
-    d["dataset"].update(kind="shapenet", categories=["chair"], paper_comparable=True,
-                        test_ids={"chair": d["dataset"]["test_ids"]["chair"]})
+    d["dataset"].update(
+        kind="shapenet",
+        categories=["chair"],
+        paper_comparable=True,
+        test_ids={"chair": d["dataset"]["test_ids"]["chair"]},
+    )
     d["weights"].update(lpips_trunk="alexnet", lpips_calibrated=True)
     for res in d["methods"].values():
         res["categories"] = {"chair": res["categories"]["chair"]}
@@ -105,7 +120,10 @@ def test_numbers_are_carried_exactly(toy_report):
     assert kid.value == pytest.approx(100 * m.methods["pvd-tex"].categories["all"].kid.value, rel=1e-12)
     # Table 1 holds the comparison methods (+ Texturify) in the paper's order, no ablations
     md = (rep.out_dir / "table1.md").read_text()
-    order = [md.index(f"| {label} |") for label in ("Texture Fields", "Texturify", "PVD-Tex", "UV diffusion", "Point-UV (ours)")]
+    order = [
+        md.index(f"| {label} |")
+        for label in ("Texture Fields", "Texturify", "PVD-Tex", "UV diffusion", "Point-UV (ours)")
+    ]
     assert order == sorted(order)
     assert "w/o fine stage" not in md and "p_hybrid" not in md
     # Table 2 holds the ablations, uv-diffusion relabelled as the paper's "w/o coarse stage"
@@ -134,7 +152,10 @@ def test_sweep_and_lpips_tables(toy_report):
 def test_every_output_states_protocol_and_caveats(toy_report):
     _, rep = toy_report
     out = rep.out_dir
-    files = [out / f"{t}.{ext}" for t in TABLES for ext in ("md", "csv", "tex")] + [out / "report.md", out / "index.html"]
+    files = [out / f"{t}.{ext}" for t in TABLES for ext in ("md", "csv", "tex")] + [
+        out / "report.md",
+        out / "index.html",
+    ]
     for f in files:
         text = f.read_text()
         assert "pointuv-v1" in text and "0123456789abcdef" in text, f
@@ -199,18 +220,24 @@ def test_schema_round_trip(tmp_path):
     save_metrics(m, tmp_path / "m.json")
     assert json.loads((tmp_path / "m.json").read_text()) == data
     assert m.methods["pointuv"].categories["all"].fid.half_width == pytest.approx(
-        0.5 * (m.methods["pointuv"].categories["all"].fid.ci_high - m.methods["pointuv"].categories["all"].fid.ci_low))
+        0.5 * (m.methods["pointuv"].categories["all"].fid.ci_high - m.methods["pointuv"].categories["all"].fid.ci_low)
+    )
 
 
-@pytest.mark.parametrize("edit, match", [
-    (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 3, this pointuv reads versions 1, 2"),
-    (lambda d: d.pop("schema_version"), r"schema version None"),
-    (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
-    (lambda d: d["methods"]["pointuv"]["categories"]["chair"]["fid"].update(value="9.9"),
-     r"methods\.pointuv\.categories\.chair\.fid\.value: expected a number"),
-    (lambda d: d["protocol"].pop("checksum"), r"protocol: missing key\(s\) 'checksum'"),
-    (lambda d: d["dataset"].update(test_ids=["a"]), r"dataset\.test_ids: expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 3, this pointuv reads versions 1, 2"),
+        (lambda d: d.pop("schema_version"), r"schema version None"),
+        (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
+        (
+            lambda d: d["methods"]["pointuv"]["categories"]["chair"]["fid"].update(value="9.9"),
+            r"methods\.pointuv\.categories\.chair\.fid\.value: expected a number",
+        ),
+        (lambda d: d["protocol"].pop("checksum"), r"protocol: missing key\(s\) 'checksum'"),
+        (lambda d: d["dataset"].update(test_ids=["a"]), r"dataset\.test_ids: expected a mapping"),
+    ],
+)
 def test_schema_rejects(edit, match):
     data = json.loads(FIXTURE.read_text())
     edit(data)

@@ -1,5 +1,6 @@
 """The self-contained HTML report opens in headless Chromium: every image decodes, every table
 renders, and nothing is fetched from outside the page."""
+
 from __future__ import annotations
 
 import json
@@ -15,7 +16,8 @@ from test_report import make_run
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="chromium not installed (Debian: apt-get install -y chromium; .ci/run installs it)")
+    CHROMIUM is None, reason="chromium not installed (Debian: apt-get install -y chromium; .ci/run installs it)"
+)
 
 # Runs after load (images included); writes what it found into the DOM for --dump-dom.
 CHECK = """<script>
@@ -36,14 +38,27 @@ window.addEventListener('load', () => {
 def render_check(page: Path, tmp: Path) -> dict:
     probe = tmp / "probe.html"
     probe.write_text(page.read_text().replace("</body>", CHECK + "\n</body>", 1))
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           f"--user-data-dir={tmp / 'chromium-profile'}", "--virtual-time-budget=20000",
-           "--dump-dom", probe.as_uri()]
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp / 'chromium-profile'}",
+        "--virtual-time-budget=20000",
+        "--dump-dom",
+        probe.as_uri(),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     found = re.search(r'<pre id="render-check">(.*?)</pre>', proc.stdout, re.S)
     assert found, f"chromium did not run the check (rc {proc.returncode}): {proc.stderr[-2000:]}"
-    return json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&").replace("&lt;", "<").replace("&gt;", ">"))
+    return json.loads(
+        found.group(1).replace("&quot;", '"').replace("&amp;", "&").replace("&lt;", "<").replace("&gt;", ">")
+    )
 
 
 def test_html_report_renders_in_chromium(tmp_path):
@@ -76,6 +91,6 @@ def test_html_check_catches_a_broken_image(tmp_path):
     page = rep.out_dir / "index.html"
     text = page.read_text()
     start = text.index("data:image/png;base64,") + len("data:image/png;base64,")
-    page.write_text(text[:start] + "AAAA" + text[start + 40:])
+    page.write_text(text[:start] + "AAAA" + text[start + 40 :])
     result = render_check(page, tmp_path)
     assert [i["ok"] for i in result["imgs"]].count(False) == 1

@@ -2,6 +2,7 @@
 method (and ties under the paired test) marked, the t_c claim worded from its p-values, one
 panel per metric in the t_c figure, the per-method figure with reference rows as bands, and the
 HTML page's table of contents."""
+
 from __future__ import annotations
 
 import copy
@@ -34,19 +35,43 @@ def _metrics(with_reference: bool = True):
     d = json.loads(FIXTURE.read_text())
     if with_reference:
         ref = copy.deepcopy(d["methods"]["pointuv"])
-        ref.update(description="mean texel colour", stages={}, knobs={}, lpips=None, role="reference",
-                   sample_seconds_per_mesh=None, features=None)
+        ref.update(
+            description="mean texel colour",
+            stages={},
+            knobs={},
+            lpips=None,
+            role="reference",
+            sample_seconds_per_mesh=None,
+            features=None,
+        )
         d["methods"]["mean-colour"] = ref
     return parse_metrics(d)
 
 
 def test_paper_columns_first_and_the_rest_in_details():
-    df = pd.DataFrame([{"method": "A", "chair FID": "1", "chair KID x1e2": "2", "chair N": "3 meshes",
-                        "chair FID (paper)": "9.9", "vs Point-UV: all Δ FID [95% CI], p": "+1", "flag": "",
-                        "new diagnostic": "x"}])
+    df = pd.DataFrame(
+        [
+            {
+                "method": "A",
+                "chair FID": "1",
+                "chair KID x1e2": "2",
+                "chair N": "3 meshes",
+                "chair FID (paper)": "9.9",
+                "vs Point-UV: all Δ FID [95% CI], p": "+1",
+                "flag": "",
+                "new diagnostic": "x",
+            }
+        ]
+    )
     compact, details = lay.split_columns(df)
     assert list(compact.columns) == ["method", "chair FID", "chair KID x1e2", "chair FID (paper)"]
-    assert list(details.columns) == ["method", "chair N", "vs Point-UV: all Δ FID [95% CI], p", "flag", "new diagnostic"]
+    assert list(details.columns) == [
+        "method",
+        "chair N",
+        "vs Point-UV: all Δ FID [95% CI], p",
+        "flag",
+        "new diagnostic",
+    ]
     assert lay.split_columns(df[["method", "chair FID"]])[1] is None
 
 
@@ -55,7 +80,11 @@ def test_best_and_ties_come_from_the_paired_test():
     t = rp.table1(m, {"table1": {}})
     main = rp.categories_of(m)[-1]
     best = lay.best_key(m, t.long, main)
-    fids = {k: r.categories[main].fid.value for k, r in m.methods.items() if r.role != "reference" and k in set(t.long.method)}
+    fids = {
+        k: r.categories[main].fid.value
+        for k, r in m.methods.items()
+        if r.role != "reference" and k in set(t.long.method)
+    }
     assert best == min(fids, key=fids.get) and best != "mean-colour"
     others = sorted(k for k in fids if k != best)
     tests = {others[0]: _flip(3.0, 0.40), others[1]: _flip(9.0, 0.01), "mean-colour": _flip(1.0, 0.9)}
@@ -63,7 +92,7 @@ def test_best_and_ties_come_from_the_paired_test():
     cell = dict(zip(marked.wide.method, marked.wide.best))
     label = lambda k: rp.row_label(m, k, "comparison")  # noqa: E731
     assert cell[label(best)] == "best" and cell[label(others[0])] == "tied (p 0.40)" and cell[label(others[1])] == ""
-    assert cell["mean-colour (reference)"] == ""                 # reference rows are never ranked
+    assert cell["mean-colour (reference)"] == ""  # reference rows are never ranked
     assert "two-sided p >= 0.05" in marked.notes[0]
     assert "ties are not tested" in lay.mark_best(t, m, main, None).notes[0]
 
@@ -83,7 +112,7 @@ def test_tc_claim_is_worded_from_p_values():
 def test_tc_figure_has_one_panel_per_metric_with_references_in_its_units():
     m = _metrics()
     fig = rf.tc_sweep_figure(m)
-    assert [a.get_title() for a in fig.axes] == ["FID", "KID x 10^2"]        # no twin axis
+    assert [a.get_title() for a in fig.axes] == ["FID", "KID x 10^2"]  # no twin axis
     fk = m.methods["mean-colour"].categories[m.t_c_sweep.category]
     for ax, value in zip(fig.axes, (fk.fid.value, 100 * fk.kid.value)):
         assert any(np.allclose(line.get_ydata(), value) for line in ax.get_lines() if len(line.get_ydata()) == 2)
@@ -99,10 +128,12 @@ def test_methods_figure_draws_intervals_and_reference_bands():
     assert "mean-colour" not in " ".join(labels) and "Point-UV (ours)" in labels
     fk = m.methods["mean-colour"].categories["all"]
     bands = [p for p in fid_ax.patches if isinstance(p, (Polygon, Rectangle))]
-    spans = [(b.get_y(), b.get_y() + b.get_height()) if isinstance(b, Rectangle) else tuple(np.asarray(b.get_xy())[:, 1])
-             for b in bands]
+    spans = [
+        (b.get_y(), b.get_y() + b.get_height()) if isinstance(b, Rectangle) else tuple(np.asarray(b.get_xy())[:, 1])
+        for b in bands
+    ]
     ys = sorted({round(float(y), 6) for span in spans for y in span})
-    assert ys == [round(fk.fid.ci_low, 6), round(fk.fid.ci_high, 6)]          # the reference's interval as a band
+    assert ys == [round(fk.fid.ci_low, 6), round(fk.fid.ci_high, 6)]  # the reference's interval as a band
     pointuv = m.methods["pointuv"].categories["all"].fid
     i = labels.index("Point-UV (ours)")
     segments = [seg for c in fid_ax.collections for seg in c.get_segments()]

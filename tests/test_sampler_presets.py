@@ -4,6 +4,7 @@ Oracle denoisers (given the true x0 the sampler returns it), the authors' state 
 and beta_tilde checked against a loop written out here, the coarse condition off the charts,
 the mask + dilate finishing against cv2.dilate, determinism and batch-size independence.
 """
+
 import dataclasses
 from pathlib import Path
 
@@ -11,9 +12,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from fine_fixtures import RecordingModel, knn_conditions, plane_shape
-from tolerances import EPS32, assert_float_close, layer_stats
 
+from fine_fixtures import RecordingModel, knn_conditions, plane_shape
 from pointuv.config import (
     CoarseConfig,
     CoarseSamplerConfig,
@@ -35,15 +35,34 @@ from pointuv.stages.sampling import (
     coarse_sampling,
     fine_sampling,
 )
+from tolerances import EPS32, assert_float_close, layer_stats
 
 ROOT = Path(__file__).resolve().parents[1]
-AUTHORS = FineSampling(variance="beta_tilde", clip_x0=False, renormalise="state", coarse_outside="minus_one",
-                       output="mask_dilate", coarse_png=True, levels="floor", schedule_dtype="float32")
+AUTHORS = FineSampling(
+    variance="beta_tilde",
+    clip_x0=False,
+    renormalise="state",
+    coarse_outside="minus_one",
+    output="mask_dilate",
+    coarse_png=True,
+    levels="floor",
+    schedule_dtype="float32",
+)
 OURS = FineSampling(variance="beta", clip_x0=True, renormalise="input", coarse_outside="zero", output="raw")
 TINY = FineConfig(
-    channels=[8, 16], encoder_blocks=[1, 1], decoder_blocks=[2, 2], attention_levels=[1], dropout_levels=[1],
-    dropout=0.0, num_heads=2, norm_groups=4, shape_encoding_dim=8, render_resolution=32, render_crop=16,
-    diffusion=DiffusionConfig(steps=20, sample_steps=20), sampler=FineSamplerConfig(preset="authors"),
+    channels=[8, 16],
+    encoder_blocks=[1, 1],
+    decoder_blocks=[2, 2],
+    attention_levels=[1],
+    dropout_levels=[1],
+    dropout=0.0,
+    num_heads=2,
+    norm_groups=4,
+    shape_encoding_dim=8,
+    render_resolution=32,
+    render_crop=16,
+    diffusion=DiffusionConfig(steps=20, sample_steps=20),
+    sampler=FineSamplerConfig(preset="authors"),
 )
 
 
@@ -115,8 +134,10 @@ def test_sampler_config_errors_name_the_key_and_the_choices():
 def test_sampler_semantics_are_not_part_of_the_stage_key():
     from pointuv.methods.registry import get_method
 
-    ours, theirs = load_config(ROOT / "configs" / "micro.yaml"), load_config(
-        ROOT / "configs" / "micro.yaml", ["fine.sampler.preset=authors", "coarse.sampler.preset=authors"])
+    ours, theirs = (
+        load_config(ROOT / "configs" / "micro.yaml"),
+        load_config(ROOT / "configs" / "micro.yaml", ["fine.sampler.preset=authors", "coarse.sampler.preset=authors"]),
+    )
     for stage in ("coarse", "fine"):
         assert get_method("pointuv", ours).stage_key(stage) == get_method("pointuv", theirs).stage_key(stage)
 
@@ -131,18 +152,34 @@ def test_state_renormalisation_matches_the_loop_written_out(n, variance):
     full = Schedule.from_betas(cosine_betas(20))
     sched = full if n == 20 else respace(full, n)
     shape, seeds = (2, 3, 6, 6), [5, 9]
-    got = sample_ancestral(smooth_denoiser, shape, sched, generators=make_generators(seeds), variance=variance,
-                           clip_x0=False, normalize_state=True)
-    want = brute_force_chain(smooth_denoiser, shape, sched.betas, seeds, variance=variance, normalise_state=True,
-                             timesteps=sched.timesteps)
+    got = sample_ancestral(
+        smooth_denoiser,
+        shape,
+        sched,
+        generators=make_generators(seeds),
+        variance=variance,
+        clip_x0=False,
+        normalize_state=True,
+    )
+    want = brute_force_chain(
+        smooth_denoiser, shape, sched.betas, seeds, variance=variance, normalise_state=True, timesteps=sched.timesteps
+    )
     # float32 chain against float64: per step a std over the 108 values of a sample and ~4 ops
     assert_float_close(got.double(), want, terms=108, depth=4 * n, eps=EPS32, what="renormalised chain")
     # each rule matters: beta vs beta_tilde, renormalising the state vs not
-    other = brute_force_chain(smooth_denoiser, shape, sched.betas, seeds, timesteps=sched.timesteps,
-                              variance="beta" if variance == "beta_tilde" else "beta_tilde", normalise_state=True)
+    other = brute_force_chain(
+        smooth_denoiser,
+        shape,
+        sched.betas,
+        seeds,
+        timesteps=sched.timesteps,
+        variance="beta" if variance == "beta_tilde" else "beta_tilde",
+        normalise_state=True,
+    )
     assert (other - want).abs().max() > 1e-2
-    plain = brute_force_chain(smooth_denoiser, shape, sched.betas, seeds, variance=variance, normalise_state=False,
-                              timesteps=sched.timesteps)
+    plain = brute_force_chain(
+        smooth_denoiser, shape, sched.betas, seeds, variance=variance, normalise_state=False, timesteps=sched.timesteps
+    )
     assert (plain - want).abs().max() > 1e-2
 
 
@@ -161,10 +198,10 @@ def test_ours_matches_the_loop_written_out_with_the_scaled_chain():
 def test_oracle_returns_x0_unclamped(sampler, n):
     full = Schedule.from_betas(cosine_betas(16))
     sched = full if n == 16 else respace(full, n)
-    x0 = torch.linspace(-1.3, 1.3, 2 * 3 * 8).reshape(2, 3, 8)        # beyond [-1, 1] on purpose
+    x0 = torch.linspace(-1.3, 1.3, 2 * 3 * 8).reshape(2, 3, 8)  # beyond [-1, 1] on purpose
     kw = dict(generators=make_generators([0, 1]), variance="beta_tilde", normalize_state=True)
     out = sampler(lambda x, t: x0, x0.shape, sched, clip_x0=False, **kw)
-    torch.testing.assert_close(out, x0, atol=1e-6, rtol=0)            # no clamp: returned as is
+    torch.testing.assert_close(out, x0, atol=1e-6, rtol=0)  # no clamp: returned as is
     clamped = sampler(lambda x, t: x0, x0.shape, sched, clip_x0=True, **kw)
     torch.testing.assert_close(clamped, x0.clamp(-1, 1), atol=1e-6, rtol=0)
 
@@ -175,7 +212,10 @@ def test_one_sampling_schedule_rule():
     assert sampling_schedule(d) is not full and torch.equal(sampling_schedule(d).betas, full.betas)
     assert sampling_schedule(d, full=full) is full
     assert sampling_schedule(d, 7).timesteps.tolist() == respace(full, 7).timesteps.tolist()
-    assert sampling_schedule(dataclasses.replace(d, sample_steps=7)).timesteps.tolist() == respace(full, 7).timesteps.tolist()
+    assert (
+        sampling_schedule(dataclasses.replace(d, sample_steps=7)).timesteps.tolist()
+        == respace(full, 7).timesteps.tolist()
+    )
     with pytest.raises(ValueError, match=r"sample_steps=51 must be in \[1, 50\]"):
         sampling_schedule(d, 51)
 
@@ -188,7 +228,7 @@ def _mask_and_texture(r=17, seed=0):
     mask = np.zeros((r, r), bool)
     mask[3:9, 2:12] = True
     mask[11:15, 6:16] = True
-    mask[0, 0] = True                                                 # a chart touching the border
+    mask[0, 0] = True  # a chart touching the border
     return rng.random((r, r, 3)).astype(np.float32), mask
 
 
@@ -202,11 +242,13 @@ def test_mask_and_dilate_equals_cv2_dilate_outside_the_mask():
     # on 8-bit levels (the authors dilate their uint8 PNG) it commutes with quantisation
     q = (tex * 255).astype(np.uint8) * mask[..., None]
     ref8 = np.where(mask[..., None], q, cv2.dilate(q, np.ones((3, 3), np.uint8), iterations=1))
-    got8 = mask_and_dilate(torch.from_numpy((tex * 255).astype(np.uint8).astype(np.float32)).permute(2, 0, 1)[None],
-                           torch.from_numpy(mask)[None, None])
+    got8 = mask_and_dilate(
+        torch.from_numpy((tex * 255).astype(np.uint8).astype(np.float32)).permute(2, 0, 1)[None],
+        torch.from_numpy(mask)[None, None],
+    )
     np.testing.assert_array_equal(got8[0].permute(1, 2, 0).numpy().astype(np.uint8), ref8)
     again = mask_and_dilate(got, torch.from_numpy(mask)[None, None])
-    assert torch.equal(again, got)                                    # idempotent
+    assert torch.equal(again, got)  # idempotent
 
 
 def test_coarse_condition_off_the_charts():
@@ -243,18 +285,32 @@ def test_fine_oracle_returns_the_gt_inside_and_the_dilated_gt_outside(steps, sam
     gt = torch.stack([s.texture_tensor() for s in shapes])
     mask = torch.stack([s.mask_tensor() for s in shapes])
     unfloored = dataclasses.replace(TINY, sampler=FineSamplerConfig(preset="authors", levels="round"))
-    out = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], unfloored,
-                                  sample_steps=steps, sampler=sampler))
+    out = torch.stack(
+        sample_fine(
+            OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], unfloored, sample_steps=steps, sampler=sampler
+        )
+    )
     torch.testing.assert_close(out, mask_and_dilate(gt, mask), atol=1e-6, rtol=0)
     # the authors' preset floors to 8-bit levels: every value k / 255, at most one level below
-    floored = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], TINY,
-                                      sample_steps=steps, sampler=sampler))
+    floored = torch.stack(
+        sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1], TINY, sample_steps=steps, sampler=sampler)
+    )
     levels = floored * 255
     assert torch.equal(levels, levels.round()) and bool((levels <= out * 255 + 1e-3).all())
     assert bool((levels > out * 255 - 1 - 1e-3).all())
-    ours = torch.stack(sample_fine(OracleFine(gt * 2 - 1), shapes, coarse, smooth, [0, 1],
-                                   dataclasses.replace(TINY, sampler=FineSamplerConfig()), sample_steps=steps, sampler=sampler))
-    torch.testing.assert_close(ours, gt, atol=1e-6, rtol=0)           # ours keeps the prediction off-chart
+    ours = torch.stack(
+        sample_fine(
+            OracleFine(gt * 2 - 1),
+            shapes,
+            coarse,
+            smooth,
+            [0, 1],
+            dataclasses.replace(TINY, sampler=FineSamplerConfig()),
+            sample_steps=steps,
+            sampler=sampler,
+        )
+    )
+    torch.testing.assert_close(ours, gt, atol=1e-6, rtol=0)  # ours keeps the prediction off-chart
 
 
 @pytest.mark.numeric
@@ -265,16 +321,19 @@ def test_fine_stage_runs_the_authors_chain_and_conditions():
     unfloored = dataclasses.replace(TINY, sampler=FineSamplerConfig(preset="authors", levels="round"))
     out = sample_fine(model, [shape], [coarse], [smooth], [7], unfloored, t_c=0.4)[0]
     mask = shape.mask_tensor()
-    f = lambda x, t: 0.1 * x                                          # noqa: E731  (RecordingModel, bias 0)
-    chain = brute_force_chain(f, (1, 3, 16, 16), Schedule.from_config(TINY.diffusion).betas, [7],
-                              variance="beta_tilde", normalise_state=True)
+    f = lambda x, t: 0.1 * x  # noqa: E731  (RecordingModel, bias 0)
+    chain = brute_force_chain(
+        f, (1, 3, 16, 16), Schedule.from_config(TINY.diffusion).betas, [7], variance="beta_tilde", normalise_state=True
+    )
     want = mask_and_dilate(((chain.float() + 1) / 2).clamp(0, 1), mask[None])[0]
-    assert_float_close(out, want, terms=3 * 16 * 16, depth=4 * len(Schedule.from_config(TINY.diffusion).betas), what="chain")
-    for c in model.calls:                                             # the network sees the state itself
+    assert_float_close(
+        out, want, terms=3 * 16 * 16, depth=4 * len(Schedule.from_config(TINY.diffusion).betas), what="chain"
+    )
+    for c in model.calls:  # the network sees the state itself
         torch.testing.assert_close(c["x"].std(dim=(1, 2, 3)), torch.ones(1))
         torch.testing.assert_close(c["smooth"][0], (smooth * 2 - 1) * mask)
     on = [c for c in model.calls if torch.count_nonzero(c["coarse"])]
-    assert len(on) == 8                                               # t >= 12 of 20
+    assert len(on) == 8  # t >= 12 of 20
     for c in on:
         assert torch.all(c["coarse"][0][:, ~shape.mask] == -1)
         torch.testing.assert_close(c["coarse"][0][:, shape.mask], coarse[:, shape.mask] * 2 - 1)
@@ -293,10 +352,17 @@ def test_authors_preset_is_deterministic_and_batch_independent():
     again = sample_fine(model, shapes, coarse, smooth, [11, 12, 13], TINY, sample_steps=6)
     assert all(torch.equal(a, b) for a, b in zip(out, again))
     alone = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12], TINY, sample_steps=6)
-    fan_in, layers = layer_stats(model)       # six network calls of rounding
+    fan_in, layers = layer_stats(model)  # six network calls of rounding
     assert_float_close(alone[0], out[1], terms=max(fan_in, 3 * 16 * 16), depth=6 * layers, what="chain")
-    ours = sample_fine(model, shapes[1:2], coarse[1:2], smooth[1:2], [12],
-                       dataclasses.replace(TINY, sampler=FineSamplerConfig()), sample_steps=6)
+    ours = sample_fine(
+        model,
+        shapes[1:2],
+        coarse[1:2],
+        smooth[1:2],
+        [12],
+        dataclasses.replace(TINY, sampler=FineSamplerConfig()),
+        sample_steps=6,
+    )
     assert (ours[0] - out[1]).abs().max() > 1e-3
 
 
@@ -305,24 +371,24 @@ def test_authors_preset_is_deterministic_and_batch_independent():
 
 def _coarse_net(predict):
     """A tiny CoarseNet whose forward is replaced by `predict(z_t, t)` plus zero variance channels."""
-    from test_coarse_stage import tiny_cfg
-
     from pointuv.models.coarse import CoarseNet
+    from test_coarse_stage import tiny_cfg
 
     class Replaced(CoarseNet):
         def forward(self, z_t, t, inputs):
             return torch.cat([predict(z_t, t), torch.zeros_like(z_t)], dim=1)
 
-    cfg = tiny_cfg(diffusion=DiffusionConfig(steps=16, variance="learned_range", sample_steps=16),
-                   sampler=CoarseSamplerConfig(preset="authors"))
+    cfg = tiny_cfg(
+        diffusion=DiffusionConfig(steps=16, variance="learned_range", sample_steps=16),
+        sampler=CoarseSamplerConfig(preset="authors"),
+    )
     return Replaced(cfg, num_styles=4), cfg
 
 
 @pytest.mark.parametrize("steps", [16, 5])
 def test_coarse_oracle_returns_the_gt_point_colours(steps):
-    from test_coarse_stage import toy_sphere_shape
-
     from pointuv.stages.coarse import point_colors_signed, sample_coarse
+    from test_coarse_stage import toy_sphere_shape
 
     shapes = [toy_sphere_shape(shape_id="a"), toy_sphere_shape(shape_id="b", style_label=2)]
     z0 = point_colors_signed(shapes)
@@ -333,20 +399,22 @@ def test_coarse_oracle_returns_the_gt_point_colours(steps):
 
 
 def test_coarse_authors_preset_does_not_clamp():
-    from test_coarse_stage import toy_sphere_shape
-
     from pointuv.stages.coarse import sample_coarse
+    from test_coarse_stage import toy_sphere_shape
 
     shapes = [toy_sphere_shape()]
     model, cfg = _coarse_net(smooth_denoiser)
-    out = {p: sample_coarse(model, shapes, [4], dataclasses.replace(cfg, sampler=CoarseSamplerConfig(preset=p)))[0]
-           for p in ("authors", "pointuv")}
+    out = {
+        p: sample_coarse(model, shapes, [4], dataclasses.replace(cfg, sampler=CoarseSamplerConfig(preset=p)))[0]
+        for p in ("authors", "pointuv")
+    }
     fn = lambda z, t: model(z, t, None)  # noqa: E731  (the replaced forward ignores the inputs)
     sched = sampling_schedule(cfg.diffusion)
     for preset, clip in (("authors", False), ("pointuv", True)):
-        z = sample_ancestral(fn, (1, 3, 128), sched, generators=make_generators([4]), variance="learned_range",
-                             clip_x0=clip)
-        colors = (z[0].T + 1) / 2                                      # the authors' colours are not clamped
+        z = sample_ancestral(
+            fn, (1, 3, 128), sched, generators=make_generators([4]), variance="learned_range", clip_x0=clip
+        )
+        colors = (z[0].T + 1) / 2  # the authors' colours are not clamped
         torch.testing.assert_close(out[preset], colors.clamp(0, 1) if clip else colors, atol=1e-6, rtol=0)
     assert (out["authors"] - out["pointuv"]).abs().max() > 1e-3
     assert out["authors"].min() < 0 or out["authors"].max() > 1

@@ -1,14 +1,14 @@
 """Samplers: oracles, respacing, per-sample seeding, DDIM determinism, analytic data."""
+
 import math
 
 import pytest
 import torch
 
-from tolerances import assert_float_close
-
 from pointuv.config import DiffusionConfig
 from pointuv.diffusion.samplers import make_generators, randn_like_per_sample, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, respace
+from tolerances import assert_float_close
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +29,11 @@ def _x0(shape=(3, 3, 16)):
 
 def _eps_oracle(x0, sched):
     """Returns the true eps given x_t and the ORIGINAL timestep (via the full schedule)."""
+
     def fn(x, t):
         abar = sched.alphas_cumprod[t].to(x.dtype).view(-1, 1, 1)
         return (x - abar.sqrt() * x0) / (1 - abar).sqrt()
+
     return fn
 
 
@@ -48,20 +50,34 @@ def test_x0_oracle_reproduces_x0(sched, n):
 @pytest.mark.numeric
 def test_eps_oracle_reproduces_x0(sched, n):
     x0 = _x0()
-    out = sample_ancestral(_eps_oracle(x0, sched), x0.shape, respace(sched, n), generators=make_generators([4, 5, 6]),
-                           parameterization="eps", clip_x0=False)
+    out = sample_ancestral(
+        _eps_oracle(x0, sched),
+        x0.shape,
+        respace(sched, n),
+        generators=make_generators([4, 5, 6]),
+        parameterization="eps",
+        clip_x0=False,
+    )
     # exact in real arithmetic; x0 = (x_t - sqrt(1 - abar) eps) / sqrt(abar) magnifies x_t's rounding
     # at large t, but the posterior mean weighs that x0 by ~sqrt(abar): ~4 roundings a step again
     assert_float_close(out, x0, terms=1, depth=4 * n, what="eps oracle, ancestral")
-    ddim = sample_ddim(_eps_oracle(x0, sched), x0.shape, respace(sched, n), generators=make_generators([4, 5, 6]),
-                       parameterization="eps", clip_x0=False)
+    ddim = sample_ddim(
+        _eps_oracle(x0, sched),
+        x0.shape,
+        respace(sched, n),
+        generators=make_generators([4, 5, 6]),
+        parameterization="eps",
+        clip_x0=False,
+    )
     assert_float_close(ddim, x0, terms=1, depth=4 * n, what="eps oracle, ddim")
 
 
 @pytest.mark.numeric
 def test_scaled_chain_returns_unscaled_x0(sched):
     x0 = _x0()
-    out = sample_ancestral(lambda x, t: x0, x0.shape, respace(sched, 20), generators=make_generators([0, 1, 2]), scale=0.7)
+    out = sample_ancestral(
+        lambda x, t: x0, x0.shape, respace(sched, 20), generators=make_generators([0, 1, 2]), scale=0.7
+    )
     assert_float_close(out, x0, terms=1, depth=4 * 20, what="scaled x0 oracle")
 
 
@@ -124,8 +140,13 @@ def test_gaussian_data_recovered_with_optimal_denoiser(sched):
 def test_callback_and_timesteps(sched):
     r = respace(sched, 6)
     seen_model, seen_cb = [], []
-    sample_ancestral(lambda x, t: seen_model.append(t.tolist()) or torch.zeros_like(x), (2, 3, 4), r,
-                     generators=make_generators([0, 1]), callback=lambda d: seen_cb.append((d["i"], d["n"], d["t"].tolist())))
+    sample_ancestral(
+        lambda x, t: seen_model.append(t.tolist()) or torch.zeros_like(x),
+        (2, 3, 4),
+        r,
+        generators=make_generators([0, 1]),
+        callback=lambda d: seen_cb.append((d["i"], d["n"], d["t"].tolist())),
+    )
     expected = r.timesteps.flip(0).tolist()
     assert [t[0] for t in seen_model] == expected and all(t[0] == t[1] for t in seen_model)
     assert [c[0] for c in seen_cb] == [5, 4, 3, 2, 1, 0] and all(c[1] == 6 for c in seen_cb)
@@ -135,7 +156,10 @@ def test_callback_and_timesteps(sched):
 def test_learned_range_sampling_runs(sched):
     def fn(x, t):
         return torch.cat([torch.zeros_like(x), torch.zeros_like(x)], 1)
-    out = sample_ancestral(fn, (2, 3, 5), respace(sched, 10), generators=make_generators([0, 1]), variance="learned_range")
+
+    out = sample_ancestral(
+        fn, (2, 3, 5), respace(sched, 10), generators=make_generators([0, 1]), variance="learned_range"
+    )
     assert out.shape == (2, 3, 5) and torch.isfinite(out).all()
 
 
@@ -143,8 +167,13 @@ def test_generator_errors():
     with pytest.raises(ValueError, match="one generator per sample: got 1 for batch 2"):
         randn_like_per_sample(torch.zeros(2, 3), make_generators([0]))
     with pytest.raises(ValueError, match="x_T has shape"):
-        sample_ddim(dummy_model, (2, 3, 4), respace(Schedule.from_config(DiffusionConfig()), 4),
-                    generators=make_generators([0, 1]), x_T=torch.zeros(2, 3, 5))
+        sample_ddim(
+            dummy_model,
+            (2, 3, 4),
+            respace(Schedule.from_config(DiffusionConfig()), 4),
+            generators=make_generators([0, 1]),
+            x_T=torch.zeros(2, 3, 5),
+        )
     a = randn_like_per_sample(torch.zeros(2, 4, dtype=torch.float64), make_generators([5, 6]))
     assert a.dtype == torch.float64
     assert torch.equal(a[0].float(), torch.randn(4, generator=torch.Generator().manual_seed(5)))

@@ -1,5 +1,6 @@
 """The sample folder (`pointuv.data.samples`), the textured-mesh export, the content hash and
 the bench's worker jobs: round trips at the byte level, one manifest schema, clear errors."""
+
 from __future__ import annotations
 
 import hashlib
@@ -23,11 +24,11 @@ def test_content_hash_is_sha1_of_canonical_json():
     blob = b'{"a":[1,2.5,null],"b":1,"c":{"y":"x"}}'
     assert content_hash(obj, None) == hashlib.sha1(blob).hexdigest()
     assert content_hash(obj) == hashlib.sha1(blob).hexdigest()[:16]
-    assert content_hash({"c": {"y": "x"}, "a": [1, 2.5, None], "b": 1}) == content_hash(obj)   # key order free
+    assert content_hash({"c": {"y": "x"}, "a": [1, 2.5, None], "b": 1}) == content_hash(obj)  # key order free
 
 
 def test_texture_round_trip_is_the_8_bit_levels(tmp_path):
-    tex = torch.rand(3, 5, 5, generator=torch.Generator().manual_seed(0)) * 1.2 - 0.1     # some out of [0, 1]
+    tex = torch.rand(3, 5, 5, generator=torch.Generator().manual_seed(0)) * 1.2 - 0.1  # some out of [0, 1]
     path = sf.write_texture(tmp_path, "chair/a", 3, tex)
     assert path == tmp_path / "chair" / "a" / "3.png"
     back, had_alpha = sf.read_texture(path)
@@ -42,7 +43,9 @@ def test_manifest_one_schema_sorted_and_checked(tmp_path):
     m = sf.read_manifest(tmp_path)
     assert m["fingerprint"] == {"method": "m"} and m["checkpoint"] == ["run"] and m["data"] == str(tmp_path / "data")
     assert [(e["shape_id"], e["sample"], e["seed"], e["texture"], e["intermediates"]) for e in m["textures"]] == [
-        ("a", 0, 5, "a/0.png", []), ("b", 1, 7, "b/1.png", ["coarse"])]
+        ("a", 0, 5, "a/0.png", []),
+        ("b", 1, 7, "b/1.png", ["coarse"]),
+    ]
     assert sf.read_manifest(tmp_path / "none") is None
     (tmp_path / sf.SAMPLES_FILE).write_text("{broken")
     with pytest.raises(sf.SampleFolderError, match=r"samples\.json: not valid JSON"):
@@ -56,12 +59,14 @@ def test_textured_mesh_obj_golden_and_glb(tmp_path):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
     uv = np.array([[0, 0], [1, 0], [0, 1]], np.float32)
     f = np.array([[0, 1, 2]], np.int64)
-    assert obj_text(v, uv, f) == ("# pointuv prepared shape\nmtllib model.mtl\no shape\nusemtl material0\n"
-                                  "v 0.0000000 0.0000000 0.0000000\nv 1.0000000 0.0000000 0.0000000\n"
-                                  "v 0.0000000 1.0000000 0.0000000\nvt 0.0000000 0.0000000\nvt 1.0000000 0.0000000\n"
-                                  "vt 0.0000000 1.0000000\ns off\nf 1/1 2/2 3/3\n")
+    assert obj_text(v, uv, f) == (
+        "# pointuv prepared shape\nmtllib model.mtl\no shape\nusemtl material0\n"
+        "v 0.0000000 0.0000000 0.0000000\nv 1.0000000 0.0000000 0.0000000\n"
+        "v 0.0000000 1.0000000 0.0000000\nvt 0.0000000 0.0000000\nvt 1.0000000 0.0000000\n"
+        "vt 0.0000000 1.0000000\ns off\nf 1/1 2/2 3/3\n"
+    )
     tex = np.zeros((4, 4, 3))
-    tex[0] = 1.0                                               # row 0 = top of the PNG
+    tex[0] = 1.0  # row 0 = top of the PNG
     written = write_textured_mesh(tmp_path / "m", v, f, uv, tex, glb=False)
     assert [p.name for p in written] == ["model.obj", "model.mtl", "texture.png"]
     assert (tmp_path / "m" / "model.mtl").read_text() == MTL_TEXT
@@ -79,7 +84,9 @@ def test_stage_runner_one_marker_for_in_process_and_batched_stages(tmp_path):
     b.run_all([StageJob("s", "k", {"x": 1}, lambda: {"v": 1})])
     ma, mb = (json.loads(r.marker("s").read_text()) for r in (a, b))
     assert set(ma) == set(mb) == {"stage", "kind", "input_hash", "seconds", "finished", "result"}
-    assert {k: ma[k] for k in ("stage", "kind", "input_hash", "result")} == {k: mb[k] for k in ("stage", "kind", "input_hash", "result")}
+    assert {k: ma[k] for k in ("stage", "kind", "input_hash", "result")} == {
+        k: mb[k] for k in ("stage", "kind", "input_hash", "result")
+    }
 
 
 def test_worker_jobs_are_frozen_and_picklable():
@@ -89,7 +96,9 @@ def test_worker_jobs_are_frozen_and_picklable():
     from harness.tasks import SampleJob, sample_task
     from pointuv.config import Config
 
-    job = SampleJob(Config(), "pointuv", (("t_c", 0.2),), ("a", "b"), 2, "/data", None, "/out", (("fine", "/c.pt"),), {"m": 1})
+    job = SampleJob(
+        Config(), "pointuv", (("t_c", 0.2),), ("a", "b"), 2, "/data", None, "/out", (("fine", "/c.pt"),), {"m": 1}
+    )
     with pytest.raises(dataclasses.FrozenInstanceError):
         job.samples = 3
     fn = pickle.loads(pickle.dumps(partial(sample_task, job)))
@@ -97,8 +106,12 @@ def test_worker_jobs_are_frozen_and_picklable():
 
 
 def test_feature_subset_and_estimate():
-    fs = FeatureSet(np.arange(8, dtype=np.float32).reshape(4, 2), np.array(["a", "b", "a", "c"]),
-                    np.array([0, 0, 1, 0]), np.zeros(4, np.int64))
+    fs = FeatureSet(
+        np.arange(8, dtype=np.float32).reshape(4, 2),
+        np.array(["a", "b", "a", "c"]),
+        np.array([0, 0, 1, 0]),
+        np.zeros(4, np.int64),
+    )
     sub = fs.subset(["a", "c"])
     assert sub.groups.tolist() == ["a", "a", "c"] and sub.features[:, 0].tolist() == [0.0, 4.0, 6.0]
     from eval.bootstrap import Interval

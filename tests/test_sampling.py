@@ -1,4 +1,5 @@
 """FPS and k-NN against brute force; the fast preparation FPS against the reference op."""
+
 import numpy as np
 import pytest
 import torch
@@ -11,7 +12,7 @@ def brute_fps(x: np.ndarray, k: int) -> list[int]:
     chosen = [0]
     for _ in range(k - 1):
         d = np.min([((x - x[c]) ** 2).sum(1) for c in chosen], axis=0)
-        chosen.append(int(np.argmax(d)))     # np.argmax: first index on ties
+        chosen.append(int(np.argmax(d)))  # np.argmax: first index on ties
     return chosen
 
 
@@ -46,7 +47,7 @@ def test_fast_fps_ties_and_prefix_property():
     want = farthest_point_sample(torch.from_numpy(grid), 150).numpy()
     got = farthest_point_sample_np(grid, 150)
     np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(farthest_point_sample_np(grid, 40), got[:40])   # FPS(k) = first k of FPS(K)
+    np.testing.assert_array_equal(farthest_point_sample_np(grid, 40), got[:40])  # FPS(k) = first k of FPS(K)
     with pytest.raises(ValueError, match=r"k=1001 must be in \[1, 1000\]"):
         farthest_point_sample_np(grid, 1001)
 

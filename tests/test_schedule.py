@@ -1,4 +1,5 @@
 """Noise schedules and respacing: golden values, caps, marginal preservation."""
+
 import math
 
 import pytest
@@ -89,8 +90,16 @@ def test_respace_preserves_marginals(cosine):
 
 def test_respace_all_steps_is_identity(cosine):
     r = respace(cosine, 1024)
-    for name in ("betas", "alphas_cumprod", "alphas_cumprod_prev", "posterior_variance",
-                 "posterior_log_variance_clipped", "posterior_mean_coef1", "posterior_mean_coef2", "timesteps"):
+    for name in (
+        "betas",
+        "alphas_cumprod",
+        "alphas_cumprod_prev",
+        "posterior_variance",
+        "posterior_log_variance_clipped",
+        "posterior_mean_coef1",
+        "posterior_mean_coef2",
+        "timesteps",
+    ):
         assert torch.equal(getattr(r, name), getattr(cosine, name)), name
 
 

@@ -1,5 +1,6 @@
 """The metrics file states how to read it: which direction is better, and that KID is stored
 unscaled with the tables' x 10^2 scale (`eval.schema.Conventions`)."""
+
 from __future__ import annotations
 
 import json
@@ -16,11 +17,11 @@ FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
 def test_every_file_says_which_direction_is_better_and_the_kid_scale():
     raw = json.loads(FIXTURE.read_text())
-    assert "conventions" not in raw                     # a file written before the field: defaults apply
+    assert "conventions" not in raw  # a file written before the field: defaults apply
     m = parse_metrics(raw)
     c = to_json(m)["conventions"]
     assert {k: c["better"][k] for k in ("fid", "kid", "lpips")} == {"fid": "lower", "kid": "lower", "lpips": "higher"}
-    assert c["better"] == BETTER and c["kid_stored"] == "unscaled"      # the diagnostics' directions too
+    assert c["better"] == BETTER and c["kid_stored"] == "unscaled"  # the diagnostics' directions too
     assert c["kid_table_scale"] == KID_TABLE_SCALE == KID_SCALE == 100.0
     # the gate's direction is the schema's
     assert {k: ("lower" if v > 0 else "higher") for k, v in DIRECTION.items()} == BETTER

@@ -1,6 +1,7 @@
 """`pointuv bench` under torchrun (`harness.shards`): shard assignment, feature gathering, and the
 micro bench on 2 and 3 CPU processes (gloo) giving the one-process run's metrics and texture
 bytes, including a rerun after one rank is killed midway."""
+
 from __future__ import annotations
 
 import json
@@ -18,10 +19,10 @@ import pytest
 
 from eval.feature_sets import FeatureSet
 from eval.schema import load_metrics
-from harness.shards import gather_features, in_id_order, shard_of
 from harness.runner import BenchError, ShardedWork
-from pointuv.config import load_config
+from harness.shards import gather_features, in_id_order, shard_of
 from micro_run import MICRO, REPO, bench_env, micro_run_dir
+from pointuv.config import load_config
 from test_bench import _comparable
 
 
@@ -38,10 +39,10 @@ def test_shards_partition_sorted_ids_whatever_the_order():
     rng = np.random.default_rng(0)
     for world in (1, 2, 3, 5, 13):
         shards = [shard_of(ids, r, world) for r in range(world)]
-        assert sorted(i for s in shards for i in s) == sorted(ids)             # a partition
+        assert sorted(i for s in shards for i in s) == sorted(ids)  # a partition
         shuffled = list(rng.permutation(ids))
         assert [shard_of(shuffled, r, world) for r in range(world)] == shards  # listing order does not matter
-        assert max(map(len, shards)) - min(map(len, shards)) <= 1              # balanced
+        assert max(map(len, shards)) - min(map(len, shards)) <= 1  # balanced
     assert shard_of(ids, 1, 3) == sorted(ids)[1::3]
     assert shard_of(["b", "a"], 2, 3) == []
     with pytest.raises(ValueError, match="rank 3 outside a group of 3"):
@@ -51,8 +52,12 @@ def test_shards_partition_sorted_ids_whatever_the_order():
 def _features(ids, samples=1, views=2, seed=0):
     rng = np.random.default_rng(seed)
     n = len(ids) * samples * views
-    return FeatureSet(rng.standard_normal((n, 5)).astype(np.float32), np.repeat(np.asarray(ids, str), samples * views),
-                      np.tile(np.arange(views), len(ids) * samples), np.tile(np.repeat(np.arange(samples), views), len(ids)))
+    return FeatureSet(
+        rng.standard_normal((n, 5)).astype(np.float32),
+        np.repeat(np.asarray(ids, str), samples * views),
+        np.tile(np.arange(views), len(ids) * samples),
+        np.tile(np.repeat(np.arange(samples), views), len(ids)),
+    )
 
 
 def test_gathered_features_equal_the_whole_set():
@@ -72,8 +77,12 @@ def test_gathered_features_equal_the_whole_set():
 
 def test_sharded_work_run_is_prepare_then_every_id():
     calls = []
-    work = ShardedWork(("b", "a"), lambda sub: calls.append(("shard", sub)) or len(sub),
-                       lambda parts: {"n": sum(parts)}, lambda: calls.append("prepare"))
+    work = ShardedWork(
+        ("b", "a"),
+        lambda sub: calls.append(("shard", sub)) or len(sub),
+        lambda parts: {"n": sum(parts)},
+        lambda: calls.append("prepare"),
+    )
     assert work.run() == {"n": 2} and calls == ["prepare", ("shard", ["b", "a"])]
 
 
@@ -89,23 +98,31 @@ def _whole_job(name: str) -> dict:
 def _rank_main(rank: int, world: int, rdzv: str, root: str) -> None:
     import torch.distributed as dist
 
-    from harness.shards import ShardedRunner
     from harness.runner import StageJob
+    from harness.shards import ShardedRunner
     from pointuv.train import distributed
 
     dist.init_process_group("gloo", init_method=rdzv, rank=rank, world_size=world)
     try:
         runner = ShardedRunner(Path(root), distributed.current(), quiet=True)
-        out = {"whole": runner.run_all([StageJob(f"train:{i}", "train", {"i": i}, partial(_whole_job, str(i)))
-                                        for i in range(3)])}
+        out = {
+            "whole": runner.run_all(
+                [StageJob(f"train:{i}", "train", {"i": i}, partial(_whole_job, str(i))) for i in range(3)]
+            )
+        }
         seen = []
-        work = ShardedWork(("d", "a", "c", "b", "e"), lambda sub: seen.append(sub) or {r: rank for r in sub},
-                           lambda parts: dict(sorted(kv for p in parts for kv in p.items())))
+        work = ShardedWork(
+            ("d", "a", "c", "b", "e"),
+            lambda sub: seen.append(sub) or {r: rank for r in sub},
+            lambda parts: dict(sorted(kv for p in parts for kv in p.items())),
+        )
         out["sharded"] = runner.run("sample:x", "sample", {"x": 1}, work.run, shard=work)
         out["mine"] = seen
-        out["again"] = runner.run("sample:x", "sample", {"x": 1}, work.run, shard=work)    # cached: runs nothing
+        out["again"] = runner.run("sample:x", "sample", {"x": 1}, work.run, shard=work)  # cached: runs nothing
         try:
-            runner.run_all([StageJob("a", "k", 1, partial(_whole_job, "ok")), StageJob("b", "k", 2, partial(_whole_job, "bad"))])
+            runner.run_all(
+                [StageJob("a", "k", 1, partial(_whole_job, "ok")), StageJob("b", "k", 2, partial(_whole_job, "bad"))]
+            )
         except BenchError as e:
             out["error"] = str(e)
         (Path(root) / f"rank{rank}.json").write_text(json.dumps(out))
@@ -122,10 +139,14 @@ def test_sharded_runner_spreads_shards_gathers_and_names_a_failing_rank(tmp_path
     outs = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
     for out in outs:
         assert {k: (v["rank"], v["alone"]) for k, v in out["whole"].items()} == {
-            "train:0": (0, True), "train:1": (1, True), "train:2": (0, True)}
+            "train:0": (0, True),
+            "train:1": (1, True),
+            "train:2": (0, True),
+        }
         assert out["sharded"] == {"a": 0, "b": 1, "c": 0, "d": 1, "e": 0} == out["again"]
-        assert out["error"].endswith("stage b failed on rank 1: RuntimeError: no such texture "
-                                     "(rerun to continue from what was written)")
+        assert out["error"].endswith(
+            "stage b failed on rank 1: RuntimeError: no such texture (rerun to continue from what was written)"
+        )
     assert outs[0]["mine"] == [["a", "c", "e"]] and outs[1]["mine"] == [["b", "d"]]
     markers = sorted(p.name for p in (tmp_path / ".stages").iterdir())
     assert markers == ["a.json", "sample:x.json", "train:0.json", "train:1.json", "train:2.json"]
@@ -140,8 +161,11 @@ REDO = ("sample:", "render:", "features:", "metrics", "artifacts")
 def _run_without_sampling(micro_run: Path, dst: Path) -> Path:
     """A copy of the one-process run keeping data and trained stages, G-buffers included;
     samples, renders, features (and their caches), artifacts, metrics are redone."""
-    shutil.copytree(micro_run, dst, ignore=shutil.ignore_patterns("samples", "renders", "features", "real", "artifacts",
-                                                                    "report", "metrics.json"))
+    shutil.copytree(
+        micro_run,
+        dst,
+        ignore=shutil.ignore_patterns("samples", "renders", "features", "real", "artifacts", "report", "metrics.json"),
+    )
     for m in (dst / ".stages").glob("*.json"):
         if m.stem.startswith(REDO):
             m.unlink()
@@ -149,8 +173,22 @@ def _run_without_sampling(micro_run: Path, dst: Path) -> Path:
 
 
 def _torchrun(run: Path, n: int) -> list[str]:
-    return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n),
-            "-m", "pointuv.cli", "bench", "--config", str(MICRO), "--out", str(run), "--quiet"]
+    return [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        str(n),
+        "-m",
+        "pointuv.cli",
+        "bench",
+        "--config",
+        str(MICRO),
+        "--out",
+        str(run),
+        "--quiet",
+    ]
 
 
 def _assert_same_as_one_process(run: Path, micro_run: Path) -> None:
@@ -164,7 +202,7 @@ def _assert_same_as_one_process(run: Path, micro_run: Path) -> None:
         assert np.array_equal(a.features, b.features) and np.array_equal(a.groups, b.groups), f.name
     for name in {p.parts[1] for p in pngs}:
         a, b = (json.loads((r / "samples" / name / "samples.json").read_text()) for r in (run, micro_run))
-        assert a.pop("data") == str(run / "data") and b.pop("data") == str(micro_run / "data")    # the copy's root
+        assert a.pop("data") == str(run / "data") and b.pop("data") == str(micro_run / "data")  # the copy's root
         assert a == b, name
 
 
@@ -173,7 +211,9 @@ def _ranks(pid: int) -> dict[int, int]:
     out = {}
     for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
         try:
-            env = dict(kv.split("=", 1) for kv in Path(f"/proc/{child}/environ").read_bytes().decode().split("\0") if "=" in kv)
+            env = dict(
+                kv.split("=", 1) for kv in Path(f"/proc/{child}/environ").read_bytes().decode().split("\0") if "=" in kv
+            )
         except OSError:
             continue
         if "RANK" in env:
@@ -196,8 +236,14 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
     """Kill rank 1 of 2 once a sample set has textures, rerun with 3 processes: textures
     written before the kill are kept as they were, and the result is the one-process run's."""
     run = _run_without_sampling(micro_run, tmp_path / "killed")
-    proc = subprocess.Popen(_torchrun(run, 2), cwd=REPO, env=bench_env(), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        _torchrun(run, 2),
+        cwd=REPO,
+        env=bench_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     first = run / "samples"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None and not any(first.rglob("*.png")):
@@ -218,14 +264,17 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
 
     done = subprocess.run(_torchrun(run, 3), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-5000:]
-    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())      # finished textures not made again
-    assert not [p for p in (run / "samples").rglob("*") if ".tmp." in p.name]   # no interrupted write left
+    assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # finished textures not made again
+    assert not [p for p in (run / "samples").rglob("*") if ".tmp." in p.name]  # no interrupted write left
     _assert_same_as_one_process(run, micro_run)
 
 
 def _cli(n: int, *args: str) -> subprocess.CompletedProcess:
-    cmd = ([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)] if n > 1
-           else [sys.executable]) + ["-m", "pointuv.cli", *args]
+    cmd = (
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)]
+        if n > 1
+        else [sys.executable]
+    ) + ["-m", "pointuv.cli", *args]
     proc = subprocess.run(cmd, cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-5000:]
     return proc
@@ -239,15 +288,41 @@ def test_sample_and_evaluate_under_torchrun_match_one_process(micro_run, tmp_pat
     outs = {}
     for n in (1, 2):
         out = tmp_path / f"n{n}"
-        _cli(n, "sample", *common, "--method", "pointuv", "--checkpoint", str(micro_run / "train"), "--out", str(out / "tex"),
-             "--samples", "2", "--batch-size", "1", "--no-mesh", "--quiet")
-        _cli(n, "evaluate", *common[2:], "--config", str(MICRO), "--textures", str(out / "tex"), "--json", str(out / "eval.json"),
-             "--cache", str(out / "cache"))
+        _cli(
+            n,
+            "sample",
+            *common,
+            "--method",
+            "pointuv",
+            "--checkpoint",
+            str(micro_run / "train"),
+            "--out",
+            str(out / "tex"),
+            "--samples",
+            "2",
+            "--batch-size",
+            "1",
+            "--no-mesh",
+            "--quiet",
+        )
+        _cli(
+            n,
+            "evaluate",
+            *common[2:],
+            "--config",
+            str(MICRO),
+            "--textures",
+            str(out / "tex"),
+            "--json",
+            str(out / "eval.json"),
+            "--cache",
+            str(out / "cache"),
+        )
         outs[n] = out
     one, two = outs[1], outs[2]
     pngs = sorted(p.relative_to(one / "tex") for p in (one / "tex").rglob("*.png"))
     n_ids = sum(len(v) for v in load_metrics(micro_run).dataset.test_ids.values())
-    assert len([p for p in pngs if p.stem.isdigit()]) == 2 * n_ids          # <shape id>/<k>.png; the rest intermediates
+    assert len([p for p in pngs if p.stem.isdigit()]) == 2 * n_ids  # <shape id>/<k>.png; the rest intermediates
     assert pngs == sorted(p.relative_to(two / "tex") for p in (two / "tex").rglob("*.png"))
     for p in pngs:
         assert (one / "tex" / p).read_bytes() == (two / "tex" / p).read_bytes(), p

@@ -1,4 +1,5 @@
 """Style labels: standardise -> PCA -> k-means, fitted on train, saved as arrays."""
+
 import numpy as np
 import pytest
 
@@ -31,7 +32,7 @@ def test_recovers_well_separated_styles_and_matches_sklearn():
     labels = model.predict(x)
     assert notes == []
     # same partition as the groups (labels are a permutation)
-    assert len({(g, l) for g, l in zip(groups, labels)}) == 3
+    assert len({(g, label) for g, label in zip(groups, labels)}) == 3
     flat = x.reshape(len(x), -1)
     z = PCA(5, svd_solver="full").fit_transform(StandardScaler().fit_transform(flat))
     np.testing.assert_array_equal(labels, KMeans(3, random_state=0, n_init=10).fit(z).labels_)

@@ -1,4 +1,5 @@
 """eval.swd: Laplacian pyramid, patches and sliced Wasserstein against direct NumPy / SciPy references."""
+
 import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
@@ -60,7 +61,7 @@ def _conv_reflect(x, k2d):
     h, w = x.shape[-2:]
     for dy in range(k2d.shape[0]):
         for dx in range(k2d.shape[1]):
-            out += k2d[dy, dx] * p[..., dy:dy + h, dx:dx + w]
+            out += k2d[dy, dx] * p[..., dy : dy + h, dx : dx + w]
     return out
 
 
@@ -83,7 +84,7 @@ def _swd_reference(real, fake, projections, seed):
     """Direct SWD: pool, standardise per channel, project, scipy's 1-d Wasserstein per direction."""
     levels = len(next(iter(real.values())))
     dirs = np.random.default_rng(seed).standard_normal((3 * PATCH * PATCH, projections))
-    dirs /= np.sqrt((dirs ** 2).sum(axis=0))
+    dirs /= np.sqrt((dirs**2).sum(axis=0))
     out = []
     for lev in range(levels):
         r = np.concatenate([real[k][lev] for k in real]).astype(np.float64)
@@ -105,7 +106,7 @@ def test_laplacian_pyramid_matches_a_direct_convolution():
     ours, ref = laplacian_pyramid(img, 3), _pyramid_reference(img, 3)
     assert [a.shape for a in ours] == [(2, 3, 32, 32), (2, 3, 16, 16), (2, 3, 8, 8)]
     for a, b in zip(ours, ref):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)   # float64, values O(1)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)  # float64, values O(1)
     # a constant image has empty band-pass levels and itself as the residual
     flat = laplacian_pyramid(np.full((1, 1, 16, 16), 0.3), 2)
     assert np.abs(flat[0]).max() < 1e-15 and np.allclose(flat[1], 0.3)
@@ -127,8 +128,8 @@ def test_patch_descriptors_are_the_pyramid_windows_at_seeded_positions():
         for v in range(2):
             pos = patch_positions("chair/3", v, lev, masks[lev][v], 20)
             for j, (y, x) in enumerate(pos):
-                assert masks[lev][v][y:y + PATCH, x:x + PATCH].any()      # never a background-only window
-                want = ref[lev][v, :, y:y + PATCH, x:x + PATCH].reshape(-1)
+                assert masks[lev][v][y : y + PATCH, x : x + PATCH].any()  # never a background-only window
+                want = ref[lev][v, :, y : y + PATCH, x : x + PATCH].reshape(-1)
                 np.testing.assert_allclose(descs[lev][v * 20 + j], want, rtol=0, atol=1e-6)  # float32 storage
 
 
@@ -196,12 +197,12 @@ def test_swd_properties():
     real = _set([1, 2, 3, 4])
     same = swd(real, real, projections=32)
     assert same.mean == 0.0 and all(v == 0.0 for v in same.per_level)
-    other = swd(real, _set([5, 6, 7, 8]), projections=32)          # an independent draw of the same family
+    other = swd(real, _set([5, 6, 7, 8]), projections=32)  # an independent draw of the same family
     blur = [swd(real, _set([1, 2, 3, 4], blur=b), projections=32) for b in (0.7, 1.5)]
     shift = [swd(real, _set([1, 2, 3, 4], render={"shift": (c, -c, 0.0)}), projections=32) for c in (0.1, 0.2)]
     assert 0 < blur[0].mean < blur[1].mean and 0 < shift[0].mean < shift[1].mean
-    assert blur[1].per_level[0] > 3 * other.per_level[0]      # blur shows in the finest band
-    assert shift[1].per_level[-1] > other.per_level[-1]       # a colour shift in the low-pass residual
+    assert blur[1].per_level[0] > 3 * other.per_level[0]  # blur shows in the finest band
+    assert shift[1].per_level[-1] > other.per_level[-1]  # a colour shift in the low-pass residual
     assert shift[1].per_level[0] < 0.2 * shift[1].per_level[-1]
     # determinism and independence of listing order
     a = swd(real, _set([5, 6]), projections=32, seed=3)
@@ -226,7 +227,7 @@ def test_sign_flip_swd():
     good = {k: v for k, v in good.items()}
     t = sign_flip_swd(real, bad, good, n_perm=64, projections=16)
     assert t.exact and len(t.null) == 16
-    assert t.null[0] == t.value and t.null[-1] == pytest.approx(-t.value, abs=1e-12)   # all swapped: negated
+    assert t.null[0] == t.value and t.null[-1] == pytest.approx(-t.value, abs=1e-12)  # all swapped: negated
     assert t.value > 0 and t.p_worse() == pytest.approx(1 / 16)
     same = sign_flip_swd(real, good, good, n_perm=64, projections=16)
     assert same.value == 0.0 and np.all(same.null == 0.0)

@@ -1,10 +1,11 @@
 """Texture Fields baseline: shapes of the networks, ELBO terms, overfitting, checkpoints, sampling."""
-import io
 
 import numpy as np
 import pytest
 import torch
 
+from baselines.texels import texels_to_atlas
+from baselines.texture_fields import TextureFieldsConfig, TextureFieldsNet, kl_standard_normal
 from method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
@@ -17,9 +18,6 @@ from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import apply_overrides
 from pointuv.methods.registry import UnknownMethodError, get_method
 from pointuv.train.checkpoint import CheckpointError, load_stage_model
-
-from baselines.texels import texels_to_atlas
-from baselines.texture_fields import TextureFieldsConfig, TextureFieldsNet, kl_standard_normal
 
 SMALL = {"c_dim": 32, "z_dim": 16, "hidden_size": 32, "encoder_hidden": 32, "query_points": 128}
 
@@ -56,11 +54,18 @@ def tiny_shape(shape_id="cube", r=24, k=64, seed=0):
     pick = valid[farthest_point_sample(torch.from_numpy(coord[valid]), k).numpy()]
     return PreparedShape(
         shape_id=shape_id,
-        coord=coord.reshape(r, r, 3), normal=normal.reshape(r, r, 3), mask=mask.reshape(r, r),
+        coord=coord.reshape(r, r, 3),
+        normal=normal.reshape(r, r, 3),
+        mask=mask.reshape(r, r),
         texture=texture.reshape(r, r, 3),
-        points=coord[pick], point_normals=normal[pick], point_colors=texture[pick],
+        points=coord[pick],
+        point_normals=normal[pick],
+        point_colors=texture[pick],
         point_texels=np.stack([pick // r, pick % r], 1).astype(np.int64),
-        vertices=verts, faces=faces.astype(np.int64), uv=uv.astype(np.float32), category="toy",
+        vertices=verts,
+        faces=faces.astype(np.int64),
+        uv=uv.astype(np.float32),
+        category="toy",
     )
 
 
@@ -75,8 +80,14 @@ def dataset(tmp_path_factory):
 
 
 def make_method(train=None, **options):
-    overrides = {"train.batch_size": 2, "train.log_every": 1, "train.checkpoint_every": 5, "train.ema_decay": 0.9,
-                 "train.cosine_cycle_steps": 1000, **{f"train.{k}": v for k, v in (train or {}).items()}}
+    overrides = {
+        "train.batch_size": 2,
+        "train.log_every": 1,
+        "train.checkpoint_every": 5,
+        "train.ema_decay": 0.9,
+        "train.cosine_cycle_steps": 1000,
+        **{f"train.{k}": v for k, v in (train or {}).items()},
+    }
     cfg = apply_overrides(Config(methods={"texture-fields": {**SMALL, **options}}), overrides)
     return get_method("texture-fields", cfg)
 
@@ -190,7 +201,6 @@ def test_sample_errors(shapes):
 
 
 def test_texels_to_atlas_writes_valid_texels_and_dilates_like_gt():
-    from pointuv.data.transfer import dilate
 
     mask = np.zeros((6, 6), bool)
     mask[1:3, 1:3] = True
@@ -215,17 +225,38 @@ def test_cli_train_sample_and_bad_input(dataset, tmp_path, capsys):
     run, out = tmp_path / "run", tmp_path / "samples"
     assert main(["train", *common, "--out", str(run), "--steps", "2", "--quiet"]) == 0
     sid = dataset.ids("test")[0]
-    assert main(["sample", *common, "--checkpoint", str(run), "--out", str(out), "--ids", sid, "--samples", "2", "--quiet"]) == 0
+    assert (
+        main(
+            ["sample", *common, "--checkpoint", str(run), "--out", str(out), "--ids", sid, "--samples", "2", "--quiet"]
+        )
+        == 0
+    )
     for k in range(2):
         img, _ = load_rgb(out / sid / f"{k}.png")
         assert img.shape == (12, 12, 3)
     capsys.readouterr()
-    assert main(["sample", *common, "--checkpoint", str(run), "--out", str(out), "--ids", "no_such_shape", "--quiet"]) == 2
+    assert (
+        main(["sample", *common, "--checkpoint", str(run), "--out", str(out), "--ids", "no_such_shape", "--quiet"]) == 2
+    )
     assert "no prepared shape(s) 'no_such_shape'" in capsys.readouterr().err
     assert main(["sample", *common, "--checkpoint", str(run), "--out", str(out), "--t-c", "0.4", "--quiet"]) == 2
     assert "method 'texture-fields' has no sampling knob --t-c" in capsys.readouterr().err
     # The checkpoint of another config (z_dim 16 -> 8) is refused, naming what differs.
     ckpt = run / make_method().stage_key("field") / "checkpoint.pt"
-    assert main(["sample", *common, "--set", "methods.texture-fields.z_dim=8", "--checkpoint", str(ckpt),
-                 "--out", str(out), "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "sample",
+                *common,
+                "--set",
+                "methods.texture-fields.z_dim=8",
+                "--checkpoint",
+                str(ckpt),
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "another config" in capsys.readouterr().err

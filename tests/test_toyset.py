@@ -1,18 +1,27 @@
 """The procedural toy set: deterministic per (seed, category, index), biased palette, solid
 texture baked so that it survives the real preparation path."""
+
 import json
 
 import numpy as np
 import pytest
 
 from pointuv.cli import main
-from pointuv.config import ToysetConfig, load_config
+from pointuv.config import ToysetConfig
 from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.mesh import load_mesh
-from pointuv.data.prepare import prepare
 from pointuv.data.shape import PreparedDataset
 from pointuv.data.toyset import (
-    PALETTE, RARE_COLORS, SCHEMES, Appearance, bake_texture, generate_toy, generate_toyset, random_appearance, solid_color, write_toy,
+    PALETTE,
+    RARE_COLORS,
+    SCHEMES,
+    Appearance,
+    bake_texture,
+    generate_toy,
+    generate_toyset,
+    random_appearance,
+    solid_color,
+    write_toy,
 )
 from pointuv.data.transfer import direct_transfer
 
@@ -26,12 +35,20 @@ def test_toys_are_a_pure_function_of_seed_category_index():
     for cat in ("chair", "table", "bench"):
         t = generate_toy(cat, 0, seed=0)
         ext = t.mesh.bounds[1] - t.mesh.bounds[0]
-        assert t.mesh.bounds[0][1] >= -1e-9 and ext.max() > 0.3     # stands on the floor, sized like furniture
+        assert t.mesh.bounds[0][1] >= -1e-9 and ext.max() > 0.3  # stands on the floor, sized like furniture
 
 
 def test_file_contents_do_not_depend_on_the_category_order(tmp_path):
-    m1 = generate_toyset(ToysetConfig(categories=["chair", "table"], shapes_per_category=2, texture_resolution=64), tmp_path / "a", progress=False)
-    m2 = generate_toyset(ToysetConfig(categories=["table", "chair"], shapes_per_category=2, texture_resolution=64), tmp_path / "b", progress=False)
+    m1 = generate_toyset(
+        ToysetConfig(categories=["chair", "table"], shapes_per_category=2, texture_resolution=64),
+        tmp_path / "a",
+        progress=False,
+    )
+    m2 = generate_toyset(
+        ToysetConfig(categories=["table", "chair"], shapes_per_category=2, texture_resolution=64),
+        tmp_path / "b",
+        progress=False,
+    )
     assert {k: v["files"] for k, v in m1["shapes"].items()} == {k: v["files"] for k, v in m2["shapes"].items()}
     assert json.loads((tmp_path / "a" / "toyset.json").read_text())["shapes"].keys() == m1["shapes"].keys()
 
@@ -59,7 +76,7 @@ def test_style_and_scheme_frequencies_follow_the_documented_tables():
         count = sum(t.scheme == name for t in toys)
         assert _within_binomial(count, n, p), (name, count / n, p)
     rare = sum(t.style in RARE_COLORS for t in toys) / n
-    assert 0.06 < rare < 0.2                                  # rare styles exist, but are rare
+    assert 0.06 < rare < 0.2  # rare styles exist, but are rare
     assert sum(PALETTE[c][1] for c in ("white", "wood", "magenta")) == pytest.approx(0.74)
     # the style is the surfaces' colour; every other group differs from it
     for t in toys[:100]:
@@ -97,7 +114,7 @@ def test_a_part_keeps_its_colour_across_its_uv_charts():
             sel = chart_of_texel == c
             rows, cols = raster.texel[sel, 0], raster.texel[sel, 1]
             np.testing.assert_allclose(base[rows, cols], np.broadcast_to(app.color, (sel.sum(), 3)), atol=1e-6)
-            if sel.sum() >= 400:                     # enough texels to average many detail periods
+            if sel.sum() >= 400:  # enough texels to average many detail periods
                 assert np.abs(full[rows, cols].mean(0) - np.asarray(app.color)).max() < 0.06, (part, c)
     assert multi_chart_parts >= 3 and n_charts > len(toy.parts)
 
@@ -164,10 +181,27 @@ def test_patterned_toy_transfer_follows_the_solid_texture(tmp_path):
 
 
 def test_toyset_cli_generates_and_prepares(tmp_path, capsys):
-    code = main(["toyset", "--out", str(tmp_path / "m"), "--prepare-out", str(tmp_path / "p"),
-                 "--set", "toyset.shapes_per_category=2", "--set", "toyset.texture_resolution=64",
-                 "--set", "data.resolution=64", "--set", "data.num_points=32", "--set", "data.style_clusters=2",
-                 "--workers", "1"])
+    code = main(
+        [
+            "toyset",
+            "--out",
+            str(tmp_path / "m"),
+            "--prepare-out",
+            str(tmp_path / "p"),
+            "--set",
+            "toyset.shapes_per_category=2",
+            "--set",
+            "toyset.texture_resolution=64",
+            "--set",
+            "data.resolution=64",
+            "--set",
+            "data.num_points=32",
+            "--set",
+            "data.style_clusters=2",
+            "--workers",
+            "1",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0, out
     ds = PreparedDataset(tmp_path / "p")

@@ -1,4 +1,5 @@
 """Training loop: data order, per-sample seeding, lr schedule, EMA, logging, exact resume, errors."""
+
 import json
 import math
 
@@ -6,12 +7,12 @@ import pytest
 import torch
 
 from method_checks import TinyMethod, check_overfits, check_resume_exact, tiny_method, write_synthetic_dataset
+from pointuv.seeds import derive_seed, texture_seed
 from pointuv.train import distributed
 from pointuv.train.checkpoint import load_checkpoint
 from pointuv.train.ema import EMA
 from pointuv.train.loop import BatchPlan, TrainingError, read_log, sample_generators, train_stage
 from pointuv.train.lr import CyclicCosineLR, cyclic_cosine_lr
-from pointuv.seeds import derive_seed, texture_seed
 
 
 @pytest.fixture(scope="module")
@@ -28,14 +29,16 @@ def test_cyclic_cosine_golden_values():
     assert lr(50) == pytest.approx(1e-4)
     assert lr(25) == pytest.approx(1e-4 * (1 + math.cos(math.pi / 4)))
     assert lr(99) == pytest.approx(1e-4 * (1 + math.cos(math.pi * 0.99)))
-    assert lr(100) == pytest.approx(2e-4)      # warm restart
+    assert lr(100) == pytest.approx(2e-4)  # warm restart
     assert lr(175) == pytest.approx(lr(75))
     assert cyclic_cosine_lr(50, 1.0, 0.2, 100) == pytest.approx(0.6)
 
 
 def test_warmup_then_cycles():
     vals = [cyclic_cosine_lr(s, 1.0, 0.0, 4, warmup_steps=2) for s in range(8)]
-    assert vals == pytest.approx([0.5, 1.0, 1.0, 0.5 * (1 + math.cos(math.pi / 4)), 0.5, 0.5 * (1 + math.cos(3 * math.pi / 4)), 1.0, vals[3]])
+    assert vals == pytest.approx(
+        [0.5, 1.0, 1.0, 0.5 * (1 + math.cos(math.pi / 4)), 0.5, 0.5 * (1 + math.cos(3 * math.pi / 4)), 1.0, vals[3]]
+    )
 
 
 def test_scheduler_is_stepped_and_matches_the_formula():
@@ -108,7 +111,7 @@ def test_sample_generators_depend_on_global_index_only():
 
 def test_seed_derivation_is_stable():
     assert derive_seed(1, 2, 3) == derive_seed(1, 2, 3) != derive_seed(1, 2, 4)
-    assert 0 <= derive_seed(7) < 2 ** 63
+    assert 0 <= derive_seed(7) < 2**63
     assert texture_seed(0, "chair/a", 1) != texture_seed(0, "chair/a", 0)
     with pytest.raises(ValueError, match="non-negative"):
         derive_seed(-1)
@@ -223,6 +226,12 @@ def test_resuming_on_other_shapes_is_refused(synth, tmp_path):
     m = tiny_method()
     train_stage(m, "main", synth, tmp_path / "run", steps=2, progress=False)
     other = write_synthetic_dataset(tmp_path / "other", num_shapes=3, num_test=1)
-    with pytest.raises(ValueError, match=r"trained on other shapes \(4 in split 'train' of .*\) than .*other split 'train' \(2 shapes\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"trained on other shapes \(4 in split 'train' of .*\) than .*other split 'train' \(2 shapes\)",
+    ):
         train_stage(m, "main", other, tmp_path / "run", steps=4, progress=False)
-    assert load_checkpoint(train_stage(m, "main", other, tmp_path / "run", steps=2, resume=False, progress=False))["step"] == 2
+    assert (
+        load_checkpoint(train_stage(m, "main", other, tmp_path / "run", steps=2, resume=False, progress=False))["step"]
+        == 2
+    )

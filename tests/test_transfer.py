@@ -1,5 +1,6 @@
 """GT texture transfer: exact direct transfer of known colour functions, back-projection agreement,
 dilation."""
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -50,7 +51,9 @@ def test_material_colour_when_there_is_no_texture(tmp_path):
     write_mtl(tmp_path / "k.mtl", {"teal": {"Kd": (0.1, 0.6, 0.5)}})
     source = load_mesh(write_obj(tmp_path / "k.obj", v, f, mtl="k.mtl", material="teal"))
     _, raster, _ = _prepare(source)
-    np.testing.assert_allclose(direct_transfer(source, raster), np.tile([0.1, 0.6, 0.5], (len(raster.face), 1)), atol=1e-6)
+    np.testing.assert_allclose(
+        direct_transfer(source, raster), np.tile([0.1, 0.6, 0.5], (len(raster.face), 1)), atol=1e-6
+    )
 
 
 def test_multiple_materials_each_keep_their_appearance(tmp_path):
@@ -80,8 +83,8 @@ def test_backprojection_agrees_with_direct_on_visible_texels(tmp_path):
     direct = direct_transfer(source, raster)
     xyz, rgb = backproject_point_cloud(source, views=16, resolution=128)
     bp = knn_interpolate_np(rgb, xyz, pts, 3)
-    visible = cKDTree(xyz).query(pts)[0] < 0.01       # ~ one pixel footprint at 128 px
-    assert visible.mean() > 0.9                        # a convex box is seen almost everywhere
+    visible = cKDTree(xyz).query(pts)[0] < 0.01  # ~ one pixel footprint at 128 px
+    assert visible.mean() > 0.9  # a convex box is seen almost everywhere
     err = np.abs(bp - direct).max(axis=1)[visible]
     # expected: colour gradient (0.8 / unit) x neighbour spacing (~0.016) + 8-bit rounding + mip blur
     assert np.median(err) < 0.01 and np.percentile(err, 95) < 0.02, (np.median(err), np.percentile(err, 95))

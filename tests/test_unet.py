@@ -1,11 +1,11 @@
 """The fine-stage U-Net: paper-config layout and size, toy forward, conditioning inputs, errors."""
+
 import dataclasses
 import math
 
 import pytest
 import torch
 from torch import nn
-from tolerances import assert_float_close, layer_stats
 
 from pointuv.config import FineConfig, load_config
 from pointuv.models.unet import (
@@ -19,6 +19,7 @@ from pointuv.models.unet import (
     group_norm,
     timestep_embedding,
 )
+from tolerances import assert_float_close, layer_stats
 
 TOY = load_config("configs/toy.yaml").fine
 
@@ -49,7 +50,7 @@ def test_paper_config_parameter_count_and_input_channels(paper_model):
     # PointNet-style shape encoder to 32 channels).
     assert count_parameters(paper_model) == 53_254_435
     assert count_parameters(paper_model.shape_encoder) == 54_176
-    assert paper_model.unet.input_conv.in_channels == 41          # 3 + 32 + 3 + 3
+    assert paper_model.unet.input_conv.in_channels == 41  # 3 + 32 + 3 + 3
     assert paper_model.unet.input_conv.out_channels == 32
     assert paper_model.unet.out[-1].out_channels == 3
 
@@ -64,9 +65,21 @@ def test_paper_config_layout(paper_model):
     # Attention only at the lowest level (encoder, middle, decoder), dropout 0.2 only there.
     attn = [s for s in list(unet.encoder) + list(unet.middle) + dec if s.attn is not None]
     assert len(attn) == 4 + 1 + 5 and all(s.attn.qkv.in_channels == 384 for s in attn)
-    drops = {m.p for s in enc + dec if s.res.in_layers[-1].out_channels != 384 for m in s.modules() if isinstance(m, nn.Dropout)}
+    drops = {
+        m.p
+        for s in enc + dec
+        if s.res.in_layers[-1].out_channels != 384
+        for m in s.modules()
+        if isinstance(m, nn.Dropout)
+    }
     assert drops == {0.0}
-    low = [m.p for s in enc + list(unet.middle) + dec if s.res.in_layers[-1].out_channels == 384 for m in s.modules() if isinstance(m, nn.Dropout)]
+    low = [
+        m.p
+        for s in enc + list(unet.middle) + dec
+        if s.res.in_layers[-1].out_channels == 384
+        for m in s.modules()
+        if isinstance(m, nn.Dropout)
+    ]
     assert low == [0.2] * (4 + 2 + 5)
     # GroupNorm(16) everywhere, as the authors' nn.py (with 32 their weights compute another function).
     assert {m.num_groups for m in paper_model.modules() if isinstance(m, nn.GroupNorm)} == {16}
@@ -90,7 +103,7 @@ def test_toy_forward_shapes_and_zero_init_output():
     t = torch.tensor([0, 1023])
     y = model(x, t, shape_map, coarse, smooth)
     assert y.shape == (2, 3, 32, 32) and y.dtype == torch.float32
-    assert torch.count_nonzero(y) == 0             # zero-initialised last conv (guided diffusion)
+    assert torch.count_nonzero(y) == 0  # zero-initialised last conv (guided diffusion)
     _randomise(model)
     y = model(x, t, shape_map, coarse, smooth)
     assert y.abs().mean() > 1e-3 and torch.isfinite(y).all()
@@ -120,7 +133,7 @@ def test_batch_elements_are_independent_in_eval():
     t = torch.tensor([5, 300, 900])
     full = model(x, t, shape_map, coarse, smooth)
     one = model(x[1:2], t[1:2], shape_map[1:2], coarse[1:2], smooth[1:2])
-    fan_in, layers = layer_stats(model)       # GroupNorm reduces over up to 32 x 32 texels a channel
+    fan_in, layers = layer_stats(model)  # GroupNorm reduces over up to 32 x 32 texels a channel
     assert_float_close(one, full[1:2], terms=max(fan_in, 32 * 32), depth=layers, what="batch element")
 
 
@@ -200,7 +213,9 @@ def test_external_condition_hook():
     x, shape_map, coarse, smooth = _inputs(r=32)
     t = torch.tensor([1, 2])
     c = torch.randn(2, 12)
-    assert (model(x, t, shape_map, coarse, smooth, c) - model(x, t, shape_map, coarse, smooth, c * 0)).abs().max() > 1e-4
+    assert (
+        model(x, t, shape_map, coarse, smooth, c) - model(x, t, shape_map, coarse, smooth, c * 0)
+    ).abs().max() > 1e-4
     with pytest.raises(ValueError, match="cond_dim=12"):
         model(x, t, shape_map, coarse, smooth)
     plain = build_fine_unet(TOY)

@@ -1,4 +1,5 @@
 """2D UV diffusion baseline: the fine stage without coarse / smooth conditions, through the loop."""
+
 import pytest
 import torch
 
@@ -56,8 +57,9 @@ def test_trains_with_mse_and_render_terms(trained):
 
 
 def test_overfits_one_shape(toy_prepared, tiny_cfg, tmp_path):
-    cfg = apply_overrides(tiny_cfg, {"train.lr": 3e-3, "train.batch_size": 2, "fine.render_loss_weight": 0.0,
-                                     "fine.dropout": 0.0})
+    cfg = apply_overrides(
+        tiny_cfg, {"train.lr": 3e-3, "train.batch_size": 2, "fine.render_loss_weight": 0.0, "fine.dropout": 0.0}
+    )
     before, after = check_overfits(get_method("uv-diffusion", cfg), "fine", toy_prepared[0], tmp_path, steps=120)
     print(f"uv-diffusion overfit: loss {before:.4g} -> {after:.4g}")
 
@@ -68,7 +70,9 @@ def test_checkpoint_round_trip_and_refusals(toy_prepared, tiny_cfg, trained, tmp
     run, _ = trained
     path = run / m.stage_key("fine") / "checkpoint.pt"
     # Point-UV's fine stage is another method's network, even at the same fine config.
-    with pytest.raises(CheckpointError, match="holds stage 'fine' of method 'uv-diffusion'.*class UVDiffusion.*class PointUV"):
+    with pytest.raises(
+        CheckpointError, match="holds stage 'fine' of method 'uv-diffusion'.*class UVDiffusion.*class PointUV"
+    ):
         load_stage_model(get_method("pointuv", tiny_cfg), "fine", path, strict_config=False)
     with pytest.raises(CheckpointError, match="another config.*fine.dropout"):
         load_stage_model(get_method("uv-diffusion", apply_overrides(tiny_cfg, {"fine.dropout": 0.0})), "fine", path)

@@ -32,6 +32,7 @@ stays at least 10x above the largest error seen (tests/numeric_margins.py). With
 `POINTUV_NUMERIC_LOG=FILE` set, every comparison appends one JSON line to FILE (test, what, max
 error, tolerance) for that check.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,7 +43,7 @@ import numpy as np
 import torch
 
 DEFAULT_SAFETY = 8.0
-EPS32 = float(np.finfo(np.float32).eps)     # 2**-23
+EPS32 = float(np.finfo(np.float32).eps)  # 2**-23
 
 
 def _as_float64(x) -> np.ndarray:
@@ -69,7 +70,7 @@ def layer_stats(net: torch.nn.Module) -> tuple[int, int]:
     counts as one stage (a normalisation divides by a reduced statistic)."""
     fan_in, n = 1, 0
     for m in net.modules():
-        w = dict(m.named_parameters(recurse=False)).get("weight")   # also in TorchScript modules
+        w = dict(m.named_parameters(recurse=False)).get("weight")  # also in TorchScript modules
         if w is not None and w.dim() >= 2:
             fan_in, n = max(fan_in, w[0].numel()), n + 1
         elif getattr(m, "original_name", type(m).__name__) in _NORM_LAYERS:
@@ -77,8 +78,14 @@ def layer_stats(net: torch.nn.Module) -> tuple[int, int]:
     return fan_in, max(n, 1)
 
 
-def float_tolerance(reference, terms: int, depth: int = 1, safety: float = DEFAULT_SAFETY, eps: float | None = None,
-                    scale: float | None = None) -> float:
+def float_tolerance(
+    reference,
+    terms: int,
+    depth: int = 1,
+    safety: float = DEFAULT_SAFETY,
+    eps: float | None = None,
+    scale: float | None = None,
+) -> float:
     """Absolute tolerance for `reference` (tensor or array, any shape) computed in another order.
 
     terms: products summed into one output element by the widest reduction (>= 1); depth: chained
@@ -93,25 +100,38 @@ def float_tolerance(reference, terms: int, depth: int = 1, safety: float = DEFAU
     return safety * (eps if eps is not None else _eps(reference)) * math.sqrt(terms * depth) * scale
 
 
-def assert_float_close(actual, reference, *, terms: int, depth: int = 1, safety: float = DEFAULT_SAFETY,
-                       eps: float | None = None, scale: float | None = None, what: str = "") -> float:
+def assert_float_close(
+    actual,
+    reference,
+    *,
+    terms: int,
+    depth: int = 1,
+    safety: float = DEFAULT_SAFETY,
+    eps: float | None = None,
+    scale: float | None = None,
+    what: str = "",
+) -> float:
     """Assert `max|actual - reference| <= float_tolerance(reference, terms, depth, safety, eps)`.
 
     Both of one shape (tensors or arrays); `reference` gives the scale and, unless `eps` is given, the
     rounding allowed for: by default the coarser of the two dtypes' (pass `eps=EPS32` when both were
-    cast to float64 after a float32 computation). Returns the largest error, after logging it (see the module docstring)."""
+    cast to float64 after a float32 computation). Returns the largest error, after logging it (see the
+    module docstring)."""
     a, r = _as_float64(actual), _as_float64(reference)
     if a.shape != r.shape:
         raise AssertionError(f"{what}: shapes differ, {a.shape} vs {r.shape}")
     err = float(np.abs(a - r).max(initial=0.0))
-    tol = float_tolerance(reference, terms, depth, safety, eps if eps is not None else max(_eps(actual), _eps(reference)), scale)
+    tol = float_tolerance(
+        reference, terms, depth, safety, eps if eps is not None else max(_eps(actual), _eps(reference)), scale
+    )
     log = os.environ.get("POINTUV_NUMERIC_LOG")
     if log:
         test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0]
         with open(log, "a") as fh:
             fh.write(json.dumps({"test": test, "what": what, "err": err, "tol": tol}) + "\n")
     assert np.isfinite(a).all() and err <= tol, (
-        f"{what}: max |diff| {err:.3g} > {tol:.3g} (= {safety:g} eps x sqrt({terms} terms x depth {depth}) x scale)")
+        f"{what}: max |diff| {err:.3g} > {tol:.3g} (= {safety:g} eps x sqrt({terms} terms x depth {depth}) x scale)"
+    )
     return err
 
 

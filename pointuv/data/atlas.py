@@ -15,6 +15,7 @@ parts and faithful to the mesh as authored; `normals="smooth"` interpolates per-
 smoothed across edges sharper than `crease_angle` only (see `mesh.corner_normals`). Both give a
 cube's exact face normals. Orientation follows the source winding.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -193,9 +194,9 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         `Raster` with the covered texels.
     """
     r = int(resolution)
-    p = np.asarray(uv, np.float64)[faces]                         # (F, 3, 2)
-    px = p[..., 0] * r                                            # texel-space x (columns)
-    py = (1.0 - p[..., 1]) * r                                    # texel-space y (rows, down)
+    p = np.asarray(uv, np.float64)[faces]  # (F, 3, 2)
+    px = p[..., 0] * r  # texel-space x (columns)
+    py = (1.0 - p[..., 1]) * r  # texel-space y (rows, down)
     j0 = np.clip(np.ceil(px.min(1) - 0.5), 0, r - 1).astype(np.int64)
     j1 = np.clip(np.floor(px.max(1) - 0.5), 0, r - 1).astype(np.int64)
     i0 = np.clip(np.ceil(py.min(1) - 0.5), 0, r - 1).astype(np.int64)
@@ -240,7 +241,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     face = np.concatenate(face_all)
     bary = np.concatenate(bary_all)
     depth = np.concatenate(depth_all)
-    order = np.lexsort((face, -depth, lin))                        # per texel: deepest, then lowest face
+    order = np.lexsort((face, -depth, lin))  # per texel: deepest, then lowest face
     lin, face, bary = lin[order], face[order], bary[order]
     first = np.ones(len(lin), bool)
     first[1:] = lin[1:] != lin[:-1]
@@ -253,7 +254,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
 
 def texel_points(atlas: Atlas, raster: Raster) -> np.ndarray:
     """(M, 3) float64 surface point at each covered texel centre."""
-    tri = atlas.vertices[atlas.faces[raster.face]]                 # (M, 3, 3)
+    tri = atlas.vertices[atlas.faces[raster.face]]  # (M, 3, 3)
     return np.einsum("mk,mkc->mc", raster.bary, tri)
 
 
@@ -277,7 +278,12 @@ def texel_normals(
 
 
 def surface_maps(
-    vertices: np.ndarray, faces: np.ndarray, atlas: Atlas, raster: Raster, normals: str = "face", crease_angle: float = 30.0
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    atlas: Atlas,
+    raster: Raster,
+    normals: str = "face",
+    crease_angle: float = 30.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The shape maps of the paper: coordinate map, normal map and mask.
 

@@ -40,7 +40,8 @@ text embeddings; `pointuv-text` / `pointuv-image` name such a shape when they ne
 machinery (manifest, resume, worker pool, atomic staging) is `pointuv.data.prepare`'s.
 (Over 500 lines: every reader of the release is here, beside the table of what it reads, so
 their loader's rules live in one place.)
-"""
+"""  # noqa: E501 (the table rows above cannot be wrapped)
+
 from __future__ import annotations
 
 import json
@@ -52,23 +53,34 @@ from pathlib import Path
 
 import numpy as np
 
-from pointuv.config import DataConfig, config_hash as _hash
+from pointuv.config import DataConfig
+from pointuv.config import config_hash as _hash
 from pointuv.data.companions import source_hash
+from pointuv.data.shape import (
+    CLIP_DIM,
+    CLIP_FILES,
+    COARSE_RELEASE_FILE,
+    META_FILE,
+    NORMALISATION_NONE,
+    SHAPE_RELEASE_FILE,
+    STYLE_FILE,
+    TEXTURE_HOM_FILE,
+)
 from pointuv.data.shape_folder import swap_in, write_shape_dir
 from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.sources import PrepareError, SourceItem
-from pointuv.data.shape import (
-    CLIP_DIM, CLIP_FILES, COARSE_RELEASE_FILE, META_FILE, NORMALISATION_NONE, SHAPE_RELEASE_FILE, STYLE_FILE,
-    TEXTURE_HOM_FILE,
-)
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_path, atomic_save_npz, atomic_write_json, load_rgb, save_png
 
-READER_VERSION = 2                            # 2: shape_release.npz, coarse_release.png, their loader's tolerance
-MASK_THRESHOLD = 128                          # their masks are 0 / 255; anything resampled is cut at half
+READER_VERSION = 2  # 2: shape_release.npz, coarse_release.png, their loader's tolerance
+MASK_THRESHOLD = 128  # their masks are 0 / 255; anything resampled is cut at half
 MODEL_DIR, COARSE_DIR, SPLIT_DIR = "uv_model_512", "coarse_model", "final_split_files"
 OBJ, TEXTURE, TEXTURE_HOM, MASK, POSITION = (
-    "uv_texture_512.obj", "uv_texture_512.png", "uv_texture_hom_512.png", "uv_mask_512.png", "uv_position_512.npz",
+    "uv_texture_512.obj",
+    "uv_texture_512.png",
+    "uv_texture_hom_512.png",
+    "uv_mask_512.png",
+    "uv_position_512.npz",
 )
 POINTS_DIR, STYLE_DIR, COARSE_PNG_DIR = "save_4096", "pca_json", "save_fpsuv_4096"
 SPLITS, EXTRA_SPLITS = ("train", "test"), ("train_text", "test_text")
@@ -92,15 +104,23 @@ class ReleaseFiles:
     mask: Path
     position: Path
     points: Path
-    style: Path | None                         # training shapes only
-    clip: dict = field(default_factory=dict)   # kind -> Path
-    coarse_png: Path | None = None             # their released coarse map (optional)
+    style: Path | None  # training shapes only
+    clip: dict = field(default_factory=dict)  # kind -> Path
+    coarse_png: Path | None = None  # their released coarse map (optional)
 
     def all(self) -> tuple[Path, ...]:
         rest = [self.style] if self.style is not None else []
         rest += [self.coarse_png] if self.coarse_png is not None else []
-        return (self.obj, self.texture, self.texture_hom, self.mask, self.position, self.points, *rest,
-                *(self.clip[k] for k in sorted(self.clip)))
+        return (
+            self.obj,
+            self.texture,
+            self.texture_hom,
+            self.mask,
+            self.position,
+            self.points,
+            *rest,
+            *(self.clip[k] for k in sorted(self.clip)),
+        )
 
 
 @dataclass(frozen=True)
@@ -109,14 +129,18 @@ class ReleaseItem(SourceItem):
 
     split: str = ""
     release: ReleaseFiles | None = None
-    listed_in: tuple = ()                      # the `*_text.lst` lists that name the shape
+    listed_in: tuple = ()  # the `*_text.lst` lists that name the shape
 
 
 def release_files(root: Path, synset: str, model_id: str, split: str) -> ReleaseFiles:
     d = root / MODEL_DIR / synset / model_id
     c = root / COARSE_DIR / synset
     return ReleaseFiles(
-        obj=d / OBJ, texture=d / TEXTURE, texture_hom=d / TEXTURE_HOM, mask=d / MASK, position=d / POSITION,
+        obj=d / OBJ,
+        texture=d / TEXTURE,
+        texture_hom=d / TEXTURE_HOM,
+        mask=d / MASK,
+        position=d / POSITION,
         points=c / POINTS_DIR / f"{model_id}.npz",
         style=c / STYLE_DIR / f"{model_id}.json" if split == "train" else None,
         clip={k: root / sub / synset / f"{model_id}.pt" for k, sub in CLIP_DIRS.items()},
@@ -176,7 +200,9 @@ def discover(root: str | Path, category: str | None) -> Release:
     if category in (None, "", "all"):
         cats = {c: s for c, s in SYNSETS.items() if (root / MODEL_DIR / s).is_dir()}
         if not cats:
-            raise AuthorsError(f"{root / MODEL_DIR}: no synset folder of {', '.join(SYNSETS)} ({', '.join(SYNSETS.values())})")
+            raise AuthorsError(
+                f"{root / MODEL_DIR}: no synset folder of {', '.join(SYNSETS)} ({', '.join(SYNSETS.values())})"
+            )
     elif category in SYNSETS:
         cats = {category: SYNSETS[category]}
     else:
@@ -218,8 +244,15 @@ def discover(root: str | Path, category: str | None) -> Release:
 
 def config_hash(data: DataConfig) -> str:
     """The settings a shape prepared by this reader depends on (the xatlas-path ones do not apply)."""
-    return _hash({"source": "authors", "reader_version": READER_VERSION, "mask_threshold": MASK_THRESHOLD,
-                  "normalisation": NORMALISATION_NONE, "style_clusters": data.style_clusters})
+    return _hash(
+        {
+            "source": "authors",
+            "reader_version": READER_VERSION,
+            "mask_threshold": MASK_THRESHOLD,
+            "normalisation": NORMALISATION_NONE,
+            "style_clusters": data.style_clusters,
+        }
+    )
 
 
 # --------------------------------------------------------------------------- readers
@@ -299,9 +332,14 @@ def read_clip(path: Path, warnings: list[str] | None = None) -> np.ndarray:
     elif t.ndim == 1 and t.shape[0] == CLIP_DIM:
         t = t[None]
         if warnings is not None:
-            warnings.append(f"{path}: a ({CLIP_DIM},) tensor, read as one embedding (1, {CLIP_DIM}) as their loader batches it")
+            warnings.append(
+                f"{path}: a ({CLIP_DIM},) tensor, read as one embedding (1, {CLIP_DIM}) as their loader batches it"
+            )
     if t.ndim != 2 or t.shape[1] != CLIP_DIM or t.shape[0] < 1 or not t.is_floating_point():
-        raise AuthorsError(f"{path}: CLIP embeddings have shape {tuple(t.shape)} ({t.dtype}), expected float (M, {CLIP_DIM}) or (M, 1, {CLIP_DIM})")
+        raise AuthorsError(
+            f"{path}: CLIP embeddings have shape {tuple(t.shape)} ({t.dtype}), "
+            f"expected float (M, {CLIP_DIM}) or (M, 1, {CLIP_DIM})"
+        )
     out = t.to(torch.float32).numpy()
     if not np.isfinite(out).all():
         raise AuthorsError(f"{path}: CLIP embeddings contain NaN or inf")
@@ -320,10 +358,12 @@ def read_style_label(path: Path, num_styles: int, warnings: list[str] | None = N
     label = doc.get("label") if isinstance(doc, dict) else None
     if isinstance(label, float) and np.isfinite(label) and 0 <= int(label) < num_styles:
         if warnings is not None:
-            warnings.append(f"{path}: style label {label!r} is a float; cast to {int(label)} as their loader's astype(int) does")
+            warnings.append(
+                f"{path}: style label {label!r} is a float; cast to {int(label)} as their loader's astype(int) does"
+            )
         label = int(label)
     if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < num_styles:
-        raise AuthorsError(f"{path}: expected {{\"label\": int in [0, {num_styles})}} (data.style_clusters), got {doc!r}")
+        raise AuthorsError(f'{path}: expected {{"label": int in [0, {num_styles})}} (data.style_clusters), got {doc!r}')
     return label
 
 
@@ -381,16 +421,20 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     raw_normal[~np.isfinite(raw_normal)] = 0.0
     off = ~mask & ~np.isfinite(raw_coord).all(axis=-1)
     if off.any():
-        warnings.append(f"{f.position}: {int(off.sum())} texels outside the mask have non-finite positions; 0 in the unmasked maps")
+        warnings.append(
+            f"{f.position}: {int(off.sum())} texels outside the mask have non-finite positions; 0 in the unmasked maps"
+        )
         raw_coord[~np.isfinite(raw_coord)] = 0.0
     bad = mask & ~np.isfinite(coord).all(axis=-1)
     if bad.any():
-        warnings.append(f"{f.position}: {int(bad.sum())} masked texels have non-finite positions; dropped from the mask")
+        warnings.append(
+            f"{f.position}: {int(bad.sum())} masked texels have non-finite positions; dropped from the mask"
+        )
         mask &= ~bad
     if not mask.any():
         raise AuthorsError(f"{f.mask}: no texel inside the mask")
     coord[~mask] = 0.0
-    normal[~np.isfinite(normal)] = 0.0                    # their loader's convention
+    normal[~np.isfinite(normal)] = 0.0  # their loader's convention
     normal[~mask] = 0.0
 
     z = _npz(f.points, ("points", "normal", "color"))
@@ -400,12 +444,14 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     if not (np.isfinite(xyz).all() and np.isfinite(pc).all()):
         raise AuthorsError(f"{f.points}: non-finite points or colours")
     bad_normal = ~np.isfinite(pn).all(axis=-1)
-    if bad_normal.any():                                   # their loader sets a NaN normal to 0
-        warnings.append(f"{f.points}: {int(bad_normal.sum())} points have a non-finite normal; set to 0 as their loader does")
+    if bad_normal.any():  # their loader sets a NaN normal to 0
+        warnings.append(
+            f"{f.points}: {int(bad_normal.sum())} points have a non-finite normal; set to 0 as their loader does"
+        )
         pn[~np.isfinite(pn)] = 0.0
     if pc.min() < 0.0 or pc.max() > 1.0:
         raise AuthorsError(f"{f.points}: color outside [0, 1] (range {pc.min():.3g}..{pc.max():.3g})")
-    valid = np.argwhere(mask)                              # row-major, as the texels of the xatlas path
+    valid = np.argwhere(mask)  # row-major, as the texels of the xatlas path
     dist, idx = cKDTree(coord[mask].astype(np.float64)).query(xyz.astype(np.float64), k=1)
 
     vertices, faces, uv = read_atlas(f.obj)
@@ -423,20 +469,38 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
                 extras[f"clip_{kind}"] = read_clip(f.clip[kind], warnings)
                 clip_counts[kind] = int(len(extras[f"clip_{kind}"]))
             except AuthorsError as e:
-                warnings.append(f"{e}; the shape prepares without {CLIP_FILES[kind]} (pointuv-{kind} names it if it needs it)")
+                warnings.append(
+                    f"{e}; the shape prepares without {CLIP_FILES[kind]} (pointuv-{kind} names it if it needs it)"
+                )
         elif f"{item.split}_text" in item.listed_in and kind == "text":
-            warnings.append(f"{f.clip[kind]}: missing, but the shape is listed in {item.split}_text.lst; "
-                            f"it prepares without {CLIP_FILES[kind]} (pointuv-text names it if it needs it)")
+            warnings.append(
+                f"{f.clip[kind]}: missing, but the shape is listed in {item.split}_text.lst; "
+                f"it prepares without {CLIP_FILES[kind]} (pointuv-text names it if it needs it)"
+            )
     arrays = dict(
-        coord=coord, normal=normal, mask=mask, texture=tex.astype(np.float32) / 255.0,
-        xyz=xyz, point_normal=pn, color=pc, texel=valid[idx].astype(np.int64),
-        vertices=vertices.astype(np.float32), faces=faces, uv=uv,
+        coord=coord,
+        normal=normal,
+        mask=mask,
+        texture=tex.astype(np.float32) / 255.0,
+        xyz=xyz,
+        point_normal=pn,
+        color=pc,
+        texel=valid[idx].astype(np.int64),
+        vertices=vertices.astype(np.float32),
+        faces=faces,
+        uv=uv,
     )
     info = dict(
-        resolution=r, num_points=k, split=item.split, valid_texels=int(mask.sum()), coverage=float(mask.mean()),
+        resolution=r,
+        num_points=k,
+        split=item.split,
+        valid_texels=int(mask.sum()),
+        coverage=float(mask.mean()),
         style_label=read_style_label(f.style, data.style_clusters, warnings) if f.style is not None else None,
         point_texel_distance_max=float(dist.max()),
-        frame=frame_record(vertices), clip=clip_counts, warnings=warnings,
+        frame=frame_record(vertices),
+        clip=clip_counts,
+        warnings=warnings,
     )
     return arrays, extras, info
 
@@ -444,8 +508,11 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
 def frame_record(vertices: np.ndarray) -> dict:
     """The manifest's frame of a mesh kept in its source frame."""
     v = np.asarray(vertices, np.float64)
-    return {"normalisation": NORMALISATION_NONE, "bbox": [v.min(0).tolist(), v.max(0).tolist()],
-            "statement": "vertices, coord and points are in the source file's own frame (not renormalised)"}
+    return {
+        "normalisation": NORMALISATION_NONE,
+        "bbox": [v.min(0).tolist(), v.max(0).tolist()],
+        "statement": "vertices, coord and points are in the source file's own frame (not renormalised)",
+    }
 
 
 def _write_extras(d: Path, extras: dict) -> None:
@@ -466,27 +533,42 @@ def prepare_shape(item: ReleaseItem, data: DataConfig, out: Path, src_hash: str 
     "failed" with a reason naming the file, and nothing is written for it.
     """
     out = Path(out)
-    entry = {"source": str(item.path), "category": item.category, "source_hash": src_hash, "config_hash": config_hash(data)}
+    entry = {
+        "source": str(item.path),
+        "category": item.category,
+        "source_hash": src_hash,
+        "config_hash": config_hash(data),
+    }
     t_start = time.perf_counter()
     try:
         if entry["source_hash"] is None:
             entry["source_hash"] = source_hash(item.path, item.files)
         arrays, extras, info = compute_shape(item, data)
         meta = {
-            "shape_id": item.shape_id, "category": item.category, "source": str(item.path), "reader": "authors",
-            "reader_version": READER_VERSION, "source_hash": entry["source_hash"], "config_hash": entry["config_hash"],
-            "num_faces": int(len(arrays["faces"])), "num_vertices": int(len(arrays["vertices"])),
-            "normalisation": {"center": [0.0, 0.0, 0.0], "scale": 1.0}, **info, "seconds": {"total": round(time.perf_counter() - t_start, 3)},
+            "shape_id": item.shape_id,
+            "category": item.category,
+            "source": str(item.path),
+            "reader": "authors",
+            "reader_version": READER_VERSION,
+            "source_hash": entry["source_hash"],
+            "config_hash": entry["config_hash"],
+            "num_faces": int(len(arrays["faces"])),
+            "num_vertices": int(len(arrays["vertices"])),
+            "normalisation": {"center": [0.0, 0.0, 0.0], "scale": 1.0},
+            **info,
+            "seconds": {"total": round(time.perf_counter() - t_start, 3)},
         }
         staging = out / ".staging" / uuid.uuid4().hex
-        _write_extras(staging, extras)                    # before meta.json, which marks the folder complete
+        _write_extras(staging, extras)  # before meta.json, which marks the folder complete
         write_shape_dir(staging, arrays, meta)
         swap_in(staging, out / item.shape_id, out)
         entry.update(status="prepared", reason="", warnings=info["warnings"], frame=info["frame"])
     except (AuthorsError, PrepareError) as e:
         entry.update(status="failed", reason=str(e))
     except Exception as e:  # noqa: BLE001 - one bad shape must not stop the batch; the traceback is kept
-        entry.update(status="failed", reason=f"{item.path}: unexpected {type(e).__name__}: {e}", traceback=traceback.format_exc())
+        entry.update(
+            status="failed", reason=f"{item.path}: unexpected {type(e).__name__}: {e}", traceback=traceback.format_exc()
+        )
     entry["seconds"] = round(time.perf_counter() - t_start, 3)
     return entry
 
@@ -504,14 +586,22 @@ def write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids:
     for sid in prepared_ids:
         if sid in train_ids:
             labels[sid] = int(json.loads((out / sid / META_FILE).read_text())["style_label"])
-    atomic_write_json(out / STYLE_FILE, {
-        "labels": labels, "k": data.style_clusters, "fitted_on": "authors' pca_json (training shapes only)",
-        "num_fit": len(labels), "warnings": [],
-    })
+    atomic_write_json(
+        out / STYLE_FILE,
+        {
+            "labels": labels,
+            "k": data.style_clusters,
+            "fitted_on": "authors' pca_json (training shapes only)",
+            "num_fit": len(labels),
+            "warnings": [],
+        },
+    )
     notes = [] if labels else ["no prepared training shapes: no style labels"]
     without = sorted(sid for sid in labels if not (out / sid / COARSE_RELEASE_FILE).is_file())
     if without:
-        notes.append(f"{len(without)} of {len(labels)} prepared training shapes have no released coarse map "
-                     f"({COARSE_DIR}/<synset>/{COARSE_PNG_DIR}/<id>.png, e.g. {without[0]}): with "
-                     "`fine.coarse_source: release` the fine stage simulates theirs")
+        notes.append(
+            f"{len(without)} of {len(labels)} prepared training shapes have no released coarse map "
+            f"({COARSE_DIR}/<synset>/{COARSE_PNG_DIR}/<id>.png, e.g. {without[0]}): with "
+            "`fine.coarse_source: release` the fine stage simulates theirs"
+        )
     return notes

@@ -7,6 +7,7 @@ outside it (`map_Kd ../../etc/passwd`) is never opened: not to read it, not to h
 docs/outputs.md. `source_hash` names a source by the bytes of the mesh and every companion it
 references, so preparation redoes a shape whose mesh, material or texture changed.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -63,7 +64,7 @@ def _resolve_texture(folder: Path, ref: str) -> Path:
     p = folder / ref
     if p.exists():
         return p
-    alt = folder / Path(ref).name          # trimesh also looks beside the MTL by base name
+    alt = folder / Path(ref).name  # trimesh also looks beside the MTL by base name
     return alt if alt.exists() else p
 
 
@@ -86,7 +87,7 @@ def texture_root(path: str | Path) -> Path:
 def _inside(p: Path, root: Path) -> bool:
     try:
         return Path(p).resolve().is_relative_to(Path(root).resolve())
-    except (OSError, RuntimeError):          # a symlink loop: not provably inside
+    except (OSError, RuntimeError):  # a symlink loop: not provably inside
         return False
 
 
@@ -129,7 +130,7 @@ class RootedResolver(trimesh.resolvers.FilePathResolver):
     def __init__(self, mesh_path: Path, root: Path):
         super().__init__(str(mesh_path))
         self.root = Path(root).resolve()
-        self.problems: dict[str, str] = {}          # reference as written -> reason
+        self.problems: dict[str, str] = {}  # reference as written -> reason
 
     def absolute(self, name: str) -> Path:
         path = (Path(self.parent).resolve() / name.strip()).resolve()

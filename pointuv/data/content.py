@@ -21,6 +21,7 @@ preserves it), in a JSON file of the run (`cache/prepared_content.json`); a fold
 changed in the last two seconds is not remembered, since a second write within the clock's
 granularity could keep the identity.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,8 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from pointuv.data.shape import (ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE,
-                                DatasetError)
+from pointuv.data.shape import ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE, DatasetError
 from pointuv.io import atomic_write_json, content_hash, load_npz_or_none, sha1_array, sha1_file
 
 PARTS = ("geometry", "texture")
@@ -45,7 +45,7 @@ NPZ_PARTS: dict[str, dict[str, tuple[str, ...]]] = {
 # optional files hashed whole, by part
 FILE_PARTS: dict[str, str] = {**{f: "geometry" for f in CLIP_FILES.values()}, TEXTURE_HOM_FILE: "texture"}
 CONTENT_VERSION = 1
-RACY_NS = 2_000_000_000          # files changed this recently (ns) are read again next time
+RACY_NS = 2_000_000_000  # files changed this recently (ns) are read again next time
 
 
 def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[str, str]:
@@ -61,8 +61,10 @@ def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[st
         keys = tuple(k for ks in by_part.values() for k in ks)
         arrays = load_npz_or_none(d / name, keys) if (d / name).is_file() else None
         if arrays is None:
-            raise DatasetError(f"{d / name}: missing, truncated or lacking one of {', '.join(keys)}; "
-                               "re-prepare the dataset (`pointuv prepare`)")
+            raise DatasetError(
+                f"{d / name}: missing, truncated or lacking one of {', '.join(keys)}; "
+                "re-prepare the dataset (`pointuv prepare`)"
+            )
         for part, ks in by_part.items():
             parts[part] += [[name, k, sha1_array(np.asarray(arrays[k]))] for k in ks]
     for name, part in FILE_PARTS.items():
@@ -97,7 +99,11 @@ def recorded_content(shape_dir: str | Path) -> dict[str, str] | None:
     """The content meta.json recorded when the shape was prepared (`pointuv.data.shape_folder`),
     or None for a shape prepared before it was recorded."""
     rec = _meta(Path(shape_dir)).get("content")
-    if isinstance(rec, dict) and rec.get("version") == CONTENT_VERSION and all(isinstance(rec.get(p), str) for p in PARTS):
+    if (
+        isinstance(rec, dict)
+        and rec.get("version") == CONTENT_VERSION
+        and all(isinstance(rec.get(p), str) for p in PARTS)
+    ):
         return {p: rec[p] for p in PARTS}
     return None
 
@@ -119,7 +125,7 @@ class ContentIndex:
             try:
                 doc = json.loads(self.path.read_text())
             except (OSError, ValueError):
-                doc = {}                 # an unreadable index is rebuilt from the files
+                doc = {}  # an unreadable index is rebuilt from the files
             if isinstance(doc, dict) and doc.get("version") == CONTENT_VERSION and isinstance(doc.get("shapes"), dict):
                 self._entries = doc["shapes"]
 
@@ -128,8 +134,12 @@ class ContentIndex:
         d = Path(shape_dir).resolve()
         ident = _identity(d)
         hit = self._entries.get(str(d))
-        if isinstance(hit, dict) and hit.get("stat") == json.loads(json.dumps(ident)) and \
-                isinstance(hit.get("content"), dict) and set(hit["content"]) == set(PARTS):
+        if (
+            isinstance(hit, dict)
+            and hit.get("stat") == json.loads(json.dumps(ident))
+            and isinstance(hit.get("content"), dict)
+            and set(hit["content"]) == set(PARTS)
+        ):
             content, edited = dict(hit["content"]), bool(hit.get("edited"))
         else:
             content = shape_content(d)

@@ -7,6 +7,7 @@ is only revisited when its bounding box is closer to the new sample than its cur
 point. Late iterations touch a few blocks, so 4096 samples of 200k points take about a second
 instead of the reference loop's ~15 s on one core.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -65,7 +66,7 @@ def farthest_point_sample_np(xyz: np.ndarray, k: int, block_size: int = 512) -> 
         dx = px[sel] - c[0]
         dy = py[sel] - c[1]
         dz = pz[sel] - c[2]
-        d = dx * dx + dy * dy + dz * dz                     # same order and dtype as the torch reference
+        d = dx * dx + dy * dy + dz * dz  # same order and dtype as the torch reference
         nd = np.minimum(dist[sel], d)
         dist[sel] = nd
         bm = np.maximum.reduceat(nd, offs)

@@ -15,6 +15,7 @@ image, followed by interpolation to simulate the coarse texture image"). It uses
 FPS points and their GT colours; the first k points of an FPS run are the FPS of k points, so
 any k_points <= K is exact.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -51,7 +52,9 @@ def knn_interpolate_np(values: np.ndarray, ref: np.ndarray, query: np.ndarray, k
     return np.einsum("mk,mkc->mc", w, values[idx]).astype(np.float32)
 
 
-def coarse_map(point_xyz: np.ndarray, point_colors: np.ndarray, coord: np.ndarray, mask: np.ndarray, k: int = 3) -> np.ndarray:
+def coarse_map(
+    point_xyz: np.ndarray, point_colors: np.ndarray, coord: np.ndarray, mask: np.ndarray, k: int = 3
+) -> np.ndarray:
     """Point colours spread to every valid texel (k-NN, 1/d^2 weights, in 3D).
 
     Args:
@@ -91,9 +94,10 @@ def smooth_map(texture_or_coarse: np.ndarray, mask: np.ndarray) -> np.ndarray:
     x = np.asarray(texture_or_coarse, np.float64)
     flat = lab.ravel()
     counts = np.bincount(flat, minlength=n + 1).astype(np.float64)
-    means = np.stack(
-        [np.bincount(flat, weights=x[..., ch].ravel(), minlength=n + 1) for ch in range(x.shape[-1])], axis=1
-    ) / np.maximum(counts, 1.0)[:, None]
+    means = (
+        np.stack([np.bincount(flat, weights=x[..., ch].ravel(), minlength=n + 1) for ch in range(x.shape[-1])], axis=1)
+        / np.maximum(counts, 1.0)[:, None]
+    )
     means[0] = 0.0
     return means[lab].astype(np.float32)
 

@@ -22,7 +22,8 @@ image, is truncated, or claims more than `pointuv.io.MAX_IMAGE_PIXELS` pixels) f
 warning that ends up in the manifest, meta.json and the prepare summary; "fail" refuses the
 mesh. The same holds for a texture the mesh's UVs cannot apply (`usable_uv`): faces without
 texture coordinates (an OBJ with `map_Kd` but no `vt`), with NaN / infinite ones, or with
-ones too large for float32 to address a texel. Companion files (MTL libraries, textures, glTF buffers) are only read from inside the
+ones too large for float32 to address a texel. Companion files (MTL libraries, textures, glTF
+buffers) are only read from inside the
 mesh's texture root (`texture_root`: the mesh's folder, or the shape folder of ShapeNet's
 `<id>/models/model_normalized.obj` layout, whose textures sit in `<id>/images/`); a reference
 outside it (`map_Kd ../../etc/passwd`) is refused and never opened.
@@ -30,6 +31,7 @@ outside it (`map_Kd ../../etc/passwd`) is refused and never opened.
 Rejected files raise `MeshError` (a ValueError) naming the file and the problem; files with
 an extension we do not read raise `UnsupportedMeshError` and are reported as skipped.
 """
+
 from __future__ import annotations
 
 import logging
@@ -43,13 +45,24 @@ from pointuv.data.companions import RootedResolver, companions, declared_texture
 from pointuv.errors import PointUVError, exception_summary, path_problem
 from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
 
-__all__ = ["MESH_EXTENSIONS", "MeshError", "UnsupportedMeshError", "Material", "SourceMesh", "load_mesh",
-           "source_files", "texture_root", "pil_to_rgb", "face_normals", "corner_normals"]
+__all__ = [
+    "MESH_EXTENSIONS",
+    "MeshError",
+    "UnsupportedMeshError",
+    "Material",
+    "SourceMesh",
+    "load_mesh",
+    "source_files",
+    "texture_root",
+    "pil_to_rgb",
+    "face_normals",
+    "corner_normals",
+]
 
 MESH_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply")
 DEFAULT_COLOR = (0.8, 0.8, 0.8)
-DEGENERATE_AREA = 1e-12      # triangle area (normalised units, longest side 1) below which a face is dropped
-WELD_DIGITS = 9              # vertices equal to 1e-9 of the longest side are welded
+DEGENERATE_AREA = 1e-12  # triangle area (normalised units, longest side 1) below which a face is dropped
+WELD_DIGITS = 9  # vertices equal to 1e-9 of the longest side are welded
 
 
 class MeshError(PointUVError, ValueError):
@@ -76,7 +89,7 @@ class Material:
     color: np.ndarray
     image: np.ndarray | None = None
     image_factor: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
-    image_problem: str = ""          # why a texture the file declares could not be decoded ("" = none)
+    image_problem: str = ""  # why a texture the file declares could not be decoded ("" = none)
 
 
 @dataclass
@@ -159,7 +172,7 @@ def _material_of(visual, name: str) -> Material:
         image, problem = _decoded(mat.baseColorTexture, mname)
         return Material(mname, factor, image, factor, problem)
     image, problem = _decoded(getattr(mat, "image", None), mname)
-    kd = (getattr(mat, "kwargs", None) or {}).get("kd")      # the MTL's float Kd; `diffuse` is 8-bit
+    kd = (getattr(mat, "kwargs", None) or {}).get("kd")  # the MTL's float Kd; `diffuse` is 8-bit
     color = _rgb01(kd, default=(1.0, 1.0, 1.0)) if kd is not None else _rgb01(getattr(mat, "diffuse", None))
     return Material(mname, color, image, image_problem=problem)
 
@@ -172,7 +185,7 @@ def _geometry_appearance(geom: trimesh.Trimesh, name: str):
         material = _material_of(visual, name)
         uv = None if visual.uv is None else np.asarray(visual.uv)
         corner_uv = None
-        if _per_vertex(uv, len(geom.vertices), 2):        # a damaged file can carry 1-D or short UVs
+        if _per_vertex(uv, len(geom.vertices), 2):  # a damaged file can carry 1-D or short UVs
             corner_uv = np.asarray(uv[:, :2], np.float32)[faces]
         vc = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
         corner_color = None
@@ -191,7 +204,7 @@ def _geometry_appearance(geom: trimesh.Trimesh, name: str):
 
 # a float32 UV of magnitude >= 2^23 / (texture size) is spaced more than one texel apart: it no
 # longer addresses the texture (and 1e30 would overflow the texel index)
-UV_TEXEL_LIMIT = float(2 ** 23)
+UV_TEXEL_LIMIT = float(2**23)
 
 
 def usable_uv(corner_uv: np.ndarray | None, image_hw: tuple[int, int], num_faces: int) -> tuple[np.ndarray | None, str]:
@@ -217,8 +230,9 @@ def usable_uv(corner_uv: np.ndarray | None, image_hw: tuple[int, int], num_faces
     nonfinite, huge = int((~finite).sum()), int((finite & ~small).sum())
     if not nonfinite and not huge:
         return corner_uv, ""
-    why = [f"{nonfinite} with NaN or infinite texture coordinates"] * bool(nonfinite) + \
-          [f"{huge} with texture coordinates too large to address a texel (|uv| x {max(image_hw)} >= 2^23)"] * bool(huge)
+    why = [f"{nonfinite} with NaN or infinite texture coordinates"] * bool(nonfinite) + [
+        f"{huge} with texture coordinates too large to address a texel (|uv| x {max(image_hw)} >= 2^23)"
+    ] * bool(huge)
     out = corner_uv.copy()
     out[~(finite & small)] = np.nan
     return out, f"{nonfinite + huge} of its {num_faces} faces ({'; '.join(why)})"
@@ -284,8 +298,9 @@ def _geometries(scene: trimesh.Scene, path: Path) -> list[tuple[str, trimesh.Tri
     return out
 
 
-def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback",
-              root: str | Path | None = None) -> SourceMesh:
+def load_mesh(
+    path: str | Path, max_faces: int = 500_000, on_missing_texture: str = "fallback", root: str | Path | None = None
+) -> SourceMesh:
     """Read, validate, weld and normalise one mesh file.
 
     Args:
@@ -303,7 +318,9 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
     """
     path = Path(path)
     if path.suffix.lower() not in MESH_EXTENSIONS:
-        raise UnsupportedMeshError(f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})")
+        raise UnsupportedMeshError(
+            f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})"
+        )
     if on_missing_texture not in ("fallback", "fail"):
         raise ValueError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
     problem = path_problem(path)
@@ -340,7 +357,11 @@ def load_mesh(path: str | Path, max_faces: int = 500_000, on_missing_texture: st
         elif material.image is None and (material.image_problem or material.name in declared):
             ref = declared.get(material.name, "")
             why = material.image_problem or resolver.problems.get(ref) or "could not be read"
-            what = f"texture image {ref} of material {material.name!r}" if ref else f"the texture of material {material.name!r}"
+            what = (
+                f"texture image {ref} of material {material.name!r}"
+                if ref
+                else f"the texture of material {material.name!r}"
+            )
             if on_missing_texture == "fail":
                 raise MeshError(f"{path}: {what} {why}")
             warnings.append(f"{what} {why}; used its colour")
@@ -434,10 +455,10 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_angle: float)
         (F, 3, 3) float64 unit normals.
     """
     tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])     # 2 * area * normal
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 * area * normal
     fn = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
     nf = len(faces)
-    corner_vertex = faces.ravel()                                        # (3F,)
+    corner_vertex = faces.ravel()  # (3F,)
     corner_face = np.repeat(np.arange(nf), 3)
     order = np.argsort(corner_vertex, kind="stable")
     sorted_v = corner_vertex[order]

@@ -28,6 +28,7 @@ Split files and the seeded split: `pointuv.data.sources`. This module is the pip
 shape and of the dataset (manifest, resumption, pool, styles, CLI) and stays whole so the
 resumption rules read in one place.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,25 +52,32 @@ from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points
 from pointuv.data.companions import source_hash
 from pointuv.data.fps import farthest_point_sample_np
 from pointuv.data.mesh import MeshError, SourceMesh, UnsupportedMeshError, load_mesh, source_files
+from pointuv.data.shape import (
+    MANIFEST_FILE,
+    META_FILE,
+    NORMALISATION_UNIT_CUBE,
+    POINTS_FILE,
+    SPLITS_FILE,
+    STYLE_FILE,
+    STYLE_MODEL_FILE,
+)
 from pointuv.data.shape_folder import shape_folder_complete, swap_in, write_shape_dir
 from pointuv.data.sources import (
-    PrepareError, SourceItem, discover_meshes, discover_shapenet, read_split_file, seeded_split,
-)
-from pointuv.data.shape import (
-    MANIFEST_FILE, META_FILE, NORMALISATION_UNIT_CUBE, POINTS_FILE, SPLITS_FILE, STYLE_FILE,
-    STYLE_MODEL_FILE,
+    PrepareError,
+    SourceItem,
+    discover_meshes,
+    discover_shapenet,
+    read_split_file,
+    seeded_split,
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
-from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json
 from pointuv.outdir import claim_output_dir, die_with_parent
 
 PIPELINE_VERSION = 1
 # data settings that do not change a prepared shape (so changing them recomputes nothing)
 _DATASET_LEVEL_KEYS = ("workers", "style_clusters", "style_pca", "style_seed", "test_fraction", "split_seed")
-
-
 
 
 # --------------------------------------------------------------------------- hashing
@@ -129,24 +137,39 @@ def compute_shape(source: SourceMesh, data: DataConfig) -> tuple[dict[str, np.nd
 
     t0 = time.perf_counter()
     texture, colors = gt_texture(
-        source, raster, texel_points(atlas, raster), data.gt_method, data.dilate,
-        data.backproject_views, data.backproject_resolution,
+        source,
+        raster,
+        texel_points(atlas, raster),
+        data.gt_method,
+        data.dilate,
+        data.backproject_views,
+        data.backproject_resolution,
     )
     t["transfer"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    pts = coord[mask]                                          # row-major = raster.texel order
+    pts = coord[mask]  # row-major = raster.texel order
     idx = farthest_point_sample_np(pts, data.num_points)
     t["fps"] = time.perf_counter() - t0
     arrays = dict(
-        coord=coord, normal=normal, mask=mask, texture=texture,
-        xyz=pts[idx].astype(np.float32), point_normal=normal[mask][idx].astype(np.float32),
-        color=colors[idx].astype(np.float32), texel=raster.texel[idx].astype(np.int64),
-        vertices=atlas.vertices.astype(np.float32), faces=atlas.faces.astype(np.int64), uv=atlas.uv.astype(np.float32),
+        coord=coord,
+        normal=normal,
+        mask=mask,
+        texture=texture,
+        xyz=pts[idx].astype(np.float32),
+        point_normal=normal[mask][idx].astype(np.float32),
+        color=colors[idx].astype(np.float32),
+        texel=raster.texel[idx].astype(np.int64),
+        vertices=atlas.vertices.astype(np.float32),
+        faces=atlas.faces.astype(np.int64),
+        uv=atlas.uv.astype(np.float32),
     )
     info = dict(
-        chart_count=atlas.chart_count, texels_per_unit=atlas.texels_per_unit,
-        valid_texels=int(mask.sum()), coverage=float(mask.mean()), seconds=t,
+        chart_count=atlas.chart_count,
+        texels_per_unit=atlas.texels_per_unit,
+        valid_texels=int(mask.sum()),
+        coverage=float(mask.mean()),
+        seconds=t,
     )
     return arrays, info
 
@@ -158,8 +181,13 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
     nothing is written for them.
     """
     out = Path(out)
-    entry = {"source": str(item.path), "category": item.category, "source_hash": src_hash, "config_hash": data_config_hash(data),
-             "frame": {"normalisation": NORMALISATION_UNIT_CUBE}}
+    entry = {
+        "source": str(item.path),
+        "category": item.category,
+        "source_hash": src_hash,
+        "config_hash": data_config_hash(data),
+        "frame": {"normalisation": NORMALISATION_UNIT_CUBE},
+    }
     t_start = time.perf_counter()
     try:
         if entry["source_hash"] is None:
@@ -170,14 +198,23 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
         arrays, info = compute_shape(source, data)
         info["seconds"] = {"load": t_load, **info["seconds"]}
         meta = {
-            "shape_id": item.shape_id, "category": item.category, "source": str(item.path),
-            "source_hash": entry["source_hash"], "config_hash": entry["config_hash"],
-            "pipeline_version": PIPELINE_VERSION, "resolution": data.resolution, "num_points": data.num_points,
-            "gt_method": data.gt_method, "normals": data.normals,
-            "num_faces": source.num_faces, "num_input_faces": source.num_input_faces,
-            "num_degenerate_faces": source.num_degenerate, "num_vertices": int(len(arrays["vertices"])),
+            "shape_id": item.shape_id,
+            "category": item.category,
+            "source": str(item.path),
+            "source_hash": entry["source_hash"],
+            "config_hash": entry["config_hash"],
+            "pipeline_version": PIPELINE_VERSION,
+            "resolution": data.resolution,
+            "num_points": data.num_points,
+            "gt_method": data.gt_method,
+            "normals": data.normals,
+            "num_faces": source.num_faces,
+            "num_input_faces": source.num_input_faces,
+            "num_degenerate_faces": source.num_degenerate,
+            "num_vertices": int(len(arrays["vertices"])),
             "normalisation": {"center": source.center.tolist(), "scale": source.scale},
-            "warnings": list(source.warnings), **info,
+            "warnings": list(source.warnings),
+            **info,
         }
         staging = out / ".staging" / uuid.uuid4().hex
         write_shape_dir(staging, arrays, meta)
@@ -189,7 +226,9 @@ def prepare_shape(item: SourceItem, data: DataConfig, out: Path, src_hash: str |
         msg = str(e)
         entry.update(status="failed", reason=msg if msg.startswith(str(item.path)) else f"{item.path}: {msg}")
     except Exception as e:  # noqa: BLE001 - one bad shape must not stop the batch; the traceback is kept
-        entry.update(status="failed", reason=f"{item.path}: unexpected {type(e).__name__}: {e}", traceback=traceback.format_exc())
+        entry.update(
+            status="failed", reason=f"{item.path}: unexpected {type(e).__name__}: {e}", traceback=traceback.format_exc()
+        )
     entry["seconds"] = round(time.perf_counter() - t_start, 3)
     return entry
 
@@ -200,7 +239,7 @@ def _work(task: tuple) -> tuple[str, dict]:
 
 
 def _init_worker(parent_pid: int | None = None) -> None:
-    die_with_parent(parent_pid)           # a killed prepare leaves no worker writing into --out
+    die_with_parent(parent_pid)  # a killed prepare leaves no worker writing into --out
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     import torch
 
@@ -215,11 +254,11 @@ class PrepareSummary:
     """What a prepare run did. `ok` is False when any shape failed."""
 
     out: Path
-    prepared: list[str] = field(default_factory=list)       # computed in this run
-    up_to_date: list[str] = field(default_factory=list)     # reused from an earlier run
-    failed: dict[str, str] = field(default_factory=dict)    # id -> reason
+    prepared: list[str] = field(default_factory=list)  # computed in this run
+    up_to_date: list[str] = field(default_factory=list)  # reused from an earlier run
+    failed: dict[str, str] = field(default_factory=dict)  # id -> reason
     warnings: dict[str, list[str]] = field(default_factory=dict)  # id -> what was repaired or assumed
-    skipped: dict[str, str] = field(default_factory=dict)   # path or id -> reason
+    skipped: dict[str, str] = field(default_factory=dict)  # path or id -> reason
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
@@ -315,7 +354,11 @@ def prepare(
     if not items:
         hint = ""
         if category not in (None, "", "all"):
-            hint = f" for category {category!r}" + (" (mesh categories are top-level folders under the root; --category all takes every mesh)" if source == "meshes" else "")
+            hint = f" for category {category!r}" + (
+                " (mesh categories are top-level folders under the root; --category all takes every mesh)"
+                if source == "meshes"
+                else ""
+            )
         raise PrepareError(f"{root}: no {'mesh files' if source == 'meshes' else source + ' meshes'} found{hint}")
 
     if release is not None:
@@ -328,7 +371,9 @@ def prepare(
                 summary.skipped[str(it.path)] = f"not listed in split file {split_file}"
         unknown = set(listed) - {it.shape_id for it in items}
         if unknown:
-            summary.notes.append(f"{len(unknown)} ids listed in {split_file} have no source mesh (e.g. {sorted(unknown)[0]})")
+            summary.notes.append(
+                f"{len(unknown)} ids listed in {split_file} have no source mesh (e.g. {sorted(unknown)[0]})"
+            )
         items = kept
         splits = {it.shape_id: listed[it.shape_id] for it in items}
     else:
@@ -336,7 +381,7 @@ def prepare(
 
     claim_output_dir(out, "dataset", legacy=_is_prepared_dataset)
     for tmp in (out / ".staging", out / ".trash"):
-        shutil.rmtree(tmp, ignore_errors=True)              # leftovers of a killed run
+        shutil.rmtree(tmp, ignore_errors=True)  # leftovers of a killed run
     old = _read_manifest(out)
     manifest: dict[str, dict] = {}
     todo = []
@@ -349,28 +394,46 @@ def prepare(
         same = prev.get("source_hash") == h and prev.get("config_hash") == cfg_hash
         if shape_folder_complete(out / it.shape_id, h, cfg_hash):
             # made from exactly these inputs: reuse it (adopt it if a killed run never indexed it)
-            entry = dict(prev) if same and prev.get("status") == "prepared" else {
-                "source": str(it.path), "category": it.category, "source_hash": h, "config_hash": cfg_hash,
-                "status": "prepared", "reason": "", **_meta_entry(out / it.shape_id),
-            }
+            entry = (
+                dict(prev)
+                if same and prev.get("status") == "prepared"
+                else {
+                    "source": str(it.path),
+                    "category": it.category,
+                    "source_hash": h,
+                    "config_hash": cfg_hash,
+                    "status": "prepared",
+                    "reason": "",
+                    **_meta_entry(out / it.shape_id),
+                }
+            )
             manifest[it.shape_id] = {**entry, "source_stat": stat, "split": splits[it.shape_id]}
             summary.up_to_date.append(it.shape_id)
             if entry.get("warnings"):
                 summary.warnings[it.shape_id] = list(entry["warnings"])
         elif same and prev.get("status") == "failed" and not retry_failed:
             manifest[it.shape_id] = {**prev, "source_stat": stat, "split": splits[it.shape_id]}
-            summary.failed[it.shape_id] = prev.get("reason", "failed") + " (unchanged since the last run; --retry-failed retries)"
+            summary.failed[it.shape_id] = (
+                prev.get("reason", "failed") + " (unchanged since the last run; --retry-failed retries)"
+            )
         else:
             todo.append((it, h, stat))
     stale = sorted(set(old) - {it.shape_id for it in items})
     if stale:
-        summary.notes.append(f"{len(stale)} shapes of an earlier run are not in this run's sources and were dropped from the manifest")
+        summary.notes.append(
+            f"{len(stale)} shapes of an earlier run are not in this run's sources and were dropped from the manifest"
+        )
 
     writer = _ManifestWriter(out, manifest)
     data_dict = dataclasses.asdict(data)
     tasks = [(prepare_fn, it, data_dict, str(out), h) for it, h, _ in todo]
     stats = {it.shape_id: (stat, it) for it, _, stat in todo}
-    bar = tqdm(total=len(tasks), desc="prepare", unit="shape", disable=(not sys.stderr.isatty()) if progress is None else not progress)
+    bar = tqdm(
+        total=len(tasks),
+        desc="prepare",
+        unit="shape",
+        disable=(not sys.stderr.isatty()) if progress is None else not progress,
+    )
     try:
         for sid, entry in _run_tasks(tasks, data.workers):
             stat, it = stats[sid]
@@ -393,7 +456,7 @@ def prepare(
         writer.flush()
 
     prepared_ids = sorted(k for k, v in manifest.items() if v.get("status") == "prepared")
-    if source == "meshes":        # a folder `pointuv toyset` wrote: keep what its generator knows
+    if source == "meshes":  # a folder `pointuv toyset` wrote: keep what its generator knows
         from pointuv.data.toy_parts import add_toy_parts
 
         _, unmatched = add_toy_parts(root, out, prepared_ids)
@@ -418,8 +481,11 @@ def _is_prepared_dataset(out: Path) -> bool:
     """A dataset an earlier version prepared (before the ownership marker): a config.yaml beside a
     manifest.json of ours, every entry holding our fields (source_hash, config_hash, status)."""
     manifest = _read_manifest(out)
-    return (out / "config.yaml").is_file() and bool(manifest) and all(
-        isinstance(e, dict) and {"source_hash", "config_hash", "status"} <= set(e) for e in manifest.values())
+    return (
+        (out / "config.yaml").is_file()
+        and bool(manifest)
+        and all(isinstance(e, dict) and {"source_hash", "config_hash", "status"} <= set(e) for e in manifest.values())
+    )
 
 
 def _meta_entry(d: Path) -> dict:
@@ -428,13 +494,18 @@ def _meta_entry(d: Path) -> dict:
         meta = json.loads((d / META_FILE).read_text())
     except (OSError, ValueError):
         return {"warnings": []}
-    return {"warnings": list(meta.get("warnings", [])), "frame": meta.get("frame", {"normalisation": NORMALISATION_UNIT_CUBE})}
+    return {
+        "warnings": list(meta.get("warnings", [])),
+        "frame": meta.get("frame", {"normalisation": NORMALISATION_UNIT_CUBE}),
+    }
 
 
 def _authors_release(root: Path, category: str | None, split_file):
 
     if split_file is not None:
-        raise PrepareError(f"--split-file {split_file}: --source authors takes its splits from the release's {authors.SPLIT_DIR}/")
+        raise PrepareError(
+            f"--split-file {split_file}: --source authors takes its splits from the release's {authors.SPLIT_DIR}/"
+        )
     try:
         return authors.discover(root, category)
     except authors.AuthorsError as e:
@@ -448,7 +519,7 @@ def _read_manifest(out: Path) -> dict[str, dict]:
     try:
         doc = json.loads(p.read_text())
     except ValueError:
-        return {}                                             # unreadable index: folders are re-validated
+        return {}  # unreadable index: folders are re-validated
     return doc if isinstance(doc, dict) else {}
 
 
@@ -487,14 +558,23 @@ def _write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids
         atomic_write_json(out / STYLE_FILE, {"labels": {}, "k": 0, "note": "no prepared training shapes"})
         return ["no prepared training shapes: style labels not computed"]
     colors = {i: np.load(out / i / POINTS_FILE)["color"] for i in prepared_ids}
-    model, notes = fit_style_model(np.stack([colors[i] for i in fit_ids]), data.style_clusters, data.style_pca, data.style_seed)
+    model, notes = fit_style_model(
+        np.stack([colors[i] for i in fit_ids]), data.style_clusters, data.style_pca, data.style_seed
+    )
     model.save(out / STYLE_MODEL_FILE)
     labels = model.predict(np.stack([colors[i] for i in prepared_ids]))
-    atomic_write_json(out / STYLE_FILE, {
-        "labels": {i: int(l) for i, l in zip(prepared_ids, labels)}, "k": model.k,
-        "pca": int(model.components.shape[0]), "seed": data.style_seed, "fitted_on": "train",
-        "num_fit": len(fit_ids), "warnings": notes,
-    })
+    atomic_write_json(
+        out / STYLE_FILE,
+        {
+            "labels": {i: int(label) for i, label in zip(prepared_ids, labels)},
+            "k": model.k,
+            "pca": int(model.components.shape[0]),
+            "seed": data.style_seed,
+            "fitted_on": "train",
+            "num_fit": len(fit_ids),
+            "warnings": notes,
+        },
+    )
     return notes
 
 
@@ -503,23 +583,52 @@ def _write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "prepare", help="source meshes -> prepared shapes (atlas, maps, GT texture, points, style labels)",
+        "prepare",
+        help="source meshes -> prepared shapes (atlas, maps, GT texture, points, style labels)",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description="Prepare source meshes into the prepared-shape layout of pointuv.data.shape: atlas, shape maps, GT texture, K FPS points, style labels. Resumable; failed shapes are listed and give exit code 1.",
+        description=(
+            "Prepare source meshes into the prepared-shape layout of pointuv.data.shape: atlas, shape maps, "
+            "GT texture, K FPS points, style labels. Resumable; failed shapes are listed and give exit code 1."
+        ),
     )
     p.add_argument("--config", default=None, help="YAML config (None: built-in paper-scale defaults)")
-    p.add_argument("--source", choices=("shapenet", "meshes", "authors"), default="meshes", help="source layout (authors: the authors' preprocessed release)")
+    p.add_argument(
+        "--source",
+        choices=("shapenet", "meshes", "authors"),
+        default="meshes",
+        help="source layout (authors: the authors' preprocessed release)",
+    )
     p.add_argument("--root", required=True, help="source root folder")
-    p.add_argument("--category", default=None,
-                   help="chair|table|car|bench|all, or a top-level mesh folder (None: every mesh of a --source meshes "
-                        "folder; the config's category for shapenet / authors)")
+    p.add_argument(
+        "--category",
+        default=None,
+        help="chair|table|car|bench|all, or a top-level mesh folder (None: every mesh of a --source meshes "
+        "folder; the config's category for shapenet / authors)",
+    )
     p.add_argument("--out", required=True, help="prepared dataset root")
-    p.add_argument("--split-file", default=None, help="JSON / text / ShapeNet CSV split file (None: seeded split from data.test_fraction, data.split_seed)")
-    p.add_argument("--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)")
+    p.add_argument(
+        "--split-file",
+        default=None,
+        help="JSON / text / ShapeNet CSV split file (None: seeded split from data.test_fraction, data.split_seed)",
+    )
+    p.add_argument(
+        "--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)"
+    )
     p.add_argument("--workers", type=int, default=None, help="worker processes (None: the config's data.workers)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE", help="config override, repeatable")
-    p.add_argument("--retry-failed", action="store_true", help="recompute shapes that failed before with unchanged inputs")
-    p.add_argument("--dry-run", action="store_true", help="print the resolved config and the shapes found, prepare nothing")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=VALUE",
+        help="config override, repeatable",
+    )
+    p.add_argument(
+        "--retry-failed", action="store_true", help="recompute shapes that failed before with unchanged inputs"
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the resolved config and the shapes found, prepare nothing"
+    )
     p.set_defaults(func=run)
 
 
@@ -556,7 +665,11 @@ def run(args) -> int:
             release = _authors_release(root, cat, args.split_file)
             items, skipped = release.items, release.skipped
         else:
-            items, skipped = discover_shapenet(root, cat) if args.source == "shapenet" else discover_meshes(root, cat, Path(args.out))
+            items, skipped = (
+                discover_shapenet(root, cat)
+                if args.source == "shapenet"
+                else discover_meshes(root, cat, Path(args.out))
+            )
         print(f"{len(items)} shapes found, {len(skipped)} files skipped under {root}")
         return 0
     summary = prepare(cfg, args.source, args.root, args.out, cat, args.split_file, retry_failed=args.retry_failed)

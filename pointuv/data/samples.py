@@ -22,6 +22,7 @@ In memory a texture is a (3, R, R) float32 tensor in [0, 1]; written through `sa
 contain "/" and are used verbatim as sub-folders. A second layout is read (not written) for
 textures made elsewhere: `DIR/<shape_id>.png` as sample 0 (`load_texture_folder`).
 """
+
 from __future__ import annotations
 
 import json
@@ -79,18 +80,32 @@ def write_intermediate(folder: Path, name: str, value: torch.Tensor, resolution:
 
 def manifest_entry(shape_id: str, sample: int, seed: int, intermediates: Iterable[str] = ()) -> dict:
     """One `textures` row of samples.json."""
-    return {"shape_id": shape_id, "sample": int(sample), "seed": int(seed),
-            "texture": f"{shape_id}/{int(sample)}.png", "intermediates": sorted(intermediates)}
+    return {
+        "shape_id": shape_id,
+        "sample": int(sample),
+        "seed": int(seed),
+        "texture": f"{shape_id}/{int(sample)}.png",
+        "intermediates": sorted(intermediates),
+    }
 
 
-def write_manifest(folder: str | Path, fingerprint: dict, entries: Iterable[dict], checkpoint: Sequence[str] | None = None,
-                   data: str | Path | None = None) -> Path:
+def write_manifest(
+    folder: str | Path,
+    fingerprint: dict,
+    entries: Iterable[dict],
+    checkpoint: Sequence[str] | None = None,
+    data: str | Path | None = None,
+) -> Path:
     """Write DIR/samples.json (schema in the module docstring), entries sorted by (shape_id, sample)."""
-    return atomic_write_json(Path(folder) / SAMPLES_FILE, {
-        "fingerprint": fingerprint, "checkpoint": list(checkpoint) if checkpoint is not None else None,
-        "data": str(data) if data is not None else None,
-        "textures": sorted(entries, key=lambda e: (e["shape_id"], e["sample"])),
-    })
+    return atomic_write_json(
+        Path(folder) / SAMPLES_FILE,
+        {
+            "fingerprint": fingerprint,
+            "checkpoint": list(checkpoint) if checkpoint is not None else None,
+            "data": str(data) if data is not None else None,
+            "textures": sorted(entries, key=lambda e: (e["shape_id"], e["sample"])),
+        },
+    )
 
 
 def read_manifest(folder: str | Path) -> dict | None:
@@ -106,7 +121,11 @@ def read_manifest(folder: str | Path) -> dict | None:
         manifest = json.loads(path.read_text())
     except ValueError as e:
         raise SampleFolderError(f"{path}: not valid JSON ({e}); remove it or use another output folder") from None
-    if not isinstance(manifest, dict) or "fingerprint" not in manifest or not isinstance(manifest.get("textures"), list):
+    if (
+        not isinstance(manifest, dict)
+        or "fingerprint" not in manifest
+        or not isinstance(manifest.get("textures"), list)
+    ):
         raise SampleFolderError(f"{path}: not a samples manifest (needs 'fingerprint' and a 'textures' list)")
     for row in manifest["textures"]:
         check_shape_id(row.get("shape_id") if isinstance(row, dict) else None, path)
@@ -137,7 +156,9 @@ class SampleTextures(Mapping):
             raise KeyError(key)
         path = texture_path(self.folder, sid, k)
         if not path.is_file():
-            raise SampleFolderError(f"{path}: texture missing" + (f"; {self.missing_hint}" if self.missing_hint else ""))
+            raise SampleFolderError(
+                f"{path}: texture missing" + (f"; {self.missing_hint}" if self.missing_hint else "")
+            )
         return read_texture(path)[0]
 
     def __contains__(self, key: object) -> bool:
@@ -173,7 +194,9 @@ class PerShapeTextures(Mapping):
         return len(self.textures.ids)
 
 
-def load_texture_folder(folder: str | Path, shapes: Sequence[Any]) -> tuple[dict[tuple[str, int], torch.Tensor], list[str]]:
+def load_texture_folder(
+    folder: str | Path, shapes: Sequence[Any]
+) -> tuple[dict[tuple[str, int], torch.Tensor], list[str]]:
     """Generated textures for `shapes` from a folder, and loading notices (alpha composited).
 
     Layout (per shape id): either `FOLDER/<id>/<k>.png` with k = 0, 1, ... (what this module
@@ -198,7 +221,9 @@ def load_texture_folder(folder: str | Path, shapes: Sequence[Any]) -> tuple[dict
         if multi.is_dir():
             for p in sorted(multi.glob("*.png")):
                 if not p.stem.isdigit():
-                    raise SampleFolderError(f"{p}: sample textures must be named <sample index>.png (0.png, 1.png, ...)")
+                    raise SampleFolderError(
+                        f"{p}: sample textures must be named <sample index>.png (0.png, 1.png, ...)"
+                    )
                 files.append((int(p.stem), p))
         if single.is_file():
             if files:
@@ -209,14 +234,23 @@ def load_texture_folder(folder: str | Path, shapes: Sequence[Any]) -> tuple[dict
         for k, p in files:
             tex, had_alpha = read_texture(p)
             if tuple(tex.shape[1:]) != (s.resolution, s.resolution):
-                raise SampleFolderError(f"{p}: texture is {tex.shape[2]}x{tex.shape[1]}, the atlas of shape "
-                                        f"{s.shape_id!r} is {s.resolution}x{s.resolution}; write textures at the "
-                                        "prepared resolution (data.resolution)")
+                raise SampleFolderError(
+                    f"{p}: texture is {tex.shape[2]}x{tex.shape[1]}, the atlas of shape "
+                    f"{s.shape_id!r} is {s.resolution}x{s.resolution}; write textures at the "
+                    "prepared resolution (data.resolution)"
+                )
             if had_alpha:
                 alpha.append(str(p.relative_to(folder)))
             out[(s.shape_id, k)] = tex
-    notices = [f"{folder}: {len(alpha)} texture(s) with alpha composited onto white: " + ", ".join(alpha[:5])
-               + (" ..." if len(alpha) > 5 else "")] if alpha else []
+    notices = (
+        [
+            f"{folder}: {len(alpha)} texture(s) with alpha composited onto white: "
+            + ", ".join(alpha[:5])
+            + (" ..." if len(alpha) > 5 else "")
+        ]
+        if alpha
+        else []
+    )
     return out, notices
 
 
@@ -234,6 +268,6 @@ def extra_texture_entries(folder: str | Path, ids: Sequence[str]) -> list[str]:
         if single in wanted or owner in wanted:
             continue
         if any(single.startswith(i + "/") for i in wanted):
-            continue                              # a file inside a wanted shape's folder (checked on loading)
+            continue  # a file inside a wanted shape's folder (checked on loading)
         extra.add(owner if owner is not None and not (folder / f"{owner}.png").is_file() else single)
     return sorted(extra)

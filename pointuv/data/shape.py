@@ -42,6 +42,7 @@ the source root); they are used verbatim as sub-folders, so every id read from a
 `SHAPE_ID` by `check_shape_id`: segments joined by "/", none empty, "." or "..", no backslash
 or control character, and no leading "/", so a path built from an id stays inside its root.
 """
+
 from __future__ import annotations
 
 import json
@@ -70,8 +71,8 @@ SHAPE_MAP_SOURCES = ("masked", "release")
 COARSE_RELEASE_FILE = "coarse_release.png"
 CLIP_DIM = 768
 CLIP_FILES = {"text": "clip_text.npy", "image": "clip_image.npy"}
-NORMALISATION_UNIT_CUBE = "unit-cube"    # centred bounding box, longest side 1 (pointuv.data.mesh)
-NORMALISATION_NONE = "none"              # the source file's own frame (the authors' release)
+NORMALISATION_UNIT_CUBE = "unit-cube"  # centred bounding box, longest side 1 (pointuv.data.mesh)
+NORMALISATION_NONE = "none"  # the source file's own frame (the authors' release)
 
 
 class DatasetError(PointUVError, ValueError):
@@ -91,8 +92,10 @@ def check_shape_id(shape_id: object, where: str | Path) -> str:
     """`shape_id` if it is a valid id (`SHAPE_ID`), else a `ShapeIdError` naming `where` (the
     file it was read from) and the id: `ROOT / shape_id` then stays inside ROOT."""
     if not isinstance(shape_id, str) or SHAPE_ID.fullmatch(shape_id) is None:
-        raise ShapeIdError(f"{where}: invalid shape id {shape_id!r}: an id is a relative path of non-empty segments "
-                           "joined by '/', none of them '.' or '..' (no backslash or control character)")
+        raise ShapeIdError(
+            f"{where}: invalid shape id {shape_id!r}: an id is a relative path of non-empty segments "
+            "joined by '/', none of them '.' or '..' (no backslash or control character)"
+        )
     return shape_id
 
 
@@ -186,8 +189,9 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
     try:
         meta = json.loads((d / META_FILE).read_text()) if (d / META_FILE).exists() else {}
     except (OSError, ValueError) as e:
-        raise DatasetError(f"{d / META_FILE}: prepared shape is unreadable ({e}); re-prepare the dataset "
-                           "(`pointuv prepare`)") from None
+        raise DatasetError(
+            f"{d / META_FILE}: prepared shape is unreadable ({e}); re-prepare the dataset (`pointuv prepare`)"
+        ) from None
     return PreparedShape(
         shape_id=shape_id if shape_id is not None else meta.get("shape_id", d.name),
         coord=maps["coord"].astype(np.float32),
@@ -217,12 +221,14 @@ def _read_npz(d: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray
     p = d / name
     problem = path_problem(p)
     if problem is not None:
-        raise DatasetError(f"{d}: prepared shape is incomplete, {name}: {problem}; re-prepare the dataset "
-                           "(`pointuv prepare`)")
+        raise DatasetError(
+            f"{d}: prepared shape is incomplete, {name}: {problem}; re-prepare the dataset (`pointuv prepare`)"
+        )
     arrays = load_npz_or_none(p, keys)
     if arrays is None:
-        raise DatasetError(f"{p}: truncated, corrupt or lacking one of {', '.join(keys)}; re-prepare the dataset "
-                           "(`pointuv prepare`)")
+        raise DatasetError(
+            f"{p}: truncated, corrupt or lacking one of {', '.join(keys)}; re-prepare the dataset (`pointuv prepare`)"
+        )
     return arrays
 
 
@@ -251,7 +257,9 @@ def load_texture_hom(shape_dir: str | Path) -> np.ndarray:
 
     p = Path(shape_dir) / TEXTURE_HOM_FILE
     if not p.is_file():
-        raise DatasetError(f"{p}: missing; only shapes prepared with `pointuv prepare --source authors` have the dilated GT texture")
+        raise DatasetError(
+            f"{p}: missing; only shapes prepared with `pointuv prepare --source authors` have the dilated GT texture"
+        )
     return load_rgb(p)[0].astype(np.float32) / 255.0
 
 
@@ -268,7 +276,9 @@ def load_clip(shape_dir: str | Path, kind: str) -> np.ndarray:
         raise DatasetError(f"CLIP embedding kind must be one of {', '.join(CLIP_FILES)}, got {kind!r}")
     p = Path(shape_dir) / CLIP_FILES[kind]
     if not p.is_file():
-        raise DatasetError(f"{p}: missing; CLIP {kind} embeddings come from the authors' release (chair and table only)")
+        raise DatasetError(
+            f"{p}: missing; CLIP {kind} embeddings come from the authors' release (chair and table only)"
+        )
     try:
         a = np.load(p, allow_pickle=False)
     except (OSError, ValueError) as e:
@@ -302,7 +312,7 @@ class PreparedDataset:
                 raise DatasetError(f"{splits_path}: split {split!r} is not a list of ids")
             for sid in ids:
                 check_shape_id(sid, splits_path)
-        for sid in (self.style.get("labels") or {}):
+        for sid in self.style.get("labels") or {}:
             check_shape_id(sid, style_path)
         self._cache: dict[str, PreparedShape] = {}
 
@@ -326,8 +336,11 @@ class PreparedDataset:
     @property
     def normalisation(self) -> str:
         """The frame of the prepared shapes: "unit-cube", "none" (source frame), or both joined by ","."""
-        kinds = {(v.get("frame") or {}).get("normalisation", NORMALISATION_UNIT_CUBE)
-                 for k, v in self.manifest.items() if v.get("status") == "prepared"}
+        kinds = {
+            (v.get("frame") or {}).get("normalisation", NORMALISATION_UNIT_CUBE)
+            for k, v in self.manifest.items()
+            if v.get("status") == "prepared"
+        }
         return ",".join(sorted(kinds))
 
     @property

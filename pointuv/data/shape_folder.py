@@ -5,6 +5,7 @@ Every source (`pointuv.data.prepare`, `pointuv.data.authors`) writes its shapes 
 killed run never leaves a half-written shape. Only folders holding nothing but our files
 (`SHAPE_FILES`, `OPTIONAL_SHAPE_FILES`) are ever replaced.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,7 +18,14 @@ import numpy as np
 
 from pointuv.data.content import CONTENT_VERSION, shape_content
 from pointuv.data.shape import (
-    ATLAS_FILE, CLIP_FILES, COARSE_RELEASE_FILE, MAPS_FILE, META_FILE, POINTS_FILE, SHAPE_RELEASE_FILE, TEXTURE_HOM_FILE,
+    ATLAS_FILE,
+    CLIP_FILES,
+    COARSE_RELEASE_FILE,
+    MAPS_FILE,
+    META_FILE,
+    POINTS_FILE,
+    SHAPE_RELEASE_FILE,
+    TEXTURE_HOM_FILE,
 )
 from pointuv.data.sources import PrepareError
 from pointuv.data.textured_mesh import write_textured_mesh
@@ -36,13 +44,17 @@ def write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     `arrays`: coord, normal, mask, texture (the maps), xyz, point_normal, color, texel (the
     points), vertices, faces, uv (the atlas), as `pointuv.data.shape` documents them.
     """
-    atomic_save_npz(d / MAPS_FILE, coord=arrays["coord"], normal=arrays["normal"], mask=arrays["mask"], texture=arrays["texture"])
-    atomic_save_npz(d / POINTS_FILE, xyz=arrays["xyz"], normal=arrays["point_normal"], color=arrays["color"], texel=arrays["texel"])
+    atomic_save_npz(
+        d / MAPS_FILE, coord=arrays["coord"], normal=arrays["normal"], mask=arrays["mask"], texture=arrays["texture"]
+    )
+    atomic_save_npz(
+        d / POINTS_FILE, xyz=arrays["xyz"], normal=arrays["point_normal"], color=arrays["color"], texel=arrays["texel"]
+    )
     atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
     write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
     # the content stages read, recorded so a later edit of the files is told apart (`pointuv.data.content`)
     content = {"version": CONTENT_VERSION, **shape_content(d, str(meta.get("category", "")))}
-    atomic_write_json(d / META_FILE, {**meta, "content": content})   # last: its presence marks the folder complete
+    atomic_write_json(d / META_FILE, {**meta, "content": content})  # last: its presence marks the folder complete
 
 
 def swap_in(staging: Path, final: Path, out: Path) -> None:

@@ -9,6 +9,7 @@ Split file formats: JSON `{"train": [ids], "test": [ids], ...}`; text lines `<id
 (`#` comments); or ShapeNet's CSV (`id,synsetId,subSynsetId,modelId,split`). Without a split
 file, `seeded_split` gives a deterministic stratified split.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -25,8 +26,28 @@ SHAPENET_SYNSETS = {"chair": "03001627", "table": "04379243", "car": "02958343",
 SHAPENET_MESH = Path("models") / "model_normalized.obj"
 # files that live beside meshes and are not meshes themselves
 COMPANION_EXTENSIONS = {
-    ".mtl", ".png", ".jpg", ".jpeg", ".bmp", ".tga", ".tif", ".tiff", ".gif", ".webp", ".exr", ".hdr",
-    ".bin", ".json", ".txt", ".md", ".csv", ".yaml", ".yml", ".npz", ".npy", ".log",
+    ".mtl",
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".bmp",
+    ".tga",
+    ".tif",
+    ".tiff",
+    ".gif",
+    ".webp",
+    ".exr",
+    ".hdr",
+    ".bin",
+    ".json",
+    ".txt",
+    ".md",
+    ".csv",
+    ".yaml",
+    ".yml",
+    ".npz",
+    ".npy",
+    ".log",
 }
 
 
@@ -42,8 +63,8 @@ class SourceItem:
     shape_id: str
     path: Path
     category: str
-    files: tuple[Path, ...] = ()      # further source files, hashed with `path` and its companions
-    problem: str = ""                 # why it cannot be prepared at all (a failed item, never opened)
+    files: tuple[Path, ...] = ()  # further source files, hashed with `path` and its companions
+    problem: str = ""  # why it cannot be prepared at all (a failed item, never opened)
 
 
 def named_item(path: Path, rel: Path, category: str) -> SourceItem:
@@ -54,8 +75,12 @@ def named_item(path: Path, rel: Path, category: str) -> SourceItem:
     try:
         str(path).encode("utf-8")
     except UnicodeEncodeError:
-        return SourceItem(repr(os.fsencode(path)), path, "",
-                          problem="file name is not valid UTF-8; rename it (shape ids are UTF-8 text)")
+        return SourceItem(
+            repr(os.fsencode(path)),
+            path,
+            "",
+            problem="file name is not valid UTF-8; rename it (shape ids are UTF-8 text)",
+        )
     try:
         check_shape_id(sid, path)
     except ShapeIdError as e:
@@ -89,13 +114,17 @@ def discover_shapenet(root: Path, category: str | None) -> tuple[list[SourceItem
     return items, skipped
 
 
-def discover_meshes(root: Path, category: str | None, exclude: Path | None = None) -> tuple[list[SourceItem], dict[str, str]]:
+def discover_meshes(
+    root: Path, category: str | None, exclude: Path | None = None
+) -> tuple[list[SourceItem], dict[str, str]]:
     """Every mesh file under `root`; category = top-level folder; non-mesh companions ignored."""
     items, skipped, seen = [], {}, {}
     exclude = exclude.resolve() if exclude is not None else None
     for dirpath, dirnames, filenames in os.walk(root):
         d = Path(dirpath)
-        dirnames[:] = sorted(n for n in dirnames if not n.startswith(".") and (exclude is None or (d / n).resolve() != exclude))
+        dirnames[:] = sorted(
+            n for n in dirnames if not n.startswith(".") and (exclude is None or (d / n).resolve() != exclude)
+        )
         for name in sorted(filenames):
             if name.startswith("."):
                 continue
@@ -104,7 +133,9 @@ def discover_meshes(root: Path, category: str | None, exclude: Path | None = Non
             rel = p.relative_to(root)
             if ext not in MESH_EXTENSIONS:
                 if ext not in COMPANION_EXTENSIONS:
-                    skipped[_printable(p)] = f"unsupported extension {ext or '(none)'!r} (reads {', '.join(MESH_EXTENSIONS)})"
+                    skipped[_printable(p)] = (
+                        f"unsupported extension {ext or '(none)'!r} (reads {', '.join(MESH_EXTENSIONS)})"
+                    )
                 continue
             cat = rel.parts[0] if len(rel.parts) > 1 else ""
             if category not in (None, "", "all") and cat != category:

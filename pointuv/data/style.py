@@ -8,6 +8,7 @@ components/mean, k-means centres), so test shapes, and shapes prepared later, ge
 the same model without pickles. When there are fewer training shapes than clusters (toy sets),
 k is clamped to the number of distinct training shapes, and the clamp is reported.
 """
+
 from __future__ import annotations
 
 import warnings as warnings_module
@@ -54,8 +55,12 @@ class StyleModel:
 
     def save(self, path: str | Path) -> Path:
         return atomic_save_npz(
-            path, scaler_mean=self.mean, scaler_scale=self.scale, pca_components=self.components,
-            pca_mean=self.pca_mean, kmeans_centers=self.centers,
+            path,
+            scaler_mean=self.mean,
+            scaler_scale=self.scale,
+            pca_components=self.components,
+            pca_mean=self.pca_mean,
+            kmeans_centers=self.centers,
         )
 
     @classmethod
@@ -91,7 +96,11 @@ def fit_style_model(
     distinct = len(np.unique(x, axis=0))
     k = min(int(n_clusters), distinct)
     if k < n_clusters:
-        why = f"only {n} training shapes" if distinct == n else f"only {distinct} distinct colourings among {n} training shapes"
+        why = (
+            f"only {n} training shapes"
+            if distinct == n
+            else f"only {distinct} distinct colourings among {n} training shapes"
+        )
         warnings.append(f"style_clusters={n_clusters} clamped to {k} ({why})")
     p = min(int(n_components), n, x.shape[1])
     if p < n_components:

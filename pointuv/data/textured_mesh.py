@@ -11,6 +11,7 @@ sampling (`<id>/<k>/model.obj|.mtl, texture.png, model.glb` of a sample folder):
 
 Every vertex carries its own uv (atlas vertex order), so `v` and `vt` share indices.
 """
+
 from __future__ import annotations
 
 import io
@@ -19,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from pointuv.io import atomic_write_bytes, atomic_write_text, save_png
-
 
 
 def mtl_text(texture_name: str = "texture.png") -> str:
@@ -45,14 +45,17 @@ def obj_text(vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, mtl_name: 
     return head + v + vt + "s off\n" + f
 
 
-def write_obj_mtl(obj: str | Path, vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray,
-                  texture_name: str) -> list[Path]:
+def write_obj_mtl(
+    obj: str | Path, vertices: np.ndarray, uv: np.ndarray, faces: np.ndarray, texture_name: str
+) -> list[Path]:
     """`obj` (see `obj_text`) and the MTL of the same stem beside it (`mtl_text(texture_name)`),
     each atomically; returns [obj, mtl]."""
     obj = Path(obj)
     mtl = obj.with_suffix(".mtl")
-    return [atomic_write_text(obj, obj_text(vertices, uv, faces, mtl.name)),
-            atomic_write_text(mtl, mtl_text(texture_name))]
+    return [
+        atomic_write_text(obj, obj_text(vertices, uv, faces, mtl.name)),
+        atomic_write_text(mtl, mtl_text(texture_name)),
+    ]
 
 
 def texture_hwc(texture) -> np.ndarray:
@@ -62,8 +65,9 @@ def texture_hwc(texture) -> np.ndarray:
     return np.asarray(texture)
 
 
-def write_textured_mesh(folder: str | Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, texture,
-                        glb: bool = True) -> list[Path]:
+def write_textured_mesh(
+    folder: str | Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, texture, glb: bool = True
+) -> list[Path]:
     """Write model.obj, model.mtl, texture.png (and model.glb) into `folder`, each atomically.
 
     Args:
@@ -76,8 +80,10 @@ def write_textured_mesh(folder: str | Path, vertices: np.ndarray, faces: np.ndar
     """
     folder = Path(folder)
     image = texture_hwc(texture)
-    written = [*write_obj_mtl(folder / "model.obj", vertices, uv, faces, "texture.png"),
-               save_png(folder / "texture.png", image)]
+    written = [
+        *write_obj_mtl(folder / "model.obj", vertices, uv, faces, "texture.png"),
+        save_png(folder / "texture.png", image),
+    ]
     if glb:
         import trimesh
         from PIL import Image

@@ -16,6 +16,7 @@ the loader keep it), which is checked face by face: the prepared face centroids,
 through the recorded normalisation, must lie on the toy's (`MATCH_TOLERANCE`). A shape that does
 not match gets no file, and the reason is returned.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,8 +50,13 @@ class ToyParts:
     face_part: np.ndarray
 
     def to_json(self) -> dict:
-        return {"version": TOY_PARTS_VERSION, "style": self.style, "scheme": self.scheme, "parts": self.parts,
-                "face_part": [int(p) for p in self.face_part]}
+        return {
+            "version": TOY_PARTS_VERSION,
+            "style": self.style,
+            "scheme": self.scheme,
+            "parts": self.parts,
+            "face_part": [int(p) for p in self.face_part],
+        }
 
 
 def toy_parts(entry: dict, vertices: np.ndarray, faces: np.ndarray, meta: dict) -> tuple[ToyParts | None, str]:
@@ -78,9 +84,16 @@ def toy_parts(entry: dict, vertices: np.ndarray, faces: np.ndarray, meta: dict) 
     err = float(np.abs(got - want).max()) if len(faces) else 0.0
     if not err <= MATCH_TOLERANCE:
         return None, f"prepared faces are not in the toy's order (largest centroid offset {err:.3g})"
-    parts = [{"name": p["name"], "group": p["group"], "appearance": int(p["appearance"]),
-              "color": toy.appearances[p["appearance"]].color_name, "pattern": toy.appearances[p["appearance"]].pattern}
-             for p in toy.parts]
+    parts = [
+        {
+            "name": p["name"],
+            "group": p["group"],
+            "appearance": int(p["appearance"]),
+            "color": toy.appearances[p["appearance"]].color_name,
+            "pattern": toy.appearances[p["appearance"]].pattern,
+        }
+        for p in toy.parts
+    ]
     return ToyParts(toy.style, toy.scheme, parts, np.asarray(toy.face_part, np.int64)), ""
 
 

@@ -25,6 +25,7 @@ of (toyset.seed, category, index): the same seed gives the same files whatever t
 number of categories generated. `OUT/toyset.json` records what was generated (style, scheme,
 parts, appearances, file hashes).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,7 +45,7 @@ from pointuv.io import atomic_write_json, save_png, sha1_file
 
 TOYSET_VERSION = 2
 TOYSET_MANIFEST = "toyset.json"
-CATEGORY_CODES = {"chair": 0, "table": 1, "bench": 2}   # seeds must not depend on the order in the config
+CATEGORY_CODES = {"chair": 0, "table": 1, "bench": 2}  # seeds must not depend on the order in the config
 
 # Colour families, (rgb, probability): the shape's style colour and every other part's colour
 # are drawn from it. Biased as ShapeNet chairs are (paper, style guidance): three common
@@ -110,9 +111,13 @@ def random_appearance(rng: np.random.Generator, color_name: str | None = None) -
         other = PALETTE[_pick(rng, PALETTE)][0]
         secondary = 0.5 * base + 0.5 * np.array(other) if rng.random() < 0.5 else base * 0.55
     return Appearance(
-        color_name=name, color=tuple(float(c) for c in base), pattern=pattern,
-        frequency=float(PATTERN_FREQUENCY[pattern] * rng.uniform(0.7, 1.6)), axis=tuple(float(a) for a in axis),
-        amplitude=float(rng.uniform(0.5, 0.9)), secondary=tuple(float(c) for c in np.clip(secondary, 0, 1)),
+        color_name=name,
+        color=tuple(float(c) for c in base),
+        pattern=pattern,
+        frequency=float(PATTERN_FREQUENCY[pattern] * rng.uniform(0.7, 1.6)),
+        axis=tuple(float(a) for a in axis),
+        amplitude=float(rng.uniform(0.5, 0.9)),
+        secondary=tuple(float(c) for c in np.clip(secondary, 0, 1)),
         noise_seed=int(rng.integers(0, 2**31 - 1)),
     )
 
@@ -131,7 +136,11 @@ def value_noise(p: np.ndarray, seed: int, frequency: float, octaves: int = 3) ->
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) * (f[:, 2] if dz else 1 - f[:, 2])
+                    w = (
+                        (f[:, 0] if dx else 1 - f[:, 0])
+                        * (f[:, 1] if dy else 1 - f[:, 1])
+                        * (f[:, 2] if dz else 1 - f[:, 2])
+                    )
                     acc = acc + w * lattice[(i0[:, 0] + dx) % 32, (i0[:, 1] + dy) % 32, (i0[:, 2] + dz) % 32]
         out += amp * acc
         total += amp
@@ -174,7 +183,7 @@ def _box(size, center) -> trimesh.Trimesh:
 
 def _cyl(radius, height, center, sections=20) -> trimesh.Trimesh:
     m = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
-    m.apply_transform(trimesh.transformations.rotation_matrix(-math.pi / 2, [1, 0, 0]))   # z-up -> y-up
+    m.apply_transform(trimesh.transformations.rotation_matrix(-math.pi / 2, [1, 0, 0]))  # z-up -> y-up
     m.apply_translation(center)
     return m
 
@@ -198,7 +207,10 @@ def make_chair(rng: np.random.Generator) -> list[tuple[str, trimesh.Trimesh, str
     leg = rng.uniform(0.03, 0.06)
     inset = leg / 2 + rng.uniform(0.0, 0.04)
     parts = [("seat", _box((w, t, d), (0, h + t / 2, 0)), "surface")]
-    parts += [("leg", m, "frame") for m in _legs(rng, (-w / 2 + inset, w / 2 - inset), (-d / 2 + inset, d / 2 - inset), h, leg_kind, leg)]
+    parts += [
+        ("leg", m, "frame")
+        for m in _legs(rng, (-w / 2 + inset, w / 2 - inset), (-d / 2 + inset, d / 2 - inset), h, leg_kind, leg)
+    ]
     bh, bt = rng.uniform(0.30, 0.55), rng.uniform(0.025, 0.06)
     top = h + t
     if rng.random() < 0.6:
@@ -208,12 +220,18 @@ def make_chair(rng: np.random.Generator) -> list[tuple[str, trimesh.Trimesh, str
         rail = rng.uniform(0.05, 0.09)
         parts.append(("back_rail", _box((w, rail, bt), (0, top + bh - rail / 2, -d / 2 + bt / 2)), "surface"))
         for x in np.linspace(-w / 2 + leg / 2, w / 2 - leg / 2, n):
-            parts.append(("back_slat", _box((leg, bh - rail, bt * 0.8), (x, top + (bh - rail) / 2, -d / 2 + bt / 2)), "frame"))
+            parts.append(
+                ("back_slat", _box((leg, bh - rail, bt * 0.8), (x, top + (bh - rail) / 2, -d / 2 + bt / 2)), "frame")
+            )
     if rng.random() < 0.3:
         ah = rng.uniform(0.18, 0.26)
         for s in (-1, 1):
-            parts.append(("arm_post", _box((leg, ah, leg), (s * (w / 2 - leg / 2), top + ah / 2, d / 2 - leg)), "frame"))
-            parts.append(("arm", _box((leg * 1.6, leg, d * 0.9), (s * (w / 2 - leg / 2), top + ah + leg / 2, 0)), "frame"))
+            parts.append(
+                ("arm_post", _box((leg, ah, leg), (s * (w / 2 - leg / 2), top + ah / 2, d / 2 - leg)), "frame")
+            )
+            parts.append(
+                ("arm", _box((leg * 1.6, leg, d * 0.9), (s * (w / 2 - leg / 2), top + ah + leg / 2, 0)), "frame")
+            )
     return parts
 
 
@@ -254,8 +272,17 @@ def make_bench(rng: np.random.Generator) -> list[tuple[str, trimesh.Trimesh, str
             parts.append(("panel_leg", _box((pt, h, d * 0.9), (s * (w / 2 - pt / 2 - 0.05), h / 2, 0)), "frame"))
     else:
         leg = rng.uniform(0.04, 0.07)
-        parts += [("leg", m, "frame") for m in _legs(rng, (-w / 2 + leg, w / 2 - leg), (-d / 2 + leg, d / 2 - leg), h,
-                                                     "box" if rng.random() < 0.6 else "cyl", leg)]
+        parts += [
+            ("leg", m, "frame")
+            for m in _legs(
+                rng,
+                (-w / 2 + leg, w / 2 - leg),
+                (-d / 2 + leg, d / 2 - leg),
+                h,
+                "box" if rng.random() < 0.6 else "cyl",
+                leg,
+            )
+        ]
     if rng.random() < 0.5:
         bh, bt = rng.uniform(0.25, 0.4), rng.uniform(0.03, 0.05)
         parts.append(("back", _box((w, bh, bt), (0, h + t + bh / 2 + 0.05, -d / 2 + bt / 2)), "surface"))
@@ -280,12 +307,12 @@ class ToyShape:
     name: str
     category: str
     mesh: trimesh.Trimesh
-    face_appearance: np.ndarray       # (F,) int64 into `appearances`
+    face_appearance: np.ndarray  # (F,) int64 into `appearances`
     appearances: list[Appearance]
     parts: list[dict]
     style: str = ""
     scheme: str = ""
-    face_part: np.ndarray | None = None   # (F,) int64 index into `parts`
+    face_part: np.ndarray | None = None  # (F,) int64 index into `parts`
 
 
 def generate_toy(category: str, index: int, seed: int) -> ToyShape:
@@ -306,14 +333,14 @@ def generate_toy(category: str, index: int, seed: int) -> ToyShape:
     elif scheme == "two_tone":
         keys = [group for _, _, group in parts]
     else:
-        keys = [name for name, _, _ in parts]         # parts of one kind (4 legs, 2 arms) share
-    order = list(dict.fromkeys(keys))                 # first-appearance order: deterministic
+        keys = [name for name, _, _ in parts]  # parts of one kind (4 legs, 2 arms) share
+    order = list(dict.fromkeys(keys))  # first-appearance order: deterministic
     surface_keys = {k for k, (_, _, group) in zip(keys, parts) if group == "surface"}
     appearances, used = [], [style]
     for k in order:
         if k in surface_keys and (scheme != "per_part" or k == keys[0]):
             appearances.append(random_appearance(rng, style))
-        else:                                          # another family than the style's
+        else:  # another family than the style's
             name = _pick(rng, PALETTE, exclude=tuple(used))
             used.append(name)
             appearances.append(random_appearance(rng, name))
@@ -324,8 +351,17 @@ def generate_toy(category: str, index: int, seed: int) -> ToyShape:
         face_part.append(np.full(len(m.faces), p, np.int64))
         info.append({"name": name, "group": group, "faces": int(len(m.faces)), "appearance": order.index(k)})
     mesh = trimesh.util.concatenate(meshes)
-    return ToyShape(f"{category}_{index:03d}", category, mesh, np.concatenate(face_app), appearances, info,
-                    style, scheme, np.concatenate(face_part))
+    return ToyShape(
+        f"{category}_{index:03d}",
+        category,
+        mesh,
+        np.concatenate(face_app),
+        appearances,
+        info,
+        style,
+        scheme,
+        np.concatenate(face_part),
+    )
 
 
 def bake_texture(toy: ToyShape, resolution: int, gutter: int = 2, dilate_texels: int = 8, detail: bool = True):
@@ -379,18 +415,27 @@ def generate_toyset(cfg: ToysetConfig, out: str | Path, progress: bool | None = 
     t0 = time.perf_counter()
     shapes = {}
     jobs = [(c, i) for c in cfg.categories for i in range(cfg.shapes_per_category)]
-    for c, i in tqdm(jobs, desc="toyset", unit="shape", disable=(not sys.stderr.isatty()) if progress is None else not progress):
+    for c, i in tqdm(
+        jobs, desc="toyset", unit="shape", disable=(not sys.stderr.isatty()) if progress is None else not progress
+    ):
         toy = generate_toy(c, i, cfg.seed)
         files = write_toy(toy, out, cfg.texture_resolution)
         shapes[f"{c}/{toy.name}"] = {
-            "category": c, "seed": [cfg.seed, CATEGORY_CODES[c], i], "num_faces": int(len(toy.mesh.faces)),
-            "style": toy.style, "scheme": toy.scheme,
-            "parts": toy.parts, "appearances": [dataclasses.asdict(a) for a in toy.appearances],
+            "category": c,
+            "seed": [cfg.seed, CATEGORY_CODES[c], i],
+            "num_faces": int(len(toy.mesh.faces)),
+            "style": toy.style,
+            "scheme": toy.scheme,
+            "parts": toy.parts,
+            "appearances": [dataclasses.asdict(a) for a in toy.appearances],
             "files": {p.name: sha1_file(p) for p in files},
         }
     manifest = {
-        "generator": "pointuv.data.toyset", "version": TOYSET_VERSION, "config": dataclasses.asdict(cfg),
-        "seconds": round(time.perf_counter() - t0, 3), "shapes": shapes,
+        "generator": "pointuv.data.toyset",
+        "version": TOYSET_VERSION,
+        "config": dataclasses.asdict(cfg),
+        "seconds": round(time.perf_counter() - t0, 3),
+        "shapes": shapes,
     }
     atomic_write_json(out / TOYSET_MANIFEST, manifest)
     return manifest

@@ -4,6 +4,7 @@
 The command lives apart from the generator so that preparation, which reads the generator's
 parts (`pointuv.data.toy_parts`), and the command that calls preparation do not import each other.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,14 +17,29 @@ from pointuv.data.toyset import generate_toyset
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "toyset", help="generate the procedural toy set as textured OBJ files (and optionally prepare it)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter, description=TOYSET_DOC.split("\n\n")[0],
+        "toyset",
+        help="generate the procedural toy set as textured OBJ files (and optionally prepare it)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description=TOYSET_DOC.split("\n\n")[0],
     )
-    p.add_argument("--config", default=None, help="YAML config; its toyset and data sections are used (None: built-in defaults)")
+    p.add_argument(
+        "--config", default=None, help="YAML config; its toyset and data sections are used (None: built-in defaults)"
+    )
     p.add_argument("--out", required=True, help="folder for the generated meshes")
-    p.add_argument("--prepare-out", default=None, help="also prepare the meshes into this dataset root (None: only generate)")
-    p.add_argument("--workers", type=int, default=None, help="prepare worker processes (None: the config's data.workers)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE", help="config override, repeatable")
+    p.add_argument(
+        "--prepare-out", default=None, help="also prepare the meshes into this dataset root (None: only generate)"
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="prepare worker processes (None: the config's data.workers)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=VALUE",
+        help="config override, repeatable",
+    )
     p.set_defaults(func=run)
 
 
@@ -31,7 +47,10 @@ def run(args) -> int:
     overrides = list(args.overrides) + ([f"data.workers={args.workers}"] if args.workers is not None else [])
     cfg = load_config(args.config, overrides)
     manifest = generate_toyset(cfg.toyset, args.out)
-    print(f"toyset: {len(manifest['shapes'])} meshes ({', '.join(cfg.toyset.categories)}) in {manifest['seconds']:.1f} s -> {args.out}")
+    print(
+        f"toyset: {len(manifest['shapes'])} meshes ({', '.join(cfg.toyset.categories)}) "
+        f"in {manifest['seconds']:.1f} s -> {args.out}"
+    )
     if args.prepare_out is None:
         return 0
     summary = prepare(cfg, "meshes", args.out, args.prepare_out, category="all")

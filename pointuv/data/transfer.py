@@ -17,6 +17,7 @@ Two ways to colour every valid texel:
 `dilate` then spreads the texture `data.dilate` texels beyond the mask, so bilinear lookups at
 chart borders never mix in the empty background.
 """
+
 from __future__ import annotations
 
 import math
@@ -80,11 +81,11 @@ def sample_source(source: SourceMesh, face: np.ndarray, bary: np.ndarray) -> np.
     colors = np.stack([m.color for m in source.materials]).astype(np.float32)
     mat = source.face_material[face]
     out = colors[mat].copy()
-    cc = source.corner_color[face]                                   # (M, 3, 3)
+    cc = source.corner_color[face]  # (M, 3, 3)
     has_vc = np.isfinite(cc[:, 0, 0])
     if has_vc.any():
         out[has_vc] = np.einsum("mk,mkc->mc", bary[has_vc], cc[has_vc])
-    cuv = source.corner_uv[face]                                     # (M, 3, 2)
+    cuv = source.corner_uv[face]  # (M, 3, 2)
     has_uv = np.isfinite(cuv[:, 0, 0])
     for mi, m in enumerate(source.materials):
         if m.image is None:
@@ -117,7 +118,9 @@ def backprojection_cameras(views: int, fovy: float = PAPER_FOVY_DEG) -> list[Cam
     cams = []
     for i in range(views):
         z = 1.0 - 2.0 * (i + 0.5) / views
-        cams.append(Camera(azimuth=(i * golden) % 360.0, elevation=math.degrees(math.asin(z)), radius=radius, fovy=fovy))
+        cams.append(
+            Camera(azimuth=(i * golden) % 360.0, elevation=math.degrees(math.asin(z)), radius=radius, fovy=fovy)
+        )
     return cams
 
 
@@ -125,7 +128,7 @@ def _pyrender_scene(source: SourceMesh):
     import pyrender
 
     scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[1.0, 1.0, 1.0])
-    corner_pos = source.vertices[source.faces].astype(np.float32)    # unindexed: appearance is per corner
+    corner_pos = source.vertices[source.faces].astype(np.float32)  # unindexed: appearance is per corner
     has_uv = np.isfinite(source.corner_uv[:, 0, 0])
     has_vc = np.isfinite(source.corner_color[:, 0, 0])
     prims = []
@@ -135,19 +138,27 @@ def _pyrender_scene(source: SourceMesh):
         vertex_col = in_mat & ~textured & has_vc
         plain = in_mat & ~textured & ~has_vc
         if textured.any():
-            tex = pyrender.Texture(source=np.clip(np.rint(m.image * 255), 0, 255).astype(np.uint8), source_channels="RGB")
+            tex = pyrender.Texture(
+                source=np.clip(np.rint(m.image * 255), 0, 255).astype(np.uint8), source_channels="RGB"
+            )
             mat = pyrender.MetallicRoughnessMaterial(
                 baseColorFactor=[*m.image_factor.tolist(), 1.0], baseColorTexture=tex, doubleSided=True
             )
-            prims.append(pyrender.Primitive(
-                positions=corner_pos[textured].reshape(-1, 3),
-                texcoord_0=source.corner_uv[textured].reshape(-1, 2),
-                material=mat,
-            ))
+            prims.append(
+                pyrender.Primitive(
+                    positions=corner_pos[textured].reshape(-1, 3),
+                    texcoord_0=source.corner_uv[textured].reshape(-1, 2),
+                    material=mat,
+                )
+            )
         if vertex_col.any():
-            cols = np.concatenate([source.corner_color[vertex_col].reshape(-1, 3), np.ones((3 * vertex_col.sum(), 1), np.float32)], 1)
+            cols = np.concatenate(
+                [source.corner_color[vertex_col].reshape(-1, 3), np.ones((3 * vertex_col.sum(), 1), np.float32)], 1
+            )
             mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
-            prims.append(pyrender.Primitive(positions=corner_pos[vertex_col].reshape(-1, 3), color_0=cols, material=mat))
+            prims.append(
+                pyrender.Primitive(positions=corner_pos[vertex_col].reshape(-1, 3), color_0=cols, material=mat)
+            )
         if plain.any():
             mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*m.color.tolist(), 1.0], doubleSided=True)
             prims.append(pyrender.Primitive(positions=corner_pos[plain].reshape(-1, 3), material=mat))

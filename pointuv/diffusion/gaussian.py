@@ -13,6 +13,7 @@ Conventions used by every function here:
 Equations: DDPM (Ho et al. 2020) eqs. 4, 6, 7, 12; improved DDPM (Nichol & Dhariwal 2021)
 eqs. 13-16 (learned-range variance and the hybrid loss); the paper's supplement eq. 7 (x0 loss).
 """
+
 from __future__ import annotations
 
 import math
@@ -66,7 +67,9 @@ def unit_std(x: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------- forward process
 
 
-def q_sample(x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, schedule: Schedule, scale: float = 1.0) -> torch.Tensor:
+def q_sample(
+    x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, schedule: Schedule, scale: float = 1.0
+) -> torch.Tensor:
     """x_t = sqrt(abar_t) * scale * x0 + sqrt(1 - abar_t) * eps (DDPM eq. 4; Chen 2023 scaling).
 
     Args:
@@ -78,7 +81,9 @@ def q_sample(x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, schedule: Sch
     return abar.sqrt() * (scale * x0) + (1.0 - abar).sqrt() * eps
 
 
-def q_posterior(x0: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, schedule: Schedule) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def q_posterior(
+    x0: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, schedule: Schedule
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """q(x_{t-1} | x_t, x_0) = N(mean, var) (DDPM eqs. 6-7).
 
     `x0` is in the chain's space (already multiplied by `scale` if the chain is scaled).
@@ -151,7 +156,11 @@ def model_variance(
         log_var = frac * max_log + (1.0 - frac) * min_log
         return log_var.exp(), log_var
     if variance == "beta":
-        var_arr = torch.cat([schedule.posterior_variance[1:2], schedule.betas[1:]]) if schedule.num_steps > 1 else schedule.betas
+        var_arr = (
+            torch.cat([schedule.posterior_variance[1:2], schedule.betas[1:]])
+            if schedule.num_steps > 1
+            else schedule.betas
+        )
         var = extract(var_arr, t, x_t)
         return var, extract(torch.log(var_arr), t, x_t)
     if variance == "beta_tilde":
@@ -186,7 +195,9 @@ def interpret_output(
     else:
         pred = output
     if pred.shape != x_t.shape:
-        raise ValueError(f"model output {tuple(output.shape)} does not match x_t {tuple(x_t.shape)} for variance={variance!r}")
+        raise ValueError(
+            f"model output {tuple(output.shape)} does not match x_t {tuple(x_t.shape)} for variance={variance!r}"
+        )
     var, log_var = model_variance(variance, t, x_t, schedule, v)
     x0 = pred if parameterization == "x0" else predict_x0_from_eps(x_t, t, pred, schedule) / scale
     if clip_x0:
@@ -251,7 +262,9 @@ def vb_terms_bpd(
     true_mean, _, true_log_var = q_posterior(scale * x0, x_t, t, schedule)
     kl = mean_flat(normal_kl(true_mean, true_log_var, pred.mean, pred.log_var), mask) / math.log(2.0)
     # The decoder sees the chain's y_0 = scale * x0; with scale = 1 this is DDPM's L_0.
-    nll = -mean_flat(discretized_gaussian_log_likelihood(scale * x0, pred.mean, 0.5 * pred.log_var), mask) / math.log(2.0)
+    nll = -mean_flat(discretized_gaussian_log_likelihood(scale * x0, pred.mean, 0.5 * pred.log_var), mask) / math.log(
+        2.0
+    )
     return torch.where(t.to(kl.device) == 0, nll if t0_term else torch.zeros_like(nll), kl)
 
 
@@ -302,7 +315,9 @@ def training_loss(
     else:
         pred, v = output, None
     if pred.shape != x0.shape:
-        raise ValueError(f"model output {tuple(output.shape)} does not match x0 {tuple(x0.shape)} for variance={variance!r}")
+        raise ValueError(
+            f"model output {tuple(output.shape)} does not match x0 {tuple(x0.shape)} for variance={variance!r}"
+        )
     target = x0 if parameterization == "x0" else eps
     terms = {"mse": mean_flat((target - pred) ** 2, mask)}
     if v is not None:

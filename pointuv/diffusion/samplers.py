@@ -23,6 +23,7 @@ Two ways of running a chain with Chen 2023's input scaling (docs/samplers.md, "r
 (ours); `normalize_state=True` replaces the chain state itself by x_t / std(x_t) before every
 step, and the posterior then uses the unscaled x0_hat (`scale=1`, the authors' fine sampler).
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable, Sequence

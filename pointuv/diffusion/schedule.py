@@ -10,6 +10,7 @@ network is always shown.
 Formulas: Ho et al. 2020 (DDPM) eqs. 4, 6, 7; Nichol & Dhariwal 2021 (improved DDPM) eq. 17
 for the cosine schedule and section 4 / `space_timesteps` for respacing.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -102,10 +103,14 @@ class Schedule:
         """
         if dtype == torch.float64:
             return self
-        return dataclasses.replace(self, **{
-            f.name: getattr(self, f.name).to(dtype) for f in dataclasses.fields(self)
-            if isinstance(getattr(self, f.name), torch.Tensor) and getattr(self, f.name).is_floating_point()
-        })
+        return dataclasses.replace(
+            self,
+            **{
+                f.name: getattr(self, f.name).to(dtype)
+                for f in dataclasses.fields(self)
+                if isinstance(getattr(self, f.name), torch.Tensor) and getattr(self, f.name).is_floating_point()
+            },
+        )
 
     @staticmethod
     def from_betas(
@@ -125,7 +130,9 @@ class Schedule:
         if not bool(((betas > 0) & (betas < 1)).all()):
             raise ValueError("Schedule: every beta must be in (0, 1)")
         alphas = 1.0 - betas
-        abar = torch.cumprod(alphas, 0) if alphas_cumprod is None else torch.as_tensor(alphas_cumprod, dtype=torch.float64)
+        abar = (
+            torch.cumprod(alphas, 0) if alphas_cumprod is None else torch.as_tensor(alphas_cumprod, dtype=torch.float64)
+        )
         abar_prev = torch.cat([abar.new_ones(1), abar[:-1]])
         post_var = betas * (1.0 - abar_prev) / (1.0 - abar)
         # Entry 0 is 0 (x_0 is known given x_1 and x_0); log of it is -inf, so borrow entry 1.
@@ -140,7 +147,9 @@ class Schedule:
             posterior_log_variance_clipped=post_log_var,
             posterior_mean_coef1=betas * torch.sqrt(abar_prev) / (1.0 - abar),
             posterior_mean_coef2=(1.0 - abar_prev) * torch.sqrt(alphas) / (1.0 - abar),
-            timesteps=torch.arange(n, dtype=torch.long) if timesteps is None else torch.as_tensor(timesteps, dtype=torch.long),
+            timesteps=torch.arange(n, dtype=torch.long)
+            if timesteps is None
+            else torch.as_tensor(timesteps, dtype=torch.long),
             num_train_timesteps=n if num_train_timesteps is None else int(num_train_timesteps),
         )
 

@@ -43,6 +43,7 @@ is [z_t, xyz, normal, f_g], ours [xyz, normal, z_t, f_g] (`sa_layers.0.0.voxel_l
 [normal, mask, coord] (`shape_encoder.fc1` of both networks). Every transform is a reshape or a
 column gather, so authors -> pointuv -> authors gives back the same bytes.
 """
+
 from __future__ import annotations
 
 import functools
@@ -119,7 +120,9 @@ def detect_network(keys) -> str:
     fine = any(k.startswith("input_blocks.") for k in keys)
     if coarse == fine:
         sample = ", ".join(sorted(keys)[:4]) or "none"
-        raise AuthorsMappingError(f"keys are of neither the authors' coarse nor their fine network (first keys: {sample})")
+        raise AuthorsMappingError(
+            f"keys are of neither the authors' coarse nor their fine network (first keys: {sample})"
+        )
     if coarse:
         return network_of("coarse", "fc1.weight" in keys)
     return network_of("fine", any(k.startswith("text_embedding.") for k in keys))
@@ -128,7 +131,7 @@ def detect_network(keys) -> str:
 def strip_prefix(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], bool]:
     """Drop a `module.` prefix carried by every key; returns (state, whether it was stripped)."""
     if state and all(k.startswith(PREFIX) for k in state):
-        return {k[len(PREFIX):]: v for k, v in state.items()}, True
+        return {k[len(PREFIX) :]: v for k, v in state.items()}, True
     return dict(state), False
 
 
@@ -152,14 +155,14 @@ _RESBLOCK = (("out_layers.0.", "out_norm."), ("out_layers.3.", "out_layers.2."),
 def _inner_resblock(rest: str) -> str:
     for theirs, ours in _RESBLOCK:
         if rest.startswith(theirs):
-            return ours + rest[len(theirs):]
+            return ours + rest[len(theirs) :]
     return rest
 
 
 def _unet_block(prefix: str, rest: str) -> str:
     """One entry of their TimestepEmbedSequential -> our Stage (res / attn / resample)."""
     head = rest.split(".")[0]
-    if head in ("op", "conv"):              # Downsample(op) / Upsample(conv)
+    if head in ("op", "conv"):  # Downsample(op) / Upsample(conv)
         return f"{prefix}.resample.{rest}"
     if head in ("norm", "qkv", "proj_out"):  # AttentionBlock
         return f"{prefix}.attn.{rest}"
@@ -167,21 +170,39 @@ def _unet_block(prefix: str, rest: str) -> str:
 
 
 COARSE_RULES: list[Rule] = [
-    _r(r"^sa_layers\.(\d+)\.(\d+)\.((?:voxel_layers|point_features)\..+)$",
-       lambda m: KeyMap(f"backbone.sa_convs.{m[1]}.{m[2]}.{_inner_pvconv(m[3])}",
-                        permute="point_input" if (m[1], m[2], m[3]) in
-                        (("0", "0", "voxel_layers.0.weight"), ("0", "0", "point_features.layers.0.weight")) else None)),
-    _r(r"^sa_layers\.(\d+)(?:\.\d+)?\.mlps\.0\.layers\.(.+)$", lambda m: KeyMap(f"backbone.sa_modules.{m[1]}.mlp.{m[2]}")),
+    _r(
+        r"^sa_layers\.(\d+)\.(\d+)\.((?:voxel_layers|point_features)\..+)$",
+        lambda m: KeyMap(
+            f"backbone.sa_convs.{m[1]}.{m[2]}.{_inner_pvconv(m[3])}",
+            permute="point_input"
+            if (m[1], m[2], m[3]) in (("0", "0", "voxel_layers.0.weight"), ("0", "0", "point_features.layers.0.weight"))
+            else None,
+        ),
+    ),
+    _r(
+        r"^sa_layers\.(\d+)(?:\.\d+)?\.mlps\.0\.layers\.(.+)$",
+        lambda m: KeyMap(f"backbone.sa_modules.{m[1]}.mlp.{m[2]}"),
+    ),
     _r(r"^global_att\.(.+)$", lambda m: KeyMap(f"backbone.global_attention.{m[1]}")),
     _r(r"^fp_layers\.(\d+)\.0\.mlp\.layers\.(.+)$", lambda m: KeyMap(f"backbone.fp_mlps.{m[1]}.{m[2]}")),
-    _r(r"^fp_layers\.(\d+)\.([1-9]\d*)\.(.+)$",
-       lambda m: KeyMap(f"backbone.fp_convs.{m[1]}.{int(m[2]) - 1}.{_inner_pvconv(m[3])}")),
+    _r(
+        r"^fp_layers\.(\d+)\.([1-9]\d*)\.(.+)$",
+        lambda m: KeyMap(f"backbone.fp_convs.{m[1]}.{int(m[2]) - 1}.{_inner_pvconv(m[3])}"),
+    ),
     _r(r"^classifier\.0\.layers\.(.+)$", lambda m: KeyMap(f"backbone.classifier.0.{m[1]}")),
     _r(r"^(classifier\.2|embedf\.[02])\.(weight|bias)$", lambda m: KeyMap(f"backbone.{m[1]}.{m[2]}")),
-    _r(r"^shape_encoder\.fc([123])\.(weight|bias)$",
-       lambda m: KeyMap(f"shape_encoder.texel_mlp.{2 * (int(m[1]) - 1)}.{m[2]}", reshape="conv1d_to_conv2d",
-                        permute="shape_map" if m[1] == "1" and m[2] == "weight" else None)),
-    _r(r"^shape_encoder\.fc_final\.(weight|bias)$", lambda m: KeyMap(f"shape_encoder.proj.{m[1]}", reshape="conv1d_to_linear")),
+    _r(
+        r"^shape_encoder\.fc([123])\.(weight|bias)$",
+        lambda m: KeyMap(
+            f"shape_encoder.texel_mlp.{2 * (int(m[1]) - 1)}.{m[2]}",
+            reshape="conv1d_to_conv2d",
+            permute="shape_map" if m[1] == "1" and m[2] == "weight" else None,
+        ),
+    ),
+    _r(
+        r"^shape_encoder\.fc_final\.(weight|bias)$",
+        lambda m: KeyMap(f"shape_encoder.proj.{m[1]}", reshape="conv1d_to_linear"),
+    ),
     _r(r"^label_emb\.weight$", lambda m: KeyMap("style_embed.0.weight")),
     _r(r"^fc([12])\.(weight|bias)$", lambda m: KeyMap(f"cond_mlp.{2 * (int(m[1]) - 1)}.{m[2]}")),
 ]
@@ -190,18 +211,22 @@ _FINE_ENCODER = {"fc1": "local.0", "fc2": "local.2", "fc3": "glob", "fc_final": 
 
 FINE_RULES: list[Rule] = [
     _r(r"^input_blocks\.0\.0\.(weight|bias)$", lambda m: KeyMap(f"unet.input_conv.{m[1]}")),
-    _r(r"^input_blocks\.([1-9]\d*)\.(\d+)\.(.+)$",
-       lambda m: KeyMap(_unet_block(f"unet.encoder.{int(m[1]) - 1}", m[3]))),
-    _r(r"^middle_block\.([02])\.(.+)$",
-       lambda m: KeyMap(f"unet.middle.{int(m[1]) // 2}.res.{_inner_resblock(m[2])}")),
+    _r(
+        r"^input_blocks\.([1-9]\d*)\.(\d+)\.(.+)$", lambda m: KeyMap(_unet_block(f"unet.encoder.{int(m[1]) - 1}", m[3]))
+    ),
+    _r(r"^middle_block\.([02])\.(.+)$", lambda m: KeyMap(f"unet.middle.{int(m[1]) // 2}.res.{_inner_resblock(m[2])}")),
     _r(r"^middle_block\.1\.(.+)$", lambda m: KeyMap(f"unet.middle.0.attn.{m[1]}")),
-    _r(r"^output_blocks\.(\d+)\.(\d+)\.(.+)$",
-       lambda m: KeyMap(_unet_block(f"unet.decoder.{m[1]}", m[3]))),
+    _r(r"^output_blocks\.(\d+)\.(\d+)\.(.+)$", lambda m: KeyMap(_unet_block(f"unet.decoder.{m[1]}", m[3]))),
     _r(r"^(time_embed|out)\.(\d+)\.(weight|bias)$", lambda m: KeyMap(f"unet.{m[1]}.{m[2]}.{m[3]}")),
     _r(r"^text_embedding\.(\d+)\.(weight|bias)$", lambda m: KeyMap(f"unet.cond_embed.{m[1]}.{m[2]}")),
-    _r(r"^shape_encoder\.(fc1|fc2|fc3|fc_final)\.(weight|bias)$",
-       lambda m: KeyMap(f"shape_encoder.{_FINE_ENCODER[m[1]]}.{m[2]}", reshape="conv1d_to_conv2d",
-                        permute="shape_map" if m[1] == "fc1" and m[2] == "weight" else None)),
+    _r(
+        r"^shape_encoder\.(fc1|fc2|fc3|fc_final)\.(weight|bias)$",
+        lambda m: KeyMap(
+            f"shape_encoder.{_FINE_ENCODER[m[1]]}.{m[2]}",
+            reshape="conv1d_to_conv2d",
+            permute="shape_map" if m[1] == "fc1" and m[2] == "weight" else None,
+        ),
+    ),
 ]
 
 
@@ -220,11 +245,11 @@ def map_key(network: str, key: str) -> KeyMap | None:
 
 def _column_order(kind: str, width: int) -> list[int]:
     """For each of our input columns, the authors' column it comes from."""
-    if kind == "point_input":   # theirs [z_t 0:3, xyz 3:6, normal 6:9, f_g 9:]; ours [xyz, normal, z_t, f_g]
+    if kind == "point_input":  # theirs [z_t 0:3, xyz 3:6, normal 6:9, f_g 9:]; ours [xyz, normal, z_t, f_g]
         if width < 9:
             raise AuthorsMappingError(f"a per-point input of {width} columns cannot hold [z_t, xyz, normal, ...]")
         return [3, 4, 5, 6, 7, 8, 0, 1, 2, *range(9, width)]
-    if kind == "shape_map":     # theirs [position 0:3, normal 3:6, mask 6]; ours [normal, mask, coord]
+    if kind == "shape_map":  # theirs [position 0:3, normal 3:6, mask 6]; ours [normal, mask, coord]
         if width != 7:
             raise AuthorsMappingError(f"a shape map has 7 channels, this layer takes {width}")
         return [3, 4, 5, 6, 0, 1, 2]
@@ -263,8 +288,9 @@ def _listing(label: str, items: list[str], limit: int = 8) -> str:
     return f"{label}: {shown}"
 
 
-def authors_to_pointuv(state: Mapping[str, torch.Tensor], network: str, expected: Mapping[str, torch.Tensor],
-                       where: str) -> dict[str, torch.Tensor]:
+def authors_to_pointuv(
+    state: Mapping[str, torch.Tensor], network: str, expected: Mapping[str, torch.Tensor], where: str
+) -> dict[str, torch.Tensor]:
     """Map an authors' state dict onto a pointuv network's keys, strictly.
 
     Args:
@@ -300,16 +326,27 @@ def authors_to_pointuv(state: Mapping[str, torch.Tensor], network: str, expected
             shapes.append(f"{key} {tuple(tensor.shape)}: {e}")
             continue
         if tuple(mapped.shape) != want:
-            shapes.append(f"{key} {tuple(tensor.shape)} -> {km.ours} {tuple(mapped.shape)}, the config's network has {want}")
+            shapes.append(
+                f"{key} {tuple(tensor.shape)} -> {km.ours} {tuple(mapped.shape)}, the config's network has {want}"
+            )
             continue
         out[km.ours] = mapped
     missing = [k for k in expected if k not in tried]
-    problems = [_listing(label, items) for label, items in (
-        ("keys no rule maps", unmapped), ("keys the config's network does not have", unexpected),
-        ("keys mapped twice", twice), ("shape mismatches", shapes), ("pointuv keys left without a tensor", missing)) if items]
+    problems = [
+        _listing(label, items)
+        for label, items in (
+            ("keys no rule maps", unmapped),
+            ("keys the config's network does not have", unexpected),
+            ("keys mapped twice", twice),
+            ("shape mismatches", shapes),
+            ("pointuv keys left without a tensor", missing),
+        )
+        if items
+    ]
     if problems:
-        raise AuthorsMappingError(f"{where}: the authors' {network} network does not map onto the config's network; "
-                                  + "; ".join(problems))
+        raise AuthorsMappingError(
+            f"{where}: the authors' {network} network does not map onto the config's network; " + "; ".join(problems)
+        )
     return {k: out[k] for k in expected}
 
 
@@ -335,9 +372,15 @@ def pointuv_to_authors(state: Mapping[str, torch.Tensor], network: str, where: s
             continue
         out[key] = t
     extra = [k for k in state if k not in used]
-    problems = [_listing(label, items) for label, items in (
-        ("pointuv keys with no counterpart in their network", extra), ("their keys left without a tensor", missing),
-        ("shape or dtype mismatches", shapes)) if items]
+    problems = [
+        _listing(label, items)
+        for label, items in (
+            ("pointuv keys with no counterpart in their network", extra),
+            ("their keys left without a tensor", missing),
+            ("shape or dtype mismatches", shapes),
+        )
+        if items
+    ]
     if problems:
         raise AuthorsMappingError(f"{where}: does not map onto the authors' {network} network; " + "; ".join(problems))
     return out

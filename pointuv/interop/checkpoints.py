@@ -10,6 +10,7 @@ layout; import then export gives back the same keys, dtypes and bytes.
 Only configs whose networks compute the authors' function are accepted (the wiring in
 `AUTHORS_WIRING`, on top of the shape check of every tensor); docs/authors.md has the commands.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,18 +23,29 @@ from pointuv.config import Config, from_dict, save_config, to_dict
 from pointuv.interop.authors import authors_to_pointuv, detect_network, network_of, pointuv_to_authors, strip_prefix
 from pointuv.io import atomic_path, atomic_write_json, sha1_file
 from pointuv.train.checkpoint import (
-    CHECKPOINT_FILE, FORMAT, RNG_SCHEME, STAGE_CONFIG_FILE, CheckpointError, load_checkpoint, read_torch_file, save_checkpoint,
+    CHECKPOINT_FILE,
+    FORMAT,
+    RNG_SCHEME,
+    STAGE_CONFIG_FILE,
+    CheckpointError,
+    load_checkpoint,
+    read_torch_file,
+    save_checkpoint,
 )
 
 AUTHORS_FORMAT = "authors"
-EMA_KEY, RAW_KEY = "model_ema", "model"   # their file: the EMA weights ("model" only when EMA is off)
+EMA_KEY, RAW_KEY = "model_ema", "model"  # their file: the EMA weights ("model" only when EMA is off)
 
 # Config fields that change the function without changing any tensor shape: the values the
 # authors' networks need (docs/authors.md, "Wiring").
 AUTHORS_WIRING: dict[str, tuple[tuple[str, Any], ...]] = {
-    "coarse": (("coarse.level0_skip", "xyz"), ("coarse.shape_encoder_activation", "relu"),
-               ("coarse.style_projection", False), ("coarse.voxel_resolution_multiplier", 1.0),
-               ("coarse.center_multiplier", 1.0)),
+    "coarse": (
+        ("coarse.level0_skip", "xyz"),
+        ("coarse.shape_encoder_activation", "relu"),
+        ("coarse.style_projection", False),
+        ("coarse.voxel_resolution_multiplier", 1.0),
+        ("coarse.center_multiplier", 1.0),
+    ),
     "fine": (("fine.norm_groups", 16), ("fine.num_heads", 1)),
 }
 
@@ -56,8 +68,10 @@ def check_wiring(cfg: Config, stage: str, where: str | Path) -> None:
         if node != need:
             wrong.append(f"{path} is {node!r}, theirs {need!r}")
     if wrong:
-        raise AuthorsCheckpointError(f"{where}: the config's {stage} network is not wired as the authors' "
-                                     f"(use configs/paper/*.yaml): {'; '.join(wrong)}")
+        raise AuthorsCheckpointError(
+            f"{where}: the config's {stage} network is not wired as the authors' "
+            f"(use configs/paper/*.yaml): {'; '.join(wrong)}"
+        )
 
 
 def read_authors_state(src: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -73,15 +87,23 @@ def read_authors_state(src: str | Path) -> tuple[dict[str, torch.Tensor], dict[s
     data = read_torch_file(src)
     if not isinstance(data, dict) or not ({EMA_KEY, RAW_KEY} & set(data)):
         found = sorted(map(str, data)) if isinstance(data, dict) else type(data).__name__
-        raise AuthorsCheckpointError(f"{src}: not an authors' checkpoint (expected a dict with {EMA_KEY!r}, found {found})")
+        raise AuthorsCheckpointError(
+            f"{src}: not an authors' checkpoint (expected a dict with {EMA_KEY!r}, found {found})"
+        )
     key = EMA_KEY if EMA_KEY in data else RAW_KEY
     state = data[key]
     if not isinstance(state, dict):
         raise AuthorsCheckpointError(f"{src}: {key!r} is a {type(state).__name__}, not a state dict")
-    bad = sorted(f"{k} ({type(v).__name__})" for k, v in state.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor)))
+    bad = sorted(
+        f"{k} ({type(v).__name__})"
+        for k, v in state.items()
+        if not (isinstance(k, str) and isinstance(v, torch.Tensor))
+    )
     if bad:
-        raise AuthorsCheckpointError(f"{src}: {key!r} holds entries that are not plain tensors: {', '.join(bad[:8])}"
-                                     + (f", ... ({len(bad)} in all)" if len(bad) > 8 else ""))
+        raise AuthorsCheckpointError(
+            f"{src}: {key!r} holds entries that are not plain tensors: {', '.join(bad[:8])}"
+            + (f", ... ({len(bad)} in all)" if len(bad) > 8 else "")
+        )
     state, stripped = strip_prefix(state)
     return state, {"source_key": key, "stripped_prefix": stripped}
 
@@ -99,8 +121,9 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
         raise AuthorsCheckpointError(f"{path}: exists; pass --overwrite to replace it")
 
 
-def import_authors_checkpoint(src: str | Path, *, stage: str, cfg: Config, out: str | Path, method: str = "pointuv",
-                              overwrite: bool = False) -> Path:
+def import_authors_checkpoint(
+    src: str | Path, *, stage: str, cfg: Config, out: str | Path, method: str = "pointuv", overwrite: bool = False
+) -> Path:
     """Convert one of their checkpoints into a pointuv checkpoint of `method`'s `stage` at `cfg`.
 
     Args:
@@ -126,15 +149,20 @@ def import_authors_checkpoint(src: str | Path, *, stage: str, cfg: Config, out: 
         raise AuthorsCheckpointError(f"{src}: {e}") from None
     held = network.split("_")[0]
     if held != stage:
-        raise AuthorsCheckpointError(f"{src}: holds the authors' {held} network ({network}), but stage {stage!r} was asked for")
+        raise AuthorsCheckpointError(
+            f"{src}: holds the authors' {held} network ({network}), but stage {stage!r} was asked for"
+        )
     m = get_method(method, cfg)
     if stage not in m.stages():
         raise AuthorsCheckpointError(f"method {method!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
     check_wiring(m.cfg, stage, src)
     conditional = network.endswith("_clip")
     if conditional != (getattr(m.cfg, stage).cond_dim > 0):
-        hint = ("a CLIP-conditioned network: use a conditional config (e.g. configs/paper/chair-text.yaml)" if conditional
-                else f"an unconditional network, but {stage}.cond_dim is {getattr(m.cfg, stage).cond_dim}")
+        hint = (
+            "a CLIP-conditioned network: use a conditional config (e.g. configs/paper/chair-text.yaml)"
+            if conditional
+            else f"an unconditional network, but {stage}.cond_dim is {getattr(m.cfg, stage).cond_dim}"
+        )
         raise AuthorsCheckpointError(f"{src}: holds {hint}")
     with torch.device("meta"):
         expected = m.build_model(stage).state_dict()
@@ -149,23 +177,53 @@ def import_authors_checkpoint(src: str | Path, *, stage: str, cfg: Config, out: 
     key = m.stage_key(stage)
     path, folder = _output_paths(out, key)
     _refuse_existing(path, overwrite)
-    save_checkpoint(path, {
-        "format": FORMAT, "method_class": type(m).__name__, "variant": m.variant, "stage": stage, "stage_key": key,
-        "stage_config": json.dumps(m.stage_config(stage), sort_keys=True), "config": json.dumps(to_dict(m.cfg), sort_keys=True),
-        "step": 0, "model": weights, "ema": weights, "optimizer": {}, "lr_scheduler": {},
-        "rng": {"seed": m.cfg.train.seed, "scheme": RNG_SCHEME},
-        "dataset": {"root": "authors' release", "split": "train", "num_shapes": None, "ids_sha1": None},
-        "world_size": None, "num_parameters": sum(w.numel() for w in weights.values()), "torch_version": str(torch.__version__),
-        "imported": {"format": AUTHORS_FORMAT, "source": str(src), "source_sha1": sha1_file(src), "network": network, **origin},
-    })
+    save_checkpoint(
+        path,
+        {
+            "format": FORMAT,
+            "method_class": type(m).__name__,
+            "variant": m.variant,
+            "stage": stage,
+            "stage_key": key,
+            "stage_config": json.dumps(m.stage_config(stage), sort_keys=True),
+            "config": json.dumps(to_dict(m.cfg), sort_keys=True),
+            "step": 0,
+            "model": weights,
+            "ema": weights,
+            "optimizer": {},
+            "lr_scheduler": {},
+            "rng": {"seed": m.cfg.train.seed, "scheme": RNG_SCHEME},
+            "dataset": {"root": "authors' release", "split": "train", "num_shapes": None, "ids_sha1": None},
+            "world_size": None,
+            "num_parameters": sum(w.numel() for w in weights.values()),
+            "torch_version": str(torch.__version__),
+            "imported": {
+                "format": AUTHORS_FORMAT,
+                "source": str(src),
+                "source_sha1": sha1_file(src),
+                "network": network,
+                **origin,
+            },
+        },
+    )
     if folder is not None:  # what `pointuv train` writes beside a checkpoint, so the folder reads the same
-        atomic_write_json(folder / STAGE_CONFIG_FILE, {"method_class": type(m).__name__, "variant": m.variant, "stage": stage,
-                                                       "stage_key": key, "stage_config": m.stage_config(stage)})
+        atomic_write_json(
+            folder / STAGE_CONFIG_FILE,
+            {
+                "method_class": type(m).__name__,
+                "variant": m.variant,
+                "stage": stage,
+                "stage_key": key,
+                "stage_config": m.stage_config(stage),
+            },
+        )
         save_config(m.cfg, folder / "config.yaml")
     return path
 
 
-def export_authors_checkpoint(src: str | Path, out: str | Path, *, weights: str = "ema", overwrite: bool = False) -> Path:
+def export_authors_checkpoint(
+    src: str | Path, out: str | Path, *, weights: str = "ema", overwrite: bool = False
+) -> Path:
     """Write a pointuv checkpoint's coarse or fine weights as one of their `ckpt.pth` files.
 
     Args:

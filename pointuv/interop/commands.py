@@ -6,6 +6,7 @@
 OUT of an import is a checkpoint file (*.pt / *.pth) or a run folder (OUT/<stage_key>/checkpoint.pt,
 what `pointuv sample --checkpoint OUT` looks up); docs/authors.md walks through the release.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,9 @@ def run_import(args: argparse.Namespace) -> int:
     from pointuv.methods.registry import load_run_config
 
     cfg = load_run_config(args.config, list(args.overrides))
-    path = import_authors_checkpoint(args.src, stage=args.stage, cfg=cfg, out=args.out, method=args.method,
-                                     overwrite=args.overwrite)
+    path = import_authors_checkpoint(
+        args.src, stage=args.stage, cfg=cfg, out=args.out, method=args.method, overwrite=args.overwrite
+    )
     print(f"{args.src} -> {path} ({args.method}:{args.stage})")
     return 0
 
@@ -36,22 +38,44 @@ def run_export(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     fmt = argparse.ArgumentDefaultsHelpFormatter
 
-    p = subparsers.add_parser("import-checkpoint", formatter_class=fmt,
-                              help="convert a released checkpoint (the authors' ckpt.pth) into a pointuv checkpoint")
+    p = subparsers.add_parser(
+        "import-checkpoint",
+        formatter_class=fmt,
+        help="convert a released checkpoint (the authors' ckpt.pth) into a pointuv checkpoint",
+    )
     p.add_argument("src", type=Path, help="the released checkpoint file")
     p.add_argument("--format", choices=FORMATS, required=True, default=argparse.SUPPRESS, help="layout of SRC")
-    p.add_argument("--stage", choices=("coarse", "fine"), required=True, default=argparse.SUPPRESS, help="the network SRC holds")
-    p.add_argument("--config", type=Path, required=True, default=argparse.SUPPRESS,
-                   help="config the checkpoint is used with (configs/paper/<category>.yaml; CLIP ones: <category>-text|image.yaml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
+    p.add_argument(
+        "--stage", choices=("coarse", "fine"), required=True, default=argparse.SUPPRESS, help="the network SRC holds"
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        default=argparse.SUPPRESS,
+        help=(
+            "config the checkpoint is used with (configs/paper/<category>.yaml; CLIP ones: <category>-text|image.yaml)"
+        ),
+    )
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
+    )
     p.add_argument("--method", default="pointuv", help="registry name whose stage key the checkpoint gets")
-    p.add_argument("--out", type=Path, required=True, default=argparse.SUPPRESS,
-                   help="checkpoint file (*.pt, *.pth) or run folder (OUT/<stage_key>/checkpoint.pt)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        default=argparse.SUPPRESS,
+        help="checkpoint file (*.pt, *.pth) or run folder (OUT/<stage_key>/checkpoint.pt)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output checkpoint")
     p.set_defaults(func=run_import)
 
-    p = subparsers.add_parser("export-checkpoint", formatter_class=fmt,
-                              help="write a pointuv checkpoint's weights in a released layout (the authors' ckpt.pth)")
+    p = subparsers.add_parser(
+        "export-checkpoint",
+        formatter_class=fmt,
+        help="write a pointuv checkpoint's weights in a released layout (the authors' ckpt.pth)",
+    )
     p.add_argument("src", type=Path, help="a pointuv checkpoint file or stage folder")
     p.add_argument("--format", choices=FORMATS, required=True, default=argparse.SUPPRESS, help="layout to write")
     p.add_argument("--out", type=Path, required=True, default=argparse.SUPPRESS, help="file to write")

@@ -20,6 +20,7 @@ Adding a method touches its own file, its config section (`methods.<name>` in YA
 against the method's `Config` dataclass) and one line in `pointuv.methods.registry`
 (docs/extending.md).
 """
+
 from __future__ import annotations
 
 import abc
@@ -67,8 +68,10 @@ class Method(abc.ABC):
         self.cfg = cfg
         self.variant = name or self.name
         if not self.variant:
-            raise ValueError(f"{type(self).__name__}: construct it through pointuv.methods.registry.get_method "
-                             "(or give it its registry name)")
+            raise ValueError(
+                f"{type(self).__name__}: construct it through pointuv.methods.registry.get_method "
+                "(or give it its registry name)"
+            )
         self.options = from_dict(self.Config, dict(cfg.methods.get(self.variant, {})), where=f"methods.{self.variant}")
 
     # -- training ---------------------------------------------------------------------
@@ -138,7 +141,11 @@ class Method(abc.ABC):
         (e.g. `pointuv` and `pointuv-no-fine` share the coarse stage). Sampling-only knobs and
         the run length (train.steps) are not part of it: a longer run resumes the same stage.
         """
-        return {"method_class": type(self).__name__, "train": train_recipe(self.cfg.train), "options": to_dict(self.options)}
+        return {
+            "method_class": type(self).__name__,
+            "train": train_recipe(self.cfg.train),
+            "options": to_dict(self.options),
+        }
 
     def stage_key(self, stage: str) -> str:
         """Content hash of `stage_config(stage)`: names the stage's checkpoint folder."""
@@ -195,8 +202,10 @@ class Method(abc.ABC):
         given = {k: v for k, v in knobs.items() if v is not None}
         unknown = [k for k in given if k not in self.SAMPLING_KNOBS]
         if unknown:
-            raise UnknownKnobError(f"method {self.variant!r} has no sampling knob {', '.join(unknown)}; "
-                                   f"it accepts: {', '.join(self.SAMPLING_KNOBS) or 'none'}")
+            raise UnknownKnobError(
+                f"method {self.variant!r} has no sampling knob {', '.join(unknown)}; "
+                f"it accepts: {', '.join(self.SAMPLING_KNOBS) or 'none'}"
+            )
         return {**self.knob_defaults(), **given} if with_defaults else given
 
     @staticmethod
@@ -216,7 +225,15 @@ class Method(abc.ABC):
 
 
 # TrainConfig fields that say how a run executes, not what it learns.
-EXECUTION_FIELDS = ("steps", "checkpoint_every", "log_every", "device", "loader_workers", "shape_cache", "find_unused_parameters")
+EXECUTION_FIELDS = (
+    "steps",
+    "checkpoint_every",
+    "log_every",
+    "device",
+    "loader_workers",
+    "shape_cache",
+    "find_unused_parameters",
+)
 
 
 def train_recipe(train: Any) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """`pointuv methods | train | sample | info`: the command line of the method interface.
 
     pointuv methods
-    pointuv train  --config C --data PREPARED --method NAME --out RUN_DIR [--stage all] [--steps N] [--set K=V ...] [--dry-run]
+    pointuv train  --config C --data PREPARED --method NAME --out RUN_DIR [--stage all] [--steps N]
+                   [--set K=V ...] [--dry-run]
     torchrun --nproc_per_node 4 -m pointuv.cli train ...          (data parallel, same result)
     pointuv sample --config C --data PREPARED --method NAME --checkpoint RUN_DIR --out DIR [--split test] [--samples S]
     pointuv info   [--config C] [--json OUT]
@@ -12,6 +13,7 @@ textures, intermediate maps, textured meshes and `samples.json`, as `pointuv.dat
 Texture k of shape s is seeded from (--seed, s, k) only, so it does not depend on the batch,
 the order of ids, or which other ids are sampled.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -124,16 +126,25 @@ def run_train(args: argparse.Namespace) -> int:
     try:
         if info.is_main:
             save_config(method.cfg, out / "methods" / f"{method.variant}.yaml")
-            atomic_write_json(out / "methods" / f"{method.variant}.json", {
-                "method": method.variant, "stages": {s: method.stage_key(s) for s in method.stages()},
-                "data": str(dataset.root), "config": str(args.config) if args.config else None,
-            })
+            atomic_write_json(
+                out / "methods" / f"{method.variant}.json",
+                {
+                    "method": method.variant,
+                    "stages": {s: method.stage_key(s) for s in method.stages()},
+                    "data": str(dataset.root),
+                    "config": str(args.config) if args.config else None,
+                },
+            )
         for s in stages:
             t0 = time.perf_counter()
-            path = train_stage(method, s, dataset, out, split=args.split, steps=steps, resume=not args.restart,
-                               progress=not args.quiet)
+            path = train_stage(
+                method, s, dataset, out, split=args.split, steps=steps, resume=not args.restart, progress=not args.quiet
+            )
             if info.is_main:
-                print(f"{method.variant}:{s}: {path} (step {load_checkpoint(path)['step']}, {time.perf_counter() - t0:.1f} s)")
+                print(
+                    f"{method.variant}:{s}: {path} "
+                    f"(step {load_checkpoint(path)['step']}, {time.perf_counter() - t0:.1f} s)"
+                )
     finally:
         distributed.shutdown()
     return 0
@@ -146,9 +157,14 @@ def _is_legacy_train(d: Path) -> bool:
     """A training folder of an earlier version (no ownership marker): a `methods/<variant>.json`
     of ours (its method, stages and data fields) beside the variant's config."""
     methods = d / "methods"
-    return methods.is_dir() and not methods.is_symlink() and any(
-        json_has_fields(p, ("method", "stages", "data")) and p.with_suffix(".yaml").is_file()
-        for p in sorted(methods.glob("*.json"))[:50])
+    return (
+        methods.is_dir()
+        and not methods.is_symlink()
+        and any(
+            json_has_fields(p, ("method", "stages", "data")) and p.with_suffix(".yaml").is_file()
+            for p in sorted(methods.glob("*.json"))[:50]
+        )
+    )
 
 
 def _is_legacy_samples(d: Path) -> bool:
@@ -183,9 +199,9 @@ def _sample(args: argparse.Namespace, info) -> int:
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.textured_mesh import write_textured_mesh
     from pointuv.precision import numerics
+    from pointuv.seeds import texture_seed
     from pointuv.train import distributed
     from pointuv.train.checkpoint import load_models
-    from pointuv.seeds import texture_seed
 
     cfg = _config(args.config, args.overrides)
     method = _method(args.method, cfg)
@@ -202,29 +218,40 @@ def _sample(args: argparse.Namespace, info) -> int:
 
     out = claim_output_dir(args.out, "samples", legacy=_is_legacy_samples)
     fingerprint = {
-        "method": method.variant, "stage_keys": {s: method.stage_key(s) for s in method.stages()},
-        "knobs": knobs, "seed": args.seed, "config_hash": config_hash(to_dict(method.cfg)),
+        "method": method.variant,
+        "stage_keys": {s: method.stage_key(s) for s in method.stages()},
+        "knobs": knobs,
+        "seed": args.seed,
+        "config_hash": config_hash(to_dict(method.cfg)),
     }
     entries: dict[str, dict] = {}
     old = None if args.overwrite else sample_folder.read_manifest(out)
     if old is not None:
         if old.get("fingerprint") != fingerprint:
-            raise CLIError(f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
-                           "or knobs; use another --out or --overwrite")
+            raise CLIError(
+                f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
+                "or knobs; use another --out or --overwrite"
+            )
         entries = {f"{e['shape_id']}/{e['sample']}": e for e in old["textures"]}
-    distributed.group_barrier()          # every rank has read the old manifest before rank 0 rewrites it
+    distributed.group_barrier()  # every rank has read the old manifest before rank 0 rewrites it
     mine = distributed.shard_of(ids, info.rank, info.world_size)
-    todo = [(sid, k) for sid in mine for k in range(args.samples)
-            if not (f"{sid}/{k}" in entries and sample_folder.texture_path(out, sid, k).is_file())]
+    todo = [
+        (sid, k)
+        for sid in mine
+        for k in range(args.samples)
+        if not (f"{sid}/{k}" in entries and sample_folder.texture_path(out, sid, k).is_file())
+    ]
     made: dict[str, dict] = {}
 
     def save_manifest() -> None:
         if info.is_main:
-            sample_folder.write_manifest(out, fingerprint, entries.values(), checkpoint=args.checkpoint, data=dataset.root)
+            sample_folder.write_manifest(
+                out, fingerprint, entries.values(), checkpoint=args.checkpoint, data=dataset.root
+            )
 
     bar = tqdm(total=len(todo), desc=f"sample {method.variant}", disable=args.quiet or not info.is_main)
     for start in range(0, len(todo), args.batch_size):
-        chunk = todo[start:start + args.batch_size]
+        chunk = todo[start : start + args.batch_size]
         shapes = [dataset[sid] for sid, _ in chunk]
         seeds = [texture_seed(args.seed, sid, k) for sid, k in chunk]
         with torch.no_grad(), numerics(device, cfg.bench.precision, cfg.bench.tf32):
@@ -232,9 +259,11 @@ def _sample(args: argparse.Namespace, info) -> int:
         textures = [t.float() for t in textures]
         bad = [sid for (sid, _), tex in zip(chunk, textures) if not bool(torch.isfinite(tex).all())]
         if bad:
-            raise CLIError(f"{' '.join(args.checkpoint)}: sampling gave NaN or infinite texels for "
-                           f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
-                           "numerically broken (nothing was written for these shapes)")
+            raise CLIError(
+                f"{' '.join(args.checkpoint)}: sampling gave NaN or infinite texels for "
+                f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
+                "numerically broken (nothing was written for these shapes)"
+            )
         extras = method.sample_intermediates()
         for j, ((sid, k), shape, tex, seed) in enumerate(zip(chunk, shapes, textures, seeds)):
             sample_folder.write_texture(out, sid, k, tex)
@@ -254,8 +283,10 @@ def _sample(args: argparse.Namespace, info) -> int:
         entries.update(part)
     save_manifest()
     n_made = sum(map(len, gathered))
-    print(f"{n_made} textures written, {len(ids) * args.samples - n_made} already there: {out}"
-          + (f" ({info.world_size} processes)" if info.distributed else ""))
+    print(
+        f"{n_made} textures written, {len(ids) * args.samples - n_made} already there: {out}"
+        + (f" ({info.world_size} processes)" if info.distributed else "")
+    )
     return 0
 
 
@@ -284,14 +315,22 @@ def run_info(args: argparse.Namespace) -> int:
     for name in names:
         method = _method(name, cfg)
         for stage in method.stages():
-            rows.append({"method": name, "stage": stage, "stage_key": method.stage_key(stage),
-                         "parameters": count_stage_parameters(method, stage)})
+            rows.append(
+                {
+                    "method": name,
+                    "stage": stage,
+                    "stage_key": method.stage_key(stage),
+                    "parameters": count_stage_parameters(method, stage),
+                }
+            )
     width = max((len(r["method"]) for r in rows), default=6)
     print(f"{'method':<{width}}  {'stage':<8} {'parameters':>12}  stage key")
     for r in rows:
         print(f"{r['method']:<{width}}  {r['stage']:<8} {r['parameters']:>12,}  {r['stage_key']}")
     if args.json:
-        atomic_write_json(args.json, {"config": str(args.config) if args.config else "defaults (paper)", "networks": rows})
+        atomic_write_json(
+            args.json, {"config": str(args.config) if args.config else "defaults (paper)", "networks": rows}
+        )
     return 0
 
 
@@ -302,9 +341,17 @@ def _common(p: argparse.ArgumentParser, config_required: bool = True) -> None:
     if config_required:
         p.add_argument("--config", type=Path, required=True, default=argparse.SUPPRESS, help="run config (YAML)")
     else:
-        p.add_argument("--config", type=Path, default=None, help="run config (YAML); None = built-in defaults (paper values)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable, e.g. --set fine.p_hybrid=1.0")
+        p.add_argument(
+            "--config", type=Path, default=None, help="run config (YAML); None = built-in defaults (paper values)"
+        )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, repeatable, e.g. --set fine.p_hybrid=1.0",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -318,28 +365,52 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, default=argparse.SUPPRESS, help="prepared dataset folder")
     p.add_argument("--method", required=True, default=argparse.SUPPRESS, help="registry name (see `pointuv methods`)")
     p.add_argument("--stage", default="all", help="stage to train (e.g. coarse, fine), or all in order")
-    p.add_argument("--out", type=Path, required=True, default=argparse.SUPPRESS, help="run folder; each stage trains in RUN_DIR/<stage_key>/")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        default=argparse.SUPPRESS,
+        help="run folder; each stage trains in RUN_DIR/<stage_key>/",
+    )
     p.add_argument("--split", default="train", help="split to train on")
     p.add_argument("--steps", type=int, default=None, help="total optimiser steps per stage; None = train.steps")
     p.add_argument("--restart", action="store_true", help="start afresh instead of resuming a stage's checkpoint")
-    p.add_argument("--dry-run", action="store_true", help="print the resolved config and the stage folders, train nothing")
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the resolved config and the stage folders, train nothing"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_train)
 
-    p = subparsers.add_parser("sample", formatter_class=fmt, help="generate textures (PNG, intermediate maps, textured OBJ and GLB)")
+    p = subparsers.add_parser(
+        "sample", formatter_class=fmt, help="generate textures (PNG, intermediate maps, textured OBJ and GLB)"
+    )
     _common(p)
     p.add_argument("--data", type=Path, required=True, default=argparse.SUPPRESS, help="prepared dataset folder")
     p.add_argument("--method", required=True, default=argparse.SUPPRESS, help="registry name (see `pointuv methods`)")
-    p.add_argument("--checkpoint", nargs="+", required=True, default=argparse.SUPPRESS, metavar="CKPT",
-                   help="a run folder (stages found by key), a checkpoint file (single-stage methods), or STAGE=PATH for each stage")
+    p.add_argument(
+        "--checkpoint",
+        nargs="+",
+        required=True,
+        default=argparse.SUPPRESS,
+        metavar="CKPT",
+        help=(
+            "a run folder (stages found by key), a checkpoint file (single-stage methods), or STAGE=PATH for each stage"
+        ),
+    )
     p.add_argument("--out", type=Path, required=True, default=argparse.SUPPRESS, help="output folder")
     p.add_argument("--split", default="test", help="split to sample when --ids is not given")
     p.add_argument("--ids", nargs="*", default=None, help="shape ids to sample; None = the whole --split")
     p.add_argument("--samples", type=int, default=1, help="textures per shape")
     p.add_argument("--seed", type=int, default=0, help="run seed; texture k of shape s is seeded from (seed, s, k)")
-    p.add_argument("--t-c", dest="t_c", type=float, default=None, help="condition truncation t_c; None = the config's fine.t_c")
-    p.add_argument("--sample-steps", type=int, default=None, help="reverse steps; None = the config's diffusion.sample_steps")
-    p.add_argument("--style", type=int, default=None, help="style label for every texture; None = drawn per texture from its seed")
+    p.add_argument(
+        "--t-c", dest="t_c", type=float, default=None, help="condition truncation t_c; None = the config's fine.t_c"
+    )
+    p.add_argument(
+        "--sample-steps", type=int, default=None, help="reverse steps; None = the config's diffusion.sample_steps"
+    )
+    p.add_argument(
+        "--style", type=int, default=None, help="style label for every texture; None = drawn per texture from its seed"
+    )
     p.add_argument("--batch-size", type=int, default=8, help="textures per network batch (results do not depend on it)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:i]")
     p.add_argument("--no-mesh", action="store_true", help="skip the textured OBJ / GLB exports")

@@ -15,6 +15,7 @@ drawn from its texture seed (or `methods.<variant>.embedding_row` for all). Chec
 authors' conditional networks import with `--method pointuv-text|pointuv-image` and
 `configs/paper/{chair,table}-{text,image}.yaml` (docs/authors.md).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -52,8 +53,10 @@ def load_embeddings(shape: PreparedShape, kind: str, dim: int = CLIP_DIM) -> np.
         raise DatasetError(f"shape {shape.shape_id!r}: no folder to read {embedding_file(kind)} from")
     path = shape.root / embedding_file(kind)
     if not path.is_file():
-        raise DatasetError(f"{path}: missing (the CLIP {kind} embeddings of shape {shape.shape_id!r}, "
-                           f"float32 ({dim},) or (M, {dim}); `pointuv prepare --source authors` writes them)")
+        raise DatasetError(
+            f"{path}: missing (the CLIP {kind} embeddings of shape {shape.shape_id!r}, "
+            f"float32 ({dim},) or (M, {dim}); `pointuv prepare --source authors` writes them)"
+        )
     try:
         a = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
@@ -61,7 +64,9 @@ def load_embeddings(shape: PreparedShape, kind: str, dim: int = CLIP_DIM) -> np.
     if a.ndim == 1:
         a = a[None]
     if a.ndim != 2 or a.shape[1] != dim or a.shape[0] == 0:
-        raise DatasetError(f"{path}: CLIP {kind} embeddings must be ({dim},) or (M, {dim}) with M >= 1, got {tuple(a.shape)}")
+        raise DatasetError(
+            f"{path}: CLIP {kind} embeddings must be ({dim},) or (M, {dim}) with M >= 1, got {tuple(a.shape)}"
+        )
     a = a.astype(np.float32)
     if not np.isfinite(a).all():
         raise DatasetError(f"{path}: CLIP {kind} embeddings are not all finite")
@@ -72,8 +77,8 @@ def load_embeddings(shape: PreparedShape, kind: str, dim: int = CLIP_DIM) -> np.
 class ConditionalOptions(PointUVOptions):
     """Options of `pointuv-text` / `pointuv-image` (YAML: `methods.<variant>: {...}`)."""
 
-    embedding: str = "text"          # "text" (clip_text.npy) | "image" (clip_image.npy)
-    embedding_row: int = -1          # row of every shape's file used for sampling (-1 = drawn per texture)
+    embedding: str = "text"  # "text" (clip_text.npy) | "image" (clip_image.npy)
+    embedding_row: int = -1  # row of every shape's file used for sampling (-1 = drawn per texture)
 
 
 class ConditionalPointUV(PointUV):
@@ -84,8 +89,10 @@ class ConditionalPointUV(PointUV):
         embedding_file(self.options.embedding)  # validates the kind
         for stage in ("coarse", "fine"):
             if getattr(self.cfg, stage).cond_dim != CLIP_DIM:
-                raise ValueError(f"method {self.variant!r} needs {stage}.cond_dim = {CLIP_DIM} (CLIP ViT-L/14), "
-                                 f"got {getattr(self.cfg, stage).cond_dim}")
+                raise ValueError(
+                    f"method {self.variant!r} needs {stage}.cond_dim = {CLIP_DIM} (CLIP ViT-L/14), "
+                    f"got {getattr(self.cfg, stage).cond_dim}"
+                )
         self._embeddings: dict[tuple[str, str], np.ndarray] = {}
 
     def stage_config(self, stage: str) -> dict[str, Any]:
@@ -104,8 +111,10 @@ class ConditionalPointUV(PointUV):
         for shape, seed in zip(shapes, seeds):
             e = self.embeddings(shape)
             if fixed >= 0 and fixed >= len(e):
-                raise DatasetError(f"{shape.root / embedding_file(self.options.embedding)}: has {len(e)} rows, "
-                                   f"methods.{self.variant}.embedding_row is {fixed}")
+                raise DatasetError(
+                    f"{shape.root / embedding_file(self.options.embedding)}: has {len(e)} rows, "
+                    f"methods.{self.variant}.embedding_row is {fixed}"
+                )
             out.append(e[fixed if fixed >= 0 else derive_seed(int(seed), _ROW) % len(e)])
         return torch.from_numpy(np.stack(out))
 

@@ -18,6 +18,7 @@ Ablation variants (paper Table 2) are registry lines over this class with config
 depends on, so e.g. `pointuv` and `pointuv-no-fine` share the coarse checkpoint and
 `pointuv-phybrid1` shares it too, but not the fine one.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,25 +30,29 @@ from torch import nn
 
 from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
-from pointuv.methods.base import Method, train_recipe
-from pointuv.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
 from pointuv.diffusion.schedule import Schedule
+from pointuv.methods.base import Method, train_recipe
 from pointuv.models.coarse import CoarseNet, coarse_variance
 from pointuv.models.unet import build_fine_unet
+from pointuv.seeds import COARSE_NOISE, FINE_NOISE, STYLE_DRAW, derive_seed
 from pointuv.stages.coarse import coarse_stage_maps, coarse_training_loss, sample_coarse
 from pointuv.stages.fine import CONDITION_SOURCES, ConditionCache, fine_training_loss, sample_fine
 from pointuv.stages.render_loss import RenderBank
 from pointuv.stages.sampling import fine_sampling, texture_levels
 
 # Config fields that only affect sampling: not part of a stage's checkpoint key.
-SAMPLING_FIELDS = {"diffusion": ("sample_steps", "sampler", "ddim_eta"), "coarse": ("sampler",), "fine": ("t_c", "sampler")}
+SAMPLING_FIELDS = {
+    "diffusion": ("sample_steps", "sampler", "ddim_eta"),
+    "coarse": ("sampler",),
+    "fine": ("t_c", "sampler"),
+}
 
 
 @dataclasses.dataclass
 class PointUVOptions:
     """Options of the Point-UV method family (YAML: `methods.<variant>: {...}`)."""
 
-    fine_stage: bool = True          # False: the coarse map is the texture ("w/o fine stage")
+    fine_stage: bool = True  # False: the coarse map is the texture ("w/o fine stage")
 
 
 def _without_sampling(section: dict[str, Any], drop: Sequence[str]) -> dict[str, Any]:
@@ -63,8 +68,8 @@ class PointUV(Method):
     def __init__(self, cfg, name: str | None = None):
         super().__init__(cfg, name)
         self._schedules: dict[str, Any] = {}
-        self._conditions = None          # fine stage: training coarse / smooth maps per shape
-        self._render_bank = None         # fine stage: rendering-loss patches per shape
+        self._conditions = None  # fine stage: training coarse / smooth maps per shape
+        self._render_bank = None  # fine stage: rendering-loss patches per shape
         self._intermediates: dict[str, list[torch.Tensor]] = {}
 
     # -- stages -------------------------------------------------------------------
@@ -106,25 +111,44 @@ class PointUV(Method):
     def setup_training(self, stage: str, stage_dir: Path) -> None:
         if stage == "fine" and self.cfg.fine.render_loss_weight > 0:
             # G-buffers of the rendering loss never change: cache them beside the checkpoint
-            self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed, cache_dir=Path(stage_dir) / "render_bank")
+            self._render_bank = RenderBank.from_config(
+                self.cfg.fine, seed=self.cfg.train.seed, cache_dir=Path(stage_dir) / "render_bank"
+            )
 
-    def training_loss(self, stage: str, model: nn.Module, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> dict[str, torch.Tensor]:
+    def training_loss(
+        self, stage: str, model: nn.Module, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]
+    ) -> dict[str, torch.Tensor]:
         self.check_stage(stage)
         if stage == "coarse":
-            return coarse_training_loss(model, batch, self._schedule("coarse"), self.cfg.coarse, generators,
-                                        cond=self.training_condition(batch, generators))
+            return coarse_training_loss(
+                model,
+                batch,
+                self._schedule("coarse"),
+                self.cfg.coarse,
+                generators,
+                cond=self.training_condition(batch, generators),
+            )
 
         if self._conditions is None:
             self._conditions = ConditionCache(fn=CONDITION_SOURCES[self.cfg.fine.coarse_source])
         if self._render_bank is None and self.cfg.fine.render_loss_weight > 0:
             self._render_bank = RenderBank.from_config(self.cfg.fine, seed=self.cfg.train.seed)
-        return fine_training_loss(model, batch, self._schedule("fine"), self.cfg.fine, generators,
-                                  cond=self.training_condition(batch, generators),
-                                  gbuffers=self._render_bank, conditions=self._conditions)
+        return fine_training_loss(
+            model,
+            batch,
+            self._schedule("fine"),
+            self.cfg.fine,
+            generators,
+            cond=self.training_condition(batch, generators),
+            gbuffers=self._render_bank,
+            conditions=self._conditions,
+        )
 
     # -- external conditions (none here; pointuv.methods.conditional adds CLIP embeddings) --
 
-    def training_condition(self, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]) -> torch.Tensor | None:
+    def training_condition(
+        self, batch: Sequence[PreparedShape], generators: Sequence[torch.Generator]
+    ) -> torch.Tensor | None:
         """(B, cond_dim) embedding each training sample is conditioned on, or None."""
         return None
 
@@ -144,7 +168,11 @@ class PointUV(Method):
                 raise ValueError(f"style={style} outside [0, {self.num_styles}) (data.style_clusters)")
             return [int(style)] * len(seeds)
         return [
-            int(torch.randint(self.num_styles, (), generator=torch.Generator().manual_seed(derive_seed(int(s), STYLE_DRAW))))
+            int(
+                torch.randint(
+                    self.num_styles, (), generator=torch.Generator().manual_seed(derive_seed(int(s), STYLE_DRAW))
+                )
+            )
             for s in seeds
         ]
 
@@ -183,24 +211,40 @@ class PointUV(Method):
             raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
         coarse_seeds = [derive_seed(int(s), COARSE_NOISE) for s in seeds]
         cond = self.sampling_condition(shapes, seeds)
-        point_colors = sample_coarse(self.network(models, "coarse"), shapes, coarse_seeds, self.cfg.coarse, cond=cond,
-                                     style_labels=self.style_labels(seeds, style), sample_steps=sample_steps, progress=progress)
-        handoff = fine_sampling(self.cfg.fine)             # the authors': through their 8-bit PNG
+        point_colors = sample_coarse(
+            self.network(models, "coarse"),
+            shapes,
+            coarse_seeds,
+            self.cfg.coarse,
+            cond=cond,
+            style_labels=self.style_labels(seeds, style),
+            sample_steps=sample_steps,
+            progress=progress,
+        )
+        handoff = fine_sampling(self.cfg.fine)  # the authors': through their 8-bit PNG
         maps = [coarse_stage_maps(s, pc, png=handoff.coarse_png) for s, pc in zip(shapes, point_colors)]
         coarse_maps = [_chw(c, s.resolution) for (c, _), s in zip(maps, shapes)]
         smooth_maps = [_chw(m, s.resolution) for (_, m), s in zip(maps, shapes)]
-        self._intermediates = {"coarse": coarse_maps, "smooth": smooth_maps,
-                               "point_colors": [torch.as_tensor(pc).float().cpu() for pc in point_colors]}
+        self._intermediates = {
+            "coarse": coarse_maps,
+            "smooth": smooth_maps,
+            "point_colors": [torch.as_tensor(pc).float().cpu() for pc in point_colors],
+        }
         if not self.options.fine_stage:
             return [texture_levels(c.clone(), handoff.levels) for c in coarse_maps]
 
         fine_cfg = self.cfg.fine
         return sample_fine(
-            self.network(models, "fine"), shapes,
+            self.network(models, "fine"),
+            shapes,
             coarse_maps if fine_cfg.use_coarse else None,
             smooth_maps if fine_cfg.use_smooth else None,
-            [derive_seed(int(s), FINE_NOISE) for s in seeds], fine_cfg,
-            t_c=t_c, sample_steps=sample_steps, progress=progress, cond=cond,
+            [derive_seed(int(s), FINE_NOISE) for s in seeds],
+            fine_cfg,
+            t_c=t_c,
+            sample_steps=sample_steps,
+            progress=progress,
+            cond=cond,
         )
 
     def knob_defaults(self) -> dict[str, Any]:

@@ -26,6 +26,7 @@ which is how the style-guidance figures find their pair.
 bench's method lists filled from it (`resolve_bench`), so the config saved beside a run names
 the methods it ran.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,16 +57,16 @@ class UnknownMethodError(PointUVError, KeyError):
 
 @dataclass(frozen=True)
 class MethodSpec:
-    target: str | None               # "module:Class"; None for a reference row
-    description: str                 # one line: `pointuv methods`, the report's footnotes, metrics.json
-    label: str = ""                  # row label in tables and figures ("" = the registry name)
+    target: str | None  # "module:Class"; None for a reference row
+    description: str  # one line: `pointuv methods`, the report's footnotes, metrics.json
+    label: str = ""  # row label in tables and figures ("" = the registry name)
     role: Role = "comparison"
     overrides: dict[str, Any] = field(default_factory=dict)
     ablation_label: str | None = None  # a comparison method's row label in the ablation table
-    ablation_of: str | None = None   # the method this ablation removes a component of
-    ablates: str | None = None       # that component, e.g. "style guidance"
-    bench: bool = False              # run by `pointuv bench` when bench.methods is not set
-    table3: bool = False             # LPIPS diversity measured (Table 3) when bench.lpips_methods is not set
+    ablation_of: str | None = None  # the method this ablation removes a component of
+    ablates: str | None = None  # that component, e.g. "style guidance"
+    bench: bool = False  # run by `pointuv bench` when bench.methods is not set
+    table3: bool = False  # LPIPS diversity measured (Table 3) when bench.lpips_methods is not set
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:
@@ -81,8 +82,9 @@ class MethodSpec:
         if self.table3 and not self.bench:
             raise RegistryError("table3 without bench: the bench measures LPIPS only of methods it runs")
         if (self.ablation_of is None) != (self.ablates is None):
-            raise RegistryError("an ablation names both the method it ablates (ablation_of) and the component "
-                                "(ablates)")
+            raise RegistryError(
+                "an ablation names both the method it ablates (ablation_of) and the component (ablates)"
+            )
 
 
 METHODS: dict[str, MethodSpec] = {}
@@ -114,17 +116,126 @@ _CLIP = {"coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim"
 STYLE_GUIDANCE = "style guidance"
 
 # One line per method, in the order the bench runs and records them.
-register("pointuv", MethodSpec(_PUV, "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. 2023)", "Point-UV (ours)", ablation_label="ours", bench=True, table3=True))
-register("pvd-tex", MethodSpec("baselines.pvd_tex:PvdTex", "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour", "PVD-Tex", bench=True, table3=True))
-register("texture-fields", MethodSpec("baselines.texture_fields:TextureFields", "Texture Fields VAE (Oechsle et al. 2019)", "Texture Fields", bench=True, table3=True))
-register("uv-diffusion", MethodSpec("baselines.uv_diffusion:UVDiffusion", "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)", "UV diffusion", ablation_label="w/o coarse stage", bench=True))
-register("pointuv-no-fine", MethodSpec(_PUV, "ablation w/o fine stage: the coarse map is the texture", "w/o fine stage", "ablation", {"methods.pointuv-no-fine.fine_stage": False}, ablation_of="pointuv", ablates="fine stage", bench=True))
-register("pointuv-coarse-cond", MethodSpec(_PUV, "ablation: fine stage trained and sampled with the coarse map only", "coarse condition", "ablation", {"fine.use_smooth": False, "fine.p_hybrid": 1.0, "fine.t_c": 1.0}, ablation_of="pointuv", ablates="hybrid condition", bench=True))
-register("pointuv-phybrid1", MethodSpec(_PUV, "ablation: hybrid condition with p_hybrid = 1.0", "p_hybrid = 1.0", "ablation", {"fine.p_hybrid": 1.0}, ablation_of="pointuv", ablates="p_hybrid < 1", bench=True))
-register("pointuv-no-style", MethodSpec(_PUV, "ablation: coarse stage without style guidance", "w/o style guidance", "ablation", {"coarse.style_guidance": False}, ablation_of="pointuv", ablates=STYLE_GUIDANCE, bench=True, table3=True))
-register("pointuv-text", MethodSpec(_COND, "Point-UV conditioned on CLIP text embeddings (clip_text.npy; paper section 5.3)", "Point-UV (text)", "comparison", {"methods.pointuv-text.embedding": "text", **_CLIP}))
-register("pointuv-image", MethodSpec(_COND, "Point-UV conditioned on CLIP image embeddings (clip_image.npy; paper section 5.3)", "Point-UV (image)", "comparison", {"methods.pointuv-image.embedding": "image", **_CLIP}))
-register("texturify", MethodSpec(None, "Texturify (Siddiqui et al. 2022): GAN on the mesh surface; not implemented", "Texturify", "reference"))
+register(
+    "pointuv",
+    MethodSpec(
+        _PUV,
+        "Point-UV diffusion: coarse point diffusion, then fine UV diffusion (Yu et al. 2023)",
+        "Point-UV (ours)",
+        ablation_label="ours",
+        bench=True,
+        table3=True,
+    ),
+)
+register(
+    "pvd-tex",
+    MethodSpec(
+        "baselines.pvd_tex:PvdTex",
+        "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour",
+        "PVD-Tex",
+        bench=True,
+        table3=True,
+    ),
+)
+register(
+    "texture-fields",
+    MethodSpec(
+        "baselines.texture_fields:TextureFields",
+        "Texture Fields VAE (Oechsle et al. 2019)",
+        "Texture Fields",
+        bench=True,
+        table3=True,
+    ),
+)
+register(
+    "uv-diffusion",
+    MethodSpec(
+        "baselines.uv_diffusion:UVDiffusion",
+        "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)",
+        "UV diffusion",
+        ablation_label="w/o coarse stage",
+        bench=True,
+    ),
+)
+register(
+    "pointuv-no-fine",
+    MethodSpec(
+        _PUV,
+        "ablation w/o fine stage: the coarse map is the texture",
+        "w/o fine stage",
+        "ablation",
+        {"methods.pointuv-no-fine.fine_stage": False},
+        ablation_of="pointuv",
+        ablates="fine stage",
+        bench=True,
+    ),
+)
+register(
+    "pointuv-coarse-cond",
+    MethodSpec(
+        _PUV,
+        "ablation: fine stage trained and sampled with the coarse map only",
+        "coarse condition",
+        "ablation",
+        {"fine.use_smooth": False, "fine.p_hybrid": 1.0, "fine.t_c": 1.0},
+        ablation_of="pointuv",
+        ablates="hybrid condition",
+        bench=True,
+    ),
+)
+register(
+    "pointuv-phybrid1",
+    MethodSpec(
+        _PUV,
+        "ablation: hybrid condition with p_hybrid = 1.0",
+        "p_hybrid = 1.0",
+        "ablation",
+        {"fine.p_hybrid": 1.0},
+        ablation_of="pointuv",
+        ablates="p_hybrid < 1",
+        bench=True,
+    ),
+)
+register(
+    "pointuv-no-style",
+    MethodSpec(
+        _PUV,
+        "ablation: coarse stage without style guidance",
+        "w/o style guidance",
+        "ablation",
+        {"coarse.style_guidance": False},
+        ablation_of="pointuv",
+        ablates=STYLE_GUIDANCE,
+        bench=True,
+        table3=True,
+    ),
+)
+register(
+    "pointuv-text",
+    MethodSpec(
+        _COND,
+        "Point-UV conditioned on CLIP text embeddings (clip_text.npy; paper section 5.3)",
+        "Point-UV (text)",
+        "comparison",
+        {"methods.pointuv-text.embedding": "text", **_CLIP},
+    ),
+)
+register(
+    "pointuv-image",
+    MethodSpec(
+        _COND,
+        "Point-UV conditioned on CLIP image embeddings (clip_image.npy; paper section 5.3)",
+        "Point-UV (image)",
+        "comparison",
+        {"methods.pointuv-image.embedding": "image", **_CLIP},
+    ),
+)
+register(
+    "texturify",
+    MethodSpec(
+        None, "Texturify (Siddiqui et al. 2022): GAN on the mesh surface; not implemented", "Texturify", "reference"
+    ),
+)
 
 
 # --------------------------------------------------------------------------- lookups
@@ -217,8 +328,10 @@ def check_method_sections(cfg: Config, where: str = "config") -> None:
     """
     unknown = sorted(set(cfg.methods) - set(METHODS))
     if unknown:
-        raise ConfigError(f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
-                          f"registered methods: {', '.join(METHODS)}")
+        raise ConfigError(
+            f"{where}: methods: unknown method section(s) {', '.join(map(repr, unknown))}; "
+            f"registered methods: {', '.join(METHODS)}"
+        )
 
 
 def resolve_bench(cfg: Config) -> Config:
@@ -227,8 +340,11 @@ def resolve_bench(cfg: Config) -> Config:
     b = cfg.bench
     if b.methods is not None and b.lpips_methods is not None:
         return cfg
-    bench = dataclasses.replace(b, methods=bench_methods() if b.methods is None else b.methods,
-                                lpips_methods=table3_methods() if b.lpips_methods is None else b.lpips_methods)
+    bench = dataclasses.replace(
+        b,
+        methods=bench_methods() if b.methods is None else b.methods,
+        lpips_methods=table3_methods() if b.lpips_methods is None else b.lpips_methods,
+    )
     return dataclasses.replace(cfg, bench=bench)
 
 

@@ -17,6 +17,7 @@ Three earlier choices stay available as named options for training from scratch:
 `coarse.level0_skip: z_t` (the skip carries [normal, z_t, f_g], so the noisy colour reaches the
 output head directly) and `coarse.style_projection: true` (a Linear after the style embedding).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -60,11 +61,18 @@ class ShapeEncoder(nn.Module):
     "silu": SiLU after every layer.
     """
 
-    def __init__(self, out_dim: int = 64, widths: Sequence[int] = (64, 128, 256), in_channels: int = SHAPE_MAP_CHANNELS,
-                 activation: str = "relu"):
+    def __init__(
+        self,
+        out_dim: int = 64,
+        widths: Sequence[int] = (64, 128, 256),
+        in_channels: int = SHAPE_MAP_CHANNELS,
+        activation: str = "relu",
+    ):
         super().__init__()
         if activation not in ENCODER_ACTIVATIONS:
-            raise ValueError(f"coarse.shape_encoder_activation={activation!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
+            raise ValueError(
+                f"coarse.shape_encoder_activation={activation!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}"
+            )
         layers: list[nn.Module] = []
         c = in_channels
         for i, w in enumerate(widths):
@@ -91,7 +99,7 @@ class ShapeEncoder(nn.Module):
         else:
             h = self.texel_mlp(shape_map).flatten(2)
             pooled = [h.amax(dim=2), h.mean(dim=2)]
-        return linear_per_sample(torch.cat(pooled, dim=1), self.proj.weight, self.proj.bias)   # = self.proj, per sample
+        return linear_per_sample(torch.cat(pooled, dim=1), self.proj.weight, self.proj.bias)  # = self.proj, per sample
 
 
 @dataclass
@@ -135,7 +143,10 @@ class CoarseNet(nn.Module):
         super().__init__()
         learned = coarse_variance(cfg) == "learned_range"
         if cfg.style_guidance and num_styles < 1:
-            raise ValueError(f"coarse.style_guidance needs at least one style label, got num_styles={num_styles} (data.style_clusters)")
+            raise ValueError(
+                f"coarse.style_guidance needs at least one style label, "
+                f"got num_styles={num_styles} (data.style_clusters)"
+            )
         if cfg.level0_skip not in LEVEL0_SKIPS:
             raise ValueError(f"coarse.level0_skip={cfg.level0_skip!r}: expected one of {', '.join(LEVEL0_SKIPS)}")
         self.cfg = cfg
@@ -157,7 +168,9 @@ class CoarseNet(nn.Module):
         projection = [nn.Linear(e, e)] if cfg.style_projection else []
         self.style_embed = nn.Sequential(nn.Embedding(num_styles, e), *projection) if cfg.style_guidance else None
         h = cfg.cond_hidden
-        self.cond_mlp = nn.Sequential(nn.Linear(cfg.cond_dim, h), nn.SiLU(), nn.Linear(h, e)) if cfg.cond_dim > 0 else None
+        self.cond_mlp = (
+            nn.Sequential(nn.Linear(cfg.cond_dim, h), nn.SiLU(), nn.Linear(h, e)) if cfg.cond_dim > 0 else None
+        )
 
     # ------------------------------------------------------------------ conditioning
 
@@ -185,12 +198,16 @@ class CoarseNet(nn.Module):
         """
         b = xyz.shape[0]
         if xyz.dim() != 3 or xyz.shape[-1] != 3 or normals.shape != xyz.shape:
-            raise ValueError(f"CoarseNet: xyz and normals must both be (B, K, 3), got {tuple(xyz.shape)} and {tuple(normals.shape)}")
+            raise ValueError(
+                f"CoarseNet: xyz and normals must both be (B, K, 3), got {tuple(xyz.shape)} and {tuple(normals.shape)}"
+            )
         if len(shape_maps) != b or any(m.dim() != 3 or m.shape[0] != SHAPE_MAP_CHANNELS for m in shape_maps):
             raise ValueError(f"CoarseNet: need {b} shape maps of shape (7, R, R)")
         if self.style_embed is not None:
             if style_label is None:
-                raise ValueError("CoarseNet: style guidance is on (coarse.style_guidance) but no style labels were given")
+                raise ValueError(
+                    "CoarseNet: style guidance is on (coarse.style_guidance) but no style labels were given"
+                )
             style_label = torch.as_tensor(style_label, dtype=torch.long, device=xyz.device).reshape(b)
             if bool(((style_label < 0) | (style_label >= self.num_styles)).any()):
                 raise ValueError(f"CoarseNet: style labels {style_label.tolist()} outside [0, {self.num_styles})")
@@ -198,11 +215,20 @@ class CoarseNet(nn.Module):
             style_label = None
         if self.cond_mlp is not None:
             if cond is None or tuple(cond.shape) != (b, self.cfg.cond_dim):
-                raise ValueError(f"CoarseNet: coarse.cond_dim={self.cfg.cond_dim} needs a ({b}, {self.cfg.cond_dim}) conditioning embedding")
+                raise ValueError(
+                    f"CoarseNet: coarse.cond_dim={self.cfg.cond_dim} needs a ({b}, {self.cfg.cond_dim}) "
+                    "conditioning embedding"
+                )
         elif cond is not None:
             raise ValueError("CoarseNet: a conditioning embedding was given but coarse.cond_dim is 0")
-        inputs = CoarseInputs(xyz=xyz, normals=normals, shape_maps=list(shape_maps), style_label=style_label, cond=cond,
-                              structure=self.backbone.structure(xyz) if structure is None else structure)
+        inputs = CoarseInputs(
+            xyz=xyz,
+            normals=normals,
+            shape_maps=list(shape_maps),
+            style_label=style_label,
+            cond=cond,
+            structure=self.backbone.structure(xyz) if structure is None else structure,
+        )
         if cache_shape_code:
             with torch.no_grad():
                 inputs = replace(inputs, shape_code=self.encode_shapes(inputs.shape_maps))
@@ -237,5 +263,11 @@ class CoarseNet(nn.Module):
         feats = torch.cat([normals, z_t, code], dim=1)
         # The authors' skip leaves the noisy colour out (their input is [z_t, xyz, normal, f_g] and
         # PVD's skip drops its first three channels); "z_t" is PVD's skip of our input order.
-        skip = torch.cat([inputs.xyz.transpose(1, 2).to(z_t.dtype), normals, code], dim=1) if self.cfg.level0_skip == "xyz" else feats
-        return self.backbone(inputs.xyz, feats, t, emb=self.condition_embedding(inputs), structure=inputs.structure, level0_skip=skip)
+        skip = (
+            torch.cat([inputs.xyz.transpose(1, 2).to(z_t.dtype), normals, code], dim=1)
+            if self.cfg.level0_skip == "xyz"
+            else feats
+        )
+        return self.backbone(
+            inputs.xyz, feats, t, emb=self.condition_embedding(inputs), structure=inputs.structure, level0_skip=skip
+        )

@@ -18,6 +18,7 @@ through grouping, max-pooling and interpolation, where it stays the same vector 
 rounding in the interpolation); here it is kept as one (B, E) vector and broadcast where PVD
 concatenates it, which is the same network at a fraction of the cost.
 """
+
 from __future__ import annotations
 
 import math
@@ -132,7 +133,9 @@ class VoxelConv3d(nn.Conv3d):
     """
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-        if self.padding_mode == "zeros" and fast_path_available(x, weight, self.stride, self.dilation, self.groups, self.padding):
+        if self.padding_mode == "zeros" and fast_path_available(
+            x, weight, self.stride, self.dilation, self.groups, self.padding
+        ):
             return voxel_conv3d(x, weight, bias)
         return super()._conv_forward(x, weight, bias)
 
@@ -141,7 +144,9 @@ class PVConv(nn.Module):
     """Point-voxel convolution: average-voxelise, two 3x3x3 convs (+ attention, SE), devoxelise
     trilinearly, add a per-point 1x1 branch."""
 
-    def __init__(self, in_channels: int, out_channels: int, resolution: int, attention: bool = False, dropout: float = 0.1):
+    def __init__(
+        self, in_channels: int, out_channels: int, resolution: int, attention: bool = False, dropout: float = 0.1
+    ):
         super().__init__()
         self.resolution = resolution
         self.voxel_layers = nn.Sequential(
@@ -242,9 +247,16 @@ class PointStructure:
         grids = {}
         for key in structures[0].grids:
             gs = [s.grids[key] for s in structures]
-            grids[key] = VoxelGrid(gs[0].resolution, *(torch.cat(parts) for parts in zip(
-                *((g.norm_coords, g.voxel_idx, g.corner_idx, g.corner_weights) for g in gs))))
-        return PointStructure(cat("xyz"), cat("neighbors"), cat("offsets"), cat("interp_idx"), cat("interp_weights"), grids)
+            grids[key] = VoxelGrid(
+                gs[0].resolution,
+                *(
+                    torch.cat(parts)
+                    for parts in zip(*((g.norm_coords, g.voxel_idx, g.corner_idx, g.corner_weights) for g in gs))
+                ),
+            )
+        return PointStructure(
+            cat("xyz"), cat("neighbors"), cat("offsets"), cat("interp_idx"), cat("interp_weights"), grids
+        )
 
     def to(self, device: torch.device | str) -> "PointStructure":
         return PointStructure(
@@ -337,7 +349,15 @@ class PVCNN2(nn.Module):
                 n_blocks = lvl.conv_blocks if i == 0 else min(1, lvl.conv_blocks)
                 for p in range(n_blocks):
                     cin = channels + (embed_dim if with_temb and p == 0 else 0)
-                    convs.append(PVConv(cin, lvl.conv_channels, lvl.resolution, attention=use_attention and i % 2 == 1 and p == 0, dropout=dropout))
+                    convs.append(
+                        PVConv(
+                            cin,
+                            lvl.conv_channels,
+                            lvl.resolution,
+                            attention=use_attention and i % 2 == 1 and p == 0,
+                            dropout=dropout,
+                        )
+                    )
                     channels = lvl.conv_channels
                 with_temb = False
             self.sa_convs.append(convs)
@@ -367,7 +387,9 @@ class PVCNN2(nn.Module):
         self.classifier = nn.Sequential(
             SharedMLP(channels, hidden, dim=1), nn.Dropout(dropout), nn.Conv1d(hidden, out_channels, 1)
         )
-        self.embedf = nn.Sequential(nn.Linear(embed_dim, embed_dim), nn.LeakyReLU(0.1, inplace=True), nn.Linear(embed_dim, embed_dim))
+        self.embedf = nn.Sequential(
+            nn.Linear(embed_dim, embed_dim), nn.LeakyReLU(0.1, inplace=True), nn.Linear(embed_dim, embed_dim)
+        )
 
     # ------------------------------------------------------------------ geometry cache
 
@@ -440,7 +462,10 @@ class PVCNN2(nn.Module):
             structure = self.structure(xyz)
         b, _, n = features.shape
         if structure.batch_size != b or structure.num_points != n:
-            raise ValueError(f"PVCNN2: structure is for {structure.batch_size} x {structure.num_points} points, features are {b} x {n}")
+            raise ValueError(
+                f"PVCNN2: structure is for {structure.batch_size} x {structure.num_points} points, "
+                f"features are {b} x {n}"
+            )
         if features.shape[1] != self.in_channels - 3:
             raise ValueError(f"PVCNN2: expected {self.in_channels - 3} feature channels, got {features.shape[1]}")
         temb = self.time_embedding(t)
@@ -460,7 +485,9 @@ class PVCNN2(nn.Module):
         if level0_skip is None:
             level0_skip = features
         if level0_skip.shape[1] != self.level0_skip_channels or level0_skip.shape[2] != n:
-            raise ValueError(f"PVCNN2: level-0 skip must be (B, {self.level0_skip_channels}, {n}), got {tuple(level0_skip.shape)}")
+            raise ValueError(
+                f"PVCNN2: level-0 skip must be (B, {self.level0_skip_channels}, {n}), got {tuple(level0_skip.shape)}"
+            )
         skips[0] = level0_skip
         if self.global_attention is not None:
             x = self.global_attention(x)

@@ -17,6 +17,7 @@ charts is 0). The values agree with the direct computation up to float32 summati
 (tests/test_texel_pool.py checks values and all gradients against it), and each sample's value
 does not depend on the other samples in its batch (products are summed per sample, not by BLAS).
 """
+
 from __future__ import annotations
 
 import torch
@@ -36,8 +37,8 @@ def max_of_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | No
     """
     w = weight.reshape(weight.shape[0], -1)
     with torch.no_grad():
-        n_star = F.conv1d(h, w[:, :, None], bias).argmax(dim=2)                 # (B, O)
-    at_max = h.gather(2, n_star[:, None, :].expand(-1, h.shape[1], -1))         # (B, C, O): h at each channel's argmax
+        n_star = F.conv1d(h, w[:, :, None], bias).argmax(dim=2)  # (B, O)
+    at_max = h.gather(2, n_star[:, None, :].expand(-1, h.shape[1], -1))  # (B, C, O): h at each channel's argmax
     out = (at_max * w.t()[None]).sum(dim=1)
     return out if bias is None else out + bias
 

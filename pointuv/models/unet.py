@@ -26,6 +26,7 @@ plus guided diffusion's middle block (ResBlock, attention, ResBlock) at level 4,
 level has one block more than its encoder level, because it also consumes the skip from the
 level's downsampling layer (or, at level 0, from the input convolution).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,7 +39,7 @@ from torch import nn
 from pointuv.config import FineConfig
 from pointuv.models.texel_pool import linear_per_sample, max_of_linear
 
-SHAPE_MAP_CHANNELS = 7      # [normal (3), mask (1), coord (3)]
+SHAPE_MAP_CHANNELS = 7  # [normal (3), mask (1), coord (3)]
 TEXTURE_CHANNELS = 3
 
 
@@ -115,7 +116,7 @@ class AttentionBlock(nn.Module):
         flat = x.reshape(b, c, h * w)
         q, k, v = self.qkv(self.norm(flat)).chunk(3, dim=1)
         heads = lambda y: y.reshape(b, self.num_heads, c // self.num_heads, h * w).transpose(-1, -2)  # noqa: E731
-        a = F.scaled_dot_product_attention(heads(q), heads(k), heads(v))      # (B, heads, HW, C/heads)
+        a = F.scaled_dot_product_attention(heads(q), heads(k), heads(v))  # (B, heads, HW, C/heads)
         a = a.transpose(-1, -2).reshape(b, c, h * w)
         return (flat + self.proj_out(a)).reshape(b, c, h, w)
 
@@ -217,7 +218,9 @@ class UNet(nn.Module):
 
         self.time_embed = nn.Sequential(nn.Linear(channels[0], emb_dim), nn.SiLU(), nn.Linear(emb_dim, emb_dim))
         self.cond_embed = (
-            nn.Sequential(nn.Linear(cond_dim, emb_dim), nn.SiLU(), nn.Linear(emb_dim, emb_dim)) if cond_dim > 0 else None
+            nn.Sequential(nn.Linear(cond_dim, emb_dim), nn.SiLU(), nn.Linear(emb_dim, emb_dim))
+            if cond_dim > 0
+            else None
         )
 
         self.input_conv = nn.Conv2d(in_channels, channels[0], 3, padding=1)
@@ -234,10 +237,12 @@ class UNet(nn.Module):
                 skip_channels.append(ch)
 
         last = levels - 1
-        self.middle = nn.ModuleList([
-            Stage(ResBlock(ch, ch, emb_dim, drop(last), norm_groups), AttentionBlock(ch, num_heads, norm_groups)),
-            Stage(ResBlock(ch, ch, emb_dim, drop(last), norm_groups)),
-        ])
+        self.middle = nn.ModuleList(
+            [
+                Stage(ResBlock(ch, ch, emb_dim, drop(last), norm_groups), AttentionBlock(ch, num_heads, norm_groups)),
+                Stage(ResBlock(ch, ch, emb_dim, drop(last), norm_groups)),
+            ]
+        )
 
         self.decoder = nn.ModuleList()
         for lv in reversed(range(levels)):
@@ -257,7 +262,9 @@ class UNet(nn.Module):
         emb = self.time_embed(timestep_embedding(t, self.channels[0]))
         if self.cond_embed is not None:
             if cond is None:
-                raise ValueError(f"U-Net was built with cond_dim={self.cond_dim}: pass a (B, {self.cond_dim}) condition")
+                raise ValueError(
+                    f"U-Net was built with cond_dim={self.cond_dim}: pass a (B, {self.cond_dim}) condition"
+                )
             emb = emb + self.cond_embed(cond.to(emb.dtype))
         elif cond is not None:
             raise ValueError("U-Net was built with cond_dim=0 and takes no external condition")
@@ -297,9 +304,7 @@ class ShapeEncoder(nn.Module):
 
     def __init__(self, out_channels: int, in_channels: int = SHAPE_MAP_CHANNELS):
         super().__init__()
-        self.local = nn.Sequential(
-            nn.Conv2d(in_channels, 64, 1), nn.ReLU(), nn.Conv2d(64, 128, 1), nn.ReLU()
-        )
+        self.local = nn.Sequential(nn.Conv2d(in_channels, 64, 1), nn.ReLU(), nn.Conv2d(64, 128, 1), nn.ReLU())
         self.glob = nn.Conv2d(128, 256, 1)
         self.head = nn.Conv2d(128 + 256, out_channels, 1)
 
@@ -312,8 +317,8 @@ class ShapeEncoder(nn.Module):
         """
         local = self.local(shape_map)
         c = local.shape[1]
-        code = max_of_linear(local.flatten(2), self.glob.weight, self.glob.bias)          # (B, 256)
-        w = self.head.weight.flatten(1)                                                    # (out, 128 + 256)
+        code = max_of_linear(local.flatten(2), self.glob.weight, self.glob.bias)  # (B, 256)
+        w = self.head.weight.flatten(1)  # (out, 128 + 256)
         per_texel = F.conv2d(local, w[:, :c, None, None], self.head.bias)
         return per_texel + linear_per_sample(code, w[:, c:])[:, :, None, None]
 

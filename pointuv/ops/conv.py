@@ -17,6 +17,7 @@ The result is the same gradient as autograd's up to float32 summation order (tes
 it in tests/test_pvcnn_ops.py); it is deterministic (no atomics; the same inputs give the same
 bits).
 """
+
 from __future__ import annotations
 
 import torch
@@ -24,7 +25,9 @@ import torch
 _UNIT = (1, 1, 1)
 
 
-def _mkldnn_conv(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, padding: tuple[int, int, int]) -> torch.Tensor:
+def _mkldnn_conv(
+    x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, padding: tuple[int, int, int]
+) -> torch.Tensor:
     return torch.mkldnn_convolution(x, w, b, padding, _UNIT, _UNIT, 1)
 
 
@@ -48,8 +51,8 @@ class _VoxelConv3dFunction(torch.autograd.Function):
             w_t = weight.flip(2, 3, 4).transpose(0, 1).contiguous()
             grad_x = _mkldnn_conv(g, w_t, None, (k - 1 - p,) * 3)
         if ctx.needs_input_grad[1]:
-            x_t = x.transpose(0, 1).contiguous()     # (C_in, B, D, H, W): the batch becomes channels
-            g_t = g.transpose(0, 1).contiguous()     # (C_out, B, D', H', W'): dy as the kernel
+            x_t = x.transpose(0, 1).contiguous()  # (C_in, B, D, H, W): the batch becomes channels
+            g_t = g.transpose(0, 1).contiguous()  # (C_out, B, D', H', W'): dy as the kernel
             grad_w = _mkldnn_conv(x_t, g_t, None, (p,) * 3).transpose(0, 1).contiguous()
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = g.sum(dim=(0, 2, 3, 4))
@@ -67,8 +70,7 @@ def fast_path_available(x: torch.Tensor, weight: torch.Tensor, stride, dilation,
     if len(set(k)) != 1 or k[0] % 2 == 0:
         return False
     pad = tuple(padding) if not isinstance(padding, (int, str)) else padding
-    return (tuple(stride) == _UNIT and tuple(dilation) == _UNIT and groups == 1
-            and pad in ((k[0] // 2,) * 3, k[0] // 2))
+    return tuple(stride) == _UNIT and tuple(dilation) == _UNIT and groups == 1 and pad in ((k[0] // 2,) * 3, k[0] // 2)
 
 
 def voxel_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:

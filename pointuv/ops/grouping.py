@@ -8,6 +8,7 @@ and can flip a borderline d^2 < r^2 test), and distance matrices are built in ch
 
 Layouts: positions (B, N, 3) float; features (B, C, N); index tensors int64.
 """
+
 from __future__ import annotations
 
 import torch

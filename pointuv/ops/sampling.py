@@ -2,6 +2,7 @@
 
 Exact equivalents of PVD's CUDA `furthest_point_sampling` and PyG's `knn_interpolate`.
 """
+
 from __future__ import annotations
 
 import torch

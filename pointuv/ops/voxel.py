@@ -8,6 +8,7 @@ a mesh's points never move while its colours are denoised over hundreds of steps
 Layouts: positions (B, N, 3) float; features (B, C, N); grids (B, C, r, r, r) indexed
 [x, y, z], flat voxel index x * r^2 + y * r + z (the kernels' order).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -144,4 +145,7 @@ class VoxelGrid:
         return trilinear_devoxelize(grid, self.corner_idx, self.corner_weights)
 
     def to(self, device: torch.device | str) -> "VoxelGrid":
-        return VoxelGrid(self.resolution, *(t.to(device) for t in (self.norm_coords, self.voxel_idx, self.corner_idx, self.corner_weights)))
+        return VoxelGrid(
+            self.resolution,
+            *(t.to(device) for t in (self.norm_coords, self.voxel_idx, self.corner_idx, self.corner_weights)),
+        )

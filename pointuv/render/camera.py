@@ -4,6 +4,7 @@ Azimuth is measured about +y from the +z axis towards +x; elevation upwards from
 x-z plane. The camera-to-world matrix maps camera space (x right, y up, looking down -z)
 to world space, as OpenGL and pyrender expect.
 """
+
 from __future__ import annotations
 
 import math
@@ -32,10 +33,10 @@ class Camera:
     def cam_to_world(self) -> np.ndarray:
         """(4, 4) float64 camera-to-world matrix (OpenGL: camera looks down its -z)."""
         eye = self.position
-        forward = -eye / np.linalg.norm(eye)           # towards the origin
+        forward = -eye / np.linalg.norm(eye)  # towards the origin
         up = np.array([0.0, 1.0, 0.0])
         right = np.cross(forward, up)
-        if np.linalg.norm(right) < 1e-8:                # looking straight up/down
+        if np.linalg.norm(right) < 1e-8:  # looking straight up/down
             right = np.array([1.0, 0.0, 0.0])
         right /= np.linalg.norm(right)
         true_up = np.cross(right, forward)

@@ -12,6 +12,7 @@ dilation outside the mask (`dilate_outside_mask`, the rendering loss) or the aut
 mask-then-dilate (`mask_and_dilate`, the fine sampler's "mask_dilate" output and the
 evaluation protocol's fake textures).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

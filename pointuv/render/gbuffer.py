@@ -18,30 +18,32 @@ arrays, the cameras, the resolution and the backend (`gbuffer_key`), written ato
 file holds only the covered pixels (pixel index, face id, uv, depth); normals come back from
 the face ids.
 """
+
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
-import warnings
 
 import numpy as np
 import torch
 
 from pointuv.io import atomic_path, content_hash, load_npz_or_none, sha1_array
+from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
-from pointuv.render import gl_visibility
 
 BACKENDS = ("raycast", "pyrender")
-GBUFFER_FORMAT = 1   # bump when the meaning or layout of cached G-buffers changes
+GBUFFER_FORMAT = 1  # bump when the meaning or layout of cached G-buffers changes
 
 
 def mesh_hash(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> str:
     """sha1 of the geometry and atlas as float64 / int64 (so float32 and float64 copies of the
     same values hash alike)."""
-    return content_hash([sha1_array(np.asarray(a, dt)) for a, dt in ((vertices, np.float64), (faces, np.int64),
-                                                                       (uv, np.float64))], None)
+    return content_hash(
+        [sha1_array(np.asarray(a, dt)) for a, dt in ((vertices, np.float64), (faces, np.int64), (uv, np.float64))], None
+    )
 
 
 def cameras_key(cameras: Sequence[Camera]) -> list[list[float]]:
@@ -50,8 +52,13 @@ def cameras_key(cameras: Sequence[Camera]) -> list[list[float]]:
 
 
 def gbuffer_key(mesh_sha1: str, cameras: Sequence[Camera], resolution: int, backend: str) -> str:
-    payload = {"format": GBUFFER_FORMAT, "mesh": mesh_sha1, "cameras": cameras_key(cameras),
-               "resolution": int(resolution), "backend": backend}
+    payload = {
+        "format": GBUFFER_FORMAT,
+        "mesh": mesh_sha1,
+        "cameras": cameras_key(cameras),
+        "resolution": int(resolution),
+        "backend": backend,
+    }
     return content_hash(payload, None)
 
 
@@ -89,8 +96,14 @@ def _cast(caster, camera: Camera, resolution: int, pix: np.ndarray | None = None
     return np.asarray(caster.intersects_first(np.broadcast_to(camera.position, d.shape), d), np.int64)
 
 
-def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-             backend: str = "raycast", rasterize: bool = True) -> np.ndarray:
+def face_ids(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    cameras: Sequence[Camera],
+    resolution: int,
+    backend: str = "raycast",
+    rasterize: bool = True,
+) -> np.ndarray:
     """(len(cameras), H*W) int64 index of the triangle each pixel centre sees, -1 for none.
 
     "raycast" gives the first triangle on each pixel's ray (embree); with `rasterize` (and GL
@@ -112,8 +125,9 @@ def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera],
 _gl_warned = False
 
 
-def _rasterized(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], geoms: list["ViewGeometry"],
-                resolution: int) -> list:
+def _rasterized(
+    vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], geoms: list["ViewGeometry"], resolution: int
+) -> list:
     """`gl_visibility.ViewVisibility` per camera (None for a camera some vertex is not in front
     of); all None, with one warning per process, where no GL context opens."""
     global _gl_warned
@@ -124,12 +138,18 @@ def _rasterized(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camer
         return out
     try:
         views = gl_visibility.render_views(
-            vertices, faces, [np.linalg.inv(cameras[i].cam_to_world()) for i in front], [geoms[i].planes() for i in front],
-            [resolution / (2.0 * np.tan(np.radians(cameras[i].fovy) / 2.0)) for i in front], resolution)
+            vertices,
+            faces,
+            [np.linalg.inv(cameras[i].cam_to_world()) for i in front],
+            [geoms[i].planes() for i in front],
+            [resolution / (2.0 * np.tan(np.radians(cameras[i].fovy) / 2.0)) for i in front],
+            resolution,
+        )
     except gl_visibility.GLUnavailable as e:
         if not _gl_warned:
-            warnings.warn(f"G-buffer: {e}; ray-casting every pixel instead (same result, slower)",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"G-buffer: {e}; ray-casting every pixel instead (same result, slower)", RuntimeWarning, stacklevel=3
+            )
             _gl_warned = True
         return out
     for i, v in zip(front, views):
@@ -179,7 +199,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-_CHUNK = 8192     # pixels per step of `ViewGeometry.resolve`: 64 KB temporaries
+_CHUNK = 8192  # pixels per step of `ViewGeometry.resolve`: 64 KB temporaries
 
 
 class ViewGeometry:
@@ -196,13 +216,13 @@ class ViewGeometry:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, camera: Camera, resolution: int):
         c2w = camera.cam_to_world()
-        cam = (np.asarray(vertices, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]       # (V, 3) camera space
+        cam = (np.asarray(vertices, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]  # (V, 3) camera space
         v0, v1, v2 = cam[faces[:, 0]], cam[faces[:, 1]], cam[faces[:, 2]]
         e1, e2, s = v1 - v0, v2 - v0, -v0
         # (3, 3, F): for det, b1 det and b2 det, the factors of the three coordinates of d'
         # (one 1-D array per factor: numpy's per-pixel arithmetic is fastest on flat arrays)
         self.mt = np.ascontiguousarray(np.stack([_cross(e2, e1), _cross(e2, s), _cross(s, e1)]).transpose(0, 2, 1))
-        self.hit = np.einsum("ij,ij->i", e2, _cross(s, e1))                        # (F,) depth x det
+        self.hit = np.einsum("ij,ij->i", e2, _cross(s, e1))  # (F,) depth x det
         self.centroid = (v0 + v1 + v2) / 3.0
         self.resolution = resolution
         self.tan = np.tan(np.radians(camera.fovy) / 2.0)
@@ -210,18 +230,20 @@ class ViewGeometry:
         # pixel centre's distance from the edge's image is |d'.(v_j x v_k)| / |its (x, y)| in
         # image-plane units, and d'.(v_j x v_k) = b_i |det| up to sign
         hyp = np.stack([np.hypot(*_cross(a, b)[:, :2].T) for a, b in ((v1, v2), (v2, v0), (v0, v1))], axis=1)
-        focal = resolution / (2.0 * self.tan)                                      # pixels per image-plane unit
+        focal = resolution / (2.0 * self.tan)  # pixels per image-plane unit
         self.px_per_w = np.ascontiguousarray(np.divide(focal, hyp, out=np.full_like(hyp, np.inf), where=hyp > 0).T)
 
     def planes(self) -> np.ndarray:
         """(F, 4) float64 each triangle's plane in camera space: unit normal n and n.x of its
         points (zeros for a degenerate triangle)."""
-        n = self.mt[0].T                                                           # e2 x e1
+        n = self.mt[0].T  # e2 x e1
         norm = np.sqrt(np.einsum("ij,ij->i", n, n))
         inv = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
         return np.concatenate([n * inv[:, None], (self.hit * inv)[:, None]], axis=1)
 
-    def resolve(self, pix: np.ndarray, face: np.ndarray, edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def resolve(
+        self, pix: np.ndarray, face: np.ndarray, edges: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Intersect the rays through pixel centres `pix` (N,) with triangles `face` (N,).
 
         Returns:
@@ -245,18 +267,22 @@ class ViewGeometry:
         x = ((col + 0.5) / self.resolution * 2.0 - 1.0) * self.tan
         y = (1.0 - (row + 0.5) / self.resolution * 2.0) * self.tan
         # np.take on flat arrays: several times faster than fancy indexing or (N, 3) rows
-        det, b1, b2 = (np.take(self.mt[k, 0], face) * x + np.take(self.mt[k, 1], face) * y - np.take(self.mt[k, 2], face)
-                       for k in range(3))
+        det, b1, b2 = (
+            np.take(self.mt[k, 0], face) * x + np.take(self.mt[k, 1], face) * y - np.take(self.mt[k, 2], face)
+            for k in range(3)
+        )
         norm2 = x * x + y * y + 1.0
-        ok = np.abs(det) > 1e-14 * np.sqrt(norm2)          # the threshold of `ray_triangle` on unit rays
+        ok = np.abs(det) > 1e-14 * np.sqrt(norm2)  # the threshold of `ray_triangle` on unit rays
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
         b1 *= inv
         b2 *= inv
         b0 = 1.0 - b1 - b2
         depth[:] = np.take(self.hit, face) * inv
         if inside is not None:
-            inside[:] = np.minimum(np.minimum(b0 * np.take(self.px_per_w[0], face), b1 * np.take(self.px_per_w[1], face)),
-                                   b2 * np.take(self.px_per_w[2], face)) * np.abs(det)
+            inside[:] = np.minimum(
+                np.minimum(b0 * np.take(self.px_per_w[0], face), b1 * np.take(self.px_per_w[1], face)),
+                b2 * np.take(self.px_per_w[2], face),
+            ) * np.abs(det)
         if not ok.all():
             # a ray grazing its triangle edge-on: the centroid, at its distance along the ray
             bad = ~ok
@@ -265,7 +291,7 @@ class ViewGeometry:
             depth[bad] = (c[:, 0] * x[bad] + c[:, 1] * y[bad] - c[:, 2]) / norm2[bad]
             if inside is not None:
                 inside[bad] = -np.inf
-        b0, b1, b2 = (np.maximum(b, 0.0) for b in (b0, b1, b2))     # clipped to the triangle
+        b0, b1, b2 = (np.maximum(b, 0.0) for b in (b0, b1, b2))  # clipped to the triangle
         total = b0 + b1 + b2
         bary[:, 0], bary[:, 1], bary[:, 2] = b0 / total, b1 / total, b2 / total
 
@@ -298,8 +324,14 @@ class PixelHits:
     cast: int = 0
 
 
-def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera], resolution: int,
-               backend: str = "raycast", rasterize: bool = True) -> list[PixelHits]:
+def pixel_hits(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    cameras: Sequence[Camera],
+    resolution: int,
+    backend: str = "raycast",
+    rasterize: bool = True,
+) -> list[PixelHits]:
     """Visibility by `backend`, then the exact ray-triangle intersection per covered pixel.
 
     Args:
@@ -317,12 +349,12 @@ def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera
     geoms = [ViewGeometry(vertices, faces, cam, resolution) for cam in cameras]
     if backend == "pyrender":
         views = [(fid, None) for fid in face_ids(vertices, faces, cameras, resolution, "pyrender")]
-    elif backend == "raycast":       # the rasteriser's view, None where it cannot be used
+    elif backend == "raycast":  # the rasteriser's view, None where it cannot be used
         gl = _rasterized(vertices, faces, cameras, geoms, resolution) if rasterize else [None] * len(cameras)
         views = [(None, v) for v in gl]
     else:
         raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
-    casters: list = []                                      # embree's scene, built on the first cast
+    casters: list = []  # embree's scene, built on the first cast
 
     def cast(cam: Camera, pix: np.ndarray | None = None) -> np.ndarray:
         if not casters:
@@ -335,7 +367,7 @@ def pixel_hits(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera
             out.append(_decided_hits(geom, gl, lambda pix: cast(cam, pix)))
             continue
         n_cast = 0
-        if fid is None:                                     # "raycast" without the rasteriser
+        if fid is None:  # "raycast" without the rasteriser
             fid, n_cast = cast(cam), n
         pix = np.flatnonzero(fid >= 0)
         bary, depth, _ = geom.resolve(pix, fid[pix])
@@ -351,7 +383,9 @@ def _decided_hits(geom: ViewGeometry, gl, cast) -> PixelHits:
     pix = np.flatnonzero(gl.face >= 0)
     f = gl.face[pix]
     bary, depth, inside = geom.resolve(pix, f, edges=True)
-    undecided = (inside < gl_visibility.margin_px()) | (gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN))
+    undecided = (inside < gl_visibility.margin_px()) | (
+        gl.rival_depth[pix] <= depth * (1.0 + gl_visibility.DEPTH_MARGIN)
+    )
     redo = np.concatenate([pix[undecided], np.flatnonzero((gl.face < 0) & (gl.rival_depth < gl_visibility.NO_RIVAL))])
     fr = cast(redo)
     hit = fr >= 0
@@ -359,9 +393,13 @@ def _decided_hits(geom: ViewGeometry, gl, cast) -> PixelHits:
     keep = ~undecided
     pix = np.concatenate([pix[keep], redo[hit]])
     order = np.argsort(pix, kind="stable")
-    return PixelHits(pix=pix[order], face=np.concatenate([f[keep], fr[hit]])[order],
-                     bary=np.concatenate([bary[keep], b2])[order], depth=np.concatenate([depth[keep], d2])[order],
-                     cast=len(redo))
+    return PixelHits(
+        pix=pix[order],
+        face=np.concatenate([f[keep], fr[hit]])[order],
+        bary=np.concatenate([bary[keep], b2])[order],
+        depth=np.concatenate([depth[keep], d2])[order],
+        cast=len(redo),
+    )
 
 
 @dataclass
@@ -427,11 +465,13 @@ def _load_views(path: Path) -> list[SparseView] | None:
     keys = ("counts", "pix", "face", "uv", "depth")
     arrays = load_npz_or_none(path, keys)
     if arrays is None:
-        return None   # absent, truncated or corrupt entry: recompute and overwrite
+        return None  # absent, truncated or corrupt entry: recompute and overwrite
     counts, pix, face, uv, depth = (arrays[k] for k in keys)
     bounds = np.concatenate([[0], np.cumsum(counts)])
-    return [SparseView(pix[a:b].astype(np.int64), face[a:b].astype(np.int64), uv[a:b], depth[a:b])
-            for a, b in zip(bounds[:-1], bounds[1:])]
+    return [
+        SparseView(pix[a:b].astype(np.int64), face[a:b].astype(np.int64), uv[a:b], depth[a:b])
+        for a, b in zip(bounds[:-1], bounds[1:])
+    ]
 
 
 # --------------------------------------------------------------------------- entry points
@@ -454,9 +494,16 @@ def _checked(vertices, faces, uv, cameras, backend):
     return vertices, faces, uv
 
 
-def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                   resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
-                   rasterize: bool = True) -> list[SparseView]:
+def sparse_gbuffer(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    cameras: Sequence[Camera],
+    resolution: int,
+    backend: str = "raycast",
+    cache_dir: str | Path | None = None,
+    rasterize: bool = True,
+) -> list[SparseView]:
     """The G-buffer's covered pixels per view (what `compute_gbuffer` densifies and caches).
 
     Same arguments as `compute_gbuffer`; returns one `SparseView` per camera.
@@ -468,10 +515,11 @@ def sparse_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, came
         views = _load_views(path) if path.is_file() else None
         if views is not None and len(views) == len(cameras):
             return views
-    corner_uv = np.ascontiguousarray(uv[faces].transpose(1, 2, 0))     # (3 corners, 2, F)
-    views = [SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face),
-                        h.depth.astype(np.float32))
-             for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)]
+    corner_uv = np.ascontiguousarray(uv[faces].transpose(1, 2, 0))  # (3 corners, 2, F)
+    views = [
+        SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face), h.depth.astype(np.float32))
+        for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)
+    ]
     if path is not None:
         _save_views(path, views)
     return views
@@ -482,16 +530,26 @@ def _interpolate(bary: np.ndarray, corner: np.ndarray, face: np.ndarray) -> np.n
     corner (3, C, F) float64), in float64, in chunks of flat arrays (see `ViewGeometry.resolve`)."""
     out = np.empty((len(face), corner.shape[1]), np.float32)
     for a in range(0, len(face), _CHUNK):
-        f, b = face[a:a + _CHUNK], bary[a:a + _CHUNK]
+        f, b = face[a : a + _CHUNK], bary[a : a + _CHUNK]
         for c in range(corner.shape[1]):
-            out[a:a + _CHUNK, c] = b[:, 0] * np.take(corner[0, c], f) + b[:, 1] * np.take(corner[1, c], f) \
+            out[a : a + _CHUNK, c] = (
+                b[:, 0] * np.take(corner[0, c], f)
+                + b[:, 1] * np.take(corner[1, c], f)
                 + b[:, 2] * np.take(corner[2, c], f)
+            )
     return out
 
 
-def compute_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: Sequence[Camera],
-                    resolution: int, backend: str = "raycast", cache_dir: str | Path | None = None,
-                    rasterize: bool = True) -> GBuffer:
+def compute_gbuffer(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    cameras: Sequence[Camera],
+    resolution: int,
+    backend: str = "raycast",
+    cache_dir: str | Path | None = None,
+    rasterize: bool = True,
+) -> GBuffer:
     """G-buffer of a mesh from each camera, through pixel centres.
 
     Args:

@@ -20,6 +20,7 @@ sees the same triangle as the exact ray cast. The margin is four snaps, so no ri
 The context is created once per process (again after a fork) and kept; without EGL,
 `GLUnavailable` is raised and callers fall back to ray casting every pixel.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -33,8 +34,8 @@ from pointuv.errors import PointUVError
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-DEPTH_MARGIN = 1e-4   # relative slack of the rivals' depth bound (float32 plane depth: ~1e-6)
-NO_RIVAL = np.inf     # rival depth of a pixel no other triangle comes near
+DEPTH_MARGIN = 1e-4  # relative slack of the rivals' depth bound (float32 plane depth: ~1e-6)
+NO_RIVAL = np.inf  # rival depth of a pixel no other triangle comes near
 
 
 class GLUnavailable(PointUVError, RuntimeError):
@@ -136,7 +137,8 @@ void main() {
     float near = min(segment_distance(p, s0, s1), min(segment_distance(p, s1, s2), segment_distance(p, s2, s0)));
     float area = cross2(s1 - s0, s2 - s0);
     float orient = area >= 0.0 ? 1.0 : -1.0;
-    float inside = min(edge_distance(p, s0, s1, orient), min(edge_distance(p, s1, s2, orient), edge_distance(p, s2, s0, orient)));
+    float inside = min(edge_distance(p, s0, s1, orient),
+                       min(edge_distance(p, s1, s2, orient), edge_distance(p, s2, s0, orient)));
     if (near > margin && (area == 0.0 || inside < -margin)) discard;
     vec3 d = vec3((p - half_res) / focal, -1.0);
     float nd = dot(plane_n, d);
@@ -177,7 +179,7 @@ class _Context:
 
             self.gl = GL
             self.visibility = self._program(_VISIBILITY_VS, _VISIBILITY_FS)
-            try:   # depth-test the rivals before shading them (the shader discards, which may defer it)
+            try:  # depth-test the rivals before shading them (the shader discards, which may defer it)
                 self.rivals = self._program(_RIVALS_VS, _RIVALS_FS.replace("#version 410 core\n", _EARLY_TESTS, 1))
             except GLUnavailable:
                 self.rivals = self._program(_RIVALS_VS, _RIVALS_FS)
@@ -261,8 +263,14 @@ def _uniform(GL, prog, name):
     return GL.glGetUniformLocation(prog, name)
 
 
-def render_views(vertices: np.ndarray, faces: np.ndarray, views: list[np.ndarray], planes: list[np.ndarray],
-                 focal: list[float], resolution: int) -> list[ViewVisibility]:
+def render_views(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    views: list[np.ndarray],
+    planes: list[np.ndarray],
+    focal: list[float],
+    resolution: int,
+) -> list[ViewVisibility]:
     """Both draws for each view.
 
     Args:
@@ -281,8 +289,9 @@ def render_views(vertices: np.ndarray, faces: np.ndarray, views: list[np.ndarray
     with _lock:
         ctx = context()
         ctx.platform.make_current()
-        return _render(ctx, np.asarray(vertices, np.float32), np.asarray(faces, np.uint32), views, planes, focal,
-                       resolution)
+        return _render(
+            ctx, np.asarray(vertices, np.float32), np.asarray(faces, np.uint32), views, planes, focal, resolution
+        )
 
 
 def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) -> list[ViewVisibility]:
@@ -350,8 +359,13 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
             GL.glUniform1i(_uniform(GL, p, "visible"), 0)
             GL.glUniformMatrix4fv(_uniform(GL, p, "view"), 1, GL.GL_TRUE, np.asarray(view, np.float32))
             GL.glUniformMatrix4fv(_uniform(GL, p, "proj"), 1, GL.GL_TRUE, proj.astype(np.float32))
-            for name, value in (("focal", f), ("half_res", r / 2.0), ("pad", 2.0 * margin), ("margin", margin),
-                                ("depth_margin", DEPTH_MARGIN)):
+            for name, value in (
+                ("focal", f),
+                ("half_res", r / 2.0),
+                ("pad", 2.0 * margin),
+                ("margin", margin),
+                ("depth_margin", DEPTH_MARGIN),
+            ):
                 GL.glUniform1f(_uniform(GL, p, name), value)
             GL.glBindVertexArray(vao[1])
             plane = np.ascontiguousarray(plane, np.float32)
@@ -361,9 +375,12 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
             rival = np.empty((r, r), np.float32)
             GL.glReadPixels(0, 0, r, r, GL.GL_RED, GL.GL_FLOAT, rival)
             rival = rival[::-1].reshape(-1).astype(np.float64)
-            out.append(ViewVisibility(
-                face=visible[::-1].reshape(-1).astype(np.int64) - 1,
-                rival_depth=np.where(rival < np.finfo(np.float32).max, rival, NO_RIVAL)))
+            out.append(
+                ViewVisibility(
+                    face=visible[::-1].reshape(-1).astype(np.int64) - 1,
+                    rival_depth=np.where(rival < np.finfo(np.float32).max, rival, NO_RIVAL),
+                )
+            )
         return out
     finally:
         GL.glBindVertexArray(0)

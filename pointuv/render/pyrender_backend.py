@@ -15,6 +15,7 @@ changes and other users of pyrender are unaffected outside the call.
 
 Needs offscreen GL: `PYOPENGL_PLATFORM=egl` (set here if unset, before pyrender is imported).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -65,8 +66,9 @@ def _renderer(resolution: int) -> pyrender.OffscreenRenderer:
 def _gl_camera(camera: Camera) -> pyrender.PerspectiveCamera:
     # the mesh lies within sqrt(3)/2 of the origin
     znear = max(1e-3, camera.radius - 0.9) * 0.5
-    return pyrender.PerspectiveCamera(yfov=np.radians(camera.fovy), aspectRatio=1.0,
-                                      znear=znear, zfar=camera.radius + 1.0)
+    return pyrender.PerspectiveCamera(
+        yfov=np.radians(camera.fovy), aspectRatio=1.0, znear=znear, zfar=camera.radius + 1.0
+    )
 
 
 def _render(scene: pyrender.Scene, cameras: Sequence[Camera], resolution: int, flags: int) -> list[np.ndarray]:
@@ -102,8 +104,9 @@ def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera],
         positions=np.asarray(vertices, np.float32)[faces].reshape(-1, 3),
         color_0=np.repeat(color, 3, axis=0),
         mode=GLTF.TRIANGLES,
-        material=pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True,
-                                                    alphaMode="OPAQUE"),
+        material=pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True, alphaMode="OPAQUE"
+        ),
     )
     scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
     scene.add(pyrender.Mesh([prim]))
@@ -117,8 +120,15 @@ def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera],
     return out
 
 
-def render_textured(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, texture: np.ndarray,
-                    cameras: Sequence[Camera], resolution: int, background: float = 1.0) -> np.ndarray:
+def render_textured(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    texture: np.ndarray,
+    cameras: Sequence[Camera],
+    resolution: int,
+    background: float = 1.0,
+) -> np.ndarray:
     """Draw the textured mesh directly with GL: unlit, linear filter, no mipmaps, no antialiasing.
 
     Args:
@@ -130,13 +140,20 @@ def render_textured(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, tex
     Returns:
         (len(cameras), resolution, resolution, 3) uint8.
     """
-    sampler = pyrender.Sampler(magFilter=GLTF.LINEAR, minFilter=GLTF.LINEAR,
-                               wrapS=GLTF.CLAMP_TO_EDGE, wrapT=GLTF.CLAMP_TO_EDGE)
+    sampler = pyrender.Sampler(
+        magFilter=GLTF.LINEAR, minFilter=GLTF.LINEAR, wrapS=GLTF.CLAMP_TO_EDGE, wrapT=GLTF.CLAMP_TO_EDGE
+    )
     tex = pyrender.Texture(source=np.ascontiguousarray(texture, np.uint8), source_channels="RGB", sampler=sampler)
-    material = pyrender.MetallicRoughnessMaterial(baseColorTexture=tex, baseColorFactor=[1.0, 1.0, 1.0, 1.0],
-                                                  doubleSided=True, alphaMode="OPAQUE")
-    prim = pyrender.Primitive(positions=np.asarray(vertices, np.float32), texcoord_0=np.asarray(uv, np.float32),
-                              indices=np.asarray(faces, np.uint32), mode=GLTF.TRIANGLES, material=material)
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorTexture=tex, baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True, alphaMode="OPAQUE"
+    )
+    prim = pyrender.Primitive(
+        positions=np.asarray(vertices, np.float32),
+        texcoord_0=np.asarray(uv, np.float32),
+        indices=np.asarray(faces, np.uint32),
+        mode=GLTF.TRIANGLES,
+        material=material,
+    )
     scene = pyrender.Scene(bg_color=[background] * 3 + [1.0], ambient_light=[0.0, 0.0, 0.0])
     scene.add(pyrender.Mesh([prim]))
     images = _render(scene, cameras, resolution, pyrender.RenderFlags.FLAT)

@@ -14,6 +14,7 @@ The style label is the shape's own at training time and drawn uniformly at test 
 (k-NN into every valid texel) and the smooth map (mean per 4-connected chart region), the
 fine stage's conditions.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -31,9 +32,9 @@ from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
+from pointuv.seeds import COARSE_STYLE_DRAW, derive_seed
 from pointuv.stages.sampling import coarse_sampling, floor_levels
 from pointuv.train.distributed import unwrap
-from pointuv.seeds import COARSE_STYLE_DRAW, derive_seed
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -103,15 +104,25 @@ def coarse_inputs(
     if style_labels is None and net.style_embed is not None:
         missing = [s.shape_id for s in shapes if s.style_label is None]
         if missing:
-            raise ValueError(f"coarse stage: style guidance needs style labels, none for {missing} (run style labelling in `pointuv prepare`)")
+            raise ValueError(
+                f"coarse stage: style guidance needs style labels, none for {missing} "
+                "(run style labelling in `pointuv prepare`)"
+            )
         style_labels = [int(s.style_label) for s in shapes]
     xyz = torch.from_numpy(np.stack([s.points for s in shapes])).float().to(dev)
     normals = torch.from_numpy(np.stack([s.point_normals for s in shapes])).float().to(dev)
     maps = [s.shape_map(net.cfg.shape_map).to(dev) for s in shapes]
     labels = None if style_labels is None else torch.tensor(list(style_labels), dtype=torch.long, device=dev)
     structure = None if structures is None else structures.batch(net, shapes, xyz)
-    return net.prepare(xyz, normals, maps, labels, None if cond is None else cond.to(dev),
-                       cache_shape_code=cache_shape_code, structure=structure)
+    return net.prepare(
+        xyz,
+        normals,
+        maps,
+        labels,
+        None if cond is None else cond.to(dev),
+        cache_shape_code=cache_shape_code,
+        structure=structure,
+    )
 
 
 def point_colors_signed(shapes: Sequence[PreparedShape]) -> torch.Tensor:
@@ -153,7 +164,13 @@ def coarse_training_loss(
     eps = torch.stack([torch.randn(x0.shape[1:], generator=g) for g in generators]).to(dev)
     inputs = coarse_inputs(model, shapes, cond=cond, structures=structures)
     terms = training_loss(
-        lambda x, ts: model(x, ts, inputs), x0, t, eps, schedule, cfg.diffusion.parameterization, coarse_variance(cfg),
+        lambda x, ts: model(x, ts, inputs),
+        x0,
+        t,
+        eps,
+        schedule,
+        cfg.diffusion.parameterization,
+        coarse_variance(cfg),
         vb_terms=cfg.vb_terms,
     )
     return {k: (v if k == "loss" else v.detach()) for k, v in terms.items()}
@@ -162,7 +179,11 @@ def coarse_training_loss(
 def draw_style_labels(seeds: Sequence[int], num_styles: int) -> list[int]:
     """A uniform style label per seed, from a stream independent of that seed's noise."""
     return [
-        int(torch.randint(num_styles, (1,), generator=torch.Generator().manual_seed(derive_seed(int(s), COARSE_STYLE_DRAW))))
+        int(
+            torch.randint(
+                num_styles, (1,), generator=torch.Generator().manual_seed(derive_seed(int(s), COARSE_STYLE_DRAW))
+            )
+        )
         for s in seeds
     ]
 
@@ -206,7 +227,9 @@ def sample_coarse(
     net: CoarseNet = unwrap(model)
     if net.style_embed is None:
         if style_labels is not None:
-            raise ValueError("sample_coarse: style labels given but the model has no style guidance (coarse.style_guidance)")
+            raise ValueError(
+                "sample_coarse: style labels given but the model has no style guidance (coarse.style_guidance)"
+            )
     elif style_labels is None:
         style_labels = draw_style_labels(seeds, net.num_styles)
     elif len(style_labels) != len(shapes):
@@ -239,8 +262,9 @@ def sample_coarse(
     return [c.transpose(0, 1).contiguous() for c in colors]
 
 
-def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3,
-                      png: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def coarse_stage_maps(
+    shape: PreparedShape, point_colors: torch.Tensor | np.ndarray, k: int = 3, png: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """x_coarse and x_smooth of a shape from its (sampled or GT) point colours.
 
     The colours are spread to the texels as given and the coarse map is clamped to [0, 1]
@@ -258,7 +282,10 @@ def coarse_stage_maps(shape: PreparedShape, point_colors: torch.Tensor | np.ndar
     """
     colors = point_colors.detach().cpu().numpy() if isinstance(point_colors, torch.Tensor) else np.asarray(point_colors)
     if colors.shape != (len(shape.points), 3):
-        raise ValueError(f"coarse_stage_maps: {shape.shape_id}: point colours {colors.shape} do not match its {len(shape.points)} points")
+        raise ValueError(
+            f"coarse_stage_maps: {shape.shape_id}: point colours {colors.shape} "
+            f"do not match its {len(shape.points)} points"
+        )
     coarse = coarse_map(shape.points, colors, shape.coord, shape.mask, k)
     to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float().clamp(0.0, 1.0)  # noqa: E731
     if png:

@@ -37,6 +37,7 @@ is masked and dilated once (`pointuv.render.deferred.mask_and_dilate`) and floor
 
 All colours handed in and out are in [0, 1]; the network works in [-1, 1].
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -47,14 +48,14 @@ import torch
 from torch import nn
 
 from pointuv.config import FineConfig
+from pointuv.data.maps import simulate_coarse_map, smooth_map
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
-from pointuv.stages.render_loss import RenderBank, rendering_loss
 from pointuv.render.deferred import mask_and_dilate
+from pointuv.stages.render_loss import RenderBank, rendering_loss
 from pointuv.stages.sampling import coarse_condition, fine_sampling, texture_levels
-from pointuv.data.maps import simulate_coarse_map, smooth_map
 
 SAMPLERS = ("ancestral", "ddim")
 
@@ -68,7 +69,9 @@ def as_chw(image: np.ndarray | torch.Tensor, resolution: int, name: str) -> torc
     if x.shape == (resolution, resolution, 3):
         x = x.permute(2, 0, 1)
     if x.shape != (3, resolution, resolution):
-        raise ValueError(f"{name}: expected (3, {resolution}, {resolution}) or ({resolution}, {resolution}, 3), got {tuple(x.shape)}")
+        raise ValueError(
+            f"{name}: expected (3, {resolution}, {resolution}) or ({resolution}, {resolution}, 3), got {tuple(x.shape)}"
+        )
     return x.contiguous()
 
 
@@ -185,7 +188,11 @@ class ConditionCache:
     maps each: 6 MB at R = 512).
     """
 
-    def __init__(self, max_shapes: int = 1024, fn: Callable[[PreparedShape], tuple[torch.Tensor, torch.Tensor]] = training_conditions):
+    def __init__(
+        self,
+        max_shapes: int = 1024,
+        fn: Callable[[PreparedShape], tuple[torch.Tensor, torch.Tensor]] = training_conditions,
+    ):
         self.max_shapes, self.fn = max_shapes, fn
         self._maps: OrderedDict[tuple[str, str], tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
 
@@ -271,8 +278,15 @@ def fine_training_loss(
         return seen["x0"]
 
     terms = training_loss(
-        model_fn, x0, t, eps, schedule, "x0", cfg.diffusion.variance,
-        scale=cfg.noise_scale, mask=mask if cfg.loss_mask else None,
+        model_fn,
+        x0,
+        t,
+        eps,
+        schedule,
+        "x0",
+        cfg.diffusion.variance,
+        scale=cfg.noise_scale,
+        mask=mask if cfg.loss_mask else None,
     )
     mse = terms["mse"]
     if cfg.render_loss_weight > 0:
@@ -348,7 +362,7 @@ def sample_fine(
         raise ValueError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
     schedule = sampling_schedule(cfg.diffusion, sample_steps)
     if fine_sampling(cfg).schedule_dtype == "float32":
-        schedule = schedule.to_dtype(torch.float32)         # the authors' float32 buffers
+        schedule = schedule.to_dtype(torch.float32)  # the authors' float32 buffers
     coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
 
     groups: OrderedDict[int, list[int]] = OrderedDict()
@@ -359,30 +373,53 @@ def sample_fine(
     model.eval()
     try:
         for idx in groups.values():
-            for i, x in zip(idx, _sample_group(model, [shapes[i] for i in idx], coarse_maps, smooth_maps, idx,
-                                               [seeds[i] for i in idx], cfg, schedule, t_c, sampler, progress,
-                                               callback, None if cond is None else cond[idx])):
+            for i, x in zip(
+                idx,
+                _sample_group(
+                    model,
+                    [shapes[i] for i in idx],
+                    coarse_maps,
+                    smooth_maps,
+                    idx,
+                    [seeds[i] for i in idx],
+                    cfg,
+                    schedule,
+                    t_c,
+                    sampler,
+                    progress,
+                    callback,
+                    None if cond is None else cond[idx],
+                ),
+            ):
                 out[i] = x
     finally:
         model.train(was_training)
     return out  # type: ignore[return-value]
 
 
-def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, schedule, t_c, sampler, progress, callback, cond):
+def _sample_group(
+    model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, schedule, t_c, sampler, progress, callback, cond
+):
     device = next(model.parameters()).device
     r = shapes[0].resolution
     shape_map, mask = (x.to(device) for x in _stack_shapes(shapes, cfg.shape_map))
     coarse = smooth = None
     if coarse_maps is not None:
-        coarse01 = torch.stack([as_chw(coarse_maps[i], r, f"{shapes[k].shape_id}: coarse map") for k, i in enumerate(idx)])
+        coarse01 = torch.stack(
+            [as_chw(coarse_maps[i], r, f"{shapes[k].shape_id}: coarse map") for k, i in enumerate(idx)]
+        )
     if cfg.use_smooth:
         if smooth_maps is not None:
-            smooth01 = torch.stack([as_chw(smooth_maps[i], r, f"{shapes[k].shape_id}: smooth map") for k, i in enumerate(idx)])
+            smooth01 = torch.stack(
+                [as_chw(smooth_maps[i], r, f"{shapes[k].shape_id}: smooth map") for k, i in enumerate(idx)]
+            )
         else:
-            smooth01 = torch.stack([
-                as_chw(smooth_map(coarse01[k].permute(1, 2, 0).numpy(), s.mask), r, f"{s.shape_id}: smooth map")
-                for k, s in enumerate(shapes)
-            ])
+            smooth01 = torch.stack(
+                [
+                    as_chw(smooth_map(coarse01[k].permute(1, 2, 0).numpy(), s.mask), r, f"{s.shape_id}: smooth map")
+                    for k, s in enumerate(shapes)
+                ]
+            )
         smooth = to_signed(smooth01.to(device), mask)
     sem = fine_sampling(cfg)
     if cfg.use_coarse:
@@ -394,7 +431,7 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
     T = schedule.num_train_timesteps
     state: dict[str, torch.Tensor] = {}
     reuse: dict[str, torch.Tensor] = {}
-    if hasattr(model, "encode_shape"):                     # a FineUNet: its shape encoding is the same at every step
+    if hasattr(model, "encode_shape"):  # a FineUNet: its shape encoding is the same at every step
         with torch.no_grad():
             reuse["shape_features"] = model.encode_shape(shape_map)
 
@@ -402,18 +439,26 @@ def _sample_group(model, shapes, coarse_maps, smooth_maps, idx, seeds, cfg, sche
         c = None
         if coarse is not None:
             state["on"] = coarse_active(ts, T, t_c).to(device)
-            c = coarse * state["on"][:, None, None, None]   # truncation zeroes every texel
+            c = coarse * state["on"][:, None, None, None]  # truncation zeroes every texel
         return model(net_input(x_t), ts, shape_map, c, smooth, cond, **reuse)
 
     def step_callback(info: dict[str, Any]) -> None:
         if callback is not None:
-            callback({**info, "group": list(idx), "coarse_on": state.get("on", torch.zeros(len(idx), dtype=torch.bool))})
+            callback(
+                {**info, "group": list(idx), "coarse_on": state.get("on", torch.zeros(len(idx), dtype=torch.bool))}
+            )
 
     renormalise_state = sem.renormalise == "state"
     common = dict(
-        generators=make_generators(seeds), parameterization="x0", variance=sem.variance, clip_x0=sem.clip_x0,
-        scale=1.0 if renormalise_state else cfg.noise_scale, normalize_state=renormalise_state,
-        callback=step_callback, progress=progress, device=device,
+        generators=make_generators(seeds),
+        parameterization="x0",
+        variance=sem.variance,
+        clip_x0=sem.clip_x0,
+        scale=1.0 if renormalise_state else cfg.noise_scale,
+        normalize_state=renormalise_state,
+        callback=step_callback,
+        progress=progress,
+        device=device,
     )
     shape = (len(shapes), 3, r, r)
     if sampler == "ddim":

@@ -21,6 +21,7 @@ sizes with the default 8 x 4 patches, 4.3 MB at the toy config's 128 / 64. Banks
 LRU of `max_shapes` shapes, and with `cache_dir` also on disk, content-addressed by the atlas
 mesh and every bank parameter.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -35,8 +36,8 @@ from pointuv.data.shape import PreparedShape
 from pointuv.io import atomic_save_npz, content_hash, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
-from pointuv.seeds import render_bank_seed
 from pointuv.render.gbuffer import compute_gbuffer
+from pointuv.seeds import render_bank_seed
 
 MAX_ELEVATION_DEG = 30.0
 GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
@@ -45,7 +46,9 @@ GBUFFER_FIELDS = ("uv", "mask", "depth", "normal", "face_id")
 GBufferFn = Callable[[np.ndarray, np.ndarray, np.ndarray, list[Camera], int], GBuffer]
 
 
-def raycast_gbuffer(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: list[Camera], resolution: int) -> GBuffer:
+def raycast_gbuffer(
+    vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, cameras: list[Camera], resolution: int
+) -> GBuffer:
     """The evaluation G-buffer (`pointuv.render.gbuffer.compute_gbuffer`, ray-cast backend)."""
     return compute_gbuffer(vertices, faces, uv, cameras, resolution, backend="raycast")
 
@@ -188,7 +191,9 @@ class RenderBank:
         bank = self._load(shape) if self.cache_dir is not None else None
         if bank is None:
             g = torch.Generator().manual_seed(render_bank_seed(shape.shape_id, self.seed))
-            bank = random_patches(shape, random_cameras(self.views, g), self.crops, self.resolution, self.crop, g, self.gbuffer_fn)
+            bank = random_patches(
+                shape, random_cameras(self.views, g), self.crops, self.resolution, self.crop, g, self.gbuffer_fn
+            )
             if self.cache_dir is not None:
                 self._save(shape, bank)
         self._banks[key] = bank
@@ -206,7 +211,9 @@ class RenderBank:
             GBuffer (n, crop, crop).
         """
         if self.views == 0:
-            return random_patches(shape, random_cameras(n, generator), 1, self.resolution, self.crop, generator, self.gbuffer_fn)
+            return random_patches(
+                shape, random_cameras(n, generator), 1, self.resolution, self.crop, generator, self.gbuffer_fn
+            )
         bank = self.patches(shape)
         if n > self.size:
             raise ValueError(f"RenderBank: cannot draw {n} distinct patches from a bank of {self.size}")
@@ -217,9 +224,15 @@ class RenderBank:
 
     def _cache_path(self, shape: PreparedShape) -> Path:
         spec = {
-            "v": sha1_array(shape.vertices), "f": sha1_array(shape.faces), "uv": sha1_array(shape.uv),
-            "id": shape.shape_id, "views": self.views, "crops": self.crops,
-            "resolution": self.resolution, "crop": self.crop, "seed": self.seed,
+            "v": sha1_array(shape.vertices),
+            "f": sha1_array(shape.faces),
+            "uv": sha1_array(shape.uv),
+            "id": shape.shape_id,
+            "views": self.views,
+            "crops": self.crops,
+            "resolution": self.resolution,
+            "crop": self.crop,
+            "seed": self.seed,
             "renderer": _qualified_name(self.gbuffer_fn),
         }
         key = content_hash(spec, 20)

@@ -20,6 +20,7 @@ them differently from our first reading. Each detail is one knob; a preset fixes
 A config names a preset (`coarse.sampler.preset`, `fine.sampler.preset`) and may override any
 knob; `coarse_sampling` / `fine_sampling` resolve the two into concrete values.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,13 +34,29 @@ from pointuv.config import CoarseConfig, FineConfig
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "pointuv": {
         "coarse": {"clip_x0": True, "clamp_points": True},
-        "fine": {"variance": None, "clip_x0": True, "renormalise": "input", "coarse_outside": "zero", "output": "raw",
-                 "coarse_png": False, "levels": "round", "schedule_dtype": "float64"},
+        "fine": {
+            "variance": None,
+            "clip_x0": True,
+            "renormalise": "input",
+            "coarse_outside": "zero",
+            "output": "raw",
+            "coarse_png": False,
+            "levels": "round",
+            "schedule_dtype": "float64",
+        },
     },
     "authors": {
         "coarse": {"clip_x0": False, "clamp_points": False},
-        "fine": {"variance": "beta_tilde", "clip_x0": False, "renormalise": "state", "coarse_outside": "minus_one",
-                 "output": "mask_dilate", "coarse_png": True, "levels": "floor", "schedule_dtype": "float32"},
+        "fine": {
+            "variance": "beta_tilde",
+            "clip_x0": False,
+            "renormalise": "state",
+            "coarse_outside": "minus_one",
+            "output": "mask_dilate",
+            "coarse_png": True,
+            "levels": "floor",
+            "schedule_dtype": "float32",
+        },
     },
 }
 
@@ -150,4 +167,3 @@ def texture_levels(texture01: torch.Tensor, levels: str) -> torch.Tensor:
     if levels == "floor":
         return floor_levels(texture01)
     raise ValueError(f"levels={levels!r}: expected 'round' or 'floor'")
-

@@ -30,6 +30,7 @@ agree share it::
                     {"format", "source", "source_sha1", "source_key", "network", "stripped_prefix"};
                     then step is 0, optimizer / lr_scheduler are empty and model == ema
 """
+
 from __future__ import annotations
 
 import json
@@ -110,8 +111,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def _load_reason(e: BaseException) -> str:
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    if isinstance(e, pickle.UnpicklingError) and any("weights only" in ln.lower() or "weightsunpickler" in ln.lower()
-                                                     for ln in lines):
+    if isinstance(e, pickle.UnpicklingError) and any(
+        "weights only" in ln.lower() or "weightsunpickler" in ln.lower() for ln in lines
+    ):
         # torch's weights_only refusal. Keep the line that says what the file tried to run;
         # drop torch's advice to retry with weights_only=False, which would run it.
         why = [ln for ln in lines if "GLOBAL" in ln]
@@ -132,12 +134,17 @@ def stage_weights(state: Mapping[str, Any], key: str, where: str | Path) -> Mapp
         have = ", ".join(sorted(map(str, state))) or "nothing"
         what = "the EMA weights sampling uses" if key == "ema" else "the network weights"
         raise CheckpointError(f"{where}: checkpoint has no {key!r} entry ({what}); it holds: {have}")
-    bad = [k for k, v in weights.items()
-           if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    bad = [
+        k
+        for k, v in weights.items()
+        if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
     if bad:
         shown = ", ".join(bad[:4]) + (f", ... ({len(bad)} in all)" if len(bad) > 4 else "")
-        raise CheckpointError(f"{where}: {key!r} weights hold NaN or infinite values ({shown}); the training "
-                              "diverged or the file is damaged, so it would sample garbage")
+        raise CheckpointError(
+            f"{where}: {key!r} weights hold NaN or infinite values ({shown}); the training "
+            "diverged or the file is damaged, so it would sample garbage"
+        )
     return weights
 
 
@@ -289,7 +296,9 @@ def load_models(
         paths = {s: Path(p) for s, p in checkpoints.items()}
         extra = sorted(set(paths) - set(stages))
         if extra:
-            raise CheckpointError(f"method {method.variant!r} has no stage(s) {', '.join(extra)} (stages: {', '.join(stages)})")
+            raise CheckpointError(
+                f"method {method.variant!r} has no stage(s) {', '.join(extra)} (stages: {', '.join(stages)})"
+            )
         for s in stages:
             if s not in paths:
                 raise CheckpointError(f"no checkpoint given for stage {s!r} of method {method.variant!r}")
@@ -304,4 +313,6 @@ def load_models(
             paths = {stages[0]: root}
         else:
             paths = {s: find_checkpoint(root, method, s) for s in stages}
-    return {s: load_stage_model(method, s, paths[s], ema=ema, device=device, strict_config=strict_config) for s in stages}
+    return {
+        s: load_stage_model(method, s, paths[s], ema=ema, device=device, strict_config=strict_config) for s in stages
+    }

@@ -11,6 +11,7 @@ so such a job does no collectives and writes its files as rank 0 would. `gather_
 `broadcast_from_main` move picklable results between ranks; `shard_of` is which shape ids a
 rank works on.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -72,7 +73,7 @@ def init_distributed(backend: str | None = None) -> DistInfo:
     return current()
 
 
-_LOCAL_DEPTH = 0     # > 0 inside `local_process()`
+_LOCAL_DEPTH = 0  # > 0 inside `local_process()`
 
 
 def current() -> DistInfo:

@@ -3,6 +3,7 @@
 The EMA copy is what sampling uses. Its `state_dict()` has exactly the network's keys, so it
 loads straight into a freshly built network of the same stage.
 """
+
 from __future__ import annotations
 
 import copy

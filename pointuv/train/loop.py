@@ -16,6 +16,7 @@ elements [r B/N, (r+1) B/N) of the same global batch with the same per-element g
 with DDP averaging the gradients of per-rank mean losses, N processes give the update of one
 process on the whole batch (up to float summation order; dropout masks differ).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -34,13 +35,14 @@ from pointuv.config import save_config, to_dict
 from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape, shape_path
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text
+from pointuv.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 from pointuv.train import distributed
 from pointuv.train.checkpoint import (
     CHECKPOINT_FILE,
-    CheckpointError,
     FORMAT,
     RNG_SCHEME,
     STAGE_CONFIG_FILE,
+    CheckpointError,
     check_stage,
     load_checkpoint,
     load_weights,
@@ -49,7 +51,6 @@ from pointuv.train.checkpoint import (
 )
 from pointuv.train.ema import EMA
 from pointuv.train.lr import CyclicCosineLR
-from pointuv.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 
 LOG_FILE = "log.jsonl"
 
@@ -133,7 +134,7 @@ class _RankBatches(torch.utils.data.Sampler):
     def __iter__(self) -> Iterator[list[int]]:
         lo = self.rank * self.local_batch
         for step in range(self.start, self.stop):
-            yield self.plan.indices(step)[lo:lo + self.local_batch]
+            yield self.plan.indices(step)[lo : lo + self.local_batch]
 
 
 def _as_list(batch: list[PreparedShape]) -> list[PreparedShape]:
@@ -145,7 +146,10 @@ def _as_list(batch: list[PreparedShape]) -> list[PreparedShape]:
 
 def _batch_means(terms: dict[str, torch.Tensor], batch_size: int, stage: str) -> dict[str, torch.Tensor]:
     if not isinstance(terms, dict) or "loss" not in terms:
-        raise TrainingError(f"stage {stage!r}: training_loss must return a dict with a 'loss' entry, got {type(terms).__name__} {list(terms) if isinstance(terms, dict) else ''}")
+        raise TrainingError(
+            f"stage {stage!r}: training_loss must return a dict with a 'loss' entry, "
+            f"got {type(terms).__name__} {list(terms) if isinstance(terms, dict) else ''}"
+        )
     out = {}
     for name, value in terms.items():
         if not torch.is_tensor(value):
@@ -155,7 +159,10 @@ def _batch_means(terms: dict[str, torch.Tensor], batch_size: int, stage: str) ->
         elif value.shape == (batch_size,):
             out[name] = value.mean()
         else:
-            raise TrainingError(f"stage {stage!r}: loss term {name!r} has shape {tuple(value.shape)}; expected a scalar or ({batch_size},)")
+            raise TrainingError(
+                f"stage {stage!r}: loss term {name!r} has shape {tuple(value.shape)}; "
+                f"expected a scalar or ({batch_size},)"
+            )
     return out
 
 
@@ -186,7 +193,9 @@ def _loader_workers(requested: int, device: torch.device, world_size: int) -> in
     return max(1, min(4, (os.cpu_count() or 1) // max(world_size, 1) - 1))
 
 
-def make_optimizer(model: torch.nn.Module, lr: float, betas: tuple[float, float], weight_decay: float) -> torch.optim.AdamW:
+def make_optimizer(
+    model: torch.nn.Module, lr: float, betas: tuple[float, float], weight_decay: float
+) -> torch.optim.AdamW:
     """AdamW over `model`'s parameters, with the fused kernel where PyTorch has one.
 
     The per-tensor loop of the default implementation costs ~25 ms per step for 2 M
@@ -195,8 +204,11 @@ def make_optimizer(model: torch.nn.Module, lr: float, betas: tuple[float, float]
     It is deterministic, and a resumed run reloads the same setting with the optimiser state.
     """
     params = list(model.parameters())
-    fused = bool(params) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params) \
+    fused = (
+        bool(params)
+        and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
         and len({(p.device, p.dtype) for p in params}) == 1
+    )
     return torch.optim.AdamW(params, lr=lr, betas=betas, weight_decay=weight_decay, fused=fused or None)
 
 
@@ -204,7 +216,9 @@ def _grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     """Global gradient norm before clipping; clips to `max_norm` when it is > 0."""
     if max_norm > 0:
         return torch.nn.utils.clip_grad_norm_(params, max_norm)
-    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params if p.grad is not None]))
+    return torch.linalg.vector_norm(
+        torch.stack([torch.linalg.vector_norm(p.grad) for p in params if p.grad is not None])
+    )
 
 
 class _TrainLog:
@@ -230,7 +244,12 @@ class _TrainLog:
     def flush(self, step: int, lr: float) -> dict[str, Any]:
         keys = sorted(self.sums)
         means = distributed.all_reduce_mean(torch.stack([self.sums[k] for k in keys]) / self.count).tolist()
-        entry = {"step": step, **dict(zip(keys, means)), "lr": lr, "sec_per_step": (time.perf_counter() - self.t0) / self.count}
+        entry = {
+            "step": step,
+            **dict(zip(keys, means)),
+            "lr": lr,
+            "sec_per_step": (time.perf_counter() - self.t0) / self.count,
+        }
         self.entries.append(entry)
         if self.write:
             atomic_write_text(self.path, "".join(json.dumps(e) + "\n" for e in self.entries))
@@ -238,7 +257,9 @@ class _TrainLog:
         return entry
 
 
-def _check_same_shapes(state: dict[str, Any], ckpt_path: Path, dataset: PreparedDataset, split: str, ids: list[str]) -> None:
+def _check_same_shapes(
+    state: dict[str, Any], ckpt_path: Path, dataset: PreparedDataset, split: str, ids: list[str]
+) -> None:
     saved = state.get("dataset", {})
     if saved.get("ids_sha1") != _ids_digest(ids):
         raise CheckpointError(
@@ -289,7 +310,9 @@ def train_stage(
     """
     tcfg = method.cfg.train
     if stage not in method.stages():
-        raise ValueError(f"method {method.variant!r} has no stage {stage!r} (stages: {', '.join(method.stages()) or 'none'})")
+        raise ValueError(
+            f"method {method.variant!r} has no stage {stage!r} (stages: {', '.join(method.stages()) or 'none'})"
+        )
     total = int(tcfg.steps if steps is None else steps)
     info = distributed.current()
     if tcfg.batch_size % info.world_size:
@@ -327,44 +350,72 @@ def train_stage(
 
     if info.is_main:
         stage_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(stage_dir / STAGE_CONFIG_FILE, {
-            "method_class": type(method).__name__, "variant": method.variant, "stage": stage,
-            "stage_key": stage_key, "stage_config": method.stage_config(stage),
-        })
+        atomic_write_json(
+            stage_dir / STAGE_CONFIG_FILE,
+            {
+                "method_class": type(method).__name__,
+                "variant": method.variant,
+                "stage": stage,
+                "stage_key": stage_key,
+                "stage_config": method.stage_config(stage),
+            },
+        )
         save_config(method.cfg, stage_dir / "config.yaml")
     log = _TrainLog(stage_dir / LOG_FILE, _read_log(stage_dir / LOG_FILE, start) if start > 0 else [], info.is_main)
     distributed.barrier()
     method.setup_training(stage, stage_dir)
     fixed = {
-        "format": FORMAT, "method_class": type(method).__name__, "variant": method.variant, "stage": stage,
-        "stage_key": stage_key, "stage_config": json.dumps(method.stage_config(stage), sort_keys=True),
+        "format": FORMAT,
+        "method_class": type(method).__name__,
+        "variant": method.variant,
+        "stage": stage,
+        "stage_key": stage_key,
+        "stage_config": json.dumps(method.stage_config(stage), sort_keys=True),
         "config": json.dumps(to_dict(method.cfg), sort_keys=True),
         "rng": {"seed": tcfg.seed, "scheme": RNG_SCHEME},
         "dataset": {"root": str(dataset.root), "split": split, "num_shapes": len(ids), "ids_sha1": _ids_digest(ids)},
-        "world_size": info.world_size, "num_parameters": sum(p.numel() for p in model.parameters()),
+        "world_size": info.world_size,
+        "num_parameters": sum(p.numel() for p in model.parameters()),
         "torch_version": str(torch.__version__),
     }
 
     def checkpoint(step: int) -> None:
         if info.is_main:
-            save_checkpoint(ckpt_path, {
-                **fixed, "step": step, "model": model.state_dict(), "ema": ema.state_dict(),
-                "optimizer": optimizer.state_dict(), "lr_scheduler": scheduler.state_dict(),
-            })
+            save_checkpoint(
+                ckpt_path,
+                {
+                    **fixed,
+                    "step": step,
+                    "model": model.state_dict(),
+                    "ema": ema.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "lr_scheduler": scheduler.state_dict(),
+                },
+            )
         distributed.barrier()
 
     workers = _loader_workers(tcfg.loader_workers, device, info.world_size)
     loader = torch.utils.data.DataLoader(
         _ShapeSource(dataset, ids, tcfg.shape_cache),
-        batch_sampler=_RankBatches(BatchPlan(len(ids), tcfg.batch_size, tcfg.seed), start, total, info.rank, local_batch),
-        collate_fn=_as_list, num_workers=workers, prefetch_factor=2 if workers else None,
+        batch_sampler=_RankBatches(
+            BatchPlan(len(ids), tcfg.batch_size, tcfg.seed), start, total, info.rank, local_batch
+        ),
+        collate_fn=_as_list,
+        num_workers=workers,
+        prefetch_factor=2 if workers else None,
     )
     ddp_model = distributed.wrap_ddp(model, device, tcfg.find_unused_parameters)
     params = [p for p in model.parameters() if p.requires_grad]
     rng_devices = [device.index or 0] if device.type == "cuda" else []
-    first = info.rank * local_batch              # this rank's first index in the global batch
+    first = info.rank * local_batch  # this rank's first index in the global batch
     names: list[str] | None = None
-    bar = tqdm(total=total, initial=start, desc=f"{method.variant}:{stage}", disable=not (progress and info.is_main), dynamic_ncols=True)
+    bar = tqdm(
+        total=total,
+        initial=start,
+        desc=f"{method.variant}:{stage}",
+        disable=not (progress and info.is_main),
+        dynamic_ncols=True,
+    )
     for step, batch in enumerate(loader, start=start):
         lr = optimizer.param_groups[0]["lr"]
         gens = sample_generators(tcfg.seed, step, range(first, first + local_batch))
@@ -376,8 +427,10 @@ def train_stage(
             raise TrainingError(f"stage {stage!r}, step {step}: loss terms changed from {names} to {sorted(terms)}")
         if not torch.isfinite(terms["loss"].detach()):
             values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
-            raise TrainingError(f"stage {stage!r} of {method.variant!r}: non-finite loss at step {step} ({values}); "
-                                f"last good checkpoint: {ckpt_path}")
+            raise TrainingError(
+                f"stage {stage!r} of {method.variant!r}: non-finite loss at step {step} ({values}); "
+                f"last good checkpoint: {ckpt_path}"
+            )
         optimizer.zero_grad(set_to_none=True)
         terms["loss"].backward()
         grad_norm = _grad_norm(params, tcfg.grad_clip)

@@ -5,6 +5,7 @@ scheduler but never steps it, so their lr stayed constant. Here it is stepped on
 step. The lr is a pure function of the step (`cyclic_cosine_lr`), so resuming at step s gives
 exactly the lr an uninterrupted run has at step s.
 """
+
 from __future__ import annotations
 
 import math
@@ -58,4 +59,3 @@ class CyclicCosineLR(LRScheduler):
             cyclic_cosine_lr(step, base, min(self.min_lr, base), self.cycle_steps, self.warmup_steps)
             for base in self.base_lrs
         ]
-
