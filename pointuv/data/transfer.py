@@ -31,6 +31,7 @@ from pointuv.data.maps import knn_interpolate_np
 from pointuv.data.mesh import SourceMesh
 from pointuv.errors import PointUVError
 from pointuv.render.camera import PAPER_FOVY_DEG, Camera
+from pointuv.render.gl_visibility import load_before_gl
 
 GT_METHODS = ("direct", "backproject")
 
@@ -182,6 +183,7 @@ def backproject_point_cloud(
     cams = backprojection_cameras(views, fovy)
     near, far = 0.05, 2.0 * cams[0].radius
     node = scene.add(pyrender.PerspectiveCamera(yfov=math.radians(fovy), znear=near, zfar=far, aspectRatio=1.0))
+    load_before_gl()
     renderer = pyrender.OffscreenRenderer(resolution, resolution)
     t = math.tan(math.radians(fovy) / 2.0)
     xs = ((np.arange(resolution) + 0.5) / resolution * 2.0 - 1.0) * t

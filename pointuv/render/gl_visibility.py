@@ -165,10 +165,21 @@ class ViewVisibility:
     rival_depth: np.ndarray
 
 
+def load_before_gl() -> None:
+    """Load torch's compiler stack (and with it triton's LLVM) before a GL driver is loaded.
+
+    Mesa's software rasteriser brings its own LLVM; triton's shared library, loaded after it in
+    the same process (torch imports it lazily, e.g. when an optimiser is built), crashes the
+    process. Loaded in this order, both work.
+    """
+    import torch._dynamo  # noqa: F401  (the import is the point)
+
+
 class _Context:
     """An EGL context with the two programs; one per process."""
 
     def __init__(self):
+        load_before_gl()
         try:
             from pyrender.platforms.egl import EGLPlatform  # deferred: needs libEGL at import
 
@@ -286,9 +297,16 @@ def render_views(
     Returns:
         one `ViewVisibility` per view.
     """
+    from OpenGL.error import GLError  # deferred: PyOpenGL is loaded only where a GL context is used
+
     with _lock:
         ctx = context()
-        ctx.platform.make_current()
+        try:
+            ctx.platform.make_current()
+        except (AssertionError, GLError) as e:  # pyrender asserts eglMakeCurrent's result; PyOpenGL raises
+            # another renderer of this process (pyrender's OffscreenRenderer.delete) terminated the
+            # shared EGL display under this context: the caller ray-casts instead (exact either way)
+            raise GLUnavailable(f"the EGL context can no longer be made current ({type(e).__name__})") from e
         return _render(
             ctx, np.asarray(vertices, np.float32), np.asarray(faces, np.uint32), views, planes, focal, resolution
         )

@@ -31,6 +31,7 @@ import pyrender.renderer as _pr  # noqa: E402
 from pyrender.constants import GLTF  # noqa: E402
 
 from pointuv.render.camera import Camera  # noqa: E402
+from pointuv.render.gl_visibility import load_before_gl  # noqa: E402
 
 MAX_FACES = (1 << 24) - 1
 _renderers: dict[int, pyrender.OffscreenRenderer] = {}
@@ -54,6 +55,7 @@ def _renderer(resolution: int) -> pyrender.OffscreenRenderer:
     """One renderer (GL context + framebuffers) per resolution, kept for the process."""
     if resolution not in _renderers:
         try:
+            load_before_gl()
             _renderers[resolution] = pyrender.OffscreenRenderer(resolution, resolution)
         except Exception as e:  # platform errors come from several GL layers
             raise RuntimeError(
