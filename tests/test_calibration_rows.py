@@ -107,9 +107,12 @@ def test_tables_show_reference_rows_with_footnotes_and_flags(micro_run):
             assert f"{row} (reference): {FOOTNOTES[row]}." in text, (name, row)
     mean_fid = m.methods["mean-colour"].categories["all"].fid.value
     lines = (rep / "table1.md").read_text().splitlines()
-    header = [c.strip() for c in lines[[i for i, ln in enumerate(lines) if ln.startswith("| method")][0]].split("|")]
+    # the flag is a detail (harness.report_layout): the table whose header has a "flag" column
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| method") and "| flag |" in ln)
+    header = [c.strip() for c in lines[start].split("|")]
     flag_col = header.index("flag")
-    for ln in lines:
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    for ln in lines[start:end]:
         cells = [c.strip() for c in ln.split("|")]
         if ln.startswith("| Point-UV (ours)") or ln.startswith("| PVD-Tex"):
             key = "pointuv" if "Point-UV" in ln else "pvd-tex"
@@ -183,7 +186,8 @@ def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
     assert t.exact and t.p_better() == np.count_nonzero(t.null <= t.value + 1e-9) / len(t.null)
     text = (micro_run / "report" / "table1.md").read_text()
     two = test("pvd-tex", "pointuv").p_two_sided()
-    assert f"p {two:.3f}" in next(ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
+    # the p-value is a detail (harness.report_layout): in the PVD-Tex row of the details table
+    assert any(f"p {two:.3f}" in ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
     flagged = "not clearly better than noise" in next(ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
     assert flagged == (t.p_better() > 0.05)
     # pointuv compare prints the same two-sided p
