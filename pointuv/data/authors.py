@@ -237,7 +237,9 @@ def discover(root: str | Path, category: str | None) -> Release:
                 continue
             files = release_files(root, synset, sid, listed[sid])
             text_lists = tuple(sorted(k for k, ids in rel.extra_splits.items() if sid in ids))
-            rel.items.append(ReleaseItem(sid, files.obj, cat, files.all(), listed[sid], files, text_lists))
+            rel.items.append(
+                ReleaseItem(sid, files.obj, cat, files.all(), split=listed[sid], release=files, listed_in=text_lists)
+            )
             rel.splits[sid] = listed[sid]
     return rel
 
