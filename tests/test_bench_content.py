@@ -24,13 +24,15 @@ from micro_run import MICRO, micro_run_dir, run_bench
 from pointuv.config import load_config
 from pointuv.io import file_record
 
-# what reads a test shape's ground truth: the real renders and the oracle row (and the figures)
+# what reads a test shape's ground truth: the real renders and the oracle row (its textures, renders,
+# features and diagnostics), and the figures
 GT_READERS = {
     "sample:oracle",
     "render:real",
     "features:real",
     "render:oracle",
     "features:oracle",
+    "diagnostics:oracle",
     "artifacts",
     "metrics",
 }
