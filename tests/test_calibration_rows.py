@@ -188,7 +188,7 @@ def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
     two = test("pvd-tex", "pointuv").p_two_sided()
     # the p-value is a detail (harness.report_layout): in the PVD-Tex row of the details table
     assert any(f"p {two:.3f}" in ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
-    flagged = "not clearly better than noise" in next(ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
+    flagged = any("not clearly better than noise" in ln for ln in text.splitlines() if ln.startswith("| PVD-Tex"))
     assert flagged == (t.p_better() > 0.05)
     # pointuv compare prints the same two-sided p
     cmp = compare_runs(micro_run, micro_run, [("pvd-tex", "pointuv")]).table()
