@@ -25,8 +25,8 @@ after a kill, is adopted; a half-written one never is). Failed shapes are not re
 their inputs change or `--retry-failed` is given.
 
 Split files and the seeded split: `pointuv.data.sources`. This module is the pipeline of one
-shape and of the dataset (manifest, resumption, pool, styles, CLI) and stays whole so the
-resumption rules read in one place.
+shape and of the dataset (manifest, resumption, pool, styles, CLI) and stays whole (over 500
+lines) so the resumption rules read in one place.
 """
 
 from __future__ import annotations

@@ -17,6 +17,9 @@ One deliberate simplification: PVD carries the time embedding as a per-point fea
 through grouping, max-pooling and interpolation, where it stays the same vector (up to
 rounding in the interpolation); here it is kept as one (B, E) vector and broadcast where PVD
 concatenates it, which is the same network at a fraction of the cost.
+
+Over 500 lines because the whole PVCNN2 builder (blocks, SA / FP modules and the layer table)
+is one concept, read top to bottom beside PVD's layout.
 """
 
 from __future__ import annotations

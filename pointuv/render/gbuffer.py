@@ -17,6 +17,10 @@ triangles meet at the same 3D point anyway.
 arrays, the cameras, the resolution and the backend (`gbuffer_key`), written atomically. The
 file holds only the covered pixels (pixel index, face id, uv, depth); normals come back from
 the face ids.
+
+Over 500 lines because both exact paths (the rasterised one with its ray-cast resolution, and
+casting every pixel) are stated here beside the format they share, so one can be checked
+against the other in one place.
 """
 
 from __future__ import annotations
