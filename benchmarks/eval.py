@@ -9,7 +9,8 @@ the undecided pixels ray-cast, beside casting every pixel's ray and the rasteris
 whole against the Inception forward alone on the same images, the whole
 `eval.api.fake_features` call with G-buffers cached (what evaluating another method's textures
 costs once the real set has been evaluated), and the diagnostics of the same texture
-(`eval.diagnostics`: seam jump, part colour, detail energy, style; docs/diagnostics.md) against
+(`eval.diagnostics`: seam jump, part colour, detail energy, style; precision / recall / density /
+coverage; the SWD of the renders' patches, read back from PNG as the bench does; docs/diagnostics.md) against
 the Inception forward on its renders (limit: 20 %). The meshes get a `toy.json` that cuts them
 into four parts by octant of x and z, so the toy diagnostics run as on a toy shape.
 
@@ -46,6 +47,7 @@ from eval.features import InceptionFeatures  # noqa: E402
 from eval.prdc import prdc  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.resize import resize_clean  # noqa: E402
+from eval.swd import SlicedProjector, png_descriptors, sign_flip_swd  # noqa: E402
 from pointuv.data.shape import PreparedShape  # noqa: E402
 from pointuv.data.textured_mesh import write_textured_mesh  # noqa: E402
 from pointuv.io import load_rgb, save_png  # noqa: E402
@@ -137,7 +139,7 @@ def ours(shape, protocol, net, clock: Clock, cache_dir: Path):
     img = clock("ours.lookup", lookup.render_uint8, shape.texture_tensor(), protocol.background)
     resized = clock("ours.resize", resize_clean, img)
     clock("inception", net.from_resized, resized)
-    return resized
+    return resized, img
 
 
 def naive(shape, obj: Path, protocol, net, clock: Clock, folder: Path):
@@ -198,6 +200,15 @@ def diagnostics(shape, clock: Clock) -> None:
     clock("diagnostics.texture", mesh_diagnostics, shape, [shape.texture_tensor()], g)
 
 
+def swd_descriptors(shape, img: torch.Tensor, clock: Clock, folder: Path, background: float) -> list:
+    """The mesh's SWD patches as the bench reads them: from its renders' PNG files (written once,
+    outside the clock; decoding is timed)."""
+    paths = [folder / f"view{v}.png" for v in range(len(img))]
+    for p, x in zip(paths, img):
+        save_png(p, x.permute(1, 2, 0).numpy())
+    return clock("swd.descriptors", png_descriptors, paths, shape.shape_id, background=background)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
@@ -234,13 +245,15 @@ def main(argv=None) -> int:
         shapes = [with_toy_parts(s, tmp / "toy" / str(i)) for i, s in enumerate(shapes)]
         (tmp / "cache").mkdir()
         feats: dict[int, np.ndarray] = {}
+        swd_descs: dict[int, list] = {}
         for _ in range(args.repeats):  # repeats outermost: load drifts hit every stage
             for i, (s, obj) in enumerate(zip(shapes, objs)):
                 clock.mesh = i
-                resized = ours(s, protocol, net, clock, tmp / "cache")
+                resized, img = ours(s, protocol, net, clock, tmp / "cache")
                 naive(s, obj, protocol, net, clock, tmp / "png")
                 feats[i] = np.asarray(clock("inception", net.from_resized, resized), np.float64)
                 diagnostics(s, clock)
+                swd_descs[i] = swd_descriptors(s, img, clock, tmp / "swd" / str(i), protocol.background)
 
         # precision / recall / density / coverage of the meshes' rows against themselves plus noise
         rows = np.concatenate([feats[i] for i in sorted(feats)])
@@ -248,6 +261,21 @@ def main(argv=None) -> int:
         clock.mesh = 0
         for _ in range(args.repeats):
             clock("prdc", prdc, rows, other)
+        # SWD of a set against the real set: one projection of the set (the real set's is shared
+        # by every set of a run), its merged sort and distance; the paired test beside it
+        real_d = {str(i): d for i, d in swd_descs.items()}
+        fake_d = {str(i): [x[::-1].copy() for x in d] for i, d in swd_descs.items()}
+        proj = SlicedProjector(real_d)
+        pr = proj.project(real_d)
+        real_sorted = proj.merged(pr, sorted(pr))
+
+        def swd_set():
+            pf = proj.project(fake_d)
+            return proj.distance(real_sorted, proj.merged(pf, sorted(pf)))
+
+        for _ in range(args.repeats):
+            clock("swd.set", swd_set)
+            clock("swd.test", sign_flip_swd, real_d, fake_d, real_d, n_perm=1000)
         # the API end to end with G-buffers cached and new textures (features are not cached)
         api_cache = tmp / "api"
         g = torch.Generator().manual_seed(1)
@@ -327,11 +355,13 @@ def main(argv=None) -> int:
         "(target: within 1.1x)"
     )
     dg, dt, pr = m("diagnostics.geometry"), m("diagnostics.texture"), m("prdc") / len(shapes)
+    sd, ss, st = m("swd.descriptors"), m("swd.set") / len(shapes), m("swd.test") / len(shapes)
     print(
         f"diagnostics per mesh (same texture, same run): atlas geometry {dg:.4f} s (once per mesh), per texture "
-        f"{dt:.4f} s, precision / recall / density / coverage {pr:.4f} s; "
-        f"one set {(dg + dt + pr) / inc:.3f}x Inception "
-        f"on its {args.views} views, each further set {(dt + pr) / inc:.3f}x (limit 0.2x)"
+        f"{dt:.4f} s, precision / recall / density / coverage {pr:.4f} s, SWD patches from the PNGs {sd:.4f} s "
+        f"+ distance {ss:.4f} s (its paired test, 1000 patterns: {st:.4f} s); "
+        f"one set {(dg + dt + pr + sd + ss) / inc:.3f}x Inception "
+        f"on its {args.views} views, each further set {(dt + pr + sd + ss) / inc:.3f}x (limit 0.2x)"
     )
     ra, py, ca, gl = (m(k) for k in ("gbuffer1024.raycast", "gbuffer1024.pyrender", "gbuffer1024.cast_all", "gl1024"))
     agree = (loss_gb["raycast"].face_id == loss_gb["pyrender"].face_id).float().mean().item()

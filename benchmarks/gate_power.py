@@ -28,7 +28,9 @@ its margin. The gate (sign-flip rule, the default of `pointuv regress`) has FID 
 category and "all" (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exact under
 exchangeability: p(Delta - margin) < 1 - level) and one row per diagnostic (seam jump, part
 colour, detail energy, style match, `harness.regress.diagnostic_tests`; precision, recall,
-density, coverage, `harness.regress.set_metric_tests`; Bonferroni over these rows).
+density, coverage, `harness.regress.set_metric_tests`; the SWD of the renders' patches,
+`harness.swd_sets.swd_gate_test` on the 8-bit renders of the same camera draws; Bonferroni over
+these rows).
 The bootstrap rule (`--rule bootstrap`: the paired bootstrap's lower bound of the FID / KID
 Delta > margin) is measured beside it on FID / KID.
 
@@ -65,7 +67,10 @@ from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
-from eval.schema import Diagnostic, Estimate, MethodResult  # noqa: E402
+from eval.renders import fake_texture, real_texture, render_views  # noqa: E402
+from eval.resize import quantize  # noqa: E402
+from eval.schema import Diagnostic, Estimate, MethodResult, SetMetric  # noqa: E402
+from eval.swd import patch_descriptors  # noqa: E402
 from eval.toy_diagnostics import main_surface_mask  # noqa: E402
 from harness.bench import set_metrics  # noqa: E402
 from harness.compare import (
@@ -73,6 +78,7 @@ from harness.compare import (
     subset,  # noqa: E402
 )
 from harness.regress import GATED_DIAGNOSTICS, GateRow, Tolerance, compare, diagnostic_tests, set_metric_tests  # noqa: E402
+from harness.swd_sets import swd_gate_test  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.data.toy_parts import load_toy_parts  # noqa: E402
 from pointuv.data.toyset import PALETTE  # noqa: E402
@@ -154,6 +160,24 @@ def pool_features(test, textures: dict, draws: int, protocol, cache: Path) -> Fe
     )
 
 
+def descriptors(sh, texture: torch.Tensor, protocol, role: str, k: int, cache: Path) -> list[np.ndarray]:
+    """SWD patch descriptors (`eval.swd.patch_descriptors`) of one mesh's 8-bit protocol renders
+    (as the bench's PNGs hold them) of `texture` from camera draw k."""
+    tex = real_texture(sh, protocol) if role == "real" else fake_texture(sh, texture, protocol)
+    imgs = render_views(sh, tex[None], protocol, role, samples=[k], cache_dir=cache)[0]
+    x = quantize(imgs).numpy().astype(np.float64) / 255.0
+    return patch_descriptors(x, sh.shape_id, background=protocol.background)
+
+
+def pick_descriptors(pool: dict, seed: int, draws: int, ids) -> dict:
+    """The generator's descriptors at `seed`: the camera draw `pick` chooses for each mesh."""
+    out = {}
+    for sid in ids:
+        k = int(np.random.default_rng(derive_seed(GENERATOR, seed, string_key(sid))).integers(draws))
+        out[sid] = pool[(sid, k)]
+    return out
+
+
 def diagnostics_of(test, textures: dict, geometry: dict) -> MethodResult:
     """A `MethodResult` holding only the per-mesh diagnostics of one texture per mesh."""
     per = {sh.shape_id: mesh_diagnostics(sh, [textures[sh.shape_id]], geometry[sh.shape_id]).values for sh in test}
@@ -224,6 +248,7 @@ def main() -> None:
     ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap)
     ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
     ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
+    ap.add_argument("--margin-swd", type=float, default=BenchConfig.tolerance_abs_swd)
     ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
     ap.add_argument(
         "--no-bootstrap-rule",
@@ -255,8 +280,24 @@ def main() -> None:
     }
     pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
     diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
+    oracle = oracle_protocol(protocol)
+    real_desc = {sh.shape_id: descriptors(sh, None, protocol, "real", 0, cache) for sh in test}
+    desc_pools = {
+        d: {
+            (sh.shape_id, k): descriptors(sh, textures[d][sh.shape_id], oracle, "fake", k, cache)
+            for sh in test
+            for k in range(args.draws)
+        }
+        for d in textures
+    }
     t_features = time.perf_counter() - t0
-    tol = Tolerance(abs_fid=args.margin_fid, abs_kid=args.margin_kid, level=args.level, n_boot=args.bootstrap)
+    tol = Tolerance(
+        abs_fid=args.margin_fid,
+        abs_kid=args.margin_kid,
+        abs_swd=args.margin_swd,
+        level=args.level,
+        n_boot=args.bootstrap,
+    )
 
     ids = [sh.shape_id for sh in test]
     flagged = {c: [] for c in CASES}
@@ -264,17 +305,19 @@ def main() -> None:
     flip_by_metric = {(c, m): [] for c in CASES for m in GATE_METRICS}
     by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
     delta_fid = {c: [] for c in CASES}
+    delta_swd = {c: [] for c in CASES}
     t1 = time.perf_counter()
     for t in range(args.trials):
         base = pick(pools["none"], 2 * t, args.draws, ids)
+        base_desc = pick_descriptors(desc_pools["none"], 2 * t, args.draws, ids)
         cands = {
-            "identical checkpoint": (base, "none"),
-            "reseeded identical": (pick(pools["none"], 2 * t + 1, args.draws, ids), "none"),
+            "identical checkpoint": (base, "none", 2 * t),
+            "reseeded identical": (pick(pools["none"], 2 * t + 1, args.draws, ids), "none", 2 * t + 1),
         }
         for d in DAMAGES:
-            cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d)
-            cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d)
-        for case, (cand, d) in cands.items():
+            cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d, 2 * t)
+            cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d, 2 * t + 1)
+        for case, (cand, d, seed) in cands.items():
             if not args.no_bootstrap_rule:
                 rows = gate(real, base, cand, test_ids, tol)
                 flagged[case].append(any(r.worse for r in rows))
@@ -284,7 +327,17 @@ def main() -> None:
             flips = gate_sign_flip(real, base, cand, test_ids, tol)
             b_res, c_res = copy.copy(diags["none"]), copy.copy(diags[d])
             b_res.set_metrics, c_res.set_metrics = set_metrics(real, base, ids), set_metrics(real, cand, ids)
-            tests = {**diagnostic_tests(b_res, c_res, tol), **set_metric_tests(real, cand, base, ids, tol)}
+            # the SWD row carries values relative to the baseline (baseline 0, candidate Delta), as `gate`
+            cand_desc = pick_descriptors(desc_pools[d], seed, args.draws, ids)
+            d_swd, p_swd = swd_gate_test(real_desc, cand_desc, base_desc, tol.margin("swd"), tol.n_boot, tol.seed)
+            b_res.set_metrics["swd"] = SetMetric(0.0, "lower", len(ids), 0, 0)
+            c_res.set_metrics["swd"] = SetMetric(d_swd, "lower", len(ids), 0, 0)
+            delta_swd[case].append(d_swd)
+            tests = {
+                **diagnostic_tests(b_res, c_res, tol),
+                **set_metric_tests(real, cand, base, ids, tol),
+                "swd": (None, p_swd),
+            }
             diag_rows = compare(b_res, c_res, tol, GATED_DIAGNOSTICS, diagnostics=tests)
             for r in diag_rows:
                 flips[("-", r.metric)] = r.worse
@@ -348,6 +401,7 @@ def main() -> None:
             for d in DAMAGES
         )
     )
+    print("mean binned-SWD candidate - baseline: " + "; ".join(f"{c} {np.mean(delta_swd[c]):+.5f}" for c in CASES))
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 

@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from eval.schema import DIAGNOSTIC_BETTER, SET_METRIC_BETTER
+from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER
 from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
 from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
 from pointuv.data.atlas import rasterize
@@ -34,13 +34,16 @@ from pointuv.data.toy_parts import load_toy_parts
 # name -> which direction is better (defined with the schema, eval.schema.BETTER); the gate flags the other one
 DIAGNOSTICS = DIAGNOSTIC_BETTER
 TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
-# set-level diagnostics of the Inception features (`eval.prdc`): all higher-is-better
+# set-level diagnostics: of the Inception features (`eval.prdc`, all higher-is-better) and the
+# renders' patch distribution (`eval.swd`, lower is better)
 SET_METRICS = SET_METRIC_BETTER
+PRDC_METRICS = PRDC_BETTER
 LABELS = {
     "seam_jump": "seam jump",
     "part_colour": "part colour",
     "detail_energy": "detail energy",
     "style_match": "style match",
+    "swd": "SWD",
     "precision": "precision",
     "recall": "recall",
     "density": "density",
@@ -57,6 +60,8 @@ EXPLAIN = {
         "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)"
     ),
     "style_match": "share of samples whose main surface is in the GT's colour family, toy set (GT 1; higher is better)",
+    "swd": "sliced Wasserstein distance between the 7 x 7 Laplacian-pyramid patches of the generated and real "
+    "renders, mean over levels (Karras et al. 2018; lower is better; sees blur, flat colour and seams)",
     "precision": "share of generated renders inside the k = 3 nearest-neighbour ball of some real render, Inception "
     "features (Kynkaanniemi et al. 2019; low = bad samples)",
     "recall": "share of real renders inside the k = 3 ball of some generated render (low = collapsed)",

@@ -155,12 +155,20 @@ class StyleRecord:
 @dataclass
 class SetMetric:
     """A diagnostic of a whole generated set against the real set: precision, recall, density,
-    coverage of the Inception features (`eval.prdc`, `eval.diagnostics.SET_METRICS`).
+    coverage of the Inception features (`eval.prdc`), and the sliced Wasserstein distance of the
+    renders' Laplacian-pyramid patches (`eval.swd`, "swd"); `eval.diagnostics.SET_METRICS`.
 
     Attributes:
         value: the metric; None when the sets are too small for its k-NN radii ("not defined").
         better: which direction is better.
-        n_meshes, n_real, n_fake: meshes and feature rows it was measured on.
+        n_meshes, n_real, n_fake: meshes and feature rows (SWD: patches per pyramid level) it
+            was measured on.
+        per_level: SWD only: the distance per pyramid level, finest first (unscaled).
+        delta_vs_pointuv, p_vs_pointuv: SWD only: the permutation test's statistic (binned SWD,
+            `eval.swd.sign_flip_swd`) of this set minus Point-UV and its two-sided p over
+            meshes; None for Point-UV itself or without it.
+        renders_sha1: SWD only: sha1 of the render files it was measured on
+            (`harness.swd_sets.renders_digest`).
     """
 
     value: float | None
@@ -168,6 +176,10 @@ class SetMetric:
     n_meshes: int
     n_real: int
     n_fake: int
+    per_level: list[float] | None = None
+    delta_vs_pointuv: float | None = None
+    p_vs_pointuv: float | None = None
+    renders_sha1: str | None = None
 
 
 @dataclass
@@ -186,7 +198,7 @@ class MethodResult:
     style: StyleRecord | None = None  # style coverage (toy shapes; schema 2)
     set_metrics: dict[str, SetMetric] = field(
         default_factory=dict
-    )  # precision / recall / density / coverage (schema 2)
+    )  # precision / recall / density / coverage, swd (schema 2)
 
 
 @dataclass
@@ -275,7 +287,8 @@ class Skip:
 
 # which direction is better, for every metric a file can hold (the diagnostics: docs/diagnostics.md)
 DIAGNOSTIC_BETTER = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
-SET_METRIC_BETTER = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
+PRDC_BETTER = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
+SET_METRIC_BETTER = {**PRDC_BETTER, "swd": "lower"}
 BETTER = {"fid": "lower", "kid": "lower", "lpips": "higher", **DIAGNOSTIC_BETTER, **SET_METRIC_BETTER}
 KID_TABLE_SCALE = 100.0
 

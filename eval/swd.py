@@ -24,10 +24,10 @@ Choices, and why:
     of each view; background-only patches are the same constant descriptor in both sets, so
     they only dilute the distance and spend the patch budget on nothing.
   * Descriptors are standardised per level and colour channel with the mean and standard
-    deviation of the pooled descriptors of the sets compared (ProGAN standardises each set by
-    its own statistics, which hides a global colour shift; pooled statistics keep it, and they
-    do not change when whole meshes are swapped between the two generated sets of a paired
-    test).
+    deviation of the real set's descriptors (ProGAN standardises each set by its own
+    statistics, which hides a global colour shift). The real set's statistics keep the shift,
+    put every method compared with one real set on the same scale, and do not change when
+    whole meshes are swapped between two generated sets in a paired test.
   * Directions: `projections` unit vectors from `default_rng(seed)` (normal, normalised), the
     same for every level; a fixed seed gives the same bytes. ProGAN uses 4 x 128 = 512.
   * Wasserstein-1 of two empirical distributions of any sizes n, m is computed exactly from
@@ -36,13 +36,19 @@ Choices, and why:
   * Numbers are unscaled; ProGAN prints SWD x 10^3.
 
 Descriptors are kept per mesh (`Mapping[mesh id, list of (n, 147) arrays per level]`) so the
-permutation test can swap whole meshes between two generated sets.
+permutation test can swap whole meshes between two generated sets. The test (`sign_flip_swd`)
+needs the distance for hundreds of swap patterns; it uses the SWD computed on binned CDFs
+(`binned_swd`: each projection's CDFs at `BINS` + 1 quantiles of the real set's projections,
+W1 as the trapezoid integral of |F_real - F_fake| over them), which is linear in each mesh's
+CDF, so every pattern's distance is one matrix product. Its p-value is exact for that
+statistic; the reported value stays the exact SWD.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -50,6 +56,7 @@ from scipy.ndimage import convolve1d
 
 from eval.bootstrap import SignFlip, swap_patterns
 from pointuv.errors import PointUVError
+from pointuv.io import load_rgb
 from pointuv.seeds import derive_seed, string_key
 
 # seed domain of the patch positions (apart from pointuv.seeds' tags 1-5 and
@@ -59,6 +66,8 @@ PATCH = 7  # ProGAN's neighbourhood side
 MIN_LEVEL_SIZE = 16  # ProGAN's coarsest level: 16 x 16
 PATCHES_PER_VIEW = 128  # ProGAN's neighbourhoods per image and level
 PROJECTIONS = 512  # ProGAN: 4 repeats x 128 directions
+BINS = 64  # quantile bins of the permutation test's CDFs (`binned_swd`)
+TEST_PROJECTIONS = 128  # directions of the permutation test's statistic (every pattern costs P x BINS)
 _BINOMIAL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 
 
@@ -70,17 +79,33 @@ class SWDInputError(PointUVError, ValueError):
 
 
 def pyr_down(images: np.ndarray) -> np.ndarray:
-    """(..., H, W) float64 -> (..., H/2, W/2): binomial 5 x 5 blur (mirror border), every 2nd pixel."""
-    out = convolve1d(convolve1d(images, _BINOMIAL, axis=-1, mode="mirror"), _BINOMIAL, axis=-2, mode="mirror")
-    return out[..., ::2, ::2]
+    """(..., H, W) float64 -> (..., H/2, W/2): binomial 5 x 5 blur (mirror border), every 2nd pixel.
+
+    The columns are subsampled between the two separable passes (the vertical pass never
+    mixes columns), so the second pass runs on half the pixels."""
+    rows = convolve1d(images, _BINOMIAL, axis=-1, mode="mirror")[..., ::2]
+    return convolve1d(rows, _BINOMIAL, axis=-2, mode="mirror")[..., ::2, :]
+
+
+def _up_axis(x: np.ndarray, axis: int) -> np.ndarray:
+    """Doubles `axis`: zeros between samples, then the binomial filter x 2 with mirror border,
+    computed per output phase (even outputs (x[i-1] + 6 x[i] + x[i+1]) / 8, odd outputs
+    (x[i] + x[i+1]) / 2; the zero-stuffed signal's mirror gives x[-1] = x[1] and x[n] = x[n-1])."""
+    x = np.moveaxis(x, axis, -1)
+    n = x.shape[-1]
+    left = x[..., 1:2] if n > 1 else x[..., :1]
+    prev = np.concatenate([left, x[..., :-1]], axis=-1)
+    nxt = np.concatenate([x[..., 1:], x[..., -1:]], axis=-1)
+    out = np.empty(x.shape[:-1] + (2 * n,), np.float64)
+    out[..., 0::2] = 0.125 * prev + 0.75 * x + 0.125 * nxt
+    out[..., 1::2] = 0.5 * (x + nxt)
+    return np.moveaxis(out, -1, axis)
 
 
 def pyr_up(images: np.ndarray) -> np.ndarray:
-    """(..., h, w) float64 -> (..., 2h, 2w): zeros between pixels, binomial blur x 4 (mirror border)."""
-    up = np.zeros(images.shape[:-2] + (2 * images.shape[-2], 2 * images.shape[-1]), np.float64)
-    up[..., ::2, ::2] = images
-    k = 2.0 * _BINOMIAL
-    return convolve1d(convolve1d(up, k, axis=-1, mode="mirror"), k, axis=-2, mode="mirror")
+    """(..., h, w) float64 -> (..., 2h, 2w): zeros between pixels, binomial blur x 4 (mirror border)
+    (separable, per output phase: `_up_axis` along each axis)."""
+    return _up_axis(_up_axis(np.asarray(images, np.float64), -1), -2)
 
 
 def default_levels(size: int) -> int:
@@ -216,6 +241,28 @@ def patch_descriptors(
     return out
 
 
+def png_descriptors(
+    paths: Sequence[str | Path],
+    shape_id: str,
+    *,
+    background: float = 1.0,
+    levels: int | None = None,
+    patches_per_level: int = PATCHES_PER_VIEW,
+) -> list[np.ndarray]:
+    """`patch_descriptors` of one mesh's protocol renders read from 8-bit PNG files (view index
+    = position in `paths`; coverage: the pixels that are not the background in some channel).
+
+    Raises:
+        pointuv.io.ImageReadError: a file is missing or unreadable (names it).
+        SWDInputError: see `patch_descriptors`; views of different sizes.
+    """
+    imgs = [load_rgb(p)[0] for p in paths]
+    if len({im.shape for im in imgs}) != 1:
+        raise SWDInputError(f"mesh {shape_id!r}: renders of different sizes ({', '.join(map(str, paths))})")
+    x = np.stack(imgs).transpose(0, 3, 1, 2).astype(np.float64) / 255.0
+    return patch_descriptors(x, shape_id, levels=levels, patches_per_level=patches_per_level, background=background)
+
+
 # --------------------------------------------------------------------------- distances
 
 
@@ -278,28 +325,28 @@ def _levels_of(sets: Sequence[Descriptors]) -> int:
 
 
 class SlicedProjector:
-    """Standardisation and directions shared by every SWD of one comparison.
+    """Standardisation and directions shared by every SWD against one real set.
 
-    Built from the pooled descriptors of the sets compared (per level and channel mean and
-    std, computed over the meshes in sorted id order, so the listing order does not matter);
-    `project` gives each mesh's sorted projections, which `distance` merges for any choice of
-    meshes. Precompute once, then evaluate many mesh selections (permutation tests).
+    Built from the real set's descriptors (per level and channel mean and std, computed over
+    its meshes in sorted id order, so the listing order does not matter); `project` gives each
+    mesh's sorted projections, which `distance` merges for any choice of meshes. Precompute
+    once, then evaluate many generated sets and mesh selections (permutation tests) against it.
 
     Args:
-        pooled: descriptor mappings whose union sets the statistics (e.g. real, A and B).
+        reference: the real set's descriptors (mesh id -> per level (n_i, 147)).
         projections: directions P; seed: their seed.
     """
 
-    def __init__(self, pooled: Sequence[Descriptors], projections: int = PROJECTIONS, seed: int = 0):
+    def __init__(self, reference: Descriptors, projections: int = PROJECTIONS, seed: int = 0):
         if projections < 1:
             raise SWDInputError(f"projections must be >= 1, got {projections}")
-        self.levels = _levels_of(pooled)
-        dims = {np.shape(d[lev])[1] for s in pooled for d in s.values() for lev in range(self.levels)}
+        self.levels = _levels_of([reference])
+        dims = {np.shape(d[lev])[1] for d in reference.values() for lev in range(self.levels)}
         if len(dims) != 1 or (dims.pop() % 3):
             raise SWDInputError("descriptors must all have the same length, a multiple of 3 (channels)")
         self.mean, self.std = [], []
         for lev in range(self.levels):
-            x = np.concatenate([np.asarray(s[k][lev], np.float64) for s in pooled for k in sorted(s)])
+            x = np.concatenate([np.asarray(reference[k][lev], np.float64) for k in sorted(reference)])
             x = x.reshape(len(x), 3, -1)
             mu, sd = x.mean(axis=(0, 2)), x.std(axis=(0, 2))
             self.mean.append(mu)
@@ -309,19 +356,24 @@ class SlicedProjector:
         self.projections, self.seed = int(projections), int(seed)
 
     def project(self, descs: Descriptors) -> dict[str, list[np.ndarray]]:
-        """mesh id -> per level (P, n_i) float64 projections, each row sorted."""
-        out = {}
-        for k in sorted(descs):
+        """mesh id -> per level (P, n_i) float32 projections of the standardised descriptors,
+        each row sorted (one float32 matrix product per level over all meshes: 147 terms,
+        relative error ~1e-6)."""
+        ids = sorted(descs)
+        for k in ids:
             if len(descs[k]) != self.levels:
                 raise SWDInputError(f"mesh {k!r}: {len(descs[k])} pyramid levels, expected {self.levels}")
-            per = []
-            for lev, d in enumerate(descs[k]):
-                x = np.asarray(d, np.float64).reshape(len(d), 3, -1)
-                x = ((x - self.mean[lev][None, :, None]) / self.std[lev][None, :, None]).reshape(len(d), -1)
-                p = self.directions.T @ x.T  # (P, n), rows contiguous for the in-place sort
-                p.sort(axis=1)
-                per.append(p)
-            out[k] = per
+        out: dict[str, list[np.ndarray]] = {k: [] for k in ids}
+        for lev in range(self.levels):
+            sizes = [len(descs[k][lev]) for k in ids]
+            x = np.concatenate([np.asarray(descs[k][lev], np.float32) for k in ids]).reshape(sum(sizes), 3, -1)
+            mu, sd = self.mean[lev].astype(np.float32), self.std[lev].astype(np.float32)
+            x = ((x - mu[None, :, None]) / sd[None, :, None]).reshape(len(x), -1)
+            p = self.directions.T.astype(np.float32) @ x.T  # (P, N), rows contiguous
+            for k, lo, hi in zip(ids, np.cumsum([0] + sizes[:-1]), np.cumsum(sizes)):
+                block = p[:, lo:hi].copy()
+                block.sort(axis=1)
+                out[k].append(block)
         return out
 
     def merged(self, projected: Mapping[str, list[np.ndarray]], ids: Sequence[str]) -> list[np.ndarray]:
@@ -331,7 +383,7 @@ class SlicedProjector:
         out = []
         for lev in range(self.levels):
             m = np.concatenate([projected[i][lev] for i in ids], axis=1)
-            m.sort(axis=1, kind="stable")  # each mesh's run is sorted already: timsort merges the runs
+            m.sort(axis=1)  # values only: the order among equal values does not matter
             out.append(m)
         return out
 
@@ -350,11 +402,74 @@ def swd(real: Descriptors, fake: Descriptors, *, projections: int = PROJECTIONS,
         projections: random directions per level; seed: their seed (same seed, same bytes).
 
     Returns:
-        `SWDResult` (unscaled). Standardisation uses the pooled real and fake descriptors.
+        `SWDResult` (unscaled). Standardisation uses the real set's descriptors.
     """
-    proj = SlicedProjector([real, fake], projections, seed)
+    proj = SlicedProjector(real, projections, seed)
     pr, pf = proj.project(real), proj.project(fake)
     return proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pf, sorted(pf)))
+
+
+def _counts_at(sorted_rows: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(P, n) rows sorted ascending, (P, E) edges sorted per row -> (P, E) float64: per row, how
+    many values are <= each edge (one `searchsorted` over the rows laid end to end: row j is
+    offset by j * span, span a power of two above the rows' range, so exact ties stay ties)."""
+    p, n = sorted_rows.shape
+    lo = min(float(sorted_rows[:, 0].min()), float(edges[:, 0].min()))
+    hi = max(float(sorted_rows[:, -1].max()), float(edges[:, -1].max()))
+    span = 2.0 ** np.ceil(np.log2(hi - lo + 1.0))
+    off = np.arange(p, dtype=np.float64)[:, None] * span - lo
+    idx = np.searchsorted((sorted_rows + off).ravel(), (edges + off).ravel(), side="right")
+    return (idx.reshape(p, -1) - np.arange(p)[:, None] * n).astype(np.float64)
+
+
+def _binned_edges(real_sorted: np.ndarray, others: Sequence[np.ndarray], bins: int) -> np.ndarray:
+    """(P, bins + 3) per projection: the pooled minimum, `bins` + 1 quantiles of the real
+    projections (order statistics at evenly spaced ranks, their minimum to their maximum) and the
+    pooled maximum."""
+    n = real_sorted.shape[1]
+    q = real_sorted[:, np.round(np.linspace(0, n - 1, bins + 1)).astype(np.int64)]
+    lo = np.minimum.reduce([real_sorted[:, :1]] + [o[:, :1] for o in others])
+    hi = np.maximum.reduce([real_sorted[:, -1:]] + [o[:, -1:] for o in others])
+    return np.concatenate([lo, q, hi], axis=1)
+
+
+def _trapezoid_w1(f_real: np.ndarray, f_fake: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """(..., P, E) CDFs at the edges, (P, E - 1) edge gaps -> (...,) mean over P of the trapezoid
+    integral of |F_real - F_fake|."""
+    d = np.abs(f_fake - f_real)
+    return (0.5 * (d[..., 1:] + d[..., :-1]) * widths).sum(axis=-1).mean(axis=-1)
+
+
+def binned_swd(
+    real: Descriptors,
+    fakes: Sequence[Descriptors],
+    *,
+    projections: int = PROJECTIONS,
+    seed: int = 0,
+    bins: int = BINS,
+) -> list[float]:
+    """SWD on binned CDFs (the permutation test's statistic, `sign_flip_swd`) of each of `fakes`
+    against `real`: per level and projection, the trapezoid integral of |F_real - F_fake| over
+    the edges (the minimum over real and all `fakes`, `bins` + 1 quantiles of the real
+    projections, the maximum), mean over projections, then over levels. The integrand is exact
+    at every edge; between edges it is interpolated, so the value approaches `swd` as `bins` grows."""
+    proj = SlicedProjector(real, projections, seed)
+    pr = proj.project(real)
+    r = proj.merged(pr, sorted(pr))
+    merged = []
+    for f in fakes:
+        pf = proj.project(f)
+        merged.append(proj.merged(pf, sorted(pf)))
+    out = np.zeros(len(fakes))
+    for lev in range(proj.levels):
+        e = _binned_edges(r[lev], [m[lev] for m in merged], bins)
+        fr = _counts_at(r[lev], e) / r[lev].shape[1]
+        for i, m in enumerate(merged):
+            out[i] += _trapezoid_w1(fr, _counts_at(m[lev], e) / m[lev].shape[1], np.diff(e, axis=1))
+    return [float(v) for v in out / proj.levels]
+
+
+_CHUNK = 64  # swap patterns per matrix product
 
 
 def sign_flip_swd(
@@ -364,18 +479,27 @@ def sign_flip_swd(
     *,
     n_perm: int = 1000,
     seed: int = 0,
-    projections: int = PROJECTIONS,
+    projections: int = TEST_PROJECTIONS,
     projection_seed: int = 0,
+    bins: int = BINS,
 ) -> SignFlip:
-    """Sign-flip permutation test of SWD(real, A) - SWD(real, B) (mean over levels) over meshes.
+    """Sign-flip permutation test of SWD(real, A) - SWD(real, B) over meshes, on binned CDFs.
 
-    Each pattern gives a swapped mesh's A descriptors to B and B's to A, and recomputes both
-    distances with the same standardisation (pooled real, A and B: unchanged by swaps) and
-    directions. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M when 2^M <= n_perm,
-    else `n_perm` from `default_rng(seed)`).
+    Each pattern gives a swapped mesh's A descriptors to B and B's to A. The statistic is
+    `binned_swd`'s (mean over levels; by default on `TEST_PROJECTIONS` directions and `BINS`
+    bins, so a thousand patterns cost about one exact SWD): with the real set's standardisation, directions and CDF
+    edges fixed (edges from the real projections and the pooled extremes of real, A and B, all
+    unchanged by swaps), a set's CDF is the patch-weighted mean of its meshes' CDFs, so the
+    distances of every pattern come from one matrix product of the patterns with the meshes'
+    CDF differences. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M when 2^M <=
+    n_perm, else `n_perm` from `default_rng(seed)`).
+
+    Returns:
+        `eval.bootstrap.SignFlip` of the binned SWD difference A - B (unscaled).
 
     Raises:
-        SWDInputError: A and B do not hold the same meshes, or fewer than 2 meshes.
+        SWDInputError: A and B do not hold the same meshes, or fewer than 2 meshes, or a mesh
+            with different patch counts in A and B.
     """
     if set(fake_a) != set(fake_b):
         diff = sorted(set(fake_a) ^ set(fake_b))
@@ -385,21 +509,27 @@ def sign_flip_swd(
         raise SWDInputError(f"a permutation test over meshes needs at least 2 meshes, got {len(ids)}")
     if n_perm < 1:
         raise SWDInputError(f"a permutation test needs n_perm >= 1, got {n_perm}")
-    proj = SlicedProjector([real, fake_a, fake_b], projections, projection_seed)
-    pr = proj.project(real)
-    real_sorted = proj.merged(pr, sorted(pr))
-    both = {("a", k): v for k, v in proj.project(fake_a).items()} | {
-        ("b", k): v for k, v in proj.project(fake_b).items()
-    }
-
-    def delta(flip: np.ndarray) -> float:
-        a = [("b" if s else "a", k) for k, s in zip(ids, flip)]
-        b = [("a" if s else "b", k) for k, s in zip(ids, flip)]
-        return (
-            proj.distance(real_sorted, proj.merged(both, a)).mean
-            - proj.distance(real_sorted, proj.merged(both, b)).mean
-        )
-
+    proj = SlicedProjector(real, projections, projection_seed)
+    pr, pa, pb = proj.project(real), proj.project(fake_a), proj.project(fake_b)
+    for k in ids:
+        if [x.shape[1] for x in pa[k]] != [x.shape[1] for x in pb[k]]:
+            raise SWDInputError(f"mesh {k!r}: different patch counts in the two generated sets")
     patterns, exact = swap_patterns(len(ids), n_perm, seed)
-    value = delta(np.zeros(len(ids), np.int64))
-    return SignFlip(value, np.array([delta(p) for p in patterns]), exact)
+    flips = np.concatenate([np.zeros((1, len(ids)), np.float64), patterns.astype(np.float64)])
+    real_sorted = proj.merged(pr, sorted(pr))
+    delta = np.zeros(len(flips))
+    for lev in range(proj.levels):
+        r = real_sorted[lev]
+        e = _binned_edges(r, [pa[k][lev] for k in ids] + [pb[k][lev] for k in ids], bins)
+        widths = np.diff(e, axis=1)
+        f_real = _counts_at(r, e) / r.shape[1]
+        ca = np.stack([_counts_at(pa[k][lev], e) for k in ids])  # (M, P, E) patch counts <= edge
+        cb = np.stack([_counts_at(pb[k][lev], e) for k in ids])
+        total = float(sum(pa[k][lev].shape[1] for k in ids))
+        fa0, fb0 = ca.sum(axis=0) / total, cb.sum(axis=0) / total
+        d = ((cb - ca) / total).reshape(len(ids), -1)  # swapping mesh i moves (cb_i - ca_i) / N into A
+        for s in range(0, len(flips), _CHUNK):
+            x = (flips[s : s + _CHUNK] @ d).reshape(-1, *fa0.shape)
+            delta[s : s + _CHUNK] += _trapezoid_w1(f_real, fa0 + x, widths) - _trapezoid_w1(f_real, fb0 - x, widths)
+    delta /= proj.levels
+    return SignFlip(float(delta[0]), delta[1:], exact)

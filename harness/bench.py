@@ -136,6 +136,7 @@ from harness.runner import (
     safe_name,
 )
 from harness.shards import gather_features, stage_runner
+from harness.swd_sets import SWD_VERSION, render_paths
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
@@ -398,10 +399,9 @@ class Bench:
         )
 
     def render_paths(self, set_name: str, sid: str, k: int | None = None) -> list[Path]:
-        base = self.out / "renders" / safe_name(set_name) / sid
-        if k is None:
-            return [base / f"view{v}.png" for v in range(self.protocol.views)]
-        return [base / f"s{k}_view{v}.png" for v in range(self.protocol.views)]
+        """renders/<set>/<sid>/ PNGs by view: the real set's (k None) or sample k's
+        (`harness.swd_sets.render_paths`)."""
+        return render_paths(self.out, set_name, sid, self.protocol.views, k)
 
     def _camera_sample(self, k: int) -> int:
         # LPIPS-only samples are seen with sample 0's views (`eval.extraction.lpips_diversity` does the same)
@@ -576,6 +576,21 @@ class Bench:
         )
         return out, style
 
+    def swd_records(self, sets: dict[str, int], ids: list[str]) -> dict:
+        """name -> the "swd" `eval.schema.SetMetric` of each set (samples per mesh given) against the
+        real set, from the run's render PNGs (`harness.swd_sets`): the first
+        `bench.samples_per_shape` samples of each mesh, as for FID."""
+        from harness.swd_sets import renders_digest, set_descriptors, swd_records
+
+        views, bg = self.protocol.views, self.protocol.background
+        real = set_descriptors(self.out, "real", ids, views, None, bg, self.opts.progress)
+        n = {name: min(k, self.cfg.bench.samples_per_shape) for name, k in sets.items()}
+        descs = {name: set_descriptors(self.out, name, ids, views, n[name], bg, self.opts.progress) for name in sets}
+        digests = {name: renders_digest(self.out, name, ids, views, n[name]) for name in sets}
+        return swd_records(
+            real, descs, n_perm=max(self.cfg.eval.bootstrap, 1), seed=self.cfg.eval.bootstrap_seed, digests=digests
+        )
+
     def training_styles(self) -> list[str]:
         """The style family of every training shape that has a `toy.json` (toy shapes)."""
         from pointuv.data.toy_parts import load_toy_parts
@@ -722,6 +737,10 @@ class Bench:
             for name, res in methods.items():
                 res.diagnostics, res.style = self.diagnostic_records(diags[name], all_ids)
                 res.set_metrics = set_metrics(real, fakes[name], all_ids)
+            for name, rec in self.swd_records(
+                {s.name: s.samples for s in sets + calib if s.name in methods}, all_ids
+            ).items():
+                methods[name].set_metrics["swd"] = rec
             sw = None
             if sweep:
                 cat = "all" if len(test_ids) > 1 else next(iter(test_ids))
@@ -752,6 +771,7 @@ class Bench:
             "config": config_hash(cfg),
             "artifacts": dataclasses.asdict(art),
             "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root),
+            "swd": SWD_VERSION,
         }
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the
@@ -783,15 +803,16 @@ def _checked_run(cfg: Config) -> tuple[Config, Any]:
 
 
 def set_metrics(real, fake, ids: list[str]) -> dict:
-    """Precision / recall / density / coverage (`eval.prdc`) of a set's feature rows on `ids`."""
-    from eval.diagnostics import SET_METRICS
+    """Precision / recall / density / coverage (`eval.prdc`) of a set's feature rows on `ids`
+    (the SWD row comes from the renders: `harness.swd_sets`)."""
+    from eval.diagnostics import PRDC_METRICS
     from eval.prdc import prdc
     from eval.schema import SetMetric
 
     r, f = real.subset(ids), fake.subset(ids)
     res = prdc(r.features, f.features)
     return {
-        k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in SET_METRICS.items()
+        k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in PRDC_METRICS.items()
     }
 
 

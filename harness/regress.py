@@ -34,7 +34,11 @@ worsening exceeds the margin". Together they
 spend the gate's 1 - `bench.gate_level` with the set-level diagnostics precision, recall, density
 and coverage of the Inception features (`eval.prdc`; decided by their sign-flip test over meshes,
 `eval.bootstrap`-style swaps of the candidate's and the baseline's rows, margin
-`bench.tolerance_abs_prdc`): each of the k diagnostic rows is worse at
+`bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of the renders' patches (`eval.swd`,
+measured on the candidate's and the baseline's render PNGs, `harness.swd_sets`; decided by its
+sign-flip test swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline whose
+renders are gone or changed since its SWD was measured gets the point difference): each of the k
+diagnostic rows is worse at
 p < (1 - level) / k (Bonferroni), so adding them keeps the family's false-alarm rate at most
 that of one row. A baseline without diagnostics (schema version 1) has no such rows.
 
@@ -61,7 +65,7 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta
-from eval.diagnostics import DIAGNOSTICS, LABELS, SET_METRICS
+from eval.diagnostics import DIAGNOSTICS, LABELS, PRDC_METRICS, SET_METRICS
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
@@ -101,13 +105,14 @@ class Tolerance:
     abs_detail_energy: float = 0.05
     abs_style_match: float = 0.1
     abs_prdc: float = 0.05
+    abs_swd: float = 0.002
     level: float = 0.95
     n_boot: int = 1000
     seed: int = 0
     sigma: float = 1.0
 
     def margin(self, metric: str) -> float:
-        return self.abs_prdc if metric in SET_METRICS else getattr(self, f"abs_{metric}")
+        return self.abs_prdc if metric in PRDC_METRICS else getattr(self, f"abs_{metric}")
 
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
@@ -124,6 +129,7 @@ class Tolerance:
             abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
             abs_style_match=bench_cfg.tolerance_abs_style_match,
             abs_prdc=bench_cfg.tolerance_abs_prdc,
+            abs_swd=bench_cfg.tolerance_abs_swd,
             level=bench_cfg.gate_level,
             n_boot=bench_cfg.gate_bootstrap,
             seed=int(seed),
@@ -256,7 +262,38 @@ def set_metric_tests(real, fake, base_fake, ids: list[str], tol: Tolerance) -> d
     tests = sign_flip_prdc(
         r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot, seed=tol.seed
     )
-    return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in SET_METRICS}
+    return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in PRDC_METRICS}
+
+
+def swd_tests(
+    real_run: Path,
+    cand_run: Path,
+    base_run: Path,
+    method: str,
+    baseline: MethodResult,
+    ids: list[str],
+    views: int,
+    samples: int,
+    tol: Tolerance,
+    background: float = 1.0,
+) -> dict[str, tuple[None, float | None]]:
+    """{"swd": (None, sign-flip p of "the candidate is worse beyond the margin")} from the runs'
+    render PNGs (`harness.swd_sets`): the real set of `real_run`, the candidate's and the
+    baseline's sets of `method`; p None (the row falls back to the point difference) when a run
+    lacks the renders or the baseline's renders are no longer those its SWD was measured on."""
+    from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
+
+    rec = baseline.set_metrics.get("swd")
+    if rec is None or len(ids) < 2:
+        return {}
+    runs = ((real_run, "real", None), (cand_run, method, samples), (base_run, method, samples))
+    if not all(has_renders(r, name, ids, views, n) for r, name, n in runs):
+        return {"swd": (None, None)}
+    if rec.renders_sha1 is not None and renders_digest(base_run, method, ids, views, samples) != rec.renders_sha1:
+        return {"swd": (None, None)}
+    real, cand, base = (set_descriptors(r, name, ids, views, n, background) for r, name, n in runs)
+    _, p = swd_gate_test(real, cand, base, tol.margin("swd"), tol.n_boot, tol.seed)
+    return {"swd": (None, p)}
 
 
 def diagnostic_tests(
@@ -552,6 +589,14 @@ def evaluate_checkpoint(
     if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
         per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
         res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
+    if "swd" in metrics and "swd" in entry.set_metrics:
+        from harness.dataset_view import content_key
+        from pointuv.io import content_hash
+
+        # the PNG renders the SWD reads (`harness.swd_sets`), as the bench writes them
+        bench.render_set("real", ids, 1, content_hash([checksum, content_key(bench.dataset, ids)]))
+        bench.render_set(s.name, ids, samples, bench.sample_upstream(s.name, ids))
+        res.set_metrics["swd"] = bench.swd_records({s.name: samples}, ids)[s.name]
     return res, real, fake
 
 
@@ -661,7 +706,8 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
     """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
     paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
     `harness.compare.check_paired`); its kept feature rows give the paired Delta and the
-    sign-flip p-values exactly as for a checkpoint the gate samples itself."""
+    sign-flip p-values exactly as for a checkpoint the gate samples itself, its per-mesh
+    diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
     from eval.schema import load_metrics
     from harness.compare import check_paired, kept_rows
     from pointuv.config import Config, from_dict, merge, parse_override
@@ -682,16 +728,29 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
     tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
     candidate = cand.methods[args.method]
     rows_c = kept_rows(args.candidate, cand, args.method)
+    base_rows = kept_rows(args.baseline, baseline, args.method)
     deltas, p_values = {}, None
+    diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
     if rows_c is not None:
         real, fake = rows_c
         deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-        base_rows = kept_rows(args.baseline, baseline, args.method)
         if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
             p_values = sign_flip_p_values(
                 real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec
             )
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values)
+        if (
+            base_rows is not None
+            and any(m in PRDC_METRICS for m in metrics)
+            and baseline.methods[args.method].set_metrics
+        ):
+            ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol))
+    if "swd" in metrics:
+        from harness.compare import metrics_path
+
+        run = metrics_path(args.candidate).parent
+        diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol))
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     return Verdict(
         args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
     )
@@ -748,6 +807,8 @@ def regress(args: argparse.Namespace) -> Verdict:
         if kept is not None:
             ids = [i for v in baseline.dataset.test_ids.values() for i in v]
             diag.update(set_metric_tests(real, fake, kept[1], ids, tol))
+    if "swd" in metrics:
+        diag.update(run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol))
     rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
     if args.out is not None:
         import dataclasses
@@ -766,6 +827,25 @@ def regress(args: argparse.Namespace) -> Verdict:
         )
     return Verdict(
         args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
+    )
+
+
+def run_swd_tests(real_run, cand_run, baseline_path, baseline: MetricsFile, method: str, cfg, tol: Tolerance) -> dict:
+    """`swd_tests` for a baseline metrics file and run folders holding the real and the
+    candidate's renders (the baseline's renders lie beside its metrics.json)."""
+    from harness.compare import metrics_path
+
+    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+    return swd_tests(
+        Path(real_run),
+        Path(cand_run),
+        metrics_path(baseline_path).parent,
+        method,
+        baseline.methods[method],
+        ids,
+        cfg.eval.views,
+        cfg.bench.samples_per_shape,
+        tol,
     )
 
 

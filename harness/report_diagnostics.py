@@ -10,6 +10,8 @@ is not defined prints as "not defined"; a p-value needs two common meshes.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import pandas as pd
 
 from eval.bootstrap import sign_flip_mean
@@ -73,6 +75,24 @@ def set_metric_flips(metrics_path, m: MetricsFile) -> dict:
     return out
 
 
+@dataclass(frozen=True)
+class StoredTest:
+    """A paired test the bench measured and metrics.json keeps (the SWD row's: its statistic
+    minus Point-UV's and the two-sided p, `eval.schema.SetMetric`)."""
+
+    value: float
+    p: float
+
+    def p_two_sided(self) -> float:
+        return self.p
+
+
+def _stored_test(sm) -> StoredTest | None:
+    if sm is None or sm.delta_vs_pointuv is None or sm.p_vs_pointuv is None:
+        return None
+    return StoredTest(sm.delta_vs_pointuv, sm.p_vs_pointuv)
+
+
 def _p(t) -> str:
     from harness.compare import fmt_p
 
@@ -120,14 +140,14 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
                 )
         for name in set_names:
             sm = res.set_metrics.get(name)
-            row[LABELS[name]] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.3f}"
-            if set_flips:
-                t = (set_flips.get(k) or {}).get(name)
+            digits = 4 if name == "swd" else 3
+            row[LABELS[name]] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.{digits}f}"
+            t = _stored_test(sm) if name == "swd" else (set_flips.get(k) or {}).get(name)
+            if set_flips or name == "swd":
                 row[f"{LABELS[name]} vs Point-UV: Δ, p"] = (
-                    "(itself)" if k == VS_METHOD else "-" if t is None else f"{t.value:+.3f}, {_p(t)}"
+                    "(itself)" if k == VS_METHOD else "-" if t is None else f"{t.value:+.{digits}f}, {_p(t)}"
                 )
             if sm is not None:
-                t = (set_flips.get(k) or {}).get(name)
                 long_rows.append(
                     {
                         "method": k,
@@ -174,13 +194,14 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
         notes.append(
             "vs Point-UV: method - Point-UV of the per-mesh values on the meshes both define, with the two-sided "
             "p of a sign-flip permutation test over meshes (`eval.bootstrap.sign_flip_mean`); for precision, "
-            "recall, density and coverage the test swaps whole meshes' feature rows (`eval.prdc.sign_flip_prdc`)."
+            "recall, density and coverage the test swaps whole meshes' feature rows (`eval.prdc.sign_flip_prdc`), "
+            "for SWD whole meshes' patches (`eval.swd.sign_flip_swd`, on binned CDFs: its Δ is the binned SWD's)."
         )
     if calib:
         notes.append("The oracle reference row has the GT textures: its values are the GT's.")
     return Table(
         "table1b",
-        "Table 1b: diagnostics (seams, part colour, detail, style)",
+        "Table 1b: diagnostics (seams, part colour, detail, style, patch statistics)",
         pd.DataFrame(wide_rows),
         pd.DataFrame(long_rows),
         notes,

@@ -273,6 +273,7 @@ class BenchConfig:
     tolerance_abs_detail_energy: float = 0.05  # detail energy over the GT's (worse when lower: 5 % of the GT's)
     tolerance_abs_style_match: float = 0.1  # share of samples in the GT's colour family (worse when lower)
     tolerance_abs_prdc: float = 0.05  # precision, recall, density, coverage (worse when lower)
+    tolerance_abs_swd: float = 0.002  # sliced Wasserstein distance of the renders' patches (worse when higher)
     gate_level: float = 0.95  # confidence of the one-sided bound
     gate_bootstrap: int = 1000  # paired resamples over meshes (seed: eval.bootstrap_seed)
     tolerance_sigma: float = 1.0  # only without the baseline's feature rows: + sigma baseline half-widths

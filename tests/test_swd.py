@@ -9,6 +9,7 @@ from eval.swd import (
     PATCH,
     SlicedProjector,
     SWDInputError,
+    binned_swd,
     default_levels,
     laplacian_pyramid,
     patch_descriptors,
@@ -81,7 +82,7 @@ def _pyramid_reference(img, levels):
 
 
 def _swd_reference(real, fake, projections, seed):
-    """Direct SWD: pool, standardise per channel, project, scipy's 1-d Wasserstein per direction."""
+    """Direct SWD: standardise per channel by the real set, project, scipy's 1-d Wasserstein per direction."""
     levels = len(next(iter(real.values())))
     dirs = np.random.default_rng(seed).standard_normal((3 * PATCH * PATCH, projections))
     dirs /= np.sqrt((dirs**2).sum(axis=0))
@@ -89,9 +90,8 @@ def _swd_reference(real, fake, projections, seed):
     for lev in range(levels):
         r = np.concatenate([real[k][lev] for k in real]).astype(np.float64)
         f = np.concatenate([fake[k][lev] for k in fake]).astype(np.float64)
-        both = np.concatenate([r, f]).reshape(-1, 3, PATCH * PATCH)
-        mu = both.mean(axis=(0, 2))[None, :, None]
-        sd = both.std(axis=(0, 2))[None, :, None]
+        mu = r.reshape(-1, 3, PATCH * PATCH).mean(axis=(0, 2))[None, :, None]
+        sd = r.reshape(-1, 3, PATCH * PATCH).std(axis=(0, 2))[None, :, None]
         pr = ((r.reshape(-1, 3, PATCH * PATCH) - mu) / sd).reshape(len(r), -1) @ dirs
         pf = ((f.reshape(-1, 3, PATCH * PATCH) - mu) / sd).reshape(len(f), -1) @ dirs
         out.append(np.mean([wasserstein_distance(pr[:, j], pf[:, j]) for j in range(projections)]))
@@ -187,9 +187,11 @@ def test_swd_matches_a_direct_numpy_implementation():
     real, fake = _set([1, 2, 3]), _set([4, 5], blur=1.0)
     got = swd(real, fake, projections=24, seed=7)
     want = _swd_reference(real, fake, 24, 7)
-    # two float64 computations of the same sums (different orders): relative error ~ 1e-14
-    np.testing.assert_allclose(got.per_level, want, rtol=1e-10)
-    assert got.mean == pytest.approx(want.mean(), rel=1e-10)
+    # the projections are float32 sums of 147 standardised terms (|x| ~ 1): each carries an
+    # error of about sqrt(147) * 2^-24 ~ 1e-6 of its magnitude, so the mean of |differences| of
+    # O(1) values moves by ~1e-6 of the distance at most; 1e-5 leaves a tenfold margin
+    np.testing.assert_allclose(got.per_level, want, rtol=1e-5)
+    assert got.mean == pytest.approx(want.mean(), rel=1e-5)
     assert (got.n_real, got.n_fake) == (3 * 2 * 64, 2 * 2 * 64)
 
 
@@ -215,10 +217,18 @@ def test_swd_properties():
 
 def test_projector_merge_equals_a_fresh_computation():
     real, a = _set([1, 2]), _set([3, 4, 5])
-    proj = SlicedProjector([real, a], 16, 0)
+    proj = SlicedProjector(real, 16, 0)
     pr, pa = proj.project(real), proj.project(a)
     got = proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pa, sorted(pa)))
     assert got == swd(real, a, projections=16, seed=0)
+
+
+def test_binned_swd_approaches_the_exact_swd():
+    real, blur = _set([1, 2, 3, 4]), _set([1, 2, 3, 4], blur=1.0)
+    exact = swd(real, blur, projections=32).mean
+    errs = [abs(binned_swd(real, [blur], projections=32, bins=b)[0] - exact) / exact for b in (16, 64, 256)]
+    assert errs[2] < errs[0] and errs[2] < 0.02
+    assert binned_swd(real, [real], projections=32) == [0.0]
 
 
 def test_sign_flip_swd():
@@ -231,6 +241,18 @@ def test_sign_flip_swd():
     assert t.value > 0 and t.p_worse() == pytest.approx(1 / 16)
     same = sign_flip_swd(real, good, good, n_perm=64, projections=16)
     assert same.value == 0.0 and np.all(same.null == 0.0)
+    # the observed statistic is the binned SWD difference, from the same edges
+    ba, bb = binned_swd(real, [bad, good], projections=16)
+    assert t.value == pytest.approx(ba - bb, rel=1e-9)
+    # the null by brute force: each pattern's sets built and measured afresh
+    ids = sorted(good)
+    for k in (1, 6, 11):
+        flip = (k >> np.arange(len(ids))) & 1
+        a = {i: (good if s else bad)[i] for i, s in zip(ids, flip)}
+        b = {i: (bad if s else good)[i] for i, s in zip(ids, flip)}
+        # edges: the pooled extremes of real, A and B, as in the test
+        x, y = binned_swd(real, [a, b, bad, good], projections=16)[:2]
+        assert t.null[k] == pytest.approx(x - y, rel=1e-9, abs=1e-12)
     with pytest.raises(SWDInputError, match="not paired"):
         sign_flip_swd(real, good, {k: v for k, v in list(good.items())[:3]})
     with pytest.raises(SWDInputError, match="at least 2 meshes"):

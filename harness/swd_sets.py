@@ -1,0 +1,133 @@
+"""SWD of a run's render sets: patch descriptors from its renders/ PNGs (`eval.swd`).
+
+A bench run keeps the protocol renders of every set as 8-bit PNGs (what the gallery shows):
+
+    renders/<set>/<mesh id>/view<v>.png        the real set (GT textures)
+    renders/<set>/<mesh id>/s<k>_view<v>.png   sample k of a generated set
+
+The sliced Wasserstein distance (docs/diagnostics.md#swd) is measured on those files, so the
+number is the one of the pictures a reader looks at and needs no stored descriptors: a set's
+descriptors are a function of its render files alone (the render stage's checksum vouches for
+them). Every generated set is compared with one real set through one `eval.swd.SlicedProjector`
+(the real set's standardisation and directions), so the values of all rows share a scale. The
+paired test against Point-UV (`eval.swd.sign_flip_swd`) swaps whole meshes' patches.
+
+    descs = set_descriptors(run, "pointuv", ids, views=4, samples=1)
+    rows = swd_records(real_descs, {"pointuv": descs, ...}, n_perm=1000, seed=0)
+    test = swd_gate_test(real_descs, candidate_descs, baseline_descs, margin, n_perm, seed)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from eval.paper import VS_METHOD
+from eval.schema import SET_METRIC_BETTER, SetMetric
+from eval.swd import Descriptors, SlicedProjector, png_descriptors, sign_flip_swd
+from harness.runner import safe_name
+from pointuv.io import content_hash, sha1_file
+
+SWD_VERSION = 1  # of the SWD rows: a change re-measures the metrics stage
+
+
+def render_paths(run: str | Path, set_name: str, sid: str, views: int, k: int | None = None) -> list[Path]:
+    """The PNG renders of mesh `sid` in a run's set: the real set's (k None) or sample k's, by view."""
+    base = Path(run) / "renders" / safe_name(set_name) / sid
+    if k is None:
+        return [base / f"view{v}.png" for v in range(views)]
+    return [base / f"s{k}_view{v}.png" for v in range(views)]
+
+
+def has_renders(run: str | Path, set_name: str, ids: Sequence[str], views: int, samples: int | None) -> bool:
+    """Whether every render file `set_descriptors` would read exists."""
+    ks = [None] if samples is None else range(samples)
+    return all(p.is_file() for sid in ids for k in ks for p in render_paths(run, set_name, sid, views, k))
+
+
+def renders_digest(run: str | Path, set_name: str, ids: Sequence[str], views: int, samples: int | None) -> str:
+    """sha1 over the sha1s of the render files `set_descriptors` reads (in order): what a stored
+    SWD row was measured on, so a gate can tell whether a run's renders still are those.
+
+    Raises:
+        FileNotFoundError: a render is missing (names it).
+    """
+    ks = [None] if samples is None else list(range(samples))
+    return content_hash([sha1_file(p) for sid in ids for k in ks for p in render_paths(run, set_name, sid, views, k)])
+
+
+def set_descriptors(
+    run: str | Path,
+    set_name: str,
+    ids: Sequence[str],
+    views: int,
+    samples: int | None,
+    background: float = 1.0,
+    progress: bool = False,
+) -> dict[str, list[np.ndarray]]:
+    """mesh id -> per level (n, 147) float32 descriptors (`eval.swd.png_descriptors`) of a run's
+    render set: the real set (`samples` None) or the first `samples` samples of each mesh, whose
+    views are concatenated (sample k's view v has view index k * views + v: its patch positions
+    are its own).
+
+    Raises:
+        pointuv.io.ImageReadError: a render is missing or unreadable (names the file).
+    """
+    ks = [None] if samples is None else list(range(samples))
+    out = {}
+    for sid in tqdm(list(ids), desc=f"swd {set_name}", unit="mesh", disable=not progress, leave=False):
+        paths = [p for k in ks for p in render_paths(run, set_name, sid, views, k)]
+        out[sid] = png_descriptors(paths, sid, background=background)
+    return out
+
+
+def swd_records(
+    real: Descriptors,
+    sets: Mapping[str, Descriptors],
+    *,
+    n_perm: int,
+    seed: int,
+    vs: str = VS_METHOD,
+    digests: Mapping[str, str] | None = None,
+) -> dict[str, SetMetric]:
+    """name -> `eval.schema.SetMetric` "swd" of each generated set against `real`: the exact SWD
+    (mean over levels, `per_level` finest first), patches per level of each side, and, when
+    `vs` is among `sets`, the binned-SWD difference to it with the two-sided p of the sign-flip
+    test over meshes (`eval.swd.sign_flip_swd`, `n_perm` patterns from `seed`); `digests`: each
+    set's `renders_digest`, kept in the record."""
+    proj = SlicedProjector(real)
+    pr = proj.project(real)
+    real_sorted = proj.merged(pr, sorted(pr))
+    out = {}
+    for name in sorted(sets):
+        pf = proj.project(sets[name])
+        res = proj.distance(real_sorted, proj.merged(pf, sorted(pf)))
+        delta = p = None
+        if vs in sets and name != vs and len(sets[name]) >= 2:
+            t = sign_flip_swd(real, sets[name], sets[vs], n_perm=n_perm, seed=seed)
+            delta, p = t.value, t.p_two_sided()
+        out[name] = SetMetric(
+            res.mean,
+            SET_METRIC_BETTER["swd"],
+            len(sets[name]),
+            res.n_real,
+            res.n_fake,
+            per_level=list(res.per_level),
+            delta_vs_pointuv=delta,
+            p_vs_pointuv=p,
+            renders_sha1=(digests or {}).get(name),
+        )
+    return out
+
+
+def swd_gate_test(
+    real: Descriptors, candidate: Descriptors, baseline: Descriptors, margin: float, n_perm: int, seed: int
+) -> tuple[float, float]:
+    """(binned-SWD candidate - baseline, one-sided p of "the candidate is worse beyond `margin`")
+    of the sign-flip test over the meshes both sets hold (`eval.swd.sign_flip_swd`, A = candidate)."""
+    ids = sorted(set(candidate) & set(baseline))
+    t = sign_flip_swd(real, {i: candidate[i] for i in ids}, {i: baseline[i] for i in ids}, n_perm=n_perm, seed=seed)
+    return t.value, t.p_worse(margin)
