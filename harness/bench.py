@@ -136,7 +136,7 @@ from harness.runner import (
     safe_name,
 )
 from harness.shards import gather_features, stage_runner
-from harness.swd_sets import SWD_VERSION, render_paths
+from harness.swd_sets import SWD_VERSION, render_paths, renders_digest, set_descriptors, swd_records
 from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, train_stage_task
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
@@ -580,12 +580,16 @@ class Bench:
         """name -> the "swd" `eval.schema.SetMetric` of each set (samples per mesh given) against the
         real set, from the run's render PNGs (`harness.swd_sets`): the first
         `bench.samples_per_shape` samples of each mesh, as for FID."""
-        from harness.swd_sets import renders_digest, set_descriptors, swd_records
-
-        views, bg = self.protocol.views, self.protocol.background
-        real = set_descriptors(self.out, "real", ids, views, None, bg, self.opts.progress)
+        views, bg, skipped = self.protocol.views, self.protocol.background, {}
+        real = set_descriptors(self.out, "real", ids, views, None, bg, self.opts.progress, skipped)
         n = {name: min(k, self.cfg.bench.samples_per_shape) for name, k in sets.items()}
-        descs = {name: set_descriptors(self.out, name, ids, views, n[name], bg, self.opts.progress) for name in sets}
+        kept = [i for i in ids if i in real]  # a mesh the real set cannot use is left out of every set
+        descs = {
+            name: set_descriptors(self.out, name, kept, views, n[name], bg, self.opts.progress, skipped)
+            for name in sets
+        }
+        for sid, why in sorted(skipped.items()):  # the record's n_meshes counts the meshes kept
+            self.runner.log(f"swd: mesh {sid} left out of the SWD ({why})")
         digests = {name: renders_digest(self.out, name, ids, views, n[name]) for name in sets}
         return swd_records(
             real, descs, n_perm=max(self.cfg.eval.bootstrap, 1), seed=self.cfg.eval.bootstrap_seed, digests=digests

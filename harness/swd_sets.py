@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from eval.paper import VS_METHOD
 from eval.schema import SET_METRIC_BETTER, SetMetric
-from eval.swd import Descriptors, SlicedProjector, png_descriptors, sign_flip_swd
+from eval.swd import Descriptors, SlicedProjector, SWDInputError, png_descriptors, sign_flip_swd
 from harness.runner import safe_name
 from pointuv.io import content_hash, sha1_file
 
@@ -67,20 +67,28 @@ def set_descriptors(
     samples: int | None,
     background: float = 1.0,
     progress: bool = False,
+    skipped: dict[str, str] | None = None,
 ) -> dict[str, list[np.ndarray]]:
     """mesh id -> per level (n, 147) float32 descriptors (`eval.swd.png_descriptors`) of a run's
     render set: the real set (`samples` None) or the first `samples` samples of each mesh, whose
     views are concatenated (sample k's view v has view index k * views + v: its patch positions
-    are its own).
+    are its own). A mesh whose renders the SWD cannot use (a view that sees no surface) is left
+    out, with the reason in `skipped` (mesh id -> message) when given, else raised.
 
     Raises:
         pointuv.io.ImageReadError: a render is missing or unreadable (names the file).
+        eval.swd.SWDInputError: unusable renders and no `skipped` to report them in.
     """
     ks = [None] if samples is None else list(range(samples))
     out = {}
     for sid in tqdm(list(ids), desc=f"swd {set_name}", unit="mesh", disable=not progress, leave=False):
         paths = [p for k in ks for p in render_paths(run, set_name, sid, views, k)]
-        out[sid] = png_descriptors(paths, sid, background=background)
+        try:
+            out[sid] = png_descriptors(paths, sid, background=background)
+        except SWDInputError as e:
+            if skipped is None:
+                raise
+            skipped[sid] = f"{set_name}: {e}"
     return out
 
 
@@ -96,8 +104,12 @@ def swd_records(
     """name -> `eval.schema.SetMetric` "swd" of each generated set against `real`: the exact SWD
     (mean over levels, `per_level` finest first), patches per level of each side, and, when
     `vs` is among `sets`, the binned-SWD difference to it with the two-sided p of the sign-flip
-    test over meshes (`eval.swd.sign_flip_swd`, `n_perm` patterns from `seed`); `digests`: each
-    set's `renders_digest`, kept in the record."""
+    test over meshes (`eval.swd.sign_flip_swd`, `n_perm` patterns from `seed`; on the meshes
+    both sets hold); `digests`: each set's `renders_digest`, kept in the record.
+
+    Raises:
+        eval.swd.SWDInputError: the real set or a generated set holds no mesh.
+    """
     proj = SlicedProjector(real)
     pr = proj.project(real)
     real_sorted = proj.merged(pr, sorted(pr))
@@ -106,8 +118,10 @@ def swd_records(
         pf = proj.project(sets[name])
         res = proj.distance(real_sorted, proj.merged(pf, sorted(pf)))
         delta = p = None
-        if vs in sets and name != vs and len(sets[name]) >= 2:
-            t = sign_flip_swd(real, sets[name], sets[vs], n_perm=n_perm, seed=seed)
+        common = sorted(set(sets[name]) & set(sets.get(vs, {})))
+        if vs in sets and name != vs and len(common) >= 2:
+            a, b = ({i: d[i] for i in common} for d in (sets[name], sets[vs]))
+            t = sign_flip_swd(real, a, b, n_perm=n_perm, seed=seed)
             delta, p = t.value, t.p_two_sided()
         out[name] = SetMetric(
             res.mean,

@@ -182,6 +182,30 @@ def test_micro_end_to_end(micro_run):
     assert (micro_run / "config.yaml").is_file() and "metrics: done" in (micro_run / "bench.log").read_text()
 
 
+def test_micro_swd_rows_are_those_of_the_render_files(micro_run):
+    from harness.swd_sets import renders_digest, set_descriptors, swd_records
+
+    cfg = load_run_config(MICRO)
+    m = load_metrics(micro_run)
+    ids = [i for v in m.dataset.test_ids.values() for i in v]
+    views, n = cfg.eval.views, cfg.bench.samples_per_shape
+    for name, res in m.methods.items():
+        rec = res.set_metrics["swd"]
+        assert rec.better == "lower" and rec.value > 0 and len(rec.per_level) == 4, name  # 128 px: 4 levels
+        assert rec.renders_sha1 == renders_digest(micro_run, name, ids, views, n), name
+        assert (rec.p_vs_pointuv is None) == (name == "pointuv"), name
+        assert rec.p_vs_pointuv is None or 0 < rec.p_vs_pointuv <= 1
+    # recomputed from the PNGs: the same bytes
+    real = set_descriptors(micro_run, "real", ids, views, None)
+    sets = {k: set_descriptors(micro_run, k, ids, views, n) for k in ("pointuv", "noise")}
+    again = swd_records(real, sets, n_perm=max(cfg.eval.bootstrap, 1), seed=cfg.eval.bootstrap_seed)
+    for k in sets:
+        assert again[k].value == m.methods[k].set_metrics["swd"].value
+        assert again[k].p_vs_pointuv == m.methods[k].set_metrics["swd"].p_vs_pointuv
+    # Table 1b prints it with its paired p
+    assert "SWD vs Point-UV" in (micro_run / "report" / "report.md").read_text()
+
+
 def test_rerun_is_all_cached_and_identical(micro_run, tmp_path):
     run = tmp_path / "again"
     shutil.copytree(micro_run, run)

@@ -112,3 +112,17 @@ def test_swd_tests_read_the_runs_and_refuse_changed_baseline_renders(run, tmp_pa
     assert swd_tests(cand, cand, run, "pointuv", baseline, IDS, VIEWS, 1, tol) == {"swd": (None, None)}
     # renders missing: the same
     assert swd_tests(cand, cand, tmp_path / "nowhere", "pointuv", baseline, IDS, VIEWS, 1, tol) == {"swd": (None, None)}
+
+
+def test_a_mesh_the_swd_cannot_use_is_reported_not_dropped_silently(run):
+    blank = render_paths(run, "pointuv", IDS[3], VIEWS, 0)[1]
+    save_png(blank, np.full((SIZE, SIZE, 3), 255, np.uint8))  # a view that sees no surface
+    skipped = {}
+    d = set_descriptors(run, "pointuv", IDS, VIEWS, 1, skipped=skipped)
+    assert sorted(d) == IDS[:3] and list(skipped) == [IDS[3]] and "no covered pixel" in skipped[IDS[3]]
+    with pytest.raises(Exception, match="no covered pixel"):
+        set_descriptors(run, "pointuv", IDS, VIEWS, 1)
+    real = set_descriptors(run, "real", IDS, VIEWS, None)
+    rec = swd_records(real, {"pointuv": d, "blurry": set_descriptors(run, "blurry", IDS, VIEWS, 1)}, n_perm=10, seed=0)
+    assert rec["pointuv"].n_meshes == 3 and rec["blurry"].n_meshes == 4
+    assert rec["blurry"].p_vs_pointuv is not None  # tested on the 3 meshes both hold
