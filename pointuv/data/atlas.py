@@ -228,7 +228,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         b2 = (e1x[t] * dy - e1y[t] * dx) / det[t]
         b0 = 1.0 - b1 - b2
         depth = np.minimum(np.minimum(b0, b1), b2)
-        ok = depth >= -1e-9
+        ok = np.flatnonzero(depth >= -1e-9)
         lin_all.append(ii[ok] * r + jj[ok])
         face_all.append(t[ok])
         bary_all.append(np.stack([b0[ok], b1[ok], b2[ok]], axis=1))
@@ -239,13 +239,22 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         return Raster(r, np.zeros((0, 2), np.int64), empty, np.zeros((0, 3)))
     lin = np.concatenate(lin_all)
     face = np.concatenate(face_all)
-    bary = np.concatenate(bary_all)
     depth = np.concatenate(depth_all)
-    order = np.lexsort((face, -depth, lin))  # per texel: deepest, then lowest face
-    lin, face, bary = lin[order], face[order], bary[order]
-    first = np.ones(len(lin), bool)
-    first[1:] = lin[1:] != lin[:-1]
-    lin, face, bary = lin[first], face[first], bary[first]
+    # per texel the deepest candidate, then the lowest face (a triangle gives a texel once, so
+    # the winner is unique); most texels have one candidate, only the shared ones are sorted
+    n_cand = np.bincount(lin, minlength=r * r)
+    shared = np.flatnonzero(n_cand[lin] > 1)
+    keep = np.ones(len(lin), bool)
+    if len(shared):
+        order = shared[np.lexsort((face[shared], -depth[shared], lin[shared]))]
+        keep[order[1:][lin[order[1:]] == lin[order[:-1]]]] = False
+    pick = np.full(r * r, -1, np.int64)
+    kept = np.flatnonzero(keep)
+    pick[lin[kept]] = kept
+    lin = np.flatnonzero(pick >= 0)  # row-major
+    pick = pick[lin]
+    face = face[pick]
+    bary = np.concatenate(bary_all)[pick] if len(bary_all) > 1 else bary_all[0][pick]
     bary = np.clip(bary, 0.0, None)
     bary /= bary.sum(axis=1, keepdims=True)
     texel = np.stack([lin // r, lin % r], axis=1)
