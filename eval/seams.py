@@ -74,29 +74,35 @@ def find_seams(
     faces = np.asarray(faces, np.int64)
     f = len(faces)
     corner_uv = np.asarray(corner_uv, np.float64).reshape(f, 3, 2)
-    _, weld = np.unique(np.asarray(vertices, np.float64), axis=0, return_inverse=True)
-    pid = weld.reshape(-1)[faces]  # (F, 3) welded point ids
+    weld, n_points = _weld(np.asarray(vertices, np.float64))
+    pid = weld[faces]  # (F, 3) welded point ids
     i0 = np.concatenate([np.full(f, a) for a, _ in EDGES])
     i1 = np.concatenate([np.full(f, b) for _, b in EDGES])
     face = np.tile(np.arange(f), len(EDGES))
     p0, p1 = pid[face, i0], pid[face, i1]
     lo_first = p0 <= p1
     c_lo, c_hi = np.where(lo_first, i0, i1), np.where(lo_first, i1, i0)  # corner of the lower / higher point id
-    key = np.stack([np.minimum(p0, p1), np.maximum(p0, p1)], 1)
-    order = np.lexsort((face, key[:, 1], key[:, 0]))
-    key, face, c_lo, c_hi = key[order], face[order], c_lo[order], c_hi[order]
-    start = np.flatnonzero(np.r_[True, np.any(key[1:] != key[:-1], axis=1)])
-    count = np.diff(np.r_[start, len(key)])
+    k0, k1 = np.minimum(p0, p1), np.maximum(p0, p1)
+    if n_points * n_points * max(f, 1) < 1 << 62:  # (k0, k1, face) in one int64 key, the same order
+        order = np.argsort((k0 * n_points + k1) * f + face, kind="stable")
+    else:
+        order = np.lexsort((face, k1, k0))
+    k0, k1, face, c_lo, c_hi = k0[order], k1[order], face[order], c_lo[order], c_hi[order]
+    start = np.flatnonzero(np.r_[True, (k0[1:] != k0[:-1]) | (k1[1:] != k1[:-1])])
+    count = np.diff(np.r_[start, len(k0)])
     first = np.repeat(start, count)
-    other = np.flatnonzero(np.arange(len(key)) != first)  # every edge entry paired with its group's first
+    other = np.flatnonzero(np.arange(len(k0)) != first)  # every edge entry paired with its group's first
     a, b = first[other], other
-    uv_a = np.stack([corner_uv[face[a], c_lo[a]], corner_uv[face[a], c_hi[a]]], 1)  # (E, 2, 2)
-    uv_b = np.stack([corner_uv[face[b], c_lo[b]], corner_uv[face[b], c_hi[b]]], 1)
-    seam = np.any(np.abs(uv_a - uv_b) > 1e-7, axis=(1, 2))
+    flat_uv = corner_uv.reshape(-1, 2)
+    lo_a, hi_a = flat_uv[3 * face[a] + c_lo[a]], flat_uv[3 * face[a] + c_hi[a]]  # (E, 2) each
+    lo_b, hi_b = flat_uv[3 * face[b] + c_lo[b]], flat_uv[3 * face[b] + c_hi[b]]
+    seam = (np.abs(lo_a - lo_b) > 1e-7).any(1) | (np.abs(hi_a - hi_b) > 1e-7).any(1)
     if face_key is not None:
         fk = np.asarray(face_key)
         seam |= fk[face[a]] != fk[face[b]]
-    a, b, uv_a, uv_b = a[seam], b[seam], uv_a[seam], uv_b[seam]
+    a, b = a[seam], b[seam]
+    uv_a = np.stack([lo_a[seam], hi_a[seam]], 1)  # (E, 2, 2) UV of the lower / higher point in face a
+    uv_b = np.stack([lo_b[seam], hi_b[seam]], 1)
     length = np.maximum(
         np.linalg.norm(uv_a[:, 1] - uv_a[:, 0], axis=1), np.linalg.norm(uv_b[:, 1] - uv_b[:, 0], axis=1)
     )
@@ -113,6 +119,21 @@ def find_seams(
         return out
 
     return Seams(face[a][edge], face[b][edge], bary(a), bary(b), int(len(a)))
+
+
+def _weld(points: np.ndarray) -> tuple[np.ndarray, int]:
+    """(V,) int64 id of every (V, D) float64 point among the distinct points, numbered in
+    lexicographic order (`np.unique(points, axis=0, return_inverse=True)`), and their number."""
+    if not len(points) or not np.isfinite(points).all():
+        _, inv = np.unique(points, axis=0, return_inverse=True)
+        inv = inv.reshape(-1).astype(np.int64)
+        return inv, int(inv.max()) + 1 if len(inv) else 0
+    order = np.lexsort(points.T[::-1])
+    srt = points[order]
+    new = np.r_[True, (srt[1:] != srt[:-1]).any(1)]
+    ids = np.empty(len(points), np.int64)
+    ids[order] = np.cumsum(new) - 1
+    return ids, int(new.sum())
 
 
 def seams_of_atlas(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolution: int) -> Seams:
@@ -133,10 +154,18 @@ def face_charts(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     atlas splits vertices at its seams)."""
     faces = np.asarray(faces, np.int64)
     f = len(faces)
-    rows = np.repeat(np.arange(f), 3)
-    g = coo_matrix((np.ones(3 * f), (rows, faces.reshape(-1))), shape=(f, num_vertices)).tocsr()
-    _, labels = connected_components(g @ g.T, directed=False)
-    return labels.astype(np.int64)
+    if f == 0:
+        return np.zeros(0, np.int64)
+    # components of the vertex graph (each face links its first corner to the other two) ...
+    rows = np.concatenate([faces[:, 0], faces[:, 0]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2]])
+    g = coo_matrix((np.ones(2 * f), (rows, cols)), shape=(num_vertices, num_vertices)).tocsr()
+    _, vertex_label = connected_components(g, directed=False)
+    # ... numbered in the order of their first face, as the components of the face graph are
+    _, first, inv = np.unique(vertex_label[faces[:, 0]], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[inv.reshape(-1)]
 
 
 @dataclass(frozen=True)
@@ -152,16 +181,22 @@ class SeamTexels:
         return int(len(self.a))
 
 
-def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolution: int, raster=None) -> SeamTexels:
+def seam_texels(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray,
+    resolution: int,
+    raster=None,
+    charts: np.ndarray | None = None,
+) -> SeamTexels:
     """For every seam sample of a prepared atlas (`seams_of_atlas`), the covered texel of each
     side's chart whose centre is nearest the sample's UV there (texels are assigned to faces by
     `pointuv.data.atlas.rasterize`, charts are the faces connected through shared vertices;
-    `raster`: the atlas's rasterisation when the caller has it).
+    `raster`: the atlas's rasterisation, `charts`: its (F,) int64 `face_charts`, when the caller
+    has them).
 
     Reading covered texels (not a bilinear mix with the gutter) keeps what lies outside the
     charts, which a method may fill with anything, out of the measure."""
-    from scipy.spatial import cKDTree
-
     from pointuv.data.atlas import rasterize
 
     faces = np.asarray(faces, np.int64)
@@ -170,23 +205,83 @@ def seam_texels(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, resolut
         return SeamTexels(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64))
     r = int(resolution)
     raster = rasterize(uv, faces, r) if raster is None else raster
-    chart_of_face = face_charts(faces, len(uv))
+    chart_of_face = face_charts(faces, len(uv)) if charts is None else np.asarray(charts, np.int64)
     texel_chart = chart_of_face[raster.face]
-    centres = np.stack([(raster.texel[:, 1] + 0.5) / r, 1.0 - (raster.texel[:, 0] + 0.5) / r], 1)
     corner = np.asarray(uv, np.float64)[faces]
-    # one tree over (u, v, CHART_SPACING * chart): a texel of another chart is never nearer
-    # than one of the sample's own chart (UV distances are below sqrt(2))
-    tree = cKDTree(np.concatenate([centres, CHART_SPACING * texel_chart[:, None]], 1))
     present = np.zeros(int(chart_of_face.max()) + 1, bool)
     present[texel_chart] = True
-    out = []
-    for face, bary in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b)):
-        p = np.einsum("sk,skc->sc", bary, corner[face])
-        want = chart_of_face[face]
-        pick = tree.query(np.concatenate([p, CHART_SPACING * want[:, None]], 1))[1]
-        out.append(np.where(present[want], pick, -1))
+    p = np.concatenate(
+        [
+            np.einsum("sk,skc->sc", bary, corner[face])
+            for face, bary in ((seams.face_a, seams.bary_a), (seams.face_b, seams.bary_b))
+        ]
+    )
+    want = chart_of_face[np.concatenate([seams.face_a, seams.face_b])]
+    pick = np.full(len(p), -1, np.int64)
+    query = np.flatnonzero(present[want])
+    pick[query], unsure = _nearest_in_window(p[query], want[query], raster, texel_chart)
+    if len(unsure):
+        pick[query[unsure]] = _nearest_by_tree(p[query[unsure]], want[query[unsure]], raster, texel_chart)
+    out = pick[: seams.n], pick[seams.n :]
     ok = (out[0] >= 0) & (out[1] >= 0)  # a chart too small to cover a texel centre has no texel
     return SeamTexels(raster.texel[out[0][ok]], raster.texel[out[1][ok]])
+
+
+def _centres(texel: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) float64 of the centres of (..., 2) int64 (row, col) texels."""
+    return (texel[..., 1] + 0.5) / r, 1.0 - (texel[..., 0] + 0.5) / r
+
+
+def _nearest_by_tree(p: np.ndarray, want: np.ndarray, raster, texel_chart: np.ndarray) -> np.ndarray:
+    """(Q,) int64 index into `raster.texel` of the covered texel of chart `want` (Q,) nearest the
+    (Q, 2) UV points `p`: one k-d tree over (u, v, CHART_SPACING * chart), a texel of another
+    chart is never nearer than one of the point's own chart (UV distances are below sqrt(2))."""
+    from scipy.spatial import cKDTree
+
+    cu, cv = _centres(raster.texel, raster.resolution)
+    tree = cKDTree(np.concatenate([np.stack([cu, cv], 1), CHART_SPACING * texel_chart[:, None]], 1))
+    return tree.query(np.concatenate([p, CHART_SPACING * want[:, None]], 1))[1]
+
+
+WINDOW = 2  # texels each side of the texel a seam sample lies in, searched before the tree
+
+
+def _nearest_in_window(
+    p: np.ndarray, want: np.ndarray, raster, texel_chart: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_nearest_by_tree` among the (2 WINDOW + 1)^2 texels around each point, where that is sure
+    to be the answer: the nearest there is nearer than any texel outside the window and clearly
+    nearer than the second (the squared distances are the tree's, in the same float arithmetic,
+    so without a near tie both pick the same texel).
+
+    Returns:
+        (Q,) int64 index into `raster.texel` (-1 where unsure) and the (U,) int64 unsure points.
+    """
+    r = raster.resolution
+    index = np.full((r, r), -1, np.int64)
+    index[raster.texel[:, 0], raster.texel[:, 1]] = np.arange(len(raster.texel))
+    chart_img = np.full((r, r), -1, np.int64)
+    chart_img[raster.texel[:, 0], raster.texel[:, 1]] = texel_chart
+    row0 = np.rint((1.0 - p[:, 1]) * r - 0.5).astype(np.int64)  # the texel each point lies in
+    col0 = np.rint(p[:, 0] * r - 0.5).astype(np.int64)
+    offs = np.arange(-WINDOW, WINDOW + 1)
+    rows = (row0[:, None, None] + offs[None, :, None]).repeat(len(offs), 2).reshape(len(p), -1)
+    cols = (col0[:, None, None] + offs[None, None, :]).repeat(len(offs), 1).reshape(len(p), -1)
+    inside = (rows >= 0) & (rows < r) & (cols >= 0) & (cols < r)
+    rc, cc = np.clip(rows, 0, r - 1), np.clip(cols, 0, r - 1)
+    cand = inside & (chart_img[rc, cc] == want[:, None])
+    cu, cv = _centres(np.stack([rc, cc], -1), r)
+    d = (p[:, :1] - cu) ** 2 + (p[:, 1:] - cv) ** 2
+    d[~cand] = np.inf
+    best = np.argmin(d, axis=1)
+    q = np.arange(len(p))
+    bd = d[q, best]
+    d[q, best] = np.inf
+    second = d.min(axis=1)
+    # outside the window a texel centre is at least WINDOW + 0.5 texels away
+    sure = (np.sqrt(bd) * r * (1 + 1e-6) < WINDOW + 0.5) & (second > bd + 1e-6 * (bd + 1.0 / r**2))
+    pick = np.where(sure, index[rc[q, best], cc[q, best]], -1)
+    return pick, np.flatnonzero(~sure)
 
 
 def atlas_seam_jump(seams: SeamTexels, texture: np.ndarray) -> float | None:
