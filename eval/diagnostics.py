@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER
-from eval.seams import SeamTexels, atlas_seam_jump, seam_texels
+from eval.seams import SeamTexels, atlas_seam_jump, face_charts, seam_texels
 from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
 from pointuv.data.atlas import rasterize
 from pointuv.data.shape import PreparedShape
@@ -103,10 +103,11 @@ def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
     """
     r = shape.resolution
     parts = load_toy_parts(shape.root, len(shape.faces))
-    raster = rasterize(shape.uv, shape.faces, r)  # one rasterisation for both
-    layout = ToyLayout.of(shape.uv, shape.faces, r, parts, raster) if parts is not None else None
+    raster = rasterize(shape.uv, shape.faces, r)  # one rasterisation and one chart labelling for both
+    charts = face_charts(shape.faces, len(shape.uv))
+    layout = ToyLayout.of(shape.uv, shape.faces, r, parts, raster, charts) if parts is not None else None
     return MeshGeometry(
-        seam_texels(shape.vertices, shape.faces, shape.uv, r, raster),
+        seam_texels(shape.vertices, shape.faces, shape.uv, r, raster, charts),
         layout,
         detail_energy(layout, shape.texture) if layout is not None else 0.0,
     )

@@ -63,30 +63,53 @@ class ToyLayout:
     patterned: np.ndarray
 
     @classmethod
-    def of(cls, uv: np.ndarray, faces: np.ndarray, resolution: int, parts: ToyParts, raster=None) -> "ToyLayout":
-        """The layout of an atlas (`raster`: its `pointuv.data.atlas.rasterize`, when the caller has it)."""
+    def of(
+        cls,
+        uv: np.ndarray,
+        faces: np.ndarray,
+        resolution: int,
+        parts: ToyParts,
+        raster=None,
+        charts: np.ndarray | None = None,
+    ) -> "ToyLayout":
+        """The layout of an atlas (`raster`: its `pointuv.data.atlas.rasterize`, `charts`: its (F,)
+        int64 `eval.seams.face_charts`, when the caller has them)."""
         r = int(resolution)
         raster = rasterize(uv, faces, r) if raster is None else raster
-        chart_of_face = face_charts(faces, len(uv))
+        chart_of_face = face_charts(faces, len(uv)) if charts is None else np.asarray(charts, np.int64)
         part = parts.face_part[raster.face]
         chart = chart_of_face[raster.face]
-        chart_img = np.full((r, r), -1, np.int64)
-        chart_img[raster.texel[:, 0], raster.texel[:, 1]] = chart
-        offs = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
-        nb = raster.texel[:, None, :] + offs[None]
-        inside = np.all((nb >= 0) & (nb < r), axis=2)
-        nbc = np.where(inside, chart_img[np.clip(nb[..., 0], 0, r - 1), np.clip(nb[..., 1], 0, r - 1)], -1)
-        interior = np.all(nbc == chart[:, None], axis=1)
+        row, col = raster.texel[:, 0], raster.texel[:, 1]
+        # chart per texel with a border of -1 (outside the image), flat: neighbours at -w, +w, -1, +1
+        w = r + 2
+        chart_img = np.full(w * w, -1, np.int64)
+        at = (row + 1) * w + (col + 1)
+        chart_img[at] = chart
+        interior = chart_img[at - w] == chart
+        for step in (w, -1, 1):
+            interior &= chart_img[at + step] == chart
+        nb = np.empty((len(row), 4, 2), np.int64)  # up, down, left, right, clipped to the image
+        nb[:, 0, 0], nb[:, 1, 0] = np.maximum(row - 1, 0), np.minimum(row + 1, r - 1)
+        nb[:, 2:, 0] = row[:, None]
+        nb[:, :2, 1] = col[:, None]
+        nb[:, 2, 1], nb[:, 3, 1] = np.maximum(col - 1, 0), np.minimum(col + 1, r - 1)
         style_app = next(
             (p["appearance"] for p in parts.parts if p["group"] == "surface"), parts.parts[0]["appearance"]
         )
         style_part = np.array([p["appearance"] == style_app for p in parts.parts])
         patterned = np.array([p["pattern"] != "plain" for p in parts.parts])
-        return cls(parts, raster.texel, part, chart, interior, np.clip(nb, 0, r - 1), style_part, patterned)
+        return cls(parts, raster.texel, part, chart, interior, nb, style_part, patterned)
 
     def colours(self, texture: np.ndarray) -> np.ndarray:
         """(M, 3) float64 colours of the covered texels of an (R, R, 3) texture."""
-        return np.asarray(texture, np.float64)[self.texel[:, 0], self.texel[:, 1]]
+        return _read(texture, self.texel)
+
+
+def _read(texture: np.ndarray, texel: np.ndarray) -> np.ndarray:
+    """(..., C) float64 values of an (R, R, C) image at (..., 2) int64 (row, col) texels."""
+    img = np.asarray(texture)
+    flat = img.reshape(-1, img.shape[-1])
+    return np.asarray(flat[np.ravel_multi_index((texel[..., 0], texel[..., 1]), img.shape[:2])], np.float64)
 
 
 def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
@@ -99,8 +122,9 @@ def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
         charts, inv, n = np.unique(layout.chart[sel], return_inverse=True, return_counts=True)
         if len(charts) < 2:
             continue
-        means = np.zeros((len(charts), 3))
-        np.add.at(means, inv, c[sel])
+        cs = c[sel]
+        # per chart, the colours summed in texel order (as np.add.at does)
+        means = np.stack([np.bincount(inv, weights=cs[:, k], minlength=len(charts)) for k in range(3)], 1)
         means /= n[:, None]
         part_mean = (n[:, None] * means).sum(0) / n.sum()
         total += float((n * np.linalg.norm(means - part_mean, axis=1)).sum())
@@ -110,13 +134,10 @@ def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
 
 def detail_energy(layout: ToyLayout, texture: np.ndarray) -> float:
     """Summed squared discrete Laplacian (RGB) over the interior texels of patterned parts."""
-    img = np.asarray(texture, np.float64)
-    sel = layout.interior & layout.patterned[layout.part]
-    t = layout.texel[sel]
-    # the 4-neighbour mean over the whole image (interior texels have all 4 neighbours inside it)
-    pad = np.pad(img, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    mean4 = 0.25 * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
-    lap = img[t[:, 0], t[:, 1]] - mean4[t[:, 0], t[:, 1]]
+    sel = np.flatnonzero(layout.interior & layout.patterned[layout.part])
+    centre = _read(texture, layout.texel[sel])  # (N, 3)
+    up, down, left, right = _read(texture, layout.neighbours[sel]).transpose(1, 0, 2)  # (N, 3) each
+    lap = centre - 0.25 * (up + down + left + right)
     return float((lap**2).sum())
 
 
