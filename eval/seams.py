@@ -294,8 +294,11 @@ def atlas_seam_jump(seams: SeamTexels, texture: np.ndarray) -> float | None:
     Returns:
         The mean colour jump across the seams, or None when the atlas has no seam.
     """
-    img = np.asarray(texture, np.float64)
-    return seam_jump_of(img[seams.a[:, 0], seams.a[:, 1]], img[seams.b[:, 0], seams.b[:, 1]])
+    img = np.asarray(texture)
+    return seam_jump_of(
+        np.asarray(img[seams.a[:, 0], seams.a[:, 1]], np.float64),
+        np.asarray(img[seams.b[:, 0], seams.b[:, 1]], np.float64),
+    )
 
 
 def mesh_seam_jump(source, resolution: int | None = None) -> float | None:

@@ -105,26 +105,41 @@ class ToyLayout:
         return _read(texture, self.texel)
 
 
-def _read(texture: np.ndarray, texel: np.ndarray) -> np.ndarray:
-    """(..., C) float64 values of an (R, R, C) image at (..., 2) int64 (row, col) texels."""
+def _flat(texture: np.ndarray, texel: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """An (H, W, C) image as (H W, C), the flat index (N,) int64 of (N, 2) int64 (row, col)
+    texels in it, and W; IndexError for a texel outside the image."""
     img = np.asarray(texture)
-    flat = img.reshape(-1, img.shape[-1])
-    return np.asarray(flat[np.ravel_multi_index((texel[..., 0], texel[..., 1]), img.shape[:2])], np.float64)
+    h, w = img.shape[:2]
+    if len(texel) and (texel.min() < 0 or texel[:, 0].max() >= h or texel[:, 1].max() >= w):
+        raise IndexError(f"texels outside the {h} x {w} image")
+    return img.reshape(h * w, -1), texel[:, 0] * w + texel[:, 1], w
+
+
+def _read(texture: np.ndarray, texel: np.ndarray) -> np.ndarray:
+    """(N, C) float64 values of an (H, W, C) image at (N, 2) int64 (row, col) texels."""
+    flat, at, _ = _flat(texture, texel)
+    return np.take(flat, at, axis=0).astype(np.float64)
 
 
 def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
     """Texel-weighted mean over parts with >= 2 charts of the per-chart mean colour's distance to
     the part's mean colour; None when no part has two charts."""
     c = layout.colours(texture)
+    if not len(c):
+        return None
+    # per (part, chart) the texel count and the colours summed in texel order
+    n_charts = int(layout.chart.max()) + 1
+    key = layout.part * n_charts + layout.chart
+    size = (int(layout.part.max()) + 1) * n_charts
+    count = np.bincount(key, minlength=size).reshape(-1, n_charts)
+    sums = np.stack([np.bincount(key, weights=c[:, k], minlength=size) for k in range(3)], 1).reshape(-1, n_charts, 3)
     total, weight = 0.0, 0
-    for p in np.unique(layout.part):
-        sel = layout.part == p
-        charts, inv, n = np.unique(layout.chart[sel], return_inverse=True, return_counts=True)
+    for p in np.flatnonzero(count.sum(1)):
+        charts = np.flatnonzero(count[p])
         if len(charts) < 2:
             continue
-        cs = c[sel]
-        # per chart, the colours summed in texel order (as np.add.at does)
-        means = np.stack([np.bincount(inv, weights=cs[:, k], minlength=len(charts)) for k in range(3)], 1)
+        n = count[p, charts]
+        means = sums[p, charts]
         means /= n[:, None]
         part_mean = (n[:, None] * means).sum(0) / n.sum()
         total += float((n * np.linalg.norm(means - part_mean, axis=1)).sum())
@@ -135,9 +150,11 @@ def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
 def detail_energy(layout: ToyLayout, texture: np.ndarray) -> float:
     """Summed squared discrete Laplacian (RGB) over the interior texels of patterned parts."""
     sel = np.flatnonzero(layout.interior & layout.patterned[layout.part])
-    centre = _read(texture, layout.texel[sel])  # (N, 3)
-    up, down, left, right = _read(texture, layout.neighbours[sel]).transpose(1, 0, 2)  # (N, 3) each
-    lap = centre - 0.25 * (up + down + left + right)
+    flat, at, w = _flat(texture, layout.texel[sel])
+    # the texel and its 4 neighbours (all inside the image: interior), up, down, left, right
+    offsets = np.array([0, -w, w, -1, 1])[:, None]
+    c, up, down, left, right = np.take(flat, at + offsets, axis=0).astype(np.float64)  # (N, 3) each
+    lap = c - 0.25 * (up + down + left + right)
     return float((lap**2).sum())
 
 
@@ -161,7 +178,7 @@ def main_surface_mask(layout: ToyLayout) -> np.ndarray:
 
 def main_surface_family(layout: ToyLayout, texture: np.ndarray) -> str:
     """Colour family of the per-channel median colour of the main surface."""
-    return nearest_family(np.median(layout.colours(texture)[main_surface_mask(layout)], axis=0))
+    return nearest_family(np.median(_read(texture, layout.texel[main_surface_mask(layout)]), axis=0))
 
 
 @dataclass(frozen=True)
