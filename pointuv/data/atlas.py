@@ -207,6 +207,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     e2x, e2y = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0]
     det = e1x * e2y - e1y * e2x
     counts = np.where(np.abs(det) > 1e-12, nx * ny, 0)
+    px0, py0 = np.ascontiguousarray(px[:, 0]), np.ascontiguousarray(py[:, 0])
 
     lin_all, face_all, bary_all, depth_all = [], [], [], []
     tri_ids = np.flatnonzero(counts)
@@ -218,14 +219,19 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         stop = max(stop, start + 1)
         tri = tri_ids[start:stop]
         c = counts[tri]
+
+        def each(per_triangle: np.ndarray) -> np.ndarray:  # a per-triangle value on each candidate
+            return np.repeat(per_triangle[tri], c)
+
         t = np.repeat(tri, c)
-        local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-        jj = j0[t] + local % nx[t]
-        ii = i0[t] + local // nx[t]
-        dx = jj + 0.5 - px[t, 0]
-        dy = ii + 0.5 - py[t, 0]
-        b1 = (dx * e2y[t] - dy * e2x[t]) / det[t]
-        b2 = (e1x[t] * dy - e1y[t] * dx) / det[t]
+        row, col = np.divmod(np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c), each(nx))
+        jj = each(j0) + col
+        ii = each(i0) + row
+        dx = jj + 0.5 - each(px0)
+        dy = ii + 0.5 - each(py0)
+        e2yt, e2xt, d = each(e2y), each(e2x), each(det)
+        b1 = (dx * e2yt - dy * e2xt) / d
+        b2 = (each(e1x) * dy - each(e1y) * dx) / d
         b0 = 1.0 - b1 - b2
         depth = np.minimum(np.minimum(b0, b1), b2)
         ok = np.flatnonzero(depth >= -1e-9)
