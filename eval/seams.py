@@ -76,22 +76,32 @@ def find_seams(
     corner_uv = np.asarray(corner_uv, np.float64).reshape(f, 3, 2)
     weld, n_points = _weld(np.asarray(vertices, np.float64))
     pid = weld[faces]  # (F, 3) welded point ids
-    i0 = np.concatenate([np.full(f, a) for a, _ in EDGES])
-    i1 = np.concatenate([np.full(f, b) for _, b in EDGES])
+    i0 = np.repeat(np.array([a for a, _ in EDGES], np.int64), f)  # edge entries: all faces' edge 0, 1, 2
+    i1 = np.repeat(np.array([b for _, b in EDGES], np.int64), f)
     face = np.tile(np.arange(f), len(EDGES))
-    p0, p1 = pid[face, i0], pid[face, i1]
+    p0 = pid[:, [a for a, _ in EDGES]].T.reshape(-1)  # pid[face, i0]
+    p1 = pid[:, [b for _, b in EDGES]].T.reshape(-1)
     lo_first = p0 <= p1
     c_lo, c_hi = np.where(lo_first, i0, i1), np.where(lo_first, i1, i0)  # corner of the lower / higher point id
     k0, k1 = np.minimum(p0, p1), np.maximum(p0, p1)
-    if n_points * n_points * max(f, 1) < 1 << 62:  # (k0, k1, face) in one int64 key, the same order
-        order = np.argsort((k0 * n_points + k1) * f + face, kind="stable")
+    # entries ordered by (k0, k1, face), ties in entry order
+    if n_points * n_points * max(f, 1) < 1 << 62:  # as one int64 key
+        pair = k0 * n_points + k1
+        key = pair * f + face
+        order = np.argsort(key)
+        if len(key) > 1 and np.any(np.diff(key[order]) == 0):  # a face with one edge twice
+            order = np.argsort(key, kind="stable")
+        pair = pair[order]
+        new_edge = pair[1:] != pair[:-1]
     else:
         order = np.lexsort((face, k1, k0))
-    k0, k1, face, c_lo, c_hi = k0[order], k1[order], face[order], c_lo[order], c_hi[order]
-    start = np.flatnonzero(np.r_[True, (k0[1:] != k0[:-1]) | (k1[1:] != k1[:-1])])
-    count = np.diff(np.r_[start, len(k0)])
+        k0, k1 = k0[order], k1[order]
+        new_edge = (k0[1:] != k0[:-1]) | (k1[1:] != k1[:-1])
+    face, c_lo, c_hi = face[order], c_lo[order], c_hi[order]
+    start = np.flatnonzero(np.r_[True, new_edge])
+    count = np.diff(np.r_[start, len(face)])
     first = np.repeat(start, count)
-    other = np.flatnonzero(np.arange(len(k0)) != first)  # every edge entry paired with its group's first
+    other = np.flatnonzero(np.arange(len(face)) != first)  # every edge entry paired with its group's first
     a, b = first[other], other
     flat_uv = corner_uv.reshape(-1, 2)
     lo_a, hi_a = flat_uv[3 * face[a] + c_lo[a]], flat_uv[3 * face[a] + c_hi[a]]  # (E, 2) each
