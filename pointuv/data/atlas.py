@@ -237,7 +237,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         ok = np.flatnonzero(depth >= -1e-9)
         lin_all.append(ii[ok] * r + jj[ok])
         face_all.append(t[ok])
-        bary_all.append(np.stack([b0[ok], b1[ok], b2[ok]], axis=1))
+        bary_all.append((b0[ok], b1[ok], b2[ok]))
         depth_all.append(depth[ok])
         start = stop
     if not lin_all:
@@ -260,7 +260,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     lin = np.flatnonzero(pick >= 0)  # row-major
     pick = pick[lin]
     face = face[pick]
-    bary = np.concatenate(bary_all)[pick] if len(bary_all) > 1 else bary_all[0][pick]
+    bary = np.stack([np.concatenate(b)[pick] for b in zip(*bary_all)], axis=1)
     bary = np.clip(bary, 0.0, None)
     bary /= bary.sum(axis=1, keepdims=True)
     texel = np.stack([lin // r, lin % r], axis=1)
