@@ -63,44 +63,83 @@ class ToyLayout:
     patterned: np.ndarray
 
     @classmethod
-    def of(cls, uv: np.ndarray, faces: np.ndarray, resolution: int, parts: ToyParts, raster=None) -> "ToyLayout":
-        """The layout of an atlas (`raster`: its `pointuv.data.atlas.rasterize`, when the caller has it)."""
+    def of(
+        cls,
+        uv: np.ndarray,
+        faces: np.ndarray,
+        resolution: int,
+        parts: ToyParts,
+        raster=None,
+        charts: np.ndarray | None = None,
+    ) -> "ToyLayout":
+        """The layout of an atlas (`raster`: its `pointuv.data.atlas.rasterize`, `charts`: its (F,)
+        int64 `eval.seams.face_charts`, when the caller has them)."""
         r = int(resolution)
         raster = rasterize(uv, faces, r) if raster is None else raster
-        chart_of_face = face_charts(faces, len(uv))
+        chart_of_face = face_charts(faces, len(uv)) if charts is None else np.asarray(charts, np.int64)
         part = parts.face_part[raster.face]
         chart = chart_of_face[raster.face]
-        chart_img = np.full((r, r), -1, np.int64)
-        chart_img[raster.texel[:, 0], raster.texel[:, 1]] = chart
-        offs = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
-        nb = raster.texel[:, None, :] + offs[None]
-        inside = np.all((nb >= 0) & (nb < r), axis=2)
-        nbc = np.where(inside, chart_img[np.clip(nb[..., 0], 0, r - 1), np.clip(nb[..., 1], 0, r - 1)], -1)
-        interior = np.all(nbc == chart[:, None], axis=1)
+        row, col = raster.texel[:, 0], raster.texel[:, 1]
+        # chart per texel with a border of -1 (outside the image), flat: neighbours at -w, +w, -1, +1
+        w = r + 2
+        chart_img = np.full(w * w, -1, np.int64)
+        at = (row + 1) * w + (col + 1)
+        chart_img[at] = chart
+        interior = chart_img[at - w] == chart
+        for step in (w, -1, 1):
+            interior &= chart_img[at + step] == chart
+        nb = np.empty((len(row), 4, 2), np.int64)  # up, down, left, right, clipped to the image
+        nb[:, 0, 0], nb[:, 1, 0] = np.maximum(row - 1, 0), np.minimum(row + 1, r - 1)
+        nb[:, 2:, 0] = row[:, None]
+        nb[:, :2, 1] = col[:, None]
+        nb[:, 2, 1], nb[:, 3, 1] = np.maximum(col - 1, 0), np.minimum(col + 1, r - 1)
         style_app = next(
             (p["appearance"] for p in parts.parts if p["group"] == "surface"), parts.parts[0]["appearance"]
         )
         style_part = np.array([p["appearance"] == style_app for p in parts.parts])
         patterned = np.array([p["pattern"] != "plain" for p in parts.parts])
-        return cls(parts, raster.texel, part, chart, interior, np.clip(nb, 0, r - 1), style_part, patterned)
+        return cls(parts, raster.texel, part, chart, interior, nb, style_part, patterned)
 
     def colours(self, texture: np.ndarray) -> np.ndarray:
         """(M, 3) float64 colours of the covered texels of an (R, R, 3) texture."""
-        return np.asarray(texture, np.float64)[self.texel[:, 0], self.texel[:, 1]]
+        return _read(texture, self.texel)
+
+
+def _flat(texture: np.ndarray, texel: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """An (H, W, C) image as (H W, C), the flat index (N,) int64 of (N, 2) int64 (row, col)
+    texels in it, and W; IndexError for a texel outside the image."""
+    img = np.asarray(texture)
+    h, w = img.shape[:2]
+    if len(texel) and (texel.min() < 0 or texel[:, 0].max() >= h or texel[:, 1].max() >= w):
+        raise IndexError(f"texels outside the {h} x {w} image")
+    return img.reshape(h * w, -1), texel[:, 0] * w + texel[:, 1], w
+
+
+def _read(texture: np.ndarray, texel: np.ndarray) -> np.ndarray:
+    """(N, C) float64 values of an (H, W, C) image at (N, 2) int64 (row, col) texels."""
+    flat, at, _ = _flat(texture, texel)
+    return np.take(flat, at, axis=0).astype(np.float64)
 
 
 def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
     """Texel-weighted mean over parts with >= 2 charts of the per-chart mean colour's distance to
     the part's mean colour; None when no part has two charts."""
     c = layout.colours(texture)
+    if not len(c):
+        return None
+    # per (part, chart) the texel count and the colours summed in texel order
+    n_charts = int(layout.chart.max()) + 1
+    key = layout.part * n_charts + layout.chart
+    size = (int(layout.part.max()) + 1) * n_charts
+    count = np.bincount(key, minlength=size).reshape(-1, n_charts)
+    sums = np.stack([np.bincount(key, weights=c[:, k], minlength=size) for k in range(3)], 1).reshape(-1, n_charts, 3)
     total, weight = 0.0, 0
-    for p in np.unique(layout.part):
-        sel = layout.part == p
-        charts, inv, n = np.unique(layout.chart[sel], return_inverse=True, return_counts=True)
+    for p in np.flatnonzero(count.sum(1)):
+        charts = np.flatnonzero(count[p])
         if len(charts) < 2:
             continue
-        means = np.zeros((len(charts), 3))
-        np.add.at(means, inv, c[sel])
+        n = count[p, charts]
+        means = sums[p, charts]
         means /= n[:, None]
         part_mean = (n[:, None] * means).sum(0) / n.sum()
         total += float((n * np.linalg.norm(means - part_mean, axis=1)).sum())
@@ -110,13 +149,12 @@ def part_colour_spread(layout: ToyLayout, texture: np.ndarray) -> float | None:
 
 def detail_energy(layout: ToyLayout, texture: np.ndarray) -> float:
     """Summed squared discrete Laplacian (RGB) over the interior texels of patterned parts."""
-    img = np.asarray(texture, np.float64)
-    sel = layout.interior & layout.patterned[layout.part]
-    t = layout.texel[sel]
-    # the 4-neighbour mean over the whole image (interior texels have all 4 neighbours inside it)
-    pad = np.pad(img, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    mean4 = 0.25 * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
-    lap = img[t[:, 0], t[:, 1]] - mean4[t[:, 0], t[:, 1]]
+    sel = np.flatnonzero(layout.interior & layout.patterned[layout.part])
+    flat, at, w = _flat(texture, layout.texel[sel])
+    # the texel and its 4 neighbours (all inside the image: interior), up, down, left, right
+    offsets = np.array([0, -w, w, -1, 1])[:, None]
+    c, up, down, left, right = np.take(flat, at + offsets, axis=0).astype(np.float64)  # (N, 3) each
+    lap = c - 0.25 * (up + down + left + right)
     return float((lap**2).sum())
 
 
@@ -140,7 +178,7 @@ def main_surface_mask(layout: ToyLayout) -> np.ndarray:
 
 def main_surface_family(layout: ToyLayout, texture: np.ndarray) -> str:
     """Colour family of the per-channel median colour of the main surface."""
-    return nearest_family(np.median(layout.colours(texture)[main_surface_mask(layout)], axis=0))
+    return nearest_family(np.median(_read(texture, layout.texel[main_surface_mask(layout)]), axis=0))
 
 
 @dataclass(frozen=True)

@@ -207,6 +207,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     e2x, e2y = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0]
     det = e1x * e2y - e1y * e2x
     counts = np.where(np.abs(det) > 1e-12, nx * ny, 0)
+    px0, py0 = np.ascontiguousarray(px[:, 0]), np.ascontiguousarray(py[:, 0])
 
     lin_all, face_all, bary_all, depth_all = [], [], [], []
     tri_ids = np.flatnonzero(counts)
@@ -218,20 +219,25 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         stop = max(stop, start + 1)
         tri = tri_ids[start:stop]
         c = counts[tri]
+
+        def each(per_triangle: np.ndarray) -> np.ndarray:  # a per-triangle value on each candidate
+            return np.repeat(per_triangle[tri], c)
+
         t = np.repeat(tri, c)
-        local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-        jj = j0[t] + local % nx[t]
-        ii = i0[t] + local // nx[t]
-        dx = jj + 0.5 - px[t, 0]
-        dy = ii + 0.5 - py[t, 0]
-        b1 = (dx * e2y[t] - dy * e2x[t]) / det[t]
-        b2 = (e1x[t] * dy - e1y[t] * dx) / det[t]
+        row, col = np.divmod(np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c), each(nx))
+        jj = each(j0) + col
+        ii = each(i0) + row
+        dx = jj + 0.5 - each(px0)
+        dy = ii + 0.5 - each(py0)
+        e2yt, e2xt, d = each(e2y), each(e2x), each(det)
+        b1 = (dx * e2yt - dy * e2xt) / d
+        b2 = (each(e1x) * dy - each(e1y) * dx) / d
         b0 = 1.0 - b1 - b2
         depth = np.minimum(np.minimum(b0, b1), b2)
-        ok = depth >= -1e-9
+        ok = np.flatnonzero(depth >= -1e-9)
         lin_all.append(ii[ok] * r + jj[ok])
         face_all.append(t[ok])
-        bary_all.append(np.stack([b0[ok], b1[ok], b2[ok]], axis=1))
+        bary_all.append((b0[ok], b1[ok], b2[ok]))
         depth_all.append(depth[ok])
         start = stop
     if not lin_all:
@@ -239,13 +245,22 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
         return Raster(r, np.zeros((0, 2), np.int64), empty, np.zeros((0, 3)))
     lin = np.concatenate(lin_all)
     face = np.concatenate(face_all)
-    bary = np.concatenate(bary_all)
     depth = np.concatenate(depth_all)
-    order = np.lexsort((face, -depth, lin))  # per texel: deepest, then lowest face
-    lin, face, bary = lin[order], face[order], bary[order]
-    first = np.ones(len(lin), bool)
-    first[1:] = lin[1:] != lin[:-1]
-    lin, face, bary = lin[first], face[first], bary[first]
+    # per texel the deepest candidate, then the lowest face (a triangle gives a texel once, so
+    # the winner is unique); most texels have one candidate, only the shared ones are sorted
+    n_cand = np.bincount(lin, minlength=r * r)
+    shared = np.flatnonzero(n_cand[lin] > 1)
+    keep = np.ones(len(lin), bool)
+    if len(shared):
+        order = shared[np.lexsort((face[shared], -depth[shared], lin[shared]))]
+        keep[order[1:][lin[order[1:]] == lin[order[:-1]]]] = False
+    pick = np.full(r * r, -1, np.int64)
+    kept = np.flatnonzero(keep)
+    pick[lin[kept]] = kept
+    lin = np.flatnonzero(pick >= 0)  # row-major
+    pick = pick[lin]
+    face = face[pick]
+    bary = np.stack([np.concatenate(b)[pick] for b in zip(*bary_all)], axis=1)
     bary = np.clip(bary, 0.0, None)
     bary /= bary.sum(axis=1, keepdims=True)
     texel = np.stack([lin // r, lin % r], axis=1)
