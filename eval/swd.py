@@ -56,7 +56,7 @@ from scipy.ndimage import convolve1d
 
 from eval.bootstrap import SignFlip, swap_patterns
 from pointuv.errors import PointUVError
-from pointuv.io import load_rgb
+from pointuv.io import read_image
 from pointuv.seeds import derive_seed, string_key
 
 # seed domain of the patch positions (apart from pointuv.seeds' tags 1-5 and
@@ -138,7 +138,7 @@ def _level_masks(covered: np.ndarray, levels: int) -> list[np.ndarray]:
 def _window_candidates(mask: np.ndarray) -> np.ndarray:
     """(h, w) bool -> (K,) flat indices (y * (w - 6) + x) of top-left corners whose 7 x 7 window
     holds a covered pixel, in raster order."""
-    s = np.pad(np.cumsum(np.cumsum(mask.astype(np.int64), 0), 1), ((1, 0), (1, 0)))
+    s = np.pad(np.cumsum(np.cumsum(mask, 0, dtype=np.int32), 1, dtype=np.int32), ((1, 0), (1, 0)))
     win = s[PATCH:, PATCH:] - s[:-PATCH, PATCH:] - s[PATCH:, :-PATCH] + s[:-PATCH, :-PATCH]
     return np.flatnonzero(win > 0)
 
@@ -186,7 +186,8 @@ def patch_descriptors(
     """Raw (unstandardised) 7 x 7 Laplacian-pyramid patch descriptors of one mesh's renders.
 
     Args:
-        renders: (V, 3, H, W) float in [0, 1], the mesh's protocol renders (`eval.renders.render_views`
+        renders: (V, 3, H, W) float in [0, 1] (computed in float32), the mesh's protocol renders
+            (`eval.renders.render_views`
             of one texture; several textures of a mesh: concatenate their views, since positions
             depend on (mesh id, view index) only, use distinct view indices per texture only
             when the cameras differ).
@@ -206,7 +207,7 @@ def patch_descriptors(
         SWDInputError: wrong shapes, non-finite values, sizes the pyramid cannot halve, a view
             that does not see the mesh.
     """
-    img = _as_numpy(renders, "renders").astype(np.float64)
+    img = _as_numpy(renders, "renders").astype(np.float32, copy=False)  # the pyramid runs in float32
     if img.ndim != 4 or img.shape[1] != 3:
         raise SWDInputError(f"mesh {shape_id!r}: renders must be (V, 3, H, W), got {img.shape}")
     if not np.isfinite(img).all():
@@ -228,17 +229,74 @@ def patch_descriptors(
         cov = _as_numpy(covered, "covered").astype(bool)
         if cov.shape != (v, h, w):
             raise SWDInputError(f"mesh {shape_id!r}: coverage mask must be {(v, h, w)}, got {cov.shape}")
-    pyramid = laplacian_pyramid(img, levels)
+    gauss = [img]
+    for _ in range(1, levels):
+        gauss.append(_down32(gauss[-1]))
     masks = _level_masks(cov, levels)
     out = []
-    for lev, (band, mask) in enumerate(zip(pyramid, masks)):
-        windows = np.lib.stride_tricks.sliding_window_view(band, (PATCH, PATCH), axis=(2, 3))  # (V, 3, h', w', 7, 7)
+    for lev, mask in enumerate(masks):
         descs = []
         for view in range(v):
             pos = patch_positions(shape_id, view, lev, mask[view], patches_per_level)
-            descs.append(windows[view][:, pos[:, 0], pos[:, 1]].transpose(1, 0, 2, 3).reshape(len(pos), -1))
-        out.append(np.concatenate(descs).astype(np.float32))
+            nxt = gauss[lev + 1][view] if lev + 1 < levels else None
+            descs.append(_band_windows(gauss[lev][view], nxt, pos).reshape(len(pos), -1))
+        out.append(np.concatenate(descs))
     return out
+
+
+def _down32(x: np.ndarray) -> np.ndarray:
+    """`pyr_down` in float32 by strided taps (the same filter and mirror border)."""
+    p = np.pad(x, [(0, 0)] * (x.ndim - 1) + [(2, 2)], mode="reflect")
+    r = (p[..., 0:-4:2] + p[..., 4::2]) * np.float32(1 / 16)
+    r += (p[..., 1:-3:2] + p[..., 3:-1:2]) * np.float32(4 / 16)
+    r += p[..., 2:-2:2] * np.float32(6 / 16)
+    p = np.pad(r, [(0, 0)] * (x.ndim - 2) + [(2, 2), (0, 0)], mode="reflect")
+    out = (p[..., 0:-4:2, :] + p[..., 4::2, :]) * np.float32(1 / 16)
+    out += (p[..., 1:-3:2, :] + p[..., 3:-1:2, :]) * np.float32(4 / 16)
+    out += p[..., 2:-2:2, :] * np.float32(6 / 16)
+    return out
+
+
+def _up_taps(idx: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Output indices of `_up_axis` (any shape) on an axis of n samples -> (..., 3) source indices
+    and float32 weights: even 2i from (i - 1, i, i + 1) x (1, 6, 1) / 8, odd 2i + 1 from (i, i + 1)
+    x (1, 1) / 2, with x[-1] = x[1] and x[n] = x[n - 1] (the zero-stuffed signal's mirror)."""
+    i = idx // 2
+    even = (idx % 2 == 0)[..., None]
+    prev = np.where(i > 0, i - 1, min(1, n - 1))
+    nxt = np.minimum(i + 1, n - 1)
+    src = np.where(even, np.stack([prev, i, nxt], -1), np.stack([i, nxt, i], -1))
+    w = np.where(even, np.float32([0.125, 0.75, 0.125]), np.float32([0.5, 0.5, 0.0]))
+    return src, w.astype(np.float32)
+
+
+def _up_matrix(idx: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_up_axis` restricted to windows: (m, 7) output indices of each window on an axis of n
+    samples -> (m,) first source index b and (m, 7, 6) float32 weights W, so that the upsampled
+    values at the window are W @ x[b : b + 6] (a window of 7 outputs reads at most 6 inputs)."""
+    src, w = _up_taps(idx, n)
+    base = np.clip(idx[:, 0] // 2 - 1, 0, max(n - 6, 0))
+    mat = np.zeros((len(idx), PATCH, 6), np.float32)
+    rows = np.broadcast_to(np.arange(PATCH)[None, :, None], src.shape)
+    win = np.broadcast_to(np.arange(len(idx))[:, None, None], src.shape)
+    np.add.at(mat, (win, rows, src - base[:, None, None]), w)
+    return base, mat
+
+
+def _band_windows(g: np.ndarray, g_next: np.ndarray | None, pos: np.ndarray) -> np.ndarray:
+    """The Laplacian band g - pyr_up(g_next) (g_next None: the low-pass residual g) on the 7 x 7
+    windows at `pos` only: (3, h, w) and (3, h/2, w/2) float32, (n, 2) corners -> (n, 3, 7, 7)."""
+    k = np.arange(PATCH)
+    ys, xs = pos[:, :1] + k, pos[:, 1:] + k  # (n, 7)
+    win = g[:, ys[:, :, None], xs[:, None, :]].transpose(1, 0, 2, 3)  # (n, 3, 7, 7)
+    if g_next is None:
+        return win
+    by, wy = _up_matrix(ys, g_next.shape[-2])
+    bx, wx = _up_matrix(xs, g_next.shape[-1])
+    j = np.arange(6)
+    block = g_next[:, (by[:, None] + j)[:, :, None], (bx[:, None] + j)[:, None, :]]  # (3, n, 6, 6)
+    up = np.einsum("nra,cnab,nsb->ncrs", wy, block, wx, optimize=True)
+    return win - up
 
 
 def png_descriptors(
@@ -256,10 +314,10 @@ def png_descriptors(
         pointuv.io.ImageReadError: a file is missing or unreadable (names it).
         SWDInputError: see `patch_descriptors`; views of different sizes.
     """
-    imgs = [load_rgb(p)[0] for p in paths]
+    imgs = [read_image(p, dtype=np.float32)[0] for p in paths]  # 8-bit levels k / 255, alpha on white
     if len({im.shape for im in imgs}) != 1:
         raise SWDInputError(f"mesh {shape_id!r}: renders of different sizes ({', '.join(map(str, paths))})")
-    x = np.stack(imgs).transpose(0, 3, 1, 2).astype(np.float64) / 255.0
+    x = np.stack(imgs).transpose(0, 3, 1, 2)
     return patch_descriptors(x, shape_id, levels=levels, patches_per_level=patches_per_level, background=background)
 
 
