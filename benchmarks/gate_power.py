@@ -245,6 +245,12 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--draws", type=int, default=4, help="camera draws per mesh the generator chooses from")
     ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument(
+        "--cases",
+        default="",
+        help="measure only the cases whose name contains one of these comma-separated words "
+        "(e.g. 'reseeded' for the reseeded ones; default: all)",
+    )
     ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap)
     ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
     ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
@@ -300,6 +306,8 @@ def main() -> None:
     )
 
     ids = [sh.shape_id for sh in test]
+    wanted = [w.strip() for w in args.cases.split(",") if w.strip()]
+    cases = [c for c in CASES if not wanted or any(w in c for w in wanted)]
     flagged = {c: [] for c in CASES}
     flip_flagged = {c: [] for c in CASES}
     flip_by_metric = {(c, m): [] for c in CASES for m in GATE_METRICS}
@@ -318,6 +326,8 @@ def main() -> None:
             cands[f"{d} (same seeds)"] = (pick(pools[d], 2 * t, args.draws, ids), d, 2 * t)
             cands[f"{d} (reseeded)"] = (pick(pools[d], 2 * t + 1, args.draws, ids), d, 2 * t + 1)
         for case, (cand, d, seed) in cands.items():
+            if case not in cases:
+                continue
             if not args.no_bootstrap_rule:
                 rows = gate(real, base, cand, test_ids, tol)
                 flagged[case].append(any(r.worse for r in rows))
@@ -348,7 +358,7 @@ def main() -> None:
             f"trial {t}: flagged "
             + ", ".join(
                 f"{c} [{' '.join(m for m in GATE_METRICS if flip_by_metric[(c, m)][-1])}]"
-                for c in CASES
+                for c in cases
                 if flip_flagged[c][-1]
             ),
             file=sys.stderr,
@@ -371,7 +381,7 @@ def main() -> None:
     if not args.no_bootstrap_rule:
         print("rule bootstrap (FID / KID rows only):")
         print(f"{'case':<34} {'flagged WORSE':>14} {'by FID':>8} {'by KID':>8} {'mean dFID (all)':>16}")
-        for case in CASES:
+        for case in cases:
             n = len(flagged[case])
             print(
                 f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
@@ -379,7 +389,7 @@ def main() -> None:
             )
     print("rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics):")
     print(f"{'case':<34} {'flagged WORSE':>14} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
-    for case in CASES:
+    for case in cases:
         n = len(flip_flagged[case])
         print(
             f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
@@ -401,7 +411,7 @@ def main() -> None:
             for d in DAMAGES
         )
     )
-    print("mean binned-SWD candidate - baseline: " + "; ".join(f"{c} {np.mean(delta_swd[c]):+.5f}" for c in CASES))
+    print("mean binned-SWD candidate - baseline: " + "; ".join(f"{c} {np.mean(delta_swd[c]):+.5f}" for c in cases))
     print(f"time: features {t_features:.1f} s (cached on rerun), {args.trials} trials {t_trials:.1f} s")
 
 

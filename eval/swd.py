@@ -494,8 +494,11 @@ def _binned_edges(real_sorted: np.ndarray, others: Sequence[np.ndarray], bins: i
 def _trapezoid_w1(f_real: np.ndarray, f_fake: np.ndarray, widths: np.ndarray) -> np.ndarray:
     """(..., P, E) CDFs at the edges, (P, E - 1) edge gaps -> (...,) mean over P of the trapezoid
     integral of |F_real - F_fake|."""
-    d = np.abs(f_fake - f_real)
-    return (0.5 * (d[..., 1:] + d[..., :-1]) * widths).sum(axis=-1).mean(axis=-1)
+    # sum_b (d_b + d_b+1) / 2 * w_b = sum_e d_e * (w_e-1 + w_e) / 2: one weighted sum per row
+    v = 0.5 * (np.pad(widths, ((0, 0), (1, 0))) + np.pad(widths, ((0, 0), (0, 1))))
+    d = f_fake - f_real
+    np.abs(d, out=d)
+    return np.einsum("...pe,pe->...", d, v) / v.shape[0]
 
 
 def binned_swd(
