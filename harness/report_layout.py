@@ -5,7 +5,9 @@ A table's wide frame (`harness.report.Table.wide`) holds every column the report
 `split_columns` keeps the paper's columns (method, FID / KID x 10^2 per category, the paper's
 own numbers, LPIPS, sampling time) in the compact table and moves the rest (N, paired
 differences, p-values, flags, any diagnostic column) to a details table keyed by the same first
-column, so a column added to a table lands in the details without touching this module.
+column, so a column added to a table lands in the details without touching this module. A
+table without the paper's columns (Table 1b, the diagnostics) keeps its values in the compact
+table and moves their paired tests ("... vs Point-UV") to the details.
 
 `mark_best` adds a "best" column: the method with the lowest FID (Tables 1-2; highest LPIPS in
 Table 3) on the table's main category, among the methods (reference rows are never ranked), and
@@ -41,6 +43,8 @@ def split_columns(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame | None]:
         return df, None
     key = df.columns[0]
     compact = [c for c in df.columns if PAPER_COLUMN.match(str(c))]
+    if not [c for c in compact if c != key]:  # no paper column (Table 1b): its values stay, their tests go
+        compact = [c for c in df.columns if " vs " not in str(c)]
     rest = [c for c in df.columns if c not in compact]
     if key not in compact:
         compact.insert(0, key)

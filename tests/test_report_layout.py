@@ -73,6 +73,12 @@ def test_paper_columns_first_and_the_rest_in_details():
         "new diagnostic",
     ]
     assert lay.split_columns(df[["method", "chair FID"]])[1] is None
+    # a table without the paper's columns (Table 1b) keeps its values, its tests go to the details
+    diag = pd.DataFrame(
+        {"method": ["a"], "SWD": ["0.1"], "SWD vs Point-UV: Δ, p": ["+0.1, p 0.5"], "style TV": ["0.2"]}
+    )
+    c, d = lay.split_columns(diag)
+    assert list(c.columns) == ["method", "SWD", "style TV"] and list(d.columns) == ["method", "SWD vs Point-UV: Δ, p"]
 
 
 def test_best_and_ties_come_from_the_paired_test():
