@@ -246,6 +246,13 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=4, help="camera draws per mesh the generator chooses from")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument(
+        "--first-trial",
+        type=int,
+        default=0,
+        help="index of the first trial (trial t uses seeds 2t and 2t + 1): a run of trials 0-8 and one of "
+        "9-19 together are trials 0-19",
+    )
+    ap.add_argument(
         "--cases",
         default="",
         help="measure only the cases whose name contains one of these comma-separated words "
@@ -315,7 +322,7 @@ def main() -> None:
     delta_fid = {c: [] for c in CASES}
     delta_swd = {c: [] for c in CASES}
     t1 = time.perf_counter()
-    for t in range(args.trials):
+    for t in range(args.first_trial, args.first_trial + args.trials):
         base = pick(pools["none"], 2 * t, args.draws, ids)
         base_desc = pick_descriptors(desc_pools["none"], 2 * t, args.draws, ids)
         cands = {
