@@ -35,6 +35,10 @@ Choices, and why:
     (`wasserstein_1d`); for n = m it is mean |sorted(a) - sorted(b)|, ProGAN's formula.
   * Numbers are unscaled; ProGAN prints SWD x 10^3.
 
+One concept, the SWD of patch sets; it is over 500 lines because the pyramid, the patch draw, the
+exact distance and the binned permutation test each need their own exactness rules, stated here
+beside the code (the run side, reading a bench run's renders, is `harness.swd_sets`).
+
 Descriptors are kept per mesh (`Mapping[mesh id, list of (n, 147) arrays per level]`) so the
 permutation test can swap whole meshes between two generated sets. The test (`sign_flip_swd`)
 needs the distance for hundreds of swap patterns; it uses the SWD computed on binned CDFs
@@ -411,6 +415,7 @@ class SlicedProjector:
             self.std.append(np.where(sd > 0, sd, 1.0))  # a constant channel: centred, not scaled
         self.dim = x.shape[1] * x.shape[2]
         self.directions = random_directions(self.dim, int(projections), int(seed))
+        self._rows32 = np.ascontiguousarray(self.directions.T, np.float32)  # (P, dim): what `project` multiplies by
         self.projections, self.seed = int(projections), int(seed)
 
     def project(self, descs: Descriptors) -> dict[str, list[np.ndarray]]:
@@ -427,7 +432,7 @@ class SlicedProjector:
             x = np.concatenate([np.asarray(descs[k][lev], np.float32) for k in ids]).reshape(sum(sizes), 3, -1)
             mu, sd = self.mean[lev].astype(np.float32), self.std[lev].astype(np.float32)
             x = ((x - mu[None, :, None]) / sd[None, :, None]).reshape(len(x), -1)
-            p = self.directions.T.astype(np.float32) @ x.T  # (P, N), rows contiguous
+            p = self._rows32 @ x.T  # (P, N), rows contiguous
             for k, lo, hi in zip(ids, np.cumsum([0] + sizes[:-1]), np.cumsum(sizes)):
                 block = p[:, lo:hi].copy()
                 block.sort(axis=1)
