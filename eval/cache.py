@@ -132,7 +132,7 @@ class EvalCache:
 
 CACHE_SUBFOLDERS = ("features", "real", "gbuffer")
 # what this module and `pointuv.render.gbuffer` write: <hex key>.npy / .npz, and the temporary
-# files `pointuv.io.atomic_path` leaves when a run is killed (.<hex key>.<random>.tmp.npy / .npz)
+# files `pointuv.io.atomic_path` leaves when a run is killed (.<hex key>.<host>-<pid>.<random>.tmp.npy)
 _ENTRY = re.compile(r"^(?:[0-9a-f]{16,40}|\.[0-9a-f]{16,40}\.[^/]*\.tmp)\.(?:npy|npz)$")
 
 

@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import re
+import socket
 import tempfile
 import warnings
 import zipfile
@@ -39,12 +40,16 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     naming `path`, not the temporary file. Once the rename succeeded, the temporary files of
     earlier writes of the same `path` that a killed process left behind (`stale_temporaries`)
     are removed: the folder then holds what a run that was never interrupted would hold.
+
+    Several processes may write the same `path` at once (the ranks of a `torchrun` job): the
+    temporary name carries the writer's host and process id, and only the temporaries of
+    processes of this host that no longer exist are removed, never another writer's.
     """
     path = Path(path)
     tmp_path = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{_writer()}.", suffix=f".tmp{path.suffix}", dir=path.parent)
         os.close(fd)
         tmp_path = Path(tmp)
         yield tmp_path
@@ -61,13 +66,49 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def stale_temporaries(path: str | Path) -> list[Path]:
-    """Temporary files `atomic_path` made for `path` that are still there: exactly the names
-    `tempfile.mkstemp` gives (".<stem>.<8 random characters>.tmp<suffix>") beside `path`."""
+    """Temporary files `atomic_path` made for `path` that a process killed mid-write left.
+
+    Their names are exactly those `atomic_path` gives (".<stem>.<host>-<pid>.<8 random
+    characters>.tmp<suffix>"); a file is stale when its host is this one and no process of that
+    id exists. A temporary of a live process (a concurrent write of the same file) or of another
+    host (a shared filesystem) is never listed.
+    """
     path = Path(path)
-    name = re.compile(rf"\.{re.escape(path.stem)}\.[a-z0-9_]{{8}}\.tmp{re.escape(path.suffix)}")
+    name = re.compile(
+        rf"\.{re.escape(path.stem)}\.([0-9a-f]{{8}})-([0-9]+)\.[a-z0-9_]{{8}}\.tmp{re.escape(path.suffix)}"
+    )
     if not path.parent.is_dir():
         return []
-    return sorted(p for p in path.parent.iterdir() if name.fullmatch(p.name) and p.is_file())
+    host = _host()
+    stale = []
+    for p in path.parent.iterdir():
+        m = name.fullmatch(p.name)
+        if m and m.group(1) == host and not _alive(int(m.group(2))) and p.is_file():
+            stale.append(p)
+    return sorted(stale)
+
+
+def _host() -> str:
+    """8 hex digits naming this host in temporary file names."""
+    return hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def _writer() -> str:
+    """The "<host>-<pid>" part of a temporary file name: who writes it."""
+    return f"{_host()}-{os.getpid()}"
+
+
+def _alive(pid: int) -> bool:
+    """True if a process `pid` exists on this host (this process included)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # exists but is another user's, or cannot be asked: not ours to judge
+    return True
 
 
 def _about(filename: Any, path: Path) -> bool:

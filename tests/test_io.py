@@ -75,21 +75,35 @@ def test_file_records_catch_truncation_and_changes(tmp_path):
     assert not file_matches(tmp_path / "gone.pt", rec)
 
 
+def _dead_pid() -> int:
+    """The id of a process that has exited (and been reaped)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
 def test_a_write_removes_the_temporaries_a_killed_write_of_the_same_file_left(tmp_path):
     """A process killed between creating its temporary file and the rename leaves
-    ".0.<random>.tmp.png"; the next successful write of 0.png removes it, and nothing else."""
+    ".0.<host>-<pid>.<random>.tmp.png"; the next successful write of 0.png removes it, and
+    nothing else: not another file's, not a live writer's, not another host's."""
     import tempfile
 
-    from pointuv.io import atomic_write_bytes, stale_temporaries
+    from pointuv.io import _host, atomic_write_bytes, stale_temporaries
 
-    fd, left = tempfile.mkstemp(prefix=".0.", suffix=".tmp.png", dir=tmp_path)  # what a killed write leaves
+    host = _host()
+    fd, left = tempfile.mkstemp(prefix=f".0.{host}-{_dead_pid()}.", suffix=".tmp.png", dir=tmp_path)
     os.close(fd)
     others = [
         tmp_path / ".0.not-ours.tmp.png",
-        tmp_path / ".1.abcd1234.tmp.png",
-        tmp_path / ".0.abcd1234.tmp.npz",
+        tmp_path / f".1.{host}-{_dead_pid()}.abcd1234.tmp.png",
+        tmp_path / f".0.{host}-{_dead_pid()}.abcd1234.tmp.npz",
         tmp_path / "0.png.bak",
-        tmp_path / ".00.abcd1234.tmp.png",
+        tmp_path / f".00.{host}-{_dead_pid()}.abcd1234.tmp.png",
+        tmp_path / f".0.{host}-{os.getppid()}.abcd1234.tmp.png",  # a live process writing 0.png
+        tmp_path / f".0.{'0' * 8 if host != '0' * 8 else '1' * 8}-{_dead_pid()}.abcd1234.tmp.png",  # another host
     ]
     for p in others:
         p.write_bytes(b"not ours to delete")
@@ -98,3 +112,27 @@ def test_a_write_removes_the_temporaries_a_killed_write_of_the_same_file_left(tm
     assert (tmp_path / "0.png").read_bytes() == b"png" and not Path(left).exists()
     assert all(p.read_bytes() == b"not ours to delete" for p in others)
     assert stale_temporaries(tmp_path / "0.png") == []
+
+
+def _write_many(path: str, tag: bytes, n: int) -> None:
+    from pointuv.io import atomic_write_bytes
+
+    for _ in range(n):
+        atomic_write_bytes(path, tag * 1000)
+
+
+def test_processes_writing_the_same_file_at_once_do_not_break_each_other(tmp_path):
+    """Two processes (the ranks of a torchrun job) rewriting one file: no write fails on a
+    temporary file the other removed, the file always holds one whole write, nothing is left."""
+    import multiprocessing
+
+    target = tmp_path / "index.json"
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_write_many, args=(str(target), tag, 300)) for tag in (b"a", b"b")]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join(120)
+    assert [proc.exitcode for proc in procs] == [0, 0]
+    assert target.read_bytes() in (b"a" * 1000, b"b" * 1000)
+    assert [p.name for p in tmp_path.iterdir()] == ["index.json"]

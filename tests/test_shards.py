@@ -244,9 +244,13 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
         stderr=subprocess.PIPE,
         start_new_session=True,
     )
-    first = run / "samples"
+
+    def finished() -> list[Path]:
+        """Textures written and renamed; a ".<k>.<host>-<pid>.<random>.tmp.png" is a write in progress."""
+        return [p for p in (run / "samples").rglob("*.png") if ".tmp." not in p.name]
+
     deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None and not any(first.rglob("*.png")):
+    while time.time() < deadline and proc.poll() is None and not finished():
         time.sleep(0.01)
     ranks = _ranks(proc.pid) if proc.poll() is None else {}
     assert 1 in ranks, "the run finished or failed before a rank could be killed"
@@ -258,8 +262,7 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0
     assert not (run / "metrics.json").exists()
-    # finished textures; a ".<k>.<random>.tmp.png" is a write the kill interrupted
-    kept = {p: p.stat().st_mtime_ns for p in (run / "samples").rglob("*.png") if ".tmp." not in p.name}
+    kept = {p: p.stat().st_mtime_ns for p in finished()}
     assert kept
 
     done = subprocess.run(_torchrun(run, 3), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
