@@ -29,8 +29,9 @@ category and "all" (`eval.bootstrap.sign_flip_fid_kid`: swap A / B per mesh, exa
 exchangeability: p(Delta - margin) < 1 - level) and one row per diagnostic (seam jump, part
 colour, detail energy, style match, `harness.regress.diagnostic_tests`; precision, recall,
 density, coverage, `harness.regress.set_metric_tests`; the SWD of the renders' patches,
-`harness.swd_sets.swd_gate_test` on the 8-bit renders of the same camera draws; Bonferroni over
-these rows).
+`harness.swd_sets.swd_gate_test` on the 8-bit renders of the same camera draws). Every row is
+decided on its family-wise p (`harness.regress.compare`: min-P over all of them on one set of
+swap patterns, `eval.bootstrap.family_p_values`), exactly as `pointuv regress` decides.
 The bootstrap rule (`--rule bootstrap`: the paired bootstrap's lower bound of the FID / KID
 Delta > margin) is measured beside it on FID / KID.
 
@@ -63,21 +64,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
-from eval.bootstrap import sign_flip_fid_kid  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
 from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.renders import fake_texture, real_texture, render_views  # noqa: E402
 from eval.resize import quantize  # noqa: E402
-from eval.schema import Diagnostic, Estimate, MethodResult, SetMetric  # noqa: E402
+from eval.schema import Diagnostic, Estimate, FidKid, MethodResult, SetMetric  # noqa: E402
 from eval.swd import patch_descriptors  # noqa: E402
 from eval.toy_diagnostics import main_surface_mask  # noqa: E402
 from harness.bench import set_metrics  # noqa: E402
-from harness.compare import (
-    paired_deltas,  # noqa: E402
-    subset,  # noqa: E402
+from harness.compare import paired_deltas  # noqa: E402
+from harness.regress import (  # noqa: E402
+    GATED_DIAGNOSTICS,
+    GateRow,
+    Tolerance,
+    compare,
+    diagnostic_tests,
+    set_metric_tests,
+    sign_flip_tests,
 )
-from harness.regress import GATED_DIAGNOSTICS, GateRow, Tolerance, compare, diagnostic_tests, set_metric_tests  # noqa: E402
 from harness.swd_sets import swd_gate_test  # noqa: E402
 from pointuv.config import BenchConfig, load_config  # noqa: E402
 from pointuv.data.toy_parts import load_toy_parts  # noqa: E402
@@ -214,23 +219,16 @@ def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: To
     return rows
 
 
-def gate_sign_flip(
-    real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: Tolerance
-) -> dict[tuple[str, str], bool]:
-    """(category, metric) -> worse under the sign-flip rule: p-value of "candidate - baseline
-    exceeds the margin" below 1 - level."""
-    cats = dict(test_ids)
-    if len(cats) > 1:
-        cats["all"] = [i for v in test_ids.values() for i in v]
-    out = {}
-    for cat, ids in cats.items():
-        r, a, b = subset(real, ids), subset(cand, ids), subset(base, ids)
-        tests = sign_flip_fid_kid(
-            r.features, r.groups, a.features, a.groups, b.features, b.groups, tol.n_boot, tol.seed
-        )
-        for metric, test in zip(("fid", "kid"), tests):
-            out[(cat, metric)] = test.p_worse(tol.margin(metric)) < 1.0 - tol.level
-    return out
+def fid_kid_categories(tests: dict, test_ids: dict) -> tuple[dict, dict]:
+    """(baseline, candidate) `MethodResult.categories` of the FID / KID rows, relative to the
+    baseline (baseline 0, candidate Delta), as `gate` does for the bootstrap rule."""
+    cats = {**test_ids, **({"all": [i for v in test_ids.values() for i in v]} if len(test_ids) > 1 else {})}
+    zero = {c: FidKid(Estimate(0.0), Estimate(0.0), len(v), 0, 0) for c, v in cats.items()}
+    delta = {
+        c: FidKid(Estimate(tests[(c, "fid")].test.value), Estimate(tests[(c, "kid")].test.value), len(v), 0, 0)
+        for c, v in cats.items()
+    }
+    return zero, delta
 
 
 def main() -> None:
@@ -318,6 +316,7 @@ def main() -> None:
     flagged = {c: [] for c in CASES}
     flip_flagged = {c: [] for c in CASES}
     flip_by_metric = {(c, m): [] for c in CASES for m in GATE_METRICS}
+    own_flagged = {c: [] for c in CASES}  # any row's own p below 1 - level (no family-wise adjustment)
     by_metric = {(c, m): [] for c in CASES for m in ("fid", "kid")}
     delta_fid = {c: [] for c in CASES}
     delta_swd = {c: [] for c in CASES}
@@ -341,24 +340,26 @@ def main() -> None:
                 for m in ("fid", "kid"):
                     by_metric[(case, m)].append(any(r.worse for r in rows if r.metric == m))
                 delta_fid[case].append(next(r.delta.value for r in rows if r.category == "all" and r.metric == "fid"))
-            flips = gate_sign_flip(real, base, cand, test_ids, tol)
+            patterns = tol.patterns(ids)  # the gate's one set of swap patterns for every row
+            fk_tests = sign_flip_tests(real, cand, base, test_ids, tol, patterns=patterns)
             b_res, c_res = copy.copy(diags["none"]), copy.copy(diags[d])
+            b_res.categories, c_res.categories = fid_kid_categories(fk_tests, test_ids)
             b_res.set_metrics, c_res.set_metrics = set_metrics(real, base, ids), set_metrics(real, cand, ids)
             # the SWD row carries values relative to the baseline (baseline 0, candidate Delta), as `gate`
             cand_desc = pick_descriptors(desc_pools[d], seed, args.draws, ids)
-            d_swd, p_swd = swd_gate_test(real_desc, cand_desc, base_desc, tol.margin("swd"), tol.n_boot, tol.seed)
+            d_swd, t_swd = swd_gate_test(real_desc, cand_desc, base_desc, tol.margin("swd"), patterns)
             b_res.set_metrics["swd"] = SetMetric(0.0, "lower", len(ids), 0, 0)
             c_res.set_metrics["swd"] = SetMetric(d_swd, "lower", len(ids), 0, 0)
             delta_swd[case].append(d_swd)
             tests = {
-                **diagnostic_tests(b_res, c_res, tol),
-                **set_metric_tests(real, cand, base, ids, tol),
-                "swd": (None, p_swd),
+                **diagnostic_tests(b_res, c_res, tol, patterns=patterns),
+                **set_metric_tests(real, cand, base, ids, tol, patterns),
+                "swd": (None, t_swd),
             }
-            diag_rows = compare(b_res, c_res, tol, GATED_DIAGNOSTICS, diagnostics=tests)
-            for r in diag_rows:
-                flips[("-", r.metric)] = r.worse
+            gate_rows = compare(b_res, c_res, tol, GATE_METRICS, tests=fk_tests, diagnostics=tests)
+            flips = {(r.category, r.metric): r.worse for r in gate_rows}
             flip_flagged[case].append(any(flips.values()))
+            own_flagged[case].append(any(r.p_raw is not None and r.p_raw < 1.0 - tol.level for r in gate_rows))
             for m in GATE_METRICS:
                 flip_by_metric[(case, m)].append(any(w for (_, mm), w in flips.items() if mm == m))
         print(
@@ -394,12 +395,15 @@ def main() -> None:
                 f"{case:<34} {sum(flagged[case]):>6} / {n:<5} {np.mean(by_metric[(case, 'fid')]):>8.2f} "
                 f"{np.mean(by_metric[(case, 'kid')]):>8.2f} {np.mean(delta_fid[case]):>+16.2f}"
             )
-    print("rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics):")
-    print(f"{'case':<34} {'flagged WORSE':>14} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
+    print(
+        "rule sign-flip (the gate: FID / KID per category and 'all', and the diagnostics; family-wise p; "
+        "'own p' = flagged if any row's own p were below the level, without the adjustment):"
+    )
+    print(f"{'case':<34} {'flagged WORSE':>14} {'own p':>9} " + " ".join(f"{m[:11]:>11}" for m in GATE_METRICS))
     for case in cases:
         n = len(flip_flagged[case])
         print(
-            f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} "
+            f"{case:<34} {sum(flip_flagged[case]):>6} / {n:<5} {sum(own_flagged[case]):>4} / {n:<3}"
             + " ".join(f"{sum(flip_by_metric[(case, m)]):>11}" for m in GATE_METRICS)
         )
     print(

@@ -365,6 +365,120 @@ def swap_patterns(m: int, n_perm: int, seed: int) -> tuple[np.ndarray, bool]:
     return np.random.default_rng(seed).integers(0, 2, (n_perm, m)), False
 
 
+@dataclass(frozen=True)
+class SharedPatterns:
+    """One set of swap patterns over a fixed set of meshes, for several tests at once.
+
+    Tests over the same meshes that use the same patterns have their null statistics
+    aligned pattern by pattern, which `family_p_values` needs. A test over a subset of the
+    meshes uses the subset's columns (`over`): with random patterns each mesh is still
+    swapped with probability 1/2 on its own; with all 2^M patterns every pattern of the
+    subset occurs equally often, so its test stays exact.
+
+    Attributes:
+        ids: (M,) sorted mesh ids.
+        flips: (P, M) int64 0/1 swap patterns (`swap_patterns`), columns in `ids` order.
+        exact: whether `flips` holds all 2^M patterns.
+    """
+
+    ids: tuple[str, ...]
+    flips: np.ndarray
+    exact: bool
+
+    @classmethod
+    def draw(cls, ids, n_perm: int, seed: int) -> "SharedPatterns":
+        """`swap_patterns` over the sorted unique `ids`."""
+        ids = tuple(sorted({str(i) for i in ids}))
+        flips, exact = swap_patterns(len(ids), n_perm, seed)
+        return cls(ids, flips, exact)
+
+    def over(self, ids) -> tuple[np.ndarray, bool]:
+        """(P, m) patterns of the sorted meshes `ids` (each one of `self.ids`), and `exact`.
+
+        Raises:
+            ValueError: a mesh the patterns do not cover.
+        """
+        want = sorted(str(i) for i in ids)
+        col = {k: j for j, k in enumerate(self.ids)}
+        missing = [k for k in want if k not in col]
+        if missing:
+            raise ValueError(f"the shared swap patterns do not cover mesh(es) {', '.join(missing[:3])}")
+        return self.flips[:, [col[k] for k in want]], self.exact
+
+
+def _patterns(m: int, n_perm: int, seed: int, ids, shared: SharedPatterns | None) -> tuple[np.ndarray, bool]:
+    """The swap patterns of one test over the sorted meshes `ids`: its own, or `shared`'s."""
+    return swap_patterns(m, n_perm, seed) if shared is None else shared.over(ids)
+
+
+@dataclass(frozen=True)
+class MarginTest:
+    """A one-sided sign-flip test of "A - B exceeds `margin`" on shared patterns.
+
+    Attributes:
+        test: the sign-flip test of A - B; its `null` is on `patterns`' rows, in order.
+        margin: the practical margin (the statistic's units; 0 when folded into the values).
+        patterns: the swap patterns the null was computed on.
+    """
+
+    test: SignFlip
+    margin: float
+    patterns: SharedPatterns
+
+    @property
+    def p(self) -> float:
+        """The test's own p-value, `test.p_worse(margin)`."""
+        return self.test.p_worse(self.margin)
+
+
+def family_p_values(tests: dict, level_tol: float = 1e-12) -> dict:
+    """Family-wise p-values of several one-sided sign-flip tests on shared patterns.
+
+    The single-step min-P adjustment (Westfall & Young 1993): for each pattern b, the smallest
+    p-value any test would give if its statistic were its own null value at b; a test's
+    adjusted p is the share of patterns whose smallest p is at most the test's own p (random
+    patterns: (1 + count) / (1 + P)). Under the hypothesis that A and B are exchangeable on
+    every mesh, the chance that any adjusted p falls below alpha is at most alpha, however the
+    tests depend on each other; correlated tests (FID and KID, seam jump and part colour) cost
+    far less than Bonferroni's 1 / k. A test with a margin (`p_worse(margin)`) is compared
+    with the margin-free null, so it stays conservative.
+
+    Args:
+        tests: key -> `MarginTest`, all on the same `SharedPatterns` (same meshes, patterns
+            and order).
+
+    Returns:
+        key -> adjusted p-value (>= the test's own p).
+
+    Raises:
+        ValueError: tests on different swap patterns.
+    """
+    if not tests:
+        return {}
+    first = next(iter(tests.values())).patterns
+    for t in tests.values():
+        same = t.patterns is first or (
+            t.patterns.ids == first.ids
+            and t.patterns.exact == first.exact
+            and np.array_equal(t.patterns.flips, first.flips)
+        )
+        if not same or len(t.test.null) != len(first.flips) or t.test.exact != first.exact:
+            raise ValueError("family-wise p-values need tests on the same swap patterns")
+    n, exact = len(first.flips), first.exact
+    min_q = np.ones(n)
+    for t in tests.values():
+        null = np.asarray(t.test.null, np.float64)
+        tol = 1e-12 * np.maximum(1.0, np.abs(null))
+        hits = n - np.searchsorted(np.sort(null), null - tol, side="left")  # patterns with null >= null[b]
+        min_q = np.minimum(min_q, hits / n if exact else (1 + hits) / (1 + n))
+    out = {}
+    for key, t in tests.items():
+        p = t.p
+        hits = int(np.count_nonzero(min_q <= p + level_tol))
+        out[key] = max(p, hits / n if exact else (1 + hits) / (1 + n))
+    return out
+
+
 def _check_same_meshes(values_a: dict, values_b: dict) -> None:
     if set(values_a) != set(values_b):
         diff = sorted(set(values_a) ^ set(values_b))
@@ -382,6 +496,7 @@ def sign_flip_fid_kid(
     seed: int = 0,
     kid_degree: int = 3,
     kid_coef0: float = 1.0,
+    patterns: SharedPatterns | None = None,
 ) -> tuple[SignFlip, SignFlip]:
     """Sign-flip permutation tests of FID(real, A) - FID(real, B) and of the KID difference.
 
@@ -390,7 +505,8 @@ def sign_flip_fid_kid(
     else `n_perm` patterns are drawn from `default_rng(seed)`. No mesh is ever repeated, so the
     bias of FID on resamples with repeated rows (the bootstrap's) does not enter.
 
-    Args: as `paired_delta_fid_kid` (n_perm instead of n_boot).
+    Args: as `paired_delta_fid_kid` (n_perm instead of n_boot); `patterns`: shared patterns
+        (`SharedPatterns`) used instead of drawing this test's own (n_perm and seed then unused).
 
     Raises:
         ValueError: fewer than 2 meshes, n_perm < 1, or sets that do not hold the same meshes.
@@ -410,9 +526,11 @@ def sign_flip_fid_kid(
         return fid, kid
 
     m = len(ids)
-    patterns, exact = swap_patterns(m, n_perm, seed)
+    flips, exact = _patterns(m, n_perm, seed, ids, patterns)
     value = delta(np.zeros(m, np.int64))
-    null = np.array([delta(p) for p in patterns])
+    # each distinct pattern once (a category's columns of shared patterns repeat each of its own)
+    uniq, inv = np.unique(flips, axis=0, return_inverse=True)
+    null = np.array([delta(p) for p in uniq])[inv.reshape(-1)]
     return SignFlip(value[0], null[:, 0], exact), SignFlip(value[1], null[:, 1], exact)
 
 
@@ -441,13 +559,17 @@ def paired_delta_mean(
 
 
 def sign_flip_mean(
-    values_a: dict[str, float], values_b: dict[str, float], n_perm: int = 1000, seed: int = 0
+    values_a: dict[str, float],
+    values_b: dict[str, float],
+    n_perm: int = 1000,
+    seed: int = 0,
+    patterns: SharedPatterns | None = None,
 ) -> SignFlip:
     """Sign-flip permutation test of mean_A - mean_B of a per-mesh score (e.g. LPIPS diversity).
 
     Swapping A and B on a mesh negates its difference d_i, so each pattern gives
     mean(s_i * d_i) with s_i = +-1: all 2^M patterns when 2^M <= n_perm (exact), else `n_perm`
-    patterns from `default_rng(seed)`, as `sign_flip_fid_kid`.
+    patterns from `default_rng(seed)`, as `sign_flip_fid_kid` (or `patterns`' columns of these meshes).
 
     Raises:
         ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_perm < 1.
@@ -460,8 +582,8 @@ def sign_flip_mean(
     if m < 2:
         raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
     d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
-    patterns, exact = swap_patterns(m, n_perm, seed)
-    null = ((1 - 2 * patterns) * d[None, :]).mean(axis=1)
+    flips, exact = _patterns(m, n_perm, seed, ids, patterns)
+    null = ((1 - 2 * flips) * d[None, :]).mean(axis=1)
     return SignFlip(float(d.mean()), null, exact)
 
 

@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from eval.bootstrap import SignFlip, swap_patterns
+from eval.bootstrap import SharedPatterns, SignFlip, swap_patterns
 from eval.metrics import as_float64
 from pointuv.errors import PointUVError
 
@@ -152,11 +152,13 @@ def sign_flip_prdc(
     seed: int = 0,
     k_prc: int = K_PRC,
     k_dc: int = K_DC,
+    patterns: SharedPatterns | None = None,
 ) -> dict[str, SignFlip | None]:
     """Sign-flip permutation tests of metric(A) - metric(B) over meshes, for each of `METRICS`.
 
     Each pattern swaps A's and B's rows of a subset of the meshes (all 2^M patterns when
-    2^M <= n_perm, else `n_perm` from `default_rng(seed)`, as `eval.bootstrap.sign_flip_fid_kid`);
+    2^M <= n_perm, else `n_perm` from `default_rng(seed)`, as `eval.bootstrap.sign_flip_fid_kid`, or
+    the columns of these meshes of shared `patterns`, `eval.bootstrap.SharedPatterns`);
     the real set and its balls stay fixed.
 
     Args:
@@ -197,9 +199,12 @@ def sign_flip_prdc(
             for m in METRICS
         ]
 
-    patterns, exact = swap_patterns(len(ids), n_perm, seed)
+    flips, exact = swap_patterns(len(ids), n_perm, seed) if patterns is None else patterns.over(ids)
     value = delta(np.zeros(len(ids), np.int64))
-    null = [delta(p) for p in patterns]
+    # each distinct pattern once (a subset's columns of shared patterns repeat each of its own)
+    uniq, inv = np.unique(flips, axis=0, return_inverse=True)
+    once = [delta(p) for p in uniq]
+    null = [once[j] for j in inv.reshape(-1)]
     out: dict[str, SignFlip | None] = {}
     for j, m in enumerate(METRICS):
         vals = [row[j] for row in null]

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 from scipy.ndimage import convolve1d
 
-from eval.bootstrap import SignFlip, swap_patterns
+from eval.bootstrap import SharedPatterns, SignFlip, swap_patterns
 from pointuv.errors import PointUVError
 from pointuv.io import read_image
 from pointuv.seeds import derive_seed, string_key
@@ -142,9 +142,14 @@ def _level_masks(covered: np.ndarray, levels: int) -> list[np.ndarray]:
 def _window_candidates(mask: np.ndarray) -> np.ndarray:
     """(h, w) bool -> (K,) flat indices (y * (w - 6) + x) of top-left corners whose 7 x 7 window
     holds a covered pixel, in raster order."""
-    s = np.pad(np.cumsum(np.cumsum(mask, 0, dtype=np.int32), 1, dtype=np.int32), ((1, 0), (1, 0)))
-    win = s[PATCH:, PATCH:] - s[:-PATCH, PATCH:] - s[PATCH:, :-PATCH] + s[:-PATCH, :-PATCH]
-    return np.flatnonzero(win > 0)
+    h, w = mask.shape
+    rows = mask[:, : w - PATCH + 1].copy()  # any over the 7 columns of each window, then its 7 rows
+    for d in range(1, PATCH):
+        rows |= mask[:, d : w - PATCH + 1 + d]
+    win = rows[: h - PATCH + 1].copy()
+    for d in range(1, PATCH):
+        win |= rows[d : h - PATCH + 1 + d]
+    return np.flatnonzero(win)
 
 
 def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: int) -> np.ndarray:
@@ -211,7 +216,9 @@ def patch_descriptors(
         SWDInputError: wrong shapes, non-finite values, sizes the pyramid cannot halve, a view
             that does not see the mesh.
     """
-    img = _as_numpy(renders, "renders").astype(np.float32, copy=False)  # the pyramid runs in float32
+    # the pyramid runs in float32, on C-contiguous (V, 3, H, W) (a transposed (V, H, W, 3) view is
+    # several times slower in every step below)
+    img = np.ascontiguousarray(_as_numpy(renders, "renders"), dtype=np.float32)
     if img.ndim != 4 or img.shape[1] != 3:
         raise SWDInputError(f"mesh {shape_id!r}: renders must be (V, 3, H, W), got {img.shape}")
     if not np.isfinite(img).all():
@@ -548,6 +555,7 @@ def sign_flip_swd(
     projections: int = TEST_PROJECTIONS,
     projection_seed: int = 0,
     bins: int = BINS,
+    patterns: SharedPatterns | None = None,
 ) -> SignFlip:
     """Sign-flip permutation test of SWD(real, A) - SWD(real, B) over meshes, on binned CDFs.
 
@@ -558,7 +566,8 @@ def sign_flip_swd(
     unchanged by swaps), a set's CDF is the patch-weighted mean of its meshes' CDFs, so the
     distances of every pattern come from one matrix product of the patterns with the meshes'
     CDF differences. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M when 2^M <=
-    n_perm, else `n_perm` from `default_rng(seed)`).
+    n_perm, else `n_perm` from `default_rng(seed)`; or the columns of these meshes of shared
+    `patterns`, `eval.bootstrap.SharedPatterns`).
 
     Returns:
         `eval.bootstrap.SignFlip` of the binned SWD difference A - B (unscaled).
@@ -580,8 +589,8 @@ def sign_flip_swd(
     for k in ids:
         if [x.shape[1] for x in pa[k]] != [x.shape[1] for x in pb[k]]:
             raise SWDInputError(f"mesh {k!r}: different patch counts in the two generated sets")
-    patterns, exact = swap_patterns(len(ids), n_perm, seed)
-    flips = np.concatenate([np.zeros((1, len(ids)), np.float64), patterns.astype(np.float64)])
+    drawn, exact = swap_patterns(len(ids), n_perm, seed) if patterns is None else patterns.over(ids)
+    flips = np.concatenate([np.zeros((1, len(ids)), np.float64), drawn.astype(np.float64)])
     real_sorted = proj.merged(pr, sorted(pr))
     delta = np.zeros(len(flips))
     for lev in range(proj.levels):

@@ -13,34 +13,37 @@ the two side by side with their paired difference (`--junit FILE`: also as JUnit
 
 The decision is paired (docs/regression-gate.md): the candidate's renders use the baseline's
 cameras on the baseline's meshes, so Delta = candidate - baseline is paired per mesh. By default
-(`--rule sign-flip`) a paired FID / KID row is worse when a sign-flip permutation test over
+(`--rule sign-flip`) every paired FID / KID row is tested by a sign-flip permutation test over
 meshes (`eval.bootstrap.sign_flip_fid_kid`: swap the candidate's and the baseline's rows per
-mesh) gives p < 1 - `bench.gate_level` (95 %) that Delta exceeds the row's practical margin
-(`bench.tolerance_abs_fid`, `_kid` unscaled). The test never repeats a mesh and is exact under
-the null that the two are exchangeable, so its false-alarm rate is controlled at any N; the
-gate says which rows have too few meshes to ever be flagged. `--rule bootstrap` decides them
-instead on the one-sided bound of the paired bootstrap over meshes (the same resampled meshes
-for the real set, the baseline and the candidate, `eval.bootstrap.paired_delta_fid_kid`), which
-at toy N raised false alarms on a quarter of reseeded identical runs
-(`benchmarks/gate_power.py`). LPIPS diversity (worse when lower) is always decided on its paired
-bootstrap bound: minus the upper bound of Delta against the margin `bench.tolerance_abs_lpips`.
-An identical checkpoint gives Delta = 0 in every pattern and replicate and passes.
+mesh) of "Delta exceeds the row's practical margin" (`bench.tolerance_abs_fid`, `_kid`
+unscaled). The test never repeats a mesh and is exact under the null that the two are
+exchangeable; the gate says which rows have too few meshes to ever be flagged. `--rule
+bootstrap` decides those rows instead on the one-sided bound of the paired bootstrap over meshes
+(the same resampled meshes for the real set, the baseline and the candidate,
+`eval.bootstrap.paired_delta_fid_kid`), which at toy N raised false alarms on a quarter of
+reseeded identical runs (`benchmarks/gate_power.py`). LPIPS diversity (worse when lower) is
+always decided on its paired bootstrap bound: minus the upper bound of Delta against the margin
+`bench.tolerance_abs_lpips`. An identical checkpoint gives Delta = 0 in every pattern and
+replicate and passes.
 
 The diagnostics (`eval.diagnostics.DIAGNOSTICS`: seam jump, part colour, detail energy, style
-match; docs/diagnostics.md) are per-mesh means like LPIPS and are decided by the sign-flip test
+match; docs/diagnostics.md) are per-mesh means like LPIPS and are tested by the sign-flip test
 of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
-(`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): p of "the mean
-worsening exceeds the margin". Together they
-spend the gate's 1 - `bench.gate_level` with the set-level diagnostics precision, recall, density
-and coverage of the Inception features (`eval.prdc`; decided by their sign-flip test over meshes,
-`eval.bootstrap`-style swaps of the candidate's and the baseline's rows, margin
-`bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of the renders' patches (`eval.swd`,
-measured on the candidate's and the baseline's render PNGs, `harness.swd_sets`; decided by its
-sign-flip test swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline whose
-renders are gone or changed since its SWD was measured gets the point difference): each of the k
-diagnostic rows is worse at
-p < (1 - level) / k (Bonferroni), so adding them keeps the family's false-alarm rate at most
-that of one row. A baseline without diagnostics (schema version 1) has no such rows.
+(`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): "the mean
+worsening exceeds the margin". So are the set-level diagnostics: precision, recall, density and
+coverage of the Inception features (`eval.prdc`, swaps of the candidate's and the baseline's
+rows, margin `bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of the renders'
+patches (`eval.swd`, measured on the candidate's and the baseline's render PNGs,
+`harness.swd_sets`, swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline
+whose renders are gone or changed since its SWD was measured gets the point difference). A
+baseline without diagnostics (schema version 1) has no such rows.
+
+All these sign-flip rows form one family: every test uses the same swap patterns
+(`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns) and a
+row is worse when its family-wise p (`eval.bootstrap.family_p_values`, the single-step min-P
+adjustment) is below 1 - `bench.gate_level`. An identical checkpoint then fails any of them with
+probability at most 1 - level (5 %), however many rows there are and however they depend on
+each other; the table gives each row's own p beside its family-wise one.
 
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
@@ -48,7 +51,7 @@ metrics.json copied without its features/ folder): worse when the point differen
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 
 One concept, the gate's decision and its CLI; it is over 500 lines because both decision rules,
-the unpaired fallback, the diagnostics' rows (with their shared level) and both candidate sources
+the unpaired fallback, the diagnostics' rows, their one family-wise level and both candidate sources
 (a checkpoint, a measured file) are stated here, row by row; the JUnit writer lives apart
 (`harness.regress_junit`).
 """
@@ -56,6 +59,7 @@ the unpaired fallback, the diagnostics' rows (with their shared level) and both 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass
@@ -64,7 +68,7 @@ from typing import Iterable
 
 import pandas as pd
 
-from eval.bootstrap import Delta
+from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
 from eval.diagnostics import DIAGNOSTICS, LABELS, PRDC_METRICS, SET_METRICS
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
@@ -114,6 +118,11 @@ class Tolerance:
     def margin(self, metric: str) -> float:
         return self.abs_prdc if metric in PRDC_METRICS else getattr(self, f"abs_{metric}")
 
+    def patterns(self, ids: Iterable[str]) -> SharedPatterns:
+        """The gate's swap patterns over the meshes `ids`: every sign-flip row of one decision
+        uses their columns, so `eval.bootstrap.family_p_values` can adjust them together."""
+        return SharedPatterns.draw(ids, self.n_boot, self.seed)
+
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
         return self.margin(metric) + (0.0 if paired else self.sigma * baseline.half_width)
@@ -154,7 +163,10 @@ class GateRow:
     allowed: float
     delta: Delta | None = None
     level: float = 0.95
-    p_value: float | None = None  # sign-flip rule: p of "worse beyond `allowed`" (None: bootstrap rule)
+    # sign-flip rows: family-wise p of "worse beyond `allowed`" (`eval.bootstrap.family_p_values`
+    # over every sign-flip row of the decision); None: bootstrap bound or point difference
+    p_value: float | None = None
+    p_raw: float | None = None  # the row's own sign-flip p, before the family-wise adjustment
 
     @property
     def paired(self) -> bool:
@@ -195,74 +207,85 @@ def compare(
     tol: Tolerance,
     metrics: Iterable[str] = ("fid", "kid", "lpips"),
     deltas: dict[tuple[str, str], Delta | None] | None = None,
-    p_values: dict[tuple[str, str], float] | None = None,
-    diagnostics: dict[str, tuple[Delta | None, float | None]] | None = None,
+    tests: dict[tuple[str, str], MarginTest] | None = None,
+    diagnostics: dict[str, tuple[Delta | None, MarginTest | None]] | None = None,
 ) -> list[GateRow]:
     """One gate row per (category, metric) that the baseline has.
 
     Args:
         deltas: paired candidate - baseline per (category, metric) (`harness.compare.paired_deltas`);
             a missing or None entry makes that row unpaired.
-        p_values: the sign-flip rule's p-values (`sign_flip_p_values`) for the paired rows they
-            cover; those rows decide on p < 1 - level instead of the bootstrap bound.
-        diagnostics: name -> (paired Delta, sign-flip p) of each diagnostic (`diagnostic_tests`);
-            a diagnostic the baseline has but this lacks is decided on the point difference.
+        tests: the sign-flip rule's tests of the FID / KID rows (`sign_flip_tests`) they cover;
+            those rows decide on their family-wise p instead of the bootstrap bound.
+        diagnostics: name -> (paired Delta, sign-flip test) of each diagnostic
+            (`diagnostic_tests`, `set_metric_tests`, `swd_tests`); a diagnostic the baseline has
+            but this lacks, or without a test, is decided on the point difference.
 
+    Every row with a test is decided on its family-wise p (`eval.bootstrap.family_p_values`
+    over all of them, so they must share one `Tolerance.patterns`): worse when p < 1 - level,
+    and the chance that an identical checkpoint fails any of these rows is at most 1 - level.
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
     metrics = list(metrics)
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    deltas, p_values = deltas or {}, p_values or {}
-
-    def row(cat: str, metric: str, b: Estimate, c: Estimate | None) -> GateRow:
-        d = deltas.get((cat, metric)) if c is not None else None
-        p = p_values.get((cat, metric)) if d is not None else None
-        return GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level, p)
+    deltas, tests, diagnostics = deltas or {}, dict(tests or {}), diagnostics or {}
 
     rows: list[GateRow] = []
+    row_tests: dict[int, MarginTest] = {}
+
+    def add(row: GateRow, test: MarginTest | None) -> None:
+        if test is not None and row.candidate is not None:
+            row_tests[len(rows)] = test
+        rows.append(row)
+
+    def row(cat: str, metric: str, b: Estimate, c: Estimate | None) -> None:
+        d = deltas.get((cat, metric)) if c is not None else None
+        t = tests.get((cat, metric)) if c is not None else None
+        add(GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level), t)
+
     for cat, fk in baseline.categories.items():
         cand = candidate.categories.get(cat)
         for metric in ("fid", "kid"):
             if metric in metrics:
-                rows.append(row(cat, metric, getattr(fk, metric), getattr(cand, metric) if cand else None))
+                row(cat, metric, getattr(fk, metric), getattr(cand, metric) if cand else None)
     if "lpips" in metrics and baseline.lpips is not None:
         c = candidate.lpips.mean if candidate.lpips is not None else None
-        rows.append(row("-", "lpips", baseline.lpips.mean, c))
+        row("-", "lpips", baseline.lpips.mean, c)
 
     def of(res: MethodResult, k: str):
         rec = res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
         return rec.value if rec is not None else None
 
-    names = [k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None]
-    # the diagnostic rows share 1 - level (Bonferroni)
-    level = 1.0 - (1.0 - tol.level) / max(len(names), 1)
-    for k in names:
+    for k in (k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None):
         c = of(candidate, k)
-        d, p = (diagnostics or {}).get(k, (None, None)) if c is not None else (None, None)
-        rows.append(
-            GateRow(
-                "-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k), d, level, p
-            )
-        )
+        d, t = diagnostics.get(k, (None, None)) if c is not None else (None, None)
+        add(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k), d), t)
+
+    family = family_p_values(row_tests)
+    for j, t in row_tests.items():
+        rows[j] = dataclasses.replace(rows[j], level=tol.level, p_value=family[j], p_raw=t.p)
     return rows
 
 
-def set_metric_tests(real, fake, base_fake, ids: list[str], tol: Tolerance) -> dict[str, tuple[None, float | None]]:
-    """name -> (None, sign-flip p of "the candidate is worse beyond the margin") of precision,
+def set_metric_tests(
+    real, fake, base_fake, ids: list[str], tol: Tolerance, patterns: SharedPatterns | None = None
+) -> dict[str, tuple[None, MarginTest | None]]:
+    """name -> (None, sign-flip test of "the candidate is worse beyond the margin") of precision,
     recall, density and coverage (`eval.prdc.sign_flip_prdc`: swap the candidate's and the
-    baseline's rows per mesh, the real set fixed) on the meshes `ids`; p None where a metric is
-    not defined (too few rows)."""
+    baseline's rows per mesh, the real set fixed) on the meshes `ids`, on `patterns`
+    (default `tol.patterns(ids)`); None where a metric is not defined (too few rows)."""
     from eval.prdc import sign_flip_prdc
     from harness.compare import subset
 
+    patterns = patterns or tol.patterns(ids)
     r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
     # A = baseline, B = candidate: Delta = baseline - candidate, positive when the candidate is worse
-    tests = sign_flip_prdc(
-        r.features, r.groups, b.features, b.groups, c.features, c.groups, n_perm=tol.n_boot, seed=tol.seed
-    )
-    return {k: (None, None if tests[k] is None else tests[k].p_worse(tol.margin(k))) for k in PRDC_METRICS}
+    tests = sign_flip_prdc(r.features, r.groups, b.features, b.groups, c.features, c.groups, patterns=patterns)
+    return {
+        k: (None, None if tests[k] is None else MarginTest(tests[k], tol.margin(k), patterns)) for k in PRDC_METRICS
+    }
 
 
 def swd_tests(
@@ -276,11 +299,13 @@ def swd_tests(
     samples: int,
     tol: Tolerance,
     background: float = 1.0,
-) -> dict[str, tuple[None, float | None]]:
-    """{"swd": (None, sign-flip p of "the candidate is worse beyond the margin")} from the runs'
-    render PNGs (`harness.swd_sets`): the real set of `real_run`, the candidate's and the
-    baseline's sets of `method`; p None (the row falls back to the point difference) when a run
-    lacks the renders or the baseline's renders are no longer those its SWD was measured on."""
+    patterns: SharedPatterns | None = None,
+) -> dict[str, tuple[None, MarginTest | None]]:
+    """{"swd": (None, sign-flip test of "the candidate is worse beyond the margin")} from the
+    runs' render PNGs (`harness.swd_sets`): the real set of `real_run`, the candidate's and the
+    baseline's sets of `method`, on `patterns` (default `tol.patterns(ids)`); the test None (the
+    row falls back to the point difference) when a run lacks the renders or the baseline's
+    renders are no longer those its SWD was measured on."""
     from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
 
     rec = baseline.set_metrics.get("swd")
@@ -292,18 +317,33 @@ def swd_tests(
     if rec.renders_sha1 is not None and renders_digest(base_run, method, ids, views, samples) != rec.renders_sha1:
         return {"swd": (None, None)}
     real, cand, base = (set_descriptors(r, name, ids, views, n, background) for r, name, n in runs)
-    _, p = swd_gate_test(real, cand, base, tol.margin("swd"), tol.n_boot, tol.seed)
-    return {"swd": (None, p)}
+    _, test = swd_gate_test(real, cand, base, tol.margin("swd"), patterns or tol.patterns(ids))
+    return {"swd": (None, test)}
 
 
 def diagnostic_tests(
-    baseline: MethodResult, candidate: MethodResult, tol: Tolerance, names: Iterable[str] = tuple(DIAGNOSTICS)
-) -> dict[str, tuple[Delta | None, float | None]]:
-    """name -> (paired candidate - baseline Delta, sign-flip p of "worse beyond the margin") of
+    baseline: MethodResult,
+    candidate: MethodResult,
+    tol: Tolerance,
+    names: Iterable[str] = tuple(DIAGNOSTICS),
+    patterns: SharedPatterns | None = None,
+) -> dict[str, tuple[Delta | None, MarginTest | None]]:
+    """name -> (paired candidate - baseline Delta, sign-flip test of "worse beyond the margin") of
     each diagnostic both define on at least 2 common meshes (meshes where either value is not
-    defined are left out); (None, None) otherwise."""
+    defined are left out), on those meshes' columns of `patterns` (default: `tol.patterns` of
+    every mesh the two hold a value for); (None, None) otherwise."""
     from eval.bootstrap import paired_delta_mean, sign_flip_mean
 
+    names = list(names)
+    if patterns is None:
+        held = [
+            i
+            for k in names
+            for res in (baseline, candidate)
+            if (rec := res.diagnostics.get(k)) is not None
+            for i in rec.per_shape
+        ]
+        patterns = tol.patterns(held)
     out = {}
     for k in names:
         b, c = baseline.diagnostics.get(k), candidate.diagnostics.get(k)
@@ -321,7 +361,7 @@ def diagnostic_tests(
         # when the per-mesh worsenings are symmetric about the margin
         sign, m = DIRECTION[k], tol.margin(k)
         excess = {i: sign * (vc[i] - vb[i]) - m for i in ids}
-        out[k] = (d, sign_flip_mean(excess, {i: 0.0 for i in ids}, tol.n_boot, tol.seed).p_worse())
+        out[k] = (d, MarginTest(sign_flip_mean(excess, {i: 0.0 for i in ids}, patterns=patterns), 0.0, patterns))
     return out
 
 
@@ -356,7 +396,10 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
                 "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
                 "allowed": f"{r.allowed * scale:.{digits}f}",
                 **(
-                    {"p (sign-flip)": "-" if r.p_value is None else f"{r.p_value:.3f}"}
+                    {
+                        "p (own)": "-" if r.p_raw is None else f"{r.p_raw:.3f}",
+                        "p (family-wise)": "-" if r.p_value is None else f"{r.p_value:.3f}",
+                    }
                     if any(x.p_value is not None for x in rows)
                     else {}
                 ),
@@ -419,10 +462,12 @@ class Verdict:
         worse = [r for r in self.rows if r.worse]
         t = self.tolerance
         unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
+        tested = [r for r in self.rows if r.p_value is not None]
         rule = (
-            f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives p < "
-            f"{1 - t.level:.2g} that candidate - baseline exceeds the margin"
-            if any(r.p_value is not None for r in self.rows)
+            f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives a family-wise p < "
+            f"{1 - t.level:.2g} (min-P adjusted over the {len(tested)} tested rows, one false-alarm rate for "
+            "all of them) that candidate - baseline exceeds the margin"
+            if tested
             else f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
             f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin"
         )
@@ -435,8 +480,8 @@ class Verdict:
         if diag:
             head.append(
                 f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
-                f"p < {1 - diag[0].level:.3g} (1 - level shared by the {len(diag)} rows) that they are worse beyond "
-                "the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")"
+                f"a family-wise p < {1 - t.level:.3g} (in the same family as the rows above) that they are worse "
+                "beyond the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")"
             )
         if unpaired:
             head.append(
@@ -463,7 +508,7 @@ class Verdict:
         ]
         if blind_diag:
             head.append(
-                f"diagnostics that cannot be flagged at this N (p never below {1 - diag[0].level:.3g}): "
+                f"diagnostics that cannot be flagged at this N (p never below {1 - t.level:.3g}): "
                 + ", ".join(blind_diag)
             )
         table = gate_table(self.rows).to_string(index=False)
@@ -729,28 +774,31 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
     candidate = cand.methods[args.method]
     rows_c = kept_rows(args.candidate, cand, args.method)
     base_rows = kept_rows(args.baseline, baseline, args.method)
-    deltas, p_values = {}, None
-    diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
+    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
+    deltas, tests = {}, None
+    diag = diagnostic_tests(
+        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
+    )
     if rows_c is not None:
         real, fake = rows_c
         deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
         if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
-            p_values = sign_flip_p_values(
-                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec
+            tests = sign_flip_tests(
+                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec, patterns
             )
         if (
             base_rows is not None
             and any(m in PRDC_METRICS for m in metrics)
             and baseline.methods[args.method].set_metrics
         ):
-            ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol))
+            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
     if "swd" in metrics:
         from harness.compare import metrics_path
 
         run = metrics_path(args.candidate).parent
-        diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol))
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
+        diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol, patterns))
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, tests, diag)
     return Verdict(
         args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
     )
@@ -787,29 +835,35 @@ def regress(args: argparse.Namespace) -> Verdict:
     )
     tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-    p_values = None
+    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
+    tests = None
     if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
         from harness.compare import kept_rows
 
-        p_values = sign_flip_p_values(
+        tests = sign_flip_tests(
             real,
             fake,
             kept_rows(args.baseline, baseline, args.method)[1],
             baseline.dataset.test_ids,
             tol,
             baseline.protocol.spec,
+            patterns,
         )
-    diag = diagnostic_tests(baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS])
+    diag = diagnostic_tests(
+        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
+    )
     if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
         from harness.compare import kept_rows
 
         kept = kept_rows(args.baseline, baseline, args.method)
         if kept is not None:
-            ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-            diag.update(set_metric_tests(real, fake, kept[1], ids, tol))
+            diag.update(set_metric_tests(real, fake, kept[1], ids, tol, patterns))
     if "swd" in metrics:
-        diag.update(run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol))
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, p_values, diag)
+        diag.update(
+            run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol, patterns)
+        )
+    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, tests, diag)
     if args.out is not None:
         import dataclasses
 
@@ -830,7 +884,9 @@ def regress(args: argparse.Namespace) -> Verdict:
     )
 
 
-def run_swd_tests(real_run, cand_run, baseline_path, baseline: MetricsFile, method: str, cfg, tol: Tolerance) -> dict:
+def run_swd_tests(
+    real_run, cand_run, baseline_path, baseline: MetricsFile, method: str, cfg, tol: Tolerance, patterns=None
+) -> dict:
     """`swd_tests` for a baseline metrics file and run folders holding the real and the
     candidate's renders (the baseline's renders lie beside its metrics.json)."""
     from harness.compare import metrics_path
@@ -846,6 +902,7 @@ def run_swd_tests(real_run, cand_run, baseline_path, baseline: MetricsFile, meth
         cfg.eval.views,
         cfg.bench.samples_per_shape,
         tol,
+        patterns=patterns,
     )
 
 
@@ -855,12 +912,19 @@ def sign_flip_floor(n_meshes: int, n_perm: int) -> float:
     return 1.0 / 2**n_meshes if n_meshes < 63 and 2**n_meshes <= n_perm else 1.0 / (1 + n_perm)
 
 
-def sign_flip_p_values(
-    real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance, spec: dict | None = None
-) -> dict[tuple[str, str], float]:
-    """(category, metric) -> p-value of "candidate - baseline exceeds the margin" under the
-    sign-flip permutation test (`eval.bootstrap.sign_flip_fid_kid`), per category and "all";
-    categories with fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
+def sign_flip_tests(
+    real,
+    fake,
+    base_fake,
+    test_ids: dict[str, list[str]],
+    tol: Tolerance,
+    spec: dict | None = None,
+    patterns: SharedPatterns | None = None,
+) -> dict[tuple[str, str], MarginTest]:
+    """(category, metric) -> sign-flip test of "candidate - baseline exceeds the margin"
+    (`eval.bootstrap.sign_flip_fid_kid`), per category and "all", on the columns of each
+    category's meshes of `patterns` (default `tol.patterns` of every test mesh); categories with
+    fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
     from eval.bootstrap import sign_flip_fid_kid
     from harness.compare import subset
 
@@ -868,6 +932,7 @@ def sign_flip_p_values(
     cats = dict(test_ids)
     if len(cats) > 1:
         cats["all"] = [i for v in test_ids.values() for i in v]
+    patterns = patterns or tol.patterns(i for v in test_ids.values() for i in v)
     out = {}
     for cat, ids in cats.items():
         if len(set(ids)) < 2:
@@ -880,14 +945,20 @@ def sign_flip_p_values(
             c.groups,
             b.features,
             b.groups,
-            tol.n_boot,
-            tol.seed,
-            spec.get("kid_degree", 3),
-            spec.get("kid_coef0", 1.0),
+            kid_degree=spec.get("kid_degree", 3),
+            kid_coef0=spec.get("kid_coef0", 1.0),
+            patterns=patterns,
         )
         for metric, test in zip(("fid", "kid"), tests):
-            out[(cat, metric)] = test.p_worse(tol.margin(metric))
+            out[(cat, metric)] = MarginTest(test, tol.margin(metric), patterns)
     return out
+
+
+def sign_flip_p_values(
+    real, fake, base_fake, test_ids: dict[str, list[str]], tol: Tolerance, spec: dict | None = None
+) -> dict[tuple[str, str], float]:
+    """(category, metric) -> the own p-value of each of `sign_flip_tests` (not family-wise)."""
+    return {k: t.p for k, t in sign_flip_tests(real, fake, base_fake, test_ids, tol, spec).items()}
 
 
 def baseline_deltas(

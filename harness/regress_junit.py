@@ -29,7 +29,7 @@ def _row_text(r) -> str:
     else:
         parts.append("unpaired")
     if r.p_value is not None:
-        parts.append(f"sign-flip p {r.p_value:.4f} (worse when < {1 - r.level:.2g})")
+        parts.append(f"sign-flip p {r.p_raw:.4f}, family-wise {r.p_value:.4f} (worse when < {1 - r.level:.2g})")
     else:
         b = r.bound
         parts.append(f"worse by at least {'inf' if math.isinf(b) else f'{b * scale:+.4f}'}")

@@ -14,7 +14,7 @@ paired test against Point-UV (`eval.swd.sign_flip_swd`) swaps whole meshes' patc
 
     descs = set_descriptors(run, "pointuv", ids, views=4, samples=1)
     rows = swd_records(real_descs, {"pointuv": descs, ...}, n_perm=1000, seed=0)
-    test = swd_gate_test(real_descs, candidate_descs, baseline_descs, margin, n_perm, seed)
+    delta, test = swd_gate_test(real_descs, candidate_descs, baseline_descs, margin, patterns)
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from eval.bootstrap import MarginTest, SharedPatterns
 from eval.paper import VS_METHOD
 from eval.schema import SET_METRIC_BETTER, SetMetric
 from eval.swd import Descriptors, SlicedProjector, SWDInputError, png_descriptors, sign_flip_swd
@@ -138,10 +139,11 @@ def swd_records(
 
 
 def swd_gate_test(
-    real: Descriptors, candidate: Descriptors, baseline: Descriptors, margin: float, n_perm: int, seed: int
-) -> tuple[float, float]:
-    """(binned-SWD candidate - baseline, one-sided p of "the candidate is worse beyond `margin`")
-    of the sign-flip test over the meshes both sets hold (`eval.swd.sign_flip_swd`, A = candidate)."""
+    real: Descriptors, candidate: Descriptors, baseline: Descriptors, margin: float, patterns: SharedPatterns
+) -> tuple[float, MarginTest]:
+    """(binned-SWD candidate - baseline, its one-sided test of "the candidate is worse beyond
+    `margin`") by the sign-flip test over the meshes both sets hold (`eval.swd.sign_flip_swd`,
+    A = candidate), on the columns of those meshes of `patterns`."""
     ids = sorted(set(candidate) & set(baseline))
-    t = sign_flip_swd(real, {i: candidate[i] for i in ids}, {i: baseline[i] for i in ids}, n_perm=n_perm, seed=seed)
-    return t.value, t.p_worse(margin)
+    t = sign_flip_swd(real, {i: candidate[i] for i in ids}, {i: baseline[i] for i in ids}, patterns=patterns)
+    return t.value, MarginTest(t, margin, patterns)

@@ -267,14 +267,15 @@ class BenchConfig:
     tolerance_abs_fid: float = 1.0  # practical margin on FID (a fifth of the paper's smallest gap)
     tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
     tolerance_abs_lpips: float = 0.005  # on LPIPS diversity (worse when lower)
-    # diagnostics (docs/diagnostics.md); together they spend 1 - gate_level (Bonferroni over their rows)
+    # diagnostics (docs/diagnostics.md); every sign-flip row (FID / KID and these) shares one
+    # family-wise 1 - gate_level (min-P over the rows, eval.bootstrap.family_p_values)
     tolerance_abs_seam_jump: float = 0.005  # RGB distance across seams (worse when higher; ~1.3 / 255)
     tolerance_abs_part_colour: float = 0.005  # per-chart spread of a part's colour (worse when higher)
     tolerance_abs_detail_energy: float = 0.05  # detail energy over the GT's (worse when lower: 5 % of the GT's)
     tolerance_abs_style_match: float = 0.1  # share of samples in the GT's colour family (worse when lower)
     tolerance_abs_prdc: float = 0.05  # precision, recall, density, coverage (worse when lower)
     tolerance_abs_swd: float = 0.002  # sliced Wasserstein distance of the renders' patches (worse when higher)
-    gate_level: float = 0.95  # confidence of the one-sided bound
+    gate_level: float = 0.95  # confidence of the one-sided bound; 1 - it: the family-wise false-alarm rate
     gate_bootstrap: int = 1000  # paired resamples over meshes (seed: eval.bootstrap_seed)
     tolerance_sigma: float = 1.0  # only without the baseline's feature rows: + sigma baseline half-widths
 

@@ -208,6 +208,14 @@ def test_paired_gate_catches_flat_mean_colour_textures(gate_features):
     assert len(fid) == 3 and all(r.delta.value > 0 and r.bound > r.allowed and r.worse for r in fid)
 
 
+def _test_with_p(p: float, n: int = 100):
+    """A one-row sign-flip test whose own p-value is `p` (exact, `n` patterns)."""
+    from eval.bootstrap import MarginTest, SharedPatterns, SignFlip
+
+    null = np.where(np.arange(n) < round(p * n), 1.0, -1.0)
+    return MarginTest(SignFlip(0.5, null, True), 0.0, SharedPatterns(("a",), np.zeros((n, 1), np.int64), True))
+
+
 def test_sign_flip_rule_decides_on_the_p_value(baseline):
     from harness.regress import sign_flip_p_values
 
@@ -217,12 +225,11 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}  # the bootstrap bound alone says WORSE
     assert pick(compare(b, c, tol, deltas=d)).worse
-    row = pick(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.2}))
-    assert row.p_value == 0.2 and not row.worse
-    assert pick(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.01})).worse
-    # a p-value without a paired delta is ignored (unpaired rows keep their fallback)
-    assert pick(compare(b, c, tol, p_values={("chair", "fid"): 0.01})).p_value is None
-    assert "p (sign-flip)" in gate_table(compare(b, c, tol, deltas=d, p_values={("chair", "fid"): 0.01})).columns
+    row = pick(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.2)}))
+    assert row.p_value == row.p_raw == pytest.approx(0.2) and not row.worse  # one test: its own p
+    assert pick(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.01)})).worse
+    table = gate_table(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.01)}))
+    assert {"p (own)", "p (family-wise)"} <= set(table.columns)
     # identical candidate rows: every swap pattern gives Delta = 0, p = 1 at any margin >= 0
     from eval.feature_sets import FeatureSet
 

@@ -1,5 +1,5 @@
 """The diagnostics in metrics.json, the gate and Table 1b: schema round trip and version-1
-reading, per-diagnostic gate rows (direction, margin, Bonferroni level, exact sign-flip p),
+reading, per-diagnostic gate rows (direction, margin, family-wise level, exact sign-flip p),
 "not defined" in the table."""
 
 from __future__ import annotations
@@ -42,22 +42,25 @@ def test_identical_diagnostics_pass_with_p_one():
 
 
 def test_each_diagnostic_is_flagged_in_its_worse_direction_only():
-    # 8 meshes: 256 swap patterns, all enumerated; a shift on every mesh gives p = 1/256
+    # 8 meshes: 256 swap patterns, all enumerated; a shift on every mesh gives its own p = 1/256.
+    # The unchanged rows' per-mesh excess is -margin on every mesh, whose null is largest at the
+    # pattern that swaps every mesh: the family-wise p counts that pattern too, 2/256.
     worse = {"seam_jump": +0.02, "part_colour": +0.02, "detail_energy": -0.2, "style_match": -0.25}
     for k, d in worse.items():
         rows = _rows(_result(), _result({k: d}))
-        assert rows[k].worse and rows[k].p_value == pytest.approx(1 / 256), k
+        assert rows[k].worse and rows[k].p_raw == pytest.approx(1 / 256), k
+        assert rows[k].p_value == pytest.approx(2 / 256), k
         assert not any(r.worse for m, r in rows.items() if m != k)
         better = _rows(_result(), _result({k: -d}))[k]
         assert not better.worse and better.p_value == 1.0
 
 
-def test_diagnostic_margin_and_bonferroni_level():
+def test_diagnostic_margin_and_family_level():
     tol = Tolerance(n_boot=1000)
     rows = _rows(_result(), _result({"seam_jump": 0.9 * tol.abs_seam_jump}))
     assert not rows["seam_jump"].worse  # within its margin on every mesh
-    assert all(r.level == pytest.approx(1 - 0.05 / 4) for r in rows.values())
-    # 4 meshes: the smallest p is 1/16 > 0.05 / 4: the gate cannot flag a diagnostic there
+    assert all(r.level == tol.level and r.p_value >= r.p_raw for r in rows.values())
+    # 4 meshes: the smallest p is 1/16 > 0.05: the gate cannot flag a diagnostic there
     short = [
         MethodResult(
             "x",
@@ -80,8 +83,8 @@ def test_missing_or_undefined_diagnostics():
     cand = _result({"seam_jump": 0.02})
     cand.diagnostics["seam_jump"].per_shape[IDS[0]] = None  # not defined on one mesh
     base, c = _result(), cand
-    d, p = diagnostic_tests(base, c, Tolerance())["seam_jump"]
-    assert p == pytest.approx(1 / 128)  # 7 common meshes
+    d, t = diagnostic_tests(base, c, Tolerance())["seam_jump"]
+    assert t.p == pytest.approx(1 / 128)  # 7 common meshes, on their columns of the 8 meshes' 256 patterns
     table = gate_table(list(_rows(base, c).values()))
     assert "seam jump (diagnostic)" in set(table["metric"]) and "WORSE" in set(table["verdict"])
 
@@ -155,9 +158,9 @@ def test_set_metric_rows_flag_a_candidate_off_the_real_distribution():
     far = fs(rng.normal(size=(32, 8)) + 6.0)
     tol = Tolerance(n_boot=1000)
     same = set_metric_tests(real, base, base, IDS, tol)
-    assert all(p == 1.0 for _, p in same.values())
+    assert all(t.p == 1.0 for _, t in same.values())
     worse = set_metric_tests(real, far, base, IDS, tol)
-    assert all(p == pytest.approx(1 / 256) for _, p in worse.values())
+    assert all(t.p == pytest.approx(1 / 256) for _, t in worse.values())
     b = MethodResult("x", {}, {}, {}, set_metrics={k: SetMetric(0.9, "higher", 8, 32, 32) for k in worse})
     c = MethodResult("x", {}, {}, {}, set_metrics={k: SetMetric(0.0, "higher", 8, 32, 32) for k in worse})
     rows = compare(b, c, tol, list(worse), diagnostics=worse)

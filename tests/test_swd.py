@@ -133,6 +133,23 @@ def test_patch_descriptors_are_the_pyramid_windows_at_seeded_positions():
                 np.testing.assert_allclose(descs[lev][v * 20 + j], want, rtol=0, atol=1e-6)  # float32 storage
 
 
+def test_window_candidates_are_the_windows_holding_a_covered_pixel():
+    """Every 7 x 7 top-left corner whose window holds a covered pixel, in raster order (loops)."""
+    from eval.swd import _window_candidates
+
+    rng = np.random.default_rng(5)
+    for shape, density in [((7, 7), 0.05), ((9, 12), 0.02), ((20, 17), 0.01), ((16, 16), 0.0), ((10, 8), 1.0)]:
+        mask = rng.random(shape) < density
+        h, w = shape
+        want = [
+            y * (w - PATCH + 1) + x
+            for y in range(h - PATCH + 1)
+            for x in range(w - PATCH + 1)
+            if mask[y : y + PATCH, x : x + PATCH].any()
+        ]
+        assert _window_candidates(mask).tolist() == want, shape
+
+
 def test_patch_positions_are_seeded_by_mesh_view_level():
     mask = np.ones((32, 32), bool)
     a = patch_positions("m", 0, 1, mask, 50)

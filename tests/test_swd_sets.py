@@ -74,11 +74,13 @@ def test_digest_follows_the_file_bytes(run):
 def test_gate_row_flags_blur_and_not_itself(run, tmp_path):
     real = set_descriptors(run, "real", IDS, VIEWS, None)
     base, blur = (set_descriptors(run, k, IDS, VIEWS, 1) for k in ("pointuv", "blurry"))
-    delta, p = swd_gate_test(real, blur, base, 0.0, 100, 0)
-    assert delta > 0 and p == pytest.approx(1 / 16)
-    assert swd_gate_test(real, base, base, 0.0, 100, 0) == (0.0, 1.0)
+    patterns = Tolerance(n_boot=100).patterns(IDS)
+    delta, t = swd_gate_test(real, blur, base, 0.0, patterns)
+    assert delta > 0 and t.p == pytest.approx(1 / 16)
+    same, t_same = swd_gate_test(real, base, base, 0.0, patterns)
+    assert (same, t_same.p) == (0.0, 1.0)
     # a margin above the damage: not worse beyond it
-    assert swd_gate_test(real, blur, base, 2 * delta, 100, 0)[1] > 0.5
+    assert swd_gate_test(real, blur, base, 2 * delta, patterns)[1].p > 0.5
 
 
 def test_swd_tests_read_the_runs_and_refuse_changed_baseline_renders(run, tmp_path):
@@ -97,7 +99,7 @@ def test_swd_tests_read_the_runs_and_refuse_changed_baseline_renders(run, tmp_pa
     baseline = MethodResult("x", {}, {}, {}, set_metrics={"swd": base_rec})
     tol = Tolerance(abs_swd=0.0, n_boot=100)
     got = swd_tests(cand, cand, run, "pointuv", baseline, IDS, VIEWS, 1, tol)
-    assert got["swd"][1] == pytest.approx(1 / 16)
+    assert got["swd"][1].p == pytest.approx(1 / 16)
     cand_res = MethodResult(
         "x",
         {},
