@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from eval.metrics import as_float64, fid_weighted, kid_kernels, kid_weighted, polynomial_kernel
+from eval.metrics import GramFID, as_float64, fid_weighted, kid_kernels, kid_weighted, polynomial_kernel
 
 INTERVAL_METHODS = ("half-sample", "percentile")
 
@@ -515,13 +515,14 @@ def sign_flip_fid_kid(
     ia, ib = _mesh_index(a_groups, ids, "rows of A"), _mesh_index(b_groups, ids, "rows of B")
     fab = np.concatenate([fa, fb])
     k_rr, k_ff, k_rf = kid_kernels(fr, fab, kid_degree, kid_coef0)
+    gram = GramFID(fr, fab)  # every pattern reweights the same rows: FID from their inner products
     wr = np.ones(len(fr))
 
     def delta(flip: np.ndarray) -> tuple[float, float]:
         # A* = A's rows of unswapped meshes + B's rows of swapped ones; B* the rest
         w_a = np.concatenate([1 - flip[ia], flip[ib]]).astype(np.float64)
         w_b = 1.0 - w_a
-        fid = fid_weighted(fr, wr, fab, w_a) - fid_weighted(fr, wr, fab, w_b)
+        fid = gram.fid(w_a) - gram.fid(w_b)
         kid = kid_weighted(k_rr, wr, k_ff, w_a, k_rf) - kid_weighted(k_rr, wr, k_ff, w_b, k_rf)
         return fid, kid
 

@@ -121,6 +121,63 @@ def fid_weighted(f1: np.ndarray, w1: np.ndarray, f2: np.ndarray, w2: np.ndarray)
     return float(diff @ diff + (a1 * a1).sum() + (a2 * a2).sum() - 2.0 * tr_sqrt)
 
 
+class GramFID:
+    """FID of one fixed set against many reweightings of a second set's rows, from inner products.
+
+    A permutation test recomputes FID(f1, f2 weighted by w) for hundreds of weightings w of the
+    same rows. `fid_weighted` centres two (n, D) arrays on every call; here the rows are centred
+    once (on f1's mean: FID is unchanged by a common shift) and only their inner products are
+    kept, G11 = X1 X1^T, G21 = X2 X1^T and G22 = X2 X2^T. With A_i the weighted centred rows
+    (Sigma_i = A_i^T A_i):
+
+        ||mu1 - mu2||^2 = u1.G11.u1 - 2 u2.G21.u1 + u2.G22.u2       (u1 = 1 / n1, u2 = w / n2)
+        tr Sigma_i      = (w_i . diag(G_ii) - n_i ||mu_i||^2) / (n_i - 1)
+        tr sqrt(Sigma1 Sigma2) = sum of the singular values of A2 A1^T, whose entries are
+                          s2_a s1_b (G21_ab - x_a.mu1 - mu2.x_b + mu1.mu2)
+
+    so a call costs O(n^2) on the rows' count, with no D-sized array. Equal to `fid_weighted(f1,
+    1, f2, w)` up to float64 rounding of the inner products (relative 1e-12 on the toy features,
+    tests/test_metrics.py).
+
+    Args:
+        f1: (N1, D) float64 rows of the fixed set (weight 1 each), N1 >= 2.
+        f2: (N2, D) float64 rows that `fid` reweights.
+    """
+
+    def __init__(self, f1: np.ndarray, f2: np.ndarray):
+        f1, f2 = np.asarray(f1, np.float64), np.asarray(f2, np.float64)
+        if len(f1) < 2:
+            raise ValueError(f"FID needs at least 2 samples, got {len(f1)}")
+        centre = f1.mean(axis=0)
+        x1, x2 = f1 - centre, f2 - centre
+        g11 = x1 @ x1.T
+        self._g21, self._g22 = x2 @ x1.T, x2 @ x2.T
+        self._n1 = len(f1)
+        self._x2_mu1 = self._g21.sum(axis=1) / self._n1  # (N2,) x_a . mu1
+        self._mu1_sq = float(g11.sum()) / self._n1**2
+        self._tr1 = (float(np.trace(g11)) - self._n1 * self._mu1_sq) / (self._n1 - 1.0)
+        self._diag22 = np.diag(self._g22).copy()
+
+    def fid(self, w: np.ndarray) -> float:
+        """FID(f1, f2 with row a counted w[a] times); w: (N2,) non-negative integer counts."""
+        w = np.asarray(w, np.float64)
+        n2 = w.sum()
+        if n2 < 2:
+            raise ValueError(f"a resampled set has {int(n2)} samples; FID needs at least 2")
+        n1 = self._n1
+        keep = np.flatnonzero(w > 0)
+        wk = w[keep]
+        mu2_x1 = (wk @ self._g21[keep]) / n2  # (N1,) mu2 . x_b
+        mu12 = float(mu2_x1.sum()) / n1
+        g22k = self._g22[np.ix_(keep, keep)]
+        mu2_sq = float(wk @ g22k @ wk) / n2**2
+        tr2 = (float(wk @ self._diag22[keep]) - n2 * mu2_sq) / (n2 - 1.0)
+        inner = self._g21[keep] - self._x2_mu1[keep, None] - mu2_x1[None, :] + mu12
+        m = inner * np.sqrt(wk / (n2 - 1.0))[:, None] * np.sqrt(1.0 / (n1 - 1.0))
+        tr_sqrt = float(np.linalg.svd(m, compute_uv=False).sum())
+        return self._mu1_sq - 2.0 * mu12 + mu2_sq + self._tr1 + tr2 - 2.0 * tr_sqrt
+
+
 def fid_from_features(f1: np.ndarray | torch.Tensor, f2: np.ndarray | torch.Tensor) -> float:
     """FID between two feature sets.
 

@@ -38,12 +38,14 @@ patches (`eval.swd`, measured on the candidate's and the baseline's render PNGs,
 whose renders are gone or changed since its SWD was measured gets the point difference). A
 baseline without diagnostics (schema version 1) has no such rows.
 
-All these sign-flip rows form one family: every test uses the same swap patterns
-(`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns) and a
-row is worse when its family-wise p (`eval.bootstrap.family_p_values`, the single-step min-P
-adjustment) is below 1 - `bench.gate_level`. An identical checkpoint then fails any of them with
-probability at most 1 - level (5 %), however many rows there are and however they depend on
-each other; the table gives each row's own p beside its family-wise one.
+All these sign-flip rows share one false-alarm rate. Every test uses the same swap patterns
+(`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns); the
+rows form two families, the paper's FID / KID rows and the diagnostics (`FAMILIES`), and each
+family gets half of 1 - `bench.gate_level`, spent by the single-step min-P adjustment over its
+rows (`family_p`, `eval.bootstrap.family_p_values`). A row is worse when its family-wise p is
+below 1 - level. An identical checkpoint then fails any row with probability at most 1 - level
+(5 %), however many rows there are and however they depend on each other; the table gives
+each row's own p beside its family-wise one.
 
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
@@ -82,6 +84,8 @@ DIRECTION = {
     **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()},
 }
 GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
+# the gate's two families of sign-flip rows; the gate's 1 - level is split equally between those present
+FAMILIES = {"paper metrics (FID / KID)": ("fid", "kid"), "diagnostics": GATED_DIAGNOSTICS}
 DEFAULT_METRICS = ",".join(["fid", "kid", "lpips", *GATED_DIAGNOSTICS])
 RULES = ("bootstrap", "sign-flip")
 
@@ -221,9 +225,10 @@ def compare(
             (`diagnostic_tests`, `set_metric_tests`, `swd_tests`); a diagnostic the baseline has
             but this lacks, or without a test, is decided on the point difference.
 
-    Every row with a test is decided on its family-wise p (`eval.bootstrap.family_p_values`
-    over all of them, so they must share one `Tolerance.patterns`): worse when p < 1 - level,
-    and the chance that an identical checkpoint fails any of these rows is at most 1 - level.
+    Every row with a test is decided on its family-wise p (`family_p`: min-P within the FID /
+    KID rows and within the diagnostics, Bonferroni over the two; the tests must share one
+    `Tolerance.patterns`): worse when p < 1 - level, and the chance that an identical
+    checkpoint fails any of these rows is at most 1 - level.
     A metric the baseline has but the candidate lacks counts as worse (excess = inf).
     """
     metrics = list(metrics)
@@ -263,10 +268,27 @@ def compare(
         d, t = diagnostics.get(k, (None, None)) if c is not None else (None, None)
         add(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k), d), t)
 
-    family = family_p_values(row_tests)
-    for j, t in row_tests.items():
-        rows[j] = dataclasses.replace(rows[j], level=tol.level, p_value=family[j], p_raw=t.p)
+    for j, p in family_p(row_tests, {j: r.metric for j, r in enumerate(rows)}).items():
+        rows[j] = dataclasses.replace(rows[j], level=tol.level, p_value=p, p_raw=row_tests[j].p)
     return rows
+
+
+def family_p(tests: dict, metric_of: dict) -> dict:
+    """key -> family-wise p of each sign-flip test: min-P adjusted within its family (`FAMILIES`:
+    the FID / KID rows, the diagnostics; `eval.bootstrap.family_p_values`), times the number
+    of families present (Bonferroni over the families), at most 1. Comparing it with
+    1 - level holds the chance that an identical checkpoint fails any row at 1 - level.
+
+    Args:
+        tests: key -> `eval.bootstrap.MarginTest`, all on the same swap patterns.
+        metric_of: key -> the row's metric name.
+    """
+    groups = [{k: t for k, t in tests.items() if metric_of[k] in names} for names in FAMILIES.values()]
+    groups = [g for g in groups if g]
+    out = {}
+    for g in groups:
+        out.update({k: min(1.0, len(groups) * p) for k, p in family_p_values(g).items()})
+    return out
 
 
 def set_metric_tests(
@@ -465,8 +487,8 @@ class Verdict:
         tested = [r for r in self.rows if r.p_value is not None]
         rule = (
             f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives a family-wise p < "
-            f"{1 - t.level:.2g} (min-P adjusted over the {len(tested)} tested rows, one false-alarm rate for "
-            "all of them) that candidate - baseline exceeds the margin"
+            f"{1 - t.level:.2g} that candidate - baseline exceeds the margin (min-P within the FID / KID rows and "
+            f"within the diagnostics, each family given half: one false-alarm rate for all {len(tested)} tested rows)"
             if tested
             else f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
             f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin"
@@ -480,7 +502,7 @@ class Verdict:
         if diag:
             head.append(
                 f"diagnostics ({len(diag)} rows, docs/diagnostics.md): worse when the sign-flip test over meshes gives "
-                f"a family-wise p < {1 - t.level:.3g} (in the same family as the rows above) that they are worse "
+                f"a family-wise p < {1 - t.level:.3g} (the second family of the rule above) that they are worse "
                 "beyond the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")"
             )
         if unpaired:

@@ -109,6 +109,25 @@ def test_weighted_fid_equals_fid_of_repeated_rows(n, d):
     assert fid_weighted(f1, w1, f2, w2) == pytest.approx(ref, rel=1e-8)
 
 
+@pytest.mark.parametrize("n,d", [(30, 2048), (40, 64), (120, 16)])
+def test_gram_fid_equals_the_fid_of_the_repeated_rows(n, d):
+    """`GramFID` (inner products, centred once) against the direct FID of the repeated rows.
+    Both are float64 sums of n * d products of features of size ~1; the direct path's
+    eigendecomposition (d < n) adds sqrt(eps)-level error on tiny eigenvalues, so 1e-8
+    relative holds for either order of error, and the zero-weight rows must drop out."""
+    from eval.metrics import GramFID
+
+    f1, f2 = _features(n, d, 8), _features(n + 5, d, 9, shift=0.1)
+    rng = np.random.default_rng(2)
+    gram = GramFID(f1, f2)
+    for _ in range(3):
+        w = rng.integers(0, 3, n + 5)
+        ref = fid_from_features(f1, np.repeat(f2, w, axis=0))
+        assert gram.fid(w) == pytest.approx(ref, rel=1e-8)
+    with pytest.raises(ValueError, match="at least 2"):
+        gram.fid(np.eye(n + 5)[0])
+
+
 def test_fid_rejects_bad_input():
     with pytest.raises(ValueError, match="feature dimensions differ"):
         fid_from_features(np.zeros((5, 3)), np.zeros((5, 4)))

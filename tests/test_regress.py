@@ -247,6 +247,27 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     assert sign_flip_p_values(real, worse, base, ids, Tolerance(n_boot=64))[("all", "fid")] <= 1 / 32
 
 
+def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics():
+    """One FID row and one diagnostic row: each its family's only row, so its family-wise p
+    is twice its own (Bonferroni over the two families); a family on its own keeps its p."""
+    from eval.schema import Diagnostic, MethodResult
+    from harness.regress import family_p
+
+    ids = [f"chair/c{i}" for i in range(4)]
+    tests = {0: _test_with_p(0.02), 1: _test_with_p(0.3)}
+    assert family_p(tests, {0: "fid", 1: "seam_jump"}) == pytest.approx({0: 0.04, 1: 0.6})
+    # one family: min-P of two rows on the same 100 patterns, whose nulls are nested
+    assert family_p(tests, {0: "fid", 1: "kid"}) == pytest.approx({0: 0.02, 1: 0.3})
+    b = MethodResult(
+        "x", {}, {}, {}, diagnostics={"seam_jump": Diagnostic(0.1, dict.fromkeys(ids, 0.1), "lower", 4, 1)}
+    )
+    c = MethodResult(
+        "x", {}, {}, {}, diagnostics={"seam_jump": Diagnostic(0.2, dict.fromkeys(ids, 0.2), "lower", 4, 1)}
+    )
+    (row,) = compare(b, c, Tolerance(), ["seam_jump"], diagnostics={"seam_jump": (None, _test_with_p(0.03))})
+    assert row.p_value == pytest.approx(0.03) and row.worse
+
+
 def test_default_rule_is_the_sign_flip_test():
     import argparse
 
