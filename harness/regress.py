@@ -509,12 +509,18 @@ class Verdict:
             head.append(
                 f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): " + ", ".join(unpaired)
             )
+        # the smallest family-wise p a row over n meshes can reach: its own floor times the families
+        families = sum(
+            any(r.p_value is not None and r.metric in names for r in self.rows) for names in FAMILIES.values()
+        )
+
+        def floor(n: int) -> float:
+            return min(1.0, max(families, 1) * sign_flip_floor(n, t.n_boot))
+
         blind = [
-            f"{r.category} {r.metric} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})"
+            f"{r.category} {r.metric} ({n} meshes: p >= {floor(n):.3g})"
             for r in self.rows
-            if r.p_value is not None
-            and (n := self._meshes(r.category)) is not None
-            and sign_flip_floor(n, t.n_boot) >= 1.0 - t.level
+            if r.p_value is not None and (n := self._meshes(r.category)) is not None and floor(n) >= 1.0 - t.level
         ]
         if blind:
             head.append(
@@ -522,11 +528,11 @@ class Verdict:
                 f"{1 - t.level:.2g}): " + ", ".join(blind)
             )
         blind_diag = [
-            f"{LABELS[r.metric]} ({n} meshes: p >= {sign_flip_floor(n, t.n_boot):.3g})"
+            f"{LABELS[r.metric]} ({n} meshes: p >= {floor(n):.3g})"
             for r in diag
             if r.p_value is not None
             and (n := self._diagnostic_meshes(r.metric)) is not None
-            and sign_flip_floor(n, t.n_boot) >= 1.0 - r.level
+            and floor(n) >= 1.0 - r.level
         ]
         if blind_diag:
             head.append(

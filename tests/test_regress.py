@@ -309,6 +309,7 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     text = capsys.readouterr().out
     assert code == 0, text
     assert "sign-flip permutation test" in text and "ok: no metric worse" in text
-    assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.25)" in text
+    # 2 meshes: own p >= 1/4; the FID / KID family and the diagnostics each get half of the level
+    assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.5)" in text
     deltas = json.loads(out.read_text())["deltas"]
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
