@@ -220,13 +220,14 @@ def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: To
 
 
 def fid_kid_categories(tests: dict, test_ids: dict) -> tuple[dict, dict]:
-    """(baseline, candidate) `MethodResult.categories` of the FID / KID rows, relative to the
-    baseline (baseline 0, candidate Delta), as `gate` does for the bootstrap rule."""
-    cats = {**test_ids, **({"all": [i for v in test_ids.values() for i in v]} if len(test_ids) > 1 else {})}
-    zero = {c: FidKid(Estimate(0.0), Estimate(0.0), len(v), 0, 0) for c, v in cats.items()}
+    """(baseline, candidate) `MethodResult.categories` of the FID / KID rows `tests` has,
+    relative to the baseline (baseline 0, candidate Delta), as `gate` does for the bootstrap rule."""
+    n = {**{c: len(v) for c, v in test_ids.items()}, "all": sum(len(v) for v in test_ids.values())}
+    cats = sorted({c for c, _ in tests})
+    zero = {c: FidKid(Estimate(0.0), Estimate(0.0), n[c], 0, 0) for c in cats}
     delta = {
-        c: FidKid(Estimate(tests[(c, "fid")].test.value), Estimate(tests[(c, "kid")].test.value), len(v), 0, 0)
-        for c, v in cats.items()
+        c: FidKid(Estimate(tests[(c, "fid")].test.value), Estimate(tests[(c, "kid")].test.value), n[c], 0, 0)
+        for c in cats
     }
     return zero, delta
 

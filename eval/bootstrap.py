@@ -406,9 +406,18 @@ class SharedPatterns:
         return self.flips[:, [col[k] for k in want]], self.exact
 
 
-def _patterns(m: int, n_perm: int, seed: int, ids, shared: SharedPatterns | None) -> tuple[np.ndarray, bool]:
-    """The swap patterns of one test over the sorted meshes `ids`: its own, or `shared`'s."""
-    return swap_patterns(m, n_perm, seed) if shared is None else shared.over(ids)
+def patterns_for(ids, n_perm: int, seed: int, shared: SharedPatterns | None = None) -> tuple[np.ndarray, bool]:
+    """(P, m) swap patterns of one test over the sorted meshes `ids`, and whether they are
+    exact: its own (`swap_patterns`), or the columns of `shared`."""
+    return swap_patterns(len(ids), n_perm, seed) if shared is None else shared.over(ids)
+
+
+def null_per_pattern(delta, flips: np.ndarray) -> list:
+    """[delta(pattern) for each row of `flips`], calling `delta` once per distinct pattern (a
+    subset's columns of shared patterns repeat each of its own patterns)."""
+    uniq, inv = np.unique(flips, axis=0, return_inverse=True)
+    once = [delta(p) for p in uniq]
+    return [once[j] for j in inv.reshape(-1)]
 
 
 @dataclass(frozen=True)
@@ -527,11 +536,9 @@ def sign_flip_fid_kid(
         return fid, kid
 
     m = len(ids)
-    flips, exact = _patterns(m, n_perm, seed, ids, patterns)
+    flips, exact = patterns_for(ids, n_perm, seed, patterns)
     value = delta(np.zeros(m, np.int64))
-    # each distinct pattern once (a category's columns of shared patterns repeat each of its own)
-    uniq, inv = np.unique(flips, axis=0, return_inverse=True)
-    null = np.array([delta(p) for p in uniq])[inv.reshape(-1)]
+    null = np.array(null_per_pattern(delta, flips))
     return SignFlip(value[0], null[:, 0], exact), SignFlip(value[1], null[:, 1], exact)
 
 
@@ -583,7 +590,7 @@ def sign_flip_mean(
     if m < 2:
         raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
     d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
-    flips, exact = _patterns(m, n_perm, seed, ids, patterns)
+    flips, exact = patterns_for(ids, n_perm, seed, patterns)
     null = ((1 - 2 * flips) * d[None, :]).mean(axis=1)
     return SignFlip(float(d.mean()), null, exact)
 

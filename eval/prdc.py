@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from eval.bootstrap import SharedPatterns, SignFlip, swap_patterns
+from eval.bootstrap import SharedPatterns, SignFlip, null_per_pattern, patterns_for
 from eval.metrics import as_float64
 from pointuv.errors import PointUVError
 
@@ -199,12 +199,9 @@ def sign_flip_prdc(
             for m in METRICS
         ]
 
-    flips, exact = swap_patterns(len(ids), n_perm, seed) if patterns is None else patterns.over(ids)
+    flips, exact = patterns_for(ids, n_perm, seed, patterns)
     value = delta(np.zeros(len(ids), np.int64))
-    # each distinct pattern once (a subset's columns of shared patterns repeat each of its own)
-    uniq, inv = np.unique(flips, axis=0, return_inverse=True)
-    once = [delta(p) for p in uniq]
-    null = [once[j] for j in inv.reshape(-1)]
+    null = null_per_pattern(delta, flips)
     out: dict[str, SignFlip | None] = {}
     for j, m in enumerate(METRICS):
         vals = [row[j] for row in null]

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 from scipy.ndimage import convolve1d
 
-from eval.bootstrap import SharedPatterns, SignFlip, swap_patterns
+from eval.bootstrap import SharedPatterns, SignFlip, patterns_for
 from pointuv.errors import PointUVError
 from pointuv.io import read_image
 from pointuv.seeds import derive_seed, string_key
@@ -589,7 +589,7 @@ def sign_flip_swd(
     for k in ids:
         if [x.shape[1] for x in pa[k]] != [x.shape[1] for x in pb[k]]:
             raise SWDInputError(f"mesh {k!r}: different patch counts in the two generated sets")
-    drawn, exact = swap_patterns(len(ids), n_perm, seed) if patterns is None else patterns.over(ids)
+    drawn, exact = patterns_for(ids, n_perm, seed, patterns)
     flips = np.concatenate([np.zeros((1, len(ids)), np.float64), drawn.astype(np.float64)])
     real_sorted = proj.merged(pr, sorted(pr))
     delta = np.zeros(len(flips))

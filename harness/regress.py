@@ -167,8 +167,8 @@ class GateRow:
     allowed: float
     delta: Delta | None = None
     level: float = 0.95
-    # sign-flip rows: family-wise p of "worse beyond `allowed`" (`eval.bootstrap.family_p_values`
-    # over every sign-flip row of the decision); None: bootstrap bound or point difference
+    # sign-flip rows: family-wise p of "worse beyond `allowed`" (`family_p` over every sign-flip
+    # row of the decision); None: bootstrap bound or point difference
     p_value: float | None = None
     p_raw: float | None = None  # the row's own sign-flip p, before the family-wise adjustment
 
@@ -235,7 +235,7 @@ def compare(
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    deltas, tests, diagnostics = deltas or {}, dict(tests or {}), diagnostics or {}
+    deltas, tests, diagnostics = deltas or {}, tests or {}, diagnostics or {}
 
     rows: list[GateRow] = []
     row_tests: dict[int, MarginTest] = {}
@@ -266,11 +266,17 @@ def compare(
     for k in (k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None):
         c = of(candidate, k)
         d, t = diagnostics.get(k, (None, None)) if c is not None else (None, None)
-        add(GateRow("-", k, Estimate(of(baseline, k)), Estimate(c) if c is not None else None, tol.margin(k), d), t)
+        cand = Estimate(c) if c is not None else None
+        add(GateRow("-", k, Estimate(of(baseline, k)), cand, tol.margin(k), d, tol.level), t)
 
     for j, p in family_p(row_tests, {j: r.metric for j, r in enumerate(rows)}).items():
-        rows[j] = dataclasses.replace(rows[j], level=tol.level, p_value=p, p_raw=row_tests[j].p)
+        rows[j] = dataclasses.replace(rows[j], p_value=p, p_raw=row_tests[j].p)
     return rows
+
+
+def family_of(metric: str) -> str:
+    """The name of the `FAMILIES` entry a gated metric belongs to."""
+    return next(name for name, metrics in FAMILIES.items() if metric in metrics)
 
 
 def family_p(tests: dict, metric_of: dict) -> dict:
@@ -283,10 +289,11 @@ def family_p(tests: dict, metric_of: dict) -> dict:
         tests: key -> `eval.bootstrap.MarginTest`, all on the same swap patterns.
         metric_of: key -> the row's metric name.
     """
-    groups = [{k: t for k, t in tests.items() if metric_of[k] in names} for names in FAMILIES.values()]
-    groups = [g for g in groups if g]
+    groups: dict[str, dict] = {}
+    for k, t in tests.items():
+        groups.setdefault(family_of(metric_of[k]), {})[k] = t
     out = {}
-    for g in groups:
+    for g in groups.values():
         out.update({k: min(1.0, len(groups) * p) for k, p in family_p_values(g).items()})
     return out
 
@@ -510,9 +517,7 @@ class Verdict:
                 f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): " + ", ".join(unpaired)
             )
         # the smallest family-wise p a row over n meshes can reach: its own floor times the families
-        families = sum(
-            any(r.p_value is not None and r.metric in names for r in self.rows) for names in FAMILIES.values()
-        )
+        families = len({family_of(r.metric) for r in tested})
 
         def floor(n: int) -> float:
             return min(1.0, max(families, 1) * sign_flip_floor(n, t.n_boot))

@@ -267,8 +267,8 @@ class BenchConfig:
     tolerance_abs_fid: float = 1.0  # practical margin on FID (a fifth of the paper's smallest gap)
     tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
     tolerance_abs_lpips: float = 0.005  # on LPIPS diversity (worse when lower)
-    # diagnostics (docs/diagnostics.md); every sign-flip row (FID / KID and these) shares one
-    # family-wise 1 - gate_level (min-P over the rows, eval.bootstrap.family_p_values)
+    # diagnostics (docs/diagnostics.md); the sign-flip rows (FID / KID, and these) share one
+    # 1 - gate_level: half to each of the two families, min-P within each (harness.regress.family_p)
     tolerance_abs_seam_jump: float = 0.005  # RGB distance across seams (worse when higher; ~1.3 / 255)
     tolerance_abs_part_colour: float = 0.005  # per-chart spread of a part's colour (worse when higher)
     tolerance_abs_detail_energy: float = 0.05  # detail energy over the GT's (worse when lower: 5 % of the GT's)

@@ -100,13 +100,11 @@ def _writer() -> str:
 
 def _alive(pid: int) -> bool:
     """True if a process `pid` exists on this host (this process included)."""
-    if pid == os.getpid():
-        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except (PermissionError, OverflowError, OSError):
+    except (OverflowError, OSError):
         return True  # exists but is another user's, or cannot be asked: not ours to judge
     return True
 
