@@ -32,6 +32,16 @@ two methods' own intervals combined. Replicate b draws `rng.integers(0, M, M)` f
 comparison resample the very same meshes. These deltas keep percentile intervals of the paired
 bootstrap (their coverage is not measured); the gate's default rule is the sign-flip test below,
 which never repeats a mesh.
+
+Sign-flip tests (`sign_flip_fid_kid`, `sign_flip_mean`; `eval.prdc` and `eval.swd` build theirs
+on `patterns_for`): swap A's and B's rows of a subset of the meshes. Several tests of one
+decision can share their patterns (`SharedPatterns`), which lets `family_p_values` adjust their
+p-values together (min-P).
+
+One concept, resampling over meshes: intervals, paired differences and the permutation tests
+share the mesh indexing and its checks (`_paired_sets`, `_mesh_index`). It is over 500 lines
+because each needs its own exactness rules stated beside the code; splitting the tests off would
+leave both halves importing those checks.
 """
 
 from __future__ import annotations
