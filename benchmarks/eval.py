@@ -262,16 +262,14 @@ def main(argv=None) -> int:
         for _ in range(args.repeats):
             clock("prdc", prdc, rows, other)
         # SWD of a set against the real set: one projection of the set (the real set's is shared
-        # by every set of a run), its merged sort and distance; the paired test beside it
+        # by every set of a run), one sort of its pooled projections and the distance; the paired test beside it
         real_d = {str(i): d for i, d in swd_descs.items()}
         fake_d = {str(i): [x[::-1].copy() for x in d] for i, d in swd_descs.items()}
         proj = SlicedProjector(real_d)
-        pr = proj.project(real_d)
-        real_sorted = proj.merged(pr, sorted(pr))
+        real_sorted = proj.pooled(real_d)
 
         def swd_set():
-            pf = proj.project(fake_d)
-            return proj.distance(real_sorted, proj.merged(pf, sorted(pf)))
+            return proj.distance(real_sorted, proj.pooled(fake_d))
 
         for _ in range(args.repeats):
             clock("swd.set", swd_set)

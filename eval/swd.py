@@ -50,7 +50,9 @@ statistic; the reported value stays the exact SWD.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,17 +141,39 @@ def _level_masks(covered: np.ndarray, levels: int) -> list[np.ndarray]:
     return masks
 
 
-def _window_candidates(mask: np.ndarray) -> np.ndarray:
+def _window_candidates(mask: np.ndarray) -> np.ndarray | list[np.ndarray]:
     """(h, w) bool -> (K,) flat indices (y * (w - 6) + x) of top-left corners whose 7 x 7 window
-    holds a covered pixel, in raster order."""
-    h, w = mask.shape
-    rows = mask[:, : w - PATCH + 1].copy()  # any over the 7 columns of each window, then its 7 rows
+    holds a covered pixel, in raster order; (V, h, w) -> one such array per view."""
+    h, w = mask.shape[-2:]
+    rows = mask[..., : w - PATCH + 1].copy()  # any over the 7 columns of each window, then its 7 rows
     for d in range(1, PATCH):
-        rows |= mask[:, d : w - PATCH + 1 + d]
-    win = rows[: h - PATCH + 1].copy()
+        rows |= mask[..., d : w - PATCH + 1 + d]
+    win = rows[..., : h - PATCH + 1, :].copy()
     for d in range(1, PATCH):
-        win |= rows[d : h - PATCH + 1 + d]
-    return np.flatnonzero(win)
+        win |= rows[..., d : h - PATCH + 1 + d, :]
+    if mask.ndim == 2:
+        return np.flatnonzero(win)
+    return [np.flatnonzero(x) for x in win]
+
+
+def _check_level(shape_id: str, view: int, level: int, shape: tuple[int, int]) -> None:
+    h, w = shape
+    if h < PATCH or w < PATCH:
+        raise SWDInputError(
+            f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
+            f"the {PATCH} x {PATCH} patch; use fewer levels"
+        )
+
+
+def _draw_positions(
+    shape_id: str, view: int, level: int, shape: tuple[int, int], cand: np.ndarray, n: int
+) -> np.ndarray:
+    """`patch_positions` from the level's candidate windows (`_window_candidates`)."""
+    if len(cand) == 0:
+        raise SWDInputError(f"mesh {shape_id!r} view {view}: no covered pixel (the view does not see the mesh)")
+    rng = np.random.default_rng(derive_seed(SWD_PATCHES, string_key(shape_id), int(view), int(level)))
+    flat = cand[rng.integers(0, len(cand), n)]
+    return np.stack([flat // (shape[1] - PATCH + 1), flat % (shape[1] - PATCH + 1)], axis=1)
 
 
 def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: int) -> np.ndarray:
@@ -163,18 +187,8 @@ def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: i
     Raises:
         SWDInputError: the level is smaller than 7 x 7, or no window sees the surface.
     """
-    h, w = mask.shape
-    if h < PATCH or w < PATCH:
-        raise SWDInputError(
-            f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
-            f"the {PATCH} x {PATCH} patch; use fewer levels"
-        )
-    cand = _window_candidates(mask)
-    if len(cand) == 0:
-        raise SWDInputError(f"mesh {shape_id!r} view {view}: no covered pixel (the view does not see the mesh)")
-    rng = np.random.default_rng(derive_seed(SWD_PATCHES, string_key(shape_id), int(view), int(level)))
-    flat = cand[rng.integers(0, len(cand), n)]
-    return np.stack([flat // (w - PATCH + 1), flat % (w - PATCH + 1)], axis=1)
+    _check_level(shape_id, view, level, mask.shape)
+    return _draw_positions(shape_id, view, level, mask.shape, _window_candidates(mask), n)
 
 
 def _as_numpy(x, what: str) -> np.ndarray:
@@ -240,19 +254,37 @@ def patch_descriptors(
         cov = _as_numpy(covered, "covered").astype(bool)
         if cov.shape != (v, h, w):
             raise SWDInputError(f"mesh {shape_id!r}: coverage mask must be {(v, h, w)}, got {cov.shape}")
-    gauss = [img]
-    for _ in range(1, levels):
-        gauss.append(_down32(gauss[-1]))
+    gauss = _gaussian_pyramid(img, levels)
     masks = _level_masks(cov, levels)
     out = []
     for lev, mask in enumerate(masks):
-        descs = []
-        for view in range(v):
-            pos = patch_positions(shape_id, view, lev, mask[view], patches_per_level)
-            nxt = gauss[lev + 1][view] if lev + 1 < levels else None
-            descs.append(_band_windows(gauss[lev][view], nxt, pos).reshape(len(pos), -1))
-        out.append(np.concatenate(descs))
+        cands = _window_candidates(mask)
+        pos = np.concatenate(
+            [_draw_positions(shape_id, view, lev, mask.shape[1:], cands[view], patches_per_level) for view in range(v)]
+        )
+        nxt = gauss[lev + 1] if lev + 1 < levels else None
+        out.append(
+            _band_windows(gauss[lev], nxt, np.repeat(np.arange(v), patches_per_level), pos).reshape(len(pos), -1)
+        )
     return out
+
+
+def _gaussian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    """(V, 3, H, W) float32 -> `levels` Gaussian levels (V, 3, H / 2^k, W / 2^k) float32, level 0
+    `img` itself; the views side by side in threads (`_down32` is numpy's, which releases the GIL),
+    each view's levels computed alone (the same values as all views at once)."""
+    v, c, h, w = img.shape
+    gauss = [img] + [np.empty((v, c, h >> k, w >> k), np.float32) for k in range(1, levels)]
+
+    def one(view: int) -> None:
+        g = img[view]
+        for k in range(1, levels):
+            g = _down32(g)
+            gauss[k][view] = g
+
+    with ThreadPoolExecutor(max(1, min(v, torch.get_num_threads()))) as pool:
+        list(pool.map(one, range(v)))  # list(): raises a worker's exception here
+    return gauss
 
 
 def _down32(x: np.ndarray) -> np.ndarray:
@@ -290,23 +322,43 @@ def _up_matrix(idx: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     mat = np.zeros((len(idx), PATCH, 6), np.float32)
     rows = np.broadcast_to(np.arange(PATCH)[None, :, None], src.shape)
     win = np.broadcast_to(np.arange(len(idx))[:, None, None], src.shape)
-    np.add.at(mat, (win, rows, src - base[:, None, None]), w)
+    col = src - base[:, None, None]
+    for t in range(3):  # one tap at a time: within a tap every (window, row) cell is distinct
+        mat[win[..., t], rows[..., t], col[..., t]] += w[..., t]
     return base, mat
 
 
-def _band_windows(g: np.ndarray, g_next: np.ndarray | None, pos: np.ndarray) -> np.ndarray:
+@functools.lru_cache(maxsize=64)
+def _up_table(size: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_up_matrix` of every 7-pixel window of an axis of `size` outputs upsampled from n samples,
+    by the window's first output index: (size - 6,) first source indices and (size - 6, 7, 6)
+    float32 weights (read-only; one table per level size, kept for the process)."""
+    base, mat = _up_matrix(np.arange(size - PATCH + 1)[:, None] + np.arange(PATCH), n)
+    base.setflags(write=False)
+    mat.setflags(write=False)
+    return base, mat
+
+
+def _gather(g: np.ndarray, view: np.ndarray, y: np.ndarray, x: np.ndarray, side: int) -> np.ndarray:
+    """(V, 3, h, w) C-contiguous, (n,) views and window corners -> (3, n, side, side): the
+    side x side windows at (y, x) of each view's three channels (one `np.take` on the flat array)."""
+    _, c, h, w = g.shape
+    k = np.arange(side)
+    start = (view * (c * h) + y) * w + x  # (n,) flat index of each window's corner in channel 0
+    idx = (np.arange(c) * (h * w))[:, None, None, None] + start[None, :, None, None] + (k * w)[:, None] + k
+    return np.take(g.reshape(-1), idx)
+
+
+def _band_windows(g: np.ndarray, g_next: np.ndarray | None, view: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """The Laplacian band g - pyr_up(g_next) (g_next None: the low-pass residual g) on the 7 x 7
-    windows at `pos` only: (3, h, w) and (3, h/2, w/2) float32, (n, 2) corners -> (n, 3, 7, 7)."""
-    k = np.arange(PATCH)
-    ys, xs = pos[:, :1] + k, pos[:, 1:] + k  # (n, 7)
-    win = g[:, ys[:, :, None], xs[:, None, :]].transpose(1, 0, 2, 3)  # (n, 3, 7, 7)
+    windows at `pos` of views `view` only: (V, 3, h, w) and (V, 3, h/2, w/2) C-contiguous float32,
+    (n,) view indices and (n, 2) corners -> (n, 3, 7, 7) float32."""
+    win = _gather(g, view, pos[:, 0], pos[:, 1], PATCH).transpose(1, 0, 2, 3)  # (n, 3, 7, 7)
     if g_next is None:
         return win
-    by, wy = _up_matrix(ys, g_next.shape[-2])
-    bx, wx = _up_matrix(xs, g_next.shape[-1])
-    j = np.arange(6)
-    block = g_next[:, (by[:, None] + j)[:, :, None], (bx[:, None] + j)[:, None, :]]  # (3, n, 6, 6)
-    up = np.einsum("nra,cnab,nsb->ncrs", wy, block, wx, optimize=True)
+    (by, wy), (bx, wx) = (_up_table(g.shape[a], g_next.shape[a]) for a in (-2, -1))
+    block = _gather(g_next, view, by[pos[:, 0]], bx[pos[:, 1]], 6)  # (3, n, 6, 6)
+    up = np.einsum("nra,cnab,nsb->ncrs", wy[pos[:, 0]], block, wx[pos[:, 1]], optimize=True)
     return win - up
 
 
@@ -325,10 +377,18 @@ def png_descriptors(
         pointuv.io.ImageReadError: a file is missing or unreadable (names it).
         SWDInputError: see `patch_descriptors`; views of different sizes.
     """
-    imgs = [read_image(p, dtype=np.float32)[0] for p in paths]  # 8-bit levels k / 255, alpha on white
+
+    # 8-bit levels k / 255, alpha on white; decoded and laid out (V, 3, H, W) side by side in
+    # threads (PIL and numpy release the GIL)
+    def read(p):
+        im = read_image(p, dtype=np.float32)[0]
+        return np.ascontiguousarray(im.transpose(2, 0, 1))
+
+    with ThreadPoolExecutor(max(1, min(len(paths), torch.get_num_threads()))) as pool:
+        imgs = list(pool.map(read, paths))
     if len({im.shape for im in imgs}) != 1:
         raise SWDInputError(f"mesh {shape_id!r}: renders of different sizes ({', '.join(map(str, paths))})")
-    x = np.stack(imgs).transpose(0, 3, 1, 2)
+    x = np.stack(imgs)
     return patch_descriptors(x, shape_id, levels=levels, patches_per_level=patches_per_level, background=background)
 
 
@@ -425,21 +485,44 @@ class SlicedProjector:
         self._rows32 = np.ascontiguousarray(self.directions.T, np.float32)  # (P, dim): what `project` multiplies by
         self.projections, self.seed = int(projections), int(seed)
 
+    def _products(self, descs: Descriptors, ids: Sequence[str], lev: int) -> tuple[np.ndarray, list[int]]:
+        """(P, sum n_i) float32 projections of level `lev` of the meshes `ids` (in that order,
+        side by side) and their counts n_i."""
+        sizes = [len(descs[k][lev]) for k in ids]
+        x = np.concatenate([np.asarray(descs[k][lev], np.float32) for k in ids]).reshape(sum(sizes), 3, -1)
+        mu, sd = self.mean[lev].astype(np.float32), self.std[lev].astype(np.float32)
+        x = ((x - mu[None, :, None]) / sd[None, :, None]).reshape(len(x), -1)
+        return self._rows32 @ x.T, sizes  # (P, N), rows contiguous
+
+    def _check_levels(self, descs: Descriptors, ids: Sequence[str]) -> None:
+        for k in ids:
+            if len(descs[k]) != self.levels:
+                raise SWDInputError(f"mesh {k!r}: {len(descs[k])} pyramid levels, expected {self.levels}")
+
+    def pooled(self, descs: Descriptors) -> list[np.ndarray]:
+        """Per level (P, sum n_i) sorted projections of all meshes of `descs` pooled: the values
+        of `merged(project(descs), sorted(descs))`, by one product and one sort per level (no
+        sort per mesh), for a set's distance alone."""
+        ids = sorted(descs)
+        if not ids:
+            raise SWDInputError("SWD needs at least one mesh per set")
+        self._check_levels(descs, ids)
+        out = []
+        for lev in range(self.levels):
+            p, _ = self._products(descs, ids, lev)
+            p.sort(axis=1)
+            out.append(p)
+        return out
+
     def project(self, descs: Descriptors) -> dict[str, list[np.ndarray]]:
         """mesh id -> per level (P, n_i) float32 projections of the standardised descriptors,
         each row sorted (one float32 matrix product per level over all meshes: 147 terms,
         relative error ~1e-6)."""
         ids = sorted(descs)
-        for k in ids:
-            if len(descs[k]) != self.levels:
-                raise SWDInputError(f"mesh {k!r}: {len(descs[k])} pyramid levels, expected {self.levels}")
+        self._check_levels(descs, ids)
         out: dict[str, list[np.ndarray]] = {k: [] for k in ids}
         for lev in range(self.levels):
-            sizes = [len(descs[k][lev]) for k in ids]
-            x = np.concatenate([np.asarray(descs[k][lev], np.float32) for k in ids]).reshape(sum(sizes), 3, -1)
-            mu, sd = self.mean[lev].astype(np.float32), self.std[lev].astype(np.float32)
-            x = ((x - mu[None, :, None]) / sd[None, :, None]).reshape(len(x), -1)
-            p = self._rows32 @ x.T  # (P, N), rows contiguous
+            p, sizes = self._products(descs, ids, lev)
             for k, lo, hi in zip(ids, np.cumsum([0] + sizes[:-1]), np.cumsum(sizes)):
                 block = p[:, lo:hi].copy()
                 block.sort(axis=1)
@@ -458,7 +541,7 @@ class SlicedProjector:
         return out
 
     def distance(self, real_sorted: list[np.ndarray], fake_sorted: list[np.ndarray]) -> SWDResult:
-        """SWD from merged sorted projections (`merged`)."""
+        """SWD from pooled sorted projections (`pooled`, or `merged` for a choice of meshes)."""
         per = tuple(float(wasserstein_1d(r, f).mean()) for r, f in zip(real_sorted, fake_sorted))
         return SWDResult(per, float(np.mean(per)), int(real_sorted[0].shape[1]), int(fake_sorted[0].shape[1]))
 
@@ -475,8 +558,7 @@ def swd(real: Descriptors, fake: Descriptors, *, projections: int = PROJECTIONS,
         `SWDResult` (unscaled). Standardisation uses the real set's descriptors.
     """
     proj = SlicedProjector(real, projections, seed)
-    pr, pf = proj.project(real), proj.project(fake)
-    return proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pf, sorted(pf)))
+    return proj.distance(proj.pooled(real), proj.pooled(fake))
 
 
 def _counts_at(sorted_rows: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -527,12 +609,8 @@ def binned_swd(
     projections, the maximum), mean over projections, then over levels. The integrand is exact
     at every edge; between edges it is interpolated, so the value approaches `swd` as `bins` grows."""
     proj = SlicedProjector(real, projections, seed)
-    pr = proj.project(real)
-    r = proj.merged(pr, sorted(pr))
-    merged = []
-    for f in fakes:
-        pf = proj.project(f)
-        merged.append(proj.merged(pf, sorted(pf)))
+    r = proj.pooled(real)
+    merged = [proj.pooled(f) for f in fakes]
     out = np.zeros(len(fakes))
     for lev in range(proj.levels):
         e = _binned_edges(r[lev], [m[lev] for m in merged], bins)
@@ -585,13 +663,13 @@ def sign_flip_swd(
     if n_perm < 1:
         raise SWDInputError(f"a permutation test needs n_perm >= 1, got {n_perm}")
     proj = SlicedProjector(real, projections, projection_seed)
-    pr, pa, pb = proj.project(real), proj.project(fake_a), proj.project(fake_b)
+    pa, pb = proj.project(fake_a), proj.project(fake_b)
     for k in ids:
         if [x.shape[1] for x in pa[k]] != [x.shape[1] for x in pb[k]]:
             raise SWDInputError(f"mesh {k!r}: different patch counts in the two generated sets")
     drawn, exact = patterns_for(ids, n_perm, seed, patterns)
     flips = np.concatenate([np.zeros((1, len(ids)), np.float64), drawn.astype(np.float64)])
-    real_sorted = proj.merged(pr, sorted(pr))
+    real_sorted = proj.pooled(real)
     delta = np.zeros(len(flips))
     for lev in range(proj.levels):
         r = real_sorted[lev]

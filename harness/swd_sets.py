@@ -112,12 +112,10 @@ def swd_records(
         eval.swd.SWDInputError: the real set or a generated set holds no mesh.
     """
     proj = SlicedProjector(real)
-    pr = proj.project(real)
-    real_sorted = proj.merged(pr, sorted(pr))
+    real_sorted = proj.pooled(real)
     out = {}
     for name in sorted(sets):
-        pf = proj.project(sets[name])
-        res = proj.distance(real_sorted, proj.merged(pf, sorted(pf)))
+        res = proj.distance(real_sorted, proj.pooled(sets[name]))
         delta = p = None
         common = sorted(set(sets[name]) & set(sets.get(vs, {})))
         if vs in sets and name != vs and len(common) >= 2:

@@ -148,6 +148,32 @@ def test_window_candidates_are_the_windows_holding_a_covered_pixel():
             if mask[y : y + PATCH, x : x + PATCH].any()
         ]
         assert _window_candidates(mask).tolist() == want, shape
+    masks = rng.random((3, 11, 13)) < 0.03  # a stack of views: one list per view
+    assert [c.tolist() for c in _window_candidates(masks)] == [_window_candidates(m).tolist() for m in masks]
+
+
+def test_a_views_descriptors_do_not_depend_on_the_other_views_or_the_thread_count():
+    """The views' pyramids run side by side in threads and their windows are gathered together:
+    each view's descriptors are those it has alone (same bytes), with 1 or 2 threads."""
+    import torch
+
+    img, cov = _renders(7, views=3)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = patch_descriptors(img, "m", covered=cov, levels=3, patches_per_level=12)
+        torch.set_num_threads(2)
+        two = patch_descriptors(img, "m", covered=cov, levels=3, patches_per_level=12)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(one, two):
+        assert np.array_equal(a, b)
+    # view 2 alone: its positions are seeded by view index, so pass it as view 2 of a stack
+    # whose first two views are another render (same coverage)
+    other, _ = _renders(8, views=3)
+    mixed = np.concatenate([other[:2], img[2:]])
+    for a, b in zip(one, patch_descriptors(mixed, "m", covered=cov, levels=3, patches_per_level=12)):
+        assert np.array_equal(a[24:], b[24:]) and not np.array_equal(a[:24], b[:24])
 
 
 def test_patch_positions_are_seeded_by_mesh_view_level():
@@ -238,6 +264,10 @@ def test_projector_merge_equals_a_fresh_computation():
     pr, pa = proj.project(real), proj.project(a)
     got = proj.distance(proj.merged(pr, sorted(pr)), proj.merged(pa, sorted(pa)))
     assert got == swd(real, a, projections=16, seed=0)
+    # a set's pooled projections (one sort) are its meshes' merged ones, value for value
+    for x, y in zip(proj.pooled(a), proj.merged(pa, sorted(pa))):
+        assert np.array_equal(x, y)
+    assert proj.distance(proj.pooled(real), proj.pooled(a)) == got
 
 
 def test_binned_swd_approaches_the_exact_swd():
