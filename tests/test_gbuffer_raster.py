@@ -27,7 +27,7 @@ def _normalised(v):
 def _fooling_surfaces():
     """Surfaces where a rasteriser's choice is fragile: two coplanar overlapping squares
     (z-fighting), two squares crossing each other, a sliver far thinner than a pixel in front of
-    a square, and a fan of needles meeting at one vertex."""
+    a square, a triangle of zero area, and a fan of needles meeting at one vertex."""
     quad = np.array([[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0]])
     qf = np.array([[0, 1, 2], [0, 2, 3]])
     parts = [
@@ -47,6 +47,9 @@ def _fooling_surfaces():
         v.append(p)
     f.append(np.array([[0, 1, 2]]) + sum(len(x) for x in v))
     v.append(sliver)
+    flat = np.array([[-0.2, 0.0, 0.2], [0.0, 0.1, 0.2], [0.2, 0.2, 0.2]])  # zero area: only ever a rival
+    f.append(np.array([[0, 1, 2]]) + sum(len(x) for x in v))
+    v.append(flat)
     f.append(fan_f + sum(len(x) for x in v))
     v.append(fan)
     return np.concatenate(v), np.concatenate(f)

@@ -4,9 +4,9 @@ Two draws per view into an offscreen EGL context (PyOpenGL, OpenGL 4.1 core):
   1. the visibility buffer: every triangle drawn with a depth test into an integer target that
      holds `gl_PrimitiveID + 1` (0 = background) at each pixel centre; no antialiasing, no
      lighting;
-  2. the rivals: every triangle, grown by `margin_px` pixels in the image plane (its screen
-     bounding box drawn as a quad, each fragment kept when the pixel centre lies within the
-     margin of the triangle), minus the pixel's own visible triangle, keeping the smallest
+  2. the rivals: every triangle, grown by `margin_px` pixels in the image plane (its edges
+     moved out, or a triangle around its screen bounding box, each fragment kept when the pixel
+     centre lies within the margin of the triangle), minus the pixel's own visible triangle, keeping the smallest
      lower bound on the triangle's depth at the pixel centre (the depth of its plane along the
      pixel ray, less a relative 1e-4, never below its nearest corner's depth).
 A rasteriser decides coverage on a snapped grid (`GL_SUBPIXEL_BITS`), so a triangle it finds at a
@@ -64,12 +64,13 @@ layout(location = 3) in vec4 plane;   // camera space: unit normal n and n.x of 
 uniform mat4 view;          // world -> camera (camera looks down -z)
 uniform float focal;        // pixels per unit of the z = -1 image plane
 uniform float half_res;     // resolution / 2
-uniform float pad;          // in pixels: the margin plus the quad's own snap
+uniform float pad;          // in pixels: the margin plus the drawn triangle's own snap
 uniform mat4 proj;          // the visibility draw's projection (its depth buffer is tested)
 flat out vec2 s0; flat out vec2 s1; flat out vec2 s2;
 flat out vec3 plane_n; flat out float plane_c; flat out float zmin;
 flat out uint face;
-const vec2 corners[6] = vec2[](vec2(0, 0), vec2(1, 0), vec2(1, 1), vec2(0, 0), vec2(1, 1), vec2(0, 1));
+// a triangle holding the unit square strictly inside (its far corner at 1/2.5 + 1/2.5 = 0.8 of the hypotenuse)
+const vec2 corners[3] = vec2[](vec2(0, 0), vec2(2.5, 0), vec2(0, 2.5));
 vec2 screen(vec3 c) { return half_res + focal * c.xy / (-c.z); }
 vec2 outward(vec2 a, vec2 b, float orient) { vec2 e = normalize(b - a); return orient * vec2(e.y, -e.x); }
 void main() {
@@ -81,7 +82,7 @@ void main() {
     face = uint(gl_InstanceID) + 1u;
     // the triangle with each edge moved out by `pad` (vertex i moves by pad (n_a + n_b) / (1 + n_a.n_b)
     // for the unit outward normals of its two edges); a needle or degenerate triangle, whose
-    // mitres would be long, is drawn as its screen bounding box grown by `pad` instead
+    // mitres would be long, is drawn as a triangle around its screen bounding box grown by `pad`
     vec2 p;
     float area = (s1.x - s0.x) * (s2.y - s0.y) - (s1.y - s0.y) * (s2.x - s0.x);
     float orient = area >= 0.0 ? 1.0 : -1.0;
@@ -93,13 +94,12 @@ void main() {
     if (mitred) {
         if (gl_VertexID == 0) p = s0 + pad * (n20 + n01) / c0m;
         else if (gl_VertexID == 1) p = s1 + pad * (n01 + n12) / c1m;
-        else if (gl_VertexID == 2) p = s2 + pad * (n12 + n20) / c2m;
-        else p = s0;                                   // the second triangle is empty
+        else p = s2 + pad * (n12 + n20) / c2m;
     } else {
         vec2 lo = min(s0, min(s1, s2)) - pad, hi = max(s0, max(s1, s2)) + pad;
-        p = mix(lo, hi, corners[gl_VertexID]);
+        p = lo + (hi - lo) * corners[gl_VertexID];
     }
-    // the quad lies at the triangle's nearest corner, pulled in by 1e-3: the depth test against
+    // the drawn triangle lies at the triangle's nearest corner, pulled in by 1e-3: the depth test against
     // the visibility depth then drops only triangles wholly behind the visible surface
     vec4 z = proj * vec4(0.0, 0.0, -zmin * (1.0 - 1e-3), 1.0);
     gl_Position = vec4(p / half_res - 1.0, z.z / z.w, 1.0);
@@ -328,7 +328,7 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
         GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 12, ctypes.c_void_p(0))
         GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, bufs[1])
         GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, faces.nbytes, faces, GL.GL_STATIC_DRAW)
-        # rivals draw: one instance (a screen quad) per triangle, its corners as instance attributes
+        # rivals draw: one instance (a grown screen triangle) per triangle, its corners as instance attributes
         GL.glBindVertexArray(vao[1])
         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[2])
         GL.glBufferData(GL.GL_ARRAY_BUFFER, corners.nbytes, corners, GL.GL_STATIC_DRAW)
@@ -389,7 +389,7 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
             plane = np.ascontiguousarray(plane, np.float32)
             GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[3])
             GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, plane.nbytes, plane)
-            GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 6, len(faces))
+            GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 3, len(faces))
             rival = np.empty((r, r), np.float32)
             GL.glReadPixels(0, 0, r, r, GL.GL_RED, GL.GL_FLOAT, rival)
             rival = rival[::-1].reshape(-1).astype(np.float64)
