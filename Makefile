@@ -18,8 +18,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/pointuv bench --config configs/toy.yaml --out runs/toy --report reports/toy
 
+# The suite in two worker processes (pytest-xdist), a test file to a worker: a test uses one
+# torch thread, so two workers use a 2-core machine.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
 
 # The tests that compare two float computations (pytest marker `numeric`), under every
 # ATEN_CPU_CAPABILITY this CPU supports and 1 and 2 threads; fails on a margin below 10x.

@@ -2,7 +2,7 @@
 
 One `pointuv bench --config configs/micro.yaml` per test session, in a subprocess (1 torch
 thread, as every test), into the session's base temp folder; whichever test module asks first
-runs it, the other finds it finished.
+runs it, the others (in any worker process) find it finished.
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+from filelock import FileLock
 
 REPO = Path(__file__).resolve().parent.parent
 MICRO = REPO / "configs" / "micro.yaml"
@@ -38,8 +40,14 @@ def run_bench(out: Path, *extra: str, timeout: float = 1800) -> subprocess.Compl
 
 
 def micro_run_dir(tmp_path_factory) -> Path:
-    """The finished micro run folder (report in <run>/report)."""
-    out = tmp_path_factory.getbasetemp() / "micro_run"
-    if not (out / "report" / "index.html").is_file():
-        run_bench(out, "--report", str(out / "report"))
+    """The finished micro run folder (report in <run>/report): one per test session, also when
+    pytest-xdist's workers run the tests (each has a base temp folder of its own, in the
+    session's: the run goes there, made by the first worker that asks, under a file lock)."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    out = base / "micro_run"
+    with FileLock(str(base / "micro_run.lock")):
+        if not (out / "report" / "index.html").is_file():
+            run_bench(out, "--report", str(out / "report"))
     return out
