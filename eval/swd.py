@@ -156,19 +156,11 @@ def _window_candidates(mask: np.ndarray) -> np.ndarray | list[np.ndarray]:
     return [np.flatnonzero(x) for x in win]
 
 
-def _check_level(shape_id: str, view: int, level: int, shape: tuple[int, int]) -> None:
-    h, w = shape
-    if h < PATCH or w < PATCH:
-        raise SWDInputError(
-            f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
-            f"the {PATCH} x {PATCH} patch; use fewer levels"
-        )
-
-
 def _draw_positions(
     shape_id: str, view: int, level: int, shape: tuple[int, int], cand: np.ndarray, n: int
 ) -> np.ndarray:
-    """`patch_positions` from the level's candidate windows (`_window_candidates`)."""
+    """`patch_positions` on a level of `shape` (h, w) from its candidate windows `cand`
+    (`_window_candidates`)."""
     if len(cand) == 0:
         raise SWDInputError(f"mesh {shape_id!r} view {view}: no covered pixel (the view does not see the mesh)")
     rng = np.random.default_rng(derive_seed(SWD_PATCHES, string_key(shape_id), int(view), int(level)))
@@ -187,7 +179,12 @@ def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: i
     Raises:
         SWDInputError: the level is smaller than 7 x 7, or no window sees the surface.
     """
-    _check_level(shape_id, view, level, mask.shape)
+    h, w = mask.shape
+    if h < PATCH or w < PATCH:
+        raise SWDInputError(
+            f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
+            f"the {PATCH} x {PATCH} patch; use fewer levels"
+        )
     return _draw_positions(shape_id, view, level, mask.shape, _window_candidates(mask), n)
 
 
