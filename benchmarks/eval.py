@@ -261,8 +261,9 @@ def main(argv=None) -> int:
         clock.mesh = 0
         for _ in range(args.repeats):
             clock("prdc", prdc, rows, other)
-        # SWD of a set against the real set: one projection of the set (the real set's is shared
-        # by every set of a run), one sort of its pooled projections and the distance; the paired test beside it
+        # SWD of a set against the real set: one projection and one sort of the set's pooled
+        # projections (the real set's are shared by every set of a run) and the distance; the
+        # paired test beside it
         real_d = {str(i): d for i, d in swd_descs.items()}
         fake_d = {str(i): [x[::-1].copy() for x in d] for i, d in swd_descs.items()}
         proj = SlicedProjector(real_d)

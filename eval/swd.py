@@ -141,9 +141,9 @@ def _level_masks(covered: np.ndarray, levels: int) -> list[np.ndarray]:
     return masks
 
 
-def _window_candidates(mask: np.ndarray) -> np.ndarray | list[np.ndarray]:
-    """(h, w) bool -> (K,) flat indices (y * (w - 6) + x) of top-left corners whose 7 x 7 window
-    holds a covered pixel, in raster order; (V, h, w) -> one such array per view."""
+def _window_candidates(mask: np.ndarray) -> list[np.ndarray]:
+    """(V, h, w) bool -> per view the (K,) flat indices (y * (w - 6) + x) of top-left corners whose
+    7 x 7 window holds a covered pixel, in raster order."""
     h, w = mask.shape[-2:]
     rows = mask[..., : w - PATCH + 1].copy()  # any over the 7 columns of each window, then its 7 rows
     for d in range(1, PATCH):
@@ -151,8 +151,6 @@ def _window_candidates(mask: np.ndarray) -> np.ndarray | list[np.ndarray]:
     win = rows[..., : h - PATCH + 1, :].copy()
     for d in range(1, PATCH):
         win |= rows[..., d : h - PATCH + 1 + d, :]
-    if mask.ndim == 2:
-        return np.flatnonzero(win)
     return [np.flatnonzero(x) for x in win]
 
 
@@ -185,7 +183,7 @@ def patch_positions(shape_id: str, view: int, level: int, mask: np.ndarray, n: i
             f"mesh {shape_id!r} view {view}: pyramid level {level} is {h} x {w}, smaller than "
             f"the {PATCH} x {PATCH} patch; use fewer levels"
         )
-    return _draw_positions(shape_id, view, level, mask.shape, _window_candidates(mask), n)
+    return _draw_positions(shape_id, view, level, mask.shape, _window_candidates(mask[None])[0], n)
 
 
 def _as_numpy(x, what: str) -> np.ndarray:
@@ -279,9 +277,16 @@ def _gaussian_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
             g = _down32(g)
             gauss[k][view] = g
 
-    with ThreadPoolExecutor(max(1, min(v, torch.get_num_threads()))) as pool:
-        list(pool.map(one, range(v)))  # list(): raises a worker's exception here
+    _side_by_side(one, range(v))
     return gauss
+
+
+def _side_by_side(fn, items) -> list:
+    """[fn(x) for x in items] in up to `torch.get_num_threads()` threads (for numpy and PIL work,
+    which releases the GIL), in order; a call's exception is raised here."""
+    items = list(items)
+    with ThreadPoolExecutor(max(1, min(len(items), torch.get_num_threads()))) as pool:
+        return list(pool.map(fn, items))
 
 
 def _down32(x: np.ndarray) -> np.ndarray:
@@ -319,9 +324,7 @@ def _up_matrix(idx: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     mat = np.zeros((len(idx), PATCH, 6), np.float32)
     rows = np.broadcast_to(np.arange(PATCH)[None, :, None], src.shape)
     win = np.broadcast_to(np.arange(len(idx))[:, None, None], src.shape)
-    col = src - base[:, None, None]
-    for t in range(3):  # one tap at a time: within a tap every (window, row) cell is distinct
-        mat[win[..., t], rows[..., t], col[..., t]] += w[..., t]
+    np.add.at(mat, (win, rows, src - base[:, None, None]), w)
     return base, mat
 
 
@@ -381,8 +384,7 @@ def png_descriptors(
         im = read_image(p, dtype=np.float32)[0]
         return np.ascontiguousarray(im.transpose(2, 0, 1))
 
-    with ThreadPoolExecutor(max(1, min(len(paths), torch.get_num_threads()))) as pool:
-        imgs = list(pool.map(read, paths))
+    imgs = _side_by_side(read, paths)
     if len({im.shape for im in imgs}) != 1:
         raise SWDInputError(f"mesh {shape_id!r}: renders of different sizes ({', '.join(map(str, paths))})")
     x = np.stack(imgs)

@@ -147,9 +147,9 @@ def test_window_candidates_are_the_windows_holding_a_covered_pixel():
             for x in range(w - PATCH + 1)
             if mask[y : y + PATCH, x : x + PATCH].any()
         ]
-        assert _window_candidates(mask).tolist() == want, shape
-    masks = rng.random((3, 11, 13)) < 0.03  # a stack of views: one list per view
-    assert [c.tolist() for c in _window_candidates(masks)] == [_window_candidates(m).tolist() for m in masks]
+        assert _window_candidates(mask[None])[0].tolist() == want, shape
+    masks = rng.random((3, 11, 13)) < 0.03  # a stack of views: each view's own windows
+    assert [c.tolist() for c in _window_candidates(masks)] == [_window_candidates(m[None])[0].tolist() for m in masks]
 
 
 def test_a_views_descriptors_do_not_depend_on_the_other_views_or_the_thread_count():

@@ -6,9 +6,9 @@ Two draws per view into an offscreen EGL context (PyOpenGL, OpenGL 4.1 core):
      lighting;
   2. the rivals: every triangle, grown by `margin_px` pixels in the image plane (its edges
      moved out, or a triangle around its screen bounding box, each fragment kept when the pixel
-     centre lies within the margin of the triangle), minus the pixel's own visible triangle, keeping the smallest
-     lower bound on the triangle's depth at the pixel centre (the depth of its plane along the
-     pixel ray, less a relative 1e-4, never below its nearest corner's depth).
+     centre lies within the margin of the triangle), minus the pixel's own visible triangle,
+     keeping the smallest lower bound on the triangle's depth at the pixel centre (the depth of
+     its plane along the pixel ray, less a relative 1e-4, never below its nearest corner's depth).
 A rasteriser decides coverage on a snapped grid (`GL_SUBPIXEL_BITS`), so a triangle it finds at a
 pixel centre can differ from the exact intersection only where the centre lies within a snap of
 some triangle's edge, and it can prefer the wrong one of two surfaces only where their depths
@@ -69,7 +69,7 @@ uniform mat4 proj;          // the visibility draw's projection (its depth buffe
 flat out vec2 s0; flat out vec2 s1; flat out vec2 s2;
 flat out vec3 plane_n; flat out float plane_c; flat out float zmin;
 flat out uint face;
-// a triangle holding the unit square strictly inside (its far corner at 1/2.5 + 1/2.5 = 0.8 of the hypotenuse)
+// a triangle holding the unit square strictly inside (its far corner at 0.8 of the hypotenuse)
 const vec2 corners[3] = vec2[](vec2(0, 0), vec2(2.5, 0), vec2(0, 2.5));
 vec2 screen(vec3 c) { return half_res + focal * c.xy / (-c.z); }
 vec2 outward(vec2 a, vec2 b, float orient) { vec2 e = normalize(b - a); return orient * vec2(e.y, -e.x); }
@@ -99,7 +99,7 @@ void main() {
         vec2 lo = min(s0, min(s1, s2)) - pad, hi = max(s0, max(s1, s2)) + pad;
         p = lo + (hi - lo) * corners[gl_VertexID];
     }
-    // the drawn triangle lies at the triangle's nearest corner, pulled in by 1e-3: the depth test against
+    // drawn at the triangle's nearest corner, pulled in by 1e-3: the depth test against
     // the visibility depth then drops only triangles wholly behind the visible surface
     vec4 z = proj * vec4(0.0, 0.0, -zmin * (1.0 - 1e-3), 1.0);
     gl_Position = vec4(p / half_res - 1.0, z.z / z.w, 1.0);
@@ -328,7 +328,7 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
         GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 12, ctypes.c_void_p(0))
         GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, bufs[1])
         GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, faces.nbytes, faces, GL.GL_STATIC_DRAW)
-        # rivals draw: one instance (a grown screen triangle) per triangle, its corners as instance attributes
+        # rivals draw: one instance (a grown screen triangle) per triangle, corners as instance attributes
         GL.glBindVertexArray(vao[1])
         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[2])
         GL.glBufferData(GL.GL_ARRAY_BUFFER, corners.nbytes, corners, GL.GL_STATIC_DRAW)
