@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.extraction import evaluate_textures  # noqa: E402
 from eval.protocol import protocol_from_config  # noqa: E402
+from harness.registry import get_method  # noqa: E402
 from pointuv.config import load_config  # noqa: E402
 from pointuv.data.shape import PreparedDataset  # noqa: E402
-from pointuv.methods.registry import get_method  # noqa: E402
 from pointuv.seeds import texture_seed  # noqa: E402
 from pointuv.train.checkpoint import load_models  # noqa: E402
 

@@ -31,10 +31,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from harness.registry import get_method, method_names  # noqa: E402
 from pointuv.config import Config, load_config  # noqa: E402
 from pointuv.data.shape import PreparedDataset  # noqa: E402
 from pointuv.methods.base import apply_overrides  # noqa: E402
-from pointuv.methods.registry import get_method, method_names  # noqa: E402
 from pointuv.train.checkpoint import load_models  # noqa: E402
 from pointuv.train.loop import read_log, train_stage  # noqa: E402
 

@@ -440,10 +440,10 @@ def bench_train(args) -> list[Row]:
     """Every training stage `pointuv bench` runs at the toy config (its batch size, one thread
     as in a bench worker), through the real loop on a small prepared toy set: seconds per
     optimiser step after `--train-warmup` steps, data loading, logging and EMA included."""
+    from harness.registry import get_method, load_run_config
     from pointuv.data.prepare import prepare
     from pointuv.data.shape import PreparedDataset
     from pointuv.data.toyset import generate_toyset
-    from pointuv.methods.registry import get_method, load_run_config
     from pointuv.train.loop import train_stage
 
     cfg = load_run_config(

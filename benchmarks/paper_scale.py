@@ -39,9 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from harness.registry import get_method  # noqa: E402
 from pointuv.config import load_config  # noqa: E402
 from pointuv.diffusion.schedule import Schedule  # noqa: E402
-from pointuv.methods.registry import get_method  # noqa: E402
 from pointuv.precision import numerics  # noqa: E402
 from pointuv.stages.coarse import StructureCache, coarse_training_loss  # noqa: E402
 from pointuv.stages.fine import ConditionCache, fine_training_loss  # noqa: E402

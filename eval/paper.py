@@ -1,7 +1,7 @@
 """The paper's constants, defined once: categories, table row orders, KID scale, published numbers.
 
 Which methods exist, their labels and roles live in the method registry
-(`pointuv.methods.registry`); this module only says how the paper lays its tables out. A
+(`harness.registry`); this module only says how the paper lays its tables out. A
 method the orders below do not list (a new one) is shown after the listed ones, in the order
 the run measured it, so adding a method never edits this file.
 """

@@ -18,11 +18,11 @@ from eval.renders import render_views
 from eval.schema import Artifacts
 from harness.dataset_view import CategoryDataset, content_key, dataset_checksum
 from harness.plan import SampleSet, flat_ids, round_robin
+from harness.registry import STYLE_GUIDANCE, ablation_pairs
 from harness.runner import StageRunner
 from pointuv.config import Config
 from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.io import save_png
-from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs
 
 
 class ArtifactSource(Protocol):

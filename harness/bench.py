@@ -62,7 +62,7 @@ category over that category's test shapes, plus "all". With `--data` and a paper
 `cfg.category` selects the shapes (train and test) and the tables show that category, with
 the paper's numbers beside the measured ones for ShapeNet.
 
-One concept, the pipeline's orchestration (`Bench`, its stages in order, and the CLI); it is
+One concept, the pipeline's orchestration (`Bench`, its stages in order, `run_bench`); it is
 over 500 lines because every stage's inputs hash and resume rule sit beside the stage (the
 diagnostics stage included). The work
 of each stage lives elsewhere: `harness.tasks` (picklable jobs), `harness.plan`, `eval.metrics`.
@@ -70,7 +70,6 @@ of each stage lives elsewhere: `harness.tasks` (picklable jobs), `harness.plan`,
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time
@@ -80,7 +79,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Sequence
 
-import yaml
 from tqdm.auto import tqdm
 
 from eval.cache import EvalCache
@@ -121,6 +119,7 @@ from harness.plan import (
     plan_sample_sets,
     sampling_config,
 )
+from harness.registry import METHODS, get_method, resolve_bench
 from harness.runner import (
     FINGERPRINT_FILE,
     BenchError,
@@ -142,7 +141,6 @@ from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
 from pointuv.data.samples import SAMPLES_FILE, SampleTextures
 from pointuv.io import content_hash, save_png, sha1_file
-from pointuv.methods.registry import METHODS, get_method, load_run_config, resolve_bench
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
@@ -820,91 +818,33 @@ def set_metrics(real, fake, ids: list[str]) -> dict:
     }
 
 
-# --------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- entry points
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "bench",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="the whole pipeline: toy set / data -> train -> sample -> render -> metrics -> reports",
-        description=__doc__.split("\n\n")[0],
-    )
-    p.add_argument("--config", type=Path, required=True, help="run config (YAML), e.g. configs/toy.yaml")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, repeatable, e.g. --set bench.methods=[pointuv]",
-    )
-    p.add_argument("--out", type=Path, default=None, help="run folder; None = runs/<config name>")
-    p.add_argument(
-        "--data",
-        type=Path,
-        default=None,
-        help="prepared dataset, or a ShapeNet / mesh folder to prepare; None = generate the toy set",
-    )
-    p.add_argument(
-        "--source", choices=("auto", "shapenet", "meshes"), default="auto", help="layout of an unprepared --data"
-    )
-    p.add_argument(
-        "--checkpoint",
-        dest="checkpoints",
-        action="append",
-        default=[],
-        metavar="[METHOD:]STAGE=PATH",
-        help="use this checkpoint for a stage instead of training it, repeatable: coarse=PATH applies to "
-        "every bench method whose coarse stage it fits, pointuv:fine=PATH to one method (checked "
-        "against its stage and config); e.g. from `pointuv import-checkpoint`",
-    )
-    p.add_argument("--report", type=Path, default=None, help="also write the report here (e.g. reports/toy)")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda[:i]")
-    p.add_argument("--dry-run", action="store_true", help="print the resolved config and the plan, run nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress bars or stage lines")
-    p.set_defaults(func=run)
+def bench_plan(cfg: Config, opts: BenchOptions) -> list[str]:
+    """What `run_bench` would do, as lines, running nothing (`pointuv bench --dry-run`): the
+    stages and the methods' checkpoints, the last line naming the run folder. A bad
+    `opts.checkpoints` entry fails here, before any output."""
+    get = lambda n: get_method(n, cfg)  # noqa: E731
+    given = given_checkpoints(cfg, get, opts.checkpoints)
+    lines = describe_plan(cfg, get, given)
+    return lines[:-1] + [f"{lines[-1]}; run folder {opts.out}"]
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = load_run_config(args.config, args.overrides)
-    out = args.out or Path("runs") / cfg.name
-    opts = BenchOptions(
-        out=out,
-        data=args.data,
-        source=args.source,
-        report=args.report,
-        device=args.device,
-        progress=not args.quiet,
-        quiet=args.quiet,
-        checkpoints=tuple(args.checkpoints),
-    )
-    if args.dry_run:
-        get = lambda n: get_method(n, cfg)  # noqa: E731
-        given = given_checkpoints(cfg, get, opts.checkpoints)  # a bad --checkpoint fails before any output
-        print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
-        lines = describe_plan(cfg, get, given)
-        print("\n".join(lines[:-1] + [f"{lines[-1]}; run folder {out}"]))
-        return 0
-
+def run_bench(cfg: Config, opts: BenchOptions) -> tuple[Bench, MetricsFile]:
+    """Run the whole pipeline for `cfg` into `opts.out`, resuming what the folder holds; under
+    torchrun every rank calls it (rank 0 claims and locks the run folder, the others work inside
+    it under that lock; `harness.shards`)."""
     info = distributed.init_distributed()  # a no-op outside torchrun (`harness.shards`)
-    # rank 0 claims and locks the run folder; the other ranks work inside it under that lock
     held = (
-        bench_folder(out, log=lambda line: print(f"bench: {line}", file=sys.stderr)) if info.is_main else nullcontext()
+        bench_folder(opts.out, log=lambda line: print(f"bench: {line}", file=sys.stderr))
+        if info.is_main
+        else nullcontext()
     )
     try:
         with held:
             bench = Bench.prepare(cfg, opts)
-            t0 = time.perf_counter()
             mf = bench.run()
     finally:
         distributed.shutdown()
-    if not bench.runner.is_main:
-        return 0
-    print(bench.runner.summary())
-    print(
-        f"bench {cfg.name}: {len(mf.methods)} methods, protocol {mf.protocol.name} ({mf.protocol.checksum}), "
-        f"{sum(len(v) for v in mf.dataset.test_ids.values())} test meshes; {time.perf_counter() - t0:.1f} s this "
-        f"invocation -> {out / METRICS_FILE}" + (f", report {args.report}" if args.report else "")
-    )
-    return 0
+    return bench, mf

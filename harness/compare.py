@@ -19,9 +19,8 @@ instead of compared. LPIPS deltas use the per-mesh values recorded in `metrics.j
 KID deltas are differences of the whole-set unbiased MMD^2 (the value the protocol's subset
 estimator averages to; equal to it when N <= the subset size). KID is printed x 10^2.
 
-The command line (`register`, `run`) sits in `harness.side_by_side`, above both kinds of
-comparison, since it picks one of them; this module is the paired statistics the report and
-the regression gate use.
+The command line sits in `harness.cli.compare`, above both kinds of comparison, since it picks
+one of them; this module is the paired statistics the report and the regression gate use.
 """
 
 from __future__ import annotations

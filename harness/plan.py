@@ -5,7 +5,7 @@ and the t_c sweep's `pointuv@t_c=0.2` (the point equal to the configured t_c is 
 set itself); the reference rows (`eval.calibration`: oracle, retrieval, mean colour, noise)
 are sample sets too, made without a network. Methods in `bench.lpips_methods` get
 `eval.lpips_samples` textures per shape;
-FID / KID use the first `bench.samples_per_shape`. The config is resolved (`pointuv.methods.registry.resolve_bench`:
+FID / KID use the first `bench.samples_per_shape`. The config is resolved (`harness.registry.resolve_bench`:
 both lists set). `check_config` refuses a plan that cannot
 finish before any of it runs. `sampling_config` is what a set's textures depend on beyond its
 checkpoints and knobs (the samplers' semantics and step counts).
@@ -26,10 +26,10 @@ from typing import Any, Callable, Sequence
 
 from eval.calibration import REFERENCE_ROWS
 from eval.features import resolve_inception_weights
+from harness.registry import METHODS
 from harness.runner import BenchError
 from pointuv.config import Config
 from pointuv.io import sha1_file
-from pointuv.methods.registry import METHODS
 from pointuv.stages.sampling import coarse_sampling, fine_sampling
 from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
 

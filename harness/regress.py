@@ -52,18 +52,16 @@ with a single test mesh (no resampling possible), or a baseline that keeps no fe
 metrics.json copied without its features/ folder): worse when the point difference
 exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
 
-One concept, the gate's decision and its CLI; it is over 500 lines because both decision rules,
-the unpaired fallback, the diagnostics' rows, their one family-wise level and both candidate sources
-(a checkpoint, a measured file) are stated here, row by row; the JUnit writer lives apart
-(`harness.regress_junit`).
+One concept, the gate's decision (its command line: `harness.cli.regress`); it is over 500 lines
+because both decision rules, the unpaired fallback, the diagnostics' rows, their one family-wise
+level and both candidate sources (a checkpoint, a measured file) are stated here, row by row; the
+JUnit writer lives apart (`harness.regress_junit`).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -556,7 +554,7 @@ class Verdict:
 
 def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
     """--checkpoint values -> {stage: checkpoint file}: a run folder, one file, or STAGE=PATH each."""
-    from pointuv.methods.commands import parse_checkpoints
+    from pointuv.methods.runs import parse_checkpoints
     from pointuv.train.checkpoint import CHECKPOINT_FILE, find_checkpoint
 
     stages = method.stages()
@@ -678,109 +676,31 @@ def evaluate_checkpoint(
     return res, real, fake
 
 
-# --------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- the gate's request
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "regress",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="regression gate: evaluate a checkpoint under a baseline's protocol (exit 1 = worse, 2 = error)",
-        description=__doc__.split("\n\n")[0],
-    )
-    p.add_argument("--baseline", type=Path, required=True, help="baseline metrics.json (or its folder)")
-    p.add_argument("--method", required=True, help="registry name of the method the checkpoint belongs to")
-    what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument(
-        "--checkpoint",
-        nargs="+",
-        metavar="CKPT",
-        help="a run folder (stages found by key), a checkpoint file (single-stage methods), "
-        "or STAGE=PATH for each stage",
-    )
-    what.add_argument(
-        "--candidate",
-        type=Path,
-        default=None,
-        help="an already measured candidate instead: a metrics file of `pointuv evaluate --json` or a "
-        "bench run, gated paired against the baseline (same protocol and test shapes)",
-    )
-    p.add_argument(
-        "--config",
-        type=Path,
-        default=None,
-        help="config the checkpoint was trained with; None = the baseline's resolved config",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, e.g. bench.tolerance_sigma=2",
-    )
-    p.add_argument(
-        "--data",
-        type=Path,
-        default=None,
-        help="prepared dataset; None = the baseline's (a toy set is rebuilt under --work if absent)",
-    )
-    p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
-    p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
-    p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
-    p.add_argument(
-        "--rule",
-        choices=RULES,
-        default="sign-flip",
-        help="decision of paired FID / KID rows: a sign-flip permutation test over meshes (exact false-alarm "
-        "control), or the paired bootstrap's one-sided bound (docs/regression-gate.md)",
-    )
-    p.add_argument("--out", type=Path, default=None, help="also write the candidate's metrics here (JSON)")
-    p.add_argument(
-        "--junit",
-        type=Path,
-        default=None,
-        help="also write the decision as JUnit XML (one test case per category and metric; an error "
-        "that stops the gate is one erroring case), for CI systems to show per metric",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
+@dataclass(frozen=True)
+class GateRequest:
+    """What to gate (`pointuv regress`, `harness.cli.regress`): the candidate of `method` is
+    either `checkpoint` (run folder, file, or STAGE=PATH each: sampled and measured under
+    `work`) or `candidate` (an already measured metrics file), compared with `baseline`."""
+
+    baseline: Path
+    method: str
+    checkpoint: list[str] | None = None
+    candidate: Path | None = None
+    config: Path | None = None  # the checkpoint's config; None = the baseline's resolved config
+    overrides: tuple[str, ...] = ()  # KEY.PATH=VALUE, applied after the config
+    data: Path | None = None  # prepared dataset; None = the baseline's
+    work: Path = Path("runs/regress")
+    metrics: str = DEFAULT_METRICS  # comma-separated metrics to gate on
+    sigma: float | None = None  # overrides bench.tolerance_sigma (unpaired rows only)
+    rule: str = "sign-flip"  # one of RULES: the decision of paired FID / KID rows
+    out: Path | None = None  # also write the candidate's metrics here (JSON)
+    quiet: bool = False
 
 
-def run(args: argparse.Namespace) -> int:
-    """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
-    import traceback
-
-    from harness.regress_junit import write_junit, write_junit_error
-    from harness.runner import bench_folder
-
-    junit = getattr(args, "junit", None)
-    try:
-        if getattr(args, "candidate", None) is not None:
-            verdict = regress_candidate(args)
-        else:
-            # --work is a bench run folder: ours or refused, and one run at a time
-            with bench_folder(Path(args.work), log=lambda line: print(f"pointuv regress: {line}", file=sys.stderr)):
-                verdict = regress(args)
-    except (RegressError, PointUVError, FileNotFoundError, ValueError) as e:
-        print(f"pointuv regress: error: {e}", file=sys.stderr)
-        if junit is not None:
-            write_junit_error(junit, args.method, str(e))
-        return 2
-    except Exception as e:  # an unexpected failure must not read as "worse" (exit 1)
-        traceback.print_exc()
-        print("pointuv regress: error: evaluation failed (traceback above)", file=sys.stderr)
-        if junit is not None:
-            write_junit_error(junit, args.method, f"evaluation failed: {type(e).__name__}: {e}")
-        return 2
-    print(verdict.render())
-    if junit is not None:
-        write_junit(junit, verdict)
-        print(f"JUnit report: {junit}")
-    return 1 if verdict.failed else 0
-
-
-def regress_candidate(args: argparse.Namespace) -> Verdict:
+def regress_candidate(args: GateRequest) -> Verdict:
     """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
     paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
     `harness.compare.check_paired`); its kept feature rows give the paired Delta and the
@@ -837,7 +757,7 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
     )
 
 
-def regress(args: argparse.Namespace) -> Verdict:
+def regress(args: GateRequest) -> Verdict:
     from eval.schema import load_metrics
     from pointuv.config import Config, from_dict, load_config, merge, parse_override
 

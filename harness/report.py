@@ -17,7 +17,7 @@ horizontal lines in the t_c figure; they are never ranked with the methods. A me
 higher FID than the mean-colour row is flagged.
 
 Which table a method sits in and its row label come from the method registry (its role and
-label, `pointuv.methods.registry`); the paper's row orders, categories and KID scale from
+label, `harness.registry`); the paper's row orders, categories and KID scale from
 `eval.paper`. A method this code has never heard of still lands in the right table.
 
 The page is walked once (`report_sections`: tables, figures, notes, skipped items, times); the
@@ -32,7 +32,6 @@ the cells they fill; the statistics themselves live in `eval.bootstrap` / `harne
 
 from __future__ import annotations
 
-import argparse
 import base64
 import html
 import io
@@ -48,7 +47,6 @@ from eval.paper import (
     KID_SCALE,
     NOT_MEASURABLE,
     PAPER_T_C,
-    PUBLISHED_FILE,
     TABLE1_ORDER,
     TABLE2_ORDER,
     TABLE3_ORDER,
@@ -60,6 +58,7 @@ from eval.schema import METRICS_FILE, Estimate, MetricsFile, load_metrics
 from harness import report_figures as rf
 from harness import report_layout as lay
 from harness.compare import CompareError, deltas_vs, fmt_delta, fmt_p, sign_flips_vs
+from harness.registry import in_ablation_table, label_of
 from harness.report_diagnostics import diagnostics_table, set_metric_flips
 from harness.report_rows import (
     ALPHA,
@@ -77,7 +76,6 @@ from harness.report_rows import (
     worse_than_mean_colour,
 )
 from pointuv.io import atomic_write_text
-from pointuv.methods.registry import in_ablation_table, label_of
 from pointuv.outdir import claim_output_dir, head_holds
 
 # --------------------------------------------------------------------------- formatting
@@ -856,26 +854,3 @@ def _report_html(m: MetricsFile, sections: list[Section]) -> str:
         f"<title>pointuv report: {e(m.run_name)}</title><style>{_CSS}</style></head>\n"
         f"<body>\n{body.getvalue()}</body></html>\n"
     )
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "report",
-        help="rebuild a run's tables, figures and HTML page from its metrics.json",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("run_dir", type=Path, help="run folder holding metrics.json (or the metrics file)")
-    p.add_argument("--out", type=Path, default=None, help="output folder; None = RUN_DIR/report")
-    p.add_argument("--published", type=Path, default=PUBLISHED_FILE, help="the paper's numbers (YAML)")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    rep = build_report(args.run_dir, args.out, args.published)
-    print(f"report: {len(rep.tables)} tables, {len(rep.figures)} figures -> {rep.out_dir}/index.html")
-    for name, why in rep.missing.items():
-        print(f"  figure {name} not drawn: {why}")
-    return 0

@@ -24,12 +24,12 @@ from PIL import Image  # noqa: E402
 
 from eval.paper import KID_SCALE, figure_order  # noqa: E402
 from eval.schema import MetricsFile  # noqa: E402
+from harness.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
 from pointuv.errors import PointUVError  # noqa: E402
 from pointuv.io import (
     atomic_path,
     load_rgb,  # noqa: E402
 )
-from pointuv.methods.registry import STYLE_GUIDANCE, ablation_pairs, label_of  # noqa: E402
 from pointuv.train.loop import LOG_FILE, read_log
 
 THUMB = 160  # pixels per image cell in image grids

@@ -2,7 +2,7 @@
 with their footnotes, the mean-colour flag, and the CSV rows of the paired "vs Point-UV" Δ.
 
 A row's role is the one `metrics.json` records (`MethodResult.role`, set for the reference rows),
-else the method registry's (`pointuv.methods.registry`).
+else the method registry's (`harness.registry`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pandas as pd
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
 from eval.paper import KID_SCALE, VS_METHOD, ordered
 from eval.schema import MetricsFile
-from pointuv.methods.registry import REFERENCES, label_of, role_of
+from harness.registry import REFERENCES, label_of, role_of
 
 
 @dataclass

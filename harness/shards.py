@@ -1,6 +1,6 @@
 """The bench under torchrun: per-shape stages sharded over ranks, rank 0 gathers and records.
 
-`torchrun --nproc_per_node N -m pointuv.cli bench|sample|evaluate ...` starts N copies of the
+`torchrun --nproc_per_node N -m harness.cli bench|sample|evaluate ...` starts N copies of the
 same command; each joins the group (`pointuv.train.distributed.init_distributed`: gloo on CPU,
 nccl on CUDA) and walks the same pipeline. `stage_runner` gives them a `ShardedRunner`:
 

@@ -8,26 +8,21 @@ from the authors' release"). The runs must have measured the same test shapes (e
 and dataset checksum): numbers over other shapes are refused, not shown together. A column is
 headed by its run's protocol label; the protocol checksums are listed under the table.
 
-It also holds the command line of `pointuv compare`, which picks between the two: runs under
-one protocol get the paired table of `harness.compare`, runs under two protocols this one.
+`pointuv compare` (`harness.cli.compare`) picks between the two: runs under one protocol get
+the paired table of `harness.compare`, runs under two protocols this one.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
 from typing import Sequence
 
 import pandas as pd
 
 from eval.paper import KID_SCALE, TABLE1_ORDER, load_published, ordered
-from eval.schema import MetricsFile, load_metrics
-from harness import compare
+from eval.schema import MetricsFile
 from harness.compare import CompareError
+from harness.registry import label_of, role_of
 from harness.report import fmt, paper_comparable
-from pointuv.io import atomic_write_text
-from pointuv.methods.registry import label_of, role_of
 
 
 def _category(m: MetricsFile) -> str:
@@ -100,111 +95,3 @@ def to_markdown(
     lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
     lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
     return "\n".join([title, "", *lines, "", *[f"- {n}" for n in notes]]) + "\n"
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "compare",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        help="paired A - B of FID / KID / LPIPS between two runs on the same protocol and meshes",
-        description=compare.__doc__.split("\n\n")[0],
-    )
-    p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
-    p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
-    p.add_argument(
-        "--methods",
-        action="append",
-        default=[],
-        metavar="A_NAME,B_NAME",
-        help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
-        "none = every method both runs have, with itself",
-    )
-    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
-    p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="also write the table here (Markdown if it ends in .md, else "
-        "CSV); an existing file is not replaced without --overwrite",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Print the table; exit 2 with the reason when the runs cannot be compared."""
-    pairs = None
-    if args.methods:
-        pairs = []
-        for item in args.methods:
-            parts = [s.strip() for s in item.split(",")]
-            if len(parts) != 2 or not all(parts):
-                print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
-                return 2
-            pairs.append((parts[0], parts[1]))
-    problem = _out_problem(args.out, getattr(args, "overwrite", False))
-    if problem:
-        print(f"pointuv compare: error: {problem}", file=sys.stderr)
-        return 2
-    if _protocols_differ(args.run_a, args.run_b):
-        return _side_by_side(args)
-    try:
-        res = compare.compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
-    except (CompareError, FileNotFoundError, ValueError) as e:
-        print(f"pointuv compare: error: {e}", file=sys.stderr)
-        return 2
-    print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
-    print(res.table().to_string(index=False))
-    if args.out is not None:
-        _write_table(
-            args.out,
-            res.table(),
-            [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
-            "Paired comparison",
-        )
-    return 0
-
-
-def _protocols_differ(path_a: Path, path_b: Path) -> bool:
-    """True when both files load and their protocols differ: such runs are not paired (their
-    cameras or texture rules differ) and are shown side by side instead. A file that does not
-    load is left to the paired path, which names the problem."""
-    try:
-        a, b = load_metrics(compare.metrics_path(path_a)), load_metrics(compare.metrics_path(path_b))
-    except (OSError, ValueError):
-        return False
-    return a.protocol.checksum != b.protocol.checksum
-
-
-def _side_by_side(args: argparse.Namespace) -> int:
-    try:
-        runs = [load_metrics(compare.metrics_path(p)) for p in (args.run_a, args.run_b)]
-        table, notes = compare_table1(runs, [str(args.run_a), str(args.run_b)])
-    except (CompareError, ValueError) as e:
-        print(f"pointuv compare: error: {e}", file=sys.stderr)
-        return 2
-    print(to_markdown(table, notes), end="")
-    if args.out is not None:
-        _write_table(args.out, table, notes, "Table 1: comparison with existing works, side by side per protocol")
-    return 0
-
-
-def _out_problem(path: Path | None, overwrite: bool) -> str:
-    """Why the table cannot be written to `path` ("" if it can): a user's file is never replaced
-    unless --overwrite says so, and a folder or a link never."""
-    if path is None or not (path.exists() or path.is_symlink()):
-        return ""
-    if path.is_symlink() or not path.is_file():
-        return f"--out {path}: exists and is not a regular file; give a new file name"
-    if not overwrite:
-        return f"--out {path}: file exists; not replaced (give a new file name, or --overwrite to replace it)"
-    return ""
-
-
-def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:
-    text = to_markdown(table, notes, title) if Path(path).suffix == ".md" else table.to_csv(index=False)
-    atomic_write_text(path, text)

@@ -20,11 +20,11 @@ from tqdm.auto import tqdm
 
 from eval.calibration import CalibrationTextures
 from harness.dataset_view import CategoryDataset, content_key, dataset_checksum
+from harness.registry import get_method
 from harness.runner import ShardedWork, StageJob, files_under, fresh_folder
 from pointuv.config import Config
 from pointuv.data import samples as sample_folder
 from pointuv.io import sha1_file
-from pointuv.methods.registry import get_method
 from pointuv.precision import numerics
 from pointuv.seeds import texture_seed
 from pointuv.train.checkpoint import load_models

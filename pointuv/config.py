@@ -246,7 +246,7 @@ class EvalConfig:
 class BenchConfig:
     """What `pointuv bench` runs."""
 
-    # None = the registry's (`pointuv.methods.registry.resolve_bench`, applied when a command that
+    # None = the registry's (`harness.registry.resolve_bench`, applied when a command that
     # runs methods loads the config, so the config saved beside a run lists them)
     methods: list[str] | None = None  # methods benchmarked (registry: the `bench` lines)
     samples_per_shape: int = 1  # generated textures per test shape in the FID / KID sets
@@ -533,7 +533,7 @@ def validate_config(cfg: Config, where: str = "config") -> None:
     """Refuse sizes a run cannot use (negative or zero steps, batch sizes, resolutions, ...) and
     `methods:` sections that are not mappings, at load time (so `--dry-run` says so too). Whether
     a section names a registered method is the registry's check
-    (`pointuv.methods.registry.load_run_config`): this module knows no method.
+    (`harness.registry.load_run_config`): this module knows no method.
 
     Raises:
         ConfigError: naming every offending key, its value and the minimum.

@@ -3,7 +3,7 @@
 Every expected failure the project raises (bad config, bad mesh, bad checkpoint, a folder
 that is not ours, ...) derives from `PointUVError` as well as from the builtin it always
 derived from (`ValueError`, `KeyError`, `RuntimeError`), so callers that catch the builtin
-keep working while `pointuv.cli.main` catches exactly the project's own errors and lets a
+keep working while `harness.cli.main.main` catches exactly the project's own errors and lets a
 real bug (a stray `KeyError` in our code) surface as a traceback.
 """
 

@@ -19,7 +19,7 @@ MICRO = REPO / "configs" / "micro.yaml"
 
 
 def bench_command(out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "pointuv.cli", "bench", "--config", str(MICRO), "--out", str(out), "--quiet", *extra]
+    return [sys.executable, "-m", "harness.cli", "bench", "--config", str(MICRO), "--out", str(out), "--quiet", *extra]
 
 
 def bench_env() -> dict[str, str]:

@@ -13,7 +13,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pointuv.cli import main
+from harness.cli.main import main
+from harness.registry import get_method
 from pointuv.config import load_config
 from pointuv.interop.authors import (
     KEYS_FILE,
@@ -25,7 +26,6 @@ from pointuv.interop.authors import (
     map_key,
 )
 from pointuv.interop.checkpoints import check_wiring, export_authors_checkpoint, import_authors_checkpoint
-from pointuv.methods.registry import get_method
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model
 from tolerances import assert_float_close, layer_stats
 
@@ -133,7 +133,7 @@ def test_imported_checkpoint_loads_strictly_and_computes_their_layers(coarse_fil
     permutations and the Conv1d -> Conv2d / Linear reshapes."""
     src, theirs = coarse_file
     cfg = config_of("coarse_unconditional")
-    path = import_authors_checkpoint(src, stage="coarse", cfg=cfg, out=tmp_path / "coarse.pt")
+    path = import_authors_checkpoint(src, stage="coarse", method=get_method("pointuv", cfg), out=tmp_path / "coarse.pt")
     method = get_method("pointuv", cfg)
     net = load_stage_model(method, "coarse", path)  # strict stage key and load_state_dict
     g = torch.Generator().manual_seed(5)
@@ -311,7 +311,7 @@ def test_imported_checkpoints_sample_through_the_cli(toy_prepared, tmp_path):
 
 def _import(src, stage="coarse", network="coarse_unconditional", out=None):
     return import_authors_checkpoint(
-        src, stage=stage, cfg=config_of(network), out=out or Path(src).with_suffix(".out.pt")
+        src, stage=stage, method=get_method("pointuv", config_of(network)), out=out or Path(src).with_suffix(".out.pt")
     )
 
 
@@ -385,11 +385,13 @@ def test_configs_of_other_wiring_or_conditioning_are_refused(coarse_file, tmp_pa
         match="not wired as the authors' .*coarse.level0_skip is 'z_t', theirs 'xyz'; "
         "coarse.style_projection is True, theirs False",
     ):
-        import_authors_checkpoint(src, stage="coarse", cfg=cfg, out=tmp_path / "x.pt")
+        import_authors_checkpoint(src, stage="coarse", method=get_method("pointuv", cfg), out=tmp_path / "x.pt")
     with pytest.raises(CheckpointError, match="fine.norm_groups is 32, theirs 16"):
         check_wiring(load_config(CONFIG["unconditional"], ["fine.norm_groups=32"]), "fine", "cfg")
     with pytest.raises(CheckpointError, match="holds an unconditional network, but coarse.cond_dim is 768"):
-        import_authors_checkpoint(src, stage="coarse", cfg=config_of("coarse_clip"), out=tmp_path / "x.pt")
+        import_authors_checkpoint(
+            src, stage="coarse", method=get_method("pointuv", config_of("coarse_clip")), out=tmp_path / "x.pt"
+        )
     assert not (tmp_path / "x.pt").exists()
 
 

@@ -23,11 +23,11 @@ import pytest
 import torch
 from PIL import Image
 
+from harness.registry import get_method
 from pointuv.config import load_config
 from pointuv.data import samples as sample_folder
 from pointuv.data.maps import coarse_map, smooth_map
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
-from pointuv.methods.registry import get_method
 from pointuv.models.coarse import CoarseNet
 from pointuv.seeds import FINE_NOISE, derive_seed
 from pointuv.stages.fine import sample_fine

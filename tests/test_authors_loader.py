@@ -12,6 +12,7 @@ import torch
 from PIL import Image
 
 from authors_fixtures import CHAIR, write_variant_release
+from harness.registry import get_method
 from pointuv.config import DiffusionConfig, FineConfig, load_config
 from pointuv.data.maps import smooth_map
 from pointuv.data.prepare import prepare
@@ -24,7 +25,6 @@ from pointuv.diffusion.gaussian import (
     training_loss,
 )
 from pointuv.diffusion.schedule import Schedule
-from pointuv.methods.registry import get_method
 from pointuv.stages.fine import ConditionCache, hybrid_keeps, release_conditions, training_conditions
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,10 +19,10 @@ from eval.protocol import INCEPTION_SHA1, protocol_from_config
 from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
 from harness.bench import Bench, BenchOptions
 from harness.plan import plan_sample_sets, round_robin
+from harness.registry import get_method, load_run_config
 from harness.runner import BenchError, StageRunner, fresh_folder
 from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.io import content_hash
-from pointuv.methods.registry import get_method, load_run_config
 
 
 @pytest.fixture(scope="session")
@@ -107,7 +107,7 @@ def _stage_keys(cfg) -> set[str]:
 
 
 def test_dry_run(capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     assert main(["bench", "--config", str(MICRO), "--dry-run"]) == 0
     out = capsys.readouterr().out

@@ -267,7 +267,7 @@ HOLDER = textwrap.dedent("""
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "pointuv.cli", *args],
+        [sys.executable, "-m", "harness.cli", *args],
         cwd=REPO,
         env=bench_env(),
         capture_output=True,
@@ -389,16 +389,15 @@ def test_bench_and_eval_errors_are_project_errors():
 
 
 def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsys):
-    import argparse
+    from harness.cli import regress
+    from harness.cli.main import main
 
-    from harness import regress
-
-    def buggy(args):
+    def buggy(request):
         raise KeyError("a bug in our code")
 
     monkeypatch.setattr(regress, "regress", buggy)
-    args = argparse.Namespace(work=tmp_path / "work")
-    assert regress.run(args) == 2  # never "worse" (1), and never one tidy line:
+    argv = ["regress", "--baseline", str(tmp_path / "base"), "--method", "pointuv", "--checkpoint", "x"]
+    assert main([*argv, "--work", str(tmp_path / "work")]) == 2  # never "worse" (1), and never one tidy line:
     err = capsys.readouterr().err  # a bug shows its traceback
     assert "Traceback" in err and "KeyError: 'a bug in our code'" in err
     assert "pointuv regress: error: evaluation failed (traceback above)" in err

@@ -21,13 +21,13 @@ from eval.resize import quantize
 from eval.schema import load_metrics
 from harness.compare import compare_runs, deltas_vs
 from harness.plan import calibration_sets
+from harness.registry import load_run_config
 from harness.report_figures import MissingArtifact, training_curves_figure
 from micro_run import MICRO, micro_run_dir
 from pointuv.config import load_config
 from pointuv.data.samples import read_texture
 from pointuv.data.shape import PreparedDataset
 from pointuv.io import load_rgb, sha1_file
-from pointuv.methods.registry import load_run_config
 
 
 @pytest.fixture(scope="session")

@@ -7,10 +7,10 @@ import pytest
 import trimesh
 import yaml
 
-from method_checks import write_synthetic_dataset
-from pointuv.cli import main
+from harness.cli.main import main
+from harness.registry import METHODS, MethodSpec
+from method_checks import TinyMethod, write_synthetic_dataset
 from pointuv.io import load_rgb
-from pointuv.methods.registry import METHODS, MethodSpec
 from pointuv.seeds import texture_seed
 from pointuv.train.checkpoint import load_checkpoint
 
@@ -30,7 +30,7 @@ TINY = [
 
 @pytest.fixture
 def tiny_registered(monkeypatch):
-    monkeypatch.setitem(METHODS, "tiny", MethodSpec("method_checks:TinyMethod", "tiny per-point denoiser (tests only)"))
+    monkeypatch.setitem(METHODS, "tiny", MethodSpec(TinyMethod, "tiny per-point denoiser (tests only)"))
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import pytest
 from eval.api import FeatureSet
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
 from eval.metrics import fid_from_features
+from harness.cli.main import main
 from harness.compare import CompareError, compare_runs
-from pointuv.cli import main
 from pointuv.io import sha1_file
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"

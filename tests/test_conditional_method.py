@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from harness.registry import get_method
 from method_checks import POINTUV_TINY, check_sample_valid_and_deterministic
 from pointuv.config import load_config
 from pointuv.data.shape import DatasetError, PreparedDataset
 from pointuv.methods.base import apply_overrides
-from pointuv.methods.registry import get_method
 from pointuv.train.checkpoint import load_models
 from pointuv.train.loop import train_stage
 
@@ -40,7 +40,7 @@ def trained_text(clip_data, tmp_path_factory):
 
 def test_paper_sizes_and_separate_stage_keys():
     cfg = load_config("configs/paper/chair-text.yaml")
-    from pointuv.methods.commands import count_stage_parameters
+    from pointuv.methods.runs import count_stage_parameters
 
     text, image = get_method("pointuv-text", cfg), get_method("pointuv-image", cfg)
     assert [count_stage_parameters(text, s) for s in text.stages()] == [28_010_054, 53_369_379]

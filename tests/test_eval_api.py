@@ -34,7 +34,7 @@ from eval.features import InceptionFeatures, WeightsError
 from eval.protocol import get_protocol
 from eval.resize import quantize, resize_for_features
 from eval.schema import load_metrics
-from pointuv.cli import main as cli_main
+from harness.cli.main import main as cli_main
 from pointuv.data.shape import PreparedShape, load_shape
 from pointuv.io import save_png
 from tolerances import assert_float_close, layer_stats

@@ -21,8 +21,8 @@ from eval.meshes import (
 from eval.protocol import get_protocol
 from eval.renders import EvalInputError, real_texture, render_views
 from eval.schema import load_metrics
+from harness.cli.main import main
 from harness.compare import kept_rows
-from pointuv.cli import main
 from pointuv.data.mesh import load_mesh
 from pointuv.data.transfer import bilinear_sample
 

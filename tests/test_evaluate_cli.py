@@ -14,7 +14,7 @@ import pytest
 
 from eval.cache import cache_entries, cache_size
 from eval.schema import BETTER, KID_TABLE_SCALE, load_metrics, parse_metrics
-from pointuv.cli import main
+from harness.cli.main import main
 from pointuv.io import save_png
 from test_eval_api import R, _shape, _write_prepared
 

@@ -1,6 +1,6 @@
 """Fuzz the command line's file inputs: random and mutated meshes, images, YAML and checkpoints.
 
-Each case runs `pointuv.cli.main([...])` in-process and must end in one of two ways: accepted
+Each case runs `harness.cli.main.main([...])` in-process and must end in one of two ways: accepted
 (exit 0: a mutation that is still a valid input) or refused with a non-zero exit code and one
 message that names the input file. Never a traceback (an exception escaping `main`), and no
 file outside the case's output folder is created, changed or deleted.
@@ -15,8 +15,8 @@ import pytest
 import torch
 from PIL import Image
 
+from harness.cli.main import main
 from mesh_fixtures import textured_box, vertex_color_box
-from pointuv.cli import main
 from pointuv.train.checkpoint import FORMAT
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -15,14 +15,14 @@ import pytest
 import torch
 from PIL import Image
 
+from harness.cli.main import expected_failure, main
+from harness.registry import load_run_config
 from mesh_fixtures import box_soup, planar_uv, textured_box, write_mtl, write_obj
 from method_checks import TinyMethod, tiny_method, write_synthetic_dataset
-from pointuv.cli import expected_failure, main
 from pointuv.config import ConfigError, load_config
 from pointuv.data.mesh import MeshError, load_mesh, source_files
 from pointuv.data.prepare import prepare
 from pointuv.io import ImageReadError, atomic_path, image_to_rgb, load_rgb, read_image
-from pointuv.methods.registry import load_run_config
 from pointuv.outdir import MARKER_FILE, OutputDirError, claim_output_dir
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model, save_checkpoint
 from pointuv.train.loop import train_stage
@@ -259,9 +259,9 @@ def test_4_non_finite_weights_are_an_error_naming_the_checkpoint(tiny_run, tmp_p
     bad = save_checkpoint(tmp_path / "nan.pt", state)
     with pytest.raises(CheckpointError, match=rf"nan\.pt: 'ema' weights hold NaN or infinite values \({first}"):
         load_stage_model(tiny_method(), "main", bad)
-    import pointuv.methods.registry as registry
+    from harness.cli import sample
 
-    monkeypatch.setattr(registry, "get_method", lambda name, cfg: TinyMethod(tiny_method().cfg))
+    monkeypatch.setattr(sample, "get_method", lambda name, cfg: TinyMethod(tiny_method().cfg))
     args = [
         "sample",
         "--config",

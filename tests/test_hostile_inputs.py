@@ -107,7 +107,8 @@ def _legacy_cases(tmp_path: Path):
     """(kind, legacy test, a folder of ours from before the marker, a user's look-alike)."""
     from harness.runner import _is_legacy_run
     from pointuv.data.prepare import _is_prepared_dataset
-    from pointuv.methods.commands import _is_legacy_samples, _is_legacy_train
+    from pointuv.methods.runs import is_legacy_samples as _is_legacy_samples
+    from pointuv.methods.runs import is_legacy_train as _is_legacy_train
 
     def folder(name: str, files: dict[str, str]) -> Path:
         d = tmp_path / name
@@ -171,7 +172,7 @@ def test_legacy_folders_are_adopted_by_their_contents_not_their_file_names(tmp_p
 
 
 def test_render_folder_with_a_users_cameras_json_is_refused(tmp_path, toy_prepared, capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     dataset, _ = toy_prepared
     out = tmp_path / "views"
@@ -274,7 +275,7 @@ def test_sample_folder_paths_stay_inside_their_folder(tmp_path):
 
 
 def test_sample_out_without_a_marker_is_refused_not_a_name_error(tmp_path):
-    from pointuv.methods.commands import _is_legacy_samples
+    from pointuv.methods.runs import is_legacy_samples as _is_legacy_samples
 
     out = tmp_path / "out"
     out.mkdir()
@@ -357,7 +358,7 @@ def test_config_base_outside_its_folder_and_non_finite_values_are_refused(tmp_pa
 
 
 def test_compare_out_does_not_replace_a_users_file(tmp_path, capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     mine = tmp_path / "notes.md"
     mine.write_text("my notes")

@@ -23,7 +23,8 @@ def _modules():
     for pkg in PACKAGES:
         yield importlib.import_module(pkg)
         for info in pkgutil.walk_packages(importlib.import_module(pkg).__path__, pkg + "."):
-            yield importlib.import_module(info.name)
+            if info.name.rsplit(".", 1)[-1] != "__main__":  # importing it runs the program
+                yield importlib.import_module(info.name)
 
 
 def test_every_project_error_is_a_pointuv_error():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from harness.registry import get_method
 from method_checks import POINTUV_TINY as TINY
 from method_checks import (
     check_checkpoint_roundtrip,
@@ -14,7 +15,6 @@ from method_checks import (
 from pointuv.config import Config, from_dict
 from pointuv.data.maps import region_labels
 from pointuv.methods.base import apply_overrides
-from pointuv.methods.registry import get_method
 from pointuv.train.checkpoint import load_models
 from pointuv.train.loop import read_log, train_stage
 from tolerances import assert_float_close
@@ -87,7 +87,7 @@ def test_equivalent_configs_share_stage_keys():
 
 
 def test_paper_config_parameter_counts():
-    from pointuv.methods.commands import count_stage_parameters
+    from pointuv.methods.runs import count_stage_parameters
 
     m = get_method("pointuv", Config())
     coarse, fine = count_stage_parameters(m, "coarse"), count_stage_parameters(m, "fine")

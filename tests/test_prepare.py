@@ -7,8 +7,8 @@ import pytest
 import torch
 import trimesh
 
+from harness.cli.main import main
 from mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_color_box, write_mtl, write_obj
-from pointuv.cli import main
 from pointuv.config import load_config
 from pointuv.data.prepare import data_config_hash, prepare
 from pointuv.data.shape import PreparedDataset

@@ -6,6 +6,7 @@ import torch
 
 from baselines.pvd_tex import PvdTexConfig, PvdTexNet, TexelCloud, cat_structures
 from baselines.texels import texels_to_atlas
+from harness.registry import UnknownMethodError, get_method
 from method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
@@ -16,7 +17,6 @@ from method_checks import (
 from pointuv.config import Config, ConfigError
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import apply_overrides
-from pointuv.methods.registry import UnknownMethodError, get_method
 from pointuv.train.checkpoint import CheckpointError, load_stage_model
 from tolerances import assert_float_close, layer_stats
 

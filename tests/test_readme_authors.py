@@ -14,7 +14,7 @@ import torch
 
 from authors_fixtures import CHAIR, write_release, write_shape, write_splits
 from eval.schema import load_metrics
-from pointuv.cli import main
+from harness.cli.main import main
 from pointuv.interop.authors import authors_layout
 
 README = Path(__file__).resolve().parent.parent / "README.md"

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from harness.cli.main import build_parser, main
 from micro_run import MICRO, bench_command, micro_run_dir
-from pointuv.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTION = "## Regression gate in CI"

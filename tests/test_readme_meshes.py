@@ -16,7 +16,7 @@ import pytest
 import eval.protocol
 from eval.meshes import FLOOR_NAME
 from eval.schema import load_metrics
-from pointuv.cli import main
+from harness.cli.main import main
 from pointuv.config import load_config
 from pointuv.data.toyset import generate_toyset
 from pointuv.io import save_png

@@ -12,17 +12,15 @@ from pathlib import Path
 import pytest
 import torch
 
+from baselines.pvd_tex import PvdTex
 from eval.paper import load_published
 from eval.protocol import protocol_from_config
 from eval.schema import parse_metrics
+from harness import registry
 from harness import report as rp
 from harness import report_figures as rf
 from harness.plan import calibration_sets, check_config, describe_plan, plan_sample_sets
-from micro_run import MICRO
-from pointuv.config import Config, load_config
-from pointuv.methods import registry
-from pointuv.methods.base import Method
-from pointuv.methods.registry import (
+from harness.registry import (
     METHODS,
     MethodSpec,
     RegistryError,
@@ -34,6 +32,10 @@ from pointuv.methods.registry import (
     resolve_bench,
     role_of,
 )
+from micro_run import MICRO
+from pointuv.config import Config, load_config
+from pointuv.methods.base import Method
+from pointuv.methods.pointuv import PointUV
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
@@ -51,12 +53,12 @@ def _rows(table) -> list[str]:
 
 
 def test_a_registered_method_appears_in_its_table_without_report_edits(monkeypatch):
-    monkeypatch.setitem(METHODS, "dummy-gan", MethodSpec("baselines.pvd_tex:PvdTex", "a dummy comparison", "Dummy GAN"))
+    monkeypatch.setitem(METHODS, "dummy-gan", MethodSpec(PvdTex, "a dummy comparison", "Dummy GAN"))
     monkeypatch.setitem(
         METHODS,
         "pointuv-dummy",
         MethodSpec(
-            "pointuv.methods.pointuv:PointUV",
+            PointUV,
             "a dummy ablation",
             "w/o dummy",
             "ablation",
@@ -105,7 +107,7 @@ def test_style_pair_is_read_from_the_registry():
 
 def test_registry_lines_are_consistent():
     with pytest.raises(ValueError, match="method role 'baseline': expected one of comparison, ablation, reference"):
-        MethodSpec("x:Y", "d", "L", role="baseline")
+        MethodSpec(PointUV, "d", "L", role="baseline")
     with pytest.raises(ValueError, match="reference row has no target"):
         MethodSpec(None, "d", "L")
     for name, spec in METHODS.items():
@@ -148,9 +150,7 @@ class DummyMethod(Method):
 @pytest.fixture
 def dummy():
     """The registry line of the new method, removed again after the test."""
-    register(
-        "dummy", MethodSpec("test_registry:DummyMethod", "a dummy benchmarked method", "Dummy", bench=True, table3=True)
-    )
+    register("dummy", MethodSpec(DummyMethod, "a dummy benchmarked method", "Dummy", bench=True, table3=True))
     yield "dummy"
     del METHODS["dummy"]
 
@@ -192,27 +192,23 @@ def test_default_lists_are_the_registry_lines():
 
 
 def test_the_registry_refuses_bad_lines(monkeypatch):
-    monkeypatch.setitem(METHODS, "not-a-method", MethodSpec("pathlib:Path", "a class that is no Method"))
-    with pytest.raises(RegistryError, match="'not-a-method': target 'pathlib:Path' is not a pointuv.methods.base"):
-        get_method("not-a-method", Config())
-    monkeypatch.setitem(METHODS, "gone", MethodSpec("pointuv.methods.nowhere:Gone", "a module that is not there"))
-    with pytest.raises(RegistryError, match="'gone': target 'pointuv.methods.nowhere:Gone' does not import"):
-        get_method("gone", Config())
+    with pytest.raises(RegistryError, match="target <class 'pathlib.Path'> is not a pointuv.methods.base.Method"):
+        MethodSpec(Path, "a class that is no Method")
+    with pytest.raises(RegistryError, match="is not a pointuv.methods.base.Method"):
+        MethodSpec("pointuv.methods.pointuv:PointUV", "a name, not the class")
     with pytest.raises(RegistryError, match="registered already"):
-        register("pointuv", MethodSpec("pointuv.methods.pointuv:PointUV", "again"))
+        register("pointuv", MethodSpec(PointUV, "again"))
     with pytest.raises(RegistryError, match="lower-case words joined by '-'"):
-        register("Point UV", MethodSpec("pointuv.methods.pointuv:PointUV", "bad name"))
+        register("Point UV", MethodSpec(PointUV, "bad name"))
     with pytest.raises(RegistryError, match="ablation_of 'nope' is not a registered method"):
         register(
             "nope-ablation",
-            MethodSpec("pointuv.methods.pointuv:PointUV", "d", role="ablation", ablation_of="nope", ablates="x"),
+            MethodSpec(PointUV, "d", role="ablation", ablation_of="nope", ablates="x"),
         )
-    with pytest.raises(RegistryError, match="expected 'package.module:Class'"):
-        MethodSpec("pointuv.methods.pointuv.PointUV", "no colon")
     with pytest.raises(RegistryError, match="needs a one-line description"):
-        MethodSpec("a:B", " ")
+        MethodSpec(PointUV, " ")
     with pytest.raises(RegistryError, match="table3 without bench"):
-        MethodSpec("a:B", "d", table3=True)
+        MethodSpec(PointUV, "d", table3=True)
     with pytest.raises(RegistryError, match="no implementation to benchmark"):
         MethodSpec(None, "d", role="reference", bench=True)
     assert "nope-ablation" not in METHODS and "Point UV" not in METHODS

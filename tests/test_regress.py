@@ -284,8 +284,8 @@ def test_default_rule_is_the_sign_flip_test():
 def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factory, capsys):
     """`pointuv regress` on the micro run with that run's checkpoints: the same seeds and cameras
     give Delta = 0 on every row (exit 0), and the gate says which rows 2 meshes cannot flag."""
+    from harness.cli.main import main
     from micro_run import micro_run_dir
-    from pointuv.cli import main
 
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("regress-work") / "work"

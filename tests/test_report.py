@@ -198,7 +198,7 @@ def test_missing_image_is_reported_not_fatal(tmp_path):
 
 
 def test_cli_report(tmp_path, capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     run = make_run(tmp_path, images=False)
     assert main(["report", str(run), "--out", str(tmp_path / "r")]) == 0

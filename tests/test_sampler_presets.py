@@ -132,7 +132,7 @@ def test_sampler_config_errors_name_the_key_and_the_choices():
 
 
 def test_sampler_semantics_are_not_part_of_the_stage_key():
-    from pointuv.methods.registry import get_method
+    from harness.registry import get_method
 
     ours, theirs = (
         load_config(ROOT / "configs" / "micro.yaml"),

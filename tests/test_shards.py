@@ -181,7 +181,7 @@ def _torchrun(run: Path, n: int) -> list[str]:
         "--nproc_per_node",
         str(n),
         "-m",
-        "pointuv.cli",
+        "harness.cli",
         "bench",
         "--config",
         str(MICRO),
@@ -277,7 +277,7 @@ def _cli(n: int, *args: str) -> subprocess.CompletedProcess:
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)]
         if n > 1
         else [sys.executable]
-    ) + ["-m", "pointuv.cli", *args]
+    ) + ["-m", "harness.cli", *args]
     proc = subprocess.run(cmd, cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-5000:]
     return proc

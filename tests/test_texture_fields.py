@@ -6,6 +6,7 @@ import torch
 
 from baselines.texels import texels_to_atlas
 from baselines.texture_fields import TextureFieldsConfig, TextureFieldsNet, kl_standard_normal
+from harness.registry import UnknownMethodError, get_method
 from method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
@@ -16,7 +17,6 @@ from method_checks import (
 from pointuv.config import Config, ConfigError
 from pointuv.data.shape import PreparedShape
 from pointuv.methods.base import apply_overrides
-from pointuv.methods.registry import UnknownMethodError, get_method
 from pointuv.train.checkpoint import CheckpointError, load_stage_model
 
 SMALL = {"c_dim": 32, "z_dim": 16, "hidden_size": 32, "encoder_hidden": 32, "query_points": 128}
@@ -216,7 +216,7 @@ def test_texels_to_atlas_writes_valid_texels_and_dilates_like_gt():
 
 
 def test_cli_train_sample_and_bad_input(dataset, tmp_path, capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
     from pointuv.config import save_config
     from pointuv.io import load_rgb
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from pointuv.cli import main
+from harness.cli.main import main
 from pointuv.config import ToysetConfig
 from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.mesh import load_mesh

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from harness.registry import get_method
 from method_checks import (
     POINTUV_TINY,
     check_checkpoint_roundtrip,
@@ -11,7 +12,6 @@ from method_checks import (
 )
 from pointuv.config import Config
 from pointuv.methods.base import apply_overrides
-from pointuv.methods.registry import get_method
 from pointuv.models.unet import FineUNet
 from pointuv.train.checkpoint import CheckpointError, load_models, load_stage_model
 from pointuv.train.loop import read_log, train_stage

@@ -31,7 +31,6 @@ lines) so the resumption rules read in one place.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import multiprocessing as mp
@@ -46,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pointuv.config import Config, DataConfig, config_hash, load_config, save_config
+from pointuv.config import Config, DataConfig, config_hash, save_config
 from pointuv.data import authors
 from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points, unwrap
 from pointuv.data.companions import source_hash
@@ -578,100 +577,21 @@ def _write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids
     return notes
 
 
-# --------------------------------------------------------------------------- CLI
+def find_sources(
+    source: str, root: str | Path, category: str, out: str | Path, split_file: str | Path | None = None
+) -> tuple[list, list]:
+    """The shapes `prepare` would read under `root` and the files it would skip, without preparing
+    any (`pointuv prepare --dry-run`).
 
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "prepare",
-        help="source meshes -> prepared shapes (atlas, maps, GT texture, points, style labels)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description=(
-            "Prepare source meshes into the prepared-shape layout of pointuv.data.shape: atlas, shape maps, "
-            "GT texture, K FPS points, style labels. Resumable; failed shapes are listed and give exit code 1."
-        ),
-    )
-    p.add_argument("--config", default=None, help="YAML config (None: built-in paper-scale defaults)")
-    p.add_argument(
-        "--source",
-        choices=("shapenet", "meshes", "authors"),
-        default="meshes",
-        help="source layout (authors: the authors' preprocessed release)",
-    )
-    p.add_argument("--root", required=True, help="source root folder")
-    p.add_argument(
-        "--category",
-        default=None,
-        help="chair|table|car|bench|all, or a top-level mesh folder (None: every mesh of a --source meshes "
-        "folder; the config's category for shapenet / authors)",
-    )
-    p.add_argument("--out", required=True, help="prepared dataset root")
-    p.add_argument(
-        "--split-file",
-        default=None,
-        help="JSON / text / ShapeNet CSV split file (None: seeded split from data.test_fraction, data.split_seed)",
-    )
-    p.add_argument(
-        "--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)"
-    )
-    p.add_argument("--workers", type=int, default=None, help="worker processes (None: the config's data.workers)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY.PATH=VALUE",
-        help="config override, repeatable",
-    )
-    p.add_argument(
-        "--retry-failed", action="store_true", help="recompute shapes that failed before with unchanged inputs"
-    )
-    p.add_argument(
-        "--dry-run", action="store_true", help="print the resolved config and the shapes found, prepare nothing"
-    )
-    p.set_defaults(func=run)
-
-
-def _resolve(args) -> Config:
-    overrides = list(args.overrides)
-    if args.gt_method is not None:
-        overrides.append(f"data.gt_method={args.gt_method}")
-    if args.workers is not None:
-        overrides.append(f"data.workers={args.workers}")
-    return load_config(args.config, overrides)
-
-
-def resolved_category(args, cfg: Config) -> str:
-    """The category `prepare` takes: `--category`, else every mesh of a plain mesh folder (whose
-    categories are its top-level folders, not ShapeNet's), else the config's category."""
-    if args.category is not None:
-        return args.category
-    return "all" if args.source == "meshes" else cfg.category
-
-
-def run(args) -> int:
-    cfg = _resolve(args)
-    cat = resolved_category(args, cfg)
-    if args.dry_run:
-        import yaml
-
-        from pointuv.config import to_dict
-
-        print(yaml.safe_dump({"data": to_dict(cfg.data), "category": cat}, sort_keys=False), end="")
-        root = Path(args.root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: source root not found")
-        if args.source == "authors":
-            release = _authors_release(root, cat, args.split_file)
-            items, skipped = release.items, release.skipped
-        else:
-            items, skipped = (
-                discover_shapenet(root, cat)
-                if args.source == "shapenet"
-                else discover_meshes(root, cat, Path(args.out))
-            )
-        print(f"{len(items)} shapes found, {len(skipped)} files skipped under {root}")
-        return 0
-    summary = prepare(cfg, args.source, args.root, args.out, cat, args.split_file, retry_failed=args.retry_failed)
-    print(summary.format())
-    return 0 if summary.ok else 1
+    Raises:
+        FileNotFoundError: `root` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: source root not found")
+    if source == "authors":
+        release = _authors_release(root, category, split_file)
+        return release.items, release.skipped
+    if source == "shapenet":
+        return discover_shapenet(root, category)
+    return discover_meshes(root, category, Path(out))

@@ -22,6 +22,7 @@ import torch
 from pointuv.config import Config, from_dict, save_config, to_dict
 from pointuv.interop.authors import authors_to_pointuv, detect_network, network_of, pointuv_to_authors, strip_prefix
 from pointuv.io import atomic_path, atomic_write_json, sha1_file
+from pointuv.methods.base import Method
 from pointuv.train.checkpoint import (
     CHECKPOINT_FILE,
     FORMAT,
@@ -122,25 +123,23 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
 
 
 def import_authors_checkpoint(
-    src: str | Path, *, stage: str, cfg: Config, out: str | Path, method: str = "pointuv", overwrite: bool = False
+    src: str | Path, *, stage: str, method: Method, out: str | Path, overwrite: bool = False
 ) -> Path:
-    """Convert one of their checkpoints into a pointuv checkpoint of `method`'s `stage` at `cfg`.
+    """Convert one of their checkpoints into a pointuv checkpoint of `method`'s `stage` at its config.
 
     Args:
         src: their `ckpt.pth`.
         stage: "coarse" or "fine"; must be the network the file holds.
-        cfg: the config the checkpoint will be used with (e.g. configs/paper/chair.yaml; a
-            CLIP-conditioned file needs a conditional config such as configs/paper/chair-text.yaml).
+        method: the method (its registry name and the config the checkpoint will be used with,
+            e.g. configs/paper/chair.yaml; a CLIP-conditioned file needs a conditional config such
+            as configs/paper/chair-text.yaml) whose stage key the checkpoint gets.
         out: a checkpoint file (*.pt / *.pth) or a run folder (OUT/<stage_key>/checkpoint.pt).
-        method: registry name whose stage key the checkpoint gets.
     Returns:
         The checkpoint file written.
     Raises:
         AuthorsCheckpointError / CheckpointError: wrong stage, wiring, unreadable file, or every
             unmapped, missing and mis-shaped key (listed).
     """
-    from pointuv.methods.registry import get_method
-
     src, out = Path(src), Path(out)
     state, origin = read_authors_state(src)
     try:
@@ -152,9 +151,9 @@ def import_authors_checkpoint(
         raise AuthorsCheckpointError(
             f"{src}: holds the authors' {held} network ({network}), but stage {stage!r} was asked for"
         )
-    m = get_method(method, cfg)
+    m = method
     if stage not in m.stages():
-        raise AuthorsCheckpointError(f"method {method!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
+        raise AuthorsCheckpointError(f"method {m.variant!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
     check_wiring(m.cfg, stage, src)
     conditional = network.endswith("_clip")
     if conditional != (getattr(m.cfg, stage).cond_dim > 0):

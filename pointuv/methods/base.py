@@ -17,7 +17,7 @@ also owns the per-method plumbing every method needs: the stage check, the netwo
 `models` mapping and an eval-mode context for sampling.
 
 Adding a method touches its own file, its config section (`methods.<name>` in YAML, validated
-against the method's `Config` dataclass) and one line in `pointuv.methods.registry`
+against the method's `Config` dataclass) and one line in `harness.registry`
 (docs/extending.md).
 """
 
@@ -49,7 +49,7 @@ class UnknownKnobError(PointUVError, TypeError):
 
 class Method(abc.ABC):
     """Base class. Subclasses set `SAMPLING_KNOBS` and optionally `Config`; what a method is
-    called, its description, label and role are its registry line (`pointuv.methods.registry`),
+    called, its description, label and role are its registry line (`harness.registry`),
     which names the instance (`get_method(name, cfg)` passes `name`).
 
     Attributes:
@@ -69,7 +69,7 @@ class Method(abc.ABC):
         self.variant = name or self.name
         if not self.variant:
             raise ValueError(
-                f"{type(self).__name__}: construct it through pointuv.methods.registry.get_method "
+                f"{type(self).__name__}: construct it through harness.registry.get_method "
                 "(or give it its registry name)"
             )
         self.options = from_dict(self.Config, dict(cfg.methods.get(self.variant, {})), where=f"methods.{self.variant}")

@@ -1,4 +1,4 @@
-"""`pointuv import-checkpoint | export-checkpoint`: the command line of checkpoint conversion.
+"""`pointuv import-checkpoint | export-checkpoint`: checkpoint conversion (`pointuv.interop.checkpoints`).
 
     pointuv import-checkpoint SRC --format authors --stage coarse|fine --config CONFIG --out OUT [--method NAME]
     pointuv export-checkpoint SRC --format authors --out OUT [--weights ema|model]
@@ -12,35 +12,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from harness.cli.options import FORMATTER, add_config_options
+from harness.registry import get_method, load_run_config
+from pointuv.interop.checkpoints import export_authors_checkpoint, import_authors_checkpoint
+
 FORMATS = ("authors",)
 
 
-def run_import(args: argparse.Namespace) -> int:
-    from pointuv.interop.checkpoints import import_authors_checkpoint
-    from pointuv.methods.registry import load_run_config
-
-    cfg = load_run_config(args.config, list(args.overrides))
-    path = import_authors_checkpoint(
-        args.src, stage=args.stage, cfg=cfg, out=args.out, method=args.method, overwrite=args.overwrite
-    )
-    print(f"{args.src} -> {path} ({args.method}:{args.stage})")
-    return 0
-
-
-def run_export(args: argparse.Namespace) -> int:
-    from pointuv.interop.checkpoints import export_authors_checkpoint
-
-    path = export_authors_checkpoint(args.src, args.out, weights=args.weights, overwrite=args.overwrite)
-    print(f"{args.src} -> {path} ({args.format} layout)")
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    fmt = argparse.ArgumentDefaultsHelpFormatter
-
+def add_command(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "import-checkpoint",
-        formatter_class=fmt,
+        formatter_class=FORMATTER,
         help="convert a released checkpoint (the authors' ckpt.pth) into a pointuv checkpoint",
     )
     p.add_argument("src", type=Path, help="the released checkpoint file")
@@ -48,17 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--stage", choices=("coarse", "fine"), required=True, default=argparse.SUPPRESS, help="the network SRC holds"
     )
-    p.add_argument(
-        "--config",
-        type=Path,
+    add_config_options(
+        p,
+        "config the checkpoint is used with (configs/paper/<category>.yaml; CLIP ones: <category>-text|image.yaml)",
         required=True,
-        default=argparse.SUPPRESS,
-        help=(
-            "config the checkpoint is used with (configs/paper/<category>.yaml; CLIP ones: <category>-text|image.yaml)"
-        ),
-    )
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
     )
     p.add_argument("--method", default="pointuv", help="registry name whose stage key the checkpoint gets")
     p.add_argument(
@@ -73,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "export-checkpoint",
-        formatter_class=fmt,
+        formatter_class=FORMATTER,
         help="write a pointuv checkpoint's weights in a released layout (the authors' ckpt.pth)",
     )
     p.add_argument("src", type=Path, help="a pointuv checkpoint file or stage folder")
@@ -82,3 +57,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", choices=("ema", "model"), default="ema", help="which weights of SRC")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.set_defaults(func=run_export)
+
+
+def run_import(args: argparse.Namespace) -> int:
+    method = get_method(args.method, load_run_config(args.config, list(args.overrides)))
+    path = import_authors_checkpoint(args.src, stage=args.stage, method=method, out=args.out, overwrite=args.overwrite)
+    print(f"{args.src} -> {path} ({args.method}:{args.stage})")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    path = export_authors_checkpoint(args.src, args.out, weights=args.weights, overwrite=args.overwrite)
+    print(f"{args.src} -> {path} ({args.format} layout)")
+    return 0

@@ -1,29 +1,26 @@
 """`pointuv toyset`: generate the procedural toy set (`pointuv.data.toyset`) and optionally prepare it
-(`pointuv.data.prepare`).
-
-The command lives apart from the generator so that preparation, which reads the generator's
-parts (`pointuv.data.toy_parts`), and the command that calls preparation do not import each other.
-"""
+(`pointuv.data.prepare`)."""
 
 from __future__ import annotations
 
 import argparse
 
+from harness.cli.options import FORMATTER, add_config_options
 from pointuv.config import load_config
 from pointuv.data.prepare import prepare
 from pointuv.data.toyset import __doc__ as TOYSET_DOC
 from pointuv.data.toyset import generate_toyset
 
 
-def register(subparsers) -> None:
+def add_command(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "toyset",
         help="generate the procedural toy set as textured OBJ files (and optionally prepare it)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=FORMATTER,
         description=TOYSET_DOC.split("\n\n")[0],
     )
-    p.add_argument(
-        "--config", default=None, help="YAML config; its toyset and data sections are used (None: built-in defaults)"
+    add_config_options(
+        p, "YAML config; its toyset and data sections are used (None: built-in defaults)", config_type=None
     )
     p.add_argument("--out", required=True, help="folder for the generated meshes")
     p.add_argument(
@@ -32,18 +29,10 @@ def register(subparsers) -> None:
     p.add_argument(
         "--workers", type=int, default=None, help="prepare worker processes (None: the config's data.workers)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY.PATH=VALUE",
-        help="config override, repeatable",
-    )
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + ([f"data.workers={args.workers}"] if args.workers is not None else [])
     cfg = load_config(args.config, overrides)
     manifest = generate_toyset(cfg.toyset, args.out)

@@ -1,7 +1,7 @@
 """Method registry: one `MethodSpec` per method, the single source of what a method is called
 and where it goes.
 
-A spec gives a method's class (`target`, "module:Class", imported on use and checked to be a
+A spec gives a method's class (`target`, imported here by name and checked to be a
 `pointuv.methods.base.Method`), its one-line description, report label and role, the config
 overrides of a variant, whether `pointuv bench` runs it when `bench.methods` is not set
 (`bench`), and whether the bench measures its LPIPS diversity, which puts it in Table 3, when
@@ -30,15 +30,19 @@ the methods it ran.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from baselines.pvd_tex import PvdTex
+from baselines.texture_fields import TextureFields
+from baselines.uv_diffusion import UVDiffusion
 from pointuv.config import Config, ConfigError, apply_overrides, load_config
 from pointuv.errors import PointUVError
 from pointuv.methods.base import Method
+from pointuv.methods.conditional import ConditionalPointUV
+from pointuv.methods.pointuv import PointUV
 
 Role = Literal["comparison", "ablation", "reference"]
 ROLES: tuple[Role, ...] = ("comparison", "ablation", "reference")
@@ -57,7 +61,7 @@ class UnknownMethodError(PointUVError, KeyError):
 
 @dataclass(frozen=True)
 class MethodSpec:
-    target: str | None  # "module:Class"; None for a reference row
+    target: type[Method] | None  # the method's class; None for a reference row
     description: str  # one line: `pointuv methods`, the report's footnotes, metrics.json
     label: str = ""  # row label in tables and figures ("" = the registry name)
     role: Role = "comparison"
@@ -73,8 +77,8 @@ class MethodSpec:
             raise RegistryError(f"method role {self.role!r}: expected one of {', '.join(ROLES)}")
         if (self.target is None) != (self.role == "reference"):
             raise RegistryError("a reference row has no target and every other method has one")
-        if self.target is not None and not re.fullmatch(r"[\w.]+:\w+", self.target):
-            raise RegistryError(f"target {self.target!r}: expected 'package.module:Class'")
+        if self.target is not None and not (isinstance(self.target, type) and issubclass(self.target, Method)):
+            raise RegistryError(f"target {self.target!r} is not a pointuv.methods.base.Method")
         if not self.description.strip():
             raise RegistryError("a method needs a one-line description")
         if (self.bench or self.table3) and self.target is None:
@@ -108,8 +112,8 @@ def register(name: str, spec: MethodSpec) -> MethodSpec:
     return spec
 
 
-_PUV = "pointuv.methods.pointuv:PointUV"
-_COND = "pointuv.methods.conditional:ConditionalPointUV"
+_PUV = PointUV
+_COND = ConditionalPointUV
 # Conditional generation (paper section 5.3): the 768-d CLIP embedding replaces style guidance.
 _CLIP = {"coarse.style_guidance": False, "coarse.cond_dim": 768, "fine.cond_dim": 768}
 # The component whose ablation Fig. 8 and the style-samples figure compare against (`ablates`).
@@ -130,7 +134,7 @@ register(
 register(
     "pvd-tex",
     MethodSpec(
-        "baselines.pvd_tex:PvdTex",
+        PvdTex,
         "PVD-Tex: PVCNN2 point diffusion of every valid texel's colour",
         "PVD-Tex",
         bench=True,
@@ -140,7 +144,7 @@ register(
 register(
     "texture-fields",
     MethodSpec(
-        "baselines.texture_fields:TextureFields",
+        TextureFields,
         "Texture Fields VAE (Oechsle et al. 2019)",
         "Texture Fields",
         bench=True,
@@ -150,7 +154,7 @@ register(
 register(
     "uv-diffusion",
     MethodSpec(
-        "baselines.uv_diffusion:UVDiffusion",
+        UVDiffusion,
         "2D UV diffusion: the fine-stage U-Net without coarse stage (paper's 2D diffusion, w/o coarse stage)",
         "UV diffusion",
         ablation_label="w/o coarse stage",
@@ -292,22 +296,14 @@ def ablation_pairs(component: str) -> list[tuple[str, str]]:
 
 
 def method_class(name: str) -> type[Method]:
-    """The class a registry line names, imported now.
+    """The class a registry line names.
 
     Raises:
         UnknownMethodError: `name` is not registered (names the registered ones).
-        RegistryError: the target does not import, or is not a `Method` subclass.
     """
     if name not in METHODS:
         raise UnknownMethodError(f"unknown method {name!r}; known methods: {', '.join(METHODS)}")
-    module, cls_name = METHODS[name].target.split(":")
-    try:
-        cls = getattr(importlib.import_module(module), cls_name)
-    except (ImportError, AttributeError) as e:
-        raise RegistryError(f"method {name!r}: target {METHODS[name].target!r} does not import ({e})") from e
-    if not (isinstance(cls, type) and issubclass(cls, Method)):
-        raise RegistryError(f"method {name!r}: target {METHODS[name].target!r} is not a pointuv.methods.base.Method")
-    return cls
+    return METHODS[name].target
 
 
 def get_method(name: str, cfg: Config) -> Method:

@@ -1,37 +1,55 @@
-"""`pointuv` command line: one subcommand per job.
+"""`pointuv`: the parser of every subcommand, and `main`, the console script's entry point.
 
-Each subcommand lives in the module that owns its job and exposes `register(subparsers)`,
-which adds a parser whose `func(args) -> int` runs it. Expected failures (the project's own
-errors, OS errors of the user's environment: see `expected_failure` and docs/outputs.md) print
-one line naming the file and return exit code 2; a bug keeps its traceback.
+The subcommands are the modules imported below, one per job, in `--help` order; each adds its
+parser in `add_command(subparsers)` with `func(args) -> int` to run it. Expected failures (the
+project's own errors, OS errors of the user's environment: see `expected_failure` and
+docs/outputs.md) print one line naming the file and return exit code 2; a bug keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 from pathlib import Path
 
+from harness.cli import (
+    bench,
+    cache,
+    checkpoints,
+    compare,
+    evaluate,
+    info,
+    methods,
+    metrics,
+    prepare,
+    regress,
+    render,
+    report,
+    sample,
+    toyset,
+    train,
+)
 from pointuv.errors import PointUVError, is_user_os_error, os_error_line
 
-# module paths whose `register(subparsers)` adds subcommands, in `--help` order
-COMMAND_MODULES = [
-    "pointuv.data.prepare",
-    "pointuv.data.toyset_command",  # pointuv toyset
-    "pointuv.methods.commands",
-    "pointuv.interop.commands",
-    "harness.bench",
-    "harness.commands",
-    "harness.report",
-    "harness.side_by_side",  # pointuv compare
-    "harness.regress",
-]
-
-
-class CLIError(PointUVError):
-    """An expected failure: printed as one line, exit code 2."""
+# the command modules in `--help` order (import-checkpoint and export-checkpoint are one module)
+COMMANDS = (
+    prepare,
+    toyset,
+    methods,
+    train,
+    sample,
+    info,
+    checkpoints,
+    bench,
+    render,
+    metrics,
+    evaluate,
+    cache,
+    report,
+    compare,
+    regress,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in COMMAND_MODULES:
-        importlib.import_module(mod).register(sub)
+    for command in COMMANDS:
+        command.add_command(sub)
     return parser
 
 
@@ -63,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 _PROJECT_ROOTS = tuple(
-    str(Path(__file__).resolve().parent.parent / d) + os.sep for d in ("pointuv", "eval", "harness", "baselines")
+    str(Path(__file__).resolve().parents[2] / d) + os.sep for d in ("pointuv", "eval", "harness", "baselines")
 )
 
 
@@ -93,7 +111,3 @@ def _raised_by_project(e: BaseException) -> bool:
     while tb.tb_next is not None:
         tb = tb.tb_next
     return os.path.abspath(tb.tb_frame.f_code.co_filename).startswith(_PROJECT_ROOTS)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,94 @@
+"""`pointuv --help` keeps its subcommands and flags: the parser (every subcommand, every option
+string, its default, choices, nargs, metavar, type, whether it is required, and its help) against
+tests/fixtures/cli_parser.json, a dump of the parser as it was before the command line moved
+into `harness/cli/`. The differences the move made on purpose are listed in `EXPECTED`, nowhere
+else; anything else that differs fails."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from harness.cli.main import build_parser
+from harness.cli.options import SET_HELP, SET_METAVAR
+
+GOLDEN = Path(__file__).parent / "fixtures" / "cli_parser.json"
+
+
+def _value(v):
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, (list, tuple)):
+        return [_value(x) for x in v]
+    return repr(v)
+
+
+def dump(p: argparse.ArgumentParser) -> dict:
+    """The parser as JSON: its options in declaration order, and each subcommand's parser."""
+    out: dict = {"prog": p.prog, "actions": []}
+    for a in p._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            out["subcommands_order"] = list(a.choices)
+            out["subcommand_help"] = {c.dest: c.help for c in a._choices_actions}
+            out["subcommands"] = {name: dump(sp) for name, sp in a.choices.items()}
+            continue
+        out["actions"].append(
+            {
+                "dest": a.dest,
+                "option_strings": a.option_strings,
+                "default": _value(a.default),
+                "choices": _value(list(a.choices) if a.choices is not None else None),
+                "nargs": _value(a.nargs),
+                "required": a.required,
+                "metavar": _value(a.metavar),
+                "type": getattr(a.type, "__name__", repr(a.type)) if a.type else None,
+                "action": type(a).__name__,
+                "help": a.help,
+            }
+        )
+    return out
+
+
+def expected_changes(golden: dict) -> dict:
+    """The golden parser with the intended differences applied:
+
+    - `--set` is declared once (`harness.cli.options.add_config_options`), so every command
+      shows the same metavar and help (before: 2 metavars, 5 help texts over 11 parsers);
+    - `bench --config` is required like the other required options, so its default is
+      argparse.SUPPRESS, as theirs is (before: None, never used since the option is required).
+
+    Option order within a subcommand is not compared (`--set` now sits beside `--config`)."""
+    golden = json.loads(json.dumps(golden))
+    for name, sub in golden["subcommands"].items():
+        for a in sub["actions"]:
+            if a["option_strings"] == ["--set"]:
+                a["metavar"], a["help"] = SET_METAVAR, SET_HELP
+            if name == "bench" and a["option_strings"] == ["--config"]:
+                a["default"] = argparse.SUPPRESS
+    return golden
+
+
+def _by_option(sub: dict) -> dict:
+    return {tuple(a["option_strings"]) or (a["dest"],): a for a in sub["actions"]}
+
+
+def test_the_parser_is_the_golden_one_but_for_the_listed_changes():
+    golden, now = expected_changes(json.loads(GOLDEN.read_text())), dump(build_parser())
+    assert now["subcommands_order"] == golden["subcommands_order"]
+    assert len(now["subcommands_order"]) == 16
+    assert now["subcommand_help"] == golden["subcommand_help"]
+    assert _by_option(now) == _by_option(golden)
+    for name in golden["subcommands_order"]:
+        assert _by_option(now["subcommands"][name]) == _by_option(golden["subcommands"][name]), name
+
+
+def test_the_golden_file_is_the_parser_before_the_move():
+    """The changes listed are real (so the list is not stale): the golden file has the old `--set`
+    help texts and metavars, and the new parser has one of each."""
+    golden = json.loads(GOLDEN.read_text())
+    sets = [a for s in golden["subcommands"].values() for a in s["actions"] if a["option_strings"] == ["--set"]]
+    assert len(sets) == 11 and len({a["help"] for a in sets}) == 5 and len({a["metavar"] for a in sets}) == 2
+    now = dump(build_parser())
+    sets = [a for s in now["subcommands"].values() for a in s["actions"] if a["option_strings"] == ["--set"]]
+    assert len(sets) == 11 and {(a["metavar"], a["help"]) for a in sets} == {(SET_METAVAR, SET_HELP)}
