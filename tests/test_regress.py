@@ -269,14 +269,11 @@ def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics(
 
 
 def test_default_rule_is_the_sign_flip_test():
-    import argparse
-
     from harness import regress
+    from harness.cli.main import build_parser
 
-    sub = argparse.ArgumentParser().add_subparsers()
-    regress.register(sub)
-    args = sub.choices["regress"].parse_args(["--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
-    assert args.rule == "sign-flip"
+    args = build_parser().parse_args(["regress", "--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
+    assert args.rule == "sign-flip" == regress.GateRequest(baseline="b", method="pointuv").rule
     assert regress.sign_flip_floor(2, 1000) == 0.25 and regress.sign_flip_floor(5, 1000) == 1 / 32
     assert regress.sign_flip_floor(12, 1000) == 1 / 1001  # 4096 patterns > 1000: random ones
 
