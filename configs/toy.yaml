@@ -43,7 +43,8 @@ train:
   log_every: 25
 eval:
   bootstrap: 100
-  lpips_trunk: random      # no AlexNet ImageNet weights offline: LPIPS is marked uncalibrated everywhere
+  lpips_trunk: auto        # the paper's AlexNet-LPIPS when its ImageNet file is found, else ST-LPIPS
+                           # (calibrated, not the paper's; every table says so): docs/protocol.md, "LPIPS"
   lpips_samples: 3
   batch_size: 16
   t_c_sweep: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]   # every 0.2 (the paper's configs: every 0.1)

@@ -259,7 +259,7 @@ def lpips_diversity(
     shapes: Sequence[PreparedShape],
     textures_per_shape: Mapping[str, torch.Tensor | Sequence[torch.Tensor]],
     protocol: Protocol | None = None,
-    trunk: str = "alexnet",
+    trunk: str | None = None,
     weights_path: str | Path | None = None,
     cache_dir: str | Path | None = None,
     bootstrap: int = 200,
@@ -271,17 +271,27 @@ def lpips_diversity(
     Args:
         textures_per_shape: shape id -> (S, 3, R, R) float in [0, 1] (or a list of (3, R, R)),
             S >= 2 (the paper uses protocol.lpips_samples = 5); every shape must have an entry.
-        trunk: "alexnet" (calibrated; needs the torchvision file) or "random" (uncalibrated; the
-            result's notes say so).
-        weights_path: AlexNet trunk file (see `eval.lpips_diversity.alexnet_trunk_path`).
+        protocol: its `lpips_trunk` is the LPIPS network (default: pointuv-v1, the paper's
+            AlexNet-LPIPS, or pointuv-v1 with `lpips_trunk=trunk` when `trunk` is given).
+        trunk: the LPIPS network, "alexnet" (the paper's; needs torchvision's file), "st-alex"
+            (calibrated, not the paper's; needs the stlpips-pytorch wheel's file) or "random"
+            (uncalibrated); the result's notes say which when it is not the paper's. With a
+            protocol it may only repeat the protocol's `lpips_trunk`.
+        weights_path: that network's weights file (`eval.lpips_weights.network_weights_path`).
 
     Returns:
         `eval.lpips_diversity.LPIPSResult`. All samples of a mesh use the cameras of sample 0.
     """
     from eval.lpips_diversity import LPIPSResult, build_lpips, mesh_diversity
 
-    protocol = protocol or get_protocol()
-    model = build_lpips(trunk, weights_path)
+    if protocol is None:
+        protocol = get_protocol(lpips_trunk=trunk or "alexnet")
+    elif trunk is not None and trunk != protocol.lpips_trunk:
+        raise EvalInputError(
+            f"LPIPS network {trunk!r} is not the protocol's ({protocol.label} measures with "
+            f"lpips_trunk={protocol.lpips_trunk!r}); pass the protocol with lpips_trunk={trunk!r}"
+        )
+    model = build_lpips(protocol.lpips_trunk, weights_path)
     per_mesh: dict[str, float] = {}
     counts = set()
     for s in tqdm(shapes, desc="LPIPS diversity", disable=not progress):

@@ -5,19 +5,24 @@ mesh's score is the mean LPIPS over all S(S-1)/2 pairs and all views; the report
 mean over meshes (per-mesh values are kept). Renders are compared as the 8-bit images the
 protocol produces, at full resolution, background included (it is the same in every sample).
 
-LPIPS is the `lpips` package (v0.1 linear heads, AlexNet trunk). The wheel ships only the linear
-heads; the AlexNet trunk is torchvision's `alexnet-owt-7be5be79.pth`, looked up (never
-downloaded) at: an explicit path (`eval.lpips_weights`), $POINTUV_LPIPS_TRUNK, then
-`$TORCH_HOME/hub/checkpoints/`. Without it, `trunk="alexnet"` is an error; `trunk="random"` uses
-a seeded random trunk, and every output made with it says "LPIPS uncalibrated (random trunk)".
-The network is built with a random trunk (which never triggers a download) and the trunk
-weights, when used, are loaded from the file with `weights_only=True`.
+The LPIPS network is the protocol's `lpips_trunk` (docs/protocol.md, "LPIPS"), its weights
+file found and checked by `eval.lpips_weights`:
+
+    "alexnet"  the paper's LPIPS: the `lpips` package's v0.1 linear heads on torchvision's ImageNet
+               AlexNet trunk (the wheel ships only the heads).
+    "st-alex"  shift-tolerant LPIPS (`eval.st_alexnet`): its own trained anti-aliased AlexNet and
+               heads, all from the `stlpips-pytorch` 0.0.2 wheel's file (the wheel's code is
+               never imported). Calibrated, but not the paper's metric: every output says so
+               (`eval.schema.LPIPS_ST_NOTE`).
+    "random"   the v0.1 heads on a seeded random AlexNet trunk: uncalibrated, for tests; every
+               output says "LPIPS uncalibrated (random trunk)".
+
+Nothing is ever downloaded: every network is built with a random trunk first (which never
+triggers a download) and the weights, when used, are loaded with `weights_only=True`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
 import warnings
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -28,55 +33,11 @@ import numpy as np
 import torch
 
 from eval.bootstrap import Interval
-from eval.schema import LPIPS_RANDOM_NOTE
-from pointuv.errors import PointUVError
+from eval.lpips_weights import LPIPS_TRUNKS, LPIPSWeightsError, network_weights_path, sha256_of
+from eval.schema import lpips_note
+from eval.st_alexnet import ShiftTolerantAlexNet, STWeightsError, load_st_lpips
 
-ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
-ALEXNET_SHA256_PREFIX = "7be5be79"  # torchvision names its files by sha256 prefix
-TRUNK_ENV = "POINTUV_LPIPS_TRUNK"
-TRUNKS = ("alexnet", "random")
-
-
-class LPIPSWeightsError(PointUVError, ValueError):
-    """The AlexNet trunk file is missing or is not torchvision's file."""
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def alexnet_trunk_path(path: str | Path | None = None) -> Path:
-    """The checked AlexNet trunk weights file.
-
-    Raises:
-        LPIPSWeightsError: missing (naming where it was looked for and the alternatives), or a
-            file whose sha256 does not start with torchvision's 7be5be79.
-    """
-    if path:
-        candidate, where = Path(path), "eval.lpips_weights"
-    elif os.environ.get(TRUNK_ENV):
-        candidate, where = Path(os.environ[TRUNK_ENV]), f"${TRUNK_ENV}"
-    else:
-        candidate, where = Path(torch.hub.get_dir()) / "checkpoints" / ALEXNET_FILE, "torchvision's hub cache"
-    if not candidate.is_file():
-        raise LPIPSWeightsError(
-            f"LPIPS AlexNet trunk not found at {candidate} ({where}); copy torchvision's {ALEXNET_FILE} "
-            f"(AlexNet_Weights.IMAGENET1K_V1) there or point {TRUNK_ENV} / eval.lpips_weights at it, "
-            "or choose the random trunk for an uncalibrated diversity score "
-            "(command line: --set eval.lpips_trunk=random; "
-            'Python: trunk="random")'
-        )
-    digest = _sha256(candidate)
-    if not digest.startswith(ALEXNET_SHA256_PREFIX):
-        raise LPIPSWeightsError(
-            f"{candidate}: sha256 {digest[:16]}... is not torchvision's {ALEXNET_FILE} "
-            f"(sha256 prefix {ALEXNET_SHA256_PREFIX})"
-        )
-    return candidate
+TRUNKS = LPIPS_TRUNKS  # ("alexnet", "st-alex", "random")
 
 
 def load_trunk(net: torch.nn.Module, state_dict: dict[str, torch.Tensor]) -> None:
@@ -93,12 +54,13 @@ def load_trunk(net: torch.nn.Module, state_dict: dict[str, torch.Tensor]) -> Non
 
 @dataclass
 class LPIPSModel:
-    """An `lpips.LPIPS` network and what its trunk is.
+    """An `lpips.LPIPS` network and which one it is.
 
     Attributes:
-        net: the lpips module (eval mode, CPU).
-        trunk: "alexnet" (calibrated) or "random".
-        trunk_sha256: of the trunk file, None for the random trunk.
+        net: the lpips module (eval mode, CPU); for "st-alex" its `net` is a
+            `eval.st_alexnet.ShiftTolerantAlexNet` and every weight is the ST-LPIPS file's.
+        trunk: "alexnet" (the paper's), "st-alex" (calibrated, not the paper's) or "random".
+        trunk_sha256: of the weights file, None for the random trunk.
     """
 
     net: torch.nn.Module
@@ -107,11 +69,11 @@ class LPIPSModel:
 
     @property
     def calibrated(self) -> bool:
-        return self.trunk == "alexnet"
+        return self.trunk != "random"
 
     @property
     def note(self) -> str | None:
-        return None if self.calibrated else LPIPS_RANDOM_NOTE
+        return lpips_note(self.trunk)
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Unit-normalised trunk features of uint8 images (N, 3, H, W): one tensor per layer."""
@@ -140,29 +102,36 @@ class LPIPSModel:
 
 
 def build_lpips(trunk: str = "alexnet", weights_path: str | Path | None = None, seed: int = 0) -> LPIPSModel:
-    """LPIPS v0.1 with an AlexNet trunk, offline.
+    """An LPIPS network, offline.
 
     Args:
-        trunk: "alexnet" (torchvision ImageNet weights, required to exist) or "random"
-            (seeded random trunk; uncalibrated).
-        weights_path: explicit trunk file (see `alexnet_trunk_path`).
+        trunk: "alexnet" (the paper's: lpips v0.1 heads on torchvision's ImageNet AlexNet, whose
+            file must exist), "st-alex" (shift-tolerant LPIPS from the pinned wheel's file) or
+            "random" (v0.1 heads on a seeded random trunk; uncalibrated).
+        weights_path: explicit weights file of that network (see `network_weights_path`).
         seed: seeds the random trunk.
 
     Raises:
-        LPIPSWeightsError: "alexnet" and the trunk file is missing or wrong.
+        LPIPSWeightsError: the network's file is missing, wrong, or does not fit the network.
     """
-    if trunk not in TRUNKS:
-        raise ValueError(f"lpips trunk must be one of {TRUNKS}, got {trunk!r}")
-    path = alexnet_trunk_path(weights_path) if trunk == "alexnet" else None
+    path = network_weights_path(trunk, weights_path)
     with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
         torch.manual_seed(seed)
         warnings.simplefilter("ignore", UserWarning)  # torchvision's `pretrained=` deprecation notice
-        net = lpips.LPIPS(net="alex", version="0.1", pnet_rand=True, verbose=False)
-    sha = None
-    if path is not None:
-        load_trunk(net.net, torch.load(path, map_location="cpu", weights_only=True))
-        sha = _sha256(path)
-    return LPIPSModel(net=net.eval(), trunk=trunk, trunk_sha256=sha)
+        # st-alex: every weight comes from its file, so lpips' own heads are not read
+        net = lpips.LPIPS(net="alex", version="0.1", pretrained=trunk != "st-alex", pnet_rand=True, verbose=False)
+    if path is None:
+        return LPIPSModel(net=net.eval(), trunk=trunk)
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if trunk == "st-alex":
+        net.net = ShiftTolerantAlexNet()
+        try:
+            load_st_lpips(net, state)
+        except STWeightsError as e:
+            raise LPIPSWeightsError(f"{path}: {e}") from None
+    else:
+        load_trunk(net.net, state)
+    return LPIPSModel(net=net.eval(), trunk=trunk, trunk_sha256=sha256_of(path))
 
 
 @dataclass
@@ -173,10 +142,10 @@ class LPIPSResult:
         mean: mean over meshes of each mesh's mean pairwise LPIPS.
         per_mesh: shape id -> that mesh's mean over pairs and views.
         samples, views: textures per mesh, views per texture.
-        trunk, calibrated, trunk_sha256: the LPIPS trunk used.
+        trunk, calibrated, trunk_sha256: the LPIPS network used ("alexnet", "st-alex", "random").
         interval: bootstrap over meshes of the mean (None without bootstrap).
         protocol: {"name", "checksum", "spec"} of the protocol the renders follow.
-        notes: e.g. "LPIPS uncalibrated (random trunk)".
+        notes: e.g. "LPIPS uncalibrated (random trunk)" (`lpips_note`).
     """
 
     mean: float

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from eval.lpips_weights import LPIPS_TRUNKS, resolve_trunk
 from eval.resize import RESIZE_MODES
 from pointuv.errors import PointUVError
 from pointuv.io import content_hash
@@ -53,6 +54,7 @@ _NOT_FEATURE_FIELDS = (
     "kid_coef0",
     "kid_seed",
     "lpips_net",
+    "lpips_trunk",
     "lpips_version",
     "lpips_samples",
     "variant",
@@ -62,7 +64,7 @@ REAL_TEXTURES = ("gt", "gt_dilated")
 FAKE_TEXTURES = ("raw", "mask_dilate")
 # Fields added after pointuv-v1's checksum was pinned, with the value every earlier protocol
 # implied: at that value they stay out of `spec`, so earlier checksums (and caches) keep meaning.
-_ADDED_FIELDS = {"real_texture": "gt", "fake_texture": "raw"}
+_ADDED_FIELDS = {"real_texture": "gt", "fake_texture": "raw", "lpips_trunk": "alexnet"}
 
 
 class ProtocolError(PointUVError, ValueError):
@@ -98,6 +100,10 @@ class Protocol:
         kid_degree, kid_coef0: polynomial kernel (x.y / dim + coef0) ** degree.
         kid_seed: seeds numpy RandomState for the subset draws (the draws torch-fidelity makes).
         lpips_net, lpips_version: LPIPS trunk family and head version (`lpips` package).
+        lpips_trunk: which LPIPS network: "alexnet" (the paper's: v0.1 heads on torchvision's
+            ImageNet AlexNet), "st-alex" (shift-tolerant LPIPS: its own trained anti-aliased
+            AlexNet and heads; calibrated, not the paper's metric) or "random" (v0.1 heads on a
+            seeded random AlexNet; uncalibrated). See `eval.lpips_diversity`.
         lpips_samples: generated textures per mesh for LPIPS diversity.
         real_texture: what the real set renders: "gt" (the prepared GT texture) or
             "gt_dilated" (its dilated twin where the prepared shape has one, the authors'
@@ -134,6 +140,7 @@ class Protocol:
     lpips_net: str = "alex"
     lpips_version: str = "0.1"
     lpips_samples: int = 5
+    lpips_trunk: str = "alexnet"
     real_texture: str = "gt"
     fake_texture: str = "raw"
     variant: tuple[str, ...] = ()
@@ -264,6 +271,8 @@ def _validate(p: Protocol) -> None:
         raise ProtocolError(f"protocol real_texture must be one of {REAL_TEXTURES}, got {p.real_texture!r}")
     if p.fake_texture not in FAKE_TEXTURES:
         raise ProtocolError(f"protocol fake_texture must be one of {FAKE_TEXTURES}, got {p.fake_texture!r}")
+    if p.lpips_trunk not in LPIPS_TRUNKS:
+        raise ProtocolError(f"protocol lpips_trunk must be one of {LPIPS_TRUNKS}, got {p.lpips_trunk!r}")
     if p.lpips_samples < 2:
         raise ProtocolError(f"protocol lpips_samples must be >= 2 (pairs), got {p.lpips_samples}")
     for f in ("azimuth_deg", "elevation_deg"):
@@ -317,7 +326,13 @@ def _fmt(v: Any) -> str:
 
 def protocol_from_config(eval_cfg: Any) -> Protocol:
     """The protocol an `EvalConfig` describes (its knobs that change numbers become the variant;
-    `paired_cameras: null` keeps the named protocol's own choice)."""
+    `paired_cameras: null` keeps the named protocol's own choice; `lpips_trunk: auto` is resolved
+    here, `eval.lpips_weights.resolve_trunk`, so the label names the network measured with).
+
+    Raises:
+        ProtocolError: see `get_protocol`.
+        eval.lpips_weights.LPIPSWeightsError: "auto" met a weights file that is not the pinned one.
+    """
     paired = {} if eval_cfg.paired_cameras is None else {"paired_cameras": eval_cfg.paired_cameras}
     return get_protocol(
         eval_cfg.protocol,
@@ -328,6 +343,7 @@ def protocol_from_config(eval_cfg: Any) -> Protocol:
         kid_subsets=eval_cfg.kid_subsets,
         kid_subset_size=eval_cfg.kid_subset_size,
         lpips_samples=eval_cfg.lpips_samples,
+        lpips_trunk=resolve_trunk(eval_cfg.lpips_trunk, eval_cfg.lpips_weights or None),
         gbuffer_backend=eval_cfg.gbuffer_backend,
         camera_seed=eval_cfg.camera_seed,
         kid_seed=eval_cfg.kid_seed,

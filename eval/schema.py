@@ -19,7 +19,10 @@ knows them):
       beside FID / KID / LPIPS, per mesh; a value that is not defined is null, never NaN.
 
 Versions: 2 added the diagnostics. A version-1 file reads as one without them (every other
-key is unchanged); any other version is refused.
+key is unchanged); any other version is refused. A file written before the protocol named its
+LPIPS network (`lpips_trunk`, absent from `protocol.spec`) and measured with another network than
+the paper's reads with the protocol record that network gives (`weights.lpips_trunk` says which):
+its label and checksum then match a new run of the same config.
 
 The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
 converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
@@ -43,11 +46,17 @@ SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)  # 1: no diagnostics (the fields default to none)
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
+LPIPS_ST_NOTE = "LPIPS: ST-AlexNet, calibrated; not the paper's AlexNet-LPIPS"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
 
 
 class SchemaError(PointUVError, ValueError):
     """A metrics file that is unreadable, of another schema version, or malformed."""
+
+
+def lpips_note(trunk: str) -> str | None:
+    """What every output measured with LPIPS network `trunk` says about it (None: the paper's)."""
+    return {"random": LPIPS_RANDOM_NOTE, "st-alex": LPIPS_ST_NOTE}.get(trunk)
 
 
 # --------------------------------------------------------------------------- schema
@@ -229,7 +238,7 @@ class Protocol:
 @dataclass
 class Weights:
     inception_sha1: str
-    lpips_trunk: Literal["alexnet", "random"]
+    lpips_trunk: Literal["alexnet", "st-alex", "random"]  # the LPIPS network (`eval.lpips_diversity`)
     lpips_calibrated: bool
     lpips_sha1: str | None = None
 
@@ -341,6 +350,16 @@ class MetricsFile:
     def lpips_uncalibrated(self) -> bool:
         return not self.weights.lpips_calibrated
 
+    @property
+    def lpips_note(self) -> str | None:
+        """What every table and figure says about the LPIPS network (None: the paper's)."""
+        return LPIPS_RANDOM_NOTE if self.lpips_uncalibrated else lpips_note(self.weights.lpips_trunk)
+
+    def caveats(self) -> list[str]:
+        """The header lines that qualify the numbers (the LPIPS network's note, comparability with
+        the paper): what a report's warnings and every figure's footer repeat."""
+        return [h for h in self.header_lines() if h == self.lpips_note or "comparable" in h]
+
     def header_lines(self) -> list[str]:
         """What every table and figure states about how its numbers were made."""
         lines = [
@@ -359,8 +378,8 @@ class MetricsFile:
             ),
             f"pointuv {self.code.version}" + (f" @ {self.code.git_commit[:10]}" if self.code.git_commit else ""),
         ]
-        if self.lpips_uncalibrated:
-            lines.append(LPIPS_RANDOM_NOTE)
+        if self.lpips_note:
+            lines.append(self.lpips_note)
         if not self.dataset.paper_comparable:
             lines.append(
                 TOY_NOTE
@@ -399,7 +418,29 @@ def parse_metrics(data: dict[str, Any], where: str = METRICS_FILE) -> MetricsFil
                 raise SchemaError(
                     f"{where}.methods.{name}.diagnostics.{key}: a value is not finite (not defined is null)"
                 )
+    _name_lpips_trunk(m)
     return m
+
+
+def _name_lpips_trunk(m: MetricsFile) -> None:
+    """Give a file from before `Protocol.lpips_trunk` the protocol record of the LPIPS network it
+    used (its checksum stood for the paper's network whatever it used). Only a record that its
+    named protocol rebuilds to the stored checksum is rewritten; any other is left as it is."""
+    spec, trunk = m.protocol.spec, m.weights.lpips_trunk
+    if "lpips_trunk" in spec or trunk == "alexnet":
+        return
+    from eval.protocol import PROTOCOLS, ProtocolError, get_protocol  # deferred: torch
+
+    if spec.get("name") not in PROTOCOLS:
+        return
+    fields = {k: v for k, v in spec.items() if k not in ("name", "variant")}
+    try:
+        if get_protocol(spec["name"], **fields).checksum != m.protocol.checksum:
+            return
+        p = get_protocol(spec["name"], **fields, lpips_trunk=trunk)
+    except (ProtocolError, TypeError):
+        return
+    m.protocol = Protocol(name=p.label, checksum=p.checksum, spec=p.spec())
 
 
 def to_json(m: MetricsFile) -> dict[str, Any]:

@@ -623,7 +623,6 @@ class Bench:
             [self.dataset[i] for i in ids],
             per_shape,
             self.protocol,
-            trunk=self.cfg.eval.lpips_trunk,
             weights_path=self.cfg.eval.lpips_weights or None,
             cache_dir=self.cache.gbuffer_dir,
             bootstrap=self.cfg.eval.bootstrap,
@@ -797,10 +796,13 @@ class Bench:
 
 def _checked_run(cfg: Config) -> tuple[Config, Any]:
     """The run's config with the registry's method lists where it sets none (so the config saved
-    beside the run lists its methods), and its protocol, both checked (`harness.plan.check_config`,
+    beside the run lists its methods) and its LPIPS network resolved (`eval.lpips_trunk: auto`
+    becomes the protocol's, so the saved config, the protocol and the weights record name one
+    network), and its protocol, both checked (`harness.plan.check_config`,
     `pointuv.precision.check_precision`) before anything runs."""
     cfg = resolve_bench(cfg)
     protocol = protocol_from_config(cfg.eval)
+    cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, lpips_trunk=protocol.lpips_trunk))
     check_config(cfg, protocol)
     check_precision(cfg.bench.precision, cfg.bench.tf32)
     return cfg, protocol

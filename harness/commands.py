@@ -366,10 +366,10 @@ def _check_weights(args, cfg, protocol) -> None:
     from eval.features import resolve_inception_weights
 
     resolve_inception_weights(cfg.inception_weights or None, protocol.weights_sha1)
-    if args.lpips and cfg.lpips_trunk == "alexnet":
-        from eval.lpips_diversity import alexnet_trunk_path
+    if args.lpips:
+        from eval.lpips_weights import network_weights_path
 
-        alexnet_trunk_path(cfg.lpips_weights or None)
+        network_weights_path(protocol.lpips_trunk, cfg.lpips_weights or None)
 
 
 def _evaluate(args, info) -> int:
@@ -455,7 +455,6 @@ def _evaluate(args, info) -> int:
             shapes,
             per_shape,
             protocol,
-            trunk=cfg.lpips_trunk,
             weights_path=cfg.lpips_weights or None,
             cache_dir=cache,
             bootstrap=boot,

@@ -14,6 +14,7 @@ several categories each gets its FID / KID and "all" covers every shape, as in t
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from eval.schema import (
     Seeds,
     Weights,
     code_version,
+    lpips_note,
     save_metrics,
 )
 from eval.schema import Protocol as ProtocolRecord
@@ -148,10 +150,13 @@ def evaluation_file(
             notes.append(NEGATIVE_KID_NOTE)
     cats_sorted = sorted(test_ids)
     kind = "shapenet" if is_shapenet(dataset) else "meshes"
-    trunk = lpips_rec.trunk if lpips_rec else cfg.eval.lpips_trunk
-    calibrated = lpips_rec.calibrated if lpips_rec else trunk == "alexnet"
-    if lpips_rec is not None and not calibrated and LPIPS_RANDOM_NOTE not in notes:
-        notes.append(LPIPS_RANDOM_NOTE)
+    trunk = lpips_rec.trunk if lpips_rec else protocol.lpips_trunk
+    # the saved config names the network the protocol resolved (`eval.lpips_trunk: auto`)
+    cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, lpips_trunk=protocol.lpips_trunk))
+    calibrated = lpips_rec.calibrated if lpips_rec else trunk != "random"
+    lp_note = LPIPS_RANDOM_NOTE if not calibrated else lpips_note(trunk)
+    if lpips_rec is not None and lp_note and lp_note not in notes:
+        notes.append(lp_note)
     return MetricsFile(
         schema_version=SCHEMA_VERSION,
         run_name=f"evaluate {evaluation.get('mode', '')}".strip(),

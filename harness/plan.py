@@ -108,11 +108,11 @@ def check_config(cfg: Config, protocol) -> None:
     if not cfg.bench.methods:
         raise BenchError("bench.methods is empty: nothing to benchmark")
     resolve_inception_weights(cfg.eval.inception_weights or None, protocol.weights_sha1)
-    if cfg.bench.lpips_methods and cfg.eval.lpips_trunk == "alexnet":
-        from eval.lpips_diversity import LPIPSWeightsError, alexnet_trunk_path
+    if cfg.bench.lpips_methods:
+        from eval.lpips_weights import LPIPSWeightsError, network_weights_path
 
         try:
-            alexnet_trunk_path(cfg.eval.lpips_weights or None)
+            network_weights_path(protocol.lpips_trunk, cfg.eval.lpips_weights or None)
         except LPIPSWeightsError as e:
             raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
     if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:

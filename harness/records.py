@@ -25,6 +25,7 @@ from eval.schema import (
     Sweep,
     Weights,
     code_version,
+    lpips_note,
 )
 from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import BenchData, dataset_checksum
@@ -60,9 +61,9 @@ def protocol_record(protocol) -> ProtocolRecord:
 
 
 def weights_record(cfg: Config, inception: str, lpips_trunk: LpipsTrunk | None) -> Weights:
-    """Inception sha1 and the LPIPS trunk measured with (the configured trunk when the run
-    measured no LPIPS: random is uncalibrated, alexnet calibrated, no checksum)."""
-    trunk, calibrated, sha = lpips_trunk or (cfg.eval.lpips_trunk, cfg.eval.lpips_trunk == "alexnet", None)
+    """Inception sha1 and the LPIPS network measured with (the configured one, resolved, when the
+    run measured no LPIPS: random is uncalibrated, alexnet and st-alex calibrated, no checksum)."""
+    trunk, calibrated, sha = lpips_trunk or (cfg.eval.lpips_trunk, cfg.eval.lpips_trunk != "random", None)
     return Weights(inception_sha1=inception, lpips_trunk=trunk, lpips_calibrated=calibrated, lpips_sha1=sha)
 
 
@@ -110,10 +111,11 @@ def metrics_file(
 
     Args:
         methods: set name -> measured row (methods and reference rows).
-        weights: `weights_record` of the run; its LPIPS calibration adds the random-trunk note.
+        weights: `weights_record` of the run; its LPIPS network adds its note (`eval.schema.lpips_note`).
         eval_warnings: warnings the measurements raised (sorted into the notes).
     """
-    notes = run_notes(data) + ([LPIPS_RANDOM_NOTE] if not weights.lpips_calibrated else []) + sorted(eval_warnings)
+    lp_note = LPIPS_RANDOM_NOTE if not weights.lpips_calibrated else lpips_note(weights.lpips_trunk)
+    notes = run_notes(data) + ([lp_note] if lp_note else []) + sorted(eval_warnings)
     return MetricsFile(
         schema_version=SCHEMA_VERSION,
         run_name=cfg.name,

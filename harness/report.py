@@ -303,6 +303,8 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
     methods = ordered(with_lpips + paper_only_rows(), TABLE3_ORDER) + calib
     cat = m.dataset.categories[0] if len(m.dataset.categories) == 1 else "all"
     comparable = paper_comparable(m, cat)
+    # the paper's LPIPS numbers sit beside ours only when ours are the paper's network's
+    paper_lpips = comparable and m.weights.lpips_trunk == "alexnet"
     ref = m.methods.get(VS_METHOD)
     ref_lp = ref.lpips if ref is not None and ref.lpips is not None and len(ref.lpips.per_shape) >= 2 else None
     wide_rows, long_rows = [], []
@@ -314,8 +316,9 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
             "LPIPS": fmt(lp.mean, digits=3) if lp else ("not implemented" if row_role(m, k) == "reference" else "-"),
             "preference": NOT_MEASURABLE,
         }
-        if comparable:
+        if paper_lpips:
             row["LPIPS (paper)"] = _num(paper["lpips"], 3) if paper else "-"
+        if comparable:
             row["preference (paper)"] = f"{paper['preference']:.1f} %" if paper else "-"
         row["N"] = f"{lp.n_meshes} meshes x {lp.samples} samples x {lp.views} views" if lp else "-"
         if ref_lp is not None:
@@ -351,7 +354,7 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
                     "n_meshes": lp.n_meshes if lp else None,
                     "samples": lp.samples if lp else None,
                     "views": lp.views if lp else None,
-                    "paper": paper["lpips"] if paper else None,
+                    "paper": paper["lpips"] if paper and paper_lpips else None,
                     "paper_preference": paper["preference"] if paper else None,
                 }
             )
@@ -359,6 +362,11 @@ def table3(m: MetricsFile, published: dict[str, Any]) -> Table:
         "LPIPS diversity: mean pairwise LPIPS among the samples of each mesh, same views; higher = more diverse.",
         "The user-study preference column of the paper cannot be measured by a program.",
     ]
+    if comparable and not paper_lpips:
+        notes.append(
+            f"The paper's LPIPS column is left out: these numbers were measured with LPIPS network "
+            f'{m.weights.lpips_trunk!r}, not the paper\'s AlexNet-LPIPS (docs/protocol.md, "LPIPS").'
+        )
     if ref_lp is not None:
         notes.append(
             "vs Point-UV: paired difference of the per-mesh LPIPS (method - Point-UV, same meshes and views) "
@@ -815,7 +823,7 @@ def _png_data_uri(path: Path) -> str:
 
 def _report_html(m: MetricsFile, sections: list[Section]) -> str:
     e = html.escape
-    warn = [h for h in m.header_lines() if "uncalibrated" in h or "comparable" in h]
+    warn = m.caveats()
     body = io.StringIO()
     body.write(f"<h1>pointuv report: {e(m.run_name)}</h1>\n")
     body.write("".join(f'<div class="warn">{e(w)}</div>\n' for w in warn))

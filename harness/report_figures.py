@@ -52,9 +52,7 @@ def style_pair(m: MetricsFile) -> tuple[str, str] | None:
 
 
 def _footer(fig: Figure, m: MetricsFile, extra: str = "") -> None:
-    text = " | ".join(
-        m.header_lines()[:1] + [line for line in m.header_lines() if "uncalibrated" in line or "comparable" in line]
-    )
+    text = " | ".join(m.header_lines()[:1] + m.caveats())
     if extra:
         text = f"{extra} | {text}"
     fig.text(0.01, 0.005, text, fontsize=6, color="0.35", ha="left", va="bottom", wrap=True)

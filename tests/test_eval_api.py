@@ -244,7 +244,7 @@ def test_real_inception_end_to_end_on_two_images(shapes):
 
 
 def test_lpips_diversity_api(shapes):
-    proto = get_protocol(resolution=32, views=1, lpips_samples=3)
+    proto = get_protocol(resolution=32, views=1, lpips_samples=3, lpips_trunk="random")
     g = torch.Generator().manual_seed(1)
     per = {s.shape_id: torch.rand(3, 3, R, R, generator=g) for s in shapes[:2]}
     per[shapes[1].shape_id] = shapes[1].texture_tensor().expand(3, -1, -1, -1)  # identical samples
@@ -255,6 +255,10 @@ def test_lpips_diversity_api(shapes):
     assert "LPIPS uncalibrated (random trunk)" in res.notes and "uncalibrated" in res.summary()
     j = res.to_json()
     assert j["protocol"]["checksum"] == proto.checksum and j["mean"]["bootstrap"] == 10
+    assert j["protocol"]["name"] == "pointuv-v1+lpips_samples=3,lpips_trunk=random,resolution=32,views=1"
+    # the network is the protocol's: another one asked for is refused, not recorded under it
+    with pytest.raises(EvalInputError, match="LPIPS network 'alexnet' is not the protocol's"):
+        lpips_diversity(shapes[:2], per, proto, trunk="alexnet", progress=False)
     with pytest.raises(EvalInputError, match="no textures for shape id"):
         lpips_diversity(shapes[:3], per, proto, trunk="random", progress=False)
     with pytest.raises(EvalInputError, match="at least 2 textures"):
@@ -435,7 +439,8 @@ def test_cli_metrics_and_evaluate(shapes, stub, tmp_path, capsys):
     j = load_metrics(out)
     fk = j.methods["textures"].categories
     top = fk["all"] if "all" in fk else next(iter(fk.values()))
-    assert j.protocol.name == "pointuv-v1+resolution=48,views=2" and (top.n_real, top.n_fake) == (6, 12)
+    assert j.protocol.name == "pointuv-v1+lpips_trunk=random,resolution=48,views=2"
+    assert (top.n_real, top.n_fake) == (6, 12) and j.config["eval"]["lpips_trunk"] == "random"
     assert {
         "LPIPS uncalibrated (random trunk)",
         "textures per mesh [2] differ from the protocol's lpips_samples=5",

@@ -46,6 +46,22 @@ def test_protocol_from_config():
     assert p.label == "pointuv-v1+gbuffer_backend=pyrender,paired_cameras=false"
 
 
+def test_the_lpips_network_is_in_the_label_and_checksum_not_the_feature_key(tmp_path, monkeypatch):
+    base = get_protocol()
+    assert base.lpips_trunk == "alexnet" and "lpips_trunk" not in base.spec()  # the pinned checksum kept
+    st, rnd = get_protocol(lpips_trunk="st-alex"), get_protocol(lpips_trunk="random")
+    assert (st.label, rnd.label) == ("pointuv-v1+lpips_trunk=st-alex", "pointuv-v1+lpips_trunk=random")
+    assert len({base.checksum, st.checksum, rnd.checksum}) == 3
+    assert st.feature_checksum == rnd.feature_checksum == base.feature_checksum  # renders and features alike
+    with pytest.raises(ProtocolError, match="lpips_trunk must be one of"):
+        get_protocol(lpips_trunk="vgg")
+    # auto: resolved when the protocol is made (no AlexNet file here: the calibrated ST network)
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.delenv("POINTUV_LPIPS_TRUNK", raising=False)
+    assert protocol_from_config(EvalConfig(lpips_trunk="auto")) == st
+    assert protocol_from_config(EvalConfig(lpips_trunk="random")) == rnd
+
+
 def test_protocol_errors():
     with pytest.raises(ProtocolError, match="unknown evaluation protocol 'pointuv-v9'"):
         get_protocol("pointuv-v9")

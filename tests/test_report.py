@@ -5,6 +5,7 @@ ones only on ShapeNet; and the metrics schema's validation."""
 from __future__ import annotations
 
 import copy
+import html
 import json
 from pathlib import Path
 
@@ -13,8 +14,10 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+from eval.protocol import get_protocol, protocol_from_config
 from eval.schema import (
     LPIPS_RANDOM_NOTE,
+    LPIPS_ST_NOTE,
     SCHEMA_VERSION,
     TOY_NOTE,
     SchemaError,
@@ -24,6 +27,7 @@ from eval.schema import (
     to_json,
 )
 from harness import report as rp
+from pointuv.config import Config, from_dict
 from pointuv.io import save_png
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
@@ -186,6 +190,24 @@ def test_shapenet_puts_published_numbers_beside_measured(tmp_path):
     assert "chair FID (paper)" in md and "not comparable" not in md and LPIPS_RANDOM_NOTE not in md
 
 
+def test_st_alex_run_says_so_everywhere_and_leaves_out_the_papers_lpips(tmp_path):
+    """A ShapeNet chair run measured with ST-LPIPS: every table and page carries its note, and
+    Table 3 sets no paper LPIPS beside it (another metric), the preference column stays."""
+    data = shapenet_chair(json.loads(FIXTURE.read_text()))
+    data["weights"].update(lpips_trunk="st-alex", lpips_calibrated=True)
+    rep = rp.build_report(make_run(tmp_path, data, images=False), tmp_path / "out")
+    out = rep.out_dir
+    for f in [out / f"{t}.{ext}" for t in TABLES for ext in ("md", "csv", "tex")] + [out / "report.md"]:
+        text = f.read_text()
+        assert LPIPS_ST_NOTE in text and LPIPS_RANDOM_NOTE not in text, f
+    assert f'<div class="warn">{html.escape(LPIPS_ST_NOTE)}</div>' in (out / "index.html").read_text()
+    t3 = pd.read_csv(out / "table3.csv", comment="#")
+    assert t3.paper.isna().all() and dict(zip(t3.method, t3.paper_preference))["pointuv"] == 49.8
+    md = (out / "table3.md").read_text()
+    assert "LPIPS (paper)" not in md and "preference (paper)" in md and "LPIPS network 'st-alex'" in md
+    assert "chair FID (paper)" in (out / "table1.md").read_text()  # FID / KID stay comparable
+
+
 def test_missing_image_is_reported_not_fatal(tmp_path):
     run = make_run(tmp_path)
     m = load_metrics(run)
@@ -222,6 +244,27 @@ def test_schema_round_trip(tmp_path):
     assert m.methods["pointuv"].categories["all"].fid.half_width == pytest.approx(
         0.5 * (m.methods["pointuv"].categories["all"].fid.ci_high - m.methods["pointuv"].categories["all"].fid.ci_low)
     )
+
+
+def test_a_file_from_before_the_lpips_network_field_names_its_network():
+    """The protocol record of a file written before `lpips_trunk` was a protocol field reads
+    with the network its weights record names, so it pairs with a new run of its config."""
+    data = json.loads(FIXTURE.read_text())
+    old = get_protocol(resolution=128, views=2)
+    data["protocol"] = old.to_json()
+    m = parse_metrics(copy.deepcopy(data))  # random trunk (the fixture's)
+    want = get_protocol(resolution=128, views=2, lpips_trunk="random")
+    assert (m.protocol.name, m.protocol.checksum) == (want.label, want.checksum)
+    assert m.protocol.name == "pointuv-v1+lpips_trunk=random,resolution=128,views=2"
+    data["weights"].update(lpips_trunk="alexnet", lpips_calibrated=True)  # the paper's: as written
+    assert parse_metrics(copy.deepcopy(data)).protocol.checksum == old.checksum
+    data["weights"].update(lpips_trunk="random", lpips_calibrated=False)
+    data["protocol"]["checksum"] = "0123456789ab"  # not what its fields give: left as it is
+    assert parse_metrics(copy.deepcopy(data)).protocol.checksum == "0123456789ab"
+    # the committed micro report (the CI gate's baseline) pairs with its own config's protocol
+    micro = load_metrics(Path(__file__).parent.parent / "reports" / "micro")
+    p = protocol_from_config(from_dict(Config, micro.config).eval)
+    assert (micro.protocol.name, micro.protocol.checksum) == (p.label, p.checksum)
 
 
 @pytest.mark.parametrize(
