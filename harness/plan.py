@@ -114,7 +114,7 @@ def check_config(cfg: Config, protocol) -> None:
         try:
             network_weights_path(protocol.lpips_trunk, cfg.eval.lpips_weights or None)
         except LPIPSWeightsError as e:
-            raise BenchError(f"{e}; or run with --set eval.lpips_trunk=random") from None
+            raise BenchError(str(e)) from None  # names the file, how to provide it, the alternatives
     if not protocol.paired_cameras and cfg.bench.samples_per_shape > 1 and cfg.bench.lpips_methods:
         if cfg.eval.paired_cameras is None:  # the named protocol's own choice, not a setting
             raise BenchError(
