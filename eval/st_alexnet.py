@@ -1,14 +1,14 @@
 """The shift-tolerant AlexNet trunk of ST-LPIPS (Ghildyal & Liu, ECCV 2022), built offline.
 
 ST-LPIPS is LPIPS (v0.1 input scaling, unit-normalised features of five ReLU taps, one linear
-1 x 1 head per tap, spatial mean) on an anti-aliased AlexNet, trained end to end on the same
-human 2AFC judgements (BAPPS) as LPIPS' heads. What differs from torchvision's AlexNet, and why
-its distances move less when an image shifts by a pixel:
+1 x 1 head per tap, spatial mean) on an anti-aliased AlexNet, with trunk and heads of its own
+trained with the same human 2AFC judgements (BAPPS) as LPIPS' heads. What differs from
+torchvision's AlexNet, and why its distances move less when an image shifts by a pixel:
 
-    * the first convolution has stride 1 (11 x 11, padding 2), and every stride-2 step is a
-      blur-then-subsample (`BlurDownsample`) instead of a strided convolution or max-pool;
+    * the first convolution has stride 1 (11 x 11, padding 2; AlexNet's has 4) and is followed
+      by a blur-then-subsample (`BlurDownsample`), so every tap has twice AlexNet's side;
     * the max-pools keep their 3 x 3 window at stride 1 (max then blur-subsample);
-    * the trunk and the heads are its own trained weights, not ImageNet's.
+    * the trunk and the heads are its own trained weights, not torchvision's ImageNet AlexNet.
 
 Layer order, with the tap at the end of each slice (the index is the key in the weights file):
 
