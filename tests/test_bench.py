@@ -87,6 +87,9 @@ def test_bench_rejects_bad_config(tmp_path):
     cfg = load_run_config(MICRO, ["eval.lpips_trunk=alexnet", "eval.lpips_weights=/nonexistent/alexnet.pth"])
     with pytest.raises(BenchError, match="eval.lpips_trunk=random"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
+    cfg = load_run_config(MICRO, ["eval.lpips_trunk=st-alex", "eval.lpips_weights=/nonexistent/st.pth"])
+    with pytest.raises(BenchError, match=r"/nonexistent/st\.pth.*pip install stlpips-pytorch==0\.0\.2"):
+        Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
     cfg = load_run_config(MICRO, ["eval.paired_cameras=false", "bench.samples_per_shape=2"])
     with pytest.raises(BenchError, match="paired_cameras=false"):
         Bench.prepare(cfg, BenchOptions(out=tmp_path / "r"))
