@@ -14,6 +14,7 @@ from harness.cli.main import build_parser
 from harness.cli.options import SET_HELP, SET_METAVAR
 
 GOLDEN = Path(__file__).parent / "fixtures" / "cli_parser.json"
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _value(v):
@@ -21,7 +22,8 @@ def _value(v):
         return v
     if isinstance(v, (list, tuple)):
         return [_value(x) for x in v]
-    return repr(v)
+    # a default inside the checkout (configs/...) is compared relative to it, wherever it lies
+    return repr(v).replace(str(REPO), "<repo>")
 
 
 def dump(p: argparse.ArgumentParser) -> dict:

@@ -26,7 +26,7 @@ from pathlib import Path
 from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
 from eval.cache import cache_size, format_bytes
 from eval.features import resolve_inception_weights
-from eval.lpips_diversity import alexnet_trunk_path
+from eval.lpips_weights import network_weights_path
 from eval.meshes import (
     DEFAULT_TOLERANCE,
     FLOOR_NAME,
@@ -110,8 +110,8 @@ def _check_weights(args, cfg, protocol) -> None:
     """Every weights file the evaluation will need, resolved and checked before the first
     forward pass, so a missing one fails before minutes of work rather than after."""
     resolve_inception_weights(cfg.inception_weights or None, protocol.weights_sha1)
-    if args.lpips and cfg.lpips_trunk == "alexnet":
-        alexnet_trunk_path(cfg.lpips_weights or None)
+    if args.lpips:
+        network_weights_path(protocol.lpips_trunk, cfg.lpips_weights or None)
 
 
 def _evaluate(args, info) -> int:
@@ -190,7 +190,6 @@ def _evaluate(args, info) -> int:
             shapes,
             per_shape,
             protocol,
-            trunk=cfg.lpips_trunk,
             weights_path=cfg.lpips_weights or None,
             cache_dir=cache,
             bootstrap=boot,
