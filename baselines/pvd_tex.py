@@ -45,6 +45,7 @@ from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import q_sample, split_learned_range, vb_terms_bpd
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
+from pointuv.errors import SettingError
 from pointuv.io import sha1_array
 from pointuv.methods.base import Method, train_recipe
 from pointuv.models.pvcnn import PVCNN2, PointStructure
@@ -355,7 +356,7 @@ class PvdTex(Method):
         d = self.options.diffusion
         sampler = sampler or d.sampler
         if sampler not in SAMPLERS:
-            raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
+            raise SettingError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
         schedule = sampling_schedule(self.options.diffusion, sample_steps, full=self.schedule)
         device = next(net.parameters()).device
         out = []

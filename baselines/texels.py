@@ -13,17 +13,18 @@ import torch
 
 from pointuv.data.shape import PreparedShape
 from pointuv.data.transfer import dilate
+from pointuv.errors import InputDataError
 
 
 def valid_texels(shape: PreparedShape) -> np.ndarray:
     """(M,) int64 flat row-major indices of the shape's valid texels.
 
     Raises:
-        ValueError: naming the shape, if its mask has no valid texel.
+        InputDataError: naming the shape, if its mask has no valid texel.
     """
     idx = np.flatnonzero(shape.mask.reshape(-1))
     if idx.size == 0:
-        raise ValueError(f"{shape.shape_id}: atlas mask has no valid texel")
+        raise InputDataError(f"{shape.shape_id}: atlas mask has no valid texel")
     return idx
 
 

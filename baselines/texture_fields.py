@@ -52,6 +52,7 @@ from torch import nn
 from baselines.texels import texels_to_atlas, valid_texels
 from pointuv.config import ConfigError
 from pointuv.data.shape import PreparedShape
+from pointuv.errors import InputDataError
 from pointuv.methods.base import Method
 
 STAGE = "field"
@@ -218,7 +219,9 @@ def _points(shapes: Sequence[PreparedShape], device: torch.device) -> tuple[torc
     """Stack the shapes' K points, normals and colours: three (B, K, 3) float32 tensors."""
     counts = {len(s.points) for s in shapes}
     if len(counts) != 1:
-        raise ValueError(f"texture-fields: shapes in a batch must have the same number of points, got {sorted(counts)}")
+        raise InputDataError(
+            f"texture-fields: shapes in a batch must have the same number of points, got {sorted(counts)}"
+        )
     return tuple(
         torch.from_numpy(np.stack([getattr(s, k) for s in shapes])).float().to(device)
         for k in ("points", "point_normals", "point_colors")

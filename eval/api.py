@@ -32,6 +32,7 @@ from eval.image_folders import IMAGE_EXTENSIONS, LOSSY_EXTENSIONS, folder_featur
 from eval.lpips_diversity import LPIPSResult
 from eval.renders import EvalInputError, ViewLookup, render_views
 from pointuv.data.samples import SampleFolderError, load_texture_folder
+from pointuv.errors import SettingError
 
 __all__ = [
     "compute_fid_kid",
@@ -134,7 +135,7 @@ def evaluate_dataset(
     from pointuv.data.shape import PreparedDataset
 
     if (textures is None) == (meshes is None):
-        raise ValueError("evaluate_dataset: give exactly one of textures= or meshes=")
+        raise SettingError("evaluate_dataset: give exactly one of textures= or meshes=")
     protocol = _protocol(protocol)
     ds = PreparedDataset(data)
     shapes = ds.shapes(split)

@@ -51,6 +51,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from eval.metrics import GramFID, as_float64, fid_weighted, kid_kernels, kid_weighted, polynomial_kernel
+from pointuv.errors import InputDataError, SettingError
 
 INTERVAL_METHODS = ("half-sample", "percentile")
 
@@ -172,14 +173,14 @@ def bootstrap_fid_kid(
     if n_boot <= 0:
         return None
     if method not in INTERVAL_METHODS:
-        raise ValueError(f"unknown interval method {method!r}; choose from {', '.join(INTERVAL_METHODS)}")
+        raise SettingError(f"unknown interval method {method!r}; choose from {', '.join(INTERVAL_METHODS)}")
     fr, ff = as_float64(real, "real features"), as_float64(fake, "fake features")
     ids_r, inv_r = np.unique(np.asarray(real_groups).astype(str), return_inverse=True)
     ids_f, inv_f = np.unique(np.asarray(fake_groups).astype(str), return_inverse=True)
     if len(inv_r) != len(fr) or len(inv_f) != len(ff):
         raise ValueError("one group label per feature row is required")
     if len(ids_r) < 2 or len(ids_f) < 2:
-        raise ValueError(f"intervals over groups need at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
+        raise InputDataError(f"intervals over groups need at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
     joint = np.array_equal(ids_r, ids_f)
     if method == "half-sample" and min(_smallest_half(inv_r, len(ids_r)), _smallest_half(inv_f, len(ids_f))) < 2:
         return None  # a half-sample could hold a single row: FID needs 2
@@ -250,7 +251,7 @@ def _mesh_index(groups, ids: np.ndarray, what: str) -> np.ndarray:
     own = np.unique(g)
     if not np.array_equal(own, ids):
         extra, missing = sorted(set(own) - set(ids)), sorted(set(ids) - set(own))
-        raise ValueError(
+        raise InputDataError(
             f"{what} are not paired with the real set: "
             + (f"meshes not in the real set: {', '.join(extra[:3])}; " if extra else "")
             + (f"real meshes missing: {', '.join(missing[:3])}" if missing else "")
@@ -266,12 +267,12 @@ def mesh_counts(rng: np.random.Generator, n_meshes: int) -> np.ndarray:
 def _paired_sets(real, real_groups, fake_a, fake_b, n: int, what: str, n_name: str):
     """float64 (real, A, B) features and the sorted mesh ids of a paired comparison, checked."""
     if n < 1:
-        raise ValueError(f"{what} needs {n_name} >= 1, got {n}")
+        raise SettingError(f"{what} needs {n_name} >= 1, got {n}")
     fr = as_float64(real, "real features")
     fa, fb = as_float64(fake_a, "features of A"), as_float64(fake_b, "features of B")
     ids = np.unique(np.asarray(real_groups).astype(str))
     if len(ids) < 2:
-        raise ValueError(f"{what} over meshes needs at least 2 meshes, got {len(ids)}")
+        raise InputDataError(f"{what} over meshes needs at least 2 meshes, got {len(ids)}")
     return fr, fa, fb, ids
 
 
@@ -304,7 +305,8 @@ def paired_delta_fid_kid(
         (`kid_weighted`), which equals the protocol's subset KID when N <= the subset size.
 
     Raises:
-        ValueError: fewer than 2 meshes, n_boot < 1, or sets that do not hold the same meshes.
+        InputDataError (SettingError for n_boot < 1):
+            fewer than 2 meshes, n_boot < 1, or sets that do not hold the same meshes.
     """
     fr, fa, fb, ids = _paired_sets(real, real_groups, fake_a, fake_b, n_boot, "a paired bootstrap", "n_boot")
     inv = [
@@ -501,7 +503,7 @@ def family_p_values(tests: dict, level_tol: float = 1e-12) -> dict:
 def _check_same_meshes(values_a: dict, values_b: dict) -> None:
     if set(values_a) != set(values_b):
         diff = sorted(set(values_a) ^ set(values_b))
-        raise ValueError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
+        raise InputDataError(f"per-mesh scores are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
 
 
 def sign_flip_fid_kid(
@@ -528,7 +530,8 @@ def sign_flip_fid_kid(
         (`SharedPatterns`) used instead of drawing this test's own (n_perm and seed then unused).
 
     Raises:
-        ValueError: fewer than 2 meshes, n_perm < 1, or sets that do not hold the same meshes.
+        InputDataError (SettingError for n_perm < 1):
+            fewer than 2 meshes, n_perm < 1, or sets that do not hold the same meshes.
     """
     fr, fa, fb, ids = _paired_sets(real, real_groups, fake_a, fake_b, n_perm, "a permutation test", "n_perm")
     ia, ib = _mesh_index(a_groups, ids, "rows of A"), _mesh_index(b_groups, ids, "rows of B")
@@ -562,14 +565,15 @@ def paired_delta_mean(
         n_boot, seed, level: as `paired_delta_fid_kid` (same meshes and seed: same resamples).
 
     Raises:
-        ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_boot < 1.
+        InputDataError (SettingError for n_boot < 1):
+            the two mappings do not cover the same meshes, fewer than 2 meshes, n_boot < 1.
     """
     _check_same_meshes(values_a, values_b)
     if n_boot < 1:
-        raise ValueError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
+        raise SettingError(f"a paired bootstrap needs n_boot >= 1, got {n_boot}")
     ids = np.array(sorted(values_a))
     if len(ids) < 2:
-        raise ValueError(f"a paired bootstrap over meshes needs at least 2 meshes, got {len(ids)}")
+        raise InputDataError(f"a paired bootstrap over meshes needs at least 2 meshes, got {len(ids)}")
     d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
     rng = np.random.default_rng(seed)
     reps = np.array([mesh_counts(rng, len(ids)) @ d / len(ids) for _ in range(n_boot)])
@@ -590,15 +594,16 @@ def sign_flip_mean(
     patterns from `default_rng(seed)`, as `sign_flip_fid_kid` (or `patterns`' columns of these meshes).
 
     Raises:
-        ValueError: the two mappings do not cover the same meshes, fewer than 2 meshes, n_perm < 1.
+        InputDataError (SettingError for n_perm < 1):
+            the two mappings do not cover the same meshes, fewer than 2 meshes, n_perm < 1.
     """
     _check_same_meshes(values_a, values_b)
     if n_perm < 1:
-        raise ValueError(f"a permutation test needs n_perm >= 1, got {n_perm}")
+        raise SettingError(f"a permutation test needs n_perm >= 1, got {n_perm}")
     ids = sorted(values_a)
     m = len(ids)
     if m < 2:
-        raise ValueError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
+        raise InputDataError(f"a permutation test over meshes needs at least 2 meshes, got {m}")
     d = np.array([values_a[i] - values_b[i] for i in ids], np.float64)
     flips, exact = patterns_for(ids, n_perm, seed, patterns)
     null = ((1 - 2 * flips) * d[None, :]).mean(axis=1)

@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from eval.protocol import Protocol
+from pointuv.errors import MissingInputError
 from pointuv.io import atomic_path, content_hash, load_npz_or_none
 from pointuv.render.camera import Camera
 from pointuv.render.gbuffer import cameras_key
@@ -168,7 +169,7 @@ def clean_cache(root: str | Path) -> tuple[int, int, list[Path]]:
     """
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"{root}: cache folder not found")
+        raise MissingInputError(f"{root}: cache folder not found")
     ours, other = cache_entries(root)
     freed = 0
     for p in ours:

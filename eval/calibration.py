@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 from eval.protocol import Protocol
 from pointuv.data.shape import PreparedShape
 from pointuv.data.transfer import dilate
+from pointuv.errors import InputDataError, SettingError
 from pointuv.seeds import derive_seed, string_key
 
 REFERENCE_ROWS = ("oracle", "retrieval", "mean-colour", "noise")
@@ -70,14 +71,14 @@ def mean_texel_colour(train_shapes: Sequence[PreparedShape]) -> np.ndarray:
     """(3,) float64 mean GT colour over all valid texels of all training shapes, in [0, 1].
 
     Raises:
-        ValueError: no training shape, or no valid texel.
+        InputDataError: no training shape, or no valid texel.
     """
     total, count = np.zeros(3), 0
     for sh in train_shapes:
         total += sh.texture[sh.mask].astype(np.float64).sum(axis=0)
         count += int(sh.mask.sum())
     if count == 0:
-        raise ValueError(f"mean texel colour: {len(train_shapes)} training shapes with no valid texel")
+        raise InputDataError(f"mean texel colour: {len(train_shapes)} training shapes with no valid texel")
     return total / count
 
 
@@ -101,7 +102,7 @@ def transfer_texture(
     """
     src_idx = np.flatnonzero(source.mask.reshape(-1))
     if len(src_idx) == 0 or not target.mask.any():
-        raise ValueError(f"texture transfer {source.shape_id!r} -> {target.shape_id!r}: a shape has no valid texel")
+        raise InputDataError(f"texture transfer {source.shape_id!r} -> {target.shape_id!r}: a shape has no valid texel")
     tree = tree or cKDTree(source.coord.reshape(-1, 3)[src_idx])
     _, nearest = tree.query(target.coord[target.mask].astype(np.float64), k=1)
     out = np.zeros(target.texture.shape, np.float32)
@@ -136,7 +137,7 @@ class CalibrationTextures:
 
     def __init__(self, train_shapes: Sequence[PreparedShape], seed: int = 0, dilate_texels: int = 4):
         if not train_shapes:
-            raise ValueError("calibration textures need at least one training shape")
+            raise InputDataError("calibration textures need at least one training shape")
         self.train = sorted(train_shapes, key=lambda s: s.shape_id)
         self.seed, self.dilate_texels = int(seed), int(dilate_texels)
         self._mean: np.ndarray | None = None
@@ -160,7 +161,7 @@ class CalibrationTextures:
         pool = [s for s in self.train if s.shape_id != shape_id]
         pool = [s for s in pool if category and s.category == category] or pool
         if not pool:
-            raise ValueError(f"retrieval for {shape_id!r}: no other training shape to take a texture from")
+            raise InputDataError(f"retrieval for {shape_id!r}: no other training shape to take a texture from")
         rng = self._rng(RETRIEVAL, shape_id, sample)
         return pool[int(rng.integers(len(pool)))]
 
@@ -192,7 +193,7 @@ class CalibrationTextures:
         """Sample `sample` of reference row `row` (one of `REFERENCE_ROWS`) for `shape` (the
         oracle and the mean colour are the same texture for every sample)."""
         if row not in REFERENCE_ROWS:
-            raise ValueError(f"unknown reference row {row!r}; choose from {', '.join(REFERENCE_ROWS)}")
+            raise SettingError(f"unknown reference row {row!r}; choose from {', '.join(REFERENCE_ROWS)}")
         return {"oracle": self.oracle, "retrieval": self.retrieval, "mean-colour": self.mean, "noise": self.noise}[row](
             shape, sample=sample
         )

@@ -29,7 +29,7 @@ import torch
 
 from eval.bootstrap import Interval
 from eval.schema import LPIPS_RANDOM_NOTE
-from pointuv.errors import PointUVError
+from pointuv.errors import InputDataError, PointUVError, SettingError
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"  # torchvision names its files by sha256 prefix
@@ -152,7 +152,7 @@ def build_lpips(trunk: str = "alexnet", weights_path: str | Path | None = None, 
         LPIPSWeightsError: "alexnet" and the trunk file is missing or wrong.
     """
     if trunk not in TRUNKS:
-        raise ValueError(f"lpips trunk must be one of {TRUNKS}, got {trunk!r}")
+        raise SettingError(f"lpips trunk must be one of {TRUNKS}, got {trunk!r}")
     path = alexnet_trunk_path(weights_path) if trunk == "alexnet" else None
     with torch.random.fork_rng(devices=[]), warnings.catch_warnings():
         torch.manual_seed(seed)
@@ -234,6 +234,6 @@ def mesh_diversity(model: LPIPSModel, renders: torch.Tensor) -> float:
         raise ValueError(f"expected (S, V, 3, H, W) uint8 renders, got {tuple(renders.shape)} {renders.dtype}")
     s, v = renders.shape[:2]
     if s < 2:
-        raise ValueError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")
+        raise InputDataError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")
     iu = np.triu_indices(s, 1)
     return float(np.mean([model.pairwise(renders[:, k])[iu].mean() for k in range(v)]))

@@ -46,6 +46,7 @@ from eval.renders import EvalInputError
 from eval.seams import mesh_seam_jump
 from pointuv.data.mesh import MESH_EXTENSIONS
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
+from pointuv.errors import MissingInputError
 
 MATCH_RULE = (
     "a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
@@ -83,7 +84,7 @@ def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: --meshes folder not found")
+        raise MissingInputError(f"{folder}: --meshes folder not found")
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
     if not files:
         raise EvalInputError(f"{folder}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found")

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pointuv.errors import InputDataError
+
 
 def as_float64(features: np.ndarray | torch.Tensor, name: str = "features") -> np.ndarray:
     """(N, D) features -> contiguous float64 numpy array (checks shape and finiteness)."""
@@ -31,18 +33,18 @@ def as_float64(features: np.ndarray | torch.Tensor, name: str = "features") -> n
         features = features.detach().cpu().numpy()
     a = np.ascontiguousarray(features, dtype=np.float64)
     if a.ndim != 2:
-        raise ValueError(f"{name} must be (N, D), got shape {a.shape}")
+        raise InputDataError(f"{name} must be (N, D), got shape {a.shape}")
     if not np.isfinite(a).all():
-        raise ValueError(f"{name} contain NaN or infinite values")
+        raise InputDataError(f"{name} contain NaN or infinite values")
     return a
 
 
 def _check_pair(f1: np.ndarray, f2: np.ndarray, min_n: int = 2) -> None:
     if f1.shape[1] != f2.shape[1]:
-        raise ValueError(f"feature dimensions differ: {f1.shape[1]} vs {f2.shape[1]}")
+        raise InputDataError(f"feature dimensions differ: {f1.shape[1]} vs {f2.shape[1]}")
     for name, f in (("set 1", f1), ("set 2", f2)):
         if len(f) < min_n:
-            raise ValueError(f"{name} has {len(f)} samples; FID / KID need at least {min_n}")
+            raise InputDataError(f"{name} has {len(f)} samples; FID / KID need at least {min_n}")
 
 
 # --------------------------------------------------------------------------- FID
@@ -61,7 +63,7 @@ def fid_statistics(features: np.ndarray | torch.Tensor) -> FIDStatistics:
     """(N, D) features -> float64 mean and unbiased covariance."""
     f = as_float64(features)
     if len(f) < 2:
-        raise ValueError(f"FID statistics need at least 2 samples, got {len(f)}")
+        raise InputDataError(f"FID statistics need at least 2 samples, got {len(f)}")
     return FIDStatistics(mu=f.mean(axis=0), sigma=np.cov(f, rowvar=False), n=len(f))
 
 
@@ -107,7 +109,7 @@ def fid_weighted(f1: np.ndarray, w1: np.ndarray, f2: np.ndarray, w2: np.ndarray)
         f, w = f[keep], w[keep]
         n = w.sum()
         if n < 2:
-            raise ValueError(f"a resampled set has {int(n)} samples; FID needs at least 2")
+            raise InputDataError(f"a resampled set has {int(n)} samples; FID needs at least 2")
         mu = (w @ f) / n
         a = (f - mu) * np.sqrt(w / (n - 1.0))[:, None]  # sigma = a^T a
         parts.append((mu, a))
@@ -147,7 +149,7 @@ class GramFID:
     def __init__(self, f1: np.ndarray, f2: np.ndarray):
         f1, f2 = np.asarray(f1, np.float64), np.asarray(f2, np.float64)
         if len(f1) < 2:
-            raise ValueError(f"FID needs at least 2 samples, got {len(f1)}")
+            raise InputDataError(f"FID needs at least 2 samples, got {len(f1)}")
         centre = f1.mean(axis=0)
         x1, x2 = f1 - centre, f2 - centre
         g11 = x1 @ x1.T
@@ -163,7 +165,7 @@ class GramFID:
         w = np.asarray(w, np.float64)
         n2 = w.sum()
         if n2 < 2:
-            raise ValueError(f"a resampled set has {int(n2)} samples; FID needs at least 2")
+            raise InputDataError(f"a resampled set has {int(n2)} samples; FID needs at least 2")
         n1 = self._n1
         keep = np.flatnonzero(w > 0)
         wk = w[keep]
@@ -229,7 +231,7 @@ def kid_from_kernels(
     n1, n2 = len(k_11), len(k_22)
     m = int(min(n1, n2, subset_size))
     if m < 2:
-        raise ValueError(f"KID needs at least 2 samples per set, got {n1} and {n2}")
+        raise InputDataError(f"KID needs at least 2 samples per set, got {n1} and {n2}")
     rng = np.random.RandomState(seed)
     mmds = np.empty(subsets)
     for s in range(subsets):
@@ -284,7 +286,7 @@ def kid_weighted(k_11: np.ndarray, w1: np.ndarray, k_22: np.ndarray, w2: np.ndar
     w1, w2 = np.asarray(w1, np.float64), np.asarray(w2, np.float64)
     n1, n2 = w1.sum(), w2.sum()
     if n1 < 2 or n2 < 2:
-        raise ValueError(f"a resampled set has {int(min(n1, n2))} samples; KID needs at least 2")
+        raise InputDataError(f"a resampled set has {int(min(n1, n2))} samples; KID needs at least 2")
     within_1 = (w1 @ k_11 @ w1 - w1 @ np.diag(k_11)) / (n1 * (n1 - 1))
     within_2 = (w2 @ k_22 @ w2 - w2 @ np.diag(k_22)) / (n2 * (n2 - 1))
     return float(within_1 + within_2 - 2.0 * (w1 @ k_12 @ w2) / (n1 * n2))

@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from eval.schema import KID_TABLE_SCALE
+from pointuv.errors import InputDataError, MissingInputError
 
 # ShapeNetCore v2 categories the paper reports (Table 1); other data are never "comparable".
 PAPER_CATEGORIES = ("chair", "car", "table", "bench")
@@ -43,17 +44,17 @@ def load_published(path: str | Path | None = None) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: the file is missing.
-        ValueError: a table mapping is missing, or `kid_scale` disagrees with `KID_SCALE`.
+        InputDataError: a table mapping is missing, or `kid_scale` disagrees with `KID_SCALE`.
     """
     p = Path(path) if path else PUBLISHED_FILE
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: published-numbers file missing")
+        raise MissingInputError(f"{p}: published-numbers file missing")
     data = yaml.safe_load(p.read_text())
     for key in ("table1", "table2", "table3"):
         if not isinstance(data.get(key), dict):
-            raise ValueError(f"{p}: missing mapping {key!r}")
+            raise InputDataError(f"{p}: missing mapping {key!r}")
     if float(data.get("kid_scale", KID_SCALE)) != KID_SCALE:
-        raise ValueError(f"{p}: kid_scale {data['kid_scale']} but reports print KID x {KID_SCALE:g}")
+        raise InputDataError(f"{p}: kid_scale {data['kid_scale']} but reports print KID x {KID_SCALE:g}")
     return data
 
 

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from PIL import Image
 
+from pointuv.errors import SettingError
+
 RESIZE_MODES = ("clean", "legacy")
 
 
@@ -75,4 +77,4 @@ def resize_for_features(images: np.ndarray | torch.Tensor, mode: str, size: int 
         return resize_clean(images, size)
     if mode == "legacy":
         return resize_legacy(images, size)
-    raise ValueError(f"unknown resize mode {mode!r}; choose one of {RESIZE_MODES}")
+    raise SettingError(f"unknown resize mode {mode!r}; choose one of {RESIZE_MODES}")

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pointuv.errors import PointUVError
+from pointuv.errors import MissingInputError, PointUVError
 from pointuv.typed import build
 
 SCHEMA_VERSION = 2
@@ -418,7 +418,7 @@ def load_metrics(path: str | Path) -> MetricsFile:
     if p.is_dir():
         p = p / METRICS_FILE
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: no metrics file; the `metrics` stage of `pointuv bench` writes it")
+        raise MissingInputError(f"{p}: no metrics file; the `metrics` stage of `pointuv bench` writes it")
     try:
         data = json.loads(p.read_text())
     except (OSError, json.JSONDecodeError) as e:

@@ -23,6 +23,7 @@ from harness.runner import StageRunner
 from pointuv.config import Config, to_dict
 from pointuv.data.content import PARTS, ContentIndex
 from pointuv.data.shape import NORMALISATION_UNIT_CUBE, PreparedDataset
+from pointuv.errors import MissingInputError
 from pointuv.io import content_hash
 
 
@@ -149,7 +150,7 @@ def prepare_bench_data(
     else:
         src = Path(data)
         if not src.is_dir():
-            raise FileNotFoundError(f"{src}: --data folder not found")
+            raise MissingInputError(f"{src}: --data folder not found")
         layout = (
             source
             if source != "auto"

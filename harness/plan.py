@@ -29,6 +29,7 @@ from eval.features import resolve_inception_weights
 from harness.registry import METHODS
 from harness.runner import BenchError
 from pointuv.config import Config
+from pointuv.errors import MissingInputError
 from pointuv.io import sha1_file
 from pointuv.stages.sampling import coarse_sampling, fine_sampling
 from pointuv.train.checkpoint import CHECKPOINT_FILE, CheckpointError, check_stage, load_checkpoint
@@ -183,7 +184,7 @@ def given_checkpoints(
         method, stage, path = parse_checkpoint_option(value)
         path = (path / CHECKPOINT_FILE if path.is_dir() else path).resolve()
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: checkpoint file not found (--checkpoint {value})")
+            raise MissingInputError(f"{path}: checkpoint file not found (--checkpoint {value})")
         state = load_checkpoint(path)
         if method is not None:
             if method not in cfg.bench.methods:

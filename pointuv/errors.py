@@ -4,7 +4,9 @@ Every expected failure the project raises (bad config, bad mesh, bad checkpoint,
 that is not ours, ...) derives from `PointUVError` as well as from the builtin it always
 derived from (`ValueError`, `KeyError`, `RuntimeError`), so callers that catch the builtin
 keep working while `harness.cli.main.main` catches exactly the project's own errors and lets a
-real bug (a stray `KeyError` in our code) surface as a traceback.
+real bug (a stray `KeyError` in our code, a `ValueError` of a check that only a caller's mistake
+can trip) surface as a traceback. Errors without a home module of their own use the three kinds
+below: `SettingError`, `InputDataError`, `MissingInputError`.
 """
 
 from __future__ import annotations
@@ -30,7 +32,26 @@ USER_OS_ERRNOS = (
 
 
 class PointUVError(Exception):
-    """Base of every expected failure the project raises; its message names the file and the problem."""
+    """Base of every expected failure the project raises; its message names the file and the problem.
+
+    The command line prints it as one line, "pointuv COMMAND: error: MESSAGE", and exits with
+    `exit_code`."""
+
+    exit_code = 2
+
+
+class SettingError(PointUVError, ValueError):
+    """A setting a user chose (a config value, a command-line option, an argument of the Python
+    API) outside its range or not one of its choices; the message names the setting."""
+
+
+class InputDataError(PointUVError, ValueError):
+    """Data a user gave that cannot be used as it is: a file's contents, too few shapes, samples
+    or images for a statistic, values that are not finite."""
+
+
+class MissingInputError(PointUVError, FileNotFoundError):
+    """A file or folder a user named that is not there, or not of the kind asked for."""
 
 
 def exception_summary(e: BaseException) -> str:

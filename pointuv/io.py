@@ -238,11 +238,11 @@ def image_to_rgb(im: Image.Image, dtype: type = np.float32) -> tuple[np.ndarray,
     (float) is taken as [0, 1] and clipped.
 
     Raises:
-        ValueError: a mode PIL cannot turn into RGB (the caller names the file).
+        ImageReadError: a mode PIL cannot turn into RGB (the caller names the file).
     """
     mode = im.mode
     if mode in _REFUSED_MODES:
-        raise ValueError(f"image mode {mode} ({_REFUSED_MODES[mode]}) is not supported; convert it to RGB")
+        raise ImageReadError(f"image mode {mode} ({_REFUSED_MODES[mode]}) is not supported; convert it to RGB")
     if mode in _ALPHA_MODES or (mode == "P" and "transparency" in im.info):
         # PIL converts premultiplied "La" only to "LA"; every other alpha mode straight to RGBA
         rgba = np.asarray((im.convert("LA") if mode == "La" else im).convert("RGBA"), dtype) / 255.0

@@ -15,15 +15,17 @@ from typing import Iterator
 
 import torch
 
+from pointuv.errors import SettingError
+
 PRECISIONS = ("fp32", "bf16")
 
 
 def check_precision(precision: str, tf32: bool) -> None:
-    """Raises ValueError naming the setting when `precision` is not one of PRECISIONS."""
+    """Raises SettingError naming the setting when `precision` is not one of PRECISIONS."""
     if precision not in PRECISIONS:
-        raise ValueError(f"bench.precision={precision!r}: expected one of {', '.join(PRECISIONS)}")
+        raise SettingError(f"bench.precision={precision!r}: expected one of {', '.join(PRECISIONS)}")
     if not isinstance(tf32, bool):
-        raise ValueError(f"bench.tf32={tf32!r}: expected true or false")
+        raise SettingError(f"bench.tf32={tf32!r}: expected true or false")
 
 
 def non_default(precision: str, tf32: bool) -> dict:

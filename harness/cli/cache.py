@@ -8,6 +8,7 @@ from pathlib import Path
 
 from eval.cache import cache_entries, clean_cache, format_bytes
 from harness.cli.options import FORMATTER
+from pointuv.errors import MissingInputError
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -26,7 +27,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
 def run_cache(args) -> int:
     folder = Path(args.folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: cache folder not found")
+        raise MissingInputError(f"{folder}: cache folder not found")
     ours, other = cache_entries(folder)
     size = sum(p.stat().st_size for p in ours)
     if not args.clean:

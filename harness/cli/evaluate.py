@@ -43,6 +43,7 @@ from harness.evaluate_record import ScoredSet, evaluation_file, write_evaluation
 from harness.shards import evaluate_sharded
 from pointuv.config import load_config
 from pointuv.data.samples import extra_texture_entries
+from pointuv.errors import InputDataError, SettingError
 from pointuv.train import distributed
 
 
@@ -120,7 +121,7 @@ def _evaluate(args, info) -> int:
     dataset = CategoryDataset(args.data)
     ids = dataset.ids(args.split)
     if not ids:
-        raise ValueError(f"{args.data}: split {args.split!r} has no prepared shapes")
+        raise InputDataError(f"{args.data}: split {args.split!r} has no prepared shapes")
     _check_weights(args, cfg, protocol)
     cache = None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval")
     say = say_for(args.json)
@@ -129,7 +130,7 @@ def _evaluate(args, info) -> int:
             return 0
         return _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, dataset.shapes(args.split), cache, say)
     if args.tolerance is not None:
-        raise ValueError("--tolerance applies to --meshes only")
+        raise SettingError("--tolerance applies to --meshes only")
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     shapes = textures = None
     if args.lpips:  # every shape's sample count, checked before any forward pass
@@ -225,7 +226,7 @@ def _lpips_inputs(args, shapes, textures) -> dict:
     for s in shapes:
         ks = sorted(k for sid, k in textures if sid == s.shape_id)
         if len(ks) < 2:
-            raise ValueError(
+            raise InputDataError(
                 f"{args.textures}: --lpips needs at least 2 samples per shape; shape {s.shape_id!r} "
                 f"has {len(ks)} (write {s.shape_id}/0.png, {s.shape_id}/1.png, ...)"
             )
@@ -258,7 +259,7 @@ def _write_result(args, cfg, protocol, dataset, sets: dict, evaluation: dict, ca
 
 def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say) -> int:
     if args.lpips:
-        raise ValueError("--lpips needs several textures per shape; --meshes scores one mesh per shape")
+        raise SettingError("--lpips needs several textures per shape; --meshes scores one mesh per shape")
     tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     kw = dict(

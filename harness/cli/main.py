@@ -2,16 +2,15 @@
 
 The subcommands are the modules imported below, one per job, in `--help` order; each adds its
 parser in `add_command(subparsers)` with `func(args) -> int` to run it. Expected failures (the
-project's own errors, OS errors of the user's environment: see `expected_failure` and
-docs/outputs.md) print one line naming the file and return exit code 2; a bug keeps its traceback.
+project's own errors, `pointuv.errors.PointUVError`, and OS errors of the user's environment: see
+`expected_failure` and docs/outputs.md) print one line naming the file and return exit code 2 (a
+`PointUVError`'s `exit_code`); a bug keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from pathlib import Path
 
 from harness.cli import (
     bench,
@@ -72,42 +71,24 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except Exception as e:  # noqa: BLE001 - sorted below: expected failures print one line, bugs re-raise
+    except (PointUVError, OSError) as e:
         line = expected_failure(e)
         if line is None:
             raise
         print(f"pointuv {args.command}: error: {line}", file=sys.stderr)
-        return 2
-
-
-_PROJECT_ROOTS = tuple(
-    str(Path(__file__).resolve().parents[2] / d) + os.sep for d in ("pointuv", "eval", "harness", "baselines")
-)
+        return e.exit_code if isinstance(e, PointUVError) else 2
 
 
 def expected_failure(e: BaseException) -> str | None:
     """The one line to print for an expected failure, or None for a bug (shown as a traceback).
 
-    Expected: the project's own errors (`PointUVError`, and error classes defined in the
-    project that do not derive from it yet), OS errors of the user's environment (no space,
-    permission, a file where a folder should be, a symlink loop, ...: one line naming the
-    path), and a plain `ValueError` / `FileNotFoundError` our own code raised on purpose. A
-    `KeyError`, or a `ValueError` raised inside a library, is a bug and is not swallowed.
+    Expected, by type alone: the project's own errors (`PointUVError`: bad input, bad config,
+    bad file), and OS errors of the user's environment (no space, permission, a file where a
+    folder should be, a symlink loop, ...: one line naming the path). Anything else, a plain
+    `ValueError` or `KeyError` included, is a bug and keeps its traceback.
     """
     if isinstance(e, PointUVError):
         return str(e)
     if isinstance(e, OSError) and e.errno is not None and is_user_os_error(e):
         return os_error_line(e)
-    if isinstance(e, (ValueError, FileNotFoundError)):
-        if type(e).__module__.split(".")[0] in ("pointuv", "eval", "harness", "baselines") or _raised_by_project(e):
-            return str(e)
     return None
-
-
-def _raised_by_project(e: BaseException) -> bool:
-    tb = e.__traceback__
-    if tb is None:
-        return False
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    return os.path.abspath(tb.tb_frame.f_code.co_filename).startswith(_PROJECT_ROOTS)

@@ -26,6 +26,7 @@ from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options,
 from pointuv.config import load_config
 from pointuv.data.mesh import MESH_EXTENSIONS, load_mesh
 from pointuv.data.shape import load_shape
+from pointuv.errors import InputDataError, MissingInputError
 from pointuv.io import atomic_write_json, load_rgb, save_png
 from pointuv.outdir import claim_output_dir, json_has_fields
 
@@ -65,7 +66,7 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
     else:
         img, _ = load_rgb(texture)
         if img.shape[:2] != (shape.resolution, shape.resolution):
-            raise ValueError(
+            raise InputDataError(
                 f"{texture}: texture is {img.shape[1]}x{img.shape[0]}, the atlas of {src} is "
                 f"{shape.resolution}x{shape.resolution}"
             )
@@ -94,7 +95,7 @@ def _render_mesh_file(
     tex_img = None
     if texture is not None:
         if not np.isfinite(mesh.corner_uv).all():
-            raise ValueError(f"{src}: --texture needs UVs on every face; this mesh has faces without UVs")
+            raise InputDataError(f"{src}: --texture needs UVs on every face; this mesh has faces without UVs")
         tex_img = load_rgb(texture)[0].astype(np.float32) / 255.0
     return sid, cams, render_mesh(mesh, mesh.vertices, cams, protocol, tex_img)
 
@@ -104,11 +105,11 @@ def run_render(args) -> int:
     src = Path(args.source)
     texture = Path(args.texture) if args.texture else None
     if texture is not None and not texture.is_file():
-        raise FileNotFoundError(f"{texture}: texture file not found")
+        raise MissingInputError(f"{texture}: texture file not found")
     role = args.role or ("real" if texture is None else "fake")
     if src.is_dir():
         if not (src / "atlas.npz").is_file():
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"{src}: not a prepared shape folder (no atlas.npz); give a shape folder of a "
                 "prepared dataset or a mesh file"
             )
@@ -117,7 +118,7 @@ def run_render(args) -> int:
         on_missing = load_config(args.config, args.overrides).data.on_missing_texture
         sid, cams, images = _render_mesh_file(src, texture, protocol, role, args.sample, args.shape_id, on_missing)
     else:
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{src}: neither a prepared shape folder nor a mesh file ({', '.join(MESH_EXTENSIONS)})"
         )
     # a folder of an earlier version: our cameras.json (its protocol, views and convention fields)

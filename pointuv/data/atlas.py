@@ -24,7 +24,7 @@ import numpy as np
 import xatlas
 
 from pointuv.data.mesh import corner_normals, face_normals
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 
 
 class AtlasError(PointUVError, ValueError):
@@ -289,7 +289,7 @@ def texel_normals(
         cn = corner_normals(vertices, faces, crease_angle)[raster.face]
         n = np.einsum("mk,mkc->mc", raster.bary, cn)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    raise ValueError(f"data.normals must be 'face' or 'smooth', got {normals!r}")
+    raise SettingError(f"data.normals must be 'face' or 'smooth', got {normals!r}")
 
 
 def surface_maps(

@@ -24,6 +24,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from skimage.measure import label
 
+from pointuv.errors import SettingError
+
 if TYPE_CHECKING:
     from pointuv.data.shape import PreparedShape
 
@@ -115,5 +117,5 @@ def simulate_coarse_map(shape: "PreparedShape", k_points: int | None = None, k: 
     """
     n = len(shape.points) if k_points is None else int(k_points)
     if not 1 <= n <= len(shape.points):
-        raise ValueError(f"simulate_coarse_map: k_points={n} must be in [1, {len(shape.points)}] (prepared K)")
+        raise SettingError(f"simulate_coarse_map: k_points={n} must be in [1, {len(shape.points)}] (prepared K)")
     return coarse_map(shape.points[:n], shape.point_colors[:n], shape.coord, shape.mask, k)

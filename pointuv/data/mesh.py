@@ -42,7 +42,7 @@ import numpy as np
 import trimesh
 
 from pointuv.data.companions import RootedResolver, companions, declared_textures, source_files, texture_root
-from pointuv.errors import PointUVError, exception_summary, path_problem
+from pointuv.errors import PointUVError, SettingError, exception_summary, path_problem
 from pointuv.io import MAX_IMAGE_PIXELS, image_to_rgb
 
 __all__ = [
@@ -322,7 +322,7 @@ def load_mesh(
             f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})"
         )
     if on_missing_texture not in ("fallback", "fail"):
-        raise ValueError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
+        raise SettingError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
     problem = path_problem(path)
     if problem is not None:
         raise MeshError(f"{path}: {problem}")

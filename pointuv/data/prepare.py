@@ -71,6 +71,7 @@ from pointuv.data.sources import (
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
+from pointuv.errors import MissingInputError
 from pointuv.io import atomic_write_json
 from pointuv.outdir import claim_output_dir, die_with_parent
 
@@ -334,7 +335,7 @@ def prepare(
     root, out = Path(root), Path(out)
     category = cfg.category if category is None else category
     if not root.is_dir():
-        raise FileNotFoundError(f"{root}: source root not found")
+        raise MissingInputError(f"{root}: source root not found")
     release, prepare_fn, cfg_hash, write_style = None, prepare_shape, data_config_hash(data), _write_style
     if source == "shapenet":
         items, skipped = discover_shapenet(root, category)
@@ -588,7 +589,7 @@ def find_sources(
     """
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"{root}: source root not found")
+        raise MissingInputError(f"{root}: source root not found")
     if source == "authors":
         release = _authors_release(root, category, split_file)
         return release.items, release.skipped

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 
 MAPS_FILE = "maps.npz"
 POINTS_FILE = "points.npz"
@@ -158,7 +158,7 @@ class PreparedShape:
         without one has no other values than its prepared maps, which are used).
         """
         if source not in SHAPE_MAP_SOURCES:
-            raise ValueError(f"shape_map source {source!r}: expected one of {', '.join(SHAPE_MAP_SOURCES)}")
+            raise SettingError(f"shape_map source {source!r}: expected one of {', '.join(SHAPE_MAP_SOURCES)}")
         normal, coord = self.normal, self.coord
         if source == "release" and self.root is not None and (self.root / SHAPE_RELEASE_FILE).is_file():
             raw = _read_npz(self.root, SHAPE_RELEASE_FILE, ("coord", "normal"))

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pointuv.errors import InputDataError
 from pointuv.io import atomic_save_npz
 
 
@@ -90,7 +91,7 @@ def fit_style_model(
     point_colors = np.asarray(point_colors, np.float64)
     n = len(point_colors)
     if n == 0:
-        raise ValueError("style labels: no training shapes to fit on")
+        raise InputDataError("style labels: no training shapes to fit on")
     x = point_colors.reshape(n, -1)
     warnings = []
     distinct = len(np.unique(x, axis=0))

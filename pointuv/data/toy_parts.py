@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pointuv.errors import InputDataError
+
 TOY_PARTS_FILE = "toy.json"
 TOY_PARTS_VERSION = 1
 # largest distance (source mesh units) between a prepared face centroid and the toy face it is
@@ -101,7 +103,7 @@ def load_toy_parts(shape_dir: str | Path | None, num_faces: int | None = None) -
     """The shape folder's `toy.json`, or None when it has none (not a toy shape).
 
     Raises:
-        ValueError: a file that does not parse, or whose face count is not `num_faces`.
+        InputDataError: a file that does not parse, or whose face count is not `num_faces`.
     """
     if shape_dir is None:
         return None
@@ -112,11 +114,11 @@ def load_toy_parts(shape_dir: str | Path | None, num_faces: int | None = None) -
         d = json.loads(p.read_text())
         parts = ToyParts(str(d["style"]), str(d["scheme"]), list(d["parts"]), np.asarray(d["face_part"], np.int64))
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{p}: unreadable toy parts file ({e}); re-prepare the dataset") from None
+        raise InputDataError(f"{p}: unreadable toy parts file ({e}); re-prepare the dataset") from None
     if num_faces is not None and len(parts.face_part) != num_faces:
-        raise ValueError(f"{p}: {len(parts.face_part)} face parts for {num_faces} faces; re-prepare the dataset")
+        raise InputDataError(f"{p}: {len(parts.face_part)} face parts for {num_faces} faces; re-prepare the dataset")
     if len(parts.face_part) and (parts.face_part.min() < 0 or parts.face_part.max() >= len(parts.parts)):
-        raise ValueError(f"{p}: face part index outside the {len(parts.parts)} parts; re-prepare the dataset")
+        raise InputDataError(f"{p}: face part index outside the {len(parts.parts)} parts; re-prepare the dataset")
     return parts
 
 

@@ -41,6 +41,7 @@ from pointuv.config import ToysetConfig
 from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.textured_mesh import write_obj_mtl
 from pointuv.data.transfer import dilate
+from pointuv.errors import SettingError
 from pointuv.io import atomic_write_json, save_png, sha1_file
 
 TOYSET_VERSION = 2
@@ -323,7 +324,7 @@ def generate_toy(category: str, index: int, seed: int) -> ToyShape:
     style colour, every other group a different colour family.
     """
     if category not in BUILDERS:
-        raise ValueError(f"toyset: unknown category {category!r} (have {', '.join(BUILDERS)})")
+        raise SettingError(f"toyset: unknown category {category!r} (have {', '.join(BUILDERS)})")
     rng = np.random.default_rng([int(seed), CATEGORY_CODES[category], int(index)])
     parts = BUILDERS[category](rng)
     style = _pick(rng, PALETTE)
@@ -409,9 +410,9 @@ def generate_toyset(cfg: ToysetConfig, out: str | Path, progress: bool | None = 
     out = Path(out)
     unknown = [c for c in cfg.categories if c not in BUILDERS]
     if unknown:
-        raise ValueError(f"toyset.categories: unknown {unknown} (have {', '.join(BUILDERS)})")
+        raise SettingError(f"toyset.categories: unknown {unknown} (have {', '.join(BUILDERS)})")
     if cfg.shapes_per_category < 1 or cfg.texture_resolution < 16:
-        raise ValueError("toyset: need shapes_per_category >= 1 and texture_resolution >= 16")
+        raise SettingError("toyset: need shapes_per_category >= 1 and texture_resolution >= 16")
     t0 = time.perf_counter()
     shapes = {}
     jobs = [(c, i) for c in cfg.categories for i in range(cfg.shapes_per_category)]

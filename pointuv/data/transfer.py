@@ -29,7 +29,7 @@ from scipy import ndimage
 from pointuv.data.atlas import Raster
 from pointuv.data.maps import knn_interpolate_np
 from pointuv.data.mesh import SourceMesh
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 from pointuv.render.camera import PAPER_FOVY_DEG, Camera
 from pointuv.render.gl_visibility import load_before_gl
 
@@ -269,6 +269,6 @@ def gt_texture(
     elif method == "backproject":
         colors = backproject_transfer(source, points, views, view_resolution)
     else:
-        raise ValueError(f"data.gt_method must be one of {GT_METHODS}, got {method!r}")
+        raise SettingError(f"data.gt_method must be one of {GT_METHODS}, got {method!r}")
     texture = dilate(raster.scatter(colors), raster.mask, dilate_texels)
     return np.clip(texture, 0.0, 1.0), colors

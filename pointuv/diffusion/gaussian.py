@@ -23,6 +23,7 @@ from typing import Callable
 import torch
 
 from pointuv.diffusion.schedule import Schedule
+from pointuv.errors import SettingError
 
 PARAMETERIZATIONS = ("x0", "eps")
 VARIANCES = ("beta", "beta_tilde", "learned_range")
@@ -32,9 +33,9 @@ ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 def _check(parameterization: str, variance: str) -> None:
     if parameterization not in PARAMETERIZATIONS:
-        raise ValueError(f"parameterization={parameterization!r}: expected one of {', '.join(PARAMETERIZATIONS)}")
+        raise SettingError(f"parameterization={parameterization!r}: expected one of {', '.join(PARAMETERIZATIONS)}")
     if variance not in VARIANCES:
-        raise ValueError(f"variance={variance!r}: expected one of {', '.join(VARIANCES)}")
+        raise SettingError(f"variance={variance!r}: expected one of {', '.join(VARIANCES)}")
 
 
 def extract(arr: torch.Tensor, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -165,7 +166,7 @@ def model_variance(
         return var, extract(torch.log(var_arr), t, x_t)
     if variance == "beta_tilde":
         return extract(schedule.posterior_variance, t, x_t), extract(schedule.posterior_log_variance_clipped, t, x_t)
-    raise ValueError(f"variance={variance!r}: expected one of {', '.join(VARIANCES)}")
+    raise SettingError(f"variance={variance!r}: expected one of {', '.join(VARIANCES)}")
 
 
 def interpret_output(
@@ -307,7 +308,7 @@ def training_loss(
     """
     _check(parameterization, variance)
     if vb_terms not in ("rescaled", "authors"):
-        raise ValueError(f"vb_terms={vb_terms!r}: expected 'rescaled' or 'authors'")
+        raise SettingError(f"vb_terms={vb_terms!r}: expected 'rescaled' or 'authors'")
     x_t = q_sample(x0, t, eps, schedule, scale)
     output = model_fn(x_t, schedule.timesteps.to(t.device)[t])
     if variance == "learned_range":

@@ -21,6 +21,7 @@ from typing import Sequence
 import torch
 
 from pointuv.config import DiffusionConfig
+from pointuv.errors import SettingError
 
 SCHEDULES = ("cosine", "linear")
 
@@ -39,9 +40,9 @@ def cosine_betas(T: int = 1024, max_beta: float = 0.999) -> torch.Tensor:
         singular (alpha_bar(1) = 0 exactly, which would make beta_T = 1).
     """
     if T < 1:
-        raise ValueError(f"cosine_betas: T={T} must be >= 1")
+        raise SettingError(f"cosine_betas: T={T} must be >= 1")
     if not 0.0 < max_beta < 1.0:
-        raise ValueError(f"cosine_betas: max_beta={max_beta} must be in (0, 1)")
+        raise SettingError(f"cosine_betas: max_beta={max_beta} must be in (0, 1)")
     i = torch.arange(T, dtype=torch.float64)
     betas = 1.0 - cosine_alpha_bar((i + 1) / T) / cosine_alpha_bar(i / T)
     return betas.clamp(max=max_beta)
@@ -50,9 +51,9 @@ def cosine_betas(T: int = 1024, max_beta: float = 0.999) -> torch.Tensor:
 def linear_betas(T: int = 1000, start: float = 1e-4, end: float = 0.02) -> torch.Tensor:
     """DDPM's linear schedule (Ho et al. 2020): (T,) float64 from `start` to `end`."""
     if T < 1:
-        raise ValueError(f"linear_betas: T={T} must be >= 1")
+        raise SettingError(f"linear_betas: T={T} must be >= 1")
     if not 0.0 < start <= end < 1.0:
-        raise ValueError(f"linear_betas: need 0 < start <= end < 1, got start={start}, end={end}")
+        raise SettingError(f"linear_betas: need 0 < start <= end < 1, got start={start}, end={end}")
     return torch.linspace(start, end, T, dtype=torch.float64)
 
 
@@ -128,7 +129,7 @@ class Schedule:
         if betas.numel() == 0:
             raise ValueError("Schedule: empty beta sequence")
         if not bool(((betas > 0) & (betas < 1)).all()):
-            raise ValueError("Schedule: every beta must be in (0, 1)")
+            raise SettingError("Schedule: every beta must be in (0, 1)")
         alphas = 1.0 - betas
         abar = (
             torch.cumprod(alphas, 0) if alphas_cumprod is None else torch.as_tensor(alphas_cumprod, dtype=torch.float64)
@@ -161,7 +162,7 @@ class Schedule:
         elif cfg.schedule == "linear":
             betas = linear_betas(cfg.steps, cfg.beta_start, cfg.beta_end)
         else:
-            raise ValueError(f"diffusion.schedule={cfg.schedule!r}: expected one of {', '.join(SCHEDULES)}")
+            raise SettingError(f"diffusion.schedule={cfg.schedule!r}: expected one of {', '.join(SCHEDULES)}")
         return Schedule.from_betas(betas)
 
 
@@ -177,14 +178,16 @@ def space_timesteps(num_timesteps: int, section_counts: int | Sequence[int]) -> 
     """
     counts = [section_counts] if isinstance(section_counts, int) else list(section_counts)
     if not counts or any(c < 1 for c in counts):
-        raise ValueError(f"respace: step counts must be >= 1, got {section_counts!r}")
+        raise SettingError(f"respace: step counts must be >= 1, got {section_counts!r}")
     size_per, extra = divmod(num_timesteps, len(counts))
     kept: list[int] = []
     start = 0
     for k, count in enumerate(counts):
         size = size_per + (1 if k < extra else 0)
         if count > size:
-            raise ValueError(f"respace: cannot take {count} steps from a section of {size} (of {num_timesteps} steps)")
+            raise SettingError(
+                f"respace: cannot take {count} steps from a section of {size} (of {num_timesteps} steps)"
+            )
         stride = 1.0 if count <= 1 else (size - 1) / (count - 1)
         kept.extend(start + round(stride * j) for j in range(count))
         start += size
@@ -233,10 +236,10 @@ def sampling_schedule(cfg: DiffusionConfig, sample_steps: int | None = None, ful
         full: the training schedule of `cfg` if the caller already built it (saves rebuilding).
 
     Raises:
-        ValueError: sample_steps outside [1, T], naming both.
+        SettingError: sample_steps outside [1, T], naming both.
     """
     full = Schedule.from_config(cfg) if full is None else full
     n = cfg.sample_steps if sample_steps is None else int(sample_steps)
     if not 1 <= n <= full.num_steps:
-        raise ValueError(f"sample_steps={n} must be in [1, {full.num_steps}] (diffusion.steps)")
+        raise SettingError(f"sample_steps={n} must be in [1, {full.num_steps}] (diffusion.steps)")
     return full if n == full.num_steps else respace(full, n)

@@ -55,7 +55,7 @@ from typing import Callable, Mapping
 
 import torch
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 
 KEYS_FILE = Path(__file__).with_name("authors_keys.json")
 NETWORKS = ("coarse_unconditional", "coarse_clip", "fine_unconditional", "fine_clip")
@@ -93,7 +93,7 @@ def _layouts() -> dict[str, dict]:
 def authors_layout(network: str) -> list[tuple[str, tuple[int, ...], str]]:
     """Every (key, shape, dtype) of one of the authors' four networks, in their state-dict order."""
     if network not in NETWORKS:
-        raise ValueError(f"unknown authors' network {network!r}; known: {', '.join(NETWORKS)}")
+        raise AuthorsMappingError(f"unknown authors' network {network!r}; known: {', '.join(NETWORKS)}")
     return [(k, tuple(s), dt) for k, s, dt in _layouts()[network]["keys"]]
 
 
@@ -105,7 +105,7 @@ def authors_parameter_count(network: str) -> int:
 def network_of(stage: str, conditional: bool) -> str:
     """The authors' network name of a pointuv stage: ("coarse", False) -> "coarse_unconditional"."""
     if stage not in ("coarse", "fine"):
-        raise ValueError(f"the authors release a coarse and a fine network, not {stage!r}")
+        raise SettingError(f"the authors release a coarse and a fine network, not {stage!r}")
     return f"{stage}_{'clip' if conditional else 'unconditional'}"
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from pointuv.config import Config, from_dict, save_config, to_dict
+from pointuv.errors import SettingError
 from pointuv.interop.authors import authors_to_pointuv, detect_network, network_of, pointuv_to_authors, strip_prefix
 from pointuv.io import atomic_path, atomic_write_json, sha1_file
 from pointuv.methods.base import Method
@@ -239,7 +240,7 @@ def export_authors_checkpoint(
     if stage not in ("coarse", "fine"):
         raise AuthorsCheckpointError(f"{src}: holds stage {stage!r}; the authors' networks are a coarse and a fine one")
     if weights not in ("ema", "model"):
-        raise ValueError(f"weights={weights!r}: expected 'ema' or 'model'")
+        raise SettingError(f"weights={weights!r}: expected 'ema' or 'model'")
     cfg = from_dict(Config, json.loads(state["config"]), where=f"{src} (saved config)")
     check_wiring(cfg, stage, src)
     network = network_of(stage, getattr(cfg, stage).cond_dim > 0)

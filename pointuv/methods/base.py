@@ -34,7 +34,7 @@ from torch import nn
 
 from pointuv.config import Config, apply_overrides, config_hash, from_dict, to_dict
 from pointuv.data.shape import PreparedShape
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 from pointuv.train.distributed import unwrap
 
 
@@ -112,13 +112,13 @@ class Method(abc.ABC):
     def check_stage(self, stage: str) -> None:
         """Raise ValueError unless `stage` is one of `stages()`."""
         if stage not in self.stages():
-            raise ValueError(f"method {self.variant!r} has no stage {stage!r} (stages: {', '.join(self.stages())})")
+            raise SettingError(f"method {self.variant!r} has no stage {stage!r} (stages: {', '.join(self.stages())})")
 
     def network(self, models: dict[str, nn.Module], stage: str, expected: type | None = None) -> nn.Module:
         """The trained network of `stage` in `models`, unwrapped from DDP.
 
         Raises:
-            ValueError: `stage` is not one of `stages()`.
+            SettingError: `stage` is not one of `stages()`.
             KeyError: `models` has no `stage` entry (names the stages it has).
             TypeError: the network is not an `expected` instance.
         """

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from pointuv.data.shape import DatasetError, PreparedShape
+from pointuv.errors import SettingError
 from pointuv.methods.pointuv import PointUV, PointUVOptions
 from pointuv.seeds import derive_seed
 
@@ -36,7 +37,7 @@ _ROW = 3  # sub-stream of a seed that picks the embedding row (PointUV uses 0..2
 def embedding_file(kind: str) -> str:
     """The file name of a shape's precomputed CLIP embeddings: clip_text.npy / clip_image.npy."""
     if kind not in EMBEDDINGS:
-        raise ValueError(f"embedding={kind!r}: expected one of {', '.join(EMBEDDINGS)}")
+        raise SettingError(f"embedding={kind!r}: expected one of {', '.join(EMBEDDINGS)}")
     return f"clip_{kind}.npy"
 
 
@@ -89,7 +90,7 @@ class ConditionalPointUV(PointUV):
         embedding_file(self.options.embedding)  # validates the kind
         for stage in ("coarse", "fine"):
             if getattr(self.cfg, stage).cond_dim != CLIP_DIM:
-                raise ValueError(
+                raise SettingError(
                     f"method {self.variant!r} needs {stage}.cond_dim = {CLIP_DIM} (CLIP ViT-L/14), "
                     f"got {getattr(self.cfg, stage).cond_dim}"
                 )

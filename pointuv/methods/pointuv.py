@@ -31,6 +31,7 @@ from torch import nn
 from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.schedule import Schedule
+from pointuv.errors import SettingError
 from pointuv.methods.base import Method, train_recipe
 from pointuv.models.coarse import CoarseNet, coarse_variance
 from pointuv.models.unet import build_fine_unet
@@ -165,7 +166,7 @@ class PointUV(Method):
             return None
         if style is not None:
             if not 0 <= int(style) < self.num_styles:
-                raise ValueError(f"style={style} outside [0, {self.num_styles}) (data.style_clusters)")
+                raise SettingError(f"style={style} outside [0, {self.num_styles}) (data.style_clusters)")
             return [int(style)] * len(seeds)
         return [
             int(

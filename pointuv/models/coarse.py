@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from pointuv.config import CoarseConfig
+from pointuv.errors import SettingError
 from pointuv.models.pvcnn import PVCNN2, PointStructure
 from pointuv.models.texel_pool import linear_per_sample, max_of_linear, mean_of_linear
 
@@ -41,12 +42,12 @@ def coarse_variance(cfg: CoarseConfig) -> str:
     `coarse.diffusion.variance` ("beta" = the paper's sigma_t^2 = beta_t).
 
     Raises:
-        ValueError: learn_variance is false but diffusion.variance asks for a learned one.
+        SettingError: learn_variance is false but diffusion.variance asks for a learned one.
     """
     if cfg.learn_variance:
         return "learned_range"
     if cfg.diffusion.variance == "learned_range":
-        raise ValueError("coarse.diffusion.variance='learned_range' needs coarse.learn_variance: true")
+        raise SettingError("coarse.diffusion.variance='learned_range' needs coarse.learn_variance: true")
     return cfg.diffusion.variance
 
 
@@ -70,7 +71,7 @@ class ShapeEncoder(nn.Module):
     ):
         super().__init__()
         if activation not in ENCODER_ACTIVATIONS:
-            raise ValueError(
+            raise SettingError(
                 f"coarse.shape_encoder_activation={activation!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}"
             )
         layers: list[nn.Module] = []
@@ -143,12 +144,12 @@ class CoarseNet(nn.Module):
         super().__init__()
         learned = coarse_variance(cfg) == "learned_range"
         if cfg.style_guidance and num_styles < 1:
-            raise ValueError(
+            raise SettingError(
                 f"coarse.style_guidance needs at least one style label, "
                 f"got num_styles={num_styles} (data.style_clusters)"
             )
         if cfg.level0_skip not in LEVEL0_SKIPS:
-            raise ValueError(f"coarse.level0_skip={cfg.level0_skip!r}: expected one of {', '.join(LEVEL0_SKIPS)}")
+            raise SettingError(f"coarse.level0_skip={cfg.level0_skip!r}: expected one of {', '.join(LEVEL0_SKIPS)}")
         self.cfg = cfg
         self.num_styles = num_styles if cfg.style_guidance else 0
         self.out_channels = 6 if learned else 3

@@ -31,6 +31,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from pointuv.errors import SettingError
 from pointuv.ops.conv import fast_path_available, voxel_conv3d
 from pointuv.ops.grouping import ball_query, gather_points, grouping, three_interpolate, three_nn, three_nn_weights
 from pointuv.ops.sampling import farthest_point_sample
@@ -306,9 +307,9 @@ class PVCNN2(nn.Module):
     ):
         super().__init__()
         if extra_feature_channels < 0:
-            raise ValueError(f"PVCNN2: extra_feature_channels={extra_feature_channels} must be >= 0")
+            raise SettingError(f"PVCNN2: extra_feature_channels={extra_feature_channels} must be >= 0")
         if embed_dim < 4:
-            raise ValueError(f"PVCNN2: embed_dim={embed_dim} must be >= 4")
+            raise SettingError(f"PVCNN2: embed_dim={embed_dim} must be >= 4")
         w = lambda c: scaled_width(c, width_multiplier)  # noqa: E731
         vr = lambda r: max(1, int(voxel_resolution_multiplier * r))  # noqa: E731
         self.embed_dim = embed_dim

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pointuv.config import FineConfig
+from pointuv.errors import SettingError
 from pointuv.models.texel_pool import linear_per_sample, max_of_linear
 
 SHAPE_MAP_CHANNELS = 7  # [normal (3), mask (1), coord (3)]
@@ -105,7 +106,7 @@ class AttentionBlock(nn.Module):
     def __init__(self, channels: int, num_heads: int, groups: int):
         super().__init__()
         if channels % num_heads:
-            raise ValueError(f"attention: {channels} channels do not split into {num_heads} heads")
+            raise SettingError(f"attention: {channels} channels do not split into {num_heads} heads")
         self.num_heads = num_heads
         self.norm = group_norm(channels, groups)
         self.qkv = nn.Conv1d(channels, 3 * channels, 1)
@@ -197,19 +198,19 @@ class UNet(nn.Module):
         channels, encoder_blocks, decoder_blocks = list(channels), list(encoder_blocks), list(decoder_blocks)
         levels = len(channels)
         if not (len(encoder_blocks) == len(decoder_blocks) == levels) or levels == 0:
-            raise ValueError(
+            raise SettingError(
                 f"U-Net: channels, encoder_blocks and decoder_blocks need one entry per level, got "
                 f"{len(channels)}, {len(encoder_blocks)}, {len(decoder_blocks)}"
             )
         if any(d != e + 1 for e, d in zip(encoder_blocks, decoder_blocks)):
-            raise ValueError(
+            raise SettingError(
                 f"U-Net: decoder_blocks {decoder_blocks} must be encoder_blocks {encoder_blocks} + 1 per level "
                 "(each decoder level also consumes the skip of its downsampling layer)"
             )
         for name, lv in (("attention_levels", attention_levels), ("dropout_levels", dropout_levels)):
             bad = [i for i in lv if not 0 <= i < levels]
             if bad:
-                raise ValueError(f"U-Net: {name} {bad} out of range for {levels} levels")
+                raise SettingError(f"U-Net: {name} {bad} out of range for {levels} levels")
         self.channels, self.levels, self.cond_dim = channels, levels, cond_dim
         attn_set, drop_set = set(attention_levels), set(dropout_levels)
         emb_dim = 4 * channels[0]
@@ -278,7 +279,7 @@ class UNet(nn.Module):
         """
         factor = 2 ** (self.levels - 1)
         if x.shape[-1] % factor or x.shape[-2] % factor:
-            raise ValueError(f"U-Net: spatial size {tuple(x.shape[-2:])} must be divisible by {factor}")
+            raise SettingError(f"U-Net: spatial size {tuple(x.shape[-2:])} must be divisible by {factor}")
         emb = self.embed(t, cond)
         h = self.input_conv(x)
         skips = [h]

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import torch
 
+from pointuv.errors import SettingError
+
 
 def normalize_voxel_coords(xyz: torch.Tensor, resolution: int, eps: float = 0.0) -> torch.Tensor:
     """PVCNN's normalisation into voxel units.
@@ -131,7 +133,7 @@ class VoxelGrid:
     def build(xyz: torch.Tensor, resolution: int, eps: float = 0.0) -> "VoxelGrid":
         """From (B, N, 3) positions (treated as constants: no gradient flows to them)."""
         if resolution < 1:
-            raise ValueError(f"VoxelGrid: resolution={resolution} must be >= 1")
+            raise SettingError(f"VoxelGrid: resolution={resolution} must be >= 1")
         nc = normalize_voxel_coords(xyz.detach(), resolution, eps)
         ci, cw = trilinear_corners(nc, resolution)
         return VoxelGrid(resolution, nc, voxel_indices(nc, resolution), ci, cw)

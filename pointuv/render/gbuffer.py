@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from pointuv.errors import SettingError
 from pointuv.io import atomic_path, content_hash, load_npz_or_none, sha1_array
 from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
@@ -119,7 +120,7 @@ def face_ids(
 
         return pyrender_backend.face_ids(vertices, faces, cameras, resolution)
     if backend != "raycast":
-        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+        raise SettingError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
     out = np.full((len(cameras), resolution * resolution), -1, np.int64)
     for i, h in enumerate(pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)):
         out[i, h.pix] = h.face
@@ -357,7 +358,7 @@ def pixel_hits(
         gl = _rasterized(vertices, faces, cameras, geoms, resolution) if rasterize else [None] * len(cameras)
         views = [(None, v) for v in gl]
     else:
-        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+        raise SettingError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
     casters: list = []  # embree's scene, built on the first cast
 
     def cast(cam: Camera, pix: np.ndarray | None = None) -> np.ndarray:
@@ -483,7 +484,7 @@ def _load_views(path: Path) -> list[SparseView] | None:
 
 def _checked(vertices, faces, uv, cameras, backend):
     if backend not in BACKENDS:
-        raise ValueError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
+        raise SettingError(f"unknown G-buffer backend {backend!r}; choose one of {BACKENDS}")
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     uv = np.asarray(uv, np.float64)

@@ -30,6 +30,7 @@ import pyrender  # noqa: E402
 import pyrender.renderer as _pr  # noqa: E402
 from pyrender.constants import GLTF  # noqa: E402
 
+from pointuv.errors import InputDataError
 from pointuv.render.camera import Camera  # noqa: E402
 from pointuv.render.gl_visibility import load_before_gl  # noqa: E402
 
@@ -99,7 +100,7 @@ def face_ids(vertices: np.ndarray, faces: np.ndarray, cameras: Sequence[Camera],
     """
     faces = np.asarray(faces, np.int64)
     if len(faces) > MAX_FACES:
-        raise ValueError(f"pyrender backend encodes face ids in 24 bits; mesh has {len(faces)} faces")
+        raise InputDataError(f"pyrender backend encodes face ids in 24 bits; mesh has {len(faces)} faces")
     ids = np.arange(1, len(faces) + 1, dtype=np.int64)
     color = np.stack([(ids >> 16) & 255, (ids >> 8) & 255, ids & 255, np.full_like(ids, 255)], 1).astype(np.uint8)
     prim = pyrender.Primitive(

@@ -29,6 +29,7 @@ from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import training_loss
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
+from pointuv.errors import InputDataError, SettingError
 from pointuv.io import sha1_array
 from pointuv.models.coarse import CoarseInputs, CoarseNet, coarse_variance
 from pointuv.models.pvcnn import PointStructure
@@ -99,12 +100,14 @@ def coarse_inputs(
         raise ValueError("coarse stage: empty batch of shapes")
     counts = {len(s.points) for s in shapes}
     if len(counts) != 1:
-        raise ValueError(f"coarse stage: all shapes in a batch need the same number of points, got {sorted(counts)}")
+        raise InputDataError(
+            f"coarse stage: all shapes in a batch need the same number of points, got {sorted(counts)}"
+        )
     dev = _device(net)
     if style_labels is None and net.style_embed is not None:
         missing = [s.shape_id for s in shapes if s.style_label is None]
         if missing:
-            raise ValueError(
+            raise InputDataError(
                 f"coarse stage: style guidance needs style labels, none for {missing} "
                 "(run style labelling in `pointuv prepare`)"
             )
@@ -223,11 +226,11 @@ def sample_coarse(
     if len(seeds) != len(shapes):
         raise ValueError(f"sample_coarse: {len(shapes)} shapes but {len(seeds)} seeds")
     if cfg.diffusion.sampler not in SAMPLERS:
-        raise ValueError(f"coarse.diffusion.sampler={cfg.diffusion.sampler!r}: expected one of {', '.join(SAMPLERS)}")
+        raise SettingError(f"coarse.diffusion.sampler={cfg.diffusion.sampler!r}: expected one of {', '.join(SAMPLERS)}")
     net: CoarseNet = unwrap(model)
     if net.style_embed is None:
         if style_labels is not None:
-            raise ValueError(
+            raise SettingError(
                 "sample_coarse: style labels given but the model has no style guidance (coarse.style_guidance)"
             )
     elif style_labels is None:

@@ -53,6 +53,7 @@ from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
+from pointuv.errors import InputDataError, SettingError
 from pointuv.render.deferred import mask_and_dilate
 from pointuv.stages.render_loss import RenderBank, rendering_loss
 from pointuv.stages.sampling import coarse_condition, fine_sampling, texture_levels
@@ -96,7 +97,7 @@ def scale_input(x_t: torch.Tensor) -> torch.Tensor:
 def hybrid_keep(p_hybrid: float, generator: torch.Generator) -> bool:
     """Whether one training sample keeps its coarse map this step (probability p_hybrid)."""
     if not 0.0 <= p_hybrid <= 1.0:
-        raise ValueError(f"p_hybrid={p_hybrid} must be in [0, 1]")
+        raise SettingError(f"p_hybrid={p_hybrid} must be in [0, 1]")
     return bool(torch.rand((), generator=generator) < p_hybrid)
 
 
@@ -112,7 +113,7 @@ def hybrid_keeps(cfg: FineConfig, generators: Sequence[torch.Generator]) -> torc
     if cfg.hybrid_drop == "batch":
         draws = [draws[0]] * len(draws)
     elif cfg.hybrid_drop != "sample":
-        raise ValueError(f"fine.hybrid_drop={cfg.hybrid_drop!r}: expected 'sample' or 'batch'")
+        raise SettingError(f"fine.hybrid_drop={cfg.hybrid_drop!r}: expected 'sample' or 'batch'")
     return torch.tensor(draws, dtype=torch.bool)
 
 
@@ -124,19 +125,21 @@ def coarse_active(timesteps: torch.Tensor, num_train_timesteps: int, t_c: float)
     is an integer.
     """
     if not 0.0 <= t_c <= 1.0:
-        raise ValueError(f"t_c={t_c} must be in [0, 1]")
+        raise SettingError(f"t_c={t_c} must be in [0, 1]")
     return timesteps.double() >= (1.0 - t_c) * num_train_timesteps
 
 
 def _check_diffusion(cfg: FineConfig) -> None:
     d = cfg.diffusion
     if d.parameterization != "x0":
-        raise ValueError(
+        raise SettingError(
             f"fine.diffusion.parameterization={d.parameterization!r}: the fine stage predicts x0 "
             "(paper section 4.1; its rendering loss renders the prediction)"
         )
     if d.variance == "learned_range":
-        raise ValueError("fine.diffusion.variance='learned_range': the fine U-Net has no variance channels; use 'beta'")
+        raise SettingError(
+            "fine.diffusion.variance='learned_range': the fine U-Net has no variance channels; use 'beta'"
+        )
 
 
 # --------------------------------------------------------------------------- conditions
@@ -212,7 +215,7 @@ def _stack_shapes(shapes: Sequence[PreparedShape], source: str = "masked") -> tu
     `FineConfig.shape_map` (`PreparedShape.shape_map`)."""
     res = {s.resolution for s in shapes}
     if len(res) != 1:
-        raise ValueError(f"fine stage: a batch needs one atlas resolution, got {sorted(res)}")
+        raise InputDataError(f"fine stage: a batch needs one atlas resolution, got {sorted(res)}")
     return torch.stack([s.shape_map(source) for s in shapes]), torch.stack([s.mask_tensor() for s in shapes])
 
 
@@ -350,7 +353,7 @@ def sample_fine(
     t_c = cfg.t_c if t_c is None else float(t_c)
     sampler = sampler or cfg.diffusion.sampler
     if sampler not in SAMPLERS:
-        raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
+        raise SettingError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
     n = len(shapes)
     if len(seeds) != n:
         raise ValueError(f"sample_fine: {len(seeds)} seeds for {n} shapes")

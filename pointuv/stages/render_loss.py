@@ -33,6 +33,7 @@ import torch
 
 from pointuv.config import FineConfig
 from pointuv.data.shape import PreparedShape
+from pointuv.errors import SettingError
 from pointuv.io import atomic_save_npz, content_hash, sha1_array
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer, dilate_outside_mask, render_texture
@@ -76,7 +77,7 @@ def crop_origins(mask: torch.Tensor, crop: int) -> tuple[tuple[int, int], tuple[
     for axis in (1, 0):  # rows: reduce over columns; cols: reduce over rows
         full = mask.shape[1 - axis]
         if crop > full:
-            raise ValueError(f"render crop {crop} exceeds the render resolution {full}")
+            raise SettingError(f"render crop {crop} exceeds the render resolution {full}")
         hit = torch.nonzero(mask.any(dim=axis)).flatten()
         if hit.numel() == 0:
             out.append((0, full - crop))
@@ -161,9 +162,9 @@ class RenderBank:
         max_shapes: int = 256,
     ):
         if views < 0 or crops < 1:
-            raise ValueError(f"RenderBank: need views >= 0 and crops >= 1, got views={views}, crops={crops}")
+            raise SettingError(f"RenderBank: need views >= 0 and crops >= 1, got views={views}, crops={crops}")
         if not 1 <= crop <= resolution:
-            raise ValueError(f"RenderBank: crop {crop} must be in [1, resolution={resolution}]")
+            raise SettingError(f"RenderBank: crop {crop} must be in [1, resolution={resolution}]")
         self.views, self.crops, self.resolution, self.crop, self.seed = views, crops, resolution, crop, seed
         self.gbuffer_fn = gbuffer_fn or raycast_gbuffer
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
@@ -216,7 +217,7 @@ class RenderBank:
             )
         bank = self.patches(shape)
         if n > self.size:
-            raise ValueError(f"RenderBank: cannot draw {n} distinct patches from a bank of {self.size}")
+            raise SettingError(f"RenderBank: cannot draw {n} distinct patches from a bank of {self.size}")
         idx = torch.randperm(self.size, generator=generator)[:n]
         return GBuffer(*(getattr(bank, k)[idx] for k in GBUFFER_FIELDS))
 

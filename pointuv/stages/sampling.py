@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from pointuv.config import CoarseConfig, FineConfig
+from pointuv.errors import SettingError
 
 # Each preset's row of the semantics table; None = defer to the stage's own config
 # (the pointuv preset keeps `fine.diffusion.variance`, beta = the paper's sigma_t^2 = beta_t).
@@ -139,7 +140,7 @@ def coarse_condition(coarse01: torch.Tensor, mask: torch.Tensor, outside: str) -
         return (coarse01 * 2.0 - 1.0) * mask
     if outside == "minus_one":
         return coarse01 * mask * 2.0 - 1.0
-    raise ValueError(f"coarse_outside={outside!r}: expected 'zero' or 'minus_one'")
+    raise SettingError(f"coarse_outside={outside!r}: expected 'zero' or 'minus_one'")
 
 
 def floor_levels(image01: torch.Tensor) -> torch.Tensor:
@@ -166,4 +167,4 @@ def texture_levels(texture01: torch.Tensor, levels: str) -> torch.Tensor:
         return texture01
     if levels == "floor":
         return floor_levels(texture01)
-    raise ValueError(f"levels={levels!r}: expected 'round' or 'floor'")
+    raise SettingError(f"levels={levels!r}: expected 'round' or 'floor'")

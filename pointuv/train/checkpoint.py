@@ -42,7 +42,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from pointuv.errors import PointUVError, path_problem
+from pointuv.errors import MissingInputError, PointUVError, path_problem
 from pointuv.io import atomic_path
 
 FORMAT = "pointuv-checkpoint/1"
@@ -80,7 +80,7 @@ def read_torch_file(path: str | Path) -> Any:
     path = Path(path)
     problem = path_problem(path)
     if problem == "file not found":
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+        raise MissingInputError(f"{path}: checkpoint not found")
     if problem is not None:
         raise CheckpointError(f"{path}: checkpoint {problem}")
     try:
@@ -243,11 +243,11 @@ def find_checkpoint(run_dir: str | Path, method, stage: str) -> Path:
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"{run_dir}: run folder not found")
+        raise MissingInputError(f"{run_dir}: run folder not found")
     path = stage_dir(run_dir, method, stage) / CHECKPOINT_FILE
     if not path.is_file():
         have = _stage_dirs(run_dir)
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{run_dir}: no checkpoint for stage {stage!r} of method {method.variant!r} at this config "
             f"(expected folder {path.parent.name}); trained stages here: {', '.join(have) or 'none'}"
         )

@@ -23,6 +23,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from pointuv.errors import SettingError
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -54,7 +56,7 @@ def _env_int(name: str, default: int) -> int:
     try:
         return int(raw)
     except ValueError:
-        raise ValueError(f"environment variable {name}={raw!r} is not an integer") from None
+        raise SettingError(f"environment variable {name}={raw!r} is not an integer") from None
 
 
 def init_distributed(backend: str | None = None) -> DistInfo:
@@ -150,7 +152,7 @@ def resolve_device(spec: str, info: DistInfo | None = None) -> torch.device:
     device = torch.device(spec)
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"train.device={spec!r} but CUDA is not available on this machine")
+            raise SettingError(f"train.device={spec!r} but CUDA is not available on this machine")
         if device.index is None:
             device = torch.device(f"cuda:{info.local_rank}")
     return device

@@ -11,6 +11,8 @@ import copy
 import torch
 from torch import nn
 
+from pointuv.errors import SettingError
+
 
 class EMA:
     """theta_ema <- decay * theta_ema + (1 - decay) * theta after every optimiser step.
@@ -24,7 +26,7 @@ class EMA:
 
     def __init__(self, model: nn.Module, decay: float):
         if not 0.0 <= decay < 1.0:
-            raise ValueError(f"ema_decay={decay} must be in [0, 1)")
+            raise SettingError(f"ema_decay={decay} must be in [0, 1)")
         self.decay = float(decay)
         self.module = copy.deepcopy(model).eval().requires_grad_(False)
 

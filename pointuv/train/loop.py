@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from pointuv.config import save_config, to_dict
 from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape, shape_path
-from pointuv.errors import PointUVError
+from pointuv.errors import InputDataError, PointUVError, SettingError
 from pointuv.io import atomic_write_json, atomic_write_text
 from pointuv.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 from pointuv.train import distributed
@@ -71,9 +71,9 @@ class BatchPlan:
 
     def __init__(self, num_items: int, batch_size: int, seed: int):
         if num_items < 1:
-            raise ValueError("BatchPlan: no items to train on")
+            raise InputDataError("BatchPlan: no items to train on")
         if batch_size < 1:
-            raise ValueError(f"BatchPlan: batch_size={batch_size} must be >= 1")
+            raise SettingError(f"BatchPlan: batch_size={batch_size} must be >= 1")
         self.num_items, self.batch_size, self.seed = num_items, batch_size, seed
         self._epoch, self._perm = -1, None
 
@@ -304,19 +304,19 @@ def train_stage(
         Path of the stage's `checkpoint.pt`.
 
     Raises:
-        ValueError: unknown stage, global batch not divisible by the number of processes.
+        SettingError: unknown stage, global batch not divisible by the number of processes.
         TrainingError: empty split, malformed loss terms, non-finite loss (naming the step).
         CheckpointError: the existing checkpoint belongs to another method, stage, config or dataset.
     """
     tcfg = method.cfg.train
     if stage not in method.stages():
-        raise ValueError(
+        raise SettingError(
             f"method {method.variant!r} has no stage {stage!r} (stages: {', '.join(method.stages()) or 'none'})"
         )
     total = int(tcfg.steps if steps is None else steps)
     info = distributed.current()
     if tcfg.batch_size % info.world_size:
-        raise ValueError(f"train.batch_size={tcfg.batch_size} is not divisible by the {info.world_size} processes")
+        raise SettingError(f"train.batch_size={tcfg.batch_size} is not divisible by the {info.world_size} processes")
     local_batch = tcfg.batch_size // info.world_size
     device = distributed.resolve_device(tcfg.device, info)
     ids = dataset.ids(split)

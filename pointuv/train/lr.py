@@ -13,6 +13,8 @@ import math
 import torch
 from torch.optim.lr_scheduler import LRScheduler
 
+from pointuv.errors import SettingError
+
 
 def cyclic_cosine_lr(step: int, lr: float, min_lr: float, cycle_steps: int, warmup_steps: int = 0) -> float:
     """lr used by optimiser step `step` (0-based).
@@ -23,9 +25,9 @@ def cyclic_cosine_lr(step: int, lr: float, min_lr: float, cycle_steps: int, warm
     restarting at lr (SGDR with T_mult = 1).
     """
     if cycle_steps < 1:
-        raise ValueError(f"cosine_cycle_steps={cycle_steps} must be >= 1")
+        raise SettingError(f"cosine_cycle_steps={cycle_steps} must be >= 1")
     if warmup_steps < 0:
-        raise ValueError(f"warmup_steps={warmup_steps} must be >= 0")
+        raise SettingError(f"warmup_steps={warmup_steps} must be >= 0")
     if step < warmup_steps:
         return lr * (step + 1) / warmup_steps
     phase = ((step - warmup_steps) % cycle_steps) / cycle_steps
