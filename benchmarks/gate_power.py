@@ -169,7 +169,7 @@ def descriptors(sh, texture: torch.Tensor, protocol, role: str, k: int, cache: P
     """SWD patch descriptors (`eval.swd.patch_descriptors`) of one mesh's 8-bit protocol renders
     (as the bench's PNGs hold them) of `texture` from camera draw k."""
     tex = real_texture(sh, protocol) if role == "real" else fake_texture(sh, texture, protocol)
-    imgs = render_views(sh, tex[None], protocol, role, samples=[k], cache_dir=cache)[0]
+    imgs = render_views(sh, tex[None], protocol, role=role, samples=[k], cache_dir=cache)[0]
     x = quantize(imgs).numpy().astype(np.float64) / 255.0
     return patch_descriptors(x, sh.shape_id, background=protocol.background)
 

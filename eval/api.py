@@ -16,6 +16,10 @@ Stages, with tensors between them (each usable on its own), and the module that 
     folder_features    a folder of images -> `FeatureSet` (clean-fid's folder mode)  `eval.image_folders`
     load_texture_folder  a sample folder -> {(shape id, k): texture}             `pointuv.data.samples`
 
+One calling convention (docs/api.md): the data arguments, then the protocol, are positional;
+everything after them is keyword-only, and `bootstrap` (resamples for intervals) is 0 unless
+asked for, in every call.
+
 Generated textures are keyed by (shape id, sample index); cameras come from the protocol and
 (shape id, view index[, sample index]), never from iteration order, so numbers do not depend on
 batch size, listing order or which other shapes are evaluated. Renders are quantised to 8 bits
@@ -108,11 +112,11 @@ def compute_fid_kid(
 
 def evaluate_dataset(
     data: str | Path,
+    protocol="pointuv-v1",
+    *,
     textures: str | Path | None = None,
     meshes: str | Path | None = None,
     split: str = "test",
-    protocol="pointuv-v1",
-    *,
     bootstrap: int = 0,
     bootstrap_seed: int = 0,
     cache_dir: str | Path | None = None,

@@ -114,6 +114,7 @@ def _check_unique(shapes: Sequence[PreparedShape], at_least: int = 1) -> None:
 def real_features(
     shapes: Sequence[PreparedShape],
     protocol: Protocol | None = None,
+    *,
     cache_dir: str | Path | None = None,
     progress: bool = True,
     weights_path: str | Path | None = None,
@@ -173,6 +174,7 @@ def fake_features(
     shapes: Sequence[PreparedShape],
     textures: Mapping[tuple[str, int], torch.Tensor],
     protocol: Protocol | None = None,
+    *,
     cache_dir: str | Path | None = None,
     progress: bool = True,
     weights_path: str | Path | None = None,
@@ -223,9 +225,10 @@ def evaluate_textures(
     shapes: Sequence[PreparedShape],
     textures: Mapping[tuple[str, int], torch.Tensor],
     protocol: Protocol | None = None,
+    *,
     cache_dir: str | Path | None = None,
     progress: bool = True,
-    bootstrap: int = 200,
+    bootstrap: int = 0,
     bootstrap_seed: int = 0,
     weights_path: str | Path | None = None,
     batch_size: int = 16,
@@ -252,17 +255,20 @@ def evaluate_textures(
     _check_unique(shapes, at_least=2)
     cache, extract = EvalCache(cache_dir), Extractor(protocol, weights_path, batch_size)
     real, fake = _evaluate_pass(shapes, textures, protocol, cache, extract, progress, with_real=True)
-    return compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
+    return compute_metrics(
+        real, fake, protocol, weights_sha1=extract.sha1, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed
+    )
 
 
 def lpips_diversity(
     shapes: Sequence[PreparedShape],
     textures_per_shape: Mapping[str, torch.Tensor | Sequence[torch.Tensor]],
     protocol: Protocol | None = None,
+    *,
     trunk: str = "alexnet",
     weights_path: str | Path | None = None,
     cache_dir: str | Path | None = None,
-    bootstrap: int = 200,
+    bootstrap: int = 0,
     bootstrap_seed: int = 0,
     progress: bool = True,
 ):
@@ -298,7 +304,7 @@ def lpips_diversity(
                 for i, t in enumerate(tex)
             ]
         )
-        renders = render_views(s, tex, protocol, "fake", samples=[0] * len(tex), cache_dir=cache_dir)
+        renders = render_views(s, tex, protocol, role="fake", samples=[0] * len(tex), cache_dir=cache_dir)
         per_mesh[s.shape_id] = mesh_diversity(model, quantize(renders))
     values = np.array([per_mesh[s.shape_id] for s in shapes])
     notes = [model.note] if model.note else []

@@ -87,6 +87,7 @@ def load_image_folder(folder: str | Path) -> tuple[list[str], np.ndarray, list[s
 def folder_features(
     folder: str | Path,
     protocol: Protocol | None = None,
+    *,
     cache_dir: str | Path | None = None,
     progress: bool = True,
     weights_path: str | Path | None = None,

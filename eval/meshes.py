@@ -345,7 +345,9 @@ def evaluate_mesh_files(
         weights_path=weights_path,
         batch_size=batch_size,
     )
-    res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
+    res = compute_metrics(
+        real, fake, protocol, weights_sha1=extract.sha1, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed
+    )
     if missing:
         res.warnings.append(
             f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"

@@ -128,6 +128,7 @@ def render_views(
     shape: PreparedShape,
     textures: torch.Tensor,
     protocol: Protocol | None = None,
+    *,
     role: str = "fake",
     samples: Sequence[int] | None = None,
     cache_dir: str | Path | None = None,

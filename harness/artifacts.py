@@ -84,7 +84,12 @@ def collect_artifacts(bench: ArtifactSource, test_ids: dict[str, list[str]], set
             for sid in members[: b.cluster_examples]:
                 sh = bench.dataset[sid]
                 img = render_views(
-                    sh, sh.texture_tensor()[None], bench.protocol, "real", [0], cache_dir=bench.cache.gbuffer_dir
+                    sh,
+                    sh.texture_tensor()[None],
+                    bench.protocol,
+                    role="real",
+                    samples=[0],
+                    cache_dir=bench.cache.gbuffer_dir,
                 )[0, 0]
                 p = folder / "style_clusters" / str(lab) / f"{sid.replace('/', '_')}.png"
                 save_png(p, img.permute(1, 2, 0).numpy())

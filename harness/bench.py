@@ -430,7 +430,7 @@ class Bench:
                         shape,
                         t[None],
                         protocol,
-                        "real" if real else "fake",
+                        role="real" if real else "fake",
                         samples=[0 if real else self._camera_sample(k)],
                         cache_dir=self.cache.gbuffer_dir,
                     )
@@ -608,7 +608,12 @@ class Bench:
         """FID / KID with bootstrap intervals over the meshes `ids` (`eval.feature_sets.compute_metrics`)."""
         r, f = real.subset(ids), fake.subset(ids)
         res = compute_metrics(
-            r, f, self.protocol, self.weights_sha1, self.cfg.eval.bootstrap, self.cfg.eval.bootstrap_seed
+            r,
+            f,
+            self.protocol,
+            weights_sha1=self.weights_sha1,
+            bootstrap=self.cfg.eval.bootstrap,
+            bootstrap_seed=self.cfg.eval.bootstrap_seed,
         )
         fid, kid = res.estimates()
         self.eval_warnings.update(res.warnings)

@@ -73,7 +73,7 @@ def _fid_kid(res, ids: list[str], protocol, bootstrap: int, seed: int) -> FidKid
         fid, kid = res.estimates()
         return FidKid(fid, kid, n_meshes=len(ids), n_real=res.real.n_images, n_fake=res.fake.n_images)
     r, f = res.real.subset(ids), res.fake.subset(ids)
-    sub = compute_metrics(r, f, protocol, res.weights_sha1, bootstrap, seed)
+    sub = compute_metrics(r, f, protocol, weights_sha1=res.weights_sha1, bootstrap=bootstrap, bootstrap_seed=seed)
     fid, kid = sub.estimates()
     return FidKid(fid, kid, n_meshes=len(ids), n_real=r.n_images, n_fake=f.n_images)
 

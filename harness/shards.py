@@ -250,7 +250,7 @@ def evaluate_sharded(
     real = gather_features([p[0] for p in parts], ids)
     fake = gather_features([p[1] for p in parts], ids)
     sha1 = file_sha1(resolve_inception_weights(weights_path, protocol.weights_sha1))
-    res = compute_metrics(real, fake, protocol, sha1, bootstrap, bootstrap_seed)
+    res = compute_metrics(real, fake, protocol, weights_sha1=sha1, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed)
     res.warnings.extend(n for p in parts for n in p[2])
     return res
 

@@ -76,7 +76,14 @@ def _fresh_oracle(data: Path, test_ids: list[str]) -> tuple[float, FeatureSet]:
         protocol=oracle_protocol(protocol),
         **kw,
     )
-    res = compute_metrics(real, fake, protocol, file_sha1(weights), cfg.eval.bootstrap, cfg.eval.bootstrap_seed)
+    res = compute_metrics(
+        real,
+        fake,
+        protocol,
+        weights_sha1=file_sha1(weights),
+        bootstrap=cfg.eval.bootstrap,
+        bootstrap_seed=cfg.eval.bootstrap_seed,
+    )
     return res.estimates()[0].value, real
 
 

@@ -268,7 +268,9 @@ def test_oracle_renders_are_the_gt_seen_from_its_own_cameras(micro_run):
     assert all((a.azimuth, a.elevation) != (b.azimuth, b.elevation) for a, b in zip(cams, real_cams))
     gt, _ = read_texture(micro_run / "samples" / "oracle" / sid / "0.png")
     for protocol, same in ((own, True), (run_protocol, False)):
-        imgs = quantize(render_views(shape, fake_texture(shape, gt, protocol)[None], protocol, "fake", samples=[0])[0])
+        imgs = quantize(
+            render_views(shape, fake_texture(shape, gt, protocol)[None], protocol, role="fake", samples=[0])[0]
+        )
         for v, img in enumerate(imgs):
             saved, _ = load_rgb(micro_run / "renders" / "oracle" / sid / f"s0_view{v}.png")
             assert np.array_equal(saved, img.permute(1, 2, 0).numpy()) is same, (protocol.paired_cameras, v)

@@ -187,7 +187,7 @@ def test_unpaired_samples_of_one_texture_see_their_own_views(shapes, stub, tmp_p
     net = StubFeatures(unpaired)
     rows = []
     for k in (0, 1):
-        direct = net(quantize(render_views(s, t[None], unpaired, "fake", samples=[k])[0])).numpy()
+        direct = net(quantize(render_views(s, t[None], unpaired, role="fake", samples=[k])[0])).numpy()
         rows.append(got.features[got.samples == k])
         np.testing.assert_array_equal(rows[-1], direct)
     assert not np.allclose(rows[0], rows[1])
@@ -359,7 +359,7 @@ def test_folder_mode_resamples_images_independently(tmp_path, stub):
     fa, _ = folder_features(tmp_path / "a", PROTO, progress=False)
     fb, _ = folder_features(tmp_path / "b", PROTO, progress=False)
     assert not set(fa.groups) & set(fb.groups)
-    res = compute_metrics(fa, fb, PROTO, PROTO.weights_sha1, bootstrap=5, group_unit="images")
+    res = compute_metrics(fa, fb, PROTO, weights_sha1=PROTO.weights_sha1, bootstrap=5, group_unit="images")
     assert res.to_json()["n_meshes"] is None and res.fid_interval.n_boot == 5
 
 
@@ -460,7 +460,7 @@ def test_cli_render_prepared_shape_and_mesh_file(shapes, tmp_path):
         np.testing.assert_allclose(v["cam_to_world"], c.cam_to_world())
     img = np.asarray(Image.open(out / "view_00.png"))
     shape = load_shape(data / shapes[0].shape_id, shapes[0].shape_id)
-    expect = quantize(render_views(shape, shape.texture_tensor()[None], get_protocol(resolution=64), "real")[0, 0])
+    expect = quantize(render_views(shape, shape.texture_tensor()[None], get_protocol(resolution=64), role="real")[0, 0])
     assert np.array_equal(img, expect.permute(1, 2, 0).numpy())
 
     # a raw textured OBJ: normalised like preparation, rendered with its own material

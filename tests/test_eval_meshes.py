@@ -108,7 +108,7 @@ def test_own_uv_mesh_renders_as_the_prepared_gt(prepared):
     chamfer, hausdorff = geometry_difference(verts, mesh.faces, shape)
     assert chamfer < DEFAULT_TOLERANCE / 2 and hausdorff < 0.05, (chamfer, hausdorff)
     got = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
-    want = render_views(shape, real_texture(shape, protocol)[None], protocol, "fake")[0]
+    want = render_views(shape, real_texture(shape, protocol)[None], protocol, role="fake")[0]
     close = ((got - want).abs().amax(1) < 2.5 / 255).float().mean()
     assert close > 0.97, float(close)
 

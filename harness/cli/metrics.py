@@ -54,7 +54,16 @@ def run_metrics(args) -> int:
         )
     boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
     weights_sha1 = inception_weights_sha1(cfg.inception_weights or None, protocol.weights_sha1)
-    res = compute_metrics(real, fake, protocol, weights_sha1, boot, cfg.bootstrap_seed, notes, group_unit="images")
+    res = compute_metrics(
+        real,
+        fake,
+        protocol,
+        weights_sha1=weights_sha1,
+        bootstrap=boot,
+        bootstrap_seed=cfg.bootstrap_seed,
+        notes=notes,
+        group_unit="images",
+    )
     say_for(args.json)(res.summary())
     payload = {**res.to_json(), "mode": "folders", "real": str(args.real), "fake": str(args.fake)}
     if args.json == "-":

@@ -74,7 +74,7 @@ def _render_prepared(src: Path, texture: Path | None, protocol, role: str, sampl
         if role == "fake":
             tex = fake_texture(shape, tex, protocol)
     cams = protocol.cameras(shape.shape_id, role, sample)
-    images = render_views(shape, tex[None], protocol, role, samples=[sample])[0]
+    images = render_views(shape, tex[None], protocol, role=role, samples=[sample])[0]
     return shape.shape_id, cams, images
 
 
