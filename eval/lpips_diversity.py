@@ -36,6 +36,7 @@ from eval.bootstrap import Interval
 from eval.lpips_weights import LPIPS_TRUNKS, LPIPSWeightsError, network_weights_path, sha256_of
 from eval.schema import lpips_note
 from eval.st_alexnet import ShiftTolerantAlexNet, STWeightsError, load_st_lpips
+from pointuv.errors import InputDataError
 
 TRUNKS = LPIPS_TRUNKS  # ("alexnet", "st-alex", "random")
 
@@ -203,6 +204,6 @@ def mesh_diversity(model: LPIPSModel, renders: torch.Tensor) -> float:
         raise ValueError(f"expected (S, V, 3, H, W) uint8 renders, got {tuple(renders.shape)} {renders.dtype}")
     s, v = renders.shape[:2]
     if s < 2:
-        raise ValueError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")
+        raise InputDataError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")
     iu = np.triu_indices(s, 1)
     return float(np.mean([model.pairwise(renders[:, k])[iu].mean() for k in range(v)]))

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, SettingError
 
 LPIPS_TRUNKS = ("alexnet", "st-alex", "random")  # the LPIPS networks (`eval.lpips_diversity`)
 CHOICES = (*LPIPS_TRUNKS, "auto")  # what `eval.lpips_trunk` may say
@@ -137,7 +137,7 @@ def network_weights_path(trunk: str, path: str | Path | None = None) -> Path | N
         LPIPSWeightsError: see `alexnet_trunk_path` and `st_alex_weights_path`.
     """
     if trunk not in LPIPS_TRUNKS:
-        raise ValueError(f"lpips trunk must be one of {LPIPS_TRUNKS}, got {trunk!r}")
+        raise SettingError(f"lpips trunk must be one of {LPIPS_TRUNKS}, got {trunk!r}")
     if trunk == "alexnet":
         return alexnet_trunk_path(path or None)
     if trunk == "st-alex":
@@ -160,7 +160,7 @@ def resolve_trunk(choice: str, path: str | Path | None = None) -> str:
             AlexNet file found where it was looked for whose checksum is wrong.
     """
     if choice not in CHOICES:
-        raise ValueError(f"lpips trunk must be one of {CHOICES}, got {choice!r}")
+        raise SettingError(f"lpips trunk must be one of {CHOICES}, got {choice!r}")
     if choice != "auto":
         return choice
     if path:

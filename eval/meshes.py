@@ -46,6 +46,7 @@ from eval.renders import EvalInputError
 from eval.seams import mesh_seam_jump
 from pointuv.data.mesh import MESH_EXTENSIONS
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
+from pointuv.errors import MissingInputError
 
 MATCH_RULE = (
     "a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
@@ -83,7 +84,7 @@ def match_meshes(folder: str | Path, test_ids: Sequence[str]) -> MeshMatch:
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: --meshes folder not found")
+        raise MissingInputError(f"{folder}: --meshes folder not found")
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
     if not files:
         raise EvalInputError(f"{folder}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found")
@@ -344,7 +345,9 @@ def evaluate_mesh_files(
         weights_path=weights_path,
         batch_size=batch_size,
     )
-    res = compute_metrics(real, fake, protocol, extract.sha1, bootstrap, bootstrap_seed)
+    res = compute_metrics(
+        real, fake, protocol, weights_sha1=extract.sha1, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed
+    )
     if missing:
         res.warnings.append(
             f"{len(missing)} test shapes have no mesh and are not scored: {', '.join(missing[:20])}"
