@@ -421,6 +421,57 @@ def random_directions(dim: int, projections: int, seed: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=0, keepdims=True)
 
 
+# Projections in exact arithmetic. A float32 (or float64) matrix product rounds each sum in an
+# order set by the BLAS's blocking, which follows the thread count and the matrix's shape (a
+# descriptor projected among 1,000 others or among 37 gets different last bits): a descriptor
+# tied with a real one (the same patch in both renders) then lands on either side of a CDF edge,
+# and the binned statistic of the paired test moves by 1/n per such patch. So both factors are
+# put on integer grids small enough that every partial sum of the product is an integer below
+# 2^53, which float64 holds exactly: the product is then the same number in any summation order,
+# on any thread count, and is scaled back by powers of two (exact) and rounded to float32 once.
+_ROW_BITS = 24  # a descriptor's entries on the grid 2^(e - 24), 2^e above its largest entry (|integer| <= 2^24)
+_WEIGHT_BITS = 27  # every direction's integers sum in magnitude to at most 2^27 + dim / 2
+_ROWS_PER_PRODUCT = 8192  # descriptors per matrix product (bounds the float64 temporaries)
+
+
+def _integer_directions(directions: np.ndarray) -> tuple[np.ndarray, float]:
+    """(dim, P) float64 directions -> ((P, dim) float64 integers W, a power of two s): W * s is
+    the directions with each entry rounded to 2^(k - 28), 2^k the power of two at or above the
+    largest L1 norm of a direction (unit vectors of 147 values: 8 < L1 <= 16), so a direction's
+    integers sum in magnitude to at most 2^27 + dim / 2 and, with descriptors' integers of at
+    most 2^24 (`exact_projections`), every partial sum of a product stays below 2^52."""
+    if directions.shape[0] > 2**26:
+        raise SWDInputError(f"descriptors of {directions.shape[0]} values are too long for exact projections")
+    e = _WEIGHT_BITS - int(np.ceil(np.log2(np.abs(directions).sum(axis=0).max())))
+    return np.ascontiguousarray(np.rint(np.ldexp(directions, e)).T), float(np.ldexp(1.0, -e))
+
+
+def exact_projections(x: np.ndarray, weights: np.ndarray, weight_scale: float) -> np.ndarray:
+    """(N, dim) float32 standardised descriptors -> (P, N) float32 projections on the directions
+    (`_integer_directions`), each a function of its descriptor alone, to the bit.
+
+    A descriptor's entries go on the integer grid of 2^-24 of the power of two above its
+    largest entry (entries within a factor 2 of the largest keep all their float32 bits; the
+    others are rounded by at most 2^-25 of it, as float32 arithmetic would round them), the
+    integer products are summed in float64, exactly (every partial sum is an integer below
+    2^53), and the exact sum is scaled back by powers of two and rounded to float32 once. So
+    the bytes are the same whatever the BLAS, its thread count and the other descriptors of
+    the product, and identical descriptors project identically.
+    """
+    n = len(x)
+    out = np.empty((len(weights), n), np.float32)
+    for lo in range(0, n, _ROWS_PER_PRODUCT):
+        rows = x[lo : lo + _ROWS_PER_PRODUCT]
+        _, e = np.frexp(np.maximum(rows.max(axis=1), -rows.min(axis=1)))  # |entries| < 2^e (0 for a zero row)
+        ints = rows * np.ldexp(1.0, _ROW_BITS - e)[:, None]  # float64, exact (a power of two)
+        np.rint(ints, out=ints)
+        exact = weights @ ints.T  # (P, rows): integers below 2^53 in any summation order
+        # times a power of two (exact in float64), rounded to float32 on the way out
+        scale = weight_scale * np.ldexp(1.0, e - _ROW_BITS)
+        np.multiply(exact, scale, out=out[:, lo : lo + len(rows)], casting="same_kind")
+    return out
+
+
 @dataclass(frozen=True)
 class SWDResult:
     """SWD of two patch sets (unscaled; ProGAN prints x 10^3).
@@ -460,12 +511,22 @@ class SlicedProjector:
     mesh's sorted projections, which `distance` merges for any choice of meshes. Precompute
     once, then evaluate many generated sets and mesh selections (permutation tests) against it.
 
+    Two ways to project. By default one float32 matrix product per level (147 terms, relative
+    error ~1e-6): its last bits follow the BLAS's blocking, so the thread count and the other
+    descriptors of the product, which moves the exact SWD (continuous in the projections) by
+    ~1e-9 of its value. `exact=True` projects by `exact_projections`: each descriptor's
+    projections are a function of it alone, to the bit, at 2 to 4 times the cost. The binned
+    statistic of the paired test needs that: its CDF counts jump where a projection crosses an
+    edge, and edges are real projections that generated patches often equal exactly (the same
+    patch in both renders), so a last-bit change moves a patch across an edge and the
+    statistic by 1/n.
+
     Args:
         reference: the real set's descriptors (mesh id -> per level (n_i, 147)).
-        projections: directions P; seed: their seed.
+        projections: directions P; seed: their seed; exact: project by `exact_projections`.
     """
 
-    def __init__(self, reference: Descriptors, projections: int = PROJECTIONS, seed: int = 0):
+    def __init__(self, reference: Descriptors, projections: int = PROJECTIONS, seed: int = 0, *, exact: bool = False):
         if projections < 1:
             raise SWDInputError(f"projections must be >= 1, got {projections}")
         self.levels = _levels_of([reference])
@@ -481,8 +542,19 @@ class SlicedProjector:
             self.std.append(np.where(sd > 0, sd, 1.0))  # a constant channel: centred, not scaled
         self.dim = x.shape[1] * x.shape[2]
         self.directions = random_directions(self.dim, int(projections), int(seed))
-        self._rows32 = np.ascontiguousarray(self.directions.T, np.float32)  # (P, dim): what `project` multiplies by
+        self.exact = bool(exact)
+        if self.exact:
+            self._weights, self._weight_scale = _integer_directions(self.directions)
+        else:
+            self._rows32 = np.ascontiguousarray(self.directions.T, np.float32)  # (P, dim): what `project` multiplies by
         self.projections, self.seed = int(projections), int(seed)
+        self._reference, self._reference_sorted = reference, None
+
+    def reference_sorted(self) -> list[np.ndarray]:
+        """`pooled` of the real set the projector was built from (computed once)."""
+        if self._reference_sorted is None:
+            self._reference_sorted = self.pooled(self._reference)
+        return self._reference_sorted
 
     def _products(self, descs: Descriptors, ids: Sequence[str], lev: int) -> tuple[np.ndarray, list[int]]:
         """(P, sum n_i) float32 projections of level `lev` of the meshes `ids` (in that order,
@@ -491,6 +563,8 @@ class SlicedProjector:
         x = np.concatenate([np.asarray(descs[k][lev], np.float32) for k in ids]).reshape(sum(sizes), 3, -1)
         mu, sd = self.mean[lev].astype(np.float32), self.std[lev].astype(np.float32)
         x = ((x - mu[None, :, None]) / sd[None, :, None]).reshape(len(x), -1)
+        if self.exact:
+            return exact_projections(x, self._weights, self._weight_scale), sizes
         return self._rows32 @ x.T, sizes  # (P, N), rows contiguous
 
     def _check_levels(self, descs: Descriptors, ids: Sequence[str]) -> None:
@@ -515,8 +589,8 @@ class SlicedProjector:
 
     def project(self, descs: Descriptors) -> dict[str, list[np.ndarray]]:
         """mesh id -> per level (P, n_i) float32 projections of the standardised descriptors,
-        each row sorted (one float32 matrix product per level over all meshes: 147 terms,
-        relative error ~1e-6)."""
+        each row sorted (one matrix product per level over all meshes; with `exact`, a mesh's
+        bytes are those of projecting it alone)."""
         ids = sorted(descs)
         self._check_levels(descs, ids)
         out: dict[str, list[np.ndarray]] = {k: [] for k in ids}
@@ -560,16 +634,22 @@ def swd(real: Descriptors, fake: Descriptors, *, projections: int = PROJECTIONS,
     return proj.distance(proj.pooled(real), proj.pooled(fake))
 
 
+def _order_keys(x: np.ndarray) -> np.ndarray:
+    """float32 -> int64 of the same shape, in the values' order and equal exactly where the
+    values are (-0 = +0): the IEEE bits, negated magnitude for negative values; |key| < 2^31."""
+    if x.dtype != np.float32:
+        raise TypeError(f"order keys need float32 values, got {x.dtype}")
+    bits = np.ascontiguousarray(x).view(np.int32).astype(np.int64)
+    return np.where(bits < 0, -(bits & 0x7FFFFFFF), bits)
+
+
 def _counts_at(sorted_rows: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """(P, n) rows sorted ascending, (P, E) edges sorted per row -> (P, E) float64: per row, how
-    many values are <= each edge (one `searchsorted` over the rows laid end to end: row j is
-    offset by j * span, span a power of two above the rows' range, so exact ties stay ties)."""
+    """(P, n) float32 rows sorted ascending, (P, E) float32 edges sorted per row -> (P, E)
+    float64: per row, how many values are <= each edge, exactly (one `searchsorted` over the
+    rows' integer order keys laid end to end, row j offset by j * 2^32)."""
     p, n = sorted_rows.shape
-    lo = min(float(sorted_rows[:, 0].min()), float(edges[:, 0].min()))
-    hi = max(float(sorted_rows[:, -1].max()), float(edges[:, -1].max()))
-    span = 2.0 ** np.ceil(np.log2(hi - lo + 1.0))
-    off = np.arange(p, dtype=np.float64)[:, None] * span - lo
-    idx = np.searchsorted((sorted_rows + off).ravel(), (edges + off).ravel(), side="right")
+    off = np.arange(p, dtype=np.int64)[:, None] << 32
+    idx = np.searchsorted((_order_keys(sorted_rows) + off).ravel(), (_order_keys(edges) + off).ravel(), side="right")
     return (idx.reshape(p, -1) - np.arange(p)[:, None] * n).astype(np.float64)
 
 
@@ -584,14 +664,20 @@ def _binned_edges(real_sorted: np.ndarray, others: Sequence[np.ndarray], bins: i
     return np.concatenate([lo, q, hi], axis=1)
 
 
-def _trapezoid_w1(f_real: np.ndarray, f_fake: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """(..., P, E) CDFs at the edges, (P, E - 1) edge gaps -> (...,) mean over P of the trapezoid
-    integral of |F_real - F_fake|."""
+def _edge_widths(edges: np.ndarray) -> np.ndarray:
+    """(P, E) float32 edges -> (P, E) float64 trapezoid weights (w_e-1 + w_e) / 2 of each edge,
+    w the gaps between consecutive edges (in float64: exact for float32 edges)."""
+    w = np.diff(edges.astype(np.float64), axis=1)
+    return 0.5 * (np.pad(w, ((0, 0), (1, 0))) + np.pad(w, ((0, 0), (0, 1))))
+
+
+def _trapezoid_w1(f_real: np.ndarray, f_fake: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(..., P, E) CDFs at the edges, (P, E) edge weights (`_edge_widths`) -> (...,) mean over P
+    of the trapezoid integral of |F_real - F_fake|."""
     # sum_b (d_b + d_b+1) / 2 * w_b = sum_e d_e * (w_e-1 + w_e) / 2: one weighted sum per row
-    v = 0.5 * (np.pad(widths, ((0, 0), (1, 0))) + np.pad(widths, ((0, 0), (0, 1))))
     d = f_fake - f_real
     np.abs(d, out=d)
-    return np.einsum("...pe,pe->...", d, v) / v.shape[0]
+    return np.einsum("...pe,pe->...", d, weights) / weights.shape[0]
 
 
 def binned_swd(
@@ -606,16 +692,18 @@ def binned_swd(
     against `real`: per level and projection, the trapezoid integral of |F_real - F_fake| over
     the edges (the minimum over real and all `fakes`, `bins` + 1 quantiles of the real
     projections, the maximum), mean over projections, then over levels. The integrand is exact
-    at every edge; between edges it is interpolated, so the value approaches `swd` as `bins` grows."""
-    proj = SlicedProjector(real, projections, seed)
-    r = proj.pooled(real)
+    at every edge; between edges it is interpolated, so the value approaches `swd` as `bins` grows.
+    Projections by `exact_projections` (`SlicedProjector(exact=True)`), so the value is the same
+    for any thread count and any other sets evaluated beside (the edges' extremes aside)."""
+    proj = SlicedProjector(real, projections, seed, exact=True)
+    r = proj.reference_sorted()
     merged = [proj.pooled(f) for f in fakes]
     out = np.zeros(len(fakes))
     for lev in range(proj.levels):
         e = _binned_edges(r[lev], [m[lev] for m in merged], bins)
-        fr = _counts_at(r[lev], e) / r[lev].shape[1]
+        fr, weights = _counts_at(r[lev], e) / r[lev].shape[1], _edge_widths(e)
         for i, m in enumerate(merged):
-            out[i] += _trapezoid_w1(fr, _counts_at(m[lev], e) / m[lev].shape[1], np.diff(e, axis=1))
+            out[i] += _trapezoid_w1(fr, _counts_at(m[lev], e) / m[lev].shape[1], weights)
     return [float(v) for v in out / proj.levels]
 
 
@@ -638,13 +726,18 @@ def sign_flip_swd(
 
     Each pattern gives a swapped mesh's A descriptors to B and B's to A. The statistic is
     `binned_swd`'s (mean over levels; by default on `TEST_PROJECTIONS` directions and `BINS`
-    bins, so a thousand patterns cost about one exact SWD): with the real set's standardisation, directions and CDF
-    edges fixed (edges from the real projections and the pooled extremes of real, A and B, all
-    unchanged by swaps), a set's CDF is the patch-weighted mean of its meshes' CDFs, so the
-    distances of every pattern come from one matrix product of the patterns with the meshes'
-    CDF differences. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M when 2^M <=
-    n_perm, else `n_perm` from `default_rng(seed)`; or the columns of these meshes of shared
-    `patterns`, `eval.bootstrap.SharedPatterns`).
+    bins, so a thousand patterns cost about one exact SWD): with the real set's standardisation,
+    directions and CDF edges fixed (edges from the real projections and the pooled extremes of
+    real, A and B, all unchanged by swaps), a set's CDF is the patch-weighted mean of its
+    meshes' CDFs, so the distances of every pattern come from one matrix product of the patterns
+    with the meshes' CDF differences. Patterns as `eval.bootstrap.sign_flip_fid_kid` (all 2^M
+    when 2^M <= n_perm, else `n_perm` from `default_rng(seed)`; or the columns of these meshes
+    of shared `patterns`, `eval.bootstrap.SharedPatterns`).
+
+    Every step is exact or a fixed sequence of roundings: projections by `exact_projections`,
+    CDF counts as integers, each pattern's counts by a 0/1 product of integer counts. So the
+    value and the null are the same bits for any thread count, any process count of the run
+    that made the descriptors, and any listing order of the meshes or of a mesh's patches.
 
     Returns:
         `eval.bootstrap.SignFlip` of the binned SWD difference A - B (unscaled).
@@ -653,6 +746,15 @@ def sign_flip_swd(
         SWDInputError: A and B do not hold the same meshes, or fewer than 2 meshes, or a mesh
             with different patch counts in A and B.
     """
+    _paired_ids(fake_a, fake_b, n_perm)
+    proj = SlicedProjector(real, projections, projection_seed, exact=True)
+    return sign_flip_swd_projected(
+        proj, proj.project(fake_a), proj.project(fake_b), n_perm=n_perm, seed=seed, bins=bins, patterns=patterns
+    )
+
+
+def _paired_ids(fake_a: Mapping, fake_b: Mapping, n_perm: int) -> list[str]:
+    """The sorted meshes of a paired test of A against B (`sign_flip_swd`), checked."""
     if set(fake_a) != set(fake_b):
         diff = sorted(set(fake_a) ^ set(fake_b))
         raise SWDInputError(f"SWD sets are not paired: {len(diff)} mesh(es) in only one set (e.g. {diff[0]})")
@@ -661,27 +763,55 @@ def sign_flip_swd(
         raise SWDInputError(f"a permutation test over meshes needs at least 2 meshes, got {len(ids)}")
     if n_perm < 1:
         raise SWDInputError(f"a permutation test needs n_perm >= 1, got {n_perm}")
-    proj = SlicedProjector(real, projections, projection_seed)
-    pa, pb = proj.project(fake_a), proj.project(fake_b)
+    return ids
+
+
+def sign_flip_swd_projected(
+    proj: SlicedProjector,
+    projected_a: Mapping[str, list[np.ndarray]],
+    projected_b: Mapping[str, list[np.ndarray]],
+    *,
+    n_perm: int = 1000,
+    seed: int = 0,
+    bins: int = BINS,
+    patterns: SharedPatterns | None = None,
+) -> SignFlip:
+    """`sign_flip_swd` from the sets' projections (`proj.project`, `proj` built with
+    `exact=True`), so that a set tested against several others is projected once: with exact
+    projections a mesh's bytes do not depend on the meshes projected beside it, so any subset
+    of a projected set is what projecting that subset gives.
+
+    Raises:
+        SWDInputError: as `sign_flip_swd`; a projector without `exact`.
+    """
+    if not proj.exact:
+        raise SWDInputError("the paired SWD test needs a SlicedProjector(exact=True)")
+    ids = _paired_ids(projected_a, projected_b, n_perm)
+    pa, pb = projected_a, projected_b
     for k in ids:
         if [x.shape[1] for x in pa[k]] != [x.shape[1] for x in pb[k]]:
             raise SWDInputError(f"mesh {k!r}: different patch counts in the two generated sets")
     drawn, exact = patterns_for(ids, n_perm, seed, patterns)
     flips = np.concatenate([np.zeros((1, len(ids)), np.float64), drawn.astype(np.float64)])
-    real_sorted = proj.pooled(real)
+    real_sorted = proj.reference_sorted()
     delta = np.zeros(len(flips))
     for lev in range(proj.levels):
         r = real_sorted[lev]
         e = _binned_edges(r, [pa[k][lev] for k in ids] + [pb[k][lev] for k in ids], bins)
-        widths = np.diff(e, axis=1)
+        weights = _edge_widths(e)
         f_real = _counts_at(r, e) / r.shape[1]
         ca = np.stack([_counts_at(pa[k][lev], e) for k in ids])  # (M, P, E) patch counts <= edge
         cb = np.stack([_counts_at(pb[k][lev], e) for k in ids])
         total = float(sum(pa[k][lev].shape[1] for k in ids))
-        fa0, fb0 = ca.sum(axis=0) / total, cb.sum(axis=0) / total
-        d = ((cb - ca) / total).reshape(len(ids), -1)  # swapping mesh i moves (cb_i - ca_i) / N into A
+        na, nb = ca.sum(axis=0), cb.sum(axis=0)
+        # swapping mesh i moves cb_i - ca_i patches <= each edge into A; counts are integers, so
+        # every pattern's counts (a 0/1 product) are exact in any summation order, then divided once
+        d = (cb - ca).reshape(len(ids), -1)
         for s in range(0, len(flips), _CHUNK):
-            x = (flips[s : s + _CHUNK] @ d).reshape(-1, *fa0.shape)
-            delta[s : s + _CHUNK] += _trapezoid_w1(f_real, fa0 + x, widths) - _trapezoid_w1(f_real, fb0 - x, widths)
+            x = (flips[s : s + _CHUNK] @ d).reshape(-1, *na.shape)
+            fa, fb = np.add(na, x, out=x.copy()), np.subtract(nb, x, out=x)
+            fa /= total
+            fb /= total
+            delta[s : s + _CHUNK] += _trapezoid_w1(f_real, fa, weights) - _trapezoid_w1(f_real, fb, weights)
     delta /= proj.levels
     return SignFlip(float(delta[0]), delta[1:], exact)

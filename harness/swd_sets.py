@@ -28,11 +28,19 @@ from tqdm.auto import tqdm
 from eval.bootstrap import MarginTest, SharedPatterns
 from eval.paper import VS_METHOD
 from eval.schema import SET_METRIC_BETTER, SetMetric
-from eval.swd import Descriptors, SlicedProjector, SWDInputError, png_descriptors, sign_flip_swd
+from eval.swd import (
+    TEST_PROJECTIONS,
+    Descriptors,
+    SlicedProjector,
+    SWDInputError,
+    png_descriptors,
+    sign_flip_swd,
+    sign_flip_swd_projected,
+)
 from harness.runner import safe_name
 from pointuv.io import content_hash, sha1_file
 
-SWD_VERSION = 1  # of the SWD rows: a change re-measures the metrics stage
+SWD_VERSION = 2  # of the SWD rows: a change re-measures the metrics stage (2: the paired test's exact projections)
 
 
 def render_paths(run: str | Path, set_name: str, sid: str, views: int, k: int | None = None) -> list[Path]:
@@ -106,21 +114,25 @@ def swd_records(
     (mean over levels, `per_level` finest first), patches per level of each side, and, when
     `vs` is among `sets`, the binned-SWD difference to it with the two-sided p of the sign-flip
     test over meshes (`eval.swd.sign_flip_swd`, `n_perm` patterns from `seed`; on the meshes
-    both sets hold); `digests`: each set's `renders_digest`, kept in the record.
+    both sets hold); `digests`: each set's `renders_digest`, kept in the record. The test's
+    projector, the real set's and `vs`'s projections are computed once for all rows (exact
+    projections: the same bytes as `sign_flip_swd` on each pair alone).
 
     Raises:
         eval.swd.SWDInputError: the real set or a generated set holds no mesh.
     """
     proj = SlicedProjector(real)
     real_sorted = proj.pooled(real)
+    test = SlicedProjector(real, TEST_PROJECTIONS, exact=True)  # sign_flip_swd's projector
+    against = test.project(sets[vs]) if sets.get(vs) else {}
     out = {}
     for name in sorted(sets):
         res = proj.distance(real_sorted, proj.pooled(sets[name]))
         delta = p = None
-        common = sorted(set(sets[name]) & set(sets.get(vs, {})))
-        if vs in sets and name != vs and len(common) >= 2:
-            a, b = ({i: d[i] for i in common} for d in (sets[name], sets[vs]))
-            t = sign_flip_swd(real, a, b, n_perm=n_perm, seed=seed)
+        common = sorted(set(sets[name]) & set(against))
+        if name != vs and len(common) >= 2:
+            mine = test.project({i: sets[name][i] for i in common})
+            t = sign_flip_swd_projected(test, mine, {i: against[i] for i in common}, n_perm=n_perm, seed=seed)
             delta, p = t.value, t.p_two_sided()
         out[name] = SetMetric(
             res.mean,

@@ -305,3 +305,93 @@ def test_sign_flip_swd():
     with pytest.raises(SWDInputError, match="at least 2 meshes"):
         one = dict(list(good.items())[:1])
         sign_flip_swd(real, one, one)
+
+
+def _tied(real, other, keep):
+    """A generated set on `real`'s meshes that shares every `keep`-th patch with `real` (the same
+    descriptor, as where two renders agree) and takes the others from `other`'s meshes in turn."""
+    out = {}
+    for k, j in zip(sorted(real), sorted(other)):
+        levels = []
+        for r, o in zip(real[k], other[j]):
+            x = o.copy()
+            x[::keep] = r[::keep]
+            levels.append(x)
+        out[k] = levels
+    return out
+
+
+def test_exact_projections_are_a_function_of_each_descriptor_alone(monkeypatch):
+    """Each descriptor's projections are the same bits in any batch, order, chunking and BLAS
+    thread count, and identical descriptors project identically; against a float64 product
+    they are within the bound the two integer grids and the final rounding give."""
+    from threadpoolctl import threadpool_limits
+
+    import eval.swd as swd_mod
+    from eval.swd import _integer_directions, exact_projections
+
+    rng = np.random.default_rng(3)
+    z = (rng.standard_normal((700, 147)) * rng.uniform(0.01, 30, (700, 1))).astype(np.float32)
+    z[1::5] = z[0]  # repeated descriptors
+    z[7] = 0.0
+    d = random_directions(147, 40, 1)
+    w, scale = _integer_directions(d)
+    full = exact_projections(z, w, scale)
+    assert full.dtype == np.float32 and full.shape == (40, 700)
+    perm = rng.permutation(len(z))
+    assert np.array_equal(exact_projections(z[perm], w, scale), full[:, perm])
+    for i in (0, 6, 7, 699):
+        assert np.array_equal(exact_projections(z[i : i + 1], w, scale), full[:, i : i + 1])
+    assert (full[:, 1::5] == full[:, :1]).all() and not full[:, 7].any()
+    for threads in (1, 2):
+        with threadpool_limits(threads):
+            assert np.array_equal(exact_projections(z, w, scale), full)
+    monkeypatch.setattr(swd_mod, "_ROWS_PER_PRODUCT", 7)
+    assert np.array_equal(exact_projections(z, w, scale), full)
+    # the error bound: entries of a row on the grid 2^(e - 24) (2^e <= 2 max|z|, rounding <= half
+    # a step), directions on 2^(k - 28) (2^k <= 2 max L1), then one float32 rounding
+    z64 = z.astype(np.float64)
+    step_z = 2.0 ** (np.frexp(np.abs(z64).max(axis=1))[1] - 24)
+    step_d = 2.0 ** (np.ceil(np.log2(np.abs(d).sum(axis=0).max())) - 27)
+    want = d.T @ z64.T
+    bound = 0.5 * step_z[None, :] * np.abs(d).sum(axis=0)[:, None] + 0.5 * step_d * np.abs(z64).sum(axis=1)[None, :]
+    bound += 2.0**-24 * np.abs(want) + 1e-300
+    assert (np.abs(full - want) <= bound).all()
+    # within float32 precision of the projection's terms: the same accuracy as a float32 product
+    assert np.abs(full - want).max() <= 2.0**-22 * (np.abs(d.T) @ np.abs(z64.T)).max()
+
+
+def test_paired_delta_does_not_depend_on_patch_order_sharding_or_threads():
+    """Generated sets that share many patches with the real set (exact ties with the CDF edges):
+    the paired test's value and null are the same bits when each mesh's patches are reordered,
+    the meshes are listed in another order, the sets are projected a mesh at a time (as ranks
+    would hold them) or together, and with 1 or 2 BLAS threads; so is `binned_swd`."""
+    from threadpoolctl import threadpool_limits
+
+    from eval.swd import sign_flip_swd_projected
+
+    real = _set([1, 2, 3, 4])
+    a = _tied(real, _set([1, 2, 3, 4], blur=1.0), keep=2)
+    b = _tied(real, _set([5, 6, 7, 8]), keep=3)
+    t = sign_flip_swd(real, a, b, n_perm=64, projections=16)
+    rng = np.random.default_rng(0)
+
+    def reordered(s):
+        out = {}
+        for k in reversed(sorted(s)):
+            order = rng.permutation(len(s[k][0]))
+            out[k] = [x[order] for x in s[k]]
+        return out
+
+    same = [sign_flip_swd(real, reordered(a), reordered(b), n_perm=64, projections=16)]
+    proj = SlicedProjector(real, 16, exact=True)
+    one_at_a_time = [{k: proj.project({k: s[k]})[k] for k in s} for s in (a, b)]
+    same.append(sign_flip_swd_projected(proj, *one_at_a_time, n_perm=64))
+    for threads in (1, 2):
+        with threadpool_limits(threads):
+            same.append(sign_flip_swd(real, a, b, n_perm=64, projections=16))
+    for u in same:
+        assert u.value == t.value and np.array_equal(u.null, t.null) and u.exact == t.exact
+    assert binned_swd(real, [reordered(a)], projections=16) == binned_swd(real, [a], projections=16)
+    with pytest.raises(SWDInputError, match="exact=True"):
+        sign_flip_swd_projected(SlicedProjector(real, 16), *one_at_a_time)
