@@ -45,7 +45,9 @@ needs the distance for hundreds of swap patterns; it uses the SWD computed on bi
 (`binned_swd`: each projection's CDFs at `BINS` + 1 quantiles of the real set's projections,
 W1 as the trapezoid integral of |F_real - F_fake| over them), which is linear in each mesh's
 CDF, so every pattern's distance is one matrix product. Its p-value is exact for that
-statistic; the reported value stays the exact SWD.
+statistic; the reported value stays the exact SWD. The statistic's counts jump where a
+projection crosses a CDF edge, so the test projects in exact arithmetic (`exact_projections`):
+its value and null are the same bits for any thread count and any batching of the descriptors.
 """
 
 from __future__ import annotations
