@@ -17,6 +17,16 @@ from filelock import FileLock
 REPO = Path(__file__).resolve().parent.parent
 MICRO = REPO / "configs" / "micro.yaml"
 
+# `pointuv bench` overrides measuring Point-UV and the reference rows only: a row's numbers do not
+# depend on which other rows are measured beside it (each is its own set against the one real
+# set), so a test about one row's stages (a resume, a killed rank) compares those rows with the
+# micro run's and skips sampling and scoring the other seven methods and the t_c sweep
+POINTUV_ONLY = (
+    *("--set", "bench.methods=[pointuv]"),
+    *("--set", "bench.lpips_methods=[pointuv]"),
+    *("--set", "eval.t_c_sweep=[]"),
+)
+
 
 def bench_command(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "pointuv.cli", "bench", "--config", str(MICRO), "--out", str(out), "--quiet", *extra]

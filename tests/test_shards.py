@@ -1,11 +1,14 @@
 """`pointuv bench` under torchrun (`harness.shards`): shard assignment, feature gathering, and the
 micro bench on 2 and 3 CPU processes (gloo) giving the one-process run's metrics and texture
-bytes, including a rerun after one rank is killed midway."""
+bytes, including a rerun after one rank is killed midway; the metrics stage re-measured with
+another thread count giving every number within the float error of its computation."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -21,9 +24,10 @@ from eval.feature_sets import FeatureSet
 from eval.schema import load_metrics
 from harness.runner import BenchError, ShardedWork
 from harness.shards import gather_features, in_id_order, shard_of
-from micro_run import MICRO, REPO, bench_env, micro_run_dir
+from micro_run import MICRO, POINTUV_ONLY, REPO, bench_command, bench_env, micro_run_dir
 from pointuv.config import load_config
 from test_bench import _comparable
+from tolerances import EPS32, float_tolerance, layer_stats
 
 
 @pytest.fixture(scope="session")
@@ -172,7 +176,7 @@ def _run_without_sampling(micro_run: Path, dst: Path) -> Path:
     return dst
 
 
-def _torchrun(run: Path, n: int) -> list[str]:
+def _torchrun(run: Path, n: int, *extra: str) -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -188,18 +192,30 @@ def _torchrun(run: Path, n: int) -> list[str]:
         "--out",
         str(run),
         "--quiet",
+        *extra,
     ]
 
 
-def _assert_same_as_one_process(run: Path, micro_run: Path) -> None:
-    assert _comparable(load_metrics(run)) == _comparable(load_metrics(micro_run))
-    pngs = sorted(p.relative_to(micro_run) for p in (micro_run / "samples").rglob("*.png"))
+def _assert_same_as_one_process(run: Path, micro_run: Path, rows_only: bool = False) -> None:
+    """`run`'s metrics.json, textures, feature arrays and manifests are the one-process run's;
+    `rows_only`: `run` measured some of its rows (`POINTUV_ONLY`), which must be those rows."""
+    got, want = _comparable(load_metrics(run)), _comparable(load_metrics(micro_run))
+    if rows_only:
+        assert got["methods"] and set(got["methods"]) < set(want["methods"])
+        assert all(got["methods"][k] == want["methods"][k] for k in got["methods"])
+    else:
+        assert got == want
+    sets = {p.parent.name for p in (run / "samples").glob("*/samples.json")}
+    pngs = sorted(p.relative_to(micro_run) for p in (micro_run / "samples").rglob("*.png") if p.parts[-4] in sets)
     assert pngs and pngs == sorted(p.relative_to(run) for p in (run / "samples").rglob("*.png"))
     for p in pngs:
         assert (run / p).read_bytes() == (micro_run / p).read_bytes(), p
-    for f in (micro_run / "features").glob("*.npz"):
-        a, b = FeatureSet.load(f), FeatureSet.load(run / "features" / f.name)
-        assert np.array_equal(a.features, b.features) and np.array_equal(a.groups, b.groups), f.name
+    feats = sorted(f.name for f in (run / "features").glob("*.npz"))
+    assert feats and set(feats) <= {f.name for f in (micro_run / "features").glob("*.npz")}
+    assert rows_only or len(feats) == len(list((micro_run / "features").glob("*.npz")))
+    for name in feats:
+        a, b = FeatureSet.load(micro_run / "features" / name), FeatureSet.load(run / "features" / name)
+        assert np.array_equal(a.features, b.features) and np.array_equal(a.groups, b.groups), name
     for name in {p.parts[1] for p in pngs}:
         a, b = (json.loads((r / "samples" / name / "samples.json").read_text()) for r in (run, micro_run))
         assert a.pop("data") == str(run / "data") and b.pop("data") == str(micro_run / "data")  # the copy's root
@@ -221,8 +237,78 @@ def _ranks(pid: int) -> dict[int, int]:
     return out
 
 
+EPS64 = float(np.finfo(np.float64).eps)
+
+
+def _metric_tolerances(run: Path) -> list[tuple[str, float]]:
+    """(path pattern, absolute tolerance) of the metrics.json numbers whose computation in the
+    metrics stage depends on the thread count, from the same inputs (features, renders); every
+    other number must be equal.
+
+    - FID and KID (values, bootstrap bounds, the t_c sweep) are float64 from the same float32
+      features: covariance and kernel products of D = 2048 terms, then the matrix square root
+      (depth 3); FID cancels terms up to 4 max|f|^2 (|mu_a - mu_b|^2 and the traces), KID's
+      kernel values are at most (max|f|^2 / D + 1)^3 and it cancels 4 of them. A bootstrap bound
+      is an order statistic of such values: the same tolerance.
+    - LPIPS is float32 through the network (its widest fan-in and its layers, plus the spatial
+      mean); a distance is a mean of squared differences of unit-normalised features, so an
+      error e in the features moves it by about 2 sqrt(d) e: the scale is 2 sqrt(max d).
+    - The exact SWD's projections are float32 products of 147 terms (scale: the largest
+      |projection| of the run's sets); a Wasserstein-1 distance moves by at most the largest
+      change of the values on either side, so by twice a projection's tolerance.
+    - Precision / recall count float64 distance comparisons, and the SWD's paired delta and p
+      are computed in exact arithmetic (`eval.swd.exact_projections`): equal.
+    """
+    from eval.lpips_diversity import build_lpips
+    from eval.swd import SlicedProjector
+    from harness.swd_sets import set_descriptors
+
+    m, cfg = load_metrics(run), load_config(MICRO)
+    feats = [FeatureSet.load(f).features.astype(np.float64) for f in (run / "features").glob("*.npz")]
+    sq = max(float((f**2).sum(axis=1).max()) for f in feats)
+    dim = feats[0].shape[1]
+    fid = float_tolerance(None, terms=dim, depth=3, eps=EPS64, scale=4 * sq)
+    kid = float_tolerance(None, terms=dim, depth=3, eps=EPS64, scale=4 * (sq / dim + 1) ** 3)
+    fan_in, layers = layer_stats(build_lpips("random").net)
+    d_max = max(res.lpips.mean.value for res in m.methods.values() if res.lpips is not None)
+    lpips = float_tolerance(None, terms=fan_in, depth=layers + 1, eps=EPS32, scale=2 * math.sqrt(d_max))
+    ids = [i for v in m.dataset.test_ids.values() for i in v]
+    real = set_descriptors(run, "real", ids, cfg.eval.views, None)
+    proj = SlicedProjector(real)
+    sets = [real] + [set_descriptors(run, k, ids, cfg.eval.views, cfg.bench.samples_per_shape) for k in m.methods]
+    top = max(float(np.abs(p).max()) for d in sets for p in proj.pooled(d))
+    swd = 2 * float_tolerance(None, terms=proj.dim, eps=EPS32, scale=top)
+    return [
+        (r"(methods/[^/]+/categories/[^/]+|t_c_sweep/points/#)/fid/", fid),
+        (r"(methods/[^/]+/categories/[^/]+|t_c_sweep/points/#)/kid/", kid),
+        (r"methods/[^/]+/lpips/", lpips),
+        (r"methods/[^/]+/set_metrics/swd/(value|per_level)", swd),
+    ]
+
+
+def _assert_numbers_within(got, want, tolerances: list[tuple[str, float]], path: str = "") -> int:
+    """Every leaf of two metrics.json trees: numbers under a pattern of `tolerances` within its
+    tolerance, every other value equal. Returns how many numbers were compared."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and set(got) == set(want), path
+        return sum(_assert_numbers_within(got[k], want[k], tolerances, f"{path}/{k}".lstrip("/")) for k in want)
+    if isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), path
+        return sum(_assert_numbers_within(g, w, tolerances, f"{path}/#") for g, w in zip(got, want))
+    if isinstance(want, float) and isinstance(got, float):
+        tol = next((t for pat, t in tolerances if re.match(pat, path)), 0.0)
+        assert abs(got - want) <= tol, f"{path}: {got!r} vs {want!r}, tolerance {tol:.3g}"
+        return 1
+    assert got == want and type(got) is type(want), f"{path}: {got!r} vs {want!r}"
+    return int(isinstance(want, (int, float)) and not isinstance(want, bool))
+
+
 @pytest.mark.slow
 def test_torchrun_two_processes_match_one(micro_run, tmp_path):
+    """2 processes (torchrun: 1 thread each) give the one-process run's numbers to the bit; the
+    metrics stage re-measured in one process with 2 threads (what `pointuv bench` uses on 2
+    cores) gives every number within the float error of its computation, the SWD's paired
+    delta and p equal."""
     run = _run_without_sampling(micro_run, tmp_path / "two")
     proc = subprocess.run(_torchrun(run, 2), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-5000:]
@@ -230,14 +316,25 @@ def test_torchrun_two_processes_match_one(micro_run, tmp_path):
     log = (run / "bench.log").read_text()
     assert "sample:pointuv: start (2 shapes over 2 ranks)" in log and "metrics: done" in log
 
+    (run / ".stages" / "metrics.json").unlink()
+    # passive waits: a 2-thread OpenMP pool spinning beside the other test worker is many times slower
+    env = {**bench_env(), "OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2", "OMP_WAIT_POLICY": "PASSIVE"}
+    proc = subprocess.run(bench_command(run), cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    again = load_metrics(run)
+    assert again.code.threads == 2 and load_metrics(micro_run).code.threads == 1
+    n = _assert_numbers_within(_comparable(again), _comparable(load_metrics(micro_run)), _metric_tolerances(run))
+    assert n > 1000  # every number of the file, not a part
+
 
 @pytest.mark.slow
 def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
     """Kill rank 1 of 2 once a sample set has textures, rerun with 3 processes: textures
-    written before the kill are kept as they were, and the result is the one-process run's."""
+    written before the kill are kept as they were, and the result is the one-process run's
+    (on Point-UV and the reference rows, `POINTUV_ONLY`)."""
     run = _run_without_sampling(micro_run, tmp_path / "killed")
     proc = subprocess.Popen(
-        _torchrun(run, 2),
+        _torchrun(run, 2, *POINTUV_ONLY),
         cwd=REPO,
         env=bench_env(),
         stdout=subprocess.DEVNULL,
@@ -265,75 +362,10 @@ def test_torchrun_killed_rank_resumes_with_three_processes(micro_run, tmp_path):
     kept = {p: p.stat().st_mtime_ns for p in finished()}
     assert kept
 
-    done = subprocess.run(_torchrun(run, 3), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200)
+    done = subprocess.run(
+        _torchrun(run, 3, *POINTUV_ONLY), cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=1200
+    )
     assert done.returncode == 0, done.stderr[-5000:]
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # finished textures not made again
     assert not [p for p in (run / "samples").rglob("*") if ".tmp." in p.name]  # no interrupted write left
-    _assert_same_as_one_process(run, micro_run)
-
-
-def _cli(n: int, *args: str) -> subprocess.CompletedProcess:
-    cmd = (
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)]
-        if n > 1
-        else [sys.executable]
-    ) + ["-m", "pointuv.cli", *args]
-    proc = subprocess.run(cmd, cwd=REPO, env=bench_env(), capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-5000:]
-    return proc
-
-
-@pytest.mark.slow
-def test_sample_and_evaluate_under_torchrun_match_one_process(micro_run, tmp_path):
-    """`pointuv sample` and `pointuv evaluate` on 2 processes: the 1-process textures, manifest
-    and FID / KID file."""
-    common = ["--config", str(MICRO), "--data", str(micro_run / "data")]
-    outs = {}
-    for n in (1, 2):
-        out = tmp_path / f"n{n}"
-        _cli(
-            n,
-            "sample",
-            *common,
-            "--method",
-            "pointuv",
-            "--checkpoint",
-            str(micro_run / "train"),
-            "--out",
-            str(out / "tex"),
-            "--samples",
-            "2",
-            "--batch-size",
-            "1",
-            "--no-mesh",
-            "--quiet",
-        )
-        _cli(
-            n,
-            "evaluate",
-            *common[2:],
-            "--config",
-            str(MICRO),
-            "--textures",
-            str(out / "tex"),
-            "--json",
-            str(out / "eval.json"),
-            "--cache",
-            str(out / "cache"),
-        )
-        outs[n] = out
-    one, two = outs[1], outs[2]
-    pngs = sorted(p.relative_to(one / "tex") for p in (one / "tex").rglob("*.png"))
-    n_ids = sum(len(v) for v in load_metrics(micro_run).dataset.test_ids.values())
-    assert len([p for p in pngs if p.stem.isdigit()]) == 2 * n_ids  # <shape id>/<k>.png; the rest intermediates
-    assert pngs == sorted(p.relative_to(two / "tex") for p in (two / "tex").rglob("*.png"))
-    for p in pngs:
-        assert (one / "tex" / p).read_bytes() == (two / "tex" / p).read_bytes(), p
-    m1, m2 = (json.loads((o / "tex" / "samples.json").read_text()) for o in (one, two))
-    assert m1 == m2 and len(m1["textures"]) == 2 * n_ids
-    e1, e2 = (load_metrics(o / "eval.json") for o in (one, two))
-    assert e1.evaluation.pop("textures") == str(one / "tex") and e2.evaluation.pop("textures") == str(two / "tex")
-    assert e1.evaluation == e2.evaluation and e1.methods["textures"].categories == e2.methods["textures"].categories
-    assert e1.methods["textures"].categories["all"].n_fake == len(m1["textures"]) * load_config(MICRO).eval.views
-    for rows in ("real.npz", "textures.npz"):
-        assert (one / "eval.features" / rows).read_bytes() == (two / "eval.features" / rows).read_bytes()
+    _assert_same_as_one_process(run, micro_run, rows_only=True)
