@@ -19,9 +19,11 @@ demo: $(STAMP)
 	$(BIN)/pointuv bench --config configs/toy.yaml --out runs/toy --report reports/toy
 
 # The suite in two worker processes (pytest-xdist), a test file to a worker: a test uses one
-# torch thread, so two workers use a 2-core machine.
+# torch thread, so two workers use a 2-core machine. Files go out in collection order, which
+# tests/conftest.py starts with the files holding `slow` tests (xdist's default would order them
+# by test count and leave the long end-to-end files for last).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests
 
 # The tests that compare two float computations (pytest marker `numeric`), under every
 # ATEN_CPU_CAPABILITY this CPU supports and 1 and 2 threads; fails on a margin below 10x.

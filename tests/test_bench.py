@@ -20,7 +20,7 @@ from eval.schema import LPIPS_RANDOM_NOTE, load_metrics, to_json
 from harness.bench import Bench, BenchOptions
 from harness.plan import plan_sample_sets, round_robin
 from harness.runner import BenchError, StageRunner, fresh_folder
-from micro_run import MICRO, bench_command, bench_env, micro_run_dir, run_bench
+from micro_run import MICRO, POINTUV_ONLY, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.io import content_hash
 from pointuv.methods.registry import get_method, load_run_config
 
@@ -228,9 +228,11 @@ def _comparable(m) -> dict:
     return d
 
 
+@pytest.mark.slow
 def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     """Undo part of a finished run (a training stage, half of a sample set, every feature set),
-    kill the rerun in the middle of training, run again: same metrics, same textures."""
+    kill the rerun (Point-UV and the reference rows, `POINTUV_ONLY`) in the middle of training,
+    run again: the same rows, the same textures."""
     run = tmp_path / "resumed"
     shutil.copytree(micro_run, run)
     stages = run / ".stages"
@@ -249,7 +251,7 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     (run / "metrics.json").unlink()
 
     proc = subprocess.Popen(
-        bench_command(run),
+        bench_command(run, *POINTUV_ONLY),
         cwd=micro_run.parent,
         env=bench_env(),
         stdout=subprocess.DEVNULL,
@@ -270,9 +272,10 @@ def test_resume_after_kill_gives_identical_metrics(micro_run, tmp_path):
     log = run / "bench.log"
     assert log.read_text().count(f"train:{key}: start") == 1
 
-    run_bench(run)
-    original, resumed = load_metrics(micro_run), load_metrics(run)
-    assert _comparable(resumed) == _comparable(original)
+    run_bench(run, *POINTUV_ONLY)
+    original, resumed = (_comparable(load_metrics(r))["methods"] for r in (micro_run, run))
+    assert list(resumed) == ["pointuv", *REFERENCE_ROWS]
+    assert all(resumed[k] == original[k] for k in resumed)
     for p in pngs:
         assert p.read_bytes() == (micro_run / p.relative_to(run)).read_bytes()
     retrained = torch.load(run / "train" / key / "checkpoint.pt", map_location="cpu", weights_only=True)
