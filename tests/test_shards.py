@@ -246,7 +246,8 @@ def _metric_tolerances(run: Path) -> list[tuple[str, float]]:
     other number must be equal.
 
     - FID and KID (values, bootstrap bounds, the t_c sweep) are float64 from the same float32
-      features: covariance and kernel products of D = 2048 terms, then the matrix square root
+      features: products of D = 2048 terms, sums over the N rows of a set (FID's means and
+      covariances) or the N^2 kernel values of a subset (KID), then the matrix square root
       (depth 3); FID cancels terms up to 4 max|f|^2 (|mu_a - mu_b|^2 and the traces), KID's
       kernel values are at most (max|f|^2 / D + 1)^3 and it cancels 4 of them. A bootstrap bound
       is an order statistic of such values: the same tolerance.
@@ -266,9 +267,9 @@ def _metric_tolerances(run: Path) -> list[tuple[str, float]]:
     m, cfg = load_metrics(run), load_config(MICRO)
     feats = [FeatureSet.load(f).features.astype(np.float64) for f in (run / "features").glob("*.npz")]
     sq = max(float((f**2).sum(axis=1).max()) for f in feats)
-    dim = feats[0].shape[1]
-    fid = float_tolerance(None, terms=dim, depth=3, eps=EPS64, scale=4 * sq)
-    kid = float_tolerance(None, terms=dim, depth=3, eps=EPS64, scale=4 * (sq / dim + 1) ** 3)
+    rows, dim = max(len(f) for f in feats), feats[0].shape[1]
+    fid = float_tolerance(None, terms=max(dim, rows), depth=3, eps=EPS64, scale=4 * sq)
+    kid = float_tolerance(None, terms=max(dim, rows**2), depth=3, eps=EPS64, scale=4 * (sq / dim + 1) ** 3)
     fan_in, layers = layer_stats(build_lpips("random").net)
     d_max = max(res.lpips.mean.value for res in m.methods.values() if res.lpips is not None)
     lpips = float_tolerance(None, terms=fan_in, depth=layers + 1, eps=EPS32, scale=2 * math.sqrt(d_max))
