@@ -1,10 +1,11 @@
 """On-disk evaluation cache: features per render set, the real set, and G-buffers.
 
 Everything is content-addressed, so a stale entry can never be read for different inputs, and
-written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a half-written one:
+written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a half-written one.
+Where an entry lies and how it is marked as the cache's own is `pointuv.cache_store`'s:
 
     ROOT/
-      features/ab/<key>.npy   (V, 2048) float32 features of one mesh + texture + cameras;
+      features/ab/<key>.npz   "features": (V, 2048) float32 features of one mesh + texture + cameras;
                               key = sha1(protocol.feature_checksum, weights sha1, mesh sha1,
                                          texture sha1, cameras)
       real/<key>.npz          the real set of a dataset: features, groups (shape ids), views,
@@ -13,19 +14,20 @@ written atomically (`pointuv.io.atomic_path`), so a killed run never leaves a ha
       gbuffer/ab/<key>.npz    G-buffers (`pointuv.render.gbuffer`)
 
 `EvalCache(None)` is a cache that stores nothing (every lookup misses). `cache_size` and
-`clean_cache` measure and empty a cache root, touching only the entries above (`pointuv cache`).
+`clean_cache` (from `pointuv.cache_store`) measure and empty a cache root, touching only the
+entries above, at the paths their keys give, never through a link (`pointuv cache`).
 """
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from eval.protocol import Protocol
-from pointuv.io import atomic_path, content_hash, load_npz_or_none
+from pointuv.cache_store import cache_entries, cache_size, clean_cache, has_entry, load_entry, save_entry
+from pointuv.io import content_hash
 from pointuv.render.camera import Camera
 from pointuv.render.gbuffer import cameras_key
 
@@ -67,23 +69,17 @@ class EvalCache:
         """Key of one image's (1, D) features in folder mode (image_sha1 of its uint8 pixels)."""
         return content_hash({"protocol": protocol.feature_checksum, "weights": weights_sha1, "image": image_sha1}, None)
 
-    def _feature_file(self, key: str) -> Path:
-        return self.root / "features" / key[:2] / f"{key}.npy"
-
     def load_features(self, key: str) -> np.ndarray | None:
         """(V, D) float32 features, or None when absent (or unreadable: then recomputed)."""
-        if not self.enabled or not self._feature_file(key).is_file():
+        if not self.enabled:
             return None
-        try:
-            return np.load(self._feature_file(key), allow_pickle=False)
-        except (OSError, ValueError, EOFError):
-            return None
+        arrays = load_entry(self.root, "features", key, ("features",))
+        return None if arrays is None else arrays["features"]
 
     def save_features(self, key: str, features: np.ndarray) -> None:
         if not self.enabled:
             return
-        with atomic_path(self._feature_file(key)) as tmp:
-            np.save(tmp, np.asarray(features, np.float32), allow_pickle=False)
+        save_entry(self.root, "features", key, {"features": np.asarray(features, np.float32)})
 
     # ------------------------------------------------------------------ real set
 
@@ -94,93 +90,38 @@ class EvalCache:
             {"protocol": protocol.feature_checksum, "weights": weights_sha1, "shapes": sorted(map(list, entries))}, None
         )
 
-    def _real_file(self, key: str) -> Path:
-        return self.root / "real" / f"{key}.npz"
-
     def has_real(self, key: str) -> bool:
-        return self.enabled and self._real_file(key).is_file()
+        return self.enabled and has_entry(self.root, "real", key)
 
     def load_real(self, key: str) -> dict[str, np.ndarray] | None:
-        """{"features", "groups", "views", "mu", "sigma"} or None."""
-        if not self.enabled or not self._real_file(key).is_file():
+        """{"features", "groups", "views", "mu", "sigma"} or None (absent, truncated, corrupt: recomputed)."""
+        if not self.enabled:
             return None
-        keys = ("features", "groups", "views", "mu", "sigma")
-        arrays = load_npz_or_none(self._real_file(key), keys)  # truncated / corrupt: None, recomputed
-        return None if arrays is None else {k: arrays[k] for k in keys}
+        return load_entry(self.root, "real", key, ("features", "groups", "views", "mu", "sigma"))
 
     def save_real(
         self, key: str, features: np.ndarray, groups: np.ndarray, views: np.ndarray, mu: np.ndarray, sigma: np.ndarray
     ) -> Path | None:
         if not self.enabled:
             return None
-        path = self._real_file(key)
         # uncompressed: a 2048 x 2048 float64 covariance does not compress, and deflating it costs seconds
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(
-                    fh,
-                    features=np.asarray(features, np.float32),
-                    groups=np.asarray(groups).astype(str),
-                    views=np.asarray(views, np.int64),
-                    mu=np.asarray(mu, np.float64),
-                    sigma=np.asarray(sigma, np.float64),
-                )
-        return path
+        return save_entry(
+            self.root,
+            "real",
+            key,
+            {
+                "features": np.asarray(features, np.float32),
+                "groups": np.asarray(groups).astype(str),
+                "views": np.asarray(views, np.int64),
+                "mu": np.asarray(mu, np.float64),
+                "sigma": np.asarray(sigma, np.float64),
+            },
+        )
 
 
 # --------------------------------------------------------------------------- size and cleaning
 
-CACHE_SUBFOLDERS = ("features", "real", "gbuffer")
-# what this module and `pointuv.render.gbuffer` write: <hex key>.npy / .npz, and the temporary
-# files `pointuv.io.atomic_path` leaves when a run is killed (.<hex key>.<host>-<pid>.<random>.tmp.npy)
-_ENTRY = re.compile(r"^(?:[0-9a-f]{16,40}|\.[0-9a-f]{16,40}\.[^/]*\.tmp)\.(?:npy|npz)$")
-
-
-def cache_entries(root: str | Path) -> tuple[list[Path], list[Path]]:
-    """(entries this cache wrote, other files) under a cache root's `CACHE_SUBFOLDERS`; files
-    elsewhere under the root are neither listed nor touched."""
-    ours, other = [], []
-    for sub in CACHE_SUBFOLDERS:
-        folder = Path(root) / sub
-        if not folder.is_dir():
-            continue
-        for p in sorted(folder.rglob("*")):
-            if p.is_file() or p.is_symlink():
-                (ours if p.is_file() and not p.is_symlink() and _ENTRY.match(p.name) else other).append(p)
-    return ours, other
-
-
-def cache_size(root: str | Path | None) -> int:
-    """Bytes held by the cache's own entries (0 for a disabled or absent cache)."""
-    if not root or not Path(root).is_dir():
-        return 0
-    return sum(p.stat().st_size for p in cache_entries(root)[0])
-
-
-def clean_cache(root: str | Path) -> tuple[int, int, list[Path]]:
-    """Delete the cache's own entries under `root` and the folders they leave empty.
-
-    Returns:
-        (files deleted, bytes freed, files kept because this cache did not write them).
-
-    Raises:
-        FileNotFoundError: `root` is not a folder.
-    """
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: cache folder not found")
-    ours, other = cache_entries(root)
-    freed = 0
-    for p in ours:
-        freed += p.stat().st_size
-        p.unlink()
-    for sub in CACHE_SUBFOLDERS:  # deepest first; a folder still holding anything stays
-        folder = root / sub
-        if folder.is_dir():
-            for d in sorted((d for d in folder.rglob("*") if d.is_dir()), key=lambda d: -len(d.parts)) + [folder]:
-                if not any(d.iterdir()):
-                    d.rmdir()
-    return len(ours), freed, other
+__all__ = ["EvalCache", "cache_entries", "cache_size", "clean_cache", "format_bytes"]
 
 
 def format_bytes(n: int) -> str:

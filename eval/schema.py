@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from pointuv.errors import PointUVError
+from pointuv.errors import PointUVError, os_error_line
+from pointuv.io import JSONFileError, read_json
 from pointuv.typed import build
 
 SCHEMA_VERSION = 2
@@ -420,9 +421,11 @@ def load_metrics(path: str | Path) -> MetricsFile:
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no metrics file; the `metrics` stage of `pointuv bench` writes it")
     try:
-        data = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SchemaError(f"{p}: not a readable JSON file ({e})") from None
+        data = read_json(p)
+    except JSONFileError as e:
+        raise SchemaError(str(e)) from None
+    except OSError as e:
+        raise SchemaError(f"{p}: not a readable file ({os_error_line(e)})") from None
     return parse_metrics(data, where=str(p))
 
 

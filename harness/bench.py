@@ -140,7 +140,7 @@ from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, t
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
 from pointuv.data.samples import SAMPLES_FILE, SampleTextures
-from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.io import content_hash, read_json, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
@@ -508,7 +508,6 @@ class Bench:
         """diagnostics/<set>.json: per-mesh diagnostics of a sample set's first
         `bench.samples_per_shape` textures (`eval.diagnostics.mesh_diagnostics`); returns
         ({mesh id: {"values": ..., "families": ...}}, the stage's input hash)."""
-        import json
 
         from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry
         from pointuv.io import atomic_write_json
@@ -546,7 +545,7 @@ class Bench:
         self.runner.run(
             f"diagnostics:{set_name}", "diagnostics", inputs, work.run, shard=work, outputs=lambda r: [path]
         )
-        return json.loads(path.read_text())["meshes"], content_hash(inputs)
+        return read_json(path)["meshes"], content_hash(inputs)
 
     def diagnostic_records(self, per_mesh: dict, ids: list[str]):
         """(name -> `eval.schema.Diagnostic` over `ids`, `eval.schema.StyleRecord` or None) of one set."""

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from eval.feature_sets import NEGATIVE_KID_NOTE, FeatureSet, compute_metrics, estimate
+from eval.meshes import FLOOR_NAME
 from eval.paper import PAPER_CATEGORIES
 from eval.schema import (
     LPIPS_RANDOM_NOTE,
@@ -38,7 +39,8 @@ from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import CategoryDataset, dataset_checksum, is_shapenet
 from harness.runner import utc_now
 from pointuv.config import config_hash, to_dict
-from pointuv.io import sha1_file
+from pointuv.io import read_json, sha1_file
+from pointuv.outdir import OutputDirError, claim_output_dir, is_ours, writable_file
 
 GIVEN_SAMPLES = "given: pointuv evaluate scores the files it is pointed at"
 
@@ -78,13 +80,74 @@ def _fid_kid(res, ids: list[str], protocol, bootstrap: int, seed: int) -> FidKid
     return FidKid(fid, kid, n_meshes=len(ids), n_real=r.n_images, n_fake=f.n_images)
 
 
+# names the file gives rows of its own: the floor of a mesh evaluation and the real set's rows file
+RESERVED_NAMES = (FLOOR_NAME, "real")
+# every metrics file has these fields; an evaluation's `evaluation` record is an object
+_METRICS_FIELDS = ("schema_version", "run_name", "protocol", "weights", "dataset", "methods", "config_hash")
+
+
+def check_set_name(name: str, flag: str = "--name") -> str:
+    """`name`, if a scored set may bear it in the file: not a row the file adds itself (the floor,
+    the real rows), not empty.
+
+    Raises:
+        ValueError: naming the clash.
+    """
+    if not name.strip():
+        raise ValueError(f"{flag}: an empty name")
+    if name in RESERVED_NAMES or name.replace("/", "_") in RESERVED_NAMES:
+        raise ValueError(
+            f"{flag} {name}: the name of a row the evaluation file adds itself ({', '.join(RESERVED_NAMES)}); "
+            "give another name"
+        )
+    return name
+
+
+def is_evaluation_file(path: str | Path) -> bool:
+    """True if `path` is a metrics file `pointuv evaluate --json` wrote (schema fields and an
+    `evaluation` record), by its content: a bench's metrics.json or a dataset's manifest is not."""
+    try:
+        doc = read_json(path)
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and all(k in doc for k in _METRICS_FIELDS) and isinstance(doc.get("evaluation"), dict)
+
+
+def check_evaluation_output(path: str | Path, overwrite: bool = False, flag: str = "--json") -> Path:
+    """Refuse, before any work, an evaluation file that would replace a file pointuv did not
+    write for it (`pointuv.outdir.writable_file`) or feature rows that would go into a folder
+    that is not the evaluation's own.
+
+    Raises:
+        OutputDirError: naming the path and the reason.
+    """
+    path = writable_file(path, is_evaluation_file, overwrite=overwrite, flag=flag)
+    rows = features_folder(path)
+    if (rows.exists() or rows.is_symlink()) and not (
+        rows.is_dir() and not rows.is_symlink() and (is_ours(rows) or _legacy_rows(rows, path))
+    ):
+        raise OutputDirError(
+            f"{flag} {path}: the folder for its feature rows, {rows}, exists and was not written by pointuv "
+            "(no .pointuv-output); give another file name"
+        )
+    return path
+
+
+def _legacy_rows(rows: Path, json_path: Path) -> bool:
+    """A rows folder an earlier version wrote beside its evaluation file, before the marker."""
+    return is_evaluation_file(json_path) and all(p.suffix == ".npz" and p.is_file() for p in rows.iterdir())
+
+
 def features_folder(json_path: Path) -> Path:
     """Where the rows of `FILE.json` are kept: `FILE.features/` beside it."""
     return json_path.with_name(json_path.stem + ".features")
 
 
 def _keep(fs: FeatureSet, json_path: Path, name: str) -> FeatureFile:
-    path = features_folder(json_path) / f"{name.replace('/', '_')}.npz"
+    folder = claim_output_dir(
+        features_folder(json_path), "evaluation rows", legacy=lambda d: _legacy_rows(d, json_path)
+    )
+    path = folder / f"{name.replace('/', '_')}.npz"
     fs.save(path)
     return FeatureFile(str(path.relative_to(json_path.parent)), sha1_file(path))
 

@@ -708,17 +708,14 @@ def regress_candidate(args: GateRequest) -> Verdict:
     diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
     from eval.schema import load_metrics
     from harness.compare import check_paired, kept_rows
-    from pointuv.config import Config, from_dict, merge, parse_override
+    from pointuv.config import config_from_mapping
 
     where, cwhere = str(args.baseline), str(args.candidate)
     baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
     method_entry(baseline, args.method, where)
     method_entry(cand, args.method, cwhere)
     check_paired(baseline, cand, where, cwhere)
-    raw = dict(baseline.config)
-    for ov in args.overrides:
-        raw = merge(raw, parse_override(ov))
-    cfg = from_dict(Config, raw, where=f"{where} (config)")
+    cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
     metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
@@ -759,7 +756,7 @@ def regress_candidate(args: GateRequest) -> Verdict:
 
 def regress(args: GateRequest) -> Verdict:
     from eval.schema import load_metrics
-    from pointuv.config import Config, from_dict, load_config, merge, parse_override
+    from pointuv.config import config_from_mapping, load_config
 
     where = str(args.baseline)
     baseline = load_metrics(args.baseline)
@@ -767,10 +764,7 @@ def regress(args: GateRequest) -> Verdict:
     if args.config is not None:
         cfg = load_config(args.config, args.overrides)
     else:
-        raw = dict(baseline.config)
-        for ov in args.overrides:
-            raw = merge(raw, parse_override(ov))
-        cfg = from_dict(Config, raw, where=f"{where} (config)")
+        cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
     metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:

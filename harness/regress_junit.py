@@ -6,7 +6,8 @@ test case per gate row (`<category> <metric>`, e.g. `chair fid`): a row judged w
 `<failure>` whose message gives the baseline, the candidate, the paired difference, its bound or
 p-value and the margin; a row that passes carries the same numbers as `<system-out>`. A gate that
 could not run (exit code 2) is one test case with an `<error>` naming the reason, so a broken
-setup never reads as a pass. The file is written atomically.
+setup never reads as a pass. The file is written atomically, and only over a file the gate
+wrote before (`is_junit_file`: its suite's name says so) or, with `--overwrite`, a user's file.
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from pathlib import Path
 
 from eval.paper import KID_SCALE
 from pointuv.io import atomic_write_text
+from pointuv.outdir import head_holds
+
+SUITE_PREFIX = "pointuv regress "
 
 
 def _row_text(r) -> str:
@@ -42,7 +46,7 @@ def junit_xml(verdict) -> str:
     rows = verdict.rows
     suite = ET.Element(
         "testsuite",
-        name=f"pointuv regress {verdict.method}",
+        name=f"{SUITE_PREFIX}{verdict.method}",
         tests=str(len(rows)),
         failures=str(sum(r.worse for r in rows)),
         errors="0",
@@ -70,7 +74,7 @@ def junit_xml(verdict) -> str:
 
 def junit_error_xml(method: str, reason: str) -> str:
     """One erroring test case: the gate could not compare (exit code 2)."""
-    suite = ET.Element("testsuite", name=f"pointuv regress {method}", tests="1", failures="0", errors="1", skipped="0")
+    suite = ET.Element("testsuite", name=f"{SUITE_PREFIX}{method}", tests="1", failures="0", errors="1", skipped="0")
     case = ET.SubElement(suite, "testcase", classname=f"pointuv.regress.{method}", name="evaluation")
     ET.SubElement(
         case, "error", message="the gate could not compare the candidate with the baseline", type="error"
@@ -83,6 +87,11 @@ def _serialise(suite: ET.Element) -> str:
     root.append(suite)
     ET.indent(root)
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def is_junit_file(path: str | Path) -> bool:
+    """True if `path` holds a JUnit report this module wrote (its first suite is the gate's)."""
+    return head_holds(path, "<?xml", 8) and head_holds(path, f'<testsuites>\n  <testsuite name="{SUITE_PREFIX}', 400)
 
 
 def write_junit(path: str | Path, verdict) -> Path:

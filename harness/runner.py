@@ -44,7 +44,7 @@ import torch
 from tqdm.auto import tqdm
 
 from pointuv.errors import PointUVError
-from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record
+from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record, read_json
 from pointuv.outdir import claim_output_dir, json_has_fields, output_lock
 
 STAGES_DIR = ".stages"
@@ -185,7 +185,7 @@ class StageRunner:
         if not p.is_file():
             return None
         try:
-            return json.loads(p.read_text())
+            return read_json(p)
         except ValueError:
             return None
 
@@ -301,7 +301,7 @@ class StageRunner:
         total = sum(t.seconds for t in ran) or 1.0
         for t in ran:
             t.wall = round(wall * t.seconds / total, 3)
-            marker = json.loads(self.marker(t.name).read_text())
+            marker = read_json(self.marker(t.name))
             atomic_write_json(self.marker(t.name), {**marker, "wall": round(t.wall, 3)})
 
     def record(self, j: StageJob, result: Any, seconds: float) -> Any:
@@ -408,7 +408,7 @@ def fresh_folder(folder: Path, fingerprint: dict, root: Path | None = None) -> N
         raise BenchError(f"{folder}: exists and is not a folder; remove it or give another --out")
     if folder.is_dir():
         try:
-            old = json.loads(fp.read_text())
+            old = read_json(fp)
         except (OSError, ValueError):
             if any(folder.iterdir()):
                 raise BenchError(

@@ -373,9 +373,20 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     file's keys override it.
     """
     raw = _read_yaml_with_base(Path(path)) if path is not None else {}
-    raw = merge_overrides(raw, overrides)
-    where = str(path) if path else "config"
-    cfg = from_dict(Config, raw, where=where)
+    return config_from_mapping(raw, overrides, str(path) if path else "config")
+
+
+def config_from_mapping(
+    raw: dict[str, Any], overrides: dict[str, Any] | Sequence[str] | None = None, where: str = "config"
+) -> Config:
+    """A validated `Config` from a plain mapping (a metrics file's resolved config, say) with
+    `--set` overrides merged in: the one way a config is built, so every value is checked
+    (`validate_config`) whichever file or command it came from.
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type, or one `validate_config` refuses.
+    """
+    cfg = from_dict(Config, merge_overrides(raw, overrides), where=where)
     validate_config(cfg, where)
     return cfg
 
@@ -526,7 +537,51 @@ SIZE_MINIMA: tuple[tuple[str, str, int], ...] = (
     ("bench", "gallery_shapes", 0),
     ("bench", "variety_shapes", 0),
     ("bench", "cluster_examples", 0),
+    ("bench", "gate_bootstrap", 0),
 )
+
+
+# (dotted key, low, high, open at low, open at high): floats that mean a margin, a level, a rate
+# or a fraction, refused outside their interval (None: unbounded on that side). Every float of a
+# config must also be finite (`_floats`): a NaN margin would make every comparison false.
+FLOAT_RANGES: tuple[tuple[str, float | None, float | None, bool, bool], ...] = (
+    ("data.test_fraction", 0.0, 1.0, False, False),
+    ("data.crease_angle", 0.0, 180.0, False, False),
+    ("coarse.dropout", 0.0, 1.0, False, True),
+    ("fine.dropout", 0.0, 1.0, False, True),
+    ("fine.p_hybrid", 0.0, 1.0, False, False),
+    ("fine.t_c", 0.0, 1.0, False, False),
+    ("fine.noise_scale", 0.0, None, True, False),
+    ("fine.render_loss_weight", 0.0, None, False, False),
+    ("train.lr", 0.0, None, True, False),
+    ("train.min_lr", 0.0, None, False, False),
+    ("train.weight_decay", 0.0, None, False, False),
+    ("train.grad_clip", 0.0, None, False, False),
+    ("bench.gate_level", 0.0, 1.0, True, True),
+    ("bench.tolerance_sigma", 0.0, None, False, False),
+    *(
+        (f"bench.tolerance_abs_{m}", 0.0, None, False, False)
+        for m in ("fid", "kid", "lpips", "seam_jump", "part_colour", "detail_energy", "style_match", "prdc", "swd")
+    ),
+)
+
+
+def range_problem(
+    value: float, lo: float | None, hi: float | None, lo_open: bool = False, hi_open: bool = False
+) -> str | None:
+    """Why `value` is not a finite number in the interval, or None: "must be a finite number",
+    "must be in (0, 1)", "must be >= 0", ... (written to follow "KEY: VALUE ")."""
+    if not math.isfinite(value):
+        return "must be a finite number"
+    below = lo is not None and (value <= lo if lo_open else value < lo)
+    above = hi is not None and (value >= hi if hi_open else value > hi)
+    if not (below or above):
+        return None
+    if hi is None:
+        return f"must be {'>' if lo_open else '>='} {lo:g}"
+    if lo is None:
+        return f"must be {'<' if hi_open else '<='} {hi:g}"
+    return f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
 
 
 def validate_config(cfg: Config, where: str = "config") -> None:
@@ -549,6 +604,14 @@ def validate_config(cfg: Config, where: str = "config") -> None:
     bad += [
         f"{key}: {value} (must be a finite number)" for key, value in _floats(to_dict(cfg)) if not math.isfinite(value)
     ]
+    for key, lo, hi, lo_open, hi_open in FLOAT_RANGES:
+        node = cfg
+        for part in key.split("."):
+            node = getattr(node, part)
+        problem = range_problem(float(node), lo, hi, lo_open, hi_open) if math.isfinite(float(node)) else None
+        if problem:
+            bad.append(f"{key}: {node} ({problem})")
+    bad += [f"eval.t_c_sweep: {v} (must be in [0, 1])" for v in cfg.eval.t_c_sweep if not 0.0 <= float(v) <= 1.0]
     if math.isfinite(cfg.train.ema_decay) and not 0.0 <= cfg.train.ema_decay < 1.0:
         bad.append(f"train.ema_decay: {cfg.train.ema_decay} (must be in [0, 1))")
     for section, lo in (("channels", 1), ("encoder_blocks", 0), ("decoder_blocks", 0)):

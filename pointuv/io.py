@@ -74,18 +74,17 @@ def stale_temporaries(path: str | Path) -> list[Path]:
     host (a shared filesystem) is never listed.
     """
     path = Path(path)
-    name = re.compile(
-        rf"\.{re.escape(path.stem)}\.([0-9a-f]{{8}})-([0-9]+)\.[a-z0-9_]{{8}}\.tmp{re.escape(path.suffix)}"
-    )
     if not path.parent.is_dir():
         return []
-    host = _host()
-    stale = []
-    for p in path.parent.iterdir():
-        m = name.fullmatch(p.name)
-        if m and m.group(1) == host and not _alive(int(m.group(2))) and p.is_file():
-            stale.append(p)
-    return sorted(stale)
+    return sorted(p for p in path.parent.iterdir() if is_stale_temporary(p.name, path.name) and p.is_file())
+
+
+def is_stale_temporary(name: str, target: str) -> bool:
+    """True if a file called `name` is a temporary `atomic_path` made for a file called `target`
+    in the same folder, by a process of this host that no longer exists (see `stale_temporaries`)."""
+    stem, suffix = os.path.splitext(target)
+    m = re.fullmatch(rf"\.{re.escape(stem)}\.([0-9a-f]{{8}})-([0-9]+)\.[a-z0-9_]{{8}}\.tmp{re.escape(suffix)}", name)
+    return m is not None and m.group(1) == _host() and not _alive(int(m.group(2)))
 
 
 def _host() -> str:
@@ -159,6 +158,58 @@ def content_hash(obj: Any, length: int | None = 16) -> str:
     blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
     digest = hashlib.sha1(blob).hexdigest()
     return digest if length is None else digest[:length]
+
+
+class JSONFileError(PointUVError, ValueError):
+    """A JSON input that cannot be read as JSON (not UTF-8, not valid, too large or too deeply
+    nested); the message names the file and the problem in one line."""
+
+
+# A metrics file of the paper's scale is a few MB and 8 levels deep; these bounds refuse a file no
+# pointuv input can be before it is parsed (size) or walked (depth: `[` x 200000 would otherwise
+# end in a RecursionError far from the file).
+MAX_JSON_BYTES = 256 << 20
+MAX_JSON_DEPTH = 64
+
+
+def read_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES, max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """The one reader of JSON inputs: a file's parsed value, refused past a size and a depth.
+
+    Raises:
+        OSError: the file cannot be opened (absent, a folder, no permission), as `open` raises it.
+        JSONFileError: "PATH: <problem>": more than `max_bytes` bytes, not UTF-8, not valid JSON
+            (line and column), or nested more than `max_depth` levels.
+    """
+    path = Path(path)
+    with open(path, "rb") as f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise JSONFileError(f"{path}: more than {max_bytes} bytes, larger than any JSON file pointuv reads; refused")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise JSONFileError(f"{path}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise JSONFileError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except RecursionError:
+        raise JSONFileError(f"{path}: JSON nested more than {max_depth} levels deep; refused") from None
+    if json_depth(doc) > max_depth:
+        raise JSONFileError(f"{path}: JSON nested more than {max_depth} levels deep; refused")
+    return doc
+
+
+def json_depth(doc: Any) -> int:
+    """Nesting depth of a parsed JSON value (a scalar: 0, `[]`: 1, `[[1]]`: 2), without recursion."""
+    depth, level = 0, [(doc, 1)]
+    while level:
+        node, d = level.pop()
+        children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else None
+        if children is not None:
+            depth = max(depth, d)
+            level.extend((c, d + 1) for c in children if isinstance(c, (dict, list)))
+    return depth
 
 
 def load_npz_or_none(path: str | Path, keys: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:

@@ -1,6 +1,6 @@
 """Output folders we may write into, exclusive locks on them, and workers that die with their run.
 
-Three rules every command that writes a folder follows (`docs/outputs.md`):
+Four rules every command that writes a folder follows (`docs/outputs.md`):
 
 1. **Ours or nothing.** `claim_output_dir(path, kind)` accepts a folder that is absent (it is
    created), empty, or carries our ownership marker `.pointuv-output`, and writes the marker.
@@ -14,7 +14,13 @@ Three rules every command that writes a folder follows (`docs/outputs.md`):
    `OutputLockedError` naming the holder's pid and command. The lock is an `flock` on
    `.pointuv-lock`, so the kernel releases it when the holder dies however it dies (`kill -9`
    included); a lock file left by a dead process is taken over, and the run says so.
-3. **Workers die with their run.** `die_with_parent(pid)` is a pool initialiser: on Linux the
+3. **A file ours or nothing.** `writable_file(path, ours, overwrite=..., flag=...)` decides, before
+   any work starts, whether a command may write the output file `path`: an absent path may be
+   written, an existing file that `ours` recognises by its content as this command's own kind
+   of output (a metrics file of pointuv's schema, a JUnit file of the gate) is replaced
+   atomically, and anything else (a user's file, a dataset's manifest, a folder, a link) is
+   refused with one line unless `--overwrite` says so (a folder or a link never).
+4. **Workers die with their run.** `die_with_parent(pid)` is a pool initialiser: on Linux the
    kernel sends the worker SIGKILL when its parent dies (`prctl(PR_SET_PDEATHSIG)`), and on any
    platform a watchdog thread ends the worker once the run's main process is gone, so no
    orphan keeps writing into the output folder or races a rerun.
@@ -113,8 +119,10 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
 
 def json_has_fields(path: str | Path, fields: tuple[str, ...]) -> bool:
     """True if `path` is a JSON object holding every key of `fields` (a legacy folder's proof)."""
+    from pointuv.io import read_json
+
     try:
-        doc = json.loads(Path(path).read_text())
+        doc = read_json(Path(path))
     except (OSError, ValueError, UnicodeDecodeError):
         return False
     return isinstance(doc, dict) and all(f in doc for f in fields)
@@ -136,12 +144,50 @@ def _has_foreign_entries(path: Path) -> bool:
 
 
 def _marker_kinds(marker: Path) -> list[str]:
+    from pointuv.io import read_json
+
     try:
-        doc = json.loads(marker.read_text())
+        doc = read_json(marker)
     except (OSError, ValueError):
         return []
     kinds = doc.get("kinds", []) if isinstance(doc, dict) else []
     return [k for k in kinds if isinstance(k, str)]
+
+
+# --------------------------------------------------------------------------- output files
+
+
+def writable_file(
+    path: str | Path, ours: Callable[[Path], bool], *, overwrite: bool = False, flag: str = "--out"
+) -> Path:
+    """`path`, if a command may write its output file there; called before the work starts.
+
+    Args:
+        path: the output file a command was given.
+        ours: True for a file this command wrote before (recognised by content, never by name:
+            `json_has_fields`, `head_holds`).
+        overwrite: the user's `--overwrite`: replace an existing regular file that is not ours.
+        flag: the option that named `path`, for the message.
+
+    Raises:
+        OutputDirError: "FLAG PATH: <why>; not replaced ...": a folder, a link, another kind of
+            file (without `overwrite`), or a path whose parent is a file.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputDirError(f"{flag} {path}: is a symbolic link; not replaced (give a new file name)")
+    if not path.exists():
+        if path.parent.exists() and not path.parent.is_dir():
+            raise OutputDirError(f"{flag} {path}: its folder {path.parent} is a file")
+        return path
+    if not path.is_file():
+        raise OutputDirError(f"{flag} {path}: exists and is not a regular file; give a new file name")
+    if not overwrite and not ours(path):
+        raise OutputDirError(
+            f"{flag} {path}: file exists and is not one pointuv wrote for {flag}; not replaced "
+            "(give a new file name, or --overwrite to replace it)"
+        )
+    return path
 
 
 # --------------------------------------------------------------------------- lock

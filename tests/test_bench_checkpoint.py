@@ -155,7 +155,7 @@ def test_authors_protocol_texture_rules_reach_every_render(micro, tmp_path):
             fake_features([shape], {(sid, 0): x}, protocol, cache_dir=cache, progress=False).features
             for x in (t, finished)
         ]
-        assert len(list((cache / "features").rglob("*.npy"))) == entries, name
+        assert len(list((cache / "features").rglob("*.npz"))) == entries, name
         if entries == 1:
             assert np.array_equal(f[0], f[1])
 

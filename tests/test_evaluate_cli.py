@@ -149,7 +149,7 @@ def test_cache_size_is_shown_and_clean_deletes_only_its_entries(prepared, tmp_pa
     for f in foreign:
         f.write_text("mine")
     ours = cache_entries(cache)[0]
-    assert ours and all(p.suffix in (".npy", ".npz") for p in ours)
+    assert ours and all(p.suffix == ".npz" for p in ours)
     assert main(["cache", str(cache)]) == 0
     assert f"{len(ours)} entries" in capsys.readouterr().out
     assert main(["cache", str(cache), "--clean"]) == 0

@@ -44,7 +44,6 @@ their loader's rules live in one place.)
 
 from __future__ import annotations
 
-import json
 import time
 import traceback
 import uuid
@@ -70,7 +69,7 @@ from pointuv.data.shape_folder import swap_in, write_shape_dir
 from pointuv.data.sources import SHAPENET_SYNSETS as SYNSETS
 from pointuv.data.sources import PrepareError, SourceItem
 from pointuv.errors import PointUVError
-from pointuv.io import atomic_path, atomic_save_npz, atomic_write_json, load_rgb, save_png
+from pointuv.io import atomic_path, atomic_save_npz, atomic_write_json, load_rgb, read_json, save_png
 
 READER_VERSION = 2  # 2: shape_release.npz, coarse_release.png, their loader's tolerance
 MASK_THRESHOLD = 128  # their masks are 0 / 255; anything resampled is cut at half
@@ -352,7 +351,7 @@ def read_style_label(path: Path, num_styles: int, warnings: list[str] | None = N
     """The `label` of a `pca_json` file. A float label is cast as their loader's `astype(int)`
     does (towards zero), with a warning appended to `warnings`."""
     try:
-        doc = json.loads(_need(path).read_text())
+        doc = read_json(_need(path))
     except AuthorsError:
         raise
     except (OSError, ValueError) as e:
@@ -587,7 +586,7 @@ def write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids:
     labels = {}
     for sid in prepared_ids:
         if sid in train_ids:
-            labels[sid] = int(json.loads((out / sid / META_FILE).read_text())["style_label"])
+            labels[sid] = int(read_json(out / sid / META_FILE)["style_label"])
     atomic_write_json(
         out / STYLE_FILE,
         {

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import trimesh
 from PIL import Image
 
 from pointuv.errors import exception_summary
-from pointuv.io import MAX_IMAGE_PIXELS, sha1_file
+from pointuv.io import MAX_IMAGE_PIXELS, read_json, sha1_file
 
 
 def _obj_material_libraries(obj_path: Path) -> list[Path]:
@@ -70,7 +69,7 @@ def _resolve_texture(folder: Path, ref: str) -> Path:
 
 def _gltf_uris(path: Path) -> list[Path]:
     try:
-        doc = json.loads(path.read_text())
+        doc = read_json(path)
     except (OSError, ValueError):
         return []
     uris = [b.get("uri") for b in doc.get("buffers", [])] + [i.get("uri") for i in doc.get("images", [])]

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from pointuv.data.shape import ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE, DatasetError
-from pointuv.io import atomic_write_json, content_hash, load_npz_or_none, sha1_array, sha1_file
+from pointuv.io import atomic_write_json, content_hash, load_npz_or_none, read_json, sha1_array, sha1_file
 
 PARTS = ("geometry", "texture")
 # file -> {part: arrays of that part}
@@ -76,7 +76,7 @@ def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[st
 
 def _meta(d: Path) -> dict:
     try:
-        doc = json.loads((d / META_FILE).read_text())
+        doc = read_json(d / META_FILE)
     except (OSError, ValueError):
         return {}
     return doc if isinstance(doc, dict) else {}
@@ -123,7 +123,7 @@ class ContentIndex:
         self._dirty = False
         if self.path is not None and self.path.is_file():
             try:
-                doc = json.loads(self.path.read_text())
+                doc = read_json(self.path)
             except (OSError, ValueError):
                 doc = {}  # an unreadable index is rebuilt from the files
             if isinstance(doc, dict) and doc.get("version") == CONTENT_VERSION and isinstance(doc.get("shapes"), dict):

@@ -32,7 +32,6 @@ lines) so the resumption rules read in one place.
 from __future__ import annotations
 
 import dataclasses
-import json
 import multiprocessing as mp
 import os
 import shutil
@@ -71,7 +70,7 @@ from pointuv.data.sources import (
 )
 from pointuv.data.style import fit_style_model
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
-from pointuv.io import atomic_write_json
+from pointuv.io import atomic_write_json, read_json
 from pointuv.outdir import claim_output_dir, die_with_parent
 
 PIPELINE_VERSION = 1
@@ -490,7 +489,7 @@ def _is_prepared_dataset(out: Path) -> bool:
 def _meta_entry(d: Path) -> dict:
     """The manifest fields a complete shape folder's meta.json holds (adopting it after a kill)."""
     try:
-        meta = json.loads((d / META_FILE).read_text())
+        meta = read_json(d / META_FILE)
     except (OSError, ValueError):
         return {"warnings": []}
     return {
@@ -516,7 +515,7 @@ def _read_manifest(out: Path) -> dict[str, dict]:
     if not p.is_file():
         return {}
     try:
-        doc = json.loads(p.read_text())
+        doc = read_json(p)
     except ValueError:
         return {}  # unreadable index: folders are re-validated
     return doc if isinstance(doc, dict) else {}

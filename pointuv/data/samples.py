@@ -25,7 +25,6 @@ textures made elsewhere: `DIR/<shape_id>.png` as sample 0 (`load_texture_folder`
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
@@ -35,7 +34,7 @@ import torch
 from pointuv.data.shape import check_shape_id, shape_path
 from pointuv.data.textured_mesh import texture_hwc
 from pointuv.errors import PointUVError
-from pointuv.io import atomic_save_npz, atomic_write_json, load_rgb, save_png
+from pointuv.io import atomic_save_npz, atomic_write_json, load_rgb, read_json, save_png
 
 SAMPLES_FILE = "samples.json"
 
@@ -118,7 +117,7 @@ def read_manifest(folder: str | Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        manifest = json.loads(path.read_text())
+        manifest = read_json(path)
     except ValueError as e:
         raise SampleFolderError(f"{path}: not valid JSON ({e}); remove it or use another output folder") from None
     if (

@@ -45,7 +45,6 @@ or control character, and no leading "/", so a path built from an id stays insid
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -56,6 +55,7 @@ import numpy as np
 import torch
 
 from pointuv.errors import PointUVError
+from pointuv.io import read_json
 
 MAPS_FILE = "maps.npz"
 POINTS_FILE = "points.npz"
@@ -187,7 +187,7 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
     pts = _read_npz(d, POINTS_FILE, ("xyz", "normal", "color", "texel"))
     atlas = _read_npz(d, ATLAS_FILE, ("vertices", "faces", "uv"))
     try:
-        meta = json.loads((d / META_FILE).read_text()) if (d / META_FILE).exists() else {}
+        meta = read_json(d / META_FILE) if (d / META_FILE).exists() else {}
     except (OSError, ValueError) as e:
         raise DatasetError(
             f"{d / META_FILE}: prepared shape is unreadable ({e}); re-prepare the dataset (`pointuv prepare`)"
@@ -368,7 +368,7 @@ class PreparedDataset:
 def _read_json(path: Path, kind: type) -> Any:
     """A dataset index file as `kind`, or a `DatasetError` naming it."""
     try:
-        doc = json.loads(path.read_text())
+        doc = read_json(path)
     except (OSError, ValueError) as e:
         raise DatasetError(f"{path}: unreadable ({e}); re-prepare the dataset (`pointuv prepare`)") from None
     if not isinstance(doc, kind):

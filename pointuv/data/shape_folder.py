@@ -8,7 +8,6 @@ killed run never leaves a half-written shape. Only folders holding nothing but o
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
@@ -30,7 +29,7 @@ from pointuv.data.shape import (
 from pointuv.data.sources import PrepareError
 from pointuv.data.textured_mesh import write_textured_mesh
 from pointuv.data.toy_parts import TOY_PARTS_FILE
-from pointuv.io import atomic_save_npz, atomic_write_json
+from pointuv.io import atomic_save_npz, atomic_write_json, read_json
 
 SHAPE_FILES = (MAPS_FILE, POINTS_FILE, ATLAS_FILE, "model.obj", "model.mtl", "texture.png", META_FILE)
 # what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings;
@@ -84,7 +83,7 @@ def shape_folder_complete(d: Path, src_hash: str, cfg_hash: str) -> bool:
     if not all((d / f).is_file() for f in SHAPE_FILES):
         return False
     try:
-        meta = json.loads((d / META_FILE).read_text())
+        meta = read_json(d / META_FILE)
     except (OSError, ValueError):
         return False
     return meta.get("source_hash") == src_hash and meta.get("config_hash") == cfg_hash

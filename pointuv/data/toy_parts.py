@@ -19,11 +19,12 @@ not match gets no file, and the reason is returned.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from pointuv.io import read_json
 
 TOY_PARTS_FILE = "toy.json"
 TOY_PARTS_VERSION = 1
@@ -109,7 +110,7 @@ def load_toy_parts(shape_dir: str | Path | None, num_faces: int | None = None) -
     if not p.is_file():
         return None
     try:
-        d = json.loads(p.read_text())
+        d = read_json(p)
         parts = ToyParts(str(d["style"]), str(d["scheme"]), list(d["parts"]), np.asarray(d["face_part"], np.int64))
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{p}: unreadable toy parts file ({e}); re-prepare the dataset") from None
@@ -130,14 +131,14 @@ def add_toy_parts(source_root: Path, out: Path, ids: list[str]) -> tuple[list[st
     man_path = Path(source_root) / TOYSET_MANIFEST
     if not man_path.is_file():
         return [], {}
-    shapes = json.loads(man_path.read_text()).get("shapes", {})
+    shapes = read_json(man_path).get("shapes", {})
     written, failed = [], {}
     for sid in ids:
         d = Path(out) / sid
         if sid not in shapes or (d / TOY_PARTS_FILE).is_file():
             continue
         atlas = np.load(d / ATLAS_FILE)
-        meta = json.loads((d / META_FILE).read_text())
+        meta = read_json(d / META_FILE)
         parts, reason = toy_parts(shapes[sid], atlas["vertices"], atlas["faces"], meta)
         if parts is None:
             failed[sid] = reason

@@ -33,7 +33,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pointuv.io import atomic_path, content_hash, load_npz_or_none, sha1_array
+from pointuv.cache_store import load_entry, save_entry
+from pointuv.io import content_hash, sha1_array
 from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import GBuffer
@@ -448,26 +449,24 @@ def assemble(views: Sequence[SparseView], normals_f: np.ndarray, resolution: int
 # --------------------------------------------------------------------------- cache
 
 
-def _cache_file(cache_dir: Path, key: str) -> Path:
-    return Path(cache_dir) / "gbuffer" / key[:2] / f"{key}.npz"
+def _save_views(cache_dir: Path, key: str, views: Sequence[SparseView]) -> None:
+    save_entry(
+        cache_dir,
+        "gbuffer",
+        key,
+        {
+            "counts": np.array([len(sv.pix) for sv in views], np.int64),
+            "pix": np.concatenate([sv.pix for sv in views]).astype(np.int32),
+            "face": np.concatenate([sv.face for sv in views]).astype(np.int32),
+            "uv": np.concatenate([sv.uv for sv in views]),
+            "depth": np.concatenate([sv.depth for sv in views]),
+        },
+    )
 
 
-def _save_views(path: Path, views: Sequence[SparseView]) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                counts=np.array([len(sv.pix) for sv in views], np.int64),
-                pix=np.concatenate([sv.pix for sv in views]).astype(np.int32),
-                face=np.concatenate([sv.face for sv in views]).astype(np.int32),
-                uv=np.concatenate([sv.uv for sv in views]),
-                depth=np.concatenate([sv.depth for sv in views]),
-            )
-
-
-def _load_views(path: Path) -> list[SparseView] | None:
+def _load_views(cache_dir: Path, key: str) -> list[SparseView] | None:
     keys = ("counts", "pix", "face", "uv", "depth")
-    arrays = load_npz_or_none(path, keys)
+    arrays = load_entry(cache_dir, "gbuffer", key, keys)
     if arrays is None:
         return None  # absent, truncated or corrupt entry: recompute and overwrite
     counts, pix, face, uv, depth = (arrays[k] for k in keys)
@@ -513,10 +512,10 @@ def sparse_gbuffer(
     Same arguments as `compute_gbuffer`; returns one `SparseView` per camera.
     """
     vertices, faces, uv = _checked(vertices, faces, uv, cameras, backend)
-    path = None
+    key = None
     if cache_dir is not None:
-        path = _cache_file(Path(cache_dir), gbuffer_key(mesh_hash(vertices, faces, uv), cameras, resolution, backend))
-        views = _load_views(path) if path.is_file() else None
+        key = gbuffer_key(mesh_hash(vertices, faces, uv), cameras, resolution, backend)
+        views = _load_views(Path(cache_dir), key)
         if views is not None and len(views) == len(cameras):
             return views
     corner_uv = np.ascontiguousarray(uv[faces].transpose(1, 2, 0))  # (3 corners, 2, F)
@@ -524,8 +523,8 @@ def sparse_gbuffer(
         SparseView(h.pix, h.face, _interpolate(h.bary, corner_uv, h.face), h.depth.astype(np.float32))
         for h in pixel_hits(vertices, faces, cameras, resolution, backend, rasterize)
     ]
-    if path is not None:
-        _save_views(path, views)
+    if key is not None:
+        _save_views(Path(cache_dir), key, views)
     return views
 
 

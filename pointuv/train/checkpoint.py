@@ -43,7 +43,7 @@ import torch
 from torch import nn
 
 from pointuv.errors import PointUVError, path_problem
-from pointuv.io import atomic_path
+from pointuv.io import atomic_path, read_json
 
 FORMAT = "pointuv-checkpoint/1"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -230,7 +230,7 @@ def stage_dir(run_dir: str | Path, method, stage: str) -> Path:
 def _stage_dirs(run_dir: Path) -> list[str]:
     out = []
     for d in sorted(p for p in run_dir.iterdir() if (p / CHECKPOINT_FILE).is_file()):
-        info = json.loads((d / STAGE_CONFIG_FILE).read_text()) if (d / STAGE_CONFIG_FILE).is_file() else {}
+        info = read_json((d / STAGE_CONFIG_FILE)) if (d / STAGE_CONFIG_FILE).is_file() else {}
         out.append(f"{d.name} ({info.get('method_class', '?')} {info.get('stage', '?')})")
     return out
 
