@@ -540,6 +540,9 @@ class Bench:
             "ids": ids,
             "samples": n,
             "version": DIAGNOSTICS_VERSION,
+            # what the diagnostics score the textures against: the GT texture (detail energy) and
+            # toy.json (part colour, style match) of the shapes
+            "truth": content_key(self.dataset, ids, ("texture", "parts")),
         }
         work = ShardedWork(tuple(ids), measure, save)
         self.runner.run(
@@ -726,7 +729,7 @@ class Bench:
         for s in sets + calib:
             if s.name == s.method or s in calib:  # the table rows (not the t_c sweep's points)
                 diags[s.name], hashes[f"diagnostics:{s.name}"] = self.diagnostics(
-                    s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"]
+                    s.name, all_ids, s.samples, self.sample_upstream(s.name, all_ids)
                 )
         art = collect_artifacts(self, test_ids, sets)  # the images the figures are drawn from
 
@@ -773,6 +776,8 @@ class Bench:
             "artifacts": dataclasses.asdict(art),
             "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root),
             "swd": SWD_VERSION,
+            # the style-coverage record compares with the training shapes' style families (toy.json)
+            "train_parts": content_key(self.dataset, self.dataset.ids("train"), ("parts",)),
         }
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the

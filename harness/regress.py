@@ -199,7 +199,9 @@ class GateRow:
     @property
     def worse(self) -> bool:
         if self.p_value is not None and math.isfinite(self.excess):
-            return self.p_value < 1.0 - self.level
+            # p < 1 - level, written as a sum: 1 - 0.95 is 0.05000000000000004 in floats, which
+            # would make a p of exactly 0.05 worse at level 0.95
+            return self.p_value + self.level < 1.0
         return self.bound > self.allowed
 
 

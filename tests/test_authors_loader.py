@@ -235,3 +235,56 @@ def test_the_paper_configs_train_as_the_authors_the_toy_configs_as_before():
         assert "vb_terms" not in str(m.stage_config(stage)) and "hybrid_drop" not in str(m.stage_config(stage))
     other = get_method("pointuv", load_config(ROOT / "configs" / "micro.yaml", ["fine.hybrid_drop=batch"]))
     assert other.stage_key("fine") != m.stage_key("fine") and other.stage_key("coarse") == m.stage_key("coarse")
+
+
+@pytest.fixture(scope="module")
+def edge_release(tmp_path_factory):
+    """A release of one training and one test shape whose files sit on the loader's edges: the
+    test shape's position normals all NaN, one masked texel of its mask exactly at the threshold
+    and one just below, the training shape's style label 7.6."""
+    from authors_fixtures import write_shape, write_splits
+
+    root = tmp_path_factory.mktemp("edges") / "release"
+    shapes = {
+        sid: write_shape(root, sid, off, R, 48, seed, label=lab)
+        for sid, off, seed, lab in (("tr", 0.1, 3, 1), ("te", -0.1, 4, None))
+    }
+    d = root / "uv_model_512" / CHAIR / "te"
+    z = dict(np.load(d / "uv_position_512.npz"))
+    z["normals"][:] = np.nan
+    np.savez(d / "uv_position_512.npz", **z)
+    m8 = np.asarray(Image.open(d / "uv_mask_512.png")).copy()
+    rows, cols = np.nonzero(shapes["te"]["mask"])
+    at, below = (rows[0], cols[0]), (rows[1], cols[1])
+    m8[at], m8[below] = 128, 127
+    Image.fromarray(m8).save(d / "uv_mask_512.png")
+    (root / "coarse_model" / CHAIR / "pca_json" / "tr.json").write_text('{"label": 7.6, "weight": 0.5}')
+    write_splits(root, {"train": ["tr"], "test": ["te"]})
+    out = root.parent / "prepared"
+    summary = prepare(load_config(None, ["data.workers=1"]), "authors", root, out, "chair", progress=False)
+    return root, out, summary, at, below
+
+
+def test_all_nan_position_normals_are_a_counted_warning(edge_release):
+    root, out, s, _, _ = edge_release
+    pos = root / "uv_model_512" / CHAIR / "te" / "uv_position_512.npz"
+    n = int(np.asarray(PreparedDataset(out)["te"].mask).sum())
+    assert s.warnings["te"] == [
+        f"{pos}: {n} of {n} masked texels have a non-finite normal; set to 0 as their loader does"
+    ]
+    assert not np.asarray(PreparedDataset(out)["te"].normal).any()
+
+
+def test_a_mask_texel_at_exactly_the_threshold_is_inside(edge_release):
+    _, out, _, at, below = edge_release
+    mask = np.asarray(PreparedDataset(out)["te"].mask)
+    assert mask[at] and not mask[below]
+
+
+def test_a_float_style_label_is_truncated_with_a_warning(edge_release):
+    root, out, s, _, _ = edge_release
+    assert PreparedDataset(out).style_label("tr") == 7
+    assert s.warnings["tr"] == [
+        f"{root / 'coarse_model' / CHAIR / 'pca_json' / 'tr.json'}: style label 7.6 is a float; cast to 7 as "
+        "their loader's astype(int) does"
+    ]

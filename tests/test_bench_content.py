@@ -25,17 +25,20 @@ from pointuv.config import load_config
 from pointuv.io import file_record
 
 # what reads a test shape's ground truth: the real renders and the oracle row (its textures, renders,
-# features and diagnostics), and the figures
+# features), every set's diagnostics (they score against the GT), and the figures
 GT_READERS = {
     "sample:oracle",
     "render:real",
     "features:real",
     "render:oracle",
     "features:oracle",
-    "diagnostics:oracle",
     "artifacts",
     "metrics",
 }
+
+
+def _gt_readers(run: Path) -> set[str]:
+    return GT_READERS | {p.stem for p in (run / ".stages").glob("diagnostics:*.json")}
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +149,7 @@ def test_changed_ground_truth_in_a_copied_dataset(micro, tmp_path):
     arrays["texture"] = 1.0 - arrays["texture"]
     np.savez_compressed(maps, **arrays)
 
-    assert _ran(run_bench(run, "--data", str(data))) == GT_READERS
+    assert _ran(run_bench(run, "--data", str(data))) == _gt_readers(run)
     m = load_metrics(run)
     assert m.dataset.root == str(data.resolve())
     assert [n for n in m.notes if "changed after preparation" in n and sid in n], m.notes
@@ -171,7 +174,7 @@ def test_edited_source_texture_is_prepared_again_and_measured(micro, tmp_path):
     Image.fromarray(255 - img).save(png)
 
     ran = _ran(run_bench(run))
-    assert ran == GT_READERS | {"prepare"}
+    assert ran == _gt_readers(run) | {"prepare"}
     meta = json.loads((run / "data" / "manifest.json").read_text())
     assert meta[sid]["source_hash"] != json.loads((micro / "data" / "manifest.json").read_text())[sid]["source_hash"]
     m = load_metrics(run)
@@ -197,9 +200,97 @@ def test_render_and_metrics_follow_the_sample_files(micro, tmp_path):
     marker["files"][rel] = file_record(png)  # the marker vouches for the stale file
     marker_path.write_text(json.dumps(marker))
 
-    assert _ran(run_bench(run)) == {"render:oracle", "features:oracle", "metrics"}
+    # the diagnostics read the sample files too
+    assert _ran(run_bench(run)) == {"render:oracle", "features:oracle", "diagnostics:oracle", "metrics"}
     assert _all_fid(load_metrics(run), "oracle") != _all_fid(original, "oracle")
 
     png.unlink()  # the stale sample deleted
-    assert _ran(run_bench(run)) == {"sample:oracle", "render:oracle", "features:oracle", "metrics"}
+    assert _ran(run_bench(run)) == {
+        "sample:oracle",
+        "render:oracle",
+        "features:oracle",
+        "diagnostics:oracle",
+        "metrics",
+    }
     assert _comparable(load_metrics(run)) == _comparable(original)
+
+
+# ------------------------------------------------------------------ every input of every stage, in turn
+
+# a bench of one cheap method and the reference rows on 1 test + 4 training chairs: every stage kind runs
+MINI = (
+    "--set",
+    "bench.methods=[texture-fields]",
+    "--set",
+    "bench.lpips_methods=[]",
+    "--set",
+    "eval.t_c_sweep=[]",
+    "--set",
+    "toyset.categories=[chair]",
+)
+ROWS = ("oracle", "retrieval", "mean-colour", "noise")
+SETS = ("texture-fields", *ROWS)
+
+
+def _per_set(*kinds: str, sets=SETS) -> set[str]:
+    return {f"{k}:{s}" for k in kinds for s in sets}
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("mini") / "run"
+    run_bench(run, *MINI)
+    return run
+
+
+def _edit_npz(path: Path, key: str, change) -> None:
+    arrays = dict(np.load(path))
+    arrays[key] = change(arrays[key])
+    np.savez_compressed(path, **arrays)
+
+
+def _edit_toy(path: Path, change) -> None:
+    doc = json.loads(path.read_text())
+    change(doc)
+    path.write_text(json.dumps(doc))
+
+
+def test_each_input_of_each_stage_reruns_exactly_its_readers(mini):
+    """The audit of docs/outputs.md ("What each stage reads"), edit by edit on one run: each edit of a
+    prepared file reruns exactly the stages whose key holds it."""
+    data = mini / "data"
+    splits = json.loads((data / "splits.json").read_text())
+    test, train = splits["test"][0], splits["train"][0]
+    train_key = {p.stem for p in (mini / ".stages").glob("train:*.json")}
+    every = {p.stem for p in (mini / ".stages").glob("*.json")}
+
+    # a test shape's toy.json (a part's colour): what the diagnostics score against
+    _edit_toy(
+        data / test / "toy.json",
+        lambda d: d["parts"][0].update(color="red" if d["parts"][0]["color"] != "red" else "blue"),
+    )
+    assert _ran(run_bench(mini, *MINI)) == _per_set("diagnostics") | {"metrics"}
+
+    # a training shape's toy.json (its style family): the style-coverage record only
+    _edit_toy(data / train / "toy.json", lambda d: d.update(style=d["style"] + "-edited"))
+    assert _ran(run_bench(mini, *MINI)) == {"metrics"}
+
+    # a test shape's GT texture: the real renders, the oracle row and every set's diagnostics
+    _edit_npz(data / test / "maps.npz", "texture", lambda t: 1.0 - t)
+    assert _ran(run_bench(mini, *MINI)) == {
+        "render:real",
+        "features:real",
+        *_per_set("sample", "render", "features", sets=("oracle",)),
+        *_per_set("diagnostics"),
+        "artifacts",
+        "metrics",
+    }
+
+    # a test shape's geometry (its atlas coordinates): everything measured on the test shapes
+    _edit_npz(data / test / "maps.npz", "coord", lambda c: c * 0.5)
+    assert _ran(run_bench(mini, *MINI)) == every - {"toyset", "prepare", *train_key}
+
+    # a training shape's GT texture: training, every set (they read the training split or a
+    # checkpoint trained on it) and what follows; not the real renders
+    _edit_npz(data / train / "maps.npz", "texture", lambda t: 1.0 - t)
+    assert _ran(run_bench(mini, *MINI)) == every - {"toyset", "prepare", "render:real", "features:real"}

@@ -279,3 +279,133 @@ def test_recoloured_chart_raises_the_seam_jump(toy):
     tex = dilate(raster.scatter(colours[lay_chart[raster.face]].astype(np.float32)), raster.mask, 4)
     assert atlas_seam_jump(seams, tex) > 5 * gt + 0.1
     assert torch.is_tensor(s.texture_tensor())
+
+
+# --------------------------------------------------------------------------- edges of the measures
+
+
+def test_seam_samples_lie_at_texel_centres_along_the_edge():
+    """n samples per seam edge at (j + 1/2) / n, symmetric about its midpoint, none on a vertex."""
+    vertices, faces, uv = two_chart_cube()
+    s = seams_of_atlas(vertices, faces, uv, R)
+    per_edge = s.n // s.edges
+    t = np.sort(np.max(s.bary_a, axis=1))  # the weight of the nearer end: max(t, 1 - t)
+    j = np.arange(per_edge)
+    want = np.maximum((j + 0.5) / per_edge, 1 - (j + 0.5) / per_edge)
+    np.testing.assert_allclose(t, np.sort(np.tile(want, s.edges)), atol=1e-12)
+    assert t.max() < 1.0
+
+
+def test_the_window_search_is_never_sure_of_a_texel_the_tree_would_not_pick():
+    """A hand-made raster: the covered texel nearest the point lies just outside the search window
+    (3 rows down), a farther one inside it (the window's corner): the window must defer."""
+    from types import SimpleNamespace
+
+    from eval.seams import WINDOW, _nearest_by_tree, _nearest_in_window
+
+    r, row0, col0 = 16, 7, 7
+    texel = np.array([[row0 - WINDOW, col0 - WINDOW], [row0 + WINDOW + 1, col0]], np.int64)
+    raster = SimpleNamespace(resolution=r, texel=texel, face=np.zeros(2, np.int64))
+    chart = np.zeros(2, np.int64)
+    p = np.array([[(col0 + 0.5) / r, 1.0 - (row0 + 0.45 + 0.5) / r]])  # 0.45 texel below its texel's centre
+    want = np.zeros(1, np.int64)
+    tree = _nearest_by_tree(p, want, raster, chart)
+    assert tree.tolist() == [1]  # the one outside the window is nearer
+    pick, unsure = _nearest_in_window(p, want, raster, chart)
+    assert pick.tolist() in ([-1], [1]) and (pick[0] == 1 or unsure.tolist() == [0])
+
+
+def test_a_mesh_seam_is_read_inside_each_face_not_in_the_gutter():
+    """A two-chart cube textured one colour on its charts (dilated by a texel, as preparation does)
+    with a black gutter: seamless, so the jump is 0; a bilinear read on the seam itself would mix
+    in the black."""
+    from scipy.ndimage import binary_dilation
+
+    pa, ta = _corner_net((0, 0, 0), 8.3 / R, 8.6 / R, 6 / R)
+    pb, tb = _corner_net((1, 1, 1), 24 / R, 23.7 / R, 6 / R)
+    pos, uv = np.concatenate([pa, pb]), np.concatenate([ta, tb])
+    vertices, inv = np.unique(pos.reshape(-1, 3), axis=0, return_inverse=True)
+    faces = inv.reshape(-1, 3)
+    centres = (np.arange(R) + 0.5) / R
+    grid = np.stack(np.meshgrid(centres, 1.0 - centres), -1).reshape(-1, 2)
+    covered = np.zeros(len(grid), bool)
+    for a, b, c in uv:
+        lam = np.linalg.solve(np.array([b - a, c - a]).T, (grid - a).T).T
+        covered |= (lam >= -1e-9).all(1) & (lam.sum(1) <= 1 + 1e-9)
+    img = np.zeros((R * R, 3), np.float32)
+    img[binary_dilation(covered.reshape(R, R)).reshape(-1)] = [0.8, 0.6, 0.2]
+    f = len(faces)
+    src = SourceMesh(
+        Path("cube.obj"),
+        vertices,
+        faces,
+        np.zeros(f, np.int64),
+        uv.astype(np.float32),
+        np.full((f, 3, 3), np.nan, np.float32),
+        [Material("t", np.zeros(3, np.float32), img.reshape(R, R, 3))],
+        np.zeros(3),
+        1.0,
+        f,
+    )
+    assert mesh_seam_jump(src, R) == pytest.approx(0.0, abs=1e-6)
+
+
+def _layout(part, chart, style_part=(True,), patterned=(True,)):
+    from pointuv.data.toy_parts import ToyParts
+
+    n = len(part)
+    texel = np.stack([np.arange(n) // 8, np.arange(n) % 8], 1).astype(np.int64)
+    parts = [
+        {"name": f"p{i}", "group": "surface", "appearance": 0, "color": "white", "pattern": "checker"}
+        for i in range(max(part) + 1)
+    ]
+    return ToyLayout(
+        ToyParts("white", "one", parts, np.zeros(0, np.int64)),
+        texel,
+        np.asarray(part, np.int64),
+        np.asarray(chart, np.int64),
+        np.ones(n, bool),
+        np.zeros((n, 4, 2), np.int64),
+        np.array(style_part * (max(part) + 1))[: max(part) + 1],
+        np.array(patterned * (max(part) + 1))[: max(part) + 1],
+    )
+
+
+def test_parts_of_one_chart_do_not_count_in_the_part_colour():
+    rng = np.random.default_rng(0)
+    tex = rng.random((8, 8, 3))
+    assert part_colour_spread(_layout([0] * 16, [0] * 16), tex) is None  # no part has two charts
+    # part 0: one chart (any colour, never counted); part 1: charts 1 and 2 of 8 texels each
+    lay = _layout([0] * 16 + [1] * 16, [0] * 16 + [1] * 8 + [2] * 8)
+    c = tex.reshape(-1, 3)[16:32]
+    m1, m2 = c[:8].mean(0), c[8:].mean(0)
+    want = np.linalg.norm(m1 - (m1 + m2) / 2)  # both charts are half the part: each at half the gap
+    assert part_colour_spread(lay, tex) == pytest.approx(want, rel=1e-12)
+
+
+def test_a_linear_ramp_has_no_detail(toy):
+    _, shapes, layouts = toy
+    for s in shapes[:2]:
+        lay = layouts[s.shape_id]
+        rows, cols = np.meshgrid(np.arange(s.resolution), np.arange(s.resolution), indexing="ij")
+        ramp = np.stack([0.01 * rows + 0.02 * cols, 0.03 * cols, 0.5 - 0.01 * rows], -1)
+        assert detail_energy(lay, s.texture) > 0  # the GT has detail there
+        assert detail_energy(lay, ramp) == pytest.approx(0.0, abs=1e-20)
+
+
+def test_the_main_surface_colour_is_the_median_not_the_mean(toy):
+    """60 % of the main surface in one family, 40 % in a far one: the median is the first family,
+    whereas the mean would lie in another."""
+    from eval.toy_diagnostics import nearest_family
+
+    _, shapes, layouts = toy
+    rgb = {f: np.asarray(PALETTE[f][0], np.float64) for f in FAMILIES}
+    a, b = next((a, b) for a in FAMILIES for b in FAMILIES if nearest_family(0.6 * rgb[a] + 0.4 * rgb[b]) not in (a,))
+    s = shapes[0]
+    lay = layouts[s.shape_id]
+    t = lay.texel[main_surface_mask(lay)]
+    tex = np.array(s.texture, np.float64)
+    k = int(np.ceil(0.6 * len(t)))
+    tex[t[:k, 0], t[:k, 1]] = rgb[a]
+    tex[t[k:, 0], t[k:, 1]] = rgb[b]
+    assert main_surface_family(lay, tex) == a

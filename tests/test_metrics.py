@@ -353,3 +353,27 @@ def test_negative_kid_is_explained_where_it_is_printed():
     far = compute_metrics(fs(x, "r"), fs(x + 3.0, "f"), get_protocol(), bootstrap=0)
     assert far.kid.mean > 0 and NEGATIVE_KID_NOTE not in far.summary()
     assert same.weights_sha1 == get_protocol().weights_sha1  # the default: the protocol's checksum
+
+
+def test_unpaired_half_samples_draw_each_set_over_its_own_groups():
+    """6 real meshes, 4 generated ones (other ids): each replicate keeps half of each set's own
+    meshes, drawn one set after the other, against an explicit loop with scipy's FID."""
+    from eval.bootstrap import bootstrap_fid_kid, half_sample, half_sample_interval, half_sample_scale
+
+    rng = np.random.default_rng(3)
+    d = 4
+    rg, fg = np.repeat([f"r{i}" for i in range(6)], 3), np.repeat([f"f{i}" for i in range(4)], 4)
+    real, fake = rng.normal(size=(len(rg), d)), rng.normal(size=(len(fg), d)) + 0.4
+    n_boot, seed, level = 30, 5, 0.9
+    fid_i, _ = bootstrap_fid_kid(real, rg, fake, fg, n_boot=n_boot, seed=seed, level=level)
+
+    ids_r, ids_f = np.unique(rg), np.unique(fg)
+    draw = np.random.default_rng(seed)
+    reps = []
+    for _ in range(n_boot):
+        keep_r = ids_r[half_sample(draw, len(ids_r)) == 1]
+        keep_f = ids_f[half_sample(draw, len(ids_f)) == 1]
+        reps.append(_fid_sqrtm(real[np.isin(rg, keep_r)], fake[np.isin(fg, keep_f)]))
+    scale = float(np.sqrt(0.5 * (half_sample_scale(6) ** 2 + half_sample_scale(4) ** 2)))
+    ref = half_sample_interval(_fid_sqrtm(real, fake), np.array(reps), scale, level, seed)
+    assert (fid_i.low, fid_i.high) == pytest.approx((ref.low, ref.high), rel=1e-6)

@@ -210,3 +210,20 @@ def test_t_c_changes_the_fine_texture(toy_prepared, trained):
     a = m.sample(models, shapes, [3], t_c=0.0)[0]
     b = m.sample(models, shapes, [3], t_c=1.0)[0]
     assert not torch.equal(a, b)
+
+
+def test_a_coarse_only_texture_is_written_at_the_configured_levels(toy_prepared, tiny_cfg, trained):
+    """Without the fine stage the coarse map is the texture, at the fine sampler's 8-bit levels:
+    under the shipped presets this changes nothing (pointuv: nearest levels, written by the PNG;
+    authors: the coarse map already comes through their 8-bit PNG), so the knobs are set apart
+    here (floor levels, a float coarse map) to make the rule observable."""
+    from pointuv.stages.sampling import floor_levels
+
+    data, _ = toy_prepared
+    run, _ = trained
+    shapes = data.shapes("test")
+    cfg = apply_overrides(tiny_cfg, {"fine.sampler.levels": "floor", "fine.sampler.coarse_png": False})
+    no_fine = get_method("pointuv-no-fine", cfg)
+    textures = no_fine.sample(load_models(no_fine, run), shapes, [5, 6])
+    for tex, coarse in zip(textures, no_fine.sample_intermediates()["coarse"]):
+        assert torch.equal(tex, floor_levels(coarse)) and not torch.equal(tex, coarse)

@@ -310,3 +310,10 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.5)" in text
     deltas = json.loads(out.read_text())["deltas"]
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
+
+
+def test_a_p_value_at_exactly_one_minus_the_level_is_not_worse():
+    b = Estimate(10.0)
+    at = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.05, p_raw=0.05)
+    below = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.0499, p_raw=0.0499)
+    assert not at.worse and below.worse

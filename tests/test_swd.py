@@ -305,3 +305,13 @@ def test_sign_flip_swd():
     with pytest.raises(SWDInputError, match="at least 2 meshes"):
         one = dict(list(good.items())[:1])
         sign_flip_swd(real, one, one)
+
+
+def test_binned_edges_are_the_nearest_rank_order_statistics():
+    """10 real projections, 4 bins: the quantile edges are the order statistics at ranks
+    round(linspace(0, 9, 5)) = 0, 2, 4, 7, 9 (numpy rounds 4.5 to even), between the pooled extremes."""
+    from eval.swd import _binned_edges
+
+    real = np.arange(10.0)[None] * 2.0
+    other = np.array([[-3.0, 25.0]])
+    assert _binned_edges(real, [other], 4).tolist() == [[-3.0, 0.0, 4.0, 8.0, 14.0, 18.0, 25.0]]

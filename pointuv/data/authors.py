@@ -11,7 +11,7 @@ converted to our contract (`pointuv.data.shape`). What their release holds, per 
 | `uv_model_512/SYN/ID/uv_texture_512.png`      | GT texture, RGB uint8, row 0 = v = 1         | `maps.npz` `texture` = value / 255, unchanged |
 | `uv_model_512/SYN/ID/uv_texture_hom_512.png`  | the GT texture dilated outside the charts    | `texture_hom.png`, byte-identical pixels (their evaluation's real texture) |
 | `uv_model_512/SYN/ID/uv_mask_512.png`         | chart mask, uint8 0 / 255                    | `maps.npz` `mask` = value >= 128 |
-| `uv_model_512/SYN/ID/uv_position_512.npz`     | `points`, `normals`: (R*R, 3), rows stored bottom-up | `coord`, `normal`: reshaped to (R, R, 3), rows flipped to the PNG's top-down order, NaN normals -> 0, 0 outside the mask; the same maps with their off-chart values kept as `shape_release.npz` (what their networks see) |
+| `uv_model_512/SYN/ID/uv_position_512.npz`     | `points`, `normals`: (R*R, 3), rows stored bottom-up | `coord`, `normal`: reshaped to (R, R, 3), rows flipped to the PNG's top-down order, NaN normals -> 0 (a warning when masked texels have them), 0 outside the mask; the same maps with their off-chart values kept as `shape_release.npz` (what their networks see) |
 | `coarse_model/SYN/save_4096/ID.npz`           | `points`, `normal`, `color` (K, 3), colour in [0, 1] | `points.npz`; each point's `texel` is the valid texel whose coordinate is nearest to it in 3D; a NaN normal -> 0 (their loader's rule, a warning) |
 | `coarse_model/SYN/save_fpsuv_4096/ID.png`     | optional: RGB uint8 coarse map, the fine stage's training condition | `coarse_release.png`, byte-identical pixels |
 | `coarse_model/SYN/pca_json/ID.json`           | `{"label": int, "weight": float}`, training shapes only | `style.json` labels (training shapes; test shapes have none); a float label is cast as their `astype(int)` does (a warning) |
@@ -33,7 +33,8 @@ uses (`config_hash`).
 Bad input: a missing, unreadable or wrongly sized file fails its shape with a reason naming the
 file; a split file that does not parse stops the run naming the file and line. What their
 loader accepts is accepted, each deviation from a clean file as a warning of its shape (counted
-in the prepare summary): a (768,) CLIP tensor, a NaN coarse-point normal, a float style label.
+in the prepare summary): a (768,) CLIP tensor, a NaN coarse-point normal, a NaN normal of a masked texel, a float
+style label.
 The CLIP files are optional inputs of the conditional methods only: one that cannot be read is
 a warning and the shape prepares without it, as does a shape listed in `*_text.lst` without its
 text embeddings; `pointuv-text` / `pointuv-image` name such a shape when they need it. The batch
@@ -435,6 +436,12 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     if not mask.any():
         raise AuthorsError(f"{f.mask}: no texel inside the mask")
     coord[~mask] = 0.0
+    bad_texel_normal = mask & ~np.isfinite(normal).all(axis=-1)
+    if bad_texel_normal.any():  # a shape map with zero normals degrades what the networks see
+        warnings.append(
+            f"{f.position}: {int(bad_texel_normal.sum())} of {int(mask.sum())} masked texels have a non-finite "
+            "normal; set to 0 as their loader does"
+        )
     normal[~np.isfinite(normal)] = 0.0  # their loader's convention
     normal[~mask] = 0.0
 

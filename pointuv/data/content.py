@@ -8,9 +8,13 @@ comes in two parts, because stages read different parts of it:
                vertices / faces / uv, the CLIP embeddings (a conditional method's input) and
                meta.json's category: what a method samples from and what renders see
     texture    maps.npz texture, points.npz color, texture_hom.png: the ground truth
+    parts      toy.json (a toy shape's part labels, colours and style family; "" when absent):
+               what the toy diagnostics score a texture against, written after preparation
 
 A sampled texture depends on the test shapes' geometry only; the real renders, the oracle row
-and training on both parts. Arrays are hashed by dtype, shape and values
+and training on geometry and texture; the diagnostics on all three. `PARTS` (geometry, texture)
+is what preparation records in meta.json and what a key takes by default; `ALL_PARTS` adds parts.
+Arrays are hashed by dtype, shape and values
 (`pointuv.io.sha1_array`), not by file bytes: a `.npz` holds zip timestamps, so two
 preparations of the same source give different bytes and the same arrays.
 
@@ -33,9 +37,11 @@ from typing import Any
 import numpy as np
 
 from pointuv.data.shape import ATLAS_FILE, CLIP_FILES, MAPS_FILE, META_FILE, POINTS_FILE, TEXTURE_HOM_FILE, DatasetError
+from pointuv.data.toy_parts import TOY_PARTS_FILE
 from pointuv.io import atomic_write_json, content_hash, load_npz_or_none, read_json, sha1_array, sha1_file
 
 PARTS = ("geometry", "texture")
+ALL_PARTS = (*PARTS, "parts")
 # file -> {part: arrays of that part}
 NPZ_PARTS: dict[str, dict[str, tuple[str, ...]]] = {
     MAPS_FILE: {"geometry": ("coord", "normal", "mask"), "texture": ("texture",)},
@@ -49,8 +55,8 @@ RACY_NS = 2_000_000_000  # files changed this recently (ns) are read again next 
 
 
 def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[str, str]:
-    """{"geometry": hash, "texture": hash} of a prepared shape folder, read from its files
-    (`category` None: meta.json's).
+    """{"geometry": hash, "texture": hash, "parts": hash} of a prepared shape folder, read from its
+    files (`category` None: meta.json's).
 
     Raises:
         DatasetError: a required file is missing or unreadable (naming it).
@@ -71,7 +77,9 @@ def shape_content(shape_dir: str | Path, category: str | None = None) -> dict[st
         if (d / name).is_file():
             parts[part].append([name, sha1_file(d / name)])
     parts["geometry"].append(["category", _meta(d).get("category", "") if category is None else category])
-    return {p: content_hash(v, None) for p, v in parts.items()}
+    out = {p: content_hash(v, None) for p, v in parts.items()}
+    out["parts"] = sha1_file(d / TOY_PARTS_FILE) if (d / TOY_PARTS_FILE).is_file() else ""
+    return out
 
 
 def _meta(d: Path) -> dict:
@@ -85,7 +93,7 @@ def _meta(d: Path) -> dict:
 def _identity(d: Path) -> list:
     """The stat identity of every file `shape_content` reads (None for an absent one)."""
     out = []
-    for name in (*NPZ_PARTS, *FILE_PARTS, META_FILE):
+    for name in (*NPZ_PARTS, *FILE_PARTS, META_FILE, TOY_PARTS_FILE):
         try:
             st = os.stat(d / name)
         except OSError:
@@ -138,13 +146,13 @@ class ContentIndex:
             isinstance(hit, dict)
             and hit.get("stat") == json.loads(json.dumps(ident))
             and isinstance(hit.get("content"), dict)
-            and set(hit["content"]) == set(PARTS)
+            and set(hit["content"]) == set(ALL_PARTS)
         ):
             content, edited = dict(hit["content"]), bool(hit.get("edited"))
         else:
             content = shape_content(d)
             recorded = recorded_content(d)
-            edited = recorded is not None and recorded != content
+            edited = recorded is not None and any(recorded[p] != content[p] for p in PARTS)
             # a file changed within the clock's granularity of this read could change again
             # unseen under the same stat identity (git's "racy" entries): not remembered
             recent = time.time_ns() - RACY_NS

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pointuv.data.content import CONTENT_VERSION, shape_content
+from pointuv.data.content import CONTENT_VERSION, PARTS, shape_content
 from pointuv.data.shape import (
     ATLAS_FILE,
     CLIP_FILES,
@@ -52,7 +52,8 @@ def write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
     write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
     # the content stages read, recorded so a later edit of the files is told apart (`pointuv.data.content`)
-    content = {"version": CONTENT_VERSION, **shape_content(d, str(meta.get("category", "")))}
+    found = shape_content(d, str(meta.get("category", "")))
+    content = {"version": CONTENT_VERSION, **{p: found[p] for p in PARTS}}
     atomic_write_json(d / META_FILE, {**meta, "content": content})  # last: its presence marks the folder complete
 
 
