@@ -144,6 +144,9 @@ from pointuv.io import content_hash, read_json, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
+# what the diagnostics score a texture against, in their stage's key: the GT texture (detail
+# energy) and toy.json (part colour, style match) of the shapes (`pointuv.data.content` parts)
+DIAGNOSTICS_TRUTH = ("texture", "parts")
 DIAGNOSTICS_VERSION = 1  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
@@ -540,9 +543,7 @@ class Bench:
             "ids": ids,
             "samples": n,
             "version": DIAGNOSTICS_VERSION,
-            # what the diagnostics score the textures against: the GT texture (detail energy) and
-            # toy.json (part colour, style match) of the shapes
-            "truth": content_key(self.dataset, ids, ("texture", "parts")),
+            "truth": content_key(self.dataset, ids, DIAGNOSTICS_TRUTH),
         }
         work = ShardedWork(tuple(ids), measure, save)
         self.runner.run(

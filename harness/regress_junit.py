@@ -1,4 +1,5 @@
-"""The regression gate's decision as JUnit XML (`pointuv regress --junit FILE`).
+"""The regression gate's decision as JUnit XML (`pointuv regress --junit FILE`), and how the
+gate's output files are recognised as its own (`is_junit_file`, `is_regress_out_file`).
 
 CI systems (GitHub Actions test reporters, GitLab's `artifacts:reports:junit`, Jenkins) show a
 JUnit file per test case. The gate writes one test suite, `pointuv regress <method>`, with one
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from eval.paper import KID_SCALE
 from pointuv.io import atomic_write_text
-from pointuv.outdir import head_holds
+from pointuv.outdir import head_holds, json_has_fields
 
 SUITE_PREFIX = "pointuv regress "
 
@@ -92,6 +93,15 @@ def _serialise(suite: ET.Element) -> str:
 def is_junit_file(path: str | Path) -> bool:
     """True if `path` holds a JUnit report this module wrote (its first suite is the gate's)."""
     return head_holds(path, "<?xml", 8) and head_holds(path, f'<testsuites>\n  <testsuite name="{SUITE_PREFIX}', 400)
+
+
+# what `pointuv regress --out FILE` writes (`harness.regress.regress`): a JSON object with these keys
+REGRESS_OUT_FIELDS = ("method", "baseline", "candidate", "deltas", "worse")
+
+
+def is_regress_out_file(path: str | Path) -> bool:
+    """True if `path` is a `regress --out` file the gate wrote (a JSON object of its fields)."""
+    return json_has_fields(path, REGRESS_OUT_FIELDS)
 
 
 def write_junit(path: str | Path, verdict) -> Path:

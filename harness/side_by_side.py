@@ -54,10 +54,7 @@ def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[p
     labels = [m.protocol.name for m in runs]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
-        raise CompareError(
-            f"runs {', '.join(n for n, x in zip(names, labels) if x in dup)} share protocol {dup[0]}; "
-            "compare runs under different protocols"
-        )
+        raise CompareError(_same_label_message(runs, names, dup[0]))
     cat = _category(first)
     published = load_published()["table1"].get(cat, {}) if paper_comparable(first, cat) else None
     measured = {k for m in runs for k in m.methods if role_of(k) == "comparison"}
@@ -84,6 +81,42 @@ def compare_table1(runs: Sequence[MetricsFile], names: Sequence[str]) -> tuple[p
     if published is None:
         notes.append("Not the paper's data (or not one paper category): no published column.")
     return pd.DataFrame(rows), notes
+
+
+TABLE_TITLES = ("Table 1: comparison with existing works, side by side per protocol", "Paired comparison")
+
+
+def is_table_file(path: str | Path) -> bool:
+    """True if `path` is a Markdown table `pointuv compare --out` wrote (its first line is one of
+    its titles); a CSV carries no mark, so an existing one is replaced only with --overwrite."""
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(256).decode("utf-8", "replace").rstrip("\n")
+    except OSError:
+        return False
+    return Path(path).suffix == ".md" and first in TABLE_TITLES
+
+
+def _same_label_message(runs: Sequence[MetricsFile], names: Sequence[str], label: str) -> str:
+    """Why two runs under one protocol label cannot be two columns: the same protocol (then they
+    are paired: compare them paired) or, with other checksums, what their protocols differ in."""
+    both = [(m, n) for m, n in zip(runs, names) if m.protocol.name == label]
+    (a, na), (b, nb) = both[0], both[1]
+    if a.protocol.checksum == b.protocol.checksum:
+        return (
+            f"runs {na} and {nb} share protocol {label} (checksum {a.protocol.checksum}); side by side "
+            "needs different protocols (runs under one protocol compare paired)"
+        )
+    sa, sb = a.protocol.spec or {}, b.protocol.spec or {}
+    fields = [
+        f"{k} {sa.get(k, '-')!r} vs {sb.get(k, '-')!r}" for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)
+    ]
+    return (
+        f"runs {na} and {nb} both name protocol {label} but their protocols differ (checksum "
+        f"{a.protocol.checksum} vs {b.protocol.checksum}"
+        + (f": {'; '.join(fields)}" if fields else ": the same recorded fields, so one file's protocol was edited")
+        + "); one label cannot head two columns: re-measure one of them under its protocol's own name"
+    )
 
 
 def to_markdown(
