@@ -136,3 +136,29 @@ def test_processes_writing_the_same_file_at_once_do_not_break_each_other(tmp_pat
     assert [proc.exitcode for proc in procs] == [0, 0]
     assert target.read_bytes() in (b"a" * 1000, b"b" * 1000)
     assert [p.name for p in tmp_path.iterdir()] == ["index.json"]
+
+
+def test_read_json_bounds_depth_size_and_encoding(tmp_path):
+    from pointuv.io import MAX_JSON_DEPTH, JSONFileError, json_depth, read_json
+
+    f = tmp_path / "x.json"
+    f.write_text("[" * MAX_JSON_DEPTH + "]" * MAX_JSON_DEPTH)
+    assert json_depth(read_json(f)) == MAX_JSON_DEPTH
+    f.write_text("[" * (MAX_JSON_DEPTH + 1) + "]" * (MAX_JSON_DEPTH + 1))
+    with pytest.raises(JSONFileError, match=rf"^{f}: JSON nested more than {MAX_JSON_DEPTH} levels deep"):
+        read_json(f)
+    f.write_text("[" * 200_000)  # deeper than the parser's recursion
+    with pytest.raises(JSONFileError, match=rf"^{f}: JSON nested more than"):
+        read_json(f)
+    f.write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(JSONFileError, match=rf"^{f}: not UTF-8 text \(byte 0xff at offset 7\)"):
+        read_json(f)
+    f.write_text('{"a": 1,}')
+    with pytest.raises(JSONFileError, match=rf"^{f}: not valid JSON \(line 1, column 9: "):
+        read_json(f)
+    f.write_text('{"a": [1, 2]}')
+    with pytest.raises(JSONFileError, match=rf"^{f}: more than 8 bytes"):
+        read_json(f, max_bytes=8)
+    assert read_json(f) == {"a": [1, 2]} and json_depth({"a": [1, {"b": []}]}) == 4
+    with pytest.raises(FileNotFoundError):
+        read_json(tmp_path / "absent.json")

@@ -126,3 +126,24 @@ def test_watchdog_alone_ends_a_worker_whose_run_died(tmp_path):
         for p in (run, worker):
             p.kill()
             p.wait(10)
+
+
+def test_an_output_file_is_written_only_over_its_own_kind(tmp_path):
+    from pointuv.outdir import OutputDirError, writable_file
+
+    ours = lambda p: p.read_text().startswith("ours")  # noqa: E731
+    new = tmp_path / "new.json"
+    assert writable_file(new, ours) == new
+    mine, own = tmp_path / "mine.json", tmp_path / "own.json"
+    mine.write_text("my notes")
+    own.write_text("ours, from an earlier run")
+    assert writable_file(own, ours, flag="--json") == own
+    with pytest.raises(OutputDirError, match=rf"^--json {mine}: file exists and is not one pointuv wrote.*--overwrite"):
+        writable_file(mine, ours, flag="--json")
+    assert writable_file(mine, ours, overwrite=True) == mine and mine.read_text() == "my notes"
+    (tmp_path / "dir").mkdir()
+    link = tmp_path / "link.json"
+    link.symlink_to(own)
+    for bad, why in ((tmp_path / "dir", "not a regular file"), (link, "symbolic link"), (mine / "x.json", "is a file")):
+        with pytest.raises(OutputDirError, match=why):
+            writable_file(bad, ours, overwrite=True)
