@@ -139,3 +139,19 @@ def test_an_absent_root_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="cache folder not found"):
         clean_cache(tmp_path / "absent")
     assert cache_size(tmp_path / "absent") == 0
+
+
+def test_an_entry_moved_off_the_path_of_its_key_is_kept(tmp_path):
+    """A valid entry (it holds its key) under another fan-out folder or nested in a flat area is
+    not where pointuv would look for it: kept, not deleted."""
+    key = KEYS[0]
+    a = save_entry(tmp_path, "features", key, {"features": np.zeros((1, 2), np.float32)})
+    b = save_entry(tmp_path, "real", key, {"mu": np.zeros(1)})
+    wrong = tmp_path / "features" / ("00" if key[:2] != "00" else "01") / a.name
+    nested = tmp_path / "real" / "sub" / b.name
+    wrong.parent.mkdir()
+    nested.parent.mkdir()
+    os.replace(a, wrong)
+    os.replace(b, nested)
+    n, _, kept = clean_cache(tmp_path)
+    assert n == 0 and wrong.is_file() and nested.is_file() and wrong in kept

@@ -99,3 +99,25 @@ def test_overrides_one_path_for_mappings_and_command_line():
     # later overrides win, earlier unrelated keys stay
     d = apply_overrides(cfg, ["fine.t_c=0.2", "fine.t_c=0.6", "coarse.dropout=0.0"])
     assert (d.fine.t_c, d.coarse.dropout) == (0.6, 0.0)
+
+
+@pytest.mark.parametrize(
+    "override, why",
+    [
+        ("bench.gate_level=1.5", r"bench.gate_level: 1.5 \(must be in \(0, 1\)\)"),
+        ("bench.gate_level=0", r"bench.gate_level: 0.0 \(must be in \(0, 1\)\)"),
+        ("bench.tolerance_abs_fid=-1", r"bench.tolerance_abs_fid: -1.0 \(must be >= 0\)"),
+        ("bench.tolerance_sigma=-2", r"bench.tolerance_sigma: -2.0 \(must be >= 0\)"),
+        ("fine.p_hybrid=1.2", r"fine.p_hybrid: 1.2 \(must be in \[0, 1\]\)"),
+        ("train.lr=0", r"train.lr: 0.0 \(must be > 0\)"),
+        ("eval.t_c_sweep=[0.2, 1.5]", r"eval.t_c_sweep: 1.5 \(must be in \[0, 1\]\)"),
+        ("bench.tolerance_abs_fid=.nan", r"bench.tolerance_abs_fid: nan \(must be a finite number\)"),
+    ],
+)
+def test_margins_levels_and_rates_outside_their_interval_are_refused(override, why):
+    from pointuv.config import ConfigError, config_from_mapping, load_config, to_dict
+
+    with pytest.raises(ConfigError, match=why):
+        load_config(None, [override])
+    with pytest.raises(ConfigError, match=rf"^baseline: invalid value\(s\): {why}"):
+        config_from_mapping(to_dict(load_config(None)), [override], where="baseline")
