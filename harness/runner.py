@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record, read_json
-from pointuv.outdir import claim_output_dir, json_has_fields, output_lock
+from pointuv.outdir import claim_output_dir, die_with_parent, json_has_fields, output_lock
 
 STAGES_DIR = ".stages"
 # the folders a run writes (`harness.bench`): each must be a real folder of the run, not a link
@@ -150,12 +150,17 @@ def _torch_threads(n: int | None):
         torch.set_num_threads(before)
 
 
-def _init_worker(threads: int, parent_pid: int) -> None:
-    # a worker outliving a `kill -9` of the run would keep writing into --out and race a rerun
-    from pointuv.outdir import die_with_parent
+# A stage worker's initialiser: a worker outliving a `kill -9` of the run would keep writing into
+# --out and race a rerun. It lives in a module that imports no torch: a spawned worker imports the
+# initialiser's module before it can run it, and until `die_with_parent` ran nothing ends the worker
+# with its run (importing this module, torch included, takes seconds on a loaded machine).
+WORKER_INIT = die_with_parent
 
-    die_with_parent(parent_pid)
+
+def _in_worker(fn: Callable[[], Any], threads: int) -> tuple[Any, float]:
+    """`_timed(fn)` in a stage worker, with its share of the torch threads."""
     torch.set_num_threads(threads)
+    return _timed(fn)
 
 
 class StageRunner:
@@ -285,12 +290,12 @@ class StageRunner:
             leave=False,
         )
         with cf.ProcessPoolExecutor(
-            workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(threads, os.getpid())
+            workers, mp_context=mp.get_context("spawn"), initializer=WORKER_INIT, initargs=(os.getpid(),)
         ) as pool:
             futures = {}
             for j in todo:
                 self.log(f"{j.name}: queued for a worker process")
-                futures[pool.submit(_timed, j.fn)] = j
+                futures[pool.submit(_in_worker, j.fn, threads)] = j
             for f in cf.as_completed(futures):
                 results[futures[f].name] = self.record(futures[f], *f.result())
                 bar.update(1)

@@ -122,7 +122,7 @@ def test_content_parts_and_edits_after_preparation(tmp_path):
     d = tmp_path / "shape"
     write_shape_dir(d, arrays, {"shape_id": "chair/a", "category": "chair"})
     first = shape_content(d)
-    assert recorded_content(d) == first
+    assert recorded_content(d) == {p: first[p] for p in ("geometry", "texture")}  # parts: not recorded
     index = ContentIndex(tmp_path / "index.json")
     assert index.content(d) == first and not index.edited
     maps = dict(np.load(d / "maps.npz"))

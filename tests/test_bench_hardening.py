@@ -443,3 +443,16 @@ def test_metrics_folder_names_an_unreadable_png(tmp_path):
     _truncate(tmp_path / "001.png", 0.6)
     with pytest.raises(PointUVError, match=r"001\.png: unreadable image \(OSError: image file is truncated\)"):
         load_image_folder(tmp_path)
+
+
+def test_a_stage_worker_is_tied_to_its_run_before_it_imports_torch():
+    """A spawned worker imports its initialiser's module before running it; until the initialiser
+    ran, a `kill -9` of the run leaves the worker alive. So the initialiser's module must not pull
+    torch in (seconds of import on a loaded machine)."""
+    from harness.runner import WORKER_INIT
+    from pointuv.outdir import die_with_parent
+
+    assert WORKER_INIT is die_with_parent
+    code = f"import sys, {WORKER_INIT.__module__}; print('torch' in sys.modules, 'numpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]
