@@ -701,6 +701,13 @@ class GateRequest:
     out: Path | None = None  # also write the candidate's metrics here (JSON)
     quiet: bool = False
 
+    def __post_init__(self) -> None:
+        from pointuv.config import range_problem
+
+        problem = None if self.sigma is None else range_problem(float(self.sigma), 0.0, None)
+        if problem:  # a NaN sigma would make every unpaired comparison false: a gate that cannot fail
+            raise RegressError(f"sigma {self.sigma}: {problem}")
+
 
 def regress_candidate(args: GateRequest) -> Verdict:
     """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be

@@ -14,6 +14,7 @@ the paired table of `harness.compare`, runs under two protocols this one.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
 import pandas as pd

@@ -364,7 +364,7 @@ def test_compare_out_does_not_replace_a_users_file(tmp_path, capsys):
     mine.write_text("my notes")
     run = Path(__file__).parent.parent / "reports" / "micro" / "metrics.json"
     assert main(["compare", str(run), str(run), "--out", str(mine)]) == 2
-    assert "file exists; not replaced" in capsys.readouterr().err and mine.read_text() == "my notes"
+    assert "file exists and is not one pointuv wrote" in capsys.readouterr().err and mine.read_text() == "my notes"
     assert main(["compare", str(tmp_path), str(tmp_path), "--out", str(tmp_path)]) == 2
     assert "not a regular file" in capsys.readouterr().err
 

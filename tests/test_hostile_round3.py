@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pointuv.cli import main
+from harness.cli.main import main
 
 REPO = Path(__file__).resolve().parent.parent
 RUN = REPO / "reports" / "micro"  # a committed bench run: metrics.json and its feature rows

@@ -11,10 +11,11 @@ from typing import Sequence
 
 from eval.schema import load_metrics
 from harness import compare
-from harness.cli.options import FORMATTER
+from harness.cli.options import FORMATTER, count
 from harness.compare import CompareError
-from harness.side_by_side import compare_table1, to_markdown
+from harness.side_by_side import compare_table1, is_table_file, to_markdown
 from pointuv.io import atomic_write_text
+from pointuv.outdir import OutputDirError, writable_file
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -34,8 +35,8 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
         "none = every method both runs have, with itself",
     )
-    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
-    p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
+    p.add_argument("--bootstrap", type=count, default=None, help="paired resamples; None = run A's eval.bootstrap")
+    p.add_argument("--seed", type=count, default=None, help="resampling seed; None = run A's bootstrap seed")
     p.add_argument(
         "--out",
         type=Path,
@@ -58,10 +59,12 @@ def run(args: argparse.Namespace) -> int:
                 print(f"pointuv compare: error: --methods {item!r}: expected A_NAME,B_NAME", file=sys.stderr)
                 return 2
             pairs.append((parts[0], parts[1]))
-    problem = _out_problem(args.out, getattr(args, "overwrite", False))
-    if problem:
-        print(f"pointuv compare: error: {problem}", file=sys.stderr)
-        return 2
+    if args.out is not None:
+        try:
+            writable_file(args.out, is_table_file, overwrite=args.overwrite, flag="--out")
+        except OutputDirError as e:
+            print(f"pointuv compare: error: {e}", file=sys.stderr)
+            return 2
     if _protocols_differ(args.run_a, args.run_b):
         return _side_by_side(args)
     try:
@@ -103,18 +106,6 @@ def _side_by_side(args: argparse.Namespace) -> int:
     if args.out is not None:
         _write_table(args.out, table, notes, "Table 1: comparison with existing works, side by side per protocol")
     return 0
-
-
-def _out_problem(path: Path | None, overwrite: bool) -> str:
-    """Why the table cannot be written to `path` ("" if it can): a user's file is never replaced
-    unless --overwrite says so, and a folder or a link never."""
-    if path is None or not (path.exists() or path.is_symlink()):
-        return ""
-    if path.is_symlink() or not path.is_file():
-        return f"--out {path}: exists and is not a regular file; give a new file name"
-    if not overwrite:
-        return f"--out {path}: file exists; not replaced (give a new file name, or --overwrite to replace it)"
-    return ""
 
 
 def _write_table(path: Path, table, notes: Sequence[str], title: str) -> None:

@@ -37,9 +37,23 @@ from eval.meshes import (
     source_mesh_files,
 )
 from eval.schema import to_json
-from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, eval_protocol, say_for
+from harness.cli.options import (
+    EVAL_CONFIG_HELP,
+    FORMATTER,
+    add_config_options,
+    count,
+    eval_protocol,
+    non_negative_float,
+    say_for,
+)
 from harness.dataset_view import CategoryDataset
-from harness.evaluate_record import ScoredSet, evaluation_file, write_evaluation
+from harness.evaluate_record import (
+    ScoredSet,
+    check_evaluation_output,
+    check_set_name,
+    evaluation_file,
+    write_evaluation,
+)
 from harness.shards import evaluate_sharded
 from pointuv.config import load_config
 from pointuv.data.samples import extra_texture_entries
@@ -61,7 +75,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--tolerance",
-        type=float,
+        type=non_negative_float,
         default=None,
         help="--meshes: largest relative Chamfer distance to the test shape (default eval.meshes.DEFAULT_TOLERANCE)",
     )
@@ -71,10 +85,15 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="write the result here as a metrics file (`pointuv compare` / `regress --candidate` read it); - = stdout",
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --json file that is not an evaluation file pointuv wrote",
+    )
     p.add_argument("--cache", default=None, help="feature / G-buffer cache folder (default: DATA/.cache/eval)")
     p.add_argument("--no-cache", action="store_true", help="keep nothing on disk")
     p.add_argument(
-        "--bootstrap", type=int, default=None, help="bootstrap resamples over meshes (default: eval.bootstrap)"
+        "--bootstrap", type=count, default=None, help="bootstrap resamples over meshes (default: eval.bootstrap)"
     )
     p.add_argument(
         "--lpips", action="store_true", help="also LPIPS diversity over each shape's samples (needs >= 2 per shape)"
@@ -115,6 +134,12 @@ def _check_weights(args, cfg, protocol) -> None:
 
 
 def _evaluate(args, info) -> int:
+    # what the run will write, checked before any work: not a file pointuv did not write, not a
+    # name of a row the file adds itself
+    if args.json and args.json != "-":
+        check_evaluation_output(Path(args.json), args.overwrite)
+    if args.name is not None:
+        check_set_name(args.name)
     cfg, protocol = eval_protocol(args)
     full_cfg = load_config(args.config, args.overrides)
     dataset = CategoryDataset(args.data)

@@ -9,6 +9,7 @@ from harness.cli.options import FORMATTER, add_config_options
 from harness.registry import METHODS, get_method, load_run_config
 from pointuv.io import atomic_write_json
 from pointuv.methods.runs import parameter_rows
+from pointuv.outdir import json_has_fields, writable_file
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -16,10 +17,16 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     add_config_options(p, "run config (YAML); None = built-in defaults (paper values)")
     p.add_argument("--methods", nargs="*", default=None, help="methods to list; None = all registered")
     p.add_argument("--json", type=Path, default=None, help="also write the counts as JSON here")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file pointuv did not write")
     p.set_defaults(func=run)
 
 
+INFO_FIELDS = ("config", "networks")  # what --json writes: recognised as info's own by these keys
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.json:
+        writable_file(args.json, lambda p: json_has_fields(p, INFO_FIELDS), overwrite=args.overwrite, flag="--json")
     cfg = load_run_config(args.config, list(args.overrides))
     rows = parameter_rows([get_method(name, cfg) for name in args.methods or list(METHODS)])
     width = max((len(r["method"]) for r in rows), default=6)

@@ -16,8 +16,9 @@ from pathlib import Path
 
 from eval.api import IMAGE_EXTENSIONS, compute_metrics, folder_features
 from eval.features import inception_weights_sha1
-from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, eval_protocol, say_for
+from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, count, eval_protocol, say_for
 from pointuv.io import atomic_write_json, read_image
+from pointuv.outdir import json_has_fields, writable_file
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -30,15 +31,23 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--real", required=True, help="folder of real images")
     p.add_argument("--fake", required=True, help="folder of generated images")
     p.add_argument("--json", default=None, help="write the result here (- = stdout)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file pointuv did not write")
     p.add_argument("--cache", default=None, help="feature cache folder (default: none)")
     p.add_argument(
-        "--bootstrap", type=int, default=None, help="bootstrap resamples over images (default: eval.bootstrap)"
+        "--bootstrap", type=count, default=None, help="bootstrap resamples over images (default: eval.bootstrap)"
     )
     add_config_options(p, EVAL_CONFIG_HELP, config_type=None)
     p.set_defaults(func=run_metrics)
 
 
+FOLDER_FIELDS = ("mode", "real", "fake")  # what --json writes: recognised as its own by these keys
+
+
 def run_metrics(args) -> int:
+    if args.json and args.json != "-":
+        writable_file(
+            Path(args.json), lambda p: json_has_fields(p, FOLDER_FIELDS), overwrite=args.overwrite, flag="--json"
+        )
     cfg, protocol = eval_protocol(args)
     kw = dict(
         protocol=protocol, cache_dir=args.cache, weights_path=cfg.inception_weights or None, batch_size=cfg.batch_size

@@ -1,5 +1,6 @@
-"""Flags shared by the commands: `--config` and `--set`, declared in one place, and what the
-evaluation commands read from them."""
+"""Flags shared by the commands: `--config` and `--set`, declared in one place, what the
+evaluation commands read from them, and the types of numeric options (`finite_float`, `count`,
+...: a number parsed as a number, in its interval, or a one-line argparse error)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from eval.protocol import Protocol, protocol_from_config
-from pointuv.config import EvalConfig, load_config
+from pointuv.config import EvalConfig, load_config, range_problem
 
 # every subcommand's help shows the defaults
 FORMATTER = argparse.ArgumentDefaultsHelpFormatter
@@ -48,3 +49,32 @@ def say_for(json_target: str | None) -> Callable[..., None]:
     """print for the human-readable lines: stderr when `--json -` keeps stdout for the JSON."""
     stream = sys.stderr if json_target == "-" else sys.stdout
     return lambda *a: print(*a, file=stream)
+
+
+# --------------------------------------------------------------------------- numeric option types
+
+
+def _number(kind: type, name: str, lo: float | None, hi: float | None, lo_open: bool = False, hi_open: bool = False):
+    """An argparse `type=` reading a `kind` (int or float) that must lie in the interval
+    (`pointuv.config.range_problem`, the rule configs are checked with): `nan`, `inf`, `-5` for a
+    count are refused with "argument --x: 'nan': must be a finite number"."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: not {'an integer' if kind is int else 'a number'}") from None
+        problem = range_problem(float(value), lo, hi, lo_open, hi_open)
+        if problem:
+            raise argparse.ArgumentTypeError(f"{text!r}: {problem}")
+        return value
+
+    parse.__name__ = name
+    return parse
+
+
+finite_float = _number(float, "finite_float", None, None)
+non_negative_float = _number(float, "non_negative_float", 0.0, None)
+fraction = _number(float, "fraction", 0.0, 1.0)  # t_c, a share in [0, 1]
+count = _number(int, "count", 0, None)  # resamples, seeds, indices: 0 allowed
+positive_int = _number(int, "positive_int", 1, None)  # samples, steps, batch sizes, workers

@@ -6,7 +6,7 @@ import argparse
 
 import yaml
 
-from harness.cli.options import FORMATTER, add_config_options
+from harness.cli.options import FORMATTER, add_config_options, positive_int
 from pointuv.config import load_config, to_dict
 from pointuv.data.prepare import find_sources, prepare
 from pointuv.data.transfer import GT_METHODS
@@ -44,7 +44,9 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)"
     )
-    p.add_argument("--workers", type=int, default=None, help="worker processes (None: the config's data.workers)")
+    p.add_argument(
+        "--workers", type=positive_int, default=None, help="worker processes (None: the config's data.workers)"
+    )
     p.add_argument(
         "--retry-failed", action="store_true", help="recompute shapes that failed before with unchanged inputs"
     )

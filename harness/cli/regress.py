@@ -9,11 +9,12 @@ import traceback
 from pathlib import Path
 
 from harness import regress as gate
-from harness.cli.options import FORMATTER, add_config_options
+from harness.cli.options import FORMATTER, add_config_options, non_negative_float
 from harness.regress import DEFAULT_METRICS, RULES, GateRequest, RegressError, regress, regress_candidate
-from harness.regress_junit import write_junit, write_junit_error
+from harness.regress_junit import is_junit_file, is_regress_out_file, write_junit, write_junit_error
 from harness.runner import bench_folder
 from pointuv.errors import PointUVError
+from pointuv.outdir import OutputDirError, writable_file
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -49,7 +50,9 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
-    p.add_argument("--sigma", type=float, default=None, help="override bench.tolerance_sigma (unpaired rows only)")
+    p.add_argument(
+        "--sigma", type=non_negative_float, default=None, help="override bench.tolerance_sigma (unpaired rows only)"
+    )
     p.add_argument(
         "--rule",
         choices=RULES,
@@ -65,6 +68,11 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         help="also write the decision as JUnit XML (one test case per category and metric; an error "
         "that stops the gate is one erroring case), for CI systems to show per metric",
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --junit / --out file that the gate did not write",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -72,22 +80,30 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Exit 0 (not worse), 1 (worse), 2 (could not compare: the reason is printed)."""
     junit = getattr(args, "junit", None)
-    request = GateRequest(
-        baseline=args.baseline,
-        method=args.method,
-        checkpoint=args.checkpoint,
-        candidate=args.candidate,
-        config=args.config,
-        overrides=tuple(args.overrides),
-        data=args.data,
-        work=args.work,
-        metrics=args.metrics,
-        sigma=args.sigma,
-        rule=args.rule,
-        out=args.out,
-        quiet=args.quiet,
-    )
+    try:  # the output files, before any work: never a file the gate did not write (the baseline included)
+        if junit is not None:
+            writable_file(junit, is_junit_file, overwrite=args.overwrite, flag="--junit")
+        if args.out is not None:
+            writable_file(args.out, is_regress_out_file, overwrite=args.overwrite, flag="--out")
+    except OutputDirError as e:
+        print(f"pointuv regress: error: {e}", file=sys.stderr)
+        return 2
     try:
+        request = GateRequest(
+            baseline=args.baseline,
+            method=args.method,
+            checkpoint=args.checkpoint,
+            candidate=args.candidate,
+            config=args.config,
+            overrides=tuple(args.overrides),
+            data=args.data,
+            work=args.work,
+            metrics=args.metrics,
+            sigma=args.sigma,
+            rule=args.rule,
+            out=args.out,
+            quiet=args.quiet,
+        )
         if request.candidate is not None:
             verdict = regress_candidate(request)
         else:

@@ -22,7 +22,7 @@ from eval.api import render_views
 from eval.meshes import render_mesh
 from eval.renders import fake_texture, real_texture
 from eval.resize import quantize
-from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, eval_protocol
+from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, count, eval_protocol
 from pointuv.config import load_config
 from pointuv.data.mesh import MESH_EXTENSIONS, load_mesh
 from pointuv.data.shape import load_shape
@@ -50,7 +50,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="camera stream (only matters with unpaired cameras); default real without --texture, else fake",
     )
-    p.add_argument("--sample", type=int, default=0, help="sample index (unpaired cameras only)")
+    p.add_argument("--sample", type=count, default=0, help="sample index (unpaired cameras only)")
     p.add_argument(
         "--shape-id", default=None, help="id that seeds the cameras (default: the shape's id / the file stem)"
     )

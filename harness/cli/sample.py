@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from harness.cli.options import FORMATTER, add_config_options
+from harness.cli.options import FORMATTER, add_config_options, count, fraction, positive_int
 from harness.registry import get_method, load_run_config
 from pointuv.methods.runs import sample_method, sampling_knobs
 
@@ -35,18 +35,26 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, default=argparse.SUPPRESS, help="output folder")
     p.add_argument("--split", default="test", help="split to sample when --ids is not given")
     p.add_argument("--ids", nargs="*", default=None, help="shape ids to sample; None = the whole --split")
-    p.add_argument("--samples", type=int, default=1, help="textures per shape")
-    p.add_argument("--seed", type=int, default=0, help="run seed; texture k of shape s is seeded from (seed, s, k)")
+    p.add_argument("--samples", type=positive_int, default=1, help="textures per shape")
+    p.add_argument("--seed", type=count, default=0, help="run seed; texture k of shape s is seeded from (seed, s, k)")
     p.add_argument(
-        "--t-c", dest="t_c", type=float, default=None, help="condition truncation t_c; None = the config's fine.t_c"
+        "--t-c", dest="t_c", type=fraction, default=None, help="condition truncation t_c; None = the config's fine.t_c"
     )
     p.add_argument(
-        "--sample-steps", type=int, default=None, help="reverse steps; None = the config's diffusion.sample_steps"
+        "--sample-steps",
+        type=positive_int,
+        default=None,
+        help="reverse steps; None = the config's diffusion.sample_steps",
     )
     p.add_argument(
-        "--style", type=int, default=None, help="style label for every texture; None = drawn per texture from its seed"
+        "--style",
+        type=count,
+        default=None,
+        help="style label for every texture; None = drawn per texture from its seed",
     )
-    p.add_argument("--batch-size", type=int, default=8, help="textures per network batch (results do not depend on it)")
+    p.add_argument(
+        "--batch-size", type=positive_int, default=8, help="textures per network batch (results do not depend on it)"
+    )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:i]")
     p.add_argument("--no-mesh", action="store_true", help="skip the textured OBJ / GLB exports")
     p.add_argument("--overwrite", action="store_true", help="resample everything, replacing what --out holds")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from harness.cli.options import FORMATTER, add_config_options
+from harness.cli.options import FORMATTER, add_config_options, positive_int
 from pointuv.config import load_config
 from pointuv.data.prepare import prepare
 from pointuv.data.toyset import __doc__ as TOYSET_DOC
@@ -27,7 +27,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "--prepare-out", default=None, help="also prepare the meshes into this dataset root (None: only generate)"
     )
     p.add_argument(
-        "--workers", type=int, default=None, help="prepare worker processes (None: the config's data.workers)"
+        "--workers", type=positive_int, default=None, help="prepare worker processes (None: the config's data.workers)"
     )
     p.set_defaults(func=run)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import yaml
 
-from harness.cli.options import FORMATTER, add_config_options
+from harness.cli.options import FORMATTER, add_config_options, positive_int
 from harness.registry import get_method, load_run_config
 from pointuv.config import to_dict
 from pointuv.methods.runs import stages_to_run, train_method, train_steps
@@ -35,7 +35,9 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         help="run folder; each stage trains in RUN_DIR/<stage_key>/",
     )
     p.add_argument("--split", default="train", help="split to train on")
-    p.add_argument("--steps", type=int, default=None, help="total optimiser steps per stage; None = train.steps")
+    p.add_argument(
+        "--steps", type=positive_int, default=None, help="total optimiser steps per stage; None = train.steps"
+    )
     p.add_argument("--restart", action="store_true", help="start afresh instead of resuming a stage's checkpoint")
     p.add_argument(
         "--dry-run", action="store_true", help="print the resolved config and the stage folders, train nothing"
