@@ -56,7 +56,9 @@ def expected_changes(golden: dict) -> dict:
     - `--set` is declared once (`harness.cli.options.add_config_options`), so every command
       shows the same metavar and help (before: 2 metavars, 5 help texts over 11 parsers);
     - `bench --config` is required like the other required options, so its default is
-      argparse.SUPPRESS, as theirs is (before: None, never used since the option is required).
+      argparse.SUPPRESS, as theirs is (before: None, never used since the option is required);
+    - numeric options are parsed in their interval (`NUMERIC_TYPES`: `--sigma nan`, `--bootstrap -5`
+      are refused), and the commands that write one output file take `--overwrite` (`OVERWRITE`).
 
     Option order within a subcommand is not compared (`--set` now sits beside `--config`)."""
     golden = json.loads(json.dumps(golden))
@@ -66,7 +68,50 @@ def expected_changes(golden: dict) -> dict:
                 a["metavar"], a["help"] = SET_METAVAR, SET_HELP
             if name == "bench" and a["option_strings"] == ["--config"]:
                 a["default"] = argparse.SUPPRESS
+            for opt in a["option_strings"]:
+                a["type"] = NUMERIC_TYPES.get((name, opt), a["type"])
+        if name in OVERWRITE:
+            sub["actions"].append(
+                {
+                    "dest": "overwrite",
+                    "option_strings": ["--overwrite"],
+                    "default": False,
+                    "choices": None,
+                    "nargs": 0,
+                    "required": False,
+                    "metavar": None,
+                    "type": None,
+                    "action": "_StoreTrueAction",
+                    "help": OVERWRITE[name],
+                }
+            )
     return golden
+
+
+NUMERIC_TYPES = {
+    ("compare", "--bootstrap"): "count",
+    ("compare", "--seed"): "count",
+    ("evaluate", "--tolerance"): "non_negative_float",
+    ("evaluate", "--bootstrap"): "count",
+    ("metrics", "--bootstrap"): "count",
+    ("prepare", "--workers"): "positive_int",
+    ("regress", "--sigma"): "non_negative_float",
+    ("render", "--sample"): "count",
+    ("sample", "--samples"): "positive_int",
+    ("sample", "--seed"): "count",
+    ("sample", "--t-c"): "fraction",
+    ("sample", "--sample-steps"): "positive_int",
+    ("sample", "--style"): "count",
+    ("sample", "--batch-size"): "positive_int",
+    ("toyset", "--workers"): "positive_int",
+    ("train", "--steps"): "positive_int",
+}
+OVERWRITE = {
+    "evaluate": "replace an existing --json file that is not an evaluation file pointuv wrote",
+    "regress": "replace an existing --junit / --out file that the gate did not write",
+    "info": "replace an existing --json file pointuv did not write",
+    "metrics": "replace an existing --json file pointuv did not write",
+}
 
 
 def _by_option(sub: dict) -> dict:
