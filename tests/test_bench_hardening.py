@@ -236,10 +236,10 @@ def test_truncated_cache_npz_is_a_miss_and_recomputed(toy_prepared, tmp_path):
         mu=np.zeros(4),
         sigma=np.eye(4),
     )
-    path = cache.save_real("k" * 40, **arrays)
-    assert np.array_equal(cache.load_real("k" * 40)["sigma"], np.eye(4))
+    path = cache.save_real("ab" * 20, **arrays)
+    assert np.array_equal(cache.load_real("ab" * 20)["sigma"], np.eye(4))
     _truncate(path)
-    assert cache.load_real("k" * 40) is None  # a miss, not BadZipFile: the caller recomputes
+    assert cache.load_real("ab" * 20) is None  # a miss, not BadZipFile: the caller recomputes
 
     cams = [Camera(0.0, 0.0), Camera(90.0, 20.0)]
     first = sparse_gbuffer(shape.vertices, shape.faces, shape.uv, cams, 32, cache_dir=tmp_path)
