@@ -140,10 +140,13 @@ from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, t
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
 from pointuv.data.samples import SAMPLES_FILE, SampleTextures
-from pointuv.io import content_hash, save_png, sha1_file
+from pointuv.io import content_hash, read_json, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
+# what the diagnostics score a texture against, in their stage's key: the GT texture (detail
+# energy) and toy.json (part colour, style match) of the shapes (`pointuv.data.content` parts)
+DIAGNOSTICS_TRUTH = ("texture", "parts")
 DIAGNOSTICS_VERSION = 1  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
@@ -508,7 +511,6 @@ class Bench:
         """diagnostics/<set>.json: per-mesh diagnostics of a sample set's first
         `bench.samples_per_shape` textures (`eval.diagnostics.mesh_diagnostics`); returns
         ({mesh id: {"values": ..., "families": ...}}, the stage's input hash)."""
-        import json
 
         from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry
         from pointuv.io import atomic_write_json
@@ -541,12 +543,13 @@ class Bench:
             "ids": ids,
             "samples": n,
             "version": DIAGNOSTICS_VERSION,
+            "truth": content_key(self.dataset, ids, DIAGNOSTICS_TRUTH),
         }
         work = ShardedWork(tuple(ids), measure, save)
         self.runner.run(
             f"diagnostics:{set_name}", "diagnostics", inputs, work.run, shard=work, outputs=lambda r: [path]
         )
-        return json.loads(path.read_text())["meshes"], content_hash(inputs)
+        return read_json(path)["meshes"], content_hash(inputs)
 
     def diagnostic_records(self, per_mesh: dict, ids: list[str]):
         """(name -> `eval.schema.Diagnostic` over `ids`, `eval.schema.StyleRecord` or None) of one set."""
@@ -731,7 +734,7 @@ class Bench:
         for s in sets + calib:
             if s.name == s.method or s in calib:  # the table rows (not the t_c sweep's points)
                 diags[s.name], hashes[f"diagnostics:{s.name}"] = self.diagnostics(
-                    s.name, all_ids, s.samples, self.runner.read(f"sample:{s.name}")["input_hash"]
+                    s.name, all_ids, s.samples, self.sample_upstream(s.name, all_ids)
                 )
         art = collect_artifacts(self, test_ids, sets)  # the images the figures are drawn from
 
@@ -778,6 +781,8 @@ class Bench:
             "artifacts": dataclasses.asdict(art),
             "data_root": str(root.relative_to(out)) if root.is_relative_to(out) else str(root),
             "swd": SWD_VERSION,
+            # the style-coverage record compares with the training shapes' style families (toy.json)
+            "train_parts": content_key(self.dataset, self.dataset.ids("train"), ("parts",)),
         }
         self.runner.run_all([StageJob("metrics", "metrics", inputs, metrics, valid=metrics_readable)])
         # the time per stage is the only part of the file a resumed run may change (it keeps the

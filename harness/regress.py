@@ -199,7 +199,9 @@ class GateRow:
     @property
     def worse(self) -> bool:
         if self.p_value is not None and math.isfinite(self.excess):
-            return self.p_value < 1.0 - self.level
+            # p < 1 - level, written as a sum: 1 - 0.95 is 0.05000000000000004 in floats, which
+            # would make a p of exactly 0.05 worse at level 0.95
+            return self.p_value + self.level < 1.0
         return self.bound > self.allowed
 
 
@@ -699,6 +701,13 @@ class GateRequest:
     out: Path | None = None  # also write the candidate's metrics here (JSON)
     quiet: bool = False
 
+    def __post_init__(self) -> None:
+        from pointuv.config import range_problem
+
+        problem = None if self.sigma is None else range_problem(float(self.sigma), 0.0, None)
+        if problem:  # a NaN sigma would make every unpaired comparison false: a gate that cannot fail
+            raise RegressError(f"sigma {self.sigma}: {problem}")
+
 
 def regress_candidate(args: GateRequest) -> Verdict:
     """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
@@ -708,17 +717,14 @@ def regress_candidate(args: GateRequest) -> Verdict:
     diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
     from eval.schema import load_metrics
     from harness.compare import check_paired, kept_rows
-    from pointuv.config import Config, from_dict, merge, parse_override
+    from pointuv.config import config_from_mapping
 
     where, cwhere = str(args.baseline), str(args.candidate)
     baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
     method_entry(baseline, args.method, where)
     method_entry(cand, args.method, cwhere)
     check_paired(baseline, cand, where, cwhere)
-    raw = dict(baseline.config)
-    for ov in args.overrides:
-        raw = merge(raw, parse_override(ov))
-    cfg = from_dict(Config, raw, where=f"{where} (config)")
+    cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
     metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
@@ -759,7 +765,7 @@ def regress_candidate(args: GateRequest) -> Verdict:
 
 def regress(args: GateRequest) -> Verdict:
     from eval.schema import load_metrics
-    from pointuv.config import Config, from_dict, load_config, merge, parse_override
+    from pointuv.config import config_from_mapping, load_config
 
     where = str(args.baseline)
     baseline = load_metrics(args.baseline)
@@ -767,10 +773,7 @@ def regress(args: GateRequest) -> Verdict:
     if args.config is not None:
         cfg = load_config(args.config, args.overrides)
     else:
-        raw = dict(baseline.config)
-        for ov in args.overrides:
-            raw = merge(raw, parse_override(ov))
-        cfg = from_dict(Config, raw, where=f"{where} (config)")
+        cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
     metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:

@@ -395,3 +395,13 @@ def test_paired_delta_does_not_depend_on_patch_order_sharding_or_threads():
     assert binned_swd(real, [reordered(a)], projections=16) == binned_swd(real, [a], projections=16)
     with pytest.raises(SWDInputError, match="exact=True"):
         sign_flip_swd_projected(SlicedProjector(real, 16), *one_at_a_time)
+
+
+def test_binned_edges_are_the_nearest_rank_order_statistics():
+    """10 real projections, 4 bins: the quantile edges are the order statistics at ranks
+    round(linspace(0, 9, 5)) = 0, 2, 4, 7, 9 (numpy rounds 4.5 to even), between the pooled extremes."""
+    from eval.swd import _binned_edges
+
+    real = np.arange(10.0)[None] * 2.0
+    other = np.array([[-3.0, 25.0]])
+    assert _binned_edges(real, [other], 4).tolist() == [[-3.0, 0.0, 4.0, 8.0, 14.0, 18.0, 25.0]]

@@ -8,7 +8,6 @@ killed run never leaves a half-written shape. Only folders holding nothing but o
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pointuv.data.content import CONTENT_VERSION, shape_content
+from pointuv.data.content import CONTENT_VERSION, PARTS, shape_content
 from pointuv.data.shape import (
     ATLAS_FILE,
     CLIP_FILES,
@@ -30,7 +29,7 @@ from pointuv.data.shape import (
 from pointuv.data.sources import PrepareError
 from pointuv.data.textured_mesh import write_textured_mesh
 from pointuv.data.toy_parts import TOY_PARTS_FILE
-from pointuv.io import atomic_save_npz, atomic_write_json
+from pointuv.io import atomic_save_npz, atomic_write_json, read_json
 
 SHAPE_FILES = (MAPS_FILE, POINTS_FILE, ATLAS_FILE, "model.obj", "model.mtl", "texture.png", META_FILE)
 # what a source may add to a shape folder (the authors' release: dilated GT twin, CLIP embeddings;
@@ -53,7 +52,8 @@ def write_shape_dir(d: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
     atomic_save_npz(d / ATLAS_FILE, vertices=arrays["vertices"], faces=arrays["faces"], uv=arrays["uv"])
     write_textured_mesh(d, arrays["vertices"], arrays["faces"], arrays["uv"], arrays["texture"], glb=False)
     # the content stages read, recorded so a later edit of the files is told apart (`pointuv.data.content`)
-    content = {"version": CONTENT_VERSION, **shape_content(d, str(meta.get("category", "")))}
+    found = shape_content(d, str(meta.get("category", "")))
+    content = {"version": CONTENT_VERSION, **{p: found[p] for p in PARTS}}
     atomic_write_json(d / META_FILE, {**meta, "content": content})  # last: its presence marks the folder complete
 
 
@@ -84,7 +84,7 @@ def shape_folder_complete(d: Path, src_hash: str, cfg_hash: str) -> bool:
     if not all((d / f).is_file() for f in SHAPE_FILES):
         return False
     try:
-        meta = json.loads((d / META_FILE).read_text())
+        meta = read_json(d / META_FILE)
     except (OSError, ValueError):
         return False
     return meta.get("source_hash") == src_hash and meta.get("config_hash") == cfg_hash
