@@ -4,10 +4,15 @@ One mesh's diagnostics are a function of its prepared shape and its textures onl
 measured shard by shard (any process count gives the same values) and the paired tests over
 meshes (`eval.bootstrap.sign_flip_mean`) apply to each unchanged:
 
-    seam_jump       colour jump across UV seams (`eval.seams`); any mesh; lower is better
+    seam_jump       colour jump across UV seams (`eval.seams`); any mesh; lower is better, read by
+                    the gate above the GT's own seam jump (recorded beside it, `gt_per_shape`)
+    gt_detail       two-sided band-pass energy error against the mesh's own GT, every covered
+                    texel (`eval.gt_diagnostics`); any mesh; lower is better (GT 0)
+    gt_colour       sliced Wasserstein distance of the covered texels' CIELAB colours to the
+                    GT's (`eval.gt_diagnostics`); any mesh; lower is better (GT 0)
     part_colour     per-chart spread of each part's colour (`eval.toy_diagnostics`); toy; lower
-    detail_energy   high-frequency energy over the GT's on the patterned parts; toy; higher
-                    (a regression lowers it)
+    detail_energy   high-frequency energy over the GT's on the patterned parts; toy; nearer 1
+                    is better (the gate reads |ln ratio|: blur and noise both worse)
     style_match     share of samples whose main surface is in the GT's colour family; toy; higher
 
 A mesh's value is the mean over its samples; None ("not defined": a mesh without seams, a toy
@@ -24,6 +29,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from eval.gt_diagnostics import GtReference, TexelStencils
 from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER
 from eval.seams import SeamTexels, atlas_seam_jump, face_charts, seam_texels
 from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
@@ -34,12 +40,18 @@ from pointuv.data.toy_parts import load_toy_parts
 # name -> which direction is better (defined with the schema, eval.schema.BETTER); the gate flags the other one
 DIAGNOSTICS = DIAGNOSTIC_BETTER
 TOY_DIAGNOSTICS = ("part_colour", "detail_energy", "style_match")
+# diagnostics defined on any mesh with a GT texture (no toy.json needed)
+GT_DIAGNOSTICS = ("seam_jump", "gt_detail", "gt_colour")
+# diagnostics whose GT value is recorded beside them (`eval.schema.Diagnostic.gt_per_shape`)
+GT_REFERENCE = ("seam_jump",)
 # set-level diagnostics: of the Inception features (`eval.prdc`, all higher-is-better) and the
 # renders' patch distribution (`eval.swd`, lower is better)
 SET_METRICS = SET_METRIC_BETTER
 PRDC_METRICS = PRDC_BETTER
 LABELS = {
     "seam_jump": "seam jump",
+    "gt_detail": "detail vs GT",
+    "gt_colour": "colour vs GT",
     "part_colour": "part colour",
     "detail_energy": "detail energy",
     "style_match": "style match",
@@ -53,11 +65,20 @@ EXPLAIN = {
     "seam_jump": (
         "mean RGB distance between the two sides of every UV seam at the same surface point (GT ~0; lower is better)"
     ),
+    "gt_detail": (
+        "mean over 2 bands (1, 2 texels) of |ln| of the band-pass energy over the GT's, every covered texel "
+        "(GT 0; blur and noise both raise it; lower is better)"
+    ),
+    "gt_colour": (
+        "sliced Wasserstein distance of the covered texels' CIELAB colours to the GT's, 64 fixed directions "
+        "(GT 0; fades, hue shifts, grey-scale raise it; lower is better)"
+    ),
     "part_colour": (
         "mean distance of each part's per-chart mean colour from the part's mean, toy set (GT ~0; lower is better)"
     ),
     "detail_energy": (
-        "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it)"
+        "high-frequency (Laplacian) energy of the patterned parts over the GT's, toy set (GT 1; blur lowers it, "
+        "noise raises it; nearer 1 is better, the gate reads |ln ratio|)"
     ),
     "style_match": "share of samples whose main surface is in the GT's colour family, toy set (GT 1; higher is better)",
     "swd": "sliced Wasserstein distance between the 7 x 7 Laplacian-pyramid patches of the generated and real "
@@ -73,11 +94,13 @@ EXPLAIN = {
 
 @dataclass
 class MeshDiagnostics:
-    """One mesh's diagnostics: name -> mean over its samples (None: not defined), and the main
-    surface's colour family of each sample (toy shapes; empty otherwise)."""
+    """One mesh's diagnostics: name -> mean over its samples (None: not defined), the main
+    surface's colour family of each sample (toy shapes; empty otherwise), and name -> the GT
+    texture's own value where a diagnostic has one the gate reads beside it (`GT_REFERENCE`)."""
 
     values: dict[str, float | None]
     families: list[str] = field(default_factory=list)
+    gt: dict[str, float | None] = field(default_factory=dict)
 
 
 def _hwc(texture) -> np.ndarray:
@@ -88,11 +111,14 @@ def _hwc(texture) -> np.ndarray:
 @dataclass(frozen=True)
 class MeshGeometry:
     """What a shape's diagnostics read of its atlas, computed once for all its textures and sets:
-    the seam texels, the toy layout (None: not a toy shape) and the GT's detail energy."""
+    the seam texels, the toy layout (None: not a toy shape), the GT's detail energy, the GT
+    reference of `eval.gt_diagnostics` and the GT's own seam jump."""
 
     seams: SeamTexels
     layout: ToyLayout | None
     gt_energy: float
+    gt: GtReference
+    gt_seam_jump: float | None
 
 
 def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
@@ -106,10 +132,14 @@ def mesh_geometry(shape: PreparedShape) -> MeshGeometry:
     raster = rasterize(shape.uv, shape.faces, r)  # one rasterisation and one chart labelling for both
     charts = face_charts(shape.faces, len(shape.uv))
     layout = ToyLayout.of(shape.uv, shape.faces, r, parts, raster, charts) if parts is not None else None
+    seams = seam_texels(shape.vertices, shape.faces, shape.uv, r, raster, charts)
+    gt_img = np.ascontiguousarray(shape.texture, dtype=np.float32)
     return MeshGeometry(
-        seam_texels(shape.vertices, shape.faces, shape.uv, r, raster, charts),
+        seams,
         layout,
-        detail_energy(layout, shape.texture) if layout is not None else 0.0,
+        detail_energy(layout, gt_img) if layout is not None else 0.0,
+        GtReference.of(TexelStencils.of(raster.texel, np.asarray(charts)[raster.face], r), gt_img),
+        atlas_seam_jump(seams, gt_img),
     )
 
 
@@ -130,6 +160,8 @@ def mesh_diagnostics(shape: PreparedShape, textures: Sequence, geometry: MeshGeo
     for tex in textures:
         img = _hwc(tex)
         per["seam_jump"].append(atlas_seam_jump(g.seams, img))
+        for k, v in g.gt.measure(img).items():
+            per[k].append(v)
         if layout is None:
             continue
         per["part_colour"].append(part_colour_spread(layout, img))
@@ -138,10 +170,31 @@ def mesh_diagnostics(shape: PreparedShape, textures: Sequence, geometry: MeshGeo
         families.append(fam)
         per["style_match"].append(1.0 if fam == layout.parts.style else 0.0)
     values = {k: (None if not v or any(x is None for x in v) else float(np.mean(v))) for k, v in per.items()}
-    return MeshDiagnostics(values, families)
+    return MeshDiagnostics(values, families, {"seam_jump": g.gt_seam_jump})
 
 
 def mean_defined(per_shape: dict[str, float | None]) -> tuple[float | None, int]:
     """(mean over the meshes that define it, how many do); (None, 0) when none does."""
     vals = [v for _, v in sorted(per_shape.items()) if v is not None]
     return (float(np.mean(vals)) if vals else None), len(vals)
+
+
+def diagnostic_records(per_mesh: dict, ids: Sequence[str], samples: int) -> dict:
+    """name -> `eval.schema.Diagnostic` over the meshes `ids` of one set, from each mesh's
+    {"values": name -> value, "gt": name -> the GT's value} (`MeshDiagnostics` as JSON); a
+    diagnostic no mesh defines is left out. The GT's values ride along where `GT_REFERENCE` has them."""
+    from eval.schema import Diagnostic
+
+    out = {}
+    for name, better in DIAGNOSTICS.items():
+        per_shape = {sid: per_mesh[sid]["values"].get(name) for sid in ids}
+        value, defined = mean_defined(per_shape)
+        if not defined:
+            continue
+        gt_value = gt_per_shape = None
+        if name in GT_REFERENCE and all("gt" in per_mesh[sid] for sid in ids):
+            gt_per_shape = {sid: per_mesh[sid]["gt"].get(name) for sid in ids}
+            # over the meshes that define the value itself, so the two means sit on the same meshes
+            gt_value = mean_defined({sid: v for sid, v in gt_per_shape.items() if per_shape[sid] is not None})[0]
+        out[name] = Diagnostic(value, per_shape, better, defined, samples, gt_value, gt_per_shape)
+    return out

@@ -18,8 +18,12 @@ knows them):
     * Diagnostics (`MethodResult.diagnostics`, `MethodResult.style`; docs/diagnostics.md) sit
       beside FID / KID / LPIPS, per mesh; a value that is not defined is null, never NaN.
 
-Versions: 2 added the diagnostics. A version-1 file reads as one without them (every other
-key is unchanged); any other version is refused.
+Versions: 2 added the diagnostics; 3 the diagnostics against the mesh's own GT on every path
+(`gt_detail`, `gt_colour`, the GT's seam jump beside the seam jump, `Diagnostic.gt_per_shape`),
+precision / recall / density / coverage and the SWD on `pointuv evaluate` files, and the toy
+detail energy's direction "nearer 1" (it was stored as "higher"; the ratio itself is unchanged).
+Version-1 and -2 files read as files without the newer rows (every other key is unchanged); any
+other version is refused.
 
 The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
 converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
@@ -39,8 +43,8 @@ from typing import Any, Literal
 from pointuv.errors import PointUVError
 from pointuv.typed import build
 
-SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)  # 1: no diagnostics (the fields default to none)
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)  # 1: no diagnostics (the fields default to none); 2: no GT rows
 METRICS_FILE = "metrics.json"
 LPIPS_RANDOM_NOTE = "LPIPS uncalibrated (random trunk)"
 TOY_NOTE = "Toy set: these numbers are not comparable to the paper's (ShapeNet) numbers."
@@ -127,16 +131,22 @@ class Diagnostic:
     Attributes:
         value: mean over the meshes that define it; None when none does ("not defined").
         per_shape: mesh id -> the mesh's value (mean over its samples), None where not defined.
-        better: "lower" or "higher": which direction is better (the gate flags the other).
+        better: "lower", "higher" or "nearer 1" (the toy detail energy ratio): which
+            direction is better (the gate flags the other; docs/diagnostics.md).
         n_meshes: meshes that define it.
         samples: textures per mesh it was measured on.
+        gt_value, gt_per_shape: the GT texture's own value, over the same meshes and per mesh,
+            for the diagnostics the gate reads beside it (`eval.diagnostics.GT_REFERENCE`: the
+            seam jump); None for the others and in files before schema 3.
     """
 
     value: float | None
     per_shape: dict[str, float | None]
-    better: Literal["lower", "higher"]
+    better: Literal["lower", "higher", "nearer 1"]
     n_meshes: int
     samples: int
+    gt_value: float | None = None
+    gt_per_shape: dict[str, float | None] | None = None
 
 
 @dataclass
@@ -286,7 +296,15 @@ class Skip:
 
 
 # which direction is better, for every metric a file can hold (the diagnostics: docs/diagnostics.md)
-DIAGNOSTIC_BETTER = {"seam_jump": "lower", "part_colour": "lower", "detail_energy": "higher", "style_match": "higher"}
+# "nearer 1": the toy detail energy ratio (the GT's is 1; blur lowers it, noise raises it)
+DIAGNOSTIC_BETTER = {
+    "seam_jump": "lower",
+    "gt_detail": "lower",
+    "gt_colour": "lower",
+    "part_colour": "lower",
+    "detail_energy": "nearer 1",
+    "style_match": "higher",
+}
 PRDC_BETTER = {"precision": "higher", "recall": "higher", "density": "higher", "coverage": "higher"}
 SET_METRIC_BETTER = {**PRDC_BETTER, "swd": "lower"}
 BETTER = {"fid": "lower", "kid": "lower", "lpips": "higher", **DIAGNOSTIC_BETTER, **SET_METRIC_BETTER}
@@ -305,7 +323,7 @@ class Conventions:
             are closer than its noise (the true value is >= 0).
     """
 
-    better: dict[str, Literal["lower", "higher"]] = field(default_factory=lambda: dict(BETTER))
+    better: dict[str, Literal["lower", "higher", "nearer 1"]] = field(default_factory=lambda: dict(BETTER))
     kid_stored: Literal["unscaled"] = "unscaled"
     kid_table_scale: float = KID_TABLE_SCALE
     kid_estimator: str = "unbiased MMD^2 with a cubic polynomial kernel; may be < 0 (read as 0)"

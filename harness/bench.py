@@ -146,7 +146,7 @@ from pointuv.methods.registry import METHODS, get_method, load_run_config, resol
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
-DIAGNOSTICS_VERSION = 1  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
+DIAGNOSTICS_VERSION = 2  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
 @dataclass
@@ -527,7 +527,7 @@ class Bench:
                 if sid not in self._geometry:  # shared by every set of the run
                     self._geometry[sid] = mesh_geometry(shape)
                 d = mesh_diagnostics(shape, [tex[(sid, k)] for k in range(n)], self._geometry[sid])
-                out[sid] = {"values": d.values, "families": d.families}
+                out[sid] = {"values": d.values, "families": d.families, "gt": d.gt}
             return out
 
         def save(parts) -> dict:
@@ -552,17 +552,12 @@ class Bench:
 
     def diagnostic_records(self, per_mesh: dict, ids: list[str]):
         """(name -> `eval.schema.Diagnostic` over `ids`, `eval.schema.StyleRecord` or None) of one set."""
-        from eval.diagnostics import DIAGNOSTICS, mean_defined
-        from eval.schema import Diagnostic, StyleRecord
+        from eval.diagnostics import diagnostic_records
+        from eval.schema import StyleRecord
         from eval.toy_diagnostics import style_coverage
 
         n = max((len(per_mesh[i]["families"]) for i in ids), default=0)
-        out = {}
-        for name, better in DIAGNOSTICS.items():
-            per_shape = {sid: per_mesh[sid]["values"].get(name) for sid in ids}
-            value, defined = mean_defined(per_shape)
-            if defined:
-                out[name] = Diagnostic(value, per_shape, better, defined, self.cfg.bench.samples_per_shape)
+        out = diagnostic_records(per_mesh, ids, self.cfg.bench.samples_per_shape)
         families = {sid: list(per_mesh[sid]["families"]) for sid in ids if per_mesh[sid]["families"]}
         cov = (
             style_coverage([f for sid in sorted(families) for f in families[sid]], self.training_styles())
