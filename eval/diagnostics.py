@@ -198,3 +198,27 @@ def diagnostic_records(per_mesh: dict, ids: Sequence[str], samples: int) -> dict
             gt_value = mean_defined({sid: v for sid, v in gt_per_shape.items() if per_shape[sid] is not None})[0]
         out[name] = Diagnostic(value, per_shape, better, defined, samples, gt_value, gt_per_shape)
     return out
+
+
+def texture_set_diagnostics(shapes: Sequence[PreparedShape], textures) -> dict[str, dict]:
+    """mesh id -> {"values", "families", "gt"} (`MeshDiagnostics` as JSON) of a set of atlas
+    textures, every sample of each shape (`pointuv evaluate --textures`); each mesh's values
+    depend on its own shape and textures alone.
+
+    Args:
+        textures: (shape id, sample index) -> (3, R, R) float texture in [0, 1] in that shape's atlas.
+
+    Raises:
+        ValueError: a shape's `toy.json` is unreadable or does not fit its atlas.
+    """
+    by_shape: dict[str, list[int]] = {}
+    for sid, k in textures:
+        by_shape.setdefault(sid, []).append(int(k))
+    out = {}
+    for s in shapes:
+        ks = sorted(by_shape.get(s.shape_id, ()))
+        if not ks:
+            continue
+        d = mesh_diagnostics(s, [textures[(s.shape_id, k)] for k in ks])
+        out[s.shape_id] = {"values": d.values, "families": d.families, "gt": d.gt}
+    return out

@@ -25,7 +25,13 @@ skipped with both numbers: the cameras would not frame it as they frame the test
 
 Each used mesh's seam jump (`eval.seams.mesh_seam_jump`, docs/diagnostics.md: the colour jump
 across its own UV seams and material boundaries; null for a mesh without seams) is recorded
-beside its geometry numbers.
+beside its geometry numbers. Its other diagnostics (`eval.diagnostics`: detail and colour against
+the GT, and the toy rows where the test shape has `toy.json`) are measured on its appearance
+carried into the test shape's atlas (`mesh_in_atlas`: each covered texel reads the mesh at the
+nearest of `ATLAS_SAMPLES_PER_TEXEL` seeded surface samples per texel, projected onto that
+sample's face), and recorded per mesh (`MeshScore.diagnostics`). With `render_dir`, the renders
+the features were computed from are written as PNGs there, as the bench lays them out
+(`harness.swd_sets.render_paths`: sample 0), for the SWD.
 
 Floor (`FLOOR_NAME`, `source_mesh_files`): the test shapes' own source meshes, read from the
 paths the dataset's manifest records, scored through the same path on the same shapes. Their
@@ -43,7 +49,7 @@ import numpy as np
 import torch
 
 from eval.renders import EvalInputError
-from eval.seams import mesh_seam_jump
+from eval.seams import inward, mesh_seam_jump
 from pointuv.data.mesh import MESH_EXTENSIONS
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
 
@@ -55,6 +61,8 @@ SURFACE_POINTS = 50_000
 # measured at 20,000 samples on a toy chair: identical geometry 0.0047 (the samples' spacing,
 # falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/test_eval_meshes.py)
 DEFAULT_TOLERANCE = 0.01
+ATLAS_SAMPLES_PER_TEXEL = 4  # surface samples of a mesh per covered texel of the atlas it is carried into
+NEIGHBOURS = 8  # nearest samples searched for one on a face turned the texel's way
 GEOMETRY_RULE = (
     f"symmetric Chamfer distance between {SURFACE_POINTS} seeded surface samples of the mesh and of the "
     "test shape, over the test shape's longest bounding-box side, after the dataset's normalisation"
@@ -158,6 +166,62 @@ def render_mesh(mesh, vertices: np.ndarray, cameras, protocol, texture: np.ndarr
     return images
 
 
+def mesh_in_atlas(mesh, vertices: np.ndarray, shape: PreparedShape, seed: int = 0) -> np.ndarray:
+    """A mesh's own appearance carried into a test shape's atlas: (3, R, R) float32 in [0, 1], 0
+    outside the charts (never read by the diagnostics).
+
+    Each covered texel's surface point (its atlas triangle at the texel centre) takes the mesh's
+    colour (`pointuv.data.transfer.sample_source`) at its projection onto the face of the nearest
+    of `ATLAS_SAMPLES_PER_TEXEL` x (covered texels) seeded surface samples (at least 20,000) whose
+    face is turned the same way as the texel's (among the `NEIGHBOURS` nearest; the nearest when
+    none is), its barycentric weights clipped into that face. The samples are seeded, so the texture is a
+    function of the mesh and the shape alone.
+
+    Args:
+        mesh: `pointuv.data.mesh.SourceMesh`; vertices: (V, 3) its vertices in the dataset's frame.
+    """
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from pointuv.data.atlas import rasterize
+    from pointuv.data.transfer import sample_source
+
+    r = shape.resolution
+    raster = rasterize(shape.uv, shape.faces, r)
+    # a texel centre on its triangle's edge is moved a twentieth of a texel inside it
+    # (`eval.seams.inward`), so that its nearest samples lie on the texel's side of the edge
+    bary_in = inward(raster.bary, np.asarray(shape.uv, np.float64)[shape.faces[raster.face]], r, texels=0.05)
+    points = np.einsum("mk,mkc->mc", bary_in, np.asarray(shape.vertices, np.float64)[shape.faces[raster.face]])
+    tm = trimesh.Trimesh(
+        vertices=np.asarray(vertices, np.float64), faces=np.asarray(mesh.faces, np.int64), process=False
+    )
+    n = max(ATLAS_SAMPLES_PER_TEXEL * len(points), 20_000)
+    samples, face = trimesh.sample.sample_surface(tm, n, seed=seed)
+    # among the nearest samples the first on a face turned the texel's way: the two sides of a
+    # part thinner than the samples' spacing (a seat, a table top) never read each other
+    atlas_tri = np.asarray(shape.vertices, np.float64)[shape.faces[raster.face]]
+    normal = np.cross(atlas_tri[:, 1] - atlas_tri[:, 0], atlas_tri[:, 2] - atlas_tri[:, 0])
+    near = cKDTree(samples).query(points, k=NEIGHBOURS)[1]
+    cand = np.asarray(face, np.int64)[near]  # (M, k) faces of the k nearest samples
+    facing = np.einsum("mkc,mc->mk", tm.face_normals[cand], normal) > 0
+    f = cand[np.arange(len(cand)), np.where(facing.any(1), facing.argmax(1), 0)]
+    bary = trimesh.triangles.points_to_barycentric(tm.triangles[f], points)
+    bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, None)
+    bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
+    colours = sample_source(mesh, f, bary)
+    return np.ascontiguousarray(raster.scatter(colours).transpose(2, 0, 1), dtype=np.float32)
+
+
+def mesh_diagnostics_of(mesh, vertices: np.ndarray, shape: PreparedShape, seam_jump: float | None) -> dict:
+    """One mesh's diagnostics as `eval.diagnostics.texture_set_diagnostics` records them: those of
+    `mesh_in_atlas`, with the seam jump the mesh's own (`eval.seams.mesh_seam_jump`, given) and the
+    GT's atlas seam jump beside it."""
+    from eval.diagnostics import mesh_diagnostics
+
+    d = mesh_diagnostics(shape, [mesh_in_atlas(mesh, vertices, shape)])
+    return {"values": {**d.values, "seam_jump": seam_jump}, "families": d.families, "gt": d.gt}
+
+
 @dataclass
 class MeshScore:
     """What `evaluate_meshes` measured: the metrics, the files used (id -> path and geometry
@@ -168,6 +232,7 @@ class MeshScore:
     skipped: dict[str, str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
     total: int = 0  # test shapes asked for
+    diagnostics: dict[str, dict] = field(default_factory=dict)  # id -> `mesh_diagnostics_of` of its mesh
 
     @property
     def scored_line(self) -> str:
@@ -231,6 +296,7 @@ def evaluate_meshes(
     batch_size: int = 16,
     max_faces: int = 500_000,
     progress: bool = False,
+    render_dir: str | Path | None = None,
 ) -> MeshScore:
     """FID / KID of the meshes under `folder` against the GT of the test shapes they match.
 
@@ -259,6 +325,7 @@ def evaluate_meshes(
         skipped={str(f): UNMATCHED for f in match.unmatched},
         missing=match.missing,
         where=str(folder),
+        render_dir=render_dir,
     )
 
 
@@ -278,15 +345,19 @@ def evaluate_mesh_files(
     skipped: dict[str, str] | None = None,
     missing: Sequence[str] = (),
     where: str = "meshes",
+    render_dir: str | Path | None = None,
 ) -> MeshScore:
-    """FID / KID of mesh files already matched to test shapes (`files`: id -> file), each
-    checked against its test shape's geometry (`GEOMETRY_RULE`); see `evaluate_meshes`."""
+    """FID / KID and the per-mesh diagnostics of mesh files already matched to test shapes
+    (`files`: id -> file), each checked against its test shape's geometry (`GEOMETRY_RULE`); see
+    `evaluate_meshes`. `render_dir`: also write each used mesh's renders as
+    `<render_dir>/<id>/s0_view<v>.png` (the bench's layout of a sample set)."""
     from tqdm import tqdm
 
     from eval.extraction import Extractor, real_features
     from eval.feature_sets import FeatureSet, compute_metrics
     from eval.resize import quantize
     from pointuv.data.mesh import load_mesh
+    from pointuv.io import save_png
 
     if "," in normalisation:
         raise EvalInputError(
@@ -296,6 +367,7 @@ def evaluate_mesh_files(
     by_id = {s.shape_id: s for s in shapes}
     skipped = dict(skipped or {})
     used: dict[str, dict] = {}
+    diagnostics: dict[str, dict] = {}
     feats: list[np.ndarray] = []
     extract = Extractor(protocol, weights_path, batch_size)
     for sid, path in tqdm(files.items(), desc=f"mesh renders ({Path(where).name})", disable=not progress):
@@ -312,9 +384,13 @@ def evaluate_mesh_files(
                 f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
             )
             continue
-        images = render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol)
-        feats.append(np.asarray(extract(quantize(images)), np.float32))
+        images = quantize(render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol))
+        feats.append(np.asarray(extract(images), np.float32))
+        if render_dir is not None:
+            for v, img in enumerate(images):
+                save_png(Path(render_dir) / sid / f"s0_view{v}.png", img.permute(1, 2, 0).numpy())
         seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
+        diagnostics[sid] = mesh_diagnostics_of(mesh, verts, by_id[sid], seam)
         used[sid] = {
             "file": str(path),
             "chamfer": round(float(chamfer), 6),
@@ -352,4 +428,4 @@ def evaluate_mesh_files(
         )
     if skipped:
         res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
-    return MeshScore(res, used, skipped, missing, total=len(shapes))
+    return MeshScore(res, used, skipped, missing, total=len(shapes), diagnostics=diagnostics)

@@ -208,3 +208,14 @@ def sign_flip_prdc(
         # a swap can leave a set with too few rows (meshes with different row counts): no test then
         out[m] = None if value[j] is None or any(v is None for v in vals) else SignFlip(value[j], np.array(vals), exact)
     return out
+
+
+def prdc_records(real, fake, ids) -> dict:
+    """name -> `eval.schema.SetMetric` of precision, recall, density and coverage of two
+    `eval.feature_sets.FeatureSet`s' rows on the meshes `ids` (a None value: too few rows)."""
+    from eval.schema import PRDC_BETTER, SetMetric
+
+    keep = np.asarray(list(ids), dtype=str)
+    r, f = (fs.features[np.isin(fs.groups.astype(str), keep)] for fs in (real, fake))
+    res = prdc(r, f)
+    return {k: SetMetric(getattr(res, k), better, len(keep), len(r), len(f)) for k, better in PRDC_BETTER.items()}

@@ -802,17 +802,11 @@ def _checked_run(cfg: Config) -> tuple[Config, Any]:
 
 
 def set_metrics(real, fake, ids: list[str]) -> dict:
-    """Precision / recall / density / coverage (`eval.prdc`) of a set's feature rows on `ids`
-    (the SWD row comes from the renders: `harness.swd_sets`)."""
-    from eval.diagnostics import PRDC_METRICS
-    from eval.prdc import prdc
-    from eval.schema import SetMetric
+    """Precision / recall / density / coverage (`eval.prdc.prdc_records`) of a set's feature rows
+    on `ids` (the SWD row comes from the renders: `harness.swd_sets`)."""
+    from eval.prdc import prdc_records
 
-    r, f = real.subset(ids), fake.subset(ids)
-    res = prdc(r.features, f.features)
-    return {
-        k: SetMetric(getattr(res, k), better, len(ids), r.n_images, f.n_images) for k, better in PRDC_METRICS.items()
-    }
+    return prdc_records(real, fake, ids)
 
 
 # --------------------------------------------------------------------------- CLI

@@ -1,4 +1,4 @@
-"""What `pointuv evaluate --json FILE` writes: a schema-v1 metrics file (`eval.schema`).
+"""What `pointuv evaluate --json FILE` writes: a metrics file of the current schema (`eval.schema`).
 
 The file is the one `pointuv compare`, `pointuv regress --candidate` and `pointuv report`
 read, so two scored mesh or texture folders (a method before and after a change) compare
@@ -7,6 +7,14 @@ paired like two bench runs. Each scored set is a method entry (`meshes` / `textu
 it; what was scored (folders, per-mesh files, skips, "scored N of M") is the file's
 `evaluation` record. The per-mesh feature rows are kept beside the file, in `<FILE stem>.features/`
 (`real.npz`, `<name>.npz`), recorded with their sha1 so a stale copy is refused.
+
+Each set also carries what a bench run records beside FID / KID: its per-mesh diagnostics
+(`eval.diagnostics`, given by the caller: `eval.diagnostics.texture_set_diagnostics`,
+`eval.meshes.MeshScore.diagnostics`), precision / recall / density / coverage of its feature
+rows (`eval.prdc`), and, when the caller wrote the sets' renders under `renders_root`
+(`harness.swd_sets.write_set_renders`, the bench's layout: `<FILE stem>.features/renders/`), the
+SWD of those PNGs; the file's `evaluation["renders_root"]` says where they are, so
+`pointuv regress --candidate` can test the SWD paired against a bench run.
 
 Test ids are grouped by the category the manifest records (shapes without one form "all"); with
 several categories each gets its FID / KID and "all" covers every shape, as in the bench.
@@ -58,6 +66,8 @@ class ScoredSet:
     description: str
     role: str = "comparison"
     lpips: Any = None
+    diagnostics: dict[str, dict] | None = None  # mesh id -> {"values", "families", "gt"} (`eval.diagnostics`)
+    render_samples: int | None = None  # samples per mesh whose renders lie under renders_root (None: none)
 
 
 def test_ids_by_category(dataset: CategoryDataset, ids: list[str]) -> dict[str, list[str]]:
@@ -83,6 +93,20 @@ def features_folder(json_path: Path) -> Path:
     return json_path.with_name(json_path.stem + ".features")
 
 
+def renders_folder(json_path: Path) -> Path:
+    """Where the renders of `FILE.json`'s sets are kept: `FILE.features/`, holding `renders/<set>/`
+    as a bench run folder does (`harness.swd_sets.render_paths`)."""
+    return features_folder(json_path)
+
+
+def renders_root(metrics_file: Path, mf: MetricsFile) -> Path:
+    """The folder holding `renders/<set>/` for a metrics file: a bench run's own folder, or the
+    one an evaluation file records (`evaluation["renders_root"]`, relative to the file)."""
+    folder = Path(metrics_file).parent
+    rel = (mf.evaluation or {}).get("renders_root")
+    return folder / rel if rel else folder
+
+
 def _keep(fs: FeatureSet, json_path: Path, name: str) -> FeatureFile:
     path = features_folder(json_path) / f"{name.replace('/', '_')}.npz"
     fs.save(path)
@@ -96,6 +120,7 @@ def evaluation_file(
     sets: dict[str, ScoredSet],
     evaluation: dict[str, Any],
     json_path: Path | None,
+    renders_root: Path | None = None,
 ) -> MetricsFile:
     """The metrics file of an evaluation; with `json_path`, the feature rows are written beside it.
 
@@ -103,7 +128,12 @@ def evaluation_file(
         cfg: the resolved `pointuv.config.Config`; protocol: the `eval.protocol.Protocol` used.
         sets: name -> `ScoredSet`; the first is the scored set, the real rows come from it.
         evaluation: the file's `evaluation` record.
+        renders_root: where the real set's and the sets' renders were written (`renders/<set>/`),
+            for the SWD; None: no SWD row.
     """
+    from eval.diagnostics import diagnostic_records
+    from eval.prdc import prdc_records
+
     first = next(iter(sets.values())).result
     scored = sorted(set(first.fake.groups.astype(str)))
     test_ids = test_ids_by_category(dataset, scored)
@@ -134,6 +164,12 @@ def evaluation_file(
             )
             lpips_rec = s.lpips
             notes += [n for n in s.lpips.notes if n not in notes]
+        set_ids = sorted(set(s.result.fake.groups.astype(str)))
+        diags = {}
+        if s.diagnostics:
+            n = max((len(v["families"]) for v in s.diagnostics.values()), default=0)
+            samples = max(1, int(s.render_samples or 0), n)
+            diags = diagnostic_records(s.diagnostics, [i for i in set_ids if i in s.diagnostics], samples)
         methods[name] = MethodResult(
             description=s.description,
             stages={},
@@ -142,10 +178,22 @@ def evaluation_file(
             lpips=lp,
             features=_keep(s.result.fake, json_path, name) if json_path else None,
             role=s.role,
+            diagnostics=diags,
+            set_metrics=prdc_records(s.result.real, s.result.fake, set_ids),
         )
         notes += [w for w in s.result.warnings if w not in notes]
         if any(fk.kid.value < 0 for fk in cats.values()) and NEGATIVE_KID_NOTE not in notes:
             notes.append(NEGATIVE_KID_NOTE)
+    with_renders = {n: s.render_samples for n, s in sets.items() if s.render_samples}
+    if renders_root is not None and with_renders:
+        from harness.swd_sets import evaluation_swd
+
+        for name, rec in evaluation_swd(
+            renders_root, scored, with_renders, protocol.views, protocol.background
+        ).items():
+            methods[name].set_metrics["swd"] = rec
+        if json_path is not None:
+            evaluation = {**evaluation, "renders_root": str(Path(renders_root).relative_to(json_path.parent))}
     cats_sorted = sorted(test_ids)
     kind = "shapenet" if is_shapenet(dataset) else "meshes"
     trunk = lpips_rec.trunk if lpips_rec else cfg.eval.lpips_trunk

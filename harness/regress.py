@@ -71,18 +71,26 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
-from eval.diagnostics import DIAGNOSTICS, LABELS, PRDC_METRICS, SET_METRICS
+from eval.diagnostics import DIAGNOSTICS, GT_REFERENCE, LABELS, PRDC_METRICS, SET_METRICS, TOY_DIAGNOSTICS
+from eval.gt_diagnostics import RATIO_CLIP
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
-# +1: higher is worse; -1: lower is worse
+# +1: higher is worse; -1: lower is worse -- of the quantity the gate reads (`gated_values`): the
+# toy detail energy ratio ("nearer 1") is read as |ln ratio|, lower is better
 DIRECTION = {
     "fid": +1,
     "kid": +1,
     "lpips": -1,
-    **{k: (+1 if b == "lower" else -1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()},
+    **{k: (-1 if b == "higher" else +1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()},
 }
+# what each gated quantity is, where it is not the stored value itself (docs/regression-gate.md)
+GATED_AS = {
+    "seam_jump": "the seam jump, a value below the GT's own seam jump on the same mesh read as the GT's",
+    "detail_energy": "|ln(detail energy ratio)|: 0 at the GT's detail, blur and noise both above",
+}
+GATED_LABEL = {"seam_jump": "seam jump (>= GT's)", "detail_energy": "detail energy |ln ratio|"}
 GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
 # the gate's two families of sign-flip rows; the gate's 1 - level is split equally between those present
 FAMILIES = {"paper metrics (FID / KID)": ("fid", "kid"), "diagnostics": GATED_DIAGNOSTICS}
@@ -92,6 +100,75 @@ RULES = ("bootstrap", "sign-flip")
 
 class RegressError(PointUVError, ValueError):
     """The candidate cannot be compared with the baseline (exit code 2)."""
+
+
+def better_text(metric: str) -> str:
+    """Which direction of a gate row's quantity is better, for the tables' "better" column."""
+    return "higher" if DIRECTION[metric] < 0 else "lower"
+
+
+def _record(res: MethodResult, k: str):
+    return res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
+
+
+def gated_values(
+    metric: str, rec, gt_per_shape: dict[str, float | None] | None = None
+) -> dict[str, float | None] | None:
+    """mesh id -> the per-mesh quantity the gate reads of a diagnostic record (`GATED_AS`): the
+    seam jump floored at the GT's own per mesh (`gt_per_shape`, where known), the toy detail
+    energy ratio as |ln ratio| (clipped as `eval.gt_diagnostics.RATIO_CLIP`), any other the value
+    itself; None for a set-level record (no per-mesh values)."""
+    per = getattr(rec, "per_shape", None)
+    if per is None:
+        return None
+    if metric == "seam_jump" and gt_per_shape:
+        return {
+            i: (None if v is None else max(v, gt_per_shape[i]) if gt_per_shape.get(i) is not None else v)
+            for i, v in per.items()
+        }
+    if metric == "detail_energy":
+        return {
+            i: None if v is None else abs(math.log(min(max(v, 1.0 / RATIO_CLIP), RATIO_CLIP))) for i, v in per.items()
+        }
+    return dict(per)
+
+
+def gt_reference(baseline: MethodResult, candidate: MethodResult, metric: str) -> dict[str, float | None] | None:
+    """The GT's own per-mesh values of a `GT_REFERENCE` diagnostic, from either file (both hold
+    the same meshes' GT); None when neither records them (files before schema 3)."""
+    if metric not in GT_REFERENCE:
+        return None
+    for res in (baseline, candidate):
+        rec = res.diagnostics.get(metric)
+        if rec is not None and rec.gt_per_shape:
+            return rec.gt_per_shape
+    return None
+
+
+def _mean_defined(values: dict[str, float | None], ids=None) -> float | None:
+    vals = [v for i, v in sorted(values.items()) if v is not None and (ids is None or i in ids)]
+    return sum(vals) / len(vals) if vals else None
+
+
+@dataclass(frozen=True)
+class Untested:
+    """A requested metric (and category) the gate could not test, and why."""
+
+    category: str
+    metric: str
+    reason: str
+
+    def line(self) -> str:
+        where = "" if self.category == "-" else f"{self.category} "
+        return f"{where}{LABELS.get(self.metric, self.metric.upper())}: {self.reason}"
+
+
+class GateRows(list):
+    """The rows of one decision (a list of `GateRow`) and the requested metrics not tested (`untested`)."""
+
+    def __init__(self, rows=(), untested=()):
+        super().__init__(rows)
+        self.untested: list[Untested] = list(untested)
 
 
 @dataclass(frozen=True)
@@ -109,6 +186,8 @@ class Tolerance:
     abs_kid: float = 0.0005
     abs_lpips: float = 0.005
     abs_seam_jump: float = 0.005
+    abs_gt_detail: float = 0.05
+    abs_gt_colour: float = 0.5
     abs_part_colour: float = 0.005
     abs_detail_energy: float = 0.05
     abs_style_match: float = 0.1
@@ -138,6 +217,8 @@ class Tolerance:
             abs_kid=bench_cfg.tolerance_abs_kid,
             abs_lpips=bench_cfg.tolerance_abs_lpips,
             abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
+            abs_gt_detail=bench_cfg.tolerance_abs_gt_detail,
+            abs_gt_colour=bench_cfg.tolerance_abs_gt_colour,
             abs_part_colour=bench_cfg.tolerance_abs_part_colour,
             abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
             abs_style_match=bench_cfg.tolerance_abs_style_match,
@@ -171,6 +252,7 @@ class GateRow:
     # row of the decision); None: bootstrap bound or point difference
     p_value: float | None = None
     p_raw: float | None = None  # the row's own sign-flip p, before the family-wise adjustment
+    gt: float | None = None  # the GT's own value of the gated quantity over the same meshes (seam jump)
 
     @property
     def paired(self) -> bool:
@@ -213,8 +295,10 @@ def compare(
     deltas: dict[tuple[str, str], Delta | None] | None = None,
     tests: dict[tuple[str, str], MarginTest] | None = None,
     diagnostics: dict[str, tuple[Delta | None, MarginTest | None]] | None = None,
-) -> list[GateRow]:
-    """One gate row per (category, metric) that the baseline has.
+    required: Iterable[str] = (),
+    names: tuple[str, str] = ("the baseline", "the candidate"),
+) -> GateRows:
+    """One gate row per (category, metric) that both the baseline and the candidate have.
 
     Args:
         deltas: paired candidate - baseline per (category, metric) (`harness.compare.paired_deltas`);
@@ -222,56 +306,124 @@ def compare(
         tests: the sign-flip rule's tests of the FID / KID rows (`sign_flip_tests`) they cover;
             those rows decide on their family-wise p instead of the bootstrap bound.
         diagnostics: name -> (paired Delta, sign-flip test) of each diagnostic
-            (`diagnostic_tests`, `set_metric_tests`, `swd_tests`); a diagnostic the baseline has
-            but this lacks, or without a test, is decided on the point difference.
+            (`diagnostic_tests`, `set_metric_tests`, `swd_tests`); a diagnostic both have but this
+            lacks, or without a test, is decided on the point difference.
+        required: metrics the user asked for by name: one the candidate lacks is an error.
+        names: how the two files are named in the reasons (e.g. their paths).
 
     Every row with a test is decided on its family-wise p (`family_p`: min-P within the FID /
     KID rows and within the diagnostics, Bonferroni over the two; the tests must share one
     `Tolerance.patterns`): worse when p < 1 - level, and the chance that an identical
-    checkpoint fails any of these rows is at most 1 - level.
-    A metric the baseline has but the candidate lacks counts as worse (excess = inf).
+    checkpoint fails any of these rows is at most 1 - level. A diagnostic is compared as the
+    quantity `gated_values` reads of it (the seam jump floored at the GT's, the toy detail
+    energy as |ln ratio|).
+
+    A requested metric that one of the two lacks, or that is not defined for this data, gets no
+    row: it is listed in the result's `untested` with the reason (absent from the baseline, from
+    the candidate, from both, or not defined).
+
+    Raises:
+        RegressError: an unknown metric; a `required` metric absent from the candidate; no
+            requested metric testable at all.
     """
     metrics = list(metrics)
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
     deltas, tests, diagnostics = deltas or {}, tests or {}, diagnostics or {}
+    nb, nc = names
 
     rows: list[GateRow] = []
+    untested: list[Untested] = []
     row_tests: dict[int, MarginTest] = {}
 
+    def absent(b_has: bool, c_has: bool) -> str:
+        if not b_has and not c_has:
+            return "absent from both files"
+        return f"absent from {nb}" if not b_has else f"absent from {nc} (measured in {nb} only)"
+
     def add(row: GateRow, test: MarginTest | None) -> None:
-        if test is not None and row.candidate is not None:
+        if test is not None:
             row_tests[len(rows)] = test
         rows.append(row)
 
-    def row(cat: str, metric: str, b: Estimate, c: Estimate | None) -> None:
-        d = deltas.get((cat, metric)) if c is not None else None
-        t = tests.get((cat, metric)) if c is not None else None
-        add(GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level), t)
+    def row(cat: str, metric: str, b: Estimate, c: Estimate) -> None:
+        d = deltas.get((cat, metric))
+        add(
+            GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level),
+            tests.get((cat, metric)),
+        )
 
-    for cat, fk in baseline.categories.items():
-        cand = candidate.categories.get(cat)
-        for metric in ("fid", "kid"):
-            if metric in metrics:
-                row(cat, metric, getattr(fk, metric), getattr(cand, metric) if cand else None)
-    if "lpips" in metrics and baseline.lpips is not None:
-        c = candidate.lpips.mean if candidate.lpips is not None else None
-        row("-", "lpips", baseline.lpips.mean, c)
+    for metric in ("fid", "kid"):
+        if metric not in metrics:
+            continue
+        for cat, fk in baseline.categories.items():
+            cand = candidate.categories.get(cat)
+            if cand is None:
+                untested.append(Untested(cat, metric, absent(True, False)))
+            else:
+                row(cat, metric, getattr(fk, metric), getattr(cand, metric))
+        for cat in sorted(set(candidate.categories) - set(baseline.categories)):
+            untested.append(Untested(cat, metric, absent(False, True)))
+    if "lpips" in metrics:
+        if baseline.lpips is not None and candidate.lpips is not None:
+            row("-", "lpips", baseline.lpips.mean, candidate.lpips.mean)
+        else:
+            untested.append(
+                Untested(
+                    "-",
+                    "lpips",
+                    absent(baseline.lpips is not None, candidate.lpips is not None)
+                    + " (LPIPS needs >= 2 samples per mesh: bench.lpips_methods, evaluate --lpips)",
+                )
+            )
 
-    def of(res: MethodResult, k: str):
-        rec = res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
-        return rec.value if rec is not None else None
+    for k in (k for k in GATED_DIAGNOSTICS if k in metrics):
+        rb, rc = _record(baseline, k), _record(candidate, k)
+        if rb is None or rc is None:
+            why = absent(rb is not None, rc is not None)
+            if k in TOY_DIAGNOSTICS and rb is None and rc is None:
+                why += " (a toy-set row: defined only on shapes with toy.json)"
+            untested.append(Untested("-", k, why))
+            continue
+        gt = gt_reference(baseline, candidate, k)
+        vb, vc = gated_values(k, rb, gt), gated_values(k, rc, gt)
+        if vb is None:  # a set-level metric: its one value
+            b_val, c_val, g = rb.value, rc.value, None
+        else:
+            common = {i for i in vb if vb[i] is not None and vc.get(i) is not None}
+            b_val, c_val = _mean_defined(vb, common), _mean_defined(vc, common)
+            g = _mean_defined(gt, common) if gt else None
+        if b_val is None or c_val is None:
+            untested.append(
+                Untested(
+                    "-",
+                    k,
+                    "not defined for this data (null in "
+                    + (f"{nb} and {nc}" if b_val is None and c_val is None else nb if b_val is None else nc)
+                    + "; docs/diagnostics.md says when)",
+                )
+            )
+            continue
+        d, t = diagnostics.get(k, (None, None))
+        add(GateRow("-", k, Estimate(b_val), Estimate(c_val), tol.margin(k), d, tol.level, gt=g), t)
 
-    for k in (k for k in GATED_DIAGNOSTICS if k in metrics and of(baseline, k) is not None):
-        c = of(candidate, k)
-        d, t = diagnostics.get(k, (None, None)) if c is not None else (None, None)
-        cand = Estimate(c) if c is not None else None
-        add(GateRow("-", k, Estimate(of(baseline, k)), cand, tol.margin(k), d, tol.level), t)
-
+    missing = [u for u in untested if u.metric in set(required) and u.reason.startswith(f"absent from {nc}")]
+    if missing:
+        raise RegressError(
+            "--metrics asks for "
+            + "; ".join(u.line() for u in missing)
+            + ": leave it out of --metrics, or measure it for the candidate"
+        )
+    if not rows:
+        raise RegressError(
+            "nothing to test: none of the requested metrics is in both files ("
+            + "; ".join(u.line() for u in untested)
+            + ")"
+        )
     for j, p in family_p(row_tests, {j: r.metric for j, r in enumerate(rows)}).items():
         rows[j] = dataclasses.replace(rows[j], p_value=p, p_raw=row_tests[j].p)
-    return rows
+    return GateRows(rows, untested)
 
 
 def family_of(metric: str) -> str:
@@ -359,11 +511,12 @@ def diagnostic_tests(
 ) -> dict[str, tuple[Delta | None, MarginTest | None]]:
     """name -> (paired candidate - baseline Delta, sign-flip test of "worse beyond the margin") of
     each diagnostic both define on at least 2 common meshes (meshes where either value is not
-    defined are left out), on those meshes' columns of `patterns` (default: `tol.patterns` of
-    every mesh the two hold a value for); (None, None) otherwise."""
+    defined are left out), of the quantity the gate reads (`gated_values`), on those meshes'
+    columns of `patterns` (default: `tol.patterns` of every mesh the two hold a value for);
+    (None, None) otherwise."""
     from eval.bootstrap import paired_delta_mean, sign_flip_mean
 
-    names = list(names)
+    names = [k for k in names if k in DIAGNOSTICS]
     if patterns is None:
         held = [
             i
@@ -378,13 +531,13 @@ def diagnostic_tests(
         b, c = baseline.diagnostics.get(k), candidate.diagnostics.get(k)
         if b is None or c is None:
             continue
-        ids = sorted(
-            i for i in set(b.per_shape) & set(c.per_shape) if b.per_shape[i] is not None and c.per_shape[i] is not None
-        )
+        gt = gt_reference(baseline, candidate, k)
+        gb, gc = gated_values(k, b, gt), gated_values(k, c, gt)
+        ids = sorted(i for i in set(gb) & set(gc) if gb[i] is not None and gc[i] is not None)
         if len(ids) < 2:
             out[k] = (None, None)
             continue
-        vb, vc = {i: b.per_shape[i] for i in ids}, {i: c.per_shape[i] for i in ids}
+        vb, vc = {i: gb[i] for i in ids}, {i: gc[i] for i in ids}
         d = paired_delta_mean(vc, vb, tol.n_boot, tol.seed, tol.level)
         # the worsening per mesh minus the margin, sign-flipped: exact for "mean worsening <= margin"
         # when the per-mesh worsenings are symmetric about the margin
@@ -394,27 +547,43 @@ def diagnostic_tests(
     return out
 
 
+def decided_by(r: GateRow, scale: float = 1.0, digits: int = 3) -> str:
+    """What decided a row's verdict, as the rule reads it: the family-wise p against 1 - level
+    (sign-flip rows), the one-sided bound against the margin (paired bootstrap), or the point
+    difference against the margin plus the baseline's half-widths (unpaired)."""
+    if r.p_value is not None and math.isfinite(r.excess):
+        return f"p {r.p_value:.3f} {'<' if r.worse else '>='} {1 - r.level:.2g}"
+    bound = "inf" if math.isinf(r.bound) else f"{r.bound * scale:+.{digits}f}"
+    what = "bound" if r.paired else "point"
+    return f"{what} {bound} {'>' if r.worse else '<='} {r.allowed * scale:.{digits}f}"
+
+
 def gate_table(rows: list[GateRow]) -> pd.DataFrame:
-    """Side-by-side table (KID x 10^2 as in the paper)."""
+    """Side-by-side table (KID x 10^2 as in the paper): per row which direction is better, the
+    two values (and the GT's where the gate reads one beside it), the paired difference, the
+    margin, the p-values, and what decided the verdict beside it."""
     from harness.compare import fmt_delta
     from harness.report import fmt
 
     out = []
+    has_p = any(x.p_value is not None for x in rows)
+    has_gt = any(x.gt is not None for x in rows)
     for r in rows:
         scale, label, digits = (
             (KID_SCALE, "KID x1e2", 3)
             if r.metric == "kid"
-            else (1.0, f"{LABELS[r.metric]} (diagnostic)", 4)
+            else (1.0, f"{GATED_LABEL.get(r.metric, LABELS[r.metric])} (diagnostic)", 4)
             if r.diagnostic
             else (1.0, r.metric.upper(), 3)
         )
-        bound = r.bound
         out.append(
             {
                 "category": r.category,
                 "metric": label,
+                "better": better_text(r.metric),
                 "baseline": fmt(r.baseline, scale, digits),
                 "candidate": fmt(r.candidate, scale, digits) if r.candidate is not None else "missing",
+                **({"GT": "-" if r.gt is None else f"{r.gt * scale:.{digits}f}"} if has_gt else {}),
                 "cand - base [95% CI]": (
                     fmt_delta(r.delta, scale, digits)
                     if r.paired
@@ -422,16 +591,16 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
                     if r.p_value is not None and r.candidate is not None
                     else "unpaired"
                 ),
-                "worse by (bound)": "inf" if math.isinf(bound) else f"{bound * scale:+.{digits}f}",
-                "allowed": f"{r.allowed * scale:.{digits}f}",
+                "margin": f"{r.allowed * scale:.{digits}f}",
                 **(
                     {
                         "p (own)": "-" if r.p_raw is None else f"{r.p_raw:.3f}",
                         "p (family-wise)": "-" if r.p_value is None else f"{r.p_value:.3f}",
                     }
-                    if any(x.p_value is not None for x in rows)
+                    if has_p
                     else {}
                 ),
+                "decided by": decided_by(r, scale, digits),
                 "verdict": "WORSE" if r.worse else "ok",
             }
         )
@@ -474,6 +643,11 @@ class Verdict:
     rows: list[GateRow]
     candidate: MethodResult
     tolerance: Tolerance
+    untested: list[Untested] = dataclasses.field(default_factory=list)  # default: the rows' own (`GateRows`)
+
+    def __post_init__(self):
+        if not self.untested:
+            self.untested = list(getattr(self.rows, "untested", []))
 
     @property
     def failed(self) -> bool:
@@ -512,9 +686,17 @@ class Verdict:
                 f"a family-wise p < {1 - t.level:.3g} (the second family of the rule above) that they are worse "
                 "beyond the margin (" + ", ".join(f"{LABELS[r.metric]} {r.allowed:g}" for r in diag) + ")"
             )
+        read = [f"{LABELS[r.metric]}: {GATED_AS[r.metric]}" for r in diag if r.metric in GATED_AS]
+        if read:
+            head.append("read as: " + "; ".join(read))
         if unpaired:
             head.append(
                 f"unpaired (point difference against margin + {t.sigma:g} baseline half-widths): " + ", ".join(unpaired)
+            )
+        if self.untested:
+            head.append(
+                f"not tested ({len(self.untested)} of the requested rows): "
+                + "; ".join(u.line() for u in self.untested)
             )
         # the smallest family-wise p a row over n meshes can reach: its own floor times the families
         families = len({family_of(r.metric) for r in tested})
@@ -549,7 +731,9 @@ class Verdict:
             f"WORSE: {len(worse)} of {len(self.rows)} metrics beyond tolerance "
             f"({', '.join(f'{r.category} {r.metric}' for r in worse)})"
             if worse
-            else f"ok: no metric worse than the baseline beyond tolerance ({len(self.rows)} checked)"
+            else f"ok: no metric worse than the baseline beyond tolerance ({len(self.rows)} checked"
+            + (f", {len(self.untested)} not tested" if self.untested else "")
+            + ")"
         )
         return "\n".join(head + [table, tail])
 

@@ -145,3 +145,56 @@ def swd_gate_test(
     ids = sorted(set(candidate) & set(baseline))
     t = sign_flip_swd(real, {i: candidate[i] for i in ids}, {i: baseline[i] for i in ids}, patterns=patterns)
     return t.value, MarginTest(t, margin, patterns)
+
+
+def write_set_renders(
+    run: str | Path,
+    set_name: str,
+    shapes,
+    protocol,
+    textures=None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+) -> None:
+    """Write a set's protocol renders as the bench's PNGs under `run`/renders/ (`render_paths`),
+    for the SWD of a `pointuv evaluate` file: the real set (GT textures) when `textures` is None,
+    else every (shape id, k) -> (3, R, R) texture as sample k (its own cameras, as the bench
+    renders sample k). The same pixels as the bench's render stage: `eval.renders.render_views`,
+    then the PNG quantisation."""
+    from eval.renders import fake_texture, real_texture, render_views
+    from eval.resize import quantize
+    from pointuv.io import save_png
+
+    jobs = (
+        [(s, None) for s in shapes]
+        if textures is None
+        else [(s, k) for s in shapes for sid, k in sorted(textures) if sid == s.shape_id]
+    )
+    for shape, k in tqdm(jobs, desc=f"renders {set_name}", disable=not progress, leave=False):
+        real = k is None
+        t = real_texture(shape, protocol) if real else fake_texture(shape, textures[(shape.shape_id, k)], protocol)
+        imgs = render_views(
+            shape, t[None], protocol, "real" if real else "fake", samples=[0 if real else k], cache_dir=cache_dir
+        )
+        for p, img in zip(render_paths(run, set_name, shape.shape_id, protocol.views, k), quantize(imgs[0])):
+            save_png(p, img.permute(1, 2, 0).numpy())
+
+
+def evaluation_swd(
+    run: str | Path,
+    ids: Sequence[str],
+    sets: Mapping[str, int],
+    views: int,
+    background: float = 1.0,
+    skipped: dict[str, str] | None = None,
+) -> dict[str, SetMetric]:
+    """name -> the "swd" `eval.schema.SetMetric` of each set (name -> samples per mesh) against
+    the real set, from the renders `write_set_renders` wrote under `run` (as the bench's metrics
+    stage measures it: one real yardstick for every set, the renders' sha1 kept). A mesh whose
+    renders the SWD cannot use is left out of every set, with the reason in `skipped` when given."""
+    skipped = {} if skipped is None else skipped
+    real = set_descriptors(run, "real", ids, views, None, background, skipped=skipped)
+    kept = [i for i in ids if i in real]
+    descs = {name: set_descriptors(run, name, kept, views, n, background, skipped=skipped) for name, n in sets.items()}
+    digests = {name: renders_digest(run, name, ids, views, n) for name, n in sets.items()}
+    return swd_records(real, descs, n_perm=1, seed=0, digests=digests)

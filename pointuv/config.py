@@ -270,8 +270,10 @@ class BenchConfig:
     # diagnostics (docs/diagnostics.md); the sign-flip rows (FID / KID, and these) share one
     # 1 - gate_level: half to each of the two families, min-P within each (harness.regress.family_p)
     tolerance_abs_seam_jump: float = 0.005  # RGB distance across seams (worse when higher; ~1.3 / 255)
+    tolerance_abs_gt_detail: float = 0.05  # |ln| band-pass energy over the GT's (worse when higher: ~5 %)
+    tolerance_abs_gt_colour: float = 0.5  # CIELAB sliced W1 to the GT's colours (worse when higher; ~0.5 JND)
     tolerance_abs_part_colour: float = 0.005  # per-chart spread of a part's colour (worse when higher)
-    tolerance_abs_detail_energy: float = 0.05  # detail energy over the GT's (worse when lower: 5 % of the GT's)
+    tolerance_abs_detail_energy: float = 0.05  # on |ln(detail energy over the GT's)| (worse when higher: ~5 %)
     tolerance_abs_style_match: float = 0.1  # share of samples in the GT's colour family (worse when lower)
     tolerance_abs_prdc: float = 0.05  # precision, recall, density, coverage (worse when lower)
     tolerance_abs_swd: float = 0.002  # sliced Wasserstein distance of the renders' patches (worse when higher)

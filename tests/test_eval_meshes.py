@@ -15,6 +15,8 @@ from eval.meshes import (
     evaluate_meshes,
     geometry_difference,
     match_meshes,
+    mesh_diagnostics_of,
+    mesh_in_atlas,
     mesh_vertices,
     render_mesh,
 )
@@ -111,6 +113,36 @@ def test_own_uv_mesh_renders_as_the_prepared_gt(prepared):
     want = render_views(shape, real_texture(shape, protocol)[None], protocol, "fake")[0]
     close = ((got - want).abs().amax(1) < 2.5 / 255).float().mean()
     assert close > 0.97, float(close)
+
+
+def test_own_uv_mesh_carried_into_the_atlas_is_the_gt(prepared):
+    """The own-UV copy carried back into the test shape's atlas reads the GT's colours (to the
+    PNG rounding of its texture and the bilinear read): its diagnostics against the GT sit near 0,
+    far below a blurred copy's; the texture is the same bytes on a second call."""
+    from scipy.ndimage import gaussian_filter
+
+    sid = prepared.ids("test")[0]
+    shape = prepared[sid]
+    mesh = load_mesh(prepared.root / sid / "model.obj")
+    verts = mesh_vertices(mesh, prepared.normalisation)
+    tex = mesh_in_atlas(mesh, verts, shape)
+    assert np.array_equal(tex, mesh_in_atlas(mesh, verts, shape))
+    mask = np.zeros(tex.shape[1:], bool)
+    from pointuv.data.atlas import rasterize
+
+    r = rasterize(shape.uv, shape.faces, shape.resolution)
+    mask[r.texel[:, 0], r.texel[:, 1]] = True
+    err = np.abs(tex.transpose(1, 2, 0)[mask] - shape.texture[mask])
+    # a texel read a twentieth of a texel off its centre, and at R = 32 with a 1-texel gutter a few
+    # edge texels read the neighbouring chart's border (the floor row's share of the diagnostics)
+    assert np.median(err) < 4 / 255 and np.quantile(err, 0.9) < 0.05, (np.median(err), np.quantile(err, 0.9))
+    own = mesh_diagnostics_of(mesh, verts, shape, seam_jump=0.01)
+    assert own["values"]["seam_jump"] == 0.01 and own["gt"]["seam_jump"] is not None
+    blurred = gaussian_filter(shape.texture, (1.5, 1.5, 0))
+    from eval.diagnostics import mesh_diagnostics
+
+    blur = mesh_diagnostics(shape, [blurred.transpose(2, 0, 1)]).values
+    assert own["values"]["gt_detail"] < 0.5 * blur["gt_detail"] and own["values"]["gt_colour"] < 1.0
 
 
 def test_displaced_mesh_is_measured_far(prepared):

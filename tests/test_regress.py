@@ -65,17 +65,25 @@ def test_lpips_is_worse_when_lower(baseline):
     assert not compare(b, c, Tolerance(), metrics=["lpips"])[0].worse
 
 
-def test_missing_candidate_metric_fails(baseline):
+def test_missing_candidate_metric_is_a_named_skip(baseline):
     b = baseline.methods["pointuv"]
     c = copy.deepcopy(b)
     del c.categories["table"]
     c.lpips = None
-    rows = compare(b, c, Tolerance(sigma=100.0))
-    worse = {(r.category, r.metric) for r in rows if r.worse}
-    assert worse == {("table", "fid"), ("table", "kid"), ("-", "lpips")}
-    assert all(math.isinf(r.excess) for r in rows if r.worse)
-    table = gate_table(rows)
-    assert (table.candidate == "missing").sum() == 3 and (table.verdict == "WORSE").sum() == 3
+    rows = compare(b, c, Tolerance(sigma=100.0), names=("base.json", "cand.json"))
+    assert not any(r.worse for r in rows)
+    assert {(r.category, r.metric) for r in rows} == {
+        (cat, m) for cat in b.categories if cat != "table" for m in ("fid", "kid")
+    }
+    skipped = {(u.category, u.metric): u.reason for u in rows.untested}
+    assert set(skipped) == {("table", "fid"), ("table", "kid"), ("-", "lpips")}
+    assert all(r.startswith("absent from cand.json (measured in base.json only)") for r in skipped.values())
+    assert (gate_table(rows).candidate == "missing").sum() == 0
+    # asked for by name: a clear error instead
+    with pytest.raises(RegressError, match=r"--metrics asks for LPIPS: absent from cand.json"):
+        compare(b, c, Tolerance(), metrics=["fid", "lpips"], required=["lpips"], names=("base.json", "cand.json"))
+    with pytest.raises(RegressError, match="nothing to test"):
+        compare(b, c, Tolerance(), metrics=["lpips"])
 
 
 def test_nan_candidate_fails():
@@ -88,7 +96,8 @@ def test_gate_table_scales_kid(baseline):
     rows = compare(b, _shift(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
     t = gate_table(rows)
     row = t[t.category == "all"].iloc[0]
-    assert row.metric == "KID x1e2" and row["worse by (bound)"] == "+1.000" and row.verdict == "WORSE"
+    assert row.metric == "KID x1e2" and row.verdict == "WORSE" and row.better == "lower"
+    assert row["decided by"] == f"point +1.000 > {row.margin}"
     assert row["cand - base [95% CI]"] == "unpaired"
 
 

@@ -16,7 +16,14 @@ from harness.regress import Tolerance, compare, diagnostic_tests, gate_table
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 IDS = [f"chair/chair_{i:03d}" for i in range(8)]
-BASE = {"seam_jump": 0.03, "part_colour": 0.01, "detail_energy": 0.9, "style_match": 0.5}
+BASE = {
+    "seam_jump": 0.03,
+    "gt_detail": 0.2,
+    "gt_colour": 2.0,
+    "part_colour": 0.01,
+    "detail_energy": 0.9,
+    "style_match": 0.5,
+}
 
 
 def _result(shift: dict[str, float] | None = None, drop: tuple[str, ...] = ()) -> MethodResult:
@@ -45,7 +52,14 @@ def test_each_diagnostic_is_flagged_in_its_worse_direction_only():
     # 8 meshes: 256 swap patterns, all enumerated; a shift on every mesh gives its own p = 1/256.
     # The unchanged rows' per-mesh excess is -margin on every mesh, whose null is largest at the
     # pattern that swaps every mesh: the family-wise p counts that pattern too, 2/256.
-    worse = {"seam_jump": +0.02, "part_colour": +0.02, "detail_energy": -0.2, "style_match": -0.25}
+    worse = {
+        "seam_jump": +0.02,
+        "gt_detail": +0.2,
+        "gt_colour": +1.0,
+        "part_colour": +0.02,
+        "detail_energy": -0.2,
+        "style_match": -0.25,
+    }
     for k, d in worse.items():
         rows = _rows(_result(), _result({k: d}))
         assert rows[k].worse and rows[k].p_raw == pytest.approx(1 / 256), k
@@ -78,15 +92,47 @@ def test_diagnostic_margin_and_family_level():
 
 
 def test_missing_or_undefined_diagnostics():
-    rows = _rows(_result(), _result(drop=("part_colour",)))
-    assert rows["part_colour"].worse and rows["part_colour"].candidate is None  # missing counts as worse
+    rows = compare(_result(), _result(drop=("part_colour",)), Tolerance(), DIAGNOSTICS)
+    assert "part_colour" not in {r.metric for r in rows} and not any(r.worse for r in rows)
+    assert [(u.metric, u.reason) for u in rows.untested] == [
+        ("part_colour", "absent from the candidate (measured in the baseline only)")
+    ]
+    both = compare(_result(drop=("style_match",)), _result(drop=("style_match",)), Tolerance(), DIAGNOSTICS)
+    assert both.untested[0].reason.startswith("absent from both files (a toy-set row")
     cand = _result({"seam_jump": 0.02})
     cand.diagnostics["seam_jump"].per_shape[IDS[0]] = None  # not defined on one mesh
     base, c = _result(), cand
     d, t = diagnostic_tests(base, c, Tolerance())["seam_jump"]
     assert t.p == pytest.approx(1 / 128)  # 7 common meshes, on their columns of the 8 meshes' 256 patterns
     table = gate_table(list(_rows(base, c).values()))
-    assert "seam jump (diagnostic)" in set(table["metric"]) and "WORSE" in set(table["verdict"])
+    assert "seam jump (>= GT's) (diagnostic)" in set(table["metric"]) and "WORSE" in set(table["verdict"])
+    assert set(table["better"]) == {"lower", "higher"}
+
+
+def test_noisy_detail_energy_is_worse_and_the_gt_ratio_best():
+    # noise raises the ratio above 1: read as |ln ratio| it is worse, not an improvement
+    base = _result({"detail_energy": 0.1})  # 1.0 .. 1.007: at the GT's detail
+    rows = _rows(base, _result({"detail_energy": 0.6}))  # 1.5: noisy
+    assert rows["detail_energy"].worse and rows["detail_energy"].candidate.value > rows["detail_energy"].baseline.value
+    assert not _rows(_result({"detail_energy": 0.6}), base)["detail_energy"].worse
+
+
+def _with_gt_seams(res: MethodResult, gt: float) -> MethodResult:
+    rec = res.diagnostics["seam_jump"]
+    rec.gt_per_shape = {i: gt for i in rec.per_shape}
+    return res
+
+
+def test_seam_jump_below_the_gt_reads_as_the_gt():
+    # the baseline sits at the GT's seam jump; a blurred candidate halves it: no credit, the row reads equal
+    base = _with_gt_seams(_result(), 0.04)
+    blur = _with_gt_seams(_result({"seam_jump": -0.02}), 0.04)
+    row = _rows(base, blur)["seam_jump"]
+    assert row.gt == pytest.approx(0.04) and row.baseline.value == pytest.approx(0.04)
+    assert row.candidate.value == pytest.approx(0.04) and row.delta.value == 0.0 and not row.worse
+    worse = _with_gt_seams(_result({"seam_jump": +0.03}), 0.04)
+    assert _rows(base, worse)["seam_jump"].worse
+    assert "GT" in gate_table([row]).columns
 
 
 def _with_diagnostics():
