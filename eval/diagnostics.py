@@ -23,13 +23,14 @@ for the set's style coverage (`eval.toy_diagnostics.style_coverage`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 import torch
 
-from eval.gt_diagnostics import GtReference, TexelStencils
+from eval.gt_diagnostics import RATIO_CLIP, GtReference, TexelStencils
 from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER
 from eval.seams import SeamTexels, atlas_seam_jump, face_charts, seam_texels
 from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
@@ -90,6 +91,52 @@ EXPLAIN = {
     "distribution)",
     "coverage": "share of real renders whose k = 5 ball holds a generated render (Naeem et al. 2020; low = collapsed)",
 }
+
+
+# what each gated quantity is, where it is not the stored value itself (docs/regression-gate.md)
+GATED_AS = {
+    "seam_jump": "the seam jump, a value below the GT's own seam jump on the same mesh read as the GT's",
+    "detail_energy": "|ln(detail energy ratio)|: 0 at the GT's detail, blur and noise both above",
+}
+GATED_LABEL = {"seam_jump": "seam jump (>= GT's)", "detail_energy": "detail energy |ln ratio|"}
+
+
+def gated_values(
+    metric: str, rec, gt_per_shape: dict[str, float | None] | None = None
+) -> dict[str, float | None] | None:
+    """mesh id -> the per-mesh quantity the gate reads of a diagnostic record (`GATED_AS`): the
+    seam jump floored at the GT's own per mesh (`gt_per_shape`, where known), the toy detail
+    energy ratio as |ln ratio| (clipped as `eval.gt_diagnostics.RATIO_CLIP`), any other the value
+    itself; None for a set-level record (no per-mesh values)."""
+    per = getattr(rec, "per_shape", None)
+    if per is None:
+        return None
+    if metric == "seam_jump" and gt_per_shape:
+        return {
+            i: (None if v is None else max(v, gt_per_shape[i]) if gt_per_shape.get(i) is not None else v)
+            for i, v in per.items()
+        }
+    if metric == "detail_energy":
+        return {
+            i: None if v is None else abs(math.log(min(max(v, 1.0 / RATIO_CLIP), RATIO_CLIP))) for i, v in per.items()
+        }
+    return dict(per)
+
+
+def gt_reference(baseline, candidate, metric: str) -> dict[str, float | None] | None:
+    """The GT's own per-mesh values of a `GT_REFERENCE` diagnostic, from either file (both hold
+    the same meshes' GT); None when neither records them (files before schema 3).
+
+    Args:
+        baseline, candidate: `eval.schema.MethodResult`s of the same meshes.
+    """
+    if metric not in GT_REFERENCE:
+        return None
+    for res in (baseline, candidate):
+        rec = res.diagnostics.get(metric)
+        if rec is not None and rec.gt_per_shape:
+            return rec.gt_per_shape
+    return None
 
 
 @dataclass

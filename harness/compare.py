@@ -1,4 +1,4 @@
-"""`pointuv compare RUN_A RUN_B`: paired differences A - B of FID, KID and LPIPS between two runs.
+"""`pointuv compare RUN_A RUN_B`: paired differences A - B of FID, KID, LPIPS and the diagnostics between two runs.
 
 Two runs measured under the same protocol (name + checksum), Inception weights and test meshes
 (dataset checksum and test ids) render every mesh's real and generated images from the same
@@ -15,6 +15,12 @@ The per-mesh feature rows come from each run folder: the `features` record of a 
 bench's own layout `features/<set>.npz` beside `metrics.json`. Either way the rows must reproduce
 the FID recorded in `metrics.json` for that method, so a stale or foreign file is refused
 instead of compared. LPIPS deltas use the per-mesh values recorded in `metrics.json`.
+
+A - B is what `pointuv regress --baseline RUN_B --candidate RUN_A` calls candidate - baseline, and
+both draw the same resamples (`gate_resamples`: `bench.gate_bootstrap` of run A, its bootstrap
+seed), so the two commands print the same interval for the same pair. The diagnostics are
+compared as the gate reads them (`eval.diagnostics.gated_values`); every row says which
+direction is better.
 
 KID deltas are differences of the whole-set unbiased MMD^2 (the value the protocol's subset
 estimator averages to; equal to it when N <= the subset size). KID is printed x 10^2.
@@ -165,10 +171,14 @@ def check_paired(a: MetricsFile, b: MetricsFile, where_a: str, where_b: str) -> 
         reasons.append(
             "test meshes differ"
             + (f" ({len(only)} in only one run, e.g. {only[0]})" if only else " (same meshes, other categories)")
+            + "; score both on the same prepared test split (`pointuv evaluate --data DATA ...` with the "
+            "baseline's DATA, or `pointuv bench --data` on it), or compare their tables unpaired with "
+            "`pointuv report`"
         )
     elif a.dataset.checksum != b.dataset.checksum:
         reasons.append(
-            f"the test meshes were prepared differently (dataset checksum {a.dataset.checksum} vs {b.dataset.checksum})"
+            f"the test meshes were prepared differently (dataset checksum {a.dataset.checksum} vs "
+            f"{b.dataset.checksum}); score both on the same prepared dataset folder"
         )
     if reasons:
         raise CompareError(f"{where_a} and {where_b} are not paired: " + "; ".join(reasons))
@@ -385,6 +395,65 @@ class Comparison:
         return pd.DataFrame(self.rows)
 
 
+def gate_resamples(mf: MetricsFile) -> tuple[int, int]:
+    """(resamples, seed) the regression gate uses for a run's pairs (`bench.gate_bootstrap`,
+    `eval.bootstrap_seed`): `pointuv compare` uses the same, so the two print the same interval
+    for the same pair."""
+    n = mf.config.get("bench", {}).get("gate_bootstrap", mf.config.get("eval", {}).get("bootstrap", 1000))
+    return max(int(n), 1), int(mf.seeds.bootstrap)
+
+
+def diagnostic_rows(ma: str, mb: str, ra, rb, n_boot: int, seed: int, level: float) -> list[dict]:
+    """`compare_runs` rows of the diagnostics two methods' results both hold: the per-mesh
+    diagnostics as the gate reads them (`eval.diagnostics.gated_values`) with their paired
+    A - B (`eval.bootstrap.paired_delta_mean`) and two-sided sign-flip p over the meshes both
+    define; the set-level ones (precision ... coverage, SWD) as their point difference."""
+    from eval.bootstrap import sign_flip_mean
+    from eval.diagnostics import DIAGNOSTICS, GATED_LABEL, LABELS, SET_METRICS, gated_values, gt_reference
+
+    rows = []
+    for k, better in {**DIAGNOSTICS, **SET_METRICS}.items():
+        rec_a = ra.diagnostics.get(k) if k in DIAGNOSTICS else ra.set_metrics.get(k)
+        rec_b = rb.diagnostics.get(k) if k in DIAGNOSTICS else rb.set_metrics.get(k)
+        if rec_a is None or rec_b is None or rec_a.value is None or rec_b.value is None:
+            continue
+        row = {
+            "A": ma,
+            "B": mb,
+            "category": "-",
+            "metric": GATED_LABEL.get(k, LABELS[k]) + " (diagnostic)",
+            "better": "higher" if better == "higher" else "lower",
+        }
+        if k in DIAGNOSTICS:
+            gt = gt_reference(ra, rb, k)
+            va, vb = gated_values(k, rec_a, gt), gated_values(k, rec_b, gt)
+            ids = sorted(i for i in set(va) & set(vb) if va[i] is not None and vb[i] is not None)
+            if len(ids) >= 2:
+                a, b = {i: va[i] for i in ids}, {i: vb[i] for i in ids}
+                d = paired_delta_mean(a, b, n_boot, seed, level)
+                test = sign_flip_mean(a, b, n_boot, seed)
+                rows.append(
+                    {
+                        **row,
+                        "A - B [95% CI]": fmt_delta(d, 1.0, 4),
+                        f"one-sided {level:.0%} bounds": f"[{d.lower:+.4f}, {d.upper:+.4f}]",
+                        "n_boot": d.interval.n_boot,
+                        "sign-flip p (two-sided)": f"{test.p_two_sided():.4f}",
+                    }
+                )
+                continue
+        rows.append(
+            {
+                **row,
+                "A - B [95% CI]": f"{rec_a.value - rec_b.value:+.4f} (point)",
+                f"one-sided {level:.0%} bounds": "-",
+                "n_boot": 0,
+                "sign-flip p (two-sided)": "-",
+            }
+        )
+    return rows
+
+
 def compare_runs(
     path_a: Path,
     path_b: Path,
@@ -393,11 +462,14 @@ def compare_runs(
     seed: int | None = None,
     level: float = 0.95,
 ) -> Comparison:
-    """Paired A - B of FID, KID (x 10^2) and LPIPS for each (method in A, method in B).
+    """Paired A - B of FID, KID (x 10^2), LPIPS and the diagnostics for each (method in A, method in B).
+
+    A - B is what `pointuv regress --baseline B --candidate A` prints as candidate - baseline,
+    with the same resamples (`gate_resamples`), so the two give the same interval for a pair.
 
     Args:
         pairs: (method of A, method of B); None = every method both runs have, each with itself.
-        n_boot, seed: resamples and seed (None: run A's `eval.bootstrap` / `eval.bootstrap_seed`).
+        n_boot, seed: resamples and seed (None: run A's `gate_resamples`).
 
     Raises:
         CompareError: unpaired runs, a missing method, or missing / mismatched feature rows.
@@ -409,8 +481,9 @@ def compare_runs(
         pairs = [(m, m) for m in a.methods if m in b.methods]
         if not pairs:
             raise CompareError(f"{wa} and {wb} have no method in common; name them with --methods A_NAME,B_NAME")
-    n_boot = a.config.get("eval", {}).get("bootstrap", 1000) if n_boot is None else n_boot
-    seed = a.seeds.bootstrap if seed is None else seed
+    gate_n, gate_seed = gate_resamples(a)
+    n_boot = gate_n if n_boot is None else max(int(n_boot), 1)
+    seed = gate_seed if seed is None else int(seed)
     spec = a.protocol.spec
     rows = []
     for ma, mb in pairs:
@@ -425,21 +498,14 @@ def compare_runs(
             a.dataset.test_ids,
             la.per_shape if la else None,
             lb.per_shape if lb else None,
-            max(int(n_boot), 1),
-            int(seed),
+            n_boot,
+            seed,
             level,
             spec.get("kid_degree", 3),
             spec.get("kid_coef0", 1.0),
         )
         tests = sign_flips(
-            real_a,
-            fa,
-            fb,
-            a.dataset.test_ids,
-            max(int(n_boot), 1),
-            int(seed),
-            spec.get("kid_degree", 3),
-            spec.get("kid_coef0", 1.0),
+            real_a, fa, fb, a.dataset.test_ids, n_boot, seed, spec.get("kid_degree", 3), spec.get("kid_coef0", 1.0)
         )
         for (cat, metric), d in deltas.items():
             scale = KID_SCALE if metric == "kid" else 1.0
@@ -450,6 +516,7 @@ def compare_runs(
                     "B": mb,
                     "category": cat,
                     "metric": "KID x1e2" if metric == "kid" else metric.upper(),
+                    "better": "higher" if metric == "lpips" else "lower",
                     "A - B [95% CI]": fmt_delta(d, scale),
                     f"one-sided {level:.0%} bounds": "-"
                     if d is None
@@ -458,4 +525,5 @@ def compare_runs(
                     "sign-flip p (two-sided)": "-" if test is None else f"{test.p_two_sided():.4f}",
                 }
             )
+        rows += diagnostic_rows(ma, mb, a.methods[ma], b.methods[mb], n_boot, seed, level)
     return Comparison(wa, wb, f"{a.protocol.name} (checksum {a.protocol.checksum})", rows)

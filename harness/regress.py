@@ -71,8 +71,17 @@ from typing import Iterable
 import pandas as pd
 
 from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
-from eval.diagnostics import DIAGNOSTICS, GT_REFERENCE, LABELS, PRDC_METRICS, SET_METRICS, TOY_DIAGNOSTICS
-from eval.gt_diagnostics import RATIO_CLIP
+from eval.diagnostics import (
+    DIAGNOSTICS,
+    GATED_AS,
+    GATED_LABEL,
+    LABELS,
+    PRDC_METRICS,
+    SET_METRICS,
+    TOY_DIAGNOSTICS,
+    gated_values,
+    gt_reference,
+)
 from eval.paper import KID_SCALE
 from eval.schema import Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
@@ -85,12 +94,6 @@ DIRECTION = {
     "lpips": -1,
     **{k: (-1 if b == "higher" else +1) for k, b in {**DIAGNOSTICS, **SET_METRICS}.items()},
 }
-# what each gated quantity is, where it is not the stored value itself (docs/regression-gate.md)
-GATED_AS = {
-    "seam_jump": "the seam jump, a value below the GT's own seam jump on the same mesh read as the GT's",
-    "detail_energy": "|ln(detail energy ratio)|: 0 at the GT's detail, blur and noise both above",
-}
-GATED_LABEL = {"seam_jump": "seam jump (>= GT's)", "detail_energy": "detail energy |ln ratio|"}
 GATED_DIAGNOSTICS = (*DIAGNOSTICS, *SET_METRICS)
 # the gate's two families of sign-flip rows; the gate's 1 - level is split equally between those present
 FAMILIES = {"paper metrics (FID / KID)": ("fid", "kid"), "diagnostics": GATED_DIAGNOSTICS}
@@ -109,40 +112,6 @@ def better_text(metric: str) -> str:
 
 def _record(res: MethodResult, k: str):
     return res.diagnostics.get(k) if k in DIAGNOSTICS else res.set_metrics.get(k)
-
-
-def gated_values(
-    metric: str, rec, gt_per_shape: dict[str, float | None] | None = None
-) -> dict[str, float | None] | None:
-    """mesh id -> the per-mesh quantity the gate reads of a diagnostic record (`GATED_AS`): the
-    seam jump floored at the GT's own per mesh (`gt_per_shape`, where known), the toy detail
-    energy ratio as |ln ratio| (clipped as `eval.gt_diagnostics.RATIO_CLIP`), any other the value
-    itself; None for a set-level record (no per-mesh values)."""
-    per = getattr(rec, "per_shape", None)
-    if per is None:
-        return None
-    if metric == "seam_jump" and gt_per_shape:
-        return {
-            i: (None if v is None else max(v, gt_per_shape[i]) if gt_per_shape.get(i) is not None else v)
-            for i, v in per.items()
-        }
-    if metric == "detail_energy":
-        return {
-            i: None if v is None else abs(math.log(min(max(v, 1.0 / RATIO_CLIP), RATIO_CLIP))) for i, v in per.items()
-        }
-    return dict(per)
-
-
-def gt_reference(baseline: MethodResult, candidate: MethodResult, metric: str) -> dict[str, float | None] | None:
-    """The GT's own per-mesh values of a `GT_REFERENCE` diagnostic, from either file (both hold
-    the same meshes' GT); None when neither records them (files before schema 3)."""
-    if metric not in GT_REFERENCE:
-        return None
-    for res in (baseline, candidate):
-        rec = res.diagnostics.get(metric)
-        if rec is not None and rec.gt_per_shape:
-            return rec.gt_per_shape
-    return None
 
 
 def _mean_defined(values: dict[str, float | None], ids=None) -> float | None:

@@ -179,3 +179,49 @@ def test_a_single_mesh_category_has_no_paired_interval():
         ("-", "lpips"),
     }
     assert d[("-", "lpips")].value == pytest.approx(-0.1) and d[("-", "lpips")].upper == pytest.approx(-0.1)
+
+
+def test_compare_and_the_gate_draw_the_same_resamples(runs):
+    """`compare A B` prints A - B with the gate's resamples: the interval `regress --baseline B
+    --candidate A` prints for candidate - baseline, to the digit."""
+    from eval.schema import load_metrics
+    from harness.compare import gate_resamples
+    from harness.regress import Tolerance, baseline_deltas
+
+    a, b = runs
+    res = compare_runs(a, b)
+    ma, mb = load_metrics(a), load_metrics(b)
+    n, seed = gate_resamples(ma)
+    assert (n, seed) == (ma.config["bench"]["gate_bootstrap"], ma.seeds.bootstrap)
+    real, fa = FeatureSet.load(a / "features" / "real.npz"), FeatureSet.load(a / "features" / "pointuv.npz")
+    gate = baseline_deltas(b, mb, "pointuv", ma.methods["pointuv"], real, fa, Tolerance(n_boot=n, seed=seed))
+    rows = {(r["category"], r["metric"]): r for r in res.rows}
+    d = gate[("all", "fid")]
+    assert rows[("all", "FID")]["A - B [95% CI]"] == f"{d.value:+.3f} [{d.interval.low:+.3f}, {d.interval.high:+.3f}]"
+    assert rows[("all", "FID")]["n_boot"] == n and rows[("all", "FID")]["better"] == "lower"
+
+
+def test_compare_rows_of_the_diagnostics():
+    from eval.schema import Diagnostic, MethodResult, SetMetric
+    from harness.compare import diagnostic_rows
+
+    ids = [f"m{i}" for i in range(6)]
+
+    def res(shift):
+        per = {i: 0.03 + 0.001 * j + shift for j, i in enumerate(ids)}
+        gt = {i: 0.035 for i in ids}
+        return MethodResult(
+            "x",
+            {},
+            {},
+            {},
+            diagnostics={"seam_jump": Diagnostic(sum(per.values()) / 6, per, "lower", 6, 1, 0.035, gt)},
+            set_metrics={"swd": SetMetric(0.2 + shift, "lower", 6, 10, 10)},
+        )
+
+    rows = {r["metric"]: r for r in diagnostic_rows("a", "b", res(0.01), res(0.0), 64, 0, 0.95)}
+    seam = rows["seam jump (>= GT's) (diagnostic)"]
+    # read as the GT's seam jump where below it: b is 0.035 .. 0.035, a 0.040 .. 0.045 -> mean +0.0075
+    assert seam["A - B [95% CI]"].startswith("+0.0075") and seam["better"] == "lower"
+    assert seam["sign-flip p (two-sided)"] == f"{2 / 64:.4f}"  # every mesh worse: the exact floor of 2^6
+    assert rows["SWD (diagnostic)"]["A - B [95% CI]"] == "+0.0100 (point)"
