@@ -17,10 +17,17 @@ import pandas as pd
 from eval.bootstrap import sign_flip_mean
 from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS, SET_METRICS
 from eval.paper import ordered
-from eval.schema import MetricsFile
+from eval.schema import BETTER, MetricsFile
 from harness.report_rows import VS_METHOD, Table, calibration_rows, row_label, row_role
 
 NOT_DEFINED = "not defined"
+
+
+def column(name: str) -> str:
+    """A diagnostic's column in Table 1b, with which direction is better ("seam jump (lower better)")."""
+    return f"{LABELS[name]} ({BETTER[name]} better)"
+
+
 ROLE_ORDER = ("comparison", "ablation")
 
 
@@ -118,7 +125,7 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
         row = {"method": row_label(m, k)}
         for name in names:
             d = res.diagnostics.get(name)
-            row[LABELS[name]] = NOT_DEFINED if d is None or d.value is None else f"{d.value:.4f} ({d.n_meshes})"
+            row[column(name)] = NOT_DEFINED if d is None or d.value is None else f"{d.value:.4f} ({d.n_meshes})"
             if VS_METHOD in m.methods and name in m.methods[VS_METHOD].diagnostics:
                 t = None if k == VS_METHOD else diagnostic_vs(m, name, k)
                 row[f"{LABELS[name]} vs Point-UV: Δ, p"] = (
@@ -133,7 +140,7 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
                         "value": d.value,
                         "n_meshes": d.n_meshes,
                         "samples": d.samples,
-                        "better": d.better,
+                        "better": BETTER[name],
                         "delta_vs_pointuv": t.value if t is not None else None,
                         "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None,
                     }
@@ -141,7 +148,7 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
         for name in set_names:
             sm = res.set_metrics.get(name)
             digits = 4 if name == "swd" else 3
-            row[LABELS[name]] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.{digits}f}"
+            row[column(name)] = NOT_DEFINED if sm is None or sm.value is None else f"{sm.value:.{digits}f}"
             t = _stored_test(sm) if name == "swd" else (set_flips.get(k) or {}).get(name)
             if set_flips or name == "swd":
                 row[f"{LABELS[name]} vs Point-UV: Δ, p"] = (
@@ -156,15 +163,17 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
                         "n_meshes": sm.n_meshes,
                         "n_real": sm.n_real,
                         "n_fake": sm.n_fake,
-                        "better": sm.better,
+                        "better": BETTER[name],
                         "delta_vs_pointuv": t.value if t is not None else None,
                         "p_two_sided_vs_pointuv": t.p_two_sided() if t is not None else None,
                     }
                 )
         if has_style:
             st = res.style
-            row["style TV"] = NOT_DEFINED if st is None else f"{st.tv:.3f}"
-            row["rare-style recall"] = NOT_DEFINED if st is None or st.rare_recall is None else f"{st.rare_recall:.2f}"
+            row["style TV (lower better)"] = NOT_DEFINED if st is None else f"{st.tv:.3f}"
+            row["rare-style recall (nearer 1 better)"] = (
+                NOT_DEFINED if st is None or st.rare_recall is None else f"{st.rare_recall:.2f}"
+            )
             if st is not None:
                 long_rows.append(
                     {"method": k, "metric": "style_tv", "value": st.tv, "n_meshes": len(st.families), "samples": st.n}
@@ -184,6 +193,11 @@ def diagnostics_table(m: MetricsFile, set_flips: dict | None = None):
         "they are not the paper's metrics."
     ]
     notes += [f"{LABELS[k]}: {EXPLAIN[k]}." for k in names + set_names]
+    if "seam_jump" in names:
+        notes.append(
+            "seam jump: the GT's own value is the oracle row's; a value below it is no better than the GT "
+            "(blur and flat colour lower it: the detail and colour rows show what they lost)."
+        )
     if has_style:
         notes += [
             "style TV: total variation distance between the colour families of the set's main surfaces and the "

@@ -173,7 +173,8 @@ def test_table_1b_prints_not_defined_and_paired_p():
     text = t.wide.to_string()
     assert "nan" not in text.lower()
     row = t.wide[t.wide["method"] == t.wide["method"].iloc[1]].iloc[0]
-    assert row["part colour"] == "not defined"
+    assert row["part colour (lower better)"] == "not defined"
+    assert "seam jump (lower better)" in t.wide.columns
     # every mesh is 0.01 above Point-UV (or below): the sign-flip p is the exact floor 2 / 2^6
     assert row["seam jump vs Point-UV: Δ, p"].startswith(("+0.0100", "-0.0100"))
     assert "0.031" in row["seam jump vs Point-UV: Δ, p"]
