@@ -18,7 +18,8 @@ shape's atlas, against the GT (R, R, 3) in the same atlas:
   clip keeps it finite: at most ln 1000 = 6.9). Not defined when the GT has no energy in
   either band (a flat GT, or no texel with an interior stencil).
 - **colour vs GT** (`colour_distance`, lower is better, GT 0): the sliced Wasserstein-1
-  distance between the colours of the covered texels of x and of the GT in CIELAB
+  distance between the colours of the covered texels (at most `COLOUR_TEXELS`: every
+  ceil(M / COLOUR_TEXELS)-th in row-major order, the same texels on both sides) of x and of the GT in CIELAB
   (`skimage.color.rgb2lab`, D65, sRGB in [0, 1] clipped), over `COLOUR_DIRECTIONS` unit
   directions drawn once from `COLOUR_SEED` (a constant: the same directions for every mesh,
   set and process); both sides hold the same texels, so each direction's W1 is the mean
@@ -41,6 +42,9 @@ BANDS = (1, 2)  # stencil steps in texels
 RATIO_CLIP = 1e3  # E(x) / E(GT) is clipped to [1 / RATIO_CLIP, RATIO_CLIP]
 COLOUR_DIRECTIONS = 64
 COLOUR_SEED = 28_2023  # a constant: the directions never depend on a mesh, its rank or the set's order
+# texels the colour row reads at most: every ceil(M / COLOUR_TEXELS)-th covered texel in row-major
+# order (a 512^2 atlas has ~150,000; sorting 64 projections of all of them costs seconds a texture)
+COLOUR_TEXELS = 16_384
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,8 @@ class TexelStencils:
     Attributes:
         resolution: R.
         covered: (M,) int64 flat index (row * R + col) of every covered texel, row-major.
+        colour: (C,) int64 flat index of the texels the colour row reads: every
+            ceil(M / COLOUR_TEXELS)-th covered texel (all of them up to COLOUR_TEXELS).
         centre: per band (`BANDS`), (N_b,) int64 flat index of the texels with an interior stencil.
         neighbours: per band, (N_b, 4) int64 flat index of their four neighbours at distance s.
     """
@@ -58,6 +64,7 @@ class TexelStencils:
     covered: np.ndarray
     centre: tuple[np.ndarray, ...]
     neighbours: tuple[np.ndarray, ...]
+    colour: np.ndarray
 
     @classmethod
     def of(cls, texel: np.ndarray, chart: np.ndarray, resolution: int) -> "TexelStencils":
@@ -80,8 +87,9 @@ class TexelStencils:
             c = flat[inside]
             centres.append(c)
             neighbours.append(c[:, None] + np.array([-s * r, s * r, -s, s], np.int64)[None, :])
-        order = np.argsort(flat, kind="stable")
-        return cls(r, flat[order], tuple(centres), tuple(neighbours))
+        covered = np.sort(flat)
+        stride = -(-len(covered) // COLOUR_TEXELS) if len(covered) else 1
+        return cls(r, covered, tuple(centres), tuple(neighbours), covered[::stride])
 
 
 def _flat(texture: np.ndarray, resolution: int) -> np.ndarray:
@@ -118,10 +126,11 @@ def colour_directions() -> np.ndarray:
 
 
 def lab_colours(stencils: TexelStencils, texture: np.ndarray) -> np.ndarray:
-    """(M, 3) float64 CIELAB colours of the covered texels of an (R, R, 3) sRGB texture in [0, 1]."""
+    """(C, 3) float64 CIELAB colours of the texels the colour row reads (`TexelStencils.colour`)
+    of an (R, R, 3) sRGB texture in [0, 1]."""
     from skimage.color import rgb2lab
 
-    rgb = np.clip(np.take(_flat(texture, stencils.resolution), stencils.covered, axis=0).astype(np.float64), 0, 1)
+    rgb = np.clip(np.take(_flat(texture, stencils.resolution), stencils.colour, axis=0).astype(np.float64), 0, 1)
     return rgb2lab(rgb[:, None, :])[:, 0, :]
 
 

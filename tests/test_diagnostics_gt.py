@@ -85,6 +85,22 @@ def test_colour_distance_matches_scipy_per_projection():
     np.testing.assert_allclose(la, rgb2lab(rgb[:, None, :])[:, 0, :], rtol=0, atol=0)
 
 
+def test_colour_row_reads_every_kth_texel_of_a_large_atlas():
+    import eval.gt_diagnostics as g
+
+    n = 50
+    texel = np.argwhere(np.ones((n, n), bool))
+    st = TexelStencils.of(texel, np.zeros(len(texel), np.int64), n)
+    assert np.array_equal(st.colour, st.covered)  # 2,500 <= COLOUR_TEXELS: all of them
+    old = g.COLOUR_TEXELS
+    try:
+        g.COLOUR_TEXELS = 1000
+        st = TexelStencils.of(texel[::-1], np.zeros(len(texel), np.int64), n)  # listing order does not matter
+        assert np.array_equal(st.colour, np.arange(0, n * n, 3))  # ceil(2500 / 1000) = 3
+    finally:
+        g.COLOUR_TEXELS = old
+
+
 def test_directions_are_fixed_unit_vectors():
     d = colour_directions()
     assert d.shape == (64, 3)
