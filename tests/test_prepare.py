@@ -276,3 +276,16 @@ def test_plain_mesh_folder_takes_every_mesh_and_dry_run_says_so(tmp_path, capsys
     assert "no mesh files found for category 'chair'" in err and "--category all" in err
     assert main(["prepare", "--root", str(src), "--out", str(out), *sum((["--set", s] for s in SMALL), [])]) == 0
     assert sorted(PreparedDataset(out).ids()) == ["ball", "duck"]
+
+
+def test_summary_counts_each_split_and_a_whole_folder_can_be_the_test_set(good, tmp_path):
+    s = prepare(_cfg(), "meshes", good, tmp_path / "out", "all")
+    ds = PreparedDataset(tmp_path / "out")
+    assert s.splits == {"train": len(ds.ids("train")), "test": len(ds.ids("test"))}
+    text = s.format()
+    assert f"split: train {s.splits['train']}, test {s.splits['test']} (seeded: data.test_fraction 0.2" in text
+    assert "--set data.test_fraction=1" in text  # not every mesh is in the test split
+    whole = prepare(_cfg("data.test_fraction=1"), "meshes", good, tmp_path / "whole", "all")
+    assert whole.ok and whole.splits == {"train": 0, "test": 3}
+    assert PreparedDataset(tmp_path / "whole").ids("test") == ["chair/a", "chair/b", "table/c"]
+    assert "data.test_fraction=1 (docs" not in whole.format()

@@ -261,6 +261,8 @@ class PrepareSummary:
     skipped: dict[str, str] = field(default_factory=dict)  # path or id -> reason
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    splits: dict[str, int] = field(default_factory=dict)  # split -> prepared shapes in it
+    split_rule: str = ""  # how the split was made (seeded fraction, split file, the release)
 
     @property
     def ok(self) -> bool:
@@ -276,6 +278,18 @@ class PrepareSummary:
             f"failed {len(self.failed)}, skipped {len(self.skipped)}, "
             f"warnings {sum(map(len, self.warnings.values()))} in {self.seconds:.1f} s -> {self.out}"
         ]
+        if self.splits:
+            total = sum(self.splits.values())
+            lines.append(
+                "split: "
+                + ", ".join(f"{k} {n}" for k, n in self.splits.items())
+                + (f" ({self.split_rule})" if self.split_rule else "")
+            )
+            if self.splits.get("test", 0) < total:
+                lines.append(
+                    "  evaluate scores the test split only; to score every mesh of a folder as the test set, "
+                    "prepare it with --set data.test_fraction=1 (docs/meshes.md)"
+                )
         lines += [f"  failed  {sid}: {r}" for sid, r in sorted(self.failed.items())]
         lines += [f"  skipped {p}: {r}" for p, r in sorted(self.skipped.items())]
         lines += [f"  warning {sid}: {w}" for sid, ws in sorted(self.warnings.items()) for w in ws]
@@ -469,6 +483,14 @@ def prepare(
     for name, ids in (release.extra_splits if release else {}).items():
         split_lists[name] = sorted(set(ids) & set(manifest))
     atomic_write_json(out / SPLITS_FILE, split_lists)
+    summary.splits = {k: len(v) for k, v in split_lists.items()}
+    summary.split_rule = (
+        "the release's splits"
+        if release is not None
+        else f"split file {split_file}"
+        if split_file is not None
+        else f"seeded: data.test_fraction {data.test_fraction:g}, data.split_seed {data.split_seed}"
+    )
     summary.notes.extend(write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
     save_config(cfg, out / "config.yaml")
     for tmp in (out / ".staging", out / ".trash"):
