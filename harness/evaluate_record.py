@@ -235,3 +235,51 @@ def evaluation_file(
 def write_evaluation(m: MetricsFile, json_path: Path) -> Path:
     """Validate and write atomically (the feature rows are already beside it)."""
     return save_metrics(m, json_path)
+
+
+def keep_renders(
+    json_path: Path,
+    name: str,
+    shapes,
+    protocol,
+    textures=None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+) -> int:
+    """Write the real set's and a texture set's protocol renders beside `FILE.json`
+    (`renders_folder`, `harness.swd_sets.write_set_renders`) for its SWD row; returns the samples
+    per mesh the SWD reads: samples 0 .. n - 1, n the most every shape has without a gap (every
+    mesh contributes the same count; 0: some shape has no sample 0, no SWD).
+
+    Args:
+        textures: (shape id, k) -> (3, R, R) texture of the set `name`; None: the real set only
+            (a mesh set writes its own renders while it is scored, `eval.meshes`).
+    """
+    from harness.swd_sets import write_set_renders
+
+    root = renders_folder(json_path)
+    write_set_renders(root, "real", shapes, protocol, None, cache_dir, progress)
+    if textures is None:
+        return 1
+
+    def leading(sid: str) -> int:
+        k = 0
+        while (sid, k) in textures:
+            k += 1
+        return k
+
+    n = min(leading(s.shape_id) for s in shapes)
+    if n == 0:
+        return 0
+    write_set_renders(
+        root, name, shapes, protocol, {k: v for k, v in textures.items() if k[1] < n}, cache_dir, progress
+    )
+    return n
+
+
+def mesh_renders_dir(json_path: Path, name: str) -> Path:
+    """Where a mesh set `name`'s renders go beside `FILE.json` (`eval.meshes.evaluate_mesh_files`'s
+    `render_dir`): the bench's `renders/<set>/` under `renders_folder`."""
+    from harness.runner import safe_name
+
+    return renders_folder(json_path) / "renders" / safe_name(name)
