@@ -591,10 +591,20 @@ def check_comparable(baseline: MetricsFile, protocol_name: str, protocol_checksu
 
 
 def method_entry(baseline: MetricsFile, method: str, where: str) -> MethodResult:
+    """The entry of `method` in a metrics file (the baseline's or the candidate's).
+
+    Raises:
+        RegressError: no such entry, naming the ones there are (for an evaluation file, how to
+            give its scored set the method's name).
+    """
     if method not in baseline.methods:
+        hint = (
+            f"; an evaluation file names its scored set with `pointuv evaluate ... --name {method}`"
+            if baseline.evaluation is not None
+            else ""
+        )
         raise RegressError(
-            f"{where}: the baseline has no entry for method {method!r} "
-            f"(it has: {', '.join(baseline.methods) or 'none'})"
+            f"{where}: no entry for method {method!r} (it has: {', '.join(baseline.methods) or 'none'}){hint}"
         )
     return baseline.methods[method]
 

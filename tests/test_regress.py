@@ -108,7 +108,7 @@ def test_refusals(baseline):
     ):
         check_comparable(baseline, "pointuv-v1", "beef", "base.json")
     check_comparable(baseline, "pointuv-v1", "0123456789abcdef", "base.json")
-    with pytest.raises(RegressError, match=r"base.json: the baseline has no entry for method 'texturify'"):
+    with pytest.raises(RegressError, match=r"base.json: no entry for method 'texturify'"):
         method_entry(baseline, "texturify", "base.json")
     with pytest.raises(RegressError, match="unknown metric"):
         compare(baseline.methods["pointuv"], baseline.methods["pointuv"], Tolerance(), metrics=["psnr"])
