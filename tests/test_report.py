@@ -227,7 +227,10 @@ def test_schema_round_trip(tmp_path):
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 4, this pointuv reads versions 1, 2, 3"),
+        (
+            lambda d: d.update(schema_version=SCHEMA_VERSION + 1),
+            r"schema version 4, this pointuv reads versions 1, 2, 3",
+        ),
         (lambda d: d.pop("schema_version"), r"schema version None"),
         (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
         (

@@ -23,8 +23,10 @@ def test_every_file_says_which_direction_is_better_and_the_kid_scale():
     assert {k: c["better"][k] for k in ("fid", "kid", "lpips")} == {"fid": "lower", "kid": "lower", "lpips": "higher"}
     assert c["better"] == BETTER and c["kid_stored"] == "unscaled"  # the diagnostics' directions too
     assert c["kid_table_scale"] == KID_TABLE_SCALE == KID_SCALE == 100.0
-    # the gate's direction is the schema's
-    assert {k: ("lower" if v > 0 else "higher") for k, v in DIRECTION.items()} == BETTER
+    # the gate's direction is the schema's; a "nearer 1" ratio is gated as |ln ratio|, lower is better
+    gated = {k: ("lower" if b == "nearer 1" else b) for k, b in BETTER.items()}
+    assert {k: ("lower" if v > 0 else "higher") for k, v in DIRECTION.items()} == gated
+    assert [k for k, b in BETTER.items() if b == "nearer 1"] == ["detail_energy"]
     assert parse_metrics(json.loads(json.dumps(to_json(m)))).conventions == m.conventions
 
 
