@@ -12,7 +12,10 @@ shape's atlas, against the GT (R, R, 3) in the same atlas:
   over the texels t whose four neighbours at distance s are covered and in t's chart (RGB in
   [0, 1]; a stencil never crosses a chart border or reads the gutter), and
 
-      detail error = mean over the bands with E_b(GT) > 0 of | ln clip(E_b(x) / E_b(GT), 1e-3, 1e3) |.
+      detail error = mean over the bands the GT has energy in of | ln clip(E_b(x) / E_b(GT), 1e-3, 1e3) |,
+
+  a band counting when E_b(GT) / N_b > `MIN_BAND_ENERGY` (N_b its stencil texels: a band of the
+  GT flat up to float rounding gives no ratio).
 
   Blur lowers both bands, noise raises them (the finer more), a flat colour empties them (the
   clip keeps it finite: at most ln 1000 = 6.9). Not defined when the GT has no energy in
@@ -40,6 +43,9 @@ import numpy as np
 
 BANDS = (1, 2)  # stencil steps in texels
 RATIO_CLIP = 1e3  # E(x) / E(GT) is clipped to [1 / RATIO_CLIP, RATIO_CLIP]
+# a band the GT has energy in: its mean energy per stencil texel above (a quarter of an 8-bit step)^2;
+# below that the band is flat up to float rounding (a ratio against 1e-14 means nothing)
+MIN_BAND_ENERGY = (0.25 / 255) ** 2
 COLOUR_DIRECTIONS = 64
 COLOUR_SEED = 28_2023  # a constant: the directions never depend on a mesh, its rank or the set's order
 # texels the colour row reads at most: every ceil(M / COLOUR_TEXELS)-th covered texel in row-major
@@ -111,10 +117,16 @@ def band_energies(stencils: TexelStencils, texture: np.ndarray) -> tuple[float, 
     return tuple(out)
 
 
-def detail_error(energies: tuple[float, ...], gt_energies: tuple[float, ...]) -> float | None:
-    """Mean over the bands the GT has energy in of |ln clip(E_b / E_b(GT))|; None when it has none."""
+def detail_error(
+    energies: tuple[float, ...], gt_energies: tuple[float, ...], stencils: tuple[int, ...] | None = None
+) -> float | None:
+    """Mean over the bands the GT has energy in (E_b(GT) / N_b > `MIN_BAND_ENERGY`, N_b = `stencils`
+    per band; any E_b(GT) > 0 without them) of |ln clip(E_b / E_b(GT))|; None when it has none."""
+    n = stencils if stencils is not None else (0,) * len(gt_energies)
     terms = [
-        abs(float(np.log(np.clip(e / g, 1.0 / RATIO_CLIP, RATIO_CLIP)))) for e, g in zip(energies, gt_energies) if g > 0
+        abs(float(np.log(np.clip(e / g, 1.0 / RATIO_CLIP, RATIO_CLIP))))
+        for e, g, k in zip(energies, gt_energies, n)
+        if g > 0 and (stencils is None or g > MIN_BAND_ENERGY * k)
     ]
     return float(np.mean(terms)) if terms else None
 
@@ -163,6 +175,8 @@ class GtReference:
     def measure(self, texture: np.ndarray) -> dict[str, float | None]:
         """{"gt_detail": detail error, "gt_colour": colour distance} of an (R, R, 3) texture."""
         return {
-            "gt_detail": detail_error(band_energies(self.stencils, texture), self.energies),
+            "gt_detail": detail_error(
+                band_energies(self.stencils, texture), self.energies, tuple(len(c) for c in self.stencils.centre)
+            ),
             "gt_colour": colour_distance(sorted_projections(lab_colours(self.stencils, texture)), self.projected),
         }

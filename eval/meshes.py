@@ -170,11 +170,11 @@ def mesh_in_atlas(mesh, vertices: np.ndarray, shape: PreparedShape, seed: int = 
     """A mesh's own appearance carried into a test shape's atlas: (3, R, R) float32 in [0, 1], 0
     outside the charts (never read by the diagnostics).
 
-    Each covered texel's surface point (its atlas triangle at the texel centre) takes the mesh's
-    colour (`pointuv.data.transfer.sample_source`) at its projection onto the face of the nearest
-    of `ATLAS_SAMPLES_PER_TEXEL` x (covered texels) seeded surface samples (at least 20,000) whose
-    face is turned the same way as the texel's (among the `NEIGHBOURS` nearest; the nearest when
-    none is), its barycentric weights clipped into that face. The samples are seeded, so the texture is a
+    Each covered texel's surface point (its atlas triangle at the texel centre, moved 1/20 texel
+    into the triangle) takes the mesh's colour (`pointuv.data.transfer.sample_source`) at its
+    closest point on the faces of its `NEIGHBOURS` nearest among `ATLAS_SAMPLES_PER_TEXEL` x
+    (covered texels) seeded surface samples (at least 20,000), among the faces turned the same way
+    as the texel's (all of them when none is). The samples are seeded, so the texture is a
     function of the mesh and the shape alone.
 
     Args:
@@ -197,15 +197,22 @@ def mesh_in_atlas(mesh, vertices: np.ndarray, shape: PreparedShape, seed: int = 
     )
     n = max(ATLAS_SAMPLES_PER_TEXEL * len(points), 20_000)
     samples, face = trimesh.sample.sample_surface(tm, n, seed=seed)
-    # among the nearest samples the first on a face turned the texel's way: the two sides of a
-    # part thinner than the samples' spacing (a seat, a table top) never read each other
+    # the closest point on the faces of the nearest samples, among those turned the texel's way:
+    # the two sides of a part thinner than the samples' spacing (a seat, a table top) never read
+    # each other, and a texel near an edge reads the face it is closest to, not the sample's
     atlas_tri = np.asarray(shape.vertices, np.float64)[shape.faces[raster.face]]
     normal = np.cross(atlas_tri[:, 1] - atlas_tri[:, 0], atlas_tri[:, 2] - atlas_tri[:, 0])
     near = cKDTree(samples).query(points, k=NEIGHBOURS)[1]
     cand = np.asarray(face, np.int64)[near]  # (M, k) faces of the k nearest samples
     facing = np.einsum("mkc,mc->mk", tm.face_normals[cand], normal) > 0
-    f = cand[np.arange(len(cand)), np.where(facing.any(1), facing.argmax(1), 0)]
-    bary = trimesh.triangles.points_to_barycentric(tm.triangles[f], points)
+    facing |= ~facing.any(1, keepdims=True)  # none turned its way: any of them
+    m, k = cand.shape
+    closest = trimesh.triangles.closest_point(tm.triangles[cand.reshape(-1)], np.repeat(points, k, axis=0))
+    dist = np.linalg.norm(closest - np.repeat(points, k, axis=0), axis=1).reshape(m, k)
+    best = np.argmin(np.where(facing, dist, np.inf), axis=1)  # ties: the nearer sample's face
+    f = cand[np.arange(m), best]
+    on_face = closest.reshape(m, k, 3)[np.arange(m), best]
+    bary = trimesh.triangles.points_to_barycentric(tm.triangles[f], on_face)
     bary = np.clip(np.nan_to_num(bary, nan=1.0 / 3.0), 0.0, None)
     bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
     colours = sample_source(mesh, f, bary)

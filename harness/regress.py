@@ -395,6 +395,12 @@ def compare(
     return GateRows(rows, untested)
 
 
+def explicit_metrics(requested: str) -> list[str]:
+    """The metrics a user named in `--metrics` (none when it is the default list): one of these
+    the candidate lacks stops the gate instead of being skipped."""
+    return [] if requested == DEFAULT_METRICS else [m.strip() for m in requested.split(",") if m.strip()]
+
+
 def family_of(metric: str) -> str:
     """The name of the `FAMILIES` entry a gated metric belongs to."""
     return next(name for name, metrics in FAMILIES.items() if metric in metrics)
@@ -991,10 +997,22 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
             diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
     if "swd" in metrics:
         from harness.compare import metrics_path
+        from harness.evaluate_record import renders_root
 
-        run = metrics_path(args.candidate).parent
+        # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
+        run = renders_root(metrics_path(args.candidate), cand)
         diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol, patterns))
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, tests, diag)
+    rows = compare(
+        baseline.methods[args.method],
+        candidate,
+        tol,
+        metrics,
+        deltas,
+        tests,
+        diag,
+        required=explicit_metrics(args.metrics),
+        names=(where, cwhere),
+    )
     return Verdict(
         args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
     )
@@ -1059,7 +1077,17 @@ def regress(args: argparse.Namespace) -> Verdict:
         diag.update(
             run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol, patterns)
         )
-    rows = compare(baseline.methods[args.method], candidate, tol, metrics, deltas, tests, diag)
+    rows = compare(
+        baseline.methods[args.method],
+        candidate,
+        tol,
+        metrics,
+        deltas,
+        tests,
+        diag,
+        required=explicit_metrics(args.metrics),
+        names=(where, "the candidate"),
+    )
     if args.out is not None:
         import dataclasses
 
@@ -1086,12 +1114,13 @@ def run_swd_tests(
     """`swd_tests` for a baseline metrics file and run folders holding the real and the
     candidate's renders (the baseline's renders lie beside its metrics.json)."""
     from harness.compare import metrics_path
+    from harness.evaluate_record import renders_root
 
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     return swd_tests(
         Path(real_run),
         Path(cand_run),
-        metrics_path(baseline_path).parent,
+        renders_root(metrics_path(baseline_path), baseline),  # a bench run's folder, an evaluation's renders
         method,
         baseline.methods[method],
         ids,

@@ -15,8 +15,12 @@ import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from eval.diagnostics import DIAGNOSTICS, SET_METRICS
 from eval.paper import KID_SCALE
 from pointuv.io import atomic_write_text
+
+# the gated quantities better when higher (every other: lower; the toy detail energy is read as |ln ratio|)
+HIGHER = {"lpips", *(k for k, b in {**DIAGNOSTICS, **SET_METRICS}.items() if b == "higher")}
 
 
 def _row_text(r) -> str:
@@ -26,6 +30,8 @@ def _row_text(r) -> str:
     if r.delta is not None:
         d = r.delta.scaled(scale)
         parts.append(f"candidate - baseline {d.value:+.4f} [{d.interval.low:+.4f}, {d.interval.high:+.4f}]")
+    elif r.p_value is not None and r.candidate is not None:  # a set-level row's permutation test
+        parts.append(f"candidate - baseline {(r.candidate.value - r.baseline.value) * scale:+.4f} (permutation)")
     else:
         parts.append("unpaired")
     if r.p_value is not None:
@@ -33,7 +39,7 @@ def _row_text(r) -> str:
     else:
         b = r.bound
         parts.append(f"worse by at least {'inf' if math.isinf(b) else f'{b * scale:+.4f}'}")
-    parts.append(f"allowed {r.allowed * scale:.4f}{unit}")
+    parts.append(f"better {'higher' if r.metric in HIGHER else 'lower'}; allowed {r.allowed * scale:.4f}{unit}")
     return "; ".join(parts)
 
 

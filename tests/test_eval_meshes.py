@@ -142,7 +142,11 @@ def test_own_uv_mesh_carried_into_the_atlas_is_the_gt(prepared):
     from eval.diagnostics import mesh_diagnostics
 
     blur = mesh_diagnostics(shape, [blurred.transpose(2, 0, 1)]).values
-    assert own["values"]["gt_detail"] < 0.5 * blur["gt_detail"] and own["values"]["gt_colour"] < 1.0
+    faded = 0.7 * shape.texture + 0.3 * shape.texture.reshape(-1, 3).mean(0)
+    fade = mesh_diagnostics(shape, [faded.transpose(2, 0, 1)]).values
+    # what the transfer itself adds (this path's floor) is well under what a blur or a fade does
+    assert own["values"]["gt_detail"] < 0.5 * blur["gt_detail"], (own["values"], blur)
+    assert own["values"]["gt_colour"] < 0.5 * fade["gt_colour"], (own["values"], fade)
 
 
 def test_displaced_mesh_is_measured_far(prepared):
