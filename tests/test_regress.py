@@ -277,14 +277,11 @@ def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics(
 
 
 def test_default_rule_is_the_sign_flip_test():
-    import argparse
-
     from harness import regress
+    from harness.cli.main import build_parser
 
-    sub = argparse.ArgumentParser().add_subparsers()
-    regress.register(sub)
-    args = sub.choices["regress"].parse_args(["--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
-    assert args.rule == "sign-flip"
+    args = build_parser().parse_args(["regress", "--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
+    assert args.rule == "sign-flip" == regress.GateRequest(baseline="b", method="pointuv").rule
     assert regress.sign_flip_floor(2, 1000) == 0.25 and regress.sign_flip_floor(5, 1000) == 1 / 32
     assert regress.sign_flip_floor(12, 1000) == 1 / 1001  # 4096 patterns > 1000: random ones
 
@@ -292,8 +289,8 @@ def test_default_rule_is_the_sign_flip_test():
 def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factory, capsys):
     """`pointuv regress` on the micro run with that run's checkpoints: the same seeds and cameras
     give Delta = 0 on every row (exit 0), and the gate says which rows 2 meshes cannot flag."""
+    from harness.cli.main import main
     from micro_run import micro_run_dir
-    from pointuv.cli import main
 
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("regress-work") / "work"
