@@ -72,8 +72,13 @@ def test_evaluate_file_is_what_compare_and_regress_read(prepared, tmp_path, caps
     assert rc == 0
     suite = ET.parse(junit).getroot().find("testsuite")
     cases = suite.findall("testcase")
-    assert [x.get("name") for x in cases] == ["all fid", "all kid"] and suite.get("failures") == "0"
-    assert all(x.find("failure") is None and "candidate - baseline +0.0000" in x.find("system-out").text for x in cases)
+    # FID / KID, and the diagnostics an evaluation file records like a bench run (docs/diagnostics.md)
+    names = [x.get("name") for x in cases]
+    assert names[:2] == ["all fid", "all kid"] and suite.get("failures") == "0"
+    assert {"- seam_jump", "- gt_detail", "- gt_colour", "- swd"} <= set(names)
+    assert all(x.find("failure") is None for x in cases)
+    assert all("candidate - baseline +0.0000" in x.find("system-out").text for x in cases)
+    assert all("family-wise 1.0000" in x.find("system-out").text for x in cases)  # every row tested, SWD too
     # another set of textures: the JUnit failures are exactly the rows the printed table calls WORSE
     capsys.readouterr()
     rc = main(

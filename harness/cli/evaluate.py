@@ -24,7 +24,8 @@ import sys
 from pathlib import Path
 
 from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
-from eval.cache import cache_size, format_bytes
+from eval.cache import EvalCache, cache_size, format_bytes
+from eval.diagnostics import texture_set_diagnostics
 from eval.features import resolve_inception_weights
 from eval.lpips_diversity import alexnet_trunk_path
 from eval.meshes import (
@@ -39,7 +40,14 @@ from eval.meshes import (
 from eval.schema import to_json
 from harness.cli.options import EVAL_CONFIG_HELP, FORMATTER, add_config_options, eval_protocol, say_for
 from harness.dataset_view import CategoryDataset
-from harness.evaluate_record import ScoredSet, evaluation_file, write_evaluation
+from harness.evaluate_record import (
+    ScoredSet,
+    evaluation_file,
+    keep_renders,
+    mesh_renders_dir,
+    renders_folder,
+    write_evaluation,
+)
 from harness.shards import evaluate_sharded
 from pointuv.config import load_config
 from pointuv.data.samples import extra_texture_entries
@@ -198,6 +206,13 @@ def _evaluate(args, info) -> int:
             progress=not args.quiet,
         )
         say(lp.summary())
+    # the per-mesh diagnostics (docs/diagnostics.md) of every sample, and the renders the SWD reads
+    if shapes is None:
+        shapes = dataset.shapes(args.split)
+        textures, _ = load_texture_folder(args.textures, shapes)
+    name = args.name or "textures"
+    diagnostics = texture_set_diagnostics(shapes, textures)
+    render_samples = _keep_renders(args, name, shapes, protocol, textures, cache)
     evaluation = {
         "mode": "textures",
         "data": str(args.data),
@@ -212,7 +227,7 @@ def _evaluate(args, info) -> int:
         full_cfg,
         protocol,
         dataset,
-        {args.name or "textures": _scored(res, f"textures of {args.textures}", lpips=lp)},
+        {name: _scored(res, f"textures of {args.textures}", lpips=lp, diagnostics=diagnostics, renders=render_samples)},
         evaluation,
         cache,
         say,
@@ -233,8 +248,22 @@ def _lpips_inputs(args, shapes, textures) -> dict:
     return per_shape
 
 
-def _scored(result, description: str, role: str = "comparison", lpips=None):
-    return ScoredSet(result, description, role, lpips)
+def _scored(result, description: str, role: str = "comparison", lpips=None, diagnostics=None, renders=None):
+    return ScoredSet(result, description, role, lpips, diagnostics, renders or None)
+
+
+def _json_file(args) -> Path | None:
+    """The --json file when the result goes to a file (not stdout): its renders are kept beside it."""
+    return Path(args.json) if args.json and args.json != "-" else None
+
+
+def _keep_renders(args, name: str, shapes, protocol, textures, cache) -> int | None:
+    """Write the real and the scored set's renders beside the --json file, for its SWD row
+    (`harness.evaluate_record.keep_renders`); the samples per mesh written (None: no file)."""
+    path = _json_file(args)
+    if path is None:
+        return None
+    return keep_renders(path, name, shapes, protocol, textures, EvalCache(cache).gbuffer_dir, not args.quiet)
 
 
 def _write_result(args, cfg, protocol, dataset, sets: dict, evaluation: dict, cache, say) -> None:
@@ -248,10 +277,10 @@ def _write_result(args, cfg, protocol, dataset, sets: dict, evaluation: dict, ca
         sys.stdout.write(json.dumps(to_json(m), indent=2) + "\n")
         return
     path = Path(args.json)
-    m = evaluation_file(cfg, protocol, dataset, sets, evaluation, path)
+    m = evaluation_file(cfg, protocol, dataset, sets, evaluation, path, renders_folder(path))
     write_evaluation(m, path)
     say(
-        f"wrote {path} (feature rows in {path.stem}.features/; "
+        f"wrote {path} (feature rows and the renders its SWD read in {path.stem}.features/; "
         "`pointuv compare` and `pointuv regress --candidate` read it)"
     )
 
@@ -270,7 +299,16 @@ def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say)
         batch_size=cfg.batch_size,
         progress=not args.quiet,
     )
-    score = evaluate_meshes(shapes, args.meshes, protocol, dataset.normalisation, **kw)
+    name = args.name or "meshes"
+    json_file = _json_file(args)
+    score = evaluate_meshes(
+        shapes,
+        args.meshes,
+        protocol,
+        dataset.normalisation,
+        render_dir=mesh_renders_dir(json_file, name) if json_file else None,
+        **kw,
+    )
     say(f"matching: {MATCH_RULE}")
     for path, why in score.skipped.items():
         say(f"skipped {path}: {why}")
@@ -278,11 +316,11 @@ def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say)
         say(f"no mesh for {len(score.missing)} test shape(s): {', '.join(score.missing)}")
     say(score.result.summary())
     say(score.scored_line)
-    name = args.name or "meshes"
-    sets = {name: _scored(score.result, f"meshes of {args.meshes}")}
+    used = [s for s in shapes if s.shape_id in score.used]
+    kept = _keep_renders(args, name, used, protocol, None, cache)  # the real set's renders
+    sets = {name: _scored(score.result, f"meshes of {args.meshes}", diagnostics=score.diagnostics, renders=kept)}
     floor = None
     if not args.no_floor:
-        used = [s for s in shapes if s.shape_id in score.used]
         files, why_not = source_mesh_files(used, dataset.manifest)
         if why_not:
             say(
@@ -291,7 +329,15 @@ def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say)
                 + ")"
             )
         else:
-            floor = evaluate_mesh_files(used, files, protocol, dataset.normalisation, where="source meshes", **kw)
+            floor = evaluate_mesh_files(
+                used,
+                files,
+                protocol,
+                dataset.normalisation,
+                where="source meshes",
+                render_dir=mesh_renders_dir(json_file, FLOOR_NAME) if json_file else None,
+                **kw,
+            )
             fid, kid = floor.result.fid, floor.result.kid.mean
             say(
                 f"floor ({FLOOR_NAME}, the test shapes' own source meshes through the same path): "
@@ -299,7 +345,9 @@ def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say)
                 f"(docs/meshes.md#the-floor)"
             )
             if len(floor.used) == len(used):
-                sets[FLOOR_NAME] = _scored(floor.result, FLOOR_NOTE, role="reference")
+                sets[FLOOR_NAME] = _scored(
+                    floor.result, FLOOR_NOTE, role="reference", diagnostics=floor.diagnostics, renders=kept
+                )
             else:
                 say(f"floor row not kept: {len(used) - len(floor.used)} source mesh(es) refused")
     evaluation = {
