@@ -56,7 +56,8 @@ def expected_changes(golden: dict) -> dict:
     - `--set` is declared once (`harness.cli.options.add_config_options`), so every command
       shows the same metavar and help (before: 2 metavars, 5 help texts over 11 parsers);
     - `bench --config` is required like the other required options, so its default is
-      argparse.SUPPRESS, as theirs is (before: None, never used since the option is required).
+      argparse.SUPPRESS, as theirs is (before: None, never used since the option is required);
+    - `compare` also shows the diagnostics and its `--bootstrap` defaults to the gate's resamples.
 
     Option order within a subcommand is not compared (`--set` now sits beside `--config`)."""
     golden = json.loads(json.dumps(golden))
@@ -66,7 +67,17 @@ def expected_changes(golden: dict) -> dict:
                 a["metavar"], a["help"] = SET_METAVAR, SET_HELP
             if name == "bench" and a["option_strings"] == ["--config"]:
                 a["default"] = argparse.SUPPRESS
+            if name == "compare" and a["option_strings"] == ["--bootstrap"]:
+                a["help"] = COMPARE_BOOTSTRAP_HELP
+    golden["subcommand_help"]["compare"] = COMPARE_HELP
     return golden
+
+
+# `compare` shows the diagnostics and draws the gate's resamples (docs/regression-gate.md)
+COMPARE_HELP = "paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes"
+COMPARE_BOOTSTRAP_HELP = (
+    "paired resamples; None = run A's bench.gate_bootstrap (the regression gate's: the same interval)"
+)
 
 
 def _by_option(sub: dict) -> dict:

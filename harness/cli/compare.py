@@ -21,7 +21,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "compare",
         formatter_class=FORMATTER,
-        help="paired A - B of FID / KID / LPIPS between two runs on the same protocol and meshes",
+        help="paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes",
         description=compare.__doc__.split("\n\n")[0],
     )
     p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
@@ -34,7 +34,12 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         help="compare method A_NAME of run A with B_NAME of run B (repeatable); "
         "none = every method both runs have, with itself",
     )
-    p.add_argument("--bootstrap", type=int, default=None, help="paired resamples; None = run A's eval.bootstrap")
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        default=None,
+        help="paired resamples; None = run A's bench.gate_bootstrap (the regression gate's: the same interval)",
+    )
     p.add_argument("--seed", type=int, default=None, help="resampling seed; None = run A's bootstrap seed")
     p.add_argument(
         "--out",
@@ -69,15 +74,15 @@ def run(args: argparse.Namespace) -> int:
     except (CompareError, FileNotFoundError, ValueError) as e:
         print(f"pointuv compare: error: {e}", file=sys.stderr)
         return 2
-    print(f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}")
+    head = [
+        f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}",
+        "A - B is what `pointuv regress --baseline B --candidate A` prints as candidate - baseline, from the "
+        "same resamples; 'better' says which direction of each row is better",
+    ]
+    print("\n".join(head))
     print(res.table().to_string(index=False))
     if args.out is not None:
-        _write_table(
-            args.out,
-            res.table(),
-            [f"paired A - B: A = {res.a}, B = {res.b}; protocol {res.protocol}"],
-            "Paired comparison",
-        )
+        _write_table(args.out, res.table(), head, "Paired comparison")
     return 0
 
 
