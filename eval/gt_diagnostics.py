@@ -63,13 +63,11 @@ class TexelStencils:
         colour: (C,) int64 flat index of the texels the colour row reads: every
             ceil(M / COLOUR_TEXELS)-th covered texel (all of them up to COLOUR_TEXELS).
         centre: per band (`BANDS`), (N_b,) int64 flat index of the texels with an interior stencil.
-        neighbours: per band, (N_b, 4) int64 flat index of their four neighbours at distance s.
     """
 
     resolution: int
     covered: np.ndarray
     centre: tuple[np.ndarray, ...]
-    neighbours: tuple[np.ndarray, ...]
     colour: np.ndarray
 
     @classmethod
@@ -85,17 +83,15 @@ class TexelStencils:
         at = (row + pad) * w + (col + pad)
         chart_img[at] = chart
         flat = row * r + col
-        centres, neighbours = [], []
+        centres = []
         for s in BANDS:
             inside = np.ones(len(at), bool)
             for step in (-s * w, s * w, -s, s):
                 inside &= chart_img[at + step] == chart
-            c = flat[inside]
-            centres.append(c)
-            neighbours.append(c[:, None] + np.array([-s * r, s * r, -s, s], np.int64)[None, :])
+            centres.append(flat[inside])
         covered = np.sort(flat)
         stride = -(-len(covered) // COLOUR_TEXELS) if len(covered) else 1
-        return cls(r, covered, tuple(centres), tuple(neighbours), covered[::stride])
+        return cls(r, covered, tuple(centres), covered[::stride])
 
 
 def _flat(texture: np.ndarray, resolution: int) -> np.ndarray:
@@ -107,13 +103,19 @@ def _flat(texture: np.ndarray, resolution: int) -> np.ndarray:
 
 def band_energies(stencils: TexelStencils, texture: np.ndarray) -> tuple[float, ...]:
     """E_b per band (`BANDS`) of an (R, R, 3) texture: the summed squared band-pass (the texel
-    minus the mean of its four neighbours at distance s), RGB, over the interior stencils."""
-    flat = _flat(texture, stencils.resolution)
+    minus the mean of its four neighbours at distance s), RGB, over the interior stencils.
+
+    The band-pass is taken over the whole image by shifted slices (a stencil's texels are all
+    inside it and covered, so the zero border is never read at a stencil) and read at the
+    stencils' centres: the same terms as a per-texel loop, a few milliseconds at 512 x 512."""
+    img = np.asarray(_flat(texture, stencils.resolution), np.float64).reshape(stencils.resolution, -1, 3)
     out = []
-    for c, nb in zip(stencils.centre, stencils.neighbours):
-        centre = np.take(flat, c, axis=0).astype(np.float64)
-        around = np.take(flat, nb.reshape(-1), axis=0).astype(np.float64).reshape(len(c), 4, 3).sum(1)
-        out.append(float(((centre - 0.25 * around) ** 2).sum()))
+    for s, c in zip(BANDS, stencils.centre):
+        p = np.pad(img, ((s, s), (s, s), (0, 0)))
+        up, down = p[: -2 * s, s:-s], p[2 * s :, s:-s]
+        left, right = p[s:-s, : -2 * s], p[s:-s, 2 * s :]
+        band = img - 0.25 * (((up + down) + left) + right)
+        out.append(float((np.take(band.reshape(-1, 3), c, axis=0) ** 2).sum()))
     return tuple(out)
 
 
@@ -147,16 +149,17 @@ def lab_colours(stencils: TexelStencils, texture: np.ndarray) -> np.ndarray:
 
 
 def sorted_projections(lab: np.ndarray) -> np.ndarray:
-    """(M, D) float64: the (M, 3) colours projected on each of `colour_directions`, sorted per direction."""
-    return np.sort(lab @ colour_directions().T, axis=0)
+    """(D, C) float64: the (C, 3) colours projected on each of the D `colour_directions`, sorted
+    per direction (one contiguous row each)."""
+    return np.sort(colour_directions() @ np.asarray(lab, np.float64).T, axis=1)
 
 
 def colour_distance(projected: np.ndarray, gt_projected: np.ndarray) -> float | None:
     """Sliced W1 of two `sorted_projections` of the same texels: the mean over directions of the
     mean |sorted difference|; None for no texels."""
-    if not len(gt_projected):
+    if not gt_projected.shape[-1]:
         return None
-    return float(np.abs(projected - gt_projected).mean(axis=0).mean())
+    return float(np.abs(projected - gt_projected).mean(axis=1).mean())
 
 
 @dataclass(frozen=True)

@@ -164,7 +164,7 @@ def test_colour_changes_raise_the_colour_row(damage):
 def test_undefined_on_a_flat_gt_and_an_empty_atlas():
     assert detail_error((0.0, 0.0), (0.0, 0.0)) is None
     assert detail_error((1.0, 5.0), (0.0, 2.0)) == pytest.approx(abs(np.log(2.5)))
-    assert colour_distance(np.zeros((0, 64)), np.zeros((0, 64))) is None
+    assert colour_distance(np.zeros((64, 0)), np.zeros((64, 0))) is None
 
 
 def test_mesh_diagnostics_record_the_gt_rows_deterministically_and_order_free(toy_prepared):
