@@ -318,3 +318,58 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.5)" in text
     deltas = json.loads(out.read_text())["deltas"]
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
+
+
+def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_path_factory, capsys):
+    """`pointuv evaluate --textures --json` of the micro run's own Point-UV textures (sample 0, as
+    the bench measured) records the bench's diagnostics, precision ... coverage and SWD to the
+    bit, and `regress --candidate` against the run tests every row both have (exit 0), naming
+    what it could not test instead of calling it worse."""
+    import shutil
+
+    from eval.schema import load_metrics
+    from harness.cli.main import main
+    from micro_run import micro_run_dir
+
+    run = micro_run_dir(tmp_path_factory)
+    work = tmp_path_factory.mktemp("evaluate-candidate")
+    base = load_metrics(run)
+    for sid in (i for v in base.dataset.test_ids.values() for i in v):
+        (work / "tex" / sid).mkdir(parents=True)
+        shutil.copy(run / "samples" / "pointuv" / sid / "0.png", work / "tex" / sid / "0.png")
+    cand = work / "cand.json"
+    args = ["--data", str(run / "data"), "--textures", str(work / "tex"), "--config", str(run / "config.yaml")]
+    assert main(["evaluate", *args, "--name", "pointuv", "--json", str(cand), "--quiet"]) == 0
+    b, c = base.methods["pointuv"], load_metrics(cand).methods["pointuv"]
+    assert set(c.diagnostics) == set(b.diagnostics) and set(c.set_metrics) == set(b.set_metrics)
+    for k, rec in b.diagnostics.items():
+        assert c.diagnostics[k].per_shape == rec.per_shape, k
+        assert c.diagnostics[k].gt_per_shape == rec.gt_per_shape, k
+    for k, rec in b.set_metrics.items():
+        assert c.set_metrics[k].value == rec.value, k
+    assert c.set_metrics["swd"].renders_sha1 == b.set_metrics["swd"].renders_sha1  # the same PNG bytes
+    capsys.readouterr()
+    code = main(["regress", "--baseline", str(run), "--candidate", str(cand), "--method", "pointuv"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "WORSE" not in text and "missing" not in text and " inf " not in text
+    assert "not tested (3 of the requested rows): LPIPS: absent from" in text  # bench LPIPS, 2 samples
+    # asked for by name, a metric the candidate lacks stops the gate (exit 2) instead
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "regress",
+                "--baseline",
+                str(run),
+                "--candidate",
+                str(cand),
+                "--method",
+                "pointuv",
+                "--metrics",
+                "fid,lpips",
+            ]
+        )
+        == 2
+    )
+    assert "--metrics asks for LPIPS" in capsys.readouterr().err
