@@ -144,7 +144,7 @@ from pointuv.io import content_hash, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
-DIAGNOSTICS_VERSION = 2  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
+DIAGNOSTICS_VERSION = 3  # of the per-mesh diagnostics (`eval.diagnostics`): a change re-measures
 
 
 @dataclass
