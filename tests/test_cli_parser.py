@@ -12,6 +12,7 @@ from pathlib import Path
 
 from harness.cli.main import build_parser
 from harness.cli.options import SET_HELP, SET_METAVAR
+from harness.regress import DEFAULT_METRICS
 
 GOLDEN = Path(__file__).parent / "fixtures" / "cli_parser.json"
 REPO = Path(__file__).resolve().parent.parent
@@ -60,7 +61,9 @@ def expected_changes(golden: dict) -> dict:
     - `bench --config` is required like the other required options, so its default is
       argparse.SUPPRESS, as theirs is (before: None, never used since the option is required);
     - numeric options are parsed in their interval (`NUMERIC_TYPES`: `--sigma nan`, `--bootstrap -5`
-      are refused), and the commands that write one output file take `--overwrite` (`OVERWRITE`).
+      are refused), and the commands that write one output file take `--overwrite` (`OVERWRITE`);
+    - `regress --metrics` lists the diagnostics against the GT too (`harness.regress.DEFAULT_METRICS`);
+    - `compare` also shows the diagnostics and its `--bootstrap` defaults to the gate's resamples.
 
     Option order within a subcommand is not compared (`--set` now sits beside `--config`)."""
     golden = json.loads(json.dumps(golden))
@@ -72,6 +75,10 @@ def expected_changes(golden: dict) -> dict:
                 a["default"] = argparse.SUPPRESS
             for opt in a["option_strings"]:
                 a["type"] = NUMERIC_TYPES.get((name, opt), a["type"])
+            if name == "compare" and a["option_strings"] == ["--bootstrap"]:
+                a["help"] = COMPARE_BOOTSTRAP_HELP
+            if name == "regress" and a["option_strings"] == ["--metrics"]:
+                a["default"] = DEFAULT_METRICS
         if name in OVERWRITE:
             sub["actions"].append(
                 {
@@ -87,6 +94,7 @@ def expected_changes(golden: dict) -> dict:
                     "help": OVERWRITE[name],
                 }
             )
+    golden["subcommand_help"]["compare"] = COMPARE_HELP
     return golden
 
 
@@ -114,6 +122,13 @@ OVERWRITE = {
     "info": "replace an existing --json file pointuv did not write",
     "metrics": "replace an existing --json file pointuv did not write",
 }
+
+
+# `compare` shows the diagnostics and draws the gate's resamples (docs/regression-gate.md)
+COMPARE_HELP = "paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes"
+COMPARE_BOOTSTRAP_HELP = (
+    "paired resamples; None = run A's bench.gate_bootstrap (the regression gate's: the same interval)"
+)
 
 
 def _by_option(sub: dict) -> dict:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -65,17 +64,25 @@ def test_lpips_is_worse_when_lower(baseline):
     assert not compare(b, c, Tolerance(), metrics=["lpips"])[0].worse
 
 
-def test_missing_candidate_metric_fails(baseline):
+def test_missing_candidate_metric_is_a_named_skip(baseline):
     b = baseline.methods["pointuv"]
     c = copy.deepcopy(b)
     del c.categories["table"]
     c.lpips = None
-    rows = compare(b, c, Tolerance(sigma=100.0))
-    worse = {(r.category, r.metric) for r in rows if r.worse}
-    assert worse == {("table", "fid"), ("table", "kid"), ("-", "lpips")}
-    assert all(math.isinf(r.excess) for r in rows if r.worse)
-    table = gate_table(rows)
-    assert (table.candidate == "missing").sum() == 3 and (table.verdict == "WORSE").sum() == 3
+    rows = compare(b, c, Tolerance(sigma=100.0), names=("base.json", "cand.json"))
+    assert not any(r.worse for r in rows)
+    assert {(r.category, r.metric) for r in rows} == {
+        (cat, m) for cat in b.categories if cat != "table" for m in ("fid", "kid")
+    }
+    skipped = {(u.category, u.metric): u.reason for u in rows.untested}
+    assert set(skipped) == {("table", "fid"), ("table", "kid"), ("-", "lpips")}
+    assert all(r.startswith("absent from cand.json (measured in base.json only)") for r in skipped.values())
+    assert (gate_table(rows).candidate == "missing").sum() == 0
+    # asked for by name: a clear error instead
+    with pytest.raises(RegressError, match=r"--metrics asks for LPIPS: absent from cand.json"):
+        compare(b, c, Tolerance(), metrics=["fid", "lpips"], required=["lpips"], names=("base.json", "cand.json"))
+    with pytest.raises(RegressError, match="nothing to test"):
+        compare(b, c, Tolerance(), metrics=["lpips"])
 
 
 def test_nan_candidate_fails():
@@ -88,7 +95,8 @@ def test_gate_table_scales_kid(baseline):
     rows = compare(b, _shift(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
     t = gate_table(rows)
     row = t[t.category == "all"].iloc[0]
-    assert row.metric == "KID x1e2" and row["worse by (bound)"] == "+1.000" and row.verdict == "WORSE"
+    assert row.metric == "KID x1e2" and row.verdict == "WORSE" and row.better == "lower"
+    assert row["decided by"] == f"point +1.000 > {row.margin}"
     assert row["cand - base [95% CI]"] == "unpaired"
 
 
@@ -100,7 +108,7 @@ def test_refusals(baseline):
     ):
         check_comparable(baseline, "pointuv-v1", "beef", "base.json")
     check_comparable(baseline, "pointuv-v1", "0123456789abcdef", "base.json")
-    with pytest.raises(RegressError, match=r"base.json: the baseline has no entry for method 'texturify'"):
+    with pytest.raises(RegressError, match=r"base.json: no entry for method 'texturify'"):
         method_entry(baseline, "texturify", "base.json")
     with pytest.raises(RegressError, match="unknown metric"):
         compare(baseline.methods["pointuv"], baseline.methods["pointuv"], Tolerance(), metrics=["psnr"])
@@ -317,3 +325,58 @@ def test_a_p_value_at_exactly_one_minus_the_level_is_not_worse():
     at = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.05, p_raw=0.05)
     below = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.0499, p_raw=0.0499)
     assert not at.worse and below.worse
+
+
+def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_path_factory, capsys):
+    """`pointuv evaluate --textures --json` of the micro run's own Point-UV textures (sample 0, as
+    the bench measured) records the bench's diagnostics, precision ... coverage and SWD to the
+    bit, and `regress --candidate` against the run tests every row both have (exit 0), naming
+    what it could not test instead of calling it worse."""
+    import shutil
+
+    from eval.schema import load_metrics
+    from harness.cli.main import main
+    from micro_run import micro_run_dir
+
+    run = micro_run_dir(tmp_path_factory)
+    work = tmp_path_factory.mktemp("evaluate-candidate")
+    base = load_metrics(run)
+    for sid in (i for v in base.dataset.test_ids.values() for i in v):
+        (work / "tex" / sid).mkdir(parents=True)
+        shutil.copy(run / "samples" / "pointuv" / sid / "0.png", work / "tex" / sid / "0.png")
+    cand = work / "cand.json"
+    args = ["--data", str(run / "data"), "--textures", str(work / "tex"), "--config", str(run / "config.yaml")]
+    assert main(["evaluate", *args, "--name", "pointuv", "--json", str(cand), "--quiet"]) == 0
+    b, c = base.methods["pointuv"], load_metrics(cand).methods["pointuv"]
+    assert set(c.diagnostics) == set(b.diagnostics) and set(c.set_metrics) == set(b.set_metrics)
+    for k, rec in b.diagnostics.items():
+        assert c.diagnostics[k].per_shape == rec.per_shape, k
+        assert c.diagnostics[k].gt_per_shape == rec.gt_per_shape, k
+    for k, rec in b.set_metrics.items():
+        assert c.set_metrics[k].value == rec.value, k
+    assert c.set_metrics["swd"].renders_sha1 == b.set_metrics["swd"].renders_sha1  # the same PNG bytes
+    capsys.readouterr()
+    code = main(["regress", "--baseline", str(run), "--candidate", str(cand), "--method", "pointuv"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "WORSE" not in text and "missing" not in text and " inf " not in text
+    assert "not tested (3 of the requested rows): LPIPS: absent from" in text  # bench LPIPS, 2 samples
+    # asked for by name, a metric the candidate lacks stops the gate (exit 2) instead
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "regress",
+                "--baseline",
+                str(run),
+                "--candidate",
+                str(cand),
+                "--method",
+                "pointuv",
+                "--metrics",
+                "fid,lpips",
+            ]
+        )
+        == 2
+    )
+    assert "--metrics asks for LPIPS" in capsys.readouterr().err

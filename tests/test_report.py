@@ -270,7 +270,10 @@ def test_a_file_from_before_the_lpips_network_field_names_its_network():
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 3, this pointuv reads versions 1, 2"),
+        (
+            lambda d: d.update(schema_version=SCHEMA_VERSION + 1),
+            r"schema version 4, this pointuv reads versions 1, 2, 3",
+        ),
         (lambda d: d.pop("schema_version"), r"schema version None"),
         (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
         (
