@@ -186,7 +186,7 @@ def write_set_renders(
         real = k is None
         t = real_texture(shape, protocol) if real else fake_texture(shape, textures[(shape.shape_id, k)], protocol)
         imgs = render_views(
-            shape, t[None], protocol, "real" if real else "fake", samples=[0 if real else k], cache_dir=cache_dir
+            shape, t[None], protocol, role="real" if real else "fake", samples=[0 if real else k], cache_dir=cache_dir
         )
         for p, img in zip(render_paths(run, set_name, shape.shape_id, protocol.views, k), quantize(imgs[0])):
             save_png(p, img.permute(1, 2, 0).numpy())
