@@ -36,7 +36,8 @@ rows, margin `bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of 
 patches (`eval.swd`, measured on the candidate's and the baseline's render PNGs,
 `harness.swd_sets`, swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline
 whose renders are gone or changed since its SWD was measured gets the point difference). A
-baseline without diagnostics (schema version 1) has no such rows.
+baseline of an older schema version (1: no diagnostics) is refused with the command that
+regenerates it (`require_current_schema`): it would silently lack those rows.
 
 All these sign-flip rows share one false-alarm rate. Every test uses the same swap patterns
 (`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns); the
@@ -73,7 +74,7 @@ import pandas as pd
 from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
 from eval.diagnostics import DIAGNOSTICS, LABELS, PRDC_METRICS, SET_METRICS
 from eval.paper import KID_SCALE
-from eval.schema import Estimate, MethodResult, MetricsFile
+from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse
@@ -452,6 +453,39 @@ def check_comparable(baseline: MetricsFile, protocol_name: str, protocol_checksu
         )
 
 
+def require_current_schema(m: MetricsFile, where: str, role: str = "baseline") -> None:
+    """Refuse a metrics file of an older schema version than this pointuv writes.
+
+    An older file still reads (`eval.schema.READABLE_VERSIONS`), but it lacks rows the current
+    gate decides on (schema 1: every diagnostic), so gating against it would test fewer rows
+    than the file's reader expects, without a word. The message gives the command that
+    regenerates the file with this version.
+
+    Raises:
+        RegressError: naming the file, both versions and the command.
+    """
+    if m.schema_version == SCHEMA_VERSION:
+        return
+    folder = Path(where)
+    folder = folder if folder.is_dir() else folder.parent
+    if m.evaluation is not None:
+        mode = m.evaluation.get("mode") or "meshes"
+        how = (
+            f"`pointuv evaluate --data {m.dataset.root} --{mode} FOLDER --json {where}` (FOLDER: the {mode} it scored)"
+        )
+    else:
+        name = m.run_name or "RUN"
+        how = (
+            f"`pointuv bench --config CONFIG --out runs/{name} --report {folder}` with the config it was made "
+            f"from (run name {name!r}; e.g. configs/{name}.yaml), then commit the folder"
+        )
+    raise RegressError(
+        f"{where}: the {role} is metrics schema version {m.schema_version}, this pointuv writes version "
+        f"{SCHEMA_VERSION}; the gate compares files of the current version only (an older file lacks rows "
+        f"the gate decides on). Regenerate it with this pointuv: {how}"
+    )
+
+
 def method_entry(baseline: MetricsFile, method: str, where: str) -> MethodResult:
     if method not in baseline.methods:
         raise RegressError(
@@ -792,6 +826,8 @@ def regress_candidate(args: argparse.Namespace) -> Verdict:
 
     where, cwhere = str(args.baseline), str(args.candidate)
     baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
+    require_current_schema(baseline, where)
+    require_current_schema(cand, cwhere, "candidate")
     method_entry(baseline, args.method, where)
     method_entry(cand, args.method, cwhere)
     check_paired(baseline, cand, where, cwhere)
@@ -843,6 +879,7 @@ def regress(args: argparse.Namespace) -> Verdict:
 
     where = str(args.baseline)
     baseline = load_metrics(args.baseline)
+    require_current_schema(baseline, where)
     method_entry(baseline, args.method, where)
     if args.config is not None:
         cfg = load_config(args.config, args.overrides)

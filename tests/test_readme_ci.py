@@ -1,6 +1,7 @@
 """The README's "Regression gate in CI" lines: the workflow files under docs/ci/ run exactly
-them, keep the report and the JUnit file; the bench line is the micro run the suite shares
-(tests/micro_run.py) and the gate line runs as written on it against the committed baseline."""
+them, keep the report and the JUnit file; the bench line is the suite's micro run command
+(tests/micro_run.py) at the CI config, and the gate line runs as written at micro size: on the
+shared micro run against the committed micro baseline (the CI config's run takes minutes)."""
 
 from __future__ import annotations
 
@@ -51,9 +52,9 @@ def test_workflow_files_run_the_readme_lines_and_keep_report_and_junit():
 def test_gate_line_runs_as_written_on_the_micro_run(tmp_path_factory, capsys):
     bench, gate = (shlex.split(x) for x in readme_lines())
     run = micro_run_dir(tmp_path_factory)
-    # the bench line is the shared micro run's command (its --out and --report aside)
+    # the bench line is the shared micro run's command at the CI config (its --out and --report aside)
     expect = [
-        a if a != str(MICRO) else "configs/micro.yaml"
+        a if a != str(MICRO) else "configs/ci.yaml"
         for a in bench_command(Path("runs/ci"), "--report", "runs/ci/report")[3:]
     ]
     parse = lambda argv: {k: v for k, v in vars(build_parser().parse_args(argv)).items() if k != "func"}  # noqa: E731
@@ -63,7 +64,7 @@ def test_gate_line_runs_as_written_on_the_micro_run(tmp_path_factory, capsys):
         a.replace("runs/ci-regress", str(work / "regress"))
         .replace("runs/ci/junit.xml", str(work / "junit.xml"))
         .replace("runs/ci", str(run))
-        .replace("reports/micro", str(ROOT / "reports" / "micro"))
+        .replace("reports/ci", str(ROOT / "reports" / "micro"))
         for a in gate[1:]
     ]
     rc = main(args)
@@ -72,3 +73,23 @@ def test_gate_line_runs_as_written_on_the_micro_run(tmp_path_factory, capsys):
     names = [c.get("name") for c in suite.findall("testcase")]
     assert rc == (1 if int(suite.get("failures")) else 0), out
     assert {"all fid", "all kid", "- lpips"} <= set(names) and f"JUnit report: {work / 'junit.xml'}" in out
+
+
+def test_the_ci_config_lets_every_fid_kid_row_reach_the_family_wise_level():
+    """configs/ci.yaml's test set: a row whose own p is at its floor (1 / 2^M) has a family-wise p
+    of at most (rows in its family) x floor x (families) (min-P is never above Bonferroni), so at
+    8 test meshes per category every FID / KID row, per category and "all", can fail the gate;
+    at the micro config's 1 mesh per category none of the per-category rows can."""
+    from harness.regress import FAMILIES, sign_flip_floor
+    from pointuv.config import load_config
+
+    cfg = load_config(ROOT / "configs" / "ci.yaml")
+    per_cat = round(cfg.data.test_fraction * cfg.toyset.shapes_per_category)  # pointuv.data.sources.seeded_split
+    cats = cfg.toyset.categories
+    rows = 2 * (len(cats) + 1)  # FID and KID per category and "all"
+    alpha = 1 - cfg.bench.gate_level
+    for n in (per_cat, per_cat * len(cats)):
+        assert rows * sign_flip_floor(n, cfg.bench.gate_bootstrap) * len(FAMILIES) < alpha, n
+    assert per_cat == 8 and cfg.bench.methods == ["pointuv"]
+    micro = load_config(ROOT / "configs" / "micro.yaml")
+    assert sign_flip_floor(round(micro.data.test_fraction * micro.toyset.shapes_per_category), 1000) * 2 > alpha

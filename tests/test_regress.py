@@ -313,3 +313,31 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     assert "cannot be flagged at this N" in text and "all fid (2 meshes: p >= 0.5)" in text
     deltas = json.loads(out.read_text())["deltas"]
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
+
+
+@pytest.mark.parametrize("mode", ["--candidate", "--checkpoint"])
+def test_an_older_schema_baseline_is_refused_with_the_command_that_regenerates_it(tmp_path, capsys, mode):
+    """A schema-1 file still reads, but lacks every diagnostic row: the gate refuses it (exit 2)
+    instead of gating fewer rows, on both candidate sources, and names the regenerating command."""
+    from pointuv.cli import main
+
+    old = json.loads(FIXTURE.read_text())
+    old["schema_version"] = 1
+    base = tmp_path / "reports" / "old" / "metrics.json"
+    base.parent.mkdir(parents=True)
+    base.write_text(json.dumps(old))
+    cand = tmp_path / "cand.json"
+    cand.write_text(FIXTURE.read_text())
+    other = [str(cand)] if mode == "--candidate" else [str(tmp_path / "no-run"), "--work", str(tmp_path / "w")]
+    code = main(["regress", "--baseline", str(base), "--method", "pointuv", mode, *other, "--quiet"])
+    err = capsys.readouterr()
+    text = err.out + err.err
+    assert code == 2, text
+    assert f"{base}: the baseline is metrics schema version 1, this pointuv writes version" in text
+    name = old["run_name"]
+    assert f"pointuv bench --config CONFIG --out runs/{name} --report {base.parent}" in text
+    # the current version passes this check (and a candidate of an older version is refused too)
+    if mode == "--candidate":
+        code = main(["regress", "--baseline", str(cand), "--method", "pointuv", mode, str(base), "--quiet"])
+        err = capsys.readouterr()
+        assert code == 2 and f"{base}: the candidate is metrics schema version 1" in err.out + err.err
