@@ -65,11 +65,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.api import FeatureSet, fake_features, real_features  # noqa: E402
 from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
-from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry  # noqa: E402
+from eval.diagnostics import DIAGNOSTICS, diagnostic_records, mesh_diagnostics, mesh_geometry  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.renders import fake_texture, real_texture, render_views  # noqa: E402
 from eval.resize import quantize  # noqa: E402
-from eval.schema import Diagnostic, Estimate, FidKid, MethodResult, SetMetric  # noqa: E402
+from eval.schema import Estimate, FidKid, MethodResult, SetMetric  # noqa: E402
 from eval.swd import patch_descriptors  # noqa: E402
 from eval.toy_diagnostics import main_surface_mask  # noqa: E402
 from harness.bench import set_metrics  # noqa: E402
@@ -184,15 +184,13 @@ def pick_descriptors(pool: dict, seed: int, draws: int, ids) -> dict:
 
 
 def diagnostics_of(test, textures: dict, geometry: dict) -> MethodResult:
-    """A `MethodResult` holding only the per-mesh diagnostics of one texture per mesh."""
-    per = {sh.shape_id: mesh_diagnostics(sh, [textures[sh.shape_id]], geometry[sh.shape_id]).values for sh in test}
-    out = {}
-    for name, better in DIAGNOSTICS.items():
-        vals = {sid: v[name] for sid, v in per.items()}
-        defined = [v for v in vals.values() if v is not None]
-        if defined:
-            out[name] = Diagnostic(float(np.mean(defined)), vals, better, len(defined), 1)
-    return MethodResult("", {}, {}, {}, diagnostics=out)
+    """A `MethodResult` holding only the per-mesh diagnostics of one texture per mesh, with the
+    GT's own values where the gate reads them (`eval.diagnostics.diagnostic_records`)."""
+    per = {}
+    for sh in test:
+        d = mesh_diagnostics(sh, [textures[sh.shape_id]], geometry[sh.shape_id])
+        per[sh.shape_id] = {"values": d.values, "families": d.families, "gt": d.gt}
+    return MethodResult("", {}, {}, {}, diagnostics=diagnostic_records(per, list(per), 1))
 
 
 def pick(pool: FeatureSet, seed: int, draws: int, ids) -> FeatureSet:

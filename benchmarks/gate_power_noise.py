@@ -16,10 +16,12 @@ bench's own stages (`harness.bench.Bench` in work/<run name>-s<seed>/: Inception
 per-mesh diagnostics, the PNG renders the SWD reads), so a trial is a choice of two sets and the
 gate (`harness.regress.compare` on every row's family-wise p, the rows of `pointuv regress`:
 FID / KID per category and "all", every diagnostic the baseline defines, precision / recall /
-density / coverage and the SWD). Trial t of "reseeded" gates seed 2t + 1 against seed 2t; trial
-t of "retrained" gates retrain r (t mod the number of retrains) at seed 2t against the baseline
-checkpoint at seed 2t. Each trial is measured on all test meshes and on the first
-`--subset` ids of each category (the bench's `max_test_shapes` rule).
+density / coverage and the SWD). Trial t of "reseeded" gates seed 2t + 1 against seed 2t (with
+--pairs: every pair i < j of the N seeds, N (N - 1) / 2 trials that share sets, so not
+independent); trial t of "retrained" gates retrain r (t mod the number of retrains) at seed t
+(t + 1 with --retrain-reseeded) against the baseline checkpoint at seed t. Each trial is
+measured on all test meshes and on the first `--subset` ids of each category (the bench's
+`max_test_shapes` rule).
 
 Reported per case and size: trials flagged, the rows that flagged, and per row the spread of
 the candidate - baseline difference over the trials (mean, sd, max), from which a margin can
@@ -35,6 +37,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
+import json
 import os
 import sys
 import time
@@ -46,10 +50,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from eval.diagnostics import DIAGNOSTICS, SET_METRICS  # noqa: E402
-from eval.schema import FidKid, MethodResult, SetMetric, load_metrics  # noqa: E402
+from eval.schema import FidKid, MethodResult, SetMetric  # noqa: E402
 from harness.bench import Bench, BenchOptions, set_metrics  # noqa: E402
 from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum  # noqa: E402
-from harness.plan import SampleSet  # noqa: E402
+from harness.plan import SampleSet, effective_knobs  # noqa: E402
 from harness.regress import (  # noqa: E402
     GATED_DIAGNOSTICS,
     Tolerance,
@@ -69,17 +73,20 @@ class Sets:
     """(checkpoint run, sampling seed) -> its measured set, each made once under work/."""
 
     def __init__(self, base_run: Path, work: Path, overrides: list[str], progress: bool):
-        self.metrics = load_metrics(base_run / "metrics.json")
-        raw = dict(self.metrics.config)
+        import yaml
+
+        raw = yaml.safe_load((base_run / "config.yaml").read_text())  # the run's resolved config
         for ov in overrides:
             raw = merge(raw, parse_override(ov))
         self.raw, self.work, self.progress = raw, work, progress
-        self.data = (
-            base_run / "data" if (base_run / "data" / "manifest.json").is_file() else Path(self.metrics.dataset.root)
-        )
-        self.ids = [i for v in self.metrics.dataset.test_ids.values() for i in v]
-        self.test_ids = {c: list(v) for c, v in self.metrics.dataset.test_ids.items()}
-        self.knobs = tuple(sorted(self.metrics.methods[METHOD].knobs.items()))
+        self.data = base_run / "data"
+        if not (self.data / "manifest.json").is_file():
+            raise SystemExit(f"{base_run}: no prepared data/ (a `pointuv bench` run folder is expected)")
+        b = self.bench(base_run, int(raw.get("seed", 0)))
+        self.test_ids = b.test_ids()
+        self.ids = [i for v in self.test_ids.values() for i in v]
+        self.checksum = dataset_checksum(b.dataset, self.ids)
+        self.knobs = tuple(sorted(effective_knobs(b.method(METHOD), {}).items()))
         self._sets: dict = {}
         self.real = None
         self.real_desc = None
@@ -89,7 +96,7 @@ class Sets:
         cfg = from_dict(Config, merge(self.raw, {"seed": seed}), where=f"{run} (config, seed {seed})")
         opts = BenchOptions(out=self.work / f"{run.name}-s{seed}", data=self.data, progress=self.progress, quiet=True)
         category = None if cfg.category in ("", "all") else cfg.category
-        return Bench(cfg, opts, BenchData(CategoryDataset(self.data, category), self.metrics.dataset.kind))
+        return Bench(cfg, opts, BenchData(CategoryDataset(self.data, category), "toy"))
 
     def get(self, run: Path, seed: int):
         """(FeatureSet of the generated rows, MethodResult with the diagnostics, SWD descriptors)."""
@@ -102,9 +109,7 @@ class Sets:
         paths = resolve_checkpoints(m, [str(run)])
         s = SampleSet(METHOD, METHOD, self.knobs, 1)
         b.sample_sets([s], self.ids, checkpoints=paths)
-        checksum = dataset_checksum(b.dataset, self.ids)
-        if checksum != self.metrics.dataset.checksum:
-            raise SystemExit(f"{self.data}: not the baseline run's prepared test shapes")
+        checksum = self.checksum
         up = b.runner.read(f"sample:{s.name}")["input_hash"]
         fake, _ = b.features(s.name, self.ids, 1, up)
         per_mesh, _ = b.diagnostics(s.name, self.ids, 1, up)
@@ -176,12 +181,14 @@ def _est(v: float):
 
 
 def _subset(d, ids):
+    """A diagnostic record restricted to the meshes `ids` (value: the mean over those that define it)."""
     from eval.diagnostics import mean_defined
-    from eval.schema import Diagnostic
 
     per = {i: d.per_shape.get(i) for i in ids}
     value, defined = mean_defined(per)
-    return Diagnostic(value if value is not None else 0.0, per, d.better, defined, d.samples)
+    gt = {i: d.gt_per_shape.get(i) for i in ids} if d.gt_per_shape else None
+    gt_value = mean_defined({i: v for i, v in gt.items() if per[i] is not None})[0] if gt else None
+    return dataclasses.replace(d, value=value, per_shape=per, n_meshes=defined, gt_value=gt_value, gt_per_shape=gt)
 
 
 def main() -> None:
@@ -192,30 +199,42 @@ def main() -> None:
     ap.add_argument("--retrain", type=Path, nargs="*", default=[], help="bench runs of retrained checkpoints")
     ap.add_argument("--seeds", type=int, default=20, help="sampling seeds 0..N-1 of the baseline checkpoint")
     ap.add_argument("--retrain-trials", type=int, default=0, help="retrained trials (default: one per retrain)")
+    ap.add_argument(
+        "--pairs",
+        action="store_true",
+        help="reseeded trials on every pair of the seeds (N (N - 1) / 2, not independent) instead of N / 2 "
+        "independent ones",
+    )
+    ap.add_argument("--retrain-only", action="store_true", help="only the retrained trials")
     ap.add_argument("--retrain-reseeded", action="store_true", help="sample a retrain with seed 2t + 1, not 2t")
     ap.add_argument("--subset", type=int, default=4, help="test meshes per category of the smaller size")
     ap.add_argument("--work", type=Path, default=Path("runs/gate_power_noise"))
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override of every set")
+    ap.add_argument("--log", type=Path, default=None, help="append each trial's rows as a JSON line here")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
 
     sets = Sets(args.run, args.work, args.overrides, not args.quiet)
     cfg = from_dict(Config, sets.raw)
     tol = Tolerance.from_config(cfg.bench, cfg.bench.tolerance_sigma, seed=cfg.eval.bootstrap_seed)
-    base_entry = sets.metrics.methods[METHOD]
-    defined = [m for m in GATED_DIAGNOSTICS if m in base_entry.diagnostics or m in SET_METRICS]
+    first = sets.get(args.run, 0)[1]  # the rows this data defines: those of the baseline checkpoint's first set
+    defined = [m for m in GATED_DIAGNOSTICS if m in first.diagnostics or m in SET_METRICS]
     metrics = ("fid", "kid", *defined)
     sizes = {
         f"{len(sets.ids)} meshes": sets.test_ids,
         f"{args.subset * len(sets.test_ids)} meshes": {c: sorted(v)[: args.subset] for c, v in sets.test_ids.items()},
     }
     trials = []  # (case, t, baseline key, candidate key)
-    for t in range(args.seeds // 2):
-        trials.append(("reseeded", t, (args.run, 2 * t), (args.run, 2 * t + 1)))
+    if args.pairs:  # every pair i < j of the seeds, in the order their sets are made
+        pairs = [(i, j) for j in range(args.seeds) for i in range(j)]
+    else:  # independent trials: seed 2t + 1 against seed 2t
+        pairs = [(2 * t, 2 * t + 1) for t in range(args.seeds // 2)]
+    if not args.retrain_only:
+        trials += [("reseeded", t, (args.run, i), (args.run, j)) for t, (i, j) in enumerate(pairs)]
     n_re = args.retrain_trials or len(args.retrain)
     for t in range(n_re if args.retrain else 0):
         r = args.retrain[t % len(args.retrain)]
-        trials.append(("retrained", t, (args.run, 2 * t), (r, 2 * t + (1 if args.retrain_reseeded else 0))))
+        trials.append(("retrained", t, (args.run, t), (r, t + (1 if args.retrain_reseeded else 0))))
     flagged = {(c, s): [] for c in ("reseeded", "retrained") for s in sizes}
     rows_flagged = {(c, s): {} for c in ("reseeded", "retrained") for s in sizes}
     deltas = {(c, s): {} for c in ("reseeded", "retrained") for s in sizes}
@@ -230,7 +249,12 @@ def main() -> None:
                 rows_flagged[(case, size)][name] = rows_flagged[(case, size)].get(name, 0) + 1
             for k, v in delta.items():
                 deltas[(case, size)].setdefault(k, []).append(v)
-            low = min((r.p for r in rows if r.p is not None), default=None)
+            low = min((r.p_value for r in rows if r.p_value is not None), default=None)
+            if args.log is not None:
+                with args.log.open("a") as f:
+                    rec = {"case": case, "trial": t, "size": size, "worse": bad, "delta": delta}
+                    rec["p"] = {f"{r.category} {r.metric}": r.p_value for r in rows if r.p_value is not None}
+                    f.write(json.dumps(rec) + "\n")
             print(
                 f"{case} trial {t} ({size}): {'WORSE ' + ', '.join(bad) if bad else 'ok'}"
                 + (f" (smallest family-wise p {low:.3f})" if low is not None else ""),

@@ -14,6 +14,15 @@ toyset:
   shapes_per_category: 16         # test_fraction 0.5: 8 test + 8 train shapes per category
 data:
   test_fraction: 0.5
+train:
+  # the micro config's 4 steps leave Point-UV at flat colours (seam jump, detail 0: the
+  # mean-colour row's FID), where a broken sampler or checkpoint changes nothing the gate could
+  # see; 100 steps at batch 4 (the toy config's batch) give it its first charts and parts
+  batch_size: 4
+  steps: 100
+  cosine_cycle_steps: 100
+  checkpoint_every: 50
+  log_every: 25
 bench:
   methods: [pointuv]              # the gated method; the other methods' rows are not gated in CI
   lpips_methods: [pointuv]
