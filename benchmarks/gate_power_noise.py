@@ -191,11 +191,37 @@ def _subset(d, ids):
     return dataclasses.replace(d, value=value, per_shape=per, n_meshes=defined, gt_value=gt_value, gt_per_shape=gt)
 
 
+def summary(log: Path) -> None:
+    """The table of a `--log` file (also of a run stopped part-way): per case and size, trials
+    flagged, the rows that flagged, each row's smallest family-wise p and the spread of its
+    candidate - baseline difference."""
+    recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    groups: dict = {}
+    for r in recs:
+        groups.setdefault((r["case"], r["size"]), []).append(r)
+    for (case, size), rs in groups.items():
+        rows: dict = {}
+        for r in rs:
+            for name in r["worse"]:
+                rows[name] = rows.get(name, 0) + 1
+        print(
+            f"{case:<10} {size:<10} flagged {sum(bool(r['worse']) for r in rs)} / {len(rs)}"
+            + (f"  rows: {', '.join(f'{k} {v}' for k, v in sorted(rows.items()))}" if rows else "")
+        )
+        for k in rs[0]["delta"]:
+            v = np.asarray([r["delta"][k] for r in rs if k in r["delta"]], float)
+            ps = [r["p"][n] for r in rs for n in r["p"] if n == k or n.endswith(" " + k)]
+            print(
+                f"    {k:<16} candidate - baseline mean {v.mean():+.5f} sd {v.std(ddof=1) if len(v) > 1 else 0:.5f} "
+                f"min {v.min():+.5f} max {v.max():+.5f}" + (f"; smallest family-wise p {min(ps):.3f}" if ps else "")
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    ap.add_argument("--run", type=Path, required=True, help="bench run of the baseline checkpoint")
+    ap.add_argument("--run", type=Path, help="bench run of the baseline checkpoint")
     ap.add_argument("--retrain", type=Path, nargs="*", default=[], help="bench runs of retrained checkpoints")
     ap.add_argument("--seeds", type=int, default=20, help="sampling seeds 0..N-1 of the baseline checkpoint")
     ap.add_argument("--retrain-trials", type=int, default=0, help="retrained trials (default: one per retrain)")
@@ -212,7 +238,12 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override of every set")
     ap.add_argument("--log", type=Path, default=None, help="append each trial's rows as a JSON line here")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--summary", type=Path, default=None, help="only print the table of this --log file")
     args = ap.parse_args()
+    if args.summary is not None:
+        return summary(args.summary)
+    if args.run is None:
+        ap.error("--run is required")
 
     sets = Sets(args.run, args.work, args.overrides, not args.quiet)
     cfg = from_dict(Config, sets.raw)

@@ -327,6 +327,7 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
 def test_an_older_schema_baseline_is_refused_with_the_command_that_regenerates_it(tmp_path, capsys, mode):
     """A schema-1 file still reads, but lacks every diagnostic row: the gate refuses it (exit 2)
     instead of gating fewer rows, on both candidate sources, and names the regenerating command."""
+    from eval.schema import SCHEMA_VERSION
     from pointuv.cli import main
 
     old = json.loads(FIXTURE.read_text())
@@ -335,7 +336,7 @@ def test_an_older_schema_baseline_is_refused_with_the_command_that_regenerates_i
     base.parent.mkdir(parents=True)
     base.write_text(json.dumps(old))
     cand = tmp_path / "cand.json"
-    cand.write_text(FIXTURE.read_text())
+    cand.write_text(json.dumps({**json.loads(FIXTURE.read_text()), "schema_version": SCHEMA_VERSION}))
     other = [str(cand)] if mode == "--candidate" else [str(tmp_path / "no-run"), "--work", str(tmp_path / "w")]
     code = main(["regress", "--baseline", str(base), "--method", "pointuv", mode, *other, "--quiet"])
     err = capsys.readouterr()
