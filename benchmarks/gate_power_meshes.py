@@ -142,6 +142,42 @@ def damaged(sh, damage: str, colour: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(np.clip(img, 0, 1).transpose(2, 0, 1))).float()
 
 
+def texture_rows(test, geometry: dict, colour: np.ndarray, args, t_setup: float) -> None:
+    """The per-mesh diagnostic rows alone, on the GT generator's textures (no renders).
+
+    Those rows read the atlas texture only, which the oracle generator's seed does not change:
+    every trial of a case gives the same decision, so one evaluation per damage is its count in
+    any number of trials. Each row is decided as the gate decides it with both of its families
+    present: min-P within the diagnostics, times 2 (`harness.regress.family_p`); the FID / KID,
+    precision / recall / density / coverage and SWD rows, which need the renders, are not in
+    this table, and leaving them out of the diagnostics family makes its min-P no larger."""
+    from eval.bootstrap import family_p_values
+
+    t0 = time.perf_counter()
+    ids = [sh.shape_id for sh in test]
+    tol = Tolerance(level=args.level, n_boot=args.bootstrap)
+    patterns = tol.patterns(ids)
+    base = diagnostics_of(test, {sh.shape_id: damaged(sh, "none", colour) for sh in test}, geometry)
+    names = [m for m in base.diagnostics if m in GATED_DIAGNOSTICS]
+    print(
+        f"texture rows on the GT generator: {len(test)} test meshes, atlas {test[0].resolution} px, rows "
+        + ", ".join(f"{m} (margin {tol.margin(m):g}, GT mean {base.diagnostics[m].value:.4f})" for m in names)
+        + f"; {tol.n_boot} swap patterns; a row is worse when 2 x its min-P p < {1 - tol.level:.2g}"
+    )
+    print(f"{'case':<20} {'worse':<24} " + " ".join(f"{m + ' d / p':>26}" for m in names))
+    for d in ("none", *DAMAGES):
+        cand = diagnostics_of(test, {sh.shape_id: damaged(sh, d, colour) for sh in test}, geometry)
+        tests = {k: t for k, (_, t) in diagnostic_tests(base, cand, tol, names, patterns).items() if t is not None}
+        fam = {k: min(1.0, 2 * p) for k, p in family_p_values(tests).items()} if tests else {}
+        bad = [k for k, p in fam.items() if p < 1 - tol.level]
+        cells = []
+        for m in names:
+            dv = cand.diagnostics[m].value - base.diagnostics[m].value if m in cand.diagnostics else float("nan")
+            cells.append(f"{dv:>+12.4f} / {fam.get(m, float('nan')):<11.4f}")
+        print(f"{'identical' if d == 'none' else d:<20} {', '.join(bad) or '-':<24} " + " ".join(cells))
+    print(f"time: set-up (atlas geometry) {t_setup:.1f} s, rows {time.perf_counter() - t0:.1f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
@@ -156,6 +192,11 @@ def main() -> None:
     ap.add_argument("--cases", default="", help="comma-separated words: only the cases whose name has one")
     ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap, help="swap patterns")
     ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
+    ap.add_argument(
+        "--texture-rows-only",
+        action="store_true",
+        help="only the per-mesh diagnostic rows (no renders: minutes instead of hours on 2 cores)",
+    )
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -170,6 +211,8 @@ def main() -> None:
     cache = args.work / "cache"
     colour = mean_texel_colour(test)
     geometry = {sh.shape_id: mesh_geometry(sh) for sh in test}
+    if args.texture_rows_only:
+        return texture_rows(test, geometry, colour, args, time.perf_counter() - t0)
     real = real_features(test, protocol, cache_dir=cache, progress=False)
     textures = {d: {sh.shape_id: damaged(sh, d, colour) for sh in test} for d in ("none", *DAMAGES)}
     pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
