@@ -6,8 +6,8 @@
 # family-wise p of at most (rows in its family) x 1 / 2^M x 2 (min-P is never above Bonferroni):
 # with 6 FID / KID rows (chair, table, "all") that is below 0.05 from M = 8 on (0.047; M = 6:
 # 0.19), so 8 test meshes per category let every per-category row fail the gate, and "all"
-# (16 meshes, 1000 drawn patterns) reaches 1 / 1001. Committed baseline: reports/ci. Wall time
-# on 2 shared CPU cores: docs/regression-gate.md ("The CI example").
+# (16 meshes, 1000 drawn patterns) reaches 1 / 1001. Committed baseline: reports/ci. Cost (about
+# 500 CPU-seconds) and what the gate catches: docs/regression-gate.md ("The CI example").
 base: micro.yaml
 name: ci
 toyset:

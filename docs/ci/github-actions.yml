@@ -1,6 +1,6 @@
 # Regression gate for GitHub Actions: copy to .github/workflows/texture-gate.yml.
 # Benchmarks the pushed code on the CI toy set (configs/ci.yaml: generated, prepared, trained and
-# sampled by `pointuv bench`, 16 test meshes, about 5 minutes on 2 cores), gates it against the
+# sampled by `pointuv bench`, 16 test meshes, about 500 CPU-seconds), gates it against the
 # committed baseline reports/ci (exit 1 = worse fails the job, 2 = not comparable, e.g. a baseline
 # of an older schema), keeps the HTML report as an artifact and shows the gate per metric from its
 # JUnit file.

@@ -1,6 +1,6 @@
 # Regression gate for GitLab CI: copy to .gitlab-ci.yml (or include it).
-# Benchmarks the pushed code on the CI toy set (configs/ci.yaml, 16 test meshes, about 5 minutes
-# on 2 cores), gates it against the committed baseline reports/ci (exit 1 = worse fails the job,
+# Benchmarks the pushed code on the CI toy set (configs/ci.yaml, 16 test meshes, about 500
+# CPU-seconds), gates it against the committed baseline reports/ci (exit 1 = worse fails the job,
 # 2 = not comparable), keeps the HTML report and shows the gate per metric in the merge request
 # from its JUnit file.
 texture-gate:
