@@ -108,7 +108,7 @@ def test_refusals(baseline):
     ):
         check_comparable(baseline, "pointuv-v1", "beef", "base.json")
     check_comparable(baseline, "pointuv-v1", "0123456789abcdef", "base.json")
-    with pytest.raises(RegressError, match=r"base.json: the baseline has no entry for method 'texturify'"):
+    with pytest.raises(RegressError, match=r"base.json: no entry for method 'texturify'"):
         method_entry(baseline, "texturify", "base.json")
     with pytest.raises(RegressError, match="unknown metric"):
         compare(baseline.methods["pointuv"], baseline.methods["pointuv"], Tolerance(), metrics=["psnr"])
@@ -277,14 +277,11 @@ def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics(
 
 
 def test_default_rule_is_the_sign_flip_test():
-    import argparse
-
     from harness import regress
+    from harness.cli.main import build_parser
 
-    sub = argparse.ArgumentParser().add_subparsers()
-    regress.register(sub)
-    args = sub.choices["regress"].parse_args(["--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
-    assert args.rule == "sign-flip"
+    args = build_parser().parse_args(["regress", "--baseline", "b", "--method", "pointuv", "--checkpoint", "c"])
+    assert args.rule == "sign-flip" == regress.GateRequest(baseline="b", method="pointuv").rule
     assert regress.sign_flip_floor(2, 1000) == 0.25 and regress.sign_flip_floor(5, 1000) == 1 / 32
     assert regress.sign_flip_floor(12, 1000) == 1 / 1001  # 4096 patterns > 1000: random ones
 
@@ -292,8 +289,8 @@ def test_default_rule_is_the_sign_flip_test():
 def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factory, capsys):
     """`pointuv regress` on the micro run with that run's checkpoints: the same seeds and cameras
     give Delta = 0 on every row (exit 0), and the gate says which rows 2 meshes cannot flag."""
+    from harness.cli.main import main
     from micro_run import micro_run_dir
-    from pointuv.cli import main
 
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("regress-work") / "work"
@@ -323,12 +320,67 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
 
 
+def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_path_factory, capsys):
+    """`pointuv evaluate --textures --json` of the micro run's own Point-UV textures (sample 0, as
+    the bench measured) records the bench's diagnostics, precision ... coverage and SWD to the
+    bit, and `regress --candidate` against the run tests every row both have (exit 0), naming
+    what it could not test instead of calling it worse."""
+    import shutil
+
+    from eval.schema import load_metrics
+    from harness.cli.main import main
+    from micro_run import micro_run_dir
+
+    run = micro_run_dir(tmp_path_factory)
+    work = tmp_path_factory.mktemp("evaluate-candidate")
+    base = load_metrics(run)
+    for sid in (i for v in base.dataset.test_ids.values() for i in v):
+        (work / "tex" / sid).mkdir(parents=True)
+        shutil.copy(run / "samples" / "pointuv" / sid / "0.png", work / "tex" / sid / "0.png")
+    cand = work / "cand.json"
+    args = ["--data", str(run / "data"), "--textures", str(work / "tex"), "--config", str(run / "config.yaml")]
+    assert main(["evaluate", *args, "--name", "pointuv", "--json", str(cand), "--quiet"]) == 0
+    b, c = base.methods["pointuv"], load_metrics(cand).methods["pointuv"]
+    assert set(c.diagnostics) == set(b.diagnostics) and set(c.set_metrics) == set(b.set_metrics)
+    for k, rec in b.diagnostics.items():
+        assert c.diagnostics[k].per_shape == rec.per_shape, k
+        assert c.diagnostics[k].gt_per_shape == rec.gt_per_shape, k
+    for k, rec in b.set_metrics.items():
+        assert c.set_metrics[k].value == rec.value, k
+    assert c.set_metrics["swd"].renders_sha1 == b.set_metrics["swd"].renders_sha1  # the same PNG bytes
+    capsys.readouterr()
+    code = main(["regress", "--baseline", str(run), "--candidate", str(cand), "--method", "pointuv"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "WORSE" not in text and "missing" not in text and " inf " not in text
+    assert "not tested (3 of the requested rows): LPIPS: absent from" in text  # bench LPIPS, 2 samples
+    # asked for by name, a metric the candidate lacks stops the gate (exit 2) instead
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "regress",
+                "--baseline",
+                str(run),
+                "--candidate",
+                str(cand),
+                "--method",
+                "pointuv",
+                "--metrics",
+                "fid,lpips",
+            ]
+        )
+        == 2
+    )
+    assert "--metrics asks for LPIPS" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("mode", ["--candidate", "--checkpoint"])
 def test_an_older_schema_baseline_is_refused_with_the_command_that_regenerates_it(tmp_path, capsys, mode):
     """A schema-1 file still reads, but lacks every diagnostic row: the gate refuses it (exit 2)
     instead of gating fewer rows, on both candidate sources, and names the regenerating command."""
     from eval.schema import SCHEMA_VERSION
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     old = json.loads(FIXTURE.read_text())
     old["schema_version"] = 1

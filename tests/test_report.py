@@ -198,7 +198,7 @@ def test_missing_image_is_reported_not_fatal(tmp_path):
 
 
 def test_cli_report(tmp_path, capsys):
-    from pointuv.cli import main
+    from harness.cli.main import main
 
     run = make_run(tmp_path, images=False)
     assert main(["report", str(run), "--out", str(tmp_path / "r")]) == 0
@@ -227,7 +227,10 @@ def test_schema_round_trip(tmp_path):
 @pytest.mark.parametrize(
     "edit, match",
     [
-        (lambda d: d.update(schema_version=SCHEMA_VERSION + 1), r"schema version 3, this pointuv reads versions 1, 2"),
+        (
+            lambda d: d.update(schema_version=SCHEMA_VERSION + 1),
+            r"schema version 4, this pointuv reads versions 1, 2, 3",
+        ),
         (lambda d: d.pop("schema_version"), r"schema version None"),
         (lambda d: d["methods"]["pointuv"].update(colour="red"), r"methods\.pointuv: unknown key\(s\) 'colour'"),
         (

@@ -31,7 +31,6 @@ lines) so the resumption rules read in one place.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import multiprocessing as mp
@@ -46,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pointuv.config import Config, DataConfig, config_hash, load_config, save_config
+from pointuv.config import Config, DataConfig, config_hash, save_config
 from pointuv.data import authors
 from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points, unwrap
 from pointuv.data.companions import source_hash
@@ -261,6 +260,8 @@ class PrepareSummary:
     skipped: dict[str, str] = field(default_factory=dict)  # path or id -> reason
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    splits: dict[str, int] = field(default_factory=dict)  # split -> prepared shapes in it
+    split_rule: str = ""  # how the split was made (seeded fraction, split file, the release)
 
     @property
     def ok(self) -> bool:
@@ -276,6 +277,18 @@ class PrepareSummary:
             f"failed {len(self.failed)}, skipped {len(self.skipped)}, "
             f"warnings {sum(map(len, self.warnings.values()))} in {self.seconds:.1f} s -> {self.out}"
         ]
+        if self.splits:
+            total = sum(self.splits.values())
+            lines.append(
+                "split: "
+                + ", ".join(f"{k} {n}" for k, n in self.splits.items())
+                + (f" ({self.split_rule})" if self.split_rule else "")
+            )
+            if self.splits.get("test", 0) < total:
+                lines.append(
+                    "  evaluate scores the test split only; to score every mesh of a folder as the test set, "
+                    "prepare it with --set data.test_fraction=1 (docs/meshes.md)"
+                )
         lines += [f"  failed  {sid}: {r}" for sid, r in sorted(self.failed.items())]
         lines += [f"  skipped {p}: {r}" for p, r in sorted(self.skipped.items())]
         lines += [f"  warning {sid}: {w}" for sid, ws in sorted(self.warnings.items()) for w in ws]
@@ -469,6 +482,14 @@ def prepare(
     for name, ids in (release.extra_splits if release else {}).items():
         split_lists[name] = sorted(set(ids) & set(manifest))
     atomic_write_json(out / SPLITS_FILE, split_lists)
+    summary.splits = {k: len(v) for k, v in split_lists.items()}
+    summary.split_rule = (
+        "the release's splits"
+        if release is not None
+        else f"split file {split_file}"
+        if split_file is not None
+        else f"seeded: data.test_fraction {data.test_fraction:g}, data.split_seed {data.split_seed}"
+    )
     summary.notes.extend(write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
     save_config(cfg, out / "config.yaml")
     for tmp in (out / ".staging", out / ".trash"):
@@ -578,100 +599,21 @@ def _write_style(out: Path, data: DataConfig, prepared_ids: list[str], train_ids
     return notes
 
 
-# --------------------------------------------------------------------------- CLI
+def find_sources(
+    source: str, root: str | Path, category: str, out: str | Path, split_file: str | Path | None = None
+) -> tuple[list, list]:
+    """The shapes `prepare` would read under `root` and the files it would skip, without preparing
+    any (`pointuv prepare --dry-run`).
 
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "prepare",
-        help="source meshes -> prepared shapes (atlas, maps, GT texture, points, style labels)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description=(
-            "Prepare source meshes into the prepared-shape layout of pointuv.data.shape: atlas, shape maps, "
-            "GT texture, K FPS points, style labels. Resumable; failed shapes are listed and give exit code 1."
-        ),
-    )
-    p.add_argument("--config", default=None, help="YAML config (None: built-in paper-scale defaults)")
-    p.add_argument(
-        "--source",
-        choices=("shapenet", "meshes", "authors"),
-        default="meshes",
-        help="source layout (authors: the authors' preprocessed release)",
-    )
-    p.add_argument("--root", required=True, help="source root folder")
-    p.add_argument(
-        "--category",
-        default=None,
-        help="chair|table|car|bench|all, or a top-level mesh folder (None: every mesh of a --source meshes "
-        "folder; the config's category for shapenet / authors)",
-    )
-    p.add_argument("--out", required=True, help="prepared dataset root")
-    p.add_argument(
-        "--split-file",
-        default=None,
-        help="JSON / text / ShapeNet CSV split file (None: seeded split from data.test_fraction, data.split_seed)",
-    )
-    p.add_argument(
-        "--gt-method", choices=GT_METHODS, default=None, help="GT texture transfer (None: the config's data.gt_method)"
-    )
-    p.add_argument("--workers", type=int, default=None, help="worker processes (None: the config's data.workers)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY.PATH=VALUE",
-        help="config override, repeatable",
-    )
-    p.add_argument(
-        "--retry-failed", action="store_true", help="recompute shapes that failed before with unchanged inputs"
-    )
-    p.add_argument(
-        "--dry-run", action="store_true", help="print the resolved config and the shapes found, prepare nothing"
-    )
-    p.set_defaults(func=run)
-
-
-def _resolve(args) -> Config:
-    overrides = list(args.overrides)
-    if args.gt_method is not None:
-        overrides.append(f"data.gt_method={args.gt_method}")
-    if args.workers is not None:
-        overrides.append(f"data.workers={args.workers}")
-    return load_config(args.config, overrides)
-
-
-def resolved_category(args, cfg: Config) -> str:
-    """The category `prepare` takes: `--category`, else every mesh of a plain mesh folder (whose
-    categories are its top-level folders, not ShapeNet's), else the config's category."""
-    if args.category is not None:
-        return args.category
-    return "all" if args.source == "meshes" else cfg.category
-
-
-def run(args) -> int:
-    cfg = _resolve(args)
-    cat = resolved_category(args, cfg)
-    if args.dry_run:
-        import yaml
-
-        from pointuv.config import to_dict
-
-        print(yaml.safe_dump({"data": to_dict(cfg.data), "category": cat}, sort_keys=False), end="")
-        root = Path(args.root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root}: source root not found")
-        if args.source == "authors":
-            release = _authors_release(root, cat, args.split_file)
-            items, skipped = release.items, release.skipped
-        else:
-            items, skipped = (
-                discover_shapenet(root, cat)
-                if args.source == "shapenet"
-                else discover_meshes(root, cat, Path(args.out))
-            )
-        print(f"{len(items)} shapes found, {len(skipped)} files skipped under {root}")
-        return 0
-    summary = prepare(cfg, args.source, args.root, args.out, cat, args.split_file, retry_failed=args.retry_failed)
-    print(summary.format())
-    return 0 if summary.ok else 1
+    Raises:
+        FileNotFoundError: `root` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: source root not found")
+    if source == "authors":
+        release = _authors_release(root, category, split_file)
+        return release.items, release.skipped
+    if source == "shapenet":
+        return discover_shapenet(root, category)
+    return discover_meshes(root, category, Path(out))
