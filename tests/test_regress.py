@@ -380,3 +380,32 @@ def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_pat
         == 2
     )
     assert "--metrics asks for LPIPS" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["--candidate", "--checkpoint"])
+def test_an_older_schema_baseline_is_refused_with_the_command_that_regenerates_it(tmp_path, capsys, mode):
+    """A schema-1 file still reads, but lacks every diagnostic row: the gate refuses it (exit 2)
+    instead of gating fewer rows, on both candidate sources, and names the regenerating command."""
+    from eval.schema import SCHEMA_VERSION
+    from harness.cli.main import main
+
+    old = json.loads(FIXTURE.read_text())
+    old["schema_version"] = 1
+    base = tmp_path / "reports" / "old" / "metrics.json"
+    base.parent.mkdir(parents=True)
+    base.write_text(json.dumps(old))
+    cand = tmp_path / "cand.json"
+    cand.write_text(json.dumps({**json.loads(FIXTURE.read_text()), "schema_version": SCHEMA_VERSION}))
+    other = [str(cand)] if mode == "--candidate" else [str(tmp_path / "no-run"), "--work", str(tmp_path / "w")]
+    code = main(["regress", "--baseline", str(base), "--method", "pointuv", mode, *other, "--quiet"])
+    err = capsys.readouterr()
+    text = err.out + err.err
+    assert code == 2, text
+    assert f"{base}: the baseline is metrics schema version 1, this pointuv writes version" in text
+    name = old["run_name"]
+    assert f"pointuv bench --config CONFIG --out runs/{name} --report {base.parent}" in text
+    # the current version passes this check (and a candidate of an older version is refused too)
+    if mode == "--candidate":
+        code = main(["regress", "--baseline", str(cand), "--method", "pointuv", mode, str(base), "--quiet"])
+        err = capsys.readouterr()
+        assert code == 2 and f"{base}: the candidate is metrics schema version 1" in err.out + err.err
