@@ -49,6 +49,7 @@ from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import CategoryDataset, dataset_checksum, is_shapenet
 from harness.runner import utc_now
 from pointuv.config import config_hash, to_dict
+from pointuv.errors import SettingError
 from pointuv.io import read_json, sha1_file
 from pointuv.outdir import OutputDirError, claim_output_dir, is_ours, writable_file
 
@@ -103,12 +104,12 @@ def check_set_name(name: str, flag: str = "--name") -> str:
     the real rows), not empty.
 
     Raises:
-        ValueError: naming the clash.
+        SettingError: naming the clash (a ValueError).
     """
     if not name.strip():
-        raise ValueError(f"{flag}: an empty name")
+        raise SettingError(f"{flag}: an empty name")
     if name in RESERVED_NAMES or name.replace("/", "_") in RESERVED_NAMES:
-        raise ValueError(
+        raise SettingError(
             f"{flag} {name}: the name of a row the evaluation file adds itself ({', '.join(RESERVED_NAMES)}); "
             "give another name"
         )
@@ -169,10 +170,14 @@ def renders_root(metrics_file: Path, mf: MetricsFile) -> Path:
     return folder / rel if rel else folder
 
 
+def evaluation_folder(json_path: Path) -> Path:
+    """`features_folder(json_path)`, claimed for this evaluation (`pointuv.outdir.claim_output_dir`:
+    new, empty or already ours, and marked) before its rows or renders are written into it."""
+    return claim_output_dir(features_folder(json_path), "evaluation rows", legacy=lambda d: _legacy_rows(d, json_path))
+
+
 def _keep(fs: FeatureSet, json_path: Path, name: str) -> FeatureFile:
-    folder = claim_output_dir(
-        features_folder(json_path), "evaluation rows", legacy=lambda d: _legacy_rows(d, json_path)
-    )
+    folder = evaluation_folder(json_path)
     path = folder / f"{name.replace('/', '_')}.npz"
     fs.save(path)
     return FeatureFile(str(path.relative_to(json_path.parent)), sha1_file(path))
@@ -325,7 +330,7 @@ def keep_renders(
     """
     from harness.swd_sets import write_set_renders
 
-    root = renders_folder(json_path)
+    root = evaluation_folder(json_path)
     write_set_renders(root, "real", shapes, protocol, None, cache_dir, progress)
     if textures is None:
         return 1
@@ -350,4 +355,4 @@ def mesh_renders_dir(json_path: Path, name: str) -> Path:
     `render_dir`): the bench's `renders/<set>/` under `renders_folder`."""
     from harness.runner import safe_name
 
-    return renders_folder(json_path) / "renders" / safe_name(name)
+    return evaluation_folder(json_path) / "renders" / safe_name(name)

@@ -389,7 +389,11 @@ def test_12_os_errors_become_one_line_naming_the_path(tmp_path, capsys, monkeypa
     # --json that is a folder
     (tmp_path / "j").mkdir()
     assert main(["info", "--methods", "texture-fields", "--json", str(tmp_path / "j")]) == 2
-    assert capsys.readouterr().err.strip().endswith(f"error: {tmp_path / 'j'}: Is a directory (EISDIR)")
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .endswith(f"error: --json {tmp_path / 'j'}: exists and is not a regular file; give a new file name")
+    )
     # --out that is a file
     (tmp_path / "f").write_text("")
     mesh = textured_box(tmp_path / "mesh", "box")

@@ -297,7 +297,7 @@ def test_schema_rejects_non_finite(tmp_path):
     with pytest.raises(SchemaError, match=r"pvd-tex\.categories\.all\.kid: value is not finite"):
         parse_metrics(data)
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(SchemaError, match="not a readable JSON file"):
+    with pytest.raises(SchemaError, match=r"bad\.json: not valid JSON \(line 1, column 2"):
         load_metrics(tmp_path / "bad.json")
 
 

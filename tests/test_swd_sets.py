@@ -105,10 +105,17 @@ def test_swd_tests_read_the_runs_and_refuse_changed_baseline_renders(run, tmp_pa
         {},
         {},
         {},
-        set_metrics=swd_records(real, {"pointuv": set_descriptors(cand, "pointuv", IDS, VIEWS, 1)}, n_perm=10, seed=0),
+        set_metrics={
+            "swd": swd_records(real, {"pointuv": set_descriptors(cand, "pointuv", IDS, VIEWS, 1)}, n_perm=10, seed=0)[
+                "pointuv"
+            ]
+        },
     )
     rows = compare(baseline, cand_res, tol, ["swd"], diagnostics=got)
-    assert [r.metric for r in rows] == ["swd"] and rows[0].worse
+    # decided on its sign-flip p: every one of the 16 patterns of 4 meshes puts the blurry set
+    # on top, the smallest p 4 meshes allow, which is above 0.05: tested, and not flagged at this N
+    assert [r.metric for r in rows] == ["swd"] and rows[0].excess > 0
+    assert rows[0].p_value == pytest.approx(1 / 16) and not rows[0].worse
     # the baseline's renders changed since its SWD was measured: no paired p (point difference)
     save_png(render_paths(run, "pointuv", IDS[0], VIEWS, 0)[0], _views(50)[0])
     assert swd_tests(cand, cand, run, "pointuv", baseline, IDS, VIEWS, 1, tol) == {"swd": (None, None)}
