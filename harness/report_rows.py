@@ -1,5 +1,7 @@
 """Which rows a report table shows and how: roles, the measured reference rows (`eval.calibration`)
-with their footnotes, the mean-colour flag, and the CSV rows of the paired "vs Point-UV" Δ.
+with their footnotes, the mean-colour flag, the CSV rows of the paired "vs Point-UV" Δ, and the
+cell formats and wording every table shares (estimates with intervals, categories in column
+order, the sign-flip tests' swap patterns).
 
 A row's role is the one `metrics.json` records (`MethodResult.role`, set for the reference rows),
 else the method registry's (`harness.registry`).
@@ -12,8 +14,8 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from eval.calibration import FOOTNOTES, REFERENCE_ROWS
-from eval.paper import KID_SCALE, VS_METHOD, ordered
-from eval.schema import MetricsFile
+from eval.paper import KID_SCALE, VS_METHOD, ordered, paper_category
+from eval.schema import Estimate, MetricsFile
 from harness.registry import REFERENCES, label_of, role_of
 
 
@@ -34,6 +36,55 @@ NOISE = "noise"
 SEPARATION_LABEL = {NOISE: "noise", MEAN_COLOUR: "mean colour"}
 # A method whose one-sided sign-flip p against the noise row exceeds this is flagged.
 ALPHA = 0.05
+# VS_METHOD's name in the paired columns' headings and notes: its row label without "(ours)".
+VS_LABEL = label_of(VS_METHOD).removesuffix(" (ours)")
+
+
+def fmt(e: Estimate | None, scale: float = 1.0, digits: int = 2) -> str:
+    """'9.88 [8.10, 11.20]' (value and bootstrap interval), '-' when absent."""
+    if e is None:
+        return "-"
+    e = e.scaled(scale)
+    if e.ci_low is None or e.ci_high is None:
+        return f"{e.value:.{digits}f}"
+    return f"{e.value:.{digits}f} [{e.ci_low:.{digits}f}, {e.ci_high:.{digits}f}]"
+
+
+def fmt_num(x: float | None, digits: int = 2) -> str:
+    """A number with `digits` decimals, '-' when absent (the paper's columns)."""
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def categories_of(m: MetricsFile) -> list[str]:
+    """Categories in the order tables show them: the dataset's, then "all" if measured."""
+    seen = {c for r in m.methods.values() for c in r.categories}
+    cats = [c for c in m.dataset.categories if c in seen]
+    cats += sorted(c for c in seen if c not in cats and c != "all")
+    if "all" in seen and len(cats) != 1:
+        cats.append("all")
+    return cats
+
+
+def paper_comparable(m: MetricsFile, category: str) -> bool:
+    """Whether the paper's numbers for `category` sit beside the measured ones (ShapeNet run, paper category)."""
+    return m.dataset.paper_comparable and paper_category(category)
+
+
+def patterns_text(flips: dict) -> str:
+    """'all 64 swap patterns' or '100 random swap patterns' of the tests in `flips` (a
+    {key: {key: SignFlip}} mapping); "no tests" when it holds none."""
+    t = next((t for d in flips.values() for t in d.values()), None)
+    if t is None:
+        return "no tests"
+    return f"all {len(t.null)} swap patterns" if t.exact else f"{len(t.null)} random swap patterns"
+
+
+def p_floor_text(flips: dict) -> str:
+    """The smallest p-value the tests in `flips` can give, as text ('-' without tests)."""
+    t = next((t for d in flips.values() for t in d.values()), None)
+    if t is None:
+        return "-"
+    return f"{1 / len(t.null):.3f}" if t.exact else f"{1 / (1 + len(t.null)):.3f}"
 
 
 def paper_only_rows() -> list[str]:

@@ -13,11 +13,10 @@ import pytest
 import torch
 
 from baselines.pvd_tex import PvdTex
-from eval.paper import load_published
+from eval.paper import TABLE1_ORDER, TABLE2_ORDER, load_published
 from eval.protocol import protocol_from_config
 from eval.schema import parse_metrics
 from harness import registry
-from harness import report as rp
 from harness import report_figures as rf
 from harness.plan import calibration_sets, check_config, describe_plan, plan_sample_sets
 from harness.registry import (
@@ -32,6 +31,8 @@ from harness.registry import (
     resolve_bench,
     role_of,
 )
+from harness.report_lpips import table3
+from harness.report_tables import table1, table2
 from micro_run import MICRO
 from pointuv.config import Config, load_config
 from pointuv.methods.base import Method
@@ -69,7 +70,7 @@ def test_a_registered_method_appears_in_its_table_without_report_edits(monkeypat
     )
     m = _metrics_with({"dummy-gan": "pvd-tex", "pointuv-dummy": "pointuv"})
     pub = load_published()
-    t1, t2 = rp.table1(m, pub), rp.table2(m, pub)
+    t1, t2 = table1(m, pub), table2(m, pub)
     # comparison -> Table 1 only, after the paper's rows; ablation -> Table 2 only, after its rows
     assert _rows(t1)[-1] == "Dummy GAN" and "w/o dummy" not in _rows(t1)
     assert _rows(t2)[-1] == "w/o dummy" and "Dummy GAN" not in _rows(t2)
@@ -85,10 +86,10 @@ def test_a_registered_method_appears_in_its_table_without_report_edits(monkeypat
 def test_table_membership_comes_from_roles():
     m = _metrics_with({})
     pub = load_published()
-    t1, t2 = rp.table1(m, pub), rp.table2(m, pub)
+    t1, t2 = table1(m, pub), table2(m, pub)
     measured = set(m.methods)
-    expect1 = [label_of(k) for k in rp.TABLE1_ORDER if k in measured or role_of(k) == "reference"]
-    expect2 = [label_of(k, "ablation") for k in rp.TABLE2_ORDER if k in measured]
+    expect1 = [label_of(k) for k in TABLE1_ORDER if k in measured or role_of(k) == "reference"]
+    expect2 = [label_of(k, "ablation") for k in TABLE2_ORDER if k in measured]
     assert _rows(t1) == expect1 and _rows(t2) == expect2
     # Point-UV is "ours" in the ablation table; UV diffusion is "w/o coarse stage" there
     assert "Point-UV (ours)" in _rows(t1) and "ours" in _rows(t2)
@@ -172,8 +173,8 @@ def test_a_benchmarked_method_is_its_file_one_registry_line_and_its_config(dummy
     # the tables: a comparison row of Table 1 (after the paper's rows) and a row of Table 3
     m = _metrics_with({dummy: "pointuv"})
     pub = load_published()
-    assert _rows(rp.table1(m, pub))[-1] == "Dummy" and "Dummy" not in _rows(rp.table2(m, pub))
-    t3 = rp.table3(m, pub)
+    assert _rows(table1(m, pub))[-1] == "Dummy" and "Dummy" not in _rows(table2(m, pub))
+    t3 = table3(m, pub)
     row = t3.wide[t3.wide["method"] == "Dummy"].iloc[0]
     assert row["LPIPS"] == t3.wide[t3.wide["method"] == label_of("pointuv")].iloc[0]["LPIPS"]
     # a config that lists the methods itself keeps its lists

@@ -18,7 +18,9 @@ from eval.schema import parse_metrics
 from harness import report as rp
 from harness import report_figures as rf
 from harness import report_layout as lay
-from harness.report import sweep_claim
+from harness.report_rows import categories_of, row_label
+from harness.report_sweep import sweep_claim
+from harness.report_tables import table1
 from test_report import FIXTURE, make_run
 
 
@@ -83,8 +85,8 @@ def test_paper_columns_first_and_the_rest_in_details():
 
 def test_best_and_ties_come_from_the_paired_test():
     m = _metrics()
-    t = rp.table1(m, {"table1": {}})
-    main = rp.categories_of(m)[-1]
+    t = table1(m, {"table1": {}})
+    main = categories_of(m)[-1]
     best = lay.best_key(m, t.long, main)
     fids = {
         k: r.categories[main].fid.value
@@ -96,7 +98,7 @@ def test_best_and_ties_come_from_the_paired_test():
     tests = {others[0]: _flip(3.0, 0.40), others[1]: _flip(9.0, 0.01), "mean-colour": _flip(1.0, 0.9)}
     marked = lay.mark_best(t, m, main, tests)
     cell = dict(zip(marked.wide.method, marked.wide.best))
-    label = lambda k: rp.row_label(m, k, "comparison")  # noqa: E731
+    label = lambda k: row_label(m, k, "comparison")  # noqa: E731
     assert cell[label(best)] == "best" and cell[label(others[0])] == "tied (p 0.40)" and cell[label(others[1])] == ""
     assert cell["mean-colour (reference)"] == ""  # reference rows are never ranked
     assert "two-sided p >= 0.05" in marked.notes[0]
