@@ -73,7 +73,7 @@ from eval.schema import Estimate, FidKid, MethodResult, SetMetric  # noqa: E402
 from eval.swd import patch_descriptors  # noqa: E402
 from eval.toy_diagnostics import main_surface_mask  # noqa: E402
 from harness.bench import set_metrics  # noqa: E402
-from harness.compare import paired_deltas  # noqa: E402
+from harness.paired import paired_deltas  # noqa: E402
 from harness.regress import (  # noqa: E402
     GATED_DIAGNOSTICS,
     GateRow,

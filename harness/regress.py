@@ -271,7 +271,7 @@ def compare(
     """One gate row per (category, metric) that both the baseline and the candidate have.
 
     Args:
-        deltas: paired candidate - baseline per (category, metric) (`harness.compare.paired_deltas`);
+        deltas: paired candidate - baseline per (category, metric) (`harness.paired.paired_deltas`);
             a missing or None entry makes that row unpaired.
         tests: the sign-flip rule's tests of the FID / KID rows (`sign_flip_tests`) they cover;
             those rows decide on their family-wise p instead of the bootstrap bound.
@@ -434,7 +434,7 @@ def set_metric_tests(
     baseline's rows per mesh, the real set fixed) on the meshes `ids`, on `patterns`
     (default `tol.patterns(ids)`); None where a metric is not defined (too few rows)."""
     from eval.prdc import sign_flip_prdc
-    from harness.compare import subset
+    from harness.paired import subset
 
     patterns = patterns or tol.patterns(ids)
     r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
@@ -538,7 +538,7 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
     """Side-by-side table (KID x 10^2 as in the paper): per row which direction is better, the
     two values (and the GT's where the gate reads one beside it), the paired difference, the
     margin, the p-values, and what decided the verdict beside it."""
-    from harness.compare import fmt_delta
+    from harness.paired import fmt_delta
     from harness.report import fmt
 
     out = []
@@ -915,11 +915,11 @@ class GateRequest:
 def regress_candidate(args: GateRequest) -> Verdict:
     """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
     paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
-    `harness.compare.check_paired`); its kept feature rows give the paired Delta and the
+    `harness.paired.check_paired`); its kept feature rows give the paired Delta and the
     sign-flip p-values exactly as for a checkpoint the gate samples itself, its per-mesh
     diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
     from eval.schema import load_metrics
-    from harness.compare import check_paired, kept_rows
+    from harness.paired import check_paired, kept_rows
     from pointuv.config import config_from_mapping
 
     where, cwhere = str(args.baseline), str(args.candidate)
@@ -958,8 +958,8 @@ def regress_candidate(args: GateRequest) -> Verdict:
         ):
             diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
     if "swd" in metrics:
-        from harness.compare import metrics_path
         from harness.evaluate_record import renders_root
+        from harness.paired import metrics_path
 
         # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
         run = renders_root(metrics_path(args.candidate), cand)
@@ -1013,7 +1013,7 @@ def regress(args: GateRequest) -> Verdict:
     patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
     tests = None
     if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
-        from harness.compare import kept_rows
+        from harness.paired import kept_rows
 
         tests = sign_flip_tests(
             real,
@@ -1028,7 +1028,7 @@ def regress(args: GateRequest) -> Verdict:
         baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
     )
     if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
-        from harness.compare import kept_rows
+        from harness.paired import kept_rows
 
         kept = kept_rows(args.baseline, baseline, args.method)
         if kept is not None:
@@ -1073,8 +1073,8 @@ def run_swd_tests(
 ) -> dict:
     """`swd_tests` for a baseline metrics file and run folders holding the real and the
     candidate's renders (the baseline's renders lie beside its metrics.json)."""
-    from harness.compare import metrics_path
     from harness.evaluate_record import renders_root
+    from harness.paired import metrics_path
 
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     return swd_tests(
@@ -1111,7 +1111,7 @@ def sign_flip_tests(
     category's meshes of `patterns` (default `tol.patterns` of every test mesh); categories with
     fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
     from eval.bootstrap import sign_flip_fid_kid
-    from harness.compare import subset
+    from harness.paired import subset
 
     spec = spec or {}
     cats = dict(test_ids)
@@ -1152,14 +1152,14 @@ def baseline_deltas(
     """Paired candidate - baseline per (category, metric) from the baseline run's feature rows.
 
     LPIPS pairs through the per-mesh values metrics.json records; FID / KID need the baseline
-    run's rows (`harness.compare.run_rows`): without them those rows are unpaired.
+    run's rows (`harness.paired.run_rows`): without them those rows are unpaired.
 
     Raises:
         CompareError (a ValueError): the baseline's kept rows are not the baseline's, or its real
             renders are not the candidate's.
     """
     from eval.bootstrap import paired_delta_mean
-    from harness.compare import check_same_real, kept_rows, paired_deltas
+    from harness.paired import check_same_real, kept_rows, paired_deltas
 
     entry = baseline.methods[method]
     lp_b = entry.lpips.per_shape if entry.lpips else None

@@ -8,7 +8,7 @@ and a copy of `metrics.json` (the regression gate's baseline). Every table state
 protocol name + checksum and N; on ShapeNet with a paper category the paper's published
 numbers (`configs/paper/published.yaml`) sit beside the measured ones, otherwise every
 output says the numbers are not comparable. Nothing is recomputed here except the paired
-"vs Point-UV" differences of Tables 1 and 2 (`harness.compare.deltas_vs`, from the per-mesh feature
+"vs Point-UV" differences of Tables 1 and 2 (`harness.paired.deltas_vs`, from the per-mesh feature
 rows the run keeps; the report copies those files beside its copy of `metrics.json`, so a
 report folder can be compared and gated like the run).
 
@@ -47,7 +47,7 @@ from eval.paper import load_published
 from eval.schema import METRICS_FILE, MetricsFile, load_metrics
 from harness import report_figures as rf
 from harness import report_layout as lay
-from harness.compare import CompareError, deltas_vs
+from harness.paired import CompareError, deltas_vs
 from harness.report_diagnostics import set_metric_flips
 from harness.report_rows import VS_METHOD, Table, fmt, paper_comparable
 from harness.report_tables import all_tables, paired_tests, ranked_tables
@@ -192,7 +192,7 @@ def copy_feature_files(m: MetricsFile, run: Path, out: Path) -> list[Path]:
     """Copy the feature files `m` records (real set and every row) from `run` to the same relative
     paths under `out`, so the report's copy of metrics.json keeps its paired rows (`pointuv
     compare`, `pointuv regress`). A recorded file missing from the run is skipped (the copy then
-    keeps no rows for it, as `harness.compare.kept_rows` reports)."""
+    keeps no rows for it, as `harness.paired.kept_rows` reports)."""
     records = [m.real_features] + [r.features for r in m.methods.values()]
     written = []
     for rec in dict.fromkeys(r.file for r in records if r is not None):

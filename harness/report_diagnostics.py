@@ -49,7 +49,7 @@ def set_metric_flips(metrics_path, m: MetricsFile) -> dict:
     """method -> {set metric: `SignFlip` of method - Point-UV} (`eval.prdc.sign_flip_prdc` on the
     run's kept feature rows, all test meshes); {} without Point-UV or kept rows."""
     from eval.prdc import sign_flip_prdc
-    from harness.compare import kept_rows, subset
+    from harness.paired import kept_rows, subset
 
     if VS_METHOD not in m.methods or not m.methods[VS_METHOD].set_metrics:
         return {}
@@ -101,7 +101,7 @@ def _stored_test(sm) -> StoredTest | None:
 
 
 def _p(t) -> str:
-    from harness.compare import fmt_p
+    from harness.paired import fmt_p
 
     return fmt_p(t.p_two_sided())
 

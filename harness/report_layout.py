@@ -12,7 +12,7 @@ table and moves their paired tests ("... vs Point-UV") to the details.
 `mark_best` adds a "best" column: the method with the lowest FID (Tables 1-2; highest LPIPS in
 Table 3) on the table's main category, among the methods (reference rows are never ranked), and
 every method whose FID is not distinguishable from it: two-sided sign-flip p >= `ALPHA` against
-the best over the same meshes (`harness.compare.sign_flips_vs`). Without kept feature rows no
+the best over the same meshes (`harness.paired.sign_flips_vs`). Without kept feature rows no
 tie can be tested and the column says so.
 """
 
@@ -74,7 +74,7 @@ def best_key(
 def best_tests(metrics_path: Path, m: MetricsFile, best: str | None, category: str) -> dict | None:
     """method -> SignFlip of FID(method) - FID(best) on `category`, from the run's kept rows;
     None when the run keeps none (no tie can be tested)."""
-    from harness.compare import sign_flips_vs
+    from harness.paired import sign_flips_vs
 
     if best is None:
         return None

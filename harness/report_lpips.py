@@ -14,7 +14,7 @@ import pandas as pd
 from eval.bootstrap import paired_delta_mean, sign_flip_mean
 from eval.paper import NOT_MEASURABLE, TABLE3_ORDER, ordered
 from eval.schema import Lpips, MetricsFile
-from harness.compare import fmt_delta, fmt_p
+from harness.paired import fmt_delta, fmt_p
 from harness.report_rows import (
     VS_LABEL,
     VS_METHOD,

@@ -9,7 +9,7 @@ import pandas as pd
 
 from eval.paper import KID_SCALE, PAPER_T_C
 from eval.schema import MetricsFile
-from harness.compare import fmt_p
+from harness.paired import fmt_p
 from harness.registry import label_of
 from harness.report_rows import ALPHA, Table, calibration_rows, fmt, patterns_text
 

@@ -8,7 +8,7 @@ A table is a `Table`: a wide frame of formatted strings for reading (Markdown, L
 long numeric frame for the CSV, with its notes. Tables 1 and 2 are built by a row builder
 (`fid_kid_row`: one wide row per method), a long-row builder (`fid_kid_long_rows`: that method's
 CSV rows) and a note builder (`fid_kid_notes`), over one frozen `FidKidView` of what the table
-shows of the run. Their paired "vs Point-UV" columns are read from `harness.compare`, not
+shows of the run. Their paired "vs Point-UV" columns are read from `harness.paired`, not
 computed here. The files and the page are written by `harness.report`.
 """
 
@@ -23,7 +23,7 @@ import pandas as pd
 from eval.paper import KID_SCALE, PAPER_T_C, TABLE1_ORDER, TABLE2_ORDER, ordered
 from eval.schema import MetricsFile
 from harness import report_layout as lay
-from harness.compare import fmt_delta, fmt_p, sign_flips_vs
+from harness.paired import fmt_delta, fmt_p, sign_flips_vs
 from harness.registry import in_ablation_table, label_of
 from harness.report_diagnostics import diagnostics_table
 from harness.report_lpips import table3
@@ -60,7 +60,7 @@ class FidKidView:
 
     `methods` are its rows in order, the measured reference rows (`calib`) last; `cats` the
     categories in column order and `main_cat` the one the paired columns test ("all", or the
-    only category). `deltas` is method -> {(category, metric): Delta} (`harness.compare.deltas_vs`),
+    only category). `deltas` is method -> {(category, metric): Delta} (`harness.paired.deltas_vs`),
     None when the run keeps no per-mesh feature rows; `flips` is reference -> method ->
     `SignFlip` (`paired_tests`), and `separation` the reference rows among its keys (noise, mean
     colour) every method is tested against.
@@ -283,7 +283,7 @@ def fid_kid_table(v: FidKidView, title: str) -> Table:
 def table1(m: MetricsFile, published: dict[str, Any], deltas: dict | None = None, flips: dict | None = None) -> Table:
     """Paper Table 1: FID / KID x 10^2 per category of every comparison method (registry role),
     the paper-only reference rows, then the measured reference rows; "vs Point-UV" Δ when
-    `deltas` (`harness.compare.deltas_vs`) is given."""
+    `deltas` (`harness.paired.deltas_vs`) is given."""
     measured = [k for k in m.methods if row_role(m, k) == "comparison"]
     methods = ordered(measured + paper_only_rows(), TABLE1_ORDER)
     view = fid_kid_view(m, published, methods, "table1", "comparison", deltas, flips)
@@ -346,7 +346,7 @@ def all_tables(
 
 
 def paired_tests(metrics_path: Path, m: MetricsFile) -> tuple[dict, dict]:
-    """The sign-flip tests the tables show (`harness.compare.sign_flips_vs`), from the kept rows.
+    """The sign-flip tests the tables show (`harness.paired.sign_flips_vs`), from the kept rows.
 
     Returns:
         (flips, sweep_flips): flips = reference (Point-UV, noise, mean colour) -> method ->

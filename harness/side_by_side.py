@@ -1,5 +1,5 @@
 """Table 1 of several runs side by side, one column pair per protocol (`pointuv compare` on runs
-under different protocols; runs under one protocol get the paired comparison of `harness.compare`).
+under different protocols; runs under one protocol get the paired comparison of `harness.paired`).
 
 Each run is a bench run folder or its metrics.json. The typical use puts the same checkpoints
 measured under the authors' evaluation (`eval.protocol=authors-v1`) and under ours
@@ -9,7 +9,7 @@ and dataset checksum): numbers over other shapes are refused, not shown together
 headed by its run's protocol label; the protocol checksums are listed under the table.
 
 `pointuv compare` (`harness.cli.compare`) picks between the two: runs under one protocol get
-the paired table of `harness.compare`, runs under two protocols this one.
+the paired table of `harness.paired`, runs under two protocols this one.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pandas as pd
 
 from eval.paper import KID_SCALE, TABLE1_ORDER, load_published, ordered
 from eval.schema import MetricsFile
-from harness.compare import CompareError
+from harness.paired import CompareError
 from harness.registry import label_of, role_of
 from harness.report import fmt, paper_comparable
 

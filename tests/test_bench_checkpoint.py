@@ -15,8 +15,8 @@ from eval.protocol import get_protocol, protocol_from_config
 from eval.renders import real_texture
 from eval.schema import load_metrics
 from harness.bench import Bench, BenchOptions
-from harness.compare import CompareError
 from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+from harness.paired import CompareError
 from harness.plan import SampleSet, check_config, given_checkpoints
 from harness.registry import get_method, load_run_config
 from harness.runner import BenchError

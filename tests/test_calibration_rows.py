@@ -19,7 +19,7 @@ from eval.protocol import protocol_from_config
 from eval.renders import fake_texture, render_views
 from eval.resize import quantize
 from eval.schema import load_metrics
-from harness.compare import compare_runs, deltas_vs
+from harness.paired import compare_runs, deltas_vs
 from harness.plan import calibration_sets
 from harness.registry import load_run_config
 from harness.report_figures import MissingArtifact, training_curves_figure
@@ -164,7 +164,7 @@ def test_training_curves_figure(micro_run, tmp_path):
 def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
     """The tables' p-values are `sign_flip_fid_kid` on the kept rows, and the noise flag follows them."""
     from eval.bootstrap import sign_flip_fid_kid
-    from harness.compare import subset
+    from harness.paired import subset
 
     m = load_metrics(micro_run)
     n_perm = int(m.config["eval"]["bootstrap"])
@@ -197,7 +197,7 @@ def test_sign_flip_p_values_in_tables_match_the_test(micro_run):
 
 def test_sweep_table_tests_each_point_against_the_papers_t_c(micro_run):
     from eval.bootstrap import sign_flip_fid_kid
-    from harness.compare import subset
+    from harness.paired import subset
 
     m = load_metrics(micro_run)
     sw = m.t_c_sweep

@@ -10,7 +10,7 @@ from eval.api import FeatureSet
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
 from eval.metrics import fid_from_features
 from harness.cli.main import main
-from harness.compare import CompareError, compare_runs
+from harness.paired import CompareError, compare_runs
 from pointuv.io import sha1_file
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
@@ -164,7 +164,7 @@ def test_compare_refuses_missing_stale_or_altered_rows(runs, tmp_path):
 
 
 def test_a_single_mesh_category_has_no_paired_interval():
-    from harness.compare import paired_deltas
+    from harness.paired import paired_deltas
 
     ids = {"chair": ["c0"], "table": ["t0", "t1", "t2"]}
     every = [i for v in ids.values() for i in v]
@@ -185,7 +185,7 @@ def test_compare_and_the_gate_draw_the_same_resamples(runs):
     """`compare A B` prints A - B with the gate's resamples: the interval `regress --baseline B
     --candidate A` prints for candidate - baseline, to the digit."""
     from eval.schema import load_metrics
-    from harness.compare import gate_resamples
+    from harness.paired import gate_resamples
     from harness.regress import Tolerance, baseline_deltas
 
     a, b = runs
@@ -203,7 +203,7 @@ def test_compare_and_the_gate_draw_the_same_resamples(runs):
 
 def test_compare_rows_of_the_diagnostics():
     from eval.schema import Diagnostic, MethodResult, SetMetric
-    from harness.compare import diagnostic_rows
+    from harness.paired import diagnostic_rows
 
     ids = [f"m{i}" for i in range(6)]
 

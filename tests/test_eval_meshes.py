@@ -24,7 +24,7 @@ from eval.protocol import get_protocol
 from eval.renders import EvalInputError, real_texture, render_views
 from eval.schema import load_metrics
 from harness.cli.main import main
-from harness.compare import kept_rows
+from harness.paired import kept_rows
 from pointuv.data.mesh import load_mesh
 from pointuv.data.transfer import bilinear_sample
 

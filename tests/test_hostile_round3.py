@@ -317,7 +317,7 @@ def negative_bootstrap(tmp_path, capsys, **_):
 
 def protocol_checksum_changed(**_):
     from eval.schema import load_metrics
-    from harness.compare import CompareError
+    from harness.paired import CompareError
     from harness.side_by_side import compare_table1
 
     a, b = load_metrics(RUN), load_metrics(RUN)

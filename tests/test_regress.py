@@ -190,7 +190,7 @@ def gate_features(toy_prepared):
 
 
 def _paired_gate(gate_features, fraction: float):
-    from harness.compare import paired_deltas
+    from harness.paired import paired_deltas
 
     real, sets, test_ids = gate_features
     tol = Tolerance(n_boot=200, seed=0)  # the bench defaults' margins

@@ -1,5 +1,5 @@
 """`pointuv compare RUN_A RUN_B`: runs under one protocol get the paired A - B table of
-`harness.compare`; runs under two protocols their Table 1 side by side (`harness.side_by_side`).
+`harness.paired`; runs under two protocols their Table 1 side by side (`harness.side_by_side`).
 Exit 2 with the reason when the runs cannot be compared."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from pathlib import Path
 from typing import Sequence
 
 from eval.schema import load_metrics
-from harness import compare
+from harness import paired
 from harness.cli.options import FORMATTER, count
-from harness.compare import CompareError
+from harness.paired import CompareError
 from harness.side_by_side import compare_table1, is_table_file, to_markdown
 from pointuv.io import atomic_write_text
 from pointuv.outdir import OutputDirError, writable_file
@@ -23,7 +23,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "compare",
         formatter_class=FORMATTER,
         help="paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes",
-        description=compare.__doc__.split("\n\n")[0],
+        description=paired.__doc__.split("\n\n")[0],
     )
     p.add_argument("run_a", type=Path, help="run A: its metrics.json or run folder")
     p.add_argument("run_b", type=Path, help="run B: its metrics.json or run folder")
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     if _protocols_differ(args.run_a, args.run_b):
         return _side_by_side(args)
     try:
-        res = compare.compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
+        res = paired.compare_runs(args.run_a, args.run_b, pairs, args.bootstrap, args.seed)
     except (CompareError, FileNotFoundError, ValueError) as e:
         print(f"pointuv compare: error: {e}", file=sys.stderr)
         return 2
@@ -94,7 +94,7 @@ def _protocols_differ(path_a: Path, path_b: Path) -> bool:
     cameras or texture rules differ) and are shown side by side instead. A file that does not
     load is left to the paired path, which names the problem."""
     try:
-        a, b = load_metrics(compare.metrics_path(path_a)), load_metrics(compare.metrics_path(path_b))
+        a, b = load_metrics(paired.metrics_path(path_a)), load_metrics(paired.metrics_path(path_b))
     except (OSError, ValueError):
         return False
     return a.protocol.checksum != b.protocol.checksum
@@ -102,7 +102,7 @@ def _protocols_differ(path_a: Path, path_b: Path) -> bool:
 
 def _side_by_side(args: argparse.Namespace) -> int:
     try:
-        runs = [load_metrics(compare.metrics_path(p)) for p in (args.run_a, args.run_b)]
+        runs = [load_metrics(paired.metrics_path(p)) for p in (args.run_a, args.run_b)]
         table, notes = compare_table1(runs, [str(args.run_a), str(args.run_b)])
     except (CompareError, ValueError) as e:
         print(f"pointuv compare: error: {e}", file=sys.stderr)

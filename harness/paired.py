@@ -26,7 +26,10 @@ KID deltas are differences of the whole-set unbiased MMD^2 (the value the protoc
 estimator averages to; equal to it when N <= the subset size). KID is printed x 10^2.
 
 The command line sits in `harness.cli.compare`, above both kinds of comparison, since it picks
-one of them; this module is the paired statistics the report and the regression gate use.
+one of them; this module is the paired statistics the report and the regression gate use. It is
+over 500 lines because reading two runs' feature rows (and checking they reproduce the recorded
+FID), their paired FID / KID / LPIPS deltas and the diagnostics as the gate reads them are one
+concept: the pairing of two measured runs.
 """
 
 from __future__ import annotations
