@@ -31,6 +31,9 @@ its label and checksum then match a new run of the same config.
 The dataclasses below are the schema: `parse_metrics` builds them from JSON with the typed
 converter shared with the config (`pointuv.typed`), rejecting unknown keys, missing keys,
 wrong types and values outside a `Literal[...]` with the key path; `to_json` writes them back.
+The module is over 500 lines because the schema is one concept: every record of the file, its
+version rules and its one reader and writer are kept together so a reader sees the whole
+contract in one place.
 """
 
 from __future__ import annotations
