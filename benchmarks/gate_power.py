@@ -193,6 +193,26 @@ def diagnostics_of(test, textures: dict, geometry: dict) -> MethodResult:
     return MethodResult("", {}, {}, {}, diagnostics=diagnostic_records(per, list(per), 1))
 
 
+def measured_sets(test, textures: dict, geometry: dict, draws: int, protocol, cache: Path):
+    """Everything a trial picks from, measured once per case: per case (damage name -> shape id ->
+    (3, R, R) texture) the pooled Inception features of its `draws` camera draws, its per-mesh
+    diagnostics, and the SWD patch descriptors of every (shape id, draw); plus the real set's
+    descriptors. Returns (pools, diagnostics, real descriptors, descriptor pools)."""
+    pools = {d: pool_features(test, textures[d], draws, protocol, cache) for d in textures}
+    diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
+    oracle = oracle_protocol(protocol)
+    real_desc = {sh.shape_id: descriptors(sh, None, protocol, "real", 0, cache) for sh in test}
+    desc_pools = {
+        d: {
+            (sh.shape_id, k): descriptors(sh, textures[d][sh.shape_id], oracle, "fake", k, cache)
+            for sh in test
+            for k in range(draws)
+        }
+        for d in textures
+    }
+    return pools, diags, real_desc, desc_pools
+
+
 def pick(pool: FeatureSet, seed: int, draws: int, ids) -> FeatureSet:
     """The generator's rows at `seed`: camera draw k ~ U{0..draws-1} per mesh, seeded by (seed, id)."""
     keep = np.zeros(pool.n_images, bool)
@@ -288,18 +308,7 @@ def main() -> None:
         d: {sh.shape_id: damaged(sh, geometry[sh.shape_id], d, colour, family) for sh in test}
         for d in ("none", *DAMAGES)
     }
-    pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
-    diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
-    oracle = oracle_protocol(protocol)
-    real_desc = {sh.shape_id: descriptors(sh, None, protocol, "real", 0, cache) for sh in test}
-    desc_pools = {
-        d: {
-            (sh.shape_id, k): descriptors(sh, textures[d][sh.shape_id], oracle, "fake", k, cache)
-            for sh in test
-            for k in range(args.draws)
-        }
-        for d in textures
-    }
+    pools, diags, real_desc, desc_pools = measured_sets(test, textures, geometry, args.draws, protocol, cache)
     t_features = time.perf_counter() - t0
     tol = Tolerance(
         abs_fid=args.margin_fid,

@@ -56,10 +56,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from gate_power import descriptors, diagnostics_of, fid_kid_categories, pick, pick_descriptors, pool_features  # noqa: E402
+from gate_power import diagnostics_of, fid_kid_categories, measured_sets, pick, pick_descriptors  # noqa: E402
 
 from eval.api import real_features  # noqa: E402
-from eval.calibration import blend_towards, mean_texel_colour, oracle_protocol  # noqa: E402
+from eval.calibration import blend_towards, mean_texel_colour  # noqa: E402
 from eval.diagnostics import SET_METRICS, mesh_geometry  # noqa: E402
 from eval.protocol import get_protocol  # noqa: E402
 from eval.schema import SetMetric  # noqa: E402
@@ -215,18 +215,7 @@ def main() -> None:
         return texture_rows(test, geometry, colour, args, time.perf_counter() - t0)
     real = real_features(test, protocol, cache_dir=cache, progress=False)
     textures = {d: {sh.shape_id: damaged(sh, d, colour) for sh in test} for d in ("none", *DAMAGES)}
-    pools = {d: pool_features(test, textures[d], args.draws, protocol, cache) for d in textures}
-    diags = {d: diagnostics_of(test, textures[d], geometry) for d in textures}
-    oracle = oracle_protocol(protocol)
-    real_desc = {sh.shape_id: descriptors(sh, None, protocol, "real", 0, cache) for sh in test}
-    desc_pools = {
-        d: {
-            (sh.shape_id, k): descriptors(sh, textures[d][sh.shape_id], oracle, "fake", k, cache)
-            for sh in test
-            for k in range(args.draws)
-        }
-        for d in textures
-    }
+    pools, diags, real_desc, desc_pools = measured_sets(test, textures, geometry, args.draws, protocol, cache)
     t_features = time.perf_counter() - t0
     tol = Tolerance(level=args.level, n_boot=args.bootstrap)
     ids = [sh.shape_id for sh in test]
