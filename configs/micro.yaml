@@ -1,5 +1,5 @@
 # The smallest end to end: the toy pipeline with everything shrunk so `pointuv bench` runs in
-# about a minute on 2 CPU cores (42 s measured on an idle machine; tests/test_bench.py,
+# about a minute on 2 CPU cores (42 s measured on an idle machine; tests/harness/test_bench.py,
 # reports/micro). Its 2 test meshes are too few for the gate's sign-flip rows: the CI example
 # is configs/ci.yaml. The numbers mean nothing beyond "the pipeline works and is
 # deterministic". Protocol renders are 128 x 128 with 2 views (a protocol variant: its label

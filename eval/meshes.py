@@ -60,7 +60,7 @@ MATCH_RULE = (
 )
 SURFACE_POINTS = 50_000
 # measured at 20,000 samples on a toy chair: identical geometry 0.0047 (the samples' spacing,
-# falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/test_eval_meshes.py)
+# falling as 1 / sqrt(samples)), its upper half stretched 1.5 x sideways 0.017 (tests/harness/test_eval_meshes.py)
 DEFAULT_TOLERANCE = 0.01
 ATLAS_SAMPLES_PER_TEXEL = 4  # surface samples of a mesh per covered texel of the atlas it is carried into
 NEIGHBOURS = 8  # nearest samples searched for one on a face turned the texel's way

@@ -138,7 +138,7 @@ class GramFID:
                           s2_a s1_b (G21_ab - x_a.mu1 - mu2.x_b + mu1.mu2)
 
     so a call costs O(n^2) on the rows' count, with no D-sized array. Equal to `fid_weighted(f1,
-    1, f2, w)` up to float64 rounding of the inner products (tests/test_metrics.py checks 1e-8
+    1, f2, w)` up to float64 rounding of the inner products (tests/eval/test_metrics.py checks 1e-8
     relative against the FID of the repeated rows).
 
     Args:

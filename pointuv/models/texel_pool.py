@@ -14,7 +14,7 @@ Ties: `torch.amax` splits the gradient evenly among texels that reach the maximu
 here it goes to the first of them. The parameter gradients are the same whenever tied texels
 carry the same input features, which is how ties arise in a shape map (every texel outside the
 charts is 0). The values agree with the direct computation up to float32 summation order
-(tests/test_texel_pool.py checks values and all gradients against it), and each sample's value
+(tests/pointuv/models/test_texel_pool.py checks values and all gradients against it), and each sample's value
 does not depend on the other samples in its batch (products are summed per sample, not by BLAS).
 """
 

@@ -14,7 +14,7 @@ gradients are themselves convolutions, which oneDNN's forward kernel computes fa
 - dL/db = sum of dL/dy over batch and voxels.
 
 The result is the same gradient as autograd's up to float32 summation order (tested against
-it in tests/test_pvcnn_ops.py); it is deterministic (no atomics; the same inputs give the same
+it in tests/pointuv/ops/test_pvcnn_ops.py); it is deterministic (no atomics; the same inputs give the same
 bits).
 """
 
