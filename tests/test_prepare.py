@@ -1,5 +1,6 @@
 """`pointuv prepare`: the written contract, resumability, atomicity, splits, and bad inputs."""
 
+import io
 import json
 
 import numpy as np
@@ -10,7 +11,7 @@ import trimesh
 from harness.cli.main import main
 from mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_color_box, write_mtl, write_obj
 from pointuv.config import load_config
-from pointuv.data.prepare import data_config_hash, prepare
+from pointuv.data.prepare import ProgressLines, data_config_hash, prepare
 from pointuv.data.shape import PreparedDataset
 from pointuv.data.sources import PrepareError, SourceItem, read_split_file, seeded_split
 from pointuv.ops.sampling import farthest_point_sample
@@ -289,3 +290,32 @@ def test_summary_counts_each_split_and_a_whole_folder_can_be_the_test_set(good, 
     assert whole.ok and whole.splits == {"train": 0, "test": 3}
     assert PreparedDataset(tmp_path / "whole").ids("test") == ["chair/a", "chair/b", "table/c"]
     assert "data.test_fraction=1 (docs" not in whole.format()
+
+
+def test_progress_lines_off_a_terminal(good, tmp_path, capsys):
+    # under pytest stderr is not a terminal: progress=None gives plain lines, first and last shape
+    s = prepare(_cfg(), "meshes", good, tmp_path / "out", "all")
+    text = capsys.readouterr().err
+    err = [ln for ln in text.splitlines() if ln.startswith("prepare: ")]
+    assert s.ok and len(err) == 2 and "\r" not in text
+    assert err[0].startswith("prepare: 1 / 3 shapes (1 prepared, 0 failed, 0 skipped)")
+    assert err[1].startswith("prepare: 3 / 3 shapes (3 prepared, 0 failed, 0 skipped)")
+    prepare(_cfg(), "meshes", good, tmp_path / "quiet", "all", progress=False)
+    assert "prepare: " not in capsys.readouterr().err
+
+
+def test_progress_lines_are_spaced_by_the_interval():
+    now = [0.0]
+    out = io.StringIO()
+    lines = ProgressLines(5, out, interval_s=30.0, clock=lambda: now[0])
+    for i, (t, status) in enumerate(
+        [(1, "prepared"), (10, "failed"), (31, "prepared"), (40, "skipped"), (45, "prepared")]
+    ):
+        now[0] = t
+        lines.update(f"s{i}", status)
+    got = out.getvalue().splitlines()
+    assert got == [
+        "prepare: 1 / 5 shapes (1 prepared, 0 failed, 0 skipped), 1 s, last s0",
+        "prepare: 3 / 5 shapes (2 prepared, 1 failed, 0 skipped), 31 s, last s2",
+        "prepare: 5 / 5 shapes (3 prepared, 1 failed, 1 skipped), 45 s, last s4",
+    ]

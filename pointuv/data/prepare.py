@@ -310,6 +310,40 @@ def _validate_data(data: DataConfig) -> None:
         )
 
 
+PROGRESS_LINE_S = 30.0  # seconds between progress lines when stderr is not a terminal
+
+
+class ProgressLines:
+    """Progress of a preparation as plain lines (for a log file or a CI job, where a tqdm bar's
+    carriage returns would pile up): "prepare: N / TOTAL shapes (P prepared, F failed, S skipped),
+    T s, last ID" after the first shape, then at most every `interval_s` seconds, and after the last.
+
+    Args:
+        total: shapes to prepare; stream: where the lines go (default stderr);
+        interval_s: least seconds between two lines; clock: seconds (default time.monotonic).
+    """
+
+    def __init__(self, total: int, stream=None, interval_s: float = PROGRESS_LINE_S, clock=time.monotonic):
+        self.total, self.stream, self.interval_s, self.clock = total, stream, interval_s, clock
+        self.t0 = self.last = clock()
+        self.done = 0
+        self.status: dict[str, int] = {"prepared": 0, "failed": 0, "skipped": 0}
+
+    def update(self, shape_id: str, status: str) -> None:
+        """One more shape finished with `status` ("prepared", "failed" or "skipped")."""
+        self.done += 1
+        self.status[status] = self.status.get(status, 0) + 1
+        now = self.clock()
+        if self.done == 1 or self.done == self.total or now - self.last >= self.interval_s:
+            self.last = now
+            counts = ", ".join(f"{n} {k}" for k, n in self.status.items())
+            print(
+                f"prepare: {self.done} / {self.total} shapes ({counts}), {now - self.t0:.0f} s, last {shape_id}",
+                file=self.stream or sys.stderr,
+                flush=True,
+            )
+
+
 def prepare(
     cfg: Config,
     source: str,
@@ -332,7 +366,9 @@ def prepare(
         split_file: optional split file; otherwise a seeded split (data.test_fraction, data.split_seed);
             "authors" takes its splits from the release and refuses one.
         retry_failed: recompute shapes that failed before with unchanged inputs.
-        progress: tqdm bar (None: only on a terminal).
+        progress: True: a tqdm bar; False: nothing; None: the bar on a terminal, else a plain
+            line on stderr at most every `PROGRESS_LINE_S` seconds and at the end (`ProgressLines`:
+            a log or CI job shows how far a long preparation got).
 
     Returns:
         PrepareSummary; shapes that failed are listed there and in the manifest.
@@ -447,6 +483,7 @@ def prepare(
         unit="shape",
         disable=(not sys.stderr.isatty()) if progress is None else not progress,
     )
+    lines = ProgressLines(len(tasks)) if progress is None and not sys.stderr.isatty() else None
     try:
         for sid, entry in _run_tasks(tasks, data.workers):
             stat, it = stats[sid]
@@ -464,6 +501,8 @@ def prepare(
                 bar.write(f"pointuv prepare: failed: {entry['reason']}", file=sys.stderr)
             writer.maybe_flush()
             bar.update(1)
+            if lines is not None:
+                lines.update(sid, entry["status"])
     finally:
         bar.close()
         writer.flush()
