@@ -23,6 +23,7 @@ several categories each gets its FID / KID and "all" covers every shape, as in t
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -136,9 +137,12 @@ def check_evaluation_output(path: str | Path, overwrite: bool = False, flag: str
     """
     path = writable_file(path, is_evaluation_file, overwrite=overwrite, flag=flag)
     rows = features_folder(path)
-    if (rows.exists() or rows.is_symlink()) and not (
-        rows.is_dir() and not rows.is_symlink() and (is_ours(rows) or _legacy_rows(rows, path))
-    ):
+    if rows.is_symlink():
+        raise OutputDirError(
+            f"{flag} {path}: the folder for its feature rows, {rows}, is a symbolic link (to {os.readlink(rows)}); "
+            "pointuv never writes through a link: remove the link, or give another file name"
+        )
+    if rows.exists() and not (rows.is_dir() and (is_ours(rows) or _legacy_rows(rows, path))):
         raise OutputDirError(
             f"{flag} {path}: the folder for its feature rows, {rows}, exists and was not written by pointuv "
             "(no .pointuv-output); give another file name"

@@ -89,7 +89,11 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
 
     path = Path(path)
     if path.is_symlink() and not path.exists():
-        raise OutputDirError(f"{path}: output path is a dangling symbolic link")
+        target = os.readlink(path)
+        raise OutputDirError(
+            f"{path}: output path is a symbolic link to {target}, which does not exist; create that folder, "
+            "or remove the link, or give another output folder"
+        )
     kinds: list[str] = []
     if path.exists():
         if not path.is_dir():
@@ -175,7 +179,10 @@ def writable_file(
     """
     path = Path(path)
     if path.is_symlink():
-        raise OutputDirError(f"{flag} {path}: is a symbolic link; not replaced (give a new file name)")
+        raise OutputDirError(
+            f"{flag} {path}: is a symbolic link (to {os.readlink(path)}); pointuv never writes through a link: "
+            f"give the file it points to, {path.resolve()}, as {flag} to replace that file, or a new file name"
+        )
     if not path.exists():
         if path.parent.exists() and not path.parent.is_dir():
             raise OutputDirError(f"{flag} {path}: its folder {path.parent} is a file")

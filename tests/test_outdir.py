@@ -147,3 +147,42 @@ def test_an_output_file_is_written_only_over_its_own_kind(tmp_path):
     for bad, why in ((tmp_path / "dir", "not a regular file"), (link, "symbolic link"), (mine / "x.json", "is a file")):
         with pytest.raises(OutputDirError, match=why):
             writable_file(bad, ours, overwrite=True)
+
+
+def test_links_are_refused_with_the_link_named_and_the_way_out(tmp_path):
+    from harness.evaluate_record import check_evaluation_output, features_folder
+    from pointuv.outdir import OutputDirError, claim_output_dir, writable_file
+
+    dangling = tmp_path / "results"
+    dangling.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    with pytest.raises(OutputDirError) as e:
+        claim_output_dir(dangling, "bench")
+    msg = str(e.value)
+    assert msg.startswith(
+        f"{dangling}: output path is a symbolic link to {tmp_path / 'elsewhere'}, which does not exist"
+    )
+    assert "create that folder, or remove the link" in msg
+    (tmp_path / "elsewhere").mkdir()  # the way out it names: the link's folder now exists
+    assert claim_output_dir(dangling, "bench") == dangling and (tmp_path / "elsewhere" / ".pointuv-output").is_file()
+
+    target = tmp_path / "scored.json"
+    target.write_text("{}")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    with pytest.raises(OutputDirError) as e:
+        writable_file(link, lambda p: True, flag="--json")
+    assert str(e.value) == (
+        f"--json {link}: is a symbolic link (to {target}); pointuv never writes through a link: "
+        f"give the file it points to, {target.resolve()}, as --json to replace that file, or a new file name"
+    )
+    assert writable_file(target.resolve(), lambda p: True, flag="--json") == target.resolve()
+
+    scored = tmp_path / "new.json"
+    rows = features_folder(scored)
+    rows.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    with pytest.raises(
+        OutputDirError, match=rf"the folder for its feature rows, {rows}, is a symbolic link .*remove the link"
+    ):
+        check_evaluation_output(scored)
+    rows.unlink()
+    assert check_evaluation_output(scored) == scored
