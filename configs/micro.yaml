@@ -1,9 +1,9 @@
 # The smallest end to end: the toy pipeline with everything shrunk so `pointuv bench` runs in
 # about a minute on 2 CPU cores (measured: 42 s on an idle machine, 206 s on one shared at a
 # load of 8-9, OMP_NUM_THREADS=1; tests/test_bench.py, reports/micro). Its 2 test meshes are
-# too few for the gate's sign-flip rows: the CI example is configs/ci.yaml. The numbers mean nothing beyond "the pipeline works and is
-# deterministic". Protocol renders are 128 x 128 with 2 views (a protocol variant: its label
-# and checksum say so).
+# too few for the gate's sign-flip rows: the CI example is configs/ci.yaml. The numbers mean
+# nothing beyond "the pipeline works and is deterministic". Protocol renders are 128 x 128
+# with 2 views (a protocol variant: its label and checksum say so).
 base: toy.yaml
 name: micro
 toyset:
