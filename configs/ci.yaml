@@ -1,7 +1,7 @@
 # The CI regression example (README "Regression gate in CI", docs/ci/): the micro pipeline,
 # Point-UV only, with a test set on which the gate's sign-flip rows can fire. With M meshes in a
 # row the smallest attainable p is 1 / 2^M, and the gate's two families share
-# 1 - bench.gate_level = 0.05 (0.025 each, docs/regression-gate.md), so a row needs 2^M >= 40
+# 1 - gate.level = 0.05 (0.025 each, docs/regression-gate.md), so a row needs 2^M >= 40
 # (M >= 6) even before the other rows of its family are counted. A row at its floor has a
 # family-wise p of at most (rows in its family) x 1 / 2^M x 2 (min-P is never above Bonferroni):
 # with 6 FID / KID rows (chair, table, "all") that is below 0.05 from M = 8 on (0.047; M = 6:
@@ -27,8 +27,7 @@ bench:
   methods: [pointuv]              # the gated method; the other methods' rows are not gated in CI
   lpips_methods: [pointuv]
   sweep_method: ""
-  # every row is paired at 8 meshes per category: the gate's default margins (config.BenchConfig),
+gate:
+  # every row is paired at 8 meshes per category: the gate's default margins (config.GateMargins),
   # not the micro config's slack for unpaired single-mesh rows
-  tolerance_abs_fid: 1.0
-  tolerance_abs_kid: 0.0005
-  tolerance_abs_lpips: 0.005
+  margins: {fid: 1.0, kid: 0.0005, lpips: 0.005}

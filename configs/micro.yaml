@@ -42,11 +42,10 @@ bench:
   gallery_shapes: 2
   variety_shapes: 1
   cluster_examples: 2
+gate:
   # one test mesh per category gives no bootstrap interval there: a small absolute slack keeps
   # the gate from failing on float noise across machines (a broken checkpoint moves FID by tens)
-  tolerance_abs_fid: 2.0
-  tolerance_abs_kid: 0.005
-  tolerance_abs_lpips: 0.005
+  margins: {fid: 2.0, kid: 0.005, lpips: 0.005}
 methods:
   pvd-tex:
     diffusion: {sample_steps: 4}

@@ -17,7 +17,7 @@ the FID recorded in `metrics.json` for that method, so a stale or foreign file i
 instead of compared. LPIPS deltas use the per-mesh values recorded in `metrics.json`.
 
 A - B is what `pointuv regress --baseline RUN_B --candidate RUN_A` calls candidate - baseline, and
-both draw the same resamples (`gate_resamples`: `bench.gate_bootstrap` of run A, its bootstrap
+both draw the same resamples (`gate_resamples`: `gate.resamples` of run A, its bootstrap
 seed), so the two commands print the same interval for the same pair. The diagnostics are
 compared as the gate reads them (`eval.diagnostics.gated_values`); every row says which
 direction is better.
@@ -47,6 +47,7 @@ from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_m
 from eval.metrics import fid_from_features
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
+from pointuv.config import moved_keys
 from pointuv.errors import PointUVError
 from pointuv.io import sha1_file
 
@@ -398,10 +399,11 @@ class Comparison:
 
 
 def gate_resamples(mf: MetricsFile) -> tuple[int, int]:
-    """(resamples, seed) the regression gate uses for a run's pairs (`bench.gate_bootstrap`,
-    `eval.bootstrap_seed`): `pointuv compare` uses the same, so the two print the same interval
-    for the same pair."""
-    n = mf.config.get("bench", {}).get("gate_bootstrap", mf.config.get("eval", {}).get("bootstrap", 1000))
+    """(resamples, seed) the regression gate uses for a run's pairs (`gate.resamples`, recorded
+    as `bench.gate_bootstrap` by earlier versions; `eval.bootstrap_seed`): `pointuv compare` uses
+    the same, so the two print the same interval for the same pair."""
+    gate = moved_keys(mf.config, "metrics file", warn=False).get("gate", {})
+    n = gate.get("resamples", mf.config.get("eval", {}).get("bootstrap", 1000))
     return max(int(n), 1), int(mf.seeds.bootstrap)
 
 

@@ -15,7 +15,7 @@ The decision is paired (docs/regression-gate.md): the candidate's renders use th
 cameras on the baseline's meshes, so Delta = candidate - baseline is paired per mesh. By default
 (`--rule sign-flip`) every paired FID / KID row is tested by a sign-flip permutation test over
 meshes (`eval.bootstrap.sign_flip_fid_kid`: swap the candidate's and the baseline's rows per
-mesh) of "Delta exceeds the row's practical margin" (`bench.tolerance_abs_fid`, `_kid`
+mesh) of "Delta exceeds the row's practical margin" (`gate.margins.fid`, `.kid`
 unscaled). The test never repeats a mesh and is exact under the null that the two are
 exchangeable; the gate says which rows have too few meshes to ever be flagged. `--rule
 bootstrap` decides those rows instead on the one-sided bound of the paired bootstrap over meshes
@@ -23,18 +23,18 @@ bootstrap` decides those rows instead on the one-sided bound of the paired boots
 `eval.bootstrap.paired_delta_fid_kid`), which at toy N raised false alarms on a quarter of
 reseeded identical runs (`benchmarks/gate_power.py`). LPIPS diversity (worse when lower) is
 always decided on its paired bootstrap bound: minus the upper bound of Delta against the margin
-`bench.tolerance_abs_lpips`. An identical checkpoint gives Delta = 0 in every pattern and
+`gate.margins.lpips`. An identical checkpoint gives Delta = 0 in every pattern and
 replicate and passes.
 
 The diagnostics (`eval.diagnostics.DIAGNOSTICS`: seam jump, part colour, detail energy, style
 match; docs/diagnostics.md) are per-mesh means like LPIPS and are tested by the sign-flip test
-of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
+of their per-mesh worsening minus the margin `gate.margins.<name>`
 (`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): "the mean
 worsening exceeds the margin". So are the set-level diagnostics: precision, recall, density and
 coverage of the Inception features (`eval.prdc`, swaps of the candidate's and the baseline's
-rows, margin `bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of the renders'
+rows, margin `gate.margins.prdc`) and the sliced Wasserstein distance of the renders'
 patches (`eval.swd`, measured on the candidate's and the baseline's render PNGs,
-`harness.swd_sets`, swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline
+`harness.swd_sets`, swapping whole meshes' patches, margin `gate.margins.swd`; a baseline
 whose renders are gone or changed since its SWD was measured gets the point difference). A
 baseline of an older schema version (1: no diagnostics) is refused with the command that
 regenerates it (`require_current_schema`): it would silently lack those rows.
@@ -42,7 +42,7 @@ regenerates it (`require_current_schema`): it would silently lack those rows.
 All these sign-flip rows share one false-alarm rate. Every test uses the same swap patterns
 (`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns); the
 rows form two families, the paper's FID / KID rows and the diagnostics (`FAMILIES`), and each
-family gets half of 1 - `bench.gate_level`, spent by the single-step min-P adjustment over its
+family gets half of 1 - `gate.level`, spent by the single-step min-P adjustment over its
 rows (`family_p`, `eval.bootstrap.family_p_values`). A row is worse when its family-wise p is
 below 1 - level. An identical checkpoint then fails any row with probability at most 1 - level
 (5 %), however many rows there are and however they depend on each other; the table gives
@@ -51,7 +51,10 @@ each row's own p beside its family-wise one.
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
 metrics.json copied without its features/ folder): worse when the point difference
-exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
+exceeds the margin plus `gate.sigma` half-widths of the baseline's own interval.
+
+Its settings are the `gate:` config section (`pointuv.config.GateConfig`: level, resamples,
+sigma, one margin per metric), read whole into `Tolerance`.
 
 One concept, the gate's decision (its command line: `harness.cli.regress`); it is over 500 lines
 because both decision rules, the unpaired fallback, the diagnostics' rows, their one family-wise
@@ -83,6 +86,7 @@ from eval.diagnostics import (
 )
 from eval.paper import KID_SCALE
 from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile
+from pointuv.config import GateConfig, GateMargins
 from pointuv.errors import PointUVError
 
 # +1: higher is worse; -1: lower is worse -- of the quantity the gate reads (`gated_values`): the
@@ -141,62 +145,55 @@ class GateRows(list):
 
 @dataclass(frozen=True)
 class Tolerance:
-    """Practical margins: how much worse than the baseline a candidate may truly be.
+    """The gate's settings for one decision: the `gate:` config section (`pointuv.config.GateConfig`)
+    and the seed of its swap patterns.
 
     Attributes:
-        abs_fid, abs_kid (unscaled), abs_lpips: the margins, in the metric's units.
-        level: confidence of the one-sided bound of the paired Delta.
-        n_boot, seed: paired resamples over meshes and their seed.
+        margins: practical margins, how much worse than the baseline a candidate may truly be,
+            per metric in its units (KID unscaled; `margin`).
+        level: confidence of the one-sided bound of the paired Delta; 1 - level is the gate's
+            family-wise false-alarm rate.
+        resamples, seed: paired resamples (sign-flip patterns) over meshes and their seed.
         sigma: unpaired fallback only: baseline half-widths added to the margin.
     """
 
-    abs_fid: float = 1.0
-    abs_kid: float = 0.0005
-    abs_lpips: float = 0.005
-    abs_seam_jump: float = 0.005
-    abs_gt_detail: float = 0.05
-    abs_gt_colour: float = 0.5
-    abs_part_colour: float = 0.005
-    abs_detail_energy: float = 0.05
-    abs_style_match: float = 0.1
-    abs_prdc: float = 0.05
-    abs_swd: float = 0.002
-    level: float = 0.95
-    n_boot: int = 1000
+    margins: GateMargins = dataclasses.field(default_factory=GateMargins)
+    level: float = GateConfig.level
+    resamples: int = GateConfig.resamples
     seed: int = 0
-    sigma: float = 1.0
+    sigma: float = GateConfig.sigma
+
+    @classmethod
+    def from_config(cls, gate: GateConfig, sigma: float | None = None, seed: int = 0) -> "Tolerance":
+        """The tolerance of config section `gate`, `sigma` (when given) overriding `gate.sigma`."""
+        return cls(
+            dataclasses.replace(gate.margins),
+            gate.level,
+            gate.resamples,
+            int(seed),
+            gate.sigma if sigma is None else sigma,
+        )
+
+    def with_margins(self, **margins: float) -> "Tolerance":
+        """A copy with some margins replaced: `tol.with_margins(fid=0.5, swd=0.0)`."""
+        return dataclasses.replace(self, margins=dataclasses.replace(self.margins, **margins))
+
+    @property
+    def n_boot(self) -> int:
+        """`resamples`, under the name the bootstrap functions give it (`eval.bootstrap`)."""
+        return self.resamples
 
     def margin(self, metric: str) -> float:
-        return self.abs_prdc if metric in PRDC_METRICS else getattr(self, f"abs_{metric}")
+        return self.margins.prdc if metric in PRDC_METRICS else getattr(self.margins, metric)
 
     def patterns(self, ids: Iterable[str]) -> SharedPatterns:
         """The gate's swap patterns over the meshes `ids`: every sign-flip row of one decision
         uses their columns, so `eval.bootstrap.family_p_values` can adjust them together."""
-        return SharedPatterns.draw(ids, self.n_boot, self.seed)
+        return SharedPatterns.draw(ids, self.resamples, self.seed)
 
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
         return self.margin(metric) + (0.0 if paired else self.sigma * baseline.half_width)
-
-    @classmethod
-    def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
-        return cls(
-            abs_fid=bench_cfg.tolerance_abs_fid,
-            abs_kid=bench_cfg.tolerance_abs_kid,
-            abs_lpips=bench_cfg.tolerance_abs_lpips,
-            abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
-            abs_gt_detail=bench_cfg.tolerance_abs_gt_detail,
-            abs_gt_colour=bench_cfg.tolerance_abs_gt_colour,
-            abs_part_colour=bench_cfg.tolerance_abs_part_colour,
-            abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
-            abs_style_match=bench_cfg.tolerance_abs_style_match,
-            abs_prdc=bench_cfg.tolerance_abs_prdc,
-            abs_swd=bench_cfg.tolerance_abs_swd,
-            level=bench_cfg.gate_level,
-            n_boot=bench_cfg.gate_bootstrap,
-            seed=int(seed),
-            sigma=bench_cfg.tolerance_sigma if sigma is None else sigma,
-        )
 
 
 @dataclass(frozen=True)
@@ -514,7 +511,7 @@ def diagnostic_tests(
             out[k] = (None, None)
             continue
         vb, vc = {i: gb[i] for i in ids}, {i: gc[i] for i in ids}
-        d = paired_delta_mean(vc, vb, tol.n_boot, tol.seed, tol.level)
+        d = paired_delta_mean(vc, vb, tol.resamples, tol.seed, tol.level)
         # the worsening per mesh minus the margin, sign-flipped: exact for "mean worsening <= margin"
         # when the per-mesh worsenings are symmetric about the margin
         sign, m = DIRECTION[k], tol.margin(k)
@@ -686,17 +683,18 @@ class Verdict:
         unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
         tested = [r for r in self.rows if r.p_value is not None]
         rule = (
-            f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives a family-wise p < "
-            f"{1 - t.level:.2g} that candidate - baseline exceeds the margin (min-P within the FID / KID rows and "
-            f"within the diagnostics, each family given half: one false-alarm rate for all {len(tested)} tested rows)"
+            f"the sign-flip permutation test over meshes ({t.resamples} patterns, seed {t.seed}) gives a "
+            f"family-wise p < {1 - t.level:.2g} that candidate - baseline exceeds the margin (min-P within the "
+            f"FID / KID rows and within the diagnostics, each family given half: one false-alarm rate for all "
+            f"{len(tested)} tested rows)"
             if tested
             else f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
-            f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin"
+            f"{t.resamples} resamples, seed {t.seed}) exceeds the margin"
         )
         head = [
             f"regress {self.method} against {self.baseline}",
             f"protocol {self.protocol}; worse when {rule} "
-            f"(FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})",
+            f"(FID {t.margin('fid'):g}, KID {t.margin('kid'):g}, LPIPS {t.margin('lpips'):g})",
         ]
         diag = [r for r in self.rows if r.diagnostic]
         if diag:
@@ -721,7 +719,7 @@ class Verdict:
         families = len({family_of(r.metric) for r in tested})
 
         def floor(n: int) -> float:
-            return min(1.0, max(families, 1) * sign_flip_floor(n, t.n_boot))
+            return min(1.0, max(families, 1) * sign_flip_floor(n, t.resamples))
 
         blind = [
             f"{r.category} {r.metric} ({n} meshes: p >= {floor(n):.3g})"
@@ -899,7 +897,7 @@ class GateRequest:
     data: Path | None = None  # prepared dataset; None = the baseline's
     work: Path = Path("runs/regress")
     metrics: str = DEFAULT_METRICS  # comma-separated metrics to gate on
-    sigma: float | None = None  # overrides bench.tolerance_sigma (unpaired rows only)
+    sigma: float | None = None  # overrides gate.sigma (unpaired rows only)
     rule: str = "sign-flip"  # one of RULES: the decision of paired FID / KID rows
     out: Path | None = None  # also write the candidate's metrics here (JSON)
     quiet: bool = False
@@ -934,7 +932,7 @@ def regress_candidate(args: GateRequest) -> Verdict:
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
+    tol = Tolerance.from_config(cfg.gate, args.sigma, seed=cfg.eval.bootstrap_seed)
     candidate = cand.methods[args.method]
     rows_c = kept_rows(args.candidate, cand, args.method)
     base_rows = kept_rows(args.baseline, baseline, args.method)
@@ -1007,7 +1005,7 @@ def regress(args: GateRequest) -> Verdict:
         progress=not args.quiet,
         where=where,
     )
-    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
+    tol = Tolerance.from_config(cfg.gate, args.sigma, seed=cfg.eval.bootstrap_seed)
     deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
@@ -1167,7 +1165,7 @@ def baseline_deltas(
     rows = kept_rows(path, baseline, method)
     if rows is None:
         if lp_b and lp_c and len(lp_b) >= 2:
-            return {("-", "lpips"): paired_delta_mean(lp_c, lp_b, tol.n_boot, tol.seed, tol.level)}
+            return {("-", "lpips"): paired_delta_mean(lp_c, lp_b, tol.resamples, tol.seed, tol.level)}
         return {}
     base_real, base_fake = rows
     check_same_real(real, base_real, "the candidate", str(path))
@@ -1179,7 +1177,7 @@ def baseline_deltas(
         baseline.dataset.test_ids,
         lp_c,
         lp_b,
-        tol.n_boot,
+        tol.resamples,
         tol.seed,
         tol.level,
         spec.get("kid_degree", 3),

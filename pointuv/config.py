@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -267,24 +268,40 @@ class BenchConfig:
     gallery_shapes: int = 6  # rows of the gallery figure
     variety_shapes: int = 3  # rows of the texture-varieties figure (Fig. 6)
     cluster_examples: int = 5  # training shapes shown per style cluster (Fig. 5)
-    # regression gate (harness.regress, docs/regression-gate.md): a metric is worse when the paired
-    # difference candidate - baseline shows, at `gate_level` confidence, a worsening beyond its margin
-    tolerance_abs_fid: float = 1.0  # practical margin on FID (a fifth of the paper's smallest gap)
-    tolerance_abs_kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
-    tolerance_abs_lpips: float = 0.005  # on LPIPS diversity (worse when lower)
+
+
+@dataclass
+class GateMargins:
+    """Practical margins of the regression gate, one per gated metric (docs/regression-gate.md):
+    how much worse than the baseline a candidate may truly be, in the metric's own units. A
+    gated diagnostic (`eval.diagnostics.DIAGNOSTICS`, `SET_METRICS`) has its entry here under
+    its own name; precision, recall, density and coverage share `prdc`."""
+
+    fid: float = 1.0  # practical margin on FID (a fifth of the paper's smallest gap)
+    kid: float = 0.0005  # on unscaled KID (0.05 x 10^-2)
+    lpips: float = 0.005  # on LPIPS diversity (worse when lower)
     # diagnostics (docs/diagnostics.md); the sign-flip rows (FID / KID, and these) share one
-    # 1 - gate_level: half to each of the two families, min-P within each (harness.regress.family_p)
-    tolerance_abs_seam_jump: float = 0.005  # RGB distance across seams (worse when higher; ~1.3 / 255)
-    tolerance_abs_gt_detail: float = 0.05  # |ln| band-pass energy over the GT's (worse when higher: ~5 %)
-    tolerance_abs_gt_colour: float = 0.5  # CIELAB sliced W1 to the GT's colours (worse when higher; ~0.5 JND)
-    tolerance_abs_part_colour: float = 0.005  # per-chart spread of a part's colour (worse when higher)
-    tolerance_abs_detail_energy: float = 0.05  # on |ln(detail energy over the GT's)| (worse when higher: ~5 %)
-    tolerance_abs_style_match: float = 0.1  # share of samples in the GT's colour family (worse when lower)
-    tolerance_abs_prdc: float = 0.05  # precision, recall, density, coverage (worse when lower)
-    tolerance_abs_swd: float = 0.002  # sliced Wasserstein distance of the renders' patches (worse when higher)
-    gate_level: float = 0.95  # confidence of the one-sided bound; 1 - it: the family-wise false-alarm rate
-    gate_bootstrap: int = 1000  # paired resamples over meshes (seed: eval.bootstrap_seed)
-    tolerance_sigma: float = 1.0  # only without the baseline's feature rows: + sigma baseline half-widths
+    # 1 - gate.level: half to each of the two families, min-P within each (harness.regress.family_p)
+    seam_jump: float = 0.005  # RGB distance across seams (worse when higher; ~1.3 / 255)
+    gt_detail: float = 0.05  # |ln| band-pass energy over the GT's (worse when higher: ~5 %)
+    gt_colour: float = 0.5  # CIELAB sliced W1 to the GT's colours (worse when higher; ~0.5 JND)
+    part_colour: float = 0.005  # per-chart spread of a part's colour (worse when higher)
+    detail_energy: float = 0.05  # on |ln(detail energy over the GT's)| (worse when higher: ~5 %)
+    style_match: float = 0.1  # share of samples in the GT's colour family (worse when lower)
+    prdc: float = 0.05  # precision, recall, density, coverage (worse when lower)
+    swd: float = 0.002  # sliced Wasserstein distance of the renders' patches (worse when higher)
+
+
+@dataclass
+class GateConfig:
+    """The regression gate (`pointuv regress`, `harness.regress.Tolerance`; docs/regression-gate.md):
+    a metric is worse when the paired difference candidate - baseline shows, at `level`
+    confidence, a worsening beyond its margin."""
+
+    level: float = 0.95  # confidence of the one-sided bound; 1 - it: the family-wise false-alarm rate
+    resamples: int = 1000  # paired resamples / sign-flip patterns over meshes (seed: eval.bootstrap_seed)
+    sigma: float = 1.0  # only without the baseline's feature rows: + sigma baseline half-widths
+    margins: GateMargins = field(default_factory=GateMargins)
 
 
 @dataclass
@@ -301,6 +318,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     bench: BenchConfig = field(default_factory=BenchConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
     methods: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
@@ -341,6 +359,61 @@ def _plain(value: Any) -> Any:
     return copy.deepcopy(value)
 
 
+# --------------------------------------------------------------------------- moved keys
+
+# Keys read under another name since the gate has its own section: old dotted key -> new one.
+# They keep working (YAML and --set), with a `DeprecatedKeyWarning` naming the new key.
+MOVED_KEYS: dict[str, str] = {
+    "bench.gate_level": "gate.level",
+    "bench.gate_bootstrap": "gate.resamples",
+    "bench.tolerance_sigma": "gate.sigma",
+    **{
+        f"bench.tolerance_abs_{m}": f"gate.margins.{m}"
+        for m in (
+            *("fid", "kid", "lpips", "seam_jump", "gt_detail", "gt_colour", "part_colour"),
+            *("detail_energy", "style_match", "prdc", "swd"),
+        )
+    },
+}
+
+
+class DeprecatedKeyWarning(FutureWarning):
+    """A config key that moved (`MOVED_KEYS`): read as its new key. A `FutureWarning`, which
+    Python shows by default: whoever wrote the key in a file or `--set` is the one to tell."""
+
+
+def moved_keys(raw: dict[str, Any], where: str, warn: bool = True) -> dict[str, Any]:
+    """`raw` (a config mapping, or one `--set`'s) with the old keys of `MOVED_KEYS` it holds
+    moved to their new places, warning once per key (`DeprecatedKeyWarning`, naming `where`
+    and the new key) unless `warn` is False. `raw` itself is not changed.
+
+    Raises:
+        ConfigError: an old key and its new one both given in `raw`, or the new key's section
+            not a mapping.
+    """
+    bench = raw.get("bench")
+    old = [k for k in bench if f"bench.{k}" in MOVED_KEYS] if isinstance(bench, dict) else []
+    if not old:
+        return raw
+    raw = copy.deepcopy(raw)
+    for k in old:
+        new = MOVED_KEYS[f"bench.{k}"]
+        *sections, leaf = new.split(".")
+        node = raw
+        for j, part in enumerate(sections):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{where}: {'.'.join(sections[: j + 1])}: expected a mapping, got {node!r}")
+        if leaf in node:
+            raise ConfigError(f"{where}: both bench.{k} and {new} are given; bench.{k} is the old name of {new}")
+        node[leaf] = raw["bench"].pop(k)
+        if warn:  # one line, naming the file (or the --set) rather than this module
+            warnings.warn_explicit(
+                f"bench.{k} is deprecated: it is {new} now (docs/regression-gate.md)", DeprecatedKeyWarning, where, 0
+            )
+    return raw
+
+
 def parse_override(text: str) -> dict[str, Any]:
     """`a.b.c=value` (value parsed as YAML) -> nested mapping {"a": {"b": {"c": value}}}."""
     if "=" not in text:
@@ -364,7 +437,8 @@ def merge_overrides(raw: dict[str, Any], overrides: dict[str, Any] | Sequence[st
     line's ["fine.p_hybrid=1.0"] (values parsed as YAML). The one way `--set` applies."""
     items = overrides.items() if isinstance(overrides, dict) else [(None, o) for o in overrides or []]
     for key, value in items:
-        raw = merge(raw, parse_override(value) if key is None else _dotted(key, value))
+        one = parse_override(value) if key is None else _dotted(key, value)
+        raw = merge(raw, moved_keys(one, f"--set {value}" if key is None else f"override {key}"))
     return raw
 
 
@@ -388,12 +462,14 @@ def config_from_mapping(
 ) -> Config:
     """A validated `Config` from a plain mapping (a metrics file's resolved config, say) with
     `--set` overrides merged in: the one way a config is built, so every value is checked
-    (`validate_config`) whichever file or command it came from.
+    (`validate_config`) whichever file or command it came from. Keys that moved (`MOVED_KEYS`)
+    are read as their new ones; `raw` is taken to be a recorded config (an earlier pointuv
+    wrote it), so only the overrides' old keys warn.
 
     Raises:
         ConfigError: an unknown key, a value of the wrong type, or one `validate_config` refuses.
     """
-    cfg = from_dict(Config, merge_overrides(raw, overrides), where=where)
+    cfg = from_dict(Config, merge_overrides(moved_keys(raw, where, warn=False), overrides), where=where)
     validate_config(cfg, where)
     return cfg
 
@@ -413,6 +489,7 @@ def _read_yaml_with_base(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, A
     data = safe_load_bounded(text, str(path)) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping")
+    data = moved_keys(data, str(path))  # per file: a base's old key and its child's new one do not clash
     base = data.pop("base", None)
     if base is not None:
         if not isinstance(base, str) or not base.strip():
@@ -544,7 +621,7 @@ SIZE_MINIMA: tuple[tuple[str, str, int], ...] = (
     ("bench", "gallery_shapes", 0),
     ("bench", "variety_shapes", 0),
     ("bench", "cluster_examples", 0),
-    ("bench", "gate_bootstrap", 0),
+    ("gate", "resamples", 0),
 )
 
 
@@ -564,12 +641,9 @@ FLOAT_RANGES: tuple[tuple[str, float | None, float | None, bool, bool], ...] = (
     ("train.min_lr", 0.0, None, False, False),
     ("train.weight_decay", 0.0, None, False, False),
     ("train.grad_clip", 0.0, None, False, False),
-    ("bench.gate_level", 0.0, 1.0, True, True),
-    ("bench.tolerance_sigma", 0.0, None, False, False),
-    *(
-        (f"bench.tolerance_abs_{m}", 0.0, None, False, False)
-        for m in ("fid", "kid", "lpips", "seam_jump", "part_colour", "detail_energy", "style_match", "prdc", "swd")
-    ),
+    ("gate.level", 0.0, 1.0, True, True),
+    ("gate.sigma", 0.0, None, False, False),
+    *((f"gate.margins.{m.name}", 0.0, None, False, False) for m in dataclasses.fields(GateMargins)),
 )
 
 

@@ -63,7 +63,9 @@ def expected_changes(golden: dict) -> dict:
     - numeric options are parsed in their interval (`NUMERIC_TYPES`: `--sigma nan`, `--bootstrap -5`
       are refused), and the commands that write one output file take `--overwrite` (`OVERWRITE`);
     - `regress --metrics` lists the diagnostics against the GT too (`harness.regress.DEFAULT_METRICS`);
-    - `compare` also shows the diagnostics and its `--bootstrap` defaults to the gate's resamples.
+    - `compare` also shows the diagnostics and its `--bootstrap` defaults to the gate's resamples;
+    - the gate's settings are the `gate:` section: `regress --sigma` and `compare --bootstrap` name
+      `gate.sigma` and `gate.resamples` (before: `bench.tolerance_sigma`, `bench.gate_bootstrap`).
 
     Option order within a subcommand is not compared (`--set` now sits beside `--config`)."""
     golden = json.loads(json.dumps(golden))
@@ -79,6 +81,8 @@ def expected_changes(golden: dict) -> dict:
                 a["help"] = COMPARE_BOOTSTRAP_HELP
             if name == "regress" and a["option_strings"] == ["--metrics"]:
                 a["default"] = DEFAULT_METRICS
+            if name == "regress" and a["option_strings"] == ["--sigma"]:
+                a["help"] = REGRESS_SIGMA_HELP
         if name in OVERWRITE:
             sub["actions"].append(
                 {
@@ -126,9 +130,8 @@ OVERWRITE = {
 
 # `compare` shows the diagnostics and draws the gate's resamples (docs/regression-gate.md)
 COMPARE_HELP = "paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes"
-COMPARE_BOOTSTRAP_HELP = (
-    "paired resamples; None = run A's bench.gate_bootstrap (the regression gate's: the same interval)"
-)
+COMPARE_BOOTSTRAP_HELP = "paired resamples; None = run A's gate.resamples (the regression gate's: the same interval)"
+REGRESS_SIGMA_HELP = "override gate.sigma (unpaired rows only)"
 
 
 def _by_option(sub: dict) -> dict:

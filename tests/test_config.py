@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import yaml
 
 from pointuv.config import (
     Config,
@@ -104,16 +105,22 @@ def test_overrides_one_path_for_mappings_and_command_line():
 @pytest.mark.parametrize(
     "override, why",
     [
-        ("bench.gate_level=1.5", r"bench.gate_level: 1.5 \(must be in \(0, 1\)\)"),
-        ("bench.gate_level=0", r"bench.gate_level: 0.0 \(must be in \(0, 1\)\)"),
-        ("bench.tolerance_abs_fid=-1", r"bench.tolerance_abs_fid: -1.0 \(must be >= 0\)"),
-        ("bench.tolerance_sigma=-2", r"bench.tolerance_sigma: -2.0 \(must be >= 0\)"),
+        ("gate.level=1.5", r"gate.level: 1.5 \(must be in \(0, 1\)\)"),
+        ("gate.level=0", r"gate.level: 0.0 \(must be in \(0, 1\)\)"),
+        ("gate.margins.fid=-1", r"gate.margins.fid: -1.0 \(must be >= 0\)"),
+        ("gate.margins.gt_colour=-0.5", r"gate.margins.gt_colour: -0.5 \(must be >= 0\)"),
+        ("gate.sigma=-2", r"gate.sigma: -2.0 \(must be >= 0\)"),
+        ("gate.resamples=-1", r"gate.resamples: -1 \(must be >= 0\)"),
         ("fine.p_hybrid=1.2", r"fine.p_hybrid: 1.2 \(must be in \[0, 1\]\)"),
         ("train.lr=0", r"train.lr: 0.0 \(must be > 0\)"),
         ("eval.t_c_sweep=[0.2, 1.5]", r"eval.t_c_sweep: 1.5 \(must be in \[0, 1\]\)"),
-        ("bench.tolerance_abs_fid=.nan", r"bench.tolerance_abs_fid: nan \(must be a finite number\)"),
+        ("gate.margins.fid=.nan", r"gate.margins.fid: nan \(must be a finite number\)"),
+        # the old names of the gate's keys are checked as the new ones
+        ("bench.gate_level=1.5", r"gate.level: 1.5 \(must be in \(0, 1\)\)"),
+        ("bench.tolerance_abs_fid=.nan", r"gate.margins.fid: nan \(must be a finite number\)"),
     ],
 )
+@pytest.mark.filterwarnings("ignore::pointuv.config.DeprecatedKeyWarning")
 def test_margins_levels_and_rates_outside_their_interval_are_refused(override, why):
     from pointuv.config import ConfigError, config_from_mapping, load_config, to_dict
 
@@ -121,3 +128,71 @@ def test_margins_levels_and_rates_outside_their_interval_are_refused(override, w
         load_config(None, [override])
     with pytest.raises(ConfigError, match=rf"^baseline: invalid value\(s\): {why}"):
         config_from_mapping(to_dict(load_config(None)), [override], where="baseline")
+
+
+# every old key of the gate and its value in the test below
+OLD_GATE_KEYS = {
+    "tolerance_abs_fid": 0.25,
+    "tolerance_abs_kid": 0.001,
+    "tolerance_abs_lpips": 0.01,
+    "tolerance_abs_seam_jump": 0.002,
+    "tolerance_abs_gt_detail": 0.1,
+    "tolerance_abs_gt_colour": 0.75,
+    "tolerance_abs_part_colour": 0.003,
+    "tolerance_abs_detail_energy": 0.07,
+    "tolerance_abs_style_match": 0.2,
+    "tolerance_abs_prdc": 0.04,
+    "tolerance_abs_swd": 0.001,
+    "gate_level": 0.9,
+    "gate_bootstrap": 64,
+    "tolerance_sigma": 0.5,
+}
+
+
+def test_the_gates_old_bench_keys_read_as_the_gate_section_and_warn(tmp_path):
+    """Each `bench.` key the gate had before its `gate:` section is read as its new key (the
+    same `GateConfig`, from a file and from --set) with one `DeprecatedKeyWarning` naming the
+    file and the new key; a file may not give both names; a recorded config (a metrics file's)
+    migrates quietly, so the config saved from it has the new keys only."""
+    import warnings
+
+    from pointuv.config import MOVED_KEYS, DeprecatedKeyWarning, GateConfig, config_from_mapping, from_dict
+
+    assert set(MOVED_KEYS) == {f"bench.{k}" for k in OLD_GATE_KEYS}
+    new = {}
+    for k, v in OLD_GATE_KEYS.items():
+        section, _, leaf = MOVED_KEYS[f"bench.{k}"].partition(".")
+        node = new
+        for part in leaf.split(".")[:-1]:
+            node = node.setdefault(part, {})
+        node[leaf.split(".")[-1]] = v
+    want = from_dict(GateConfig, new)
+    assert want.margins.gt_colour == 0.75 and want.resamples == 64 and want.level == 0.9
+    old_file = tmp_path / "old.yaml"
+    old_file.write_text(yaml.safe_dump({"bench": {"workers": 2, **OLD_GATE_KEYS}}))
+    with pytest.warns(DeprecatedKeyWarning) as caught:
+        from_file = load_config(old_file)
+    assert from_file.gate == want and from_file.bench.workers == 2
+    lines = sorted(str(w.message) for w in caught)
+    assert len(lines) == len(OLD_GATE_KEYS) and all(w.filename == str(old_file) for w in caught)
+    assert "bench.tolerance_abs_gt_colour is deprecated: it is gate.margins.gt_colour now" in "\n".join(lines)
+    with pytest.warns(DeprecatedKeyWarning) as caught:
+        from_set = load_config(None, [f"bench.{k}={v}" for k, v in OLD_GATE_KEYS.items()])
+    assert from_set.gate == want and len(caught) == len(OLD_GATE_KEYS)
+    assert "--set bench.gate_bootstrap=64" in {w.filename for w in caught}
+    assert "bench.gate_bootstrap is deprecated: it is gate.resamples now" in "\n".join(str(w.message) for w in caught)
+    # a child file's new key overrides its base's old one (each file is read on its own)
+    child = tmp_path / "child.yaml"
+    child.write_text("base: old.yaml\ngate:\n  margins: {fid: 3.0}\n")
+    with pytest.warns(DeprecatedKeyWarning):
+        assert load_config(child).gate.margins.fid == 3.0
+    both = tmp_path / "both.yaml"
+    both.write_text("bench: {gate_level: 0.9}\ngate: {level: 0.8}\n")
+    with pytest.raises(ConfigError, match=r"both.yaml: both bench.gate_level and gate.level are given"):
+        load_config(both)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a recorded config: no warning
+        recorded = config_from_mapping({"bench": dict(OLD_GATE_KEYS)}, where="metrics.json")
+        assert recorded.gate == want and "tolerance_abs_fid" not in to_dict(recorded)["bench"]
+        # and the new keys never warn
+        assert load_config(None, ["gate.level=0.9"]).gate.level == 0.9

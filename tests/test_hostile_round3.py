@@ -300,11 +300,11 @@ def tolerance_nan_in_set(tmp_path, capsys, **_):
             "--method",
             "pointuv",
             "--set",
-            "bench.tolerance_abs_fid=.nan",
+            "gate.margins.fid=.nan",
         ],
         capsys,
     )
-    assert rc == 2 and "bench.tolerance_abs_fid" in _one_line(err) and "finite" in err
+    assert rc == 2 and "gate.margins.fid" in _one_line(err) and "finite" in err
 
 
 def negative_bootstrap(tmp_path, capsys, **_):

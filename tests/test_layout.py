@@ -33,7 +33,10 @@ def test_every_project_error_is_a_pointuv_error():
         f"{m.__name__}.{n}": c
         for m in _modules()
         for n, c in vars(m).items()
-        if inspect.isclass(c) and issubclass(c, BaseException) and c.__module__ == m.__name__
+        if inspect.isclass(c)
+        and issubclass(c, BaseException)
+        and c.__module__ == m.__name__
+        and not issubclass(c, Warning)  # a warning (`pointuv.config.DeprecatedKeyWarning`) is no error
     }
     assert len(errors) > 20  # the walk found the project's errors
     assert [n for n, c in errors.items() if not issubclass(c, PointUVError)] == []

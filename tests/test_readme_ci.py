@@ -87,9 +87,9 @@ def test_the_ci_config_lets_every_fid_kid_row_reach_the_family_wise_level():
     per_cat = round(cfg.data.test_fraction * cfg.toyset.shapes_per_category)  # pointuv.data.sources.seeded_split
     cats = cfg.toyset.categories
     rows = 2 * (len(cats) + 1)  # FID and KID per category and "all"
-    alpha = 1 - cfg.bench.gate_level
+    alpha = 1 - cfg.gate.level
     for n in (per_cat, per_cat * len(cats)):
-        assert rows * sign_flip_floor(n, cfg.bench.gate_bootstrap) * len(FAMILIES) < alpha, n
+        assert rows * sign_flip_floor(n, cfg.gate.resamples) * len(FAMILIES) < alpha, n
     assert per_cat == 8 and cfg.bench.methods == ["pointuv"]
     micro = load_config(ROOT / "configs" / "micro.yaml")
     assert sign_flip_floor(round(micro.data.test_fraction * micro.toyset.shapes_per_category), 1000) * 2 > alpha

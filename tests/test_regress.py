@@ -41,7 +41,7 @@ def test_unpaired_fallback_tolerance_is_sigma_half_widths_plus_margin(baseline):
     b = baseline.methods["pointuv"]
     est = b.categories["chair"].fid
     hw = 0.5 * (est.ci_high - est.ci_low)
-    tol = Tolerance(sigma=1.5, abs_fid=0.25)
+    tol = Tolerance(sigma=1.5).with_margins(fid=0.25)
     assert tol.allowed("fid", est, paired=False) == pytest.approx(1.5 * hw + 0.25)
     assert tol.allowed("fid", est) == 0.25  # paired: the margin alone
     # just inside, just outside
@@ -115,12 +115,19 @@ def test_refusals(baseline):
 
 
 def test_tolerance_from_config():
-    from pointuv.config import BenchConfig
+    from pointuv.config import GateConfig, GateMargins
 
-    cfg = BenchConfig(tolerance_sigma=2.0, tolerance_abs_fid=0.5, gate_level=0.9, gate_bootstrap=50)
-    tol = Tolerance.from_config(cfg, seed=7)
-    assert (tol.sigma, tol.abs_fid, tol.abs_kid, tol.level, tol.n_boot, tol.seed) == (2.0, 0.5, 0.0005, 0.9, 50, 7)
-    assert Tolerance.from_config(cfg, sigma=3.0).sigma == 3.0
+    gate = GateConfig(level=0.9, resamples=50, sigma=2.0, margins=GateMargins(fid=0.5))
+    tol = Tolerance.from_config(gate, seed=7)
+    assert (tol.sigma, tol.margin("fid"), tol.margin("kid"), tol.level, tol.resamples, tol.seed) == (
+        2.0,
+        0.5,
+        0.0005,
+        0.9,
+        50,
+        7,
+    )
+    assert Tolerance.from_config(gate, sigma=3.0).sigma == 3.0
 
 
 # --------------------------------------------------------------------------- paired decisions
@@ -135,7 +142,7 @@ def _delta(value, lower, upper):
 def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(baseline):
     b = baseline.methods["pointuv"]
     c = _shift(b, "fid", "chair", 1.5)
-    tol = Tolerance(abs_fid=1.0, sigma=100.0)  # sigma is ignored by paired rows
+    tol = Tolerance(sigma=100.0).with_margins(fid=1.0)  # sigma is ignored by paired rows
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     # worse by 1.5 and by at least 1.2 at 95 %: beyond the margin of 1.0 -> WORSE, however wide
     # the baseline's own interval (unpaired, sigma = 100 half-widths would let it pass)
@@ -193,8 +200,8 @@ def _paired_gate(gate_features, fraction: float):
     from harness.paired import paired_deltas
 
     real, sets, test_ids = gate_features
-    tol = Tolerance(n_boot=200, seed=0)  # the bench defaults' margins
-    deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.n_boot, tol.seed, tol.level)
+    tol = Tolerance(resamples=200, seed=0)  # the bench defaults' margins
+    deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.resamples, tol.seed, tol.level)
     return [
         GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
         for (cat, metric), d in deltas.items()
@@ -229,7 +236,7 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
 
     b = baseline.methods["pointuv"]
     c = _shift(b, "fid", "chair", 1.5)
-    tol = Tolerance(abs_fid=1.0, sigma=100.0)
+    tol = Tolerance(sigma=100.0).with_margins(fid=1.0)
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}  # the bootstrap bound alone says WORSE
     assert pick(compare(b, c, tol, deltas=d)).worse
@@ -246,13 +253,13 @@ def test_sign_flip_rule_decides_on_the_p_value(baseline):
     g = np.repeat([i for v in ids.values() for i in v], 2)
     fs = lambda x: FeatureSet(x, g, np.tile([0, 1], 5), np.zeros(10, np.int64))  # noqa: E731
     real, base = fs(rng.normal(size=(10, 4))), fs(rng.normal(size=(10, 4)))
-    p = sign_flip_p_values(real, base, base, ids, Tolerance(n_boot=64))
+    p = sign_flip_p_values(real, base, base, ids, Tolerance(resamples=64))
     assert set(p) == {(c, m) for c in ("chair", "table", "all") for m in ("fid", "kid")} and all(
         v == 1.0 for v in p.values()
     )
     # flat (mean-colour-like) candidate rows far from the real set: caught on "all" at 5 meshes (32 patterns)
     worse = fs(np.full((10, 4), 5.0) + rng.normal(scale=0.01, size=(10, 4)))
-    assert sign_flip_p_values(real, worse, base, ids, Tolerance(n_boot=64))[("all", "fid")] <= 1 / 32
+    assert sign_flip_p_values(real, worse, base, ids, Tolerance(resamples=64))[("all", "fid")] <= 1 / 32
 
 
 def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics():

@@ -37,7 +37,7 @@ def _result(shift: dict[str, float] | None = None, drop: tuple[str, ...] = ()) -
     return MethodResult("x", {}, {}, {}, diagnostics=diags)
 
 
-def _rows(base, cand, tol=Tolerance(n_boot=1000)):
+def _rows(base, cand, tol=Tolerance(resamples=1000)):
     rows = compare(base, cand, tol, DIAGNOSTICS, diagnostics=diagnostic_tests(base, cand, tol))
     return {r.metric: r for r in rows}
 
@@ -70,8 +70,8 @@ def test_each_diagnostic_is_flagged_in_its_worse_direction_only():
 
 
 def test_diagnostic_margin_and_family_level():
-    tol = Tolerance(n_boot=1000)
-    rows = _rows(_result(), _result({"seam_jump": 0.9 * tol.abs_seam_jump}))
+    tol = Tolerance(resamples=1000)
+    rows = _rows(_result(), _result({"seam_jump": 0.9 * tol.margin("seam_jump")}))
     assert not rows["seam_jump"].worse  # within its margin on every mesh
     assert all(r.level == tol.level and r.p_value >= r.p_raw for r in rows.values())
     # 4 meshes: the smallest p is 1/16 > 0.05: the gate cannot flag a diagnostic there
@@ -203,7 +203,7 @@ def test_set_metric_rows_flag_a_candidate_off_the_real_distribution():
 
     real, base = fs(rng.normal(size=(32, 8))), fs(rng.normal(size=(32, 8)))
     far = fs(rng.normal(size=(32, 8)) + 6.0)
-    tol = Tolerance(n_boot=1000)
+    tol = Tolerance(resamples=1000)
     same = set_metric_tests(real, base, base, IDS, tol)
     assert all(t.p == 1.0 for _, t in same.values())
     worse = set_metric_tests(real, far, base, IDS, tol)

@@ -74,7 +74,7 @@ def test_digest_follows_the_file_bytes(run):
 def test_gate_row_flags_blur_and_not_itself(run, tmp_path):
     real = set_descriptors(run, "real", IDS, VIEWS, None)
     base, blur = (set_descriptors(run, k, IDS, VIEWS, 1) for k in ("pointuv", "blurry"))
-    patterns = Tolerance(n_boot=100).patterns(IDS)
+    patterns = Tolerance(resamples=100).patterns(IDS)
     delta, t = swd_gate_test(real, blur, base, 0.0, patterns)
     assert delta > 0 and t.p == pytest.approx(1 / 16)
     same, t_same = swd_gate_test(real, base, base, 0.0, patterns)
@@ -97,7 +97,7 @@ def test_swd_tests_read_the_runs_and_refuse_changed_baseline_renders(run, tmp_pa
         digests={"pointuv": renders_digest(run, "pointuv", IDS, VIEWS, 1)},
     )["pointuv"]
     baseline = MethodResult("x", {}, {}, {}, set_metrics={"swd": base_rec})
-    tol = Tolerance(abs_swd=0.0, n_boot=100)
+    tol = Tolerance(resamples=100).with_margins(swd=0.0)
     got = swd_tests(cand, cand, run, "pointuv", baseline, IDS, VIEWS, 1, tol)
     assert got["swd"][1].p == pytest.approx(1 / 16)
     cand_res = MethodResult(

@@ -39,7 +39,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "--bootstrap",
         type=count,
         default=None,
-        help="paired resamples; None = run A's bench.gate_bootstrap (the regression gate's: the same interval)",
+        help="paired resamples; None = run A's gate.resamples (the regression gate's: the same interval)",
     )
     p.add_argument("--seed", type=count, default=None, help="resampling seed; None = run A's bootstrap seed")
     p.add_argument(

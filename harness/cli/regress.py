@@ -50,9 +50,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--work", type=Path, default=Path("runs/regress"), help="scratch folder (samples, renders, caches)")
     p.add_argument("--metrics", default=DEFAULT_METRICS, help="comma-separated metrics to gate on")
-    p.add_argument(
-        "--sigma", type=non_negative_float, default=None, help="override bench.tolerance_sigma (unpaired rows only)"
-    )
+    p.add_argument("--sigma", type=non_negative_float, default=None, help="override gate.sigma (unpaired rows only)")
     p.add_argument(
         "--rule",
         choices=RULES,
