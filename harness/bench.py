@@ -162,6 +162,16 @@ class BenchOptions:
     checkpoints: tuple[str, ...] = ()  # "[METHOD:]STAGE=PATH": stages not trained (`harness.plan.given_checkpoints`)
 
 
+@dataclass
+class MeasuredSet:
+    """One sample set measured (`Bench.measure_method`): its metrics-file entry and the feature
+    rows a paired comparison reads (`eval.feature_sets.FeatureSet`: the real set's and its own)."""
+
+    result: MethodResult
+    real: FeatureSet
+    fake: FeatureSet
+
+
 class Bench:
     """One benchmark run on prepared data (see the module docstring).
 
@@ -656,6 +666,44 @@ class Bench:
             lpips=lp,
             sample_seconds_per_mesh=timing.get("seconds_per_texture"),
         )
+
+    def measure_method(
+        self,
+        s: SampleSet,
+        test_ids: dict[str, list[str]],
+        checkpoints: dict[str, Path] | None = None,
+        *,
+        lpips: bool,
+        prdc: bool = True,
+        diagnostics: bool = True,
+        swd: bool = True,
+    ) -> MeasuredSet:
+        """Sample set `s` (with `checkpoints`, {stage: file}, or the run's own stages) on the test
+        shapes `test_ids` and measure it as the bench measures a method: FID / KID per category,
+        LPIPS (`lpips`), and on request the precision / recall / density / coverage rows
+        (`prdc`), the per-mesh diagnostics (`diagnostics`) and the SWD of its render PNGs (`swd`,
+        rendering the real set and `s`). The regression gate's measurement of a checkpoint.
+
+        Its feature and diagnostics stages follow the sample stage's input hash (the set's render
+        PNGs are written only for the SWD), so a rerun in the same folder reuses them.
+        """
+        ids = flat_ids(test_ids)
+        checksum = dataset_checksum(self.dataset, ids)
+        self.sample_sets([s], ids, checkpoints=checkpoints)
+        sampled = self.runner.read(f"sample:{s.name}")["input_hash"]
+        real, _ = self.features("real", ids, 1, checksum)
+        fake, _ = self.features(s.name, ids, s.samples, sampled)
+        res = self.method_result(s, test_ids, real, fake, checkpoints=checkpoints, lpips=lpips)
+        if prdc:
+            res.set_metrics = set_metrics(real, fake, ids)
+        if diagnostics:
+            per_mesh, _ = self.diagnostics(s.name, ids, s.samples, sampled)
+            res.diagnostics, res.style = self.diagnostic_records(per_mesh, ids)
+        if swd:  # the PNG renders the SWD reads (`harness.swd_sets`), as `run` writes them
+            self.render_set("real", ids, 1, content_hash([checksum, content_key(self.dataset, ids)]))
+            self.render_set(s.name, ids, s.samples, self.sample_upstream(s.name, ids))
+            res.set_metrics["swd"] = self.swd_records({s.name: s.samples}, ids)[s.name]
+        return MeasuredSet(res, real, fake)
 
     def calibration_result(self, s: SampleSet, test_ids: dict[str, list[str]], real, fake) -> MethodResult:
         """A reference row (role "reference", never ranked): FID / KID per category, and LPIPS

@@ -54,7 +54,9 @@ metrics.json copied without its features/ folder): worse when the point differen
 exceeds the margin plus `gate.sigma` half-widths of the baseline's own interval.
 
 Its settings are the `gate:` config section (`pointuv.config.GateConfig`: level, resamples,
-sigma, one margin per metric), read whole into `Tolerance`.
+sigma, one margin per metric), read whole into `Tolerance`. One flow (`gate`) decides whichever
+candidate the request names: a checkpoint is measured by the bench (`measure_checkpoint`,
+`harness.bench.Bench.measure_method`), a measured file is read, and both are decided by `decide`.
 
 One concept, the gate's decision (its command line: `harness.cli.regress`); it is over 500 lines
 because both decision rules, the unpaired fallback, the diagnostics' rows, their one family-wise
@@ -72,7 +74,15 @@ from typing import Iterable
 
 import pandas as pd
 
-from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
+from eval.bootstrap import (
+    Delta,
+    MarginTest,
+    SharedPatterns,
+    family_p_values,
+    paired_delta_mean,
+    sign_flip_fid_kid,
+    sign_flip_mean,
+)
 from eval.diagnostics import (
     DIAGNOSTICS,
     GATED_AS,
@@ -85,9 +95,30 @@ from eval.diagnostics import (
     gt_reference,
 )
 from eval.paper import KID_SCALE
-from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile
-from pointuv.config import GateConfig, GateMargins
+from eval.prdc import sign_flip_prdc
+from eval.protocol import protocol_from_config
+from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile, load_metrics
+from harness.bench import Bench, BenchOptions, MeasuredSet
+from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+from harness.evaluate_record import renders_root
+from harness.paired import (
+    check_paired,
+    check_same_real,
+    fmt_delta,
+    kept_rows,
+    metrics_path,
+    paired_deltas,
+    subset,
+)
+from harness.plan import SampleSet, flat_ids
+from harness.registry import load_run_config
+from harness.report import fmt
+from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
+from pointuv.config import Config, GateConfig, GateMargins, config_from_mapping, range_problem
 from pointuv.errors import PointUVError
+from pointuv.io import atomic_write_json
+from pointuv.methods.runs import parse_checkpoints
+from pointuv.train.checkpoint import CHECKPOINT_FILE, find_checkpoint
 
 # +1: higher is worse; -1: lower is worse -- of the quantity the gate reads (`gated_values`): the
 # toy detail energy ratio ("nearer 1") is read as |ln ratio|, lower is better
@@ -430,8 +461,6 @@ def set_metric_tests(
     recall, density and coverage (`eval.prdc.sign_flip_prdc`: swap the candidate's and the
     baseline's rows per mesh, the real set fixed) on the meshes `ids`, on `patterns`
     (default `tol.patterns(ids)`); None where a metric is not defined (too few rows)."""
-    from eval.prdc import sign_flip_prdc
-    from harness.paired import subset
 
     patterns = patterns or tol.patterns(ids)
     r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
@@ -460,7 +489,6 @@ def swd_tests(
     baseline's sets of `method`, on `patterns` (default `tol.patterns(ids)`); the test None (the
     row falls back to the point difference) when a run lacks the renders or the baseline's
     renders are no longer those its SWD was measured on."""
-    from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
 
     rec = baseline.set_metrics.get("swd")
     if rec is None or len(ids) < 2:
@@ -487,7 +515,6 @@ def diagnostic_tests(
     defined are left out), of the quantity the gate reads (`gated_values`), on those meshes'
     columns of `patterns` (default: `tol.patterns` of every mesh the two hold a value for);
     (None, None) otherwise."""
-    from eval.bootstrap import paired_delta_mean, sign_flip_mean
 
     names = [k for k in names if k in DIAGNOSTICS]
     if patterns is None:
@@ -535,8 +562,6 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
     """Side-by-side table (KID x 10^2 as in the paper): per row which direction is better, the
     two values (and the GT's where the gate reads one beside it), the paired difference, the
     margin, the p-values, and what decided the verdict beside it."""
-    from harness.paired import fmt_delta
-    from harness.report import fmt
 
     out = []
     has_p = any(x.p_value is not None for x in rows)
@@ -757,8 +782,6 @@ class Verdict:
 
 def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
     """--checkpoint values -> {stage: checkpoint file}: a run folder, one file, or STAGE=PATH each."""
-    from pointuv.methods.runs import parse_checkpoints
-    from pointuv.train.checkpoint import CHECKPOINT_FILE, find_checkpoint
 
     stages = method.stages()
     spec = parse_checkpoints(values)
@@ -795,7 +818,7 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
     return out
 
 
-def evaluate_checkpoint(
+def measure_checkpoint(
     baseline: MetricsFile,
     method: str,
     checkpoints: list[str],
@@ -805,22 +828,18 @@ def evaluate_checkpoint(
     metrics: Iterable[str] = ("fid", "kid", "lpips"),
     progress: bool = True,
     where: str = "baseline",
-):
+) -> MeasuredSet:
     """Sample, render and measure `method` with the given checkpoints exactly as the baseline was
-    measured: same protocol, test shapes, seeds, sampling knobs and bootstrap.
+    measured: same protocol, test shapes, seeds, sampling knobs and bootstrap
+    (`harness.bench.Bench.measure_method` under `work`).
 
     Returns:
-        (MethodResult, real FeatureSet, generated FeatureSet): the rows feed the paired gate.
+        the candidate's `MethodResult` and its real and generated feature rows (the paired gate's).
 
     Raises:
         RegressError: other protocol, dataset or test shapes than the baseline; the method
             missing from the baseline.
     """
-    from eval.protocol import protocol_from_config
-    from harness.bench import Bench, BenchOptions
-    from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
-    from harness.plan import SampleSet
-
     entry = method_entry(baseline, method, where)
     protocol = protocol_from_config(cfg.eval)
     check_comparable(baseline, protocol.label, protocol.checksum, where)
@@ -838,7 +857,8 @@ def evaluate_checkpoint(
         bench = Bench.prepare(cfg, opts)  # the toy set is deterministic: rebuild it under --work
     else:
         raise RegressError(f"{where}: the baseline's dataset {root} is not a prepared dataset here; pass --data")
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+    test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
+    ids = flat_ids(test_ids)
     missing = [i for i in ids if i not in bench.dataset]
     if missing:
         raise RegressError(
@@ -851,32 +871,18 @@ def evaluate_checkpoint(
             f"{bench.dataset.root}: the test shapes were prepared from other sources or settings "
             f"(checksum {checksum}, baseline {baseline.dataset.checksum}); numbers would not be comparable"
         )
-    m = bench.method(method)
-    paths = resolve_checkpoints(m, checkpoints)
+    paths = resolve_checkpoints(bench.method(method), checkpoints)
     want_lpips = "lpips" in metrics and entry.lpips is not None
     samples = max(cfg.bench.samples_per_shape, entry.lpips.samples if want_lpips else 0)
-    s = SampleSet(method, method, tuple(sorted(entry.knobs.items())), samples)
-    bench.sample_sets([s], ids, checkpoints=paths)
-    real, _ = bench.features("real", ids, 1, checksum)
-    fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
-    test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
-    res = bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
-    if any(m in SET_METRICS for m in metrics) and entry.set_metrics:
-        from harness.bench import set_metrics
-
-        res.set_metrics = set_metrics(real, fake, ids)
-    if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
-        per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
-        res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
-    if "swd" in metrics and "swd" in entry.set_metrics:
-        from harness.dataset_view import content_key
-        from pointuv.io import content_hash
-
-        # the PNG renders the SWD reads (`harness.swd_sets`), as the bench writes them
-        bench.render_set("real", ids, 1, content_hash([checksum, content_key(bench.dataset, ids)]))
-        bench.render_set(s.name, ids, samples, bench.sample_upstream(s.name, ids))
-        res.set_metrics["swd"] = bench.swd_records({s.name: samples}, ids)[s.name]
-    return res, real, fake
+    return bench.measure_method(
+        SampleSet(method, method, tuple(sorted(entry.knobs.items())), samples),
+        test_ids,
+        paths,
+        lpips=want_lpips,
+        prdc=any(m in SET_METRICS for m in metrics) and bool(entry.set_metrics),
+        diagnostics=any(m in DIAGNOSTICS for m in metrics) and bool(entry.diagnostics),
+        swd="swd" in metrics and "swd" in entry.set_metrics,
+    )
 
 
 # --------------------------------------------------------------------------- the gate's request
@@ -903,166 +909,145 @@ class GateRequest:
     quiet: bool = False
 
     def __post_init__(self) -> None:
-        from pointuv.config import range_problem
-
         problem = None if self.sigma is None else range_problem(float(self.sigma), 0.0, None)
         if problem:  # a NaN sigma would make every unpaired comparison false: a gate that cannot fail
             raise RegressError(f"sigma {self.sigma}: {problem}")
 
 
-def regress_candidate(args: GateRequest) -> Verdict:
-    """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
-    paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
-    `harness.paired.check_paired`); its kept feature rows give the paired Delta and the
-    sign-flip p-values exactly as for a checkpoint the gate samples itself, its per-mesh
-    diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
-    from eval.schema import load_metrics
-    from harness.paired import check_paired, kept_rows
-    from pointuv.config import config_from_mapping
+@dataclass(frozen=True)
+class Candidate:
+    """The measured candidate the gate decides on.
 
-    where, cwhere = str(args.baseline), str(args.candidate)
-    baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
-    require_current_schema(baseline, where)
-    require_current_schema(cand, cwhere, "candidate")
-    method_entry(baseline, args.method, where)
-    method_entry(cand, args.method, cwhere)
-    check_paired(baseline, cand, where, cwhere)
-    cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
-    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
+    Attributes:
+        result: its metrics-file entry.
+        rows: its (real, generated) Inception feature rows (`eval.feature_sets.FeatureSet`);
+            None when its file keeps none (its FID / KID rows are then unpaired).
+        renders: the run folder whose renders/ hold the real set's and its render PNGs (the SWD test).
+        name: how the gate's reasons name it.
+    """
+
+    result: MethodResult
+    rows: tuple | None
+    renders: Path
+    name: str
+
+
+def gate_config(request: GateRequest, baseline: MetricsFile, where: str) -> Config:
+    """The config the candidate is measured and gated under: `request.config` (a YAML file, read
+    as `pointuv bench` reads it, `harness.registry.load_run_config`) or else the baseline's
+    resolved config, with `request.overrides` merged in by the one path every config takes
+    (`pointuv.config.config_from_mapping`: `merge_overrides`, then `validate_config`)."""
+    if request.config is not None:
+        return load_run_config(request.config, list(request.overrides))
+    return config_from_mapping(dict(baseline.config), request.overrides, where=f"{where} (config)")
+
+
+def requested_metrics(text: str) -> list[str]:
+    """`--metrics`'s comma-separated names.
+
+    Raises:
+        RegressError: a name the gate does not know.
+    """
+    metrics = [m.strip() for m in text.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    tol = Tolerance.from_config(cfg.gate, args.sigma, seed=cfg.eval.bootstrap_seed)
-    candidate = cand.methods[args.method]
-    rows_c = kept_rows(args.candidate, cand, args.method)
-    base_rows = kept_rows(args.baseline, baseline, args.method)
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
-    deltas, tests = {}, None
-    diag = diagnostic_tests(
-        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
-    )
-    if rows_c is not None:
-        real, fake = rows_c
-        deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-        if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
-            tests = sign_flip_tests(
-                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec, patterns
-            )
-        if (
-            base_rows is not None
-            and any(m in PRDC_METRICS for m in metrics)
-            and baseline.methods[args.method].set_metrics
-        ):
-            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
-    if "swd" in metrics:
-        from harness.evaluate_record import renders_root
-        from harness.paired import metrics_path
-
-        # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
-        run = renders_root(metrics_path(args.candidate), cand)
-        diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol, patterns))
-    rows = compare(
-        baseline.methods[args.method],
-        candidate,
-        tol,
-        metrics,
-        deltas,
-        tests,
-        diag,
-        required=explicit_metrics(args.metrics),
-        names=(where, cwhere),
-    )
-    return Verdict(
-        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
-    )
+    return metrics
 
 
-def regress(args: GateRequest) -> Verdict:
-    from eval.schema import load_metrics
-    from pointuv.config import config_from_mapping, load_config
-
-    where = str(args.baseline)
-    baseline = load_metrics(args.baseline)
+def gate(request: GateRequest) -> Verdict:
+    """The gate's one flow (`pointuv regress`): the candidate measured (`request.checkpoint`,
+    sampled and measured under `request.work`, `measure_checkpoint`) or read (`request.candidate`,
+    a metrics file that must be paired with the baseline: same protocol, Inception weights,
+    test meshes and prepared files, `harness.paired.check_paired`), then decided by `decide`."""
+    where = str(request.baseline)
+    baseline = load_metrics(request.baseline)
     require_current_schema(baseline, where)
-    method_entry(baseline, args.method, where)
-    if args.config is not None:
-        cfg = load_config(args.config, args.overrides)
+    method_entry(baseline, request.method, where)
+    measured = None
+    if request.candidate is not None:
+        cwhere = str(request.candidate)
+        measured = load_metrics(request.candidate)
+        require_current_schema(measured, cwhere, "candidate")
+        method_entry(measured, request.method, cwhere)
+        check_paired(baseline, measured, where, cwhere)
+    cfg = gate_config(request, baseline, where)
+    metrics = requested_metrics(request.metrics)
+    tol = Tolerance.from_config(cfg.gate, request.sigma, seed=cfg.eval.bootstrap_seed)
+    if measured is not None:
+        candidate = Candidate(
+            measured.methods[request.method],
+            kept_rows(request.candidate, measured, request.method),
+            # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
+            renders_root(metrics_path(request.candidate), measured),
+            str(request.candidate),
+        )
     else:
-        cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
-    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
-    unknown = sorted(set(metrics) - set(DIRECTION))
-    if unknown:
-        raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    candidate, real, fake = evaluate_checkpoint(
-        baseline,
-        args.method,
-        args.checkpoint,
-        cfg,
-        Path(args.work),
-        args.data,
-        metrics,
-        progress=not args.quiet,
-        where=where,
-    )
-    tol = Tolerance.from_config(cfg.gate, args.sigma, seed=cfg.eval.bootstrap_seed)
-    deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
-    tests = None
-    if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
-        from harness.paired import kept_rows
-
-        tests = sign_flip_tests(
-            real,
-            fake,
-            kept_rows(args.baseline, baseline, args.method)[1],
-            baseline.dataset.test_ids,
-            tol,
-            baseline.protocol.spec,
-            patterns,
+        m = measure_checkpoint(
+            baseline,
+            request.method,
+            request.checkpoint,
+            cfg,
+            Path(request.work),
+            request.data,
+            metrics,
+            progress=not request.quiet,
+            where=where,
         )
-    diag = diagnostic_tests(
-        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
-    )
-    if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
-        from harness.paired import kept_rows
-
-        kept = kept_rows(args.baseline, baseline, args.method)
-        if kept is not None:
-            diag.update(set_metric_tests(real, fake, kept[1], ids, tol, patterns))
-    if "swd" in metrics:
-        diag.update(
-            run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol, patterns)
-        )
-    rows = compare(
-        baseline.methods[args.method],
-        candidate,
-        tol,
-        metrics,
-        deltas,
-        tests,
-        diag,
-        required=explicit_metrics(args.metrics),
-        names=(where, "the candidate"),
-    )
-    if args.out is not None:
-        import dataclasses
-
-        from pointuv.io import atomic_write_json
-
+        candidate = Candidate(m.result, (m.real, m.fake), Path(request.work), "the candidate")
+    rows = decide(request, baseline, candidate, cfg, tol, metrics)
+    if request.out is not None:
         atomic_write_json(
-            args.out,
+            request.out,
             {
-                "method": args.method,
+                "method": request.method,
                 "baseline": where,
-                "candidate": dataclasses.asdict(candidate),
+                "candidate": dataclasses.asdict(candidate.result),
                 "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
                 "worse": [f"{r.category} {r.metric}" for r in rows if r.worse],
             },
         )
-    return Verdict(
-        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
+    protocol = f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})"
+    return Verdict(request.method, where, protocol, rows, candidate.result, tol)
+
+
+def decide(
+    request: GateRequest, baseline: MetricsFile, candidate: Candidate, cfg: Config, tol: Tolerance, metrics: list[str]
+) -> GateRows:
+    """The gate's rows for a measured candidate: its kept feature rows give the paired Delta
+    (`baseline_deltas`) and, with the baseline's, the sign-flip tests of the FID / KID rows
+    (`request.rule` "sign-flip") and of precision ... coverage; its per-mesh diagnostics their
+    sign-flip tests; its renders the SWD test; all on one set of swap patterns (`compare`)."""
+    method = request.method
+    entry = baseline.methods[method]
+    ids = flat_ids(baseline.dataset.test_ids)
+    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
+    diag = diagnostic_tests(entry, candidate.result, tol, [m for m in metrics if m in DIAGNOSTICS], patterns)
+    deltas, tests = {}, None
+    if candidate.rows is not None:
+        real, fake = candidate.rows
+        base_rows = kept_rows(request.baseline, baseline, method)
+        deltas = baseline_deltas(request.baseline, baseline, method, candidate.result, real, fake, tol)
+        if base_rows is not None and request.rule == "sign-flip":
+            tests = sign_flip_tests(
+                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec, patterns
+            )
+        if base_rows is not None and any(m in PRDC_METRICS for m in metrics) and entry.set_metrics:
+            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
+    if "swd" in metrics:
+        diag.update(
+            run_swd_tests(candidate.renders, candidate.renders, request.baseline, baseline, method, cfg, tol, patterns)
+        )
+    return compare(
+        entry,
+        candidate.result,
+        tol,
+        metrics,
+        deltas,
+        tests,
+        diag,
+        required=explicit_metrics(request.metrics),
+        names=(str(request.baseline), candidate.name),
     )
 
 
@@ -1071,8 +1056,6 @@ def run_swd_tests(
 ) -> dict:
     """`swd_tests` for a baseline metrics file and run folders holding the real and the
     candidate's renders (the baseline's renders lie beside its metrics.json)."""
-    from harness.evaluate_record import renders_root
-    from harness.paired import metrics_path
 
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     return swd_tests(
@@ -1108,8 +1091,6 @@ def sign_flip_tests(
     (`eval.bootstrap.sign_flip_fid_kid`), per category and "all", on the columns of each
     category's meshes of `patterns` (default `tol.patterns` of every test mesh); categories with
     fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
-    from eval.bootstrap import sign_flip_fid_kid
-    from harness.paired import subset
 
     spec = spec or {}
     cats = dict(test_ids)
@@ -1156,8 +1137,6 @@ def baseline_deltas(
         CompareError (a ValueError): the baseline's kept rows are not the baseline's, or its real
             renders are not the candidate's.
     """
-    from eval.bootstrap import paired_delta_mean
-    from harness.paired import check_same_real, kept_rows, paired_deltas
 
     entry = baseline.methods[method]
     lp_b = entry.lpips.per_shape if entry.lpips else None

@@ -8,9 +8,9 @@ import sys
 import traceback
 from pathlib import Path
 
-from harness import regress as gate
+from harness import regress
 from harness.cli.options import FORMATTER, add_config_options, non_negative_float
-from harness.regress import DEFAULT_METRICS, RULES, GateRequest, RegressError, regress, regress_candidate
+from harness.regress import DEFAULT_METRICS, RULES, GateRequest, RegressError, gate
 from harness.regress_junit import is_junit_file, is_regress_out_file, write_junit, write_junit_error
 from harness.runner import bench_folder
 from pointuv.errors import PointUVError
@@ -22,7 +22,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
         "regress",
         formatter_class=FORMATTER,
         help="regression gate: evaluate a checkpoint under a baseline's protocol (exit 1 = worse, 2 = error)",
-        description=gate.__doc__.split("\n\n")[0],
+        description=regress.__doc__.split("\n\n")[0],
     )
     p.add_argument("--baseline", type=Path, required=True, help="baseline metrics.json (or its folder)")
     p.add_argument("--method", required=True, help="registry name of the method the checkpoint belongs to")
@@ -103,11 +103,11 @@ def run(args: argparse.Namespace) -> int:
             quiet=args.quiet,
         )
         if request.candidate is not None:
-            verdict = regress_candidate(request)
+            verdict = gate(request)
         else:
             # --work is a bench run folder: ours or refused, and one run at a time
             with bench_folder(Path(request.work), log=lambda line: print(f"pointuv regress: {line}", file=sys.stderr)):
-                verdict = regress(request)
+                verdict = gate(request)
     except (RegressError, PointUVError, FileNotFoundError, ValueError) as e:
         print(f"pointuv regress: error: {e}", file=sys.stderr)
         if junit is not None:
