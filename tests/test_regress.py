@@ -1,32 +1,23 @@
-"""Regression gate: tolerance arithmetic, verdicts, refusals; both decision rules on real
-features (an identical checkpoint passes, flat mean-colour textures are caught); end to end on
-the micro run (its own checkpoints pass, and the rows 2 meshes cannot flag are named)."""
+"""Regression gate, its flow (`harness.regress.gate`): tolerance arithmetic, verdicts, the table,
+refusals; the paired bound's decision; end to end on the micro run (its own checkpoints pass,
+and the rows 2 meshes cannot flag are named) and on an evaluation file. The row-by-row tests
+(sign-flip, diagnostics, set metrics, SWD): tests/test_gate.py."""
 
 from __future__ import annotations
 
 import copy
 import json
-from pathlib import Path
 
-import numpy as np
 import pytest
 
-from eval.schema import Estimate, parse_metrics
+from eval.schema import Estimate
+from gate_fixtures import FIXTURE, delta, shifted, synthetic_baseline
 from harness.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
-
-FIXTURE = Path(__file__).parent / "fixtures" / "synthetic_metrics.json"
 
 
 @pytest.fixture()
 def baseline():
-    return parse_metrics(json.loads(FIXTURE.read_text()))
-
-
-def _shift(res, metric: str, category: str, delta: float):
-    res = copy.deepcopy(res)
-    est = getattr(res.categories[category], metric)
-    est.value += delta
-    return res
+    return synthetic_baseline()
 
 
 def test_identical_candidate_passes(baseline):
@@ -45,13 +36,13 @@ def test_unpaired_fallback_tolerance_is_sigma_half_widths_plus_margin(baseline):
     assert tol.allowed("fid", est, paired=False) == pytest.approx(1.5 * hw + 0.25)
     assert tol.allowed("fid", est) == 0.25  # paired: the margin alone
     # just inside, just outside
-    inside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.24), tol)
-    outside = compare(b, _shift(b, "fid", "chair", 1.5 * hw + 0.26), tol)
+    inside = compare(b, shifted(b, "fid", "chair", 1.5 * hw + 0.24), tol)
+    outside = compare(b, shifted(b, "fid", "chair", 1.5 * hw + 0.26), tol)
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     assert not pick(inside).worse and pick(outside).worse
     assert [r for r in outside if r.worse] == [pick(outside)]
     # better (lower FID) never fails, however large
-    assert not any(r.worse for r in compare(b, _shift(b, "fid", "chair", -1e6), Tolerance(sigma=0.0)))
+    assert not any(r.worse for r in compare(b, shifted(b, "fid", "chair", -1e6), Tolerance(sigma=0.0)))
 
 
 def test_lpips_is_worse_when_lower(baseline):
@@ -92,7 +83,7 @@ def test_nan_candidate_fails():
 
 def test_gate_table_scales_kid(baseline):
     b = baseline.methods["pvd-tex"]
-    rows = compare(b, _shift(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
+    rows = compare(b, shifted(b, "kid", "all", 0.01), Tolerance(sigma=0.0), metrics=["kid"])
     t = gate_table(rows)
     row = t[t.category == "all"].iloc[0]
     assert row.metric == "KID x1e2" and row.verdict == "WORSE" and row.better == "lower"
@@ -114,43 +105,21 @@ def test_refusals(baseline):
         compare(baseline.methods["pointuv"], baseline.methods["pointuv"], Tolerance(), metrics=["psnr"])
 
 
-def test_tolerance_from_config():
-    from pointuv.config import GateConfig, GateMargins
-
-    gate = GateConfig(level=0.9, resamples=50, sigma=2.0, margins=GateMargins(fid=0.5))
-    tol = Tolerance.from_config(gate, seed=7)
-    assert (tol.sigma, tol.margin("fid"), tol.margin("kid"), tol.level, tol.resamples, tol.seed) == (
-        2.0,
-        0.5,
-        0.0005,
-        0.9,
-        50,
-        7,
-    )
-    assert Tolerance.from_config(gate, sigma=3.0).sigma == 3.0
-
-
 # --------------------------------------------------------------------------- paired decisions
-
-
-def _delta(value, lower, upper):
-    from eval.bootstrap import Delta, Interval
-
-    return Delta(value, Interval(lower, upper, value, 1.0, 100, 0.95, 0), lower, upper)
 
 
 def test_paired_gate_decides_on_the_one_sided_bound_not_the_baselines_width(baseline):
     b = baseline.methods["pointuv"]
-    c = _shift(b, "fid", "chair", 1.5)
+    c = shifted(b, "fid", "chair", 1.5)
     tol = Tolerance(sigma=100.0).with_margins(fid=1.0)  # sigma is ignored by paired rows
     pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
     # worse by 1.5 and by at least 1.2 at 95 %: beyond the margin of 1.0 -> WORSE, however wide
     # the baseline's own interval (unpaired, sigma = 100 half-widths would let it pass)
-    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(1.5, 1.2, 1.8)}))
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): delta(1.5, 1.2, 1.8)}))
     assert row.paired and row.excess == 1.5 and row.bound == 1.2 and row.allowed == 1.0 and row.worse
     assert not pick(compare(b, c, tol)).worse and not pick(compare(b, c, tol)).paired
     # the same point difference, but the data do not show more than 1.0 worse: ok
-    row = pick(compare(b, c, tol, deltas={("chair", "fid"): _delta(1.5, 0.4, 2.6)}))
+    row = pick(compare(b, c, tol, deltas={("chair", "fid"): delta(1.5, 0.4, 2.6)}))
     assert row.bound == 0.4 and not row.worse
 
 
@@ -158,129 +127,13 @@ def test_paired_lpips_bound_is_the_upper_one_negated():
     from harness.regress import GateRow
 
     est = Estimate(0.08, 0.07, 0.09, 100)
-    worse = GateRow("-", "lpips", est, Estimate(0.07), 0.005, _delta(-0.01, -0.014, -0.007))
+    worse = GateRow("-", "lpips", est, Estimate(0.07), 0.005, delta(-0.01, -0.014, -0.007))
     assert worse.bound == pytest.approx(0.007) and worse.worse
-    ok = GateRow("-", "lpips", est, Estimate(0.075), 0.005, _delta(-0.005, -0.012, 0.001))
+    ok = GateRow("-", "lpips", est, Estimate(0.075), 0.005, delta(-0.005, -0.012, 0.001))
     assert ok.bound == pytest.approx(-0.001) and not ok.worse
 
 
 # --------------------------------------------------------------------------- paired gate on real features
-
-
-@pytest.fixture(scope="module")
-def gate_features(toy_prepared):
-    """Real and generated Inception features of the 6 toy shapes (3 chairs, 3 tables; 2 views,
-    128 px). The baseline generator is the oracle row (the GT seen from an independent camera
-    draw); the damaged checkpoints give the same renders with the textures blended towards the
-    mean texel colour."""
-    from eval.api import fake_features, real_features
-    from eval.calibration import CalibrationTextures, blend_towards, oracle_protocol
-    from eval.protocol import get_protocol
-
-    ds, cfg = toy_prepared
-    shapes = ds.shapes()
-    protocol = get_protocol(resolution=128, views=2)
-    colour = CalibrationTextures(ds.shapes("train")).mean_colour
-    sets = {
-        f: fake_features(
-            shapes,
-            {(sh.shape_id, 0): blend_towards(sh.texture_tensor(), colour, f) for sh in shapes},
-            oracle_protocol(protocol),
-            progress=False,
-        )
-        for f in (0.0, 1.0)
-    }
-    test_ids = {}
-    for sh in shapes:
-        test_ids.setdefault(sh.shape_id.split("/")[0], []).append(sh.shape_id)
-    return real_features(shapes, protocol, progress=False), sets, test_ids
-
-
-def _paired_gate(gate_features, fraction: float):
-    from harness.paired import paired_deltas
-
-    real, sets, test_ids = gate_features
-    tol = Tolerance(resamples=200, seed=0)  # the bench defaults' margins
-    deltas = paired_deltas(real, sets[fraction], sets[0.0], test_ids, None, None, tol.resamples, tol.seed, tol.level)
-    return [
-        GateRow(cat, metric, Estimate(0.0), Estimate(d.value), tol.margin(metric), d, tol.level)
-        for (cat, metric), d in deltas.items()
-    ]
-
-
-def test_paired_gate_passes_an_identical_checkpoint(gate_features):
-    rows = _paired_gate(gate_features, 0.0)
-    assert {r.category for r in rows} == {"chair", "table", "all"}
-    assert all(r.paired and r.delta.value == 0.0 and r.bound == 0.0 and not r.worse for r in rows)
-
-
-def test_paired_gate_catches_flat_mean_colour_textures(gate_features):
-    """Textures blended 100 % towards the mean colour are caught on every FID row. At this N
-    (12 images) blends of 10 % and 30 % are not: their FID deltas are within the paired
-    interval's noise; benchmarks/gate_power.py measures the power at a larger N."""
-    rows = _paired_gate(gate_features, 1.0)
-    fid = [r for r in rows if r.metric == "fid"]
-    assert len(fid) == 3 and all(r.delta.value > 0 and r.bound > r.allowed and r.worse for r in fid)
-
-
-def _test_with_p(p: float, n: int = 100):
-    """A one-row sign-flip test whose own p-value is `p` (exact, `n` patterns)."""
-    from eval.bootstrap import MarginTest, SharedPatterns, SignFlip
-
-    null = np.where(np.arange(n) < round(p * n), 1.0, -1.0)
-    return MarginTest(SignFlip(0.5, null, True), 0.0, SharedPatterns(("a",), np.zeros((n, 1), np.int64), True))
-
-
-def test_sign_flip_rule_decides_on_the_p_value(baseline):
-    from harness.regress import sign_flip_p_values
-
-    b = baseline.methods["pointuv"]
-    c = _shift(b, "fid", "chair", 1.5)
-    tol = Tolerance(sigma=100.0).with_margins(fid=1.0)
-    pick = lambda rows: next(r for r in rows if (r.category, r.metric) == ("chair", "fid"))  # noqa: E731
-    d = {("chair", "fid"): _delta(1.5, 1.2, 1.8)}  # the bootstrap bound alone says WORSE
-    assert pick(compare(b, c, tol, deltas=d)).worse
-    row = pick(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.2)}))
-    assert row.p_value == row.p_raw == pytest.approx(0.2) and not row.worse  # one test: its own p
-    assert pick(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.01)})).worse
-    table = gate_table(compare(b, c, tol, deltas=d, tests={("chair", "fid"): _test_with_p(0.01)}))
-    assert {"p (own)", "p (family-wise)"} <= set(table.columns)
-    # identical candidate rows: every swap pattern gives Delta = 0, p = 1 at any margin >= 0
-    from eval.feature_sets import FeatureSet
-
-    rng = np.random.default_rng(0)
-    ids = {"chair": ["a", "b", "c"], "table": ["d", "e"]}
-    g = np.repeat([i for v in ids.values() for i in v], 2)
-    fs = lambda x: FeatureSet(x, g, np.tile([0, 1], 5), np.zeros(10, np.int64))  # noqa: E731
-    real, base = fs(rng.normal(size=(10, 4))), fs(rng.normal(size=(10, 4)))
-    p = sign_flip_p_values(real, base, base, ids, Tolerance(resamples=64))
-    assert set(p) == {(c, m) for c in ("chair", "table", "all") for m in ("fid", "kid")} and all(
-        v == 1.0 for v in p.values()
-    )
-    # flat (mean-colour-like) candidate rows far from the real set: caught on "all" at 5 meshes (32 patterns)
-    worse = fs(np.full((10, 4), 5.0) + rng.normal(scale=0.01, size=(10, 4)))
-    assert sign_flip_p_values(real, worse, base, ids, Tolerance(resamples=64))[("all", "fid")] <= 1 / 32
-
-
-def test_the_gate_splits_its_level_between_the_fid_kid_rows_and_the_diagnostics():
-    """One FID row and one diagnostic row: each its family's only row, so its family-wise p
-    is twice its own (Bonferroni over the two families); a family on its own keeps its p."""
-    from eval.schema import Diagnostic, MethodResult
-    from harness.regress import family_p
-
-    ids = [f"chair/c{i}" for i in range(4)]
-    tests = {0: _test_with_p(0.02), 1: _test_with_p(0.3)}
-    assert family_p(tests, {0: "fid", 1: "seam_jump"}) == pytest.approx({0: 0.04, 1: 0.6})
-    # one family: min-P of two rows on the same 100 patterns, whose nulls are nested
-    assert family_p(tests, {0: "fid", 1: "kid"}) == pytest.approx({0: 0.02, 1: 0.3})
-    b = MethodResult(
-        "x", {}, {}, {}, diagnostics={"seam_jump": Diagnostic(0.1, dict.fromkeys(ids, 0.1), "lower", 4, 1)}
-    )
-    c = MethodResult(
-        "x", {}, {}, {}, diagnostics={"seam_jump": Diagnostic(0.2, dict.fromkeys(ids, 0.2), "lower", 4, 1)}
-    )
-    (row,) = compare(b, c, Tolerance(), ["seam_jump"], diagnostics={"seam_jump": (None, _test_with_p(0.03))})
-    assert row.p_value == pytest.approx(0.03) and row.worse
 
 
 def test_default_rule_is_the_sign_flip_test():
@@ -327,13 +180,6 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     assert deltas and all(d["value"] == 0.0 for d in deltas.values())
 
 
-def test_a_p_value_at_exactly_one_minus_the_level_is_not_worse():
-    b = Estimate(10.0)
-    at = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.05, p_raw=0.05)
-    below = GateRow("all", "fid", b, Estimate(11.0), 1.0, None, 0.95, p_value=0.0499, p_raw=0.0499)
-    assert not at.worse and below.worse
-
-
 def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_path_factory, capsys):
     """`pointuv evaluate --textures --json` of the micro run's own Point-UV textures (sample 0, as
     the bench measured) records the bench's diagnostics, precision ... coverage and SWD to the
@@ -363,11 +209,17 @@ def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_pat
         assert c.set_metrics[k].value == rec.value, k
     assert c.set_metrics["swd"].renders_sha1 == b.set_metrics["swd"].renders_sha1  # the same PNG bytes
     capsys.readouterr()
-    code = main(["regress", "--baseline", str(run), "--candidate", str(cand), "--method", "pointuv"])
+    out = work / "gate.json"
+    code = main(["regress", "--baseline", str(run), "--candidate", str(cand), "--method", "pointuv", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0, text
     assert "WORSE" not in text and "missing" not in text and " inf " not in text
     assert "not tested (3 of the requested rows): LPIPS: absent from" in text  # bench LPIPS, 2 samples
+    # --out holds the decision of either candidate: here the file's entry and its paired rows
+    written = json.loads(out.read_text())
+    assert written["method"] == "pointuv" and written["worse"] == [] and written["baseline"] == str(run)
+    assert written["candidate"]["categories"]["all"]["fid"]["value"] == c.categories["all"].fid.value
+    assert {"all fid", "all kid"} <= set(written["deltas"])  # paired: 2 meshes
     # asked for by name, a metric the candidate lacks stops the gate (exit 2) instead
     capsys.readouterr()
     assert (
