@@ -84,7 +84,7 @@ from harness.regress import (  # noqa: E402
     sign_flip_tests,
 )
 from harness.swd_sets import swd_gate_test  # noqa: E402
-from pointuv.config import BenchConfig, load_config  # noqa: E402
+from pointuv.config import GateConfig, GateMargins, load_config  # noqa: E402
 from pointuv.data.toy_parts import load_toy_parts  # noqa: E402
 from pointuv.data.toyset import PALETTE  # noqa: E402
 from pointuv.seeds import derive_seed, string_key  # noqa: E402
@@ -228,7 +228,7 @@ def gate(real: FeatureSet, base: FeatureSet, cand: FeatureSet, test_ids, tol: To
 
     The rows carry the values relative to the baseline (baseline 0, candidate Delta): a paired
     row decides on Delta's bound alone."""
-    deltas = paired_deltas(real, cand, base, test_ids, None, None, tol.n_boot, tol.seed, tol.level)
+    deltas = paired_deltas(real, cand, base, test_ids, None, None, tol.resamples, tol.seed, tol.level)
     rows = []
     for (cat, metric), d in deltas.items():
         if d is None:
@@ -275,11 +275,11 @@ def main() -> None:
         help="measure only the cases whose name contains one of these comma-separated words "
         "(e.g. 'reseeded' for the reseeded ones; default: all)",
     )
-    ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap)
-    ap.add_argument("--margin-fid", type=float, default=BenchConfig.tolerance_abs_fid)
-    ap.add_argument("--margin-kid", type=float, default=BenchConfig.tolerance_abs_kid)
-    ap.add_argument("--margin-swd", type=float, default=BenchConfig.tolerance_abs_swd)
-    ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
+    ap.add_argument("--bootstrap", type=int, default=GateConfig.resamples)
+    ap.add_argument("--margin-fid", type=float, default=GateMargins.fid)
+    ap.add_argument("--margin-kid", type=float, default=GateMargins.kid)
+    ap.add_argument("--margin-swd", type=float, default=GateMargins.swd)
+    ap.add_argument("--level", type=float, default=GateConfig.level)
     ap.add_argument(
         "--no-bootstrap-rule",
         action="store_true",
@@ -310,12 +310,8 @@ def main() -> None:
     }
     pools, diags, real_desc, desc_pools = measured_sets(test, textures, geometry, args.draws, protocol, cache)
     t_features = time.perf_counter() - t0
-    tol = Tolerance(
-        abs_fid=args.margin_fid,
-        abs_kid=args.margin_kid,
-        abs_swd=args.margin_swd,
-        level=args.level,
-        n_boot=args.bootstrap,
+    tol = Tolerance(level=args.level, resamples=args.bootstrap).with_margins(
+        fid=args.margin_fid, kid=args.margin_kid, swd=args.margin_swd
     )
 
     ids = [sh.shape_id for sh in test]
@@ -389,9 +385,9 @@ def main() -> None:
         f"protocol {protocol.label} ({args.views} views, {args.render} px)"
     )
     print(
-        f"margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), "
+        f"margins FID {tol.margin('fid'):g}, KID {tol.margin('kid'):g} (unscaled), "
         + ", ".join(f"{m} {tol.margin(m):g}" for m in GATED_DIAGNOSTICS)
-        + f"; one-sided {tol.level:.0%}; {tol.n_boot} paired resamples / "
+        + f"; one-sided {tol.level:.0%}; {tol.resamples} paired resamples / "
         f"swap patterns; {args.trials} trials; style collapse to {family!r}"
     )
     if not args.no_bootstrap_rule:

@@ -101,7 +101,7 @@ def is_junit_file(path: str | Path) -> bool:
     return head_holds(path, "<?xml", 8) and head_holds(path, f'<testsuites>\n  <testsuite name="{SUITE_PREFIX}', 400)
 
 
-# what `pointuv regress --out FILE` writes (`harness.regress.regress`): a JSON object with these keys
+# what `pointuv regress --out FILE` writes (`harness.regress.gate`): a JSON object with these keys
 REGRESS_OUT_FIELDS = ("method", "baseline", "candidate", "deltas", "worse")
 
 
