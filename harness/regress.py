@@ -329,82 +329,17 @@ def compare(
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
     deltas, tests, diagnostics = deltas or {}, tests or {}, diagnostics or {}
-    nb, nc = names
+    nc = names[1]
 
-    rows: list[GateRow] = []
-    untested: list[Untested] = []
-    row_tests: dict[int, MarginTest] = {}
-
-    def absent(b_has: bool, c_has: bool) -> str:
-        if not b_has and not c_has:
-            return "absent from both files"
-        return f"absent from {nb}" if not b_has else f"absent from {nc} (measured in {nb} only)"
-
-    def add(row: GateRow, test: MarginTest | None) -> None:
-        if test is not None:
-            row_tests[len(rows)] = test
-        rows.append(row)
-
-    def row(cat: str, metric: str, b: Estimate, c: Estimate) -> None:
-        d = deltas.get((cat, metric))
-        add(
-            GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level),
-            tests.get((cat, metric)),
-        )
-
-    for metric in ("fid", "kid"):
-        if metric not in metrics:
-            continue
-        for cat, fk in baseline.categories.items():
-            cand = candidate.categories.get(cat)
-            if cand is None:
-                untested.append(Untested(cat, metric, absent(True, False)))
-            else:
-                row(cat, metric, getattr(fk, metric), getattr(cand, metric))
-        for cat in sorted(set(candidate.categories) - set(baseline.categories)):
-            untested.append(Untested(cat, metric, absent(False, True)))
-    if "lpips" in metrics:
-        if baseline.lpips is not None and candidate.lpips is not None:
-            row("-", "lpips", baseline.lpips.mean, candidate.lpips.mean)
-        else:
-            untested.append(
-                Untested(
-                    "-",
-                    "lpips",
-                    absent(baseline.lpips is not None, candidate.lpips is not None)
-                    + " (LPIPS needs >= 2 samples per mesh: bench.lpips_methods, evaluate --lpips)",
-                )
-            )
-
+    decided, untested = paper_rows(baseline, candidate, tol, metrics, deltas, tests, names)
     for k in (k for k in GATED_DIAGNOSTICS if k in metrics):
-        rb, rc = _record(baseline, k), _record(candidate, k)
-        if rb is None or rc is None:
-            why = absent(rb is not None, rc is not None)
-            if k in TOY_DIAGNOSTICS and rb is None and rc is None:
-                why += " (a toy-set row: defined only on shapes with toy.json)"
-            untested.append(Untested("-", k, why))
-            continue
-        gt = gt_reference(baseline, candidate, k)
-        vb, vc = gated_values(k, rb, gt), gated_values(k, rc, gt)
-        if vb is None:  # a set-level metric: its one value
-            b_val, c_val, g = rb.value, rc.value, None
+        one = diagnostic_row(baseline, candidate, k, tol, diagnostics.get(k, (None, None)), names)
+        if isinstance(one, Untested):
+            untested.append(one)
         else:
-            common = {i for i in vb if vb[i] is not None and vc.get(i) is not None}
-            b_val, c_val = _mean_defined(vb, common), _mean_defined(vc, common)
-            g = _mean_defined(gt, common) if gt else None
-        if b_val is None or c_val is None:
-            untested.append(
-                Untested(
-                    "-",
-                    k,
-                    "not defined for this data (null in "
-                    + (f"{nb} and {nc}" if b_val is None and c_val is None else nb if b_val is None else nc)
-                    + "; docs/diagnostics.md says when)",
-                )
-            )
-            continue
-        d, t = diagnostics.get(k, (None, None))
-        add(GateRow("-", k, Estimate(b_val), Estimate(c_val), tol.margin(k), d, tol.level, gt=g), t)
+            decided.append(one)
+    rows = [r for r, _ in decided]
+    row_tests = {j: t for j, (_, t) in enumerate(decided) if t is not None}
 
     missing = [u for u in untested if u.metric in set(required) and u.reason.startswith(f"absent from {nc}")]
     if missing:
@@ -422,6 +357,104 @@ def compare(
     for j, p in family_p(row_tests, {j: r.metric for j, r in enumerate(rows)}).items():
         rows[j] = dataclasses.replace(rows[j], p_value=p, p_raw=row_tests[j].p)
     return GateRows(rows, untested)
+
+
+# a gate row and the sign-flip test that decides it (None: the bound or the point difference)
+Decided = tuple[GateRow, MarginTest | None]
+
+
+def absent_from(b_has: bool, c_has: bool, names: tuple[str, str]) -> str:
+    """Why a row is not tested, when the baseline (`b_has` False), the candidate or both lack it."""
+    nb, nc = names
+    if not b_has and not c_has:
+        return "absent from both files"
+    return f"absent from {nb}" if not b_has else f"absent from {nc} (measured in {nb} only)"
+
+
+def paper_rows(
+    baseline: MethodResult,
+    candidate: MethodResult,
+    tol: Tolerance,
+    metrics: list[str],
+    deltas: dict[tuple[str, str], Delta | None],
+    tests: dict[tuple[str, str], MarginTest],
+    names: tuple[str, str],
+) -> tuple[list[Decided], list[Untested]]:
+    """`compare`'s rows of the paper's metrics: FID then KID per category of the baseline, then
+    LPIPS; and the requested ones one of the two lacks."""
+    out: list[Decided] = []
+    untested: list[Untested] = []
+
+    def row(cat: str, metric: str, b: Estimate, c: Estimate) -> None:
+        d = deltas.get((cat, metric))
+        out.append(
+            (
+                GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level),
+                tests.get((cat, metric)),
+            )
+        )
+
+    for metric in ("fid", "kid"):
+        if metric not in metrics:
+            continue
+        for cat, fk in baseline.categories.items():
+            cand = candidate.categories.get(cat)
+            if cand is None:
+                untested.append(Untested(cat, metric, absent_from(True, False, names)))
+            else:
+                row(cat, metric, getattr(fk, metric), getattr(cand, metric))
+        for cat in sorted(set(candidate.categories) - set(baseline.categories)):
+            untested.append(Untested(cat, metric, absent_from(False, True, names)))
+    if "lpips" in metrics:
+        if baseline.lpips is not None and candidate.lpips is not None:
+            row("-", "lpips", baseline.lpips.mean, candidate.lpips.mean)
+        else:
+            untested.append(
+                Untested(
+                    "-",
+                    "lpips",
+                    absent_from(baseline.lpips is not None, candidate.lpips is not None, names)
+                    + " (LPIPS needs >= 2 samples per mesh: bench.lpips_methods, evaluate --lpips)",
+                )
+            )
+    return out, untested
+
+
+def diagnostic_row(
+    baseline: MethodResult,
+    candidate: MethodResult,
+    k: str,
+    tol: Tolerance,
+    tested: tuple[Delta | None, MarginTest | None],
+    names: tuple[str, str],
+) -> Decided | Untested:
+    """`compare`'s row of diagnostic `k` (its paired Delta and test `tested`), as the quantity
+    `gated_values` reads of it over the meshes both define; or why it is not tested."""
+    nb, nc = names
+    rb, rc = _record(baseline, k), _record(candidate, k)
+    if rb is None or rc is None:
+        why = absent_from(rb is not None, rc is not None, names)
+        if k in TOY_DIAGNOSTICS and rb is None and rc is None:
+            why += " (a toy-set row: defined only on shapes with toy.json)"
+        return Untested("-", k, why)
+    gt = gt_reference(baseline, candidate, k)
+    vb, vc = gated_values(k, rb, gt), gated_values(k, rc, gt)
+    if vb is None:  # a set-level metric: its one value
+        b_val, c_val, g = rb.value, rc.value, None
+    else:
+        common = {i for i in vb if vb[i] is not None and vc.get(i) is not None}
+        b_val, c_val = _mean_defined(vb, common), _mean_defined(vc, common)
+        g = _mean_defined(gt, common) if gt else None
+    if b_val is None or c_val is None:
+        return Untested(
+            "-",
+            k,
+            "not defined for this data (null in "
+            + (f"{nb} and {nc}" if b_val is None and c_val is None else nb if b_val is None else nc)
+            + "; docs/diagnostics.md says when)",
+        )
+    d, t = tested
+    return GateRow("-", k, Estimate(b_val), Estimate(c_val), tol.margin(k), d, tol.level, gt=g), t
 
 
 def explicit_metrics(requested: str) -> list[str]:
