@@ -395,7 +395,7 @@ def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsy
     def buggy(request):
         raise KeyError("a bug in our code")
 
-    monkeypatch.setattr(regress, "regress", buggy)
+    monkeypatch.setattr(regress, "gate", buggy)
     argv = ["regress", "--baseline", str(tmp_path / "base"), "--method", "pointuv", "--checkpoint", "x"]
     assert main([*argv, "--work", str(tmp_path / "work")]) == 2  # never "worse" (1), and never one tidy line:
     err = capsys.readouterr().err  # a bug shows its traceback

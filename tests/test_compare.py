@@ -192,7 +192,7 @@ def test_compare_and_the_gate_draw_the_same_resamples(runs):
     res = compare_runs(a, b)
     ma, mb = load_metrics(a), load_metrics(b)
     n, seed = gate_resamples(ma)
-    assert (n, seed) == (ma.config["gate"]["resamples"], ma.seeds.bootstrap)
+    assert (n, seed) == (ma.config["bench"]["gate_bootstrap"], ma.seeds.bootstrap)  # recorded by its old name
     real, fa = FeatureSet.load(a / "features" / "real.npz"), FeatureSet.load(a / "features" / "pointuv.npz")
     gate = baseline_deltas(b, mb, "pointuv", ma.methods["pointuv"], real, fa, Tolerance(resamples=n, seed=seed))
     rows = {(r["category"], r["metric"]): r for r in res.rows}

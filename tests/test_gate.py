@@ -99,6 +99,21 @@ def test_a_config_with_the_old_bench_keys_gates_as_one_with_the_gate_section():
     )
 
 
+def test_compare_reads_the_gates_resamples_from_a_recorded_config_by_either_name():
+    """`pointuv compare` draws the gate's resamples of run A: `gate.resamples`, or the
+    `bench.gate_bootstrap` an earlier version recorded, else `eval.bootstrap`."""
+    from types import SimpleNamespace
+
+    from harness.paired import gate_resamples
+
+    def run(config):
+        return SimpleNamespace(config=config, seeds=SimpleNamespace(bootstrap=3))
+
+    assert gate_resamples(run({"gate": {"resamples": 64}, "eval": {"bootstrap": 200}})) == (64, 3)
+    assert gate_resamples(run({"bench": {"gate_bootstrap": 32}, "eval": {"bootstrap": 200}})) == (32, 3)
+    assert gate_resamples(run({"eval": {"bootstrap": 200}})) == (200, 3)
+
+
 # --------------------------------------------------------------------------- FID / KID: sign-flip rows on real features
 
 
