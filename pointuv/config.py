@@ -7,6 +7,10 @@ field lists its choices), fills defaults, and produces a `Config`. `--set KEY.PA
 overrides and a method variant's overrides go through one function, `merge_overrides`. The resolved config is saved
 beside every output (`save_config`) and identified by `config_hash`.
 
+The regression gate's settings are one section, `gate:` (`GateConfig`, its margins
+`GateMargins`); the keys they had under `bench:` before are read under their new names, with a
+`DeprecatedKeyWarning` (`MOVED_KEYS`, `moved_keys`).
+
 Method-specific sections live under `methods:` as raw mappings; each method validates
 its own section against its own dataclass (`from_dict(MyMethod.Config, raw)`), so adding
 a method never touches this file. (Over 500 lines because the sections' fields, with their
