@@ -15,7 +15,7 @@ The decision is paired (docs/regression-gate.md): the candidate's renders use th
 cameras on the baseline's meshes, so Delta = candidate - baseline is paired per mesh. By default
 (`--rule sign-flip`) every paired FID / KID row is tested by a sign-flip permutation test over
 meshes (`eval.bootstrap.sign_flip_fid_kid`: swap the candidate's and the baseline's rows per
-mesh) of "Delta exceeds the row's practical margin" (`bench.tolerance_abs_fid`, `_kid`
+mesh) of "Delta exceeds the row's practical margin" (`gate.margins.fid`, `.kid`
 unscaled). The test never repeats a mesh and is exact under the null that the two are
 exchangeable; the gate says which rows have too few meshes to ever be flagged. `--rule
 bootstrap` decides those rows instead on the one-sided bound of the paired bootstrap over meshes
@@ -23,18 +23,18 @@ bootstrap` decides those rows instead on the one-sided bound of the paired boots
 `eval.bootstrap.paired_delta_fid_kid`), which at toy N raised false alarms on a quarter of
 reseeded identical runs (`benchmarks/gate_power.py`). LPIPS diversity (worse when lower) is
 always decided on its paired bootstrap bound: minus the upper bound of Delta against the margin
-`bench.tolerance_abs_lpips`. An identical checkpoint gives Delta = 0 in every pattern and
+`gate.margins.lpips`. An identical checkpoint gives Delta = 0 in every pattern and
 replicate and passes.
 
 The diagnostics (`eval.diagnostics.DIAGNOSTICS`: seam jump, part colour, detail energy, style
 match; docs/diagnostics.md) are per-mesh means like LPIPS and are tested by the sign-flip test
-of their per-mesh worsening minus the margin `bench.tolerance_abs_<name>`
+of their per-mesh worsening minus the margin `gate.margins.<name>`
 (`eval.bootstrap.sign_flip_mean`, over the meshes where both define the value): "the mean
 worsening exceeds the margin". So are the set-level diagnostics: precision, recall, density and
 coverage of the Inception features (`eval.prdc`, swaps of the candidate's and the baseline's
-rows, margin `bench.tolerance_abs_prdc`) and the sliced Wasserstein distance of the renders'
+rows, margin `gate.margins.prdc`) and the sliced Wasserstein distance of the renders'
 patches (`eval.swd`, measured on the candidate's and the baseline's render PNGs,
-`harness.swd_sets`, swapping whole meshes' patches, margin `bench.tolerance_abs_swd`; a baseline
+`harness.swd_sets`, swapping whole meshes' patches, margin `gate.margins.swd`; a baseline
 whose renders are gone or changed since its SWD was measured gets the point difference). A
 baseline of an older schema version (1: no diagnostics) is refused with the command that
 regenerates it (`require_current_schema`): it would silently lack those rows.
@@ -42,7 +42,7 @@ regenerates it (`require_current_schema`): it would silently lack those rows.
 All these sign-flip rows share one false-alarm rate. Every test uses the same swap patterns
 (`Tolerance.patterns` over the test meshes; a category's row uses its meshes' columns); the
 rows form two families, the paper's FID / KID rows and the diagnostics (`FAMILIES`), and each
-family gets half of 1 - `bench.gate_level`, spent by the single-step min-P adjustment over its
+family gets half of 1 - `gate.level`, spent by the single-step min-P adjustment over its
 rows (`family_p`, `eval.bootstrap.family_p_values`). A row is worse when its family-wise p is
 below 1 - level. An identical checkpoint then fails any row with probability at most 1 - level
 (5 %), however many rows there are and however they depend on each other; the table gives
@@ -51,7 +51,12 @@ each row's own p beside its family-wise one.
 Without paired rows the gate falls back to point estimates, and says so in its table: a category
 with a single test mesh (no resampling possible), or a baseline that keeps no feature rows (a
 metrics.json copied without its features/ folder): worse when the point difference
-exceeds the margin plus `bench.tolerance_sigma` half-widths of the baseline's own interval.
+exceeds the margin plus `gate.sigma` half-widths of the baseline's own interval.
+
+Its settings are the `gate:` config section (`pointuv.config.GateConfig`: level, resamples,
+sigma, one margin per metric), read whole into `Tolerance`. One flow (`gate`) decides whichever
+candidate the request names: a checkpoint is measured by the bench (`measure_checkpoint`,
+`harness.bench.Bench.measure_method`), a measured file is read, and both are decided by `decide`.
 
 One concept, the gate's decision (its command line: `harness.cli.regress`); it is over 500 lines
 because both decision rules, the unpaired fallback, the diagnostics' rows, their one family-wise
@@ -69,7 +74,15 @@ from typing import Iterable
 
 import pandas as pd
 
-from eval.bootstrap import Delta, MarginTest, SharedPatterns, family_p_values
+from eval.bootstrap import (
+    Delta,
+    MarginTest,
+    SharedPatterns,
+    family_p_values,
+    paired_delta_mean,
+    sign_flip_fid_kid,
+    sign_flip_mean,
+)
 from eval.diagnostics import (
     DIAGNOSTICS,
     GATED_AS,
@@ -82,8 +95,30 @@ from eval.diagnostics import (
     gt_reference,
 )
 from eval.paper import KID_SCALE
-from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile
+from eval.prdc import sign_flip_prdc
+from eval.protocol import protocol_from_config
+from eval.schema import SCHEMA_VERSION, Estimate, MethodResult, MetricsFile, load_metrics
+from harness.bench import Bench, BenchOptions, MeasuredSet
+from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
+from harness.evaluate_record import renders_root
+from harness.paired import (
+    check_paired,
+    check_same_real,
+    fmt_delta,
+    kept_rows,
+    metrics_path,
+    paired_deltas,
+    subset,
+)
+from harness.plan import SampleSet, flat_ids
+from harness.registry import load_run_config
+from harness.report import fmt
+from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
+from pointuv.config import Config, GateConfig, GateMargins, config_from_mapping, range_problem
 from pointuv.errors import PointUVError
+from pointuv.io import atomic_write_json
+from pointuv.methods.runs import parse_checkpoints
+from pointuv.train.checkpoint import CHECKPOINT_FILE, find_checkpoint
 
 # +1: higher is worse; -1: lower is worse -- of the quantity the gate reads (`gated_values`): the
 # toy detail energy ratio ("nearer 1") is read as |ln ratio|, lower is better
@@ -141,62 +176,55 @@ class GateRows(list):
 
 @dataclass(frozen=True)
 class Tolerance:
-    """Practical margins: how much worse than the baseline a candidate may truly be.
+    """The gate's settings for one decision: the `gate:` config section (`pointuv.config.GateConfig`)
+    and the seed of its swap patterns.
 
     Attributes:
-        abs_fid, abs_kid (unscaled), abs_lpips: the margins, in the metric's units.
-        level: confidence of the one-sided bound of the paired Delta.
-        n_boot, seed: paired resamples over meshes and their seed.
+        margins: practical margins, how much worse than the baseline a candidate may truly be,
+            per metric in its units (KID unscaled; `margin`).
+        level: confidence of the one-sided bound of the paired Delta; 1 - level is the gate's
+            family-wise false-alarm rate.
+        resamples, seed: paired resamples (sign-flip patterns) over meshes and their seed.
         sigma: unpaired fallback only: baseline half-widths added to the margin.
     """
 
-    abs_fid: float = 1.0
-    abs_kid: float = 0.0005
-    abs_lpips: float = 0.005
-    abs_seam_jump: float = 0.005
-    abs_gt_detail: float = 0.05
-    abs_gt_colour: float = 0.5
-    abs_part_colour: float = 0.005
-    abs_detail_energy: float = 0.05
-    abs_style_match: float = 0.1
-    abs_prdc: float = 0.05
-    abs_swd: float = 0.002
-    level: float = 0.95
-    n_boot: int = 1000
+    margins: GateMargins = dataclasses.field(default_factory=GateMargins)
+    level: float = GateConfig.level
+    resamples: int = GateConfig.resamples
     seed: int = 0
-    sigma: float = 1.0
+    sigma: float = GateConfig.sigma
+
+    @classmethod
+    def from_config(cls, gate: GateConfig, sigma: float | None = None, seed: int = 0) -> "Tolerance":
+        """The tolerance of config section `gate`, `sigma` (when given) overriding `gate.sigma`."""
+        return cls(
+            dataclasses.replace(gate.margins),
+            gate.level,
+            gate.resamples,
+            int(seed),
+            gate.sigma if sigma is None else sigma,
+        )
+
+    def with_margins(self, **margins: float) -> "Tolerance":
+        """A copy with some margins replaced: `tol.with_margins(fid=0.5, swd=0.0)`."""
+        return dataclasses.replace(self, margins=dataclasses.replace(self.margins, **margins))
+
+    @property
+    def n_boot(self) -> int:
+        """`resamples`, under the name the bootstrap functions give it (`eval.bootstrap`)."""
+        return self.resamples
 
     def margin(self, metric: str) -> float:
-        return self.abs_prdc if metric in PRDC_METRICS else getattr(self, f"abs_{metric}")
+        return self.margins.prdc if metric in PRDC_METRICS else getattr(self.margins, metric)
 
     def patterns(self, ids: Iterable[str]) -> SharedPatterns:
         """The gate's swap patterns over the meshes `ids`: every sign-flip row of one decision
         uses their columns, so `eval.bootstrap.family_p_values` can adjust them together."""
-        return SharedPatterns.draw(ids, self.n_boot, self.seed)
+        return SharedPatterns.draw(ids, self.resamples, self.seed)
 
     def allowed(self, metric: str, baseline: Estimate, paired: bool = True) -> float:
         """What the worse-direction bound (paired) or point difference (unpaired) may reach."""
         return self.margin(metric) + (0.0 if paired else self.sigma * baseline.half_width)
-
-    @classmethod
-    def from_config(cls, bench_cfg, sigma: float | None = None, seed: int = 0) -> "Tolerance":
-        return cls(
-            abs_fid=bench_cfg.tolerance_abs_fid,
-            abs_kid=bench_cfg.tolerance_abs_kid,
-            abs_lpips=bench_cfg.tolerance_abs_lpips,
-            abs_seam_jump=bench_cfg.tolerance_abs_seam_jump,
-            abs_gt_detail=bench_cfg.tolerance_abs_gt_detail,
-            abs_gt_colour=bench_cfg.tolerance_abs_gt_colour,
-            abs_part_colour=bench_cfg.tolerance_abs_part_colour,
-            abs_detail_energy=bench_cfg.tolerance_abs_detail_energy,
-            abs_style_match=bench_cfg.tolerance_abs_style_match,
-            abs_prdc=bench_cfg.tolerance_abs_prdc,
-            abs_swd=bench_cfg.tolerance_abs_swd,
-            level=bench_cfg.gate_level,
-            n_boot=bench_cfg.gate_bootstrap,
-            seed=int(seed),
-            sigma=bench_cfg.tolerance_sigma if sigma is None else sigma,
-        )
 
 
 @dataclass(frozen=True)
@@ -301,82 +329,17 @@ def compare(
     if unknown:
         raise RegressError(f"unknown metric(s) {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
     deltas, tests, diagnostics = deltas or {}, tests or {}, diagnostics or {}
-    nb, nc = names
+    nc = names[1]
 
-    rows: list[GateRow] = []
-    untested: list[Untested] = []
-    row_tests: dict[int, MarginTest] = {}
-
-    def absent(b_has: bool, c_has: bool) -> str:
-        if not b_has and not c_has:
-            return "absent from both files"
-        return f"absent from {nb}" if not b_has else f"absent from {nc} (measured in {nb} only)"
-
-    def add(row: GateRow, test: MarginTest | None) -> None:
-        if test is not None:
-            row_tests[len(rows)] = test
-        rows.append(row)
-
-    def row(cat: str, metric: str, b: Estimate, c: Estimate) -> None:
-        d = deltas.get((cat, metric))
-        add(
-            GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level),
-            tests.get((cat, metric)),
-        )
-
-    for metric in ("fid", "kid"):
-        if metric not in metrics:
-            continue
-        for cat, fk in baseline.categories.items():
-            cand = candidate.categories.get(cat)
-            if cand is None:
-                untested.append(Untested(cat, metric, absent(True, False)))
-            else:
-                row(cat, metric, getattr(fk, metric), getattr(cand, metric))
-        for cat in sorted(set(candidate.categories) - set(baseline.categories)):
-            untested.append(Untested(cat, metric, absent(False, True)))
-    if "lpips" in metrics:
-        if baseline.lpips is not None and candidate.lpips is not None:
-            row("-", "lpips", baseline.lpips.mean, candidate.lpips.mean)
-        else:
-            untested.append(
-                Untested(
-                    "-",
-                    "lpips",
-                    absent(baseline.lpips is not None, candidate.lpips is not None)
-                    + " (LPIPS needs >= 2 samples per mesh: bench.lpips_methods, evaluate --lpips)",
-                )
-            )
-
+    decided, untested = paper_rows(baseline, candidate, tol, metrics, deltas, tests, names)
     for k in (k for k in GATED_DIAGNOSTICS if k in metrics):
-        rb, rc = _record(baseline, k), _record(candidate, k)
-        if rb is None or rc is None:
-            why = absent(rb is not None, rc is not None)
-            if k in TOY_DIAGNOSTICS and rb is None and rc is None:
-                why += " (a toy-set row: defined only on shapes with toy.json)"
-            untested.append(Untested("-", k, why))
-            continue
-        gt = gt_reference(baseline, candidate, k)
-        vb, vc = gated_values(k, rb, gt), gated_values(k, rc, gt)
-        if vb is None:  # a set-level metric: its one value
-            b_val, c_val, g = rb.value, rc.value, None
+        one = diagnostic_row(baseline, candidate, k, tol, diagnostics.get(k, (None, None)), names)
+        if isinstance(one, Untested):
+            untested.append(one)
         else:
-            common = {i for i in vb if vb[i] is not None and vc.get(i) is not None}
-            b_val, c_val = _mean_defined(vb, common), _mean_defined(vc, common)
-            g = _mean_defined(gt, common) if gt else None
-        if b_val is None or c_val is None:
-            untested.append(
-                Untested(
-                    "-",
-                    k,
-                    "not defined for this data (null in "
-                    + (f"{nb} and {nc}" if b_val is None and c_val is None else nb if b_val is None else nc)
-                    + "; docs/diagnostics.md says when)",
-                )
-            )
-            continue
-        d, t = diagnostics.get(k, (None, None))
-        add(GateRow("-", k, Estimate(b_val), Estimate(c_val), tol.margin(k), d, tol.level, gt=g), t)
+            decided.append(one)
+    rows = [r for r, _ in decided]
+    row_tests = {j: t for j, (_, t) in enumerate(decided) if t is not None}
 
     missing = [u for u in untested if u.metric in set(required) and u.reason.startswith(f"absent from {nc}")]
     if missing:
@@ -394,6 +357,104 @@ def compare(
     for j, p in family_p(row_tests, {j: r.metric for j, r in enumerate(rows)}).items():
         rows[j] = dataclasses.replace(rows[j], p_value=p, p_raw=row_tests[j].p)
     return GateRows(rows, untested)
+
+
+# a gate row and the sign-flip test that decides it (None: the bound or the point difference)
+Decided = tuple[GateRow, MarginTest | None]
+
+
+def absent_from(b_has: bool, c_has: bool, names: tuple[str, str]) -> str:
+    """Why a row is not tested, when the baseline (`b_has` False), the candidate or both lack it."""
+    nb, nc = names
+    if not b_has and not c_has:
+        return "absent from both files"
+    return f"absent from {nb}" if not b_has else f"absent from {nc} (measured in {nb} only)"
+
+
+def paper_rows(
+    baseline: MethodResult,
+    candidate: MethodResult,
+    tol: Tolerance,
+    metrics: list[str],
+    deltas: dict[tuple[str, str], Delta | None],
+    tests: dict[tuple[str, str], MarginTest],
+    names: tuple[str, str],
+) -> tuple[list[Decided], list[Untested]]:
+    """`compare`'s rows of the paper's metrics: FID then KID per category of the baseline, then
+    LPIPS; and the requested ones one of the two lacks."""
+    out: list[Decided] = []
+    untested: list[Untested] = []
+
+    def row(cat: str, metric: str, b: Estimate, c: Estimate) -> None:
+        d = deltas.get((cat, metric))
+        out.append(
+            (
+                GateRow(cat, metric, b, c, tol.allowed(metric, b, paired=d is not None), d, tol.level),
+                tests.get((cat, metric)),
+            )
+        )
+
+    for metric in ("fid", "kid"):
+        if metric not in metrics:
+            continue
+        for cat, fk in baseline.categories.items():
+            cand = candidate.categories.get(cat)
+            if cand is None:
+                untested.append(Untested(cat, metric, absent_from(True, False, names)))
+            else:
+                row(cat, metric, getattr(fk, metric), getattr(cand, metric))
+        for cat in sorted(set(candidate.categories) - set(baseline.categories)):
+            untested.append(Untested(cat, metric, absent_from(False, True, names)))
+    if "lpips" in metrics:
+        if baseline.lpips is not None and candidate.lpips is not None:
+            row("-", "lpips", baseline.lpips.mean, candidate.lpips.mean)
+        else:
+            untested.append(
+                Untested(
+                    "-",
+                    "lpips",
+                    absent_from(baseline.lpips is not None, candidate.lpips is not None, names)
+                    + " (LPIPS needs >= 2 samples per mesh: bench.lpips_methods, evaluate --lpips)",
+                )
+            )
+    return out, untested
+
+
+def diagnostic_row(
+    baseline: MethodResult,
+    candidate: MethodResult,
+    k: str,
+    tol: Tolerance,
+    tested: tuple[Delta | None, MarginTest | None],
+    names: tuple[str, str],
+) -> Decided | Untested:
+    """`compare`'s row of diagnostic `k` (its paired Delta and test `tested`), as the quantity
+    `gated_values` reads of it over the meshes both define; or why it is not tested."""
+    nb, nc = names
+    rb, rc = _record(baseline, k), _record(candidate, k)
+    if rb is None or rc is None:
+        why = absent_from(rb is not None, rc is not None, names)
+        if k in TOY_DIAGNOSTICS and rb is None and rc is None:
+            why += " (a toy-set row: defined only on shapes with toy.json)"
+        return Untested("-", k, why)
+    gt = gt_reference(baseline, candidate, k)
+    vb, vc = gated_values(k, rb, gt), gated_values(k, rc, gt)
+    if vb is None:  # a set-level metric: its one value
+        b_val, c_val, g = rb.value, rc.value, None
+    else:
+        common = {i for i in vb if vb[i] is not None and vc.get(i) is not None}
+        b_val, c_val = _mean_defined(vb, common), _mean_defined(vc, common)
+        g = _mean_defined(gt, common) if gt else None
+    if b_val is None or c_val is None:
+        return Untested(
+            "-",
+            k,
+            "not defined for this data (null in "
+            + (f"{nb} and {nc}" if b_val is None and c_val is None else nb if b_val is None else nc)
+            + "; docs/diagnostics.md says when)",
+        )
+    d, t = tested
+    return GateRow("-", k, Estimate(b_val), Estimate(c_val), tol.margin(k), d, tol.level, gt=g), t
 
 
 def explicit_metrics(requested: str) -> list[str]:
@@ -433,8 +494,6 @@ def set_metric_tests(
     recall, density and coverage (`eval.prdc.sign_flip_prdc`: swap the candidate's and the
     baseline's rows per mesh, the real set fixed) on the meshes `ids`, on `patterns`
     (default `tol.patterns(ids)`); None where a metric is not defined (too few rows)."""
-    from eval.prdc import sign_flip_prdc
-    from harness.paired import subset
 
     patterns = patterns or tol.patterns(ids)
     r, c, b = subset(real, ids), subset(fake, ids), subset(base_fake, ids)
@@ -463,7 +522,6 @@ def swd_tests(
     baseline's sets of `method`, on `patterns` (default `tol.patterns(ids)`); the test None (the
     row falls back to the point difference) when a run lacks the renders or the baseline's
     renders are no longer those its SWD was measured on."""
-    from harness.swd_sets import has_renders, renders_digest, set_descriptors, swd_gate_test
 
     rec = baseline.set_metrics.get("swd")
     if rec is None or len(ids) < 2:
@@ -490,7 +548,6 @@ def diagnostic_tests(
     defined are left out), of the quantity the gate reads (`gated_values`), on those meshes'
     columns of `patterns` (default: `tol.patterns` of every mesh the two hold a value for);
     (None, None) otherwise."""
-    from eval.bootstrap import paired_delta_mean, sign_flip_mean
 
     names = [k for k in names if k in DIAGNOSTICS]
     if patterns is None:
@@ -514,7 +571,7 @@ def diagnostic_tests(
             out[k] = (None, None)
             continue
         vb, vc = {i: gb[i] for i in ids}, {i: gc[i] for i in ids}
-        d = paired_delta_mean(vc, vb, tol.n_boot, tol.seed, tol.level)
+        d = paired_delta_mean(vc, vb, tol.resamples, tol.seed, tol.level)
         # the worsening per mesh minus the margin, sign-flipped: exact for "mean worsening <= margin"
         # when the per-mesh worsenings are symmetric about the margin
         sign, m = DIRECTION[k], tol.margin(k)
@@ -538,8 +595,6 @@ def gate_table(rows: list[GateRow]) -> pd.DataFrame:
     """Side-by-side table (KID x 10^2 as in the paper): per row which direction is better, the
     two values (and the GT's where the gate reads one beside it), the paired difference, the
     margin, the p-values, and what decided the verdict beside it."""
-    from harness.paired import fmt_delta
-    from harness.report import fmt
 
     out = []
     has_p = any(x.p_value is not None for x in rows)
@@ -686,17 +741,18 @@ class Verdict:
         unpaired = [f"{r.category} {r.metric}" for r in self.rows if not r.paired and r.p_value is None]
         tested = [r for r in self.rows if r.p_value is not None]
         rule = (
-            f"the sign-flip permutation test over meshes ({t.n_boot} patterns, seed {t.seed}) gives a family-wise p < "
-            f"{1 - t.level:.2g} that candidate - baseline exceeds the margin (min-P within the FID / KID rows and "
-            f"within the diagnostics, each family given half: one false-alarm rate for all {len(tested)} tested rows)"
+            f"the sign-flip permutation test over meshes ({t.resamples} patterns, seed {t.seed}) gives a "
+            f"family-wise p < {1 - t.level:.2g} that candidate - baseline exceeds the margin (min-P within the "
+            f"FID / KID rows and within the diagnostics, each family given half: one false-alarm rate for all "
+            f"{len(tested)} tested rows)"
             if tested
             else f"the one-sided {t.level:.0%} bound of candidate - baseline (paired bootstrap over meshes, "
-            f"{t.n_boot} resamples, seed {t.seed}) exceeds the margin"
+            f"{t.resamples} resamples, seed {t.seed}) exceeds the margin"
         )
         head = [
             f"regress {self.method} against {self.baseline}",
             f"protocol {self.protocol}; worse when {rule} "
-            f"(FID {t.abs_fid:g}, KID {t.abs_kid:g}, LPIPS {t.abs_lpips:g})",
+            f"(FID {t.margin('fid'):g}, KID {t.margin('kid'):g}, LPIPS {t.margin('lpips'):g})",
         ]
         diag = [r for r in self.rows if r.diagnostic]
         if diag:
@@ -721,7 +777,7 @@ class Verdict:
         families = len({family_of(r.metric) for r in tested})
 
         def floor(n: int) -> float:
-            return min(1.0, max(families, 1) * sign_flip_floor(n, t.n_boot))
+            return min(1.0, max(families, 1) * sign_flip_floor(n, t.resamples))
 
         blind = [
             f"{r.category} {r.metric} ({n} meshes: p >= {floor(n):.3g})"
@@ -759,8 +815,6 @@ class Verdict:
 
 def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
     """--checkpoint values -> {stage: checkpoint file}: a run folder, one file, or STAGE=PATH each."""
-    from pointuv.methods.runs import parse_checkpoints
-    from pointuv.train.checkpoint import CHECKPOINT_FILE, find_checkpoint
 
     stages = method.stages()
     spec = parse_checkpoints(values)
@@ -797,7 +851,7 @@ def resolve_checkpoints(method, values: list[str]) -> dict[str, Path]:
     return out
 
 
-def evaluate_checkpoint(
+def measure_checkpoint(
     baseline: MetricsFile,
     method: str,
     checkpoints: list[str],
@@ -807,22 +861,18 @@ def evaluate_checkpoint(
     metrics: Iterable[str] = ("fid", "kid", "lpips"),
     progress: bool = True,
     where: str = "baseline",
-):
+) -> MeasuredSet:
     """Sample, render and measure `method` with the given checkpoints exactly as the baseline was
-    measured: same protocol, test shapes, seeds, sampling knobs and bootstrap.
+    measured: same protocol, test shapes, seeds, sampling knobs and bootstrap
+    (`harness.bench.Bench.measure_method` under `work`).
 
     Returns:
-        (MethodResult, real FeatureSet, generated FeatureSet): the rows feed the paired gate.
+        the candidate's `MethodResult` and its real and generated feature rows (the paired gate's).
 
     Raises:
         RegressError: other protocol, dataset or test shapes than the baseline; the method
             missing from the baseline.
     """
-    from eval.protocol import protocol_from_config
-    from harness.bench import Bench, BenchOptions
-    from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
-    from harness.plan import SampleSet
-
     entry = method_entry(baseline, method, where)
     protocol = protocol_from_config(cfg.eval)
     check_comparable(baseline, protocol.label, protocol.checksum, where)
@@ -840,7 +890,8 @@ def evaluate_checkpoint(
         bench = Bench.prepare(cfg, opts)  # the toy set is deterministic: rebuild it under --work
     else:
         raise RegressError(f"{where}: the baseline's dataset {root} is not a prepared dataset here; pass --data")
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
+    test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
+    ids = flat_ids(test_ids)
     missing = [i for i in ids if i not in bench.dataset]
     if missing:
         raise RegressError(
@@ -853,32 +904,18 @@ def evaluate_checkpoint(
             f"{bench.dataset.root}: the test shapes were prepared from other sources or settings "
             f"(checksum {checksum}, baseline {baseline.dataset.checksum}); numbers would not be comparable"
         )
-    m = bench.method(method)
-    paths = resolve_checkpoints(m, checkpoints)
+    paths = resolve_checkpoints(bench.method(method), checkpoints)
     want_lpips = "lpips" in metrics and entry.lpips is not None
     samples = max(cfg.bench.samples_per_shape, entry.lpips.samples if want_lpips else 0)
-    s = SampleSet(method, method, tuple(sorted(entry.knobs.items())), samples)
-    bench.sample_sets([s], ids, checkpoints=paths)
-    real, _ = bench.features("real", ids, 1, checksum)
-    fake, _ = bench.features(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
-    test_ids = {c: list(v) for c, v in baseline.dataset.test_ids.items()}
-    res = bench.method_result(s, test_ids, real, fake, checkpoints=paths, lpips=want_lpips)
-    if any(m in SET_METRICS for m in metrics) and entry.set_metrics:
-        from harness.bench import set_metrics
-
-        res.set_metrics = set_metrics(real, fake, ids)
-    if any(m in DIAGNOSTICS for m in metrics) and entry.diagnostics:
-        per_mesh, _ = bench.diagnostics(s.name, ids, samples, bench.runner.read(f"sample:{s.name}")["input_hash"])
-        res.diagnostics, res.style = bench.diagnostic_records(per_mesh, ids)
-    if "swd" in metrics and "swd" in entry.set_metrics:
-        from harness.dataset_view import content_key
-        from pointuv.io import content_hash
-
-        # the PNG renders the SWD reads (`harness.swd_sets`), as the bench writes them
-        bench.render_set("real", ids, 1, content_hash([checksum, content_key(bench.dataset, ids)]))
-        bench.render_set(s.name, ids, samples, bench.sample_upstream(s.name, ids))
-        res.set_metrics["swd"] = bench.swd_records({s.name: samples}, ids)[s.name]
-    return res, real, fake
+    return bench.measure_method(
+        SampleSet(method, method, tuple(sorted(entry.knobs.items())), samples),
+        test_ids,
+        paths,
+        lpips=want_lpips,
+        prdc=any(m in SET_METRICS for m in metrics) and bool(entry.set_metrics),
+        diagnostics=any(m in DIAGNOSTICS for m in metrics) and bool(entry.diagnostics),
+        swd="swd" in metrics and "swd" in entry.set_metrics,
+    )
 
 
 # --------------------------------------------------------------------------- the gate's request
@@ -899,172 +936,151 @@ class GateRequest:
     data: Path | None = None  # prepared dataset; None = the baseline's
     work: Path = Path("runs/regress")
     metrics: str = DEFAULT_METRICS  # comma-separated metrics to gate on
-    sigma: float | None = None  # overrides bench.tolerance_sigma (unpaired rows only)
+    sigma: float | None = None  # overrides gate.sigma (unpaired rows only)
     rule: str = "sign-flip"  # one of RULES: the decision of paired FID / KID rows
     out: Path | None = None  # also write the candidate's metrics here (JSON)
     quiet: bool = False
 
     def __post_init__(self) -> None:
-        from pointuv.config import range_problem
-
         problem = None if self.sigma is None else range_problem(float(self.sigma), 0.0, None)
         if problem:  # a NaN sigma would make every unpaired comparison false: a gate that cannot fail
             raise RegressError(f"sigma {self.sigma}: {problem}")
 
 
-def regress_candidate(args: GateRequest) -> Verdict:
-    """The gate on an already measured candidate (`--candidate FILE`): its metrics file must be
-    paired with the baseline (same protocol, Inception weights, test meshes and prepared files,
-    `harness.paired.check_paired`); its kept feature rows give the paired Delta and the
-    sign-flip p-values exactly as for a checkpoint the gate samples itself, its per-mesh
-    diagnostics their sign-flip tests, and its renders (a bench run's renders/) the SWD test."""
-    from eval.schema import load_metrics
-    from harness.paired import check_paired, kept_rows
-    from pointuv.config import config_from_mapping
+@dataclass(frozen=True)
+class Candidate:
+    """The measured candidate the gate decides on.
 
-    where, cwhere = str(args.baseline), str(args.candidate)
-    baseline, cand = load_metrics(args.baseline), load_metrics(args.candidate)
-    require_current_schema(baseline, where)
-    require_current_schema(cand, cwhere, "candidate")
-    method_entry(baseline, args.method, where)
-    method_entry(cand, args.method, cwhere)
-    check_paired(baseline, cand, where, cwhere)
-    cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
-    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
+    Attributes:
+        result: its metrics-file entry.
+        rows: its (real, generated) Inception feature rows (`eval.feature_sets.FeatureSet`);
+            None when its file keeps none (its FID / KID rows are then unpaired).
+        renders: the run folder whose renders/ hold the real set's and its render PNGs (the SWD test).
+        name: how the gate's reasons name it.
+    """
+
+    result: MethodResult
+    rows: tuple | None
+    renders: Path
+    name: str
+
+
+def gate_config(request: GateRequest, baseline: MetricsFile, where: str) -> Config:
+    """The config the candidate is measured and gated under: `request.config` (a YAML file, read
+    as `pointuv bench` reads it, `harness.registry.load_run_config`) or else the baseline's
+    resolved config, with `request.overrides` merged in by the one path every config takes
+    (`pointuv.config.config_from_mapping`: `merge_overrides`, then `validate_config`)."""
+    if request.config is not None:
+        return load_run_config(request.config, list(request.overrides))
+    return config_from_mapping(dict(baseline.config), request.overrides, where=f"{where} (config)")
+
+
+def requested_metrics(text: str) -> list[str]:
+    """`--metrics`'s comma-separated names.
+
+    Raises:
+        RegressError: a name the gate does not know.
+    """
+    metrics = [m.strip() for m in text.split(",") if m.strip()]
     unknown = sorted(set(metrics) - set(DIRECTION))
     if unknown:
         raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
-    candidate = cand.methods[args.method]
-    rows_c = kept_rows(args.candidate, cand, args.method)
-    base_rows = kept_rows(args.baseline, baseline, args.method)
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
-    deltas, tests = {}, None
-    diag = diagnostic_tests(
-        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
-    )
-    if rows_c is not None:
-        real, fake = rows_c
-        deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-        if getattr(args, "rule", "sign-flip") == "sign-flip" and base_rows is not None:
-            tests = sign_flip_tests(
-                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec, patterns
-            )
-        if (
-            base_rows is not None
-            and any(m in PRDC_METRICS for m in metrics)
-            and baseline.methods[args.method].set_metrics
-        ):
-            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
-    if "swd" in metrics:
-        from harness.evaluate_record import renders_root
-        from harness.paired import metrics_path
-
-        # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
-        run = renders_root(metrics_path(args.candidate), cand)
-        diag.update(run_swd_tests(run, run, args.baseline, baseline, args.method, cfg, tol, patterns))
-    rows = compare(
-        baseline.methods[args.method],
-        candidate,
-        tol,
-        metrics,
-        deltas,
-        tests,
-        diag,
-        required=explicit_metrics(args.metrics),
-        names=(where, cwhere),
-    )
-    return Verdict(
-        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
-    )
+    return metrics
 
 
-def regress(args: GateRequest) -> Verdict:
-    from eval.schema import load_metrics
-    from pointuv.config import config_from_mapping, load_config
-
-    where = str(args.baseline)
-    baseline = load_metrics(args.baseline)
+def gate(request: GateRequest) -> Verdict:
+    """The gate's one flow (`pointuv regress`): the candidate measured (`request.checkpoint`,
+    sampled and measured under `request.work`, `measure_checkpoint`) or read (`request.candidate`,
+    a metrics file that must be paired with the baseline: same protocol, Inception weights,
+    test meshes and prepared files, `harness.paired.check_paired`), then decided by `decide`."""
+    where = str(request.baseline)
+    baseline = load_metrics(request.baseline)
     require_current_schema(baseline, where)
-    method_entry(baseline, args.method, where)
-    if args.config is not None:
-        cfg = load_config(args.config, args.overrides)
+    method_entry(baseline, request.method, where)
+    measured = None
+    if request.candidate is not None:
+        cwhere = str(request.candidate)
+        measured = load_metrics(request.candidate)
+        require_current_schema(measured, cwhere, "candidate")
+        method_entry(measured, request.method, cwhere)
+        check_paired(baseline, measured, where, cwhere)
+    cfg = gate_config(request, baseline, where)
+    metrics = requested_metrics(request.metrics)
+    tol = Tolerance.from_config(cfg.gate, request.sigma, seed=cfg.eval.bootstrap_seed)
+    if measured is not None:
+        candidate = Candidate(
+            measured.methods[request.method],
+            kept_rows(request.candidate, measured, request.method),
+            # a bench run's renders/ beside its metrics.json, an evaluation file's in FILE.features/
+            renders_root(metrics_path(request.candidate), measured),
+            str(request.candidate),
+        )
     else:
-        cfg = config_from_mapping(dict(baseline.config), args.overrides, where=f"{where} (config)")
-    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
-    unknown = sorted(set(metrics) - set(DIRECTION))
-    if unknown:
-        raise RegressError(f"--metrics: unknown {', '.join(unknown)}; choose from {', '.join(DIRECTION)}")
-    candidate, real, fake = evaluate_checkpoint(
-        baseline,
-        args.method,
-        args.checkpoint,
-        cfg,
-        Path(args.work),
-        args.data,
-        metrics,
-        progress=not args.quiet,
-        where=where,
-    )
-    tol = Tolerance.from_config(cfg.bench, args.sigma, seed=cfg.eval.bootstrap_seed)
-    deltas = baseline_deltas(args.baseline, baseline, args.method, candidate, real, fake, tol)
-    ids = [i for v in baseline.dataset.test_ids.values() for i in v]
-    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
-    tests = None
-    if getattr(args, "rule", "sign-flip") == "sign-flip" and any(k[1] in ("fid", "kid") for k in deltas):
-        from harness.paired import kept_rows
-
-        tests = sign_flip_tests(
-            real,
-            fake,
-            kept_rows(args.baseline, baseline, args.method)[1],
-            baseline.dataset.test_ids,
-            tol,
-            baseline.protocol.spec,
-            patterns,
+        m = measure_checkpoint(
+            baseline,
+            request.method,
+            request.checkpoint,
+            cfg,
+            Path(request.work),
+            request.data,
+            metrics,
+            progress=not request.quiet,
+            where=where,
         )
-    diag = diagnostic_tests(
-        baseline.methods[args.method], candidate, tol, [m for m in metrics if m in DIAGNOSTICS], patterns
-    )
-    if any(m in SET_METRICS for m in metrics) and baseline.methods[args.method].set_metrics:
-        from harness.paired import kept_rows
-
-        kept = kept_rows(args.baseline, baseline, args.method)
-        if kept is not None:
-            diag.update(set_metric_tests(real, fake, kept[1], ids, tol, patterns))
-    if "swd" in metrics:
-        diag.update(
-            run_swd_tests(Path(args.work), Path(args.work), args.baseline, baseline, args.method, cfg, tol, patterns)
-        )
-    rows = compare(
-        baseline.methods[args.method],
-        candidate,
-        tol,
-        metrics,
-        deltas,
-        tests,
-        diag,
-        required=explicit_metrics(args.metrics),
-        names=(where, "the candidate"),
-    )
-    if args.out is not None:
-        import dataclasses
-
-        from pointuv.io import atomic_write_json
-
+        candidate = Candidate(m.result, (m.real, m.fake), Path(request.work), "the candidate")
+    rows = decide(request, baseline, candidate, cfg, tol, metrics)
+    if request.out is not None:
         atomic_write_json(
-            args.out,
+            request.out,
             {
-                "method": args.method,
+                "method": request.method,
                 "baseline": where,
-                "candidate": dataclasses.asdict(candidate),
+                "candidate": dataclasses.asdict(candidate.result),
                 "deltas": {f"{r.category} {r.metric}": r.delta.to_json() for r in rows if r.paired},
                 "worse": [f"{r.category} {r.metric}" for r in rows if r.worse],
             },
         )
-    return Verdict(
-        args.method, where, f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})", rows, candidate, tol
+    protocol = f"{baseline.protocol.name} (checksum {baseline.protocol.checksum})"
+    return Verdict(request.method, where, protocol, rows, candidate.result, tol)
+
+
+def decide(
+    request: GateRequest, baseline: MetricsFile, candidate: Candidate, cfg: Config, tol: Tolerance, metrics: list[str]
+) -> GateRows:
+    """The gate's rows for a measured candidate: its kept feature rows give the paired Delta
+    (`baseline_deltas`) and, with the baseline's, the sign-flip tests of the FID / KID rows
+    (`request.rule` "sign-flip") and of precision ... coverage; its per-mesh diagnostics their
+    sign-flip tests; its renders the SWD test; all on one set of swap patterns (`compare`)."""
+    method = request.method
+    entry = baseline.methods[method]
+    ids = flat_ids(baseline.dataset.test_ids)
+    patterns = tol.patterns(ids)  # one set of swap patterns for every sign-flip row
+    diag = diagnostic_tests(entry, candidate.result, tol, [m for m in metrics if m in DIAGNOSTICS], patterns)
+    deltas, tests = {}, None
+    if candidate.rows is not None:
+        real, fake = candidate.rows
+        base_rows = kept_rows(request.baseline, baseline, method)
+        deltas = baseline_deltas(request.baseline, baseline, method, candidate.result, real, fake, tol)
+        if base_rows is not None and request.rule == "sign-flip":
+            tests = sign_flip_tests(
+                real, fake, base_rows[1], baseline.dataset.test_ids, tol, baseline.protocol.spec, patterns
+            )
+        if base_rows is not None and any(m in PRDC_METRICS for m in metrics) and entry.set_metrics:
+            diag.update(set_metric_tests(real, fake, base_rows[1], ids, tol, patterns))
+    if "swd" in metrics:
+        diag.update(
+            run_swd_tests(candidate.renders, candidate.renders, request.baseline, baseline, method, cfg, tol, patterns)
+        )
+    return compare(
+        entry,
+        candidate.result,
+        tol,
+        metrics,
+        deltas,
+        tests,
+        diag,
+        required=explicit_metrics(request.metrics),
+        names=(str(request.baseline), candidate.name),
     )
 
 
@@ -1073,8 +1089,6 @@ def run_swd_tests(
 ) -> dict:
     """`swd_tests` for a baseline metrics file and run folders holding the real and the
     candidate's renders (the baseline's renders lie beside its metrics.json)."""
-    from harness.evaluate_record import renders_root
-    from harness.paired import metrics_path
 
     ids = [i for v in baseline.dataset.test_ids.values() for i in v]
     return swd_tests(
@@ -1110,8 +1124,6 @@ def sign_flip_tests(
     (`eval.bootstrap.sign_flip_fid_kid`), per category and "all", on the columns of each
     category's meshes of `patterns` (default `tol.patterns` of every test mesh); categories with
     fewer than 2 meshes are left out (their rows stay on the bootstrap rule)."""
-    from eval.bootstrap import sign_flip_fid_kid
-    from harness.paired import subset
 
     spec = spec or {}
     cats = dict(test_ids)
@@ -1158,8 +1170,6 @@ def baseline_deltas(
         CompareError (a ValueError): the baseline's kept rows are not the baseline's, or its real
             renders are not the candidate's.
     """
-    from eval.bootstrap import paired_delta_mean
-    from harness.paired import check_same_real, kept_rows, paired_deltas
 
     entry = baseline.methods[method]
     lp_b = entry.lpips.per_shape if entry.lpips else None
@@ -1167,7 +1177,7 @@ def baseline_deltas(
     rows = kept_rows(path, baseline, method)
     if rows is None:
         if lp_b and lp_c and len(lp_b) >= 2:
-            return {("-", "lpips"): paired_delta_mean(lp_c, lp_b, tol.n_boot, tol.seed, tol.level)}
+            return {("-", "lpips"): paired_delta_mean(lp_c, lp_b, tol.resamples, tol.seed, tol.level)}
         return {}
     base_real, base_fake = rows
     check_same_real(real, base_real, "the candidate", str(path))
@@ -1179,7 +1189,7 @@ def baseline_deltas(
         baseline.dataset.test_ids,
         lp_c,
         lp_b,
-        tol.n_boot,
+        tol.resamples,
         tol.seed,
         tol.level,
         spec.get("kid_degree", 3),
