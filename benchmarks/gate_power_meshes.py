@@ -78,7 +78,7 @@ from harness.regress import (  # noqa: E402
     sign_flip_tests,
 )
 from harness.swd_sets import swd_gate_test  # noqa: E402
-from pointuv.config import BenchConfig, load_config  # noqa: E402
+from pointuv.config import GateConfig, load_config  # noqa: E402
 from pointuv.data.atlas import rasterize  # noqa: E402
 from pointuv.seeds import derive_seed, string_key  # noqa: E402
 
@@ -159,7 +159,7 @@ def texture_rows(test, geometry: dict, colour: np.ndarray, args, t_setup: float)
 
     t0 = time.perf_counter()
     ids = [sh.shape_id for sh in test]
-    tol = Tolerance(level=args.level, n_boot=args.bootstrap)
+    tol = Tolerance(level=args.level, resamples=args.bootstrap)
     patterns = tol.patterns(ids)
     base = diagnostics_of(test, {sh.shape_id: damaged(sh, "none", colour) for sh in test}, geometry)
     names = [m for m in base.diagnostics if m in GATED_DIAGNOSTICS]
@@ -194,8 +194,8 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--first-trial", type=int, default=0, help="trial t uses seeds 2t and 2t + 1")
     ap.add_argument("--cases", default="", help="comma-separated words: only the cases whose name has one")
-    ap.add_argument("--bootstrap", type=int, default=BenchConfig.gate_bootstrap, help="swap patterns")
-    ap.add_argument("--level", type=float, default=BenchConfig.gate_level)
+    ap.add_argument("--bootstrap", type=int, default=GateConfig.resamples, help="swap patterns")
+    ap.add_argument("--level", type=float, default=GateConfig.level)
     ap.add_argument(
         "--texture-rows-only",
         action="store_true",
@@ -221,7 +221,7 @@ def main() -> None:
     textures = {d: {sh.shape_id: damaged(sh, d, colour) for sh in test} for d in ("none", *DAMAGES)}
     pools, diags, real_desc, desc_pools = measured_sets(test, textures, geometry, args.draws, protocol, cache)
     t_features = time.perf_counter() - t0
-    tol = Tolerance(level=args.level, n_boot=args.bootstrap)
+    tol = Tolerance(level=args.level, resamples=args.bootstrap)
     ids = [sh.shape_id for sh in test]
     # only the rows defined for this data: the per-mesh diagnostics some mesh defines, the set metrics
     defined = [m for m in GATED_DIAGNOSTICS if m in diags["none"].diagnostics or m in SET_METRICS]
@@ -279,7 +279,7 @@ def main() -> None:
     print(
         "rows: FID / KID per category and 'all', "
         + ", ".join(defined)
-        + f"; margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g} (unscaled), "
+        + f"; margins FID {tol.margin('fid'):g}, KID {tol.margin('kid'):g} (unscaled), "
         + ", ".join(f"{m} {tol.margin(m):g}" for m in defined)
         + f"; one-sided {tol.level:.0%}; {tol.n_boot} swap patterns; {args.trials} trials"
     )
