@@ -9,5 +9,6 @@ nothing of argparse. The flags every config-reading command shares come from
 
 Command modules import what they run at the top, like every other module: the parser's choices,
 defaults and descriptions come from the library that owns them, so building the parser loads
-the library.
+the library. That is why `main` imports only the module of the command it runs, and
+`pointuv --help` none (`harness.cli.main.COMMANDS` names each command's module and help line).
 """

@@ -1,70 +1,101 @@
 """`pointuv`: the parser of every subcommand, and `main`, the console script's entry point.
 
-The subcommands are the modules imported below, one per job, in `--help` order; each adds its
-parser in `add_command(subparsers)` with `func(args) -> int` to run it. Expected failures (the
+The subcommands are the modules named in `COMMANDS`, one per job, in `--help` order; each adds
+its parser in `add_command(subparsers)` with `func(args) -> int` to run it. Expected failures (the
 project's own errors, `pointuv.errors.PointUVError`, and OS errors of the user's environment: see
 `expected_failure` and docs/outputs.md) print one line naming the file and return exit code 2 (a
 `PointUVError`'s `exit_code`); a bug keeps its traceback.
+
+A command's module imports the library it runs (torch, the renderer, the gate, ...), which takes
+seconds, so `main` loads only the module of the command it was given, and `pointuv --help` loads
+none: it lists the commands from `COMMANDS`. `build_parser` loads them all (the full parser, for
+tests and docs); tests/test_cli_main.py checks the two agree.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
+from types import ModuleType
 
-from harness.cli import (
-    bench,
-    cache,
-    checkpoints,
-    compare,
-    evaluate,
-    info,
-    methods,
-    metrics,
-    prepare,
-    regress,
-    render,
-    report,
-    sample,
-    toyset,
-    train,
-)
 from pointuv.errors import PointUVError, is_user_os_error, os_error_line
 
-# the command modules in `--help` order (import-checkpoint and export-checkpoint are one module)
-COMMANDS = (
-    prepare,
-    toyset,
-    methods,
-    train,
-    sample,
-    info,
-    checkpoints,
-    bench,
-    render,
-    metrics,
-    evaluate,
-    cache,
-    report,
-    compare,
-    regress,
-)
+DESCRIPTION = "Point-UV diffusion texture generation: prepare meshes, train, sample, evaluate, report."
+
+# command -> (the module under harness.cli that adds its parser, its line in `pointuv --help`),
+# in `--help` order; import-checkpoint and export-checkpoint are one module
+COMMANDS: dict[str, tuple[str, str]] = {
+    "prepare": ("prepare", "source meshes -> prepared shapes (atlas, maps, GT texture, points, style labels)"),
+    "toyset": ("toyset", "generate the procedural toy set as textured OBJ files (and optionally prepare it)"),
+    "methods": ("methods", "list the registered methods and ablation variants"),
+    "train": ("train", "train a method's stages (works under torchrun, DDP)"),
+    "sample": ("sample", "generate textures (PNG, intermediate maps, textured OBJ and GLB)"),
+    "info": ("info", "parameter counts of every network at a config"),
+    "import-checkpoint": (
+        "checkpoints",
+        "convert a released checkpoint (the authors' ckpt.pth) into a pointuv checkpoint",
+    ),
+    "export-checkpoint": (
+        "checkpoints",
+        "write a pointuv checkpoint's weights in a released layout (the authors' ckpt.pth)",
+    ),
+    "bench": ("bench", "the whole pipeline: toy set / data -> train -> sample -> render -> metrics -> reports"),
+    "render": ("render", "protocol views of a prepared shape or a mesh file as PNG + cameras.json"),
+    "metrics": ("metrics", "FID / KID between two folders of images"),
+    "evaluate": ("evaluate", "FID / KID (+ LPIPS) of generated textures on a prepared dataset"),
+    "cache": ("cache", "size of an evaluation cache, or empty it"),
+    "report": ("report", "rebuild a run's tables, figures and HTML page from its metrics.json"),
+    "compare": (
+        "compare",
+        "paired A - B of FID / KID / LPIPS and the diagnostics between two runs on the same protocol and meshes",
+    ),
+    "regress": (
+        "regress",
+        "regression gate: evaluate a checkpoint under a baseline's protocol (exit 1 = worse, 2 = error)",
+    ),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_module(module: str) -> ModuleType:
+    """The command module `harness.cli.<module>`, imported now: deferred so that a command loads
+    only the library it runs, not every command's."""
+    return importlib.import_module(f"harness.cli.{module}")
+
+
+def _top_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     parser = argparse.ArgumentParser(
-        prog="pointuv",
-        description="Point-UV diffusion texture generation: prepare meshes, train, sample, evaluate, report.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="pointuv", description=DESCRIPTION, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for command in COMMANDS:
-        command.add_command(sub)
+    return parser, parser.add_subparsers(dest="command", metavar="COMMAND")
+
+
+def build_parser(commands: list[str] | None = None) -> argparse.ArgumentParser:
+    """The `pointuv` parser with the subcommands of `commands` (default: all of them), each
+    added by its module; a module that adds two commands adds both."""
+    parser, sub = _top_parser()
+    modules = dict.fromkeys(COMMANDS[c][0] for c in (commands or COMMANDS))
+    for module in modules:
+        command_module(module).add_command(sub)
+    return parser
+
+
+def help_parser() -> argparse.ArgumentParser:
+    """The top-level parser for `pointuv --help`: every command's name and line, none loaded."""
+    parser, sub = _top_parser()
+    for name, (_, line) in COMMANDS.items():
+        sub.add_parser(name, help=line)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = argv[0] if argv else None
+    if command is None or command in ("-h", "--help"):
+        help_parser().print_help()
+        return 0
+    # a known command loads its own module; anything else gets the top-level parser's error
+    parser = build_parser([command]) if command in COMMANDS else help_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
