@@ -34,8 +34,11 @@ from eval.extraction import evaluate_textures, fake_features, lpips_diversity, r
 from eval.feature_sets import MIN_FID_IMAGES, EvalResult, FeatureSet, compute_metrics
 from eval.image_folders import IMAGE_EXTENSIONS, LOSSY_EXTENSIONS, folder_features, load_image_folder
 from eval.lpips_diversity import LPIPSResult
+from eval.meshes import evaluate_meshes
+from eval.protocol import Protocol, get_protocol
 from eval.renders import EvalInputError, ViewLookup, render_views
 from pointuv.data.samples import SampleFolderError, load_texture_folder
+from pointuv.data.shape import PreparedDataset
 from pointuv.errors import SettingError
 
 __all__ = [
@@ -63,8 +66,6 @@ __all__ = [
 
 
 def _protocol(protocol):
-    from eval.protocol import Protocol, get_protocol
-
     return protocol if isinstance(protocol, Protocol) else get_protocol(protocol)
 
 
@@ -136,8 +137,6 @@ def evaluate_dataset(
         textures: `EvalResult`; meshes: `eval.meshes.MeshScore` (`.result` the `EvalResult`,
         `.used`, `.skipped`, `.missing`, `.scored_line`).
     """
-    from pointuv.data.shape import PreparedDataset
-
     if (textures is None) == (meshes is None):
         raise SettingError("evaluate_dataset: give exactly one of textures= or meshes=")
     protocol = _protocol(protocol)
@@ -146,8 +145,6 @@ def evaluate_dataset(
     if not shapes:
         raise EvalInputError(f"{data}: split {split!r} has no prepared shapes")
     if meshes is not None:
-        from eval.meshes import evaluate_meshes
-
         return evaluate_meshes(
             shapes,
             meshes,

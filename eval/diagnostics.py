@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from eval.gt_diagnostics import RATIO_CLIP, GtReference, TexelStencils
-from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER
+from eval.schema import DIAGNOSTIC_BETTER, PRDC_BETTER, SET_METRIC_BETTER, Diagnostic
 from eval.seams import SeamTexels, atlas_seam_jump, face_charts, seam_texels
 from eval.toy_diagnostics import ToyLayout, detail_energy, detail_energy_ratio, main_surface_family, part_colour_spread
 from pointuv.data.atlas import rasterize
@@ -230,8 +230,6 @@ def diagnostic_records(per_mesh: dict, ids: Sequence[str], samples: int) -> dict
     """name -> `eval.schema.Diagnostic` over the meshes `ids` of one set, from each mesh's
     {"values": name -> value, "gt": name -> the GT's value} (`MeshDiagnostics` as JSON); a
     diagnostic no mesh defines is left out. The GT's values ride along where `GT_REFERENCE` has them."""
-    from eval.schema import Diagnostic
-
     out = {}
     for name, better in DIAGNOSTICS.items():
         per_shape = {sid: per_mesh[sid]["values"].get(name) for sid in ids}

@@ -28,6 +28,7 @@ from eval.bootstrap import bootstrap_mean
 from eval.cache import EvalCache
 from eval.feature_sets import EvalResult, FeatureSet, compute_metrics
 from eval.features import InceptionFeatures, file_sha1, resolve_inception_weights
+from eval.lpips_diversity import LPIPSResult, build_lpips, mesh_diversity
 from eval.metrics import fid_statistics
 from eval.protocol import Protocol, get_protocol
 from eval.renders import EvalInputError, ViewLookup, check_texture, fake_texture, real_texture, render_views
@@ -288,8 +289,6 @@ def lpips_diversity(
     Returns:
         `eval.lpips_diversity.LPIPSResult`. All samples of a mesh use the cameras of sample 0.
     """
-    from eval.lpips_diversity import LPIPSResult, build_lpips, mesh_diversity
-
     if protocol is None:
         protocol = get_protocol(lpips_trunk=trunk or "alexnet")
     elif trunk is not None and trunk != protocol.lpips_trunk:

@@ -20,6 +20,7 @@ from eval.bootstrap import Interval, bootstrap_fid_kid
 from eval.metrics import KIDResult, fid_from_features, kid_from_features
 from eval.protocol import Protocol
 from eval.schema import Estimate
+from pointuv.io import atomic_save_npz
 
 MIN_FID_IMAGES = 2048  # below this FID is noticeably biased (Heusel et al.; clean-fid warns too)
 NEGATIVE_KID_NOTE = (
@@ -63,8 +64,6 @@ class FeatureSet:
         return int(len(np.unique(self.groups)))
 
     def save(self, path: str | Path) -> Path:
-        from pointuv.io import atomic_save_npz
-
         return atomic_save_npz(
             path, features=self.features, groups=self.groups.astype(str), views=self.views, samples=self.samples
         )

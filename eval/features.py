@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch_fidelity.feature_extractor_base import FeatureExtractorBase
+from torch_fidelity.registry import FEATURE_EXTRACTORS_REGISTRY, register_feature_extractor
 
 from eval.protocol import INCEPTION_SHA1, Protocol
 from eval.resize import resize_for_features
@@ -218,8 +219,6 @@ def register_torch_fidelity() -> dict[str, str]:
     Pass `cuda=False` (torch-fidelity defaults to cuda=True) and `cache=False` or a `cache_root`
     to `calculate_metrics`; it silently ignores keyword arguments it does not know.
     """
-    from torch_fidelity.registry import FEATURE_EXTRACTORS_REGISTRY, register_feature_extractor
-
     for mode, cls in (("clean", _TorchFidelityInception), ("legacy", _TorchFidelityInceptionLegacy)):
         if TORCH_FIDELITY_NAMES[mode] not in FEATURE_EXTRACTORS_REGISTRY:
             register_feature_extractor(TORCH_FIDELITY_NAMES[mode], cls)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 from tqdm import tqdm
 
 from eval.cache import EvalCache
@@ -33,8 +34,6 @@ def load_image_folder(folder: str | Path) -> tuple[list[str], np.ndarray, list[s
         EvalInputError: missing folder, fewer than 2 images, a non-RGB image (grayscale, CMYK,
             16-bit, ...), or an image whose size differs from the first one (naming the file).
     """
-    from PIL import Image
-
     folder = Path(folder)
     if not folder.is_dir():
         raise EvalInputError(f"{folder}: not a folder of images")

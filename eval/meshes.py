@@ -47,12 +47,23 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import trimesh
+from scipy.spatial import cKDTree
+from tqdm import tqdm
 
+from eval.diagnostics import mesh_diagnostics
+from eval.extraction import Extractor, real_features
+from eval.feature_sets import FeatureSet, compute_metrics
 from eval.renders import EvalInputError
+from eval.resize import quantize
 from eval.seams import inward, mesh_seam_jump
-from pointuv.data.mesh import MESH_EXTENSIONS
+from pointuv.data.atlas import rasterize
+from pointuv.data.mesh import MESH_EXTENSIONS, load_mesh
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
+from pointuv.data.transfer import bilinear_sample, sample_source
 from pointuv.errors import MissingInputError
+from pointuv.io import save_png
+from pointuv.render.gbuffer import pixel_hits
 
 MATCH_RULE = (
     "a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
@@ -127,8 +138,6 @@ def mesh_vertices(mesh, normalisation: str) -> np.ndarray:
 
 
 def _surface_points(vertices: np.ndarray, faces: np.ndarray, seed: int) -> np.ndarray:
-    import trimesh
-
     tm = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64), faces=np.asarray(faces, np.int64), process=False)
     return np.asarray(trimesh.sample.sample_surface(tm, SURFACE_POINTS, seed=seed)[0])
 
@@ -138,8 +147,6 @@ def geometry_difference(
 ) -> tuple[float, float]:
     """(symmetric Chamfer, Hausdorff) distance between a mesh and a test shape's atlas mesh,
     both over the test shape's longest bounding-box side (`GEOMETRY_RULE`)."""
-    from scipy.spatial import cKDTree
-
     a = _surface_points(vertices, faces, seed)
     b = _surface_points(shape.vertices, shape.faces, seed + 1)
     d_ab = cKDTree(b).query(a)[0]
@@ -151,9 +158,6 @@ def geometry_difference(
 def render_mesh(mesh, vertices: np.ndarray, cameras, protocol, texture: np.ndarray | None = None) -> torch.Tensor:
     """Protocol views of a loaded mesh's own appearance (or `texture`, (H, W, 3) float in [0, 1],
     through its UVs): (V, 3, R, R) float32 in [0, 1], background elsewhere, unquantised."""
-    from pointuv.data.transfer import bilinear_sample, sample_source
-    from pointuv.render.gbuffer import pixel_hits
-
     r = protocol.resolution
     images = torch.full((len(cameras), 3, r, r), float(protocol.background))
     for v, hits in enumerate(pixel_hits(vertices, mesh.faces, cameras, r, protocol.gbuffer_backend)):
@@ -181,12 +185,6 @@ def mesh_in_atlas(mesh, vertices: np.ndarray, shape: PreparedShape, seed: int = 
     Args:
         mesh: `pointuv.data.mesh.SourceMesh`; vertices: (V, 3) its vertices in the dataset's frame.
     """
-    import trimesh
-    from scipy.spatial import cKDTree
-
-    from pointuv.data.atlas import rasterize
-    from pointuv.data.transfer import sample_source
-
     r = shape.resolution
     raster = rasterize(shape.uv, shape.faces, r)
     # a texel centre on its triangle's edge is moved a twentieth of a texel inside it
@@ -224,8 +222,6 @@ def mesh_diagnostics_of(mesh, vertices: np.ndarray, shape: PreparedShape, seam_j
     """One mesh's diagnostics as `eval.diagnostics.texture_set_diagnostics` records them: those of
     `mesh_in_atlas`, with the seam jump the mesh's own (`eval.seams.mesh_seam_jump`, given) and the
     GT's atlas seam jump beside it."""
-    from eval.diagnostics import mesh_diagnostics
-
     d = mesh_diagnostics(shape, [mesh_in_atlas(mesh, vertices, shape)])
     return {"values": {**d.values, "seam_jump": seam_jump}, "families": d.families, "gt": d.gt}
 
@@ -359,14 +355,6 @@ def evaluate_mesh_files(
     (`files`: id -> file), each checked against its test shape's geometry (`GEOMETRY_RULE`); see
     `evaluate_meshes`. `render_dir`: also write each used mesh's renders as
     `<render_dir>/<id>/s0_view<v>.png` (the bench's layout of a sample set)."""
-    from tqdm import tqdm
-
-    from eval.extraction import Extractor, real_features
-    from eval.feature_sets import FeatureSet, compute_metrics
-    from eval.resize import quantize
-    from pointuv.data.mesh import load_mesh
-    from pointuv.io import save_png
-
     if "," in normalisation:
         raise EvalInputError(
             f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "

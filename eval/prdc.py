@@ -34,6 +34,7 @@ import torch
 
 from eval.bootstrap import SharedPatterns, SignFlip, null_per_pattern, patterns_for
 from eval.metrics import as_float64
+from eval.schema import PRDC_BETTER, SetMetric
 from pointuv.errors import PointUVError
 
 K_PRC = 3  # Kynkaanniemi et al. 2019, torch-fidelity's prc_neighborhood default
@@ -213,8 +214,6 @@ def sign_flip_prdc(
 def prdc_records(real, fake, ids) -> dict:
     """name -> `eval.schema.SetMetric` of precision, recall, density and coverage of two
     `eval.feature_sets.FeatureSet`s' rows on the meshes `ids` (a None value: too few rows)."""
-    from eval.schema import PRDC_BETTER, SetMetric
-
     keep = np.asarray(list(ids), dtype=str)
     r, f = (fs.features[np.isin(fs.groups.astype(str), keep)] for fs in (real, fake))
     res = prdc(r, f)

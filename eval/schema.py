@@ -46,8 +46,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import pointuv
 from pointuv.errors import MissingInputError, PointUVError, os_error_line
-from pointuv.io import JSONFileError, read_json
+from pointuv.io import JSONFileError, atomic_write_json, read_json
 from pointuv.typed import build
 
 SCHEMA_VERSION = 3
@@ -493,8 +494,6 @@ def load_metrics(path: str | Path) -> MetricsFile:
 
 def save_metrics(m: MetricsFile, path: str | Path) -> Path:
     """Validate and write atomically."""
-    from pointuv.io import atomic_write_json
-
     payload = to_json(m)
     parse_metrics(json.loads(json.dumps(payload)), where=str(path))  # never write what we cannot read
     return atomic_write_json(path, payload)
@@ -502,8 +501,6 @@ def save_metrics(m: MetricsFile, path: str | Path) -> Path:
 
 def code_version() -> Code:
     """pointuv's version and, when the package sits in a git checkout, its commit."""
-    import pointuv
-
     root = Path(pointuv.__file__).resolve().parent.parent
 
     def git(*args: str) -> str | None:
@@ -515,7 +512,7 @@ def code_version() -> Code:
 
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no") if commit else None
-    import torch
+    import torch  # deferred: metrics files are read and checked (report, compare) without torch
 
     return Code(
         version=pointuv.__version__,

@@ -24,6 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from pointuv.data.atlas import rasterize
+from pointuv.data.transfer import sample_source
 
 SAMPLES_PER_TEXEL = 1.0
 CHART_SPACING = 10.0
@@ -207,8 +211,6 @@ def seam_texels(
 
     Reading covered texels (not a bilinear mix with the gutter) keeps what lies outside the
     charts, which a method may fill with anything, out of the measure."""
-    from pointuv.data.atlas import rasterize
-
     faces = np.asarray(faces, np.int64)
     seams = seams_of_atlas(vertices, faces, uv, resolution)
     if seams.n == 0:
@@ -246,8 +248,6 @@ def _nearest_by_tree(p: np.ndarray, want: np.ndarray, raster, texel_chart: np.nd
     """(Q,) int64 index into `raster.texel` of the covered texel of chart `want` (Q,) nearest the
     (Q, 2) UV points `p`: one k-d tree over (u, v, CHART_SPACING * chart), a texel of another
     chart is never nearer than one of the point's own chart (UV distances are below sqrt(2))."""
-    from scipy.spatial import cKDTree
-
     cu, cv = _centres(raster.texel, raster.resolution)
     tree = cKDTree(np.concatenate([np.stack([cu, cv], 1), CHART_SPACING * texel_chart[:, None]], 1))
     return tree.query(np.concatenate([p, CHART_SPACING * want[:, None]], 1))[1]
@@ -325,8 +325,6 @@ def mesh_seam_jump(source, resolution: int | None = None) -> float | None:
     Returns:
         The mean colour jump, or None when the mesh has no seam.
     """
-    from pointuv.data.transfer import sample_source
-
     if resolution is None:
         sizes = [max(m.image.shape[:2]) for m in source.materials if m.image is not None]
         resolution = max(sizes) if sizes else 64

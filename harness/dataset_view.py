@@ -22,7 +22,9 @@ from eval.schema import Skip
 from harness.runner import StageRunner
 from pointuv.config import Config, to_dict
 from pointuv.data.content import PARTS, ContentIndex
+from pointuv.data.prepare import prepare
 from pointuv.data.shape import NORMALISATION_UNIT_CUBE, PreparedDataset
+from pointuv.data.toyset import TOYSET_VERSION, generate_toyset
 from pointuv.errors import MissingInputError
 from pointuv.io import content_hash
 
@@ -131,15 +133,11 @@ def prepare_bench_data(
 ) -> BenchData:
     """Toy set + preparation (data None), preparation of a mesh / ShapeNet folder into OUT/data,
     or a prepared `data` used in place; stages `toyset` and `prepare` are resumable."""
-    from pointuv.data.prepare import prepare
-
     category = None if cfg.category in ("", "all") else cfg.category
     if data is not None and (Path(data) / "manifest.json").is_file():
         kind = "shapenet" if is_shapenet(PreparedDataset(data)) else "meshes"
         return BenchData(CategoryDataset(data, category), kind)
     if data is None:
-        from pointuv.data.toyset import TOYSET_VERSION, generate_toyset
-
         kind, src, layout = "toy", out / "toyset", "meshes"
         runner.run(
             "toyset",

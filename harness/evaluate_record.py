@@ -27,9 +27,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from eval.diagnostics import diagnostic_records
 from eval.feature_sets import NEGATIVE_KID_NOTE, FeatureSet, compute_metrics, estimate
 from eval.meshes import FLOOR_NAME
 from eval.paper import PAPER_CATEGORIES
+from eval.prdc import prdc_records
 from eval.schema import (
     LPIPS_RANDOM_NOTE,
     SCHEMA_VERSION,
@@ -47,7 +49,8 @@ from eval.schema import (
 )
 from eval.schema import Protocol as ProtocolRecord
 from harness.dataset_view import CategoryDataset, dataset_checksum, is_shapenet
-from harness.runner import utc_now
+from harness.runner import safe_name, utc_now
+from harness.swd_sets import evaluation_swd, write_set_renders
 from pointuv.config import config_hash, to_dict
 from pointuv.errors import SettingError
 from pointuv.io import read_json, sha1_file
@@ -201,9 +204,6 @@ def evaluation_file(
         renders_root: where the real set's and the sets' renders were written (`renders/<set>/`),
             for the SWD; None: no SWD row.
     """
-    from eval.diagnostics import diagnostic_records
-    from eval.prdc import prdc_records
-
     first = next(iter(sets.values())).result
     scored = sorted(set(first.fake.groups.astype(str)))
     test_ids = test_ids_by_category(dataset, scored)
@@ -256,8 +256,6 @@ def evaluation_file(
             notes.append(NEGATIVE_KID_NOTE)
     with_renders = {n: s.render_samples for n, s in sets.items() if s.render_samples}
     if renders_root is not None and with_renders:
-        from harness.swd_sets import evaluation_swd
-
         for name, rec in evaluation_swd(
             renders_root, scored, with_renders, protocol.views, protocol.background
         ).items():
@@ -328,8 +326,6 @@ def keep_renders(
         textures: (shape id, k) -> (3, R, R) texture of the set `name`; None: the real set only
             (a mesh set writes its own renders while it is scored, `eval.meshes`).
     """
-    from harness.swd_sets import write_set_renders
-
     root = evaluation_folder(json_path)
     write_set_renders(root, "real", shapes, protocol, None, cache_dir, progress)
     if textures is None:
@@ -353,6 +349,4 @@ def keep_renders(
 def mesh_renders_dir(json_path: Path, name: str) -> Path:
     """Where a mesh set `name`'s renders go beside `FILE.json` (`eval.meshes.evaluate_mesh_files`'s
     `render_dir`): the bench's `renders/<set>/` under `renders_folder`."""
-    from harness.runner import safe_name
-
     return evaluation_folder(json_path) / "renders" / safe_name(name)

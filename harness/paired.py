@@ -43,7 +43,8 @@ import numpy as np
 import pandas as pd
 
 from eval.api import FeatureSet
-from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_mean, sign_flip_fid_kid
+from eval.bootstrap import Delta, SignFlip, paired_delta_fid_kid, paired_delta_mean, sign_flip_fid_kid, sign_flip_mean
+from eval.diagnostics import DIAGNOSTICS, GATED_LABEL, LABELS, SET_METRICS, gated_values, gt_reference
 from eval.metrics import fid_from_features
 from eval.paper import KID_SCALE
 from eval.schema import METRICS_FILE, FeatureFile, MetricsFile, load_metrics
@@ -410,9 +411,6 @@ def diagnostic_rows(ma: str, mb: str, ra, rb, n_boot: int, seed: int, level: flo
     diagnostics as the gate reads them (`eval.diagnostics.gated_values`) with their paired
     A - B (`eval.bootstrap.paired_delta_mean`) and two-sided sign-flip p over the meshes both
     define; the set-level ones (precision ... coverage, SWD) as their point difference."""
-    from eval.bootstrap import sign_flip_mean
-    from eval.diagnostics import DIAGNOSTICS, GATED_LABEL, LABELS, SET_METRICS, gated_values, gt_reference
-
     rows = []
     for k, better in {**DIAGNOSTICS, **SET_METRICS}.items():
         rec_a = ra.diagnostics.get(k) if k in DIAGNOSTICS else ra.set_metrics.get(k)

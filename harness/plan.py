@@ -26,6 +26,7 @@ from typing import Any, Callable, Sequence
 
 from eval.calibration import REFERENCE_ROWS
 from eval.features import resolve_inception_weights
+from eval.lpips_weights import LPIPSWeightsError, network_weights_path
 from harness.registry import METHODS
 from harness.runner import BenchError
 from pointuv.config import Config
@@ -110,8 +111,6 @@ def check_config(cfg: Config, protocol) -> None:
         raise BenchError("bench.methods is empty: nothing to benchmark")
     resolve_inception_weights(cfg.eval.inception_weights or None, protocol.weights_sha1)
     if cfg.bench.lpips_methods:
-        from eval.lpips_weights import LPIPSWeightsError, network_weights_path
-
         try:
             network_weights_path(protocol.lpips_trunk, cfg.eval.lpips_weights or None)
         except LPIPSWeightsError as e:

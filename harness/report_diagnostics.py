@@ -17,7 +17,9 @@ import pandas as pd
 from eval.bootstrap import sign_flip_mean
 from eval.diagnostics import DIAGNOSTICS, EXPLAIN, LABELS, SET_METRICS
 from eval.paper import ordered
+from eval.prdc import sign_flip_prdc
 from eval.schema import BETTER, MetricsFile
+from harness.paired import fmt_p, kept_rows, subset
 from harness.report_rows import VS_LABEL, VS_METHOD, Table, calibration_rows, row_label, row_role
 
 NOT_DEFINED = "not defined"
@@ -48,9 +50,6 @@ def diagnostic_vs(m: MetricsFile, name: str, method: str):
 def set_metric_flips(metrics_path, m: MetricsFile) -> dict:
     """method -> {set metric: `SignFlip` of method - Point-UV} (`eval.prdc.sign_flip_prdc` on the
     run's kept feature rows, all test meshes); {} without Point-UV or kept rows."""
-    from eval.prdc import sign_flip_prdc
-    from harness.paired import kept_rows, subset
-
     if VS_METHOD not in m.methods or not m.methods[VS_METHOD].set_metrics:
         return {}
     ref = kept_rows(metrics_path, m, VS_METHOD)
@@ -101,8 +100,6 @@ def _stored_test(sm) -> StoredTest | None:
 
 
 def _p(t) -> str:
-    from harness.paired import fmt_p
-
     return fmt_p(t.p_two_sided())
 
 

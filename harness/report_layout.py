@@ -26,6 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 from eval.schema import MetricsFile
+from harness.paired import sign_flips_vs
 from harness.report_rows import ALPHA, row_label, row_role
 
 # the paper's columns (Tables 1-3, the sweep, the speed table); everything else is a detail
@@ -74,8 +75,6 @@ def best_key(
 def best_tests(metrics_path: Path, m: MetricsFile, best: str | None, category: str) -> dict | None:
     """method -> SignFlip of FID(method) - FID(best) on `category`, from the run's kept rows;
     None when the run keeps none (no tie can be tested)."""
-    from harness.paired import sign_flips_vs
-
     if best is None:
         return None
     found = sign_flips_vs(metrics_path, m, [best], category)

@@ -29,9 +29,12 @@ torchrun ranks by `harness.shards.ShardedRunner`.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
 import datetime as _dt
 import json
+import multiprocessing as mp
+import os
 import shutil
 import sys
 import time
@@ -133,8 +136,6 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
 
 def worker_threads(workers: int) -> int:
     """Torch threads of each of `workers` stage processes: an equal share of the CPU cores."""
-    import os
-
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
@@ -275,10 +276,6 @@ class StageRunner:
         return False
 
     def _run_parallel(self, todo: Sequence[StageJob], workers: int, results: dict[str, Any]) -> None:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-        import os
-
         t_wall = time.perf_counter()
         threads = worker_threads(workers)
         bar = tqdm(

@@ -40,7 +40,12 @@ __all__ = ["ShardedRunner", "evaluate_sharded", "gather_features", "in_id_order"
 
 import numpy as np
 
+from eval.extraction import fake_features, real_features
+from eval.feature_sets import FeatureSet, compute_metrics
+from eval.features import file_sha1, resolve_inception_weights
+from eval.renders import EvalInputError
 from harness.runner import BenchError, StageJob, StageRunner, StageTime
+from pointuv.data.samples import load_texture_folder
 from pointuv.io import atomic_write_json, content_hash
 from pointuv.train import distributed
 from pointuv.train.distributed import DistInfo, shard_of
@@ -49,8 +54,6 @@ from pointuv.train.distributed import DistInfo, shard_of
 def in_id_order(fs, ids: Sequence[str]):
     """A `eval.feature_sets.FeatureSet` with its rows grouped by mesh in the order of `ids`
     (rows of one mesh keep their order); refuses rows of other meshes."""
-    from eval.feature_sets import FeatureSet
-
     pos = {sid: i for i, sid in enumerate(ids)}
     unknown = sorted(set(map(str, fs.groups)) - set(pos))
     if unknown:
@@ -61,8 +64,6 @@ def in_id_order(fs, ids: Sequence[str]):
 
 def gather_features(parts: Sequence[Any], ids: Sequence[str]):
     """One FeatureSet from the shards' FeatureSets, rows in the order of `ids`."""
-    from eval.feature_sets import FeatureSet
-
     parts = [p for p in parts if p is not None and p.n_images]
     if not parts:
         raise BenchError("no features were gathered from any rank")
@@ -219,12 +220,6 @@ def evaluate_sharded(
     Returns the `eval.feature_sets.EvalResult` on rank 0 (what `eval.api.evaluate_textures`
     gives for the same shapes, rows in the order of `ids`), None on the other ranks.
     """
-    from eval.extraction import fake_features, real_features
-    from eval.feature_sets import compute_metrics
-    from eval.features import file_sha1, resolve_inception_weights
-    from eval.renders import EvalInputError
-    from pointuv.data.samples import load_texture_folder
-
     info = distributed.group_info()
     if len(set(ids)) < 2:
         raise EvalInputError(f"evaluation needs at least 2 meshes, got {len(set(ids))}")

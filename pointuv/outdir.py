@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from pointuv.errors import PointUVError
+from pointuv.io import atomic_write_json, read_json
 
 try:
     import fcntl
@@ -85,8 +86,6 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
         OutputDirError: `path` is a file, or a non-empty folder without our marker (nothing in
             it is touched).
     """
-    from pointuv.io import atomic_write_json
-
     path = Path(path)
     if path.is_symlink() and not path.exists():
         raise OutputDirError(f"{path}: output path is a dangling symbolic link")
@@ -119,8 +118,6 @@ def claim_output_dir(path: str | Path, kind: str, legacy: Callable[[Path], bool]
 
 def json_has_fields(path: str | Path, fields: tuple[str, ...]) -> bool:
     """True if `path` is a JSON object holding every key of `fields` (a legacy folder's proof)."""
-    from pointuv.io import read_json
-
     try:
         doc = read_json(Path(path))
     except (OSError, ValueError, UnicodeDecodeError):
@@ -144,8 +141,6 @@ def _has_foreign_entries(path: Path) -> bool:
 
 
 def _marker_kinds(marker: Path) -> list[str]:
-    from pointuv.io import read_json
-
     try:
         doc = read_json(marker)
     except (OSError, ValueError):

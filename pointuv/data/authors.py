@@ -52,6 +52,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
 
 from pointuv.config import DataConfig
 from pointuv.config import config_hash as _hash
@@ -319,8 +322,6 @@ def read_clip(path: Path, warnings: list[str] | None = None) -> np.ndarray:
     A (768,) tensor is one embedding, as their loader batches it: it becomes (1, 768) and a
     warning is appended to `warnings`.
     """
-    import torch
-
     try:
         t = torch.load(_need(path), map_location="cpu", weights_only=True)
     except AuthorsError:
@@ -375,8 +376,6 @@ def read_atlas(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Returns:
         vertices (V, 3) float64 in the file's frame, faces (F, 3) int64, uv (V, 2) float32 (v up).
     """
-    import trimesh
-
     try:
         mesh = trimesh.load(_need(path), file_type="obj", force="mesh", process=False, skip_materials=True)
     except AuthorsError:
@@ -408,8 +407,6 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     Raises:
         AuthorsError: naming the file that is missing, unreadable or of the wrong size.
     """
-    from scipy.spatial import cKDTree
-
     f = item.release
     warnings: list[str] = []
     tex = _image(f.texture, None, "GT texture")

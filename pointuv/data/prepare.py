@@ -43,6 +43,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from pointuv.config import Config, DataConfig, config_hash, save_config
 from pointuv.data import authors
@@ -69,6 +71,7 @@ from pointuv.data.sources import (
     seeded_split,
 )
 from pointuv.data.style import fit_style_model
+from pointuv.data.toy_parts import add_toy_parts
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
 from pointuv.errors import MissingInputError
 from pointuv.io import atomic_write_json, read_json
@@ -240,7 +243,6 @@ def _work(task: tuple) -> tuple[str, dict]:
 def _init_worker(parent_pid: int | None = None) -> None:
     die_with_parent(parent_pid)  # a killed prepare leaves no worker writing into --out
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    import torch
 
     torch.set_num_threads(1)
 
@@ -340,8 +342,6 @@ def prepare(
     Raises:
         PrepareError / FileNotFoundError: bad arguments (missing root, unknown source, bad split file).
     """
-    from tqdm import tqdm
-
     t_start = time.perf_counter()
     data = cfg.data
     _validate_data(data)
@@ -470,8 +470,6 @@ def prepare(
 
     prepared_ids = sorted(k for k, v in manifest.items() if v.get("status") == "prepared")
     if source == "meshes":  # a folder `pointuv toyset` wrote: keep what its generator knows
-        from pointuv.data.toy_parts import add_toy_parts
-
         _, unmatched = add_toy_parts(root, out, prepared_ids)
         for sid, reason in unmatched.items():
             summary.notes.append(f"{sid}: no toy parts file ({reason}); its toy diagnostics are not defined")
@@ -522,7 +520,6 @@ def _meta_entry(d: Path) -> dict:
 
 
 def _authors_release(root: Path, category: str | None, split_file):
-
     if split_file is not None:
         raise PrepareError(
             f"--split-file {split_file}: --source authors takes its splits from the release's {authors.SPLIT_DIR}/"

@@ -54,8 +54,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from pointuv.errors import PointUVError, SettingError
-from pointuv.io import read_json
+from pointuv.errors import PointUVError, SettingError, path_problem
+from pointuv.io import load_npz_or_none, load_rgb, read_json
 
 MAPS_FILE = "maps.npz"
 POINTS_FILE = "points.npz"
@@ -215,9 +215,6 @@ def load_shape(shape_dir: str | Path, shape_id: str | None = None, style_label: 
 def _read_npz(d: Path, name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The arrays of one of a prepared shape's `.npz` files. It is source data, not a cache:
     a missing, truncated or corrupt file is an error naming it (never a `BadZipFile`)."""
-    from pointuv.errors import path_problem
-    from pointuv.io import load_npz_or_none
-
     p = d / name
     problem = path_problem(p)
     if problem is not None:
@@ -238,8 +235,6 @@ def load_coarse_release(shape_dir: str | Path) -> np.ndarray | None:
     Returns:
         (R, R, 3) float32 in [0, 1] (their 8-bit levels / 255), or None.
     """
-    from pointuv.io import load_rgb
-
     p = Path(shape_dir) / COARSE_RELEASE_FILE
     return load_rgb(p)[0].astype(np.float32) / 255.0 if p.is_file() else None
 
@@ -253,8 +248,6 @@ def load_texture_hom(shape_dir: str | Path) -> np.ndarray:
     Raises:
         DatasetError: naming the folder when the shape has none (only `--source authors` writes it).
     """
-    from pointuv.io import load_rgb
-
     p = Path(shape_dir) / TEXTURE_HOM_FILE
     if not p.is_file():
         raise DatasetError(

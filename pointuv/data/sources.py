@@ -184,7 +184,7 @@ def read_split_file(path: str | Path) -> dict[str, str]:
                 _assign(out, str(i), str(split), path)
         return out
     if path.suffix.lower() == ".csv":
-        import pandas as pd
+        import pandas as pd  # deferred: only CSV split files need pandas (~0.5 s to import)
 
         df = pd.read_csv(path, dtype=str)
         if not {"modelId", "split"} <= set(df.columns):

@@ -18,6 +18,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from pointuv.io import atomic_write_bytes, atomic_write_text, save_png
 
@@ -85,8 +86,7 @@ def write_textured_mesh(
         save_png(folder / "texture.png", image),
     ]
     if glb:
-        import trimesh
-        from PIL import Image
+        import trimesh  # deferred: only the GLB export needs trimesh (~0.7 s to import)
 
         with Image.open(io.BytesIO(written[-1].read_bytes())) as im:
             material = trimesh.visual.material.SimpleMaterial(image=im.convert("RGB"))

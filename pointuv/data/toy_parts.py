@@ -24,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pointuv.data.shape import ATLAS_FILE, META_FILE
+from pointuv.data.toyset import TOYSET_MANIFEST, generate_toy
 from pointuv.errors import InputDataError
-from pointuv.io import read_json
+from pointuv.io import atomic_write_json, read_json
 
 TOY_PARTS_FILE = "toy.json"
 TOY_PARTS_VERSION = 1
@@ -72,8 +74,6 @@ def toy_parts(entry: dict, vertices: np.ndarray, faces: np.ndarray, meta: dict) 
     Returns:
         (parts, "") or (None, reason) when the prepared faces are not the toy's.
     """
-    from pointuv.data.toyset import generate_toy
-
     seed, _, index = entry["seed"]
     toy = generate_toy(entry["category"], int(index), int(seed))
     faces = np.asarray(faces, np.int64)
@@ -125,10 +125,6 @@ def load_toy_parts(shape_dir: str | Path | None, num_faces: int | None = None) -
 def add_toy_parts(source_root: Path, out: Path, ids: list[str]) -> tuple[list[str], dict[str, str]]:
     """Write `toy.json` into every prepared shape of `ids` that `source_root/toyset.json` lists
     and that lacks it. Returns (ids written, {id: reason} for toys whose faces did not match)."""
-    from pointuv.data.shape import ATLAS_FILE, META_FILE
-    from pointuv.data.toyset import TOYSET_MANIFEST
-    from pointuv.io import atomic_write_json
-
     man_path = Path(source_root) / TOYSET_MANIFEST
     if not man_path.is_file():
         return [], {}

@@ -30,12 +30,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
+from tqdm import tqdm
 
 from pointuv.config import ToysetConfig
 from pointuv.data.atlas import rasterize, texel_points, unwrap
@@ -403,10 +405,6 @@ def generate_toyset(cfg: ToysetConfig, out: str | Path, progress: bool | None = 
         The toy manifest (also written): config, and per shape id its category, seed,
         parts, appearances and file hashes.
     """
-    import sys
-
-    from tqdm import tqdm
-
     out = Path(out)
     unknown = [c for c in cfg.categories if c not in BUILDERS]
     if unknown:

@@ -126,7 +126,7 @@ def backprojection_cameras(views: int, fovy: float = PAPER_FOVY_DEG) -> list[Cam
 
 
 def _pyrender_scene(source: SourceMesh):
-    import pyrender
+    import pyrender  # deferred: pyrender binds its GL platform (EGL) on import; only this transfer renders
 
     scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[1.0, 1.0, 1.0])
     corner_pos = source.vertices[source.faces].astype(np.float32)  # unindexed: appearance is per corner
@@ -177,7 +177,7 @@ def backproject_point_cloud(
         in [0, 1] (8-bit rendered colours).
     """
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    import pyrender
+    import pyrender  # deferred: after PYOPENGL_PLATFORM is set, which pyrender reads on import
 
     scene = _pyrender_scene(source)
     cams = backprojection_cameras(views, fovy)

@@ -22,6 +22,7 @@ from typing import Any, Iterator, Sequence
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 from pointuv.errors import SettingError
 
@@ -166,7 +167,6 @@ def wrap_ddp(model: nn.Module, device: torch.device, find_unused_parameters: boo
     """
     if not current().distributed:
         return model
-    from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [device.index] if device.type == "cuda" else None
     return DistributedDataParallel(model, device_ids=device_ids, find_unused_parameters=find_unused_parameters)
