@@ -352,7 +352,7 @@ class PvdTex(Method):
         """
         net = self._model(models)
         if len(shapes) != len(seeds):
-            raise ValueError(f"{self.variant}: {len(shapes)} shapes but {len(seeds)} seeds")
+            raise SettingError(f"{self.variant}: {len(shapes)} shapes but {len(seeds)} seeds")
         d = self.options.diffusion
         sampler = sampler or d.sampler
         if sampler not in SAMPLERS:

@@ -48,11 +48,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
 
 from baselines.texels import texels_to_atlas, valid_texels
 from pointuv.config import ConfigError
 from pointuv.data.shape import PreparedShape
-from pointuv.errors import InputDataError
+from pointuv.errors import InputDataError, SettingError
 from pointuv.methods.base import Method
 
 STAGE = "field"
@@ -288,7 +289,7 @@ class TextureFields(Method):
         """
         net = self._model(models)
         if len(shapes) != len(seeds):
-            raise ValueError(f"texture-fields: {len(shapes)} shapes but {len(seeds)} seeds")
+            raise SettingError(f"texture-fields: {len(shapes)} shapes but {len(seeds)} seeds")
         device = next(net.parameters()).device
         out = []
         with self.eval_mode(net):
@@ -312,6 +313,5 @@ class TextureFields(Method):
 def _progress(it: Iterable[Any], total: int, enabled: bool, desc: str) -> Iterable[Any]:
     if not enabled:
         return it
-    from tqdm import tqdm
 
     return tqdm(it, total=total, desc=desc, unit="shape")

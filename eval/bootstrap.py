@@ -178,7 +178,7 @@ def bootstrap_fid_kid(
     ids_r, inv_r = np.unique(np.asarray(real_groups).astype(str), return_inverse=True)
     ids_f, inv_f = np.unique(np.asarray(fake_groups).astype(str), return_inverse=True)
     if len(inv_r) != len(fr) or len(inv_f) != len(ff):
-        raise ValueError("one group label per feature row is required")
+        raise InputDataError("one group label per feature row is required")
     if len(ids_r) < 2 or len(ids_f) < 2:
         raise InputDataError(f"intervals over groups need at least 2 groups per set, got {len(ids_r)} and {len(ids_f)}")
     joint = np.array_equal(ids_r, ids_f)
@@ -314,7 +314,7 @@ def paired_delta_fid_kid(
         for g, what in ((real_groups, "real rows"), (a_groups, "rows of A"), (b_groups, "rows of B"))
     ]
     if [len(i) for i in inv] != [len(fr), len(fa), len(fb)]:
-        raise ValueError("one group label per feature row is required")
+        raise InputDataError("one group label per feature row is required")
     k_rr, k_aa, k_ra = kid_kernels(fr, fa, kid_degree, kid_coef0)
     k_bb = polynomial_kernel(fb, fb, kid_degree, kid_coef0)
     k_rb = polynomial_kernel(fr, fb, kid_degree, kid_coef0)

@@ -121,7 +121,7 @@ def blend_towards(texture: torch.Tensor, colour: np.ndarray, fraction: float) ->
         (3, R, R) float32 in [0, 1].
     """
     if not 0.0 <= fraction <= 1.0:
-        raise ValueError(f"blend fraction must be in [0, 1], got {fraction}")
+        raise SettingError(f"blend fraction must be in [0, 1], got {fraction}")
     c = torch.as_tensor(np.asarray(colour, np.float32)).view(3, 1, 1)
     return ((1.0 - fraction) * texture.float() + fraction * c).clamp(0.0, 1.0)
 

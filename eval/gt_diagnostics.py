@@ -40,6 +40,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from skimage.color import rgb2lab
+
+from pointuv.errors import InputDataError
 
 BANDS = (1, 2)  # stencil steps in texels
 RATIO_CLIP = 1e3  # E(x) / E(GT) is clipped to [1 / RATIO_CLIP, RATIO_CLIP]
@@ -97,7 +100,7 @@ class TexelStencils:
 def _flat(texture: np.ndarray, resolution: int) -> np.ndarray:
     img = np.asarray(texture)
     if img.shape[:2] != (resolution, resolution) or img.ndim != 3 or img.shape[2] != 3:
-        raise ValueError(f"texture of shape {img.shape}, the atlas is {resolution} x {resolution} x 3")
+        raise InputDataError(f"texture of shape {img.shape}, the atlas is {resolution} x {resolution} x 3")
     return img.reshape(resolution * resolution, 3)
 
 
@@ -142,8 +145,6 @@ def colour_directions() -> np.ndarray:
 def lab_colours(stencils: TexelStencils, texture: np.ndarray) -> np.ndarray:
     """(C, 3) float64 CIELAB colours of the texels the colour row reads (`TexelStencils.colour`)
     of an (R, R, 3) sRGB texture in [0, 1]."""
-    from skimage.color import rgb2lab
-
     rgb = np.clip(np.take(_flat(texture, stencils.resolution), stencils.colour, axis=0).astype(np.float64), 0, 1)
     return rgb2lab(rgb[:, None, :])[:, 0, :]
 

@@ -201,7 +201,7 @@ def mesh_diversity(model: LPIPSModel, renders: torch.Tensor) -> float:
         renders: (S, V, 3, H, W) uint8, S >= 2 textures rendered with the same V views.
     """
     if renders.dim() != 5 or renders.dtype != torch.uint8:
-        raise ValueError(f"expected (S, V, 3, H, W) uint8 renders, got {tuple(renders.shape)} {renders.dtype}")
+        raise InputDataError(f"expected (S, V, 3, H, W) uint8 renders, got {tuple(renders.shape)} {renders.dtype}")
     s, v = renders.shape[:2]
     if s < 2:
         raise InputDataError(f"LPIPS diversity needs at least 2 samples per mesh, got {s}")

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from pointuv.errors import SettingError
+from pointuv.errors import InputDataError, SettingError
 
 RESIZE_MODES = ("clean", "legacy")
 
@@ -33,11 +33,11 @@ def _as_nhwc_uint8(images: np.ndarray | torch.Tensor) -> np.ndarray:
     """(N, 3, H, W) uint8 tensor or (N, H, W, 3) uint8 array -> (N, H, W, 3) uint8 array."""
     if isinstance(images, torch.Tensor):
         if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"expected a (N, 3, H, W) uint8 tensor, got {tuple(images.shape)} {images.dtype}")
+            raise InputDataError(f"expected a (N, 3, H, W) uint8 tensor, got {tuple(images.shape)} {images.dtype}")
         return images.permute(0, 2, 3, 1).contiguous().cpu().numpy()
     a = np.asarray(images)
     if a.dtype != np.uint8 or a.ndim != 4 or a.shape[-1] != 3:
-        raise ValueError(f"expected a (N, H, W, 3) uint8 array, got {a.shape} {a.dtype}")
+        raise InputDataError(f"expected a (N, H, W, 3) uint8 array, got {a.shape} {a.dtype}")
     return a
 
 
@@ -65,6 +65,8 @@ def resize_legacy(images: np.ndarray | torch.Tensor, size: int = 299) -> torch.T
     Returns:
         (N, 3, size, size) float32 tensor in [0, 255].
     """
+    # deferred: torch-fidelity loads torchvision (~2 s); the protocol, which imports this module, needs
+    # it only when a view is resized this way
     from torch_fidelity.interpolate_compat_tensorflow import interpolate_bilinear_2d_like_tensorflow1x
 
     x = torch.from_numpy(_as_nhwc_uint8(images)).permute(0, 3, 1, 2).to(torch.float32)

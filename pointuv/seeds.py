@@ -14,6 +14,8 @@ import hashlib
 
 import numpy as np
 
+from pointuv.errors import SettingError
+
 # Domain tags keep the streams of different purposes apart.
 INIT = 1  # network initialisation
 BATCH_ORDER = 2  # which shapes each step trains on
@@ -41,7 +43,7 @@ def derive_seed(*parts: int) -> int:
     """A 63-bit seed from non-negative integers; equal tuples give equal seeds on every platform."""
     ints = [int(p) for p in parts]
     if any(p < 0 for p in ints):
-        raise ValueError(f"derive_seed: parts must be non-negative integers, got {ints}")
+        raise SettingError(f"derive_seed: parts must be non-negative integers, got {ints}")
     hi, lo = np.random.SeedSequence(ints).generate_state(2, np.uint32)
     return ((int(hi) << 32) | int(lo)) & ((1 << 63) - 1)
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import trimesh
 from PIL import Image
 
-from pointuv.errors import exception_summary
+from pointuv.errors import InputDataError, exception_summary
 from pointuv.io import MAX_IMAGE_PIXELS, read_json, sha1_file
 
 
@@ -134,7 +134,7 @@ class RootedResolver(trimesh.resolvers.FilePathResolver):
     def absolute(self, name: str) -> Path:
         path = (Path(self.parent).resolve() / name.strip()).resolve()
         if not path.is_relative_to(self.root):
-            raise ValueError(f"{name!r} lies outside the texture root {self.root}")
+            raise InputDataError(f"{name!r} lies outside the texture root {self.root}")
         return path
 
     def get(self, name: str):
@@ -142,7 +142,7 @@ class RootedResolver(trimesh.resolvers.FilePathResolver):
         if Path(name.strip()).suffix.lower() not in (".mtl", ".bin"):
             self.problems[name.strip()] = _image_bytes_problem(data)
             if self.problems[name.strip()]:
-                raise ValueError(self.problems[name.strip()])  # trimesh then leaves the image out
+                raise InputDataError(self.problems[name.strip()])  # trimesh then leaves the image out
         return data
 
 

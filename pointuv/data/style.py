@@ -45,7 +45,9 @@ class StyleModel:
         """(N, K, 3) or (N, 3K) colours -> (N, P) float64 PCA features."""
         x = np.asarray(point_colors, np.float64).reshape(len(point_colors), -1)
         if x.shape[1] != self.mean.shape[0]:
-            raise ValueError(f"style model expects {self.mean.shape[0] // 3} points per shape, got {x.shape[1] // 3}")
+            raise InputDataError(
+                f"style model expects {self.mean.shape[0] // 3} points per shape, got {x.shape[1] // 3}"
+            )
         return ((x - self.mean) / self.scale - self.pca_mean) @ self.components.T
 
     def predict(self, point_colors: np.ndarray) -> np.ndarray:
@@ -84,6 +86,7 @@ def fit_style_model(
     Returns:
         (model, warnings): warnings say what was clamped.
     """
+    # deferred: scikit-learn takes ~1 s to import and only style labelling in `prepare` fits it
     from sklearn.cluster import KMeans
     from sklearn.decomposition import PCA
     from sklearn.preprocessing import StandardScaler

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from pointuv.diffusion.gaussian import ModelFn, extract, interpret_output, predict_eps_from_x0, unit_std
 from pointuv.diffusion.schedule import Schedule
+from pointuv.errors import SettingError
 
 Callback = Callable[[dict[str, Any]], None]
 
@@ -54,7 +55,7 @@ def randn_like_per_sample(x: torch.Tensor, generators: Sequence[torch.Generator]
     device, so it is the same whatever precision or device the model runs in.
     """
     if len(generators) != x.shape[0]:
-        raise ValueError(f"need one generator per sample: got {len(generators)} for batch {x.shape[0]}")
+        raise SettingError(f"need one generator per sample: got {len(generators)} for batch {x.shape[0]}")
     rows = [torch.randn(x.shape[1:], generator=g, device=g.device, dtype=torch.float32) for g in generators]
     return torch.stack(rows).to(device=x.device, dtype=x.dtype)
 
@@ -62,7 +63,7 @@ def randn_like_per_sample(x: torch.Tensor, generators: Sequence[torch.Generator]
 def _initial_noise(shape: Sequence[int], generators, x_T, device, dtype) -> torch.Tensor:
     if x_T is not None:
         if tuple(x_T.shape) != tuple(shape):
-            raise ValueError(f"x_T has shape {tuple(x_T.shape)}, expected {tuple(shape)}")
+            raise SettingError(f"x_T has shape {tuple(x_T.shape)}, expected {tuple(shape)}")
         return x_T.to(device=device, dtype=dtype)
     return randn_like_per_sample(torch.empty(shape, device=device, dtype=dtype), generators)
 

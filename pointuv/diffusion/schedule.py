@@ -127,7 +127,7 @@ class Schedule:
         """
         betas = torch.as_tensor(betas, dtype=torch.float64).flatten()
         if betas.numel() == 0:
-            raise ValueError("Schedule: empty beta sequence")
+            raise SettingError("Schedule: empty beta sequence")
         if not bool(((betas > 0) & (betas < 1)).all()):
             raise SettingError("Schedule: every beta must be in (0, 1)")
         alphas = 1.0 - betas

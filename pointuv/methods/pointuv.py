@@ -31,7 +31,7 @@ from torch import nn
 from pointuv.config import to_dict
 from pointuv.data.shape import PreparedShape
 from pointuv.diffusion.schedule import Schedule
-from pointuv.errors import SettingError
+from pointuv.errors import InputDataError, SettingError
 from pointuv.methods.base import Method, train_recipe
 from pointuv.models.coarse import CoarseNet, coarse_variance
 from pointuv.models.unet import build_fine_unet
@@ -209,7 +209,7 @@ class PointUV(Method):
             and the smooth map is built from that quantised map.
         """
         if len(seeds) != len(shapes):
-            raise ValueError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
+            raise SettingError(f"sample: {len(seeds)} seeds for {len(shapes)} shapes")
         coarse_seeds = [derive_seed(int(s), COARSE_NOISE) for s in seeds]
         cond = self.sampling_condition(shapes, seeds)
         point_colors = sample_coarse(
@@ -265,5 +265,5 @@ def _chw(image, resolution: int) -> torch.Tensor:
     if x.shape == (resolution, resolution, 3):
         x = x.permute(2, 0, 1)
     if x.shape != (3, resolution, resolution):
-        raise ValueError(f"expected a (3, {resolution}, {resolution}) map, got {tuple(x.shape)}")
+        raise InputDataError(f"expected a (3, {resolution}, {resolution}) map, got {tuple(x.shape)}")
     return x.contiguous()

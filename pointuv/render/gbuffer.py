@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from pointuv.cache_store import load_entry, save_entry
-from pointuv.errors import SettingError
+from pointuv.errors import InputDataError, SettingError
 from pointuv.io import content_hash, sha1_array
 from pointuv.render import gl_visibility
 from pointuv.render.camera import Camera
@@ -117,7 +117,7 @@ def face_ids(
     gives the same ids. "pyrender" is the rasteriser alone.
     """
     if backend == "pyrender":
-        from pointuv.render import pyrender_backend
+        from pointuv.render import pyrender_backend  # deferred: pyrender needs a GL context (EGL)
 
         return pyrender_backend.face_ids(vertices, faces, cameras, resolution)
     if backend != "raycast":
@@ -488,13 +488,13 @@ def _checked(vertices, faces, uv, cameras, backend):
     faces = np.asarray(faces, np.int64)
     uv = np.asarray(uv, np.float64)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {vertices.shape} and {faces.shape}")
+        raise InputDataError(f"expected vertices (V, 3) and faces (F, 3), got {vertices.shape} and {faces.shape}")
     if uv.shape != (len(vertices), 2):
-        raise ValueError(f"expected uv (V, 2) = ({len(vertices)}, 2), got {uv.shape}")
+        raise InputDataError(f"expected uv (V, 2) = ({len(vertices)}, 2), got {uv.shape}")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"face indices outside the {len(vertices)} vertices")
+        raise InputDataError(f"face indices outside the {len(vertices)} vertices")
     if not cameras:
-        raise ValueError("a G-buffer needs at least one camera")
+        raise SettingError("a G-buffer needs at least one camera")
     return vertices, faces, uv
 
 

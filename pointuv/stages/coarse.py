@@ -224,7 +224,7 @@ def sample_coarse(
         `coarse_stage_maps` spreads before it clamps.
     """
     if len(seeds) != len(shapes):
-        raise ValueError(f"sample_coarse: {len(shapes)} shapes but {len(seeds)} seeds")
+        raise SettingError(f"sample_coarse: {len(shapes)} shapes but {len(seeds)} seeds")
     if cfg.diffusion.sampler not in SAMPLERS:
         raise SettingError(f"coarse.diffusion.sampler={cfg.diffusion.sampler!r}: expected one of {', '.join(SAMPLERS)}")
     net: CoarseNet = unwrap(model)
@@ -236,7 +236,7 @@ def sample_coarse(
     elif style_labels is None:
         style_labels = draw_style_labels(seeds, net.num_styles)
     elif len(style_labels) != len(shapes):
-        raise ValueError(f"sample_coarse: {len(shapes)} shapes but {len(style_labels)} style labels")
+        raise SettingError(f"sample_coarse: {len(shapes)} shapes but {len(style_labels)} style labels")
     was_training = model.training
     model.eval()
     try:

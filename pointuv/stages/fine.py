@@ -49,7 +49,7 @@ from torch import nn
 
 from pointuv.config import FineConfig
 from pointuv.data.maps import simulate_coarse_map, smooth_map
-from pointuv.data.shape import PreparedShape
+from pointuv.data.shape import PreparedShape, load_coarse_release
 from pointuv.diffusion.gaussian import training_loss, unit_std
 from pointuv.diffusion.samplers import make_generators, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, sampling_schedule
@@ -70,7 +70,7 @@ def as_chw(image: np.ndarray | torch.Tensor, resolution: int, name: str) -> torc
     if x.shape == (resolution, resolution, 3):
         x = x.permute(2, 0, 1)
     if x.shape != (3, resolution, resolution):
-        raise ValueError(
+        raise InputDataError(
             f"{name}: expected (3, {resolution}, {resolution}) or ({resolution}, {resolution}, 3), got {tuple(x.shape)}"
         )
     return x.contiguous()
@@ -169,9 +169,6 @@ def release_conditions(shape: PreparedShape) -> tuple[torch.Tensor, torch.Tensor
     Returns:
         (coarse_map, smooth_map): (3, R, R) float32 in [0, 1].
     """
-    from pointuv.data.maps import smooth_map
-    from pointuv.data.shape import load_coarse_release
-
     released = None if shape.root is None else load_coarse_release(shape.root)
     if released is None:
         return training_conditions(shape)
@@ -356,13 +353,13 @@ def sample_fine(
         raise SettingError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
     n = len(shapes)
     if len(seeds) != n:
-        raise ValueError(f"sample_fine: {len(seeds)} seeds for {n} shapes")
+        raise SettingError(f"sample_fine: {len(seeds)} seeds for {n} shapes")
     if cfg.use_coarse and (coarse_maps is None or len(coarse_maps) != n):
-        raise ValueError("sample_fine: cfg.use_coarse needs one coarse map per shape")
+        raise SettingError("sample_fine: cfg.use_coarse needs one coarse map per shape")
     if cfg.use_smooth and smooth_maps is None and coarse_maps is None:
-        raise ValueError("sample_fine: cfg.use_smooth needs smooth maps, or coarse maps to compute them from")
+        raise SettingError("sample_fine: cfg.use_smooth needs smooth maps, or coarse maps to compute them from")
     if smooth_maps is not None and len(smooth_maps) != n:
-        raise ValueError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
+        raise SettingError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
     schedule = sampling_schedule(cfg.diffusion, sample_steps)
     if fine_sampling(cfg).schedule_dtype == "float32":
         schedule = schedule.to_dtype(torch.float32)  # the authors' float32 buffers
