@@ -10,34 +10,19 @@
         geometry (`eval.meshes`: the matching rule, the tolerance, what is skipped), beside the
         floor row: the test shapes' own source meshes through the same path (docs/meshes.md).
 
---json OUT writes a metrics file (`harness.evaluate_record`; `-` = stdout) that `pointuv compare`
-and `pointuv regress --candidate` read; --strict makes any unscored test shape (or extra texture
-entry) exit code 1. Every output names the protocol (label + checksum) and N; `--config` /
-`--set eval.KEY=VALUE` select the protocol's knobs (`EvalConfig`).
+The evaluation itself is `harness.dataset_evaluation.evaluate_folder`; this module turns the
+flags into its `EvaluationRequest`. --json OUT writes a metrics file (`harness.evaluate_record`;
+`-` = stdout) that `pointuv compare` and `pointuv regress --candidate` read; --strict makes any
+unscored test shape (or extra texture entry) exit code 1. Every output names the protocol
+(label + checksum) and N; `--config` / `--set eval.KEY=VALUE` select the protocol's knobs
+(`EvalConfig`).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
-from eval.api import evaluate_textures, load_texture_folder, lpips_diversity
-from eval.cache import EvalCache, cache_size, format_bytes
-from eval.diagnostics import texture_set_diagnostics
-from eval.features import resolve_inception_weights
-from eval.lpips_weights import network_weights_path
-from eval.meshes import (
-    DEFAULT_TOLERANCE,
-    FLOOR_NAME,
-    FLOOR_NOTE,
-    MATCH_RULE,
-    evaluate_mesh_files,
-    evaluate_meshes,
-    source_mesh_files,
-)
-from eval.schema import to_json
 from harness.cli.options import (
     EVAL_CONFIG_HELP,
     FORMATTER,
@@ -47,21 +32,9 @@ from harness.cli.options import (
     non_negative_float,
     say_for,
 )
-from harness.dataset_view import CategoryDataset
-from harness.evaluate_record import (
-    ScoredSet,
-    check_evaluation_output,
-    check_set_name,
-    evaluation_file,
-    keep_renders,
-    mesh_renders_dir,
-    renders_folder,
-    write_evaluation,
-)
-from harness.shards import evaluate_sharded
+from harness.dataset_evaluation import EvaluationRequest, evaluate_folder
+from harness.evaluate_record import check_evaluation_output, check_set_name
 from pointuv.config import load_config
-from pointuv.data.samples import extra_texture_entries
-from pointuv.errors import InputDataError, SettingError
 from pointuv.train import distributed
 
 
@@ -125,276 +98,33 @@ def run_evaluate(args) -> int:
     of its shard of the shapes and rank 0 computes and writes the result (`harness.shards`)."""
     info = distributed.init_distributed()
     try:
-        return _evaluate(args, info)
+        # what the run will write, checked before any work: not a file pointuv did not write, not
+        # a name of a row the file adds itself
+        if args.json and args.json != "-":
+            check_evaluation_output(Path(args.json), args.overwrite)
+        if args.name is not None:
+            check_set_name(args.name)
+        cfg, protocol = eval_protocol(args)
+        full_cfg = load_config(args.config, args.overrides)
+        return evaluate_folder(request(args), cfg, full_cfg, protocol, info, say_for(args.json))
     finally:
         distributed.shutdown()
 
 
-def _check_weights(args, cfg, protocol) -> None:
-    """Every weights file the evaluation will need, resolved and checked before the first
-    forward pass, so a missing one fails before minutes of work rather than after."""
-    resolve_inception_weights(cfg.inception_weights or None, protocol.weights_sha1)
-    if args.lpips:
-        network_weights_path(protocol.lpips_trunk, cfg.lpips_weights or None)
-
-
-def _evaluate(args, info) -> int:
-    # what the run will write, checked before any work: not a file pointuv did not write, not a
-    # name of a row the file adds itself
-    if args.json and args.json != "-":
-        check_evaluation_output(Path(args.json), args.overwrite)
-    if args.name is not None:
-        check_set_name(args.name)
-    cfg, protocol = eval_protocol(args)
-    full_cfg = load_config(args.config, args.overrides)
-    dataset = CategoryDataset(args.data)
-    ids = dataset.ids(args.split)
-    if not ids:
-        raise InputDataError(f"{args.data}: split {args.split!r} has no prepared shapes")
-    _check_weights(args, cfg, protocol)
-    cache = None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval")
-    say = say_for(args.json)
-    if args.meshes:  # one process: the meshes are scored on rank 0 alone
-        if not info.is_main:
-            return 0
-        return _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, dataset.shapes(args.split), cache, say)
-    if args.tolerance is not None:
-        raise SettingError("--tolerance applies to --meshes only")
-    boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    shapes = textures = None
-    if args.lpips:  # every shape's sample count, checked before any forward pass
-        shapes = dataset.shapes(args.split)
-        textures, _ = load_texture_folder(args.textures, shapes)
-        per_shape = _lpips_inputs(args, shapes, textures)
-    extra = extra_texture_entries(args.textures, ids)
-    if info.distributed:
-        res = evaluate_sharded(
-            dataset,
-            ids,
-            args.textures,
-            protocol,
-            cache,
-            boot,
-            cfg.bootstrap_seed,
-            cfg.inception_weights or None,
-            cfg.batch_size,
-        )
-        if not info.is_main:
-            return 0
-    else:
-        if shapes is None:
-            shapes = dataset.shapes(args.split)
-            textures, notes = load_texture_folder(args.textures, shapes)
-        else:
-            notes = load_texture_folder(args.textures, shapes)[1]
-        res = evaluate_textures(
-            shapes,
-            textures,
-            protocol,
-            cache_dir=cache,
-            bootstrap=boot,
-            bootstrap_seed=cfg.bootstrap_seed,
-            weights_path=cfg.inception_weights or None,
-            batch_size=cfg.batch_size,
-            progress=not args.quiet,
-        )
-        res.warnings.extend(notes)
-    if extra:
-        res.warnings.append(
-            f"{len(extra)} entries of {args.textures} belong to no {args.split} shape and are not scored: "
-            + ", ".join(extra[:20])
-            + (" ..." if len(extra) > 20 else "")
-        )
-    say(res.summary())
-    say(
-        f"scored {len(ids)} of {len(ids)} {args.split} shapes"
-        + (f"; {len(extra)} extra entries ignored" if extra else "")
-    )
-    lp = None
-    if args.lpips:  # on rank 0 alone under torchrun
-        if shapes is None:
-            shapes = dataset.shapes(args.split)
-            textures, _ = load_texture_folder(args.textures, shapes)
-            per_shape = _lpips_inputs(args, shapes, textures)
-        lp = lpips_diversity(
-            shapes,
-            per_shape,
-            protocol,
-            weights_path=cfg.lpips_weights or None,
-            cache_dir=cache,
-            bootstrap=boot,
-            bootstrap_seed=cfg.bootstrap_seed,
-            progress=not args.quiet,
-        )
-        say(lp.summary())
-    # the per-mesh diagnostics (docs/diagnostics.md) of every sample, and the renders the SWD reads
-    if shapes is None:
-        shapes = dataset.shapes(args.split)
-        textures, _ = load_texture_folder(args.textures, shapes)
-    name = args.name or "textures"
-    diagnostics = texture_set_diagnostics(shapes, textures)
-    render_samples = _keep_renders(args, name, shapes, protocol, textures, cache)
-    evaluation = {
-        "mode": "textures",
-        "data": str(args.data),
-        "split": args.split,
-        "textures": str(args.textures),
-        "scored": len(ids),
-        "test_shapes": len(ids),
-        "extra_entries": extra,
-    }
-    _write_result(
-        args,
-        full_cfg,
-        protocol,
-        dataset,
-        {name: _scored(res, f"textures of {args.textures}", lpips=lp, diagnostics=diagnostics, renders=render_samples)},
-        evaluation,
-        cache,
-        say,
-    )
-    return 1 if args.strict and extra else 0
-
-
-def _lpips_inputs(args, shapes, textures) -> dict:
-    per_shape = {}
-    for s in shapes:
-        ks = sorted(k for sid, k in textures if sid == s.shape_id)
-        if len(ks) < 2:
-            raise InputDataError(
-                f"{args.textures}: --lpips needs at least 2 samples per shape; shape {s.shape_id!r} "
-                f"has {len(ks)} (write {s.shape_id}/0.png, {s.shape_id}/1.png, ...)"
-            )
-        per_shape[s.shape_id] = [textures[(s.shape_id, k)] for k in ks]
-    return per_shape
-
-
-def _scored(result, description: str, role: str = "comparison", lpips=None, diagnostics=None, renders=None):
-    return ScoredSet(result, description, role, lpips, diagnostics, renders or None)
-
-
-def _json_file(args) -> Path | None:
-    """The --json file when the result goes to a file (not stdout): its renders are kept beside it."""
-    return Path(args.json) if args.json and args.json != "-" else None
-
-
-def _keep_renders(args, name: str, shapes, protocol, textures, cache) -> int | None:
-    """Write the real and the scored set's renders beside the --json file, for its SWD row
-    (`harness.evaluate_record.keep_renders`); the samples per mesh written (None: no file)."""
-    path = _json_file(args)
-    if path is None:
-        return None
-    return keep_renders(path, name, shapes, protocol, textures, EvalCache(cache).gbuffer_dir, not args.quiet)
-
-
-def _write_result(args, cfg, protocol, dataset, sets: dict, evaluation: dict, cache, say) -> None:
-    """The metrics file (`harness.evaluate_record`) to --json (stdout for '-'), and the cache's size."""
-    if cache is not None:
-        say(f"cache {cache}: {format_bytes(cache_size(cache))} (empty it with `pointuv cache {cache} --clean`)")
-    if not args.json:
-        return
-    if args.json == "-":
-        m = evaluation_file(cfg, protocol, dataset, sets, evaluation, None)
-        sys.stdout.write(json.dumps(to_json(m), indent=2) + "\n")
-        return
-    path = Path(args.json)
-    m = evaluation_file(cfg, protocol, dataset, sets, evaluation, path, renders_folder(path))
-    write_evaluation(m, path)
-    say(
-        f"wrote {path} (feature rows and the renders its SWD read in {path.stem}.features/; "
-        "`pointuv compare` and `pointuv regress --candidate` read it)"
-    )
-
-
-def _evaluate_meshes(args, cfg, full_cfg, protocol, dataset, shapes, cache, say) -> int:
-    if args.lpips:
-        raise SettingError("--lpips needs several textures per shape; --meshes scores one mesh per shape")
-    tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
-    boot = cfg.bootstrap if args.bootstrap is None else args.bootstrap
-    kw = dict(
-        tolerance=tol,
-        cache_dir=cache,
-        bootstrap=boot,
-        bootstrap_seed=cfg.bootstrap_seed,
-        weights_path=cfg.inception_weights or None,
-        batch_size=cfg.batch_size,
+def request(args: argparse.Namespace) -> EvaluationRequest:
+    """The evaluation the flags ask for."""
+    return EvaluationRequest(
+        data=args.data,
+        split=args.split,
+        textures=args.textures,
+        meshes=args.meshes,
+        json=args.json,
+        name=args.name,
+        tolerance=args.tolerance,
+        bootstrap=args.bootstrap,
+        lpips=args.lpips,
+        strict=args.strict,
+        floor=not args.no_floor,
+        cache=None if args.no_cache else (args.cache or Path(args.data) / ".cache" / "eval"),
         progress=not args.quiet,
     )
-    name = args.name or "meshes"
-    json_file = _json_file(args)
-    score = evaluate_meshes(
-        shapes,
-        args.meshes,
-        protocol,
-        dataset.normalisation,
-        render_dir=mesh_renders_dir(json_file, name) if json_file else None,
-        **kw,
-    )
-    say(f"matching: {MATCH_RULE}")
-    for path, why in score.skipped.items():
-        say(f"skipped {path}: {why}")
-    if score.missing:
-        say(f"no mesh for {len(score.missing)} test shape(s): {', '.join(score.missing)}")
-    say(score.result.summary())
-    say(score.scored_line)
-    used = [s for s in shapes if s.shape_id in score.used]
-    kept = _keep_renders(args, name, used, protocol, None, cache)  # the real set's renders
-    sets = {name: _scored(score.result, f"meshes of {args.meshes}", diagnostics=score.diagnostics, renders=kept)}
-    floor = None
-    if not args.no_floor:
-        files, why_not = source_mesh_files(used, dataset.manifest)
-        if why_not:
-            say(
-                f"floor not measured: {len(why_not)} source mesh(es) unavailable ("
-                + "; ".join(f"{k}: {v}" for k, v in list(why_not.items())[:5])
-                + ")"
-            )
-        else:
-            floor = evaluate_mesh_files(
-                used,
-                files,
-                protocol,
-                dataset.normalisation,
-                where="source meshes",
-                render_dir=mesh_renders_dir(json_file, FLOOR_NAME) if json_file else None,
-                **kw,
-            )
-            fid, kid = floor.result.fid, floor.result.kid.mean
-            say(
-                f"floor ({FLOOR_NAME}, the test shapes' own source meshes through the same path): "
-                f"FID {fid:.2f}   KID x 10^2 {100 * kid:.2f}   on the same {len(floor.used)} shapes "
-                f"(docs/meshes.md#the-floor)"
-            )
-            if len(floor.used) == len(used):
-                sets[FLOOR_NAME] = _scored(
-                    floor.result, FLOOR_NOTE, role="reference", diagnostics=floor.diagnostics, renders=kept
-                )
-            else:
-                say(f"floor row not kept: {len(used) - len(floor.used)} source mesh(es) refused")
-    evaluation = {
-        "mode": "meshes",
-        "data": str(args.data),
-        "split": args.split,
-        "meshes_folder": str(args.meshes),
-        "tolerance": tol,
-        "match_rule": MATCH_RULE,
-        "meshes": score.used,
-        "skipped": score.skipped,
-        "missing": score.missing,
-        "scored": len(score.used),
-        "test_shapes": score.total,
-        "floor": None
-        if floor is None
-        else {
-            "name": FLOOR_NAME,
-            "fid": floor.result.fid,
-            "kid": floor.result.kid.mean,
-            "meshes": floor.used,
-            "skipped": floor.skipped,
-        },
-    }
-    _write_result(args, full_cfg, protocol, dataset, sets, evaluation, cache, say)
-    if args.strict and len(score.used) < score.total:
-        say(f"--strict: {score.total - len(score.used)} test shape(s) not scored")
-        return 1
-    return 0
