@@ -41,6 +41,7 @@ import traceback
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -349,21 +350,11 @@ def prepare(
     category = cfg.category if category is None else category
     if not root.is_dir():
         raise MissingInputError(f"{root}: source root not found")
-    release, prepare_fn, cfg_hash, write_style = None, prepare_shape, data_config_hash(data), _write_style
-    if source == "shapenet":
-        items, skipped = discover_shapenet(root, category)
-    elif source == "meshes":
-        items, skipped = discover_meshes(root, category, exclude=out)
-    elif source == "authors":
-        release = _authors_release(root, category, split_file)
-        items, skipped = release.items, release.skipped
-        prepare_fn, cfg_hash, write_style = authors.prepare_shape, authors.config_hash(data), authors.write_style
-    else:
-        raise PrepareError(f"--source must be 'shapenet', 'meshes' or 'authors', got {source!r}")
-    summary = PrepareSummary(out=out, skipped=dict(skipped), notes=list(release.notes) if release else [])
+    src = _discover(source, root, category, out, split_file, data)
+    summary = PrepareSummary(out=out, skipped=dict(src.skipped), notes=list(src.release.notes) if src.release else [])
     # items whose name cannot be an id fail alone, named, and never reach the manifest
-    summary.failed.update({it.shape_id: it.problem for it in items if it.problem})
-    items = [it for it in items if not it.problem]
+    summary.failed.update({it.shape_id: it.problem for it in src.items if it.problem})
+    items = [it for it in src.items if not it.problem]
     if not items:
         hint = ""
         if category not in (None, "", "all"):
@@ -373,28 +364,82 @@ def prepare(
                 else ""
             )
         raise PrepareError(f"{root}: no {'mesh files' if source == 'meshes' else source + ' meshes'} found{hint}")
-
-    if release is not None:
-        splits = release.splits
-    elif split_file is not None:
-        listed = read_split_file(split_file)
-        kept = [it for it in items if it.shape_id in listed]
-        for it in items:
-            if it.shape_id not in listed:
-                summary.skipped[str(it.path)] = f"not listed in split file {split_file}"
-        unknown = set(listed) - {it.shape_id for it in items}
-        if unknown:
-            summary.notes.append(
-                f"{len(unknown)} ids listed in {split_file} have no source mesh (e.g. {sorted(unknown)[0]})"
-            )
-        items = kept
-        splits = {it.shape_id: listed[it.shape_id] for it in items}
-    else:
-        splits = seeded_split(items, data.test_fraction, data.split_seed)
+    items, splits = _assign_splits(items, src.release, split_file, data, summary)
 
     claim_output_dir(out, "dataset", legacy=_is_prepared_dataset)
     for tmp in (out / ".staging", out / ".trash"):
         shutil.rmtree(tmp, ignore_errors=True)  # leftovers of a killed run
+    manifest, todo = _reuse_or_redo(out, items, splits, src.cfg_hash, retry_failed, summary)
+    _prepare_todo(out, manifest, todo, src.prepare_fn, data, splits, summary, progress)
+
+    prepared_ids = sorted(k for k, v in manifest.items() if v.get("status") == "prepared")
+    if source == "meshes":  # a folder `pointuv toyset` wrote: keep what its generator knows
+        _, unmatched = add_toy_parts(root, out, prepared_ids)
+        for sid, reason in unmatched.items():
+            summary.notes.append(f"{sid}: no toy parts file ({reason}); its toy diagnostics are not defined")
+    split_lists = _write_splits(out, splits, manifest, src.release, split_file, data, summary)
+    summary.notes.extend(src.write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
+    save_config(cfg, out / "config.yaml")
+    for tmp in (out / ".staging", out / ".trash"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    summary.seconds = time.perf_counter() - t_start
+    return summary
+
+
+@dataclass
+class _Sources:
+    """What a source root holds and how its shapes are prepared: the items found and the files
+    skipped (path -> reason), the authors' release (None for ShapeNet / meshes), the per-shape
+    function, the data-config hash shape folders record, and the style writer."""
+
+    items: list
+    skipped: dict[str, str]
+    release: object | None
+    prepare_fn: Callable
+    cfg_hash: str
+    write_style: Callable
+
+
+def _discover(source: str, root: Path, category, out: Path, split_file, data) -> _Sources:
+    """The source items of `root` for `source` ("shapenet", "meshes" or "authors")."""
+    if source == "shapenet":
+        items, skipped = discover_shapenet(root, category)
+    elif source == "meshes":
+        items, skipped = discover_meshes(root, category, exclude=out)
+    elif source == "authors":
+        release = _authors_release(root, category, split_file)
+        prepare_fn, cfg_hash = authors.prepare_shape, authors.config_hash(data)
+        return _Sources(release.items, release.skipped, release, prepare_fn, cfg_hash, authors.write_style)
+    else:
+        raise PrepareError(f"--source must be 'shapenet', 'meshes' or 'authors', got {source!r}")
+    return _Sources(items, skipped, None, prepare_shape, data_config_hash(data), _write_style)
+
+
+def _assign_splits(items: list, release, split_file, data, summary: PrepareSummary) -> tuple[list, dict[str, str]]:
+    """(the items kept, {shape id: split}): the release's splits, a split file's (items it does
+    not list are skipped, ids it lists without a mesh are noted) or a seeded split."""
+    if release is not None:
+        return items, release.splits
+    if split_file is None:
+        return items, seeded_split(items, data.test_fraction, data.split_seed)
+    listed = read_split_file(split_file)
+    kept = [it for it in items if it.shape_id in listed]
+    for it in items:
+        if it.shape_id not in listed:
+            summary.skipped[str(it.path)] = f"not listed in split file {split_file}"
+    unknown = set(listed) - {it.shape_id for it in items}
+    if unknown:
+        example = sorted(unknown)[0]
+        summary.notes.append(f"{len(unknown)} ids listed in {split_file} have no source mesh (e.g. {example})")
+    return kept, {it.shape_id: listed[it.shape_id] for it in kept}
+
+
+def _reuse_or_redo(
+    out: Path, items: list, splits: dict[str, str], cfg_hash: str, retry_failed: bool, summary: PrepareSummary
+) -> tuple[dict[str, dict], list]:
+    """(manifest of the shapes kept as they are, [(item, source hash, source stat)] to prepare):
+    a shape folder made from exactly these inputs is reused (adopted if a killed run never
+    indexed it), a shape that failed with unchanged inputs stays failed unless `retry_failed`."""
     old = _read_manifest(out)
     manifest: dict[str, dict] = {}
     todo = []
@@ -436,7 +481,14 @@ def prepare(
         summary.notes.append(
             f"{len(stale)} shapes of an earlier run are not in this run's sources and were dropped from the manifest"
         )
+    return manifest, todo
 
+
+def _prepare_todo(
+    out: Path, manifest: dict, todo: list, prepare_fn, data, splits: dict, summary: PrepareSummary, progress
+) -> None:
+    """Prepare the shapes of `todo` on `data.workers` processes, each result entered in
+    `manifest` (flushed to disk as it goes) and `summary`."""
     writer = _ManifestWriter(out, manifest)
     data_dict = dataclasses.asdict(data)
     tasks = [(prepare_fn, it, data_dict, str(out), h) for it, h, _ in todo]
@@ -468,11 +520,12 @@ def prepare(
         bar.close()
         writer.flush()
 
-    prepared_ids = sorted(k for k, v in manifest.items() if v.get("status") == "prepared")
-    if source == "meshes":  # a folder `pointuv toyset` wrote: keep what its generator knows
-        _, unmatched = add_toy_parts(root, out, prepared_ids)
-        for sid, reason in unmatched.items():
-            summary.notes.append(f"{sid}: no toy parts file ({reason}); its toy diagnostics are not defined")
+
+def _write_splits(
+    out: Path, splits: dict, manifest: dict, release, split_file, data, summary: PrepareSummary
+) -> dict[str, list[str]]:
+    """splits.json ({split: sorted ids} of the shapes in the manifest, and the release's extra
+    splits), its counts and rule in `summary`; the split lists."""
     split_lists: dict[str, list[str]] = {"train": [], "test": []}
     for sid, split in sorted(splits.items()):
         if sid in manifest:
@@ -488,12 +541,7 @@ def prepare(
         if split_file is not None
         else f"seeded: data.test_fraction {data.test_fraction:g}, data.split_seed {data.split_seed}"
     )
-    summary.notes.extend(write_style(out, data, prepared_ids, set(split_lists.get("train", []))))
-    save_config(cfg, out / "config.yaml")
-    for tmp in (out / ".staging", out / ".trash"):
-        shutil.rmtree(tmp, ignore_errors=True)
-    summary.seconds = time.perf_counter() - t_start
-    return summary
+    return split_lists
 
 
 def _is_prepared_dataset(out: Path) -> bool:
