@@ -15,6 +15,10 @@ So "train 10 steps" equals "train 5, stop, resume to 10", and rank r of N proces
 elements [r B/N, (r+1) B/N) of the same global batch with the same per-element generators:
 with DDP averaging the gradients of per-rank mean losses, N processes give the update of one
 process on the whole batch (up to float summation order; dropout masks differ).
+
+The module stays whole though over 500 lines: the batch plan, the rank sampler, the log, the
+resume checks and the step loop are one contract (the determinism above, and "resume equals an
+uninterrupted run"), which holds only if they change together.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import math
 import os
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -317,15 +322,44 @@ def train_stage(
     info = distributed.current()
     if tcfg.batch_size % info.world_size:
         raise SettingError(f"train.batch_size={tcfg.batch_size} is not divisible by the {info.world_size} processes")
-    local_batch = tcfg.batch_size // info.world_size
     device = distributed.resolve_device(tcfg.device, info)
     ids = dataset.ids(split)
     if not ids:
         raise TrainingError(f"{dataset.root}: split {split!r} has no prepared shapes to train on")
-    stage_key = method.stage_key(stage)
-    stage_dir = Path(out_dir) / stage_key
+    stage_dir = Path(out_dir) / method.stage_key(stage)
     ckpt_path = stage_dir / CHECKPOINT_FILE
 
+    run = _build_stage(method, stage, device)
+    start = 0
+    if resume and ckpt_path.is_file():
+        start = _restore(run, ckpt_path, method, stage, dataset, split, ids)
+        if start >= total:
+            return ckpt_path
+    if info.is_main:
+        _write_stage_files(stage_dir, method, stage)
+    log = _TrainLog(stage_dir / LOG_FILE, _read_log(stage_dir / LOG_FILE, start) if start > 0 else [], info.is_main)
+    distributed.barrier()
+    method.setup_training(stage, stage_dir)
+    fixed = _checkpoint_fields(method, stage, dataset, split, ids, info, run.model)
+    _run_steps(run, method, stage, dataset, ids, start, total, info, device, fixed, ckpt_path, log, progress)
+    return ckpt_path
+
+
+@dataclass
+class _StageModels:
+    """What a stage's optimiser steps update: the network, its EMA, the optimiser and the
+    learning-rate schedule."""
+
+    model: torch.nn.Module
+    ema: EMA
+    optimizer: torch.optim.Optimizer
+    scheduler: CyclicCosineLR
+
+
+def _build_stage(method, stage: str, device: torch.device) -> _StageModels:
+    """The stage's network, initialised from its own seed (whatever the global RNG holds), on
+    `device` in training mode, with its EMA, optimiser and schedule."""
+    tcfg = method.cfg.train
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(INIT, tcfg.seed))
         model = method.build_model(stage)
@@ -333,43 +367,49 @@ def train_stage(
     ema = EMA(model, tcfg.ema_decay)
     optimizer = make_optimizer(model, tcfg.lr, tuple(tcfg.betas), tcfg.weight_decay)
     scheduler = CyclicCosineLR(optimizer, tcfg.cosine_cycle_steps, tcfg.min_lr, tcfg.warmup_steps)
+    return _StageModels(model, ema, optimizer, scheduler)
 
-    start = 0
-    if resume and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
-        check_stage(state, method, stage, ckpt_path)
-        _check_same_shapes(state, ckpt_path, dataset, split, ids)
-        # stage_weights: a checkpoint with NaN / infinite weights is an error naming it, not a resume
-        load_weights(model, stage_weights(state, "model", ckpt_path), ckpt_path)
-        ema.load_state_dict(stage_weights(state, "ema", ckpt_path))
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["lr_scheduler"])
-        start = int(state["step"])
-        if start >= total:
-            return ckpt_path
 
-    if info.is_main:
-        stage_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(
-            stage_dir / STAGE_CONFIG_FILE,
-            {
-                "method_class": type(method).__name__,
-                "variant": method.variant,
-                "stage": stage,
-                "stage_key": stage_key,
-                "stage_config": method.stage_config(stage),
-            },
-        )
-        save_config(method.cfg, stage_dir / "config.yaml")
-    log = _TrainLog(stage_dir / LOG_FILE, _read_log(stage_dir / LOG_FILE, start) if start > 0 else [], info.is_main)
-    distributed.barrier()
-    method.setup_training(stage, stage_dir)
-    fixed = {
+def _restore(run: _StageModels, ckpt_path: Path, method, stage: str, dataset, split: str, ids) -> int:
+    """Load the stage's checkpoint into `run` after checking it is this method's, stage's and
+    shapes'; the step it stopped at."""
+    state = load_checkpoint(ckpt_path)
+    check_stage(state, method, stage, ckpt_path)
+    _check_same_shapes(state, ckpt_path, dataset, split, ids)
+    # stage_weights: a checkpoint with NaN / infinite weights is an error naming it, not a resume
+    load_weights(run.model, stage_weights(state, "model", ckpt_path), ckpt_path)
+    run.ema.load_state_dict(stage_weights(state, "ema", ckpt_path))
+    run.optimizer.load_state_dict(state["optimizer"])
+    run.scheduler.load_state_dict(state["lr_scheduler"])
+    return int(state["step"])
+
+
+def _write_stage_files(stage_dir: Path, method, stage: str) -> None:
+    """The stage folder's stage config (what the stage key stands for) and the method's config."""
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(
+        stage_dir / STAGE_CONFIG_FILE,
+        {
+            "method_class": type(method).__name__,
+            "variant": method.variant,
+            "stage": stage,
+            "stage_key": method.stage_key(stage),
+            "stage_config": method.stage_config(stage),
+        },
+    )
+    save_config(method.cfg, stage_dir / "config.yaml")
+
+
+def _checkpoint_fields(method, stage: str, dataset, split: str, ids, info, model: torch.nn.Module) -> dict:
+    """The fields every checkpoint of the stage holds besides its step and state dicts: what
+    trained it, on which shapes, with which seed, on how many processes."""
+    tcfg = method.cfg.train
+    return {
         "format": FORMAT,
         "method_class": type(method).__name__,
         "variant": method.variant,
         "stage": stage,
-        "stage_key": stage_key,
+        "stage_key": method.stage_key(stage),
         "stage_config": json.dumps(method.stage_config(stage), sort_keys=True),
         "config": json.dumps(to_dict(method.cfg), sort_keys=True),
         "rng": {"seed": tcfg.seed, "scheme": RNG_SCHEME},
@@ -378,6 +418,29 @@ def train_stage(
         "num_parameters": sum(p.numel() for p in model.parameters()),
         "torch_version": str(torch.__version__),
     }
+
+
+def _run_steps(
+    run: _StageModels,
+    method,
+    stage: str,
+    dataset,
+    ids,
+    start: int,
+    total: int,
+    info,
+    device: torch.device,
+    fixed: dict,
+    ckpt_path: Path,
+    log: _TrainLog,
+    progress: bool,
+) -> None:
+    """Optimiser steps `start` .. `total` - 1: this rank's share of each global batch, its loss
+    terms (checked: the same names every step, a finite loss), the step, the EMA; logged every
+    `train.log_every` steps and checkpointed every `train.checkpoint_every` (rank 0 writes)."""
+    tcfg = method.cfg.train
+    model, ema, optimizer, scheduler = run.model, run.ema, run.optimizer, run.scheduler
+    local_batch = tcfg.batch_size // info.world_size
 
     def checkpoint(step: int) -> None:
         if info.is_main:
@@ -394,16 +457,7 @@ def train_stage(
             )
         distributed.barrier()
 
-    workers = _loader_workers(tcfg.loader_workers, device, info.world_size)
-    loader = torch.utils.data.DataLoader(
-        _ShapeSource(dataset, ids, tcfg.shape_cache),
-        batch_sampler=_RankBatches(
-            BatchPlan(len(ids), tcfg.batch_size, tcfg.seed), start, total, info.rank, local_batch
-        ),
-        collate_fn=_as_list,
-        num_workers=workers,
-        prefetch_factor=2 if workers else None,
-    )
+    loader = _rank_loader(tcfg, dataset, ids, start, total, info, device)
     ddp_model = distributed.wrap_ddp(model, device, tcfg.find_unused_parameters)
     params = [p for p in model.parameters() if p.requires_grad]
     rng_devices = [device.index or 0] if device.type == "cuda" else []
@@ -423,14 +477,7 @@ def train_stage(
             torch.manual_seed(derive_seed(DROPOUT, tcfg.seed, step, info.rank))
             terms = _batch_means(method.training_loss(stage, ddp_model, batch, gens), local_batch, stage)
         names = names or sorted(terms)
-        if sorted(terms) != names:
-            raise TrainingError(f"stage {stage!r}, step {step}: loss terms changed from {names} to {sorted(terms)}")
-        if not torch.isfinite(terms["loss"].detach()):
-            values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
-            raise TrainingError(
-                f"stage {stage!r} of {method.variant!r}: non-finite loss at step {step} ({values}); "
-                f"last good checkpoint: {ckpt_path}"
-            )
+        _check_terms(terms, names, method, stage, step, ckpt_path)
         optimizer.zero_grad(set_to_none=True)
         terms["loss"].backward()
         grad_norm = _grad_norm(params, tcfg.grad_clip)
@@ -447,7 +494,33 @@ def train_stage(
         if done % tcfg.checkpoint_every == 0 or done == total:
             checkpoint(done)
     bar.close()
-    return ckpt_path
+
+
+def _rank_loader(tcfg, dataset, ids, start: int, total: int, info, device: torch.device):
+    """This rank's batches of steps `start` .. `total` - 1 (lists of `PreparedShape`): its share
+    of each global batch of `BatchPlan`, loaded on `train.loader_workers` processes."""
+    workers = _loader_workers(tcfg.loader_workers, device, info.world_size)
+    return torch.utils.data.DataLoader(
+        _ShapeSource(dataset, ids, tcfg.shape_cache),
+        batch_sampler=_RankBatches(
+            BatchPlan(len(ids), tcfg.batch_size, tcfg.seed), start, total, info.rank, tcfg.batch_size // info.world_size
+        ),
+        collate_fn=_as_list,
+        num_workers=workers,
+        prefetch_factor=2 if workers else None,
+    )
+
+
+def _check_terms(terms: dict[str, torch.Tensor], names: list[str], method, stage: str, step: int, ckpt_path) -> None:
+    """A step's loss terms have the names of the first step's and a finite "loss"."""
+    if sorted(terms) != names:
+        raise TrainingError(f"stage {stage!r}, step {step}: loss terms changed from {names} to {sorted(terms)}")
+    if not torch.isfinite(terms["loss"].detach()):
+        values = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
+        raise TrainingError(
+            f"stage {stage!r} of {method.variant!r}: non-finite loss at step {step} ({values}); "
+            f"last good checkpoint: {ckpt_path}"
+        )
 
 
 def read_log(stage_dir: str | Path) -> list[dict[str, Any]]:
