@@ -212,45 +212,11 @@ def evaluation_file(
     lpips_rec = None
     notes: list[str] = []
     for name, s in sets.items():
-        cats = {}
-        if len(test_ids) > 1:
-            for c, ids in test_ids.items():
-                if s.result.fake.subset(ids).n_images < 2 or s.result.real.subset(ids).n_images < 2:
-                    note = f"category {c}: {len(ids)} mesh(es) x {protocol.views} view(s), too few images for FID / KID"
-                    notes += [note] if note not in notes else []
-                    continue
-                cats[c] = _fid_kid(s.result, ids, protocol, boot, seed)
-            cats["all"] = _fid_kid(s.result, scored, protocol, boot, seed)
-        else:
-            cats = {c: _fid_kid(s.result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
-        lp = None
+        cats = _category_rows(s.result, test_ids, scored, protocol, boot, seed, notes)
         if s.lpips is not None:
-            lp = Lpips(
-                estimate(float(s.lpips.mean), s.lpips.interval),
-                dict(s.lpips.per_mesh),
-                s.lpips.samples,
-                s.lpips.views,
-                len(s.lpips.per_mesh),
-            )
             lpips_rec = s.lpips
             notes += [n for n in s.lpips.notes if n not in notes]
-        set_ids = sorted(set(s.result.fake.groups.astype(str)))
-        diags = {}
-        if s.diagnostics:
-            n = max((len(v["families"]) for v in s.diagnostics.values()), default=0)
-            samples = max(1, int(s.render_samples or 0), n)
-            diags = diagnostic_records(s.diagnostics, [i for i in set_ids if i in s.diagnostics], samples)
-        methods[name] = MethodResult(
-            description=s.description,
-            stages={},
-            knobs={},
-            categories=cats,
-            lpips=lp,
-            features=_keep(s.result.fake, json_path, name) if json_path else None,
-            role=s.role,
-            diagnostics=diags,
-            set_metrics=prdc_records(s.result.real, s.result.fake, set_ids),
-        )
+        methods[name] = _method_result(name, s, cats, json_path)
         notes += [w for w in s.result.warnings if w not in notes]
         if any(fk.kid.value < 0 for fk in cats.values()) and NEGATIVE_KID_NOTE not in notes:
             notes.append(NEGATIVE_KID_NOTE)
@@ -262,8 +228,6 @@ def evaluation_file(
             methods[name].set_metrics["swd"] = rec
         if json_path is not None:
             evaluation = {**evaluation, "renders_root": str(Path(renders_root).relative_to(json_path.parent))}
-    cats_sorted = sorted(test_ids)
-    kind = "shapenet" if is_shapenet(dataset) else "meshes"
     trunk = lpips_rec.trunk if lpips_rec else protocol.lpips_trunk
     # the saved config names the network the protocol resolved (`eval.lpips_trunk: auto`)
     cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, lpips_trunk=protocol.lpips_trunk))
@@ -283,16 +247,7 @@ def evaluation_file(
             lpips_calibrated=calibrated,
             lpips_sha1=lpips_rec.trunk_sha256 if lpips_rec else None,
         ),
-        dataset=Dataset(
-            kind=kind,
-            root=str(Path(dataset.root).resolve()),
-            checksum=dataset_checksum(dataset, scored),
-            categories=cats_sorted,
-            test_ids=test_ids,
-            num_train=len(dataset.ids("train")),
-            paper_comparable=kind == "shapenet" and len(cats_sorted) == 1 and cats_sorted[0] in PAPER_CATEGORIES,
-            normalisation=dataset.normalisation,
-        ),
+        dataset=_dataset_record(dataset, scored, test_ids),
         seeds=Seeds(run=cfg.seed, bootstrap=seed, sample_rule=GIVEN_SAMPLES, camera_rule=protocol.camera_rule),
         config=to_dict(cfg),
         config_hash=config_hash(cfg),
@@ -300,6 +255,69 @@ def evaluation_file(
         notes=notes,
         real_features=_keep(first.real, json_path, "real") if json_path else None,
         evaluation=evaluation,
+    )
+
+
+def _category_rows(result, test_ids: dict[str, list[str]], scored: list[str], protocol, boot: int, seed: int, notes):
+    """{category: FID / KID} of one scored set, with an "all" row when there are several
+    categories; a category with fewer than 2 real or generated images has no row (noted)."""
+    if len(test_ids) <= 1:
+        return {c: _fid_kid(result, ids, protocol, boot, seed) for c, ids in test_ids.items()}
+    cats = {}
+    for c, ids in test_ids.items():
+        if result.fake.subset(ids).n_images < 2 or result.real.subset(ids).n_images < 2:
+            note = f"category {c}: {len(ids)} mesh(es) x {protocol.views} view(s), too few images for FID / KID"
+            notes += [note] if note not in notes else []
+            continue
+        cats[c] = _fid_kid(result, ids, protocol, boot, seed)
+    cats["all"] = _fid_kid(result, scored, protocol, boot, seed)
+    return cats
+
+
+def _method_result(name: str, s: ScoredSet, cats: dict, json_path: Path | None) -> MethodResult:
+    """One scored set's row of the file: its FID / KID by category, LPIPS, per-mesh diagnostics,
+    set metrics and (with `json_path`) its feature rows written beside the file."""
+    lp = None
+    if s.lpips is not None:
+        lp = Lpips(
+            estimate(float(s.lpips.mean), s.lpips.interval),
+            dict(s.lpips.per_mesh),
+            s.lpips.samples,
+            s.lpips.views,
+            len(s.lpips.per_mesh),
+        )
+    set_ids = sorted(set(s.result.fake.groups.astype(str)))
+    diags = {}
+    if s.diagnostics:
+        n = max((len(v["families"]) for v in s.diagnostics.values()), default=0)
+        samples = max(1, int(s.render_samples or 0), n)
+        diags = diagnostic_records(s.diagnostics, [i for i in set_ids if i in s.diagnostics], samples)
+    return MethodResult(
+        description=s.description,
+        stages={},
+        knobs={},
+        categories=cats,
+        lpips=lp,
+        features=_keep(s.result.fake, json_path, name) if json_path else None,
+        role=s.role,
+        diagnostics=diags,
+        set_metrics=prdc_records(s.result.real, s.result.fake, set_ids),
+    )
+
+
+def _dataset_record(dataset: CategoryDataset, scored: list[str], test_ids: dict[str, list[str]]) -> Dataset:
+    """The file's dataset record: kind, root, the checksum of the scored shapes, their categories."""
+    cats_sorted = sorted(test_ids)
+    kind = "shapenet" if is_shapenet(dataset) else "meshes"
+    return Dataset(
+        kind=kind,
+        root=str(Path(dataset.root).resolve()),
+        checksum=dataset_checksum(dataset, scored),
+        categories=cats_sorted,
+        test_ids=test_ids,
+        num_train=len(dataset.ids("train")),
+        paper_comparable=kind == "shapenet" and len(cats_sorted) == 1 and cats_sorted[0] in PAPER_CATEGORIES,
+        normalisation=dataset.normalisation,
     )
 
 
