@@ -317,24 +317,9 @@ def load_mesh(
             root, or a missing / unreadable texture with "fail".
     """
     path = Path(path)
-    if path.suffix.lower() not in MESH_EXTENSIONS:
-        raise UnsupportedMeshError(
-            f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})"
-        )
-    if on_missing_texture not in ("fallback", "fail"):
-        raise SettingError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
-    problem = path_problem(path)
-    if problem is not None:
-        raise MeshError(f"{path}: {problem}")
-    if path.stat().st_size == 0:
-        raise MeshError(f"{path}: empty file")
-    root = Path(root) if root is not None else texture_root(path)
-    outside = companions(path, root)[1]
-    if outside:
-        raise MeshError(f"{path}: {outside[0]} lies outside the texture root {root}; refused, not opened")
-
+    root = _check_mesh_file(path, on_missing_texture, root)
     warnings: list[str] = []
-    missing, declared = declared_textures(path, warnings)
+    textures = declared_textures(path, warnings)  # (missing, declared)
     resolver = RootedResolver(path, root)
     geoms = _geometries(_read_scene(path, resolver), path)
     num_input = int(sum(len(g.faces) for _, g in geoms))
@@ -348,30 +333,7 @@ def load_mesh(
     for name, g in geoms:
         v = np.asarray(g.vertices, np.float64)
         f = np.asarray(g.faces, np.int64)
-        material, uv, col = _geometry_appearance(g, name)
-        if material.image is None and material.name in missing:
-            ref = missing[material.name]
-            if on_missing_texture == "fail":
-                raise MeshError(f"{path}: texture image {ref} of material {material.name!r} is missing")
-            warnings.append(f"texture image {ref} of material {material.name!r} is missing; used its colour")
-        elif material.image is None and (material.image_problem or material.name in declared):
-            ref = declared.get(material.name, "")
-            why = material.image_problem or resolver.problems.get(ref) or "could not be read"
-            what = (
-                f"texture image {ref} of material {material.name!r}"
-                if ref
-                else f"the texture of material {material.name!r}"
-            )
-            if on_missing_texture == "fail":
-                raise MeshError(f"{path}: {what} {why}")
-            warnings.append(f"{what} {why}; used its colour")
-        if material.image is not None:
-            uv, problem = usable_uv(uv, material.image.shape[:2], len(f))
-            if problem:
-                what = f"the texture of material {material.name!r} cannot be applied to {problem}"
-                if on_missing_texture == "fail":
-                    raise MeshError(f"{path}: {what}")
-                warnings.append(f"{what}; used its colour there")
+        material, uv, col = _checked_appearance(path, g, name, textures, resolver, on_missing_texture, warnings)
         materials.append(material)
         n = len(f)
         verts.append(v)
@@ -381,20 +343,8 @@ def load_mesh(
         ccol.append(col if col is not None else np.full((n, 3, 3), np.nan, np.float32))
         offset += len(v)
 
-    vertices = np.concatenate(verts)
-    bad = ~np.isfinite(vertices).all(axis=1)
-    if bad.any():
-        raise MeshError(f"{path}: {int(bad.sum())} of {len(vertices)} vertices are NaN or infinite")
-    faces_a = np.concatenate(faces)
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    extent = float((hi - lo).max())
-    if not extent > 0.0:
-        raise MeshError(f"{path}: all {num_input} faces are degenerate (the mesh has zero extent)")
-    center = (lo + hi) / 2.0
-    scale = 1.0 / extent
-    vertices = (vertices - center) * scale
-
-    vertices, faces_a = _weld(vertices, faces_a)
+    vertices, center, scale = _unit_box(np.concatenate(verts), path, num_input)
+    vertices, faces_a = _weld(vertices, np.concatenate(faces))
     keep = _non_degenerate(vertices, faces_a)
     num_degenerate = int((~keep).sum())
     if not keep.any():
@@ -417,6 +367,76 @@ def load_mesh(
         num_degenerate=num_degenerate,
         warnings=warnings,
     )
+
+
+def _check_mesh_file(path: Path, on_missing_texture: str, root: str | Path | None) -> Path:
+    """Refuse, before trimesh opens it, a file of an unknown kind, unreadable or empty, or one
+    whose companion files (MTL, textures) lie outside the texture root; the root."""
+    if path.suffix.lower() not in MESH_EXTENSIONS:
+        raise UnsupportedMeshError(
+            f"{path}: unsupported extension {path.suffix!r} (reads {', '.join(MESH_EXTENSIONS)})"
+        )
+    if on_missing_texture not in ("fallback", "fail"):
+        raise SettingError(f"on_missing_texture must be 'fallback' or 'fail', got {on_missing_texture!r}")
+    problem = path_problem(path)
+    if problem is not None:
+        raise MeshError(f"{path}: {problem}")
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: empty file")
+    root = Path(root) if root is not None else texture_root(path)
+    outside = companions(path, root)[1]
+    if outside:
+        raise MeshError(f"{path}: {outside[0]} lies outside the texture root {root}; refused, not opened")
+    return root
+
+
+def _checked_appearance(path: Path, g, name: str, textures: tuple, resolver, on_missing_texture: str, warnings):
+    """(material, corner uv (F, 3, 2) or None, corner colours (F, 3, 3) or None) of one geometry;
+    a texture that is missing, unreadable or cannot be applied fails with "fail" and otherwise
+    falls back to the material's colour with a warning. `textures`: (missing, declared), the
+    images the file names, from `declared_textures`."""
+    missing, declared = textures
+    material, uv, col = _geometry_appearance(g, name)
+    if material.image is None and material.name in missing:
+        ref = missing[material.name]
+        if on_missing_texture == "fail":
+            raise MeshError(f"{path}: texture image {ref} of material {material.name!r} is missing")
+        warnings.append(f"texture image {ref} of material {material.name!r} is missing; used its colour")
+    elif material.image is None and (material.image_problem or material.name in declared):
+        ref = declared.get(material.name, "")
+        why = material.image_problem or resolver.problems.get(ref) or "could not be read"
+        what = (
+            f"texture image {ref} of material {material.name!r}"
+            if ref
+            else f"the texture of material {material.name!r}"
+        )
+        if on_missing_texture == "fail":
+            raise MeshError(f"{path}: {what} {why}")
+        warnings.append(f"{what} {why}; used its colour")
+    if material.image is not None:
+        uv, problem = usable_uv(uv, material.image.shape[:2], len(g.faces))
+        if problem:
+            what = f"the texture of material {material.name!r} cannot be applied to {problem}"
+            if on_missing_texture == "fail":
+                raise MeshError(f"{path}: {what}")
+            warnings.append(f"{what}; used its colour there")
+    return material, uv, col
+
+
+def _unit_box(vertices: np.ndarray, path: Path, num_input: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """(V, 3) float64 vertices -> (vertices centred on their bounding box and scaled to unit
+    longest side, the box centre (3,), the scale); NaN / infinite vertices and a mesh of zero
+    extent are refused."""
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{path}: {int(bad.sum())} of {len(vertices)} vertices are NaN or infinite")
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    extent = float((hi - lo).max())
+    if not extent > 0.0:
+        raise MeshError(f"{path}: all {num_input} faces are degenerate (the mesh has zero extent)")
+    center = (lo + hi) / 2.0
+    scale = 1.0 / extent
+    return (vertices - center) * scale, center, scale
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
