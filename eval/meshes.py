@@ -367,32 +367,12 @@ def evaluate_mesh_files(
     feats: list[np.ndarray] = []
     extract = Extractor(protocol, weights_path, batch_size)
     for sid, path in tqdm(files.items(), desc=f"mesh renders ({Path(where).name})", disable=not progress):
-        try:
-            mesh = load_mesh(path, max_faces=max_faces)
-        except (ValueError, OSError) as e:
-            skipped[str(path)] = f"unreadable: {e}"
+        scored = _score_mesh(path, by_id[sid], protocol, normalisation, tolerance, max_faces, extract, render_dir)
+        if isinstance(scored, str):
+            skipped[str(path)] = scored
             continue
-        verts = mesh_vertices(mesh, normalisation)
-        chamfer, hausdorff = geometry_difference(verts, mesh.faces, by_id[sid])
-        if not chamfer <= tolerance:
-            skipped[str(path)] = (
-                f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
-                f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
-            )
-            continue
-        images = quantize(render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol))
-        feats.append(np.asarray(extract(images), np.float32))
-        if render_dir is not None:
-            for v, img in enumerate(images):
-                save_png(Path(render_dir) / sid / f"s0_view{v}.png", img.permute(1, 2, 0).numpy())
-        seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
-        diagnostics[sid] = mesh_diagnostics_of(mesh, verts, by_id[sid], seam)
-        used[sid] = {
-            "file": str(path),
-            "chamfer": round(float(chamfer), 6),
-            "hausdorff": round(float(hausdorff), 6),
-            "seam_jump": seam,
-        }
+        feats.append(scored[0])
+        diagnostics[sid], used[sid] = scored[1], scored[2]
     missing = list(missing)
     if len(used) < 2:
         raise EvalInputError(
@@ -427,3 +407,44 @@ def evaluate_mesh_files(
     if skipped:
         res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
     return MeshScore(res, used, skipped, missing, total=len(shapes), diagnostics=diagnostics)
+
+
+def _score_mesh(
+    path: Path,
+    shape: PreparedShape,
+    protocol,
+    normalisation: str,
+    tolerance: float,
+    max_faces: int,
+    extract,
+    render_dir,
+) -> tuple[np.ndarray, dict, dict] | str:
+    """One mesh file matched to test shape `shape`: (its views' Inception features (V, 2048)
+    float32, its per-mesh diagnostics, its `used` record: file, Chamfer, Hausdorff, seam jump),
+    or why it is skipped (unreadable, or its geometry differs beyond `tolerance`). With
+    `render_dir`, its views are also written as `<render_dir>/<id>/s0_view<v>.png`."""
+    sid = shape.shape_id
+    try:
+        mesh = load_mesh(path, max_faces=max_faces)
+    except (ValueError, OSError) as e:
+        return f"unreadable: {e}"
+    verts = mesh_vertices(mesh, normalisation)
+    chamfer, hausdorff = geometry_difference(verts, mesh.faces, shape)
+    if not chamfer <= tolerance:
+        return (
+            f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
+            f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
+        )
+    images = quantize(render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol))
+    features = np.asarray(extract(images), np.float32)
+    if render_dir is not None:
+        for v, img in enumerate(images):
+            save_png(Path(render_dir) / sid / f"s0_view{v}.png", img.permute(1, 2, 0).numpy())
+    seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
+    record = {
+        "file": str(path),
+        "chamfer": round(float(chamfer), 6),
+        "hausdorff": round(float(hausdorff), 6),
+        "seam_jump": seam,
+    }
+    return features, mesh_diagnostics_of(mesh, verts, shape, seam), record
