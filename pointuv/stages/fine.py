@@ -349,26 +349,13 @@ def sample_fine(
     _check_diffusion(cfg)
     t_c = cfg.t_c if t_c is None else float(t_c)
     sampler = sampler or cfg.diffusion.sampler
-    if sampler not in SAMPLERS:
-        raise SettingError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
-    n = len(shapes)
-    if len(seeds) != n:
-        raise SettingError(f"sample_fine: {len(seeds)} seeds for {n} shapes")
-    if cfg.use_coarse and (coarse_maps is None or len(coarse_maps) != n):
-        raise SettingError("sample_fine: cfg.use_coarse needs one coarse map per shape")
-    if cfg.use_smooth and smooth_maps is None and coarse_maps is None:
-        raise SettingError("sample_fine: cfg.use_smooth needs smooth maps, or coarse maps to compute them from")
-    if smooth_maps is not None and len(smooth_maps) != n:
-        raise SettingError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
-    schedule = sampling_schedule(cfg.diffusion, sample_steps)
-    if fine_sampling(cfg).schedule_dtype == "float32":
-        schedule = schedule.to_dtype(torch.float32)  # the authors' float32 buffers
-    coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
+    _check_sample_inputs(len(shapes), coarse_maps, smooth_maps, seeds, cfg, sampler)
+    schedule = _fine_schedule(cfg, sample_steps, t_c)
 
     groups: OrderedDict[int, list[int]] = OrderedDict()
     for i, s in enumerate(shapes):
         groups.setdefault(s.resolution, []).append(i)
-    out: list[torch.Tensor | None] = [None] * n
+    out: list[torch.Tensor | None] = [None] * len(shapes)
     was_training = model.training
     model.eval()
     try:
@@ -395,6 +382,31 @@ def sample_fine(
     finally:
         model.train(was_training)
     return out  # type: ignore[return-value]
+
+
+def _check_sample_inputs(n: int, coarse_maps, smooth_maps, seeds, cfg: FineConfig, sampler: str) -> None:
+    """`sample_fine`'s arguments agree with the config and with its `n` shapes: a known sampler,
+    one seed per shape, the coarse and smooth maps the config's conditions need."""
+    if sampler not in SAMPLERS:
+        raise SettingError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
+    if len(seeds) != n:
+        raise SettingError(f"sample_fine: {len(seeds)} seeds for {n} shapes")
+    if cfg.use_coarse and (coarse_maps is None or len(coarse_maps) != n):
+        raise SettingError("sample_fine: cfg.use_coarse needs one coarse map per shape")
+    if cfg.use_smooth and smooth_maps is None and coarse_maps is None:
+        raise SettingError("sample_fine: cfg.use_smooth needs smooth maps, or coarse maps to compute them from")
+    if smooth_maps is not None and len(smooth_maps) != n:
+        raise SettingError(f"sample_fine: {len(smooth_maps)} smooth maps for {n} shapes")
+
+
+def _fine_schedule(cfg: FineConfig, sample_steps: int | None, t_c: float):
+    """The reverse-process schedule of `sample_steps` steps (float32 buffers where the preset
+    says so, as the authors' are); `t_c` is checked against it."""
+    schedule = sampling_schedule(cfg.diffusion, sample_steps)
+    if fine_sampling(cfg).schedule_dtype == "float32":
+        schedule = schedule.to_dtype(torch.float32)  # the authors' float32 buffers
+    coarse_active(torch.zeros(1, dtype=torch.long), schedule.num_train_timesteps, t_c)  # validates t_c
+    return schedule
 
 
 def _sample_group(
