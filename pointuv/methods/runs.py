@@ -251,15 +251,7 @@ def _sample(
         "seed": seed,
         "config_hash": config_hash(to_dict(method.cfg)),
     }
-    entries: dict[str, dict] = {}
-    old = None if overwrite else sample_folder.read_manifest(out)
-    if old is not None:
-        if old.get("fingerprint") != fingerprint:
-            raise MethodRunError(
-                f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
-                "or knobs; use another --out or --overwrite"
-            )
-        entries = {f"{e['shape_id']}/{e['sample']}": e for e in old["textures"]}
+    entries = {} if overwrite else _kept_entries(out, fingerprint)
     distributed.group_barrier()  # every rank has read the old manifest before rank 0 rewrites it
     mine = distributed.shard_of(ids, info.rank, info.world_size)
     todo = [
@@ -282,22 +274,10 @@ def _sample(
         with torch.no_grad(), numerics(device, cfg.bench.precision, cfg.bench.tf32):
             textures = method.sample(models, shapes, seeds, progress=False, **knobs)
         textures = [t.float() for t in textures]
-        bad = [sid for (sid, _), tex in zip(chunk, textures) if not bool(torch.isfinite(tex).all())]
-        if bad:
-            raise MethodRunError(
-                f"{' '.join(checkpoints)}: sampling gave NaN or infinite texels for "
-                f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
-                "numerically broken (nothing was written for these shapes)"
-            )
-        extras = method.sample_intermediates()
-        for j, ((sid, k), shape, tex, s) in enumerate(zip(chunk, shapes, textures, seeds)):
-            sample_folder.write_texture(out, sid, k, tex)
-            folder = sample_folder.extras_dir(out, sid, k)
-            for name, values in extras.items():
-                sample_folder.write_intermediate(folder, name, values[j], shape.resolution)
-            if mesh:
-                write_textured_mesh(folder, shape.vertices, shape.faces, shape.uv, tex)
-            entries[f"{sid}/{k}"] = made[f"{sid}/{k}"] = sample_folder.manifest_entry(sid, k, s, extras)
+        _check_finite(chunk, textures, checkpoints)
+        written = _write_chunk(out, chunk, shapes, textures, seeds, method.sample_intermediates(), mesh)
+        entries.update(written)
+        made.update(written)
         save_manifest()
         bar.update(len(chunk))
     bar.close()
@@ -308,6 +288,46 @@ def _sample(
         entries.update(part)
     save_manifest()
     return SampleRun(sum(map(len, gathered)), len(ids) * samples, out, info.world_size, info.distributed)
+
+
+def _kept_entries(out: Path, fingerprint: dict) -> dict[str, dict]:
+    """The manifest entries ("<shape id>/<k>" -> entry) of an earlier run into `out` that this
+    run continues; a folder holding samples of another method, checkpoint, seed or knobs is refused."""
+    old = sample_folder.read_manifest(out)
+    if old is None:
+        return {}
+    if old.get("fingerprint") != fingerprint:
+        raise MethodRunError(
+            f"{out / sample_folder.SAMPLES_FILE}: holds samples of another method, checkpoint, seed "
+            "or knobs; use another --out or --overwrite"
+        )
+    return {f"{e['shape_id']}/{e['sample']}": e for e in old["textures"]}
+
+
+def _check_finite(chunk, textures: list[torch.Tensor], checkpoints) -> None:
+    """Refuse a batch whose (3, R, R) textures hold NaN or infinite texels (before anything of it is written)."""
+    bad = [sid for (sid, _), tex in zip(chunk, textures) if not bool(torch.isfinite(tex).all())]
+    if bad:
+        raise MethodRunError(
+            f"{' '.join(checkpoints)}: sampling gave NaN or infinite texels for "
+            f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}; the checkpoint's networks are "
+            "numerically broken (nothing was written for these shapes)"
+        )
+
+
+def _write_chunk(out: Path, chunk, shapes, textures, seeds, extras: dict, mesh: bool) -> dict[str, dict]:
+    """Write each (shape id, k) of `chunk`: its texture, its intermediate maps (`extras`: name ->
+    one per sample) and, with `mesh`, its textured OBJ / GLB; their manifest entries."""
+    entries = {}
+    for j, ((sid, k), shape, tex, s) in enumerate(zip(chunk, shapes, textures, seeds)):
+        sample_folder.write_texture(out, sid, k, tex)
+        folder = sample_folder.extras_dir(out, sid, k)
+        for name, values in extras.items():
+            sample_folder.write_intermediate(folder, name, values[j], shape.resolution)
+        if mesh:
+            write_textured_mesh(folder, shape.vertices, shape.faces, shape.uv, tex)
+        entries[f"{sid}/{k}"] = sample_folder.manifest_entry(sid, k, s, extras)
+    return entries
 
 
 # --------------------------------------------------------------------------- info
