@@ -143,6 +143,37 @@ def import_authors_checkpoint(
     """
     src, out = Path(src), Path(out)
     state, origin = read_authors_state(src)
+    network = _held_network(src, state, stage, method)
+    weights = _mapped_weights(src, state, network, stage, method)
+    key = method.stage_key(stage)
+    path, folder = _output_paths(out, key)
+    _refuse_existing(path, overwrite)
+    imported = {
+        "format": AUTHORS_FORMAT,
+        "source": str(src),
+        "source_sha1": sha1_file(src),
+        "network": network,
+        **origin,
+    }
+    save_checkpoint(path, _imported_checkpoint(method, stage, weights, imported))
+    if folder is not None:  # what `pointuv train` writes beside a checkpoint, so the folder reads the same
+        atomic_write_json(
+            folder / STAGE_CONFIG_FILE,
+            {
+                "method_class": type(method).__name__,
+                "variant": method.variant,
+                "stage": stage,
+                "stage_key": key,
+                "stage_config": method.stage_config(stage),
+            },
+        )
+        save_config(method.cfg, folder / "config.yaml")
+    return path
+
+
+def _held_network(src: Path, state: dict, stage: str, m: Method) -> str:
+    """The authors' network `state` holds ("coarse", "fine", "fine_clip", ...), checked to be
+    `stage`'s, wired as `m`'s config says, and conditional exactly when the config is."""
     try:
         network = detect_network(state)
     except ValueError as e:
@@ -152,7 +183,6 @@ def import_authors_checkpoint(
         raise AuthorsCheckpointError(
             f"{src}: holds the authors' {held} network ({network}), but stage {stage!r} was asked for"
         )
-    m = method
     if stage not in m.stages():
         raise AuthorsCheckpointError(f"method {m.variant!r} has no stage {stage!r} (stages: {', '.join(m.stages())})")
     check_wiring(m.cfg, stage, src)
@@ -164,6 +194,12 @@ def import_authors_checkpoint(
             else f"an unconditional network, but {stage}.cond_dim is {getattr(m.cfg, stage).cond_dim}"
         )
         raise AuthorsCheckpointError(f"{src}: holds {hint}")
+    return network
+
+
+def _mapped_weights(src: Path, state: dict, network: str, stage: str, m: Method) -> dict[str, torch.Tensor]:
+    """`state`'s weights under pointuv's names, shapes and dtypes for `m`'s `stage` network
+    (built on the meta device: no memory); every unmapped, missing or mis-shaped key is refused."""
     with torch.device("meta"):
         expected = m.build_model(stage).state_dict()
     try:
@@ -173,52 +209,32 @@ def import_authors_checkpoint(
     dtypes = [f"{k}: {w.dtype} vs {expected[k].dtype}" for k, w in weights.items() if w.dtype != expected[k].dtype]
     if dtypes:
         raise AuthorsCheckpointError(f"{src}: dtype mismatches: {', '.join(dtypes[:8])}")
+    return weights
 
-    key = m.stage_key(stage)
-    path, folder = _output_paths(out, key)
-    _refuse_existing(path, overwrite)
-    save_checkpoint(
-        path,
-        {
-            "format": FORMAT,
-            "method_class": type(m).__name__,
-            "variant": m.variant,
-            "stage": stage,
-            "stage_key": key,
-            "stage_config": json.dumps(m.stage_config(stage), sort_keys=True),
-            "config": json.dumps(to_dict(m.cfg), sort_keys=True),
-            "step": 0,
-            "model": weights,
-            "ema": weights,
-            "optimizer": {},
-            "lr_scheduler": {},
-            "rng": {"seed": m.cfg.train.seed, "scheme": RNG_SCHEME},
-            "dataset": {"root": "authors' release", "split": "train", "num_shapes": None, "ids_sha1": None},
-            "world_size": None,
-            "num_parameters": sum(w.numel() for w in weights.values()),
-            "torch_version": str(torch.__version__),
-            "imported": {
-                "format": AUTHORS_FORMAT,
-                "source": str(src),
-                "source_sha1": sha1_file(src),
-                "network": network,
-                **origin,
-            },
-        },
-    )
-    if folder is not None:  # what `pointuv train` writes beside a checkpoint, so the folder reads the same
-        atomic_write_json(
-            folder / STAGE_CONFIG_FILE,
-            {
-                "method_class": type(m).__name__,
-                "variant": m.variant,
-                "stage": stage,
-                "stage_key": key,
-                "stage_config": m.stage_config(stage),
-            },
-        )
-        save_config(m.cfg, folder / "config.yaml")
-    return path
+
+def _imported_checkpoint(m: Method, stage: str, weights: dict[str, torch.Tensor], imported: dict) -> dict:
+    """A pointuv checkpoint of `m`'s `stage` at step 0 holding `weights` as model and EMA, with
+    the `imported` record (the source file, its hash, the network) in place of a training run's."""
+    return {
+        "format": FORMAT,
+        "method_class": type(m).__name__,
+        "variant": m.variant,
+        "stage": stage,
+        "stage_key": m.stage_key(stage),
+        "stage_config": json.dumps(m.stage_config(stage), sort_keys=True),
+        "config": json.dumps(to_dict(m.cfg), sort_keys=True),
+        "step": 0,
+        "model": weights,
+        "ema": weights,
+        "optimizer": {},
+        "lr_scheduler": {},
+        "rng": {"seed": m.cfg.train.seed, "scheme": RNG_SCHEME},
+        "dataset": {"root": "authors' release", "split": "train", "num_shapes": None, "ids_sha1": None},
+        "world_size": None,
+        "num_parameters": sum(w.numel() for w in weights.values()),
+        "torch_version": str(torch.__version__),
+        "imported": imported,
+    }
 
 
 def export_authors_checkpoint(
