@@ -412,6 +412,48 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
     tex = _image(f.texture, None, "GT texture")
     r = tex.shape[0]
     hom = _image(f.texture_hom, r, "dilated GT texture")
+    mask, coord, normal, raw_coord, raw_normal = _texel_maps(f, r, warnings)
+    xyz, pn, pc = _release_points(f, warnings)
+    k = len(xyz)
+    valid = np.argwhere(mask)  # row-major, as the texels of the xatlas path
+    dist, idx = cKDTree(coord[mask].astype(np.float64)).query(xyz.astype(np.float64), k=1)
+
+    vertices, faces, uv = read_atlas(f.obj)
+    extras = {"texture_hom": hom, "shape_release": {"coord": raw_coord, "normal": raw_normal}}
+    clip_counts = _optional_extras(item, r, extras, warnings)
+    arrays = dict(
+        coord=coord,
+        normal=normal,
+        mask=mask,
+        texture=tex.astype(np.float32) / 255.0,
+        xyz=xyz,
+        point_normal=pn,
+        color=pc,
+        texel=valid[idx].astype(np.int64),
+        vertices=vertices.astype(np.float32),
+        faces=faces,
+        uv=uv,
+    )
+    info = dict(
+        resolution=r,
+        num_points=k,
+        split=item.split,
+        valid_texels=int(mask.sum()),
+        coverage=float(mask.mean()),
+        style_label=read_style_label(f.style, data.style_clusters, warnings) if f.style is not None else None,
+        point_texel_distance_max=float(dist.max()),
+        frame=frame_record(vertices),
+        clip=clip_counts,
+        warnings=warnings,
+    )
+    return arrays, extras, info
+
+
+def _texel_maps(f, r: int, warnings: list[str]):
+    """(mask (R, R) bool, coord (R, R, 3), normal (R, R, 3), raw_coord, raw_normal) of the
+    release's mask and position maps: the masked maps pointuv reads (texels with a non-finite
+    position dropped from the mask, non-finite normals 0 as their loader does) and the unmasked
+    ones their networks see (off-chart values kept, non-finite values 0). Every repair is a warning."""
     mask_img = _image(f.mask, r, "mask")
     mask = mask_img.max(axis=-1) >= MASK_THRESHOLD
     coord, normal = read_position(f.position, r)
@@ -441,7 +483,13 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
         )
     normal[~np.isfinite(normal)] = 0.0  # their loader's convention
     normal[~mask] = 0.0
+    return mask, coord, normal, raw_coord, raw_normal
 
+
+def _release_points(f, warnings: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz (K, 3), normals (K, 3), colours (K, 3) in [0, 1]) of the release's coarse points;
+    non-finite points or colours and colours outside [0, 1] are refused, a non-finite normal is
+    0 (their loader's convention, with a warning)."""
     z = _npz(f.points, ("points", "normal", "color"))
     xyz = _rows(z["points"], None, f.points, "points")
     k = len(xyz)
@@ -456,11 +504,14 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
         pn[~np.isfinite(pn)] = 0.0
     if pc.min() < 0.0 or pc.max() > 1.0:
         raise AuthorsError(f"{f.points}: color outside [0, 1] (range {pc.min():.3g}..{pc.max():.3g})")
-    valid = np.argwhere(mask)  # row-major, as the texels of the xatlas path
-    dist, idx = cKDTree(coord[mask].astype(np.float64)).query(xyz.astype(np.float64), k=1)
+    return xyz, pn, pc
 
-    vertices, faces, uv = read_atlas(f.obj)
-    extras = {"texture_hom": hom, "shape_release": {"coord": raw_coord, "normal": raw_normal}}
+
+def _optional_extras(item: ReleaseItem, r: int, extras: dict, warnings: list[str]) -> dict[str, int]:
+    """Add to `extras` the shape's released coarse map (R, R, 3) uint8 and CLIP embeddings
+    clip_<kind> (M, 768) float32 where the release has them; a bad or missing one is a warning,
+    not a failure. Returns {kind: M} of the embeddings read."""
+    f = item.release
     if f.coarse_png is not None and f.coarse_png.is_file():
         try:
             extras["coarse_release"] = _image(f.coarse_png, r, "released coarse map")
@@ -482,32 +533,7 @@ def compute_shape(item: ReleaseItem, data: DataConfig) -> tuple[dict[str, np.nda
                 f"{f.clip[kind]}: missing, but the shape is listed in {item.split}_text.lst; "
                 f"it prepares without {CLIP_FILES[kind]} (pointuv-text names it if it needs it)"
             )
-    arrays = dict(
-        coord=coord,
-        normal=normal,
-        mask=mask,
-        texture=tex.astype(np.float32) / 255.0,
-        xyz=xyz,
-        point_normal=pn,
-        color=pc,
-        texel=valid[idx].astype(np.int64),
-        vertices=vertices.astype(np.float32),
-        faces=faces,
-        uv=uv,
-    )
-    info = dict(
-        resolution=r,
-        num_points=k,
-        split=item.split,
-        valid_texels=int(mask.sum()),
-        coverage=float(mask.mean()),
-        style_label=read_style_label(f.style, data.style_clusters, warnings) if f.style is not None else None,
-        point_texel_distance_max=float(dist.max()),
-        frame=frame_record(vertices),
-        clip=clip_counts,
-        warnings=warnings,
-    )
-    return arrays, extras, info
+    return clip_counts
 
 
 def frame_record(vertices: np.ndarray) -> dict:
