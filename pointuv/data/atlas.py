@@ -243,11 +243,22 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     if not lin_all:
         empty = np.zeros((0,), np.int64)
         return Raster(r, np.zeros((0, 2), np.int64), empty, np.zeros((0, 3)))
-    lin = np.concatenate(lin_all)
     face = np.concatenate(face_all)
-    depth = np.concatenate(depth_all)
-    # per texel the deepest candidate, then the lowest face (a triangle gives a texel once, so
-    # the winner is unique); most texels have one candidate, only the shared ones are sorted
+    lin, pick = _texel_winners(np.concatenate(lin_all), face, np.concatenate(depth_all), r)
+    face = face[pick]
+    bary = np.stack([np.concatenate(b)[pick] for b in zip(*bary_all)], axis=1)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    texel = np.stack([lin // r, lin % r], axis=1)
+    return Raster(r, texel, face, bary)
+
+
+def _texel_winners(lin: np.ndarray, face: np.ndarray, depth: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate that wins each covered texel: per texel the deepest (largest minimum
+    barycentric weight), then the lowest face (a triangle gives a texel once, so the winner is
+    unique). `lin`, `face`, `depth`: (C,) per candidate (texel index i * R + j, its triangle, its
+    depth). Returns (covered texel indices (T,) in row-major order, the winning candidate of each (T,))."""
+    # most texels have one candidate, only the shared ones are sorted
     n_cand = np.bincount(lin, minlength=r * r)
     shared = np.flatnonzero(n_cand[lin] > 1)
     keep = np.ones(len(lin), bool)
@@ -257,14 +268,8 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, resolution: int, max_candidates
     pick = np.full(r * r, -1, np.int64)
     kept = np.flatnonzero(keep)
     pick[lin[kept]] = kept
-    lin = np.flatnonzero(pick >= 0)  # row-major
-    pick = pick[lin]
-    face = face[pick]
-    bary = np.stack([np.concatenate(b)[pick] for b in zip(*bary_all)], axis=1)
-    bary = np.clip(bary, 0.0, None)
-    bary /= bary.sum(axis=1, keepdims=True)
-    texel = np.stack([lin // r, lin % r], axis=1)
-    return Raster(r, texel, face, bary)
+    covered = np.flatnonzero(pick >= 0)  # row-major
+    return covered, pick[covered]
 
 
 def texel_points(atlas: Atlas, raster: Raster) -> np.ndarray:
