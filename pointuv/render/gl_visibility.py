@@ -313,34 +313,15 @@ def render_views(
 
 
 def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) -> list[ViewVisibility]:
+    """Per view, the visibility buffer (which triangle each pixel sees) and the rival bound (the
+    nearest depth of another triangle grown by the margin) read back from the GPU."""
     GL, r = ctx.gl, resolution
     fbo_ids, ids_tex, fbo_rivals = ctx._targets(r)
     margin = margin_px()
-    corners = np.ascontiguousarray(vertices[faces].reshape(len(faces), 9))
     vao = GL.glGenVertexArrays(2)
     bufs = GL.glGenBuffers(4)
     try:
-        # visibility draw: indexed triangles
-        GL.glBindVertexArray(vao[0])
-        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[0])
-        GL.glBufferData(GL.GL_ARRAY_BUFFER, vertices.nbytes, vertices, GL.GL_STATIC_DRAW)
-        GL.glEnableVertexAttribArray(0)
-        GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 12, ctypes.c_void_p(0))
-        GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, bufs[1])
-        GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, faces.nbytes, faces, GL.GL_STATIC_DRAW)
-        # rivals draw: one instance (a grown screen triangle) per triangle, corners as instance attributes
-        GL.glBindVertexArray(vao[1])
-        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[2])
-        GL.glBufferData(GL.GL_ARRAY_BUFFER, corners.nbytes, corners, GL.GL_STATIC_DRAW)
-        for k in range(3):
-            GL.glEnableVertexAttribArray(k)
-            GL.glVertexAttribPointer(k, 3, GL.GL_FLOAT, GL.GL_FALSE, 36, ctypes.c_void_p(12 * k))
-            GL.glVertexAttribDivisor(k, 1)
-        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[3])
-        GL.glBufferData(GL.GL_ARRAY_BUFFER, 16 * len(faces), None, GL.GL_STREAM_DRAW)
-        GL.glEnableVertexAttribArray(3)
-        GL.glVertexAttribPointer(3, 4, GL.GL_FLOAT, GL.GL_FALSE, 16, ctypes.c_void_p(0))
-        GL.glVertexAttribDivisor(3, 1)
+        _upload_mesh(GL, vao, bufs, vertices, faces)
         GL.glViewport(0, 0, r, r)
         GL.glDisable(GL.GL_CULL_FACE)
         GL.glDisable(GL.GL_MULTISAMPLE)
@@ -350,49 +331,8 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
         for view, plane, f in zip(views, planes, focal):
             depth = -(vertices.astype(np.float64) @ view[:3, :3].T + view[:3, 3])[:, 2]
             proj = _perspective(f, r, 0.5 * float(depth.min()), 2.0 * float(depth.max()))
-            # 1. visibility buffer
-            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo_ids)
-            GL.glDisable(GL.GL_BLEND)
-            GL.glDepthFunc(GL.GL_LESS)
-            GL.glDepthMask(GL.GL_TRUE)
-            GL.glClearBufferuiv(GL.GL_COLOR, 0, np.zeros(4, np.uint32))
-            GL.glClear(GL.GL_DEPTH_BUFFER_BIT)
-            GL.glUseProgram(ctx.visibility)
-            GL.glUniformMatrix4fv(_uniform(GL, ctx.visibility, "mvp"), 1, GL.GL_TRUE, (proj @ view).astype(np.float32))
-            GL.glBindVertexArray(vao[0])
-            GL.glDrawElements(GL.GL_TRIANGLES, faces.size, GL.GL_UNSIGNED_INT, ctypes.c_void_p(0))
-            visible = np.empty((r, r), np.uint32)
-            GL.glReadPixels(0, 0, r, r, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_INT, visible)
-            # 2. rivals: tested against the visibility depth (not written), the smallest bound kept
-            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo_rivals)
-            GL.glClearBufferfv(GL.GL_COLOR, 0, np.full(4, np.finfo(np.float32).max, np.float32))
-            GL.glDepthFunc(GL.GL_LEQUAL)
-            GL.glDepthMask(GL.GL_FALSE)
-            GL.glEnable(GL.GL_BLEND)
-            GL.glBlendEquation(GL.GL_MIN)
-            p = ctx.rivals
-            GL.glUseProgram(p)
-            GL.glActiveTexture(GL.GL_TEXTURE0)
-            GL.glBindTexture(GL.GL_TEXTURE_2D, ids_tex)
-            GL.glUniform1i(_uniform(GL, p, "visible"), 0)
-            GL.glUniformMatrix4fv(_uniform(GL, p, "view"), 1, GL.GL_TRUE, np.asarray(view, np.float32))
-            GL.glUniformMatrix4fv(_uniform(GL, p, "proj"), 1, GL.GL_TRUE, proj.astype(np.float32))
-            for name, value in (
-                ("focal", f),
-                ("half_res", r / 2.0),
-                ("pad", 2.0 * margin),
-                ("margin", margin),
-                ("depth_margin", DEPTH_MARGIN),
-            ):
-                GL.glUniform1f(_uniform(GL, p, name), value)
-            GL.glBindVertexArray(vao[1])
-            plane = np.ascontiguousarray(plane, np.float32)
-            GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[3])
-            GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, plane.nbytes, plane)
-            GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 3, len(faces))
-            rival = np.empty((r, r), np.float32)
-            GL.glReadPixels(0, 0, r, r, GL.GL_RED, GL.GL_FLOAT, rival)
-            rival = rival[::-1].reshape(-1).astype(np.float64)
+            visible = _draw_visibility(ctx, fbo_ids, vao[0], faces, proj @ view, r)
+            rival = _draw_rivals(ctx, fbo_rivals, ids_tex, vao[1], bufs[3], len(faces), view, proj, plane, f, margin, r)
             out.append(
                 ViewVisibility(
                     face=visible[::-1].reshape(-1).astype(np.int64) - 1,
@@ -404,6 +344,89 @@ def _render(ctx: _Context, vertices, faces, views, planes, focal, resolution) ->
         GL.glBindVertexArray(0)
         GL.glDeleteBuffers(4, bufs)
         GL.glDeleteVertexArrays(2, vao)
+
+
+def _upload_mesh(GL, vao, bufs, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """The two vertex arrays: `vao[0]` indexed triangles (the visibility draw), `vao[1]` one
+    instance per triangle with its corners (F, 9) as instance attributes and a per-instance
+    plane buffer (`bufs[3]`, filled per view) for the rivals draw."""
+    corners = np.ascontiguousarray(vertices[faces].reshape(len(faces), 9))
+    # visibility draw: indexed triangles
+    GL.glBindVertexArray(vao[0])
+    GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[0])
+    GL.glBufferData(GL.GL_ARRAY_BUFFER, vertices.nbytes, vertices, GL.GL_STATIC_DRAW)
+    GL.glEnableVertexAttribArray(0)
+    GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 12, ctypes.c_void_p(0))
+    GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, bufs[1])
+    GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, faces.nbytes, faces, GL.GL_STATIC_DRAW)
+    # rivals draw: one instance (a grown screen triangle) per triangle, corners as instance attributes
+    GL.glBindVertexArray(vao[1])
+    GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[2])
+    GL.glBufferData(GL.GL_ARRAY_BUFFER, corners.nbytes, corners, GL.GL_STATIC_DRAW)
+    for k in range(3):
+        GL.glEnableVertexAttribArray(k)
+        GL.glVertexAttribPointer(k, 3, GL.GL_FLOAT, GL.GL_FALSE, 36, ctypes.c_void_p(12 * k))
+        GL.glVertexAttribDivisor(k, 1)
+    GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bufs[3])
+    GL.glBufferData(GL.GL_ARRAY_BUFFER, 16 * len(faces), None, GL.GL_STREAM_DRAW)
+    GL.glEnableVertexAttribArray(3)
+    GL.glVertexAttribPointer(3, 4, GL.GL_FLOAT, GL.GL_FALSE, 16, ctypes.c_void_p(0))
+    GL.glVertexAttribDivisor(3, 1)
+
+
+def _draw_visibility(ctx: _Context, fbo_ids, vao, faces: np.ndarray, mvp: np.ndarray, r: int) -> np.ndarray:
+    """1. The visibility buffer: (R, R) uint32, face index + 1 per pixel (0: background), rows bottom-up."""
+    GL = ctx.gl
+    GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo_ids)
+    GL.glDisable(GL.GL_BLEND)
+    GL.glDepthFunc(GL.GL_LESS)
+    GL.glDepthMask(GL.GL_TRUE)
+    GL.glClearBufferuiv(GL.GL_COLOR, 0, np.zeros(4, np.uint32))
+    GL.glClear(GL.GL_DEPTH_BUFFER_BIT)
+    GL.glUseProgram(ctx.visibility)
+    GL.glUniformMatrix4fv(_uniform(GL, ctx.visibility, "mvp"), 1, GL.GL_TRUE, mvp.astype(np.float32))
+    GL.glBindVertexArray(vao)
+    GL.glDrawElements(GL.GL_TRIANGLES, faces.size, GL.GL_UNSIGNED_INT, ctypes.c_void_p(0))
+    visible = np.empty((r, r), np.uint32)
+    GL.glReadPixels(0, 0, r, r, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_INT, visible)
+    return visible
+
+
+def _draw_rivals(
+    ctx: _Context, fbo_rivals, ids_tex, vao, plane_buf, n_faces: int, view, proj, plane, f: float, margin, r: int
+) -> np.ndarray:
+    """2. The rivals: tested against the visibility depth (not written), the smallest bound kept;
+    (R * R,) float64 per pixel, top-down rows, float32 max where no rival reaches it."""
+    GL = ctx.gl
+    GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo_rivals)
+    GL.glClearBufferfv(GL.GL_COLOR, 0, np.full(4, np.finfo(np.float32).max, np.float32))
+    GL.glDepthFunc(GL.GL_LEQUAL)
+    GL.glDepthMask(GL.GL_FALSE)
+    GL.glEnable(GL.GL_BLEND)
+    GL.glBlendEquation(GL.GL_MIN)
+    p = ctx.rivals
+    GL.glUseProgram(p)
+    GL.glActiveTexture(GL.GL_TEXTURE0)
+    GL.glBindTexture(GL.GL_TEXTURE_2D, ids_tex)
+    GL.glUniform1i(_uniform(GL, p, "visible"), 0)
+    GL.glUniformMatrix4fv(_uniform(GL, p, "view"), 1, GL.GL_TRUE, np.asarray(view, np.float32))
+    GL.glUniformMatrix4fv(_uniform(GL, p, "proj"), 1, GL.GL_TRUE, proj.astype(np.float32))
+    for name, value in (
+        ("focal", f),
+        ("half_res", r / 2.0),
+        ("pad", 2.0 * margin),
+        ("margin", margin),
+        ("depth_margin", DEPTH_MARGIN),
+    ):
+        GL.glUniform1f(_uniform(GL, p, name), value)
+    GL.glBindVertexArray(vao)
+    plane = np.ascontiguousarray(plane, np.float32)
+    GL.glBindBuffer(GL.GL_ARRAY_BUFFER, plane_buf)
+    GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, plane.nbytes, plane)
+    GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 3, n_faces)
+    rival = np.empty((r, r), np.float32)
+    GL.glReadPixels(0, 0, r, r, GL.GL_RED, GL.GL_FLOAT, rival)
+    return rival[::-1].reshape(-1).astype(np.float64)
 
 
 def _perspective(focal: float, resolution: int, znear: float, zfar: float) -> np.ndarray:
