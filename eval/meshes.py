@@ -47,12 +47,23 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import trimesh
+from scipy.spatial import cKDTree
+from tqdm import tqdm
 
+from eval.diagnostics import mesh_diagnostics
+from eval.extraction import Extractor, real_features
+from eval.feature_sets import FeatureSet, compute_metrics
 from eval.renders import EvalInputError
+from eval.resize import quantize
 from eval.seams import inward, mesh_seam_jump
-from pointuv.data.mesh import MESH_EXTENSIONS
+from pointuv.data.atlas import rasterize
+from pointuv.data.mesh import MESH_EXTENSIONS, load_mesh
 from pointuv.data.shape import NORMALISATION_NONE, PreparedShape
+from pointuv.data.transfer import bilinear_sample, sample_source
 from pointuv.errors import MissingInputError
+from pointuv.io import save_png
+from pointuv.render.gbuffer import pixel_hits
 
 MATCH_RULE = (
     "a mesh file belongs to test shape ID when its path relative to the folder, without the extension, ends "
@@ -127,8 +138,6 @@ def mesh_vertices(mesh, normalisation: str) -> np.ndarray:
 
 
 def _surface_points(vertices: np.ndarray, faces: np.ndarray, seed: int) -> np.ndarray:
-    import trimesh
-
     tm = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64), faces=np.asarray(faces, np.int64), process=False)
     return np.asarray(trimesh.sample.sample_surface(tm, SURFACE_POINTS, seed=seed)[0])
 
@@ -138,8 +147,6 @@ def geometry_difference(
 ) -> tuple[float, float]:
     """(symmetric Chamfer, Hausdorff) distance between a mesh and a test shape's atlas mesh,
     both over the test shape's longest bounding-box side (`GEOMETRY_RULE`)."""
-    from scipy.spatial import cKDTree
-
     a = _surface_points(vertices, faces, seed)
     b = _surface_points(shape.vertices, shape.faces, seed + 1)
     d_ab = cKDTree(b).query(a)[0]
@@ -151,9 +158,6 @@ def geometry_difference(
 def render_mesh(mesh, vertices: np.ndarray, cameras, protocol, texture: np.ndarray | None = None) -> torch.Tensor:
     """Protocol views of a loaded mesh's own appearance (or `texture`, (H, W, 3) float in [0, 1],
     through its UVs): (V, 3, R, R) float32 in [0, 1], background elsewhere, unquantised."""
-    from pointuv.data.transfer import bilinear_sample, sample_source
-    from pointuv.render.gbuffer import pixel_hits
-
     r = protocol.resolution
     images = torch.full((len(cameras), 3, r, r), float(protocol.background))
     for v, hits in enumerate(pixel_hits(vertices, mesh.faces, cameras, r, protocol.gbuffer_backend)):
@@ -181,12 +185,6 @@ def mesh_in_atlas(mesh, vertices: np.ndarray, shape: PreparedShape, seed: int = 
     Args:
         mesh: `pointuv.data.mesh.SourceMesh`; vertices: (V, 3) its vertices in the dataset's frame.
     """
-    import trimesh
-    from scipy.spatial import cKDTree
-
-    from pointuv.data.atlas import rasterize
-    from pointuv.data.transfer import sample_source
-
     r = shape.resolution
     raster = rasterize(shape.uv, shape.faces, r)
     # a texel centre on its triangle's edge is moved a twentieth of a texel inside it
@@ -224,8 +222,6 @@ def mesh_diagnostics_of(mesh, vertices: np.ndarray, shape: PreparedShape, seam_j
     """One mesh's diagnostics as `eval.diagnostics.texture_set_diagnostics` records them: those of
     `mesh_in_atlas`, with the seam jump the mesh's own (`eval.seams.mesh_seam_jump`, given) and the
     GT's atlas seam jump beside it."""
-    from eval.diagnostics import mesh_diagnostics
-
     d = mesh_diagnostics(shape, [mesh_in_atlas(mesh, vertices, shape)])
     return {"values": {**d.values, "seam_jump": seam_jump}, "families": d.families, "gt": d.gt}
 
@@ -359,14 +355,6 @@ def evaluate_mesh_files(
     (`files`: id -> file), each checked against its test shape's geometry (`GEOMETRY_RULE`); see
     `evaluate_meshes`. `render_dir`: also write each used mesh's renders as
     `<render_dir>/<id>/s0_view<v>.png` (the bench's layout of a sample set)."""
-    from tqdm import tqdm
-
-    from eval.extraction import Extractor, real_features
-    from eval.feature_sets import FeatureSet, compute_metrics
-    from eval.resize import quantize
-    from pointuv.data.mesh import load_mesh
-    from pointuv.io import save_png
-
     if "," in normalisation:
         raise EvalInputError(
             f"the test shapes were prepared in several frames ({normalisation}); a mesh can be "
@@ -379,32 +367,12 @@ def evaluate_mesh_files(
     feats: list[np.ndarray] = []
     extract = Extractor(protocol, weights_path, batch_size)
     for sid, path in tqdm(files.items(), desc=f"mesh renders ({Path(where).name})", disable=not progress):
-        try:
-            mesh = load_mesh(path, max_faces=max_faces)
-        except (ValueError, OSError) as e:
-            skipped[str(path)] = f"unreadable: {e}"
+        scored = _score_mesh(path, by_id[sid], protocol, normalisation, tolerance, max_faces, extract, render_dir)
+        if isinstance(scored, str):
+            skipped[str(path)] = scored
             continue
-        verts = mesh_vertices(mesh, normalisation)
-        chamfer, hausdorff = geometry_difference(verts, mesh.faces, by_id[sid])
-        if not chamfer <= tolerance:
-            skipped[str(path)] = (
-                f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
-                f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
-            )
-            continue
-        images = quantize(render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol))
-        feats.append(np.asarray(extract(images), np.float32))
-        if render_dir is not None:
-            for v, img in enumerate(images):
-                save_png(Path(render_dir) / sid / f"s0_view{v}.png", img.permute(1, 2, 0).numpy())
-        seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
-        diagnostics[sid] = mesh_diagnostics_of(mesh, verts, by_id[sid], seam)
-        used[sid] = {
-            "file": str(path),
-            "chamfer": round(float(chamfer), 6),
-            "hausdorff": round(float(hausdorff), 6),
-            "seam_jump": seam,
-        }
+        feats.append(scored[0])
+        diagnostics[sid], used[sid] = scored[1], scored[2]
     missing = list(missing)
     if len(used) < 2:
         raise EvalInputError(
@@ -439,3 +407,44 @@ def evaluate_mesh_files(
     if skipped:
         res.warnings.append(f"{len(skipped)} mesh files skipped (see 'skipped')")
     return MeshScore(res, used, skipped, missing, total=len(shapes), diagnostics=diagnostics)
+
+
+def _score_mesh(
+    path: Path,
+    shape: PreparedShape,
+    protocol,
+    normalisation: str,
+    tolerance: float,
+    max_faces: int,
+    extract,
+    render_dir,
+) -> tuple[np.ndarray, dict, dict] | str:
+    """One mesh file matched to test shape `shape`: (its views' Inception features (V, 2048)
+    float32, its per-mesh diagnostics, its `used` record: file, Chamfer, Hausdorff, seam jump),
+    or why it is skipped (unreadable, or its geometry differs beyond `tolerance`). With
+    `render_dir`, its views are also written as `<render_dir>/<id>/s0_view<v>.png`."""
+    sid = shape.shape_id
+    try:
+        mesh = load_mesh(path, max_faces=max_faces)
+    except (ValueError, OSError) as e:
+        return f"unreadable: {e}"
+    verts = mesh_vertices(mesh, normalisation)
+    chamfer, hausdorff = geometry_difference(verts, mesh.faces, shape)
+    if not chamfer <= tolerance:
+        return (
+            f"geometry differs from test shape {sid}: Chamfer {chamfer:.4f}, Hausdorff "
+            f"{hausdorff:.4f} (relative to its longest side; tolerance {tolerance:g})"
+        )
+    images = quantize(render_mesh(mesh, verts, protocol.cameras(sid, "fake", 0), protocol))
+    features = np.asarray(extract(images), np.float32)
+    if render_dir is not None:
+        for v, img in enumerate(images):
+            save_png(Path(render_dir) / sid / f"s0_view{v}.png", img.permute(1, 2, 0).numpy())
+    seam = mesh_seam_jump(mesh)  # a diagnostic (docs/diagnostics.md); None: no seams
+    record = {
+        "file": str(path),
+        "chamfer": round(float(chamfer), 6),
+        "hausdorff": round(float(hausdorff), 6),
+        "seam_jump": seam,
+    }
+    return features, mesh_diagnostics_of(mesh, verts, shape, seam), record
