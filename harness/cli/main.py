@@ -9,7 +9,7 @@ project's own errors, `pointuv.errors.PointUVError`, and OS errors of the user's
 A command's module imports the library it runs (torch, the renderer, the gate, ...), which takes
 seconds, so `main` loads only the module of the command it was given, and `pointuv --help` loads
 none: it lists the commands from `COMMANDS`. `build_parser` loads them all (the full parser, for
-tests and docs); tests/test_cli_main.py checks the two agree.
+tests and docs); tests/cli/test_cli_main.py checks the two agree.
 """
 
 from __future__ import annotations

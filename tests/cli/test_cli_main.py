@@ -8,14 +8,12 @@ import argparse
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-
-from harness.cli.main import COMMANDS, build_parser, help_parser, main
 from test_cli_parser import dump
 
-REPO = Path(__file__).resolve().parent.parent
+from harness.cli.main import COMMANDS, build_parser, help_parser, main
+from locations import REPO
 
 
 def _subparsers(p: argparse.ArgumentParser) -> argparse._SubParsersAction:
