@@ -83,9 +83,11 @@ from tqdm.auto import tqdm
 
 from eval.cache import EvalCache
 from eval.calibration import FOOTNOTES, oracle_protocol
+from eval.diagnostics import DIAGNOSTICS, diagnostic_records, mesh_diagnostics, mesh_geometry
 from eval.extraction import fake_features, lpips_diversity, real_features
 from eval.feature_sets import FeatureSet, compute_metrics, estimate
 from eval.features import inception_weights_sha1
+from eval.prdc import prdc_records
 from eval.protocol import protocol_from_config
 from eval.renders import fake_texture, real_texture, render_views
 from eval.resize import quantize
@@ -98,11 +100,13 @@ from eval.schema import (
     MethodResult,
     MetricsFile,
     StageRecord,
+    StyleRecord,
     Sweep,
     SweepPoint,
     load_metrics,
     save_metrics,
 )
+from eval.toy_diagnostics import style_coverage
 from harness import records as run_records
 from harness.artifacts import collect_artifacts
 from harness.dataset_view import BenchData, content_key, dataset_checksum, prepare_bench_data
@@ -140,7 +144,8 @@ from harness.tasks import SampleJob, TrainJob, calibration_stage, sample_work, t
 from pointuv.config import Config, config_hash, save_config, to_dict
 from pointuv.data.content import ContentIndex
 from pointuv.data.samples import SAMPLES_FILE, SampleTextures
-from pointuv.io import content_hash, read_json, save_png, sha1_file
+from pointuv.data.toy_parts import load_toy_parts
+from pointuv.io import atomic_write_json, content_hash, read_json, save_png, sha1_file
 from pointuv.precision import check_precision, non_default
 from pointuv.train import distributed
 
@@ -522,9 +527,6 @@ class Bench:
         `bench.samples_per_shape` textures (`eval.diagnostics.mesh_diagnostics`); returns
         ({mesh id: {"values": ..., "families": ...}}, the stage's input hash)."""
 
-        from eval.diagnostics import DIAGNOSTICS, mesh_diagnostics, mesh_geometry
-        from pointuv.io import atomic_write_json
-
         path = self.out / "diagnostics" / f"{safe_name(set_name)}.json"
         n = min(samples, self.cfg.bench.samples_per_shape)
         protocol = self.set_protocol(set_name)
@@ -563,9 +565,6 @@ class Bench:
 
     def diagnostic_records(self, per_mesh: dict, ids: list[str]):
         """(name -> `eval.schema.Diagnostic` over `ids`, `eval.schema.StyleRecord` or None) of one set."""
-        from eval.diagnostics import diagnostic_records
-        from eval.schema import StyleRecord
-        from eval.toy_diagnostics import style_coverage
 
         n = max((len(per_mesh[i]["families"]) for i in ids), default=0)
         out = diagnostic_records(per_mesh, ids, self.cfg.bench.samples_per_shape)
@@ -603,7 +602,6 @@ class Bench:
 
     def training_styles(self) -> list[str]:
         """The style family of every training shape that has a `toy.json` (toy shapes)."""
-        from pointuv.data.toy_parts import load_toy_parts
 
         if self._training_styles is None:
             parts = [load_toy_parts(Path(self.dataset.root) / sid) for sid in self.dataset.ids("train")]
@@ -862,7 +860,6 @@ def _checked_run(cfg: Config) -> tuple[Config, Any]:
 def set_metrics(real, fake, ids: list[str]) -> dict:
     """Precision / recall / density / coverage (`eval.prdc.prdc_records`) of a set's feature rows
     on `ids` (the SWD row comes from the renders: `harness.swd_sets`)."""
-    from eval.prdc import prdc_records
 
     return prdc_records(real, fake, ids)
 

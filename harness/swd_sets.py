@@ -27,6 +27,8 @@ from tqdm.auto import tqdm
 
 from eval.bootstrap import MarginTest, SharedPatterns
 from eval.paper import VS_METHOD
+from eval.renders import fake_texture, real_texture, render_views
+from eval.resize import quantize
 from eval.schema import SET_METRIC_BETTER, SetMetric
 from eval.swd import (
     TEST_PROJECTIONS,
@@ -38,7 +40,7 @@ from eval.swd import (
     sign_flip_swd_projected,
 )
 from harness.runner import safe_name
-from pointuv.io import content_hash, sha1_file
+from pointuv.io import content_hash, save_png, sha1_file
 
 SWD_VERSION = 2  # of the SWD rows: a change re-measures the metrics stage (2: the paired test's exact projections)
 
@@ -173,9 +175,6 @@ def write_set_renders(
     else every (shape id, k) -> (3, R, R) texture as sample k (its own cameras, as the bench
     renders sample k). The same pixels as the bench's render stage: `eval.renders.render_views`,
     then the PNG quantisation."""
-    from eval.renders import fake_texture, real_texture, render_views
-    from eval.resize import quantize
-    from pointuv.io import save_png
 
     jobs = (
         [(s, None) for s in shapes]
