@@ -48,7 +48,8 @@ from tqdm.auto import tqdm
 
 from pointuv.errors import PointUVError
 from pointuv.io import atomic_write_json, atomic_write_text, content_hash, file_matches, file_record, read_json
-from pointuv.outdir import claim_output_dir, die_with_parent, json_has_fields, output_lock
+from pointuv.outdir import claim_output_dir, json_has_fields, output_lock
+from pointuv.watchdog import die_with_parent
 
 STAGES_DIR = ".stages"
 # the folders a run writes (`harness.bench`): each must be a real folder of the run, not a link
@@ -152,9 +153,9 @@ def _torch_threads(n: int | None):
 
 
 # A stage worker's initialiser: a worker outliving a `kill -9` of the run would keep writing into
-# --out and race a rerun. It lives in a module that imports no torch: a spawned worker imports the
-# initialiser's module before it can run it, and until `die_with_parent` ran nothing ends the worker
-# with its run (importing this module, torch included, takes seconds on a loaded machine).
+# --out and race a rerun. It lives in pointuv.watchdog, which imports the standard library only: a
+# spawned worker imports the initialiser's module before it can run it, and until `die_with_parent`
+# ran nothing ends the worker with its run (importing numpy or torch takes seconds on a loaded machine).
 WORKER_INIT = die_with_parent
 
 

@@ -7,7 +7,7 @@ import copy
 import json
 
 from eval.schema import parse_metrics
-from locations import FIXTURES
+from tests.locations import FIXTURES
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 

@@ -2,7 +2,7 @@
 
 Use from a method's test file (tests/ is on sys.path under pytest)::
 
-    from method_checks import check_overfits, check_resume_exact, check_checkpoint_roundtrip, \
+    from tests.method_checks import check_overfits, check_resume_exact, check_checkpoint_roundtrip, \
         check_sample_valid_and_deterministic
 
     def test_my_method_overfits(tiny_dataset, tmp_path):
@@ -30,7 +30,7 @@ from pointuv.io import atomic_save_npz, atomic_write_json
 from pointuv.methods.base import Method, apply_overrides
 from pointuv.train.checkpoint import load_checkpoint, load_stage_model
 from pointuv.train.loop import train_stage
-from tolerances import assert_float_close, layer_stats
+from tests.tolerances import assert_float_close, layer_stats
 
 # --------------------------------------------------------------------------- synthetic data
 

@@ -76,7 +76,8 @@ from pointuv.data.toy_parts import add_toy_parts
 from pointuv.data.transfer import GT_METHODS, TransferError, gt_texture
 from pointuv.errors import MissingInputError
 from pointuv.io import atomic_write_json, read_json
-from pointuv.outdir import claim_output_dir, die_with_parent
+from pointuv.outdir import claim_output_dir
+from pointuv.watchdog import die_with_parent
 
 PIPELINE_VERSION = 1
 # data settings that do not change a prepared shape (so changing them recomputes nothing)

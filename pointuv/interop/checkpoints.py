@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from pointuv.config import Config, from_dict, save_config, to_dict
+from pointuv.config import Config, config_from_mapping, save_config, to_dict
 from pointuv.errors import SettingError
 from pointuv.interop.authors import authors_to_pointuv, detect_network, network_of, pointuv_to_authors, strip_prefix
 from pointuv.io import atomic_path, atomic_write_json, sha1_file
@@ -257,7 +257,8 @@ def export_authors_checkpoint(
         raise AuthorsCheckpointError(f"{src}: holds stage {stage!r}; the authors' networks are a coarse and a fine one")
     if weights not in ("ema", "model"):
         raise SettingError(f"weights={weights!r}: expected 'ema' or 'model'")
-    cfg = from_dict(Config, json.loads(state["config"]), where=f"{src} (saved config)")
+    # a checkpoint written before a key moved (bench.gate_level -> gate.level ...) reads as its new one
+    cfg = config_from_mapping(json.loads(state["config"]), where=f"{src} (saved config)")
     check_wiring(cfg, stage, src)
     network = network_of(stage, getattr(cfg, stage).cond_dim > 0)
     try:

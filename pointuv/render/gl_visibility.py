@@ -299,14 +299,20 @@ def render_views(
     """
     from OpenGL.error import GLError  # deferred: PyOpenGL is loaded only where a GL context is used
 
+    global _context
     with _lock:
         ctx = context()
         try:
             ctx.platform.make_current()
-        except (AssertionError, GLError) as e:  # pyrender asserts eglMakeCurrent's result; PyOpenGL raises
+        except (AssertionError, GLError):  # pyrender asserts eglMakeCurrent's result; PyOpenGL raises
             # another renderer of this process (pyrender's OffscreenRenderer.delete) terminated the
-            # shared EGL display under this context: the caller ray-casts instead (exact either way)
-            raise GLUnavailable(f"the EGL context can no longer be made current ({type(e).__name__})") from e
+            # shared EGL display under this context: a new context initialises the display again
+            _context = None
+            ctx = context()
+            try:
+                ctx.platform.make_current()
+            except (AssertionError, GLError) as e:  # the caller ray-casts instead (exact either way)
+                raise GLUnavailable(f"the EGL context can no longer be made current ({type(e).__name__})") from e
         return _render(
             ctx, np.asarray(vertices, np.float32), np.asarray(faces, np.uint32), views, planes, focal, resolution
         )

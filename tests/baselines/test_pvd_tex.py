@@ -7,18 +7,18 @@ import torch
 from baselines.pvd_tex import PvdTexConfig, PvdTexNet, TexelCloud, cat_structures
 from baselines.texels import texels_to_atlas
 from harness.registry import UnknownMethodError, get_method
-from method_checks import (
+from pointuv.config import Config, ConfigError
+from pointuv.data.shape import PreparedShape
+from pointuv.methods.base import apply_overrides
+from pointuv.train.checkpoint import CheckpointError, load_stage_model
+from tests.method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
     check_resume_exact,
     check_sample_valid_and_deterministic,
     write_synthetic_dataset,
 )
-from pointuv.config import Config, ConfigError
-from pointuv.data.shape import PreparedShape
-from pointuv.methods.base import apply_overrides
-from pointuv.train.checkpoint import CheckpointError, load_stage_model
-from tolerances import assert_float_close, layer_stats
+from tests.tolerances import assert_float_close, layer_stats
 
 # PVCNN2 shrunk for the CPU: same code as the paper config, only sizes differ.
 SMALL = {

@@ -7,17 +7,17 @@ import torch
 from baselines.texels import texels_to_atlas
 from baselines.texture_fields import TextureFieldsConfig, TextureFieldsNet, kl_standard_normal
 from harness.registry import UnknownMethodError, get_method
-from method_checks import (
+from pointuv.config import Config, ConfigError
+from pointuv.data.shape import PreparedShape
+from pointuv.methods.base import apply_overrides
+from pointuv.train.checkpoint import CheckpointError, load_stage_model
+from tests.method_checks import (
     check_checkpoint_roundtrip,
     check_overfits,
     check_resume_exact,
     check_sample_valid_and_deterministic,
     write_synthetic_dataset,
 )
-from pointuv.config import Config, ConfigError
-from pointuv.data.shape import PreparedShape
-from pointuv.methods.base import apply_overrides
-from pointuv.train.checkpoint import CheckpointError, load_stage_model
 
 SMALL = {"c_dim": 32, "z_dim": 16, "hidden_size": 32, "encoder_hidden": 32, "query_points": 128}
 

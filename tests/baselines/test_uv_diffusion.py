@@ -4,17 +4,17 @@ import pytest
 import torch
 
 from harness.registry import get_method
-from method_checks import (
-    POINTUV_TINY,
-    check_checkpoint_roundtrip,
-    check_overfits,
-    check_sample_valid_and_deterministic,
-)
 from pointuv.config import Config
 from pointuv.methods.base import apply_overrides
 from pointuv.models.unet import FineUNet
 from pointuv.train.checkpoint import CheckpointError, load_models, load_stage_model
 from pointuv.train.loop import read_log, train_stage
+from tests.method_checks import (
+    POINTUV_TINY,
+    check_checkpoint_roundtrip,
+    check_overfits,
+    check_sample_valid_and_deterministic,
+)
 
 
 @pytest.fixture(scope="module")

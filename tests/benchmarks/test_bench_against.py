@@ -4,7 +4,7 @@ import importlib.util
 import subprocess
 import sys
 
-from locations import REPO
+from tests.locations import REPO
 
 ROOT = REPO
 # loaded by path: putting benchmarks/ on sys.path would shadow the `eval` package with

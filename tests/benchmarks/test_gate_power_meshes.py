@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from locations import REPO
+from tests.locations import REPO
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 

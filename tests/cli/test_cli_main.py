@@ -10,10 +10,10 @@ import subprocess
 import sys
 
 import pytest
-from test_cli_parser import dump
 
 from harness.cli.main import COMMANDS, build_parser, help_parser, main
-from locations import REPO
+from tests.cli.test_cli_parser import dump
+from tests.locations import REPO
 
 
 def _subparsers(p: argparse.ArgumentParser) -> argparse._SubParsersAction:

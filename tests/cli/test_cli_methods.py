@@ -9,10 +9,10 @@ import yaml
 
 from harness.cli.main import main
 from harness.registry import METHODS, MethodSpec
-from method_checks import TinyMethod, write_synthetic_dataset
 from pointuv.io import load_rgb
 from pointuv.seeds import texture_seed
 from pointuv.train.checkpoint import load_checkpoint
+from tests.method_checks import TinyMethod, write_synthetic_dataset
 
 TINY = [
     "--set",
@@ -181,9 +181,9 @@ def test_info_counts_parameters(tiny_registered, tmp_path, capsys):
 
 
 def test_pointuv_train_and_sample_through_the_cli(toy_prepared, tmp_path):
-    from method_checks import POINTUV_TINY
     from pointuv.config import save_config
     from pointuv.methods.base import apply_overrides
+    from tests.method_checks import POINTUV_TINY
 
     data, cfg = toy_prepared
     config = save_config(apply_overrides(cfg, POINTUV_TINY), tmp_path / "tiny.yaml")

@@ -12,7 +12,7 @@ import json
 from harness.cli.main import build_parser
 from harness.cli.options import SET_HELP, SET_METAVAR
 from harness.regress import DEFAULT_METRICS
-from locations import FIXTURES, REPO
+from tests.locations import FIXTURES, REPO
 
 GOLDEN = FIXTURES / "cli_parser.json"
 

@@ -16,7 +16,7 @@ from eval.cache import cache_entries, cache_size
 from eval.schema import BETTER, KID_TABLE_SCALE, load_metrics, parse_metrics
 from harness.cli.main import main
 from pointuv.io import save_png
-from shape_fixtures import R, icosphere_shape, write_prepared
+from tests.shape_fixtures import R, icosphere_shape, write_prepared
 
 TINY = ["--set", "eval.resolution=48", "--set", "eval.views=2", "--bootstrap", "5", "--quiet"]
 

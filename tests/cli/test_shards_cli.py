@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from eval.schema import load_metrics
-from micro_run import MICRO, REPO, bench_env, micro_run_dir
 from pointuv.config import load_config
+from tests.micro_run import MICRO, REPO, bench_env, micro_run_dir
 
 
 @pytest.fixture(scope="session")

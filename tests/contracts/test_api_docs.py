@@ -9,7 +9,7 @@ import inspect
 import re
 
 import eval.api as api
-from locations import REPO
+from tests.locations import REPO
 
 DOC = (REPO / "docs" / "api.md").read_text()
 TABLE_HEAD = "## Every name `eval.api` exports"

@@ -7,7 +7,7 @@ from __future__ import annotations
 import re
 
 from harness.cli.main import build_parser
-from locations import REPO
+from tests.locations import REPO
 
 ROOT = REPO
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")), *sorted((ROOT / "docs" / "ci").glob("*.yml"))]

@@ -16,9 +16,9 @@ import torch
 from PIL import Image
 
 from harness.cli.main import main
-from locations import REPO
-from mesh_fixtures import textured_box, vertex_color_box
 from pointuv.train.checkpoint import FORMAT
+from tests.locations import REPO
+from tests.mesh_fixtures import textured_box, vertex_color_box
 
 ROOT = REPO
 CASES_PER_KIND = 60

@@ -17,9 +17,6 @@ from PIL import Image
 
 from harness.cli.main import expected_failure, main
 from harness.registry import load_run_config
-from locations import FIXTURES
-from mesh_fixtures import box_soup, planar_uv, textured_box, write_mtl, write_obj
-from method_checks import TinyMethod, tiny_method, write_synthetic_dataset
 from pointuv.config import ConfigError, load_config
 from pointuv.data.mesh import MeshError, load_mesh, source_files
 from pointuv.data.prepare import prepare
@@ -27,6 +24,9 @@ from pointuv.io import ImageReadError, atomic_path, image_to_rgb, load_rgb, read
 from pointuv.outdir import MARKER_FILE, OutputDirError, claim_output_dir
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model, save_checkpoint
 from pointuv.train.loop import train_stage
+from tests.locations import FIXTURES
+from tests.mesh_fixtures import box_soup, planar_uv, textured_box, write_mtl, write_obj
+from tests.method_checks import TinyMethod, tiny_method, write_synthetic_dataset
 
 SMALL = ["data.resolution=32", "data.num_points=64", "data.workers=1", "data.style_clusters=2", "data.dilate=2"]
 

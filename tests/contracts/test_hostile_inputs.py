@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from locations import REPO
-from mesh_fixtures import box_soup, planar_uv, uv_gradient_png, write_mtl, write_obj
 from pointuv.config import ConfigError, load_config
 from pointuv.data.mesh import MeshError, load_mesh
 from pointuv.data.shape import PreparedDataset
 from pointuv.outdir import MARKER_FILE, OutputDirError, claim_output_dir
+from tests.locations import REPO
+from tests.mesh_fixtures import box_soup, planar_uv, uv_gradient_png, write_mtl, write_obj
 
 KD = (0.2, 0.4, 0.6)
 

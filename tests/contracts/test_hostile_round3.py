@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from harness.cli.main import main
-from locations import REPO
+from tests.locations import REPO
 
 RUN = REPO / "reports" / "micro"  # a committed bench run: metrics.json and its feature rows
 
@@ -329,9 +329,9 @@ def protocol_checksum_changed(**_):
 
 
 def authors_release_all_nan_normals(tmp_path, **_):
-    from authors_fixtures import CHAIR, write_shape, write_splits
     from pointuv.config import load_config
     from pointuv.data.prepare import prepare
+    from tests.authors_fixtures import CHAIR, write_shape, write_splits
 
     root = tmp_path / "release"
     write_shape(root, "tr", 0.1, 16, 24, 3, label=1)

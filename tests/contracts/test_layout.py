@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from locations import REPO
 from pointuv.errors import PointUVError
+from tests.locations import REPO
 
 PACKAGES = ("pointuv", "eval", "harness", "baselines")
 

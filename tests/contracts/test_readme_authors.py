@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from authors_fixtures import CHAIR, write_release, write_shape, write_splits
 from eval.schema import load_metrics
 from harness.cli.main import main
-from locations import REPO
 from pointuv.interop.authors import authors_layout
+from tests.authors_fixtures import CHAIR, write_release, write_shape, write_splits
+from tests.locations import REPO
 
 README = REPO / "README.md"
 SECTION = "## Regenerate Table 1 from the authors' release"

@@ -14,8 +14,8 @@ import pytest
 import yaml
 
 from harness.cli.main import build_parser, main
-from locations import REPO
-from micro_run import MICRO, bench_command, micro_run_dir
+from tests.locations import REPO
+from tests.micro_run import MICRO, bench_command, micro_run_dir
 
 ROOT = REPO
 SECTION = "## Regression gate in CI"

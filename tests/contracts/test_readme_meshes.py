@@ -16,10 +16,10 @@ import eval.protocol
 from eval.meshes import FLOOR_NAME
 from eval.schema import load_metrics
 from harness.cli.main import main
-from locations import REPO
 from pointuv.config import load_config
 from pointuv.data.toyset import generate_toyset
 from pointuv.io import save_png
+from tests.locations import REPO
 
 README = REPO / "README.md"
 SECTION = "## Score your own meshes"

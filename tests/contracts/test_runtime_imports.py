@@ -15,7 +15,7 @@ import tomllib
 
 import pytest
 
-from locations import REPO
+from tests.locations import REPO
 
 PACKAGES = ("pointuv", "eval", "harness", "baselines")
 CLI_WING = REPO / "harness" / "cli"

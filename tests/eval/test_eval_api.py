@@ -36,8 +36,8 @@ from eval.schema import load_metrics
 from harness.cli.main import main as cli_main
 from pointuv.data.shape import load_shape
 from pointuv.io import save_png
-from shape_fixtures import R, icosphere_shape, write_prepared
-from tolerances import assert_float_close, layer_stats
+from tests.shape_fixtures import R, icosphere_shape, write_prepared
+from tests.tolerances import assert_float_close, layer_stats
 
 PROTO = get_protocol(resolution=48, views=2)
 

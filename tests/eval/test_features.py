@@ -15,7 +15,7 @@ from eval.metrics import fid_from_features, kid_from_features
 from eval.protocol import INCEPTION_SHA1, get_protocol
 from eval.resize import quantize, resize_clean, resize_for_features, resize_legacy
 from pointuv.io import load_rgb, save_png
-from tolerances import EPS32, assert_float_close, layer_stats
+from tests.tolerances import EPS32, assert_float_close, layer_stats
 
 
 def _images():

@@ -15,9 +15,9 @@ from eval.lpips_diversity import build_lpips, load_trunk, mesh_diversity
 from eval.lpips_weights import LPIPSWeightsError, alexnet_trunk_path
 from eval.schema import LPIPS_RANDOM_NOTE, LPIPS_ST_NOTE
 from eval.st_alexnet import BlurDownsample, ShiftTolerantAlexNet, STWeightsError, binomial_filter, load_st_lpips
-from fixtures.make_st_lpips_golden import golden_pairs
-from locations import FIXTURES
-from tolerances import EPS32, assert_float_close, layer_stats
+from tests.fixtures.make_st_lpips_golden import golden_pairs
+from tests.locations import FIXTURES
+from tests.tolerances import EPS32, assert_float_close, layer_stats
 
 
 def _trunk_present() -> bool:

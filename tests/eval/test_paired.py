@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from test_metrics import _fid_sqrtm, _mmd2_brute  # the independent references (scipy sqrtm, pair loops)
 
 from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
+from tests.eval.test_metrics import _fid_sqrtm, _mmd2_brute  # the independent references (scipy sqrtm, pair loops)
 
 
 def _paired_sets(meshes=7, views=3, samples=2, d=5, seed=0):

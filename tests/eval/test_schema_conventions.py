@@ -10,7 +10,7 @@ import pytest
 from eval.paper import KID_SCALE
 from eval.schema import BETTER, KID_TABLE_SCALE, SchemaError, parse_metrics, to_json
 from harness.regress import DIRECTION
-from locations import FIXTURES
+from tests.locations import FIXTURES
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 

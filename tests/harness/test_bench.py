@@ -21,8 +21,8 @@ from harness.bench import Bench, BenchOptions
 from harness.plan import plan_sample_sets, round_robin
 from harness.registry import get_method, load_run_config
 from harness.runner import BenchError, StageRunner, fresh_folder
-from micro_run import MICRO, POINTUV_ONLY, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.io import content_hash
+from tests.micro_run import MICRO, POINTUV_ONLY, bench_command, bench_env, micro_run_dir, run_bench
 
 
 @pytest.fixture(scope="session")

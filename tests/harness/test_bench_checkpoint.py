@@ -21,11 +21,11 @@ from harness.plan import SampleSet, check_config, given_checkpoints
 from harness.registry import get_method, load_run_config
 from harness.runner import BenchError
 from harness.side_by_side import compare_table1
-from micro_run import MICRO, micro_run_dir, run_bench
 from pointuv.data.shape import TEXTURE_HOM_FILE, load_shape
 from pointuv.io import content_hash, save_png
 from pointuv.render.deferred import mask_and_dilate
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from tests.micro_run import MICRO, micro_run_dir, run_bench
 
 
 @pytest.fixture(scope="module")

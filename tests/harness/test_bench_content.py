@@ -20,9 +20,9 @@ from eval.features import file_sha1, resolve_inception_weights
 from eval.protocol import protocol_from_config
 from eval.schema import load_metrics, to_json
 from harness.dataset_view import CategoryDataset
-from micro_run import MICRO, micro_run_dir, run_bench
 from pointuv.config import load_config
 from pointuv.io import file_record
+from tests.micro_run import MICRO, micro_run_dir, run_bench
 
 # what reads a test shape's ground truth: the real renders and the oracle row (its textures, renders,
 # features), every set's diagnostics (they score against the GT), and the figures

@@ -18,9 +18,10 @@ import pytest
 from PIL import Image
 
 from harness.runner import BenchError, StageJob, StageRunner, fresh_folder
-from micro_run import REPO, bench_command, bench_env, micro_run_dir, run_bench
 from pointuv.errors import PointUVError
-from pointuv.outdir import LOCK_FILE, MARKER_FILE, process_alive
+from pointuv.outdir import LOCK_FILE, MARKER_FILE
+from pointuv.watchdog import process_alive
+from tests.micro_run import REPO, bench_command, bench_env, micro_run_dir, run_bench
 
 
 def _truncate(p: Path, keep: float = 0.5) -> None:
@@ -407,9 +408,9 @@ def test_regress_run_lets_a_stray_key_error_surface(tmp_path, monkeypatch, capsy
 def test_resume_from_a_checkpoint_with_nan_weights_names_it(tmp_path_factory, tmp_path):
     import torch
 
-    from method_checks import tiny_method, write_synthetic_dataset
     from pointuv.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from pointuv.train.loop import train_stage
+    from tests.method_checks import tiny_method, write_synthetic_dataset
 
     synth = write_synthetic_dataset(tmp_path_factory.mktemp("synth_nan"), num_shapes=3, num_test=1)
     m = tiny_method()
@@ -450,7 +451,7 @@ def test_a_stage_worker_is_tied_to_its_run_before_it_imports_torch():
     ran, a `kill -9` of the run leaves the worker alive. So the initialiser's module must not pull
     torch in (seconds of import on a loaded machine)."""
     from harness.runner import WORKER_INIT
-    from pointuv.outdir import die_with_parent
+    from pointuv.watchdog import die_with_parent
 
     assert WORKER_INIT is die_with_parent
     code = f"import sys, {WORKER_INIT.__module__}; print('torch' in sys.modules, 'numpy' in sys.modules)"

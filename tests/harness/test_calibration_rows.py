@@ -23,11 +23,11 @@ from harness.paired import compare_runs, deltas_vs
 from harness.plan import calibration_sets
 from harness.registry import load_run_config
 from harness.report_figures import MissingArtifact, training_curves_figure
-from micro_run import MICRO, micro_run_dir
 from pointuv.config import load_config
 from pointuv.data.samples import read_texture
 from pointuv.data.shape import PreparedDataset
 from pointuv.io import load_rgb, sha1_file
+from tests.micro_run import MICRO, micro_run_dir
 
 
 @pytest.fixture(scope="session")

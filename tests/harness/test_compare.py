@@ -11,8 +11,8 @@ from eval.bootstrap import paired_delta_fid_kid, paired_delta_mean
 from eval.metrics import fid_from_features
 from harness.cli.main import main
 from harness.paired import CompareError, compare_runs
-from locations import FIXTURES
 from pointuv.io import sha1_file
+from tests.locations import FIXTURES
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 D, VIEWS = 12, 4

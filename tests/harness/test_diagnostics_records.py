@@ -9,7 +9,7 @@ import json
 import pytest
 
 from eval.schema import Diagnostic, SchemaError, StyleRecord, parse_metrics, to_json
-from locations import FIXTURES
+from tests.locations import FIXTURES
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 IDS = [f"chair/chair_{i:03d}" for i in range(8)]

@@ -16,7 +16,6 @@ from eval.diagnostics import DIAGNOSTICS, PRDC_METRICS
 from eval.feature_sets import FeatureSet
 from eval.protocol import get_protocol
 from eval.schema import Diagnostic, Estimate, MethodResult, SetMetric
-from gate_fixtures import delta, shifted, synthetic_baseline
 from harness.paired import paired_deltas
 from harness.regress import (
     DIRECTION,
@@ -33,8 +32,9 @@ from harness.regress import (
 from harness.swd_sets import render_paths, renders_digest, set_descriptors, swd_gate_test, swd_records
 from pointuv.config import DeprecatedKeyWarning, GateConfig, GateMargins, config_from_mapping
 from pointuv.io import save_png
-from swd_fixtures import IDS as SWD_IDS
-from swd_fixtures import VIEWS, striped_views, toy_run, write_renders
+from tests.gate_fixtures import delta, shifted, synthetic_baseline
+from tests.swd_fixtures import IDS as SWD_IDS
+from tests.swd_fixtures import VIEWS, striped_views, toy_run, write_renders
 
 IDS = [f"chair/chair_{i:03d}" for i in range(8)]
 BASE = {

@@ -5,8 +5,8 @@ from eval.schema import LPIPS_RANDOM_NOTE, Artifacts, FeatureFile
 from harness import records
 from harness.dataset_view import BenchData, CategoryDataset, dataset_checksum
 from harness.plan import SAMPLE_RULE
-from method_checks import write_synthetic_dataset
 from pointuv.config import Config, apply_overrides, config_hash
+from tests.method_checks import write_synthetic_dataset
 
 
 def _data(tmp_path, kind: str) -> BenchData:

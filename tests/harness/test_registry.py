@@ -33,11 +33,11 @@ from harness.registry import (
 )
 from harness.report_lpips import table3
 from harness.report_tables import table1, table2
-from locations import FIXTURES
-from micro_run import MICRO
 from pointuv.config import Config, load_config
 from pointuv.methods.base import Method
 from pointuv.methods.pointuv import PointUV
+from tests.locations import FIXTURES
+from tests.micro_run import MICRO
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 

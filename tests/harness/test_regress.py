@@ -11,8 +11,8 @@ import json
 import pytest
 
 from eval.schema import Estimate
-from gate_fixtures import FIXTURE, delta, shifted, synthetic_baseline
 from harness.regress import GateRow, RegressError, Tolerance, check_comparable, compare, gate_table, method_entry
+from tests.gate_fixtures import FIXTURE, delta, shifted, synthetic_baseline
 
 
 @pytest.fixture()
@@ -150,7 +150,7 @@ def test_regress_end_to_end_passes_the_baselines_own_checkpoints(tmp_path_factor
     """`pointuv regress` on the micro run with that run's checkpoints: the same seeds and cameras
     give Delta = 0 on every row (exit 0), and the gate says which rows 2 meshes cannot flag."""
     from harness.cli.main import main
-    from micro_run import micro_run_dir
+    from tests.micro_run import micro_run_dir
 
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("regress-work") / "work"
@@ -189,7 +189,7 @@ def test_an_evaluate_file_of_the_runs_own_textures_is_gated_on_every_row(tmp_pat
 
     from eval.schema import load_metrics
     from harness.cli.main import main
-    from micro_run import micro_run_dir
+    from tests.micro_run import micro_run_dir
 
     run = micro_run_dir(tmp_path_factory)
     work = tmp_path_factory.mktemp("evaluate-candidate")

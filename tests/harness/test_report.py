@@ -27,9 +27,9 @@ from eval.schema import (
     to_json,
 )
 from harness import report as rp
-from locations import FIXTURES, REPO
-from pointuv.config import Config, from_dict
+from pointuv.config import config_from_mapping
 from pointuv.io import save_png
+from tests.locations import FIXTURES, REPO
 
 FIXTURE = FIXTURES / "synthetic_metrics.json"
 TABLES = ["table1", "table2", "table3", "tc_sweep", "speed"]
@@ -264,7 +264,7 @@ def test_a_file_from_before_the_lpips_network_field_names_its_network():
     assert parse_metrics(copy.deepcopy(data)).protocol.checksum == "0123456789ab"
     # the committed micro report (the CI gate's baseline) pairs with its own config's protocol
     micro = load_metrics(REPO / "reports" / "micro")
-    p = protocol_from_config(from_dict(Config, micro.config).eval)
+    p = protocol_from_config(config_from_mapping(micro.config).eval)
     assert (micro.protocol.name, micro.protocol.checksum) == (p.label, p.checksum)
 
 

@@ -10,9 +10,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from test_report import make_run
 
 from harness import report as rp
+from tests.harness.test_report import make_run
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(

@@ -12,7 +12,6 @@ import re
 import numpy as np
 import pandas as pd
 from matplotlib.patches import Polygon, Rectangle
-from test_report import FIXTURE, make_run
 
 from eval.bootstrap import SignFlip
 from eval.schema import parse_metrics
@@ -22,6 +21,7 @@ from harness import report_layout as lay
 from harness.report_rows import categories_of, row_label
 from harness.report_sweep import sweep_claim
 from harness.report_tables import table1
+from tests.harness.test_report import FIXTURE, make_run
 
 
 def _flip(value: float, p: float) -> SignFlip:

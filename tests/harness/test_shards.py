@@ -19,15 +19,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_bench import _comparable
 
 from eval.feature_sets import FeatureSet
 from eval.schema import load_metrics
 from harness.runner import BenchError, ShardedWork
 from harness.shards import gather_features, in_id_order, shard_of
-from micro_run import MICRO, POINTUV_ONLY, REPO, bench_command, bench_env, micro_run_dir
 from pointuv.config import load_config
-from tolerances import EPS32, float_tolerance, layer_stats
+from tests.harness.test_bench import _comparable
+from tests.micro_run import MICRO, POINTUV_ONLY, REPO, bench_command, bench_env, micro_run_dir
+from tests.tolerances import EPS32, float_tolerance, layer_stats
 
 
 @pytest.fixture(scope="session")

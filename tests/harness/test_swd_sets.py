@@ -7,7 +7,7 @@ import pytest
 from eval.swd import patch_descriptors, sign_flip_swd, swd
 from harness.swd_sets import has_renders, render_paths, renders_digest, set_descriptors, swd_records
 from pointuv.io import save_png
-from swd_fixtures import IDS, SIZE, VIEWS, striped_views, toy_run
+from tests.swd_fixtures import IDS, SIZE, VIEWS, striped_views, toy_run
 
 
 @pytest.fixture

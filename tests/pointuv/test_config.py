@@ -3,7 +3,6 @@
 import pytest
 import yaml
 
-from locations import REPO
 from pointuv.config import (
     Config,
     ConfigError,
@@ -14,6 +13,7 @@ from pointuv.config import (
     save_config,
     to_dict,
 )
+from tests.locations import REPO
 
 ROOT = REPO
 

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from locations import REPO
-from pointuv.outdir import LOCK_FILE, OutputLockedError, output_lock, process_alive
+from pointuv.outdir import LOCK_FILE, OutputLockedError, output_lock
+from pointuv.watchdog import process_alive
+from tests.locations import REPO
 
 ROOT = REPO
 
@@ -112,7 +113,7 @@ def test_watchdog_alone_ends_a_worker_whose_run_died(tmp_path):
     """The portable fallback: without the parent-death signal the watchdog thread still exits."""
     run = _python("import time; time.sleep(60)")
     worker = _python(f"""
-        from pointuv.outdir import die_with_parent
+        from pointuv.watchdog import die_with_parent
         import time
         die_with_parent({run.pid}, interval=0.1)
         print("armed", flush=True)

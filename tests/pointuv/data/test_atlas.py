@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from mesh_fixtures import disjoint_triangles
 from pointuv.data.atlas import AtlasError, rasterize, surface_maps, texel_points, unwrap
 from pointuv.data.maps import region_labels
+from tests.mesh_fixtures import disjoint_triangles
 
 R = 64
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from mesh_fixtures import box_soup, textured_box, vertex_color_box, write_mtl, write_obj
 from pointuv.data.mesh import MeshError, UnsupportedMeshError, corner_normals, face_normals, load_mesh, source_files
+from tests.mesh_fixtures import box_soup, textured_box, vertex_color_box, write_mtl, write_obj
 
 
 def test_normalised_into_unit_cube_centred(tmp_path):

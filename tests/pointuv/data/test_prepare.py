@@ -9,12 +9,12 @@ import torch
 import trimesh
 
 from harness.cli.main import main
-from mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_color_box, write_mtl, write_obj
 from pointuv.config import load_config
 from pointuv.data.prepare import ProgressLines, data_config_hash, prepare
 from pointuv.data.shape import PreparedDataset
 from pointuv.data.sources import PrepareError, SourceItem, read_split_file, seeded_split
 from pointuv.ops.sampling import farthest_point_sample
+from tests.mesh_fixtures import box_soup, disjoint_triangles, textured_box, vertex_color_box, write_mtl, write_obj
 
 SMALL = ["data.resolution=32", "data.num_points=64", "data.workers=1", "data.style_clusters=2", "data.dilate=2"]
 

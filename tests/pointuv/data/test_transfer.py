@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from mesh_fixtures import box_soup, textured_box, uv_gradient_png, vertex_color_box, write_mtl, write_obj
 from pointuv.data.atlas import rasterize, texel_points, unwrap
 from pointuv.data.maps import knn_interpolate_np
 from pointuv.data.mesh import load_mesh
 from pointuv.data.transfer import backproject_point_cloud, bilinear_sample, dilate, direct_transfer, gt_texture
+from tests.mesh_fixtures import box_soup, textured_box, uv_gradient_png, vertex_color_box, write_mtl, write_obj
 
 R = 32
 

@@ -18,7 +18,7 @@ from pointuv.diffusion.gaussian import (
     vb_terms_bpd,
 )
 from pointuv.diffusion.schedule import Schedule, respace
-from tolerances import assert_float_close
+from tests.tolerances import assert_float_close
 
 
 @pytest.fixture(scope="module")

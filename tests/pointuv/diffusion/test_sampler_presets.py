@@ -12,8 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from fine_fixtures import RecordingModel, knn_conditions, plane_shape
-from locations import REPO
 from pointuv.config import (
     CoarseConfig,
     CoarseSamplerConfig,
@@ -35,7 +33,9 @@ from pointuv.stages.sampling import (
     coarse_sampling,
     fine_sampling,
 )
-from tolerances import EPS32, assert_float_close, layer_stats
+from tests.fine_fixtures import RecordingModel, knn_conditions, plane_shape
+from tests.locations import REPO
+from tests.tolerances import EPS32, assert_float_close, layer_stats
 
 ROOT = REPO
 AUTHORS = FineSampling(
@@ -372,7 +372,7 @@ def test_authors_preset_is_deterministic_and_batch_independent():
 def _coarse_net(predict):
     """A tiny CoarseNet whose forward is replaced by `predict(z_t, t)` plus zero variance channels."""
     from pointuv.models.coarse import CoarseNet
-    from shape_fixtures import tiny_cfg
+    from tests.shape_fixtures import tiny_cfg
 
     class Replaced(CoarseNet):
         def forward(self, z_t, t, inputs):
@@ -388,7 +388,7 @@ def _coarse_net(predict):
 @pytest.mark.parametrize("steps", [16, 5])
 def test_coarse_oracle_returns_the_gt_point_colours(steps):
     from pointuv.stages.coarse import point_colors_signed, sample_coarse
-    from shape_fixtures import toy_sphere_shape
+    from tests.shape_fixtures import toy_sphere_shape
 
     shapes = [toy_sphere_shape(shape_id="a"), toy_sphere_shape(shape_id="b", style_label=2)]
     z0 = point_colors_signed(shapes)
@@ -400,7 +400,7 @@ def test_coarse_oracle_returns_the_gt_point_colours(steps):
 
 def test_coarse_authors_preset_does_not_clamp():
     from pointuv.stages.coarse import sample_coarse
-    from shape_fixtures import toy_sphere_shape
+    from tests.shape_fixtures import toy_sphere_shape
 
     shapes = [toy_sphere_shape()]
     model, cfg = _coarse_net(smooth_denoiser)

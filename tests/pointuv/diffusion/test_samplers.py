@@ -8,7 +8,7 @@ import torch
 from pointuv.config import DiffusionConfig
 from pointuv.diffusion.samplers import make_generators, randn_like_per_sample, sample_ancestral, sample_ddim
 from pointuv.diffusion.schedule import Schedule, respace
-from tolerances import assert_float_close
+from tests.tolerances import assert_float_close
 
 
 @pytest.fixture(scope="module")

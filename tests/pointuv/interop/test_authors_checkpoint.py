@@ -15,7 +15,6 @@ import torch.nn.functional as F
 
 from harness.cli.main import main
 from harness.registry import get_method
-from locations import REPO
 from pointuv.config import load_config
 from pointuv.interop.authors import (
     KEYS_FILE,
@@ -28,7 +27,8 @@ from pointuv.interop.authors import (
 )
 from pointuv.interop.checkpoints import check_wiring, export_authors_checkpoint, import_authors_checkpoint
 from pointuv.train.checkpoint import CheckpointError, load_checkpoint, load_stage_model
-from tolerances import assert_float_close, layer_stats
+from tests.locations import REPO
+from tests.tolerances import assert_float_close, layer_stats
 
 PAPER = REPO / "configs" / "paper"
 CONFIG = {"unconditional": PAPER / "chair.yaml", "clip": PAPER / "chair-text.yaml"}
@@ -418,6 +418,27 @@ def test_export_refuses_networks_their_layout_cannot_hold(coarse_file, tmp_path)
         detect_network(torch.load(export_authors_checkpoint(path, tmp_path / "c.pth"), weights_only=True)["model_ema"])
         == "coarse_unconditional"
     )
+
+
+def test_a_checkpoint_saved_with_the_gate_keys_under_bench_still_exports(coarse_file, tmp_path):
+    """A checkpoint trained before the gate's settings moved to `gate:` records them as
+    `bench.tolerance_abs_*` / `bench.gate_level`: its saved config still reads, as the new keys."""
+    path = _import(coarse_file[0], out=tmp_path / "c.pt")
+    state = load_checkpoint(path)
+    raw = json.loads(state["config"])
+    gate = raw.pop("gate")
+    raw["bench"].update(
+        gate_level=gate["level"],
+        gate_bootstrap=gate["resamples"],
+        tolerance_sigma=gate["sigma"],
+        **{f"tolerance_abs_{k}": v for k, v in gate["margins"].items()},
+    )
+    state["config"] = json.dumps(raw)
+    old = tmp_path / "old.pt"
+    torch.save(state, old)
+    a = torch.load(export_authors_checkpoint(old, tmp_path / "old.pth"), weights_only=True)["model_ema"]
+    b = torch.load(export_authors_checkpoint(path, tmp_path / "new.pth"), weights_only=True)["model_ema"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 # --------------------------------------------------------------------------- the fine U-Net, block by block

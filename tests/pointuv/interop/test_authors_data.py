@@ -8,11 +8,11 @@ import torch
 import trimesh
 from PIL import Image
 
-from authors_fixtures import CHAIR, color_of, write_release, write_shape, write_splits
 from harness.cli.main import main
 from pointuv.config import load_config
 from pointuv.data.prepare import PrepareError, prepare
 from pointuv.data.shape import DatasetError, PreparedDataset, load_clip, load_texture_hom
+from tests.authors_fixtures import CHAIR, color_of, write_release, write_shape, write_splits
 
 R = 32
 

@@ -24,7 +24,6 @@ import torch
 from PIL import Image
 
 from harness.registry import get_method
-from locations import REPO
 from pointuv.config import load_config
 from pointuv.data import samples as sample_folder
 from pointuv.data.maps import coarse_map, smooth_map
@@ -32,7 +31,8 @@ from pointuv.diffusion.schedule import Schedule, sampling_schedule
 from pointuv.models.coarse import CoarseNet
 from pointuv.seeds import FINE_NOISE, derive_seed
 from pointuv.stages.fine import sample_fine
-from shape_fixtures import toy_sphere_shape
+from tests.locations import REPO
+from tests.shape_fixtures import toy_sphere_shape
 
 ROOT = REPO
 SEED = 5

@@ -9,9 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
-from authors_fixtures import CHAIR, write_variant_release
 from harness.registry import get_method
-from locations import REPO
 from pointuv.config import DiffusionConfig, FineConfig, load_config
 from pointuv.data.maps import smooth_map
 from pointuv.data.prepare import prepare
@@ -25,6 +23,8 @@ from pointuv.diffusion.gaussian import (
 )
 from pointuv.diffusion.schedule import Schedule
 from pointuv.stages.fine import ConditionCache, hybrid_keeps, release_conditions, training_conditions
+from tests.authors_fixtures import CHAIR, write_variant_release
+from tests.locations import REPO
 
 ROOT = REPO
 R = 32
@@ -130,7 +130,7 @@ def test_shape_maps_off_the_charts_as_their_release_has_them(variants):
     assert float(release[4:7][:, ~on].abs().max()) > 1.0
     assert torch.isfinite(release).all() and not release[0:3][:, ~on].any()
     # a shape without shape_release.npz (not from the authors' release) has only its prepared maps
-    from shape_fixtures import toy_sphere_shape
+    from tests.shape_fixtures import toy_sphere_shape
 
     toy = toy_sphere_shape()
     assert torch.equal(toy.shape_map("release"), toy.shape_map())
@@ -241,7 +241,7 @@ def edge_release(tmp_path_factory):
     """A release of one training and one test shape whose files sit on the loader's edges: the
     test shape's position normals all NaN, one masked texel of its mask exactly at the threshold
     and one just below, the training shape's style label 7.6."""
-    from authors_fixtures import write_shape, write_splits
+    from tests.authors_fixtures import write_shape, write_splits
 
     root = tmp_path_factory.mktemp("edges") / "release"
     shapes = {

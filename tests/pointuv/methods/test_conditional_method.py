@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from harness.registry import get_method
-from method_checks import POINTUV_TINY, check_sample_valid_and_deterministic
 from pointuv.config import load_config
 from pointuv.data.shape import DatasetError, PreparedDataset
 from pointuv.methods.base import apply_overrides
 from pointuv.train.checkpoint import load_models
 from pointuv.train.loop import train_stage
+from tests.method_checks import POINTUV_TINY, check_sample_valid_and_deterministic
 
 
 @pytest.fixture(scope="module")

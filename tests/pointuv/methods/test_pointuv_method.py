@@ -5,19 +5,19 @@ import pytest
 import torch
 
 from harness.registry import get_method
-from method_checks import POINTUV_TINY as TINY
-from method_checks import (
-    check_checkpoint_roundtrip,
-    check_overfits,
-    check_resume_exact,
-    check_sample_valid_and_deterministic,
-)
 from pointuv.config import Config, from_dict
 from pointuv.data.maps import region_labels
 from pointuv.methods.base import apply_overrides
 from pointuv.train.checkpoint import load_models
 from pointuv.train.loop import read_log, train_stage
-from tolerances import assert_float_close
+from tests.method_checks import POINTUV_TINY as TINY
+from tests.method_checks import (
+    check_checkpoint_roundtrip,
+    check_overfits,
+    check_resume_exact,
+    check_sample_valid_and_deterministic,
+)
+from tests.tolerances import assert_float_close
 
 VARIANTS = ["pointuv", "pointuv-no-fine", "pointuv-coarse-cond", "pointuv-phybrid1", "pointuv-no-style"]
 

@@ -8,7 +8,7 @@ import torch
 from pointuv.config import CoarseConfig
 from pointuv.models.coarse import CoarseNet, ShapeEncoder
 from pointuv.models.pvcnn import PVCNN2, Attention, PVConv, count_parameters, scaled_width, timestep_embedding
-from tolerances import assert_float_close, layer_stats
+from tests.tolerances import assert_float_close, layer_stats
 
 
 def test_pvd_parameter_count_and_layout():

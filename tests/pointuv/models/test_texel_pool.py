@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from pointuv.models import coarse as coarse_models
 from pointuv.models import unet as unet_models
 from pointuv.models.texel_pool import max_of_linear, mean_of_linear
-from tolerances import assert_float_close, layer_stats
+from tests.tolerances import assert_float_close, layer_stats
 
 
 def _shape_maps(b: int = 2, r: int = 16, seed: int = 0) -> torch.Tensor:

@@ -19,7 +19,7 @@ from pointuv.models.unet import (
     group_norm,
     timestep_embedding,
 )
-from tolerances import assert_float_close, layer_stats
+from tests.tolerances import assert_float_close, layer_stats
 
 TOY = load_config("configs/toy.yaml").fine
 

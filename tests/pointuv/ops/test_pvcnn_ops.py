@@ -15,7 +15,7 @@ from pointuv.ops.voxel import (
     trilinear_devoxelize,
     voxel_indices,
 )
-from tolerances import EPS32, assert_float_close
+from tests.tolerances import EPS32, assert_float_close
 
 
 def _cloud(b=2, n=60, seed=0):

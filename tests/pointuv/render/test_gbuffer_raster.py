@@ -10,11 +10,11 @@ import torch
 import trimesh
 import xatlas
 
-from mesh_fixtures import box_soup, disjoint_triangles
 from pointuv.data.toyset import generate_toy
 from pointuv.render import gbuffer, gl_visibility
 from pointuv.render.camera import Camera
 from pointuv.render.gbuffer import ViewGeometry, compute_gbuffer, pixel_hits, pixel_rays, ray_triangle
+from tests.mesh_fixtures import box_soup, disjoint_triangles
 
 CAMS = [Camera(30.0, 20.0), Camera(250.0, 3.0), Camera(123.0, 29.0)]
 
@@ -88,6 +88,19 @@ def test_rasteriser_decides_nearly_every_pixel_and_is_deterministic():
         assert x.cast == y.cast and np.array_equal(x.face, y.face) and np.array_equal(x.bary, y.bary)
         # pixels cast: those within 4 snaps of a triangle edge, a few percent at 5k faces in view
         assert 0 < x.cast < 0.05 * len(x.pix)
+
+
+def test_rasteriser_survives_a_pyrender_renderer_deleted_in_the_same_process():
+    """pyrender's OffscreenRenderer.delete terminates the process's shared EGL display, under our
+    context too: the next G-buffer builds a new context instead of ray casting every pixel."""
+    pyrender = pytest.importorskip("pyrender")
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.45)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    before = [h.cast for h in pixel_hits(v, f, CAMS, 96)]
+    renderer = pyrender.OffscreenRenderer(32, 32)
+    renderer.delete()
+    after = [h.cast for h in pixel_hits(v, f, CAMS, 96)]
+    assert after == before and max(after) < 96 * 96 / 4
 
 
 def test_camera_inside_the_mesh_bounds_casts_every_pixel_of_that_view():

@@ -3,7 +3,6 @@
 import pytest
 import torch
 
-from fine_fixtures import fake_gbuffer, plane_shape
 from pointuv.render.camera import Camera
 from pointuv.render.deferred import dilate_outside_mask
 from pointuv.seeds import render_bank_seed
@@ -13,6 +12,7 @@ from pointuv.stages.render_loss import (
     random_cameras,
     rendering_loss,
 )
+from tests.fine_fixtures import fake_gbuffer, plane_shape
 
 
 class CountingRenderer:

@@ -17,8 +17,8 @@ from pointuv.stages.coarse import (
     draw_style_labels,
     sample_coarse,
 )
-from shape_fixtures import tiny_cfg, toy_sphere_shape
-from tolerances import assert_float_close, layer_stats
+from tests.shape_fixtures import tiny_cfg, toy_sphere_shape
+from tests.tolerances import assert_float_close, layer_stats
 
 
 @pytest.mark.numeric

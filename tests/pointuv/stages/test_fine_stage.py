@@ -5,7 +5,6 @@ import dataclasses
 import pytest
 import torch
 
-from fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
 from pointuv.config import DiffusionConfig, FineConfig
 from pointuv.diffusion.schedule import Schedule, respace, sampling_schedule
 from pointuv.models.unet import build_fine_unet
@@ -18,7 +17,8 @@ from pointuv.stages.fine import (
     scale_input,
 )
 from pointuv.stages.render_loss import RenderBank
-from tolerances import assert_float_close, layer_stats
+from tests.fine_fixtures import RecordingModel, fake_gbuffer, knn_conditions, plane_shape
+from tests.tolerances import assert_float_close, layer_stats
 
 TINY = FineConfig(
     channels=[8, 16],

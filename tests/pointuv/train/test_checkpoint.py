@@ -6,7 +6,6 @@ import pickle
 import pytest
 import torch
 
-from method_checks import TinyMethod, check_checkpoint_roundtrip, tiny_method, write_synthetic_dataset
 from pointuv.methods.base import apply_overrides
 from pointuv.train.checkpoint import (
     CheckpointError,
@@ -19,6 +18,7 @@ from pointuv.train.checkpoint import (
     save_checkpoint,
 )
 from pointuv.train.loop import train_stage
+from tests.method_checks import TinyMethod, check_checkpoint_roundtrip, tiny_method, write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from method_checks import tiny_method, write_synthetic_dataset
 from pointuv.data.shape import PreparedDataset
 from pointuv.train import distributed
 from pointuv.train.checkpoint import load_checkpoint
 from pointuv.train.loop import train_stage
+from tests.method_checks import tiny_method, write_synthetic_dataset
 
 STEPS = 6
 

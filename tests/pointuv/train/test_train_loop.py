@@ -6,13 +6,13 @@ import math
 import pytest
 import torch
 
-from method_checks import TinyMethod, check_overfits, check_resume_exact, tiny_method, write_synthetic_dataset
 from pointuv.seeds import derive_seed, texture_seed
 from pointuv.train import distributed
 from pointuv.train.checkpoint import load_checkpoint
 from pointuv.train.ema import EMA
 from pointuv.train.loop import BatchPlan, TrainingError, read_log, sample_generators, train_stage
 from pointuv.train.lr import CyclicCosineLR, cyclic_cosine_lr
+from tests.method_checks import TinyMethod, check_overfits, check_resume_exact, tiny_method, write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")
