@@ -79,6 +79,7 @@ class Sets:
         for ov in overrides:
             raw = merge(raw, parse_override(ov))
         self.raw, self.work, self.progress = raw, work, progress
+        self.base, self.steps = base_run, int(raw["train"]["steps"])
         self.data = base_run / "data"
         if not (self.data / "manifest.json").is_file():
             raise SystemExit(f"{base_run}: no prepared data/ (a `pointuv bench` run folder is expected)")
@@ -106,7 +107,9 @@ class Sets:
         t0 = time.perf_counter()
         b = self.bench(run, seed)
         m = b.method(METHOD)
-        paths = resolve_checkpoints(m, [str(run)])
+        paths = resolve_checkpoints(m, [str(self.base)])
+        if run != self.base:
+            paths = retrain_checkpoints(run, m, self.steps, paths)
         s = SampleSet(METHOD, METHOD, self.knobs, 1)
         b.sample_sets([s], self.ids, checkpoints=paths)
         checksum = self.checksum
@@ -129,6 +132,52 @@ class Sets:
         self.seconds.append(time.perf_counter() - t0)
         print(f"set {run.name} seed {seed}: {self.seconds[-1]:.0f} s", file=sys.stderr, flush=True)
         return self._sets[key]
+
+
+def _without_seed(stage_config: dict) -> dict:
+    """A stage config (as `stage_config.json` stores it) with its `train.seed` left out."""
+    out = json.loads(json.dumps(stage_config))
+    out.get("train", {}).pop("seed", None)
+    return out
+
+
+def retrain_checkpoints(run: Path, method, steps: int, base: dict[str, Path]) -> dict[str, Path]:
+    """{stage: checkpoint file} of a retrained run: a `pointuv bench` run folder or a
+    `pointuv train --out` folder holding, for each of `method`'s stages, exactly one stage folder
+    trained `steps` optimiser steps whose recipe (`stage_config.json`) is `method`'s but for
+    `train.seed` (the stage key hashes the seed, so the baseline's key does not find it), on
+    the training shapes of the baseline's checkpoint `base[stage]`."""
+    from pointuv.train.checkpoint import CHECKPOINT_FILE, STAGE_CONFIG_FILE, load_checkpoint
+
+    root = run / "train" if (run / "train").is_dir() else run
+    if not root.is_dir():
+        raise SystemExit(f"{run}: retrain folder not found")
+    out = {}
+    for st in method.stages():
+        want = _without_seed(method.stage_config(st))
+        found = []
+        for d in sorted(root.iterdir()):
+            if not ((d / CHECKPOINT_FILE).is_file() and (d / STAGE_CONFIG_FILE).is_file()):
+                continue
+            info = json.loads((d / STAGE_CONFIG_FILE).read_text())
+            if info.get("variant") == method.variant and info.get("stage") == st:
+                if _without_seed(info.get("stage_config", {})) == want:
+                    found.append(d / CHECKPOINT_FILE)
+        if len(found) != 1:
+            raise SystemExit(
+                f"{root}: {len(found)} stage folders of {method.variant!r} stage {st!r} with the baseline's "
+                "recipe but for train.seed (exactly one expected; a retrain is the baseline's config and data "
+                "with another --set train.seed=K)"
+            )
+        state = load_checkpoint(found[0])
+        if int(state.get("step", -1)) != steps:
+            raise SystemExit(
+                f"{found[0]}: trained {state.get('step')} steps, the baseline's recipe {steps} (not finished?)"
+            )
+        if state.get("dataset", {}).get("ids_sha1") != load_checkpoint(base[st]).get("dataset", {}).get("ids_sha1"):
+            raise SystemExit(f"{found[0]}: trained on other shapes than {base[st]} (retrain with --data BASE/data)")
+        out[st] = found[0].resolve()
+    return out
 
 
 def gate(sets: Sets, base, cand, test_ids: dict[str, list[str]], tol: Tolerance, metrics):
@@ -191,11 +240,11 @@ def _subset(d, ids):
     return dataclasses.replace(d, value=value, per_shape=per, n_meshes=defined, gt_value=gt_value, gt_per_shape=gt)
 
 
-def summary(log: Path) -> None:
-    """The table of a `--log` file (also of a run stopped part-way): per case and size, trials
-    flagged, the rows that flagged, each row's smallest family-wise p and the spread of its
-    candidate - baseline difference."""
-    recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+def table(recs: list[dict]) -> None:
+    """Per case and size: trials flagged and the rows that flagged; per row the spread over the
+    trials of its worsening (what the gate compares with the margin: candidate - baseline of the
+    quantity the gate reads, + = worse; mean, sd, max), mean + 2 sd of it, the margin, how often
+    it flagged and its smallest family-wise p."""
     groups: dict = {}
     for r in recs:
         groups.setdefault((r["case"], r["size"]), []).append(r)
@@ -208,13 +257,39 @@ def summary(log: Path) -> None:
             f"{case:<10} {size:<10} flagged {sum(bool(r['worse']) for r in rs)} / {len(rs)}"
             + (f"  rows: {', '.join(f'{k} {v}' for k, v in sorted(rows.items()))}" if rows else "")
         )
-        for k in rs[0]["delta"]:
-            v = np.asarray([r["delta"][k] for r in rs if k in r["delta"]], float)
-            ps = [r["p"][n] for r in rs for n in r["p"] if n == k or n.endswith(" " + k)]
+        print(f"    {'row':<22} {'mean':>10} {'sd':>9} {'max':>10} {'mean+2sd':>10} {'margin':>9} flagged  min p")
+        for k in rs[0]["worsening"]:
+            v = np.asarray([r["worsening"][k] for r in rs if k in r["worsening"]], float)
+            ps = [r["p"][k] for r in rs if k in r["p"]]
+            sd = v.std(ddof=1) if len(v) > 1 else 0.0
             print(
-                f"    {k:<16} candidate - baseline mean {v.mean():+.5f} sd {v.std(ddof=1) if len(v) > 1 else 0:.5f} "
-                f"min {v.min():+.5f} max {v.max():+.5f}" + (f"; smallest family-wise p {min(ps):.3f}" if ps else "")
+                f"    {k:<22} {v.mean():+10.5f} {sd:9.5f} {v.max():+10.5f} {v.mean() + 2 * sd:+10.5f} "
+                f"{rs[0]['margin'][k]:9.5f} {rows.get(k, 0):>3} / {len(v):<3}" + (f" {min(ps):.3f}" if ps else "")
             )
+
+
+def summary(log: Path) -> None:
+    """The table of a `--log` file (also of a run stopped part-way)."""
+    table([json.loads(line) for line in log.read_text().splitlines() if line.strip()])
+
+
+def with_margins(tol: Tolerance, values: list[str], ap) -> Tolerance:
+    """`tol` with the margins of `--margin METRIC=VALUE` replaced."""
+    fields = {f.name for f in dataclasses.fields(Tolerance)}
+    change = {}
+    for v in values:
+        name, sep, value = v.partition("=")
+        field = f"abs_{name.strip()}"
+        if not sep or field not in fields:
+            ap.error(
+                f"--margin {v!r}: expected METRIC=VALUE, METRIC one of "
+                + ", ".join(sorted(f[4:] for f in fields if f.startswith("abs_")))
+            )
+        try:
+            change[field] = float(value)
+        except ValueError:
+            ap.error(f"--margin {v!r}: {value!r} is not a number")
+    return dataclasses.replace(tol, **change)
 
 
 def main() -> None:
@@ -222,7 +297,14 @@ def main() -> None:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     ap.add_argument("--run", type=Path, help="bench run of the baseline checkpoint")
-    ap.add_argument("--retrain", type=Path, nargs="*", default=[], help="bench runs of retrained checkpoints")
+    ap.add_argument(
+        "--retrain",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="retrained checkpoints, one or more: `pointuv bench` runs or `pointuv train --out` folders of the "
+        "baseline's config and data with another train.seed",
+    )
     ap.add_argument("--seeds", type=int, default=20, help="sampling seeds 0..N-1 of the baseline checkpoint")
     ap.add_argument("--retrain-trials", type=int, default=0, help="retrained trials (default: one per retrain)")
     ap.add_argument(
@@ -236,6 +318,14 @@ def main() -> None:
     ap.add_argument("--subset", type=int, default=4, help="test meshes per category of the smaller size")
     ap.add_argument("--work", type=Path, default=Path("runs/gate_power_noise"))
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override of every set")
+    ap.add_argument(
+        "--margin",
+        action="append",
+        default=[],
+        metavar="METRIC=VALUE",
+        help="gate with this margin for a row instead of the config's, repeatable (fid, kid unscaled, a "
+        "diagnostic, prdc for precision / recall / density / coverage, swd), e.g. --margin seam_jump=0.03",
+    )
     ap.add_argument("--log", type=Path, default=None, help="append each trial's rows as a JSON line here")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--summary", type=Path, default=None, help="only print the table of this --log file")
@@ -245,9 +335,14 @@ def main() -> None:
     if args.run is None:
         ap.error("--run is required")
 
+    names = [r.name for r in (args.run, *args.retrain)]
+    if len(set(names)) != len(names):
+        ap.error(f"--run and --retrain folders need distinct names (their sets are work/NAME-sSEED): {names}")
     sets = Sets(args.run, args.work, args.overrides, not args.quiet)
     cfg = from_dict(Config, sets.raw)
-    tol = Tolerance.from_config(cfg.bench, cfg.bench.tolerance_sigma, seed=cfg.eval.bootstrap_seed)
+    tol = with_margins(
+        Tolerance.from_config(cfg.bench, cfg.bench.tolerance_sigma, seed=cfg.eval.bootstrap_seed), args.margin, ap
+    )
     first = sets.get(args.run, 0)[1]  # the rows this data defines: those of the baseline checkpoint's first set
     defined = [m for m in GATED_DIAGNOSTICS if m in first.diagnostics or m in SET_METRICS]
     metrics = ("fid", "kid", *defined)
@@ -266,26 +361,24 @@ def main() -> None:
     for t in range(n_re if args.retrain else 0):
         r = args.retrain[t % len(args.retrain)]
         trials.append(("retrained", t, (args.run, t), (r, t + (1 if args.retrain_reseeded else 0))))
-    flagged = {(c, s): [] for c in ("reseeded", "retrained") for s in sizes}
-    rows_flagged = {(c, s): {} for c in ("reseeded", "retrained") for s in sizes}
-    deltas = {(c, s): {} for c in ("reseeded", "retrained") for s in sizes}
+    recs = []
     t0 = time.perf_counter()
     for case, t, bk, ck in trials:
         base, cand = sets.get(*bk), sets.get(*ck)
         for size, tids in sizes.items():
             rows, delta = gate(sets, base, cand, tids, tol, metrics)
             bad = [f"{r.category} {r.metric}" for r in rows if r.worse]
-            flagged[(case, size)].append(bool(bad))
-            for name in bad:
-                rows_flagged[(case, size)][name] = rows_flagged[(case, size)].get(name, 0) + 1
-            for k, v in delta.items():
-                deltas[(case, size)].setdefault(k, []).append(v)
-            low = min((r.p_value for r in rows if r.p_value is not None), default=None)
+            rec = {"case": case, "trial": t, "size": size, "worse": bad, "delta": delta}
+            rec["p"] = {f"{r.category} {r.metric}": r.p_value for r in rows if r.p_value is not None}
+            # what the gate compares with the margin: the worsening of the quantity it reads
+            # (seam jump floored at the GT's, |ln| of the detail energy), + = worse
+            rec["worsening"] = {f"{r.category} {r.metric}": r.excess for r in rows}
+            rec["margin"] = {f"{r.category} {r.metric}": r.allowed for r in rows}
+            recs.append(rec)
             if args.log is not None:
                 with args.log.open("a") as f:
-                    rec = {"case": case, "trial": t, "size": size, "worse": bad, "delta": delta}
-                    rec["p"] = {f"{r.category} {r.metric}": r.p_value for r in rows if r.p_value is not None}
                     f.write(json.dumps(rec) + "\n")
+            low = min(rec["p"].values(), default=None)
             print(
                 f"{case} trial {t} ({size}): {'WORSE ' + ', '.join(bad) if bad else 'ok'}"
                 + (f" (smallest family-wise p {low:.3f})" if low is not None else ""),
@@ -300,20 +393,7 @@ def main() -> None:
         + f"; margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g}, "
         + ", ".join(f"{m} {tol.margin(m):g}" for m in defined)
     )
-    for (case, size), f in flagged.items():
-        if not f:
-            continue
-        rf = rows_flagged[(case, size)]
-        print(
-            f"{case:<10} {size:<10} flagged {sum(f)} / {len(f)}"
-            + (f"  rows: {', '.join(f'{k} {v}' for k, v in sorted(rf.items()))}" if rf else "")
-        )
-        for k, v in deltas[(case, size)].items():
-            v = np.asarray(v, float)
-            print(
-                f"    {k:<16} candidate - baseline mean {v.mean():+.5f} sd {v.std(ddof=1) if len(v) > 1 else 0:.5f} "
-                f"max {v.max():+.5f} min {v.min():+.5f}"
-            )
+    table(recs)
     print(f"time: {len(sets.seconds)} sets made, {sum(sets.seconds):.0f} s; all trials {total:.0f} s")
 
 
