@@ -7,9 +7,15 @@ user's CI meets when nothing is broken:
 
     reseeded              the same checkpoint sampled with another seed (`seed`: the textures'
                           noise; the protocol's cameras depend on the mesh and view only)
-    retrained             a checkpoint retrained with another `train.seed` (`--retrain RUN`: a
-                          bench run of the same config and data), sampled with the baseline's
-                          seed (what `pointuv regress` does) or, with --retrain-reseeded, another
+    retrained             a checkpoint retrained with another `train.seed` on the baseline's data
+                          (`--retrain RUN ...`, one or more: `pointuv bench` runs or `pointuv
+                          train --out` folders), sampled with the baseline's seed (what `pointuv
+                          regress` does) or, with --retrain-reseeded, another
+
+A retrain's stage folders are found by their recipe, not by the baseline's stage key (which
+hashes `train.seed`): for each stage, the one folder whose `stage_config.json` is the
+baseline's but for `train.seed`, trained the recipe's steps on the baseline's training shapes;
+anything else is refused.
 
 Every (checkpoint, sampling seed) set is sampled, rendered, and measured once through the
 bench's own stages (`harness.bench.Bench` in work/<run name>-s<seed>/: Inception features, the
@@ -23,14 +29,19 @@ independent); trial t of "retrained" gates retrain r (t mod the number of retrai
 measured on all test meshes and on the first `--subset` ids of each category (the bench's
 `max_test_shapes` rule).
 
-Reported per case and size: trials flagged, the rows that flagged, and per row the spread of
-the candidate - baseline difference over the trials (mean, sd, max), from which a margin can
-be judged.
+Reported per case and size: trials flagged, the rows that flagged, and per row the spread over
+the trials of its worsening, the quantity the gate compares with the margin (candidate -
+baseline of what the gate reads, + = worse: the seam jump floored at the GT's, |ln| of the
+detail energy): mean, sd, max and mean + 2 sd, beside the margin. `--margin METRIC=VALUE`
+gates with another margin than the config's, to validate a margin chosen from that spread on
+other trials. Measured tables: docs/regression-gate.md ("Under a trained generator's texture
+noise").
 
-    pointuv bench --config configs/toy.yaml --set toyset.shapes_per_category=40 \
-        --set 'bench.methods=[pointuv]' --set 'bench.sweep_method=""' --set 'bench.lpips_methods=[]' --out runs/noise0
-    pointuv bench ... --set train.seed=1 --data runs/noise0/data --out runs/noise1
-    python benchmarks/gate_power_noise.py --run runs/noise0 --retrain runs/noise1 --seeds 20
+    pointuv bench --config configs/ci.yaml --set 'bench.methods=[pointuv]' --set 'bench.sweep_method=""' \
+        --set 'bench.lpips_methods=[]' --out runs/ci0
+    pointuv train --config configs/ci.yaml --set train.seed=K --data runs/ci0/data --method pointuv --out runs/ci-tK
+    python benchmarks/gate_power_noise.py --run runs/ci0 --retrain runs/ci-t1 runs/ci-t2 ... --retrain-only
+    python benchmarks/gate_power_noise.py --run runs/ci0 --seeds 8 --pairs --margin seam_jump=0.06
 """
 
 from __future__ import annotations
