@@ -75,7 +75,7 @@ from harness.regress import (  # noqa: E402
     sign_flip_tests,
 )
 from harness.swd_sets import set_descriptors, swd_gate_test  # noqa: E402
-from pointuv.config import Config, from_dict, merge, parse_override  # noqa: E402
+from pointuv.config import GateMargins, config_from_mapping, merge, merge_overrides, moved_keys  # noqa: E402
 
 METHOD = "pointuv"
 
@@ -87,8 +87,7 @@ class Sets:
         import yaml
 
         raw = yaml.safe_load((base_run / "config.yaml").read_text())  # the run's resolved config
-        for ov in overrides:
-            raw = merge(raw, parse_override(ov))
+        raw = merge_overrides(moved_keys(raw, str(base_run), warn=False), overrides)
         self.raw, self.work, self.progress = raw, work, progress
         self.base, self.steps = base_run, int(raw["train"]["steps"])
         self.data = base_run / "data"
@@ -105,7 +104,7 @@ class Sets:
         self.seconds: list[float] = []
 
     def bench(self, run: Path, seed: int) -> Bench:
-        cfg = from_dict(Config, merge(self.raw, {"seed": seed}), where=f"{run} (config, seed {seed})")
+        cfg = config_from_mapping(merge(self.raw, {"seed": seed}), where=f"{run} (config, seed {seed})")
         opts = BenchOptions(out=self.work / f"{run.name}-s{seed}", data=self.data, progress=self.progress, quiet=True)
         category = None if cfg.category in ("", "all") else cfg.category
         return Bench(cfg, opts, BenchData(CategoryDataset(self.data, category), "toy"))
@@ -286,21 +285,17 @@ def summary(log: Path) -> None:
 
 def with_margins(tol: Tolerance, values: list[str], ap) -> Tolerance:
     """`tol` with the margins of `--margin METRIC=VALUE` replaced."""
-    fields = {f.name for f in dataclasses.fields(Tolerance)}
+    fields = {f.name for f in dataclasses.fields(GateMargins)}
     change = {}
     for v in values:
         name, sep, value = v.partition("=")
-        field = f"abs_{name.strip()}"
-        if not sep or field not in fields:
-            ap.error(
-                f"--margin {v!r}: expected METRIC=VALUE, METRIC one of "
-                + ", ".join(sorted(f[4:] for f in fields if f.startswith("abs_")))
-            )
+        if not sep or name.strip() not in fields:
+            ap.error(f"--margin {v!r}: expected METRIC=VALUE, METRIC one of " + ", ".join(sorted(fields)))
         try:
-            change[field] = float(value)
+            change[name.strip()] = float(value)
         except ValueError:
             ap.error(f"--margin {v!r}: {value!r} is not a number")
-    return dataclasses.replace(tol, **change)
+    return tol.with_margins(**change)
 
 
 def main() -> None:
@@ -350,10 +345,8 @@ def main() -> None:
     if len(set(names)) != len(names):
         ap.error(f"--run and --retrain folders need distinct names (their sets are work/NAME-sSEED): {names}")
     sets = Sets(args.run, args.work, args.overrides, not args.quiet)
-    cfg = from_dict(Config, sets.raw)
-    tol = with_margins(
-        Tolerance.from_config(cfg.bench, cfg.bench.tolerance_sigma, seed=cfg.eval.bootstrap_seed), args.margin, ap
-    )
+    cfg = config_from_mapping(sets.raw, where=f"{args.run} (config)")
+    tol = with_margins(Tolerance.from_config(cfg.gate, seed=cfg.eval.bootstrap_seed), args.margin, ap)
     first = sets.get(args.run, 0)[1]  # the rows this data defines: those of the baseline checkpoint's first set
     defined = [m for m in GATED_DIAGNOSTICS if m in first.diagnostics or m in SET_METRICS]
     metrics = ("fid", "kid", *defined)
@@ -401,7 +394,7 @@ def main() -> None:
         f"gate under texture noise: baseline {args.run} (Point-UV, {len(sets.ids)} test meshes), "
         f"{args.seeds} sampling seeds, retrains {', '.join(map(str, args.retrain)) or 'none'}; rows "
         + ", ".join(metrics)
-        + f"; margins FID {tol.abs_fid:g}, KID {tol.abs_kid:g}, "
+        + f"; margins FID {tol.margin('fid'):g}, KID {tol.margin('kid'):g}, "
         + ", ".join(f"{m} {tol.margin(m):g}" for m in defined)
     )
     table(recs)
