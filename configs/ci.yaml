@@ -28,6 +28,10 @@ bench:
   lpips_methods: [pointuv]
   sweep_method: ""
 gate:
-  # every row is paired at 8 meshes per category: the gate's default margins (config.GateMargins),
-  # not the micro config's slack for unpaired single-mesh rows
-  margins: {fid: 1.0, kid: 0.0005, lpips: 0.005}
+  # margins from the measured spread of same-recipe retrains (docs/regression-gate.md, "Under a
+  # trained generator's texture noise"): at 100 training steps a retrain with another train.seed
+  # moves FID "all" by +2.7 (sd 1.1), KID by +0.3 x 10^-2 and the seam jump by +0.024 (sd 0.018),
+  # and at the default margins 10 of 12 such retrains failed this gate. Each metric that flagged a
+  # retrain gets max(default, mean + 2 sd of its worsening over 8 retrains); the rest keep the
+  # defaults (config.GateMargins). What it costs in power is in the same section.
+  margins: {fid: 14.0, kid: 0.012, lpips: 0.005, seam_jump: 0.06, part_colour: 0.047, detail_energy: 0.30, swd: 0.022}
