@@ -19,20 +19,20 @@ from typing import Any
 
 import torch
 
-from pointuv.config import Config, config_from_mapping, save_config, to_dict
+from pointuv.config import Config, config_from_mapping, save_config
 from pointuv.errors import SettingError
 from pointuv.interop.authors import authors_to_pointuv, detect_network, network_of, pointuv_to_authors, strip_prefix
 from pointuv.io import atomic_path, atomic_write_json, sha1_file
 from pointuv.methods.base import Method
 from pointuv.train.checkpoint import (
     CHECKPOINT_FILE,
-    FORMAT,
     RNG_SCHEME,
     STAGE_CONFIG_FILE,
     CheckpointError,
     load_checkpoint,
     read_torch_file,
     save_checkpoint,
+    stage_record,
 )
 
 AUTHORS_FORMAT = "authors"
@@ -216,13 +216,7 @@ def _imported_checkpoint(m: Method, stage: str, weights: dict[str, torch.Tensor]
     """A pointuv checkpoint of `m`'s `stage` at step 0 holding `weights` as model and EMA, with
     the `imported` record (the source file, its hash, the network) in place of a training run's."""
     return {
-        "format": FORMAT,
-        "method_class": type(m).__name__,
-        "variant": m.variant,
-        "stage": stage,
-        "stage_key": m.stage_key(stage),
-        "stage_config": json.dumps(m.stage_config(stage), sort_keys=True),
-        "config": json.dumps(to_dict(m.cfg), sort_keys=True),
+        **stage_record(m, stage),
         "step": 0,
         "model": weights,
         "ema": weights,

@@ -42,10 +42,28 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from pointuv.config import to_dict
 from pointuv.errors import MissingInputError, PointUVError, path_problem
 from pointuv.io import atomic_path, read_json
 
 FORMAT = "pointuv-checkpoint/1"
+
+
+def stage_record(method, stage: str) -> dict[str, Any]:
+    """The fields that say what a checkpoint of `method`'s `stage` is, the same for a trained and
+    an imported one: the format, the method's class and variant, the stage's key and recipe
+    (`stage_config`, JSON) and the whole config (JSON)."""
+    return {
+        "format": FORMAT,
+        "method_class": type(method).__name__,
+        "variant": method.variant,
+        "stage": stage,
+        "stage_key": method.stage_key(stage),
+        "stage_config": json.dumps(method.stage_config(stage), sort_keys=True),
+        "config": json.dumps(to_dict(method.cfg), sort_keys=True),
+    }
+
+
 CHECKPOINT_FILE = "checkpoint.pt"
 STAGE_CONFIG_FILE = "stage_config.json"
 RNG_SCHEME = "derive_seed(train.seed, step, index): per-sample generators, batch order and dropout"

@@ -36,7 +36,7 @@ from typing import Any, Iterator, Sequence
 import torch
 from tqdm.auto import tqdm
 
-from pointuv.config import save_config, to_dict
+from pointuv.config import save_config
 from pointuv.data.shape import PreparedDataset, PreparedShape, load_shape, shape_path
 from pointuv.errors import InputDataError, PointUVError, SettingError
 from pointuv.io import atomic_write_json, atomic_write_text
@@ -44,7 +44,6 @@ from pointuv.seeds import BATCH_ORDER, DROPOUT, INIT, SAMPLE, derive_seed
 from pointuv.train import distributed
 from pointuv.train.checkpoint import (
     CHECKPOINT_FILE,
-    FORMAT,
     RNG_SCHEME,
     STAGE_CONFIG_FILE,
     CheckpointError,
@@ -52,6 +51,7 @@ from pointuv.train.checkpoint import (
     load_checkpoint,
     load_weights,
     save_checkpoint,
+    stage_record,
     stage_weights,
 )
 from pointuv.train.ema import EMA
@@ -405,13 +405,7 @@ def _checkpoint_fields(method, stage: str, dataset, split: str, ids, info, model
     trained it, on which shapes, with which seed, on how many processes."""
     tcfg = method.cfg.train
     return {
-        "format": FORMAT,
-        "method_class": type(method).__name__,
-        "variant": method.variant,
-        "stage": stage,
-        "stage_key": method.stage_key(stage),
-        "stage_config": json.dumps(method.stage_config(stage), sort_keys=True),
-        "config": json.dumps(to_dict(method.cfg), sort_keys=True),
+        **stage_record(method, stage),
         "rng": {"seed": tcfg.seed, "scheme": RNG_SCHEME},
         "dataset": {"root": str(dataset.root), "split": split, "num_shapes": len(ids), "ids_sha1": _ids_digest(ids)},
         "world_size": info.world_size,
