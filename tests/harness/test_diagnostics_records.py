@@ -9,22 +9,11 @@ import json
 import pytest
 
 from eval.schema import Diagnostic, SchemaError, StyleRecord, parse_metrics, to_json
-from tests.locations import FIXTURES
-
-FIXTURE = FIXTURES / "synthetic_metrics.json"
-IDS = [f"chair/chair_{i:03d}" for i in range(8)]
-BASE = {
-    "seam_jump": 0.03,
-    "gt_detail": 0.2,
-    "gt_colour": 2.0,
-    "part_colour": 0.01,
-    "detail_energy": 0.9,
-    "style_match": 0.5,
-}
+from tests.gate_fixtures import FIXTURE, synthetic_baseline
 
 
 def _with_diagnostics():
-    m = parse_metrics(json.loads(FIXTURE.read_text()))
+    m = synthetic_baseline()
     ids = [i for v in m.dataset.test_ids.values() for i in v]
     for j, (name, res) in enumerate(m.methods.items()):
         per = {sid: 0.02 + 0.01 * j + 0.001 * i for i, sid in enumerate(ids)}
