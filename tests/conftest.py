@@ -35,27 +35,6 @@ def toy_prepared(tmp_path_factory):
     Returns:
         (PreparedDataset, Config) — the config the shapes were prepared with.
     """
-    from pointuv.config import load_config
-    from pointuv.data.prepare import prepare
-    from pointuv.data.shape import PreparedDataset
-    from pointuv.data.toyset import generate_toyset
+    from tests.shape_fixtures import tiny_toyset
 
-    cfg = load_config(
-        None,
-        [
-            "category=all",
-            "toyset.shapes_per_category=3",
-            "toyset.texture_resolution=64",
-            "data.resolution=32",
-            "data.gutter=1",
-            "data.num_points=64",
-            "data.style_clusters=2",
-            "data.workers=1",
-            "data.test_fraction=0.34",
-        ],
-    )
-    root = tmp_path_factory.mktemp("toy_prepared")
-    generate_toyset(cfg.toyset, root / "src", progress=False)
-    summary = prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)
-    assert not summary.failed, summary.failed
-    return PreparedDataset(root / "prepared"), cfg
+    return tiny_toyset(tmp_path_factory.mktemp("toy_prepared"), test_fraction=0.34)

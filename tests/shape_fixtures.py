@@ -9,8 +9,10 @@ import numpy as np
 import trimesh
 import xatlas
 
-from pointuv.config import CoarseConfig, DiffusionConfig
-from pointuv.data.shape import PreparedShape
+from pointuv.config import CoarseConfig, Config, DiffusionConfig, load_config
+from pointuv.data.prepare import prepare
+from pointuv.data.shape import PreparedDataset, PreparedShape
+from pointuv.data.toyset import generate_toyset
 
 R = 16  # atlas side of `icosphere_shape` (texels)
 
@@ -104,3 +106,27 @@ def write_prepared(root: Path, shapes) -> None:
         (d / "meta.json").write_text(json.dumps({"shape_id": s.shape_id, "category": s.category}))
     (root / "manifest.json").write_text(json.dumps({s.shape_id: {"status": "prepared"} for s in shapes}))
     (root / "splits.json").write_text(json.dumps({"train": [], "test": [s.shape_id for s in shapes]}))
+
+
+def tiny_toyset(root: Path, test_fraction: float) -> tuple[PreparedDataset, Config]:
+    """3 chairs + 3 tables of the procedural toy set generated under root/src and prepared under
+    root/prepared at R = 32, K = 64, 2 style labels (a few seconds); `test_fraction` of each
+    category in the test split. Returns the dataset and the config it was prepared with."""
+    cfg = load_config(
+        None,
+        [
+            "category=all",
+            "toyset.shapes_per_category=3",
+            "toyset.texture_resolution=64",
+            "data.resolution=32",
+            "data.gutter=1",
+            "data.num_points=64",
+            "data.style_clusters=2",
+            "data.workers=1",
+            f"data.test_fraction={test_fraction}",
+        ],
+    )
+    generate_toyset(cfg.toyset, root / "src", progress=False)
+    summary = prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)
+    assert not summary.failed, summary.failed
+    return PreparedDataset(root / "prepared"), cfg

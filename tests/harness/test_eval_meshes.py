@@ -27,6 +27,7 @@ from harness.cli.main import main
 from harness.paired import kept_rows
 from pointuv.data.mesh import load_mesh
 from pointuv.data.transfer import bilinear_sample
+from tests.shape_fixtures import tiny_toyset
 
 PROTOCOL = dict(views=2, resolution=64)
 
@@ -34,29 +35,7 @@ PROTOCOL = dict(views=2, resolution=64)
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
     """4 test shapes (2 chairs, 2 tables) at R = 32."""
-    from pointuv.config import load_config
-    from pointuv.data.prepare import prepare
-    from pointuv.data.shape import PreparedDataset
-    from pointuv.data.toyset import generate_toyset
-
-    cfg = load_config(
-        None,
-        [
-            "category=all",
-            "toyset.shapes_per_category=3",
-            "toyset.texture_resolution=64",
-            "data.resolution=32",
-            "data.gutter=1",
-            "data.num_points=64",
-            "data.style_clusters=2",
-            "data.workers=1",
-            "data.test_fraction=0.67",
-        ],
-    )
-    root = tmp_path_factory.mktemp("mesh_eval")
-    generate_toyset(cfg.toyset, root / "src", progress=False)
-    prepare(cfg, "meshes", root / "src", root / "prepared", category="all", progress=False)
-    ds = PreparedDataset(root / "prepared")
+    ds, _ = tiny_toyset(tmp_path_factory.mktemp("mesh_eval"), test_fraction=0.67)
     assert len(ds.ids("test")) == 4, ds.ids("test")
     return ds
 
