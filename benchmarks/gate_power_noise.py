@@ -75,7 +75,7 @@ from harness.regress import (  # noqa: E402
     sign_flip_tests,
 )
 from harness.swd_sets import set_descriptors, swd_gate_test  # noqa: E402
-from pointuv.config import GateMargins, config_from_mapping, merge, merge_overrides, moved_keys  # noqa: E402
+from pointuv.config import ConfigError, config_from_mapping, merge, merge_overrides, moved_keys  # noqa: E402
 
 METHOD = "pointuv"
 
@@ -283,19 +283,16 @@ def summary(log: Path) -> None:
     table([json.loads(line) for line in log.read_text().splitlines() if line.strip()])
 
 
-def with_margins(tol: Tolerance, values: list[str], ap) -> Tolerance:
-    """`tol` with the margins of `--margin METRIC=VALUE` replaced."""
-    fields = {f.name for f in dataclasses.fields(GateMargins)}
-    change = {}
+def margin_overrides(values: list[str], ap) -> list[str]:
+    """`--margin METRIC=VALUE` as the config override `gate.margins.METRIC=VALUE`, so a margin is
+    checked (known metric, a finite number >= 0) as any `--set` of the gate is."""
+    out = []
     for v in values:
         name, sep, value = v.partition("=")
-        if not sep or name.strip() not in fields:
-            ap.error(f"--margin {v!r}: expected METRIC=VALUE, METRIC one of " + ", ".join(sorted(fields)))
-        try:
-            change[name.strip()] = float(value)
-        except ValueError:
-            ap.error(f"--margin {v!r}: {value!r} is not a number")
-    return tol.with_margins(**change)
+        if not sep:
+            ap.error(f"--margin {v!r}: expected METRIC=VALUE")
+        out.append(f"gate.margins.{name.strip()}={value}")
+    return out
 
 
 def main() -> None:
@@ -345,8 +342,11 @@ def main() -> None:
     if len(set(names)) != len(names):
         ap.error(f"--run and --retrain folders need distinct names (their sets are work/NAME-sSEED): {names}")
     sets = Sets(args.run, args.work, args.overrides, not args.quiet)
-    cfg = config_from_mapping(sets.raw, where=f"{args.run} (config)")
-    tol = with_margins(Tolerance.from_config(cfg.gate, seed=cfg.eval.bootstrap_seed), args.margin, ap)
+    try:
+        cfg = config_from_mapping(sets.raw, margin_overrides(args.margin, ap), where=f"{args.run} (config)")
+    except ConfigError as e:
+        ap.error(str(e))
+    tol = Tolerance.from_config(cfg.gate, seed=cfg.eval.bootstrap_seed)
     first = sets.get(args.run, 0)[1]  # the rows this data defines: those of the baseline checkpoint's first set
     defined = [m for m in GATED_DIAGNOSTICS if m in first.diagnostics or m in SET_METRICS]
     metrics = ("fid", "kid", *defined)
